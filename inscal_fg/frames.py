@@ -1,0 +1,494 @@
+"""Rotations, frames, az/el and the exact measurement model (pure numpy, no GTSAM).
+
+Everything physical lives here once; the factor graph, the Kalman reference, the simulator and
+the calibration applier all call these functions.
+
+Frames (all right-handed, see ``docs/conventions.md``):
+
+* **L**, local level: North-East-Down. Azimuth from North toward East in [0, 2 pi), elevation
+  above the horizon. ``u = (cosE cosA, cosE sinA, -sinE)``.
+* **B**, deck: x bow, y starboard, z keel (down). ``R_LB = Rz(heading) Ry(pitch) Rx(roll)`` and
+  ``u_L = R_LB u_B``; pitch bow-up positive, roll starboard-down positive.
+* **T**, theodolite: nominally B, tilted by ``R_BT = Rz(A_c) Ry(-I) Rz(-A_c)``,
+  ``u_B = R_BT u_T``. That rotation is exactly ``Exp((tilt_stbd, -tilt_bow, 0))`` with
+  ``tilt_bow = I cos A_c`` and ``tilt_stbd = I sin A_c``; we use the rotation-vector form, which
+  has no singularity at I = 0.
+
+The reading model (the theodolite's error terms, applied to the instrument-frame az/el)::
+
+    A_read = A_T + g + c secE_T + b tanE_T
+    E_read = E_T + h + tf cosE_T + tx cotE_T
+
+INS models: ``euler`` (the INS reports ``angle_true + offset`` for roll, pitch and heading) and
+``level`` (the reported level frame is rotated, ``R_LB_reported = Exp(eps) R_LB_true`` with
+``eps = (eps_n, eps_e, eps_d)`` about North, East, Down).
+
+All angles are radians inside this module; names without a unit suffix are radians.
+Parameter vectors are ordered as :attr:`Model.params`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+ARCSEC = np.pi / (180.0 * 3600.0)
+"""One arcsecond in radians."""
+
+INS_PARAMS: dict[str, tuple[str, ...]] = {
+    "euler": ("droll", "dpitch", "dheading"),
+    "level": ("eps_n", "eps_e", "eps_d"),
+}
+THEODOLITE_PARAMS: tuple[str, ...] = ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx")
+ALL_PARAMS: tuple[str, ...] = INS_PARAMS["euler"] + INS_PARAMS["level"] + THEODOLITE_PARAMS
+DEFAULT_PARAMS: dict[str, tuple[str, ...]] = {
+    "euler": ("droll", "dpitch", "dheading", "tilt_bow", "tilt_stbd", "c", "b", "g", "h"),
+    "level": ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h"),
+}
+"""The usual parameter set of each INS model (tube flexure tf, tx left out)."""
+
+_EX = np.array([1.0, 0.0, 0.0])
+_EY = np.array([0.0, 1.0, 0.0])
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+# --------------------------------------------------------------------------------------------
+# Small helpers
+# --------------------------------------------------------------------------------------------
+def wrap_pi(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap angles (rad) into [-pi, pi)."""
+    return (np.asarray(angle, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def wrap_2pi(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap angles (rad) into [0, 2 pi)."""
+    a = np.asarray(angle, dtype=float) % (2.0 * np.pi)
+    # `%` can return exactly 2 pi for tiny negative inputs
+    return np.where(a >= 2.0 * np.pi, 0.0, a)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices ``[v]x`` of vectors ``v`` (..., 3) -> (..., 3, 3)."""
+    v = np.asarray(v, dtype=float)
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack(
+        [np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2
+    )
+
+
+def _mv(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Matrix (..., 3, 3) times vector (..., 3)."""
+    return np.einsum("...ij,...j->...i", R, v)
+
+
+def _mtv(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Transposed matrix (..., 3, 3) times vector (..., 3)."""
+    return np.einsum("...ji,...j->...i", R, v)
+
+
+def rot_x(angle: np.ndarray | float) -> np.ndarray:
+    """Active rotation about x by ``angle`` (rad), broadcast -> (..., 3, 3)."""
+    a = np.asarray(angle, dtype=float)
+    c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+
+
+def rot_y(angle: np.ndarray | float) -> np.ndarray:
+    """Active rotation about y by ``angle`` (rad), broadcast -> (..., 3, 3)."""
+    a = np.asarray(angle, dtype=float)
+    c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def rot_z(angle: np.ndarray | float) -> np.ndarray:
+    """Active rotation about z by ``angle`` (rad), broadcast -> (..., 3, 3)."""
+    a = np.asarray(angle, dtype=float)
+    c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+# --------------------------------------------------------------------------------------------
+# SO(3): exponential, logarithm, left Jacobian
+# --------------------------------------------------------------------------------------------
+def _rodrigues_coefficients(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """sin(t)/t, (1-cos t)/t^2, (t - sin t)/t^3, with Taylor series below t = 1e-4."""
+    t2 = theta * theta
+    small = theta < 1e-4
+    ts = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
+    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / ts**2)
+    c = np.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (ts - np.sin(ts)) / ts**3)
+    return a, b, c
+
+
+def so3_exp(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrices of rotation vectors (Rodrigues), (..., 3) -> (..., 3, 3).
+
+    Same convention as ``gtsam.Rot3.Expmap``: the rotation by |v| about v / |v|.
+    """
+    v = np.asarray(rotvec, dtype=float)
+    theta = np.linalg.norm(v, axis=-1)
+    a, b, _ = _rodrigues_coefficients(theta)
+    K = skew(v)
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def so3_left_jacobian(rotvec: np.ndarray) -> np.ndarray:
+    """Left Jacobian J_l(v) of SO(3): ``Exp(v + d) ~ Exp(J_l(v) d) Exp(v)``."""
+    v = np.asarray(rotvec, dtype=float)
+    theta = np.linalg.norm(v, axis=-1)
+    _, b, c = _rodrigues_coefficients(theta)
+    K = skew(v)
+    return np.eye(3) + b[..., None, None] * K + c[..., None, None] * (K @ K)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors of rotation matrices (..., 3, 3) -> (..., 3), angle in [0, pi)."""
+    R = np.asarray(R, dtype=float)
+    cos_t = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos_t)
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                  R[..., 1, 0] - R[..., 0, 1]], -1)
+    a, _, _ = _rodrigues_coefficients(theta)
+    if np.any(theta > np.pi - 1e-6):
+        raise ValueError("so3_log: rotation angle too close to pi for this implementation")
+    return w / (2.0 * a[..., None])
+
+
+# --------------------------------------------------------------------------------------------
+# Attitude and directions
+# --------------------------------------------------------------------------------------------
+def attitude_matrix(roll: np.ndarray, pitch: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """``R_LB = Rz(heading) Ry(pitch) Rx(roll)`` (rad), broadcast -> (..., 3, 3)."""
+    return rot_z(heading) @ rot_y(pitch) @ rot_x(roll)
+
+
+def attitude_from_matrix(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(roll, pitch, heading) in rad of ``R_LB``; heading in [0, 2 pi), |pitch| < pi/2."""
+    R = np.asarray(R, dtype=float)
+    pitch = np.arcsin(np.clip(-R[..., 2, 0], -1.0, 1.0))
+    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
+    heading = wrap_2pi(np.arctan2(R[..., 1, 0], R[..., 0, 0]))
+    return roll, pitch, heading
+
+
+def azel_to_vector(az: np.ndarray, el: np.ndarray) -> np.ndarray:
+    """Unit vectors ``(cosE cosA, cosE sinA, -sinE)`` of az/el (rad) -> (..., 3)."""
+    az = np.asarray(az, dtype=float)
+    el = np.asarray(el, dtype=float)
+    ce = np.cos(el)
+    return np.stack([ce * np.cos(az), ce * np.sin(az), -np.sin(el)], -1)
+
+
+def vector_to_azel(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(az in [0, 2 pi), el in [-pi/2, pi/2]) of vectors (..., 3); need not be unit."""
+    u = np.asarray(u, dtype=float)
+    rho = np.hypot(u[..., 0], u[..., 1])
+    return wrap_2pi(np.arctan2(u[..., 1], u[..., 0])), np.arctan2(-u[..., 2], rho)
+
+
+def _azel_gradients(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d(az)/du and d(el)/du (..., 3) of the az/el of vectors u."""
+    x, y, z = u[..., 0], u[..., 1], u[..., 2]
+    rho2 = x * x + y * y
+    rho = np.sqrt(rho2)
+    r2 = rho2 + z * z
+    zero = np.zeros_like(x)
+    daz = np.stack([-y / rho2, x / rho2, zero], -1)
+    del_ = np.stack([z * x / (rho * r2), z * y / (rho * r2), -rho / r2], -1)
+    return daz, del_
+
+
+def tilt_rotvec(tilt_bow: np.ndarray | float, tilt_stbd: np.ndarray | float) -> np.ndarray:
+    """Rotation vector of ``R_BT``: ``(tilt_stbd, -tilt_bow, 0)`` (rad)."""
+    tb = np.asarray(tilt_bow, dtype=float)
+    ts = np.asarray(tilt_stbd, dtype=float)
+    tb, ts = np.broadcast_arrays(tb, ts)
+    return np.stack([ts, -tb, np.zeros_like(tb)], -1)
+
+
+def tilt_polar(tilt_bow: float, tilt_stbd: float) -> tuple[float, float]:
+    """(I, A_c): tilt magnitude and its deck azimuth in [0, 2 pi) from the Cartesian pair."""
+    return float(np.hypot(tilt_bow, tilt_stbd)), float(wrap_2pi(np.arctan2(tilt_stbd, tilt_bow)))
+
+
+# --------------------------------------------------------------------------------------------
+# The exact forward model
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Model:
+    """Which INS model and which parameters are estimated (the rest are held at zero or at
+    the values given to :func:`predict_reading` through ``fixed``)."""
+
+    ins_model: str = "euler"
+    params: tuple[str, ...] = DEFAULT_PARAMS["euler"]
+
+    def __post_init__(self) -> None:
+        if self.ins_model not in INS_PARAMS:
+            raise ValueError(f"ins_model must be 'euler' or 'level', not {self.ins_model!r}")
+        allowed = INS_PARAMS[self.ins_model] + THEODOLITE_PARAMS
+        object.__setattr__(self, "params", tuple(self.params))
+        for name in self.params:
+            if name not in allowed:
+                other = "level" if self.ins_model == "euler" else "euler"
+                hint = (f"; it belongs to the '{other}' INS model"
+                        if name in INS_PARAMS[other] else f"; known: {' '.join(allowed)}")
+                raise ValueError(f"unknown parameter {name!r} for ins_model "
+                                 f"{self.ins_model!r}{hint}")
+        if len(set(self.params)) != len(self.params):
+            raise ValueError(f"parameter listed twice in {self.params}")
+
+    @property
+    def k(self) -> int:
+        return len(self.params)
+
+    def index(self, name: str) -> int:
+        return self.params.index(name)
+
+
+def _full_values(model: Model, x: np.ndarray, fixed: dict[str, float] | None,
+                 n: int) -> dict[str, np.ndarray]:
+    """Every parameter of the model's INS group and the theodolite as (n,) arrays (rad)."""
+    x = np.asarray(x, dtype=float)
+    if x.shape[-1] != model.k:
+        raise ValueError(f"parameter vector has {x.shape[-1]} entries, model has {model.k}")
+    vals = {name: np.zeros(n) for name in INS_PARAMS[model.ins_model] + THEODOLITE_PARAMS}
+    for name, v in (fixed or {}).items():
+        if name in vals:
+            vals[name] = np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy()
+    for j, name in enumerate(model.params):
+        vals[name] = np.broadcast_to(x[..., j], (n,)).astype(float)
+    return vals
+
+
+def predict_reading(
+    ref_az: np.ndarray,
+    ref_el: np.ndarray,
+    roll: np.ndarray,
+    pitch: np.ndarray,
+    heading: np.ndarray,
+    x: np.ndarray,
+    model: Model,
+    fixed: dict[str, float] | None = None,
+    jacobian: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Predict the theodolite reading of N sightings, exactly.
+
+    Parameters
+    ----------
+    ref_az, ref_el : (N,) true local-level direction of the star (rad), refraction included.
+    roll, pitch, heading : (N,) INS-*reported* attitude (rad).
+    x : (k,) or (N, k) parameter values (rad) in the order of ``model.params``; an (N, k) array
+        gives each sighting its own values (time-varying biases).
+    fixed : values (rad) of parameters not estimated; missing ones are zero.
+    jacobian : also return d(reading)/dx, shape (N, 2, k), rows (azimuth, elevation).
+
+    Returns
+    -------
+    (az_read in [0, 2 pi), el_read, J or None)
+    """
+    ref_az = np.atleast_1d(np.asarray(ref_az, dtype=float))
+    n = ref_az.shape[0]
+    v = _full_values(model, x, fixed, n)
+    u_L = azel_to_vector(ref_az, ref_el)
+
+    # INS: true deck attitude from the reported one, then u_B = R_LB_true^T u_L
+    if model.ins_model == "euler":
+        Rx = rot_x(roll - v["droll"])
+        Rzy = rot_z(heading - v["dheading"]) @ rot_y(pitch - v["dpitch"])
+        R = Rzy @ Rx
+        u_B = _mtv(R, u_L)
+        if jacobian:
+            # d u_B / d droll = e_x x u_B ; d/d dpitch = Rx^T (e_y x Rx u_B) ;
+            # d/d dheading = R^T (e_z x u_L)   (offsets enter with a minus sign)
+            d_ins = {
+                "droll": np.cross(_EX, u_B),
+                "dpitch": _mtv(Rx, np.cross(_EY, _mv(Rx, u_B))),
+                "dheading": _mtv(R, np.cross(_EZ, u_L)),
+            }
+    else:
+        eps = np.stack([v["eps_n"], v["eps_e"], v["eps_d"]], -1)
+        R_rep = attitude_matrix(roll, pitch, heading)
+        w = _mv(so3_exp(eps), u_L)
+        u_B = _mtv(R_rep, w)
+        if jacobian:
+            # u_B = R_rep^T Exp(eps) u_L ; d/d eps = -R_rep^T [w]x J_l(eps)
+            D = -np.swapaxes(R_rep, -1, -2) @ skew(w) @ so3_left_jacobian(eps)
+            d_ins = {"eps_n": D[..., 0], "eps_e": D[..., 1], "eps_d": D[..., 2]}
+
+    # theodolite tilt: u_T = Exp(-tau) u_B
+    tau = tilt_rotvec(v["tilt_bow"], v["tilt_stbd"])
+    E_minus = so3_exp(-tau)
+    u_T = _mv(E_minus, u_B)
+    az_T, el_T = vector_to_azel(u_T)
+
+    sec = 1.0 / np.cos(el_T)
+    tan = np.tan(el_T)
+    az_read = wrap_2pi(az_T + v["g"] + v["c"] * sec + v["b"] * tan)
+    el_read = el_T + v["h"] + v["tf"] * np.cos(el_T) + v["tx"] / tan
+    if not jacobian:
+        return az_read, el_read, None
+
+    # chain rule: reading <- (az_T, el_T) <- u_T <- {u_B <- INS params, tilt}
+    daz_du, del_du = _azel_gradients(u_T)
+    dA_dAT = 1.0
+    dA_dET = v["c"] * sec * tan + v["b"] * sec * sec
+    dE_dET = 1.0 - v["tf"] * np.sin(el_T) - v["tx"] / np.sin(el_T) ** 2
+
+    def through_direction(du_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dAT = np.einsum("...i,...i->...", daz_du, du_T)
+        dET = np.einsum("...i,...i->...", del_du, du_T)
+        return dA_dAT * dAT + dA_dET * dET, dE_dET * dET
+
+    J = np.zeros((n, 2, model.k))
+    Jl_tilt = None
+    for j, name in enumerate(model.params):
+        if name in ("droll", "dpitch", "dheading", "eps_n", "eps_e", "eps_d"):
+            dA, dE = through_direction(_mv(E_minus, d_ins[name]))
+        elif name in ("tilt_bow", "tilt_stbd"):
+            if Jl_tilt is None:
+                # d u_T / d tau = [u_T]x J_l(-tau); d tau/d tilt_stbd = e_x, d/d tilt_bow = -e_y
+                Jl_tilt = skew(u_T) @ so3_left_jacobian(-tau)
+            du = Jl_tilt[..., 0] if name == "tilt_stbd" else -Jl_tilt[..., 1]
+            dA, dE = through_direction(du)
+        elif name == "g":
+            dA, dE = 1.0, 0.0
+        elif name == "c":
+            dA, dE = sec, 0.0
+        elif name == "b":
+            dA, dE = tan, 0.0
+        elif name == "h":
+            dA, dE = 0.0, 1.0
+        elif name == "tf":
+            dA, dE = 0.0, np.cos(el_T)
+        else:  # tx
+            dA, dE = 0.0, 1.0 / tan
+        J[:, 0, j] = dA
+        J[:, 1, j] = dE
+    return az_read, el_read, J
+
+
+def sky_residual(
+    obs_az: np.ndarray, obs_el: np.ndarray, pred_az: np.ndarray, pred_el: np.ndarray
+) -> np.ndarray:
+    """Residual on the sky, observed minus predicted (rad), shape (N, 2):
+    ``(wrap(obs_az - pred_az) cos(obs_el), obs_el - pred_el)``."""
+    daz = wrap_pi(np.asarray(obs_az) - np.asarray(pred_az)) * np.cos(obs_el)
+    return np.stack([daz, np.asarray(obs_el, dtype=float) - pred_el], -1)
+
+
+def residual_and_jacobian(
+    obs_az: np.ndarray,
+    obs_el: np.ndarray,
+    ref_az: np.ndarray,
+    ref_el: np.ndarray,
+    roll: np.ndarray,
+    pitch: np.ndarray,
+    heading: np.ndarray,
+    x: np.ndarray,
+    model: Model,
+    fixed: dict[str, float] | None = None,
+    jacobian: bool = True,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Sky residual (N, 2) of the theodolite readings (rad) and, if asked, its Jacobian
+    d r / d x (N, 2, k). The azimuth row is scaled by cos(obs_el), a constant of the data."""
+    paz, pel, J = predict_reading(ref_az, ref_el, roll, pitch, heading, x, model, fixed,
+                                  jacobian)
+    r = sky_residual(obs_az, obs_el, paz, pel)
+    if J is None:
+        return r, None
+    J = -J
+    J[:, 0, :] *= np.cos(np.asarray(obs_el, dtype=float))[:, None]
+    return r, J
+
+
+def correct_reading(
+    read_az: np.ndarray,
+    read_el: np.ndarray,
+    roll: np.ndarray,
+    pitch: np.ndarray,
+    heading: np.ndarray,
+    x: np.ndarray,
+    model: Model,
+    fixed: dict[str, float] | None = None,
+    iterations: int = 8,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Invert the model: the local-level az/el (rad) of what the theodolite read, given the
+    INS-reported attitude and calibrated parameters. The inverse of :func:`predict_reading`
+    (the elevation terms tf and tx are inverted by Newton iteration)."""
+    read_az = np.atleast_1d(np.asarray(read_az, dtype=float))
+    read_el = np.atleast_1d(np.asarray(read_el, dtype=float))
+    n = read_az.shape[0]
+    v = _full_values(model, x, fixed, n)
+    # E_read = E_T + h + tf cosE_T + tx cotE_T  ->  solve for E_T
+    el_T = read_el - v["h"]
+    for _ in range(iterations):
+        f = el_T + v["h"] + v["tf"] * np.cos(el_T) + v["tx"] / np.tan(el_T) - read_el
+        fp = 1.0 - v["tf"] * np.sin(el_T) - v["tx"] / np.sin(el_T) ** 2
+        el_T = el_T - f / fp
+    az_T = read_az - v["g"] - v["c"] / np.cos(el_T) - v["b"] * np.tan(el_T)
+    u_B = _mv(so3_exp(tilt_rotvec(v["tilt_bow"], v["tilt_stbd"])), azel_to_vector(az_T, el_T))
+    if model.ins_model == "euler":
+        R = attitude_matrix(roll - v["droll"], pitch - v["dpitch"], heading - v["dheading"])
+        u_L = _mv(R, u_B)
+    else:
+        eps = np.stack([v["eps_n"], v["eps_e"], v["eps_d"]], -1)
+        u_L = _mtv(so3_exp(eps), _mv(attitude_matrix(roll, pitch, heading), u_B))
+    return vector_to_azel(u_L)
+
+
+def reading_to_level(
+    read_az: np.ndarray, read_el: np.ndarray, roll: np.ndarray, pitch: np.ndarray,
+    heading: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Carry raw readings into the local level frame with the reported attitude only
+    (no error model): the paper's "measured" star az/el (its step 1)."""
+    u_L = _mv(attitude_matrix(roll, pitch, heading), azel_to_vector(read_az, read_el))
+    return vector_to_azel(u_L)
+
+
+def params_vector(model: Model, values_arcsec: dict[str, float]) -> np.ndarray:
+    """Parameter vector (rad) in model order from a {name: arcsec} dict (missing -> 0)."""
+    return np.array([values_arcsec.get(name, 0.0) * ARCSEC for name in model.params])
+
+
+def params_dict(model: Model, x_rad: Sequence[float]) -> dict[str, float]:
+    """{name: arcsec} from a parameter vector (rad) in model order."""
+    return {name: float(v) / ARCSEC for name, v in zip(model.params, x_rad, strict=True)}
+
+
+# --------------------------------------------------------------------------------------------
+# The paper's linearized formulas (kept for the Kalman reference and to show their error)
+# --------------------------------------------------------------------------------------------
+def paper_theodolite_correction(
+    az: np.ndarray, el: np.ndarray, tilt: float = 0.0, tilt_az: float = 0.0, c: float = 0.0,
+    b: float = 0.0, g: float = 0.0, h: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Paper eq. (1)-(2): the correction (dA, dE) to a reading at deck az/el (rad).
+
+    ``dA = -g - c secE - b tanE - I sin(A - A_c) tanE`` (1),
+    ``dE = -h - I cos(A - A_c)`` (2).
+    With c = g = b = h = 0 these are eq. (3)-(4). True deck direction ~ reading + correction.
+    """
+    az = np.asarray(az, dtype=float)
+    el = np.asarray(el, dtype=float)
+    dA = -g - c / np.cos(el) - b * np.tan(el) - tilt * np.sin(az - tilt_az) * np.tan(el)  # (1)
+    dE = -h - tilt * np.cos(az - tilt_az)  # (2)
+    return dA, dE
+
+
+def paper_tilt_components(tilt: float, tilt_az: float) -> tuple[float, float]:
+    """Paper eq. (5)-(6): ``Sa = I cos A_c``, ``Ps = I sin A_c`` (the Cartesian tilt pair)."""
+    return tilt * np.cos(tilt_az), tilt * np.sin(tilt_az)  # (5), (6)
+
+
+def paper_level_elevation_error(az: np.ndarray, d_sa: float, d_ps: float) -> np.ndarray:
+    """Paper section 2.3: elevation deviation of a level error (Sa, Ps) at azimuth A:
+    ``dG = sqrt(dSa^2 + dPs^2) cos(A - A_c)`` with ``A_c = atan2(dPs, dSa)``, i.e.
+    ``dG = dSa cos A + dPs sin A`` (rad)."""
+    az = np.asarray(az, dtype=float)
+    mag = np.hypot(d_sa, d_ps)
+    return mag * np.cos(az - np.arctan2(d_ps, d_sa))
