@@ -93,21 +93,27 @@ def rot_x(angle: np.ndarray | float) -> np.ndarray:
     """Active rotation about x by ``angle`` (rad), broadcast -> (..., 3, 3)."""
     a = np.asarray(angle, dtype=float)
     c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+    return np.stack(
+        [np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2
+    )
 
 
 def rot_y(angle: np.ndarray | float) -> np.ndarray:
     """Active rotation about y by ``angle`` (rad), broadcast -> (..., 3, 3)."""
     a = np.asarray(angle, dtype=float)
     c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+    return np.stack(
+        [np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2
+    )
 
 
 def rot_z(angle: np.ndarray | float) -> np.ndarray:
     """Active rotation about z by ``angle`` (rad), broadcast -> (..., 3, 3)."""
     a = np.asarray(angle, dtype=float)
     c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+    return np.stack(
+        [np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -150,8 +156,9 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=float)
     cos_t = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
     theta = np.arccos(cos_t)
-    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
-                  R[..., 1, 0] - R[..., 0, 1]], -1)
+    w = np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
+    )
     a, _, _ = _rodrigues_coefficients(theta)
     if np.any(theta > np.pi - 1e-6):
         raise ValueError("so3_log: rotation angle too close to pi for this implementation")
@@ -234,10 +241,14 @@ class Model:
         for name in self.params:
             if name not in allowed:
                 other = "level" if self.ins_model == "euler" else "euler"
-                hint = (f"; it belongs to the '{other}' INS model"
-                        if name in INS_PARAMS[other] else f"; known: {' '.join(allowed)}")
-                raise ValueError(f"unknown parameter {name!r} for ins_model "
-                                 f"{self.ins_model!r}{hint}")
+                hint = (
+                    f"; it belongs to the '{other}' INS model"
+                    if name in INS_PARAMS[other]
+                    else f"; known: {' '.join(allowed)}"
+                )
+                raise ValueError(
+                    f"unknown parameter {name!r} for ins_model {self.ins_model!r}{hint}"
+                )
         if len(set(self.params)) != len(self.params):
             raise ValueError(f"parameter listed twice in {self.params}")
 
@@ -249,8 +260,9 @@ class Model:
         return self.params.index(name)
 
 
-def _full_values(model: Model, x: np.ndarray, fixed: dict[str, float] | None,
-                 n: int) -> dict[str, np.ndarray]:
+def _full_values(
+    model: Model, x: np.ndarray, fixed: dict[str, float] | None, n: int
+) -> dict[str, np.ndarray]:
     """Every parameter of the model's INS group and the theodolite as (n,) arrays (rad)."""
     x = np.asarray(x, dtype=float)
     if x.shape[-1] != model.k:
@@ -395,8 +407,7 @@ def residual_and_jacobian(
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Sky residual (N, 2) of the theodolite readings (rad) and, if asked, its Jacobian
     d r / d x (N, 2, k). The azimuth row is scaled by cos(obs_el), a constant of the data."""
-    paz, pel, J = predict_reading(ref_az, ref_el, roll, pitch, heading, x, model, fixed,
-                                  jacobian)
+    paz, pel, J = predict_reading(ref_az, ref_el, roll, pitch, heading, x, model, fixed, jacobian)
     r = sky_residual(obs_az, obs_el, paz, pel)
     if J is None:
         return r, None
@@ -441,7 +452,10 @@ def correct_reading(
 
 
 def reading_to_level(
-    read_az: np.ndarray, read_el: np.ndarray, roll: np.ndarray, pitch: np.ndarray,
+    read_az: np.ndarray,
+    read_el: np.ndarray,
+    roll: np.ndarray,
+    pitch: np.ndarray,
     heading: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Carry raw readings into the local level frame with the reported attitude only
@@ -464,8 +478,14 @@ def params_dict(model: Model, x_rad: Sequence[float]) -> dict[str, float]:
 # The paper's linearized formulas (kept for the Kalman reference and to show their error)
 # --------------------------------------------------------------------------------------------
 def paper_theodolite_correction(
-    az: np.ndarray, el: np.ndarray, tilt: float = 0.0, tilt_az: float = 0.0, c: float = 0.0,
-    b: float = 0.0, g: float = 0.0, h: float = 0.0,
+    az: np.ndarray,
+    el: np.ndarray,
+    tilt: float = 0.0,
+    tilt_az: float = 0.0,
+    c: float = 0.0,
+    b: float = 0.0,
+    g: float = 0.0,
+    h: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Paper eq. (1)-(2): the correction (dA, dE) to a reading at deck az/el (rad).
 
