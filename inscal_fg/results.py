@@ -1,0 +1,62 @@
+"""The common result of every estimator (factor graph, paper pipeline, EKF, ...).
+
+Values are radians inside (``x``, ``cov``); :meth:`Estimate.params_arcsec` gives the report
+form of DESIGN.md / the compare JSON: ``{NAME: {"value": arcsec, "sigma": arcsec or None}}``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .frames import ARCSEC, Model
+
+
+@dataclass
+class Estimate:
+    """One estimator's answer on one session.
+
+    ``x`` (k,) rad in ``model.params`` order; ``cov`` (k, k) rad^2 (already scaled by s0^2 where
+    the noise was estimated) or None; ``determined`` (k,) bool, False for a parameter the data
+    cannot fix (its sigma is then reported as None); ``history``: estimates after each sighting
+    (or batch) for convergence plots, ``{"n": (m,), "x": (m, k), "sigma": (m, k) or None}``;
+    ``series``: time-varying parameters, ``{NAME: [{"t_s", "value", "sigma"}, ...]}`` arcsec;
+    ``info``: anything else a method wants to report (JSON-serialisable).
+    """
+
+    method: str
+    model: Model
+    x: np.ndarray
+    cov: np.ndarray | None = None
+    determined: np.ndarray | None = None
+    iterations: int = 0
+    time_s: float = 0.0
+    rms_arcsec: float | None = None
+    s0: float | None = None
+    sky_rms_arcsec: float | None = None
+    rejected_rows: list[int] = field(default_factory=list)
+    weights: np.ndarray | None = None
+    history: dict[str, Any] | None = None
+    series: dict[str, list[dict[str, float]]] = field(default_factory=dict)
+    identifiability: dict[str, Any] | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def sigma(self) -> np.ndarray | None:
+        """1-sigma of each parameter (rad), NaN where undetermined; None without covariance."""
+        if self.cov is None:
+            return None
+        s = np.sqrt(np.clip(np.diag(self.cov), 0.0, None))
+        if self.determined is not None:
+            s = np.where(self.determined, s, np.nan)
+        return s
+
+    def params_arcsec(self) -> dict[str, dict[str, float | None]]:
+        """``{NAME: {"value": arcsec, "sigma": arcsec or None}}``."""
+        sig = self.sigma()
+        out: dict[str, dict[str, float | None]] = {}
+        for j, name in enumerate(self.model.params):
+            s = None if sig is None or not np.isfinite(sig[j]) else float(sig[j] / ARCSEC)
+            out[name] = {"value": float(self.x[j] / ARCSEC), "sigma": s}
+        return out
