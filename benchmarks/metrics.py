@@ -1,0 +1,126 @@
+"""Accuracy measures of the benchmark studies: Cramér-Rao bound at the truth, RMSE, efficiency,
+coverage of the reported intervals and NEES.
+
+Conventions: parameter vectors are radians in ``model.params`` order (frames.py); everything a
+study writes is arcseconds. The noise of a sighting is that of its sky residual (frames.py:
+``(daz cos(obs_el), del)``): an azimuth *reading* sigma ``sigma_az`` is ``sigma_az cos(el)`` on
+the sky.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from inscal_fg import frames
+from inscal_fg.frames import Model
+
+
+def sky_sigmas(
+    obs_el: np.ndarray,
+    sigma_az: np.ndarray | float | None,
+    sigma_el: np.ndarray | float | None,
+    sigma_sky: float | None = None,
+) -> np.ndarray:
+    """Per-residual sky sigmas (N, 2) in rad: ``(sigma_az cos(obs_el), sigma_el)``, or
+    ``sigma_sky`` on both components when the reading sigmas are not given."""
+    obs_el = np.asarray(obs_el, dtype=float)
+    n = obs_el.shape[0]
+    if sigma_az is None or sigma_el is None:
+        if sigma_sky is None:
+            raise ValueError("give the reading sigmas or a sky sigma")
+        return np.full((n, 2), float(sigma_sky))
+    s_az = np.broadcast_to(np.asarray(sigma_az, dtype=float), (n,)) * np.cos(obs_el)
+    s_el = np.broadcast_to(np.asarray(sigma_el, dtype=float), (n,))
+    return np.stack([s_az, s_el], -1)
+
+
+def fisher_information(
+    session: object,
+    model: Model,
+    x_true: np.ndarray,
+    sigmas: np.ndarray,
+    fixed: dict[str, float] | None = None,
+    mask: np.ndarray | None = None,
+) -> np.ndarray:
+    """Fisher information ``F = J^T W J`` (k, k), rad^-2, of a session's sky residuals at the
+    true parameters: ``J`` is frames.residual_and_jacobian's exact Jacobian, ``W`` the inverse
+    variances ``1 / sigmas**2`` (N, 2). ``mask`` (N,) bool keeps only some sightings (the
+    inliers of an outlier scenario)."""
+    s = session
+    sel = slice(None) if mask is None else np.asarray(mask, dtype=bool)
+    _, J = frames.residual_and_jacobian(
+        s.theo_az[sel],
+        s.theo_el[sel],
+        s.ref_az[sel],
+        s.ref_el[sel],
+        s.roll[sel],
+        s.pitch[sel],
+        s.heading[sel],
+        x_true,
+        model,
+        fixed=fixed,
+    )
+    Jw = J / np.asarray(sigmas)[sel][..., None]
+    Jw = Jw.reshape(-1, model.k)
+    return Jw.T @ Jw
+
+
+def crlb(
+    information: np.ndarray, rel_tol: float = 1e-10, loading_tol: float = 1e-3
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cramér-Rao bound (covariance, rad^2) and the determined mask from an information matrix.
+
+    The information is first scaled to unit diagonal; eigen-directions whose eigenvalue is
+    below ``rel_tol`` times the largest are null directions. A parameter loading any null
+    direction by more than ``loading_tol`` is undetermined (its bound is +inf); the bound of
+    the others is the pseudo-inverse on the determined subspace (= the inverse when F is
+    regular).
+    """
+    F = np.asarray(information, dtype=float)
+    d = np.sqrt(np.clip(np.diag(F), 0.0, None))
+    d_safe = np.where(d > 0, d, 1.0)
+    C = F / np.outer(d_safe, d_safe)
+    w, V = np.linalg.eigh(C)
+    null = w < rel_tol * max(w.max(), 0.0)
+    determined = (d > 0) & (np.abs(V[:, null]).max(axis=1, initial=0.0) <= loading_tol)
+    w_inv = np.where(null, 0.0, 1.0 / np.where(null, 1.0, w))
+    cov = (V * w_inv) @ V.T / np.outer(d_safe, d_safe)
+    cov = np.where(np.outer(determined, determined), cov, np.nan)
+    cov[np.diag_indices_from(cov)] = np.where(determined, np.diag(cov), np.inf)
+    return cov, determined
+
+
+def nees(err: np.ndarray, cov: np.ndarray) -> float:
+    """Normalized estimation error squared ``e^T P^-1 e`` (a chi^2 with k degrees of freedom
+    when the reported covariance ``P`` is right)."""
+    err = np.asarray(err, dtype=float)
+    return float(err @ np.linalg.solve(np.asarray(cov, dtype=float), err))
+
+
+def error_summary(err: np.ndarray, sigma: np.ndarray | None = None) -> dict[str, float]:
+    """Statistics of one parameter's errors over trials (any unit, NaN trials dropped).
+
+    ``rmse``, ``bias`` (mean), ``std`` (ddof=1), ``n``; with the reported sigmas also
+    ``sigma_rms`` (sqrt of the mean reported variance), ``sigma_ratio`` = sigma_rms / std
+    (1 when the reported sigmas match the spread), and the coverage of the 1- and 2-sigma
+    intervals ``cover1``, ``cover2`` (0.683 and 0.954 for Gaussian errors and right sigmas).
+    """
+    err = np.asarray(err, dtype=float)
+    ok = np.isfinite(err)
+    if sigma is not None:
+        sigma = np.asarray(sigma, dtype=float)
+        ok &= np.isfinite(sigma)
+    e = err[ok]
+    out = {
+        "n": float(e.size),
+        "rmse": float(np.sqrt(np.mean(e * e))) if e.size else np.nan,
+        "bias": float(np.mean(e)) if e.size else np.nan,
+        "std": float(np.std(e, ddof=1)) if e.size > 1 else np.nan,
+    }
+    if sigma is not None:
+        s = sigma[ok]
+        out["sigma_rms"] = float(np.sqrt(np.mean(s * s))) if e.size else np.nan
+        out["sigma_ratio"] = out["sigma_rms"] / out["std"] if e.size > 1 else np.nan
+        out["cover1"] = float(np.mean(np.abs(e) <= s)) if e.size else np.nan
+        out["cover2"] = float(np.mean(np.abs(e) <= 2.0 * s)) if e.size else np.nan
+    return out

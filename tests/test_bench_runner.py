@@ -1,0 +1,189 @@
+"""The benchmark infrastructure: seeds, the parallel / Dask trial runner, the writers and the
+accuracy measures (CRLB against a numerical Fisher information, coverage and NEES against
+their known distributions)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from benchmarks import metrics, runner
+from benchmarks.baselines import scipy_solve
+from benchmarks.synthetic import synthetic_session, synthetic_trial
+from inscal_fg import frames
+from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, Model
+
+LEVEL = Model("level", DEFAULT_PARAMS["level"])
+
+
+def _tasks(n_trials: int, base: int = 7) -> list[dict]:
+    return [{"seed": s, "n": 150} for s in runner.trial_seeds(base, n_trials)]
+
+
+# --------------------------------------------------------------------------------------------
+# seeds and the runner
+# --------------------------------------------------------------------------------------------
+def test_trial_seeds_depend_only_on_base_and_index():
+    a = runner.trial_seeds(12345, 10)
+    b = runner.trial_seeds(12345, 3)
+    assert a[:3] == b  # trial i's seed does not depend on how many trials there are
+    assert len(set(a)) == 10
+    assert runner.trial_seeds(12346, 3) != b
+    assert all(0 <= s < 2**63 for s in a)
+
+
+def test_results_do_not_depend_on_worker_count():
+    tasks = _tasks(4)
+    serial = runner.rows_frame(runner.run_trials(synthetic_trial, tasks, workers=1, progress=False))
+    parallel = runner.rows_frame(
+        runner.run_trials(synthetic_trial, tasks, workers=2, progress=False)
+    )
+    assert len(serial) == 4 * LEVEL.k
+    pd.testing.assert_frame_equal(serial, parallel, check_exact=True)
+    # and the trials are not all the same trial
+    assert serial.groupby("seed")["err_arcsec"].first().nunique() == 4
+
+
+def test_dask_local_cluster_gives_identical_results():
+    distributed = pytest.importorskip("distributed", reason="dask distributed (bench extra)")
+    tasks = _tasks(3, base=99)
+    local = runner.rows_frame(runner.run_trials(synthetic_trial, tasks, workers=1, progress=False))
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+    ) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        remote = runner.rows_frame(
+            runner.run_trials(
+                synthetic_trial, tasks, scheduler=cluster.scheduler_address, progress=False
+            )
+        )
+    pd.testing.assert_frame_equal(local, remote, check_exact=True)
+
+
+def _boom(seed: int) -> list[dict]:
+    raise RuntimeError(f"trial {seed} failed")
+
+
+def test_a_failing_trial_stops_the_run():
+    with pytest.raises(RuntimeError, match="trial 3 failed"):
+        runner.run_trials(_boom, [{"seed": 3}], workers=1, progress=False)
+
+
+# --------------------------------------------------------------------------------------------
+# writers and targets
+# --------------------------------------------------------------------------------------------
+def test_writers_make_csv_and_markdown(tmp_path):
+    rows = pd.DataFrame({"method": ["fg", "ekf"], "rmse_arcsec": [0.123456, np.nan]})
+    targets = [runner.Target("efficiency fg", 1.02, "<=", 1.05), runner.Target("x", 1.4, ">=", 1.5)]
+    paths = runner.write_results(
+        "demo", rows, rows, title="Demo", out_dir=tmp_path, targets=targets, notes=["a note"]
+    )
+    back = pd.read_csv(paths["csv"])
+    pd.testing.assert_frame_equal(back, rows)
+    md = paths["md"].read_text()
+    assert "| method | rmse_arcsec |" in md
+    assert "| fg | 0.1235 |" in md and "| ekf | - |" in md
+    assert "[MET] efficiency fg: 1.02" in md and "[NOT MET] x: 1.4" in md
+    assert md.rstrip().endswith("a note")
+
+
+def test_target_verdicts():
+    assert runner.Target("a", 1.05, "<=", 1.05).met
+    assert not runner.Target("a", 1.0501, "<=", 1.05).met
+    assert runner.Target("b", 2.0, ">=", 1.5).met
+    assert not runner.Target("c", float("nan"), "<=", 1.0).met
+
+
+# --------------------------------------------------------------------------------------------
+# accuracy measures
+# --------------------------------------------------------------------------------------------
+def test_fisher_information_matches_central_differences():
+    """F = J^T W J with frames' analytic Jacobian, against a Jacobian by central differences of
+    the forward model (independent of the analytic chain rule)."""
+    session, x_true = synthetic_session(60, 3, LEVEL)
+    sig = metrics.sky_sigmas(session.theo_el, session.sigma_az, session.sigma_el)
+    F = metrics.fisher_information(session, LEVEL, x_true, sig)
+    s = session
+    h = 1e-7
+    cols = []
+    for j in range(LEVEL.k):
+        dx = np.zeros(LEVEL.k)
+        dx[j] = h
+        rp, _ = frames.residual_and_jacobian(
+            s.theo_az, s.theo_el, s.ref_az, s.ref_el, s.roll, s.pitch, s.heading,
+            x_true + dx, LEVEL, jacobian=False,
+        )  # fmt: skip
+        rm, _ = frames.residual_and_jacobian(
+            s.theo_az, s.theo_el, s.ref_az, s.ref_el, s.roll, s.pitch, s.heading,
+            x_true - dx, LEVEL, jacobian=False,
+        )  # fmt: skip
+        cols.append(((rp - rm) / (2 * h) / sig).ravel())
+    Jn = np.stack(cols, -1)
+    np.testing.assert_allclose(F, Jn.T @ Jn, rtol=1e-6, atol=1e-6 * np.abs(F).max())
+
+
+def test_crlb_is_the_inverse_and_flags_the_roll_tilt_degeneracy():
+    session, x_true = synthetic_session(400, 4, LEVEL)
+    sig = metrics.sky_sigmas(session.theo_el, session.sigma_az, session.sigma_el)
+    F = metrics.fisher_information(session, LEVEL, x_true, sig)
+    cov, det = metrics.crlb(F)
+    assert det.all()
+    np.testing.assert_allclose(cov @ F, np.eye(LEVEL.k), atol=1e-8)
+    # DESIGN.md: with the euler model droll and tilt_stbd enter as one combination
+    euler = Model("euler", DEFAULT_PARAMS["euler"])
+    session, x_true = synthetic_session(400, 4, euler)
+    F = metrics.fisher_information(
+        session, euler, x_true, metrics.sky_sigmas(session.theo_el, 3 * ARCSEC, 3 * ARCSEC)
+    )
+    cov, det = metrics.crlb(F)
+    flagged = {n for n, d in zip(euler.params, det, strict=True) if not d}
+    assert flagged == {"droll", "tilt_stbd"}
+    assert np.isinf(cov[euler.index("droll"), euler.index("droll")])
+    assert np.isfinite(np.diag(cov)[det]).all()
+
+
+def test_coverage_and_nees_of_right_sigmas():
+    rng = np.random.default_rng(11)
+    k, n = 4, 4000
+    A = rng.normal(size=(k, k))
+    P = A @ A.T + k * np.eye(k)
+    e = rng.multivariate_normal(np.zeros(k), P, size=n)
+    s = metrics.error_summary(e[:, 0], np.full(n, np.sqrt(P[0, 0])))
+    # binomial standard errors at n = 4000: 0.0074 and 0.0033
+    assert abs(s["cover1"] - 0.6827) < 4 * 0.0074
+    assert abs(s["cover2"] - 0.9545) < 4 * 0.0033
+    assert abs(s["sigma_ratio"] - 1.0) < 0.05
+    q = np.array([metrics.nees(ei, P) for ei in e])
+    assert abs(q.mean() - k) < 4 * np.sqrt(2 * k / n)  # chi^2_k: mean k, variance 2k
+    # sigmas twice too small are caught
+    s2 = metrics.error_summary(e[:, 0], np.full(n, 0.5 * np.sqrt(P[0, 0])))
+    assert s2["cover1"] < 0.45 and abs(s2["sigma_ratio"] - 0.5) < 0.03
+
+
+def test_scipy_baseline_recovers_the_truth_without_noise():
+    session, x_true = synthetic_session(300, 5, LEVEL, sigma_arcsec=0.0)
+    session.sigma_az[:] = ARCSEC  # unit weights of 1 arcsec; the data are exact
+    session.sigma_el[:] = ARCSEC
+    est = scipy_solve(session, LEVEL)
+    np.testing.assert_allclose(est.x / ARCSEC, x_true / ARCSEC, atol=1e-6)
+
+
+def test_least_squares_is_efficient_on_synthetic_trials():
+    """Monte Carlo of the yardstick itself: its RMSE is the CRLB and its sigmas the spread
+    (40 trials: the RMSE of each parameter is known to ~ +-11%; all 9 averaged to ~ +-4%)."""
+    seeds = runner.trial_seeds(2024, 40)
+    rows = runner.rows_frame(
+        runner.run_trials(synthetic_trial, [{"seed": s, "n": 150} for s in seeds], workers=1,
+                          progress=False)
+    )  # fmt: skip
+    ratios = []
+    for name, g in rows.groupby("param"):
+        summ = metrics.error_summary(g["err_arcsec"].to_numpy(), g["sigma_arcsec"].to_numpy())
+        ratios.append(summ["rmse"] / summ["sigma_rms"])
+        assert 0.6 < ratios[-1] < 1.5, name
+    assert abs(np.mean(ratios) - 1.0) < 0.15
