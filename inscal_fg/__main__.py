@@ -1,0 +1,7 @@
+"""``python -m inscal_fg COMMAND ...``: the same as the ``inscal-fg`` console script."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

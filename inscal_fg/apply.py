@@ -1,0 +1,438 @@
+"""Apply a saved calibration to any theodolite log: ``python -m inscal_fg.apply``.
+
+::
+
+    python -m inscal_fg.apply CAL.json TRACK.csv --out CORRECTED.csv
+
+``CAL.json`` is written by ``python -m inscal_fg.compare SESSION --save-calibration CAL.json``
+(:func:`calibration_dict` documents its keys). ``TRACK.csv`` is any log with the theodolite
+reading and the INS-reported attitude, one row per sample — ``theo_az_deg theo_el_deg
+ins_roll_deg ins_pitch_deg ins_heading_deg``; a time column is optional and no star or
+reference direction is needed (a tracked rocket, a satellite, a flare). Every input column is
+carried through, and four are added:
+
+``level_az_deg, level_el_deg``
+    the corrected local-level direction (North-East-Down frame: azimuth from North toward
+    East in [0, 360), elevation above the horizon), :func:`inscal_fg.frames.correct_reading`;
+``level_sigma_az_arcsec, level_sigma_el_arcsec``
+    its 1-sigma from the calibration's covariance (azimuth as an angle; its sky sigma is
+    ``level_sigma_az_arcsec * cos(level_el)``), ``Sigma_out = J Sigma_cal J^T`` with ``J``
+    the Jacobian of the correction with respect to the parameters (central differences);
+``level_corr_azel``
+    the correlation of the two.
+
+The reading's own noise is not in the sigma (it is the calibration's contribution only).
+Exit codes: 0 done, 2 bad input (one line naming file, row and column), 3 the correction failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from . import __version__
+from .errors import EstimationError, InputError, located
+from .frames import ARCSEC, Model, correct_reading, wrap_pi
+from .report import atomic_write, write_json
+from .results import Estimate
+
+CALIBRATION_FORMAT = "inscal_fg.calibration"
+CALIBRATION_VERSION = 1
+TRACK_COLUMNS: tuple[str, ...] = (
+    "theo_az_deg",
+    "theo_el_deg",
+    "ins_roll_deg",
+    "ins_pitch_deg",
+    "ins_heading_deg",
+)
+OUTPUT_COLUMNS: tuple[str, ...] = (
+    "level_az_deg",
+    "level_el_deg",
+    "level_sigma_az_arcsec",
+    "level_sigma_el_arcsec",
+    "level_corr_azel",
+)
+MAX_ROLL_PITCH_DEG = 60.0
+_STEP_RAD = 1.0 * ARCSEC  # central-difference step; the correction is nearly linear in x
+
+
+# --------------------------------------------------------------------------------------------
+# The calibration file
+# --------------------------------------------------------------------------------------------
+def _sha256(path: str | os.PathLike) -> str | None:
+    try:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        return h.hexdigest()
+    except OSError:
+        return None
+
+
+def calibration_dict(
+    estimate: Estimate,
+    session_file: str | None,
+    rows: int,
+    fixed_arcsec: dict[str, float] | None = None,
+    notes: list[str] | None = None,
+) -> dict[str, Any]:
+    """The ``--save-calibration`` object.
+
+    Keys: ``format`` ("inscal_fg.calibration"), ``version`` (1), ``created_utc`` (ISO 8601),
+    ``inscal_fg_version``, ``method`` (the estimator), ``source`` (``file``, ``sha256``,
+    ``rows``), ``ins_model``, ``params_order`` (list of names: the order of the covariance),
+    ``units`` (``{"params": "arcsec", "covariance": "arcsec^2"}``), ``params``
+    (``{NAME: {"value", "sigma", "determined"}}`` arcsec; sigma null where undetermined),
+    ``covariance_arcsec2`` (k x k list of lists, null entries where not finite, or null),
+    ``fixed`` (``{NAME: arcsec}`` held-fixed values), ``rms_arcsec``, ``s0``, ``notes``
+    (identifiability warnings in plain words).
+    """
+    k = estimate.model.k
+    det = np.ones(k, dtype=bool) if estimate.determined is None else np.asarray(estimate.determined)
+    cov = None
+    if estimate.cov is not None:
+        cov = np.asarray(estimate.cov, dtype=float) / ARCSEC**2
+    params = estimate.params_arcsec()
+    for j, name in enumerate(estimate.model.params):
+        params[name]["determined"] = bool(det[j])
+    return {
+        "format": CALIBRATION_FORMAT,
+        "version": CALIBRATION_VERSION,
+        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "inscal_fg_version": __version__,
+        "method": estimate.method,
+        "source": {
+            "file": None if session_file is None else str(Path(session_file).resolve()),
+            "sha256": None if session_file is None else _sha256(session_file),
+            "rows": int(rows),
+        },
+        "ins_model": estimate.model.ins_model,
+        "params_order": list(estimate.model.params),
+        "units": {"params": "arcsec", "covariance": "arcsec^2"},
+        "params": params,
+        "covariance_arcsec2": None if cov is None else cov.tolist(),
+        "fixed": dict(fixed_arcsec or {}),
+        "rms_arcsec": estimate.rms_arcsec,
+        "s0": estimate.s0,
+        "notes": list(notes or []),
+    }
+
+
+def save_calibration(path: str | os.PathLike, calibration: dict[str, Any]) -> None:
+    """Write a calibration object atomically."""
+    write_json(path, calibration)
+
+
+def load_calibration(
+    path: str | os.PathLike,
+) -> tuple[Model, np.ndarray, np.ndarray | None, dict[str, float], dict[str, Any]]:
+    """Read ``CAL.json``: ``(model, x_rad (k,), cov_rad2 (k, k) or None, fixed_rad, raw dict)``.
+
+    Non-finite (null) covariance entries, and the rows and columns of undetermined
+    parameters, are set to zero: the propagated sigma then covers the determined part only
+    (a warning says so)."""
+    where = str(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            cal = json.load(f)
+    except OSError as err:
+        raise InputError(
+            located(where, None, None, f"cannot read ({err.strerror})", "check the path")
+        ) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise InputError(
+            located(
+                where,
+                getattr(err, "lineno", None),
+                None,
+                "not valid JSON",
+                "give a file written by --save-calibration",
+            )
+        ) from None
+    if not isinstance(cal, dict) or cal.get("format") != CALIBRATION_FORMAT:
+        raise InputError(
+            located(
+                where,
+                None,
+                "format",
+                "not an inscal_fg calibration file",
+                "give a file written by compare --save-calibration",
+            )
+        )
+    if cal.get("version") != CALIBRATION_VERSION:
+        raise InputError(
+            located(
+                where,
+                None,
+                "version",
+                f"calibration version {cal.get('version')!r} is not {CALIBRATION_VERSION}",
+                "re-run compare --save-calibration with this version",
+            )
+        )
+    try:
+        order = [str(n) for n in cal["params_order"]]
+        model = Model(str(cal["ins_model"]), tuple(order))
+        x = np.array([float(cal["params"][n]["value"]) for n in order]) * ARCSEC
+        fixed = {str(n): float(v) * ARCSEC for n, v in (cal.get("fixed") or {}).items()}
+        cov = None
+        if cal.get("covariance_arcsec2") is not None:
+            raw = [
+                [math.nan if v is None else float(v) for v in r] for r in cal["covariance_arcsec2"]
+            ]
+            cov = np.array(raw, dtype=float)
+            if cov.shape != (model.k, model.k):
+                raise ValueError(f"covariance is {cov.shape}, expected ({model.k}, {model.k})")
+            cov = cov * ARCSEC**2
+            det = np.array([cal["params"][n].get("determined", True) is not False for n in order])
+            cov[~det, :] = 0.0
+            cov[:, ~det] = 0.0
+            cov[~np.isfinite(cov)] = 0.0
+    except (KeyError, TypeError, ValueError) as err:
+        raise InputError(
+            located(
+                where,
+                None,
+                None,
+                f"malformed calibration ({err})",
+                "give a file written by compare --save-calibration",
+            )
+        ) from None
+    if not np.all(np.isfinite(x)):
+        raise InputError(located(where, None, "params", "non-finite parameter value", "re-run"))
+    return model, x, cov, fixed, cal
+
+
+# --------------------------------------------------------------------------------------------
+# Reading a track log
+# --------------------------------------------------------------------------------------------
+def read_track(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, np.ndarray]]:
+    """Read a theodolite log: ``(table as read, {column: values in rad})`` for the five
+    required columns. Tolerant of everything else (no time or reference needed, other columns
+    carried through); strict about the five: present, numeric, finite, elevation within
+    [-90, 90] deg, roll and pitch within +-60 deg. Errors name ``FILE:ROW:COLUMN`` with the
+    header as row 1 (as the session reader does)."""
+    where = str(path)
+    try:
+        df = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+    except FileNotFoundError:
+        raise InputError(located(where, None, None, "no such file", "check the path")) from None
+    except pd.errors.EmptyDataError:
+        raise InputError(
+            located(where, None, None, "the file is empty", "give a CSV log with a header line")
+        ) from None
+    except (pd.errors.ParserError, UnicodeDecodeError, OSError) as err:
+        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise InputError(
+            located(where, None, None, f"cannot parse CSV ({msg})", "fix the file")
+        ) from None
+    df.columns = [str(c).strip() for c in df.columns]
+    missing = [c for c in TRACK_COLUMNS if c not in df.columns]
+    if missing:
+        raise InputError(
+            located(
+                where,
+                1,
+                missing[0],
+                f"missing column(s) {' '.join(missing)}",
+                f"a log needs {' '.join(TRACK_COLUMNS)}",
+            )
+        )
+    if len(df) == 0:
+        raise InputError(located(where, 2, None, "no data rows after the header", "add rows"))
+    clash = [c for c in OUTPUT_COLUMNS if c in df.columns]
+    if clash:
+        raise InputError(
+            located(
+                where,
+                1,
+                clash[0],
+                "column already present (is this an output file?)",
+                "give the uncorrected log",
+            )
+        )
+    values: dict[str, np.ndarray] = {}
+    for col in TRACK_COLUMNS:
+        num = pd.to_numeric(df[col].str.strip(), errors="coerce").to_numpy(dtype=float)
+        bad = np.flatnonzero(~np.isfinite(num))
+        if bad.size:
+            i = int(bad[0])
+            raise InputError(
+                located(
+                    where,
+                    i + 2,
+                    col,
+                    f"not a finite number: {df[col].iloc[i]!r}",
+                    "give degrees as a decimal number",
+                )
+            )
+        values[col] = num
+    checks = [
+        ("theo_el_deg", 90.0, "elevation outside [-90, 90] deg"),
+        ("ins_roll_deg", MAX_ROLL_PITCH_DEG, f"roll beyond +-{MAX_ROLL_PITCH_DEG:g} deg"),
+        ("ins_pitch_deg", MAX_ROLL_PITCH_DEG, f"pitch beyond +-{MAX_ROLL_PITCH_DEG:g} deg"),
+    ]
+    for col, limit, what in checks:
+        bad = np.flatnonzero(np.abs(values[col]) > limit)
+        if bad.size:
+            i = int(bad[0])
+            raise InputError(
+                located(
+                    where,
+                    i + 2,
+                    col,
+                    f"{what}: {values[col][i]:g}",
+                    "check the column's units (degrees) and sign",
+                )
+            )
+    return df, {c: np.radians(v) for c, v in values.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# The correction and its sigma
+# --------------------------------------------------------------------------------------------
+def correct_with_sigma(
+    read_az: np.ndarray,
+    read_el: np.ndarray,
+    roll: np.ndarray,
+    pitch: np.ndarray,
+    heading: np.ndarray,
+    model: Model,
+    x: np.ndarray,
+    cov: np.ndarray | None,
+    fixed: dict[str, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Corrected local-level (az, el) (rad, :func:`frames.correct_reading`) and their 2x2
+    covariance (N, 2, 2) rad^2 from the calibration covariance: ``C = J cov J^T`` with
+    ``J = d(az, el)/dx`` by central differences (step 1 arcsec, wrapped azimuth), vectorized
+    over the rows. None without a covariance."""
+    args = (read_az, read_el, roll, pitch, heading)
+    az, el = correct_reading(*args, x, model, fixed)
+    if cov is None:
+        return az, el, None
+    n = np.atleast_1d(az).shape[0]
+    J = np.zeros((n, 2, model.k))
+    for j in range(model.k):
+        dx = np.zeros(model.k)
+        dx[j] = _STEP_RAD
+        az_p, el_p = correct_reading(*args, x + dx, model, fixed)
+        az_m, el_m = correct_reading(*args, x - dx, model, fixed)
+        J[:, 0, j] = wrap_pi(az_p - az_m) / (2 * _STEP_RAD)
+        J[:, 1, j] = (el_p - el_m) / (2 * _STEP_RAD)
+    C = np.einsum("nik,kl,njl->nij", J, cov, J)
+    return az, el, C
+
+
+def apply_calibration(
+    cal_path: str | os.PathLike, track_path: str | os.PathLike
+) -> tuple[pd.DataFrame, list[str]]:
+    """The corrected table (input columns + :data:`OUTPUT_COLUMNS`) and warnings to print."""
+    model, x, cov, fixed, cal = load_calibration(cal_path)
+    df, v = read_track(track_path)
+    warnings: list[str] = []
+    und = [n for n in model.params if cal["params"][n].get("determined", True) is False]
+    if und:
+        warnings.append(
+            f"{cal_path}: {', '.join(und)} were undetermined in the calibration session; the "
+            "correction holds for the combinations that session determined, and the sigma "
+            "leaves those directions out"
+        )
+    if cov is None:
+        warnings.append(f"{cal_path}: no covariance; sigma columns left empty")
+    az, el, C = correct_with_sigma(
+        v["theo_az_deg"],
+        v["theo_el_deg"],
+        v["ins_roll_deg"],
+        v["ins_pitch_deg"],
+        v["ins_heading_deg"],
+        model,
+        x,
+        cov,
+        fixed,
+    )
+    if not (np.all(np.isfinite(az)) and np.all(np.isfinite(el))):
+        bad = int(np.flatnonzero(~(np.isfinite(az) & np.isfinite(el)))[0])
+        raise EstimationError(
+            located(
+                str(track_path),
+                bad + 2,
+                None,
+                "the correction is not finite here",
+                "check the reading (elevation near +-90 deg or 0 with tx?)",
+            )
+        )
+    out = df.copy()
+    out["level_az_deg"] = np.degrees(az)
+    out["level_el_deg"] = np.degrees(el)
+    if C is None:
+        out["level_sigma_az_arcsec"] = np.nan
+        out["level_sigma_el_arcsec"] = np.nan
+        out["level_corr_azel"] = np.nan
+    else:
+        s_az = np.sqrt(np.clip(C[:, 0, 0], 0, None))
+        s_el = np.sqrt(np.clip(C[:, 1, 1], 0, None))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rho = np.where(s_az * s_el > 0, C[:, 0, 1] / (s_az * s_el), 0.0)
+        out["level_sigma_az_arcsec"] = s_az / ARCSEC
+        out["level_sigma_el_arcsec"] = s_el / ARCSEC
+        out["level_corr_azel"] = rho
+    return out, warnings
+
+
+def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    pa, pb = Path(a), Path(b)
+    if pa.exists() and pb.exists():
+        return os.path.samefile(pa, pb)
+    return pa.resolve() == pb.resolve()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m inscal_fg.apply CAL.json TRACK.csv --out CORRECTED.csv``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m inscal_fg.apply",
+        description="Correct a theodolite log (readings + INS attitude) with a saved "
+        "calibration: writes the local-level az/el of each row with its propagated sigma.",
+    )
+    parser.add_argument(
+        "calibration", metavar="CAL.json", help="written by compare --save-calibration"
+    )
+    parser.add_argument("track", metavar="TRACK.csv", help="log with " + " ".join(TRACK_COLUMNS))
+    parser.add_argument("--out", required=True, metavar="CORRECTED.csv", help="output CSV")
+    parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    args = parser.parse_args(argv)
+    try:
+        for inp in (args.calibration, args.track):
+            if _same_file(args.out, inp):
+                raise InputError(
+                    located(
+                        args.out,
+                        None,
+                        None,
+                        "the output would overwrite an input",
+                        "choose another --out",
+                    )
+                )
+        out, warnings = apply_calibration(args.calibration, args.track)
+        atomic_write(args.out, lambda tmp: out.to_csv(tmp, index=False, float_format="%.10g"))
+    except (InputError, EstimationError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return err.exit_code
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if not args.quiet:
+        print(f"wrote {args.out} ({len(out)} rows)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,75 @@
+"""The ``inscal-fg`` console script: one entry point for the package's commands.
+
+::
+
+    inscal-fg compare [SESSION] [options]     # = python -m inscal_fg.compare
+    inscal-fg simulate --scenario NAME ...    # = python -m inscal_fg.simulate
+    inscal-fg plan ...                        # = python -m inscal_fg.plan
+    inscal-fg apply CAL.json TRACK.csv --out CORRECTED.csv   # = python -m inscal_fg.apply
+
+Each subcommand hands the rest of the command line to that module's ``main(argv)`` and exits
+with its code (0 success, 2 bad input, 3 the estimate could not be formed).
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import sys
+
+from . import __version__
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "compare": ("inscal_fg.compare", "factor graph and Kalman references side by side"),
+    "simulate": ("inscal_fg.simulate", "write a simulated session with its truth"),
+    "plan": ("inscal_fg.plan", "predict the sigmas of a planned session"),
+    "apply": ("inscal_fg.apply", "correct a theodolite log with a saved calibration"),
+}
+
+
+def usage() -> str:
+    width = max(len(c) for c in COMMANDS)
+    lines = [
+        "usage: inscal-fg COMMAND [options]",
+        "",
+        "Calibrate a ship's INS and deck theodolite from star sightings.",
+        "",
+        "commands:",
+    ]
+    lines += [f"  {c.ljust(width)}  {text}" for c, (_, text) in COMMANDS.items()]
+    lines += ["", "inscal-fg COMMAND --help shows a command's options."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch ``inscal-fg COMMAND ...`` to ``inscal_fg.COMMAND.main``; returns its exit code."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        sys.stdout.write(usage())
+        return 0 if args else 2
+    if args[0] in ("-V", "--version"):
+        print(f"inscal-fg {__version__}")
+        return 0
+    command, rest = args[0], args[1:]
+    if command not in COMMANDS:
+        sys.stderr.write(
+            f"inscal-fg: unknown command {command!r}; choose from {', '.join(COMMANDS)}\n"
+        )
+        return 2
+    module_name = COMMANDS[command][0]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        sys.stderr.write(f"inscal-fg: {command} is not available in this installation ({err})\n")
+        return 2
+    fn = module.main
+    kwargs = {"prog": f"inscal-fg {command}"} if "prog" in inspect.signature(fn).parameters else {}
+    try:
+        code = fn(rest, **kwargs)
+    except SystemExit as exc:  # argparse exits 2 on bad options, 0 on --help
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

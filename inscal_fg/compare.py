@@ -1,0 +1,597 @@
+"""``python -m inscal_fg.compare [SESSION]``: factor graph and Kalman references side by side.
+
+Reads a session CSV (or a TPOINT INDAT file), runs the factor graph (:mod:`inscal_fg.factors`),
+the paper's Kalman pipeline and the error-state EKF (:mod:`inscal_fg.kalman_ref`) on the same
+sightings, and prints one table: per parameter each method's value (+- sigma where the method
+has one), and with a ``NAME.truth.json`` beside the session the truth and every method's error.
+Below it: residual RMS before/after, rejected sightings, identifiability warnings, run times.
+With no SESSION it runs on the bundled example session. The user guide is docs/compare.md.
+
+Exit codes: 0 success, 2 bad input (one line, no traceback), 3 the estimate could not be formed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.resources
+import inspect
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import EstimationError, InputError, located
+from .frames import DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
+from .report import (
+    IMAGE_SUFFIXES,
+    METHOD_ORDER,
+    Comparison,
+    MethodRun,
+    build_json,
+    format_table,
+    load_truth,
+    truth_path_for,
+    write_figures,
+    write_json,
+    write_residuals_csv,
+)
+from .results import Estimate
+from .session import Session
+
+ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
+HISTORY_POINTS = 20
+"""Growing-prefix solutions the factor graph computes for the convergence figure (--plot)."""
+PROGRESS_AFTER_S = 2.0
+
+
+# --------------------------------------------------------------------------------------------
+# Option parsing
+# --------------------------------------------------------------------------------------------
+def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=prog,
+        description="Calibrate the INS and the theodolite from one session with the factor "
+        "graph and the Kalman references, and print them side by side.",
+        epilog="Exit codes: 0 success, 2 bad input, 3 the estimate could not be formed. "
+        "See docs/compare.md.",
+    )
+    p.add_argument(
+        "session",
+        nargs="?",
+        metavar="SESSION",
+        help="session CSV or TPOINT INDAT file (default: the bundled example session)",
+    )
+    g = p.add_argument_group("model")
+    g.add_argument(
+        "--params",
+        metavar="LIST",
+        help="parameters to estimate, comma separated (default: the INS model's usual set; for "
+        "a TPOINT file the eight theodolite terms)",
+    )
+    g.add_argument("--ins-model", choices=tuple(INS_PARAMS), default="euler")
+    g.add_argument(
+        "--prior",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE+-SIGMA",
+        help="prior on a parameter in arcsec, e.g. tilt_stbd=0+-5 (repeatable)",
+    )
+    g.add_argument("--robust", choices=ROBUST_CHOICES, default="huber")
+    g.add_argument(
+        "--sigma-arcsec",
+        type=float,
+        metavar="S",
+        help="reading noise on the sky (default: the session's sigmas, else estimated)",
+    )
+    g.add_argument(
+        "--random-walk",
+        action="append",
+        default=[],
+        metavar="NAME=Q",
+        help="make NAME a random walk of intensity Q arcsec/sqrt(s) (repeatable)",
+    )
+    g.add_argument("--knot-s", type=float, metavar="S", help="knot spacing of random walks (s)")
+    g.add_argument(
+        "--methods",
+        default=",".join(METHOD_ORDER),
+        metavar="LIST",
+        help=f"estimators to run (default: {','.join(METHOD_ORDER)})",
+    )
+    i = p.add_argument_group("input")
+    i.add_argument("--format", choices=("auto", "csv", "tpoint"), default="auto")
+    i.add_argument(
+        "--azimuth-zero",
+        choices=("north", "south"),
+        default="north",
+        help="azimuth origin of a TPOINT file (TPOINT's own default is north)",
+    )
+    i.add_argument("--sort", action="store_true", help="sort sightings by time if not in order")
+    i.add_argument("--truth", metavar="TRUTH.json", help="truth file (default: NAME.truth.json)")
+    o = p.add_argument_group("output")
+    o.add_argument("--json", metavar="OUT.json", help="write every number as one JSON object")
+    o.add_argument("--residuals", metavar="OUT.csv", help="write the per-sighting residuals")
+    o.add_argument(
+        "--plot", metavar="OUT.png|DIR", help="residual figure, or a folder for all figures"
+    )
+    o.add_argument(
+        "--save-calibration",
+        metavar="CAL.json",
+        help="write the factor graph's parameters, covariance and model for inscal_fg.apply",
+    )
+    o.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no table, no progress (errors and warnings still go to stderr)",
+    )
+    return p
+
+
+def parse_named_values(items: list[str], option: str) -> dict[str, float]:
+    """``["NAME=Q", ...]`` -> ``{NAME: Q}`` (Q a positive finite number)."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        try:
+            q = float(value)
+        except ValueError:
+            q = float("nan")
+        if not sep or not name or not np.isfinite(q) or q <= 0:
+            raise InputError(
+                located(
+                    None,
+                    None,
+                    option,
+                    f"cannot read {item!r}",
+                    f"write {option} NAME=Q with Q a positive number",
+                )
+            )
+        if name in out:
+            raise InputError(located(None, None, option, f"{name} given twice", "give it once"))
+        out[name] = q
+    return out
+
+
+def parse_priors(items: list[str]) -> dict[str, tuple[float, float]]:
+    """``--prior`` values -> ``{NAME: (value_arcsec, sigma_arcsec)}`` via factors.parse_prior."""
+    if not items:
+        return {}
+    from .factors import parse_prior
+
+    out: dict[str, tuple[float, float]] = {}
+    for item in items:
+        name, value, sigma = parse_prior(item)
+        if name in out:
+            raise InputError(located(None, None, "--prior", f"{name} given twice", "give it once"))
+        out[name] = (float(value), float(sigma))
+    return out
+
+
+def build_model(args: argparse.Namespace, session: Session) -> Model:
+    """The parameter set: ``--params``, else the usual set of the INS model, else (TPOINT, a
+    static mount) the eight theodolite terms."""
+    if args.params:
+        names = tuple(n.strip() for n in args.params.replace(" ", ",").split(",") if n.strip())
+        if not names:
+            raise InputError(located(None, None, "--params", "empty list", "name parameters"))
+    elif session.source_format == "tpoint":
+        names = THEODOLITE_PARAMS
+    else:
+        names = DEFAULT_PARAMS[args.ins_model]
+    try:
+        return Model(args.ins_model, names)
+    except ValueError as err:
+        raise InputError(located(None, None, "--params", str(err), "fix the list")) from None
+
+
+# --------------------------------------------------------------------------------------------
+# Reading the input
+# --------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
+    """The session file to read (the bundled example when ``arg`` is None) and whether it is
+    the bundled one."""
+    if arg is not None:
+        yield arg, False
+        return
+    res = importlib.resources.files("inscal_fg") / "data" / "example_session.csv"
+    if not res.is_file():
+        raise InputError(
+            "the bundled example session is missing from this installation; give a SESSION file"
+        )
+    with importlib.resources.as_file(res) as p:
+        yield str(p), True
+
+
+def read_input(path: str, fmt: str, azimuth_zero: str, sort: bool) -> Session:
+    """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one)."""
+    if not os.path.exists(path):
+        raise InputError(located(path, None, None, "no such file", "check the path"))
+    if os.path.isdir(path):
+        raise InputError(located(path, None, None, "is a folder", "give a session file"))
+    if fmt == "auto":
+        try:
+            from .tpoint import looks_like_indat
+        except ImportError:
+            fmt = "csv"
+        else:
+            fmt = "tpoint" if looks_like_indat(path) else "csv"
+    if fmt == "tpoint":
+        from .tpoint import read_indat
+
+        return read_indat(path, azimuth_zero=azimuth_zero)
+    if azimuth_zero != "north":
+        raise InputError(
+            located(
+                path,
+                None,
+                None,
+                "--azimuth-zero south applies to TPOINT files only",
+                "session CSV azimuths are from North; drop the option or add --format tpoint",
+            )
+        )
+    from .session import read_session
+
+    return read_session(path, sort=sort)
+
+
+def _same_path(a: str, b: str) -> bool:
+    pa, pb = Path(a), Path(b)
+    if pa.exists() and pb.exists():
+        return os.path.samefile(pa, pb)
+    return pa.resolve() == pb.resolve()
+
+
+def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
+    """Refuse an output that is an input (or inside no writable place) or is given twice."""
+    given = {opt: p for opt, p in outputs.items() if p}
+    for opt, p in given.items():
+        for inp in inputs:
+            if _same_path(p, inp):
+                raise InputError(
+                    located(
+                        p,
+                        None,
+                        None,
+                        f"{opt} would overwrite the input {inp}",
+                        "choose another output path",
+                    )
+                )
+        if opt != "--plot" and os.path.isdir(p):
+            raise InputError(located(p, None, None, f"{opt} is a folder", "give a file name"))
+        parent = Path(p).parent
+        if opt != "--plot" and not parent.is_dir():
+            raise InputError(
+                located(
+                    p,
+                    None,
+                    None,
+                    f"folder {parent} does not exist",
+                    "create it or choose another path",
+                )
+            )
+    plot = given.get("--plot")
+    if plot and Path(plot).suffix.lower() not in IMAGE_SUFFIXES and Path(plot).is_file():
+        raise InputError(
+            located(
+                plot,
+                None,
+                None,
+                "--plot is an existing file without an image suffix",
+                f"give OUT.png (or {', '.join(IMAGE_SUFFIXES)}) or a folder",
+            )
+        )
+    items = list(given.items())
+    for i, (o1, p1) in enumerate(items):
+        for o2, p2 in items[i + 1 :]:
+            if _same_path(p1, p2):
+                raise InputError(
+                    located(
+                        p1,
+                        None,
+                        None,
+                        f"{o1} and {o2} are the same file",
+                        "give each output its own path",
+                    )
+                )
+
+
+# --------------------------------------------------------------------------------------------
+# Running the estimators
+# --------------------------------------------------------------------------------------------
+class Progress:
+    """Elapsed-time display on stderr for long steps: shown only when stderr is a terminal
+    and a step has run longer than :data:`PROGRESS_AFTER_S`; erased when the step ends."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled and sys.stderr.isatty()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._shown = False
+
+    @contextlib.contextmanager
+    def step(self, label: str) -> Iterator[None]:
+        if not self.enabled:
+            yield
+            return
+        self._stop.clear()
+        t0 = time.perf_counter()
+
+        def loop() -> None:
+            while not self._stop.wait(0.25):
+                dt = time.perf_counter() - t0
+                if dt >= PROGRESS_AFTER_S:
+                    sys.stderr.write(f"\r  {label} ... {dt:5.1f} s ")
+                    sys.stderr.flush()
+                    self._shown = True
+
+        self._thread = threading.Thread(target=loop, daemon=True)
+        self._thread.start()
+        try:
+            yield
+        finally:
+            self._stop.set()
+            self._thread.join()
+            if self._shown:
+                sys.stderr.write("\r" + " " * (len(label) + 16) + "\r")
+                sys.stderr.flush()
+                self._shown = False
+
+
+def _accepted_kwargs(fn: Callable[..., Any], kwargs: dict[str, Any]) -> tuple[dict, list[str]]:
+    """Split kwargs into those ``fn`` accepts and the names it does not."""
+    params = inspect.signature(fn).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return kwargs, []
+    ok = {k: v for k, v in kwargs.items() if k in params}
+    return ok, [k for k in kwargs if k not in params]
+
+
+def _not_supported(method: str, missing: list[str]) -> InputError:
+    opts = ", ".join("--" + m.replace("_", "-") for m in missing)
+    return InputError(
+        f"{opts}: not supported yet by the {method} estimator in this version; run without it"
+    )
+
+
+def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
+    """``factors.solve`` with the options of this run (random walks through its keywords)."""
+    from . import factors
+
+    kwargs: dict[str, Any] = {
+        "priors": opts["priors"] or None,
+        "robust": opts["robust"],
+        "sigma_arcsec": opts["sigma_arcsec"],
+    }
+    if opts["history"]:
+        kwargs["history_points"] = HISTORY_POINTS
+    if opts["random_walk"]:
+        kwargs["random_walk"] = opts["random_walk"]
+        if opts["knot_s"] is not None:
+            kwargs["knot_s"] = opts["knot_s"]
+    ok, missing = _accepted_kwargs(factors.solve, kwargs)
+    missing_rw = [m for m in missing if m in ("random_walk", "knot_s")]
+    if missing_rw:
+        raise _not_supported("factor_graph", missing_rw)
+    return factors.solve(session, model, **ok)
+
+
+def _kalman_function(*names: str) -> Callable[..., Estimate]:
+    from . import kalman_ref
+
+    for n in names:
+        fn = getattr(kalman_ref, n, None)
+        if callable(fn):
+            return fn
+    raise ImportError(f"kalman_ref has none of {names}")
+
+
+def run_kalman_paper(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
+    """The paper's pipeline (INS offsets only; theodolite taken as calibrated, i.e. zero)."""
+    fn = _kalman_function("paper_pipeline", "solve_paper", "run_paper")
+    ok, _ = _accepted_kwargs(fn, {"ins_model": model.ins_model})
+    return fn(session, **ok)
+
+
+def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
+    """The error-state EKF on the same parameter set and priors as the factor graph."""
+    fn = _kalman_function("ekf", "run_ekf", "solve_ekf")
+    kwargs: dict[str, Any] = {
+        "priors": opts["priors"] or None,
+        "sigma_arcsec": opts["sigma_arcsec"],
+    }
+    if opts["random_walk"]:
+        kwargs["random_walk"] = opts["random_walk"]
+    ok, missing = _accepted_kwargs(fn, kwargs)
+    if "random_walk" in missing:
+        raise _not_supported("ekf", ["random_walk"])
+    return fn(session, model, **ok)
+
+
+RUNNERS: dict[str, Callable[[Session, Model, dict[str, Any]], Estimate]] = {
+    "factor_graph": run_factor_graph,
+    "kalman_paper": run_kalman_paper,
+    "ekf": run_ekf,
+}
+
+
+def run_methods(
+    session: Session, model: Model, methods: list[str], opts: dict[str, Any], progress: Progress
+) -> dict[str, MethodRun]:
+    """Run each method; a filter's estimation error is reported in its entry, not raised (the
+    factor graph's is raised: exit 3). Bad options (InputError) are raised for every method."""
+    runs: dict[str, MethodRun] = {}
+    for name in methods:
+        if name == "kalman_paper" and not any(
+            p in INS_PARAMS[model.ins_model] for p in model.params
+        ):
+            runs[name] = MethodRun(
+                name,
+                status="not_applicable",
+                error="the paper's pipeline estimates INS offsets and none are in --params",
+            )
+            continue
+        t0 = time.perf_counter()
+        try:
+            with progress.step(f"running {name}"):
+                est = RUNNERS[name](session, model, opts)
+        except EstimationError as err:
+            if name == "factor_graph":
+                raise EstimationError(f"factor graph: {err}") from None
+            runs[name] = MethodRun(
+                name, status="failed", error=str(err), time_s=time.perf_counter() - t0
+            )
+            continue
+        except ImportError as err:
+            runs[name] = MethodRun(
+                name, status="not_applicable", error=f"not available in this installation ({err})"
+            )
+            continue
+        runs[name] = MethodRun(name, estimate=est, time_s=time.perf_counter() - t0)
+    return runs
+
+
+# --------------------------------------------------------------------------------------------
+# main
+# --------------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.compare") -> int:
+    """Run the comparison; returns the exit code (0, 2 bad input, 3 estimation failed)."""
+    parser = build_parser(prog)
+    args = parser.parse_args(argv)
+    try:
+        return _main(args, list(sys.argv[1:] if argv is None else argv))
+    except (InputError, EstimationError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return err.exit_code
+
+
+def _main(args: argparse.Namespace, argv: list[str]) -> int:
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHOD_ORDER]
+    if unknown or not methods:
+        raise InputError(
+            located(
+                None,
+                None,
+                "--methods",
+                f"unknown method(s) {unknown}",
+                f"choose from {','.join(METHOD_ORDER)}",
+            )
+        )
+    if args.save_calibration and "factor_graph" not in methods:
+        raise InputError(
+            "--save-calibration saves the factor graph's estimate; keep factor_graph in --methods"
+        )
+    if args.knot_s is not None and not args.random_walk:
+        raise InputError(
+            located(
+                None,
+                None,
+                "--knot-s",
+                "given without --random-walk",
+                "declare a random walk, e.g. --random-walk dheading=0.05",
+            )
+        )
+    if args.knot_s is not None and not (np.isfinite(args.knot_s) and args.knot_s > 0):
+        raise InputError(
+            located(
+                None, None, "--knot-s", "must be a positive number of seconds", "e.g. --knot-s 60"
+            )
+        )
+    if args.sigma_arcsec is not None and not (
+        np.isfinite(args.sigma_arcsec) and args.sigma_arcsec > 0
+    ):
+        raise InputError(located(None, None, "--sigma-arcsec", "must be positive", "e.g. 2.0"))
+    random_walk = parse_named_values(args.random_walk, "--random-walk")
+    priors = parse_priors(args.prior)
+
+    with session_path(args.session) as (path, bundled):
+        truth_file = args.truth or str(truth_path_for(path))
+        has_truth = os.path.isfile(truth_file)
+        if args.truth and not has_truth:
+            raise InputError(located(args.truth, None, None, "no such file", "check --truth"))
+        inputs = [path] + ([truth_file] if has_truth else [])
+        outputs = {
+            "--json": args.json,
+            "--residuals": args.residuals,
+            "--plot": args.plot,
+            "--save-calibration": args.save_calibration,
+        }
+        check_outputs(outputs, inputs)
+        session = read_input(path, args.format, args.azimuth_zero, args.sort)
+        truth = load_truth(truth_file) if has_truth else None
+    for w in session.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if session.n == 0:
+        raise InputError(located(path, None, None, "no sightings", "give a session with data"))
+
+    model = build_model(args, session)
+    for name in list(priors) + list(random_walk):
+        if name not in model.params:
+            raise InputError(
+                located(
+                    None,
+                    None,
+                    "--prior" if name in priors else "--random-walk",
+                    f"{name} is not an estimated parameter ({' '.join(model.params)})",
+                    "add it to --params or drop the option",
+                )
+            )
+    opts = {
+        "priors": priors,
+        "robust": args.robust,
+        "sigma_arcsec": args.sigma_arcsec,
+        "random_walk": random_walk,
+        "knot_s": args.knot_s,
+        "history": bool(args.plot),
+    }
+    progress = Progress(enabled=not args.quiet)
+    runs = run_methods(session, model, methods, opts, progress)
+    if not any(r.status == "ok" for r in runs.values()):
+        why = "; ".join(f"{m}: {r.error}" for m, r in runs.items())
+        raise EstimationError(f"no method produced an estimate ({why})")
+
+    comp = Comparison(
+        session=session,
+        model=model,
+        runs=runs,
+        session_file="example_session.csv (bundled)" if bundled else str(path),
+        robust=args.robust,
+        priors=priors,
+        random_walk=random_walk,
+        knot_s=args.knot_s,
+        truth=truth,
+        truth_file=truth_file if has_truth else None,
+        command=["inscal_fg.compare"] + argv,
+    )
+    numbers = build_json(comp)
+    if args.json:
+        write_json(args.json, numbers)
+    if args.residuals:
+        write_residuals_csv(args.residuals, comp)
+    if args.plot:
+        with progress.step("drawing figures"):
+            write_figures(args.plot, comp)
+    if args.save_calibration:
+        from .apply import calibration_dict, save_calibration
+
+        est = runs["factor_graph"].estimate
+        assert est is not None
+        fixed = est.info.get("fixed_arcsec") if est.info else None
+        cal = calibration_dict(est, path, session.n, fixed, numbers["identifiability"]["notes"])
+        if bundled:
+            cal["source"]["file"] = comp.session_file
+        save_calibration(args.save_calibration, cal)
+    if not args.quiet:
+        sys.stdout.write(format_table(comp, numbers))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,824 @@
+"""Reports of a comparison run: the table, the JSON object, the residuals CSV and the figures.
+
+Everything here works on a :class:`Comparison` (the session, the model, and one
+:class:`MethodRun` per estimator) and on :mod:`inscal_fg.frames` for the residuals; nothing here
+estimates anything. Conventions:
+
+* values are printed and written in arcseconds (``A_c`` in degrees), radians inside;
+* a sky residual is observed minus predicted reading, ``(daz cos(obs_el), del)``
+  (:func:`inscal_fg.frames.residual_and_jacobian`);
+* "rms" is the root mean square over both sky components of the sightings the factor graph kept
+  (its rejected sightings left out for every method, so the methods are held to the same data);
+  ``rms_all_arcsec`` includes every sighting;
+* output files are written atomically (a temporary file in the same folder, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from . import __version__
+from .errors import InputError, located
+from .frames import ARCSEC, Model, residual_and_jacobian, tilt_polar
+from .results import Estimate
+from .session import Session
+
+METHOD_ORDER: tuple[str, ...] = ("factor_graph", "kalman_paper", "ekf")
+METHOD_LABELS: dict[str, str] = {
+    "factor_graph": "factor graph",
+    "kalman_paper": "paper KF",
+    "ekf": "EKF",
+}
+IMAGE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+
+
+# --------------------------------------------------------------------------------------------
+# Containers
+# --------------------------------------------------------------------------------------------
+@dataclass
+class MethodRun:
+    """One estimator's run: its :class:`Estimate`, or the reason it gave none.
+
+    ``status`` is ``"ok"``, ``"failed"`` (the method raised an estimation error) or
+    ``"not_applicable"`` (the method cannot estimate this parameter set, e.g. the paper's INS
+    pipeline on a static mount); ``time_s`` is the wall-clock time of the call.
+    """
+
+    name: str
+    estimate: Estimate | None = None
+    status: str = "ok"
+    error: str | None = None
+    time_s: float = 0.0
+
+
+@dataclass
+class Comparison:
+    """Everything one ``compare`` run produced, the input of every report here."""
+
+    session: Session
+    model: Model
+    runs: dict[str, MethodRun]
+    session_file: str | None = None
+    robust: str = "huber"
+    priors: dict[str, tuple[float, float]] = field(default_factory=dict)
+    random_walk: dict[str, float] = field(default_factory=dict)
+    knot_s: float | None = None
+    truth: dict[str, Any] | None = None
+    truth_file: str | None = None
+    command: list[str] = field(default_factory=list)
+
+    def ok_runs(self) -> dict[str, MethodRun]:
+        return {k: r for k, r in self.runs.items() if r.status == "ok" and r.estimate is not None}
+
+    @property
+    def reference(self) -> Estimate | None:
+        """The factor graph's estimate (its rejections and weights define the kept sightings)."""
+        run = self.runs.get("factor_graph")
+        return run.estimate if run is not None and run.status == "ok" else None
+
+    @property
+    def primary(self) -> Estimate | None:
+        """The estimate the residual CSV and figure show: the factor graph's, else the first
+        method that produced one."""
+        if self.reference is not None:
+            return self.reference
+        ok = self.ok_runs()
+        return next(iter(ok.values())).estimate if ok else None
+
+
+# --------------------------------------------------------------------------------------------
+# Atomic output
+# --------------------------------------------------------------------------------------------
+def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> None:
+    """Call ``write(tmp_path)`` for a temporary file beside ``path``, then move it into place
+    with ``os.replace`` (atomic on one file system): a reader never sees a half-written file."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+
+    atomic_write(path, write)
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write a JSON object atomically (NaN/inf become null; 2-space indent)."""
+    atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n")
+
+
+def _jsonable(obj: Any) -> Any:
+    """Plain JSON types: numpy scalars/arrays converted, non-finite floats -> None."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return [_jsonable(v) for v in obj.tolist()]
+    if isinstance(obj, np.bool_ | bool):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, np.datetime64):
+        return str(obj)
+    return obj
+
+
+# --------------------------------------------------------------------------------------------
+# Truth files written by the simulator
+# --------------------------------------------------------------------------------------------
+def truth_path_for(session_file: str | os.PathLike) -> Path:
+    """``dir/NAME.truth.json`` for a session ``dir/NAME.csv`` (any suffix)."""
+    p = Path(session_file)
+    return p.with_name(p.stem + ".truth.json")
+
+
+def load_truth(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a simulator truth file: ``{"ins_model", "params": {NAME: arcsec}, ...}``."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            truth = json.load(f)
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(
+            located(str(path), None, None, f"cannot read: {err}", "check the file")
+        ) from None
+    except json.JSONDecodeError as err:
+        raise InputError(
+            located(
+                str(path),
+                err.lineno,
+                None,
+                f"not valid JSON ({err.msg})",
+                "fix or remove the truth file",
+            )
+        ) from None
+    params = truth.get("params") if isinstance(truth, dict) else None
+    if not isinstance(params, dict) or not all(
+        isinstance(v, int | float) and math.isfinite(v) for v in params.values()
+    ):
+        raise InputError(
+            located(
+                str(path),
+                None,
+                "params",
+                "a truth file needs 'params': {NAME: value in arcsec}",
+                "fix or remove the truth file",
+            )
+        )
+    return truth
+
+
+def truth_value(truth: dict[str, Any] | None, model: Model, name: str) -> float | None:
+    """The true value (arcsec) of ``name`` if the truth uses the same INS model for INS terms."""
+    if truth is None or name not in truth.get("params", {}):
+        return None
+    ins_names = ("droll", "dpitch", "dheading", "eps_n", "eps_e", "eps_d")
+    if name in ins_names and truth.get("ins_model", model.ins_model) != model.ins_model:
+        return None
+    return float(truth["params"][name])
+
+
+# --------------------------------------------------------------------------------------------
+# Residuals
+# --------------------------------------------------------------------------------------------
+def per_sighting_x(estimate: Estimate, t_s: np.ndarray) -> np.ndarray:
+    """The parameter vector (rad) of the estimate at each sighting: ``x`` (k,) for constant
+    parameters, (N, k) when some parameters have a time series (linearly interpolated between
+    the series entries, held constant beyond them)."""
+    names = [n for n in estimate.model.params if estimate.series and n in estimate.series]
+    if not names:
+        return np.asarray(estimate.x, dtype=float)
+    x = np.tile(np.asarray(estimate.x, dtype=float), (len(t_s), 1))
+    for name in names:
+        pts = estimate.series[name]
+        if not pts:
+            continue
+        ts = np.array([p["t_s"] for p in pts], dtype=float)
+        vs = np.array([p["value"] for p in pts], dtype=float) * ARCSEC
+        x[:, estimate.model.index(name)] = np.interp(t_s, ts, vs)
+    return x
+
+
+def sky_residuals(
+    session: Session, model: Model, x: np.ndarray | None, fixed: dict[str, float] | None = None
+) -> np.ndarray:
+    """Sky residuals (N, 2) rad of the session under ``model`` at ``x`` (None: all zero, i.e.
+    the raw readings against the reference carried through the reported attitude)."""
+    if x is None:
+        x = np.zeros(model.k)
+    r, _ = residual_and_jacobian(
+        session.theo_az,
+        session.theo_el,
+        session.ref_az,
+        session.ref_el,
+        session.roll,
+        session.pitch,
+        session.heading,
+        x,
+        model,
+        fixed=fixed,
+        jacobian=False,
+    )
+    return r
+
+
+def kept_mask(session: Session, reference: Estimate | None) -> np.ndarray:
+    """True for the sightings the factor graph did not reject (all when it did not run)."""
+    if reference is None or not reference.rejected_rows:
+        return np.ones(session.n, dtype=bool)
+    return ~np.isin(session.row, np.asarray(reference.rejected_rows))
+
+
+def rms_arcsec(r: np.ndarray, mask: np.ndarray | None = None) -> float | None:
+    """Root mean square (arcsec) over both components of the selected sky residuals."""
+    if mask is not None:
+        r = r[mask]
+    if r.size == 0:
+        return None
+    return float(np.sqrt(np.mean(r * r)) / ARCSEC)
+
+
+def fixed_of(estimate: Estimate) -> dict[str, float] | None:
+    """Held-fixed parameter values (rad) an estimator recorded in ``info['fixed_rad']``."""
+    fixed = estimate.info.get("fixed_rad") if estimate.info else None
+    return dict(fixed) if fixed else None
+
+
+# --------------------------------------------------------------------------------------------
+# Numbers per method
+# --------------------------------------------------------------------------------------------
+def _tilt_derived(est: Estimate) -> dict[str, dict[str, float | None]] | None:
+    """Derived tilt magnitude I (arcsec) and its deck azimuth A_c (deg), with sigmas from the
+    covariance of (tilt_bow, tilt_stbd) by first-order propagation."""
+    p = est.model.params
+    if "tilt_bow" not in p or "tilt_stbd" not in p:
+        return None
+    i, j = est.model.index("tilt_bow"), est.model.index("tilt_stbd")
+    tb, ts = float(est.x[i]), float(est.x[j])
+    mag, az = tilt_polar(tb, ts)
+    s_mag = s_az = None
+    if est.cov is not None and (
+        est.determined is None or (est.determined[i] and est.determined[j])
+    ):
+        C = np.asarray(est.cov)[np.ix_([i, j], [i, j])]
+        if mag > 0 and np.all(np.isfinite(C)):
+            g_mag = np.array([tb, ts]) / mag  # dI/d(tb, ts)
+            g_az = np.array([-ts, tb]) / mag**2  # dA_c/d(tb, ts)
+            s_mag = float(np.sqrt(max(g_mag @ C @ g_mag, 0.0)) / ARCSEC)
+            s_az = float(np.degrees(np.sqrt(max(g_az @ C @ g_az, 0.0))))
+    return {
+        "I": {"value": mag / ARCSEC, "sigma": s_mag},
+        "A_c_deg": {"value": float(np.degrees(az)), "sigma": s_az},
+    }
+
+
+def method_numbers(comp: Comparison, run: MethodRun) -> dict[str, Any]:
+    """The JSON entry ``estimators.<method>`` of one run (see docs/compare.md)."""
+    out: dict[str, Any] = {
+        "status": run.status,
+        "error": run.error,
+        "params": {},
+        "derived": {},
+        "rms_arcsec": None,
+        "rms_all_arcsec": None,
+        "rms_before_arcsec": None,
+        "sky_rms_arcsec": None,
+        "s0": None,
+        "iterations": None,
+        "time_s": run.time_s,
+        "rejected_rows": [],
+        "series": {},
+    }
+    est = run.estimate
+    if run.status != "ok" or est is None:
+        return out
+    mask = kept_mask(comp.session, comp.reference)
+    fixed = fixed_of(est)
+    r_after = sky_residuals(comp.session, est.model, per_sighting_x(est, comp.session.t_s), fixed)
+    r_before = sky_residuals(comp.session, est.model, None)
+    out["params"] = est.params_arcsec()
+    if est.determined is not None:
+        for j, name in enumerate(est.model.params):
+            out["params"][name]["determined"] = bool(est.determined[j])
+    out["derived"] = _tilt_derived(est) or {}
+    out["rms_arcsec"] = rms_arcsec(r_after, mask)
+    out["rms_all_arcsec"] = rms_arcsec(r_after)
+    out["rms_before_arcsec"] = rms_arcsec(r_before, mask)
+    out["sky_rms_arcsec"] = est.sky_rms_arcsec
+    out["s0"] = est.s0
+    out["iterations"] = int(est.iterations)
+    out["rejected_rows"] = [int(v) for v in est.rejected_rows]
+    out["series"] = est.series or {}
+    return out
+
+
+def truth_errors(comp: Comparison) -> dict[str, dict[str, float]]:
+    """``{method: {NAME: estimate - truth (arcsec)}}`` for every parameter with a truth."""
+    out: dict[str, dict[str, float]] = {}
+    for name, run in comp.ok_runs().items():
+        est = run.estimate
+        assert est is not None
+        errs = {}
+        for j, p in enumerate(est.model.params):
+            t = truth_value(comp.truth, est.model, p)
+            if t is not None:
+                errs[p] = float(est.x[j] / ARCSEC) - t
+        out[name] = errs
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# JSON
+# --------------------------------------------------------------------------------------------
+def _session_block(comp: Comparison) -> dict[str, Any]:
+    s = comp.session
+    block: dict[str, Any] = {
+        "file": comp.session_file,
+        "format": s.source_format,
+        "rows": s.n,
+        "t_start_s": float(s.t_s[0]) if s.n else None,
+        "t_end_s": float(s.t_s[-1]) if s.n else None,
+        "span_s": float(s.t_s[-1] - s.t_s[0]) if s.n else None,
+        "utc_start": None,
+        "utc_end": None,
+        "warnings": list(s.warnings),
+    }
+    if s.utc is not None and s.n:
+        utc = np.asarray(s.utc, dtype="datetime64[ns]")
+        block["utc_start"] = str(utc.min().astype("datetime64[ms]")) + "Z"
+        block["utc_end"] = str(utc.max().astype("datetime64[ms]")) + "Z"
+    return block
+
+
+def build_json(comp: Comparison) -> dict[str, Any]:
+    """The ``--json`` object (shape documented in docs/compare.md)."""
+    ref = comp.reference
+    ident = ref.identifiability if ref is not None and ref.identifiability else {}
+    obj: dict[str, Any] = {
+        "inscal_fg_version": __version__,
+        "command": list(comp.command),
+        "session": _session_block(comp),
+        "model": {
+            "ins_model": comp.model.ins_model,
+            "params": list(comp.model.params),
+            "robust": comp.robust,
+            "priors": {n: {"value": v, "sigma": s} for n, (v, s) in comp.priors.items()},
+            "random_walk": dict(comp.random_walk),
+            "knot_s": comp.knot_s,
+        },
+        "estimators": {name: method_numbers(comp, run) for name, run in comp.runs.items()},
+        "identifiability": {
+            "weak_directions": ident.get("weak_directions", []),
+            "notes": ident.get("notes", []),
+            **{k: v for k, v in ident.items() if k not in ("weak_directions", "notes")},
+        },
+    }
+    if comp.truth is not None:
+        obj["truth"] = {
+            "file": comp.truth_file,
+            "ins_model": comp.truth.get("ins_model"),
+            "params": {k: float(v) for k, v in comp.truth["params"].items()},
+            "errors": truth_errors(comp),
+            **{
+                k: v
+                for k, v in comp.truth.items()
+                if k in ("sigma_arcsec", "scenario", "seed", "series", "outlier_rows")
+            },
+        }
+    return _jsonable(obj)
+
+
+# --------------------------------------------------------------------------------------------
+# The table
+# --------------------------------------------------------------------------------------------
+def _fmt(v: float | None, width: int, prec: int = 2) -> str:
+    return ("-" if v is None else f"{v:.{prec}f}").rjust(width)
+
+
+def _fmt_pm(value: float | None, sigma: float | None, width: int, prec: int = 2) -> str:
+    if value is None:
+        return "-".rjust(width)
+    s = f"{value:.{prec}f}"
+    if sigma is not None:
+        s += f" +- {sigma:.{prec}f}"
+    return s.rjust(width)
+
+
+def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str:
+    """The people-facing report: the parameter table, then residual RMS, rejected sightings,
+    identifiability warnings and run times. ``numbers`` is :func:`build_json`'s object (built
+    here when not given)."""
+    obj = numbers if numbers is not None else build_json(comp)
+    ests = obj["estimators"]
+    methods = list(ests)
+    has_truth = "truth" in obj
+    s = obj["session"]
+    lines: list[str] = []
+    name = Path(s["file"]).name if s["file"] else "(in memory)"
+    span = f", {s['span_s']:.1f} s" if s["span_s"] is not None else ""
+    lines.append(
+        f"inscal_fg compare: {name}  ({s['rows']} sightings{span}; INS model "
+        f"{obj['model']['ins_model']}; robust {obj['model']['robust']})"
+    )
+    if obj["model"]["priors"]:
+        pri = ", ".join(
+            f"{n} = {p['value']:g} +- {p['sigma']:g}" for n, p in obj["model"]["priors"].items()
+        )
+        lines.append(f"priors: {pri} arcsec")
+    if obj["model"]["random_walk"]:
+        rw = ", ".join(f"{n} q = {q:g}" for n, q in obj["model"]["random_walk"].items())
+        lines.append(f"random walk: {rw} arcsec/sqrt(s), knots every {obj['model']['knot_s']} s")
+    lines.append("")
+
+    w_name, w_fg, w_m, w_t, w_e = 10, 22, 20, 10, 9
+    header = ["parameter".ljust(w_name)]
+    for m in methods:
+        header.append(METHOD_LABELS.get(m, m).rjust(w_fg if m == "factor_graph" else w_m))
+    if has_truth:
+        header.append("truth".rjust(w_t))
+        header += [("err " + METHOD_LABELS.get(m, m)).rjust(w_e + 4) for m in methods]
+    lines.append("  ".join(header))
+    lines.append("  ".join(["(arcsec)".ljust(w_name)] + [""] * (len(header) - 1)).rstrip())
+
+    all_params = list(obj["model"]["params"])
+    for m in methods:
+        for p in ests[m]["params"]:
+            if p not in all_params:
+                all_params.append(p)
+    derived = [("I", "I"), ("A_c_deg", "A_c (deg)")]
+    errors = obj["truth"]["errors"] if has_truth else {}
+    undetermined: list[str] = []
+    for p in all_params + [d[0] for d in derived]:
+        label = dict(derived).get(p, p)
+        row = [label.ljust(w_name)]
+        any_value = False
+        for m in methods:
+            w = w_fg if m == "factor_graph" else w_m
+            e = ests[m]
+            src = e["derived"] if p in ("I", "A_c_deg") else e["params"]
+            if e["status"] != "ok":
+                row.append(("(" + e["status"].replace("_", " ") + ")").rjust(w))
+                continue
+            if p not in src:
+                row.append("".rjust(w))
+                continue
+            any_value = True
+            ent = src[p]
+            if ent.get("determined") is False:
+                row.append("undetermined".rjust(w))
+                if m == "factor_graph":
+                    undetermined.append(p)
+            else:
+                row.append(_fmt_pm(ent["value"], ent["sigma"], w))
+        if not any_value:
+            continue
+        if has_truth:
+            tv = obj["truth"]["params"].get(p) if p not in ("I", "A_c_deg") else None
+            if tv is not None and p in obj["model"]["params"]:
+                # truth_value() decides comparability; errors carry it
+                comparable = any(p in errors.get(m, {}) for m in methods)
+                row.append(_fmt(tv if comparable else None, w_t))
+            else:
+                row.append("".rjust(w_t))
+            for m in methods:
+                err = errors.get(m, {}).get(p)
+                det = ests[m]["params"].get(p, {}).get("determined", True)
+                row.append(_fmt(err if det is not False else None, w_e + 4))
+        lines.append("  ".join(row).rstrip())
+
+    ident = obj["identifiability"]
+    combos = ident.get("combinations") or ident.get("determined_combinations") or []
+    if undetermined or combos:
+        lines.append("")
+        if undetermined:
+            lines.append("undetermined by this session (factor graph): " + ", ".join(undetermined))
+        for c in combos:
+            lines.append("  determined: " + _combo_text(c))
+
+    lines.append("")
+    lines.append("residual RMS on the sky (arcsec, kept sightings):")
+    before = next(
+        (ests[m]["rms_before_arcsec"] for m in methods if ests[m]["rms_before_arcsec"]), None
+    )
+    lines.append(f"  {'before calibration'.ljust(20)} {_fmt(before, 9)}")
+    for m in methods:
+        e = ests[m]
+        if e["status"] == "ok":
+            extra = ""
+            if e["sky_rms_arcsec"] is not None:
+                extra = f"   (TPOINT-style sky RMS {e['sky_rms_arcsec']:.3f})"
+            lines.append(
+                f"  {('after ' + METHOD_LABELS.get(m, m)).ljust(20)} "
+                f"{_fmt(e['rms_arcsec'], 9, 3)}{extra}"
+            )
+
+    fg = ests.get("factor_graph")
+    if fg is not None and fg["status"] == "ok":
+        rej = fg["rejected_rows"]
+        if rej:
+            shown = ", ".join(str(r) for r in rej[:12]) + (" ..." if len(rej) > 12 else "")
+            lines.append(f"rejected sightings (factor graph, {len(rej)}): rows {shown}")
+        else:
+            lines.append("rejected sightings (factor graph): none")
+
+    notes = list(ident.get("notes", []))
+    if notes:
+        lines.append("")
+        lines.append("identifiability:")
+        lines += [f"  ! {n}" for n in notes]
+
+    problems = [(m, ests[m]) for m in methods if ests[m]["status"] != "ok"]
+    if problems:
+        lines.append("")
+        for m, e in problems:
+            lines.append(f"{METHOD_LABELS.get(m, m)} {e['status'].replace('_', ' ')}: {e['error']}")
+
+    lines.append("")
+    lines.append(
+        "run time: "
+        + ", ".join(f"{METHOD_LABELS.get(m, m)} {ests[m]['time_s']:.2f} s" for m in methods)
+    )
+    return "\n".join(lines) + "\n"
+
+
+def _combo_text(c: Any) -> str:
+    """One determined combination as text (a string, or a dict with text/value/sigma)."""
+    if isinstance(c, str):
+        return c
+    if isinstance(c, dict):
+        text = c.get("text") or c.get("expression") or c.get("combination") or str(c)
+        if "value" in c and c.get("value") is not None and "=" not in str(text):
+            text += f" = {c['value']:.2f}"
+            if c.get("sigma") is not None:
+                text += f" +- {c['sigma']:.2f}"
+            text += " arcsec"
+        return str(text)
+    return str(c)
+
+
+# --------------------------------------------------------------------------------------------
+# Residuals CSV
+# --------------------------------------------------------------------------------------------
+RESIDUAL_COLUMNS: tuple[str, ...] = (
+    "row",
+    "t_s",
+    "ref_az_deg",
+    "ref_el_deg",
+    "theo_az_deg",
+    "theo_el_deg",
+    "res_az_before_arcsec",
+    "res_el_before_arcsec",
+    "res_az_after_arcsec",
+    "res_el_after_arcsec",
+    "res_before_arcsec",
+    "res_after_arcsec",
+    "weight",
+    "rejected",
+)
+
+
+def residual_table(comp: Comparison) -> pd.DataFrame:
+    """One row per sighting: the session row, the reference az/el used, the sky residuals
+    before and after the factor graph's calibration (arcsec; after the first method that ran
+    when the factor graph did not), its robust weight and whether it rejected the sighting
+    (1/0). ``utc``, ``star`` and ``pass_id`` follow when the session has them."""
+    s = comp.session
+    est = comp.primary
+    model = est.model if est is not None else comp.model
+    r0 = sky_residuals(s, model, None) / ARCSEC
+    if est is not None:
+        r1 = sky_residuals(s, est.model, per_sighting_x(est, s.t_s), fixed_of(est)) / ARCSEC
+        w = np.ones(s.n) if est.weights is None else np.asarray(est.weights, dtype=float)
+    else:
+        r1 = np.full_like(r0, np.nan)
+        w = np.full(s.n, np.nan)
+    df = pd.DataFrame(
+        {
+            "row": s.row.astype(int),
+            "t_s": s.t_s,
+            "ref_az_deg": np.degrees(s.ref_az),
+            "ref_el_deg": np.degrees(s.ref_el),
+            "theo_az_deg": np.degrees(s.theo_az),
+            "theo_el_deg": np.degrees(s.theo_el),
+            "res_az_before_arcsec": r0[:, 0],
+            "res_el_before_arcsec": r0[:, 1],
+            "res_az_after_arcsec": r1[:, 0],
+            "res_el_after_arcsec": r1[:, 1],
+            "res_before_arcsec": np.hypot(r0[:, 0], r0[:, 1]),
+            "res_after_arcsec": np.hypot(r1[:, 0], r1[:, 1]),
+            "weight": w,
+            "rejected": (~kept_mask(s, comp.reference)).astype(int),
+        }
+    )
+    if s.utc is not None:
+        df["utc"] = pd.to_datetime(np.asarray(s.utc)).strftime("%Y-%m-%dT%H:%M:%S.%f")
+    if s.star is not None:
+        df["star"] = s.star
+    if s.pass_id is not None:
+        df["pass_id"] = s.pass_id
+    return df
+
+
+def write_residuals_csv(path: str | os.PathLike, comp: Comparison) -> None:
+    """Write :func:`residual_table` atomically (12 significant digits)."""
+    df = residual_table(comp)
+    atomic_write(path, lambda tmp: df.to_csv(tmp, index=False, float_format="%.12g"))
+
+
+# --------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    suffix = path.suffix.lower() or ".png"
+
+    def write(tmp: str) -> None:
+        fig.savefig(tmp, dpi=110, format=suffix.lstrip("."))
+
+    atomic_write(path, write)
+
+
+def figure_residuals(comp: Comparison, path: Path) -> None:
+    """Residuals on the sky against the theodolite's (deck) azimuth and elevation, on which its
+    errors depend, and against time, before (grey) and after (blue) the factor graph's
+    calibration; rejected sightings as red crosses."""
+    plt = _pyplot()
+    df = residual_table(comp)
+    rej = df["rejected"].to_numpy().astype(bool)
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharey="row")
+    xs = [
+        (df["theo_az_deg"], "theodolite azimuth, deck (deg)"),
+        (df["theo_el_deg"], "theodolite elevation, deck (deg)"),
+        (df["t_s"], "time (s)"),
+    ]
+    comps = [("az", "azimuth x cos(el)"), ("el", "elevation")]
+    kept_after = df.loc[~rej, ["res_az_after_arcsec", "res_el_after_arcsec"]].to_numpy()
+    lim = None
+    if kept_after.size and np.all(np.isfinite(kept_after)):
+        before = df.loc[~rej, ["res_az_before_arcsec", "res_el_before_arcsec"]].to_numpy()
+        lim = 1.15 * max(np.percentile(np.abs(before), 99.5), np.abs(kept_after).max(), 1e-3)
+    for i, (c, cname) in enumerate(comps):
+        for j, (x, xname) in enumerate(xs):
+            ax = axes[i, j]
+            b = df[f"res_{c}_before_arcsec"]
+            a = df[f"res_{c}_after_arcsec"]
+            ax.plot(x[~rej], b[~rej], ".", ms=2, color="0.6", label="before", rasterized=True)
+            ax.plot(x[~rej], a[~rej], ".", ms=2, color="C0", label="after", rasterized=True)
+            if rej.any():
+                ax.plot(x[rej], a[rej], "x", ms=4, color="C3", label="rejected")
+            ax.axhline(0.0, color="k", lw=0.5)
+            if lim is not None:
+                ax.set_ylim(-lim, lim)
+            if i == 1:
+                ax.set_xlabel(xname)
+            if j == 0:
+                ax.set_ylabel(f"{cname} residual (arcsec)")
+    axes[0, 0].legend(loc="upper right", fontsize=8, markerscale=3)
+    name = Path(comp.session_file).name if comp.session_file else ""
+    method = METHOD_LABELS.get(comp.primary.method, comp.primary.method) if comp.primary else ""
+    fig.suptitle(f"Sky residuals before / after calibration ({method})  {name}")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def figure_convergence(comp: Comparison, path: Path) -> bool:
+    """Each parameter against the number of sightings for every method with a history, the
+    factor graph's 1-sigma band shaded, the truth dashed. False when no method has a history."""
+    runs = {m: r for m, r in comp.ok_runs().items() if r.estimate.history}
+    if not runs:
+        return False
+    plt = _pyplot()
+    params = list(comp.model.params)
+    for r in runs.values():
+        params += [p for p in r.estimate.model.params if p not in params]
+    ncol = 3
+    nrow = math.ceil(len(params) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(13, 2.6 * nrow), squeeze=False)
+    for ax, p in zip(axes.flat, params, strict=False):
+        late: list[np.ndarray] = []  # values after the first 2% of the sightings set the y range
+        for k, (m, r) in enumerate(runs.items()):
+            est = r.estimate
+            if p not in est.model.params:
+                continue
+            j = est.model.index(p)
+            h = est.history
+            n = np.asarray(h["n"], dtype=float)
+            x = np.asarray(h["x"], dtype=float)[:, j] / ARCSEC
+            ax.plot(n, x, "-", color=f"C{k}", lw=1.2, label=METHOD_LABELS.get(m, m))
+            late.append(x[n >= 0.02 * n.max()])
+            sig = h.get("sigma")
+            if m == "factor_graph" and sig is not None:
+                s = np.asarray(sig, dtype=float)[:, j] / ARCSEC
+                ok = np.isfinite(s)
+                ax.fill_between(n[ok], (x - s)[ok], (x + s)[ok], color=f"C{k}", alpha=0.2)
+                late.append(np.array([x[-1] - 3 * s[-1], x[-1] + 3 * s[-1]]))
+        t = truth_value(comp.truth, comp.model, p)
+        if t is not None:
+            ax.axhline(t, color="k", ls="--", lw=0.8, label="truth")
+            late.append(np.array([t]))
+        vals = np.concatenate(late) if late else np.array([])
+        vals = vals[np.isfinite(vals)]
+        if vals.size:
+            lo, hi = vals.min(), vals.max()
+            pad = max(0.15 * (hi - lo), 0.5)
+            ax.set_ylim(lo - pad, hi + pad)
+        ax.set_xscale("log")
+        ax.set_title(p, fontsize=9)
+        ax.tick_params(labelsize=8)
+    for ax in list(axes.flat)[len(params) :]:
+        ax.set_visible(False)
+    axes[0, 0].legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("number of sightings")
+    fig.suptitle("Convergence (arcsec); shaded: factor graph 1-sigma")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return True
+
+
+def figure_series(comp: Comparison, path: Path) -> bool:
+    """Bias time series of the time-varying parameters (every method with a series, the
+    factor graph's 1-sigma band, the truth track when the truth file has one)."""
+    names: list[str] = []
+    for r in comp.ok_runs().values():
+        names += [n for n in (r.estimate.series or {}) if n not in names]
+    if not names:
+        return False
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(names), 1, figsize=(11, 2.8 * len(names)), squeeze=False)
+    for ax, name in zip(axes[:, 0], names, strict=True):
+        for k, (m, r) in enumerate(comp.ok_runs().items()):
+            pts = (r.estimate.series or {}).get(name)
+            if not pts:
+                continue
+            t = np.array([q["t_s"] for q in pts], dtype=float)
+            v = np.array([q["value"] for q in pts], dtype=float)
+            ax.plot(t, v, "-", color=f"C{k}", lw=1.2, label=METHOD_LABELS.get(m, m))
+            s = np.array([np.nan if q.get("sigma") is None else q["sigma"] for q in pts])
+            if m == "factor_graph" and np.isfinite(s).any():
+                ax.fill_between(t, v - s, v + s, color=f"C{k}", alpha=0.2)
+        tr = (comp.truth or {}).get("series", {}).get(name)
+        if tr:
+            ax.plot(tr["t_s"], tr["value"], "k--", lw=0.8, label="truth")
+        ax.set_ylabel(f"{name} (arcsec)")
+        ax.legend(fontsize=7)
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.suptitle("Time-varying parameters")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return True
+
+
+def write_figures(target: str | os.PathLike, comp: Comparison) -> list[Path]:
+    """``--plot``: a file name with an image suffix gets the residual figure; any other path is
+    a folder (created if needed) that gets ``residuals.png``, ``convergence.png`` (when a method
+    has a history) and ``series.png`` (time-varying parameters). Returns the files written."""
+    target = Path(target)
+    if target.suffix.lower() in IMAGE_SUFFIXES:
+        figure_residuals(comp, target)
+        return [target]
+    target.mkdir(parents=True, exist_ok=True)
+    written = [target / "residuals.png"]
+    figure_residuals(comp, written[0])
+    if figure_convergence(comp, target / "convergence.png"):
+        written.append(target / "convergence.png")
+    if figure_series(comp, target / "series.png"):
+        written.append(target / "series.png")
+    return written
