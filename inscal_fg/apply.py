@@ -423,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
                     )
                 )
         out, warnings = apply_calibration(args.calibration, args.track)
-        atomic_write(args.out, lambda tmp: out.to_csv(tmp, index=False, float_format="%.10g"))
+        atomic_write(args.out, lambda tmp: out.to_csv(tmp, index=False, float_format="%.15g"))
     except (InputError, EstimationError) as err:
         print(f"error: {err}", file=sys.stderr)
         return err.exit_code

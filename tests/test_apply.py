@@ -1,0 +1,278 @@
+"""inscal_fg.apply: saved calibrations applied to theodolite logs.
+
+Independent references: the forward model (frames.predict_reading) for the correction, and a
+seeded Monte Carlo over the calibration covariance for the propagated sigma.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from inscal_fg.apply import (
+    OUTPUT_COLUMNS,
+    apply_calibration,
+    calibration_dict,
+    correct_with_sigma,
+    load_calibration,
+    read_track,
+    save_calibration,
+)
+from inscal_fg.errors import InputError
+from inscal_fg.frames import ARCSEC, Model, correct_reading, predict_reading, wrap_pi
+from inscal_fg.results import Estimate
+
+TRUE_ARCSEC = {
+    "droll": 40.0,
+    "dpitch": -75.0,
+    "dheading": 30.0,
+    "tilt_bow": 12.0,
+    "tilt_stbd": -8.0,
+    "c": 15.0,
+    "b": -6.0,
+    "g": 45.0,
+    "h": -20.0,
+}
+
+
+def _separation_arcsec(az1, el1, az2, el2):
+    """Great-circle angle between directions (rad in, arcsec out), haversine form."""
+    s = np.sin((el2 - el1) / 2) ** 2 + np.cos(el1) * np.cos(el2) * np.sin((az2 - az1) / 2) ** 2
+    return 2 * np.arcsin(np.sqrt(s)) / ARCSEC
+
+
+def _track(seed: int, n: int = 400, model: Model | None = None):
+    """A noiseless log: true directions, reported attitude, and the readings they produce."""
+    model = model or Model("euler")
+    rng = np.random.default_rng(seed)
+    ref_az = rng.uniform(0, 2 * np.pi, n)
+    ref_el = np.radians(rng.uniform(10, 75, n))
+    roll = np.radians(8 * np.sin(np.linspace(0, 30, n)))
+    pitch = np.radians(3 * np.cos(np.linspace(0, 47, n)))
+    heading = rng.uniform(0, 2 * np.pi, n)
+    x = np.array([TRUE_ARCSEC.get(p, 0.0) for p in model.params]) * ARCSEC
+    az, el, _ = predict_reading(ref_az, ref_el, roll, pitch, heading, x, model)
+    df = pd.DataFrame(
+        {
+            "label": [f"obj{i}" for i in range(n)],
+            "theo_az_deg": np.degrees(az),
+            "theo_el_deg": np.degrees(el),
+            "ins_roll_deg": np.degrees(roll),
+            "ins_pitch_deg": np.degrees(pitch),
+            "ins_heading_deg": np.degrees(heading),
+            "range_km": rng.uniform(1, 900, n),
+        }
+    )
+    return df, ref_az, ref_el, x, model
+
+
+def _calibration(model: Model, x: np.ndarray, sigma_arcsec: float = 0.5, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(model.k, model.k))
+    corr = A @ A.T + model.k * np.eye(model.k)
+    d = 1 / np.sqrt(np.diag(corr))
+    cov = (corr * np.outer(d, d)) * (sigma_arcsec * ARCSEC) ** 2
+    est = Estimate(method="factor_graph", model=model, x=x, cov=cov, rms_arcsec=1.0, s0=1.0)
+    return calibration_dict(est, None, 123)
+
+
+def test_apply_recovers_true_directions_exactly(tmp_path):
+    """Calibration = truth, readings noiseless: the corrected directions are the references."""
+    df, ref_az, ref_el, x, model = _track(seed=11)
+    track = tmp_path / "track.csv"
+    df.to_csv(track, index=False, float_format="%.15g")
+    cal = tmp_path / "cal.json"
+    save_calibration(cal, _calibration(model, x))
+    out, warnings = apply_calibration(cal, track)
+    assert warnings == []
+    sep = _separation_arcsec(
+        np.radians(out["level_az_deg"]), np.radians(out["level_el_deg"]), ref_az, ref_el
+    )
+    assert sep.max() < 1e-6
+    # the calibration matters: without it the error is tens of arcsec
+    sep0 = _separation_arcsec(
+        np.radians(df["theo_az_deg"]), np.radians(df["theo_el_deg"]), ref_az, ref_el
+    )
+    assert np.median(sep0) > 20
+
+
+def test_level_model_round_trip(tmp_path):
+    model = Model("level", ("eps_n", "eps_e", "eps_d", "tilt_bow", "c", "h"))
+    df, ref_az, ref_el, _, _ = _track(seed=5, model=model)
+    x = np.array([30.0, -50.0, 20.0, 12.0, 15.0, -20.0]) * ARCSEC
+    az, el, _ = predict_reading(
+        ref_az,
+        ref_el,
+        np.radians(df["ins_roll_deg"]),
+        np.radians(df["ins_pitch_deg"]),
+        np.radians(df["ins_heading_deg"]),
+        x,
+        model,
+    )
+    df["theo_az_deg"], df["theo_el_deg"] = np.degrees(az), np.degrees(el)
+    track = tmp_path / "track.csv"
+    df.to_csv(track, index=False, float_format="%.15g")
+    cal = tmp_path / "cal.json"
+    save_calibration(cal, _calibration(model, x))
+    out, _ = apply_calibration(cal, track)
+    sep = _separation_arcsec(
+        np.radians(out["level_az_deg"]), np.radians(out["level_el_deg"]), ref_az, ref_el
+    )
+    assert sep.max() < 1e-6
+
+
+def test_propagated_sigma_matches_monte_carlo():
+    """J cov J^T (central differences) against the spread of corrections over seeded draws of
+    the parameters from the calibration covariance."""
+    df, _, _, x, model = _track(seed=3, n=40)
+    cal = _calibration(model, x, sigma_arcsec=3.0, seed=7)
+    cov = np.array(cal["covariance_arcsec2"]) * ARCSEC**2
+    args = [
+        np.radians(df[c].to_numpy())
+        for c in ("theo_az_deg", "theo_el_deg", "ins_roll_deg", "ins_pitch_deg", "ins_heading_deg")
+    ]
+    az, el, C = correct_with_sigma(*args, model, x, cov)
+    rng = np.random.default_rng(2024)
+    draws = rng.multivariate_normal(x, cov, size=2000)
+    az_d = np.empty((len(draws), len(az)))
+    el_d = np.empty_like(az_d)
+    for i, xd in enumerate(draws):
+        az_d[i], el_d[i] = correct_reading(*args, xd, model)
+    s_az_mc = np.std(wrap_pi(az_d - az), axis=0, ddof=1)
+    s_el_mc = np.std(el_d - el, axis=0, ddof=1)
+    # 2000 draws: the sample std has a relative spread of 1/sqrt(2*2000) = 1.6%
+    np.testing.assert_allclose(np.sqrt(C[:, 0, 0]), s_az_mc, rtol=0.06)
+    np.testing.assert_allclose(np.sqrt(C[:, 1, 1]), s_el_mc, rtol=0.06)
+    rho_mc = np.array(
+        [np.corrcoef(wrap_pi(az_d[:, i] - az[i]), el_d[:, i])[0, 1] for i in range(len(az))]
+    )
+    rho = C[:, 0, 1] / np.sqrt(C[:, 0, 0] * C[:, 1, 1])
+    np.testing.assert_allclose(rho, rho_mc, atol=0.06)
+
+
+def test_calibration_file_round_trip(tmp_path):
+    df, _, _, x, model = _track(seed=2, n=5)
+    cal = _calibration(model, x)
+    path = tmp_path / "cal.json"
+    save_calibration(path, cal)
+    raw = json.loads(path.read_text())
+    for key in (
+        "format",
+        "version",
+        "created_utc",
+        "method",
+        "source",
+        "ins_model",
+        "params_order",
+        "units",
+        "params",
+        "covariance_arcsec2",
+        "fixed",
+        "rms_arcsec",
+        "s0",
+        "notes",
+    ):
+        assert key in raw
+    assert raw["units"] == {"params": "arcsec", "covariance": "arcsec^2"}
+    m2, x2, cov2, fixed, _ = load_calibration(path)
+    assert m2 == model
+    np.testing.assert_allclose(x2, x, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(cov2, np.array(cal["covariance_arcsec2"]) * ARCSEC**2, rtol=1e-12)
+    assert fixed == {}
+
+
+def test_undetermined_parameter_warns_and_is_left_out_of_sigma(tmp_path):
+    df, _, _, x, model = _track(seed=4, n=20)
+    cal = _calibration(model, x)
+    cal["params"]["droll"]["determined"] = False
+    cal["params"]["droll"]["sigma"] = None
+    cal["covariance_arcsec2"][0][0] = None
+    path = tmp_path / "cal.json"
+    save_calibration(path, cal)
+    _, _, cov, _, _ = load_calibration(path)
+    assert np.all(cov[0, :] == 0) and np.all(cov[:, 0] == 0)
+    track = tmp_path / "t.csv"
+    df.to_csv(track, index=False)
+    out, warnings = apply_calibration(path, track)
+    assert len(warnings) == 1 and "droll" in warnings[0]
+    assert np.all(np.isfinite(out["level_sigma_el_arcsec"]))
+
+
+def _bad(tmp_path, text: str) -> str:
+    p = tmp_path / "bad.csv"
+    p.write_text(text)
+    with pytest.raises(InputError) as info:
+        read_track(p)
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert msg.startswith(str(p))
+    return msg
+
+
+HEADER = "theo_az_deg,theo_el_deg,ins_roll_deg,ins_pitch_deg,ins_heading_deg\n"
+
+
+def test_track_errors_name_file_row_column(tmp_path):
+    assert ":1:ins_heading_deg:" in _bad(
+        tmp_path, "theo_az_deg,theo_el_deg,ins_roll_deg,ins_pitch_deg\n1,2,3,4\n"
+    )
+    assert ":3:theo_el_deg:" in _bad(tmp_path, HEADER + "10,20,0,0,0\n10,abc,0,0,0\n")
+    assert ":2:theo_el_deg:" in _bad(tmp_path, HEADER + "10,95,0,0,0\n")
+    assert ":2:ins_roll_deg:" in _bad(tmp_path, HEADER + "10,20,75,0,0\n")
+    assert ":2:ins_pitch_deg:" in _bad(tmp_path, HEADER + "10,20,0,,0\n")
+    assert "empty" in _bad(tmp_path, "")
+    assert ":2:" in _bad(tmp_path, HEADER)
+    assert "level_az_deg" in _bad(tmp_path, HEADER.strip() + ",level_az_deg\n1,2,3,4,5,6\n")
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "inscal_fg.apply", *args], capture_output=True, text=True
+    )
+
+
+def test_apply_cli(tmp_path):
+    """As a user runs it: columns carried through unchanged, the input never touched, bad
+    input exit 2 with one line and no traceback."""
+    df, ref_az, ref_el, x, model = _track(seed=8, n=50)
+    track = tmp_path / "track.csv"
+    df.to_csv(track, index=False, float_format="%.15g")
+    before = track.read_bytes()
+    cal = tmp_path / "cal.json"
+    save_calibration(cal, _calibration(model, x))
+    out = tmp_path / "corrected.csv"
+    r = _run(str(cal), str(track), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert track.read_bytes() == before
+    got = pd.read_csv(out)
+    assert list(got.columns) == list(df.columns) + list(OUTPUT_COLUMNS)
+    assert list(got["label"]) == list(df["label"])
+    np.testing.assert_allclose(got["range_km"], df["range_km"], rtol=1e-9)
+    sep = _separation_arcsec(
+        np.radians(got["level_az_deg"]), np.radians(got["level_el_deg"]), ref_az, ref_el
+    )
+    assert sep.max() < 1e-6
+    assert (got["level_sigma_el_arcsec"] > 0).all()
+
+    r = _run(str(cal), str(track), "--out", str(track))
+    assert r.returncode == 2 and "overwrite an input" in r.stderr
+    assert track.read_bytes() == before
+    bad_cal = tmp_path / "bad.json"
+    bad_cal.write_text("{not json")
+    for args in (
+        (str(bad_cal), str(track), "--out", str(out)),
+        (str(tmp_path / "missing.json"), str(track), "--out", str(out)),
+        (str(cal), str(tmp_path / "missing.csv"), "--out", str(out)),
+        (str(track), str(track), "--out", str(out)),  # a CSV given as the calibration
+    ):
+        r = _run(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert "Traceback" not in r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
+    r = _run(str(cal), str(track))  # --out missing: argparse
+    assert r.returncode == 2
