@@ -6,10 +6,22 @@ a person sees it in an editor: the header is line 1, the first sighting is row 2
 
 from __future__ import annotations
 
+import csv
+import difflib
+import importlib
+import io
+import os
+import re
+import tempfile
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 import pandas as pd
+
+from .errors import InputError, located
+from .frames import azel_to_vector, reading_to_level, wrap_2pi
 
 
 @dataclass
@@ -76,3 +88,883 @@ class Session:
             warnings=list(self.warnings),
             source_format=self.source_format,
         )
+
+
+# ============================================================================================
+# Reading and writing session files
+# ============================================================================================
+REQUIRED_COLUMNS: tuple[str, ...] = (
+    "theo_az_deg",
+    "theo_el_deg",
+    "ins_roll_deg",
+    "ins_pitch_deg",
+    "ins_heading_deg",
+)
+"""Columns every session file must have (besides a time and a reference)."""
+TIME_COLUMNS: tuple[str, ...] = ("utc", "t_s")
+REF_COLUMNS: tuple[str, ...] = ("ref_az_deg", "ref_el_deg")
+STAR_COLUMNS: tuple[str, ...] = (
+    "star",
+    "ra_deg",
+    "dec_deg",
+    "pmra_masyr",
+    "pmdec_masyr",
+    "parallax_mas",
+)
+SITE_COLUMNS: tuple[str, ...] = ("lat_deg", "lon_deg", "height_m")
+WEATHER_COLUMNS: tuple[str, ...] = ("pressure_hpa", "temp_c", "rel_humidity", "wavelength_um")
+EOP_COLUMNS: tuple[str, ...] = ("dut1_s", "xp_arcsec", "yp_arcsec")
+SIGMA_COLUMNS: tuple[str, ...] = ("sigma_az_arcsec", "sigma_el_arcsec")
+KNOWN_COLUMNS: tuple[str, ...] = (
+    REQUIRED_COLUMNS
+    + TIME_COLUMNS
+    + REF_COLUMNS
+    + STAR_COLUMNS
+    + SITE_COLUMNS
+    + WEATHER_COLUMNS
+    + EOP_COLUMNS
+    + SIGMA_COLUMNS
+    + ("pass_id",)
+)
+"""Every column name the reader interprets; any other column is carried through untouched."""
+
+MAX_ROLL_PITCH_DEG = 60.0
+"""Largest |roll| or |pitch| accepted: beyond it the row is a unit or column mistake."""
+CONSISTENCY_LIMIT_DEG = 5.0
+"""Median miss (readings through the reported attitude vs the reference) above which the
+session is reported as inconsistent (units, signs or columns wrong)."""
+
+_DEG = np.pi / 180.0
+_ARCSEC = _DEG / 3600.0
+_LINE_BREAKS = "\r\n\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"
+_TIME_HINT = "e.g. 2024-05-01T21:30:05.25Z (a time without zone is taken as UTC)"
+
+
+def _one_line(text: str) -> str:
+    """Replace every line break (and NUL) so a message stays one line."""
+    for ch in _LINE_BREAKS + "\x00":
+        text = text.replace(ch, " ")
+    return text
+
+
+def _fail(path: str | None, row: int | None, column: str | None, what: str, fix: str) -> NoReturn:
+    """Raise the one-line :class:`InputError` ``FILE:ROW:COLUMN: what; fix``."""
+    raise InputError(_one_line(located(path, row, column, what, fix)))
+
+
+def _show(cell: object, limit: int = 40) -> str:
+    """A cell as the user typed it, quoted, shortened, one line."""
+    text = str(cell)
+    if len(text) > limit:
+        text = text[: limit - 3] + "..."
+    return repr(text)
+
+
+def _rows_text(rows: np.ndarray, limit: int = 10) -> str:
+    shown = ", ".join(str(int(r)) for r in rows[:limit])
+    return shown if len(rows) <= limit else f"{shown}, ... ({len(rows)} in all)"
+
+
+# --------------------------------------------------------------------------------------------
+# CSV text -> header, cells, file rows
+# --------------------------------------------------------------------------------------------
+def _parse_csv_text(text: str, path: str | None) -> tuple[list[str], list[list[str]], list[int]]:
+    """Split CSV text into the header, the data records and each record's file line.
+
+    Blank lines and lines starting with ``#`` are skipped but counted, so the returned line
+    numbers are those an editor shows (header = 1 when it is the first line). The delimiter is
+    ``,`` unless the header has none and has ``;`` or a tab.
+    """
+    lines = io.StringIO(text, newline="")
+    first = ""
+    for raw_line in io.StringIO(text, newline=""):
+        if raw_line.strip() and not raw_line.lstrip().startswith("#"):
+            first = raw_line
+            break
+    delimiter = ","
+    if "," not in first:
+        if "\t" in first:
+            delimiter = "\t"
+        elif ";" in first:
+            delimiter = ";"
+    reader = csv.reader(lines, delimiter=delimiter, skipinitialspace=True)
+    header: list[str] | None = None
+    header_line = 1
+    records: list[list[str]] = []
+    record_lines: list[int] = []
+    previous_end = 0
+    while True:
+        try:
+            record = next(reader)
+        except StopIteration:
+            break
+        except csv.Error as err:
+            _fail(
+                path,
+                reader.line_num,
+                None,
+                f"the CSV cannot be parsed ({err})",
+                "check the quotes on this line; save the file as plain comma-separated text",
+            )
+        start = previous_end + 1
+        previous_end = reader.line_num
+        if not record or all(not f.strip() for f in record) or record[0].lstrip().startswith("#"):
+            continue
+        if header is None:
+            header = [f.strip() for f in record]
+            header_line = start
+            continue
+        records.append([f.strip() for f in record])
+        record_lines.append(start)
+    if header is None:
+        _fail(path, 1, None, "the file is empty", "a session file needs a header line and rows")
+    for j, name in enumerate(header):
+        if not name:
+            _fail(
+                path,
+                header_line,
+                None,
+                f"header field {j + 1} has no name",
+                "name every column (or remove the stray delimiter)",
+            )
+    seen: dict[str, int] = {}
+    for j, name in enumerate(header):
+        if name in seen:
+            _fail(
+                path,
+                header_line,
+                name,
+                f"column named twice (fields {seen[name] + 1} and {j + 1})",
+                "rename or remove one of them",
+            )
+        seen[name] = j
+    for rec, line in zip(records, record_lines, strict=True):
+        if len(rec) != len(header):
+            _fail(
+                path,
+                line,
+                None,
+                f"the row has {len(rec)} fields, the header has {len(header)}",
+                "give every row one value per column",
+            )
+    if not records:
+        _fail(
+            path,
+            header_line + 1,
+            None,
+            "the file has a header but no sightings",
+            "add one row per sighting below the header",
+        )
+    return header, records, record_lines
+
+
+def read_session(path: str | os.PathLike, *, sort: bool = False) -> Session:
+    """Read and validate a session CSV file (columns: ``docs/conventions.md``).
+
+    Angles in the file are degrees (arcseconds for sigmas); the returned :class:`Session` holds
+    radians, azimuths and heading wrapped to [0, 2 pi). Row numbers are the file's lines as an
+    editor shows them (header = 1). Blank lines and lines starting with ``#`` are skipped.
+
+    ``sort``: sort the sightings by time instead of refusing a file whose times do not
+    increase. Problems that do not stop the reading (exact duplicate rows dropped, sorting,
+    columns that look like radians, a doubtful binary star, ...) are collected, one line each,
+    in ``Session.warnings``; nothing is sent through :mod:`warnings`.
+
+    Raises :class:`InputError` with one line ``FILE:ROW:COLUMN: what is wrong; what to do``.
+    """
+    path_str = os.fspath(path)
+    try:
+        raw = Path(path_str).read_bytes()
+    except FileNotFoundError:
+        _fail(path_str, None, None, "no such file", "check the path")
+    except IsADirectoryError:
+        _fail(path_str, None, None, "this is a directory", "give the session CSV file")
+    except OSError as err:
+        _fail(path_str, None, None, f"cannot read the file ({err.strerror})", "check the path")
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = raw[: err.start].count(b"\n") + 1
+        _fail(path_str, line, None, "the file is not UTF-8 text", "save it as UTF-8 CSV")
+    header, records, lines = _parse_csv_text(text, path_str)
+    frame = pd.DataFrame(records, columns=header, dtype=object)
+    return session_from_frame(frame, path=path_str, sort=sort, rows=np.asarray(lines))
+
+
+# --------------------------------------------------------------------------------------------
+# Cell conversion
+# --------------------------------------------------------------------------------------------
+def _unit_of(column: str) -> str:
+    for suffix, unit in (
+        ("_deg", "degrees"),
+        ("_arcsec", "arcseconds"),
+        ("_masyr", "mas/yr"),
+        ("_mas", "mas"),
+        ("_s", "seconds"),
+        ("_m", "metres"),
+        ("_hpa", "hPa"),
+        ("_c", "degrees Celsius"),
+        ("_um", "micrometres"),
+    ):
+        if column.endswith(suffix):
+            return unit
+    return "the column's unit"
+
+
+class _Cells:
+    """The rows of a session table and where they came from, for located messages."""
+
+    def __init__(self, frame: pd.DataFrame, path: str | None, rows: np.ndarray):
+        self.frame = frame
+        self.path = path
+        self.rows = rows
+
+    def fail(self, i: int | None, column: str | None, what: str, fix: str) -> NoReturn:
+        _fail(self.path, None if i is None else int(self.rows[i]), column, what, fix)
+
+    def numbers(self, column: str) -> np.ndarray:
+        """The column as finite floats; the first empty, non-numeric, NaN or inf cell fails."""
+        series = self.frame[column]
+        values: np.ndarray | None = None
+        if pd.api.types.is_numeric_dtype(series.dtype) and not pd.api.types.is_bool_dtype(
+            series.dtype
+        ):
+            try:
+                values = series.to_numpy(dtype=float, na_value=np.nan)
+            except (TypeError, ValueError):
+                values = None
+        if values is None:
+            values = np.array([_as_float(c) for c in series.tolist()], dtype=float)
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            i = int(bad[0])
+            cell = series.iloc[i]
+            text = "" if cell is None else str(cell).strip()
+            unit = _unit_of(column)
+            if text == "" or (not isinstance(cell, str) and pd.isna(cell)):
+                what = "empty value"
+            elif np.isnan(values[i]):
+                what = f"{_show(text)} is not a number" if text.lower() != "nan" else "NaN value"
+            else:
+                what = f"infinite value {_show(text)}"
+            more = f" ({bad.size} such cells in this column)" if bad.size > 1 else ""
+            self.fail(i, column, what + more, f"write a finite number in {unit}")
+        return values
+
+    def texts(self, column: str, *, allow_empty: bool = False) -> np.ndarray:
+        series = self.frame[column]
+        out = np.array(
+            [
+                "" if (c is None or (not isinstance(c, str) and pd.isna(c))) else str(c).strip()
+                for c in series.tolist()
+            ],
+            dtype=object,
+        )
+        if not allow_empty:
+            empty = np.flatnonzero(out == "")
+            if empty.size:
+                self.fail(int(empty[0]), column, "empty value", "fill in every row of this column")
+        return out
+
+    def in_range(self, column: str, values: np.ndarray, lo: float, hi: float, fix: str) -> None:
+        bad = np.flatnonzero((values < lo) | (values > hi))
+        if bad.size:
+            i = int(bad[0])
+            more = f" ({bad.size} rows)" if bad.size > 1 else ""
+            self.fail(i, column, f"{values[i]:g} is outside [{lo:g}, {hi:g}]{more}", fix)
+
+
+def _as_float(cell: object) -> float:
+    """float of a cell, NaN when it is not a number (never raises)."""
+    if cell is None:
+        return np.nan
+    if isinstance(cell, bool | np.bool_):
+        return np.nan
+    if isinstance(cell, int | float | np.integer | np.floating):
+        try:
+            return float(cell)
+        except (OverflowError, ValueError):
+            return np.nan
+    text = str(cell).strip()
+    if not text or "_" in text:  # float() accepts "1_0"; a session file should not
+        return np.nan
+    try:
+        return float(text)
+    except (ValueError, OverflowError):
+        return np.nan
+
+
+def _parse_utc(cells: _Cells) -> np.ndarray:
+    """The ``utc`` column as datetime64[ns] (UTC, no zone); the first bad cell fails."""
+    series = cells.frame["utc"]
+    if pd.api.types.is_datetime64_any_dtype(series.dtype):
+        parsed = pd.to_datetime(series, utc=True)
+    else:
+        texts = cells.texts("utc")
+        try:
+            parsed = pd.to_datetime(
+                pd.Series(texts, dtype=object), format="ISO8601", utc=True, errors="coerce"
+            )
+        except (ValueError, TypeError, OverflowError):
+            parsed = pd.Series([_parse_one_utc(t) for t in texts], dtype="datetime64[ns, UTC]")
+        if parsed.isna().any():
+            # a second, cell-by-cell pass tells exactly which cell is wrong
+            parsed = pd.Series([_parse_one_utc(t) for t in texts], dtype="datetime64[ns, UTC]")
+    bad = np.flatnonzero(parsed.isna().to_numpy())
+    if bad.size:
+        i = int(bad[0])
+        cell = cells.frame["utc"].iloc[i]
+        cells.fail(
+            i, "utc", f"{_show(cell)} is not an ISO 8601 UTC time", f"write it as {_TIME_HINT}"
+        )
+    return parsed.dt.tz_convert("UTC").dt.tz_localize(None).to_numpy(dtype="datetime64[ns]")
+
+
+def _parse_one_utc(text: str) -> pd.Timestamp | None:
+    if not text or not text[:1].isdigit():
+        return None
+    try:
+        ts = pd.to_datetime(text, format="ISO8601", utc=True)
+    except (ValueError, TypeError, OverflowError):
+        return None
+    return None if pd.isna(ts) else ts
+
+
+# --------------------------------------------------------------------------------------------
+# The table -> Session
+# --------------------------------------------------------------------------------------------
+def session_from_frame(
+    df: pd.DataFrame,
+    path: str | None = None,
+    sort: bool = False,
+    *,
+    rows: np.ndarray | None = None,
+) -> Session:
+    """Validate a session table (file columns, degrees) and build a :class:`Session`.
+
+    The common validation of :func:`read_session`, the simulator and other readers. ``df`` has
+    the session file's columns, as text or numbers (a ``utc`` column may be datetime64).
+    ``rows``: the file row of each table row, for messages; by default ``2, 3, ...`` (the rows
+    the table would have as a CSV file with a header line). ``path`` names the file in
+    messages. See :func:`read_session` for ``sort``, warnings and errors.
+    """
+    frame = df.copy()
+    frame.columns = [str(c) for c in frame.columns]
+    n_all = len(frame)
+    rows = np.arange(2, n_all + 2) if rows is None else np.asarray(rows, dtype=int)
+    if rows.shape != (n_all,):
+        raise ValueError(f"rows has shape {rows.shape}, the table has {n_all} rows")
+    if len(frame.columns) == 0:
+        _fail(path, 1, None, "the table has no columns", "a session needs a header and rows")
+    dup_names = frame.columns[frame.columns.duplicated()]
+    if len(dup_names):
+        _fail(path, 1, str(dup_names[0]), "column named twice", "rename or remove one of them")
+    if n_all == 0:
+        _fail(path, 2, None, "the file has a header but no sightings", "add one row per sighting")
+    warnings_out: list[str] = []
+    where = path if path is not None else "session"
+    columns = set(frame.columns)
+
+    # ---- header: required columns, time, reference -------------------------------------
+    missing = [c for c in REQUIRED_COLUMNS if c not in columns]
+    if missing:
+        also = f" (also missing: {' '.join(missing[1:])})" if len(missing) > 1 else ""
+        _fail(
+            path,
+            1,
+            missing[0],
+            f"required column missing{also}{_near_names(missing[0], frame.columns)}",
+            "add it; header names are exact, angles in degrees (docs/conventions.md)",
+        )
+    if not columns & set(TIME_COLUMNS):
+        _fail(
+            path,
+            1,
+            "utc",
+            "no time column",
+            "add utc (ISO 8601) and/or t_s (seconds); every sighting needs a time",
+        )
+    has_ref = bool(columns & set(REF_COLUMNS))
+    for a, b in (REF_COLUMNS, ("ra_deg", "dec_deg")):
+        if (a in columns) != (b in columns):
+            have, lack = (a, b) if a in columns else (b, a)
+            _fail(
+                path,
+                1,
+                lack,
+                f"partial reference: {have} is given but {lack} is missing",
+                f"give both {a} and {b}",
+            )
+    has_radec = "ra_deg" in columns
+    for c in ("pmra_masyr", "pmdec_masyr", "parallax_mas"):
+        if c in columns and not has_radec:
+            _fail(
+                path,
+                1,
+                c,
+                "partial reference: proper motion or parallax without ra_deg and dec_deg",
+                "give ra_deg and dec_deg with it, or remove the column",
+            )
+    star_mode = not has_ref and (has_radec or "star" in columns)
+    if not has_ref and not star_mode:
+        _fail(
+            path,
+            1,
+            "ref_az_deg",
+            "no reference direction",
+            "give ref_az_deg and ref_el_deg, or the star (star, or ra_deg and dec_deg) "
+            "with utc and lat_deg lon_deg height_m",
+        )
+    if star_mode:
+        if "utc" not in columns:
+            _fail(path, 1, "utc", "a star reference needs the utc time", f"add utc, {_TIME_HINT}")
+        for c in ("lat_deg", "lon_deg"):
+            if c not in columns:
+                _fail(
+                    path,
+                    1,
+                    c,
+                    "a star reference needs the ship's position",
+                    "add lat_deg and lon_deg (and height_m) of each sighting, or give "
+                    "ref_az_deg and ref_el_deg",
+                )
+    for c in ("sigma_az_arcsec", "sigma_el_arcsec"):
+        other = "sigma_el_arcsec" if c == "sigma_az_arcsec" else "sigma_az_arcsec"
+        if c in columns and other not in columns:
+            _fail(path, 1, other, f"{c} is given but {other} is missing", "give both or neither")
+    for c in frame.columns:
+        if c not in KNOWN_COLUMNS:
+            near = _near_names(c, KNOWN_COLUMNS)
+            if near:
+                warnings_out.append(
+                    _one_line(f"{where}:1:{c}: not a session column{near}; carried through unused")
+                )
+
+    # ---- exact duplicate rows ----------------------------------------------------------
+    text_rows = [tuple(str(v).strip() for v in r) for r in frame.itertuples(index=False)]
+    first_seen: dict[tuple[str, ...], int] = {}
+    keep = np.ones(n_all, dtype=bool)
+    dup_of: list[tuple[int, int]] = []
+    for i, key in enumerate(text_rows):
+        j = first_seen.setdefault(key, i)
+        if j != i:
+            keep[i] = False
+            dup_of.append((int(rows[i]), int(rows[j])))
+    if dup_of:
+        d = np.array(dup_of)
+        warnings_out.append(
+            f"{where}: rows {_rows_text(d[:, 0])} repeat rows {_rows_text(d[:, 1])} exactly; "
+            "dropped (a logging glitch?)"
+        )
+        frame = frame.iloc[np.flatnonzero(keep)].reset_index(drop=True)
+        rows = rows[keep]
+    cells = _Cells(frame, path, rows)
+    n = len(frame)
+
+    # ---- numbers and their ranges ------------------------------------------------------
+    v: dict[str, np.ndarray] = {}
+    numeric = [c for c in KNOWN_COLUMNS if c in columns and c not in ("utc", "star", "pass_id")]
+    for c in numeric:
+        v[c] = cells.numbers(c)
+    el_fix = "an elevation lies in [-90, 90] degrees; check the column and its unit"
+    for c in ("theo_el_deg", "ref_el_deg"):
+        if c in v:
+            cells.in_range(c, v[c], -90.0, 90.0, el_fix)
+    for c in ("ins_roll_deg", "ins_pitch_deg"):
+        cells.in_range(
+            c,
+            v[c],
+            -MAX_ROLL_PITCH_DEG,
+            MAX_ROLL_PITCH_DEG,
+            "a ship does not roll or pitch beyond 60 degrees; check the unit (degrees) and "
+            "that the columns are not swapped",
+        )
+    if "dec_deg" in v:
+        cells.in_range("dec_deg", v["dec_deg"], -90.0, 90.0, "a declination lies in [-90, 90]")
+    if "lat_deg" in v:
+        cells.in_range("lat_deg", v["lat_deg"], -90.0, 90.0, "a latitude lies in [-90, 90]")
+    for c in SIGMA_COLUMNS:
+        if c in v:
+            bad = np.flatnonzero(v[c] <= 0.0)
+            if bad.size:
+                cells.fail(
+                    int(bad[0]),
+                    c,
+                    f"sigma {v[c][bad[0]]:g} is not positive",
+                    "give each sighting's 1-sigma noise in arcseconds (> 0)",
+                )
+    ranges = {
+        "pressure_hpa": (0.0, 1200.0, "pressure in hPa (0 turns refraction off)"),
+        "temp_c": (-90.0, 60.0, "air temperature in degrees Celsius"),
+        "rel_humidity": (0.0, 1.0, "relative humidity as a fraction 0-1 (not percent)"),
+        "wavelength_um": (1e-3, 1e6, "effective wavelength in micrometres, e.g. 0.55"),
+        "dut1_s": (-1.0, 1.0, "UT1-UTC in seconds, |dut1| < 1 s"),
+        "height_m": (-1000.0, 20000.0, "height above the ellipsoid in metres"),
+    }
+    for c, (lo, hi, what) in ranges.items():
+        if c in v:
+            cells.in_range(c, v[c], lo, hi, f"give the {what}")
+
+    # ---- times ------------------------------------------------------------------------
+    utc = _parse_utc(cells) if "utc" in columns else None
+    order_key = v["t_s"] if "t_s" in v else utc
+    order = np.arange(n)
+    if sort:
+        order = np.argsort(order_key, kind="stable")
+        moved = int(np.count_nonzero(order != np.arange(n)))
+        if moved:
+            warnings_out.append(
+                f"{where}: sightings sorted by {'t_s' if 't_s' in v else 'utc'} "
+                f"({moved} rows moved; row numbers still refer to the file)"
+            )
+    rows = rows[order]
+    frame = frame.iloc[order].reset_index(drop=True)
+    v = {c: a[order] for c, a in v.items()}
+    if utc is not None:
+        utc = utc[order]
+    cells = _Cells(frame, path, rows)
+    for c, t in (("t_s", v.get("t_s")), ("utc", utc)):
+        if t is None:
+            continue
+        bad = np.flatnonzero(t[1:] <= t[:-1])
+        if bad.size:
+            i = int(bad[0]) + 1
+            same = t[i] == t[i - 1]
+            what = (
+                f"time not increasing: the same {c} as row {rows[i - 1]}"
+                if same
+                else f"time not increasing: {c} earlier than row {rows[i - 1]}'s"
+            )
+            fix = (
+                "two sightings cannot share a time; remove or correct one"
+                if same or sort
+                else "sort the rows by time, or read with sort=True (--sort)"
+            )
+            cells.fail(i, c, what, fix)
+    if "t_s" in v:
+        t_s = v["t_s"]
+    else:
+        t_s = (utc - utc[0]).astype("timedelta64[ns]").astype(np.int64) / 1e9
+
+    # ---- reference direction ----------------------------------------------------------
+    star_names = cells.texts("star") if "star" in columns else None
+    if star_mode:
+        ref_az, ref_el = _star_reference(cells, v, utc, star_names, where, warnings_out)
+    else:
+        ref_az, ref_el = v["ref_az_deg"] * _DEG, v["ref_el_deg"] * _DEG
+
+    theo_az = v["theo_az_deg"] * _DEG
+    theo_el = v["theo_el_deg"] * _DEG
+    roll, pitch, heading = (
+        v[c] * _DEG for c in ("ins_roll_deg", "ins_pitch_deg", "ins_heading_deg")
+    )
+    _direction_checks(
+        where,
+        rows,
+        v,
+        theo_az,
+        theo_el,
+        roll,
+        pitch,
+        heading,
+        ref_az,
+        ref_el,
+        star_mode,
+        warnings_out,
+    )
+
+    # ---- the Session ------------------------------------------------------------------
+    fields = set(REQUIRED_COLUMNS + TIME_COLUMNS + REF_COLUMNS + SIGMA_COLUMNS) | {
+        "star",
+        "pass_id",
+    }
+    extra_cols = [c for c in frame.columns if c not in fields]
+    extra = None
+    if extra_cols:
+        extra = pd.DataFrame(index=pd.Index(rows, name="row"))
+        for c in extra_cols:
+            extra[c] = v[c] if c in v else _carried(frame[c])
+    has_sigma = "sigma_az_arcsec" in v
+    return Session(
+        path=path,
+        row=rows.astype(int),
+        t_s=np.asarray(t_s, dtype=float),
+        theo_az=wrap_2pi(theo_az),
+        theo_el=theo_el,
+        roll=roll,
+        pitch=pitch,
+        heading=wrap_2pi(heading),
+        ref_az=wrap_2pi(ref_az),
+        ref_el=np.asarray(ref_el, dtype=float),
+        utc=utc,
+        sigma_az=v["sigma_az_arcsec"] * _ARCSEC if has_sigma else None,
+        sigma_el=v["sigma_el_arcsec"] * _ARCSEC if has_sigma else None,
+        pass_id=cells.texts("pass_id", allow_empty=True).astype(str)
+        if "pass_id" in columns
+        else None,
+        star=None if star_names is None else star_names.astype(str),
+        extra=extra,
+        warnings=warnings_out,
+        source_format="csv",
+    )
+
+
+def _carried(series: pd.Series) -> np.ndarray:
+    """An unrecognised column as it came: text columns that are all numbers become floats."""
+    values = series.to_numpy()
+    if values.dtype != object:
+        return values
+    numbers = np.array([_as_float(c) for c in values], dtype=float)
+    blank = np.array([str(c).strip() == "" for c in values])
+    if not blank.all() and np.all(np.isfinite(numbers) | blank):
+        return np.where(blank, np.nan, numbers)
+    return values
+
+
+def _near_names(name: str, candidates) -> str:
+    close = difflib.get_close_matches(name.lower(), [str(c) for c in candidates], n=1, cutoff=0.75)
+    close = [c for c in close if c != name]
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
+def _star_reference(
+    cells: _Cells,
+    v: dict[str, np.ndarray],
+    utc: np.ndarray,
+    star_names: np.ndarray | None,
+    where: str,
+    warnings_out: list[str],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Local-level az/el (rad) of the stars of each sighting, from the catalogue or ra/dec."""
+    try:
+        astrometry = importlib.import_module("inscal_fg.astrometry")
+        catalog = None if "ra_deg" in v else importlib.import_module("inscal_fg.catalog")
+    except ImportError as err:
+        cells.fail(
+            None,
+            "star",
+            f"star references need the astrometry of inscal_fg ({err})",
+            "reinstall the package, or give ref_az_deg and ref_el_deg",
+        )
+    n = len(cells.rows)
+    if "ra_deg" in v:
+        ra, dec = v["ra_deg"], v["dec_deg"]
+        pmra = v.get("pmra_masyr", np.zeros(n))
+        pmdec = v.get("pmdec_masyr", np.zeros(n))
+        plx = v.get("parallax_mas", np.zeros(n))
+    else:
+        ra, dec, pmra, pmdec, plx = (np.empty(n) for _ in range(5))
+        names, first, inverse = np.unique(
+            star_names.astype(str), return_index=True, return_inverse=True
+        )
+        for k, name in enumerate(names):
+            try:
+                s = catalog.resolve_star(name)
+            except KeyError as err:
+                hint = err.args[0] if err.args and isinstance(err.args[0], str) else ""
+                hint = f" ({hint})" if hint and hint != name else ""
+                cells.fail(
+                    int(first[k]),
+                    "star",
+                    f"unknown star {_show(name)}{hint}",
+                    "use a name or HIP number of the bundled catalogue, or give ra_deg and dec_deg",
+                )
+            sel = inverse == k
+            ra[sel], dec[sel] = s.ra_deg, s.dec_deg
+            pmra[sel], pmdec[sel], plx[sel] = s.pmra_masyr, s.pmdec_masyr, s.parallax_mas
+            if s.binary_warning:
+                row = int(cells.rows[first[k]])
+                warnings_out.append(_one_line(f"{where}:{row}:star: {name}: {s.binary_warning}"))
+    if "height_m" in v:
+        height = v["height_m"]
+    else:
+        height = np.zeros(n)
+        warnings_out.append(f"{where}:1:height_m: no height_m column; the ship is taken at 0 m")
+    optional = {c: v.get(c) for c in WEATHER_COLUMNS + EOP_COLUMNS}
+    try:
+        az, el, notes = astrometry.star_azel(
+            ra, dec, pmra, pmdec, plx, utc, v["lat_deg"], v["lon_deg"], height, **optional
+        )
+    except ValueError as err:
+        cells.fail(
+            None,
+            None,
+            f"the star positions cannot be computed ({err})",
+            "check utc, the position and weather columns",
+        )
+    warnings_out.extend(_one_line(f"{where}: {_index_to_rows(str(m), cells.rows)}") for m in notes)
+    az = np.asarray(az, dtype=float)
+    el = np.asarray(el, dtype=float)
+    return az, el
+
+
+def _index_to_rows(note: str, rows: np.ndarray) -> str:
+    """Astrometry names sightings by array index ("(index 0, 3, ...)"); say file rows."""
+
+    def repl(m: re.Match) -> str:
+        idx = [int(t) for t in re.findall(r"\d+", m.group(1))]
+        if any(i >= len(rows) for i in idx):
+            return m.group(0)
+        tail = ", ..." if "..." in m.group(1) else ""
+        return "(file rows " + ", ".join(str(int(rows[i])) for i in idx) + tail + ")"
+
+    return re.sub(r"\(index ([\d, .]+)\)", repl, note)
+
+
+def _circular_span_deg(angles_rad: np.ndarray) -> float:
+    """Smallest arc (degrees) containing all the angles."""
+    a = np.sort(np.mod(angles_rad, 2 * np.pi))
+    if a.size < 2:
+        return 0.0
+    gaps = np.diff(np.concatenate([a, [a[0] + 2 * np.pi]]))
+    return float(360.0 - np.max(gaps) / _DEG)
+
+
+def _median_miss_deg(theo_az, theo_el, roll, pitch, heading, ref_az, ref_el) -> float:
+    """Median angle (deg) between the readings carried into the level frame with the reported
+    attitude (no error model) and the reference directions."""
+    az, el = reading_to_level(theo_az, theo_el, roll, pitch, heading)
+    cos_sep = np.einsum("...i,...i->...", azel_to_vector(az, el), azel_to_vector(ref_az, ref_el))
+    return float(np.median(np.arccos(np.clip(cos_sep, -1.0, 1.0))) / _DEG)
+
+
+def _direction_checks(
+    where, rows, v, theo_az, theo_el, roll, pitch, heading, ref_az, ref_el, star_mode, out
+) -> None:
+    """Warn about angle columns that look like radians, and about a session whose readings do
+    not fit the reference at all (wrong units, signs or columns)."""
+    if len(rows) < 2:
+        return
+    given = {"theo_az_deg": theo_az, "ins_heading_deg": heading}
+    if not star_mode:
+        given["ref_az_deg"] = ref_az
+    suspects = [c for c in given if np.all(np.abs(v[c]) <= 2 * np.pi)]
+    angles = {"theo_az_deg": theo_az, "ins_heading_deg": heading, "ref_az_deg": ref_az}
+    theo_el_ = theo_el
+
+    def miss(**as_radians) -> float:
+        a = dict(angles)
+        a.update(as_radians)
+        return _median_miss_deg(
+            a["theo_az_deg"], theo_el_, roll, pitch, a["ins_heading_deg"], a["ref_az_deg"], ref_el
+        )
+
+    as_given = miss()
+    if as_given <= CONSISTENCY_LIMIT_DEG:
+        return
+    explained = False
+    trials = [[c] for c in suspects] + ([suspects] if len(suspects) > 1 else [])
+    for cols in trials:
+        m = miss(**{c: v[c] for c in cols})  # the numbers read as radians
+        if m <= CONSISTENCY_LIMIT_DEG:
+            out.append(
+                f"{where}: {' '.join(cols)}: every value lies within +/-2 pi and read as "
+                f"radians the readings fit the reference (median miss {m:.3g} deg instead of "
+                f"{as_given:.3g} deg): the column looks like radians; convert it to degrees"
+            )
+            explained = True
+            break
+    if not explained:
+        span = _circular_span_deg(ref_az if "ref_az_deg" not in suspects else theo_az)
+        for c in suspects:
+            if span > 30.0:
+                out.append(
+                    f"{where}: {c}: every value lies within +/-2 pi while the sightings span "
+                    f"{span:.0f} deg of azimuth: radians by mistake? convert to degrees"
+                )
+                explained = True
+    if not explained:
+        out.append(
+            f"{where}: the readings carried through the INS attitude miss the reference by a "
+            f"median {as_given:.3g} deg: check units, signs and columns against "
+            "docs/conventions.md"
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------------
+def _utc_text(utc: np.ndarray) -> list[str]:
+    """ISO 8601 with a Z, to the coarsest unit that loses nothing."""
+    ns = utc.astype("datetime64[ns]").astype(np.int64)
+    unit = "ns"
+    for u, step in (("s", 10**9), ("ms", 10**6), ("us", 10**3)):
+        if np.all(ns % step == 0):
+            unit = u
+            break
+    return [s + "Z" for s in np.datetime_as_string(utc.astype("datetime64[ns]"), unit=unit)]
+
+
+def session_to_frame(session: Session) -> pd.DataFrame:
+    """The session as a table in file columns (degrees, arcsec), ready for a CSV.
+
+    The reference is written as ``ref_az_deg ref_el_deg`` (a star session's computed
+    directions are frozen); ``star``, ``pass_id`` and the extra columns are kept.
+    """
+    out: dict[str, object] = {}
+    if session.utc is not None:
+        out["utc"] = _utc_text(session.utc)
+    out["t_s"] = session.t_s
+    out["theo_az_deg"] = session.theo_az / _DEG
+    out["theo_el_deg"] = session.theo_el / _DEG
+    out["ins_roll_deg"] = session.roll / _DEG
+    out["ins_pitch_deg"] = session.pitch / _DEG
+    out["ins_heading_deg"] = session.heading / _DEG
+    out["ref_az_deg"] = session.ref_az / _DEG
+    out["ref_el_deg"] = session.ref_el / _DEG
+    if session.sigma_az is not None and session.sigma_el is not None:
+        out["sigma_az_arcsec"] = session.sigma_az / _ARCSEC
+        out["sigma_el_arcsec"] = session.sigma_el / _ARCSEC
+    if session.star is not None:
+        out["star"] = session.star
+    if session.pass_id is not None:
+        out["pass_id"] = session.pass_id
+    frame = pd.DataFrame(out)
+    if session.extra is not None:
+        for c in session.extra.columns:
+            if c not in frame.columns:
+                frame[c] = session.extra[c].to_numpy()
+    return frame
+
+
+def write_session_csv(
+    df_or_session: pd.DataFrame | Session, path: str | os.PathLike, *, overwrite: bool = False
+) -> None:
+    """Write a session table (file columns) or a :class:`Session` as CSV, atomically.
+
+    The file appears complete or not at all (written to a temporary file beside it, then
+    moved into place). An existing file is kept unless ``overwrite=True`` (then
+    :class:`InputError`). Floats are written with full precision, so reading the file back
+    gives the same numbers.
+    """
+    frame = session_to_frame(df_or_session) if isinstance(df_or_session, Session) else df_or_session
+    target = Path(os.fspath(path))
+    if target.exists() and not overwrite:
+        _fail(
+            str(target),
+            None,
+            None,
+            "the file exists",
+            "choose another name, or pass overwrite=True",
+        )
+    directory = target.parent if str(target.parent) else Path(".")
+    if not directory.is_dir():
+        _fail(str(target), None, None, "its directory does not exist", "create it first")
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
+            frame.to_csv(fh, index=False, lineterminator="\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        if overwrite:
+            os.replace(tmp, target)
+        else:
+            try:
+                os.link(tmp, target)  # atomic, and fails if someone created the file meanwhile
+            except FileExistsError:
+                _fail(str(target), None, None, "the file exists", "choose another name")
+            except OSError:
+                os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
