@@ -1,0 +1,385 @@
+"""Star places: the observed local-level azimuth/elevation of a catalogue star, offline.
+
+:func:`star_azel` carries an ICRS catalogue place (epoch J2000.0, with proper motion and
+parallax) to the *observed* azimuth and elevation at a site and UTC instant with ERFA's
+``atco13``: space motion, parallax, light deflection, annual and diurnal aberration,
+precession-nutation (IAU 2006/2000A), Earth rotation with UT1, polar motion, and refraction
+(ERFA's ``refco`` model, driven by pressure, temperature, humidity and wavelength).
+Azimuth is measured from North toward East in [0, 2 pi) and elevation above the horizon, as in
+the project's local-level frame (DESIGN.md); radians out.
+
+Earth orientation (UT1-UTC, polar motion x_p, y_p) comes from the IERS ``finals2000A.all``
+table shipped by the ``astropy-iers-data`` package, read here directly (astropy is not
+imported): Bulletin B (final) values where the table has them, Bulletin A (rapid service and
+predictions) elsewhere, linearly interpolated in UTC MJD; UT1-UTC is interpolated as UT1-TAI so
+that leap seconds do not corrupt it. :func:`earth_orientation` exposes it.
+
+Where no weather is given, the standard atmosphere of :data:`STANDARD_ATMOSPHERE` is assumed,
+with one warning saying so.
+
+>>> import numpy as np
+>>> from inscal_fg.astrometry import star_azel
+>>> from inscal_fg.catalog import resolve_star
+>>> s = resolve_star("Vega")
+>>> utc = np.array(["2024-06-01T08:00:00"], dtype="datetime64[ns]")
+>>> az, el, warnings = star_azel(s.ra_deg, s.dec_deg, s.pmra_masyr, s.pmdec_masyr,
+...     s.parallax_mas, utc, lat_deg=31.69, lon_deg=-110.88, height_m=2608.0,
+...     pressure_hpa=741.0, temp_c=13.0, rel_humidity=0.3)
+>>> print(f"{np.degrees(az[0]):.3f} {np.degrees(el[0]):.3f}")
+60.895 72.217
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.resources
+import warnings as _warnings
+from dataclasses import dataclass
+
+import erfa
+import numpy as np
+
+ARCSEC = np.pi / (180.0 * 3600.0)
+MAS = ARCSEC / 1000.0
+
+STANDARD_ATMOSPHERE = (
+    "ICAO/ISA standard atmosphere at the site height (1013.25 hPa and 15 C at sea level, "
+    "lapse rate 6.5 K/km: p = 1013.25 (1 - 2.25577e-5 h)^5.25588 hPa, T = 15 - 0.0065 h C), "
+    "relative humidity 50 %, wavelength 0.55 um"
+)
+"""The weather assumed for refraction where the session gives none."""
+
+DEFAULT_REL_HUMIDITY = 0.5
+DEFAULT_WAVELENGTH_UM = 0.55
+
+LOW_ELEVATION_DEG = 5.0
+"""Below this observed elevation the refraction model (ERFA refco) is unreliable."""
+BELOW_HORIZON_DEG = -1.0
+"""Below this, the star cannot have been sighted: a wrong time, site or star."""
+
+
+# --------------------------------------------------------------------------------------------
+# Time
+# --------------------------------------------------------------------------------------------
+def _as_datetime64(utc) -> np.ndarray:
+    return np.atleast_1d(np.asarray(utc, dtype="datetime64[ns]"))
+
+
+def utc_to_jd(utc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ERFA's two-part quasi Julian date of UTC (``erfa.dtf2d``, which handles leap-second
+    days) from a datetime64 array."""
+    t = _as_datetime64(utc)
+    day = t.astype("datetime64[D]")
+    year = t.astype("datetime64[Y]").astype(np.int64) + 1970
+    month = t.astype("datetime64[M]").astype(np.int64) % 12 + 1
+    dom = (day - t.astype("datetime64[M]").astype("datetime64[D]")).astype(np.int64) + 1
+    ns = (t - day).astype(np.int64)
+    hour = ns // 3_600_000_000_000
+    minute = (ns // 60_000_000_000) % 60
+    sec = (ns % 60_000_000_000) / 1e9
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("ignore", erfa.ErfaWarning)  # "dubious year": reported below
+        d1, d2 = erfa.dtf2d("UTC", year, month, dom, hour, minute, sec)
+    return np.asarray(d1, dtype=float), np.asarray(d2, dtype=float)
+
+
+def _utc_mjd(utc: np.ndarray) -> np.ndarray:
+    """UTC as a plain MJD (days of 86400 s since 1858-11-17), for table interpolation."""
+    t = _as_datetime64(utc)
+    return (t - np.datetime64("1858-11-17T00:00:00", "ns")).astype(np.int64) / 86400e9
+
+
+# --------------------------------------------------------------------------------------------
+# Earth orientation from IERS finals2000A.all
+# --------------------------------------------------------------------------------------------
+EOP_FINAL, EOP_RAPID, EOP_PREDICTED, EOP_OUTSIDE, EOP_OVERRIDE = (
+    "final",
+    "rapid",
+    "predicted",
+    "outside",
+    "override",
+)
+
+
+@dataclass(frozen=True)
+class _EopTable:
+    path: str
+    mjd: np.ndarray
+    ut1_tai_s: np.ndarray
+    xp_arcsec: np.ndarray
+    yp_arcsec: np.ndarray
+    status: np.ndarray  # EOP_FINAL / EOP_RAPID / EOP_PREDICTED per row
+
+
+def iers_finals_path() -> str:
+    """Path of ``finals2000A.all`` in the installed ``astropy-iers-data`` package."""
+    return str(importlib.resources.files("astropy_iers_data").joinpath("data", "finals2000A.all"))
+
+
+def _field(line: str, a: int, b: int) -> float:
+    """Columns a..b (1-based, inclusive, as in the IERS ReadMe) as float, NaN if blank."""
+    s = line[a - 1 : b].strip()
+    return float(s) if s else np.nan
+
+
+@functools.lru_cache(maxsize=4)
+def _eop_table(path: str | None = None) -> _EopTable:
+    """Parse finals2000A.all (byte layout of ReadMe.finals2000A): MJD 8-15, PM flag 17,
+    PM-x A 19-27, PM-y A 38-46, UT1 flag 58, UT1-UTC A 59-68, PM-x B 135-144, PM-y B 145-154,
+    UT1-UTC B 155-165."""
+    path = path or iers_finals_path()
+    mjd, dut, xp, yp, st = [], [], [], [], []
+    with open(path) as f:
+        for line in f:
+            if len(line) < 68:
+                continue
+            ut1_a = _field(line, 59, 68)
+            if np.isnan(ut1_a):
+                continue  # future rows without values
+            ut1_b = _field(line, 155, 165) if len(line) >= 165 else np.nan
+            xb = _field(line, 135, 144) if len(line) >= 154 else np.nan
+            yb = _field(line, 145, 154) if len(line) >= 154 else np.nan
+            final = not (np.isnan(ut1_b) or np.isnan(xb) or np.isnan(yb))
+            mjd.append(_field(line, 8, 15))
+            dut.append(ut1_b if not np.isnan(ut1_b) else ut1_a)
+            if not (np.isnan(xb) or np.isnan(yb)):
+                xp.append(xb)
+                yp.append(yb)
+            else:
+                xp.append(_field(line, 19, 27))
+                yp.append(_field(line, 38, 46))
+            if final:
+                st.append(EOP_FINAL)
+            elif "P" in (line[16], line[57]):
+                st.append(EOP_PREDICTED)
+            else:
+                st.append(EOP_RAPID)
+    mjd_a = np.array(mjd)
+    # TAI-UTC at 0h UTC of each row's day; UT1-TAI is continuous across leap seconds
+    d1 = 2400000.5 + np.floor(mjd_a)
+    iy, im, iday, _ = erfa.jd2cal(d1, 0.0)
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("ignore", erfa.ErfaWarning)
+        dat = erfa.dat(iy, im, iday, 0.0)
+    return _EopTable(
+        path=path,
+        mjd=mjd_a,
+        ut1_tai_s=np.array(dut) - dat,
+        xp_arcsec=np.array(xp),
+        yp_arcsec=np.array(yp),
+        status=np.array(st),
+    )
+
+
+def _tai_utc(utc: np.ndarray) -> np.ndarray:
+    d1, d2 = utc_to_jd(utc)
+    iy, im, iday, fd = erfa.jd2cal(d1, d2)
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("ignore", erfa.ErfaWarning)
+        return np.asarray(erfa.dat(iy, im, iday, fd), dtype=float)
+
+
+def earth_orientation(
+    utc: np.ndarray, table_path: str | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """UT1-UTC (s), polar motion x_p, y_p (arcsec) at each UTC instant, and a flag per instant.
+
+    Linear interpolation in UTC MJD between the daily rows of IERS ``finals2000A.all`` (the
+    ``astropy-iers-data`` copy unless ``table_path`` is given); Bulletin B where available,
+    else Bulletin A. Flags: ``"final"`` (Bulletin B), ``"rapid"`` (Bulletin A measured),
+    ``"predicted"`` (Bulletin A prediction: UT1 good to ~ms a few weeks ahead, worse later),
+    ``"outside"`` (before or after the table: the end value is held, which is wrong by up to
+    a second of UT1 far outside; the caller should warn).
+    """
+    tab = _eop_table(table_path)
+    mjd = _utc_mjd(utc)
+    i = np.searchsorted(tab.mjd, mjd, side="right")
+    i1 = np.clip(i, 1, tab.mjd.size - 1)
+    i0 = i1 - 1
+    w = (mjd - tab.mjd[i0]) / (tab.mjd[i1] - tab.mjd[i0])
+    outside = (i == 0) | (mjd > tab.mjd[-1])
+    w = np.where(outside, np.where(i == 0, 0.0, 1.0), np.clip(w, 0.0, 1.0))
+
+    def lerp(col: np.ndarray) -> np.ndarray:
+        return col[i0] + w * (col[i1] - col[i0])
+
+    dut1 = lerp(tab.ut1_tai_s) + _tai_utc(utc)
+    xp, yp = lerp(tab.xp_arcsec), lerp(tab.yp_arcsec)
+    # an instant takes the worse status of the two rows it is interpolated between
+    rank = {EOP_FINAL: 0, EOP_RAPID: 1, EOP_PREDICTED: 2}
+    r0 = np.vectorize(rank.get)(tab.status[i0])
+    r1 = np.vectorize(rank.get)(tab.status[i1])
+    names = np.array([EOP_FINAL, EOP_RAPID, EOP_PREDICTED], dtype=object)
+    flags = names[np.maximum(r0, r1)].astype("<U9")
+    flags[outside] = EOP_OUTSIDE
+    return dut1, xp, yp, flags
+
+
+# --------------------------------------------------------------------------------------------
+# Weather
+# --------------------------------------------------------------------------------------------
+def isa_pressure_hpa(height_m: np.ndarray) -> np.ndarray:
+    """ICAO standard-atmosphere pressure (hPa) at a height above sea level (m), troposphere."""
+    return 1013.25 * (1.0 - 2.25577e-5 * np.asarray(height_m, dtype=float)) ** 5.25588
+
+
+def isa_temperature_c(height_m: np.ndarray) -> np.ndarray:
+    """ICAO standard-atmosphere temperature (C) at a height (m): 15 C - 6.5 K/km."""
+    return 15.0 - 0.0065 * np.asarray(height_m, dtype=float)
+
+
+def _column(value, n: int) -> np.ndarray:
+    if value is None:
+        return np.full(n, np.nan)
+    return np.broadcast_to(np.asarray(value, dtype=float), (n,)).astype(float)
+
+
+def _rows_text(mask: np.ndarray, limit: int = 5) -> str:
+    idx = np.flatnonzero(mask)
+    shown = ", ".join(str(i) for i in idx[:limit])
+    return f"{idx.size} sighting(s) (index {shown}{', ...' if idx.size > limit else ''})"
+
+
+# --------------------------------------------------------------------------------------------
+# The star place
+# --------------------------------------------------------------------------------------------
+def star_azel(
+    ra_deg,
+    dec_deg,
+    pmra_masyr,
+    pmdec_masyr,
+    parallax_mas,
+    utc,
+    lat_deg,
+    lon_deg,
+    height_m,
+    pressure_hpa=None,
+    temp_c=None,
+    rel_humidity=None,
+    wavelength_um=None,
+    dut1_s=None,
+    xp_arcsec=None,
+    yp_arcsec=None,
+    rv_kms=None,
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Observed azimuth and elevation (rad) of stars, vectorized over N sightings.
+
+    Parameters (scalars or (N,) arrays, broadcast together)
+    ----------
+    ra_deg, dec_deg : ICRS place at epoch J2000.0 (deg).
+    pmra_masyr : proper motion in RA as mu_alpha* = dRA/dt cos(dec) (mas/yr), the Hipparcos and
+        Gaia convention; converted here to the dRA/dt (rad/yr) that ``erfa.atco13`` wants.
+    pmdec_masyr : dDec/dt (mas/yr). parallax_mas : (mas). NaN proper motion or parallax is 0.
+    utc : (N,) ``datetime64[ns]`` UTC instants.
+    lat_deg, lon_deg, height_m : geodetic (WGS84) latitude, longitude (east positive), height
+        above the ellipsoid (m).
+    pressure_hpa, temp_c, rel_humidity (fraction 0-1; values above 1 are taken as percent),
+    wavelength_um : weather for refraction; None or NaN pressure, temperature or humidity
+        entries take :data:`STANDARD_ATMOSPHERE` (one warning); the wavelength defaults to
+        0.55 um (visual) without a warning. ``pressure_hpa = 0`` turns refraction off.
+    dut1_s, xp_arcsec, yp_arcsec : Earth orientation overrides; None or NaN entries come from
+        :func:`earth_orientation`.
+    rv_kms : radial velocity (km/s, positive receding); default 0.
+
+    Returns
+    -------
+    az_rad in [0, 2 pi) from North toward East, el_rad (observed: refraction included), and a
+    list of warnings for people (weather assumed, Earth orientation predicted or outside the
+    IERS table, star below or near the horizon, ERFA's dubious-date notices).
+    """
+    utc = _as_datetime64(utc)
+    n = np.broadcast_shapes(
+        utc.shape, *(np.shape(v) for v in (ra_deg, dec_deg, lat_deg, lon_deg, height_m))
+    )[0]
+    utc = np.broadcast_to(utc, (n,))
+    warnings: list[str] = []
+
+    ra, dec = np.radians(_column(ra_deg, n)), np.radians(_column(dec_deg, n))
+    cos_dec = np.maximum(np.cos(dec), 1e-12)
+    pmra = np.nan_to_num(_column(pmra_masyr, n))
+    pr = pmra * MAS / cos_dec  # mu_alpha* -> dRA/dt (rad/yr), as atco13 wants
+    pd = np.nan_to_num(_column(pmdec_masyr, n)) * MAS
+    px = np.nan_to_num(_column(parallax_mas, n)) / 1000.0  # arcsec
+    rv = np.nan_to_num(_column(rv_kms, n))
+    phi, elong = np.radians(_column(lat_deg, n)), np.radians(_column(lon_deg, n))
+    hm = _column(height_m, n)
+
+    # weather: fill what is missing with the standard atmosphere, say so once
+    phpa, tc = _column(pressure_hpa, n), _column(temp_c, n)
+    rh, wl = _column(rel_humidity, n), _column(wavelength_um, n)
+    assumed = []
+    for label, arr, fill in (
+        ("pressure", phpa, isa_pressure_hpa(hm)),
+        ("temperature", tc, isa_temperature_c(hm)),
+        ("relative humidity", rh, np.full(n, DEFAULT_REL_HUMIDITY)),
+    ):
+        miss = np.isnan(arr)
+        if miss.any():
+            arr[miss] = fill[miss]
+            assumed.append(f"{label} ({miss.sum()} of {n})")
+    if assumed:
+        warnings.append(
+            "no weather for refraction: assumed "
+            + ", ".join(assumed)
+            + " from the "
+            + STANDARD_ATMOSPHERE
+            + "; give pressure_hpa temp_c rel_humidity for arcsecond elevations"
+        )
+    wl = np.where(np.isnan(wl), DEFAULT_WAVELENGTH_UM, wl)  # visual light unless told
+    if (rh > 1.0).any():
+        warnings.append("rel_humidity above 1 taken as percent; give it as a fraction 0-1")
+        rh = np.where(rh > 1.0, rh / 100.0, rh)
+
+    # Earth orientation: table, then per-row overrides
+    dut1_t, xp_t, yp_t, flags = earth_orientation(utc)
+    dut1, xp, yp = _column(dut1_s, n), _column(xp_arcsec, n), _column(yp_arcsec, n)
+    from_table = np.isnan(dut1) | np.isnan(xp) | np.isnan(yp)
+    dut1 = np.where(np.isnan(dut1), dut1_t, dut1)
+    xp = np.where(np.isnan(xp), xp_t, xp)
+    yp = np.where(np.isnan(yp), yp_t, yp)
+    tab = _eop_table()
+    t_first = np.datetime64("1858-11-17", "D") + int(tab.mjd[0])
+    t_last = np.datetime64("1858-11-17", "D") + int(tab.mjd[-1])
+    outside = from_table & (flags == EOP_OUTSIDE)
+    if outside.any():
+        warnings.append(
+            f"{_rows_text(outside)} outside the IERS Earth-orientation table "
+            f"({t_first} to {t_last}, {tab.path}): its end values were held, so UT1 and "
+            "polar motion may be wrong by up to a second of time; give dut1_s xp_arcsec "
+            "yp_arcsec, or update astropy-iers-data"
+        )
+    predicted = from_table & (flags == EOP_PREDICTED)
+    if predicted.any():
+        warnings.append(
+            f"{_rows_text(predicted)} in the predicted part of the IERS table (from the file "
+            f"of astropy-iers-data): UT1-UTC is a prediction (ms-level errors, growing with "
+            "time); update astropy-iers-data later, or give dut1_s xp_arcsec yp_arcsec"
+        )
+
+    utc1, utc2 = utc_to_jd(utc)
+    with _warnings.catch_warnings(record=True) as caught:
+        _warnings.simplefilter("always", erfa.ErfaWarning)
+        aob, zob, _hob, _dob, _rob, _eo = erfa.atco13(
+            ra, dec, pr, pd, px, rv, utc1, utc2, dut1, elong, phi, hm,
+            xp * ARCSEC, yp * ARCSEC, phpa, tc, rh, wl,
+        )  # fmt: skip
+    for w in caught:
+        warnings.append(f"ERFA atco13: {w.message}")
+    az = np.mod(np.asarray(aob, dtype=float), 2.0 * np.pi)
+    el = np.pi / 2.0 - np.asarray(zob, dtype=float)
+
+    el_deg = np.degrees(el)
+    below = el_deg < BELOW_HORIZON_DEG
+    if below.any():
+        warnings.append(
+            f"{_rows_text(below)} with the star below the horizon (elevation < "
+            f"{BELOW_HORIZON_DEG:g} deg): it cannot have been sighted; check the time (UTC), "
+            "the site (lat/lon, east positive) and the star"
+        )
+    low = (el_deg < LOW_ELEVATION_DEG) & ~below
+    if low.any():
+        warnings.append(
+            f"{_rows_text(low)} below {LOW_ELEVATION_DEG:g} deg elevation: refraction there "
+            "is uncertain by many arcseconds; consider leaving them out"
+        )
+    return az, el, warnings

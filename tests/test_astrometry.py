@@ -1,0 +1,264 @@
+"""Star places: the ERFA test vector, astropy's AltAz, the IERS table and the warnings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from inscal_fg import astrometry
+from inscal_fg.astrometry import ARCSEC, MAS, earth_orientation, star_azel
+
+# ERFA's own test of eraAtco13 (liberfa/erfa src/t_erfa_c.c, t_atco13, revision 2021-01-05)
+ATCO13_IN = dict(
+    rc=2.71,
+    dc=0.174,
+    pr=1e-5,  # dRA/dt, rad/yr (not times cos dec)
+    pd=5e-6,
+    px=0.1,  # arcsec
+    rv=55.0,
+    utc1=2456384.5,
+    utc2=0.969254051,
+    dut1=0.1550675,
+    elong=-0.527800806,
+    phi=-1.2345856,
+    hm=2738.0,
+    xp=2.47230737e-7,
+    yp=1.82640464e-6,
+    phpa=731.0,
+    tc=12.8,
+    rh=0.59,
+    wl=0.55,
+)
+ATCO13_AOB = 0.9251774485485515207e-1
+ATCO13_ZOB = 1.407661405256499357
+
+
+def _atco13_utc() -> np.ndarray:
+    # JD 2456384.5 is MJD 56384, 0h UTC; build the instant without ERFA
+    mjd0 = np.datetime64("1858-11-17T00:00:00", "ns")
+    frac_ns = int(round(ATCO13_IN["utc2"] * 86400e9))
+    days = int(ATCO13_IN["utc1"] - 2400000.5)
+    return np.array([mjd0 + np.timedelta64(days, "D") + np.timedelta64(frac_ns, "ns")])
+
+
+def _atco13_through_star_azel(pmra_masyr: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    v = ATCO13_IN
+    return star_azel(
+        np.degrees(v["rc"]),
+        np.degrees(v["dc"]),
+        pmra_masyr,
+        v["pd"] / MAS,
+        v["px"] * 1000.0,
+        _atco13_utc(),
+        lat_deg=np.degrees(v["phi"]),
+        lon_deg=np.degrees(v["elong"]),
+        height_m=v["hm"],
+        pressure_hpa=v["phpa"],
+        temp_c=v["tc"],
+        rel_humidity=v["rh"],
+        wavelength_um=v["wl"],
+        dut1_s=v["dut1"],
+        xp_arcsec=v["xp"] / ARCSEC,
+        yp_arcsec=v["yp"] / ARCSEC,
+        rv_kms=v["rv"],
+    )
+
+
+def test_erfa_atco13_vector_through_star_azel():
+    """Our conversion of the inputs (degrees, mu_alpha* in mas/yr, parallax in mas, datetime64
+    UTC, arcsec polar motion) reproduces ERFA's published atco13 result."""
+    v = ATCO13_IN
+    pmra_masyr = v["pr"] * np.cos(v["dc"]) / MAS  # Hipparcos convention: mu_alpha cos(dec)
+    az, el, warnings = _atco13_through_star_azel(pmra_masyr)
+    assert warnings == []
+    assert abs(az[0] - ATCO13_AOB) < 1e-11
+    assert abs(el[0] - (np.pi / 2 - ATCO13_ZOB)) < 1e-11
+
+
+def test_pmra_convention_matters():
+    """Feeding dRA/dt where mu_alpha* is expected moves the star by ~0.4 arcsec here: the
+    vector test above would catch a wrong conversion."""
+    v = ATCO13_IN
+    az_ok, el_ok, _ = _atco13_through_star_azel(v["pr"] * np.cos(v["dc"]) / MAS)
+    az_bad, el_bad, _ = _atco13_through_star_azel(v["pr"] / MAS)
+    moved = np.hypot((az_bad - az_ok) * np.cos(el_ok), el_bad - el_ok)[0] / ARCSEC
+    assert moved > 0.1
+
+
+# --------------------------------------------------------------------------------------------
+# astropy, offline, with the same Earth orientation
+# --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def astropy_offline():
+    pytest.importorskip("astropy")
+    from astropy.utils import iers
+
+    iers.conf.auto_download = False
+    iers.conf.auto_max_age = None
+    table = iers.IERS_A.open(astrometry.iers_finals_path())
+    with iers.earth_orientation_table.set(table):
+        yield table
+
+
+def _random_cases(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
+    t0 = np.datetime64("1995-01-01T00:00:00", "ns").astype(np.int64)
+    t1 = np.datetime64("2025-06-01T00:00:00", "ns").astype(np.int64)
+    height = rng.uniform(0.0, 3000.0, n)
+    return dict(
+        ra_deg=rng.uniform(0.0, 360.0, n),
+        dec_deg=np.degrees(np.arcsin(rng.uniform(-1.0, 1.0, n))),
+        pmra_masyr=rng.uniform(-2000.0, 2000.0, n),
+        pmdec_masyr=rng.uniform(-2000.0, 2000.0, n),
+        parallax_mas=rng.uniform(1.0, 800.0, n),
+        utc=rng.integers(t0, t1, n).astype("datetime64[ns]"),
+        lat_deg=rng.uniform(-70.0, 70.0, n),
+        lon_deg=rng.uniform(-180.0, 180.0, n),
+        height_m=height,
+        pressure_hpa=astrometry.isa_pressure_hpa(height) * rng.uniform(0.95, 1.03, n),
+        temp_c=rng.uniform(-10.0, 30.0, n),
+        rel_humidity=rng.uniform(0.0, 1.0, n),
+        wavelength_um=rng.uniform(0.4, 1.0, n),
+    )
+
+
+def test_against_astropy_altaz(astropy_offline):
+    """>= 100 random stars, times and sites with refraction: our observed az/el agree with
+    astropy's AltAz (which proper-motions with erfa.starpm and transforms along its own path)
+    to 0.01 arcsec on the sky, given the same Earth orientation."""
+    import astropy.units as u
+    from astropy.coordinates import AltAz, Distance, EarthLocation, SkyCoord
+    from astropy.time import Time
+
+    rng = np.random.default_rng(20260312)
+    c = _random_cases(rng, 400)
+    az, el, _ = star_azel(**c)
+    keep = np.flatnonzero(np.degrees(el) > 10.0)[:120]  # stars up, refraction meaningful
+    assert keep.size >= 100
+    c = {k: v[keep] for k, v in c.items()}
+    az, el = az[keep], el[keep]
+    dut1, xp, yp, _ = earth_orientation(c["utc"])
+
+    t = Time(c["utc"], scale="utc")
+    t.delta_ut1_utc = dut1  # polar motion comes from the same finals2000A.all table
+    star = SkyCoord(
+        ra=c["ra_deg"] * u.deg,
+        dec=c["dec_deg"] * u.deg,
+        distance=Distance(parallax=c["parallax_mas"] * u.mas),
+        pm_ra_cosdec=c["pmra_masyr"] * u.mas / u.yr,
+        pm_dec=c["pmdec_masyr"] * u.mas / u.yr,
+        radial_velocity=0.0 * u.km / u.s,
+        obstime=Time("J2000.0", scale="tt"),
+        frame="icrs",
+    ).apply_space_motion(new_obstime=t)
+    site = EarthLocation.from_geodetic(
+        c["lon_deg"] * u.deg, c["lat_deg"] * u.deg, c["height_m"] * u.m
+    )
+    frame = AltAz(
+        obstime=t,
+        location=site,
+        pressure=c["pressure_hpa"] * u.hPa,
+        temperature=c["temp_c"] * u.deg_C,
+        relative_humidity=c["rel_humidity"],
+        obswl=c["wavelength_um"] * u.micron,
+    )
+    aa = star.transform_to(frame)
+    a_az = aa.az.to_value(u.rad)
+    a_el = aa.alt.to_value(u.rad)
+    d_az = np.angle(np.exp(1j * (az - a_az))) * np.cos(el) / ARCSEC
+    d_el = (el - a_el) / ARCSEC
+    sky = np.hypot(d_az, d_el)
+    print(f"astropy: worst {sky.max():.5f} rms {np.sqrt(np.mean(sky**2)):.5f} n {sky.size}")
+    assert sky.max() < 0.01, f"worst {sky.max():.4f} arcsec, rms {np.sqrt(np.mean(sky**2)):.4f}"
+
+
+def test_earth_orientation_matches_astropy_table(astropy_offline):
+    """Our reading and interpolation of finals2000A.all equals astropy's IERS_A on the same
+    file, across leap seconds and into the predictions."""
+    from astropy.time import Time
+
+    rng = np.random.default_rng(7)
+    t0 = np.datetime64("1980-01-01", "ns").astype(np.int64)
+    t1 = np.datetime64("2027-06-01", "ns").astype(np.int64)
+    utc = rng.integers(t0, t1, 300).astype("datetime64[ns]")
+    leap_edges = np.array(
+        ["2016-12-31T23:59:59", "2017-01-01T00:00:01", "2012-06-30T12:00:00"],
+        dtype="datetime64[ns]",
+    )
+    utc = np.concatenate([utc, leap_edges])
+    dut1, xp, yp, flags = earth_orientation(utc)
+    t = Time(utc, scale="utc")
+    a_dut1 = astropy_offline.ut1_utc(t.jd1, t.jd2).value
+    a_xp, a_yp = (q.value for q in astropy_offline.pm_xy(t.jd1, t.jd2))
+    assert np.max(np.abs(dut1 - a_dut1)) < 1e-6  # s
+    assert np.max(np.abs(xp - a_xp)) < 1e-6  # arcsec
+    assert np.max(np.abs(yp - a_yp)) < 1e-6
+    assert set(flags) <= {"final", "rapid", "predicted"}
+    assert (flags == "final").any() and (flags == "predicted").any()
+
+
+def test_leap_second_jump():
+    """UT1 is continuous; UT1-UTC jumps by +1 s at the 2016-12-31 leap second."""
+    utc = np.array(["2016-12-31T23:59:59", "2017-01-01T00:00:00"], dtype="datetime64[ns]")
+    dut1, _, _, _ = earth_orientation(utc)
+    assert dut1[1] - dut1[0] == pytest.approx(1.0, abs=1e-4)
+
+
+# --------------------------------------------------------------------------------------------
+# Warnings and overrides
+# --------------------------------------------------------------------------------------------
+POLARIS = dict(ra_deg=37.95456, dec_deg=89.26411, pmra_masyr=44.48, pmdec_masyr=-11.86)
+
+
+def _polaris(utc: list[str], **kw) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    kw = {"lat_deg": 45.0, "lon_deg": 10.0, "height_m": 100.0, **kw}
+    return star_azel(**POLARIS, parallax_mas=7.54, utc=np.array(utc, dtype="datetime64[ns]"), **kw)
+
+
+def test_standard_atmosphere_warning_once():
+    _, el_std, w = _polaris(["2020-03-01T00:00", "2020-03-01T01:00"])
+    weather = [m for m in w if "no weather" in m]
+    assert len(weather) == 1 and "ICAO/ISA" in weather[0]
+    _, el_given, w = _polaris(
+        ["2020-03-01T00:00", "2020-03-01T01:00"],
+        pressure_hpa=astrometry.isa_pressure_hpa(100.0),
+        temp_c=astrometry.isa_temperature_c(100.0),
+        rel_humidity=0.5,
+    )
+    assert w == []
+    np.testing.assert_allclose(el_std, el_given, atol=1e-12)
+    _, el_vac, _ = _polaris(["2020-03-01T00:00"], pressure_hpa=0.0, temp_c=10.0, rel_humidity=0)
+    refraction_arcsec = (el_given[0] - el_vac[0]) / ARCSEC
+    assert 50.0 < refraction_arcsec < 65.0  # about 58 arcsec cot(45 deg) at sea level
+
+
+def test_predicted_and_outside_warnings_and_overrides():
+    weather = dict(pressure_hpa=1000.0, temp_c=10.0, rel_humidity=0.5)
+    _, _, w = _polaris(["2027-05-01T00:00"], **weather)
+    assert any("predicted part" in m for m in w)
+    _, _, w = _polaris(["1970-01-01T00:00", "2035-01-01T00:00"], **weather)
+    outside = [m for m in w if "outside the IERS" in m]
+    assert len(outside) == 1 and outside[0].startswith("2 sighting(s)")
+    _, _, w = _polaris(["2035-01-01T00:00"], dut1_s=0.1, xp_arcsec=0.1, yp_arcsec=0.3, **weather)
+    assert not any("IERS" in m for m in w)
+    # overrides are used: a 1 s UT1 change turns the sky by ~15 arcsec * cos(lat)-ish
+    az0, el0, _ = _polaris(["2020-03-01T00:00"], dut1_s=0.0, **weather)
+    az1, el1, _ = _polaris(["2020-03-01T00:00"], dut1_s=0.9, **weather)
+    assert np.hypot((az1 - az0) * np.cos(el0), el1 - el0)[0] / ARCSEC > 0.1
+
+
+def test_below_horizon_is_warned_not_crashed():
+    # Polaris from 45 deg south
+    az, el, w = _polaris(["2020-03-01T00:00"], lat_deg=-45.0, pressure_hpa=1000.0, temp_c=10.0)
+    assert np.isfinite(az).all() and np.isfinite(el).all() and np.degrees(el[0]) < -40
+    assert any("below the horizon" in m for m in w)
+
+
+def test_vectorized_equals_row_by_row():
+    rng = np.random.default_rng(3)
+    c = _random_cases(rng, 6)
+    az, el, _ = star_azel(**c)
+    for i in range(6):
+        a1, e1, _ = star_azel(**{k: v[i : i + 1] for k, v in c.items()})
+        assert a1[0] == pytest.approx(az[i], abs=1e-13)
+        assert e1[0] == pytest.approx(el[i], abs=1e-13)
+    assert ((az >= 0) & (az < 2 * np.pi)).all()
