@@ -1,0 +1,970 @@
+"""The factor-graph batch estimator: every sighting tied to the unknowns by the exact model.
+
+GTSAM is a thin adapter here: the residual and its analytic Jacobian come from
+:func:`inscal_fg.frames.residual_and_jacobian`, the one place the physics lives.
+
+Graph layout
+------------
+* **Keys**: every unknown is a 1-D GTSAM ``Vector`` value (radians). A constant parameter j
+  has the key ``gtsam.symbol("p", j)``; other engineers may add keys of their own (e.g. random
+  walk knots, ``gtsam.symbol("k", ...)``) through a :class:`ParamLayout`.
+* **Parameter values of a sighting** are linear combinations of key values
+  (:class:`ParamLayout`): ``x[i, j] = sum_s weight[j][i, s] * key_value(index[j][i, s])``.
+  A constant parameter is one key with weight 1 for every sighting; a random-walk parameter
+  would be the two knot keys around ``t_i`` with interpolation weights. The sighting factors do
+  not care which.
+* **Sighting factors**: :func:`make_chunk_factor` builds one ``gtsam.CustomFactor`` for a block
+  of consecutive sightings (the fast form, about 1000 sightings each, vectorized numpy); with a
+  block of one sighting it is the one-factor-per-sighting reference form. The error vector is the
+  whitened sky residual ``(daz cos(el_obs), del) / sigma`` of each sighting, stacked
+  ``[az_0, el_0, az_1, el_1, ...]``.
+* **Robust kernels per sighting** inside the chunk (GTSAM's ``noiseModel.Robust`` on a chunk would
+  weight the whole chunk as one residual): the factor has a unit noise model; the callback
+  whitens, takes each sighting's 2-D Mahalanobis norm ``s_i``, and, as GTSAM's Robust noise model
+  does, returns errors whose squared norm is ``2 rho(s_i)`` for the cost and ``sqrt(w(s_i))``-
+  scaled residual and Jacobian rows for the linearization.
+* **Priors**: ``gtsam.PriorFactorVector`` on the parameter keys (user priors in arcsec), and
+  internal *gauge* priors that pin exactly unobservable directions (reported as undetermined).
+
+Noise
+-----
+With per-sighting sigmas in the session (``sigma_az`` is an azimuth *angle* sigma; its sky sigma
+is ``sigma_az cos(el)``) those whiten the residuals. Without, a nominal sigma whitens them and the
+noise level is estimated from the residuals: ``s0^2 = sum(r^2) / (n - k)`` over the ``n = 2N`` sky
+residuals (DESIGN.md's a-posteriori variance factor); the covariance is scaled by ``s0^2`` (the
+data are re-whitened with the estimated sigma, so user priors keep their stated sigma).
+
+Units: radians inside; priors, fixed values and report figures in arcseconds.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from . import frames
+from .errors import EstimationError, InputError
+from .frames import ARCSEC, Model
+from .identifiability import analyze, information_from_jacobian
+from .results import Estimate
+from .session import Session
+
+ROBUST_KERNELS: tuple[str, ...] = ("huber", "cauchy", "tukey", "none")
+DEFAULT_ROBUST_K: dict[str, float] = {"huber": 2.0, "cauchy": 3.0, "tukey": 5.0}
+"""Kernel thresholds in units of the robust per-component noise sigma, applied to a sighting's
+2-D Mahalanobis norm (for Gaussian noise that norm is Rayleigh distributed: P(s > 2) = 13.5 %)."""
+REJECT_K: float = 5.0
+"""A sighting whose 2-D norm exceeds REJECT_K robust sigmas is rejected (Gaussian false-reject
+rate exp(-12.5) = 4e-6 per sighting)."""
+RAYLEIGH_MEDIAN: float = math.sqrt(2.0 * math.log(2.0))
+"""median(s) / sigma of the norm of a 2-D Gaussian: the MAD-style robust scale divisor."""
+NOMINAL_SIGMA_ARCSEC: float = 1.0
+"""Whitening sigma when the session gives none and the caller gives no ``sigma_arcsec``."""
+
+
+def param_key(j: int) -> int:
+    """GTSAM key of the constant parameter number j (model order): ``p{j}``."""
+    return gtsam.symbol("p", j)
+
+
+# --------------------------------------------------------------------------------------------
+# Robust kernels, vectorized (the same functions as gtsam.noiseModel.mEstimator, tested so)
+# --------------------------------------------------------------------------------------------
+def kernel_weight_loss(kind: str, u: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """Weight ``w(u) = rho'(u)/u`` and loss ``rho(u)`` of a robust kernel at ``u >= 0``.
+
+    huber: ``rho = u^2/2`` (u <= k), ``k u - k^2/2``; cauchy: ``k^2/2 log(1 + (u/k)^2)``;
+    tukey: ``k^2/6 (1 - (1 - (u/k)^2)^3)`` (u <= k), ``k^2/6``; none: ``u^2/2``, w = 1.
+    Identical to GTSAM's ``mEstimator.<Kind>.Create(k).weight/loss``.
+    """
+    u = np.abs(np.asarray(u, dtype=float))
+    if kind == "none":
+        return np.ones_like(u), 0.5 * u * u
+    if kind == "huber":
+        inside = u <= k
+        w = np.where(inside, 1.0, k / np.where(inside, 1.0, u))
+        return w, np.where(inside, 0.5 * u * u, k * u - 0.5 * k * k)
+    if kind == "cauchy":
+        q = (u / k) ** 2
+        return 1.0 / (1.0 + q), 0.5 * k * k * np.log1p(q)
+    if kind == "tukey":
+        q = np.minimum((u / k) ** 2, 1.0)
+        return (1.0 - q) ** 2, k * k / 6.0 * (1.0 - (1.0 - q) ** 3)
+    raise ValueError(f"unknown robust kernel {kind!r}; use one of {', '.join(ROBUST_KERNELS)}")
+
+
+@dataclass
+class RobustState:
+    """The kernel the sighting factors apply now (shared, mutable between solves).
+
+    ``kind`` in ROBUST_KERNELS; ``k`` threshold in units of ``scale``; ``scale`` the robust
+    per-component noise level in whitened units (1 when the sigmas are right)."""
+
+    kind: str = "none"
+    k: float = 1.0
+    scale: float = 1.0
+
+
+# --------------------------------------------------------------------------------------------
+# Data and parameter layout
+# --------------------------------------------------------------------------------------------
+@dataclass
+class SightingData:
+    """The arrays the factors read (rad), plus the whitening sigmas and an active mask.
+
+    ``sky_sigma`` (N, 2): sigma of the two sky residual components (azimuth already times
+    cos(el)). ``active`` (N,) float, 1 or 0: a 0 removes the sighting from the cost (rejected)
+    without rebuilding the graph. Both may be changed between solves.
+    """
+
+    obs_az: np.ndarray
+    obs_el: np.ndarray
+    ref_az: np.ndarray
+    ref_el: np.ndarray
+    roll: np.ndarray
+    pitch: np.ndarray
+    heading: np.ndarray
+    sky_sigma: np.ndarray
+    active: np.ndarray
+    t_s: np.ndarray
+    row: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.obs_az.shape[0])
+
+    @classmethod
+    def from_session(cls, session: Session, sigma_rad: float | None = None) -> SightingData:
+        """From a Session: its per-sighting sigmas if it has them, else ``sigma_rad`` on both
+        components (the nominal noise, ``NOMINAL_SIGMA_ARCSEC`` if None)."""
+        n = session.n
+        if session.sigma_az is not None and session.sigma_el is not None:
+            sig = np.stack(
+                [np.asarray(session.sigma_az) * np.cos(session.theo_el), session.sigma_el], -1
+            )
+        else:
+            s = NOMINAL_SIGMA_ARCSEC * ARCSEC if sigma_rad is None else sigma_rad
+            sig = np.full((n, 2), float(s))
+        return cls(
+            obs_az=np.asarray(session.theo_az, dtype=float),
+            obs_el=np.asarray(session.theo_el, dtype=float),
+            ref_az=np.asarray(session.ref_az, dtype=float),
+            ref_el=np.asarray(session.ref_el, dtype=float),
+            roll=np.asarray(session.roll, dtype=float),
+            pitch=np.asarray(session.pitch, dtype=float),
+            heading=np.asarray(session.heading, dtype=float),
+            sky_sigma=sig.astype(float),
+            active=np.ones(n),
+            t_s=np.asarray(session.t_s, dtype=float),
+            row=np.asarray(session.row),
+        )
+
+
+@dataclass
+class ParamLayout:
+    """How the estimated parameters of every sighting are built from GTSAM key values.
+
+    All keys hold 1-D ``Vector`` values (rad). For parameter j (``model.params`` order) of
+    sighting i: ``x[i, j] = sum_s weight[j][i, s] * value(keys[index[j][i, s]])``.
+    ``index[j]`` is an ``int`` (a constant parameter: that key for every sighting, weight 1) or an
+    (N, m) int array with ``weight[j]`` an (N, m) float array (e.g. m = 2 for linear
+    interpolation between two knot keys, m = 1 for the knot of the sighting's interval).
+    ``prior_keys[j]`` lists the key positions a user prior on parameter j is put on (for a random
+    walk: its first knot). ``labels`` name each key for reports.
+
+    To add a random-walk parameter: append its knot keys, set ``index[j]``/``weight[j]`` to the
+    knot positions and interpolation weights of every sighting, and add between-factors between
+    consecutive knots to the graph (``build_graph(..., extra_factors=...)``).
+    """
+
+    model: Model
+    keys: list[int]
+    labels: list[str]
+    index: list[int | np.ndarray]
+    weight: list[float | np.ndarray]
+    prior_keys: list[list[int]]
+
+    @classmethod
+    def constant(cls, model: Model) -> ParamLayout:
+        """Every parameter constant over the session: key ``p{j}`` for parameter j."""
+        k = model.k
+        return cls(
+            model=model,
+            keys=[param_key(j) for j in range(k)],
+            labels=list(model.params),
+            index=list(range(k)),
+            weight=[1.0] * k,
+            prior_keys=[[j] for j in range(k)],
+        )
+
+    @property
+    def is_constant(self) -> bool:
+        return all(isinstance(ix, int | np.integer) for ix in self.index)
+
+    def chunk_map(self, start: int, stop: int) -> ChunkMap:
+        """The keys sightings ``start:stop`` touch and their local parameter terms."""
+        used: list[int] = []
+        for ix in self.index:
+            if isinstance(ix, int | np.integer):
+                used.append(int(ix))
+            else:
+                used.extend(np.unique(ix[start:stop]).tolist())
+        local = sorted(set(used))
+        pos = {g: q for q, g in enumerate(local)}
+        terms: list[list[tuple[Any, Any]]] = []
+        for ix, w in zip(self.index, self.weight, strict=True):
+            if isinstance(ix, int | np.integer):
+                terms.append([(pos[int(ix)], float(w))])
+            else:
+                sub_ix = ix[start:stop]
+                sub_w = np.asarray(w)[start:stop]
+                lt = np.vectorize(pos.__getitem__, otypes=[int])(sub_ix)
+                terms.append([(lt[:, s], sub_w[:, s]) for s in range(sub_ix.shape[1])])
+        return ChunkMap(
+            start=start,
+            stop=stop,
+            positions=local,
+            keys=[self.keys[g] for g in local],
+            terms=terms,
+        )
+
+
+@dataclass
+class ChunkMap:
+    """Local view of a :class:`ParamLayout` for sightings ``start:stop``: ``keys`` (q local
+    keys), ``terms[j]`` = list of (local slot, weight), each an int/float or an (n,) array."""
+
+    start: int
+    stop: int
+    positions: list[int]
+    keys: list[int]
+    terms: list[list[tuple[Any, Any]]]
+
+    @property
+    def constant(self) -> bool:
+        return all(len(t) == 1 and isinstance(t[0][0], int) for t in self.terms)
+
+    def params(self, v: np.ndarray) -> np.ndarray:
+        """Parameter values (k,) (all constant) or (n, k) from the local key values v (q,)."""
+        if self.constant:
+            return np.array([v[t[0][0]] * t[0][1] for t in self.terms])
+        n = self.stop - self.start
+        x = np.zeros((n, len(self.terms)))
+        for j, tj in enumerate(self.terms):
+            for slot, w in tj:
+                x[:, j] += w * v[slot]
+        return x
+
+    def key_jacobian(self, J: np.ndarray) -> np.ndarray:
+        """d r / d (local key values) (n, 2, q) from d r / d params J (n, 2, k)."""
+        n = J.shape[0]
+        H = np.zeros((n, 2, len(self.keys)))
+        for j, tj in enumerate(self.terms):
+            for slot, w in tj:
+                if isinstance(slot, int):
+                    H[:, :, slot] += w * J[:, :, j]
+                else:
+                    np.add.at(H, (np.arange(n), slice(None), slot), (w[:, None] * J[:, :, j]))
+        return H
+
+
+def chunk_error(
+    data: SightingData,
+    model: Model,
+    fixed_rad: dict[str, float] | None,
+    cmap: ChunkMap,
+    robust: RobustState,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list[np.ndarray] | None,
+) -> np.ndarray:
+    """Error callback of a block of sightings (bind everything but ``this, values, H`` with
+    ``functools.partial``).
+
+    Returns the whitened sky residuals (2n,), robustly reweighted per sighting; fills ``H[q]``
+    (2n, 1) with the Jacobian w.r.t. each local key when asked.
+    """
+    a, b = cmap.start, cmap.stop
+    v = np.array([values.atVector(key)[0] for key in cmap.keys])
+    x = cmap.params(v)
+    want_j = H is not None
+    r, J = frames.residual_and_jacobian(
+        data.obs_az[a:b],
+        data.obs_el[a:b],
+        data.ref_az[a:b],
+        data.ref_el[a:b],
+        data.roll[a:b],
+        data.pitch[a:b],
+        data.heading[a:b],
+        x,
+        model,
+        fixed_rad,
+        jacobian=want_j,
+    )
+    sig = data.sky_sigma[a:b]
+    act = data.active[a:b]
+    e = r / sig  # whitened sky residual (n, 2)
+    if robust.kind != "none":
+        s = np.hypot(e[:, 0], e[:, 1])  # 2-D Mahalanobis norm of each sighting
+        w, rho = kernel_weight_loss(robust.kind, s / robust.scale, robust.k)
+        if want_j:
+            f = np.sqrt(w) * act  # linearization: sqrt(w) on both rows (IRLS)
+        else:  # cost: |e'|^2 = 2 scale^2 rho(s / scale)
+            f = np.where(s > 0, np.sqrt(2.0 * rho) * robust.scale / np.where(s > 0, s, 1.0), 1.0)
+            f = f * act
+    else:
+        f = act
+    e = e * f[:, None]
+    if want_j:
+        Jw = J / sig[:, :, None] * f[:, None, None]
+        Hk = cmap.key_jacobian(Jw).reshape(2 * (b - a), len(cmap.keys))
+        for q in range(len(cmap.keys)):
+            H[q] = np.ascontiguousarray(Hk[:, q : q + 1])
+    return e.reshape(-1)
+
+
+def make_chunk_factor(
+    data: SightingData,
+    model: Model,
+    layout: ParamLayout,
+    start: int,
+    stop: int,
+    robust: RobustState,
+    fixed_rad: dict[str, float] | None = None,
+) -> gtsam.CustomFactor:
+    """One CustomFactor over sightings ``start:stop`` (unit noise model: whitening and robust
+    weighting happen inside :func:`chunk_error`)."""
+    cmap = layout.chunk_map(start, stop)
+    noise = gtsam.noiseModel.Unit.Create(2 * (stop - start))
+    return gtsam.CustomFactor(
+        noise, cmap.keys, partial(chunk_error, data, model, fixed_rad, cmap, robust)
+    )
+
+
+@dataclass
+class Problem:
+    """A built graph and everything needed to solve and re-solve it.
+
+    ``graph`` holds only the sighting factors, user priors and ``extra_factors``; the gauge priors
+    live in ``gauge`` and are added by :func:`optimize`.
+    """
+
+    data: SightingData
+    model: Model
+    layout: ParamLayout
+    graph: gtsam.NonlinearFactorGraph
+    robust: RobustState
+    fixed_rad: dict[str, float] | None
+    priors_rad: dict[str, tuple[float, float]]
+    gauge: list[gtsam.NonlinearFactor] = field(default_factory=list)
+
+
+def build_graph(
+    data: SightingData,
+    model: Model,
+    layout: ParamLayout | None = None,
+    *,
+    priors_rad: dict[str, tuple[float, float]] | None = None,
+    chunk_size: int = 1000,
+    per_sighting: bool = False,
+    fixed_rad: dict[str, float] | None = None,
+    extra_factors: Sequence[gtsam.NonlinearFactor] = (),
+    robust: RobustState | None = None,
+) -> Problem:
+    """The factor graph of a session: chunked sighting factors (or one per sighting), a
+    ``PriorFactorVector`` per user prior ``{NAME: (value_rad, sigma_rad)}`` on the parameter's
+    ``prior_keys``, and any ``extra_factors`` (e.g. random-walk between-factors)."""
+    layout = layout or ParamLayout.constant(model)
+    robust = robust or RobustState()
+    graph = gtsam.NonlinearFactorGraph()
+    step = 1 if per_sighting else max(1, int(chunk_size))
+    for a in range(0, data.n, step):
+        graph.add(
+            make_chunk_factor(data, model, layout, a, min(a + step, data.n), robust, fixed_rad)
+        )
+    priors_rad = dict(priors_rad or {})
+    for name, (value, sigma) in priors_rad.items():
+        j = model.index(name)
+        for g in layout.prior_keys[j]:
+            graph.add(
+                gtsam.PriorFactorVector(
+                    layout.keys[g], np.array([value]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+                )
+            )
+    for f in extra_factors:
+        graph.add(f)
+    return Problem(data, model, layout, graph, robust, fixed_rad, priors_rad)
+
+
+# --------------------------------------------------------------------------------------------
+# Solving
+# --------------------------------------------------------------------------------------------
+def _values(keys: Sequence[int], v: np.ndarray) -> gtsam.Values:
+    vals = gtsam.Values()
+    for key, val in zip(keys, v, strict=True):
+        vals.insert(key, np.array([float(val)]))
+    return vals
+
+
+def _read(values: gtsam.Values, keys: Sequence[int]) -> np.ndarray:
+    return np.array([values.atVector(key)[0] for key in keys])
+
+
+def optimize(
+    problem: Problem,
+    v0: np.ndarray,
+    *,
+    max_iterations: int = 100,
+    relative_tol: float = 1e-12,
+    step_tol_rad: float = 1e-7 * ARCSEC,
+    progress: Callable[[str, int, int], None] | None = None,
+    stage: str = "solve",
+) -> tuple[np.ndarray, int, list[float]]:
+    """Levenberg-Marquardt from key values v0 (rad, ``layout.keys`` order), with checks.
+
+    Stops when an iteration lowers the error by less than ``relative_tol`` (relative) or moves
+    no key by more than ``step_tol_rad``. Raises EstimationError on a non-finite error or when
+    it has not converged after ``max_iterations``. An LM run that cannot lower the error at all
+    (0 iterations) is accepted only if a Gauss-Newton step from v0 is negligible (already at the
+    optimum). Returns (key values, iterations, error after each iteration, the first the start).
+    """
+    keys = problem.layout.keys
+    graph = gtsam.NonlinearFactorGraph(problem.graph)
+    for f in problem.gauge:
+        graph.add(f)
+    initial = _values(keys, v0)
+    e0 = graph.error(initial)
+    if not math.isfinite(e0):
+        raise EstimationError(
+            "the cost is not finite at the start values: a sighting has a non-finite residual "
+            "(a reading at the zenith or a NaN in the input); remove it"
+        )
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(0.0)
+    params.setAbsoluteErrorTol(0.0)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    errors = [e0]
+    v_prev = np.asarray(v0, dtype=float)
+    iterations = 0
+    converged = False
+    for it in range(max_iterations):
+        opt.iterate()
+        e = opt.error()
+        if not math.isfinite(e):
+            raise EstimationError(f"{stage}: the cost became non-finite in iteration {it + 1}")
+        v = _read(opt.values(), keys)
+        decrease = errors[-1] - e
+        if decrease <= 0.0:  # LM could not lower the error with any damping: at a minimum
+            converged = True
+            break
+        iterations += 1
+        errors.append(e)
+        step = np.max(np.abs(v - v_prev)) if v.size else 0.0
+        v_prev = v
+        if progress is not None:
+            progress(stage, iterations, max_iterations)
+        if decrease <= relative_tol * max(errors[-2], 1e-300) or step <= step_tol_rad:
+            converged = True
+            break
+    if not converged:
+        raise EstimationError(
+            f"{stage}: Levenberg-Marquardt did not converge in {max_iterations} iterations "
+            f"(error {errors[0]:.6g} -> {errors[-1]:.6g}); check the session for gross errors "
+            "or raise max_iterations"
+        )
+    if iterations == 0:
+        delta = graph.linearize(initial).optimize()
+        gn = max((abs(delta.at(key)[0]) for key in keys), default=0.0)
+        if gn > 1e-6 * ARCSEC:
+            raise EstimationError(
+                f"{stage}: Levenberg-Marquardt made no progress although a Gauss-Newton step of "
+                f"{gn / ARCSEC:.3g} arcsec remains; the problem is ill-posed at the start values"
+            )
+    return _read(opt.values(), keys), iterations, errors
+
+
+def sighting_residuals(problem: Problem, v: np.ndarray, chunk_size: int = 20000) -> np.ndarray:
+    """Unwhitened sky residuals (N, 2) rad at key values v (no robust weighting)."""
+    d = problem.data
+    out = np.empty((d.n, 2))
+    layout = problem.layout
+    for a in range(0, d.n, chunk_size):
+        b = min(a + chunk_size, d.n)
+        cm = layout.chunk_map(a, b)
+        x = cm.params(v[cm.positions])
+        out[a:b], _ = frames.residual_and_jacobian(
+            d.obs_az[a:b],
+            d.obs_el[a:b],
+            d.ref_az[a:b],
+            d.ref_el[a:b],
+            d.roll[a:b],
+            d.pitch[a:b],
+            d.heading[a:b],
+            x,
+            problem.model,
+            problem.fixed_rad,
+            jacobian=False,
+        )
+    return out
+
+
+def parameter_information(
+    data: SightingData,
+    model: Model,
+    x: np.ndarray,
+    fixed_rad: dict[str, float] | None = None,
+    weights: np.ndarray | None = None,
+    chunk_size: int = 20000,
+    cumulative: bool = False,
+) -> np.ndarray:
+    """Fisher information ``sum_i w_i J_i^T Sigma_i^-1 J_i`` (k, k) rad^-2 of the constant
+    parameters x (k,) at the session's geometry (``cumulative``: (N, k, k) running sums)."""
+    w = data.active if weights is None else weights * data.active
+    blocks = []
+    total = np.zeros((model.k, model.k))
+    for a in range(0, data.n, chunk_size):
+        b = min(a + chunk_size, data.n)
+        _, J = frames.residual_and_jacobian(
+            data.obs_az[a:b],
+            data.obs_el[a:b],
+            data.ref_az[a:b],
+            data.ref_el[a:b],
+            data.roll[a:b],
+            data.pitch[a:b],
+            data.heading[a:b],
+            x,
+            model,
+            fixed_rad,
+        )
+        Jw = J / data.sky_sigma[a:b, :, None] * np.sqrt(w[a:b])[:, None, None]
+        if cumulative:
+            blocks.append(total + np.cumsum(np.einsum("nri,nrj->nij", Jw, Jw), axis=0))
+            total = blocks[-1][-1].copy()
+        else:
+            total += information_from_jacobian(Jw)
+    return np.concatenate(blocks) if cumulative else total
+
+
+def _gauge_factors(
+    problem: Problem, ident: dict[str, Any], v: np.ndarray, info_scale: float
+) -> list[gtsam.NonlinearFactor]:
+    """Strong priors holding each exactly unobservable direction at its current value: on the
+    parameter with the largest loading of each null direction (a gauge choice; estimable
+    combinations do not depend on it)."""
+    out = []
+    pinned: set[int] = set()
+    sigma = 1e-3 / math.sqrt(max(info_scale, 1e-300))
+    for wd in ident["weak_directions"]:
+        if not wd["null"]:
+            continue
+        load = wd["loadings"]
+        order = sorted(load, key=lambda nm: -abs(load[nm]))
+        for nm in order:
+            j = problem.model.index(nm)
+            if j not in pinned:
+                pinned.add(j)
+                for g in problem.layout.prior_keys[j]:
+                    out.append(
+                        gtsam.PriorFactorVector(
+                            problem.layout.keys[g],
+                            np.array([v[g]]),
+                            gtsam.noiseModel.Isotropic.Sigma(1, sigma),
+                        )
+                    )
+                break
+    return out
+
+
+def _prior_information(model: Model, priors_rad: dict[str, tuple[float, float]]) -> np.ndarray:
+    P = np.zeros((model.k, model.k))
+    for name, (_, sigma) in priors_rad.items():
+        P[model.index(name), model.index(name)] += 1.0 / sigma**2
+    return P
+
+
+# --------------------------------------------------------------------------------------------
+# User-facing helpers
+# --------------------------------------------------------------------------------------------
+def parse_prior(text: str) -> tuple[str, float, float]:
+    """``"NAME=VALUE+-SIGMA"`` (arcsec) -> (name, value_arcsec, sigma_arcsec).
+
+    ``±`` is accepted for ``+-``. Raises InputError naming what is wrong.
+    """
+    s = text.strip().replace("±", "+-")
+    usage = "write it as NAME=VALUE+-SIGMA in arcsec, e.g. tilt_bow=12.5+-2"
+    if "=" not in s or "+-" not in s:
+        raise InputError(f"--prior {text!r}: not of the form NAME=VALUE+-SIGMA; {usage}")
+    name, rest = s.split("=", 1)
+    name = name.strip()
+    if name not in frames.ALL_PARAMS:
+        raise InputError(
+            f"--prior {text!r}: unknown parameter {name!r}; known: {' '.join(frames.ALL_PARAMS)}"
+        )
+    val_s, sig_s = rest.split("+-", 1)
+    try:
+        value, sigma = float(val_s), float(sig_s)
+    except ValueError:
+        raise InputError(f"--prior {text!r}: VALUE and SIGMA must be numbers; {usage}") from None
+    if not (math.isfinite(value) and math.isfinite(sigma)) or sigma <= 0.0:
+        raise InputError(f"--prior {text!r}: SIGMA must be a positive finite number; {usage}")
+    return name, value, sigma
+
+
+def _check_priors(model: Model, priors: dict[str, tuple[float, float]] | None) -> None:
+    for name, (value, sigma) in (priors or {}).items():
+        if name not in model.params:
+            raise InputError(
+                f"prior on {name!r}, which is not estimated (parameters: "
+                f"{' '.join(model.params)}); add it to --params or drop the prior"
+            )
+        if not (math.isfinite(value) and math.isfinite(sigma) and sigma > 0):
+            raise InputError(f"prior on {name!r}: value and sigma must be finite, sigma > 0")
+
+
+def _robust_scale(e: np.ndarray, active: np.ndarray) -> float:
+    """Robust per-component sigma of whitened residuals e (N, 2) from the median 2-D norm."""
+    s = np.hypot(e[:, 0], e[:, 1])[active > 0]
+    med = float(np.median(s)) if s.size else 1.0
+    return max(med / RAYLEIGH_MEDIAN, 1e-12)
+
+
+def _derived_tilt(model: Model, x: np.ndarray, cov: np.ndarray | None, det: np.ndarray) -> dict:
+    """I (arcsec) and A_c (deg) from (tilt_bow, tilt_stbd) with first-order propagated sigmas."""
+    if "tilt_bow" not in model.params or "tilt_stbd" not in model.params:
+        return {}
+    jb, js = model.index("tilt_bow"), model.index("tilt_stbd")
+    tb, ts = float(x[jb]), float(x[js])
+    i_rad, ac_rad = frames.tilt_polar(tb, ts)
+    out: dict[str, Any] = {"I_arcsec": i_rad / ARCSEC, "A_c_deg": math.degrees(ac_rad)}
+    out["I_sigma_arcsec"] = out["A_c_sigma_deg"] = None
+    if cov is not None and det[jb] and det[js] and i_rad > 0:
+        C = cov[np.ix_([jb, js], [jb, js])]
+        gI = np.array([tb, ts]) / i_rad  # dI/d(tb, ts)
+        gA = np.array([-ts, tb]) / i_rad**2  # dA_c/d(tb, ts)
+        out["I_sigma_arcsec"] = float(np.sqrt(gI @ C @ gI)) / ARCSEC
+        out["A_c_sigma_deg"] = math.degrees(float(np.sqrt(gA @ C @ gA)))
+    return out
+
+
+def _x0_vector(model: Model, x0: Any) -> np.ndarray:
+    if x0 is None:
+        return np.zeros(model.k)
+    if isinstance(x0, dict):
+        return frames.params_vector(model, x0)
+    x0 = np.asarray(x0, dtype=float)
+    if x0.shape != (model.k,):
+        raise InputError(f"x0 must have {model.k} entries (rad, model order), not {x0.shape}")
+    return x0
+
+
+# --------------------------------------------------------------------------------------------
+# The estimator
+# --------------------------------------------------------------------------------------------
+def solve(
+    session: Session,
+    model: Model,
+    *,
+    priors: dict[str, tuple[float, float]] | None = None,
+    robust: str = "huber",
+    robust_k: float | None = None,
+    sigma_arcsec: float | None = None,
+    chunk_size: int = 1000,
+    per_sighting: bool = False,
+    fixed: dict[str, float] | None = None,
+    x0: Any = None,
+    max_iterations: int = 100,
+    progress: Callable[[str, int, int], None] | None = None,
+    history_points: int = 0,
+    refit: bool = True,
+    undetermined_sigma_arcsec: float = 60.0,
+) -> Estimate:
+    """Calibrate: the joint batch estimate of ``model.params`` from a session (method
+    ``"factor_graph"``).
+
+    Parameters
+    ----------
+    session : the sightings (radians inside).
+    model : INS model and the estimated parameters.
+    priors : ``{NAME: (value_arcsec, sigma_arcsec)}`` (a dockside theodolite calibration, an INS
+        specification).
+    robust : ``huber`` (default), ``cauchy``, ``tukey`` or ``none``. Robust solves start with
+        Huber, re-estimating the noise scale (median of the 2-D sighting norms), then apply the
+        redescending kernel if asked; sightings beyond ``REJECT_K`` robust sigmas are rejected
+        and, with ``refit`` (default), the final estimate is least squares on the kept ones.
+    robust_k : kernel threshold in robust sigmas (default ``DEFAULT_ROBUST_K[robust]``).
+    sigma_arcsec : nominal per-component sky noise for whitening when the session has no sigmas
+        (the noise level is estimated anyway; this only sets the unit of ``s0``).
+    chunk_size, per_sighting : sightings per factor, or one factor per sighting.
+    fixed : ``{NAME: arcsec}`` values of parameters not estimated (others are zero).
+    x0 : start, (k,) rad in model order or ``{NAME: arcsec}``; zeros by default.
+    max_iterations : LM iteration limit per stage.
+    progress : ``progress(stage, done, total)`` called as the solve advances.
+    history_points : if > 0, also solve on about that many log-spaced prefixes of the session
+        (warm-started) for convergence plots: ``Estimate.history``.
+    undetermined_sigma_arcsec : a direction of parameter space whose sigma exceeds this is
+        reported as undetermined (exactly unobservable directions always are).
+
+    Returns an :class:`inscal_fg.results.Estimate`; see ``docs/factor_graph.md`` for every field.
+    Raises InputError (bad arguments) or EstimationError (no estimate could be formed).
+    """
+    t_start = time.perf_counter()
+    if robust not in ROBUST_KERNELS:
+        raise InputError(f"robust kernel {robust!r} unknown; use one of {'|'.join(ROBUST_KERNELS)}")
+    _check_priors(model, priors)
+    if session.n == 0:
+        raise EstimationError("the session has no sightings")
+    if 2 * session.n < model.k:
+        raise EstimationError(
+            f"{session.n} sightings give {2 * session.n} residuals for {model.k} parameters; "
+            "sight more stars or estimate fewer parameters"
+        )
+    fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
+    priors_rad = {k: (v * ARCSEC, s * ARCSEC) for k, (v, s) in (priors or {}).items()}
+    noise_given = session.sigma_az is not None and session.sigma_el is not None
+    sigma_nom = (sigma_arcsec if sigma_arcsec is not None else NOMINAL_SIGMA_ARCSEC) * ARCSEC
+    data = SightingData.from_session(session, sigma_nom)
+    if not np.all(np.isfinite(data.sky_sigma)) or np.any(data.sky_sigma <= 0):
+        bad = int(np.argmax(~(np.isfinite(data.sky_sigma) & (data.sky_sigma > 0)).all(1)))
+        raise InputError(
+            f"{session.path or 'session'}:{int(data.row[bad])}: sigma_az/sigma_el not positive "
+            "(or a sighting at the zenith); fix the sigma columns"
+        )
+    layout = ParamLayout.constant(model)
+    rstate = RobustState()
+    problem = build_graph(
+        data,
+        model,
+        layout,
+        priors_rad=priors_rad,
+        chunk_size=chunk_size,
+        per_sighting=per_sighting,
+        fixed_rad=fixed_rad,
+        robust=rstate,
+    )
+    x = _x0_vector(model, x0)
+    r0 = sighting_residuals(problem, x)
+    bad = ~np.all(np.isfinite(r0), axis=1)
+    if bad.any():
+        rows = ", ".join(str(int(r)) for r in data.row[bad][:10])
+        raise EstimationError(
+            f"non-finite residual at session rows {rows}: a reading at the zenith or NaN input; "
+            "remove those sightings"
+        )
+    rms_before = float(np.sqrt(np.mean(r0**2))) / ARCSEC
+    P = _prior_information(model, priors_rad)
+
+    # 1. identifiability before trusting anything: exact null directions get gauge priors
+    F0 = parameter_information(data, model, x, fixed_rad)
+    ident0 = analyze(F0 + P, model.params, undetermined_sigma_arcsec=math.inf)
+    problem.gauge = _gauge_factors(problem, ident0, x, float(np.max(np.diag(F0 + P))))
+
+    iterations = 0
+    errors: list[float] = []
+    stages: list[dict[str, Any]] = []
+
+    def run(stage: str, x_start: np.ndarray) -> np.ndarray:
+        nonlocal iterations
+        v, it, errs = optimize(
+            problem, x_start, max_iterations=max_iterations, progress=progress, stage=stage
+        )
+        iterations += it
+        errors.extend(errs)
+        stages.append({"stage": stage, "iterations": it, "error_start": errs[0], "error": errs[-1]})
+        return v
+
+    # 2. robust stages: Huber with the scale re-estimated, then the redescending kernel
+    weights = np.ones(data.n)
+    if robust != "none":
+        rstate.kind, rstate.k = "huber", DEFAULT_ROBUST_K["huber"]
+        if robust == "huber" and robust_k is not None:
+            rstate.k = float(robust_k)
+        rstate.scale = _robust_scale(r0 / data.sky_sigma, data.active)
+        for _pass in range(6):
+            x = run(f"huber (scale {rstate.scale:.3g})", x)
+            e = sighting_residuals(problem, x) / data.sky_sigma
+            new_scale = _robust_scale(e, data.active)
+            change = abs(new_scale - rstate.scale) / rstate.scale
+            rstate.scale = new_scale
+            if change < 0.01:
+                break
+        if robust in ("cauchy", "tukey"):
+            rstate.kind = robust
+            rstate.k = float(robust_k) if robust_k is not None else DEFAULT_ROBUST_K[robust]
+            x = run(robust, x)
+        e = sighting_residuals(problem, x) / data.sky_sigma
+        rstate.scale = _robust_scale(e, data.active)
+        s = np.hypot(e[:, 0], e[:, 1])
+        weights = kernel_weight_loss(rstate.kind, s / rstate.scale, rstate.k)[0]
+        rejected = s > REJECT_K * rstate.scale
+        if refit:
+            data.active = (~rejected).astype(float)
+            rstate.kind = "none"
+            x = run("least-squares refit", x)
+    else:
+        rejected = np.zeros(data.n, dtype=bool)
+        x = run("least squares", x)
+    kept = (data.active > 0) & ~rejected
+    n_kept = int(kept.sum())
+    if 2 * n_kept <= model.k:
+        raise EstimationError(
+            f"only {n_kept} sightings survive outlier rejection for {model.k} parameters"
+        )
+
+    # 3. the noise level: a-posteriori variance factor over the 2N sky residuals
+    r = sighting_residuals(problem, x)
+    # effective weight of each sighting in the final fit (kernel weights without refit)
+    eff_w = weights * data.active if (robust != "none" and not refit) else data.active.copy()
+    e = r / data.sky_sigma
+    Fw = parameter_information(data, model, x, fixed_rad, weights=eff_w)
+    ident_tmp = analyze(Fw + P, model.params, undetermined_sigma_arcsec=math.inf)
+    rank = model.k - sum(1 for wd in ident_tmp["weak_directions"] if wd["null"])
+    dof = 2 * n_kept - rank
+    s0 = math.sqrt(float(np.sum(eff_w[:, None] * e**2)) / max(dof, 1))
+    if not noise_given:
+        # re-whiten with the estimated sigma: the covariance is then s0^2-scaled while priors
+        # keep their stated sigma (with priors the estimate itself may move slightly)
+        data.sky_sigma = data.sky_sigma * s0
+        if priors_rad:
+            x = run("re-solve with estimated noise", x)
+            r = sighting_residuals(problem, x)
+        e = r / data.sky_sigma
+
+    # 4. covariance: joint marginal of the parameter keys
+    graph = gtsam.NonlinearFactorGraph(problem.graph)
+    for f in problem.gauge:
+        graph.add(f)
+    values = _values(layout.keys, x)
+    try:
+        marg = gtsam.Marginals(graph, values)
+        cov = marg.jointMarginalCovariance(gtsam.KeyVector(layout.keys)).fullMatrix()
+    except RuntimeError as err:  # an indeterminant system that the pre-check did not catch
+        raise EstimationError(f"covariance could not be formed: {err}") from None
+    cov = 0.5 * (cov + cov.T)
+
+    # 5. identifiability of the answer (information at the solution, final noise level)
+    F = parameter_information(data, model, x, fixed_rad, weights=eff_w)
+    ident = analyze(
+        F + P,
+        model.params,
+        x=x,
+        cov=cov,
+        undetermined_sigma_arcsec=undetermined_sigma_arcsec,
+        ins_model=model.ins_model,
+    )
+    determined = np.array([nm not in ident["undetermined"] for nm in model.params])
+
+    sky_rms = math.sqrt(float(np.sum(r[kept] ** 2)) / n_kept) / ARCSEC
+    rms = math.sqrt(float(np.mean(r[kept] ** 2))) / ARCSEC
+    rej_idx = np.flatnonzero(rejected)
+    info: dict[str, Any] = {
+        "rms_before_arcsec": rms_before,
+        "errors": errors,
+        "stages": stages,
+        "n_sightings": data.n,
+        "n_used": n_kept,
+        "dof": dof,
+        "noise": "session sigmas" if noise_given else "estimated from the residuals",
+        "sigma_sky_arcsec": None if noise_given else s0 * sigma_nom / ARCSEC,
+        "robust": {
+            "kernel": robust,
+            "k": rstate.k if robust != "none" else None,
+            "scale": rstate.scale if robust != "none" else None,
+            "reject_k": REJECT_K if robust != "none" else None,
+            "refit": bool(refit and robust != "none"),
+        },
+        "rejected": [
+            {
+                "row": int(data.row[i]),
+                "daz_arcsec": float(r[i, 0] / ARCSEC),
+                "del_arcsec": float(r[i, 1] / ARCSEC),
+                "weight": float(weights[i]),
+            }
+            for i in rej_idx
+        ],
+        "priors": {k: {"value": v, "sigma": s} for k, (v, s) in (priors or {}).items()},
+        "chunk_size": 1 if per_sighting else chunk_size,
+    }
+    info.update(_derived_tilt(model, x, cov, determined))
+    est = Estimate(
+        method="factor_graph",
+        model=model,
+        x=x,
+        cov=cov,
+        determined=determined,
+        iterations=iterations,
+        rms_arcsec=rms,
+        s0=s0,
+        sky_rms_arcsec=sky_rms,
+        rejected_rows=[int(rw) for rw in data.row[rej_idx]],
+        weights=weights,
+        identifiability=ident,
+        info=info,
+    )
+    if history_points > 0:
+        est.history = _history(problem, x, history_points, P, undetermined_sigma_arcsec, progress)
+    est.time_s = time.perf_counter() - t_start
+    return est
+
+
+def _history(
+    problem: Problem,
+    x_final: np.ndarray,
+    n_points: int,
+    P: np.ndarray,
+    undetermined_sigma_arcsec: float,
+    progress: Callable[[str, int, int], None] | None,
+) -> dict[str, Any]:
+    """Batch solutions on growing prefixes (time order, kept sightings), warm-started.
+
+    Sigmas come from the information of the prefix at the final solution with the session's
+    final noise level; undetermined parameters of a prefix get NaN sigma."""
+    data, model = problem.data, problem.model
+    order = np.argsort(data.t_s, kind="stable")
+    order = order[data.active[order] > 0]
+    n_all = order.size
+    n_min = min(n_all, max(model.k, 3))
+    ns = np.unique(np.round(np.geomspace(n_min, n_all, n_points)).astype(int))
+    sub = SightingData(
+        *(getattr(data, f)[order] for f in ("obs_az", "obs_el", "ref_az", "ref_el")),
+        *(getattr(data, f)[order] for f in ("roll", "pitch", "heading")),
+        sky_sigma=data.sky_sigma[order],
+        active=np.ones(n_all),
+        t_s=data.t_s[order],
+        row=data.row[order],
+    )
+    Fcum = parameter_information(sub, model, x_final, problem.fixed_rad, cumulative=True)
+    xs, sigmas = [], []
+    x = np.zeros(model.k)
+    for m, n in enumerate(ns):
+        prefix = SightingData(
+            *(getattr(sub, f)[:n] for f in ("obs_az", "obs_el", "ref_az", "ref_el")),
+            *(getattr(sub, f)[:n] for f in ("roll", "pitch", "heading")),
+            sky_sigma=sub.sky_sigma[:n],
+            active=np.ones(n),
+            t_s=sub.t_s[:n],
+            row=sub.row[:n],
+        )
+        p = build_graph(prefix, model, priors_rad=problem.priors_rad, fixed_rad=problem.fixed_rad)
+        Fn = Fcum[n - 1] + P
+        ident = analyze(Fn, model.params, undetermined_sigma_arcsec=undetermined_sigma_arcsec)
+        p.gauge = _gauge_factors(p, ident, x, float(np.max(np.diag(Fn))))
+        try:
+            x, _, _ = optimize(p, x, stage=f"history n={n}")
+            cov = np.linalg.pinv(Fn)
+            sig = np.sqrt(np.clip(np.diag(cov), 0, None))
+            sig[[model.index(nm) for nm in ident["undetermined"]]] = np.nan
+        except EstimationError:
+            sig = np.full(model.k, np.nan)
+        xs.append(x.copy())
+        sigmas.append(sig)
+        if progress is not None:
+            progress("history", m + 1, len(ns))
+    return {"n": ns, "x": np.array(xs), "sigma": np.array(sigmas)}

@@ -1,0 +1,274 @@
+"""What a session can and cannot tell: the information matrix examined before the answer is
+trusted.
+
+The Fisher information of the constant parameters is ``F = sum_i J_i^T Sigma_i^-1 J_i`` (+ the
+priors' ``1/sigma^2`` on the diagonal), ``J_i`` the (2, k) Jacobian of sighting i's sky residual
+(:func:`inscal_fg.frames.residual_and_jacobian`) at the estimate (or, for planning, at the
+assumed truth). It needs no readings, only geometry and noise: the Cramer-Rao bound is
+``sqrt(diag(F^-1))``.
+
+Method (:func:`analyze`): columns are normalized first, ``Fn = D F D`` with
+``D = diag(1/sqrt(F_jj))``, so the eigen-decomposition measures collinearity independently of
+units and of the number of sightings. An eigenvector ``v`` of ``Fn`` with eigenvalue ``lam`` is
+the physical direction ``n = D v`` of parameter space; moving the parameters by ``t n`` changes
+the fit by ``lam t^2`` (normalized units), so the 1-sigma extent of that direction, measured on
+its largest loading, is ``max|D v| / sqrt(lam)``. A direction is
+
+* **null** (exactly unobservable) when ``lam / lam_max < null_rcond``,
+* **undetermined** when null or its 1-sigma extent exceeds ``undetermined_sigma_arcsec``,
+* **weak** when ``lam / lam_max < weak_rcond`` (reported, still determined).
+
+Parameters loading an undetermined direction are *undetermined*: no confident number is given
+for them; instead the combinations orthogonal to the undetermined directions (the estimable
+functions ``c^T x`` with ``c`` orthogonal to every undetermined ``n``) are given in reduced row
+echelon form, coefficients near simple ratios rounded for display, value and sigma from the
+covariance (any generalized inverse gives the same ``c^T F^- c`` for an estimable ``c``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from .frames import ARCSEC
+
+NULL_RCOND: float = 1e-9
+WEAK_RCOND: float = 1e-3
+LOADING_TOL: float = 1e-3
+STRONG_CORRELATION: float = 0.95
+
+
+def information_from_jacobian(Jw: np.ndarray) -> np.ndarray:
+    """``sum_i Jw_i^T Jw_i`` (k, k) of whitened Jacobians Jw (N, 2, k)."""
+    Jw = np.asarray(Jw, dtype=float)
+    A = Jw.reshape(-1, Jw.shape[-1])
+    return A.T @ A
+
+
+def _round_ratio(c: float) -> float:
+    """c rounded to the nearest multiple of 1/2 when within 2 % of it (for display)."""
+    r = round(2.0 * c) / 2.0
+    return r if abs(c - r) <= 0.02 * max(1.0, abs(r)) else c
+
+
+def _expression(coef: dict[str, float]) -> str:
+    parts = []
+    for name, c in coef.items():
+        c = _round_ratio(c)
+        if abs(c) < LOADING_TOL:
+            continue
+        mag = abs(c)
+        term = name if mag == 1.0 else f"{mag:.3g} {name}"
+        sign = "-" if c < 0 else "+"
+        parts.append((sign, term))
+    if not parts:
+        return "0"
+    text = ("-" if parts[0][0] == "-" else "") + parts[0][1]
+    for sign, term in parts[1:]:
+        text += f" {sign} {term}"
+    return text
+
+
+def _rref(M: np.ndarray, tol: float = 1e-10) -> np.ndarray:
+    """Reduced row echelon form of M (r, m); pivots chosen left to right (model order first)."""
+    A = np.array(M, dtype=float)
+    r, m = A.shape
+    row = 0
+    for col in range(m):
+        if row >= r:
+            break
+        sub = np.abs(A[row:, col])
+        if sub.max() < tol * max(1.0, np.abs(A).max()):
+            continue
+        p = row + int(np.argmax(sub))
+        A[[row, p]] = A[[p, row]]
+        A[row] /= A[row, col]
+        for i in range(r):
+            if i != row:
+                A[i] -= A[i, col] * A[row]
+        row += 1
+    A[np.abs(A) < tol] = 0.0
+    return A[:row]
+
+
+def _advice(group: set[str], ins_model: str | None) -> str:
+    tips = []
+    if ins_model == "euler" and {"droll", "tilt_stbd"} <= group:
+        tips.append(
+            "a roll offset and a starboard tilt of the theodolite are the same rotation whatever "
+            "the ship does: only a prior separates them (e.g. a dockside levelling of the "
+            "theodolite, --prior tilt_stbd=VALUE+-SIGMA)"
+        )
+    if group & {"eps_n", "eps_e"} and group & {"tilt_bow", "tilt_stbd"}:
+        tips.append("sight stars on other headings (a turn separates INS level errors from tilt)")
+    if group & {"dpitch", "dheading", "eps_d"} and group & {"tilt_bow", "g"}:
+        tips.append("more roll/pitch motion separates them")
+    if group & {"c", "b", "g", "h", "tf", "tx"} and not tips:
+        tips.append("sight stars over a wider elevation range")
+    if not (ins_model == "euler" and {"droll", "tilt_stbd"} == group):
+        tips.append("or add a prior (--prior NAME=VALUE+-SIGMA)")
+    return "; ".join(tips)
+
+
+def _names_list(names: list[str]) -> str:
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+
+
+def analyze(
+    information: np.ndarray,
+    names: tuple[str, ...] | list[str],
+    *,
+    x: np.ndarray | None = None,
+    cov: np.ndarray | None = None,
+    undetermined_sigma_arcsec: float = 60.0,
+    null_rcond: float = NULL_RCOND,
+    weak_rcond: float = WEAK_RCOND,
+    ins_model: str | None = None,
+) -> dict[str, Any]:
+    """Examine an information matrix (k, k) rad^-2 of parameters ``names``.
+
+    ``x`` (k,) rad and ``cov`` (k, k) rad^2 (the estimate and its covariance, possibly gauge
+    fixed) give values and sigmas to the determined combinations; without them (planning) the
+    sigmas come from the pseudo-inverse of the information and no values are given.
+
+    Returns a JSON-serialisable dict: ``params``, ``condition_number`` (of the normalized
+    information; None if singular), ``eigenvalues_normalized``, ``weak_directions`` (each:
+    ``loadings`` {name: loading, largest = 1}, ``eigenvalue_normalized``, ``sigma_arcsec`` (1-sigma
+    extent along it, None if unbounded), ``null``, ``undetermined``), ``undetermined`` (names),
+    ``determined_combinations`` (each: ``expression``, ``coefficients``, ``value_arcsec``,
+    ``sigma_arcsec``), ``correlation`` (k x k, None where undetermined), ``notes`` (plain words).
+    """
+    names = list(names)
+    k = len(names)
+    F = 0.5 * (np.asarray(information, dtype=float) + np.asarray(information, dtype=float).T)
+    d = np.sqrt(np.clip(np.diag(F), 0.0, None))
+    dmax = d.max() if k else 0.0
+    has_info = d > 1e-12 * max(dmax, 1e-300)
+    scale = np.where(has_info, 1.0 / np.where(has_info, d, 1.0), 1.0)
+    Fn = scale[:, None] * F * scale[None, :]
+    Fn[~has_info, :] = 0.0
+    Fn[:, ~has_info] = 0.0
+    lam, V = np.linalg.eigh(Fn)
+    lam_max = max(float(lam.max()) if k else 0.0, 1e-300)
+    cond = float(lam_max / lam.min()) if k and lam.min() > 0 else None
+    if cond is not None and not math.isfinite(cond):
+        cond = None
+    undet_rad = undetermined_sigma_arcsec * ARCSEC
+
+    weak: list[dict[str, Any]] = []
+    undetermined: set[str] = set()
+    undet_dirs: list[np.ndarray] = []
+    for i in range(k):
+        rel = float(lam[i] / lam_max)
+        n_phys = scale * V[:, i]
+        amp = float(np.max(np.abs(n_phys)))
+        loads = n_phys / amp
+        loads = loads * np.sign(loads[int(np.argmax(np.abs(loads)))])
+        null = rel < null_rcond
+        sig_dir = amp / math.sqrt(lam[i]) if lam[i] > 0 and not null else math.inf
+        is_undet = null or sig_dir > undet_rad
+        if not (is_undet or rel < weak_rcond):
+            continue
+        sig_loads = {names[j]: float(loads[j]) for j in range(k) if abs(loads[j]) > LOADING_TOL}
+        weak.append(
+            {
+                "loadings": sig_loads,
+                "eigenvalue_normalized": rel,
+                "sigma_arcsec": None if not math.isfinite(sig_dir) else sig_dir / ARCSEC,
+                "null": bool(null),
+                "undetermined": bool(is_undet),
+            }
+        )
+        if is_undet:
+            undet_dirs.append(loads)
+            for j in range(k):
+                if abs(loads[j]) > LOADING_TOL and (null or abs(loads[j]) * sig_dir > undet_rad):
+                    undetermined.add(names[j])
+
+    # covariance for combinations and correlations
+    C = np.asarray(cov, dtype=float) if cov is not None else np.linalg.pinv(F, rcond=1e-14)
+
+    # groups of undetermined parameters tied by shared directions
+    groups: list[set[str]] = []
+    for loads in undet_dirs:
+        members = {names[j] for j in range(k) if abs(loads[j]) > LOADING_TOL} & undetermined
+        merged = [g for g in groups if g & members]
+        for g in merged:
+            groups.remove(g)
+            members |= g
+        if members:
+            groups.append(members)
+
+    combos: list[dict[str, Any]] = []
+    notes: list[str] = []
+    for group in groups:
+        idx = [j for j in range(k) if names[j] in group]
+        gnames = [names[j] for j in idx]
+        N = np.array([dv[idx] for dv in undet_dirs if np.any(np.abs(dv[idx]) > LOADING_TOL)])
+        _, sv, Vt = np.linalg.svd(N, full_matrices=True)
+        rank = int(np.sum(sv > 1e-8 * max(sv.max(), 1e-300)))
+        comp = Vt[rank:]
+        advice = _advice(group, ins_model)
+        if comp.shape[0] == 0:
+            notes.append(f"{_names_list(gnames)}: not determined at all by this session; {advice}")
+            continue
+        texts = []
+        for row in _rref(comp):
+            coef = {gnames[t]: float(row[t]) for t in range(len(idx)) if abs(row[t]) > 1e-10}
+            c_full = np.zeros(k)
+            c_full[idx] = row
+            sig = float(np.sqrt(max(c_full @ C @ c_full, 0.0))) / ARCSEC
+            val = float(c_full @ x) / ARCSEC if x is not None else None
+            expr = _expression(coef)
+            combos.append(
+                {"expression": expr, "coefficients": coef, "value_arcsec": val, "sigma_arcsec": sig}
+            )
+            texts.append(
+                f"{expr} = {val:.1f} +- {sig:.1f} arcsec"
+                if val is not None
+                else f"{expr} (+- {sig:.2g} arcsec)"
+            )
+        if len(texts) > 1:
+            what = "only these combinations are determined: " + "; ".join(texts)
+        else:
+            what = f"only {texts[0]} is determined"
+        notes.append(f"{_names_list(gnames)} cannot be separated by this session; {what}; {advice}")
+    for wd in weak:
+        if not wd["undetermined"]:
+            loads = ", ".join(
+                f"{nm} {v:+.2f}" for nm, v in wd["loadings"].items() if abs(v) >= 0.05
+            )
+            notes.append(
+                f"weakly determined direction ({loads}): 1-sigma extent "
+                f"{wd['sigma_arcsec']:.3g} arcsec"
+            )
+
+    s = np.sqrt(np.clip(np.diag(C), 0.0, None))
+    corr: list[list[float | None]] = []
+    for a in range(k):
+        row_c: list[float | None] = []
+        for b in range(k):
+            ok = names[a] not in undetermined and names[b] not in undetermined
+            ok = ok and s[a] > 0 and s[b] > 0
+            row_c.append(float(C[a, b] / (s[a] * s[b])) if ok else None)
+        corr.append(row_c)
+    for a in range(k):
+        for b in range(a + 1, k):
+            rho = corr[a][b]
+            if rho is not None and abs(rho) >= STRONG_CORRELATION:
+                notes.append(
+                    f"{names[a]} and {names[b]} are strongly correlated (rho = {rho:+.3f})"
+                )
+
+    return {
+        "params": names,
+        "condition_number": cond,
+        "eigenvalues_normalized": [float(v / lam_max) for v in lam],
+        "weak_directions": weak,
+        "undetermined": [nm for nm in names if nm in undetermined],
+        "determined_combinations": combos,
+        "correlation": corr,
+        "notes": notes,
+    }
