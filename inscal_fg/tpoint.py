@@ -1,0 +1,465 @@
+"""TPOINT INDAT pointing files (alt-az mounts): read them as a session, write them back.
+
+An INDAT file, as TPOINT (P. T. Wallace) reads it with its ``INDAT`` command::
+
+    ! comment lines start with '!' (also '#' here)
+    MMT Pointing Data from 08/21/2021          <- caption: the first non-comment line
+    : ALTAZ                                    <- option lines start with ':' (ALTAZ, NODA, ...)
+    +31 41 19.6 2021 8 21 13.0 741 2608.0 0.75 <- run parameters: latitude d m s, then
+                                                  optionally date y m d, temperature C,
+                                                  pressure hPa, height m, humidity 0-1,
+                                                  wavelength um, lapse rate K/m
+    192.3860283 77.3468410 -167.2778909 77.3475476   <- one line per star: observed az, el,
+    ...                                                 then raw (encoder) az, el; decimal
+    ; 193.38 77.28 -166.27 77.28               <- masked observation (skipped)
+    END                                        <- optional
+
+The angles of a data line are four decimal numbers or four ``deg min sec`` triplets (12
+numbers); two or three more numbers after them are taken as the sidereal time ``h m [s]``.
+
+A pointing run is a **static mount**: the session has INS attitude zero (roll = pitch =
+heading = 0, so the deck frame is the local level frame), the reference direction is the
+observed az/el and the theodolite reading is the raw az/el. Azimuths are converted to the
+project's North = 0, East = 90 convention: ``azimuth_zero="south"`` reads files whose azimuth
+is S = 0, E = 90 (as MMT's files say of themselves) as ``A = 180 deg - A_file``, which flips
+the signs of the azimuth-odd terms (IA, CA, NPAE, AN in TPOINT's names).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .errors import InputError, located
+from .session import Session
+
+AZIMUTH_ZEROS = ("north", "south")
+_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+_SOUTH_HINT = re.compile(r"south\s*=\s*0", re.IGNORECASE)
+SIDEREAL_PER_SI = 1.002737909350795
+"""Sidereal seconds per SI second (IERS Conventions ratio of UT1 to sidereal rate)."""
+
+
+@dataclass
+class IndatHeader:
+    """The caption, options and run parameters of an INDAT file (None where absent)."""
+
+    caption: str
+    options: list[str] = field(default_factory=list)
+    lat_deg: float | None = None
+    date: tuple[int, int, int] | None = None
+    temp_c: float | None = None
+    pressure_hpa: float | None = None
+    height_m: float | None = None
+    rel_humidity: float | None = None
+    wavelength_um: float | None = None
+    lapse_rate_kpm: float | None = None
+
+
+def _is_number(tok: str) -> bool:
+    return bool(_NUMBER.match(tok))
+
+
+def _dms(tokens: list[str], where: tuple[str, int], what: str) -> float:
+    """``d m s`` tokens to degrees; the sign is the degrees token's (``-0 30 0`` works)."""
+    d, m, s = (float(t) for t in tokens)
+    if not (0.0 <= m < 60.0 and 0.0 <= s < 60.0) or tokens[1].startswith(("-", "+")):
+        raise InputError(
+            located(
+                where[0],
+                where[1],
+                None,
+                f"{what} '{' '.join(tokens)}' is not 'deg min sec' (minutes and seconds must "
+                "be 0-59.99...)",
+                "write each angle as decimal degrees or as deg min sec",
+            )
+        )
+    sign = -1.0 if tokens[0].lstrip().startswith("-") else 1.0
+    return sign * (abs(d) + m / 60.0 + s / 3600.0)
+
+
+def _clean(line: str) -> str:
+    return line.strip().replace("\t", " ")
+
+
+def _is_comment(text: str) -> bool:
+    return not text or text.startswith(("!", "#"))
+
+
+def _parse_site(text: str, where: tuple[str, int]) -> IndatHeader:
+    toks = text.split()
+    nums = []
+    for t in toks:
+        if not _is_number(t):
+            break
+        nums.append(t)
+    if len(nums) < 3:
+        raise InputError(
+            located(
+                *where,
+                None,
+                f"run-parameters line '{text}' does not start with the latitude as 'deg min sec'",
+                "put the site line (e.g. '+31 41 19.6 2021 8 21 13.0 741 2608 0.75') after the "
+                "caption and option lines",
+            )
+        )
+    h = IndatHeader(caption="")
+    h.lat_deg = _dms(nums[:3], where, "latitude")
+    if abs(h.lat_deg) > 90.0:
+        raise InputError(located(*where, None, f"latitude {h.lat_deg} deg", "give |lat| <= 90"))
+    rest = [float(t) for t in nums[3:]]
+    if len(rest) >= 3:
+        y, mo, d = rest[:3]
+        if not (y == int(y) and 1 <= mo <= 12 and 1 <= d <= 31):
+            raise InputError(
+                located(
+                    *where,
+                    None,
+                    f"date '{y:g} {mo:g} {d:g}' is not 'year month day'",
+                    "give the date as year month day after the latitude",
+                )
+            )
+        h.date = (int(y), int(mo), int(d))
+        rest = rest[3:]
+    names = ("temp_c", "pressure_hpa", "height_m", "rel_humidity", "wavelength_um")
+    for name, v in zip(names + ("lapse_rate_kpm",), rest, strict=False):
+        setattr(h, name, v)
+    if h.pressure_hpa is not None and h.pressure_hpa < 0:
+        raise InputError(located(*where, None, "negative pressure", "give hPa (mbar) >= 0"))
+    if h.rel_humidity is not None and not 0.0 <= h.rel_humidity <= 1.0:
+        raise InputError(
+            located(
+                *where,
+                None,
+                f"relative humidity {h.rel_humidity:g} is not in 0-1",
+                "give the humidity as a fraction 0-1",
+            )
+        )
+    return h
+
+
+def _parse_data(text: str, where: tuple[str, int]) -> tuple[list[float], float | None, str]:
+    """Observed az, el, raw az, el (deg, file convention), sidereal time (h) or None, and the
+    rest of the line."""
+    toks = text.split()
+    nums = []
+    for t in toks:
+        if not _is_number(t):
+            break
+        nums.append(t)
+    n = len(nums)
+    if 12 <= n <= 15:
+        angles = [_dms(nums[3 * i : 3 * i + 3], where, "angle") for i in range(4)]
+        extra = nums[12:]
+    elif 4 <= n <= 7:
+        angles = [float(t) for t in nums[:4]]
+        extra = nums[4:]
+    else:
+        raise InputError(
+            located(
+                *where,
+                None,
+                f"observation line has {n} leading numbers ('{text[:60]}')",
+                "give observed az, el, raw az, el as 4 decimal degrees or 4 'deg min sec' "
+                "triplets (12 numbers), optionally followed by the sidereal time 'h m [s]'; "
+                "mask a line with ';'",
+            )
+        )
+    lst = None
+    if len(extra) in (2, 3):
+        hms = [float(t) for t in extra] + [0.0] * (3 - len(extra))
+        if 0 <= hms[0] < 24 and 0 <= hms[1] < 60 and 0 <= hms[2] < 60:
+            lst = hms[0] + hms[1] / 60.0 + hms[2] / 3600.0
+    tail = extra if lst is None else []
+    rest = " ".join(tail + toks[len(nums) :])
+    for label, el in (("observed elevation", angles[1]), ("raw elevation", angles[3])):
+        if not -90.0 <= el <= 90.0:
+            raise InputError(
+                located(
+                    *where,
+                    None,
+                    f"{label} {el:g} deg is outside -90..90",
+                    "check the column order: observed az, el, raw az, el",
+                )
+            )
+    for label, az in (("observed azimuth", angles[0]), ("raw azimuth", angles[2])):
+        if not -720.0 <= az <= 720.0:
+            raise InputError(
+                located(
+                    *where,
+                    None,
+                    f"{label} {az:g} deg is not an azimuth",
+                    "give azimuths in degrees",
+                )
+            )
+    return angles, lst, rest
+
+
+def _convert_az(az_deg: np.ndarray, azimuth_zero: str) -> np.ndarray:
+    """File azimuth (deg) to the project's north-based azimuth (rad, [0, 2 pi))."""
+    a = 180.0 - az_deg if azimuth_zero == "south" else az_deg
+    return np.radians(np.mod(a, 360.0))
+
+
+def read_indat_header(path: str | Path) -> IndatHeader:
+    """Only the caption, options and run parameters of an INDAT file."""
+    return _read(path, "north")[1]
+
+
+def read_indat(path: str | Path, azimuth_zero: str = "north") -> Session:
+    """Read a TPOINT INDAT alt-az file as a static-mount session (see the module docstring).
+
+    ``azimuth_zero``: ``"north"`` (N = 0, E = 90, TPOINT's own convention) or ``"south"``
+    (S = 0, E = 90: A = 180 deg - A_file). ``row`` is the file line of each observation,
+    ``t_s`` the sidereal time of the lines turned into SI seconds since the first (when every
+    line has one) or else the observation index. The run parameters go into ``extra`` as
+    ``lat_deg temp_c pressure_hpa height_m rel_humidity`` (and ``indat_date``) columns, the
+    sidereal time as ``lst_h`` and any further text of a line as ``indat_rest``. Malformed
+    lines raise :class:`~inscal_fg.errors.InputError` ``FILE:LINE: what is wrong; what to do``.
+    """
+    return _read(path, azimuth_zero)[0]
+
+
+def _read(path: str | Path, azimuth_zero: str) -> tuple[Session, IndatHeader]:
+    if azimuth_zero not in AZIMUTH_ZEROS:
+        raise ValueError(f"azimuth_zero must be 'north' or 'south', not {azimuth_zero!r}")
+    name = str(path)
+    try:
+        lines = Path(path).read_text(errors="replace").splitlines()
+    except OSError as e:
+        raise InputError(
+            located(name, None, None, f"cannot read: {e.strerror}", "check the path")
+        ) from e
+    header: IndatHeader | None = None
+    caption = None
+    options: list[str] = []
+    rows, obs, lsts, rests, masked = [], [], [], [], []
+    south_hint = False
+    ended = False
+    for i, raw in enumerate(lines, start=1):
+        text = _clean(raw)
+        where = (name, i)
+        if _is_comment(text):
+            south_hint |= bool(_SOUTH_HINT.search(text))
+            continue
+        if ended:
+            raise InputError(located(*where, None, "text after END", "delete it or END"))
+        if caption is None:
+            if text.startswith(":"):
+                raise InputError(
+                    located(
+                        *where,
+                        None,
+                        "option line before the caption",
+                        "INDAT starts with a caption line (any title), then ': ALTAZ'",
+                    )
+                )
+            caption = text
+            continue
+        if header is None and text.startswith(":"):
+            options.extend(w.upper() for w in text[1:].split())
+            continue
+        if header is None:
+            if "EQUAT" in options or "ALTAZ" not in options:
+                what = (
+                    "equatorial pointing data (': EQUAT')"
+                    if "EQUAT" in options
+                    else "no ': ALTAZ' option line"
+                )
+                raise InputError(
+                    located(
+                        *where,
+                        None,
+                        f"{what}: only alt-az files are read",
+                        "give an alt-az run with a ': ALTAZ' line after the caption",
+                    )
+                )
+            header = _parse_site(text, where)
+            header.caption, header.options = caption, options
+            continue
+        if text.upper() == "END":
+            ended = True
+            continue
+        if text.startswith(";"):
+            masked.append(i)
+            continue
+        if text.startswith(":"):
+            raise InputError(
+                located(
+                    *where,
+                    None,
+                    "option line among the observations",
+                    "put option lines right after the caption",
+                )
+            )
+        angles, lst, rest = _parse_data(text, where)
+        rows.append(i)
+        obs.append(angles)
+        lsts.append(lst)
+        rests.append(rest)
+    if header is None:
+        raise InputError(
+            located(
+                name,
+                len(lines),
+                None,
+                "no caption, ': ALTAZ' and run-parameters lines",
+                "is this a TPOINT INDAT file? give --format to choose the reader",
+            )
+        )
+    if not obs:
+        raise InputError(
+            located(
+                name, len(lines), None, "no observations", "add lines 'obs_az obs_el raw_az raw_el'"
+            )
+        )
+    a = np.array(obs, dtype=float)
+    n = a.shape[0]
+    warnings: list[str] = []
+    if masked:
+        shown = ", ".join(str(m) for m in masked[:8]) + (", ..." if len(masked) > 8 else "")
+        warnings.append(f"{name}: {len(masked)} masked observation(s) (';' lines {shown}) left out")
+    if south_hint and azimuth_zero == "north":
+        warnings.append(
+            f"{name}: its comments say the azimuth is south-based (S = 0) but it was read as "
+            "north-based; read it with azimuth_zero='south' (--azimuth-zero south) if so"
+        )
+    if all(v is not None for v in lsts):
+        lst_s = np.unwrap(np.array(lsts) * (2 * np.pi / 24.0)) * (86400.0 / (2 * np.pi))
+        t_s = (lst_s - lst_s[0]) / SIDEREAL_PER_SI
+    else:
+        t_s = np.arange(n, dtype=float)
+    site = {
+        "lat_deg": header.lat_deg,
+        "temp_c": header.temp_c,
+        "pressure_hpa": header.pressure_hpa,
+        "height_m": header.height_m,
+        "rel_humidity": header.rel_humidity,
+    }
+    extra = pd.DataFrame({k: np.full(n, np.nan if v is None else v) for k, v in site.items()})
+    if header.date is not None:
+        extra["indat_date"] = "{:04d}-{:02d}-{:02d}".format(*header.date)
+    if any(v is not None for v in lsts):
+        extra["lst_h"] = [np.nan if v is None else v for v in lsts]
+    if any(rests):
+        extra["indat_rest"] = rests
+    zeros = np.zeros(n)
+    session = Session(
+        path=name,
+        row=np.array(rows, dtype=int),
+        t_s=t_s,
+        theo_az=_convert_az(a[:, 2], azimuth_zero),
+        theo_el=np.radians(a[:, 3]),
+        roll=zeros.copy(),
+        pitch=zeros.copy(),
+        heading=zeros.copy(),
+        ref_az=_convert_az(a[:, 0], azimuth_zero),
+        ref_el=np.radians(a[:, 1]),
+        extra=extra,
+        warnings=warnings,
+        source_format="tpoint",
+    )
+    return session, header
+
+
+def looks_like_indat(path: str | Path) -> bool:
+    """True if the file reads like a TPOINT INDAT file: a caption line, then option lines
+    starting with ':', then a line starting with three numbers (the latitude). Never raises."""
+    try:
+        with open(path, errors="replace") as f:
+            head = [_clean(line) for _, line in zip(range(200), f, strict=False)]
+    except OSError:
+        return False
+    body = [t for t in head if not _is_comment(t)]
+    if len(body) < 3 or body[0].startswith(":") or not body[1].startswith(":"):
+        return False
+    j = 1
+    while j < len(body) and body[j].startswith(":"):
+        j += 1
+    if j >= len(body):
+        return False
+    toks = body[j].split()
+    return len(toks) >= 3 and all(_is_number(t) for t in toks[:3])
+
+
+def _site_from_extra(session: Session, name: str) -> float | None:
+    if session.extra is not None and name in session.extra and len(session.extra):
+        v = float(session.extra[name].iloc[0])
+        return None if math.isnan(v) else v
+    return None
+
+
+def _fmt_dms(deg: float) -> str:
+    sign = "-" if deg < 0 else "+"
+    x = abs(deg)
+    d = int(x)
+    m = int((x - d) * 60.0)
+    s = (x - d - m / 60.0) * 3600.0
+    if s >= 59.995:
+        s, m = 0.0, m + 1
+    if m >= 60:
+        m, d = 0, d + 1
+    return f"{sign}{d:02d} {m:02d} {s:05.2f}"
+
+
+def write_indat(
+    session: Session,
+    path: str | Path,
+    azimuth_zero: str = "north",
+    caption: str | None = None,
+    lat_deg: float | None = None,
+) -> None:
+    """Write a static-mount session as a TPOINT INDAT alt-az file (decimal degrees, 7
+    decimals = 0.0004 arcsec): observed = ``ref_az ref_el``, raw = ``theo_az theo_el``.
+
+    The run parameters come from ``session.extra`` (as :func:`read_indat` leaves them) unless
+    ``lat_deg`` is given. Raises ``ValueError`` for a session with INS attitude (not a static
+    mount) or without a latitude."""
+    if azimuth_zero not in AZIMUTH_ZEROS:
+        raise ValueError(f"azimuth_zero must be 'north' or 'south', not {azimuth_zero!r}")
+    if np.any(session.roll != 0) or np.any(session.pitch != 0) or np.any(session.heading != 0):
+        raise ValueError(
+            "INDAT holds a static mount; this session has non-zero INS attitude: correct the "
+            "readings to the level frame first (frames.reading_to_level)"
+        )
+    lat = lat_deg if lat_deg is not None else _site_from_extra(session, "lat_deg")
+    if lat is None:
+        raise ValueError("write_indat needs the site latitude: give lat_deg")
+    site = [_fmt_dms(lat)]
+    weather = [_site_from_extra(session, k) for k in ("temp_c", "pressure_hpa", "height_m")]
+    rh = _site_from_extra(session, "rel_humidity")
+    day = None
+    if session.utc is not None and len(session.utc):
+        day = np.datetime64(session.utc[0], "D").item()
+    elif session.extra is not None and "indat_date" in session.extra and len(session.extra):
+        day = np.datetime64(str(session.extra["indat_date"].iloc[0]), "D").item()
+    if day is not None:
+        site.append(f"{day.year} {day.month} {day.day}")
+    if day is not None and all(v is not None for v in weather):  # weather needs the date
+        site.append(" ".join(f"{v:g}" for v in weather))
+        if rh is not None:
+            site.append(f"{rh:g}")
+
+    def az_out(a: np.ndarray) -> np.ndarray:
+        d = np.degrees(a)
+        return np.mod(180.0 - d if azimuth_zero == "south" else d, 360.0)
+
+    lines = [
+        f"! written by inscal_fg.tpoint.write_indat from {session.path or 'a session'}",
+        f"! azimuth zero: {azimuth_zero} (east = 90); observed az el, then raw az el (deg)",
+        caption or f"inscal_fg session {Path(session.path).name if session.path else ''}",
+        ": ALTAZ",
+        ": NODA",
+        " ".join(site),
+    ]
+    oa, ra = az_out(session.ref_az), az_out(session.theo_az)
+    oe, re_ = np.degrees(session.ref_el), np.degrees(session.theo_el)
+    for i in range(session.n):
+        lines.append(f"{oa[i]:.7f} {oe[i]:.7f} {ra[i]:.7f} {re_[i]:.7f}")
+    lines.append("END")
+    Path(path).write_text("\n".join(lines) + "\n")
