@@ -307,41 +307,56 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
 # --------------------------------------------------------------------------------------------
 class Progress:
     """Elapsed-time display on stderr for long steps: shown only when stderr is a terminal
-    and a step has run longer than :data:`PROGRESS_AFTER_S`; erased when the step ends."""
+    and a step has run longer than :data:`PROGRESS_AFTER_S`; erased when the step ends.
 
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled and sys.stderr.isatty()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._shown = False
+    ``with progress.step(label) as note:`` -- ``note(stage, done, total)`` (the signature of
+    ``factors.solve``'s ``progress``) adds the estimator's own stage to the line. A background
+    thread refreshes the line between the estimator's callbacks (GTSAM holds the GIL while it
+    optimizes, so the clock may pause during a long iteration)."""
+
+    def __init__(self, enabled: bool, stream: Any = None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
 
     @contextlib.contextmanager
-    def step(self, label: str) -> Iterator[None]:
-        if not self.enabled:
-            yield
-            return
-        self._stop.clear()
+    def step(self, label: str) -> Iterator[Callable[[str, int, int], None]]:
+        state = {"detail": "", "width": 0}
+        lock = threading.Lock()
         t0 = time.perf_counter()
 
-        def loop() -> None:
-            while not self._stop.wait(0.25):
-                dt = time.perf_counter() - t0
-                if dt >= PROGRESS_AFTER_S:
-                    sys.stderr.write(f"\r  {label} ... {dt:5.1f} s ")
-                    sys.stderr.flush()
-                    self._shown = True
+        def show() -> None:
+            dt = time.perf_counter() - t0
+            if dt < PROGRESS_AFTER_S:
+                return
+            with lock:
+                text = f"  {label}{state['detail']} ... {dt:5.1f} s"
+                self.stream.write("\r" + text.ljust(state["width"]))
+                self.stream.flush()
+                state["width"] = max(state["width"], len(text))
 
-        self._thread = threading.Thread(target=loop, daemon=True)
-        self._thread.start()
+        def note(stage: str, done: int, total: int) -> None:
+            state["detail"] = f" ({stage} {done}/{total})" if total else f" ({stage})"
+            show()
+
+        if not self.enabled:
+            yield lambda stage, done, total: None
+            return
+        stop = threading.Event()
+
+        def loop() -> None:
+            while not stop.wait(0.25):
+                show()
+
+        thread = threading.Thread(target=loop, daemon=True)
+        thread.start()
         try:
-            yield
+            yield note
         finally:
-            self._stop.set()
-            self._thread.join()
-            if self._shown:
-                sys.stderr.write("\r" + " " * (len(label) + 16) + "\r")
-                sys.stderr.flush()
-                self._shown = False
+            stop.set()
+            thread.join()
+            if state["width"]:
+                self.stream.write("\r" + " " * state["width"] + "\r")
+                self.stream.flush()
 
 
 def _accepted_kwargs(fn: Callable[..., Any], kwargs: dict[str, Any]) -> tuple[dict, list[str]]:
@@ -368,6 +383,7 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
         "priors": opts["priors"] or None,
         "robust": opts["robust"],
         "sigma_arcsec": opts["sigma_arcsec"],
+        "progress": opts.get("progress"),
     }
     if opts["history"]:
         kwargs["history_points"] = HISTORY_POINTS
@@ -379,7 +395,18 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
     missing_rw = [m for m in missing if m in ("random_walk", "knot_s")]
     if missing_rw:
         raise _not_supported("factor_graph", missing_rw)
-    return factors.solve(session, model, **ok)
+    try:
+        return factors.solve(session, model, **ok)
+    except RuntimeError as err:
+        if "history_points" not in ok:
+            raise
+        # the growing-prefix solutions behind the convergence figure failed (e.g. a prefix too
+        # short to determine some parameter): solve without them and say so
+        ok.pop("history_points")
+        est = factors.solve(session, model, **ok)
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        est.info["history_error"] = first
+        return est
 
 
 def _kalman_function(*names: str) -> Callable[..., Estimate]:
@@ -439,8 +466,8 @@ def run_methods(
             continue
         t0 = time.perf_counter()
         try:
-            with progress.step(f"running {name}"):
-                est = RUNNERS[name](session, model, opts)
+            with progress.step(f"running {name}") as note:
+                est = RUNNERS[name](session, model, {**opts, "progress": note})
         except EstimationError as err:
             if name == "factor_graph":
                 raise EstimationError(f"factor graph: {err}") from None
@@ -549,10 +576,17 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         "sigma_arcsec": args.sigma_arcsec,
         "random_walk": random_walk,
         "knot_s": args.knot_s,
-        "history": bool(args.plot),
+        "history": bool(args.plot) and Path(args.plot).suffix.lower() not in IMAGE_SUFFIXES,
     }
     progress = Progress(enabled=not args.quiet)
     runs = run_methods(session, model, methods, opts, progress)
+    for name, run in runs.items():
+        if run.estimate is not None and run.estimate.info.get("history_error"):
+            print(
+                f"warning: {name}: no convergence history for the figure "
+                f"({run.estimate.info['history_error']})",
+                file=sys.stderr,
+            )
     if not any(r.status == "ok" for r in runs.values()):
         why = "; ".join(f"{m}: {r.error}" for m, r in runs.items())
         raise EstimationError(f"no method produced an estimate ({why})")
@@ -561,7 +595,8 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         session=session,
         model=model,
         runs=runs,
-        session_file="example_session.csv (bundled)" if bundled else str(path),
+        session_file=str(path),
+        bundled=bundled,
         robust=args.robust,
         priors=priors,
         random_walk=random_walk,
@@ -585,8 +620,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         assert est is not None
         fixed = est.info.get("fixed_arcsec") if est.info else None
         cal = calibration_dict(est, path, session.n, fixed, numbers["identifiability"]["notes"])
-        if bundled:
-            cal["source"]["file"] = comp.session_file
         save_calibration(args.save_calibration, cal)
     if not args.quiet:
         sys.stdout.write(format_table(comp, numbers))

@@ -19,6 +19,7 @@ import json
 import math
 import os
 import tempfile
+import textwrap
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -69,6 +70,7 @@ class Comparison:
     model: Model
     runs: dict[str, MethodRun]
     session_file: str | None = None
+    bundled: bool = False
     robust: str = "huber"
     priors: dict[str, tuple[float, float]] = field(default_factory=dict)
     random_walk: dict[str, float] = field(default_factory=dict)
@@ -292,9 +294,10 @@ def _tilt_derived(est: Estimate) -> dict[str, dict[str, float | None]] | None:
             g_az = np.array([-ts, tb]) / mag**2  # dA_c/d(tb, ts)
             s_mag = float(np.sqrt(max(g_mag @ C @ g_mag, 0.0)) / ARCSEC)
             s_az = float(np.degrees(np.sqrt(max(g_az @ C @ g_az, 0.0))))
+    det = est.determined is None or bool(est.determined[i] and est.determined[j])
     return {
-        "I": {"value": mag / ARCSEC, "sigma": s_mag},
-        "A_c_deg": {"value": float(np.degrees(az)), "sigma": s_az},
+        "I": {"value": mag / ARCSEC, "sigma": s_mag, "determined": det},
+        "A_c_deg": {"value": float(np.degrees(az)), "sigma": s_az, "determined": det},
     }
 
 
@@ -323,9 +326,9 @@ def method_numbers(comp: Comparison, run: MethodRun) -> dict[str, Any]:
     r_after = sky_residuals(comp.session, est.model, per_sighting_x(est, comp.session.t_s), fixed)
     r_before = sky_residuals(comp.session, est.model, None)
     out["params"] = est.params_arcsec()
-    if est.determined is not None:
-        for j, name in enumerate(est.model.params):
-            out["params"][name]["determined"] = bool(est.determined[j])
+    for j, name in enumerate(est.model.params):
+        det = True if est.determined is None else bool(est.determined[j])
+        out["params"][name]["determined"] = det
     out["derived"] = _tilt_derived(est) or {}
     out["rms_arcsec"] = rms_arcsec(r_after, mask)
     out["rms_all_arcsec"] = rms_arcsec(r_after)
@@ -360,6 +363,7 @@ def _session_block(comp: Comparison) -> dict[str, Any]:
     s = comp.session
     block: dict[str, Any] = {
         "file": comp.session_file,
+        "bundled_example": comp.bundled,
         "format": s.source_format,
         "rows": s.n,
         "t_start_s": float(s.t_s[0]) if s.n else None,
@@ -417,6 +421,9 @@ def build_json(comp: Comparison) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 # The table
 # --------------------------------------------------------------------------------------------
+SHORT_LABELS: dict[str, str] = {"factor_graph": "FG", "kalman_paper": "KF", "ekf": "EKF"}
+
+
 def _fmt(v: float | None, width: int, prec: int = 2) -> str:
     return ("-" if v is None else f"{v:.{prec}f}").rjust(width)
 
@@ -430,156 +437,178 @@ def _fmt_pm(value: float | None, sigma: float | None, width: int, prec: int = 2)
     return s.rjust(width)
 
 
+def _wrap(text: str, first: str, rest: str, width: int = 100) -> list[str]:
+    return textwrap.wrap(text, width=width, initial_indent=first, subsequent_indent=rest) or [first]
+
+
+def combination_text(c: Any, truth: dict[str, float] | None = None) -> str:
+    """A determined combination as text: ``EXPR = VALUE +- SIGMA arcsec`` (identifiability's
+    ``determined_combinations`` entries), with the true value of the combination when known."""
+    if isinstance(c, str):
+        return c
+    if not isinstance(c, dict):
+        return str(c)
+    text = str(c.get("expression") or c.get("text") or c)
+    value = c.get("value_arcsec", c.get("value"))
+    sigma = c.get("sigma_arcsec", c.get("sigma"))
+    if value is not None:
+        text += f" = {value:.2f}"
+        if sigma is not None:
+            text += f" +- {sigma:.2f}"
+        text += " arcsec"
+    coef = c.get("coefficients")
+    if truth is not None and isinstance(coef, dict) and all(n in truth for n in coef):
+        text += f" (truth {sum(float(a) * truth[n] for n, a in coef.items()):.2f})"
+    return text
+
+
 def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str:
     """The people-facing report: the parameter table, then residual RMS, rejected sightings,
     identifiability warnings and run times. ``numbers`` is :func:`build_json`'s object (built
-    here when not given)."""
+    here when not given). Values in arcsec (A_c in degrees); ``+-`` is the 1-sigma."""
     obj = numbers if numbers is not None else build_json(comp)
     ests = obj["estimators"]
-    methods = list(ests)
-    has_truth = "truth" in obj
+    methods = [m for m in ests if ests[m]["status"] == "ok"]  # the others are listed below
+    truth = obj.get("truth")
     s = obj["session"]
     lines: list[str] = []
     name = Path(s["file"]).name if s["file"] else "(in memory)"
-    span = f", {s['span_s']:.1f} s" if s["span_s"] is not None else ""
+    if s.get("bundled_example"):
+        name += " (the bundled example)"
+    span = f" over {s['span_s']:.0f} s" if s["span_s"] is not None else ""
     lines.append(
-        f"inscal_fg compare: {name}  ({s['rows']} sightings{span}; INS model "
-        f"{obj['model']['ins_model']}; robust {obj['model']['robust']})"
+        f"inscal_fg compare: {name}: {s['rows']} sightings{span}; {s['format']}; "
+        f"INS model {obj['model']['ins_model']}; robust {obj['model']['robust']}"
     )
     if obj["model"]["priors"]:
         pri = ", ".join(
             f"{n} = {p['value']:g} +- {p['sigma']:g}" for n, p in obj["model"]["priors"].items()
         )
-        lines.append(f"priors: {pri} arcsec")
+        lines.append(f"priors (arcsec): {pri}")
     if obj["model"]["random_walk"]:
-        rw = ", ".join(f"{n} q = {q:g}" for n, q in obj["model"]["random_walk"].items())
-        lines.append(f"random walk: {rw} arcsec/sqrt(s), knots every {obj['model']['knot_s']} s")
+        rw = ", ".join(f"{n} {q:g}" for n, q in obj["model"]["random_walk"].items())
+        knots = obj["model"]["knot_s"]
+        lines.append(
+            f"random walks (arcsec/sqrt(s)): {rw}" + (f"; knots every {knots:g} s" if knots else "")
+        )
     lines.append("")
 
-    w_name, w_fg, w_m, w_t, w_e = 10, 22, 20, 10, 9
-    header = ["parameter".ljust(w_name)]
-    for m in methods:
-        header.append(METHOD_LABELS.get(m, m).rjust(w_fg if m == "factor_graph" else w_m))
-    if has_truth:
-        header.append("truth".rjust(w_t))
-        header += [("err " + METHOD_LABELS.get(m, m)).rjust(w_e + 4) for m in methods]
-    lines.append("  ".join(header))
-    lines.append("  ".join(["(arcsec)".ljust(w_name)] + [""] * (len(header) - 1)).rstrip())
+    w_name, w_val, w_t, w_e = 10, 17, 8, 8
+    head = ["parameter".ljust(w_name)]
+    head += [METHOD_LABELS.get(m, m).rjust(w_val) for m in methods]
+    if truth:
+        head.append("truth".rjust(w_t))
+        head += [("err " + SHORT_LABELS.get(m, m)).rjust(w_e) for m in methods]
+    lines.append(" ".join(head))
+    lines.append("-" * len(" ".join(head)))
 
-    all_params = list(obj["model"]["params"])
+    params = list(obj["model"]["params"])
     for m in methods:
-        for p in ests[m]["params"]:
-            if p not in all_params:
-                all_params.append(p)
-    derived = [("I", "I"), ("A_c_deg", "A_c (deg)")]
-    errors = obj["truth"]["errors"] if has_truth else {}
+        params += [p for p in ests[m]["params"] if p not in params]
+    errors = truth["errors"] if truth else {}
     undetermined: list[str] = []
-    for p in all_params + [d[0] for d in derived]:
-        label = dict(derived).get(p, p)
-        row = [label.ljust(w_name)]
-        any_value = False
+    for p in params + ["I", "A_c_deg"]:
+        derived = p in ("I", "A_c_deg")
+        row = [("A_c (deg)" if p == "A_c_deg" else p).ljust(w_name)]
+        shown = False
         for m in methods:
-            w = w_fg if m == "factor_graph" else w_m
             e = ests[m]
-            src = e["derived"] if p in ("I", "A_c_deg") else e["params"]
             if e["status"] != "ok":
-                row.append(("(" + e["status"].replace("_", " ") + ")").rjust(w))
+                row.append(("(" + e["status"].replace("_", " ") + ")").rjust(w_val))
                 continue
-            if p not in src:
-                row.append("".rjust(w))
-                continue
-            any_value = True
-            ent = src[p]
-            if ent.get("determined") is False:
-                row.append("undetermined".rjust(w))
-                if m == "factor_graph":
+            ent = (e["derived"] if derived else e["params"]).get(p)
+            if ent is None:
+                row.append("".rjust(w_val))
+            elif ent.get("determined") is False:
+                row.append("undetermined".rjust(w_val))
+                if m == "factor_graph" and not derived:
                     undetermined.append(p)
+                shown = True
             else:
-                row.append(_fmt_pm(ent["value"], ent["sigma"], w))
-        if not any_value:
+                row.append(_fmt_pm(ent["value"], ent["sigma"], w_val))
+                shown = True
+        if not shown:
             continue
-        if has_truth:
-            tv = obj["truth"]["params"].get(p) if p not in ("I", "A_c_deg") else None
-            if tv is not None and p in obj["model"]["params"]:
-                # truth_value() decides comparability; errors carry it
-                comparable = any(p in errors.get(m, {}) for m in methods)
-                row.append(_fmt(tv if comparable else None, w_t))
-            else:
-                row.append("".rjust(w_t))
+        if truth:
+            comparable = any(p in errors.get(m, {}) for m in methods)
+            row.append(_fmt(truth["params"].get(p) if comparable else None, w_t))
             for m in methods:
-                err = errors.get(m, {}).get(p)
-                det = ests[m]["params"].get(p, {}).get("determined", True)
-                row.append(_fmt(err if det is not False else None, w_e + 4))
-        lines.append("  ".join(row).rstrip())
+                ent = ests[m]["params"].get(p, {})
+                err = errors.get(m, {}).get(p) if ent.get("determined") is not False else None
+                row.append(_fmt(err, w_e))
+        lines.append(" ".join(row).rstrip())
+    lines.append(
+        "(arcsec; +- is 1 sigma"
+        + ("; the paper's pipeline gives no sigma" if "kalman_paper" in methods else "")
+        + ("; '-' no value" if truth else "")
+        + ")"
+    )
 
     ident = obj["identifiability"]
-    combos = ident.get("combinations") or ident.get("determined_combinations") or []
-    if undetermined or combos:
+    combos = ident.get("determined_combinations") or ident.get("combinations") or []
+    if undetermined:
         lines.append("")
-        if undetermined:
-            lines.append("undetermined by this session (factor graph): " + ", ".join(undetermined))
+        lines.append(
+            f"undetermined by this session: {', '.join(undetermined)}; the factor graph "
+            "determines only:"
+        )
+        truth_params = truth["params"] if truth else None
         for c in combos:
-            lines.append("  determined: " + _combo_text(c))
+            lines += _wrap(combination_text(c, truth_params), "  ", "    ")
 
     lines.append("")
-    lines.append("residual RMS on the sky (arcsec, kept sightings):")
+    lines.append("residual RMS on the sky (arcsec, over the sightings the factor graph kept):")
     before = next(
         (ests[m]["rms_before_arcsec"] for m in methods if ests[m]["rms_before_arcsec"]), None
     )
-    lines.append(f"  {'before calibration'.ljust(20)} {_fmt(before, 9)}")
+    lines.append(f"  {'before calibration':22s}{_fmt(before, 9, 3)}")
     for m in methods:
         e = ests[m]
         if e["status"] == "ok":
             extra = ""
             if e["sky_rms_arcsec"] is not None:
-                extra = f"   (TPOINT-style sky RMS {e['sky_rms_arcsec']:.3f})"
-            lines.append(
-                f"  {('after ' + METHOD_LABELS.get(m, m)).ljust(20)} "
-                f"{_fmt(e['rms_arcsec'], 9, 3)}{extra}"
-            )
+                extra = f"   (sky RMS per sighting, TPOINT style: {e['sky_rms_arcsec']:.3f})"
+            label = "after " + METHOD_LABELS.get(m, m)
+            lines.append(f"  {label:22s}{_fmt(e['rms_arcsec'], 9, 3)}{extra}")
 
     fg = ests.get("factor_graph")
     if fg is not None and fg["status"] == "ok":
         rej = fg["rejected_rows"]
         if rej:
-            shown = ", ".join(str(r) for r in rej[:12]) + (" ..." if len(rej) > 12 else "")
-            lines.append(f"rejected sightings (factor graph, {len(rej)}): rows {shown}")
+            shown_rows = ", ".join(str(r) for r in rej[:15]) + (", ..." if len(rej) > 15 else "")
+            lines += _wrap(
+                f"rejected sightings ({len(rej)} of {s['rows']}): rows {shown_rows}", "", "  "
+            )
         else:
-            lines.append("rejected sightings (factor graph): none")
+            lines.append("rejected sightings: none")
 
     notes = list(ident.get("notes", []))
     if notes:
         lines.append("")
-        lines.append("identifiability:")
-        lines += [f"  ! {n}" for n in notes]
+        lines.append("identifiability (factor graph):")
+        for note in notes:
+            lines += _wrap(note, "  ! ", "    ")
 
-    problems = [(m, ests[m]) for m in methods if ests[m]["status"] != "ok"]
+    problems = [(m, e) for m, e in ests.items() if e["status"] != "ok"]
     if problems:
         lines.append("")
         for m, e in problems:
-            lines.append(f"{METHOD_LABELS.get(m, m)} {e['status'].replace('_', ' ')}: {e['error']}")
+            lines += _wrap(
+                f"{METHOD_LABELS.get(m, m)}: {e['status'].replace('_', ' ')}: {e['error']}",
+                "",
+                "  ",
+            )
 
     lines.append("")
     lines.append(
         "run time: "
-        + ", ".join(f"{METHOD_LABELS.get(m, m)} {ests[m]['time_s']:.2f} s" for m in methods)
+        + ", ".join(
+            f"{METHOD_LABELS.get(m, m)} {e['time_s']:.2f} s"
+            for m, e in ests.items()
+            if e["status"] != "not_applicable"
+        )
     )
     return "\n".join(lines) + "\n"
-
-
-def _combo_text(c: Any) -> str:
-    """One determined combination as text (a string, or a dict with text/value/sigma)."""
-    if isinstance(c, str):
-        return c
-    if isinstance(c, dict):
-        text = c.get("text") or c.get("expression") or c.get("combination") or str(c)
-        if "value" in c and c.get("value") is not None and "=" not in str(text):
-            text += f" = {c['value']:.2f}"
-            if c.get("sigma") is not None:
-                text += f" +- {c['sigma']:.2f}"
-            text += " arcsec"
-        return str(text)
-    return str(c)
 
 
 # --------------------------------------------------------------------------------------------
@@ -673,44 +702,57 @@ def _save(fig, path: Path) -> None:
 
 
 def figure_residuals(comp: Comparison, path: Path) -> None:
-    """Residuals on the sky against the theodolite's (deck) azimuth and elevation, on which its
-    errors depend, and against time, before (grey) and after (blue) the factor graph's
-    calibration; rejected sightings as red crosses."""
+    """Sky residuals against the theodolite's (deck) azimuth and elevation, on which its errors
+    depend, and against time: the top two rows before calibration, the bottom two after the
+    factor graph's (each row on its own scale); rejected sightings as red crosses."""
     plt = _pyplot()
     df = residual_table(comp)
     rej = df["rejected"].to_numpy().astype(bool)
-    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharey="row")
     xs = [
         (df["theo_az_deg"], "theodolite azimuth, deck (deg)"),
         (df["theo_el_deg"], "theodolite elevation, deck (deg)"),
         (df["t_s"], "time (s)"),
     ]
-    comps = [("az", "azimuth x cos(el)"), ("el", "elevation")]
-    kept_after = df.loc[~rej, ["res_az_after_arcsec", "res_el_after_arcsec"]].to_numpy()
-    lim = None
-    if kept_after.size and np.all(np.isfinite(kept_after)):
-        before = df.loc[~rej, ["res_az_before_arcsec", "res_el_before_arcsec"]].to_numpy()
-        lim = 1.15 * max(np.percentile(np.abs(before), 99.5), np.abs(kept_after).max(), 1e-3)
-    for i, (c, cname) in enumerate(comps):
+    method = METHOD_LABELS.get(comp.primary.method, comp.primary.method) if comp.primary else ""
+    rows = [
+        ("res_az_before_arcsec", "azimuth x cos(el)\nbefore", "0.5"),
+        ("res_el_before_arcsec", "elevation\nbefore", "0.5"),
+        ("res_az_after_arcsec", f"azimuth x cos(el)\nafter {method}", "C0"),
+        ("res_el_after_arcsec", f"elevation\nafter {method}", "C0"),
+    ]
+    fig, axes = plt.subplots(4, 3, figsize=(13, 10), sharex="col")
+    for i, (col, label, color) in enumerate(rows):
+        y = df[col].to_numpy(dtype=float)
+        kept = y[~rej]
         for j, (x, xname) in enumerate(xs):
             ax = axes[i, j]
-            b = df[f"res_{c}_before_arcsec"]
-            a = df[f"res_{c}_after_arcsec"]
-            ax.plot(x[~rej], b[~rej], ".", ms=2, color="0.6", label="before", rasterized=True)
-            ax.plot(x[~rej], a[~rej], ".", ms=2, color="C0", label="after", rasterized=True)
-            if rej.any():
-                ax.plot(x[rej], a[rej], "x", ms=4, color="C3", label="rejected")
+            ax.plot(x[~rej], y[~rej], ".", ms=2, color=color, rasterized=True)
+            if rej.any() and i >= 2:
+                ax.plot(x[rej], y[rej], "x", ms=4, color="C3", label="rejected")
             ax.axhline(0.0, color="k", lw=0.5)
-            if lim is not None:
+            if kept.size and np.all(np.isfinite(kept)):
+                lim = 1.1 * max(np.abs(kept).max(), 1e-3)
                 ax.set_ylim(-lim, lim)
-            if i == 1:
+            ax.tick_params(labelsize=8)
+            if i == 3:
                 ax.set_xlabel(xname)
             if j == 0:
-                ax.set_ylabel(f"{cname} residual (arcsec)")
-    axes[0, 0].legend(loc="upper right", fontsize=8, markerscale=3)
+                ax.set_ylabel(f"{label}\n(arcsec)", fontsize=9)
+        rms = float(np.sqrt(np.mean(kept**2))) if kept.size else float("nan")
+        axes[i, 2].text(
+            0.99,
+            0.95,
+            f"RMS {rms:.2f}",
+            transform=axes[i, 2].transAxes,
+            ha="right",
+            va="top",
+            fontsize=8,
+            bbox={"facecolor": "white", "alpha": 0.8, "lw": 0},
+        )
+    if rej.any():
+        axes[2, 0].legend(loc="lower right", fontsize=8)
     name = Path(comp.session_file).name if comp.session_file else ""
-    method = METHOD_LABELS.get(comp.primary.method, comp.primary.method) if comp.primary else ""
-    fig.suptitle(f"Sky residuals before / after calibration ({method})  {name}")
+    fig.suptitle(f"Sky residuals before / after calibration ({method}): {name}")
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
