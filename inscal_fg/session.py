@@ -334,7 +334,14 @@ class _Cells:
             except (TypeError, ValueError):
                 values = None
         if values is None:
-            values = np.array([_as_float(c) for c in series.tolist()], dtype=float)
+            cells = series.tolist()
+            if all(isinstance(c, str) and "_" not in c for c in cells):
+                try:  # fast path: numpy parses the whole column like float() would
+                    values = np.array(cells, dtype=float)
+                except (TypeError, ValueError, OverflowError):
+                    values = None
+            if values is None:
+                values = np.array([_as_float(c) for c in cells], dtype=float)
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
             i = int(bad[0])
@@ -353,13 +360,7 @@ class _Cells:
 
     def texts(self, column: str, *, allow_empty: bool = False) -> np.ndarray:
         series = self.frame[column]
-        out = np.array(
-            [
-                "" if (c is None or (not isinstance(c, str) and pd.isna(c))) else str(c).strip()
-                for c in series.tolist()
-            ],
-            dtype=object,
-        )
+        out = np.array([_text(c) for c in series.tolist()], dtype=object)
         if not allow_empty:
             empty = np.flatnonzero(out == "")
             if empty.size:
@@ -372,6 +373,15 @@ class _Cells:
             i = int(bad[0])
             more = f" ({bad.size} rows)" if bad.size > 1 else ""
             self.fail(i, column, f"{values[i]:g} is outside [{lo:g}, {hi:g}]{more}", fix)
+
+
+def _text(cell: object) -> str:
+    """A cell as stripped text; missing values (None, NaN, NaT) are empty."""
+    if isinstance(cell, str):
+        return cell.strip()
+    if cell is None or (np.ndim(cell) == 0 and pd.isna(cell)):
+        return ""
+    return str(cell).strip()
 
 
 def _as_float(cell: object) -> float:
@@ -541,15 +551,17 @@ def session_from_frame(
                 )
 
     # ---- exact duplicate rows ----------------------------------------------------------
-    text_rows = [tuple(str(v).strip() for v in r) for r in frame.itertuples(index=False)]
-    first_seen: dict[tuple[str, ...], int] = {}
-    keep = np.ones(n_all, dtype=bool)
+    keys = frame.astype(str)  # exact duplicates: the same text in every column
+    keys.columns = range(keys.shape[1])
+    keep = ~keys.duplicated(keep="first").to_numpy()
     dup_of: list[tuple[int, int]] = []
-    for i, key in enumerate(text_rows):
-        j = first_seen.setdefault(key, i)
-        if j != i:
-            keep[i] = False
-            dup_of.append((int(rows[i]), int(rows[j])))
+    if not keep.all():
+        group = keys.groupby(list(keys.columns), sort=False, dropna=False).ngroup().to_numpy()
+        first = {}
+        for i, g in enumerate(group):
+            j = first.setdefault(g, i)
+            if j != i:
+                dup_of.append((int(rows[i]), int(rows[j])))
     if dup_of:
         d = np.array(dup_of)
         warnings_out.append(
