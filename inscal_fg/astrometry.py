@@ -294,6 +294,18 @@ def star_azel(
     utc = np.broadcast_to(utc, (n,))
     warnings: list[str] = []
 
+    if np.isnat(utc).any():
+        raise ValueError(f"utc missing (NaT) for {_rows_text(np.isnat(utc))}")
+    for label, value in (
+        ("ra_deg", ra_deg),
+        ("dec_deg", dec_deg),
+        ("lat_deg", lat_deg),
+        ("lon_deg", lon_deg),
+        ("height_m", height_m),
+    ):
+        bad = ~np.isfinite(_column(value, n))
+        if bad.any():
+            raise ValueError(f"{label} is not a finite number for {_rows_text(bad)}")
     ra, dec = np.radians(_column(ra_deg, n)), np.radians(_column(dec_deg, n))
     cos_dec = np.maximum(np.cos(dec), 1e-12)
     pmra = np.nan_to_num(_column(pmra_masyr, n))
@@ -364,7 +376,13 @@ def star_azel(
             xp * ARCSEC, yp * ARCSEC, phpa, tc, rh, wl,
         )  # fmt: skip
     for w in caught:
-        warnings.append(f"ERFA atco13: {w.message}")
+        if "dubious year" in str(w.message):
+            warnings.append(
+                "some sightings are dated beyond ERFA's leap-second table (or before 1960): "
+                "UTC-TAI there is a guess; update pyerfa, or check the dates"
+            )
+        else:
+            warnings.append(f"ERFA atco13: {w.message}")
     az = np.mod(np.asarray(aob, dtype=float), 2.0 * np.pi)
     el = np.pi / 2.0 - np.asarray(zob, dtype=float)
 

@@ -93,11 +93,10 @@ def astropy_offline():
     pytest.importorskip("astropy")
     from astropy.utils import iers
 
-    iers.conf.auto_download = False
-    iers.conf.auto_max_age = None
-    table = iers.IERS_A.open(astrometry.iers_finals_path())
-    with iers.earth_orientation_table.set(table):
-        yield table
+    with iers.conf.set_temp("auto_download", False), iers.conf.set_temp("auto_max_age", None):
+        table = iers.IERS_A.open(astrometry.iers_finals_path())
+        with iers.earth_orientation_table.set(table):
+            yield table
 
 
 def _random_cases(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
@@ -262,3 +261,12 @@ def test_vectorized_equals_row_by_row():
         assert a1[0] == pytest.approx(az[i], abs=1e-13)
         assert e1[0] == pytest.approx(el[i], abs=1e-13)
     assert ((az >= 0) & (az < 2 * np.pi)).all()
+
+
+def test_bad_inputs_raise_value_error():
+    with pytest.raises(ValueError, match="ra_deg is not a finite number"):
+        star_azel(np.nan, 10.0, 0, 0, 0, np.array(["2020-03-01"], dtype="datetime64[ns]"), 0, 0, 0)
+    with pytest.raises(ValueError, match="NaT"):
+        star_azel(10.0, 10.0, 0, 0, 0, np.array(["NaT"], dtype="datetime64[ns]"), 0, 0, 0)
+    _, _, w = _polaris(["2040-03-01T00:00"], pressure_hpa=1000.0, temp_c=10.0, rel_humidity=0.5)
+    assert any("leap-second table" in m for m in w)
