@@ -353,3 +353,44 @@ def test_star_presets(name):
         assert set(truth["series"]) == {"droll", "dpitch", "dheading"}
     if name == "outliers":
         assert 0.03 < len(truth["outlier_rows"]) / len(table) < 0.07
+
+
+# ------------------------------------------------------------------------------------------
+# the paper's Tables 1-2 benchmark: its exact transformation against spherical trigonometry
+# ------------------------------------------------------------------------------------------
+def test_paper_tables_level_tilt_matches_spherical_trigonometry():
+    """A level-frame tilt of size m toward A_c moves the zenith by m, so exactly
+    sin E1 = sin E cos m + cos E sin m cos(A - A_c), whatever the ship's attitude; the
+    benchmark's dH must be that minus the linear m cos(A - A_c)."""
+    pt = pytest.importorskip("benchmarks.paper_tables_1_2")
+    rng = np.random.default_rng(17)
+    n = 2000
+    m = np.deg2rad(rng.uniform(0.001, 1.5))
+    roll, pitch = np.deg2rad(rng.uniform(-20, 20, (2, n)))
+    az, adir = rng.uniform(0, 2 * np.pi, (2, n))
+    for el_deg in (20.0, 40.0, 70.0):
+        v = pt.Variant("x", ins_error="level", el_deg=el_deg)
+        dh = pt.elevation_error_left(m, roll, pitch, az, adir, v)
+        e = np.deg2rad(el_deg)
+        e1 = np.arcsin(np.sin(e) * np.cos(m) + np.cos(e) * np.sin(m) * np.cos(az - adir))
+        np.testing.assert_allclose(dh, e1 - e - m * np.cos(az - adir), atol=1e-13)
+    # the worst case over azimuth is -m^2/2 tan E to leading order (A - A_c = 90 deg)
+    v = pt.Variant("x", ins_error="level", el_deg=40.0)
+    small = 300.0 * ARCSEC
+    dh = pt.elevation_error_left(small, 0.1, 0.05, np.pi / 2, 0.0, v)
+    assert dh[0] == pytest.approx(-0.5 * small**2 * np.tan(np.deg2rad(40.0)), rel=1e-3)
+
+
+def test_paper_tables_euler_offsets_on_a_level_ship_are_second_order():
+    """With the ship level, roll/pitch offsets are a level tilt: dH shrinks 4x when the error
+    halves; on a pitched ship the tilted roll axis adds a first-order term
+    dG (1 - cos pitch) (the source of the paper's 1-degree figures, see docs/simulator.md)."""
+    pt = pytest.importorskip("benchmarks.paper_tables_1_2")
+    v = pt.Variant("x")
+    az = np.deg2rad(np.arange(0, 360, 5.0))
+    big = [np.max(np.abs(pt.elevation_error_left(d * ARCSEC, 0.0, 0.0, az, 1.0, v)))
+           for d in (1800.0, 900.0)]  # fmt: skip
+    assert big[0] / big[1] == pytest.approx(4.0, rel=0.01)
+    d = 30.0 * ARCSEC
+    pitched = pt.elevation_error_left(d, 0.0, np.deg2rad(15.0), np.pi / 2, np.pi / 2, v)
+    assert abs(pitched[0]) == pytest.approx(d * (1 - np.cos(np.deg2rad(15.0))), rel=1e-3)
