@@ -321,3 +321,75 @@ def test_reading_to_level_is_correct_reading_without_errors():
     az, el = frames.reading_to_level(read_az, read_el, *data[2:])
     assert np.max(np.abs(frames.wrap_pi(az - data[0]))) < 1e-12
     assert np.max(np.abs(el - data[1])) < 1e-12
+
+
+# --------------------------------------------------------------------------------------------
+# Exact degeneracies of the euler model (what docs/conventions.md says the data cannot tell)
+# --------------------------------------------------------------------------------------------
+def _reading(data, names, values, ins_model="euler"):
+    return frames.predict_reading(*data, np.array(values), Model(ins_model, names))[:2]
+
+
+def _same_reading(a, b, tol=1e-12):
+    return np.max(np.abs(frames.wrap_pi(a[0] - b[0]))) < tol and np.max(np.abs(a[1] - b[1])) < tol
+
+
+def test_droll_and_tilt_stbd_enter_only_as_their_difference():
+    """u_B = Rx(droll) u_B,reported and u_T = Rx(-tilt_stbd) u_B: only droll - tilt_stbd
+    matters, exactly, at any attitude."""
+    rng = np.random.default_rng(11)
+    data = list(_random_sightings(rng, 300))
+    data[2] = rng.uniform(-30 * DEG, 30 * DEG, 300)
+    names = ("droll", "tilt_stbd")
+    base = _reading(data, names, [0.3 * DEG, 0.1 * DEG])
+    assert _same_reading(base, _reading(data, names, [0.2 * DEG, 0.0]))
+    assert _same_reading(base, _reading(data, names, [0.5 * DEG, 0.3 * DEG]))
+    assert not _same_reading(base, _reading(data, names, [0.4 * DEG, 0.0]), tol=1e-6)
+
+
+def test_dpitch_tilt_bow_and_dheading_g_degenerate_without_motion():
+    """At zero roll: only dpitch + tilt_bow matters; at zero roll and pitch: dheading + g.
+    With roll (and pitch) they separate."""
+    rng = np.random.default_rng(12)
+    n = 300
+    ref_az, ref_el = rng.uniform(0, 2 * np.pi, n), rng.uniform(10 * DEG, 60 * DEG, n)
+    zero = np.zeros(n)
+    heading = rng.uniform(0, 2 * np.pi, n)
+    pitch = rng.uniform(-5 * DEG, 5 * DEG, n)
+    still = [ref_az, ref_el, zero, pitch, heading]
+    names = ("dpitch", "tilt_bow")
+    a = _reading(still, names, [0.4 * DEG, 0.1 * DEG])
+    assert _same_reading(a, _reading(still, names, [0.5 * DEG, 0.0]))
+    rolling = [ref_az, ref_el, rng.uniform(-10 * DEG, 10 * DEG, n), pitch, heading]
+    b = _reading(rolling, names, [0.4 * DEG, 0.1 * DEG])
+    assert not _same_reading(b, _reading(rolling, names, [0.5 * DEG, 0.0]), tol=1e-6)
+    flat = [ref_az, ref_el, zero, zero, heading]
+    names = ("dheading", "g")
+    a = _reading(flat, names, [0.4 * DEG, 0.1 * DEG])
+    assert _same_reading(a, _reading(flat, names, [0.5 * DEG, 0.0]))
+    b = _reading(rolling, names, [0.4 * DEG, 0.1 * DEG])
+    assert not _same_reading(b, _reading(rolling, names, [0.5 * DEG, 0.0]), tol=1e-6)
+
+
+def test_level_errors_and_tilt_degenerate_at_constant_heading():
+    """Level model, one attitude R = R_LB: the level error Exp(eps) in L and the tilt in B
+    give the same readings, exactly, for eps = -R tau with tau = (tilt_stbd, -tilt_bow, 0),
+    since R^T Exp(eps) u_L = Exp(R^T eps) R^T u_L. A heading change separates them."""
+    rng = np.random.default_rng(13)
+    n = 200
+    ref_az, ref_el = rng.uniform(0, 2 * np.pi, n), rng.uniform(10 * DEG, 60 * DEG, n)
+    zero = np.zeros(n)
+    h0 = 0.7
+    tau_B = np.array([30.0, -20.0, 0.0]) * ARCSEC  # (tilt_stbd, -tilt_bow, 0)
+    eps = -frames.rot_z(h0) @ tau_B
+    names = ("eps_n", "eps_e", "tilt_bow", "tilt_stbd")
+    tilt_only = [0.0, 0.0, 20.0 * ARCSEC, 30.0 * ARCSEC]
+    level_only = [eps[0], eps[1], 0.0, 0.0]
+    one_heading = [ref_az, ref_el, zero, zero, np.full(n, h0)]
+    a = _reading(one_heading, names, tilt_only, "level")
+    b = _reading(one_heading, names, level_only, "level")
+    assert _same_reading(a, b, tol=1e-12)
+    turned = [ref_az, ref_el, zero, zero, np.full(n, h0 + 1.0)]
+    a = _reading(turned, names, tilt_only, "level")
+    b = _reading(turned, names, level_only, "level")
+    assert not _same_reading(a, b, tol=5 * ARCSEC)
