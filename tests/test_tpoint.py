@@ -226,3 +226,11 @@ def test_looks_like_indat(tmp_path):
     assert not looks_like_indat(csv)
     assert not looks_like_indat(tmp_path / "missing.dat")
     assert not looks_like_indat(_write(tmp_path, "Caption\n: ALTAZ\n", "short.dat"))
+
+
+def test_missing_file_is_an_input_error(tmp_path):
+    p = tmp_path / "nope.dat"
+    with pytest.raises(InputError, match=rf"^{p}: cannot read"):
+        read_indat(p)
+    with pytest.raises(ValueError, match="azimuth_zero"):
+        read_indat(K_AND_E, azimuth_zero="west")
