@@ -921,7 +921,7 @@ def ekf(
             )
         return kalman_sequential(
             measure, s.n, x0, P0, R_diag, q_rate, dt,
-            relinearize=relinearize_arcsec * ARCSEC, iterated=iterated,
+            relinearize=relinearize_arcsec * ARCSEC, iterated=iterated, tol=1e-4 * ARCSEC,
         )  # fmt: skip
 
     if sigma_arcsec is not None:
