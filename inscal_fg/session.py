@@ -659,7 +659,8 @@ def session_from_frame(
         t_s = (utc - utc[0]).astype("timedelta64[ns]").astype(np.int64) / 1e9
 
     # ---- reference direction ----------------------------------------------------------
-    star_names = cells.texts("star") if "star" in columns else None
+    resolve_names = star_mode and not has_radec  # else the star column is only a label
+    star_names = cells.texts("star", allow_empty=not resolve_names) if "star" in columns else None
     if star_mode:
         ref_az, ref_el = _star_reference(cells, v, utc, star_names, where, warnings_out)
     else:
@@ -773,14 +774,15 @@ def _star_reference(
             try:
                 s = catalog.resolve_star(name)
             except KeyError as err:
-                hint = err.args[0] if err.args and isinstance(err.args[0], str) else ""
-                hint = f" ({hint})" if hint and hint != name else ""
-                cells.fail(
-                    int(first[k]),
-                    "star",
-                    f"unknown star {_show(name)}{hint}",
-                    "use a name or HIP number of the bundled catalogue, or give ra_deg and dec_deg",
-                )
+                said = err.args[0] if err.args and isinstance(err.args[0], str) else ""
+                if "; " in said:  # the catalogue's own "what; what to do"
+                    what, fix = said.split("; ", 1)
+                else:
+                    what = f"unknown star {_show(name)}" + (
+                        f" ({said})" if said and said != name else ""
+                    )
+                    fix = "use a catalogue name or HIP number, or give ra_deg and dec_deg"
+                cells.fail(int(first[k]), "star", what, fix)
             sel = inverse == k
             ra[sel], dec[sel] = s.ra_deg, s.dec_deg
             pmra[sel], pmdec[sel], plx[sel] = s.pmra_masyr, s.pmdec_masyr, s.parallax_mas

@@ -534,6 +534,17 @@ def test_ra_dec_columns_take_the_place_of_the_catalogue(tmp_path, fake_astro):
     assert s.star is None
 
 
+def test_star_column_as_a_label_may_have_gaps(tmp_path, fake_astro):
+    df = good_table(4)
+    df["star"] = ["Vega", "", "Deneb", ""]
+    s = read_session(write(tmp_path, df))
+    assert list(s.star) == ["Vega", "", "Deneb", ""]
+    path = write(tmp_path, star_table().assign(star=["A", "", "B", "A"]), "gap.csv")
+    with pytest.raises(InputError) as e:
+        read_session(path)  # but a star to be looked up must be named
+    assert "empty" in assert_located(e, path, 3, "star")
+
+
 def test_unknown_star_name(tmp_path, fake_astro):
     path = write(tmp_path, star_table(("A", "B", "Vegaa", "A")))
     with pytest.raises(InputError) as e:
