@@ -327,18 +327,34 @@ PRESETS: dict[str, dict[str, Any]] = {
 """Preset scenarios: overrides of the :class:`Scenario` defaults (see docs/simulator.md)."""
 
 
+_INS_EQUIVALENT = {
+    "droll": "eps_n",
+    "dpitch": "eps_e",
+    "dheading": "eps_d",
+    "eps_n": "droll",
+    "eps_e": "dpitch",
+    "eps_d": "dheading",
+}
+"""The axes on which the two INS models agree to first order for a level ship on heading 0
+(and exactly, at any attitude, for dheading = eps_d)."""
+
+
 def preset(name: str, **overrides: Any) -> Scenario:
-    """The preset scenario ``name`` (a key of :data:`PRESETS`) with optional overrides."""
+    """The preset scenario ``name`` (a key of :data:`PRESETS`) with optional overrides.
+
+    Switching ``ins_model`` away from the preset's carries its INS values to the equivalent
+    axes of the other model (droll -> eps_n, dpitch -> eps_e, dheading -> eps_d and back) unless
+    ``params_arcsec`` / ``drift_arcsec_per_sqrt_s`` are given too.
+    """
     if name not in PRESETS:
         raise InputError(f"unknown scenario {name!r}; use one of {', '.join(PRESETS)}")
     settings = dict(PRESETS[name])
     model = overrides.get("ins_model", settings.get("ins_model", "euler"))
     for key in ("params_arcsec", "drift_arcsec_per_sqrt_s"):
-        # the preset's INS values of the other INS model do not apply when the model is switched
+        # switching the INS model carries the preset's INS values over to the equivalent axes
         settings[key] = {
-            k: v
+            _INS_EQUIVALENT.get(k, k) if k not in frames.INS_PARAMS.get(model, ()) else k: v
             for k, v in settings.get(key, {}).items()
-            if k in frames.INS_PARAMS.get(model, ()) + frames.THEODOLITE_PARAMS
         }
     settings.update(overrides)
     return Scenario(name=name, **settings).validated()

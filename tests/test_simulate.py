@@ -291,8 +291,9 @@ def test_cli_overrides(tmp_path):
     assert sim.main(argv) == 0
     truth = sim.read_truth(sim.truth_path(str(out)))
     assert truth["ins_model"] == "level" and truth["sigma_arcsec"] == 2.5
-    # the preset's euler values are dropped when the INS model is switched
+    # the preset's euler values move to the equivalent level axes (dpitch -> eps_e)
     assert truth["params_constant"]["eps_n"] == 12 and "droll" not in truth["params"]
+    assert truth["params_constant"]["eps_e"] == 100.0
     assert truth["params"]["g"] == 30 and "eps_e" in truth["series"]
     assert [p["heading_deg"] for p in truth["passes"]] == [10.0]  # 300 sightings = one pass
     assert truth["settings"]["rate_hz"] == 20.0
@@ -329,21 +330,21 @@ def test_scenario_validation():
 
 def test_presets_are_cheap_and_large_runs_vectorized():
     for name in ("paper", "paper-heading"):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         sim.simulate(sim.preset(name), seed=0)
-        assert time.perf_counter() - t0 < 1.0
-    t0 = time.perf_counter()
+        assert time.process_time() - t0 < 1.0
+    t0 = time.process_time()
     table, _ = sim.simulate(sim.preset("paper", n=200_000), seed=0)
     assert len(table) == 200_000
-    assert time.perf_counter() - t0 < 3.0  # ~0.3 s; 1e6 sightings take ~1.5 s
+    assert time.process_time() - t0 < 3.0  # ~0.3 s; 1e6 sightings take ~1.5 s
 
 
 @needs_stars
 @pytest.mark.parametrize("name", ["cruise", "outliers", "degenerate", "drift"])
 def test_star_presets(name):
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     table, truth = sim.simulate(sim.preset(name), seed=0)
-    assert time.perf_counter() - t0 < 3.0
+    assert time.process_time() - t0 < 3.0
     assert truth["scenario"] == name and len(table) == truth["n_sightings"]
     if name == "degenerate":
         assert len({p["heading_deg"] for p in truth["passes"]}) == 1
