@@ -1,0 +1,1137 @@
+"""Drifting biases: random-walk parameters as knot states, batch smoothing and an incremental mode.
+
+Glossary (symbols of the docstrings and comments)::
+
+    t_j     knot times, t_j = t0 + j * knot_s, j = 0 .. M (t0 = the first sighting; t_M >= the last)
+    p_j     value of a random-walk parameter at knot j (rad), one GTSAM key K(j) holds all of them
+    q       random-walk intensity (rad / sqrt(s)); the user gives it in arcsec / sqrt(s)
+    w       interpolation weight of a sighting at time t in interval [t_j, t_j+1]: (t - t_j) / dt
+    S       Schuler oscillation of an INS level error: a sin(omega t) + b cos(omega t),
+            omega = 2 pi / 84.4 min; (a, b) are constant keys
+    C       the constant parameters (one key, a vector in model order of the constant names)
+
+The time model of a parameter of the sighting at time t::
+
+    random walk:  p(t) = (1 - w) p_j + w p_j+1                       (+ Schuler term if asked)
+    constant:     p(t) = c                                          (+ Schuler term if asked)
+    between knots: p_j+1 - p_j ~ N(0, q^2 (t_j+1 - t_j))            (the random walk's increments)
+
+**Why linear interpolation between knots, not piecewise-constant.** A random walk (Brownian
+motion) known at two knots has, in between, the conditional mean that is exactly the straight line
+between them (the Brownian bridge); so with the between-factor of a random walk, linear
+interpolation is the best estimate of the bias between knots given the knots, and it makes the
+modelled track continuous. A piecewise-constant layout would put a step at every knot that the
+between-factor does not model; its modelling error per interval is as large as the whole
+increment q sqrt(knot_s). With interpolation the residual modelling error is the bridge's spread,
+q sqrt(knot_s) / 2 at mid-interval (rms q sqrt(knot_s / 6) over the interval), which the docs tell
+users to keep below the noise when they choose ``knot_s``.
+
+The measurement model is frames.py's exact forward model with per-sighting parameter values
+``x (N, k)`` built from the keys above; each chunk factor holds the sightings of one or a few
+consecutive knot intervals, so the graph stays a banded chain plus the few constant keys.
+
+Estimators:
+
+* :func:`solve_drift` with ``incremental=False``: batch smoothing of the whole session (all
+  knots jointly, Levenberg-Marquardt), with the sigma of every knot from ``gtsam.Marginals``
+  (the Bayes tree of a chain with a few constant keys is narrow: its cost grows linearly with the
+  number of knots).
+* :func:`solve_drift` with ``incremental=True``: sightings in time order, chunk by chunk, into
+  ``gtsam.IncrementalFixedLagSmoother`` (GTSAM-NOTES.md: only new factors per update, the
+  timestamps of the constant keys refreshed on every update so they never leave the window,
+  relinearize threshold 1e-7 rad). Its current estimate after each chunk is in
+  ``Estimate.history``; its final estimate matches the batch solution.
+
+Units: radians inside; the user-facing intensity is arcsec / sqrt(s), results in arcsec.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from .errors import EstimationError, InputError
+from .factors import (
+    DEFAULT_ROBUST_K,
+    RAYLEIGH_MEDIAN,
+    REJECT_K,
+    ParamLayout,
+    Problem,
+    RobustState,
+    SightingData,
+    kernel_weight_loss,
+    make_chunk_factor,
+    optimize,
+    param_key,
+    parameter_information,
+    sighting_residuals,
+)
+from .frames import ARCSEC, Model
+from .identifiability import analyze
+from .results import Estimate
+from .session import Session
+
+SCHULER_PERIOD_S = 84.4 * 60.0
+"""Schuler period 2 pi sqrt(R_earth / g) = 84.4 min (R = 6371 km, g = 9.81 m/s^2)."""
+
+LEVEL_ERROR_PARAMS: dict[str, tuple[str, ...]] = {
+    "euler": ("droll", "dpitch"),
+    "level": ("eps_n", "eps_e"),
+}
+"""The INS level-error parameters of each INS model: the ones a Schuler oscillation can move."""
+
+DEFAULT_KNOT_S = 60.0
+"""Knot spacing (s) when none is given: one knot a minute."""
+
+RELINEARIZE_THRESHOLD_RAD = 1e-7
+"""ISAM2 relinearization threshold near the bias scale (GTSAM-NOTES.md), about 0.02 arcsec."""
+
+KNOT_STRIDE = 1 << 32
+"""Knot keys: ``gtsam.symbol("k", r * KNOT_STRIDE + j)`` for random-walk parameter r, knot j."""
+
+
+def knot_key(r: int, j: int) -> int:
+    """GTSAM key (a 1-D Vector, rad) of random-walk parameter number ``r`` (in
+    :attr:`DriftModel.rw_names` order) at knot ``j``."""
+    return gtsam.symbol("k", r * KNOT_STRIDE + j)
+
+
+def schuler_key(s: int, cosine: bool) -> int:
+    """GTSAM key of the sin (``cosine=False``) or cos amplitude of Schuler parameter ``s``."""
+    return gtsam.symbol("s", 2 * s + int(cosine))
+
+
+# --------------------------------------------------------------------------------------------
+# Knot layout and the drift model
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class KnotLayout:
+    """Knots at ``t0_s + j * knot_s`` for j = 0 .. n_knots - 1 (seconds)."""
+
+    t0_s: float
+    knot_s: float
+    n_knots: int
+
+    @classmethod
+    def covering(cls, t_s: np.ndarray, knot_s: float) -> KnotLayout:
+        """The uniform grid from the first time that covers all of ``t_s`` (at least 2 knots)."""
+        t_s = np.asarray(t_s, dtype=float)
+        t0 = float(np.min(t_s))
+        n_intervals = max(1, math.ceil((float(np.max(t_s)) - t0) / knot_s - 1e-9))
+        return cls(t0, float(knot_s), n_intervals + 1)
+
+    def times_s(self) -> np.ndarray:
+        """Knot times (s), shape (n_knots,)."""
+        return self.t0_s + self.knot_s * np.arange(self.n_knots)
+
+    def locate(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Interval index ``j`` (the sighting lies between knots j and j+1) and the weight
+        ``w = (t - t_j) / knot_s`` in [0, 1] of knot j+1, for times inside the grid."""
+        u = (np.asarray(t_s, dtype=float) - self.t0_s) / self.knot_s
+        j = np.clip(np.floor(u).astype(np.int64), 0, self.n_knots - 2)
+        w = np.clip(u - j, 0.0, 1.0)
+        return j, w
+
+
+@dataclass(frozen=True)
+class DriftModel:
+    """Which parameters drift and how.
+
+    ``random_walk``: ``{NAME: q}`` with q in rad / sqrt(s) (use :func:`drift_model` to give it in
+    arcsec / sqrt(s)); ``knot_s``: knot spacing (s); ``schuler``: names of INS level-error
+    parameters that get a Schuler-period sin/cos pair; ``schuler_period_s``: that period.
+    Parameters of ``model`` not in ``random_walk`` are constant: one key each, ``param_key(j)``
+    of factors.py, as in the constant-bias solve.
+    """
+
+    model: Model
+    random_walk: Mapping[str, float]
+    knot_s: float
+    schuler: tuple[str, ...] = ()
+    schuler_period_s: float = SCHULER_PERIOD_S
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "random_walk", dict(self.random_walk))
+        object.__setattr__(self, "schuler", tuple(self.schuler))
+        for name, q in self.random_walk.items():
+            if name not in self.model.params:
+                raise InputError(
+                    f"--random-walk {name}: not an estimated parameter "
+                    f"({' '.join(self.model.params)}); add it to --params or drop it"
+                )
+            if not (np.isfinite(q) and q > 0.0):
+                raise InputError(
+                    f"--random-walk {name}={q / ARCSEC:g}: the intensity must be a positive "
+                    "number (arcsec per sqrt(second)); leave the parameter out to keep it constant"
+                )
+        if not (np.isfinite(self.knot_s) and self.knot_s > 0.0):
+            raise InputError(f"--knot-s {self.knot_s:g}: the knot spacing must be positive seconds")
+        for name in self.schuler:
+            if (
+                name not in LEVEL_ERROR_PARAMS[self.model.ins_model]
+                or name not in self.model.params
+            ):
+                raise InputError(
+                    f"Schuler term for {name!r}: only estimated INS level errors "
+                    f"({' '.join(LEVEL_ERROR_PARAMS[self.model.ins_model])}) oscillate at the "
+                    "Schuler period; estimate them or drop the Schuler option"
+                )
+        if not self.random_walk and not self.schuler:
+            raise InputError(
+                "nothing drifts: declare a random walk (--random-walk NAME=Q) or a Schuler term"
+            )
+
+    @property
+    def rw_names(self) -> tuple[str, ...]:
+        """Random-walk parameters, in model order (r = their position here)."""
+        return tuple(n for n in self.model.params if n in self.random_walk)
+
+    @property
+    def const_names(self) -> tuple[str, ...]:
+        """Constant parameters, in model order."""
+        return tuple(n for n in self.model.params if n not in self.random_walk)
+
+    @property
+    def q_rad(self) -> np.ndarray:
+        """Intensities (rad / sqrt(s)) in the order of :attr:`rw_names`."""
+        return np.array([self.random_walk[n] for n in self.rw_names])
+
+    @property
+    def omega_rad_s(self) -> float:
+        return 2.0 * np.pi / self.schuler_period_s
+
+
+def drift_model(
+    model: Model,
+    random_walk_arcsec: Mapping[str, float],
+    knot_s: float,
+    schuler: bool | Sequence[str] = False,
+    schuler_period_s: float = SCHULER_PERIOD_S,
+) -> DriftModel:
+    """A :class:`DriftModel` from user units: ``{NAME: q}`` in arcsec / sqrt(s).
+
+    ``schuler=True`` gives every estimated INS level error (``droll dpitch`` for the euler
+    model, ``eps_n eps_e`` for the level model) a Schuler sin/cos pair; a list names them.
+    """
+    rw = {name: float(q) * ARCSEC for name, q in random_walk_arcsec.items()}
+    if schuler is True:
+        names = tuple(n for n in LEVEL_ERROR_PARAMS[model.ins_model] if n in model.params)
+    elif schuler is False:
+        names = ()
+    else:
+        names = tuple(schuler)
+    return DriftModel(model, rw, float(knot_s), names, float(schuler_period_s))
+
+
+def parse_random_walk(specs: Sequence[str]) -> dict[str, float]:
+    """``["eps_n=0.05", ...]`` (the CLI's ``--random-walk NAME=Q``) -> ``{NAME: q_arcsec}``."""
+    out: dict[str, float] = {}
+    for spec in specs:
+        name, sep, value = spec.partition("=")
+        try:
+            q = float(value)
+        except ValueError:
+            q = float("nan")
+        if not sep or not name.strip() or not np.isfinite(q):
+            raise InputError(
+                f"--random-walk {spec!r}: expected NAME=Q with Q in arcsec per sqrt(second), "
+                "e.g. --random-walk eps_n=0.05"
+            )
+        out[name.strip()] = q
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The layout: parameters of every sighting as linear combinations of key values
+# --------------------------------------------------------------------------------------------
+def drift_layout(dm: DriftModel, knots: KnotLayout, t_s: np.ndarray) -> ParamLayout:
+    """The :class:`inscal_fg.factors.ParamLayout` of a drift model for sightings at ``t_s``.
+
+    Keys: ``param_key(j)`` for each constant parameter, ``knot_key(r, j)`` for each random-walk
+    parameter r and knot j of ``knots``, ``schuler_key(s, cos)`` for the Schuler pairs. A random
+    walk is interpolated between the two knots around each sighting, ``p(t) = (1 - w) p_j +
+    w p_j+1``; a Schuler parameter adds ``a sin(omega t) + b cos(omega t)``. A user prior on a
+    random walk goes on its first knot."""
+    model = dm.model
+    keys: list[int] = []
+    labels: list[str] = []
+    pos_const: dict[str, int] = {}
+    for jp, name in enumerate(model.params):
+        if name not in dm.random_walk:
+            pos_const[name] = len(keys)
+            keys.append(param_key(jp))
+            labels.append(name)
+    n_rw, n_knots = len(dm.rw_names), knots.n_knots
+    pos_knot = np.empty((n_rw, n_knots), dtype=np.int64)
+    for j in range(n_knots):
+        for r, name in enumerate(dm.rw_names):
+            pos_knot[r, j] = len(keys)
+            keys.append(knot_key(r, j))
+            labels.append(f"{name}[{j}]")
+    pos_s = np.empty((len(dm.schuler), 2), dtype=np.int64)
+    for s, name in enumerate(dm.schuler):
+        for c in (0, 1):
+            pos_s[s, c] = len(keys)
+            keys.append(schuler_key(s, bool(c)))
+            labels.append(f"{name}.{'cos' if c else 'sin'}")
+    t = np.asarray(t_s, dtype=float)
+    n = t.shape[0]
+    jint, w = knots.locate(t)
+    phase = dm.omega_rad_s * t
+    index: list[int | np.ndarray] = []
+    weight: list[float | np.ndarray] = []
+    prior_keys: list[list[int]] = []
+    for name in model.params:
+        if name in dm.random_walk:
+            r = dm.rw_names.index(name)
+            ix = [pos_knot[r, jint], pos_knot[r, jint + 1]]
+            wt = [1.0 - w, w]
+            prior_keys.append([int(pos_knot[r, 0])])
+        else:
+            ix = [np.full(n, pos_const[name])]
+            wt = [np.ones(n)]
+            prior_keys.append([pos_const[name]])
+        if name in dm.schuler:
+            s = dm.schuler.index(name)
+            ix += [np.full(n, pos_s[s, 0]), np.full(n, pos_s[s, 1])]
+            wt += [np.sin(phase), np.cos(phase)]
+        if len(ix) == 1:
+            index.append(int(pos_const[name]))
+            weight.append(1.0)
+        else:
+            index.append(np.stack(ix, 1))
+            weight.append(np.stack(wt, 1))
+    return ParamLayout(model, keys, labels, index, weight, prior_keys)
+
+
+def _map_at(dm: DriftModel, knots: KnotLayout, t_s: float) -> tuple[list[int], np.ndarray]:
+    """Keys and the matrix A (k, len(keys)) with ``x(t_s) = A v(keys)`` (keys with a zero
+    coefficient left out)."""
+    j_arr, w_arr = knots.locate(np.array([t_s]))
+    j, w = int(j_arr[0]), float(w_arr[0])
+    ph = dm.omega_rad_s * t_s
+    terms: list[tuple[int, int, float]] = []
+    for jp, name in enumerate(dm.model.params):
+        if name in dm.random_walk:
+            r = dm.rw_names.index(name)
+            terms += [(jp, knot_key(r, j), 1.0 - w), (jp, knot_key(r, j + 1), w)]
+        else:
+            terms.append((jp, param_key(jp), 1.0))
+        if name in dm.schuler:
+            s = dm.schuler.index(name)
+            terms += [
+                (jp, schuler_key(s, False), np.sin(ph)),
+                (jp, schuler_key(s, True), np.cos(ph)),
+            ]
+    keys: list[int] = []
+    for _, key, coef in terms:
+        if coef != 0.0 and key not in keys:
+            keys.append(key)
+    A = np.zeros((dm.model.k, len(keys)))
+    for jp, key, coef in terms:
+        if coef != 0.0:
+            A[jp, keys.index(key)] += coef
+    return keys, A
+
+
+def _read(values: gtsam.Values, keys: Sequence[int]) -> np.ndarray:
+    return np.array([values.atVector(key)[0] for key in keys])
+
+
+def _to_values(keys: Sequence[int], v: np.ndarray) -> gtsam.Values:
+    vals = gtsam.Values()
+    for key, val in zip(keys, v, strict=True):
+        vals.insert(key, np.array([float(val)]))
+    return vals
+
+
+# --------------------------------------------------------------------------------------------
+# Factors
+# --------------------------------------------------------------------------------------------
+def random_walk_factors(
+    keys: Sequence[int], t_s: np.ndarray, q: float
+) -> list[gtsam.BetweenFactorVector]:
+    """Between-factors of a scalar random walk: ``p_j+1 - p_j ~ N(0, q^2 (t_j+1 - t_j))``.
+
+    ``keys``: the knot keys in time order (1-D Vector values); ``t_s``: their times (s);
+    ``q``: the intensity (unit / sqrt(s)). The increments of a random walk over disjoint
+    intervals are independent, so these factors are its exact prior given the first knot."""
+    out = []
+    for a, b, dt in zip(keys[:-1], keys[1:], np.diff(np.asarray(t_s, dtype=float)), strict=True):
+        if not dt > 0.0:
+            raise ValueError("knot times must increase")
+        noise = gtsam.noiseModel.Isotropic.Sigma(1, float(q) * math.sqrt(dt))
+        out.append(gtsam.BetweenFactorVector(a, b, np.zeros(1), noise))
+    return out
+
+
+def _chunk_bounds(jint: np.ndarray, chunk_size: int, max_intervals: int = 4) -> list[tuple]:
+    """Consecutive (time-ordered) sightings in blocks of at most ``chunk_size`` spanning at most
+    ``max_intervals`` knot intervals, so each chunk factor touches few knots (a narrow band)."""
+    out = []
+    n = jint.shape[0]
+    a = 0
+    while a < n:
+        b = min(n, a + max(1, int(chunk_size)))
+        over = np.flatnonzero(jint[a:b] > jint[a] + max_intervals - 1)
+        if over.size:
+            b = a + int(over[0])
+        out.append((a, b))
+        a = b
+    return out
+
+
+def _sighting_factors(
+    data: SightingData,
+    dm: DriftModel,
+    layout: ParamLayout,
+    knots: KnotLayout,
+    rstate: RobustState,
+    fixed_rad: dict[str, float] | None,
+    chunk_size: int,
+) -> list[gtsam.CustomFactor]:
+    jint, _ = knots.locate(data.t_s)
+    return [
+        make_chunk_factor(data, dm.model, layout, a, b, rstate, fixed_rad)
+        for a, b in _chunk_bounds(jint, chunk_size)
+    ]
+
+
+def _knot_factors(dm: DriftModel, knots: KnotLayout, j0: int, j1: int) -> list:
+    """Between-factors of every random walk over knots j0 .. j1 (inclusive)."""
+    t = knots.times_s()[j0 : j1 + 1]
+    out = []
+    for r, q in enumerate(dm.q_rad):
+        out += random_walk_factors([knot_key(r, j) for j in range(j0, j1 + 1)], t, q)
+    return out
+
+
+def _prior_factors(layout: ParamLayout, priors_rad: Mapping[str, tuple[float, float]]) -> list:
+    out = []
+    for name, (value, sigma) in priors_rad.items():
+        j = layout.model.index(name)
+        for g in layout.prior_keys[j]:
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+            out.append(gtsam.PriorFactorVector(layout.keys[g], np.array([value]), noise))
+    return out
+
+
+def _check_priors(dm: DriftModel, priors) -> dict[str, tuple[float, float]]:
+    out = {}
+    for name, (value, sigma) in (priors or {}).items():
+        if name not in dm.model.params:
+            raise InputError(
+                f"--prior {name}: not an estimated parameter ({' '.join(dm.model.params)}); add "
+                "it to --params or drop the prior"
+            )
+        if not (math.isfinite(value) and math.isfinite(sigma) and sigma > 0.0):
+            raise InputError(f"--prior {name}: value and sigma must be finite, sigma > 0 arcsec")
+        out[name] = (value * ARCSEC, sigma * ARCSEC)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Incremental smoother (GTSAM IncrementalFixedLagSmoother used as GTSAM-NOTES.md says)
+# --------------------------------------------------------------------------------------------
+class IncrementalRunner:
+    """A thin wrapper of ``gtsam.IncrementalFixedLagSmoother`` for random-walk chains.
+
+    Rules it keeps (GTSAM-NOTES.md): pass only the new factors to each update; refresh the
+    timestamps of the ``constant_keys`` to the current time on every update so they never leave
+    the window; relinearize threshold near the bias scale. ``lag_s=None`` keeps every key
+    (the window never closes). ``on_marginalize(key)`` is called just before a key leaves the
+    window, while its fixed-lag estimate can still be read."""
+
+    def __init__(
+        self,
+        lag_s: float | None,
+        constant_keys: Sequence[int] = (),
+        relinearize_threshold: float = RELINEARIZE_THRESHOLD_RAD,
+        on_marginalize: Callable[[int], None] | None = None,
+    ) -> None:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(relinearize_threshold)
+        params.relinearizeSkip = 1
+        self.lag_s = math.inf if lag_s is None else float(lag_s)
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, params)
+        self.constant_keys = set(constant_keys)
+        self.key_times: dict[int, float] = {}
+        self.known: set[int] = set()
+        self.on_marginalize = on_marginalize
+        self.t_now_s = -math.inf
+        self.updates = 0
+
+    def update(
+        self,
+        factors: gtsam.NonlinearFactorGraph | None = None,
+        values: gtsam.Values | None = None,
+        key_times: Mapping[int, float] | None = None,
+        t_now_s: float | None = None,
+    ) -> None:
+        """Add new factors and new keys (``key_times``: the time of each new key); the current
+        time is the newest of ``t_now_s`` and the key times."""
+        key_times = dict(key_times or {})
+        self.t_now_s = max(
+            [self.t_now_s, *key_times.values()] + ([float(t_now_s)] if t_now_s is not None else [])
+        )
+        if self.on_marginalize is not None and math.isfinite(self.lag_s):
+            cutoff = self.t_now_s - self.lag_s
+            for key, tk in list(self.key_times.items()):
+                if tk < cutoff:
+                    self.on_marginalize(key)
+                    del self.key_times[key]
+        self.known.update(key_times)
+        stamps = dict(key_times)
+        for key in self.constant_keys & self.known:
+            stamps[key] = self.t_now_s
+        self.key_times.update({k: t for k, t in key_times.items() if k not in self.constant_keys})
+        self.smoother.update(
+            factors if factors is not None else gtsam.NonlinearFactorGraph(),
+            values if values is not None else gtsam.Values(),
+            stamps,
+        )
+        self.updates += 1
+
+    def estimate(self) -> gtsam.Values:
+        return self.smoother.calculateEstimate()
+
+    def marginal_covariance(self, key: int) -> np.ndarray:
+        return self.smoother.marginalCovariance(key)
+
+
+# --------------------------------------------------------------------------------------------
+# Results
+# --------------------------------------------------------------------------------------------
+def _joint_from_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values):
+    """``joint(keys) -> covariance`` from ``gtsam.Marginals`` (EstimationError if singular)."""
+    try:
+        marg = gtsam.Marginals(graph, values)
+    except RuntimeError as err:
+        raise EstimationError(
+            f"the drift solution's covariance could not be formed ({err}); a combination of "
+            "the parameters is not determined: estimate fewer parameters or add a --prior"
+        ) from None
+
+    def joint(keys: list[int]) -> np.ndarray:
+        if len(keys) == 1:
+            return np.atleast_2d(marg.marginalCovariance(keys[0]))
+        return marg.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
+
+    return joint
+
+
+def _value_sigma(dm, knots, values, joint, t_s) -> tuple[np.ndarray, np.ndarray | None]:
+    keys, A = _map_at(dm, knots, t_s)
+    x = A @ _read(values, keys)
+    if joint is None:
+        return x, None
+    C = joint(keys)
+    return x, A @ (0.5 * (C + C.T)) @ A.T
+
+
+def _series(
+    dm: DriftModel,
+    knots: KnotLayout,
+    values: gtsam.Values,
+    joint: Callable[[list[int]], np.ndarray] | None,
+) -> dict[str, list[dict[str, float | None]]]:
+    """``{NAME: [{"t_s", "value", "sigma"}, ...]}`` (arcsec), one entry per knot, for the
+    random-walk parameters and those with a Schuler term (sigma None without ``joint``)."""
+    names = [n for n in dm.model.params if n in dm.random_walk or n in dm.schuler]
+    out: dict[str, list[dict[str, float | None]]] = {n: [] for n in names}
+    for t in knots.times_s():
+        x, cov = _value_sigma(dm, knots, values, joint, float(t))
+        for name in names:
+            jp = dm.model.index(name)
+            sig = None if cov is None else float(np.sqrt(max(cov[jp, jp], 0.0)) / ARCSEC)
+            out[name].append({"t_s": float(t), "value": float(x[jp] / ARCSEC), "sigma": sig})
+    return out
+
+
+def _schuler_info(dm: DriftModel, values, joint) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for s, name in enumerate(dm.schuler):
+        keys = [schuler_key(s, False), schuler_key(s, True)]
+        a = _read(values, keys)
+        C = joint(keys) if joint is not None else None
+        out[name] = {
+            "sin_arcsec": float(a[0] / ARCSEC),
+            "cos_arcsec": float(a[1] / ARCSEC),
+            "amplitude_arcsec": float(np.hypot(a[0], a[1]) / ARCSEC),
+            "sin_sigma_arcsec": None if C is None else float(np.sqrt(C[0, 0]) / ARCSEC),
+            "cos_sigma_arcsec": None if C is None else float(np.sqrt(C[1, 1]) / ARCSEC),
+        }
+    return out
+
+
+def _n_unknowns(dm: DriftModel, knots: KnotLayout) -> int:
+    return len(dm.const_names) + 2 * len(dm.schuler) + len(dm.rw_names) * knots.n_knots
+
+
+def _precheck(
+    data: SightingData,
+    dm: DriftModel,
+    fixed_rad: dict[str, float] | None,
+    priors_rad: Mapping[str, tuple[float, float]],
+) -> dict[str, Any]:
+    """Identifiability of the parameters taken as constants (a constant offset of a random walk
+    is seen exactly like a constant): an exactly unobservable combination stops the solve."""
+    model = dm.model
+    F = parameter_information(data, model, np.zeros(model.k), fixed_rad)
+    for name, (_, sigma) in priors_rad.items():
+        F[model.index(name), model.index(name)] += 1.0 / sigma**2
+    ident = analyze(F, model.params, undetermined_sigma_arcsec=math.inf, ins_model=model.ins_model)
+    null = [wd for wd in ident["weak_directions"] if wd["null"]]
+    if null:
+        notes = "; ".join(ident["notes"][: len(null)]) or str(null[0]["loadings"])
+        raise EstimationError(
+            f"the drift solve cannot start: {notes}. Constant offsets of drifting parameters "
+            "are no better determined than constants; estimate fewer parameters or add a --prior"
+        )
+    return ident
+
+
+def _robust_scale(e: np.ndarray, active: np.ndarray) -> float:
+    """Robust per-component sigma of whitened residuals (N, 2): median 2-D norm / sqrt(2 ln 2)."""
+    s = np.hypot(e[:, 0], e[:, 1])[active > 0]
+    return max(float(np.median(s)) / RAYLEIGH_MEDIAN if s.size else 1.0, 1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# Batch smoothing
+# --------------------------------------------------------------------------------------------
+def _sorted_session(session: Session) -> Session:
+    if session.n < 2:
+        raise InputError(
+            f"{session.path or 'session'}: a drift solve needs at least 2 sightings, got "
+            f"{session.n}"
+        )
+    t = np.asarray(session.t_s, dtype=float)
+    if not np.all(np.isfinite(t)):
+        bad = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise InputError(
+            f"{session.path or 'session'}:{int(session.row[bad])}:t_s: no time; every sighting "
+            "of a drift solve needs one"
+        )
+    if np.all(np.diff(t) >= 0):
+        return session
+    return session.subset(np.argsort(t, kind="stable"))
+
+
+def _sighting_data(session: Session, sigma_arcsec: float | None) -> tuple[SightingData, str]:
+    data = SightingData.from_session(session, ARCSEC)
+    if sigma_arcsec is not None:
+        if not sigma_arcsec > 0:
+            raise InputError(f"--sigma-arcsec {sigma_arcsec:g}: must be a positive number")
+        data.sky_sigma = np.full((session.n, 2), sigma_arcsec * ARCSEC)
+        return data, "given"
+    if session.sigma_az is not None and session.sigma_el is not None:
+        ok = np.all(np.isfinite(data.sky_sigma) & (data.sky_sigma > 0), axis=1)
+        if not ok.all():
+            bad = int(np.flatnonzero(~ok)[0])
+            raise InputError(
+                f"{session.path or 'session'}:{int(session.row[bad])}: sigma_az/sigma_el not "
+                "positive; fix the sigma columns"
+            )
+        return data, "session sigmas"
+    return data, "estimated from the residuals"
+
+
+def _batch(
+    session: Session,
+    dm: DriftModel,
+    *,
+    priors,
+    fixed,
+    robust: str,
+    sigma_arcsec: float | None,
+    chunk_size: int,
+    max_iterations: int,
+    covariance: bool,
+    max_noise_iterations: int = 10,
+) -> Estimate:
+    t_start = time.perf_counter()
+    session = _sorted_session(session)
+    priors_rad = _check_priors(dm, priors)
+    fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
+    data, noise = _sighting_data(session, sigma_arcsec)
+    estimated = noise.startswith("estimated")
+    knots = KnotLayout.covering(data.t_s, dm.knot_s)
+    layout = drift_layout(dm, knots, data.t_s)
+    rstate = RobustState()
+    graph = gtsam.NonlinearFactorGraph()
+    for f in _sighting_factors(data, dm, layout, knots, rstate, fixed_rad, chunk_size):
+        graph.add(f)
+    for f in _knot_factors(dm, knots, 0, knots.n_knots - 1):
+        graph.add(f)
+    for f in _prior_factors(layout, priors_rad):
+        graph.add(f)
+    problem = Problem(data, dm.model, layout, graph, rstate, fixed_rad, priors_rad)
+    ident = _precheck(data, dm, fixed_rad, priors_rad)
+    dof = max(2 * data.n - _n_unknowns(dm, knots), 1)
+    stages: list[dict[str, Any]] = []
+    iterations = 0
+
+    def run(stage: str, v0: np.ndarray) -> np.ndarray:
+        nonlocal iterations
+        try:
+            v, it, errs = optimize(problem, v0, max_iterations=max_iterations, stage=stage)
+        except RuntimeError as err:  # GTSAM's indeterminate-system exception
+            raise EstimationError(
+                f"{stage}: the drift graph is ill-conditioned ({str(err).strip().splitlines()[0]}"
+                "); a random-walk intensity far below the noise makes the knots stiff: declare "
+                "that parameter constant, or use a larger --knot-s"
+            ) from None
+        iterations += it
+        stages.append({"stage": stage, "iterations": it, "error_start": errs[0], "error": errs[-1]})
+        return v
+
+    v = np.zeros(len(layout.keys))
+    weights = np.ones(data.n)
+    rejected = np.zeros(data.n, dtype=bool)
+    if robust != "none":
+        # Huber with the noise scale re-estimated; with an unknown noise level the scale is the
+        # noise level itself (the between-factors need absolute sigmas), so it goes into sigma
+        rstate.kind, rstate.k = "huber", DEFAULT_ROBUST_K["huber"]
+        for _pass in range(6):
+            e = sighting_residuals(problem, v) / data.sky_sigma
+            scale = _robust_scale(e, data.active)
+            if estimated:
+                data.sky_sigma = data.sky_sigma * scale
+                change, rstate.scale = abs(scale - 1.0), 1.0
+            else:
+                change, rstate.scale = abs(scale - rstate.scale) / rstate.scale, scale
+            v = run(f"huber (scale {scale:.3g})", v)
+            if change < 0.01 and _pass > 0:
+                break
+        e = sighting_residuals(problem, v) / data.sky_sigma
+        s = np.hypot(e[:, 0], e[:, 1])
+        weights = kernel_weight_loss("huber", s / rstate.scale, rstate.k)[0]
+        rejected = s > REJECT_K * rstate.scale
+        data.active = (~rejected).astype(float)
+        rstate.kind = "none"
+    n_kept = int(data.active.sum())
+    dof = max(2 * n_kept - _n_unknowns(dm, knots), 1)
+    for _pass in range(max_noise_iterations if estimated else 1):
+        v = run("least squares" if not estimated else "least squares, noise level", v)
+        if not estimated:
+            break
+        # the a-posteriori variance factor; the between-factors carry absolute sigmas, so the
+        # solve is repeated at the new noise level until it settles
+        e = sighting_residuals(problem, v) / data.sky_sigma
+        s0 = math.sqrt(float(np.sum(data.active[:, None] * e**2)) / dof)
+        data.sky_sigma = data.sky_sigma * s0
+        if abs(s0 - 1.0) < 1e-4:
+            break
+    values = _to_values(layout.keys, v)
+    joint = _joint_from_marginals(graph, values) if covariance else None
+    est = _estimate(
+        "factor_graph_smoother",
+        dm,
+        knots,
+        [(data, layout)],
+        values,
+        joint,
+        noise,
+        iterations,
+        fixed_rad,
+    )
+    est.weights = weights
+    est.rejected_rows = [int(r) for r in data.row[rejected]]
+    est.identifiability = ident
+    est.info["stages"] = stages
+    est.info["robust"] = robust
+    est.info["rejected"] = [int(r) for r in data.row[rejected]]
+    est.time_s = time.perf_counter() - t_start
+    return est
+
+
+def _estimate(
+    method: str,
+    dm: DriftModel,
+    knots: KnotLayout,
+    parts: Sequence[tuple[SightingData, ParamLayout]],
+    values: gtsam.Values,
+    joint,
+    noise: str,
+    iterations: int,
+    fixed_rad: dict[str, float] | None,
+) -> Estimate:
+    """The common :class:`Estimate` of the batch and incremental modes."""
+    t_end = float(max(np.max(d.t_s) for d, _ in parts))
+    x, cov = _value_sigma(dm, knots, values, joint, t_end)
+    r_all, e_all, act_all = [], [], []
+    for data, layout in parts:
+        prob = Problem(
+            data, dm.model, layout, gtsam.NonlinearFactorGraph(), RobustState(), None, {}
+        )
+        r = sighting_residuals(prob, _read(values, layout.keys))
+        r_all.append(r)
+        e_all.append(r / data.sky_sigma)
+        act_all.append(data.active)
+    r = np.concatenate(r_all)
+    e = np.concatenate(e_all)
+    kept = np.concatenate(act_all) > 0
+    dof = max(2 * int(kept.sum()) - _n_unknowns(dm, knots), 1)
+    s0 = math.sqrt(float(np.sum(e[kept] ** 2)) / dof)
+    sigma_sky = float(np.median(np.concatenate([d.sky_sigma for d, _ in parts])) / ARCSEC)
+    return Estimate(
+        method=method,
+        model=dm.model,
+        x=x,
+        cov=cov,
+        determined=np.ones(dm.model.k, dtype=bool),
+        iterations=iterations,
+        rms_arcsec=float(np.sqrt(np.mean(r[kept] ** 2)) / ARCSEC),
+        s0=s0,
+        sky_rms_arcsec=float(np.sqrt(np.sum(r[kept] ** 2) / max(int(kept.sum()), 1)) / ARCSEC),
+        series=_series(dm, knots, values, joint),
+        info={
+            "x_at_t_s": t_end,
+            "knot_s": dm.knot_s,
+            "n_knots": knots.n_knots,
+            "t0_s": knots.t0_s,
+            "interpolation": "linear between knots",
+            "random_walk_arcsec_per_sqrt_s": {n: q / ARCSEC for n, q in dm.random_walk.items()},
+            "constant": list(dm.const_names),
+            "schuler": _schuler_info(dm, values, joint),
+            "schuler_period_s": dm.schuler_period_s if dm.schuler else None,
+            "noise": noise,
+            "sigma_sky_arcsec": sigma_sky,
+            "n_sightings": int(sum(d.n for d, _ in parts)),
+            "dof": dof,
+        },
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Incremental mode
+# --------------------------------------------------------------------------------------------
+class IncrementalDrift:
+    """Online smoothing of drifting biases: feed sightings in time order, read the current
+    estimate at any time (for use during a cruise).
+
+    ``add(session)`` takes the next sightings (a :class:`Session` whose times do not go back
+    before the previous ones); ``current()`` gives the parameters at the newest sighting time
+    (rad) and their sigmas; ``finish()`` returns the :class:`Estimate`. Each chunk of sightings
+    is one ``IncrementalFixedLagSmoother.update`` with only the new factors: the chunk factor,
+    and the new knots with their between-factors. The noise level must be known (per-sighting
+    sigmas in the session, or ``sigma_arcsec``). ``lag_s=None`` keeps every knot in the
+    smoother, so the final track equals the batch smoother's; a finite lag (at least two knot
+    intervals) bounds memory and time per update: knots older than the lag are marginalized out
+    and keep the estimate and sigma they had when they left.
+    """
+
+    def __init__(
+        self,
+        dm: DriftModel,
+        *,
+        lag_s: float | None = None,
+        priors: Mapping[str, tuple[float, float]] | None = None,
+        fixed: dict[str, float] | None = None,
+        robust: str = "none",
+        sigma_arcsec: float | None = None,
+        chunk_size: int = 1000,
+        relinearize_threshold: float = RELINEARIZE_THRESHOLD_RAD,
+        history_sigma: bool = True,
+    ) -> None:
+        if lag_s is not None and not lag_s >= 2.0 * dm.knot_s:
+            raise InputError(
+                f"--lag-s {lag_s:g}: the smoother lag must be at least two knot intervals "
+                f"({2.0 * dm.knot_s:g} s)"
+            )
+        if robust not in ("none", "huber"):
+            raise InputError(f"--robust {robust}: the incremental mode knows huber or none")
+        self.dm = dm
+        self.priors_rad = _check_priors(dm, priors)
+        self.fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
+        self.rstate = RobustState()
+        if robust == "huber":
+            self.rstate.kind, self.rstate.k = "huber", DEFAULT_ROBUST_K["huber"]
+        self.sigma_arcsec = sigma_arcsec
+        self.chunk_size = chunk_size
+        self.lag_s = lag_s
+        self.history_sigma = history_sigma
+        constant_keys = [param_key(dm.model.index(n)) for n in dm.const_names]
+        constant_keys += [schuler_key(s, c) for s in range(len(dm.schuler)) for c in (False, True)]
+        self.runner = IncrementalRunner(lag_s, constant_keys, relinearize_threshold, self._leaving)
+        self.knots: KnotLayout | None = None
+        self.n_knots_added = 0
+        self.parts: list[tuple[SightingData, ParamLayout]] = []
+        self.gone: dict[int, tuple[float, float]] = {}
+        self.history: dict[str, list] = {"n": [], "t_s": [], "x": [], "sigma": []}
+        self.n_seen = 0
+        self.t_now_s = -math.inf
+        self.noise = ""
+        self.t_start = time.perf_counter()
+
+    def _leaving(self, key: int) -> None:
+        value = float(self.runner.estimate().atVector(key)[0])
+        var = float(self.runner.marginal_covariance(key)[0, 0])
+        self.gone[key] = (value, var)
+
+    def add(self, session: Session) -> None:
+        """Add the next sightings, chunk by chunk (one smoother update per chunk)."""
+        if session.n == 0:
+            return
+        session = _sorted_session(session) if session.n >= 2 else session
+        if float(session.t_s[0]) < self.t_now_s:
+            raise InputError(
+                f"{session.path or 'session'}:{int(session.row[0])}:t_s: the incremental mode "
+                "takes sightings in time order; this one is older than the previous ones"
+            )
+        data, noise = _sighting_data(session, self.sigma_arcsec)
+        if noise.startswith("estimated"):
+            raise InputError(
+                f"{session.path or 'session'}: the incremental mode needs the noise level: give "
+                "sigma_az_arcsec/sigma_el_arcsec columns or --sigma-arcsec"
+            )
+        self.noise = noise
+        dm = self.dm
+        t0 = float(data.t_s[0]) if self.knots is None else self.knots.t0_s
+        need = max(1, math.ceil((float(data.t_s[-1]) - t0) / dm.knot_s - 1e-9)) + 1
+        have = self.knots.n_knots if self.knots is not None else 0
+        self.knots = KnotLayout(t0, dm.knot_s, max(need, have))
+        layout = drift_layout(dm, self.knots, data.t_s)
+        self.parts.append((data, layout))
+        jint, _ = self.knots.locate(data.t_s)
+        for a, b in _chunk_bounds(jint, self.chunk_size):
+            self._update(data, layout, a, b, int(jint[b - 1]) + 1)
+            self.n_seen += b - a
+
+    def _update(self, data: SightingData, layout: ParamLayout, a: int, b: int, j_max: int) -> None:
+        dm = self.dm
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        stamps: dict[int, float] = {}
+        t_knots = self.knots.times_s()
+        if self.n_knots_added == 0:
+            for key in self.runner.constant_keys:
+                values.insert(key, np.zeros(1))
+                stamps[key] = float(t_knots[0])
+            for f in _prior_factors(layout, self.priors_rad):
+                graph.add(f)
+        if j_max >= self.n_knots_added:
+            est = self.runner.estimate() if self.n_knots_added else None
+            for r in range(len(dm.rw_names)):
+                start = (
+                    est.atVector(knot_key(r, self.n_knots_added - 1)) if est is not None else None
+                )
+                for j in range(self.n_knots_added, j_max + 1):
+                    values.insert(knot_key(r, j), start if start is not None else np.zeros(1))
+                    stamps[knot_key(r, j)] = float(t_knots[j])
+            for f in _knot_factors(dm, self.knots, max(self.n_knots_added - 1, 0), j_max):
+                graph.add(f)
+            self.n_knots_added = j_max + 1
+        graph.add(make_chunk_factor(data, dm.model, layout, a, b, self.rstate, self.fixed_rad))
+        self.t_now_s = max(self.t_now_s, float(data.t_s[b - 1]))
+        self.runner.update(graph, values, stamps, self.t_now_s)
+        x, sig = self.current()
+        self.history["n"].append(self.n_seen + b - a)
+        self.history["t_s"].append(self.t_now_s)
+        self.history["x"].append(x)
+        self.history["sigma"].append(sig)
+
+    def current(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """Parameters (k,) rad at the newest sighting time, and their sigmas (k,) rad: the
+        marginal sigma of each parameter's newest key (the Schuler terms' share left out), or
+        None when ``history_sigma`` is off."""
+        dm = self.dm
+        est = self.runner.estimate()
+        keys, A = _map_at(dm, self.knots, self.t_now_s)
+        x = A @ _read(est, keys)
+        if not self.history_sigma:
+            return x, None
+        sig = np.zeros(dm.model.k)
+        for jp, name in enumerate(dm.model.params):
+            if name in dm.random_walk:
+                key = knot_key(dm.rw_names.index(name), self.n_knots_added - 1)
+            else:
+                key = param_key(jp)
+            sig[jp] = math.sqrt(max(float(self.runner.marginal_covariance(key)[0, 0]), 0.0))
+        return x, sig
+
+    def finish(self, settle_updates: int = 30) -> Estimate:
+        """Let ISAM2 finish relinearizing (empty updates until no key moves by more than 1e-12
+        rad) and return the :class:`Estimate`: ``x`` at the last sighting time, ``series`` per
+        knot, ``history`` the current estimate after every chunk."""
+        if self.knots is None:
+            raise EstimationError("the incremental solve got no sightings")
+        dm = self.dm
+        before = self.runner.estimate()
+        settled = 0
+        for _ in range(settle_updates):
+            self.runner.update(t_now_s=self.t_now_s)
+            after = self.runner.estimate()
+            step = max(
+                float(np.max(np.abs(after.atVector(k) - before.atVector(k)))) for k in after.keys()
+            )
+            before = after
+            settled += 1
+            if step < 1e-12:
+                break
+        window = self.runner.estimate()
+        full = gtsam.Values(window)
+        for key, (value, _) in self.gone.items():
+            if not full.exists(key):
+                full.insert(key, np.array([value]))
+        joint = self._joint(window)
+        est = _estimate(
+            "factor_graph_incremental",
+            dm,
+            self.knots,
+            self.parts,
+            full,
+            joint,
+            self.noise,
+            self.runner.updates,
+            self.fixed_rad,
+        )
+        hs = self.history["sigma"]
+        est.history = {
+            "n": np.array(self.history["n"]),
+            "t_s": np.array(self.history["t_s"]),
+            "x": np.array(self.history["x"]),
+            "sigma": None if not hs or hs[0] is None else np.array(hs),
+        }
+        est.info.update(
+            lag_s=self.lag_s,
+            updates=self.runner.updates,
+            settle_updates=settled,
+            marginalized_keys=len(self.gone),
+        )
+        est.time_s = time.perf_counter() - self.t_start
+        return est
+
+    def _joint(self, window: gtsam.Values) -> Callable[[list[int]], np.ndarray]:
+        """Joint marginals of keys in the window (the smoother's factors, with its marginal
+        factors, at its estimate); a key that left the window keeps its stored variance, with no
+        correlation to the others."""
+        graph = gtsam.NonlinearFactorGraph()
+        factors = self.runner.smoother.getFactors()
+        for i in range(factors.size()):
+            f = factors.at(i)
+            if f is not None:
+                graph.add(f)
+        inner = _joint_from_marginals(graph, window)
+
+        def joint(keys: list[int]) -> np.ndarray:
+            here = [k for k in keys if window.exists(k)]
+            C = np.zeros((len(keys), len(keys)))
+            if here:
+                Ch = inner(here)
+                ih = [keys.index(k) for k in here]
+                C[np.ix_(ih, ih)] = Ch
+            for i, k in enumerate(keys):
+                if not window.exists(k):
+                    C[i, i] = self.gone[k][1]
+            return C
+
+        return joint
+
+
+# --------------------------------------------------------------------------------------------
+# The entry point
+# --------------------------------------------------------------------------------------------
+def solve_drift(
+    session: Session,
+    model: Model,
+    random_walk: Mapping[str, float],
+    knot_s: float | None = None,
+    *,
+    schuler: bool | Sequence[str] = False,
+    priors: Mapping[str, tuple[float, float]] | None = None,
+    fixed: Mapping[str, float] | None = None,
+    robust: str = "huber",
+    sigma_arcsec: float | None = None,
+    incremental: bool = False,
+    lag_s: float | None = None,
+    chunk_size: int = 1000,
+    max_iterations: int = 100,
+    covariance: bool = True,
+) -> Estimate:
+    """Estimate drifting (random-walk) and constant parameters of a session jointly.
+
+    Parameters
+    ----------
+    session : the sightings (any order; they are taken in time order).
+    model : INS model and estimated parameters (``frames.Model``).
+    random_walk : ``{NAME: q}``, q in arcsec per sqrt(second) (the CLI's ``--random-walk``): the
+        parameter is a random walk whose variance grows by q^2 per second.
+    knot_s : knot spacing in seconds (``--knot-s``; default ``DEFAULT_KNOT_S`` = 60 s).
+    schuler : True adds a Schuler-period (84.4 min) sin/cos pair to every estimated INS level
+        error (droll dpitch | eps_n eps_e); or a list of names.
+    priors : ``{NAME: (value_arcsec, sigma_arcsec)}``; for a random walk on its first knot.
+    fixed : ``{NAME: arcsec}`` values of parameters not estimated.
+    robust : ``huber`` (default: Huber with the noise scale re-estimated, sightings beyond
+        ``REJECT_K`` robust sigmas rejected, then least squares on the rest) or ``none``.
+    sigma_arcsec : the sky noise of every sighting (overrides the session's sigmas). Without
+        it and without session sigmas the batch solve estimates the noise level (the
+        a-posteriori variance factor, iterated because the between-factors carry absolute
+        sigmas); the incremental mode then takes it from a batch solve of the first
+        ``chunk_size`` sightings.
+    incremental : feed the sightings in time order to an IncrementalFixedLagSmoother (one
+        update per chunk) instead of smoothing the batch; ``lag_s`` its window (None: all).
+    chunk_size : sightings per chunk factor (chunks never span more than 4 knot intervals).
+    covariance : compute the sigmas (gtsam.Marginals); off for speed.
+
+    Returns
+    -------
+    :class:`Estimate`, method ``factor_graph_smoother`` or ``factor_graph_incremental``:
+    ``x`` every parameter at the last sighting time (rad), ``cov`` its covariance,
+    ``series`` ``{NAME: [{"t_s", "value", "sigma"}, ...]}`` (arcsec, one entry per knot) for
+    random-walk and Schuler parameters, ``info["schuler"]`` the Schuler amplitudes,
+    ``identifiability`` (batch) the analysis of the parameters taken as constants, and for the
+    incremental mode ``history`` = ``{"n", "t_s", "x", "sigma"}`` after every chunk.
+    """
+    if robust not in ("none", "huber"):
+        raise InputError(f"--robust {robust}: the drift solver knows huber or none")
+    dm = drift_model(model, random_walk, DEFAULT_KNOT_S if knot_s is None else knot_s, schuler)
+    if not incremental:
+        return _batch(
+            session,
+            dm,
+            priors=priors,
+            fixed=fixed,
+            robust=robust,
+            sigma_arcsec=sigma_arcsec,
+            chunk_size=chunk_size,
+            max_iterations=max_iterations,
+            covariance=covariance,
+        )
+    session = _sorted_session(session)
+    noise_note = None
+    if sigma_arcsec is None and (session.sigma_az is None or session.sigma_el is None):
+        pilot = _batch(
+            session.subset(np.arange(min(session.n, max(chunk_size, 2)))),
+            dm,
+            priors=priors,
+            fixed=fixed,
+            robust=robust,
+            sigma_arcsec=None,
+            chunk_size=chunk_size,
+            max_iterations=max_iterations,
+            covariance=False,
+        )
+        sigma_arcsec = pilot.info["sigma_sky_arcsec"]
+        noise_note = f"estimated by a batch solve of the first {pilot.info['n_sightings']}"
+    inc = IncrementalDrift(
+        dm,
+        lag_s=lag_s,
+        priors=priors,
+        fixed=dict(fixed) if fixed else None,
+        robust=robust,
+        sigma_arcsec=sigma_arcsec,
+        chunk_size=chunk_size,
+    )
+    inc.add(session)
+    est = inc.finish()
+    if noise_note:
+        est.info["noise"] = f"{noise_note} sightings: {sigma_arcsec:.4g} arcsec"
+    return est

@@ -1,0 +1,347 @@
+"""Drifting biases (inscal_fg.drift): knots, random-walk factors, batch smoothing, incremental mode.
+
+Independent references: filterpy's Kalman filter and RTS smoother on a linear-Gaussian random
+walk (the graph machinery of drift.py without frames.py); numpy's interp for the knot
+interpolation; the simulator's truth tracks for the sky solves.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import gtsam
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+
+from inscal_fg import drift, factors, kalman_ref, simulate
+from inscal_fg.errors import EstimationError, InputError
+from inscal_fg.frames import ARCSEC, Model
+from inscal_fg.report import per_sighting_x
+from inscal_fg.session import session_from_frame
+
+RW = {"droll": 0.1, "dpitch": 0.1, "dheading": 0.1}
+MODEL = Model("euler", ("droll", "dpitch", "dheading", "tilt_bow", "c", "b", "g", "h"))
+THEODOLITE = {"tilt_bow": 20.0, "c": 8.0, "b": -5.0, "g": 30.0, "h": -12.0}
+
+
+# --------------------------------------------------------------------------------------------
+# Knots and the layout
+# --------------------------------------------------------------------------------------------
+def test_knot_layout_interpolation_is_numpy_interp():
+    rng = np.random.default_rng(11)
+    t = np.sort(rng.uniform(100.0, 1000.0, 500))
+    t[-1] = 1000.0
+    knots = drift.KnotLayout.covering(t, 60.0)
+    tk = knots.times_s()
+    assert tk[0] == t[0] and tk[-1] >= t[-1] and tk[-2] < t[-1]
+    assert np.allclose(np.diff(tk), 60.0)
+    p = rng.normal(size=knots.n_knots)
+    j, w = knots.locate(t)
+    assert np.all((w >= 0) & (w <= 1))
+    np.testing.assert_allclose((1 - w) * p[j] + w * p[j + 1], np.interp(t, tk, p), atol=1e-12)
+
+
+def test_drift_layout_values_follow_knots_constants_and_schuler():
+    """The factors.ParamLayout of drift.py gives, for key values, the per-sighting parameters
+    (interpolated knot track + constant + Schuler sin/cos) computed here directly."""
+    rng = np.random.default_rng(12)
+    model = Model("level", ("eps_n", "eps_e", "eps_d", "tilt_bow", "g"))
+    dm = drift.drift_model(model, {"eps_n": 0.05, "eps_d": 0.05}, 300.0, schuler=True)
+    assert dm.schuler == ("eps_n", "eps_e")
+    t = np.sort(rng.uniform(0.0, 7200.0, 300))
+    knots = drift.KnotLayout.covering(t, dm.knot_s)
+    layout = drift.drift_layout(dm, knots, t)
+    v = rng.normal(size=len(layout.keys))
+    x = layout.chunk_map(0, t.size).params(v)
+    val = dict(zip(layout.labels, v, strict=True))
+    tk = knots.times_s()
+    om = 2 * np.pi / drift.SCHULER_PERIOD_S
+    for jp, name in enumerate(model.params):
+        if name in dm.random_walk:
+            want = np.interp(t, tk, [val[f"{name}[{j}]"] for j in range(knots.n_knots)])
+        else:
+            want = np.full(t.size, val[name])
+        if name in dm.schuler:
+            want = want + val[f"{name}.sin"] * np.sin(om * t) + val[f"{name}.cos"] * np.cos(om * t)
+        np.testing.assert_allclose(x[:, jp], want, atol=1e-12, err_msg=name)
+
+
+# --------------------------------------------------------------------------------------------
+# Linear-Gaussian random walk: the graph machinery against filterpy
+# --------------------------------------------------------------------------------------------
+def _measurement(z: float, h: float, r: float, this, values, H):
+    """z = x + h b + noise(r), a scalar; keys (x_j, b)."""
+    x = values.atVector(this.keys()[0])[0]
+    b = values.atVector(this.keys()[1])[0]
+    if H is not None:
+        H[0] = np.array([[1.0 / r]])
+        H[1] = np.array([[h / r]])
+    return np.array([(x + h * b - z) / r])
+
+
+def _linear_case(seed: int, n: int = 40):
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(0.5, 3.0, n))
+    q, r = 0.4, 0.7
+    h = np.sin(0.7 * t) + 0.3
+    truth = np.cumsum(rng.normal(0.0, q * np.sqrt(np.diff(t, prepend=t[0]))))
+    z = truth + 1.5 * h + rng.normal(0.0, r, n)
+    m0, s0 = np.array([0.2, -0.1]), np.array([2.0, 3.0])
+    return t, q, r, h, z, m0, s0
+
+
+def _filterpy(t, q, r, h, z, m0, s0):
+    kf = KalmanFilter(dim_x=2, dim_z=1)
+    kf.x = m0.copy()
+    kf.P = np.diag(s0**2)
+    dt = np.diff(t, prepend=t[0])  # the first predict is the identity: the prior is at t_0
+    Fs = [np.eye(2)] * len(t)
+    Qs = [np.diag([q * q * d, 0.0]) for d in dt]
+    Hs = [np.array([[1.0, hh]]) for hh in h]
+    Rs = [np.array([[r * r]])] * len(t)
+    xf, Pf, _, _ = kf.batch_filter(z, Fs=Fs, Qs=Qs, Hs=Hs, Rs=Rs)
+    xs, Ps, _, _ = kf.rts_smoother(xf, Pf, Fs=Fs, Qs=Qs)
+    return xf, Pf, xs, Ps
+
+
+X = gtsam.symbol_shorthand.X
+B = gtsam.symbol("b", 0)
+
+
+def _priors(m0, s0):
+    return [
+        gtsam.PriorFactorVector(X(0), m0[:1], gtsam.noiseModel.Isotropic.Sigma(1, s0[0])),
+        gtsam.PriorFactorVector(B, m0[1:], gtsam.noiseModel.Isotropic.Sigma(1, s0[1])),
+    ]
+
+
+def test_linear_random_walk_batch_equals_rts_smoother():
+    t, q, r, h, z, m0, s0 = _linear_case(21)
+    _, _, xs, Ps = _filterpy(t, q, r, h, z, m0, s0)
+    n = t.size
+    graph = gtsam.NonlinearFactorGraph()
+    for f in _priors(m0, s0) + drift.random_walk_factors([X(j) for j in range(n)], t, q):
+        graph.add(f)
+    for j in range(n):
+        noise = gtsam.noiseModel.Unit.Create(1)
+        graph.add(gtsam.CustomFactor(noise, [X(j), B], partial(_measurement, z[j], h[j], r)))
+    init = gtsam.Values()
+    for j in range(n):
+        init.insert(X(j), np.zeros(1))
+    init.insert(B, np.zeros(1))
+    result = gtsam.GaussNewtonOptimizer(graph, init).optimize()
+    marg = gtsam.Marginals(graph, result)
+    est = np.array([result.atVector(X(j))[0] for j in range(n)])
+    var = np.array([marg.marginalCovariance(X(j))[0, 0] for j in range(n)])
+    scale = np.max(np.abs(xs[:, 0]))
+    np.testing.assert_allclose(est, xs[:, 0], rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(result.atVector(B)[0], xs[0, 1], rtol=1e-9)
+    np.testing.assert_allclose(var, Ps[:, 0, 0], rtol=1e-9)
+    np.testing.assert_allclose(marg.marginalCovariance(B)[0, 0], Ps[0, 1, 1], rtol=1e-9)
+
+
+@pytest.mark.parametrize("lag_s", [None, 6.0])
+def test_linear_random_walk_incremental_equals_kalman_filter(lag_s):
+    """IncrementalRunner (IncrementalFixedLagSmoother, the constant key's timestamp refreshed):
+    after each measurement the newest state and the constant equal the Kalman filter's, with
+    the whole history kept or with a window of a few states (marginalization exact here)."""
+    t, q, r, h, z, m0, s0 = _linear_case(22)
+    xf, Pf, _, _ = _filterpy(t, q, r, h, z, m0, s0)
+    left: list[int] = []
+    runner = drift.IncrementalRunner(lag_s, constant_keys=[B], on_marginalize=left.append)
+    for j in range(t.size):
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        if j == 0:
+            for f in _priors(m0, s0):
+                graph.add(f)
+            values.insert(B, np.zeros(1))
+        else:
+            for f in drift.random_walk_factors([X(j - 1), X(j)], t[j - 1 : j + 1], q):
+                graph.add(f)
+        noise = gtsam.noiseModel.Unit.Create(1)
+        graph.add(gtsam.CustomFactor(noise, [X(j), B], partial(_measurement, z[j], h[j], r)))
+        values.insert(X(j), np.zeros(1))
+        runner.update(graph, values, {X(j): float(t[j]), B: float(t[j])}, float(t[j]))
+        est = runner.estimate()
+        assert est.atVector(X(j))[0] == pytest.approx(xf[j, 0], rel=1e-9, abs=1e-12)
+        assert est.atVector(B)[0] == pytest.approx(xf[j, 1], rel=1e-9, abs=1e-12)
+        assert runner.marginal_covariance(X(j))[0, 0] == pytest.approx(Pf[j, 0, 0], rel=1e-9)
+        assert runner.marginal_covariance(B)[0, 0] == pytest.approx(Pf[j, 1, 1], rel=1e-9)
+    if lag_s is None:
+        assert not left
+    else:  # the window really moved, and the constant never left it
+        assert len(left) > t.size // 2 and B not in left
+        assert len(runner.smoother.timestamps()) < t.size // 2
+
+
+# --------------------------------------------------------------------------------------------
+# Sky sessions
+# --------------------------------------------------------------------------------------------
+def _drift_session(seed: int, **overrides):
+    settings = dict(
+        sky="fixed",
+        ref_az_deg=(0.0, 90.0, 180.0, 270.0),
+        ref_el_deg=(40.0, 30.0, 50.0, 35.0),
+        n=2400,
+        rate_hz=2.0,
+        drift_knot_s=5.0,
+        schuler_amp_arcsec=0.0,
+        params_arcsec={"droll": 40.0, "dpitch": -25.0, "dheading": 60.0, **THEODOLITE},
+    )
+    settings.update(overrides)
+    table, truth = simulate.simulate(simulate.preset("drift", **settings), seed=seed)
+    return session_from_frame(table), truth
+
+
+def _track_rms_arcsec(est, session, truth, names) -> dict[str, float]:
+    x = np.atleast_2d(per_sighting_x(est, session.t_s))
+    x = np.broadcast_to(x, (session.n, est.model.k))
+    tv = simulate.truth_values(truth, session.t_s, names)
+    return {
+        n: float(np.sqrt(np.mean((x[:, est.model.index(n)] / ARCSEC - tv[n]) ** 2))) for n in names
+    }
+
+
+@pytest.fixture(scope="module")
+def drifting():
+    return _drift_session(5)
+
+
+def test_incremental_final_estimate_matches_batch(drifting):
+    session, _ = drifting
+    kw = dict(robust="none", sigma_arcsec=3.0, schuler=True)
+    batch = drift.solve_drift(session, MODEL, RW, 60.0, **kw)
+    inc = drift.solve_drift(session, MODEL, RW, 60.0, incremental=True, **kw)
+    sb, si = batch.sigma(), inc.sigma()
+    assert inc.info["updates"] > 5 and inc.history["x"].shape == (len(inc.history["n"]), MODEL.k)
+    np.testing.assert_allclose(inc.x, batch.x, rtol=0, atol=1e-4 * ARCSEC)
+    np.testing.assert_allclose(si, sb, rtol=1e-8)
+    for name in RW:
+        vb = np.array([p["value"] for p in batch.series[name]])
+        vi = np.array([p["value"] for p in inc.series[name]])
+        np.testing.assert_allclose(vi, vb, rtol=0, atol=1e-4)
+        sgb = np.array([p["sigma"] for p in batch.series[name]])
+        sgi = np.array([p["sigma"] for p in inc.series[name]])
+        np.testing.assert_allclose(sgi, sgb, rtol=1e-8)
+    # the current estimate after the last chunk is the final one (up to ISAM2's last steps)
+    np.testing.assert_allclose(inc.history["x"][-1], inc.x, rtol=0, atol=0.01 * ARCSEC)
+    # a finite window: old knots are marginalized out at the linearization point they had
+    # then (the constants not yet converged), which moves the final estimate a little; less
+    # the longer the window (measured: 2.3 % of sigma at 10 min, 0.04 % at 20 min)
+    moved = {}
+    for lag_s in (600.0, 1200.0):
+        lag = drift.solve_drift(session, MODEL, RW, 60.0, incremental=True, lag_s=lag_s, **kw)
+        assert lag.info["marginalized_keys"] > 3 * 15
+        moved[lag_s] = np.max(np.abs(lag.x - batch.x) / sb)
+    assert moved[1200.0] < 0.01 and moved[1200.0] < moved[600.0]
+
+
+def test_smoothed_track_beats_forward_ekf_and_paper(drifting):
+    """On a drifting session the smoother's track error is below the forward EKF's (same
+    random-walk model and noise) and the paper pipeline's (given the true theodolite), and its
+    per-knot sigmas describe its actual errors."""
+    session, truth = drifting
+    smooth = drift.solve_drift(session, MODEL, RW, 60.0)
+    ekf = kalman_ref.ekf(session, MODEL, random_walk=RW, sigma_arcsec=3.0)
+    paper = kalman_ref.paper_pipeline(session, theodolite_arcsec=THEODOLITE)
+    e_s = _track_rms_arcsec(smooth, session, truth, RW)
+    e_k = _track_rms_arcsec(ekf, session, truth, RW)
+    e_p = _track_rms_arcsec(paper, session, truth, RW)
+    for name in RW:
+        assert e_s[name] < e_k[name] and e_s[name] < e_p[name], (name, e_s, e_k, e_p)
+    # honest sigmas: normalized knot errors have an RMS near 1
+    z = []
+    for name in RW:
+        pts = smooth.series[name]
+        tk = np.array([p["t_s"] for p in pts])
+        tv = simulate.truth_values(truth, tk, [name])[name]
+        z += [(p["value"] - v) / p["sigma"] for p, v in zip(pts, tv, strict=True)]
+    assert 0.5 < float(np.sqrt(np.mean(np.square(z)))) < 1.6
+    # the noise level was estimated (no sigma in the session) and is near the simulated 3"
+    assert smooth.info["noise"].startswith("estimated")
+    assert smooth.info["sigma_sky_arcsec"] == pytest.approx(3.0, rel=0.05)
+
+
+def test_schuler_amplitudes_recovered():
+    """Constant INS level errors plus an 84.4-min oscillation (no random walk): the fitted sin/cos
+    pair agrees with a least-squares fit of the simulator's truth track, within 3 sigma."""
+    session, truth = _drift_session(
+        7, n=2400, rate_hz=1.0, drift_arcsec_per_sqrt_s={}, schuler_amp_arcsec=20.0
+    )
+    est = drift.solve_drift(session, MODEL, {}, 60.0, schuler=True, sigma_arcsec=3.0)
+    om = 2 * np.pi / drift.SCHULER_PERIOD_S
+    for name in ("droll", "dpitch"):
+        tk = np.asarray(truth["series"][name]["t_s"])
+        vk = np.asarray(truth["series"][name]["value"])
+        A = np.stack([np.ones_like(tk), np.sin(om * tk), np.cos(om * tk)], 1)
+        _, a_sin, a_cos = np.linalg.lstsq(A, vk, rcond=None)[0]
+        got = est.info["schuler"][name]
+        assert abs(got["sin_arcsec"] - a_sin) < 3 * got["sin_sigma_arcsec"]
+        assert abs(got["cos_arcsec"] - a_cos) < 3 * got["cos_sigma_arcsec"]
+        assert got["sin_sigma_arcsec"] < 0.2 * np.hypot(a_sin, a_cos)
+
+
+def test_robust_drift_solve_rejects_outliers():
+    """5 % misidentified stars: the robust smoother rejects them and then equals the oracle (a
+    least-squares smoother given only the clean sightings); least squares on all breaks."""
+    session, truth = _drift_session(5, outlier_fraction=0.05)
+    robust = drift.solve_drift(session, MODEL, RW, 60.0)
+    plain = drift.solve_drift(session, MODEL, RW, 60.0, robust="none")
+    outliers = set(truth["outlier_rows"])
+    assert len(outliers) > 50
+    assert set(robust.rejected_rows) == outliers
+    clean = np.isin(session.row, list(outliers), invert=True)
+    oracle = drift.solve_drift(session.subset(clean), MODEL, RW, 60.0, robust="none")
+    np.testing.assert_allclose(robust.x, oracle.x, rtol=0, atol=1e-3 * ARCSEC)
+    e_o = _track_rms_arcsec(oracle, session, truth, RW)
+    e_n = _track_rms_arcsec(plain, session, truth, RW)
+    for name in RW:
+        assert e_n[name] > 3.0 * e_o[name]
+
+
+# --------------------------------------------------------------------------------------------
+# People-facing errors
+# --------------------------------------------------------------------------------------------
+def test_bad_declarations_are_input_errors(drifting):
+    session, _ = drifting
+    with pytest.raises(InputError, match="tilt_stbd"):
+        drift.solve_drift(session, MODEL, {"tilt_stbd": 0.1}, 60.0)
+    with pytest.raises(InputError, match="positive"):
+        drift.solve_drift(session, MODEL, {"droll": -1.0}, 60.0)
+    with pytest.raises(InputError, match="knot"):
+        drift.solve_drift(session, MODEL, RW, 0.0)
+    with pytest.raises(InputError, match="NAME=Q"):
+        drift.parse_random_walk(["droll:0.1"])
+    assert drift.parse_random_walk(["droll=0.1", " dpitch = 2"]) == {"droll": 0.1, "dpitch": 2.0}
+    with pytest.raises(InputError, match="Schuler"):
+        drift.solve_drift(session, MODEL, RW, 60.0, schuler=["dheading"])
+    with pytest.raises(InputError, match="lag"):
+        drift.IncrementalDrift(drift.drift_model(MODEL, RW, 60.0), lag_s=60.0)
+    with pytest.raises(InputError, match="noise level"):
+        drift.IncrementalDrift(drift.drift_model(MODEL, RW, 60.0)).add(session)
+
+
+def test_unobservable_combination_is_refused(drifting):
+    """droll and tilt_stbd enter the euler model as one combination: no drift solve of both."""
+    session, _ = drifting
+    model = Model("euler", ("droll", "dpitch", "dheading", "tilt_stbd"))
+    with pytest.raises(EstimationError, match="droll"):
+        drift.solve_drift(session, model, RW, 60.0)
+
+
+def test_constant_solve_is_the_limit_of_a_stiff_random_walk(drifting):
+    """As the intensity goes to zero the random walks become constants: the smoother's answer
+    tends to the constant factor-graph solve's (factors.solve, least squares), the difference
+    shrinking like q^2 (the variance the walk is allowed)."""
+    session, _ = drifting
+    const = factors.solve(session, MODEL, robust="none")
+    sig = const.sigma()
+    moved = {}
+    for q in (1e-3, 1e-4):
+        stiff = drift.solve_drift(session, MODEL, {n: q for n in RW}, 600.0, robust="none")
+        moved[q] = np.max(np.abs(stiff.x - const.x) / sig)
+    assert moved[1e-4] < 0.01
+    assert moved[1e-4] / moved[1e-3] == pytest.approx(1e-2, rel=0.2)
+    np.testing.assert_allclose(stiff.sigma(), sig, rtol=0.01)
