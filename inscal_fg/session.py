@@ -642,10 +642,15 @@ def session_from_frame(
         if bad.size:
             i = int(bad[0]) + 1
             same = t[i] == t[i - 1]
+            now, before = (
+                (f"{t[i]:.10g}", f"{t[i - 1]:.10g}")
+                if c == "t_s"
+                else (str(np.datetime_as_string(t[i])), str(np.datetime_as_string(t[i - 1])))
+            )
             what = (
-                f"time not increasing: the same {c} as row {rows[i - 1]}"
+                f"time not increasing: the same {c} ({now}) as row {rows[i - 1]}"
                 if same
-                else f"time not increasing: {c} earlier than row {rows[i - 1]}'s"
+                else f"time not increasing: {c} {now} is before row {rows[i - 1]}'s {before}"
             )
             fix = (
                 "two sightings cannot share a time; remove or correct one"

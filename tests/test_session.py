@@ -250,7 +250,7 @@ def test_sort_on_request(tmp_path):
     with pytest.raises(InputError) as e:
         read_session(path)
     msg = assert_located(e, path, 5, "t_s")
-    assert "not increasing" in msg and "sort" in msg
+    assert "not increasing: t_s 2 is before row 4's 3" in msg and "sort" in msg
     s = read_session(path, sort=True)
     assert list(s.row) == [2, 3, 5, 4, 6, 7]
     np.testing.assert_allclose(s.t_s, np.arange(6.0))
@@ -325,7 +325,7 @@ def test_equal_times_refused_even_when_sorting(tmp_path):
     path = write(tmp_path, df)
     with pytest.raises(InputError) as e:
         read_session(path, sort=True)
-    assert "same t_s as row 3" in assert_located(e, path, 4, "t_s")
+    assert "same t_s (1) as row 3" in assert_located(e, path, 4, "t_s")
 
 
 def test_empty_file(tmp_path):
