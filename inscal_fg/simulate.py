@@ -288,12 +288,19 @@ PRESETS: dict[str, dict[str, Any]] = {
     "degenerate": dict(
         _CRUISE,
         description=(
-            "Constant heading (no yaw sway), level INS model: INS level errors eps_n, eps_e and "
-            "the theodolite tilt cannot be separated."
+            "cruise on one constant heading in a calm sea (no roll, pitch or yaw), level INS "
+            "model: the INS level errors eps_n, eps_e and the theodolite tilt cannot be "
+            "separated, nor eps_d from g."
         ),
         heading_profile="constant",
         heading_deg=(45.0,),
         yaw_amp_deg=0.0,
+        roll_amp_deg=(),
+        roll_period_s=(),
+        roll_phase_deg=(),
+        pitch_amp_deg=(),
+        pitch_period_s=(),
+        pitch_phase_deg=(),
         ins_model="level",
         params_arcsec={
             "eps_n": 30.0,

@@ -349,6 +349,8 @@ def test_star_presets(name):
     if name == "degenerate":
         assert len({p["heading_deg"] for p in truth["passes"]}) == 1
         assert truth["ins_model"] == "level"
+        # a calm sea: the reported attitude is constant (the true one is level, heading 45)
+        assert np.ptp(table.ins_roll_deg) < 1e-9 and np.ptp(table.ins_pitch_deg) < 1e-9
     if name == "drift":
         assert truth["passes"][-1]["t_start_s"] > 3000.0
         assert set(truth["series"]) == {"droll", "dpitch", "dheading"}
