@@ -20,6 +20,7 @@ from inscal_fg.session import REQUIRED_COLUMNS, read_session, session_from_frame
 SETTINGS = settings(
     max_examples=120,
     derandomize=True,
+    database=None,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
@@ -277,7 +278,7 @@ def test_valid_tables_read_back_exactly(df):
     assert list(s.extra["note"]) == [t.strip() for t in df["note"]]  # text, carried through
 
 
-@settings(max_examples=40, derandomize=True, deadline=None)
+@settings(max_examples=40, derandomize=True, database=None, deadline=None)
 @given(
     st.lists(st.sampled_from(["Vega", "Sirius", "Polaris", "HIP 32349", "Arcturus"]), min_size=1,
              max_size=5),
