@@ -424,6 +424,13 @@ def _parse_utc(cells: _Cells) -> np.ndarray:
     if bad.size:
         i = int(bad[0])
         cell = cells.frame["utc"].iloc[i]
+        if re.search(r"\d:60(\.\d*)?(Z|[+-]\d\d:?\d\d)?$", str(cell).strip()):
+            cells.fail(
+                i,
+                "utc",
+                f"{_show(cell)} is a leap second, which the time scale here cannot hold",
+                "drop this sighting (or give its time as t_s)",
+            )
         cells.fail(
             i, "utc", f"{_show(cell)} is not an ISO 8601 UTC time", f"write it as {_TIME_HINT}"
         )

@@ -348,6 +348,10 @@ def test_unparseable_utc(tmp_path):
     with pytest.raises(InputError) as e:
         read_session(path)
     assert "ISO 8601" in assert_located(e, path, 4, "utc")
+    path = write(tmp_path, set_cell(good_table(5), 1, "utc", "2016-12-31T23:59:60.5Z"), "leap.csv")
+    with pytest.raises(InputError) as e:
+        read_session(path)
+    assert "leap second" in assert_located(e, path, 3, "utc")
 
 
 @pytest.mark.parametrize(
