@@ -84,12 +84,6 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
     )
     g.add_argument("--robust", choices=ROBUST_CHOICES, default="huber")
     g.add_argument(
-        "--sigma-arcsec",
-        type=float,
-        metavar="S",
-        help="reading noise on the sky (default: the session's sigmas, else estimated)",
-    )
-    g.add_argument(
         "--random-walk",
         action="append",
         default=[],
@@ -531,10 +525,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 None, None, "--knot-s", "must be a positive number of seconds", "e.g. --knot-s 60"
             )
         )
-    if args.sigma_arcsec is not None and not (
-        np.isfinite(args.sigma_arcsec) and args.sigma_arcsec > 0
-    ):
-        raise InputError(located(None, None, "--sigma-arcsec", "must be positive", "e.g. 2.0"))
     random_walk = parse_named_values(args.random_walk, "--random-walk")
     priors = parse_priors(args.prior)
 
@@ -573,7 +563,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     opts = {
         "priors": priors,
         "robust": args.robust,
-        "sigma_arcsec": args.sigma_arcsec,
+        "sigma_arcsec": None,
         "random_walk": random_walk,
         "knot_s": args.knot_s,
         "history": bool(args.plot) and Path(args.plot).suffix.lower() not in IMAGE_SUFFIXES,

@@ -780,12 +780,15 @@ def figure_convergence(comp: Comparison, path: Path) -> bool:
             j = est.model.index(p)
             h = est.history
             n = np.asarray(h["n"], dtype=float)
-            x = np.asarray(h["x"], dtype=float)[:, j] / ARCSEC
+            # at most ~400 log-spaced points per curve: the figure stays light for long runs
+            keep = np.unique(np.geomspace(1, n.size, min(n.size, 400)).astype(int) - 1)
+            n = n[keep]
+            x = np.asarray(h["x"], dtype=float)[keep, j] / ARCSEC
             ax.plot(n, x, "-", color=f"C{k}", lw=1.2, label=METHOD_LABELS.get(m, m))
             late.append(x[n >= 0.02 * n.max()])
             sig = h.get("sigma")
             if m == "factor_graph" and sig is not None:
-                s = np.asarray(sig, dtype=float)[:, j] / ARCSEC
+                s = np.asarray(sig, dtype=float)[keep, j] / ARCSEC
                 ok = np.isfinite(s)
                 ax.fill_between(n[ok], (x - s)[ok], (x + s)[ok], color=f"C{k}", alpha=0.2)
                 late.append(np.array([x[-1] - 3 * s[-1], x[-1] + 3 * s[-1]]))
