@@ -231,11 +231,13 @@ class Model:
     the values given to :func:`predict_reading` through ``fixed``)."""
 
     ins_model: str = "euler"
-    params: tuple[str, ...] = DEFAULT_PARAMS["euler"]
+    params: tuple[str, ...] | None = None  # None: DEFAULT_PARAMS[ins_model]
 
     def __post_init__(self) -> None:
         if self.ins_model not in INS_PARAMS:
             raise ValueError(f"ins_model must be 'euler' or 'level', not {self.ins_model!r}")
+        if self.params is None:
+            object.__setattr__(self, "params", DEFAULT_PARAMS[self.ins_model])
         allowed = INS_PARAMS[self.ins_model] + THEODOLITE_PARAMS
         object.__setattr__(self, "params", tuple(self.params))
         for name in self.params:
