@@ -397,3 +397,34 @@ def test_paper_tables_euler_offsets_on_a_level_ship_are_second_order():
     d = 30.0 * ARCSEC
     pitched = pt.elevation_error_left(d, 0.0, np.deg2rad(15.0), np.pi / 2, np.pi / 2, v)
     assert abs(pitched[0]) == pytest.approx(d * (1 - np.cos(np.deg2rad(15.0))), rel=1e-3)
+
+
+@needs_stars
+def test_star_list_turn_and_no_weather(tmp_path):
+    """A named star list is used in turn, a turning ship's heading grows at the turn rate, and
+    without weather columns the reader and the simulator agree on the (unrefracted) reference."""
+    sc = sim.preset(
+        "cruise",
+        n=600,
+        sigma_arcsec=0.0,
+        stars=("Vega", "Arcturus", "Altair"),
+        min_el_deg=5.0,
+        max_el_deg=85.0,
+        heading_profile="turn",
+        heading_deg=(10.0,),
+        turn_rate_deg_s=0.5,
+        yaw_amp_deg=0.0,
+        pressure_hpa=None,
+        temp_c=None,
+        rel_humidity=None,
+        wavelength_um=None,
+        utc_start="2026-06-01T14:00:00",  # Vega, Arcturus and Altair up at 20 N, 120 E
+    )
+    table, truth = sim.simulate(sc, seed=1)
+    assert "pressure_hpa" not in table.columns
+    assert [p["star"] for p in truth["passes"][:3]] == ["Vega", "Arcturus", "Altair"]
+    t = np.asarray([p["t_start_s"] for p in truth["passes"]])
+    h = np.asarray([p["heading_deg"] for p in truth["passes"]])
+    np.testing.assert_allclose(h, np.mod(10.0 + 0.5 * t, 360.0), atol=1e-9)
+    session, truth = _write_and_read(tmp_path, table, truth)
+    assert np.max(np.abs(_sky_residual_at_truth(session, truth))) < 1e-9
