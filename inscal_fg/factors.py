@@ -423,17 +423,25 @@ def optimize(
     *,
     max_iterations: int = 100,
     relative_tol: float = 1e-12,
-    step_tol_rad: float = 1e-7 * ARCSEC,
+    polish_step_rad: float = 1e-3 * ARCSEC,
+    tol_rad: float = 1e-8 * ARCSEC,
     progress: Callable[[str, int, int], None] | None = None,
     stage: str = "solve",
 ) -> tuple[np.ndarray, int, list[float]]:
-    """Levenberg-Marquardt from key values v0 (rad, ``layout.keys`` order), with checks.
+    """Levenberg-Marquardt from key values v0 (rad, ``layout.keys`` order), then Gauss-Newton
+    polish, with checks.
 
-    Stops when an iteration lowers the error by less than ``relative_tol`` (relative) or moves
-    no key by more than ``step_tol_rad``. Raises EstimationError on a non-finite error or when
-    it has not converged after ``max_iterations``. An LM run that cannot lower the error at all
-    (0 iterations) is accepted only if a Gauss-Newton step from v0 is negligible (already at the
-    optimum). Returns (key values, iterations, error after each iteration, the first the start).
+    LM runs until a step moves no key by more than ``polish_step_rad`` (or lowers the cost by
+    less than ``relative_tol``, or cannot lower it at all); then up to 5 Gauss-Newton steps
+    polish the answer until the step is below ``tol_rad``. (Near the minimum the cost itself is
+    only known to ~1e-12 relative, from the rounding of the residuals, so a cost-based LM test
+    cannot confirm the last 1e-6 arcsec; the Gauss-Newton step, from J^T r, can.)
+
+    Raises EstimationError on a non-finite cost, when LM has not converged after
+    ``max_iterations``, or when LM cannot lower the cost although the Gauss-Newton step is
+    large. Zero iterations are returned only when v0 is already the optimum (the Gauss-Newton
+    step from v0 is below ``tol_rad``). Returns (key values, iterations, cost after each
+    iteration, the first the start).
     """
     keys = problem.layout.keys
     graph = gtsam.NonlinearFactorGraph(problem.graph)
@@ -443,8 +451,8 @@ def optimize(
     e0 = graph.error(initial)
     if not math.isfinite(e0):
         raise EstimationError(
-            "the cost is not finite at the start values: a sighting has a non-finite residual "
-            "(a reading at the zenith or a NaN in the input); remove it"
+            f"{stage}: the cost is not finite at the start values: a sighting has a non-finite "
+            "residual or sigma (a reading at the zenith or a NaN in the input); remove it"
         )
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
@@ -460,35 +468,48 @@ def optimize(
         e = opt.error()
         if not math.isfinite(e):
             raise EstimationError(f"{stage}: the cost became non-finite in iteration {it + 1}")
-        v = _read(opt.values(), keys)
         decrease = errors[-1] - e
-        if decrease <= 0.0:  # LM could not lower the error with any damping: at a minimum
+        if decrease <= 0.0:  # LM could not lower the cost with any damping
             converged = True
             break
+        v = _read(opt.values(), keys)
         iterations += 1
         errors.append(e)
-        step = np.max(np.abs(v - v_prev)) if v.size else 0.0
+        step = float(np.max(np.abs(v - v_prev))) if v.size else 0.0
         v_prev = v
         if progress is not None:
             progress(stage, iterations, max_iterations)
-        if decrease <= relative_tol * max(errors[-2], 1e-300) or step <= step_tol_rad:
+        if step <= polish_step_rad or decrease <= relative_tol * max(errors[-2], 1e-300):
             converged = True
             break
     if not converged:
         raise EstimationError(
             f"{stage}: Levenberg-Marquardt did not converge in {max_iterations} iterations "
-            f"(error {errors[0]:.6g} -> {errors[-1]:.6g}); check the session for gross errors "
+            f"(cost {errors[0]:.6g} -> {errors[-1]:.6g}); check the session for gross errors "
             "or raise max_iterations"
         )
-    if iterations == 0:
-        delta = graph.linearize(initial).optimize()
-        gn = max((abs(delta.at(key)[0]) for key in keys), default=0.0)
-        if gn > 1e-6 * ARCSEC:
-            raise EstimationError(
-                f"{stage}: Levenberg-Marquardt made no progress although a Gauss-Newton step of "
-                f"{gn / ARCSEC:.3g} arcsec remains; the problem is ill-posed at the start values"
-            )
-    return _read(opt.values(), keys), iterations, errors
+    values = opt.values() if iterations > 0 else initial
+    for _ in range(5):  # Gauss-Newton polish
+        delta = graph.linearize(values).optimize()
+        gn = max((abs(float(delta.at(key)[0])) for key in keys), default=0.0)
+        if not math.isfinite(gn):
+            raise EstimationError(f"{stage}: the linearized system is singular or not finite")
+        if gn > polish_step_rad:
+            if iterations == 0:
+                raise EstimationError(
+                    f"{stage}: Levenberg-Marquardt could not lower the cost although a "
+                    f"Gauss-Newton step of {gn / ARCSEC:.3g} arcsec remains; the problem is "
+                    "ill-posed at the start values"
+                )
+            break
+        if gn <= tol_rad:
+            break
+        values = values.retract(delta)
+        iterations += 1
+        errors.append(graph.error(values))
+        if not math.isfinite(errors[-1]):
+            raise EstimationError(f"{stage}: the cost became non-finite in the polish")
+    return _read(values, keys), iterations, errors
 
 
 def sighting_residuals(problem: Problem, v: np.ndarray, chunk_size: int = 20000) -> np.ndarray:
@@ -770,10 +791,16 @@ def solve(
     errors: list[float] = []
     stages: list[dict[str, Any]] = []
 
-    def run(stage: str, x_start: np.ndarray) -> np.ndarray:
+    def run(stage: str, x_start: np.ndarray, loose: bool = False) -> np.ndarray:
+        """One LM solve; ``loose``: a robust stage followed by the least-squares refit only
+        has to find the outliers, so it stops at 1 % of the robust noise level."""
         nonlocal iterations
+        kw = {}
+        if loose:
+            sig = 0.01 * rstate.scale * float(np.median(data.sky_sigma))
+            kw = {"polish_step_rad": max(sig, 1e-3 * ARCSEC), "tol_rad": max(sig, 1e-3 * ARCSEC)}
         v, it, errs = optimize(
-            problem, x_start, max_iterations=max_iterations, progress=progress, stage=stage
+            problem, x_start, max_iterations=max_iterations, progress=progress, stage=stage, **kw
         )
         iterations += it
         errors.extend(errs)
@@ -788,17 +815,17 @@ def solve(
             rstate.k = float(robust_k)
         rstate.scale = _robust_scale(r0 / data.sky_sigma, data.active)
         for _pass in range(6):
-            x = run(f"huber (scale {rstate.scale:.3g})", x)
+            x = run(f"huber (scale {rstate.scale:.3g})", x, loose=refit)
             e = sighting_residuals(problem, x) / data.sky_sigma
             new_scale = _robust_scale(e, data.active)
             change = abs(new_scale - rstate.scale) / rstate.scale
             rstate.scale = new_scale
-            if change < 0.01:
+            if change < 0.05:
                 break
         if robust in ("cauchy", "tukey"):
             rstate.kind = robust
             rstate.k = float(robust_k) if robust_k is not None else DEFAULT_ROBUST_K[robust]
-            x = run(robust, x)
+            x = run(robust, x, loose=refit)
         e = sighting_residuals(problem, x) / data.sky_sigma
         rstate.scale = _robust_scale(e, data.active)
         s = np.hypot(e[:, 0], e[:, 1])

@@ -132,7 +132,10 @@ def plan(
         for axis in ("roll", "pitch"):
             amp = overrides.get(f"{axis}_amp_deg")
             m = len(overrides.get(f"{axis}_period_s", getattr(base, f"{axis}_period_s")))
-            if amp is not None and len(amp) < m:  # unlisted components: no motion
+            if amp is not None and not any(amp):  # no motion on this axis at all
+                for part in ("amp_deg", "period_s", "phase_deg"):
+                    overrides[f"{axis}_{part}"] = ()
+            elif amp is not None and len(amp) < m:  # unlisted components: no motion
                 overrides[f"{axis}_amp_deg"] = tuple(amp) + (0.0,) * (m - len(amp))
         sc = sim.preset(scenario, **overrides)
     else:
