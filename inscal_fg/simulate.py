@@ -176,6 +176,8 @@ class Scenario:
             raise bad("outlier_fraction and dropout_fraction must be in [0, 1)", "fix them")
         if self.sigma_arcsec < 0 or self.drift_knot_s <= 0:
             raise bad("sigma_arcsec must be >= 0 and drift_knot_s > 0", "fix them")
+        if self.stars and self.sky != "stars":
+            raise bad("a star list is given but sky is 'fixed'", "add --set sky=stars")
         if not self.min_el_deg < self.max_el_deg:
             raise bad("min_el_deg must be below max_el_deg", "fix the elevation window")
         return self
@@ -602,6 +604,12 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
     cols: dict[str, Any] = {"t_s": t}
     star_names = None
     warns: list[str] = []
+    if sc.heading_profile == "steps" and n_pass < len(sc.heading_deg):
+        used = sorted({float(h) for h in np.rad2deg(np.unique(course)) % 360.0})
+        warns.append(
+            f"only {n_pass} pass(es) for {len(sc.heading_deg)} headings: the ship sails only "
+            f"{', '.join(f'{h:g}' for h in used)} deg; raise n or shorten pass_duration_s"
+        )
     if sc.sky == "fixed":
         j = k % len(sc.ref_az_deg)
         ref_az = np.asarray(sc.ref_az_deg, dtype=float)[j] * _DEG
@@ -614,7 +622,8 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
         chosen = _choose_stars(sc, rng_sky, utc[first], lat[first], lon[first])
         stars = [chosen[p] for p in k]
         height = np.full(sc.n, float(sc.height_m))
-        ref_az, ref_el, warns = _star_azel(stars, utc, lat, lon, height, weather)
+        ref_az, ref_el, star_warns = _star_azel(stars, utc, lat, lon, height, weather)
+        warns += star_warns
         star_names = np.array([s.name for s in stars])
         cols.update(utc=utc, lat_deg=lat, lon_deg=lon, height_m=height)
         cols.update({kk: v for kk, v in weather.items() if v is not None})
@@ -730,7 +739,7 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
             "out_of_deck_elevation_range": int((~reachable).sum()),
         },
         "passes": passes,
-        "warnings": sorted(set(warns)),
+        "warnings": list(dict.fromkeys(warns)),
         "settings": dataclasses.asdict(sc),
     }
     return table, truth
@@ -907,6 +916,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"wrote {args.out} ({len(table)} sightings, scenario {sc.name}, seed {args.seed}) "
         f"and {tpath}"
     )
+    for note in truth["warnings"]:
+        print(f"warning: {note}", file=sys.stderr)
     return 0
 
 
