@@ -25,7 +25,8 @@ def scipy_solve(
     fixed: dict[str, float] | None = None,
     loss: str = "linear",
     f_scale: float = 1.0,
-    tol: float = 1e-10,
+    tol: float = 1e-8,
+    x_scale: float | str = 1.0,
 ) -> Estimate:
     """Weighted least squares of the sky residuals with ``least_squares(method="trf")`` and
     frames.residual_and_jacobian's analytic Jacobian.
@@ -34,6 +35,8 @@ def scipy_solve(
     cos(el) on the sky), else unit weights and the a-posteriori variance factor
     ``s0^2 = sum(r^2) / (2N - k)`` scales the covariance ``(J^T W J)^-1`` (DESIGN.md).
     ``loss``/``f_scale``: scipy's robust loss on the whitened residuals (f_scale in sigmas).
+    ``tol`` (ftol = xtol = gtol) and ``x_scale`` default to scipy's own defaults: what a user
+    gets who picks least_squares.
     Returns an :class:`Estimate` named ``"scipy_trf"`` (``time_s`` is the solve alone).
     """
     s = session
@@ -64,7 +67,7 @@ def scipy_solve(
         method="trf",
         loss=loss,
         f_scale=f_scale,
-        x_scale="jac",
+        x_scale=x_scale,
         ftol=tol,
         xtol=tol,
         gtol=tol,

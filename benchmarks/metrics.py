@@ -44,10 +44,13 @@ def fisher_information(
 ) -> np.ndarray:
     """Fisher information ``F = J^T W J`` (k, k), rad^-2, of a session's sky residuals at the
     true parameters: ``J`` is frames.residual_and_jacobian's exact Jacobian, ``W`` the inverse
-    variances ``1 / sigmas**2`` (N, 2). ``mask`` (N,) bool keeps only some sightings (the
-    inliers of an outlier scenario)."""
+    variances ``1 / sigmas**2`` (N, 2). ``x_true`` is (k,) or per sighting (N, k). ``mask``
+    (N,) bool keeps only some sightings (the inliers of an outlier scenario)."""
     s = session
     sel = slice(None) if mask is None else np.asarray(mask, dtype=bool)
+    x_true = np.asarray(x_true, dtype=float)
+    if x_true.ndim == 2:  # per-sighting values (time-varying truth)
+        x_true = x_true[sel]
     _, J = frames.residual_and_jacobian(
         s.theo_az[sel],
         s.theo_el[sel],

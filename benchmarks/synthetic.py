@@ -45,8 +45,13 @@ def synthetic_session(
     pitch_amp_deg: float = 3.0,
     el_range_deg: tuple[float, float] = (15.0, 75.0),
     truth_arcsec: dict[str, float] | None = None,
+    pass_len: int = 1,
 ) -> tuple[Session, np.ndarray]:
     """``n`` sightings of random directions from a rolling ship on a few headings.
+
+    ``pass_len`` > 1 groups the sightings in passes of that many consecutive sightings on one
+    direction (``pass_id`` set), as the paper's per-pass filter needs; 1 draws a new direction
+    for every sighting.
 
     Time ``t = i / rate_hz``; the session is split into equal legs on ``headings_deg``; roll
     ``roll_amp sin(2 pi t / 8 s + phase)``, pitch ``pitch_amp sin(2 pi t / 6 s + phase)``
@@ -63,9 +68,11 @@ def synthetic_session(
     ph_r, ph_p = rng.uniform(0.0, 2.0 * np.pi, 2)
     roll = np.radians(roll_amp_deg) * np.sin(2.0 * np.pi * t_s / 8.0 + ph_r)
     pitch = np.radians(pitch_amp_deg) * np.sin(2.0 * np.pi * t_s / 6.0 + ph_p)
-    ref_az = rng.uniform(0.0, 2.0 * np.pi, n)
+    n_dir = -(-n // pass_len)
+    pass_id = np.arange(n) // pass_len
+    ref_az = rng.uniform(0.0, 2.0 * np.pi, n_dir)[pass_id]
     lo, hi = np.radians(el_range_deg)
-    ref_el = np.arcsin(rng.uniform(np.sin(lo), np.sin(hi), n))  # uniform over the sky band
+    ref_el = np.arcsin(rng.uniform(np.sin(lo), np.sin(hi), n_dir))[pass_id]  # uniform on the sky
     az, el, _ = frames.predict_reading(ref_az, ref_el, roll, pitch, heading, x_true, model)
     sigma = sigma_arcsec * ARCSEC
     az = frames.wrap_2pi(az + rng.normal(0.0, sigma, n))
@@ -83,6 +90,7 @@ def synthetic_session(
         ref_el=ref_el,
         sigma_az=np.full(n, sigma),
         sigma_el=np.full(n, sigma),
+        pass_id=pass_id if pass_len > 1 else None,
     )
     return session, x_true
 

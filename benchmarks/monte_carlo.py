@@ -1,0 +1,337 @@
+"""Monte Carlo accuracy of every method against the Cramér-Rao bound.
+
+For each scenario and trial: simulate a session (inscal_fg.simulate preset, per-trial seed),
+fit it with each method, and score the error against the truth. Per scenario, fit case, method
+and parameter the summary gives the RMSE, the CRLB at the truth (the root mean of the per-trial
+bound ``(J^T W J)^-1``, J = frames' exact Jacobian at the true parameters, W = 1/sigma^2 of the
+simulated noise), the efficiency RMSE / CRLB, the ratio of the reported sigma to the empirical
+spread, the coverage of the reported 1- and 2-sigma intervals, and the mean NEES over the
+parameters the data determine (its expectation is their number).
+
+Fit cases (benchmarks/common.py): ``ins`` holds the theodolite at its true values and fits the
+INS offsets (the paper's assumption; every method gets the same information); ``joint`` fits the
+INS offsets and the theodolite together (what only the factor graph, the EKF and scipy can do).
+In the ``outliers`` scenario the robust factor graph is also run on the same session with the
+outliers removed (``fg_huber_clean``): the reference of the 1.2x robustness target. The CRLB of
+that scenario is that of its inliers. The drifting scenario is scored on the bias *tracks*
+(benchmarks/drift_tracks.py).
+
+    python -m benchmarks.monte_carlo --trials 200
+    python -m benchmarks.monte_carlo --trials 10 --scenarios paper cruise   # quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import traceback
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, Model
+
+from . import metrics, runner
+from .common import (
+    METHODS,
+    covariance_in_model,
+    estimate_in_model,
+    inlier_mask,
+    make_case,
+    simulate_session,
+)
+
+INS3 = Model("euler", ("droll", "dpitch", "dheading"))
+JOINT = Model("euler", DEFAULT_PARAMS["euler"])
+
+
+@dataclass(frozen=True)
+class FitCase:
+    """One fit of a scenario's session: a label, the model, whether the theodolite is known,
+    and the methods that are run."""
+
+    label: str
+    model: Model
+    theodolite_known: bool
+    methods: tuple[str, ...]
+
+
+PRESET_OF: dict[str, tuple[str, dict]] = {
+    "paper": ("paper", {}),
+    "cruise": ("cruise", {}),
+    "cruise-static": ("cruise", {"drift_arcsec_per_sqrt_s": {}}),
+    "outliers": ("outliers", {}),
+}
+"""Simulator preset and overrides of each scenario. ``cruise-static`` is the cruise without its
+slow INS random walk (0.01 arcsec/sqrt(s)): there the constant-bias model is exactly right, so
+the CRLB applies strictly; in ``cruise`` the truth is the mean of a slowly drifting bias."""
+
+SCENARIOS: dict[str, tuple[FitCase, ...]] = {
+    "paper": (
+        FitCase("ins", INS3, True, ("fg", "fg_huber", "kalman_paper", "kalman_paper_rts", "ekf")),
+    ),
+    "cruise": (
+        FitCase("ins", INS3, True, ("fg", "kalman_paper", "ekf")),
+        FitCase("joint", JOINT, False, ("fg", "fg_huber", "ekf")),
+    ),
+    "cruise-static": (
+        FitCase("ins", INS3, True, ("fg",)),
+        FitCase("joint", JOINT, False, ("fg",)),
+    ),
+    "outliers": (
+        FitCase("ins", INS3, True, ("fg_huber", "fg_huber_clean", "kalman_paper")),
+        FitCase("joint", JOINT, False, ("fg", "fg_huber", "fg_huber_clean", "ekf")),
+    ),
+}
+"""What is run on each scenario (the drifting one is in benchmarks/drift_tracks.py)."""
+
+
+def mc_trial(scenario: str, seed: int, trial: int) -> list[dict]:
+    """All fit cases and methods of one simulated session: one row per (case, method, param)."""
+    preset, overrides = PRESET_OF[scenario]
+    session, truth = simulate_session(preset, seed, **overrides)
+    sigma = float(truth["sigma_arcsec"]) * ARCSEC
+    rows: list[dict] = []
+    for fc in SCENARIOS[scenario]:
+        case = make_case(session, truth, fc.model, fc.theodolite_known)
+        mask = inlier_mask(session, case)
+        F = metrics.fisher_information(
+            session,
+            fc.model,
+            case.x_true,
+            np.full((session.n, 2), sigma),
+            fixed=case.fixed_rad or None,
+            mask=mask,
+        )
+        bound, identifiable = metrics.crlb(F)
+        bound_sigma = np.sqrt(np.diag(bound))
+        x_ref = case.x_mean
+        for method in fc.methods:
+            t0 = time.perf_counter()
+            failure = ""
+            try:
+                if method == "fg_huber_clean":
+                    est = METHODS["fg_huber"](session.subset(mask), case)
+                else:
+                    est = METHODS[method](session, case)
+                x, sig, det = estimate_in_model(est, fc.model)
+                cov = covariance_in_model(est, fc.model)
+            except Exception as exc:  # a failed fit is a result, not the end of the study
+                failure = f"{type(exc).__name__}: {exc}"
+                x = sig = np.full(fc.model.k, np.nan)
+                det = np.zeros(fc.model.k, dtype=bool)
+                cov = None
+                traceback.print_exc(file=sys.stderr)
+            elapsed = time.perf_counter() - t0
+            err = x - x_ref
+            use = identifiable & det & np.isfinite(err) & np.isfinite(sig)
+            q = np.nan
+            if cov is not None and use.any():
+                sub = np.ix_(use, use)
+                try:
+                    q = metrics.nees(err[use], cov[sub])
+                except np.linalg.LinAlgError:
+                    q = np.nan
+            for j, name in enumerate(fc.model.params):
+                rows.append(
+                    {
+                        "scenario": scenario,
+                        "case": fc.label,
+                        "method": method,
+                        "param": name,
+                        "trial": trial,
+                        "seed": seed,
+                        "n_sightings": session.n,
+                        "truth_arcsec": x_ref[j] / ARCSEC,
+                        "err_arcsec": err[j] / ARCSEC,
+                        "sigma_arcsec": sig[j] / ARCSEC,
+                        "crlb_arcsec": bound_sigma[j] / ARCSEC,
+                        "identifiable": bool(identifiable[j]),
+                        "determined": bool(det[j]),
+                        "nees": q,
+                        "nees_dof": int(use.sum()),
+                        "time_s": elapsed,
+                        "failure": failure,
+                    }
+                )
+    return rows
+
+
+def summarize(rows: pd.DataFrame) -> pd.DataFrame:
+    """Per (scenario, case, method, param) over the trials (identifiable parameters only)."""
+    out = []
+    keys = ["scenario", "case", "method", "param"]
+    order = {m: i for i, m in enumerate(METHODS)} | {"fg_huber_clean": 2.5}
+    for (scen, case, method, param), g in rows.groupby(keys, sort=False):
+        if not g["identifiable"].all():
+            continue
+        has_sigma = np.isfinite(g["sigma_arcsec"]).any()
+        s = metrics.error_summary(
+            g["err_arcsec"].to_numpy(), g["sigma_arcsec"].to_numpy() if has_sigma else None
+        )
+        crlb = float(np.sqrt(np.mean(g["crlb_arcsec"].to_numpy() ** 2)))
+        n = s["n"]
+        per = g.drop_duplicates("trial")
+        nees = per["nees"].to_numpy()
+        dof = per["nees_dof"].to_numpy()
+        ok = np.isfinite(nees)
+        out.append(
+            {
+                "scenario": scen,
+                "case": case,
+                "method": method,
+                "param": param,
+                "trials": int(n),
+                "failed": int((per["failure"] != "").sum()),
+                "rmse": s["rmse"],
+                "bias": s["bias"],
+                "crlb": crlb,
+                "efficiency": s["rmse"] / crlb,
+                # the RMSE of n Gaussian trials is known to a relative 1/sqrt(2n) (1 sigma)
+                "eff_pm95": 1.96 * s["rmse"] / crlb / np.sqrt(2.0 * max(n, 1.0)),
+                "sigma/spread": s.get("sigma_ratio", np.nan),
+                "cover1": s.get("cover1", np.nan),
+                "cover2": s.get("cover2", np.nan),
+                "nees/dof": float(np.mean(nees[ok]) / np.mean(dof[ok])) if ok.any() else np.nan,
+                "time_s": float(per["time_s"].mean()),
+                "_order": order.get(method, 99),
+            }
+        )
+    df = pd.DataFrame(out)
+    if df.empty:
+        return df
+    df = df.sort_values(["scenario", "case", "_order"], kind="stable").drop(columns="_order")
+    return df.reset_index(drop=True)
+
+
+def targets(summary: pd.DataFrame) -> list[runner.Target]:
+    """The issue's accuracy targets, measured."""
+    out: list[runner.Target] = []
+    fg = summary[summary["method"] == "fg"]
+    for (scen, case), g in fg.groupby(["scenario", "case"], sort=False):
+        if scen == "outliers":
+            continue  # the Gaussian fit is not meant to be efficient with outliers
+        worst = g.loc[g["efficiency"].idxmax()]
+        out.append(
+            runner.Target(
+                f"fg efficiency RMSE/CRLB, worst parameter ({scen}/{case}: {worst['param']}, "
+                f"+-{worst['eff_pm95']:.3f} at 95%)",
+                float(worst["efficiency"]),
+                "<=",
+                1.05,
+            )
+        )
+        dev = (g["sigma/spread"] - 1.0).abs()
+        w = g.loc[dev.idxmax()]
+        out.append(
+            runner.Target(
+                f"fg |sigma/spread - 1|, worst parameter ({scen}/{case}: {w['param']})",
+                float(dev.max()),
+                "<=",
+                0.10,
+            )
+        )
+    out_s = summary[summary["scenario"] == "outliers"]
+    for case, g in out_s.groupby("case", sort=False):
+        rob = g[g["method"] == "fg_huber"].set_index("param")["rmse"]
+        clean = g[g["method"] == "fg_huber_clean"].set_index("param")["rmse"]
+        if rob.empty or clean.empty:
+            continue
+        ratio = (rob / clean).dropna()
+        out.append(
+            runner.Target(
+                f"robust fg RMSE with 5% outliers / clean RMSE, worst parameter "
+                f"(outliers/{case}: {ratio.idxmax()})",
+                float(ratio.max()),
+                "<=",
+                1.2,
+            )
+        )
+    return out
+
+
+def plot(summary: pd.DataFrame, name: str, out_dir) -> None:
+    """RMSE per parameter and method (bars) beside the CRLB (black ticks), one panel per fit."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(summary.groupby(["scenario", "case"], sort=False))
+    fig, axes = plt.subplots(len(groups), 1, figsize=(9, 2.8 * len(groups)), squeeze=False)
+    for ax, ((scen, case), g) in zip(axes[:, 0], groups, strict=True):
+        params = list(dict.fromkeys(g["param"]))
+        methods = list(dict.fromkeys(g["method"]))
+        width = 0.8 / len(methods)
+        for i, m in enumerate(methods):
+            gm = g[g["method"] == m].set_index("param").reindex(params)
+            ax.bar(np.arange(len(params)) + i * width, gm["rmse"], width, label=m)
+        crlb = g.drop_duplicates("param").set_index("param").reindex(params)["crlb"]
+        for p, c in enumerate(crlb):
+            ax.hlines(c, p - 0.05, p + 0.85, colors="k", linewidth=1.5)
+        ax.set_xticks(np.arange(len(params)) + 0.4 - width / 2, params)
+        ax.set_yscale("log")
+        ax.set_ylabel("RMSE (arcsec)")
+        ax.set_title(f"{scen} / {case} (black: CRLB)", fontsize=10)
+        ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    runner.save_figure(fig, name, out_dir)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    runner.add_runner_arguments(parser, trials=200)
+    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
+    parser.add_argument("--name", default="monte_carlo", help="base name of the output files")
+    args = parser.parse_args(argv)
+    t0 = time.perf_counter()
+    seeds = runner.trial_seeds(args.seed, args.trials)
+    tasks = [
+        {"scenario": scen, "seed": seed, "trial": i}
+        for scen in args.scenarios
+        for i, seed in enumerate(seeds)
+    ]
+    results = runner.run_trials(
+        mc_trial,
+        tasks,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        progress=not args.no_progress,
+        desc="monte carlo",
+    )
+    rows = runner.rows_frame(results)
+    summary = summarize(rows)
+    tg = targets(summary)
+    elapsed = time.perf_counter() - t0
+    with pd.option_context("display.width", 200, "display.max_columns", 30):
+        print(summary.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+    print()
+    runner.print_targets(tg)
+    notes = [
+        "All figures in arcsec. `crlb`: root-mean bound over the trials; `efficiency` = "
+        "rmse / crlb (`eff_pm95`: its 95% sampling half-width); `sigma/spread`: reported sigma "
+        "(RMS) over the empirical standard deviation; `cover1`, `cover2`: fraction of trials "
+        "inside the reported 1- and 2-sigma intervals (0.683, 0.954 expected); `nees/dof`: "
+        "mean NEES over the determined parameters divided by their number (1 expected). "
+        "Parameters the data cannot determine (droll and tilt_stbd in the joint euler fit) are "
+        "left out. The paper's pipeline reports no covariance.",
+    ]
+    paths = runner.write_results(
+        args.name,
+        rows,
+        summary,
+        title="Monte Carlo accuracy against the Cramér-Rao bound",
+        out_dir=args.out_dir,
+        targets=tg,
+        notes=notes,
+        elapsed_s=elapsed,
+    )
+    plot(summary, args.name, args.out_dir)
+    print(f"\nwrote {paths['csv']}, {paths['md']} and {args.name}.png ({elapsed:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
