@@ -428,3 +428,53 @@ def test_star_list_turn_and_no_weather(tmp_path):
     np.testing.assert_allclose(h, np.mod(10.0 + 0.5 * t, 360.0), atol=1e-9)
     session, truth = _write_and_read(tmp_path, table, truth)
     assert np.max(np.abs(_sky_residual_at_truth(session, truth))) < 1e-9
+
+
+def test_random_scenarios_are_reproduced_by_their_truth():
+    """Random settings (both INS models, errors up to 1 degree, drift, every heading profile,
+    several fixed directions): noise off, the truth predicts every reading to 1e-9 arcsec."""
+    from inscal_fg.session import session_from_frame
+
+    rng = np.random.default_rng(2024)
+    for _ in range(6):
+        model = str(rng.choice(["euler", "level"]))
+        names = frames.INS_PARAMS[model] + frames.THEODOLITE_PARAMS
+        params = {n: float(rng.uniform(-3600, 3600)) for n in names}
+        k = int(rng.integers(1, 5))
+        sc = sim.Scenario(
+            n=int(rng.integers(200, 800)),
+            rate_hz=float(rng.uniform(10, 25)),
+            pass_duration_s=float(rng.uniform(5, 30)),
+            slew_s=float(rng.uniform(0, 20)),
+            ref_az_deg=tuple(rng.uniform(0, 360, k)),
+            ref_el_deg=tuple(rng.uniform(15, 75, k)),
+            heading_profile=str(rng.choice(["constant", "turn", "steps"])),
+            heading_deg=tuple(rng.uniform(0, 360, 3)),
+            turn_rate_deg_s=float(rng.uniform(-1, 1)),
+            roll_amp_deg=(float(rng.uniform(0, 15)),),
+            roll_period_s=(float(rng.uniform(6, 10)),),
+            roll_phase_deg=(float(rng.uniform(0, 360)),),
+            yaw_amp_deg=float(rng.uniform(0, 2)),
+            ins_model=model,
+            params_arcsec=params,
+            drift_arcsec_per_sqrt_s={names[0]: 0.5, "g": 0.2},
+            schuler_amp_arcsec=float(rng.uniform(0, 10)),
+            sigma_arcsec=0.0,
+        )
+        table, truth = sim.simulate(sc, seed=int(rng.integers(1 << 30)))
+        r = _sky_residual_at_truth(session_from_frame(table), truth)
+        assert np.max(np.abs(r)) < 1e-9, sc
+
+
+def test_module_entry_point(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "m.csv"
+    cmd = [sys.executable, "-m", "inscal_fg.simulate", "--scenario", "paper-heading",
+           "--out", str(out), "--seed", "5"]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert out.exists() and (tmp_path / "m.truth.json").exists()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
