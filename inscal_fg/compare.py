@@ -382,13 +382,21 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
     if opts["history"]:
         kwargs["history_points"] = HISTORY_POINTS
     if opts["random_walk"]:
-        kwargs["random_walk"] = opts["random_walk"]
-        if opts["knot_s"] is not None:
-            kwargs["knot_s"] = opts["knot_s"]
-    ok, missing = _accepted_kwargs(factors.solve, kwargs)
-    missing_rw = [m for m in missing if m in ("random_walk", "knot_s")]
-    if missing_rw:
-        raise _not_supported("factor_graph", missing_rw)
+        try:
+            from .drift import solve_drift
+        except ImportError:
+            raise _not_supported("factor_graph", ["random_walk"]) from None
+        # batch smoothing of the whole session: random-walk knots + constant parameters
+        return solve_drift(
+            session,
+            model,
+            opts["random_walk"],
+            opts["knot_s"],
+            priors=opts["priors"] or None,
+            robust=opts["robust"],
+            sigma_arcsec=opts["sigma_arcsec"],
+        )
+    ok, _ = _accepted_kwargs(factors.solve, kwargs)
     try:
         return factors.solve(session, model, **ok)
     except RuntimeError as err:
@@ -429,6 +437,7 @@ def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     }
     if opts["random_walk"]:
         kwargs["random_walk"] = opts["random_walk"]
+        kwargs["knot_s"] = opts["knot_s"]  # thins the EKF's series to one entry per knot
     ok, missing = _accepted_kwargs(fn, kwargs)
     if "random_walk" in missing:
         raise _not_supported("ekf", ["random_walk"])

@@ -196,13 +196,22 @@ def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     return truth
 
 
-def truth_value(truth: dict[str, Any] | None, model: Model, name: str) -> float | None:
-    """The true value (arcsec) of ``name`` if the truth uses the same INS model for INS terms."""
+def truth_value(
+    truth: dict[str, Any] | None, model: Model, name: str, t_s: float | None = None
+) -> float | None:
+    """The true value (arcsec) of ``name``, None unless the truth uses the same INS model for
+    INS terms. With ``t_s`` and a true track of the parameter (``truth["series"][name]``,
+    ``{"t_s": [...], "value": [...]}``), the track's value at that time (linear interpolation,
+    as the simulator made it); else ``truth["params"][name]`` (for a drifting parameter the
+    simulator's mean over the sightings: what a constant fit should find)."""
     if truth is None or name not in truth.get("params", {}):
         return None
     ins_names = ("droll", "dpitch", "dheading", "eps_n", "eps_e", "eps_d")
     if name in ins_names and truth.get("ins_model", model.ins_model) != model.ins_model:
         return None
+    track = (truth.get("series") or {}).get(name)
+    if t_s is not None and track:
+        return float(np.interp(t_s, track["t_s"], track["value"]))
     return float(truth["params"][name])
 
 
@@ -341,18 +350,67 @@ def method_numbers(comp: Comparison, run: MethodRun) -> dict[str, Any]:
     return out
 
 
+def truth_reference(comp: Comparison) -> dict[str, float]:
+    """The true value each method's estimate is compared with (arcsec): for a parameter
+    declared a random walk, the true track at the last sighting (where ``x`` of a smoother or
+    filter is); otherwise the truth file's ``params``."""
+    out: dict[str, float] = {}
+    t_end = float(np.max(comp.session.t_s)) if comp.session.n else None
+    for p in comp.model.params:
+        v = truth_value(comp.truth, comp.model, p, t_end if p in comp.random_walk else None)
+        if v is not None:
+            out[p] = v
+    return out
+
+
 def truth_errors(comp: Comparison) -> dict[str, dict[str, float]]:
-    """``{method: {NAME: estimate - truth (arcsec)}}`` for every parameter with a truth."""
+    """``{method: {NAME: estimate - truth (arcsec)}}`` against :func:`truth_reference`."""
+    ref = truth_reference(comp)
     out: dict[str, dict[str, float]] = {}
+    for name, run in comp.ok_runs().items():
+        est = run.estimate
+        assert est is not None
+        out[name] = {
+            p: float(est.x[j] / ARCSEC) - ref[p] for j, p in enumerate(est.model.params) if p in ref
+        }
+    return out
+
+
+def track_rms_errors(comp: Comparison) -> dict[str, dict[str, float]]:
+    """``{method: {NAME: RMS of (estimate - true track)}}`` (arcsec) over the true track's
+    points inside the session, for every parameter with a true track that is declared a
+    random walk; a method without a series for it is held at its constant value."""
+    out: dict[str, dict[str, float]] = {}
+    if comp.truth is None or not comp.session.n:
+        return out
+    t0, t1 = float(np.min(comp.session.t_s)), float(np.max(comp.session.t_s))
     for name, run in comp.ok_runs().items():
         est = run.estimate
         assert est is not None
         errs = {}
         for j, p in enumerate(est.model.params):
-            t = truth_value(comp.truth, est.model, p)
-            if t is not None:
-                errs[p] = float(est.x[j] / ARCSEC) - t
-        out[name] = errs
+            track = (comp.truth.get("series") or {}).get(p)
+            if (
+                p not in comp.random_walk
+                or not track
+                or truth_value(comp.truth, est.model, p) is None
+            ):
+                continue
+            tt = np.asarray(track["t_s"], dtype=float)
+            vt = np.asarray(track["value"], dtype=float)
+            inside = (tt >= t0) & (tt <= t1)
+            if not inside.any():
+                continue
+            pts = (est.series or {}).get(p)
+            if pts:
+                te = np.array([q["t_s"] for q in pts], dtype=float)
+                ve = np.array([q["value"] for q in pts], dtype=float)
+                v = np.interp(tt[inside], te, ve)
+            else:
+                v = np.full(int(inside.sum()), float(est.x[j] / ARCSEC))
+            errs[p] = float(np.sqrt(np.mean((v - vt[inside]) ** 2)))
+        if errs:
+            out[name] = errs
     return out
 
 
@@ -408,7 +466,9 @@ def build_json(comp: Comparison) -> dict[str, Any]:
             "file": comp.truth_file,
             "ins_model": comp.truth.get("ins_model"),
             "params": {k: float(v) for k, v in comp.truth["params"].items()},
+            "reference": truth_reference(comp),
             "errors": truth_errors(comp),
+            "track_rms_error": track_rms_errors(comp),
             **{
                 k: v
                 for k, v in comp.truth.items()
@@ -509,7 +569,10 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
     undetermined: list[str] = []
     for p in params + ["I", "A_c_deg"]:
         derived = p in ("I", "A_c_deg")
-        row = [("A_c (deg)" if p == "A_c_deg" else p).ljust(w_name)]
+        label = (
+            "A_c (deg)" if p == "A_c_deg" else p + ("*" if p in obj["model"]["random_walk"] else "")
+        )
+        row = [label.ljust(w_name)]
         shown = False
         for m in methods:
             e = ests[m]
@@ -530,8 +593,7 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
         if not shown:
             continue
         if truth:
-            comparable = any(p in errors.get(m, {}) for m in methods)
-            row.append(_fmt(truth["params"].get(p) if comparable else None, w_t))
+            row.append(_fmt(truth["reference"].get(p), w_t))
             for m in methods:
                 ent = ests[m]["params"].get(p, {})
                 err = errors.get(m, {}).get(p) if ent.get("determined") is not False else None
@@ -543,6 +605,23 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
         + ("; '-' no value" if truth else "")
         + ")"
     )
+
+    if obj["model"]["random_walk"]:
+        lines += _wrap(
+            "* random walk: the value at the last sighting (and the truth there); the whole "
+            "track is in the JSON's series and in series.png",
+            "",
+            "  ",
+        )
+        track = truth.get("track_rms_error", {}) if truth else {}
+        for p in obj["model"]["random_walk"]:
+            errs = [
+                f"{METHOD_LABELS.get(m, m)} {track[m][p]:.2f}"
+                for m in methods
+                if p in track.get(m, {})
+            ]
+            if errs:
+                lines.append(f"  {p}: RMS error of the track against the truth: " + ", ".join(errs))
 
     ident = obj["identifiability"]
     combos = ident.get("determined_combinations") or ident.get("combinations") or []

@@ -106,7 +106,9 @@ TRUTH_SHAPE = {
     "file": str,
     "ins_model": str,
     "params": {"*": NUM},
+    "reference": {"*": NUM},
     "errors": {"*": {"*": NUM}},
+    "track_rms_error": {"*": {"*": NUM}},
 }
 
 
@@ -368,22 +370,28 @@ def test_level_model_and_tukey(small, tmp_path):
 
 
 def test_random_walk_option(small, tmp_path):
-    """Either the drift support is there (series in the JSON) or the option says clearly that
-    it is not supported yet (exit 2); never a silent constant fit."""
-    from inscal_fg import factors
-    from inscal_fg.compare import _accepted_kwargs
-
-    _, missing = _accepted_kwargs(factors.solve, {"random_walk": {}, "knot_s": 60.0})
+    """--random-walk: the factor graph smooths the parameter over knots (drift module) and the
+    EKF gets process noise; both return the track in ``series``. Without a prior the
+    droll/tilt_stbd degeneracy stops the smoother with exit 3 and the advice to add one."""
     out = tmp_path / "rw.json"
-    r = run(str(small), "--methods", "factor_graph", "--quiet", "--json", str(out),
-            "--random-walk", "dheading=0.05", "--knot-s", "30")  # fmt: skip
-    if missing:
-        msg = assert_one_line_error(r, 2)
-        assert "not supported yet" in msg and not out.exists()
-    else:
-        assert r.returncode == 0, r.stderr
-        series = json.loads(out.read_text())["estimators"]["factor_graph"]["series"]
-        assert len(series["dheading"]) >= 2
+    rw = ["--random-walk", "dheading=0.05", "--knot-s", "30"]
+    r = run(str(small), "--methods", "factor_graph,ekf", "--quiet", "--json", str(out), *rw,
+            "--prior", "tilt_stbd=-15+-1")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    obj = json.loads(out.read_text())
+    assert obj["model"]["random_walk"] == {"dheading": 0.05} and obj["model"]["knot_s"] == 30
+    t0, t1 = obj["session"]["t_start_s"], obj["session"]["t_end_s"]
+    knots = obj["estimators"]["factor_graph"]["series"]["dheading"]  # knots span the session
+    assert len(knots) >= (t1 - t0) / 30 and knots[0]["t_s"] <= t0 and knots[-1]["t_s"] >= t1
+    ekf = obj["estimators"]["ekf"]["series"]["dheading"]  # one per knot interval with data
+    times = [q["t_s"] for q in ekf]
+    assert len(times) >= 2 and times == sorted(times) and t0 <= times[0] and times[-1] <= t1
+    # truth is the true track at the last sighting; the track error is reported per method
+    truth = obj["truth"]
+    if "dheading" in json.loads(small.with_name("s.truth.json").read_text()).get("series", {}):
+        assert set(truth["track_rms_error"]) == {"factor_graph", "ekf"}
+    r = run(str(small), "--methods", "factor_graph", *rw)
+    assert "prior" in assert_one_line_error(r, 3)
 
 
 def test_single_figure_and_cli_entry_point(small, tmp_path):
