@@ -127,6 +127,9 @@ class Scenario:
     drift_knot_s: float = 1.0
     sigma_arcsec: float = 1.0
     outlier_fraction: float = 0.0
+    """Fraction of single sightings made on another star than the logged one."""
+    outlier_pass_fraction: float = 0.0
+    """Fraction of whole passes that tracked another star (one offset for the whole pass)."""
     outlier_min_deg: float = 0.1
     outlier_max_deg: float = 1.0
     dropout_fraction: float = 0.0
@@ -172,8 +175,12 @@ class Scenario:
                         f"unknown {what} name {name!r} for ins_model {self.ins_model!r}",
                         f"use one of {' '.join(allowed)}",
                     )
-        if not 0 <= self.outlier_fraction < 1 or not 0 <= self.dropout_fraction < 1:
-            raise bad("outlier_fraction and dropout_fraction must be in [0, 1)", "fix them")
+        fractions = (self.outlier_fraction, self.outlier_pass_fraction, self.dropout_fraction)
+        if not all(0 <= f < 1 for f in fractions):
+            raise bad(
+                "outlier_fraction, outlier_pass_fraction and dropout_fraction must be in [0, 1)",
+                "fix them",
+            )
         if self.sigma_arcsec < 0 or self.drift_knot_s <= 0:
             raise bad("sigma_arcsec must be >= 0 and drift_knot_s > 0", "fix them")
         if self.stars and self.sky != "stars":
@@ -585,9 +592,8 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
     = 2) and the settings.
     """
     sc = scenario.validated()
-    rng_ship, rng_sky, rng_drift, rng_noise, rng_out, rng_drop = np.random.default_rng(seed).spawn(
-        6
-    )
+    streams = np.random.default_rng(seed).spawn(7)  # child i does not depend on the count
+    rng_ship, rng_sky, rng_drift, rng_noise, rng_out, rng_drop, rng_out_pass = streams
 
     # --- timeline and ship
     t_us, k = _timeline(sc)
@@ -645,12 +651,23 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
         roll_rep, pitch_rep, heading_rep = frames.attitude_from_matrix(R_rep)
 
     # --- outliers: the theodolite sighted another star, 0.1-1 deg from the logged one
+    # (single sightings, or whole passes that tracked the wrong star)
     outlier = rng_out.random(sc.n) < sc.outlier_fraction
+    m = int(outlier.sum())
+    d = rng_out.uniform(sc.outlier_min_deg, sc.outlier_max_deg, m) * _DEG
+    beta = rng_out.uniform(0.0, 2.0 * np.pi, m)
+    if sc.outlier_pass_fraction > 0:
+        bad_pass = rng_out_pass.random(n_pass) < sc.outlier_pass_fraction
+        d_pass = rng_out_pass.uniform(sc.outlier_min_deg, sc.outlier_max_deg, n_pass) * _DEG
+        beta_pass = rng_out_pass.uniform(0.0, 2.0 * np.pi, n_pass)
+        d_all, beta_all = np.zeros(sc.n), np.zeros(sc.n)
+        d_all[outlier], beta_all[outlier] = d, beta
+        in_bad = bad_pass[k]
+        d_all[in_bad], beta_all[in_bad] = d_pass[k[in_bad]], beta_pass[k[in_bad]]
+        outlier = outlier | in_bad
+        d, beta = d_all[outlier], beta_all[outlier]
     sight_az, sight_el = ref_az.copy(), ref_el.copy()
     if outlier.any():
-        m = int(outlier.sum())
-        d = rng_out.uniform(sc.outlier_min_deg, sc.outlier_max_deg, m) * _DEG
-        beta = rng_out.uniform(0.0, 2.0 * np.pi, m)
         sight_el[outlier] = ref_el[outlier] + d * np.cos(beta)
         sight_az[outlier] = ref_az[outlier] + d * np.sin(beta) / np.cos(ref_el[outlier])
 

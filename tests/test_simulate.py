@@ -478,3 +478,22 @@ def test_module_entry_point(tmp_path):
     assert out.exists() and (tmp_path / "m.truth.json").exists()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+
+
+def test_whole_pass_outliers(tmp_path):
+    """A pass that tracked the wrong star: every sighting of it is off by the same 0.1-1 deg
+    (to the ship's motion), all its rows are listed, the other passes are clean."""
+    sc = sim.preset("paper", n=3000, pass_duration_s=2.0, outlier_pass_fraction=0.25)
+    table, truth = sim.simulate(sc, seed=3)
+    session, truth = _write_and_read(tmp_path, table, truth)
+    miss = np.hypot(*_sky_residual_at_truth(session, truth).T)
+    is_out = np.isin(session.row, truth["outlier_rows"])
+    pid = session.pass_id.astype(int)
+    bad = np.unique(pid[is_out])
+    assert 0.1 < bad.size / np.unique(pid).size < 0.4  # 150 passes: +-4 sigma
+    assert np.all(is_out == np.isin(pid, bad))  # whole passes
+    for p in bad:
+        m = miss[pid == p]
+        assert 0.09 * 3600 < m.min() and m.max() < 1.01 * 3600
+        assert np.ptp(m) < 0.1 * m.mean() + 50.0  # one offset per pass
+    assert np.max(miss[~is_out]) < 60.0  # 10-arcsec noise
