@@ -396,10 +396,11 @@ def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
     return pa.resolve() == pb.resolve()
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m inscal_fg.apply CAL.json TRACK.csv --out CORRECTED.csv``."""
+def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.apply") -> int:
+    """``python -m inscal_fg.apply CAL.json TRACK.csv --out CORRECTED.csv``; returns the exit
+    code."""
     parser = argparse.ArgumentParser(
-        prog="python -m inscal_fg.apply",
+        prog=prog,
         description="Correct a theodolite log (readings + INS attitude) with a saved "
         "calibration: writes the local-level az/el of each row with its propagated sigma.",
     )

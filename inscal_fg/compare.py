@@ -618,7 +618,14 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         est = runs["factor_graph"].estimate
         assert est is not None
         fixed = est.info.get("fixed_arcsec") if est.info else None
-        cal = calibration_dict(est, path, session.n, fixed, numbers["identifiability"]["notes"])
+        notes = list(numbers["identifiability"]["notes"])
+        if random_walk:
+            notes.append(
+                f"random-walk parameters {', '.join(random_walk)}: the values at the last "
+                f"sighting (t_s = {float(np.max(session.t_s)):.1f} s), as they were when the "
+                "session ended"
+            )
+        cal = calibration_dict(est, path, session.n, fixed, notes)
         save_calibration(args.save_calibration, cal)
     if not args.quiet:
         sys.stdout.write(format_table(comp, numbers))

@@ -359,8 +359,12 @@ def test_params_prior_and_robust_options(small, tmp_path):
     assert obj2["estimators"]["factor_graph"]["rms_arcsec"] > 3 * fg["rms_arcsec"]
 
 
-def test_level_model_and_tukey(small, tmp_path):
-    obj = fg_json(small, tmp_path, "--ins-model", "level", "--robust", "tukey")
+def test_level_model_tukey_and_truth_option(small, tmp_path):
+    other = tmp_path / "elsewhere.json"
+    other.write_text(small.with_name("s.truth.json").read_text())
+    obj = fg_json(small, tmp_path, "--ins-model", "level", "--robust", "tukey", "--truth",
+                  str(other))  # fmt: skip
+    assert obj["truth"]["file"] == str(other)
     assert obj["model"]["ins_model"] == "level"
     assert list(obj["estimators"]["factor_graph"]["params"]) == list(DEFAULT_PARAMS["level"])
     assert obj["model"]["robust"] == "tukey"
@@ -404,6 +408,51 @@ def test_single_figure_and_cli_entry_point(small, tmp_path):
     r = run("--help", module="inscal_fg")
     assert r.returncode == 0 and all(c in r.stdout for c in ("compare", "simulate", "apply"))
     assert run("nonsense", module="inscal_fg").returncode == 2
+    # the installed console script (pyproject: inscal-fg = inscal_fg.cli:main)
+    script = Path(sys.executable).with_name("inscal-fg")
+    r = subprocess.run([str(script), "apply", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "usage: inscal-fg apply" in r.stdout
+
+
+def test_sort_option(small, tmp_path, capsys):
+    """A session out of time order is refused (exit 2) unless --sort."""
+    from inscal_fg.compare import main
+
+    lines = small.read_text().splitlines()
+    shuffled = tmp_path / "shuffled.csv"
+    shuffled.write_text("\n".join([lines[0], *lines[1:][::-1]]) + "\n")
+    assert main([str(shuffled), "--methods", "factor_graph", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and len(err.strip().splitlines()) == 1
+    out = tmp_path / "o.json"
+    code = main([str(shuffled), "--methods", "factor_graph", "--quiet", "--sort", "--json",
+                 str(out)])  # fmt: skip
+    assert code == 0
+    assert json.loads(out.read_text())["session"]["rows"] == len(lines) - 1
+
+
+def test_progress_line_on_a_terminal(monkeypatch):
+    """The progress display writes to a terminal only, after the delay, and erases itself."""
+    import io
+    import time
+
+    from inscal_fg import compare
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setattr(compare, "PROGRESS_AFTER_S", 0.0)
+    tty = Tty()
+    with compare.Progress(True, tty).step("running factor_graph") as note:
+        note("huber", 1, 3)
+        time.sleep(0.3)
+    text = tty.getvalue()
+    assert "running factor_graph (huber 1/3)" in text and text.endswith("\r")
+    pipe = io.StringIO()  # not a terminal: nothing
+    with compare.Progress(True, pipe).step("x") as note:
+        note("huber", 1, 3)
+    assert pipe.getvalue() == ""
 
 
 def test_tpoint_file_reproduces_the_published_fit(tmp_path):
