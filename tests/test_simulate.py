@@ -351,6 +351,14 @@ def test_star_presets(name):
         assert truth["ins_model"] == "level"
         # a calm sea: the reported attitude is constant (the true one is level, heading 45)
         assert np.ptp(table.ins_roll_deg) < 1e-9 and np.ptp(table.ins_pitch_deg) < 1e-9
+        # the GPS track: 15 kn on course 45 deg
+        lat = np.deg2rad(table.lat_deg.to_numpy())
+        dn = (lat[-1] - lat[0]) * sim.EARTH_RADIUS_M
+        de = np.deg2rad(table.lon_deg.iloc[-1] - table.lon_deg.iloc[0]) * sim.EARTH_RADIUS_M
+        de *= np.cos(lat.mean())
+        run_m = 15.0 * 1852.0 / 3600.0 * (table.t_s.iloc[-1] - table.t_s.iloc[0])
+        assert np.hypot(dn, de) == pytest.approx(run_m, rel=1e-3)
+        assert np.rad2deg(np.arctan2(de, dn)) == pytest.approx(45.0, abs=0.05)
     if name == "drift":
         assert truth["passes"][-1]["t_start_s"] > 3000.0
         assert set(truth["series"]) == {"droll", "dpitch", "dheading"}
