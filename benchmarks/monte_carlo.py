@@ -13,8 +13,16 @@ INS offsets (the paper's assumption; every method gets the same information); ``
 INS offsets and the theodolite together (what only the factor graph, the EKF and scipy can do).
 In the ``outliers`` scenario the robust factor graph is also run on the same session with the
 outliers removed (``fg_huber_clean``): the reference of the 1.2x robustness target. The CRLB of
-that scenario is that of its inliers. The drifting scenario is scored on the bias *tracks*
-(benchmarks/drift_tracks.py).
+that scenario is that of its inliers.
+
+The drifting scenario (``drift`` preset: one hour, random-walk INS offsets of 0.1 arcsec/sqrt(s)
+and a Schuler oscillation) is scored on the bias *tracks*: per trial, the RMS over the sightings
+of (estimated - true) offset, for the factor-graph smoother (drift.solve_drift, 60-s knots),
+the EKF with the same random walks as process noise, the constant-bias factor graph and the
+paper's pipeline; for the smoother and the EKF also the RMS of error / reported sigma along the
+track (1 when the sigmas are right) and the fraction of sightings inside the 1- and 2-sigma band.
+Same fit as benchmarks/drift_smoothing.py (tilt_stbd, which the euler model cannot tell from
+droll, held at its true value), here over many more trials.
 
     python -m benchmarks.monte_carlo --trials 200
     python -m benchmarks.monte_carlo --trials 10 --scenarios paper cruise   # quick look
@@ -31,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, Model
+from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, THEODOLITE_PARAMS, Model
 
 from . import metrics, runner
 from .common import (
@@ -68,6 +76,14 @@ PRESET_OF: dict[str, tuple[str, dict]] = {
 slow INS random walk (0.01 arcsec/sqrt(s)): there the constant-bias model is exactly right, so
 the CRLB applies strictly; in ``cruise`` the truth is the mean of a slowly drifting bias."""
 
+DRIFT_RW = {"droll": 0.1, "dpitch": 0.1, "dheading": 0.1}
+"""Random-walk intensities (arcsec/sqrt(s)) the drift fits assume: the simulated ones."""
+DRIFT_MODEL = Model("euler", ("droll", "dpitch", "dheading", "tilt_bow", "c", "b", "g", "h"))
+DRIFT_KNOT_S = 60.0
+DRIFT_SETTLE_S = 600.0
+"""``settled`` scores leave out the first 10 minutes (the forward filter's start-up)."""
+DRIFT_METHODS = ("fg_smoother", "ekf_rw", "fg", "kalman_paper")
+
 SCENARIOS: dict[str, tuple[FitCase, ...]] = {
     "paper": (
         FitCase("ins", INS3, True, ("fg", "fg_huber", "kalman_paper", "kalman_paper_rts", "ekf")),
@@ -85,11 +101,96 @@ SCENARIOS: dict[str, tuple[FitCase, ...]] = {
         FitCase("joint", JOINT, False, ("fg", "fg_huber", "fg_huber_clean", "ekf")),
     ),
 }
-"""What is run on each scenario (the drifting one is in benchmarks/drift_tracks.py)."""
+"""What is run on each constant-bias scenario (the drifting one: :func:`drift_trial`)."""
+
+
+def _series_at(est, name: str, t_s: np.ndarray, key: str) -> np.ndarray | None:
+    pts = est.series.get(name) if est.series else None
+    if not pts or any(p.get(key) is None for p in pts):
+        return None
+    ts = np.array([p["t_s"] for p in pts], dtype=float)
+    return np.interp(t_s, ts, np.array([p[key] for p in pts], dtype=float))
+
+
+def drift_trial(seed: int, trial: int) -> list[dict]:
+    """The drifting scenario: track errors of each method, one row per (method, param)."""
+    from inscal_fg import drift, factors, kalman_ref
+    from inscal_fg import simulate as sim
+
+    session, truth = simulate_session("drift", seed)
+    t = session.t_s
+    theo = {n: float(truth["params_constant"].get(n, 0.0)) for n in THEODOLITE_PARAMS}
+    fixed = {"tilt_stbd": theo["tilt_stbd"]}
+    sigma = float(truth["sigma_arcsec"])
+    m = DRIFT_MODEL
+    calls = {
+        "fg_smoother": lambda: drift.solve_drift(
+            session, m, DRIFT_RW, DRIFT_KNOT_S, fixed=fixed, robust="none"
+        ),
+        "ekf_rw": lambda: kalman_ref.ekf(
+            session, m, random_walk=DRIFT_RW, fixed_arcsec=fixed, sigma_arcsec=sigma
+        ),
+        "fg": lambda: factors.solve(session, m, fixed=fixed, robust="none"),
+        "kalman_paper": lambda: kalman_ref.paper_pipeline(session, theodolite_arcsec=theo),
+    }
+    true_vals = sim.truth_values(truth, t, m.params)
+    late = t >= t[0] + DRIFT_SETTLE_S
+    rows = []
+    for method, call in calls.items():
+        t0 = time.perf_counter()
+        est = call()
+        elapsed = time.perf_counter() - t0
+        for name in m.params:
+            if name not in est.model.params:
+                continue
+            j = est.model.index(name)
+            track = _series_at(est, name, t, "value")
+            value = np.full(t.shape, est.x[j] / ARCSEC) if track is None else track
+            err = value - true_vals[name]
+            sig = _series_at(est, name, t, "sigma")
+            if sig is None and name not in DRIFT_RW and est.cov is not None:
+                sig = np.full(t.shape, np.sqrt(est.cov[j, j]) / ARCSEC)
+            z = None if sig is None else err / sig
+            rows.append(
+                {
+                    "scenario": "drift",
+                    "case": "track" if name in DRIFT_RW else "constant",
+                    "method": method,
+                    "param": name,
+                    "trial": trial,
+                    "seed": seed,
+                    "n_sightings": session.n,
+                    "track_rms_arcsec": float(np.sqrt(np.mean(err**2))),
+                    "settled_rms_arcsec": float(np.sqrt(np.mean(err[late] ** 2))),
+                    "z_rms": np.nan if z is None else float(np.sqrt(np.mean(z**2))),
+                    "cover1": np.nan if z is None else float(np.mean(np.abs(z) <= 1)),
+                    "cover2": np.nan if z is None else float(np.mean(np.abs(z) <= 2)),
+                    "time_s": elapsed,
+                }
+            )
+    return rows
+
+
+def summarize_drift(rows: pd.DataFrame) -> pd.DataFrame:
+    """Per (method, param) over the trials: RMS track error (over trials and sightings), the
+    RMS of error/sigma and the band coverage."""
+    g = rows.groupby(["case", "method", "param"], sort=False)
+    out = g.agg(
+        trials=("trial", "nunique"),
+        track_rmse=("track_rms_arcsec", lambda v: float(np.sqrt(np.mean(np.square(v))))),
+        settled_rmse=("settled_rms_arcsec", lambda v: float(np.sqrt(np.mean(np.square(v))))),
+        z_rms=("z_rms", lambda v: float(np.sqrt(np.mean(np.square(v))))),
+        cover1=("cover1", "mean"),
+        cover2=("cover2", "mean"),
+        time_s=("time_s", "mean"),
+    ).reset_index()
+    return out
 
 
 def mc_trial(scenario: str, seed: int, trial: int) -> list[dict]:
     """All fit cases and methods of one simulated session: one row per (case, method, param)."""
+    if scenario == "drift":
+        return drift_trial(seed, trial)
     preset, overrides = PRESET_OF[scenario]
     session, truth = simulate_session(preset, seed, **overrides)
     sigma = float(truth["sigma_arcsec"]) * ARCSEC
@@ -283,7 +384,8 @@ def plot(summary: pd.DataFrame, name: str, out_dir) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     runner.add_runner_arguments(parser, trials=200)
-    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
+    names = [*SCENARIOS, "drift"]
+    parser.add_argument("--scenarios", nargs="+", default=names, choices=names)
     parser.add_argument("--name", default="monte_carlo", help="base name of the output files")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
@@ -302,11 +404,20 @@ def main(argv: list[str] | None = None) -> int:
         desc="monte carlo",
     )
     rows = runner.rows_frame(results)
-    summary = summarize(rows)
-    tg = targets(summary)
+    is_drift = rows["scenario"] == "drift"
+    drift_rows = rows[is_drift].dropna(axis=1, how="all")
+    rows = rows[~is_drift].dropna(axis=1, how="all")
+    summary = summarize(rows) if len(rows) else pd.DataFrame()
+    drift_summary = summarize_drift(drift_rows) if len(drift_rows) else pd.DataFrame()
+    tg = targets(summary) if len(summary) else []
     elapsed = time.perf_counter() - t0
     with pd.option_context("display.width", 200, "display.max_columns", 30):
-        print(summary.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+        fmt = lambda v: f"{v:.4g}"  # noqa: E731
+        if len(summary):
+            print(summary.to_string(index=False, float_format=fmt))
+        if len(drift_summary):
+            print("\ndrift (bias tracks):")
+            print(drift_summary.to_string(index=False, float_format=fmt))
     print()
     runner.print_targets(tg)
     notes = [
@@ -318,6 +429,21 @@ def main(argv: list[str] | None = None) -> int:
         "Parameters the data cannot determine (droll and tilt_stbd in the joint euler fit) are "
         "left out. The paper's pipeline reports no covariance.",
     ]
+    if len(drift_summary):
+        notes += [
+            "",
+            "## Drifting biases (`drift` preset): errors of the bias tracks",
+            "",
+            runner.markdown_table(drift_summary),
+            "",
+            "`track_rmse`: RMS over trials and sightings of (estimate - truth) at each sighting "
+            "(arcsec); for constant fits (`fg`, `kalman_paper`) the error includes the drift "
+            "itself; `settled_rmse` the same after the first 10 minutes. `z_rms`: RMS of "
+            "error / reported sigma along the track (1 expected); "
+            "`cover1`, `cover2`: fraction of sightings inside the reported 1- and 2-sigma band "
+            "(0.683, 0.954 expected). Case `constant`: the theodolite terms fitted beside the "
+            "walks. All rows of both tables: monte_carlo.csv and monte_carlo_drift.csv.",
+        ]
     paths = runner.write_results(
         args.name,
         rows,
@@ -328,7 +454,10 @@ def main(argv: list[str] | None = None) -> int:
         notes=notes,
         elapsed_s=elapsed,
     )
-    plot(summary, args.name, args.out_dir)
+    if len(drift_rows):
+        drift_rows.to_csv(args.out_dir / f"{args.name}_drift.csv", index=False)
+    if len(summary):
+        plot(summary, args.name, args.out_dir)
     print(f"\nwrote {paths['csv']}, {paths['md']} and {args.name}.png ({elapsed:.0f} s)")
     return 0
 

@@ -173,6 +173,8 @@ def run_child(method: str, data: Path, timeout_s: float) -> dict:
 
 def summarize(rows: pd.DataFrame) -> pd.DataFrame:
     """Per (n, method): best and median time, peak memory, ratios to fg_chunked, excess chi2."""
+    if "failure" not in rows:
+        rows = rows.assign(failure="")
     ok = rows[rows["failure"].fillna("") == ""]
     g = ok.groupby(["n", "method"], sort=False)
     out = g.agg(

@@ -187,3 +187,81 @@ def test_least_squares_is_efficient_on_synthetic_trials():
         ratios.append(summ["rmse"] / summ["sigma_rms"])
         assert 0.6 < ratios[-1] < 1.5, name
     assert abs(np.mean(ratios) - 1.0) < 0.15
+
+
+# --------------------------------------------------------------------------------------------
+# the studies' bookkeeping
+# --------------------------------------------------------------------------------------------
+def test_sightings_to_target_is_where_the_curve_stays_below():
+    from benchmarks.convergence import _first_below
+
+    n = np.array([10, 20, 40, 80, 160])
+    assert _first_below(n, np.array([5.0, 0.9, 1.2, 0.8, 0.5]), 1.0) == 80  # dips, then stays
+    assert _first_below(n, np.array([0.5, 0.4, 0.3, 0.2, 0.1]), 1.0) == 10
+    assert np.isnan(_first_below(n, np.array([5.0, 3.0, 2.0, 0.5, 1.5]), 1.0))
+
+
+def test_filter_history_is_read_as_the_estimate_after_n_sightings():
+    from benchmarks.convergence import _history_at
+    from inscal_fg.results import Estimate
+
+    hist = {"n": np.array([1, 2, 5]), "x": np.array([[1.0], [2.0], [np.nan]]), "sigma": None}
+    est = Estimate(method="f", model=Model("euler", ("droll",)), x=np.zeros(1), history=hist)
+    x, det = _history_at(est, np.array([1, 3, 4, 6]), 1)
+    np.testing.assert_array_equal(x[:3, 0], [1.0, 2.0, 2.0])  # the latest entry at or before n
+    np.testing.assert_array_equal(det[:, 0], [True, True, True, False])  # NaN: undetermined
+
+
+def _fake_mc_rows(rng, trials: int) -> pd.DataFrame:
+    """Errors drawn with known spread: fg efficient with right sigmas on droll, 1.3x worse on
+    dpitch; fg_huber with outliers 1.1x its clean spread."""
+    rows = []
+    for t in range(trials):
+        for method, scen, sd, sig in (
+            ("fg", "paper", {"droll": 1.0, "dpitch": 1.3}, 1.0),
+            ("fg_huber", "outliers", {"droll": 1.1, "dpitch": 1.1}, 1.0),
+            ("fg_huber_clean", "outliers", {"droll": 1.0, "dpitch": 1.0}, 1.0),
+        ):
+            for p in ("droll", "dpitch"):
+                rows.append(
+                    {"scenario": scen, "case": "ins", "method": method, "param": p, "trial": t,
+                     "err_arcsec": rng.normal(0.0, sd[p]), "sigma_arcsec": sig,
+                     "crlb_arcsec": 1.0, "identifiable": True, "nees": 2.0, "nees_dof": 2,
+                     "time_s": 0.1, "failure": ""}
+                )  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def test_monte_carlo_summary_and_targets_measure_what_they_say():
+    from benchmarks import monte_carlo
+
+    summ = monte_carlo.summarize(_fake_mc_rows(np.random.default_rng(5), 4000))
+    fg = summ[summ["method"] == "fg"].set_index("param")
+    # RMSE of 4000 draws is known to 1/sqrt(8000) = 1.1%
+    assert abs(fg.loc["droll", "efficiency"] - 1.0) < 0.04
+    assert abs(fg.loc["dpitch", "efficiency"] - 1.3) < 0.05
+    assert abs(fg.loc["droll", "cover1"] - 0.683) < 0.03
+    tg = monte_carlo.targets(summ)
+    (eff,) = [t for t in tg if t.name.startswith("fg efficiency") and "paper/ins" in t.name]
+    assert "dpitch" in eff.name and abs(eff.value - 1.3) < 0.05 and not eff.met
+    (spread,) = [t for t in tg if t.name.startswith("fg |sigma/spread")]
+    assert "dpitch" in spread.name and abs(spread.value - (1 / 1.3 - 1) * -1) < 0.05
+    (rob,) = [t for t in tg if t.name.startswith("robust fg")]
+    assert abs(rob.value - 1.1) < 0.05 and rob.met
+
+
+def test_scaling_measures_each_method_in_a_fresh_process(tmp_path):
+    from benchmarks import scaling
+
+    path = scaling.write_data(400, 3, tmp_path)
+    recs = [scaling.run_child(m, path, timeout_s=120) for m in ("scipy_trf", "fg_chunked")]
+    for r in recs:
+        assert r.get("failure", "") == "", r
+        assert r["n"] == 400 and r["time_s"] > 0
+        assert 30 < r["peak_mb"] < 2000 and r["solve_mb"] >= 0
+        assert r["max_abs_err_arcsec"] < 100.0  # solved (2 passes only: c, b, g weak, ~10")
+    df = pd.DataFrame([dict(r, repeat=0) for r in recs])
+    summ = scaling.summarize(df).set_index("method")
+    ratio = recs[0]["time_s"] / recs[1]["time_s"]
+    assert summ.loc["scipy_trf", "time/fg_chunked"] == pytest.approx(ratio)
+    assert summ["excess_chi2"].min() == 0.0
