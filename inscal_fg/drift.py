@@ -681,7 +681,8 @@ def _batch(
     def run(stage: str, v0: np.ndarray) -> np.ndarray:
         nonlocal iterations
         try:
-            v, it, errs = optimize(problem, v0, max_iterations=max_iterations, stage=stage)
+            out = optimize(problem, v0, max_iterations=max_iterations, stage=stage)
+            v, it, errs = out[0], out[1], out[2]  # (values, iterations, costs, ...)
         except RuntimeError as err:  # GTSAM's indeterminate-system exception
             raise EstimationError(
                 f"{stage}: the drift graph is ill-conditioned ({str(err).strip().splitlines()[0]}"
