@@ -360,6 +360,10 @@ def truth_reference(comp: Comparison) -> dict[str, float]:
         v = truth_value(comp.truth, comp.model, p, t_end if p in comp.random_walk else None)
         if v is not None:
             out[p] = v
+    if "tilt_bow" in out and "tilt_stbd" in out:  # the derived tilt, as the table shows it
+        mag, az = tilt_polar(out["tilt_bow"] * ARCSEC, out["tilt_stbd"] * ARCSEC)
+        out["I"] = mag / ARCSEC
+        out["A_c_deg"] = float(np.degrees(az))
     return out
 
 
@@ -370,9 +374,14 @@ def truth_errors(comp: Comparison) -> dict[str, dict[str, float]]:
     for name, run in comp.ok_runs().items():
         est = run.estimate
         assert est is not None
-        out[name] = {
+        errs = {
             p: float(est.x[j] / ARCSEC) - ref[p] for j, p in enumerate(est.model.params) if p in ref
         }
+        derived = _tilt_derived(est)
+        if derived and "I" in ref:
+            errs["I"] = derived["I"]["value"] - ref["I"]
+            errs["A_c_deg"] = (derived["A_c_deg"]["value"] - ref["A_c_deg"] + 180.0) % 360.0 - 180.0
+        out[name] = errs
     return out
 
 
@@ -536,9 +545,11 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
     if s.get("bundled_example"):
         name += " (the bundled example)"
     span = f" over {s['span_s']:.0f} s" if s["span_s"] is not None else ""
-    lines.append(
+    lines += _wrap(
         f"inscal_fg compare: {name}: {s['rows']} sightings{span}; {s['format']}; "
-        f"INS model {obj['model']['ins_model']}; robust {obj['model']['robust']}"
+        f"INS model {obj['model']['ins_model']}; robust {obj['model']['robust']}",
+        "",
+        "  ",
     )
     if obj["model"]["priors"]:
         pri = ", ".join(
@@ -595,7 +606,7 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
         if truth:
             row.append(_fmt(truth["reference"].get(p), w_t))
             for m in methods:
-                ent = ests[m]["params"].get(p, {})
+                ent = (ests[m]["derived"] if derived else ests[m]["params"]).get(p, {})
                 err = errors.get(m, {}).get(p) if ent.get("determined") is not False else None
                 row.append(_fmt(err, w_e))
         lines.append(" ".join(row).rstrip())
