@@ -619,6 +619,16 @@ def _fit_rms(
 # --------------------------------------------------------------------------------------------
 # The error-state extended Kalman filter
 # --------------------------------------------------------------------------------------------
+def _relinearize_thresholds(P: np.ndarray, relinearize: float) -> np.ndarray:
+    """Per-parameter move (state units) that triggers a re-linearization: ``relinearize``, or a
+    tenth of the parameter's current sigma where that is larger (a poorly determined parameter,
+    e.g. along an unobservable direction, may wander without changing the fit), but never more
+    than ``10 relinearize``. The linearization error of a move d is of order d^2: 10 arcsec
+    leaves ~5e-4 arcsec, 1 arcsec ~5e-6 arcsec."""
+    sd = np.sqrt(np.clip(np.diag(P), 0.0, None))
+    return np.clip(0.1 * sd, relinearize, 10.0 * relinearize)
+
+
 def kalman_sequential(
     measure,
     n: int,
@@ -646,7 +656,9 @@ def kalman_sequential(
     order), and the block is re-evaluated at the current ``x`` as soon as ``max |x - x_lin|``
     exceeds ``relinearize``. ``relinearize = 0`` is the textbook EKF (every measurement
     linearized at the current estimate); the error of a tolerance d is of order d^2 (second
-    order), e.g. 1e-11 arcsec for d = 0.1 arcsec. ``iterated`` runs the iterated EKF update
+    order), e.g. 1e-11 arcsec for d = 0.1 arcsec (the move allowed grows to a tenth of the
+    parameter's sigma for poorly determined ones, see :func:`_relinearize_thresholds`).
+    ``iterated`` runs the iterated EKF update
     (Gauss-Newton on each measurement, re-evaluating ``measure`` at each iterate).
 
     Returns ``{"x", "P", "x_hist" (n, k), "var_hist" (n, k), "innovations" (n, 2),
@@ -675,6 +687,7 @@ def kalman_sequential(
         r_blk, J_blk = measure(np.arange(i, i + m), x)
         evaluations += 1
         x_lin = x.copy()
+        thr = _relinearize_thresholds(P, relinearize)
         done = 0
         for j in range(m):
             ii = i + j
@@ -721,7 +734,7 @@ def kalman_sequential(
             x_hist[ii] = x
             var_hist[ii] = np.diag(P)
             done = j + 1
-            if relinearize > 0 and not iterated and np.max(np.abs(x - x_lin)) > relinearize:
+            if relinearize > 0 and not iterated and np.any(np.abs(x - x_lin) > thr):
                 break
         i += done
         if relinearize > 0 and not iterated:
@@ -756,8 +769,8 @@ def kalman_information_blocks(
     ``Lambda_i = P_s^-1 + sum_{j<=i} J_j^T R_j^-1 J_j``, ``x_i = x_lin - Lambda_i^-1
     sum_{j<=i} J_j^T R_j^-1 r_j(x_lin)``, ``P_i = Lambda_i^-1`` -- cumulative sums and one
     batched solve instead of a Python loop. The block ends at the first sighting after which
-    ``max |x_i - x_lin| > relinearize``, and the next block is linearized there, as in
-    :func:`kalman_sequential`. Same returns.
+    the estimate has moved by more than the thresholds of :func:`_relinearize_thresholds`, and
+    the next block is linearized there, as in :func:`kalman_sequential`. Same returns.
     """
     k = x0.size
     x = np.array(x0, dtype=float)
@@ -781,7 +794,7 @@ def kalman_information_blocks(
         g = np.cumsum(np.einsum("mka,ma->mk", JtRi, r), axis=0)
         Ps = np.linalg.inv(Lam)
         xs = x - np.einsum("mij,mj->mi", Ps, g)
-        moved = np.max(np.abs(xs - x), axis=1) > relinearize
+        moved = np.any(np.abs(xs - x) > _relinearize_thresholds(P, relinearize), axis=1)
         done = int(np.argmax(moved)) + 1 if moved.any() else m
         # innovation of sighting j at the estimate before it, and its covariance S
         x_before = np.concatenate([x[None], xs[: done - 1]])
@@ -856,14 +869,16 @@ def ekf(
         ``prior_sigma_arcsec`` (broad: 1 degree).
     sigma_arcsec : reading noise (both axes, on the sky). Otherwise the session's
         ``sigma_az`` (times cos E) and ``sigma_el``; otherwise estimated: a pilot run at
-        1 arcsec gives s0 from its a-posteriori residuals, ``sum r^2 / (2N - k)``, and the
-        filter is run again with sigma = s0.
+        1 arcsec gives s0 from its a-posteriori residuals, ``sum r^2 / (2N - k)``; with user
+        priors or random walks the filter is run again with sigma = s0, otherwise (where the
+        noise level only scales the covariance) the pilot's covariance is scaled by s0^2.
     random_walk : ``{NAME: q}`` arcsec per sqrt(second): that parameter is a random walk,
         ``Q = q^2 dt`` with dt from ``Session.t_s``, and its track is returned in ``series``.
     fixed_arcsec : values of parameters held fixed (not estimated), e.g. a known theodolite.
     iterated : iterated EKF update (re-linearize each update until it converges).
     relinearize_arcsec : re-linearize the block of pending sightings when the estimate has
-        moved by more than this since the last linearization (0: at every sighting).
+        moved by more than this since the last linearization (for a poorly determined
+        parameter: a tenth of its sigma, at most 10 times this); 0: at every sighting.
     knot_s : thin ``series`` to the last sighting of every ``knot_s`` interval (default: every
         sighting).
     engine : "sequential" (:func:`kalman_sequential`: per sighting, Joseph form; needed for
@@ -936,9 +951,20 @@ def ekf(
         pilot = run(np.full((s.n, 2), ARCSEC**2))
         dof = max(2 * s.n - model.k, 1)
         s0_arcsec = float(np.sqrt(np.sum(pilot["post_residuals"] ** 2) / dof) / ARCSEC)
+        if not (s0_arcsec > 0):
+            raise EstimationError("the EKF's residuals are all zero: give sigma_arcsec")
         R_diag = np.full((s.n, 2), (s0_arcsec * ARCSEC) ** 2)
         sigma_source = f"estimated from a pilot run: s0 = {s0_arcsec:.4g} arcsec"
-        out = run(R_diag)
+        if priors or np.any(q_rate > 0):
+            out = run(R_diag)  # the noise level changes the answer: run again
+        else:
+            # Constant parameters from the broad default prior: a noise level scaled by s0
+            # leaves the estimate as it is and scales the covariance by s0^2 (up to the prior's
+            # weight, (sigma / prior sigma)^2 / N of the data's).
+            c = s0_arcsec**2
+            out = dict(pilot, P=pilot["P"] * c, var_hist=pilot["var_hist"] * c)
+            out["nis"] = pilot["nis"] / c
+            sigma_source += " (covariance of the pilot run scaled by s0^2)"
 
     x = out["x"]
     P = 0.5 * (out["P"] + out["P"].T)

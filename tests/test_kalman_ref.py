@@ -424,8 +424,13 @@ def test_ekf_estimates_the_noise_when_none_is_given():
     s, _ = _session("paper", n=1000, pass_duration_s=25.0, sigma_arcsec=7.0)
     est = kr.ekf(s, Model("euler", ("droll", "dpitch", "dheading")))
     assert est.info["sigma_source"].startswith("estimated")
-    assert est.info["noise_sigma_arcsec"] == pytest.approx(7.0, rel=0.06)
+    s0 = est.info["noise_sigma_arcsec"]
+    assert s0 == pytest.approx(7.0, rel=0.06)
     assert 1.8 < est.info["mean_nis_last_half"] < 2.2
+    # the pilot run's covariance scaled by s0^2 is the filter run at sigma = s0
+    given = kr.ekf(s, Model("euler", ("droll", "dpitch", "dheading")), sigma_arcsec=s0)
+    assert np.max(np.abs(est.x - given.x) / given.sigma()) < 1e-3
+    np.testing.assert_allclose(est.sigma(), given.sigma(), rtol=1e-4)
 
 
 def test_ekf_flags_the_unobservable_roll_tilt_combination():
@@ -482,3 +487,22 @@ def test_ekf_bad_options():
         kr.ekf(s, model, random_walk={"dheading": 0.1})
     with pytest.raises(ValueError, match="information engine"):
         kr.ekf(s, model, random_walk={"droll": 0.1}, engine="information")
+
+
+def test_pipeline_level_model_on_four_stars():
+    """The level model: a rotation of the INS level frame, seen by stars at four geographic
+    azimuths (its section 2.3 azimuth is geographic); the ship's sway does not enter."""
+    eps = {"eps_n": 50.0, "eps_e": -80.0, "eps_d": 20.0}
+    for amp in (0.0, 8.0):
+        s, _ = _session(
+            "paper", ins_model="level", sigma_arcsec=0.0, ref_az_deg=(0.0, 90.0, 180.0, 270.0),
+            ref_el_deg=(40.0,) * 4, heading_profile="constant", heading_deg=(30.0,),
+            roll_amp_deg=(amp,), pitch_amp_deg=(amp / 4,), params_arcsec=eps,
+        )  # fmt: skip
+        est = kr.paper_pipeline(s, ins_model="level")
+        assert est.model.params == ("eps_n", "eps_e", "eps_d")
+        got = est.params_arcsec()
+        for name, value in eps.items():
+            assert abs(got[name]["value"] - value) < 0.05, (amp, name, got[name])
+        kinds = {p["azimuth_kind"] for p in est.info["passes"]}
+        assert kinds == {"geographic"}
