@@ -140,6 +140,12 @@ class SightingData:
     def n(self) -> int:
         return int(self.obs_az.shape[0])
 
+    def take(self, index: np.ndarray | slice) -> SightingData:
+        """The sightings selected by an index array or slice (copies)."""
+        return SightingData(
+            **{f: np.array(getattr(self, f)[index]) for f in self.__dataclass_fields__}
+        )
+
     @classmethod
     def from_session(cls, session: Session, sigma_rad: float | None = None) -> SightingData:
         """From a Session: its per-sighting sigmas if it has them, else ``sigma_rad`` on both
@@ -423,8 +429,9 @@ def optimize(
     *,
     max_iterations: int = 100,
     relative_tol: float = 1e-12,
-    polish_step_rad: float = 1e-3 * ARCSEC,
+    polish_step_rad: float = 0.1 * ARCSEC,
     tol_rad: float = 1e-8 * ARCSEC,
+    final_step_rad: float = 1e-4 * ARCSEC,
     progress: Callable[[str, int, int], None] | None = None,
     stage: str = "solve",
 ) -> tuple[np.ndarray, int, list[float]]:
@@ -433,32 +440,36 @@ def optimize(
 
     LM runs until a step moves no key by more than ``polish_step_rad`` (or lowers the cost by
     less than ``relative_tol``, or cannot lower it at all); then up to 5 Gauss-Newton steps
-    polish the answer until the step is below ``tol_rad``. (Near the minimum the cost itself is
-    only known to ~1e-12 relative, from the rounding of the residuals, so a cost-based LM test
-    cannot confirm the last 1e-6 arcsec; the Gauss-Newton step, from J^T r, can.)
+    polish the answer until the step is below ``tol_rad`` (a step below ``final_step_rad`` is
+    taken as the last one: Gauss-Newton converges quadratically there, so the step after it
+    would be far below ``tol_rad``; the returned linearization is then that of the last step).
+    Near the minimum the cost itself is only known to ~1e-12 relative, from the rounding of the
+    residuals, so a cost-based LM test cannot confirm the last 1e-6 arcsec; the Gauss-Newton
+    step, from J^T r, can.
 
     Raises EstimationError on a non-finite cost, when LM has not converged after
     ``max_iterations``, or when LM cannot lower the cost although the Gauss-Newton step is
     large. Zero iterations are returned only when v0 is already the optimum (the Gauss-Newton
     step from v0 is below ``tol_rad``). Returns (key values, iterations, cost after each
-    iteration, the first the start).
+    iteration (the first the start), the linearized graph (``gtsam.GaussianFactorGraph``, gauge
+    factors last) at the returned values).
     """
     keys = problem.layout.keys
     graph = gtsam.NonlinearFactorGraph(problem.graph)
     for f in problem.gauge:
         graph.add(f)
     initial = _values(keys, v0)
-    e0 = graph.error(initial)
-    if not math.isfinite(e0):
-        raise EstimationError(
-            f"{stage}: the cost is not finite at the start values: a sighting has a non-finite "
-            "residual or sigma (a reading at the zenith or a NaN in the input); remove it"
-        )
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(0.0)
     params.setAbsoluteErrorTol(0.0)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    e0 = opt.error()
+    if not math.isfinite(e0):
+        raise EstimationError(
+            f"{stage}: the cost is not finite at the start values: a sighting has a non-finite "
+            "residual or sigma (a reading at the zenith or a NaN in the input); remove it"
+        )
     errors = [e0]
     v_prev = np.asarray(v0, dtype=float)
     iterations = 0
@@ -489,8 +500,10 @@ def optimize(
             "or raise max_iterations"
         )
     values = opt.values() if iterations > 0 else initial
+    lin = None
     for _ in range(5):  # Gauss-Newton polish
-        delta = graph.linearize(values).optimize()
+        lin = graph.linearize(values)
+        delta = lin.optimize()
         gn = max((abs(float(delta.at(key)[0])) for key in keys), default=0.0)
         if not math.isfinite(gn):
             raise EstimationError(f"{stage}: the linearized system is singular or not finite")
@@ -509,7 +522,14 @@ def optimize(
         errors.append(graph.error(values))
         if not math.isfinite(errors[-1]):
             raise EstimationError(f"{stage}: the cost became non-finite in the polish")
-    return _read(values, keys), iterations, errors
+        if gn <= final_step_rad:
+            # quadratic convergence: the next step would be ~(gn / polish_step)^2 smaller, far
+            # below tol; keep the linearization of this step (a relative change of J ~1e-11)
+            break
+        lin = None
+    if lin is None:
+        lin = graph.linearize(values)
+    return _read(values, keys), iterations, errors, lin
 
 
 def sighting_residuals(problem: Problem, v: np.ndarray, chunk_size: int = 20000) -> np.ndarray:
@@ -572,6 +592,20 @@ def parameter_information(
         else:
             total += information_from_jacobian(Jw)
     return np.concatenate(blocks) if cumulative else total
+
+
+def linearized_information(problem: Problem, lin: gtsam.GaussianFactorGraph) -> np.ndarray:
+    """Information (key x key, ``layout.keys`` order) of the sighting factors, user priors and
+    extra factors of a linearized ``problem`` (the gauge factors, appended last by
+    :func:`optimize`, left out): ``F + P`` without a new pass over the sightings."""
+    sub = gtsam.GaussianFactorGraph()
+    for i in range(problem.graph.size()):
+        sub.push_back(lin.at(i))
+    ordering = gtsam.Ordering()
+    for key in problem.layout.keys:
+        ordering.push_back(key)
+    info, _ = sub.hessian(ordering)
+    return 0.5 * (info + info.T)
 
 
 def _gauge_factors(
@@ -783,13 +817,19 @@ def solve(
     P = _prior_information(model, priors_rad)
 
     # 1. identifiability before trusting anything: exact null directions get gauge priors
-    F0 = parameter_information(data, model, x, fixed_rad)
+    # (exact null directions do not depend on which sightings are used: a strided subsample of
+    # about 10000 sightings finds them at 1e6 sightings for 1 % of the cost)
+    F0 = parameter_information(
+        data.take(slice(None, None, max(1, data.n // 10000))), model, x, fixed_rad
+    )
     ident0 = analyze(F0 + P, model.params, undetermined_sigma_arcsec=math.inf)
     problem.gauge = _gauge_factors(problem, ident0, x, float(np.max(np.diag(F0 + P))))
 
     iterations = 0
     errors: list[float] = []
     stages: list[dict[str, Any]] = []
+
+    lin_last: list[gtsam.GaussianFactorGraph] = []
 
     def run(stage: str, x_start: np.ndarray, loose: bool = False) -> np.ndarray:
         """One LM solve; ``loose``: a robust stage followed by the least-squares refit only
@@ -798,10 +838,12 @@ def solve(
         kw = {}
         if loose:
             sig = 0.01 * rstate.scale * float(np.median(data.sky_sigma))
-            kw = {"polish_step_rad": max(sig, 1e-3 * ARCSEC), "tol_rad": max(sig, 1e-3 * ARCSEC)}
-        v, it, errs = optimize(
+            tol = max(sig, 1e-3 * ARCSEC)
+            kw = {"polish_step_rad": max(tol, 0.1 * ARCSEC), "tol_rad": tol}
+        v, it, errs, lin = optimize(
             problem, x_start, max_iterations=max_iterations, progress=progress, stage=stage, **kw
         )
+        lin_last[:] = [lin]
         iterations += it
         errors.extend(errs)
         stages.append({"stage": stage, "iterations": it, "error_start": errs[0], "error": errs[-1]})
@@ -850,11 +892,12 @@ def solve(
     # effective weight of each sighting in the final fit (kernel weights without refit)
     eff_w = weights * data.active if (robust != "none" and not refit) else data.active.copy()
     e = r / data.sky_sigma
-    Fw = parameter_information(data, model, x, fixed_rad, weights=eff_w)
-    ident_tmp = analyze(Fw + P, model.params, undetermined_sigma_arcsec=math.inf)
+    FP = linearized_information(problem, lin_last[0])  # F + P at x, as whitened in the solve
+    ident_tmp = analyze(FP, model.params, undetermined_sigma_arcsec=math.inf)
     rank = model.k - sum(1 for wd in ident_tmp["weak_directions"] if wd["null"])
     dof = 2 * n_kept - rank
     s0 = math.sqrt(float(np.sum(eff_w[:, None] * e**2)) / max(dof, 1))
+    cov_scale = 1.0
     if not noise_given:
         # re-whiten with the estimated sigma: the covariance is then s0^2-scaled while priors
         # keep their stated sigma (with priors the estimate itself may move slightly)
@@ -862,24 +905,23 @@ def solve(
         if priors_rad:
             x = run("re-solve with estimated noise", x)
             r = sighting_residuals(problem, x)
+            FP = linearized_information(problem, lin_last[0])
+        else:  # no priors: the information of the solve scales exactly by 1 / s0^2
+            FP = FP / s0**2
+            cov_scale = s0**2
         e = r / data.sky_sigma
 
-    # 4. covariance: joint marginal of the parameter keys
-    graph = gtsam.NonlinearFactorGraph(problem.graph)
-    for f in problem.gauge:
-        graph.add(f)
-    values = _values(layout.keys, x)
+    # 4. covariance: joint marginal of the parameter keys (from the final linearization)
     try:
-        marg = gtsam.Marginals(graph, values)
+        marg = gtsam.Marginals(lin_last[0], _values(layout.keys, x))
         cov = marg.jointMarginalCovariance(gtsam.KeyVector(layout.keys)).fullMatrix()
     except RuntimeError as err:  # an indeterminant system that the pre-check did not catch
         raise EstimationError(f"covariance could not be formed: {err}") from None
-    cov = 0.5 * (cov + cov.T)
+    cov = 0.5 * (cov + cov.T) * cov_scale
 
     # 5. identifiability of the answer (information at the solution, final noise level)
-    F = parameter_information(data, model, x, fixed_rad, weights=eff_w)
     ident = analyze(
-        F + P,
+        FP,
         model.params,
         x=x,
         cov=cov,
@@ -959,32 +1001,19 @@ def _history(
     n_all = order.size
     n_min = min(n_all, max(model.k, 3))
     ns = np.unique(np.round(np.geomspace(n_min, n_all, n_points)).astype(int))
-    sub = SightingData(
-        *(getattr(data, f)[order] for f in ("obs_az", "obs_el", "ref_az", "ref_el")),
-        *(getattr(data, f)[order] for f in ("roll", "pitch", "heading")),
-        sky_sigma=data.sky_sigma[order],
-        active=np.ones(n_all),
-        t_s=data.t_s[order],
-        row=data.row[order],
-    )
+    sub = data.take(order)
+    sub.active = np.ones(n_all)
     Fcum = parameter_information(sub, model, x_final, problem.fixed_rad, cumulative=True)
     xs, sigmas = [], []
     x = np.zeros(model.k)
     for m, n in enumerate(ns):
-        prefix = SightingData(
-            *(getattr(sub, f)[:n] for f in ("obs_az", "obs_el", "ref_az", "ref_el")),
-            *(getattr(sub, f)[:n] for f in ("roll", "pitch", "heading")),
-            sky_sigma=sub.sky_sigma[:n],
-            active=np.ones(n),
-            t_s=sub.t_s[:n],
-            row=sub.row[:n],
-        )
+        prefix = sub.take(slice(0, n))
         p = build_graph(prefix, model, priors_rad=problem.priors_rad, fixed_rad=problem.fixed_rad)
         Fn = Fcum[n - 1] + P
         ident = analyze(Fn, model.params, undetermined_sigma_arcsec=undetermined_sigma_arcsec)
         p.gauge = _gauge_factors(p, ident, x, float(np.max(np.diag(Fn))))
         try:
-            x, _, _ = optimize(p, x, stage=f"history n={n}")
+            x, _, _, _ = optimize(p, x, stage=f"history n={n}")
             cov = np.linalg.pinv(Fn)
             sig = np.sqrt(np.clip(np.diag(cov), 0, None))
             sig[[model.index(nm) for nm in ident["undetermined"]]] = np.nan
