@@ -110,6 +110,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> None:
     os.close(fd)
     try:
         write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -315,6 +318,7 @@ def method_numbers(comp: Comparison, run: MethodRun) -> dict[str, Any]:
     out: dict[str, Any] = {
         "status": run.status,
         "error": run.error,
+        "method": None if run.estimate is None else run.estimate.method,
         "params": {},
         "derived": {},
         "rms_arcsec": None,
@@ -638,9 +642,11 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
     combos = ident.get("determined_combinations") or ident.get("combinations") or []
     if undetermined:
         lines.append("")
-        lines.append(
+        lines += _wrap(
             f"undetermined by this session: {', '.join(undetermined)}; the factor graph "
-            "determines only:"
+            "determines only:",
+            "",
+            "  ",
         )
         truth_params = truth["params"] if truth else None
         for c in combos:

@@ -64,6 +64,7 @@ PARAM_ENTRY = {"value": NUM, "sigma": NUM_OR_NULL, "determined": bool}
 ESTIMATOR = {
     "status": str,
     "error": STR_OR_NULL,
+    "method": STR_OR_NULL,
     "params": {"*": PARAM_ENTRY},
     "derived": dict,
     "rms_arcsec": NUM_OR_NULL,
@@ -550,3 +551,21 @@ def test_estimation_failure_exit_3(small, tmp_path):
     few.write_text("\n".join(lines[:4]) + "\n")
     msg = assert_one_line_error(run(str(few), "--methods", "factor_graph"), 3)
     assert "factor graph" in msg
+
+
+def test_atomic_write_leaves_old_file_on_failure(tmp_path):
+    """A write that fails half-way leaves the previous file intact and no temporary file."""
+    from inscal_fg.report import atomic_write
+
+    target = tmp_path / "out.json"
+    target.write_text("old")
+
+    def half(tmp: str) -> None:
+        with open(tmp, "w") as f:
+            f.write('{"partial": ')
+        raise OSError("disk full")
+
+    with pytest.raises(OSError):
+        atomic_write(target, half)
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
