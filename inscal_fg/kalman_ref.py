@@ -658,8 +658,10 @@ def kalman_sequential(
     linearized at the current estimate); the error of a tolerance d is of order d^2 (second
     order), e.g. 1e-11 arcsec for d = 0.1 arcsec (the move allowed grows to a tenth of the
     parameter's sigma for poorly determined ones, see :func:`_relinearize_thresholds`).
-    ``iterated`` runs the iterated EKF update
-    (Gauss-Newton on each measurement, re-evaluating ``measure`` at each iterate).
+    ``iterated`` runs the iterated EKF update (Gauss-Newton on each measurement, re-evaluating
+    ``measure`` at each iterate) wherever an update moves the estimate beyond the
+    re-linearization thresholds -- at every measurement when ``relinearize = 0``; elsewhere
+    the block's linearization already holds to second order.
 
     Returns ``{"x", "P", "x_hist" (n, k), "var_hist" (n, k), "innovations" (n, 2),
     "nis" (n,) = y^T S^-1 y, "post_residuals" (n, 2), "evaluations"}``.
@@ -681,7 +683,7 @@ def kalman_sequential(
         dt = np.zeros(n) if dt_s is None else np.asarray(dt_s, dtype=float)
     evaluations = 0
     i = 0
-    size = 1 if relinearize <= 0 or iterated else 8
+    size = 1 if relinearize <= 0 else 8
     while i < n:
         m = min(size, n - i)
         r_blk, J_blk = measure(np.arange(i, i + m), x)
@@ -705,8 +707,11 @@ def kalman_sequential(
             Si = np.array([[S[1, 1], -S[0, 1]], [-S[1, 0], S[0, 0]]]) / det
             K = -PJt @ Si  # K = P H^T S^-1
             x_prior = x
-            if iterated:
-                xi = x_prior + K @ y
+            x = x_prior + K @ y
+            if iterated and np.any(np.abs(x - x_lin) > thr):
+                # the update left the linearization's reach: iterate it (IEKF), each iterate
+                # linearized exactly at itself
+                xi = x
                 for _ in range(max_iterations - 1):
                     r_i, J_i = measure(np.array([ii]), xi)
                     evaluations += 1
@@ -724,8 +729,6 @@ def kalman_sequential(
                     if step <= tol:
                         break
                 x = xi
-            else:
-                x = x_prior + K @ y
             A = eye + K @ Jj  # I - K H
             P = A @ P @ A.T + (K * Rm) @ K.T  # Joseph form
             innov[ii] = y
@@ -734,10 +737,10 @@ def kalman_sequential(
             x_hist[ii] = x
             var_hist[ii] = np.diag(P)
             done = j + 1
-            if relinearize > 0 and not iterated and np.any(np.abs(x - x_lin) > thr):
+            if relinearize > 0 and np.any(np.abs(x - x_lin) > thr):
                 break
         i += done
-        if relinearize > 0 and not iterated:
+        if relinearize > 0:
             # grow the block while the linearization holds, shrink it when it does not
             size = min(2 * size, 1024) if done == m else max(8, 2 * done)
     return {
@@ -875,7 +878,8 @@ def ekf(
     random_walk : ``{NAME: q}`` arcsec per sqrt(second): that parameter is a random walk,
         ``Q = q^2 dt`` with dt from ``Session.t_s``, and its track is returned in ``series``.
     fixed_arcsec : values of parameters held fixed (not estimated), e.g. a known theodolite.
-    iterated : iterated EKF update (re-linearize each update until it converges).
+    iterated : iterated EKF update (an update that moves the estimate beyond the
+        re-linearization thresholds is iterated, each iterate linearized at itself).
     relinearize_arcsec : re-linearize the block of pending sightings when the estimate has
         moved by more than this since the last linearization (for a poorly determined
         parameter: a tenth of its sigma, at most 10 times this); 0: at every sighting.
