@@ -33,7 +33,8 @@ def scipy_solve(
 
     Weights: the session's per-sighting sigmas if it has them (azimuth reading sigma times
     cos(el) on the sky), else unit weights and the a-posteriori variance factor
-    ``s0^2 = sum(r^2) / (2N - k)`` scales the covariance ``(J^T W J)^-1`` (DESIGN.md).
+    ``s0^2 = sum(r^2) / (2N - k)`` scales the covariance ``(J^T W J)^+`` (DESIGN.md;
+    pseudo-inverse).
     ``loss``/``f_scale``: scipy's robust loss on the whitened residuals (f_scale in sigmas).
     ``tol`` (ftol = xtol = gtol) and ``x_scale`` default to scipy's own defaults: what a user
     gets who picks least_squares.
@@ -77,10 +78,9 @@ def scipy_solve(
     info = J.T @ J
     r = sol.fun
     s0 = 1.0 if known_sigma else float(np.sqrt(r @ r / max(2 * n - k, 1)))
-    try:
-        cov = np.linalg.inv(info) * s0**2
-    except np.linalg.LinAlgError:
-        cov = None
+    # the pseudo-inverse: right for every estimable parameter even when the information is
+    # singular (the euler model's droll / tilt_stbd); the null direction is left to the caller
+    cov = np.linalg.pinv(info, rcond=1e-13, hermitian=True) * s0**2
     return Estimate(
         method="scipy_trf",
         model=model,

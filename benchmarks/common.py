@@ -10,7 +10,8 @@ scenario's model and truth. The methods (see benchmarks/README.md):
 ``kalman_paper_rts`` the same with filterpy's RTS smoother (the paper's filter at its best)
 ``ekf``             error-state EKF over the same parameters and exact model (given the true
                     noise sigma, which spares it its pilot run for s0; the others estimate it)
-``scipy``           scipy.optimize.least_squares (trf, analytic Jacobian) -- the yardstick
+``scipy``           scipy.optimize.least_squares (trf, analytic Jacobian, tolerances 1e-12):
+                    the exact least-squares minimum, the yardstick of the factor graph
 
 The paper's pipeline assumes a calibrated theodolite: it is always given the true theodolite
 terms. A case with ``theodolite_known`` gives every method the same knowledge (the theodolite
@@ -148,10 +149,21 @@ def _ekf(session: Session, case: Case) -> Estimate:
 
 
 def _scipy(session: Session, case: Case) -> Estimate:
+    """scipy on the case's model; in the euler model droll and tilt_stbd enter only as one
+    combination, so tilt_stbd is held at 0 (a gauge: every other parameter's least-squares
+    value is unchanged) and both are reported undetermined."""
     from .baselines import scipy_solve
 
     fixed = {n: v * ARCSEC for n, v in case.fixed_arcsec.items()}
-    return scipy_solve(session, case.model, fixed=fixed or None)
+    model = case.model
+    gauge = model.ins_model == "euler" and {"droll", "tilt_stbd"} <= set(model.params)
+    if gauge:
+        model = Model(model.ins_model, tuple(n for n in model.params if n != "tilt_stbd"))
+        fixed["tilt_stbd"] = 0.0
+    est = scipy_solve(session, model, fixed=fixed or None, tol=1e-12)
+    if gauge:
+        est.determined = np.array([n != "droll" for n in model.params])
+    return est
 
 
 METHODS: dict[str, Callable[[Session, Case], Estimate]] = {

@@ -93,8 +93,8 @@ SCENARIOS: dict[str, tuple[FitCase, ...]] = {
         FitCase("joint", JOINT, False, ("fg", "fg_huber", "ekf")),
     ),
     "cruise-static": (
-        FitCase("ins", INS3, True, ("fg",)),
-        FitCase("joint", JOINT, False, ("fg",)),
+        FitCase("ins", INS3, True, ("fg", "scipy")),
+        FitCase("joint", JOINT, False, ("fg", "scipy")),
     ),
     "outliers": (
         FitCase("ins", INS3, True, ("fg_huber", "fg_huber_clean", "kalman_paper")),
@@ -263,6 +263,7 @@ def mc_trial(scenario: str, seed: int, trial: int) -> list[dict]:
 def summarize(rows: pd.DataFrame) -> pd.DataFrame:
     """Per (scenario, case, method, param) over the trials (identifiable parameters only)."""
     out = []
+    rows = rows.assign(failure=rows["failure"].fillna("").astype(str))
     keys = ["scenario", "case", "method", "param"]
     order = {m: i for i, m in enumerate(METHODS)} | {"fg_huber_clean": 2.5}
     for (scen, case, method, param), g in rows.groupby(keys, sort=False):

@@ -171,6 +171,28 @@ def machine_line() -> str:
     return f"{platform.node()}, {os.cpu_count()} CPUs, {platform.machine()}, Python {py}"
 
 
+def code_version() -> str:
+    """The git commit of the code that ran, and how many package files differed from it."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "inscal_fg", "benchmarks/*.py"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+        ).stdout.splitlines()
+    except OSError:
+        return "unknown code version"
+    if not head:
+        return "unknown code version"
+    return f"commit {head}" + (f" + {len(dirty)} uncommitted file(s)" if dirty else "")
+
+
 # --------------------------------------------------------------------------------------------
 # Targets
 # --------------------------------------------------------------------------------------------
@@ -244,7 +266,7 @@ def write_results(
     rows.to_csv(csv_path, index=False)
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     parts = [f"# {title}", ""]
-    parts.append(f"Made by `{command_line()}` on {stamp} ({machine_line()})")
+    parts.append(f"Made by `{command_line()}` on {stamp} ({machine_line()}; {code_version()})")
     if elapsed_s is not None:
         parts[-1] += f", {elapsed_s:.0f} s"
     parts += ["", markdown_table(summary), ""]

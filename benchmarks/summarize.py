@@ -1,0 +1,182 @@
+"""The short results section of the README, generated from the studies' result files.
+
+Reads ``benchmarks/results/{monte_carlo,monte_carlo_drift,convergence,scaling}.csv`` (whichever
+exist), recomputes the summaries with the studies' own functions, and writes
+``docs/benchmarks.md``: compact tables, the targets with MET / NOT MET, and links to the full
+result files (relative to the output file's folder). Nothing is typed in by hand.
+
+    python -m benchmarks.summarize [--results benchmarks/results] [--out docs/benchmarks.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import convergence, monte_carlo, runner, scaling
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _made_by(md: Path) -> str:
+    """The 'Made by `...` on ...' line of a study's Markdown file."""
+    if not md.exists():
+        return ""
+    for line in md.read_text().splitlines():
+        if line.startswith("Made by"):
+            return line
+    return ""
+
+
+def _rel(path: Path, out: Path) -> str:
+    """``path`` relative to the folder of the output file (links work where it is written)."""
+    return os.path.relpath(path.resolve(), out.resolve().parent)
+
+
+def monte_carlo_section(results: Path, out: Path) -> list[str]:
+    csv = results / "monte_carlo.csv"
+    if not csv.exists():
+        return []
+    summary = monte_carlo.summarize(pd.read_csv(csv))
+    lines = [
+        "### Accuracy (Monte Carlo against the Cramér-Rao bound)",
+        "",
+        _made_by(results / "monte_carlo.md"),
+        "",
+        "RMSE over the trials (arcsec) of each method, and the CRLB at the truth. `ins`: "
+        "theodolite known, INS offsets fitted (every method gets the same information); "
+        "`joint`: INS offsets and theodolite fitted together (droll and tilt_stbd, which the "
+        "euler model cannot separate, left out).",
+        "",
+    ]
+    for (scen, case), g in summary.groupby(["scenario", "case"], sort=False):
+        piv = g.pivot_table(index="method", columns="param", values="rmse", sort=False)
+        piv = piv[list(dict.fromkeys(g["param"]))]
+        crlb = g.drop_duplicates("param").set_index("param")["crlb"].reindex(piv.columns)
+        piv.loc["CRLB"] = crlb
+        eff = g[g["method"] == "fg"].set_index("param")["efficiency"].reindex(piv.columns)
+        if eff.notna().any():
+            piv.loc["fg RMSE/CRLB"] = eff
+        trials = int(g["trials"].max())
+        lines += [f"**{scen} / {case}** ({trials} trials)", ""]
+        lines += [runner.markdown_table(piv.reset_index(), digits=3), ""]
+    lines += _targets(monte_carlo.targets(summary))
+    lines += [
+        f"Full table (NEES, coverage, sigma/spread): [{_rel(results / 'monte_carlo.md', out)}]"
+        f"({_rel(results / 'monte_carlo.md', out)}), figure "
+        f"[monte_carlo.png]({_rel(results / 'monte_carlo.png', out)}).",
+        "",
+    ]
+    dcsv = results / "monte_carlo_drift.csv"
+    if dcsv.exists():
+        d = monte_carlo.summarize_drift(pd.read_csv(dcsv))
+        d = d[d["case"] == "track"]
+        piv = d.pivot_table(index="method", columns="param", values="settled_rmse", sort=False)
+        piv["z_rms (mean)"] = d.groupby("method", sort=False)["z_rms"].mean()
+        lines += [
+            f"**drift** ({int(d['trials'].max())} trials): RMS error of the bias track after the "
+            "first 10 minutes (arcsec); `z_rms`: RMS of error / reported sigma (1 expected).",
+            "",
+            runner.markdown_table(piv.reset_index(), digits=3),
+            "",
+        ]
+    return lines
+
+
+def convergence_section(results: Path, out: Path) -> list[str]:
+    csv = results / "convergence.csv"
+    if not csv.exists():
+        return []
+    rows = pd.read_csv(csv)
+    _, table = convergence.summarize(rows, 1.0)
+    return [
+        "### Convergence (sightings needed to reach 1 arcsec)",
+        "",
+        _made_by(results / "convergence.md"),
+        "",
+        runner.markdown_table(table, digits=4),
+        "",
+        "Worst error over the identifiable parameters; median over the trials (and its 90th "
+        f"percentile). Figure: [convergence.png]({_rel(results / 'convergence.png', out)}).",
+        "",
+    ]
+
+
+def scaling_section(results: Path, out: Path) -> list[str]:
+    csv = results / "scaling.csv"
+    if not csv.exists():
+        return []
+    summary = scaling.summarize(pd.read_csv(csv))
+    t = summary.pivot_table(index="method", columns="n", values="time_s", sort=False)
+    m = summary.pivot_table(index="method", columns="n", values="peak_mb", sort=False)
+    t.columns = [f"{int(c):.0e} s" for c in t.columns]
+    m.columns = [f"{int(c):.0e} MB" for c in m.columns]
+    lines = [
+        "### Scaling (9 parameters, constant biases)",
+        "",
+        _made_by(results / "scaling.md"),
+        "",
+        "Wall time (s) by number of sightings:",
+        "",
+        runner.markdown_table(t.reset_index(), digits=3),
+        "",
+        "Peak resident memory of the measuring process (MB, ru_maxrss, GTSAM's C++ included):",
+        "",
+        runner.markdown_table(m.reset_index(), digits=4),
+        "",
+    ]
+    lines += _targets(scaling.targets(summary))
+    lines += [
+        f"Details and the settings: [{_rel(results / 'scaling.md', out)}]"
+        f"({_rel(results / 'scaling.md', out)}).",
+        "",
+    ]
+    return lines
+
+
+def _targets(targets: list[runner.Target]) -> list[str]:
+    if not targets:
+        return []
+    return ["Targets:", ""] + [f"- {t.line()}" for t in targets] + [""]
+
+
+def build(results: Path, out: Path) -> str:
+    parts = [
+        "## Benchmarks",
+        "",
+        "Generated by `python -m benchmarks.summarize` from the result files under "
+        f"`benchmarks/results/` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}). "
+        "How to run each study: [benchmarks/README.md]"
+        f"({_rel(ROOT / 'benchmarks' / 'README.md', out)}).",
+        "",
+    ]
+    for section in (monte_carlo_section, convergence_section, scaling_section):
+        parts += section(results, out)
+    if len(parts) == 6:
+        parts += ["No results yet: run the studies first.", ""]
+    text = "\n".join(parts).rstrip() + "\n"
+    return text.replace("| nan |", "| - |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--results", type=Path, default=runner.RESULTS_DIR)
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md")
+    args = parser.parse_args(argv)
+    text = build(args.results, args.out)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text)
+    print(text)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    np.seterr(all="ignore")
+    sys.exit(main())
