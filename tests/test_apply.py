@@ -261,18 +261,37 @@ def test_apply_cli(tmp_path):
 
     r = _run(str(cal), str(track), "--out", str(track))
     assert r.returncode == 2 and "overwrite an input" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert track.read_bytes() == before
+
+
+def test_apply_bad_input_exit_2(tmp_path, capsys):
+    """Through ``apply.main(argv)`` in this process (the CLI's code path): one line, exit 2."""
+    from inscal_fg.apply import main
+
+    df, _, _, x, model = _track(seed=9, n=5)
+    track = tmp_path / "track.csv"
+    df.to_csv(track, index=False)
+    cal = tmp_path / "cal.json"
+    save_calibration(cal, _calibration(model, x))
     bad_cal = tmp_path / "bad.json"
     bad_cal.write_text("{not json")
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({**_calibration(model, x), "version": 99}))
+    out = tmp_path / "out.csv"
     for args in (
-        (str(bad_cal), str(track), "--out", str(out)),
-        (str(tmp_path / "missing.json"), str(track), "--out", str(out)),
-        (str(cal), str(tmp_path / "missing.csv"), "--out", str(out)),
-        (str(track), str(track), "--out", str(out)),  # a CSV given as the calibration
+        [str(bad_cal), str(track), "--out", str(out)],
+        [str(old), str(track), "--out", str(out)],
+        [str(tmp_path / "missing.json"), str(track), "--out", str(out)],
+        [str(cal), str(tmp_path / "missing.csv"), "--out", str(out)],
+        [str(track), str(track), "--out", str(out)],  # a CSV given as the calibration
+        [str(cal), str(track), "--out", str(cal)],
     ):
-        r = _run(*args)
-        assert r.returncode == 2, (args, r.stderr)
-        assert "Traceback" not in r.stderr
-        assert len(r.stderr.strip().splitlines()) == 1
-    r = _run(str(cal), str(track))  # --out missing: argparse
-    assert r.returncode == 2
+        capsys.readouterr()
+        assert main(args) == 2, args
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+    with pytest.raises(SystemExit) as info:  # --out missing: argparse
+        main([str(cal), str(track)])
+    assert info.value.code == 2

@@ -405,16 +405,19 @@ def test_random_walk_option(small, tmp_path):
     assert "prior" in assert_one_line_error(r, 3)
 
 
-def test_single_figure_and_cli_entry_point(small, tmp_path):
+def test_single_figure_and_cli_entry_point(small, tmp_path, capsys):
     png = tmp_path / "res.png"
     r = run("compare", str(small), "--methods", "factor_graph", "--plot", str(png),
             module="inscal_fg")  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "factor graph" in r.stdout
     assert png.read_bytes()[:4] == b"\x89PNG" and list(tmp_path.iterdir()) == [png]
-    r = run("--help", module="inscal_fg")
-    assert r.returncode == 0 and all(c in r.stdout for c in ("compare", "simulate", "apply"))
-    assert run("nonsense", module="inscal_fg").returncode == 2
+    from inscal_fg.cli import main as cli_main
+
+    assert cli_main(["--help"]) == 0
+    usage = capsys.readouterr().out
+    assert all(c in usage for c in ("compare", "simulate", "plan", "apply"))
+    assert cli_main(["nonsense"]) == 2 and "unknown command" in capsys.readouterr().err
     # the installed console script (pyproject: inscal-fg = inscal_fg.cli:main)
     script = Path(sys.executable).with_name("inscal-fg")
     r = subprocess.run([str(script), "apply", "--help"], capture_output=True, text=True)
