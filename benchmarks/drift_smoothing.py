@@ -108,8 +108,10 @@ def figure(session, truth, ests: dict, path: Path) -> None:
         ax.plot(ts, v, "C0", lw=1.5, label="factor-graph smoother (+-2 sigma)")
         for m, c in (("ekf", "C3"), ("paper", "C2")):
             e = ests[m]
-            x = np.broadcast_to(np.atleast_2d(per_sighting_x(e, session.t_s)), (session.n, MODEL.k))
-            ax.plot(t_min, x[:, MODEL.index(name)] / ARCSEC, c, lw=0.8, label=m)
+            x = np.broadcast_to(
+                np.atleast_2d(per_sighting_x(e, session.t_s)), (session.n, e.model.k)
+            )
+            ax.plot(t_min, x[:, e.model.index(name)] / ARCSEC, c, lw=0.8, label=m)
         lo, hi = np.percentile(truth["series"][name]["value"], [0, 100])
         ax.set_ylim(lo - 8, hi + 8)
         ax.set_ylabel(f"{name} (arcsec)")
@@ -158,7 +160,11 @@ def main() -> None:
         f"simulator's `drift` preset, seeds 0-{args.seeds - 1}, mean over seeds.",
         "RMS error (arcsec) of the estimated bias track against the simulated truth, over all",
         f"sightings and (`_settled`) after the first {SETTLE_S / 60:g} minutes. The paper and",
-        "`fg_constant` give constants, so their error is the drift itself.",
+        "`fg_constant` give constants, so their error is the drift itself. The batch smoothers",
+        "estimate the noise level and use the Huber kernel; the incremental runs and the EKF are",
+        "given the true noise (3 arcsec) and use least squares, hence the small differences",
+        "between `fg_smoother` and `fg_incremental` (equal on equal settings, see",
+        "tests/test_drift.py).",
         "",
         markdown(summary),
         "",

@@ -711,9 +711,12 @@ def _batch(
             v = run(f"huber (scale {scale:.3g})", v)
             if change < 0.01 and _pass > 0:
                 break
+        if robust in ("cauchy", "tukey"):  # redescending, from the Huber answer
+            rstate.kind, rstate.k = robust, DEFAULT_ROBUST_K[robust]
+            v = run(robust, v)
         e = sighting_residuals(problem, v) / data.sky_sigma
         s = np.hypot(e[:, 0], e[:, 1])
-        weights = kernel_weight_loss("huber", s / rstate.scale, rstate.k)[0]
+        weights = kernel_weight_loss(rstate.kind, s / rstate.scale, rstate.k)[0]
         rejected = s > REJECT_K * rstate.scale
         data.active = (~rejected).astype(float)
         rstate.kind = "none"
@@ -1071,7 +1074,8 @@ def solve_drift(
     priors : ``{NAME: (value_arcsec, sigma_arcsec)}``; for a random walk on its first knot.
     fixed : ``{NAME: arcsec}`` values of parameters not estimated.
     robust : ``huber`` (default: Huber with the noise scale re-estimated, sightings beyond
-        ``REJECT_K`` robust sigmas rejected, then least squares on the rest) or ``none``.
+        ``REJECT_K`` robust sigmas rejected, then least squares on the rest), ``cauchy`` or
+        ``tukey`` (a redescending kernel after the Huber stage; batch only), or ``none``.
     sigma_arcsec : the sky noise of every sighting (overrides the session's sigmas). Without
         it and without session sigmas the batch solve estimates the noise level (the
         a-posteriori variance factor, iterated because the between-factors carry absolute
@@ -1091,8 +1095,13 @@ def solve_drift(
     ``identifiability`` (batch) the analysis of the parameters taken as constants, and for the
     incremental mode ``history`` = ``{"n", "t_s", "x", "sigma"}`` after every chunk.
     """
-    if robust not in ("none", "huber"):
-        raise InputError(f"--robust {robust}: the drift solver knows huber or none")
+    if robust not in ("none", "huber", "cauchy", "tukey"):
+        raise InputError(f"--robust {robust}: use huber, cauchy, tukey or none")
+    if incremental and robust not in ("none", "huber"):
+        raise InputError(
+            f"--robust {robust}: the incremental mode uses huber or none (a redescending kernel "
+            "needs the batch solve's Huber start)"
+        )
     dm = drift_model(model, random_walk, DEFAULT_KNOT_S if knot_s is None else knot_s, schuler)
     if not incremental:
         return _batch(

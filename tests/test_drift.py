@@ -225,6 +225,17 @@ def test_incremental_final_estimate_matches_batch(drifting):
         sgb = np.array([p["sigma"] for p in batch.series[name]])
         sgi = np.array([p["sigma"] for p in inc.series[name]])
         np.testing.assert_allclose(sgi, sgb, rtol=1e-8)
+    # fed live in three pieces (online use): the same answer
+    dm = drift.drift_model(MODEL, RW, 60.0, schuler=True)
+    online = drift.IncrementalDrift(dm, sigma_arcsec=3.0)
+    for part in np.array_split(np.arange(session.n), 3):
+        online.add(session.subset(part))
+        x_now, sig_now = online.current()
+        assert np.all(np.isfinite(x_now)) and np.all(sig_now > 0)
+    pieces = online.finish()
+    np.testing.assert_allclose(pieces.x, batch.x, rtol=0, atol=1e-4 * ARCSEC)
+    with pytest.raises(InputError, match="time order"):
+        online.add(session.subset(np.arange(10)))
     # the current estimate after the last chunk is the final one (up to ISAM2's last steps)
     np.testing.assert_allclose(inc.history["x"][-1], inc.x, rtol=0, atol=0.01 * ARCSEC)
     # a finite window: old knots are marginalized out at the linearization point they had
@@ -262,6 +273,43 @@ def test_smoothed_track_beats_forward_ekf_and_paper(drifting):
     # the noise level was estimated (no sigma in the session) and is near the simulated 3"
     assert smooth.info["noise"].startswith("estimated")
     assert smooth.info["sigma_sky_arcsec"] == pytest.approx(3.0, rel=0.05)
+    # also once the filter has settled (its start-up transient left out). Here the theodolite
+    # is known to both, so the comparison is on tracking alone: in the joint fit a walk's
+    # common offset trades with a weakly separable constant (dpitch with tilt_bow), a random
+    # error of about its sigma for either method, which one seed cannot rank.
+    ins = Model("euler", tuple(RW))
+    late = session.subset(session.t_s > session.t_s[0] + 600.0)
+    smooth = drift.solve_drift(session, ins, RW, 60.0, fixed=THEODOLITE)
+    ekf = kalman_ref.ekf(session, ins, random_walk=RW, sigma_arcsec=3.0, fixed_arcsec=THEODOLITE)
+    e_s = _track_rms_arcsec(smooth, late, truth, RW)
+    e_k = _track_rms_arcsec(ekf, late, truth, RW)
+    for name in RW:
+        assert e_s[name] < e_k[name], (name, e_s, e_k)
+
+
+def test_level_model_drift_track_is_honest():
+    """The level INS model (platform errors eps_n eps_e eps_d drifting): the smoothed track's
+    knot errors are consistent with its sigmas and far below the drift itself."""
+    session, truth = _drift_session(
+        9,
+        ins_model="level",
+        drift_arcsec_per_sqrt_s={"eps_n": 0.1, "eps_e": 0.1, "eps_d": 0.1},
+        params_arcsec={"eps_n": 30.0, "eps_e": -20.0, "eps_d": 40.0, **THEODOLITE},
+    )
+    model = Model("level", ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h"))
+    rw = {"eps_n": 0.1, "eps_e": 0.1, "eps_d": 0.1}
+    est = drift.solve_drift(session, model, rw, 60.0)
+    z, spread = [], []
+    for name in rw:
+        pts = est.series[name]
+        tk = np.array([p["t_s"] for p in pts])
+        tv = simulate.truth_values(truth, tk, [name])[name]
+        z += [(p["value"] - v) / p["sigma"] for p, v in zip(pts, tv, strict=True)]
+        spread.append(np.std(tv))
+    assert 0.5 < float(np.sqrt(np.mean(np.square(z)))) < 1.6
+    e = _track_rms_arcsec(est, session, truth, rw)
+    for name, s in zip(rw, spread, strict=True):
+        assert e[name] < 0.5 * s
 
 
 def test_schuler_amplitudes_recovered():
@@ -295,6 +343,9 @@ def test_robust_drift_solve_rejects_outliers():
     clean = np.isin(session.row, list(outliers), invert=True)
     oracle = drift.solve_drift(session.subset(clean), MODEL, RW, 60.0, robust="none")
     np.testing.assert_allclose(robust.x, oracle.x, rtol=0, atol=1e-3 * ARCSEC)
+    tukey = drift.solve_drift(session, MODEL, RW, 60.0, robust="tukey")
+    assert set(tukey.rejected_rows) == outliers
+    np.testing.assert_allclose(tukey.x, oracle.x, rtol=0, atol=1e-3 * ARCSEC)
     e_o = _track_rms_arcsec(oracle, session, truth, RW)
     e_n = _track_rms_arcsec(plain, session, truth, RW)
     for name in RW:
