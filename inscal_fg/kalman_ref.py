@@ -352,6 +352,12 @@ def _filter_passes(
         idx = np.flatnonzero(labels == p)
         t = t_s[idx]
         dt = np.diff(t)
+        if np.any(dt < 0):
+            raise InputError(
+                f"star pass {p + 1} (sighting {int(idx[np.argmax(dt < 0) + 1]) + 1}): time goes "
+                "backwards within the pass; the paper's filter needs each pass in time order: "
+                "sort the session by time"
+            )
         first = float(np.median(dt)) if dt.size else 0.0
         dt = np.concatenate([[first], dt])
         xs, _ = run(z_rad[idx] / DEG, dt, settings.sw_deg, settings.sr_deg, settings.p0_unit)
@@ -915,8 +921,13 @@ def ekf(
             raise InputError(f"random-walk intensity of {name!r} must be >= 0, got {q}")
         q_rate[model.index(name)] = (q * ARCSEC) ** 2  # Q = q^2 dt
     dt = np.concatenate([[0.0], np.diff(s.t_s)])
-    if np.any(dt < 0):
-        raise InputError("the EKF needs sightings in time order (t_s decreasing somewhere)")
+    if np.any(q_rate > 0) and np.any(dt < 0):
+        i = int(np.argmax(dt < 0))
+        raise InputError(
+            f"{s.path or 'session'}:{int(s.row[i])}:t_s: time goes backwards; a random walk "
+            "needs the sightings in time order: sort the session by time"
+        )
+    dt = np.clip(dt, 0.0, None)
     cos_el = np.cos(s.theo_el)
 
     def measure(idx: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -506,3 +506,23 @@ def test_pipeline_level_model_on_four_stars():
             assert abs(got[name]["value"] - value) < 0.05, (amp, name, got[name])
         kinds = {p["azimuth_kind"] for p in est.info["passes"]}
         assert kinds == {"geographic"}
+
+
+def test_results_are_json_ready_and_time_order_is_checked():
+    import json
+
+    s, _ = _session("paper", n=400, pass_duration_s=10.0, slew_s=5.0)
+    model = Model("euler", ("droll", "dpitch", "dheading"))
+    for est in (kr.paper_pipeline(s), kr.ekf(s, model, random_walk={"dheading": 0.1})):
+        json.dumps(est.info)
+        json.dumps(est.series)
+        json.dumps(est.params_arcsec())
+    swapped = s.subset(np.r_[1, 0, 2 : s.n])
+    with pytest.raises(kr.InputError, match="time goes backwards"):
+        kr.paper_pipeline(swapped)
+    with pytest.raises(kr.InputError, match="time goes backwards"):
+        kr.ekf(swapped, model, random_walk={"dheading": 0.1})
+    # constant parameters do not care about the order
+    a = kr.ekf(s, model, sigma_arcsec=10.0)
+    b = kr.ekf(swapped, model, sigma_arcsec=10.0)
+    assert np.max(np.abs(a.x - b.x) / a.sigma()) < 1e-3
