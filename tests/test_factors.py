@@ -526,3 +526,35 @@ def test_history_on_growing_prefixes():
     np.testing.assert_allclose(h["sigma"][-1], est.sigma(), rtol=1e-3)
     fin = np.isfinite(h["sigma"][:, 0])
     assert fin[-1] and h["sigma"][fin, 0][0] > h["sigma"][-1, 0]  # sigma shrinks with n
+
+
+# --------------------------------------------------------------------------------------------
+# Real data: the MMT pointing run of the star-places issue, through this estimator
+# --------------------------------------------------------------------------------------------
+def test_mmt_k_and_e_reproduces_tpoint_through_the_factor_graph():
+    """TPOINT's published eight-term fit of k_and_e.dat (pytelpoint, tests/data/README.md), in
+    our north-based frame and names (issue 3): values to 0.05 arcsec; our sigmas (s0-scaled)
+    times sqrt((2N - k) / N) give TPOINT's sky-RMS-scaled sigmas."""
+    from pathlib import Path
+
+    from inscal_fg.tpoint import read_indat
+
+    s = read_indat(Path(__file__).parent / "data" / "k_and_e.dat", azimuth_zero="south")
+    terms = ("g", "h", "c", "b", "tilt_bow", "tilt_stbd", "tf", "tx")
+    expected = dict(g=-1209.2612, h=2.9933, c=5.9455, b=3.4724, tilt_bow=-2.4950,
+                    tilt_stbd=10.3347, tf=21.4118, tx=-2.7165)  # fmt: skip
+    tpoint_sigma = dict(g=1.29, h=0.30, c=1.87, b=1.55, tilt_bow=0.12, tilt_stbd=0.12,
+                        tf=0.89, tx=0.28)  # fmt: skip
+    est = factors.solve(s, Model("euler", terms))  # the default: Huber, refit
+    assert est.rejected_rows == [] and est.iterations > 0 and est.determined.all()
+    p = est.params_arcsec()
+    n, k = s.n, len(terms)
+    for name in terms:
+        assert p[name]["value"] == pytest.approx(expected[name], abs=0.05), name
+        tpoint_style = p[name]["sigma"] * math.sqrt((2 * n - k) / n)
+        assert tpoint_style == pytest.approx(tpoint_sigma[name], abs=0.006), name
+    assert est.sky_rms_arcsec == pytest.approx(0.93, abs=0.01)
+    assert est.s0 == pytest.approx(est.sky_rms_arcsec * math.sqrt(n / (2 * n - k)), rel=1e-9)
+    # g, c and b: the strong correlations of real telescope pointing runs (DESIGN.md)
+    notes = " ".join(est.identifiability["notes"])
+    assert "c and b are strongly correlated" in notes
