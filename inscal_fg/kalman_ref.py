@@ -988,8 +988,11 @@ def ekf(
     # than the prior) are weak; a parameter loaded on them without a user prior is undetermined.
     # (The filter's own P is no guide there: an EKF re-linearized along an unobservable
     # direction gains spurious information -- the known EKF inconsistency.)
-    _, J_all = measure(np.arange(s.n), x)
-    F = np.einsum("nai,na,naj->ij", J_all, 1.0 / R_diag, J_all)
+    F = np.zeros((model.k, model.k))
+    for start in range(0, s.n, 50_000):  # in chunks: bounded memory for long sessions
+        idx = np.arange(start, min(start + 50_000, s.n))
+        _, J_c = measure(idx, x)
+        F += np.einsum("nai,na,naj->ij", J_c, 1.0 / R_diag[idx], J_c)
     ev, V = np.linalg.eigh(sig0[:, None] * F * sig0[None, :])
     weak = ev < 1.0
     loaded = np.sum(V[:, weak] ** 2, axis=1) > 0.05
