@@ -449,6 +449,7 @@ def paper_pipeline(
         calibration's result correct the INS level, then calibrate the heading"). They are
         returned as given, marked not determined by this session.
     burn_in : sightings at the start of each pass left out of its mean (the paper: 0).
+    gap_s, jump_deg : how passes are found without ``pass_id`` (:func:`split_passes`).
     cond_max : largest condition number of the passes' 2x2 normal matrix accepted as "two or
         more azimuths".
     history_points : the history is evaluated after every sighting up to this many sightings,
