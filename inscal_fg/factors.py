@@ -692,7 +692,8 @@ def _robust_scale(e: np.ndarray, active: np.ndarray) -> float:
 
 
 def _derived_tilt(model: Model, x: np.ndarray, cov: np.ndarray | None, det: np.ndarray) -> dict:
-    """I (arcsec) and A_c (deg) from (tilt_bow, tilt_stbd) with first-order propagated sigmas."""
+    """I (arcsec) and A_c (deg) from (tilt_bow, tilt_stbd) with first-order propagated sigmas
+    (all None when either tilt component is undetermined)."""
     if "tilt_bow" not in model.params or "tilt_stbd" not in model.params:
         return {}
     jb, js = model.index("tilt_bow"), model.index("tilt_stbd")
@@ -700,7 +701,9 @@ def _derived_tilt(model: Model, x: np.ndarray, cov: np.ndarray | None, det: np.n
     i_rad, ac_rad = frames.tilt_polar(tb, ts)
     out: dict[str, Any] = {"I_arcsec": i_rad / ARCSEC, "A_c_deg": math.degrees(ac_rad)}
     out["I_sigma_arcsec"] = out["A_c_sigma_deg"] = None
-    if cov is not None and det[jb] and det[js] and i_rad > 0:
+    if not (det[jb] and det[js]):  # the tilt is not determined: no confident number for it
+        out["I_arcsec"] = out["A_c_deg"] = None
+    elif cov is not None and i_rad > 0:
         C = cov[np.ix_([jb, js], [jb, js])]
         gI = np.array([tb, ts]) / i_rad  # dI/d(tb, ts)
         gA = np.array([-ts, tb]) / i_rad**2  # dA_c/d(tb, ts)

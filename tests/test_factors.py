@@ -426,6 +426,7 @@ def test_roll_offset_and_starboard_tilt_give_their_difference():
     note = next(n for n in ident["notes"] if "cannot be separated" in n)
     assert note.startswith("droll and tilt_stbd cannot be separated by this session; only ")
     assert f"droll - tilt_stbd = {combo['value_arcsec']:.1f} +- " in note
+    assert est.info["I_arcsec"] is None and est.info["A_c_sigma_deg"] is None
     # a prior on the tilt resolves it: droll = (droll - tilt_stbd) + tilt_stbd
     est2 = factors.solve(s, Model("euler"), priors={"tilt_stbd": (TRUTH["tilt_stbd"], 1.0)})
     p = est2.params_arcsec()
