@@ -370,23 +370,15 @@ def _not_supported(method: str, missing: list[str]) -> InputError:
 
 
 def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
-    """``factors.solve`` with the options of this run (random walks through its keywords)."""
+    """``factors.solve`` with the options of this run; with random walks,
+    ``drift.solve_drift`` (batch smoothing over knots)."""
     from . import factors
 
-    kwargs: dict[str, Any] = {
-        "priors": opts["priors"] or None,
-        "robust": opts["robust"],
-        "sigma_arcsec": opts["sigma_arcsec"],
-        "progress": opts.get("progress"),
-    }
-    if opts["history"]:
-        kwargs["history_points"] = HISTORY_POINTS
     if opts["random_walk"]:
         try:
             from .drift import solve_drift
         except ImportError:
             raise _not_supported("factor_graph", ["random_walk"]) from None
-        # batch smoothing of the whole session: random-walk knots + constant parameters
         return solve_drift(
             session,
             model,
@@ -396,19 +388,63 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
             robust=opts["robust"],
             sigma_arcsec=opts["sigma_arcsec"],
         )
+    kwargs: dict[str, Any] = {
+        "priors": opts["priors"] or None,
+        "robust": opts["robust"],
+        "sigma_arcsec": opts["sigma_arcsec"],
+        "progress": opts.get("progress"),
+    }
+    if opts["history"]:
+        kwargs["history_points"] = HISTORY_POINTS
     ok, _ = _accepted_kwargs(factors.solve, kwargs)
     try:
         return factors.solve(session, model, **ok)
     except RuntimeError as err:
         if "history_points" not in ok:
             raise
-        # the growing-prefix solutions behind the convergence figure failed (e.g. a prefix too
-        # short to determine some parameter): solve without them and say so
+        # the solver's own growing-prefix solutions (for the convergence figure) failed: solve
+        # without them, then build the history from full solves of the prefixes, and say so
         ok.pop("history_points")
         est = factors.solve(session, model, **ok)
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        est.info["history_error"] = first
+        est.info["history_note"] = (
+            f"factors' history failed ({first}); prefixes solved one by one by compare"
+        )
+        est.history = prefix_history(session, model, est, opts["priors"] or None)
         return est
+
+
+def prefix_history(
+    session: Session,
+    model: Model,
+    final: Estimate,
+    priors: dict[str, tuple[float, float]] | None,
+    points: int = 12,
+) -> dict[str, Any]:
+    """The factor graph on growing time-ordered prefixes of the sightings it kept
+    (``points`` log-spaced sizes, least squares warm-started from the previous prefix):
+    ``{"n", "x", "sigma"}`` for the convergence figure; NaN where a prefix cannot be solved or
+    leaves a parameter undetermined."""
+    from . import factors
+
+    kept = ~np.isin(session.row, np.asarray(final.rejected_rows, dtype=int))
+    order = np.argsort(session.t_s, kind="stable")
+    order = order[kept[order]]
+    n_min = min(order.size, max(2 * model.k, 10))
+    ns = np.unique(np.round(np.geomspace(n_min, order.size, points)).astype(int))
+    xs, sigmas = [], []
+    x = np.zeros(model.k)
+    for n in ns:
+        try:
+            e = factors.solve(session.subset(order[:n]), model, priors=priors, robust="none", x0=x)
+            x = e.x
+            sig = e.sigma() if e.cov is not None else np.full(model.k, np.nan)
+            xs.append(np.where(e.determined if e.determined is not None else True, x, np.nan))
+        except (EstimationError, RuntimeError):
+            xs.append(np.full(model.k, np.nan))
+            sig = np.full(model.k, np.nan)
+        sigmas.append(sig)
+    return {"n": ns, "x": np.array(xs), "sigma": np.array(sigmas)}
 
 
 def _kalman_function(*names: str) -> Callable[..., Estimate]:
@@ -580,12 +616,8 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     progress = Progress(enabled=not args.quiet)
     runs = run_methods(session, model, methods, opts, progress)
     for name, run in runs.items():
-        if run.estimate is not None and run.estimate.info.get("history_error"):
-            print(
-                f"warning: {name}: no convergence history for the figure "
-                f"({run.estimate.info['history_error']})",
-                file=sys.stderr,
-            )
+        if run.estimate is not None and run.estimate.info.get("history_note"):
+            print(f"warning: {name}: {run.estimate.info['history_note']}", file=sys.stderr)
     if not any(r.status == "ok" for r in runs.values()):
         why = "; ".join(f"{m}: {r.error}" for m, r in runs.items())
         raise EstimationError(f"no method produced an estimate ({why})")

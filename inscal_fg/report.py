@@ -868,7 +868,7 @@ def figure_convergence(comp: Comparison, path: Path) -> bool:
     nrow = math.ceil(len(params) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(13, 2.6 * nrow), squeeze=False)
     for ax, p in zip(axes.flat, params, strict=False):
-        late: list[np.ndarray] = []  # values after the first 2% of the sightings set the y range
+        late: list[np.ndarray] = []  # the last quarter (in n) of each curve sets the y range
         for k, (m, r) in enumerate(runs.items()):
             est = r.estimate
             if p not in est.model.params:
@@ -881,13 +881,15 @@ def figure_convergence(comp: Comparison, path: Path) -> bool:
             n = n[keep]
             x = np.asarray(h["x"], dtype=float)[keep, j] / ARCSEC
             ax.plot(n, x, "-", color=f"C{k}", lw=1.2, label=METHOD_LABELS.get(m, m))
-            late.append(x[n >= 0.02 * n.max()])
+            late.append(x[n >= 0.25 * n.max()])
             sig = h.get("sigma")
             if m == "factor_graph" and sig is not None:
                 s = np.asarray(sig, dtype=float)[keep, j] / ARCSEC
                 ok = np.isfinite(s)
                 ax.fill_between(n[ok], (x - s)[ok], (x + s)[ok], color=f"C{k}", alpha=0.2)
-                late.append(np.array([x[-1] - 3 * s[-1], x[-1] + 3 * s[-1]]))
+                if ok.any():
+                    i_last = np.flatnonzero(ok)[-1]
+                    late.append(x[i_last] + np.array([-3.0, 3.0]) * s[i_last])
         t = truth_value(comp.truth, comp.model, p)
         if t is not None:
             ax.axhline(t, color="k", ls="--", lw=0.8, label="truth")
@@ -896,10 +898,17 @@ def figure_convergence(comp: Comparison, path: Path) -> bool:
         vals = vals[np.isfinite(vals)]
         if vals.size:
             lo, hi = vals.min(), vals.max()
-            pad = max(0.15 * (hi - lo), 0.5)
+            pad = max(0.5 * (hi - lo), 1.0)
             ax.set_ylim(lo - pad, hi + pad)
         ax.set_xscale("log")
-        ax.set_title(p, fontsize=9)
+        ref = comp.reference
+        undetermined = (
+            ref is not None
+            and ref.determined is not None
+            and p in ref.model.params
+            and not ref.determined[ref.model.index(p)]
+        )
+        ax.set_title(p + ("  (undetermined: curves arbitrary)" if undetermined else ""), fontsize=9)
         ax.tick_params(labelsize=8)
     for ax in list(axes.flat)[len(params) :]:
         ax.set_visible(False)
