@@ -286,7 +286,7 @@ def test_residuals_csv_against_independent_geometry(example):
 def test_figures_written(example):
     _, paths, _ = example
     files = sorted(p.name for p in paths["plots"].iterdir())
-    assert "residuals.png" in files
+    assert files == ["convergence.png", "residuals.png"]  # no random walk: no series.png
     for name in files:
         data = (paths["plots"] / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
@@ -472,6 +472,8 @@ def test_tpoint_file_reproduces_the_published_fit(tmp_path):
     r = run(str(K_AND_E), "--azimuth-zero", "south", "--json", str(out))
     assert r.returncode == 0, r.stderr
     obj = json.loads(out.read_text())
+    assert check_shape(obj, SHAPE) == []  # also with a method that does not apply
+    assert "truth" not in obj
     assert obj["session"]["format"] == "tpoint"
     assert list(obj["model"]["params"]) == list(THEODOLITE_PARAMS)
     assert obj["estimators"]["kalman_paper"]["status"] == "not_applicable"
