@@ -86,6 +86,9 @@ LEVEL_ERROR_PARAMS: dict[str, tuple[str, ...]] = {
 }
 """The INS level-error parameters of each INS model: the ones a Schuler oscillation can move."""
 
+UNDETERMINED_SIGMA_ARCSEC = 60.0
+"""A parameter (at the last sighting) with a larger sigma is reported undetermined."""
+
 DEFAULT_KNOT_S = 60.0
 """Knot spacing (s) when none is given: one knot a minute."""
 
@@ -540,17 +543,35 @@ def _series(
     knots: KnotLayout,
     values: gtsam.Values,
     joint: Callable[[list[int]], np.ndarray] | None,
+    block: int = 16,
 ) -> dict[str, list[dict[str, float | None]]]:
     """``{NAME: [{"t_s", "value", "sigma"}, ...]}`` (arcsec), one entry per knot, for the
-    random-walk parameters and those with a Schuler term (sigma None without ``joint``)."""
+    random-walk parameters and those with a Schuler term (sigma None without ``joint``).
+
+    The covariances come from one joint marginal per ``block`` consecutive knots (with the
+    constants): each marginal query walks the Bayes tree to its root, so asking for a block at
+    once is about ``block`` times cheaper than one query per knot."""
     names = [n for n in dm.model.params if n in dm.random_walk or n in dm.schuler]
     out: dict[str, list[dict[str, float | None]]] = {n: [] for n in names}
-    for t in knots.times_s():
-        x, cov = _value_sigma(dm, knots, values, joint, float(t))
-        for name in names:
-            jp = dm.model.index(name)
-            sig = None if cov is None else float(np.sqrt(max(cov[jp, jp], 0.0)) / ARCSEC)
-            out[name].append({"t_s": float(t), "value": float(x[jp] / ARCSEC), "sigma": sig})
+    t_knots = knots.times_s()
+    for a in range(0, t_knots.size, block):
+        maps = [_map_at(dm, knots, float(t)) for t in t_knots[a : a + block]]
+        union: list[int] = []
+        for keys, _ in maps:
+            union += [k for k in keys if k not in union]
+        v = _read(values, union)
+        C = None
+        if joint is not None:
+            C = joint(union)
+            C = 0.5 * (C + C.T)
+        for t, (keys, A) in zip(t_knots[a : a + block], maps, strict=True):
+            ix = [union.index(k) for k in keys]
+            x = A @ v[ix]
+            cov = None if C is None else A @ C[np.ix_(ix, ix)] @ A.T
+            for name in names:
+                jp = dm.model.index(name)
+                sig = None if cov is None else float(np.sqrt(max(cov[jp, jp], 0.0)) / ARCSEC)
+                out[name].append({"t_s": float(t), "value": float(x[jp] / ARCSEC), "sigma": sig})
     return out
 
 
@@ -790,7 +811,13 @@ def _estimate(
         model=dm.model,
         x=x,
         cov=cov,
-        determined=np.ones(dm.model.k, dtype=bool),
+        # like factors.solve: a parameter whose sigma exceeds UNDETERMINED_SIGMA_ARCSEC is not
+        # given as a confident number
+        determined=(
+            np.ones(dm.model.k, dtype=bool)
+            if cov is None
+            else np.sqrt(np.clip(np.diag(cov), 0.0, None)) <= UNDETERMINED_SIGMA_ARCSEC * ARCSEC
+        ),
         iterations=iterations,
         rms_arcsec=float(np.sqrt(np.mean(r[kept] ** 2)) / ARCSEC),
         s0=s0,
