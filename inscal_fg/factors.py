@@ -784,6 +784,14 @@ def solve(
             f"{session.n} sightings give {2 * session.n} residuals for {model.k} parameters; "
             "sight more stars or estimate fewer parameters"
         )
+    allowed = frames.INS_PARAMS[model.ins_model] + frames.THEODOLITE_PARAMS
+    for name, value in (fixed or {}).items():
+        if name not in allowed or name in model.params or not math.isfinite(value):
+            why = "is estimated" if name in model.params else "is not a parameter of this model"
+            raise InputError(
+                f"fixed value {name}={value}: {why if math.isfinite(value) else 'not finite'}; "
+                f"fix only parameters of the {model.ins_model!r} model that are not estimated"
+            )
     fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
     priors_rad = {k: (v * ARCSEC, s * ARCSEC) for k, (v, s) in (priors or {}).items()}
     noise_given = session.sigma_az is not None and session.sigma_el is not None

@@ -492,6 +492,20 @@ def test_bad_arguments_are_input_errors():
         factors.solve(s, FULL_RANK, robust="l1")
     with pytest.raises(InputError, match="not estimated"):
         factors.solve(s, FULL_RANK, priors={"droll": (0.0, 1.0)})
+    with pytest.raises(InputError, match="is estimated"):
+        factors.solve(s, FULL_RANK, fixed={"g": 3.0})
+    with pytest.raises(InputError, match="not a parameter"):
+        factors.solve(s, FULL_RANK, fixed={"eps_n": 3.0})
+
+
+def test_fixed_values_enter_the_model():
+    """A fixed, non-estimated parameter at its true value gives the same fit as estimating it
+    on data made with it; fixing it at zero instead shifts the estimates."""
+    model = Model("euler", ("dpitch", "dheading", "tilt_bow", "c", "b", "g", "h"))
+    s = small_session(15, n=300, model=Model("euler", model.params + ("tilt_stbd",)))
+    good = factors.solve(s, model, fixed={"tilt_stbd": TRUTH["tilt_stbd"]}, robust="none")
+    bad = factors.solve(s, model, robust="none")
+    assert good.rms_arcsec < 6.0 < bad.rms_arcsec
 
 
 @pytest.mark.parametrize(
