@@ -428,6 +428,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.apply")
     except (InputError, EstimationError) as err:
         print(f"error: {err}", file=sys.stderr)
         return err.exit_code
+    except OSError as err:  # the output cannot be written (permissions, disk full, ...)
+        print(
+            f"error: {err.filename or ''}: {err.strerror or err}; check the path", file=sys.stderr
+        )
+        return InputError.exit_code
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     if not args.quiet:

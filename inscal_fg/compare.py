@@ -535,6 +535,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.compare
     except (InputError, EstimationError) as err:
         print(f"error: {err}", file=sys.stderr)
         return err.exit_code
+    except OSError as err:  # an output that cannot be written (permissions, disk full, ...)
+        print(
+            f"error: {err.filename or ''}: {err.strerror or err}; check the path", file=sys.stderr
+        )
+        return InputError.exit_code
 
 
 def _main(args: argparse.Namespace, argv: list[str]) -> int:
