@@ -573,3 +573,19 @@ def test_mmt_k_and_e_reproduces_tpoint_through_the_factor_graph():
     # g, c and b: the strong correlations of real telescope pointing runs (DESIGN.md)
     notes = " ".join(est.identifiability["notes"])
     assert "c and b are strongly correlated" in notes
+
+
+def test_progress_callback_and_json_ready_report():
+    s = small_session(16, n=200)
+    s.theo_az[[3, 99]] += 0.5 * np.pi / 180  # two outliers
+    calls = []
+    est = factors.solve(s, FULL_RANK, progress=lambda stage, done, total: calls.append(stage))
+    assert calls and calls[0].startswith("huber") and "least-squares refit" in calls
+    assert est.rejected_rows == [5, 101]
+    assert [d["row"] for d in est.info["rejected"]] == [5, 101]
+    # the reported residual is on the sky: 0.5 deg of azimuth times cos(el), plus noise
+    expected = 1800.0 * np.cos(s.theo_el[3])
+    assert est.info["rejected"][0]["daz_arcsec"] == pytest.approx(expected, abs=25.0)
+    json.dumps(est.info, allow_nan=False)
+    json.dumps(est.identifiability, allow_nan=False)
+    json.dumps(est.params_arcsec(), allow_nan=False)
