@@ -42,6 +42,7 @@ def small_session(
     headings_deg=(0.0, 90.0, 200.0, 300.0),
     roll_amp_deg: float = 3.0,
     pitch_amp_deg: float = 1.5,
+    truth: dict[str, float] = TRUTH,
 ) -> Session:
     """A small self-made session (no simulator): 6 fixed stars, 4 headings, roll and pitch."""
     rng = np.random.default_rng(seed)
@@ -54,7 +55,7 @@ def small_session(
     star_el = rng.uniform(np.radians(15), np.radians(70), 6)
     s = np.arange(n) % 6
     ref_az, ref_el = star_az[s], star_el[s]
-    x = frames.params_vector(model, TRUTH)
+    x = frames.params_vector(model, truth)
     az, el, _ = frames.predict_reading(ref_az, ref_el, roll, pitch, heading, x, model)
     el = el + rng.normal(0, noise_arcsec * ARCSEC, n)
     az = az + rng.normal(0, noise_arcsec * ARCSEC, n) / np.cos(el)
@@ -104,8 +105,14 @@ def scipy_fit(session: Session, model: Model, sky_sigma: np.ndarray, priors=None
     res = least_squares(
         fun, np.zeros(model.k), jac=jac, method="trf", ftol=1e-15, xtol=1e-15, gtol=1e-15
     )
-    J = jac(res.x)
-    return res.x, np.linalg.inv(J.T @ J), fun(res.x)
+    # trf's step acceptance compares costs, which near the minimum are known only to ~1e-12
+    # relative (rounding of the residuals): it can stop up to ~2e-6 arcsec short. Two
+    # Gauss-Newton steps on its own residual and Jacobian (numpy lstsq) finish the job.
+    x = res.x
+    for _ in range(2):
+        x = x + np.linalg.lstsq(jac(x), -fun(x), rcond=None)[0]
+    J = jac(x)
+    return x, np.linalg.inv(J.T @ J), fun(x)
 
 
 def assert_cov_close(C, C_ref, rtol):
@@ -236,18 +243,27 @@ def test_robust_sighting_factor_equals_gtsam_robust_noise_model(kind):
 # --------------------------------------------------------------------------------------------
 # Against scipy least squares
 # --------------------------------------------------------------------------------------------
-def test_agrees_with_scipy_least_squares_noise_estimated():
-    s = small_session(4, n=500)
-    est = factors.solve(s, FULL_RANK, robust="none")
+LEVEL = Model(
+    "level", ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tx")
+)
+
+
+@pytest.mark.parametrize("model", [FULL_RANK, LEVEL], ids=["euler", "level"])
+def test_agrees_with_scipy_least_squares_noise_estimated(model):
+    truth = {**TRUTH, "eps_n": 25.0, "eps_e": -30.0, "eps_d": 45.0, "tx": 6.0}
+    s = small_session(4, n=500, model=model, truth=truth)
+    est = factors.solve(s, model, robust="none")
     sky = np.full((s.n, 2), 1.0 * ARCSEC)
-    x_sp, cov_unit, r = scipy_fit(s, FULL_RANK, sky)
-    s0_sq = float(r @ r) / (2 * s.n - FULL_RANK.k)
+    x_sp, cov_unit, r = scipy_fit(s, model, sky)
+    s0_sq = float(r @ r) / (2 * s.n - model.k)
     assert est.iterations > 0
     np.testing.assert_allclose(est.x / ARCSEC, x_sp / ARCSEC, rtol=0, atol=1e-6)
     assert_cov_close(est.cov, cov_unit * s0_sq, 1e-6)
     assert est.s0 == pytest.approx(math.sqrt(s0_sq), rel=1e-9)  # relative to the 1" nominal
     assert est.sky_rms_arcsec == pytest.approx(math.sqrt(float(r @ r) / s.n), rel=1e-9)
     assert est.determined.all()
+    _, e, sg = _determined_errors(est, {"params": truth})
+    assert np.all(np.abs(e / sg) < 4.0)
 
 
 def test_agrees_with_scipy_least_squares_session_sigmas_and_priors():
