@@ -62,7 +62,6 @@ OUTPUT_COLUMNS: tuple[str, ...] = (
     "level_sigma_el_arcsec",
     "level_corr_azel",
 )
-MAX_ROLL_PITCH_DEG = 60.0
 _STEP_RAD = 1.0 * ARCSEC  # central-difference step; the correction is nearly linear in x
 
 
@@ -217,84 +216,61 @@ def load_calibration(
 # Reading a track log
 # --------------------------------------------------------------------------------------------
 def read_track(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, np.ndarray]]:
-    """Read a theodolite log: ``(table as read, {column: values in rad})`` for the five
-    required columns. Tolerant of everything else (no time or reference needed, other columns
-    carried through); strict about the five: present, numeric, finite, elevation within
-    [-90, 90] deg, roll and pitch within +-60 deg. Errors name ``FILE:ROW:COLUMN`` with the
-    header as row 1 (as the session reader does)."""
-    where = str(path)
+    """Read a theodolite log: ``(table of the cells as text, {column: values in rad})`` for the
+    five required columns.
+
+    Tolerant of everything else (no time or reference needed; other columns are carried
+    through as written), strict about the five: present, finite numbers, elevation within
+    [-90, 90] deg, roll and pitch within +-60 deg. The file is split exactly as a session file
+    is (:mod:`inscal_fg.session`'s CSV reader: UTF-8, ``,`` or ``;`` or tab, blank and ``#``
+    lines skipped), and errors name ``FILE:ROW:COLUMN`` with the rows an editor shows."""
+    from .session import MAX_ROLL_PITCH_DEG, _Cells, _fail, _parse_csv_text
+
+    where = os.fspath(path)
     try:
-        df = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+        raw = Path(where).read_bytes()
     except FileNotFoundError:
-        raise InputError(located(where, None, None, "no such file", "check the path")) from None
-    except pd.errors.EmptyDataError:
-        raise InputError(
-            located(where, None, None, "the file is empty", "give a CSV log with a header line")
-        ) from None
-    except (pd.errors.ParserError, UnicodeDecodeError, OSError) as err:
-        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise InputError(
-            located(where, None, None, f"cannot parse CSV ({msg})", "fix the file")
-        ) from None
-    df.columns = [str(c).strip() for c in df.columns]
-    missing = [c for c in TRACK_COLUMNS if c not in df.columns]
+        _fail(where, None, None, "no such file", "check the path")
+    except IsADirectoryError:
+        _fail(where, None, None, "this is a directory", "give the log's CSV file")
+    except OSError as err:
+        _fail(where, None, None, f"cannot read the file ({err.strerror})", "check the path")
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = raw[: err.start].count(b"\n") + 1
+        _fail(where, line, None, "the file is not UTF-8 text", "save it as UTF-8 CSV")
+    header, records, lines = _parse_csv_text(text, where)
+    missing = [c for c in TRACK_COLUMNS if c not in header]
     if missing:
-        raise InputError(
-            located(
-                where,
-                1,
-                missing[0],
-                f"missing column(s) {' '.join(missing)}",
-                f"a log needs {' '.join(TRACK_COLUMNS)}",
-            )
+        _fail(
+            where,
+            1,
+            missing[0],
+            f"missing column(s) {' '.join(missing)}",
+            f"a log needs {' '.join(TRACK_COLUMNS)}",
         )
-    if len(df) == 0:
-        raise InputError(located(where, 2, None, "no data rows after the header", "add rows"))
-    clash = [c for c in OUTPUT_COLUMNS if c in df.columns]
+    clash = [c for c in OUTPUT_COLUMNS if c in header]
     if clash:
-        raise InputError(
-            located(
-                where,
-                1,
-                clash[0],
-                "column already present (is this an output file?)",
-                "give the uncorrected log",
-            )
+        _fail(
+            where,
+            1,
+            clash[0],
+            "column already present (is this an output file?)",
+            "give the uncorrected log",
         )
-    values: dict[str, np.ndarray] = {}
-    for col in TRACK_COLUMNS:
-        num = pd.to_numeric(df[col].str.strip(), errors="coerce").to_numpy(dtype=float)
-        bad = np.flatnonzero(~np.isfinite(num))
-        if bad.size:
-            i = int(bad[0])
-            raise InputError(
-                located(
-                    where,
-                    i + 2,
-                    col,
-                    f"not a finite number: {df[col].iloc[i]!r}",
-                    "give degrees as a decimal number",
-                )
-            )
-        values[col] = num
-    checks = [
-        ("theo_el_deg", 90.0, "elevation outside [-90, 90] deg"),
-        ("ins_roll_deg", MAX_ROLL_PITCH_DEG, f"roll beyond +-{MAX_ROLL_PITCH_DEG:g} deg"),
-        ("ins_pitch_deg", MAX_ROLL_PITCH_DEG, f"pitch beyond +-{MAX_ROLL_PITCH_DEG:g} deg"),
-    ]
-    for col, limit, what in checks:
-        bad = np.flatnonzero(np.abs(values[col]) > limit)
-        if bad.size:
-            i = int(bad[0])
-            raise InputError(
-                located(
-                    where,
-                    i + 2,
-                    col,
-                    f"{what}: {values[col][i]:g}",
-                    "check the column's units (degrees) and sign",
-                )
-            )
+    df = pd.DataFrame(records, columns=header, dtype=object)
+    cells = _Cells(df, where, np.asarray(lines))
+    values = {c: cells.numbers(c) for c in TRACK_COLUMNS}
+    cells.in_range("theo_el_deg", values["theo_el_deg"], -90.0, 90.0, "give degrees")
+    for col in ("ins_roll_deg", "ins_pitch_deg"):
+        cells.in_range(
+            col,
+            values[col],
+            -MAX_ROLL_PITCH_DEG,
+            MAX_ROLL_PITCH_DEG,
+            "check the column's units (degrees) and sign",
+        )
     return df, {c: np.radians(v) for c, v in values.items()}
 
 

@@ -225,9 +225,20 @@ def test_track_errors_name_file_row_column(tmp_path):
     assert ":2:theo_el_deg:" in _bad(tmp_path, HEADER + "10,95,0,0,0\n")
     assert ":2:ins_roll_deg:" in _bad(tmp_path, HEADER + "10,20,75,0,0\n")
     assert ":2:ins_pitch_deg:" in _bad(tmp_path, HEADER + "10,20,0,,0\n")
+    # rows as an editor shows them: comment and blank lines count
+    assert ":4:theo_el_deg:" in _bad(tmp_path, "# tracked rocket\n\n" + HEADER + "10,abc,0,0,0\n")
     assert "empty" in _bad(tmp_path, "")
     assert ":2:" in _bad(tmp_path, HEADER)
     assert "level_az_deg" in _bad(tmp_path, HEADER.strip() + ",level_az_deg\n1,2,3,4,5,6\n")
+
+
+def test_track_semicolons_and_extra_columns(tmp_path):
+    p = tmp_path / "t.csv"
+    p.write_text("time;" + HEADER.strip().replace(",", ";") + ";note\n12:00;10;20;1;-2;90;ok\n")
+    df, v = read_track(p)
+    assert list(df.columns) == ["time", *HEADER.strip().split(","), "note"]
+    assert df["note"].tolist() == ["ok"] and df["time"].tolist() == ["12:00"]
+    np.testing.assert_allclose(v["ins_pitch_deg"], np.radians([-2.0]))
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
