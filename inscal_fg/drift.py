@@ -86,6 +86,9 @@ LEVEL_ERROR_PARAMS: dict[str, tuple[str, ...]] = {
 }
 """The INS level-error parameters of each INS model: the ones a Schuler oscillation can move."""
 
+INTERPOLATION_WARN_RATIO = 0.5
+"""Warn when the bridge RMS q sqrt(knot_s / 6) exceeds this fraction of the median knot sigma."""
+
 UNDETERMINED_SIGMA_ARCSEC = 60.0
 """A parameter (at the last sighting) with a larger sigma is reported undetermined."""
 
@@ -806,6 +809,7 @@ def _estimate(
     dof = max(2 * int(kept.sum()) - _n_unknowns(dm, knots), 1)
     s0 = math.sqrt(float(np.sum(e[kept] ** 2)) / dof)
     sigma_sky = float(np.median(np.concatenate([d.sky_sigma for d, _ in parts])) / ARCSEC)
+    series = _series(dm, knots, values, joint)
     return Estimate(
         method=method,
         model=dm.model,
@@ -822,7 +826,7 @@ def _estimate(
         rms_arcsec=float(np.sqrt(np.mean(r[kept] ** 2)) / ARCSEC),
         s0=s0,
         sky_rms_arcsec=float(np.sqrt(np.sum(r[kept] ** 2) / max(int(kept.sum()), 1)) / ARCSEC),
-        series=_series(dm, knots, values, joint),
+        series=series,
         info={
             "x_at_t_s": t_end,
             "knot_s": dm.knot_s,
@@ -837,8 +841,39 @@ def _estimate(
             "sigma_sky_arcsec": sigma_sky,
             "n_sightings": int(sum(d.n for d, _ in parts)),
             "dof": dof,
+            "interpolation_rms_arcsec": {
+                n: q * math.sqrt(dm.knot_s / 6.0) / ARCSEC for n, q in dm.random_walk.items()
+            },
+            "warnings": _interpolation_warnings(dm, series),
         },
     )
+
+
+def _interpolation_warnings(dm: DriftModel, series: Mapping[str, list]) -> list[str]:
+    """Plain-words warnings where the knots are too coarse for the data.
+
+    The knot sigmas assume the bias is linear between knots; the true random walk deviates from
+    that line by its Brownian bridge, RMS ``q sqrt(knot_s / 6)`` over an interval, which the
+    sightings see as correlated noise the model does not know. Where that is not small beside
+    the knot sigma (ratio > ``INTERPOLATION_WARN_RATIO``), the stated sigmas are optimistic
+    (measured: knot errors 1.28 times the sigma at 10 Hz with 60-s knots, ratio 0.8; 1.0-1.2
+    times with 10-20-s knots)."""
+    out = []
+    for name, q in dm.random_walk.items():
+        sig = [p["sigma"] for p in series.get(name, []) if p["sigma"] is not None]
+        if not sig:
+            continue
+        bridge = q * math.sqrt(dm.knot_s / 6.0) / ARCSEC
+        median = float(np.median(sig))
+        if bridge > INTERPOLATION_WARN_RATIO * median:
+            shorter = 6.0 * (INTERPOLATION_WARN_RATIO * median * ARCSEC / q) ** 2
+            out.append(
+                f"{name}: the knots are coarse for these data: between knots the walk strays "
+                f"{bridge:.2g} arcsec RMS from the straight line, beside a knot sigma of "
+                f"{median:.2g} arcsec, so the knot sigmas are optimistic; use --knot-s "
+                f"{max(shorter, 1.0):.3g} or less for honest sigmas"
+            )
+    return out
 
 
 # --------------------------------------------------------------------------------------------

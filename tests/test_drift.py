@@ -396,3 +396,14 @@ def test_constant_solve_is_the_limit_of_a_stiff_random_walk(drifting):
     assert moved[1e-4] < 0.01
     assert moved[1e-4] / moved[1e-3] == pytest.approx(1e-2, rel=0.2)
     np.testing.assert_allclose(stiff.sigma(), sig, rtol=0.01)
+
+
+def test_coarse_knots_are_flagged(drifting):
+    """Knots so coarse that the walk's excursion from the straight line between them (RMS
+    q sqrt(knot_s / 6)) rivals the knot sigma make the sigmas optimistic: said in plain words."""
+    session, _ = drifting
+    coarse = drift.solve_drift(session, MODEL, RW, 900.0, robust="none", sigma_arcsec=3.0)
+    assert len(coarse.info["warnings"]) == 3 and "--knot-s" in coarse.info["warnings"][0]
+    assert coarse.info["interpolation_rms_arcsec"]["droll"] == pytest.approx(0.1 * np.sqrt(150))
+    fine = drift.solve_drift(session, MODEL, RW, 20.0, robust="none", sigma_arcsec=3.0)
+    assert fine.info["warnings"] == []
