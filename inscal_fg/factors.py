@@ -281,6 +281,76 @@ class ChunkMap:
         return H
 
 
+def _model_block(
+    data: SightingData,
+    model: Model,
+    fixed_rad: dict[str, float] | None,
+    cmap: ChunkMap,
+    values: gtsam.Values,
+    want_j: bool,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """frames' sky residual (n, 2) and Jacobian (n, 2, k) of sightings ``cmap.start:stop`` at
+    the key values in ``values``."""
+    a, b = cmap.start, cmap.stop
+    v = np.array([values.atVector(key)[0] for key in cmap.keys])
+    return frames.residual_and_jacobian(
+        data.obs_az[a:b],
+        data.obs_el[a:b],
+        data.ref_az[a:b],
+        data.ref_el[a:b],
+        data.roll[a:b],
+        data.pitch[a:b],
+        data.heading[a:b],
+        cmap.params(v),
+        model,
+        fixed_rad,
+        jacobian=want_j,
+    )
+
+
+class BlockCache:
+    """The model evaluated for blocks of sightings at once, for one-factor-per-sighting graphs.
+
+    GTSAM evaluates the factors of a graph one after the other at the same values; the first
+    sighting factor of a block computes frames' residual and Jacobian for the whole block
+    (vectorized) and the others read their row, so the one-factor-per-sighting form pays
+    GTSAM's per-factor cost but not numpy's per-call overhead. Entries are keyed by the block's
+    exact key values (and whether the Jacobian is there); only the geometry of ``data``, which
+    never changes, is cached: whitening, weights and the active mask are applied by each
+    factor at call time.
+    """
+
+    def __init__(
+        self,
+        data: SightingData,
+        model: Model,
+        layout: ParamLayout,
+        fixed_rad: dict[str, float] | None,
+        block: int = 1000,
+    ) -> None:
+        self.data, self.model, self.layout, self.fixed_rad = data, model, layout, fixed_rad
+        self.block = int(block)
+        self.maps: dict[int, ChunkMap] = {}
+        self.entries: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = {}
+
+    def rows(
+        self, start: int, stop: int, values: gtsam.Values, want_j: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Residual and Jacobian rows ``start:stop`` (inside one block) at ``values``."""
+        blk = start // self.block
+        cm = self.maps.get(blk)
+        if cm is None:
+            a = blk * self.block
+            cm = self.maps[blk] = self.layout.chunk_map(a, min(a + self.block, self.data.n))
+        v = np.array([values.atVector(key)[0] for key in cm.keys])
+        ent = self.entries.get(blk)
+        if ent is None or not np.array_equal(ent[0], v) or (want_j and ent[2] is None):
+            r, J = _model_block(self.data, self.model, self.fixed_rad, cm, values, want_j)
+            ent = self.entries[blk] = (v, r, J)
+        i, j = start - cm.start, stop - cm.start
+        return ent[1][i:j], (ent[2][i:j] if want_j else None)
+
+
 def chunk_error(
     data: SightingData,
     model: Model,
@@ -290,30 +360,22 @@ def chunk_error(
     this: gtsam.CustomFactor,
     values: gtsam.Values,
     H: list[np.ndarray] | None,
+    *,
+    cache: BlockCache | None = None,
 ) -> np.ndarray:
     """Error callback of a block of sightings (bind everything but ``this, values, H`` with
     ``functools.partial``).
 
     Returns the whitened sky residuals (2n,), robustly reweighted per sighting; fills ``H[q]``
-    (2n, 1) with the Jacobian w.r.t. each local key when asked.
+    (2n, 1) with the Jacobian w.r.t. each local key when asked. With a ``cache`` the model rows
+    come from its block evaluation (one-factor-per-sighting graphs).
     """
     a, b = cmap.start, cmap.stop
-    v = np.array([values.atVector(key)[0] for key in cmap.keys])
-    x = cmap.params(v)
     want_j = H is not None
-    r, J = frames.residual_and_jacobian(
-        data.obs_az[a:b],
-        data.obs_el[a:b],
-        data.ref_az[a:b],
-        data.ref_el[a:b],
-        data.roll[a:b],
-        data.pitch[a:b],
-        data.heading[a:b],
-        x,
-        model,
-        fixed_rad,
-        jacobian=want_j,
-    )
+    if cache is not None:
+        r, J = cache.rows(a, b, values, want_j)
+    else:
+        r, J = _model_block(data, model, fixed_rad, cmap, values, want_j)
     sig = data.sky_sigma[a:b]
     act = data.active[a:b]
     e = r / sig  # whitened sky residual (n, 2)
@@ -344,13 +406,15 @@ def make_chunk_factor(
     stop: int,
     robust: RobustState,
     fixed_rad: dict[str, float] | None = None,
+    cache: BlockCache | None = None,
 ) -> gtsam.CustomFactor:
     """One CustomFactor over sightings ``start:stop`` (unit noise model: whitening and robust
-    weighting happen inside :func:`chunk_error`)."""
+    weighting happen inside :func:`chunk_error`); ``cache``: see :class:`BlockCache` (the
+    sightings must lie in one of its blocks)."""
     cmap = layout.chunk_map(start, stop)
     noise = gtsam.noiseModel.Unit.Create(2 * (stop - start))
     return gtsam.CustomFactor(
-        noise, cmap.keys, partial(chunk_error, data, model, fixed_rad, cmap, robust)
+        noise, cmap.keys, partial(chunk_error, data, model, fixed_rad, cmap, robust, cache=cache)
     )
 
 
@@ -391,10 +455,10 @@ def build_graph(
     robust = robust or RobustState()
     graph = gtsam.NonlinearFactorGraph()
     step = 1 if per_sighting else max(1, int(chunk_size))
+    cache = BlockCache(data, model, layout, fixed_rad) if per_sighting else None
     for a in range(0, data.n, step):
-        graph.add(
-            make_chunk_factor(data, model, layout, a, min(a + step, data.n), robust, fixed_rad)
-        )
+        b = min(a + step, data.n)
+        graph.add(make_chunk_factor(data, model, layout, a, b, robust, fixed_rad, cache))
     priors_rad = dict(priors_rad or {})
     for name, (value, sigma) in priors_rad.items():
         j = model.index(name)

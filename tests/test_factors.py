@@ -280,13 +280,13 @@ def test_agrees_with_scipy_least_squares_session_sigmas_and_priors():
 
 
 def test_chunked_equals_one_factor_per_sighting():
-    s = small_session(6, n=100)  # the reference form costs ~1 ms per sighting and evaluation
+    s = small_session(6, n=300)
     ref = factors.solve(s, FULL_RANK, robust="none", per_sighting=True)
     for chunk in (1000, 7):
         est = factors.solve(s, FULL_RANK, robust="none", chunk_size=chunk)
         np.testing.assert_allclose(est.x / ARCSEC, ref.x / ARCSEC, rtol=0, atol=1e-9)
         assert_cov_close(est.cov, ref.cov, 1e-9)
-    s = s.subset(np.arange(60))
+    s = s.subset(np.arange(150))
     s.theo_el[[5, 50]] += 0.2 * np.pi / 180  # two outliers
     rob1 = factors.solve(s, FULL_RANK, robust="huber", per_sighting=True, refit=False)
     rob2 = factors.solve(s, FULL_RANK, robust="huber", chunk_size=16, refit=False)
