@@ -841,6 +841,8 @@ def solve(
     if robust not in ROBUST_KERNELS:
         raise InputError(f"robust kernel {robust!r} unknown; use one of {'|'.join(ROBUST_KERNELS)}")
     _check_priors(model, priors)
+    if model.k == 0:
+        raise InputError("no parameters to estimate; give at least one (--params)")
     if session.n == 0:
         raise EstimationError("the session has no sightings")
     if 2 * session.n < model.k:
