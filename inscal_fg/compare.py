@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from .errors import EstimationError, InputError, located
-from .frames import DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
+from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
 from .report import (
     IMAGE_SUFFIXES,
     METHOD_ORDER,
@@ -48,6 +48,8 @@ ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
 """Growing-prefix solutions the factor graph computes for the convergence figure (--plot)."""
 PROGRESS_AFTER_S = 2.0
+DEFAULT_KNOT_S = 60.0
+"""Knot spacing (s) of random walks when --knot-s is not given (the drift module's default)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -472,12 +474,29 @@ def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
         "sigma_arcsec": opts["sigma_arcsec"],
     }
     if opts["random_walk"]:
-        kwargs["random_walk"] = opts["random_walk"]
-        kwargs["knot_s"] = opts["knot_s"]  # thins the EKF's series to one entry per knot
+        kwargs["random_walk"] = opts["random_walk"]  # the track comes back per sighting
     ok, missing = _accepted_kwargs(fn, kwargs)
     if "random_walk" in missing:
         raise _not_supported("ekf", ["random_walk"])
-    return fn(session, model, **ok)
+    est = fn(session, model, **ok)
+    if opts["random_walk"]:
+        keep_per_sighting_track(est, session, opts["knot_s"] or DEFAULT_KNOT_S)
+    return est
+
+
+def keep_per_sighting_track(est: Estimate, session: Session, knot_s: float) -> None:
+    """A filter's per-sighting track: keep it exactly for the residuals
+    (``est.info["x_per_sighting_rad"]``, (N, k), what the filter held at each sighting) and thin
+    the reported ``series`` to the last sighting of each ``knot_s`` interval."""
+    x = np.tile(np.asarray(est.x, dtype=float), (session.n, 1))
+    cell = np.floor((session.t_s - session.t_s.min()) / knot_s)
+    last = np.flatnonzero(np.r_[cell[1:] != cell[:-1], True])
+    for name, pts in list(est.series.items()):
+        if name not in est.model.params or len(pts) != session.n:
+            continue  # already thinned (or not per sighting): keep as given
+        x[:, est.model.index(name)] = np.array([q["value"] for q in pts], dtype=float) * ARCSEC
+        est.series[name] = [pts[i] for i in last]
+    est.info["x_per_sighting_rad"] = x
 
 
 RUNNERS: dict[str, Callable[[Session, Model, dict[str, Any]], Estimate]] = {

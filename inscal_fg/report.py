@@ -224,7 +224,11 @@ def truth_value(
 def per_sighting_x(estimate: Estimate, t_s: np.ndarray) -> np.ndarray:
     """The parameter vector (rad) of the estimate at each sighting: ``x`` (k,) for constant
     parameters, (N, k) when some parameters have a time series (linearly interpolated between
-    the series entries, held constant beyond them)."""
+    the series entries, held constant beyond them). A filter that recorded what it held at each
+    sighting (``info["x_per_sighting_rad"]``, (N, k)) gives exactly that."""
+    exact = (estimate.info or {}).get("x_per_sighting_rad")
+    if exact is not None and np.shape(exact) == (len(t_s), estimate.model.k):
+        return np.asarray(exact, dtype=float)
     names = [n for n in estimate.model.params if estimate.series and n in estimate.series]
     if not names:
         return np.asarray(estimate.x, dtype=float)
@@ -346,7 +350,10 @@ def method_numbers(comp: Comparison, run: MethodRun) -> dict[str, Any]:
     out["rms_arcsec"] = rms_arcsec(r_after, mask)
     out["rms_all_arcsec"] = rms_arcsec(r_after)
     out["rms_before_arcsec"] = rms_arcsec(r_before, mask)
-    out["sky_rms_arcsec"] = est.sky_rms_arcsec
+    kept_r = r_after[mask]
+    out["sky_rms_arcsec"] = (
+        float(np.sqrt(np.sum(kept_r**2) / kept_r.shape[0]) / ARCSEC) if kept_r.size else None
+    )
     out["s0"] = est.s0
     out["iterations"] = int(est.iterations)
     out["rejected_rows"] = [int(v) for v in est.rejected_rows]
@@ -389,17 +396,22 @@ def truth_errors(comp: Comparison) -> dict[str, dict[str, float]]:
     return out
 
 
-def track_rms_errors(comp: Comparison) -> dict[str, dict[str, float]]:
-    """``{method: {NAME: RMS of (estimate - true track)}}`` (arcsec) over the true track's
-    points inside the session, for every parameter with a true track that is declared a
-    random walk; a method without a series for it is held at its constant value."""
+def track_rms_errors(comp: Comparison) -> dict[str, dict[str, dict[str, float | None]]]:
+    """``{method: {NAME: {"all", "second_half"}}}``: RMS over the sightings (all of them, and
+    those of the second half of the session's time span, after a filter's start-up) of
+    (estimate - truth), arcsec, for every random-walk parameter with a true track: the
+    method's value at each sighting
+    (:func:`per_sighting_x`: a smoother's knots interpolated, a filter's value at that
+    sighting, start-up included; a method without a track is held at its constant) against the
+    true track there."""
     out: dict[str, dict[str, float]] = {}
     if comp.truth is None or not comp.session.n:
         return out
-    t0, t1 = float(np.min(comp.session.t_s)), float(np.max(comp.session.t_s))
+    t = comp.session.t_s
     for name, run in comp.ok_runs().items():
         est = run.estimate
         assert est is not None
+        x = np.broadcast_to(per_sighting_x(est, t), (t.size, est.model.k))
         errs = {}
         for j, p in enumerate(est.model.params):
             track = (comp.truth.get("series") or {}).get(p)
@@ -409,19 +421,13 @@ def track_rms_errors(comp: Comparison) -> dict[str, dict[str, float]]:
                 or truth_value(comp.truth, est.model, p) is None
             ):
                 continue
-            tt = np.asarray(track["t_s"], dtype=float)
-            vt = np.asarray(track["value"], dtype=float)
-            inside = (tt >= t0) & (tt <= t1)
-            if not inside.any():
-                continue
-            pts = (est.series or {}).get(p)
-            if pts:
-                te = np.array([q["t_s"] for q in pts], dtype=float)
-                ve = np.array([q["value"] for q in pts], dtype=float)
-                v = np.interp(tt[inside], te, ve)
-            else:
-                v = np.full(int(inside.sum()), float(est.x[j] / ARCSEC))
-            errs[p] = float(np.sqrt(np.mean((v - vt[inside]) ** 2)))
+            true = np.interp(t, np.asarray(track["t_s"], float), np.asarray(track["value"], float))
+            e2 = (x[:, j] / ARCSEC - true) ** 2
+            late = t >= 0.5 * (t.min() + t.max())
+            errs[p] = {
+                "all": float(np.sqrt(np.mean(e2))),
+                "second_half": float(np.sqrt(np.mean(e2[late]))) if late.any() else None,
+            }
         if errs:
             out[name] = errs
     return out
@@ -631,12 +637,18 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
         track = truth.get("track_rms_error", {}) if truth else {}
         for p in obj["model"]["random_walk"]:
             errs = [
-                f"{METHOD_LABELS.get(m, m)} {track[m][p]:.2f}"
+                f"{METHOD_LABELS.get(m, m)} {track[m][p]['all']:.2f} / "
+                + _fmt(track[m][p]["second_half"], 0)
                 for m in methods
                 if p in track.get(m, {})
             ]
             if errs:
-                lines.append(f"  {p}: RMS error of the track against the truth: " + ", ".join(errs))
+                lines += _wrap(
+                    f"{p}: RMS error of the track against the truth (all sightings / second "
+                    "half): " + ", ".join(errs),
+                    "  ",
+                    "    ",
+                )
 
     ident = obj["identifiability"]
     combos = ident.get("determined_combinations") or ident.get("combinations") or []

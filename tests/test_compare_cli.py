@@ -109,7 +109,7 @@ TRUTH_SHAPE = {
     "params": {"*": NUM},
     "reference": {"*": NUM},
     "errors": {"*": {"*": NUM}},
-    "track_rms_error": {"*": {"*": NUM}},
+    "track_rms_error": {"*": {"*": {"all": NUM, "second_half": NUM_OR_NULL}}},
 }
 
 
@@ -401,8 +401,33 @@ def test_random_walk_option(small, tmp_path):
     truth = obj["truth"]
     if "dheading" in json.loads(small.with_name("s.truth.json").read_text()).get("series", {}):
         assert set(truth["track_rms_error"]) == {"factor_graph", "ekf"}
+    assert check_shape(obj, SHAPE) == [] and check_shape(truth, TRUTH_SHAPE) == []
     r = run(str(small), "--methods", "factor_graph", *rw)
     assert "prior" in assert_one_line_error(r, 3)
+
+
+def test_drift_residuals_rebuilt_from_the_knots(small):
+    """The residuals after a random-walk fit are rebuilt here from the reported knots (linear
+    interpolation, report.per_sighting_x); they must give the smoother's own RMS."""
+    from inscal_fg import compare, report
+    from inscal_fg.frames import Model
+
+    s = read_session(small)
+    opts = {
+        "priors": {"tilt_stbd": (-15.0, 1.0)},
+        "robust": "huber",
+        "sigma_arcsec": None,
+        "random_walk": {"dpitch": 0.05, "dheading": 0.05},
+        "knot_s": 30.0,
+        "history": False,
+    }
+    runs = compare.run_methods(s, Model(), ["factor_graph"], opts, compare.Progress(False))
+    est = runs["factor_graph"].estimate
+    comp = report.Comparison(session=s, model=Model(), runs=runs, random_walk=opts["random_walk"])
+    obj = report.build_json(comp)
+    assert obj["estimators"]["factor_graph"]["rms_arcsec"] == pytest.approx(
+        est.rms_arcsec, rel=1e-9
+    )
 
 
 def test_single_figure_and_cli_entry_point(small, tmp_path, capsys):
