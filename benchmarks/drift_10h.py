@@ -4,7 +4,9 @@ Simulates the session (euler INS model, droll dpitch dheading random walks of 0.
 sqrt(s), theodolite errors, 3 arcsec noise, 120 passes of 5 minutes on four fixed directions
 while the ship steps through four headings), then times the batch smoother (all 601 knots x 3
 walks + 5 constants jointly, with the sigma of every knot from gtsam.Marginals) and the
-incremental mode (IncrementalFixedLagSmoother, 10-minute window), and records the peak memory.
+incremental mode (IncrementalFixedLagSmoother, 10-minute window), and records the peak memory;
+then the batch smoother again with 20-s knots (1801 knots), which the sigmas need at this data
+rate (docs/drift.md, *Choosing knot_s*).
 
 Memory: the peak resident set of the process (Linux ``VmHWM``, which sees GTSAM's C++
 allocations, unlike tracemalloc), reset with ``/proc/self/clear_refs`` after the session was
@@ -14,7 +16,7 @@ gives that peak and the peak minus the resident set before the solve (the solver
 Where the reset is refused, ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` (the process's peak,
 simulation included) is given instead.
 
-Run:  .venv/bin/python benchmarks/drift_10h.py            (about 1-2 minutes on 2 cores)
+Run:  .venv/bin/python benchmarks/drift_10h.py            (about 2-3 minutes on 2 cores)
       .venv/bin/python benchmarks/drift_10h.py --hours 1  (a quick look)
 Writes benchmarks/results/drift_10h.{csv,md}.
 """
@@ -34,13 +36,15 @@ import numpy as np
 import pandas as pd
 
 from inscal_fg import drift, simulate
-from inscal_fg.frames import ARCSEC, Model
+from inscal_fg.frames import Model
 from inscal_fg.session import session_from_frame
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RW = {"droll": 0.1, "dpitch": 0.1, "dheading": 0.1}
 MODEL = Model("euler", ("droll", "dpitch", "dheading", "tilt_bow", "c", "b", "g", "h"))
 KNOT_S = 60.0
+FINE_KNOT_S = 20.0
+"""A finer layout for comparison: three times the knots, honest sigmas at 10 Hz (docs/drift.md)."""
 LAG_S = 600.0
 
 
@@ -93,7 +97,7 @@ def _reset_peak() -> bool:
         return False
 
 
-def _child(mode: str, hours: float, seed: int, out) -> None:
+def _child(mode: str, knot_s: float, hours: float, seed: int, out) -> None:
     session, truth = _session(hours, seed)
     gc.collect()
     try:  # hand the simulator's freed memory back to the OS, so the solve's RSS is its own
@@ -104,27 +108,30 @@ def _child(mode: str, hours: float, seed: int, out) -> None:
     base = _status_mb("VmRSS")
     t0 = time.perf_counter()
     if mode == "batch":
-        est = drift.solve_drift(session, MODEL, RW, KNOT_S, sigma_arcsec=3.0, robust="none")
+        est = drift.solve_drift(session, MODEL, RW, knot_s, sigma_arcsec=3.0, robust="none")
     else:
         est = drift.solve_drift(
-            session, MODEL, RW, KNOT_S, sigma_arcsec=3.0, robust="none", incremental=True,
+            session, MODEL, RW, knot_s, sigma_arcsec=3.0, robust="none", incremental=True,
             lag_s=LAG_S,
         )  # fmt: skip
     wall = time.perf_counter() - t0
     peak = (
         _status_mb("VmHWM") if reset else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     )
-    errs = []
+    errs, z, sig = [], [], []
     for name in RW:
         pts = est.series[name]
         tk = np.array([p["t_s"] for p in pts])
         v = np.array([p["value"] for p in pts])
+        s = np.array([p["sigma"] for p in pts])
         tv = simulate.truth_values(truth, tk, [name])[name]
         errs.append(float(np.sqrt(np.mean((v - tv) ** 2))))
-    sig = [p["sigma"] for p in est.series["dpitch"]]
+        z.append(float(np.sqrt(np.mean(((v - tv) / s) ** 2))))
+        sig.append(float(np.median(s)))
     out.put(
         {
             "mode": mode,
+            "knot_s": knot_s,
             "hours": hours,
             "sightings": session.n,
             "knots": est.info["n_knots"],
@@ -133,12 +140,9 @@ def _child(mode: str, hours: float, seed: int, out) -> None:
             "peak_rss_mb": round(peak, 1),
             "solver_rss_mb": round(peak - base, 1),
             "track_rms_err_arcsec": round(float(np.mean(errs)), 3),
-            "median_knot_sigma_arcsec": round(float(np.median(sig)), 3),
-            "x_err_arcsec_dpitch": round(
-                float(est.x[MODEL.index("dpitch")] / ARCSEC)
-                - float(simulate.truth_values(truth, [session.t_s[-1]], ["dpitch"])["dpitch"][0]),
-                3,
-            ),
+            "median_knot_sigma_arcsec": round(float(np.mean(sig)), 3),
+            "knot_error_over_sigma_rms": round(float(np.mean(z)), 3),
+            "warnings": len(est.info.get("warnings", [])),
         }
     )
 
@@ -161,9 +165,9 @@ def main() -> None:
     args = ap.parse_args()
     ctx = mp.get_context("spawn")
     rows = []
-    for mode in ("batch", "incremental"):
+    for mode, knot_s in (("batch", KNOT_S), ("incremental", KNOT_S), ("batch", FINE_KNOT_S)):
         q = ctx.Queue()
-        p = ctx.Process(target=_child, args=(mode, args.hours, args.seed, q))
+        p = ctx.Process(target=_child, args=(mode, knot_s, args.hours, args.seed, q))
         p.start()
         rows.append(q.get())
         p.join()
@@ -173,7 +177,8 @@ def main() -> None:
     df.to_csv(RESULTS / "drift_10h.csv", index=False)
     cpu = platform.processor() or platform.machine()
     md = [
-        f"# Drift smoothing at scale: {args.hours:g} h at 10 Hz, {KNOT_S:g}-s knots",
+        f"# Drift smoothing at scale: {args.hours:g} h at 10 Hz, {KNOT_S:g}-s knots "
+        f"(and {FINE_KNOT_S:g}-s)",
         "",
         f"Command: `.venv/bin/python benchmarks/drift_10h.py --hours {args.hours:g} "
         f"--seed {args.seed}` ({cpu}, {mp.cpu_count()} cores, one process per solve).",
@@ -182,7 +187,9 @@ def main() -> None:
         f"IncrementalFixedLagSmoother, {LAG_S:g}-s window, one update per chunk of <= 1000.",
         "`peak_rss_mb` = peak resident memory during the solve; `solver_rss_mb` = that minus the",
         "resident memory before it; `track_rms_err_arcsec` = RMS knot error against the",
-        "simulated truth (mean of the three walks).",
+        "simulated truth, `median_knot_sigma_arcsec` the stated sigma, and",
+        "`knot_error_over_sigma_rms` the RMS of error / sigma (1 for honest sigmas), each the mean",
+        "of the three walks; `warnings` = the solve's coarse-knot warnings (docs/drift.md).",
         "",
         markdown(df),
         "",
