@@ -114,12 +114,15 @@ def plan(
     priors: dict[str, tuple[float, float]] | None = None,
     undetermined_sigma_arcsec: float = 60.0,
     seed: int = 0,
+    duration_s: float | None = None,
     **overrides: Any,
 ) -> PlanResult:
     """Predict the achievable sigmas of a planned session.
 
     ``scenario``: a preset name of :mod:`inscal_fg.simulate` or a ``Scenario``; ``overrides``:
-    Scenario settings (``n``, ``heading_deg``, ``sigma_arcsec``, ...). ``model``: what will be
+    Scenario settings (``n``, ``heading_deg``, ``sigma_arcsec``, ...); ``duration_s`` instead of
+    ``n``: as many sightings as the pass timeline (``pass_duration_s`` at ``rate_hz``, then
+    ``slew_s``) fits into that time. ``model``: what will be
     estimated (default: the scenario's INS model with its default parameters). The truth values
     of the scenario are the linearization point; the planned noise is its ``sigma_arcsec``.
     ``seed`` only picks the catalogue stars of a star scenario.
@@ -140,6 +143,14 @@ def plan(
         sc = sim.preset(scenario, **overrides)
     else:
         sc = dataclasses.replace(scenario, **overrides).validated()
+    if duration_s is not None:
+        if not duration_s > 0:
+            raise InputError(f"duration_s = {duration_s}: give a positive planned duration")
+        per_pass = max(1, int(round(sc.pass_duration_s * sc.rate_hz)))
+        cycle = sc.pass_duration_s + sc.slew_s
+        full, rest = divmod(float(duration_s), cycle)
+        n = int(full) * per_pass + min(per_pass, int(rest * sc.rate_hz) + 1)
+        sc = dataclasses.replace(sc, n=n).validated()
     noise = sc.sigma_arcsec
     if not noise > 0:
         raise InputError("sigma_arcsec of the planned session must be > 0; give the noise")
@@ -370,6 +381,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--file", help="plan file (.toml or .json) of scenario settings")
     p.add_argument("--scenario", help="simulator preset to start from (default cruise)")
     p.add_argument("--n", type=int, help="number of sightings")
+    p.add_argument("--duration-s", type=float, help="planned duration (s), instead of --n")
     p.add_argument("--rate-hz", type=float, help="sightings per second during a pass")
     p.add_argument("--pass-s", type=float, help="duration of one star pass (s)")
     p.add_argument("--slew-s", type=float, help="time between passes (s)")
@@ -393,7 +405,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         scenario, settings, model, priors, undet = _build(args)
         res = plan(
             scenario, model=model, priors=priors, undetermined_sigma_arcsec=undet,
-            seed=args.seed, **settings,
+            seed=args.seed, duration_s=args.duration_s, **settings,
         )  # fmt: skip
         print(format_plan(res))
         if args.json:

@@ -71,6 +71,17 @@ def test_sigma_scales_with_noise_and_number_of_sightings():
             assert noisy.sigma_arcsec[name] == pytest.approx(2.0 * s, rel=1e-6)
 
 
+def test_duration_sets_the_number_of_sightings():
+    # 10 s passes at 10 Hz every 110 s: 1000 s hold 9 full passes and 10 s of the tenth
+    res = planmod.plan("cruise", duration_s=1000.0, **{**CRUISE, "n": 1})
+    assert res.summary["n_sightings"] == 1000
+    assert res.summary["duration_s"] == pytest.approx(999.9)
+    longer = planmod.plan("cruise", duration_s=4000.0, **{**CRUISE, "n": 1})
+    for name, s in res.sigma_arcsec.items():
+        if s is not None:
+            assert longer.sigma_arcsec[name] < s
+
+
 def test_prior_resolves_roll_offset_and_tilt():
     res = planmod.plan("cruise", priors={"tilt_stbd": (0.0, 2.0)}, **CRUISE)
     assert res.identifiability["undetermined"] == []
