@@ -554,6 +554,9 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.compare
     except (InputError, EstimationError) as err:
         print(f"error: {err}", file=sys.stderr)
         return err.exit_code
+    except BrokenPipeError:  # the table piped into `head`: not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except OSError as err:  # an output that cannot be written (permissions, disk full, ...)
         print(
             f"error: {err.filename or ''}: {err.strerror or err}; check the path", file=sys.stderr
