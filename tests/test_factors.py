@@ -279,6 +279,17 @@ def test_agrees_with_scipy_least_squares_session_sigmas_and_priors():
     assert est.s0 == pytest.approx(1.0, abs=0.1)  # the stated sigmas are right
 
 
+def test_large_errors_converge_to_the_same_minimum_as_scipy():
+    """Half a degree of heading offset and arcminutes of tilt and azimuth zero: the exact
+    model needs no small-angle assumption."""
+    big = {**TRUTH, "dheading": 1800.0, "tilt_bow": 700.0, "g": -900.0, "dpitch": 400.0}
+    s = small_session(20, n=400, truth=big)
+    est = factors.solve(s, FULL_RANK)
+    x_sp, _, _ = scipy_fit(s, FULL_RANK, np.full((s.n, 2), 1.0 * ARCSEC))
+    np.testing.assert_allclose(est.x / ARCSEC, x_sp / ARCSEC, rtol=0, atol=1e-6)
+    assert est.rejected_rows == []
+
+
 def test_chunked_equals_one_factor_per_sighting():
     s = small_session(6, n=300)
     ref = factors.solve(s, FULL_RANK, robust="none", per_sighting=True)
