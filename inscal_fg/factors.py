@@ -15,7 +15,9 @@ Graph layout
   not care which.
 * **Sighting factors**: :func:`make_chunk_factor` builds one ``gtsam.CustomFactor`` for a block
   of consecutive sightings (the fast form, about 1000 sightings each, vectorized numpy); with a
-  block of one sighting it is the one-factor-per-sighting reference form. The error vector is the
+  block of one sighting it is the one-factor-per-sighting reference form (whose model rows a
+  :class:`BlockCache` evaluates per block, vectorized, so it pays only GTSAM's per-factor
+  cost). The error vector is the
   whitened sky residual ``(daz cos(el_obs), del) / sigma`` of each sighting, stacked
   ``[az_0, el_0, az_1, el_1, ...]``.
 * **Robust kernels per sighting** inside the chunk (GTSAM's ``noiseModel.Robust`` on a chunk would
