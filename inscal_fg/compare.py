@@ -462,7 +462,9 @@ def _kalman_function(*names: str) -> Callable[..., Estimate]:
 def run_kalman_paper(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     """The paper's pipeline (INS offsets only; theodolite taken as calibrated, i.e. zero)."""
     fn = _kalman_function("paper_pipeline", "solve_paper", "run_paper")
-    ok, _ = _accepted_kwargs(fn, {"ins_model": model.ins_model})
+    heading = INS_PARAMS[model.ins_model][2]  # dheading | eps_d: the paper's second calibration
+    kwargs = {"ins_model": model.ins_model, "estimate_heading": heading in model.params}
+    ok, _ = _accepted_kwargs(fn, kwargs)
     return fn(session, **ok)
 
 
@@ -565,8 +567,9 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.compare
 
 
 def _main(args: argparse.Namespace, argv: list[str]) -> int:
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = [m for m in methods if m not in METHOD_ORDER]
+    requested = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in requested if m not in METHOD_ORDER]
+    methods = [m for m in METHOD_ORDER if m in requested]  # the table's order is fixed
     if unknown or not methods:
         raise InputError(
             located(

@@ -583,9 +583,7 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
     lines.append(" ".join(head))
     lines.append("-" * len(" ".join(head)))
 
-    params = list(obj["model"]["params"])
-    for m in methods:
-        params += [p for p in ests[m]["params"] if p not in params]
+    params = list(obj["model"]["params"])  # a method's other parameters are in the JSON only
     errors = truth["errors"] if truth else {}
     undetermined: list[str] = []
     for p in params + ["I", "A_c_deg"]:
