@@ -407,3 +407,30 @@ def test_coarse_knots_are_flagged(drifting):
     assert coarse.info["interpolation_rms_arcsec"]["droll"] == pytest.approx(0.1 * np.sqrt(150))
     fine = drift.solve_drift(session, MODEL, RW, 20.0, robust="none", sigma_arcsec=3.0)
     assert fine.info["warnings"] == []
+
+
+def test_priors_combine_with_the_data_and_results_are_json_ready(drifting):
+    """A prior on a random walk acts on its first knot (a filter's initial state); on a
+    constant as usual. Either way the marginal posterior is the Gaussian combination of the
+    data's marginal with the prior (exact for a prior on one quantity). Info is plain JSON."""
+    import json
+
+    session, _ = drifting
+    kw = dict(robust="none", sigma_arcsec=3.0)
+    free = drift.solve_drift(session, MODEL, RW, 60.0, **kw)
+    cases = {
+        "h": (lambda e: e.params_arcsec()["h"], -11.0, 0.1),
+        "droll": (lambda e: e.series["droll"][0], 45.0, 0.3),
+    }
+    for name, (read, value, sigma) in cases.items():
+        est = drift.solve_drift(session, MODEL, RW, 60.0, priors={name: (value, sigma)}, **kw)
+        d = read(free)
+        w_d, w_p = 1.0 / d["sigma"] ** 2, 1.0 / sigma**2
+        got = read(est)
+        assert got["value"] == pytest.approx(
+            (w_d * d["value"] + w_p * value) / (w_d + w_p), abs=2e-3
+        )
+        assert got["sigma"] == pytest.approx((w_d + w_p) ** -0.5, rel=1e-5)
+    json.dumps({"info": est.info, "series": est.series, "ident": est.identifiability})
+    with pytest.raises(InputError, match="tilt_stbd"):
+        drift.solve_drift(session, MODEL, RW, 60.0, priors={"tilt_stbd": (0.0, 1.0)})
