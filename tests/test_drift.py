@@ -428,7 +428,7 @@ def test_priors_combine_with_the_data_and_results_are_json_ready(drifting):
         w_d, w_p = 1.0 / d["sigma"] ** 2, 1.0 / sigma**2
         got = read(est)
         assert got["value"] == pytest.approx(
-            (w_d * d["value"] + w_p * value) / (w_d + w_p), abs=2e-3
+            (w_d * d["value"] + w_p * value) / (w_d + w_p), abs=1e-4
         )
         assert got["sigma"] == pytest.approx((w_d + w_p) ** -0.5, rel=1e-5)
     json.dumps({"info": est.info, "series": est.series, "ident": est.identifiability})
