@@ -138,9 +138,10 @@ def load_calibration(
 ) -> tuple[Model, np.ndarray, np.ndarray | None, dict[str, float], dict[str, Any]]:
     """Read ``CAL.json``: ``(model, x_rad (k,), cov_rad2 (k, k) or None, fixed_rad, raw dict)``.
 
-    Non-finite (null) covariance entries, and the rows and columns of undetermined
-    parameters, are set to zero: the propagated sigma then covers the determined part only
-    (a warning says so)."""
+    Non-finite (null) covariance entries are set to zero. For undetermined parameters the
+    factor graph's covariance is the gauge-fixed one (nearly zero along the unobservable
+    direction, the determined combination's uncertainty carried by the other parameters), so
+    the propagated sigma is that of the determined combinations."""
     where = str(path)
     try:
         with open(path, encoding="utf-8") as f:
@@ -193,9 +194,6 @@ def load_calibration(
             if cov.shape != (model.k, model.k):
                 raise ValueError(f"covariance is {cov.shape}, expected ({model.k}, {model.k})")
             cov = cov * ARCSEC**2
-            det = np.array([cal["params"][n].get("determined", True) is not False for n in order])
-            cov[~det, :] = 0.0
-            cov[:, ~det] = 0.0
             cov[~np.isfinite(cov)] = 0.0
     except (KeyError, TypeError, ValueError) as err:
         raise InputError(
@@ -320,8 +318,8 @@ def apply_calibration(
     if und:
         warnings.append(
             f"{cal_path}: {', '.join(und)} were undetermined in the calibration session; the "
-            "correction holds for the combinations that session determined, and the sigma "
-            "leaves those directions out"
+            "correction and its sigma hold for the combinations that session determined "
+            "(exactly for droll/tilt_stbd; for others, on geometry like that session's)"
         )
     if cov is None:
         warnings.append(f"{cal_path}: no covariance; sigma columns left empty")

@@ -186,16 +186,18 @@ def test_calibration_file_round_trip(tmp_path):
     assert fixed == {}
 
 
-def test_undetermined_parameter_warns_and_is_left_out_of_sigma(tmp_path):
+def test_undetermined_parameter_warns_and_keeps_the_gauge_covariance(tmp_path):
     df, _, _, x, model = _track(seed=4, n=20)
     cal = _calibration(model, x)
+    full = np.array(cal["covariance_arcsec2"])
     cal["params"]["droll"]["determined"] = False
     cal["params"]["droll"]["sigma"] = None
-    cal["covariance_arcsec2"][0][0] = None
+    cal["covariance_arcsec2"][0][0] = None  # a non-finite entry becomes 0, the rest is kept
     path = tmp_path / "cal.json"
     save_calibration(path, cal)
     _, _, cov, _, _ = load_calibration(path)
-    assert np.all(cov[0, :] == 0) and np.all(cov[:, 0] == 0)
+    assert cov[0, 0] == 0
+    np.testing.assert_allclose(cov[1:, :] / ARCSEC**2, full[1:, :], rtol=1e-12)
     track = tmp_path / "t.csv"
     df.to_csv(track, index=False)
     out, warnings = apply_calibration(path, track)
