@@ -432,11 +432,13 @@ def test_drift_residuals_rebuilt_from_the_knots(small):
 
 def test_single_figure_and_cli_entry_point(small, tmp_path, capsys):
     png = tmp_path / "res.png"
+    out = tmp_path / "o.json"
     r = run("compare", str(small), "--methods", "factor_graph", "--plot", str(png),
-            module="inscal_fg")  # fmt: skip
+            "--robust", "cauchy", "--json", str(out), module="inscal_fg")  # fmt: skip
     assert r.returncode == 0, r.stderr
-    assert "factor graph" in r.stdout
-    assert png.read_bytes()[:4] == b"\x89PNG" and list(tmp_path.iterdir()) == [png]
+    assert "factor graph" in r.stdout and "robust cauchy" in r.stdout
+    assert json.loads(out.read_text())["model"]["robust"] == "cauchy"
+    assert png.read_bytes()[:4] == b"\x89PNG" and sorted(tmp_path.iterdir()) == [out, png]
     from inscal_fg.cli import main as cli_main
 
     assert cli_main(["--help"]) == 0
@@ -491,10 +493,10 @@ def test_progress_line_on_a_terminal(monkeypatch):
 
 
 def test_tpoint_file_reproduces_the_published_fit(tmp_path):
-    """MMT pointing run (TPOINT INDAT, south-based azimuths) read by auto-detection: the
-    factor graph's eight theodolite terms reproduce the published TPOINT fit."""
+    """MMT pointing run (TPOINT INDAT, south-based azimuths): the factor graph's eight
+    theodolite terms reproduce the published TPOINT fit; auto-detection finds the format."""
     out = tmp_path / "k.json"
-    r = run(str(K_AND_E), "--azimuth-zero", "south", "--json", str(out))
+    r = run(str(K_AND_E), "--format", "tpoint", "--azimuth-zero", "south", "--json", str(out))
     assert r.returncode == 0, r.stderr
     obj = json.loads(out.read_text())
     assert check_shape(obj, SHAPE) == []  # also with a method that does not apply
@@ -510,6 +512,14 @@ def test_tpoint_file_reproduces_the_published_fit(tmp_path):
     assert obj["estimators"]["factor_graph"]["sky_rms_arcsec"] == pytest.approx(0.93, abs=0.01)
     # forcing the CSV reader on an INDAT file is a clean input error
     assert_one_line_error(run(str(K_AND_E), "--format", "csv", "--methods", "factor_graph"))
+    # auto-detection (no --format), in this process to save an interpreter start
+    from inscal_fg.compare import main
+
+    auto = tmp_path / "auto.json"
+    args = [str(K_AND_E), "--azimuth-zero", "south", "--quiet", "--methods", "factor_graph"]
+    assert main([*args, "--json", str(auto)]) == 0
+    auto_fg = json.loads(auto.read_text())["estimators"]["factor_graph"]["params"]
+    assert auto_fg["g"]["value"] == pytest.approx(fg["g"]["value"], abs=1e-9)
 
 
 # --------------------------------------------------------------------------------------------
