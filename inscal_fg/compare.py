@@ -410,7 +410,8 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
         est = factors.solve(session, model, **ok)
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         est.info["history_note"] = (
-            f"factors' history failed ({first}); prefixes solved one by one by compare"
+            "the convergence figure's prefixes were solved one by one (the solver's own "
+            f"history failed: {first})"
         )
         est.history = prefix_history(session, model, est, opts["priors"] or None)
         return est
