@@ -512,8 +512,9 @@ RUNNERS: dict[str, Callable[[Session, Model, dict[str, Any]], Estimate]] = {
 def run_methods(
     session: Session, model: Model, methods: list[str], opts: dict[str, Any], progress: Progress
 ) -> dict[str, MethodRun]:
-    """Run each method; a filter's estimation error is reported in its entry, not raised (the
-    factor graph's is raised: exit 3). Bad options (InputError) are raised for every method."""
+    """Run each method; a filter's estimation error (or crash) is reported in its entry, not
+    raised (the factor graph's is raised: exit 3). Bad options (InputError) are raised for
+    every method."""
     runs: dict[str, MethodRun] = {}
     for name in methods:
         if name == "kalman_paper" and not any(
@@ -536,9 +537,22 @@ def run_methods(
                 name, status="failed", error=str(err), time_s=time.perf_counter() - t0
             )
             continue
+        except InputError:
+            raise
         except ImportError as err:
             runs[name] = MethodRun(
                 name, status="not_applicable", error=f"not available in this installation ({err})"
+            )
+            continue
+        except Exception as err:  # a reference filter's crash must not hide the factor graph
+            if name == "factor_graph":
+                raise
+            first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            runs[name] = MethodRun(
+                name,
+                status="failed",
+                error=f"internal error ({type(err).__name__}: {first}); please report it",
+                time_s=time.perf_counter() - t0,
             )
             continue
         runs[name] = MethodRun(name, estimate=est, time_s=time.perf_counter() - t0)

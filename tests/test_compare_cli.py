@@ -609,3 +609,19 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path):
         atomic_write(target, half)
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+
+
+def test_a_crashing_reference_filter_is_reported_not_fatal(small, tmp_path, monkeypatch, capsys):
+    from inscal_fg import compare
+
+    def broken(session, model, opts):
+        raise ValueError("matrix went wrong")
+
+    monkeypatch.setitem(compare.RUNNERS, "ekf", broken)
+    out = tmp_path / "o.json"
+    args = [str(small), "--methods", "factor_graph,ekf", "--json", str(out)]
+    assert compare.main(args) == 0
+    table = capsys.readouterr().out
+    ekf = json.loads(out.read_text())["estimators"]["ekf"]
+    assert ekf["status"] == "failed" and "ValueError: matrix went wrong" in ekf["error"]
+    assert "EKF: failed: internal error (ValueError" in table
