@@ -197,18 +197,6 @@ def vector_to_azel(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return wrap_2pi(np.arctan2(u[..., 1], u[..., 0])), np.arctan2(-u[..., 2], rho)
 
 
-def _azel_gradients(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """d(az)/du and d(el)/du (..., 3) of the az/el of vectors u."""
-    x, y, z = u[..., 0], u[..., 1], u[..., 2]
-    rho2 = x * x + y * y
-    rho = np.sqrt(rho2)
-    r2 = rho2 + z * z
-    zero = np.zeros_like(x)
-    daz = np.stack([-y / rho2, x / rho2, zero], -1)
-    del_ = np.stack([z * x / (rho * r2), z * y / (rho * r2), -rho / r2], -1)
-    return daz, del_
-
-
 def tilt_rotvec(tilt_bow: np.ndarray | float, tilt_stbd: np.ndarray | float) -> np.ndarray:
     """Rotation vector of ``R_BT``: ``(tilt_stbd, -tilt_bow, 0)`` (rad)."""
     tb = np.asarray(tilt_bow, dtype=float)
@@ -262,20 +250,68 @@ class Model:
         return self.params.index(name)
 
 
-def _full_values(
+def _values(
     model: Model, x: np.ndarray, fixed: dict[str, float] | None, n: int
-) -> dict[str, np.ndarray]:
-    """Every parameter of the model's INS group and the theodolite as (n,) arrays (rad)."""
+) -> dict[str, np.ndarray | float]:
+    """Every parameter of the model's INS group and the theodolite (rad): floats where the value
+    is the same for all sightings (the usual constant-bias case, which keeps the rotations 3x3),
+    (n,) arrays where ``x`` is (N, k) or a fixed value is per sighting."""
     x = np.asarray(x, dtype=float)
     if x.shape[-1] != model.k:
         raise ValueError(f"parameter vector has {x.shape[-1]} entries, model has {model.k}")
-    vals = {name: np.zeros(n) for name in INS_PARAMS[model.ins_model] + THEODOLITE_PARAMS}
+    if x.ndim == 2 and x.shape[0] != n:
+        raise ValueError(f"per-sighting parameters have {x.shape[0]} rows, expected {n}")
+    vals: dict[str, np.ndarray | float] = dict.fromkeys(
+        INS_PARAMS[model.ins_model] + THEODOLITE_PARAMS, 0.0
+    )
     for name, v in (fixed or {}).items():
         if name in vals:
-            vals[name] = np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy()
+            a = np.asarray(v, dtype=float)
+            vals[name] = float(a) if a.ndim == 0 else np.broadcast_to(a, (n,))
     for j, name in enumerate(model.params):
-        vals[name] = np.broadcast_to(x[..., j], (n,)).astype(float)
+        vals[name] = float(x[j]) if x.ndim == 1 else x[:, j]
     return vals
+
+
+def _full_values(
+    model: Model, x: np.ndarray, fixed: dict[str, float] | None, n: int
+) -> dict[str, np.ndarray]:
+    """Like :func:`_values` but every entry an (n,) array."""
+    return {k: np.broadcast_to(v, (n,)) for k, v in _values(model, x, fixed, n).items()}
+
+
+# Vectors of many sightings are handled as 3-tuples of (N,) arrays: component arithmetic is
+# several times faster than (N, 3, 3) stacks, and a matrix that is the same for all sightings
+# stays a single 3x3 (its entries broadcast as scalars).
+def _mat_vec(M: np.ndarray, v: tuple) -> tuple:
+    """M v for M (3, 3) or (N, 3, 3) and v a 3-tuple of arrays."""
+    return tuple(M[..., i, 0] * v[0] + M[..., i, 1] * v[1] + M[..., i, 2] * v[2] for i in range(3))
+
+
+def _cross(a: tuple, b: tuple) -> tuple:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+class _ZYX:
+    """``R = Rz(psi) Ry(theta) Rx(phi)`` of N sightings, applied by components."""
+
+    def __init__(self, phi: np.ndarray, theta: np.ndarray, psi: np.ndarray) -> None:
+        self.cf, self.sf = np.cos(phi), np.sin(phi)
+        self.ct, self.st = np.cos(theta), np.sin(theta)
+        self.cp, self.sp = np.cos(psi), np.sin(psi)
+
+    def rz_t(self, v: tuple) -> tuple:
+        return (self.cp * v[0] + self.sp * v[1], self.cp * v[1] - self.sp * v[0], v[2])
+
+    def ry_t(self, v: tuple) -> tuple:
+        return (self.ct * v[0] - self.st * v[2], v[1], self.st * v[0] + self.ct * v[2])
+
+    def rx_t(self, v: tuple) -> tuple:
+        return (v[0], self.cf * v[1] + self.sf * v[2], self.cf * v[2] - self.sf * v[1])
+
+    def t(self, v: tuple) -> tuple:
+        """R^T v."""
+        return self.rx_t(self.ry_t(self.rz_t(v)))
 
 
 def predict_reading(
@@ -305,68 +341,89 @@ def predict_reading(
     (az_read in [0, 2 pi), el_read, J or None)
     """
     ref_az = np.atleast_1d(np.asarray(ref_az, dtype=float))
+    ref_el = np.atleast_1d(np.asarray(ref_el, dtype=float))
     n = ref_az.shape[0]
-    v = _full_values(model, x, fixed, n)
-    u_L = azel_to_vector(ref_az, ref_el)
+    v = _values(model, x, fixed, n)
+    ce = np.cos(ref_el)
+    u_L = (ce * np.cos(ref_az), ce * np.sin(ref_az), -np.sin(ref_el))
 
-    # INS: true deck attitude from the reported one, then u_B = R_LB_true^T u_L
+    # INS: the true deck attitude from the reported one, then u_B = R_LB_true^T u_L
     if model.ins_model == "euler":
-        Rx = rot_x(roll - v["droll"])
-        Rzy = rot_z(heading - v["dheading"]) @ rot_y(pitch - v["dpitch"])
-        R = Rzy @ Rx
-        u_B = _mtv(R, u_L)
+        R = _ZYX(
+            np.asarray(roll) - v["droll"],
+            np.asarray(pitch) - v["dpitch"],
+            np.asarray(heading) - v["dheading"],
+        )
+        a = R.rz_t(u_L)
+        b = R.ry_t(a)  # = Rx u_B
+        u_B = R.rx_t(b)
         if jacobian:
-            # d u_B / d droll = e_x x u_B ; d/d dpitch = Rx^T (e_y x Rx u_B) ;
-            # d/d dheading = R^T (e_z x u_L)   (offsets enter with a minus sign)
+            # offsets enter with a minus sign:  d u_B/d droll = e_x x u_B,
+            # d u_B/d dpitch = Rx^T (e_y x Rx u_B),  d u_B/d dheading = R^T (e_z x u_L)
+            zero = np.zeros(n)
             d_ins = {
-                "droll": np.cross(_EX, u_B),
-                "dpitch": _mtv(Rx, np.cross(_EY, _mv(Rx, u_B))),
-                "dheading": _mtv(R, np.cross(_EZ, u_L)),
+                "droll": (zero, -u_B[2], u_B[1]),
+                "dpitch": R.rx_t((b[2], zero, -b[0])),
+                "dheading": R.rx_t(R.ry_t((-a[1], a[0], zero))),
             }
     else:
-        eps = np.stack([v["eps_n"], v["eps_e"], v["eps_d"]], -1)
-        R_rep = attitude_matrix(roll, pitch, heading)
-        w = _mv(so3_exp(eps), u_L)
-        u_B = _mtv(R_rep, w)
+        eps = np.stack(np.broadcast_arrays(v["eps_n"], v["eps_e"], v["eps_d"]), -1)
+        R_rep = _ZYX(np.asarray(roll), np.asarray(pitch), np.asarray(heading))
+        w = _mat_vec(so3_exp(eps), u_L)
+        u_B = R_rep.t(w)
         if jacobian:
-            # u_B = R_rep^T Exp(eps) u_L ; d/d eps = -R_rep^T [w]x J_l(eps)
-            D = -np.swapaxes(R_rep, -1, -2) @ skew(w) @ so3_left_jacobian(eps)
-            d_ins = {"eps_n": D[..., 0], "eps_e": D[..., 1], "eps_d": D[..., 2]}
+            # u_B = R_rep^T Exp(eps) u_L ;  d u_B/d eps_j = -R_rep^T (w x J_l(eps)[:, j])
+            Jl = so3_left_jacobian(eps)
+            d_ins = {}
+            for j, name in enumerate(("eps_n", "eps_e", "eps_d")):
+                col = (Jl[..., 0, j], Jl[..., 1, j], Jl[..., 2, j])
+                d = R_rep.t(_cross(w, col))
+                d_ins[name] = (-d[0], -d[1], -d[2])
 
-    # theodolite tilt: u_T = Exp(-tau) u_B
+    # theodolite tilt: u_T = Exp(-tau) u_B, tau = (tilt_stbd, -tilt_bow, 0)
     tau = tilt_rotvec(v["tilt_bow"], v["tilt_stbd"])
     E_minus = so3_exp(-tau)
-    u_T = _mv(E_minus, u_B)
-    az_T, el_T = vector_to_azel(u_T)
+    u_T = _mat_vec(E_minus, u_B)
+    rho2 = u_T[0] * u_T[0] + u_T[1] * u_T[1]
+    rho = np.sqrt(rho2)
+    az_T = np.arctan2(u_T[1], u_T[0])
+    el_T = np.arctan2(-u_T[2], rho)
 
-    sec = 1.0 / np.cos(el_T)
-    tan = np.tan(el_T)
+    cos_e = np.cos(el_T)
+    sin_e = np.sin(el_T)
+    sec = 1.0 / cos_e
+    tan = sin_e * sec
     az_read = wrap_2pi(az_T + v["g"] + v["c"] * sec + v["b"] * tan)
-    el_read = el_T + v["h"] + v["tf"] * np.cos(el_T) + v["tx"] / tan
+    el_read = el_T + v["h"] + v["tf"] * cos_e + v["tx"] / tan
     if not jacobian:
         return az_read, el_read, None
 
     # chain rule: reading <- (az_T, el_T) <- u_T <- {u_B <- INS params, tilt}
-    daz_du, del_du = _azel_gradients(u_T)
-    dA_dAT = 1.0
+    r2 = rho2 + u_T[2] * u_T[2]
+    daz_du = (-u_T[1] / rho2, u_T[0] / rho2)  # the z component is 0
+    k_el = u_T[2] / (rho * r2)
+    del_du = (k_el * u_T[0], k_el * u_T[1], -rho / r2)
     dA_dET = v["c"] * sec * tan + v["b"] * sec * sec
-    dE_dET = 1.0 - v["tf"] * np.sin(el_T) - v["tx"] / np.sin(el_T) ** 2
+    dE_dET = 1.0 - v["tf"] * sin_e - v["tx"] / (sin_e * sin_e)
 
-    def through_direction(du_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        dAT = np.einsum("...i,...i->...", daz_du, du_T)
-        dET = np.einsum("...i,...i->...", del_du, du_T)
-        return dA_dAT * dAT + dA_dET * dET, dE_dET * dET
+    def through_direction(du_T: tuple) -> tuple[np.ndarray, np.ndarray]:
+        dAT = daz_du[0] * du_T[0] + daz_du[1] * du_T[1]
+        dET = del_du[0] * du_T[0] + del_du[1] * du_T[1] + del_du[2] * du_T[2]
+        return dAT + dA_dET * dET, dE_dET * dET
 
-    J = np.zeros((n, 2, model.k))
+    J = np.empty((n, 2, model.k))
     Jl_tilt = None
     for j, name in enumerate(model.params):
-        if name in ("droll", "dpitch", "dheading", "eps_n", "eps_e", "eps_d"):
-            dA, dE = through_direction(_mv(E_minus, d_ins[name]))
+        if name in d_ins:
+            dA, dE = through_direction(_mat_vec(E_minus, d_ins[name]))
         elif name in ("tilt_bow", "tilt_stbd"):
             if Jl_tilt is None:
-                # d u_T / d tau = [u_T]x J_l(-tau); d tau/d tilt_stbd = e_x, d/d tilt_bow = -e_y
-                Jl_tilt = skew(u_T) @ so3_left_jacobian(-tau)
-            du = Jl_tilt[..., 0] if name == "tilt_stbd" else -Jl_tilt[..., 1]
+                # d u_T/d tau = [u_T]x J_l(-tau); d tau/d tilt_stbd = e_x, d tau/d tilt_bow = -e_y
+                Jl_tilt = so3_left_jacobian(-tau)
+            i = 0 if name == "tilt_stbd" else 1
+            du = _cross(u_T, (Jl_tilt[..., 0, i], Jl_tilt[..., 1, i], Jl_tilt[..., 2, i]))
+            if name == "tilt_bow":
+                du = (-du[0], -du[1], -du[2])
             dA, dE = through_direction(du)
         elif name == "g":
             dA, dE = 1.0, 0.0
@@ -377,7 +434,7 @@ def predict_reading(
         elif name == "h":
             dA, dE = 0.0, 1.0
         elif name == "tf":
-            dA, dE = 0.0, np.cos(el_T)
+            dA, dE = 0.0, cos_e
         else:  # tx
             dA, dE = 0.0, 1.0 / tan
         J[:, 0, j] = dA
