@@ -7,12 +7,16 @@ method reads the same bytes.
 
 Every measurement runs in a fresh Python subprocess (``python -m benchmarks.scaling --measure
 METHOD --data FILE``): it imports, loads the data, then times the one call (wall clock,
-``time.perf_counter``) and reports the process's peak resident memory ``ru_maxrss`` -- which,
-unlike tracemalloc, includes GTSAM's C++ allocations. ``peak_mb`` is the whole process (Python,
-numpy, GTSAM, the data); ``solve_mb`` is the peak minus the process's peak before the call.
+``time.perf_counter``) and reports the process's peak resident memory -- which, unlike
+tracemalloc, includes GTSAM's C++ allocations. The peak is the kernel's ``VmHWM`` of the
+process (``/proc/self/status``): the figure ``ru_maxrss`` reports, except that on Linux a
+child's ru_maxrss starts at its parent's peak (kept across exec), which here would be the
+parent's copy of the largest data set; ru_maxrss is recorded too (``ru_maxrss_mb``).
+``peak_mb`` is the whole process (Python, numpy, GTSAM, the data); ``solve_mb`` is the peak
+minus the process's peak before the call.
 
 Methods: ``fg_chunked`` (factors.solve, 1000 sightings per factor), ``fg_per_sighting`` (one
-factor per sighting, up to 1e4 by default: see DEFAULT_MAX_N), ``scipy_trf`` (least_squares,
+factor per sighting, up to 1e5), ``scipy_trf`` (least_squares,
 trf, analytic Jacobian, scipy's default tolerances), ``kalman_paper`` (the paper's pipeline with
 filterpy's KalmanFilter; INS parameters only, the theodolite given), ``ekf`` (error-state EKF,
 given the noise sigma). All but the paper's pipeline fit the same 9 parameters with the same
@@ -48,10 +52,10 @@ SIGMA_ARCSEC = 3.0
 PASS_LEN = 200
 SIZES = (1_000, 10_000, 100_000, 1_000_000)
 METHOD_NAMES = ("fg_chunked", "fg_per_sighting", "scipy_trf", "kalman_paper", "ekf")
-DEFAULT_MAX_N = {"fg_per_sighting": 10_000}
+DEFAULT_MAX_N = {"fg_per_sighting": 100_000}
 """Largest size each method is run at by default (``--max-n METHOD=N`` changes it): one factor
-per sighting costs ~14 ms per sighting per solve here (frames' vectorized physics called on one
-sighting at a time, ~23 evaluations each), about 25 minutes at 1e5."""
+per sighting is the slow reference form (a Python callback per sighting calling frames'
+vectorized physics on one sighting), minutes at 1e5."""
 SLOW_S = 10.0
 """A measurement whose first run takes longer than this is not repeated."""
 
@@ -62,7 +66,23 @@ _FIELDS = ("t_s", "theo_az", "theo_el", "roll", "pitch", "heading", "ref_az", "r
 # Child side: one measurement
 # --------------------------------------------------------------------------------------------
 def _maxrss_mb() -> float:
+    """``ru_maxrss`` (MB). On Linux a child inherits its parent's peak at exec time, so this
+    is at least the parent's peak; :func:`_peak_rss_mb` is the process's own."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this process's own address space, ``VmHWM`` (MB) -- the kernel
+    figure behind ru_maxrss, without the part inherited from the parent; includes every C++
+    allocation (GTSAM). Falls back to ru_maxrss where /proc is missing."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return float(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
+    return _maxrss_mb()
 
 
 def _load(path: str):
@@ -111,11 +131,12 @@ def measure(method: str, data_path: str) -> dict:
         ),
         "ekf": lambda: kalman_ref.ekf(session, MODEL, sigma_arcsec=SIGMA_ARCSEC),
     }
-    base = _maxrss_mb()
+    base = _peak_rss_mb()
     t0 = time.perf_counter()
     est = calls[method]()
     elapsed = time.perf_counter() - t0
-    peak = _maxrss_mb()
+    peak = _peak_rss_mb()
+    ru_maxrss = _maxrss_mb()
     x = np.array([est.x[est.model.index(n)] if n in est.model.params else np.nan
                   for n in MODEL.params])  # fmt: skip
     err = np.abs(x - x_true) / ARCSEC
@@ -127,6 +148,7 @@ def measure(method: str, data_path: str) -> dict:
         "peak_mb": peak,
         "before_mb": base,
         "solve_mb": peak - base,
+        "ru_maxrss_mb": ru_maxrss,
         "chi2": chi2,
         "max_abs_err_arcsec": float(np.nanmax(err)),
         "x_arcsec": (x / ARCSEC).tolist(),
@@ -306,13 +328,15 @@ def main(argv: list[str] | None = None) -> int:
     notes = [
         f"Model: level INS, {MODEL.k} parameters ({' '.join(MODEL.params)}); synthetic sessions "
         f"(passes of {PASS_LEN} sightings, 3 arcsec noise). Best of {args.repeats} runs (one "
-        f"if the first took over {SLOW_S:g} s). Peak memory: ru_maxrss of a "
-        "fresh subprocess per measurement (includes GTSAM's C++ allocations; tracemalloc would "
-        "miss them). `time/fg_chunked`: the method's time over the chunked factor graph's on "
-        "the same data in the same run. `excess_chi2`: chi^2 above the best any method reached "
-        "(the paper's pipeline has no theodolite terms and is left blank).",
-        f"Not run: {', '.join(skipped) or 'nothing'} (one factor per sighting costs about "
-        "14 ms per sighting per solve: frames' vectorized physics called one sighting at a time).",
+        f"if the first took over {SLOW_S:g} s). Peak memory: VmHWM (the kernel's "
+        "peak resident set, what ru_maxrss reports without the part a Linux child inherits from "
+        "its parent) of a fresh subprocess per measurement; it includes GTSAM's C++ "
+        "allocations, which tracemalloc would miss. `time/fg_chunked`: the method's time over "
+        "the chunked factor graph's on the same data in the same run. `excess_chi2`: chi^2 "
+        "above the best any method reached (the paper's pipeline has no theodolite terms and "
+        "is left blank).",
+        f"Not run: {', '.join(skipped) or 'nothing'} (one factor per sighting is the slow "
+        "reference form: a Python callback per sighting).",
         f"Machine load average (1, 5, 15 min) at start {load0[0]:.2f} {load0[1]:.2f} "
         f"{load0[2]:.2f}, at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f} (2 cores shared "
         "with other work: times are upper bounds).",

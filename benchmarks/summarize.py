@@ -126,7 +126,7 @@ def scaling_section(results: Path, out: Path) -> list[str]:
         "",
         runner.markdown_table(t.reset_index(), digits=3),
         "",
-        "Peak resident memory of the measuring process (MB, ru_maxrss, GTSAM's C++ included):",
+        "Peak resident memory of the measuring process (MB, VmHWM, GTSAM's C++ included):",
         "",
         runner.markdown_table(m.reset_index(), digits=4),
         "",
