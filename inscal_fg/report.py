@@ -41,6 +41,25 @@ METHOD_LABELS: dict[str, str] = {
     "ekf": "EKF",
 }
 IMAGE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+DETAIL_KEYS = (
+    "noise",  # factor graph
+    "sigma_sky_arcsec",
+    "robust",
+    "dof",
+    "n_used",
+    "knot_s",
+    "n_knots",
+    "sigma_source",  # EKF
+    "noise_sigma_arcsec",
+    "mean_nis",
+    "mean_nis_last_half",
+    "dSa_arcsec",  # paper pipeline: the level offsets of section 2.3 and their direction
+    "dPs_arcsec",
+    "level_tilt_arcsec",
+    "level_tilt_azimuth_deg",
+    "warnings",
+)
+"""Keys of an estimator's ``Estimate.info`` copied into the JSON's ``details`` when present."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -334,6 +353,7 @@ def method_numbers(comp: Comparison, run: MethodRun) -> dict[str, Any]:
         "time_s": run.time_s,
         "rejected_rows": [],
         "series": {},
+        "details": {},
     }
     est = run.estimate
     if run.status != "ok" or est is None:
@@ -358,6 +378,8 @@ def method_numbers(comp: Comparison, run: MethodRun) -> dict[str, Any]:
     out["iterations"] = int(est.iterations)
     out["rejected_rows"] = [int(v) for v in est.rejected_rows]
     out["series"] = est.series or {}
+    info = est.info or {}
+    out["details"] = {k: info[k] for k in DETAIL_KEYS if k in info}
     return out
 
 
@@ -694,6 +716,14 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
         lines.append("identifiability (factor graph):")
         for note in notes:
             lines += _wrap(note, "  ! ", "    ")
+
+    method_warnings = [
+        (m, w) for m, e in ests.items() for w in (e["details"].get("warnings") or []) if w
+    ]
+    if method_warnings:
+        lines.append("")
+        for m, w in method_warnings:
+            lines += _wrap(f"{METHOD_LABELS.get(m, m)}: {w}", "", "  ")
 
     problems = [(m, e) for m, e in ests.items() if e["status"] != "ok"]
     if problems:

@@ -76,6 +76,7 @@ ESTIMATOR = {
     "time_s": NUM,
     "rejected_rows": [int],
     "series": {"*": [{"t_s": NUM, "value": NUM, "sigma": NUM_OR_NULL}]},
+    "details": dict,
 }
 SHAPE = {
     "inscal_fg_version": str,
