@@ -259,6 +259,7 @@ def test_scaling_measures_each_method_in_a_fresh_process(tmp_path):
         assert r.get("failure", "") == "", r
         assert r["n"] == 400 and r["time_s"] > 0
         assert 30 < r["peak_mb"] < 2000 and r["solve_mb"] >= 0
+        assert r["ru_maxrss_mb"] >= r["peak_mb"] - 1.0  # ru_maxrss: VmHWM or the parent's
         assert r["max_abs_err_arcsec"] < 100.0  # solved (2 passes only: c, b, g weak, ~10")
     df = pd.DataFrame([dict(r, repeat=0) for r in recs])
     summ = scaling.summarize(df).set_index("method")
