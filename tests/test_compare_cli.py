@@ -399,9 +399,11 @@ def test_random_walk_option(small, tmp_path):
     times = [q["t_s"] for q in ekf]
     assert len(times) >= 2 and times == sorted(times) and t0 <= times[0] and times[-1] <= t1
     # truth is the true track at the last sighting; the track error is reported per method
-    truth = obj["truth"]
-    if "dheading" in json.loads(small.with_name("s.truth.json").read_text()).get("series", {}):
-        assert set(truth["track_rms_error"]) == {"factor_graph", "ekf"}
+    truth = obj["truth"]  # the simulated INS terms drift: the truth file has their tracks
+    assert "dheading" in json.loads(small.with_name("s.truth.json").read_text())["series"]
+    assert set(truth["track_rms_error"]) == {"factor_graph", "ekf"}
+    fg_err = truth["track_rms_error"]["factor_graph"]["dheading"]["all"]
+    assert fg_err < 3 * knots[-1]["sigma"] + 1.0  # the smoother follows the true track
     assert check_shape(obj, SHAPE) == [] and check_shape(truth, TRUTH_SHAPE) == []
     r = run(str(small), "--methods", "factor_graph", *rw)
     assert "prior" in assert_one_line_error(r, 3)
