@@ -680,6 +680,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         truth=truth,
         truth_file=truth_file if has_truth else None,
         command=["inscal_fg.compare"] + argv,
+        azimuth_zero=args.azimuth_zero,
     )
     numbers = build_json(comp)
     if args.json:

@@ -97,6 +97,7 @@ class Comparison:
     truth: dict[str, Any] | None = None
     truth_file: str | None = None
     command: list[str] = field(default_factory=list)
+    azimuth_zero: str = "north"
 
     def ok_runs(self) -> dict[str, MethodRun]:
         return {k: r for k, r in self.runs.items() if r.status == "ok" and r.estimate is not None}
@@ -455,6 +456,46 @@ def track_rms_errors(comp: Comparison) -> dict[str, dict[str, dict[str, float | 
     return out
 
 
+# TPOINT's names for our terms: (ours, sign with the file read north-based, sign read with
+# azimuth_zero="south"); docs/stars_and_tpoint.md derives the signs.
+TPOINT_TERMS: tuple[tuple[str, str, float, float], ...] = (
+    ("IA", "g", 1.0, -1.0),
+    ("IE", "h", -1.0, -1.0),
+    ("CA", "c", 1.0, -1.0),
+    ("NPAE", "b", 1.0, -1.0),
+    ("AN", "tilt_bow", 1.0, -1.0),
+    ("AW", "tilt_stbd", -1.0, -1.0),
+    ("TF", "tf", 1.0, 1.0),
+    ("TX", "tx", 1.0, 1.0),
+)
+
+
+def tpoint_terms(comp: Comparison) -> dict[str, dict[str, float | None]] | None:
+    """The factor graph's theodolite terms in TPOINT's names and signs (for a TPOINT input):
+    ``{TERM: {"value", "sigma"}}`` arcsec, the sigma rescaled to TPOINT's convention (its
+    sky RMS sqrt(sum r^2 / N) instead of our s0 = sqrt(sum r^2 / (2N - k)): times
+    sqrt((2N - k) / N)) when the noise was estimated from the residuals."""
+    est = comp.reference
+    if comp.session.source_format != "tpoint" or est is None:
+        return None
+    params = est.params_arcsec()
+    n = int(kept_mask(comp.session, est).sum())
+    k = est.model.k
+    estimated = (est.info or {}).get("noise", "estimated").startswith("estimated")
+    scale = math.sqrt((2 * n - k) / n) if estimated and n > 0 else 1.0
+    south = comp.azimuth_zero == "south"
+    out: dict[str, dict[str, float | None]] = {}
+    for term, name, sign_north, sign_south in TPOINT_TERMS:
+        if name in params:
+            sign = sign_south if south else sign_north
+            sig = params[name]["sigma"]
+            out[term] = {
+                "value": sign * params[name]["value"],
+                "sigma": None if sig is None else sig * scale,
+            }
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # JSON
 # --------------------------------------------------------------------------------------------
@@ -502,6 +543,9 @@ def build_json(comp: Comparison) -> dict[str, Any]:
             **{k: v for k, v in ident.items() if k not in ("weak_directions", "notes")},
         },
     }
+    terms = tpoint_terms(comp)
+    if terms is not None:
+        obj["tpoint_terms"] = {"azimuth_zero": comp.azimuth_zero, "terms": terms}
     if comp.truth is not None:
         obj["truth"] = {
             "file": comp.truth_file,
@@ -669,6 +713,24 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
                     "  ",
                     "    ",
                 )
+
+    if "tpoint_terms" in obj:
+        tp = obj["tpoint_terms"]
+        lines.append(
+            f"in TPOINT's terms (file azimuth zero {tp['azimuth_zero']}; sigmas scaled as "
+            "TPOINT scales them):"
+        )
+        units = [
+            f"{t} {v['value']:.2f}" + ("" if v["sigma"] is None else f" +- {v['sigma']:.2f}")
+            for t, v in tp["terms"].items()
+        ]
+        row = " "
+        for u in units:  # whole terms per line
+            if len(row) + len(u) + 3 > 100:
+                lines.append(row.rstrip())
+                row = " "
+            row += "  " + u + ","
+        lines.append(row.rstrip(","))
 
     ident = obj["identifiability"]
     combos = ident.get("determined_combinations") or ident.get("combinations") or []

@@ -114,6 +114,9 @@ TRUTH_SHAPE = {
 }
 
 
+TPOINT_SHAPE = {"azimuth_zero": str, "terms": {"*": {"value": NUM, "sigma": NUM_OR_NULL}}}
+
+
 def check_shape(obj, shape, path="$") -> list[str]:
     """Problems of ``obj`` against ``shape``: a type or tuple of types; a list with one item
     shape (every element); a dict of required keys (extra keys allowed) or ``{"*": shape}`` (any
@@ -169,7 +172,8 @@ def test_shape_checker_catches_problems():
 
 def test_documentation_names_every_json_key():
     text = DOC.read_text()
-    missing = [k for k in shape_keys(SHAPE) | shape_keys(TRUTH_SHAPE) if f"`{k}`" not in text]
+    keys = shape_keys(SHAPE) | shape_keys(TRUTH_SHAPE) | shape_keys(TPOINT_SHAPE)
+    missing = [k for k in keys | {"truth", "tpoint_terms"} if f"`{k}`" not in text]
     assert missing == []
 
 
@@ -512,6 +516,17 @@ def test_tpoint_file_reproduces_the_published_fit(tmp_path):
     fg = obj["estimators"]["factor_graph"]["params"]
     for name, value in published.items():
         assert fg[name]["value"] == pytest.approx(value, abs=0.05), name
+    # in TPOINT's own names, signs and sigma scaling: its published fit of this run
+    assert check_shape(obj["tpoint_terms"], TPOINT_SHAPE) == []
+    assert obj["tpoint_terms"]["azimuth_zero"] == "south"
+    tpoint = {"IA": (1209.2612, 1.29), "IE": (-2.9933, 0.30), "CA": (-5.9455, 1.87),
+              "NPAE": (-3.4724, 1.55), "AN": (2.4950, 0.12), "AW": (-10.3347, 0.12),
+              "TF": (21.4118, 0.89), "TX": (-2.7165, 0.28)}  # fmt: skip
+    terms = obj["tpoint_terms"]["terms"]
+    assert set(terms) == set(tpoint)
+    for term, (value, sigma) in tpoint.items():
+        assert terms[term]["value"] == pytest.approx(value, abs=0.05), term
+        assert terms[term]["sigma"] == pytest.approx(sigma, abs=0.011), term
     assert obj["estimators"]["factor_graph"]["sky_rms_arcsec"] == pytest.approx(0.93, abs=0.01)
     # forcing the CSV reader on an INDAT file is a clean input error
     assert_one_line_error(run(str(K_AND_E), "--format", "csv", "--methods", "factor_graph"))
