@@ -263,7 +263,7 @@ def mc_trial(scenario: str, seed: int, trial: int) -> list[dict]:
 def summarize(rows: pd.DataFrame) -> pd.DataFrame:
     """Per (scenario, case, method, param) over the trials (identifiable parameters only)."""
     out = []
-    rows = rows.assign(failure=rows["failure"].fillna("").astype(str))
+    rows = rows.assign(failure=rows["failure"].astype(object).fillna("").astype(str))
     keys = ["scenario", "case", "method", "param"]
     order = {m: i for i, m in enumerate(METHODS)} | {"fg_huber_clean": 2.5}
     for (scen, case, method, param), g in rows.groupby(keys, sort=False):

@@ -156,9 +156,12 @@ def build(results: Path, out: Path) -> str:
         f"({_rel(ROOT / 'benchmarks' / 'README.md', out)}).",
         "",
     ]
-    for section in (monte_carlo_section, convergence_section, scaling_section):
-        parts += section(results, out)
-    if len(parts) == 6:
+    sections = [
+        f(results, out) for f in (monte_carlo_section, convergence_section, scaling_section)
+    ]
+    for lines in sections:
+        parts += lines
+    if not any(sections):
         parts += ["No results yet: run the studies first.", ""]
     text = "\n".join(parts).rstrip() + "\n"
     return text.replace("| nan |", "| - |")

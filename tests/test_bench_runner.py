@@ -266,3 +266,15 @@ def test_scaling_measures_each_method_in_a_fresh_process(tmp_path):
     ratio = recs[0]["time_s"] / recs[1]["time_s"]
     assert summ.loc["scipy_trf", "time/fg_chunked"] == pytest.approx(ratio)
     assert summ["excess_chi2"].min() == 0.0
+
+
+def test_readme_section_is_generated_from_the_result_files(tmp_path):
+    from benchmarks import summarize
+
+    assert "No results yet" in summarize.build(tmp_path, tmp_path / "b.md")
+    _fake_mc_rows(np.random.default_rng(6), 300).to_csv(tmp_path / "monte_carlo.csv", index=False)
+    text = summarize.build(tmp_path, tmp_path / "b.md")
+    assert "### Accuracy" in text and "**paper / ins** (300 trials)" in text
+    assert "| CRLB | 1 | 1 |" in text
+    assert "[NOT MET] fg efficiency RMSE/CRLB, worst parameter (paper/ins: dpitch" in text
+    assert "[MET] robust fg RMSE" in text
