@@ -319,7 +319,7 @@ def apply_calibration(
         warnings.append(
             f"{cal_path}: {', '.join(und)} were undetermined in the calibration session; the "
             "correction and its sigma hold for the combinations that session determined "
-            "(exactly for droll/tilt_stbd; for others, on geometry like that session's)"
+            "(droll/tilt_stbd: on any geometry; others: on geometry like that session's)"
         )
     if cov is None:
         warnings.append(f"{cal_path}: no covariance; sigma columns left empty")
