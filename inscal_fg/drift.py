@@ -96,6 +96,13 @@ DEFAULT_KNOT_S = 60.0
 """Knot spacing (s) when none is given: one knot a minute."""
 
 RELINEARIZE_THRESHOLD_RAD = 1e-7
+RELINEARIZE_SKIP = 10
+"""ISAM2 checks for relinearization every this many updates in the incremental mode without a
+window. Every chunk factor touches the constant keys, so relinearizing them relinearizes
+everything: a skip of 10 made a 2-hour session at 10 Hz 5 times faster (10 hours: 209 s ->
+32 s), the final estimate still equal to the batch one (3e-7 arcsec) once
+:meth:`IncrementalDrift.finish` has settled it. With a window the skip is 1: knots are
+marginalized at their linearization point, which a skip would leave stale (0.4 sigma off)."""
 """ISAM2 relinearization threshold near the bias scale (GTSAM-NOTES.md), about 0.02 arcsec."""
 
 KNOT_STRIDE = 1 << 32
@@ -460,10 +467,12 @@ class IncrementalRunner:
         constant_keys: Sequence[int] = (),
         relinearize_threshold: float = RELINEARIZE_THRESHOLD_RAD,
         on_marginalize: Callable[[int], None] | None = None,
+        relinearize_skip: int = 1,
     ) -> None:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = relinearize_skip
+        self.relinearize_skip = relinearize_skip
         self.lag_s = math.inf if lag_s is None else float(lag_s)
         self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, params)
         self.constant_keys = set(constant_keys)
@@ -905,6 +914,7 @@ class IncrementalDrift:
         sigma_arcsec: float | None = None,
         chunk_size: int = 1000,
         relinearize_threshold: float = RELINEARIZE_THRESHOLD_RAD,
+        relinearize_skip: int | None = None,
         history_sigma: bool = True,
     ) -> None:
         if lag_s is not None and not lag_s >= 2.0 * dm.knot_s:
@@ -926,7 +936,12 @@ class IncrementalDrift:
         self.history_sigma = history_sigma
         constant_keys = [param_key(dm.model.index(n)) for n in dm.const_names]
         constant_keys += [schuler_key(s, c) for s in range(len(dm.schuler)) for c in (False, True)]
-        self.runner = IncrementalRunner(lag_s, constant_keys, relinearize_threshold, self._leaving)
+        if relinearize_skip is None:
+            # with a window, knots are marginalized at their linearization point: keep it fresh
+            relinearize_skip = RELINEARIZE_SKIP if lag_s is None else 1
+        self.runner = IncrementalRunner(
+            lag_s, constant_keys, relinearize_threshold, self._leaving, relinearize_skip
+        )
         self.knots: KnotLayout | None = None
         self.n_knots_added = 0
         self.parts: list[tuple[SightingData, ParamLayout]] = []
@@ -1032,14 +1047,17 @@ class IncrementalDrift:
         dm = self.dm
         before = self.runner.estimate()
         settled = 0
-        for _ in range(settle_updates):
+        skip = self.runner.relinearize_skip
+        for _ in range(settle_updates * skip):
             self.runner.update(t_now_s=self.t_now_s)
+            settled += 1
+            if self.runner.updates % skip:
+                continue  # ISAM2 looks at relinearization every `skip` updates only
             after = self.runner.estimate()
             step = max(
                 float(np.max(np.abs(after.atVector(k) - before.atVector(k)))) for k in after.keys()
             )
             before = after
-            settled += 1
             if step < 1e-12:
                 break
         window = self.runner.estimate()
