@@ -450,19 +450,10 @@ def prefix_history(
     return {"n": ns, "x": np.array(xs), "sigma": np.array(sigmas)}
 
 
-def _kalman_function(*names: str) -> Callable[..., Estimate]:
-    from . import kalman_ref
-
-    for n in names:
-        fn = getattr(kalman_ref, n, None)
-        if callable(fn):
-            return fn
-    raise ImportError(f"kalman_ref has none of {names}")
-
-
 def run_kalman_paper(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     """The paper's pipeline (INS offsets only; theodolite taken as calibrated, i.e. zero)."""
-    fn = _kalman_function("paper_pipeline", "solve_paper", "run_paper")
+    from .kalman_ref import paper_pipeline as fn
+
     heading = INS_PARAMS[model.ins_model][2]  # dheading | eps_d: the paper's second calibration
     kwargs = {"ins_model": model.ins_model, "estimate_heading": heading in model.params}
     ok, _ = _accepted_kwargs(fn, kwargs)
@@ -471,7 +462,8 @@ def run_kalman_paper(session: Session, model: Model, opts: dict[str, Any]) -> Es
 
 def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     """The error-state EKF on the same parameter set and priors as the factor graph."""
-    fn = _kalman_function("ekf", "run_ekf", "solve_ekf")
+    from .kalman_ref import ekf as fn
+
     kwargs: dict[str, Any] = {
         "priors": opts["priors"] or None,
         "sigma_arcsec": opts["sigma_arcsec"],
