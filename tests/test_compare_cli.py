@@ -391,9 +391,11 @@ def test_random_walk_option(small, tmp_path):
     droll/tilt_stbd degeneracy stops the smoother with exit 3 and the advice to add one."""
     out = tmp_path / "rw.json"
     rw = ["--random-walk", "dheading=0.05", "--knot-s", "30"]
+    figs = tmp_path / "figs"
     r = run(str(small), "--methods", "factor_graph,ekf", "--quiet", "--json", str(out), *rw,
-            "--prior", "tilt_stbd=-15+-1")  # fmt: skip
+            "--prior", "tilt_stbd=-15+-1", "--plot", str(figs))  # fmt: skip
     assert r.returncode == 0, r.stderr
+    assert (figs / "series.png").read_bytes()[:4] == b"\x89PNG"
     obj = json.loads(out.read_text())
     assert obj["model"]["random_walk"] == {"dheading": 0.05} and obj["model"]["knot_s"] == 30
     t0, t1 = obj["session"]["t_start_s"], obj["session"]["t_end_s"]
