@@ -4,7 +4,8 @@ Simulates the session (euler INS model, droll dpitch dheading random walks of 0.
 sqrt(s), theodolite errors, 3 arcsec noise, 120 passes of 5 minutes on four fixed directions
 while the ship steps through four headings), then times the batch smoother (all 601 knots x 3
 walks + 5 constants jointly, with the sigma of every knot from gtsam.Marginals) and the
-incremental mode (IncrementalFixedLagSmoother, 10-minute window), and records the peak memory;
+incremental mode (IncrementalFixedLagSmoother, 10-minute window, and without a window), and
+records the peak memory;
 then the batch smoother again with 20-s knots (1801 knots), which the sigmas need at this data
 rate (docs/drift.md, *Choosing knot_s*).
 
@@ -16,7 +17,7 @@ gives that peak and the peak minus the resident set before the solve (the solver
 Where the reset is refused, ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` (the process's peak,
 simulation included) is given instead.
 
-Run:  .venv/bin/python benchmarks/drift_10h.py            (about 2-3 minutes on 2 cores)
+Run:  .venv/bin/python benchmarks/drift_10h.py            (about 3 minutes on 2 cores)
       .venv/bin/python benchmarks/drift_10h.py --hours 1  (a quick look)
 Writes benchmarks/results/drift_10h.{csv,md}.
 """
@@ -112,7 +113,7 @@ def _child(mode: str, knot_s: float, hours: float, seed: int, out) -> None:
     else:
         est = drift.solve_drift(
             session, MODEL, RW, knot_s, sigma_arcsec=3.0, robust="none", incremental=True,
-            lag_s=LAG_S,
+            lag_s=LAG_S if mode == "incremental" else None,
         )  # fmt: skip
     wall = time.perf_counter() - t0
     peak = (
@@ -165,7 +166,13 @@ def main() -> None:
     args = ap.parse_args()
     ctx = mp.get_context("spawn")
     rows = []
-    for mode, knot_s in (("batch", KNOT_S), ("incremental", KNOT_S), ("batch", FINE_KNOT_S)):
+    runs = [
+        ("batch", KNOT_S),
+        ("incremental", KNOT_S),
+        ("incremental_no_window", KNOT_S),
+        ("batch", FINE_KNOT_S),
+    ]
+    for mode, knot_s in runs:
         q = ctx.Queue()
         p = ctx.Process(target=_child, args=(mode, knot_s, args.hours, args.seed, q))
         p.start()
@@ -184,7 +191,8 @@ def main() -> None:
         f"--seed {args.seed}` ({cpu}, {mp.cpu_count()} cores, one process per solve).",
         "Random walks droll dpitch dheading (0.1 arcsec/sqrt(s)) + 5 constant theodolite terms;",
         "batch = all knots jointly with the sigma of every knot (gtsam.Marginals); incremental =",
-        f"IncrementalFixedLagSmoother, {LAG_S:g}-s window, one update per chunk of <= 1000.",
+        f"IncrementalFixedLagSmoother, {LAG_S:g}-s window, one update per chunk of <= 1000;",
+        "incremental_no_window = the same keeping every knot (final estimate = batch).",
         "`peak_rss_mb` = peak resident memory during the solve; `solver_rss_mb` = that minus the",
         "resident memory before it; `track_rms_err_arcsec` = RMS knot error against the",
         "simulated truth, `median_knot_sigma_arcsec` the stated sigma, and",
