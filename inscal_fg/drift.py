@@ -1,46 +1,51 @@
 """Drifting biases: random-walk parameters as knot states, batch smoothing and an incremental mode.
 
+The paper (section 2.1) names the gyros' random-walk drift as the error a long-running INS cannot
+shed; its forward filter follows it with the past only. Here the drift is smoothed: every point
+of the bias track is estimated from all the sightings.
+
 Glossary (symbols of the docstrings and comments)::
 
-    t_j     knot times, t_j = t0 + j * knot_s, j = 0 .. M (t0 = the first sighting; t_M >= the last)
-    p_j     value of a random-walk parameter at knot j (rad), one GTSAM key K(j) holds all of them
+    t_j     knot times, t_j = t0 + j knot_s, j = 0 .. M (t0 = the first sighting; t_M >= the last)
+    p_j     value of a random-walk parameter at knot j (rad): key ``knot_key(r, j)``, a 1-D Vector
     q       random-walk intensity (rad / sqrt(s)); the user gives it in arcsec / sqrt(s)
-    w       interpolation weight of a sighting at time t in interval [t_j, t_j+1]: (t - t_j) / dt
-    S       Schuler oscillation of an INS level error: a sin(omega t) + b cos(omega t),
-            omega = 2 pi / 84.4 min; (a, b) are constant keys
-    C       the constant parameters (one key, a vector in model order of the constant names)
+    w       interpolation weight of a sighting at time t in [t_j, t_j+1]: w = (t - t_j) / knot_s
+    a, b    Schuler pair of an INS level error: a sin(omega t) + b cos(omega t),
+            omega = 2 pi / 84.4 min; keys ``schuler_key(s, False / True)``
+    c       a constant parameter: key ``factors.param_key(j)``, as in the constant-bias solve
 
-The time model of a parameter of the sighting at time t::
+The time model of a parameter of the sighting at time t (a linear combination of key values,
+expressed as a :class:`inscal_fg.factors.ParamLayout`, so the measurement factors are
+factors.py's chunk factors over frames.py's exact model)::
 
-    random walk:  p(t) = (1 - w) p_j + w p_j+1                       (+ Schuler term if asked)
-    constant:     p(t) = c                                          (+ Schuler term if asked)
-    between knots: p_j+1 - p_j ~ N(0, q^2 (t_j+1 - t_j))            (the random walk's increments)
+    random walk:   p(t) = (1 - w) p_j + w p_j+1                    (+ a sin + b cos if asked)
+    constant:      p(t) = c                                        (+ a sin + b cos if asked)
+    between knots: p_j+1 - p_j ~ N(0, q^2 (t_j+1 - t_j))           (the walk's increments)
 
 **Why linear interpolation between knots, not piecewise-constant.** A random walk (Brownian
-motion) known at two knots has, in between, the conditional mean that is exactly the straight line
-between them (the Brownian bridge); so with the between-factor of a random walk, linear
+motion) known at two knots has, in between, the conditional mean that is exactly the straight
+line between them (the Brownian bridge); so with the between-factor of a random walk, linear
 interpolation is the best estimate of the bias between knots given the knots, and it makes the
 modelled track continuous. A piecewise-constant layout would put a step at every knot that the
 between-factor does not model; its modelling error per interval is as large as the whole
-increment q sqrt(knot_s). With interpolation the residual modelling error is the bridge's spread,
-q sqrt(knot_s) / 2 at mid-interval (rms q sqrt(knot_s / 6) over the interval), which the docs tell
-users to keep below the noise when they choose ``knot_s``.
+increment q sqrt(knot_s). With interpolation the residual modelling error is the bridge's
+spread, q sqrt(knot_s) / 2 at mid-interval (RMS q sqrt(knot_s / 6) over the interval); where it
+is not small beside the knot sigmas those sigmas are optimistic, and the solve says so
+(``info["warnings"]``, docs/drift.md).
 
-The measurement model is frames.py's exact forward model with per-sighting parameter values
-``x (N, k)`` built from the keys above; each chunk factor holds the sightings of one or a few
-consecutive knot intervals, so the graph stays a banded chain plus the few constant keys.
+Sightings are taken in time order and grouped in chunk factors of at most 4 knot intervals, so
+the graph is a narrow band along the knot chain plus the few constant keys.
 
-Estimators:
+Estimators (:func:`solve_drift`):
 
-* :func:`solve_drift` with ``incremental=False``: batch smoothing of the whole session (all
-  knots jointly, Levenberg-Marquardt), with the sigma of every knot from ``gtsam.Marginals``
-  (the Bayes tree of a chain with a few constant keys is narrow: its cost grows linearly with the
-  number of knots).
-* :func:`solve_drift` with ``incremental=True``: sightings in time order, chunk by chunk, into
-  ``gtsam.IncrementalFixedLagSmoother`` (GTSAM-NOTES.md: only new factors per update, the
-  timestamps of the constant keys refreshed on every update so they never leave the window,
-  relinearize threshold 1e-7 rad). Its current estimate after each chunk is in
-  ``Estimate.history``; its final estimate matches the batch solution.
+* batch (``incremental=False``): all knots jointly (Levenberg-Marquardt through
+  ``factors.optimize``), with the sigma of every knot from ``gtsam.Marginals`` (one joint
+  marginal per block of knots);
+* incremental (``incremental=True``, :class:`IncrementalDrift`): sightings in time order, chunk
+  by chunk, into ``gtsam.IncrementalFixedLagSmoother`` (GTSAM-NOTES.md: only new factors per
+  update, the timestamps of the constant keys refreshed on every update so they never leave the
+  window, relinearize threshold 1e-7 rad). Its current estimate after each chunk is in
+  ``Estimate.history``; without a window its final estimate equals the batch solution.
 
 Units: radians inside; the user-facing intensity is arcsec / sqrt(s), results in arcsec.
 """
