@@ -101,6 +101,8 @@ DEFAULT_KNOT_S = 60.0
 """Knot spacing (s) when none is given: one knot a minute."""
 
 RELINEARIZE_THRESHOLD_RAD = 1e-7
+"""ISAM2 relinearization threshold near the bias scale (GTSAM-NOTES.md), about 0.02 arcsec."""
+
 RELINEARIZE_SKIP = 10
 """ISAM2 checks for relinearization every this many updates in the incremental mode without a
 window. Every chunk factor touches the constant keys, so relinearizing them relinearizes
@@ -108,7 +110,6 @@ everything: a skip of 10 made a 2-hour session at 10 Hz 5 times faster (10 hours
 32 s), the final estimate still equal to the batch one (3e-7 arcsec) once
 :meth:`IncrementalDrift.finish` has settled it. With a window the skip is 1: knots are
 marginalized at their linearization point, which a skip would leave stale (0.4 sigma off)."""
-"""ISAM2 relinearization threshold near the bias scale (GTSAM-NOTES.md), about 0.02 arcsec."""
 
 KNOT_STRIDE = 1 << 32
 """Knot keys: ``gtsam.symbol("k", r * KNOT_STRIDE + j)`` for random-walk parameter r, knot j."""
@@ -712,7 +713,6 @@ def _batch(
         graph.add(f)
     problem = Problem(data, dm.model, layout, graph, rstate, fixed_rad, priors_rad)
     ident = _precheck(data, dm, fixed_rad, priors_rad)
-    dof = max(2 * data.n - _n_unknowns(dm, knots), 1)
     stages: list[dict[str, Any]] = []
     iterations = 0
 
@@ -789,7 +789,16 @@ def _batch(
     est.identifiability = ident
     est.info["stages"] = stages
     est.info["robust"] = robust
-    est.info["rejected"] = [int(r) for r in data.row[rejected]]
+    r_rej = sighting_residuals(problem, v)[rejected] if rejected.any() else np.zeros((0, 2))
+    est.info["rejected"] = [  # the same form as factors.solve's
+        {
+            "row": int(row),
+            "daz_arcsec": float(rr[0] / ARCSEC),
+            "del_arcsec": float(rr[1] / ARCSEC),
+            "weight": float(wt),
+        }
+        for row, rr, wt in zip(data.row[rejected], r_rej, weights[rejected], strict=True)
+    ]
     est.time_s = time.perf_counter() - t_start
     return est
 

@@ -340,6 +340,8 @@ def test_robust_drift_solve_rejects_outliers():
     outliers = set(truth["outlier_rows"])
     assert len(outliers) > 50
     assert set(robust.rejected_rows) == outliers
+    big = [np.hypot(r["daz_arcsec"], r["del_arcsec"]) for r in robust.info["rejected"]]
+    assert len(big) == len(outliers) and min(big) > 0.1 * 3600 * 0.9  # 0.1-1 deg off
     clean = np.isin(session.row, list(outliers), invert=True)
     oracle = drift.solve_drift(session.subset(clean), MODEL, RW, 60.0, robust="none")
     np.testing.assert_allclose(robust.x, oracle.x, rtol=0, atol=1e-3 * ARCSEC)
