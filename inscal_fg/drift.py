@@ -1212,19 +1212,9 @@ def solve_drift(
     session = _sorted_session(session)
     noise_note = None
     if sigma_arcsec is None and (session.sigma_az is None or session.sigma_el is None):
-        pilot = _batch(
-            session.subset(np.arange(min(session.n, max(chunk_size, 2)))),
-            dm,
-            priors=priors,
-            fixed=fixed,
-            robust=robust,
-            sigma_arcsec=None,
-            chunk_size=chunk_size,
-            max_iterations=max_iterations,
-            covariance=False,
+        sigma_arcsec, noise_note = _pilot_sigma_arcsec(
+            session, dm, priors=priors, fixed=fixed, robust=robust, chunk_size=chunk_size
         )
-        sigma_arcsec = pilot.info["sigma_sky_arcsec"]
-        noise_note = f"estimated by a batch solve of the first {pilot.info['n_sightings']}"
     inc = IncrementalDrift(
         dm,
         lag_s=lag_s,
@@ -1237,5 +1227,222 @@ def solve_drift(
     inc.add(session)
     est = inc.finish()
     if noise_note:
-        est.info["noise"] = f"{noise_note} sightings: {sigma_arcsec:.4g} arcsec"
+        est.info["noise"] = noise_note
     return est
+
+
+def _pilot_sigma_arcsec(
+    session: Session, dm: DriftModel, *, priors, fixed, robust: str, chunk_size: int
+) -> tuple[float, str]:
+    """The noise level for an incremental run without one: a batch solve of the first
+    ``chunk_size`` sightings (time order) estimates it. Returns (sigma, a note saying so)."""
+    first = session.subset(np.arange(min(session.n, max(chunk_size, 2))))
+    pilot = _batch(
+        first,
+        dm,
+        priors=priors,
+        fixed=fixed,
+        robust=robust,
+        sigma_arcsec=None,
+        chunk_size=chunk_size,
+        max_iterations=100,
+        covariance=False,
+    )
+    sigma = float(pilot.info["sigma_sky_arcsec"])
+    return sigma, (
+        f"estimated by a batch solve of the first {first.n} sightings: {sigma:.4g} arcsec"
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Command line: python -m inscal_fg.drift
+# --------------------------------------------------------------------------------------------
+def _pairs(items: Sequence[str], option: str, example: str) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for spec in items:
+        name, sep, value = spec.partition("=")
+        try:
+            v = float(value)
+        except ValueError:
+            v = float("nan")
+        if not sep or not name.strip() or not math.isfinite(v):
+            raise InputError(f"{option} {spec!r}: expected NAME=NUMBER in arcsec, e.g. {example}")
+        out[name.strip()] = v
+    return out
+
+
+def build_parser(prog: str = "python -m inscal_fg.drift"):
+    """The options of the drift command (the batch smoother, or the incremental mode replaying
+    a session in time order as it would run during a cruise)."""
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog=prog,
+        description="Smooth drifting INS/theodolite biases over a session (random-walk knots), "
+        "or follow them incrementally as during a cruise.",
+    )
+    p.add_argument("session", metavar="SESSION", help="session CSV file")
+    p.add_argument("--ins-model", choices=("euler", "level"), default="euler")
+    p.add_argument("--params", metavar="LIST", help="parameters to estimate, comma separated")
+    p.add_argument(
+        "--random-walk",
+        metavar="NAME=Q",
+        action="append",
+        default=[],
+        help="NAME drifts as a random walk of Q arcsec/sqrt(s) (repeatable)",
+    )
+    p.add_argument("--knot-s", type=float, default=DEFAULT_KNOT_S, help="knot spacing (s)")
+    p.add_argument("--schuler", action="store_true", help="84.4-min terms on the level errors")
+    p.add_argument("--prior", metavar="NAME=VALUE+-SIGMA", action="append", default=[])
+    p.add_argument("--fixed", metavar="NAME=ARCSEC", action="append", default=[])
+    p.add_argument("--robust", choices=("huber", "cauchy", "tukey", "none"), default="huber")
+    p.add_argument("--sigma-arcsec", type=float, help="noise of every sighting (sky arcsec)")
+    p.add_argument("--incremental", action="store_true", help="follow the session in time order")
+    p.add_argument("--lag-s", type=float, help="incremental window (s); default: keep all")
+    p.add_argument(
+        "--every-s",
+        type=float,
+        default=600.0,
+        help="incremental: feed and report the current estimate every S seconds of data",
+    )
+    p.add_argument("--json", metavar="OUT.json", help="write the estimate as JSON")
+    p.add_argument("--series", metavar="OUT.csv", help="write the knot tracks as CSV")
+    return p
+
+
+def _format_values(model: Model, x: np.ndarray, sig: np.ndarray | None, names) -> str:
+    parts = []
+    for name in names:
+        j = model.index(name)
+        s = "" if sig is None else f" +- {sig[j] / ARCSEC:.2f}"
+        parts.append(f"{name} {x[j] / ARCSEC:8.2f}{s}")
+    return "  ".join(parts)
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.drift") -> int:
+    """Run the drift command; returns the exit code (0, 2 bad input, 3 estimation failed)."""
+    import sys
+
+    args = build_parser(prog).parse_args(argv)
+    try:
+        return _main(args)
+    except (InputError, EstimationError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return err.exit_code
+
+
+def _main(args) -> int:
+    from .factors import parse_prior
+    from .frames import DEFAULT_PARAMS
+    from .report import write_json
+    from .session import read_session
+
+    session = _sorted_session(read_session(args.session))
+    names = (
+        tuple(n.strip() for n in args.params.split(",") if n.strip())
+        if args.params
+        else DEFAULT_PARAMS[args.ins_model]
+    )
+    try:
+        model = Model(args.ins_model, names)
+    except ValueError as err:
+        raise InputError(f"--params: {err}") from None
+    rw = parse_random_walk(args.random_walk)
+    priors = {}
+    for text in args.prior:
+        name, value, sigma = parse_prior(text)
+        priors[name] = (value, sigma)
+    fixed = _pairs(args.fixed, "--fixed", "tilt_stbd=-15")
+    kw = dict(priors=priors or None, fixed=fixed or None, robust=args.robust)
+    dm = drift_model(model, rw, args.knot_s, args.schuler)
+    walks = ", ".join(f"{n} {q:g}" for n, q in rw.items()) or "none"
+    print(
+        f"{args.session}: {session.n} sightings over {session.t_s[-1] - session.t_s[0]:.0f} s; "
+        f"INS model {model.ins_model}; random walks (arcsec/sqrt(s)): {walks}; "
+        f"knots every {dm.knot_s:g} s{'; Schuler terms' if dm.schuler else ''}"
+    )
+    shown = [n for n in model.params if n in dm.random_walk or n in dm.schuler] or list(
+        model.params
+    )
+    if not args.incremental:
+        est = solve_drift(
+            session, model, rw, args.knot_s, schuler=args.schuler, sigma_arcsec=args.sigma_arcsec,
+            **kw,
+        )  # fmt: skip
+    else:
+        sigma, note = args.sigma_arcsec, None
+        if sigma is None and (session.sigma_az is None or session.sigma_el is None):
+            sigma, note = _pilot_sigma_arcsec(session, dm, chunk_size=1000, **kw)
+            print(f"noise level {note}")
+        if kw["robust"] not in ("none", "huber"):
+            raise InputError(f"--robust {kw['robust']}: the incremental mode uses huber or none")
+        inc = IncrementalDrift(dm, lag_s=args.lag_s, sigma_arcsec=sigma, **kw)
+        if not args.every_s > 0:
+            raise InputError("--every-s must be a positive number of seconds")
+        piece = np.floor((session.t_s - session.t_s[0]) / args.every_s).astype(np.int64)
+        for p in np.unique(piece):
+            inc.add(session.subset(piece == p))
+            x_now, sig_now = inc.current()
+            print(
+                f"  t = {inc.t_now_s - session.t_s[0]:8.0f} s  n = {inc.n_seen:7d}  "
+                + _format_values(model, x_now, sig_now, shown)
+            )
+        est = inc.finish()
+        if note:
+            est.info["noise"] = note
+    print(f"\n{est.method}: every parameter at the last sighting (arcsec, +- 1 sigma):")
+    pa = est.params_arcsec()
+    for name in model.params:
+        kind = (
+            "random walk"
+            if name in dm.random_walk
+            else ("constant + Schuler" if name in dm.schuler else "constant")
+        )
+        v, s = pa[name]["value"], pa[name]["sigma"]
+        sig_text = "undetermined" if s is None else f"+- {s:.2f}"
+        print(f"  {name:10s} {v:10.2f} {sig_text:>14s}   {kind}")
+    for name, sch in est.info["schuler"].items():
+        print(
+            f"  Schuler {name}: amplitude {sch['amplitude_arcsec']:.2f} arcsec "
+            f"(sin {sch['sin_arcsec']:.2f}, cos {sch['cos_arcsec']:.2f})"
+        )
+    print(
+        f"sky RMS {est.rms_arcsec:.3f} arcsec; noise {est.info['noise']}; "
+        f"{len(est.rejected_rows)} sightings rejected; {est.info['n_knots']} knots; "
+        f"{est.time_s:.2f} s"
+    )
+    for w in est.info["warnings"]:
+        print(f"! {w}")
+    if args.series:
+        cols: dict[str, Any] = {}
+        names_series = list(est.series)
+        if names_series:
+            cols["t_s"] = [p["t_s"] for p in est.series[names_series[0]]]
+            for n in names_series:
+                cols[f"{n}_arcsec"] = [p["value"] for p in est.series[n]]
+                cols[f"{n}_sigma_arcsec"] = [p["sigma"] for p in est.series[n]]
+        import pandas as pd
+
+        from .report import atomic_write_text
+
+        atomic_write_text(args.series, pd.DataFrame(cols).to_csv(index=False))
+    if args.json:
+        write_json(
+            args.json,
+            {
+                "method": est.method,
+                "session": args.session,
+                "params": pa,
+                "series": est.series,
+                "info": est.info,
+                "rejected_rows": est.rejected_rows,
+                "history": est.history,
+            },
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -436,3 +436,35 @@ def test_priors_combine_with_the_data_and_results_are_json_ready(drifting):
     json.dumps({"info": est.info, "series": est.series, "ident": est.identifiability})
     with pytest.raises(InputError, match="tilt_stbd"):
         drift.solve_drift(session, MODEL, RW, 60.0, priors={"tilt_stbd": (0.0, 1.0)})
+
+
+def test_command_line_batch_and_incremental(tmp_path, capsys):
+    """python -m inscal_fg.drift: the batch smoother and the incremental replay, their JSON and
+    knot CSV; bad options are one-line errors with exit code 2."""
+    import json
+
+    import pandas as pd
+
+    table, truth = simulate.simulate(
+        simulate.preset("drift", sky="fixed", n=1200, rate_hz=2.0, params_arcsec={"droll": 30.0}),
+        seed=3,
+    )
+    path = str(tmp_path / "s.csv")
+    simulate.write_session(table, truth, path)
+    common = [path, "--params", "droll,dpitch,dheading,tilt_bow,g,h"]
+    common += ["--random-walk", "droll=0.1", "--random-walk", "dpitch=0.1"]
+    out_json, out_csv = tmp_path / "e.json", tmp_path / "k.csv"
+    assert drift.main(common + ["--json", str(out_json), "--series", str(out_csv)]) == 0
+    text = capsys.readouterr().out
+    assert "factor_graph_smoother" in text and "random walk" in text
+    est = json.loads(out_json.read_text())
+    knots = pd.read_csv(out_csv)
+    assert list(knots.columns)[:3] == ["t_s", "droll_arcsec", "droll_sigma_arcsec"]
+    assert len(knots) == len(est["series"]["droll"]) == est["info"]["n_knots"]
+    assert drift.main(common + ["--incremental", "--every-s", "600"]) == 0
+    text = capsys.readouterr().out
+    assert text.count("  t = ") >= 2 and "factor_graph_incremental" in text
+    assert "noise level estimated by a batch solve" in text
+    assert drift.main(common + ["--random-walk", "droll"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --random-walk") and len(err.strip().splitlines()) == 1
