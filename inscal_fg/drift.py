@@ -269,15 +269,22 @@ def parse_random_walk(specs: Sequence[str]) -> dict[str, float]:
 # --------------------------------------------------------------------------------------------
 # The layout: parameters of every sighting as linear combinations of key values
 # --------------------------------------------------------------------------------------------
-def drift_layout(dm: DriftModel, knots: KnotLayout, t_s: np.ndarray) -> ParamLayout:
+def drift_layout(
+    dm: DriftModel, knots: KnotLayout, t_s: np.ndarray, only_touched: bool = False
+) -> ParamLayout:
     """The :class:`inscal_fg.factors.ParamLayout` of a drift model for sightings at ``t_s``.
 
     Keys: ``param_key(j)`` for each constant parameter, ``knot_key(r, j)`` for each random-walk
     parameter r and knot j of ``knots``, ``schuler_key(s, cos)`` for the Schuler pairs. A random
     walk is interpolated between the two knots around each sighting, ``p(t) = (1 - w) p_j +
     w p_j+1``; a Schuler parameter adds ``a sin(omega t) + b cos(omega t)``. A user prior on a
-    random walk goes on its first knot."""
+    random walk goes on its first knot. ``only_touched``: list only the knots these sightings
+    touch (the incremental mode's batches: the layout then does not grow with the session; a
+    prior on a walk needs knot 0 among them)."""
     model = dm.model
+    jint, w = knots.locate(np.asarray(t_s, dtype=float))
+    j_lo = int(jint.min()) if only_touched and jint.size else 0
+    j_hi = int(jint.max()) + 1 if only_touched and jint.size else knots.n_knots - 1
     keys: list[int] = []
     labels: list[str] = []
     pos_const: dict[str, int] = {}
@@ -287,8 +294,8 @@ def drift_layout(dm: DriftModel, knots: KnotLayout, t_s: np.ndarray) -> ParamLay
             keys.append(param_key(jp))
             labels.append(name)
     n_rw, n_knots = len(dm.rw_names), knots.n_knots
-    pos_knot = np.empty((n_rw, n_knots), dtype=np.int64)
-    for j in range(n_knots):
+    pos_knot = np.full((n_rw, n_knots), -1, dtype=np.int64)
+    for j in range(j_lo, j_hi + 1):
         for r, name in enumerate(dm.rw_names):
             pos_knot[r, j] = len(keys)
             keys.append(knot_key(r, j))
@@ -301,7 +308,6 @@ def drift_layout(dm: DriftModel, knots: KnotLayout, t_s: np.ndarray) -> ParamLay
             labels.append(f"{name}.{'cos' if c else 'sin'}")
     t = np.asarray(t_s, dtype=float)
     n = t.shape[0]
-    jint, w = knots.locate(t)
     phase = dm.omega_rad_s * t
     index: list[int | np.ndarray] = []
     weight: list[float | np.ndarray] = []
@@ -311,7 +317,7 @@ def drift_layout(dm: DriftModel, knots: KnotLayout, t_s: np.ndarray) -> ParamLay
             r = dm.rw_names.index(name)
             ix = [pos_knot[r, jint], pos_knot[r, jint + 1]]
             wt = [1.0 - w, w]
-            prior_keys.append([int(pos_knot[r, 0])])
+            prior_keys.append([int(pos_knot[r, 0])] if pos_knot[r, 0] >= 0 else [])
         else:
             ix = [np.full(n, pos_const[name])]
             wt = [np.ones(n)]
@@ -993,7 +999,7 @@ class IncrementalDrift:
         need = max(1, math.ceil((float(data.t_s[-1]) - t0) / dm.knot_s - 1e-9)) + 1
         have = self.knots.n_knots if self.knots is not None else 0
         self.knots = KnotLayout(t0, dm.knot_s, max(need, have))
-        layout = drift_layout(dm, self.knots, data.t_s)
+        layout = drift_layout(dm, self.knots, data.t_s, only_touched=True)
         self.parts.append((data, layout))
         jint, _ = self.knots.locate(data.t_s)
         for a, b in _chunk_bounds(jint, self.chunk_size):
