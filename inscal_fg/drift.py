@@ -53,6 +53,7 @@ Units: radians inside; the user-facing intensity is arcsec / sqrt(s), results in
 from __future__ import annotations
 
 import math
+import re
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -634,7 +635,10 @@ def _precheck(
     ident = analyze(F, model.params, undetermined_sigma_arcsec=math.inf, ins_model=model.ins_model)
     null = [wd for wd in ident["weak_directions"] if wd["null"]]
     if null:
-        notes = "; ".join(ident["notes"][: len(null)]) or str(null[0]["loadings"])
+        # the analysis's own sentences on the inseparable groups, without its sigmas (which
+        # are for the nominal 1-arcsec noise here, before any solve)
+        groups = [n for n in ident["notes"] if "cannot be separated" in n or "not determined" in n]
+        notes = re.sub(r" ?\(\+- [^)]*arcsec\)", "", "; ".join(groups)) or str(null[0]["loadings"])
         raise EstimationError(
             f"the drift solve cannot start: {notes}. Constant offsets of drifting parameters "
             "are no better determined than constants; estimate fewer parameters or add a --prior"

@@ -382,6 +382,12 @@ def test_unobservable_combination_is_refused(drifting):
     model = Model("euler", ("droll", "dpitch", "dheading", "tilt_stbd"))
     with pytest.raises(EstimationError, match="droll"):
         drift.solve_drift(session, model, RW, 60.0)
+    # the degenerate scenario: constant heading, level INS model
+    table, _ = simulate.simulate(simulate.preset("degenerate", n=600), seed=1)
+    level = Model("level", ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "g", "h"))
+    with pytest.raises(EstimationError, match="other headings") as err:
+        drift.solve_drift(session_from_frame(table), level, {"eps_n": 0.1}, 60.0)
+    assert "eps_n - 0.707 tilt_bow - 0.707 tilt_stbd" in str(err.value)
 
 
 def test_constant_solve_is_the_limit_of_a_stiff_random_walk(drifting):
