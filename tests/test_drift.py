@@ -474,3 +474,91 @@ def test_command_line_batch_and_incremental(tmp_path, capsys):
     assert drift.main(common + ["--random-walk", "droll"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: --random-walk") and len(err.strip().splitlines()) == 1
+
+
+# --------------------------------------------------------------------------------------------
+# The whole sky pipeline on a linear case: theodolite zero offsets g, h enter exactly linearly
+# --------------------------------------------------------------------------------------------
+def _linear_sky_case(seed: int, n_knots: int = 25, per_knot: int = 3, knot_s: float = 30.0):
+    """Sightings at knot times only (w = 0), model (g, h): the sky residual is exactly linear,
+    ``(daz cos el, del) = -(g cos el, h) + noise``, so the drift graph is a linear-Gaussian
+    random walk (h) plus a constant (g), which filterpy can filter and smooth."""
+    from inscal_fg.frames import predict_reading
+    from inscal_fg.session import Session
+
+    rng = np.random.default_rng(seed)
+    n = n_knots * per_knot
+    t = np.repeat(100.0 + knot_s * np.arange(n_knots), per_knot)
+    q, sigma, g_true = 0.2, 2.0, 25.0  # arcsec/sqrt(s), arcsec, arcsec
+    h_knots = -10.0 + np.cumsum(np.r_[0.0, rng.normal(0, q * np.sqrt(knot_s), n_knots - 1)])
+    ref_az = rng.uniform(0, 2 * np.pi, n)
+    ref_el = np.deg2rad(rng.uniform(20, 70, n))
+    heading = rng.uniform(0, 2 * np.pi, n)
+    model = Model("euler", ("g", "h"))
+    x = np.stack([np.full(n, g_true), np.repeat(h_knots, per_knot)], 1) * ARCSEC
+    zero = np.zeros(n)
+    az, el, _ = predict_reading(ref_az, ref_el, zero, zero, heading, x, model)
+    az_t, el_t, _ = predict_reading(ref_az, ref_el, zero, zero, heading, np.zeros(2), model)
+    el = el + rng.normal(0, sigma, n) * ARCSEC
+    az = az + rng.normal(0, sigma, n) * ARCSEC / np.cos(el)
+    session = Session(
+        path=None, row=np.arange(2, n + 2), t_s=t, theo_az=az, theo_el=el, roll=zero,
+        pitch=zero, heading=heading, ref_az=ref_az, ref_el=ref_el,
+    )  # fmt: skip
+    # the Kalman filter's view, arcsec: state [h, g], z = H x + v
+    daz = (np.angle(np.exp(1j * (az - az_t)))) * np.cos(el) / ARCSEC
+    z = np.stack([daz, (el - el_t) / ARCSEC], 1)
+    Hs = [np.array([[0.0, np.cos(e)], [1.0, 0.0]]) for e in el]
+    return session, model, t, z, Hs, q, sigma, knot_s
+
+
+def _filterpy_sky(t, z, Hs, q, sigma, prior):
+    kf = KalmanFilter(dim_x=2, dim_z=2)
+    kf.x = np.array([prior["h"][0], prior["g"][0]])
+    kf.P = np.diag([prior["h"][1] ** 2, prior["g"][1] ** 2])
+    dt = np.diff(t, prepend=t[0])
+    Fs = [np.eye(2)] * len(t)
+    Qs = [np.diag([q * q * d, 0.0]) for d in dt]
+    Rs = [np.eye(2) * sigma**2] * len(t)
+    xf, Pf, _, _ = kf.batch_filter(z, Fs=Fs, Qs=Qs, Hs=Hs, Rs=Rs)
+    xs, Ps, _, _ = kf.rts_smoother(xf, Pf, Fs=Fs, Qs=Qs)
+    return xf, Pf, xs, Ps
+
+
+def test_sky_pipeline_equals_rts_smoother_and_kalman_filter():
+    """drift.solve_drift (layout, chunk factors of factors.py over frames.py, between-factors,
+    priors, Marginals) = filterpy's RTS smoother; IncrementalDrift's current estimate after each
+    knot = filterpy's Kalman filter, and its newest-knot sigma = the filter's prediction; with
+    and without a window (1e-9 relative)."""
+    session, model, t, z, Hs, q, sigma, knot_s = _linear_sky_case(31)
+    prior = {"h": (0.0, 30.0), "g": (0.0, 60.0)}
+    xf, Pf, xs, Ps = _filterpy_sky(t, z, Hs, q, sigma, prior)
+    last = np.flatnonzero(np.r_[t[1:] != t[:-1], True])  # the last sighting at each knot time
+    est = drift.solve_drift(
+        session, model, {"h": q}, knot_s, priors=prior, robust="none", sigma_arcsec=sigma
+    )
+    h = np.array([p["value"] for p in est.series["h"]])
+    h_sig = np.array([p["sigma"] for p in est.series["h"]])
+    np.testing.assert_allclose(h, xs[last, 0], rtol=1e-9, atol=1e-9 * np.abs(xs[:, 0]).max())
+    np.testing.assert_allclose(h_sig, np.sqrt(Ps[last, 0, 0]), rtol=1e-9)
+    g_est = est.params_arcsec()["g"]
+    assert g_est["value"] == pytest.approx(xs[0, 1], rel=1e-9)
+    assert g_est["sigma"] == pytest.approx(np.sqrt(Ps[0, 1, 1]), rel=1e-9)
+    per_knot = last[0] + 1
+    dm = drift.drift_model(model, {"h": q}, knot_s)
+    for lag_s in (None, 3 * knot_s):
+        inc = drift.IncrementalDrift(
+            dm, priors=prior, sigma_arcsec=sigma, chunk_size=per_knot, lag_s=lag_s
+        )
+        inc.add(session)
+        hist_x = np.array(inc.history["x"]) / ARCSEC
+        hist_s = np.array(inc.history["sigma"]) / ARCSEC
+        assert hist_x.shape[0] == last.size
+        np.testing.assert_allclose(hist_x[:, 1], xf[last, 0], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(hist_x[:, 0], xf[last, 1], rtol=1e-9)
+        np.testing.assert_allclose(hist_s[:, 0], np.sqrt(Pf[last, 1, 1]), rtol=1e-9)
+        # the newest knot lies one interval ahead: the filter's prediction (last knot: itself)
+        pred = Pf[last, 0, 0] + np.r_[np.full(last.size - 1, q * q * knot_s), 0.0]
+        np.testing.assert_allclose(hist_s[:, 1], np.sqrt(pred), rtol=1e-9)
+        final = inc.finish()
+        assert final.params_arcsec()["g"]["value"] == pytest.approx(xs[0, 1], rel=1e-9)
