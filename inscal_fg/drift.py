@@ -542,7 +542,8 @@ def _joint_from_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Value
         marg = gtsam.Marginals(graph, values)
     except RuntimeError as err:
         raise EstimationError(
-            f"the drift solution's covariance could not be formed ({err}); a combination of "
+            "the drift solution's covariance could not be formed "
+            f"({str(err).strip().splitlines()[0]}); a combination of "
             "the parameters is not determined: estimate fewer parameters or add a --prior"
         ) from None
 
