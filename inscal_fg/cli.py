@@ -5,6 +5,7 @@
     inscal-fg compare [SESSION] [options]     # = python -m inscal_fg.compare
     inscal-fg simulate --scenario NAME ...    # = python -m inscal_fg.simulate
     inscal-fg plan ...                        # = python -m inscal_fg.plan
+    inscal-fg drift SESSION --random-walk ... # = python -m inscal_fg.drift
     inscal-fg apply CAL.json TRACK.csv --out CORRECTED.csv   # = python -m inscal_fg.apply
 
 Each subcommand hands the rest of the command line to that module's ``main(argv)`` and exits
@@ -23,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("inscal_fg.compare", "factor graph and Kalman references side by side"),
     "simulate": ("inscal_fg.simulate", "write a simulated session with its truth"),
     "plan": ("inscal_fg.plan", "predict the sigmas of a planned session"),
+    "drift": ("inscal_fg.drift", "smooth drifting biases (batch, or incremental as at sea)"),
     "apply": ("inscal_fg.apply", "correct a theodolite log with a saved calibration"),
 }
 

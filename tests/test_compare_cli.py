@@ -452,7 +452,7 @@ def test_single_figure_and_cli_entry_point(small, tmp_path, capsys):
 
     assert cli_main(["--help"]) == 0
     usage = capsys.readouterr().out
-    assert all(c in usage for c in ("compare", "simulate", "plan", "apply"))
+    assert all(c in usage for c in ("compare", "simulate", "plan", "drift", "apply"))
     assert cli_main(["nonsense"]) == 2 and "unknown command" in capsys.readouterr().err
     # the installed console script (pyproject: inscal-fg = inscal_fg.cli:main)
     script = Path(sys.executable).with_name("inscal-fg")
