@@ -8,7 +8,8 @@ method reports as undetermined counts as not converged (error recorded as 1e9 ar
 joint fit only the parameters the whole session determines (Cramér-Rao, benchmarks/metrics.py)
 are compared: droll and tilt_stbd enter the euler model only as one combination. Over the
 trials: the median and the 5-95% band of that error at each ``n``, and the number of sightings
-after which the median stays below the target (1 arcsec by default) -- also for the 90th percentile.
+after which the median stays below a target (1 and 5 arcsec by default) -- also for the 90th
+percentile.
 
     python -m benchmarks.convergence --trials 100
 """
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
@@ -136,9 +138,12 @@ def _first_below(n: np.ndarray, e: np.ndarray, target: float) -> float:
     return float(n[0] if bad.size == 0 else n[bad[-1] + 1])
 
 
-def summarize(rows: pd.DataFrame, target_arcsec: float) -> tuple[pd.DataFrame, pd.DataFrame]:
+def summarize(
+    rows: pd.DataFrame, targets_arcsec: Sequence[float] = (1.0, 5.0)
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(curves: median and 5/95% of the max abs error per (scenario, case, method, n);
-    table: sightings needed for the median and the 90th percentile to stay below the target)."""
+    table: sightings needed for the median and the 90th percentile to stay below each
+    target)."""
     # the same grid for every trial needs the same session size; align on the grid index
     rows = rows.copy()
     rows["k"] = rows.groupby(["scenario", "case", "method", "trial"]).cumcount()
@@ -158,23 +163,23 @@ def summarize(rows: pd.DataFrame, target_arcsec: float) -> tuple[pd.DataFrame, p
     table = []
     for (scen, case, method), g in curves.groupby(["scenario", "case", "method"], sort=False):
         n = g["n"].to_numpy()
-        tag = f"{target_arcsec:g}"
-        table.append(
-            {
-                "scenario": scen,
-                "case": case,
-                "method": method,
-                "trials": int(g["trials"].max()),
-                f"n_median_below_{tag}": _first_below(n, g["median"].to_numpy(), target_arcsec),
-                f"n_p90_below_{tag}": _first_below(n, g["p90"].to_numpy(), target_arcsec),
-                "median_err_at_end": float(g["median"].iloc[-1]),
-                "n_end": float(n[-1]),
-            }
-        )  # fmt: skip
+        rec = {
+            "scenario": scen,
+            "case": case,
+            "method": method,
+            "trials": int(g["trials"].max()),
+        }
+        for target in targets_arcsec:
+            tag = f"{target:g}"
+            rec[f"n_median_below_{tag}"] = _first_below(n, g["median"].to_numpy(), target)
+            rec[f"n_p90_below_{tag}"] = _first_below(n, g["p90"].to_numpy(), target)
+        rec["median_err_at_end"] = float(g["median"].iloc[-1])
+        rec["n_end"] = float(n[-1])
+        table.append(rec)
     return curves, pd.DataFrame(table)
 
 
-def plot(curves: pd.DataFrame, target: float, name: str, out_dir) -> None:
+def plot(curves: pd.DataFrame, targets: Sequence[float], name: str, out_dir) -> None:
     """Median error and 5-95% band against sightings, one panel per fit."""
     import matplotlib
 
@@ -189,7 +194,8 @@ def plot(curves: pd.DataFrame, target: float, name: str, out_dir) -> None:
             ax.fill_between(
                 gm["n"], gm["p05"], np.minimum(gm["p95"], 1e6), color=line.get_color(), alpha=0.15
             )
-        ax.axhline(target, color="k", linestyle=":", linewidth=1)
+        for target in targets:
+            ax.axhline(target, color="k", linestyle=":", linewidth=1)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_ylim(1e-2, 1e4)
@@ -205,7 +211,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     runner.add_runner_arguments(parser, trials=100)
     parser.add_argument("--scenarios", nargs="+", default=list(CASES), choices=list(CASES))
-    parser.add_argument("--target-arcsec", type=float, default=1.0)
+    parser.add_argument(
+        "--target-arcsec",
+        type=float,
+        nargs="+",
+        default=[1.0, 5.0],
+        help="error targets (arcsec) whose sightings-needed are reported (default 1 5)",
+    )
     parser.add_argument("--name", default="convergence")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
@@ -225,21 +237,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     rows = runner.rows_frame(results)
     curves, table = summarize(rows, args.target_arcsec)
+    tags = " and ".join(f"{t:g}" for t in args.target_arcsec)
     elapsed = time.perf_counter() - t0
     print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
-    tag = f"{args.target_arcsec:g}"
     notes = [
         "Error = largest |estimate - truth| over the identifiable fitted parameters (arcsec); "
         "a parameter the method reports undetermined counts as 1e9. "
-        f"`n_median_below_{tag}`: sightings after which the median over the trials stays at "
-        f"or below {tag} arcsec (`p90`: the 90th percentile); NaN: not reached in the "
-        "session. Curves (median, 5% and 95%) are in convergence_curves.csv.",
+        "`n_median_below_T`: sightings after which the median over the trials stays at "
+        "or below T arcsec (`p90`: the 90th percentile); NaN: not reached in the "
+        "session. Curves (median, 5% and 95%) are in convergence_curves.csv. The joint fit's "
+        "bound at the full session is ~2.5 arcsec (c, g): it cannot reach 1 arcsec, hence the "
+        "second target.",
     ]
     runner.write_results(
         args.name,
         rows,
         table,
-        title=f"Convergence: sightings needed to reach {args.target_arcsec:g} arcsec",
+        title=f"Convergence: sightings needed to reach {tags} arcsec",
         out_dir=args.out_dir,
         notes=notes,
         elapsed_s=elapsed,

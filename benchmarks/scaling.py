@@ -56,7 +56,7 @@ DEFAULT_MAX_N = {"fg_per_sighting": 100_000}
 """Largest size each method is run at by default (``--max-n METHOD=N`` changes it): one factor
 per sighting is the slow reference form (a Python callback per sighting calling frames'
 vectorized physics on one sighting), minutes at 1e5."""
-SLOW_S = 10.0
+SLOW_S = 30.0
 """A measurement whose first run takes longer than this is not repeated."""
 
 _FIELDS = ("t_s", "theo_az", "theo_el", "roll", "pitch", "heading", "ref_az", "ref_el")

@@ -94,9 +94,9 @@ def convergence_section(results: Path, out: Path) -> list[str]:
     if not csv.exists():
         return []
     rows = pd.read_csv(csv)
-    _, table = convergence.summarize(rows, 1.0)
+    _, table = convergence.summarize(rows, (1.0, 5.0))
     return [
-        "### Convergence (sightings needed to reach 1 arcsec)",
+        "### Convergence (sightings needed to reach 1 and 5 arcsec)",
         "",
         _made_by(results / "convergence.md"),
         "",
