@@ -16,6 +16,7 @@ import argparse
 import contextlib
 import importlib.resources
 import inspect
+import json
 import os
 import sys
 import threading
@@ -110,7 +111,11 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
     i.add_argument("--sort", action="store_true", help="sort sightings by time if not in order")
     i.add_argument("--truth", metavar="TRUTH.json", help="truth file (default: NAME.truth.json)")
     o = p.add_argument_group("output")
-    o.add_argument("--json", metavar="OUT.json", help="write every number as one JSON object")
+    o.add_argument(
+        "--json",
+        metavar="OUT.json",
+        help="write every number as one JSON object ('-': to stdout, instead of the table)",
+    )
     o.add_argument("--residuals", metavar="OUT.csv", help="write the per-sighting residuals")
     o.add_argument(
         "--plot", metavar="OUT.png|DIR", help="residual figure, or a folder for all figures"
@@ -617,7 +622,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             raise InputError(located(args.truth, None, None, "no such file", "check --truth"))
         inputs = [path] + ([truth_file] if has_truth else [])
         outputs = {
-            "--json": args.json,
+            "--json": None if args.json == "-" else args.json,
             "--residuals": args.residuals,
             "--plot": args.plot,
             "--save-calibration": args.save_calibration,
@@ -675,7 +680,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         azimuth_zero=args.azimuth_zero,
     )
     numbers = build_json(comp)
-    if args.json:
+    if args.json and args.json != "-":
         write_json(args.json, numbers)
     if args.residuals:
         write_residuals_csv(args.residuals, comp)
@@ -697,7 +702,9 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             )
         cal = calibration_dict(est, path, session.n, fixed, notes)
         save_calibration(args.save_calibration, cal)
-    if not args.quiet:
+    if args.json == "-":  # the JSON on stdout instead of the table, for pipes
+        sys.stdout.write(json.dumps(numbers, indent=2, allow_nan=False) + "\n")
+    elif not args.quiet:
         sys.stdout.write(format_table(comp, numbers))
     return 0
 

@@ -645,3 +645,11 @@ def test_a_crashing_reference_filter_is_reported_not_fatal(small, tmp_path, monk
     ekf = json.loads(out.read_text())["estimators"]["ekf"]
     assert ekf["status"] == "failed" and "ValueError: matrix went wrong" in ekf["error"]
     assert "EKF: failed: internal error (ValueError" in table
+
+
+def test_json_to_stdout(small, capsys):
+    from inscal_fg.compare import main
+
+    assert main([str(small), "--methods", "factor_graph", "--json", "-"]) == 0
+    obj = json.loads(capsys.readouterr().out)  # the JSON alone, no table
+    assert check_shape(obj, SHAPE) == []
