@@ -355,29 +355,30 @@ def targets(summary: pd.DataFrame) -> list[runner.Target]:
 
 
 def plot(summary: pd.DataFrame, name: str, out_dir) -> None:
-    """RMSE per parameter and method (bars) beside the CRLB (black ticks), one panel per fit."""
+    """Efficiency RMSE / CRLB per parameter and method (dots, 95% sampling bars; 1 = the bound,
+    dotted 1.05 = the target), one panel per scenario and fit."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     groups = list(summary.groupby(["scenario", "case"], sort=False))
-    fig, axes = plt.subplots(len(groups), 1, figsize=(9, 2.8 * len(groups)), squeeze=False)
+    fig, axes = plt.subplots(len(groups), 1, figsize=(9, 2.6 * len(groups)), squeeze=False)
     for ax, ((scen, case), g) in zip(axes[:, 0], groups, strict=True):
         params = list(dict.fromkeys(g["param"]))
         methods = list(dict.fromkeys(g["method"]))
-        width = 0.8 / len(methods)
+        width = 0.7 / max(len(methods), 1)
         for i, m in enumerate(methods):
             gm = g[g["method"] == m].set_index("param").reindex(params)
-            ax.bar(np.arange(len(params)) + i * width, gm["rmse"], width, label=m)
-        crlb = g.drop_duplicates("param").set_index("param").reindex(params)["crlb"]
-        for p, c in enumerate(crlb):
-            ax.hlines(c, p - 0.05, p + 0.85, colors="k", linewidth=1.5)
-        ax.set_xticks(np.arange(len(params)) + 0.4 - width / 2, params)
+            x = np.arange(len(params)) - 0.35 + (i + 0.5) * width
+            ax.errorbar(x, gm["efficiency"], yerr=gm["eff_pm95"], fmt="o", ms=4, label=m)
+        ax.axhline(1.0, color="k", linewidth=1)
+        ax.axhline(1.05, color="k", linestyle=":", linewidth=1)
+        ax.set_xticks(np.arange(len(params)), params)
         ax.set_yscale("log")
-        ax.set_ylabel("RMSE (arcsec)")
-        ax.set_title(f"{scen} / {case} (black: CRLB)", fontsize=10)
-        ax.legend(fontsize=7, ncol=3)
+        ax.set_ylabel("RMSE / CRLB")
+        ax.set_title(f"{scen} / {case}", fontsize=10)
+        ax.legend(fontsize=7, ncol=len(methods), loc="best")
     fig.tight_layout()
     runner.save_figure(fig, name, out_dir)
 
@@ -456,7 +457,8 @@ def main(argv: list[str] | None = None) -> int:
         elapsed_s=elapsed,
     )
     if len(drift_rows):
-        drift_rows.to_csv(args.out_dir / f"{args.name}_drift.csv", index=False)
+        path = args.out_dir / f"{args.name}_drift.csv"
+        drift_rows.to_csv(path, index=False, float_format="%.7g")
     if len(summary):
         plot(summary, args.name, args.out_dir)
     print(f"\nwrote {paths['csv']}, {paths['md']} and {args.name}.png ({elapsed:.0f} s)")

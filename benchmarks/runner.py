@@ -263,7 +263,7 @@ def write_results(
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path = out_dir / f"{name}.csv"
     md_path = out_dir / f"{name}.md"
-    rows.to_csv(csv_path, index=False)
+    rows.to_csv(csv_path, index=False, float_format="%.7g")
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     parts = [f"# {title}", ""]
     parts.append(f"Made by `{command_line()}` on {stamp} ({machine_line()}; {code_version()})")

@@ -60,12 +60,23 @@ def monte_carlo_section(results: Path, out: Path) -> list[str]:
         piv = piv[list(dict.fromkeys(g["param"]))]
         crlb = g.drop_duplicates("param").set_index("param")["crlb"].reindex(piv.columns)
         piv.loc["CRLB"] = crlb
-        eff = g[g["method"] == "fg"].set_index("param")["efficiency"].reindex(piv.columns)
+        ref = "fg_huber" if scen == "outliers" else "fg"
+        eff = g[g["method"] == ref].set_index("param")["efficiency"].reindex(piv.columns)
         if eff.notna().any():
-            piv.loc["fg RMSE/CRLB"] = eff
+            piv.loc[f"{ref} RMSE/CRLB"] = eff
         trials = int(g["trials"].max())
         lines += [f"**{scen} / {case}** ({trials} trials)", ""]
         lines += [runner.markdown_table(piv.reset_index(), digits=3), ""]
+        if ref in piv.index:
+            ratios = []
+            for m in piv.index:
+                if m in (ref, "CRLB") or "/" in m:
+                    continue
+                r = (piv.loc[m] / piv.loc[ref]).dropna()
+                if len(r):
+                    ratios.append(f"{m} {r.min():.3g}-{r.max():.3g}x")
+            if ratios:
+                lines += [f"RMSE relative to {ref}: " + ", ".join(ratios) + ".", ""]
     lines += _targets(monte_carlo.targets(summary))
     lines += [
         f"Full table (NEES, coverage, sigma/spread): [{_rel(results / 'monte_carlo.md', out)}]"
@@ -115,14 +126,15 @@ def scaling_section(results: Path, out: Path) -> list[str]:
     summary = scaling.summarize(pd.read_csv(csv))
     t = summary.pivot_table(index="method", columns="n", values="time_s", sort=False)
     m = summary.pivot_table(index="method", columns="n", values="peak_mb", sort=False)
-    t.columns = [f"{int(c):.0e} s" for c in t.columns]
-    m.columns = [f"{int(c):.0e} MB" for c in m.columns]
+    t.columns = [f"{int(c):,}" for c in t.columns]
+    m.columns = [f"{int(c):,}" for c in m.columns]
     lines = [
         "### Scaling (9 parameters, constant biases)",
         "",
         _made_by(results / "scaling.md"),
         "",
-        "Wall time (s) by number of sightings:",
+        "Wall time (s) by number of sightings (best of 3 runs; one run where a run took over "
+        "30 s):",
         "",
         runner.markdown_table(t.reset_index(), digits=3),
         "",
