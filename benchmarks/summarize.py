@@ -100,6 +100,31 @@ def monte_carlo_section(results: Path, out: Path) -> list[str]:
     return lines
 
 
+def larger_runs_section(results: Path, out: Path) -> list[str]:
+    """Other Monte Carlo runs (``monte_carlo_NAME.csv``, e.g. more trials of one scenario):
+    the factor graph's efficiency and sigma/spread, with their targets."""
+    lines: list[str] = []
+    for csv in sorted(results.glob("monte_carlo_*.csv")):
+        if csv.stem.endswith("_drift"):
+            continue
+        summary = monte_carlo.summarize(pd.read_csv(csv))
+        fg = summary[summary["method"] == "fg"]
+        if fg.empty:
+            continue
+        cols = ["scenario", "case", "param", "trials", "rmse", "crlb", "efficiency"]
+        cols += ["eff_pm95", "sigma/spread", "cover1", "cover2", "nees/dof"]
+        lines += [
+            f"**Factor graph with more trials** ({csv.stem})",
+            "",
+            _made_by(results / f"{csv.stem}.md"),
+            "",
+            runner.markdown_table(fg[cols], digits=3),
+            "",
+        ]
+        lines += _targets(monte_carlo.targets(summary))
+    return lines
+
+
 def convergence_section(results: Path, out: Path) -> list[str]:
     csv = results / "convergence.csv"
     if not csv.exists():
@@ -168,9 +193,8 @@ def build(results: Path, out: Path) -> str:
         f"({_rel(ROOT / 'benchmarks' / 'README.md', out)}).",
         "",
     ]
-    sections = [
-        f(results, out) for f in (monte_carlo_section, convergence_section, scaling_section)
-    ]
+    studies = (monte_carlo_section, larger_runs_section, convergence_section, scaling_section)
+    sections = [f(results, out) for f in studies]
     for lines in sections:
         parts += lines
     if not any(sections):
