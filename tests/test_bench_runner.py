@@ -278,3 +278,19 @@ def test_readme_section_is_generated_from_the_result_files(tmp_path):
     assert "| CRLB | 1 | 1 |" in text
     assert "[NOT MET] fg efficiency RMSE/CRLB, worst parameter (paper/ins: dpitch" in text
     assert "[MET] robust fg RMSE" in text
+
+
+def test_a_real_study_gives_the_same_rows_on_one_or_two_workers():
+    """The Monte Carlo trial itself (simulator, factor graph, scipy, CRLB), not a toy."""
+    from benchmarks import monte_carlo
+
+    tasks = [{"scenario": "cruise-static", "seed": s, "trial": i}
+             for i, s in enumerate(runner.trial_seeds(31, 2))]  # fmt: skip
+    one = runner.rows_frame(runner.run_trials(monte_carlo.mc_trial, tasks, workers=1,
+                                              progress=False))  # fmt: skip
+    two = runner.rows_frame(runner.run_trials(monte_carlo.mc_trial, tasks, workers=2,
+                                              progress=False))  # fmt: skip
+    cols = [c for c in one.columns if c != "time_s"]  # wall time is the one thing that differs
+    pd.testing.assert_frame_equal(one[cols], two[cols], check_exact=True)
+    fg = one[(one["method"] == "fg") & one["identifiable"]]
+    assert len(fg) == 2 * (3 + 7) and np.isfinite(fg["err_arcsec"]).all()
