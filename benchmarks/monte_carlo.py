@@ -288,6 +288,9 @@ def summarize(rows: pd.DataFrame) -> pd.DataFrame:
                 "trials": int(n),
                 "failed": int((per["failure"] != "").sum()),
                 "rmse": s["rmse"],
+                "median_abs": float(np.nanmedian(np.abs(g["err_arcsec"]))),
+                # gross failures: trials whose error exceeds 10 times the bound
+                "gross": int((np.abs(g["err_arcsec"]) > 10.0 * g["crlb_arcsec"]).sum()),
                 "bias": s["bias"],
                 "crlb": crlb,
                 "efficiency": s["rmse"] / crlb,
@@ -423,7 +426,9 @@ def main(argv: list[str] | None = None) -> int:
     print()
     runner.print_targets(tg)
     notes = [
-        "All figures in arcsec. `crlb`: root-mean bound over the trials; `efficiency` = "
+        "All figures in arcsec. `median_abs`: median |error|; `gross`: trials whose error "
+        "exceeds 10 times the bound (the tail that dominates an RMSE); `crlb`: root-mean "
+        "bound over the trials; `efficiency` = "
         "rmse / crlb (`eff_pm95`: its 95% sampling half-width); `sigma/spread`: reported sigma "
         "(RMS) over the empirical standard deviation; `cover1`, `cover2`: fraction of trials "
         "inside the reported 1- and 2-sigma intervals (0.683, 0.954 expected); `nees/dof`: "

@@ -77,6 +77,15 @@ def monte_carlo_section(results: Path, out: Path) -> list[str]:
                     ratios.append(f"{m} {r.min():.3g}-{r.max():.3g}x")
             if ratios:
                 lines += [f"RMSE relative to {ref}: " + ", ".join(ratios) + ".", ""]
+        gross = g.groupby("method", sort=False)["gross"].max()
+        gross = gross[gross > 0]
+        if len(gross):
+            lines += [
+                "Trials with an error beyond 10x the bound (worst parameter): "
+                + ", ".join(f"{m} {int(k)}/{trials}" for m, k in gross.items())
+                + ".",
+                "",
+            ]
     lines += _targets(monte_carlo.targets(summary))
     lines += [
         f"Full table (NEES, coverage, sigma/spread): [{_rel(results / 'monte_carlo.md', out)}]"
