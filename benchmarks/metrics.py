@@ -127,3 +127,87 @@ def error_summary(err: np.ndarray, sigma: np.ndarray | None = None) -> dict[str,
         out["cover1"] = float(np.mean(np.abs(e) <= s)) if e.size else np.nan
         out["cover2"] = float(np.mean(np.abs(e) <= 2.0 * s)) if e.size else np.nan
     return out
+
+
+def random_walk_bound(
+    session: object,
+    model: Model,
+    x_true: np.ndarray,
+    sigmas: np.ndarray,
+    walks: dict[str, float],
+    knot_s: float,
+    fixed: dict[str, float] | None = None,
+) -> dict[str, np.ndarray]:
+    """Posterior (Bayesian) Cramér-Rao bound of random-walk parameter tracks.
+
+    The walks ``{NAME: q}`` (q in rad/sqrt(s)) are discretized at knots every ``knot_s``
+    seconds from the first sighting, linearly interpolated in between; the other parameters of
+    ``model`` are constants with a flat prior, and so is each walk's first knot. The Bayesian
+    information is the data's ``sum_i A_i^T J_i^T W J_i A_i`` (``J_i`` frames' exact Jacobian at
+    the true per-sighting parameters ``x_true`` (N, k), ``A_i`` the interpolation onto the two
+    knots around ``t_i``) plus the walks' increments ``p_j+1 - p_j ~ N(0, q^2 dt)``; its inverse
+    bounds the covariance of any estimator of the knots and the constants.
+
+    Returns ``{"t_knots" (M,), "cov" (full, rad^2, knots of each walk then the constants),
+    "sigma_track" (N, n_walks) rad: the bound of each walk at each sighting time (interpolated
+    with the knot covariances), "sigma_const" (n_const,) rad, "walks", "constants"}``.
+    """
+    s = session
+    t = np.asarray(s.t_s, dtype=float)
+    names_w = [n for n in model.params if n in walks]
+    names_c = [n for n in model.params if n not in walks]
+    iw = [model.index(n) for n in names_w]
+    ic = [model.index(n) for n in names_c]
+    t0 = t.min()
+    m = int(np.ceil((t.max() - t0) / knot_s)) + 1
+    m = max(m, 2)
+    t_knots = t0 + knot_s * np.arange(m)
+    u = (t - t0) / knot_s
+    j = np.minimum(np.floor(u).astype(int), m - 2)
+    w = u - j
+    _, J = frames.residual_and_jacobian(
+        s.theo_az, s.theo_el, s.ref_az, s.ref_el, s.roll, s.pitch, s.heading,
+        x_true, model, fixed=fixed,
+    )  # fmt: skip
+    Jw = J / np.asarray(sigmas)[..., None]  # (N, 2, k) whitened
+    nw, nc = len(iw), len(ic)
+    dim = nw * m + nc
+
+    def widx(a: int, knot: np.ndarray) -> np.ndarray:
+        return a * m + knot
+
+    F = np.zeros((dim, dim))
+    # data: the Jacobian of sighting i with respect to [knot j of each walk, knot j+1, consts]
+    cols = []
+    for a in range(nw):
+        cols.append((widx(a, j), (1.0 - w)[:, None] * Jw[:, :, iw[a]]))
+        cols.append((widx(a, j + 1), w[:, None] * Jw[:, :, iw[a]]))
+    for b in range(nc):
+        cols.append((np.full(t.shape, nw * m + b), Jw[:, :, ic[b]]))
+    for idx_a, col_a in cols:
+        for idx_b, col_b in cols:
+            np.add.at(F, (idx_a, idx_b), np.einsum("ni,ni->n", col_a, col_b))
+    # random-walk increments
+    dt = np.diff(t_knots)
+    for a, name in enumerate(names_w):
+        info = 1.0 / (walks[name] ** 2 * dt)
+        k0 = widx(a, np.arange(m - 1))
+        np.add.at(F, (k0, k0), info)
+        np.add.at(F, (k0 + 1, k0 + 1), info)
+        np.add.at(F, (k0, k0 + 1), -info)
+        np.add.at(F, (k0 + 1, k0), -info)
+    cov = np.linalg.inv(F)
+    sig_track = np.empty((t.size, nw))
+    for a in range(nw):
+        ka, kb = widx(a, j), widx(a, j + 1)
+        var = (1 - w) ** 2 * cov[ka, ka] + 2 * w * (1 - w) * cov[ka, kb] + w**2 * cov[kb, kb]
+        sig_track[:, a] = np.sqrt(np.clip(var, 0.0, None))
+    sig_const = np.sqrt(np.diag(cov)[nw * m :])
+    return {
+        "t_knots": t_knots,
+        "cov": cov,
+        "sigma_track": sig_track,
+        "sigma_const": sig_const,
+        "walks": names_w,
+        "constants": names_c,
+    }

@@ -20,7 +20,9 @@ and a Schuler oscillation) is scored on the bias *tracks*: per trial, the RMS ov
 of (estimated - true) offset, for the factor-graph smoother (drift.solve_drift, 60-s knots),
 the EKF with the same random walks as process noise, the constant-bias factor graph and the
 paper's pipeline; for the smoother and the EKF also the RMS of error / reported sigma along the
-track (1 when the sigmas are right) and the fraction of sightings inside the 1- and 2-sigma band.
+track (1 when the sigmas are right) and the fraction of sightings inside the 1- and 2-sigma band;
+beside them the posterior Cramér-Rao bound of the tracks (random-walk prior, 10-s knots) at the
+truth.
 Same fit as benchmarks/drift_smoothing.py (tilt_stbd, which the euler model cannot tell from
 droll, held at its true value), here over many more trials.
 
@@ -80,6 +82,10 @@ DRIFT_RW = {"droll": 0.1, "dpitch": 0.1, "dheading": 0.1}
 """Random-walk intensities (arcsec/sqrt(s)) the drift fits assume: the simulated ones."""
 DRIFT_MODEL = Model("euler", ("droll", "dpitch", "dheading", "tilt_bow", "c", "b", "g", "h"))
 DRIFT_KNOT_S = 60.0
+DRIFT_BOUND_KNOT_S = 10.0
+"""Knot spacing of the posterior Cramér-Rao bound of the tracks (metrics.random_walk_bound):
+fine enough to stand for the simulated 1-s random walk (the interpolation's bridge variance
+q^2 dt / 6 is 0.017 arcsec^2 at 10 s against a bound of ~0.25 arcsec^2)."""
 DRIFT_SETTLE_S = 600.0
 """``settled`` scores leave out the first 10 minutes (the forward filter's start-up)."""
 DRIFT_METHODS = ("fg_smoother", "ekf_rw", "fg", "kalman_paper")
@@ -135,6 +141,20 @@ def drift_trial(seed: int, trial: int) -> list[dict]:
     }
     true_vals = sim.truth_values(truth, t, m.params)
     late = t >= t[0] + DRIFT_SETTLE_S
+    bound = metrics.random_walk_bound(
+        session,
+        m,
+        sim.truth_x(truth, m, t),
+        np.full((session.n, 2), sigma * ARCSEC),
+        {n: q * ARCSEC for n, q in DRIFT_RW.items()},
+        DRIFT_BOUND_KNOT_S,
+        fixed={n: v * ARCSEC for n, v in fixed.items()},
+    )
+    bound_at = {n: bound["sigma_track"][:, a] / ARCSEC for a, n in enumerate(bound["walks"])}
+    bound_at |= {
+        n: np.full(t.shape, bound["sigma_const"][b] / ARCSEC)
+        for b, n in enumerate(bound["constants"])
+    }
     rows = []
     for method, call in calls.items():
         t0 = time.perf_counter()
@@ -162,6 +182,8 @@ def drift_trial(seed: int, trial: int) -> list[dict]:
                     "n_sightings": session.n,
                     "track_rms_arcsec": float(np.sqrt(np.mean(err**2))),
                     "settled_rms_arcsec": float(np.sqrt(np.mean(err[late] ** 2))),
+                    "bound_arcsec": float(np.sqrt(np.mean(bound_at[name] ** 2))),
+                    "settled_bound_arcsec": float(np.sqrt(np.mean(bound_at[name][late] ** 2))),
                     "z_rms": np.nan if z is None else float(np.sqrt(np.mean(z**2))),
                     "cover1": np.nan if z is None else float(np.mean(np.abs(z) <= 1)),
                     "cover2": np.nan if z is None else float(np.mean(np.abs(z) <= 2)),
@@ -179,11 +201,19 @@ def summarize_drift(rows: pd.DataFrame) -> pd.DataFrame:
         trials=("trial", "nunique"),
         track_rmse=("track_rms_arcsec", lambda v: float(np.sqrt(np.mean(np.square(v))))),
         settled_rmse=("settled_rms_arcsec", lambda v: float(np.sqrt(np.mean(np.square(v))))),
+        bound=("bound_arcsec", lambda v: float(np.sqrt(np.mean(np.square(v))))),
+        settled_bound=("settled_bound_arcsec", lambda v: float(np.sqrt(np.mean(np.square(v))))),
         z_rms=("z_rms", lambda v: float(np.sqrt(np.mean(np.square(v))))),
         cover1=("cover1", "mean"),
         cover2=("cover2", "mean"),
         time_s=("time_s", "mean"),
     ).reset_index()
+    out.insert(out.columns.get_loc("bound") + 1, "efficiency", out["track_rmse"] / out["bound"])
+    out.insert(
+        out.columns.get_loc("settled_bound") + 1,
+        "settled_efficiency",
+        out["settled_rmse"] / out["settled_bound"],
+    )
     return out
 
 
@@ -445,7 +475,10 @@ def main(argv: list[str] | None = None) -> int:
             "",
             "`track_rmse`: RMS over trials and sightings of (estimate - truth) at each sighting "
             "(arcsec); for constant fits (`fg`, `kalman_paper`) the error includes the drift "
-            "itself; `settled_rmse` the same after the first 10 minutes. `z_rms`: RMS of "
+            "itself; `settled_rmse` the same after the first 10 minutes. `bound`: the "
+            "posterior Cramér-Rao bound of the random-walk model at the truth (RMS over the "
+            "sightings; walks discretized at 10-s knots; benchmarks/metrics.py "
+            "random_walk_bound), `efficiency` = track_rmse / bound. `z_rms`: RMS of "
             "error / reported sigma along the track (1 expected); "
             "`cover1`, `cover2`: fraction of sightings inside the reported 1- and 2-sigma band "
             "(0.683, 0.954 expected). Case `constant`: the theodolite terms fitted beside the "

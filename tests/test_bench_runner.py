@@ -294,3 +294,43 @@ def test_a_real_study_gives_the_same_rows_on_one_or_two_workers():
     pd.testing.assert_frame_equal(one[cols], two[cols], check_exact=True)
     fg = one[(one["method"] == "fg") & one["identifiable"]]
     assert len(fg) == 2 * (3 + 7) and np.isfinite(fg["err_arcsec"]).all()
+
+
+def test_random_walk_bound_equals_the_smoothers_marginals():
+    """Our numpy posterior CRLB of drifting biases against GTSAM's Marginals of the drift
+    smoother on the same knots (linearized at the estimate, so 1e-4, not 1e-12)."""
+    from benchmarks.common import simulate_session
+    from benchmarks.monte_carlo import DRIFT_MODEL, DRIFT_RW
+    from inscal_fg import drift
+    from inscal_fg import simulate as sim
+    from inscal_fg.frames import THEODOLITE_PARAMS
+
+    session, truth = simulate_session("drift", 4, n=1500)
+    fixed = {"tilt_stbd": float(truth["params_constant"].get("tilt_stbd", 0.0))}
+    assert set(THEODOLITE_PARAMS) - set(DRIFT_MODEL.params) - {"tf", "tx"} == {"tilt_stbd"}
+    b = metrics.random_walk_bound(
+        session,
+        DRIFT_MODEL,
+        sim.truth_x(truth, DRIFT_MODEL, session.t_s),
+        np.full((session.n, 2), float(truth["sigma_arcsec"]) * ARCSEC),
+        {n: q * ARCSEC for n, q in DRIFT_RW.items()},
+        60.0,
+        fixed={n: v * ARCSEC for n, v in fixed.items()},
+    )
+    est = drift.solve_drift(
+        session, DRIFT_MODEL, DRIFT_RW, 60.0, fixed=fixed, robust="none",
+        sigma_arcsec=float(truth["sigma_arcsec"]),
+    )  # fmt: skip
+    m = b["t_knots"].size
+    for a, name in enumerate(b["walks"]):
+        gtsam_sigma = np.array([p["sigma"] for p in est.series[name]])
+        ours = np.sqrt(np.diag(b["cov"])[a * m : (a + 1) * m]) / ARCSEC
+        np.testing.assert_allclose(ours, gtsam_sigma, rtol=1e-4)
+    const = [DRIFT_MODEL.index(n) for n in b["constants"]]
+    np.testing.assert_allclose(b["sigma_const"], np.sqrt(np.diag(est.cov))[const], rtol=1e-4)
+    # the track bound at a knot is that knot's sigma (interpolation weight 0)
+    at_knot = np.isin(session.t_s, b["t_knots"])
+    if at_knot.any():
+        i = np.flatnonzero(at_knot)[0]
+        k = int(np.flatnonzero(b["t_knots"] == session.t_s[i])[0])
+        assert b["sigma_track"][i, 0] == pytest.approx(np.sqrt(b["cov"][k, k]))
