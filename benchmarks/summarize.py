@@ -98,10 +98,14 @@ def monte_carlo_section(results: Path, out: Path) -> list[str]:
         d = monte_carlo.summarize_drift(pd.read_csv(dcsv))
         d = d[d["case"] == "track"]
         piv = d.pivot_table(index="method", columns="param", values="settled_rmse", sort=False)
+        piv = piv[list(dict.fromkeys(d["param"]))]
+        if "settled_bound" in d:
+            piv.loc["bound"] = d.drop_duplicates("param").set_index("param")["settled_bound"]
         piv["z_rms (mean)"] = d.groupby("method", sort=False)["z_rms"].mean()
         lines += [
             f"**drift** ({int(d['trials'].max())} trials): RMS error of the bias track after the "
-            "first 10 minutes (arcsec); `z_rms`: RMS of error / reported sigma (1 expected).",
+            "first 10 minutes (arcsec), beside the posterior Cramér-Rao bound of the random-walk "
+            "model at the truth (`bound`); `z_rms`: RMS of error / reported sigma (1 expected).",
             "",
             runner.markdown_table(piv.reset_index(), digits=3),
             "",
