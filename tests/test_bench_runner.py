@@ -4,9 +4,16 @@ their known distributions)."""
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
+
+# benchmarks/ is a folder of the repository, not part of the installed package: make it
+# importable however pytest is started (``python -m pytest`` adds the cwd, bare ``pytest`` not)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import metrics, runner
 from benchmarks.baselines import scipy_solve
