@@ -10,6 +10,9 @@ scenario's model and truth. The methods (see benchmarks/README.md):
 ``kalman_paper_rts`` the same with filterpy's RTS smoother (the paper's filter at its best)
 ``ekf``             error-state EKF over the same parameters and exact model (given the true
                     noise sigma, which spares it its pilot run for s0; the others estimate it)
+``iekf``            the same EKF with the iterated update (re-linearized at each posterior):
+                    the classical filter at its best on the joint fit, where a broad prior
+                    makes the plain EKF's first linearizations poor
 ``scipy``           scipy.optimize.least_squares (trf, analytic Jacobian, tolerances 1e-12):
                     the exact least-squares minimum, the yardstick of the factor graph
 
@@ -137,7 +140,7 @@ def _paper(session: Session, case: Case, implementation: str) -> Estimate:
     )
 
 
-def _ekf(session: Session, case: Case) -> Estimate:
+def _ekf(session: Session, case: Case, iterated: bool = False) -> Estimate:
     from inscal_fg import kalman_ref
 
     return kalman_ref.ekf(
@@ -145,6 +148,7 @@ def _ekf(session: Session, case: Case) -> Estimate:
         case.model,
         sigma_arcsec=float(case.truth["sigma_arcsec"]),
         fixed_arcsec=case.fixed_arcsec or None,
+        iterated=iterated,
     )
 
 
@@ -172,6 +176,7 @@ METHODS: dict[str, Callable[[Session, Case], Estimate]] = {
     "kalman_paper": lambda s, c: _paper(s, c, "scalar"),
     "kalman_paper_rts": lambda s, c: _paper(s, c, "rts"),
     "ekf": _ekf,
+    "iekf": lambda s, c: _ekf(s, c, iterated=True),
     "scipy": _scipy,
 }
 

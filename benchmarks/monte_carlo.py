@@ -96,7 +96,7 @@ SCENARIOS: dict[str, tuple[FitCase, ...]] = {
     ),
     "cruise": (
         FitCase("ins", INS3, True, ("fg", "kalman_paper", "ekf")),
-        FitCase("joint", JOINT, False, ("fg", "fg_huber", "ekf")),
+        FitCase("joint", JOINT, False, ("fg", "fg_huber", "ekf", "iekf")),
     ),
     "cruise-static": (
         FitCase("ins", INS3, True, ("fg", "scipy")),
