@@ -287,6 +287,27 @@ def test_readme_section_is_generated_from_the_result_files(tmp_path):
     assert "[MET] robust fg RMSE" in text
 
 
+def test_readme_results_section_replaces_only_its_markers(tmp_path):
+    from benchmarks import summarize
+
+    _fake_mc_rows(np.random.default_rng(6), 300).to_csv(tmp_path / "monte_carlo.csv", index=False)
+    readme = tmp_path / "README.md"
+    readme.write_text(
+        f"# t\n\nbefore\n{summarize.README_BEGIN}\nold\n{summarize.README_END}\nafter\n"
+    )
+    section = summarize.readme_section(tmp_path, readme, tmp_path / "docs" / "benchmarks.md")
+    summarize.update_readme(readme, section)
+    text = readme.read_text()
+    assert text.startswith("# t\n\nbefore\n") and text.endswith("\nafter\n")
+    assert "old" not in text and "(docs/benchmarks.md)" in text
+    assert "[MET] robust fg RMSE" in text and "[NOT MET] fg efficiency" in text
+    summarize.update_readme(readme, section)  # idempotent
+    assert readme.read_text() == text
+    (tmp_path / "bare.md").write_text("no markers\n")
+    with pytest.raises(SystemExit, match="markers"):
+        summarize.update_readme(tmp_path / "bare.md", section)
+
+
 def test_a_real_study_gives_the_same_rows_on_one_or_two_workers():
     """The Monte Carlo trial itself (simulator, factor graph, scipy, CRLB), not a toy."""
     from benchmarks import monte_carlo
