@@ -485,15 +485,23 @@ def tpoint_terms(comp: Comparison) -> dict[str, dict[str, float | None]] | None:
     scale = math.sqrt((2 * n - k) / n) if estimated and n > 0 else 1.0
     south = comp.azimuth_zero == "south"
     out: dict[str, dict[str, float | None]] = {}
+    determined = dict(zip(est.model.params, _determined(est), strict=True))
     for term, name, sign_north, sign_south in TPOINT_TERMS:
         if name in params:
             sign = sign_south if south else sign_north
             sig = params[name]["sigma"]
+            ok = determined[name]  # an undetermined term has no value to hold against TPOINT's
             out[term] = {
-                "value": sign * params[name]["value"],
-                "sigma": None if sig is None else sig * scale,
+                "value": sign * params[name]["value"] if ok else None,
+                "sigma": None if sig is None or not ok else sig * scale,
             }
     return out
+
+
+def _determined(est: Estimate) -> list[bool]:
+    if est.determined is None:
+        return [True] * est.model.k
+    return [bool(d) for d in est.determined]
 
 
 # --------------------------------------------------------------------------------------------
@@ -721,7 +729,9 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
             "TPOINT scales them):"
         )
         units = [
-            f"{t} {v['value']:.2f}" + ("" if v["sigma"] is None else f" +- {v['sigma']:.2f}")
+            f"{t} undetermined"
+            if v["value"] is None
+            else f"{t} {v['value']:.2f}" + ("" if v["sigma"] is None else f" +- {v['sigma']:.2f}")
             for t, v in tp["terms"].items()
         ]
         row = " "

@@ -114,7 +114,7 @@ TRUTH_SHAPE = {
 }
 
 
-TPOINT_SHAPE = {"azimuth_zero": str, "terms": {"*": {"value": NUM, "sigma": NUM_OR_NULL}}}
+TPOINT_SHAPE = {"azimuth_zero": str, "terms": {"*": {"value": NUM_OR_NULL, "sigma": NUM_OR_NULL}}}
 
 
 def check_shape(obj, shape, path="$") -> list[str]:
@@ -499,6 +499,30 @@ def test_progress_line_on_a_terminal(monkeypatch):
     with compare.Progress(True, pipe).step("x") as note:
         note("huber", 1, 3)
     assert pipe.getvalue() == ""
+
+
+def test_tpoint_terms_the_file_cannot_determine_have_no_value(tmp_path):
+    """Every star at one elevation: g + c secE + b tanE is one constant, so CA and NPAE (and
+    IA) are undetermined and must be printed and written as such, not as the pinned values."""
+    from dataclasses import replace
+
+    from inscal_fg.tpoint import read_indat, write_indat
+
+    s = read_indat(K_AND_E, azimuth_zero="south")
+    el = np.full(s.n, np.radians(45.0))
+    rng = np.random.default_rng(7)
+    flat = replace(s, ref_el=el, theo_el=el + rng.normal(0, 2 * ARCSEC, s.n))
+    path = tmp_path / "flat.dat"
+    write_indat(flat, path)
+    out = tmp_path / "flat.json"
+    r = run(str(path), "--params", "g,h,c,b", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    terms = json.loads(out.read_text())["tpoint_terms"]["terms"]
+    assert check_shape(terms, TPOINT_SHAPE["terms"]) == []
+    for term in ("IA", "CA", "NPAE"):
+        assert terms[term] == {"value": None, "sigma": None}
+    assert terms["IE"]["value"] is not None
+    assert "CA undetermined" in r.stdout and "NPAE undetermined" in r.stdout
 
 
 def test_tpoint_file_reproduces_the_published_fit(tmp_path):
