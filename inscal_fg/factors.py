@@ -489,6 +489,14 @@ def _read(values: gtsam.Values, keys: Sequence[int]) -> np.ndarray:
     return np.array([values.atVector(key)[0] for key in keys])
 
 
+def _indeterminant(stage: str, err: Exception) -> str:
+    first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return (
+        f"{stage}: the linearized system cannot be solved ({first}); a combination of the "
+        "parameters is not determined by these sightings: add a prior or more varied sightings"
+    )
+
+
 def optimize(
     problem: Problem,
     v0: np.ndarray,
@@ -541,7 +549,10 @@ def optimize(
     iterations = 0
     converged = False
     for it in range(max_iterations):
-        opt.iterate()
+        try:
+            opt.iterate()
+        except RuntimeError as err:  # GTSAM: "Indeterminant linear system" and the like
+            raise EstimationError(_indeterminant(stage, err)) from None
         e = opt.error()
         if not math.isfinite(e):
             raise EstimationError(f"{stage}: the cost became non-finite in iteration {it + 1}")
@@ -569,7 +580,10 @@ def optimize(
     lin = None
     for _ in range(5):  # Gauss-Newton polish
         lin = graph.linearize(values)
-        delta = lin.optimize()
+        try:
+            delta = lin.optimize()
+        except RuntimeError as err:
+            raise EstimationError(_indeterminant(stage, err)) from None
         gn = max((abs(float(delta.at(key)[0])) for key in keys), default=0.0)
         if not math.isfinite(gn):
             raise EstimationError(f"{stage}: the linearized system is singular or not finite")
@@ -1090,7 +1104,10 @@ def _history(
         p = build_graph(prefix, model, priors_rad=problem.priors_rad, fixed_rad=problem.fixed_rad)
         Fn = Fcum[n - 1] + P
         ident = analyze(Fn, model.params, undetermined_sigma_arcsec=undetermined_sigma_arcsec)
-        p.gauge = _gauge_factors(p, ident, x, float(np.max(np.diag(Fn))))
+        # unobservable directions held at the final solution's gauge (not the previous
+        # prefix's): the exact model's null directions are null only to first order, so a
+        # gauge that wanders over early prefixes would shift the determined terms
+        p.gauge = _gauge_factors(p, ident, x_final, float(np.max(np.diag(Fn))))
         try:
             x, _, _, _ = optimize(p, x, stage=f"history n={n}")
             cov = np.linalg.pinv(Fn)

@@ -570,6 +570,26 @@ def test_history_on_growing_prefixes():
     assert fin[-1] and h["sigma"][fin, 0][0] > h["sigma"][-1, 0]  # sigma shrinks with n
 
 
+def test_history_survives_short_prefixes_with_unobservable_directions():
+    """The bundled example in the euler model (droll and tilt_stbd one combination) with its
+    first prefixes of a handful of sightings: GTSAM's 'indeterminant system' on a prefix is an
+    EstimationError inside optimize, so the history keeps going instead of crashing."""
+    import importlib.resources
+
+    from inscal_fg.session import read_session
+
+    s = read_session(str(importlib.resources.files("inscal_fg") / "data" / "example_session.csv"))
+    model = Model("euler")
+    est = factors.solve(s, model, robust="none", history_points=20)
+    h = est.history
+    assert h["n"][0] < 20 and h["n"][-1] == s.n
+    det = est.determined  # droll, tilt_stbd: only their difference is fixed (the gauge wanders)
+    assert not det[model.index("droll")] and not det[model.index("tilt_stbd")]
+    np.testing.assert_allclose(h["x"][-1][det] / ARCSEC, est.x[det] / ARCSEC, atol=1e-6)
+    diff = h["x"][:, model.index("droll")] - h["x"][:, model.index("tilt_stbd")]
+    assert diff[-1] == pytest.approx(est.x[0] - est.x[model.index("tilt_stbd")], abs=1e-9)
+
+
 # --------------------------------------------------------------------------------------------
 # Real data: the MMT pointing run of the star-places issue, through this estimator
 # --------------------------------------------------------------------------------------------
