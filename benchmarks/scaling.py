@@ -15,8 +15,8 @@ parent's copy of the largest data set; ru_maxrss is recorded too (``ru_maxrss_mb
 ``peak_mb`` is the whole process (Python, numpy, GTSAM, the data); ``solve_mb`` is the peak
 minus the process's peak before the call.
 
-Methods: ``fg_chunked`` (factors.solve, 1000 sightings per factor), ``fg_per_sighting`` (one
-factor per sighting, up to 1e5), ``scipy_trf`` (least_squares,
+Methods: ``fg_chunked`` (factors.solve with its default chunk size, factors.auto_chunk_size),
+``fg_per_sighting`` (one factor per sighting, up to 1e5), ``scipy_trf`` (least_squares,
 trf, analytic Jacobian, scipy's default tolerances), ``kalman_paper`` (the paper's pipeline with
 filterpy's KalmanFilter; INS parameters only, the theodolite given), ``ekf`` (error-state EKF,
 given the noise sigma). All but the paper's pipeline fit the same 9 parameters with the same
@@ -123,7 +123,7 @@ def measure(method: str, data_path: str) -> dict:
     session, x_true = _load(data_path)
     theo = {n: TRUTH_ARCSEC[n] for n in THEODOLITE_PARAMS if n in MODEL.params}
     calls = {
-        "fg_chunked": lambda: factors.solve(session, MODEL, robust="none", chunk_size=1000),
+        "fg_chunked": lambda: factors.solve(session, MODEL, robust="none"),
         "fg_per_sighting": lambda: factors.solve(session, MODEL, robust="none", per_sighting=True),
         "scipy_trf": lambda: scipy_solve(session, MODEL),
         "kalman_paper": lambda: kalman_ref.paper_pipeline(
