@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from inscal_fg import frames
 from inscal_fg.frames import Model
 
 
@@ -51,18 +50,7 @@ def fisher_information(
     x_true = np.asarray(x_true, dtype=float)
     if x_true.ndim == 2:  # per-sighting values (time-varying truth)
         x_true = x_true[sel]
-    _, J = frames.residual_and_jacobian(
-        s.theo_az[sel],
-        s.theo_el[sel],
-        s.ref_az[sel],
-        s.ref_el[sel],
-        s.roll[sel],
-        s.pitch[sel],
-        s.heading[sel],
-        x_true,
-        model,
-        fixed=fixed,
-    )
+    _, J = s.residual_and_jacobian(x_true, model, fixed=fixed, rows=sel)
     Jw = J / np.asarray(sigmas)[sel][..., None]
     Jw = Jw.reshape(-1, model.k)
     return Jw.T @ Jw
@@ -165,10 +153,7 @@ def random_walk_bound(
     u = (t - t0) / knot_s
     j = np.minimum(np.floor(u).astype(int), m - 2)
     w = u - j
-    _, J = frames.residual_and_jacobian(
-        s.theo_az, s.theo_el, s.ref_az, s.ref_el, s.roll, s.pitch, s.heading,
-        x_true, model, fixed=fixed,
-    )  # fmt: skip
+    _, J = s.residual_and_jacobian(x_true, model, fixed=fixed)
     Jw = J / np.asarray(sigmas)[..., None]  # (N, 2, k) whitened
     nw, nc = len(iw), len(ic)
     dim = nw * m + nc

@@ -103,13 +103,9 @@ def _load(path: str):
 
 
 def _chi2(session, x: np.ndarray) -> float:
-    from inscal_fg import frames
 
     s = session
-    r, _ = frames.residual_and_jacobian(
-        s.theo_az, s.theo_el, s.ref_az, s.ref_el, s.roll, s.pitch, s.heading, x, MODEL,
-        jacobian=False,
-    )  # fmt: skip
+    r, _ = s.residual_and_jacobian(x, MODEL, jacobian=False)
     w = np.stack([s.sigma_az * np.cos(s.theo_el), s.sigma_el], -1)
     return float(np.sum((r / w) ** 2))
 

@@ -615,10 +615,7 @@ def _fit_rms(
     """(RMS over the 2N sky residual components, sky RMS sqrt(sum r^2 / N)) in arcsec at x."""
     s = session
     fixed = {k: v * ARCSEC for k, v in (fixed_arcsec or {}).items()}
-    r, _ = frames.residual_and_jacobian(
-        s.theo_az, s.theo_el, s.ref_az, s.ref_el, s.roll, s.pitch, s.heading, x, model,
-        fixed=fixed, jacobian=False,
-    )  # fmt: skip
+    r, _ = s.residual_and_jacobian(x, model, fixed=fixed, jacobian=False)
     ss = float(np.sum(r * r))
     return float(np.sqrt(ss / r.size) / ARCSEC), float(np.sqrt(ss / s.n) / ARCSEC)
 
@@ -932,10 +929,7 @@ def ekf(
     cos_el = np.cos(s.theo_el)
 
     def measure(idx: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return frames.residual_and_jacobian(
-            s.theo_az[idx], s.theo_el[idx], s.ref_az[idx], s.ref_el[idx],
-            s.roll[idx], s.pitch[idx], s.heading[idx], x, model, fixed=fixed,
-        )  # fmt: skip
+        return s.residual_and_jacobian(x, model, fixed=fixed, rows=idx)
 
     if engine == "auto":
         fast = relinearize_arcsec > 0 and not iterated and not np.any(q_rate > 0)

@@ -30,7 +30,7 @@ import pandas as pd
 
 from . import __version__
 from .errors import InputError, located
-from .frames import ARCSEC, Model, residual_and_jacobian, tilt_polar
+from .frames import ARCSEC, Model, tilt_polar
 from .results import Estimate
 from .session import Session
 
@@ -270,19 +270,7 @@ def sky_residuals(
     the raw readings against the reference carried through the reported attitude)."""
     if x is None:
         x = np.zeros(model.k)
-    r, _ = residual_and_jacobian(
-        session.theo_az,
-        session.theo_el,
-        session.ref_az,
-        session.ref_el,
-        session.roll,
-        session.pitch,
-        session.heading,
-        x,
-        model,
-        fixed=fixed,
-        jacobian=False,
-    )
+    r, _ = session.residual_and_jacobian(x, model, fixed=fixed, jacobian=False)
     return r
 
 

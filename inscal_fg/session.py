@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError, located
-from .frames import azel_to_vector, reading_to_level, wrap_2pi
+from .frames import Model, azel_to_vector, reading_to_level, residual_and_jacobian, wrap_2pi
 
 
 @dataclass
@@ -61,6 +61,21 @@ class Session:
     @property
     def n(self) -> int:
         return int(self.row.shape[0])
+
+    def residual_and_jacobian(
+        self,
+        x: np.ndarray,
+        model: Model,
+        fixed: dict[str, float] | None = None,
+        jacobian: bool = True,
+        rows: np.ndarray | slice = slice(None),
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """:func:`frames.residual_and_jacobian` of these sightings (or of ``rows`` of them):
+        sky residual of the readings (N, 2) rad and its Jacobian (N, 2, k)."""
+        return residual_and_jacobian(
+            self.theo_az[rows], self.theo_el[rows], self.ref_az[rows], self.ref_el[rows],
+            self.roll[rows], self.pitch[rows], self.heading[rows], x, model, fixed, jacobian,
+        )  # fmt: skip
 
     def subset(self, mask: np.ndarray) -> Session:
         """The sightings selected by a boolean mask or index array (same path, warnings)."""
