@@ -133,32 +133,6 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
     return p
 
 
-def parse_named_values(items: list[str], option: str) -> dict[str, float]:
-    """``["NAME=Q", ...]`` -> ``{NAME: Q}`` (Q a positive finite number)."""
-    out: dict[str, float] = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        name = name.strip()
-        try:
-            q = float(value)
-        except ValueError:
-            q = float("nan")
-        if not sep or not name or not np.isfinite(q) or q <= 0:
-            raise InputError(
-                located(
-                    None,
-                    None,
-                    option,
-                    f"cannot read {item!r}",
-                    f"write {option} NAME=Q with Q a positive number",
-                )
-            )
-        if name in out:
-            raise InputError(located(None, None, option, f"{name} given twice", "give it once"))
-        out[name] = q
-    return out
-
-
 def parse_priors(items: list[str]) -> dict[str, tuple[float, float]]:
     """``--prior`` values -> ``{NAME: (value_arcsec, sigma_arcsec)}`` via factors.parse_prior."""
     if not items:
@@ -612,7 +586,9 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 None, None, "--knot-s", "must be a positive number of seconds", "e.g. --knot-s 60"
             )
         )
-    random_walk = parse_named_values(args.random_walk, "--random-walk")
+    from .drift import parse_random_walk
+
+    random_walk = parse_random_walk(args.random_walk)
     priors = parse_priors(args.prior)
 
     with session_path(args.session) as (path, bundled):

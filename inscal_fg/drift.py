@@ -62,7 +62,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from .errors import EstimationError, InputError
+from .errors import EstimationError, InputError, name_values
 from .factors import (
     DEFAULT_ROBUST_K,
     RAYLEIGH_MEDIAN,
@@ -251,20 +251,14 @@ def drift_model(
 
 def parse_random_walk(specs: Sequence[str]) -> dict[str, float]:
     """``["eps_n=0.05", ...]`` (the CLI's ``--random-walk NAME=Q``) -> ``{NAME: q_arcsec}``."""
-    out: dict[str, float] = {}
-    for spec in specs:
-        name, sep, value = spec.partition("=")
-        try:
-            q = float(value)
-        except ValueError:
-            q = float("nan")
-        if not sep or not name.strip() or not np.isfinite(q):
-            raise InputError(
-                f"--random-walk {spec!r}: expected NAME=Q with Q in arcsec per sqrt(second), "
-                "e.g. --random-walk eps_n=0.05"
-            )
-        out[name.strip()] = q
-    return out
+    return name_values(
+        specs,
+        "--random-walk",
+        example="eps_n=0.05",
+        unit="arcsec per sqrt(second)",
+        placeholder="Q",
+        positive=True,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -1268,18 +1262,6 @@ def _pilot_sigma_arcsec(
 # --------------------------------------------------------------------------------------------
 # Command line: python -m inscal_fg.drift
 # --------------------------------------------------------------------------------------------
-def _pairs(items: Sequence[str], option: str, example: str) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for spec in items:
-        name, sep, value = spec.partition("=")
-        try:
-            v = float(value)
-        except ValueError:
-            v = float("nan")
-        if not sep or not name.strip() or not math.isfinite(v):
-            raise InputError(f"{option} {spec!r}: expected NAME=NUMBER in arcsec, e.g. {example}")
-        out[name.strip()] = v
-    return out
 
 
 def build_parser(prog: str = "python -m inscal_fg.drift"):
@@ -1363,7 +1345,7 @@ def _main(args) -> int:
     for text in args.prior:
         name, value, sigma = parse_prior(text)
         priors[name] = (value, sigma)
-    fixed = _pairs(args.fixed, "--fixed", "tilt_stbd=-15")
+    fixed = name_values(args.fixed, "--fixed", example="tilt_stbd=-15")
     kw = dict(priors=priors or None, fixed=fixed or None, robust=args.robust)
     dm = drift_model(model, rw, args.knot_s, args.schuler)
     walks = ", ".join(f"{n} {q:g}" for n, q in rw.items()) or "none"

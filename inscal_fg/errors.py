@@ -6,6 +6,9 @@ formed: exit code 3). The CLIs catch them and print ``str(err)`` alone, without 
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterable
+
 
 class InputError(ValueError):
     """Bad user input. The message is one line: ``FILE:ROW:COLUMN: what is wrong; what to do``."""
@@ -23,3 +26,36 @@ def located(file: str | None, row: int | None, column: str | None, what: str, fi
     """Format ``FILE:ROW:COLUMN: what; fix`` leaving out the parts that are unknown."""
     where = ":".join(str(p) for p in (file, row, column) if p is not None)
     return f"{where}: {what}; {fix}" if where else f"{what}; {fix}"
+
+
+def name_values(
+    items: Iterable[str],
+    option: str,
+    *,
+    example: str,
+    unit: str = "arcsec",
+    placeholder: str = "NUMBER",
+    positive: bool = False,
+) -> dict[str, float]:
+    """``["NAME=NUMBER", ...]`` of a repeatable command-line option -> ``{NAME: NUMBER}``.
+
+    One-line InputError for a malformed item (no ``=``, no name, not a finite number, or not
+    positive where ``positive``) and for a name given twice."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        try:
+            v = float(value)
+        except ValueError:
+            v = math.nan
+        if not sep or not name or not math.isfinite(v) or (positive and v <= 0):
+            kind = "a positive number" if positive else "a number"
+            raise InputError(
+                f"{option} {item!r}: expected NAME={placeholder} with {placeholder} {kind} in "
+                f"{unit}, e.g. {option} {example}"
+            )
+        if name in out:
+            raise InputError(f"{option}: {name} given twice; give it once")
+        out[name] = v
+    return out

@@ -48,7 +48,7 @@ import numpy as np
 import pandas as pd
 
 from . import frames
-from .errors import InputError
+from .errors import InputError, name_values
 from .frames import ARCSEC
 
 SCHULER_PERIOD_S = 84.4 * 60.0
@@ -858,19 +858,6 @@ def _parse_value(name: str, text: str) -> Any:
         raise InputError(f"--set {name}={text}: not a valid {kind}; fix the value") from None
 
 
-def _pairs(items: Sequence[str], option: str) -> dict[str, float]:
-    out = {}
-    for item in items:
-        key, sep, val = item.partition("=")
-        try:
-            if not sep:
-                raise ValueError
-            out[key.strip()] = float(val)
-        except ValueError:
-            raise InputError(f"{option} {item}: expected NAME=NUMBER (arcsec)") from None
-    return out
-
-
 def build_scenario(args: argparse.Namespace) -> Scenario:
     """The scenario of the command line: the preset, then named options, then ``--set``."""
     overrides: dict[str, Any] = {}
@@ -887,10 +874,13 @@ def build_scenario(args: argparse.Namespace) -> Scenario:
     if args.scenario not in PRESETS:
         raise InputError(f"unknown scenario {args.scenario!r}; use one of {', '.join(PRESETS)}")
     base = preset(args.scenario, **{k: v for k, v in overrides.items() if k == "ins_model"})
-    overrides["params_arcsec"] = {**base.params_arcsec, **_pairs(args.param or [], "--param")}
+    params = name_values(args.param or [], "--param", example="eps_n=12")
+    overrides["params_arcsec"] = {**base.params_arcsec, **params}
     overrides["drift_arcsec_per_sqrt_s"] = {
         **base.drift_arcsec_per_sqrt_s,
-        **_pairs(args.drift or [], "--drift"),
+        **name_values(
+            args.drift or [], "--drift", example="eps_e=0.1", unit="arcsec per sqrt(second)"
+        ),
     }
     return preset(args.scenario, **overrides)
 
