@@ -142,6 +142,20 @@ class SightingData:
     def n(self) -> int:
         return int(self.obs_az.shape[0])
 
+    def residual_and_jacobian(
+        self,
+        x: np.ndarray,
+        model: Model,
+        fixed_rad: dict[str, float] | None,
+        jacobian: bool,
+        rows: slice = slice(None),
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """frames' unwhitened sky residual (n, 2) and Jacobian (n, 2, k) of ``rows``."""
+        return frames.residual_and_jacobian(
+            self.obs_az[rows], self.obs_el[rows], self.ref_az[rows], self.ref_el[rows],
+            self.roll[rows], self.pitch[rows], self.heading[rows], x, model, fixed_rad, jacobian,
+        )  # fmt: skip
+
     def take(self, index: np.ndarray | slice) -> SightingData:
         """The sightings selected by an index array or slice (copies)."""
         return SightingData(
@@ -295,19 +309,7 @@ def _model_block(
     the key values in ``values``."""
     a, b = cmap.start, cmap.stop
     v = np.array([values.atVector(key)[0] for key in cmap.keys])
-    return frames.residual_and_jacobian(
-        data.obs_az[a:b],
-        data.obs_el[a:b],
-        data.ref_az[a:b],
-        data.ref_el[a:b],
-        data.roll[a:b],
-        data.pitch[a:b],
-        data.heading[a:b],
-        cmap.params(v),
-        model,
-        fixed_rad,
-        jacobian=want_j,
-    )
+    return data.residual_and_jacobian(cmap.params(v), model, fixed_rad, want_j, slice(a, b))
 
 
 class BlockCache:
@@ -621,18 +623,8 @@ def sighting_residuals(problem: Problem, v: np.ndarray, chunk_size: int = 20000)
         b = min(a + chunk_size, d.n)
         cm = layout.chunk_map(a, b)
         x = cm.params(v[cm.positions])
-        out[a:b], _ = frames.residual_and_jacobian(
-            d.obs_az[a:b],
-            d.obs_el[a:b],
-            d.ref_az[a:b],
-            d.ref_el[a:b],
-            d.roll[a:b],
-            d.pitch[a:b],
-            d.heading[a:b],
-            x,
-            problem.model,
-            problem.fixed_rad,
-            jacobian=False,
+        out[a:b], _ = d.residual_and_jacobian(
+            x, problem.model, problem.fixed_rad, False, slice(a, b)
         )
     return out
 
@@ -653,18 +645,7 @@ def parameter_information(
     total = np.zeros((model.k, model.k))
     for a in range(0, data.n, chunk_size):
         b = min(a + chunk_size, data.n)
-        _, J = frames.residual_and_jacobian(
-            data.obs_az[a:b],
-            data.obs_el[a:b],
-            data.ref_az[a:b],
-            data.ref_el[a:b],
-            data.roll[a:b],
-            data.pitch[a:b],
-            data.heading[a:b],
-            x,
-            model,
-            fixed_rad,
-        )
+        _, J = data.residual_and_jacobian(x, model, fixed_rad, True, slice(a, b))
         Jw = J / data.sky_sigma[a:b, :, None] * np.sqrt(w[a:b])[:, None, None]
         if cumulative:
             blocks.append(total + np.cumsum(np.einsum("nri,nrj->nij", Jw, Jw), axis=0))
