@@ -384,29 +384,28 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.apply")
     parser.add_argument("track", metavar="TRACK.csv", help="log with " + " ".join(TRACK_COLUMNS))
     parser.add_argument("--out", required=True, metavar="CORRECTED.csv", help="output CSV")
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
-    args = parser.parse_args(argv)
-    try:
-        for inp in (args.calibration, args.track):
-            if _same_file(args.out, inp):
-                raise InputError(
-                    located(
-                        args.out,
-                        None,
-                        None,
-                        "the output would overwrite an input",
-                        "choose another --out",
-                    )
+    from .guard import run
+
+    return run(parser, _main, argv)
+
+
+def _main(args: argparse.Namespace) -> int:
+    from .outputs import protect
+
+    protect(args.calibration, args.track)
+    for inp in (args.calibration, args.track):
+        if _same_file(args.out, inp):
+            raise InputError(
+                located(
+                    args.out,
+                    None,
+                    None,
+                    "the output would overwrite an input",
+                    "choose another --out",
                 )
-        out, warnings = apply_calibration(args.calibration, args.track)
-        atomic_write(args.out, lambda tmp: out.to_csv(tmp, index=False, float_format="%.15g"))
-    except (InputError, EstimationError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return err.exit_code
-    except OSError as err:  # the output cannot be written (permissions, disk full, ...)
-        print(
-            f"error: {err.filename or ''}: {err.strerror or err}; check the path", file=sys.stderr
-        )
-        return InputError.exit_code
+            )
+    out, warnings = apply_calibration(args.calibration, args.track)
+    atomic_write(args.out, lambda tmp: out.to_csv(tmp, index=False, float_format="%.15g"))
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     if not args.quiet:

@@ -9,7 +9,8 @@
     inscal-fg apply CAL.json TRACK.csv --out CORRECTED.csv   # = python -m inscal_fg.apply
 
 Each subcommand hands the rest of the command line to that module's ``main(argv)`` and exits
-with its code (0 success, 2 bad input, 3 the estimate could not be formed).
+with its code (0 success, 2 bad input, 3 the estimate could not be formed, 4 ``--strict`` check
+failed, 1 an internal error, 130 interrupted; :mod:`inscal_fg.guard`).
 """
 
 from __future__ import annotations
@@ -44,8 +45,15 @@ def usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Dispatch ``inscal-fg COMMAND ...`` to ``inscal_fg.COMMAND.main``; returns its exit code."""
-    args = list(sys.argv[1:] if argv is None else argv)
+    """Dispatch ``inscal-fg COMMAND ...`` to ``inscal_fg.COMMAND.main``; returns its exit code.
+    The dispatch itself runs under the top-level guard (:mod:`inscal_fg.guard`), as does
+    every command."""
+    from .guard import run
+
+    return run(None, _dispatch, list(sys.argv[1:] if argv is None else argv))
+
+
+def _dispatch(args: list[str]) -> int:
     if not args or args[0] in ("-h", "--help", "help"):
         sys.stdout.write(usage())
         return 0 if args else 2
@@ -55,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     command, rest = args[0], args[1:]
     if command not in COMMANDS:
         sys.stderr.write(
-            f"inscal-fg: unknown command {command!r}; choose from {', '.join(COMMANDS)}\n"
+            f"error: inscal-fg: unknown command {command!r}; choose from {', '.join(COMMANDS)} "
+            "(inscal-fg --help)\n"
         )
         return 2
     module_name = COMMANDS[command][0]

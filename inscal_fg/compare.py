@@ -29,6 +29,7 @@ import numpy as np
 
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
+from .outputs import protect
 from .report import (
     IMAGE_SUFFIXES,
     METHOD_ORDER,
@@ -535,21 +536,10 @@ def run_methods(
 # --------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.compare") -> int:
     """Run the comparison; returns the exit code (0, 2 bad input, 3 estimation failed)."""
-    parser = build_parser(prog)
-    args = parser.parse_args(argv)
-    try:
-        return _main(args, list(sys.argv[1:] if argv is None else argv))
-    except (InputError, EstimationError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return err.exit_code
-    except BrokenPipeError:  # the table piped into `head`: not an error
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
-    except OSError as err:  # an output that cannot be written (permissions, disk full, ...)
-        print(
-            f"error: {err.filename or ''}: {err.strerror or err}; check the path", file=sys.stderr
-        )
-        return InputError.exit_code
+    from .guard import run
+
+    words = list(sys.argv[1:] if argv is None else argv)
+    return run(build_parser(prog), lambda args: _main(args, words), words)
 
 
 def _main(args: argparse.Namespace, argv: list[str]) -> int:
@@ -604,6 +594,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             "--save-calibration": args.save_calibration,
         }
         check_outputs(outputs, inputs)
+        protect(*inputs)
         session = read_input(path, args.format, args.azimuth_zero, args.sort)
         truth = load_truth(truth_file) if has_truth else None
     for w in session.warnings:

@@ -1314,22 +1314,19 @@ def _format_values(model: Model, x: np.ndarray, sig: np.ndarray | None, names) -
 
 def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.drift") -> int:
     """Run the drift command; returns the exit code (0, 2 bad input, 3 estimation failed)."""
-    import sys
+    from .guard import run
 
-    args = build_parser(prog).parse_args(argv)
-    try:
-        return _main(args)
-    except (InputError, EstimationError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return err.exit_code
+    return run(build_parser(prog), _main, argv)
 
 
 def _main(args) -> int:
     from .factors import parse_prior
     from .frames import DEFAULT_PARAMS
+    from .outputs import protect
     from .report import write_json
     from .session import read_session
 
+    protect(args.session)
     session = _sorted_session(read_session(args.session))
     names = (
         tuple(n.strip() for n in args.params.split(",") if n.strip())

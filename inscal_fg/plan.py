@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import tomllib
 from collections.abc import Sequence
@@ -39,9 +38,10 @@ from typing import Any
 import numpy as np
 
 from . import frames
-from .errors import EstimationError, InputError
+from .errors import InputError
 from .frames import ARCSEC, Model
 from .identifiability import analyze
+from .outputs import protect
 from .session import Session
 
 
@@ -400,25 +400,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--undetermined-sigma-arcsec", type=float)
     p.add_argument("--seed", type=int, default=0, help="picks the catalogue stars")
     p.add_argument("--json", help="also write the plan as JSON to this file")
-    args = p.parse_args(argv)
-    try:
-        scenario, settings, model, priors, undet = _build(args)
-        res = plan(
-            scenario, model=model, priors=priors, undetermined_sigma_arcsec=undet,
-            seed=args.seed, duration_s=args.duration_s, **settings,
-        )  # fmt: skip
-        print(format_plan(res))
-        if args.json:
-            tmp = f"{args.json}.tmp{os.getpid()}"
-            with open(tmp, "w", encoding="utf-8") as f:
-                json.dump(res.to_json(), f, indent=2, allow_nan=False)
-            os.replace(tmp, args.json)
-    except (InputError, EstimationError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return err.exit_code
-    except OSError as err:
-        print(f"error: {args.json}: cannot write ({err.strerror})", file=sys.stderr)
-        return 2
+    from .guard import run
+
+    return run(p, _main, argv)
+
+
+def _main(args: argparse.Namespace) -> int:
+    from .report import write_json
+
+    protect(args.file)
+    scenario, settings, model, priors, undet = _build(args)
+    res = plan(
+        scenario, model=model, priors=priors, undetermined_sigma_arcsec=undet,
+        seed=args.seed, duration_s=args.duration_s, **settings,
+    )  # fmt: skip
+    if args.json:
+        write_json(args.json, res.to_json())
+    print(format_plan(res))
     return 0
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import textwrap
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -123,31 +122,19 @@ class Comparison:
 # --------------------------------------------------------------------------------------------
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> None:
     """Call ``write(tmp_path)`` for a temporary file beside ``path``, then move it into place
-    with ``os.replace`` (atomic on one file system): a reader never sees a half-written file."""
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with ``os.replace`` (atomic on one file system): a reader never sees a half-written file.
+    Inside a run, every output is moved into place only when the run succeeds
+    (:mod:`inscal_fg.outputs`)."""
+    from .outputs import atomic_write as write_output
+
+    write_output(path, write)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
+    from .outputs import atomic_write_text as write_text
 
-    def write(tmp: str) -> None:
-        with open(tmp, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-
-    atomic_write(path, write)
+    write_text(path, text)
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:

@@ -38,7 +38,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -781,19 +780,9 @@ def truth_json_text(truth: dict) -> str:
 
 
 def _atomic_write(path: str, text: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.basename(path))
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        os.chmod(tmp, 0o666 & ~umask)  # an ordinary file, not mkstemp's private 0600
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from .outputs import atomic_write_text
+
+    atomic_write_text(path, text)
 
 
 def write_session(table: pd.DataFrame, truth: dict, out: str, force: bool = False) -> str:
@@ -905,20 +894,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--write-ref", action="store_true", help="also write ref_az_deg ref_el_deg")
     p.add_argument("--force", action="store_true", help="overwrite existing files")
     p.add_argument("--list", action="store_true", help="list the presets and exit")
-    args = p.parse_args(argv)
+    from .guard import run
+
+    return run(p, lambda args: _main(p, args), argv)
+
+
+def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.list:
         for name, s in PRESETS.items():
             print(f"{name:14s} {s.get('description', '')}")
         return 0
     if not args.out:
         p.error("--out is required")
-    try:
-        sc = build_scenario(args)
-        table, truth = simulate(sc, args.seed)
-        tpath = write_session(table, truth, args.out, force=args.force)
-    except InputError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return err.exit_code
+    sc = build_scenario(args)
+    table, truth = simulate(sc, args.seed)
+    tpath = write_session(table, truth, args.out, force=args.force)
     print(
         f"wrote {args.out} ({len(table)} sightings, scenario {sc.name}, seed {args.seed}) "
         f"and {tpath}"

@@ -305,6 +305,7 @@ def test_apply_bad_input_exit_2(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
-    with pytest.raises(SystemExit) as info:  # --out missing: argparse
-        main([str(cal), str(track)])
-    assert info.value.code == 2
+    capsys.readouterr()
+    assert main([str(cal), str(track)]) == 2  # --out missing: argparse, in one line
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--out" in err and "--help" in err, err

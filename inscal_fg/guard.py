@@ -1,0 +1,220 @@
+"""The one top-level guard of every command line entry point.
+
+``compare``, ``apply``, ``plan``, ``simulate``, ``drift`` and the ``inscal-fg`` dispatcher run
+their work through :func:`run`, which turns everything that can end a run into one line on
+stderr and a documented exit code (docs/compare.md, "Exit codes"):
+
+====  ==========================================================================================
+0     success
+2     bad input or an output that cannot be written (:class:`~inscal_fg.errors.InputError`),
+      and bad options (argparse's message in one line, with a pointer to ``--help``)
+3     the estimate could not be formed (:class:`~inscal_fg.errors.EstimationError`), or the run
+      ran out of memory
+4     ``--strict``: a model check failed (the outputs are written)
+1     anything else: a bug; one line saying so, the traceback only with ``--debug`` or the
+      environment variable ``INSCAL_FG_DEBUG=1``
+130   interrupted (Ctrl-C); 143 terminated (SIGTERM): one line, no output written
+====  ==========================================================================================
+
+All outputs of a run are written as one unit (:mod:`inscal_fg.outputs`): committed only when
+the run ends with 0 or 4, else removed. Warnings that numpy, ERFA or GTSAM send through
+Python's :mod:`warnings` are caught and printed as the tool's own ``warning:`` lines, one per
+distinct message (with its count), so no library's multi-line warning reaches the user.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import signal
+import sys
+import threading
+import traceback
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from . import outputs
+from .errors import EstimationError, InputError
+
+DEBUG_ENV = "INSCAL_FG_DEBUG"
+EXIT_OK, EXIT_BUG, EXIT_INPUT, EXIT_ESTIMATION, EXIT_STRICT = 0, 1, 2, 3, 4
+EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143
+COMMIT_CODES = (EXIT_OK, EXIT_STRICT)
+"""Exit codes after which the run's outputs are written."""
+
+
+class UsageError(InputError):
+    """A bad command line (argparse's complaint), exit code 2."""
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived (raised in the main thread so outputs are cleaned up)."""
+
+
+def one_line(text: Any) -> str:
+    """``text`` with line breaks folded, so a message stays one line."""
+    return " ".join(str(text).split())
+
+
+def debug_wanted(argv: Sequence[str]) -> bool:
+    return "--debug" in argv or os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
+
+
+def prepare(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add ``--debug`` and make the parser's errors one-line :class:`UsageError` s."""
+    if "--debug" not in parser._option_string_actions:
+        parser.add_argument(
+            "--debug",
+            action="store_true",
+            help=f"show the traceback of an internal error (also: {DEBUG_ENV}=1)",
+        )
+
+    def error(message: str) -> None:
+        raise UsageError(f"{parser.prog}: {one_line(message)}; see {parser.prog} --help")
+
+    parser.error = error  # type: ignore[method-assign]
+    return parser
+
+
+def _bug_line(err: BaseException, debug: bool) -> str:
+    from . import __version__
+
+    first = one_line(err)[:300]
+    what = f"{type(err).__name__}: {first}" if first else type(err).__name__
+    more = (
+        "the traceback is above"
+        if debug
+        else f"rerun with --debug (or {DEBUG_ENV}=1) for the traceback"
+    )
+    return (
+        f"error: internal error ({what}); this is a bug in inscal_fg {__version__}, please "
+        f"report it with the command line; {more}"
+    )
+
+
+@contextlib.contextmanager
+def _sigterm_raises():
+    """SIGTERM -> :class:`Terminated` in the main thread (so the outputs are rolled back)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated()
+
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except (ValueError, OSError):
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _print_warnings(caught: list[warnings.WarningMessage]) -> None:
+    counts: dict[str, int] = {}
+    for w in caught:
+        key = f"{type(w.message).__name__ if isinstance(w.message, Warning) else 'Warning'}: "
+        key += one_line(w.message)
+        counts[key] = counts.get(key, 0) + 1
+    for key, n in counts.items():
+        times = f" ({n} times)" if n > 1 else ""
+        print(f"warning: numerical: {key}{times}", file=sys.stderr)
+
+
+_DEPTH = threading.local()
+
+
+def run(
+    parser: argparse.ArgumentParser | None,
+    body: Callable[[Any], int | None],
+    argv: Sequence[str] | None = None,
+) -> int:
+    """Parse ``argv`` with ``parser`` and run ``body(args)`` under the guard (no parser:
+    ``body(argv)``); returns the exit code and never raises."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = debug_wanted(argv)
+    if parser is not None:
+        prepare(parser)
+    depth = getattr(_DEPTH, "n", 0)
+    _DEPTH.n = depth + 1
+    try:
+        with (
+            _sigterm_raises() if depth == 0 else contextlib.nullcontext(),
+            warnings.catch_warnings(record=True) as caught,
+            outputs.transaction() as tx,
+        ):
+            warnings.simplefilter("always")
+            code = _guarded(parser, body, argv, debug, tx)
+            _print_warnings(caught)
+            return code
+    finally:
+        _DEPTH.n = depth
+
+
+def _guarded(parser, body, argv, debug, tx) -> int:
+    try:
+        if parser is None:
+            args = argv
+        else:
+            try:
+                args = parser.parse_args(argv)
+            except SystemExit as exc:  # --help / --version
+                return exc.code if isinstance(exc.code, int) else 0
+        code = body(args)
+        code = EXIT_OK if code is None else int(code)
+        if code in COMMIT_CODES:
+            tx.commit()
+        return code
+    except (InputError, EstimationError) as err:
+        if debug:
+            traceback.print_exc()
+        print(f"error: {one_line(err)}", file=sys.stderr)
+        return err.exit_code
+    except BrokenPipeError:  # the table piped into `head`: the staged outputs are complete
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        try:
+            tx.commit()
+        except InputError as err:
+            print(f"error: {one_line(err)}", file=sys.stderr)
+            return err.exit_code
+        return EXIT_OK
+    except KeyboardInterrupt:
+        tx.rollback()
+        print("interrupted (Ctrl-C); no output was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Terminated:
+        tx.rollback()
+        print("terminated (SIGTERM); no output was written", file=sys.stderr)
+        return EXIT_TERMINATED
+    except MemoryError:
+        tx.rollback()
+        print(
+            "error: out of memory; give a smaller session, fewer random-walk knots (--knot-s) "
+            "or run on a machine with more memory",
+            file=sys.stderr,
+        )
+        return EXIT_ESTIMATION
+    except OSError as err:  # reading an input, a device, ...
+        if debug:
+            traceback.print_exc()
+        where = f"{err.filename}: " if getattr(err, "filename", None) else ""
+        print(f"error: {where}{one_line(err.strerror or err)}; check the path", file=sys.stderr)
+        return EXIT_INPUT
+    except SystemExit as exc:  # a body that calls sys.exit
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else EXIT_INPUT)
+        if isinstance(exc.code, str):
+            print(f"error: {one_line(exc.code)}", file=sys.stderr)
+        if code in COMMIT_CODES:
+            tx.commit()
+        return code
+    except Exception as err:
+        if debug:
+            traceback.print_exc()
+        print(_bug_line(err, debug), file=sys.stderr)
+        return EXIT_BUG
