@@ -65,22 +65,42 @@ def _as_datetime64(utc) -> np.ndarray:
     return np.atleast_1d(np.asarray(utc, dtype="datetime64[ns]"))
 
 
+_NS_PER_DAY = 86_400_000_000_000
+_MJD_1970 = 40587  # MJD of 1970-01-01, datetime64's epoch
+
+
+def _days_and_ns(utc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Whole UTC days since 1970-01-01 and nanoseconds into the day."""
+    ns = _as_datetime64(utc).astype(np.int64)
+    days = ns // _NS_PER_DAY
+    return days, ns - days * _NS_PER_DAY
+
+
+def _calendar(days: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Year, month, day of days since 1970-01-01 (proleptic Gregorian, as datetime64)."""
+    d = days.astype("datetime64[D]")
+    m = d.astype("datetime64[M]")
+    year = m.astype("datetime64[Y]").astype(np.int64) + 1970
+    return year, m.astype(np.int64) % 12 + 1, (d - m.astype("datetime64[D]")).astype(np.int64) + 1
+
+
 def utc_to_jd(utc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """ERFA's two-part quasi Julian date of UTC (``erfa.dtf2d``, which handles leap-second
-    days) from a datetime64 array."""
-    t = _as_datetime64(utc)
-    day = t.astype("datetime64[D]")
-    year = t.astype("datetime64[Y]").astype(np.int64) + 1970
-    month = t.astype("datetime64[M]").astype(np.int64) % 12 + 1
-    dom = (day - t.astype("datetime64[M]").astype("datetime64[D]")).astype(np.int64) + 1
-    ns = (t - day).astype(np.int64)
-    hour = ns // 3_600_000_000_000
-    minute = (ns // 60_000_000_000) % 60
-    sec = (ns % 60_000_000_000) / 1e9
+    """ERFA's two-part quasi Julian date of UTC from a datetime64 array: what ``erfa.dtf2d``
+    gives (JD of 0h of the day; the time of day over the day's length, 86401 s on a day that
+    ends with a leap second), with the day length worked out once per distinct day."""
+    days, ns = _days_and_ns(utc)
+    unique_days, inverse = np.unique(days, return_inverse=True)
+    y, m, d = _calendar(unique_days)
+    y2, m2, d2 = _calendar(unique_days + 1)
     with _warnings.catch_warnings():
-        _warnings.simplefilter("ignore", erfa.ErfaWarning)  # "dubious year": reported below
-        d1, d2 = erfa.dtf2d("UTC", year, month, dom, hour, minute, sec)
-    return np.asarray(d1, dtype=float), np.asarray(d2, dtype=float)
+        _warnings.simplefilter("ignore", erfa.ErfaWarning)  # "dubious year": reported later
+        dat0 = erfa.dat(y, m, d, 0.0)
+        dat12 = erfa.dat(y, m, d, 0.5)
+        dat24 = erfa.dat(y2, m2, d2, 0.0)
+    dleap = dat24 - (2.0 * dat12 - dat0)  # the sudden change at the day's end (dtf2d's)
+    day_s = (86400.0 + dleap)[inverse.reshape(days.shape)]
+    d1 = 2400000.5 + (_MJD_1970 + days).astype(float)
+    return d1, (ns / 1e9) / day_s
 
 
 def _utc_mjd(utc: np.ndarray) -> np.ndarray:
@@ -172,11 +192,17 @@ def _eop_table(path: str | None = None) -> _EopTable:
 
 
 def _tai_utc(utc: np.ndarray) -> np.ndarray:
-    d1, d2 = utc_to_jd(utc)
-    iy, im, iday, fd = erfa.jd2cal(d1, d2)
+    """TAI-UTC (s) at each instant (``erfa.dat``): once per distinct day from 1972 (whole
+    leap seconds, constant over a day), per instant before (the drifting 1960s offsets)."""
+    days, ns = _days_and_ns(utc)
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore", erfa.ErfaWarning)
-        return np.asarray(erfa.dat(iy, im, iday, fd), dtype=float)
+        unique_days, inverse = np.unique(days, return_inverse=True)
+        out = np.asarray(erfa.dat(*_calendar(unique_days), 0.0), dtype=float)[inverse]
+        early = np.flatnonzero(days < 730)  # before 1972-01-01
+        if early.size:
+            out[early] = erfa.dat(*_calendar(days[early]), ns[early] / _NS_PER_DAY)
+    return out.reshape(days.shape)
 
 
 def earth_orientation(
@@ -206,11 +232,9 @@ def earth_orientation(
     dut1 = lerp(tab.ut1_tai_s) + _tai_utc(utc)
     xp, yp = lerp(tab.xp_arcsec), lerp(tab.yp_arcsec)
     # an instant takes the worse status of the two rows it is interpolated between
-    rank = {EOP_FINAL: 0, EOP_RAPID: 1, EOP_PREDICTED: 2}
-    r0 = np.vectorize(rank.get)(tab.status[i0])
-    r1 = np.vectorize(rank.get)(tab.status[i1])
-    names = np.array([EOP_FINAL, EOP_RAPID, EOP_PREDICTED], dtype=object)
-    flags = names[np.maximum(r0, r1)].astype("<U9")
+    names = np.array([EOP_FINAL, EOP_RAPID, EOP_PREDICTED], dtype="<U9")
+    rank = (tab.status[:, None] == names[None, :]).argmax(axis=1)  # per table row, not per instant
+    flags = names[np.maximum(rank[i0], rank[i1])]
     flags[outside] = EOP_OUTSIDE
     return dut1, xp, yp, flags
 
@@ -241,6 +265,102 @@ def _rows_text(mask: np.ndarray, limit: int = 5) -> str:
 
 
 # --------------------------------------------------------------------------------------------
+# Vectorized observed places: atco13's result, the slowly varying part computed on a time grid
+# --------------------------------------------------------------------------------------------
+NODE_SPACING_S = 600.0
+"""Spacing (TT seconds) of the grid on which the slowly varying part of ERFA's astrometry
+context is computed and between which it is interpolated linearly (docs/stars_and_tpoint.md,
+"Star places at speed", has the error budget that sets it)."""
+
+CHUNK_ROWS = 65536
+"""Rows per vectorized pass (ERFA's astrometry context is 248 bytes a row: 16 MB a chunk)."""
+
+_DJ00 = 2451545.0  # J2000.0 as a Julian date (ERFA's DJ00)
+
+
+def _grid_terms(k: np.ndarray, spacing_d: float) -> np.ndarray:
+    """The expensive, slowly varying part of ``erfa.apco13`` at the grid nodes ``k`` (TT =
+    J2000.0 + k spacing_d days; k need not be whole), one row per node: CIP X, Y and CIO
+    locator s (IAU 2006/2000A: ``pnm06a``, ``bpn2xy``, ``s06``), the Earth's barycentric
+    position and velocity and heliocentric position (``epv00``; au, au/day), as apco13."""
+    tt2 = k.astype(float) * spacing_d
+    pvh, pvb = erfa.epv00(_DJ00, tt2)
+    x, y = erfa.bpn2xy(erfa.pnm06a(_DJ00, tt2))
+    s = erfa.s06(_DJ00, tt2, x, y)
+    return np.column_stack([x, y, s, pvb["p"], pvb["v"], pvh["p"]])
+
+
+def observed_places(
+    rc, dc, pr, pd, px, rv, utc1, utc2, dut1, elong, phi, hm, xp, yp, phpa, tc, rh, wl,
+    *, spacing_s: float = NODE_SPACING_S, chunk_rows: int = CHUNK_ROWS, progress=None,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Observed azimuth and zenith distance (rad) of ``erfa.atco13`` for N rows at once.
+
+    Arguments are atco13's (radians, dRA/dt, arcsec parallax, km/s, two-part UTC Julian date,
+    UT1-UTC in s, metres, polar motion in radians, hPa, C, fraction, um), each a scalar or an
+    (N,) array. ``erfa.apco13`` builds, per row, the astrometry context that ``atciq`` and
+    ``atioq`` use; its cost is the IAU 2006/2000A precession-nutation (``pnm06a``, ~6 us) and
+    the Earth's ephemeris (``epv00``, ~4 us), which vary slowly. Here those two are computed
+    on a grid of TT nodes ``spacing_s`` apart and interpolated linearly to each row's TT (the
+    error budget in docs/stars_and_tpoint.md; a row with fewer than two others in its grid
+    interval, where two node evaluations would cost more than its own, is computed at its own
+    instant, which is apco13 exactly); everything else apco13 does is done per row,
+    exactly as apco13 does it: UTC -> TAI -> TT and UT1 (``utctai``, ``taitt``, ``utcut1``),
+    the Earth rotation angle (``era00``), the TIO locator (``sp00``), the refraction constants
+    from that row's weather (``refco``), and the context itself from that row's site and
+    polar motion (``apco``: site position and diurnal aberration, polar motion, light
+    deflection, annual aberration). Then ``atciq`` + ``atioq``, as atco13 ends.
+
+    ``progress(stage, done, total)`` is called after each chunk of ``chunk_rows`` rows.
+    ERFA's warnings (dubious year) pass through :mod:`warnings` as atco13's would.
+    """
+    given = (rc, dc, pr, pd, px, rv, utc1, utc2, dut1, elong, phi, hm, xp, yp, phpa, tc, rh, wl)
+    arrays = [np.asarray(a, dtype=float) for a in given]
+    n = int(np.broadcast_shapes(*(a.shape for a in arrays), (1,))[0])
+    arrays = [np.broadcast_to(a, (n,)) for a in arrays]
+    (rc, dc, pr, pd, px, rv, utc1, utc2, dut1, elong, phi, hm, xp, yp, phpa, tc, rh, wl) = arrays
+    spacing_d = float(spacing_s) / 86400.0
+    aob = np.empty(n)
+    zob = np.empty(n)
+    for a in range(0, n, chunk_rows):
+        b = min(a + chunk_rows, n)
+        sl = slice(a, b)
+        tai1, tai2 = erfa.utctai(utc1[sl], utc2[sl])
+        tt1, tt2 = erfa.taitt(tai1, tai2)
+        ut11, ut12 = erfa.utcut1(utc1[sl], utc2[sl], dut1[sl])
+        # the slowly varying part: interpolated between grid nodes
+        f = ((tt1 - _DJ00) + tt2) / spacing_d
+        k0 = np.floor(f)
+        nodes, i0, count = np.unique(k0, return_inverse=True, return_counts=True)
+        dense = count[i0] >= 3  # two node evaluations shared by three rows or more
+        terms = np.empty((b - a, 12))
+        if dense.any():
+            used = nodes[count >= 3]
+            grid = np.unique(np.concatenate([used, used + 1.0]))
+            g = _grid_terms(grid, spacing_d)
+            j0 = np.searchsorted(grid, k0[dense])  # grid[j0] = k0, grid[j0 + 1] = k0 + 1
+            w = (f[dense] - k0[dense])[:, None]
+            terms[dense] = g[j0] + w * (g[j0 + 1] - g[j0])
+        if not dense.all():  # rows alone in their interval: their own instant (apco13 exactly)
+            terms[~dense] = _grid_terms(f[~dense], spacing_d)
+        ebpv = np.empty(b - a, dtype=erfa.dt_pv)
+        ebpv["p"], ebpv["v"] = terms[:, 3:6], terms[:, 6:9]
+        # the per-row part, exactly as apco13
+        theta = erfa.era00(ut11, ut12)
+        sp = erfa.sp00(tt1, tt2)
+        refa, refb = erfa.refco(phpa[sl], tc[sl], rh[sl], wl[sl])
+        astrom = erfa.apco(
+            tt1, tt2, ebpv, terms[:, 9:12], terms[:, 0], terms[:, 1], terms[:, 2], theta,
+            elong[sl], phi[sl], hm[sl], xp[sl], yp[sl], sp, refa, refb,
+        )  # fmt: skip
+        ri, di = erfa.atciq(rc[sl], dc[sl], pr[sl], pd[sl], px[sl], rv[sl], astrom)
+        aob[sl], zob[sl], _, _, _ = erfa.atioq(ri, di, astrom)
+        if progress is not None:
+            progress("star places", b, n)
+    return aob, zob
+
+
+# --------------------------------------------------------------------------------------------
 # The star place
 # --------------------------------------------------------------------------------------------
 def star_azel(
@@ -261,6 +381,7 @@ def star_azel(
     xp_arcsec=None,
     yp_arcsec=None,
     rv_kms=None,
+    progress=None,
 ) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Observed azimuth and elevation (rad) of stars, vectorized over N sightings.
 
@@ -280,6 +401,7 @@ def star_azel(
     dut1_s, xp_arcsec, yp_arcsec : Earth orientation overrides; None or NaN entries come from
         :func:`earth_orientation`.
     rv_kms : radial velocity (km/s, positive receding); default 0.
+    progress : optional ``progress(stage, done, total)`` callback (see :func:`observed_places`).
 
     Returns
     -------
@@ -371,18 +493,18 @@ def star_azel(
     utc1, utc2 = utc_to_jd(utc)
     with _warnings.catch_warnings(record=True) as caught:
         _warnings.simplefilter("always", erfa.ErfaWarning)
-        aob, zob, _hob, _dob, _rob, _eo = erfa.atco13(
+        aob, zob = observed_places(
             ra, dec, pr, pd, px, rv, utc1, utc2, dut1, elong, phi, hm,
-            xp * ARCSEC, yp * ARCSEC, phpa, tc, rh, wl,
+            xp * ARCSEC, yp * ARCSEC, phpa, tc, rh, wl, progress=progress,
         )  # fmt: skip
-    for w in caught:
-        if "dubious year" in str(w.message):
+    for message in dict.fromkeys(str(w.message) for w in caught):
+        if "dubious year" in message:
             warnings.append(
                 "some sightings are dated beyond ERFA's leap-second table (or before 1960): "
                 "UTC-TAI there is a guess; update pyerfa, or check the dates"
             )
         else:
-            warnings.append(f"ERFA atco13: {w.message}")
+            warnings.append(f"ERFA: {message}")
     az = np.mod(np.asarray(aob, dtype=float), 2.0 * np.pi)
     el = np.pi / 2.0 - np.asarray(zob, dtype=float)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import erfa
 import numpy as np
 import pytest
 
@@ -270,3 +271,123 @@ def test_bad_inputs_raise_value_error():
         star_azel(10.0, 10.0, 0, 0, 0, np.array(["NaT"], dtype="datetime64[ns]"), 0, 0, 0)
     _, _, w = _polaris(["2040-03-01T00:00"], pressure_hpa=1000.0, temp_c=10.0, rel_humidity=0.5)
     assert any("leap-second table" in m for m in w)
+
+
+# --------------------------------------------------------------------------------------------
+# Vectorized places against ERFA's atco13 row by row
+# --------------------------------------------------------------------------------------------
+def _atco13_cases(n: int, seed: int = 13) -> dict[str, np.ndarray]:
+    """n random sightings for atco13: random stars (proper motion, parallax, radial velocity),
+    UTC in an hour of each of 200 random nights over a year; a third of them from a ship
+    steaming at 30 kn (a 1-Hz track), the rest from random sites; weather changing row by
+    row, a quarter without refraction (pressure 0); each star placed at a random observed
+    elevation in 5-90 deg (the inverse, erfa.atoc13, gives its catalogue place)."""
+    rng = np.random.default_rng(seed)
+    ship = n // 3
+    utc1 = np.full(n, 2460676.5)  # 2025-01-01
+    # 200 nights over the year, rows at random in an hour of each (the grid interpolates)
+    nights = rng.uniform(0.0, 365.0, 200)
+    utc2 = nights[rng.integers(0, 200, n)] + rng.uniform(0.0, 1.0 / 24.0, n)
+    utc2[:ship] = 100.3 + np.arange(ship) / 86400.0  # one row a second
+    lat = rng.uniform(-70.0, 70.0, n)
+    lon = rng.uniform(-180.0, 180.0, n)
+    # the ship: 30 kn (15.43 m/s) on course 40 deg from 20 N, 150 E
+    course = np.radians(40.0)
+    dist_m = 15.4333 * np.arange(ship)
+    lat[:ship] = 20.0 + np.degrees(dist_m * np.cos(course) / 6.371e6)
+    lon[:ship] = 150.0 + np.degrees(dist_m * np.sin(course) / (6.371e6 * np.cos(np.radians(20))))
+    hm = rng.uniform(0.0, 3000.0, n)
+    hm[:ship] = 25.0
+    phpa = rng.uniform(600.0, 1050.0, n)
+    phpa[rng.random(n) < 0.25] = 0.0  # refraction off
+    case = dict(
+        dut1=rng.uniform(-0.9, 0.9, n),
+        elong=np.radians(lon),
+        phi=np.radians(lat),
+        hm=hm,
+        xp=rng.normal(0.0, 0.3, n) * ARCSEC,
+        yp=rng.normal(0.0, 0.3, n) * ARCSEC,
+        phpa=phpa,
+        tc=rng.uniform(-20.0, 35.0, n),
+        rh=rng.uniform(0.0, 1.0, n),
+        wl=rng.uniform(0.4, 1.0, n),
+        utc1=utc1,
+        utc2=utc2,
+    )
+    az = rng.uniform(0.0, 2 * np.pi, n)
+    zd = np.radians(90.0 - rng.uniform(5.0, 90.0, n))
+    v = case
+    rc, dc = erfa.atoc13(
+        "A", az, zd, v["utc1"], v["utc2"], v["dut1"], v["elong"], v["phi"], v["hm"],
+        v["xp"], v["yp"], v["phpa"], v["tc"], v["rh"], v["wl"],
+    )  # fmt: skip
+    case.update(
+        rc=rc,
+        dc=dc,
+        pr=rng.normal(0.0, 200.0, n) * MAS / np.cos(dc),  # up to ~arcsec/yr
+        pd=rng.normal(0.0, 200.0, n) * MAS,
+        px=rng.uniform(0.0, 0.8, n),  # arcsec (Alpha Cen is 0.75)
+        rv=rng.normal(0.0, 40.0, n),
+    )
+    return case
+
+
+ATCO13_ARGS = ("rc dc pr pd px rv utc1 utc2 dut1 elong phi hm xp yp phpa tc rh wl").split()
+
+
+def _sky_mas(az1, zd1, az0, zd0) -> np.ndarray:
+    """Angle on the sky (mas) between two observed places (az, zenith distance)."""
+    daz = np.angle(np.exp(1j * (np.asarray(az1) - az0)))
+    return np.hypot(daz * np.sin(zd0), np.asarray(zd1) - zd0) / MAS
+
+
+def test_vectorized_places_match_atco13_on_12000_random_cases():
+    """Issue 13's accuracy demand: observed_places (the IAU 2006/2000A and Earth-ephemeris part
+    interpolated on a 10-min grid, the rest per row) agrees with ERFA's atco13 evaluated in full
+    for every row to <= 0.1 mas, with and without refraction, on 12,000 random cases
+    (elevations 5-90 deg, a ship at 30 kn among them)."""
+
+    case = _atco13_cases(12000)
+    args = [case[k] for k in ATCO13_ARGS]
+    aob0, zob0, *_ = erfa.atco13(*args)  # every row in full (ERFA's loop over rows)
+    aob, zob = astrometry.observed_places(*args)
+    assert np.all((zob0 <= np.radians(85.0 + 1e-6)) & (zob0 >= 0.0))  # elevations 5-90 deg
+    sep = _sky_mas(aob, zob, aob0, zob0)
+    refracted = case["phpa"] > 0
+    assert refracted.sum() > 8000 and (~refracted).sum() > 2500
+    assert sep[refracted].max() <= 0.1, sep[refracted].max()
+    assert sep[~refracted].max() <= 0.1, sep[~refracted].max()
+    ship = slice(0, 4000)
+    assert sep[ship].max() <= 0.1
+    # a literal Python loop of atco13 calls on a sample gives the same numbers as the ufunc
+    for i in range(0, 12000, 1500):
+        a1, z1, *_ = erfa.atco13(*(x[i] for x in args))
+        assert a1 == aob0[i] and z1 == zob0[i]
+
+
+def test_vectorized_places_error_grows_with_the_grid_spacing():
+    """The interpolation is what the budget says it is: error ~ spacing^2, so a one-day grid
+    (144 x 10 min) is far worse than 0.1 mas while the 10-min grid is well inside it (the
+    comparison above can fail)."""
+
+    case = _atco13_cases(3000, seed=5)
+    args = [case[k] for k in ATCO13_ARGS]
+    aob0, zob0, *_ = erfa.atco13(*args)
+    fine = _sky_mas(*astrometry.observed_places(*args), aob0, zob0).max()
+    coarse_places = astrometry.observed_places(*args, spacing_s=86400.0)
+    coarse = _sky_mas(*coarse_places, aob0, zob0).max()
+    assert fine <= 0.002
+    assert coarse > 0.5
+    assert coarse / fine > 1000.0
+
+
+def test_star_azel_chunks_and_progress():
+    """Chunked evaluation gives the same places as one pass (to rounding: which rows share a
+    grid interval can change at a chunk boundary); the callback sees every chunk."""
+    case = _atco13_cases(2000, seed=7)
+    args = [case[k] for k in ATCO13_ARGS]
+    seen = []
+    a1, z1 = astrometry.observed_places(*args, chunk_rows=300, progress=lambda *p: seen.append(p))
+    a2, z2 = astrometry.observed_places(*args)
+    assert _sky_mas(a1, z1, a2, z2).max() < 0.001
+    assert seen[-1] == ("star places", 2000, 2000) and len(seen) == 7
