@@ -47,7 +47,10 @@ from .report import atomic_write, write_json
 from .results import Estimate
 
 CALIBRATION_FORMAT = "inscal_fg.calibration"
-CALIBRATION_VERSION = 1
+CALIBRATION_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+"""Schema versions :func:`load_calibration` reads: 1 (no ``model``/``sessions``/``span`` blocks;
+unambiguous, its ``ins_model`` and ``params_order`` say the model) and 2 (this version)."""
 TRACK_COLUMNS: tuple[str, ...] = (
     "theo_az_deg",
     "theo_el_deg",
@@ -85,17 +88,25 @@ def calibration_dict(
     rows: int,
     fixed_arcsec: dict[str, float] | None = None,
     notes: list[str] | None = None,
+    *,
+    sessions: list[dict[str, Any]] | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The ``--save-calibration`` object.
 
-    Keys: ``format`` ("inscal_fg.calibration"), ``version`` (1), ``created_utc`` (ISO 8601),
+    Keys: ``format`` ("inscal_fg.calibration"), ``version`` (2), ``created_utc`` (ISO 8601),
     ``inscal_fg_version``, ``method`` (the estimator), ``source`` (``file``, ``sha256``,
     ``rows``), ``ins_model``, ``params_order`` (list of names: the order of the covariance),
     ``units`` (``{"params": "arcsec", "covariance": "arcsec^2"}``), ``params``
     (``{NAME: {"value", "sigma", "determined"}}`` arcsec; sigma null where undetermined),
     ``covariance_arcsec2`` (k x k list of lists, null entries where not finite, or null),
     ``fixed`` (``{NAME: arcsec}`` held-fixed values), ``rms_arcsec``, ``s0``, ``notes``
-    (identifiability warnings in plain words).
+    (identifiability warnings in plain words). Version 2 adds ``model`` (``ins_model``,
+    ``params``: what ``apply`` checks), ``sessions`` (one entry per session: ``file``,
+    ``sha256``, ``rows``, ``t_start_s``, ``t_end_s``, ``utc_start``, ``utc_end``; default: the
+    ``source``), ``span`` (first and last time over the sessions), ``information_per_arcsec2``
+    (the information matrix of the solve, k x k, or null; exact also along undetermined
+    directions, where the covariance is gauge-fixed) and ``extra`` (e.g. ``prior_from``).
     """
     k = estimate.model.k
     det = np.ones(k, dtype=bool) if estimate.determined is None else np.asarray(estimate.determined)
@@ -105,26 +116,44 @@ def calibration_dict(
     params = estimate.params_arcsec()
     for j, name in enumerate(estimate.model.params):
         params[name]["determined"] = bool(det[j])
+    info_rad = (estimate.info or {}).get("information_rad")
+    information = None if info_rad is None else (np.asarray(info_rad) * ARCSEC**2).tolist()
+    source = {
+        "file": None if session_file is None else str(Path(session_file).resolve()),
+        "sha256": None if session_file is None else _sha256(session_file),
+        "rows": int(rows),
+    }
+    sessions = list(sessions) if sessions else [dict(source)]
+    t0 = [s.get("t_start_s") for s in sessions if s.get("t_start_s") is not None]
+    t1 = [s.get("t_end_s") for s in sessions if s.get("t_end_s") is not None]
+    u0 = [s.get("utc_start") for s in sessions if s.get("utc_start")]
+    u1 = [s.get("utc_end") for s in sessions if s.get("utc_end")]
     return {
         "format": CALIBRATION_FORMAT,
         "version": CALIBRATION_VERSION,
         "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "inscal_fg_version": __version__,
         "method": estimate.method,
-        "source": {
-            "file": None if session_file is None else str(Path(session_file).resolve()),
-            "sha256": None if session_file is None else _sha256(session_file),
-            "rows": int(rows),
+        "source": source,
+        "model": {"ins_model": estimate.model.ins_model, "params": list(estimate.model.params)},
+        "sessions": sessions,
+        "span": {
+            "t_start_s": min(t0) if t0 else None,
+            "t_end_s": max(t1) if t1 else None,
+            "utc_start": min(u0) if u0 else None,
+            "utc_end": max(u1) if u1 else None,
         },
         "ins_model": estimate.model.ins_model,
         "params_order": list(estimate.model.params),
         "units": {"params": "arcsec", "covariance": "arcsec^2"},
         "params": params,
         "covariance_arcsec2": None if cov is None else cov.tolist(),
+        "information_per_arcsec2": information,
         "fixed": dict(fixed_arcsec or {}),
         "rms_arcsec": estimate.rms_arcsec,
         "s0": estimate.s0,
         "notes": list(notes or []),
+        "extra": dict(extra or {}),
     }
 
 
@@ -170,19 +199,48 @@ def load_calibration(
                 "give a file written by compare --save-calibration",
             )
         )
-    if cal.get("version") != CALIBRATION_VERSION:
+    if cal.get("version") not in READABLE_VERSIONS:
         raise InputError(
             located(
                 where,
                 None,
                 "version",
-                f"calibration version {cal.get('version')!r} is not {CALIBRATION_VERSION}",
-                "re-run compare --save-calibration with this version",
+                f"calibration schema version {cal.get('version')!r}; inscal_fg "
+                f"{__version__} reads versions {', '.join(map(str, READABLE_VERSIONS))}",
+                "use the inscal_fg version that wrote it, or re-run compare --save-calibration",
             )
         )
     try:
         order = [str(n) for n in cal["params_order"]]
-        model = Model(str(cal["ins_model"]), tuple(order))
+        declared = cal.get("model")
+        if declared is not None and (
+            not isinstance(declared, dict)
+            or declared.get("ins_model") != cal["ins_model"]
+            or [str(n) for n in declared.get("params", [])] != order
+        ):
+            raise InputError(
+                located(
+                    where,
+                    None,
+                    "model",
+                    f"the model block {declared!r} disagrees with ins_model/params_order "
+                    f"({cal['ins_model']!r}, {order})",
+                    "the file was edited by hand: re-run compare --save-calibration",
+                )
+            )
+        try:
+            model = Model(str(cal["ins_model"]), tuple(order))
+        except ValueError as err:
+            raise InputError(
+                located(
+                    where,
+                    None,
+                    "model",
+                    f"model {cal['ins_model']!r} with parameters {order} is not one this "
+                    f"version knows ({err})",
+                    "use the inscal_fg version that wrote it",
+                )
+            ) from None
         x = np.array([float(cal["params"][n]["value"]) for n in order]) * ARCSEC
         fixed = {str(n): float(v) * ARCSEC for n, v in (cal.get("fixed") or {}).items()}
         cov = None

@@ -111,6 +111,29 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
     )
     i.add_argument("--sort", action="store_true", help="sort sightings by time if not in order")
     i.add_argument("--truth", metavar="TRUTH.json", help="truth file (default: NAME.truth.json)")
+    c = p.add_argument_group("calibrations over time (docs/compare.md)")
+    c.add_argument(
+        "--prior-from",
+        metavar="CAL.json",
+        help="a previous calibration (values and full covariance) as the factor graph's prior",
+    )
+    c.add_argument(
+        "--prior-inflate",
+        type=float,
+        metavar="K",
+        help="multiply the --prior-from sigmas by K (default 1: the previous session as it was)",
+    )
+    c.add_argument(
+        "--previous",
+        metavar="CAL.json",
+        help="hold the new calibration against a previous one: difference, its sigma, verdict",
+    )
+    c.add_argument(
+        "--change-threshold",
+        type=float,
+        metavar="Z",
+        help="--previous: |difference| / sigma above which a term is changed (default 3)",
+    )
     o = p.add_argument_group("output")
     o.add_argument(
         "--json",
@@ -125,6 +148,16 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         "--save-calibration",
         metavar="CAL.json",
         help="write the factor graph's parameters, covariance and model for inscal_fg.apply",
+    )
+    o.add_argument(
+        "--report",
+        metavar="OUT.html",
+        help="one self-contained HTML report (figures embedded) to hand in; prints to PDF",
+    )
+    o.add_argument(
+        "--tpoint-model",
+        metavar="OUT.mod",
+        help="the factor graph's theodolite terms as a TPOINT model file (the terms that map)",
     )
     o.add_argument(
         "--quiet",
@@ -376,6 +409,8 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
         "sigma_arcsec": opts["sigma_arcsec"],
         "progress": opts.get("progress"),
     }
+    if opts.get("prior_gaussian") is not None:
+        kwargs["prior_gaussian"] = opts["prior_gaussian"]
     if opts["history"]:
         kwargs["history_points"] = HISTORY_POINTS
     ok, _ = _accepted_kwargs(factors.solve, kwargs)
@@ -592,7 +627,10 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             "--residuals": args.residuals,
             "--plot": args.plot,
             "--save-calibration": args.save_calibration,
+            "--report": args.report,
+            "--tpoint-model": args.tpoint_model,
         }
+        inputs += [f for f in (args.prior_from, args.previous) if f]
         check_outputs(outputs, inputs)
         protect(*inputs)
         session = read_input(path, args.format, args.azimuth_zero, args.sort)
@@ -614,13 +652,16 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                     "add it to --params or drop the option",
                 )
             )
+    over_time = calibrations_over_time(args, model, methods)
     opts = {
+        "prior_gaussian": over_time["prior_gaussian"],
         "priors": priors,
         "robust": args.robust,
         "sigma_arcsec": None,
         "random_walk": random_walk,
         "knot_s": args.knot_s,
-        "history": bool(args.plot) and Path(args.plot).suffix.lower() not in IMAGE_SUFFIXES,
+        "history": bool(args.report)
+        or (bool(args.plot) and Path(args.plot).suffix.lower() not in IMAGE_SUFFIXES),
     }
     progress = Progress(enabled=not args.quiet)
     runs = run_methods(session, model, methods, opts, progress)
@@ -647,6 +688,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         azimuth_zero=args.azimuth_zero,
     )
     numbers = build_json(comp)
+    over_time_numbers(over_time, numbers)
     if args.json and args.json != "-":
         write_json(args.json, numbers)
     if args.residuals:
@@ -667,13 +709,124 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 f"sighting (t_s = {float(np.max(session.t_s)):.1f} s), as they were when the "
                 "session ended"
             )
-        cal = calibration_dict(est, path, session.n, fixed, notes)
+        cal = calibration_dict(
+            est,
+            path,
+            session.n,
+            fixed,
+            notes + over_time["notes"],
+            sessions=[session_record(path, numbers["session"])],
+            extra={"prior_from": numbers.get("prior_from")} if args.prior_from else None,
+        )
         save_calibration(args.save_calibration, cal)
+    if args.tpoint_model:
+        from .apply import calibration_dict
+        from .calibration import write_tpoint_model
+
+        est = runs["factor_graph"].estimate
+        left_out = write_tpoint_model(args.tpoint_model, calibration_dict(est, path, session.n))
+        if left_out:
+            print(f"warning: {args.tpoint_model}: left out {' '.join(left_out)}", file=sys.stderr)
+    if args.report:
+        from .html_report import write_report
+
+        with progress.step("writing the report"):
+            write_report(args.report, comp, numbers)
     if args.json == "-":  # the JSON on stdout instead of the table, for pipes
         sys.stdout.write(json.dumps(numbers, indent=2, allow_nan=False) + "\n")
     elif not args.quiet:
         sys.stdout.write(format_table(comp, numbers))
+        if "previous" in numbers:
+            from .calibration import format_previous
+
+            sys.stdout.write("\n" + format_previous(numbers["previous"]))
     return 0
+
+
+def calibrations_over_time(
+    args: argparse.Namespace, model: Model, methods: list[str]
+) -> dict[str, Any]:
+    """``--prior-from`` / ``--previous``: the previous calibrations read and the joint prior
+    built (:mod:`inscal_fg.calibration`); ``{"prior_gaussian", "prior_block", "previous",
+    "notes"}``."""
+    out: dict[str, Any] = {"prior_gaussian": None, "prior_block": None, "previous": None}
+    out["notes"] = []
+    if args.prior_inflate is not None and not args.prior_from:
+        raise InputError(
+            located(None, None, "--prior-inflate", "given without --prior-from", "add it")
+        )
+    if args.change_threshold is not None and not args.previous:
+        raise InputError(
+            located(None, None, "--change-threshold", "given without --previous", "add it")
+        )
+    if args.change_threshold is not None and not (
+        np.isfinite(args.change_threshold) and args.change_threshold > 0
+    ):
+        raise InputError(located(None, None, "--change-threshold", "must be > 0", "e.g. 3"))
+    if (args.prior_from or args.previous) and "factor_graph" not in methods:
+        raise InputError("--prior-from/--previous work on the factor graph; keep it in --methods")
+    if args.tpoint_model and "factor_graph" not in methods:
+        raise InputError("--tpoint-model writes the factor graph's terms; keep it in --methods")
+    from . import calibration
+
+    if args.prior_from:
+        if args.random_walk:
+            raise InputError(
+                "--prior-from with --random-walk is not supported yet; drop one of them"
+            )
+        cal = calibration.read(args.prior_from)
+        k = 1.0 if args.prior_inflate is None else float(args.prior_inflate)
+        prior, notes = calibration.prior_from(cal, model, k, where=args.prior_from)
+        out["prior_gaussian"] = prior
+        out["notes"] += notes + [
+            "--prior-from is used by the factor graph only (the EKF and the paper's pipeline "
+            "run without it)"
+        ]
+        out["prior_block"] = {
+            "file": str(args.prior_from),
+            "sha256": (cal.get("source") or {}).get("sha256"),
+            "inflate": k,
+            "params": list(prior.names),
+            "mean_arcsec": [float(v) for v in prior.mean_arcsec],
+            "notes": out["notes"][:],
+        }
+    if args.previous:
+        out["previous"] = calibration.read(args.previous)
+        out["previous_file"] = str(args.previous)
+        out["same_as_prior"] = bool(args.prior_from) and _same_path(args.previous, args.prior_from)
+        out["threshold"] = args.change_threshold or calibration.CHANGE_THRESHOLD
+        out["inflate"] = 1.0 if args.prior_inflate is None else float(args.prior_inflate)
+    return out
+
+
+def over_time_numbers(over_time: dict[str, Any], numbers: dict[str, Any]) -> None:
+    """Add the ``prior_from`` and ``previous`` blocks to the JSON object (when given)."""
+    from .calibration import compare_terms
+
+    if over_time["prior_block"] is not None:
+        numbers["prior_from"] = over_time["prior_block"]
+    fg = numbers["estimators"].get("factor_graph", {})
+    if over_time["previous"] is not None and fg.get("status") == "ok":
+        numbers["previous"] = compare_terms(
+            fg["params"],
+            numbers["model"]["ins_model"],
+            over_time["previous"],
+            threshold=over_time["threshold"],
+            prior_inflate=over_time["inflate"] if over_time["same_as_prior"] else None,
+            file=over_time["previous_file"],
+        )
+
+
+def session_record(path: str, block: dict[str, Any]) -> dict[str, Any]:
+    """One ``sessions`` entry of a calibration file: the file, its SHA-256, rows and span."""
+    from .apply import _sha256
+
+    return {
+        "file": str(Path(path).resolve()),
+        "sha256": _sha256(path),
+        "rows": block["rows"],
+        **{k: block[k] for k in ("t_start_s", "t_end_s", "utc_start", "utc_end")},
+    }
 
 
 if __name__ == "__main__":

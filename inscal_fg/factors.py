@@ -706,6 +706,46 @@ def _prior_information(model: Model, priors_rad: dict[str, tuple[float, float]])
     return P
 
 
+@dataclass
+class GaussianPrior:
+    """A joint Gaussian prior on several parameters (a previous calibration): ``names``, their
+    ``mean_arcsec`` (m,) and ``information_arcsec2`` (m, m), the inverse covariance in
+    arcsec^-2 (positive semi-definite: a previous session that left a combination undetermined
+    gives no information along it). Cost ``(x - mean)^T W (x - mean)``."""
+
+    names: tuple[str, ...]
+    mean_arcsec: np.ndarray
+    information_arcsec2: np.ndarray
+
+    def information_rad(self, model: Model) -> np.ndarray:
+        """The prior's information (k, k) rad^-2 in ``model.params`` order."""
+        P = np.zeros((model.k, model.k))
+        idx = [model.index(n) for n in self.names]
+        P[np.ix_(idx, idx)] = np.asarray(self.information_arcsec2, dtype=float) / ARCSEC**2
+        return P
+
+    def factor(self, model: Model, layout: ParamLayout) -> gtsam.NonlinearFactor | None:
+        """One factor on the parameters' keys (constant layout): error ``R (x - mean)`` with
+        ``R^T R = W`` (eigen-decomposition, the positive part), unit noise."""
+        W = np.asarray(self.information_arcsec2, dtype=float) / ARCSEC**2
+        lam, V = np.linalg.eigh(0.5 * (W + W.T))
+        keep = lam > lam.max() * 1e-12 if lam.size and lam.max() > 0 else np.zeros(0, bool)
+        if not keep.any():
+            return None
+        R = np.sqrt(lam[keep])[:, None] * V[:, keep].T  # (r, m)
+        mean = np.asarray(self.mean_arcsec, dtype=float) * ARCSEC
+        keys = [layout.keys[model.index(n)] for n in self.names]
+
+        def error(this, values, H):
+            x = np.array([values.atVector(key)[0] for key in keys])
+            if H is not None:
+                for i in range(len(keys)):
+                    H[i] = np.ascontiguousarray(R[:, i : i + 1])
+            return R @ (x - mean)
+
+        return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(R.shape[0]), keys, error)
+
+
 # --------------------------------------------------------------------------------------------
 # User-facing helpers
 # --------------------------------------------------------------------------------------------
@@ -811,6 +851,7 @@ def solve(
     history_points: int = 0,
     refit: bool = True,
     undetermined_sigma_arcsec: float = 60.0,
+    prior_gaussian: GaussianPrior | None = None,
 ) -> Estimate:
     """Calibrate: the joint batch estimate of ``model.params`` from a session (method
     ``"factor_graph"``).
@@ -840,6 +881,8 @@ def solve(
         (warm-started) for convergence plots: ``Estimate.history``.
     undetermined_sigma_arcsec : a direction of parameter space whose sigma exceeds this is
         reported as undetermined (exactly unobservable directions always are).
+    prior_gaussian : a joint Gaussian prior (:class:`GaussianPrior`, e.g. a previous
+        calibration's values and covariance), beside ``priors``.
 
     Returns an :class:`inscal_fg.results.Estimate`; see ``docs/factor_graph.md`` for every field.
     Raises InputError (bad arguments) or EstimationError (no estimate could be formed).
@@ -890,6 +933,13 @@ def solve(
         fixed_rad=fixed_rad,
         robust=rstate,
     )
+    if prior_gaussian is not None:
+        unknown = [n for n in prior_gaussian.names if n not in model.params]
+        if unknown:
+            raise InputError(f"joint prior on {unknown}, which are not estimated")
+        f = prior_gaussian.factor(model, layout)
+        if f is not None:
+            problem.graph.add(f)
     x = _x0_vector(model, x0)
     r0 = sighting_residuals(problem, x)
     bad = ~np.all(np.isfinite(r0), axis=1)
@@ -901,6 +951,8 @@ def solve(
         )
     rms_before = float(np.sqrt(np.mean(r0**2))) / ARCSEC
     P = _prior_information(model, priors_rad)
+    if prior_gaussian is not None:
+        P = P + prior_gaussian.information_rad(model)
 
     # 1. identifiability before trusting anything: exact null directions get gauge priors
     # (exact null directions do not depend on which sightings are used: a strided subsample of
@@ -988,7 +1040,7 @@ def solve(
         # re-whiten with the estimated sigma: the covariance is then s0^2-scaled while priors
         # keep their stated sigma (with priors the estimate itself may move slightly)
         data.sky_sigma = data.sky_sigma * s0
-        if priors_rad:
+        if priors_rad or prior_gaussian is not None:
             x = run("re-solve with estimated noise", x)
             r = sighting_residuals(problem, x)
             FP = linearized_information(problem, lin_last[0])
@@ -1046,6 +1098,7 @@ def solve(
         ],
         "priors": {k: {"value": v, "sigma": s} for k, (v, s) in (priors or {}).items()},
         "chunk_size": 1 if per_sighting else chunk_size,
+        "information_rad": FP.tolist(),  # F + P at the answer, final noise level (rad^-2)
     }
     info.update(_derived_tilt(model, x, cov, determined))
     est = Estimate(

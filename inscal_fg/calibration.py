@@ -1,0 +1,319 @@
+"""Calibrations over time: a previous calibration as the prior of a new solve, the new one held
+against the previous one, and the TPOINT model file of a calibration.
+
+The calibration file itself (``compare --save-calibration``) is written and read by
+:mod:`inscal_fg.apply` (:func:`~inscal_fg.apply.calibration_dict`,
+:func:`~inscal_fg.apply.load_calibration`); this module works on what those give.
+
+Conventions: values arcsec, covariances arcsec^2, information matrices arcsec^-2.
+
+*Prior from a previous calibration* (``compare --prior-from CAL.json [--prior-inflate K]``):
+the previous answer's values ``mu`` and information ``W`` (its saved
+``information_per_arcsec2``; else the inverse of its covariance over the determined terms)
+become one joint Gaussian prior ``(x - mu)^T W (x - mu) / K^2`` on the terms both calibrations
+estimate (a sigma times K). With K = 1 and a sound previous calibration this is the previous
+session's likelihood to first order, so the answer equals the joint solve of both sessions.
+
+*Change against a previous calibration* (``compare --previous CAL.json``): per term
+``d = new - previous`` with ``sigma_d = sqrt(sigma_new^2 + sigma_prev^2)`` (independent
+sessions), or ``sqrt(K^2 sigma_prev^2 - sigma_new^2)`` when the same file was also the prior (a
+Gaussian update: the new value already contains the previous one); ``z = d / sigma_d``;
+verdict ``changed`` when ``|z| > threshold`` (default 3: a false alarm rate of 0.27 % per
+unchanged term for Gaussian errors, detection 97.7 % of a 5-sigma change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError, located
+from .factors import GaussianPrior
+from .frames import INS_PARAMS, Model
+
+CHANGE_THRESHOLD = 3.0
+"""|new - previous| / sigma of the difference above which a term is reported as changed."""
+
+TPOINT_MAPPING: tuple[tuple[str, str, float], ...] = (
+    ("IA", "g", 1.0),
+    ("IE", "h", -1.0),
+    ("CA", "c", 1.0),
+    ("NPAE", "b", 1.0),
+    ("AN", "tilt_bow", 1.0),
+    ("AW", "tilt_stbd", -1.0),
+    ("TF", "tf", 1.0),
+    ("TX", "tx", 1.0),
+)
+"""TPOINT term, our parameter and the sign (TPOINT's default sense, azimuth from North,
+observed = raw + correction): ``IA = g, IE = -h, CA = c, NPAE = b, AN = tilt_bow,
+AW = -tilt_stbd, TF = tf, TX = tx`` (docs/stars_and_tpoint.md derives them)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Reading what a calibration file holds
+# --------------------------------------------------------------------------------------------
+def read(path: str | os.PathLike) -> dict[str, Any]:
+    """The raw calibration object, validated by :func:`inscal_fg.apply.load_calibration`."""
+    from .apply import load_calibration
+
+    return load_calibration(path)[4]
+
+
+def terms(cal: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """``{NAME: {"value", "sigma", "determined"}}`` arcsec of a calibration object."""
+    out = {}
+    for name in cal["params_order"]:
+        p = cal["params"][name]
+        out[name] = {
+            "value": float(p["value"]),
+            "sigma": None if p.get("sigma") is None else float(p["sigma"]),
+            "determined": bool(p.get("determined", True)),
+        }
+    return out
+
+
+def _matrix(cal: dict[str, Any], key: str) -> np.ndarray | None:
+    raw = cal.get(key)
+    if raw is None:
+        return None
+    m = np.array([[math.nan if v is None else float(v) for v in r] for r in raw], dtype=float)
+    k = len(cal["params_order"])
+    return m if m.shape == (k, k) else None
+
+
+def information(cal: dict[str, Any]) -> tuple[np.ndarray | None, str]:
+    """The calibration's information matrix (k, k) arcsec^-2 in ``params_order`` and where it
+    came from: the saved ``information_per_arcsec2`` (version 2), else the inverse of the
+    covariance over the determined terms (zero rows and columns for the undetermined ones,
+    whose gauge-fixed covariance says nothing), else None."""
+    W = _matrix(cal, "information_per_arcsec2")
+    if W is not None and np.all(np.isfinite(W)):
+        return 0.5 * (W + W.T), "the saved information matrix"
+    C = _matrix(cal, "covariance_arcsec2")
+    if C is None:
+        return None, "no covariance in the file"
+    det = np.array([t["determined"] for t in terms(cal).values()])
+    W = np.zeros_like(C)
+    idx = np.flatnonzero(det)
+    sub = C[np.ix_(idx, idx)]
+    if idx.size == 0 or not np.all(np.isfinite(sub)):
+        return None, "no finite covariance of determined terms"
+    W[np.ix_(idx, idx)] = np.linalg.inv(sub)
+    how = "the inverse covariance"
+    if idx.size < det.size:
+        how += " of the determined terms (the undetermined ones carry no prior)"
+    return 0.5 * (W + W.T), how
+
+
+# --------------------------------------------------------------------------------------------
+# A previous calibration as the prior
+# --------------------------------------------------------------------------------------------
+def prior_from(
+    cal: dict[str, Any], model: Model, inflate: float = 1.0, where: str = "--prior-from"
+) -> tuple[GaussianPrior, list[str]]:
+    """The joint prior a previous calibration gives on ``model``'s parameters and notes saying
+    what was used. Terms of the INS model only carry over within the same INS model; terms the
+    previous calibration did not estimate get no prior (the information is marginalized onto
+    the shared terms: ``W_ss - W_so W_oo^+ W_os``)."""
+    if not (math.isfinite(inflate) and inflate > 0):
+        raise InputError(located(None, None, "--prior-inflate", f"{inflate} is not > 0", "e.g. 2"))
+    W, how = information(cal)
+    if W is None:
+        raise InputError(
+            located(where, None, "covariance_arcsec2", how, "give a calibration with covariance")
+        )
+    order = list(cal["params_order"])
+    same_ins = cal["ins_model"] == model.ins_model
+    shared = [
+        n
+        for n in order
+        if n in model.params and (same_ins or n not in INS_PARAMS[cal["ins_model"]])
+    ]
+    if not shared:
+        raise InputError(
+            located(
+                where,
+                None,
+                "params_order",
+                f"no parameter in common with this solve ({' '.join(model.params)})",
+                "calibrate the same terms or drop --prior-from",
+            )
+        )
+    s = [order.index(n) for n in shared]
+    o = [i for i in range(len(order)) if i not in s]
+    Wm = W[np.ix_(s, s)]
+    if o:  # marginalize the terms this solve does not estimate
+        Wm = Wm - W[np.ix_(s, o)] @ np.linalg.pinv(W[np.ix_(o, o)]) @ W[np.ix_(o, s)]
+    mean = np.array([float(cal["params"][n]["value"]) for n in shared])
+    notes = [
+        f"prior from {where}: {' '.join(shared)} (values and {how}"
+        + (f", sigmas times {inflate:g}" if inflate != 1 else "")
+        + ")"
+    ]
+    dropped = [n for n in order if n not in shared]
+    if dropped:
+        notes.append(f"prior from {where}: no prior carried to {' '.join(dropped)}")
+    return GaussianPrior(tuple(shared), mean, 0.5 * (Wm + Wm.T) / inflate**2), notes
+
+
+# --------------------------------------------------------------------------------------------
+# New against previous
+# --------------------------------------------------------------------------------------------
+def compare_terms(
+    new: dict[str, dict[str, Any]],
+    new_ins_model: str,
+    previous: dict[str, Any],
+    *,
+    threshold: float = CHANGE_THRESHOLD,
+    prior_inflate: float | None = None,
+    file: str | None = None,
+) -> dict[str, Any]:
+    """The ``previous`` JSON block: per term ``{"new", "previous", "difference",
+    "sigma_difference", "z", "verdict"}`` (arcsec; verdict ``unchanged``, ``changed``, or
+    ``not compared`` with a ``reason``). ``new`` is ``{NAME: {"value", "sigma", "determined"}}``
+    (the factor graph's JSON params); ``prior_inflate`` is K when ``previous`` was also the
+    prior of the new solve (None otherwise)."""
+    prev = terms(previous)
+    same_ins = previous["ins_model"] == new_ins_model
+    out: dict[str, Any] = {}
+    for name in list(new) + [n for n in prev if n not in new]:
+        a, b = new.get(name), prev.get(name)
+        row: dict[str, Any] = {
+            "new": None if a is None else a["value"],
+            "previous": None if b is None else b["value"],
+            "difference": None,
+            "sigma_difference": None,
+            "z": None,
+            "verdict": "not compared",
+            "reason": None,
+        }
+        ins_term = name in INS_PARAMS["euler"] + INS_PARAMS["level"]
+        if a is None or b is None:
+            row["reason"] = "not in the new calibration" if a is None else "not in the previous"
+        elif ins_term and not same_ins:
+            row["reason"] = f"INS model {new_ins_model} now, {previous['ins_model']} before"
+        elif not (a["determined"] and b["determined"]) or a["sigma"] is None or b["sigma"] is None:
+            row["reason"] = "undetermined " + ("now" if not a["determined"] else "before")
+        else:
+            d = a["value"] - b["value"]
+            if prior_inflate is None:
+                var = a["sigma"] ** 2 + b["sigma"] ** 2
+            else:
+                var = (prior_inflate * b["sigma"]) ** 2 - a["sigma"] ** 2
+            if not var > 0:
+                row["reason"] = "no variance left for the difference (the prior dominates)"
+            else:
+                sd = math.sqrt(var)
+                row.update(difference=d, sigma_difference=sd, z=d / sd)
+                row["verdict"] = "changed" if abs(d / sd) > threshold else "unchanged"
+        out[name] = row
+    changed = [n for n, r in out.items() if r["verdict"] == "changed"]
+    return {
+        "file": file,
+        "created_utc": previous.get("created_utc"),
+        "span": previous.get("span"),
+        "threshold_sigma": threshold,
+        "difference_sigma": "independent" if prior_inflate is None else "prior_update",
+        "terms": out,
+        "changed": changed,
+    }
+
+
+def format_previous(block: dict[str, Any]) -> str:
+    """The ``--previous`` table as text (appended to the compare table)."""
+    lines = [
+        f"against the previous calibration {block['file'] or ''} "
+        f"(changed: |difference| > {block['threshold_sigma']:g} sigma):",
+        f"  {'parameter':<10}{'new':>10}{'previous':>10}{'new-prev':>10}{'sigma':>8}"
+        f"{'z':>7}  verdict",
+    ]
+    for name, r in block["terms"].items():
+
+        def f(v, w, p=2):
+            return ("-" if v is None else f"{v:.{p}f}").rjust(w)
+
+        verdict = r["verdict"] + (f" ({r['reason']})" if r.get("reason") else "")
+        lines.append(
+            f"  {name:<10}{f(r['new'], 10)}{f(r['previous'], 10)}{f(r['difference'], 10)}"
+            f"{f(r['sigma_difference'], 8)}{f(r['z'], 7, 1)}  {verdict}"
+        )
+    lines.append(
+        "  changed: " + (", ".join(block["changed"]) if block["changed"] else "none") + "\n"
+    )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# TPOINT model file
+# --------------------------------------------------------------------------------------------
+def tpoint_model_text(cal: dict[str, Any], caption: str | None = None) -> tuple[str, list[str]]:
+    """A TPOINT model file (the layout of TPOINT's OUTMOD/INMOD: a caption line; a line with
+    the method letter, number of observations, sky RMS and the refraction terms; one line per
+    term ``name value sigma`` in arcsec; ``END``) of the terms that map
+    (:data:`TPOINT_MAPPING`), and the names of those left out (undetermined, or with no TPOINT
+    equivalent: the INS terms). The refraction fields are written as 0 (not estimated)."""
+    t = terms(cal)
+    left_out = [n for n in t if n not in {m[1] for m in TPOINT_MAPPING}]
+    rows = []
+    for term, name, sign in TPOINT_MAPPING:
+        if name not in t:
+            continue
+        if not t[name]["determined"] or t[name]["sigma"] is None:
+            left_out.append(name)
+            continue
+        rows.append(f"  {term:<8s}{sign * t[name]['value']:10.4f}{t[name]['sigma']:10.4f}")
+    if not rows:
+        raise InputError("no determined theodolite term maps to TPOINT's; nothing to write")
+    rows_n = int((cal.get("source") or {}).get("rows") or 0)
+    sky = cal.get("rms_arcsec")
+    sky_rms = 0.0 if sky is None else float(sky) * math.sqrt(2.0)  # per sighting, TPOINT style
+    cap = caption or f"inscal_fg {cal.get('inscal_fg_version', '')} {cal.get('created_utc', '')}"
+    text = "\n".join(
+        [cap[:80], f"T{rows_n:5d}{sky_rms:9.2f}{0.0:9.2f}{0.0:9.2f}", *rows, "END", ""]
+    )
+    return text, left_out
+
+
+def write_tpoint_model(path: str | os.PathLike, cal: dict[str, Any]) -> list[str]:
+    """Write :func:`tpoint_model_text` atomically; returns the terms left out."""
+    from .report import atomic_write_text
+
+    text, left_out = tpoint_model_text(cal)
+    atomic_write_text(path, text)
+    return left_out
+
+
+def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.calibration") -> int:
+    """``python -m inscal_fg.calibration CAL.json [--tpoint-model OUT.mod]``: print a saved
+    calibration's terms; optionally write its TPOINT model file."""
+    p = argparse.ArgumentParser(prog=prog, description=main.__doc__)
+    p.add_argument("calibration", metavar="CAL.json")
+    p.add_argument("--tpoint-model", metavar="OUT.mod", help="write TPOINT's model file")
+    args = p.parse_args(argv)
+    try:
+        cal = read(args.calibration)
+        span = cal.get("span") or {}
+        print(
+            f"{args.calibration}: schema {cal['version']}, inscal_fg "
+            f"{cal.get('inscal_fg_version')}, INS model {cal['ins_model']}, created "
+            f"{cal.get('created_utc')}, span {span.get('utc_start')} .. {span.get('utc_end')}"
+        )
+        for name, t in terms(cal).items():
+            sig = "undetermined" if not t["determined"] else f"+- {t['sigma']:.2f}"
+            print(f"  {name:<10}{t['value']:10.2f} {sig}")
+        if args.tpoint_model:
+            left_out = write_tpoint_model(args.tpoint_model, cal)
+            print(f"wrote {args.tpoint_model}; left out: {' '.join(left_out) or 'none'}")
+    except InputError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return err.exit_code
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
