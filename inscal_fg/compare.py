@@ -76,7 +76,13 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         "--params",
         metavar="LIST",
         help="parameters to estimate, comma separated (default: the INS model's usual set; for "
-        "a TPOINT file the eight theodolite terms)",
+        "a TPOINT file the eight theodolite terms); --list-terms shows the theodolite terms, "
+        "TPOINT's among them",
+    )
+    g.add_argument(
+        "--list-terms",
+        action="store_true",
+        help="print the theodolite terms (names, readings, TPOINT names) and exit",
     )
     g.add_argument("--ins-model", choices=tuple(INS_PARAMS), default="euler")
     g.add_argument(
@@ -578,6 +584,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.compare
 
 
 def _main(args: argparse.Namespace, argv: list[str]) -> int:
+    if args.list_terms:
+        from .terms import term_list_text
+
+        sys.stdout.write(term_list_text())
+        return 0
     requested = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in requested if m not in METHOD_ORDER]
     methods = [m for m in METHOD_ORDER if m in requested]  # the table's order is fixed

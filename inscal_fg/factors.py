@@ -767,9 +767,10 @@ def parse_prior(text: str) -> tuple[str, float, float]:
         raise InputError(f"--prior {text!r}: not of the form NAME=VALUE+-SIGMA; {usage}")
     name, rest = s.split("=", 1)
     name = name.strip()
-    if name not in frames.ALL_PARAMS:
+    if not frames.is_param(name):
         raise InputError(
-            f"--prior {text!r}: unknown parameter {name!r}; known: {' '.join(frames.ALL_PARAMS)}"
+            f"--prior {text!r}: unknown parameter {name!r}; known: {' '.join(frames.ALL_PARAMS)} "
+            "and TPOINT's terms (python -m inscal_fg.compare --list-terms)"
         )
     val_s, sig_s = rest.split("+-", 1)
     try:
@@ -900,9 +901,9 @@ def solve(
             f"{session.n} sightings give {2 * session.n} residuals for {model.k} parameters; "
             "sight more stars or estimate fewer parameters"
         )
-    allowed = frames.INS_PARAMS[model.ins_model] + frames.THEODOLITE_PARAMS
     for name, value in (fixed or {}).items():
-        if name not in allowed or name in model.params or not math.isfinite(value):
+        allowed = frames.is_param(name, model.ins_model)
+        if not allowed or name in model.params or not math.isfinite(value):
             why = "is estimated" if name in model.params else "is not a parameter of this model"
             raise InputError(
                 f"fixed value {name}={value}: {why if math.isfinite(value) else 'not finite'}; "

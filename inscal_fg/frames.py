@@ -14,10 +14,13 @@ Frames (all right-handed, see ``docs/conventions.md``):
   ``tilt_bow = I cos A_c`` and ``tilt_stbd = I sin A_c``; we use the rotation-vector form, which
   has no singularity at I = 0.
 
-The reading model (the theodolite's error terms, applied to the instrument-frame az/el)::
+The reading model (the theodolite's error terms, applied to the instrument-frame az/el), each
+term declared once in :mod:`inscal_fg.terms` (basis ``(fA, fE)`` and its derivative)::
 
-    A_read = A_T + g + c secE_T + b tanE_T
-    E_read = E_T + h + tf cosE_T + tx cotE_T
+    A_read = A_T + sum_j x_j fA_j(A_T, E_T)     e.g. g + c secE_T + b tanE_T
+    E_read = E_T + sum_j x_j fE_j(A_T, E_T)     e.g. h + tf cosE_T + tx cotE_T
+
+plus TPOINT's further alt-az terms (NRX ... CRY) and its harmonic terms (HASA2, HECE3, ...).
 
 INS models: ``euler`` (the INS reports ``angle_true + offset`` for roll, pitch and heading) and
 ``level`` (the reported level frame is rotated, ``R_LB_reported = Exp(eps) R_LB_true`` with
@@ -34,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import terms as _terms
+
 ARCSEC = np.pi / (180.0 * 3600.0)
 """One arcsecond in radians."""
 
@@ -42,12 +47,24 @@ INS_PARAMS: dict[str, tuple[str, ...]] = {
     "level": ("eps_n", "eps_e", "eps_d"),
 }
 THEODOLITE_PARAMS: tuple[str, ...] = ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx")
+"""The basic theodolite terms (the tilt and the six reading terms of every pointing model)."""
+TILT_PARAMS: tuple[str, ...] = ("tilt_bow", "tilt_stbd")
 ALL_PARAMS: tuple[str, ...] = INS_PARAMS["euler"] + INS_PARAMS["level"] + THEODOLITE_PARAMS
+"""The INS and basic theodolite names; :func:`is_param` also knows TPOINT's further terms
+(``NRX ... CRY`` and the harmonic family, :mod:`inscal_fg.terms`)."""
 DEFAULT_PARAMS: dict[str, tuple[str, ...]] = {
     "euler": ("droll", "dpitch", "dheading", "tilt_bow", "tilt_stbd", "c", "b", "g", "h"),
     "level": ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h"),
 }
 """The usual parameter set of each INS model (tube flexure tf, tx left out)."""
+
+
+def is_param(name: str, ins_model: str | None = None) -> bool:
+    """True if ``name`` is a parameter: an INS offset (of ``ins_model``, or of either model) or
+    a theodolite term of :mod:`inscal_fg.terms` (declared, or a harmonic term)."""
+    ins = INS_PARAMS[ins_model] if ins_model else INS_PARAMS["euler"] + INS_PARAMS["level"]
+    return name in ins or _terms.is_term(name)
+
 
 _EX = np.array([1.0, 0.0, 0.0])
 _EY = np.array([0.0, 1.0, 0.0])
@@ -226,19 +243,19 @@ class Model:
             raise ValueError(f"ins_model must be 'euler' or 'level', not {self.ins_model!r}")
         if self.params is None:
             object.__setattr__(self, "params", DEFAULT_PARAMS[self.ins_model])
-        allowed = INS_PARAMS[self.ins_model] + THEODOLITE_PARAMS
         object.__setattr__(self, "params", tuple(self.params))
         for name in self.params:
-            if name not in allowed:
-                other = "level" if self.ins_model == "euler" else "euler"
-                hint = (
-                    f"; it belongs to the '{other}' INS model"
-                    if name in INS_PARAMS[other]
-                    else f"; known: {' '.join(allowed)}"
-                )
-                raise ValueError(
-                    f"unknown parameter {name!r} for ins_model {self.ins_model!r}{hint}"
-                )
+            if name in INS_PARAMS[self.ins_model] or _terms.is_term(name):
+                continue
+            other = "level" if self.ins_model == "euler" else "euler"
+            if name in INS_PARAMS[other]:
+                hint = f"; it belongs to the '{other}' INS model"
+            else:
+                try:
+                    _terms.lookup(name)
+                except ValueError as err:
+                    hint = f" ({err}); INS terms: {' '.join(INS_PARAMS[self.ins_model])}"
+            raise ValueError(f"unknown parameter {name!r} for ins_model {self.ins_model!r}{hint}")
         if len(set(self.params)) != len(self.params):
             raise ValueError(f"parameter listed twice in {self.params}")
 
@@ -248,6 +265,11 @@ class Model:
 
     def index(self, name: str) -> int:
         return self.params.index(name)
+
+    @property
+    def reading_terms(self) -> tuple[str, ...]:
+        """The estimated reading terms (theodolite terms other than the tilt), in model order."""
+        return tuple(n for n in self.params if n not in INS_PARAMS[self.ins_model] + TILT_PARAMS)
 
 
 def _values(
@@ -262,15 +284,57 @@ def _values(
     if x.ndim == 2 and x.shape[0] != n:
         raise ValueError(f"per-sighting parameters have {x.shape[0]} rows, expected {n}")
     vals: dict[str, np.ndarray | float] = dict.fromkeys(
-        INS_PARAMS[model.ins_model] + THEODOLITE_PARAMS, 0.0
+        INS_PARAMS[model.ins_model] + TILT_PARAMS, 0.0
     )
+    other = INS_PARAMS["level" if model.ins_model == "euler" else "euler"]
     for name, v in (fixed or {}).items():
-        if name in vals:
-            a = np.asarray(v, dtype=float)
-            vals[name] = float(a) if a.ndim == 0 else np.broadcast_to(a, (n,))
+        if name in other:
+            continue  # the other INS model's offsets do not enter this model
+        if name not in vals:
+            _terms.lookup(name)  # an unknown name is an error, never silently ignored
+        a = np.asarray(v, dtype=float)
+        vals[name] = float(a) if a.ndim == 0 else np.broadcast_to(a, (n,))
     for j, name in enumerate(model.params):
         vals[name] = float(x[j]) if x.ndim == 1 else x[:, j]
     return vals
+
+
+def _reading_terms(vals: dict[str, np.ndarray | float]) -> list[tuple[_terms.Term, object]]:
+    """The reading terms among ``vals`` with their values: declared terms in table order (the
+    order of the sums in the model), then harmonic terms in the order given."""
+    out = [(_terms.TERMS[n], vals[n]) for n in _terms.READING_TERM_NAMES if n in vals]
+    for name, v in vals.items():
+        if name not in _terms.TERMS and name not in INS_PARAMS["euler"] + INS_PARAMS["level"]:
+            out.append((_terms.lookup(name), v))
+    return out
+
+
+def _apply_reading(
+    reading: list[tuple[_terms.Term, object]], t: _terms.Angles
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(A_read - A_T, E_read - E_T)`` of the reading terms at the instrument direction t."""
+    dA: np.ndarray | float = 0.0
+    dE: np.ndarray | float = 0.0
+    for term, value in reading:
+        fa, fe = term.basis(t)
+        if not (isinstance(fa, float) and fa == 0.0):
+            dA = dA + value * fa
+        if not (isinstance(fe, float) and fe == 0.0):
+            dE = dE + value * fe
+    return dA, dE
+
+
+def _reading_slope(
+    reading: list[tuple[_terms.Term, object]], t: _terms.Angles
+) -> tuple[object, object, object, object]:
+    """d(A_read, E_read)/d(A_T, E_T) of the reading model: ``(1 + sum x dfA/dA, sum x dfA/dE,
+    sum x dfE/dA, 1 + sum x dfE/dE)``; entries with no contribution stay Python floats."""
+    m = [1.0, 0.0, 0.0, 1.0]
+    for term, value in reading:
+        for i, d in enumerate(term.derivative(t)):
+            if not (isinstance(d, float) and d == 0.0):
+                m[i] = m[i] + value * d
+    return m[0], m[1], m[2], m[3]
 
 
 def _full_values(
@@ -389,12 +453,12 @@ def predict_reading(
     az_T = np.arctan2(u_T[1], u_T[0])
     el_T = np.arctan2(-u_T[2], rho)
 
-    cos_e = np.cos(el_T)
-    sin_e = np.sin(el_T)
-    sec = 1.0 / cos_e
-    tan = sin_e * sec
-    az_read = wrap_2pi(az_T + v["g"] + v["c"] * sec + v["b"] * tan)
-    el_read = el_T + v["h"] + v["tf"] * cos_e + v["tx"] / tan
+    # the reading terms (inscal_fg.terms): A_read = A_T + sum x fA, E_read = E_T + sum x fE
+    t = _terms.Angles(az_T, el_T)
+    reading = _reading_terms(v)
+    dA_read, dE_read = _apply_reading(reading, t)
+    az_read = wrap_2pi(az_T + dA_read)
+    el_read = el_T + dE_read
     if not jacobian:
         return az_read, el_read, None
 
@@ -403,13 +467,15 @@ def predict_reading(
     daz_du = (-u_T[1] / rho2, u_T[0] / rho2)  # the z component is 0
     k_el = u_T[2] / (rho * r2)
     del_du = (k_el * u_T[0], k_el * u_T[1], -rho / r2)
-    dA_dET = v["c"] * sec * tan + v["b"] * sec * sec
-    dE_dET = 1.0 - v["tf"] * sin_e - v["tx"] / (sin_e * sin_e)
+    m_aa, m_ae, m_ea, m_ee = _reading_slope(reading, t)  # d(A_read, E_read)/d(A_T, E_T)
+    az_free = isinstance(m_aa, float) and m_aa == 1.0 and isinstance(m_ea, float) and m_ea == 0.0
 
     def through_direction(du_T: tuple) -> tuple[np.ndarray, np.ndarray]:
         dAT = daz_du[0] * du_T[0] + daz_du[1] * du_T[1]
         dET = del_du[0] * du_T[0] + del_du[1] * du_T[1] + del_du[2] * du_T[2]
-        return dAT + dA_dET * dET, dE_dET * dET
+        if az_free:  # no reading term depends on the azimuth (the usual model)
+            return dAT + m_ae * dET, m_ee * dET
+        return m_aa * dAT + m_ae * dET, m_ea * dAT + m_ee * dET
 
     J = np.empty((n, 2, model.k))
     Jl_tilt = None
@@ -425,18 +491,8 @@ def predict_reading(
             if name == "tilt_bow":
                 du = (-du[0], -du[1], -du[2])
             dA, dE = through_direction(du)
-        elif name == "g":
-            dA, dE = 1.0, 0.0
-        elif name == "c":
-            dA, dE = sec, 0.0
-        elif name == "b":
-            dA, dE = tan, 0.0
-        elif name == "h":
-            dA, dE = 0.0, 1.0
-        elif name == "tf":
-            dA, dE = 0.0, cos_e
-        else:  # tx
-            dA, dE = 0.0, 1.0 / tan
+        else:  # a reading term: its basis at the instrument direction
+            dA, dE = _terms.lookup(name).basis(t)
         J[:, 0, j] = dA
         J[:, 1, j] = dE
     return az_read, el_read, J
@@ -493,13 +549,22 @@ def correct_reading(
     read_el = np.atleast_1d(np.asarray(read_el, dtype=float))
     n = read_az.shape[0]
     v = _full_values(model, x, fixed, n)
-    # E_read = E_T + h + tf cosE_T + tx cotE_T  ->  solve for E_T
-    el_T = read_el - v["h"]
-    for _ in range(iterations):
-        f = el_T + v["h"] + v["tf"] * np.cos(el_T) + v["tx"] / np.tan(el_T) - read_el
-        fp = 1.0 - v["tf"] * np.sin(el_T) - v["tx"] / np.sin(el_T) ** 2
-        el_T = el_T - f / fp
-    az_T = read_az - v["g"] - v["c"] / np.cos(el_T) - v["b"] * np.tan(el_T)
+    # (A_read, E_read) = (A_T, E_T) + reading terms  ->  solve for (A_T, E_T) by Newton's
+    # method with the model's own 2x2 slope (the terms are small: a few steps suffice)
+    reading = _reading_terms(v)
+    az_T, el_T = read_az.copy(), read_el.copy()
+    if "h" in v:
+        el_T = el_T - v["h"]
+    for _ in range(iterations if reading else 0):
+        t = _terms.Angles(az_T, el_T)
+        dA, dE = _apply_reading(reading, t)
+        fa = wrap_pi(az_T + dA - read_az)
+        fe = el_T + dE - read_el
+        m_aa, m_ae, m_ea, m_ee = _reading_slope(reading, t)
+        det = m_aa * m_ee - m_ae * m_ea
+        d_el = (m_aa * fe - m_ea * fa) / det
+        d_az = (m_ee * fa - m_ae * fe) / det
+        az_T, el_T = az_T - d_az, el_T - d_el
     u_B = _mv(so3_exp(tilt_rotvec(v["tilt_bow"], v["tilt_stbd"])), azel_to_vector(az_T, el_T))
     if model.ins_model == "euler":
         R = attitude_matrix(roll - v["droll"], pitch - v["dpitch"], heading - v["dheading"])
