@@ -1,0 +1,307 @@
+"""``compare ... --report OUT.html``: the calibration as a document to hand in.
+
+One self-contained HTML file rendered with Jinja2 from ``templates/report.html.j2``: the
+figures are PNGs embedded as ``data:`` URIs, the style sheet is inline, there is no script and
+no reference to anything outside the file, so it reads offline and prints to PDF from any
+browser (A4 portrait, no figure or table row split across pages).
+
+It renders what the compare JSON object (:func:`inscal_fg.report.build_json`, plus the
+``previous`` / ``prior_from`` blocks and whatever other keys later versions add, e.g.
+``checks``) holds, and the :class:`~inscal_fg.report.Comparison` for the per-pass table and the
+figures. Every number shown in the estimate, per-method and comparison tables carries a
+``data-json`` attribute with its path in the JSON object (``estimators.factor_graph.params.
+dpitch.value``), so a reader (and ``tests/test_html_report.py``) can hold the page against the
+JSON. Nothing here estimates anything.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextvars
+import datetime as _dt
+import math
+import shlex
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .frames import ARCSEC
+from .report import (
+    METHOD_LABELS,
+    Comparison,
+    atomic_write_text,
+    figure_convergence,
+    figure_residuals,
+    figure_series,
+    residual_table,
+)
+
+STATUS_WORDS_GOOD = {"pass", "passed", "ok", "true", "determined", "unchanged", "consistent"}
+STATUS_WORDS_BAD = {"fail", "failed", "false", "undetermined", "changed", "diverged", "error"}
+STATUS_WORDS_WARN = {"weak", "warn", "warning", "not compared", "not_applicable", "skipped"}
+
+
+# --------------------------------------------------------------------------------------------
+# Numbers as the page shows them
+# --------------------------------------------------------------------------------------------
+def fmt(value: Any, prec: int = 2) -> str:
+    """A number as the page prints it: fixed ``prec`` decimals; ``-`` for a missing one."""
+    if value is None or isinstance(value, bool):
+        return "-" if value is None else str(value).lower()
+    if isinstance(value, int | float) and math.isfinite(float(value)):
+        return f"{float(value):.{prec}f}"
+    return str(value)
+
+
+def status_class(value: Any) -> str:
+    """CSS class of a status word (``good``, ``bad``, ``warn`` or ``plain``)."""
+    text = str(value).strip().lower()
+    if text in STATUS_WORDS_GOOD:
+        return "good"
+    if text in STATUS_WORDS_BAD:
+        return "bad"
+    if text in STATUS_WORDS_WARN:
+        return "warn"
+    return "plain"
+
+
+def param_status(entry: dict[str, Any]) -> str:
+    """A parameter's status: the JSON's ``status`` when the estimator gives one
+    (determined / weak / undetermined), else from ``determined``."""
+    if entry.get("status"):
+        return str(entry["status"])
+    return "determined" if entry.get("determined", True) else "undetermined"
+
+
+# --------------------------------------------------------------------------------------------
+# The per-pass table
+# --------------------------------------------------------------------------------------------
+def pass_table(comp: Comparison) -> list[dict[str, Any]]:
+    """One row per star pass (``pass_id``; without one, runs of sightings separated by more
+    than ten times the median time step): star, first time, mean INS heading (deg, circular
+    mean), reference elevation range (deg), sightings kept / rejected by the factor graph, and
+    the mean of each sky-residual component and the RMS over both after calibration (arcsec,
+    kept sightings)."""
+    s = comp.session
+    df = residual_table(comp)
+    if s.n == 0:
+        return []
+    if s.pass_id is not None:
+        keys = np.asarray(s.pass_id).astype(str)
+    else:
+        dt = np.diff(s.t_s)
+        gap = 10.0 * float(np.median(dt)) if dt.size else 0.0
+        keys = np.concatenate([[0], np.cumsum(dt > gap)]).astype(int).astype(str)
+        keys = np.array([str(int(k) + 1) for k in keys])
+    order: list[str] = []
+    for k in keys:
+        if not order or order[-1] != k:
+            if k not in order:
+                order.append(k)
+    heading = np.asarray(s.heading, dtype=float)
+    rows = []
+    for k in order:
+        m = keys == k
+        sub = df[m]
+        kept = sub["rejected"].to_numpy() == 0
+        az = sub["res_az_after_arcsec"].to_numpy(dtype=float)[kept]
+        el = sub["res_el_after_arcsec"].to_numpy(dtype=float)[kept]
+        h = heading[m]
+        mean_h = math.degrees(math.atan2(np.mean(np.sin(h)), np.mean(np.cos(h)))) % 360.0
+        star = sorted(set(np.asarray(s.star)[m].astype(str))) if s.star is not None else []
+        start = (
+            str(sub["utc"].iloc[0])[:19].replace("T", " ")
+            if "utc" in sub
+            else f"t = {float(sub['t_s'].iloc[0]):.1f} s"
+        )
+        rms = float(np.sqrt(np.mean(np.r_[az, el] ** 2))) if kept.any() else None
+        rows.append(
+            {
+                "pass_id": k,
+                "star": ", ".join(star) if star else "-",
+                "start": start,
+                "heading_deg": mean_h,
+                "el_min_deg": float(sub["ref_el_deg"].min()),
+                "el_max_deg": float(sub["ref_el_deg"].max()),
+                "kept": int(kept.sum()),
+                "rejected": int((~kept).sum()),
+                "mean_az_arcsec": float(np.mean(az)) if kept.any() else None,
+                "mean_el_arcsec": float(np.mean(el)) if kept.any() else None,
+                "rms_arcsec": rms,
+            }
+        )
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------
+def figure_sky_map(comp: Comparison, path: Path) -> None:
+    """The sightings on the sky: reference azimuth (North up, East right) and elevation
+    (zenith at the centre, the horizon at the rim), one colour per pass, rejected sightings as
+    red crosses."""
+    from .report import _pyplot, _save, kept_mask
+
+    plt = _pyplot()
+    s = comp.session
+    fig = plt.figure(figsize=(6.4, 6.4))
+    ax = fig.add_subplot(projection="polar")
+    ax.set_theta_zero_location("N")
+    ax.set_theta_direction(-1)  # azimuth grows toward East, clockwise seen from below
+    r = 90.0 - np.degrees(s.ref_el)
+    kept = kept_mask(s, comp.reference)
+    groups = np.asarray(s.pass_id).astype(str) if s.pass_id is not None else np.zeros(s.n, str)
+    for i, g in enumerate(dict.fromkeys(groups)):
+        m = (groups == g) & kept
+        ax.plot(s.ref_az[m], r[m], ".", ms=3, color=f"C{i % 10}", rasterized=True)
+    if (~kept).any():
+        ax.plot(s.ref_az[~kept], r[~kept], "x", ms=5, color="red", label="rejected")
+        ax.legend(loc="lower left", fontsize=8)
+    ax.set_rlim(0, 90)
+    ax.set_rticks([0, 30, 60, 90])
+    ax.set_yticklabels(["90", "60", "30", "0"], fontsize=7)
+    ax.set_xticks(np.radians([0, 90, 180, 270]))
+    ax.set_xticklabels(["N", "E", "S", "W"])
+    ax.set_title("Sky map of the sightings (elevation rings in deg)", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _data_uri(path: Path) -> str:
+    return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def figures(comp: Comparison) -> list[dict[str, str]]:
+    """The report's figures, each ``{"id", "title", "caption", "src"}`` with the PNG as a
+    ``data:`` URI (drawn in a temporary folder that is removed afterwards). The drawing runs
+    in an empty context, outside the run's output transaction (:mod:`inscal_fg.outputs`): these
+    scratch files are not outputs and must be readable at once."""
+    return contextvars.Context().run(_figures, comp)
+
+
+def _figures(comp: Comparison) -> list[dict[str, str]]:
+    out = []
+    with tempfile.TemporaryDirectory(prefix="inscal_fg_report_") as tmp:
+        folder = Path(tmp)
+        figure_residuals(comp, folder / "residuals.png")
+        out.append(
+            {
+                "id": "fig-residuals",
+                "title": "Residuals before and after calibration",
+                "caption": "Sky residuals (azimuth times cos(el), and elevation; arcsec) "
+                "against the theodolite's deck azimuth and elevation and against time: the "
+                "top two rows before calibration, the bottom two after the factor graph's; "
+                "rejected sightings as red crosses.",
+                "src": _data_uri(folder / "residuals.png"),
+            }
+        )
+        if figure_convergence(comp, folder / "convergence.png"):
+            out.append(
+                {
+                    "id": "fig-convergence",
+                    "title": "Convergence of each method",
+                    "caption": "Each parameter against the number of sightings (the factor "
+                    "graph re-solved on growing prefixes, the filters after each sighting); "
+                    "shaded: the factor graph's 1-sigma; dashed: the truth of a simulated "
+                    "session.",
+                    "src": _data_uri(folder / "convergence.png"),
+                }
+            )
+        if figure_series(comp, folder / "series.png"):
+            out.append(
+                {
+                    "id": "fig-drift",
+                    "title": "Drift tracks",
+                    "caption": "Random-walk parameters over time, every method; shaded: the "
+                    "factor graph's 1-sigma band; dashed: the true track of a simulated "
+                    "session.",
+                    "src": _data_uri(folder / "series.png"),
+                }
+            )
+        figure_sky_map(comp, folder / "sky.png")
+        out.append(
+            {
+                "id": "fig-sky",
+                "title": "Sky map",
+                "caption": "Reference directions of the sightings (North up, East right, "
+                "zenith at the centre), one colour per pass.",
+                "src": _data_uri(folder / "sky.png"),
+            }
+        )
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Rendering
+# --------------------------------------------------------------------------------------------
+def environment():
+    """The Jinja2 environment of the package's templates (autoescaping on)."""
+    import jinja2
+
+    env = jinja2.Environment(
+        loader=jinja2.PackageLoader("inscal_fg", "templates"),
+        autoescape=jinja2.select_autoescape(["html", "j2"]),
+        undefined=jinja2.StrictUndefined,
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
+    env.filters["num"] = fmt
+    env.filters["status_class"] = status_class
+    env.globals["param_status"] = param_status
+    env.globals["method_label"] = lambda m: METHOD_LABELS.get(m, m)
+    return env
+
+
+def render(comp: Comparison, numbers: dict[str, Any]) -> str:
+    """The report's HTML text."""
+    ests = numbers["estimators"]
+    ok = [m for m, e in ests.items() if e["status"] == "ok"]
+    fg = ests.get("factor_graph") if ests.get("factor_graph", {}).get("status") == "ok" else None
+    ident = numbers.get("identifiability", {})
+    corr = ident.get("correlation") or []
+    corr_names = ident.get("params") or (fg["params"].keys() if fg else [])
+    known = {
+        "inscal_fg_version",
+        "command",
+        "session",
+        "model",
+        "estimators",
+        "identifiability",
+        "truth",
+        "tpoint_terms",
+        "previous",
+        "prior_from",
+        "checks",
+    }
+    other = {k: v for k, v in numbers.items() if k not in known}
+    name = Path(comp.session_file).name if comp.session_file else "(in memory)"
+    ctx = {
+        "title": f"Calibration report: {name}",
+        "session_name": name,
+        "n": numbers,
+        "methods": ok,
+        "failed": {m: e for m, e in ests.items() if e["status"] != "ok"},
+        "fg": fg,
+        "params": list(numbers["model"]["params"]),
+        "derived": list((fg or {}).get("derived", {}).keys()),
+        "correlation": corr,
+        "corr_names": list(corr_names),
+        "passes": pass_table(comp),
+        "figures": figures(comp),
+        "checks": numbers.get("checks"),
+        "other": other,
+        "command": shlex.join(["python", "-m"] + list(numbers.get("command", []))),
+        "version": numbers.get("inscal_fg_version", __version__),
+        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
+        "arcsec": ARCSEC,
+    }
+    return environment().get_template("report.html.j2").render(**ctx)
+
+
+def write_report(path: str, comp: Comparison, numbers: dict[str, Any]) -> None:
+    """Render the report and write it atomically (UTF-8)."""
+    atomic_write_text(path, render(comp, numbers))
