@@ -233,6 +233,32 @@ _FILTERS = {
 }
 
 
+def paper_nis(
+    z_deg: np.ndarray,
+    dt_s: np.ndarray | float,
+    sw_deg: float,
+    sr_deg: float,
+    xs: np.ndarray,
+    Ps: np.ndarray,
+    p0_unit: str | np.ndarray = "deg",
+    x0: tuple[float, float] = (0.0, 0.0),
+) -> np.ndarray:
+    """Normalized innovation squared of each step of the paper's filter, from its filtered
+    states ``xs`` (n, 2) and covariances ``Ps`` (n, 2, 2) (:func:`paper_filter_scalar`):
+    ``nu^2 / S`` with the innovation ``nu = z_k - (x1 + T x2)`` of the prior (eq. (13)) and
+    ``S = P11_prior + R`` (eq. (9), (11)); chi2 with 1 degree of freedom for a consistent
+    filter."""
+    z, dt = _steps(z_deg, dt_s)
+    P0 = _p0_matrix(p0_unit)
+    x_prev = np.vstack([np.asarray(x0, dtype=float)[None, :], xs[:-1]])
+    P_prev = np.concatenate([P0[None], Ps[:-1]], 0)
+    s2 = float(sw_deg) ** 2
+    x1p = x_prev[:, 0] + dt * x_prev[:, 1]
+    p11 = P_prev[:, 0, 0] + 2.0 * dt * P_prev[:, 0, 1] + dt * dt * P_prev[:, 1, 1]
+    S = p11 + 0.25 * s2 * dt**4 + float(sr_deg) ** 2
+    return (z - x1p) ** 2 / S
+
+
 # --------------------------------------------------------------------------------------------
 # Passes and the first-order relations of section 2.3, taken from frames
 # --------------------------------------------------------------------------------------------
@@ -344,8 +370,11 @@ def _filter_passes(
     labels: np.ndarray,
     settings: ChannelSettings,
     implementation: str,
+    nis: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Run the 2-state filter on each pass of a deviation series; filtered angle (rad) (N,)."""
+    """Run the 2-state filter on each pass of a deviation series; filtered angle (rad) (N,).
+    ``nis`` (N,), if given, receives each step's normalized innovation squared
+    (:func:`paper_nis`; the forward filter's, also for ``rts``)."""
     out = np.empty_like(z_rad)
     run = _FILTERS[implementation]
     for p in range(int(labels.max()) + 1 if labels.size else 0):
@@ -360,8 +389,18 @@ def _filter_passes(
             )
         first = float(np.median(dt)) if dt.size else 0.0
         dt = np.concatenate([[first], dt])
-        xs, _ = run(z_rad[idx] / DEG, dt, settings.sw_deg, settings.sr_deg, settings.p0_unit)
+        zd = z_rad[idx] / DEG
+        xs, _ = run(zd, dt, settings.sw_deg, settings.sr_deg, settings.p0_unit)
         out[idx] = xs[:, 0] * DEG
+        if nis is not None:
+            xf, Pf = (
+                (xs, _)
+                if implementation != "rts"
+                else paper_filter_filterpy(
+                    zd, dt, settings.sw_deg, settings.sr_deg, settings.p0_unit
+                )
+            )
+            nis[idx] = paper_nis(zd, dt, settings.sw_deg, settings.sr_deg, xf, Pf, settings.p0_unit)
     return out
 
 
@@ -488,7 +527,8 @@ def paper_pipeline(
     az1, el1 = measured_level_direction(s, ins_model, theo)
     dE = el1 - s.ref_el  # paper 2.3: dE = E1 - E0
     # step 2: the 2-state filter, eq. (7)-(19), per pass on the elevation deviation
-    dE_f = _filter_passes(dE, s.t_s, labels, level, implementation)
+    nis_level = np.empty(s.n)
+    dE_f = _filter_passes(dE, s.t_s, labels, level, implementation, nis_level)
     # step 3: section 2.3, dE = dSa cos A + dPs sin A (eq. (5)-(6)), least squares over passes
     A = s.ref_az - s.heading if ins_model == "euler" else s.ref_az
     M = level_relation_matrix(ins_model, float(np.mean(s.ref_el)))
@@ -530,14 +570,15 @@ def paper_pipeline(
     # heading: step 1 again with the level corrected, then the azimuth channel
     j_head = heading_relation(ins_model, float(np.mean(s.ref_el)))
     head_hist = np.full(counts.size, np.nan)
-    dA = dA_f = None
+    dA = dA_f = nis_heading = None
     if estimate_heading:
         corr = dict(theo)
         if determined[0] or level_arcsec is not None:
             corr.update({names[0]: x[0] / ARCSEC, names[1]: x[1] / ARCSEC})
         az2, _ = measured_level_direction(s, ins_model, corr)
         dA = frames.wrap_pi(az2 - s.ref_az)  # azimuth deviation (an angle, not times cos E)
-        dA_f = _filter_passes(dA, s.t_s, labels, heading, implementation)
+        nis_heading = np.empty(s.n)
+        dA_f = _filter_passes(dA, s.t_s, labels, heading, implementation, nis_heading)
         hm, hs = _partial_pass_means(dA_f[:, None], labels, counts, burn_in)
         seen = hs > 0
         head_hist = np.nansum(np.where(seen, hm[..., 0], 0.0), 0) / np.maximum(seen.sum(0), 1)
@@ -594,6 +635,17 @@ def paper_pipeline(
         },
         "warnings": warnings,
     }
+    # innovation statistics of the filter (both channels, second half of the sightings)
+    half = slice(s.n // 2, None)
+    nis_all = [nis_level[half]] + ([] if nis_heading is None else [nis_heading[half]])
+    nis_sum = np.sum(nis_all, axis=0)
+    info["nis_last_half"] = {
+        "mean": float(np.mean(nis_sum)),
+        "n": int(nis_sum.size),
+        "dof": len(nis_all),
+        "fixed_noise": True,  # the paper's Sr, not the session's noise level
+    }
+    info["mean_nis"] = float(np.mean(nis_level + (0.0 if nis_heading is None else nis_heading)))
     return Estimate(
         method="kalman_paper_rts" if implementation == "rts" else "kalman_paper",
         model=model,
@@ -1022,6 +1074,11 @@ def ekf(
         "noise_sigma_arcsec": float(np.sqrt(np.mean(R_diag)) / ARCSEC),
         "mean_nis": float(np.mean(nis)),  # expect 2 for a consistent filter
         "mean_nis_last_half": float(np.mean(nis[s.n // 2 :])),
+        "nis_last_half": {
+            "mean": float(np.mean(nis[s.n // 2 :])),
+            "n": int(s.n - s.n // 2),
+            "dof": 2,
+        },
         "evaluations": int(out["evaluations"]),
         "engine": engine,
         "weak_directions": weak_directions,
