@@ -1,0 +1,1150 @@
+"""Model checks: is the model behind an estimate good enough to believe its numbers?
+
+A layer over the estimates (their residuals, the session's passes, s0 and the filters'
+innovation statistics): nothing here changes an estimate. Each check returns a :class:`Check`
+with its name, ``status`` (``passed``, ``failed`` or ``not_applicable``), the statistic, the
+threshold or band it is held against, a one-line message and, when it fails, plain advice.
+The compare command runs them by default (docs/compare.md, "Model checks").
+
+The checks and their tests (z = sky residual / (sigma * s0), the residual in units of the noise
+the fit itself found; N kept sightings, 2N residuals, k parameters):
+
+* ``noise_level``: s0 with its chi-square interval, s0^2 dof ~ chi2(dof). With the session's
+  sigma columns it fails when s0 is above the interval's upper end (one-sided 0.5 %) and above
+  :data:`NOISE_MATERIAL` (the sigmas are too small by a factor that matters).
+* ``whiteness``: structure in time. (a) Within passes: the lag-1 autocorrelation of z between
+  consecutive sightings of one pass, r1 sqrt(n_pairs) ~ N(0, 1) (Box and Jenkins 1976, the
+  large-sample variance 1/n of a white series' autocorrelation). (b) Across passes: for each
+  parameter, the restricted (REML) likelihood of the constant fit against the same fit with that
+  parameter a random walk over the pass sequence (one value per pass, increments of variance
+  q^2 dt between pass centres), maximized over q; the likelihood-ratio statistic is referred to
+  the boundary mixture 1/2 chi2_0 + 1/2 chi2_1 (Self and Liang 1987). Parameters are added
+  forward (largest statistic first, each tested given the walks already found), and the
+  maximum-likelihood Q of the accepted set is the suggested ``--random-walk NAME=Q``.
+  The likelihood is that of the model linearized at the estimate (exact for the linear-Gaussian
+  model: Harville 1977, J. Am. Stat. Assoc. 72, 320, eq. for the REML criterion).
+* ``ins_model``: the other INS model (euler <-> level, same number of parameters) fitted to the
+  same kept sightings; it fails when it lowers chi^2 (in units of this fit's s0^2) by more than
+  :data:`INS_MODEL_DELTA` (equal parameter counts: the AIC difference; 10 is "decisive").
+* ``filter_health``: the EKF's and the paper filter's normalized innovation squared (NIS,
+  y^T S^-1 y, chi2 with m = 2 resp. 1 degrees of freedom for a consistent filter; Bar-Shalom, Li
+  and Kirubarajan 2001, sec. 5.4): the mean over the second half of the sightings against its
+  chi-square band; and the EKF's estimate at the half and three-quarter marks against its end
+  value, in units of the sigma it claimed there. Far outside the band (mean NIS beyond
+  :data:`DIVERGED_NIS_FACTOR` times or below its inverse) or moving more than
+  :data:`DIVERGED_MOVE` claimed sigmas: the filter is ``diverged``.
+* ``outliers``: kept sightings whose |z|^2 ~ chi2_2 exceeds the Bonferroni bound at family
+  level :data:`ALPHA` over the kept set.
+* ``passes``: passes whose mean residual n_p |mean z|^2 ~ chi2_2 exceeds the Bonferroni bound
+  over the passes, listed by pass_id.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from statistics import NormalDist
+from typing import Any
+
+import numpy as np
+
+from .frames import ARCSEC, INS_PARAMS, Model
+from .results import Estimate
+from .session import Session
+
+
+# --------------------------------------------------------------------------------------------
+# Distribution quantiles (no scipy: importing scipy.stats would double the compare run's time)
+# --------------------------------------------------------------------------------------------
+def norm_isf(p: float) -> float:
+    """Upper-tail quantile of N(0, 1) (``statistics.NormalDist``, Wichura's AS241)."""
+    return NormalDist().inv_cdf(1.0 - p) if p > 1e-300 else 38.5
+
+
+def chi2_isf(p: float, dof: float) -> float:
+    """Upper-tail quantile of chi2(dof): exact for 1 and 2 degrees of freedom, otherwise the
+    Wilson-Hilferty cube-root approximation (Wilson and Hilferty 1931; relative error below
+    1e-3 from 200 degrees of freedom down to p = 1e-4, 2e-3 at 30 degrees of freedom and
+    p = 0.01: checked against scipy in the tests; the checks use it on 2N residuals or NIS
+    sums, thousands of degrees of freedom)."""
+    if dof == 2:
+        return -2.0 * math.log(p)
+    if dof == 1:
+        return norm_isf(0.5 * p) ** 2
+    z = norm_isf(p)
+    c = 2.0 / (9.0 * dof)
+    return float(dof * max(1.0 - c + z * math.sqrt(c), 0.0) ** 3)
+
+
+def chi2_ppf(p: float, dof: float) -> float:
+    """Lower-tail quantile of chi2(dof) (as :func:`chi2_isf`)."""
+    if dof == 2:
+        return -2.0 * math.log1p(-p)
+    if dof == 1:
+        return norm_isf(0.5 * (1.0 - p)) ** 2
+    return chi2_isf(1.0 - p, dof)
+
+
+def _golden_max(f, lo: float, hi: float, tol: float = 0.02) -> tuple[float, float]:
+    """Maximize a unimodal ``f`` on [lo, hi] by golden-section search: (x, f(x))."""
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    a, b = lo, hi
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = f(c), f(d)
+    while b - a > tol:
+        if fc > fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = f(d)
+    return (c, fc) if fc > fd else (d, fd)
+
+
+ALPHA: float = 0.005
+"""Family false-alarm level of each check's test (each check may run a few tests: their sum
+stays below the 2 % per check the benchmarks measure against)."""
+NOISE_MATERIAL: float = 1.1
+"""With session sigmas, s0 must exceed its chi-square interval and this factor to fail."""
+INS_MODEL_DELTA: float = 10.0
+"""Chi-square improvement (units of s0^2) the other INS model needs to be recommended."""
+DRIFT_TIE: float = 10.0
+"""Likelihood-ratio statistics within this of the best are a tie (the data cannot say which
+parameter drifts): an INS parameter is preferred and the others are listed."""
+DRIFT_ALPHA: float = 0.001
+"""Per-parameter level of the random-walk likelihood-ratio test."""
+DIVERGED_NIS_FACTOR: float = 25.0
+"""A mean NIS this many times its expectation (5x the innovations' claimed sigma) or below its
+inverse: diverged, not just inconsistent."""
+DIVERGED_MOVE: float = 6.0
+"""An estimate moving by more than this many of its own claimed sigmas (scaled by the
+filter's NIS) between the half mark and the end: diverged."""
+MAX_SEGMENTS: int = 200
+"""Passes are merged into at most this many time segments for the random-walk test."""
+CHECK_ORDER: tuple[str, ...] = (
+    "noise_level",
+    "whiteness",
+    "ins_model",
+    "filter_health",
+    "outliers",
+    "passes",
+)
+_OTHER_INS = {"euler": "level", "level": "euler"}
+INS_ALL = frozenset(INS_PARAMS["euler"]) | frozenset(INS_PARAMS["level"])
+_INS_EQUIVALENT = dict(zip(INS_PARAMS["euler"], INS_PARAMS["level"], strict=True)) | dict(
+    zip(INS_PARAMS["level"], INS_PARAMS["euler"], strict=True)
+)
+
+
+@dataclass
+class Check:
+    """One check's verdict (the JSON's ``checks.items.<name>``; docs/compare.md)."""
+
+    name: str
+    status: str  # "passed" | "failed" | "not_applicable"
+    statistic: dict[str, Any] = field(default_factory=dict)
+    threshold: dict[str, Any] = field(default_factory=dict)
+    message: str = ""
+    advice: str | None = None
+    details: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def failed(self) -> bool:
+        return self.status == "failed"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "status": self.status,
+            "statistic": self.statistic,
+            "threshold": self.threshold,
+            "message": self.message,
+            "advice": self.advice,
+            **self.details,
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# The residuals the checks work on
+# --------------------------------------------------------------------------------------------
+@dataclass
+class FitResiduals:
+    """The kept sightings of an estimate, their normalized residuals z (n, 2), whitened
+    Jacobian (n, 2, k) (None for a time-varying fit), pass labels and times."""
+
+    est: Estimate
+    idx: np.ndarray  # session indices of the kept sightings, time order
+    z: np.ndarray
+    A: np.ndarray | None
+    sky_sigma: np.ndarray  # (n, 2) rad: the whitening sigma before s0
+    s0: float
+    labels: np.ndarray  # pass label (0..P-1) of each kept sighting
+    pass_names: list[str]
+    t_s: np.ndarray
+    row: np.ndarray
+
+
+def sky_sigma_of(session: Session) -> tuple[np.ndarray, bool]:
+    """Per-sighting sky sigma (N, 2) rad: the session's columns (azimuth times cos E) or 1 arcsec
+    (the factor graph's nominal unit), and whether the session gave them."""
+    if session.sigma_az is not None and session.sigma_el is not None:
+        sig = np.stack(
+            [np.asarray(session.sigma_az) * np.cos(session.theo_el), session.sigma_el], -1
+        )
+        return sig.astype(float), True
+    return np.full((session.n, 2), ARCSEC), False
+
+
+def pass_labels(session: Session) -> tuple[np.ndarray, list[str]]:
+    """Pass label of each sighting (0..P-1) and each pass's name: its pass_id when the session
+    has one, else ``#N (rows A-B)``."""
+    from .kalman_ref import split_passes
+
+    labels = split_passes(session)
+    names = []
+    for p in range(int(labels.max()) + 1 if labels.size else 0):
+        i = np.flatnonzero(labels == p)
+        if session.pass_id is not None:
+            names.append(str(np.asarray(session.pass_id)[i[0]]))
+        else:
+            names.append(f"#{p + 1} (rows {int(session.row[i[0]])}-{int(session.row[i[-1]])})")
+    return labels, names
+
+
+def fit_residuals(session: Session, est: Estimate, labels=None, names=None) -> FitResiduals:
+    """:class:`FitResiduals` of the factor graph's estimate (or any constant estimate) on its
+    kept sightings."""
+    from .report import fixed_of, per_sighting_x
+
+    kept = ~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int))
+    idx = np.flatnonzero(kept)
+    idx = idx[np.argsort(session.t_s[idx], kind="stable")]
+    if labels is None:
+        labels, names = pass_labels(session)
+    x = per_sighting_x(est, session.t_s)
+    constant = np.ndim(x) == 1
+    sub = session.subset(idx)
+    if constant:
+        r, J = sub.residual_and_jacobian(np.asarray(x), est.model, fixed=fixed_of(est))
+    else:  # a time-varying fit: residuals at each sighting's own parameters, no Jacobian
+        from .report import sky_residuals
+
+        r = sky_residuals(session, est.model, np.asarray(x), fixed_of(est))[idx]
+        J = None
+    sig, _ = sky_sigma_of(session)
+    sig = sig[idx]
+    dof = max(2 * idx.size - est.model.k, 1)
+    s0 = est.s0 if est.s0 else math.sqrt(float(np.sum((r / sig) ** 2)) / dof)
+    if not (s0 > 0):
+        s0 = 1.0
+    z = r / (sig * s0)
+    A = None if J is None else J / (sig * s0)[..., None]
+    return FitResiduals(
+        est=est,
+        idx=idx,
+        z=z,
+        A=A,
+        sky_sigma=sig,
+        s0=float(s0),
+        labels=np.asarray(labels)[idx],
+        pass_names=list(names or []),
+        t_s=np.asarray(session.t_s)[idx],
+        row=np.asarray(session.row)[idx],
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Noise level
+# --------------------------------------------------------------------------------------------
+def s0_interval(s0: float, dof: int, level: float = 0.99) -> tuple[float, float]:
+    """The two-sided ``level`` interval of s0 for a true factor of 1: s0^2 dof ~ chi2(dof)."""
+    a = 0.5 * (1.0 - level)
+    return (
+        math.sqrt(chi2_ppf(a, dof) / dof),
+        math.sqrt(chi2_isf(a, dof) / dof),
+    )
+
+
+def check_noise(session: Session, est: Estimate) -> Check:
+    """s0 against its chi-square interval; with session sigmas, too small sigmas fail."""
+    info = est.info or {}
+    s0 = est.s0
+    dof = int(info.get("dof") or max(2 * (session.n - len(est.rejected_rows)) - est.model.k, 1))
+    if s0 is None or not math.isfinite(s0):
+        return Check("noise_level", "not_applicable", message="the estimate has no s0")
+    lo, hi = s0_interval(1.0, dof)
+    _, given = sky_sigma_of(session)
+    stat = {"s0": s0, "dof": dof}
+    thr = {"interval_99": [lo, hi], "material_factor": NOISE_MATERIAL}
+    if not given:
+        sky = info.get("sigma_sky_arcsec")
+        if sky is not None:
+            stat["sigma_sky_arcsec"] = sky
+        stat["sigma_sky_interval_arcsec"] = (
+            None if sky is None else [sky / hi, sky / lo]
+        )  # the noise level's 99 % interval
+        return Check(
+            "noise_level",
+            "passed",
+            stat,
+            thr,
+            message=(
+                "noise estimated from the residuals"
+                + (f": {sky:.3g} arcsec per sky component" if sky is not None else "")
+                + f" (99 % interval {sky / hi:.3g}-{sky / lo:.3g})"
+                if sky is not None
+                else "noise estimated from the residuals"
+            ),
+        )
+    scaled = bool(info.get("cov_scaled_by_s0") or info.get("s0_scaled"))
+    trusted = bool(info.get("trust_sigmas"))
+    if s0 > hi and s0 > NOISE_MATERIAL:
+        if trusted:
+            what = "the covariance keeps the session's sigmas (--trust-sigmas): they are optimistic"
+        elif scaled:
+            what = f"the covariance is scaled by s0^2 (sigmas x {s0:.2f})"
+        else:
+            what = f"the reported sigmas are {s0:.2f} times too small"
+        return Check(
+            "noise_level",
+            "failed",
+            stat,
+            thr,
+            message=(
+                f"s0 = {s0:.2f}, above its 99 % interval {lo:.3f}-{hi:.3f}: the session's sigma "
+                f"columns understate the noise by a factor {s0:.2f}; {what}"
+            ),
+            advice=(
+                f"multiply sigma_az_arcsec and sigma_el_arcsec by {s0:.2f} (or drop them and let "
+                "the noise be estimated); also check the fit (whiteness, INS model) in case the "
+                "excess is a model error, not noise"
+            ),
+        )
+    note = ""
+    if s0 < lo:
+        note = f"; below its interval: the sigma columns are pessimistic by {1 / s0:.2f}"
+    return Check(
+        "noise_level",
+        "passed",
+        stat,
+        thr,
+        message=f"s0 = {s0:.3f} with the session's sigmas (99 % interval {lo:.3f}-{hi:.3f}){note}",
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Whiteness and drift
+# --------------------------------------------------------------------------------------------
+def lag1_autocorrelation(fr: FitResiduals) -> tuple[float, int]:
+    """Lag-1 autocorrelation of z between consecutive kept sightings of the same pass (both
+    components pooled) and the number of pairs."""
+    same = fr.labels[1:] == fr.labels[:-1]
+    if not same.any():
+        return 0.0, 0
+    # each pass's own mean removed first: an offset between passes (drift, a bad pass) is the
+    # other tests' business; this one sees structure within a pass (a bias of -1/n_p per pass,
+    # conservative for the one-sided test)
+    lab = np.unique(fr.labels, return_inverse=True)[1]
+    cnt = np.bincount(lab)
+    mean = np.stack([np.bincount(lab, fr.z[:, c]) / cnt for c in range(2)], -1)
+    w = fr.z - mean[lab]
+    a, b = w[:-1][same], w[1:][same]
+    den = float(np.sum(w**2))
+    n_pairs = int(2 * same.sum())
+    return float(np.sum(a * b)) / den * (w.size / n_pairs) if den > 0 else 0.0, n_pairs
+
+
+@dataclass
+class SegmentStats:
+    """Sufficient statistics of the linearized fit per time segment: M_p = A_p^T A_p (P, k, k),
+    v_p = A_p^T z_p (P, k), z^T z, the segment centre times (P,), the residual count and the
+    prior information (k, k) of the fit."""
+
+    M: np.ndarray
+    v: np.ndarray
+    zz: float
+    t: np.ndarray
+    n_res: int
+    prior: np.ndarray
+    params: tuple[str, ...]
+
+
+def segment_stats(fr: FitResiduals, prior: np.ndarray | None = None) -> SegmentStats | None:
+    """Per-pass sufficient statistics (passes merged into at most :data:`MAX_SEGMENTS`
+    consecutive groups); None with fewer than 3 segments or no Jacobian."""
+    if fr.A is None:
+        return None
+    k = fr.A.shape[2]
+    order = np.unique(fr.labels)
+    t_pass = np.array([fr.t_s[fr.labels == p].mean() for p in order])
+    rank = np.argsort(t_pass, kind="stable")
+    n_p = order.size
+    seg_of_pass = np.empty(n_p, dtype=int)
+    seg_of_pass[rank] = (np.arange(n_p) * min(n_p, MAX_SEGMENTS)) // n_p
+    lut = np.zeros(int(order.max()) + 1, dtype=int)
+    lut[order] = seg_of_pass
+    seg = lut[fr.labels]
+    P = int(seg.max()) + 1
+    if P < 3:
+        return None
+    M = np.zeros((P, k, k))
+    v = np.zeros((P, k))
+    t = np.zeros(P)
+    for start in range(0, seg.size, 20000):
+        sl = slice(start, start + 20000)
+        A = fr.A[sl]
+        np.add.at(M, seg[sl], np.einsum("nai,naj->nij", A, A))
+        np.add.at(v, seg[sl], np.einsum("nai,na->ni", A, fr.z[sl]))
+    np.add.at(t, seg, fr.t_s)
+    t /= np.bincount(seg, minlength=P)
+    return SegmentStats(
+        M=M,
+        v=v,
+        zz=float(np.sum(fr.z**2)),
+        t=t,
+        n_res=int(fr.z.size),
+        prior=np.zeros((k, k)) if prior is None else prior,
+        params=tuple(fr.est.model.params),
+    )
+
+
+def _forward_substitution(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve L y = b for a lower-triangular L, row by row (for the checks' matrices of a few
+    hundred rows this beats a threaded LAPACK solve on a busy machine by 10x)."""
+    y = np.empty_like(b)
+    for i in range(b.size):
+        y[i] = (b[i] - L[i, :i] @ y[:i]) / L[i, i]
+    return y
+
+
+def reml(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, float]:
+    """Restricted log-likelihood (up to a constant) of the linearized fit with parameters
+    ``drift`` random walks over the segments (increment variance sigma^2 tau^2 dt, tau in
+    rad/sqrt(s) per unit noise), sigma^2 profiled out; and the profiled sigma^2.
+
+    With theta = (constant parameters, one value per segment of each walk), H = Z^T Z,
+    b = Z^T z, Lambda the walks' precision (path Laplacians, weights 1 / (tau^2 dt)):
+    l = -1/2 [(n - k) log RSS + log|H + Lambda| - log pdet Lambda], RSS = z^T z - b^T (H +
+    Lambda)^-1 b (pdet of a path Laplacian: P prod(w), the matrix-tree theorem; the common
+    log P terms are dropped here and in :func:`reml_constant`)."""
+    P, k = st.v.shape
+    glob = [j for j in range(k) if j not in drift]
+    g, d = len(glob), len(drift)
+    m = g + d * P
+    C = np.zeros((m, m))
+    b = np.zeros(m)
+    Msum = st.M.sum(0) + st.prior
+    C[:g, :g] = Msum[np.ix_(glob, glob)]
+    b[:g] = st.v.sum(0)[glob]
+    dt = np.maximum(np.diff(st.t), 1e-3)
+    logw = 0.0
+    for a, ja in enumerate(drift):
+        sa = slice(g + a * P, g + (a + 1) * P)
+        C[:g, sa] = st.M[:, glob, ja].T
+        C[sa, :g] = st.M[:, ja, glob]
+        b[sa] = st.v[:, ja]
+        for c, jc in enumerate(drift):
+            sc = slice(g + c * P, g + (c + 1) * P)
+            C[sa, sc] += np.diag(st.M[:, ja, jc])
+        w = 1.0 / (tau[a] ** 2 * dt)
+        ii = np.arange(g + a * P, g + (a + 1) * P)
+        C[ii[:-1], ii[:-1]] += w
+        C[ii[1:], ii[1:]] += w
+        C[ii[:-1], ii[1:]] -= w
+        C[ii[1:], ii[:-1]] -= w
+        logw += float(np.sum(np.log(w)))
+    ridge = 1e-9 * float(np.max(np.diag(Msum)))
+    C[np.diag_indices(m)] += ridge
+    try:
+        L = np.linalg.cholesky(C)
+    except np.linalg.LinAlgError:
+        return -math.inf, math.nan
+    logdet = 2.0 * float(np.sum(np.log(np.diag(L))))
+    rss = st.zz - float(np.sum(_forward_substitution(L, b) ** 2))  # b^T C^-1 b = |L^-1 b|^2
+    dof = st.n_res - k
+    rss = max(rss, 1e-300)
+    return -0.5 * (dof * math.log(rss) + logdet - logw), rss / dof
+
+
+def reml_constant(st: SegmentStats) -> tuple[float, float]:
+    """:func:`reml` of the constant fit (tau -> 0): -1/2 [(n - k) log RSS0 + log|H0|] (with
+    the per-walk -log P of the limit dropped as in :func:`reml`)."""
+    k = st.v.shape[1]
+    H = st.M.sum(0) + st.prior
+    H = H + 1e-9 * float(np.max(np.diag(H))) * np.eye(k)
+    b = st.v.sum(0)
+    L = np.linalg.cholesky(H)
+    logdet = 2.0 * float(np.sum(np.log(np.diag(L))))
+    rss = max(st.zz - float(b @ np.linalg.solve(H, b)), 1e-300)
+    dof = st.n_res - k
+    return -0.5 * (dof * math.log(rss) + logdet), rss / dof
+
+
+TAU_GRID_ARCSEC = np.geomspace(1e-4, 10.0, 11)
+"""Random-walk intensities (arcsec/sqrt(s) per unit noise) of the coarse search."""
+
+
+def _best_tau(st: SegmentStats, drift: list[int], tau: np.ndarray, a: int) -> tuple[float, float]:
+    """Maximize :func:`reml` over ``tau[a]`` (others held): (tau, log-likelihood)."""
+
+    def f(log_tau: float) -> float:
+        t = tau.copy()
+        t[a] = math.exp(log_tau)
+        return -reml(st, drift, t)[0]
+
+    grid = np.log(TAU_GRID_ARCSEC * ARCSEC)
+    vals = [f(v) for v in grid]
+    i = int(np.argmin(vals))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    x, fx = _golden_max(lambda v: -f(v), float(lo), float(hi), tol=0.05)
+    if -fx < vals[i]:
+        return math.exp(x), fx
+    return math.exp(grid[i]), -vals[i]
+
+
+def drift_search(st: SegmentStats, candidates: list[int]) -> dict[str, Any]:
+    """Forward selection of random-walk parameters by the REML likelihood-ratio test:
+    ``{"tests": {NAME: LR of the first round}, "drifting": [j...], "tau": [...],
+    "sigma2": ..., "lr": ...}``."""
+    l0, s2_0 = reml_constant(st)
+    crit = chi2_isf(2 * DRIFT_ALPHA, 1)
+    drift: list[int] = []
+    tau = np.zeros(0)
+    l_cur = l0
+    first: dict[str, float] = {}
+    rounds = 0
+    ties: dict[str, list[str]] = {}
+    while rounds < 4:
+        rounds += 1
+        tried = []
+        for j in candidates:
+            if j in drift or (rounds > 1 and first.get(st.params[j], 0.0) < 1.0):
+                continue  # after the first round: only parameters with some evidence
+            t_try = np.append(tau, TAU_GRID_ARCSEC[0] * ARCSEC)
+            t_best, l_best = _best_tau(st, drift + [j], t_try, len(drift))
+            lr = 2.0 * (l_best - l_cur)
+            if rounds == 1:
+                first[st.params[j]] = lr
+            tried.append((lr, j, t_best))
+        if not tried:
+            break
+        tried.sort(key=lambda e: -e[0])
+        best = tried[0]
+        if best[0] <= crit:
+            break
+        # candidates the data cannot tell apart from the best (within DRIFT_TIE): an INS
+        # parameter among them is named (INS biases are the ones known to drift), the others
+        # listed as alternatives
+        tie = [e for e in tried if e[0] >= best[0] - DRIFT_TIE]
+        ins = [e for e in tie if st.params[e[1]] in INS_ALL]
+        if ins:
+            best = ins[0]
+        ties[st.params[best[1]]] = [st.params[e[1]] for e in tie if e is not best]
+        drift.append(best[1])
+        tau = np.append(tau, best[2])
+        for _sweep in range(2):  # re-fit the intensities jointly (coordinate ascent)
+            for a in range(len(drift)):
+                tau[a], l_cur = _best_tau(st, drift, tau, a)
+    # a walk whose intensity the joint fit drove to the bottom of the range is no walk: drop it
+    keep = [a for a in range(len(drift)) if tau[a] > 3.0 * TAU_GRID_ARCSEC[0] * ARCSEC]
+    if len(keep) < len(drift):
+        drift, tau = [drift[a] for a in keep], tau[keep]
+        l_cur = reml(st, drift, tau)[0] if drift else l0
+    s2 = reml(st, drift, tau)[1] if drift else s2_0
+    return {
+        "tests": first,
+        "critical": crit,
+        "drifting": drift,
+        "tau": tau,
+        "sigma2": s2,
+        "lr": 2.0 * (l_cur - l0),
+        "ties": {st.params[j]: ties.get(st.params[j], []) for j in drift},
+    }
+
+
+def nice_knot_s(spacing_s: float) -> float:
+    """A round knot spacing near the median spacing of the segment centres."""
+    for v in (1, 2, 5, 10, 15, 20, 30, 60, 90, 120, 180, 300, 600, 900, 1800, 3600):
+        if v >= 0.8 * spacing_s:
+            return float(v)
+    return float(round(spacing_s, -2))
+
+
+def _equivalent_groups(st: SegmentStats, idx: list[int]) -> dict[int, list[int]]:
+    """For each parameter, the others whose information column is the same up to sign (an
+    exactly unobservable pair such as droll and tilt_stbd: a walk on one is a walk on both)."""
+    H = st.M.sum(0)
+    d = np.sqrt(np.clip(np.diag(H), 1e-300, None))
+    R = H / np.outer(d, d)
+    return {j: [i for i in idx if i != j and abs(R[i, j]) > 0.9999] for j in idx}
+
+
+def suggest_random_walk(
+    fr: FitResiduals, model: Model, random_walk: dict[str, float] | None = None
+) -> dict[str, Any] | None:
+    """The REML drift search on a constant fit: ``{"random_walk": {NAME: q_arcsec},
+    "knot_s", "tests", "lr", "critical", "aliases"}`` or None where it cannot run."""
+    st = segment_stats(fr)
+    if st is None:
+        return None
+    cand = [j for j, p in enumerate(model.params) if not (random_walk and p in random_walk)]
+    res = drift_search(st, cand)
+    sigma = math.sqrt(res["sigma2"])
+    rw = {
+        model.params[j]: float(res["tau"][a] * sigma / ARCSEC)
+        for a, j in enumerate(res["drifting"])
+    }
+    groups = _equivalent_groups(st, list(range(model.k)))
+    aliases = {model.params[j]: [model.params[i] for i in groups[j]] for j in res["drifting"]}
+    alternatives = {
+        p: [q for q in alt if q not in aliases.get(p, [])] for p, alt in res["ties"].items()
+    }
+    spacing = float(np.median(np.diff(st.t))) if st.t.size > 1 else 60.0
+    return {
+        "random_walk": rw,
+        "knot_s": nice_knot_s(spacing),
+        "tests": res["tests"],
+        "lr": res["lr"],
+        "critical": res["critical"],
+        "aliases": aliases,
+        "alternatives": alternatives,
+        "segments": int(st.t.size),
+    }
+
+
+def check_whiteness(fr: FitResiduals, model: Model, random_walk: dict[str, float]) -> Check:
+    """Lag-1 autocorrelation within passes and the random-walk test across them."""
+    r1, n_pairs = lag1_autocorrelation(fr)
+    z1 = r1 * math.sqrt(n_pairs) if n_pairs else 0.0
+    z_crit = norm_isf(ALPHA / 2)
+    stat: dict[str, Any] = {"lag1_autocorrelation": r1, "lag1_z": z1, "pairs": n_pairs}
+    thr: dict[str, Any] = {"lag1_z_max": z_crit}
+    problems: list[str] = []
+    advice: list[str] = []
+    details: dict[str, Any] = {"drifting": [], "suggested": None, "alternatives": {}}
+    if z1 > z_crit:
+        problems.append(
+            f"residuals of consecutive sightings are correlated (lag-1 autocorrelation "
+            f"{r1:.3f}, {z1:.1f} sigma)"
+        )
+        advice.append(
+            "structure within passes: a wrong INS model, unmodelled ship flexure or a time "
+            "offset between the INS and the theodolite"
+        )
+    sug = None if (fr.A is None or random_walk) else suggest_random_walk(fr, model)
+    if sug is not None:
+        stat["random_walk_lr"] = sug["lr"]
+        stat["random_walk_tests"] = sug["tests"]
+        stat["segments"] = sug["segments"]
+        thr["random_walk_lr_critical"] = sug["critical"]
+        if sug["random_walk"]:
+            details["drifting"] = list(sug["random_walk"])
+            details["suggested"] = {"random_walk": sug["random_walk"], "knot_s": sug["knot_s"]}
+            names = []
+            for p in sug["random_walk"]:
+                al = sug["aliases"].get(p) or []
+                alt = sug["alternatives"].get(p) or []
+                txt = p + (f" (or {'/'.join(al)}: the session cannot tell)" if al else "")
+                if alt:
+                    txt += f" (or possibly {'/'.join(alt)}: nearly as likely)"
+                names.append(txt)
+            details["alternatives"] = sug["alternatives"]
+            problems.append(
+                "a constant fit is rejected: " + ", ".join(names) + " drift over the session "
+                f"(likelihood ratio {sug['lr']:.1f} against a random walk, critical "
+                f"{sug['critical']:.1f} per parameter)"
+            )
+            flags = " ".join(f"--random-walk {p}={q:.2g}" for p, q in sug["random_walk"].items())
+            advice.append(
+                f"fit the drift: {flags} --knot-s {sug['knot_s']:g} (Q estimated from the data "
+                "by maximum likelihood), or --random-walk auto"
+            )
+    elif random_walk:
+        details["note"] = "the fit already has random walks; only the within-pass test ran"
+    if problems:
+        return Check(
+            "whiteness",
+            "failed",
+            stat,
+            thr,
+            "; ".join(problems),
+            "; ".join(advice),
+            details,
+        )
+    return Check(
+        "whiteness",
+        "passed",
+        stat,
+        thr,
+        "no structure in time"
+        + (
+            f" (lag-1 {r1:.3f}; no parameter drifts at the {DRIFT_ALPHA:g} level)"
+            if sug is not None
+            else f" (lag-1 {r1:.3f})"
+        ),
+        None,
+        details,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# INS model
+# --------------------------------------------------------------------------------------------
+def other_ins_model(model: Model) -> Model | None:
+    """The same parameter set under the other INS model (None without INS parameters)."""
+    if not any(p in INS_PARAMS[model.ins_model] for p in model.params):
+        return None
+    other = _OTHER_INS[model.ins_model]
+    names = tuple(_INS_EQUIVALENT.get(p, p) for p in model.params)
+    return Model(other, names)
+
+
+def chi2_of(session: Session, model: Model, x: np.ndarray, idx: np.ndarray, s0: float) -> float:
+    """sum of ((residual / sky sigma) / s0)^2 over the sightings ``idx``."""
+    sig, _ = sky_sigma_of(session)
+    r, _ = session.subset(idx).residual_and_jacobian(x, model, jacobian=False)
+    return float(np.sum((r / (sig[idx] * s0)) ** 2))
+
+
+def fit_other_model(
+    session: Session, est: Estimate, priors: dict[str, tuple[float, float]] | None = None
+) -> dict[str, Any] | None:
+    """The other INS model fitted (least squares) to the kept sightings of ``est``:
+    ``{"model", "estimate", "chi2_this", "chi2_other", "delta"}``."""
+    from . import factors
+    from .errors import EstimationError
+
+    other = other_ins_model(est.model)
+    if other is None:
+        return None
+    kept = np.flatnonzero(~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int)))
+    sub = session.subset(kept)
+    pri = {n: v for n, v in (priors or {}).items() if n in other.params}
+    x0 = np.array([est.x[est.model.index(_INS_EQUIVALENT.get(p, p))] for p in other.params])
+    try:
+        e2 = factors.solve(sub, other, priors=pri or None, robust="none", x0=x0)
+    except (EstimationError, RuntimeError):
+        return None
+    s0 = est.s0 or 1.0
+    c_this = chi2_of(session, est.model, est.x, kept, s0)
+    c_other = chi2_of(session, other, e2.x, kept, s0)
+    return {
+        "model": other,
+        "estimate": e2,
+        "chi2_this": c_this,
+        "chi2_other": c_other,
+        "delta": c_this - c_other,
+        "n": int(kept.size),
+    }
+
+
+def drift_likelihoods(session: Session, est: Estimate, other: Estimate) -> dict[str, Any] | None:
+    """Both INS models with their drift: the maximized restricted log-likelihood of each
+    constant fit's residuals with its own random walks (:func:`drift_search`, on the kept
+    sightings, both normalized by ``est``'s s0), minus one per walk (AIC's penalty for each
+    intensity): ``{"this", "other", "walks_this", "walks_other"}``. An approximation: the two
+    models' fixed effects differ, so their REML criteria differ also by the log-determinants
+    of their information (a few units for equal parameter counts)."""
+    import dataclasses
+
+    kept = np.flatnonzero(~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int)))
+    sub = session.subset(kept)
+    labels, names = pass_labels(sub)
+    out: dict[str, Any] = {}
+    for key, e in (("this", est), ("other", other)):
+        e = dataclasses.replace(e, s0=est.s0, rejected_rows=[])
+        st = segment_stats(fit_residuals(sub, e, labels, names))
+        if st is None:
+            return None
+        res = drift_search(st, list(range(e.model.k)))
+        l0, _ = reml_constant(st)
+        out[key] = l0 + 0.5 * res["lr"] - len(res["drifting"])
+        out["walks_" + key] = [e.model.params[j] for j in res["drifting"]]
+    return out
+
+
+def check_ins_model(
+    session: Session,
+    est: Estimate,
+    priors: dict[str, tuple[float, float]] | None = None,
+    drifting: bool = False,
+) -> Check:
+    """Does the other INS model fit significantly better? With ``drifting`` (the whiteness
+    check found random walks) both models are compared with their drift
+    (:func:`drift_likelihoods`): a drifting bias makes either constant model look wrong."""
+    if est.series:
+        return Check("ins_model", "not_applicable", message="not tested on a fit with random walks")
+    res = fit_other_model(session, est, priors)
+    if res is None:
+        return Check(
+            "ins_model",
+            "not_applicable",
+            message="no INS parameters estimated (or the other model could not be fitted)",
+        )
+    this, other = est.model.ins_model, res["model"].ins_model
+    n2 = 2 * res["n"]
+    rms_this = math.sqrt(res["chi2_this"] / n2)
+    rms_other = math.sqrt(res["chi2_other"] / n2)
+    stat = {
+        "model": this,
+        "other_model": other,
+        "chi2": res["chi2_this"],
+        "chi2_other": res["chi2_other"],
+        "delta_chi2": res["delta"],
+        "rms_ratio_other": rms_other / rms_this if rms_this > 0 else None,
+    }
+    thr = {"delta_chi2_max": INS_MODEL_DELTA}
+    delta = res["delta"]
+    with_drift = ""
+    if drifting:
+        dl = drift_likelihoods(session, est, res["estimate"])
+        if dl is not None:
+            delta = 2.0 * (dl["other"] - dl["this"])
+            stat["with_drift"] = {
+                "delta_2loglik": delta,
+                "walks": dl["walks_this"],
+                "walks_other": dl["walks_other"],
+            }
+            with_drift = " with each model's drift fitted (2 x log-likelihood ratio)"
+    if delta > INS_MODEL_DELTA:
+        r_this = (est.rms_arcsec or 0.0) if est.rms_arcsec else None
+        r_other = None if r_this is None else r_this * rms_other / rms_this
+        rms_txt = f" (residual RMS {r_this:.2f} -> {r_other:.2f} arcsec)" if r_this else ""
+        return Check(
+            "ins_model",
+            "failed",
+            stat,
+            thr,
+            f"the {other} INS model fits significantly better than {this}: chi-square lower "
+            f"by {res['delta']:.1f} (s0^2 units) with as many parameters{rms_txt}"
+            + (f"; {delta:.1f}{with_drift}" if with_drift else ""),
+            f"rerun with --ins-model {other} (or --ins-model auto)",
+        )
+    return Check(
+        "ins_model",
+        "passed",
+        stat,
+        thr,
+        f"{this} fits as well as or better than {other} (chi-square difference "
+        f"{res['delta']:.1f}" + (f"; {delta:.1f}{with_drift}" if with_drift else "") + ")",
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Filter health
+# --------------------------------------------------------------------------------------------
+def nis_band(m_dof: int, n: int, alpha: float = ALPHA) -> tuple[float, float]:
+    """Two-sided band of the mean NIS of ``n`` innovations of ``m_dof`` components each:
+    sum ~ chi2(n m)."""
+    a = 0.5 * alpha
+    return (
+        chi2_ppf(a, n * m_dof) / n,
+        chi2_isf(a, n * m_dof) / n,
+    )
+
+
+def filter_health(est: Estimate) -> dict[str, Any] | None:
+    """The NIS and movement statistics of a filter's estimate (None without NIS)."""
+    info = est.info or {}
+    nis = info.get("nis_last_half")
+    if nis is None:
+        return None
+    mean = float(nis["mean"])
+    n = int(nis["n"])
+    m = int(nis["dof"])
+    lo, hi = nis_band(m, n)
+    out: dict[str, Any] = {
+        "mean_nis_last_half": mean,
+        "n": n,
+        "dof_per_innovation": m,
+        "band": [lo, hi],
+        "diverged_band": [m / DIVERGED_NIS_FACTOR, m * DIVERGED_NIS_FACTOR],
+        "max_move_sigma": None,
+    }
+    h = est.history
+    det = est.determined if est.determined is not None else np.ones(est.model.k, bool)
+    if h is not None and h.get("sigma") is not None and len(h["n"]) > 4 and not est.series:
+        xs, sg = np.asarray(h["x"]), np.asarray(h["sigma"])
+        scale = math.sqrt(max(mean / m, 1.0))  # sigmas as the innovations say they are
+        worst = 0.0
+        for frac in (0.5, 0.75):
+            i = int(frac * (len(h["n"]) - 1))
+            var = sg[i] ** 2 - sg[-1] ** 2
+            ok = det & np.isfinite(var) & (var > 0)
+            if ok.any():
+                mv = np.abs(xs[-1] - xs[i])[ok] / (np.sqrt(var[ok]) * scale)
+                worst = max(worst, float(np.max(mv)))
+        out["max_move_sigma"] = worst
+    # a filter whose measurement noise is a fixed setting (the paper's Sr) rather than the
+    # session's noise level is pessimistic by design when the data are better than Sr: only
+    # innovations larger than it claims count against it
+    fixed = bool(nis.get("fixed_noise"))
+    low_div = -math.inf if fixed else m / DIVERGED_NIS_FACTOR
+    diverged = not (low_div <= mean <= m * DIVERGED_NIS_FACTOR) or (
+        out["max_move_sigma"] is not None and out["max_move_sigma"] > DIVERGED_MOVE
+    )
+    # innovations smaller than claimed (a broad prior on weakly observed directions, or the
+    # paper's fixed Sr) make the filter's sigmas pessimistic, which is safe: noted, not failed
+    out["inconsistent"] = bool(mean > hi)
+    out["pessimistic"] = bool(mean < lo)
+    out["fixed_noise"] = fixed
+    out["diverged"] = bool(diverged)
+    return out
+
+
+def check_filters(runs: dict[str, Any]) -> Check:
+    """NIS and movement of every filter that ran (``runs``: the compare MethodRuns)."""
+    from .report import METHOD_LABELS
+
+    stat: dict[str, Any] = {}
+    bad: list[str] = []
+    diverged: list[str] = []
+    for name, run in runs.items():
+        est = getattr(run, "estimate", None)
+        if name == "factor_graph" or est is None:
+            continue
+        h = filter_health(est)
+        if h is None:
+            continue
+        stat[name] = h
+        label = METHOD_LABELS.get(name, name)
+        if h["diverged"]:
+            diverged.append(name)
+            mv = h["max_move_sigma"]
+            bad.append(
+                f"{label} diverged: mean NIS {h['mean_nis_last_half']:.3g} over the second "
+                f"half (expected {h['dof_per_innovation']}, band {h['band'][0]:.3g}-"
+                f"{h['band'][1]:.3g})"
+                + (f", its estimate moved {mv:.1f} sigma after the half mark" if mv else "")
+            )
+        elif h["inconsistent"]:
+            bad.append(
+                f"{label}: mean NIS {h['mean_nis_last_half']:.3g} over the second half outside "
+                f"its band {h['band'][0]:.3g}-{h['band'][1]:.3g} (its covariance does not "
+                "describe its errors)"
+            )
+    thr = {
+        "alpha": ALPHA,
+        "diverged_nis_factor": DIVERGED_NIS_FACTOR,
+        "diverged_move_sigma": DIVERGED_MOVE,
+    }
+    notes = [
+        f"{METHOD_LABELS.get(n, n)}: mean NIS {h['mean_nis_last_half']:.3g}, below its band "
+        + (
+            "(its fixed measurement sigma, the paper's Sr, exceeds this session's noise)"
+            if h.get("fixed_noise")
+            else "(its sigmas are pessimistic)"
+        )
+        for n, h in stat.items()
+        if h.get("pessimistic")
+    ]
+    if not stat:
+        return Check(
+            "filter_health", "not_applicable", {}, thr, "no filter with innovation statistics ran"
+        )
+    details = {"diverged": diverged, "notes": notes}
+    if bad:
+        advice = (
+            "do not use the diverged filter's numbers; the factor graph (with its robust "
+            "kernel) is the estimate to use. A filter diverges on outliers it cannot reject, "
+            "a wrong noise level or a wrong model: see the other checks"
+            if diverged
+            else "the filter's sigmas are not to be trusted: check the noise level and the "
+            "model (the other checks)"
+        )
+        return Check("filter_health", "failed", stat, thr, "; ".join(bad), advice, details)
+    return Check(
+        "filter_health",
+        "passed",
+        stat,
+        thr,
+        "filters consistent (NIS within band)" + ("; " + "; ".join(notes) if notes else ""),
+        None,
+        details,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Outliers and passes
+# --------------------------------------------------------------------------------------------
+def check_outliers(fr: FitResiduals, robust: str) -> Check:
+    """Kept sightings beyond the Bonferroni bound of |z|^2 ~ chi2_2."""
+    n = fr.z.shape[0]
+    u = np.sum(fr.z**2, axis=1)
+    crit = chi2_isf(ALPHA / max(n, 1), 2)
+    bad = np.flatnonzero(u > crit)
+    stat = {"max_z": float(math.sqrt(u.max())) if n else None, "count": int(bad.size)}
+    thr = {"z_max": math.sqrt(crit), "family_alpha": ALPHA}
+    rows = [int(r) for r in fr.row[bad]]
+    details = {"rows": rows}
+    if bad.size:
+        shown = ", ".join(str(r) for r in rows[:10]) + (", ..." if len(rows) > 10 else "")
+        adv = (
+            "run with a robust kernel (--robust huber, the default, or tukey) to down-weight "
+            "and reject them"
+            if robust == "none"
+            else "check those sightings (a misidentified star, a bad time stamp) and remove "
+            "them, or use --robust tukey"
+        )
+        return Check(
+            "outliers",
+            "failed",
+            stat,
+            thr,
+            f"{bad.size} kept sighting(s) beyond {math.sqrt(crit):.2f} sigma (largest "
+            f"{stat['max_z']:.1f}): rows {shown}",
+            adv,
+            details,
+        )
+    return Check(
+        "outliers",
+        "passed",
+        stat,
+        thr,
+        f"no kept sighting beyond {math.sqrt(crit):.2f} sigma",
+        None,
+        details,
+    )
+
+
+def pass_offset_tests(fr: FitResiduals, crit: float, max_rounds: int = 20) -> tuple[list, list]:
+    """Score tests of a per-pass offset (2-D, azimuth and elevation on the sky), forward: the
+    worst pass beyond ``crit`` is taken as offset (its two indicator columns join the design)
+    and the rest are tested again. For pass p with residual sum s_p = sum z_i and Jacobian sum
+    G_p = sum A_i (2 x k) the statistic is s_p^T (n_p I - G_p H^-1 G_p^T)^-1 s_p ~ chi2_2 under
+    the null (H the design's information), the leverage of the fit taken out -- without it,
+    one bad pass drags the others' means. Returns (statistic of every pass in the first round,
+    flagged pass labels in order)."""
+    labels = np.unique(fr.labels)
+    lab = np.searchsorted(labels, fr.labels)
+    P = labels.size
+    n_p = np.bincount(lab, minlength=P).astype(float)
+    s = np.stack([np.bincount(lab, fr.z[:, c], minlength=P) for c in range(2)], -1)  # (P, 2)
+    if fr.A is None:  # a time-varying fit: plain means
+        T = np.sum(s**2, axis=1) / n_p
+        return list(T), [int(labels[i]) for i in np.flatnonzero(T > crit)]
+    k = fr.A.shape[2]
+    G = np.zeros((P, 2, k))
+    np.add.at(G, lab, fr.A)
+    H0 = np.einsum("nai,naj->ij", fr.A, fr.A)
+    H0 = H0 + 1e-9 * float(np.max(np.diag(H0))) * np.eye(k)
+    flagged: list[int] = []
+    first = None
+    for _round in range(max_rounds):
+        f = len(flagged)
+        # design: A plus the indicator columns of the flagged passes (2 each)
+        H = np.zeros((k + 2 * f, k + 2 * f))
+        H[:k, :k] = H0
+        rhs = np.zeros(k + 2 * f)  # X^T z: zero for A (z is the LS residual), s_q for flagged
+        for a, q in enumerate(flagged):
+            sl = slice(k + 2 * a, k + 2 * a + 2)
+            H[:k, sl] = G[q].T
+            H[sl, :k] = G[q]
+            H[sl, sl] = n_p[q] * np.eye(2)
+            rhs[sl] = s[q]
+        Hi = np.linalg.inv(H)
+        coef = Hi @ rhs
+        T = np.zeros(P)
+        for p in range(P):
+            if p in flagged:
+                continue
+            C = np.zeros((2, k + 2 * f))
+            C[:, :k] = G[p]
+            sp = s[p] - C @ coef  # the pass's residual sum after the flagged offsets
+            V = n_p[p] * np.eye(2) - C @ Hi @ C.T
+            try:
+                T[p] = float(sp @ np.linalg.solve(V, sp))
+            except np.linalg.LinAlgError:
+                T[p] = 0.0
+        if first is None:
+            first = list(T)
+        worst = int(np.argmax(T))
+        if T[worst] <= crit:
+            break
+        flagged.append(worst)
+    return first or [], [int(labels[q]) for q in flagged]
+
+
+def check_passes(fr: FitResiduals, drifting: bool = False) -> Check:
+    """Passes whose mean residual is inconsistent with the rest (:func:`pass_offset_tests`,
+    Bonferroni over the passes at family level :data:`ALPHA`)."""
+    labels = np.unique(fr.labels)
+    if labels.size < 3:
+        return Check("passes", "not_applicable", message="fewer than three passes")
+    crit = chi2_isf(ALPHA / labels.size, 2)
+    T, bad = pass_offset_tests(fr, crit)
+    names = [fr.pass_names[p] if p < len(fr.pass_names) else str(p) for p in bad]
+    stat = {"max_statistic": float(max(T)), "passes": int(labels.size), "count": len(names)}
+    thr = {"statistic_max": crit, "family_alpha": ALPHA}
+    details = {"pass_ids": names}
+    if names:
+        shown = ", ".join(names[:10]) + (", ..." if len(names) > 10 else "")
+        adv = (
+            "the drift found by the whiteness check explains pass offsets: fit it first"
+            if drifting
+            else "check those passes (a misidentified star, a wrong catalogue entry, a time "
+            "offset) and drop them if they are wrong"
+        )
+        return Check(
+            "passes",
+            "failed",
+            stat,
+            thr,
+            f"{len(names)} pass(es) with a mean residual inconsistent with the rest: {shown}",
+            adv,
+            details,
+        )
+    return Check("passes", "passed", stat, thr, "pass means consistent", None, details)
+
+
+# --------------------------------------------------------------------------------------------
+# All of them
+# --------------------------------------------------------------------------------------------
+def run_checks(comp: Any) -> list[Check]:
+    """Every check on a compare run (a :class:`inscal_fg.report.Comparison`)."""
+    est = comp.reference
+    out: list[Check] = []
+    if est is not None:
+        fr = fit_residuals(comp.session, est)
+        out.append(check_noise(comp.session, est))
+        wh = check_whiteness(fr, est.model, comp.random_walk)
+        out.append(wh)
+        drifting = bool(wh.details.get("drifting"))
+        ins = check_ins_model(comp.session, est, comp.priors, drifting)
+        out.append(ins)
+        if ins.failed and wh.failed:  # a wrong INS model looks like drift and structure
+            wh.advice = (
+                f"the INS model check fails too: rerun with --ins-model "
+                f"{ins.statistic['other_model']} first, then look at this check again; "
+            ) + (wh.advice or "")
+    else:
+        fr = None
+        wh = None
+        for nm in ("noise_level", "whiteness", "ins_model"):
+            out.append(Check(nm, "not_applicable", message="the factor graph did not run"))
+    out.append(check_filters(comp.runs))
+    if fr is not None:
+        out.append(check_outliers(fr, comp.robust))
+        out.append(check_passes(fr, drifting=bool(wh and wh.details.get("drifting"))))
+    else:
+        for nm in ("outliers", "passes"):
+            out.append(Check(nm, "not_applicable", message="the factor graph did not run"))
+    return out
+
+
+def checks_json(checks: list[Check]) -> dict[str, Any]:
+    """The JSON's ``checks`` object: ``all_passed``, ``failed`` (names), ``summary`` (the
+    table's first line) and ``items`` (each check by name)."""
+    failed = [c.name for c in checks if c.failed]
+    return {
+        "all_passed": not failed,
+        "failed": failed,
+        "summary": summary_line(checks),
+        "items": {c.name: c.as_dict() for c in checks},
+    }
+
+
+def summary_line(checks: list[Check]) -> str:
+    failed = [c.name for c in checks if c.failed]
+    return "checks: all passed" if not failed else "checks: FAILED " + ", ".join(failed)
