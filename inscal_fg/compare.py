@@ -7,7 +7,11 @@ has one), and with a ``NAME.truth.json`` beside the session the truth and every 
 Below it: residual RMS before/after, rejected sightings, identifiability warnings, run times.
 With no SESSION it runs on the bundled example session. The user guide is docs/compare.md.
 
-Exit codes: 0 success, 2 bad input (one line, no traceback), 3 the estimate could not be formed.
+Model checks (:mod:`inscal_fg.checks`) run by default: their verdict is the table's first line
+and the JSON's ``checks``.
+
+Exit codes: 0 success, 2 bad input (one line, no traceback), 3 the estimate could not be formed,
+4 a model check failed and ``--strict`` was given.
 """
 
 from __future__ import annotations
@@ -50,6 +54,8 @@ ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
 """Growing-prefix solutions the factor graph computes for the convergence figure (--plot)."""
 PROGRESS_AFTER_S = 2.0
+STRICT_EXIT = 4
+"""Exit code of a run with ``--strict`` whose model checks failed."""
 DEFAULT_KNOT_S = 60.0
 """Knot spacing (s) of random walks when --knot-s is not given (the drift module's default)."""
 
@@ -62,8 +68,8 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         prog=prog,
         description="Calibrate the INS and the theodolite from one session with the factor "
         "graph and the Kalman references, and print them side by side.",
-        epilog="Exit codes: 0 success, 2 bad input, 3 the estimate could not be formed. "
-        "See docs/compare.md.",
+        epilog="Exit codes: 0 success, 2 bad input, 3 the estimate could not be formed, "
+        "4 a model check failed (with --strict). See docs/compare.md.",
     )
     p.add_argument(
         "session",
@@ -84,7 +90,13 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         action="store_true",
         help="print the theodolite terms (names, readings, TPOINT names) and exit",
     )
-    g.add_argument("--ins-model", choices=tuple(INS_PARAMS), default="euler")
+    g.add_argument(
+        "--ins-model",
+        choices=tuple(INS_PARAMS) + ("auto",),
+        default="euler",
+        help="INS error model (default euler); auto: fit both, keep level only when it fits "
+        "significantly better, and report the choice",
+    )
     g.add_argument(
         "--prior",
         action="append",
@@ -98,7 +110,8 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         action="append",
         default=[],
         metavar="NAME=Q",
-        help="make NAME a random walk of intensity Q arcsec/sqrt(s) (repeatable)",
+        help="make NAME a random walk of intensity Q arcsec/sqrt(s) (repeatable); 'auto': find "
+        "the drifting parameters and their Q from the data (maximum likelihood)",
     )
     g.add_argument("--knot-s", type=float, metavar="S", help="knot spacing of random walks (s)")
     g.add_argument(
@@ -164,6 +177,11 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         "--tpoint-model",
         metavar="OUT.mod",
         help="the factor graph's theodolite terms as a TPOINT model file (the terms that map)",
+    )
+    o.add_argument(
+        "--strict",
+        action="store_true",
+        help="exit with code 4 when a model check fails (for pipelines)",
     )
     o.add_argument(
         "--quiet",
@@ -576,7 +594,8 @@ def run_methods(
 # main
 # --------------------------------------------------------------------------------------------
 def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.compare") -> int:
-    """Run the comparison; returns the exit code (0, 2 bad input, 3 estimation failed)."""
+    """Run the comparison; returns the exit code (0, 2 bad input, 3 estimation failed, 4 a
+    model check failed with ``--strict``)."""
     from .guard import run
 
     words = list(sys.argv[1:] if argv is None else argv)
@@ -606,7 +625,12 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         raise InputError(
             "--save-calibration saves the factor graph's estimate; keep factor_graph in --methods"
         )
-    if args.knot_s is not None and not args.random_walk:
+    rw_auto = "auto" in [v.strip() for v in args.random_walk]
+    args.random_walk = [v for v in args.random_walk if v.strip() != "auto"]
+    ins_auto = args.ins_model == "auto"
+    if ins_auto:
+        args.ins_model = "euler"
+    if args.knot_s is not None and not (args.random_walk or rw_auto):
         raise InputError(
             located(
                 None,
@@ -675,6 +699,12 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         or (bool(args.plot) and Path(args.plot).suffix.lower() not in IMAGE_SUFFIXES),
     }
     progress = Progress(enabled=not args.quiet)
+    auto: dict[str, Any] = {}
+    if ins_auto or rw_auto:
+        with progress.step("choosing the model (auto)"):
+            model, knot_s = choose_auto(session, model, opts, ins_auto, rw_auto, auto)
+        opts["knot_s"] = knot_s
+        random_walk = opts["random_walk"]
     runs = run_methods(session, model, methods, opts, progress)
     for name, run in runs.items():
         if run.estimate is not None and run.estimate.info.get("history_note"):
@@ -697,7 +727,11 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         truth_file=truth_file if has_truth else None,
         command=["inscal_fg.compare"] + argv,
         azimuth_zero=args.azimuth_zero,
+        auto=auto,
     )
+    comp.knot_s = opts["knot_s"]
+    with progress.step("model checks"):
+        comp.checks = run_model_checks(comp)
     numbers = build_json(comp)
     over_time_numbers(over_time, numbers)
     if args.json and args.json != "-":
@@ -751,6 +785,11 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             from .calibration import format_previous
 
             sys.stdout.write("\n" + format_previous(numbers["previous"]))
+    failed = numbers["checks"]["failed"]
+    if failed:
+        print(f"warning: model checks failed: {', '.join(failed)}", file=sys.stderr)
+        if args.strict:
+            return STRICT_EXIT
     return 0
 
 
@@ -838,6 +877,112 @@ def session_record(path: str, block: dict[str, Any]) -> dict[str, Any]:
         "rows": block["rows"],
         **{k: block[k] for k in ("t_start_s", "t_end_s", "utc_start", "utc_end")},
     }
+
+
+def run_model_checks(comp: Comparison) -> list[Any]:
+    """The model checks of :mod:`inscal_fg.checks`; a filter the filter-health check finds
+    diverged gets the status ``diverged`` (never ``ok``)."""
+    from .checks import run_checks
+
+    checks = run_checks(comp)
+    for c in checks:
+        if c.name == "filter_health":
+            for name in c.details.get("diverged", []):
+                run = comp.runs[name]
+                h = c.statistic[name]
+                run.status = "diverged"
+                run.error = (
+                    f"mean NIS {h['mean_nis_last_half']:.3g} over the second half (expected "
+                    f"{h['dof_per_innovation']})"
+                    + (
+                        f", estimate moved {h['max_move_sigma']:.1f} of its sigmas after the "
+                        "half mark"
+                        if h.get("max_move_sigma")
+                        else ""
+                    )
+                    + "; its numbers are in the JSON only"
+                )
+    return checks
+
+
+def choose_auto(
+    session: Session,
+    model: Model,
+    opts: dict[str, Any],
+    ins_auto: bool,
+    rw_auto: bool,
+    auto: dict[str, Any],
+) -> tuple[Model, float | None]:
+    """``--ins-model auto`` and ``--random-walk auto``: the factor graph's constant fit, the
+    other INS model on its kept sightings (:func:`inscal_fg.checks.fit_other_model`: kept only
+    when it lowers chi-square by more than ``INS_MODEL_DELTA``), then the random-walk search
+    (:func:`inscal_fg.checks.suggest_random_walk`). Updates ``opts["random_walk"]`` and
+    ``auto`` (the JSON's ``model.auto``); returns the model and the knot spacing."""
+    from . import checks
+
+    base = {**opts, "random_walk": {}, "history": False}
+    est = run_factor_graph(session, model, base)
+    if ins_auto:
+        ins_given = [
+            n
+            for n in list(opts["priors"]) + list(opts["random_walk"])
+            if n in INS_PARAMS[model.ins_model]
+        ]
+        if ins_given:
+            raise InputError(
+                located(
+                    None,
+                    None,
+                    "--ins-model auto",
+                    f"priors or random walks on INS parameters ({', '.join(ins_given)}) name "
+                    "one model",
+                    "give --ins-model euler or level",
+                )
+            )
+        res = checks.fit_other_model(session, est, opts["priors"])
+        chosen = model
+        if res is not None and res["delta"] > checks.INS_MODEL_DELTA:
+            chosen = res["model"]
+        auto["ins_model"] = {
+            "chosen": chosen.ins_model,
+            "candidates": [model.ins_model] + ([] if res is None else [res["model"].ins_model]),
+            "delta_chi2": None if res is None else res["delta"],
+            "threshold": checks.INS_MODEL_DELTA,
+            "text": (
+                "no INS parameters: euler kept"
+                if res is None
+                else f"{chosen.ins_model} (the {res['model'].ins_model} model lowers chi-square "
+                f"by {res['delta']:.1f}; more than {checks.INS_MODEL_DELTA:g} switches)"
+            ),
+        }
+        if chosen is not model:
+            model = chosen
+            est = run_factor_graph(session, model, base)
+    knot_s = opts["knot_s"]
+    if rw_auto:
+        given = dict(opts["random_walk"])
+        sug = checks.suggest_random_walk(checks.fit_residuals(session, est), model, given)
+        found = {} if sug is None else dict(sug["random_walk"])
+        opts["random_walk"] = {**found, **given}
+        if knot_s is None and sug is not None and found:
+            knot_s = sug["knot_s"]
+        auto["random_walk"] = {
+            "found": found,
+            "knot_s": knot_s,
+            "tests": None if sug is None else sug["tests"],
+            "critical": None if sug is None else sug["critical"],
+            "text": (
+                "fewer than three passes: no drift test"
+                if sug is None
+                else (
+                    "no parameter drifts (constant fit kept)"
+                    if not found
+                    else ", ".join(f"{n}={q:.3g}" for n, q in found.items())
+                    + f" arcsec/sqrt(s), knots every {knot_s:g} s (maximum likelihood)"
+                )
+            ),
+        }
+    return model, knot_s
 
 
 if __name__ == "__main__":

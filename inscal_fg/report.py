@@ -68,7 +68,9 @@ DETAIL_KEYS = (
 class MethodRun:
     """One estimator's run: its :class:`Estimate`, or the reason it gave none.
 
-    ``status`` is ``"ok"``, ``"failed"`` (the method raised an estimation error) or
+    ``status`` is ``"ok"``, ``"diverged"`` (a filter the model checks found diverged: its
+    numbers are kept in the JSON but not shown as an answer), ``"failed"`` (the method raised
+    an estimation error) or
     ``"not_applicable"`` (the method cannot estimate this parameter set, e.g. the paper's INS
     pipeline on a static mount); ``time_s`` is the wall-clock time of the call.
     """
@@ -97,6 +99,10 @@ class Comparison:
     truth_file: str | None = None
     command: list[str] = field(default_factory=list)
     azimuth_zero: str = "north"
+    checks: list[Any] | None = None
+    """The model checks (:func:`inscal_fg.checks.run_checks`), None when not run."""
+    auto: dict[str, Any] = field(default_factory=dict)
+    """What ``--ins-model auto`` / ``--random-walk auto`` chose (the JSON's ``model.auto``)."""
 
     def ok_runs(self) -> dict[str, MethodRun]:
         return {k: r for k, r in self.runs.items() if r.status == "ok" and r.estimate is not None}
@@ -332,8 +338,8 @@ def method_numbers(comp: Comparison, run: MethodRun) -> dict[str, Any]:
         "details": {},
     }
     est = run.estimate
-    if run.status != "ok" or est is None:
-        return out
+    if run.status not in ("ok", "diverged") or est is None:
+        return out  # a diverged filter's numbers stay in the JSON, marked by its status
     mask = kept_mask(comp.session, comp.reference)
     fixed = fixed_of(est)
     r_after = sky_residuals(comp.session, est.model, per_sighting_x(est, comp.session.t_s), fixed)
@@ -518,6 +524,7 @@ def build_json(comp: Comparison) -> dict[str, Any]:
             "priors": {n: {"value": v, "sigma": s} for n, (v, s) in comp.priors.items()},
             "random_walk": dict(comp.random_walk),
             "knot_s": comp.knot_s,
+            "auto": dict(comp.auto),
         },
         "estimators": {name: method_numbers(comp, run) for name, run in comp.runs.items()},
         "identifiability": {
@@ -526,6 +533,10 @@ def build_json(comp: Comparison) -> dict[str, Any]:
             **{k: v for k, v in ident.items() if k not in ("weak_directions", "notes")},
         },
     }
+    if comp.checks is not None:
+        from .checks import checks_json
+
+        obj["checks"] = checks_json(comp.checks)
     terms = tpoint_terms(comp)
     if terms is not None:
         obj["tpoint_terms"] = {"azimuth_zero": comp.azimuth_zero, "terms": terms}
@@ -600,6 +611,9 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
     truth = obj.get("truth")
     s = obj["session"]
     lines: list[str] = []
+    checks = obj.get("checks")
+    if checks is not None:  # the verdict first: can these numbers be believed?
+        lines.append(checks["summary"])
     name = Path(s["file"]).name if s["file"] else "(in memory)"
     if s.get("bundled_example"):
         name += " (the bundled example)"
@@ -615,8 +629,10 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
             f"{n} = {p['value']:g} +- {p['sigma']:g}" for n, p in obj["model"]["priors"].items()
         )
         lines.append(f"priors (arcsec): {pri}")
+    for what, choice in (obj["model"].get("auto") or {}).items():
+        lines += _wrap(f"{what} auto: {choice.get('text', '')}", "", "  ")
     if obj["model"]["random_walk"]:
-        rw = ", ".join(f"{n} {q:g}" for n, q in obj["model"]["random_walk"].items())
+        rw = ", ".join(f"{n} {q:.3g}" for n, q in obj["model"]["random_walk"].items())
         knots = obj["model"]["knot_s"]
         lines.append(
             f"random walks (arcsec/sqrt(s)): {rw}" + (f"; knots every {knots:g} s" if knots else "")
@@ -781,6 +797,15 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
                 "",
                 "  ",
             )
+
+    if checks is not None and checks["failed"]:
+        lines.append("")
+        lines.append("model checks that failed (details in the JSON's checks):")
+        for nm in checks["failed"]:
+            item = checks["items"][nm]
+            lines += _wrap(f"{nm}: {item['message']}", "  ! ", "    ")
+            if item.get("advice"):
+                lines += _wrap(f"advice: {item['advice']}", "    ", "      ")
 
     lines.append("")
     lines.append(
