@@ -100,9 +100,24 @@ SHAPE = {
         "priors": {"*": {"value": NUM, "sigma": NUM}},
         "random_walk": {"*": NUM},
         "knot_s": NUM_OR_NULL,
+        "auto": dict,
     },
     "estimators": {"*": ESTIMATOR},
     "identifiability": {"weak_directions": [dict], "notes": [str]},
+    "checks": {
+        "all_passed": bool,
+        "failed": [str],
+        "summary": str,
+        "items": {
+            "*": {
+                "status": str,
+                "statistic": dict,
+                "threshold": dict,
+                "message": str,
+                "advice": STR_OR_NULL,
+            }
+        },
+    },
 }
 TRUTH_SHAPE = {
     "file": str,
@@ -112,6 +127,15 @@ TRUTH_SHAPE = {
     "errors": {"*": {"*": NUM}},
     "track_rms_error": {"*": {"*": {"all": NUM, "second_half": NUM_OR_NULL}}},
 }
+
+
+CHECK_DETAILS = {
+    "whiteness": {"drifting": [str], "suggested": (dict, type(None)), "alternatives": dict},
+    "filter_health": {"diverged": [str], "notes": [str]},
+    "outliers": {"rows": [int]},
+    "passes": {"pass_ids": [str]},
+}
+"""Keys beyond the common ones of each check (docs/compare.md, "Model checks")."""
 
 
 TPOINT_SHAPE = {"azimuth_zero": str, "terms": {"*": {"value": NUM_OR_NULL, "sigma": NUM_OR_NULL}}}
@@ -173,6 +197,10 @@ def test_shape_checker_catches_problems():
 def test_documentation_names_every_json_key():
     text = DOC.read_text()
     keys = shape_keys(SHAPE) | shape_keys(TRUTH_SHAPE) | shape_keys(TPOINT_SHAPE)
+    keys |= shape_keys(CHECK_DETAILS) | set(CHECK_DETAILS)
+    from inscal_fg.checks import CHECK_ORDER
+
+    keys |= set(CHECK_ORDER) | {"diverged", "passed", "not_applicable"}
     missing = [k for k in keys | {"truth", "tpoint_terms"} if f"`{k}`" not in text]
     assert missing == []
 
@@ -247,6 +275,14 @@ def test_json_matches_documented_shape(example):
     fg = obj["estimators"]["factor_graph"]
     for name, ent in fg["params"].items():
         assert (ent["sigma"] is None) == (ent["determined"] is False), name
+    from inscal_fg.checks import CHECK_ORDER
+
+    items = obj["checks"]["items"]
+    assert list(items) == list(CHECK_ORDER)
+    for name, item in items.items():
+        assert item["status"] in ("passed", "failed", "not_applicable"), name
+        assert check_shape(item, CHECK_DETAILS.get(name, {})) == [], name
+    assert obj["checks"]["failed"] == [n for n, i in items.items() if i["status"] == "failed"]
 
 
 def test_truth_errors_are_value_minus_truth(example):
