@@ -142,38 +142,41 @@ def _field(line: str, a: int, b: int) -> float:
     return float(s) if s else np.nan
 
 
-@functools.lru_cache(maxsize=4)
 def _eop_table(path: str | None = None) -> _EopTable:
+    """The IERS table at ``path`` (default: :func:`iers_finals_path`), parsed once."""
+    return _eop_table_at(path or iers_finals_path())
+
+
+@functools.lru_cache(maxsize=4)
+def _eop_table_at(path: str) -> _EopTable:
     """Parse finals2000A.all (byte layout of ReadMe.finals2000A): MJD 8-15, PM flag 17,
     PM-x A 19-27, PM-y A 38-46, UT1 flag 58, UT1-UTC A 59-68, PM-x B 135-144, PM-y B 145-154,
     UT1-UTC B 155-165."""
-    path = path or iers_finals_path()
-    mjd, dut, xp, yp, st = [], [], [], [], []
-    with open(path) as f:
-        for line in f:
-            if len(line) < 68:
-                continue
-            ut1_a = _field(line, 59, 68)
-            if np.isnan(ut1_a):
-                continue  # future rows without values
-            ut1_b = _field(line, 155, 165) if len(line) >= 165 else np.nan
-            xb = _field(line, 135, 144) if len(line) >= 154 else np.nan
-            yb = _field(line, 145, 154) if len(line) >= 154 else np.nan
-            final = not (np.isnan(ut1_b) or np.isnan(xb) or np.isnan(yb))
-            mjd.append(_field(line, 8, 15))
-            dut.append(ut1_b if not np.isnan(ut1_b) else ut1_a)
-            if not (np.isnan(xb) or np.isnan(yb)):
-                xp.append(xb)
-                yp.append(yb)
-            else:
-                xp.append(_field(line, 19, 27))
-                yp.append(_field(line, 38, 46))
-            if final:
-                st.append(EOP_FINAL)
-            elif "P" in (line[16], line[57]):
-                st.append(EOP_PREDICTED)
-            else:
-                st.append(EOP_RAPID)
+    with open(path, "rb") as f:
+        lines = [ln.rstrip(b"\r\n") for ln in f if len(ln.rstrip(b"\r\n")) >= 68]
+    width = 188
+    grid = np.frombuffer(b"".join(ln[:width].ljust(width) for ln in lines), dtype=np.uint8)
+    grid = grid.reshape(-1, width)
+
+    def field(a: int, b: int) -> np.ndarray:
+        """Columns a..b (1-based, inclusive, as in the IERS ReadMe) as float, NaN if blank."""
+        cells = np.ascontiguousarray(grid[:, a - 1 : b])
+        blank = (cells == ord(" ")).all(axis=1)
+        cells[blank, -3:] = np.frombuffer(b"nan", dtype=np.uint8)
+        return cells.view(f"S{b - a + 1}").ravel().astype(float)
+
+    ut1_a = field(59, 68)
+    keep = ~np.isnan(ut1_a)  # future rows have no values
+    grid, ut1_a = grid[keep], ut1_a[keep]
+    ut1_b, xb, yb = field(155, 165), field(135, 144), field(145, 154)
+    have_b = ~(np.isnan(xb) | np.isnan(yb))
+    mjd = field(8, 15)
+    dut = np.where(np.isnan(ut1_b), ut1_a, ut1_b)
+    xp = np.where(have_b, xb, field(19, 27))
+    yp = np.where(have_b, yb, field(38, 46))
+    final = have_b & ~np.isnan(ut1_b)
+    predicted = (grid[:, 16] == ord("P")) | (grid[:, 57] == ord("P"))
+    st = np.where(final, EOP_FINAL, np.where(predicted, EOP_PREDICTED, EOP_RAPID))
     mjd_a = np.array(mjd)
     # TAI-UTC at 0h UTC of each row's day; UT1-TAI is continuous across leap seconds
     d1 = 2400000.5 + np.floor(mjd_a)
@@ -187,7 +190,7 @@ def _eop_table(path: str | None = None) -> _EopTable:
         ut1_tai_s=np.array(dut) - dat,
         xp_arcsec=np.array(xp),
         yp_arcsec=np.array(yp),
-        status=np.array(st),
+        status=np.asarray(st, dtype="<U9"),
     )
 
 

@@ -296,14 +296,109 @@ def read_session(path: str | os.PathLike, *, sort: bool = False) -> Session:
         _fail(path_str, None, None, "this is a directory", "give the session CSV file")
     except OSError as err:
         _fail(path_str, None, None, f"cannot read the file ({err.strerror})", "check the path")
+    text = None
+    if not raw.isascii():  # ASCII is UTF-8; anything else is checked before pandas sees it
+        text = _decoded(raw, path_str)
+    fast = _fast_table(raw)
+    if fast is not None:
+        try:
+            return session_from_frame(fast, path=path_str, sort=sort)  # rows 2, 3, ...
+        except InputError:
+            pass  # the careful reader below says exactly which cell, as the user typed it
+        del fast
+    return _read_careful(_decoded(raw, path_str) if text is None else text, path_str, sort)
+
+
+def _decoded(raw: bytes, path: str) -> str:
     try:
-        text = raw.decode("utf-8-sig")
+        return raw.decode("utf-8-sig")
     except UnicodeDecodeError as err:
         line = raw[: err.start].count(b"\n") + 1
-        _fail(path_str, line, None, "the file is not UTF-8 text", "save it as UTF-8 CSV")
-    header, records, lines = _parse_csv_text(text, path_str)
+        _fail(path, line, None, "the file is not UTF-8 text", "save it as UTF-8 CSV")
+
+
+def _read_careful(text: str, path: str, sort: bool) -> Session:
+    """The reference reader: Python's csv module, every cell kept as the text it was, each
+    record's editor line counted (blank and comment lines, quoted line breaks)."""
+    header, records, lines = _parse_csv_text(text, path)
     frame = pd.DataFrame(records, columns=header, dtype=object)
-    return session_from_frame(frame, path=path_str, sort=sort, rows=np.asarray(lines))
+    return session_from_frame(frame, path=path, sort=sort, rows=np.asarray(lines))
+
+
+_ROUND_TRIP = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
+"""pandas 3 parses floats correctly rounded by default (and deprecates the option); pandas 2
+needs ``round_trip`` for the numbers Python's ``float`` gives."""
+_NUMERIC_COLUMNS = frozenset(KNOWN_COLUMNS) - {"utc", "star", "pass_id"}
+_PLAIN_FIRST_BYTES = np.ones(256, dtype=bool)
+_PLAIN_FIRST_BYTES[[ord(c) for c in "\n\r\t #"]] = False
+
+
+def _fast_table(raw: bytes) -> pd.DataFrame | None:
+    """A plain session file through pandas' C parser, or None where the careful reader is
+    needed.
+
+    Plain: UTF-8 (checked by the caller), the header on line 1, no quotes, no NUL, no blank,
+    comment or indented lines, line ends LF or CRLF, every line with the header's number of
+    fields, named and distinct header fields, at least one row. Then every record is the next
+    editor line (rows 2, 3, ...), which is what :func:`session_from_frame` assumes by
+    default. These checks look at the whole byte string at once (numpy), not row by row.
+    The interpreted numeric columns are parsed as floats (correctly rounded, the same numbers
+    as Python's ``float``); every other column is kept as
+    text, as the careful reader keeps it, so the validation that follows is the same.
+    A cell pandas cannot read as a number leaves its column as text, and any problem the
+    validation finds sends the file to the careful reader, which reports it.
+    """
+    start = 3 if raw.startswith(b"\xef\xbb\xbf") else 0
+    body = memoryview(raw)[start:]
+    if not body or b'"' in raw or b"\x00" in raw:
+        return None
+    if b"\r" in raw and raw.count(b"\r") != raw.count(b"\r\n"):
+        return None  # a lone CR ends a line for the csv module
+    data = np.frombuffer(body, dtype=np.uint8)
+    newlines = np.flatnonzero(data == 10)
+    starts = np.concatenate([[0], newlines + 1])
+    if starts[-1] == data.size:
+        starts = starts[:-1]  # the file ends with a line break
+    if starts.size < 2 or not _PLAIN_FIRST_BYTES[data[starts]].all():
+        return None  # no rows; or a blank, comment or indented line
+    end = int(newlines[0]) if newlines.size else data.size
+    first = bytes(body[:end]).decode("utf-8").rstrip("\r")
+    delimiter = ","
+    if "," not in first:
+        delimiter = "\t" if "\t" in first else ";" if ";" in first else ","
+    header = [f.strip() for f in first.split(delimiter)]
+    if any(not h for h in header) or len(set(header)) != len(header):
+        return None
+    fields = np.flatnonzero(data == ord(delimiter))
+    counts = np.diff(np.searchsorted(fields, np.append(starts, data.size)))
+    del fields
+    if not (counts == len(header) - 1).all():
+        return None
+    numeric = [h for h in header if h in _NUMERIC_COLUMNS]
+    try:
+        frame = pd.read_csv(
+            io.BytesIO(raw),
+            sep=delimiter,
+            header=0,
+            names=header,
+            encoding="utf-8-sig",
+            engine="c",
+            skipinitialspace=True,
+            na_filter=False,  # an empty cell stays text: the validation names it
+            **_ROUND_TRIP,
+            quoting=csv.QUOTE_NONE,
+            dtype={h: str for h in header if h not in numeric},
+            skip_blank_lines=False,
+            low_memory=False,
+        )
+    except (ValueError, OverflowError, UnicodeDecodeError, pd.errors.ParserError):
+        return None
+    if len(frame) != starts.size - 1:
+        return None
+    for h in header:  # text kept as the careful reader keeps it: stripped
+        if h not in numeric:
+            frame[h] = frame[h].str.strip()
+    return frame
 
 
 # --------------------------------------------------------------------------------------------
@@ -374,8 +469,8 @@ class _Cells:
         return values
 
     def texts(self, column: str, *, allow_empty: bool = False) -> np.ndarray:
-        series = self.frame[column]
-        out = np.array([_text(c) for c in series.tolist()], dtype=object)
+        """The column as stripped text (object array); missing cells are empty."""
+        out = _stripped(self.frame[column]).to_numpy(dtype=object)
         if not allow_empty:
             empty = np.flatnonzero(out == "")
             if empty.size:
@@ -388,6 +483,14 @@ class _Cells:
             i = int(bad[0])
             more = f" ({bad.size} rows)" if bad.size > 1 else ""
             self.fail(i, column, f"{values[i]:g} is outside [{lo:g}, {hi:g}]{more}", fix)
+
+
+def _stripped(series: pd.Series) -> pd.Series:
+    """:func:`_text` of every cell: at once for a text column (the fast reader's, pandas'
+    string dtype), cell by cell for a column of mixed objects."""
+    if isinstance(series.dtype, pd.StringDtype):
+        return series.fillna("").str.strip()
+    return pd.Series([_text(c) for c in series.tolist()], index=series.index, dtype=object)
 
 
 def _text(cell: object) -> str:
@@ -425,15 +528,19 @@ def _parse_utc(cells: _Cells) -> np.ndarray:
     if pd.api.types.is_datetime64_any_dtype(series.dtype):
         parsed = pd.to_datetime(series, utc=True)
     else:
-        texts = cells.texts("utc")
+        stripped = _stripped(series)
+        texts = None
+        empty = np.flatnonzero((stripped == "").to_numpy())
+        if empty.size:
+            cells.fail(int(empty[0]), "utc", "empty value", "fill in every row of this column")
         try:
-            parsed = pd.to_datetime(
-                pd.Series(texts, dtype=object), format="ISO8601", utc=True, errors="coerce"
-            )
+            parsed = pd.to_datetime(stripped, format="ISO8601", utc=True, errors="coerce")
         except (ValueError, TypeError, OverflowError):
+            texts = stripped.tolist()
             parsed = pd.Series([_parse_one_utc(t) for t in texts], dtype="datetime64[ns, UTC]")
         if parsed.isna().any():
             # a second, cell-by-cell pass tells exactly which cell is wrong
+            texts = stripped.tolist() if texts is None else texts
             parsed = pd.Series([_parse_one_utc(t) for t in texts], dtype="datetime64[ns, UTC]")
     bad = np.flatnonzero(parsed.isna().to_numpy())
     if bad.size:
@@ -573,22 +680,20 @@ def session_from_frame(
                 )
 
     # ---- exact duplicate rows ----------------------------------------------------------
-    keys = frame.astype(str)  # exact duplicates: the same text in every column
-    keys.columns = range(keys.shape[1])
-    keep = ~keys.duplicated(keep="first").to_numpy()
-    dup_of: list[tuple[int, int]] = []
+    keys = frame.set_axis(range(frame.shape[1]), axis=1)  # exact duplicates: the same cells
+    try:
+        keep = ~_duplicated_rows(frame)
+    except TypeError:  # unhashable cells: compare their text
+        keys = keys.astype(str)
+        keep = ~keys.duplicated(keep="first").to_numpy()
     if not keep.all():
         group = keys.groupby(list(keys.columns), sort=False, dropna=False).ngroup().to_numpy()
-        first = {}
-        for i, g in enumerate(group):
-            j = first.setdefault(g, i)
-            if j != i:
-                dup_of.append((int(rows[i]), int(rows[j])))
-    if dup_of:
-        d = np.array(dup_of)
+        _, first_of_group = np.unique(group, return_index=True)
+        first = first_of_group[group]  # np.unique sorts the group ids 0, 1, ...
+        dup = np.flatnonzero(first != np.arange(n_all))
         warnings_out.append(
-            f"{where}: rows {_rows_text(d[:, 0])} repeat rows {_rows_text(d[:, 1])} exactly; "
-            "dropped (a logging glitch?)"
+            f"{where}: rows {_rows_text(rows[dup])} repeat rows {_rows_text(rows[first[dup]])} "
+            "exactly; dropped (a logging glitch?)"
         )
         frame = frame.iloc[np.flatnonzero(keep)].reset_index(drop=True)
         rows = rows[keep]
@@ -747,6 +852,17 @@ def session_from_frame(
         warnings=warnings_out,
         source_format="csv",
     )
+
+
+def _duplicated_rows(frame: pd.DataFrame) -> np.ndarray:
+    """``keys.duplicated(keep="first")``, cheaply where no row can repeat: two equal rows are
+    equal in every column, so a column without a repeated cell (a time column, usually) rules
+    them out; the whole rows are compared only when each column tried has repeats."""
+    names = [c for c in ("t_s", "utc", "theo_az_deg", "theo_el_deg") if c in frame.columns]
+    for c in names[:2] or [frame.columns[0]]:
+        if not frame[c].duplicated().any():
+            return np.zeros(len(frame), dtype=bool)
+    return frame.duplicated(keep="first").to_numpy()
 
 
 def _carried(series: pd.Series) -> np.ndarray:

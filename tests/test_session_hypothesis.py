@@ -319,3 +319,36 @@ def test_star_sessions_with_the_real_astrometry(stars, lat, lon, start_s, pressu
     except InputError as err:
         out = err
     check_outcome("stars", out)
+
+
+def _outcome(out) -> object:
+    """What a reading gave, comparable: the error text, or the session's arrays and warnings."""
+    if isinstance(out, InputError):
+        return ("error", str(out))
+    s = out
+    arrays = {
+        k: getattr(s, k)
+        for k in ("row", "t_s", "theo_az", "theo_el", "roll", "pitch", "heading", "ref_az")
+    }
+    arrays.update(ref_el=s.ref_el, utc=s.utc, pass_id=s.pass_id, star=s.star)
+    extra = None if s.extra is None else s.extra.astype(str).to_dict("list")
+    return ("session", {k: None if v is None else v.tolist() for k, v in arrays.items()},
+            extra, s.warnings)  # fmt: skip
+
+
+@SETTINGS
+@given(csv_files(), st.booleans())
+def test_fast_reader_gives_what_the_careful_reader_gives(text, sort):
+    """The fast reader (pandas' C parser, whole-column validation) and the careful one (the
+    csv module, every cell as text) give the same session, the same warnings, or the same
+    error message, on the structured files above (most of them plain enough for the fast
+    path, some with quotes, comments, blank lines or broken rows that the careful reader
+    takes)."""
+    from inscal_fg.session import _read_careful
+
+    path, out = read_bytes(text.encode("utf-8"), sort=sort)
+    try:
+        careful = _read_careful(text.removeprefix("\ufeff"), path, sort)
+    except InputError as err:
+        careful = err
+    assert _outcome(out) == _outcome(careful)
