@@ -39,21 +39,6 @@ from .frames import INS_PARAMS, Model
 CHANGE_THRESHOLD = 3.0
 """|new - previous| / sigma of the difference above which a term is reported as changed."""
 
-TPOINT_MAPPING: tuple[tuple[str, str, float], ...] = (
-    ("IA", "g", 1.0),
-    ("IE", "h", -1.0),
-    ("CA", "c", 1.0),
-    ("NPAE", "b", 1.0),
-    ("AN", "tilt_bow", 1.0),
-    ("AW", "tilt_stbd", -1.0),
-    ("TF", "tf", 1.0),
-    ("TX", "tx", 1.0),
-)
-"""TPOINT term, our parameter and the sign (TPOINT's default sense, azimuth from North,
-observed = raw + correction): ``IA = g, IE = -h, CA = c, NPAE = b, AN = tilt_bow,
-AW = -tilt_stbd, TF = tf, TX = tx`` (docs/stars_and_tpoint.md derives them)."""
-
-
 # --------------------------------------------------------------------------------------------
 # Reading what a calibration file holds
 # --------------------------------------------------------------------------------------------
@@ -254,19 +239,23 @@ def format_previous(block: dict[str, Any]) -> str:
 def tpoint_model_text(cal: dict[str, Any], caption: str | None = None) -> tuple[str, list[str]]:
     """A TPOINT model file (the layout of TPOINT's OUTMOD/INMOD: a caption line; a line with
     the method letter, number of observations, sky RMS and the refraction terms; one line per
-    term ``name value sigma`` in arcsec; ``END``) of the terms that map
-    (:data:`TPOINT_MAPPING`), and the names of those left out (undetermined, or with no TPOINT
-    equivalent: the INS terms). The refraction fields are written as 0 (not estimated)."""
+    term ``name value sigma`` in arcsec; ``END``) of the terms that map (the names and signs of
+    :mod:`inscal_fg.terms`, azimuth read north-based: ``IA = g, IE = -h, CA = c, NPAE = b,
+    AN = tilt_bow, AW = -tilt_stbd, TF = tf, TX = tx``), and the names of those left out
+    (undetermined, or with no TPOINT equivalent: the INS terms). The refraction fields are
+    written as 0 (not estimated)."""
+    from . import terms as term_table
+
     t = terms(cal)
-    left_out = [n for n in t if n not in {m[1] for m in TPOINT_MAPPING}]
+    left_out: list[str] = []
     rows = []
-    for term, name, sign in TPOINT_MAPPING:
-        if name not in t:
-            continue
-        if not t[name]["determined"] or t[name]["sigma"] is None:
+    for name, entry in t.items():
+        term = term_table.to_tpoint(name) if term_table.is_term(name) else None
+        if term is None or not entry["determined"] or entry["sigma"] is None:
             left_out.append(name)
             continue
-        rows.append(f"  {term:<8s}{sign * t[name]['value']:10.4f}{t[name]['sigma']:10.4f}")
+        sign = term_table.tpoint_sign(name)
+        rows.append(f"  {term:<8s}{sign * entry['value']:10.4f}{entry['sigma']:10.4f}")
     if not rows:
         raise InputError("no determined theodolite term maps to TPOINT's; nothing to write")
     rows_n = int((cal.get("source") or {}).get("rows") or 0)
