@@ -39,6 +39,7 @@ from .frames import INS_PARAMS, Model
 CHANGE_THRESHOLD = 3.0
 """|new - previous| / sigma of the difference above which a term is reported as changed."""
 
+
 # --------------------------------------------------------------------------------------------
 # Reading what a calibration file holds
 # --------------------------------------------------------------------------------------------
@@ -277,31 +278,38 @@ def write_tpoint_model(path: str | os.PathLike, cal: dict[str, Any]) -> list[str
     return left_out
 
 
+def _main(args: argparse.Namespace) -> int:
+    cal = read(args.calibration)
+    span = cal.get("span") or {}
+    print(
+        f"{args.calibration}: schema {cal['version']}, inscal_fg "
+        f"{cal.get('inscal_fg_version')}, INS model {cal['ins_model']}, created "
+        f"{cal.get('created_utc')}, span {span.get('utc_start')} .. {span.get('utc_end')}"
+    )
+    for name, t in terms(cal).items():
+        sig = "undetermined" if not t["determined"] else f"+- {t['sigma']:.2f}"
+        print(f"  {name:<10}{t['value']:10.2f} {sig}")
+    if args.tpoint_model:
+        from .outputs import protect
+
+        protect(args.calibration)
+        left_out = write_tpoint_model(args.tpoint_model, cal)
+        print(f"wrote {args.tpoint_model}; left out: {' '.join(left_out) or 'none'}")
+    return 0
+
+
 def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.calibration") -> int:
     """``python -m inscal_fg.calibration CAL.json [--tpoint-model OUT.mod]``: print a saved
     calibration's terms; optionally write its TPOINT model file."""
-    p = argparse.ArgumentParser(prog=prog, description=main.__doc__)
+    from .guard import run
+
+    p = argparse.ArgumentParser(
+        prog=prog,
+        description="Print a saved calibration's terms; optionally write its TPOINT model file.",
+    )
     p.add_argument("calibration", metavar="CAL.json")
     p.add_argument("--tpoint-model", metavar="OUT.mod", help="write TPOINT's model file")
-    args = p.parse_args(argv)
-    try:
-        cal = read(args.calibration)
-        span = cal.get("span") or {}
-        print(
-            f"{args.calibration}: schema {cal['version']}, inscal_fg "
-            f"{cal.get('inscal_fg_version')}, INS model {cal['ins_model']}, created "
-            f"{cal.get('created_utc')}, span {span.get('utc_start')} .. {span.get('utc_end')}"
-        )
-        for name, t in terms(cal).items():
-            sig = "undetermined" if not t["determined"] else f"+- {t['sigma']:.2f}"
-            print(f"  {name:<10}{t['value']:10.2f} {sig}")
-        if args.tpoint_model:
-            left_out = write_tpoint_model(args.tpoint_model, cal)
-            print(f"wrote {args.tpoint_model}; left out: {' '.join(left_out) or 'none'}")
-    except InputError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return err.exit_code
-    return 0
+    return run(p, _main, list(sys.argv[1:] if argv is None else argv))
 
 
 if __name__ == "__main__":

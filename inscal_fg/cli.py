@@ -7,6 +7,7 @@
     inscal-fg plan ...                        # = python -m inscal_fg.plan
     inscal-fg drift SESSION --random-walk ... # = python -m inscal_fg.drift
     inscal-fg apply CAL.json TRACK.csv --out CORRECTED.csv   # = python -m inscal_fg.apply
+    inscal-fg history CAL1.json CAL2.json ... # = python -m inscal_fg.history
 
 Each subcommand hands the rest of the command line to that module's ``main(argv)`` and exits
 with its code (0 success, 2 bad input, 3 the estimate could not be formed, 4 ``--strict`` check
@@ -27,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plan": ("inscal_fg.plan", "predict the sigmas of a planned session"),
     "drift": ("inscal_fg.drift", "smooth drifting biases (batch, or incremental as at sea)"),
     "apply": ("inscal_fg.apply", "correct a theodolite log with a saved calibration"),
+    "history": ("inscal_fg.history", "calibrations over time: table, control chart, changes"),
 }
 
 
