@@ -115,6 +115,19 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
     )
     g.add_argument("--knot-s", type=float, metavar="S", help="knot spacing of random walks (s)")
     g.add_argument(
+        "--trust-sigmas",
+        action="store_true",
+        help="keep the session's sigma columns even when the residuals say they are too small "
+        "(by default the covariance is then scaled by s0^2)",
+    )
+    g.add_argument(
+        "--weak-sigma-arcsec",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="a determined parameter whose sigma exceeds S arcsec is flagged weak (default 60)",
+    )
+    g.add_argument(
         "--methods",
         default=",".join(METHOD_ORDER),
         metavar="LIST",
@@ -130,6 +143,7 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
     )
     i.add_argument("--sort", action="store_true", help="sort sightings by time if not in order")
     i.add_argument("--truth", metavar="TRUTH.json", help="truth file (default: NAME.truth.json)")
+    i.add_argument("--no-truth", action="store_true", help="ignore a truth file beside the session")
     c = p.add_argument_group("calibrations over time (docs/compare.md)")
     c.add_argument(
         "--prior-from",
@@ -192,10 +206,10 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
 
 
 def parse_priors(items: list[str]) -> dict[str, tuple[float, float]]:
-    """``--prior`` values -> ``{NAME: (value_arcsec, sigma_arcsec)}`` via factors.parse_prior."""
+    """``--prior`` values -> ``{NAME: (value_arcsec, sigma_arcsec)}`` via priors.parse_prior."""
     if not items:
         return {}
-    from .factors import parse_prior
+    from .priors import parse_prior
 
     out: dict[str, tuple[float, float]] = {}
     for item in items:
@@ -426,12 +440,16 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
             priors=opts["priors"] or None,
             robust=opts["robust"],
             sigma_arcsec=opts["sigma_arcsec"],
+            trust_sigmas=opts.get("trust_sigmas", False),
+            weak_sigma_arcsec=opts.get("weak_sigma_arcsec", 60.0),
         )
     kwargs: dict[str, Any] = {
         "priors": opts["priors"] or None,
         "robust": opts["robust"],
         "sigma_arcsec": opts["sigma_arcsec"],
         "progress": opts.get("progress"),
+        "trust_sigmas": opts.get("trust_sigmas", False),
+        "weak_sigma_arcsec": opts.get("weak_sigma_arcsec", 60.0),
     }
     if opts.get("prior_gaussian") is not None:
         kwargs["prior_gaussian"] = opts["prior_gaussian"]
@@ -496,7 +514,9 @@ def run_kalman_paper(session: Session, model: Model, opts: dict[str, Any]) -> Es
     heading = INS_PARAMS[model.ins_model][2]  # dheading | eps_d: the paper's second calibration
     kwargs = {"ins_model": model.ins_model, "estimate_heading": heading in model.params}
     ok, _ = _accepted_kwargs(fn, kwargs)
-    return fn(session, **ok)
+    est = fn(session, **ok)
+    est.weak_sigma_arcsec = float(opts.get("weak_sigma_arcsec", 60.0))
+    return est
 
 
 def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
@@ -506,6 +526,7 @@ def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     kwargs: dict[str, Any] = {
         "priors": opts["priors"] or None,
         "sigma_arcsec": opts["sigma_arcsec"],
+        "weak_sigma_arcsec": opts.get("weak_sigma_arcsec", 60.0),
     }
     if opts["random_walk"]:
         kwargs["random_walk"] = opts["random_walk"]  # the track comes back per sighting
@@ -646,6 +667,20 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 None, None, "--knot-s", "must be a positive number of seconds", "e.g. --knot-s 60"
             )
         )
+    if not (np.isfinite(args.weak_sigma_arcsec) and args.weak_sigma_arcsec > 0):
+        raise InputError(
+            located(
+                None,
+                None,
+                "--weak-sigma-arcsec",
+                "must be a positive number of arcsec",
+                "e.g. --weak-sigma-arcsec 60",
+            )  # fmt: skip
+        )
+    if args.truth and args.no_truth:
+        raise InputError(
+            located(None, None, "--no-truth", "given with --truth", "give one of the two")
+        )
     from .drift import parse_random_walk
 
     random_walk = parse_random_walk(args.random_walk)
@@ -653,7 +688,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
 
     with session_path(args.session) as (path, bundled):
         truth_file = args.truth or str(truth_path_for(path))
-        has_truth = os.path.isfile(truth_file)
+        has_truth = os.path.isfile(truth_file) and not args.no_truth
         if args.truth and not has_truth:
             raise InputError(located(args.truth, None, None, "no such file", "check --truth"))
         inputs = [path] + ([truth_file] if has_truth else [])
@@ -669,7 +704,19 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         check_outputs(outputs, inputs)
         protect(*inputs)
         session = read_input(path, args.format, args.azimuth_zero, args.sort)
-        truth = load_truth(truth_file) if has_truth else None
+        truth = None
+        if has_truth and args.truth:
+            truth = load_truth(truth_file)
+        elif has_truth:  # a file that happens to sit beside the session: never blocks the run
+            try:
+                truth = load_truth(truth_file)
+            except InputError as err:
+                print(
+                    f"warning: {err} -- not a truth file of this tool, ignored (--no-truth "
+                    "silences this)",
+                    file=sys.stderr,
+                )
+                has_truth = False
     for w in session.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if session.n == 0:
@@ -695,6 +742,8 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         "sigma_arcsec": None,
         "random_walk": random_walk,
         "knot_s": args.knot_s,
+        "trust_sigmas": bool(args.trust_sigmas),
+        "weak_sigma_arcsec": float(args.weak_sigma_arcsec),
         "history": bool(args.report)
         or (bool(args.plot) and Path(args.plot).suffix.lower() not in IMAGE_SUFFIXES),
     }

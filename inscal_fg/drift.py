@@ -65,21 +65,18 @@ import numpy as np
 from .errors import EstimationError, InputError, name_values
 from .factors import (
     DEFAULT_ROBUST_K,
-    RAYLEIGH_MEDIAN,
-    REJECT_K,
     ParamLayout,
     Problem,
     RobustState,
     SightingData,
-    kernel_weight_loss,
     make_chunk_factor,
-    optimize,
     param_key,
     parameter_information,
     sighting_residuals,
 )
 from .frames import ARCSEC, Model
-from .identifiability import analyze
+from .identifiability import WEAK_SIGMA_ARCSEC, analyze
+from .priors import check_priors
 from .results import Estimate
 from .session import Session
 
@@ -95,8 +92,9 @@ LEVEL_ERROR_PARAMS: dict[str, tuple[str, ...]] = {
 INTERPOLATION_WARN_RATIO = 0.5
 """Warn when the bridge RMS q sqrt(knot_s / 6) exceeds this fraction of the median knot sigma."""
 
-UNDETERMINED_SIGMA_ARCSEC = 60.0
-"""A parameter (at the last sighting) with a larger sigma is reported undetermined."""
+UNDETERMINED_SIGMA_ARCSEC = WEAK_SIGMA_ARCSEC
+"""The old name of the three-way rule's threshold: a parameter (at the last sighting) with a
+larger sigma is reported *weak* (docs/conventions.md section 7)."""
 
 DEFAULT_KNOT_S = 60.0
 """Knot spacing (s) when none is given: one knot a minute."""
@@ -443,17 +441,8 @@ def _prior_factors(layout: ParamLayout, priors_rad: Mapping[str, tuple[float, fl
 
 
 def _check_priors(dm: DriftModel, priors) -> dict[str, tuple[float, float]]:
-    out = {}
-    for name, (value, sigma) in (priors or {}).items():
-        if name not in dm.model.params:
-            raise InputError(
-                f"--prior {name}: not an estimated parameter ({' '.join(dm.model.params)}); add "
-                "it to --params or drop the prior"
-            )
-        if not (math.isfinite(value) and math.isfinite(sigma) and sigma > 0.0):
-            raise InputError(f"--prior {name}: value and sigma must be finite, sigma > 0 arcsec")
-        out[name] = (value * ARCSEC, sigma * ARCSEC)
-    return out
+    """The priors in radians (:func:`inscal_fg.priors.check_priors`, as every estimator)."""
+    return check_priors(dm.model, priors)
 
 
 # --------------------------------------------------------------------------------------------
@@ -611,6 +600,24 @@ def _schuler_info(dm: DriftModel, values, joint) -> dict[str, Any]:
     return out
 
 
+def _between_share(
+    dm: DriftModel, knots: KnotLayout, joint: Callable[[list[int]], np.ndarray], block: int = 32
+) -> float:
+    """``tr(F_between Cov)``: the share of the unknowns the random walks' between-factors
+    determine, ``sum_j Var(p_j+1 - p_j) / (q^2 dt_j)`` over every walk and knot interval
+    (joint marginals of overlapping blocks of ``block + 1`` knots of one walk)."""
+    t = knots.times_s()
+    total = 0.0
+    for r, q in enumerate(dm.q_rad):
+        for a in range(0, knots.n_knots - 1, block):
+            b = min(a + block, knots.n_knots - 1)
+            C = joint([knot_key(r, j) for j in range(a, b + 1)])
+            d = np.diag(C)
+            var = d[1:] + d[:-1] - 2.0 * np.diag(C, 1)
+            total += float(np.sum(var / (q * q * np.diff(t[a : b + 1]))))
+    return total
+
+
 def _n_unknowns(dm: DriftModel, knots: KnotLayout) -> int:
     return len(dm.const_names) + 2 * len(dm.schuler) + len(dm.rw_names) * knots.n_knots
 
@@ -639,12 +646,6 @@ def _precheck(
             "are no better determined than constants; estimate fewer parameters or add a --prior"
         )
     return ident
-
-
-def _robust_scale(e: np.ndarray, active: np.ndarray) -> float:
-    """Robust per-component sigma of whitened residuals (N, 2): median 2-D norm / sqrt(2 ln 2)."""
-    s = np.hypot(e[:, 0], e[:, 1])[active > 0]
-    return max(float(np.median(s)) / RAYLEIGH_MEDIAN if s.size else 1.0, 1e-12)
 
 
 # --------------------------------------------------------------------------------------------
@@ -698,14 +699,20 @@ def _batch(
     chunk_size: int,
     max_iterations: int,
     covariance: bool,
-    max_noise_iterations: int = 10,
+    robust_k: float | None = None,
+    trust_sigmas: bool = False,
+    weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
 ) -> Estimate:
+    """The batch smoother: the drift graph solved by the staged estimator of
+    :mod:`inscal_fg.staging` (the same stages as the constant-bias solve)."""
+    from . import staging
+
     t_start = time.perf_counter()
     session = _sorted_session(session)
     priors_rad = _check_priors(dm, priors)
     fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
     data, noise = _sighting_data(session, sigma_arcsec)
-    estimated = noise.startswith("estimated")
+    source = {"given": "given", "session sigmas": "session"}.get(noise, "estimated")
     knots = KnotLayout.covering(data.t_s, dm.knot_s)
     layout = drift_layout(dm, knots, data.t_s)
     rstate = RobustState()
@@ -717,67 +724,29 @@ def _batch(
     for f in _prior_factors(layout, priors_rad):
         graph.add(f)
     problem = Problem(data, dm.model, layout, graph, rstate, fixed_rad, priors_rad)
-    ident = _precheck(data, dm, fixed_rad, priors_rad)
-    stages: list[dict[str, Any]] = []
-    iterations = 0
-
-    def run(stage: str, v0: np.ndarray) -> np.ndarray:
-        nonlocal iterations
-        try:
-            out = optimize(problem, v0, max_iterations=max_iterations, stage=stage)
-            v, it, errs = out[0], out[1], out[2]  # (values, iterations, costs, ...)
-        except RuntimeError as err:  # GTSAM's indeterminate-system exception
-            raise EstimationError(
-                f"{stage}: the drift graph is ill-conditioned ({str(err).strip().splitlines()[0]}"
-                "); a random-walk intensity far below the noise makes the knots stiff: declare "
-                "that parameter constant, or use a larger --knot-s"
-            ) from None
-        iterations += it
-        stages.append({"stage": stage, "iterations": it, "error_start": errs[0], "error": errs[-1]})
-        return v
-
-    v = np.zeros(len(layout.keys))
-    weights = np.ones(data.n)
-    rejected = np.zeros(data.n, dtype=bool)
-    if robust != "none":
-        # Huber with the noise scale re-estimated; with an unknown noise level the scale is the
-        # noise level itself (the between-factors need absolute sigmas), so it goes into sigma
-        rstate.kind, rstate.k = "huber", DEFAULT_ROBUST_K["huber"]
-        for _pass in range(6):
-            e = sighting_residuals(problem, v) / data.sky_sigma
-            scale = _robust_scale(e, data.active)
-            if estimated:
-                data.sky_sigma = data.sky_sigma * scale
-                change, rstate.scale = abs(scale - 1.0), 1.0
-            else:
-                change, rstate.scale = abs(scale - rstate.scale) / rstate.scale, scale
-            v = run(f"huber (scale {scale:.3g})", v)
-            if change < 0.01 and _pass > 0:
-                break
-        if robust in ("cauchy", "tukey"):  # redescending, from the Huber answer
-            rstate.kind, rstate.k = robust, DEFAULT_ROBUST_K[robust]
-            v = run(robust, v)
-        e = sighting_residuals(problem, v) / data.sky_sigma
-        s = np.hypot(e[:, 0], e[:, 1])
-        weights = kernel_weight_loss(rstate.kind, s / rstate.scale, rstate.k)[0]
-        rejected = s > REJECT_K * rstate.scale
-        data.active = (~rejected).astype(float)
-        rstate.kind = "none"
-    n_kept = int(data.active.sum())
-    dof = max(2 * n_kept - _n_unknowns(dm, knots), 1)
-    for _pass in range(max_noise_iterations if estimated else 1):
-        v = run("least squares" if not estimated else "least squares, noise level", v)
-        if not estimated:
-            break
-        # the a-posteriori variance factor; the between-factors carry absolute sigmas, so the
-        # solve is repeated at the new noise level until it settles
-        e = sighting_residuals(problem, v) / data.sky_sigma
-        s0 = math.sqrt(float(np.sum(data.active[:, None] * e**2)) / dof)
-        data.sky_sigma = data.sky_sigma * s0
-        if abs(s0 - 1.0) < 1e-4:
-            break
+    _precheck(data, dm, fixed_rad, priors_rad)
+    st = staging.run_stages(
+        problem,
+        np.zeros(len(layout.keys)),
+        robust=robust,
+        robust_k=robust_k,
+        refit=True,
+        noise_source=source,
+        n_unknowns=_n_unknowns(dm, knots),
+        trust_sigmas=trust_sigmas,
+        absolute_factors=bool(dm.random_walk) or bool(priors_rad),
+        absolute_share=lambda joint: (
+            _between_share(dm, knots, joint) + staging.prior_share(layout, priors_rad, joint)
+        ),
+        max_iterations=max_iterations,
+        ill_posed_hint=(
+            "a random-walk intensity far below the noise makes the knots stiff: declare that "
+            "parameter constant, or use a larger --knot-s"
+        ),
+    )
+    v, weights, rejected = st.v, st.weights, st.rejected
     values = _to_values(layout.keys, v)
-    joint = _joint_from_marginals(graph, values) if covariance else None
+    joint = staging.joint_covariance(st.lin, layout.keys, v, st.cov_scale) if covariance else None
     est = _estimate(
         "factor_graph_smoother",
         dm,
@@ -786,9 +755,33 @@ def _batch(
         values,
         joint,
         noise,
-        iterations,
+        st.iterations,
         fixed_rad,
     )
+    est.weak_sigma_arcsec = float(weak_sigma_arcsec)
+    est.s0 = st.s0  # relative to the whitening the data came with, as factors.solve's
+    est.info["dof"] = st.dof
+    est.info["noise_level"] = st.noise_level
+    est.info["weak_sigma_arcsec"] = float(weak_sigma_arcsec)
+    est.info["warnings"] = list(st.warnings) + est.info["warnings"]
+    # identifiability at the answer with the final noise level (the random walks' constant
+    # offsets are seen as constants): extents and sigmas carry the final s0
+    F = parameter_information(data, dm.model, est.x, fixed_rad)
+    for name, (_, sigma) in priors_rad.items():
+        F[dm.model.index(name), dm.model.index(name)] += 1.0 / sigma**2
+    ident = staging.identify(
+        F,
+        dm.model,
+        x=est.x,
+        cov=est.cov,
+        weak_sigma_arcsec=weak_sigma_arcsec,
+        noise={
+            "robust": robust,
+            "sigma_sky_arcsec": st.noise_level["sigma_sky_arcsec"],
+            "residual_outliers": st.residual_outliers,
+        },
+    )
+    stages = st.stages
     est.weights = weights
     est.rejected_rows = [int(r) for r in data.row[rejected]]
     est.identifiability = ident
@@ -843,13 +836,9 @@ def _estimate(
         model=dm.model,
         x=x,
         cov=cov,
-        # like factors.solve: a parameter whose sigma exceeds UNDETERMINED_SIGMA_ARCSEC is not
-        # given as a confident number
-        determined=(
-            np.ones(dm.model.k, dtype=bool)
-            if cov is None
-            else np.sqrt(np.clip(np.diag(cov), 0.0, None)) <= UNDETERMINED_SIGMA_ARCSEC * ARCSEC
-        ),
+        # an exactly unobservable combination stops the batch solve before it starts
+        # (_precheck); a large sigma makes a parameter weak, not undetermined (Estimate.status)
+        determined=np.ones(dm.model.k, dtype=bool),
         iterations=iterations,
         rms_arcsec=float(np.sqrt(np.mean(r[kept] ** 2)) / ARCSEC),
         s0=s0,
@@ -1158,6 +1147,8 @@ def solve_drift(
     chunk_size: int = 1000,
     max_iterations: int = 100,
     covariance: bool = True,
+    trust_sigmas: bool = False,
+    weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
 ) -> Estimate:
     """Estimate drifting (random-walk) and constant parameters of a session jointly.
 
@@ -1184,6 +1175,9 @@ def solve_drift(
         update per chunk) instead of smoothing the batch; ``lag_s`` its window (None: all).
     chunk_size : sightings per chunk factor (chunks never span more than 4 knot intervals).
     covariance : compute the sigmas (gtsam.Marginals); off for speed.
+    trust_sigmas : keep the session's (or the given) sigmas even when s0 is significantly above
+        1 (batch; by default the data are then re-whitened with s0 and the solve repeated).
+    weak_sigma_arcsec : the three-way rule's threshold (docs/conventions.md section 7).
 
     Returns
     -------
@@ -1213,6 +1207,8 @@ def solve_drift(
             chunk_size=chunk_size,
             max_iterations=max_iterations,
             covariance=covariance,
+            trust_sigmas=trust_sigmas,
+            weak_sigma_arcsec=weak_sigma_arcsec,
         )
     session = _sorted_session(session)
     noise_note = None
@@ -1231,6 +1227,7 @@ def solve_drift(
     )
     inc.add(session)
     est = inc.finish()
+    est.weak_sigma_arcsec = float(weak_sigma_arcsec)
     if noise_note:
         est.info["noise"] = noise_note
     return est
@@ -1320,9 +1317,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.dri
 
 
 def _main(args) -> int:
-    from .factors import parse_prior
     from .frames import DEFAULT_PARAMS
     from .outputs import protect
+    from .priors import parse_prior
     from .report import write_json
     from .session import read_session
 

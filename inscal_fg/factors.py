@@ -54,7 +54,8 @@ import numpy as np
 from . import frames
 from .errors import EstimationError, InputError
 from .frames import ARCSEC, Model
-from .identifiability import analyze, information_from_jacobian
+from .identifiability import WEAK_SIGMA_ARCSEC, analyze, information_from_jacobian
+from .priors import check_priors, parse_prior  # noqa: F401  (parse_prior: public here too)
 from .results import Estimate
 from .session import Session
 
@@ -756,48 +757,19 @@ def auto_chunk_size(n: int) -> int:
     return int(max(1000, min(5000, n // 20)))
 
 
-def parse_prior(text: str) -> tuple[str, float, float]:
-    """``"NAME=VALUE+-SIGMA"`` (arcsec) -> (name, value_arcsec, sigma_arcsec).
-
-    ``±`` is accepted for ``+-``. Raises InputError naming what is wrong.
-    """
-    s = text.strip().replace("±", "+-")
-    usage = "write it as NAME=VALUE+-SIGMA in arcsec, e.g. tilt_bow=12.5+-2"
-    if "=" not in s or "+-" not in s:
-        raise InputError(f"--prior {text!r}: not of the form NAME=VALUE+-SIGMA; {usage}")
-    name, rest = s.split("=", 1)
-    name = name.strip()
-    if not frames.is_param(name):
-        raise InputError(
-            f"--prior {text!r}: unknown parameter {name!r}; known: {' '.join(frames.ALL_PARAMS)} "
-            "and TPOINT's terms (python -m inscal_fg.compare --list-terms)"
-        )
-    val_s, sig_s = rest.split("+-", 1)
-    try:
-        value, sigma = float(val_s), float(sig_s)
-    except ValueError:
-        raise InputError(f"--prior {text!r}: VALUE and SIGMA must be numbers; {usage}") from None
-    if not (math.isfinite(value) and math.isfinite(sigma)) or sigma <= 0.0:
-        raise InputError(f"--prior {text!r}: SIGMA must be a positive finite number; {usage}")
-    return name, value, sigma
+def _gaussian_prior_share(
+    prior: GaussianPrior | None, model: Model, layout: ParamLayout, joint: Callable
+) -> float:
+    """``tr(W Cov)`` of a joint Gaussian prior: the share of the unknowns it determines."""
+    if prior is None:
+        return 0.0
+    keys = [layout.keys[model.index(n)] for n in prior.names]
+    W = np.asarray(prior.information_arcsec2, dtype=float) / ARCSEC**2
+    return float(np.sum(W * joint(keys)))
 
 
 def _check_priors(model: Model, priors: dict[str, tuple[float, float]] | None) -> None:
-    for name, (value, sigma) in (priors or {}).items():
-        if name not in model.params:
-            raise InputError(
-                f"prior on {name!r}, which is not estimated (parameters: "
-                f"{' '.join(model.params)}); add it to --params or drop the prior"
-            )
-        if not (math.isfinite(value) and math.isfinite(sigma) and sigma > 0):
-            raise InputError(f"prior on {name!r}: value and sigma must be finite, sigma > 0")
-
-
-def _robust_scale(e: np.ndarray, active: np.ndarray) -> float:
-    """Robust per-component sigma of whitened residuals e (N, 2) from the median 2-D norm."""
-    s = np.hypot(e[:, 0], e[:, 1])[active > 0]
-    med = float(np.median(s)) if s.size else 1.0
-    return max(med / RAYLEIGH_MEDIAN, 1e-12)
+    check_priors(model, priors)
 
 
 def _derived_tilt(model: Model, x: np.ndarray, cov: np.ndarray | None, det: np.ndarray) -> dict:
@@ -851,7 +823,9 @@ def solve(
     progress: Callable[[str, int, int], None] | None = None,
     history_points: int = 0,
     refit: bool = True,
-    undetermined_sigma_arcsec: float = 60.0,
+    weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
+    trust_sigmas: bool = False,
+    undetermined_sigma_arcsec: float | None = None,
     prior_gaussian: GaussianPrior | None = None,
 ) -> Estimate:
     """Calibrate: the joint batch estimate of ``model.params`` from a session (method
@@ -880,15 +854,23 @@ def solve(
     progress : ``progress(stage, done, total)`` called as the solve advances.
     history_points : if > 0, also solve on about that many log-spaced prefixes of the session
         (warm-started) for convergence plots: ``Estimate.history``.
-    undetermined_sigma_arcsec : a direction of parameter space whose sigma exceeds this is
-        reported as undetermined (exactly unobservable directions always are).
+    weak_sigma_arcsec : a determined parameter whose sigma exceeds this is reported *weak*
+        (value and sigma shown, flagged); only a null direction of the information makes a
+        parameter *undetermined* (docs/conventions.md section 7).
+    trust_sigmas : keep the session's sigma columns even when the residuals say they are too
+        small (s0 significantly above 1); by default the covariance is then scaled by s0^2.
+    undetermined_sigma_arcsec : the old name of ``weak_sigma_arcsec`` (still accepted).
     prior_gaussian : a joint Gaussian prior (:class:`GaussianPrior`, e.g. a previous
         calibration's values and covariance), beside ``priors``.
 
     Returns an :class:`inscal_fg.results.Estimate`; see ``docs/factor_graph.md`` for every field.
     Raises InputError (bad arguments) or EstimationError (no estimate could be formed).
     """
+    from . import staging
+
     t_start = time.perf_counter()
+    if undetermined_sigma_arcsec is not None:
+        weak_sigma_arcsec = undetermined_sigma_arcsec
     if robust not in ROBUST_KERNELS:
         raise InputError(f"robust kernel {robust!r} unknown; use one of {'|'.join(ROBUST_KERNELS)}")
     _check_priors(model, priors)
@@ -961,131 +943,80 @@ def solve(
     F0 = parameter_information(
         data.take(slice(None, None, max(1, data.n // 10000))), model, x, fixed_rad
     )
-    ident0 = analyze(F0 + P, model.params, undetermined_sigma_arcsec=math.inf)
+    ident0 = analyze(F0 + P, model.params)
     problem.gauge = _gauge_factors(problem, ident0, x, float(np.max(np.diag(F0 + P))))
+    n_null = sum(1 for wd in ident0["weak_directions"] if wd["null"])
 
-    iterations = 0
-    errors: list[float] = []
-    stages: list[dict[str, Any]] = []
-
-    lin_last: list[gtsam.GaussianFactorGraph] = []
-
-    def run(stage: str, x_start: np.ndarray, loose: bool = False) -> np.ndarray:
-        """One LM solve; ``loose``: a robust stage followed by the least-squares refit only
-        has to find the outliers, so it stops at 1 % of the robust noise level."""
-        nonlocal iterations
-        kw = {}
-        if loose:
-            sig = 0.01 * rstate.scale * float(np.median(data.sky_sigma))
-            tol = max(sig, 1e-3 * ARCSEC)
-            kw = {"polish_step_rad": max(tol, 0.1 * ARCSEC), "tol_rad": tol}
-        v, it, errs, lin = optimize(
-            problem, x_start, max_iterations=max_iterations, progress=progress, stage=stage, **kw
-        )
-        lin_last[:] = [lin]
-        iterations += it
-        errors.extend(errs)
-        stages.append({"stage": stage, "iterations": it, "error_start": errs[0], "error": errs[-1]})
-        return v
-
-    # 2. robust stages: Huber with the scale re-estimated, then the redescending kernel
-    weights = np.ones(data.n)
-    if robust != "none":
-        rstate.kind, rstate.k = "huber", DEFAULT_ROBUST_K["huber"]
-        if robust == "huber" and robust_k is not None:
-            rstate.k = float(robust_k)
-        rstate.scale = _robust_scale(r0 / data.sky_sigma, data.active)
-        for _pass in range(6):
-            x = run(f"huber (scale {rstate.scale:.3g})", x, loose=refit)
-            e = sighting_residuals(problem, x) / data.sky_sigma
-            new_scale = _robust_scale(e, data.active)
-            change = abs(new_scale - rstate.scale) / rstate.scale
-            rstate.scale = new_scale
-            if change < 0.05:
-                break
-        if robust in ("cauchy", "tukey"):
-            rstate.kind = robust
-            rstate.k = float(robust_k) if robust_k is not None else DEFAULT_ROBUST_K[robust]
-            x = run(robust, x, loose=refit)
-        e = sighting_residuals(problem, x) / data.sky_sigma
-        rstate.scale = _robust_scale(e, data.active)
-        s = np.hypot(e[:, 0], e[:, 1])
-        weights = kernel_weight_loss(rstate.kind, s / rstate.scale, rstate.k)[0]
-        rejected = s > REJECT_K * rstate.scale
-        if refit:
-            data.active = (~rejected).astype(float)
-            rstate.kind = "none"
-            x = run("least-squares refit", x)
-    else:
-        rejected = np.zeros(data.n, dtype=bool)
-        x = run("least squares", x)
+    # 2.-5. the staged estimator: robust pass, rejection, refit, noise level and scale
+    st = staging.run_stages(
+        problem,
+        x,
+        robust=robust,
+        robust_k=robust_k,
+        refit=refit,
+        noise_source="session" if noise_given else "estimated",
+        n_unknowns=model.k - n_null,
+        trust_sigmas=trust_sigmas,
+        absolute_factors=bool(priors_rad) or prior_gaussian is not None,
+        absolute_share=(
+            (
+                lambda joint: (
+                    staging.prior_share(layout, priors_rad, joint)
+                    + _gaussian_prior_share(prior_gaussian, model, layout, joint)
+                )
+            )
+            if priors_rad or prior_gaussian is not None
+            else None
+        ),
+        max_iterations=max_iterations,
+        progress=progress,
+    )
+    x = st.v
+    rejected = st.rejected
+    weights = st.weights
     kept = (data.active > 0) & ~rejected
     n_kept = int(kept.sum())
-    if 2 * n_kept <= model.k:
-        raise EstimationError(
-            f"only {n_kept} sightings survive outlier rejection for {model.k} parameters"
-        )
-
-    # 3. the noise level: a-posteriori variance factor over the 2N sky residuals
     r = sighting_residuals(problem, x)
-    # effective weight of each sighting in the final fit (kernel weights without refit)
-    eff_w = weights * data.active if (robust != "none" and not refit) else data.active.copy()
-    e = r / data.sky_sigma
-    FP = linearized_information(problem, lin_last[0])  # F + P at x, as whitened in the solve
-    ident_tmp = analyze(FP, model.params, undetermined_sigma_arcsec=math.inf)
-    rank = model.k - sum(1 for wd in ident_tmp["weak_directions"] if wd["null"])
-    dof = 2 * n_kept - rank
-    s0 = math.sqrt(float(np.sum(eff_w[:, None] * e**2)) / max(dof, 1))
-    cov_scale = 1.0
-    if not noise_given:
-        # re-whiten with the estimated sigma: the covariance is then s0^2-scaled while priors
-        # keep their stated sigma (with priors the estimate itself may move slightly)
-        data.sky_sigma = data.sky_sigma * s0
-        if priors_rad or prior_gaussian is not None:
-            x = run("re-solve with estimated noise", x)
-            r = sighting_residuals(problem, x)
-            FP = linearized_information(problem, lin_last[0])
-        else:  # no priors: the information of the solve scales exactly by 1 / s0^2
-            FP = FP / s0**2
-            cov_scale = s0**2
-        e = r / data.sky_sigma
 
-    # 4. covariance: joint marginal of the parameter keys (from the final linearization)
-    try:
-        marg = gtsam.Marginals(lin_last[0], _values(layout.keys, x))
-        cov = marg.jointMarginalCovariance(gtsam.KeyVector(layout.keys)).fullMatrix()
-    except RuntimeError as err:  # an indeterminant system that the pre-check did not catch
-        raise EstimationError(f"covariance could not be formed: {err}") from None
-    cov = 0.5 * (cov + cov.T) * cov_scale
+    # 6. covariance: joint marginal of the parameter keys (from the final linearization)
+    cov = staging.joint_covariance(st.lin, layout.keys, x, st.cov_scale)(list(layout.keys))
+    FP = linearized_information(problem, st.lin) * st.info_scale  # F + P, final noise level
 
-    # 5. identifiability of the answer (information at the solution, final noise level)
-    ident = analyze(
+    # 7. identifiability of the answer (information at the solution, final noise level)
+    ident = staging.identify(
         FP,
-        model.params,
+        model,
         x=x,
         cov=cov,
-        undetermined_sigma_arcsec=undetermined_sigma_arcsec,
-        ins_model=model.ins_model,
+        weak_sigma_arcsec=weak_sigma_arcsec,
+        noise={
+            "robust": robust,
+            "sigma_sky_arcsec": st.noise_level["sigma_sky_arcsec"],
+            "residual_outliers": st.residual_outliers,
+        },
     )
     determined = np.array([nm not in ident["undetermined"] for nm in model.params])
 
     sky_rms = math.sqrt(float(np.sum(r[kept] ** 2)) / n_kept) / ARCSEC
     rms = math.sqrt(float(np.mean(r[kept] ** 2))) / ARCSEC
     rej_idx = np.flatnonzero(rejected)
+    s0 = st.s0
     info: dict[str, Any] = {
         "rms_before_arcsec": rms_before,
-        "errors": errors,
-        "stages": stages,
+        "errors": st.errors,
+        "stages": st.stages,
         "n_sightings": data.n,
         "n_used": n_kept,
-        "dof": dof,
+        "dof": st.dof,
         "noise": "session sigmas" if noise_given else "estimated from the residuals",
         "sigma_sky_arcsec": None if noise_given else s0 * sigma_nom / ARCSEC,
+        "noise_level": st.noise_level,
+        "weak_sigma_arcsec": float(weak_sigma_arcsec),
         "robust": {
             "kernel": robust,
-            "k": rstate.k if robust != "none" else None,
-            "scale": rstate.scale if robust != "none" else None,
-            "reject_k": REJECT_K if robust != "none" else None,
+            "k": st.robust["k"],
+            "scale": st.robust["scale"],
+            "reject_k": st.robust["reject_k"],
             "refit": bool(refit and robust != "none"),
         },
         "rejected": [
@@ -1100,6 +1031,7 @@ def solve(
         "priors": {k: {"value": v, "sigma": s} for k, (v, s) in (priors or {}).items()},
         "chunk_size": 1 if per_sighting else chunk_size,
         "information_rad": FP.tolist(),  # F + P at the answer, final noise level (rad^-2)
+        "warnings": list(st.warnings),
     }
     info.update(_derived_tilt(model, x, cov, determined))
     est = Estimate(
@@ -1108,7 +1040,7 @@ def solve(
         x=x,
         cov=cov,
         determined=determined,
-        iterations=iterations,
+        iterations=st.iterations,
         rms_arcsec=rms,
         s0=s0,
         sky_rms_arcsec=sky_rms,
@@ -1116,9 +1048,10 @@ def solve(
         weights=weights,
         identifiability=ident,
         info=info,
+        weak_sigma_arcsec=float(weak_sigma_arcsec),
     )
     if history_points > 0:
-        est.history = _history(problem, x, history_points, P, undetermined_sigma_arcsec, progress)
+        est.history = _history(problem, x, history_points, P, weak_sigma_arcsec, progress)
     est.time_s = time.perf_counter() - t_start
     return est
 
@@ -1128,7 +1061,7 @@ def _history(
     x_final: np.ndarray,
     n_points: int,
     P: np.ndarray,
-    undetermined_sigma_arcsec: float,
+    weak_sigma_arcsec: float,
     progress: Callable[[str, int, int], None] | None,
 ) -> dict[str, Any]:
     """Batch solutions on growing prefixes (time order, kept sightings), warm-started.
@@ -1150,7 +1083,7 @@ def _history(
         prefix = sub.take(slice(0, n))
         p = build_graph(prefix, model, priors_rad=problem.priors_rad, fixed_rad=problem.fixed_rad)
         Fn = Fcum[n - 1] + P
-        ident = analyze(Fn, model.params, undetermined_sigma_arcsec=undetermined_sigma_arcsec)
+        ident = analyze(Fn, model.params, weak_sigma_arcsec=weak_sigma_arcsec)
         # unobservable directions held at the final solution's gauge (not the previous
         # prefix's): the exact model's null directions are null only to first order, so a
         # gauge that wanders over early prefixes would shift the determined terms

@@ -12,17 +12,25 @@ Method (:func:`analyze`): columns are normalized first, ``Fn = D F D`` with
 units and of the number of sightings. An eigenvector ``v`` of ``Fn`` with eigenvalue ``lam`` is
 the physical direction ``n = D v`` of parameter space; moving the parameters by ``t n`` changes
 the fit by ``lam t^2`` (normalized units), so the 1-sigma extent of that direction, measured on
-its largest loading, is ``max|D v| / sqrt(lam)``. A direction is
+its largest loading, is ``max|D v| / sqrt(lam)``.
 
-* **null** (exactly unobservable) when ``lam / lam_max < null_rcond``,
-* **undetermined** when null or its 1-sigma extent exceeds ``undetermined_sigma_arcsec``,
-* **weak** when ``lam / lam_max < weak_rcond`` (reported, still determined).
+The three-way rule (docs/conventions.md section 7), the same for every estimator and ``plan``:
 
-Parameters loading an undetermined direction are *undetermined*: no confident number is given
-for them; instead the combinations orthogonal to the undetermined directions (the estimable
-functions ``c^T x`` with ``c`` orthogonal to every undetermined ``n``) are given in reduced row
-echelon form, coefficients near simple ratios rounded for display, value and sigma from the
-covariance (any generalized inverse gives the same ``c^T F^- c`` for an estimable ``c``).
+* **undetermined**: the parameter loads a *null* direction, ``lam / lam_max < null_rcond`` -- an
+  exact or numerical null direction of the information, which depends on the geometry only,
+  never on the noise level. No value or sigma is given for it, only the combinations the data
+  do fix;
+* **weak**: determined, but its 1-sigma exceeds ``weak_sigma_arcsec`` (default 60): value and
+  sigma are shown and flagged, with the cause -- *geometry* (it loads a direction with
+  ``lam / lam_max < weak_rcond``: the sightings barely separate it), *noise* (the geometry
+  separates it; the noise level leaves it loose) or *outliers* (``--robust none`` kept sightings
+  a robust kernel would reject);
+* **determined** otherwise.
+
+For undetermined parameters the combinations orthogonal to the null directions (the estimable
+functions ``c^T x`` with ``c`` orthogonal to every null ``n``) are given in reduced row echelon
+form, coefficients near simple ratios rounded for display, value and sigma from the covariance
+(any generalized inverse gives the same ``c^T F^- c`` for an estimable ``c``).
 """
 
 from __future__ import annotations
@@ -38,6 +46,25 @@ NULL_RCOND: float = 1e-9
 WEAK_RCOND: float = 1e-3
 LOADING_TOL: float = 1e-3
 STRONG_CORRELATION: float = 0.95
+WEAK_SIGMA_ARCSEC: float = 60.0
+"""Default threshold of the three-way rule: a determined parameter with a larger sigma is weak."""
+STATUSES: tuple[str, ...] = ("determined", "weak", "undetermined")
+
+
+def status_of(determined: bool, sigma_arcsec: float | None, weak_sigma_arcsec: float) -> str:
+    """The three-way status of one parameter: ``undetermined`` when the data cannot fix it
+    (a null direction), ``weak`` when determined with a sigma above ``weak_sigma_arcsec``,
+    else ``determined``. A determined parameter without a sigma (an estimator that gives none)
+    is ``determined``."""
+    if not determined:
+        return "undetermined"
+    if (
+        sigma_arcsec is not None
+        and math.isfinite(sigma_arcsec)
+        and sigma_arcsec > weak_sigma_arcsec
+    ):
+        return "weak"
+    return "determined"
 
 
 def information_from_jacobian(Jw: np.ndarray) -> np.ndarray:
@@ -116,30 +143,60 @@ def _names_list(names: list[str]) -> str:
     return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
 
 
+def _noise_advice(noise: dict[str, Any] | None, weak_sigma_arcsec: float) -> str:
+    sig = (noise or {}).get("sigma_sky_arcsec")
+    level = f" (sky sigma {sig:.3g} arcsec)" if sig else ""
+    return (
+        f"the geometry separates them; the noise level{level} leaves the sigma above the "
+        f"{weak_sigma_arcsec:g}-arcsec threshold: more sightings (the sigma falls as 1/sqrt(N)) "
+        "or a prior (--prior NAME=VALUE+-SIGMA) tighten it"
+    )
+
+
+def _outlier_advice(noise: dict[str, Any]) -> str:
+    n = int(noise.get("residual_outliers") or 0)
+    return (
+        f"a noise problem, not geometry: {n} sighting{'s' if n != 1 else ''} lie beyond 5 robust "
+        "sigmas and --robust none keeps them, inflating the noise level; --robust huber "
+        "rejects them"
+    )
+
+
 def analyze(
     information: np.ndarray,
     names: tuple[str, ...] | list[str],
     *,
     x: np.ndarray | None = None,
     cov: np.ndarray | None = None,
-    undetermined_sigma_arcsec: float = 60.0,
+    weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
     null_rcond: float = NULL_RCOND,
     weak_rcond: float = WEAK_RCOND,
     ins_model: str | None = None,
+    noise: dict[str, Any] | None = None,
+    undetermined_sigma_arcsec: float | None = None,
 ) -> dict[str, Any]:
     """Examine an information matrix (k, k) rad^-2 of parameters ``names``.
 
     ``x`` (k,) rad and ``cov`` (k, k) rad^2 (the estimate and its covariance, possibly gauge
     fixed) give values and sigmas to the determined combinations; without them (planning) the
     sigmas come from the pseudo-inverse of the information and no values are given.
+    ``weak_sigma_arcsec``: the three-way rule's threshold (``undetermined_sigma_arcsec`` is its
+    old name). ``noise``: ``{"robust", "sigma_sky_arcsec", "residual_outliers"}`` of the fit,
+    for the advice on weak parameters (geometry vs noise).
 
     Returns a JSON-serialisable dict: ``params``, ``condition_number`` (of the normalized
     information; None if singular), ``eigenvalues_normalized``, ``weak_directions`` (each:
     ``loadings`` {name: loading, largest = 1}, ``eigenvalue_normalized``, ``sigma_arcsec`` (1-sigma
-    extent along it, None if unbounded), ``null``, ``undetermined``), ``undetermined`` (names),
-    ``determined_combinations`` (each: ``expression``, ``coefficients``, ``value_arcsec``,
-    ``sigma_arcsec``), ``correlation`` (k x k, None where undetermined), ``notes`` (plain words).
+    extent along it, None if unbounded), ``null``, ``undetermined`` (= null), ``weak`` (extent
+    above the threshold), ``cause`` (``geometry``, ``noise``, ``outliers`` or None)),
+    ``undetermined`` (names), ``weak`` (names), ``status`` ({name: determined | weak |
+    undetermined}), ``sigma_arcsec`` ({name: sigma or None where undetermined}),
+    ``weak_sigma_arcsec``, ``determined_combinations`` (each: ``expression``, ``coefficients``,
+    ``value_arcsec``, ``sigma_arcsec``), ``correlation`` (k x k, None where undetermined),
+    ``notes`` (plain words).
     """
+    if undetermined_sigma_arcsec is not None:
+        weak_sigma_arcsec = undetermined_sigma_arcsec
     names = list(names)
     k = len(names)
     F = 0.5 * (np.asarray(information, dtype=float) + np.asarray(information, dtype=float).T)
@@ -155,11 +212,15 @@ def analyze(
     cond = float(lam_max / lam.min()) if k and lam.min() > 0 else None
     if cond is not None and not math.isfinite(cond):
         cond = None
-    undet_rad = undetermined_sigma_arcsec * ARCSEC
+    weak_rad = weak_sigma_arcsec * ARCSEC
+    outliers = bool(
+        noise and noise.get("robust") == "none" and int(noise.get("residual_outliers") or 0) > 0
+    )
 
     weak: list[dict[str, Any]] = []
     undetermined: set[str] = set()
     undet_dirs: list[np.ndarray] = []
+    geometry_weak: set[str] = set()  # parameters loading an ill-conditioned direction
     for i in range(k):
         rel = float(lam[i] / lam_max)
         n_phys = scale * V[:, i]
@@ -168,9 +229,16 @@ def analyze(
         loads = loads * np.sign(loads[int(np.argmax(np.abs(loads)))])
         null = rel < null_rcond
         sig_dir = amp / math.sqrt(lam[i]) if lam[i] > 0 and not null else math.inf
-        is_undet = null or sig_dir > undet_rad
-        if not (is_undet or rel < weak_rcond):
+        is_weak = not null and sig_dir > weak_rad
+        if not (null or is_weak or rel < weak_rcond):
             continue
+        if not null and rel < weak_rcond:
+            geometry_weak |= {names[j] for j in range(k) if abs(loads[j]) >= 0.05}
+        cause = None
+        if null:
+            cause = "geometry"
+        elif is_weak:
+            cause = "outliers" if outliers else ("geometry" if rel < weak_rcond else "noise")
         sig_loads = {names[j]: float(loads[j]) for j in range(k) if abs(loads[j]) > LOADING_TOL}
         weak.append(
             {
@@ -178,13 +246,15 @@ def analyze(
                 "eigenvalue_normalized": rel,
                 "sigma_arcsec": None if not math.isfinite(sig_dir) else sig_dir / ARCSEC,
                 "null": bool(null),
-                "undetermined": bool(is_undet),
+                "undetermined": bool(null),
+                "weak": bool(is_weak),
+                "cause": cause,
             }
         )
-        if is_undet:
+        if null:
             undet_dirs.append(loads)
             for j in range(k):
-                if abs(loads[j]) > LOADING_TOL and (null or abs(loads[j]) * sig_dir > undet_rad):
+                if abs(loads[j]) > LOADING_TOL:
                     undetermined.add(names[j])
 
     # covariance for combinations and correlations
@@ -235,17 +305,39 @@ def analyze(
         else:
             what = f"only {texts[0]} is determined"
         notes.append(f"{_names_list(gnames)} cannot be separated by this session; {what}; {advice}")
-    for wd in weak:
-        if not wd["undetermined"]:
-            loads = ", ".join(
-                f"{nm} {v:+.2f}" for nm, v in wd["loadings"].items() if abs(v) >= 0.05
-            )
-            notes.append(
-                f"weakly determined direction ({loads}): 1-sigma extent "
-                f"{wd['sigma_arcsec']:.3g} arcsec"
-            )
 
     s = np.sqrt(np.clip(np.diag(C), 0.0, None))
+    sigma_arcsec: dict[str, float | None] = {}
+    status: dict[str, str] = {}
+    for j, nm in enumerate(names):
+        sig_j = None if nm in undetermined else float(s[j] / ARCSEC)
+        sigma_arcsec[nm] = sig_j
+        status[nm] = status_of(nm not in undetermined, sig_j, weak_sigma_arcsec)
+    weak_names = [nm for nm in names if status[nm] == "weak"]
+    for wd in weak:
+        if wd["null"]:
+            continue
+        loads = ", ".join(f"{nm} {v:+.2f}" for nm, v in wd["loadings"].items() if abs(v) >= 0.05)
+        text = (
+            f"weakly determined direction ({loads}): 1-sigma extent {wd['sigma_arcsec']:.3g} arcsec"
+        )
+        if wd["weak"]:
+            text += f", above the {weak_sigma_arcsec:g}-arcsec threshold ({wd['cause']})"
+        notes.append(text)
+    if weak_names:
+        parts = ", ".join(f"{nm} +- {sigma_arcsec[nm]:.3g}" for nm in weak_names)
+        geo = [nm for nm in weak_names if nm in geometry_weak]
+        if outliers:
+            why = _outlier_advice(noise or {})
+        elif geo:
+            why = "the sightings barely separate them; " + _advice(set(weak_names), ins_model)
+        else:
+            why = _noise_advice(noise, weak_sigma_arcsec)
+        notes.append(
+            f"weak (sigma above {weak_sigma_arcsec:g} arcsec; value and sigma shown): {parts} "
+            f"arcsec; {why}"
+        )
+
     corr: list[list[float | None]] = []
     for a in range(k):
         row_c: list[float | None] = []
@@ -268,6 +360,10 @@ def analyze(
         "eigenvalues_normalized": [float(v / lam_max) for v in lam],
         "weak_directions": weak,
         "undetermined": [nm for nm in names if nm in undetermined],
+        "weak": weak_names,
+        "status": status,
+        "sigma_arcsec": sigma_arcsec,
+        "weak_sigma_arcsec": float(weak_sigma_arcsec),
         "determined_combinations": combos,
         "correlation": corr,
         "notes": notes,

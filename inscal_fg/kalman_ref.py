@@ -888,19 +888,16 @@ def kalman_information_blocks(
 def _parse_priors(
     model: Model, priors: Mapping[str, tuple[float, float]] | None, broad_arcsec: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(x0 rad, sigma0 rad, from_user bool) in model order."""
+    """(x0 rad, sigma0 rad, from_user bool) in model order; the priors are checked as every
+    estimator checks them (:func:`inscal_fg.priors.check_priors`)."""
+    from .priors import check_priors
+
     x0 = np.zeros(model.k)
     s0 = np.full(model.k, broad_arcsec * ARCSEC)
     user = np.zeros(model.k, dtype=bool)
-    for name, (value, sigma) in (priors or {}).items():
-        if name not in model.params:
-            raise InputError(
-                f"prior on {name!r}, which is not estimated; estimated: {' '.join(model.params)}"
-            )
-        if not sigma > 0:
-            raise InputError(f"prior on {name!r} needs a positive sigma, got {sigma}")
+    for name, (value, sigma) in check_priors(model, priors).items():
         j = model.index(name)
-        x0[j], s0[j], user[j] = value * ARCSEC, sigma * ARCSEC, True
+        x0[j], s0[j], user[j] = value, sigma, True
     return x0, s0, user
 
 
@@ -916,6 +913,7 @@ def ekf(
     relinearize_arcsec: float = 1.0,
     knot_s: float | None = None,
     engine: str = "auto",
+    weak_sigma_arcsec: float = 60.0,
 ) -> Estimate:
     """Error-state EKF: the state is the parameter vector of ``model`` itself.
 
@@ -945,6 +943,9 @@ def ekf(
         random walks and the iterated update), "information" (:func:`kalman_information_blocks`:
         the same filter vectorized per linearization block, constant parameters only), or
         "auto" (information where it applies).
+    weak_sigma_arcsec : the three-way rule's threshold (docs/conventions.md section 7): a
+        parameter on a null direction of the data's information (+ user priors) is
+        undetermined; a determined one whose sigma exceeds this is weak.
 
     Returns
     -------
@@ -1030,20 +1031,25 @@ def ekf(
 
     x = out["x"]
     P = 0.5 * (out["P"] + out["P"].T)
-    # Which parameters did the data fix? The information of all sightings at the final
-    # estimate, relative to the prior's: directions where it is below 1 (the data know less
-    # than the prior) are weak; a parameter loaded on them without a user prior is undetermined.
-    # (The filter's own P is no guide there: an EKF re-linearized along an unobservable
-    # direction gains spurious information -- the known EKF inconsistency.)
+    # Which parameters did the data fix? The three-way rule of every estimator
+    # (docs/conventions.md section 7): the information of all sightings at the final estimate
+    # plus the user's priors (not the broad start-up prior); a parameter loading a null
+    # direction of it is undetermined, whatever the noise level. (The filter's own P is no
+    # guide there: an EKF re-linearized along an unobservable direction gains spurious
+    # information -- the known EKF inconsistency.) A large sigma makes a parameter weak.
+    from .identifiability import analyze
+
     F = np.zeros((model.k, model.k))
     for start in range(0, s.n, 50_000):  # in chunks: bounded memory for long sessions
         idx = np.arange(start, min(start + 50_000, s.n))
         _, J_c = measure(idx, x)
         F += np.einsum("nai,na,naj->ij", J_c, 1.0 / R_diag[idx], J_c)
+    P_user = np.diag(np.where(user, 1.0 / sig0**2, 0.0))
+    ident = analyze(F + P_user, model.params, weak_sigma_arcsec=weak_sigma_arcsec)
+    determined = np.array([nm not in ident["undetermined"] for nm in model.params])
+    # the directions where the data know less than the broad start-up prior (kept for reports)
     ev, V = np.linalg.eigh(sig0[:, None] * F * sig0[None, :])
     weak = ev < 1.0
-    loaded = np.sum(V[:, weak] ** 2, axis=1) > 0.05
-    determined = user | ~loaded
     weak_directions = [
         {
             "information_over_prior": float(ev[j]),
@@ -1094,6 +1100,7 @@ def ekf(
         x=x,
         cov=P,
         determined=determined,
+        weak_sigma_arcsec=float(weak_sigma_arcsec),
         iterations=int(out["evaluations"]),
         time_s=time.perf_counter() - t_start,
         rms_arcsec=rms,

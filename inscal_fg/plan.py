@@ -64,6 +64,8 @@ class PlanResult:
         return {
             "model": {"ins_model": self.model.ins_model, "params": list(self.model.params)},
             "sigma_arcsec": self.sigma_arcsec,
+            "status": dict(self.identifiability.get("status", {})),
+            "weak_sigma_arcsec": self.identifiability.get("weak_sigma_arcsec"),
             "identifiability": self.identifiability,
             "session": self.summary,
         }
@@ -140,6 +142,21 @@ def plan(
                     overrides[f"{axis}_{part}"] = ()
             elif amp is not None and len(amp) < m:  # unlisted components: no motion
                 overrides[f"{axis}_amp_deg"] = tuple(amp) + (0.0,) * (m - len(amp))
+            if any(amp or ()) and f"{axis}_phase_deg" not in overrides:
+                # the preset's phases for the components there are (zero for new ones): a
+                # period list of another length must not leave the phase list behind
+                ph = tuple(getattr(base, f"{axis}_phase_deg"))
+                overrides[f"{axis}_phase_deg"] = ph[:m] + (0.0,) * max(0, m - len(ph))
+            elif amp is None and f"{axis}_period_s" in overrides:
+                n_amp = len(getattr(base, f"{axis}_amp_deg"))
+                if n_amp != m:
+                    raise InputError(
+                        f"--set {axis}_period_s: {m} period(s) but the scenario has {n_amp} "
+                        f"{axis} amplitude(s); give --{axis}-amp-deg with {m} value(s)"
+                    )
+                if f"{axis}_phase_deg" not in overrides:
+                    ph = tuple(getattr(base, f"{axis}_phase_deg"))
+                    overrides[f"{axis}_phase_deg"] = ph[:m] + (0.0,) * max(0, m - len(ph))
         sc = sim.preset(scenario, **overrides)
     else:
         sc = dataclasses.replace(scenario, **overrides).validated()
@@ -241,7 +258,7 @@ def _read_plan_file(path: str) -> dict[str, Any]:
 
 
 def _priors_from(items: Any, where: str) -> dict[str, tuple[float, float]]:
-    from .factors import parse_prior
+    from .priors import parse_prior
 
     out: dict[str, tuple[float, float]] = {}
     if isinstance(items, dict):
@@ -275,7 +292,8 @@ def _build(args: argparse.Namespace) -> tuple[str, dict[str, Any], Model | None,
         scenario = str(doc.pop("scenario", scenario))
         params = doc.pop("params", None)
         priors.update(_priors_from(doc.pop("priors", {}), args.file))
-        undet = float(doc.pop("undetermined_sigma_arcsec", undet))
+        undet = float(doc.pop("undetermined_sigma_arcsec", undet))  # the old name
+        undet = float(doc.pop("weak_sigma_arcsec", undet))
         for name, val in doc.items():
             settings[name] = _field_value(name, val, args.file)
     if args.scenario:
@@ -322,6 +340,10 @@ def _build(args: argparse.Namespace) -> tuple[str, dict[str, Any], Model | None,
     priors.update(_priors_from(args.prior or [], "--prior"))
     if args.undetermined_sigma_arcsec is not None:
         undet = args.undetermined_sigma_arcsec
+    if args.weak_sigma_arcsec is not None:
+        undet = args.weak_sigma_arcsec
+    if not (np.isfinite(undet) and undet > 0):
+        raise InputError(f"--weak-sigma-arcsec {undet:g}: give a positive number of arcsec")
     model = None
     ins = settings.get("ins_model")
     if params is not None or ins is not None:
@@ -350,8 +372,14 @@ def format_plan(res: PlanResult) -> str:
         "",
         f"{'parameter':<12}{'predicted sigma (arcsec)':>26}",
     ]
+    status = res.identifiability.get("status", {})
     for name, sig in res.sigma_arcsec.items():
-        lines.append(f"{name:<12}{'undetermined' if sig is None else f'{sig:.3g}':>26}")
+        text = "undetermined" if sig is None else f"{sig:.3g}"
+        flag = "  weak" if status.get(name) == "weak" else ""
+        lines.append(f"{name:<12}{text:>26}{flag}")
+    if "weak" in status.values():
+        thr = res.identifiability.get("weak_sigma_arcsec")
+        lines.append(f"(weak: determined, but the sigma exceeds {thr:g} arcsec)")
     ident = res.identifiability
     cond = ident["condition_number"]
     lines.append("")
@@ -397,7 +425,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--directions", help="fixed reference directions AZ:EL,... (deg)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any Scenario setting")
     p.add_argument("--prior", action="append", metavar="NAME=VALUE+-SIGMA", help="arcsec")
-    p.add_argument("--undetermined-sigma-arcsec", type=float)
+    p.add_argument(
+        "--weak-sigma-arcsec",
+        type=float,
+        help="a determined parameter with a larger predicted sigma is flagged weak (default 60)",
+    )
+    p.add_argument(
+        "--undetermined-sigma-arcsec", type=float, help="the old name of --weak-sigma-arcsec"
+    )
     p.add_argument("--seed", type=int, default=0, help="picks the catalogue stars")
     p.add_argument("--json", help="also write the plan as JSON to this file")
     from .guard import run

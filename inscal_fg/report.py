@@ -30,6 +30,7 @@ import pandas as pd
 from . import __version__
 from .errors import InputError, located
 from .frames import ARCSEC, Model, tilt_polar
+from .identifiability import status_of
 from .results import Estimate
 from .session import Session
 
@@ -48,6 +49,8 @@ DETAIL_KEYS = (
     "n_used",
     "knot_s",
     "n_knots",
+    "noise_level",  # factor graph / drift: s0, its dof and chi-square test, whether applied
+    "weak_sigma_arcsec",
     "sigma_source",  # EKF
     "noise_sigma_arcsec",
     "mean_nis",
@@ -312,9 +315,15 @@ def _tilt_derived(est: Estimate) -> dict[str, dict[str, float | None]] | None:
             s_mag = float(np.sqrt(max(g_mag @ C @ g_mag, 0.0)) / ARCSEC)
             s_az = float(np.degrees(np.sqrt(max(g_az @ C @ g_az, 0.0))))
     det = est.determined is None or bool(est.determined[i] and est.determined[j])
+    status = status_of(det, s_mag, est.weak_sigma_arcsec)  # A_c follows the tilt's magnitude
     return {
-        "I": {"value": mag / ARCSEC, "sigma": s_mag, "determined": det},
-        "A_c_deg": {"value": float(np.degrees(az)), "sigma": s_az, "determined": det},
+        "I": {"value": mag / ARCSEC, "sigma": s_mag, "determined": det, "status": status},
+        "A_c_deg": {
+            "value": float(np.degrees(az)),
+            "sigma": s_az,
+            "determined": det,
+            "status": status,
+        },
     }
 
 
@@ -344,10 +353,10 @@ def method_numbers(comp: Comparison, run: MethodRun) -> dict[str, Any]:
     fixed = fixed_of(est)
     r_after = sky_residuals(comp.session, est.model, per_sighting_x(est, comp.session.t_s), fixed)
     r_before = sky_residuals(comp.session, est.model, None)
-    out["params"] = est.params_arcsec()
+    out["params"] = est.params_arcsec()  # value, sigma, status (the three-way rule)
     for j, name in enumerate(est.model.params):
         det = True if est.determined is None else bool(est.determined[j])
-        out["params"][name]["determined"] = det
+        out["params"][name]["determined"] = det  # kept for compatibility: status != undetermined
     out["derived"] = _tilt_derived(est) or {}
     out["rms_arcsec"] = rms_arcsec(r_after, mask)
     out["rms_all_arcsec"] = rms_arcsec(r_after)
@@ -651,6 +660,7 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
     params = list(obj["model"]["params"])  # a method's other parameters are in the JSON only
     errors = truth["errors"] if truth else {}
     undetermined: list[str] = []
+    weak_shown = False
     for p in params + ["I", "A_c_deg"]:
         derived = p in ("I", "A_c_deg")
         label = (
@@ -671,6 +681,10 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
                 if m == "factor_graph" and not derived:
                     undetermined.append(p)
                 shown = True
+            elif ent.get("status") == "weak":  # value and sigma shown, flagged
+                row.append(_fmt_pm(ent["value"], ent["sigma"], w_val - 1) + "!")
+                weak_shown = True
+                shown = True
             else:
                 row.append(_fmt_pm(ent["value"], ent["sigma"], w_val))
                 shown = True
@@ -689,6 +703,16 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
         + ("; '-' no value" if truth else "")
         + ")"
     )
+    if weak_shown:
+        thr = next(
+            (e["details"].get("weak_sigma_arcsec") for e in ests.values() if e["details"]), None
+        )
+        lines += _wrap(
+            f"! weak: determined, but the sigma exceeds {thr or 60:g} arcsec (--weak-sigma-arcsec);"
+            " the notes below say why",
+            "",
+            "  ",
+        )
 
     if obj["model"]["random_walk"]:
         lines += _wrap(
@@ -737,15 +761,23 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
     combos = ident.get("determined_combinations") or ident.get("combinations") or []
     if undetermined:
         lines.append("")
-        lines += _wrap(
-            f"undetermined by this session: {', '.join(undetermined)}; the factor graph "
-            "determines only:",
-            "",
-            "  ",
-        )
-        truth_params = truth["params"] if truth else None
-        for c in combos:
-            lines += _wrap(combination_text(c, truth_params), "  ", "    ")
+        if combos:
+            lines += _wrap(
+                f"undetermined by this session: {', '.join(undetermined)}; the factor graph "
+                "determines only:",
+                "",
+                "  ",
+            )
+            truth_params = truth["params"] if truth else None
+            for c in combos:
+                lines += _wrap(combination_text(c, truth_params), "  ", "    ")
+        else:
+            lines += _wrap(
+                f"undetermined by this session: {', '.join(undetermined)}; no combination of "
+                "them is determined either (see the notes below)",
+                "",
+                "  ",
+            )
 
     lines.append("")
     lines.append("residual RMS on the sky (arcsec, over the sightings the factor graph kept):")

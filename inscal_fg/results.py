@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from .frames import ARCSEC, Model
+from .identifiability import WEAK_SIGMA_ARCSEC, status_of
 
 
 @dataclass
@@ -23,7 +24,8 @@ class Estimate:
     cannot fix (its sigma is then reported as None); ``history``: estimates after each sighting
     (or batch) for convergence plots, ``{"n": (m,), "x": (m, k), "sigma": (m, k) or None}``;
     ``series``: time-varying parameters, ``{NAME: [{"t_s", "value", "sigma"}, ...]}`` arcsec;
-    ``info``: anything else a method wants to report (JSON-serialisable).
+    ``info``: anything else a method wants to report (JSON-serialisable);
+    ``weak_sigma_arcsec``: the threshold of the three-way rule (:meth:`status`).
     """
 
     method: str
@@ -42,6 +44,7 @@ class Estimate:
     series: dict[str, list[dict[str, float]]] = field(default_factory=dict)
     identifiability: dict[str, Any] | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC
 
     def sigma(self) -> np.ndarray | None:
         """1-sigma of each parameter (rad), NaN where undetermined; None without covariance."""
@@ -52,11 +55,24 @@ class Estimate:
             s = np.where(self.determined, s, np.nan)
         return s
 
-    def params_arcsec(self) -> dict[str, dict[str, float | None]]:
-        """``{NAME: {"value": arcsec, "sigma": arcsec or None}}``."""
+    def status(self) -> list[str]:
+        """The three-way status of each parameter (docs/conventions.md section 7):
+        ``undetermined`` (``determined`` False: a null direction of the information),
+        ``weak`` (determined, sigma above ``weak_sigma_arcsec``) or ``determined``."""
         sig = self.sigma()
-        out: dict[str, dict[str, float | None]] = {}
+        out = []
+        for j in range(self.model.k):
+            det = True if self.determined is None else bool(self.determined[j])
+            s = None if sig is None or not np.isfinite(sig[j]) else float(sig[j] / ARCSEC)
+            out.append(status_of(det, s, self.weak_sigma_arcsec))
+        return out
+
+    def params_arcsec(self) -> dict[str, dict[str, Any]]:
+        """``{NAME: {"value": arcsec, "sigma": arcsec or None, "status": str}}``."""
+        sig = self.sigma()
+        status = self.status()
+        out: dict[str, dict[str, Any]] = {}
         for j, name in enumerate(self.model.params):
             s = None if sig is None or not np.isfinite(sig[j]) else float(sig[j] / ARCSEC)
-            out[name] = {"value": float(self.x[j] / ARCSEC), "sigma": s}
+            out[name] = {"value": float(self.x[j] / ARCSEC), "sigma": s, "status": status[j]}
         return out

@@ -60,7 +60,7 @@ def assert_one_line_error(r: subprocess.CompletedProcess, code: int = 2) -> str:
 NUM = (int, float)
 NUM_OR_NULL = (int, float, type(None))
 STR_OR_NULL = (str, type(None))
-PARAM_ENTRY = {"value": NUM, "sigma": NUM_OR_NULL, "determined": bool}
+PARAM_ENTRY = {"value": NUM, "sigma": NUM_OR_NULL, "determined": bool, "status": str}
 ESTIMATOR = {
     "status": str,
     "error": STR_OR_NULL,

@@ -411,10 +411,24 @@ def test_coarse_knots_are_flagged(drifting):
     q sqrt(knot_s / 6)) rivals the knot sigma make the sigmas optimistic: said in plain words."""
     session, _ = drifting
     coarse = drift.solve_drift(session, MODEL, RW, 900.0, robust="none", sigma_arcsec=3.0)
-    assert len(coarse.info["warnings"]) == 3 and "--knot-s" in coarse.info["warnings"][0]
+    knot_warnings = [w for w in coarse.info["warnings"] if "--knot-s" in w]
+    assert len(knot_warnings) == 3
+    # the bridge misfit also shows as extra noise: s0 above 1, named, and applied
+    assert coarse.info["noise_level"]["s0"] > 1.0
+    others = [w for w in coarse.info["warnings"] if w not in knot_warnings]
+    assert all("s0 =" in w for w in others)
     assert coarse.info["interpolation_rms_arcsec"]["droll"] == pytest.approx(0.1 * np.sqrt(150))
     fine = drift.solve_drift(session, MODEL, RW, 20.0, robust="none", sigma_arcsec=3.0)
     assert fine.info["warnings"] == []
+    # the knots are not free unknowns: the between-factors determine part of them, and the
+    # sightings' degrees of freedom count only the rest (Foerstner's redundancy); counting every
+    # knot made s0 1.08 here, a false "sigmas too small"
+    nl = fine.info["noise_level"]
+    n_unknowns = drift._n_unknowns(
+        drift.drift_model(MODEL, RW, 20.0), drift.KnotLayout.covering(session.t_s, 20.0)
+    )
+    assert 2 * session.n - n_unknowns < nl["dof"] < 2 * session.n
+    assert abs(nl["s0"] - 1.0) < 0.03 and not nl["above"] and not nl["applied"]
 
 
 def test_priors_combine_with_the_data_and_results_are_json_ready(drifting):

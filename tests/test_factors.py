@@ -636,3 +636,63 @@ def test_progress_callback_and_json_ready_report():
     json.dumps(est.info, allow_nan=False)
     json.dumps(est.identifiability, allow_nan=False)
     json.dumps(est.params_arcsec(), allow_nan=False)
+
+
+# --------------------------------------------------------------------------------------------
+# The noise level: s0 of session sigmas, its chi-square test and the scaling
+# --------------------------------------------------------------------------------------------
+def _with_sigma_columns(session: Session, factor: float) -> Session:
+    """The session with sigma columns ``factor`` times the true noise of the cruise (3")."""
+    import dataclasses
+
+    n = session.n
+    return dataclasses.replace(
+        session,
+        sigma_az=np.full(n, 3.0 * factor * ARCSEC) / np.cos(session.theo_el),
+        sigma_el=np.full(n, 3.0 * factor * ARCSEC),
+    )
+
+
+def test_sigma_columns_too_small_scale_the_covariance_by_s0_squared():
+    """Sigma columns 2.5 times too small: s0 = 2.5 (chi-square test significant), the
+    covariance is that of the right sigmas (s0^2 applied), a warning names the factor;
+    --trust-sigmas keeps the given (optimistic) sigmas and says so."""
+    s, _ = _cruise(21)
+    model = Model("euler")
+    right = factors.solve(_with_sigma_columns(s, 1.0), model, robust="none")
+    small = _with_sigma_columns(s, 1.0 / 2.5)
+    scaled = factors.solve(small, model, robust="none")
+    kept = factors.solve(small, model, robust="none", trust_sigmas=True)
+    nl = scaled.info["noise_level"]
+    assert nl["s0"] == pytest.approx(2.5 * right.s0, rel=1e-6)
+    assert nl["s0"] == pytest.approx(2.5, rel=0.08)
+    assert nl["above"] and nl["applied"] and not nl["trusted"] and nl["source"] == "session"
+    assert nl["interval_95"][0] < nl["s0"] < nl["interval_95"][1]
+    assert not right.info["noise_level"]["above"] and not right.info["noise_level"]["applied"]
+    det = right.determined
+    sig_right = np.sqrt(np.diag(right.cov))[det]  # at the right sigmas, not rescaled
+    # scaled: (cov at sigma / 2.5) * (2.5 s0_right)^2 = cov_right * s0_right^2 (to the
+    # solver's convergence: the gauge-pinned direction's neighbours differ by ~1e-5)
+    np.testing.assert_allclose(scaled.sigma()[det], sig_right * right.s0, rtol=1e-4)
+    np.testing.assert_allclose(kept.sigma()[det], sig_right / 2.5, rtol=1e-4)
+    (w,) = scaled.info["warnings"]
+    assert f"s0 = {nl['s0']:.3g}" in w and "--trust-sigmas" in w and "scaled by s0^2" in w
+    assert kept.info["noise_level"]["trusted"] and not kept.info["noise_level"]["applied"]
+    (w,) = kept.info["warnings"]
+    assert "kept as given" in w and "too small" in w
+    # the estimate itself does not change (no priors: the noise level only scales the covariance)
+    np.testing.assert_allclose(scaled.x, kept.x, atol=1e-12)
+
+
+def test_right_sigma_columns_pass_the_noise_test_over_seeds():
+    """Sigmas as simulated: s0 near 1 and "above" (a 1 % test) on at most one of 20 seeds."""
+    model = Model("euler")
+    above = 0
+    for seed in range(20):
+        s, _ = _cruise(300 + seed)
+        est = factors.solve(_with_sigma_columns(s, 1.0), model, robust="none")
+        nl = est.info["noise_level"]
+        assert abs(nl["s0"] - 1.0) < 0.1
+        assert nl["dof"] == 2 * s.n - (model.k - 1)  # droll/tilt_stbd: one null direction
+        above += nl["above"]
+    assert above <= 1

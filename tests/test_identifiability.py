@@ -94,22 +94,53 @@ def test_parameter_without_any_information():
     assert any(n.startswith("d: not determined at all") for n in res["notes"])
 
 
-def test_weak_direction_is_undetermined_only_beyond_the_sigma_threshold():
-    """Columns a and b nearly equal: the difference direction has a finite, large sigma."""
+def test_a_large_sigma_is_weak_never_undetermined():
+    """Columns a and b nearly equal: the difference direction has a finite, large sigma. The
+    three-way rule: above the threshold a and b are *weak* (value and sigma kept, cause
+    geometry: an ill-conditioned direction), never undetermined -- only a null direction is."""
     rng = np.random.default_rng(5)
     A = _design(rng, n=400)
     A[:, 1] = A[:, 0] + 1e-3 * rng.normal(size=400) / ARCSEC
     F = A.T @ A
     sig_b = np.sqrt(np.linalg.inv(F)[1, 1]) / ARCSEC  # about 50 arcsec
-    loose = analyze(F, NAMES, undetermined_sigma_arcsec=10 * sig_b)
-    tight = analyze(F, NAMES, undetermined_sigma_arcsec=0.1 * sig_b)
-    assert loose["undetermined"] == []
+    loose = analyze(F, NAMES, weak_sigma_arcsec=10 * sig_b)
+    tight = analyze(F, NAMES, weak_sigma_arcsec=0.1 * sig_b)
+    assert loose["undetermined"] == [] and loose["weak"] == []
     (w,) = loose["weak_directions"]
-    assert not w["null"] and not w["undetermined"]
+    assert not w["null"] and not w["undetermined"] and not w["weak"]
     assert w["sigma_arcsec"] == pytest.approx(sig_b, rel=0.01)
     assert any(n.startswith("weakly determined direction") for n in loose["notes"])
-    assert tight["undetermined"] == ["a", "b"]
-    assert tight["determined_combinations"][0]["expression"] == "a + b"
+    assert tight["undetermined"] == []
+    assert tight["weak"] == ["a", "b"]
+    assert tight["status"] == {"a": "weak", "b": "weak", "c": "determined", "d": "determined"}
+    assert tight["sigma_arcsec"]["b"] == pytest.approx(sig_b, rel=1e-6)
+    (w,) = tight["weak_directions"]
+    assert w["weak"] and w["cause"] == "geometry"
+    assert any(n.startswith("weak (sigma above") and "barely separate" in n for n in tight["notes"])
+    # the old keyword is the same threshold
+    assert analyze(F, NAMES, undetermined_sigma_arcsec=0.1 * sig_b)["weak"] == ["a", "b"]
+
+
+def test_noise_not_geometry_when_the_directions_are_well_conditioned():
+    """A well-conditioned design whose noise is large: weak with cause noise (or outliers
+    with --robust none and sightings beyond 5 robust sigmas), never "wider elevation range"."""
+    rng = np.random.default_rng(9)
+    A = _design(rng, n=50)
+    F = A.T @ A / 200.0**2  # 200-arcsec noise: sigmas of tens of arcsec
+    sig = np.sqrt(np.diag(np.linalg.inv(F))) / ARCSEC
+    thr = 0.5 * float(sig.min())
+    res = analyze(F, NAMES, weak_sigma_arcsec=thr, noise={"sigma_sky_arcsec": 200.0})
+    assert res["undetermined"] == [] and res["weak"] == list(NAMES)
+    assert all(w["cause"] == "noise" for w in res["weak_directions"] if w["weak"])
+    (note,) = [n for n in res["notes"] if n.startswith("weak (")]
+    assert "the geometry separates them" in note and "elevation range" not in note
+    out = analyze(
+        F, NAMES, weak_sigma_arcsec=thr,
+        noise={"robust": "none", "residual_outliers": 3, "sigma_sky_arcsec": 200.0},
+    )  # fmt: skip
+    (note,) = [n for n in out["notes"] if n.startswith("weak (")]
+    assert "not geometry" in note and "--robust huber" in note
+    assert all(w["cause"] == "outliers" for w in out["weak_directions"] if w["weak"])
 
 
 def test_priors_resolve_a_null_direction():

@@ -96,7 +96,14 @@ def test_cli_prints_sigmas_and_writes_json(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "predicted sigma (arcsec)" in text and "droll" in text
     doc = json.loads(out.read_text())
-    assert set(doc) == {"model", "sigma_arcsec", "identifiability", "session"}
+    assert set(doc) == {
+        "model",
+        "sigma_arcsec",
+        "identifiability",
+        "session",
+        "status",
+        "weak_sigma_arcsec",
+    }
     assert doc["sigma_arcsec"]["tilt_stbd"] == pytest.approx(3.0, rel=0.02)
 
 
