@@ -1,0 +1,208 @@
+"""False-alarm rate of the model checks on well-specified sessions, and their cost.
+
+For each preset, ``--trials`` seeded sessions whose model is the one fitted (the preset's INS
+model, constant errors: the presets' slow random-walk drift switched off, so that a whiteness
+failure is a false alarm and not a detection), run through the compare command's estimators
+(factor graph with Huber, the paper's pipeline, the EKF) and the model checks
+(inscal_fg.checks). Every failed check on these sessions is a false alarm. Also timed: the
+estimators and the checks (wall-clock, one process).
+
+Score per preset and check: the failure rate over the trials with its 95 % upper bound
+(Clopper-Pearson, exact binomial); target <= 2 % per check.
+
+Run:   python -m benchmarks.checks_false_alarm --preset cruise [--trials 200] [--workers 1]
+       (about 1.5 s per trial of the star presets on one core; run one preset at a time)
+Writes benchmarks/results/checks_false_alarm_PRESET.{csv,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+
+from inscal_fg import compare, simulate
+from inscal_fg.checks import CHECK_ORDER
+from inscal_fg.frames import DEFAULT_PARAMS, Model
+from inscal_fg.report import METHOD_ORDER, Comparison
+from inscal_fg.session import session_from_frame
+
+from . import runner
+
+PRESETS = ("paper", "paper-heading", "cruise", "outliers", "degenerate")
+"""``paper``, ``paper-heading`` and ``cruise`` are well specified for every method. ``outliers``
+(5 % misidentified stars) is well specified for the robust factor graph only: the filters are
+not robust, and their failing the filter-health check there is a detection. ``degenerate``
+(no heading change, calm sea) leaves directions unobservable, where the EKF's re-linearization
+gains spurious information (the known EKF inconsistency): its estimate may move beyond its
+sigmas, which the check reports."""
+TARGET_RATE = 0.02
+
+
+def scenario(name: str) -> simulate.Scenario:
+    """The preset with its random-walk drift and Schuler oscillation off (well specified)."""
+    return simulate.preset(name, drift_arcsec_per_sqrt_s={}, schuler_amp_arcsec=0.0)
+
+
+def trial(preset: str, seed: int) -> list[dict]:
+    """One session: the checks' statuses and the run times."""
+    sc = scenario(preset)
+    table, _ = simulate.simulate(sc, seed)
+    session = session_from_frame(table)
+    model = Model(sc.ins_model, DEFAULT_PARAMS[sc.ins_model])
+    opts = {
+        "priors": {},
+        "robust": "huber",
+        "sigma_arcsec": None,
+        "random_walk": {},
+        "knot_s": None,
+        "history": False,
+    }
+    t0 = time.perf_counter()
+    runs = compare.run_methods(session, model, list(METHOD_ORDER), opts, compare.Progress(False))
+    t1 = time.perf_counter()
+    comp = Comparison(session=session, model=model, runs=runs, robust="huber")
+    checks = compare.run_model_checks(comp)
+    t2 = time.perf_counter()
+    rows = [
+        {
+            "preset": preset,
+            "seed": seed,
+            "check": c.name,
+            "status": c.status,
+            "message": c.message if c.failed else "",
+        }
+        for c in checks
+    ]
+    rows.append(
+        {
+            "preset": preset,
+            "seed": seed,
+            "check": "_time",
+            "status": "",
+            "estimators_s": t1 - t0,
+            "checks_s": t2 - t1,
+            "n": session.n,
+        }
+    )
+    return rows
+
+
+def clopper_pearson_upper(k: int, n: int, level: float = 0.95) -> float:
+    """Exact one-sided upper bound of a binomial rate (k failures in n trials)."""
+    if k >= n:
+        return 1.0
+    from scipy.stats import beta
+
+    return float(beta.ppf(level, k + 1, n - k))
+
+
+def summarize(df: pd.DataFrame) -> pd.DataFrame:
+    """Failure rate per preset and check (not-applicable trials left out of the count)."""
+    rows = []
+    for (preset, check), g in df[df["check"] != "_time"].groupby(["preset", "check"], sort=False):
+        applicable = g[g["status"] != "not_applicable"]
+        n, k = len(applicable), int((applicable["status"] == "failed").sum())
+        rows.append(
+            {
+                "preset": preset,
+                "check": check,
+                "trials": len(g),
+                "applicable": n,
+                "failed": k,
+                "rate": k / n if n else math.nan,
+                "upper95": clopper_pearson_upper(k, n) if n else math.nan,
+            }
+        )
+    out = pd.DataFrame(rows)
+    rank = {c: i for i, c in enumerate(CHECK_ORDER)}
+    out["_rank"] = out["check"].map(rank)
+    return out.sort_values(["preset", "_rank"], kind="stable").drop(columns="_rank")
+
+
+def timing(df: pd.DataFrame) -> pd.DataFrame:
+    t = df[df["check"] == "_time"]
+    return (
+        t.groupby("preset", sort=False)[["n", "estimators_s", "checks_s"]]
+        .median()
+        .assign(ratio=lambda x: x["checks_s"] / x["estimators_s"])
+        .reset_index()
+    )
+
+
+def targets(summary: pd.DataFrame) -> list[runner.Target]:
+    out = []
+    for preset, g in summary.groupby("preset", sort=False):
+        worst = g.loc[g["rate"].idxmax()] if g["rate"].notna().any() else None
+        if worst is None:
+            continue
+        out.append(
+            runner.Target(
+                f"{preset}: worst check's false-alarm rate ({worst['check']}, "
+                f"{int(worst['failed'])}/{int(worst['applicable'])})",
+                float(worst["rate"]),
+                "<=",
+                TARGET_RATE,
+            )
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", choices=PRESETS, required=True)
+    runner.add_runner_arguments(p, trials=200)
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    seeds = runner.trial_seeds(args.seed, args.trials)
+    tasks = [{"preset": args.preset, "seed": s} for s in seeds]
+    res = runner.run_trials(
+        trial,
+        tasks,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        progress=not args.no_progress,
+        desc=args.preset,
+    )
+    df = runner.rows_frame(res)
+    summary = summarize(df)
+    tm = timing(df)
+    tg = targets(summary)
+    notes = [
+        "Sessions: the preset with its random-walk drift and Schuler oscillation switched off "
+        "(the model fitted is then the true one: every failure is a false alarm). "
+        "`rate` = failed / applicable trials; `upper95` its exact one-sided 95 % bound.",
+        "",
+        "Median run time per session (s, one process): estimators (factor graph, paper's "
+        "pipeline, EKF) and checks:",
+        "",
+        runner.markdown_table(tm, digits=3),
+        "",
+    ]
+    failed = df[(df["check"] != "_time") & (df["status"] == "failed")]
+    if len(failed):
+        notes += ["Failures (first 20):", ""]
+        notes += [f"- seed {r.seed}: {r.check}: {r.message}" for r in failed.head(20).itertuples()]
+    runner.write_results(
+        f"checks_false_alarm_{args.preset}",
+        df,
+        summary,
+        title=f"Model checks: false alarms on well-specified `{args.preset}` sessions",
+        out_dir=args.out_dir,
+        targets=tg,
+        notes=notes,
+        elapsed_s=time.perf_counter() - t0,
+    )
+    print(runner.markdown_table(summary, digits=3))
+    print(runner.markdown_table(tm, digits=3))
+    runner.print_targets(tg)
+    return 0
+
+
+if __name__ == "__main__":
+    np.seterr(all="ignore")
+    sys.exit(main())
