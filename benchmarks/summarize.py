@@ -1,10 +1,11 @@
 """The short results section of the README, generated from the studies' result files.
 
-Reads ``benchmarks/results/{monte_carlo,monte_carlo_drift,convergence,scaling}.csv`` (whichever
-exist), recomputes the summaries with the studies' own functions, and writes
-``docs/benchmarks.md``: compact tables, the targets with MET / NOT MET, and links to the full
-result files (relative to the output file's folder); with ``--readme README.md`` also the
-README's short section (the targets and their verdicts). Nothing is typed in by hand.
+Reads ``benchmarks/results/{monte_carlo,monte_carlo_drift,convergence,scaling}.csv``,
+``checks_false_alarm_*.csv`` and ``random_walk_auto.csv`` (whichever exist), recomputes the
+summaries with the studies' own functions, and writes ``docs/benchmarks.md``: compact tables,
+the targets with MET / NOT MET, and links to the full result files (relative to the output
+file's folder); with ``--readme README.md`` also the README's short section (the targets and
+their verdicts). Nothing is typed in by hand.
 
     python -m benchmarks.summarize [--results benchmarks/results] [--out docs/benchmarks.md]
     python -m benchmarks.summarize --readme README.md
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import convergence, monte_carlo, runner, scaling
+from . import checks_false_alarm, convergence, monte_carlo, random_walk_auto, runner, scaling
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -192,6 +193,62 @@ def scaling_section(results: Path, out: Path) -> list[str]:
     return lines
 
 
+def _false_alarm_frames(results: Path) -> pd.DataFrame | None:
+    files = sorted(results.glob("checks_false_alarm_*.csv"))
+    if not files:
+        return None
+    return pd.concat([pd.read_csv(f, dtype={"status": str}) for f in files], ignore_index=True)
+
+
+def checks_section(results: Path, out: Path) -> list[str]:
+    """The model checks: false alarms on well-specified presets, and --random-walk auto."""
+    lines: list[str] = []
+    df = _false_alarm_frames(results)
+    if df is not None:
+        df["status"] = df["status"].fillna("")
+        summary = checks_false_alarm.summarize(df)
+        piv = summary.pivot_table(index="preset", columns="check", values="rate", sort=False)
+        trials = summary.groupby("preset", sort=False)["trials"].max()
+        piv.insert(0, "sessions", trials)
+        tm = checks_false_alarm.timing(df)
+        lines += [
+            "### Model checks: false alarms on well-specified sessions",
+            "",
+            "Failure rate of each check over seeded sessions whose fitted model is the true one "
+            "(the presets' drift switched off); target <= 2 % per check. Median cost per "
+            "session (s): estimators and checks.",
+            "",
+            runner.markdown_table(piv.reset_index(), digits=3),
+            "",
+            runner.markdown_table(tm, digits=3),
+            "",
+        ]
+        lines += _targets(checks_false_alarm.targets(summary))
+        links = ", ".join(
+            f"[{f.name}]({_rel(f, out)})" for f in sorted(results.glob("checks_false_alarm_*.md"))
+        )
+        lines += [f"Per preset (with every failure listed): {links}.", ""]
+    csv = results / "random_walk_auto.csv"
+    if csv.exists():
+        summary = random_walk_auto.summarize(pd.read_csv(csv))
+        lines += [
+            "### `--random-walk auto` on drifting sessions",
+            "",
+            _made_by(results / "random_walk_auto.md"),
+            "",
+            "Q found / Q true and the RMS of the smoothed tracks' z-scores (track - truth) / "
+            "sigma, per walking parameter (true walks droll, dpitch, dheading at 0.1 "
+            "arcsec/sqrt(s)); `found`: seeds on which the parameter was called drifting.",
+            "",
+            runner.markdown_table(summary.drop(columns="walks"), digits=3),
+            "",
+        ]
+        lines += _targets(random_walk_auto.targets(summary))
+        rel = _rel(results / "random_walk_auto.md", out)
+        lines += [f"Full result: [{rel}]({rel}).", ""]
+    return lines
+
+
 def _targets(targets: list[runner.Target]) -> list[str]:
     if not targets:
         return []
@@ -208,7 +265,13 @@ def build(results: Path, out: Path) -> str:
         f"({_rel(ROOT / 'benchmarks' / 'README.md', out)}).",
         "",
     ]
-    studies = (monte_carlo_section, larger_runs_section, convergence_section, scaling_section)
+    studies = (
+        monte_carlo_section,
+        larger_runs_section,
+        convergence_section,
+        scaling_section,
+        checks_section,
+    )
     sections = [f(results, out) for f in studies]
     for lines in sections:
         parts += lines
@@ -249,6 +312,18 @@ def readme_section(results: Path, readme: Path, full: Path) -> str:
         summary = scaling.summarize(pd.read_csv(sc))
         lines += ["**Scaling (9 parameters, 1e3-1e6 sightings)**", ""]
         lines += [f"- {t.line()}" for t in scaling.targets(summary)] + [""]
+    fa = _false_alarm_frames(results)
+    if fa is not None:
+        fa["status"] = fa["status"].fillna("")
+        summary = checks_false_alarm.summarize(fa)
+        n = int(summary.groupby("preset")["trials"].max().sum())
+        lines += [f"**Model checks: false alarms ({n} well-specified sessions)**", ""]
+        lines += [f"- {t.line()}" for t in checks_false_alarm.targets(summary)] + [""]
+    rw = results / "random_walk_auto.csv"
+    if rw.exists():
+        summary = random_walk_auto.summarize(pd.read_csv(rw))
+        lines += ["**`--random-walk auto` on the drift preset**", ""]
+        lines += [f"- {t.line()}" for t in random_walk_auto.targets(summary)] + [""]
     lines += [README_END]
     return "\n".join(lines)
 

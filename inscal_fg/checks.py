@@ -297,8 +297,11 @@ def check_noise(session: Session, est: Estimate) -> Check:
                 else "noise estimated from the residuals"
             ),
         )
-    scaled = bool(info.get("cov_scaled_by_s0") or info.get("s0_scaled"))
-    trusted = bool(info.get("trust_sigmas"))
+    # the estimator's own noise report (``info["noise_level"]``: ``applied`` when it scaled the
+    # covariance by s0^2; not applied above 1 means --trust-sigmas kept the given sigmas)
+    nl = info.get("noise_level") if isinstance(info.get("noise_level"), dict) else {}
+    scaled = bool(nl.get("applied"))
+    trusted = bool(nl) and not scaled
     if s0 > hi and s0 > NOISE_MATERIAL:
         if trusted:
             what = "the covariance keeps the session's sigmas (--trust-sigmas): they are optimistic"
