@@ -7,8 +7,11 @@ failure is a false alarm and not a detection), run through the compare command's
 (inscal_fg.checks). Every failed check on these sessions is a false alarm. Also timed: the
 estimators and the checks (wall-clock, one process).
 
-Score per preset and check: the failure rate over the trials with its 95 % upper bound
-(Clopper-Pearson, exact binomial); target <= 2 % per check.
+Score per preset and check: the false-alarm rate over the trials with its 95 % upper bound
+(Clopper-Pearson, exact binomial); target <= 2 % per check. A filter-health failure where the
+truth shows the EKF really off (its final estimate beyond 5 of its own sigmas from the truth)
+is counted as a detection, not a false alarm: on the paper's single-star geometry with the
+full 9-parameter model the EKF does diverge now and then.
 
 Run:   python -m benchmarks.checks_false_alarm --preset cruise [--trials 200] [--workers 1]
        (about 1.5 s per trial of the star presets on one core; run one preset at a time)
@@ -27,7 +30,7 @@ import pandas as pd
 
 from inscal_fg import compare, simulate
 from inscal_fg.checks import CHECK_ORDER
-from inscal_fg.frames import DEFAULT_PARAMS, Model
+from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, Model
 from inscal_fg.report import METHOD_ORDER, Comparison
 from inscal_fg.session import session_from_frame
 
@@ -41,6 +44,7 @@ not robust, and their failing the filter-health check there is a detection. ``de
 gains spurious information (the known EKF inconsistency): its estimate may move beyond its
 sigmas, which the check reports."""
 TARGET_RATE = 0.02
+DETECTION_Z = 5.0
 
 
 def scenario(name: str) -> simulate.Scenario:
@@ -51,7 +55,7 @@ def scenario(name: str) -> simulate.Scenario:
 def trial(preset: str, seed: int) -> list[dict]:
     """One session: the checks' statuses and the run times."""
     sc = scenario(preset)
-    table, _ = simulate.simulate(sc, seed)
+    table, truth = simulate.simulate(sc, seed)
     session = session_from_frame(table)
     model = Model(sc.ins_model, DEFAULT_PARAMS[sc.ins_model])
     opts = {
@@ -68,6 +72,7 @@ def trial(preset: str, seed: int) -> list[dict]:
     comp = Comparison(session=session, model=model, runs=runs, robust="huber")
     checks = compare.run_model_checks(comp)
     t2 = time.perf_counter()
+    z_ekf = ekf_truth_z(runs, truth)
     rows = [
         {
             "preset": preset,
@@ -75,6 +80,16 @@ def trial(preset: str, seed: int) -> list[dict]:
             "check": c.name,
             "status": c.status,
             "message": c.message if c.failed else "",
+            # a filter-health failure is a detection, not a false alarm, when the truth shows
+            # the EKF's estimate off by more than DETECTION_Z of its own final sigmas
+            "detection": bool(
+                c.failed
+                and c.name == "filter_health"
+                and "ekf" in c.statistic
+                and (c.statistic["ekf"]["diverged"] or c.statistic["ekf"]["inconsistent"])
+                and z_ekf > DETECTION_Z
+            ),
+            "ekf_truth_z_max": z_ekf if c.name == "filter_health" else np.nan,
         }
         for c in checks
     ]
@@ -92,6 +107,21 @@ def trial(preset: str, seed: int) -> list[dict]:
     return rows
 
 
+def ekf_truth_z(runs: dict, truth: dict) -> float:
+    """Largest |EKF estimate - truth| / its final sigma over the parameters it calls
+    determined (NaN when the EKF did not run)."""
+    run = runs.get("ekf")
+    est = None if run is None else run.estimate
+    if est is None or est.cov is None:
+        return math.nan
+    true = simulate.truth_values(truth, np.array([0.0]), list(est.model.params))
+    x_true = np.array([true[p][0] for p in est.model.params])
+    sig = np.sqrt(np.clip(np.diag(est.cov), 1e-300, None)) / ARCSEC
+    z = np.abs(est.x / ARCSEC - x_true) / sig
+    det = est.determined if est.determined is not None else np.ones(est.model.k, bool)
+    return float(np.max(z[det])) if det.any() else math.nan
+
+
 def clopper_pearson_upper(k: int, n: int, level: float = 0.95) -> float:
     """Exact one-sided upper bound of a binomial rate (k failures in n trials)."""
     if k >= n:
@@ -106,7 +136,10 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
     rows = []
     for (preset, check), g in df[df["check"] != "_time"].groupby(["preset", "check"], sort=False):
         applicable = g[g["status"] != "not_applicable"]
-        n, k = len(applicable), int((applicable["status"] == "failed").sum())
+        failed = applicable["status"] == "failed"
+        det = applicable.get("detection", pd.Series(False, index=applicable.index))
+        det = det.fillna(False).astype(bool)
+        n, k, d = len(applicable), int(failed.sum()), int((failed & det).sum())
         rows.append(
             {
                 "preset": preset,
@@ -114,8 +147,10 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
                 "trials": len(g),
                 "applicable": n,
                 "failed": k,
-                "rate": k / n if n else math.nan,
-                "upper95": clopper_pearson_upper(k, n) if n else math.nan,
+                "detections": d,
+                "false_alarms": k - d,
+                "rate": (k - d) / n if n else math.nan,
+                "upper95": clopper_pearson_upper(k - d, n) if n else math.nan,
             }
         )
     out = pd.DataFrame(rows)
@@ -143,7 +178,7 @@ def targets(summary: pd.DataFrame) -> list[runner.Target]:
         out.append(
             runner.Target(
                 f"{preset}: worst check's false-alarm rate ({worst['check']}, "
-                f"{int(worst['failed'])}/{int(worst['applicable'])})",
+                f"{int(worst['false_alarms'])}/{int(worst['applicable'])})",
                 float(worst["rate"]),
                 "<=",
                 TARGET_RATE,
@@ -175,7 +210,10 @@ def main(argv: list[str] | None = None) -> int:
     notes = [
         "Sessions: the preset with its random-walk drift and Schuler oscillation switched off "
         "(the model fitted is then the true one: every failure is a false alarm). "
-        "`rate` = failed / applicable trials; `upper95` its exact one-sided 95 % bound.",
+        "`failed`: the check failed; `detections`: failures of `filter_health` where the "
+        f"truth shows the EKF's final estimate more than {DETECTION_Z:g} of its own sigmas off "
+        "(the filter did fail: not a false alarm); `rate` = false alarms / applicable trials; "
+        "`upper95` its exact one-sided 95 % bound.",
         "",
         "Median run time per session (s, one process): estimators (factor graph, paper's "
         "pipeline, EKF) and checks:",

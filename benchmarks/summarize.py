@@ -215,7 +215,9 @@ def checks_section(results: Path, out: Path) -> list[str]:
             "### Model checks: false alarms on well-specified sessions",
             "",
             "Failure rate of each check over seeded sessions whose fitted model is the true one "
-            "(the presets' drift switched off); target <= 2 % per check. Median cost per "
+            "(the presets' drift switched off); target <= 2 % per check. A filter-health "
+            "failure where the truth shows the EKF's estimate beyond 5 of its own sigmas is a "
+            "detection, not a false alarm (counted in the per-preset files). Median cost per "
             "session (s): estimators and checks.",
             "",
             runner.markdown_table(piv.reset_index(), digits=3),
