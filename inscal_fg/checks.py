@@ -659,9 +659,17 @@ def check_whiteness(fr: FitResiduals, model: Model, random_walk: dict[str, float
                 f"{sug['critical']:.1f} per parameter)"
             )
             flags = " ".join(f"--random-walk {p}={q:.2g}" for p, q in sug["random_walk"].items())
+            prior_hint = ""
+            for p, al in sug["aliases"].items():
+                if al and p in sug["random_walk"] and not (random_walk or {}).get(al[0]):
+                    prior_hint = (
+                        f"; {p} and {al[0]} enter as one rotation, so the smoother needs a prior "
+                        f"on one of them (e.g. --prior {al[0]}=0+-5, or its dockside value)"
+                    )
+                    break
             advice.append(
                 f"fit the drift: {flags} --knot-s {sug['knot_s']:g} (Q estimated from the data "
-                "by maximum likelihood), or --random-walk auto"
+                f"by maximum likelihood), or --random-walk auto{prior_hint}"
             )
     elif random_walk:
         details["note"] = "the fit already has random walks; only the within-pass test ran"
