@@ -238,35 +238,40 @@ def format_previous(block: dict[str, Any]) -> str:
 # TPOINT model file
 # --------------------------------------------------------------------------------------------
 def tpoint_model_text(cal: dict[str, Any], caption: str | None = None) -> tuple[str, list[str]]:
-    """A TPOINT model file (the layout of TPOINT's OUTMOD/INMOD: a caption line; a line with
-    the method letter, number of observations, sky RMS and the refraction terms; one line per
-    term ``name value sigma`` in arcsec; ``END``) of the terms that map (the names and signs of
-    :mod:`inscal_fg.terms`, azimuth read north-based: ``IA = g, IE = -h, CA = c, NPAE = b,
-    AN = tilt_bow, AW = -tilt_stbd, TF = tf, TX = tx``), and the names of those left out
-    (undetermined, or with no TPOINT equivalent: the INS terms). The refraction fields are
-    written as 0 (not estimated)."""
-    from . import terms as term_table
+    """A saved calibration's theodolite terms as a TPOINT model file (one writer for every
+    model file: :func:`inscal_fg.tpoint.model_text`; TPOINT's names and signs from the term
+    table, :func:`inscal_fg.terms.tpoint_sign`, azimuth read north-based), and the names of
+    the terms left out (undetermined, or with no TPOINT equivalent: the INS terms). A saved
+    calibration does not record how its noise was obtained, so the sigmas are the calibration's
+    own (s0-scaled); ``compare --save-tpoint-model`` writes TPOINT's sigma convention. The
+    refraction fields are written as 0 (not estimated); fixed values are written as ``=``
+    terms."""
+    from .terms import is_term, lookup, tpoint_sign
+    from .tpoint import ModTerm, TpointModelFile, model_text
 
     t = terms(cal)
     left_out: list[str] = []
-    rows = []
-    for name, entry in t.items():
-        term = term_table.to_tpoint(name) if term_table.is_term(name) else None
-        if term is None or not entry["determined"] or entry["sigma"] is None:
+    rows: list[ModTerm] = []
+    for name in t:
+        if not is_term(name) or lookup(name).tpoint is None:
             left_out.append(name)
             continue
-        sign = term_table.tpoint_sign(name)
-        rows.append(f"  {term:<8s}{sign * entry['value']:10.4f}{entry['sigma']:10.4f}")
+        if not t[name]["determined"] or t[name]["sigma"] is None:
+            left_out.append(name)
+            continue
+        sign = tpoint_sign(name, "north")
+        rows.append(ModTerm(lookup(name).tpoint, sign * t[name]["value"], t[name]["sigma"]))
     if not rows:
         raise InputError("no determined theodolite term maps to TPOINT's; nothing to write")
+    for name, value in (cal.get("fixed") or {}).items():
+        if is_term(name) and lookup(name).tpoint is not None:
+            rows.append(ModTerm(lookup(name).tpoint, tpoint_sign(name) * float(value), fixed=True))
     rows_n = int((cal.get("source") or {}).get("rows") or 0)
     sky = cal.get("rms_arcsec")
     sky_rms = 0.0 if sky is None else float(sky) * math.sqrt(2.0)  # per sighting, TPOINT style
     cap = caption or f"inscal_fg {cal.get('inscal_fg_version', '')} {cal.get('created_utc', '')}"
-    text = "\n".join(
-        [cap[:80], f"T{rows_n:5d}{sky_rms:9.2f}{0.0:9.2f}{0.0:9.2f}", *rows, "END", ""]
-    )
-    return text, left_out
+    mod = TpointModelFile(caption=cap, terms=rows, n_obs=rows_n, sky_rms_arcsec=sky_rms)
+    return model_text(mod), left_out
 
 
 def write_tpoint_model(path: str | os.PathLike, cal: dict[str, Any]) -> list[str]:

@@ -86,6 +86,12 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         "TPOINT's among them",
     )
     g.add_argument(
+        "--model",
+        metavar="FILE.mod",
+        help="take the terms to fit (and the values of its '=' fixed terms) from a TPOINT model "
+        "file, in TPOINT's names (docs/terms.md); instead of --params",
+    )
+    g.add_argument(
         "--list-terms",
         action="store_true",
         help="print the theodolite terms (names, readings, TPOINT names) and exit",
@@ -188,9 +194,12 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         help="one self-contained HTML report (figures embedded) to hand in; prints to PDF",
     )
     o.add_argument(
+        "--save-tpoint-model",
         "--tpoint-model",
+        dest="tpoint_model",
         metavar="OUT.mod",
-        help="the factor graph's theodolite terms as a TPOINT model file (the terms that map)",
+        help="write the factor graph's theodolite terms as a TPOINT model file: TPOINT's names, "
+        "signs and sigma convention, --model's order, fixed and '&' terms",
     )
     o.add_argument(
         "--strict",
@@ -220,9 +229,26 @@ def parse_priors(items: list[str]) -> dict[str, tuple[float, float]]:
     return out
 
 
-def build_model(args: argparse.Namespace, session: Session) -> Model:
-    """The parameter set: ``--params``, else the usual set of the INS model, else (TPOINT, a
-    static mount) the eight theodolite terms."""
+def build_model(
+    args: argparse.Namespace, session: Session, tpoint_model: Any = None
+) -> tuple[Model, dict[str, float]]:
+    """The parameter set and the fixed values (``{NAME: arcsec}``): ``--model``'s terms,
+    else ``--params``, else the usual set of the INS model, else (TPOINT, a static mount) the
+    eight theodolite terms."""
+    if tpoint_model is not None:
+        from .tpoint import model_params
+
+        if args.params:
+            raise InputError(
+                located(None, None, "--model", "given with --params", "give one of them")
+            )
+        names, fixed = model_params(tpoint_model, args.azimuth_zero, args.model)
+        if not names:
+            raise InputError(located(args.model, None, None, "every term is fixed", "fit one"))
+        try:
+            return Model(args.ins_model, names), fixed
+        except ValueError as err:
+            raise InputError(located(args.model, None, None, str(err), "fix the file")) from None
     if args.params:
         names = tuple(n.strip() for n in args.params.replace(" ", ",").split(",") if n.strip())
         if not names:
@@ -232,7 +258,7 @@ def build_model(args: argparse.Namespace, session: Session) -> Model:
     else:
         names = DEFAULT_PARAMS[args.ins_model]
     try:
-        return Model(args.ins_model, names)
+        return Model(args.ins_model, names), {}
     except ValueError as err:
         raise InputError(located(None, None, "--params", str(err), "fix the list")) from None
 
@@ -442,6 +468,7 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
             sigma_arcsec=opts["sigma_arcsec"],
             trust_sigmas=opts.get("trust_sigmas", False),
             weak_sigma_arcsec=opts.get("weak_sigma_arcsec", 60.0),
+            **({"fixed": opts["fixed"]} if opts.get("fixed") else {}),
         )
     kwargs: dict[str, Any] = {
         "priors": opts["priors"] or None,
@@ -451,13 +478,18 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
         "trust_sigmas": opts.get("trust_sigmas", False),
         "weak_sigma_arcsec": opts.get("weak_sigma_arcsec", 60.0),
     }
+    if opts.get("fixed"):
+        kwargs["fixed"] = opts["fixed"]
     if opts.get("prior_gaussian") is not None:
         kwargs["prior_gaussian"] = opts["prior_gaussian"]
     if opts["history"]:
         kwargs["history_points"] = HISTORY_POINTS
     ok, _ = _accepted_kwargs(factors.solve, kwargs)
     try:
-        return factors.solve(session, model, **ok)
+        est = factors.solve(session, model, **ok)
+        if opts.get("fixed"):
+            est.info.setdefault("fixed_arcsec", dict(opts["fixed"]))
+        return est
     except RuntimeError as err:
         if "history_points" not in ok:
             raise
@@ -530,6 +562,8 @@ def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     }
     if opts["random_walk"]:
         kwargs["random_walk"] = opts["random_walk"]  # the track comes back per sighting
+    if opts.get("fixed"):
+        kwargs["fixed_arcsec"] = opts["fixed"]
     ok, missing = _accepted_kwargs(fn, kwargs)
     if "random_walk" in missing:
         raise _not_supported("ekf", ["random_walk"])
@@ -698,9 +732,9 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             "--plot": args.plot,
             "--save-calibration": args.save_calibration,
             "--report": args.report,
-            "--tpoint-model": args.tpoint_model,
+            "--save-tpoint-model": args.tpoint_model,
         }
-        inputs += [f for f in (args.prior_from, args.previous) if f]
+        inputs += [f for f in (args.prior_from, args.previous, args.model) if f]
         check_outputs(outputs, inputs)
         protect(*inputs)
         session = read_input(path, args.format, args.azimuth_zero, args.sort)
@@ -722,7 +756,12 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     if session.n == 0:
         raise InputError(located(path, None, None, "no sightings", "give a session with data"))
 
-    model = build_model(args, session)
+    tpoint_model = None
+    if args.model:
+        from .tpoint import read_model
+
+        tpoint_model = read_model(args.model)
+    model, fixed = build_model(args, session, tpoint_model)
     for name in list(priors) + list(random_walk):
         if name not in model.params:
             raise InputError(
@@ -744,6 +783,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         "knot_s": args.knot_s,
         "trust_sigmas": bool(args.trust_sigmas),
         "weak_sigma_arcsec": float(args.weak_sigma_arcsec),
+        "fixed": fixed,
         "history": bool(args.report)
         or (bool(args.plot) and Path(args.plot).suffix.lower() not in IMAGE_SUFFIXES),
     }
@@ -814,11 +854,24 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         )
         save_calibration(args.save_calibration, cal)
     if args.tpoint_model:
-        from .apply import calibration_dict
-        from .calibration import write_tpoint_model
+        from .report import kept_mask
+        from .tpoint import fit_model, write_model
 
         est = runs["factor_graph"].estimate
-        left_out = write_tpoint_model(args.tpoint_model, calibration_dict(est, path, session.n))
+        mod, left_out = fit_model(
+            est,
+            int(kept_mask(session, est).sum()),
+            args.azimuth_zero,
+            caption=f"inscal_fg fit of {Path(path).name}",
+            template=tpoint_model,
+            fixed_arcsec=fixed,
+        )
+        if not mod.terms:
+            raise InputError(
+                "--save-tpoint-model: no determined theodolite term has a TPOINT name; nothing "
+                "to write"
+            )
+        write_model(args.tpoint_model, mod)
         if left_out:
             print(f"warning: {args.tpoint_model}: left out {' '.join(left_out)}", file=sys.stderr)
     if args.report:
@@ -865,7 +918,9 @@ def calibrations_over_time(
     if (args.prior_from or args.previous) and "factor_graph" not in methods:
         raise InputError("--prior-from/--previous work on the factor graph; keep it in --methods")
     if args.tpoint_model and "factor_graph" not in methods:
-        raise InputError("--tpoint-model writes the factor graph's terms; keep it in --methods")
+        raise InputError(
+            "--save-tpoint-model writes the factor graph's terms; keep it in --methods"
+        )
     from . import calibration
 
     if args.prior_from:

@@ -476,15 +476,22 @@ def tpoint_terms(comp: Comparison) -> dict[str, dict[str, float | None]] | None:
     south = comp.azimuth_zero == "south"
     out: dict[str, dict[str, float | None]] = {}
     determined = dict(zip(est.model.params, _determined(est), strict=True))
-    for term, name, sign_north, sign_south in TPOINT_TERMS:
-        if name in params:
-            sign = sign_south if south else sign_north
-            sig = params[name]["sigma"]
-            ok = determined[name]  # an undetermined term has no value to hold against TPOINT's
-            out[term] = {
-                "value": sign * params[name]["value"] if ok else None,
-                "sigma": None if sig is None or not ok else sig * scale,
-            }
+    basic = [(term, name, sn, ss) for term, name, sn, ss in TPOINT_TERMS if name in params]
+    from .terms import is_term, lookup, tpoint_sign
+
+    further = [  # TPOINT's other terms of the term table (NRX ..., harmonic terms), in model order
+        (lookup(n).tpoint, n, tpoint_sign(n, "north"), tpoint_sign(n, "south"))
+        for n in est.model.params
+        if n not in {b[1] for b in TPOINT_TERMS} and is_term(n) and lookup(n).tpoint
+    ]
+    for term, name, sign_north, sign_south in basic + further:
+        sign = sign_south if south else sign_north
+        sig = params[name]["sigma"]
+        ok = determined[name] and sign is not None  # undetermined: no value to hold against
+        out[term] = {
+            "value": sign * params[name]["value"] if ok else None,
+            "sigma": None if sig is None or not ok else sig * scale,
+        }
     return out
 
 

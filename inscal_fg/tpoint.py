@@ -31,6 +31,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -463,3 +464,298 @@ def write_indat(
         lines.append(f"{oa[i]:.7f} {oe[i]:.7f} {ra[i]:.7f} {re_[i]:.7f}")
     lines.append("END")
     Path(path).write_text("\n".join(lines) + "\n")
+
+
+# --------------------------------------------------------------------------------------------
+# TPOINT model files (.mod)
+# --------------------------------------------------------------------------------------------
+@dataclass
+class ModTerm:
+    """One term line of a TPOINT model file: TPOINT's name and coefficient (arcsec, TPOINT's
+    sign), its sigma (None for a fixed term), ``fixed`` (``=NAME``: held at the value) and
+    ``parallel`` (``&NAME``: TPOINT evaluates it where the preceding term was)."""
+
+    tpoint: str
+    value_arcsec: float
+    sigma_arcsec: float | None = None
+    fixed: bool = False
+    parallel: bool = False
+
+    @property
+    def name(self) -> str:
+        """The project's parameter name (``IA`` -> ``g``, ``TX10`` -> ``tx``, ``HASA2``)."""
+        from .terms import from_tpoint
+
+        return from_tpoint(self.tpoint)
+
+
+@dataclass
+class TpointModelFile:
+    """A TPOINT model file: the caption, the method letter of the second line (``T``: the
+    telescope adjusted to the stars; ``S``: the stars adjusted), the number of observations
+    and sky RMS (arcsec) of the fit, TPOINT's two refraction terms, and the terms in order."""
+
+    caption: str
+    terms: list[ModTerm]
+    method: str = "T"
+    n_obs: int = 0
+    sky_rms_arcsec: float = 0.0
+    refraction: tuple[float, float] = (0.0, 0.0)
+
+    def fitted(self) -> list[ModTerm]:
+        return [t for t in self.terms if not t.fixed]
+
+    def fixed_terms(self) -> list[ModTerm]:
+        return [t for t in self.terms if t.fixed]
+
+
+def read_model(path: str | Path) -> TpointModelFile:
+    """Read a TPOINT model file (the layout of TPOINT's OUTMOD, as RTS2's ``TPointModel::load``
+    also reads it)::
+
+        LSST Auxiliary Telescope, 2022 4 18 UTC 20 9 51     <- caption
+        T   53   1.3005    0.000   0.0000                   <- method, obs, sky RMS, refraction A B
+          IA       -291.2637     0.97020                    <- fitted: name value sigma (arcsec)
+         =IE         +0.0000                                <- fixed: =name value
+        & HASA2      -1.1554     0.37209                    <- parallel (&), fitted or fixed
+        END
+
+    Blank lines and lines starting with ``!`` or ``#`` are skipped. Every term name is checked
+    against the term table (:func:`inscal_fg.terms.from_tpoint`): an unknown or equatorial term
+    is an :class:`~inscal_fg.errors.InputError` naming the file and line."""
+    name = str(path)
+    try:
+        lines = Path(path).read_text(errors="replace").splitlines()
+    except OSError as e:
+        raise InputError(
+            located(name, None, None, f"cannot read: {e.strerror}", "check the path")
+        ) from e
+    body = [(i, _clean(t)) for i, t in enumerate(lines, start=1)]
+    body = [(i, t) for i, t in body if t and not t.startswith(("!", "#"))]
+    if len(body) < 2:
+        raise InputError(
+            located(
+                name,
+                len(lines) or None,
+                None,
+                "not a TPOINT model file (a caption, the 'T nobs rms refA refB' line, terms, END)",
+                "give the .mod file TPOINT wrote (OUTMOD)",
+            )
+        )
+    caption = body[0][1]
+    i2, second = body[1]
+    toks = second.split()
+    if not toks or toks[0] not in ("T", "S") or not all(_is_number(t) for t in toks[1:5]):
+        raise InputError(
+            located(
+                name,
+                i2,
+                None,
+                f"second line '{second[:60]}' is not 'T|S nobs skyrms refA refB'",
+                "is this a TPOINT model file? its second line starts with T (or S)",
+            )
+        )
+    nums = [float(t) for t in toks[1:5]]
+    model = TpointModelFile(
+        caption=caption,
+        terms=[],
+        method=toks[0],
+        n_obs=int(nums[0]) if nums else 0,
+        sky_rms_arcsec=nums[1] if len(nums) > 1 else 0.0,
+        refraction=(nums[2] if len(nums) > 2 else 0.0, nums[3] if len(nums) > 3 else 0.0),
+    )
+    seen: dict[str, int] = {}
+    ended = False
+    for i, text in body[2:]:
+        if ended:
+            raise InputError(located(name, i, None, "text after END", "delete it or END"))
+        if text.upper() == "END":
+            ended = True
+            continue
+        parallel = text.startswith("&")
+        rest = text[1:].lstrip() if parallel else text
+        fixed = rest.startswith("=")
+        rest = rest[1:].lstrip() if fixed else rest
+        if rest.startswith("&"):  # "=&NAME" as well as "&=NAME"
+            parallel, rest = True, rest[1:].lstrip()
+        parts = rest.split()
+        need = 2 if fixed else 3
+        if len(parts) < need or not all(_is_number(p) for p in parts[1:need]):
+            form = "=NAME value" if fixed else "NAME value sigma"
+            raise InputError(
+                located(name, i, None, f"term line '{text[:60]}' is not '{form}'", "fix the line")
+            )
+        tname = parts[0].upper()
+        try:
+            pname = ModTerm(tname, 0.0).name
+        except ValueError as err:
+            raise InputError(
+                located(name, i, None, str(err), "remove the term or name an alt-az term")
+            ) from None
+        if pname in seen:
+            raise InputError(
+                located(
+                    name,
+                    i,
+                    None,
+                    f"{tname} is the same term as line {seen[pname]}",
+                    "give each term once",
+                )
+            )
+        seen[pname] = i
+        value = float(parts[1])
+        sigma = None if fixed else float(parts[2])
+        if not math.isfinite(value) or (sigma is not None and not math.isfinite(sigma)):
+            raise InputError(located(name, i, None, "value not finite", "fix the line"))
+        model.terms.append(ModTerm(tname, value, sigma, fixed, parallel))
+    if not ended:
+        raise InputError(
+            located(name, len(lines), None, "no END line", "end the term list with END")
+        )
+    if not model.terms:
+        raise InputError(located(name, len(lines), None, "no terms", "list at least one term"))
+    return model
+
+
+def model_text(model: TpointModelFile) -> str:
+    """The text of a TPOINT model file in TPOINT's column layout (see :func:`read_model`):
+    values to 0.0001 arcsec, sigmas to 0.00001 arcsec."""
+    lines = [
+        model.caption[:80],
+        f"{model.method}{model.n_obs:5d}{model.sky_rms_arcsec:9.4f}"
+        f"{model.refraction[0]:9.3f}{model.refraction[1]:9.4f}",
+    ]
+    for t in model.terms:
+        flag = ("&" if t.parallel else " ") + ("=" if t.fixed else " ")
+        if t.parallel and not t.fixed:
+            flag = "& "
+        line = (flag + t.tpoint).ljust(10) + f"{t.value_arcsec:+10.4f}"
+        if not t.fixed:
+            line += f"{t.sigma_arcsec if t.sigma_arcsec is not None else 0.0:12.5f}"
+        lines.append(line)
+    lines.append("END")
+    return "\n".join(lines) + "\n"
+
+
+def write_model(path: str | Path, model: TpointModelFile) -> None:
+    """Write :func:`model_text` to ``path`` atomically (complete or not at all)."""
+    from .report import atomic_write_text
+
+    atomic_write_text(path, model_text(model))
+
+
+def model_params(
+    model: TpointModelFile, azimuth_zero: str = "north", path: str | None = None
+) -> tuple[tuple[str, ...], dict[str, float]]:
+    """The project's parameter list (the fitted terms, in file order) and fixed values
+    (``{NAME: arcsec}``, the ``=`` terms, in the project's sign) of a model file, for a session
+    whose azimuth was read with ``azimuth_zero``. A fixed term held at zero is simply left out
+    of the fit (it is zero in the model anyway). Raises InputError for a term with no
+    equivalent in that convention (NRX, NRY, CRX, CRY of a south-based file)."""
+    from .terms import tpoint_sign
+
+    params: list[str] = []
+    fixed: dict[str, float] = {}
+    for t in model.terms:
+        sign = tpoint_sign(t.name, azimuth_zero)
+        if sign is None:
+            raise InputError(
+                located(
+                    path,
+                    None,
+                    None,
+                    f"TPOINT's {t.tpoint} on a file read with --azimuth-zero {azimuth_zero} is "
+                    "not a term of the reflected azimuth (its azimuth and elevation parts "
+                    "change differently)",
+                    "read the INDAT file north-based (TPOINT's own convention) or drop the term",
+                )
+            )
+        if t.fixed:
+            if t.value_arcsec != 0.0:
+                fixed[t.name] = sign * t.value_arcsec
+        else:
+            params.append(t.name)
+    return tuple(params), fixed
+
+
+def fit_model(
+    estimate: Any,
+    n_used: int,
+    azimuth_zero: str = "north",
+    caption: str = "",
+    template: TpointModelFile | None = None,
+    fixed_arcsec: dict[str, float] | None = None,
+) -> tuple[TpointModelFile, list[str]]:
+    """A fit as a TPOINT model file in TPOINT's names, signs and sigma convention, and the
+    parameters left out (INS terms, terms without a TPOINT name, undetermined ones).
+
+    Sigmas: TPOINT's printed sigma is ``sqrt(diag((J^T J)^-1))`` times its sky RMS
+    ``sqrt(sum r^2 / N)``; ours, when the noise was estimated, is that times
+    ``s0 = sqrt(sum r^2 / (2N - k))``, so ours are multiplied by ``sqrt((2N - k) / N)``
+    (``N = n_used`` sightings, ``k`` parameters). With sigmas given in the session the
+    session's sigmas are kept (TPOINT has no such mode). The ``T`` line carries ``n_used`` and
+    the sky RMS. With a ``template`` (the ``--model`` file) the terms keep its order, spelling
+    (``TX10``) and ``&`` flags, its fixed terms are written as fixed (``=``); terms fitted
+    beyond it follow."""
+    from .terms import lookup, tpoint_sign
+
+    model = estimate.model
+    params = estimate.params_arcsec()
+    det = (
+        [True] * model.k
+        if estimate.determined is None
+        else [bool(d) for d in np.asarray(estimate.determined)]
+    )
+    k = model.k
+    estimated = (estimate.info or {}).get("noise", "estimated").startswith("estimated")
+    scale = math.sqrt((2 * n_used - k) / n_used) if estimated and n_used > 0 else 1.0
+    out: dict[str, ModTerm] = {}
+    left_out: list[str] = []
+    for j, name in enumerate(model.params):
+        if not _is_term_name(name):
+            left_out.append(name)  # the INS terms: TPOINT has none
+            continue
+        term = lookup(name)
+        sign = tpoint_sign(name, azimuth_zero)
+        sig = params[name]["sigma"]
+        if term.tpoint is None or sign is None or not det[j] or sig is None:
+            left_out.append(name)
+            continue
+        out[name] = ModTerm(term.tpoint, sign * params[name]["value"], sig * scale)
+    fixed_terms: dict[str, ModTerm] = {}
+    for name, value in (fixed_arcsec or {}).items():
+        if not _is_term_name(name):
+            continue
+        sign = tpoint_sign(name, azimuth_zero)
+        tp = lookup(name).tpoint
+        if sign is not None and tp is not None:
+            fixed_terms[name] = ModTerm(tp, sign * value, None, fixed=True)
+    ordered: list[ModTerm] = []
+    if template is not None:
+        for t in template.terms:
+            name = t.name
+            if name in out:
+                m = out.pop(name)
+                ordered.append(ModTerm(t.tpoint, m.value_arcsec, m.sigma_arcsec, False, t.parallel))
+            elif t.fixed:
+                ft = fixed_terms.pop(name, None)
+                value = ft.value_arcsec if ft is not None else t.value_arcsec
+                ordered.append(ModTerm(t.tpoint, value, None, True, t.parallel))
+    ordered.extend(out.values())
+    ordered.extend(fixed_terms.values())
+    sky = estimate.sky_rms_arcsec
+    mod = TpointModelFile(
+        caption=(caption or (template.caption if template else "inscal_fg fit"))[:80],
+        terms=ordered,
+        method=template.method if template else "T",
+        n_obs=int(n_used),
+        sky_rms_arcsec=float(sky) if sky is not None else 0.0,
+        refraction=template.refraction if template else (0.0, 0.0),
+    )
+    return mod, left_out
+
+
+def _is_term_name(name: str) -> bool:
+    from .terms import is_term
+
+    return is_term(name)

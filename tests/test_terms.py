@@ -293,3 +293,16 @@ def test_docs_table_is_the_generated_one():
     begin, end = "<!-- TERMS:BEGIN -->\n", "<!-- TERMS:END -->"
     block = text[text.index(begin) + len(begin) : text.index(end)]
     assert block == terms.markdown_table()
+
+
+@pytest.mark.parametrize(
+    "harmonic, fixed, sign",
+    [("HASA", "ACES", 1), ("HACA", "ACEC", 1), ("HESE", "ECES", 1), ("HECE", "ECEC", 1),
+     ("HSCE", "g", 1), ("HSSE", "b", 1), ("HZSZ", "tf", 1)],
+)  # fmt: skip
+def test_harmonic_names_that_are_fixed_terms(harmonic, fixed, sign):
+    """docs/terms.md names these pairs as the same function (fit one of each)."""
+    rng = np.random.default_rng(2)
+    t = terms.Angles(*_angles(rng, 30))
+    for a, b in zip(terms.lookup(harmonic).basis(t), terms.lookup(fixed).basis(t), strict=True):
+        np.testing.assert_allclose(_arr(a, 30), sign * _arr(b, 30), atol=1e-12)

@@ -1,0 +1,325 @@
+"""TPOINT model files (.mod) and real fits with TPOINT's harmonic terms.
+
+References: TPOINT's own published fits of Rubin Observatory AuxTel pointing runs (the .mod
+files TPOINT wrote, lsst-ts/ts_analysis_notebooks, notebooks/auxtel/atptg/pointing_model/data/,
+commit a0fa51071f927cc07e13f029559eab560edda5a6; the coefficients are quoted below as published
+results, see tests/data/README.md), fitted here from the INDAT runs in
+../shared/validation/auxtel/ (GPL-3.0: read from there, never copied; the tests skip when the
+folder is absent); TPOINT's sequential application of its terms re-implemented here from its
+documented behaviour (tptPterms.c / tptPtappl.c: each term evaluated where the previous ones
+left the position, a '&' term where the preceding one was); the MMT run in tests/data.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inscal_fg import factors, terms, tpoint
+from inscal_fg.compare import main as compare_main
+from inscal_fg.errors import InputError
+from inscal_fg.frames import ARCSEC, Model
+
+_ROOT = Path(__file__).resolve().parents[1]
+AUXTEL = (
+    next(
+        (p for p in (_ROOT.parent / "shared", _ROOT.parent.parent / "shared") if p.is_dir()),
+        _ROOT.parent / "shared",
+    )
+    / "validation"
+    / "auxtel"
+)  # ../shared beside the checkout (or one level up, for a worktree)
+DATA = Path(__file__).resolve().parent / "data"
+
+# TPOINT's published fits: "T nobs skyrms" then the terms, as TPOINT wrote them ('=' fixed,
+# '&' parallel; value and sigma in arcsec).
+PUBLISHED = {
+    "20220406_fauto": (
+        "AT_point_data_20220406_tw004_corr.dat",
+        "T 53 1.3005;IA -291.2637 0.97020;=IE +0.0000;& HASA2 -1.1554 0.37209;"
+        "& HACA3 +2.9538 0.39631;& HESA2 +1.3085 0.24789;& HECA2 +0.7709 0.26679;"
+        "& HESA3 -2.0721 0.24733;& HECA4 -1.2308 0.29626;& HESE -208.3190 1.55860;"
+        "& HECE3 -21.2576 1.77366;=NPAE +0.0000;CA +90.1588 0.70038;& HSSE5 -0.8957 0.31384;"
+        "AN +39.2040 0.21342;AW +71.0621 0.21159;TF +86.8792 3.28420;TX10 +11.9248 1.77798",
+    ),
+    "20220406_basic": (
+        "AT_point_data_20220406_tw004_corr.dat",
+        "T 54 3.1416;IA -292.0063 2.16741;IE -213.0469 0.90851;AN +39.1647 0.50375;"
+        "AW +70.8896 0.49754;TX10 -6.8641 0.72265;CA +90.9256 1.51859",
+    ),
+    "20200314_fauto": (
+        "AT_point_file_20200315T022713.dat",
+        "T 44 5.4571;IA -269.5012 2.56775;=IE +0.0000;& HACA2 -11.8900 1.98195;"
+        "& HASA7 -12.2818 1.97042;& HESACE -11.5542 2.69614;& HESA2 +2.8510 1.29124;"
+        "& HESA3 -2.5314 1.11570;& HESE -223.2137 17.81603;& HESE5 -239.9755 85.83131;"
+        "& HESE7 -191.7763 55.37118;& HECE7 -228.0964 108.50756;& HESE8 +136.2314 62.53789;"
+        "& HECE8 -46.3245 19.07539;NPAE -50.9698 3.61369;=CA +0.0000;"
+        "& HSCA5CE8 -6.8105 2.00053;& HSSA6CE6 -4.8632 1.92878;& HSCE3 -7.3873 2.83888;"
+        "& HSSE8 -5.4889 1.40593;& HSCE8 -5.8167 1.36759;AN +44.2612 1.12958;"
+        "AW +69.8947 1.42829;TF +491.2659 131.17930;TX10 -126.6896 50.73971",
+    ),
+    "20200219_manual": (
+        "AT_point_file_20200219T031756.dat",
+        "T 18 22.2663;IE -274.0004 76.78306;IA -169.0691 107.22997;CA -58.4260 61.26591;"
+        "AN +47.4471 6.16151;AW +61.2971 5.95706;NRX -4.8653 66.85447;NRY -19.3969 52.23864",
+    ),
+    "20200219_fauto": (
+        "AT_point_file_20200219T031756.dat",
+        "T 18 23.2020;IA -213.2994 13.35831;IE -279.3958 5.67797;NPAE -69.0157 9.04990;"
+        "=CA +0.0000;AN +49.0853 6.26479;AW +60.3376 6.15091",
+    ),
+    "20200125_try1": (
+        "AT_point_file_20200125.dat",
+        "T 17 14.2722;IA -237.8780 10.19440;IE -297.6057 15.38386;NPAE -35.9904 9.25612;"
+        "AN +55.2681 4.37479;AW +65.7502 4.08730;TF -122.7134 56.55782;TX10 +35.8847 23.91829",
+    ),
+    "20200125_same": (
+        "AT_point_file_20200125.dat",
+        "T 17 16.1403;IA -238.5398 11.53241;IE -268.9222 8.88802;NPAE -36.0711 10.44930;"
+        "AN +57.5915 4.78041;AW +65.7287 4.62127;TX10 -13.7374 8.01194",
+    ),
+}
+
+
+def _published(key: str) -> tuple[str, tpoint.TpointModelFile]:
+    data, text = PUBLISHED[key]
+    items = text.split(";")
+    _, n, sky = items[0].split()
+    out = []
+    for item in items[1:]:
+        parallel = item.startswith("&")
+        item = item.lstrip("& ")
+        fixed = item.startswith("=")
+        parts = item.lstrip("=").split()
+        sigma = None if fixed else float(parts[2])
+        out.append(tpoint.ModTerm(parts[0], float(parts[1]), sigma, fixed, parallel))
+    mod = tpoint.TpointModelFile("LSST Auxiliary Telescope", out, "T", int(n), float(sky))
+    return data, mod
+
+
+def _auxtel(name: str):
+    path = AUXTEL / name
+    if not path.is_file():
+        pytest.skip(f"validation data {path} absent (GPL-3.0, not shipped)")
+    return tpoint.read_indat(path)
+
+
+def _fit(session, mod, robust="none"):
+    params, fixed = tpoint.model_params(mod)
+    est = factors.solve(
+        session, Model("euler", params), robust=robust, fixed=fixed or None,
+        undetermined_sigma_arcsec=1e5,  # TPOINT reports every fitted term
+    )  # fmt: skip
+    n_used = session.n - len(est.rejected_rows)
+    fm, left_out = tpoint.fit_model(est, n_used, template=mod)
+    assert left_out == []
+    return est, fm, n_used
+
+
+def _z(fm, mod) -> dict[str, float]:
+    got = {t.tpoint: t for t in fm.terms}
+    return {t.tpoint: (got[t.tpoint].value_arcsec - t.value_arcsec) / t.sigma_arcsec
+            for t in mod.fitted()}  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------
+# The file format
+# --------------------------------------------------------------------------------------------
+MOD_TEXT = """\
+a model written for this test
+T   53   1.3005    0.000   0.0000
+  IA       -291.2637     0.97020
+ =IE         +0.0000
+& HASA2      -1.1554     0.37209
+& HSCA5CE8   -6.8105     2.00053
+ =NPAE       +3.5000
+  CA        +90.1588     0.70038
+  AN        +39.2040     0.21342
+  AW        +71.0621     0.21159
+  TX10      +11.9248     1.77798
+END
+"""
+
+
+def test_model_file_reads_and_writes_back_byte_for_byte(tmp_path):
+    p = tmp_path / "m.mod"
+    p.write_text(MOD_TEXT)
+    mod = tpoint.read_model(p)
+    assert (mod.method, mod.n_obs, mod.sky_rms_arcsec) == ("T", 53, 1.3005)
+    assert [t.tpoint for t in mod.terms] == "IA IE HASA2 HSCA5CE8 NPAE CA AN AW TX10".split()
+    assert [t.name for t in mod.terms] == "g h HASA2 HSCA5CE8 b c tilt_bow tilt_stbd tx".split()
+    assert [t.fixed for t in mod.terms] == [False, True, False, False, True] + [False] * 4
+    assert [t.parallel for t in mod.terms] == [False, False, True, True] + [False] * 5
+    assert tpoint.model_text(mod) == MOD_TEXT
+    params, fixed = tpoint.model_params(mod)
+    assert params == ("g", "HASA2", "HSCA5CE8", "c", "tilt_bow", "tilt_stbd", "tx")
+    assert fixed == {"b": 3.5}  # IE = 0 is left out: zero anyway
+    # a file read south-based: the azimuth-odd fixed term changes sign, NRX cannot be used
+    assert tpoint.model_params(mod, "south")[1] == {"b": -3.5}
+    p.write_text(MOD_TEXT.replace("  AN ", "  NRX"))
+    with pytest.raises(InputError, match="NRX on a file read with --azimuth-zero south"):
+        tpoint.model_params(tpoint.read_model(p), "south")
+
+
+@pytest.mark.parametrize(
+    "change, line, what",
+    [
+        (("  AN ", "  IH "), 9, "not an alt-az term"),
+        (("  AN ", "  HDSA2"), 9, "harmonic term 'HDSA2'"),
+        (("  AW        +71.0621", "  TX        +71.0621"), 11, "TX10 is the same term as line 10"),
+        (("END\n", ""), 11, "no END line"),
+        (("T   53", "X   53"), 2, "is not 'T|S nobs skyrms refA refB'"),
+        (("END\n", "END\n  IA 1 2\n"), 13, "text after END"),
+        (("  CA        +90.1588     0.70038", "  CA        +90.1588"), 8, "not 'NAME value sigma'"),
+    ],
+)
+def test_model_file_errors_name_file_and_line(tmp_path, change, line, what):
+    p = tmp_path / "bad.mod"
+    p.write_text(MOD_TEXT.replace(*change))
+    with pytest.raises(InputError) as err:
+        tpoint.read_model(p)
+    msg = str(err.value)
+    assert msg.startswith(f"{p}:{line}:") and what in msg and "\n" not in msg
+
+
+# --------------------------------------------------------------------------------------------
+# Real fits
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "key",
+    ["20220406_basic", "20200219_manual", "20200219_fauto", "20200125_try1", "20200125_same"],
+)
+def test_auxtel_basic_fits_reproduce_tpoint(key):
+    """The basic terms (and NRX, NRY on 2020-02-19): every coefficient within 0.3 published
+    sigma (measured: <= 0.06), sigmas within 1 %, sky RMS within 1 % (measured: <= 0.2 %)."""
+    data, mod = _published(key)
+    s = _auxtel(data)
+    assert s.n == mod.n_obs
+    est, fm, n = _fit(s, mod)
+    z = _z(fm, mod)
+    assert max(abs(v) for v in z.values()) < 0.3, z
+    got = {t.tpoint: t for t in fm.terms}
+    for t in mod.fitted():
+        assert got[t.tpoint].sigma_arcsec == pytest.approx(t.sigma_arcsec, rel=0.01)
+    assert fm.sky_rms_arcsec == pytest.approx(mod.sky_rms_arcsec, rel=0.01)
+
+
+def test_auxtel_2022_harmonic_fit_reproduces_tpoint():
+    """The 2022-04-06 run with TPOINT's 16-term model (8 harmonic terms, IE and NPAE fixed at
+    0): the default robust solve rejects one star (file line 18, an 11-arcsec outlier among
+    ~1-arcsec residuals), leaving the 53 of TPOINT's T line; every coefficient within 0.3
+    published sigma (measured: 0.17, in AW), sigmas within 2 %, sky RMS within 1 % (0.28 %)."""
+    data, mod = _published("20220406_fauto")
+    s = _auxtel(data)
+    est, fm, n = _fit(s, mod, robust="huber")
+    assert est.rejected_rows == [18] and n == mod.n_obs == 53
+    z = _z(fm, mod)
+    assert max(abs(v) for v in z.values()) < 0.3, z
+    got = {t.tpoint: t for t in fm.terms}
+    for t in mod.fitted():
+        assert got[t.tpoint].sigma_arcsec == pytest.approx(t.sigma_arcsec, rel=0.02)
+    assert fm.sky_rms_arcsec == pytest.approx(mod.sky_rms_arcsec, rel=0.01)
+    assert [t.tpoint for t in fm.terms] == [t.tpoint for t in mod.terms]  # TX10, '=' and '&' kept
+    assert [(t.fixed, t.parallel) for t in fm.terms] == [(t.fixed, t.parallel) for t in mod.terms]
+
+
+def _tpoint_sequential_rms(session, mod) -> float:
+    """TPOINT's sky RMS of a model at its published coefficients, applying the terms as TPOINT
+    does (tptPterms.c/tptPtappl.c): from the raw (encoder) position, each term's correction
+    (observed = raw + c (pA, pE), TPOINT's south-based A' = 180 deg - A) evaluated where the
+    previous terms left the position, a '&' term where the preceding one was evaluated. Written
+    from TPOINT's definitions via the table's bases (pA = fA / sign, pE = -fE / sign)."""
+    a, e = session.theo_az.copy(), session.theo_el.copy()
+    wa, we = a.copy(), e.copy()
+    for t in mod.terms:
+        if not t.parallel:
+            wa, we = a.copy(), e.copy()
+        term = terms.lookup(t.name)
+        fa, fe = (np.broadcast_to(v, a.shape) for v in term.basis(terms.Angles(wa, we)))
+        c = t.value_arcsec * ARCSEC
+        a = a - c * fa / term.tpoint_sign  # A = 180 deg - A': dA = -dA' = -c pA
+        e = e + c * (-fe / term.tpoint_sign)  # dE = c pE
+    da = np.angle(np.exp(1j * (session.ref_az - a))) * np.cos(session.ref_el)
+    de = session.ref_el - e
+    return math.sqrt(float(np.sum(da**2 + de**2)) / session.n) / ARCSEC
+
+
+def test_auxtel_2020_03_harmonic_fit_against_tpoint():
+    """The 2020-03-14 run with TPOINT's 24-term model (16 harmonic terms) on 44 stars.
+
+    (1) TPOINT's published coefficients, applied as TPOINT applies them, give its published
+    sky RMS (5.4573 vs 5.4571 arcsec): the 22 fitted terms' definitions and signs hold on real
+    data. (2) Our fit (every term at the instrument-frame direction) has a sky RMS within 1 % of
+    TPOINT's (0.6 % lower). (3) 15 of the 22 coefficients are within 0.3 published sigma; the
+    other 7 -- the elevation terms HESE HESE5 HESE7 HECE7 HESE8 TF TX10, each all but a
+    combination of the others (R^2 > 0.996) -- lie 0.31-0.38 sigma off: the 0.3-sigma target
+    is not met on this run (see docs/terms.md, section 6)."""
+    data, mod = _published("20200314_fauto")
+    s = _auxtel(data)
+    assert s.n == mod.n_obs
+    assert _tpoint_sequential_rms(s, mod) == pytest.approx(mod.sky_rms_arcsec, rel=2e-4)
+    est, fm, n = _fit(s, mod)
+    assert fm.sky_rms_arcsec == pytest.approx(mod.sky_rms_arcsec, rel=0.01)
+    z = _z(fm, mod)
+    group = {"HESE", "HESE5", "HESE7", "HECE7", "HESE8", "TF", "TX10"}
+    assert max(abs(v) for k, v in z.items() if k not in group) < 0.3, z
+    assert all(0.3 < abs(z[k]) < 0.4 for k in group), z
+    # each of them is all but a combination of the other terms: R^2 > 0.99 (variance inflation
+    # > 100), where the sequential and the one-position evaluation differ most
+    sd = np.sqrt(np.diag(est.cov))
+    r2 = 1.0 - 1.0 / np.diag(np.linalg.inv(est.cov / np.outer(sd, sd)))
+    for k in group:
+        assert r2[est.model.index(terms.from_tpoint(k))] > 0.99
+
+
+def test_mmt_run_through_the_model_file_writer_gives_tpoint_signs(tmp_path):
+    """The MMT run (south-based file read with --azimuth-zero south): --save-tpoint-model
+    writes TPOINT's published eight-term fit (tests/data/README.md) in its own signs, within
+    0.3 published sigma, with TPOINT's sigmas (its sky-RMS convention)."""
+    out = tmp_path / "mmt.mod"
+    rc = compare_main(
+        [str(DATA / "k_and_e.dat"), "--azimuth-zero", "south", "--methods", "factor_graph",
+         "--robust", "none", "--save-tpoint-model", str(out), "--quiet"]
+    )  # fmt: skip
+    assert rc == 0
+    got = {t.tpoint: t for t in tpoint.read_model(out).terms}
+    published = {"IA": (1209.2612, 1.29), "IE": (-2.9933, 0.30), "NPAE": (-3.4724, 1.55),
+                 "CA": (-5.9455, 1.87), "AN": (2.4950, 0.12), "AW": (-10.3347, 0.12),
+                 "TF": (21.4118, 0.89), "TX": (-2.7165, 0.28)}  # fmt: skip
+    for name, (value, sigma) in published.items():
+        assert abs(got[name].value_arcsec - value) < 0.3 * sigma
+        assert got[name].sigma_arcsec == pytest.approx(sigma, abs=0.006)
+
+
+def test_compare_model_option_end_to_end(tmp_path, capsys):
+    """--model takes the terms and fixed values from a .mod file, --save-tpoint-model writes the
+    fit back in TPOINT's form; the JSON's tpoint_terms carries the harmonic terms too."""
+    data, mod = _published("20220406_fauto")
+    path = AUXTEL / data
+    if not path.is_file():
+        pytest.skip("validation data absent")
+    mfile, out, js = tmp_path / "in.mod", tmp_path / "out.mod", tmp_path / "r.json"
+    tpoint.write_model(mfile, mod)
+    rc = compare_main(
+        [str(path), "--model", str(mfile), "--save-tpoint-model", str(out), "--json", str(js),
+         "--methods", "factor_graph", "--quiet"]
+    )  # fmt: skip
+    assert rc == 0
+    import json
+
+    obj = json.loads(js.read_text())
+    assert obj["model"]["params"][:2] == ["g", "HASA2"]
+    assert obj["tpoint_terms"]["terms"]["HESE"]["value"] == pytest.approx(-208.3190, abs=0.5)
+    back = tpoint.read_model(out)
+    assert back.n_obs == 53 and [t.tpoint for t in back.terms] == [t.tpoint for t in mod.terms]
+    # --params and --model together, an unknown term: one-line errors, exit 2
+    assert compare_main([str(path), "--model", str(mfile), "--params", "g", "--quiet"]) == 2
+    bad = tmp_path / "bad.mod"
+    bad.write_text(tpoint.model_text(mod).replace("HASA2", "HXSA2"))
+    assert compare_main([str(path), "--model", str(bad), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error: ") for line in err)
+    assert "HXSA2" in err[1] and ":5:" in err[1]
