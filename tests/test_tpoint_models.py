@@ -111,7 +111,7 @@ def _fit(session, mod, robust="none"):
     params, fixed = tpoint.model_params(mod)
     est = factors.solve(
         session, Model("euler", params), robust=robust, fixed=fixed or None,
-        undetermined_sigma_arcsec=1e5,  # TPOINT reports every fitted term
+        weak_sigma_arcsec=1e5,  # TPOINT reports every fitted term
     )  # fmt: skip
     n_used = session.n - len(est.rejected_rows)
     fm, left_out = tpoint.fit_model(est, n_used, template=mod)
