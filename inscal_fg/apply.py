@@ -242,7 +242,10 @@ def load_calibration(
                 )
             ) from None
         x = np.array([float(cal["params"][n]["value"]) for n in order]) * ARCSEC
-        fixed = {str(n): float(v) * ARCSEC for n, v in (cal.get("fixed") or {}).items()}
+        fixed_raw = cal.get("fixed") or {}
+        if not isinstance(fixed_raw, dict):
+            raise ValueError("'fixed' must be an object {NAME: arcsec}")
+        fixed = {str(n): float(v) * ARCSEC for n, v in fixed_raw.items()}
         cov = None
         if cal.get("covariance_arcsec2") is not None:
             raw = [
@@ -251,6 +254,9 @@ def load_calibration(
             cov = np.array(raw, dtype=float)
             if cov.shape != (model.k, model.k):
                 raise ValueError(f"covariance is {cov.shape}, expected ({model.k}, {model.k})")
+            given = np.array([[v is not None for v in r] for r in cal["covariance_arcsec2"]])
+            if np.any(given & ~np.isfinite(cov)):
+                raise ValueError("a covariance entry is not finite (null marks an unknown one)")
             cov = cov * ARCSEC**2
             cov[~np.isfinite(cov)] = 0.0
     except (KeyError, TypeError, ValueError) as err:
@@ -265,7 +271,36 @@ def load_calibration(
         ) from None
     if not np.all(np.isfinite(x)):
         raise InputError(located(where, None, "params", "non-finite parameter value", "re-run"))
+    _check_values(where, model, x, cov, fixed)
     return model, x, cov, fixed, cal
+
+
+def _check_values(
+    where: str, model: Model, x: np.ndarray, cov: np.ndarray | None, fixed: dict[str, float]
+) -> None:
+    """Values within the parameter range (docs/conventions.md), a symmetric covariance with
+    no negative variance: one-line InputError otherwise. (A null entry, set to 0, may leave the
+    matrix indefinite: that is the documented gauge case, not checked.)"""
+    from .limits import PARAM_ARCSEC
+
+    fix = "give a file written by compare --save-calibration"
+    for name, v in list(zip(model.params, x / ARCSEC, strict=True)) + [
+        (n, v / ARCSEC) for n, v in fixed.items()
+    ]:
+        if not (math.isfinite(v) and abs(v) <= PARAM_ARCSEC):
+            raise InputError(
+                located(where, None, name, f"{v:g} arcsec is beyond +-{PARAM_ARCSEC:g}", fix)
+            )
+    if cov is None:
+        return
+    scale = float(np.max(np.abs(np.diag(cov)))) if cov.size else 0.0
+    if not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-9 * scale):
+        raise InputError(located(where, None, "covariance_arcsec2", "not symmetric", fix))
+    if np.any(np.diag(cov) < 0):
+        j = int(np.flatnonzero(np.diag(cov) < 0)[0])
+        raise InputError(
+            located(where, None, "covariance_arcsec2", f"variance of {model.params[j]} < 0", fix)
+        )
 
 
 # --------------------------------------------------------------------------------------------

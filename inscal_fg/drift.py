@@ -237,7 +237,10 @@ def drift_model(
     ``schuler=True`` gives every estimated INS level error (``droll dpitch`` for the euler
     model, ``eps_n eps_e`` for the level model) a Schuler sin/cos pair; a list names them.
     """
-    rw = {name: float(q) * ARCSEC for name, q in random_walk_arcsec.items()}
+    from .limits import KNOT_S, check_random_walk, check_range
+
+    rw = {name: check_random_walk(name, q) * ARCSEC for name, q in random_walk_arcsec.items()}
+    check_range(knot_s, *KNOT_S, "--knot-s", "a positive knot spacing in seconds, e.g. --knot-s 60")
     if schuler is True:
         names = tuple(n for n in LEVEL_ERROR_PARAMS[model.ins_model] if n in model.params)
     elif schuler is False:
@@ -713,6 +716,11 @@ def _batch(
     fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
     data, noise = _sighting_data(session, sigma_arcsec)
     source = {"given": "given", "session sigmas": "session"}.get(noise, "estimated")
+    if data.t_s.size:  # the knots are bounded before any is allocated
+        from .limits import check_knots
+
+        span = float(np.max(data.t_s) - np.min(data.t_s))
+        check_knots(span, dm.knot_s, len(dm.random_walk))
     knots = KnotLayout.covering(data.t_s, dm.knot_s)
     layout = drift_layout(dm, knots, data.t_s)
     rstate = RobustState()

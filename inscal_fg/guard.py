@@ -18,8 +18,9 @@ stderr and a documented exit code (docs/compare.md, "Exit codes"):
 
 All outputs of a run are written as one unit (:mod:`inscal_fg.outputs`): committed only when
 the run ends with 0 or 4, else removed. Warnings that numpy, ERFA or GTSAM send through
-Python's :mod:`warnings` are caught and printed as the tool's own ``warning:`` lines, one per
-distinct message (with its count), so no library's multi-line warning reaches the user.
+Python's :mod:`warnings` are caught and printed as the tool's own ``warning: numerical:`` lines,
+one per distinct message (with its count), so no library's multi-line warning reaches the user;
+after an error (exit 1, 2, 3) only the error's line is printed (all of them with ``--debug``).
 """
 
 from __future__ import annotations
@@ -150,7 +151,8 @@ def run(
         ):
             warnings.simplefilter("always")
             code = _guarded(parser, body, argv, debug, tx)
-            _print_warnings(caught)
+            if code in COMMIT_CODES or debug:  # after an error, its one line says what matters
+                _print_warnings(caught)
             return code
     finally:
         _DEPTH.n = depth

@@ -200,6 +200,15 @@ def analyze(
     names = list(names)
     k = len(names)
     F = 0.5 * (np.asarray(information, dtype=float) + np.asarray(information, dtype=float).T)
+    if not np.all(np.isfinite(F)):
+        from .errors import EstimationError
+
+        bad = [n for j, n in enumerate(names) if not np.all(np.isfinite(F[j]))]
+        raise EstimationError(
+            f"the information of {', '.join(bad)} is not finite (a sighting at elevation 0 or "
+            "+-90 deg makes sec, tan or cot of the elevation infinite); drop those sightings or "
+            "those parameters (--params)"
+        )
     d = np.sqrt(np.clip(np.diag(F), 0.0, None))
     dmax = d.max() if k else 0.0
     has_info = d > 1e-12 * max(dmax, 1e-300)

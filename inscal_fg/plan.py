@@ -160,9 +160,13 @@ def plan(
         sc = sim.preset(scenario, **overrides)
     else:
         sc = dataclasses.replace(scenario, **overrides).validated()
+    from .limits import check_range, check_sigma_arcsec
+
     if duration_s is not None:
-        if not duration_s > 0:
-            raise InputError(f"duration_s = {duration_s}: give a positive planned duration")
+        check_range(
+            duration_s, 0.0, 30 * 86400.0, "--duration-s", "a planned duration of at most 30 "
+            "days in seconds", low_open=True,
+        )  # fmt: skip
         per_pass = max(1, int(round(sc.pass_duration_s * sc.rate_hz)))
         cycle = sc.pass_duration_s + sc.slew_s
         full, rest = divmod(float(duration_s), cycle)
@@ -171,6 +175,7 @@ def plan(
     noise = sc.sigma_arcsec
     if not noise > 0:
         raise InputError("sigma_arcsec of the planned session must be > 0; give the noise")
+    check_sigma_arcsec(noise, "--sigma-arcsec")
     if model is None:
         model = Model(sc.ins_model, frames.DEFAULT_PARAMS[sc.ins_model])
     if model.ins_model != sc.ins_model:
@@ -312,9 +317,11 @@ def _build(args: argparse.Namespace) -> tuple[str, dict[str, Any], Model | None,
         "pitch_amp_deg": args.pitch_amp_deg,
         "yaw_amp_deg": args.yaw_amp_deg,
     }
+    options = {"pass_duration_s": "--pass-s", "heading_deg": "--headings"}
     for name, val in named.items():
         if val is not None:
-            settings[name] = _field_value(name, val, f"--{name}")
+            option = options.get(name, "--" + name.replace("_", "-"))
+            settings[name] = _field_value(name, val, option)
     if args.headings is not None and args.heading_profile is None:
         n_head = len(settings["heading_deg"])
         settings["heading_profile"] = "steps" if n_head > 1 else "constant"

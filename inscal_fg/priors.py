@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from . import frames
 from .errors import InputError
 from .frames import ARCSEC, Model
+from .limits import check_prior
 
 
 def parse_prior(text: str) -> tuple[str, float, float]:
@@ -40,6 +41,7 @@ def parse_prior(text: str) -> tuple[str, float, float]:
         raise InputError(f"--prior {text!r}: VALUE and SIGMA must be numbers; {usage}") from None
     if not (math.isfinite(value) and math.isfinite(sigma)) or sigma <= 0.0:
         raise InputError(f"--prior {text!r}: SIGMA must be a positive finite number; {usage}")
+    value, sigma = check_prior(name, value, sigma, "--prior")  # physically meaningful ranges
     return name, value, sigma
 
 
@@ -61,5 +63,6 @@ def check_priors(
                 f"prior on {name!r}: value and sigma must be finite numbers and sigma > 0 "
                 f"(got {value:g} +- {sigma:g} arcsec)"
             )
+        check_prior(name, value, sigma, "prior")
         out[name] = (float(value) * ARCSEC, float(sigma) * ARCSEC)
     return out

@@ -20,6 +20,7 @@ from typing import NoReturn
 import numpy as np
 import pandas as pd
 
+from . import limits
 from .errors import InputError, located
 from .frames import Model, azel_to_vector, reading_to_level, residual_and_jacobian, wrap_2pi
 
@@ -152,6 +153,7 @@ session is reported as inconsistent (units, signs or columns wrong)."""
 _DEG = np.pi / 180.0
 _ARCSEC = _DEG / 3600.0
 _LINE_BREAKS = "\r\n\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"
+_YEAR = r"^([+-]?[0-9]+)"
 _TIME_HINT = "e.g. 2024-05-01T21:30:05.25Z (a time without zone is taken as UTC)"
 
 
@@ -296,6 +298,9 @@ def read_session(path: str | os.PathLike, *, sort: bool = False) -> Session:
         _fail(path_str, None, None, "this is a directory", "give the session CSV file")
     except OSError as err:
         _fail(path_str, None, None, f"cannot read the file ({err.strerror})", "check the path")
+    from .limits import check_rows
+
+    check_rows(raw.count(b"\n"), path_str)  # before the rows are split into cells
     text = None
     if not raw.isascii():  # ASCII is UTF-8; anything else is checked before pandas sees it
         text = _decoded(raw, path_str)
@@ -445,7 +450,7 @@ class _Cells:
                 values = None
         if values is None:
             cells = series.tolist()
-            if all(isinstance(c, str) and "_" not in c for c in cells):
+            if all(isinstance(c, str) and "_" not in c and c.isascii() for c in cells):
                 try:  # fast path: numpy parses the whole column like float() would
                     values = np.array(cells, dtype=float)
                 except (TypeError, ValueError, OverflowError):
@@ -514,8 +519,8 @@ def _as_float(cell: object) -> float:
         except (OverflowError, ValueError):
             return np.nan
     text = str(cell).strip()
-    if not text or "_" in text:  # float() accepts "1_0"; a session file should not
-        return np.nan
+    if not text or "_" in text or not text.isascii():
+        return np.nan  # float() accepts "1_0" and other scripts' digits; a session file should not
     try:
         return float(text)
     except (ValueError, OverflowError):
@@ -533,6 +538,12 @@ def _parse_utc(cells: _Cells) -> np.ndarray:
         empty = np.flatnonzero((stripped == "").to_numpy())
         if empty.size:
             cells.fail(int(empty[0]), "utc", "empty value", "fill in every row of this column")
+        # the year as written: pandas' nanosecond times wrap outside 1677-2262 silently
+        years = pd.to_numeric(stripped.str.extract(_YEAR, expand=False), errors="coerce")
+        cells.in_range(
+            "utc", years.fillna(2000.0).to_numpy(dtype=float), *limits.UTC_YEARS,
+            "give the UTC year",
+        )  # fmt: skip
         try:
             parsed = pd.to_datetime(stripped, format="ISO8601", utc=True, errors="coerce")
         except (ValueError, TypeError, OverflowError):
@@ -732,6 +743,16 @@ def session_from_frame(
                     f"sigma {v[c][bad[0]]:g} is not positive",
                     "give each sighting's 1-sigma noise in arcseconds (> 0)",
                 )
+            cells.in_range(
+                c, v[c], *limits.SIGMA_ARCSEC, "give each sighting's 1-sigma noise in arcseconds"
+            )
+    for c in ("theo_az_deg", "ref_az_deg", "ins_heading_deg", "lon_deg", "ra_deg"):
+        if c in v:
+            cells.in_range(
+                c, v[c], -limits.ANGLE_DEG, limits.ANGLE_DEG, "give the angle in degrees"
+            )
+    if "t_s" in v:
+        cells.in_range("t_s", v["t_s"], -limits.T_S, limits.T_S, "give the time in seconds")
     ranges = {
         "pressure_hpa": (0.0, 1200.0, "pressure in hPa (0 turns refraction off)"),
         "temp_c": (-90.0, 60.0, "air temperature in degrees Celsius"),
@@ -746,6 +767,9 @@ def session_from_frame(
 
     # ---- times ------------------------------------------------------------------------
     utc = _parse_utc(cells) if "utc" in columns else None
+    if utc is not None:
+        years = utc.astype("datetime64[Y]").astype(np.int64) + 1970  # (a time given as such)
+        cells.in_range("utc", years, *limits.UTC_YEARS, "give a UTC time in these years")
     order_key = v["t_s"] if "t_s" in v else utc
     order = np.arange(n)
     if sort:

@@ -146,6 +146,7 @@ class Scenario:
 
         if self.n < 1:
             raise bad(f"n = {self.n}", "give at least one sighting")
+        _check_ranges(self, bad)
         if not self.rate_hz > 0 or not self.pass_duration_s > 0 or self.slew_s < 0:
             raise bad("rate_hz and pass_duration_s must be > 0, slew_s >= 0", "fix the timeline")
         if self.sky not in ("fixed", "stars"):
@@ -187,6 +188,72 @@ class Scenario:
         if not self.min_el_deg < self.max_el_deg:
             raise bad("min_el_deg must be below max_el_deg", "fix the elevation window")
         return self
+
+
+_RANGES: dict[str, tuple[float, float, str]] = {
+    # setting: (lo, hi, what to give); docs/conventions.md "Ranges and bounds"
+    "rate_hz": (1e-6, 1000.0, "sightings per second, at most 1000"),
+    "pass_duration_s": (1e-3, 86400.0, "a pass duration of at most a day"),
+    "slew_s": (0.0, 86400.0, "a time between passes of at most a day"),
+    "ref_az_deg": (-720.0, 720.0, "azimuths in degrees"),
+    "ref_el_deg": (-90.0, 90.0, "elevations in [-90, 90] degrees"),
+    "min_el_deg": (-90.0, 90.0, "an elevation in degrees"),
+    "max_el_deg": (-90.0, 90.0, "an elevation in degrees"),
+    "lat_deg": (-90.0, 90.0, "a latitude in degrees"),
+    "lon_deg": (-720.0, 720.0, "a longitude in degrees"),
+    "height_m": (-1000.0, 20000.0, "a height above the ellipsoid in metres"),
+    "pressure_hpa": (0.0, 1200.0, "a pressure in hPa"),
+    "temp_c": (-90.0, 60.0, "an air temperature in degrees Celsius"),
+    "rel_humidity": (0.0, 1.0, "a relative humidity 0-1"),
+    "wavelength_um": (1e-3, 1e6, "a wavelength in micrometres"),
+    "speed_kn": (0.0, 100.0, "a ship speed in knots"),
+    "heading_deg": (-720.0, 720.0, "headings in degrees"),
+    "turn_rate_deg_s": (-30.0, 30.0, "a turn rate in deg/s"),
+    "roll_amp_deg": (-60.0, 60.0, "roll amplitudes in degrees"),
+    "roll_period_s": (1e-3, 1e6, "periods in seconds"),
+    "roll_phase_deg": (-720.0, 720.0, "phases in degrees"),
+    "pitch_amp_deg": (-60.0, 60.0, "pitch amplitudes in degrees"),
+    "pitch_period_s": (1e-3, 1e6, "periods in seconds"),
+    "pitch_phase_deg": (-720.0, 720.0, "phases in degrees"),
+    "yaw_amp_deg": (-60.0, 60.0, "a yaw amplitude in degrees"),
+    "yaw_period_s": (1e-3, 1e6, "a period in seconds"),
+    "params_arcsec": (-3.6e4, 3.6e4, "parameter values in arcsec (|value| <= 10 deg)"),
+    "drift_arcsec_per_sqrt_s": (0.0, 100.0, "random-walk intensities in arcsec/sqrt(s)"),
+    "schuler_amp_arcsec": (0.0, 3.6e4, "an amplitude in arcsec"),
+    "drift_knot_s": (1e-3, 1e8, "a knot spacing in seconds"),
+    "sigma_arcsec": (0.0, 3.6e4, "a noise in arcsec (0: noise-free)"),
+    "outlier_min_deg": (0.0, 180.0, "an offset in degrees"),
+    "outlier_max_deg": (0.0, 180.0, "an offset in degrees"),
+    "min_deck_el_deg": (-90.0, 90.0, "a deck elevation in degrees"),
+    "max_deck_el_deg": (-90.0, 90.0, "a deck elevation in degrees"),
+}
+
+
+def _check_ranges(sc: Scenario, bad) -> None:
+    """Every number of a scenario finite and within :data:`_RANGES`; the time readable."""
+    from .limits import UTC_YEARS, check_rows
+
+    check_rows(sc.n, f"scenario {sc.name!r}: n")
+    for name, (lo, hi, what) in _RANGES.items():
+        value = getattr(sc, name)
+        if value is None:
+            continue
+        items = value.values() if isinstance(value, dict) else np.atleast_1d(value)
+        for v in items:
+            try:
+                v = float(v)
+            except (TypeError, ValueError):
+                raise bad(f"{name} = {v!r} is not a number", f"give {what}") from None
+            if not (np.isfinite(v) and lo <= v <= hi):
+                raise bad(f"{name} = {v:g} is outside [{lo:g}, {hi:g}]", f"give {what}")
+    try:
+        t = pd.Timestamp(sc.utc_start)
+    except (ValueError, TypeError, OverflowError):
+        raise bad(
+            f"utc_start = {sc.utc_start!r} is not an ISO 8601 time", "e.g. 2026-03-20T19:30:00"
+        ) from None
+    if pd.isna(t) or not UTC_YEARS[0] <= t.year <= UTC_YEARS[1] - 1:
+        raise bad(f"utc_start = {sc.utc_start!r}", f"give a year in {UTC_YEARS[0]}-{UTC_YEARS[1]}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -591,6 +658,8 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
     = 2) and the settings.
     """
     sc = scenario.validated()
+    if not (isinstance(seed, int | np.integer) and 0 <= int(seed) < 2**63):
+        raise InputError(f"--seed {seed}: give a whole number >= 0")
     streams = np.random.default_rng(seed).spawn(7)  # child i does not depend on the count
     rng_ship, rng_sky, rng_drift, rng_noise, rng_out, rng_drop, rng_out_pass = streams
 

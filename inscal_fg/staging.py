@@ -296,6 +296,12 @@ def run_stages(
     test = noise_test(s0, dof)
     apply = estimated or (test["above"] and not trust_sigmas)
     # 5. the noise scale
+    if apply and not s0_rel > 1e-9:  # residuals at rounding level: nothing to scale by
+        raise EstimationError(
+            f"the residuals are all zero (s0 = {s0_rel:.3g}, {dof} degrees of freedom): the "
+            "noise cannot be estimated from them (repeated or too few distinct sightings); give "
+            "sigma_az_arcsec and sigma_el_arcsec columns or more sightings"
+        )
     if apply:
         data.sky_sigma = data.sky_sigma * s0_rel
         if absolute_factors:

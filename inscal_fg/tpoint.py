@@ -37,10 +37,11 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError, located
+from .limits import UTC_YEARS
 from .session import Session
 
 AZIMUTH_ZEROS = ("north", "south")
-_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+_NUMBER = re.compile(r"^[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?$")  # ASCII digits only
 _SOUTH_HINT = re.compile(r"south\s*=\s*0", re.IGNORECASE)
 SIDEREAL_PER_SI = 1.002737909350795
 """Sidereal seconds per SI second (IERS Conventions ratio of UT1 to sidereal rate)."""
@@ -92,6 +93,20 @@ def _is_comment(text: str) -> bool:
     return not text or text.startswith(("!", "#"))
 
 
+_SITE_RANGES = {  # docs/conventions.md "Ranges and bounds" (as for session columns)
+    "temp_c": (-90.0, 60.0, "temperature (C)"),
+    "pressure_hpa": (0.0, 1200.0, "pressure (hPa)"),
+    "height_m": (-1000.0, 20000.0, "height (m)"),
+    "rel_humidity": (0.0, 1.0, "relative humidity"),
+    "wavelength_um": (1e-3, 1e6, "wavelength (um)"),
+    "lapse_rate_kpm": (0.0, 0.1, "lapse rate (K/m)"),
+}
+_SITE_FIX = (
+    "the run-parameters line is latitude (d m s), year month day, temperature C, pressure hPa, "
+    "height m, humidity 0-1, wavelength um, lapse rate K/m"
+)
+
+
 def _parse_site(text: str, where: tuple[str, int]) -> IndatHeader:
     toks = text.split()
     nums = []
@@ -125,10 +140,24 @@ def _parse_site(text: str, where: tuple[str, int]) -> IndatHeader:
                     "give the date as year month day after the latitude",
                 )
             )
+        if not UTC_YEARS[0] <= y <= UTC_YEARS[1]:
+            raise InputError(
+                located(
+                    *where,
+                    None,
+                    f"year {y:g} is outside {UTC_YEARS[0]}-{UTC_YEARS[1]}",
+                    "give the date as year month day after the latitude",
+                )
+            )
         h.date = (int(y), int(mo), int(d))
         rest = rest[3:]
     names = ("temp_c", "pressure_hpa", "height_m", "rel_humidity", "wavelength_um")
     for name, v in zip(names + ("lapse_rate_kpm",), rest, strict=False):
+        lo, hi, what = _SITE_RANGES[name]
+        if not lo <= v <= hi:
+            raise InputError(
+                located(*where, None, f"{what} {v:g} is outside [{lo:g}, {hi:g}]", _SITE_FIX)
+            )
         setattr(h, name, v)
     if h.pressure_hpa is not None and h.pressure_hpa < 0:
         raise InputError(located(*where, None, "negative pressure", "give hPa (mbar) >= 0"))
@@ -176,6 +205,15 @@ def _parse_data(text: str, where: tuple[str, int]) -> tuple[list[float], float |
         hms = [float(t) for t in extra] + [0.0] * (3 - len(extra))
         if 0 <= hms[0] < 24 and 0 <= hms[1] < 60 and 0 <= hms[2] < 60:
             lst = hms[0] + hms[1] / 60.0 + hms[2] / 3600.0
+        else:
+            raise InputError(
+                located(
+                    *where,
+                    None,
+                    f"sidereal time '{' '.join(extra)}' is not 'h m [s]' within 0-24 h",
+                    "give the sidereal time as hours 0-23, minutes and seconds 0-59.99",
+                )
+            )
     tail = extra if lst is None else []
     rest = " ".join(tail + toks[len(nums) :])
     for label, el in (("observed elevation", angles[1]), ("raw elevation", angles[3])):
