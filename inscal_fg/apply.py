@@ -8,8 +8,10 @@
 (:func:`calibration_dict` documents its keys). ``TRACK.csv`` is any log with the theodolite
 reading and the INS-reported attitude, one row per sample — ``theo_az_deg theo_el_deg
 ins_roll_deg ins_pitch_deg ins_heading_deg``; a time column is optional and no star or
-reference direction is needed (a tracked rocket, a satellite, a flare). Every input column is
-carried through, and four are added:
+reference direction is needed (a tracked rocket, a satellite, a flare). A calibration of
+drifting (random-walk) parameters needs each row's time (``t_s`` on the calibration session's
+scale, or ``utc``) and is interpolated there; rows outside the calibrated span need
+``--extrapolate``. Every input column is carried through, and five are added:
 
 ``level_az_deg, level_el_deg``
     the corrected local-level direction (North-East-Down frame: azimuth from North toward
@@ -91,6 +93,7 @@ def calibration_dict(
     *,
     sessions: list[dict[str, Any]] | None = None,
     extra: dict[str, Any] | None = None,
+    time_origin_utc: str | None = None,
 ) -> dict[str, Any]:
     """The ``--save-calibration`` object.
 
@@ -107,6 +110,13 @@ def calibration_dict(
     ``source``), ``span`` (first and last time over the sessions), ``information_per_arcsec2``
     (the information matrix of the solve, k x k, or null; exact also along undetermined
     directions, where the covariance is gauge-fixed) and ``extra`` (e.g. ``prior_from``).
+    A random-walk solve adds ``tracks`` (:func:`inscal_fg.drift.track_blocks`: the knot grid
+    ``knot_t0_s knot_s n_knots``, ``random_walk_arcsec_per_sqrt_s``, ``schuler`` and
+    ``schuler_period_s``, ``block_labels``, per knot interval the state
+    ``interval_state_arcsec`` and its covariance ``interval_covariance_arcsec2``, the calibrated
+    span ``t_start_s t_end_s`` and ``time_origin_utc``, the UTC of ``t_s = 0`` or null), which
+    ``apply`` interpolates at each row's time; ``params`` and ``covariance_arcsec2`` are then
+    the values at the last sighting.
     """
     k = estimate.model.k
     det = np.ones(k, dtype=bool) if estimate.determined is None else np.asarray(estimate.determined)
@@ -154,6 +164,11 @@ def calibration_dict(
         "s0": estimate.s0,
         "notes": list(notes or []),
         "extra": dict(extra or {}),
+        **(
+            {"tracks": {**estimate.tracks, "time_origin_utc": time_origin_utc}}
+            if estimate.tracks
+            else {}
+        ),
     }
 
 
@@ -351,6 +366,8 @@ def read_track(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, np.ndar
             "give the uncorrected log",
         )
     df = pd.DataFrame(records, columns=header, dtype=object)
+    df.attrs["file_lines"] = np.asarray(lines)  # the line an editor shows for each row
+    df.attrs["path"] = where
     cells = _Cells(df, where, np.asarray(lines))
     values = {c: cells.numbers(c) for c in TRACK_COLUMNS}
     cells.in_range("theo_el_deg", values["theo_el_deg"], -90.0, 90.0, "give degrees")
@@ -382,7 +399,8 @@ def correct_with_sigma(
     """Corrected local-level (az, el) (rad, :func:`frames.correct_reading`) and their 2x2
     covariance (N, 2, 2) rad^2 from the calibration covariance: ``C = J cov J^T`` with
     ``J = d(az, el)/dx`` by central differences (step 1 arcsec, wrapped azimuth), vectorized
-    over the rows. None without a covariance."""
+    over the rows. ``x`` (k,) or per row (N, k), ``cov`` (k, k) or per row (N, k, k) (a
+    time-varying calibration, :func:`track_state`). None without a covariance."""
     args = (read_az, read_el, roll, pitch, heading)
     az, el = correct_reading(*args, x, model, fixed)
     if cov is None:
@@ -396,17 +414,131 @@ def correct_with_sigma(
         az_m, el_m = correct_reading(*args, x - dx, model, fixed)
         J[:, 0, j] = wrap_pi(az_p - az_m) / (2 * _STEP_RAD)
         J[:, 1, j] = (el_p - el_m) / (2 * _STEP_RAD)
-    C = np.einsum("nik,kl,njl->nij", J, cov, J)
+    if np.ndim(cov) == 3:
+        C = np.einsum("nik,nkl,njl->nij", J, cov, J)
+    else:
+        C = np.einsum("nik,kl,njl->nij", J, cov, J)
     return az, el, C
 
 
+def track_times(df: pd.DataFrame, time_origin_utc: str | None) -> np.ndarray | None:
+    """Each row's time on the calibration session's ``t_s`` scale: the ``t_s`` column, else
+    ``utc`` minus the calibration's ``time_origin_utc``; None when the log has neither."""
+    from .session import _Cells, _fail, _parse_utc
+
+    where = df.attrs.get("path")
+    cells = _Cells(df, where, df.attrs.get("file_lines", np.arange(len(df)) + 2))
+    if "t_s" in df.columns:
+        return cells.numbers("t_s")
+    if "utc" in df.columns:
+        if time_origin_utc is None:
+            _fail(
+                where, 1, "utc",
+                "the calibration session had no utc, so its times are t_s only",
+                "give the log a t_s column on the session's time scale",
+            )  # fmt: skip
+        utc = _parse_utc(cells)
+        origin = np.datetime64(str(time_origin_utc).rstrip("Z"), "ns")
+        return (utc - origin).astype("timedelta64[ns]").astype(np.int64) / 1e9
+    return None
+
+
+def track_state(
+    tracks: dict[str, Any], model: Model, t_s: np.ndarray, extrapolate: bool = False
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """The parameters (N, k) rad and their covariance (N, k, k) rad^2 (None without one) of a
+    random-walk calibration at times ``t_s``, and a mask of the rows outside the calibrated
+    span (``t_start_s .. t_end_s`` of the session).
+
+    Inside the knot grid: ``x(t) = A(t) z_j`` with the state ``z_j`` of the interval around
+    ``t`` (constants, Schuler pairs, the two knots of every walk) and
+    ``A = [1 | sin(omega t), cos(omega t) | 1 - w, w]``, ``Cov x(t) = A C_j A^T`` (the
+    smoother's joint covariance of the two knots: the sigma between knots is the
+    interpolation's, exactly what the sightings there were fitted with). Outside the grid
+    (``extrapolate``): a random walk keeps its end value and its variance grows by
+    ``q^2 |t - t_end knot|``, as a random walk does; constants and Schuler terms are as
+    inside."""
+    t = np.asarray(t_s, dtype=float)
+    n = t.shape[0]
+    labels = list(tracks["block_labels"])
+    m = len(labels)
+    t0, dk, n_knots = float(tracks["knot_t0_s"]), float(tracks["knot_s"]), int(tracks["n_knots"])
+    t_last = t0 + dk * (n_knots - 1)
+    u = (t - t0) / dk
+    j = np.clip(np.floor(u).astype(np.int64), 0, n_knots - 2)
+    w = np.clip(u - j, 0.0, 1.0)
+    q = {k: float(v) * ARCSEC for k, v in tracks["random_walk_arcsec_per_sqrt_s"].items()}
+    omega = 2.0 * np.pi / float(tracks["schuler_period_s"])
+    A = np.zeros((n, model.k, m))
+    for p, name in enumerate(model.params):
+        if name in q:
+            A[:, p, labels.index(f"{name}[j]")] = 1.0 - w
+            A[:, p, labels.index(f"{name}[j+1]")] = w
+        else:
+            A[:, p, labels.index(name)] = 1.0
+        if name in tracks.get("schuler", []):
+            A[:, p, labels.index(f"{name}.sin")] = np.sin(omega * t)
+            A[:, p, labels.index(f"{name}.cos")] = np.cos(omega * t)
+    Z = np.asarray(tracks["interval_state_arcsec"], dtype=float) * ARCSEC  # (n_int, m)
+    x = np.einsum("npm,nm->np", A, Z[j])
+    cov = None
+    if tracks.get("interval_covariance_arcsec2") is not None:
+        Cb = np.asarray(tracks["interval_covariance_arcsec2"], dtype=float) * ARCSEC**2
+        cov = np.einsum("npm,nmr,nqr->npq", A, Cb[j], A)
+        beyond = np.where(t > t_last, t - t_last, np.where(t < t0, t0 - t, 0.0))
+        for p, name in enumerate(model.params):
+            if name in q:
+                cov[:, p, p] += q[name] ** 2 * beyond  # the walk goes on: q^2 per second
+    outside = (t < float(tracks["t_start_s"])) | (t > float(tracks["t_end_s"]))
+    return x, cov, outside
+
+
 def apply_calibration(
-    cal_path: str | os.PathLike, track_path: str | os.PathLike
+    cal_path: str | os.PathLike, track_path: str | os.PathLike, extrapolate: bool = False
 ) -> tuple[pd.DataFrame, list[str]]:
-    """The corrected table (input columns + :data:`OUTPUT_COLUMNS`) and warnings to print."""
+    """The corrected table (input columns + :data:`OUTPUT_COLUMNS`) and warnings to print.
+
+    A calibration with random-walk ``tracks`` is evaluated at each row's time
+    (:func:`track_times`, :func:`track_state`); rows outside the calibrated span are refused
+    unless ``extrapolate`` (then the sigma grows as the random walk says)."""
     model, x, cov, fixed, cal = load_calibration(cal_path)
     df, v = read_track(track_path)
+    lines = df.attrs.get("file_lines", np.arange(len(df)) + 2)
     warnings: list[str] = []
+    tracks = cal.get("tracks")
+    if tracks:
+        t_rows = track_times(df, tracks.get("time_origin_utc"))
+        if t_rows is None:
+            raise InputError(
+                located(
+                    str(track_path),
+                    1,
+                    "t_s",
+                    "the calibration has random-walk tracks, so each row needs its time",
+                    "add t_s (the calibration session's time scale) or utc",
+                )  # fmt: skip
+            )
+        x, cov_rows, outside = track_state(tracks, model, t_rows, extrapolate)
+        if outside.any() and not extrapolate:
+            i = int(np.flatnonzero(outside)[0])
+            raise InputError(
+                located(
+                    str(track_path),
+                    int(lines[i]),
+                    "t_s" if "t_s" in df.columns else "utc",
+                    f"t_s = {t_rows[i]:.1f} s is outside the calibrated span "
+                    f"{tracks['t_start_s']:.1f}-{tracks['t_end_s']:.1f} s ({int(outside.sum())} "
+                    "rows)",
+                    "give --extrapolate to carry the random walks beyond it (the sigma grows)",
+                )  # fmt: skip
+            )
+        if outside.any():
+            warnings.append(
+                f"{track_path}: {int(outside.sum())} rows outside the calibrated span "
+                f"{tracks['t_start_s']:.1f}-{tracks['t_end_s']:.1f} s, extrapolated "
+                "(random walks held at their end values, sigma growing as q sqrt(dt))"
+            )
+        cov = cov_rows
     und = [n for n in model.params if cal["params"][n].get("determined", True) is False]
     if und:
         warnings.append(
@@ -416,23 +548,24 @@ def apply_calibration(
         )
     if cov is None:
         warnings.append(f"{cal_path}: no covariance; sigma columns left empty")
-    az, el, C = correct_with_sigma(
-        v["theo_az_deg"],
-        v["theo_el_deg"],
-        v["ins_roll_deg"],
-        v["ins_pitch_deg"],
-        v["ins_heading_deg"],
-        model,
-        x,
-        cov,
-        fixed,
-    )
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # checked below
+        az, el, C = correct_with_sigma(
+            v["theo_az_deg"],
+            v["theo_el_deg"],
+            v["ins_roll_deg"],
+            v["ins_pitch_deg"],
+            v["ins_heading_deg"],
+            model,
+            x,
+            cov,
+            fixed,
+        )
     if not (np.all(np.isfinite(az)) and np.all(np.isfinite(el))):
         bad = int(np.flatnonzero(~(np.isfinite(az) & np.isfinite(el)))[0])
         raise EstimationError(
             located(
                 str(track_path),
-                bad + 2,
+                int(lines[bad]),
                 None,
                 "the correction is not finite here",
                 "check the reading (elevation near +-90 deg or 0 with tx?)",
@@ -476,6 +609,12 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.apply")
     )
     parser.add_argument("track", metavar="TRACK.csv", help="log with " + " ".join(TRACK_COLUMNS))
     parser.add_argument("--out", required=True, metavar="CORRECTED.csv", help="output CSV")
+    parser.add_argument(
+        "--extrapolate",
+        action="store_true",
+        help="a random-walk calibration: correct rows outside the calibrated span too (the "
+        "walks held at their end values, the sigma growing as the random walk says)",
+    )
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
     from .guard import run
 
@@ -497,7 +636,7 @@ def _main(args: argparse.Namespace) -> int:
                     "choose another --out",
                 )
             )
-    out, warnings = apply_calibration(args.calibration, args.track)
+    out, warnings = apply_calibration(args.calibration, args.track, args.extrapolate)
     atomic_write(args.out, lambda tmp: out.to_csv(tmp, index=False, float_format="%.15g"))
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)

@@ -573,6 +573,16 @@ def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     return est
 
 
+def time_origin_utc(session: Session) -> str | None:
+    """The UTC of ``t_s = 0`` of a session with a ``utc`` column (ISO 8601, ns), else None: how
+    ``apply`` puts a log's ``utc`` on the session's ``t_s`` scale."""
+    if session.utc is None or not session.n:
+        return None
+    utc = np.asarray(session.utc, dtype="datetime64[ns]")
+    origin = utc[0] - np.timedelta64(int(round(float(session.t_s[0]) * 1e9)), "ns")
+    return str(origin) + "Z"
+
+
 def keep_per_sighting_track(est: Estimate, session: Session, knot_s: float) -> None:
     """A filter's per-sighting track: keep it exactly for the residuals
     (``est.info["x_per_sighting_rad"]``, (N, k), what the filter held at each sighting) and thin
@@ -851,6 +861,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             notes + over_time["notes"],
             sessions=[session_record(path, numbers["session"])],
             extra={"prior_from": numbers.get("prior_from")} if args.prior_from else None,
+            time_origin_utc=time_origin_utc(session),
         )
         save_calibration(args.save_calibration, cal)
     if args.tpoint_model:

@@ -587,6 +587,70 @@ def _series(
     return out
 
 
+def block_keys(dm: DriftModel, j: int) -> tuple[list[int], list[str]]:
+    """The keys of the state of knot interval j and their labels, in the order of a track block
+    (:func:`track_blocks`): the constants (model order), the Schuler pairs (sin, cos), then for
+    each random walk its knots j and j+1."""
+    keys: list[int] = []
+    labels: list[str] = []
+    for jp, name in enumerate(dm.model.params):
+        if name not in dm.random_walk:
+            keys.append(param_key(jp))
+            labels.append(name)
+    for s, name in enumerate(dm.schuler):
+        keys += [schuler_key(s, False), schuler_key(s, True)]
+        labels += [f"{name}.sin", f"{name}.cos"]
+    for r, name in enumerate(dm.rw_names):
+        keys += [knot_key(r, j), knot_key(r, j + 1)]
+        labels += [f"{name}[j]", f"{name}[j+1]"]
+    return keys, labels
+
+
+def track_blocks(
+    dm: DriftModel,
+    knots: KnotLayout,
+    values: gtsam.Values,
+    joint: Callable[[list[int]], np.ndarray] | None,
+    block: int = 16,
+) -> dict[str, Any]:
+    """What ``apply`` needs to evaluate a random-walk calibration at any time (arcsec units):
+    the knot grid, the model of the tracks, and per knot interval j the state
+    ``z_j`` = :func:`block_keys` values and its joint covariance (the constants, the Schuler
+    pairs and both knots of every walk), so that ``x(t) = A(t) z_j`` and
+    ``Cov x(t) = A(t) C_j A(t)^T`` for ``t`` in ``[t_j, t_j+1]``
+    (:func:`inscal_fg.apply.track_state`). Joint marginals are asked for blocks of ``block``
+    intervals at once (one Bayes-tree walk per block, as :func:`_series`)."""
+    n_int = knots.n_knots - 1
+    _, labels = block_keys(dm, 0)
+    z_all: list[list[float]] = []
+    c_all: list[list[list[float]] | None] = []
+    for a in range(0, n_int, block):
+        b = min(a + block, n_int)
+        union: list[int] = []
+        per: list[list[int]] = []
+        for j in range(a, b):
+            keys, _ = block_keys(dm, j)
+            per.append(keys)
+            union += [k for k in keys if k not in union]
+        v = _read(values, union)
+        C = None if joint is None else joint(union)
+        for keys in per:
+            ix = [union.index(k) for k in keys]
+            z_all.append((v[ix] / ARCSEC).tolist())
+            c_all.append(None if C is None else (C[np.ix_(ix, ix)] / ARCSEC**2).tolist())
+    return {
+        "knot_t0_s": knots.t0_s,
+        "knot_s": knots.knot_s,
+        "n_knots": knots.n_knots,
+        "random_walk_arcsec_per_sqrt_s": {n: dm.random_walk[n] / ARCSEC for n in dm.rw_names},
+        "schuler": list(dm.schuler),
+        "schuler_period_s": dm.schuler_period_s,
+        "block_labels": labels,
+        "interval_state_arcsec": z_all,
+        "interval_covariance_arcsec2": None if joint is None else c_all,
+    }
+
+
 def _schuler_info(dm: DriftModel, values, joint) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for s, name in enumerate(dm.schuler):
@@ -767,6 +831,9 @@ def _batch(
         fixed_rad,
     )
     est.weak_sigma_arcsec = float(weak_sigma_arcsec)
+    est.tracks = track_blocks(dm, knots, values, joint)
+    est.tracks["t_start_s"] = float(np.min(data.t_s))
+    est.tracks["t_end_s"] = float(np.max(data.t_s))
     est.s0 = st.s0  # relative to the whitening the data came with, as factors.solve's
     est.info["dof"] = st.dof
     est.info["noise_level"] = st.noise_level

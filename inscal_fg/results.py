@@ -25,7 +25,9 @@ class Estimate:
     (or batch) for convergence plots, ``{"n": (m,), "x": (m, k), "sigma": (m, k) or None}``;
     ``series``: time-varying parameters, ``{NAME: [{"t_s", "value", "sigma"}, ...]}`` arcsec;
     ``info``: anything else a method wants to report (JSON-serialisable);
-    ``weak_sigma_arcsec``: the threshold of the three-way rule (:meth:`status`).
+    ``weak_sigma_arcsec``: the threshold of the three-way rule (:meth:`status`);
+    ``tracks``: for a random-walk solve, what ``apply`` needs to evaluate the parameters and
+    their covariance at any time (:func:`inscal_fg.drift.track_blocks`), else None.
     """
 
     method: str
@@ -45,6 +47,7 @@ class Estimate:
     identifiability: dict[str, Any] | None = None
     info: dict[str, Any] = field(default_factory=dict)
     weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC
+    tracks: dict[str, Any] | None = None
 
     def sigma(self) -> np.ndarray | None:
         """1-sigma of each parameter (rad), NaN where undetermined; None without covariance."""

@@ -309,3 +309,147 @@ def test_apply_bad_input_exit_2(tmp_path, capsys):
     assert main([str(cal), str(track)]) == 2  # --out missing: argparse, in one line
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "--out" in err and "--help" in err, err
+
+
+# --------------------------------------------------------------------------------------------
+# Time-varying (random-walk) calibrations
+# --------------------------------------------------------------------------------------------
+RW_PARAMS = "droll,dpitch,dheading,tilt_bow,c,b,g,h"
+RW_SPECS = ["droll=0.1", "dpitch=0.1", "dheading=0.1"]
+
+
+@pytest.fixture(scope="module")
+def drift_calibration(tmp_path_factory):
+    """A drifting session (random-walk INS errors, 0.1 arcsec/sqrt(s), about 20 min, fixed sky
+    with reference columns), calibrated with random walks and saved."""
+    from inscal_fg import compare, simulate
+
+    d = tmp_path_factory.mktemp("rw")
+    sc = simulate.preset(
+        "drift", sky="fixed", ref_az_deg=(0.0, 90.0, 180.0, 270.0),
+        ref_el_deg=(40.0, 30.0, 50.0, 35.0), n=2400, rate_hz=2.0, drift_knot_s=5.0,
+        schuler_amp_arcsec=0.0,
+    )  # fmt: skip
+    table, _ = simulate.simulate(sc, seed=5)
+    path = d / "drift.csv"
+    table.to_csv(path, index=False)
+    cal, js = d / "cal.json", d / "out.json"
+    argv = [str(path), "--methods", "factor_graph", "--params", RW_PARAMS, "--quiet",
+            "--knot-s", "30", "--save-calibration", str(cal), "--json", str(js)]  # fmt: skip
+    for spec in RW_SPECS:
+        argv += ["--random-walk", spec]
+    assert compare.main(argv) == 0
+    return path, cal, json.loads(js.read_text())
+
+
+def _sky_rms_against_reference(corrected: pd.DataFrame, mask=None) -> float:
+    def col(name):  # apply carries the input columns through as text
+        return np.radians(corrected[name].astype(float).to_numpy())
+
+    az, el = col("level_az_deg"), col("level_el_deg")
+    raz, rel = col("ref_az_deg"), col("ref_el_deg")
+    sep = _separation_arcsec(az, el, raz, rel)
+    sep = sep if mask is None else sep[mask]
+    return float(np.sqrt(np.mean(sep**2) / 2))  # per sky component, as rms_arcsec
+
+
+def test_random_walk_calibration_reproduces_references_over_the_whole_span(drift_calibration):
+    """Must show (issue 12): apply on a random-walk calibration gives back the session's
+    reference directions with RMS within 1.2 times the fitted residuals, over the whole span
+    and in its first 30 % (where the last knot alone, the old behaviour, is far off)."""
+    path, cal_path, obj = drift_calibration
+    cal = json.loads(cal_path.read_text())
+    tr = cal["tracks"]
+    assert tr["block_labels"][-6:] == [
+        "droll[j]", "droll[j+1]", "dpitch[j]", "dpitch[j+1]", "dheading[j]", "dheading[j+1]"
+    ]  # fmt: skip
+    assert len(tr["interval_state_arcsec"]) == tr["n_knots"] - 1
+    fitted = obj["estimators"]["factor_graph"]["rms_arcsec"]
+    out, warnings = apply_calibration(cal_path, path)
+    t = out["t_s"].astype(float).to_numpy()
+    early = t < t.min() + 0.3 * (t.max() - t.min())
+    rms_all = _sky_rms_against_reference(out)
+    rms_early = _sky_rms_against_reference(out, early)
+    print(f"fitted {fitted:.3f}, applied {rms_all:.3f} (first 30 %: {rms_early:.3f}) arcsec")
+    assert rms_all <= 1.2 * fitted
+    assert rms_early <= 1.2 * fitted
+    # the constant calibration at the last knot (what apply did before): much worse early on
+    model, x_end, cov_end, fixed, _ = load_calibration(cal_path)
+    _, v = read_track(path)
+    az, el = correct_reading(
+        v["theo_az_deg"],
+        v["theo_el_deg"],
+        v["ins_roll_deg"],
+        v["ins_pitch_deg"],
+        v["ins_heading_deg"],
+        x_end,
+        model,
+        fixed,
+    )
+    stale = pd.DataFrame(
+        {
+            "level_az_deg": np.degrees(az),
+            "level_el_deg": np.degrees(el),
+            "ref_az_deg": out["ref_az_deg"],
+            "ref_el_deg": out["ref_el_deg"],
+        }
+    )
+    rms_stale = _sky_rms_against_reference(stale, early)
+    print(f"last knot for every row (before): first 30 % {rms_stale:.3f} arcsec")
+    assert rms_stale > 2.0 * rms_early
+    # the row sigma follows the track's: between knots, from the joint covariance of the two
+    assert (out["level_sigma_el_arcsec"] > 0).all() and warnings == []
+
+
+def test_random_walk_calibration_refuses_rows_outside_the_span_unless_extrapolate(
+    drift_calibration, tmp_path
+):
+    from inscal_fg.apply import track_state
+
+    path, cal_path, _ = drift_calibration
+    cal = json.loads(cal_path.read_text())
+    tr = cal["tracks"]
+    df = pd.read_csv(path)
+    late = df.iloc[[0, len(df) - 1]].copy()
+    late["t_s"] = [tr["t_start_s"] + 10.0, tr["t_end_s"] + 600.0]
+    log = tmp_path / "late.csv"
+    late.to_csv(log, index=False)
+    with pytest.raises(InputError, match=r"late.csv:3:t_s: .*outside the calibrated span.*"
+                       r"--extrapolate"):  # fmt: skip
+        apply_calibration(cal_path, log)
+    out, warnings = apply_calibration(cal_path, log, extrapolate=True)
+    assert len(out) == 2 and "extrapolated" in warnings[0]
+    # the random walk's variance grows by q^2 dt beyond the last knot, exactly
+    model = Model("euler", tuple(RW_PARAMS.split(",")))
+    t_knot = tr["knot_t0_s"] + tr["knot_s"] * (tr["n_knots"] - 1)
+    _, c0, _ = track_state(tr, model, np.array([t_knot]), True)
+    _, c1, out_mask = track_state(tr, model, np.array([t_knot + 900.0]), True)
+    for name in ("droll", "dpitch", "dheading"):
+        j = model.index(name)
+        grow = (c1[0, j, j] - c0[0, j, j]) / ARCSEC**2
+        assert grow == pytest.approx(0.1**2 * 900.0, rel=1e-9)
+    assert out_mask.all()
+    # a log without time cannot use a random-walk calibration
+    late.drop(columns=["t_s", "utc"], errors="ignore").to_csv(log, index=False)
+    with pytest.raises(InputError, match="needs its time"):
+        apply_calibration(cal_path, log)
+
+
+def test_a_bad_row_is_named_by_its_file_line_with_comment_lines(tmp_path):
+    """A row the correction cannot handle is named as an editor numbers it (comment and blank
+    lines counted), not as index + 2."""
+    model = Model("euler", ("tx",))
+    est = Estimate(method="factor_graph", model=model, x=np.array([50.0 * ARCSEC]))
+    cal = tmp_path / "cal.json"
+    save_calibration(cal, calibration_dict(est, None, 10))
+    log = tmp_path / "log.csv"
+    log.write_text(
+        "# a comment line\n"
+        "theo_az_deg,theo_el_deg,ins_roll_deg,ins_pitch_deg,ins_heading_deg\n"
+        "\n"
+        "10,40,0,0,0\n"
+        "# another\n"
+        "20,0,0,0,0\n"
+    )
+    with pytest.raises(Exception, match=r"log.csv:6: the correction is not finite"):
+        apply_calibration(cal, log)
