@@ -11,6 +11,7 @@ browser's DOM (not our template) says what the page shows.
 
 from __future__ import annotations
 
+import html
 import html.parser
 import json
 
@@ -92,6 +93,11 @@ def test_report_is_one_self_contained_file(example_report):
     for cell_path, text in p.cells:
         assert shows(text, json_at(numbers, cell_path)), (cell_path, text)
     page = path.read_text()
+    if "checks" in numbers:  # the model checks (their own key): one row per check, its status
+        assert "checks-table" in {a.get("id") for _, a in p.tags}
+        for c in numbers["checks"]["items"].values():
+            assert f'<span class="badge {html_report.status_class(c["status"])}">' in page
+            assert c["message"] in html.unescape(page)
     assert " ".join(["python", "-m", "inscal_fg.compare", "--report"]) in page  # the command
     assert numbers["inscal_fg_version"] in page
 
