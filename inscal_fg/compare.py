@@ -77,6 +77,12 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         metavar="SESSION",
         help="session CSV or TPOINT INDAT file (default: the bundled example session)",
     )
+    p.add_argument(
+        "more_sessions",
+        nargs="*",
+        metavar="MORE",
+        help="more sessions (nights) solved jointly with the first (docs/joint.md)",
+    )
     g = p.add_argument_group("model")
     g.add_argument(
         "--params",
@@ -120,6 +126,17 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         "the drifting parameters and their Q from the data (maximum likelihood)",
     )
     g.add_argument("--knot-s", type=float, metavar="S", help="knot spacing of random walks (s)")
+    g.add_argument(
+        "--per-session",
+        metavar="LIST",
+        help="several sessions: terms estimated per session (default: the INS terms); "
+        "docs/joint.md",
+    )
+    g.add_argument(
+        "--shared",
+        metavar="LIST",
+        help="several sessions: INS terms shared by all sessions (default: per session)",
+    )
     g.add_argument(
         "--trust-sigmas",
         action="store_true",
@@ -725,6 +742,14 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         raise InputError(
             located(None, None, "--no-truth", "given with --truth", "give one of the two")
         )
+    from .joint_cli import wants_joint
+
+    if wants_joint(args):  # several sessions or instruments: one joint graph (docs/joint.md)
+        from .joint_cli import run as run_joint
+
+        args.random_walk = args.random_walk + (["auto"] if rw_auto else [])
+        args.ins_model = "auto" if ins_auto else args.ins_model
+        return run_joint(args, argv)
     from .drift import parse_random_walk
 
     random_walk = parse_random_walk(args.random_walk)

@@ -786,10 +786,20 @@ def session_from_frame(
     if utc is not None:
         utc = utc[order]
     cells = _Cells(frame, path, rows)
+    # rows of different instruments (the optional ``instrument`` column, docs/joint.md) may
+    # share a time; the rows of one instrument may not
+    same_inst = (
+        _stripped(frame["instrument"].astype(str)).to_numpy()
+        if "instrument" in frame.columns
+        else None
+    )
     for c, t in (("t_s", v.get("t_s")), ("utc", utc)):
         if t is None:
             continue
-        bad = np.flatnonzero(t[1:] <= t[:-1])
+        tie = t[1:] == t[:-1]
+        if same_inst is not None:
+            tie &= same_inst[1:] == same_inst[:-1]
+        bad = np.flatnonzero((t[1:] < t[:-1]) | tie)
         if bad.size:
             i = int(bad[0]) + 1
             same = t[i] == t[i - 1]

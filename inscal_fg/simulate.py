@@ -948,7 +948,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m inscal_fg.simulate",
         description="Simulate a star-sighting calibration session and its truth (S.truth.json).",
     )
-    p.add_argument("--scenario", default="cruise", help=f"preset: {', '.join(PRESETS)}")
+    p.add_argument(
+        "--scenario",
+        default="cruise",
+        help=f"preset: {', '.join(PRESETS)}; several instruments/nights: {', '.join(SHIP_PRESETS)}",
+    )
     p.add_argument("--out", help="session CSV to write (truth goes to OUT.truth.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n", type=int, help="number of sightings (before dropouts)")
@@ -970,11 +974,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if args.list:
-        for name, s in PRESETS.items():
+        for name, s in {**PRESETS, **SHIP_PRESETS}.items():
             print(f"{name:14s} {s.get('description', '')}")
         return 0
     if not args.out:
         p.error("--out is required")
+    if args.scenario in SHIP_PRESETS:
+        return _main_ship(args)
     sc = build_scenario(args)
     table, truth = simulate(sc, args.seed)
     tpath = write_session(table, truth, args.out, force=args.force)
@@ -984,6 +990,171 @@ def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     )
     for note in truth["warnings"]:
         print(f"warning: {note}", file=sys.stderr)
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# Several instruments, several nights (docs/joint.md)
+# --------------------------------------------------------------------------------------------
+SHIP_PRESETS: dict[str, dict[str, Any]] = {
+    "two-instruments": dict(
+        description=(
+            "cruise geometry (1200 sightings, stars, four headings), two theodolites T1 and T2 "
+            "sighting every star at the same times, each with its own mounting and reading "
+            "errors, one INS; 3 arcsec noise; level INS model."
+        ),
+        base="cruise",
+        nights=({"eps_n": 30.0, "eps_e": -20.0, "eps_d": 40.0},),
+    ),
+    "two-nights": dict(
+        description=(
+            "two nights of cruise geometry (1200 sightings each, one day apart), two "
+            "theodolites T1 and T2; the INS biases change between the nights (a power cycle), "
+            "the mountings and reading errors do not; 3 arcsec noise; level INS model."
+        ),
+        base="cruise",
+        nights=(
+            {"eps_n": 30.0, "eps_e": -20.0, "eps_d": 40.0},
+            {"eps_n": -12.0, "eps_e": 25.0, "eps_d": -35.0},
+        ),
+    ),
+}
+"""Presets of several instruments and nights: ``base`` (a :data:`PRESETS` name), ``nights`` (the
+INS truth of each night, arcsec), ``instruments`` (theodolite truth of each, arcsec; default
+:data:`SHIP_INSTRUMENTS`)."""
+
+SHIP_INSTRUMENTS: dict[str, dict[str, float]] = {
+    "T1": {"tilt_bow": 20.0, "tilt_stbd": -15.0, "c": 8.0, "b": -5.0, "g": 30.0, "h": -12.0},
+    "T2": {"tilt_bow": -10.0, "tilt_stbd": 25.0, "c": -6.0, "b": 9.0, "g": -45.0, "h": 18.0},
+}
+"""The two theodolites of the ship presets (arcsec)."""
+
+SHIP_BASE: dict[str, Any] = dict(
+    n=1200,
+    ins_model="level",
+    drift_arcsec_per_sqrt_s={},
+    schuler_amp_arcsec=0.0,
+    outlier_fraction=0.0,
+    outlier_pass_fraction=0.0,
+    dropout_fraction=0.0,
+)
+"""Overrides of the base preset for the ship presets (constant biases: the joint solve's truth
+is then exact)."""
+
+
+def simulate_ship(
+    name: str,
+    seed: int,
+    instruments: dict[str, dict[str, float]] | None = None,
+    nights: Sequence[dict[str, float]] | None = None,
+    **overrides: Any,
+) -> list[tuple[pd.DataFrame, dict]]:
+    """Sessions of several instruments on one INS, one per night: ``[(table, truth), ...]``.
+
+    Each night is the base preset's ship and sky (:func:`simulate` with the night's INS truth,
+    its own seed ``seed * 1000 + night``, the start a day later per night); every instrument
+    sights every star of it at the same times: its reading is :func:`frames.predict_reading`
+    of the same true direction and reported attitude with the night's INS truth and the
+    instrument's own theodolite truth, then its own white noise (seeded by
+    ``(seed, night, instrument)``). Rows are ordered by time, instruments interleaved; the
+    ``instrument`` column names them. Truth: ``params`` holds the INS values unqualified and the
+    theodolite values as ``NAME@INSTRUMENT`` (docs/joint.md), ``instruments`` each one's values.
+    """
+    if name not in SHIP_PRESETS:
+        raise InputError(f"unknown scenario {name!r}; use one of {', '.join(SHIP_PRESETS)}")
+    spec = SHIP_PRESETS[name]
+    instruments = dict(instruments or SHIP_INSTRUMENTS)
+    nights = list(nights or spec["nights"])
+    out = []
+    for m, ins_truth in enumerate(nights):
+        settings = {**SHIP_BASE, **overrides}
+        sigma = float(settings.pop("sigma_arcsec", PRESETS[spec["base"]].get("sigma_arcsec", 1.0)))
+        start = np.datetime64(settings.pop("utc_start", Scenario.utc_start)) + np.timedelta64(
+            m, "D"
+        )
+        sc = preset(
+            spec["base"],
+            **settings,
+            params_arcsec=dict(ins_truth),
+            sigma_arcsec=0.0,
+            write_ref=True,
+            utc_start=str(start),
+        )
+        base, truth0 = simulate(sc, seed * 1000 + m)
+        model = frames.Model(
+            sc.ins_model, frames.INS_PARAMS[sc.ins_model] + frames.THEODOLITE_PARAMS
+        )
+        ref_az = np.deg2rad(base["ref_az_deg"].to_numpy())
+        ref_el = np.deg2rad(base["ref_el_deg"].to_numpy())
+        att = [
+            np.deg2rad(base[c].to_numpy())
+            for c in ("ins_roll_deg", "ins_pitch_deg", "ins_heading_deg")
+        ]
+        tables = []
+        for i, (inst, theo) in enumerate(instruments.items()):
+            x = np.array([{**ins_truth, **theo}.get(p, 0.0) for p in model.params]) * ARCSEC
+            az, el, _ = frames.predict_reading(ref_az, ref_el, *att, x, model)
+            rng = np.random.default_rng([seed, m, i])
+            noise = rng.standard_normal((az.size, 2)) * sigma * ARCSEC
+            t = base.copy()
+            t["theo_az_deg"] = np.rad2deg(frames.wrap_2pi(az + noise[:, 0] / np.cos(el)))
+            t["theo_el_deg"] = np.rad2deg(el + noise[:, 1])
+            t.insert(1, "instrument", inst)
+            t["_order"] = np.arange(len(t)) * len(instruments) + i
+            tables.append(t)
+        table = (
+            pd.concat(tables).sort_values("_order").drop(columns="_order").reset_index(drop=True)
+        )
+        params = {k: float(ins_truth.get(k, 0.0)) for k in frames.INS_PARAMS[sc.ins_model]}
+        for inst, theo in instruments.items():
+            for p in frames.THEODOLITE_PARAMS:
+                params[f"{p}@{inst}"] = float(theo.get(p, 0.0))
+        truth = dict(truth0)
+        truth.update(
+            scenario=name,
+            seed=int(seed),
+            night=m + 1,
+            params=params,
+            params_constant=dict(params),
+            sigma_arcsec=sigma,
+            n_sightings=int(len(table)),
+            instruments={k: dict(v) for k, v in instruments.items()},
+            outlier_rows=[],
+            passes=[],
+        )
+        out.append((table, truth))
+    return out
+
+
+def _main_ship(args: argparse.Namespace) -> int:
+    """``--scenario two-nights --out S.csv``: ``S-1.csv``, ``S-2.csv``, ... (one per night) and
+    their truth files; the named options (``--n``, ``--sigma-arcsec``, ...) apply to each
+    night. ``--param``, ``--drift`` and ``--set`` are not taken here (docs/joint.md)."""
+    if args.param or args.drift or args.set:
+        raise InputError(
+            f"--param/--drift/--set: not taken by the {args.scenario!r} preset; use "
+            "inscal_fg.simulate.simulate_ship(..., instruments=..., nights=...) from Python"
+        )
+    overrides: dict[str, Any] = {}
+    for opt in ("n", "rate_hz", "sigma_arcsec", "utc_start", "outlier_fraction"):
+        if getattr(args, opt) is not None:
+            overrides[opt] = getattr(args, opt)
+    if args.ins_model is not None and args.ins_model != "level":
+        raise InputError(f"--ins-model {args.ins_model}: the {args.scenario!r} preset is level")
+    nights = simulate_ship(args.scenario, args.seed, **overrides)
+    base = args.out[:-4] if args.out.lower().endswith(".csv") else args.out
+    outs = [f"{base}-{m + 1}.csv" for m in range(len(nights))]
+    if not args.force:
+        for o in outs:
+            for q in (o, truth_path(o)):
+                if os.path.exists(q):
+                    raise InputError(f"{q}: exists; choose another --out or pass --force")
+    for o, (table, truth) in zip(outs, nights, strict=True):
+        tpath = write_session(table, truth, o, force=True)
+        print(
+            f"wrote {o} ({len(table)} sightings, scenario {args.scenario} night "
+            f"{truth['night']}, seed {args.seed}) and {tpath}"
+        )
     return 0
 
 

@@ -1,0 +1,476 @@
+"""One factor graph for several instruments and several sessions (nights).
+
+A ship carries several theodolites on one INS and calibrates over several nights. The physics
+of every sighting is the one of :mod:`inscal_fg.frames`; what changes is which unknowns a
+sighting sees. This module builds that as a :class:`inscal_fg.factors.ParamLayout`: one key per
+*labelled* parameter, and for every sighting the key of its instrument's (or its session's)
+copy of each term. The sightings of all sessions go into one graph and the staged estimator of
+:mod:`inscal_fg.staging` solves it, so robust passes, rejection, the noise level and the
+identifiability report are those of a single session.
+
+Naming (docs/joint.md)
+----------------------
+* ``NAME@INSTRUMENT``: a theodolite term of one instrument (``c@T1``, ``tilt_stbd@radar``).
+* ``NAME#N``: a parameter of session N only (1-based, the order on the command line):
+  ``droll#2``; both together: ``c@T1#2``.
+* An unqualified name means that term for every instrument (and every session where it is per
+  session): ``--params eps_n,eps_e,eps_d,tilt_bow,tilt_stbd,h`` on a two-instrument session
+  estimates 3 + 2 x 3 parameters; ``--prior tilt_stbd=0+-5`` puts the prior on every copy.
+* A session without an ``instrument`` column has one unnamed instrument and its names stay
+  unqualified; one session alone has no ``#N``.
+
+Defaults: the INS parameters are per session (an INS bias changes between power cycles), the
+instrument parameters shared between sessions (a mounting does not); ``per_session`` and
+``shared`` (base names) change that.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from . import factors, staging
+from .errors import EstimationError, InputError
+from .frames import ARCSEC, INS_PARAMS, Model
+from .identifiability import WEAK_SIGMA_ARCSEC, analyze
+from .session import Session
+
+INSTRUMENT_COLUMN = "instrument"
+INSTRUMENT_NAME = re.compile(r"[A-Za-z0-9_.\-]{1,40}")
+_LABEL = re.compile(r"^([^@#]+)(?:@([A-Za-z0-9_.\-]+))?(?:#(\d+))?$")
+
+
+def joint_key(q: int) -> int:
+    """GTSAM key of labelled parameter number q: ``j{q}``."""
+    return gtsam.symbol("j", q)
+
+
+def instrument_labels(session: Session) -> np.ndarray | None:
+    """The ``instrument`` column of a session as text (N,), or None when the session has none.
+    InputError (file, row, column) for an empty or unusable name."""
+    extra = session.extra
+    if extra is None or INSTRUMENT_COLUMN not in extra.columns:
+        return None
+    out = []
+    for row, cell in zip(session.row, extra[INSTRUMENT_COLUMN].to_numpy(), strict=True):
+        if isinstance(cell, float) and math.isfinite(cell) and cell == int(cell):
+            cell = int(cell)  # a numeric column ("1", "2") was read as numbers
+        text = "" if cell is None or (isinstance(cell, float) and math.isnan(cell)) else str(cell)
+        text = text.strip()
+        if not INSTRUMENT_NAME.fullmatch(text):
+            raise InputError(
+                f"{session.path or 'session'}:{int(row)}:{INSTRUMENT_COLUMN}: "
+                f"{'empty' if not text else repr(text)} is not an instrument name; use 1-40 "
+                "letters, digits, '_', '.' or '-' (e.g. T1)"
+            )
+        out.append(text)
+    return np.array(out, dtype=object)
+
+
+def has_instruments(session: Session) -> bool:
+    """True when the session has an ``instrument`` column (then names are qualified)."""
+    return session.extra is not None and INSTRUMENT_COLUMN in session.extra.columns
+
+
+def split_label(label: str) -> tuple[str, str | None, int | None]:
+    """``"c@T1#2"`` -> ``("c", "T1", 2)``; unqualified parts are None."""
+    m = _LABEL.match(label)
+    if not m:
+        raise InputError(f"{label!r} is not a parameter name (NAME, NAME@INSTRUMENT, NAME#N)")
+    return m.group(1), m.group(2), int(m.group(3)) if m.group(3) else None
+
+
+def make_label(name: str, instrument: str | None, session: int | None) -> str:
+    return name + (f"@{instrument}" if instrument else "") + (f"#{session}" if session else "")
+
+
+@dataclass
+class Plan:
+    """Which labelled parameters a joint problem has and which copy each sighting sees.
+
+    ``labels[q]`` = ``(base name, instrument or None, session number or None)``;
+    ``copy[j]`` (N,) int: the label position of base parameter j for each sighting (-1 where the
+    sighting's instrument does not estimate that term)."""
+
+    model: Model
+    names: list[str]
+    parts: list[tuple[str, str | None, int | None]]
+    copy: list[np.ndarray]
+    instruments: list[str | None]
+    n_sessions: int
+    offsets: list[int] = field(default_factory=list)
+    """Index of each session's first sighting in the combined data (and the total last)."""
+
+    @property
+    def k(self) -> int:
+        return len(self.names)
+
+    def layout(self) -> factors.ParamLayout:
+        keys = [joint_key(q) for q in range(self.k)]
+        index: list[Any] = []
+        weight: list[Any] = []
+        prior_keys: list[list[int]] = []
+        for cp in self.copy:
+            u = np.unique(cp)
+            if u.size == 1 and u[0] >= 0:
+                index.append(int(u[0]))
+                weight.append(1.0)
+            else:
+                index.append(np.where(cp >= 0, cp, 0).astype(int)[:, None])
+                weight.append((cp >= 0).astype(float)[:, None])
+            prior_keys.append(sorted(int(q) for q in u if q >= 0))
+        return factors.ParamLayout(
+            model=self.model,
+            keys=keys,
+            labels=list(self.names),
+            index=index,
+            weight=weight,
+            prior_keys=prior_keys,
+        )
+
+    def expand(self, name: str, what: str) -> list[int]:
+        """Label positions an option's name means: an exact label, or an unqualified (or
+        partly qualified) name standing for every copy that matches."""
+        if name in self.names:
+            return [self.names.index(name)]
+        base, inst, sess = split_label(name)
+        hits = [
+            q
+            for q, (b, i, s) in enumerate(self.parts)
+            if b == base and (inst is None or i == inst) and (sess is None or s == sess)
+        ]
+        if not hits:
+            raise InputError(
+                f"{what} {name!r}: no such estimated parameter; estimated: {' '.join(self.names)}"
+            )
+        return hits
+
+
+def plan_params(
+    sessions: Sequence[Session],
+    model: Model,
+    *,
+    per_session: Sequence[str] = (),
+    shared: Sequence[str] = (),
+    qualified_params: Sequence[str] = (),
+) -> Plan:
+    """The labelled parameters of ``model`` over ``sessions`` (see the module docstring).
+
+    ``qualified_params``: names of ``--params`` given with an instrument (``c@T2``): that term
+    for that instrument only (its base name must be in ``model.params``)."""
+    ins = set(INS_PARAMS[model.ins_model])
+    for nm in list(per_session) + list(shared):
+        if nm not in model.params:
+            raise InputError(
+                f"--per-session/--shared {nm!r}: not an estimated parameter "
+                f"({' '.join(model.params)})"
+            )
+    both = set(per_session) & set(shared)
+    if both:
+        raise InputError(f"--per-session and --shared both name {sorted(both)}; name each once")
+    labelled = [instrument_labels(s) for s in sessions]
+    any_inst = any(lab is not None for lab in labelled)
+    inst_rows = [
+        lab if lab is not None else np.full(s.n, "default" if any_inst else None, dtype=object)
+        for s, lab in zip(sessions, labelled, strict=True)
+    ]
+    instruments: list[str | None] = []
+    for rows in inst_rows:
+        for name in rows:
+            if name not in instruments:
+                instruments.append(name)
+    only: dict[str, set[str]] = {}
+    for text in qualified_params:
+        base, inst, sess = split_label(text)
+        if sess is not None or inst is None or base not in model.params or base in ins:
+            raise InputError(
+                f"--params {text!r}: qualify a theodolite term with an instrument only (NAME@INSTR)"
+            )
+        if inst not in instruments:
+            raise InputError(
+                f"--params {text!r}: no instrument {inst!r} in the sessions "
+                f"({' '.join(str(i) for i in instruments)})"
+            )
+        only.setdefault(base, set()).add(inst)
+    several = len(sessions) > 1
+    inst_all = np.concatenate(inst_rows) if inst_rows else np.array([], dtype=object)
+    sess_all = np.concatenate([np.full(s.n, m + 1) for m, s in enumerate(sessions)])
+    names: list[str] = []
+    parts: list[tuple[str, str | None, int | None]] = []
+    copy: list[np.ndarray] = []
+    for base in model.params:
+        is_ins = base in ins
+        per = several and ((is_ins and base not in shared) or (not is_ins and base in per_session))
+        cp = np.full(inst_all.size, -1, dtype=int)
+        for m in range(len(sessions)) if per else [None]:
+            for inst in [None] if is_ins else instruments:
+                if inst is not None and base in only and inst not in only[base]:
+                    continue
+                sel = np.ones(inst_all.size, dtype=bool)
+                if m is not None:
+                    sel &= sess_all == m + 1
+                if inst is not None:
+                    sel &= inst_all == inst
+                if not sel.any():
+                    continue
+                cp[sel] = len(names)
+                parts.append((base, inst, None if m is None else m + 1))
+                names.append(make_label(base, inst, None if m is None else m + 1))
+        copy.append(cp)
+    offsets = np.cumsum([0] + [s.n for s in sessions]).tolist()
+    return Plan(model, names, parts, copy, instruments, len(sessions), offsets)
+
+
+def combined_data(
+    sessions: Sequence[Session], sigma_rad: float | None = None
+) -> factors.SightingData:
+    """The sightings of all sessions, one after another, as one :class:`SightingData`
+    (times and rows stay those of each session)."""
+    parts = [factors.SightingData.from_session(s, sigma_rad) for s in sessions]
+    return factors.SightingData(
+        **{f: np.concatenate([getattr(p, f) for p in parts]) for f in parts[0].__dataclass_fields__}
+    )
+
+
+@dataclass
+class JointEstimate:
+    """The joint answer: ``names`` (labelled parameters), ``x`` (rad), ``cov`` (rad^2),
+    ``identifiability`` (:func:`inscal_fg.identifiability.analyze` over the labels), the noise
+    figures and, per session, the sightings used and rejected."""
+
+    plan: Plan
+    x: np.ndarray
+    cov: np.ndarray
+    identifiability: dict[str, Any]
+    s0: float
+    sky_rms_arcsec: float
+    rms_arcsec: float
+    information_rad: np.ndarray
+    sessions: list[dict[str, Any]] = field(default_factory=list)
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def names(self) -> list[str]:
+        return self.plan.names
+
+    def sigma_arcsec(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.cov), 0.0, None)) / ARCSEC
+
+    def value(self, label: str) -> tuple[float, float]:
+        """(value, sigma) in arcsec of one labelled parameter."""
+        q = self.names.index(label)
+        return float(self.x[q] / ARCSEC), float(self.sigma_arcsec()[q])
+
+
+def solve_joint(
+    sessions: Sequence[Session],
+    model: Model,
+    *,
+    priors: dict[str, tuple[float, float]] | None = None,
+    per_session: Sequence[str] = (),
+    shared: Sequence[str] = (),
+    qualified_params: Sequence[str] = (),
+    robust: str = "huber",
+    sigma_arcsec: float | None = None,
+    trust_sigmas: bool = False,
+    weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
+    max_iterations: int = 100,
+    chunk_size: int | None = None,
+) -> JointEstimate:
+    """Solve all ``sessions`` in one factor graph (method ``"factor_graph"``).
+
+    ``priors``: ``{NAME: (value_arcsec, sigma_arcsec)}`` where NAME is a label or an unqualified
+    name (then every copy). The stages are those of :func:`inscal_fg.factors.solve`: exact null
+    directions pinned by gauge priors and reported undetermined, robust pass, rejection, refit,
+    noise level (estimated, or the sessions' sigma columns tested), covariance from the final
+    linearization (``gtsam.Marginals``)."""
+    if not sessions:
+        raise InputError("no session given")
+    if robust not in factors.ROBUST_KERNELS:
+        raise InputError(f"robust kernel {robust!r} unknown; use one of {factors.ROBUST_KERNELS}")
+    plan = plan_params(
+        sessions, model, per_session=per_session, shared=shared, qualified_params=qualified_params
+    )
+    n = sum(s.n for s in sessions)
+    if n == 0:
+        raise EstimationError("the sessions have no sightings")
+    if 2 * n < plan.k:
+        raise EstimationError(f"{n} sightings give {2 * n} residuals for {plan.k} parameters")
+    given = [s.sigma_az is not None and s.sigma_el is not None for s in sessions]
+    if any(given) and not all(given):
+        raise InputError("some sessions give sigma columns and some do not; give them in all")
+    noise_given = all(given)
+    sigma_nom = (
+        sigma_arcsec if sigma_arcsec is not None else factors.NOMINAL_SIGMA_ARCSEC
+    ) * ARCSEC
+    data = combined_data(sessions, sigma_nom)
+    layout = plan.layout()
+    problem = factors.build_graph(
+        data,
+        model,
+        layout,
+        chunk_size=chunk_size or factors.auto_chunk_size(n),
+        robust=factors.RobustState(),
+    )
+    priors_rad: dict[int, tuple[float, float]] = {}
+    for name, (value, sigma) in (priors or {}).items():
+        if not (math.isfinite(value) and math.isfinite(sigma) and sigma > 0):
+            raise InputError(f"prior on {name!r}: value and sigma must be finite and sigma > 0")
+        for q in plan.expand(name, "--prior"):
+            if q in priors_rad:
+                raise InputError(f"--prior {name!r}: {plan.names[q]} has a prior already")
+            priors_rad[q] = (value * ARCSEC, sigma * ARCSEC)
+    for q, (value, sigma) in priors_rad.items():
+        problem.graph.add(
+            gtsam.PriorFactorVector(
+                layout.keys[q], np.array([value]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+            )
+        )
+    x = np.zeros(plan.k)
+    r0 = factors.sighting_residuals(problem, x)
+    if not np.all(np.isfinite(r0)):
+        raise EstimationError("non-finite residual: a reading at the zenith or NaN input")
+    rms_before = float(np.sqrt(np.mean(r0**2))) / ARCSEC
+
+    # 1. exact null directions (at the start) get gauge priors, as factors.solve does
+    F0 = factors.linearized_information(
+        problem, problem.graph.linearize(factors._values(layout.keys, x))
+    )
+    ident0 = analyze(F0, plan.names)
+    scale = float(np.max(np.diag(F0)))
+    gauge_sigma = 1e-3 / math.sqrt(max(scale, 1e-300))
+    pinned: set[int] = set()
+    for wd in ident0["weak_directions"]:
+        if not wd["null"]:
+            continue
+        load = wd["loadings"]
+        for nm in sorted(load, key=lambda a: -abs(load[a])):
+            q = plan.names.index(nm)
+            if q not in pinned:
+                pinned.add(q)
+                problem.gauge.append(
+                    gtsam.PriorFactorVector(
+                        layout.keys[q],
+                        np.array([0.0]),
+                        gtsam.noiseModel.Isotropic.Sigma(1, gauge_sigma),
+                    )
+                )
+                break
+
+    def share(joint) -> float:
+        return sum(float(joint([layout.keys[q]])[0, 0]) / s**2 for q, (_, s) in priors_rad.items())
+
+    # 2.-5. the staged estimator
+    st = staging.run_stages(
+        problem,
+        x,
+        robust=robust,
+        robust_k=None,
+        refit=True,
+        noise_source="session" if noise_given else "estimated",
+        n_unknowns=plan.k - len(pinned),
+        trust_sigmas=trust_sigmas,
+        absolute_factors=bool(priors_rad),
+        absolute_share=share if priors_rad else None,
+        max_iterations=max_iterations,
+    )
+    x = st.v
+    cov = staging.joint_covariance(st.lin, layout.keys, x, st.cov_scale)(list(layout.keys))
+    FP = factors.linearized_information(problem, st.lin) * st.info_scale
+    ident = analyze(
+        FP,
+        plan.names,
+        x=x,
+        cov=cov,
+        weak_sigma_arcsec=weak_sigma_arcsec,
+        ins_model=model.ins_model,
+        noise={
+            "robust": robust,
+            "sigma_sky_arcsec": st.noise_level["sigma_sky_arcsec"],
+            "residual_outliers": st.residual_outliers,
+        },
+    )
+    r = factors.sighting_residuals(problem, x)
+    kept = (data.active > 0) & ~st.rejected
+    per: list[dict[str, Any]] = []
+    a = 0
+    for m, s in enumerate(sessions):
+        b = a + s.n
+        k_m = kept[a:b]
+        rr = r[a:b][k_m]
+        per.append(
+            {
+                "session": m + 1,
+                "path": s.path,
+                "n_sightings": int(s.n),
+                "n_used": int(k_m.sum()),
+                "rejected_rows": [int(w) for w in s.row[st.rejected[a:b]]],
+                "sky_rms_arcsec": (
+                    math.sqrt(float(np.sum(rr**2)) / max(1, rr.shape[0])) / ARCSEC
+                    if rr.size
+                    else None
+                ),
+                "instruments": sorted({str(i) for i in plan_instruments(plan, a, b)}),
+            }
+        )
+        a = b
+    n_kept = int(kept.sum())
+    return JointEstimate(
+        plan=plan,
+        x=x,
+        cov=cov,
+        identifiability=ident,
+        s0=float(st.s0),
+        sky_rms_arcsec=math.sqrt(float(np.sum(r[kept] ** 2)) / n_kept) / ARCSEC,
+        rms_arcsec=math.sqrt(float(np.mean(r[kept] ** 2))) / ARCSEC,
+        information_rad=FP,
+        sessions=per,
+        info={
+            "rms_before_arcsec": rms_before,
+            "n_sightings": n,
+            "n_used": n_kept,
+            "dof": st.dof,
+            "noise_level": st.noise_level,
+            "warnings": list(st.warnings),
+            "iterations": st.iterations,
+            "priors": {
+                plan.names[q]: {"value": v / ARCSEC, "sigma": s / ARCSEC}
+                for q, (v, s) in priors_rad.items()
+            },
+        },
+    )
+
+
+def plan_instruments(plan: Plan, a: int, b: int) -> set[str]:
+    """The instruments of sightings a:b (from the theodolite terms' copies)."""
+    out: set[str] = set()
+    for cp in plan.copy:
+        for q in np.unique(cp[a:b]):
+            if q >= 0 and plan.parts[q][1] is not None:
+                out.add(plan.parts[q][1])
+    return out
+
+
+def joint_information(
+    sessions: Sequence[Session],
+    model: Model,
+    x_rad: dict[str, float] | None = None,
+    sigma_arcsec: float = 1.0,
+    **plan_kw: Any,
+) -> tuple[Plan, np.ndarray]:
+    """Fisher information (k x k, rad^-2) of the labelled parameters at values ``x_rad``
+    ({label: rad}, zeros elsewhere) with per-component sky noise ``sigma_arcsec`` (or the
+    sessions' sigma columns): the joint CRLB is its inverse. For ``plan``."""
+    plan = plan_params(sessions, model, **plan_kw)
+    data = combined_data(sessions, sigma_arcsec * ARCSEC)
+    layout = plan.layout()
+    problem = factors.build_graph(data, model, layout, chunk_size=factors.auto_chunk_size(data.n))
+    v = np.array([(x_rad or {}).get(nm, 0.0) for nm in plan.names])
+    lin = problem.graph.linearize(factors._values(layout.keys, v))
+    return plan, factors.linearized_information(problem, lin)

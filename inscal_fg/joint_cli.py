@@ -1,0 +1,382 @@
+"""``compare`` on several sessions or instruments: one joint factor graph (docs/joint.md).
+
+``python -m inscal_fg.compare A.csv B.csv ...`` (or one session with an ``instrument`` column)
+comes here: the sessions are read as ``compare`` reads one, solved jointly by
+:func:`inscal_fg.joint.solve_joint`, and printed as a table (the shared terms once, then each
+session's own terms) or written as JSON (one object per session under ``sessions``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any
+
+import numpy as np
+
+from . import __version__, joint
+from .errors import InputError, located
+from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
+
+UNSUPPORTED = (
+    ("random_walk", "--random-walk"),
+    ("residuals", "--residuals"),
+    ("plot", "--plot"),
+    ("report", "--report"),
+    ("save_calibration", "--save-calibration"),
+    ("tpoint_model", "--tpoint-model"),
+    ("prior_from", "--prior-from"),
+    ("previous", "--previous"),
+    ("truth", "--truth"),
+)
+"""Options of ``compare`` not available with several sessions or instruments in this version."""
+
+
+def _has_instrument_column(path: str | None) -> bool:
+    """Whether a CSV session's header names an ``instrument`` column (a peek at line 1; any
+    problem reading it is left to the reader, which reports it properly)."""
+    if path is None:
+        return False
+    try:
+        with open(path, encoding="utf-8-sig", errors="replace") as f:
+            head = f.readline()
+    except OSError:
+        return False
+    return joint.INSTRUMENT_COLUMN in [c.strip().strip('"') for c in head.split(",")]
+
+
+def wants_joint(args: argparse.Namespace) -> bool:
+    """True when the run is a joint one: several sessions, ``--per-session``/``--shared``, or a
+    session with an ``instrument`` column. A single session without it never is."""
+    return bool(
+        getattr(args, "more_sessions", None)
+        or getattr(args, "per_session", None)
+        or getattr(args, "shared", None)
+        or (args.format != "tpoint" and _has_instrument_column(args.session))
+    )
+
+
+def _names(text: str | None, option: str) -> list[str]:
+    if not text:
+        return []
+    out = [n.strip() for n in text.replace(" ", ",").split(",") if n.strip()]
+    if not out:
+        raise InputError(located(None, None, option, "empty list", "name parameters"))
+    return out
+
+
+def parse_params(args: argparse.Namespace, tpoint: bool) -> tuple[Model, list[str]]:
+    """``--params`` with qualified names: (model of the base names, the ``NAME@INSTR`` items)."""
+    items = _names(args.params, "--params")
+    if not items:
+        names = list(THEODOLITE_PARAMS if tpoint else DEFAULT_PARAMS[args.ins_model])
+        return Model(args.ins_model, tuple(names)), []
+    bases: list[str] = []
+    qualified: list[str] = []
+    for item in items:
+        base, inst, sess = joint.split_label(item)
+        if sess is not None:
+            raise InputError(
+                located(None, None, "--params", f"{item}: a session number in --params",
+                        "name the term; make it per session with --per-session")
+            )  # fmt: skip
+        if inst is not None:
+            qualified.append(item)
+        if base not in bases:
+            bases.append(base)
+    plain = {joint.split_label(i)[0] for i in items if "@" not in i}
+    qualified = [q for q in qualified if joint.split_label(q)[0] not in plain]
+    try:
+        return Model(args.ins_model, tuple(bases)), qualified
+    except ValueError as err:
+        raise InputError(located(None, None, "--params", str(err), "fix the list")) from None
+
+
+def parse_priors(items: list[str]) -> dict[str, tuple[float, float]]:
+    """``--prior LABEL=VALUE+-SIGMA``: priors.parse_prior's checks on the base name."""
+    from .priors import parse_prior
+
+    out: dict[str, tuple[float, float]] = {}
+    for item in items:
+        name, sep, rest = item.partition("=")
+        label = name.strip()
+        base = joint.split_label(label)[0] if sep and label else label
+        _, value, sigma = parse_prior(base + sep + rest)
+        if label in out:
+            raise InputError(located(None, None, "--prior", f"{label} given twice", "give it once"))
+        out[label] = (float(value), float(sigma))
+    return out
+
+
+def truth_table(truths: list[dict | None], plan: joint.Plan) -> dict[str, float]:
+    """True values of the labels from the sessions' truth files (``params`` by unqualified
+    INS name and ``NAME@INSTRUMENT``, or plain names for one unnamed instrument)."""
+    out: dict[str, float] = {}
+    for label, (base, inst, sess) in zip(plan.names, plan.parts, strict=True):
+        pool = [truths[sess - 1]] if sess else truths
+        vals = []
+        for t in pool:
+            if t is None:
+                vals = []
+                break
+            p = t.get("params", {})
+            key = joint.make_label(base, inst, None)
+            if key in p:
+                vals.append(float(p[key]))
+            elif inst is None and base in p:
+                vals.append(float(p[base]))
+            else:
+                vals = []
+                break
+        if vals and max(vals) - min(vals) < 1e-9:
+            out[label] = vals[0]
+    return out
+
+
+def build_json(
+    est: joint.JointEstimate,
+    *,
+    command: list[str],
+    model: Model,
+    robust: str,
+    paths: list[str],
+    truths: list[dict | None],
+    truth_files: list[str | None],
+    per_session: list[str],
+    shared: list[str],
+) -> dict[str, Any]:
+    """The joint ``--json`` object (docs/joint.md, key by key)."""
+    ident = est.identifiability
+    sig = est.sigma_arcsec()
+    truth = truth_table(truths, est.plan)
+    params: dict[str, Any] = {}
+    for q, (label, (base, inst, sess)) in enumerate(zip(est.names, est.plan.parts, strict=True)):
+        status = ident["status"][label]
+        rec = {
+            "value": float(est.x[q] / ARCSEC) if status != "undetermined" else None,
+            "sigma": float(sig[q]) if status != "undetermined" else None,
+            "status": status,
+            "name": base,
+            "instrument": inst,
+            "session": sess,
+        }
+        if label in truth:
+            rec["truth"] = truth[label]
+            if rec["value"] is not None:
+                rec["error"] = rec["value"] - truth[label]
+        params[label] = rec
+    sessions = []
+    for m, block in enumerate(est.sessions):
+        own = [
+            lab
+            for lab, (_, inst, sess) in zip(est.names, est.plan.parts, strict=True)
+            if sess == m + 1 or (sess is None and _seen(est.plan, lab, m))
+        ]
+        sessions.append(
+            {
+                **block,
+                "file": paths[m],
+                "truth_file": truth_files[m],
+                "parameters": {lab: params[lab] for lab in own},
+            }
+        )
+    shared_labels = [lab for lab, p in zip(est.names, est.plan.parts, strict=True) if p[2] is None]
+    return {
+        "inscal_fg_version": __version__,
+        "command": list(command),
+        "joint": {
+            "n_sessions": len(paths),
+            "instruments": [i for i in est.plan.instruments if i is not None],
+            "naming": "NAME@INSTRUMENT#SESSION",
+            "per_session": sorted({p[0] for p in est.plan.parts if p[2] is not None}),
+            "shared_labels": shared_labels,
+            "n_sightings": est.info["n_sightings"],
+            "n_used": est.info["n_used"],
+            "dof": est.info["dof"],
+            "s0": est.s0,
+            "sky_rms_arcsec": est.sky_rms_arcsec,
+            "rms_arcsec": est.rms_arcsec,
+            "rms_before_arcsec": est.info["rms_before_arcsec"],
+            "noise_level": est.info["noise_level"],
+            "warnings": est.info["warnings"],
+        },
+        "model": {
+            "ins_model": model.ins_model,
+            "params": list(model.params),
+            "labels": list(est.names),
+            "robust": robust,
+            "priors": est.info["priors"],
+            "per_session_option": list(per_session),
+            "shared_option": list(shared),
+        },
+        "parameters": params,
+        "sessions": sessions,
+        "identifiability": ident,
+    }
+
+
+def _seen(plan: joint.Plan, label: str, m: int) -> bool:
+    """Whether session m's sightings see the (shared) label."""
+    q = plan.names.index(label)
+    j = plan.model.index(plan.parts[q][0])
+    a, b = plan.offsets[m], plan.offsets[m + 1]
+    return bool(np.any(plan.copy[j][a:b] == q))
+
+
+def format_table(obj: dict[str, Any]) -> str:
+    """The people-facing joint report: shared terms once, then each session's own terms."""
+    jn = obj["joint"]
+    lines = [
+        f"Joint factor-graph solve: {jn['n_sessions']} session(s), "
+        f"{len(jn['instruments']) or 1} instrument(s) "
+        f"{'(' + ' '.join(jn['instruments']) + ')' if jn['instruments'] else ''}, "
+        f"{obj['model']['ins_model']} INS model, names NAME@INSTRUMENT#SESSION",
+        f"  sightings {jn['n_sightings']} ({jn['n_used']} used), s0 {jn['s0']:.3f}, sky RMS "
+        f"{jn['sky_rms_arcsec']:.2f} arcsec (before {jn['rms_before_arcsec']:.1f})",
+    ]
+    for s in obj["sessions"]:
+        rms = s["sky_rms_arcsec"]
+        lines.append(
+            f"  session {s['session']}: {s['file']}  {s['n_sightings']} sightings, "
+            f"{s['n_used']} used, sky RMS {'-' if rms is None else f'{rms:.2f}'} arcsec"
+            + (f", rejected rows {s['rejected_rows'][:10]}" if s["rejected_rows"] else "")
+        )
+    params = obj["parameters"]
+    has_truth = any("truth" in p for p in params.values())
+
+    def row(label: str, p: dict[str, Any]) -> str:
+        v = "-" if p["value"] is None else f"{p['value']:.2f} +- {p['sigma']:.2f}"
+        text = f"  {label:<18s} {v:>20s}  {p['status']:<12s}"
+        if has_truth:
+            t = p.get("truth")
+            text += "" if t is None else f" {t:10.2f}"
+            if t is not None and p["value"] is not None and p["sigma"]:
+                text += f" {(p['value'] - t) / p['sigma']:8.2f}"
+        return text.rstrip()
+
+    head = f"  {'parameter':<18s} {'value +- sigma':>20s}  {'status':<12s}"
+    if has_truth:
+        head += f" {'truth':>10s} {'err/sigma':>8s}"
+    shared = [lab for lab, p in params.items() if p["session"] is None]
+    lines += [
+        "",
+        "Shared by all sessions (arcsec)" if jn["n_sessions"] > 1 else "Parameters (arcsec)",
+    ]
+    lines += [head] + [row(lab, params[lab]) for lab in shared]
+    for s in obj["sessions"]:
+        own = [lab for lab in s["parameters"] if params[lab]["session"] == s["session"]]
+        if own:
+            lines += ["", f"Session {s['session']} only ({os.path.basename(s['file'])})", head]
+            lines += [row(lab, params[lab]) for lab in own]
+    ident = obj["identifiability"]
+    combos = ident.get("determined_combinations") or []
+    if ident.get("undetermined"):
+        lines += [
+            "",
+            "Undetermined (only combinations are determined): " + " ".join(ident["undetermined"]),
+        ]
+        from .report import combination_text
+
+        for c in combos:
+            lines.append("  " + combination_text(c))
+    if ident.get("weak"):
+        lines.append("Weak: " + " ".join(ident["weak"]))
+    for note in ident.get("notes", []):
+        lines.append("note: " + note)
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace, argv: list[str]) -> int:
+    """The joint run of ``compare`` (see the module docstring); returns the exit code."""
+    from .compare import check_outputs, read_input, truth_path_for
+    from .outputs import protect
+    from .report import write_json
+    from .simulate import read_truth
+
+    for attr, opt in UNSUPPORTED:
+        if getattr(args, attr, None):
+            raise InputError(
+                f"{opt}: not supported with several sessions or an instrument column in this "
+                "version; run without it (docs/joint.md)"
+            )
+    if args.ins_model == "auto":
+        raise InputError("--ins-model auto: not supported in a joint run; name the model")
+    if args.session is None:
+        raise InputError("several sessions: give every SESSION file")
+    paths = [args.session] + list(args.more_sessions or [])
+    if len(set(map(os.path.abspath, paths))) != len(paths):
+        raise InputError("the same session file is given twice; give each once")
+    truth_files: list[str | None] = []
+    for p in paths:
+        t = str(truth_path_for(p))
+        truth_files.append(t if os.path.isfile(t) and not args.no_truth else None)
+    inputs = paths + [t for t in truth_files if t]
+    check_outputs({"--json": None if args.json in (None, "-") else args.json}, inputs)
+    protect(*inputs)
+    sessions = [read_input(p, args.format, args.azimuth_zero, args.sort) for p in paths]
+    for s in sessions:
+        for w in s.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        if s.n == 0:
+            raise InputError(
+                located(s.path, None, None, "no sightings", "give a session with data")
+            )
+    truths: list[dict | None] = []
+    for t in truth_files:
+        try:
+            truths.append(read_truth(t) if t else None)
+        except (InputError, OSError, ValueError) as err:
+            print(f"warning: {err} -- ignored", file=sys.stderr)
+            truths.append(None)
+    tpoint = all(s.source_format == "tpoint" for s in sessions)
+    model, qualified = parse_params(args, tpoint)
+    per_session = _names(args.per_session, "--per-session")
+    shared = _names(args.shared, "--shared")
+    for nm in per_session + shared:
+        if not is_param(nm):
+            raise InputError(
+                located(
+                    None,
+                    None,
+                    "--per-session/--shared",
+                    f"{nm}: unknown",
+                    "name a term of --params",
+                )
+            )
+    priors = parse_priors(args.prior)
+    est = joint.solve_joint(
+        sessions,
+        model,
+        priors=priors,
+        per_session=per_session,
+        shared=shared,
+        qualified_params=qualified,
+        robust=args.robust,
+        trust_sigmas=bool(args.trust_sigmas),
+        weak_sigma_arcsec=float(args.weak_sigma_arcsec),
+    )
+    obj = build_json(
+        est,
+        command=["inscal_fg.compare"] + list(argv),
+        model=model,
+        robust=args.robust,
+        paths=paths,
+        truths=truths,
+        truth_files=truth_files,
+        per_session=per_session,
+        shared=shared,
+    )
+    if args.json and args.json != "-":
+        write_json(args.json, obj)
+    if args.json == "-":
+        from .report import _jsonable
+
+        sys.stdout.write(json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n")
+    elif not args.quiet:
+        sys.stdout.write(format_table(obj))
+    return 0
+
+
+__all__ = ["run", "wants_joint", "build_json", "format_table", "INS_PARAMS"]
