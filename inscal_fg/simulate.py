@@ -170,10 +170,11 @@ class Scenario:
         allowed = frames.INS_PARAMS[self.ins_model] + frames.THEODOLITE_PARAMS
         for what, d in (("params", self.params_arcsec), ("drift", self.drift_arcsec_per_sqrt_s)):
             for name in d:
-                if name not in allowed:
+                if name not in allowed and not frames.is_param(name, self.ins_model):
                     raise bad(
                         f"unknown {what} name {name!r} for ins_model {self.ins_model!r}",
-                        f"use one of {' '.join(allowed)}",
+                        f"use one of {' '.join(allowed)} or a term of the term table "
+                        "(docs/terms.md)",
                     )
         fractions = (self.outlier_fraction, self.outlier_pass_fraction, self.dropout_fraction)
         if not all(0 <= f < 1 for f in fractions):
@@ -596,11 +597,19 @@ def _knots(sc: Scenario, t_end: float) -> np.ndarray:
     return np.arange(n_knot) * sc.drift_knot_s
 
 
+def _truth_names(sc: Scenario) -> tuple[str, ...]:
+    """The INS model's and the basic theodolite parameters, then any further term of the term
+    table the scenario gives a value or a drift (e.g. a harmonic HASA2)."""
+    base = frames.INS_PARAMS[sc.ins_model] + frames.THEODOLITE_PARAMS
+    extra = [n for n in (*sc.params_arcsec, *sc.drift_arcsec_per_sqrt_s) if n not in base]
+    return base + tuple(dict.fromkeys(extra))
+
+
 def _truth_tracks(
     sc: Scenario, rng: np.random.Generator, t_end: float
 ) -> tuple[dict[str, float], dict[str, dict[str, list[float]]]]:
     """Constant values and knot tracks (arcsec) of every parameter of the model."""
-    names = frames.INS_PARAMS[sc.ins_model] + frames.THEODOLITE_PARAMS
+    names = _truth_names(sc)
     const = {name: float(sc.params_arcsec.get(name, 0.0)) for name in names}
     series: dict[str, dict[str, list[float]]] = {}
     level = frames.INS_PARAMS[sc.ins_model][:2]  # droll, dpitch | eps_n, eps_e
@@ -703,7 +712,7 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
         cols.update({kk: v for kk, v in weather.items() if v is not None})
 
     # --- truth parameters, per sighting
-    model = frames.Model(sc.ins_model, frames.INS_PARAMS[sc.ins_model] + frames.THEODOLITE_PARAMS)
+    model = frames.Model(sc.ins_model, _truth_names(sc))
     const, series = _truth_tracks(sc, rng_drift, float(t[-1]))
     truth_tmp = {"params_constant": const, "series": series}
     x = truth_x(truth_tmp, model, t)  # (N, k) rad

@@ -306,3 +306,40 @@ def test_harmonic_names_that_are_fixed_terms(harmonic, fixed, sign):
     t = terms.Angles(*_angles(rng, 30))
     for a, b in zip(terms.lookup(harmonic).basis(t), terms.lookup(fixed).basis(t), strict=True):
         np.testing.assert_allclose(_arr(a, 30), sign * _arr(b, 30), atol=1e-12)
+
+
+def test_ship_theodolite_with_circle_and_bearing_harmonics_recovers_truth():
+    """A simulated cruise (ship motion, four headings, 3-arcsec noise) whose theodolite has a
+    horizontal-circle error sin 2A' (HASA2) and a bearing wobble in elevation (HESA2, HECA2)
+    beside the usual errors: fitted with those terms every determined parameter is within
+    3 sigma of the truth, and leaving them out leaves a misfit the noise cannot explain."""
+    from inscal_fg import factors
+    from inscal_fg import simulate as sim
+    from inscal_fg.session import session_from_frame
+
+    harmonics = {"HASA2": 8.0, "HESA2": 6.0, "HECA2": -5.0}
+    sc = sim.preset(
+        "cruise",
+        n=1500,
+        pass_duration_s=10.0,
+        drift_arcsec_per_sqrt_s={},
+        sky="fixed",
+        ref_az_deg=(10.0, 75.0, 140.0, 205.0, 270.0, 335.0),
+        ref_el_deg=(25.0, 60.0, 40.0, 70.0, 30.0, 50.0),
+    )
+    sc = sim.Scenario(**{**sc.__dict__, "params_arcsec": {**sc.params_arcsec, **harmonics}})
+    table, truth = sim.simulate(sc, 5)
+    session = session_from_frame(table)
+    names = frames.DEFAULT_PARAMS["euler"] + tuple(harmonics)
+    est = factors.solve(session, Model("euler", names), robust="none")
+    p = est.params_arcsec()
+    checked = 0
+    for j, name in enumerate(names):
+        if est.determined is not None and not est.determined[j]:
+            continue
+        sig = p[name]["sigma"]
+        assert abs(p[name]["value"] - truth["params"][name]) < 3 * sig, (name, p[name])
+        checked += 1
+    assert checked >= 8 and all(est.determined[names.index(h)] for h in harmonics)
+    base = factors.solve(session, Model("euler", frames.DEFAULT_PARAMS["euler"]), robust="none")
+    assert base.rms_arcsec > 1.2 * est.rms_arcsec
