@@ -187,6 +187,9 @@ def load_calibration(
     direction, the determined combination's uncertainty carried by the other parameters), so
     the propagated sigma is that of the determined combinations."""
     where = str(path)
+    from .limits import check_input_file
+
+    check_input_file(where, "calibration")
     try:
         with open(path, encoding="utf-8") as f:
             cal = json.load(f)
@@ -333,6 +336,9 @@ def read_track(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, np.ndar
     from .session import MAX_ROLL_PITCH_DEG, _Cells, _fail, _parse_csv_text
 
     where = os.fspath(path)
+    from .limits import check_input_file
+
+    check_input_file(where, "track log")
     try:
         raw = Path(where).read_bytes()
     except FileNotFoundError:

@@ -178,6 +178,9 @@ def plan(
     check_sigma_arcsec(noise, "--sigma-arcsec")
     if model is None:
         model = Model(sc.ins_model, frames.DEFAULT_PARAMS[sc.ins_model])
+    from .priors import check_priors
+
+    check_priors(model, priors)  # a prior on a parameter that is not planned: one line
     if model.ins_model != sc.ins_model:
         sc = dataclasses.replace(sc, ins_model=model.ins_model, params_arcsec={}).validated()
     geo = dataclasses.replace(
@@ -249,6 +252,9 @@ def _field_value(name: str, value: Any, where: str) -> Any:
 
 
 def _read_plan_file(path: str) -> dict[str, Any]:
+    from .limits import check_input_file
+
+    check_input_file(path, "plan file")
     try:
         with open(path, "rb") as f:
             raw = f.read()

@@ -182,6 +182,9 @@ def truth_path_for(session_file: str | os.PathLike) -> Path:
 
 def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     """Read a simulator truth file: ``{"ins_model", "params": {NAME: arcsec}, ...}``."""
+    from .limits import check_input_file
+
+    check_input_file(path, "truth file")
     try:
         with open(path, encoding="utf-8") as f:
             truth = json.load(f)

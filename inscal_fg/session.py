@@ -290,6 +290,7 @@ def read_session(path: str | os.PathLike, *, sort: bool = False) -> Session:
     Raises :class:`InputError` with one line ``FILE:ROW:COLUMN: what is wrong; what to do``.
     """
     path_str = os.fspath(path)
+    limits.check_input_file(path_str, "session")
     try:
         raw = Path(path_str).read_bytes()
     except FileNotFoundError:

@@ -188,6 +188,10 @@ class Scenario:
             raise bad("a star list is given but sky is 'fixed'", "add --set sky=stars")
         if not self.min_el_deg < self.max_el_deg:
             raise bad("min_el_deg must be below max_el_deg", "fix the elevation window")
+        if not self.min_deck_el_deg < self.max_deck_el_deg:
+            raise bad("min_deck_el_deg must be below max_deck_el_deg", "fix the deck window")
+        if not self.outlier_min_deg <= self.outlier_max_deg:
+            raise bad("outlier_min_deg must not exceed outlier_max_deg", "fix the outlier range")
         return self
 
 

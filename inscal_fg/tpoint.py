@@ -37,7 +37,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError, located
-from .limits import UTC_YEARS
+from .limits import UTC_YEARS, check_input_file
 from .session import Session
 
 AZIMUTH_ZEROS = ("north", "south")
@@ -268,6 +268,7 @@ def _read(path: str | Path, azimuth_zero: str) -> tuple[Session, IndatHeader]:
     if azimuth_zero not in AZIMUTH_ZEROS:
         raise ValueError(f"azimuth_zero must be 'north' or 'south', not {azimuth_zero!r}")
     name = str(path)
+    check_input_file(name, "TPOINT file")
     try:
         lines = Path(path).read_text(errors="replace").splitlines()
     except OSError as e:
@@ -409,6 +410,8 @@ def _read(path: str | Path, azimuth_zero: str) -> tuple[Session, IndatHeader]:
 def looks_like_indat(path: str | Path) -> bool:
     """True if the file reads like a TPOINT INDAT file: a caption line, then option lines
     starting with ':', then a line starting with three numbers (the latitude). Never raises."""
+    if not Path(path).is_file():  # a device or a pipe is not read here (no end)
+        return False
     try:
         with open(path, errors="replace") as f:
             head = [_clean(line) for _, line in zip(range(200), f, strict=False)]
@@ -562,6 +565,7 @@ def read_model(path: str | Path) -> TpointModelFile:
     against the term table (:func:`inscal_fg.terms.from_tpoint`): an unknown or equatorial term
     is an :class:`~inscal_fg.errors.InputError` naming the file and line."""
     name = str(path)
+    check_input_file(name, "TPOINT file")
     try:
         lines = Path(path).read_text(errors="replace").splitlines()
     except OSError as e:

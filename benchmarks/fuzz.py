@@ -1,0 +1,579 @@
+"""Fuzzing every entry point with hostile inputs and options (issue 16).
+
+Each case is drawn from a seeded generator (case ``i`` of seed ``s`` is always the same case):
+an entry point (``compare``, ``apply``, ``plan``, ``simulate``, ``drift``, the ``inscal-fg``
+dispatcher), input files made by mutating a valid session CSV, TPOINT file, calibration file,
+track log or plan file (hostile cells: empty, NaN, inf, 1e308, 1e-300, other scripts' digits,
+``1_0``, quotes, line breaks, a BOM, dropped or doubled columns and rows, shuffled times), and
+options drawn from the command's own argparse parser (so every option, also ones added later,
+is exercised) with hostile values and output paths (new files, the input itself, a folder, a
+missing folder, ``/dev/null``, ``/dev/full``).
+
+Every case runs the real ``main(argv)`` in-process (stdout/stderr captured) and is checked:
+
+- exit code in {0, 2, 3, 4} (1 = an internal error, anything else a crash);
+- no traceback; at most one stderr line that is not a ``warning:`` (and exactly one ``error:``
+  line on exit 2 and 3);
+- no temporary file left in the case's folder;
+- every input byte-identical afterwards, and ``/dev/null`` still a device;
+- outputs complete or absent: on exit 0/4 every requested file output exists and parses
+  (JSON loads, CSV reads); on exit 2/3 no requested output appeared or changed.
+
+Command line (the benchmark; writes benchmarks/results/fuzz.md and fuzz.csv)::
+
+    python -m benchmarks.fuzz --cases 20000 --seed 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import io
+import json
+import os
+import shutil
+import stat
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+K_AND_E = ROOT / "tests" / "data" / "k_and_e.dat"
+ALLOWED_CODES = (0, 2, 3, 4)
+COMMANDS = ("compare", "compare", "compare", "apply", "plan", "simulate", "drift", "cli")
+
+NUMBERS = [
+    "0", "-0", "1", "-1", "3", "60", "0.05", "1e-3", "1e-300", "5e-324", "1e300", "1e308",
+    "-1e308", "inf", "-inf", "nan", "1e9", "abc", "", " ", "١٢", "１２", "1_0", "0x10", "+-",
+    "2300-01-01", "-2021",
+]  # fmt: skip
+CELLS = NUMBERS + ['"', "a,b", "x\ny", "\x00", "#", "None", "NaT", "1e", "--", "9" * 400]
+PARAMS = [
+    "droll", "dpitch", "dheading", "eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c",
+    "b", "g", "h", "tf", "tx", "I", "bogus", "",
+]  # fmt: skip
+
+
+@dataclass
+class Case:
+    index: int
+    command: str
+    argv: list[str]
+    inputs: list[str] = field(default_factory=list)
+    outputs: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Outcome:
+    index: int
+    command: str
+    code: int | None
+    seconds: float
+    defects: list[str]
+    stderr: str
+    argv: list[str]
+
+
+# --------------------------------------------------------------------------------------------
+# Valid starting points
+# --------------------------------------------------------------------------------------------
+def base_session(rng: np.random.Generator, n: int) -> pd.DataFrame:
+    """A small consistent session with reference directions (no ERFA): a level ship, readings
+    equal to the reference plus noise, over <= 20 s."""
+    from inscal_fg import frames
+
+    az = rng.uniform(0, 2 * np.pi, n)
+    el = np.radians(rng.uniform(15, 75, n))
+    roll = np.radians(rng.normal(0, 3, n))
+    pitch = np.radians(rng.normal(0, 2, n))
+    head = rng.uniform(0, 2 * np.pi, n)
+    x = np.zeros(len(frames.DEFAULT_PARAMS["euler"]))
+    model = frames.Model("euler", frames.DEFAULT_PARAMS["euler"])
+    r_az, r_el, _ = frames.predict_reading(az, el, roll, pitch, head, x, model)
+    noise = np.radians(3 / 3600) * rng.normal(size=(2, n))
+    df = pd.DataFrame(
+        {
+            "t_s": np.sort(rng.uniform(0, 20, n)).round(3) + np.arange(n) * 1e-3,
+            "theo_az_deg": np.degrees(r_az + noise[0]) % 360,
+            "theo_el_deg": np.degrees(r_el + noise[1]),
+            "ins_roll_deg": np.degrees(roll),
+            "ins_pitch_deg": np.degrees(pitch),
+            "ins_heading_deg": np.degrees(head),
+            "ref_az_deg": np.degrees(az),
+            "ref_el_deg": np.degrees(el),
+        }
+    )
+    if rng.random() < 0.3:
+        df["sigma_az_arcsec"] = 3.0
+        df["sigma_el_arcsec"] = 3.0
+    if rng.random() < 0.2:
+        df["pass_id"] = (np.arange(n) // max(1, n // 3)).astype(str)
+    return df
+
+
+def mutate_table(rng: np.random.Generator, df: pd.DataFrame) -> str:
+    """CSV text of ``df`` with a few hostile mutations."""
+    df = df.astype(object).copy()
+    for _ in range(int(rng.integers(0, 4))):
+        kind = rng.integers(0, 8)
+        if kind <= 2 and len(df):  # a hostile cell
+            i = int(rng.integers(0, len(df)))
+            df.iat[i, int(rng.integers(0, df.shape[1]))] = CELLS[int(rng.integers(len(CELLS)))]
+        elif kind == 3 and df.shape[1] > 1:  # drop a column
+            df = df.drop(columns=df.columns[int(rng.integers(0, df.shape[1]))])
+        elif kind == 4 and len(df):  # double a row
+            i = int(rng.integers(0, len(df)))
+            df = pd.concat([df.iloc[: i + 1], df.iloc[i:]], ignore_index=True)
+        elif kind == 5:  # reverse the time
+            df = df.iloc[::-1].reset_index(drop=True)
+        elif kind == 6:  # a column scaled (radians for degrees, a unit mistake)
+            c = df.columns[int(rng.integers(0, df.shape[1]))]
+            with contextlib.suppress(TypeError, ValueError):
+                df[c] = (pd.to_numeric(df[c]) * float(rng.choice([1e-2, 1e3, -1]))).astype(object)
+        else:  # rename a column
+            cols = list(df.columns)
+            cols[int(rng.integers(0, len(cols)))] = str(rng.choice(["", "utc", "t_s", "x y"]))
+            df.columns = cols
+    text = df.to_csv(index=False)
+    r = rng.random()
+    if r < 0.05:
+        text = "\ufeff" + text
+    elif r < 0.1:
+        text = text.replace(",", ";")
+    elif r < 0.13:
+        text = text[: int(rng.integers(0, len(text) + 1))]
+    return text
+
+
+def mutate_tpoint(rng: np.random.Generator) -> str:
+    lines = K_AND_E.read_text().splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(": ALTAZ"))
+    head, obs = lines[: start + 2], lines[start + 2 : start + 2 + int(rng.integers(1, 40))]
+    for _ in range(int(rng.integers(0, 4))):
+        kind = rng.integers(0, 6)
+        if kind == 0 and obs:  # a token replaced
+            i = int(rng.integers(0, len(obs)))
+            toks = obs[i].split()
+            toks[int(rng.integers(0, len(toks)))] = NUMBERS[int(rng.integers(len(NUMBERS)))]
+            obs[i] = " ".join(toks)
+        elif kind == 1:  # a site-line field replaced
+            toks = head[-1].split()
+            toks[int(rng.integers(0, len(toks)))] = NUMBERS[int(rng.integers(len(NUMBERS)))]
+            head[-1] = " ".join(toks)
+        elif kind == 2 and obs:  # identical observations
+            obs = [obs[0]] * int(rng.integers(1, 8))
+        elif kind == 3 and obs:  # a sidereal time appended
+            i = int(rng.integers(0, len(obs)))
+            obs[i] += " " + " ".join(str(int(v)) for v in rng.integers(-2, 70, 3))
+        elif kind == 4 and obs:  # elevation 0 or 90
+            i = int(rng.integers(0, len(obs)))
+            toks = obs[i].split()
+            if len(toks) >= 4:
+                toks[1] = toks[3] = str(rng.choice(["0", "90", "-90", "0.0"]))
+                obs[i] = " ".join(toks)
+        else:
+            obs.append(str(rng.choice(["END", ";masked 1 2 3 4", ": EQUAT", "garbage"])))
+    return "\n".join(head + obs) + "\n"
+
+
+def calibration_text(rng: np.random.Generator) -> str:
+    from inscal_fg.apply import calibration_dict
+    from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, Model
+    from inscal_fg.results import Estimate
+
+    model = Model("euler", DEFAULT_PARAMS["euler"])
+    A = rng.normal(size=(model.k, model.k))
+    cov = (A @ A.T + model.k * np.eye(model.k)) * ARCSEC**2
+    x = rng.normal(0, 20, model.k) * ARCSEC
+    est = Estimate(method="factor_graph", model=model, x=x, cov=cov, rms_arcsec=1.0, s0=1.0)
+    cal = calibration_dict(est, None, 10)
+    for _ in range(int(rng.integers(0, 3))):
+        kind = rng.integers(0, 6)
+        hostile = [None, float("inf"), float("nan"), -1.0, 1e12, "x", [1, 2], {}, True]
+        v = hostile[int(rng.integers(len(hostile)))]
+        with contextlib.suppress(KeyError, TypeError, IndexError, AttributeError):
+            _edit_calibration(rng, cal, model, kind, v)
+    text = json.dumps(cal)
+    return text if rng.random() > 0.05 else text[: int(rng.integers(0, len(text)))]
+
+
+def _edit_calibration(rng, cal, model, kind, v) -> None:
+    """One hostile edit of a calibration object (kind 0-5, value v)."""
+    if kind == 0:
+        cal["fixed"] = v
+    elif kind == 1:
+        cal["params"][str(rng.choice(model.params))]["value"] = v
+    elif kind == 2:
+        i, j = (int(t) for t in rng.integers(0, model.k, 2))
+        cal["covariance_arcsec2"][i][j] = v
+    elif kind == 3:
+        cal["covariance_arcsec2"] = [[-c for c in r] for r in cal["covariance_arcsec2"]]
+    elif kind == 4:
+        cal[str(rng.choice(["format", "version", "ins_model", "params_order"]))] = v
+    else:
+        cal.pop(str(rng.choice(list(cal))), None)
+
+
+# --------------------------------------------------------------------------------------------
+# Options from the parsers
+# --------------------------------------------------------------------------------------------
+def parser_of(command: str) -> argparse.ArgumentParser:
+    """The argparse parser a command's ``main`` builds (caught at the guard)."""
+    import importlib
+
+    from inscal_fg import guard
+
+    seen: list[argparse.ArgumentParser] = []
+    real = guard.run
+
+    def catch(parser, body, argv=None):
+        seen.append(parser)
+        return 0
+
+    guard.run = catch
+    try:
+        importlib.import_module(f"inscal_fg.{command}").main([])
+    finally:
+        guard.run = real
+    return seen[0]
+
+
+_PATH_WORDS = ("json", "csv", "out", "dir", "png", "file", "cal", "html", "truth", "series")
+
+
+def _is_path(action: argparse.Action) -> bool:
+    text = f"{action.dest} {action.metavar or ''}".lower()
+    return any(w in text for w in _PATH_WORDS) or action.dest in (
+        "plot", "report", "previous", "prior_from", "save_calibration", "residuals",
+    )  # fmt: skip
+
+
+def option_value(rng: np.random.Generator, action: argparse.Action, case_dir: Path, inputs) -> str:
+    dest = action.dest
+    if action.choices:
+        return str(rng.choice(list(action.choices) + ["bogus"]))
+    if _is_path(action):
+        options = [
+            str(case_dir / f"out_{dest}{rng.choice(['.json', '.csv', '.png', '.html', ''])}"),
+            str(case_dir / "missing" / "x.json"),
+            str(case_dir),
+            "/dev/null",
+            "/dev/full",
+            "",
+        ] + list(inputs)
+        return str(options[int(rng.integers(len(options)))])
+    if dest in ("prior",):
+        return f"{rng.choice(PARAMS)}={rng.choice(NUMBERS)}+-{rng.choice(NUMBERS)}"
+    if dest in ("random_walk", "param", "drift", "fixed", "prior_inflate"):
+        return f"{rng.choice(PARAMS)}={rng.choice(NUMBERS)}"
+    if dest == "set":
+        from inscal_fg.simulate import Scenario
+
+        names = [f.name for f in Scenario.__dataclass_fields__.values()] + ["bogus"]
+        return f"{rng.choice(names)}={rng.choice(NUMBERS)}"
+    if dest in ("params",):
+        return ",".join(rng.choice(PARAMS, size=int(rng.integers(1, 6))))
+    if dest == "methods":
+        return ",".join(rng.choice(["factor_graph", "kalman_paper", "ekf", "x"], size=2))
+    if dest == "scenario":
+        return str(rng.choice(["cruise", "paper", "paper-heading", "degenerate", "nope"]))
+    if "headings" in dest or "amp" in dest or dest == "directions":
+        return ",".join(rng.choice(NUMBERS, size=int(rng.integers(1, 4))))
+    if dest in ("n",):
+        return str(rng.choice(["0", "-1", "1", "5", "40", "1e9", "abc"]))
+    return str(rng.choice(NUMBERS))
+
+
+def draw_options(rng, parser, case_dir: Path, inputs, max_options: int = 4) -> list[str]:
+    actions = [a for a in parser._actions if a.option_strings and a.dest not in ("help",)]
+    argv: list[str] = []
+    for _ in range(int(rng.integers(0, max_options + 1))):
+        a = actions[int(rng.integers(len(actions)))]
+        flag = a.option_strings[-1]
+        if a.nargs == 0:
+            argv.append(flag)
+        else:
+            argv += [flag, option_value(rng, a, case_dir, inputs)]
+    return argv
+
+
+# --------------------------------------------------------------------------------------------
+# One case
+# --------------------------------------------------------------------------------------------
+def make_case(seed: int, index: int, case_dir: Path) -> Case:
+    """Case ``index`` of ``seed``: its files written into ``case_dir``."""
+    rng = np.random.default_rng([seed, index])
+    command = COMMANDS[int(rng.integers(len(COMMANDS)))]
+    case = Case(index, command, [])
+    if command in ("compare", "drift"):
+        if command == "compare" and rng.random() < 0.25:
+            path = case_dir / "run.dat"
+            path.write_text(mutate_tpoint(rng))
+        else:
+            path = case_dir / "session.csv"
+            path.write_text(mutate_table(rng, base_session(rng, int(rng.integers(3, 40)))))
+        case.inputs = [str(path)]
+        parser = parser_of(command)
+        opts = draw_options(rng, parser, case_dir, case.inputs)
+        if command == "compare" and rng.random() < 0.6:
+            opts += ["--methods", "factor_graph"]
+        if command == "compare" and "--plot" not in opts and rng.random() < 0.9:
+            opts = [o for o in opts if o != "--plot"]
+        if command == "drift" and "--random-walk" not in opts:
+            opts += ["--random-walk", f"g={rng.choice(['0.05', '1', '0'])}"]
+        case.argv = [str(path)] + opts
+    elif command == "apply":
+        cal = case_dir / "cal.json"
+        cal.write_text(calibration_text(rng))
+        track = case_dir / "track.csv"
+        cols = ["theo_az_deg", "theo_el_deg", "ins_roll_deg", "ins_pitch_deg", "ins_heading_deg"]
+        track.write_text(mutate_table(rng, base_session(rng, int(rng.integers(1, 30)))[cols]))
+        case.inputs = [str(cal), str(track)]
+        out = case_dir / "corrected.csv"
+        opts = draw_options(rng, parser_of("apply"), case_dir, case.inputs, 2)
+        if "--out" not in opts:
+            opts += ["--out", str(out)]
+        case.argv = [str(cal), str(track)] + opts
+    elif command in ("plan", "simulate"):
+        opts = ["--n", str(rng.choice(["20", "50", "200"]))]
+        if command == "simulate":
+            opts += ["--out", str(case_dir / "sim.csv")]
+        if command == "plan" and rng.random() < 0.3:
+            f = case_dir / "plan.json"
+            doc = {"scenario": str(rng.choice(["cruise", "paper", "x"])), "n": 40}
+            if rng.random() < 0.5:
+                doc[str(rng.choice(["rate_hz", "slew_s", "priors", "params", "lat_deg"]))] = (
+                    rng.choice(NUMBERS).item()
+                )
+            f.write_text(json.dumps(doc))
+            case.inputs = [str(f)]
+            opts += ["--file", str(f)]
+        opts += draw_options(rng, parser_of(command), case_dir, case.inputs, 4)
+        case.argv = opts
+    else:  # the dispatcher
+        sub = str(rng.choice(["compare", "plan", "apply", "bogus", "--version", "-h", ""]))
+        case.argv = [sub] + (["--n", "20"] if sub == "plan" else [])
+        case.argv += [str(rng.choice(NUMBERS))] if rng.random() < 0.3 else []
+    case.outputs = _requested_outputs(case, case_dir)
+    return case
+
+
+def _requested_outputs(case: Case, case_dir: Path) -> list[str]:
+    """The file outputs the command line asks for (the last value of a repeated option)."""
+    last: dict[str, str] = {}
+    for i, word in enumerate(case.argv[:-1]):
+        if word.startswith("--"):
+            last[word] = case.argv[i + 1]
+    skip = ("--file", "--truth", "--previous", "--prior-from", "--model")  # inputs
+    return [
+        v
+        for w, v in last.items()
+        if w not in skip and v.startswith(str(case_dir)) and v not in case.inputs
+    ]
+
+
+def _snapshot(paths) -> dict[str, str | None]:
+    snap: dict[str, str | None] = {}
+    for p in paths:
+        try:
+            snap[p] = hashlib.sha256(Path(p).read_bytes()).hexdigest()
+        except OSError:
+            snap[p] = None
+    return snap
+
+
+def _complete(path: str) -> bool:
+    p = Path(path)
+    try:
+        if p.suffix == ".json":
+            json.loads(p.read_text())
+        elif p.suffix == ".csv":
+            pd.read_csv(p)
+        else:
+            return p.stat().st_size > 0
+    except (OSError, ValueError, UnicodeDecodeError, pd.errors.ParserError):
+        return False
+    return True
+
+
+def run_case(seed: int, index: int, base_dir: Path) -> Outcome:
+    """Run case ``index`` in-process in a fresh folder under ``base_dir`` and check it."""
+    import importlib
+
+    case_dir = Path(tempfile.mkdtemp(prefix=f"c{index}-", dir=base_dir))
+    try:
+        case = make_case(seed, index, case_dir)
+        before_in = _snapshot(case.inputs)
+        before_out = _snapshot(case.outputs)
+        module = "inscal_fg.cli" if case.command == "cli" else f"inscal_fg.{case.command}"
+        main = importlib.import_module(module).main
+        out, err = io.StringIO(), io.StringIO()
+        t0 = time.perf_counter()
+        defects: list[str] = []
+        code: int | None
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                code = main(list(case.argv))
+        except BaseException as exc:  # noqa: BLE001 - whatever escapes the guard is a defect
+            code = None
+            defects.append(f"escaped {type(exc).__name__}")
+        seconds = time.perf_counter() - t0
+        text = err.getvalue()
+        defects += check(case, code, text, before_in, before_out, case_dir)
+        return Outcome(index, case.command, code, seconds, defects, text, case.argv)
+    finally:
+        shutil.rmtree(case_dir, ignore_errors=True)
+
+
+def check(case: Case, code, stderr: str, before_in, before_out, case_dir: Path) -> list[str]:
+    from inscal_fg.outputs import TEMP_TAG, leftovers
+
+    defects = []
+    if code not in ALLOWED_CODES:
+        defects.append(f"exit code {code}")
+    if "Traceback" in stderr:
+        defects.append("traceback")
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if not ln.startswith("warning:")]
+    if len(errors) > 1:
+        defects.append("more than one error line")
+    if code in (2, 3) and not (len(errors) == 1 and errors[0].startswith("error: ")):
+        defects.append("no one-line error")
+    if any("numerical:" in ln for ln in lines):
+        defects.append("library warning")
+    mine = f"{TEMP_TAG}{os.getpid()}-"
+    if leftovers(case_dir) or any(mine in n for n in os.listdir(tempfile.gettempdir())):
+        defects.append("temporary file left")
+    if _snapshot(case.inputs) != before_in:
+        defects.append("input changed")
+    if not stat.S_ISCHR(os.stat("/dev/null").st_mode):
+        defects.append("/dev/null replaced")
+    after = _snapshot(case.outputs)
+    listing = any(a in case.argv for a in ("--list", "--list-terms", "-h", "--help", "--version"))
+    for p in case.outputs:
+        if os.path.isdir(p):
+            continue
+        if code in (0, 4) and not listing and not _complete(p):
+            defects.append(f"output missing or incomplete ({Path(p).name})")
+        if code not in (0, 4) and after[p] != before_out[p]:
+            defects.append(f"output written on error ({Path(p).name})")
+    return defects
+
+
+# --------------------------------------------------------------------------------------------
+# The benchmark
+# --------------------------------------------------------------------------------------------
+def run_many(seed: int, cases: int, start: int = 0, progress=None) -> list[Outcome]:
+    base = Path(tempfile.mkdtemp(prefix="inscal-fuzz-"))
+    out = []
+    try:
+        for i in range(start, start + cases):
+            out.append(run_case(seed, i, base))
+            if progress:
+                progress(out[-1])
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.fuzz", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--cases", type=int, default=20000)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--start", type=int, default=0)
+    p.add_argument("--budget-s", type=float, default=900.0, help="stop after this wall time")
+    p.add_argument("--name", default="fuzz")
+    args = p.parse_args(argv)
+    import warnings
+
+    warnings.simplefilter("ignore")  # only inside the harness; each case has its own guard
+    t0 = time.perf_counter()
+    outcomes: list[Outcome] = []
+    base = Path(tempfile.mkdtemp(prefix="inscal-fuzz-"))
+    try:
+        for i in range(args.start, args.start + args.cases):
+            if time.perf_counter() - t0 > args.budget_s:
+                break
+            outcomes.append(run_case(args.seed, i, base))
+            if len(outcomes) % 500 == 0:
+                bad = sum(bool(o.defects) for o in outcomes)
+                print(f"{len(outcomes)} cases, {bad} with defects, "
+                      f"{time.perf_counter() - t0:.0f} s", flush=True)  # fmt: skip
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+    wall = time.perf_counter() - t0
+    write_results(args, outcomes, wall)
+    return 0
+
+
+def write_results(args, outcomes: list[Outcome], wall_s: float) -> None:
+    import platform
+    import subprocess
+
+    res = ROOT / "benchmarks" / "results"
+    res.mkdir(parents=True, exist_ok=True)
+    rows = [
+        {
+            "case": o.index,
+            "command": o.command,
+            "exit": o.code,
+            "seconds": round(o.seconds, 4),
+            "defects": "; ".join(o.defects),
+            "argv": " ".join(o.argv),
+            "stderr_first": (o.stderr.strip().splitlines() or [""])[0][:200],
+        }
+        for o in outcomes
+    ]
+    df = pd.DataFrame(rows)
+    df[df["defects"] != ""].to_csv(res / f"{args.name}_defects.csv", index=False)
+    codes = df.groupby(["command", "exit"], dropna=False).size().unstack(fill_value=0)
+    kinds: dict[str, int] = {}
+    for o in outcomes:
+        for d in o.defects:
+            key = d.split(" (")[0]
+            kinds[key] = kinds.get(key, 0) + 1
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+            text=True,
+        ).stdout.strip()  # fmt: skip
+    except OSError:
+        commit = "?"
+    n = len(outcomes)
+    lines = [
+        "# Fuzz run of every entry point (issue 16)",
+        "",
+        f"Command: `python -m benchmarks.fuzz --cases {args.cases} --seed {args.seed} "
+        f"--start {args.start} --budget-s {args.budget_s:g}`",
+        f"Machine: {platform.machine()}, Python {platform.python_version()}, one process; "
+        f"commit {commit}.",
+        "",
+        f"**{n} cases run** of {args.cases} asked"
+        + (" (stopped by the time budget)" if n < args.cases else "")
+        + f" in {wall_s:.0f} s ({wall_s / max(n, 1) * 1000:.0f} ms per case); "
+        f"**{sum(bool(o.defects) for o in outcomes)} cases with defects**.",
+        "",
+        "Defects by kind: " + (", ".join(f"{k}: {v}" for k, v in sorted(kinds.items())) or "none"),
+        "",
+        "Exit codes by command:",
+        "",
+        codes.to_markdown() if hasattr(codes, "to_markdown") else codes.to_string(),
+        "",
+        f"Slowest case: {df['seconds'].max():.2f} s; "
+        f"median {df['seconds'].median() * 1000:.0f} ms.",
+        f"Defective cases (if any) are listed in `{args.name}_defects.csv`.",
+    ]
+    (res / f"{args.name}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
