@@ -299,7 +299,9 @@ def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
         yield str(p), True
 
 
-def read_input(path: str, fmt: str, azimuth_zero: str, sort: bool) -> Session:
+def read_input(
+    path: str, fmt: str, azimuth_zero: str, sort: bool, progress: Callable | None = None
+) -> Session:
     """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one)."""
     if not os.path.exists(path):
         raise InputError(located(path, None, None, "no such file", "check the path"))
@@ -328,7 +330,7 @@ def read_input(path: str, fmt: str, azimuth_zero: str, sort: bool) -> Session:
         )
     from .session import read_session
 
-    return read_session(path, sort=sort)
+    return read_session(path, sort=sort, progress=progress)
 
 
 def _same_path(a: str, b: str) -> bool:
@@ -772,7 +774,8 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         inputs += [f for f in (args.prior_from, args.previous, args.model) if f]
         check_outputs(outputs, inputs)
         protect(*inputs)
-        session = read_input(path, args.format, args.azimuth_zero, args.sort)
+        with Progress(enabled=not args.quiet).step("reading the session") as note:
+            session = read_input(path, args.format, args.azimuth_zero, args.sort, note)
         truth = None
         if has_truth and args.truth:
             truth = load_truth(truth_file)

@@ -13,6 +13,7 @@ import io
 import os
 import re
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NoReturn
@@ -275,7 +276,9 @@ def _parse_csv_text(text: str, path: str | None) -> tuple[list[str], list[list[s
     return header, records, record_lines
 
 
-def read_session(path: str | os.PathLike, *, sort: bool = False) -> Session:
+def read_session(
+    path: str | os.PathLike, *, sort: bool = False, progress: Callable | None = None
+) -> Session:
     """Read and validate a session CSV file (columns: ``docs/conventions.md``).
 
     Angles in the file are degrees (arcseconds for sigmas); the returned :class:`Session` holds
@@ -287,8 +290,12 @@ def read_session(path: str | os.PathLike, *, sort: bool = False) -> Session:
     columns that look like radians, a doubtful binary star, ...) are collected, one line each,
     in ``Session.warnings``; nothing is sent through :mod:`warnings`.
 
+    ``progress``: optional ``progress(stage, done, total)`` callback (``compare``'s display):
+    called as the file is parsed, checked and its star places computed.
+
     Raises :class:`InputError` with one line ``FILE:ROW:COLUMN: what is wrong; what to do``.
     """
+    note = progress if progress is not None else _no_progress
     path_str = os.fspath(path)
     limits.check_input_file(path_str, "session")
     try:
@@ -305,14 +312,22 @@ def read_session(path: str | os.PathLike, *, sort: bool = False) -> Session:
     text = None
     if not raw.isascii():  # ASCII is UTF-8; anything else is checked before pandas sees it
         text = _decoded(raw, path_str)
+    note("parsing", 0, 0)
     fast = _fast_table(raw)
     if fast is not None:
+        note("checking", 0, 0)
         try:
-            return session_from_frame(fast, path=path_str, sort=sort)  # rows 2, 3, ...
+            return session_from_frame(fast, path=path_str, sort=sort, progress=progress)
         except InputError:
             pass  # the careful reader below says exactly which cell, as the user typed it
         del fast
-    return _read_careful(_decoded(raw, path_str) if text is None else text, path_str, sort)
+    note("parsing (careful reader)", 0, 0)
+    text = _decoded(raw, path_str) if text is None else text
+    return _read_careful(text, path_str, sort, progress)
+
+
+def _no_progress(stage: str, done: int, total: int) -> None:
+    return None
 
 
 def _decoded(raw: bytes, path: str) -> str:
@@ -323,12 +338,13 @@ def _decoded(raw: bytes, path: str) -> str:
         _fail(path, line, None, "the file is not UTF-8 text", "save it as UTF-8 CSV")
 
 
-def _read_careful(text: str, path: str, sort: bool) -> Session:
+def _read_careful(text: str, path: str, sort: bool, progress: Callable | None = None) -> Session:
     """The reference reader: Python's csv module, every cell kept as the text it was, each
     record's editor line counted (blank and comment lines, quoted line breaks)."""
     header, records, lines = _parse_csv_text(text, path)
     frame = pd.DataFrame(records, columns=header, dtype=object)
-    return session_from_frame(frame, path=path, sort=sort, rows=np.asarray(lines))
+    rows = np.asarray(lines)
+    return session_from_frame(frame, path=path, sort=sort, rows=rows, progress=progress)
 
 
 _ROUND_TRIP = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
@@ -590,6 +606,7 @@ def session_from_frame(
     sort: bool = False,
     *,
     rows: np.ndarray | None = None,
+    progress: Callable | None = None,
 ) -> Session:
     """Validate a session table (file columns, degrees) and build a :class:`Session`.
 
@@ -597,7 +614,7 @@ def session_from_frame(
     the session file's columns, as text or numbers (a ``utc`` column may be datetime64).
     ``rows``: the file row of each table row, for messages; by default ``2, 3, ...`` (the rows
     the table would have as a CSV file with a header line). ``path`` names the file in
-    messages. See :func:`read_session` for ``sort``, warnings and errors.
+    messages. See :func:`read_session` for ``sort``, ``progress``, warnings and errors.
     """
     frame = df.copy()
     frame.columns = [str(c) for c in frame.columns]
@@ -829,7 +846,7 @@ def session_from_frame(
     resolve_names = star_mode and not has_radec  # else the star column is only a label
     star_names = cells.texts("star", allow_empty=not resolve_names) if "star" in columns else None
     if star_mode:
-        ref_az, ref_el = _star_reference(cells, v, utc, star_names, where, warnings_out)
+        ref_az, ref_el = _star_reference(cells, v, utc, star_names, where, warnings_out, progress)
     else:
         ref_az, ref_el = v["ref_az_deg"] * _DEG, v["ref_el_deg"] * _DEG
 
@@ -925,6 +942,7 @@ def _star_reference(
     star_names: np.ndarray | None,
     where: str,
     warnings_out: list[str],
+    progress: Callable | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Local-level az/el (rad) of the stars of each sighting, from the catalogue or ra/dec."""
     try:
@@ -975,7 +993,17 @@ def _star_reference(
     optional = {c: v.get(c) for c in WEATHER_COLUMNS + EOP_COLUMNS}
     try:
         az, el, notes = astrometry.star_azel(
-            ra, dec, pmra, pmdec, plx, utc, v["lat_deg"], v["lon_deg"], height, **optional
+            ra,
+            dec,
+            pmra,
+            pmdec,
+            plx,
+            utc,
+            v["lat_deg"],
+            v["lon_deg"],
+            height,
+            **optional,
+            progress=progress,
         )
     except ValueError as err:
         cells.fail(

@@ -713,3 +713,41 @@ def test_json_to_stdout(small, capsys):
     assert main([str(small), "--methods", "factor_graph", "--json", "-"]) == 0
     obj = json.loads(capsys.readouterr().out)  # the JSON alone, no table
     assert check_shape(obj, SHAPE) == []
+
+
+def _star_session(tmp_path, n: int = 600) -> Path:
+    from inscal_fg import simulate
+
+    sc = simulate.preset("cruise", n=n, sky="stars", pass_duration_s=20.0, speed_kn=20.0)
+    table, truth = simulate.simulate(sc, seed=3)
+    out = tmp_path / "stars.csv"
+    simulate.write_session(table, truth, str(out))
+    return out
+
+
+def test_progress_for_reading_and_star_places_unless_quiet(tmp_path, monkeypatch):
+    """On a terminal, reading (with the star places) and each estimator show a progress line
+    on stderr; --quiet shows none. (PROGRESS_AFTER_S set to 0: every step shows.)"""
+    import io
+
+    from inscal_fg import compare
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    path = _star_session(tmp_path)
+    monkeypatch.setattr(compare, "PROGRESS_AFTER_S", 0.0)
+    seen = []
+    s = read_session(path, progress=lambda *a: seen.append(a))
+    assert s.n > 100 and ("star places", s.n, s.n) in seen and seen[0][0] == "parsing"
+    for quiet in (False, True):
+        err = Tty()
+        monkeypatch.setattr(sys, "stderr", err)
+        args = [str(path), "--methods", "factor_graph", "--json", str(tmp_path / f"{quiet}.json")]
+        assert compare.main(args + (["--quiet"] if quiet else [])) == 0
+        text = err.getvalue()
+        if quiet:
+            assert "reading the session" not in text and "running" not in text
+        else:
+            assert "reading the session (" in text and "running factor_graph" in text
