@@ -1,6 +1,6 @@
 """The short results section of the README, generated from the studies' result files.
 
-Reads ``benchmarks/results/{monte_carlo,monte_carlo_drift,convergence,scaling}.csv``,
+Reads ``benchmarks/results/{monte_carlo,monte_carlo_drift,convergence,scaling,star_sessions}.csv``,
 ``checks_false_alarm_*.csv`` and ``random_walk_auto.csv`` (whichever exist), recomputes the
 summaries with the studies' own functions, and writes ``docs/benchmarks.md``: compact tables,
 the targets with MET / NOT MET, and links to the full result files (relative to the output
@@ -22,7 +22,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import checks_false_alarm, convergence, monte_carlo, random_walk_auto, runner, scaling
+from . import (
+    checks_false_alarm,
+    convergence,
+    monte_carlo,
+    random_walk_auto,
+    runner,
+    scaling,
+    star_sessions,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -251,6 +259,32 @@ def checks_section(results: Path, out: Path) -> list[str]:
     return lines
 
 
+def star_sessions_section(results: Path, out: Path) -> list[str]:
+    csv = results / "star_sessions.csv"
+    if not csv.exists():
+        return []
+    rows = pd.read_csv(csv)
+    lines = [
+        "### Star sessions (reading, star places, factor graph; issue 13)",
+        "",
+        _made_by(results / "star_sessions.md"),
+        "",
+        "Wall time, time per row and peak memory (VmHWM of a fresh process per step) on "
+        "simulated star sessions from a moving ship; per-row `atco13` beside the vectorized "
+        "places on the same rows in the same run:",
+        "",
+        runner.markdown_table(star_sessions.summarize(rows), digits=4),
+        "",
+    ]
+    lines += _targets(star_sessions.targets(rows))
+    lines += [
+        f"Details and the settings: [{_rel(results / 'star_sessions.md', out)}]"
+        f"({_rel(results / 'star_sessions.md', out)}).",
+        "",
+    ]
+    return lines
+
+
 def _targets(targets: list[runner.Target]) -> list[str]:
     if not targets:
         return []
@@ -273,6 +307,7 @@ def build(results: Path, out: Path) -> str:
         convergence_section,
         scaling_section,
         checks_section,
+        star_sessions_section,
     )
     sections = [f(results, out) for f in studies]
     for lines in sections:
@@ -326,6 +361,10 @@ def readme_section(results: Path, readme: Path, full: Path) -> str:
         summary = random_walk_auto.summarize(pd.read_csv(rw))
         lines += ["**`--random-walk auto` on the drift preset**", ""]
         lines += [f"- {t.line()}" for t in random_walk_auto.targets(summary)] + [""]
+    ss = results / "star_sessions.csv"
+    if ss.exists():
+        lines += ["**Star sessions (reading, star places, factor graph; 1e4-1e6 sightings)**", ""]
+        lines += [f"- {t.line()}" for t in star_sessions.targets(pd.read_csv(ss))] + [""]
     lines += [README_END]
     return "\n".join(lines)
 

@@ -350,9 +350,9 @@ def _read_careful(text: str, path: str, sort: bool, progress: Callable | None = 
 _ROUND_TRIP = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
 """pandas 3 parses floats correctly rounded by default (and deprecates the option); pandas 2
 needs ``round_trip`` for the numbers Python's ``float`` gives."""
+_PLAIN_FIRST_BYTE = np.ones(256, dtype=bool)
+_PLAIN_FIRST_BYTE[list(b"\n\r\t #")] = False
 _NUMERIC_COLUMNS = frozenset(KNOWN_COLUMNS) - {"utc", "star", "pass_id"}
-_PLAIN_FIRST_BYTES = np.ones(256, dtype=bool)
-_PLAIN_FIRST_BYTES[[ord(c) for c in "\n\r\t #"]] = False
 
 
 def _fast_table(raw: bytes) -> pd.DataFrame | None:
@@ -363,7 +363,7 @@ def _fast_table(raw: bytes) -> pd.DataFrame | None:
     comment or indented lines, line ends LF or CRLF, every line with the header's number of
     fields, named and distinct header fields, at least one row. Then every record is the next
     editor line (rows 2, 3, ...), which is what :func:`session_from_frame` assumes by
-    default. These checks look at the whole byte string at once (numpy), not row by row.
+    default. These checks are searches and counts over the whole byte string, not row by row.
     The interpreted numeric columns are parsed as floats (correctly rounded, the same numbers
     as Python's ``float``); every other column is kept as
     text, as the careful reader keeps it, so the validation that follows is the same.
@@ -377,24 +377,31 @@ def _fast_table(raw: bytes) -> pd.DataFrame | None:
     if b"\r" in raw and raw.count(b"\r") != raw.count(b"\r\n"):
         return None  # a lone CR ends a line for the csv module
     data = np.frombuffer(body, dtype=np.uint8)
-    newlines = np.flatnonzero(data == 10)
-    starts = np.concatenate([[0], newlines + 1])
-    if starts[-1] == data.size:
-        starts = starts[:-1]  # the file ends with a line break
-    if starts.size < 2 or not _PLAIN_FIRST_BYTES[data[starts]].all():
-        return None  # no rows; or a blank, comment or indented line
-    end = int(newlines[0]) if newlines.size else data.size
-    first = bytes(body[:end]).decode("utf-8").rstrip("\r")
+    heads = np.flatnonzero(data[:-1] == 10) + 1  # where each line after the first starts
+    if not _PLAIN_FIRST_BYTE[data[heads]].all() or not _PLAIN_FIRST_BYTE[data[0]]:
+        return None  # a blank, comment or indented line
+    del data, heads
+    end = raw.find(b"\n", start)
+    if end < 0:
+        return None  # a header and no rows
+    first = raw[start:end].decode("utf-8").rstrip("\r")
     delimiter = ","
     if "," not in first:
         delimiter = "\t" if "\t" in first else ";" if ";" in first else ","
     header = [f.strip() for f in first.split(delimiter)]
     if any(not h for h in header) or len(set(header)) != len(header):
         return None
-    fields = np.flatnonzero(data == ord(delimiter))
-    counts = np.diff(np.searchsorted(fields, np.append(starts, data.size)))
-    del fields
-    if not (counts == len(header) - 1).all():
+    lines = raw.count(b"\n", start) + (0 if raw.endswith(b"\n") else 1)
+    records = lines - 1
+    # every line has the header's fields: the first row exactly (pandas would take a row one
+    # field longer as an index), no row more (pandas refuses those), and the total count of
+    # delimiters that of exact rows, so no row fewer either
+    second = raw.find(b"\n", end + 1)
+    row_one = raw[end + 1 : second if second >= 0 else len(raw)]
+    sep = delimiter.encode()
+    if records < 1 or row_one.count(sep) != len(header) - 1:
+        return None
+    if raw.count(sep, start) != lines * (len(header) - 1):
         return None
     numeric = [h for h in header if h in _NUMERIC_COLUMNS]
     try:
@@ -415,7 +422,7 @@ def _fast_table(raw: bytes) -> pd.DataFrame | None:
         )
     except (ValueError, OverflowError, UnicodeDecodeError, pd.errors.ParserError):
         return None
-    if len(frame) != starts.size - 1:
+    if len(frame) != records:
         return None
     for h in header:  # text kept as the careful reader keeps it: stripped
         if h not in numeric:
@@ -511,7 +518,12 @@ def _stripped(series: pd.Series) -> pd.Series:
     """:func:`_text` of every cell: at once for a text column (the fast reader's, pandas'
     string dtype), cell by cell for a column of mixed objects."""
     if isinstance(series.dtype, pd.StringDtype):
-        return series.fillna("").str.strip()
+        series = series.fillna("")
+        codes, uniques = pd.factorize(series)  # a log repeats its names: strip each once
+        if 2 * len(uniques) > len(series):  # (times: all different, strip them all at once)
+            return series.str.strip().astype(object)
+        stripped = np.array([u.strip() for u in uniques], dtype=object)
+        return pd.Series(stripped[codes], index=series.index, dtype=object)
     return pd.Series([_text(c) for c in series.tolist()], index=series.index, dtype=object)
 
 
@@ -616,7 +628,7 @@ def session_from_frame(
     the table would have as a CSV file with a header line). ``path`` names the file in
     messages. See :func:`read_session` for ``sort``, ``progress``, warnings and errors.
     """
-    frame = df.copy()
+    frame = df.copy(deep=False)  # the caller's table is never modified (copy on write)
     frame.columns = [str(c) for c in frame.columns]
     n_all = len(frame)
     rows = np.arange(2, n_all + 2) if rows is None else np.asarray(rows, dtype=int)
@@ -789,7 +801,7 @@ def session_from_frame(
         years = utc.astype("datetime64[Y]").astype(np.int64) + 1970  # (a time given as such)
         cells.in_range("utc", years, *limits.UTC_YEARS, "give a UTC time in these years")
     order_key = v["t_s"] if "t_s" in v else utc
-    order = np.arange(n)
+    moved = 0
     if sort:
         order = np.argsort(order_key, kind="stable")
         moved = int(np.count_nonzero(order != np.arange(n)))
@@ -798,11 +810,12 @@ def session_from_frame(
                 f"{where}: sightings sorted by {'t_s' if 't_s' in v else 'utc'} "
                 f"({moved} rows moved; row numbers still refer to the file)"
             )
-    rows = rows[order]
-    frame = frame.iloc[order].reset_index(drop=True)
-    v = {c: a[order] for c, a in v.items()}
-    if utc is not None:
-        utc = utc[order]
+    if moved:  # (in file order already: nothing to copy)
+        rows = rows[order]
+        frame = frame.iloc[order].reset_index(drop=True)
+        v = {c: a[order] for c, a in v.items()}
+        if utc is not None:
+            utc = utc[order]
     cells = _Cells(frame, path, rows)
     # rows of different instruments (the optional ``instrument`` column, docs/joint.md) may
     # share a time; the rows of one instrument may not
@@ -963,9 +976,13 @@ def _star_reference(
         plx = v.get("parallax_mas", np.zeros(n))
     else:
         ra, dec, pmra, pmdec, plx = (np.empty(n) for _ in range(5))
-        names, first, inverse = np.unique(
-            star_names.astype(str), return_index=True, return_inverse=True
-        )
+        codes, uniques = pd.factorize(star_names.astype(str))  # hashing, not sorting 1e6 names
+        by_name = np.argsort(uniques.astype(str), kind="stable")
+        names = uniques.astype(str)[by_name]
+        rank = np.empty_like(by_name)
+        rank[by_name] = np.arange(by_name.size)
+        inverse = rank[codes]
+        _, first = np.unique(inverse, return_index=True)
         for k, name in enumerate(names):
             try:
                 s = catalog.resolve_star(name)
