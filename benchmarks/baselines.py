@@ -33,7 +33,7 @@ def scipy_solve(
 
     Weights: the session's per-sighting sigmas if it has them (azimuth reading sigma times
     cos(el) on the sky), else unit weights and the a-posteriori variance factor
-    ``s0^2 = sum(r^2) / (2N - k)`` scales the covariance ``(J^T W J)^+`` (DESIGN.md;
+    ``s0^2 = sum(r^2) / (2N - k)`` scales the covariance ``(J^T W J)^+`` (docs/conventions.md;
     pseudo-inverse).
     ``loss``/``f_scale``: scipy's robust loss on the whitened residuals (f_scale in sigmas).
     ``tol`` (ftol = xtol = gtol) and ``x_scale`` default to scipy's own defaults: what a user

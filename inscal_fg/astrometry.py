@@ -6,7 +6,7 @@ parallax) to the *observed* azimuth and elevation at a site and UTC instant with
 precession-nutation (IAU 2006/2000A), Earth rotation with UT1, polar motion, and refraction
 (ERFA's ``refco`` model, driven by pressure, temperature, humidity and wavelength).
 Azimuth is measured from North toward East in [0, 2 pi) and elevation above the horizon, as in
-the project's local-level frame (DESIGN.md); radians out.
+the project's local-level frame (docs/conventions.md); radians out.
 
 Earth orientation (UT1-UTC, polar motion x_p, y_p) comes from the IERS ``finals2000A.all``
 table shipped by the ``astropy-iers-data`` package, read here directly (astropy is not

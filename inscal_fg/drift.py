@@ -42,7 +42,7 @@ Estimators (:func:`solve_drift`):
   ``factors.optimize``), with the sigma of every knot from ``gtsam.Marginals`` (one joint
   marginal per block of knots);
 * incremental (``incremental=True``, :class:`IncrementalDrift`): sightings in time order, chunk
-  by chunk, into ``gtsam.IncrementalFixedLagSmoother`` (GTSAM-NOTES.md: only new factors per
+  by chunk, into ``gtsam.IncrementalFixedLagSmoother`` (docs/gtsam_notes.md: only new factors per
   update, the timestamps of the constant keys refreshed on every update so they never leave the
   window, relinearize threshold 1e-7 rad). Its current estimate after each chunk is in
   ``Estimate.history``; without a window its final estimate equals the batch solution.
@@ -100,7 +100,7 @@ DEFAULT_KNOT_S = 60.0
 """Knot spacing (s) when none is given: one knot a minute."""
 
 RELINEARIZE_THRESHOLD_RAD = 1e-7
-"""ISAM2 relinearization threshold near the bias scale (GTSAM-NOTES.md), about 0.02 arcsec."""
+"""ISAM2 relinearization threshold near the bias scale (docs/gtsam_notes.md), about 0.02 arcsec."""
 
 RELINEARIZE_SKIP = 10
 """ISAM2 checks for relinearization every this many updates in the incremental mode without a
@@ -449,12 +449,12 @@ def _check_priors(dm: DriftModel, priors) -> dict[str, tuple[float, float]]:
 
 
 # --------------------------------------------------------------------------------------------
-# Incremental smoother (GTSAM IncrementalFixedLagSmoother used as GTSAM-NOTES.md says)
+# Incremental smoother (GTSAM IncrementalFixedLagSmoother used as docs/gtsam_notes.md says)
 # --------------------------------------------------------------------------------------------
 class IncrementalRunner:
     """A thin wrapper of ``gtsam.IncrementalFixedLagSmoother`` for random-walk chains.
 
-    Rules it keeps (GTSAM-NOTES.md): pass only the new factors to each update; refresh the
+    Rules it keeps (docs/gtsam_notes.md): pass only the new factors to each update; refresh the
     timestamps of the ``constant_keys`` to the current time on every update so they never leave
     the window; relinearize threshold near the bias scale. ``lag_s=None`` keeps every key
     (the window never closes). ``on_marginalize(key)`` is called just before a key leaves the
@@ -1375,11 +1375,16 @@ def build_parser(prog: str = "python -m inscal_fg.drift"):
     return p
 
 
+def _sigma_text(sigma_arcsec: float) -> str:
+    """Two decimals, or two significant digits for a sigma below 0.01 (never 0.00)."""
+    return f"{sigma_arcsec:.2f}" if sigma_arcsec >= 0.01 else f"{sigma_arcsec:.2g}"
+
+
 def _format_values(model: Model, x: np.ndarray, sig: np.ndarray | None, names) -> str:
     parts = []
     for name in names:
         j = model.index(name)
-        s = "" if sig is None else f" +- {sig[j] / ARCSEC:.2f}"
+        s = "" if sig is None else f" +- {_sigma_text(sig[j] / ARCSEC)}"
         parts.append(f"{name} {x[j] / ARCSEC:8.2f}{s}")
     return "  ".join(parts)
 
@@ -1461,7 +1466,7 @@ def _main(args) -> int:
             else ("constant + Schuler" if name in dm.schuler else "constant")
         )
         v, s = pa[name]["value"], pa[name]["sigma"]
-        sig_text = "undetermined" if s is None else f"+- {s:.2f}"
+        sig_text = "undetermined" if s is None else f"+- {_sigma_text(s)}"
         print(f"  {name:10s} {v:10.2f} {sig_text:>14s}   {kind}")
     for name, sch in est.info["schuler"].items():
         print(

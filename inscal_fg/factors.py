@@ -33,8 +33,9 @@ Noise
 With per-sighting sigmas in the session (``sigma_az`` is an azimuth *angle* sigma; its sky sigma
 is ``sigma_az cos(el)``) those whiten the residuals. Without, a nominal sigma whitens them and the
 noise level is estimated from the residuals: ``s0^2 = sum(r^2) / (n - k)`` over the ``n = 2N`` sky
-residuals (DESIGN.md's a-posteriori variance factor); the covariance is scaled by ``s0^2`` (the
-data are re-whitened with the estimated sigma, so user priors keep their stated sigma).
+residuals (the a-posteriori variance factor of docs/conventions.md section 5); the covariance
+is scaled by ``s0^2`` (the data are re-whitened with the estimated sigma, so user priors keep
+their stated sigma). The stages are :mod:`inscal_fg.staging`'s, shared with the drift solver.
 
 Units: radians inside; priors, fixed values and report figures in arcseconds.
 """
@@ -751,8 +752,8 @@ class GaussianPrior:
 # User-facing helpers
 # --------------------------------------------------------------------------------------------
 def auto_chunk_size(n: int) -> int:
-    """Sightings per chunk factor for a session of n: 1000 (GTSAM-NOTES' figure) up to 20,000
-    sightings, then n / 20, at most 5000 (chunks of that size amortize numpy's per-call cost;
+    """Sightings per chunk factor for a session of n: 1000 (docs/gtsam_notes.md's figure) up to
+    20,000 sightings, then n / 20, at most 5000 (chunks of that size amortize numpy's per-call cost;
     GTSAM's per-factor cost is negligible either way)."""
     return int(max(1000, min(5000, n // 20)))
 

@@ -586,13 +586,34 @@ def _fmt(v: float | None, width: int, prec: int = 2) -> str:
     return ("-" if v is None else f"{v:.{prec}f}").rjust(width)
 
 
+def pm_text(value: float, sigma: float | None, prec: int = 2) -> str:
+    """``VALUE +- SIGMA`` with ``prec`` decimals, or more where the sigma needs them: a sigma
+    below ``10^-prec`` gets two significant digits (never ``+- 0.00``) and the value as many
+    decimals (at most 6)."""
+    d = prec
+    if sigma is not None and math.isfinite(sigma) and 0 < sigma < 10.0**-prec:
+        d = max(prec, 1 - math.floor(math.log10(sigma)))
+    if d > 6:  # a sigma below 1e-6: two significant digits in exponent form
+        return f"{value:.6f} +- {sigma:.2g}"
+    text = f"{value:.{d}f}"
+    if sigma is not None:
+        text += f" +- {sigma:.{d}f}"
+    return text
+
+
 def _fmt_pm(value: float | None, sigma: float | None, width: int, prec: int = 2) -> str:
     if value is None:
         return "-".rjust(width)
-    s = f"{value:.{prec}f}"
-    if sigma is not None:
-        s += f" +- {sigma:.{prec}f}"
-    return s.rjust(width)
+    return pm_text(value, sigma, prec).rjust(width)
+
+
+def _tpoint_has_times(session: Session) -> bool:
+    """Whether a TPOINT session's ``t_s`` are times (every line had a sidereal time) rather
+    than the observation index (:func:`inscal_fg.tpoint.read_indat`)."""
+    extra = getattr(session, "extra", None)
+    if extra is None or "lst_h" not in getattr(extra, "columns", ()):
+        return False
+    return bool(np.all(np.isfinite(np.asarray(extra["lst_h"], dtype=float))))
 
 
 def _wrap(text: str, first: str, rest: str, width: int = 100) -> list[str]:
@@ -610,10 +631,7 @@ def combination_text(c: Any, truth: dict[str, float] | None = None) -> str:
     value = c.get("value_arcsec", c.get("value"))
     sigma = c.get("sigma_arcsec", c.get("sigma"))
     if value is not None:
-        text += f" = {value:.2f}"
-        if sigma is not None:
-            text += f" +- {sigma:.2f}"
-        text += " arcsec"
+        text += f" = {pm_text(value, sigma)} arcsec"
     coef = c.get("coefficients")
     if truth is not None and isinstance(coef, dict) and all(n in truth for n in coef):
         text += f" (truth {sum(float(a) * truth[n] for n, a in coef.items()):.2f})"
@@ -637,9 +655,14 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
     if s.get("bundled_example"):
         name += " (the bundled example)"
     span = f" over {s['span_s']:.0f} s" if s["span_s"] is not None else ""
+    ins = f"INS model {obj['model']['ins_model']}; "
+    if s["format"] == "tpoint":  # a static mount: no INS; times only from the lines' sidereal time
+        ins = "static mount (no INS); "
+        real = _tpoint_has_times(comp.session)
+        span = f" over {s['span_s']:.0f} s of sidereal time" if real and s["span_s"] else ""
     lines += _wrap(
         f"inscal_fg compare: {name}: {s['rows']} sightings{span}; {s['format']}; "
-        f"INS model {obj['model']['ins_model']}; robust {obj['model']['robust']}",
+        f"{ins}robust {obj['model']['robust']}",
         "",
         "  ",
     )
@@ -754,9 +777,7 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
             "TPOINT scales them):"
         )
         units = [
-            f"{t} undetermined"
-            if v["value"] is None
-            else f"{t} {v['value']:.2f}" + ("" if v["sigma"] is None else f" +- {v['sigma']:.2f}")
+            f"{t} undetermined" if v["value"] is None else f"{t} {pm_text(v['value'], v['sigma'])}"
             for t, v in tp["terms"].items()
         ]
         row = " "
@@ -977,12 +998,18 @@ def figure_residuals(comp: Comparison, path: Path) -> None:
         for j, (x, xname) in enumerate(xs):
             ax = axes[i, j]
             ax.plot(x[~rej], y[~rej], ".", ms=2, color=color, rasterized=True)
-            if rej.any() and i >= 2:
-                ax.plot(x[rej], y[rej], "x", ms=4, color="C3", label="rejected")
             ax.axhline(0.0, color="k", lw=0.5)
+            lim = None
             if kept.size and np.all(np.isfinite(kept)):
                 lim = 1.1 * max(np.abs(kept).max(), 1e-3)
                 ax.set_ylim(-lim, lim)
+            if rej.any() and i >= 2:
+                yr = y[rej]
+                off = lim is not None and bool(np.any(np.abs(yr) > lim))
+                if lim is not None:  # outliers drawn on the axis edge, not off scale
+                    yr = np.clip(yr, -0.97 * lim, 0.97 * lim)
+                label = "rejected (beyond the axis: at its edge)" if off else "rejected"
+                ax.plot(x[rej], yr, "x", ms=4, color="C3", label=label)
             ax.tick_params(labelsize=8)
             if i == 3:
                 ax.set_xlabel(xname)
@@ -1087,19 +1114,33 @@ def figure_series(comp: Comparison, path: Path) -> bool:
     plt = _pyplot()
     fig, axes = plt.subplots(len(names), 1, figsize=(11, 2.8 * len(names)), squeeze=False)
     for ax, name in zip(axes[:, 0], names, strict=True):
+        curves = []
         for k, (m, r) in enumerate(comp.ok_runs().items()):
             pts = (r.estimate.series or {}).get(name)
             if not pts:
                 continue
             t = np.array([q["t_s"] for q in pts], dtype=float)
             v = np.array([q["value"] for q in pts], dtype=float)
-            ax.plot(t, v, "-", color=f"C{k}", lw=1.2, label=METHOD_LABELS.get(m, m))
             s = np.array([np.nan if q.get("sigma") is None else q["sigma"] for q in pts])
+            curves.append((k, m, t, v, s))
+        tr = (comp.truth or {}).get("series", {}).get(name)
+        lo, hi = series_limits(curves, tr)
+        clipped = False
+        for k, m, t, v, s in curves:
+            out = (v < lo) | (v > hi)
+            clipped |= bool(out.any())
+            ax.plot(t, np.clip(v, lo, hi), "-", color=f"C{k}", lw=1.2,
+                    label=METHOD_LABELS.get(m, m))  # fmt: skip
+            if out.any():  # a filter's start-up swing: clipped to the axis and marked
+                ax.plot(t[v > hi], np.full(int((v > hi).sum()), hi), "^", ms=3, color=f"C{k}")
+                ax.plot(t[v < lo], np.full(int((v < lo).sum()), lo), "v", ms=3, color=f"C{k}")
             if m == "factor_graph" and np.isfinite(s).any():
                 ax.fill_between(t, v - s, v + s, color=f"C{k}", alpha=0.2)
-        tr = (comp.truth or {}).get("series", {}).get(name)
         if tr:
             ax.plot(tr["t_s"], tr["value"], "k--", lw=0.8, label="truth")
+        ax.set_ylim(lo, hi)
+        if clipped:
+            ax.plot([], [], "^", ms=3, color="0.4", label="beyond the axis (clipped)")
         ax.set_ylabel(f"{name} (arcsec)")
         ax.legend(fontsize=7)
     axes[-1, 0].set_xlabel("time (s)")
@@ -1108,6 +1149,31 @@ def figure_series(comp: Comparison, path: Path) -> bool:
     _save(fig, path)
     plt.close(fig)
     return True
+
+
+def series_limits(
+    curves: list[tuple[Any, str, np.ndarray, np.ndarray, np.ndarray]],
+    truth: dict[str, Any] | None = None,
+) -> tuple[float, float]:
+    """A robust y range for the series figure: set by the factor graph's track with its
+    2-sigma band and the true track (a filter's start-up swing from its broad prior does not
+    stretch it), else by the 1-99 % range of every curve; padded by 15 %."""
+    core: list[np.ndarray] = []
+    for _, m, _, v, s in curves:
+        if m == "factor_graph":
+            band = np.where(np.isfinite(s), 2.0 * s, 0.0)
+            core += [v - band, v + band]
+    if truth:
+        core.append(np.asarray(truth["value"], dtype=float))
+    if not core:
+        core = [np.nanpercentile(v, [1.0, 99.0]) for _, _, _, v, _ in curves if v.size]
+    vals = np.concatenate(core) if core else np.zeros(1)
+    vals = vals[np.isfinite(vals)]
+    if vals.size == 0:
+        return -1.0, 1.0
+    lo, hi = float(vals.min()), float(vals.max())
+    pad = max(0.15 * (hi - lo), 0.5)
+    return lo - pad, hi + pad
 
 
 def write_figures(target: str | os.PathLike, comp: Comparison) -> list[Path]:

@@ -1,7 +1,8 @@
 """The common result of every estimator (factor graph, paper pipeline, EKF, ...).
 
 Values are radians inside (``x``, ``cov``); :meth:`Estimate.params_arcsec` gives the report
-form of DESIGN.md / the compare JSON: ``{NAME: {"value": arcsec, "sigma": arcsec or None}}``.
+form of docs/conventions.md / the compare JSON: ``{NAME: {"value": arcsec, "sigma": arcsec or
+None, "status": determined | weak | undetermined}}``.
 """
 
 from __future__ import annotations

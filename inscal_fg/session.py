@@ -653,7 +653,7 @@ def session_from_frame(
             path,
             1,
             missing[0],
-            f"required column missing{also}{_near_names(missing[0], frame.columns)}",
+            f"required column missing{also}{_misspelt(missing[0], frame.columns)}",
             "add it; header names are exact, angles in degrees (docs/conventions.md)",
         )
     if not columns & set(TIME_COLUMNS):
@@ -940,6 +940,15 @@ def _carried(series: pd.Series) -> np.ndarray:
     if not blank.all() and np.all(np.isfinite(numbers) | blank):
         return np.where(blank, np.nan, numbers)
     return values
+
+
+def _misspelt(missing: str, columns) -> str:
+    """For a missing column: the file's own column that looks like a misspelling of it (one
+    that is not a session column itself), as ``" (the file has X: rename it to MISSING?)"``."""
+    own = [str(c) for c in columns if str(c) not in KNOWN_COLUMNS]
+    lower = {c.lower(): c for c in own}
+    close = difflib.get_close_matches(missing.lower(), list(lower), n=1, cutoff=0.75)
+    return f" (the file has {lower[close[0]]}: rename it to {missing}?)" if close else ""
 
 
 def _near_names(name: str, candidates) -> str:

@@ -500,9 +500,19 @@ def _weather(sc: Scenario, n: int) -> dict[str, np.ndarray | None]:
     return out
 
 
+def utc_start_datetime64(text: str) -> np.datetime64:
+    """``utc_start`` as a zone-less UTC datetime64[us]: a trailing ``Z`` or an offset
+    (``+08:00``) is converted to UTC by pandas first (numpy warns on zones and is deprecated
+    for them), a time without a zone is UTC."""
+    ts = pd.Timestamp(text)
+    if ts.tzinfo is not None:
+        ts = ts.tz_convert("UTC").tz_localize(None)
+    return np.datetime64(ts.to_datetime64(), "us")
+
+
 def _utc_strings(sc: Scenario, t_us: np.ndarray) -> np.ndarray:
     """ISO 8601 UTC of each sighting to the microsecond (what the session file holds)."""
-    t0 = np.datetime64(sc.utc_start, "us")
+    t0 = utc_start_datetime64(sc.utc_start)
     return np.datetime_as_string(t0 + t_us.astype("timedelta64[us]"), unit="us")
 
 
@@ -666,9 +676,9 @@ def truth_x(truth: dict, model: frames.Model, t_s: np.ndarray) -> np.ndarray:
 def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
     """Simulate a session: ``(session table, truth)``; pure and deterministic in ``seed``.
 
-    The table has the DESIGN.md session columns (degrees); truth holds the parameters (arcsec),
-    the noise, the time-varying tracks, the outlier rows (file rows: header = 1, first sighting
-    = 2) and the settings.
+    The table has the session columns of docs/conventions.md (degrees); truth holds the
+    parameters (arcsec), the noise, the time-varying tracks, the outlier rows (file rows:
+    header = 1, first sighting = 2) and the settings.
     """
     sc = scenario.validated()
     if not (isinstance(seed, int | np.integer) and 0 <= int(seed) < 2**63):

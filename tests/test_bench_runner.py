@@ -141,7 +141,7 @@ def test_crlb_is_the_inverse_and_flags_the_roll_tilt_degeneracy():
     cov, det = metrics.crlb(F)
     assert det.all()
     np.testing.assert_allclose(cov @ F, np.eye(LEVEL.k), atol=1e-8)
-    # DESIGN.md: with the euler model droll and tilt_stbd enter as one combination
+    # docs/conventions.md: with the euler model droll and tilt_stbd enter as one combination
     euler = Model("euler", DEFAULT_PARAMS["euler"])
     session, x_true = synthetic_session(400, 4, euler)
     F = metrics.fisher_information(

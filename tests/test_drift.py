@@ -576,3 +576,23 @@ def test_sky_pipeline_equals_rts_smoother_and_kalman_filter():
         np.testing.assert_allclose(hist_s[:, 1], np.sqrt(pred), rtol=1e-9)
         final = inc.finish()
         assert final.params_arcsec()["g"]["value"] == pytest.approx(xs[0, 1], rel=1e-9)
+
+
+def test_identifiability_extents_carry_the_final_noise_level(drifting):
+    """Issue 12: with random walks the identifiability report is made at the answer with the
+    estimated noise level, so its extents scale with s0 (they used to be those of a nominal
+    1-arcsec noise: 0.42 printed beside c +- 2.44). Two sessions differing only by a noise
+    level 3 times larger: the extents scale by about 3 (the estimated s0 ratio)."""
+    base, _ = drifting
+    loud, _ = _drift_session(5, sigma_arcsec=9.0)
+    ests = [drift.solve_drift(s, MODEL, RW, 60.0, robust="none") for s in (base, loud)]
+    ratio = ests[1].s0 / ests[0].s0
+    assert 2.5 < ratio < 3.5
+    ext = [
+        np.array([w["sigma_arcsec"] for w in e.identifiability["weak_directions"]]) for e in ests
+    ]
+    assert ext[0].size and ext[0].size == ext[1].size
+    np.testing.assert_allclose(ext[1] / ext[0], ratio, rtol=0.1)
+    # and they are the size of the reported sigmas, not a nominal noise's
+    (w,) = [w for w in ests[0].identifiability["weak_directions"] if "c" in w["loadings"]][:1]
+    assert w["sigma_arcsec"] > 0.5 * ests[0].params_arcsec()["c"]["sigma"]

@@ -617,7 +617,7 @@ def test_mmt_k_and_e_reproduces_tpoint_through_the_factor_graph():
         assert tpoint_style == pytest.approx(tpoint_sigma[name], abs=0.006), name
     assert est.sky_rms_arcsec == pytest.approx(0.93, abs=0.01)
     assert est.s0 == pytest.approx(est.sky_rms_arcsec * math.sqrt(n / (2 * n - k)), rel=1e-9)
-    # g, c and b: the strong correlations of real telescope pointing runs (DESIGN.md)
+    # g, c and b: the strong correlations of real pointing runs (docs/conventions.md section 7)
     notes = " ".join(est.identifiability["notes"])
     assert "c and b are strongly correlated" in notes
 
@@ -696,3 +696,28 @@ def test_right_sigma_columns_pass_the_noise_test_over_seeds():
         assert nl["dof"] == 2 * s.n - (model.k - 1)  # droll/tilt_stbd: one null direction
         above += nl["above"]
     assert above <= 1
+
+
+def test_robust_none_on_a_noisy_well_posed_session_is_a_noise_problem_not_geometry():
+    """Issue 12: --robust none on a session with 5 % outliers. The same geometry gives c +- 3
+    with Huber, so c, b, g (and the INS terms) are *weak* with cause outliers and the advice
+    --robust huber -- never "cannot be separated" (undetermined) or "wider elevation range"."""
+    s, _ = _cruise(7, outlier_fraction=0.05)
+    model = Model("euler")
+    ls = factors.solve(s, model, robust="none")
+    hub = factors.solve(s, model, robust="huber")
+    st_ls = dict(zip(model.params, ls.status(), strict=True))
+    st_hub = dict(zip(model.params, hub.status(), strict=True))
+    # undetermined is geometry only: the same two parameters either way
+    assert ls.identifiability["undetermined"] == hub.identifiability["undetermined"]
+    assert {n for n, v in st_ls.items() if v == "undetermined"} == {"droll", "tilt_stbd"}
+    assert st_ls["c"] == st_ls["b"] == st_ls["g"] == "weak"
+    assert st_hub["c"] == st_hub["b"] == st_hub["g"] == "determined"
+    assert hub.params_arcsec()["c"]["sigma"] < 5.0
+    (weak_note,) = [n for n in ls.identifiability["notes"] if n.startswith("weak (")]
+    assert "not geometry" in weak_note and "--robust huber" in weak_note
+    assert "elevation range" not in weak_note
+    causes = {w["cause"] for w in ls.identifiability["weak_directions"] if w["weak"]}
+    assert causes == {"outliers"}
+    # weak parameters keep their value and sigma in the report form
+    assert ls.params_arcsec()["c"]["sigma"] > 60.0

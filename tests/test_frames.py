@@ -89,7 +89,7 @@ def test_tilt_toward_the_star_raises_the_reading():
     """Sign of eq. (2): a vertical axis tilted by I toward the star's deck azimuth makes the
     theodolite read the star I higher (its zenith leans toward the star), so the correction
     dE = -h - I cos(A - A_c) is -I; the same tilt away from the star reads it I lower.
-    DESIGN.md: tilt_bow = I cos A_c > 0 is a tilt toward the bow."""
+    docs/conventions.md: tilt_bow = I cos A_c > 0 is a tilt toward the bow."""
     I_rad = 30.0 * ARCSEC
     model = Model("euler", ("tilt_bow", "tilt_stbd"))
     el = np.array([20 * DEG])

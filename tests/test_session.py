@@ -273,7 +273,9 @@ def test_missing_column_suggests_the_near_name(tmp_path):
     path = write(tmp_path, good_table(3).rename(columns={"theo_el_deg": "Theo_El_deg"}))
     with pytest.raises(InputError) as e:
         read_session(path)
-    assert "did you mean" in assert_located(e, path, 1, "theo_el_deg")
+    # the file's own misspelt column, and what to rename it to (not the other way round)
+    msg = assert_located(e, path, 1, "theo_el_deg")
+    assert "the file has Theo_El_deg: rename it to theo_el_deg" in msg
 
 
 @pytest.mark.parametrize(

@@ -25,8 +25,9 @@ TPOINT_SIGMA = dict(g=1.29, h=0.30, c=1.87, b=1.55, tilt_bow=0.12, tilt_stbd=0.1
 
 
 def _tpoint_in_our_terms(azimuth_flip: bool) -> dict[str, float]:
-    """DESIGN.md's mapping g = IA, c = CA, b = NPAE, h = -IE, tilt_bow = AN, tilt_stbd = -AW;
-    reading a south-based file north-based (A = 180 - A_file) flips IA, CA, NPAE, AN."""
+    """docs/conventions.md's mapping g = IA, c = CA, b = NPAE, h = -IE, tilt_bow = AN,
+    tilt_stbd = -AW; reading a south-based file north-based (A = 180 - A_file) flips IA, CA,
+    NPAE, AN."""
     f = -1.0 if azimuth_flip else 1.0
     t = TPOINT
     return dict(
@@ -43,7 +44,8 @@ def _tpoint_in_our_terms(azimuth_flip: bool) -> dict[str, float]:
 
 def _least_squares_fit(session: Session, terms: tuple[str, ...]):
     """Plain Gauss-Newton/LM fit of the exact model through frames.residual_and_jacobian
-    (stands in for the factor graph until the lead switches this test to it).
+    (an independent reference implementation with scipy: the reader and the model are
+    tested here without the factor graph).
     Returns (values_arcsec, sigma_s0_arcsec, sky_rms_arcsec, s0_arcsec)."""
     model = frames.Model("euler", terms)
 
@@ -72,7 +74,9 @@ def _least_squares_fit(session: Session, terms: tuple[str, ...]):
     r, J = rj(res.x)
     J = J.reshape(-1, model.k)
     n_res = r.size  # 2N
-    s0 = np.sqrt(np.sum(r**2) / (n_res - model.k))  # DESIGN.md: a-posteriori variance factor
+    s0 = np.sqrt(
+        np.sum(r**2) / (n_res - model.k)
+    )  # docs/conventions.md: a-posteriori variance factor
     sky_rms = np.sqrt(np.sum(r**2) / session.n)  # TPOINT's sky RMS
     sigma = s0 * np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
     values = frames.params_dict(model, res.x)

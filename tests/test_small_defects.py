@@ -1,0 +1,143 @@
+"""Issue 12's "smaller defects seen in the same trial", each pinned by a test.
+
+In-process calls of the commands (``main(argv)``) keep these to a second or two each.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inscal_fg import compare, plan, simulate
+from inscal_fg.report import pm_text, series_limits
+
+ROOT = Path(__file__).resolve().parents[1]
+K_AND_E = ROOT / "tests" / "data" / "k_and_e.dat"
+
+
+@pytest.fixture(scope="module")
+def small_session(tmp_path_factory):
+    d = tmp_path_factory.mktemp("defects")
+    path = d / "s.csv"
+    sc = simulate.preset(
+        "cruise", n=300, sky="fixed", ref_az_deg=(0.0, 90.0, 180.0, 270.0),
+        ref_el_deg=(25.0, 60.0, 40.0, 70.0), pass_duration_s=10.0,
+    )  # fmt: skip
+    table, _ = simulate.simulate(sc, seed=3)
+    table.to_csv(path, index=False)
+    return path
+
+
+def test_a_foreign_truth_file_beside_the_session_is_ignored_with_a_warning(
+    small_session, tmp_path, capsys
+):
+    """A NAME.truth.json of another tool beside the session used to block the run (exit 2)."""
+    session = tmp_path / "s.csv"
+    session.write_bytes(small_session.read_bytes())
+    (tmp_path / "s.truth.json").write_text(json.dumps({"format": "other", "answer": 42}))
+    out = tmp_path / "o.json"
+    argv = [str(session), "--methods", "factor_graph", "--quiet", "--json", str(out)]
+    assert compare.main(argv) == 0
+    err = capsys.readouterr().err
+    assert "s.truth.json" in err and "ignored" in err and "--no-truth" in err
+    assert "truth" not in json.loads(out.read_text())
+    # --no-truth: not even looked at
+    assert compare.main(argv + ["--no-truth"]) == 0
+    assert "truth" not in capsys.readouterr().err
+    # an explicit --truth that is not a truth file stays an error
+    assert compare.main(argv + ["--truth", str(tmp_path / "s.truth.json")]) == 2
+    assert compare.main(argv + ["--truth", str(tmp_path / "s.truth.json"), "--no-truth"]) == 2
+
+
+def test_no_truth_drops_a_real_truth_file(small_session, tmp_path):
+    session = tmp_path / "s.csv"
+    session.write_bytes(small_session.read_bytes())
+    truth = small_session.with_name("s.truth.json")
+    if truth.exists():
+        (tmp_path / "s.truth.json").write_bytes(truth.read_bytes())
+    out = tmp_path / "o.json"
+    argv = [str(session), "--methods", "factor_graph", "--quiet", "--json", str(out)]
+    assert compare.main(argv + ["--no-truth"]) == 0
+    assert "truth" not in json.loads(out.read_text())
+
+
+def test_sigmas_print_significant_digits_never_zero():
+    assert pm_text(306.8712, 0.0031) == "306.8712 +- 0.0031"
+    assert pm_text(12.345, 1.2) == "12.35 +- 1.20"
+    assert pm_text(3.0, 0.0099) == "3.0000 +- 0.0099"
+    assert pm_text(5.0, None) == "5.00"
+    for tiny in (1e-5, 3e-9):
+        assert float(pm_text(1.0, tiny).split("+-")[1]) == pytest.approx(tiny, rel=0.05)
+
+
+def test_series_axis_is_not_set_by_a_filter_start_up_swing():
+    """The factor graph's track (with its 2-sigma band) and the truth set the range; an EKF
+    starting 3000 arcsec away is clipped, not allowed to flatten every curve."""
+    t = np.linspace(0.0, 1000.0, 50)
+    fg = np.sin(t / 200.0)
+    ekf = fg.copy()
+    ekf[:3] = [3000.0, 800.0, -400.0]
+    curves = [(0, "factor_graph", t, fg, np.full(50, 0.5)), (2, "ekf", t, ekf, np.full(50, 1.0))]
+    lo, hi = series_limits(curves, {"t_s": t.tolist(), "value": (fg + 0.1).tolist()})
+    assert -4.0 < lo < -1.0 and 1.0 < hi < 4.0
+    # without a factor graph: the 1-99 % range of the curves
+    lo2, hi2 = series_limits([(2, "ekf", t, ekf, np.full(50, np.nan))])
+    assert hi2 < 3000.0
+
+
+def test_simulate_utc_start_with_z_gives_no_numpy_warning():
+    from inscal_fg.simulate import utc_start_datetime64
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t_z = utc_start_datetime64("2024-05-01T20:00:00Z")
+        t_off = utc_start_datetime64("2024-05-01T21:00:00+01:00")
+        sc = simulate.preset("cruise", n=20, utc_start="2024-05-01T20:00:00Z")
+        table, _ = simulate.simulate(sc, seed=1)
+    assert t_z == t_off == np.datetime64("2024-05-01T20:00:00", "us")
+    assert str(table["utc"].iloc[0]).startswith("2024-05-01T20:00:00")
+
+
+def test_plan_roll_period_list_shorter_than_the_preset(capsys):
+    """``plan --roll-amp-deg 6 --set roll_period_s=8`` used to fail on the phase list."""
+    assert plan.main(["--n", "400", "--roll-amp-deg", "6", "--set", "roll_period_s=8"]) == 0
+    assert "predicted sigma" in capsys.readouterr().out
+    # a period list of another length without amplitudes for it: a one-line input error
+    assert plan.main(["--n", "400", "--set", "roll_period_s=8,9,10,11,12"]) == 2
+    assert "--roll-amp-deg" in capsys.readouterr().err
+
+
+def test_tpoint_header_names_no_ins_model_and_no_invented_span():
+    """A TPOINT file has neither an INS nor (without sidereal times on every line) times."""
+    from inscal_fg import factors
+    from inscal_fg.frames import Model
+    from inscal_fg.report import Comparison, MethodRun, format_table
+    from inscal_fg.tpoint import read_indat
+
+    s = read_indat(K_AND_E, azimuth_zero="south")
+    model = Model("euler", ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx"))
+    est = factors.solve(s, model)
+    comp = Comparison(
+        session=s, model=model, runs={"factor_graph": MethodRun("factor_graph", estimate=est)},
+        session_file=str(K_AND_E), azimuth_zero="south",
+    )  # fmt: skip
+    head = next(ln for ln in format_table(comp).splitlines() if "inscal_fg compare" in ln)
+    assert "INS model" not in head and "static mount" in head
+    has_lst = "lst_h" in s.extra.columns and bool(np.isfinite(s.extra["lst_h"]).all())
+    assert ("sidereal time" in head) == has_lst
+    assert (" s;" in head) == has_lst
+
+
+def test_repository_docs_stand_on_their_own():
+    """No file of the package, its docs or tests names the project's private notes."""
+    files = [ROOT / "README.md", *ROOT.glob("docs/*.md"), *ROOT.glob("inscal_fg/*.py")]
+    files += [*ROOT.glob("tests/*.py"), *ROOT.glob("benchmarks/*.py")]
+    me = Path(__file__).resolve()
+    names = ("DESIGN" + ".md", "GTSAM-NOTES" + ".md")
+    bad = [str(f) for f in files if f.resolve() != me and any(n in f.read_text() for n in names)]
+    assert bad == []
+    assert (ROOT / "docs" / "gtsam_notes.md").is_file()
