@@ -249,9 +249,10 @@ def parse_priors(items: list[str]) -> dict[str, tuple[float, float]]:
 def build_model(
     args: argparse.Namespace, session: Session, tpoint_model: Any = None
 ) -> tuple[Model, dict[str, float]]:
-    """The parameter set and the fixed values (``{NAME: arcsec}``): ``--model``'s terms,
-    else ``--params``, else the usual set of the INS model, else (TPOINT, a static mount) the
-    eight theodolite terms."""
+    """The parameter set and the fixed values (``{NAME: arcsec}``): ``--model``'s terms (after
+    the INS model's three parameters when the session has INS attitude: TPOINT has no INS
+    terms), else ``--params``, else the usual set of the INS model, else (TPOINT, a static
+    mount) the eight theodolite terms."""
     if tpoint_model is not None:
         from .tpoint import model_params
 
@@ -262,6 +263,9 @@ def build_model(
         names, fixed = model_params(tpoint_model, args.azimuth_zero, args.model)
         if not names:
             raise InputError(located(args.model, None, None, "every term is fixed", "fit one"))
+        moving = any(np.any(a != 0) for a in (session.roll, session.pitch, session.heading))
+        if moving:  # a ship: the INS biases are unknowns too
+            names = INS_PARAMS[args.ins_model] + tuple(names)
         try:
             return Model(args.ins_model, names), fixed
         except ValueError as err:

@@ -323,3 +323,19 @@ def test_compare_model_option_end_to_end(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("error: ") for line in err)
     assert "HXSA2" in err[1] and ":5:" in err[1]
+
+
+def test_model_option_on_a_ship_session_adds_the_ins_terms(tmp_path):
+    """A TPOINT model names no INS terms; on a session with INS attitude --model fits the INS
+    model's three parameters too (a static INDAT run gets only the file's terms, above)."""
+    import json
+
+    mfile, js = tmp_path / "ship.mod", tmp_path / "r.json"
+    mfile.write_text(MOD_TEXT)
+    rc = compare_main(
+        ["--model", str(mfile), "--json", str(js), "--methods", "factor_graph", "--quiet"]
+    )  # the bundled example session: a ship at sea
+    assert rc == 0
+    obj = json.loads(js.read_text())
+    assert obj["model"]["params"] == ["droll", "dpitch", "dheading", "g", "HASA2", "HSCA5CE8",
+                                      "c", "tilt_bow", "tilt_stbd", "tx"]  # fmt: skip
