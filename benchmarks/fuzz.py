@@ -46,14 +46,37 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]
 K_AND_E = ROOT / "tests" / "data" / "k_and_e.dat"
 ALLOWED_CODES = (0, 2, 3, 4)
-COMMANDS = ("compare", "compare", "compare", "apply", "plan", "simulate", "drift", "cli")
+COMMANDS = (
+    "compare",
+    "compare",
+    "compare",
+    "apply",
+    "plan",
+    "simulate",
+    "drift",
+    "history",
+    "cli",
+)
 
 NUMBERS = [
     "0", "-0", "1", "-1", "3", "60", "0.05", "1e-3", "1e-300", "5e-324", "1e300", "1e308",
     "-1e308", "inf", "-inf", "nan", "1e9", "abc", "", " ", "١٢", "１２", "1_0", "0x10", "+-",
     "2300-01-01", "-2021",
 ]  # fmt: skip
-CELLS = NUMBERS + ['"', "a,b", "x\ny", "\x00", "#", "None", "NaT", "1e", "--", "9" * 400]
+SANE = ["1", "3", "60", "0.05", "10", "0.5", "2"]
+"""Ordinary values, drawn 40 % of the time so that many cases run to the end and write."""
+CELLS = NUMBERS + [
+    '"',
+    "a,b",
+    "x\ny",
+    "\x00",
+    "#",
+    "None",
+    "NaT",
+    "1e",
+    "--",
+    "9" * 400,
+]
 PARAMS = [
     "droll", "dpitch", "dheading", "eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c",
     "b", "g", "h", "tf", "tx", "I", "bogus", "",
@@ -67,6 +90,7 @@ class Case:
     argv: list[str]
     inputs: list[str] = field(default_factory=list)
     outputs: list[str] = field(default_factory=list)
+    kinds: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -120,7 +144,7 @@ def base_session(rng: np.random.Generator, n: int) -> pd.DataFrame:
 def mutate_table(rng: np.random.Generator, df: pd.DataFrame) -> str:
     """CSV text of ``df`` with a few hostile mutations."""
     df = df.astype(object).copy()
-    for _ in range(int(rng.integers(0, 4))):
+    for _ in range(int(rng.integers(0, 4)) if rng.random() < 0.7 else 0):
         kind = rng.integers(0, 8)
         if kind <= 2 and len(df):  # a hostile cell
             i = int(rng.integers(0, len(df)))
@@ -134,7 +158,7 @@ def mutate_table(rng: np.random.Generator, df: pd.DataFrame) -> str:
             df = df.iloc[::-1].reset_index(drop=True)
         elif kind == 6:  # a column scaled (radians for degrees, a unit mistake)
             c = df.columns[int(rng.integers(0, df.shape[1]))]
-            with contextlib.suppress(TypeError, ValueError):
+            with contextlib.suppress(TypeError, ValueError, OverflowError):
                 df[c] = (pd.to_numeric(df[c]) * float(rng.choice([1e-2, 1e3, -1]))).astype(object)
         else:  # rename a column
             cols = list(df.columns)
@@ -154,7 +178,10 @@ def mutate_table(rng: np.random.Generator, df: pd.DataFrame) -> str:
 def mutate_tpoint(rng: np.random.Generator) -> str:
     lines = K_AND_E.read_text().splitlines()
     start = next(i for i, ln in enumerate(lines) if ln.startswith(": ALTAZ"))
-    head, obs = lines[: start + 2], lines[start + 2 : start + 2 + int(rng.integers(1, 40))]
+    head, obs = (
+        lines[: start + 2],
+        lines[start + 2 : start + 2 + int(rng.integers(1, 40))],
+    )
     for _ in range(int(rng.integers(0, 4))):
         kind = rng.integers(0, 6)
         if kind == 0 and obs:  # a token replaced
@@ -244,7 +271,18 @@ def parser_of(command: str) -> argparse.ArgumentParser:
     return seen[0]
 
 
-_PATH_WORDS = ("json", "csv", "out", "dir", "png", "file", "cal", "html", "truth", "series")
+_PATH_WORDS = (
+    "json",
+    "csv",
+    "out",
+    "dir",
+    "png",
+    "file",
+    "cal",
+    "html",
+    "truth",
+    "series",
+)
 
 
 def _is_path(action: argparse.Action) -> bool:
@@ -287,7 +325,7 @@ def option_value(rng: np.random.Generator, action: argparse.Action, case_dir: Pa
         return ",".join(rng.choice(NUMBERS, size=int(rng.integers(1, 4))))
     if dest in ("n",):
         return str(rng.choice(["0", "-1", "1", "5", "40", "1e9", "abc"]))
-    return str(rng.choice(NUMBERS))
+    return str(rng.choice(SANE if rng.random() < 0.4 else NUMBERS))
 
 
 def draw_options(rng, parser, case_dir: Path, inputs, max_options: int = 4) -> list[str]:
@@ -332,7 +370,13 @@ def make_case(seed: int, index: int, case_dir: Path) -> Case:
         cal = case_dir / "cal.json"
         cal.write_text(calibration_text(rng))
         track = case_dir / "track.csv"
-        cols = ["theo_az_deg", "theo_el_deg", "ins_roll_deg", "ins_pitch_deg", "ins_heading_deg"]
+        cols = [
+            "theo_az_deg",
+            "theo_el_deg",
+            "ins_roll_deg",
+            "ins_pitch_deg",
+            "ins_heading_deg",
+        ]
         track.write_text(mutate_table(rng, base_session(rng, int(rng.integers(1, 30)))[cols]))
         case.inputs = [str(cal), str(track)]
         out = case_dir / "corrected.csv"
@@ -340,6 +384,13 @@ def make_case(seed: int, index: int, case_dir: Path) -> Case:
         if "--out" not in opts:
             opts += ["--out", str(out)]
         case.argv = [str(cal), str(track)] + opts
+    elif command == "history":
+        for j in range(int(rng.integers(1, 4))):
+            cal = case_dir / f"cal{j}.json"
+            cal.write_text(calibration_text(rng))
+            case.inputs.append(str(cal))
+        opts = draw_options(rng, parser_of("history"), case_dir, case.inputs, 3)
+        case.argv = list(case.inputs) + opts
     elif command in ("plan", "simulate"):
         opts = ["--n", str(rng.choice(["20", "50", "200"]))]
         if command == "simulate":
@@ -370,7 +421,18 @@ def _requested_outputs(case: Case, case_dir: Path) -> list[str]:
     for i, word in enumerate(case.argv[:-1]):
         if word.startswith("--"):
             last[word] = case.argv[i + 1]
-    skip = ("--file", "--truth", "--previous", "--prior-from", "--model")  # inputs
+    skip = (
+        "--file",
+        "--truth",
+        "--previous",
+        "--prior-from",
+        "--model",
+        "--tpoint-model",
+    )
+    case.kinds = {
+        v: {"--json": "json", "--residuals": "csv", "--series": "csv", "--out": "csv"}.get(w, "")
+        for w, v in last.items()
+    }
     return [
         v
         for w, v in last.items()
@@ -388,12 +450,20 @@ def _snapshot(paths) -> dict[str, str | None]:
     return snap
 
 
-def _complete(path: str) -> bool:
+def _text(path: str) -> str:
+    try:
+        return Path(path).read_text(errors="replace")
+    except OSError:
+        return ""
+
+
+def _complete(path: str, kind: str = "") -> bool:
+    """The output parses as its kind (by option: json, csv), else is a non-empty file."""
     p = Path(path)
     try:
-        if p.suffix == ".json":
+        if kind == "json":
             json.loads(p.read_text())
-        elif p.suffix == ".csv":
+        elif kind == "csv":
             pd.read_csv(p)
         else:
             return p.stat().st_size > 0
@@ -426,6 +496,8 @@ def run_case(seed: int, index: int, base_dir: Path) -> Outcome:
         seconds = time.perf_counter() - t0
         text = err.getvalue()
         defects += check(case, code, text, before_in, before_out, case_dir)
+        if "internal error" in out.getvalue():  # a method's crash reported in the table
+            defects.append("internal error in the output")
         return Outcome(index, case.command, code, seconds, defects, text, case.argv)
     finally:
         shutil.rmtree(case_dir, ignore_errors=True)
@@ -459,10 +531,12 @@ def check(case: Case, code, stderr: str, before_in, before_out, case_dir: Path) 
     for p in case.outputs:
         if os.path.isdir(p):
             continue
-        if code in (0, 4) and not listing and not _complete(p):
+        if code in (0, 4) and not listing and not _complete(p, case.kinds.get(p, "")):
             defects.append(f"output missing or incomplete ({Path(p).name})")
         if code not in (0, 4) and after[p] != before_out[p]:
             defects.append(f"output written on error ({Path(p).name})")
+        if case.kinds.get(p) == "json" and os.path.isfile(p) and "internal error" in _text(p):
+            defects.append("internal error in the output")
     return defects
 
 
@@ -491,7 +565,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--start", type=int, default=0)
     p.add_argument("--budget-s", type=float, default=900.0, help="stop after this wall time")
     p.add_argument("--name", default="fuzz")
+    p.add_argument(
+        "--combine", nargs="+", metavar="NAME", help="sum the runs NAME.csv into --name (no run)"
+    )
     args = p.parse_args(argv)
+    if args.combine:
+        return combine(args.combine, args.name)
     import warnings
 
     warnings.simplefilter("ignore")  # only inside the harness; each case has its own guard
@@ -533,6 +612,7 @@ def write_results(args, outcomes: list[Outcome], wall_s: float) -> None:
         for o in outcomes
     ]
     df = pd.DataFrame(rows)
+    df.to_csv(res / f"{args.name}.csv", index=False)
     df[df["defects"] != ""].to_csv(res / f"{args.name}_defects.csv", index=False)
     codes = df.groupby(["command", "exit"], dropna=False).size().unstack(fill_value=0)
     kinds: dict[str, int] = {}
@@ -565,7 +645,7 @@ def write_results(args, outcomes: list[Outcome], wall_s: float) -> None:
         "",
         "Exit codes by command:",
         "",
-        codes.to_markdown() if hasattr(codes, "to_markdown") else codes.to_string(),
+        _markdown(codes),
         "",
         f"Slowest case: {df['seconds'].max():.2f} s; "
         f"median {df['seconds'].median() * 1000:.0f} ms.",
@@ -573,6 +653,51 @@ def write_results(args, outcomes: list[Outcome], wall_s: float) -> None:
     ]
     (res / f"{args.name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def _markdown(table: pd.DataFrame) -> str:
+    """A small Markdown table (commands x exit codes) without extra dependencies."""
+    cols = [str(c) for c in table.columns]
+    out = ["| command | " + " | ".join(f"exit {c}" for c in cols) + " |"]
+    out.append("|---|" + "---|" * len(cols))
+    for idx, row in table.iterrows():
+        out.append(f"| {idx} | " + " | ".join(str(int(v)) for v in row.to_numpy()) + " |")
+    return "\n".join(out)
+
+
+def combine(names: list[str], name: str) -> int:
+    """One summary (NAME.md) of several runs' per-case CSVs (runs split to fit a time limit)."""
+    res = ROOT / "benchmarks" / "results"
+    df = pd.concat([pd.read_csv(res / f"{n}.csv") for n in names], ignore_index=True)
+    df["defects"] = [d if isinstance(d, str) else "" for d in df["defects"]]
+    if df["case"].duplicated().any():
+        raise SystemExit("the runs overlap (the same case twice); combine disjoint --start ranges")
+    n_bad = int((df["defects"] != "").sum())
+    kinds: dict[str, int] = {}
+    for text in df["defects"]:
+        for d in filter(None, (t.strip() for t in text.split(";"))):
+            kinds[d.split(" (")[0]] = kinds.get(d.split(" (")[0], 0) + 1
+    codes = df.groupby(["command", "exit"], dropna=False).size().unstack(fill_value=0)
+    lines = [
+        "# Fuzz run of every entry point (issue 16): all parts",
+        "",
+        f"Parts: {', '.join(f'`{n}.md`' for n in names)} (each run under 10 minutes); "
+        f"combined with `python -m benchmarks.fuzz --combine {' '.join(names)} --name {name}`.",
+        "",
+        f"**{len(df)} cases** (cases {int(df['case'].min())}-{int(df['case'].max())}), "
+        f"**{n_bad} with defects**; {df['seconds'].sum():.0f} s of case time "
+        f"({df['seconds'].mean() * 1000:.0f} ms per case, slowest {df['seconds'].max():.2f} s).",
+        "",
+        "Defects by kind: " + (", ".join(f"{k}: {v}" for k, v in sorted(kinds.items())) or "none"),
+        "",
+        "Exit codes by command:",
+        "",
+        _markdown(codes),
+        "",
+    ]
+    (res / f"{name}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
 
 
 if __name__ == "__main__":

@@ -5,3 +5,14 @@ Radians inside, degrees and arcseconds at the edges.
 """
 
 __version__ = "0.1.0"
+
+import sys as _sys
+
+if _sys.argv[:1] == ["-m"]:  # ``python -m inscal_fg...``: Ctrl-C while the modules load
+    import signal as _signal
+
+    def _interrupted_while_loading(signum, frame):  # (the guard takes over once running)
+        _sys.stderr.write("interrupted (Ctrl-C); no output was written\n")
+        raise SystemExit(130)
+
+    _signal.signal(_signal.SIGINT, _interrupted_while_loading)

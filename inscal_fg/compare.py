@@ -291,6 +291,8 @@ def build_model(
 def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
     """The session file to read (the bundled example when ``arg`` is None) and whether it is
     the bundled one."""
+    if arg is not None and not arg.strip():
+        raise InputError("SESSION is an empty path; give a session file (or none for the example)")
     if arg is not None:
         yield arg, False
         return

@@ -1420,6 +1420,13 @@ def _main(args) -> int:
         name, value, sigma = parse_prior(text)
         priors[name] = (value, sigma)
     fixed = name_values(args.fixed, "--fixed", example="tilt_stbd=-15")
+    from .frames import ALL_PARAMS, is_param
+    from .limits import PARAM_ARCSEC, check_range
+
+    for name, v in fixed.items():
+        if not is_param(name):
+            raise InputError(f"--fixed {name}: unknown parameter; known: {' '.join(ALL_PARAMS)}")
+        check_range(v, -PARAM_ARCSEC, PARAM_ARCSEC, f"--fixed {name}", "a value in arcsec")
     kw = dict(priors=priors or None, fixed=fixed or None, robust=args.robust)
     dm = drift_model(model, rw, args.knot_s, args.schuler)
     walks = ", ".join(f"{n} {q:g}" for n, q in rw.items()) or "none"
@@ -1448,13 +1455,28 @@ def _main(args) -> int:
             raise InputError("--every-s must be a positive number of seconds")
         piece = np.floor((session.t_s - session.t_s[0]) / args.every_s).astype(np.int64)
         for p in np.unique(piece):
-            inc.add(session.subset(piece == p))
-            x_now, sig_now = inc.current()
+            try:
+                inc.add(session.subset(piece == p))
+                x_now, sig_now = inc.current()
+            except RuntimeError as err:  # GTSAM: an indeterminate system in the window
+                first = " ".join(str(err).split())[:160]
+                raise EstimationError(
+                    f"the incremental smoother cannot solve the window ending at t = "
+                    f"{float(np.max(session.t_s[piece == p])):.0f} s ({first}); add a --prior, "
+                    "feed more data per step (--every-s) or run the batch smoother"
+                ) from None
             print(
                 f"  t = {inc.t_now_s - session.t_s[0]:8.0f} s  n = {inc.n_seen:7d}  "
                 + _format_values(model, x_now, sig_now, shown)
             )
-        est = inc.finish()
+        try:
+            est = inc.finish()
+        except RuntimeError as err:  # GTSAM: an indeterminate system at the end
+            first = " ".join(str(err).split())[:160]
+            raise EstimationError(
+                f"the incremental smoother cannot finish ({first}); add a --prior or run the "
+                "batch smoother"
+            ) from None
         if note:
             est.info["noise"] = note
     print(f"\n{est.method}: every parameter at the last sighting (arcsec, +- 1 sigma):")

@@ -107,6 +107,7 @@ def _sigterm_raises():
 
     try:
         old = signal.signal(signal.SIGTERM, handler)
+        old_int = signal.signal(signal.SIGINT, signal.default_int_handler)  # KeyboardInterrupt
     except (ValueError, OSError):
         yield
         return
@@ -114,6 +115,7 @@ def _sigterm_raises():
         yield
     finally:
         signal.signal(signal.SIGTERM, old)
+        signal.signal(signal.SIGINT, old_int)
 
 
 def _print_warnings(caught: list[warnings.WarningMessage]) -> None:

@@ -49,6 +49,7 @@ def test_the_checker_catches_what_it_claims(tmp_path):
     inp.write_text("a\n")
     out = tmp_path / "o.json"
     case = fuzz.Case(0, "compare", ["x", "--json", str(out)], [str(inp)], [str(out)])
+    case.kinds = {str(out): "json"}
     before_in, before_out = fuzz._snapshot(case.inputs), fuzz._snapshot(case.outputs)
     inp.write_text("b\n")
     out.write_text("{half")

@@ -278,3 +278,34 @@ def test_tpoint_digits_of_other_scripts_are_not_numbers(folder, capsys):
 
 
 # ---- 8, 10, 11 are in tests/test_guard.py (outputs, Ctrl-C, argparse) and test_kill.py ------
+
+
+# ---- found by the fuzz suite -----------------------------------------------------------------
+def test_an_empty_session_path_is_bad_input(capsys):
+    assert "empty path" in _error(capsys, 2, compare.main(["", "--quiet"]))
+
+
+def test_drift_fixed_values_are_checked(folder, capsys):
+    from inscal_fg import drift
+
+    path = _csv(folder, "ok.csv", _table())
+    for fixed, says in (("I=1e9", "--fixed I: unknown parameter"), ("g=1e308", "--fixed g")):
+        rc = drift.main([path, "--random-walk", "h=0.05", "--fixed", fixed])
+        assert says in _error(capsys, 2, rc)
+
+
+def test_ctrl_c_while_the_modules_load_is_one_line(folder):
+    """SIGINT right after start (still importing numpy, GTSAM, ...) of python -m."""
+    import os
+    import signal
+    import time
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen(
+        [sys.executable, "-m", "inscal_fg.compare", "--quiet"],
+        stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    time.sleep(0.3)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and err.strip() == "interrupted (Ctrl-C); no output was written"
