@@ -577,7 +577,10 @@ def _choose_stars(sc: Scenario, rng: np.random.Generator, pass_utc, pass_lat, pa
     from . import catalog
 
     if sc.stars:
-        candidates = [catalog.resolve_star(s) for s in sc.stars]
+        try:
+            candidates = [catalog.resolve_star(s) for s in sc.stars]
+        except catalog.UnknownStarError as err:
+            raise InputError(f"scenario {sc.name!r}: stars: {err}") from None
     else:
         candidates = list(catalog.all_stars())
     el = _approx_elevation(candidates, pass_utc, pass_lat, pass_lon, sc.height_m)

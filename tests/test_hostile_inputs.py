@@ -309,3 +309,11 @@ def test_ctrl_c_while_the_modules_load_is_one_line(folder):
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
     assert p.returncode == 130 and err.strip() == "interrupted (Ctrl-C); no output was written"
+
+
+def test_an_unknown_star_in_a_scenario_is_bad_input(tmp_path, capsys):
+    from inscal_fg import simulate
+
+    rc = simulate.main(["--n", "20", "--out", str(tmp_path / "s.csv"), "--set", "stars=1e9"])
+    assert "stars: star '1e9' is not in the bundled catalogue" in _error(capsys, 2, rc)
+    assert list(tmp_path.iterdir()) == []
