@@ -301,7 +301,9 @@ def check_noise(session: Session, est: Estimate) -> Check:
     # covariance by s0^2; not applied above 1 means --trust-sigmas kept the given sigmas)
     nl = info.get("noise_level") if isinstance(info.get("noise_level"), dict) else {}
     scaled = bool(nl.get("applied"))
-    trusted = bool(nl) and not scaled
+    trusted = bool(nl.get("trusted")) or (bool(nl) and not scaled)
+    if nl.get("interval_95"):  # the estimator's interval of the true factor given this s0
+        stat["factor_interval_95"] = list(nl["interval_95"])
     if s0 > hi and s0 > NOISE_MATERIAL:
         if trusted:
             what = "the covariance keeps the session's sigmas (--trust-sigmas): they are optimistic"
@@ -315,8 +317,9 @@ def check_noise(session: Session, est: Estimate) -> Check:
             stat,
             thr,
             message=(
-                f"s0 = {s0:.2f}, above its 99 % interval {lo:.3f}-{hi:.3f}: the session's sigma "
-                f"columns understate the noise by a factor {s0:.2f}; {what}"
+                f"s0 = {s0:.2f}, above the 99 % range of s0 for right sigmas ({lo:.3f}-"
+                f"{hi:.3f}): the session's sigma columns understate the noise by a factor "
+                f"{s0:.2f}; {what}"
             ),
             advice=(
                 f"multiply sigma_az_arcsec and sigma_el_arcsec by {s0:.2f} (or drop them and let "
@@ -1134,7 +1137,14 @@ def run_checks(comp: Any) -> list[Check]:
         wh = None
         for nm in ("noise_level", "whiteness", "ins_model"):
             out.append(Check(nm, "not_applicable", message="the factor graph did not run"))
-    out.append(check_filters(comp.runs))
+    fh = check_filters(comp.runs)
+    noise = out[0]
+    if fh.failed and noise.failed and not fh.details.get("diverged"):
+        fh.advice = (
+            f"the filters use the session's sigma columns, which the noise-level check finds "
+            f"{noise.statistic['s0']:.2f} times too small: fix them first; " + (fh.advice or "")
+        )
+    out.append(fh)
     if fr is not None:
         out.append(check_outliers(fr, comp.robust))
         out.append(check_passes(fr, drifting=bool(wh and wh.details.get("drifting"))))

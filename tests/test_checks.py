@@ -215,6 +215,12 @@ def test_sigma_columns_too_small_fail_the_noise_check(tmp_path):
     assert item["statistic"]["s0"] == pytest.approx(2.5, rel=0.05)
     assert "understate the noise by a factor 2.5" in item["message"]
     assert "multiply sigma_az_arcsec and sigma_el_arcsec by 2.5" in item["advice"]
+    assert "covariance is scaled by s0^2" in item["message"]
+    # the EKF uses those sigmas too: its check points at the noise level
+    assert "noise-level check" in obj["checks"]["items"]["filter_health"]["advice"]
+    _, obj = _run(path, tmp_path, "--trust-sigmas", "--methods", "factor_graph")
+    item = obj["checks"]["items"]["noise_level"]
+    assert item["status"] == "failed" and "--trust-sigmas" in item["message"]
 
 
 def test_ekf_driven_to_divergence_is_marked_diverged(tmp_path):
