@@ -202,14 +202,21 @@ def pass_labels(session: Session) -> tuple[np.ndarray, list[str]]:
     from .kalman_ref import split_passes
 
     labels = split_passes(session)
-    names = []
-    for p in range(int(labels.max()) + 1 if labels.size else 0):
-        i = np.flatnonzero(labels == p)
-        if session.pass_id is not None:
-            names.append(str(np.asarray(session.pass_id)[i[0]]))
-        else:
-            names.append(f"#{p + 1} (rows {int(session.row[i[0]])}-{int(session.row[i[-1]])})")
-    return labels, names
+    if not labels.size:
+        return labels, []
+    P = int(labels.max()) + 1
+    order = np.argsort(labels, kind="stable")
+    starts = np.searchsorted(labels[order], np.arange(P))
+    ends = np.searchsorted(labels[order], np.arange(P), side="right") - 1
+    first, last = order[starts], order[ends]
+    if session.pass_id is not None:
+        ids = np.asarray(session.pass_id)
+        return labels, [str(ids[i]) for i in first]
+    rows = np.asarray(session.row)
+    return labels, [
+        f"#{p + 1} (rows {int(rows[a])}-{int(rows[b])})"
+        for p, (a, b) in enumerate(zip(first, last, strict=True))
+    ]
 
 
 def fit_residuals(session: Session, est: Estimate, labels=None, names=None) -> FitResiduals:
@@ -382,8 +389,8 @@ def segment_stats(fr: FitResiduals, prior: np.ndarray | None = None) -> SegmentS
     if fr.A is None:
         return None
     k = fr.A.shape[2]
-    order = np.unique(fr.labels)
-    t_pass = np.array([fr.t_s[fr.labels == p].mean() for p in order])
+    order, inv = np.unique(fr.labels, return_inverse=True)
+    t_pass = np.bincount(inv, fr.t_s) / np.bincount(inv)
     rank = np.argsort(t_pass, kind="stable")
     n_p = order.size
     seg_of_pass = np.empty(n_p, dtype=int)
@@ -1059,18 +1066,23 @@ def pass_offset_tests(fr: FitResiduals, crit: float, max_rounds: int = 20) -> tu
             rhs[sl] = s[q]
         Hi = np.linalg.inv(H)
         coef = Hi @ rhs
-        T = np.zeros(P)
-        for p in range(P):
-            if p in flagged:
-                continue
-            C = np.zeros((2, k + 2 * f))
-            C[:, :k] = G[p]
-            sp = s[p] - C @ coef  # the pass's residual sum after the flagged offsets
-            V = n_p[p] * np.eye(2) - C @ Hi @ C.T
-            try:
-                T[p] = float(sp @ np.linalg.solve(V, sp))
-            except np.linalg.LinAlgError:
-                T[p] = 0.0
+        # every pass at once: a pass not flagged loads only the A block of the design
+        sp = s - np.einsum("pai,i->pa", G, coef[:k])  # residual sums after the flagged offsets
+        V = n_p[:, None, None] * np.eye(2) - np.einsum("pai,ij,pbj->pab", G, Hi[:k, :k], G)
+        det = V[:, 0, 0] * V[:, 1, 1] - V[:, 0, 1] * V[:, 1, 0]
+        ok = det > 1e-12 * np.maximum(n_p, 1.0) ** 2
+        Vi_sp = (
+            np.stack(
+                [
+                    V[:, 1, 1] * sp[:, 0] - V[:, 0, 1] * sp[:, 1],
+                    V[:, 0, 0] * sp[:, 1] - V[:, 1, 0] * sp[:, 0],
+                ],
+                -1,
+            )
+            / np.where(ok, det, 1.0)[:, None]
+        )
+        T = np.where(ok, np.sum(sp * Vi_sp, axis=1), 0.0)
+        T[flagged] = 0.0
         if first is None:
             first = list(T)
         worst = int(np.argmax(T))
