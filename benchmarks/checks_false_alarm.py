@@ -209,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     tg = targets(summary)
     notes = [
         "Sessions: the preset with its random-walk drift and Schuler oscillation switched off "
-        "(the model fitted is then the true one: every failure is a false alarm). "
+        "(the model fitted is then the true one: a failure is a false alarm unless the truth "
+        "shows the flagged method failed). "
         "`failed`: the check failed; `detections`: failures of `filter_health` where the "
         f"truth shows the EKF's final estimate more than {DETECTION_Z:g} of its own sigmas off "
         "(the filter did fail: not a false alarm); `rate` = false alarms / applicable trials; "
