@@ -113,8 +113,10 @@ INS_MODEL_DELTA: float = 10.0
 DRIFT_TIE: float = 10.0
 """Likelihood-ratio statistics within this of the best are a tie (the data cannot say which
 parameter drifts): an INS parameter is preferred and the others are listed."""
-DRIFT_ALPHA: float = 0.001
-"""Per-parameter level of the random-walk likelihood-ratio test."""
+DRIFT_ALPHA: float = 0.5 * ALPHA
+"""Family level of the random-walk likelihood-ratio tests across passes (Bonferroni: each of
+the k parameters is tested at DRIFT_ALPHA / k); the within-pass lag-1 test takes the other half
+of the whiteness check's ALPHA."""
 DIVERGED_NIS_FACTOR: float = 25.0
 """A mean NIS this many times its expectation (5x the innovations' claimed sigma) or below its
 inverse: diverged, not just inconsistent."""
@@ -521,7 +523,8 @@ def drift_search(st: SegmentStats, candidates: list[int]) -> dict[str, Any]:
     ``{"tests": {NAME: LR of the first round}, "drifting": [j...], "tau": [...],
     "sigma2": ..., "lr": ...}``."""
     l0, s2_0 = reml_constant(st)
-    crit = chi2_isf(2 * DRIFT_ALPHA, 1)
+    # the statistic is 1/2 chi2_0 + 1/2 chi2_1 under the null: P(LR > c) = P(chi2_1 > c) / 2
+    crit = chi2_isf(2 * DRIFT_ALPHA / max(len(candidates), 1), 1)
     drift: list[int] = []
     tau = np.zeros(0)
     l_cur = l0
@@ -700,7 +703,7 @@ def check_whiteness(fr: FitResiduals, model: Model, random_walk: dict[str, float
         thr,
         "no structure in time"
         + (
-            f" (lag-1 {r1:.3f}; no parameter drifts at the {DRIFT_ALPHA:g} level)"
+            f" (lag-1 {r1:.3f}; no parameter drifts: likelihood ratios below {sug['critical']:.1f})"
             if sug is not None
             else f" (lag-1 {r1:.3f})"
         ),
