@@ -14,7 +14,7 @@ is counted as a detection, not a false alarm: on the paper's single-star geometr
 full 9-parameter model the EKF does diverge now and then.
 
 Run:   python -m benchmarks.checks_false_alarm --preset cruise [--trials 200] [--workers 1]
-       (about 1.5 s per trial of the star presets on one core; run one preset at a time)
+       (3-5 min per preset of 200 sessions on one core; run one preset at a time)
 Writes benchmarks/results/checks_false_alarm_PRESET.{csv,md}.
 """
 

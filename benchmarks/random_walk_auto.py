@@ -15,8 +15,8 @@ of the smoothed track against the true one at every knot, (value - truth) / sigm
 over the knots and seeds should be 1 (target [0.8, 1.25]); also how often each true walk was
 found and how often a constant parameter was wrongly called drifting.
 
-Run:   python -m benchmarks.random_walk_auto [--case drift] [--trials 12] [--workers 1]
-       (about 20 s a trial on one busy core)
+Run:   python -m benchmarks.random_walk_auto [--case drift] [--trials 20] [--workers 1]
+       (about 3 s a trial on one core: 110 s for 20 seeds of both cases)
 Writes benchmarks/results/random_walk_auto.{csv,md}.
 """
 
@@ -140,7 +140,7 @@ def targets(summary: pd.DataFrame) -> list[runner.Target]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--case", choices=tuple(CASES), action="append", help="default: both")
-    runner.add_runner_arguments(p, trials=12)
+    runner.add_runner_arguments(p, trials=20)
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     seeds = runner.trial_seeds(args.seed, args.trials)
