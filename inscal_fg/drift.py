@@ -1362,6 +1362,17 @@ def build_parser(prog: str = "python -m inscal_fg.drift"):
     p.add_argument("--fixed", metavar="NAME=ARCSEC", action="append", default=[])
     p.add_argument("--robust", choices=("huber", "cauchy", "tukey", "none"), default="huber")
     p.add_argument("--sigma-arcsec", type=float, help="noise of every sighting (sky arcsec)")
+    p.add_argument(
+        "--trust-sigmas",
+        action="store_true",
+        help="keep the session's (or --sigma-arcsec) sigmas even when s0 is significantly above 1",
+    )
+    p.add_argument(
+        "--weak-sigma-arcsec",
+        type=float,
+        default=WEAK_SIGMA_ARCSEC,
+        help="a parameter with a larger sigma is flagged weak (default 60)",
+    )
     p.add_argument("--incremental", action="store_true", help="follow the session in time order")
     p.add_argument("--lag-s", type=float, help="incremental window (s); default: keep all")
     p.add_argument(
@@ -1428,6 +1439,8 @@ def _main(args) -> int:
             raise InputError(f"--fixed {name}: unknown parameter; known: {' '.join(ALL_PARAMS)}")
         check_range(v, -PARAM_ARCSEC, PARAM_ARCSEC, f"--fixed {name}", "a value in arcsec")
     kw = dict(priors=priors or None, fixed=fixed or None, robust=args.robust)
+    if not (np.isfinite(args.weak_sigma_arcsec) and args.weak_sigma_arcsec > 0):
+        raise InputError("--weak-sigma-arcsec must be a positive number of arcsec")
     dm = drift_model(model, rw, args.knot_s, args.schuler)
     walks = ", ".join(f"{n} {q:g}" for n, q in rw.items()) or "none"
     print(
@@ -1441,7 +1454,7 @@ def _main(args) -> int:
     if not args.incremental:
         est = solve_drift(
             session, model, rw, args.knot_s, schuler=args.schuler, sigma_arcsec=args.sigma_arcsec,
-            **kw,
+            trust_sigmas=args.trust_sigmas, weak_sigma_arcsec=args.weak_sigma_arcsec, **kw,
         )  # fmt: skip
     else:
         sigma, note = args.sigma_arcsec, None
@@ -1477,6 +1490,7 @@ def _main(args) -> int:
                 f"the incremental smoother cannot finish ({first}); add a --prior or run the "
                 "batch smoother"
             ) from None
+        est.weak_sigma_arcsec = float(args.weak_sigma_arcsec)
         if note:
             est.info["noise"] = note
     print(f"\n{est.method}: every parameter at the last sighting (arcsec, +- 1 sigma):")
@@ -1489,6 +1503,8 @@ def _main(args) -> int:
         )
         v, s = pa[name]["value"], pa[name]["sigma"]
         sig_text = "undetermined" if s is None else f"+- {_sigma_text(s)}"
+        if pa[name].get("status") == "weak":
+            kind += " (weak: sigma above the threshold)"
         print(f"  {name:10s} {v:10.2f} {sig_text:>14s}   {kind}")
     for name, sch in est.info["schuler"].items():
         print(

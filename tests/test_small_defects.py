@@ -141,3 +141,34 @@ def test_repository_docs_stand_on_their_own():
     bad = [str(f) for f in files if f.resolve() != me and any(n in f.read_text() for n in names)]
     assert bad == []
     assert (ROOT / "docs" / "gtsam_notes.md").is_file()
+
+
+def test_undetermined_without_any_combination_is_said_in_words():
+    """ "the factor graph determines only:" must never be followed by nothing."""
+    from inscal_fg.frames import ARCSEC, Model
+    from inscal_fg.report import Comparison, MethodRun, format_table
+    from inscal_fg.results import Estimate
+    from inscal_fg.session import Session
+
+    model = Model("euler", ("g", "h"))
+    n = 3
+    session = Session(
+        path=None, row=np.arange(2, 2 + n), t_s=np.arange(n, dtype=float),
+        theo_az=np.zeros(n), theo_el=np.full(n, 0.5), roll=np.zeros(n), pitch=np.zeros(n),
+        heading=np.zeros(n), ref_az=np.zeros(n), ref_el=np.full(n, 0.5),
+    )  # fmt: skip
+    ident = {
+        "notes": ["g: not determined at all by this session; add a prior"],
+        "weak_directions": [],
+        "determined_combinations": [],
+        "undetermined": ["g"],
+    }
+    est = Estimate(
+        method="factor_graph", model=model, x=np.array([0.0, 1.0 * ARCSEC]),
+        cov=np.eye(2) * ARCSEC**2, determined=np.array([False, True]), identifiability=ident,
+    )  # fmt: skip
+    comp = Comparison(session=session, model=model,
+                      runs={"factor_graph": MethodRun("factor_graph", estimate=est)})  # fmt: skip
+    text = format_table(comp)
+    assert "determines only:" not in text
+    assert "no combination of them is determined either" in text
