@@ -58,6 +58,8 @@ DRIFT_Q = 0.1  # arcsec / sqrt(s)
 KNOT_S = 60.0
 DRIFT_PARAMS = "droll,dpitch,dheading,tilt_bow,c,b,g,h"  # as benchmarks/drift_10h.py
 MAS = np.pi / (180.0 * 3600.0 * 1000.0)
+STEPS = ("read", "star_places", "atco13_vectorized", "atco13_per_row", "fg_pass", "fg_solve",
+         "compare_fg", "compare_drift_10h")  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------
@@ -71,9 +73,10 @@ def make_session(n: int, seed: int, folder: Path) -> Path:
         "cruise", n=n, sky="stars", rate_hz=10.0, pass_duration_s=300.0, slew_s=10.0,
         speed_kn=15.0, heading_profile="turn", turn_rate_deg_s=0.005,
     )  # fmt: skip
-    table, truth = simulate.simulate(sc, seed=seed)
-    path = folder / f"stars_{n}.csv"
-    simulate.write_session(table, truth, str(path), force=True)
+    path = folder / f"stars_{n}_seed{seed}.csv"
+    if not path.exists():  # (a --data-dir keeps them for the next run)
+        table, truth = simulate.simulate(sc, seed=seed)
+        simulate.write_session(table, truth, str(path), force=True)
     return path
 
 
@@ -88,9 +91,10 @@ def make_drift_session(hours: float, seed: int, folder: Path) -> Path:
         schuler_amp_arcsec=0.0, drift_knot_s=1.0,
         drift_arcsec_per_sqrt_s={"droll": DRIFT_Q, "dpitch": DRIFT_Q, "dheading": DRIFT_Q},
     )  # fmt: skip
-    table, truth = simulate.simulate(sc, seed=seed)
-    path = folder / f"stars_drift_{hours:g}h.csv"
-    simulate.write_session(table, truth, str(path), force=True)
+    path = folder / f"stars_drift_{hours:g}h_seed{seed}.csv"
+    if not path.exists():
+        table, truth = simulate.simulate(sc, seed=seed)
+        simulate.write_session(table, truth, str(path), force=True)
     return path
 
 
@@ -208,6 +212,7 @@ def measure(step: str, path: str, per_row_max: int) -> dict:
         s = read_session(path)
         model = Model("euler", DEFAULT_PARAMS["euler"])
         if step == "fg_solve":
+            factors.solve(s.subset(np.arange(min(s.n, 2000))), model, robust="none")  # warm-up
             t0 = time.perf_counter()
             est = factors.solve(s, model, robust="none")  # the constant solve
             out.update(wall_s=time.perf_counter() - t0, rows=s.n, rows_timed=s.n)
@@ -317,19 +322,12 @@ def targets(rows: pd.DataFrame) -> list[runner.Target]:
     tag = f"{n:.0e}".replace("e+0", "e")
     places_us = _value(rows, big, "star_places", "wall_s") / n * 1e6
     per_row = _value(rows, big, "atco13_per_row", "wall_s")
-    vec = _value(rows, big, "atco13_vectorized", "wall_s")
     places = _value(rows, big, "star_places", "wall_s")
     out = [
         runner.Target(f"star places per row at {tag} sightings", places_us, "<=", 5.0, "us"),
         runner.Target(f"per-row atco13 / star places at {tag}", per_row / places, ">=", 15.0),
         runner.Target(
-            f"vectorized atco13 / star places at {tag} (no target; for the record)",
-            vec / places,
-            ">=",
-            1.0,
-        ),  # fmt: skip
-        runner.Target(
-            f"star places vs atco13, worst over all {tag} rows",
+            f"star places vs atco13, worst over the {tag} session's rows",
             _value(rows, big, "star_places", "max_diff_mas"),
             "<=",
             0.1,
@@ -340,13 +338,6 @@ def targets(rows: pd.DataFrame) -> list[runner.Target]:
             _value(rows, big, "read", "wall_s") - _value(rows, big, "read", "places_in_read_s"),
             "<=",
             3.0,
-            "s",
-        ),  # fmt: skip
-        runner.Target(
-            f"reading the {tag}-row CSV with its star places (no target; for the record)",
-            _value(rows, big, "read", "wall_s"),
-            "<=",
-            8.0,
             "s",
         ),  # fmt: skip
         runner.Target(
@@ -384,6 +375,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=13)
     p.add_argument("--data-dir", help="keep the session files here (default: a temp folder)")
     p.add_argument("--out", type=Path, default=runner.RESULTS_DIR)
+    p.add_argument("--steps", nargs="+", help="run only these steps (with --merge: into the "
+                   "existing results, replacing those steps' rows)")  # fmt: skip
+    p.add_argument("--merge", action="store_true", help="merge into the existing results CSV")
     p.add_argument("--measure", help=argparse.SUPPRESS)
     p.add_argument("--data", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -393,8 +387,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t_start = time.perf_counter()
     load0 = os.getloadavg()
-    steps = ["read", "star_places", "atco13_vectorized", "atco13_per_row", "fg_pass",
-             "fg_solve", "compare_fg"]  # fmt: skip
+    steps = [t for t in STEPS if t != "compare_drift_10h"]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(args.data_dir or tmp)
@@ -411,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"simulated the {args.drift_hours:g}-h session in "
                   f"{time.perf_counter() - t0:.1f} s", file=sys.stderr)  # fmt: skip
             jobs.append(("drift", path, ["read", "compare_drift_10h"]))
+        if args.steps:
+            jobs = [(a, b, [t for t in todo if t in args.steps]) for a, b, todo in jobs]
         for session, path, todo in jobs:
             for step in todo:
                 row = run_child(step, path, args.per_row_max)
@@ -420,6 +415,17 @@ def main(argv: list[str] | None = None) -> int:
                       f"{row.get('peak_mb', float('nan')):.0f} MB {row.get('failure', '')}",
                       file=sys.stderr)  # fmt: skip
     frame = pd.DataFrame(rows)
+    old_csv = Path(args.out) / "star_sessions.csv"
+    if args.merge and old_csv.exists():  # keep the other steps' rows of the earlier run
+        old = pd.read_csv(old_csv)
+        done = set(zip(frame["session"], frame["step"], strict=True))
+        keep = [(a, b) not in done for a, b in zip(old["session"], old["step"], strict=True)]
+        frame = pd.concat([old[keep], frame], ignore_index=True)
+        order = {k: i for i, k in enumerate(STEPS)}
+        sess = {k: i for i, k in enumerate(dict.fromkeys(old["session"]))}
+        frame = frame.sort_values(
+            ["session", "step"], key=lambda c: c.map(sess if c.name == "session" else order)
+        ).reset_index(drop=True)
     for c in (
         "failure",
         "max_diff_mas",
@@ -434,7 +440,27 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarize(frame)
     tg = targets(frame)
     load1 = os.getloadavg()
-    notes = [
+    ratios = []
+    for sess in dict.fromkeys(frame["session"]):
+        places = _value(frame, sess, "star_places", "wall_s")
+        if np.isfinite(places):
+            per_row = _value(frame, sess, "atco13_per_row", "wall_s") / places
+            vec = _value(frame, sess, "atco13_vectorized", "wall_s") / places
+            ratios.append(
+                f"{sess}: per-row atco13 / star places {per_row:.3g}, vectorized atco13 / "
+                f"star places {vec:.3g}"
+            )
+    merged = []
+    if args.merge and args.steps:
+        merged = [
+            f"Merged run: the rows of {', '.join(args.steps)} were measured by the command "
+            "above; every other row comes from the previous run in the results CSV, on the "
+            "same session files (same seed).",
+            "",
+        ]
+    notes = merged + [
+        "Ratios (from the rows below): " + "; ".join(ratios) + ".",
+        "",
         "Sessions: simulated cruise star sessions (catalogue stars, 10 Hz, 5-min passes, ship at "
         "15 kn turning slowly, weather and position in every row), written by the simulator "
         "(full float precision: ~200 bytes a row). `drift`: "
@@ -448,7 +474,8 @@ def main(argv: list[str] | None = None) -> int:
         f"(at most {args.per_row_max:,} evenly spaced rows timed, scaled to all rows); "
         "`fg_pass` = one residual + Jacobian pass of frames in the factor graph's chunks; "
         "`fg_solve` = factors.solve (euler model, its default parameters, no robust kernel: "
-        "the constant solve of the issue's 3x target); `compare_fg`, "
+        "the constant solve of the issue's 3x target; after a warm-up solve on 2000 rows, so "
+        "that GTSAM's first-call costs are not counted); `compare_fg`, "
         "`compare_drift_10h` = the whole command, `wall_s` inside `compare.main`, the note "
         "with interpreter start and imports. `peak_mb` = VmHWM of that process. "
         "`max_diff_mas` = worst angle on the sky between star_places and atco13 over all rows.",
