@@ -25,6 +25,7 @@ import pandas as pd
 from . import (
     checks_false_alarm,
     convergence,
+    joint_monte_carlo,
     monte_carlo,
     random_walk_auto,
     runner,
@@ -147,6 +148,40 @@ def larger_runs_section(results: Path, out: Path) -> list[str]:
         ]
         lines += _targets(monte_carlo.targets(summary))
     return lines
+
+
+def joint_section(results: Path, out: Path) -> list[str]:
+    """Two instruments, two nights (``joint_monte_carlo.csv``): the joint solve's efficiency
+    and coverage per label, and the shrink of the shared sigmas against the CRLB's ratio."""
+    csv = results / "joint_monte_carlo.csv"
+    if not csv.exists():
+        return []
+    rows = pd.read_csv(csv)
+    summary = joint_monte_carlo.summarize(rows)
+    sh = joint_monte_carlo.shrink(rows)
+    j = summary[summary["config"] == "joint"]
+    cols = ["label", "trials", "rmse", "crlb", "efficiency", "eff_pm95", "sigma/spread"]
+    cols += ["within_3sigma"]
+    return [
+        "### Two instruments, two nights (joint factor graph against the joint CRLB)",
+        "",
+        _made_by(results / "joint_monte_carlo.md"),
+        "",
+        "Both nights in one graph (INS terms per night `NAME#N`, instrument terms `NAME@T1` "
+        "shared; docs/joint.md); RMSE, CRLB and reported sigmas in arcsec.",
+        "",
+        runner.markdown_table(j[cols], digits=3),
+        "",
+        "Shared terms: the joint reported sigma over one night alone's (mean over the trials) "
+        "against the CRLB's ratio:",
+        "",
+        runner.markdown_table(sh, digits=4),
+        "",
+        *_targets(joint_monte_carlo.targets(summary, sh)),
+        f"Full table (each night alone too): [{_rel(results / 'joint_monte_carlo.md', out)}]"
+        f"({_rel(results / 'joint_monte_carlo.md', out)}).",
+        "",
+    ]
 
 
 def convergence_section(results: Path, out: Path) -> list[str]:
@@ -304,6 +339,7 @@ def build(results: Path, out: Path) -> str:
     studies = (
         monte_carlo_section,
         larger_runs_section,
+        joint_section,
         convergence_section,
         scaling_section,
         checks_section,
@@ -344,6 +380,14 @@ def readme_section(results: Path, readme: Path, full: Path) -> str:
         summary = monte_carlo.summarize(pd.read_csv(csv))
         lines += [f"**{title}**", ""] + [f"- {t.line()}" for t in monte_carlo.targets(summary)]
         lines += [""]
+    jc = results / "joint_monte_carlo.csv"
+    if jc.exists():
+        rows = pd.read_csv(jc)
+        summary = joint_monte_carlo.summarize(rows)
+        n = int(summary["trials"].max())
+        lines += [f"**Two instruments, two nights, joint solve ({n} seeded trials)**", ""]
+        tg = joint_monte_carlo.targets(summary, joint_monte_carlo.shrink(rows))
+        lines += [f"- {t.line()}" for t in tg] + [""]
     sc = results / "scaling.csv"
     if sc.exists():
         summary = scaling.summarize(pd.read_csv(sc))

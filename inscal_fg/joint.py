@@ -474,3 +474,126 @@ def joint_information(
     v = np.array([(x_rad or {}).get(nm, 0.0) for nm in plan.names])
     lin = problem.graph.linearize(factors._values(layout.keys, v))
     return plan, factors.linearized_information(problem, lin)
+
+
+# --------------------------------------------------------------------------------------------
+# Planning: what a second instrument or a second night buys
+# --------------------------------------------------------------------------------------------
+@dataclass
+class ShipPlan:
+    """Predicted (Cramer-Rao) sigmas of every combination of the first 1..I instruments and
+    1..M nights of a ship preset. ``configs``: one dict per combination: ``instruments``,
+    ``nights``, ``n_sightings``, ``sigma_arcsec`` ({label: arcsec or None where undetermined}),
+    ``status``; ``model``, ``noise_arcsec``, ``scenario``."""
+
+    scenario: str
+    model: Model
+    noise_arcsec: float
+    instruments: list[str]
+    configs: list[dict[str, Any]]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "scenario": self.scenario,
+            "model": {"ins_model": self.model.ins_model, "params": list(self.model.params)},
+            "noise_arcsec": self.noise_arcsec,
+            "instruments": list(self.instruments),
+            "configs": self.configs,
+        }
+
+    def first_copy(self, config: dict[str, Any], base: str) -> float | None:
+        """Predicted sigma of ``base``'s first copy in a configuration: the first instrument's
+        theodolite term, the first night's INS term."""
+        for label, sig in config["sigma_arcsec"].items():
+            b, inst, sess = split_label(label)
+            if b == base and inst in (None, self.instruments[0]) and sess in (None, 1):
+                return sig
+        return None
+
+
+def plan_ship(
+    scenario: str = "two-nights",
+    *,
+    model: Model | None = None,
+    seed: int = 0,
+    priors: dict[str, tuple[float, float]] | None = None,
+    weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
+    **overrides: Any,
+) -> ShipPlan:
+    """The joint CRLB of a ship preset (:data:`inscal_fg.simulate.SHIP_PRESETS`) with its
+    first 1..I instruments and first 1..M nights, at the preset's truth (the geometry of
+    :func:`inscal_fg.simulate.simulate_ship` noise-free; ``overrides`` as there, e.g. ``n``,
+    ``sigma_arcsec``). Priors ``{NAME: (value, sigma)}`` arcsec by label or unqualified name
+    (every copy). Default parameters: the INS model's and the six mounting and reading terms
+    ``tilt_bow tilt_stbd c b g h``."""
+    from . import simulate as sim
+    from .session import session_from_frame
+
+    noise = float(overrides.pop("sigma_arcsec", sim.PRESETS["cruise"].get("sigma_arcsec", 1.0)))
+    if not (math.isfinite(noise) and noise > 0):
+        raise InputError("sigma_arcsec of the planned sessions must be > 0; give the noise")
+    nights = sim.simulate_ship(scenario, seed, sigma_arcsec=0.0, **overrides)
+    ins_model = nights[0][1]["ins_model"]
+    if model is None:
+        model = Model(
+            ins_model, INS_PARAMS[ins_model] + ("tilt_bow", "tilt_stbd", "c", "b", "g", "h")
+        )
+    instruments = list(nights[0][1]["instruments"])
+    configs = []
+    for n_inst in range(1, len(instruments) + 1):
+        for n_night in range(1, len(nights) + 1):
+            sessions, truths = [], []
+            for m in range(n_night):
+                table, truth = nights[m]
+                table = table[table["instrument"].isin(instruments[:n_inst])].reset_index(drop=True)
+                sessions.append(session_from_frame(table, path=f"night{m + 1}"))
+                truths.append(truth)
+            plan = plan_params(sessions, model)
+            x = {}
+            for label, (base, inst, sess) in zip(plan.names, plan.parts, strict=True):
+                p = truths[(sess or 1) - 1]["params"]
+                x[label] = float(p.get(make_label(base, inst, None), p.get(base, 0.0))) * ARCSEC
+            _, F = joint_information(sessions, model, x, sigma_arcsec=noise)
+            for name, (_, sigma) in (priors or {}).items():
+                for q in plan.expand(name, "--prior"):
+                    F[q, q] += 1.0 / (sigma * ARCSEC) ** 2
+            ident = analyze(F, plan.names, weak_sigma_arcsec=weak_sigma_arcsec, ins_model=ins_model)
+            cov = np.linalg.pinv(F, rcond=1e-14)
+            s = np.sqrt(np.clip(np.diag(cov), 0.0, None)) / ARCSEC
+            configs.append(
+                {
+                    "instruments": n_inst,
+                    "nights": n_night,
+                    "n_sightings": int(sum(ss.n for ss in sessions)),
+                    "sigma_arcsec": {
+                        nm: (None if nm in ident["undetermined"] else float(s[q]))
+                        for q, nm in enumerate(plan.names)
+                    },
+                    "status": dict(ident["status"]),
+                    "determined_combinations": ident["determined_combinations"],
+                }
+            )
+    return ShipPlan(scenario, model, noise, instruments, configs)
+
+
+def format_ship_plan(res: ShipPlan) -> str:
+    """The comparison table: each term's predicted sigma (its first copy: the first
+    instrument's, the first night's) for every number of instruments and nights."""
+    head = [f"{c['instruments']} instr x {c['nights']} night" for c in res.configs]
+    lines = [
+        f"Planned ship calibration: preset {res.scenario}, instruments "
+        f"{' '.join(res.instruments)}, {res.model.ins_model} INS model, noise "
+        f"{res.noise_arcsec:g} arcsec",
+        "Predicted sigma (arcsec; Cramer-Rao bound) of each term's first copy (instrument "
+        f"{res.instruments[0]}, night 1) with the first instruments and nights:",
+        "",
+        f"{'parameter':<12}" + "".join(f"{h:>20}" for h in head),
+        f"{'sightings':<12}" + "".join(f"{c['n_sightings']:>20d}" for c in res.configs),
+    ]
+    for base in res.model.params:
+        cells = []
+        for c in res.configs:
+            v = res.first_copy(c, base)
+            cells.append("undetermined" if v is None else f"{v:.3g}")
+        lines.append(f"{base:<12}" + "".join(f"{t:>20}" for t in cells))
+    return "\n".join(lines) + "\n"

@@ -447,6 +447,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--undetermined-sigma-arcsec", type=float, help="the old name of --weak-sigma-arcsec"
     )
     p.add_argument("--seed", type=int, default=0, help="picks the catalogue stars")
+    p.add_argument(
+        "--ship",
+        metavar="PRESET",
+        help="several instruments and nights (two-instruments, two-nights): the predicted "
+        "sigmas with 1..I instruments and 1..M nights side by side (docs/joint.md); takes "
+        "--n (per instrument and night), --sigma-arcsec, --params, --prior, --json",
+    )
     p.add_argument("--json", help="also write the plan as JSON to this file")
     from .guard import run
 
@@ -457,6 +464,8 @@ def _main(args: argparse.Namespace) -> int:
     from .report import write_json
 
     protect(args.file)
+    if args.ship:
+        return _main_ship(args)
     scenario, settings, model, priors, undet = _build(args)
     res = plan(
         scenario, model=model, priors=priors, undetermined_sigma_arcsec=undet,
@@ -465,6 +474,45 @@ def _main(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, res.to_json())
     print(format_plan(res))
+    return 0
+
+
+def _main_ship(args: argparse.Namespace) -> int:
+    """``--ship PRESET``: :func:`inscal_fg.joint.plan_ship` and its comparison table."""
+    from .joint import format_ship_plan, plan_ship
+    from .joint_cli import parse_priors
+    from .report import write_json
+
+    taken = {"ship", "n", "sigma_arcsec", "params", "prior", "json", "seed", "ins_model"}
+    taken |= {"weak_sigma_arcsec"}
+    for name, value in vars(args).items():
+        if name not in taken and value not in (None, [], False):
+            raise InputError(f"--{name.replace('_', '-')}: not taken with --ship; drop it")
+    overrides: dict[str, Any] = {}
+    if args.n is not None:
+        overrides["n"] = args.n
+    if args.sigma_arcsec is not None:
+        overrides["sigma_arcsec"] = args.sigma_arcsec
+    model = None
+    if args.params:
+        try:
+            model = Model(
+                args.ins_model or "level",
+                tuple(p.strip() for p in args.params.split(",") if p.strip()),
+            )
+        except ValueError as err:
+            raise InputError(f"--params: {err}") from None
+    res = plan_ship(
+        args.ship,
+        model=model,
+        seed=args.seed,
+        priors=parse_priors(args.prior or []),
+        weak_sigma_arcsec=args.weak_sigma_arcsec or 60.0,
+        **overrides,
+    )
+    if args.json:
+        write_json(args.json, res.to_json())
+    print(format_ship_plan(res), end="")
     return 0
 
 

@@ -188,3 +188,20 @@ def test_compare_two_nights_table_and_json(tmp_path, nights, capsys):
     assert len(obj["parameters"]) == 9
     assert main([paths[0], "--random-walk", "eps_n=0.1"]) == 2
     assert "not supported with several sessions" in capsys.readouterr().err
+
+
+def test_plan_ship_predicts_the_joint_estimators_sigmas(nights):
+    """plan --ship: the predicted sigmas of the 2-instrument 2-night plan are the joint
+    estimator's on the simulated nights of the same preset and seed (its sigmas at unit s0
+    times the planned noise), and every term's sigma falls as instruments or nights are added."""
+    res = joint.plan_ship("two-nights", model=Model("level", LEVEL9), seed=3, n=600)
+    full = [c for c in res.configs if c["instruments"] == 2 and c["nights"] == 2][0]
+    est = joint.solve_joint(_sessions(nights), Model("level", LEVEL9), robust="none")
+    for label, s in zip(est.names, est.sigma_arcsec() / est.s0 * res.noise_arcsec, strict=True):
+        assert s == pytest.approx(full["sigma_arcsec"][label], rel=1e-2), label
+    by = {(c["instruments"], c["nights"]): c for c in res.configs}
+    for base in LEVEL9:
+        one = res.first_copy(by[(1, 1)], base)
+        for more in ((1, 2), (2, 1), (2, 2)):
+            assert res.first_copy(by[more], base) < one, (base, more)
+    assert "2 instr x 2 night" in joint.format_ship_plan(res)
