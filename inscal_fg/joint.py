@@ -254,6 +254,8 @@ class JointEstimate:
     information_rad: np.ndarray
     sessions: list[dict[str, Any]] = field(default_factory=list)
     info: dict[str, Any] = field(default_factory=dict)
+    series: dict[str, list[dict[str, float]]] = field(default_factory=dict)
+    """Random-walk labels' tracks: ``[{t_s, value, sigma}]`` per knot (arcsec)."""
 
     @property
     def names(self) -> list[str]:
@@ -282,6 +284,8 @@ def solve_joint(
     weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
     max_iterations: int = 100,
     chunk_size: int | None = None,
+    random_walk: dict[str, float] | None = None,
+    knot_s: float = 60.0,
 ) -> JointEstimate:
     """Solve all ``sessions`` in one factor graph (method ``"factor_graph"``).
 
@@ -289,7 +293,15 @@ def solve_joint(
     name (then every copy). The stages are those of :func:`inscal_fg.factors.solve`: exact null
     directions pinned by gauge priors and reported undetermined, robust pass, rejection, refit,
     noise level (estimated, or the sessions' sigma columns tested), covariance from the final
-    linearization (``gtsam.Marginals``)."""
+    linearization (``gtsam.Marginals``).
+
+    ``random_walk``: ``{NAME: q}`` (arcsec/sqrt(s); a label or an unqualified name, every
+    per-session copy): that label is a random walk within its session, on knots every
+    ``knot_s`` seconds from the session's first sighting, linearly interpolated, with
+    between-factors ``p_j+1 - p_j ~ N(0, q^2 dt)`` (as :mod:`inscal_fg.drift`); its reported
+    value and sigma are those of the track's mean over the label's sightings, its track is in
+    ``series``. A label shared by several sessions cannot be a random walk (a walk runs within
+    a session): make it per session."""
     if not sessions:
         raise InputError("no session given")
     if robust not in factors.ROBUST_KERNELS:
@@ -311,13 +323,16 @@ def solve_joint(
     ) * ARCSEC
     data = combined_data(sessions, sigma_nom)
     layout = plan.layout()
+    walks = _random_walks(plan, layout, data.t_s, random_walk or {}, knot_s)
     problem = factors.build_graph(
         data,
         model,
         layout,
         chunk_size=chunk_size or factors.auto_chunk_size(n),
         robust=factors.RobustState(),
+        extra_factors=walks["factors"],
     )
+    key_names = walks["names"]
     priors_rad: dict[int, tuple[float, float]] = {}
     for name, (value, sigma) in (priors or {}).items():
         if not (math.isfinite(value) and math.isfinite(sigma) and sigma > 0):
@@ -332,7 +347,7 @@ def solve_joint(
                 layout.keys[q], np.array([value]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
             )
         )
-    x = np.zeros(plan.k)
+    x = np.zeros(len(layout.keys))
     r0 = factors.sighting_residuals(problem, x)
     if not np.all(np.isfinite(r0)):
         raise EstimationError("non-finite residual: a reading at the zenith or NaN input")
@@ -342,7 +357,7 @@ def solve_joint(
     F0 = factors.linearized_information(
         problem, problem.graph.linearize(factors._values(layout.keys, x))
     )
-    ident0 = analyze(F0, plan.names)
+    ident0 = analyze(F0, key_names)
     scale = float(np.max(np.diag(F0)))
     gauge_sigma = 1e-3 / math.sqrt(max(scale, 1e-300))
     pinned: set[int] = set()
@@ -351,7 +366,7 @@ def solve_joint(
             continue
         load = wd["loadings"]
         for nm in sorted(load, key=lambda a: -abs(load[a])):
-            q = plan.names.index(nm)
+            q = key_names.index(nm)
             if q not in pinned:
                 pinned.add(q)
                 problem.gauge.append(
@@ -364,7 +379,11 @@ def solve_joint(
                 break
 
     def share(joint) -> float:
-        return sum(float(joint([layout.keys[q]])[0, 0]) / s**2 for q, (_, s) in priors_rad.items())
+        total = sum(float(joint([layout.keys[q]])[0, 0]) / s**2 for q, (_, s) in priors_rad.items())
+        for a, b, sigma in walks["links"]:
+            C = joint([layout.keys[a], layout.keys[b]])
+            total += float(C[0, 0] + C[1, 1] - 2.0 * C[0, 1]) / sigma**2
+        return total
 
     # 2.-5. the staged estimator
     st = staging.run_stages(
@@ -374,15 +393,36 @@ def solve_joint(
         robust_k=None,
         refit=True,
         noise_source="session" if noise_given else "estimated",
-        n_unknowns=plan.k - len(pinned),
+        n_unknowns=len(layout.keys) - len(pinned),
         trust_sigmas=trust_sigmas,
-        absolute_factors=bool(priors_rad),
-        absolute_share=share if priors_rad else None,
+        absolute_factors=bool(priors_rad) or bool(walks["links"]),
+        absolute_share=share if priors_rad or walks["links"] else None,
         max_iterations=max_iterations,
     )
-    x = st.v
-    cov = staging.joint_covariance(st.lin, layout.keys, x, st.cov_scale)(list(layout.keys))
-    FP = factors.linearized_information(problem, st.lin) * st.info_scale
+    v = st.v
+    C = staging.joint_covariance(st.lin, layout.keys, v, st.cov_scale)(list(layout.keys))
+    T = walks["T"]  # labels from key values: unit rows, a walk's mean over its sightings
+    x, cov = T @ v, T @ C @ T.T
+    if walks["links"]:
+        # identifiability over the labels as constants at the answer (as drift.solve_drift)
+        const = factors.build_graph(data, model, plan.layout(), chunk_size=problem_chunk(n))
+        for q, (value, sigma) in priors_rad.items():
+            const.graph.add(
+                gtsam.PriorFactorVector(
+                    joint_key(q), np.array([value]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+                )
+            )
+        lin_c = const.graph.linearize(factors._values(const.layout.keys, x))
+        FP = factors.linearized_information(const, lin_c)
+    else:
+        FP = factors.linearized_information(problem, st.lin) * st.info_scale
+    series = {}
+    for q, (pos, tk) in walks["knots"].items():
+        sd = np.sqrt(np.clip(np.diag(C)[pos], 0.0, None)) / ARCSEC
+        series[plan.names[q]] = [
+            {"t_s": float(t), "value": float(v[p] / ARCSEC), "sigma": float(e)}
+            for t, p, e in zip(tk, pos, sd, strict=True)
+        ]
     ident = analyze(
         FP,
         plan.names,
@@ -396,7 +436,7 @@ def solve_joint(
             "residual_outliers": st.residual_outliers,
         },
     )
-    r = factors.sighting_residuals(problem, x)
+    r = factors.sighting_residuals(problem, v)
     kept = (data.active > 0) & ~st.rejected
     per: list[dict[str, Any]] = []
     a = 0
@@ -431,6 +471,7 @@ def solve_joint(
         rms_arcsec=math.sqrt(float(np.mean(r[kept] ** 2))) / ARCSEC,
         information_rad=FP,
         sessions=per,
+        series=series,
         info={
             "rms_before_arcsec": rms_before,
             "n_sightings": n,
@@ -445,6 +486,86 @@ def solve_joint(
             },
         },
     )
+
+
+def problem_chunk(n: int) -> int:
+    return factors.auto_chunk_size(n)
+
+
+def _random_walks(
+    plan: Plan,
+    layout: factors.ParamLayout,
+    t_s: np.ndarray,
+    random_walk: dict[str, float],
+    knot_s: float,
+) -> dict[str, Any]:
+    """Make the random-walk labels knot tracks in ``layout`` (in place): the label's own key
+    is its first knot, the further knots are appended (keys ``w{n}``); each sighting of the
+    label sees the two knots around it with linear-interpolation weights. Returns the
+    between-factors, ``links`` (key positions a, b and sigma of each), ``knots``
+    ({label position: (key positions, knot times)}), ``names`` of every key and ``T`` (labels
+    x keys: a constant label's unit row, a walk's mean weights over its sightings)."""
+    from .drift import random_walk_factors
+
+    if not (math.isfinite(knot_s) and knot_s > 0):
+        raise InputError(f"--knot-s {knot_s:g}: give a positive number of seconds")
+    rw: dict[int, float] = {}
+    for name, q in random_walk.items():
+        if not (math.isfinite(q) and q > 0):
+            raise InputError(f"--random-walk {name}={q:g}: Q must be a positive number")
+        for label in plan.expand(name, "--random-walk"):
+            if plan.n_sessions > 1 and plan.parts[label][2] is None:
+                base = plan.parts[label][0]
+                raise InputError(
+                    f"--random-walk {name}: {plan.names[label]} is shared by the sessions and a "
+                    f"random walk runs within a session; make it per session (--per-session {base})"
+                )
+            rw[label] = q * ARCSEC
+    names = list(plan.names)
+    out: dict[str, Any] = {"factors": [], "links": [], "knots": {}, "names": names}
+    rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for j, cp in enumerate(plan.copy):
+        labs = [int(q) for q in np.unique(cp) if int(q) in rw]
+        if not labs:
+            continue
+        idx = np.zeros((cp.size, 2), dtype=int)
+        w = np.zeros((cp.size, 2))
+        sel = cp >= 0
+        idx[sel, 0] = idx[sel, 1] = cp[sel]
+        w[sel, 0] = 1.0
+        for q in labs:
+            s = np.flatnonzero(cp == q)
+            t = t_s[s]
+            t0 = float(t.min())
+            n_knot = max(2, int(math.ceil((float(t.max()) - t0) / knot_s)) + 1)
+            tk = t0 + knot_s * np.arange(n_knot)
+            pos = [q]
+            for r in range(1, n_knot):
+                pos.append(len(layout.keys))
+                layout.keys.append(gtsam.symbol("w", len(layout.keys)))
+                names.append(f"{plan.names[q]}[t={tk[r]:.0f}s]")
+            posa = np.array(pos)
+            a = np.clip(np.floor((t - t0) / knot_s).astype(int), 0, n_knot - 2)
+            f = (t - tk[a]) / knot_s
+            idx[s, 0], idx[s, 1] = posa[a], posa[a + 1]
+            w[s, 0], w[s, 1] = 1.0 - f, f
+            out["factors"] += random_walk_factors([layout.keys[p] for p in pos], tk, rw[q])
+            for r in range(n_knot - 1):
+                out["links"].append((pos[r], pos[r + 1], rw[q] * math.sqrt(knot_s)))
+            mean = (np.bincount(a, 1.0 - f, n_knot) + np.bincount(a + 1, f, n_knot)) / s.size
+            rows[q] = (posa, mean)
+            out["knots"][q] = (posa, tk)
+        layout.index[j] = idx
+        layout.weight[j] = w
+    layout.labels = names
+    T = np.zeros((plan.k, len(layout.keys)))
+    for q in range(plan.k):
+        if q in rows:
+            T[q, rows[q][0]] = rows[q][1]
+        else:
+            T[q, q] = 1.0
+    out["T"] = T
+    return out
 
 
 def plan_instruments(plan: Plan, a: int, b: int) -> set[str]:

@@ -21,7 +21,6 @@ from .errors import InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
 
 UNSUPPORTED = (
-    ("random_walk", "--random-walk"),
     ("residuals", "--residuals"),
     ("plot", "--plot"),
     ("report", "--report"),
@@ -162,6 +161,11 @@ def build_json(
             "instrument": inst,
             "session": sess,
         }
+        if label in est.series:
+            rec["random_walk"] = {
+                "value_is": "mean over the sightings",
+                "series": est.series[label],
+            }
         if label in truth:
             rec["truth"] = truth[label]
             if rec["value"] is not None:
@@ -254,6 +258,8 @@ def format_table(obj: dict[str, Any]) -> str:
             text += "" if t is None else f" {t:10.2f}"
             if t is not None and p["value"] is not None and p["sigma"]:
                 text += f" {(p['value'] - t) / p['sigma']:8.2f}"
+        if "random_walk" in p:
+            text += "  (random walk: its mean; track in the JSON)"
         return text.rstrip()
 
     head = f"  {'parameter':<18s} {'value +- sigma':>20s}  {'status':<12s}"
@@ -346,6 +352,22 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                 )
             )
     priors = parse_priors(args.prior)
+    random_walk: dict[str, float] = {}
+    for item in args.random_walk or []:
+        name, sep, q = item.partition("=")
+        try:
+            value = float(q)
+        except ValueError:
+            value = float("nan")
+        if not sep or not name.strip() or not np.isfinite(value) or value <= 0:
+            raise InputError(
+                located(None, None, "--random-walk", f"{item!r}: not NAME=Q with Q > 0",
+                        "e.g. --random-walk eps_n=0.05 (arcsec/sqrt(s)); auto is not available "
+                        "in a joint run")
+            )  # fmt: skip
+        random_walk[name.strip()] = value
+    if args.knot_s is not None and not random_walk:
+        raise InputError(located(None, None, "--knot-s", "given without --random-walk", "drop it"))
     est = joint.solve_joint(
         sessions,
         model,
@@ -356,6 +378,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         robust=args.robust,
         trust_sigmas=bool(args.trust_sigmas),
         weak_sigma_arcsec=float(args.weak_sigma_arcsec),
+        random_walk=random_walk,
+        knot_s=float(args.knot_s) if args.knot_s is not None else 60.0,
     )
     obj = build_json(
         est,

@@ -1117,8 +1117,10 @@ def simulate_ship(
             for c in ("ins_roll_deg", "ins_pitch_deg", "ins_heading_deg")
         ]
         tables = []
+        # the night's INS truth per sighting (its drift tracks, if any) plus the instrument's
+        x_ins = truth_x(truth0, model, base["t_s"].to_numpy())
         for i, (inst, theo) in enumerate(instruments.items()):
-            x = np.array([{**ins_truth, **theo}.get(p, 0.0) for p in model.params]) * ARCSEC
+            x = x_ins + np.array([theo.get(p, 0.0) for p in model.params]) * ARCSEC
             az, el, _ = frames.predict_reading(ref_az, ref_el, *att, x, model)
             rng = np.random.default_rng([seed, m, i])
             noise = rng.standard_normal((az.size, 2)) * sigma * ARCSEC
@@ -1131,7 +1133,7 @@ def simulate_ship(
         table = (
             pd.concat(tables).sort_values("_order").drop(columns="_order").reset_index(drop=True)
         )
-        params = {k: float(ins_truth.get(k, 0.0)) for k in frames.INS_PARAMS[sc.ins_model]}
+        params = {k: float(truth0["params"][k]) for k in frames.INS_PARAMS[sc.ins_model]}
         for inst, theo in instruments.items():
             for p in frames.THEODOLITE_PARAMS:
                 params[f"{p}@{inst}"] = float(theo.get(p, 0.0))
@@ -1141,7 +1143,7 @@ def simulate_ship(
             seed=int(seed),
             night=m + 1,
             params=params,
-            params_constant=dict(params),
+            params_constant={**truth0["params_constant"], **params},
             sigma_arcsec=sigma,
             n_sightings=int(len(table)),
             instruments={k: dict(v) for k, v in instruments.items()},

@@ -186,8 +186,10 @@ def test_compare_two_nights_table_and_json(tmp_path, nights, capsys):
                "tilt_stbd,h", "--json", "-"])  # fmt: skip
     obj = json.loads(capsys.readouterr().out)
     assert len(obj["parameters"]) == 9
-    assert main([paths[0], "--random-walk", "eps_n=0.1"]) == 2
+    assert main([paths[0], "--plot", str(tmp_path / "r.png")]) == 2
     assert "not supported with several sessions" in capsys.readouterr().err
+    assert main([paths[0], "--random-walk", "eps_n=0.1"]) == 2  # euler here: no eps_n
+    assert "--random-walk 'eps_n': no such estimated parameter" in capsys.readouterr().err
 
 
 def test_plan_ship_predicts_the_joint_estimators_sigmas(nights):
@@ -205,3 +207,35 @@ def test_plan_ship_predicts_the_joint_estimators_sigmas(nights):
         for more in ((1, 2), (2, 1), (2, 2)):
             assert res.first_copy(by[more], base) < one, (base, more)
     assert "2 instr x 2 night" in joint.format_ship_plan(res)
+
+
+def test_random_walk_runs_within_its_session():
+    """--random-walk on a per-session INS term: a knot track within each night; its mean over
+    the night's sightings is the reported value (truth: the simulated track's mean), the knots
+    follow the simulated track within their sigmas; a shared label cannot be a walk."""
+    ns = sim.simulate_ship(
+        "two-nights", 4, n=600, drift_arcsec_per_sqrt_s={"eps_n": 0.2}, drift_knot_s=5.0
+    )
+    sess = _sessions(ns)
+    model = Model("level", LEVEL9)
+    est = joint.solve_joint(sess, model, random_walk={"eps_n": 0.2}, knot_s=60.0)
+    z = []
+    for m, (_, truth) in enumerate(ns):
+        label = f"eps_n#{m + 1}"
+        v, s = est.value(label)
+        assert abs(v - truth["params"]["eps_n"]) < 4 * s, label
+        track = est.series[label]
+        assert len(track) >= 2
+        t = np.array([k["t_s"] for k in track])
+        true = sim.truth_values(truth, t, ["eps_n"])["eps_n"]
+        z += [(k["value"] - tv) / k["sigma"] for k, tv in zip(track, true, strict=True)]
+    assert np.sqrt(np.mean(np.square(z))) < 2.0
+    for label in est.names:
+        if label.startswith("eps_n"):
+            continue
+        v, s = est.value(label)
+        b, inst, m = joint.split_label(label)
+        p = ns[(m or 1) - 1][1]["params"][joint.make_label(b, inst, None)]
+        assert abs(v - p) < 4 * s, label
+    with pytest.raises(InputError, match="shared by the sessions"):
+        joint.solve_joint(sess, model, random_walk={"c": 0.1})
