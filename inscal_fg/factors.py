@@ -440,6 +440,9 @@ class Problem:
     fixed_rad: dict[str, float] | None
     priors_rad: dict[str, tuple[float, float]]
     gauge: list[gtsam.NonlinearFactor] = field(default_factory=list)
+    residual_cache: tuple | None = field(default=None, repr=False)
+    """The last :func:`sighting_residuals` (its key and value): the staged estimator asks for
+    the residuals at the same answer several times (noise level, outlier count, report)."""
 
 
 def build_graph(
@@ -617,8 +620,20 @@ def optimize(
 
 
 def sighting_residuals(problem: Problem, v: np.ndarray, chunk_size: int = 20000) -> np.ndarray:
-    """Unwhitened sky residuals (N, 2) rad at key values v (no robust weighting)."""
+    """Unwhitened sky residuals (N, 2) rad at key values v (no robust weighting).
+
+    The last result is kept on the problem: asked again at the same key values (and the same
+    sightings, model and fixed values) it is returned without evaluating the model again (a
+    copy, identical to a new evaluation: the model is deterministic)."""
     d = problem.data
+    v = np.asarray(v, dtype=float)
+    key = (
+        v.tobytes(), chunk_size, id(d), id(d.obs_az), id(d.ref_az), d.n, id(problem.model),
+        repr(problem.fixed_rad),
+    )  # fmt: skip
+    hit = problem.residual_cache
+    if hit is not None and hit[0] == key:
+        return hit[1].copy()
     out = np.empty((d.n, 2))
     layout = problem.layout
     for a in range(0, d.n, chunk_size):
@@ -628,6 +643,7 @@ def sighting_residuals(problem: Problem, v: np.ndarray, chunk_size: int = 20000)
         out[a:b], _ = d.residual_and_jacobian(
             x, problem.model, problem.fixed_rad, False, slice(a, b)
         )
+    problem.residual_cache = (key, out.copy())
     return out
 
 

@@ -41,7 +41,6 @@ from typing import Any
 
 import gtsam
 import numpy as np
-from scipy import stats
 
 from .errors import EstimationError
 from .factors import (
@@ -79,12 +78,17 @@ def noise_test(s0: float, dof: float, alpha: float = NOISE_TEST_ALPHA) -> dict[s
     factor given the observed one: ``s0 sqrt(dof / chi2_{0.975|0.025}(dof))``), ``p_above`` (the
     probability of an s0 at least this large if the sigmas are right), ``above`` / ``below``
     (significant at ``alpha``, one-sided each)."""
+    # scipy.special's chi-square functions, the ones scipy.stats.chi2 calls (ppf(p, k) =
+    # 2 gammaincinv(k/2, p), sf = chdtrc, cdf = chdtr: the same numbers), imported here and
+    # not scipy.stats at module level: importing scipy.stats costs ~0.9 s at start-up
+    from scipy import special
+
     dof = max(float(dof), 1.0)
     q = dof * s0 * s0
-    lo = s0 * math.sqrt(dof / stats.chi2.ppf(0.975, dof))
-    hi = s0 * math.sqrt(dof / stats.chi2.ppf(0.025, dof))
-    p_above = float(stats.chi2.sf(q, dof))
-    p_below = float(stats.chi2.cdf(q, dof))
+    lo = s0 * math.sqrt(dof / (2.0 * special.gammaincinv(dof / 2, 0.975)))
+    hi = s0 * math.sqrt(dof / (2.0 * special.gammaincinv(dof / 2, 0.025)))
+    p_above = float(special.chdtrc(dof, q))
+    p_below = float(special.chdtr(dof, q))
     return {
         "s0": float(s0),
         "dof": float(dof),
