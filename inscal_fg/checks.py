@@ -424,25 +424,9 @@ def segment_stats(fr: FitResiduals, prior: np.ndarray | None = None) -> SegmentS
     )
 
 
-def _forward_substitution(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve L y = b for a lower-triangular L, row by row (for the checks' matrices of a few
-    hundred rows this beats a threaded LAPACK solve on a busy machine by 10x)."""
-    y = np.empty_like(b)
-    for i in range(b.size):
-        y[i] = (b[i] - L[i, :i] @ y[:i]) / L[i, i]
-    return y
-
-
-def reml(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, float]:
-    """Restricted log-likelihood (up to a constant) of the linearized fit with parameters
-    ``drift`` random walks over the segments (increment variance sigma^2 tau^2 dt, tau in
-    rad/sqrt(s) per unit noise), sigma^2 profiled out; and the profiled sigma^2.
-
-    With theta = (constant parameters, one value per segment of each walk), H = Z^T Z,
-    b = Z^T z, Lambda the walks' precision (path Laplacians, weights 1 / (tau^2 dt)):
-    l = -1/2 [(n - k) log RSS + log|H + Lambda| - log pdet Lambda], RSS = z^T z - b^T (H +
-    Lambda)^-1 b (pdet of a path Laplacian: P prod(w), the matrix-tree theorem; the common
-    log P terms are dropped here and in :func:`reml_constant`)."""
+def reml_dense(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, float]:
+    """:func:`reml` by one dense Cholesky factorization of the whole (g + d P)-square system
+    (the first implementation, O((d P)^3): kept as the tests' independent reference)."""
     P, k = st.v.shape
     glob = [j for j in range(k) if j not in drift]
     g, d = len(glob), len(drift)
@@ -476,9 +460,75 @@ def reml(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, fl
     except np.linalg.LinAlgError:
         return -math.inf, math.nan
     logdet = 2.0 * float(np.sum(np.log(np.diag(L))))
-    rss = st.zz - float(np.sum(_forward_substitution(L, b) ** 2))  # b^T C^-1 b = |L^-1 b|^2
+    rss = st.zz - float(np.sum(np.linalg.solve(L, b) ** 2))  # b^T C^-1 b = |L^-1 b|^2
     dof = st.n_res - k
     rss = max(rss, 1e-300)
+    return -0.5 * (dof * math.log(rss) + logdet - logw), rss / dof
+
+
+def reml(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, float]:
+    """Restricted log-likelihood (up to a constant) of the linearized fit with parameters
+    ``drift`` random walks over the segments (increment variance sigma^2 tau^2 dt, tau in
+    rad/sqrt(s) per unit noise), sigma^2 profiled out; and the profiled sigma^2.
+
+    With theta = (constant parameters, one value per segment of each walk), H = Z^T Z,
+    b = Z^T z, Lambda the walks' precision (path Laplacians, weights 1 / (tau^2 dt)):
+    l = -1/2 [(n - k) log RSS + log|H + Lambda| - log pdet Lambda], RSS = z^T z - b^T (H +
+    Lambda)^-1 b (pdet of a path Laplacian: P prod(w), the matrix-tree theorem; the common
+    log P terms are dropped here and in :func:`reml_constant`).
+
+    Computed in O(P d^3) rather than by a dense factorization (:func:`reml_dense`, the same
+    numbers): with the walk values ordered by segment (segment p's d values together),
+    C = H + Lambda is an arrow matrix [[A, B^T], [B, D]] whose walk block D is banded with
+    half-bandwidth d (within a segment the d walks couple through M_p; a walk couples only to
+    itself in the next segment, -w). Block elimination (the Schur complement S = A - B^T D^-1 B
+    of the g constant parameters): |C| = |D| |S|, b^T C^-1 b = b_D^T D^-1 b_D + r^T S^-1 r with
+    r = b_A - B^T D^-1 b_D (Golub and Van Loan 2013, sec. 4.3 band Cholesky; sec. 3.2 block
+    elimination); D is factorized by LAPACK's band Cholesky (dpbtrf)."""
+    from scipy.linalg import cho_solve_banded, cholesky_banded
+
+    P, k = st.v.shape
+    glob = [j for j in range(k) if j not in drift]
+    g, d = len(glob), len(drift)
+    Msum = st.M.sum(0) + st.prior
+    ridge = 1e-9 * float(np.max(np.diag(Msum)))
+    dt = np.maximum(np.diff(st.t), 1e-3)
+    w = 1.0 / (np.asarray(tau, dtype=float)[:d, None] ** 2 * dt[None, :])  # (d, P - 1)
+    logw = float(np.sum(np.log(w)))
+    # D in LAPACK's lower band storage: ab[i, j] = D[j + i, j], j = p d + a
+    Mdd = st.M[:, drift][:, :, drift]  # (P, d, d)
+    ab = np.zeros((d + 1, P * d))
+    for i in range(d):
+        band = np.zeros((P, d))
+        band[:, : d - i] = np.diagonal(Mdd, offset=-i, axis1=1, axis2=2)  # M_p[a + i, a]
+        ab[i] = band.ravel()
+    lap = np.zeros((P, d))
+    lap[:-1] += w.T
+    lap[1:] += w.T
+    ab[0] += lap.ravel() + ridge
+    ab[d, : (P - 1) * d] = -w.T.ravel()
+    try:
+        cb = cholesky_banded(ab, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        return -math.inf, math.nan
+    logdet = 2.0 * float(np.sum(np.log(cb[0])))
+    rhs = np.empty((P * d, g + 1))
+    rhs[:, :g] = st.M[:, drift][:, :, glob].reshape(P * d, g)  # B
+    rhs[:, g] = st.v[:, drift].ravel()  # b_D
+    X = cho_solve_banded((cb, True), rhs, check_finite=False)
+    quad = float(rhs[:, g] @ X[:, g])
+    if g:
+        S = Msum[np.ix_(glob, glob)] + ridge * np.eye(g) - rhs[:, :g].T @ X[:, :g]
+        r = st.v.sum(0)[glob] - rhs[:, :g].T @ X[:, g]
+        try:
+            Ls = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            return -math.inf, math.nan
+        logdet += 2.0 * float(np.sum(np.log(np.diag(Ls))))
+        y = np.linalg.solve(Ls, r)
+        quad += float(y @ y)
+    dof = st.n_res - k
+    rss = max(st.zz - quad, 1e-300)
     return -0.5 * (dof * math.log(rss) + logdet - logw), rss / dof
 
 
