@@ -965,6 +965,11 @@ def _pyplot():
 
 def _save(fig, path: Path) -> None:
     suffix = path.suffix.lower() or ".png"
+    if suffix not in IMAGE_SUFFIXES:  # matplotlib's own error would be a ValueError
+        raise InputError(
+            located(str(path), None, None, f"a figure cannot be a {suffix} file",
+                    f"give one of {', '.join(IMAGE_SUFFIXES)}")
+        )  # fmt: skip
 
     def write(tmp: str) -> None:
         fig.savefig(tmp, dpi=110, format=suffix.lstrip("."))

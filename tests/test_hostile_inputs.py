@@ -317,3 +317,13 @@ def test_an_unknown_star_in_a_scenario_is_bad_input(tmp_path, capsys):
     rc = simulate.main(["--n", "20", "--out", str(tmp_path / "s.csv"), "--set", "stars=1e9"])
     assert "stars: star '1e9' is not in the bundled catalogue" in _error(capsys, 2, rc)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_figure_with_a_non_image_suffix_is_bad_input(tmp_path, capsys):
+    """Found by the fuzz benchmark (case 14594): history --plot OUT.html."""
+    from inscal_fg import history
+
+    cal, _ = _cal(tmp_path, lambda c: None)
+    out = tmp_path / "chart.html"
+    rc = history.main([cal, cal, "--quiet", "--plot", str(out)])
+    assert "a figure cannot be a .html file" in _error(capsys, 2, rc) and not out.exists()
