@@ -17,7 +17,9 @@ Rules every write follows:
 - a folder, a missing parent folder, a full disk or a permission problem is a one-line
   :class:`~inscal_fg.errors.InputError` naming the user's path (never the temporary file);
 - a ``kill -9`` cannot be caught: its temporary files stay behind, and the next run that
-  writes the same output removes those of processes that no longer exist.
+  writes the same output removes those of processes that no longer exist. (A kill in the
+  microseconds between the final renames can leave one new output beside an old one; each
+  file is complete.)
 """
 
 from __future__ import annotations

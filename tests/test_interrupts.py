@@ -22,7 +22,7 @@ from benchmarks import fuzz  # noqa: E402
 from inscal_fg.outputs import leftovers  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-ROWS = 12_000
+ROWS = 8_000
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def total_s(big, tmp_path_factory):
 def test_ctrl_c_exits_130_with_one_line_and_writes_nothing(big, total_s, tmp_path):
     t0 = time.perf_counter()
     p = _start(big, tmp_path)
-    time.sleep(0.6 * total_s)  # past the imports: reading or solving
+    time.sleep(0.25 * total_s)  # loading, reading or solving: Ctrl-C is one line in each
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
     assert p.returncode == 130, (p.returncode, err, time.perf_counter() - t0)
