@@ -103,11 +103,18 @@ def _sigterm_raises():
         return
 
     def handler(signum, frame):
+        _SIGNALLED.add("SIGTERM")
         raise Terminated()
+
+    def on_int(signum, frame):
+        # remembered: an extension module whose import is interrupted turns the
+        # KeyboardInterrupt into "ImportError: initialization failed"
+        _SIGNALLED.add("SIGINT")
+        raise KeyboardInterrupt
 
     try:
         old = signal.signal(signal.SIGTERM, handler)
-        old_int = signal.signal(signal.SIGINT, signal.default_int_handler)  # KeyboardInterrupt
+        old_int = signal.signal(signal.SIGINT, on_int)
     except (ValueError, OSError):
         yield
         return
@@ -130,6 +137,8 @@ def _print_warnings(caught: list[warnings.WarningMessage]) -> None:
 
 
 _DEPTH = threading.local()
+_SIGNALLED: set[str] = set()
+"""Signals received during the current run (an exception after one is the interruption's)."""
 
 
 def run(
@@ -145,6 +154,8 @@ def run(
         prepare(parser)
     depth = getattr(_DEPTH, "n", 0)
     _DEPTH.n = depth + 1
+    if depth == 0:
+        _SIGNALLED.clear()
     try:
         with (
             _sigterm_raises() if depth == 0 else contextlib.nullcontext(),
@@ -220,5 +231,10 @@ def _guarded(parser, body, argv, debug, tx) -> int:
     except Exception as err:
         if debug:
             traceback.print_exc()
+        if _SIGNALLED:  # an exception raised by the interruption, not a bug
+            tx.rollback()
+            what = "interrupted (Ctrl-C)" if "SIGINT" in _SIGNALLED else "terminated (SIGTERM)"
+            print(f"{what}; no output was written", file=sys.stderr)
+            return EXIT_INTERRUPTED if "SIGINT" in _SIGNALLED else EXIT_TERMINATED
         print(_bug_line(err, debug), file=sys.stderr)
         return EXIT_BUG
