@@ -12,7 +12,10 @@ if _sys.argv[:1] == ["-m"]:  # ``python -m inscal_fg...``: Ctrl-C while the modu
     import signal as _signal
 
     def _interrupted_while_loading(signum, frame):  # (the guard takes over once running)
+        import os as _os
+
         _sys.stderr.write("interrupted (Ctrl-C); no output was written\n")
-        raise SystemExit(130)
+        _sys.stderr.flush()
+        _os._exit(130)  # nothing is written while loading; no unwinding through C imports
 
     _signal.signal(_signal.SIGINT, _interrupted_while_loading)
