@@ -58,8 +58,13 @@ def trial(case: str, seed: int) -> list[dict]:
     found = {} if sug is None else sug["random_walk"]
     rows: list[dict] = []
     z_by: dict[str, np.ndarray] = {}
+    knot_s = sug["knot_s"] if sug else np.nan
     if found:
-        sm = drift.solve_drift(session, MODEL, found, sug["knot_s"], fixed=fixed)
+        sm = drift.solve_drift(session, MODEL, found, knot_s, fixed=fixed)
+        budget_s = checks.knot_s_within_budget(sm, found, knot_s)
+        if budget_s < knot_s:  # as compare --random-walk auto does
+            knot_s = budget_s
+            sm = drift.solve_drift(session, MODEL, found, knot_s, fixed=fixed)
         for name, pts in sm.series.items():
             t = np.array([p["t_s"] for p in pts])
             v = np.array([p["value"] for p in pts])
@@ -80,7 +85,7 @@ def trial(case: str, seed: int) -> list[dict]:
                 "ratio": q / q_true[name] if (q is not None and name in q_true) else np.nan,
                 "z_rms": float(np.sqrt(np.nanmean(z**2))) if z is not None else np.nan,
                 "z_n": int(np.isfinite(z).sum()) if z is not None else 0,
-                "knot_s": sug["knot_s"] if sug else np.nan,
+                "knot_s": knot_s,
                 "search_s": t1 - t0,
                 "smoother_s": t2 - t1,
             }
@@ -100,6 +105,13 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
             if len(zz)
             else np.nan
         )
+        lo = hi = np.nan
+        if len(zz) > 1:  # 90 % bootstrap interval over the seeds (a track's knots correlate)
+            rng = np.random.default_rng(12)
+            sq, n = (zz["z_rms"] ** 2 * zz["z_n"]).to_numpy(), zz["z_n"].to_numpy()
+            ix = rng.integers(0, len(zz), size=(2000, len(zz)))
+            boot = np.sqrt(sq[ix].sum(1) / n[ix].sum(1))
+            lo, hi = (float(v) for v in np.percentile(boot, [5, 95]))
         rows.append(
             {
                 "case": case,
@@ -113,6 +125,7 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
                 if len(r)
                 else np.nan,
                 "z_rms_pooled": z_pooled,
+                "z_rms_90ci": f"{lo:.2f}-{hi:.2f}" if np.isfinite(lo) else "-",
                 "walks": walks,
             }
         )
@@ -151,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     df = runner.rows_frame(res)
     summary = summarize(df)
     tg = targets(summary)
-    tm = df.groupby("case")[["search_s", "smoother_s"]].median().reset_index()
+    tm = df.groupby("case")[["knot_s", "search_s", "smoother_s"]].median().reset_index()
     runner.write_results(
         "random_walk_auto",
         df,
@@ -163,9 +176,12 @@ def main(argv: list[str] | None = None) -> int:
             "`found`: seeds on which the parameter was called drifting (true walks: droll, "
             "dpitch, dheading at 0.1 arcsec/sqrt(s); any other found is a false detection). "
             "`ratio`: Q found / Q true. `z_rms_pooled`: RMS of (track - truth) / sigma over "
-            "every knot of every seed.",
+            "every knot of every seed; `z_rms_90ci`: its 90 % bootstrap interval over the seeds "
+            "(the knots of one track are strongly correlated, so a seed is worth only a few "
+            "independent z-scores).",
             "",
-            "Median time per session (s): the constant fit and the search, and the smoother:",
+            "Median knot spacing chosen (s; the error budget's, see docs/drift.md) and time per "
+            "session (s): the constant fit and the search, and the smoother (both solves):",
             "",
             runner.markdown_table(tm, digits=3),
         ],

@@ -44,7 +44,7 @@ import pandas as pd
 
 from . import __version__
 from .errors import EstimationError, InputError, located
-from .frames import ARCSEC, Model, correct_reading, wrap_pi
+from .frames import ARCSEC, Model, bridge_variance, correct_reading, wrap_pi
 from .report import atomic_write, write_json
 from .results import Estimate
 
@@ -459,8 +459,9 @@ def track_state(
     Inside the knot grid: ``x(t) = A(t) z_j`` with the state ``z_j`` of the interval around
     ``t`` (constants, Schuler pairs, the two knots of every walk) and
     ``A = [1 | sin(omega t), cos(omega t) | 1 - w, w]``, ``Cov x(t) = A C_j A^T`` (the
-    smoother's joint covariance of the two knots: the sigma between knots is the
-    interpolation's, exactly what the sightings there were fitted with). Outside the grid
+    smoother's joint covariance of the two knots) plus, between knots, the walk's own
+    Brownian-bridge variance ``q^2 knot_s w (1 - w)`` about that straight line
+    (:func:`inscal_fg.frames.bridge_variance`; zero at the knots). Outside the grid
     (``extrapolate``): a random walk keeps its end value and its variance grows by
     ``q^2 |t - t_end knot|``, as a random walk does; constants and Schuler terms are as
     inside."""
@@ -492,9 +493,12 @@ def track_state(
         Cb = np.asarray(tracks["interval_covariance_arcsec2"], dtype=float) * ARCSEC**2
         cov = np.einsum("npm,nmr,nqr->npq", A, Cb[j], A)
         beyond = np.where(t > t_last, t - t_last, np.where(t < t0, t0 - t, 0.0))
+        inside = beyond == 0.0
         for p, name in enumerate(model.params):
             if name in q:
                 cov[:, p, p] += q[name] ** 2 * beyond  # the walk goes on: q^2 per second
+                # between knots the walk strays from the straight line: its Brownian bridge
+                cov[inside, p, p] += bridge_variance(q[name], dk, w[inside])
     outside = (t < float(tracks["t_start_s"])) | (t > float(tracks["t_end_s"]))
     return x, cov, outside
 

@@ -629,12 +629,34 @@ def drift_search(st: SegmentStats, candidates: list[int]) -> dict[str, Any]:
     }
 
 
+NICE_KNOT_S = (1, 2, 5, 10, 15, 20, 30, 60, 90, 120, 180, 300, 600, 900, 1800, 3600)
+
+
 def nice_knot_s(spacing_s: float) -> float:
     """A round knot spacing near the median spacing of the segment centres."""
-    for v in (1, 2, 5, 10, 15, 20, 30, 60, 90, 120, 180, 300, 600, 900, 1800, 3600):
+    for v in NICE_KNOT_S:
         if v >= 0.8 * spacing_s:
             return float(v)
     return float(round(spacing_s, -2))
+
+
+def knot_s_within_budget(
+    est: Estimate, random_walk_arcsec: dict[str, float], knot_s: float
+) -> float:
+    """``--random-walk auto``'s knot spacing after a first smoother solve ``est`` at ``knot_s``:
+    ``knot_s`` if every walk's Brownian bridge between knots, RMS ``q sqrt(knot_s / 6)``, is
+    within ``drift.INTERPOLATION_WARN_RATIO`` times its median knot sigma (the error budget of
+    docs/drift.md, the same test as the solve's warning), else the longest round spacing that
+    is. Between knots the smoother's line leaves the bridge out, so the sightings see it as
+    correlated noise the sigmas do not count: coarse knots make the sigmas optimistic."""
+    from . import drift
+
+    q_rad = {n: q * ARCSEC for n, q in random_walk_arcsec.items()}
+    limits = drift.knot_budget_s(q_rad, est.series)
+    limit = min(limits.values(), default=knot_s)
+    if limit >= knot_s:
+        return float(knot_s)
+    return float(max([v for v in NICE_KNOT_S if v <= limit], default=1))
 
 
 def _equivalent_groups(st: SegmentStats, idx: list[int]) -> dict[int, list[int]]:

@@ -1115,6 +1115,10 @@ def choose_auto(
         opts["random_walk"] = {**found, **given}
         if knot_s is None and sug is not None and found:
             knot_s = sug["knot_s"]
+            # the bridge error budget (docs/drift.md): shorter knots where the straight line
+            # between knots would leave out more than half a knot sigma of the walk
+            first = run_factor_graph(session, model, {**opts, "knot_s": knot_s})
+            knot_s = checks.knot_s_within_budget(first, opts["random_walk"], knot_s)
         auto["random_walk"] = {
             "found": found,
             "knot_s": knot_s,
@@ -1127,7 +1131,8 @@ def choose_auto(
                     "no parameter drifts (constant fit kept)"
                     if not found
                     else ", ".join(f"{n}={q:.3g}" for n, q in found.items())
-                    + f" arcsec/sqrt(s), knots every {knot_s:g} s (maximum likelihood)"
+                    + f" arcsec/sqrt(s), knots every {knot_s:g} s (maximum likelihood; knots "
+                    "short enough for honest track sigmas)"
                 )
             ),
         }

@@ -74,7 +74,7 @@ from .factors import (
     parameter_information,
     sighting_residuals,
 )
-from .frames import ARCSEC, Model
+from .frames import ARCSEC, Model, bridge_variance
 from .identifiability import WEAK_SIGMA_ARCSEC, analyze
 from .priors import check_priors
 from .results import Estimate
@@ -542,12 +542,20 @@ def _joint_from_marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Value
 
 
 def _value_sigma(dm, knots, values, joint, t_s) -> tuple[np.ndarray, np.ndarray | None]:
+    """The parameters at ``t_s`` and their covariance: the interpolation of the knots'
+    (``A C A^T``) plus, for each walk, its bridge variance between the two knots (the true walk
+    is not the straight line; :func:`bridge_variance`)."""
     keys, A = _map_at(dm, knots, t_s)
     x = A @ _read(values, keys)
     if joint is None:
         return x, None
     C = joint(keys)
-    return x, A @ (0.5 * (C + C.T)) @ A.T
+    cov = A @ (0.5 * (C + C.T)) @ A.T
+    _, w = knots.locate(np.array([t_s]))
+    for name, q in dm.random_walk.items():
+        jp = dm.model.index(name)
+        cov[jp, jp] += float(bridge_variance(q, knots.knot_s, w)[0])
+    return x, cov
 
 
 def _series(
@@ -941,6 +949,23 @@ def _estimate(
     )
 
 
+def knot_budget_s(
+    random_walk_rad: Mapping[str, float], series: Mapping[str, list]
+) -> dict[str, float]:
+    """Per walk, the longest knot spacing whose Brownian-bridge RMS ``q sqrt(knot_s / 6)`` stays
+    within ``INTERPOLATION_WARN_RATIO`` times the median knot sigma of ``series``:
+    ``knot_s <= 6 (ratio sigma / q)^2`` (s); walks without sigmas are left out. The knot sigma
+    hardly grows as the knots get shorter (it tends to the continuous smoother's), so a spacing
+    within this budget at the sigmas of a coarser solve is within it at its own."""
+    out = {}
+    for name, q in random_walk_rad.items():
+        sig = [p["sigma"] for p in series.get(name, []) if p["sigma"] is not None]
+        if not sig or not q > 0.0:
+            continue
+        out[name] = 6.0 * (INTERPOLATION_WARN_RATIO * float(np.median(sig)) * ARCSEC / q) ** 2
+    return out
+
+
 def _interpolation_warnings(dm: DriftModel, series: Mapping[str, list]) -> list[str]:
     """Plain-words warnings where the knots are too coarse for the data.
 
@@ -951,14 +976,15 @@ def _interpolation_warnings(dm: DriftModel, series: Mapping[str, list]) -> list[
     (measured: knot errors 1.28 times the sigma at 10 Hz with 60-s knots, ratio 0.8; 1.0-1.2
     times with 10-20-s knots)."""
     out = []
+    limits = knot_budget_s(dm.random_walk, series)
     for name, q in dm.random_walk.items():
-        sig = [p["sigma"] for p in series.get(name, []) if p["sigma"] is not None]
-        if not sig:
+        if name not in limits:
             continue
+        sig = [p["sigma"] for p in series[name] if p["sigma"] is not None]
         bridge = q * math.sqrt(dm.knot_s / 6.0) / ARCSEC
         median = float(np.median(sig))
-        if bridge > INTERPOLATION_WARN_RATIO * median:
-            shorter = 6.0 * (INTERPOLATION_WARN_RATIO * median * ARCSEC / q) ** 2
+        shorter = limits[name]
+        if shorter < dm.knot_s:
             out.append(
                 f"{name}: the knots are coarse for these data: between knots the walk strays "
                 f"{bridge:.2g} arcsec RMS from the straight line, beside a knot sigma of "

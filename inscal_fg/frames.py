@@ -636,3 +636,12 @@ def paper_level_elevation_error(az: np.ndarray, d_sa: float, d_ps: float) -> np.
     az = np.asarray(az, dtype=float)
     mag = np.hypot(d_sa, d_ps)
     return mag * np.cos(az - np.arctan2(d_ps, d_sa))
+
+
+def bridge_variance(q_rad: float, knot_s: float, w: np.ndarray) -> np.ndarray:
+    """Variance (rad^2) of a random walk of intensity ``q`` about the straight line between its
+    values at two knots ``knot_s`` apart, at the fraction ``w`` of the interval: the Brownian
+    bridge's ``q^2 (t - t_j)(t_j+1 - t) / knot_s = q^2 knot_s w (1 - w)`` (e.g. Karatzas &
+    Shreve, Brownian Motion and Stochastic Calculus, 1991, sec. 5.6.B). Zero at the knots."""
+    w = np.clip(np.asarray(w, dtype=float), 0.0, 1.0)
+    return q_rad**2 * knot_s * w * (1.0 - w)

@@ -453,3 +453,28 @@ def test_a_bad_row_is_named_by_its_file_line_with_comment_lines(tmp_path):
     )
     with pytest.raises(Exception, match=r"log.csv:6: the correction is not finite"):
         apply_calibration(cal, log)
+
+
+def test_random_walk_sigma_between_knots_adds_the_brownian_bridge(drift_calibration):
+    """Between knots the true walk is not the straight line: the row variance is the knots'
+    interpolation A C A^T plus q^2 knot_s w (1 - w) (zero at the knots, largest mid-way)."""
+    from inscal_fg.apply import track_state
+
+    _, cal_path, _ = drift_calibration
+    tr = json.loads(cal_path.read_text())["tracks"]
+    model = Model("euler", tuple(RW_PARAMS.split(",")))
+    labels = list(tr["block_labels"])
+    Cb = np.asarray(tr["interval_covariance_arcsec2"], dtype=float)
+    dk, j = float(tr["knot_s"]), 1
+    t_j = tr["knot_t0_s"] + dk * j
+    for w in (0.0, 0.25, 0.5):
+        _, cov, _ = track_state(tr, model, np.array([t_j + w * dk]))
+        for name in ("droll", "dpitch", "dheading"):
+            a, b = labels.index(f"{name}[j]"), labels.index(f"{name}[j+1]")
+            C = Cb[j]
+            interp = (1 - w) ** 2 * C[a, a] + 2 * w * (1 - w) * C[a, b] + w**2 * C[b, b]
+            q = tr["random_walk_arcsec_per_sqrt_s"][name]
+            p = model.index(name)
+            assert cov[0, p, p] / ARCSEC**2 == pytest.approx(
+                interp + q**2 * dk * w * (1 - w), rel=1e-9
+            )

@@ -278,3 +278,21 @@ def test_s0_interval_covers_one_at_its_level():
     inside = np.mean((s0 >= lo) & (s0 <= hi))
     assert inside == pytest.approx(0.99, abs=0.004)
     assert 0 < lo < 1 < hi and ARCSEC > 0
+
+
+def test_random_walk_auto_shortens_knots_to_the_bridge_error_budget():
+    """--random-walk auto keeps the suggested spacing when the bridge RMS q sqrt(knot_s / 6) is
+    within half the median knot sigma, else takes the longest round spacing that is."""
+    from types import SimpleNamespace
+
+    from inscal_fg.checks import knot_s_within_budget
+
+    def est(sigma):
+        return SimpleNamespace(series={"dpitch": [{"t_s": 0.0, "value": 0.0, "sigma": sigma}]})
+
+    # q = 0.1, 60-s knots: bridge 0.316 arcsec; fine beside a knot sigma of 1 arcsec
+    assert knot_s_within_budget(est(1.0), {"dpitch": 0.1}, 60.0) == 60.0
+    # beside 0.4 arcsec it is not: 6 (0.5 * 0.4 / 0.1)^2 = 24 s, rounded down to 20 s
+    assert knot_s_within_budget(est(0.4), {"dpitch": 0.1}, 60.0) == 20.0
+    # and the budget holds at the spacing chosen
+    assert 0.1 * np.sqrt(20.0 / 6.0) <= 0.5 * 0.4

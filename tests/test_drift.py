@@ -596,3 +596,23 @@ def test_identifiability_extents_carry_the_final_noise_level(drifting):
     # and they are the size of the reported sigmas, not a nominal noise's
     (w,) = [w for w in ests[0].identifiability["weak_directions"] if "c" in w["loadings"]][:1]
     assert w["sigma_arcsec"] > 0.5 * ests[0].params_arcsec()["c"]["sigma"]
+
+
+def test_bridge_variance_matches_a_simulated_random_walk():
+    """Monte Carlo (seeded): a random walk of intensity q sampled finely over one knot interval
+    strays from the straight line between its end values with variance q^2 T w (1 - w)."""
+    from inscal_fg.frames import bridge_variance
+
+    rng = np.random.default_rng(20031104)
+    q, T, n_steps, n_walks = 0.1, 60.0, 240, 20000
+    dt = T / n_steps
+    walk = np.concatenate(
+        [np.zeros((n_walks, 1)), np.cumsum(rng.normal(0, q * np.sqrt(dt), (n_walks, n_steps)), 1)],
+        axis=1,
+    )
+    w = np.arange(n_steps + 1) / n_steps
+    dev = walk - (1 - w) * walk[:, :1] - w * walk[:, -1:]
+    for i in (24, 60, 120, 200):  # w = 0.1, 0.25, 0.5, 0.83
+        # sampling sigma of a variance from 20000 draws: sqrt(2 / 20000) = 1 %
+        assert dev[:, i].var() == pytest.approx(bridge_variance(q, T, w[i]), rel=0.05)
+    assert bridge_variance(q, T, np.array([0.0, 1.0])).tolist() == [0.0, 0.0]
