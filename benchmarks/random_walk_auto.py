@@ -6,8 +6,9 @@ of q = 0.1 arcsec/sqrt(s), theodolite errors, 3 arcsec noise; with and without i
 Schuler oscillation of the level errors) is fitted as ``compare --random-walk auto`` does: the
 constant factor graph, then the whiteness check's maximum-likelihood random-walk search
 (inscal_fg.checks.suggest_random_walk), then the smoother (drift.solve_drift) with the
-parameters, Q and knot spacing it found. The euler model cannot tell droll from tilt_stbd, so
-tilt_stbd is held at its true value (a theodolite levelled at the dock), as in
+parameters, Q and knot spacing it found (shortened to the Brownian-bridge error budget of
+docs/drift.md, checks.knot_s_within_budget, as compare does). The euler model cannot tell droll
+from tilt_stbd, so tilt_stbd is held at its true value (a theodolite levelled at the dock), as in
 benchmarks/drift_smoothing.py.
 
 Scores: per walking parameter, Q found / Q true (target: within a factor 3), and the z-scores
@@ -16,7 +17,8 @@ over the knots and seeds should be 1 (target [0.8, 1.25]); also how often each t
 found and how often a constant parameter was wrongly called drifting.
 
 Run:   python -m benchmarks.random_walk_auto [--case drift] [--trials 20] [--workers 1]
-       (about 3 s a trial on one core: 110 s for 20 seeds of both cases)
+       (about 10 s a trial on a shared core, two smoother solves where the knot error budget
+       shortens the knots: 390 s for 20 seeds of both cases)
 Writes benchmarks/results/random_walk_auto.{csv,md}.
 """
 
