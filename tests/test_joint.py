@@ -239,3 +239,23 @@ def test_random_walk_runs_within_its_session():
         assert abs(v - p) < 4 * s, label
     with pytest.raises(InputError, match="shared by the sessions"):
         joint.solve_joint(sess, model, random_walk={"c": 0.1})
+
+
+def test_tpoint_file_twice_halves_the_information_exactly():
+    """A TPOINT run given twice (no INS: every term shared): the same values as the single
+    solve, and sigmas 1/sqrt(2) of its at the same s0 (the s0 of the doubled residual sum
+    over 2n - k instead of n - k degrees of freedom)."""
+    from pathlib import Path
+
+    from inscal_fg.tpoint import read_indat
+
+    path = Path(__file__).parent / "data" / "k_and_e.dat"
+    s = read_indat(path, azimuth_zero="south")
+    model = Model("euler", ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx"))
+    one = joint.solve_joint([s], model, robust="none")
+    two = joint.solve_joint([s, s], model, robust="none")
+    np.testing.assert_allclose(two.x / ARCSEC, one.x / ARCSEC, atol=1e-6)
+    n2, k = 2 * s.n, model.k
+    dof_ratio = (2 * n2 - k) / (2 * (n2 // 2) - k)
+    expect = one.sigma_arcsec() / np.sqrt(2.0) * np.sqrt(2.0 / dof_ratio)
+    np.testing.assert_allclose(two.sigma_arcsec(), expect, rtol=1e-6)
