@@ -404,6 +404,9 @@ def _fast_table(raw: bytes) -> pd.DataFrame | None:
     if raw.count(sep, start) != lines * (len(header) - 1):
         return None
     numeric = [h for h in header if h in _NUMERIC_COLUMNS]
+    frame = _arrow_table(body, delimiter, header, numeric)
+    if frame is not None and len(frame) == records:
+        return _strip_texts(frame, header, numeric)
     try:
         frame = pd.read_csv(
             io.BytesIO(raw),
@@ -424,9 +427,65 @@ def _fast_table(raw: bytes) -> pd.DataFrame | None:
         return None
     if len(frame) != records:
         return None
+    return _strip_texts(frame, header, numeric)
+
+
+def _strip_texts(frame: pd.DataFrame, header: list[str], numeric: list[str]) -> pd.DataFrame:
     for h in header:  # text kept as the careful reader keeps it: stripped
         if h not in numeric:
             frame[h] = frame[h].str.strip()
+    return frame
+
+
+def _arrow_table(
+    body: memoryview, delimiter: str, header: list[str], numeric: list[str]
+) -> pd.DataFrame | None:
+    """A plain file (the checks of :func:`_fast_table` passed) through pyarrow's CSV reader
+    (multi-threaded; measured 1.7 s against pandas' C parser's 2.6 s on 10^6 rows of the
+    simulator's 17-digit floats, ``benchmarks/star_sessions.py``), or None when pyarrow is not
+    there or refuses a cell; then pandas' C parser decides, as before.
+
+    The numeric columns must parse as decimal floats (spaces around them dropped, as
+    ``float()`` drops them), with no empty cell (no null values at all); anything else is left
+    to pandas' parser and the validation. pyarrow parses decimal text correctly rounded (the same doubles as Python's
+    ``float``: tests/test_session.py checks the bits on hard cases and a large random sample).
+    The other columns are kept as text.
+    """
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pacsv
+    except ImportError:  # pragma: no cover - pyarrow is a dependency
+        return None
+    try:
+        table = pacsv.read_csv(
+            pa.py_buffer(body),
+            read_options=pacsv.ReadOptions(skip_rows=1, column_names=header, encoding="utf8"),
+            parse_options=pacsv.ParseOptions(
+                delimiter=delimiter,
+                quote_char=False,
+                double_quote=False,
+                escape_char=False,
+                newlines_in_values=False,
+                ignore_empty_lines=False,
+            ),
+            convert_options=pacsv.ConvertOptions(
+                column_types={h: pa.float64() if h in numeric else pa.string() for h in header},
+                null_values=[],
+                true_values=[],
+                false_values=[],
+                strings_can_be_null=False,
+                quoted_strings_can_be_null=False,
+                check_utf8=True,
+            ),
+        )
+        frame = table.to_pandas()
+    except (pa.ArrowException, ValueError, TypeError, OverflowError, MemoryError):
+        return None
+    if list(frame.columns) != header:
+        return None
+    for h in header:  # text columns with pandas' string dtype, as pandas' parser gives them
+        if h not in numeric and not isinstance(frame[h].dtype, pd.StringDtype):
+            frame[h] = frame[h].astype(pd.StringDtype(na_value=np.nan))
     return frame
 
 
@@ -568,7 +627,7 @@ def _parse_utc(cells: _Cells) -> np.ndarray:
         if empty.size:
             cells.fail(int(empty[0]), "utc", "empty value", "fill in every row of this column")
         # the year as written: pandas' nanosecond times wrap outside 1677-2262 silently
-        years = pd.to_numeric(stripped.str.extract(_YEAR, expand=False), errors="coerce")
+        years = pd.to_numeric(_extract(stripped, _YEAR), errors="coerce")
         cells.in_range(
             "utc", years.fillna(2000.0).to_numpy(dtype=float), *limits.UTC_YEARS,
             "give the UTC year",
@@ -597,6 +656,18 @@ def _parse_utc(cells: _Cells) -> np.ndarray:
             i, "utc", f"{_show(cell)} is not an ISO 8601 UTC time", f"write it as {_TIME_HINT}"
         )
     return parsed.dt.tz_convert("UTC").dt.tz_localize(None).to_numpy(dtype="datetime64[ns]")
+
+
+def _extract(texts: pd.Series, pattern: str) -> pd.Series:
+    """``texts.str.extract(pattern)`` (one group): through pyarrow's regular expressions
+    (RE2, the same matches for a simple pattern such as ``_YEAR``; 10^6 times: ~0.1 s against
+    ~1 s for Python's ``re`` cell by cell), else pandas' own."""
+    try:
+        arrow = texts.astype("string[pyarrow]")
+    except (ImportError, TypeError, ValueError):  # pragma: no cover - pyarrow is a dependency
+        return texts.str.extract(pattern, expand=False)
+    out = arrow.str.extract(pattern, expand=False)
+    return out.astype(object).where(out.notna(), np.nan)
 
 
 def _parse_one_utc(text: str) -> pd.Timestamp | None:

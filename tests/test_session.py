@@ -646,3 +646,38 @@ def test_session_to_frame_columns():
     frame = session_to_frame(s)
     assert list(frame.columns[:3]) == ["utc", "t_s", "theo_az_deg"]
     assert frame["utc"][0] == "2024-05-01T20:00:00Z"
+
+
+def test_arrow_reader_parses_floats_as_python_float_bit_for_bit():
+    """pyarrow's CSV numbers are the doubles Python's float gives (correct rounding), on hard
+    cases (17-25 significant digits, halfway cases, subnormals, huge exponents) and a random
+    sample of 20,000 cells; spaces around a number are dropped (as float() and the careful
+    reader drop them); a cell that is not a number leaves the file to pandas' parser."""
+    from inscal_fg.session import _arrow_table
+
+    rng = np.random.default_rng(20261216)
+    bits = rng.integers(0, 2**63 - 2**52, size=8000, dtype=np.int64)  # finite positive doubles
+    doubles = bits.view(np.float64)
+    cells = [repr(float(d)) for d in doubles]
+    cells += [f"{float(d):.25e}" for d in doubles[:2000]]  # more digits than a double holds
+    cells += [f"{d:.17g}" for d in rng.uniform(-360.0, 360.0, 4000)]  # the simulator's angles
+    digits = rng.integers(0, 10, size=(4000, 21))
+    cells += ["".join(map(str, r[:10])) + "." + "".join(map(str, r[10:])) for r in digits]
+    cells += ["2.2250738585072011e-308", "2.2250738585072012e-308", "4.9406564584124654e-324",
+              "1.7976931348623157e308", "9007199254740993", "9007199254740993.0000000001",
+              "0.1", "-0.0", "1e-400", "5e-324", "7.00000000000000088817841970012523e-1",
+              "1.00000000000000011102230246251565404236316680908203125", "123456789012345678901"]  # fmt: skip
+    n = len(cells)
+    body = "x_deg,star\n" + "".join(f"{c},S\n" for c in cells)
+    frame = _arrow_table(memoryview(body.encode()), ",", ["x_deg", "star"], ["x_deg"])
+    assert frame is not None and len(frame) == n
+    got = frame["x_deg"].to_numpy(dtype=float)
+    want = np.array([float(c) for c in cells])
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))
+    assert list(frame["star"].unique()) == ["S"]
+    spaced = "x_deg,star\n 1.5,S\n2.5 ,S\n"
+    frame = _arrow_table(memoryview(spaced.encode()), ",", ["x_deg", "star"], ["x_deg"])
+    assert frame["x_deg"].tolist() == [1.5, 2.5]
+    for bad in ("", "1_0", "abc", "0x10", "1,5"):
+        text = f"x_deg,star\n1.0,S\n{bad},S\n"
+        assert _arrow_table(memoryview(text.encode()), ",", ["x_deg", "star"], ["x_deg"]) is None
