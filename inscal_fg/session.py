@@ -447,8 +447,9 @@ def _arrow_table(
 
     The numeric columns must parse as decimal floats (spaces around them dropped, as
     ``float()`` drops them), with no empty cell (no null values at all); anything else is left
-    to pandas' parser and the validation. pyarrow parses decimal text correctly rounded (the same doubles as Python's
-    ``float``: tests/test_session.py checks the bits on hard cases and a large random sample).
+    to pandas' parser and the validation. pyarrow parses decimal text correctly rounded (the
+    same doubles as Python's ``float``: tests/test_session.py checks the bits on hard cases
+    and a large random sample).
     The other columns are kept as text.
     """
     try:
