@@ -374,7 +374,8 @@ def lag1_autocorrelation(fr: FitResiduals) -> tuple[float, int]:
 class SegmentStats:
     """Sufficient statistics of the linearized fit per time segment: M_p = A_p^T A_p (P, k, k),
     v_p = A_p^T z_p (P, k), z^T z, the segment centre times (P,), the residual count and the
-    prior information (k, k) of the fit."""
+    prior information (k, k) of the fit (not to be changed once :func:`reml` has used them:
+    its intensity-free parts are cached in ``band_cache``)."""
 
     M: np.ndarray
     v: np.ndarray
@@ -383,6 +384,7 @@ class SegmentStats:
     n_res: int
     prior: np.ndarray
     params: tuple[str, ...]
+    band_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
 
 def segment_stats(fr: FitResiduals, prior: np.ndarray | None = None) -> SegmentStats | None:
@@ -406,12 +408,16 @@ def segment_stats(fr: FitResiduals, prior: np.ndarray | None = None) -> SegmentS
     M = np.zeros((P, k, k))
     v = np.zeros((P, k))
     t = np.zeros(P)
-    for start in range(0, seg.size, 20000):
+    kk = np.arange(k * k)
+    for start in range(0, seg.size, 20000):  # per-segment sums by bincount (np.add.at: 10x slower)
         sl = slice(start, start + 20000)
         A = fr.A[sl]
-        np.add.at(M, seg[sl], np.einsum("nai,naj->nij", A, A))
-        np.add.at(v, seg[sl], np.einsum("nai,na->ni", A, fr.z[sl]))
-    np.add.at(t, seg, fr.t_s)
+        s = seg[sl, None]
+        AA = np.einsum("nai,naj->nij", A, A).reshape(-1, k * k)
+        M += np.bincount((s * k * k + kk).ravel(), AA.ravel(), P * k * k).reshape(P, k, k)
+        Az = np.einsum("nai,na->ni", A, fr.z[sl])
+        v += np.bincount((s * k + kk[:k]).ravel(), Az.ravel(), P * k).reshape(P, k)
+    t += np.bincount(seg, fr.t_s, P)
     t /= np.bincount(seg, minlength=P)
     return SegmentStats(
         M=M,
@@ -466,6 +472,37 @@ def reml_dense(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[flo
     return -0.5 * (dof * math.log(rss) + logdet - logw), rss / dof
 
 
+def _band_layout(st: SegmentStats, drift: list[int]) -> tuple:
+    """The parts of :func:`reml`'s system that do not depend on the intensities (cached on
+    ``st`` per walk set): the constant parameters, D's band without the walks' Laplacian (LAPACK
+    lower band storage ab[i, j] = D[j + i, j], j = p d + a), the right-hand sides [B, b_D],
+    A = H_gg + ridge, b_A, the ridge and the segment spacings."""
+    key = tuple(drift)
+    cache = st.band_cache
+    if key in cache:
+        return cache[key]
+    P, k = st.v.shape
+    glob = [j for j in range(k) if j not in drift]
+    g, d = len(glob), len(drift)
+    Msum = st.M.sum(0) + st.prior
+    ridge = 1e-9 * float(np.max(np.diag(Msum)))
+    dt = np.maximum(np.diff(st.t), 1e-3)
+    Mdd = st.M[:, drift][:, :, drift]  # (P, d, d)
+    ab = np.zeros((d + 1, P * d))
+    for i in range(d):
+        band = np.zeros((P, d))
+        band[:, : d - i] = np.diagonal(Mdd, offset=-i, axis1=1, axis2=2)  # M_p[a + i, a]
+        ab[i] = band.ravel()
+    ab[0] += ridge
+    rhs = np.empty((P * d, g + 1), order="F")
+    rhs[:, :g] = st.M[:, drift][:, :, glob].reshape(P * d, g)  # B
+    rhs[:, g] = st.v[:, drift].ravel()  # b_D
+    A = Msum[np.ix_(glob, glob)] + ridge * np.eye(g)
+    b_A = st.v.sum(0)[glob]
+    cache[key] = (glob, ab, rhs, A, b_A, ridge, dt)
+    return cache[key]
+
+
 def reml(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, float]:
     """Restricted log-likelihood (up to a constant) of the linearized fit with parameters
     ``drift`` random walks over the segments (increment variance sigma^2 tau^2 dt, tau in
@@ -484,42 +521,30 @@ def reml(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, fl
     itself in the next segment, -w). Block elimination (the Schur complement S = A - B^T D^-1 B
     of the g constant parameters): |C| = |D| |S|, b^T C^-1 b = b_D^T D^-1 b_D + r^T S^-1 r with
     r = b_A - B^T D^-1 b_D (Golub and Van Loan 2013, sec. 4.3 band Cholesky; sec. 3.2 block
-    elimination); D is factorized by LAPACK's band Cholesky (dpbtrf)."""
-    from scipy.linalg import cho_solve_banded, cholesky_banded
+    elimination); D is factorized by LAPACK's band Cholesky (dpbtrf, solved by dpbtrs)."""
+    from scipy.linalg.lapack import dpbtrf, dpbtrs
 
     P, k = st.v.shape
-    glob = [j for j in range(k) if j not in drift]
-    g, d = len(glob), len(drift)
-    Msum = st.M.sum(0) + st.prior
-    ridge = 1e-9 * float(np.max(np.diag(Msum)))
-    dt = np.maximum(np.diff(st.t), 1e-3)
+    d = len(drift)
+    glob, ab0, rhs, A, b_A, ridge, dt = _band_layout(st, drift)
+    g = len(glob)
     w = 1.0 / (np.asarray(tau, dtype=float)[:d, None] ** 2 * dt[None, :])  # (d, P - 1)
     logw = float(np.sum(np.log(w)))
-    # D in LAPACK's lower band storage: ab[i, j] = D[j + i, j], j = p d + a
-    Mdd = st.M[:, drift][:, :, drift]  # (P, d, d)
-    ab = np.zeros((d + 1, P * d))
-    for i in range(d):
-        band = np.zeros((P, d))
-        band[:, : d - i] = np.diagonal(Mdd, offset=-i, axis1=1, axis2=2)  # M_p[a + i, a]
-        ab[i] = band.ravel()
+    ab = ab0.copy()
     lap = np.zeros((P, d))
     lap[:-1] += w.T
     lap[1:] += w.T
-    ab[0] += lap.ravel() + ridge
+    ab[0] += lap.ravel()
     ab[d, : (P - 1) * d] = -w.T.ravel()
-    try:
-        cb = cholesky_banded(ab, lower=True, check_finite=False)
-    except np.linalg.LinAlgError:
+    cb, info = dpbtrf(ab, lower=1)
+    if info != 0:
         return -math.inf, math.nan
     logdet = 2.0 * float(np.sum(np.log(cb[0])))
-    rhs = np.empty((P * d, g + 1))
-    rhs[:, :g] = st.M[:, drift][:, :, glob].reshape(P * d, g)  # B
-    rhs[:, g] = st.v[:, drift].ravel()  # b_D
-    X = cho_solve_banded((cb, True), rhs, check_finite=False)
+    X, info = dpbtrs(cb, rhs, lower=1)
     quad = float(rhs[:, g] @ X[:, g])
     if g:
-        S = Msum[np.ix_(glob, glob)] + ridge * np.eye(g) - rhs[:, :g].T @ X[:, :g]
-        r = st.v.sum(0)[glob] - rhs[:, :g].T @ X[:, g]
+        S = A - rhs[:, :g].T @ X[:, :g]
+        r = b_A - rhs[:, :g].T @ X[:, g]
         try:
             Ls = np.linalg.cholesky(S)
         except np.linalg.LinAlgError:
@@ -568,10 +593,38 @@ def _best_tau(st: SegmentStats, drift: list[int], tau: np.ndarray, a: int) -> tu
     return math.exp(grid[i]), -vals[i]
 
 
+_DRIFT_MEMO: dict[bytes, dict[str, Any]] = {}
+
+
+def _stats_key(st: SegmentStats, candidates: list[int]) -> bytes:
+    """A digest of everything :func:`drift_search` reads (bitwise: equal keys, equal inputs)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in (st.M, st.v, st.t, st.prior, np.array([st.zz, st.n_res], dtype=float)):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    h.update(repr((st.params, list(candidates))).encode())
+    return h.digest()
+
+
 def drift_search(st: SegmentStats, candidates: list[int]) -> dict[str, Any]:
     """Forward selection of random-walk parameters by the REML likelihood-ratio test:
     ``{"tests": {NAME: LR of the first round}, "drifting": [j...], "tau": [...],
-    "sigma2": ..., "lr": ...}``."""
+    "sigma2": ..., "lr": ...}``. The search on bitwise the same statistics is done once (the
+    whiteness check and the INS-model comparison with drift both search the fit's residuals):
+    the result of the last few searches is kept."""
+    key = _stats_key(st, candidates)
+    if key not in _DRIFT_MEMO:
+        if len(_DRIFT_MEMO) >= 4:
+            _DRIFT_MEMO.pop(next(iter(_DRIFT_MEMO)))
+        _DRIFT_MEMO[key] = _drift_search(st, candidates)
+    import copy
+
+    return copy.deepcopy(_DRIFT_MEMO[key])
+
+
+def _drift_search(st: SegmentStats, candidates: list[int]) -> dict[str, Any]:
+    """:func:`drift_search` itself."""
     l0, s2_0 = reml_constant(st)
     # the statistic is 1/2 chi2_0 + 1/2 chi2_1 under the null: P(LR > c) = P(chi2_1 > c) / 2
     crit = chi2_isf(2 * DRIFT_ALPHA / max(len(candidates), 1), 1)
