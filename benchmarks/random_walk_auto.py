@@ -16,9 +16,10 @@ of the smoothed track against the true one at every knot, (value - truth) / sigm
 over the knots and seeds should be 1 (target [0.8, 1.25]); also how often each true walk was
 found and how often a constant parameter was wrongly called drifting.
 
-Run:   python -m benchmarks.random_walk_auto [--case drift] [--trials 20] [--workers 1]
-       (about 10 s a trial on a shared core, two smoother solves where the knot error budget
-       shortens the knots: 390 s for 20 seeds of both cases)
+Run:   python -m benchmarks.random_walk_auto [--case drift] [--trials 40] [--workers 1]
+       (2-10 s a trial on a shared core, two smoother solves where the knot error budget
+       shortens the knots: 160-400 s for 40 seeds of both cases; dpitch's track error is one
+       offset per session, so fewer seeds scatter its z RMS by about 0.16 at 20)
 Writes benchmarks/results/random_walk_auto.{csv,md}.
 """
 
@@ -155,7 +156,7 @@ def targets(summary: pd.DataFrame) -> list[runner.Target]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--case", choices=tuple(CASES), action="append", help="default: both")
-    runner.add_runner_arguments(p, trials=20)
+    runner.add_runner_arguments(p, trials=40)
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     seeds = runner.trial_seeds(args.seed, args.trials)
