@@ -42,6 +42,7 @@ Units: radians inside; priors, fixed values and report figures in arcseconds.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -55,7 +56,12 @@ import numpy as np
 from . import frames
 from .errors import EstimationError, InputError
 from .frames import ARCSEC, Model
-from .identifiability import WEAK_SIGMA_ARCSEC, analyze, information_from_jacobian
+from .identifiability import (
+    WEAK_SIGMA_ARCSEC,
+    analyze,
+    geometry_sigma,
+    information_from_jacobian,
+)
 from .priors import check_priors, parse_prior  # noqa: F401  (parse_prior: public here too)
 from .results import Estimate
 from .session import Session
@@ -504,6 +510,15 @@ def _indeterminant(stage: str, err: Exception) -> str:
     )
 
 
+def _optimize_qr(lin: gtsam.GaussianFactorGraph, keys: list[int]) -> gtsam.VectorValues:
+    """The Gauss-Newton step of ``lin`` by sequential QR elimination (``lin.optimize()`` uses
+    Cholesky of the normal equations, whose condition number is the square of QR's)."""
+    ordering = gtsam.Ordering()
+    for key in keys:
+        ordering.push_back(key)
+    return lin.eliminateSequential(ordering, gtsam.EliminateQR).optimize()
+
+
 def optimize(
     problem: Problem,
     v0: np.ndarray,
@@ -515,6 +530,7 @@ def optimize(
     final_step_rad: float = 1e-4 * ARCSEC,
     progress: Callable[[str, int, int], None] | None = None,
     stage: str = "solve",
+    qr: bool = False,
 ) -> tuple[np.ndarray, int, list[float]]:
     """Levenberg-Marquardt from key values v0 (rad, ``layout.keys`` order), then Gauss-Newton
     polish, with checks.
@@ -541,6 +557,8 @@ def optimize(
         graph.add(f)
     initial = _values(keys, v0)
     params = gtsam.LevenbergMarquardtParams()
+    if qr:  # QR of the whitened Jacobian: the square root of Cholesky's condition number
+        params.setLinearSolverType("MULTIFRONTAL_QR")
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(0.0)
     params.setAbsoluteErrorTol(0.0)
@@ -559,6 +577,12 @@ def optimize(
         try:
             opt.iterate()
         except RuntimeError as err:  # GTSAM: "Indeterminant linear system" and the like
+            if not qr:  # Cholesky of the normal equations lost it: again with QR
+                return optimize(
+                    problem, v0, max_iterations=max_iterations, relative_tol=relative_tol,
+                    polish_step_rad=polish_step_rad, tol_rad=tol_rad,
+                    final_step_rad=final_step_rad, progress=progress, stage=stage, qr=True,
+                )  # fmt: skip
             raise EstimationError(_indeterminant(stage, err)) from None
         e = opt.error()
         if not math.isfinite(e):
@@ -588,8 +612,14 @@ def optimize(
     for _ in range(5):  # Gauss-Newton polish
         lin = graph.linearize(values)
         try:
-            delta = lin.optimize()
+            delta = lin.optimize() if not qr else _optimize_qr(lin, keys)
         except RuntimeError as err:
+            if not qr:
+                return optimize(
+                    problem, v0, max_iterations=max_iterations, relative_tol=relative_tol,
+                    polish_step_rad=polish_step_rad, tol_rad=tol_rad,
+                    final_step_rad=final_step_rad, progress=progress, stage=stage, qr=True,
+                )  # fmt: skip
             raise EstimationError(_indeterminant(stage, err)) from None
         gn = max((abs(float(delta.at(key)[0])) for key in keys), default=0.0)
         if not math.isfinite(gn):
@@ -685,6 +715,47 @@ def linearized_information(problem: Problem, lin: gtsam.GaussianFactorGraph) -> 
         ordering.push_back(key)
     info, _ = sub.hessian(ordering)
     return 0.5 * (info + info.T)
+
+
+def _geometry_information(
+    data: SightingData, model: Model, x: np.ndarray, fixed_rad: dict[str, float] | None
+) -> np.ndarray:
+    """The information the null test is made on: :func:`parameter_information` with the sky
+    sigmas clipped to a robust range (:func:`inscal_fg.identifiability.geometry_sigma`)."""
+    geo = dataclasses.replace(data, sky_sigma=geometry_sigma(data.sky_sigma, data.active))
+    return parameter_information(geo, model, x, fixed_rad)
+
+
+def _dominance_error(
+    err: EstimationError,
+    data: SightingData,
+    sigma0: np.ndarray,
+    path: str | None,
+    ident_geometry: dict,
+    ident_weighted: dict,
+) -> EstimationError:
+    """``err`` (an indeterminate system) said as what it is when the geometry has no null
+    direction the gauge priors do not hold but the weighted information has more: one
+    sighting's sigma so much smaller than the others' that the normal equations are singular
+    in float64 (their condition number grows with the weight ratio). Names the row and the
+    column of the sighting with the largest weight relative to the median. Else ``err``."""
+    n_geo = sum(1 for wd in ident_geometry["weak_directions"] if wd["null"])
+    n_w = sum(1 for wd in ident_weighted["weak_directions"] if wd["null"])
+    act = data.active > 0
+    if n_w <= n_geo or not act.any():
+        return err
+    med = np.median(sigma0[act], axis=0)
+    ratio = np.where(act[:, None], med[None, :] / sigma0, 0.0)
+    i, c = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+    sig = sigma0[i, c] / (math.cos(data.obs_el[i]) if c == 0 else 1.0)
+    column = ("sigma_az_arcsec", "sigma_el_arcsec")[c]
+    return EstimationError(
+        f"{path or 'session'}:{int(data.row[i])}:{column}: {sig / ARCSEC:.3g} dominates the fit "
+        f"(its weight is "
+        f"{ratio[i, c] ** 2:.3g} times the median sighting's): the other sightings' information "
+        "is lost to rounding and the linear system cannot be solved in double precision; give "
+        "that sighting a realistic sigma or remove it"
+    )
 
 
 def _gauge_factors(
@@ -957,55 +1028,71 @@ def solve(
     # 1. identifiability before trusting anything: exact null directions get gauge priors
     # (exact null directions do not depend on which sightings are used: a strided subsample of
     # about 10000 sightings finds them at 1e6 sightings for 1 % of the cost)
-    F0 = parameter_information(
-        data.take(slice(None, None, max(1, data.n // 10000))), model, x, fixed_rad
-    )
-    ident0 = analyze(F0 + P, model.params)
+    # (the null test on the geometry: sigmas clipped to a robust range, so that one sighting
+    # with a tiny sigma cannot push a weak direction below the null threshold)
+    sub = data.take(slice(None, None, max(1, data.n // 10000)))
+    F0 = parameter_information(sub, model, x, fixed_rad)
+    G0 = _geometry_information(sub, model, x, fixed_rad)
+    ident0 = analyze(F0 + P, model.params, geometry=G0 + P)
     problem.gauge = _gauge_factors(problem, ident0, x, float(np.max(np.diag(F0 + P))))
     n_null = sum(1 for wd in ident0["weak_directions"] if wd["null"])
 
+    sigma0 = data.sky_sigma.copy()  # the session's (the stages rescale data.sky_sigma)
     # 2.-5. the staged estimator: robust pass, rejection, refit, noise level and scale
-    st = staging.run_stages(
-        problem,
-        x,
-        robust=robust,
-        robust_k=robust_k,
-        refit=refit,
-        noise_source="session" if noise_given else "estimated",
-        n_unknowns=model.k - n_null,
-        trust_sigmas=trust_sigmas,
-        absolute_factors=bool(priors_rad) or prior_gaussian is not None,
-        absolute_share=(
-            (
-                lambda joint: (
-                    staging.prior_share(layout, priors_rad, joint)
-                    + _gaussian_prior_share(prior_gaussian, model, layout, joint)
+    # (and 6. the covariance): a failure of the linear algebra on a geometry without further
+    # null directions is a weighting problem, said as such (_dominance_error)
+    try:
+        st = staging.run_stages(
+            problem,
+            x,
+            robust=robust,
+            robust_k=robust_k,
+            refit=refit,
+            noise_source="session" if noise_given else "estimated",
+            n_unknowns=model.k - n_null,
+            trust_sigmas=trust_sigmas,
+            absolute_factors=bool(priors_rad) or prior_gaussian is not None,
+            absolute_share=(
+                (
+                    lambda joint: (
+                        staging.prior_share(layout, priors_rad, joint)
+                        + _gaussian_prior_share(prior_gaussian, model, layout, joint)
+                    )
                 )
-            )
-            if priors_rad or prior_gaussian is not None
-            else None
-        ),
-        max_iterations=max_iterations,
-        progress=progress,
-    )
-    x = st.v
+                if priors_rad or prior_gaussian is not None
+                else None
+            ),
+            max_iterations=max_iterations,
+            progress=progress,
+        )
+        x = st.v
+        cov = staging.joint_covariance(st.lin, layout.keys, x, st.cov_scale)(list(layout.keys))
+    except EstimationError as err:
+        raise _dominance_error(
+            err, data, sigma0, session.path, ident0, analyze(F0 + P, model.params)
+        ) from None
     rejected = st.rejected
     weights = st.weights
     kept = (data.active > 0) & ~rejected
     n_kept = int(kept.sum())
     r = sighting_residuals(problem, x)
 
-    # 6. covariance: joint marginal of the parameter keys (from the final linearization)
-    cov = staging.joint_covariance(st.lin, layout.keys, x, st.cov_scale)(list(layout.keys))
+    # 6. covariance: joint marginal of the parameter keys (from the final linearization, above)
     FP = linearized_information(problem, st.lin) * st.info_scale  # F + P, final noise level
 
-    # 7. identifiability of the answer (information at the solution, final noise level)
+    # 7. identifiability of the answer (information at the solution, final noise level; the
+    # null test on the geometry at the solution, a strided subsample of the kept sightings)
+    stride = max(1, data.n // 10000)
+    sub = data.take(slice(None, None, stride))
+    sub.active = sub.active * ~rejected[::stride]
+    G = _geometry_information(sub, model, x, fixed_rad) * (n_kept / max(sub.active.sum(), 1.0))
     ident = staging.identify(
         FP,
         model,
         x=x,
         cov=cov,
         weak_sigma_arcsec=weak_sigma_arcsec,
+        geometry=G + P,
         noise={
             "robust": robust,
             "sigma_sky_arcsec": st.noise_level["sigma_sky_arcsec"],

@@ -74,6 +74,101 @@ def information_from_jacobian(Jw: np.ndarray) -> np.ndarray:
     return A.T @ A
 
 
+GEOMETRY_SIGMA_RANGE: float = 3.0
+"""The null test's weights: every sky sigma clipped to within this factor of the median."""
+
+
+def geometry_sigma(sky_sigma: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+    """The sightings' sky sigmas (N, 2) clipped to ``[m / R, m R]``, ``m`` the median sigma of
+    each component over the active sightings and ``R = GEOMETRY_SIGMA_RANGE``: the whitening of
+    the information the null test is made on. The null space of ``sum w_i J_i^T J_i`` is that
+    of ``sum J_i^T J_i`` for any positive weights; numerically, though, one sighting with a
+    sigma 3000 times the others' smaller (weight 1e7 times larger) compresses the normalized
+    eigenvalues of every direction it does not fix by its share of the total, and pushes a
+    merely weak direction below the null threshold. With weights within a factor ``R^2`` of each
+    other the normalized eigenvalues stay within ``R^-8`` of those of equal weights
+    (``a A <= B <= b A`` in the Loewner order bounds each by ``(a/b)^2``), and a session whose
+    sigmas already lie in that range is tested on its own information unchanged."""
+    sig = np.asarray(sky_sigma, dtype=float)
+    act = np.ones(sig.shape[0], bool) if active is None else np.asarray(active) > 0
+    out = sig.copy()
+    if not act.any():
+        return out
+    for c in range(sig.shape[1]):
+        m = float(np.median(sig[act, c]))
+        if m > 0 and math.isfinite(m):
+            out[:, c] = np.clip(sig[:, c], m / GEOMETRY_SIGMA_RANGE, m * GEOMETRY_SIGMA_RANGE)
+    return out
+
+
+def _normalized(F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Fn, scale, d)``: ``Fn = D F D``, ``D = diag(scale)``, ``scale = 1/sqrt(F_jj)`` (1 and
+    a zero row/column where a parameter has no information), ``d = sqrt(F_jj)``."""
+    d = np.sqrt(np.clip(np.diag(F), 0.0, None))
+    dmax = d.max() if d.size else 0.0
+    has_info = d > 1e-12 * max(dmax, 1e-300)
+    scale = np.where(has_info, 1.0 / np.where(has_info, d, 1.0), 1.0)
+    Fn = scale[:, None] * F * scale[None, :]
+    Fn[~has_info, :] = 0.0
+    Fn[:, ~has_info] = 0.0
+    return Fn, scale, d
+
+
+def _directions(
+    F: np.ndarray,
+    Fn: np.ndarray,
+    scale: np.ndarray,
+    lam: np.ndarray,
+    V: np.ndarray,
+    lam_max: float,
+    geometry: np.ndarray | None,
+    null_rcond: float,
+) -> list[tuple[bool, float, float, float, np.ndarray]]:
+    """The directions examined, smallest first: ``(null, rel_geometry, rel, lam, n_phys)`` with
+    ``n_phys = D v`` (``v`` a unit vector of the normalized information), ``lam = v^T Fn v``,
+    ``rel = lam / lam_max`` and ``rel_geometry`` the same on the ``geometry`` information.
+
+    Without ``geometry``: the eigenpairs of ``Fn``. With it: the null directions are the
+    eigenvectors of the normalized ``geometry`` with ``rel < null_rcond``; the others are the
+    eigenpairs of ``Fn`` restricted to the complement of those null directions (so values and
+    extents come from the real information), each with the Rayleigh quotient of ``geometry``
+    as ``rel_geometry``."""
+    k = F.shape[0]
+    if geometry is None:
+        out = []
+        for i in range(k):
+            rel = float(lam[i] / lam_max)
+            out.append((rel < null_rcond, rel, rel, float(lam[i]), scale * V[:, i]))
+        return out
+    G = 0.5 * (np.asarray(geometry, dtype=float) + np.asarray(geometry, dtype=float).T)
+    Gn, scale_g, d_g = _normalized(G)
+    lam_g, V_g = np.linalg.eigh(Gn)
+    lam_g_max = max(float(lam_g.max()) if k else 0.0, 1e-300)
+    out = []
+    null_u = []
+    for i in range(k):
+        rel_g = float(lam_g[i] / lam_g_max)
+        if rel_g < null_rcond:
+            n_phys = scale_g * V_g[:, i]
+            out.append((True, rel_g, rel_g, 0.0, n_phys))
+            null_u.append(n_phys / scale)  # the same direction in F's normalized coordinates
+    if null_u:
+        U, sv, _ = np.linalg.svd(np.array(null_u).T, full_matrices=True)
+        rank = int(np.sum(sv > 1e-12 * max(float(sv.max()), 1e-300)))
+        Q = U[:, rank:]
+    else:
+        Q = np.eye(k)
+    if Q.shape[1]:
+        lr, Vr = np.linalg.eigh(Q.T @ Fn @ Q)
+        for i in range(Q.shape[1]):
+            v = Q @ Vr[:, i]
+            n_phys = scale * v
+            w = n_phys * d_g
+            rq = float(w @ Gn @ w) / max(float(w @ w), 1e-300) / lam_g_max
+            out.append((False, rq, float(lr[i] / lam_max), float(lr[i]), n_phys))
+    return out
+
+
 def _round_ratio(c: float) -> float:
     """c rounded to the nearest multiple of 1/2 when within 2 % of it (for display)."""
     r = round(2.0 * c) / 2.0
@@ -174,6 +269,7 @@ def analyze(
     ins_model: str | None = None,
     noise: dict[str, Any] | None = None,
     undetermined_sigma_arcsec: float | None = None,
+    geometry: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Examine an information matrix (k, k) rad^-2 of parameters ``names``.
 
@@ -182,7 +278,12 @@ def analyze(
     sigmas come from the pseudo-inverse of the information and no values are given.
     ``weak_sigma_arcsec``: the three-way rule's threshold (``undetermined_sigma_arcsec`` is its
     old name). ``noise``: ``{"robust", "sigma_sky_arcsec", "residual_outliers"}`` of the fit,
-    for the advice on weak parameters (geometry vs noise).
+    for the advice on weak parameters (geometry vs noise). ``geometry`` (k, k): the information
+    the null test (and the *geometry* cause of a weak direction) is made on, when it differs
+    from ``information`` only by the sightings' weights: :func:`geometry_sigma` clips them to a
+    robust range, so that one sighting with a tiny sigma cannot make a merely weak direction
+    look null (the null test is a property of the geometry, not of the weights). Values,
+    sigmas and extents always come from ``information``.
 
     Returns a JSON-serialisable dict: ``params``, ``condition_number`` (of the normalized
     information; None if singular), ``eigenvalues_normalized``, ``weak_directions`` (each:
@@ -209,15 +310,10 @@ def analyze(
             "+-90 deg makes sec, tan or cot of the elevation infinite); drop those sightings or "
             "those parameters (--params)"
         )
-    d = np.sqrt(np.clip(np.diag(F), 0.0, None))
-    dmax = d.max() if k else 0.0
-    has_info = d > 1e-12 * max(dmax, 1e-300)
-    scale = np.where(has_info, 1.0 / np.where(has_info, d, 1.0), 1.0)
-    Fn = scale[:, None] * F * scale[None, :]
-    Fn[~has_info, :] = 0.0
-    Fn[:, ~has_info] = 0.0
+    Fn, scale, _ = _normalized(F)
     lam, V = np.linalg.eigh(Fn)
     lam_max = max(float(lam.max()) if k else 0.0, 1e-300)
+    directions = _directions(F, Fn, scale, lam, V, lam_max, geometry, null_rcond)
     cond = float(lam_max / lam.min()) if k and lam.min() > 0 else None
     if cond is not None and not math.isfinite(cond):
         cond = None
@@ -230,24 +326,21 @@ def analyze(
     undetermined: set[str] = set()
     undet_dirs: list[np.ndarray] = []
     geometry_weak: set[str] = set()  # parameters loading an ill-conditioned direction
-    for i in range(k):
-        rel = float(lam[i] / lam_max)
-        n_phys = scale * V[:, i]
+    for null, rel_geo, rel, lam_i, n_phys in directions:
         amp = float(np.max(np.abs(n_phys)))
         loads = n_phys / amp
         loads = loads * np.sign(loads[int(np.argmax(np.abs(loads)))])
-        null = rel < null_rcond
-        sig_dir = amp / math.sqrt(lam[i]) if lam[i] > 0 and not null else math.inf
+        sig_dir = amp / math.sqrt(lam_i) if lam_i > 0 and not null else math.inf
         is_weak = not null and sig_dir > weak_rad
-        if not (null or is_weak or rel < weak_rcond):
+        if not (null or is_weak or rel_geo < weak_rcond):
             continue
-        if not null and rel < weak_rcond:
+        if not null and rel_geo < weak_rcond:
             geometry_weak |= {names[j] for j in range(k) if abs(loads[j]) >= 0.05}
         cause = None
         if null:
             cause = "geometry"
         elif is_weak:
-            cause = "outliers" if outliers else ("geometry" if rel < weak_rcond else "noise")
+            cause = "outliers" if outliers else ("geometry" if rel_geo < weak_rcond else "noise")
         sig_loads = {names[j]: float(loads[j]) for j in range(k) if abs(loads[j]) > LOADING_TOL}
         weak.append(
             {
@@ -327,9 +420,11 @@ def analyze(
         if wd["null"]:
             continue
         loads = ", ".join(f"{nm} {v:+.2f}" for nm, v in wd["loadings"].items() if abs(v) >= 0.05)
-        text = (
-            f"weakly determined direction ({loads}): 1-sigma extent {wd['sigma_arcsec']:.3g} arcsec"
-        )
+        ext = wd["sigma_arcsec"]
+        # (an extent is None only where the sightings' weights, not the geometry, leave the
+        # direction numerically null: the solve will say which sighting dominates)
+        ext_text = f"{ext:.3g} arcsec" if ext is not None else "unbounded in double precision"
+        text = f"weakly determined direction ({loads}): 1-sigma extent {ext_text}"
         if wd["weak"]:
             text += f", above the {weak_sigma_arcsec:g}-arcsec threshold ({wd['cause']})"
         notes.append(text)

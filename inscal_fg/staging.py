@@ -367,6 +367,15 @@ def joint_covariance(
     try:
         marg = gtsam.Marginals(lin, vals)
     except RuntimeError as err:
+        C_all = _covariance_scaled_svd(lin, keys)
+        if C_all is not None:
+            pos = {key: i for i, key in enumerate(keys)}
+
+            def joint_svd(ks: list[int]) -> np.ndarray:
+                idx = [pos[k] for k in ks]
+                return C_all[np.ix_(idx, idx)] * cov_scale
+
+            return joint_svd
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise EstimationError(
             f"the covariance could not be formed ({first}); a combination of the parameters "
@@ -384,6 +393,35 @@ def joint_covariance(
         return 0.5 * (C + C.T) * cov_scale
 
     return joint
+
+
+MAX_SVD_KEYS: int = 2000
+"""The column-scaled SVD fallback of :func:`joint_covariance` is dense: up to this many keys."""
+
+
+def _covariance_scaled_svd(lin: gtsam.GaussianFactorGraph, keys: list[int]) -> np.ndarray | None:
+    """The covariance (rad^2, ``keys`` order) of a linearized graph whose Cholesky failed, from
+    the SVD of its whitened Jacobian ``A`` with the columns scaled to unit norm
+    (``Cov = D V S^-2 V^T D``, ``A D = U S V^T``): the normal equations square the condition
+    number, the scaled SVD does not (one sighting with a sigma thousands of times smaller than
+    the others' leaves GTSAM's Cholesky an indefinite pivot on a well-posed problem). None when
+    the problem is too large for a dense SVD or is singular even so."""
+    if len(keys) > MAX_SVD_KEYS:
+        return None
+    ordering = gtsam.Ordering()
+    for key in keys:
+        ordering.push_back(key)
+    A, _ = lin.jacobian(ordering)
+    A = np.asarray(A, dtype=float)
+    norms = np.linalg.norm(A, axis=0)
+    if A.shape[0] < A.shape[1] or not np.all(norms > 0) or not np.all(np.isfinite(A)):
+        return None
+    _, sv, Vt = np.linalg.svd(A / norms, full_matrices=False)
+    if sv.min() <= A.shape[0] * np.finfo(float).eps * sv.max():
+        return None
+    W = Vt.T / sv
+    C = (W @ W.T) / np.outer(norms, norms)
+    return 0.5 * (C + C.T)
 
 
 def prior_share(layout: Any, priors_rad: dict[str, tuple[float, float]], joint: Callable) -> float:
@@ -404,10 +442,13 @@ def identify(
     cov: np.ndarray | None,
     weak_sigma_arcsec: float,
     noise: dict[str, Any] | None = None,
+    geometry: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """The identifiability report of an answer (:func:`inscal_fg.identifiability.analyze`)
     with the three-way rule and the cause of every weak direction. ``noise``: ``robust`` (the
-    kernel), ``sigma_sky_arcsec`` and ``residual_outliers`` of the fit, for the advice."""
+    kernel), ``sigma_sky_arcsec`` and ``residual_outliers`` of the fit, for the advice.
+    ``geometry``: the information the null test is made on (sigmas clipped to a robust range),
+    when it differs from ``information``."""
     return analyze(
         information,
         model.params,
@@ -416,4 +457,5 @@ def identify(
         weak_sigma_arcsec=weak_sigma_arcsec,
         ins_model=model.ins_model,
         noise=noise,
+        geometry=geometry,
     )

@@ -73,6 +73,54 @@ def test_tiny_sigma_in_a_session_is_refused_with_its_row(folder, capsys):
     assert ":7:sigma_el_arcsec: 1e-300 is outside [0.001, 36000]" in msg
 
 
+def _dominated_session(folder: Path, name: str, columns: str, sigma: float = 3.0) -> str:
+    """A simulated 200-sighting cruise session with sigma columns ``sigma``; the sighting in file
+    row 7 has the ``columns`` (comma-separated; "": none, the reference) at 1e-3 arcsec."""
+    from inscal_fg.simulate import preset, simulate, write_session
+
+    table, truth = simulate(preset("cruise", n=200, drift_arcsec_per_sqrt_s={}), 5)
+    table["sigma_az_arcsec"] = sigma
+    table["sigma_el_arcsec"] = sigma
+    for column in filter(None, columns.split(",")):
+        table.loc[5, column] = 1e-3
+    path = folder / name
+    write_session(table, truth, str(path), force=True)
+    return str(path)
+
+
+def _factor_graph_run(folder: Path, path: str) -> tuple[int, dict]:
+    out = folder / (Path(path).stem + ".json")
+    rc = compare.main([path, "--quiet", "--methods", "factor_graph", "--json", str(out)])
+    return rc, json.loads(out.read_text())["estimators"]["factor_graph"]
+
+
+@pytest.mark.parametrize("column", ["sigma_el_arcsec", "sigma_az_arcsec"])
+def test_one_tiny_sigma_among_200_is_solved_not_called_undetermined(folder, capsys, column):
+    """Issue 16 class 1: one sighting at 1e-3 arcsec among 200 at 3 arcsec gave exit 3 "a
+    combination is not determined" (sigma_el) or every parameter undetermined (sigma_az): the
+    null test saw the weights, not the geometry, and Cholesky lost the weak directions. What
+    is undetermined depends on the geometry only: the same as without the tiny sigma."""
+    rc_ref, ref = _factor_graph_run(folder, _dominated_session(folder, "ref.csv", ""))
+    rc, fg = _factor_graph_run(folder, _dominated_session(folder, f"{column}.csv", column))
+    err = capsys.readouterr().err
+    assert rc_ref == 0 and rc == 0, err
+    assert "Traceback" not in err and "not determined" not in err, err
+    status = {k: v["status"] for k, v in fg["params"].items()}
+    assert status == {k: v["status"] for k, v in ref["params"].items()}
+    assert [k for k, v in status.items() if v == "undetermined"] == ["droll", "tilt_stbd"]
+    for v in fg["params"].values():
+        assert v["status"] == "undetermined" or 0 < v["sigma"] < 1e3
+
+
+def test_a_sigma_that_swamps_double_precision_is_named_with_its_row(folder, capsys):
+    """Where the weight ratio (1e-3 against 300 arcsec on both components: ~1e11) leaves even
+    QR singular, the message says which sighting's sigma dominates, not "not determined"."""
+    path = _dominated_session(folder, "swamp.csv", "sigma_az_arcsec,sigma_el_arcsec", 300.0)
+    msg = _error(capsys, 3, compare.main([path, "--quiet", "--methods", "factor_graph"]))
+    assert "swamp.csv:7:sigma_az_arcsec: 0.001 dominates the fit" in msg
+    assert "not determined" not in msg
+
+
 @pytest.mark.parametrize(
     "prior, says", [("h=0+-1e-300", "below 0.001"), ("c=1+-1e300", "constrains nothing")]
 )

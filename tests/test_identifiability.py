@@ -4,12 +4,13 @@ known by construction."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 
 from inscal_fg.frames import ARCSEC
-from inscal_fg.identifiability import analyze, information_from_jacobian
+from inscal_fg.identifiability import analyze, geometry_sigma, information_from_jacobian
 
 NAMES = ("a", "b", "c", "d")
 
@@ -151,3 +152,79 @@ def test_priors_resolve_a_null_direction():
     P = np.diag([0.0, 1.0 / (2.0 * ARCSEC) ** 2, 0.0, 0.0])
     res = analyze(F + P, NAMES)
     assert res["undetermined"] == []
+
+
+def _dominated_design():
+    """200 two-component sightings at sigma 3 arcsec: a = b exactly (a null direction), d = c
+    up to 1e-3 (weak, normalized eigenvalue ~3e-7 with equal weights), and the sighting at
+    index 5 with an elevation sigma of 1e-3 arcsec (weight 9e6 times the others')."""
+    rng = np.random.default_rng(12)
+    J = rng.normal(size=(200, 2, 4))
+    J[:, :, 1] = J[:, :, 0]
+    J[:, :, 3] = J[:, :, 2] + 1e-3 * rng.normal(size=(200, 2))
+    sig = np.full((200, 2), 3.0 * ARCSEC)
+    sig[5, 1] = 1e-3 * ARCSEC
+    return J, sig
+
+
+def test_geometry_sigma_clips_to_a_factor_three_of_the_median():
+    _, sig = _dominated_design()
+    sig[7, 0] = 1e3 * ARCSEC
+    g = geometry_sigma(sig)
+    assert g[5, 1] == pytest.approx(1.0 * ARCSEC) and g[7, 0] == pytest.approx(9.0 * ARCSEC)
+    keep = np.ones(sig.shape, bool)
+    keep[5, 1] = keep[7, 0] = False
+    assert np.array_equal(g[keep], sig[keep])
+    inactive = np.ones(200)
+    inactive[:150] = 0.0  # the median is over the active sightings only
+    sig[:150] = 100.0 * ARCSEC
+    assert geometry_sigma(sig, inactive)[0, 0] == pytest.approx(9.0 * ARCSEC)
+
+
+def test_one_dominant_sighting_does_not_make_a_weak_direction_null():
+    """Issue 16: the weighted information's normalized eigenvalues are compressed by the one
+    dominant sighting, the weak (c, d) direction falls to ~5e-11 < 1e-9 and used to be called
+    undetermined. On the geometry (sigmas clipped to a robust range) only the exact a = b null
+    remains; the weak direction's extent still comes from the real information."""
+    J, sig = _dominated_design()
+    F = information_from_jacobian(J / sig[..., None])
+    G = information_from_jacobian(J / geometry_sigma(sig)[..., None])
+    old = analyze(F, NAMES)
+    assert old["undetermined"] == ["a", "b", "c", "d"]  # the defect, without the geometry
+    res = analyze(F, NAMES, geometry=G)
+    assert res["undetermined"] == ["a", "b"]
+    (null,) = [w for w in res["weak_directions"] if w["null"]]
+    assert null["loadings"]["a"] == pytest.approx(1.0) and null["loadings"]["b"] == pytest.approx(
+        -1.0
+    )
+    # equal weights agree on what is null
+    Fe = information_from_jacobian(J / (3.0 * ARCSEC))
+    assert analyze(Fe, NAMES)["undetermined"] == ["a", "b"]
+    # c and d are determined (weak or not): their sigmas equal those of a reduced problem with
+    # one column for a + b, an independent computation on the weighted information
+    assert res["status"]["c"] != "undetermined" and res["status"]["d"] != "undetermined"
+    B = np.concatenate([J[:, :, :1], J[:, :, 2:]], axis=2)  # a + b, c, d
+    Cr = np.linalg.inv(information_from_jacobian(B / sig[..., None]))
+    for j, nm in ((1, "c"), (2, "d")):
+        assert res["sigma_arcsec"][nm] == pytest.approx(math.sqrt(Cr[j, j]) / ARCSEC, rel=1e-4)
+    (cd,) = [w for w in res["weak_directions"] if not w["null"]]
+    assert set(cd["loadings"]) == {"c", "d"} and cd["sigma_arcsec"] is not None
+    json.dumps(res, allow_nan=False)
+
+
+def test_geometry_equal_to_the_information_changes_nothing():
+    rng = np.random.default_rng(13)
+    A = _design(rng)
+    A[:, 1] = A[:, 0]
+    F = A.T @ A
+    x = np.array([10.0, 4.0, -3.0, 2.0]) * ARCSEC
+    a, b = analyze(F, NAMES, x=x), analyze(F, NAMES, x=x, geometry=F)
+    assert a["undetermined"] == b["undetermined"] == ["a", "b"]
+    assert a["notes"] == b["notes"] and a["status"] == b["status"]
+    assert (
+        a["determined_combinations"][0]["expression"]
+        == b["determined_combinations"][0]["expression"]
+    )
+    for wa, wb in zip(a["weak_directions"], b["weak_directions"], strict=True):
+        assert wa["null"] == wb["null"]
+        assert wa["eigenvalue_normalized"] == pytest.approx(wb["eigenvalue_normalized"], abs=1e-12)
