@@ -264,17 +264,23 @@ def read_indat(path: str | Path, azimuth_zero: str = "north") -> Session:
     return _read(path, azimuth_zero)[0]
 
 
-def _read(path: str | Path, azimuth_zero: str) -> tuple[Session, IndatHeader]:
-    if azimuth_zero not in AZIMUTH_ZEROS:
-        raise ValueError(f"azimuth_zero must be 'north' or 'south', not {azimuth_zero!r}")
-    name = str(path)
+def _read_lines(name: str) -> list[str]:
+    """The lines of the TPOINT file ``name`` (an INDAT or a model file), after the input-file
+    checks; a file that cannot be read is an :class:`~inscal_fg.errors.InputError`."""
     check_input_file(name, "TPOINT file")
     try:
-        lines = Path(path).read_text(errors="replace").splitlines()
+        return Path(name).read_text(errors="replace").splitlines()
     except OSError as e:
         raise InputError(
             located(name, None, None, f"cannot read: {e.strerror}", "check the path")
         ) from e
+
+
+def _read(path: str | Path, azimuth_zero: str) -> tuple[Session, IndatHeader]:
+    if azimuth_zero not in AZIMUTH_ZEROS:
+        raise ValueError(f"azimuth_zero must be 'north' or 'south', not {azimuth_zero!r}")
+    name = str(path)
+    lines = _read_lines(name)
     header: IndatHeader | None = None
     caption = None
     options: list[str] = []
@@ -565,13 +571,7 @@ def read_model(path: str | Path) -> TpointModelFile:
     against the term table (:func:`inscal_fg.terms.from_tpoint`): an unknown or equatorial term
     is an :class:`~inscal_fg.errors.InputError` naming the file and line."""
     name = str(path)
-    check_input_file(name, "TPOINT file")
-    try:
-        lines = Path(path).read_text(errors="replace").splitlines()
-    except OSError as e:
-        raise InputError(
-            located(name, None, None, f"cannot read: {e.strerror}", "check the path")
-        ) from e
+    lines = _read_lines(name)
     body = [(i, _clean(t)) for i, t in enumerate(lines, start=1)]
     body = [(i, t) for i, t in body if t and not t.startswith(("!", "#"))]
     if len(body) < 2:
