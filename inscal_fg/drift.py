@@ -858,11 +858,7 @@ def _batch(
         x=est.x,
         cov=est.cov,
         weak_sigma_arcsec=weak_sigma_arcsec,
-        noise={
-            "robust": robust,
-            "sigma_sky_arcsec": st.noise_level["sigma_sky_arcsec"],
-            "residual_outliers": st.residual_outliers,
-        },
+        noise=st.noise_for_advice(robust),
     )
     stages = st.stages
     est.weights = weights

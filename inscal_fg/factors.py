@@ -1093,11 +1093,7 @@ def solve(
         cov=cov,
         weak_sigma_arcsec=weak_sigma_arcsec,
         geometry=G + P,
-        noise={
-            "robust": robust,
-            "sigma_sky_arcsec": st.noise_level["sigma_sky_arcsec"],
-            "residual_outliers": st.residual_outliers,
-        },
+        noise=st.noise_for_advice(robust),
     )
     determined = np.array([nm not in ident["undetermined"] for nm in model.params])
 

@@ -423,18 +423,14 @@ def solve_joint(
             {"t_s": float(t), "value": float(v[p] / ARCSEC), "sigma": float(e)}
             for t, p, e in zip(tk, pos, sd, strict=True)
         ]
-    ident = analyze(
+    ident = staging.identify(
         FP,
-        plan.names,
+        model,
         x=x,
         cov=cov,
         weak_sigma_arcsec=weak_sigma_arcsec,
-        ins_model=model.ins_model,
-        noise={
-            "robust": robust,
-            "sigma_sky_arcsec": st.noise_level["sigma_sky_arcsec"],
-            "residual_outliers": st.residual_outliers,
-        },
+        noise=st.noise_for_advice(robust),
+        names=plan.names,
     )
     r = factors.sighting_residuals(problem, v)
     kept = (data.active > 0) & ~st.rejected

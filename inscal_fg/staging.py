@@ -35,7 +35,7 @@ Units: radians inside.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -130,6 +130,15 @@ class StageResult:
     @property
     def kept(self) -> np.ndarray:
         return ~self.rejected
+
+    def noise_for_advice(self, robust: str) -> dict[str, Any]:
+        """What :func:`identify` needs of the fit to name the cause of a weak direction: the
+        kernel ``robust``, the sky sigma and the count of residual outliers."""
+        return {
+            "robust": robust,
+            "sigma_sky_arcsec": self.noise_level["sigma_sky_arcsec"],
+            "residual_outliers": self.residual_outliers,
+        }
 
 
 def run_stages(
@@ -443,15 +452,17 @@ def identify(
     weak_sigma_arcsec: float,
     noise: dict[str, Any] | None = None,
     geometry: np.ndarray | None = None,
+    names: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """The identifiability report of an answer (:func:`inscal_fg.identifiability.analyze`)
     with the three-way rule and the cause of every weak direction. ``noise``: ``robust`` (the
-    kernel), ``sigma_sky_arcsec`` and ``residual_outliers`` of the fit, for the advice.
-    ``geometry``: the information the null test is made on (sigmas clipped to a robust range),
-    when it differs from ``information``."""
+    kernel), ``sigma_sky_arcsec`` and ``residual_outliers`` of the fit, for the advice
+    (:meth:`StageResult.noise_for_advice`). ``geometry``: the information the null test is made
+    on (sigmas clipped to a robust range), when it differs from ``information``. ``names``: the
+    parameters' names when they are not ``model.params`` (a joint solve's qualified names)."""
     return analyze(
         information,
-        model.params,
+        list(model.params if names is None else names),
         x=x,
         cov=cov,
         weak_sigma_arcsec=weak_sigma_arcsec,
