@@ -281,6 +281,14 @@ class ChunkMap:
     def constant(self) -> bool:
         return all(len(t) == 1 and isinstance(t[0][0], int) for t in self.terms)
 
+    @property
+    def identity(self) -> bool:
+        """Parameter j is local key j with weight 1 (the constant layout)."""
+        return len(self.terms) == len(self.keys) and all(
+            len(t) == 1 and isinstance(t[0][0], int) and t[0][0] == j and t[0][1] == 1.0
+            for j, t in enumerate(self.terms)
+        )
+
     def params(self, v: np.ndarray) -> np.ndarray:
         """Parameter values (k,) (all constant) or (n, k) from the local key values v (q,)."""
         if self.constant:
@@ -363,6 +371,92 @@ class BlockCache:
         return ent[1][i:j], (ent[2][i:j] if want_j else None)
 
 
+class Evaluation:
+    """How the chunk factors of one graph evaluate the model (shared by them, set by
+    :func:`optimize`): ``eager`` -- an error-only call at new key values also computes the
+    Jacobian and keeps it, because a linearization at those values is about to follow
+    (Levenberg-Marquardt asks for the cost at a trial point and, when the step is accepted,
+    linearizes there next). ``model_calls`` / ``jacobian_calls`` count the chunk evaluations of
+    frames (all, and those with the Jacobian: for tests and benchmarks)."""
+
+    __slots__ = ("eager", "model_calls", "jacobian_calls")
+
+    def __init__(self) -> None:
+        self.eager = False
+        self.model_calls = 0
+        self.jacobian_calls = 0
+
+
+class ChunkCache:
+    """The last model evaluation of one chunk factor: frames' unwhitened sky residual ``r``
+    (n, 2) and Jacobian ``J`` (n, 2, k) (or None) of its sightings at local key values ``v``.
+
+    GTSAM asks a factor for its error and then for its linearization at the same values
+    (Levenberg-Marquardt's trial point, then its next iteration), and the staged estimator asks
+    for the residuals at the answer; one evaluation serves them all. An entry is used only when
+    the key values are bitwise equal and the geometry arrays of the data are the very objects
+    it was computed from (the model and fixed values are bound to the factor); whitening,
+    robust weights and the active mask are applied at every call (they change between stages),
+    so the cache never holds anything but the deterministic model output at ``v``."""
+
+    __slots__ = ("v", "r", "J", "geometry", "evaluation")
+
+    GEOMETRY = ("obs_az", "obs_el", "ref_az", "ref_el", "roll", "pitch", "heading")
+
+    def __init__(self, evaluation: Evaluation | None = None) -> None:
+        self.v: np.ndarray | None = None
+        self.r: np.ndarray | None = None
+        self.J: np.ndarray | None = None
+        self.geometry: tuple = ()
+        self.evaluation = evaluation if evaluation is not None else Evaluation()
+
+    def _geometry_of(self, data: SightingData) -> tuple:
+        return tuple(getattr(data, f) for f in self.GEOMETRY)
+
+    def lookup(
+        self, data: SightingData, v: np.ndarray, want_j: bool
+    ) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """(r, J) at exactly ``v`` (J None unless ``want_j``), or None when not held."""
+        if self.v is None or (want_j and self.J is None):
+            return None
+        if self.v.shape != v.shape or not np.array_equal(self.v, v):
+            return None
+        geo = self._geometry_of(data)
+        if len(geo) != len(self.geometry) or any(
+            a is not b for a, b in zip(geo, self.geometry, strict=True)
+        ):
+            return None
+        return self.r, (self.J if want_j else None)
+
+    def evaluate(
+        self,
+        data: SightingData,
+        model: Model,
+        fixed_rad: dict[str, float] | None,
+        cmap: ChunkMap,
+        v: np.ndarray,
+        want_j: bool,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """frames' (r, J) of the chunk at key values ``v``: from the cache when held, else
+        evaluated (with the Jacobian when asked or when the evaluation is ``eager``) and kept."""
+        hit = self.lookup(data, v, want_j)
+        if hit is not None:
+            return hit
+        with_j = want_j or self.evaluation.eager
+        r, J = data.residual_and_jacobian(
+            cmap.params(v), model, fixed_rad, with_j, slice(cmap.start, cmap.stop)
+        )
+        self.evaluation.model_calls += 1
+        self.evaluation.jacobian_calls += int(with_j)
+        self.v, self.r, self.J = v.copy(), r, J
+        self.geometry = self._geometry_of(data)
+        return r, (J if want_j else None)
+
+    def clear(self) -> None:
+        self.v = self.r = self.J = None
+        self.geometry = ()
+
+
 def chunk_error(
     data: SightingData,
     model: Model,
@@ -374,18 +468,23 @@ def chunk_error(
     H: list[np.ndarray] | None,
     *,
     cache: BlockCache | None = None,
+    chunk_cache: ChunkCache | None = None,
 ) -> np.ndarray:
     """Error callback of a block of sightings (bind everything but ``this, values, H`` with
     ``functools.partial``).
 
     Returns the whitened sky residuals (2n,), robustly reweighted per sighting; fills ``H[q]``
     (2n, 1) with the Jacobian w.r.t. each local key when asked. With a ``cache`` the model rows
-    come from its block evaluation (one-factor-per-sighting graphs).
+    come from its block evaluation (one-factor-per-sighting graphs); with a ``chunk_cache``
+    from the chunk's last evaluation when that was at the same key values (:class:`ChunkCache`).
     """
     a, b = cmap.start, cmap.stop
     want_j = H is not None
     if cache is not None:
         r, J = cache.rows(a, b, values, want_j)
+    elif chunk_cache is not None:
+        v = np.array([values.atVector(key)[0] for key in cmap.keys])
+        r, J = chunk_cache.evaluate(data, model, fixed_rad, cmap, v, want_j)
     else:
         r, J = _model_block(data, model, fixed_rad, cmap, values, want_j)
     sig = data.sky_sigma[a:b]
@@ -404,7 +503,10 @@ def chunk_error(
     e = e * f[:, None]
     if want_j:
         Jw = J / sig[:, :, None] * f[:, None, None]
-        Hk = cmap.key_jacobian(Jw).reshape(2 * (b - a), len(cmap.keys))
+        if cmap.identity:  # constant layout: the keys are the parameters (H = J, exactly)
+            Hk = Jw.reshape(2 * (b - a), len(cmap.keys))
+        else:
+            Hk = cmap.key_jacobian(Jw).reshape(2 * (b - a), len(cmap.keys))
         for q in range(len(cmap.keys)):
             H[q] = np.ascontiguousarray(Hk[:, q : q + 1])
     return e.reshape(-1)
@@ -419,14 +521,21 @@ def make_chunk_factor(
     robust: RobustState,
     fixed_rad: dict[str, float] | None = None,
     cache: BlockCache | None = None,
+    chunk_cache: ChunkCache | None = None,
+    cmap: ChunkMap | None = None,
 ) -> gtsam.CustomFactor:
     """One CustomFactor over sightings ``start:stop`` (unit noise model: whitening and robust
     weighting happen inside :func:`chunk_error`); ``cache``: see :class:`BlockCache` (the
-    sightings must lie in one of its blocks)."""
-    cmap = layout.chunk_map(start, stop)
+    sightings must lie in one of its blocks); ``chunk_cache``: see :class:`ChunkCache` (one per
+    factor)."""
+    cmap = cmap if cmap is not None else layout.chunk_map(start, stop)
     noise = gtsam.noiseModel.Unit.Create(2 * (stop - start))
     return gtsam.CustomFactor(
-        noise, cmap.keys, partial(chunk_error, data, model, fixed_rad, cmap, robust, cache=cache)
+        noise,
+        cmap.keys,
+        partial(
+            chunk_error, data, model, fixed_rad, cmap, robust, cache=cache, chunk_cache=chunk_cache
+        ),
     )
 
 
@@ -449,6 +558,10 @@ class Problem:
     residual_cache: tuple | None = field(default=None, repr=False)
     """The last :func:`sighting_residuals` (its key and value): the staged estimator asks for
     the residuals at the same answer several times (noise level, outlier count, report)."""
+    chunks: list[tuple[ChunkMap, ChunkCache]] = field(default_factory=list, repr=False)
+    """The chunk factors' maps and model caches, in sighting order (empty: no caches)."""
+    evaluation: Evaluation = field(default_factory=Evaluation, repr=False)
+    """The chunk factors' shared evaluation policy and counters (:class:`Evaluation`)."""
 
 
 def build_graph(
@@ -462,18 +575,27 @@ def build_graph(
     fixed_rad: dict[str, float] | None = None,
     extra_factors: Sequence[gtsam.NonlinearFactor] = (),
     robust: RobustState | None = None,
+    model_cache: bool = True,
 ) -> Problem:
     """The factor graph of a session: chunked sighting factors (or one per sighting), a
     ``PriorFactorVector`` per user prior ``{NAME: (value_rad, sigma_rad)}`` on the parameter's
-    ``prior_keys``, and any ``extra_factors`` (e.g. random-walk between-factors)."""
+    ``prior_keys``, and any ``extra_factors`` (e.g. random-walk between-factors).
+    ``model_cache``: each chunk factor keeps its last model evaluation (:class:`ChunkCache`;
+    the one-factor-per-sighting form has its :class:`BlockCache` instead)."""
     layout = layout or ParamLayout.constant(model)
     robust = robust or RobustState()
     graph = gtsam.NonlinearFactorGraph()
     step = 1 if per_sighting else max(1, int(chunk_size))
     cache = BlockCache(data, model, layout, fixed_rad) if per_sighting else None
+    evaluation = Evaluation()
+    chunks: list[tuple[ChunkMap, ChunkCache]] = []
     for a in range(0, data.n, step):
         b = min(a + step, data.n)
-        graph.add(make_chunk_factor(data, model, layout, a, b, robust, fixed_rad, cache))
+        cc = cm = None
+        if model_cache and cache is None:
+            cm, cc = layout.chunk_map(a, b), ChunkCache(evaluation)
+            chunks.append((cm, cc))
+        graph.add(make_chunk_factor(data, model, layout, a, b, robust, fixed_rad, cache, cc, cm))
     priors_rad = dict(priors_rad or {})
     for name, (value, sigma) in priors_rad.items():
         j = model.index(name)
@@ -485,7 +607,10 @@ def build_graph(
             )
     for f in extra_factors:
         graph.add(f)
-    return Problem(data, model, layout, graph, robust, fixed_rad, priors_rad)
+    return Problem(
+        data, model, layout, graph, robust, fixed_rad, priors_rad, chunks=chunks,
+        evaluation=evaluation,
+    )  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------
@@ -551,6 +676,33 @@ def optimize(
     iteration (the first the start), the linearized graph (``gtsam.GaussianFactorGraph``, gauge
     factors last) at the returned values).
     """
+    ev = problem.evaluation
+    eager = ev.eager
+    ev.eager = True  # every cost GTSAM asks for is followed by a linearization there ...
+    try:
+        return _optimize(
+            problem, v0, max_iterations=max_iterations, relative_tol=relative_tol,
+            polish_step_rad=polish_step_rad, tol_rad=tol_rad, final_step_rad=final_step_rad,
+            progress=progress, stage=stage, qr=qr,
+        )  # fmt: skip
+    finally:
+        ev.eager = eager
+
+
+def _optimize(
+    problem: Problem,
+    v0: np.ndarray,
+    *,
+    max_iterations: int,
+    relative_tol: float,
+    polish_step_rad: float,
+    tol_rad: float,
+    final_step_rad: float,
+    progress: Callable[[str, int, int], None] | None,
+    stage: str,
+    qr: bool,
+) -> tuple[np.ndarray, int, list[float], gtsam.GaussianFactorGraph]:
+    """:func:`optimize`'s body (with ``problem.evaluation.eager`` set)."""
     keys = problem.layout.keys
     graph = gtsam.NonlinearFactorGraph(problem.graph)
     for f in problem.gauge:
@@ -636,7 +788,10 @@ def optimize(
             break
         values = values.retract(delta)
         iterations += 1
+        # ... except the polish's last one (a step below final_step_rad ends the polish)
+        problem.evaluation.eager = gn > final_step_rad
         errors.append(graph.error(values))
+        problem.evaluation.eager = True
         if not math.isfinite(errors[-1]):
             raise EstimationError(f"{stage}: the cost became non-finite in the polish")
         if gn <= final_step_rad:
@@ -649,12 +804,17 @@ def optimize(
     return _read(values, keys), iterations, errors, lin
 
 
-def sighting_residuals(problem: Problem, v: np.ndarray, chunk_size: int = 20000) -> np.ndarray:
+def sighting_residuals(
+    problem: Problem, v: np.ndarray, chunk_size: int = 20000, *, keep_jacobian: bool = False
+) -> np.ndarray:
     """Unwhitened sky residuals (N, 2) rad at key values v (no robust weighting).
 
     The last result is kept on the problem: asked again at the same key values (and the same
     sightings, model and fixed values) it is returned without evaluating the model again (a
-    copy, identical to a new evaluation: the model is deterministic)."""
+    copy, identical to a new evaluation: the model is deterministic). A graph with chunk caches
+    (:func:`build_graph`) is evaluated through them, chunk by chunk: residuals the solve has
+    just computed at ``v`` are not computed again, and ``keep_jacobian`` also evaluates (and
+    keeps) the Jacobian for a linearization at ``v`` that follows (the solve's start)."""
     d = problem.data
     v = np.asarray(v, dtype=float)
     key = (
@@ -665,6 +825,18 @@ def sighting_residuals(problem: Problem, v: np.ndarray, chunk_size: int = 20000)
     if hit is not None and hit[0] == key:
         return hit[1].copy()
     out = np.empty((d.n, 2))
+    if problem.chunks:
+        ev = problem.evaluation
+        eager, ev.eager = ev.eager, keep_jacobian
+        try:
+            for cm, cc in problem.chunks:
+                out[cm.start : cm.stop], _ = cc.evaluate(
+                    d, problem.model, problem.fixed_rad, cm, v[cm.positions], False
+                )
+        finally:
+            ev.eager = eager
+        problem.residual_cache = (key, out.copy())
+        return out
     layout = problem.layout
     for a in range(0, d.n, chunk_size):
         b = min(a + chunk_size, d.n)
@@ -1012,7 +1184,7 @@ def solve(
         if f is not None:
             problem.graph.add(f)
     x = _x0_vector(model, x0)
-    r0 = sighting_residuals(problem, x)
+    r0 = sighting_residuals(problem, x, keep_jacobian=True)  # the solve linearizes at x
     bad = ~np.all(np.isfinite(r0), axis=1)
     if bad.any():
         rows = ", ".join(str(int(r)) for r in data.row[bad][:10])

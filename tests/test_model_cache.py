@@ -1,0 +1,149 @@
+"""The chunk factors' model cache (factors.ChunkCache): it shares one evaluation of frames
+between GTSAM's cost and linearization calls at the same key values, and must never hand back
+anything but what a fresh evaluation at the asked values gives (compared with the uncached
+factors, bitwise)."""
+
+from __future__ import annotations
+
+import functools
+
+import gtsam
+import numpy as np
+import pytest
+from test_factors import FULL_RANK, TRUTH, small_session
+
+from inscal_fg import factors, frames
+from inscal_fg.frames import ARCSEC, Model
+
+
+def _problems(n=300, chunk=100, robust=None):
+    s = small_session(11, n=n)
+    data = factors.SightingData.from_session(s, 5 * ARCSEC)
+    cached = factors.build_graph(data, FULL_RANK, chunk_size=chunk, robust=robust)
+    plain = factors.build_graph(
+        data, FULL_RANK, chunk_size=chunk, robust=cached.robust, model_cache=False
+    )
+    return s, data, cached, plain
+
+
+def _vals(problem, v):
+    return factors._values(problem.layout.keys, v)
+
+
+def _same_linearization(a: gtsam.GaussianFactorGraph, b: gtsam.GaussianFactorGraph) -> None:
+    Aa, ba = a.jacobian()
+    Ab, bb = b.jacobian()
+    assert np.array_equal(Aa, Ab) and np.array_equal(ba, bb)
+
+
+def test_cache_follows_changed_values_and_equals_uncached_factors():
+    _, _, cached, plain = _problems()
+    assert len(cached.chunks) == 3 and not plain.chunks
+    v1 = frames.params_vector(FULL_RANK, TRUTH)
+    v2 = v1.copy()
+    v2[2] += 1e-12  # one key changed by a tiny amount: must not be served from the cache
+    for v in (v1, v2, v1, v2 * 3.0):
+        assert cached.graph.error(_vals(cached, v)) == plain.graph.error(_vals(plain, v))
+        _same_linearization(
+            cached.graph.linearize(_vals(cached, v)), plain.graph.linearize(_vals(plain, v))
+        )
+    # an eager cost evaluation keeps the Jacobian for the linearization at the same values
+    ev = cached.evaluation
+    ev.eager = True
+    calls = ev.model_calls
+    e = cached.graph.error(_vals(cached, v1 * 0.5))
+    lin = cached.graph.linearize(_vals(cached, v1 * 0.5))
+    assert ev.model_calls - calls == len(cached.chunks)  # one evaluation served both
+    assert e == plain.graph.error(_vals(plain, v1 * 0.5))
+    _same_linearization(lin, plain.graph.linearize(_vals(plain, v1 * 0.5)))
+
+
+def test_cache_applies_whitening_weights_and_active_mask_at_call_time():
+    """Same key values, but the stages changed the sigmas, the kernel and the kept sightings:
+    the cached model rows are re-whitened, never the old whitened errors returned."""
+    _, data, cached, plain = _problems()
+    v = frames.params_vector(FULL_RANK, TRUTH) * 1.1
+    cached.graph.linearize(_vals(cached, v))
+    data.sky_sigma = data.sky_sigma * 1.7
+    data.active = data.active * (np.arange(data.n) % 7 != 0)
+    cached.robust.kind, cached.robust.k, cached.robust.scale = "huber", 1.0, 0.5
+    assert cached.graph.error(_vals(cached, v)) == plain.graph.error(_vals(plain, v))
+    _same_linearization(
+        cached.graph.linearize(_vals(cached, v)), plain.graph.linearize(_vals(plain, v))
+    )
+
+
+def test_cache_misses_on_other_keys_and_on_replaced_geometry():
+    s, data, cached, _ = _problems()
+    cm, cc = cached.chunks[0]
+    v = frames.params_vector(FULL_RANK, TRUTH)
+    r, _ = cc.evaluate(data, FULL_RANK, None, cm, v[cm.positions], False)
+    assert cc.lookup(data, v[cm.positions], False) is not None
+    assert cc.lookup(data, v[cm.positions], True) is None  # no Jacobian held
+    assert cc.lookup(data, v[cm.positions][:-1], False) is None  # other keys (shape)
+    assert cc.lookup(data, v[cm.positions][::-1].copy(), False) is None  # other key order
+    # a data object with other geometry arrays (e.g. another session's) misses
+    other = data.take(slice(None))
+    assert cc.lookup(other, v[cm.positions], False) is None
+    # geometry replaced in place of the old arrays: recomputed, equal to a fresh evaluation
+    data.ref_el = data.ref_el + 10 * ARCSEC
+    assert cc.lookup(data, v[cm.positions], False) is None
+    r2, _ = cc.evaluate(data, FULL_RANK, None, cm, v[cm.positions], False)
+    fresh, _ = data.residual_and_jacobian(v, FULL_RANK, None, False, slice(cm.start, cm.stop))
+    assert np.array_equal(r2, fresh) and not np.array_equal(r, r2)
+
+
+def test_sighting_residuals_through_the_caches_equal_a_fresh_pass():
+    _, data, cached, plain = _problems(n=250, chunk=60)
+    for v in (np.zeros(FULL_RANK.k), frames.params_vector(FULL_RANK, TRUTH)):
+        a = factors.sighting_residuals(cached, v, keep_jacobian=True)
+        b = factors.sighting_residuals(plain, v)
+        assert np.array_equal(a, b)
+        ev = cached.evaluation
+        calls = ev.model_calls
+        _same_linearization(
+            cached.graph.linearize(_vals(cached, v)), plain.graph.linearize(_vals(plain, v))
+        )
+        assert ev.model_calls == calls  # the Jacobian kept by keep_jacobian was used
+
+
+@pytest.mark.parametrize("robust", ["none", "huber", "tukey"])
+def test_solve_with_the_cache_equals_the_uncached_solve(monkeypatch, robust):
+    s = small_session(5, n=600, model=Model("euler"))
+    s.theo_az[[17, 300]] += 200 * ARCSEC  # two outliers for the robust stages to reject
+    kw = dict(robust=robust, chunk_size=150, priors={"tilt_stbd": (-20.0, 3.0)})
+    cached = factors.solve(s, Model("euler"), **kw)
+    monkeypatch.setattr(
+        factors, "build_graph", functools.partial(factors.build_graph, model_cache=False)
+    )
+    plain = factors.solve(s, Model("euler"), **kw)
+    assert np.array_equal(cached.x, plain.x)
+    assert np.array_equal(cached.cov, plain.cov)
+    assert cached.s0 == plain.s0 and cached.iterations == plain.iterations
+    assert cached.rejected_rows == plain.rejected_rows
+    assert np.array_equal(cached.weights, plain.weights)
+    assert cached.identifiability["status"] == plain.identifiability["status"]
+    assert cached.info["errors"] == plain.info["errors"]
+    if robust != "none":
+        assert sorted(cached.rejected_rows) == sorted(int(s.row[i]) for i in (17, 300))
+
+
+def test_least_squares_solve_evaluates_the_model_once_per_linearization(monkeypatch):
+    """The constant least-squares solve: every chunk is evaluated with its Jacobian once per
+    point the solver linearizes at, and without it at most once more (the polish's last cost)."""
+    s = small_session(6, n=2000)
+    seen = []
+    orig = factors.build_graph
+
+    def spy(*a, **k):
+        p = orig(*a, **k)
+        seen.append(p)
+        return p
+
+    monkeypatch.setattr(factors, "build_graph", spy)
+    est = factors.solve(s, FULL_RANK, robust="none", chunk_size=500)
+    ev = seen[0].evaluation
+    n_chunks = len(seen[0].chunks)
+    # linearizations: one per LM iteration and polish step, plus the start
+    assert ev.jacobian_calls <= n_chunks * (est.iterations + 1)
+    assert ev.model_calls - ev.jacobian_calls <= n_chunks
