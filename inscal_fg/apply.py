@@ -36,6 +36,7 @@ import json
 import math
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -178,9 +179,14 @@ def save_calibration(path: str | os.PathLike, calibration: dict[str, Any]) -> No
 
 
 def load_calibration(
-    path: str | os.PathLike,
-) -> tuple[Model, np.ndarray, np.ndarray | None, dict[str, float], dict[str, Any]]:
+    path: str | os.PathLike, joint_ok: bool = False
+) -> tuple[Model | None, np.ndarray, np.ndarray | None, dict[str, float], dict[str, Any]]:
     """Read ``CAL.json``: ``(model, x_rad (k,), cov_rad2 (k, k) or None, fixed_rad, raw dict)``.
+
+    A joint calibration (several sessions or instruments, :mod:`inscal_fg.joint_calibration`)
+    is refused unless ``joint_ok``; then ``model`` is None and ``x`` and ``cov`` are over its
+    labels (``params_order``): take a view of one instrument and session to use it
+    (:func:`inscal_fg.joint_calibration.view`).
 
     Non-finite (null) covariance entries are set to zero. For undetermined parameters the
     factor graph's covariance is the gauge-fixed one (nearly zero along the unobservable
@@ -228,6 +234,17 @@ def load_calibration(
                 "use the inscal_fg version that wrote it, or re-run compare --save-calibration",
             )
         )
+    from .joint_calibration import is_joint, validate
+
+    joint = is_joint(cal)
+    if joint:
+        validate(where, cal)
+        if not joint_ok:
+            raise InputError(
+                located(where, None, "joint", "a joint calibration (several sessions or "
+                        "instruments) where one of one session is needed",
+                        "take a view: inscal_fg.joint_calibration.view")
+            )  # fmt: skip
     try:
         order = [str(n) for n in cal["params_order"]]
         declared = cal.get("model")
@@ -247,7 +264,7 @@ def load_calibration(
                 )
             )
         try:
-            model = Model(str(cal["ins_model"]), tuple(order))
+            model = None if joint else Model(str(cal["ins_model"]), tuple(order))
         except ValueError as err:
             raise InputError(
                 located(
@@ -270,8 +287,9 @@ def load_calibration(
                 [math.nan if v is None else float(v) for v in r] for r in cal["covariance_arcsec2"]
             ]
             cov = np.array(raw, dtype=float)
-            if cov.shape != (model.k, model.k):
-                raise ValueError(f"covariance is {cov.shape}, expected ({model.k}, {model.k})")
+            k = len(order)
+            if cov.shape != (k, k):
+                raise ValueError(f"covariance is {cov.shape}, expected ({k}, {k})")
             given = np.array([[v is not None for v in r] for r in cal["covariance_arcsec2"]])
             if np.any(given & ~np.isfinite(cov)):
                 raise ValueError("a covariance entry is not finite (null marks an unknown one)")
@@ -289,8 +307,15 @@ def load_calibration(
         ) from None
     if not np.all(np.isfinite(x)):
         raise InputError(located(where, None, "params", "non-finite parameter value", "re-run"))
-    _check_values(where, model, x, cov, fixed)
+    _check_values(where, model or _Names(tuple(order)), x, cov, fixed)
     return model, x, cov, fixed, cal
+
+
+@dataclass(frozen=True)
+class _Names:
+    """The parameter names :func:`_check_values` reports (the labels of a joint file)."""
+
+    params: tuple[str, ...]
 
 
 def _check_values(
@@ -504,17 +529,140 @@ def track_state(
 
 
 def apply_calibration(
-    cal_path: str | os.PathLike, track_path: str | os.PathLike, extrapolate: bool = False
+    cal_path: str | os.PathLike,
+    track_path: str | os.PathLike,
+    extrapolate: bool = False,
+    *,
+    session: int | None = None,
+    instrument: str | None = None,
 ) -> tuple[pd.DataFrame, list[str]]:
     """The corrected table (input columns + :data:`OUTPUT_COLUMNS`) and warnings to print.
 
     A calibration with random-walk ``tracks`` is evaluated at each row's time
     (:func:`track_times`, :func:`track_state`); rows outside the calibrated span are refused
-    unless ``extrapolate`` (then the sigma grows as the random walk says)."""
-    model, x, cov, fixed, cal = load_calibration(cal_path)
+    unless ``extrapolate`` (then the sigma grows as the random walk says).
+
+    A joint calibration (several sessions or instruments, docs/calibrations.md) corrects each
+    row with its instrument's terms (the log's ``instrument`` column, else ``instrument``, else
+    the calibration's only instrument) and the INS terms of ``session`` (needed when the
+    calibration's INS terms, or that instrument's, are per session; the shared ones
+    otherwise); its sigma is propagated from the covariance of the labels used."""
+    model, x, cov, fixed, cal = load_calibration(cal_path, joint_ok=True)
     df, v = read_track(track_path)
     lines = df.attrs.get("file_lines", np.arange(len(df)) + 2)
     warnings: list[str] = []
+    if model is None:
+        az, el, C = _apply_joint(
+            cal, cal_path, track_path, df, v, lines, extrapolate, session, instrument, warnings
+        )
+    else:
+        if session is not None or instrument is not None:
+            raise InputError(
+                located(str(cal_path), None, None,
+                        "--session/--instrument: a calibration of one session and instrument",
+                        "drop the option")
+            )  # fmt: skip
+        az, el, C = _correct(
+            model, x, cov, fixed, cal, cal_path, track_path, df, v, lines, extrapolate, warnings
+        )
+    return _output(df, az, el, C), warnings
+
+
+def _apply_joint(
+    cal: dict[str, Any],
+    cal_path: str | os.PathLike,
+    track_path: str | os.PathLike,
+    df: pd.DataFrame,
+    v: dict[str, np.ndarray],
+    lines: np.ndarray,
+    extrapolate: bool,
+    session: int | None,
+    instrument: str | None,
+    warnings: list[str],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """:func:`apply_calibration` on a joint calibration: each instrument's rows corrected with
+    the view (:func:`inscal_fg.joint_calibration.view`) of its terms and the chosen session."""
+    from .joint_calibration import instruments, view
+
+    insts = instruments(cal)
+    n = len(df)
+    where = str(track_path)
+    if "instrument" in df.columns and insts:
+        if instrument is not None:
+            raise InputError(
+                located(where, 1, "instrument", "--instrument given and the log has an "
+                        "instrument column", "drop --instrument (each row names its own)")
+            )  # fmt: skip
+        names = np.array([str(c).strip() for c in df["instrument"]], dtype=object)
+        bad = np.flatnonzero(~np.isin(names, insts))
+        if bad.size:
+            i = int(bad[0])
+            raise InputError(
+                located(where, int(lines[i]), "instrument",
+                        f"instrument {names[i]!r} is not in the calibration "
+                        f"({' '.join(insts)}; {bad.size} row(s))",
+                        "correct these rows with a calibration of that instrument")
+            )  # fmt: skip
+    elif insts and instrument is None and len(insts) > 1:
+        raise InputError(
+            located(where, 1, "instrument",
+                    f"the calibration has instruments {' '.join(insts)} and the log no "
+                    "instrument column", "add an instrument column or give --instrument NAME")
+        )  # fmt: skip
+    else:
+        if "instrument" in df.columns:
+            warnings.append(
+                f"{where}: the calibration's sessions had no instrument column; the log's "
+                "instrument column is ignored (one instrument)"
+            )
+        one = instrument if instrument is not None else (insts[0] if insts else None)
+        names = np.full(n, one, dtype=object)
+    az = np.full(n, np.nan)
+    el = np.full(n, np.nan)
+    C: np.ndarray | None = None
+    for inst in dict.fromkeys(names.tolist()):
+        rows = np.flatnonzero(names == inst)
+        vw = view(
+            cal, inst, session, where=str(cal_path), inst_opt="--instrument",
+            sess_opt="--session", allow_none=False,
+        )  # fmt: skip
+        model = Model(str(cal["ins_model"]), tuple(vw["params_order"]))
+        x = np.array([float(vw["params"][nm]["value"]) for nm in model.params]) * ARCSEC
+        cov = None
+        if vw.get("covariance_arcsec2") is not None:
+            cov = np.array(vw["covariance_arcsec2"], dtype=float) * ARCSEC**2
+            cov[~np.isfinite(cov)] = 0.0
+        sub = df.iloc[rows].copy()
+        sub.attrs = dict(df.attrs)
+        sub.attrs["file_lines"] = np.asarray(lines)[rows]
+        a, e, c = _correct(
+            model, x, cov, {}, vw, cal_path, track_path, sub, {k: w[rows] for k, w in v.items()},
+            np.asarray(lines)[rows], extrapolate, warnings,
+        )  # fmt: skip
+        az[rows], el[rows] = a, e
+        if c is not None:
+            if C is None:
+                C = np.full((n, 2, 2), np.nan)
+            C[rows] = c
+    return az, el, C
+
+
+def _correct(
+    model: Model,
+    x: np.ndarray,
+    cov: np.ndarray | None,
+    fixed: dict[str, float],
+    cal: dict[str, Any],
+    cal_path: str | os.PathLike,
+    track_path: str | os.PathLike,
+    df: pd.DataFrame,
+    v: dict[str, np.ndarray],
+    lines: np.ndarray,
+    extrapolate: bool,
+    warnings: list[str],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The corrected (az, el) rad and their covariance (N, 2, 2) rad^2 of a log's rows with
+    one calibration (a random-walk one at each row's time)."""
     tracks = cal.get("tracks")
     if tracks:
         t_rows = track_times(df, tracks.get("time_origin_utc"))
@@ -581,6 +729,11 @@ def apply_calibration(
                 "check the reading (elevation near +-90 deg or 0 with tx?)",
             )
         )
+    return az, el, C
+
+
+def _output(df: pd.DataFrame, az: np.ndarray, el: np.ndarray, C: np.ndarray | None) -> pd.DataFrame:
+    """The input columns and :data:`OUTPUT_COLUMNS`."""
     out = df.copy()
     out["level_az_deg"] = np.degrees(az)
     out["level_el_deg"] = np.degrees(el)
@@ -596,7 +749,7 @@ def apply_calibration(
         out["level_sigma_az_arcsec"] = s_az / ARCSEC
         out["level_sigma_el_arcsec"] = s_el / ARCSEC
         out["level_corr_azel"] = rho
-    return out, warnings
+    return out
 
 
 def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
@@ -625,6 +778,19 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.apply")
         help="a random-walk calibration: correct rows outside the calibrated span too (the "
         "walks held at their end values, the sigma growing as the random walk says)",
     )
+    parser.add_argument(
+        "--session",
+        type=int,
+        metavar="N",
+        help="a joint calibration whose INS (or instrument) terms are per session: use "
+        "session N's (docs/calibrations.md)",
+    )
+    parser.add_argument(
+        "--instrument",
+        metavar="NAME",
+        help="a joint calibration of several instruments and a log without an instrument "
+        "column: the log's instrument",
+    )
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
     from .guard import run
 
@@ -646,7 +812,13 @@ def _main(args: argparse.Namespace) -> int:
                     "choose another --out",
                 )
             )
-    out, warnings = apply_calibration(args.calibration, args.track, args.extrapolate)
+    out, warnings = apply_calibration(
+        args.calibration,
+        args.track,
+        args.extrapolate,
+        session=args.session,
+        instrument=args.instrument,
+    )
     atomic_write(args.out, lambda tmp: out.to_csv(tmp, index=False, float_format="%.15g"))
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)

@@ -47,7 +47,7 @@ def read(path: str | os.PathLike) -> dict[str, Any]:
     """The raw calibration object, validated by :func:`inscal_fg.apply.load_calibration`."""
     from .apply import load_calibration
 
-    return load_calibration(path)[4]
+    return load_calibration(path, joint_ok=True)[4]
 
 
 def terms(cal: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -150,6 +150,13 @@ def prior_from(
 # --------------------------------------------------------------------------------------------
 # New against previous
 # --------------------------------------------------------------------------------------------
+def _base(name: str) -> str:
+    """A label's term name (``eps_n#2`` -> ``eps_n``; docs/joint.md); a plain name itself."""
+    from .joint_calibration import base_name
+
+    return base_name(name)
+
+
 def compare_terms(
     new: dict[str, dict[str, Any]],
     new_ins_model: str,
@@ -178,7 +185,7 @@ def compare_terms(
             "verdict": "not compared",
             "reason": None,
         }
-        ins_term = name in INS_PARAMS["euler"] + INS_PARAMS["level"]
+        ins_term = _base(name) in INS_PARAMS["euler"] + INS_PARAMS["level"]
         if a is None or b is None:
             row["reason"] = "not in the new calibration" if a is None else "not in the previous"
         elif ins_term and not same_ins:
@@ -298,6 +305,12 @@ def _main(args: argparse.Namespace) -> int:
         from .outputs import protect
 
         protect(args.calibration)
+        from .joint_calibration import is_joint, write_tpoint_models
+
+        if is_joint(cal):  # one file per instrument (and session): docs/calibrations.md
+            for path, left_out in write_tpoint_models(args.tpoint_model, cal):
+                print(f"wrote {path}; left out: {' '.join(left_out) or 'none'}")
+            return 0
         left_out = write_tpoint_model(args.tpoint_model, cal)
         print(f"wrote {args.tpoint_model}; left out: {' '.join(left_out) or 'none'}")
     return 0

@@ -180,6 +180,18 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         help="multiply the --prior-from sigmas by K (default 1: the previous session as it was)",
     )
     c.add_argument(
+        "--prior-instrument",
+        metavar="NAME",
+        help="a joint calibration (several instruments) in --prior-from/--previous: take this "
+        "instrument's terms; in a joint run: the instrument of a one-instrument calibration",
+    )
+    c.add_argument(
+        "--prior-session",
+        metavar="N|none",
+        help="a joint calibration of several sessions in --prior-from/--previous of one "
+        "session: take session N's per-session (INS) terms, or none of them",
+    )
+    c.add_argument(
         "--previous",
         metavar="CAL.json",
         help="hold the new calibration against a previous one: difference, its sigma, verdict",
@@ -956,6 +968,12 @@ def calibrations_over_time(
         raise InputError(
             located(None, None, "--change-threshold", "given without --previous", "add it")
         )
+    for opt, value in (("--prior-instrument", args.prior_instrument),
+                       ("--prior-session", args.prior_session)):  # fmt: skip
+        if value is not None and not (args.prior_from or args.previous):
+            raise InputError(
+                located(None, None, opt, "given without --prior-from/--previous", "add one")
+            )
     if args.change_threshold is not None and not (
         np.isfinite(args.change_threshold) and args.change_threshold > 0
     ):
@@ -973,7 +991,9 @@ def calibrations_over_time(
             raise InputError(
                 "--prior-from with --random-walk is not supported yet; drop one of them"
             )
-        cal = calibration.read(args.prior_from)
+        from .joint_calibration import single_view
+
+        cal = single_view(calibration.read(args.prior_from), args, model, args.prior_from)
         k = 1.0 if args.prior_inflate is None else float(args.prior_inflate)
         prior, notes = calibration.prior_from(cal, model, k, where=args.prior_from)
         out["prior_gaussian"] = prior
@@ -990,7 +1010,9 @@ def calibrations_over_time(
             "notes": out["notes"][:],
         }
     if args.previous:
-        out["previous"] = calibration.read(args.previous)
+        from .joint_calibration import single_view
+
+        out["previous"] = single_view(calibration.read(args.previous), args, model, args.previous)
         out["previous_file"] = str(args.previous)
         out["same_as_prior"] = bool(args.prior_from) and _same_path(args.previous, args.prior_from)
         out["threshold"] = args.change_threshold or calibration.CHANGE_THRESHOLD

@@ -31,6 +31,7 @@ from . import calibration
 from .calibration import CHANGE_THRESHOLD
 from .errors import InputError
 from .frames import INS_PARAMS
+from .joint_calibration import base_name
 
 
 def _when(cal: dict[str, Any]) -> str | None:
@@ -73,7 +74,8 @@ def build(
         pts: list[dict[str, float | None]] = []
         for _, c in cals:
             t = calibration.terms(c).get(name)
-            other_ins = name in INS_PARAMS[c["ins_model"]] and c["ins_model"] != ins_model
+            base = base_name(name)
+            other_ins = base in INS_PARAMS[c["ins_model"]] and c["ins_model"] != ins_model
             ok = t is not None and t["determined"] and t["sigma"] is not None and not other_ins
             pts.append({"value": t["value"] if ok else None, "sigma": t["sigma"] if ok else None})
         steps: list[dict[str, Any]] = []

@@ -256,6 +256,16 @@ class JointEstimate:
     info: dict[str, Any] = field(default_factory=dict)
     series: dict[str, list[dict[str, float]]] = field(default_factory=dict)
     """Random-walk labels' tracks: ``[{t_s, value, sigma}]`` per knot (arcsec)."""
+    key_values: np.ndarray | None = None
+    """Every key's value (rad): the labels' keys, then the further knots of random walks."""
+    key_cov: np.ndarray | None = None
+    """The joint covariance (rad^2) of every key (``key_values``' order)."""
+    knots: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """Random-walk labels: {label position: (key positions of its knots, knot times s)}."""
+    residuals_rad: np.ndarray | None = None
+    """Sky residuals (N, 2) rad of every sighting at the answer (sessions one after another)."""
+    kept: np.ndarray | None = None
+    """(N,) bool: the sightings the answer uses (not rejected, active)."""
 
     @property
     def names(self) -> list[str]:
@@ -286,6 +296,7 @@ def solve_joint(
     chunk_size: int | None = None,
     random_walk: dict[str, float] | None = None,
     knot_s: float = 60.0,
+    prior_gaussian: factors.GaussianPrior | None = None,
 ) -> JointEstimate:
     """Solve all ``sessions`` in one factor graph (method ``"factor_graph"``).
 
@@ -301,7 +312,10 @@ def solve_joint(
     between-factors ``p_j+1 - p_j ~ N(0, q^2 dt)`` (as :mod:`inscal_fg.drift`); its reported
     value and sigma are those of the track's mean over the label's sightings, its track is in
     ``series``. A label shared by several sessions cannot be a random walk (a walk runs within
-    a session): make it per session."""
+    a session): make it per session.
+
+    ``prior_gaussian``: a joint Gaussian prior on labels (``names`` are labels: a previous
+    calibration, :func:`inscal_fg.calibration.prior_from_labels`), beside ``priors``."""
     if not sessions:
         raise InputError("no session given")
     if robust not in factors.ROBUST_KERNELS:
@@ -347,6 +361,9 @@ def solve_joint(
                 layout.keys[q], np.array([value]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
             )
         )
+    gauss = _label_prior(prior_gaussian, plan, layout)
+    if gauss is not None:
+        problem.graph.add(gauss[0])
     x = np.zeros(len(layout.keys))
     r0 = factors.sighting_residuals(problem, x)
     if not np.all(np.isfinite(r0)):
@@ -383,6 +400,8 @@ def solve_joint(
         for a, b, sigma in walks["links"]:
             C = joint([layout.keys[a], layout.keys[b]])
             total += float(C[0, 0] + C[1, 1] - 2.0 * C[0, 1]) / sigma**2
+        if gauss is not None:
+            total += float(np.sum(gauss[2] * joint(gauss[1])))
         return total
 
     # 2.-5. the staged estimator
@@ -395,8 +414,8 @@ def solve_joint(
         noise_source="session" if noise_given else "estimated",
         n_unknowns=len(layout.keys) - len(pinned),
         trust_sigmas=trust_sigmas,
-        absolute_factors=bool(priors_rad) or bool(walks["links"]),
-        absolute_share=share if priors_rad or walks["links"] else None,
+        absolute_factors=bool(priors_rad) or bool(walks["links"]) or gauss is not None,
+        absolute_share=share if priors_rad or walks["links"] or gauss is not None else None,
         max_iterations=max_iterations,
     )
     v = st.v
@@ -412,6 +431,9 @@ def solve_joint(
                     joint_key(q), np.array([value]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
                 )
             )
+        gauss_c = _label_prior(prior_gaussian, plan, const.layout)
+        if gauss_c is not None:
+            const.graph.add(gauss_c[0])
         lin_c = const.graph.linearize(factors._values(const.layout.keys, x))
         FP = factors.linearized_information(const, lin_c)
     else:
@@ -468,6 +490,11 @@ def solve_joint(
         information_rad=FP,
         sessions=per,
         series=series,
+        key_values=np.asarray(v, dtype=float),
+        key_cov=np.asarray(C, dtype=float),
+        knots=dict(walks["knots"]),
+        residuals_rad=r,
+        kept=kept,
         info={
             "rms_before_arcsec": rms_before,
             "n_sightings": n,
@@ -476,12 +503,45 @@ def solve_joint(
             "noise_level": st.noise_level,
             "warnings": list(st.warnings),
             "iterations": st.iterations,
+            "random_walk_arcsec_per_sqrt_s": dict(walks["q"]),
             "priors": {
                 plan.names[q]: {"value": v / ARCSEC, "sigma": s / ARCSEC}
                 for q, (v, s) in priors_rad.items()
             },
         },
     )
+
+
+def _label_prior(
+    prior: factors.GaussianPrior | None, plan: Plan, layout: factors.ParamLayout
+) -> tuple[gtsam.NonlinearFactor, list[int], np.ndarray] | None:
+    """A joint Gaussian prior on labels as one factor (error ``R (x - mean)``, ``R^T R = W``,
+    as :meth:`inscal_fg.factors.GaussianPrior.factor`), its keys and ``W`` (rad^-2); None
+    without a prior or with no information in it."""
+    if prior is None:
+        return None
+    unknown = [n for n in prior.names if n not in plan.names]
+    if unknown:
+        raise InputError(f"joint prior on {unknown}, which are not estimated labels")
+    W = np.asarray(prior.information_arcsec2, dtype=float) / ARCSEC**2
+    W = 0.5 * (W + W.T)
+    lam, V = np.linalg.eigh(W)
+    keep = lam > lam.max() * 1e-12 if lam.size and lam.max() > 0 else np.zeros(0, bool)
+    if not keep.any():
+        return None
+    R = np.sqrt(lam[keep])[:, None] * V[:, keep].T
+    mean = np.asarray(prior.mean_arcsec, dtype=float) * ARCSEC
+    keys = [layout.keys[plan.names.index(n)] for n in prior.names]
+
+    def error(this, values, H):
+        xv = np.array([values.atVector(key)[0] for key in keys])
+        if H is not None:
+            for i in range(len(keys)):
+                H[i] = np.ascontiguousarray(R[:, i : i + 1])
+        return R @ (xv - mean)
+
+    f = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(R.shape[0]), keys, error)
+    return f, keys, W
 
 
 def problem_chunk(n: int) -> int:
@@ -532,8 +592,10 @@ def _random_walks(
         for q in labs:
             s = np.flatnonzero(cp == q)
             t = t_s[s]
-            t0 = float(t.min())
-            n_knot = max(2, int(math.ceil((float(t.max()) - t0) / knot_s)) + 1)
+            m = plan.parts[q][2] or 1  # a walk runs within its session: the session's grid
+            t_sess = t_s[plan.offsets[m - 1] : plan.offsets[m]]
+            t0 = float(t_sess.min())
+            n_knot = max(2, int(math.ceil((float(t_sess.max()) - t0) / knot_s)) + 1)
             tk = t0 + knot_s * np.arange(n_knot)
             pos = [q]
             for r in range(1, n_knot):
@@ -561,6 +623,7 @@ def _random_walks(
         else:
             T[q, q] = 1.0
     out["T"] = T
+    out["q"] = {plan.names[q]: rw[q] / ARCSEC for q in rw}
     return out
 
 

@@ -24,10 +24,6 @@ UNSUPPORTED = (
     ("residuals", "--residuals"),
     ("plot", "--plot"),
     ("report", "--report"),
-    ("save_calibration", "--save-calibration"),
-    ("tpoint_model", "--tpoint-model"),
-    ("prior_from", "--prior-from"),
-    ("previous", "--previous"),
     ("truth", "--truth"),
 )
 """Options of ``compare`` not available with several sessions or instruments in this version."""
@@ -319,7 +315,15 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         t = str(truth_path_for(p))
         truth_files.append(t if os.path.isfile(t) and not args.no_truth else None)
     inputs = paths + [t for t in truth_files if t]
-    check_outputs({"--json": None if args.json in (None, "-") else args.json}, inputs)
+    inputs += [f for f in (args.prior_from, args.previous, getattr(args, "model", None)) if f]
+    check_outputs(
+        {
+            "--json": None if args.json in (None, "-") else args.json,
+            "--save-calibration": args.save_calibration,
+            "--save-tpoint-model": args.tpoint_model,
+        },
+        inputs,
+    )
     protect(*inputs)
     sessions = [read_input(p, args.format, args.azimuth_zero, args.sort) for p in paths]
     for s in sessions:
@@ -368,9 +372,20 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         random_walk[name.strip()] = value
     if args.knot_s is not None and not random_walk:
         raise InputError(located(None, None, "--knot-s", "given without --random-walk", "drop it"))
+    from . import joint_calibration
+
+    over = joint_calibration.over_time(
+        args,
+        sessions,
+        model,
+        joint.plan_params(
+            sessions, model, per_session=per_session, shared=shared, qualified_params=qualified
+        ),
+    )
     est = joint.solve_joint(
         sessions,
         model,
+        prior_gaussian=over["prior"],
         priors=priors,
         per_session=per_session,
         shared=shared,
@@ -392,6 +407,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         per_session=per_session,
         shared=shared,
     )
+    for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):
+        print(f"warning: {w}", file=sys.stderr)
     if args.json and args.json != "-":
         write_json(args.json, obj)
     if args.json == "-":
@@ -400,6 +417,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         sys.stdout.write(json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n")
     elif not args.quiet:
         sys.stdout.write(format_table(obj))
+        if "previous" in obj:
+            from .calibration import format_previous
+
+            sys.stdout.write("\n" + format_previous(obj["previous"]))
     return 0
 
 

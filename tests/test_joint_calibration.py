@@ -1,0 +1,403 @@
+"""Calibration files of joint runs (several nights, two theodolites): save, apply, prior-from,
+previous, history and TPOINT model files (inscal_fg.joint_calibration, docs/calibrations.md).
+
+Independent references: the fit's own residuals (factors.sighting_residuals on the joint
+graph) for apply's corrected directions; the covariance over all labels propagated through
+predict_reading's analytic Jacobian (numpy, no view, no inversion of the model) for apply's
+sigmas; the joint solve of all sessions for --prior-from.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from inscal_fg import apply, calibration, factors, history, joint, joint_calibration
+from inscal_fg import simulate as sim
+from inscal_fg.compare import main
+from inscal_fg.frames import ARCSEC, Model, predict_reading, wrap_pi
+from inscal_fg.session import read_session
+from inscal_fg.tpoint import read_model
+
+LEVEL9 = "eps_n,eps_e,eps_d,tilt_bow,tilt_stbd,c,b,g,h"
+BASE = ["--ins-model", "level", "--params", LEVEL9, "--quiet"]
+
+
+def _write(nights, d, stem):
+    paths = []
+    for m, (table, truth) in enumerate(nights):
+        p = str(d / f"{stem}{m + 1}.csv")
+        sim.write_session(table, truth, p)
+        paths.append(p)
+    return paths
+
+
+@pytest.fixture(scope="module")
+def ship(tmp_path_factory):
+    """Two nights of two theodolites (``two-nights``, 300 sightings per instrument and night)
+    twice (seeds 3 and 4: the same instruments, other nights), run A calibrated jointly."""
+    d = tmp_path_factory.mktemp("jointcal")
+    a = _write(sim.simulate_ship("two-nights", 3, n=300), d, "a")
+    b = _write(sim.simulate_ship("two-nights", 4, n=300), d, "b")
+    cal, js = d / "calA.json", d / "a.json"
+    assert main(a + BASE + ["--save-calibration", str(cal), "--json", str(js)]) == 0
+    return {"dir": d, "A": a, "B": b, "cal": cal, "json": json.loads(js.read_text())}
+
+
+def _sep_arcsec(az1, el1, az2, el2):
+    s = np.sin((el2 - el1) / 2) ** 2 + np.cos(el1) * np.cos(el2) * np.sin((az2 - az1) / 2) ** 2
+    return 2 * np.arcsin(np.sqrt(s)) / ARCSEC
+
+
+def _col(df, name):
+    return np.radians(df[name].astype(float).to_numpy())
+
+
+def test_joint_calibration_file_holds_labels_covariance_and_sessions(ship):
+    cal = json.loads(ship["cal"].read_text())
+    obj = ship["json"]
+    assert cal["version"] == 2 and cal["format"] == "inscal_fg.calibration"
+    assert cal["params_order"] == obj["model"]["labels"] == cal["model"]["params"]
+    k = len(cal["params_order"])
+    assert np.array(cal["covariance_arcsec2"]).shape == (k, k)
+    assert np.array(cal["information_per_arcsec2"]).shape == (k, k)
+    for lab, p in cal["params"].items():
+        q = obj["parameters"][lab]
+        assert p["value"] == pytest.approx(q["value"]) and p["sigma"] == pytest.approx(q["sigma"])
+        assert p["status"] == q["status"] and p["name"] == q["name"]
+    sig = np.sqrt(np.diag(cal["covariance_arcsec2"]))
+    assert sig == pytest.approx([cal["params"][n]["sigma"] for n in cal["params_order"]])
+    jb = cal["joint"]
+    assert jb["instruments"] == ["T1", "T2"] and jb["n_sessions"] == 2
+    assert jb["labels"]["c@T2"] == {"name": "c", "instrument": "T2", "session": None}
+    assert jb["labels"]["eps_n#2"] == {"name": "eps_n", "instrument": None, "session": 2}
+    s1, s2 = cal["sessions"]
+    assert s1["file"] == os.path.abspath(ship["A"][0]) and s1["ins_model"] == "level"
+    assert s1["t_start_s"] < s1["t_end_s"] and s1["utc_start"] < s2["utc_start"]
+    assert "eps_n#1" in s1["labels"] and "eps_n#2" not in s1["labels"]
+    assert set(s1["by_instrument"]) == {"T1", "T2"}
+    # read back through the schema checks; a single-session reader refuses it in one line
+    assert calibration.read(ship["cal"])["joint"] == jb
+    with pytest.raises(Exception, match="joint calibration"):
+        apply.load_calibration(ship["cal"])
+
+
+def _fit_residuals(paths, model):
+    """The joint fit's own sky residuals (N, 2) rad: the joint graph at the solve's answer."""
+    sessions = [read_session(p) for p in paths]
+    est = joint.solve_joint(sessions, model)
+    plan = est.plan
+    problem = factors.build_graph(
+        joint.combined_data(sessions), model, plan.layout(), chunk_size=1000
+    )
+    return sessions, est, factors.sighting_residuals(problem, est.x)
+
+
+def _row_labels(model, inst, night):
+    """The labels a row of instrument ``inst`` on night ``night`` sees (run A's plan)."""
+    ins = ("eps_n", "eps_e", "eps_d")
+    return [n + (f"#{night}" if n in ins else f"@{inst}") for n in model.params]
+
+
+def test_apply_on_the_calibration_sessions_gives_the_fitted_residuals(ship, tmp_path):
+    """Round trip: joint run -> calibration -> apply on each night (--session N). The reading
+    that apply's corrected direction predicts (predict_reading with the row's labels) is off
+    the reading the reference predicts by exactly the fit's own residual (1e-6 arcsec); the
+    corrected direction's separation from the reference is that residual to second order
+    (relative 1e-3: the terms are ~1e-4 rad) and its RMS the fit's sky RMS."""
+    from inscal_fg.frames import sky_residual
+
+    model = Model("level", tuple(LEVEL9.split(",")))
+    sessions, est, r = _fit_residuals(ship["A"], model)
+    cal = json.loads(ship["cal"].read_text())
+    assert [cal["params"][n]["value"] for n in est.names] == pytest.approx(
+        list(est.x / ARCSEC), abs=1e-6
+    )
+    for m, path in enumerate(ship["A"]):
+        out, warnings = apply.apply_calibration(ship["cal"], path, session=m + 1)
+        assert warnings == []
+        a, b = est.plan.offsets[m], est.plan.offsets[m + 1]
+        laz, lel = _col(out, "level_az_deg"), _col(out, "level_el_deg")
+        raz, rel_ = _col(out, "ref_az_deg"), _col(out, "ref_el_deg")
+        att = [_col(out, c) for c in ("ins_roll_deg", "ins_pitch_deg", "ins_heading_deg")]
+        again = np.zeros((b - a, 2))
+        for inst in ("T1", "T2"):
+            sel = (out["instrument"] == inst).to_numpy()
+            x = np.array([cal["params"][n]["value"] for n in _row_labels(model, inst, m + 1)])
+            x = x * ARCSEC
+            paz, pel, _ = predict_reading(laz[sel], lel[sel], *[v[sel] for v in att], x, model)
+            qaz, qel, _ = predict_reading(raz[sel], rel_[sel], *[v[sel] for v in att], x, model)
+            again[sel] = sky_residual(paz, pel, qaz, qel)
+        assert np.max(np.abs(again - r[a:b])) / ARCSEC < 1e-6
+        sep = _sep_arcsec(laz, lel, raz, rel_)
+        fit = np.hypot(r[a:b, 0], r[a:b, 1]) / ARCSEC
+        assert np.max(np.abs(sep - fit) / fit) < 1e-3
+        assert np.sqrt(np.mean(sep**2)) == pytest.approx(est.sessions[m]["sky_rms_arcsec"], 1e-4)
+
+
+def test_apply_sigmas_are_the_label_covariance_propagated(ship):
+    """apply's sigma columns against an independent numpy propagation: the covariance over
+    *all* labels (from the file) through d(level direction)/d(labels) = -D^-1 J, with J
+    predict_reading's analytic Jacobian mapped onto the labels of each row's instrument and
+    night and D its derivative with respect to the direction (central differences)."""
+    cal = json.loads(ship["cal"].read_text())
+    labels = cal["params_order"]
+    C = np.array(cal["covariance_arcsec2"]) * ARCSEC**2
+    path = ship["A"][1]
+    out, _ = apply.apply_calibration(ship["cal"], path, session=2)
+    df = pd.read_csv(path)
+    rows = np.arange(0, len(df), 37)
+    model = Model("level", tuple(LEVEL9.split(",")))
+    for i in rows:
+        inst = df["instrument"][i]
+        lab = [
+            n + (f"@{inst}" if n not in ("eps_n", "eps_e", "eps_d") else "#2") for n in model.params
+        ]
+        x = np.array([cal["params"][n]["value"] for n in lab]) * ARCSEC
+        laz, lel = np.radians(out["level_az_deg"][i]), np.radians(out["level_el_deg"][i])
+        att = [np.radians([df[c][i]]) for c in ("ins_roll_deg", "ins_pitch_deg",
+                                                 "ins_heading_deg")]  # fmt: skip
+        _, _, J = predict_reading(np.array([laz]), np.array([lel]), *att, x, model, None, True)
+        h = 1e-6
+        D = np.zeros((2, 2))
+        for j, (da, de) in enumerate(((h, 0.0), (0.0, h))):
+            ap, ep, _ = predict_reading(np.array([laz + da]), np.array([lel + de]), *att, x, model)
+            am, em, _ = predict_reading(np.array([laz - da]), np.array([lel - de]), *att, x, model)
+            D[:, j] = [wrap_pi(ap - am)[0] / (2 * h), (ep - em)[0] / (2 * h)]
+        G = np.zeros((2, len(labels)))
+        G[:, [labels.index(n) for n in lab]] = -np.linalg.solve(D, J[0])
+        S = G @ C @ G.T
+        assert out["level_sigma_az_arcsec"][i] == pytest.approx(np.sqrt(S[0, 0]) / ARCSEC, 1e-4)
+        assert out["level_sigma_el_arcsec"][i] == pytest.approx(np.sqrt(S[1, 1]) / ARCSEC, 1e-4)
+        rho = S[0, 1] / np.sqrt(S[0, 0] * S[1, 1])
+        assert out["level_corr_azel"][i] == pytest.approx(rho, abs=1e-4)
+
+
+def test_prior_from_a_joint_calibration_equals_the_joint_solve_of_all_nights(ship):
+    """Run B (two other nights) with --prior-from run A's calibration: every label's sigma
+    equals the joint solve of all four nights (5 %), values within a fifth of a sigma; the
+    instrument terms (shared) clearly gain; A's per-session INS terms carry nothing."""
+    d = ship["dir"]
+    with_prior = d / "b_prior.json"
+    both = d / "ab.json"
+    alone = d / "b_alone.json"
+    assert main(ship["B"] + BASE + ["--prior-from", str(ship["cal"]), "--json",
+                                    str(with_prior)]) == 0  # fmt: skip
+    assert main(ship["A"] + ship["B"] + BASE + ["--json", str(both)]) == 0
+    assert main(ship["B"] + BASE + ["--json", str(alone)]) == 0
+    p = json.loads(with_prior.read_text())
+    q = json.loads(both.read_text())["parameters"]
+    r = json.loads(alone.read_text())["parameters"]
+    for lab, e in p["parameters"].items():
+        b, inst, s = joint.split_label(lab)
+        ref = q[joint.make_label(b, inst, None if s is None else s + 2)]
+        assert e["sigma"] == pytest.approx(ref["sigma"], rel=0.05), lab
+        assert abs(e["value"] - ref["value"]) < 0.2 * ref["sigma"], lab
+        if s is None:
+            assert r[lab]["sigma"] > 1.25 * ref["sigma"], lab
+    block = p["prior_from"]
+    assert block["params"] == [lab for lab in p["parameters"] if "#" not in lab]
+    assert any("nothing carried from eps_n#1" in n for n in block["notes"])
+
+
+def test_joint_calibration_as_the_prior_of_one_theodolite_on_one_night(ship, tmp_path):
+    """A single-session run (night B1, theodolite T1 only, no instrument column) with the
+    joint calibration as its prior: --prior-instrument T1 takes T1's terms, --prior-session
+    none no INS terms (B1 is another night); the sigmas equal the joint solve of A1, A2 and
+    B1 (5 %). Without the options the choice is ambiguous: one line, exit 2."""
+    table = pd.read_csv(ship["B"][0])
+    one = tmp_path / "b1_T1.csv"
+    table[table["instrument"] == "T1"].drop(columns="instrument").to_csv(one, index=False)
+    named = tmp_path / "b1_T1_named.csv"
+    table[table["instrument"] == "T1"].to_csv(named, index=False)
+    js, jj = tmp_path / "one.json", tmp_path / "jj.json"
+    argv = [str(one), "--ins-model", "level", "--params", LEVEL9, "--methods", "factor_graph",
+            "--quiet", "--prior-from", str(ship["cal"])]  # fmt: skip
+    assert main(argv + ["--prior-instrument", "T1", "--prior-session", "none",
+                        "--json", str(js)]) == 0  # fmt: skip
+    assert main(ship["A"] + [str(named)] + BASE + ["--json", str(jj)]) == 0
+    p = json.loads(js.read_text())["estimators"]["factor_graph"]["params"]
+    q = json.loads(jj.read_text())["parameters"]
+    for name, e in p.items():
+        ref = q[name + "#3"] if name.startswith("eps_") else q[f"{name}@T1"]
+        assert e["sigma"] == pytest.approx(ref["sigma"], rel=0.05), name
+        assert abs(e["value"] - ref["value"]) < 0.2 * ref["sigma"], name
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        ([], "instruments T1 T2: which one's terms is ambiguous; give --prior-instrument NAME"),
+        (["--prior-instrument", "T1"], "which session's is ambiguous; give --prior-session N"),
+        (["--prior-instrument", "T7"], "no instrument 'T7' in the calibration"),
+        (["--prior-instrument", "T1", "--prior-session", "5"], "no session 5"),
+        (["--prior-instrument", "T1", "--prior-session", "x"], "not a session number"),
+    ],
+)
+def test_ambiguous_or_unknown_choice_is_one_line_exit_2(ship, tmp_path, capsys, extra, message):
+    table = pd.read_csv(ship["B"][0])
+    one = tmp_path / "b1.csv"
+    table[table["instrument"] == "T1"].drop(columns="instrument").to_csv(one, index=False)
+    capsys.readouterr()
+    rc = main([str(one), "--ins-model", "level", "--params", LEVEL9, "--methods",
+               "factor_graph", "--quiet", "--prior-from", str(ship["cal"])] + extra)  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_apply_errors_are_one_line_exit_2(ship, tmp_path, capsys):
+    out = tmp_path / "o.csv"
+    track = pd.read_csv(ship["A"][0])
+    bad = tmp_path / "bad.csv"
+    t2 = track.copy()
+    t2.loc[5, "instrument"] = "T9"
+    t2.to_csv(bad, index=False)
+    nocol = tmp_path / "nocol.csv"
+    track.drop(columns="instrument").to_csv(nocol, index=False)
+    v3 = tmp_path / "v3.json"
+    cal = json.loads(ship["cal"].read_text())
+    v3.write_text(json.dumps({**cal, "version": 3}))
+    cases = [
+        ([str(ship["cal"]), ship["A"][0]], "ambiguous; give --session N"),
+        ([str(ship["cal"]), str(bad), "--session", "1"], "bad.csv:7:instrument: instrument 'T9'"),
+        ([str(ship["cal"]), str(nocol), "--session", "1"], "add an instrument column or give"),
+        ([str(ship["cal"]), ship["A"][0], "--session", "3"], "no session 3"),
+        ([str(v3), ship["A"][0], "--session", "1"], "calibration schema version 3"),
+    ]
+    for argv, message in cases:
+        capsys.readouterr()
+        assert apply.main(argv + ["--out", str(out)]) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+        assert not out.exists()
+    # a log without the column names its instrument
+    assert apply.main([str(ship["cal"]), str(nocol), "--session", "1", "--instrument", "T2",
+                       "--out", str(out), "--quiet"]) == 0  # fmt: skip
+
+
+def test_previous_and_history_per_label(ship, tmp_path, capsys):
+    """--previous in a joint run compares the shared labels (the same instruments: nothing
+    changed) and leaves the per-session ones (other nights) uncompared; history goes label by
+    label; a moved T2 elevation index is flagged exactly."""
+    d = ship["dir"]
+    calB = tmp_path / "calB.json"
+    js = tmp_path / "b.json"
+    assert main(ship["B"] + BASE + ["--previous", str(ship["cal"]), "--json", str(js),
+                                    "--save-calibration", str(calB)]) == 0  # fmt: skip
+    prev = json.loads(js.read_text())["previous"]
+    assert prev["changed"] == []
+    for lab, row in prev["terms"].items():
+        if "#" in lab:
+            assert row["verdict"] == "not compared" and "another night" in row["reason"], lab
+        else:
+            assert row["verdict"] == "unchanged", lab
+    # the T2 elevation index moved by 20 arcsec (7 sigma of the difference) on two later nights
+    inst = {k: dict(v) for k, v in sim.SHIP_INSTRUMENTS.items()}
+    inst["T2"]["h"] += 20.0
+    c = _write(sim.simulate_ship("two-nights", 5, n=300, instruments=inst), d, "c")
+    calC = tmp_path / "calC.json"
+    assert main(c + BASE + ["--save-calibration", str(calC)]) == 0
+    h = history.build(history.load_all([str(ship["cal"]), str(calB), str(calC)]))
+    flagged = [n for n, t in h["terms"].items() if t["changed"]]
+    assert flagged == ["h@T2"] and h["terms"]["h@T2"]["changed_at"] == [2]
+    assert "eps_n#1" in h["terms"] and "c@T1" in h["terms"]
+
+
+def test_tpoint_model_files_one_per_instrument_and_session(ship, tmp_path, capsys):
+    """--tpoint-model in a joint run: OUT-T1.mod and OUT-T2.mod hold each instrument's terms
+    (TPOINT names and signs, the calibration's values and sigmas); with per-session
+    collimation, OUT-T1-s1.mod ... one per instrument and night; a drifting theodolite term
+    is refused (a TPOINT model holds constants), and then nothing at all is written."""
+    out = tmp_path / "ship.mod"
+    cal = tmp_path / "cal.json"
+    assert main(ship["A"] + BASE + ["--tpoint-model", str(out), "--save-calibration",
+                                    str(cal)]) == 0  # fmt: skip
+    assert "left out eps_n#1" in capsys.readouterr().err
+    c = json.loads(cal.read_text())
+    for inst in ("T1", "T2"):
+        mod = read_model(str(tmp_path / f"ship-{inst}.mod"))
+        got = {t.tpoint: t for t in mod.terms}
+        assert got["CA"].value_arcsec == pytest.approx(c["params"][f"c@{inst}"]["value"], abs=1e-3)
+        assert got["IE"].value_arcsec == pytest.approx(-c["params"][f"h@{inst}"]["value"],
+                                                       abs=1e-3)  # fmt: skip
+        assert got["AW"].sigma_arcsec == pytest.approx(
+            c["params"][f"tilt_stbd@{inst}"]["sigma"], abs=1e-4)  # fmt: skip
+    assert not out.exists()
+    # per-session collimation: one file per instrument and night; from the calibration CLI too
+    out2 = tmp_path / "per.mod"
+    cal2 = tmp_path / "cal2.json"
+    assert main(ship["A"] + BASE + ["--per-session", "c", "--tpoint-model", str(out2),
+                                    "--save-calibration", str(cal2)]) == 0  # fmt: skip
+    names = sorted(p.name for p in tmp_path.glob("per-*.mod"))
+    assert names == ["per-T1-s1.mod", "per-T1-s2.mod", "per-T2-s1.mod", "per-T2-s2.mod"]
+    c2 = json.loads(cal2.read_text())
+    m = read_model(str(tmp_path / "per-T2-s2.mod"))
+    assert {t.tpoint: t for t in m.terms}["CA"].value_arcsec == pytest.approx(
+        c2["params"]["c@T2#2"]["value"], abs=1e-3)  # fmt: skip
+    assert calibration.main([str(cal2), "--tpoint-model", str(tmp_path / "again.mod")]) == 0
+    assert (tmp_path / "again-T1-s2.mod").read_text() == (tmp_path / "per-T1-s2.mod").read_text()
+    # refused: a random-walk collimation; all or none: neither the JSON nor the calibration
+    js, cal3 = tmp_path / "rw.json", tmp_path / "cal3.json"
+    capsys.readouterr()
+    rc = main(ship["A"] + BASE + ["--per-session", "c", "--random-walk", "c=0.01",
+                                  "--tpoint-model", str(tmp_path / "rw.mod"), "--json", str(js),
+                                  "--save-calibration", str(cal3)])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "a TPOINT model holds constant terms" in err
+    assert not js.exists() and not cal3.exists() and not list(tmp_path.glob("rw*"))
+
+
+def test_outputs_never_overwrite_what_the_user_gave(ship, capsys):
+    before = open(ship["A"][1], "rb").read()
+    rc = main(ship["A"] + BASE + ["--save-calibration", ship["A"][1]])
+    assert rc == 2 and "would overwrite the input" in capsys.readouterr().err
+    rc = main(ship["A"] + BASE + ["--prior-from", str(ship["cal"]), "--save-calibration",
+                                  str(ship["cal"])])  # fmt: skip
+    assert rc == 2 and "would overwrite the input" in capsys.readouterr().err
+    assert open(ship["A"][1], "rb").read() == before
+
+
+def test_random_walk_tracks_of_each_night_interpolate_as_one_session(tmp_path):
+    """A per-session INS random walk: the calibration's session_tracks give back, at every
+    knot, the joint solve's track value and sigma (the bridge variance vanishes there); apply
+    on the night reproduces its references within 1.2 times the fitted RMS; rows beyond the
+    night need --extrapolate."""
+    ns = sim.simulate_ship(
+        "two-nights", 4, n=300, drift_arcsec_per_sqrt_s={"eps_n": 0.2}, drift_knot_s=5.0
+    )
+    paths = _write(ns, tmp_path, "w")
+    cal, js = tmp_path / "cal.json", tmp_path / "w.json"
+    assert main(paths + BASE + ["--random-walk", "eps_n=0.2", "--knot-s", "60", "--json",
+                                str(js), "--save-calibration", str(cal)]) == 0  # fmt: skip
+    obj = json.loads(js.read_text())
+    c = json.loads(cal.read_text())
+    assert [t["session"] for t in c["session_tracks"]] == [1, 2]
+    assert c["information_per_arcsec2"] is None  # a walk's information is not a constant's
+    for m in (1, 2):
+        v = joint_calibration.view(c, "T1", m)
+        model = Model("level", tuple(v["params_order"]))
+        series = obj["parameters"][f"eps_n#{m}"]["random_walk"]["series"]
+        t = np.array([k["t_s"] for k in series])
+        inside = t <= v["tracks"]["t_end_s"]
+        x, cov, _ = apply.track_state(v["tracks"], model, t[inside])
+        j = model.index("eps_n")
+        assert x[:, j] / ARCSEC == pytest.approx([k["value"] for k, i in zip(series, inside,
+                                                  strict=True) if i], abs=1e-9)  # fmt: skip
+        assert np.sqrt(cov[:, j, j]) / ARCSEC == pytest.approx(
+            [k["sigma"] for k, i in zip(series, inside, strict=True) if i], rel=1e-9)  # fmt: skip
+        out, _ = apply.apply_calibration(cal, paths[m - 1], session=m)
+        sep = _sep_arcsec(_col(out, "level_az_deg"), _col(out, "level_el_deg"),
+                          _col(out, "ref_az_deg"), _col(out, "ref_el_deg"))  # fmt: skip
+        assert np.sqrt(np.mean(sep**2) / 2) <= 1.2 * obj["joint"]["rms_arcsec"]
+    late = tmp_path / "late.csv"
+    df = pd.read_csv(paths[0])
+    df.loc[:, "t_s"] = df["t_s"] + 1e4
+    df.drop(columns="utc").to_csv(late, index=False)
+    with pytest.raises(Exception, match="outside the calibrated span"):
+        apply.apply_calibration(cal, late, session=1)
+    out, warnings = apply.apply_calibration(cal, late, True, session=1)
+    assert any("extrapolated" in w for w in warnings)
