@@ -185,6 +185,7 @@ class FitResiduals:
     pass_names: list[str]
     t_s: np.ndarray
     row: np.ndarray
+    memo: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
 
 def sky_sigma_of(session: Session) -> tuple[np.ndarray, bool]:
@@ -221,34 +222,71 @@ def pass_labels(session: Session) -> tuple[np.ndarray, list[str]]:
     ]
 
 
+CHUNK_ROWS: int = 5000
+"""Sightings per model evaluation in the checks' passes over the residuals: the frames
+Jacobian of 10^6 sightings costs 2.6 s in one call and 0.46 s in 5000-row chunks (the
+temporaries stay in cache; measured on the 10^6-sighting star session)."""
+
+
+def kept_in_time_order(session: Session, est: Estimate) -> np.ndarray:
+    """Session indices of ``est``'s kept sightings (not in ``rejected_rows``), in time order
+    (stable: equal times keep the session's order)."""
+    kept = ~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int))
+    idx = np.flatnonzero(kept)
+    return idx[np.argsort(session.t_s[idx], kind="stable")]
+
+
+def model_chunks(
+    session: Session,
+    idx: np.ndarray,
+    model: Model,
+    x: np.ndarray,
+    fixed: dict[str, float] | None = None,
+    jacobian: bool = True,
+    chunk: int = CHUNK_ROWS,
+):
+    """:meth:`Session.residual_and_jacobian` of the sightings ``idx`` in chunks of ``chunk``:
+    yields ``(slice into idx, r (c, 2), J (c, 2, k) or None)`` (each row's numbers are those of
+    one call over all rows: the model is evaluated row by row)."""
+    for a in range(0, idx.size, chunk):
+        rows = idx[a : a + chunk]
+        r, J = session.residual_and_jacobian(x, model, fixed=fixed, jacobian=jacobian, rows=rows)
+        yield slice(a, a + rows.size), r, J
+
+
 def fit_residuals(session: Session, est: Estimate, labels=None, names=None) -> FitResiduals:
     """:class:`FitResiduals` of the factor graph's estimate (or any constant estimate) on its
     kept sightings."""
     from .report import fixed_of, per_sighting_x
 
-    kept = ~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int))
-    idx = np.flatnonzero(kept)
-    idx = idx[np.argsort(session.t_s[idx], kind="stable")]
+    idx = kept_in_time_order(session, est)
     if labels is None:
         labels, names = pass_labels(session)
     x = per_sighting_x(est, session.t_s)
     constant = np.ndim(x) == 1
-    sub = session.subset(idx)
-    if constant:
-        r, J = sub.residual_and_jacobian(np.asarray(x), est.model, fixed=fixed_of(est))
+    sig, _ = sky_sigma_of(session)
+    sig = sig[idx]
+    if constant:  # chunked (CHUNK_ROWS): the same numbers as one call, 5x faster at 1e6
+        r = np.empty((idx.size, 2))
+        J = np.empty((idx.size, 2, est.model.k))
+        for sl, rc, Jc in model_chunks(session, idx, est.model, np.asarray(x), fixed_of(est)):
+            r[sl] = rc
+            J[sl] = Jc
     else:  # a time-varying fit: residuals at each sighting's own parameters, no Jacobian
         from .report import sky_residuals
 
         r = sky_residuals(session, est.model, np.asarray(x), fixed_of(est))[idx]
         J = None
-    sig, _ = sky_sigma_of(session)
-    sig = sig[idx]
     dof = max(2 * idx.size - est.model.k, 1)
     s0 = est.s0 if est.s0 else math.sqrt(float(np.sum((r / sig) ** 2)) / dof)
     if not (s0 > 0):
         s0 = 1.0
-    z = r / (sig * s0)
-    A = None if J is None else J / (sig * s0)[..., None]
+    w = sig * s0
+    z = r / w
+    A = None
+    if J is not None:  # in place: the Jacobian of 10^6 sightings is 200 MB
+        J /= w[..., None]
+        A = J
     return FitResiduals(
         est=est,
         idx=idx,
@@ -387,39 +425,84 @@ class SegmentStats:
     band_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
 
-def segment_stats(fr: FitResiduals, prior: np.ndarray | None = None) -> SegmentStats | None:
-    """Per-pass sufficient statistics (passes merged into at most :data:`MAX_SEGMENTS`
-    consecutive groups); None with fewer than 3 segments or no Jacobian."""
-    if fr.A is None:
-        return None
-    k = fr.A.shape[2]
-    order, inv = np.unique(fr.labels, return_inverse=True)
-    t_pass = np.bincount(inv, fr.t_s) / np.bincount(inv)
+def segments_of(labels: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, int]:
+    """The segment (0..P-1) of each residual row: passes ordered by their mean time and merged
+    into at most :data:`MAX_SEGMENTS` consecutive groups of equal pass counts; and P."""
+    order, inv = np.unique(labels, return_inverse=True)
+    if not order.size:
+        return np.zeros(0, dtype=int), 0
+    t_pass = np.bincount(inv, t_s) / np.bincount(inv)
     rank = np.argsort(t_pass, kind="stable")
     n_p = order.size
     seg_of_pass = np.empty(n_p, dtype=int)
     seg_of_pass[rank] = (np.arange(n_p) * min(n_p, MAX_SEGMENTS)) // n_p
-    lut = np.zeros(int(order.max()) + 1, dtype=int)
-    lut[order] = seg_of_pass
-    seg = lut[fr.labels]
-    P = int(seg.max()) + 1
-    if P < 3:
-        return None
+    seg = seg_of_pass[inv.reshape(-1)]
+    return seg, int(seg.max()) + 1
+
+
+def segment_sums_bincount(
+    A: np.ndarray, z: np.ndarray, seg: np.ndarray, P: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-segment ``M_p = A_p^T A_p`` (P, k, k) and ``v_p = A_p^T z_p`` (P, k) of rows A (n, 2,
+    k), z (n, 2) by bincount over every row's outer product (any order of the rows; the
+    reference of :func:`segment_sums`)."""
+    k = A.shape[2]
     M = np.zeros((P, k, k))
     v = np.zeros((P, k))
-    t = np.zeros(P)
     kk = np.arange(k * k)
     for start in range(0, seg.size, 20000):  # per-segment sums by bincount (np.add.at: 10x slower)
         sl = slice(start, start + 20000)
-        A = fr.A[sl]
+        Ac = A[sl]
         s = seg[sl, None]
-        AA = np.einsum("nai,naj->nij", A, A).reshape(-1, k * k)
+        AA = np.einsum("nai,naj->nij", Ac, Ac).reshape(-1, k * k)
         M += np.bincount((s * k * k + kk).ravel(), AA.ravel(), P * k * k).reshape(P, k, k)
-        Az = np.einsum("nai,na->ni", A, fr.z[sl])
+        Az = np.einsum("nai,na->ni", Ac, z[sl])
         v += np.bincount((s * k + kk[:k]).ravel(), Az.ravel(), P * k).reshape(P, k)
-    t += np.bincount(seg, fr.t_s, P)
-    t /= np.bincount(seg, minlength=P)
-    return SegmentStats(
+    return M, v
+
+
+def segment_sums(
+    A: np.ndarray, z: np.ndarray, seg: np.ndarray, P: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`segment_sums_bincount` by one matrix product per run of rows of the same segment
+    (rows in time order come in a few long runs: 10x faster at 10^6 rows); many short runs
+    fall back to the bincount."""
+    n = seg.size
+    k = A.shape[2]
+    if n == 0:
+        return np.zeros((P, k, k)), np.zeros((P, k))
+    cut = np.flatnonzero(seg[1:] != seg[:-1]) + 1
+    if 64 * (cut.size + 1) > n:
+        return segment_sums_bincount(A, z, seg, P)
+    M = np.zeros((P, k, k))
+    v = np.zeros((P, k))
+    bounds = np.concatenate([[0], cut, [n]])
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        Ar = A[a:b].reshape(-1, k)
+        p = seg[a]
+        M[p] += Ar.T @ Ar
+        v[p] += Ar.T @ z[a:b].reshape(-1)
+    return M, v
+
+
+def segment_stats(
+    fr: FitResiduals, prior: np.ndarray | None = None, labels: np.ndarray | None = None
+) -> SegmentStats | None:
+    """Per-pass sufficient statistics (passes merged into at most :data:`MAX_SEGMENTS`
+    consecutive groups); None with fewer than 3 segments or no Jacobian. ``labels``: pass
+    labels of ``fr``'s rows other than ``fr.labels``."""
+    if fr.A is None:
+        return None
+    k = fr.A.shape[2]
+    seg, P = segments_of(fr.labels if labels is None else labels, fr.t_s)
+    if P < 3:
+        return None
+    got = fr.memo.get("segment_stats")  # the same segments again (whiteness, INS model)
+    if prior is None and got is not None and np.array_equal(got[0], seg):
+        return got[1]
+    M, v = segment_sums(fr.A, fr.z, seg, P)
+    t = np.bincount(seg, fr.t_s, P) / np.bincount(seg, minlength=P)
+    st = SegmentStats(
         M=M,
         v=v,
         zz=float(np.sum(fr.z**2)),
@@ -428,6 +511,9 @@ def segment_stats(fr: FitResiduals, prior: np.ndarray | None = None) -> SegmentS
         prior=np.zeros((k, k)) if prior is None else prior,
         params=tuple(fr.est.model.params),
     )
+    if prior is None:
+        fr.memo["segment_stats"] = (seg, st)
+    return st
 
 
 def reml_dense(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, float]:
@@ -856,54 +942,242 @@ def chi2_of(session: Session, model: Model, x: np.ndarray, idx: np.ndarray, s0: 
     return float(np.sum((r / (sig[idx] * s0)) ** 2))
 
 
+OTHER_FIT_MAX_STEPS: int = 8
+"""Gauss-Newton steps of :func:`fit_other_model`'s shortcut before it gives up (then the full
+factor-graph solve runs)."""
+OTHER_FIT_SAMPLE: int = 20000
+"""On more than 4 times as many sightings the shortcut's first step is taken on a strided sample
+of about this many (1/50 of a pass at 10^6): it brings the start from the other model's
+equivalent values (tens of arcsec off) to within the sample's noise of the answer, so that two
+passes over all sightings follow instead of three."""
+OTHER_FIT_LAST_STEP_RAD: float = 1e-3 * ARCSEC
+"""A Gauss-Newton step of at most this size is the shortcut's last: taken, with the statistics
+at the point before it moved linearly (the step after it would be ~ (step / rad)^2 smaller,
+1e-17 rad: Gauss-Newton converges quadratically where the residuals are this close to linear)."""
+
+
+def _gauge_pins(session: Session, kept: np.ndarray, model: Model, x0: np.ndarray) -> list[int]:
+    """The parameters :func:`inscal_fg.factors.solve` would hold with gauge priors (one per
+    exactly unobservable direction) on the sightings ``kept`` (session order) from ``x0``: the
+    same strided sample of about 10,000 sightings, the same null test on the geometry and the
+    same choice of parameter (the largest loading)."""
+    import dataclasses
+
+    from .factors import NOMINAL_SIGMA_ARCSEC, SightingData, parameter_information
+    from .identifiability import analyze, geometry_sigma
+
+    sample = kept[:: max(1, kept.size // 10000)]
+    data = SightingData.from_session(session.subset(sample), NOMINAL_SIGMA_ARCSEC * ARCSEC)
+    F0 = parameter_information(data, model, x0, None)
+    geo = dataclasses.replace(data, sky_sigma=geometry_sigma(data.sky_sigma, data.active))
+    G0 = parameter_information(geo, model, x0, None)
+    ident = analyze(F0, model.params, geometry=G0)
+    pinned: list[int] = []
+    for wd in ident["weak_directions"]:
+        if not wd["null"]:
+            continue
+        load = wd["loadings"]
+        for nm in sorted(load, key=lambda nm: -abs(load[nm])):
+            j = model.index(nm)
+            if j not in pinned:
+                pinned.append(j)
+                break
+    return pinned
+
+
+def other_fit_gauss_newton(
+    session: Session,
+    idx: np.ndarray,
+    model: Model,
+    x0: np.ndarray,
+    sig: np.ndarray,
+    seg: np.ndarray,
+    P: int,
+    pinned: list[int],
+) -> dict[str, Any] | None:
+    """Least squares of ``model`` on the sightings ``idx`` (whitened by ``sig`` (n, 2)) by
+    Gauss-Newton from ``x0``, the parameters ``pinned`` held (the factor graph's gauge): the
+    answer ``x`` and, at it, the per-segment sums ``M`` (P, k, k), ``v`` (P, k) of the
+    whitened residuals and Jacobian (segments ``seg`` of the rows), ``zz`` and the ``steps``
+    taken (passes over all sightings; with many sightings a first step on a sample,
+    :data:`OTHER_FIT_SAMPLE`). Each step is one chunked residual+Jacobian pass; the last one (below
+    :data:`OTHER_FIT_LAST_STEP_RAD`) updates the sums linearly (``v + M dx``, ``zz + 2 g.dx +
+    dx.H.dx``) instead of another pass. None when a step raises the cost or the steps do not
+    converge: the caller then runs the full solve."""
+    k = model.k
+    free = np.array([j for j in range(k) if j not in pinned], dtype=int)
+    x = np.asarray(x0, dtype=float).copy()
+    stride = idx.size // OTHER_FIT_SAMPLE
+    if stride >= 4:  # the first step on a strided sample: only the later ones must be exact
+        sample = np.arange(0, idx.size, stride)
+        H = np.zeros((k, k))
+        g = np.zeros(k)
+        for sl, r, J in model_chunks(session, idx[sample], model, x):
+            w = sig[sample[sl]]
+            A = (J / w[..., None]).reshape(-1, k)
+            H += A.T @ A
+            g += A.T @ (r / w).reshape(-1)
+        try:
+            dx = np.linalg.solve(H[np.ix_(free, free)], -g[free])
+        except np.linalg.LinAlgError:
+            dx = np.zeros(free.size)
+        if np.all(np.isfinite(dx)):
+            x[free] += dx
+    zz_prev = math.inf
+    for step in range(OTHER_FIT_MAX_STEPS):
+        M = np.zeros((P, k, k))
+        v = np.zeros((P, k))
+        zz = 0.0
+        for sl, r, J in model_chunks(session, idx, model, x):
+            w = sig[sl]
+            z = r / w
+            J /= w[..., None]
+            Mc, vc = segment_sums(J, z, seg[sl], P)
+            M += Mc
+            v += vc
+            zz += float(np.sum(z**2))
+        if not math.isfinite(zz) or zz > zz_prev * (1.0 + 1e-9):
+            return None
+        H = M.sum(0)
+        g = v.sum(0)
+        dx = np.zeros(k)
+        try:
+            dx[free] = -np.linalg.solve(H[np.ix_(free, free)], g[free])
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(dx)):
+            return None
+        if float(np.max(np.abs(dx), initial=0.0)) <= OTHER_FIT_LAST_STEP_RAD:
+            v = v + M @ dx
+            zz = zz + 2.0 * float(g @ dx) + float(dx @ H @ dx)
+            return {"x": x + dx, "M": M, "v": v, "zz": zz, "steps": step + 1}
+        x = x + dx
+        zz_prev = zz
+    return None
+
+
 def fit_other_model(
-    session: Session, est: Estimate, priors: dict[str, tuple[float, float]] | None = None
+    session: Session,
+    est: Estimate,
+    priors: dict[str, tuple[float, float]] | None = None,
+    *,
+    fr: FitResiduals | None = None,
+    labels: np.ndarray | None = None,
+    full: bool = False,
 ) -> dict[str, Any] | None:
     """The other INS model fitted (least squares) to the kept sightings of ``est``:
-    ``{"model", "estimate", "chi2_this", "chi2_other", "delta"}``."""
+    ``{"model", "estimate", "chi2_this", "chi2_other", "delta", "n", "method"}``.
+
+    ``method`` ``"gauss-newton"`` (the default where it applies: no prior on the other model's
+    parameters): :func:`other_fit_gauss_newton` from the fitted point, the same least-squares
+    answer as the factor graph's (both iterate to a Gauss-Newton step below 1e-3 arcsec, with
+    the same gauge; tests/test_checks_fast.py holds them equal), and ``segment_stats`` (the
+    other fit's :class:`SegmentStats` at its answer on the segments of ``labels``, pass labels
+    of ``fr``'s rows) for :func:`drift_likelihoods` without another pass. ``"factor_graph"``
+    (``full``, priors, or when Gauss-Newton does not converge): :func:`inscal_fg.factors.solve`
+    with ``robust="none"``. ``fr``: this fit's :func:`fit_residuals` (its chi-square is then
+    not evaluated again)."""
     from . import factors
     from .errors import EstimationError
+    from .report import fixed_of
 
     other = other_ins_model(est.model)
     if other is None:
         return None
     kept = np.flatnonzero(~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int)))
-    sub = session.subset(kept)
     pri = {n: v for n, v in (priors or {}).items() if n in other.params}
     x0 = np.array([est.x[est.model.index(_INS_EQUIVALENT.get(p, p))] for p in other.params])
-    try:
-        e2 = factors.solve(sub, other, priors=pri or None, robust="none", x0=x0)
-    except (EstimationError, RuntimeError):
-        return None
     s0 = est.s0 or 1.0
-    c_this = chi2_of(session, est.model, est.x, kept, s0)
-    c_other = chi2_of(session, other, e2.x, kept, s0)
-    return {
-        "model": other,
-        "estimate": e2,
-        "chi2_this": c_this,
-        "chi2_other": c_other,
-        "delta": c_this - c_other,
-        "n": int(kept.size),
-    }
+    gn = None
+    if not (full or pri):
+        idx = fr.idx if fr is not None else kept_in_time_order(session, est)
+        sig = fr.sky_sigma if fr is not None else sky_sigma_of(session)[0][idx]
+        lab = labels if labels is not None else (fr.labels if fr is not None else None)
+        if lab is not None:
+            seg, P = segments_of(lab, np.asarray(session.t_s)[idx])
+        else:
+            seg, P = np.zeros(idx.size, dtype=int), 1
+        gn = other_fit_gauss_newton(
+            session, idx, other, x0, sig, seg, max(P, 1), _gauge_pins(session, kept, other, x0)
+        )
+    out: dict[str, Any] = {"model": other, "n": int(kept.size)}
+    if gn is not None:
+        e2 = Estimate(
+            method="factor_graph", model=other, x=gn["x"], iterations=gn["steps"],
+            s0=est.s0, info={"fit": "gauss-newton (model check)"},
+        )  # fmt: skip
+        c_other = gn["zz"] / s0**2
+        if lab is not None and P >= 3:
+            dof = max(2 * idx.size - other.k, 1)
+            s0_fr = est.s0 if est.s0 else math.sqrt(gn["zz"] / dof)
+            if not (s0_fr > 0):
+                s0_fr = 1.0
+            f2 = s0_fr**-2
+            t_s = np.asarray(session.t_s)[idx]
+            out["segment_stats"] = SegmentStats(
+                M=gn["M"] * f2,
+                v=gn["v"] * f2,
+                zz=gn["zz"] * f2,
+                t=np.bincount(seg, t_s, P) / np.bincount(seg, minlength=P),
+                n_res=int(2 * idx.size),
+                prior=np.zeros((other.k, other.k)),
+                params=tuple(other.params),
+            )
+        out["method"] = "gauss-newton"
+    else:
+        sub = session.subset(kept)
+        try:
+            e2 = factors.solve(sub, other, priors=pri or None, robust="none", x0=x0)
+        except (EstimationError, RuntimeError):
+            return None
+        c_other = chi2_of(session, other, e2.x, kept, s0)
+        out["method"] = "factor_graph"
+    if fr is not None and not fixed_of(est) and fr.s0 == s0 and fr.idx.size == kept.size:
+        c_this = float(np.sum(fr.z**2))  # chi2_of's sum, on the residuals already at hand
+    else:
+        c_this = chi2_of(session, est.model, est.x, kept, s0)
+    out.update(estimate=e2, chi2_this=c_this, chi2_other=c_other, delta=c_this - c_other)
+    return out
 
 
-def drift_likelihoods(session: Session, est: Estimate, other: Estimate) -> dict[str, Any] | None:
+def drift_likelihoods(
+    session: Session,
+    est: Estimate,
+    other: Estimate,
+    *,
+    fr: FitResiduals | None = None,
+    labels: np.ndarray | None = None,
+    other_stats: SegmentStats | None = None,
+) -> dict[str, Any] | None:
     """Both INS models with their drift: the maximized restricted log-likelihood of each
     constant fit's residuals with its own random walks (:func:`drift_search`, on the kept
     sightings, both normalized by ``est``'s s0), minus one per walk (AIC's penalty for each
     intensity): ``{"this", "other", "walks_this", "walks_other"}``. An approximation: the two
     models' fixed effects differ, so their REML criteria differ also by the log-determinants
-    of their information (a few units for equal parameter counts)."""
+    of their information (a few units for equal parameter counts).
+
+    The passes are those of the kept sightings alone (:func:`pass_labels` of the kept subset).
+    Shortcuts, each equal to the computation it replaces: ``fr`` (this fit's
+    :func:`fit_residuals`) with ``labels`` (the kept subset's pass labels of its rows) gives
+    this fit's statistics without another pass (the same as the whiteness check's when the
+    segments are the same); ``other_stats`` the other fit's (:func:`fit_other_model`)."""
     import dataclasses
 
     kept = np.flatnonzero(~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int)))
-    sub = session.subset(kept)
-    labels, names = pass_labels(sub)
+    sub = None
     out: dict[str, Any] = {}
     for key, e in (("this", est), ("other", other)):
-        e = dataclasses.replace(e, s0=est.s0, rejected_rows=[])
-        st = segment_stats(fit_residuals(sub, e, labels, names))
+        st = None
+        if key == "this" and fr is not None and labels is not None:
+            st = segment_stats(fr, labels=labels)
+        elif key == "other" and other_stats is not None:
+            st = other_stats
+        else:
+            if sub is None:
+                sub = session.subset(kept)
+                lab_sub, names = pass_labels(sub)
+            e = dataclasses.replace(e, s0=est.s0, rejected_rows=[])
+            st = segment_stats(fit_residuals(sub, e, lab_sub, names))
         if st is None:
             return None
         res = drift_search(st, list(range(e.model.k)))
@@ -913,18 +1187,35 @@ def drift_likelihoods(session: Session, est: Estimate, other: Estimate) -> dict[
     return out
 
 
+def kept_pass_labels(session: Session, est: Estimate, fr: FitResiduals) -> np.ndarray:
+    """The pass labels of ``fr``'s rows when the passes are split on the kept sightings alone
+    (:func:`pass_labels` of the kept subset, as :func:`drift_likelihoods` splits them): with
+    nothing rejected, or a ``pass_id`` column, the same partition as ``fr.labels``."""
+    if not est.rejected_rows or session.pass_id is not None:
+        return fr.labels
+    kept = np.flatnonzero(~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int)))
+    lab_sub, _ = pass_labels(session.subset(kept))
+    return np.asarray(lab_sub)[np.searchsorted(kept, fr.idx)]
+
+
 def check_ins_model(
     session: Session,
     est: Estimate,
     priors: dict[str, tuple[float, float]] | None = None,
     drifting: bool = False,
+    *,
+    fr: FitResiduals | None = None,
 ) -> Check:
     """Does the other INS model fit significantly better? With ``drifting`` (the whiteness
     check found random walks) both models are compared with their drift
-    (:func:`drift_likelihoods`): a drifting bias makes either constant model look wrong."""
+    (:func:`drift_likelihoods`): a drifting bias makes either constant model look wrong.
+    ``fr``: ``est``'s :func:`fit_residuals`, shared (no second pass over this fit)."""
     if est.series:
         return Check("ins_model", "not_applicable", message="not tested on a fit with random walks")
-    res = fit_other_model(session, est, priors)
+    if fr is not None and fr.A is None:
+        fr = None
+    labels = None if fr is None else kept_pass_labels(session, est, fr)
+    res = fit_other_model(session, est, priors, fr=fr, labels=labels)
     if res is None:
         return Check(
             "ins_model",
@@ -947,7 +1238,10 @@ def check_ins_model(
     delta = res["delta"]
     with_drift = ""
     if drifting:
-        dl = drift_likelihoods(session, est, res["estimate"])
+        dl = drift_likelihoods(
+            session, est, res["estimate"], fr=fr, labels=labels,
+            other_stats=res.get("segment_stats"),
+        )  # fmt: skip
         if dl is not None:
             delta = 2.0 * (dl["other"] - dl["this"])
             stat["with_drift"] = {
@@ -1174,9 +1468,15 @@ def pass_offset_tests(fr: FitResiduals, crit: float, max_rounds: int = 20) -> tu
         T = np.sum(s**2, axis=1) / n_p
         return list(T), [int(labels[i]) for i in np.flatnonzero(T > crit)]
     k = fr.A.shape[2]
-    G = np.zeros((P, 2, k))
-    np.add.at(G, lab, fr.A)
-    H0 = np.einsum("nai,naj->ij", fr.A, fr.A)
+    # per-pass Jacobian sums over runs of rows of one pass (np.add.at over every row: 0.2 s
+    # at 10^6 sightings) and the information by one matrix product
+    Af = fr.A.reshape(fr.A.shape[0], -1)
+    starts = np.concatenate([[0], np.flatnonzero(lab[1:] != lab[:-1]) + 1])
+    G = np.zeros((P, 2 * k))
+    np.add.at(G, lab[starts], np.add.reduceat(Af, starts, axis=0))
+    G = G.reshape(P, 2, k)
+    A2 = fr.A.reshape(-1, k)
+    H0 = A2.T @ A2
     H0 = H0 + 1e-9 * float(np.max(np.diag(H0))) * np.eye(k)
     flagged: list[int] = []
     first = None
@@ -1265,7 +1565,7 @@ def run_checks(comp: Any) -> list[Check]:
         wh = check_whiteness(fr, est.model, comp.random_walk)
         out.append(wh)
         drifting = bool(wh.details.get("drifting"))
-        ins = check_ins_model(comp.session, est, comp.priors, drifting)
+        ins = check_ins_model(comp.session, est, comp.priors, drifting, fr=fr)
         out.append(ins)
         if ins.failed and wh.failed:  # a wrong INS model looks like drift and structure
             wh.advice = (
