@@ -1198,6 +1198,12 @@ def kept_pass_labels(session: Session, est: Estimate, fr: FitResiduals) -> np.nd
     return np.asarray(lab_sub)[np.searchsorted(kept, fr.idx)]
 
 
+def _one_decimal(v: float) -> str:
+    """``f"{v:.1f}"`` without a sign on zero: the two models' chi-square difference on a
+    session where they coincide is rounding noise of either sign (shown as 0.0, not -0.0)."""
+    return f"{(round(v, 1) + 0.0) if abs(v) < 0.05 else v:.1f}"
+
+
 def check_ins_model(
     session: Session,
     est: Estimate,
@@ -1260,8 +1266,8 @@ def check_ins_model(
             stat,
             thr,
             f"the {other} INS model fits significantly better than {this}: chi-square lower "
-            f"by {res['delta']:.1f} (s0^2 units) with as many parameters{rms_txt}"
-            + (f"; {delta:.1f}{with_drift}" if with_drift else ""),
+            f"by {_one_decimal(res['delta'])} (s0^2 units) with as many parameters{rms_txt}"
+            + (f"; {_one_decimal(delta)}{with_drift}" if with_drift else ""),
             f"rerun with --ins-model {other} (or --ins-model auto)",
         )
     return Check(
@@ -1270,7 +1276,9 @@ def check_ins_model(
         stat,
         thr,
         f"{this} fits as well as or better than {other} (chi-square difference "
-        f"{res['delta']:.1f}" + (f"; {delta:.1f}{with_drift}" if with_drift else "") + ")",
+        f"{_one_decimal(res['delta'])}"
+        + (f"; {_one_decimal(delta)}{with_drift}" if with_drift else "")
+        + ")",
     )
 
 
