@@ -840,9 +840,16 @@ def suggest_random_walk(
     }
 
 
-def check_whiteness(fr: FitResiduals, model: Model, random_walk: dict[str, float]) -> Check:
-    """Lag-1 autocorrelation within passes and the random-walk test across them."""
-    r1, n_pairs = lag1_autocorrelation(fr)
+def check_whiteness(
+    fr: FitResiduals,
+    model: Model,
+    random_walk: dict[str, float],
+    lag1_fr: FitResiduals | None = None,
+) -> Check:
+    """Lag-1 autocorrelation within passes and the random-walk test across them. ``lag1_fr``:
+    the residuals the lag-1 test pairs, when they are not ``fr`` (a joint run pairs only
+    sightings of one instrument, ordered instrument by instrument: inscal_fg/joint_checks.py)."""
+    r1, n_pairs = lag1_autocorrelation(fr if lag1_fr is None else lag1_fr)
     z1 = r1 * math.sqrt(n_pairs) if n_pairs else 0.0
     z_crit = norm_isf(ALPHA / 2)
     stat: dict[str, Any] = {"lag1_autocorrelation": r1, "lag1_z": z1, "pairs": n_pairs}
@@ -1419,11 +1426,12 @@ def check_filters(runs: dict[str, Any]) -> Check:
 # --------------------------------------------------------------------------------------------
 # Outliers and passes
 # --------------------------------------------------------------------------------------------
-def check_outliers(fr: FitResiduals, robust: str) -> Check:
-    """Kept sightings beyond the Bonferroni bound of |z|^2 ~ chi2_2."""
+def check_outliers(fr: FitResiduals, robust: str, family_n: int | None = None) -> Check:
+    """Kept sightings beyond the Bonferroni bound of |z|^2 ~ chi2_2 (over ``family_n``
+    sightings when given: a joint run tests each session and instrument at the bound of all)."""
     n = fr.z.shape[0]
     u = np.sum(fr.z**2, axis=1)
-    crit = chi2_isf(ALPHA / max(n, 1), 2)
+    crit = chi2_isf(ALPHA / max(n if family_n is None else family_n, 1), 2)
     bad = np.flatnonzero(u > crit)
     stat = {"max_z": float(math.sqrt(u.max())) if n else None, "count": int(bad.size)}
     thr = {"z_max": math.sqrt(crit), "family_alpha": ALPHA}
@@ -1528,13 +1536,16 @@ def pass_offset_tests(fr: FitResiduals, crit: float, max_rounds: int = 20) -> tu
     return first or [], [int(labels[q]) for q in flagged]
 
 
-def check_passes(fr: FitResiduals, drifting: bool = False) -> Check:
+def check_passes(
+    fr: FitResiduals, drifting: bool = False, family_passes: int | None = None
+) -> Check:
     """Passes whose mean residual is inconsistent with the rest (:func:`pass_offset_tests`,
-    Bonferroni over the passes at family level :data:`ALPHA`)."""
+    Bonferroni over the passes at family level :data:`ALPHA`; over ``family_passes`` when
+    given: a joint run tests each session and instrument at the bound of all their passes)."""
     labels = np.unique(fr.labels)
     if labels.size < 3:
         return Check("passes", "not_applicable", message="fewer than three passes")
-    crit = chi2_isf(ALPHA / labels.size, 2)
+    crit = chi2_isf(ALPHA / max(labels.size, family_passes or 0), 2)
     T, bad = pass_offset_tests(fr, crit)
     names = [fr.pass_names[p] if p < len(fr.pass_names) else str(p) for p in bad]
     stat = {"max_statistic": float(max(T)), "passes": int(labels.size), "count": len(names)}

@@ -263,7 +263,10 @@ class JointEstimate:
     knots: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     """Random-walk labels: {label position: (key positions of its knots, knot times s)}."""
     residuals_rad: np.ndarray | None = None
-    """Sky residuals (N, 2) rad of every sighting at the answer (sessions one after another)."""
+    """Sky residuals (N, 2) rad of every sighting at the answer (the sessions one after another,
+    azimuth times cos E), for the checks and ``--residuals`` (inscal_fg/joint_checks.py)."""
+    weights: np.ndarray | None = None
+    """The final robust weight of every sighting (N,)."""
     kept: np.ndarray | None = None
     """(N,) bool: the sightings the answer uses (not rejected, active)."""
 
@@ -494,6 +497,7 @@ def solve_joint(
         key_cov=np.asarray(C, dtype=float),
         knots=dict(walks["knots"]),
         residuals_rad=r,
+        weights=np.asarray(st.weights, dtype=float),
         kept=kept,
         info={
             "rms_before_arcsec": rms_before,

@@ -1,0 +1,676 @@
+"""Model checks of a joint run: several sessions (nights), several instruments (docs/joint.md,
+"Model checks in a joint run").
+
+The tests are those of :mod:`inscal_fg.checks` (its functions are called here), each asked of
+the part of the data it is about:
+
+* ``noise_level``: the joint s0 with its chi-square interval (one noise level for the joint
+  solve), and each session's instruments' own s0 against it: with sigma columns, an
+  instrument whose columns understate its noise; with the noise estimated, an instrument (or
+  night) noisier than the common noise level, so that the joint fit weights it too much.
+  Bonferroni over the groups.
+* ``whiteness``: per session (a drifting INS bias shows in its own night). The lag-1 test pairs
+  only consecutive sightings of one instrument within its pass: two instruments on the same star
+  at the same time share the star's place, the refraction and the INS attitude, so their
+  residuals are not independent evidence of whiteness and pairing them would test those common
+  errors, not the noise. The random-walk test across passes runs on the session's labels (its
+  INS terms, each instrument's terms) with the passes of the instruments that overlap in time
+  merged into one segment: a drifting INS term moves every instrument's rows of the segment, a
+  drifting mounting only its own.
+* ``ins_model``: the other INS model fitted jointly to the same kept sightings; each session's
+  chi-square difference is its evidence, their sum the joint one (equal parameter counts: the
+  AIC difference). One INS, one model: the choice is made for all sessions.
+* ``filter_health``: not applicable (the Kalman references do not run in a joint run).
+* ``outliers``: per session and instrument, at the Bonferroni bound over all kept sightings.
+* ``passes``: per session and instrument (a pass is one instrument's track of one star), at the
+  Bonferroni bound over all their passes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from . import checks as ck
+from .frames import INS_PARAMS
+from .session import Session
+
+GROUPED = ("noise_level", "whiteness", "ins_model", "outliers", "passes")
+
+
+@dataclass(frozen=True)
+class LabelModel:
+    """The part of :class:`inscal_fg.frames.Model` the checks read (``params``, ``k``,
+    ``ins_model``), over the joint labels (``eps_n#2``, ``c@T1``)."""
+
+    ins_model: str
+    params: tuple[str, ...]
+
+    @property
+    def k(self) -> int:
+        return len(self.params)
+
+
+@dataclass
+class SessionView:
+    """One session's part of a joint answer: its sightings' label columns ``cols`` (label
+    positions), the sky residuals ``r`` (n, 2) rad, their Jacobian over ``cols`` ``J`` (n, 2,
+    len(cols)) or None (random walks), ``kept`` (n,), the instrument of each sighting and the
+    groups ``{instrument: indices}``, the pass label of each sighting within its instrument and
+    the pass names, the merged time segment of each sighting."""
+
+    m: int
+    session: Session
+    cols: list[int]
+    r: np.ndarray
+    J: np.ndarray | None
+    kept: np.ndarray
+    weights: np.ndarray
+    inst: np.ndarray
+    groups: dict[Any, np.ndarray]
+    passes: np.ndarray
+    pass_names: dict[Any, list[str]]
+    segments: np.ndarray
+    sig: np.ndarray
+    labels: list[str] = field(default_factory=list)
+
+
+def instruments_of(sessions: list[Session]) -> list[np.ndarray]:
+    """The instrument name of every sighting of each session (None: no column anywhere;
+    ``default`` for a session without the column beside one with it: as :mod:`joint`)."""
+    from .joint import instrument_labels
+
+    labelled = [instrument_labels(s) for s in sessions]
+    any_inst = any(lab is not None for lab in labelled)
+    return [
+        lab if lab is not None else np.full(s.n, "default" if any_inst else None, dtype=object)
+        for s, lab in zip(sessions, labelled, strict=True)
+    ]
+
+
+def _merged_segments(t: np.ndarray, groups: dict[Any, np.ndarray], passes: np.ndarray):
+    """Each sighting's time segment: the passes of the instruments merged where their time
+    spans overlap (two instruments on one star at the same time are one segment)."""
+    spans = []
+    for g, idx in groups.items():
+        for p in np.unique(passes[idx]):
+            tt = t[idx[passes[idx] == p]]
+            spans.append((float(tt.min()), float(tt.max()), g, int(p)))
+    spans.sort(key=lambda s: (s[0], s[1]))
+    seg = np.zeros(t.size, dtype=int)
+    s_id, end = -1, -math.inf
+    for t0, t1, g, p in spans:
+        if t0 > end:
+            s_id += 1
+            end = t1
+        else:
+            end = max(end, t1)
+        idx = groups[g]
+        seg[idx[passes[idx] == p]] = s_id
+    return seg
+
+
+def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None) -> list:
+    """:class:`SessionView` of every session of a :class:`inscal_fg.joint.JointEstimate`."""
+    plan = est.plan
+    x = est.x if x is None else x
+    insts = instruments_of(list(sessions))
+    constant = not est.series
+    out = []
+    for m, s in enumerate(sessions):
+        a, b = plan.offsets[m], plan.offsets[m + 1]
+        cols = sorted({int(q) for cp in plan.copy for q in np.unique(cp[a:b]) if q >= 0})
+        pos = {q: i for i, q in enumerate(cols)}
+        inst = insts[m]
+        groups: dict[Any, np.ndarray] = {}
+        for name in dict.fromkeys(inst.tolist()):
+            idx = np.flatnonzero(inst == name)
+            groups[name] = idx[np.argsort(s.t_s[idx], kind="stable")]
+        J = np.zeros((s.n, 2, len(cols))) if constant else None
+        passes = np.zeros(s.n, dtype=int)
+        names: dict[Any, list[str]] = {}
+        for g, idx in groups.items():
+            sub = s.subset(idx)
+            lab, nm = ck.pass_labels(sub)
+            passes[idx] = lab
+            names[g] = nm
+            if J is not None:
+                q0 = [int(cp[a + idx[0]]) for cp in plan.copy]
+                xb = np.array([x[q] if q >= 0 else 0.0 for q in q0])
+                _, Jg = sub.residual_and_jacobian(xb, plan.model)
+                for j, q in enumerate(q0):
+                    if q >= 0:
+                        J[idx, :, pos[q]] += Jg[:, :, j]
+        sig, _ = ck.sky_sigma_of(s)
+        out.append(
+            SessionView(
+                m=m,
+                session=s,
+                cols=cols,
+                r=np.asarray(est.residuals_rad[a:b]),
+                J=J,
+                kept=np.asarray(est.kept[a:b], dtype=bool),
+                weights=np.asarray(est.weights[a:b], dtype=float),
+                inst=inst,
+                groups=groups,
+                passes=passes,
+                pass_names=names,
+                segments=_merged_segments(np.asarray(s.t_s), groups, passes),
+                sig=sig,
+                labels=[plan.names[q] for q in cols],
+            )
+        )
+    return out
+
+
+def _fr(
+    view: SessionView, sel: np.ndarray, s0: float, labels, names, cols=None, project=False
+):
+    """checks.FitResiduals of sightings ``sel`` of a session (z at the joint s0). ``project``:
+    z made the least-squares residual of these sightings' own design (their labels refitted
+    on them alone), as the pass-offset test's leverage algebra assumes: the joint fit's
+    residuals of one group are not orthogonal to its design (the other groups fit the shared
+    labels too)."""
+    model = LabelModel("joint", tuple(view.labels if cols is None else cols[1]))
+    A = None
+    z = view.r[sel] / (view.sig[sel] * s0)
+    if view.J is not None:
+        A = view.J[sel] / (view.sig[sel] * s0)[..., None]
+        if cols is not None:
+            A = A[:, :, cols[0]]
+        if project and A.shape[2]:
+            A2 = A.reshape(-1, A.shape[2])
+            coef = np.linalg.lstsq(A2, z.ravel(), rcond=None)[0]
+            z = z - (A2 @ coef).reshape(z.shape)
+    return ck.FitResiduals(
+        est=SimpleNamespace(model=model),
+        idx=sel,
+        z=z,
+        A=A,
+        sky_sigma=view.sig[sel],
+        s0=float(s0),
+        labels=np.asarray(labels)[sel],
+        pass_names=list(names or []),
+        t_s=np.asarray(view.session.t_s)[sel],
+        row=np.asarray(view.session.row)[sel],
+    )
+
+
+def _where(m: int, inst: Any, n_sessions: int) -> str:
+    parts = []
+    if n_sessions > 1 or inst is None:
+        parts.append(f"session {m + 1}")
+    if inst is not None:
+        parts.append(str(inst))
+    return " ".join(parts)
+
+
+def _group(check: ck.Check, m: int | None, inst: Any) -> dict[str, Any]:
+    return {"session": None if m is None else m + 1, "instrument": inst, **check.as_dict()}
+
+
+def _aggregate(name: str, groups: list[tuple[ck.Check, int | None, Any]], n_sessions: int, top=None):
+    """One check's record over its groups: failed where any group failed (the message names
+    them), not applicable where all are, else passed; ``groups`` keeps each group's record."""
+    recs = [_group(c, m, i) for c, m, i in groups]
+    failed = [(c, m, i) for c, m, i in groups if c.failed]
+    if top is not None:
+        base = top
+    elif failed:
+        c0 = failed[0][0]
+        base = ck.Check(
+            name,
+            "failed",
+            {"groups_tested": len(groups), "groups_failed": len(failed)},
+            c0.threshold,
+            "; ".join(f"{_where(m, i, n_sessions)}: {c.message}" for c, m, i in failed),
+            c0.advice,
+        )
+    elif groups and all(c.status == "not_applicable" for c, _, _ in groups):
+        base = ck.Check(name, "not_applicable", message=groups[0][0].message)
+    else:
+        ok = [c for c, _, _ in groups if c.status == "passed"]
+        base = ck.Check(
+            name,
+            "passed",
+            {"groups_tested": len(groups), "groups_failed": 0},
+            ok[0].threshold if ok else {},
+            f"passed in every session and instrument ({len(groups)} tested)",
+        )
+    failed_where = [
+        {"session": None if m is None else m + 1, "instrument": i} for c, m, i in failed
+    ]
+    if top is not None and top.failed and not failed_where:
+        failed_where = [{"session": None, "instrument": None}]
+    return base, recs, failed_where
+
+
+# --------------------------------------------------------------------------------------------
+# The checks
+# --------------------------------------------------------------------------------------------
+def noise_checks(est: Any, sessions: list[Session], views: list[SessionView]):
+    """The joint noise level and each session's instruments' s0 relative to it."""
+    nl = est.info.get("noise_level") or {}
+    info = {
+        "dof": int(round(float(est.info.get("dof") or 1))),
+        "noise_level": nl,
+        "sigma_sky_arcsec": nl.get("sigma_sky_arcsec"),
+    }
+    top = ck.check_noise(sessions[0], SimpleNamespace(s0=est.s0, info=info, rejected_rows=[]))
+    given = sessions[0].sigma_az is not None and sessions[0].sigma_el is not None
+    n_kept = max(int(est.info.get("n_used") or 1), 1)
+    dof_all = float(est.info.get("dof") or 2 * n_kept)
+    cells = [(v, g, idx[v.kept[idx]]) for v in views for g, idx in v.groups.items()]
+    G = max(len(cells), 1)
+    alpha = ck.ALPHA / G  # one-sided upper bound per group (the single check's upper 0.5 %)
+    groups = []
+    for v, g, sel in cells:
+        n = int(sel.size)
+        if n == 0:
+            groups.append((ck.Check("noise_level", "not_applicable", message="no kept sightings"),
+                           v.m, g))  # fmt: skip
+            continue
+        zz = float(np.sum((v.r[sel] / v.sig[sel]) ** 2))
+        dof = max(dof_all * n / n_kept, 1.0)
+        s0_g = math.sqrt(zz / dof)  # relative to the given sigmas (or the nominal 1 arcsec)
+        rel = s0_g / est.s0 if est.s0 else math.nan
+        hi = math.sqrt(ck.chi2_isf(alpha, dof) / dof)
+        lo = math.sqrt(ck.chi2_ppf(alpha, dof) / dof)
+        factor = s0_g if given else rel
+        stat = {"s0": s0_g, "relative_to_joint": rel, "dof": dof, "n_used": n}
+        thr = {"interval": [lo, hi], "alpha": alpha, "material_factor": ck.NOISE_MATERIAL}
+        where = "its sigma columns" if given else "the common noise level of the joint fit"
+        if factor > hi and factor > ck.NOISE_MATERIAL:
+            groups.append((ck.Check(
+                "noise_level", "failed", stat, thr,
+                f"s0 {factor:.2f} relative to {where}, above its range ({lo:.3f}-{hi:.3f})",
+                (f"multiply this instrument's sigma columns by {factor:.2f} in this session"
+                 if given else "give sigma columns per instrument (sigma_az_arcsec, "
+                 "sigma_el_arcsec), or solve this instrument or night on its own: the joint fit "
+                 "weights its sightings as if they were as good as the others'"),
+            ), v.m, g))  # fmt: skip
+        else:
+            groups.append((ck.Check(
+                "noise_level", "passed", stat, thr,
+                f"s0 {factor:.3f} relative to {where} (range {lo:.3f}-{hi:.3f})",
+            ), v.m, g))  # fmt: skip
+    return top, groups
+
+
+def whiteness_checks(est: Any, views: list[SessionView]) -> list[tuple[ck.Check, int, None]]:
+    """Per session: lag-1 within each instrument's passes, the random-walk test across the
+    session's merged segments on its labels."""
+    plan = est.plan
+    out = []
+    for v in views:
+        kept = np.flatnonzero(v.kept)
+        order = kept[np.argsort(v.session.t_s[kept], kind="stable")]
+        fr = _fr(v, order, est.s0, v.segments, None)
+        gid = {g: n for n, g in enumerate(v.groups)}
+        gi = np.array([gid[g] for g in v.inst], dtype=int)
+        code = gi * (int(v.passes.max(initial=0)) + 1) + v.passes  # a pass of one instrument
+        lag_order = kept[np.lexsort((v.session.t_s[kept], gi[kept]))]
+        lag = _fr(v, lag_order, est.s0, code, None)
+        rw = {lab: 1.0 for lab in v.labels if lab in est.series}
+        c = ck.check_whiteness(fr, LabelModel(plan.model.ins_model, tuple(v.labels)), rw, lag)
+        _shared_walk_advice(c, plan)
+        out.append((c, v.m, None))
+    return out
+
+
+def _shared_walk_advice(c: ck.Check, plan: Any) -> None:
+    """A label shared by the sessions cannot be a walk (a walk runs within a session): say how
+    to make it one."""
+    from .joint import split_label
+
+    shared = [
+        d for d in c.details.get("drifting", []) if plan.n_sessions > 1 and split_label(d)[2] is None
+    ]
+    if shared and c.advice:
+        c.advice += (
+            "; " + ", ".join(shared) + " is shared by the sessions: make it per session first "
+            f"(--per-session {','.join(sorted({split_label(d)[0] for d in shared}))})"
+        )
+
+
+def other_model_fit(est: Any, sessions: list[Session], options: dict[str, Any]):
+    """The other INS model (euler <-> level) solved jointly on the kept sightings (no robust
+    kernel): ``(joint estimate, other Model, kept sessions)`` or None."""
+    from . import joint
+    from .errors import EstimationError, InputError
+
+    other = ck.other_ins_model(est.plan.model)
+    if other is None:
+        return None
+    kept_sessions = []
+    for m, s in enumerate(sessions):
+        a, b = est.plan.offsets[m], est.plan.offsets[m + 1]
+        kept_sessions.append(s.subset(np.flatnonzero(est.kept[a:b])))
+    priors = {
+        n: p
+        for n, p in (options.get("priors") or {}).items()
+        if joint.split_label(n)[0] in other.params
+    }
+    try:
+        e2 = joint.solve_joint(
+            kept_sessions,
+            other,
+            priors=priors,
+            per_session=[ck._INS_EQUIVALENT.get(p, p) for p in options.get("per_session", [])],
+            shared=[ck._INS_EQUIVALENT.get(p, p) for p in options.get("shared", [])],
+            qualified_params=options.get("qualified_params", []),
+            robust="none",
+            trust_sigmas=True,
+        )
+    except (EstimationError, InputError, RuntimeError):
+        return None
+    return e2, other, kept_sessions
+
+
+def ins_model_deltas(est: Any, sessions: list[Session], options: dict[str, Any]):
+    """Each session's chi-square (s0^2 units of this fit) of this INS model and of the other
+    fitted jointly: ``{"other_model", "sessions": [{session, chi2, chi2_other, delta_chi2}],
+    "delta_chi2"}`` or None (no INS parameters, or the other fit failed)."""
+    res = other_model_fit(est, sessions, options)
+    if res is None:
+        return None
+    e2, other, kept_sessions = res
+    s0 = est.s0 or 1.0
+    per = []
+    for m, s in enumerate(sessions):
+        a, b = est.plan.offsets[m], est.plan.offsets[m + 1]
+        sel = np.flatnonzero(est.kept[a:b])
+        sig, _ = ck.sky_sigma_of(s)
+        c_this = float(np.sum((est.residuals_rad[a:b][sel] / (sig[sel] * s0)) ** 2))
+        a2, b2 = e2.plan.offsets[m], e2.plan.offsets[m + 1]
+        c_other = float(np.sum((e2.residuals_rad[a2:b2] / (sig[sel] * s0)) ** 2))
+        per.append(
+            {
+                "session": m + 1,
+                "chi2": c_this,
+                "chi2_other": c_other,
+                "delta_chi2": c_this - c_other,
+                "n": int(sel.size),
+            }
+        )
+    return {
+        "other_model": other.ins_model,
+        "other": (e2, other, kept_sessions),
+        "sessions": per,
+        "delta_chi2": float(sum(p["delta_chi2"] for p in per)),
+    }
+
+
+def _drift_delta(est: Any, e2: Any, sessions, kept_sessions, m: int) -> dict[str, Any] | None:
+    """Session m's 2 x restricted log-likelihood difference (other minus this) with each
+    model's own drift (as :func:`inscal_fg.checks.drift_likelihoods`)."""
+    out = {}
+    for key, e, ss in (("this", est, sessions), ("other", e2, kept_sessions)):
+        v = session_views(e, ss)[m]
+        kept = np.flatnonzero(v.kept)
+        order = kept[np.argsort(v.session.t_s[kept], kind="stable")]
+        st = ck.segment_stats(_fr(v, order, est.s0, v.segments, None))
+        if st is None:
+            return None
+        res = ck.drift_search(st, list(range(len(v.labels))))
+        l0, _ = ck.reml_constant(st)
+        out[key] = l0 + 0.5 * res["lr"] - len(res["drifting"])
+        out["walks_" + key] = [v.labels[j] for j in res["drifting"]]
+    return {
+        "delta_2loglik": 2.0 * (out["other"] - out["this"]),
+        "walks": out["walks_this"],
+        "walks_other": out["walks_other"],
+    }
+
+
+def ins_model_checks(est, sessions, options, drifting: dict[int, bool]):
+    """Per session: does the other INS model fit its sightings significantly better (with each
+    model's drift when the session's whiteness check found drift)? Returns (groups, deltas)."""
+    this = est.plan.model.ins_model
+    if est.series:
+        c = ck.Check("ins_model", "not_applicable", message="not tested on a fit with random walks")
+        return [(c, m, None) for m in range(len(sessions))], None
+    res = ins_model_deltas(est, sessions, options)
+    if res is None:
+        c = ck.Check(
+            "ins_model",
+            "not_applicable",
+            message="no INS parameters estimated (or the other model could not be fitted)",
+        )
+        return [(c, m, None) for m in range(len(sessions))], None
+    other = res["other_model"]
+    e2, _, kept_sessions = res["other"]
+    groups = []
+    for p in res["sessions"]:
+        m = p["session"] - 1
+        delta = p["delta_chi2"]
+        stat = {
+            "model": this,
+            "other_model": other,
+            "chi2": p["chi2"],
+            "chi2_other": p["chi2_other"],
+            "delta_chi2": delta,
+            "joint_delta_chi2": res["delta_chi2"],
+        }
+        with_drift = ""
+        if drifting.get(m):
+            dd = _drift_delta(est, e2, sessions, kept_sessions, m)
+            if dd is not None:
+                stat["with_drift"] = dd
+                delta = dd["delta_2loglik"]
+                with_drift = " with each model's drift fitted (2 x log-likelihood ratio)"
+        thr = {"delta_chi2_max": ck.INS_MODEL_DELTA}
+        if delta > ck.INS_MODEL_DELTA:
+            c = ck.Check(
+                "ins_model",
+                "failed",
+                stat,
+                thr,
+                f"the {other} INS model fits this session significantly better than {this}: "
+                f"chi-square lower by {p['delta_chi2']:.1f} (s0^2 units) with as many "
+                f"parameters" + (f"; {delta:.1f}{with_drift}" if with_drift else "")
+                + f" (all sessions: {res['delta_chi2']:.1f})",
+                f"rerun with --ins-model {other} (or --ins-model auto; one INS: the model is "
+                "chosen for all sessions)",
+            )
+        else:
+            c = ck.Check(
+                "ins_model",
+                "passed",
+                stat,
+                thr,
+                f"{this} fits as well as or better than {other} (chi-square difference "
+                f"{p['delta_chi2']:.1f}" + (f"; {delta:.1f}{with_drift}" if with_drift else "")
+                + ")",
+            )
+        groups.append((c, m, None))
+    return groups, res
+
+
+def group_checks(est, views, robust: str, drifting: dict[int, bool]):
+    """Outliers and passes per session and instrument, at the bounds over all of them."""
+    n_all = int(sum(int(v.kept.sum()) for v in views))
+    p_all = 0
+    for v in views:
+        for idx in v.groups.values():
+            p_all += int(np.unique(v.passes[idx[v.kept[idx]]]).size)
+    outl, pas = [], []
+    for v in views:
+        for g, idx in v.groups.items():
+            sel = idx[v.kept[idx]]
+            if sel.size == 0:
+                na = "no kept sightings"
+                outl.append((ck.Check("outliers", "not_applicable", message=na), v.m, g))
+                pas.append((ck.Check("passes", "not_applicable", message=na), v.m, g))
+                continue
+            cols = None
+            if v.J is not None:
+                used = np.flatnonzero(np.any(v.J[sel] != 0.0, axis=(0, 1)))
+                cols = (used, [v.labels[j] for j in used])
+            fr = _fr(v, sel, est.s0, v.passes, v.pass_names[g], cols)
+            outl.append((ck.check_outliers(fr, robust, family_n=n_all), v.m, g))
+            fp = _fr(v, sel, est.s0, v.passes, v.pass_names[g], cols, project=True)
+            pas.append((ck.check_passes(fp, bool(drifting.get(v.m)), family_passes=p_all), v.m, g))
+    return outl, pas
+
+
+def run_joint_checks(
+    est: Any, sessions: list[Session], options: dict[str, Any], robust: str
+) -> dict[str, Any]:
+    """Every check on a joint answer: the JSON's ``checks`` (docs/joint.md)."""
+    n_s = len(sessions)
+    views = session_views(est, sessions)
+    items: dict[str, Any] = {}
+    failed_at: list[dict[str, Any]] = []
+
+    def put(name, groups, top=None):
+        base, recs, where = _aggregate(name, groups, n_s, top)
+        rec = {**base.as_dict(), "session": None, "instrument": None, "groups": recs}
+        items[name] = rec
+        failed_at.extend({"check": name, **w} for w in where)
+
+    top, groups = noise_checks(est, sessions, views)  # the joint s0 is the record unless a
+    use_top = top.failed or not any(c.failed for c, _, _ in groups)  # group alone fails
+    put("noise_level", groups, top if use_top else None)
+    wh = whiteness_checks(est, views)
+    drifting = {m: bool(c.details.get("drifting")) for c, m, _ in wh}
+    ins, _ = ins_model_checks(est, sessions, options, drifting)
+    for (cw, m, _), (ci, _, _) in zip(wh, ins, strict=True):
+        if cw.failed and ci.failed:
+            cw.advice = (
+                f"the INS model check fails too: rerun with --ins-model "
+                f"{ci.statistic['other_model']} first, then look at this check again; "
+            ) + (cw.advice or "")
+    put("whiteness", wh)
+    put("ins_model", ins)
+    items["filter_health"] = {
+        **ck.Check(
+            "filter_health",
+            "not_applicable",
+            {},
+            {},
+            "the filter-health check tests the innovations (NIS) of the Kalman references (the "
+            "paper's filter and the EKF), which a joint run does not run (one instrument and "
+            "one session by construction); the factor graph's fit is tested by the other checks",
+        ).as_dict(),
+        "diverged": [],
+        "notes": [],
+        "session": None,
+        "instrument": None,
+        "groups": [],
+    }
+    outl, pas = group_checks(est, views, robust, drifting)
+    put("outliers", outl)
+    put("passes", pas)
+    items = {k: items[k] for k in ck.CHECK_ORDER}
+    failed = [k for k, v in items.items() if v["status"] == "failed"]
+    return {
+        "all_passed": not failed,
+        "failed": failed,
+        "failed_at": failed_at,
+        "summary": summary_line(failed_at, n_s),
+        "items": items,
+    }
+
+
+def summary_line(failed_at: list[dict[str, Any]], n_sessions: int) -> str:
+    """``checks: all passed`` or ``checks: FAILED whiteness (session 2), outliers (T2)``."""
+    if not failed_at:
+        return "checks: all passed"
+    parts = []
+    for w in failed_at:
+        where = (
+            ""
+            if w["session"] is None and w["instrument"] is None
+            else f" ({_where((w['session'] or 1) - 1, w['instrument'], n_sessions)})"
+        )
+        parts.append(w["check"] + where)
+    return "checks: FAILED " + ", ".join(parts)
+
+
+# --------------------------------------------------------------------------------------------
+# --ins-model auto, --random-walk auto
+# --------------------------------------------------------------------------------------------
+def choose_ins_model(est, sessions, options) -> dict[str, Any]:
+    """``--ins-model auto`` in a joint run: the other model fitted jointly on the kept
+    sightings; switched to when the sessions' summed chi-square difference exceeds
+    ``INS_MODEL_DELTA`` (one INS, one model), each session's difference reported."""
+    res = ins_model_deltas(est, sessions, options)
+    this = est.plan.model.ins_model
+    if res is None:
+        return {"chosen": this, "candidates": [this], "delta_chi2": None,
+                "threshold": ck.INS_MODEL_DELTA, "sessions": [],
+                "text": f"no INS parameters: {this} kept"}  # fmt: skip
+    chosen = res["other_model"] if res["delta_chi2"] > ck.INS_MODEL_DELTA else this
+    per = ", ".join(f"session {p['session']} {p['delta_chi2']:.1f}" for p in res["sessions"])
+    return {
+        "chosen": chosen,
+        "candidates": [this, res["other_model"]],
+        "delta_chi2": res["delta_chi2"],
+        "threshold": ck.INS_MODEL_DELTA,
+        "sessions": [
+            {"session": p["session"], "delta_chi2": p["delta_chi2"]} for p in res["sessions"]
+        ],
+        "text": f"{chosen} (the {res['other_model']} model lowers chi-square by "
+        f"{res['delta_chi2']:.1f} over all sessions ({per}); more than "
+        f"{ck.INS_MODEL_DELTA:g} switches; one INS: one model for all sessions)",
+    }
+
+
+def suggest_random_walks(est, sessions, given: dict[str, float]) -> dict[str, Any]:
+    """``--random-walk auto`` in a joint run: the whiteness check's maximum-likelihood search
+    on each session's labels. Returns ``{"found": {LABEL: Q}, "knot_s", "sessions": [{session,
+    found, tests, critical, knot_s}], "shared_drifting": [labels]}``: a label shared by the
+    sessions that drifts cannot be a walk (it is listed, not fitted)."""
+    from .joint import split_label
+
+    plan = est.plan
+    found: dict[str, float] = {}
+    shared: list[str] = []
+    per = []
+    knots = []
+    for v in session_views(est, sessions):
+        kept = np.flatnonzero(v.kept)
+        order = kept[np.argsort(v.session.t_s[kept], kind="stable")]
+        fr = _fr(v, order, est.s0, v.segments, None)
+        model = LabelModel(plan.model.ins_model, tuple(v.labels))
+        sug = ck.suggest_random_walk(fr, model, {lab: 1.0 for lab in v.labels if lab in given})
+        rec: dict[str, Any] = {"session": v.m + 1, "found": {}, "tests": None, "critical": None}
+        if sug is not None:
+            rec.update(tests=sug["tests"], critical=sug["critical"], knot_s=sug["knot_s"])
+            for lab, q in sug["random_walk"].items():
+                if plan.n_sessions > 1 and split_label(lab)[2] is None:
+                    shared.append(lab)
+                    continue
+                rec["found"][lab] = q
+                found[lab] = q
+            if rec["found"]:
+                knots.append(sug["knot_s"])
+        per.append(rec)
+    return {
+        "found": found,
+        "knot_s": min(knots) if knots else None,
+        "sessions": per,
+        "shared_drifting": sorted(set(shared)),
+    }
+
+
+def knot_budget(series: dict[str, Any], random_walk: dict[str, float], knot_s: float) -> float:
+    """:func:`inscal_fg.checks.knot_s_within_budget` on a joint answer's tracks."""
+    return ck.knot_s_within_budget(SimpleNamespace(series=series), random_walk, knot_s)
+
+
+def auto_ins_params(priors: dict[str, Any], random_walk: dict[str, float], ins_model: str):
+    """Names of priors or walks on INS parameters (they name one model: auto is refused)."""
+    from .joint import split_label
+
+    return [
+        n for n in list(priors) + list(random_walk) if split_label(n)[0] in INS_PARAMS[ins_model]
+    ]
+
+
+__all__ = ["run_joint_checks", "session_views", "choose_ins_model", "suggest_random_walks"]
