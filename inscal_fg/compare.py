@@ -165,7 +165,13 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         help="azimuth origin of a TPOINT file (TPOINT's own default is north)",
     )
     i.add_argument("--sort", action="store_true", help="sort sightings by time if not in order")
-    i.add_argument("--truth", metavar="TRUTH.json", help="truth file (default: NAME.truth.json)")
+    i.add_argument(
+        "--truth",
+        action="append",
+        metavar="TRUTH.json",
+        help="truth file (default: NAME.truth.json); several sessions: one per session, in "
+        "session order (repeat the option)",
+    )
     i.add_argument("--no-truth", action="store_true", help="ignore a truth file beside the session")
     c = p.add_argument_group("calibrations over time (docs/compare.md)")
     c.add_argument(
@@ -762,6 +768,8 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         raise InputError(
             located(None, None, "--no-truth", "given with --truth", "give one of the two")
         )
+    truths = list(args.truth or [])
+    args.truth = truths[0] if len(truths) == 1 else None
     from .joint_cli import wants_joint
 
     if wants_joint(args):  # several sessions or instruments: one joint graph (docs/joint.md)
@@ -769,7 +777,13 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
 
         args.random_walk = args.random_walk + (["auto"] if rw_auto else [])
         args.ins_model = "auto" if ins_auto else args.ins_model
+        args.truth = truths
         return run_joint(args, argv)
+    if len(truths) > 1:
+        raise InputError(
+            located(None, None, "--truth", f"given {len(truths)} times for one session",
+                    "give it once (one truth file per session)")
+        )  # fmt: skip
     from .drift import parse_random_walk
 
     random_walk = parse_random_walk(args.random_walk)

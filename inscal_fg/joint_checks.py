@@ -167,9 +167,7 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
     return out
 
 
-def _fr(
-    view: SessionView, sel: np.ndarray, s0: float, labels, names, cols=None, project=False
-):
+def _fr(view: SessionView, sel: np.ndarray, s0: float, labels, names, cols=None, project=False):
     """checks.FitResiduals of sightings ``sel`` of a session (z at the joint s0). ``project``:
     z made the least-squares residual of these sightings' own design (their labels refitted
     on them alone), as the pass-offset test's leverage algebra assumes: the joint fit's
@@ -213,7 +211,7 @@ def _group(check: ck.Check, m: int | None, inst: Any) -> dict[str, Any]:
     return {"session": None if m is None else m + 1, "instrument": inst, **check.as_dict()}
 
 
-def _aggregate(name: str, groups: list[tuple[ck.Check, int | None, Any]], n_sessions: int, top=None):
+def _aggregate(name: str, groups: list, n_sessions: int, top: ck.Check | None = None):
     """One check's record over its groups: failed where any group failed (the message names
     them), not applicable where all are, else passed; ``groups`` keeps each group's record."""
     recs = [_group(c, m, i) for c, m, i in groups]
@@ -327,9 +325,8 @@ def _shared_walk_advice(c: ck.Check, plan: Any) -> None:
     to make it one."""
     from .joint import split_label
 
-    shared = [
-        d for d in c.details.get("drifting", []) if plan.n_sessions > 1 and split_label(d)[2] is None
-    ]
+    drifting = c.details.get("drifting", [])
+    shared = [d for d in drifting if plan.n_sessions > 1 and split_label(d)[2] is None]
     if shared and c.advice:
         c.advice += (
             "; " + ", ".join(shared) + " is shared by the sessions: make it per session first "
@@ -472,7 +469,8 @@ def ins_model_checks(est, sessions, options, drifting: dict[int, bool]):
                 thr,
                 f"the {other} INS model fits this session significantly better than {this}: "
                 f"chi-square lower by {p['delta_chi2']:.1f} (s0^2 units) with as many "
-                f"parameters" + (f"; {delta:.1f}{with_drift}" if with_drift else "")
+                f"parameters"
+                + (f"; {delta:.1f}{with_drift}" if with_drift else "")
                 + f" (all sessions: {res['delta_chi2']:.1f})",
                 f"rerun with --ins-model {other} (or --ins-model auto; one INS: the model is "
                 "chosen for all sessions)",
@@ -484,38 +482,111 @@ def ins_model_checks(est, sessions, options, drifting: dict[int, bool]):
                 stat,
                 thr,
                 f"{this} fits as well as or better than {other} (chi-square difference "
-                f"{p['delta_chi2']:.1f}" + (f"; {delta:.1f}{with_drift}" if with_drift else "")
+                f"{p['delta_chi2']:.1f}"
+                + (f"; {delta:.1f}{with_drift}" if with_drift else "")
                 + ")",
             )
         groups.append((c, m, None))
     return groups, res
 
 
-def group_checks(est, views, robust: str, drifting: dict[int, bool]):
-    """Outliers and passes per session and instrument, at the bounds over all of them."""
+def outlier_checks(est, views, robust: str):
+    """Outliers per session and instrument, at the Bonferroni bound over all kept sightings."""
     n_all = int(sum(int(v.kept.sum()) for v in views))
-    p_all = 0
-    for v in views:
-        for idx in v.groups.values():
-            p_all += int(np.unique(v.passes[idx[v.kept[idx]]]).size)
-    outl, pas = [], []
+    out = []
     for v in views:
         for g, idx in v.groups.items():
             sel = idx[v.kept[idx]]
             if sel.size == 0:
-                na = "no kept sightings"
-                outl.append((ck.Check("outliers", "not_applicable", message=na), v.m, g))
-                pas.append((ck.Check("passes", "not_applicable", message=na), v.m, g))
+                out.append((ck.Check("outliers", "not_applicable", message="no kept sightings"),
+                            v.m, g))  # fmt: skip
                 continue
-            cols = None
+            fr = _fr(v, sel, est.s0, v.passes, v.pass_names[g])
+            out.append((ck.check_outliers(fr, robust, family_n=n_all), v.m, g))
+    return out
+
+
+def pass_checks(est, views, drifting: dict[int, bool]):
+    """Passes per session and instrument (a pass: one instrument's track of one star), tested
+    all at once against the joint fit (:func:`inscal_fg.checks.pass_offset_tests` on every
+    kept sighting with the joint design, so a shared term fitted by the other nights cannot
+    absorb one pass's offset), Bonferroni over all passes; each group's record lists its own."""
+    K = est.plan.k
+    z_all, a_all, lab_all = [], [], []
+    meta: list[tuple[int, Any, str]] = []
+    cells = []
+    for v in views:
+        for g, idx in v.groups.items():
+            sel = idx[v.kept[idx]]
+            cells.append((v, g, sel))
+            if sel.size == 0:
+                continue
+            w = v.sig[sel] * est.s0
+            z_all.append(v.r[sel] / w)
             if v.J is not None:
-                used = np.flatnonzero(np.any(v.J[sel] != 0.0, axis=(0, 1)))
-                cols = (used, [v.labels[j] for j in used])
-            fr = _fr(v, sel, est.s0, v.passes, v.pass_names[g], cols)
-            outl.append((ck.check_outliers(fr, robust, family_n=n_all), v.m, g))
-            fp = _fr(v, sel, est.s0, v.passes, v.pass_names[g], cols, project=True)
-            pas.append((ck.check_passes(fp, bool(drifting.get(v.m)), family_passes=p_all), v.m, g))
-    return outl, pas
+                A = np.zeros((sel.size, 2, K))
+                A[:, :, v.cols] = v.J[sel] / w[..., None]
+                a_all.append(A)
+            local = v.passes[sel]
+            names = v.pass_names[g]
+            lut = {}
+            for p in np.unique(local):
+                lut[int(p)] = len(meta)
+                meta.append((v.m, g, names[p] if p < len(names) else str(p)))
+            lab_all.append(np.array([lut[int(p)] for p in local]))
+    if len(meta) < 3:
+        c = ck.Check("passes", "not_applicable", message="fewer than three passes")
+        return [(c, v.m, g) for v, g, _ in cells]
+    fr = ck.FitResiduals(
+        est=None,
+        idx=np.arange(sum(z.shape[0] for z in z_all)),
+        z=np.concatenate(z_all),
+        A=np.concatenate(a_all) if a_all and not est.series else None,
+        sky_sigma=np.zeros((0, 2)),
+        s0=float(est.s0),
+        labels=np.concatenate(lab_all),
+        pass_names=[m[2] for m in meta],
+        t_s=np.zeros(0),
+        row=np.zeros(0, dtype=int),
+    )
+    crit = ck.chi2_isf(ck.ALPHA / len(meta), 2)
+    T, flagged = ck.pass_offset_tests(fr, crit)
+    thr = {"statistic_max": crit, "family_alpha": ck.ALPHA, "passes_in_family": len(meta)}
+    out = []
+    for v, g, _sel in cells:
+        mine = [q for q, (m, gg, _) in enumerate(meta) if m == v.m and gg == g]
+        if not mine:
+            out.append((ck.Check("passes", "not_applicable", message="no kept sightings"),
+                        v.m, g))  # fmt: skip
+            continue
+        names = [meta[q][2] for q in flagged if q in mine]
+        stat = {
+            "max_statistic": float(max(T[q] for q in mine)),
+            "passes": len(mine),
+            "count": len(names),
+        }
+        details = {"pass_ids": names}
+        if names:
+            shown = ", ".join(names[:10]) + (", ..." if len(names) > 10 else "")
+            adv = (
+                "the drift found by the whiteness check explains pass offsets: fit it first"
+                if drifting.get(v.m)
+                else "check those passes (a misidentified star, a wrong catalogue entry, a time "
+                "offset of this instrument) and drop them if they are wrong"
+            )
+            c = ck.Check(
+                "passes",
+                "failed",
+                stat,
+                thr,
+                f"{len(names)} pass(es) with a mean residual inconsistent with the rest: {shown}",
+                adv,
+                details,
+            )
+        else:
+            c = ck.Check("passes", "passed", stat, thr, "pass means consistent", None, details)
+        out.append((c, v.m, g))
+    return out
 
 
 def run_joint_checks(
@@ -539,7 +610,7 @@ def run_joint_checks(
     wh = whiteness_checks(est, views)
     drifting = {m: bool(c.details.get("drifting")) for c, m, _ in wh}
     ins, _ = ins_model_checks(est, sessions, options, drifting)
-    for (cw, m, _), (ci, _, _) in zip(wh, ins, strict=True):
+    for (cw, _m, _), (ci, _, _) in zip(wh, ins, strict=True):
         if cw.failed and ci.failed:
             cw.advice = (
                 f"the INS model check fails too: rerun with --ins-model "
@@ -563,9 +634,8 @@ def run_joint_checks(
         "instrument": None,
         "groups": [],
     }
-    outl, pas = group_checks(est, views, robust, drifting)
-    put("outliers", outl)
-    put("passes", pas)
+    put("outliers", outlier_checks(est, views, robust))
+    put("passes", pass_checks(est, views, drifting))
     items = {k: items[k] for k in ck.CHECK_ORDER}
     failed = [k for k, v in items.items() if v["status"] == "failed"]
     return {
@@ -674,3 +744,76 @@ def auto_ins_params(priors: dict[str, Any], random_walk: dict[str, float], ins_m
 
 
 __all__ = ["run_joint_checks", "session_views", "choose_ins_model", "suggest_random_walks"]
+
+
+def choose_auto(
+    sessions: list[Session],
+    model: Any,
+    options: dict[str, Any],
+    ins_auto: bool,
+    rw_auto: bool,
+    auto: dict[str, Any],
+) -> Any:
+    """``--ins-model auto`` and ``--random-walk auto`` in a joint run (as
+    :func:`inscal_fg.compare.choose_auto` in one session): the joint constant fit, the other
+    INS model fitted jointly on its kept sightings (:func:`choose_ins_model`), then each
+    session's random-walk search (:func:`suggest_random_walks`). Updates ``options``
+    (``random_walk``, ``knot_s``, ``per_session``/``shared`` when the model changes) and
+    ``auto`` (the JSON's ``model.auto``); returns the model."""
+    from .errors import InputError, located
+    from .joint_cli import solve
+
+    base = {**options, "random_walk": {}, "knot_s": None}
+    est = solve(sessions, model, base)
+    if ins_auto:
+        named = auto_ins_params(options["priors"], options["random_walk"], model.ins_model)
+        if named:
+            raise InputError(
+                located(None, None, "--ins-model auto",
+                        f"priors or random walks on INS parameters ({', '.join(named)}) name "
+                        "one model", "give --ins-model euler or level")
+            )  # fmt: skip
+        rec = choose_ins_model(est, sessions, options)
+        auto["ins_model"] = rec
+        if rec["chosen"] != model.ins_model:
+            model = ck.other_ins_model(model)
+            for key in ("per_session", "shared"):
+                options[key] = [ck._INS_EQUIVALENT.get(p, p) for p in options[key]]
+            base.update(per_session=options["per_session"], shared=options["shared"])
+            est = solve(sessions, model, base)
+    if rw_auto:
+        given = dict(options["random_walk"])
+        given_labels = {
+            est.plan.names[q]: 1.0 for n in given for q in est.plan.expand(n, "--random-walk")
+        }
+        sug = suggest_random_walks(est, sessions, given_labels)
+        found = sug["found"]
+        options["random_walk"] = {**found, **given}
+        knot_s = options["knot_s"]
+        if knot_s is None and found:
+            knot_s = sug["knot_s"]
+            # the bridge error budget (docs/drift.md), as in one session
+            first = solve(sessions, model, {**options, "knot_s": knot_s})
+            knot_s = knot_budget(first.series, options["random_walk"], knot_s)
+        options["knot_s"] = knot_s
+        shared_txt = (
+            "; " + ", ".join(sug["shared_drifting"]) + " drift but are shared by the sessions "
+            "(not fitted as walks: make them per session with --per-session)"
+            if sug["shared_drifting"]
+            else ""
+        )
+        auto["random_walk"] = {
+            "found": found,
+            "knot_s": knot_s,
+            "sessions": sug["sessions"],
+            "shared_drifting": sug["shared_drifting"],
+            "text": (
+                "no parameter drifts (constant fit kept)"
+                if not found
+                else ", ".join(f"{n}={q:.3g}" for n, q in found.items())
+                + f" arcsec/sqrt(s), knots every {knot_s:g} s (maximum likelihood per session; "
+                "knots short enough for honest track sigmas)"
+            )
+            + shared_txt,
+        }
+    return model

@@ -20,12 +20,7 @@ from . import __version__, joint
 from .errors import InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
 
-UNSUPPORTED = (
-    ("residuals", "--residuals"),
-    ("plot", "--plot"),
-    ("report", "--report"),
-    ("truth", "--truth"),
-)
+UNSUPPORTED = (("report", "--report"),)
 """Options of ``compare`` not available with several sessions or instruments in this version."""
 
 
@@ -228,7 +223,9 @@ def _seen(plan: joint.Plan, label: str, m: int) -> bool:
 def format_table(obj: dict[str, Any]) -> str:
     """The people-facing joint report: shared terms once, then each session's own terms."""
     jn = obj["joint"]
-    lines = [
+    checks = obj.get("checks")
+    lines = [checks["summary"]] if checks is not None else []  # the verdict first
+    lines += [
         f"Joint factor-graph solve: {jn['n_sessions']} session(s), "
         f"{len(jn['instruments']) or 1} instrument(s) "
         f"{'(' + ' '.join(jn['instruments']) + ')' if jn['instruments'] else ''}, "
@@ -287,6 +284,28 @@ def format_table(obj: dict[str, Any]) -> str:
         lines.append("Weak: " + " ".join(ident["weak"]))
     for note in ident.get("notes", []):
         lines.append("note: " + note)
+    auto = obj["model"].get("auto") or {}
+    for key in ("ins_model", "random_walk"):
+        if key in auto:
+            lines.append(f"{key.replace('_', '-')} auto: {auto[key]['text']}")
+    if checks is not None and checks["failed"]:
+        from .report import _wrap
+
+        lines += ["", "model checks that failed (details in the JSON's checks):"]
+        for nm in checks["failed"]:
+            for g in checks["items"][nm]["groups"] or [checks["items"][nm]]:
+                if g["status"] != "failed":
+                    continue
+                where = " ".join(
+                    x for x in (
+                        f"session {g['session']}" if g.get("session") else "",
+                        g.get("instrument") or "",
+                    ) if x
+                )  # fmt: skip
+                lines += _wrap(f"{nm}{' (' + where + ')' if where else ''}: {g['message']}",
+                               "  ! ", "    ")  # fmt: skip
+                if g.get("advice"):
+                    lines += _wrap(f"advice: {g['advice']}", "    ", "      ")
     return "\n".join(lines) + "\n"
 
 
@@ -303,17 +322,17 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                 f"{opt}: not supported with several sessions or an instrument column in this "
                 "version; run without it (docs/joint.md)"
             )
-    if args.ins_model == "auto":
-        raise InputError("--ins-model auto: not supported in a joint run; name the model")
+    ins_auto = args.ins_model == "auto"
+    if ins_auto:
+        args.ins_model = "euler"
+    rw_auto = "auto" in [v.strip() for v in args.random_walk or []]
+    args.random_walk = [v for v in args.random_walk or [] if v.strip() != "auto"]
     if args.session is None:
         raise InputError("several sessions: give every SESSION file")
     paths = [args.session] + list(args.more_sessions or [])
     if len(set(map(os.path.abspath, paths))) != len(paths):
         raise InputError("the same session file is given twice; give each once")
-    truth_files: list[str | None] = []
-    for p in paths:
-        t = str(truth_path_for(p))
-        truth_files.append(t if os.path.isfile(t) and not args.no_truth else None)
+    truth_files, given_truth = joint_truth_files(args, paths, truth_path_for)
     inputs = paths + [t for t in truth_files if t]
     inputs += [f for f in (args.prior_from, args.previous, getattr(args, "model", None)) if f]
     check_outputs(
@@ -321,6 +340,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             "--json": None if args.json in (None, "-") else args.json,
             "--save-calibration": args.save_calibration,
             "--save-tpoint-model": args.tpoint_model,
+            "--residuals": args.residuals,
+            "--plot": args.plot,
         },
         inputs,
     )
@@ -338,6 +359,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         try:
             truths.append(read_truth(t) if t else None)
         except (InputError, OSError, ValueError) as err:
+            if given_truth:  # named by --truth: a bad file is an error, as in one session
+                raise
             print(f"warning: {err} -- ignored", file=sys.stderr)
             truths.append(None)
     tpoint = all(s.source_format == "tpoint" for s in sessions)
@@ -366,14 +389,31 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         if not sep or not name.strip() or not np.isfinite(value) or value <= 0:
             raise InputError(
                 located(None, None, "--random-walk", f"{item!r}: not NAME=Q with Q > 0",
-                        "e.g. --random-walk eps_n=0.05 (arcsec/sqrt(s)); auto is not available "
-                        "in a joint run")
+                        "e.g. --random-walk eps_n#2=0.05 (arcsec/sqrt(s)), or auto")
             )  # fmt: skip
         random_walk[name.strip()] = value
-    if args.knot_s is not None and not random_walk:
+    if args.knot_s is not None and not (random_walk or rw_auto):
         raise InputError(located(None, None, "--knot-s", "given without --random-walk", "drop it"))
+    options = {
+        "priors": priors,
+        "per_session": per_session,
+        "shared": shared,
+        "qualified_params": qualified,
+        "robust": args.robust,
+        "trust_sigmas": bool(args.trust_sigmas),
+        "weak_sigma_arcsec": float(args.weak_sigma_arcsec),
+        "random_walk": random_walk,
+        "knot_s": float(args.knot_s) if args.knot_s is not None else None,
+        "prior_gaussian": None,
+    }
     from . import joint_calibration
+    from .joint_checks import choose_auto, run_joint_checks
 
+    auto: dict[str, Any] = {}
+    if ins_auto or rw_auto:  # chosen on the sessions alone (before any --prior-from)
+        model = choose_auto(sessions, model, options, ins_auto, rw_auto, auto)
+        per_session, shared = options["per_session"], options["shared"]
+    random_walk = options["random_walk"]
     over = joint_calibration.over_time(
         args,
         sessions,
@@ -382,20 +422,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             sessions, model, per_session=per_session, shared=shared, qualified_params=qualified
         ),
     )
-    est = joint.solve_joint(
-        sessions,
-        model,
-        prior_gaussian=over["prior"],
-        priors=priors,
-        per_session=per_session,
-        shared=shared,
-        qualified_params=qualified,
-        robust=args.robust,
-        trust_sigmas=bool(args.trust_sigmas),
-        weak_sigma_arcsec=float(args.weak_sigma_arcsec),
-        random_walk=random_walk,
-        knot_s=float(args.knot_s) if args.knot_s is not None else 60.0,
-    )
+    options["prior_gaussian"] = over["prior"]
+    est = solve(sessions, model, options)
+    checks = run_joint_checks(est, sessions, options, args.robust)
     obj = build_json(
         est,
         command=["inscal_fg.compare"] + list(argv),
@@ -407,10 +436,22 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         per_session=per_session,
         shared=shared,
     )
+    obj["model"]["random_walk"] = dict(random_walk)
+    obj["model"]["knot_s"] = options["knot_s"] if random_walk else None
+    obj["model"]["auto"] = auto
+    obj["checks"] = checks
     for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):
         print(f"warning: {w}", file=sys.stderr)
     if args.json and args.json != "-":
         write_json(args.json, obj)
+    if args.residuals or args.plot:
+        from .joint_outputs import residual_table, write_figure, write_residuals_csv
+
+        table = residual_table(est, sessions, paths)
+        if args.residuals:
+            write_residuals_csv(args.residuals, table)
+        if args.plot:
+            write_figure(args.plot, table, checks)
     if args.json == "-":
         from .report import _jsonable
 
@@ -421,7 +462,56 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             from .calibration import format_previous
 
             sys.stdout.write("\n" + format_previous(obj["previous"]))
+    if checks["failed"]:
+        print(f"warning: model checks failed: {checks['summary'][len('checks: FAILED '):]}",
+              file=sys.stderr)  # fmt: skip
+        if args.strict:
+            from .compare import STRICT_EXIT
+
+            return STRICT_EXIT
     return 0
+
+
+def solve(sessions: list, model: Model, options: dict[str, Any]) -> joint.JointEstimate:
+    """:func:`inscal_fg.joint.solve_joint` with the run's options."""
+    return joint.solve_joint(
+        sessions,
+        model,
+        priors=options["priors"],
+        per_session=options["per_session"],
+        shared=options["shared"],
+        qualified_params=options["qualified_params"],
+        robust=options["robust"],
+        trust_sigmas=options["trust_sigmas"],
+        weak_sigma_arcsec=options["weak_sigma_arcsec"],
+        random_walk=options["random_walk"],
+        knot_s=options["knot_s"] if options["knot_s"] is not None else 60.0,
+        prior_gaussian=options.get("prior_gaussian"),
+    )
+
+
+def joint_truth_files(
+    args: argparse.Namespace, paths: list[str], truth_path_for: Any
+) -> tuple[list[str | None], bool]:
+    """The truth file of each session: ``--truth`` given once per session, in session order
+    (every one must exist), or else ``NAME.truth.json`` beside each session when it is there
+    (none with ``--no-truth``). Returns (files, whether --truth named them)."""
+    given = list(args.truth or [])
+    if given:
+        if len(given) != len(paths):
+            raise InputError(
+                located(None, None, "--truth", f"given {len(given)} time(s) for {len(paths)} "
+                        "sessions", "give one truth file per session, in session order")
+            )  # fmt: skip
+        for t in given:
+            if not os.path.isfile(t):
+                raise InputError(located(t, None, None, "no such file", "check --truth"))
+        return list(given), True
+    out: list[str | None] = []
+    for p in paths:
+        t = str(truth_path_for(p))
+        out.append(t if os.path.isfile(t) and not args.no_truth else None)
+    return out, False
 
 
 __all__ = ["run", "wants_joint", "build_json", "format_table", "INS_PARAMS"]

@@ -186,7 +186,7 @@ def test_compare_two_nights_table_and_json(tmp_path, nights, capsys):
                "tilt_stbd,h", "--json", "-"])  # fmt: skip
     obj = json.loads(capsys.readouterr().out)
     assert len(obj["parameters"]) == 9
-    assert main([paths[0], "--plot", str(tmp_path / "r.png")]) == 2
+    assert main([paths[0], "--report", str(tmp_path / "r.html")]) == 2
     assert "not supported with several sessions" in capsys.readouterr().err
     assert main([paths[0], "--random-walk", "eps_n=0.1"]) == 2  # euler here: no eps_n
     assert "--random-walk 'eps_n': no such estimated parameter" in capsys.readouterr().err

@@ -1,0 +1,212 @@
+"""The model checks of a joint run (inscal_fg/joint_checks.py, docs/joint.md "Model checks in a
+joint run"): sessions built to fail one check in one night or one instrument get the named
+warning on that session / instrument (and exit 4 with --strict); clean ones pass; the residual
+CSV round-trips; the auto modes pick the true model; --truth per session."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from inscal_fg import joint, joint_checks
+from inscal_fg import simulate as sim
+from inscal_fg.compare import main
+from inscal_fg.frames import Model
+from inscal_fg.session import session_from_frame
+
+LEVEL9 = ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h")
+ARGS = ["--ins-model", "level", "--params", ",".join(LEVEL9)]
+
+
+def _sessions(nights):
+    return [session_from_frame(t, path=f"night{m + 1}.csv") for m, (t, _) in enumerate(nights)]
+
+
+def _checks(nights, robust="huber", **kw):
+    sess = _sessions(nights)
+    est = joint.solve_joint(sess, Model("level", LEVEL9), robust=robust, **kw)
+    return est, joint_checks.run_joint_checks(est, sess, {}, robust)
+
+
+def _failed(res):
+    return {(w["check"], w["session"], w["instrument"]) for w in res["failed_at"]}
+
+
+def _write(tmp_path, nights, stem="n"):
+    paths = []
+    for m, (table, truth) in enumerate(nights):
+        p = str(tmp_path / f"{stem}{m + 1}.csv")
+        sim.write_session(table, truth, p)
+        paths.append(p)
+    return paths
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_clean_two_nights_pass_every_check(seed):
+    """The well-specified preset passes every check (three seeds; the rate is measured in
+    benchmarks/checks_false_alarm.py --joint-preset)."""
+    _, res = _checks(sim.simulate_ship("two-nights", seed, n=600))
+    assert res["all_passed"], res["summary"]
+    assert res["summary"] == "checks: all passed"
+    items = res["items"]
+    assert list(items) == list(joint_checks.ck.CHECK_ORDER)
+    assert items["filter_health"]["status"] == "not_applicable"
+    assert "Kalman references" in items["filter_health"]["message"]
+    # per session and instrument where the check is about them
+    assert {(g["session"], g["instrument"]) for g in items["outliers"]["groups"]} == {
+        (1, "T1"), (1, "T2"), (2, "T1"), (2, "T2")
+    }  # fmt: skip
+    assert {(g["session"], g["instrument"]) for g in items["whiteness"]["groups"]} == {
+        (1, None), (2, None)
+    }  # fmt: skip
+
+
+def test_unmodelled_term_in_one_instrument_is_named_on_that_instrument():
+    """T2 has a tube flexure (tf = 40 arcsec) the fit does not estimate: the whiteness check
+    names T2's terms, the noise level and the passes fail on T2's rows only; T1 passes."""
+    inst = {"T1": sim.SHIP_INSTRUMENTS["T1"], "T2": {**sim.SHIP_INSTRUMENTS["T2"], "tf": 40.0}}
+    _, res = _checks(sim.simulate_ship("two-nights", 3, n=600, instruments=inst))
+    fails = _failed(res)
+    assert ("noise_level", 1, "T2") in fails  # T2's rows scatter more than T1's
+    assert not [f for f in fails if f[2] == "T1"], fails
+    wh = res["items"]["whiteness"]
+    assert wh["status"] == "failed"
+    for g in wh["groups"]:
+        assert g["status"] == "failed"
+        assert g["drifting"] and all(d.endswith("@T2") for d in g["drifting"]), g["drifting"]
+    assert res["items"]["ins_model"]["status"] == "passed"
+
+
+def test_drifting_ins_in_one_night_is_named_on_that_night(tmp_path, capsys):
+    """Night 2's INS bias eps_n drifts (0.5 arcsec/sqrt(s)); night 1 is clean. The whiteness
+    check fails on session 2 only and names eps_n#2 with a suggested Q; --strict exits 4;
+    --random-walk auto fits eps_n#2 as a walk (Q within a factor 3 of the truth) and then the
+    checks pass."""
+    clean = sim.simulate_ship("two-nights", 3)
+    drift = sim.simulate_ship(
+        "two-nights", 3, drift_arcsec_per_sqrt_s={"eps_n": 0.5}, drift_knot_s=5.0
+    )
+    nights = [clean[0], drift[1]]
+    _, res = _checks(nights)
+    wh = {g["session"]: g for g in res["items"]["whiteness"]["groups"]}
+    assert wh[1]["status"] == "passed"
+    assert wh[2]["status"] == "failed" and wh[2]["drifting"] == ["eps_n#2"]
+    assert "--random-walk eps_n#2=" in wh[2]["advice"]
+    assert not [f for f in _failed(res) if f[1] == 1], res["failed_at"]
+    paths = _write(tmp_path, nights)
+    out = tmp_path / "j.json"
+    assert main(paths + ARGS + ["--json", str(out), "--strict"]) == 4
+    captured = capsys.readouterr()
+    assert captured.out.splitlines()[0].startswith("checks: FAILED whiteness (session 2)")
+    assert "model checks failed" in captured.err
+    assert json.loads(out.read_text())["checks"]["failed"][0] == "whiteness"
+    assert main(paths + ARGS + ["--random-walk", "auto", "--json", str(out), "--strict"]) == 0
+    obj = json.loads(out.read_text())
+    found = obj["model"]["auto"]["random_walk"]["found"]
+    assert list(found) == ["eps_n#2"]
+    assert 0.5 / 3 < found["eps_n#2"] < 0.5 * 3
+    assert obj["model"]["random_walk"] == found
+    assert "random_walk" in obj["parameters"]["eps_n#2"]
+    assert obj["checks"]["all_passed"], obj["checks"]["summary"]
+
+
+def test_outliers_and_a_bad_pass_are_named_on_their_session_and_instrument(tmp_path):
+    """Outliers in T2's rows of night 1 (run without a robust kernel) and a 20-arcsec offset on
+    one pass of T1 in night 2: outliers on (1, T2) listing exactly those rows, passes on
+    (2, T1) naming that pass; the residual CSV's rejected and used columns match the JSON."""
+    nights = sim.simulate_ship("two-nights", 5, n=600)
+    t1 = nights[0][0].copy()
+    rows_t2 = np.flatnonzero(t1["instrument"].to_numpy() == "T2")
+    bad = rows_t2[[40, 200, 455]]
+    t1.loc[bad, "theo_el_deg"] += 60.0 / 3600.0
+    t2 = nights[1][0].copy()
+    sel = (t2["instrument"] == "T1").to_numpy() & (t2["pass_id"] == 2).to_numpy()
+    t2.loc[sel, "theo_el_deg"] += 20.0 / 3600.0
+    built = [(t1, nights[0][1]), (t2, nights[1][1])]
+    _, res = _checks(built, robust="none")
+    fails = _failed(res)
+    assert ("outliers", 1, "T2") in fails
+    assert [f for f in fails if f[0] == "outliers"] == [("outliers", 1, "T2")]
+    out = {(g["session"], g["instrument"]): g for g in res["items"]["outliers"]["groups"]}
+    assert sorted(out[(1, "T2")]["rows"]) == sorted(int(r) + 2 for r in bad)  # header = row 1
+    pas = [f for f in fails if f[0] == "passes"]
+    assert ("passes", 2, "T1") in pas
+    grp = {(g["session"], g["instrument"]): g for g in res["items"]["passes"]["groups"]}
+    assert grp[(2, "T1")]["pass_ids"][0] == "2"
+    # the residual CSV with the default robust kernel: the rejected rows are the JSON's
+    paths = _write(tmp_path, built)
+    csv, js = tmp_path / "r.csv", tmp_path / "r.json"
+    assert main(paths + ARGS + ["--residuals", str(csv), "--json", str(js)]) == 0
+    df = pd.read_csv(csv)
+    obj = json.loads(js.read_text())
+    assert len(df) == sum(len(t) for t, _ in built)
+    for m, (t, _) in enumerate(built):
+        d = df[df["session"] == m + 1]
+        assert list(d["row"]) == list(range(2, len(t) + 2))
+        assert list(d["instrument"]) == list(t["instrument"])
+        assert sorted(d.loc[d["rejected"] == 1, "row"]) == obj["sessions"][m]["rejected_rows"]
+        assert (d["used"] == 1 - d["rejected"]).all()
+    rej = df[(df["session"] == 1) & (df["rejected"] == 1)]
+    assert set(int(r) + 2 for r in bad) <= set(rej["row"])
+    used = df[df["used"] == 1]
+    rms = np.sqrt(np.mean(used[["res_az_after_arcsec", "res_el_after_arcsec"]].to_numpy() ** 2))
+    assert rms == pytest.approx(obj["joint"]["rms_arcsec"], rel=1e-6)
+    png = tmp_path / "fig.png"
+    assert main(paths + ARGS + ["--plot", str(png), "--quiet"]) == 0
+    assert png.stat().st_size > 10_000
+
+
+def test_ins_model_auto_picks_the_true_model(tmp_path):
+    """--ins-model auto on ship sessions simulated with the level model (starting from the
+    default euler) picks level; on sessions simulated with the euler model keeps euler; the
+    evidence is reported per session. The wrong model fails the ins_model check."""
+    level = sim.simulate_ship("two-nights", 7, n=600)
+    euler = sim.simulate_ship(
+        "two-nights",
+        7,
+        n=600,
+        ins_model="euler",
+        nights=[{"droll": 40.0, "dpitch": -25.0, "dheading": 60.0},
+                {"droll": -20.0, "dpitch": 15.0, "dheading": -30.0}],
+    )  # fmt: skip
+    out = tmp_path / "a.json"
+    for nights, true, stem in ((level, "level", "l"), (euler, "euler", "e")):
+        paths = _write(tmp_path, nights, stem)
+        assert main(paths + ["--ins-model", "auto", "--json", str(out), "--quiet"]) == 0
+        obj = json.loads(out.read_text())
+        rec = obj["model"]["auto"]["ins_model"]
+        assert rec["chosen"] == true and obj["model"]["ins_model"] == true
+        assert [s["session"] for s in rec["sessions"]] == [1, 2]
+        wrong = "euler" if true == "level" else "level"
+        rc = main(paths + ["--ins-model", wrong, "--json", str(out), "--quiet", "--strict"])
+        assert rc == 4
+        obj = json.loads(out.read_text())
+        assert obj["checks"]["items"]["ins_model"]["status"] == "failed"
+
+
+def test_truth_given_per_session(tmp_path, capsys):
+    """--truth once per session, in session order (files anywhere): error/sigma per label; a
+    count that does not match the sessions is a one-line error (exit 2)."""
+    nights = sim.simulate_ship("two-nights", 3, n=600)
+    paths = []
+    truths = []
+    for m, (table, truth) in enumerate(nights):
+        p = tmp_path / f"s{m + 1}.csv"
+        table.to_csv(p, index=False)
+        t = tmp_path / f"truth_of_{m + 1}.json"
+        t.write_text(json.dumps(truth))
+        paths.append(str(p))
+        truths.append(str(t))
+    out = tmp_path / "t.json"
+    args = paths + ARGS + ["--json", str(out)]
+    assert main(args + ["--truth", truths[0], "--truth", truths[1]]) == 0
+    obj = json.loads(out.read_text())
+    assert [s["truth_file"] for s in obj["sessions"]] == truths
+    assert obj["parameters"]["eps_n#2"]["truth"] == pytest.approx(-12.0)
+    assert obj["parameters"]["c@T2"]["truth"] == pytest.approx(-6.0)
+    capsys.readouterr()
+    assert main(args + ["--truth", truths[0]]) == 2
+    assert "--truth" in capsys.readouterr().err
