@@ -307,6 +307,20 @@ def validate(where: str, cal: dict[str, Any]) -> None:
                 raise ValueError(f"{key} is not {k} x {k}")
         for e in cal.get("sessions") or []:
             int(e["session"])
+        for tr in cal.get("session_tracks") or []:
+            int(tr["session"])
+            n_int = int(tr["n_knots"]) - 1
+            n_lab = len(tr["block_labels"])
+            if not (float(tr["knot_s"]) > 0 and n_int >= 1):
+                raise ValueError("session_tracks: the knot grid is empty")
+            if np.asarray(tr["interval_state_arcsec"], dtype=float).shape != (n_int, n_lab):
+                raise ValueError(f"session_tracks: the states are not {n_int} x {n_lab}")
+            cb = tr.get("interval_covariance_arcsec2")
+            if cb is not None and np.asarray(cb, dtype=float).shape != (n_int, n_lab, n_lab):
+                raise ValueError("session_tracks: the interval covariances do not match")
+            for lab in tr["random_walk_arcsec_per_sqrt_s"]:
+                if f"{lab}[j]" not in tr["block_labels"] or lab not in order:
+                    raise ValueError(f"session_tracks: {lab} has no knots")
     except (KeyError, TypeError, ValueError, InputError) as err:
         raise InputError(
             located(where, None, "joint", f"malformed joint calibration ({err})", fix)

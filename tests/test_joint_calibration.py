@@ -371,11 +371,12 @@ def test_random_walk_tracks_of_each_night_interpolate_as_one_session(tmp_path):
     )
     paths = _write(ns, tmp_path, "w")
     cal, js = tmp_path / "cal.json", tmp_path / "w.json"
-    assert main(paths + BASE + ["--random-walk", "eps_n=0.2", "--knot-s", "60", "--json",
+    assert main(paths + BASE + ["--random-walk", "eps_n=0.2", "--knot-s", "8", "--json",
                                 str(js), "--save-calibration", str(cal)]) == 0  # fmt: skip
     obj = json.loads(js.read_text())
     c = json.loads(cal.read_text())
     assert [t["session"] for t in c["session_tracks"]] == [1, 2]
+    assert c["session_tracks"][0]["n_knots"] >= 4
     assert c["information_per_arcsec2"] is None  # a walk's information is not a constant's
     for m in (1, 2):
         v = joint_calibration.view(c, "T1", m)
@@ -401,3 +402,80 @@ def test_random_walk_tracks_of_each_night_interpolate_as_one_session(tmp_path):
         apply.apply_calibration(cal, late, session=1)
     out, warnings = apply.apply_calibration(cal, late, True, session=1)
     assert any("extrapolated" in w for w in warnings)
+
+
+def test_random_walk_sigma_between_knots_adds_the_bridge_from_the_joint_covariance(tmp_path):
+    """Between two knots apply's variance of a per-session walk is the interpolation of the
+    joint solve's knot covariance plus the Brownian bridge q^2 knot_s w (1 - w): computed here
+    from the solve's covariance of every key (JointEstimate.key_cov), not from the file."""
+    ns = sim.simulate_ship(
+        "two-nights", 6, n=200, drift_arcsec_per_sqrt_s={"eps_n": 0.2}, drift_knot_s=5.0
+    )
+    sessions = [sim_session(t, f"n{m}.csv") for m, (t, _) in enumerate(ns)]
+    model = Model("level", tuple(LEVEL9.split(",")))
+    est = joint.solve_joint(sessions, model, random_walk={"eps_n": 0.2}, knot_s=5.0)
+    cal = joint_calibration.calibration_dict(est, sessions, ["n0.csv", "n1.csv"], model)
+    q = est.names.index("eps_n#2")
+    pos, tk = est.knots[q]
+    v = joint_calibration.view(cal, "T2", 2)
+    m2 = Model("level", tuple(v["params_order"]))
+    w = np.array([0.25, 0.5, 0.8])
+    t = tk[1] + w * (tk[2] - tk[1])
+    _, cov, _ = apply.track_state(v["tracks"], m2, t)
+    C = est.key_cov[np.ix_(pos[1:3], pos[1:3])]
+    qr = 0.2 * ARCSEC
+    want = [(1 - a) ** 2 * C[0, 0] + 2 * a * (1 - a) * C[0, 1] + a**2 * C[1, 1]
+            + qr**2 * 5.0 * a * (1 - a) for a in w]  # fmt: skip
+    j = m2.index("eps_n")
+    assert cov[:, j, j] == pytest.approx(want, rel=1e-9)
+    # and the covariance of the walk with a constant of the row (c@T2) is the solve's too
+    jc, qc = m2.index("c"), est.names.index("c@T2")
+    cross = [(1 - a) * est.key_cov[pos[1], qc] + a * est.key_cov[pos[2], qc] for a in w]
+    assert cov[:, j, jc] == pytest.approx(cross, rel=1e-9)
+
+
+def sim_session(table, path):
+    from inscal_fg.session import session_from_frame
+
+    return session_from_frame(table, path=path)
+
+
+def test_a_one_instrument_calibration_qualified_by_prior_instrument():
+    """relabel: a single-session calibration's plain theodolite terms become T1's with
+    --prior-instrument T1; its INS terms carry by name only to unqualified INS labels of the
+    same INS model; per-session labels of a joint file carry nothing."""
+    one = {"ins_model": "level", "params_order": ["eps_n", "c", "h"]}
+    m, notes = joint_calibration.relabel(one, ["eps_n", "c@T1", "c@T2", "h@T1"], "level",
+                                         instrument="T1")  # fmt: skip
+    assert m == {"eps_n": "eps_n", "c": "c@T1", "h": "h@T1"} and notes == []
+    m, notes = joint_calibration.relabel(one, ["eps_n#1", "eps_n#2", "c@T1"], "level",
+                                         instrument="T1")  # fmt: skip
+    assert m == {"c": "c@T1"} and "nothing carried from eps_n" in notes[0]
+    m, _ = joint_calibration.relabel(one, ["eps_n", "c@T1"], "euler", instrument="T1")
+    assert m == {"c": "c@T1"}  # another INS model: its INS terms do not carry
+    two = {"ins_model": "level", "params_order": ["eps_n#1", "eps_n#2", "c@T1"]}
+    m, notes = joint_calibration.relabel(two, ["eps_n#1", "eps_n#2", "c@T1"], "level")
+    assert m == {"c@T1": "c@T1"} and "another run carry nothing" in notes[0]
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda c: c["joint"]["labels"].pop("c@T1"), "joint.labels and params_order"),
+        (lambda c: c["joint"]["labels"]["c@T1"].update(instrument="T2"), "does not match"),
+        (lambda c: c["covariance_arcsec2"].pop(), "malformed"),
+        (lambda c: c.update(version=3), "calibration schema version 3"),
+    ],
+)
+def test_a_hand_edited_joint_file_is_refused_in_one_line(ship, tmp_path, capsys, edit, message):
+    cal = json.loads(ship["cal"].read_text())
+    edit(cal)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(cal))
+    out = tmp_path / "o.csv"
+    capsys.readouterr()
+    rc = apply.main([str(bad), ship["A"][0], "--session", "1", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+    assert main(ship["B"] + BASE + ["--prior-from", str(bad)]) == 2
