@@ -308,12 +308,13 @@ def read_session(
         _fail(path_str, None, None, f"cannot read the file ({err.strerror})", "check the path")
     from .limits import check_rows
 
-    check_rows(raw.count(b"\n"), path_str)  # before the rows are split into cells
+    newlines = raw.count(b"\n")
+    check_rows(newlines, path_str)  # before the rows are split into cells
     text = None
     if not raw.isascii():  # ASCII is UTF-8; anything else is checked before pandas sees it
         text = _decoded(raw, path_str)
     note("parsing", 0, 0)
-    fast = _fast_table(raw)
+    fast = _fast_table(raw, newlines)
     if fast is not None:
         note("checking", 0, 0)
         try:
@@ -355,19 +356,22 @@ _PLAIN_FIRST_BYTE[list(b"\n\r\t #")] = False
 _NUMERIC_COLUMNS = frozenset(KNOWN_COLUMNS) - {"utc", "star", "pass_id"}
 
 
-def _fast_table(raw: bytes) -> pd.DataFrame | None:
-    """A plain session file through pandas' C parser, or None where the careful reader is
-    needed.
+def _fast_table(raw: bytes, newlines: int | None = None) -> pd.DataFrame | None:
+    """A plain session file through pyarrow's CSV reader (else pandas' C parser), or None
+    where the careful reader is needed.
 
-    Plain: UTF-8 (checked by the caller), the header on line 1, no quotes, no NUL, no blank,
-    comment or indented lines, line ends LF or CRLF, every line with the header's number of
-    fields, named and distinct header fields, at least one row. Then every record is the next
-    editor line (rows 2, 3, ...), which is what :func:`session_from_frame` assumes by
-    default. These checks are searches and counts over the whole byte string, not row by row.
+    Plain: UTF-8 (checked by the caller), the header on line 1, no quotes, no NUL, no blank or
+    comment lines, line ends LF or CRLF, every line with the header's number of fields, named
+    and distinct header fields, at least one row. Then every record is the next editor line
+    (rows 2, 3, ...), which is what :func:`session_from_frame` assumes by default. These
+    checks are searches and counts over the whole byte string, not row by row, and most of
+    them are left to pyarrow's parser where it refuses the file itself (see
+    :func:`_arrow_table`): the byte string is scanned by Python only for a quote, a NUL, a
+    lone CR and the header. ``newlines``: ``raw.count(b"\\n")`` when the caller has it.
     The interpreted numeric columns are parsed as floats (correctly rounded, the same numbers
-    as Python's ``float``); every other column is kept as
-    text, as the careful reader keeps it, so the validation that follows is the same.
-    A cell pandas cannot read as a number leaves its column as text, and any problem the
+    as Python's ``float``); every other column is kept as text, stripped as the careful reader
+    strips it, so the validation that follows is the same.
+    A cell that cannot be read as a number leaves its column as text, and any problem the
     validation finds sends the file to the careful reader, which reports it.
     """
     start = 3 if raw.startswith(b"\xef\xbb\xbf") else 0
@@ -376,11 +380,8 @@ def _fast_table(raw: bytes) -> pd.DataFrame | None:
         return None
     if b"\r" in raw and raw.count(b"\r") != raw.count(b"\r\n"):
         return None  # a lone CR ends a line for the csv module
-    data = np.frombuffer(body, dtype=np.uint8)
-    heads = np.flatnonzero(data[:-1] == 10) + 1  # where each line after the first starts
-    if not _PLAIN_FIRST_BYTE[data[heads]].all() or not _PLAIN_FIRST_BYTE[data[0]]:
-        return None  # a blank, comment or indented line
-    del data, heads
+    if not _PLAIN_FIRST_BYTE[raw[start]]:
+        return None  # the file starts with a blank, comment or indented line
     end = raw.find(b"\n", start)
     if end < 0:
         return None  # a header and no rows
@@ -391,7 +392,53 @@ def _fast_table(raw: bytes) -> pd.DataFrame | None:
     header = [f.strip() for f in first.split(delimiter)]
     if any(not h for h in header) or len(set(header)) != len(header):
         return None
-    lines = raw.count(b"\n", start) + (0 if raw.endswith(b"\n") else 1)
+    newlines = raw.count(b"\n") if newlines is None else newlines
+    lines = newlines + (0 if raw.endswith(b"\n") else 1)
+    records = lines - 1
+    if records < 1:
+        return None
+    numeric = [h for h in header if h in _NUMERIC_COLUMNS]
+    frame = _arrow_table(body, delimiter, header, numeric)
+    if frame is not None and len(frame) == records and not _comment_lines(frame, header):
+        return frame
+    del frame
+    return _pandas_table(raw, start, end, delimiter, header, numeric, lines)
+
+
+def _comment_lines(frame: pd.DataFrame, header: list[str]) -> bool:
+    """Whether a record of a table pyarrow read is a line the careful reader skips.
+
+    pyarrow refuses a line whose field count is not the header's (an empty line is one field),
+    so a blank line reaches the table only as a row of empty cells, which a numeric column
+    refuses (no null values): it cannot be there when one column is numeric. A comment line
+    (first field ``#...`` after spaces) is one record; a numeric first column refuses it, a
+    text first column is looked at (stripped already)."""
+    if not any(pd.api.types.is_float_dtype(frame[h].dtype) for h in header):
+        return True  # cannot tell: pandas' path looks at every line (no session has only text)
+    column = frame[header[0]]
+    if pd.api.types.is_float_dtype(column.dtype):
+        return False
+    return bool(column.str.startswith("#").any())
+
+
+def _pandas_table(
+    raw: bytes,
+    start: int,
+    end: int,
+    delimiter: str,
+    header: list[str],
+    numeric: list[str],
+    lines: int,
+) -> pd.DataFrame | None:
+    """A plain file that pyarrow refused, through pandas' C parser (a cell that is not a
+    number, say, which pandas keeps as text for the validation to name), after the checks
+    that pyarrow made and pandas does not make: no blank, comment or indented line, every line
+    with the header's number of fields."""
+    data = np.frombuffer(memoryview(raw)[start:], dtype=np.uint8)
+    heads = np.flatnonzero(data[:-1] == 10) + 1  # where each line after the first starts
+    if not _PLAIN_FIRST_BYTE[data[heads]].all():
+        return None  # a blank, comment or indented line
+    del data, heads
     records = lines - 1
     # every line has the header's fields: the first row exactly (pandas would take a row one
     # field longer as an index), no row more (pandas refuses those), and the total count of
@@ -399,14 +446,10 @@ def _fast_table(raw: bytes) -> pd.DataFrame | None:
     second = raw.find(b"\n", end + 1)
     row_one = raw[end + 1 : second if second >= 0 else len(raw)]
     sep = delimiter.encode()
-    if records < 1 or row_one.count(sep) != len(header) - 1:
+    if row_one.count(sep) != len(header) - 1:
         return None
     if raw.count(sep, start) != lines * (len(header) - 1):
         return None
-    numeric = [h for h in header if h in _NUMERIC_COLUMNS]
-    frame = _arrow_table(body, delimiter, header, numeric)
-    if frame is not None and len(frame) == records:
-        return _strip_texts(frame, header, numeric)
     try:
         frame = pd.read_csv(
             io.BytesIO(raw),
@@ -431,7 +474,10 @@ def _fast_table(raw: bytes) -> pd.DataFrame | None:
 
 
 def _strip_texts(frame: pd.DataFrame, header: list[str], numeric: list[str]) -> pd.DataFrame:
-    for h in header:  # text kept as the careful reader keeps it: stripped
+    """Text kept as the careful reader keeps it: stripped (pandas' ``str.strip`` of a text
+    column, pyarrow's ``utf8_trim_whitespace``, trims the characters Python's ``str.strip``
+    trims: tests/test_session.py checks every code point)."""
+    for h in header:
         if h not in numeric:
             frame[h] = frame[h].str.strip()
     return frame
@@ -440,17 +486,19 @@ def _strip_texts(frame: pd.DataFrame, header: list[str], numeric: list[str]) -> 
 def _arrow_table(
     body: memoryview, delimiter: str, header: list[str], numeric: list[str]
 ) -> pd.DataFrame | None:
-    """A plain file (the checks of :func:`_fast_table` passed) through pyarrow's CSV reader
-    (multi-threaded; measured 1.7 s against pandas' C parser's 2.6 s on 10^6 rows of the
-    simulator's 17-digit floats, ``benchmarks/star_sessions.py``), or None when pyarrow is not
-    there or refuses a cell; then pandas' C parser decides, as before.
+    """A file without quotes or NUL through pyarrow's CSV reader (multi-threaded; measured
+    1.7 s against pandas' C parser's 2.6 s on 10^6 rows of the simulator's 17-digit floats,
+    ``benchmarks/star_sessions.py``), or None when pyarrow is not there or refuses the file
+    or a cell; then pandas' C parser decides, as before.
 
-    The numeric columns must parse as decimal floats (spaces around them dropped, as
+    pyarrow refuses any line whose field count is not the header's (an empty line has one
+    field). The numeric columns must parse as decimal floats (spaces around them dropped, as
     ``float()`` drops them), with no empty cell (no null values at all); anything else is left
     to pandas' parser and the validation. pyarrow parses decimal text correctly rounded (the
     same doubles as Python's ``float``: tests/test_session.py checks the bits on hard cases
     and a large random sample).
-    The other columns are kept as text.
+    The other columns are kept as text (pandas' string dtype on pyarrow's arrays, not
+    Python objects), stripped.
     """
     try:
         import pyarrow as pa
@@ -479,7 +527,7 @@ def _arrow_table(
                 check_utf8=True,
             ),
         )
-        frame = table.to_pandas()
+        frame = table.to_pandas(types_mapper=_arrow_text_dtype)
     except (pa.ArrowException, ValueError, TypeError, OverflowError, MemoryError):
         return None
     if list(frame.columns) != header:
@@ -487,7 +535,16 @@ def _arrow_table(
     for h in header:  # text columns with pandas' string dtype, as pandas' parser gives them
         if h not in numeric and not isinstance(frame[h].dtype, pd.StringDtype):
             frame[h] = frame[h].astype(pd.StringDtype(na_value=np.nan))
-    return frame
+    return _strip_texts(frame, header, numeric)
+
+
+def _arrow_text_dtype(arrow_type):
+    """pandas' string dtype on pyarrow's own arrays for a text column (no Python objects)."""
+    import pyarrow as pa
+
+    if arrow_type in (pa.string(), pa.large_string()):
+        return pd.StringDtype("pyarrow", na_value=np.nan)
+    return None
 
 
 # --------------------------------------------------------------------------------------------
@@ -559,12 +616,28 @@ class _Cells:
 
     def texts(self, column: str, *, allow_empty: bool = False) -> np.ndarray:
         """The column as stripped text (object array); missing cells are empty."""
-        out = _stripped(self.frame[column]).to_numpy(dtype=object)
+        codes, uniques = self.coded(column, allow_empty=allow_empty)
+        return uniques[codes]
+
+    def coded(self, column: str, *, allow_empty: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """The column as stripped text, ``uniques[codes]`` (object array of the distinct texts
+        in order of first appearance, integer codes): a log repeats its few star names and
+        pass labels, so each distinct text is handled once. The first empty cell fails unless
+        ``allow_empty``."""
+        arrow = _arrow_texts(self.frame[column])
+        if arrow is not None:
+            encoded = arrow.dictionary_encode()
+            codes = encoded.indices.to_numpy(zero_copy_only=False).astype(np.intp)
+            uniques = np.array(encoded.dictionary.to_pylist(), dtype=object)
+        else:
+            codes, uniques = pd.factorize(_stripped(self.frame[column]).to_numpy(dtype=object))
+            uniques = np.asarray(uniques, dtype=object)
         if not allow_empty:
-            empty = np.flatnonzero(out == "")
+            empty = np.flatnonzero(uniques == "")
             if empty.size:
-                self.fail(int(empty[0]), column, "empty value", "fill in every row of this column")
-        return out
+                first = int(np.flatnonzero(codes == empty[0])[0])
+                self.fail(first, column, "empty value", "fill in every row of this column")
+        return codes, uniques
 
     def in_range(self, column: str, values: np.ndarray, lo: float, hi: float, fix: str) -> None:
         bad = np.flatnonzero((values < lo) | (values > hi))
@@ -576,14 +649,10 @@ class _Cells:
 
 def _stripped(series: pd.Series) -> pd.Series:
     """:func:`_text` of every cell: at once for a text column (the fast reader's, pandas'
-    string dtype), cell by cell for a column of mixed objects."""
+    string dtype, which it keeps: pyarrow's ``utf8_trim_whitespace`` trims the characters
+    ``str.strip`` trims), cell by cell for a column of mixed objects (object dtype)."""
     if isinstance(series.dtype, pd.StringDtype):
-        series = series.fillna("")
-        codes, uniques = pd.factorize(series)  # a log repeats its names: strip each once
-        if 2 * len(uniques) > len(series):  # (times: all different, strip them all at once)
-            return series.str.strip().astype(object)
-        stripped = np.array([u.strip() for u in uniques], dtype=object)
-        return pd.Series(stripped[codes], index=series.index, dtype=object)
+        return series.fillna("").str.strip()
     return pd.Series([_text(c) for c in series.tolist()], index=series.index, dtype=object)
 
 
@@ -622,17 +691,18 @@ def _parse_utc(cells: _Cells) -> np.ndarray:
     if pd.api.types.is_datetime64_any_dtype(series.dtype):
         parsed = pd.to_datetime(series, utc=True)
     else:
-        stripped = _stripped(series)
+        stripped = _stripped(series)  # (pandas' string dtype stays on pyarrow: no objects)
         texts = None
         empty = np.flatnonzero((stripped == "").to_numpy())
         if empty.size:
             cells.fail(int(empty[0]), "utc", "empty value", "fill in every row of this column")
         # the year as written: pandas' nanosecond times wrap outside 1677-2262 silently
-        years = pd.to_numeric(_extract(stripped, _YEAR), errors="coerce")
-        cells.in_range(
-            "utc", years.fillna(2000.0).to_numpy(dtype=float), *limits.UTC_YEARS,
-            "give the UTC year",
-        )  # fmt: skip
+        if not _years_in_range(stripped):
+            years = pd.to_numeric(_extract(stripped, _YEAR), errors="coerce")
+            cells.in_range(
+                "utc", years.fillna(2000.0).to_numpy(dtype=float), *limits.UTC_YEARS,
+                "give the UTC year",
+            )  # fmt: skip
         try:
             parsed = pd.to_datetime(stripped, format="ISO8601", utc=True, errors="coerce")
         except (ValueError, TypeError, OverflowError):
@@ -657,6 +727,49 @@ def _parse_utc(cells: _Cells) -> np.ndarray:
             i, "utc", f"{_show(cell)} is not an ISO 8601 UTC time", f"write it as {_TIME_HINT}"
         )
     return parsed.dt.tz_convert("UTC").dt.tz_localize(None).to_numpy(dtype="datetime64[ns]")
+
+
+def _arrow_texts(series: pd.Series):
+    """The column as one pyarrow string array of :func:`_text` of every cell (stripped as
+    ``str.strip`` strips, a missing cell empty), or None where pyarrow cannot hold it."""
+    try:
+        import pyarrow as pa
+        import pyarrow.compute as pc
+    except ImportError:  # pragma: no cover - pyarrow is a dependency
+        return None
+    try:
+        if isinstance(series.dtype, pd.StringDtype):
+            arr = pa.array(series.array)
+            arr = pc.utf8_trim_whitespace(pc.fill_null(arr, ""))
+        elif series.dtype == object:
+            arr = pa.array(_stripped(series).tolist(), type=pa.large_string())
+        else:
+            return None
+    except (pa.ArrowException, ValueError, TypeError, UnicodeError):  # e.g. a lone surrogate
+        return None
+    return arr.combine_chunks() if isinstance(arr, pa.ChunkedArray) else arr
+
+
+def _years_in_range(stripped: pd.Series) -> bool:
+    """Whether every cell of a text column (pandas' string dtype on pyarrow) begins with a
+    four-digit year and a ``-`` and every such year lies in ``limits.UTC_YEARS``: then the
+    year as written (the cell's leading integer, :data:`_YEAR`) is those four digits and
+    passes :func:`_parse_utc`'s check, found at once with pyarrow's string kernels. False
+    when not sure (then the check is made cell by cell, as before)."""
+    if not isinstance(stripped.dtype, pd.StringDtype):
+        return False
+    try:
+        import pyarrow as pa
+        import pyarrow.compute as pc
+
+        texts = pa.array(stripped.array)
+        if not pc.all(pc.match_substring_regex(texts, r"^[0-9]{4}-")).as_py():
+            return False
+        years = pc.cast(pc.utf8_slice_codeunits(texts, 0, 4), pa.int32())
+        low, high = (int(v.as_py()) for v in pc.min_max(years).values())
+    except (ImportError, ValueError, TypeError):  # pragma: no cover - pyarrow is a dependency
+        return False
+    return limits.UTC_YEARS[0] <= low and high <= limits.UTC_YEARS[1]
 
 
 def _extract(texts: pd.Series, pattern: str) -> pd.Series:
@@ -929,7 +1042,7 @@ def session_from_frame(
 
     # ---- reference direction ----------------------------------------------------------
     resolve_names = star_mode and not has_radec  # else the star column is only a label
-    star_names = cells.texts("star", allow_empty=not resolve_names) if "star" in columns else None
+    star_names = cells.coded("star", allow_empty=not resolve_names) if "star" in columns else None
     if star_mode:
         ref_az, ref_el = _star_reference(cells, v, utc, star_names, where, warnings_out, progress)
     else:
@@ -981,14 +1094,19 @@ def session_from_frame(
         utc=utc,
         sigma_az=v["sigma_az_arcsec"] * _ARCSEC if has_sigma else None,
         sigma_el=v["sigma_el_arcsec"] * _ARCSEC if has_sigma else None,
-        pass_id=cells.texts("pass_id", allow_empty=True).astype(str)
+        pass_id=_as_str(*cells.coded("pass_id", allow_empty=True))
         if "pass_id" in columns
         else None,
-        star=None if star_names is None else star_names.astype(str),
+        star=None if star_names is None else _as_str(*star_names),
         extra=extra,
         warnings=warnings_out,
         source_format="csv",
     )
+
+
+def _as_str(codes: np.ndarray, uniques: np.ndarray) -> np.ndarray:
+    """``uniques[codes].astype(str)`` (numpy text), converting each distinct text once."""
+    return uniques.astype(str)[codes]
 
 
 def _duplicated_rows(frame: pd.DataFrame) -> np.ndarray:
@@ -1033,7 +1151,7 @@ def _star_reference(
     cells: _Cells,
     v: dict[str, np.ndarray],
     utc: np.ndarray,
-    star_names: np.ndarray | None,
+    star_names: tuple[np.ndarray, np.ndarray] | None,
     where: str,
     warnings_out: list[str],
     progress: Callable | None = None,
@@ -1056,14 +1174,21 @@ def _star_reference(
         pmdec = v.get("pmdec_masyr", np.zeros(n))
         plx = v.get("parallax_mas", np.zeros(n))
     else:
-        ra, dec, pmra, pmdec, plx = (np.empty(n) for _ in range(5))
-        codes, uniques = pd.factorize(star_names.astype(str))  # hashing, not sorting 1e6 names
+        # the distinct names (as numpy text, as before), sorted: each resolved once
+        codes0, uniques0 = star_names
+        codes1, uniques = pd.factorize(uniques0.astype(str))
+        codes = codes1[codes0]
         by_name = np.argsort(uniques.astype(str), kind="stable")
         names = uniques.astype(str)[by_name]
         rank = np.empty_like(by_name)
         rank[by_name] = np.arange(by_name.size)
         inverse = rank[codes]
-        _, first = np.unique(inverse, return_index=True)
+        # the first row of each name: factorize's codes appear in order, so code c first
+        # appears where the running maximum of the codes reaches c
+        top = np.maximum.accumulate(codes)
+        first_of_code = np.flatnonzero(np.diff(top, prepend=-1) > 0)
+        first = first_of_code[by_name]
+        places = np.empty((names.size, 5))
         for k, name in enumerate(names):
             try:
                 s = catalog.resolve_star(name)
@@ -1077,12 +1202,11 @@ def _star_reference(
                     )
                     fix = "use a catalogue name or HIP number, or give ra_deg and dec_deg"
                 cells.fail(int(first[k]), "star", what, fix)
-            sel = inverse == k
-            ra[sel], dec[sel] = s.ra_deg, s.dec_deg
-            pmra[sel], pmdec[sel], plx[sel] = s.pmra_masyr, s.pmdec_masyr, s.parallax_mas
+            places[k] = s.ra_deg, s.dec_deg, s.pmra_masyr, s.pmdec_masyr, s.parallax_mas
             if s.binary_warning:
                 row = int(cells.rows[first[k]])
                 warnings_out.append(_one_line(f"{where}:{row}:star: {name}: {s.binary_warning}"))
+        ra, dec, pmra, pmdec, plx = (np.ascontiguousarray(a) for a in places[inverse].T)
     if "height_m" in v:
         height = v["height_m"]
     else:
@@ -1138,12 +1262,23 @@ def _circular_span_deg(angles_rad: np.ndarray) -> float:
     return float(360.0 - np.max(gaps) / _DEG)
 
 
+_CHUNK_ROWS = 1 << 13
+"""Rows evaluated at a time by the direction checks: their (rows, 3, 3) temporaries stay in
+the cache (measured 1.4x faster at 10^6 rows than one pass over all rows)."""
+
+
 def _median_miss_deg(theo_az, theo_el, roll, pitch, heading, ref_az, ref_el) -> float:
     """Median angle (deg) between the readings carried into the level frame with the reported
-    attitude (no error model) and the reference directions."""
-    az, el = reading_to_level(theo_az, theo_el, roll, pitch, heading)
-    cos_sep = np.einsum("...i,...i->...", azel_to_vector(az, el), azel_to_vector(ref_az, ref_el))
-    return float(np.median(np.arccos(np.clip(cos_sep, -1.0, 1.0))) / _DEG)
+    attitude (no error model) and the reference directions (each row as it comes, in chunks
+    of :data:`_CHUNK_ROWS` rows)."""
+    miss = np.empty(len(theo_az))
+    for a in range(0, len(theo_az), _CHUNK_ROWS):
+        c = slice(a, a + _CHUNK_ROWS)
+        az, el = reading_to_level(theo_az[c], theo_el[c], roll[c], pitch[c], heading[c])
+        u_ref = azel_to_vector(ref_az[c], ref_el[c])
+        cos_sep = np.einsum("...i,...i->...", azel_to_vector(az, el), u_ref)
+        miss[c] = np.arccos(np.clip(cos_sep, -1.0, 1.0))
+    return float(np.median(miss) / _DEG)
 
 
 def _direction_checks(
