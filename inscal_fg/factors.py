@@ -469,6 +469,7 @@ def chunk_error(
     *,
     cache: BlockCache | None = None,
     chunk_cache: ChunkCache | None = None,
+    condense: bool = False,
 ) -> np.ndarray:
     """Error callback of a block of sightings (bind everything but ``this, values, H`` with
     ``functools.partial``).
@@ -477,6 +478,8 @@ def chunk_error(
     (2n, 1) with the Jacobian w.r.t. each local key when asked. With a ``cache`` the model rows
     come from its block evaluation (one-factor-per-sighting graphs); with a ``chunk_cache``
     from the chunk's last evaluation when that was at the same key values (:class:`ChunkCache`).
+    ``condense``: the factor has q + 1 rows instead of 2n (:func:`condensed_rows`): the same
+    cost, and a linearization with the same normal equations.
     """
     a, b = cmap.start, cmap.stop
     want_j = H is not None
@@ -507,9 +510,39 @@ def chunk_error(
             Hk = Jw.reshape(2 * (b - a), len(cmap.keys))
         else:
             Hk = cmap.key_jacobian(Jw).reshape(2 * (b - a), len(cmap.keys))
-        for q in range(len(cmap.keys)):
+        q_keys = len(cmap.keys)
+        if condense:
+            R = condensed_rows(Hk, e.reshape(-1))
+            for q in range(q_keys):
+                H[q] = np.ascontiguousarray(R[:, q : q + 1])
+            return np.ascontiguousarray(R[:, q_keys])
+        for q in range(q_keys):
             H[q] = np.ascontiguousarray(Hk[:, q : q + 1])
+    if condense:  # the cost only: any vector of the same norm
+        out = np.zeros(len(cmap.keys) + 1)
+        out[-1] = math.sqrt(float(np.dot(e.reshape(-1), e.reshape(-1))))
+        return out
     return e.reshape(-1)
+
+
+def condensed_rows(A: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """A (q + 1, q + 1) matrix ``R`` with ``R^T R = M^T M`` for ``M = [A | e]`` (A (m, q) the
+    whitened Jacobian of a chunk, e (m,) its whitened error): the linear factor
+    ``|R[:, :q] d + R[:, q]|^2`` equals ``|A d + e|^2`` for every step d, so GTSAM's normal
+    equations, their right-hand side and the linear cost are those of the 2n rows, from q + 1.
+    (GTSAM's Cholesky solvers form the same normal equations from the full rows; the QR
+    fallback of :func:`optimize` uses the full rows.) From the eigen-decomposition of the Gram
+    matrix scaled to unit diagonal (rank-deficient chunks, e.g. droll and tilt_stbd, are fine:
+    negative rounding eigenvalues are clipped to 0)."""
+    q = A.shape[1]
+    G = np.empty((q + 1, q + 1))
+    G[:q, :q] = A.T @ A
+    G[:q, q] = G[q, :q] = A.T @ e
+    G[q, q] = float(e @ e)
+    d = np.sqrt(np.diag(G))
+    d = np.where(d > 0, d, 1.0)
+    lam, V = np.linalg.eigh(G / np.outer(d, d))
+    return (np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T) * d[None, :]
 
 
 def make_chunk_factor(
@@ -523,19 +556,31 @@ def make_chunk_factor(
     cache: BlockCache | None = None,
     chunk_cache: ChunkCache | None = None,
     cmap: ChunkMap | None = None,
+    condense: bool = False,
 ) -> gtsam.CustomFactor:
     """One CustomFactor over sightings ``start:stop`` (unit noise model: whitening and robust
     weighting happen inside :func:`chunk_error`); ``cache``: see :class:`BlockCache` (the
     sightings must lie in one of its blocks); ``chunk_cache``: see :class:`ChunkCache` (one per
-    factor)."""
+    factor); ``condense``: q + 1 rows for q keys instead of 2n (:func:`condensed_rows`; only
+    when that is fewer)."""
     cmap = cmap if cmap is not None else layout.chunk_map(start, stop)
-    noise = gtsam.noiseModel.Unit.Create(2 * (stop - start))
+    condense = bool(condense) and len(cmap.keys) + 1 < 2 * (stop - start)
+    rows = len(cmap.keys) + 1 if condense else 2 * (stop - start)
+    noise = gtsam.noiseModel.Unit.Create(rows)
     return gtsam.CustomFactor(
         noise,
         cmap.keys,
         partial(
-            chunk_error, data, model, fixed_rad, cmap, robust, cache=cache, chunk_cache=chunk_cache
-        ),
+            chunk_error,
+            data,
+            model,
+            fixed_rad,
+            cmap,
+            robust,
+            cache=cache,
+            chunk_cache=chunk_cache,
+            condense=condense,
+        ),  # fmt: skip
     )
 
 
@@ -558,10 +603,14 @@ class Problem:
     residual_cache: tuple | None = field(default=None, repr=False)
     """The last :func:`sighting_residuals` (its key and value): the staged estimator asks for
     the residuals at the same answer several times (noise level, outlier count, report)."""
-    chunks: list[tuple[ChunkMap, ChunkCache]] = field(default_factory=list, repr=False)
-    """The chunk factors' maps and model caches, in sighting order (empty: no caches)."""
+    chunks: list[tuple[ChunkMap, ChunkCache | None]] = field(default_factory=list, repr=False)
+    """The chunk factors' maps and model caches (None: not cached), in sighting order (empty:
+    one factor per sighting, or a graph built elsewhere)."""
     evaluation: Evaluation = field(default_factory=Evaluation, repr=False)
     """The chunk factors' shared evaluation policy and counters (:class:`Evaluation`)."""
+    condensed: bool = False
+    """The chunk factors (the first ``len(chunks)`` factors of ``graph``) are condensed
+    (:func:`condensed_rows`); :func:`full_row_graph` gives the full-row form."""
 
 
 def build_graph(
@@ -576,26 +625,34 @@ def build_graph(
     extra_factors: Sequence[gtsam.NonlinearFactor] = (),
     robust: RobustState | None = None,
     model_cache: bool = True,
+    condense: bool = True,
 ) -> Problem:
     """The factor graph of a session: chunked sighting factors (or one per sighting), a
     ``PriorFactorVector`` per user prior ``{NAME: (value_rad, sigma_rad)}`` on the parameter's
     ``prior_keys``, and any ``extra_factors`` (e.g. random-walk between-factors).
     ``model_cache``: each chunk factor keeps its last model evaluation (:class:`ChunkCache`;
-    the one-factor-per-sighting form has its :class:`BlockCache` instead)."""
+    the one-factor-per-sighting form has its :class:`BlockCache` instead). ``condense``: the
+    chunk factors hand GTSAM q + 1 rows instead of 2n (:func:`condensed_rows`); the full rows
+    stay available (:func:`full_row_graph`) for the QR fallback."""
     layout = layout or ParamLayout.constant(model)
     robust = robust or RobustState()
     graph = gtsam.NonlinearFactorGraph()
     step = 1 if per_sighting else max(1, int(chunk_size))
     cache = BlockCache(data, model, layout, fixed_rad) if per_sighting else None
     evaluation = Evaluation()
-    chunks: list[tuple[ChunkMap, ChunkCache]] = []
+    chunks: list[tuple[ChunkMap, ChunkCache | None]] = []
     for a in range(0, data.n, step):
         b = min(a + step, data.n)
         cc = cm = None
-        if model_cache and cache is None:
-            cm, cc = layout.chunk_map(a, b), ChunkCache(evaluation)
+        if cache is None:
+            cm = layout.chunk_map(a, b)
+            cc = ChunkCache(evaluation) if model_cache else None
             chunks.append((cm, cc))
-        graph.add(make_chunk_factor(data, model, layout, a, b, robust, fixed_rad, cache, cc, cm))
+        graph.add(
+            make_chunk_factor(
+                data, model, layout, a, b, robust, fixed_rad, cache, cc, cm, condense=condense
+            )
+        )
     priors_rad = dict(priors_rad or {})
     for name, (value, sigma) in priors_rad.items():
         j = model.index(name)
@@ -609,8 +666,37 @@ def build_graph(
         graph.add(f)
     return Problem(
         data, model, layout, graph, robust, fixed_rad, priors_rad, chunks=chunks,
-        evaluation=evaluation,
+        evaluation=evaluation, condensed=bool(condense and chunks),
     )  # fmt: skip
+
+
+def full_row_graph(problem: Problem) -> gtsam.NonlinearFactorGraph:
+    """``problem.graph`` with its chunk factors in full-row form (2n rows each, sharing their
+    model caches): what the QR solvers need (QR of the rows keeps the condition number of the
+    Jacobian; the condensed rows carry that of the normal equations). The graph itself when it
+    is not condensed."""
+    if not problem.condensed:
+        return problem.graph
+    out = gtsam.NonlinearFactorGraph()
+    for cm, cc in problem.chunks:
+        out.add(
+            make_chunk_factor(
+                problem.data,
+                problem.model,
+                problem.layout,
+                cm.start,
+                cm.stop,
+                problem.robust,
+                problem.fixed_rad,
+                None,
+                cc,
+                cm,
+                condense=False,
+            )  # fmt: skip
+        )
+    for i in range(len(problem.chunks), problem.graph.size()):
+        out.add(problem.graph.at(i))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -704,7 +790,7 @@ def _optimize(
 ) -> tuple[np.ndarray, int, list[float], gtsam.GaussianFactorGraph]:
     """:func:`optimize`'s body (with ``problem.evaluation.eager`` set)."""
     keys = problem.layout.keys
-    graph = gtsam.NonlinearFactorGraph(problem.graph)
+    graph = gtsam.NonlinearFactorGraph(full_row_graph(problem) if qr else problem.graph)
     for f in problem.gauge:
         graph.add(f)
     initial = _values(keys, v0)
@@ -825,7 +911,7 @@ def sighting_residuals(
     if hit is not None and hit[0] == key:
         return hit[1].copy()
     out = np.empty((d.n, 2))
-    if problem.chunks:
+    if problem.chunks and all(cc is not None for _, cc in problem.chunks):
         ev = problem.evaluation
         eager, ev.eager = ev.eager, keep_jacobian
         try:

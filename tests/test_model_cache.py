@@ -38,7 +38,7 @@ def _same_linearization(a: gtsam.GaussianFactorGraph, b: gtsam.GaussianFactorGra
 
 def test_cache_follows_changed_values_and_equals_uncached_factors():
     _, _, cached, plain = _problems()
-    assert len(cached.chunks) == 3 and not plain.chunks
+    assert len(cached.chunks) == 3 and all(cc is None for _, cc in plain.chunks)
     v1 = frames.params_vector(FULL_RANK, TRUTH)
     v2 = v1.copy()
     v2[2] += 1e-12  # one key changed by a tiny amount: must not be served from the cache
@@ -147,3 +147,62 @@ def test_least_squares_solve_evaluates_the_model_once_per_linearization(monkeypa
     # linearizations: one per LM iteration and polish step, plus the start
     assert ev.jacobian_calls <= n_chunks * (est.iterations + 1)
     assert ev.model_calls - ev.jacobian_calls <= n_chunks
+
+
+@pytest.mark.parametrize("kind", ["none", "huber"])
+def test_condensed_chunk_factor_has_the_full_rows_normal_equations(kind):
+    """A condensed chunk factor (q + 1 rows) against the same factor with its 2n rows: the same
+    cost, information A^T A, gradient A^T b and linear cost b^T b (to rounding)."""
+    s = small_session(12, n=120)
+    data = factors.SightingData.from_session(s, 5 * ARCSEC)
+    layout = factors.ParamLayout.constant(FULL_RANK)
+    rs = factors.RobustState(kind, 1.5, 1.2)
+    full = factors.make_chunk_factor(data, FULL_RANK, layout, 10, 110, rs)
+    cond = factors.make_chunk_factor(data, FULL_RANK, layout, 10, 110, rs, condense=True)
+    assert full.dim() == 200 and cond.dim() == FULL_RANK.k + 1
+    v = frames.params_vector(FULL_RANK, TRUTH) * 1.3
+    vals = factors._values(layout.keys, v)
+    assert cond.error(vals) == pytest.approx(full.error(vals), rel=1e-13)
+    Af, bf = full.linearize(vals).jacobian()
+    Ac, bc = cond.linearize(vals).jacobian()
+    scale = np.sqrt(np.diag(Af.T @ Af))
+    np.testing.assert_allclose(
+        (Ac.T @ Ac) / np.outer(scale, scale), (Af.T @ Af) / np.outer(scale, scale), atol=1e-13
+    )
+    np.testing.assert_allclose(
+        Ac.T @ bc, Af.T @ bf, rtol=1e-11, atol=1e-12 * np.abs(Af.T @ bf).max()
+    )
+    assert bc @ bc == pytest.approx(bf @ bf, rel=1e-12)
+
+
+def test_condensed_graph_solves_like_the_full_rows_and_qr_uses_the_full_rows():
+    s = small_session(13, n=900, model=Model("euler"))
+    kw = dict(robust="huber", chunk_size=200)
+    cond = factors.solve(s, Model("euler"), **kw)
+    orig = factors.build_graph
+    try:
+        factors.build_graph = functools.partial(orig, condense=False)
+        full = factors.solve(s, Model("euler"), **kw)
+    finally:
+        factors.build_graph = orig
+    det = cond.determined
+    np.testing.assert_allclose(cond.x[det] / ARCSEC, full.x[det] / ARCSEC, atol=1e-9)
+    sc, sf = np.sqrt(np.diag(cond.cov))[det], np.sqrt(np.diag(full.cov))[det]
+    np.testing.assert_allclose(sc, sf, rtol=1e-9)
+    assert cond.s0 == pytest.approx(full.s0, rel=1e-12)
+    assert cond.rejected_rows == full.rejected_rows
+    assert cond.identifiability["status"] == full.identifiability["status"]
+    # the QR fallback's graph: the same chunks with their full rows, the other factors as they are
+    data = factors.SightingData.from_session(s, 5 * ARCSEC)
+    p = factors.build_graph(data, FULL_RANK, chunk_size=200, priors_rad={"c": (0.0, 1e-4)})
+    g = factors.full_row_graph(p)
+    assert g.size() == p.graph.size()
+    assert [g.at(i).dim() for i in range(len(p.chunks))] == [
+        2 * (cm.stop - cm.start) for cm, _ in p.chunks
+    ]
+    assert all(p.graph.at(i).dim() == FULL_RANK.k + 1 for i in range(len(p.chunks)))
+    assert g.at(g.size() - 1).dim() == 1  # the prior
+    v = frames.params_vector(FULL_RANK, TRUTH)
+    assert g.error(factors._values(p.layout.keys, v)) == pytest.approx(
+        p.graph.error(factors._values(p.layout.keys, v)), rel=1e-13
+    )
