@@ -770,9 +770,18 @@ def single_view(cal: dict[str, Any], args: Any, model: Model, where: str) -> dic
     return view(cal, inst, sess, where=where, need=list(model.params))
 
 
-def over_time(args: Any, sessions: list[Any], model: Model, plan: Any) -> dict[str, Any]:
+def over_time(
+    args: Any,
+    sessions: list[Any],
+    model: Model,
+    plan: Any,
+    random_walk: dict[str, float] | None = None,
+) -> dict[str, Any]:
     """``--prior-from`` / ``--previous`` of a joint run: the previous calibrations read and
-    the prior on this run's labels built; ``{"prior", "prior_block", "previous", "notes"}``."""
+    the prior on this run's labels built; ``{"prior", "prior_block", "previous", "notes"}``.
+    ``random_walk``: the run's walks (given or chosen by auto); a previous calibration cannot
+    be the prior of a label that is a random walk here (its key is the walk's first knot, the
+    previous value a constant): refused naming the label; the other labels take it."""
     from . import calibration
 
     out: dict[str, Any] = {"prior": None, "prior_block": None, "previous": None, "notes": []}
@@ -805,15 +814,21 @@ def over_time(args: Any, sessions: list[Any], model: Model, plan: Any) -> dict[s
                     f"({' '.join(str(i) for i in plan.instruments)})", "name one of them")
         )  # fmt: skip
     if args.prior_from:
-        if args.random_walk:
-            raise InputError(
-                "--prior-from with --random-walk is not supported yet; drop one of them"
-            )
         cal = calibration.read(args.prior_from)
         k = 1.0 if args.prior_inflate is None else float(args.prior_inflate)
         prior, notes = prior_from_labels(
             cal, list(plan.names), model.ins_model, k, instrument=inst, where=args.prior_from
         )
+        walks = {plan.names[q] for name in (random_walk or {}) for q in plan.expand(
+            name, "--random-walk")}  # fmt: skip
+        both = [n for n in prior.names if n in walks]
+        if both:
+            raise InputError(
+                located(args.prior_from, None, "params_order",
+                        f"{' '.join(both)} would take the previous value as a prior and is a "
+                        "random walk in this run", "drop --random-walk on it (a prior on the "
+                        "other labels is fine) or drop --prior-from")
+            )  # fmt: skip
         out["prior"] = prior
         out["notes"] += notes
         out["prior_block"] = {

@@ -421,6 +421,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         joint.plan_params(
             sessions, model, per_session=per_session, shared=shared, qualified_params=qualified
         ),
+        random_walk,
     )
     options["prior_gaussian"] = over["prior"]
     est = solve(sessions, model, options)

@@ -479,3 +479,32 @@ def test_a_hand_edited_joint_file_is_refused_in_one_line(ship, tmp_path, capsys,
     assert rc == 2 and message in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
     assert main(ship["B"] + BASE + ["--prior-from", str(bad)]) == 2
+
+
+def test_prior_from_beside_per_session_walks_equals_the_joint_solve(ship, tmp_path, capsys):
+    """A drifting INS on the new nights (per-session random walks) and the previous
+    calibration on the instruments: the same as the joint solve of all four nights with the
+    walks on the new nights only (sigmas 5 %, values a fifth of a sigma). A label that would
+    take the previous value and is a walk here is refused in one line."""
+    walk = ["--random-walk", "eps_n=0.2", "--knot-s", "10"]
+    p_js, q_js = tmp_path / "p.json", tmp_path / "q.json"
+    assert main(ship["B"] + BASE + walk + ["--prior-from", str(ship["cal"]), "--json",
+                                           str(p_js)]) == 0  # fmt: skip
+    assert main(ship["A"] + ship["B"] + BASE + ["--random-walk", "eps_n#3=0.2", "--random-walk",
+                "eps_n#4=0.2", "--knot-s", "10", "--json", str(q_js)]) == 0  # fmt: skip
+    p = json.loads(p_js.read_text())["parameters"]
+    q = json.loads(q_js.read_text())["parameters"]
+    for lab, e in p.items():
+        b, inst, s = joint.split_label(lab)
+        ref = q[joint.make_label(b, inst, None if s is None else s + 2)]
+        assert e["sigma"] == pytest.approx(ref["sigma"], rel=0.05), lab
+        assert abs(e["value"] - ref["value"]) < 0.2 * ref["sigma"], lab
+    assert "random_walk" in p["eps_n#1"]
+    # one night with both theodolites, calibrated; the next night's eps_n would be a walk
+    cal1 = tmp_path / "one_night.json"
+    assert main([ship["A"][0]] + BASE + ["--save-calibration", str(cal1)]) == 0
+    capsys.readouterr()
+    assert main([ship["B"][0]] + BASE + walk + ["--prior-from", str(cal1)]) == 2
+    err = capsys.readouterr().err
+    assert "eps_n would take the previous value as a prior and is a random walk" in err
+    assert len(err.strip().splitlines()) == 1
