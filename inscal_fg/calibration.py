@@ -219,10 +219,11 @@ def compare_terms(
 
 def format_previous(block: dict[str, Any]) -> str:
     """The ``--previous`` table as text (appended to the compare table)."""
+    w = max([10] + [len(n) + 1 for n in block["terms"]])  # labels such as tilt_stbd@T1
     lines = [
         f"against the previous calibration {block['file'] or ''} "
         f"(changed: |difference| > {block['threshold_sigma']:g} sigma):",
-        f"  {'parameter':<10}{'new':>10}{'previous':>10}{'new-prev':>10}{'sigma':>8}"
+        f"  {'parameter':<{w}}{'new':>10}{'previous':>10}{'new-prev':>10}{'sigma':>8}"
         f"{'z':>7}  verdict",
     ]
     for name, r in block["terms"].items():
@@ -232,7 +233,7 @@ def format_previous(block: dict[str, Any]) -> str:
 
         verdict = r["verdict"] + (f" ({r['reason']})" if r.get("reason") else "")
         lines.append(
-            f"  {name:<10}{f(r['new'], 10)}{f(r['previous'], 10)}{f(r['difference'], 10)}"
+            f"  {name:<{w}}{f(r['new'], 10)}{f(r['previous'], 10)}{f(r['difference'], 10)}"
             f"{f(r['sigma_difference'], 8)}{f(r['z'], 7, 1)}  {verdict}"
         )
     lines.append(

@@ -508,3 +508,39 @@ def test_prior_from_beside_per_session_walks_equals_the_joint_solve(ship, tmp_pa
     err = capsys.readouterr().err
     assert "eps_n would take the previous value as a prior and is a random walk" in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_shared_ins_terms_need_no_session_and_one_unnamed_instrument_one_model_file(
+    ship, tmp_path, capsys
+):
+    """--shared INS terms (an INS not power-cycled): apply needs no --session and gives the
+    same rows whichever session is named; nights without the instrument column (one unnamed
+    theodolite): --tpoint-model writes OUT.mod itself and apply needs no --instrument."""
+    cal = tmp_path / "shared.json"
+    assert main(ship["A"] + BASE + ["--shared", "eps_n,eps_e,eps_d", "--save-calibration",
+                                    str(cal)]) == 0  # fmt: skip
+    c = json.loads(cal.read_text())
+    assert "eps_n" in c["params_order"] and c["joint"]["per_session"] == []
+    out, _ = apply.apply_calibration(cal, ship["A"][1])
+    out1, _ = apply.apply_calibration(cal, ship["A"][1], session=1)
+    assert np.array_equal(out["level_az_deg"], out1["level_az_deg"])
+    # T1's rows of both nights, no instrument column
+    plain = []
+    for m, path in enumerate(ship["A"]):
+        t = pd.read_csv(path)
+        p = tmp_path / f"plain{m + 1}.csv"
+        t[t["instrument"] == "T1"].drop(columns="instrument").to_csv(p, index=False)
+        plain.append(str(p))
+    cal2, mod = tmp_path / "plain.json", tmp_path / "plain.mod"
+    assert main(plain + BASE + ["--save-calibration", str(cal2), "--tpoint-model",
+                                str(mod)]) == 0  # fmt: skip
+    assert mod.exists() and not list(tmp_path.glob("plain-*.mod"))
+    c2 = json.loads(cal2.read_text())
+    got = {t.tpoint: t for t in read_model(str(mod)).terms}
+    assert got["CA"].value_arcsec == pytest.approx(c2["params"]["c"]["value"], abs=1e-3)
+    assert c2["joint"]["instruments"] == [] and "c" in c2["params_order"]
+    capsys.readouterr()
+    assert apply.main([str(cal2), plain[0], "--out", str(tmp_path / "o.csv")]) == 2
+    assert "give --session N" in capsys.readouterr().err
+    done, _ = apply.apply_calibration(cal2, plain[0], session=1)
+    assert np.isfinite(done["level_sigma_az_arcsec"]).all()
