@@ -222,6 +222,37 @@ def pass_labels(session: Session) -> tuple[np.ndarray, list[str]]:
     ]
 
 
+def label_index(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(labels, return_inverse=True)`` (the sorted distinct labels and each row's
+    index into them) without sorting when the labels are small non-negative integers (pass
+    labels: a bincount, 30x faster at 10^6 rows)."""
+    lab = np.asarray(labels)
+    if lab.size and lab.dtype.kind in "iu" and lab.min() >= 0 and lab.max() < 2 * lab.size + 16:
+        present = np.bincount(lab) > 0
+        lut = np.cumsum(present) - 1
+        return np.flatnonzero(present), lut[lab]
+    uniq, inv = np.unique(lab, return_inverse=True)
+    return uniq, inv.reshape(-1)
+
+
+def sums_by_label(X: np.ndarray, lab: np.ndarray, P: int) -> np.ndarray:
+    """``S[p] = sum of the rows X[i] (n, m) with lab[i] == p`` (P, m): one product with a vector
+    of ones per run of equal labels (rows in time order come in a few long runs), else
+    ``np.add.at``."""
+    n = lab.size
+    out = np.zeros((P, X.shape[1]))
+    if n == 0:
+        return out
+    cut = np.flatnonzero(lab[1:] != lab[:-1]) + 1
+    if 64 * (cut.size + 1) > n:
+        np.add.at(out, lab, X)
+        return out
+    bounds = np.concatenate([[0], cut, [n]])
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        out[lab[a]] += np.ones(b - a) @ X[a:b]
+    return out
+
+
 CHUNK_ROWS: int = 5000
 """Sightings per model evaluation in the checks' passes over the residuals: the frames
 Jacobian of 10^6 sightings costs 2.6 s in one call and 0.46 s in 5000-row chunks (the
@@ -398,7 +429,7 @@ def lag1_autocorrelation(fr: FitResiduals) -> tuple[float, int]:
     # each pass's own mean removed first: an offset between passes (drift, a bad pass) is the
     # other tests' business; this one sees structure within a pass (a bias of -1/n_p per pass,
     # conservative for the one-sided test)
-    lab = np.unique(fr.labels, return_inverse=True)[1]
+    lab = label_index(fr.labels)[1]
     cnt = np.bincount(lab)
     mean = np.stack([np.bincount(lab, fr.z[:, c]) / cnt for c in range(2)], -1)
     w = fr.z - mean[lab]
@@ -428,7 +459,7 @@ class SegmentStats:
 def segments_of(labels: np.ndarray, t_s: np.ndarray) -> tuple[np.ndarray, int]:
     """The segment (0..P-1) of each residual row: passes ordered by their mean time and merged
     into at most :data:`MAX_SEGMENTS` consecutive groups of equal pass counts; and P."""
-    order, inv = np.unique(labels, return_inverse=True)
+    order, inv = label_index(labels)
     if not order.size:
         return np.zeros(0, dtype=int), 0
     t_pass = np.bincount(inv, t_s) / np.bincount(inv)
@@ -1475,8 +1506,7 @@ def pass_offset_tests(fr: FitResiduals, crit: float, max_rounds: int = 20) -> tu
     the null (H the design's information), the leverage of the fit taken out -- without it,
     one bad pass drags the others' means. Returns (statistic of every pass in the first round,
     flagged pass labels in order)."""
-    labels = np.unique(fr.labels)
-    lab = np.searchsorted(labels, fr.labels)
+    labels, lab = label_index(fr.labels)
     P = labels.size
     n_p = np.bincount(lab, minlength=P).astype(float)
     s = np.stack([np.bincount(lab, fr.z[:, c], minlength=P) for c in range(2)], -1)  # (P, 2)
@@ -1486,11 +1516,7 @@ def pass_offset_tests(fr: FitResiduals, crit: float, max_rounds: int = 20) -> tu
     k = fr.A.shape[2]
     # per-pass Jacobian sums over runs of rows of one pass (np.add.at over every row: 0.2 s
     # at 10^6 sightings) and the information by one matrix product
-    Af = fr.A.reshape(fr.A.shape[0], -1)
-    starts = np.concatenate([[0], np.flatnonzero(lab[1:] != lab[:-1]) + 1])
-    G = np.zeros((P, 2 * k))
-    np.add.at(G, lab[starts], np.add.reduceat(Af, starts, axis=0))
-    G = G.reshape(P, 2, k)
+    G = sums_by_label(fr.A.reshape(fr.A.shape[0], -1), lab, P).reshape(P, 2, k)
     A2 = fr.A.reshape(-1, k)
     H0 = A2.T @ A2
     H0 = H0 + 1e-9 * float(np.max(np.diag(H0))) * np.eye(k)
@@ -1542,7 +1568,7 @@ def check_passes(
     """Passes whose mean residual is inconsistent with the rest (:func:`pass_offset_tests`,
     Bonferroni over the passes at family level :data:`ALPHA`; over ``family_passes`` when
     given: a joint run tests each session and instrument at the bound of all their passes)."""
-    labels = np.unique(fr.labels)
+    labels = label_index(fr.labels)[0]
     if labels.size < 3:
         return Check("passes", "not_applicable", message="fewer than three passes")
     crit = chi2_isf(ALPHA / max(labels.size, family_passes or 0), 2)

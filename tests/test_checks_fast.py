@@ -164,3 +164,23 @@ def test_other_model_with_priors_uses_the_full_solve():
     fr = checks.fit_residuals(session, est)
     res = checks.fit_other_model(session, est, {"c": (8.0, 2.0)}, fr=fr, labels=fr.labels)
     assert res["method"] == "factor_graph"
+
+
+def test_label_index_and_sums_by_label_equal_unique_and_add_at():
+    rng = np.random.default_rng(8)
+    for lab in (
+        np.repeat([3, 0, 7, 2], [40, 500, 300, 160]),  # a few long runs, gaps in the labels
+        rng.integers(0, 9, 1000),  # interleaved: np.add.at
+        np.array([5, 5, 1]),
+        np.array(["b", "a", "b"]),  # not integers: np.unique
+    ):
+        uniq, inv = checks.label_index(lab)
+        u0, i0 = np.unique(lab, return_inverse=True)
+        np.testing.assert_array_equal(uniq, u0)
+        np.testing.assert_array_equal(inv, i0.reshape(-1))
+        if lab.dtype.kind != "i":
+            continue
+        X = rng.standard_normal((lab.size, 4))
+        ref = np.zeros((uniq.size, 4))
+        np.add.at(ref, inv, X)
+        np.testing.assert_allclose(checks.sums_by_label(X, inv, uniq.size), ref, atol=1e-12)
