@@ -24,6 +24,11 @@ scale, or ``utc``) and is interpolated there; rows outside the calibrated span n
     the correlation of the two.
 
 The reading's own noise is not in the sigma (it is the calibration's contribution only).
+
+A joint calibration (several sessions or instruments, :mod:`inscal_fg.joint_calibration`)
+corrects each row with its instrument's terms (the log's ``instrument`` column, or
+``--instrument NAME``) and the INS terms of ``--session N`` when they are per session; a choice
+the file leaves open is refused in one line naming the option.
 Exit codes: 0 done, 2 bad input (one line naming file, row and column), 3 the correction failed.
 """
 

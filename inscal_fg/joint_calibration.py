@@ -840,7 +840,15 @@ def over_time(
             "notes": list(notes),
         }
     if args.previous:
-        out["previous"] = calibration.read(args.previous)
+        prev = calibration.read(args.previous)
+        if not relabel(prev, list(plan.names), model.ins_model, instrument=inst)[0]:
+            raise InputError(
+                located(args.previous, None, "params_order",
+                        f"no label in common with this run ({' '.join(plan.names)})",
+                        "estimate the same terms, or name the previous file's instrument with "
+                        "--prior-instrument")
+            )  # fmt: skip
+        out["previous"] = prev
         out["previous_file"] = str(args.previous)
         out["same_as_prior"] = bool(args.prior_from) and same_file(args.previous, args.prior_from)
         out["threshold"] = args.change_threshold or calibration.CHANGE_THRESHOLD

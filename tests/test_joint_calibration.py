@@ -544,3 +544,24 @@ def test_shared_ins_terms_need_no_session_and_one_unnamed_instrument_one_model_f
     assert "give --session N" in capsys.readouterr().err
     done, _ = apply.apply_calibration(cal2, plain[0], session=1)
     assert np.isfinite(done["level_sigma_az_arcsec"]).all()
+
+
+def test_previous_with_nothing_in_common_names_the_option(ship, tmp_path, capsys):
+    """A one-theodolite calibration held against a two-theodolite run: no label in common
+    unless --prior-instrument says whose it is (then compared label by label)."""
+    table = pd.read_csv(ship["B"][0])
+    one = tmp_path / "one.csv"
+    table[table["instrument"] == "T1"].drop(columns="instrument").to_csv(one, index=False)
+    cal = tmp_path / "one.json"
+    assert main([str(one), "--ins-model", "level", "--params", LEVEL9, "--methods",
+                 "factor_graph", "--quiet", "--save-calibration", str(cal)]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(ship["A"] + BASE + ["--previous", str(cal)]) == 2
+    err = capsys.readouterr().err
+    assert "no label in common" in err and "--prior-instrument" in err
+    js = tmp_path / "p.json"
+    assert main(ship["A"] + BASE + ["--previous", str(cal), "--prior-instrument", "T1",
+                                    "--json", str(js)]) == 0  # fmt: skip
+    terms = json.loads(js.read_text())["previous"]["terms"]
+    assert terms["c@T1"]["verdict"] in ("unchanged", "changed")
+    assert terms["c@T2"]["verdict"] == "not compared"
