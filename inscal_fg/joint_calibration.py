@@ -338,10 +338,6 @@ def instruments(cal: dict[str, Any]) -> list[str]:
     return list(cal["joint"].get("instruments") or [])
 
 
-def session_numbers(cal: dict[str, Any]) -> list[int]:
-    return sorted({int(s) for s in _parts(cal).values() for s in [s[2]] if s is not None})
-
-
 def _parts(cal: dict[str, Any]) -> dict[str, tuple[str, str | None, int | None]]:
     return {lab: split(lab) for lab in cal["params_order"]}
 
