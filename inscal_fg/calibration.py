@@ -245,7 +245,9 @@ def format_previous(block: dict[str, Any]) -> str:
 # --------------------------------------------------------------------------------------------
 # TPOINT model file
 # --------------------------------------------------------------------------------------------
-def tpoint_model_text(cal: dict[str, Any], caption: str | None = None) -> tuple[str, list[str]]:
+def tpoint_model_text(
+    cal: dict[str, Any], caption: str | None = None, azimuth_zero: str = "north"
+) -> tuple[str, list[str]]:
     """A saved calibration's theodolite terms as a TPOINT model file (one writer for every
     model file: :func:`inscal_fg.tpoint.model_text`; TPOINT's names and signs from the term
     table, :func:`inscal_fg.terms.tpoint_sign`, azimuth read north-based), and the names of
@@ -253,7 +255,9 @@ def tpoint_model_text(cal: dict[str, Any], caption: str | None = None) -> tuple[
     calibration does not record how its noise was obtained, so the sigmas are the calibration's
     own (s0-scaled); ``compare --save-tpoint-model`` writes TPOINT's sigma convention. The
     refraction fields are written as 0 (not estimated); fixed values are written as ``=``
-    terms."""
+    terms. ``azimuth_zero``: the azimuth origin of the TPOINT files the calibration was fitted
+    on (``south``: TPOINT's coefficients of a south-based file; a term with no such multiple is
+    left out)."""
     from .terms import is_term, lookup, tpoint_sign
     from .tpoint import ModTerm, TpointModelFile, model_text
 
@@ -267,13 +271,17 @@ def tpoint_model_text(cal: dict[str, Any], caption: str | None = None) -> tuple[
         if not t[name]["determined"] or t[name]["sigma"] is None:
             left_out.append(name)
             continue
-        sign = tpoint_sign(name, "north")
+        sign = tpoint_sign(name, azimuth_zero)
+        if sign is None:
+            left_out.append(name)
+            continue
         rows.append(ModTerm(lookup(name).tpoint, sign * t[name]["value"], t[name]["sigma"]))
     if not rows:
         raise InputError("no determined theodolite term maps to TPOINT's; nothing to write")
     for name, value in (cal.get("fixed") or {}).items():
-        if is_term(name) and lookup(name).tpoint is not None:
-            rows.append(ModTerm(lookup(name).tpoint, tpoint_sign(name) * float(value), fixed=True))
+        sign = tpoint_sign(name, azimuth_zero) if is_term(name) else None
+        if sign is not None and lookup(name).tpoint is not None:
+            rows.append(ModTerm(lookup(name).tpoint, sign * float(value), fixed=True))
     rows_n = int((cal.get("source") or {}).get("rows") or 0)
     sky = cal.get("rms_arcsec")
     sky_rms = 0.0 if sky is None else float(sky) * math.sqrt(2.0)  # per sighting, TPOINT style

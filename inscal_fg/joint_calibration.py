@@ -67,6 +67,7 @@ def calibration_dict(
     *,
     notes: list[str] | None = None,
     extra: dict[str, Any] | None = None,
+    azimuth_zero: str = "north",
 ) -> dict[str, Any]:
     """The ``--save-calibration`` object of a joint run (``est``: a
     :class:`inscal_fg.joint.JointEstimate`). The keys of a single-session file
@@ -131,6 +132,8 @@ def calibration_dict(
                 "rows": int(s.n),
                 **{k: blk[k] for k in ("t_start_s", "t_end_s", "utc_start", "utc_end")},
                 "time_origin_utc": time_origin_utc(s),
+                "format": s.source_format,
+                "azimuth_zero": azimuth_zero if s.source_format == "tpoint" else "north",
                 "ins_model": model.ins_model,
                 "instruments": block["instruments"],
                 "labels": own,
@@ -699,12 +702,14 @@ def write_tpoint_models(out: str, cal: dict[str, Any], where: str = "--tpoint-mo
         )
     done = []
     paths = []
+    zeros = {str(e.get("azimuth_zero") or "north") for e in cal.get("sessions") or []}
+    az0 = zeros.pop() if len(zeros) == 1 else "north"  # TPOINT files: the files' own origin
     for inst, sess in tpoint_groups(cal):
         v = view(cal, inst, sess if sess is not None else NO_SESSION, where=where)
         caption = "inscal_fg joint fit" + (f", instrument {inst}" if inst else "") + (
             f", session {sess}" if sess else "")  # fmt: skip
         try:
-            text, left_out = tpoint_model_text(v, caption=caption)
+            text, left_out = tpoint_model_text(v, caption=caption, azimuth_zero=az0)
         except InputError as err:
             raise InputError(f"{where}: {tpoint_path(out, inst, sess)}: {err}") from None
         path = tpoint_path(out, inst, sess)
@@ -891,6 +896,7 @@ def finish(
         model,
         notes=notes,
         extra={"prior_from": over["prior_block"]} if over["prior_block"] else None,
+        azimuth_zero=getattr(args, "azimuth_zero", "north"),
     )
     if args.save_calibration:
         from .apply import save_calibration

@@ -565,3 +565,25 @@ def test_previous_with_nothing_in_common_names_the_option(ship, tmp_path, capsys
     terms = json.loads(js.read_text())["previous"]["terms"]
     assert terms["c@T1"]["verdict"] in ("unchanged", "changed")
     assert terms["c@T2"]["verdict"] == "not compared"
+
+
+def test_tpoint_files_of_south_based_indat_runs_keep_their_azimuth_origin(tmp_path):
+    """Two TPOINT runs (the same south-based INDAT file twice, --azimuth-zero south) solved
+    jointly: the model file has the single run's TPOINT coefficients (the joint values equal
+    the single solve's), in the south-based file's own signs."""
+    import shutil
+    from pathlib import Path
+
+    src = Path(__file__).parent / "data" / "k_and_e.dat"
+    a, b = tmp_path / "a.dat", tmp_path / "b.dat"
+    shutil.copy(src, a)
+    shutil.copy(src, b)
+    opts = ["--azimuth-zero", "south", "--params", "tilt_bow,tilt_stbd,c,b,g,h", "--robust",
+            "none", "--quiet", "--methods", "factor_graph"]  # fmt: skip
+    assert main([str(a)] + opts + ["--tpoint-model", str(tmp_path / "one.mod")]) == 0
+    assert main([str(a), str(b)] + opts + ["--tpoint-model", str(tmp_path / "two.mod")]) == 0
+    one = {t.tpoint: t.value_arcsec for t in read_model(str(tmp_path / "one.mod")).terms}
+    two = {t.tpoint: t.value_arcsec for t in read_model(str(tmp_path / "two.mod")).terms}
+    assert set(two) == set(one) and len(one) >= 5
+    for name, value in one.items():
+        assert two[name] == pytest.approx(value, abs=1e-3), name
