@@ -478,7 +478,7 @@ def _strip_texts(frame: pd.DataFrame, header: list[str], numeric: list[str]) -> 
     column, pyarrow's ``utf8_trim_whitespace``, trims the characters Python's ``str.strip``
     trims: tests/test_session.py checks every code point)."""
     for h in header:
-        if h not in numeric:
+        if h not in numeric and _may_need_strip(frame[h]):
             frame[h] = frame[h].str.strip()
     return frame
 
@@ -527,7 +527,7 @@ def _arrow_table(
                 check_utf8=True,
             ),
         )
-        frame = table.to_pandas(types_mapper=_arrow_text_dtype)
+        frame = table.to_pandas(types_mapper=_arrow_text_dtype, split_blocks=True)
     except (pa.ArrowException, ValueError, TypeError, OverflowError, MemoryError):
         return None
     if list(frame.columns) != header:
@@ -582,7 +582,9 @@ class _Cells:
         """The column as finite floats; the first empty, non-numeric, NaN or inf cell fails."""
         series = self.frame[column]
         values: np.ndarray | None = None
-        if pd.api.types.is_numeric_dtype(series.dtype) and not pd.api.types.is_bool_dtype(
+        if series.dtype == np.float64:  # (the fast reader's columns: NaN is NaN, no copy)
+            values = series.to_numpy()
+        elif pd.api.types.is_numeric_dtype(series.dtype) and not pd.api.types.is_bool_dtype(
             series.dtype
         ):
             try:
@@ -652,8 +654,63 @@ def _stripped(series: pd.Series) -> pd.Series:
     string dtype, which it keeps: pyarrow's ``utf8_trim_whitespace`` trims the characters
     ``str.strip`` trims), cell by cell for a column of mixed objects (object dtype)."""
     if isinstance(series.dtype, pd.StringDtype):
-        return series.fillna("").str.strip()
+        if series.hasnans:
+            series = series.fillna("")
+        return series.str.strip() if _may_need_strip(series) else series
     return pd.Series([_text(c) for c in series.tolist()], index=series.index, dtype=object)
+
+
+def _chunks(series: pd.Series):
+    """The pyarrow arrays under a text column of pandas' string dtype (no copy), or None."""
+    try:
+        import pyarrow as pa
+
+        arrow = series.array.__arrow_array__()
+    except (ImportError, AttributeError, TypeError):
+        return None
+    return arrow if isinstance(arrow, pa.ChunkedArray) else pa.chunked_array([arrow])
+
+
+_SPACES = [chr(c) for c in range(0x3001) if chr(c).isspace()]
+"""The characters ``str.strip`` trims (none lies above U+3000: tests check every code point)."""
+_SPACE_FIRST_BYTE = np.zeros(256, dtype=bool)
+_SPACE_FIRST_BYTE[[ch.encode()[0] for ch in _SPACES]] = True
+_SPACE_LAST_BYTE = np.zeros(256, dtype=bool)
+_SPACE_LAST_BYTE[[ch.encode()[-1] for ch in _SPACES]] = True
+
+
+def _may_need_strip(series: pd.Series) -> bool:
+    """False when no cell of a text column begins or ends with a byte that begins or ends the
+    UTF-8 of a character ``str.strip`` trims: then stripping changes nothing, and the column
+    is not copied to find that out (the first and last byte of each cell, read from pyarrow's
+    buffers). True when not sure."""
+    chunks = _chunks(series)
+    if chunks is None:
+        return True
+    import pyarrow as pa
+
+    for chunk in chunks.chunks:
+        if len(chunk) == 0:
+            continue
+        if chunk.type == pa.string():
+            wide = np.int32
+        elif chunk.type == pa.large_string():
+            wide = np.int64
+        else:
+            return True
+        _, offsets_buf, data_buf = chunk.buffers()
+        offsets = np.frombuffer(offsets_buf, dtype=wide)[
+            chunk.offset : chunk.offset + len(chunk) + 1
+        ]
+        if data_buf is None or offsets[-1] == offsets[0]:
+            continue
+        data = np.frombuffer(data_buf, dtype=np.uint8)
+        full = offsets[1:] > offsets[:-1]  # (a missing or empty cell has no bytes)
+        if _SPACE_FIRST_BYTE[data[offsets[:-1][full]]].any():
+            return True
+        if _SPACE_LAST_BYTE[data[offsets[1:][full] - 1]].any():
+            return True
+    return False
 
 
 def _text(cell: object) -> str:
@@ -739,8 +796,13 @@ def _arrow_texts(series: pd.Series):
         return None
     try:
         if isinstance(series.dtype, pd.StringDtype):
-            arr = pa.array(series.array)
-            arr = pc.utf8_trim_whitespace(pc.fill_null(arr, ""))
+            arr = _chunks(series)
+            if arr is None:  # pragma: no cover - pandas' string arrays speak pyarrow
+                arr = pa.array(series.array)
+            if arr.null_count:
+                arr = pc.fill_null(arr, "")
+            if _may_need_strip(series):
+                arr = pc.utf8_trim_whitespace(arr)
         elif series.dtype == object:
             arr = pa.array(_stripped(series).tolist(), type=pa.large_string())
         else:
@@ -762,7 +824,9 @@ def _years_in_range(stripped: pd.Series) -> bool:
         import pyarrow as pa
         import pyarrow.compute as pc
 
-        texts = pa.array(stripped.array)
+        texts = _chunks(stripped)
+        if texts is None:  # pragma: no cover - pandas' string arrays speak pyarrow
+            return False
         if not pc.all(pc.match_substring_regex(texts, r"^[0-9]{4}-")).as_py():
             return False
         years = pc.cast(pc.utf8_slice_codeunits(texts, 0, 4), pa.int32())

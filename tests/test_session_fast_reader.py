@@ -312,6 +312,38 @@ def test_pyarrow_strip_trims_exactly_what_str_strip_trims():
     assert got == [c.strip() for c in cells]
 
 
+def test_strip_skipped_only_where_it_changes_nothing():
+    """:func:`_may_need_strip` (the first and last byte of each cell) says False only when
+    ``str.strip`` changes no cell: its byte tables hold the UTF-8 ends of every character
+    ``str.strip`` trims (all of them: every code point is looked at), and on columns of pyarrow
+    strings (sliced, chunked, with missing and empty cells) it agrees with stripping."""
+    import pyarrow as pa
+
+    spaces = [chr(c) for c in range(0x110000) if chr(c).isspace()]
+    assert spaces == session_mod._SPACES
+    for ch in spaces:
+        assert session_mod._SPACE_FIRST_BYTE[ch.encode()[0]]
+        assert session_mod._SPACE_LAST_BYTE[ch.encode()[-1]]
+    rng = np.random.default_rng(5)
+    alphabet = ["a", "\u00e9", "\u4e2d", "\U0001f600", " ", "\t", "\u00a0", "\u3000", "\u2029",
+                "\u00c2", "\u0160", "\u20ac", ""]  # fmt: skip
+    for _ in range(300):
+        cells = ["".join(rng.choice(alphabet, size=int(rng.integers(0, 4)))) for _ in range(6)]
+        cells = [None if rng.random() < 0.1 else c for c in cells]
+        arrow = pa.chunked_array(
+            [pa.array(cells[:3], pa.string()), pa.array(cells[3:], pa.string())]
+        )
+        if rng.random() < 0.5:
+            arrow = arrow.cast(pa.large_string())
+        series = pd.Series(pd.array(arrow, dtype=TEXT)).iloc[int(rng.integers(0, 2)) :]
+        changes = any(c is not None and c.strip() != c for c in series.tolist() if c == c)
+        if changes:
+            assert session_mod._may_need_strip(series), cells
+        assert _stripped(series).tolist() == [
+            "" if c is None or c != c else c.strip() for c in series.tolist()
+        ]
+
+
 def test_coded_text_columns_are_the_stripped_cells(monkeypatch):
     """:meth:`_Cells.coded` (pyarrow's dictionary encoding) gives ``uniques[codes]`` equal to
     the stripped cells, the distinct texts in order of first appearance, for pyarrow strings,
