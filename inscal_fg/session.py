@@ -684,11 +684,29 @@ def _may_need_strip(series: pd.Series) -> bool:
     UTF-8 of a character ``str.strip`` trims: then stripping changes nothing, and the column
     is not copied to find that out (the first and last byte of each cell, read from pyarrow's
     buffers). True when not sure."""
+    spans = _cell_spans(series)
+    if spans is None:
+        return True
+    for data, start, end in spans:
+        full = end > start  # (an empty cell has no bytes)
+        if (
+            _SPACE_FIRST_BYTE[data[start[full]]].any()
+            or _SPACE_LAST_BYTE[data[end[full] - 1]].any()
+        ):
+            return True
+    return False
+
+
+def _cell_spans(series: pd.Series) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+    """A text column of pandas' string dtype on pyarrow as its bytes, without copying: for each
+    of pyarrow's chunks, (the chunk's UTF-8 bytes, where each cell starts, where it ends); a
+    missing cell may hold any bytes. None when the column is not on pyarrow strings."""
     chunks = _chunks(series)
     if chunks is None:
-        return True
+        return None
     import pyarrow as pa
 
+    out = []
     for chunk in chunks.chunks:
         if len(chunk) == 0:
             continue
@@ -697,20 +715,14 @@ def _may_need_strip(series: pd.Series) -> bool:
         elif chunk.type == pa.large_string():
             wide = np.int64
         else:
-            return True
+            return None
         _, offsets_buf, data_buf = chunk.buffers()
         offsets = np.frombuffer(offsets_buf, dtype=wide)[
             chunk.offset : chunk.offset + len(chunk) + 1
         ]
-        if data_buf is None or offsets[-1] == offsets[0]:
-            continue
-        data = np.frombuffer(data_buf, dtype=np.uint8)
-        full = offsets[1:] > offsets[:-1]  # (a missing or empty cell has no bytes)
-        if _SPACE_FIRST_BYTE[data[offsets[:-1][full]]].any():
-            return True
-        if _SPACE_LAST_BYTE[data[offsets[1:][full] - 1]].any():
-            return True
-    return False
+        data = np.zeros(1, np.uint8) if data_buf is None else np.frombuffer(data_buf, np.uint8)
+        out.append((data, offsets[:-1], offsets[1:]))
+    return out
 
 
 def _text(cell: object) -> str:
@@ -760,6 +772,9 @@ def _parse_utc(cells: _Cells) -> np.ndarray:
                 "utc", years.fillna(2000.0).to_numpy(dtype=float), *limits.UTC_YEARS,
                 "give the UTC year",
             )  # fmt: skip
+        quick = _utc_by_pyarrow(stripped)
+        if quick is not None:
+            return quick
         try:
             parsed = pd.to_datetime(stripped, format="ISO8601", utc=True, errors="coerce")
         except (ValueError, TypeError, OverflowError):
@@ -813,27 +828,82 @@ def _arrow_texts(series: pd.Series):
 
 
 def _years_in_range(stripped: pd.Series) -> bool:
-    """Whether every cell of a text column (pandas' string dtype on pyarrow) begins with a
-    four-digit year and a ``-`` and every such year lies in ``limits.UTC_YEARS``: then the
-    year as written (the cell's leading integer, :data:`_YEAR`) is those four digits and
-    passes :func:`_parse_utc`'s check, found at once with pyarrow's string kernels. False
-    when not sure (then the check is made cell by cell, as before)."""
-    if not isinstance(stripped.dtype, pd.StringDtype):
+    """Whether every cell of a text column (pandas' string dtype on pyarrow, no missing cell)
+    begins with a four-digit year and a ``-`` and every such year lies in
+    ``limits.UTC_YEARS``: then the year as written (the cell's leading integer,
+    :data:`_YEAR`) is those four digits and passes :func:`_parse_utc`'s check, read at once
+    from the first five bytes of each cell in pyarrow's buffers. False when not sure (then the
+    check is made cell by cell, as before)."""
+    spans = _cell_spans(stripped) if not stripped.hasnans else None
+    if spans is None:
         return False
+    low, high = limits.UTC_YEARS
+    for data, start, end in spans:
+        if np.any(end - start < 5):
+            return False
+        head = [data[start + k] for k in range(5)]
+        if not all(np.all((h >= 48) & (h <= 57)) for h in head[:4]) or np.any(head[4] != 45):
+            return False
+        year = np.zeros(len(start), dtype=np.int64)
+        for h in head[:4]:
+            year = year * 10 + (h - 48)
+        if year.min() < low or year.max() > high:
+            return False
+    return True
+
+
+_ISO_DIGITS = (0, 1, 2, 3, 5, 6, 8, 9, 11, 12, 14, 15, 17, 18)
+_ISO_MARKS = ((4, b"-"), (7, b"-"), (10, b"T "), (13, b":"), (16, b":"))
+
+
+def _utc_by_pyarrow(stripped: pd.Series) -> np.ndarray | None:
+    """The ``utc`` column as datetime64[ns] through pyarrow's ISO 8601 parser (C++, ~10x
+    faster than pandas' here) when every cell is written ``YYYY-MM-DDTHH:MM:SS`` (``T`` or a
+    space), with or without a fraction of 1-9 digits, and every cell or none ends in ``Z``
+    (no other zone): the form a logger writes, checked byte by byte in pyarrow's buffers.
+    For cells of that form both parsers give the same instant or both refuse the cell
+    (2024-02-30, 24:00:00, a leap second :60): tests/test_session_fast_reader.py compares
+    them. None otherwise, and where pyarrow refuses a cell: then pandas' parser decides and
+    the cell by cell checks say which cell is wrong, as before. ``stripped``: the column of
+    :func:`_stripped`, years already checked."""
+    spans = _cell_spans(stripped) if not stripped.hasnans else None
+    if spans is None:
+        return None
+    zulu = None
+    for data, start, end in spans:
+        z = data[np.maximum(end - 1, 0)] == 90  # "Z"
+        if zulu is None:
+            zulu = bool(z[0])
+        if not np.all(z == zulu):
+            return None  # some with Z, some without: pandas decides
+        body = end - start - zulu
+        if np.any((body < 19) | (body > 29) | (body == 20)):
+            return None
+        for k in _ISO_DIGITS:
+            if not np.all((data[start + k] >= 48) & (data[start + k] <= 57)):
+                return None
+        for k, allowed in _ISO_MARKS:
+            mark = data[start + k]
+            if not np.all(np.logical_or.reduce([mark == b for b in allowed])):
+                return None
+        fraction = body > 19
+        if np.any(data[start[fraction] + 19] != 46):  # "."
+            return None
+        for k in range(20, 29):
+            more = body > k
+            cells = data[start[more] + k]
+            if not np.all((cells >= 48) & (cells <= 57)):
+                return None
     try:
         import pyarrow as pa
         import pyarrow.compute as pc
 
-        texts = _chunks(stripped)
-        if texts is None:  # pragma: no cover - pandas' string arrays speak pyarrow
-            return False
-        if not pc.all(pc.match_substring_regex(texts, r"^[0-9]{4}-")).as_py():
-            return False
-        years = pc.cast(pc.utf8_slice_codeunits(texts, 0, 4), pa.int32())
-        low, high = (int(v.as_py()) for v in pc.min_max(years).values())
-    except (ImportError, ValueError, TypeError):  # pragma: no cover - pyarrow is a dependency
-        return False
-    return limits.UTC_YEARS[0] <= low and high <= limits.UTC_YEARS[1]
+        kind = pa.timestamp("ns", tz="UTC") if zulu else pa.timestamp("ns")
+        times = pc.cast(_chunks(stripped), kind).cast(pa.int64())
+    except (ImportError, ValueError, TypeError):  # refused (ArrowInvalid is a ValueError)
+        return None
+    ns = np.concatenate([c.to_numpy(zero_copy_only=False) for c in times.chunks])
+    return ns.astype(np.int64, copy=False).view("datetime64[ns]")
 
 
 def _extract(texts: pd.Series, pattern: str) -> pd.Series:
@@ -1270,7 +1340,7 @@ def _star_reference(
             if s.binary_warning:
                 row = int(cells.rows[first[k]])
                 warnings_out.append(_one_line(f"{where}:{row}:star: {name}: {s.binary_warning}"))
-        ra, dec, pmra, pmdec, plx = (np.ascontiguousarray(a) for a in places[inverse].T)
+        ra, dec, pmra, pmdec, plx = (column[inverse] for column in places.T)
     if "height_m" in v:
         height = v["height_m"]
     else:

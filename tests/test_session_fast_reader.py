@@ -9,6 +9,8 @@ the fast way, the careful reader is switched off to prove it.
 
 from __future__ import annotations
 
+import random
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -415,6 +417,70 @@ def test_parse_utc_on_pyarrow_strings_is_parse_utc_on_python_strings():
 
     for values in [cells] + [cells[:3] + [bad] for bad in refused]:
         assert parse(values, TEXT) == parse(values, object), values
+
+
+def _logger_times(rng, n: int, zulu: bool, valid: bool = False) -> list[str]:
+    """Times in the logger form ``YYYY-MM-DD[T ]HH:MM:SS[.f]``: fields at and beyond their
+    limits (day 0-32 in every month, hour 24, minute 60, leap seconds, leap years), or
+    ``valid`` ones only. ``rng``: a seeded ``random.Random``."""
+    out = []
+    for _ in range(n):
+        year = rng.choice([1800, 1900, 2000, 2023, 2024, 2100, 2200, rng.randint(1800, 2200)])
+        if valid:
+            month, day = rng.randint(1, 12), rng.randint(1, 28)
+            hour, minute, second = rng.randint(0, 23), rng.randint(0, 59), rng.randint(0, 59)
+        else:
+            month, day = rng.randint(0, 13), rng.choice([0, 1, 15, 28, 29, 30, 31, 32])
+            hour, minute, second = (rng.choice([0, 12, lim - 1, lim]) for lim in (24, 60, 60))
+        digits = rng.randint(0, 9)
+        fraction = "." + "".join(rng.choice("0123456789") for _ in range(digits)) if digits else ""
+        sep = "T" if rng.random() < 0.7 else " "
+        text = f"{year:04d}-{month:02d}-{day:02d}{sep}{hour:02d}:{minute:02d}:{second:02d}"
+        out.append(text + fraction + ("Z" if zulu else ""))
+    return out
+
+
+def test_utc_by_pyarrow_is_pandas_parser_on_the_logger_form():
+    """Cell by cell and in columns: pyarrow's parser accepts a time of the logger form exactly
+    when pandas' ISO 8601 parser does (the reader's reference), and gives the same instant."""
+    from inscal_fg.session import _utc_by_pyarrow
+
+    def pandas_ns(cells):
+        parsed = pd.to_datetime(pd.Series(cells, dtype=object), format="ISO8601", utc=True,
+                                errors="coerce")  # fmt: skip
+        if parsed.isna().any():
+            return None
+        return parsed.dt.tz_convert("UTC").dt.tz_localize(None).to_numpy(dtype="datetime64[ns]")
+
+    rng = random.Random(2024)
+    accepted = 0
+    for zulu in (False, True):
+        cells = _logger_times(rng, 250, zulu)
+        each = pd.to_datetime(
+            pd.Series(cells, dtype=object), format="ISO8601", utc=True, errors="coerce"
+        )  # fmt: skip (each cell on its own)
+        for cell, want in zip(cells, each, strict=True):
+            quick = _utc_by_pyarrow(pd.Series([cell], dtype=TEXT))
+            assert (quick is None) == pd.isna(want), cell
+            if quick is not None:
+                assert quick[0] == want.tz_convert(None).to_datetime64(), cell
+                accepted += 1
+        for _ in range(30):
+            column = _logger_times(rng, 200, zulu, valid=True)
+            if rng.random() < 0.5:
+                column += _logger_times(rng, 2, zulu)
+            quick = _utc_by_pyarrow(pd.Series(column, dtype=TEXT))
+            want = pandas_ns(column)
+            assert (quick is None) == (want is None), column
+            if quick is not None:
+                assert np.array_equal(quick, want)
+    assert accepted > 50  # (the edges refused, the rest read by pyarrow)
+    # other forms and mixtures are left to pandas' parser
+    others = [["2024-05-01T20:00:00Z", "2024-05-01T20:00:01"], ["2024-05-01T20:00:00+00:00"],
+              ["2024-05-01T20:00:00."], ["2024-05-01T20:00:00.1234567890"], ["2024-05-01"],
+              ["2024-05-01T20:00"], ["2024-05-01t20:00:00"], ["2024-5-01T20:00:00"]]  # fmt: skip
+    for column in others:
+        assert _utc_by_pyarrow(pd.Series(column, dtype=TEXT)) is None, column
 
 
 def test_star_names_resolved_once_each_with_the_first_row_of_each(tmp_path):
