@@ -552,6 +552,11 @@ def apply_calibration(
     the calibration's only instrument) and the INS terms of ``session`` (needed when the
     calibration's INS terms, or that instrument's, are per session; the shared ones
     otherwise); its sigma is propagated from the covariance of the labels used."""
+    if session is not None and not session >= 1:
+        raise InputError(
+            located(None, None, "--session", f"{session} is not a session number",
+                    "give N >= 1 (the calibration's session)")
+        )  # fmt: skip
     model, x, cov, fixed, cal = load_calibration(cal_path, joint_ok=True)
     df, v = read_track(track_path)
     lines = df.attrs.get("file_lines", np.arange(len(df)) + 2)

@@ -384,6 +384,8 @@ def choose(
                         "is ambiguous", f"give {inst_opt} NAME")
             )  # fmt: skip
     n_sessions = int(cal["joint"].get("n_sessions") or 1)
+    if session == NO_SESSION and not allow_none:
+        raise InputError(located(None, None, sess_opt, "0 is not a session number", "give N >= 1"))
     if session is not None and session != NO_SESSION and not 1 <= session <= n_sessions:
         raise InputError(
             located(where, None, "sessions",

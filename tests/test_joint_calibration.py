@@ -266,6 +266,7 @@ def test_apply_errors_are_one_line_exit_2(ship, tmp_path, capsys):
         ([str(ship["cal"]), str(bad), "--session", "1"], "bad.csv:7:instrument: instrument 'T9'"),
         ([str(ship["cal"]), str(nocol), "--session", "1"], "add an instrument column or give"),
         ([str(ship["cal"]), ship["A"][0], "--session", "3"], "no session 3"),
+        ([str(ship["cal"]), ship["A"][0], "--session", "0"], "0 is not a session number"),
         ([str(v3), ship["A"][0], "--session", "1"], "calibration schema version 3"),
     ]
     for argv, message in cases:
