@@ -264,7 +264,10 @@ def kept_in_time_order(session: Session, est: Estimate) -> np.ndarray:
     (stable: equal times keep the session's order)."""
     kept = ~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int))
     idx = np.flatnonzero(kept)
-    return idx[np.argsort(session.t_s[idx], kind="stable")]
+    t = np.asarray(session.t_s)[idx]
+    if t.size < 2 or bool(np.all(t[1:] >= t[:-1])):  # already in time order: the same indices
+        return idx
+    return idx[np.argsort(t, kind="stable")]
 
 
 def model_chunks(
