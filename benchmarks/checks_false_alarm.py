@@ -13,8 +13,16 @@ truth shows the EKF really off (its final estimate beyond 5 of its own sigmas fr
 is counted as a detection, not a false alarm: on the paper's single-star geometry with the
 full 9-parameter model the EKF does diverge now and then.
 
+Joint runs (docs/joint.md): ``--preset two-nights`` or ``--preset two-instruments`` (the ship
+presets of inscal_fg.simulate.simulate_ship: constant biases, the level INS model fitted with
+its nine usual parameters) solve the sessions jointly and run the joint checks
+(inscal_fg.joint_checks: per session and instrument); a check fails when it fails on any
+session or instrument, and the rate is per check over the whole joint run.
+
 Run:   python -m benchmarks.checks_false_alarm --preset cruise [--trials 200] [--workers 1]
        (3-5 min per preset of 200 sessions on one core; run one preset at a time)
+       python -m benchmarks.checks_false_alarm --preset two-nights --trials 100 --workers 1
+       (about 2-4 min on one core)
 Writes benchmarks/results/checks_false_alarm_PRESET.{csv,md}.
 """
 
@@ -37,6 +45,8 @@ from inscal_fg.session import session_from_frame
 from . import runner
 
 PRESETS = ("paper", "paper-heading", "cruise", "outliers", "degenerate")
+JOINT_PRESETS = tuple(simulate.SHIP_PRESETS)
+"""Joint runs: several instruments / nights (:func:`joint_trial`)."""
 """``paper``, ``paper-heading`` and ``cruise`` are well specified for every method. ``outliers``
 (5 % misidentified stars) is well specified for the robust factor graph only: the filters are
 not robust, and their failing the filter-health check there is a detection. ``degenerate``
@@ -102,6 +112,51 @@ def trial(preset: str, seed: int) -> list[dict]:
             "estimators_s": t1 - t0,
             "checks_s": t2 - t1,
             "n": session.n,
+        }
+    )
+    return rows
+
+
+def joint_trial(preset: str, seed: int) -> list[dict]:
+    """One joint run of a ship preset: each check's status over the sessions and instruments
+    (failed where it fails on any), where it failed, and the run times."""
+    from inscal_fg import joint, joint_checks
+
+    # simulate_ship seeds night m with seed * 1000 + m: keep that below 2^63
+    nights = simulate.simulate_ship(preset, seed % 10**12)
+    sessions = [session_from_frame(t, path=f"night{m + 1}") for m, (t, _) in enumerate(nights)]
+    model = Model("level", DEFAULT_PARAMS["level"])
+    t0 = time.perf_counter()
+    est = joint.solve_joint(sessions, model, robust="huber")
+    t1 = time.perf_counter()
+    res = joint_checks.run_joint_checks(est, sessions, {}, "huber")
+    t2 = time.perf_counter()
+    rows = []
+    for name, item in res["items"].items():
+        where = [
+            f"{w['session']}/{w['instrument']}" for w in res["failed_at"] if w["check"] == name
+        ]
+        rows.append(
+            {
+                "preset": preset,
+                "seed": seed,
+                "check": name,
+                "status": item["status"],
+                "message": item["message"] if item["status"] == "failed" else "",
+                "detection": False,
+                "where": " ".join(where),
+                "groups": len(item["groups"]),
+            }
+        )
+    rows.append(
+        {
+            "preset": preset,
+            "seed": seed,
+            "check": "_time",
+            "status": "",
+            "estimators_s": t1 - t0,
+            "checks_s": t2 - t1,
+            "n": int(sum(s.n for s in sessions)),
         }
     )
     return rows
@@ -189,14 +244,15 @@ def targets(summary: pd.DataFrame) -> list[runner.Target]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", choices=PRESETS, required=True)
+    p.add_argument("--preset", choices=PRESETS + JOINT_PRESETS, required=True)
     runner.add_runner_arguments(p, trials=200)
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     seeds = runner.trial_seeds(args.seed, args.trials)
     tasks = [{"preset": args.preset, "seed": s} for s in seeds]
+    is_joint = args.preset in JOINT_PRESETS
     res = runner.run_trials(
-        trial,
+        joint_trial if is_joint else trial,
         tasks,
         workers=args.workers,
         scheduler=args.scheduler,
@@ -207,7 +263,17 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarize(df)
     tm = timing(df)
     tg = targets(summary)
-    notes = [
+    notes = (
+        [
+            "Joint runs: the ship preset's nights and instruments solved in one graph (level INS "
+            "model, its nine usual parameters, Huber) and the joint checks run per session and "
+            "instrument; a check counts as failed when it fails anywhere in the run.",
+            "",
+        ]
+        if is_joint
+        else []
+    )
+    notes += [
         "Sessions: the preset with its random-walk drift and Schuler oscillation switched off "
         "(the model fitted is then the true one: a failure is a false alarm unless the truth "
         "shows the flagged method failed). "

@@ -568,12 +568,20 @@ def pass_checks(est, views, drifting: dict[int, bool]):
         details = {"pass_ids": names}
         if names:
             shown = ", ".join(names[:10]) + (", ..." if len(names) > 10 else "")
-            adv = (
-                "the drift found by the whiteness check explains pass offsets: fit it first"
-                if drifting.get(v.m)
-                else "check those passes (a misidentified star, a wrong catalogue entry, a time "
-                "offset of this instrument) and drop them if they are wrong"
-            )
+            others = [m + 1 for m, d in sorted(drifting.items()) if d and m != v.m]
+            if drifting.get(v.m):
+                adv = "the drift found by the whiteness check explains pass offsets: fit it first"
+            elif others:  # a drift fitted as a constant biases the shared terms everywhere
+                adv = (
+                    f"the whiteness check finds drift in session(s) {others}: fitted as "
+                    "constants, it biases the terms the sessions share, which shows as pass "
+                    "offsets in this session too; fit the drift first (--random-walk auto)"
+                )
+            else:
+                adv = (
+                    "check those passes (a misidentified star, a wrong catalogue entry, a time "
+                    "offset of this instrument) and drop them if they are wrong"
+                )
             c = ck.Check(
                 "passes",
                 "failed",

@@ -90,19 +90,24 @@ def test_drifting_ins_in_one_night_is_named_on_that_night(tmp_path, capsys):
         "two-nights", 3, drift_arcsec_per_sqrt_s={"eps_n": 0.5}, drift_knot_s=5.0
     )
     nights = [clean[0], drift[1]]
-    _, res = _checks(nights)
-    wh = {g["session"]: g for g in res["items"]["whiteness"]["groups"]}
-    assert wh[1]["status"] == "passed"
-    assert wh[2]["status"] == "failed" and wh[2]["drifting"] == ["eps_n#2"]
-    assert "--random-walk eps_n#2=" in wh[2]["advice"]
-    assert not [f for f in _failed(res) if f[1] == 1], res["failed_at"]
     paths = _write(tmp_path, nights)
     out = tmp_path / "j.json"
     assert main(paths + ARGS + ["--json", str(out), "--strict"]) == 4
     captured = capsys.readouterr()
     assert captured.out.splitlines()[0].startswith("checks: FAILED whiteness (session 2)")
     assert "model checks failed" in captured.err
-    assert json.loads(out.read_text())["checks"]["failed"][0] == "whiteness"
+    res = json.loads(out.read_text())["checks"]
+    assert res["failed"][0] == "whiteness"
+    wh = {g["session"]: g for g in res["items"]["whiteness"]["groups"]}
+    assert wh[1]["status"] == "passed"
+    assert wh[2]["status"] == "failed" and wh[2]["drifting"] == ["eps_n#2"]
+    assert "--random-walk eps_n#2=" in wh[2]["advice"]
+    # night 1 is clean: what fails there is only the drift carried over by the shared terms,
+    # and the advice says so
+    for g in res["items"]["passes"]["groups"]:
+        if g["session"] == 1 and g["status"] == "failed":
+            assert "drift in session(s) [2]" in g["advice"]
+    assert not [f for f in _failed(res) if f[1] == 1 and f[0] != "passes"], res["failed_at"]
     assert main(paths + ARGS + ["--random-walk", "auto", "--json", str(out), "--strict"]) == 0
     obj = json.loads(out.read_text())
     found = obj["model"]["auto"]["random_walk"]["found"]
@@ -210,3 +215,48 @@ def test_truth_given_per_session(tmp_path, capsys):
     capsys.readouterr()
     assert main(args + ["--truth", truths[0]]) == 2
     assert "--truth" in capsys.readouterr().err
+
+
+def test_joint_checks_with_everything_per_session_are_the_single_sessions(tmp_path):
+    """Two single-instrument nights with every term per session are two independent fits in one
+    graph: each session's joint checks reproduce the single-session checks' statistics (lag-1,
+    the random-walk tests, the INS-model and pass statistics and the largest outlier, scaled
+    from the joint s0 to each session's own), an independent check of the joint bookkeeping."""
+    paths = []
+    for m, seed in enumerate((21, 22)):
+        sc = sim.preset("cruise", drift_arcsec_per_sqrt_s={}, schuler_amp_arcsec=0.0, n=1200)
+        table, _ = sim.simulate(sc, seed)
+        p = tmp_path / f"eq{m + 1}.csv"
+        table.to_csv(p, index=False)
+        paths.append(str(p))
+    singles = []
+    for p in paths:
+        args = [p, "--methods", "factor_graph", "--robust", "none", "--json", p + ".json"]
+        assert main(args + ["--quiet"]) == 0
+        singles.append(json.loads(open(p + ".json").read()))
+    out = tmp_path / "j.json"
+    per = "tilt_bow,tilt_stbd,c,b,g,h"
+    assert main(paths + ["--robust", "none", "--per-session", per, "--json", str(out)]) == 0
+    obj = json.loads(out.read_text())
+    s0j = obj["joint"]["s0"]
+    items = obj["checks"]["items"]
+    for m, single in enumerate(singles):
+        sc = single["checks"]["items"]
+        s0 = single["estimators"]["factor_graph"]["s0"]
+        grp = {k: [g for g in items[k]["groups"] if g["session"] == m + 1][0] for k in items
+               if items[k]["groups"]}  # fmt: skip
+        w1, w2 = sc["whiteness"]["statistic"], grp["whiteness"]["statistic"]
+        assert w2["lag1_autocorrelation"] == pytest.approx(w1["lag1_autocorrelation"], rel=1e-6)
+        t1 = w1["random_walk_tests"]
+        t2 = {joint.split_label(k)[0]: v for k, v in w2["random_walk_tests"].items()}
+        assert set(t1) == set(t2)
+        for name in t1:
+            assert t2[name] == pytest.approx(t1[name], abs=1e-3), name
+        ins1 = sc["ins_model"]["statistic"]["delta_chi2"] * s0**2
+        ins2 = grp["ins_model"]["statistic"]["delta_chi2"] * s0j**2
+        assert ins2 == pytest.approx(ins1, rel=1e-6)
+        p1 = sc["passes"]["statistic"]["max_statistic"] * s0**2
+        p2 = grp["passes"]["statistic"]["max_statistic"] * s0j**2
+        assert p2 == pytest.approx(p1, rel=1e-5)
+        o1 = sc["outliers"]["statistic"]["max_z"] * s0
+        assert grp["outliers"]["statistic"]["max_z"] * s0j == pytest.approx(o1, rel=1e-6)
