@@ -260,3 +260,50 @@ def test_joint_checks_with_everything_per_session_are_the_single_sessions(tmp_pa
         assert p2 == pytest.approx(p1, rel=1e-5)
         o1 = sc["outliers"]["statistic"]["max_z"] * s0
         assert grp["outliers"]["statistic"]["max_z"] * s0j == pytest.approx(o1, rel=1e-6)
+
+
+def test_joint_json_keys_are_documented(tmp_path):
+    """Every key of a joint run's JSON (top level, joint, model with both auto records, checks,
+    each check's record and group record) is named in docs/joint.md or, for the single
+    session's check records, docs/compare.md."""
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    text = (docs / "joint.md").read_text() + (docs / "compare.md").read_text()
+    paths = _write(tmp_path, sim.simulate_ship("two-nights", 3, n=600))
+    out = tmp_path / "k.json"
+    argv = paths + ["--ins-model", "auto", "--random-walk", "auto", "--json", str(out)]
+    assert main(argv + ["--quiet"]) == 0
+    obj = json.loads(out.read_text())
+    keys = set(obj) | set(obj["joint"]) | set(obj["model"]) | set(obj["checks"])
+    keys |= set(obj["model"]["auto"]["ins_model"]) | set(obj["model"]["auto"]["random_walk"])
+    for rec in obj["model"]["auto"]["random_walk"]["sessions"]:
+        keys |= set(rec)
+    keys |= set(obj["checks"]["failed_at"][0]) if obj["checks"]["failed_at"] else set()
+    for item in obj["checks"]["items"].values():
+        keys |= set(item)
+        for g in item["groups"]:
+            keys |= set(g)
+    missing = sorted(k for k in keys if f"`{k}`" not in text)
+    assert not missing, missing
+
+
+def test_sigma_columns_too_small_for_one_instrument_fail_on_that_instrument():
+    """Sigma columns right for T1 (3 arcsec) and 2.5x too small for T2: the noise level fails
+    on T2's rows in both nights (factor near 2.5) and passes on T1's."""
+    nights = sim.simulate_ship("two-nights", 4, n=600)
+    built = []
+    for table, truth in nights:
+        t = table.copy()
+        sky = np.where(t["instrument"] == "T1", 3.0, 1.2)
+        t["sigma_az_arcsec"] = sky / np.cos(np.radians(t["theo_el_deg"]))
+        t["sigma_el_arcsec"] = sky
+        built.append((t, truth))
+    _, res = _checks(built)
+    grp = {(g["session"], g["instrument"]): g for g in res["items"]["noise_level"]["groups"]}
+    for m in (1, 2):
+        assert grp[(m, "T2")]["status"] == "failed"
+        assert grp[(m, "T2")]["statistic"]["s0"] == pytest.approx(2.5, rel=0.1)
+        assert grp[(m, "T1")]["status"] == "passed"
+        assert grp[(m, "T1")]["statistic"]["s0"] == pytest.approx(1.0, rel=0.1)
+    assert "sigma columns" in grp[(1, "T2")]["advice"]
