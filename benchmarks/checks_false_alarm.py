@@ -21,8 +21,8 @@ session or instrument, and the rate is per check over the whole joint run.
 
 Run:   python -m benchmarks.checks_false_alarm --preset cruise [--trials 200] [--workers 1]
        (3-5 min per preset of 200 sessions on one core; run one preset at a time)
-       python -m benchmarks.checks_false_alarm --preset two-nights --trials 100 --workers 1
-       (about 2-4 min on one core)
+       python -m benchmarks.checks_false_alarm --preset two-nights --trials 400 --workers 1
+       (about 6 min for two-nights, 3 min for two-instruments, on one busy core)
 Writes benchmarks/results/checks_false_alarm_PRESET.{csv,md}.
 """
 
