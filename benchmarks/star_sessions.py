@@ -17,7 +17,8 @@ kernel's ``VmHWM`` of that process, which sees C and C++ allocations):
 * ``fg_solve``: :func:`inscal_fg.factors.solve` (no robust kernel) on the session read, beside
   ``fg_pass``: one
   residual + Jacobian pass of frames over the same rows in the same chunks as the factor graph
-  evaluates them (the issue's "no more than 3x one pass" target);
+  evaluates them (the issue's "no more than 3x one pass" target); each the best of
+  ``FG_REPEATS`` runs in its process;
 * ``compare_fg``: the whole command ``python -m inscal_fg.compare CSV --methods factor_graph
   --quiet --json OUT`` as a user runs it, timed from outside (interpreter start, imports,
   reading, star places, solve, checks, JSON);
@@ -58,6 +59,8 @@ DRIFT_Q = 0.1  # arcsec / sqrt(s)
 KNOT_S = 60.0
 DRIFT_PARAMS = "droll,dpitch,dheading,tilt_bow,c,b,g,h"  # as benchmarks/drift_10h.py
 MAS = np.pi / (180.0 * 3600.0 * 1000.0)
+FG_REPEATS = 3
+"""fg_pass and fg_solve are each the best of this many runs in their process."""
 STEPS = ("read", "star_places", "atco13_vectorized", "atco13_per_row", "fg_pass", "fg_solve",
          "compare_fg", "compare_drift_10h")  # fmt: skip
 
@@ -211,19 +214,26 @@ def measure(step: str, path: str, per_row_max: int) -> dict:
     elif step in ("fg_solve", "fg_pass"):
         s = read_session(path)
         model = Model("euler", DEFAULT_PARAMS["euler"])
+        # best of FG_REPEATS runs each (the machine is shared: one slow run says nothing)
         if step == "fg_solve":
             factors.solve(s.subset(np.arange(min(s.n, 2000))), model, robust="none")  # warm-up
-            t0 = time.perf_counter()
-            est = factors.solve(s, model, robust="none")  # the constant solve
-            out.update(wall_s=time.perf_counter() - t0, rows=s.n, rows_timed=s.n)
+            times = []
+            for _ in range(FG_REPEATS):
+                t0 = time.perf_counter()
+                est = factors.solve(s, model, robust="none")  # the constant solve
+                times.append(time.perf_counter() - t0)
+            out.update(wall_s=min(times), rows=s.n, rows_timed=s.n)
             out["chunk_size"] = int(est.info.get("chunk_size", 0))
         else:
             chunk = factors.auto_chunk_size(s.n)
             x = np.zeros(len(model.params))
-            t0 = time.perf_counter()
-            for a in range(0, s.n, chunk):
-                s.residual_and_jacobian(x, model, rows=slice(a, min(a + chunk, s.n)))
-            out.update(wall_s=time.perf_counter() - t0, rows=s.n, rows_timed=s.n)
+            times = []
+            for _ in range(FG_REPEATS):
+                t0 = time.perf_counter()
+                for a in range(0, s.n, chunk):
+                    s.residual_and_jacobian(x, model, rows=slice(a, min(a + chunk, s.n)))
+                times.append(time.perf_counter() - t0)
+            out.update(wall_s=min(times), rows=s.n, rows_timed=s.n)
             out["chunk_size"] = chunk
     elif step in ("compare_fg", "compare_drift_10h"):
         from inscal_fg import compare
@@ -475,7 +485,8 @@ def main(argv: list[str] | None = None) -> int:
         "`fg_pass` = one residual + Jacobian pass of frames in the factor graph's chunks; "
         "`fg_solve` = factors.solve (euler model, its default parameters, no robust kernel: "
         "the constant solve of the issue's 3x target; after a warm-up solve on 2000 rows, so "
-        "that GTSAM's first-call costs are not counted); `compare_fg`, "
+        "that GTSAM's first-call costs are not counted; fg_pass and fg_solve each the best of "
+        f"{FG_REPEATS} runs in their process); `compare_fg`, "
         "`compare_drift_10h` = the whole command, `wall_s` inside `compare.main`, the note "
         "with interpreter start and imports. `peak_mb` = VmHWM of that process. "
         "`max_diff_mas` = worst angle on the sky between star_places and atco13 over all rows.",

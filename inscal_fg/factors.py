@@ -492,8 +492,8 @@ def chunk_error(
         r, J = _model_block(data, model, fixed_rad, cmap, values, want_j)
     sig = data.sky_sigma[a:b]
     act = data.active[a:b]
-    e = r / sig  # whitened sky residual (n, 2)
     if robust.kind != "none":
+        e = r / sig  # whitened sky residual (n, 2)
         s = np.hypot(e[:, 0], e[:, 1])  # 2-D Mahalanobis norm of each sighting
         w, rho = kernel_weight_loss(robust.kind, s / robust.scale, robust.k)
         if want_j:
@@ -503,9 +503,13 @@ def chunk_error(
             f = f * act
     else:
         f = act
-    e = e * f[:, None]
+    if want_j:  # one weight per row (whitening times robust weight) for e and J
+        wt = f[:, None] / sig
+        e = r * wt
+        Jw = J * wt[:, :, None]
+    else:
+        e = (r / sig) * f[:, None]
     if want_j:
-        Jw = J / sig[:, :, None] * f[:, None, None]
         if cmap.identity:  # constant layout: the keys are the parameters (H = J, exactly)
             Hk = Jw.reshape(2 * (b - a), len(cmap.keys))
         else:
