@@ -215,24 +215,28 @@ def measure(step: str, path: str, per_row_max: int) -> dict:
         s = read_session(path)
         model = Model("euler", DEFAULT_PARAMS["euler"])
         # best of FG_REPEATS runs each (the machine is shared: one slow run says nothing)
+        chunk = factors.auto_chunk_size(s.n)
+        x = np.zeros(len(model.params))
+
+        def one_pass() -> float:
+            t0 = time.perf_counter()
+            for a in range(0, s.n, chunk):
+                s.residual_and_jacobian(x, model, rows=slice(a, min(a + chunk, s.n)))
+            return time.perf_counter() - t0
+
         if step == "fg_solve":
             factors.solve(s.subset(np.arange(min(s.n, 2000))), model, robust="none")  # warm-up
-            times = []
-            for _ in range(FG_REPEATS):
+            times, passes = [], [one_pass()]
+            for _ in range(FG_REPEATS):  # interleaved with passes: both see the same load
                 t0 = time.perf_counter()
                 est = factors.solve(s, model, robust="none")  # the constant solve
                 times.append(time.perf_counter() - t0)
+                passes.append(one_pass())
             out.update(wall_s=min(times), rows=s.n, rows_timed=s.n)
+            out["pass_same_process_s"] = min(passes)
             out["chunk_size"] = int(est.info.get("chunk_size", 0))
         else:
-            chunk = factors.auto_chunk_size(s.n)
-            x = np.zeros(len(model.params))
-            times = []
-            for _ in range(FG_REPEATS):
-                t0 = time.perf_counter()
-                for a in range(0, s.n, chunk):
-                    s.residual_and_jacobian(x, model, rows=slice(a, min(a + chunk, s.n)))
-                times.append(time.perf_counter() - t0)
+            times = [one_pass() for _ in range(FG_REPEATS)]
             out.update(wall_s=min(times), rows=s.n, rows_timed=s.n)
             out["chunk_size"] = chunk
     elif step in ("compare_fg", "compare_drift_10h"):
@@ -308,6 +312,12 @@ def summarize(rows: pd.DataFrame) -> pd.DataFrame:
             note = "read minus the star places inside it (parse + validation)"
         if r.step.startswith("compare"):
             note = f"whole command, {r.total_s:.1f} s with interpreter start"
+        p_same = getattr(r, "pass_same_process_s", float("nan"))
+        if r.step == "fg_solve" and isinstance(p_same, float) and p_same == p_same:
+            note = (
+                f"{r.wall_s / p_same:.2f}x the best pass run between the solves in the same "
+                f"process ({p_same:.3g} s)"
+            )
         if getattr(r, "failure", "") and isinstance(r.failure, str):
             note = r.failure
         notes.append(note)
@@ -367,6 +377,13 @@ def targets(rows: pd.DataFrame) -> list[runner.Target]:
         runner.Target(
             f"factor-graph solve / one chunked residual+Jacobian pass at {tag}",
             _value(rows, big, "fg_solve", "wall_s") / _value(rows, big, "fg_pass", "wall_s"),
+            "<=",
+            3.0,
+        ),  # fmt: skip
+        runner.Target(
+            f"factor-graph solve / the best pass between the solves in its process at {tag}",
+            _value(rows, big, "fg_solve", "wall_s")
+            / _value(rows, big, "fg_solve", "pass_same_process_s"),
             "<=",
             3.0,
         ),  # fmt: skip
