@@ -23,8 +23,12 @@ given the noise sigma). All but the paper's pipeline fit the same 9 parameters w
 exact model and Gaussian loss; ``excess_chi2`` is a method's chi^2 above the smallest any method
 reached on that data (0 = the same minimum; 1 = one sigma of one parameter away from it).
 
-    python -m benchmarks.scaling                      # the full study
+    python -m benchmarks.scaling                      # the full study (~6 min on a quiet
+                                                      # machine; over 10 under a load of ~4)
     python -m benchmarks.scaling --sizes 1000 10000   # quick look
+
+The committed results ran ``--repeats 2 --max-n kalman_paper=100000 fg_per_sighting=10000``
+(4.4 min under a load of ~3.5; the paper's filter alone is ~2 min at 1e6).
 """
 
 from __future__ import annotations
@@ -269,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         nargs="*",
         default=[],
         metavar="METHOD=N",
-        help="largest size per method (default: fg_per_sighting, kalman_paper, ekf up to 1e5)",
+        help="largest size per method (default: fg_per_sighting up to 1e5, the others all sizes)",
     )
     parser.add_argument(
         "--repeats",
