@@ -282,6 +282,13 @@ def load_calibration(
                 )
             ) from None
         x = np.array([float(cal["params"][n]["value"]) for n in order]) * ARCSEC
+        for n in order:  # a sigma is a number >= 0 or null (undetermined)
+            sig = cal["params"][n].get("sigma")
+            if sig is not None and not (math.isfinite(float(sig)) and float(sig) >= 0):
+                raise ValueError(f"params[{n!r}].sigma {sig!r} is not a number >= 0")
+        for key, kind in (("span", dict), ("sessions", list), ("source", dict)):
+            if cal.get(key) is not None and not isinstance(cal[key], kind):
+                raise ValueError(f"{key!r} must be {'an object' if kind is dict else 'a list'}")
         fixed_raw = cal.get("fixed") or {}
         if not isinstance(fixed_raw, dict):
             raise ValueError("'fixed' must be an object {NAME: arcsec}")

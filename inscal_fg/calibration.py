@@ -308,7 +308,11 @@ def _main(args: argparse.Namespace) -> int:
         f"{cal.get('created_utc')}, span {span.get('utc_start')} .. {span.get('utc_end')}"
     )
     for name, t in terms(cal).items():
-        sig = "undetermined" if not t["determined"] else f"+- {t['sigma']:.2f}"
+        sig = (
+            "undetermined"
+            if not t["determined"]
+            else ("sigma unknown" if t["sigma"] is None else f"+- {t['sigma']:.2f}")
+        )
         print(f"  {name:<10}{t['value']:10.2f} {sig}")
     if args.tpoint_model:
         from .outputs import protect

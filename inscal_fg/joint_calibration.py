@@ -287,6 +287,13 @@ def validate(where: str, cal: dict[str, Any]) -> None:
         order = [str(n) for n in cal["params_order"]]
         jb = cal["joint"]
         labels = jb["labels"]
+        insts = jb.get("instruments") or []
+        if not (isinstance(insts, list) and all(isinstance(i, str) for i in insts)):
+            raise ValueError("joint.instruments is not a list of names")
+        if not isinstance(jb.get("n_sessions", 1), int) or int(jb.get("n_sessions", 1)) < 1:
+            raise ValueError("joint.n_sessions is not a positive whole number")
+        if not all(isinstance(cal["params"][n], dict) for n in order):
+            raise ValueError("a params entry is not an object")
         if set(labels) != set(order) or len(set(order)) != len(order):
             raise ValueError("joint.labels and params_order name different labels")
         declared = cal.get("model") or {}
@@ -310,6 +317,14 @@ def validate(where: str, cal: dict[str, Any]) -> None:
                 raise ValueError(f"{key} is not {k} x {k}")
         for e in cal.get("sessions") or []:
             int(e["session"])
+            for key in ("n_used", "sky_rms_arcsec"):
+                if e.get(key) is not None:
+                    float(e[key])
+            for st in (e.get("by_instrument") or {}).values():
+                if st.get("n_used") is not None:
+                    int(st["n_used"])
+                if st.get("sky_rms_arcsec") is not None:
+                    float(st["sky_rms_arcsec"])
         for tr in cal.get("session_tracks") or []:
             int(tr["session"])
             n_int = int(tr["n_knots"]) - 1
@@ -324,7 +339,7 @@ def validate(where: str, cal: dict[str, Any]) -> None:
             for lab in tr["random_walk_arcsec_per_sqrt_s"]:
                 if f"{lab}[j]" not in tr["block_labels"] or lab not in order:
                     raise ValueError(f"session_tracks: {lab} has no knots")
-    except (KeyError, TypeError, ValueError, InputError) as err:
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, InputError) as err:
         raise InputError(
             located(where, None, "joint", f"malformed joint calibration ({err})", fix)
         ) from None
@@ -474,12 +489,13 @@ def view(
         if session not in (None, NO_SESSION) and int(e["session"]) != session:
             continue
         st = (e.get("by_instrument") or {}).get(instrument) if instrument else None
-        n_used = st["n_used"] if st else e.get("n_used")
-        rms = st["sky_rms_arcsec"] if st else e.get("sky_rms_arcsec")
+        n_used = st.get("n_used") if st else e.get("n_used")
+        rms = st.get("sky_rms_arcsec") if st else e.get("sky_rms_arcsec")
         if n_used and rms is not None:
             rows += int(n_used)
             sq += float(rms) ** 2 * int(n_used)
-    out["source"] = {**(cal.get("source") or {}), "rows": rows}
+    src = cal.get("source")
+    out["source"] = {**(src if isinstance(src, dict) else {}), "rows": rows}
     out["rms_arcsec"] = math.sqrt(sq / rows) / math.sqrt(2.0) if rows else cal.get("rms_arcsec")
     tracks = [t for t in cal.get("session_tracks") or [] if int(t["session"]) == session]
     walk_names = [b for b, q in zip(names, take, strict=True) if "random_walk" in

@@ -588,3 +588,53 @@ def test_tpoint_files_of_south_based_indat_runs_keep_their_azimuth_origin(tmp_pa
     assert set(two) == set(one) and len(one) >= 5
     for name, value in one.items():
         assert two[name] == pytest.approx(value, abs=1e-3), name
+
+
+def _mutations(obj, rng, n):
+    """n seeded mutations of a JSON object: a key deleted or a value made null, text, -1, [],
+    or 1e300 (the fuzz cases that found seven crashes on hand-edited joint files)."""
+    import copy
+
+    def paths(o, pre=()):
+        if isinstance(o, dict):
+            for k, v in o.items():
+                yield pre + (k,)
+                yield from paths(v, pre + (k,))
+        elif isinstance(o, list) and o:
+            yield pre + (0,)
+            yield from paths(o[0], pre + (0,))
+
+    every = list(paths(obj))
+    for _ in range(n):
+        c = copy.deepcopy(obj)
+        p = every[rng.integers(len(every))]
+        parent = c
+        for k in p[:-1]:
+            parent = parent[k]
+        op = ["del", None, "x", -1, [], 1e300][rng.integers(6)]
+        if op == "del":
+            del parent[p[-1]]
+        else:
+            parent[p[-1]] = op
+        yield p, c
+
+
+def test_hand_edited_joint_files_never_crash_apply_history_or_the_tpoint_writer(
+    ship, tmp_path, capsys
+):
+    rng = np.random.default_rng(14)
+    base = json.loads(ship["cal"].read_text())
+    bad = tmp_path / "m.json"
+    for n, (p, c) in enumerate(_mutations(base, rng, 90)):
+        bad.write_text(json.dumps(c))
+        capsys.readouterr()
+        if n % 3 == 0:
+            rc = apply.main([str(bad), ship["A"][1], "--session", "2", "--quiet",
+                             "--out", str(tmp_path / "o.csv")])  # fmt: skip
+        elif n % 3 == 1:
+            rc = history.main([str(ship["cal"]), str(bad)])
+        else:
+            rc = calibration.main([str(bad), "--tpoint-model", str(tmp_path / "x.mod")])
+        err = capsys.readouterr().err.strip()
+        assert rc in (0, 2), (p, err)
+        assert rc == 0 or len(err.splitlines()) == 1, (p, err)
