@@ -167,23 +167,15 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
     return out
 
 
-def _fr(view: SessionView, sel: np.ndarray, s0: float, labels, names, cols=None, project=False):
-    """checks.FitResiduals of sightings ``sel`` of a session (z at the joint s0). ``project``:
-    z made the least-squares residual of these sightings' own design (their labels refitted
-    on them alone), as the pass-offset test's leverage algebra assumes: the joint fit's
-    residuals of one group are not orthogonal to its design (the other groups fit the shared
-    labels too)."""
-    model = LabelModel("joint", tuple(view.labels if cols is None else cols[1]))
-    A = None
+def _fr(view: SessionView, sel: np.ndarray, s0: float, labels, names, jacobian: bool = True):
+    """checks.FitResiduals of sightings ``sel`` of a session: z at the joint s0, the whitened
+    Jacobian over the session's labels (not with ``jacobian=False``: the lag-1 and outlier
+    tests read z only; none for a fit with random walks)."""
+    model = LabelModel("joint", tuple(view.labels))
     z = view.r[sel] / (view.sig[sel] * s0)
-    if view.J is not None:
+    A = None
+    if view.J is not None and jacobian:
         A = view.J[sel] / (view.sig[sel] * s0)[..., None]
-        if cols is not None:
-            A = A[:, :, cols[0]]
-        if project and A.shape[2]:
-            A2 = A.reshape(-1, A.shape[2])
-            coef = np.linalg.lstsq(A2, z.ravel(), rcond=None)[0]
-            z = z - (A2 @ coef).reshape(z.shape)
     return ck.FitResiduals(
         est=SimpleNamespace(model=model),
         idx=sel,
@@ -312,12 +304,51 @@ def whiteness_checks(est: Any, views: list[SessionView]) -> list[tuple[ck.Check,
         gi = np.array([gid[g] for g in v.inst], dtype=int)
         code = gi * (int(v.passes.max(initial=0)) + 1) + v.passes  # a pass of one instrument
         lag_order = kept[np.lexsort((v.session.t_s[kept], gi[kept]))]
-        lag = _fr(v, lag_order, est.s0, code, None)
+        lag = _fr(v, lag_order, est.s0, code, None, jacobian=False)
         rw = {lab: 1.0 for lab in v.labels if lab in est.series}
         c = ck.check_whiteness(fr, LabelModel(plan.model.ins_model, tuple(v.labels)), rw, lag)
         _shared_walk_advice(c, plan)
+        c.details["cross_instrument"] = cross_instrument_correlation(v, est.s0, code)
         out.append((c, v.m, None))
     return out
+
+
+def cross_instrument_correlation(v: SessionView, s0: float, code: np.ndarray):
+    """The correlation of two instruments' residuals at the same instant (sightings of the same
+    time, each instrument's pass means removed, both components pooled) and its z-score
+    r sqrt(pairs), over every pair of instruments; None with one instrument or no common time.
+    Reported, not tested: a correlation rho is the common part of the noise (star place,
+    refraction, the attitude of that instant), and the joint sigmas of the terms the
+    instruments share are then optimistic by about sqrt(1 + rho)."""
+    if len(v.groups) < 2:
+        return None
+    kept = v.kept
+    z = v.r / (v.sig * s0)
+    w = np.zeros_like(z)
+    lab = np.unique(code[kept], return_inverse=True)[1]
+    cnt = np.bincount(lab)
+    mean = np.stack([np.bincount(lab, z[kept][:, c]) / cnt for c in range(2)], -1)
+    w[kept] = z[kept] - mean[lab]
+    num = den_a = den_b = 0.0
+    pairs = 0
+    names = list(v.groups)
+    t = np.asarray(v.session.t_s)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            ia = v.groups[a][kept[v.groups[a]]]
+            ib = v.groups[b][kept[v.groups[b]]]
+            common, pa, pb = np.intersect1d(t[ia], t[ib], return_indices=True)
+            if not common.size:
+                continue
+            wa, wb = w[ia[pa]], w[ib[pb]]
+            num += float(np.sum(wa * wb))
+            den_a += float(np.sum(wa**2))
+            den_b += float(np.sum(wb**2))
+            pairs += 2 * int(common.size)
+    if pairs == 0 or den_a <= 0 or den_b <= 0:
+        return None
+    r = num / math.sqrt(den_a * den_b)
+    return {"pairs": pairs, "correlation": r, "z": r * math.sqrt(pairs), "tested": False}
 
 
 def _shared_walk_advice(c: ck.Check, plan: Any) -> None:
@@ -501,7 +532,7 @@ def outlier_checks(est, views, robust: str):
                 out.append((ck.Check("outliers", "not_applicable", message="no kept sightings"),
                             v.m, g))  # fmt: skip
                 continue
-            fr = _fr(v, sel, est.s0, v.passes, v.pass_names[g])
+            fr = _fr(v, sel, est.s0, v.passes, v.pass_names[g], jacobian=False)
             out.append((ck.check_outliers(fr, robust, family_n=n_all), v.m, g))
     return out
 

@@ -307,3 +307,27 @@ def test_sigma_columns_too_small_for_one_instrument_fail_on_that_instrument():
         assert grp[(m, "T1")]["status"] == "passed"
         assert grp[(m, "T1")]["statistic"]["s0"] == pytest.approx(1.0, rel=0.1)
     assert "sigma columns" in grp[(1, "T2")]["advice"]
+
+
+def test_common_noise_of_two_instruments_shows_in_their_correlation():
+    """A 2-arcsec error common to both instruments at each instant (beside their own 3 arcsec)
+    is invisible to the tested checks (the residuals are white and the pass means consistent)
+    but shows in the whiteness record's cross-instrument correlation, 4 / (4 + 9) = 0.31; the
+    clean preset's is near 0."""
+    nights = sim.simulate_ship("two-nights", 3, n=600)
+    _, res = _checks(nights)
+    for g in res["items"]["whiteness"]["groups"]:
+        assert abs(g["cross_instrument"]["z"]) < 3.0
+    built = []
+    rng = np.random.default_rng(5)
+    for table, truth in nights:
+        t = table.copy()
+        times, k = np.unique(t["t_s"].to_numpy(), return_inverse=True)
+        common = rng.standard_normal((times.size, 2)) * 2.0
+        t["theo_el_deg"] += common[k, 1] / 3600.0
+        t["theo_az_deg"] += common[k, 0] / 3600.0 / np.cos(np.radians(t["theo_el_deg"]))
+        built.append((t, truth))
+    _, res = _checks(built)
+    for g in res["items"]["whiteness"]["groups"]:
+        assert g["cross_instrument"]["correlation"] == pytest.approx(4 / 13, abs=0.06)
+        assert g["cross_instrument"]["tested"] is False
