@@ -638,3 +638,26 @@ def test_hand_edited_joint_files_never_crash_apply_history_or_the_tpoint_writer(
         err = capsys.readouterr().err.strip()
         assert rc in (0, 2), (p, err)
         assert rc == 0 or len(err.splitlines()) == 1, (p, err)
+
+
+def test_every_key_of_a_joint_calibration_and_its_json_blocks_is_documented(ship, tmp_path):
+    """The joint calibration file's keys (top level, joint block, sessions, params records,
+    session_tracks) and the joint JSON's prior_from / previous blocks are named in the docs."""
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parent.parent / "docs"
+    text = "".join((docs / f).read_text() for f in ("calibrations.md", "compare.md", "joint.md"))
+    walk = ["--random-walk", "eps_n=0.2", "--knot-s", "10"]
+    cal = tmp_path / "rw.json"
+    assert main(ship["A"] + BASE + walk + ["--save-calibration", str(cal)]) == 0
+    c = json.loads(cal.read_text())
+    keys = set(c) | set(c["joint"]) | set(c["sessions"][0]) | set(c["session_tracks"][0])
+    keys |= set(c["params"]["eps_n#1"]) | set(c["sessions"][0]["by_instrument"]["T1"])
+    js = tmp_path / "b.json"
+    assert main(ship["B"] + BASE + ["--prior-from", str(ship["cal"]), "--previous",
+                                    str(ship["cal"]), "--json", str(js)]) == 0  # fmt: skip
+    obj = json.loads(js.read_text())
+    keys |= set(obj["prior_from"]) | set(obj["previous"])
+    keys |= set(next(iter(obj["previous"]["terms"].values())))
+    missing = sorted(k for k in keys if f"`{k}`" not in text)
+    assert missing == []
