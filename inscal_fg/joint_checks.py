@@ -834,6 +834,8 @@ def choose_auto(
             # the bridge error budget (docs/drift.md), as in one session
             first = solve(sessions, model, {**options, "knot_s": knot_s})
             knot_s = knot_budget(first.series, options["random_walk"], knot_s)
+            if knot_s == sug["knot_s"]:  # the final solve, unless a prior comes in later
+                options["solved"] = (first, dict(options["random_walk"]), knot_s)
         options["knot_s"] = knot_s
         shared_txt = (
             "; " + ", ".join(sug["shared_drifting"]) + " drift but are shared by the sessions "

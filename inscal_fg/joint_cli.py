@@ -424,7 +424,19 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         random_walk,
     )
     options["prior_gaussian"] = over["prior"]
-    est = solve(sessions, model, options)
+    solved = options.pop("solved", None)  # --random-walk auto's last solve, when it is this one
+    if (
+        solved is not None
+        and over["prior"] is None
+        and solved[1:]
+        == (
+            random_walk,
+            options["knot_s"],
+        )
+    ):
+        est = solved[0]
+    else:
+        est = solve(sessions, model, options)
     checks = run_joint_checks(est, sessions, options, args.robust)
     obj = build_json(
         est,
