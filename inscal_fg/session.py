@@ -10,6 +10,7 @@ import csv
 import difflib
 import importlib
 import io
+import mmap
 import os
 import re
 import tempfile
@@ -299,7 +300,7 @@ def read_session(
     path_str = os.fspath(path)
     limits.check_input_file(path_str, "session")
     try:
-        raw = Path(path_str).read_bytes()
+        raw = _mapped(path_str)
     except FileNotFoundError:
         _fail(path_str, None, None, "no such file", "check the path")
     except IsADirectoryError:
@@ -308,13 +309,13 @@ def read_session(
         _fail(path_str, None, None, f"cannot read the file ({err.strerror})", "check the path")
     from .limits import check_rows
 
-    newlines = raw.count(b"\n")
-    check_rows(newlines, path_str)  # before the rows are split into cells
+    scan = _scan(raw)
+    check_rows(scan.newlines, path_str)  # before the rows are split into cells
     text = None
-    if not raw.isascii():  # ASCII is UTF-8; anything else is checked before pandas sees it
+    if not scan.ascii:  # ASCII is UTF-8; anything else is checked before pandas sees it
         text = _decoded(raw, path_str)
     note("parsing", 0, 0)
-    fast = _fast_table(raw, newlines)
+    fast = _fast_table(raw, scan)
     if fast is not None:
         note("checking", 0, 0)
         try:
@@ -327,11 +328,67 @@ def read_session(
     return _read_careful(text, path_str, sort, progress)
 
 
+def _mapped(path: str) -> mmap.mmap | bytes:
+    """The file's bytes, memory-mapped (read only, nothing copied: the pages come from the
+    operating system's cache as they are read; a copy of 200 MB costs ~0.3 s on a loaded
+    machine), or read as bytes where it cannot be mapped (an empty file)."""
+    with open(path, "rb") as fh:
+        try:
+            return mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        except (ValueError, OSError):  # empty, or not a regular file
+            return fh.read()
+
+
+@dataclass(frozen=True)
+class _ByteScan:
+    """What :func:`read_session` needs to know of the whole byte string before parsing."""
+
+    newlines: int
+    ascii: bool
+    quote: bool
+    nul: bool
+    lone_cr: bool  # a CR not followed by LF: a line end for the csv module, not for the parsers
+
+
+_SCAN_STEP = 1 << 22
+
+
+def _scan(raw: mmap.mmap | bytes) -> _ByteScan:
+    """:class:`_ByteScan` of ``raw``: bytes methods (memchr-fast), over 4 MiB slices of a
+    mapped file (each slice copied into the same reused memory)."""
+    if isinstance(raw, bytes):
+        cr = b"\r" in raw
+        return _ByteScan(
+            raw.count(b"\n"), raw.isascii(), b'"' in raw, b"\x00" in raw,
+            cr and raw.count(b"\r") != raw.count(b"\r\n"),
+        )  # fmt: skip
+    newlines, ascii_, quote, nul, crs, crlfs = 0, True, False, False, 0, 0
+    for a in range(0, len(raw), _SCAN_STEP):
+        # one byte more, for a CR LF across two slices (looked at twice where harmless)
+        piece = raw[a : a + _SCAN_STEP + 1]
+        newlines += piece.count(b"\n", 0, _SCAN_STEP)
+        ascii_ = ascii_ and piece.isascii()
+        quote = quote or b'"' in piece
+        nul = nul or b"\x00" in piece
+        if b"\r" in piece:
+            crs += piece.count(b"\r", 0, _SCAN_STEP)
+            crlfs += piece.count(b"\r\n")
+    return _ByteScan(newlines, ascii_, quote, nul, crs != crlfs)
+
+
+def _count(raw: mmap.mmap | bytes, sub: bytes, start: int = 0) -> int:
+    """``raw.count(sub, start)`` of a one-byte ``sub``, for a mapped file too."""
+    if isinstance(raw, bytes):
+        return raw.count(sub, start)
+    return sum(raw[a : a + _SCAN_STEP].count(sub) for a in range(start, len(raw), _SCAN_STEP))
+
+
 def _no_progress(stage: str, done: int, total: int) -> None:
     return None
 
 
-def _decoded(raw: bytes, path: str) -> str:
+def _decoded(raw: mmap.mmap | bytes, path: str) -> str:
+    raw = raw if isinstance(raw, bytes) else raw[:]
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as err:
@@ -356,7 +413,7 @@ _PLAIN_FIRST_BYTE[list(b"\n\r\t #")] = False
 _NUMERIC_COLUMNS = frozenset(KNOWN_COLUMNS) - {"utc", "star", "pass_id"}
 
 
-def _fast_table(raw: bytes, newlines: int | None = None) -> pd.DataFrame | None:
+def _fast_table(raw: mmap.mmap | bytes, scan: _ByteScan | None = None) -> pd.DataFrame | None:
     """A plain session file through pyarrow's CSV reader (else pandas' C parser), or None
     where the careful reader is needed.
 
@@ -367,18 +424,19 @@ def _fast_table(raw: bytes, newlines: int | None = None) -> pd.DataFrame | None:
     checks are searches and counts over the whole byte string, not row by row, and most of
     them are left to pyarrow's parser where it refuses the file itself (see
     :func:`_arrow_table`): the byte string is scanned by Python only for a quote, a NUL, a
-    lone CR and the header. ``newlines``: ``raw.count(b"\\n")`` when the caller has it.
+    lone CR and the header (``scan``: :func:`_scan` of ``raw`` when the caller has it).
     The interpreted numeric columns are parsed as floats (correctly rounded, the same numbers
     as Python's ``float``); every other column is kept as text, stripped as the careful reader
     strips it, so the validation that follows is the same.
     A cell that cannot be read as a number leaves its column as text, and any problem the
     validation finds sends the file to the careful reader, which reports it.
     """
-    start = 3 if raw.startswith(b"\xef\xbb\xbf") else 0
+    scan = _scan(raw) if scan is None else scan
+    start = 3 if raw[:3] == b"\xef\xbb\xbf" else 0
     body = memoryview(raw)[start:]
-    if not body or b'"' in raw or b"\x00" in raw:
+    if not body or scan.quote or scan.nul:
         return None
-    if b"\r" in raw and raw.count(b"\r") != raw.count(b"\r\n"):
+    if scan.lone_cr:
         return None  # a lone CR ends a line for the csv module
     if not _PLAIN_FIRST_BYTE[raw[start]]:
         return None  # the file starts with a blank, comment or indented line
@@ -392,8 +450,7 @@ def _fast_table(raw: bytes, newlines: int | None = None) -> pd.DataFrame | None:
     header = [f.strip() for f in first.split(delimiter)]
     if any(not h for h in header) or len(set(header)) != len(header):
         return None
-    newlines = raw.count(b"\n") if newlines is None else newlines
-    lines = newlines + (0 if raw.endswith(b"\n") else 1)
+    lines = scan.newlines + (0 if raw[-1:] == b"\n" else 1)
     records = lines - 1
     if records < 1:
         return None
@@ -422,7 +479,7 @@ def _comment_lines(frame: pd.DataFrame, header: list[str]) -> bool:
 
 
 def _pandas_table(
-    raw: bytes,
+    raw: mmap.mmap | bytes,
     start: int,
     end: int,
     delimiter: str,
@@ -448,7 +505,7 @@ def _pandas_table(
     sep = delimiter.encode()
     if row_one.count(sep) != len(header) - 1:
         return None
-    if raw.count(sep, start) != lines * (len(header) - 1):
+    if _count(raw, sep, start) != lines * (len(header) - 1):
         return None
     try:
         frame = pd.read_csv(
@@ -1210,9 +1267,8 @@ def session_from_frame(
     extra_cols = [c for c in frame.columns if c not in fields]
     extra = None
     if extra_cols:
-        extra = pd.DataFrame(index=pd.Index(rows, name="row"))
-        for c in extra_cols:
-            extra[c] = v[c] if c in v else _carried(frame[c])
+        carried = {c: v[c] if c in v else _carried(frame[c]) for c in extra_cols}
+        extra = pd.DataFrame(carried, index=pd.Index(rows, name="row"), copy=False)
     has_sigma = "sigma_az_arcsec" in v
     return Session(
         path=path,
@@ -1249,7 +1305,12 @@ def _duplicated_rows(frame: pd.DataFrame) -> np.ndarray:
     them out; the whole rows are compared only when each column tried has repeats."""
     names = [c for c in ("t_s", "utc", "theo_az_deg", "theo_el_deg") if c in frame.columns]
     for c in names[:2] or [frame.columns[0]]:
-        if not frame[c].duplicated().any():
+        column = frame[c]
+        if column.dtype == np.float64:  # increasing numbers repeat none (NaN: not increasing)
+            values = column.to_numpy()
+            if np.all(values[1:] > values[:-1]):
+                return np.zeros(len(frame), dtype=bool)
+        if not column.duplicated().any():
             return np.zeros(len(frame), dtype=bool)
     return frame.duplicated(keep="first").to_numpy()
 

@@ -512,3 +512,28 @@ def test_star_names_resolved_once_each_with_the_first_row_of_each(tmp_path):
     fast, careful = both_ways(tmp_path, csv_text(bad).encode(), "bad.csv")
     assert fast == careful
     assert fast[1].startswith(f"{tmp_path / 'bad.csv'}:9:star: star 'Vegaa' is not in")
+
+
+def test_scan_of_a_mapped_file_in_slices_is_the_scan_of_its_bytes(tmp_path, monkeypatch):
+    """:func:`_scan` over a memory-mapped file in slices (tiny slices here, so that CR LF pairs,
+    quotes and non-ASCII bytes fall on their edges) gives what the bytes methods give on the
+    whole byte string; so does :func:`_count`."""
+    import mmap
+
+    rng = random.Random(13)
+    alphabet = [b"a", b",", b"\r", b"\n", b"\r\n", b'"', b"\x00", "\u00e9".encode(), b" "]
+    path = tmp_path / "bytes.csv"
+    for _ in range(150):
+        data = b"".join(rng.choice(alphabet) for _ in range(rng.randint(1, 40)))
+        path.write_bytes(data)
+        with open(path, "rb") as fh:
+            mapped = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        for step in (1, 2, 3, 5, 64):
+            monkeypatch.setattr(session_mod, "_SCAN_STEP", step)
+            assert session_mod._scan(mapped) == session_mod._scan(data), (data, step)
+            for start in (0, 1, 4):
+                assert session_mod._count(mapped, b",", start) == data.count(b",", start)
+        mapped.close()
+    assert session_mod._mapped(str(path)).__class__ is mmap.mmap
+    path.write_bytes(b"")
+    assert session_mod._mapped(str(path)) == b""  # an empty file cannot be mapped
