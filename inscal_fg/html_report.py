@@ -305,3 +305,123 @@ def render(comp: Comparison, numbers: dict[str, Any]) -> str:
 def write_report(path: str, comp: Comparison, numbers: dict[str, Any]) -> None:
     """Render the report and write it atomically (UTF-8)."""
     atomic_write_text(path, render(comp, numbers))
+
+
+# --------------------------------------------------------------------------------------------
+# The report of a joint run (several sessions or instruments; docs/joint.md)
+# --------------------------------------------------------------------------------------------
+def _report_style() -> str:
+    """The single-session report's inline style sheet (its ``<style>`` block, read from
+    ``report.html.j2``), so that both reports look and print alike."""
+    source = environment().loader.get_source(environment(), "report.html.j2")[0]
+    a, b = source.index("<style>"), source.index("</style>")
+    return source[a + len("<style>") : b]
+
+
+def joint_rms_table(table: Any) -> list[dict[str, Any]]:
+    """One row per session and instrument of the joint residual table
+    (:func:`inscal_fg.joint_outputs.residual_table`): sightings, used, and the sky RMS over the
+    used ones (arcsec, per sighting: sqrt(mean(az^2 + el^2)), as ``sky_rms_arcsec``)."""
+    rows = []
+    for m, inst in dict.fromkeys(zip(table["session"], table["instrument"], strict=True)):
+        d = table[(table["session"] == m) & (table["instrument"] == inst)]
+        used = d["used"].to_numpy().astype(bool)
+        r = d["res_after_arcsec"].to_numpy(dtype=float)[used]
+        rows.append(
+            {
+                "session": int(m),
+                "instrument": str(inst),
+                "n_sightings": len(d),
+                "n_used": int(used.sum()),
+                "sky_rms_arcsec": float(np.sqrt(np.mean(r**2))) if r.size else None,
+            }
+        )
+    return rows
+
+
+def joint_figures(table: Any, checks: dict[str, Any] | None) -> list[dict[str, str]]:
+    """The joint report's figures: one residual figure per session and instrument (the
+    ``--plot`` figure of a joint run, :func:`inscal_fg.joint_outputs.write_figure`, drawn on
+    that session's and instrument's rows), each ``{"id", "title", "caption", "src"}`` with the
+    PNG as a ``data:`` URI; drawn outside the run's output transaction, as :func:`figures`."""
+    return contextvars.Context().run(_joint_figures, table, checks)
+
+
+def _joint_figures(table: Any, checks: dict[str, Any] | None) -> list[dict[str, str]]:
+    from .joint_outputs import write_figure
+
+    out = []
+    keys = list(dict.fromkeys(zip(table["session"], table["instrument"], strict=True)))
+    with tempfile.TemporaryDirectory(prefix="inscal_fg_report_") as tmp:
+        for i, (m, inst) in enumerate(keys):
+            d = table[(table["session"] == m) & (table["instrument"] == inst)]
+            png = write_figure(Path(tmp) / f"residuals_{i}.png", d, checks)
+            where = f"session {int(m)}" + (f", instrument {inst}" if inst else "")
+            out.append(
+                {
+                    "id": f"fig-residuals-{int(m)}" + (f"-{inst}" if inst else ""),
+                    "title": f"Residuals after the joint calibration: {where}",
+                    "caption": "Sky residuals (azimuth times cos(el), and elevation; arcsec) "
+                    "after the joint calibration against time and against the deck "
+                    "elevation; rejected sightings as red crosses (clipped to the panel); the "
+                    "failed checks of this session or instrument in the row's label.",
+                    "src": _data_uri(png),
+                }
+            )
+    return out
+
+
+def render_joint(obj: dict[str, Any], table: Any) -> str:
+    """The joint report's HTML text, from the joint JSON object
+    (:func:`inscal_fg.joint_cli.build_json` plus ``checks`` and the calibration blocks) and
+    the joint residual table (for the per-instrument sky RMS and the figures). Every number
+    taken from the JSON carries its path in ``data-json`` (list items by index:
+    ``sessions.0.sky_rms_arcsec``)."""
+    jn = obj["joint"]
+    params = obj["parameters"]
+    shared = [lab for lab, p in params.items() if p["session"] is None]
+    per_session = []
+    for i, s in enumerate(obj["sessions"]):
+        own = [lab for lab in s["parameters"] if params[lab]["session"] == s["session"]]
+        per_session.append({"index": i, "session": s, "labels": own})
+    ident = obj.get("identifiability", {})
+    checks = obj.get("checks")
+    known = {"inscal_fg_version", "command", "joint", "model", "parameters", "sessions"}
+    known |= {"identifiability", "checks"}
+    other = {k: v for k, v in obj.items() if k not in known}
+    names = [Path(s["file"]).name for s in obj["sessions"]]
+    ctx = {
+        "title": "Joint calibration report: " + ", ".join(names),
+        "n": obj,
+        "jn": jn,
+        "params": params,
+        "shared": shared,
+        "per_session": per_session,
+        "has_truth": any("truth" in p for p in params.values()),
+        "ident": ident,
+        "correlation": ident.get("correlation") or [],
+        "corr_names": list(ident.get("params") or []),
+        "checks": checks,
+        "rms_rows": joint_rms_table(table),
+        "figures": joint_figures(table, checks),
+        "other": other,
+        "style": _report_style(),
+        "command": shlex.join(["python", "-m"] + list(obj.get("command", []))),
+        "version": obj.get("inscal_fg_version", __version__),
+        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
+    }
+    env = environment()
+    env.globals["combination_text"] = _combination_text
+    return env.get_template("joint_report.html.j2").render(**ctx)
+
+
+def _combination_text(c: dict[str, Any]) -> str:
+    from .report import combination_text
+
+    return combination_text(c)
+
+
+def write_joint_report(path: str, obj: dict[str, Any], table: Any) -> None:
+    """Render the joint report and write it atomically (UTF-8; an output of the run's
+    transaction, all or none with the others)."""
+    atomic_write_text(path, render_joint(obj, table))

@@ -20,8 +20,9 @@ from . import __version__, joint
 from .errors import InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
 
-UNSUPPORTED = (("report", "--report"),)
-"""Options of ``compare`` not available with several sessions or instruments in this version."""
+UNSUPPORTED: tuple[tuple[str, str], ...] = ()
+"""Options of ``compare`` not available with several sessions or instruments in this version
+(none since ``--report``, the last one, renders the joint report)."""
 
 
 def _has_instrument_column(path: str | None) -> bool:
@@ -342,6 +343,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             "--save-tpoint-model": args.tpoint_model,
             "--residuals": args.residuals,
             "--plot": args.plot,
+            "--report": args.report,
         },
         inputs,
     )
@@ -457,7 +459,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         print(f"warning: {w}", file=sys.stderr)
     if args.json and args.json != "-":
         write_json(args.json, obj)
-    if args.residuals or args.plot:
+    if args.residuals or args.plot or args.report:
         from .joint_outputs import residual_table, write_figure, write_residuals_csv
 
         table = residual_table(est, sessions, paths)
@@ -465,6 +467,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             write_residuals_csv(args.residuals, table)
         if args.plot:
             write_figure(args.plot, table, checks)
+        if args.report:
+            from .html_report import write_joint_report
+
+            write_joint_report(args.report, obj, table)
     if args.json == "-":
         from .report import _jsonable
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import html
 import html.parser
 import json
+import re
 
 import pytest
 
@@ -219,3 +220,141 @@ def test_report_with_previous_and_drift_tracks(tmp_path):
     ids = {a.get("id") for _, a in p.tags}
     assert {"fig-drift", "previous-table", "passes-table", "fig-sky"} <= ids
     assert any(c.startswith("previous.terms.dheading") for c, _ in p.cells)
+
+
+# --------------------------------------------------------------------------------------------
+# The report of a joint run (two simulated nights, two instruments; docs/joint.md)
+# --------------------------------------------------------------------------------------------
+LEVEL9 = "eps_n,eps_e,eps_d,tilt_bow,tilt_stbd,c,b,g,h"
+
+
+@pytest.fixture(scope="module")
+def joint_report(tmp_path_factory):
+    from inscal_fg import simulate as sim
+
+    d = tmp_path_factory.mktemp("joint_report")
+    paths = []
+    for m, (table, truth) in enumerate(sim.simulate_ship("two-nights", 3, n=150)):
+        p = d / f"night{m + 1}.csv"
+        sim.write_session(table, truth, str(p))
+        paths.append(str(p))
+    out, js, res = d / "joint.html", d / "joint.json", d / "res.csv"
+    argv = [*paths, "--ins-model", "level", "--params", LEVEL9, "--report", str(out), "--json",
+            str(js), "--residuals", str(res), "--quiet"]  # fmt: skip
+    assert compare.main(argv) == 0
+    return out, json.loads(js.read_text()), res, paths
+
+
+def json_item(obj, path: str):
+    """``json_at`` with list items by index (``sessions.0.sky_rms_arcsec``)."""
+    for part in path.split("."):
+        obj = obj[int(part)] if isinstance(obj, list) else obj[part]
+    return obj
+
+
+def test_joint_report_shows_the_joint_json(joint_report):
+    """Every number the joint report shows with a JSON path equals the joint JSON's (parsed
+    from the HTML, held against the --json file of the same run); each label's value and sigma
+    once (shared terms once, each session's under it), truth and error too; the per-session and
+    instrument sky RMS equal the --residuals CSV's; the checks with their session / instrument
+    groups; four embedded residual figures and nothing fetched."""
+    import numpy as np
+    import pandas as pd
+
+    path, obj, res, _ = joint_report
+    page = path.read_text(encoding="utf-8")
+    p = _Collect()
+    p.feed(page)
+    tags = [t for t, _ in p.tags]
+    assert "script" not in tags and "link" not in tags and "iframe" not in tags
+    for t, a in p.tags:
+        for key in ("src", "href"):
+            assert key not in a or a[key].startswith(("data:", "#")), (t, a)
+    imgs = [a for t, a in p.tags if t == "img"]
+    assert len(imgs) == 4  # 2 sessions x 2 instruments
+    assert all(a["src"].startswith("data:image/png;base64,") for a in imgs)
+    import base64
+
+    for a in imgs:
+        assert base64.b64decode(a["src"].split(",", 1)[1]).startswith(PNG_MAGIC)
+    # the numbers
+    paths = [c for c, _ in p.cells]
+    assert len(p.cells) > 100
+    for cell_path, text in p.cells:
+        assert shows(text, json_item(obj, cell_path)), (cell_path, text)
+    for lab in obj["parameters"]:
+        for key in ("value", "sigma", "truth", "error"):
+            assert paths.count(f"parameters.{lab}.{key}") == 1, (lab, key)
+    n_corr = len(obj["identifiability"]["params"]) ** 2
+    assert sum(c.startswith("identifiability.correlation.") for c in paths) == n_corr
+    for key in ("n_sessions", "n_sightings", "n_used", "s0", "sky_rms_arcsec"):
+        assert f"joint.{key}" in paths
+    assert {f"sessions.{i}.sky_rms_arcsec" for i in range(2)} <= set(paths)
+    # the shared terms before the per-session ones, each session's own terms in its table
+    assert page.index('id="shared-table"') < page.index('id="session-1-table"')
+    one = page[page.index('id="session-1-table"') : page.index('id="session-2-table"')]
+    assert 'data-param="eps_n#1"' in one and 'data-param="eps_n#2"' not in one
+    assert 'data-param="c@T1"' not in one
+    # per session and instrument sky RMS, against the residual CSV of the same run
+    df = pd.read_csv(res)
+    rows = [a for t, a in p.tags if t == "tr" and "data-instrument" in a]
+    shown = re.findall(r'data-residuals="sky_rms_arcsec">([^<]+)<', page)
+    assert len(rows) == len(shown) == 4
+    for a, text in zip(rows, shown, strict=True):
+        d = df[df["session"] == int(a["data-session"])]
+        d = d[d["instrument"] == a["data-instrument"]]
+        r = d.loc[d["used"] == 1, "res_after_arcsec"].to_numpy()
+        assert shows(text, float(np.sqrt(np.mean(r**2)))), a
+    # checks: each with its groups' session / instrument and status
+    text = html.unescape(page)
+    for c in obj["checks"]["items"].values():
+        assert c["message"] in text
+        for g in c["groups"]:
+            assert g["message"] in text
+    assert obj["checks"]["summary"] in text
+    for note in obj["identifiability"]["notes"]:
+        assert html.unescape(note) in text
+    assert "python -m inscal_fg.compare" in page and obj["inscal_fg_version"] in page
+
+
+@pytest.mark.skipif(
+    find_chromium() is None,
+    reason="no Chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)",
+)
+def test_joint_report_in_headless_chromium(joint_report):
+    path, obj, _, _ = joint_report
+    with Chromium() as browser:
+        page = browser.open(path.resolve().as_uri(), width=1200, height=900)
+        assert page.console_errors() == []
+        urls = page.requests()
+        assert urls[0] == path.resolve().as_uri()
+        assert all(u.startswith("data:image/png;base64,") for u in urls[1:])
+        images = page.evaluate(
+            "Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth,"
+            " i.naturalHeight])"
+        )
+        assert len(images) == 4
+        for alt, complete, w, h in images:
+            assert complete and w > 300 and h > 100, alt
+        cells = page.evaluate(
+            "Array.from(document.querySelectorAll('[data-json]'))"
+            ".map(e => [e.dataset.json, e.textContent.trim()])"
+        )
+        assert len(cells) > 100
+        for cell_path, text in cells:
+            assert shows(text, json_item(obj, cell_path)), (cell_path, text)
+        pdf = page.pdf()
+        assert pdf.startswith(b"%PDF-")
+
+
+def test_joint_report_all_or_none(joint_report, tmp_path, capsys):
+    """A report that cannot be written: exit 2, one line, and no other output of the run."""
+    _, _, _, paths = joint_report
+    js = tmp_path / "j.json"
+    argv = [*paths, "--ins-model", "level", "--params", LEVEL9, "--json", str(js), "--report",
+            str(tmp_path / "missing" / "r.html"), "--quiet"]  # fmt: skip
+    assert compare.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "r.html" in err and "Traceback" not in err
+    assert not js.exists()
+    assert sorted(f.name for f in tmp_path.iterdir()) == []

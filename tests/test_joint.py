@@ -186,8 +186,8 @@ def test_compare_two_nights_table_and_json(tmp_path, nights, capsys):
                "tilt_stbd,h", "--json", "-"])  # fmt: skip
     obj = json.loads(capsys.readouterr().out)
     assert len(obj["parameters"]) == 9
-    assert main([paths[0], "--report", str(tmp_path / "r.html")]) == 2
-    assert "not supported with several sessions" in capsys.readouterr().err
+    assert main([paths[0], "--report", str(tmp_path / "r.html"), "--quiet"]) == 0  # joint report
+    assert "Joint calibration report" in (tmp_path / "r.html").read_text()
     assert main([paths[0], "--random-walk", "eps_n=0.1"]) == 2  # euler here: no eps_n
     assert "--random-walk 'eps_n': no such estimated parameter" in capsys.readouterr().err
 
