@@ -99,13 +99,29 @@ def information(cal: dict[str, Any]) -> tuple[np.ndarray | None, str]:
 # --------------------------------------------------------------------------------------------
 # A previous calibration as the prior
 # --------------------------------------------------------------------------------------------
-def prior_from(
-    cal: dict[str, Any], model: Model, inflate: float = 1.0, where: str = "--prior-from"
-) -> tuple[GaussianPrior, list[str]]:
-    """The joint prior a previous calibration gives on ``model``'s parameters and notes saying
-    what was used. Terms of the INS model only carry over within the same INS model; terms the
-    previous calibration did not estimate get no prior (the information is marginalized onto
-    the shared terms: ``W_ss - W_so W_oo^+ W_os``)."""
+def check_previous_options(args: Any) -> None:
+    """The checks every run with ``--prior-from`` / ``--previous`` options makes first (the
+    single-session and the joint run): ``--prior-inflate`` needs ``--prior-from``,
+    ``--change-threshold`` needs ``--previous`` and must be a finite number > 0."""
+    if args.prior_inflate is not None and not args.prior_from:
+        raise InputError(
+            located(None, None, "--prior-inflate", "given without --prior-from", "add it")
+        )
+    if args.change_threshold is not None and not args.previous:
+        raise InputError(
+            located(None, None, "--change-threshold", "given without --previous", "add it")
+        )
+    if args.change_threshold is not None and not (
+        math.isfinite(args.change_threshold) and args.change_threshold > 0
+    ):
+        raise InputError(located(None, None, "--change-threshold", "must be > 0", "e.g. 3"))
+
+
+def prior_information(cal: dict[str, Any], inflate: float, where: str) -> tuple[np.ndarray, str]:
+    """The information matrix (1/arcsec^2, over ``cal["params_order"]``) of a previous
+    calibration used as a prior, after the checks both prior builders make: ``inflate`` a
+    finite number > 0, the file carrying a covariance (:func:`information`); one-line
+    InputError otherwise. Returns ``(W, how)``, ``how`` saying what W was made of."""
     if not (math.isfinite(inflate) and inflate > 0):
         raise InputError(located(None, None, "--prior-inflate", f"{inflate} is not > 0", "e.g. 2"))
     W, how = information(cal)
@@ -113,6 +129,17 @@ def prior_from(
         raise InputError(
             located(where, None, "covariance_arcsec2", how, "give a calibration with covariance")
         )
+    return W, how
+
+
+def prior_from(
+    cal: dict[str, Any], model: Model, inflate: float = 1.0, where: str = "--prior-from"
+) -> tuple[GaussianPrior, list[str]]:
+    """The joint prior a previous calibration gives on ``model``'s parameters and notes saying
+    what was used. Terms of the INS model only carry over within the same INS model; terms the
+    previous calibration did not estimate get no prior (the information is marginalized onto
+    the shared terms: ``W_ss - W_so W_oo^+ W_os``)."""
+    W, how = prior_information(cal, inflate, where)
     order = list(cal["params_order"])
     same_ins = cal["ins_model"] == model.ins_model
     shared = [

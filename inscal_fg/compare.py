@@ -974,32 +974,21 @@ def calibrations_over_time(
     "notes"}``."""
     out: dict[str, Any] = {"prior_gaussian": None, "prior_block": None, "previous": None}
     out["notes"] = []
-    if args.prior_inflate is not None and not args.prior_from:
-        raise InputError(
-            located(None, None, "--prior-inflate", "given without --prior-from", "add it")
-        )
-    if args.change_threshold is not None and not args.previous:
-        raise InputError(
-            located(None, None, "--change-threshold", "given without --previous", "add it")
-        )
+    from . import calibration
+
+    calibration.check_previous_options(args)
     for opt, value in (("--prior-instrument", args.prior_instrument),
                        ("--prior-session", args.prior_session)):  # fmt: skip
         if value is not None and not (args.prior_from or args.previous):
             raise InputError(
                 located(None, None, opt, "given without --prior-from/--previous", "add one")
             )
-    if args.change_threshold is not None and not (
-        np.isfinite(args.change_threshold) and args.change_threshold > 0
-    ):
-        raise InputError(located(None, None, "--change-threshold", "must be > 0", "e.g. 3"))
     if (args.prior_from or args.previous) and "factor_graph" not in methods:
         raise InputError("--prior-from/--previous work on the factor graph; keep it in --methods")
     if args.tpoint_model and "factor_graph" not in methods:
         raise InputError(
             "--save-tpoint-model writes the factor graph's terms; keep it in --methods"
         )
-    from . import calibration
-
     if args.prior_from:
         if args.random_walk:
             raise InputError(

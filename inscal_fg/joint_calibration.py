@@ -594,16 +594,10 @@ def prior_from_labels(
     """The joint Gaussian prior a previous calibration gives on this joint run's labels
     (:func:`relabel`): its values and information, the labels not carried marginalized out,
     sigmas times ``inflate`` (as :func:`inscal_fg.calibration.prior_from`)."""
-    from .calibration import information
+    from .calibration import prior_information
     from .factors import GaussianPrior
 
-    if not (math.isfinite(inflate) and inflate > 0):
-        raise InputError(located(None, None, "--prior-inflate", f"{inflate} is not > 0", "e.g. 2"))
-    W, how = information(cal)
-    if W is None:
-        raise InputError(
-            located(where, None, "covariance_arcsec2", how, "give a calibration with covariance")
-        )
+    W, how = prior_information(cal, inflate, where)
     mapping, notes = relabel(cal, target, ins_model, instrument=instrument, where=where)
     if not mapping:
         raise InputError(
@@ -804,18 +798,7 @@ def over_time(
     from . import calibration
 
     out: dict[str, Any] = {"prior": None, "prior_block": None, "previous": None, "notes": []}
-    if args.prior_inflate is not None and not args.prior_from:
-        raise InputError(
-            located(None, None, "--prior-inflate", "given without --prior-from", "add it")
-        )
-    if args.change_threshold is not None and not args.previous:
-        raise InputError(
-            located(None, None, "--change-threshold", "given without --previous", "add it")
-        )
-    if args.change_threshold is not None and not (
-        math.isfinite(args.change_threshold) and args.change_threshold > 0
-    ):
-        raise InputError(located(None, None, "--change-threshold", "must be > 0", "e.g. 3"))
+    calibration.check_previous_options(args)
     if getattr(args, "prior_session", None) is not None:
         raise InputError(
             located(None, None, "--prior-session", "a joint run carries the previous terms by "
