@@ -13,6 +13,7 @@ import pandas as pd
 
 from .frames import ARCSEC
 from .outputs import atomic_write
+from .report import sighting_columns
 from .session import Session
 
 RESIDUAL_COLUMNS = (
@@ -44,18 +45,7 @@ def residual_table(est: Any, sessions: list[Session], paths: list[str]) -> pd.Da
                 "session": m + 1,
                 "file": paths[m],
                 "instrument": ["" if i is None else str(i) for i in insts[m]],
-                "row": s.row.astype(int),
-                "t_s": s.t_s,
-                "ref_az_deg": np.degrees(s.ref_az),
-                "ref_el_deg": np.degrees(s.ref_el),
-                "theo_az_deg": np.degrees(s.theo_az),
-                "theo_el_deg": np.degrees(s.theo_el),
-                "res_az_before_arcsec": r0[:, 0],
-                "res_el_before_arcsec": r0[:, 1],
-                "res_az_after_arcsec": r1[:, 0],
-                "res_el_after_arcsec": r1[:, 1],
-                "res_before_arcsec": np.hypot(r0[:, 0], r0[:, 1]),
-                "res_after_arcsec": np.hypot(r1[:, 0], r1[:, 1]),
+                **sighting_columns(s, r0, r1),
                 "weight": np.asarray(est.weights[a:b], dtype=float),
                 "used": np.asarray(est.kept[a:b], dtype=int),
                 "rejected": rejected.astype(int),

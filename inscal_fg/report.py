@@ -903,6 +903,27 @@ RESIDUAL_COLUMNS: tuple[str, ...] = (
 )
 
 
+def sighting_columns(s: Session, r0: np.ndarray, r1: np.ndarray) -> dict[str, np.ndarray]:
+    """The columns of a residual CSV every run writes alike (the single session's and the
+    joint one's): the session row, time, reference and theodolite az/el (deg), and the sky
+    residuals ``r0`` before and ``r1`` after the calibration ((n, 2) arcsec), per component
+    and their norms."""
+    return {
+        "row": s.row.astype(int),
+        "t_s": s.t_s,
+        "ref_az_deg": np.degrees(s.ref_az),
+        "ref_el_deg": np.degrees(s.ref_el),
+        "theo_az_deg": np.degrees(s.theo_az),
+        "theo_el_deg": np.degrees(s.theo_el),
+        "res_az_before_arcsec": r0[:, 0],
+        "res_el_before_arcsec": r0[:, 1],
+        "res_az_after_arcsec": r1[:, 0],
+        "res_el_after_arcsec": r1[:, 1],
+        "res_before_arcsec": np.hypot(r0[:, 0], r0[:, 1]),
+        "res_after_arcsec": np.hypot(r1[:, 0], r1[:, 1]),
+    }
+
+
 def residual_table(comp: Comparison) -> pd.DataFrame:
     """One row per sighting: the session row, the reference az/el used, the sky residuals
     before and after the factor graph's calibration (arcsec; after the first method that ran
@@ -920,18 +941,7 @@ def residual_table(comp: Comparison) -> pd.DataFrame:
         w = np.full(s.n, np.nan)
     df = pd.DataFrame(
         {
-            "row": s.row.astype(int),
-            "t_s": s.t_s,
-            "ref_az_deg": np.degrees(s.ref_az),
-            "ref_el_deg": np.degrees(s.ref_el),
-            "theo_az_deg": np.degrees(s.theo_az),
-            "theo_el_deg": np.degrees(s.theo_el),
-            "res_az_before_arcsec": r0[:, 0],
-            "res_el_before_arcsec": r0[:, 1],
-            "res_az_after_arcsec": r1[:, 0],
-            "res_el_after_arcsec": r1[:, 1],
-            "res_before_arcsec": np.hypot(r0[:, 0], r0[:, 1]),
-            "res_after_arcsec": np.hypot(r1[:, 0], r1[:, 1]),
+            **sighting_columns(s, r0, r1),
             "weight": w,
             "rejected": (~kept_mask(s, comp.reference)).astype(int),
         }
