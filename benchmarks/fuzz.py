@@ -342,10 +342,273 @@ def draw_options(rng, parser, case_dir: Path, inputs, max_options: int = 4) -> l
 
 
 # --------------------------------------------------------------------------------------------
+# Joint runs (several sessions, the instrument column, qualified names, joint calibrations)
+# --------------------------------------------------------------------------------------------
+JOINT_COMMANDS = ("compare+joint", "compare+joint", "compare+joint", "apply+joint", "history+joint")
+"""The joint case kinds (``module+joint``): drawn, in the default ``mixed`` family, for the share
+:data:`JOINT_SHARE` of the cases chosen by a separate stream ``[seed, index, 14]``; every other
+case is drawn exactly as before the joint kinds were added (``--family classic`` draws only those:
+the old seeds' cases byte for byte)."""
+JOINT_SHARE = 0.3
+HOSTILE_INSTRUMENTS = [
+    "", "A" * 41, "A" * 40, "Τ1", "T@1", "T#1", "T 1", " T1", "T1 ", "t1", "nan", "1", "T1;T2",
+    "é", "-", ".", "T2",
+]  # fmt: skip
+QUALIFIERS = [
+    "", "", "@T1", "@T2", "@T9", "#0", "#1", "#2", "#99", "@T1#2", "@T1#1", "@", "#", "@T1@T2",
+    "#-1", "#1.5", "@ T1", "#x", "@T1#99",
+]  # fmt: skip
+_JOINT_CAL: dict[str, str] = {}
+
+
+def joint_sessions(rng: np.random.Generator) -> list[pd.DataFrame]:
+    """One or two nights of two instruments (simulate_ship, small n), without truth."""
+    from inscal_fg.simulate import simulate_ship
+
+    preset = str(rng.choice(["two-nights", "two-instruments"]))
+    ship = simulate_ship(preset, int(rng.integers(1, 10**6)), n=int(rng.integers(3, 16)))
+    return [df for df, _ in ship], [truth for _, truth in ship]
+
+
+def joint_calibration_text(rng: np.random.Generator, tmp: Path) -> str:
+    """A joint calibration (a two-night, two-instrument run, made once per process), mutated."""
+    if "two-nights" not in _JOINT_CAL:
+        from inscal_fg import compare
+        from inscal_fg.simulate import simulate_ship
+
+        d = Path(tempfile.mkdtemp(prefix="jcal-", dir=tmp))
+        names = []
+        for k, (df, _) in enumerate(simulate_ship("two-nights", 5, n=12)):
+            df.to_csv(d / f"n{k + 1}.csv", index=False)
+            names.append(str(d / f"n{k + 1}.csv"))
+        for key, extra in (("two-nights", []), ("per-session", ["--per-session", "c,tilt_bow"])):
+            with (
+                contextlib.redirect_stdout(io.StringIO()),
+                contextlib.redirect_stderr(io.StringIO()),
+            ):
+                out = ["--save-calibration", str(d / f"{key}.json")]
+                compare.main(names + ["--methods", "factor_graph", "--quiet"] + out + extra)
+            _JOINT_CAL[key] = (d / f"{key}.json").read_text()
+        shutil.rmtree(d, ignore_errors=True)
+    cal = json.loads(_JOINT_CAL[str(rng.choice(["two-nights", "per-session"]))])
+    hostile = [None, float("inf"), float("nan"), -1.0, 1e12, "x", [1, 2], {}, True, 0, "T9", ""]
+    for _ in range(int(rng.integers(1, 4)) if rng.random() < 0.5 else 0):
+        kind = int(rng.integers(0, 5))
+        v = hostile[int(rng.integers(len(hostile)))]
+        if kind == 0:  # any leaf or branch replaced
+            path = _json_path(rng, cal)
+            if path:
+                _json_at(cal, path[:-1])[path[-1]] = v
+        elif kind == 1:  # any key dropped
+            path = _json_path(rng, cal)
+            if path and isinstance(_json_at(cal, path[:-1]), dict):
+                del _json_at(cal, path[:-1])[path[-1]]
+        elif kind == 2 and isinstance(cal.get("params"), dict) and cal["params"]:
+            labels = list(cal["params"])  # a label renamed (an unknown instrument or session)
+            if labels:
+                old = str(rng.choice(labels))
+                new = old.split("@")[0].split("#")[0] + str(rng.choice(QUALIFIERS))
+                cal["params"][new] = cal["params"].pop(old)
+        elif kind == 3 and isinstance(cal.get("sessions"), list) and cal["sessions"]:
+            s = cal["sessions"]
+            cal["sessions"] = s[:1] if rng.random() < 0.5 else s + s[-1:]
+        else:  # an instrument renamed in a session's list
+            with contextlib.suppress(KeyError, TypeError, IndexError, AttributeError):
+                cal["sessions"][0]["instruments"][0] = str(rng.choice(HOSTILE_INSTRUMENTS))
+    text = json.dumps(cal, allow_nan=True)
+    return text if rng.random() > 0.05 else text[: int(rng.integers(0, len(text)))]
+
+
+def _json_path(rng, obj) -> list:
+    path: list = []
+    while isinstance(obj, (dict, list)) and obj and (not path or rng.random() < 0.75):
+        key = str(rng.choice(list(obj))) if isinstance(obj, dict) else int(rng.integers(len(obj)))
+        path.append(key)
+        obj = obj[key]
+    return path
+
+
+def _json_at(obj, path):
+    for k in path:
+        obj = obj[k]
+    return obj
+
+
+def mutate_instruments(rng: np.random.Generator, df: pd.DataFrame) -> pd.DataFrame:
+    """Hostile instrument names and layouts: a renamed instrument (all rows or one), an
+    instrument of one row, the column dropped, two rows of one instrument at one time."""
+    df = df.copy()
+    for _ in range(int(rng.integers(0, 3)) if rng.random() < 0.5 else 0):
+        kind = int(rng.integers(0, 5))
+        if "instrument" not in df or not len(df):
+            break
+        df["instrument"] = df["instrument"].astype(object)
+        name = str(rng.choice(HOSTILE_INSTRUMENTS))
+        if kind == 0:  # one instrument renamed
+            df.loc[df["instrument"] == str(rng.choice(["T1", "T2"])), "instrument"] = name
+        elif kind == 1:  # one row's instrument renamed
+            df.iat[int(rng.integers(len(df))), df.columns.get_loc("instrument")] = name
+        elif kind == 2:  # an instrument with one row
+            t2 = np.flatnonzero(df["instrument"].to_numpy() == "T2")
+            df = df.drop(index=df.index[t2[1:]]).reset_index(drop=True)
+        elif kind == 3:
+            df = df.drop(columns="instrument")
+        else:  # one instrument's two rows at one time
+            t1 = np.flatnonzero(df["instrument"].to_numpy() == "T1")
+            if len(t1) > 1 and "t_s" in df:
+                df.iat[t1[1], df.columns.get_loc("t_s")] = df.iat[t1[0], df.columns.get_loc("t_s")]
+    if rng.random() < 0.3:
+        df = df.drop(columns=[c for c in ("utc",) if c in df])
+    return df
+
+
+def joint_name(rng: np.random.Generator) -> str:
+    return str(rng.choice(PARAMS)) + str(rng.choice(QUALIFIERS))
+
+
+def joint_option_value(rng, action, case_dir: Path, inputs, cals) -> str:
+    """Values for the joint run's options: qualified names, instruments, sessions, files."""
+    dest = action.dest
+    if dest == "params":
+        return ",".join(joint_name(rng) for _ in range(int(rng.integers(1, 7))))
+    if dest == "prior":
+        return f"{joint_name(rng)}={rng.choice(SANE + NUMBERS[:6])}+-{rng.choice(SANE)}"
+    if dest == "random_walk":
+        if rng.random() < 0.3:
+            return "auto"
+        return f"{joint_name(rng)}={rng.choice(['0.05', '1', '0', '-1', 'nan'])}"
+    if dest in ("per_session", "shared"):
+        return ",".join(joint_name(rng) for _ in range(int(rng.integers(1, 4))))
+    if dest == "prior_instrument":
+        return str(rng.choice(["T1", "T2", "T9"] + HOSTILE_INSTRUMENTS))
+    if dest == "prior_session":
+        return str(rng.choice(["1", "2", "0", "99", "none", "-1", "x", ""]))
+    if dest in ("prior_from", "previous") and cals and rng.random() < 0.7:
+        return str(rng.choice(cals))
+    if dest == "truth" and rng.random() < 0.3:
+        return str(case_dir / "truth1.json")
+    outs = {"save_calibration": ".json", "json": ".json", "residuals": ".csv", "report": ".html",
+            "tpoint_model": ".mod", "plot": ".png"}  # fmt: skip
+    if dest in outs and rng.random() < 0.7:
+        return str(case_dir / f"out_{dest}{outs[dest]}")
+    if dest == "methods":
+        return str(rng.choice(["factor_graph", "factor_graph,kalman_paper", "ekf"]))
+    return option_value(rng, action, case_dir, inputs)
+
+
+def make_joint_case(rng: np.random.Generator, index: int, case_dir: Path) -> Case:
+
+    command = JOINT_COMMANDS[int(rng.integers(len(JOINT_COMMANDS)))]
+    module = command.split("+")[0]
+    case = Case(index, command, [])
+    sessions, truths = joint_sessions(rng)
+    cals = []
+    for j in range(int(rng.integers(0, 3)) if module == "compare" else 1):
+        cal = case_dir / f"jcal{j}.json"
+        cal.write_text(joint_calibration_text(rng, case_dir.parent))
+        cals.append(str(cal))
+    if module == "compare":
+        paths = []
+        for k, df in enumerate(sessions):
+            p = case_dir / f"night{k + 1}.csv"
+            df = mutate_instruments(rng, df)
+            if rng.random() < 0.3:
+                p.write_text(mutate_table(rng, df))
+            else:
+                df.to_csv(p, index=False)
+            paths.append(str(p))
+        r = rng.random()
+        if r < 0.15:  # a TPOINT run beside a session with an instrument column
+            tp = case_dir / "run.dat"
+            tp.write_text(mutate_tpoint(rng))
+            paths.insert(int(rng.integers(0, len(paths) + 1)), str(tp))
+        elif r < 0.2:  # one session twice
+            paths.append(paths[0])
+        elif r < 0.35 and len(paths) > 1:  # one night alone (a single session, instrument column)
+            paths = paths[1:]
+        truth_opts = []
+        if rng.random() < 0.4:
+            for k, truth in enumerate(truths):
+                text = json.dumps(truth, default=str)
+                if rng.random() < 0.3:
+                    text = text.replace("@T1", str(rng.choice(["@T9", "#1", "@", ""])))
+                (case_dir / f"truth{k + 1}.json").write_text(text)
+                truth_opts += ["--truth", str(case_dir / f"truth{k + 1}.json")]
+            cals.append(str(case_dir / "truth1.json"))  # also a hostile --prior-from/--previous
+            if rng.random() < 0.2:
+                truth_opts = []
+        case.inputs = sorted(set(paths + cals))
+        parser = parser_of("compare")
+        joint_dests = (
+            "params", "prior", "random_walk", "per_session", "shared", "prior_instrument",
+            "prior_session", "prior_from", "previous", "truth", "ins_model", "save_calibration",
+            "residuals", "report", "tpoint_model", "json", "methods", "plot",
+        )  # fmt: skip
+        actions = [a for a in parser._actions if a.option_strings and a.dest != "help"]
+        favoured = [a for a in actions if a.dest in joint_dests]
+        opts: list[str] = []
+        for _ in range(int(rng.integers(1, 5))):
+            pool = favoured if rng.random() < 0.85 else actions
+            a = pool[int(rng.integers(len(pool)))]
+            if a.dest == "plot" and rng.random() < 0.7:
+                continue  # figures are slow: 30 % of the draws that reach --plot
+            if a.nargs == 0:
+                opts.append(a.option_strings[-1])
+            else:
+                opts += [
+                    a.option_strings[-1],
+                    joint_option_value(rng, a, case_dir, case.inputs, cals),
+                ]
+        if "--methods" not in opts and rng.random() < 0.8:
+            opts += ["--methods", "factor_graph"]
+        case.argv = paths + opts + truth_opts
+    elif module == "apply":
+        df = sessions[-1]
+        cols = ["theo_az_deg", "theo_el_deg", "ins_roll_deg", "ins_pitch_deg", "ins_heading_deg"]
+        if rng.random() < 0.7:
+            cols = ["instrument"] + cols
+        if rng.random() < 0.5:
+            cols = ["t_s"] + cols
+        track = case_dir / "track.csv"
+        df = mutate_instruments(rng, df[cols])
+        track.write_text(mutate_table(rng, df) if rng.random() < 0.3 else df.to_csv(index=False))
+        case.inputs = cals + [str(track)]
+        opts = ["--out", str(case_dir / "corrected.csv")]
+        if rng.random() < 0.6:
+            sessions_ = ["1", "2"] * 3 + ["0", "3", "99", "-1", "x", ""]
+            opts += ["--session", str(rng.choice(sessions_))]
+        if rng.random() < 0.5:
+            names = ["T1", "T2"] * 6 + ["T9"] + HOSTILE_INSTRUMENTS
+            opts += ["--instrument", str(rng.choice(names))]
+        opts += draw_options(rng, parser_of("apply"), case_dir, case.inputs, 1)
+        case.argv = [cals[0], str(track)] + opts
+    else:  # history over joint (and single) calibrations
+        for j in range(int(rng.integers(1, 4))):
+            cal = case_dir / f"cal{j}.json"
+            cal.write_text(calibration_text(rng) if rng.random() < 0.5 else
+                           joint_calibration_text(rng, case_dir.parent))  # fmt: skip
+            cals.append(str(cal))
+        case.inputs = cals
+        opts = draw_options(rng, parser_of("history"), case_dir, case.inputs, 3)
+        case.argv = list(cals) + opts
+    case.outputs = _requested_outputs(case, case_dir)
+    return case
+
+
+# --------------------------------------------------------------------------------------------
 # One case
 # --------------------------------------------------------------------------------------------
-def make_case(seed: int, index: int, case_dir: Path) -> Case:
-    """Case ``index`` of ``seed``: its files written into ``case_dir``."""
+FAMILIES = ("mixed", "classic", "joint")
+
+
+def make_case(seed: int, index: int, case_dir: Path, family: str = "mixed") -> Case:
+    """Case ``index`` of ``seed`` in ``family``: its files written into ``case_dir``. ``classic``
+    draws only the single-session kinds (the cases of the runs before the joint kinds, byte for
+    byte), ``joint`` only the joint kinds, ``mixed`` a joint case for :data:`JOINT_SHARE` of the
+    indices (chosen by their own stream) and the classic case otherwise."""
+    pick = np.random.default_rng([seed, index, 14]).random() < JOINT_SHARE
+    if family == "joint" or (family == "mixed" and pick):
+        return make_joint_case(np.random.default_rng([seed, index, 15]), index, case_dir)
     rng = np.random.default_rng([seed, index])
     command = COMMANDS[int(rng.integers(len(COMMANDS)))]
     case = Case(index, command, [])
@@ -472,16 +735,17 @@ def _complete(path: str, kind: str = "") -> bool:
     return True
 
 
-def run_case(seed: int, index: int, base_dir: Path) -> Outcome:
+def run_case(seed: int, index: int, base_dir: Path, family: str = "mixed") -> Outcome:
     """Run case ``index`` in-process in a fresh folder under ``base_dir`` and check it."""
     import importlib
 
     case_dir = Path(tempfile.mkdtemp(prefix=f"c{index}-", dir=base_dir))
     try:
-        case = make_case(seed, index, case_dir)
+        case = make_case(seed, index, case_dir, family)
         before_in = _snapshot(case.inputs)
         before_out = _snapshot(case.outputs)
-        module = "inscal_fg.cli" if case.command == "cli" else f"inscal_fg.{case.command}"
+        name = case.command.split("+")[0]
+        module = "inscal_fg.cli" if name == "cli" else f"inscal_fg.{name}"
         main = importlib.import_module(module).main
         out, err = io.StringIO(), io.StringIO()
         t0 = time.perf_counter()
@@ -543,12 +807,14 @@ def check(case: Case, code, stderr: str, before_in, before_out, case_dir: Path) 
 # --------------------------------------------------------------------------------------------
 # The benchmark
 # --------------------------------------------------------------------------------------------
-def run_many(seed: int, cases: int, start: int = 0, progress=None) -> list[Outcome]:
+def run_many(
+    seed: int, cases: int, start: int = 0, progress=None, family: str = "mixed"
+) -> list[Outcome]:
     base = Path(tempfile.mkdtemp(prefix="inscal-fuzz-"))
     out = []
     try:
         for i in range(start, start + cases):
-            out.append(run_case(seed, i, base))
+            out.append(run_case(seed, i, base, family))
             if progress:
                 progress(out[-1])
     finally:
@@ -566,6 +832,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budget-s", type=float, default=900.0, help="stop after this wall time")
     p.add_argument("--name", default="fuzz")
     p.add_argument(
+        "--family",
+        choices=FAMILIES,
+        default="mixed",
+        help="classic: the single-session kinds only (the cases of the earlier runs); joint: the "
+        "joint kinds only; mixed: both",
+    )
+    p.add_argument(
         "--combine", nargs="+", metavar="NAME", help="sum the runs NAME.csv into --name (no run)"
     )
     args = p.parse_args(argv)
@@ -581,7 +854,7 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(args.start, args.start + args.cases):
             if time.perf_counter() - t0 > args.budget_s:
                 break
-            outcomes.append(run_case(args.seed, i, base))
+            outcomes.append(run_case(args.seed, i, base, args.family))
             if len(outcomes) % 500 == 0:
                 bad = sum(bool(o.defects) for o in outcomes)
                 print(f"{len(outcomes)} cases, {bad} with defects, "
@@ -632,7 +905,7 @@ def write_results(args, outcomes: list[Outcome], wall_s: float) -> None:
         "# Fuzz run of every entry point (issue 16)",
         "",
         f"Command: `python -m benchmarks.fuzz --cases {args.cases} --seed {args.seed} "
-        f"--start {args.start} --budget-s {args.budget_s:g}`",
+        f"--start {args.start} --budget-s {args.budget_s:g} --family {args.family}`",
         f"Machine: {platform.machine()}, Python {platform.python_version()}, one process; "
         f"commit {commit}.",
         "",

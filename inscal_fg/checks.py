@@ -523,11 +523,15 @@ def segment_stats(
     fr: FitResiduals, prior: np.ndarray | None = None, labels: np.ndarray | None = None
 ) -> SegmentStats | None:
     """Per-pass sufficient statistics (passes merged into at most :data:`MAX_SEGMENTS`
-    consecutive groups); None with fewer than 3 segments or no Jacobian. ``labels``: pass
-    labels of ``fr``'s rows other than ``fr.labels``."""
+    consecutive groups); None with fewer than 3 segments, no Jacobian, or no more residuals
+    than parameters (no degree of freedom for the profiled noise level sigma^2 = RSS / (n - k):
+    in a joint run one session's view may see more labels than it has residuals). ``labels``:
+    pass labels of ``fr``'s rows other than ``fr.labels``."""
     if fr.A is None:
         return None
     k = fr.A.shape[2]
+    if fr.z.size <= k:
+        return None
     seg, P = segments_of(fr.labels if labels is None else labels, fr.t_s)
     if P < 3:
         return None

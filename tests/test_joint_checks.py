@@ -331,3 +331,24 @@ def test_common_noise_of_two_instruments_shows_in_their_correlation():
     for g in res["items"]["whiteness"]["groups"]:
         assert g["cross_instrument"]["correlation"] == pytest.approx(4 / 13, abs=0.06)
         assert g["cross_instrument"]["tested"] is False
+
+
+def test_a_session_with_fewer_residuals_than_its_labels_is_no_internal_error(tmp_path, capsys):
+    """Fuzz case 98 of seed 3 (joint family): a TPOINT run of 4 sightings (8 residuals) beside
+    a two-instrument session: its view has 9 labels, so the whiteness check's drift search has
+    no degree of freedom for the noise level (sigma^2 = RSS / (n - k) < 0 was a math domain
+    error, exit 1). The search now cannot run there; the run ends normally."""
+    from pathlib import Path
+
+    lines = (Path(__file__).parent / "data" / "k_and_e.dat").read_text().splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(": ALTAZ"))
+    obs = [ln for ln in lines[start + 2 :] if ln.strip() and ln[0] not in "!:;"][:4]
+    run = tmp_path / "run.dat"
+    run.write_text("\n".join(lines[: start + 2] + obs) + "\n")
+    df, _ = sim.simulate_ship("two-instruments", 903062, n=10)[0]
+    csv = tmp_path / "night.csv"
+    df.to_csv(csv, index=False)
+    code = main([str(run), str(csv), "--methods", "factor_graph", "--quiet"])
+    err = capsys.readouterr().err
+    assert code in (0, 3, 4), err
+    assert "internal error" not in err
