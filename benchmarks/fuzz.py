@@ -562,6 +562,9 @@ def make_joint_case(rng: np.random.Generator, index: int, case_dir: Path) -> Cas
         if "--methods" not in opts and rng.random() < 0.8:
             opts += ["--methods", "factor_graph"]
         case.argv = paths + opts + truth_opts
+        read = {"--prior-from", "--previous", "--truth"}  # inputs: what the run reads
+        given = [v for w, v in zip(case.argv, case.argv[1:], strict=False) if w in read]
+        case.inputs = sorted(set(paths) | {p for p in case.inputs if p in given})
     elif module == "apply":
         df = sessions[-1]
         cols = ["theo_az_deg", "theo_el_deg", "ins_roll_deg", "ins_pitch_deg", "ins_heading_deg"]
