@@ -899,10 +899,21 @@ def write_session(table: pd.DataFrame, truth: dict, out: str, force: bool = Fals
 
 
 def read_truth(path: str) -> dict:
-    """Load a truth JSON written by the simulator."""
-    with open(path, encoding="utf-8") as f:
-        truth = json.load(f)
-    if truth.get("format") != TRUTH_FORMAT:
+    """Load a truth JSON written by the simulator (a file that is not one: InputError)."""
+    from .errors import located
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            truth = json.load(f)
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(
+            located(path, None, None, f"cannot read: {err}", "check the file")
+        ) from None
+    except json.JSONDecodeError as err:
+        raise InputError(
+            located(path, err.lineno, None, f"not valid JSON ({err.msg})", "give a truth file")
+        ) from None
+    if not isinstance(truth, dict) or truth.get("format") != TRUTH_FORMAT:
         raise InputError(f"{path}: not a simulator truth file; give the NAME.truth.json beside it")
     return truth
 

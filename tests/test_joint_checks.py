@@ -352,3 +352,23 @@ def test_a_session_with_fewer_residuals_than_its_labels_is_no_internal_error(tmp
     err = capsys.readouterr().err
     assert code in (0, 3, 4), err
     assert "internal error" not in err
+
+
+@pytest.mark.parametrize("text", ["", "{half", "[1, 2]", '"x"'])
+def test_a_truth_file_that_is_not_json_is_bad_input_in_a_joint_run(tmp_path, capsys, text):
+    """Fuzz joint case 654 of seed 21: --truth naming an empty (or not-JSON, or not-object)
+    file in a joint run escaped as JSONDecodeError (an internal error, exit 1). Now: exit 2,
+    one line naming the file; nothing written."""
+    paths = []
+    for m, (table, _) in enumerate(sim.simulate_ship("two-nights", 3, n=8)):
+        p = tmp_path / f"s{m + 1}.csv"
+        table.to_csv(p, index=False)
+        paths.append(str(p))
+    bad = tmp_path / "truth.json"
+    bad.write_text(text)
+    out = tmp_path / "t.json"
+    argv = paths + ["--methods", "factor_graph", "--json", str(out), "--quiet"]
+    assert main(argv + ["--truth", str(bad), "--truth", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and str(bad) in err[0]
+    assert not out.exists()
