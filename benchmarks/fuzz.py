@@ -9,6 +9,19 @@ options drawn from the command's own argparse parser (so every option, also ones
 is exercised) with hostile values and output paths (new files, the input itself, a folder, a
 missing folder, ``/dev/null``, ``/dev/full``).
 
+A share of the cases (:data:`JOINT_SHARE`, by their own stream, so that every other case is
+drawn as before) are joint runs: one or two nights of two instruments
+(``simulate_ship("two-nights"|"two-instruments")``, small n) written as session CSVs and mutated
+(hostile instrument names: empty, 41 characters, other scripts, ``@``, ``#``, spaces; an
+instrument of one row; the column dropped; two rows of one instrument at one time), beside a
+TPOINT run or twice, with qualified names (``c@T9``, ``eps_n#0``, ``eps_n#99``, ``c@T1#2``) in
+``--params``/``--prior``/``--random-walk``/``--per-session``/``--shared``, ``--truth`` per session,
+``--prior-from``/``--previous`` of a mutated joint calibration, ``--prior-instrument``,
+``--prior-session``, ``--ins-model auto``, ``--random-walk auto`` and the joint outputs; ``apply``
+of a mutated joint calibration with ``--session``/``--instrument``; ``history`` over joint and
+single calibrations. ``--family classic`` runs only the earlier kinds (the earlier runs' cases,
+byte for byte), ``--family joint`` only the joint ones.
+
 Every case runs the real ``main(argv)`` in-process (stdout/stderr captured) and is checked:
 
 - exit code in {0, 2, 3, 4} (1 = an internal error, anything else a crash);
@@ -22,6 +35,8 @@ Every case runs the real ``main(argv)`` in-process (stdout/stderr captured) and 
 Command line (the benchmark; writes benchmarks/results/fuzz.md and fuzz.csv)::
 
     python -m benchmarks.fuzz --cases 20000 --seed 1
+    python -m benchmarks.fuzz --cases 20000 --seed 21 --family joint --budget-s 570 \
+        --name fuzz_joint   # the joint kinds (writes fuzz_joint.md)
 """
 
 from __future__ import annotations
