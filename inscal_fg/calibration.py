@@ -132,6 +132,19 @@ def prior_information(cal: dict[str, Any], inflate: float, where: str) -> tuple[
     return W, how
 
 
+def prior_block(path: Any, cal: dict[str, Any], inflate: float, prior: Any, notes: list[str]):
+    """The JSON's ``prior_block`` of a run with ``--prior-from`` (docs/calibrations.md): the
+    file, its source's sha256, the inflation, the prior's labels and mean (arcsec), ``notes``."""
+    return {
+        "file": str(path),
+        "sha256": (cal.get("source") or {}).get("sha256"),
+        "inflate": inflate,
+        "params": list(prior.names),
+        "mean_arcsec": [float(v) for v in prior.mean_arcsec],
+        "notes": list(notes),
+    }
+
+
 def prior_from(
     cal: dict[str, Any], model: Model, inflate: float = 1.0, where: str = "--prior-from"
 ) -> tuple[GaussianPrior, list[str]]:

@@ -1004,14 +1004,7 @@ def calibrations_over_time(
             "--prior-from is used by the factor graph only (the EKF and the paper's pipeline "
             "run without it)"
         ]
-        out["prior_block"] = {
-            "file": str(args.prior_from),
-            "sha256": (cal.get("source") or {}).get("sha256"),
-            "inflate": k,
-            "params": list(prior.names),
-            "mean_arcsec": [float(v) for v in prior.mean_arcsec],
-            "notes": out["notes"][:],
-        }
+        out["prior_block"] = calibration.prior_block(args.prior_from, cal, k, prior, out["notes"])
     if args.previous:
         from .joint_calibration import single_view
 

@@ -833,14 +833,7 @@ def over_time(
             )  # fmt: skip
         out["prior"] = prior
         out["notes"] += notes
-        out["prior_block"] = {
-            "file": str(args.prior_from),
-            "sha256": (cal.get("source") or {}).get("sha256"),
-            "inflate": k,
-            "params": list(prior.names),
-            "mean_arcsec": [float(v) for v in prior.mean_arcsec],
-            "notes": list(notes),
-        }
+        out["prior_block"] = calibration.prior_block(args.prior_from, cal, k, prior, notes)
     if args.previous:
         prev = calibration.read(args.previous)
         if not relabel(prev, list(plan.names), model.ins_model, instrument=inst)[0]:
