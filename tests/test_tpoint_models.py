@@ -226,12 +226,15 @@ def test_auxtel_2022_harmonic_fit_reproduces_tpoint():
     assert [(t.fixed, t.parallel) for t in fm.terms] == [(t.fixed, t.parallel) for t in mod.terms]
 
 
-def _tpoint_sequential_rms(session, mod) -> float:
-    """TPOINT's sky RMS of a model at its published coefficients, applying the terms as TPOINT
-    does (tptPterms.c/tptPtappl.c): from the raw (encoder) position, each term's correction
-    (observed = raw + c (pA, pE), TPOINT's south-based A' = 180 deg - A) evaluated where the
-    previous terms left the position, a '&' term where the preceding one was evaluated. Written
-    from TPOINT's definitions via the table's bases (pA = fA / sign, pE = -fE / sign)."""
+def _tpoint_sequential_residuals(session, mod, values=None) -> np.ndarray:
+    """TPOINT's residuals (arcsec: the azimuth ones times cos E, then the elevation ones) of a
+    model, applying the terms as TPOINT does (tptPterms.c/tptPtappl.c): from the raw (encoder)
+    position, each term's correction (observed = raw + c (pA, pE), TPOINT's south-based
+    A' = 180 deg - A) evaluated where the previous terms left the position, a '&' term where the
+    preceding one was evaluated. Written from TPOINT's definitions via the table's bases
+    (pA = fA / sign, pE = -fE / sign). ``values``: the fitted terms' coefficients (TPOINT's
+    names and signs, arcsec) in the file's order; default the file's own."""
+    fitted = iter(values) if values is not None else None
     a, e = session.theo_az.copy(), session.theo_el.copy()
     wa, we = a.copy(), e.copy()
     for t in mod.terms:
@@ -239,12 +242,19 @@ def _tpoint_sequential_rms(session, mod) -> float:
             wa, we = a.copy(), e.copy()
         term = terms.lookup(t.name)
         fa, fe = (np.broadcast_to(v, a.shape) for v in term.basis(terms.Angles(wa, we)))
-        c = t.value_arcsec * ARCSEC
+        value = t.value_arcsec if fitted is None or t.fixed else next(fitted)
+        c = value * ARCSEC
         a = a - c * fa / term.tpoint_sign  # A = 180 deg - A': dA = -dA' = -c pA
         e = e + c * (-fe / term.tpoint_sign)  # dE = c pE
     da = np.angle(np.exp(1j * (session.ref_az - a))) * np.cos(session.ref_el)
     de = session.ref_el - e
-    return math.sqrt(float(np.sum(da**2 + de**2)) / session.n) / ARCSEC
+    return np.concatenate([da, de]) / ARCSEC
+
+
+def _tpoint_sequential_rms(session, mod, values=None) -> float:
+    """TPOINT's sky RMS sqrt(sum r^2 / N) of the residuals above (N stars)."""
+    r = _tpoint_sequential_residuals(session, mod, values)
+    return math.sqrt(float(np.sum(r**2)) / session.n)
 
 
 def test_auxtel_2020_03_harmonic_fit_against_tpoint():
@@ -256,7 +266,8 @@ def test_auxtel_2020_03_harmonic_fit_against_tpoint():
     TPOINT's (0.6 % lower). (3) 15 of the 22 coefficients are within 0.3 published sigma; the
     other 7 -- the elevation terms HESE HESE5 HESE7 HECE7 HESE8 TF TX10, each all but a
     combination of the others (R^2 > 0.996) -- lie 0.31-0.38 sigma off: the 0.3-sigma target
-    is not met on this run (see docs/terms.md, section 6)."""
+    is not met on this run, because the published point is not a least-squares minimum (the
+    next test; docs/terms.md, section 6)."""
     data, mod = _published("20200314_fauto")
     s = _auxtel(data)
     assert s.n == mod.n_obs
@@ -273,6 +284,74 @@ def test_auxtel_2020_03_harmonic_fit_against_tpoint():
     r2 = 1.0 - 1.0 / np.diag(np.linalg.inv(est.cov / np.outer(sd, sd)))
     for k in group:
         assert r2[est.model.index(terms.from_tpoint(k))] > 0.99
+
+
+# TPOINT's own printout of the FIT that produced the published 2020-03-14 model (FAUTO on this
+# run, TPOINT 21.8): its "change" column, each coefficient's change in that last FIT (arcsec).
+# Quoted as a published result from the Rubin technote TSTN-014 ("Fitting Pointing Model",
+# lsst-tstn/tstn-014, index.rst, commit 11b87fff42d4cb2c2114fffb8ebc38539b22b4ea).
+TPOINT_2020_03_LAST_CHANGE = {
+    "IA": +0.014, "HACA2": +0.020, "HASA7": -0.019, "HESACE": -0.044, "HESA2": +0.004,
+    "HESA3": -0.002, "HESE": -0.050, "HESE5": +0.238, "HESE7": +0.159, "HECE7": +0.242,
+    "HESE8": -0.136, "HECE8": +0.010, "NPAE": -0.031, "HSCA5CE8": -0.019, "HSSA6CE6": +0.009,
+    "HSCE3": -0.039, "HSSE8": -0.012, "HSCE8": +0.004, "AN": +0.002, "AW": +0.033,
+    "TF": -0.431, "TX10": +0.170,
+}  # fmt: skip
+
+
+def test_auxtel_2020_03_published_point_is_not_a_least_squares_minimum():
+    """Why the 2020-03-14 run misses 0.3 sigma: TPOINT's published coefficients are not at the
+    least-squares minimum of TPOINT's own model (applied as in _tpoint_sequential_residuals,
+    which gives the published sky RMS at them), and the gap lies along one direction.
+
+    (1) Fitting that model itself (Gauss-Newton from the published point, converged) lowers the
+    sky RMS by 0.21 % (5.4461 against 5.4573 arcsec). (2) In whitened coordinates (the
+    covariance's eigenvectors, in sigma) the minimum is 0.41 sigma from the published point
+    along the weakest direction (mostly TF, HECE7, HESE5) and <= 0.10 along each of the 21
+    others; our fit (every term at one position) is 0.34 sigma from it along the same
+    direction, on the same side (the one-position evaluation moves each coefficient from the
+    sequential model's minimum by <= 0.12 of its sigma, up to 1.5 sigma in whitened terms along
+    well-determined combinations). (3) TPOINT's printed step of its last FIT (the 'change'
+    column) is <= 0.017 sigma in every direction and 0.003 along the weakest, towards the
+    minimum (0.7 % of the gap): TPOINT's FIT ended 0.41 sigma from the minimum that two
+    Gauss-Newton steps of its own model reach, along the direction the data hardly constrain.
+    A converged fit cannot reproduce that point (docs/terms.md, section 6)."""
+    data, mod = _published("20200314_fauto")
+    s = _auxtel(data)
+    fitted = mod.fitted()
+    pub = np.array([t.value_arcsec for t in fitted])
+    sigma = np.array([t.sigma_arcsec for t in fitted])
+
+    def residuals(c):
+        return _tpoint_sequential_residuals(s, mod, c)
+
+    def jacobian(c, h=1e-3):  # d residual / d coefficient by central differences
+        eye = np.eye(len(c)) * h
+        return np.column_stack([(residuals(c + d) - residuals(c - d)) / (2 * h) for d in eye])
+
+    c = pub.copy()
+    for _ in range(5):
+        step = np.linalg.lstsq(jacobian(c), -residuals(c), rcond=None)[0]
+        c = c + step
+    assert np.max(np.abs(step) / sigma) < 1e-4  # converged
+    rms_min, rms_pub = _tpoint_sequential_rms(s, mod, c), _tpoint_sequential_rms(s, mod)
+    assert 0.0015 < 1.0 - rms_min / rms_pub < 0.003
+    jac = jacobian(c)
+    cov = np.linalg.inv(jac.T @ jac) * rms_min**2  # TPOINT's convention: sky RMS as sigma_0
+    w, vec = np.linalg.eigh(np.linalg.inv(cov))  # ascending: vec[:, 0] the weakest direction
+
+    def whitened(d):
+        return (vec.T @ d) * np.sqrt(w)
+
+    gap = whitened(c - pub)
+    assert 0.35 < abs(gap[0]) < 0.5 and np.max(np.abs(gap[1:])) < 0.15, gap
+    est, fm, n = _fit(s, mod)
+    got = {t.tpoint: t.value_arcsec for t in fm.terms}
+    ours = whitened(np.array([got[t.tpoint] for t in fitted]) - pub)
+    assert 0.3 < abs(ours[0]) < 0.4 and ours[0] * gap[0] > 0, ours  # the same way as (2)
+    last = whitened(np.array([TPOINT_2020_03_LAST_CHANGE[t.tpoint] for t in fitted]))
+    assert np.max(np.abs(last)) < 0.03, last
+    assert 0.0 < last[0] * np.sign(gap[0]) < 0.02 * abs(gap[0]), (last[0], gap[0])
 
 
 def test_mmt_run_through_the_model_file_writer_gives_tpoint_signs(tmp_path):
