@@ -24,7 +24,12 @@ kernel's ``VmHWM`` of that process, which sees C and C++ allocations):
   reading, star places, solve, checks, JSON);
 * ``compare_drift_10h``: the 10-hour session at 10 Hz with real stars (360,000 sightings;
   droll, dpitch, dheading drifting as random walks of 0.1 arcsec/sqrt(s), 1-minute knots)
-  through ``compare --methods factor_graph --random-walk ... --knot-s 60``, end to end.
+  through ``compare --methods factor_graph --random-walk ... --knot-s 60``, end to end;
+* ``compare_fg_default_malloc``, ``compare_drift_10h_default_malloc``: the same commands with
+  glibc's default allocator settings (``INSCAL_FG_MALLOC=default``; the command line itself
+  sets larger mmap and trim thresholds, :mod:`inscal_fg.allocator`). Each command and its
+  default-malloc twin run ``--compare-repeats`` times, alternating, and the median run (by wall
+  time) is kept, with its user and system CPU time and minor page faults (``getrusage``).
 
 Accuracy is recorded beside the speed: the largest angle on the sky between the vectorized
 places and ``atco13`` over every row, or ``10 --per-row-max`` evenly spaced ones
@@ -61,8 +66,12 @@ DRIFT_PARAMS = "droll,dpitch,dheading,tilt_bow,c,b,g,h"  # as benchmarks/drift_1
 MAS = np.pi / (180.0 * 3600.0 * 1000.0)
 FG_REPEATS = 3
 """fg_pass and fg_solve are each the best of this many runs in their process."""
+COMPARE_REPEATS = 3
+"""Each whole command and its default-malloc twin run this many times, alternating (median)."""
+DEFAULT_MALLOC = "_default_malloc"
 STEPS = ("read", "star_places", "atco13_vectorized", "atco13_per_row", "fg_pass", "fg_solve",
-         "compare_fg", "compare_drift_10h")  # fmt: skip
+         "compare_fg", "compare_fg" + DEFAULT_MALLOC, "compare_drift_10h",
+         "compare_drift_10h" + DEFAULT_MALLOC)  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------
@@ -239,12 +248,17 @@ def measure(step: str, path: str, per_row_max: int) -> dict:
             times = [one_pass() for _ in range(FG_REPEATS)]
             out.update(wall_s=min(times), rows=s.n, rows_timed=s.n)
             out["chunk_size"] = chunk
-    elif step in ("compare_fg", "compare_drift_10h"):
-        from inscal_fg import compare
+    elif step.removesuffix(DEFAULT_MALLOC) in ("compare_fg", "compare_drift_10h"):
+        import resource
 
+        from inscal_fg import compare
+        from inscal_fg.allocator import tune_for_command
+
+        # as `python -m inscal_fg.compare` does first (INSCAL_FG_MALLOC=default: not at all)
+        out["malloc"] = "tuned" if tune_for_command()["tuned"] else "default"
         json_out = tempfile.mktemp(suffix=".json", dir=os.path.dirname(path))
         argv = [path, "--methods", "factor_graph", "--quiet", "--json", json_out]
-        if step == "compare_drift_10h":
+        if step.startswith("compare_drift_10h"):
             for p in ("droll", "dpitch", "dheading"):
                 argv += ["--random-walk", f"{p}={DRIFT_Q:g}"]
             argv += ["--knot-s", f"{KNOT_S:g}", "--params", DRIFT_PARAMS]
@@ -255,6 +269,8 @@ def measure(step: str, path: str, per_row_max: int) -> dict:
             numbers = json.loads(Path(json_out).read_text())
             out["rows"] = out["rows_timed"] = int(numbers["session"]["rows"])
             os.unlink(json_out)
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        out.update(user_s=usage.ru_utime, sys_s=usage.ru_stime, minflt=usage.ru_minflt)
     else:
         raise SystemExit(f"unknown step {step}")
     out["peak_mb"] = _peak_mb()
@@ -269,6 +285,9 @@ def run_child(step: str, path: Path, per_row_max: int, timeout_s: float = 900.0)
     (interpreter start and imports included)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    env.pop("INSCAL_FG_MALLOC", None)
+    if step.endswith(DEFAULT_MALLOC):
+        env["INSCAL_FG_MALLOC"] = "default"
     cmd = [sys.executable, "-m", "benchmarks.star_sessions", "--measure", step,
            "--data", str(path), "--per-row-max", str(per_row_max)]  # fmt: skip
     t0 = time.perf_counter()
@@ -284,6 +303,19 @@ def run_child(step: str, path: Path, per_row_max: int, timeout_s: float = 900.0)
         return {"step": step, "failure": f"exit {p.returncode}: {tail}"}
     row = json.loads(lines[-1])
     row["total_s"] = total
+    return row
+
+
+def _median_run(runs: list[dict]) -> dict:
+    """The run of median wall time (the lower middle one of an even count); ``runs`` = how many
+    were made and ``total_s_all`` their whole-command times, for the record."""
+    ok = [r for r in runs if "failure" not in r]
+    if not ok:
+        return runs[-1]
+    ok.sort(key=lambda r: r.get("total_s", r.get("wall_s", 0.0)))
+    row = dict(ok[(len(ok) - 1) // 2])
+    row["runs"] = len(runs)
+    row["total_s_all"] = " ".join(f"{r['total_s']:.2f}" for r in runs if "total_s" in r)
     return row
 
 
@@ -312,6 +344,15 @@ def summarize(rows: pd.DataFrame) -> pd.DataFrame:
             note = "read minus the star places inside it (parse + validation)"
         if r.step.startswith("compare"):
             note = f"whole command, {r.total_s:.1f} s with interpreter start"
+            user, system = getattr(r, "user_s", np.nan), getattr(r, "sys_s", np.nan)
+            if pd.notna(user):
+                note += (
+                    f"; user {user:.1f} s, sys {system:.2f} s, "
+                    f"{getattr(r, 'minflt', np.nan):,.0f} minor faults"
+                )
+            n_runs = getattr(r, "runs", np.nan)
+            if pd.notna(n_runs) and float(n_runs) > 1:
+                note += f"; median of {float(n_runs):.0f} alternating runs ({r.total_s_all} s)"
         p_same = getattr(r, "pass_same_process_s", float("nan"))
         if r.step == "fg_solve" and isinstance(p_same, float) and p_same == p_same:
             note = (
@@ -400,6 +441,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--per-row-max", type=int, default=PER_ROW_MAX,
                    help="rows of the per-row atco13 loop (a subsample, scaled)")  # fmt: skip
     p.add_argument("--seed", type=int, default=13)
+    p.add_argument("--compare-repeats", type=int, default=COMPARE_REPEATS,
+                   help="runs of each command and its default-malloc twin (median)")  # fmt: skip
     p.add_argument("--data-dir", help="keep the session files here (default: a temp folder)")
     p.add_argument("--out", type=Path, default=runner.RESULTS_DIR)
     p.add_argument("--steps", nargs="+", help="run only these steps (with --merge: into the "
@@ -414,7 +457,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t_start = time.perf_counter()
     load0 = os.getloadavg()
-    steps = [t for t in STEPS if t != "compare_drift_10h"]
+    steps = [t for t in STEPS if not t.startswith("compare_drift_10h")]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(args.data_dir or tmp)
@@ -430,17 +473,28 @@ def main(argv: list[str] | None = None) -> int:
             path = make_drift_session(args.drift_hours, args.seed, folder)
             print(f"simulated the {args.drift_hours:g}-h session in "
                   f"{time.perf_counter() - t0:.1f} s", file=sys.stderr)  # fmt: skip
-            jobs.append(("drift", path, ["read", "compare_drift_10h"]))
+            jobs.append(("drift", path, ["read", "compare_drift_10h",
+                                         "compare_drift_10h" + DEFAULT_MALLOC]))  # fmt: skip
         if args.steps:
             jobs = [(a, b, [t for t in todo if t in args.steps]) for a, b, todo in jobs]
         for session, path, todo in jobs:
             for step in todo:
-                row = run_child(step, path, args.per_row_max)
-                row["session"] = session
-                rows.append(row)
-                print(f"{session} {step}: {row.get('wall_s', float('nan')):.3f} s, "
-                      f"{row.get('peak_mb', float('nan')):.0f} MB {row.get('failure', '')}",
-                      file=sys.stderr)  # fmt: skip
+                if step.endswith(DEFAULT_MALLOC) and step.removesuffix(DEFAULT_MALLOC) in todo:
+                    continue  # run with its twin, alternating
+                group = [step] + [t for t in todo if t == step + DEFAULT_MALLOC]
+                repeats = args.compare_repeats if step.startswith("compare") else 1
+                runs: dict[str, list[dict]] = {t: [] for t in group}
+                for _ in range(repeats):
+                    for t in group:
+                        row = run_child(t, path, args.per_row_max)
+                        runs[t].append(row)
+                        print(f"{session} {t}: {row.get('wall_s', float('nan')):.3f} s, "
+                              f"{row.get('peak_mb', float('nan')):.0f} MB "
+                              f"{row.get('failure', '')}", file=sys.stderr)  # fmt: skip
+                for t in group:
+                    row = _median_run(runs[t])
+                    row["session"] = session
+                    rows.append(row)
     frame = pd.DataFrame(rows)
     old_csv = Path(args.out) / "star_sessions.csv"
     if args.merge and old_csv.exists():  # keep the other steps' rows of the earlier run
@@ -461,6 +515,11 @@ def main(argv: list[str] | None = None) -> int:
         "chunk_size",
         "places_in_read_s",
         "diff_rows",
+        "user_s",
+        "sys_s",
+        "minflt",
+        "runs",
+        "total_s_all",
     ):
         if c not in frame:
             frame[c] = np.nan
@@ -477,6 +536,19 @@ def main(argv: list[str] | None = None) -> int:
                 f"{sess}: per-row atco13 / star places {per_row:.3g}, vectorized atco13 / "
                 f"star places {vec:.3g}"
             )
+    for sess in dict.fromkeys(frame["session"]):
+        for step in ("compare_fg", "compare_drift_10h"):
+            tuned = _value(frame, sess, step, "total_s")
+            plain = _value(frame, sess, step + DEFAULT_MALLOC, "total_s")
+            if np.isfinite(tuned) and np.isfinite(plain):
+                ratios.append(
+                    f"{sess} {step}: glibc's default malloc / the command's settings, wall "
+                    f"{plain / tuned:.3g} ({plain:.1f} / {tuned:.1f} s), system time "
+                    f"{_value(frame, sess, step + DEFAULT_MALLOC, 'sys_s'):.2f} / "
+                    f"{_value(frame, sess, step, 'sys_s'):.2f} s, peak "
+                    f"{_value(frame, sess, step + DEFAULT_MALLOC, 'peak_mb'):.0f} / "
+                    f"{_value(frame, sess, step, 'peak_mb'):.0f} MB"
+                )
     merged = []
     if args.merge and args.steps:
         merged = [
@@ -505,7 +577,10 @@ def main(argv: list[str] | None = None) -> int:
         "that GTSAM's first-call costs are not counted; fg_pass and fg_solve each the best of "
         f"{FG_REPEATS} runs in their process); `compare_fg`, "
         "`compare_drift_10h` = the whole command, `wall_s` inside `compare.main`, the note "
-        "with interpreter start and imports. `peak_mb` = VmHWM of that process. "
+        "with interpreter start and imports, user and system CPU time and minor page faults, "
+        "the median of the alternating runs; `..._default_malloc` = the same with "
+        "INSCAL_FG_MALLOC=default (glibc's own mmap and trim thresholds). "
+        "`peak_mb` = VmHWM of that process. "
         "`max_diff_mas` = worst angle on the sky between star_places and atco13 over all rows.",
         "",
         f"Machine load average (1, 5, 15 min) at start {' '.join(f'{x:.2f}' for x in load0)}, "

@@ -845,4 +845,7 @@ def _main(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
+    from .allocator import tune_for_command
+
+    tune_for_command()  # the command line's allocator settings (docs/compare.md)
     sys.exit(main())

@@ -49,9 +49,14 @@ def usage() -> str:
 def main(argv: list[str] | None = None) -> int:
     """Dispatch ``inscal-fg COMMAND ...`` to ``inscal_fg.COMMAND.main``; returns its exit code.
     The dispatch itself runs under the top-level guard (:mod:`inscal_fg.guard`), as does
-    every command."""
+    every command. Called without ``argv`` (the console script, ``python -m inscal_fg``), it
+    is this process's command line and first sets the allocator (:mod:`inscal_fg.allocator`)."""
     from .guard import run
 
+    if argv is None:
+        from .allocator import tune_for_command
+
+        tune_for_command()
     return run(None, _dispatch, list(sys.argv[1:] if argv is None else argv))
 
 

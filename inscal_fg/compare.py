@@ -1158,4 +1158,7 @@ def choose_auto(
 
 
 if __name__ == "__main__":
+    from .allocator import tune_for_command
+
+    tune_for_command()  # the command line's allocator settings (docs/compare.md)
     sys.exit(main())

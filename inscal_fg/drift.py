@@ -1572,4 +1572,7 @@ def _main(args) -> int:
 if __name__ == "__main__":
     import sys
 
+    from .allocator import tune_for_command
+
+    tune_for_command()  # the command line's allocator settings (docs/compare.md)
     sys.exit(main())

@@ -255,4 +255,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.history
 
 
 if __name__ == "__main__":
+    from .allocator import tune_for_command
+
+    tune_for_command()  # the command line's allocator settings (docs/compare.md)
     sys.exit(main())

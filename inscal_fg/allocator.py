@@ -1,0 +1,100 @@
+"""The command line's memory allocator settings (glibc ``malloc`` on Linux).
+
+The estimators evaluate the model in cache-sized chunks, so a run at 10^6 sightings allocates
+and frees hundreds of thousands of numpy temporaries of 0.1-1 MB. glibc's defaults serve each
+block above its *mmap threshold* (128 KiB at start, raised adaptively up to 32 MiB) with a
+fresh ``mmap`` and give it back with ``munmap`` when freed, and return the top of the heap to
+the kernel whenever more than the *trim threshold* (128 KiB, adaptively 2x the mmap threshold)
+is free there. Every fresh page then costs a page fault and the kernel's zeroing of it: at 10^6
+sightings ~100,000 minor faults and 1-4 s of system time in a 12-17 s run
+(benchmarks/star_sessions.py, step ``compare_fg_default_malloc``).
+
+:func:`tune_for_command` sets, once, at the start of a command-line process (never on
+import, never when the package is used as a library)::
+
+    mallopt(M_MMAP_THRESHOLD, 32 MiB)   # blocks up to 32 MiB come from the heap, reused
+    mallopt(M_TRIM_THRESHOLD, 512 MiB)  # freed heap memory is kept for the next chunk
+
+32 MiB is the largest mmap threshold glibc documents for 64-bit systems
+(``DEFAULT_MMAP_THRESHOLD_MAX`` = 4 * 1024 * 1024 * sizeof(long), mallopt(3); older glibc
+refuses larger values); arrays larger than that (whole-session columns of (n, 3, 3)) are still
+mapped and unmapped, which is rare and cheap per byte. Setting either value also switches off
+glibc's adaptive thresholds. The cost is memory that stays with the process after a peak
+instead of going back to the kernel: the peak itself (VmHWM) hardly moves, as the benchmark
+shows.
+
+The environment variable ``INSCAL_FG_MALLOC=default`` leaves glibc's settings alone; so does
+any of glibc's own ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_`` or
+``GLIBC_TUNABLES`` (the user's choice wins). On other C libraries (musl, macOS, Windows) nothing
+is done.
+
+References: mallopt(3) (Linux man-pages, "M_MMAP_THRESHOLD", "M_TRIM_THRESHOLD"); the GNU C
+Library manual, section 3.2.3.7 "Malloc Tunable Parameters".
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+ENV = "INSCAL_FG_MALLOC"
+"""``INSCAL_FG_MALLOC=default``: keep the C library's allocator settings."""
+
+M_TRIM_THRESHOLD = -1
+M_MMAP_THRESHOLD = -3
+"""mallopt(3) parameter numbers (glibc's <malloc.h>)."""
+
+MMAP_THRESHOLD_BYTES = 32 * 1024 * 1024
+"""glibc's documented maximum on 64-bit systems (DEFAULT_MMAP_THRESHOLD_MAX)."""
+TRIM_THRESHOLD_BYTES = 512 * 1024 * 1024
+
+GLIBC_OWN = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")
+
+_DONE: dict[str, object] = {}
+
+
+def tune_for_command(environ: dict[str, str] | None = None) -> dict[str, object]:
+    """Set glibc's mmap and trim thresholds for this process (once; see the module's text).
+
+    Returns what was done: ``{"tuned": True, "mmap_threshold_bytes": ...,
+    "trim_threshold_bytes": ...}``, or ``{"tuned": False, "why": ...}``. Never raises."""
+    if _DONE:
+        return dict(_DONE)
+    env = os.environ if environ is None else environ
+    why = ""
+    if env.get(ENV, "").strip().lower() == "default":
+        why = f"{ENV}=default"
+    elif any(k in env for k in GLIBC_OWN):
+        why = "glibc's own MALLOC_*_ / GLIBC_TUNABLES settings are in the environment"
+    elif not sys.platform.startswith("linux"):
+        why = f"not Linux ({sys.platform})"
+    result: dict[str, object] = {"tuned": False, "why": why}
+    if not why:
+        result = _mallopt_glibc()
+    if environ is None:
+        _DONE.update(result)
+    return result
+
+
+def _mallopt_glibc() -> dict[str, object]:
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        version = libc.gnu_get_libc_version  # only glibc has it (musl does not)
+        version.restype = ctypes.c_char_p
+        mallopt = libc.mallopt
+        mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+        mallopt.restype = ctypes.c_int
+        glibc = version().decode()
+    except (OSError, AttributeError, ImportError, ValueError, TypeError):
+        return {"tuned": False, "why": "no glibc mallopt in this process"}
+    ok_mmap = mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1
+    ok_trim = mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES) == 1
+    return {
+        "tuned": ok_mmap or ok_trim,
+        "glibc": glibc,
+        "mmap_threshold_bytes": MMAP_THRESHOLD_BYTES if ok_mmap else None,
+        "trim_threshold_bytes": TRIM_THRESHOLD_BYTES if ok_trim else None,
+        "why": "" if ok_mmap and ok_trim else "mallopt refused a value",
+    }
