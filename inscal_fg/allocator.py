@@ -1,13 +1,11 @@
 """The command line's memory allocator settings (glibc ``malloc`` on Linux).
 
 The estimators evaluate the model in cache-sized chunks, so a run at 10^6 sightings allocates
-and frees hundreds of thousands of numpy temporaries of 0.1-1 MB. glibc's defaults serve each
+and frees numpy temporaries of 0.1-1 MB by the thousand. glibc's defaults serve each
 block above its *mmap threshold* (128 KiB at start, raised adaptively up to 32 MiB) with a
 fresh ``mmap`` and give it back with ``munmap`` when freed, and return the top of the heap to
 the kernel whenever more than the *trim threshold* (128 KiB, adaptively 2x the mmap threshold)
-is free there. Every fresh page then costs a page fault and the kernel's zeroing of it: at 10^6
-sightings ~100,000 minor faults and 1-4 s of system time in a 12-17 s run
-(benchmarks/star_sessions.py, step ``compare_fg_default_malloc``).
+is free there. Every fresh page then costs a page fault and the kernel's zeroing of it.
 
 :func:`tune_for_command` sets, once, at the start of a command-line process (never on
 import, never when the package is used as a library)::
@@ -17,11 +15,15 @@ import, never when the package is used as a library)::
 
 32 MiB is the largest mmap threshold glibc documents for 64-bit systems
 (``DEFAULT_MMAP_THRESHOLD_MAX`` = 4 * 1024 * 1024 * sizeof(long), mallopt(3); older glibc
-refuses larger values); arrays larger than that (whole-session columns of (n, 3, 3)) are still
-mapped and unmapped, which is rare and cheap per byte. Setting either value also switches off
+refuses larger values); larger arrays (at 10^6 rows a column of floats is 8 MB, an (n, 3)
+array 24 MB) are still mapped and unmapped, as before. Setting either value also switches off
 glibc's adaptive thresholds. The cost is memory that stays with the process after a peak
-instead of going back to the kernel: the peak itself (VmHWM) hardly moves, as the benchmark
-shows.
+instead of going back to the kernel. Measured on `compare --methods factor_graph` at 10^6
+sightings (benchmarks/star_sessions.py, steps ``compare_fg`` and
+``compare_fg_default_malloc``; docs/compare.md, "Run time"): minor page faults ~110,000 ->
+~66,000, peak memory unchanged (1.05-1.18 GB either way; the 10-h drift session 0.65 GB);
+the system time (0.6-3 s) and the
+wall time vary more from run to run on the shared 2-core machine than between the settings.
 
 The environment variable ``INSCAL_FG_MALLOC=default`` leaves glibc's settings alone; so does
 any of glibc's own ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_`` or
