@@ -452,9 +452,49 @@ class ChunkCache:
         self.geometry = self._geometry_of(data)
         return r, (J if want_j else None)
 
+    def extrapolate(self, data: SightingData, cmap: ChunkMap, v: np.ndarray) -> bool:
+        """Move the entry to key values ``v`` along its Jacobian: ``r(v) = r + J (p(v) - p)``
+        (p the chunk's parameter values, :meth:`ChunkMap.params`), keeping ``J``. For the
+        optimizer's last step only (:func:`optimize`: a step below ``final_step_rad``, 1e-4
+        arcsec, so the neglected second-order term is below ~(5e-10 rad)^2, 1e-19 rad, far
+        below frames' own rounding of a residual, a few 1e-16 rad from angles of order 1 rad in
+        double precision; tests/test_model_cache.py holds it to 1e-14 rad). Returns
+        False (nothing changed) when the entry has no Jacobian or other geometry."""
+        if self.v is None or self.J is None or self.v.shape != v.shape:
+            return False
+        geo = self._geometry_of(data)
+        if len(geo) != len(self.geometry) or any(
+            a is not b for a, b in zip(geo, self.geometry, strict=True)
+        ):
+            return False
+        dp = cmap.params(v) - cmap.params(self.v)
+        if dp.ndim == 1:
+            r = self.r + self.J @ dp
+        else:
+            r = self.r + np.einsum("nik,nk->ni", self.J, dp)
+        self.v, self.r = np.array(v, dtype=float), r
+        return True
+
     def clear(self) -> None:
         self.v = self.r = self.J = None
         self.geometry = ()
+
+
+def extrapolate_chunks(problem: Problem, values: gtsam.Values) -> bool:
+    """Every chunk cache of ``problem`` moved to ``values`` along its Jacobian
+    (:meth:`ChunkCache.extrapolate`); False, with nothing changed, unless all can be."""
+    if not problem.chunks or any(cc is None for _, cc in problem.chunks):
+        return False
+    d = problem.data
+    entries = [(cm, cc, _read(values, cm.keys)) for cm, cc in problem.chunks]
+    if any(cc.J is None or cc.v is None or cc.v.shape != v.shape for cm, cc, v in entries):
+        return False
+    for cm, cc, v in entries:
+        if not cc.extrapolate(d, cm, v):  # geometry replaced under the solve: evaluate anew
+            for _cm2, cc2 in problem.chunks:
+                cc2.clear()
+            return False
+    return True
 
 
 def chunk_error(
@@ -734,6 +774,21 @@ def _optimize_qr(lin: gtsam.GaussianFactorGraph, keys: list[int]) -> gtsam.Vecto
     return lin.eliminateSequential(ordering, gtsam.EliminateQR).optimize()
 
 
+def _gauss_newton_step(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: Sequence[int], qr: bool
+) -> tuple[gtsam.GaussianFactorGraph, gtsam.VectorValues, float] | None:
+    """(linearization, Gauss-Newton step, its largest key change) at ``values``; None when the
+    linear system cannot be solved or the step is not finite (the caller goes on as if it had
+    not asked)."""
+    lin = graph.linearize(values)
+    try:
+        delta = lin.optimize() if not qr else _optimize_qr(lin, list(keys))
+    except RuntimeError:
+        return None
+    gn = max((abs(float(delta.at(key)[0])) for key in keys), default=0.0)
+    return (lin, delta, gn) if math.isfinite(gn) else None
+
+
 def optimize(
     problem: Problem,
     v0: np.ndarray,
@@ -812,6 +867,7 @@ def _optimize(
             "residual or sigma (a reading at the zenith or a NaN in the input); remove it"
         )
     errors = [e0]
+    polish_first = None  # the polish's first (linearization, step, size), when LM computed it
     v_prev = np.asarray(v0, dtype=float)
     iterations = 0
     converged = False
@@ -843,6 +899,15 @@ def _optimize(
         if step <= polish_step_rad or decrease <= relative_tol * max(errors[-2], 1e-300):
             converged = True
             break
+        # the Gauss-Newton step from here (the Jacobian is already evaluated: eager): once it
+        # is below polish_step_rad, LM is done. Without this look-ahead LM would take one more
+        # step whose cost decrease is below the cost's rounding near the minimum, rejecting it
+        # and raising its damping several times (each time a pass of frames) before it stops
+        ahead = _gauss_newton_step(graph, opt.values(), keys, qr)
+        if ahead is not None and ahead[2] <= polish_step_rad:
+            polish_first = ahead
+            converged = True
+            break
     if not converged:
         raise EstimationError(
             f"{stage}: Levenberg-Marquardt did not converge in {max_iterations} iterations "
@@ -852,18 +917,22 @@ def _optimize(
     values = opt.values() if iterations > 0 else initial
     lin = None
     for _ in range(5):  # Gauss-Newton polish
-        lin = graph.linearize(values)
-        try:
-            delta = lin.optimize() if not qr else _optimize_qr(lin, keys)
-        except RuntimeError as err:
-            if not qr:
-                return optimize(
-                    problem, v0, max_iterations=max_iterations, relative_tol=relative_tol,
-                    polish_step_rad=polish_step_rad, tol_rad=tol_rad,
-                    final_step_rad=final_step_rad, progress=progress, stage=stage, qr=True,
-                )  # fmt: skip
-            raise EstimationError(_indeterminant(stage, err)) from None
-        gn = max((abs(float(delta.at(key)[0])) for key in keys), default=0.0)
+        if polish_first is not None:
+            lin, delta, gn = polish_first
+            polish_first = None
+        else:
+            lin = graph.linearize(values)
+            try:
+                delta = lin.optimize() if not qr else _optimize_qr(lin, keys)
+            except RuntimeError as err:
+                if not qr:
+                    return optimize(
+                        problem, v0, max_iterations=max_iterations, relative_tol=relative_tol,
+                        polish_step_rad=polish_step_rad, tol_rad=tol_rad,
+                        final_step_rad=final_step_rad, progress=progress, stage=stage, qr=True,
+                    )  # fmt: skip
+                raise EstimationError(_indeterminant(stage, err)) from None
+            gn = max((abs(float(delta.at(key)[0])) for key in keys), default=0.0)
         if not math.isfinite(gn):
             raise EstimationError(f"{stage}: the linearized system is singular or not finite")
         if gn > polish_step_rad:
@@ -878,7 +947,11 @@ def _optimize(
             break
         values = values.retract(delta)
         iterations += 1
-        # ... except the polish's last one (a step below final_step_rad ends the polish)
+        # ... except the polish's last one (a step below final_step_rad ends the polish): its
+        # residuals follow from the last evaluation along its Jacobian (exact to ~1e-19 rad,
+        # ChunkCache.extrapolate) instead of another pass of frames
+        if gn <= final_step_rad:
+            extrapolate_chunks(problem, values)
         problem.evaluation.eager = gn > final_step_rad
         errors.append(graph.error(values))
         problem.evaluation.eager = True
@@ -1107,6 +1180,29 @@ def auto_chunk_size(n: int) -> int:
     return int(max(1000, min(5000, n // 20)))
 
 
+WARM_START_MIN: int = 100_000
+"""Sessions of at least this many sightings start the solve from the same estimator's answer
+on every k-th sighting (:data:`WARM_START_ROWS` of them; :func:`solve`)."""
+WARM_START_ROWS: int = 20_000
+
+
+def _warm_start(session: Session, solve_kw: dict[str, Any]) -> np.ndarray | None:
+    """Start values for a large session: :func:`solve` (the same model, priors, kernel and
+    fixed values) on every k-th sighting, ~``WARM_START_ROWS`` of them spread over the whole
+    session. From there the full solve's first step is of the order of the subsample's
+    sigmas, and Gauss-Newton's next one (quadratic convergence) far below its tolerance: on a
+    10^6-sighting star session the least-squares solve linearizes twice instead of three
+    times and the robust stages need no second Huber pass (benchmarks/star_sessions.py). Only
+    the start changes: the full solve's stopping rules are the same. None when the subsample
+    gives no estimate (the full solve then starts from the given start values)."""
+    stride = max(1, session.n // WARM_START_ROWS)
+    try:
+        sub = solve(session.subset(np.arange(0, session.n, stride)), **solve_kw)
+    except (EstimationError, InputError):
+        return None
+    return sub.x if np.all(np.isfinite(sub.x)) else None
+
+
 def _gaussian_prior_share(
     prior: GaussianPrior | None, model: Model, layout: ParamLayout, joint: Callable
 ) -> float:
@@ -1274,7 +1370,9 @@ def solve(
         if f is not None:
             problem.graph.add(f)
     x = _x0_vector(model, x0)
-    r0 = sighting_residuals(problem, x, keep_jacobian=True)  # the solve linearizes at x
+    warm = session.n >= WARM_START_MIN and not per_sighting
+    # the solve linearizes at x, unless it starts from the warm start
+    r0 = sighting_residuals(problem, x, keep_jacobian=not warm)
     bad = ~np.all(np.isfinite(r0), axis=1)
     if bad.any():
         rows = ", ".join(str(int(r)) for r in data.row[bad][:10])
@@ -1300,13 +1398,26 @@ def solve(
     n_null = sum(1 for wd in ident0["weak_directions"] if wd["null"])
 
     sigma0 = data.sky_sigma.copy()  # the session's (the stages rescale data.sky_sigma)
+    x_start = x
+    if warm:
+        xw = _warm_start(
+            session,
+            dict(
+                model=model, priors=priors, robust=robust, robust_k=robust_k,
+                sigma_arcsec=sigma_arcsec, fixed=fixed, x0=x, max_iterations=max_iterations,
+                refit=refit, trust_sigmas=trust_sigmas, prior_gaussian=prior_gaussian,
+            ),
+        )  # fmt: skip
+        if xw is not None:
+            x_start = xw
+            sighting_residuals(problem, x_start, keep_jacobian=True)  # the first linearization
     # 2.-5. the staged estimator: robust pass, rejection, refit, noise level and scale
     # (and 6. the covariance): a failure of the linear algebra on a geometry without further
     # null directions is a weighting problem, said as such (_dominance_error)
     try:
         st = staging.run_stages(
             problem,
-            x,
+            x_start,
             robust=robust,
             robust_k=robust_k,
             refit=refit,

@@ -508,9 +508,12 @@ def test_nan_cost_during_lm_is_caught_not_silently_returned():
 
 
 def test_iteration_limit_raises():
+    """One LM iteration from a start a degree off cannot converge (its Gauss-Newton step from
+    there is still far above the polish threshold): the limit is said, not a wrong answer."""
     s = small_session(12, n=100)
+    far = {name: 3600.0 for name in FULL_RANK.params}
     with pytest.raises(EstimationError, match="did not converge in 1 iterations"):
-        factors.solve(s, FULL_RANK, robust="none", max_iterations=1)
+        factors.solve(s, FULL_RANK, robust="none", max_iterations=1, x0=far)
 
 
 def test_bad_arguments_are_input_errors():

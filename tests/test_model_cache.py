@@ -117,15 +117,53 @@ def test_solve_with_the_cache_equals_the_uncached_solve(monkeypatch, robust):
         factors, "build_graph", functools.partial(factors.build_graph, model_cache=False)
     )
     plain = factors.solve(s, Model("euler"), **kw)
+    # the same steps, bitwise: the same answer, iterations, rejections and weights
     assert np.array_equal(cached.x, plain.x)
-    assert np.array_equal(cached.cov, plain.cov)
-    assert cached.s0 == plain.s0 and cached.iterations == plain.iterations
+    assert cached.iterations == plain.iterations
     assert cached.rejected_rows == plain.rejected_rows
     assert np.array_equal(cached.weights, plain.weights)
     assert cached.identifiability["status"] == plain.identifiability["status"]
-    assert cached.info["errors"] == plain.info["errors"]
+    # what follows from the residuals at the answer (s0, the covariance's s0^2, the last cost):
+    # the cached solve takes them from its last evaluation moved along the Jacobian (a final
+    # step below 1e-4 arcsec: ChunkCache.extrapolate, exact to frames' rounding), the uncached
+    # one from a new pass of frames; and a stage that starts where the previous one ended
+    # linearizes with that Jacobian, evaluated at most 1e-4 arcsec (5e-10 rad) away: a relative
+    # change of the covariance of ~1e-9 of its largest element
+    assert cached.s0 == pytest.approx(plain.s0, rel=1e-12)
+    np.testing.assert_allclose(cached.cov, plain.cov, rtol=0, atol=1e-8 * np.abs(cached.cov).max())
+    np.testing.assert_allclose(cached.info["errors"], plain.info["errors"], rtol=1e-12)
     if robust != "none":
         assert sorted(cached.rejected_rows) == sorted(int(s.row[i]) for i in (17, 300))
+
+
+def test_the_extrapolated_last_step_gives_the_residuals_of_a_fresh_evaluation(monkeypatch):
+    """The polish's last step (below 1e-4 arcsec) moves the chunk caches along their Jacobian
+    instead of evaluating frames again: the residuals at the answer must equal a fresh pass at
+    the answer to frames' own rounding (angles of order 1 rad in double precision: a few
+    1e-16 rad; the neglected second-order term is ~1e-19 rad). Asserted to 1e-14 rad (2e-9
+    arcsec), against residuals of arcseconds."""
+    s = small_session(6, n=3000)
+    seen = []
+    orig = factors.build_graph
+
+    def spy(*a, **k):
+        p = orig(*a, **k)
+        seen.append(p)
+        return p
+
+    moved = []
+    orig_ex = factors.extrapolate_chunks
+    monkeypatch.setattr(factors, "build_graph", spy)
+    monkeypatch.setattr(
+        factors, "extrapolate_chunks", lambda p, v: moved.append(orig_ex(p, v)) or moved[-1]
+    )
+    est = factors.solve(s, FULL_RANK, robust="none", chunk_size=500)
+    assert moved and all(moved)  # the last step was extrapolated (else this tests nothing)
+    problem = seen[0]
+    r_solve = factors.sighting_residuals(problem, est.x)
+    fresh, _ = problem.data.residual_and_jacobian(est.x, FULL_RANK, None, False)
+    assert np.max(np.abs(r_solve - fresh)) < 1e-14
+    assert np.max(np.abs(fresh)) > 1 * ARCSEC  # residuals of arcseconds
 
 
 def test_least_squares_solve_evaluates_the_model_once_per_linearization(monkeypatch):
