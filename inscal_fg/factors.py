@@ -1180,6 +1180,59 @@ def auto_chunk_size(n: int) -> int:
     return int(max(1000, min(5000, n // 20)))
 
 
+@dataclass
+class FinalModel:
+    """frames' residuals ``r`` (N, 2) and Jacobian ``J`` (N, 2, k) of a session's sightings at
+    the constant answer ``x`` (rad, model order), in the solve's chunks (``starts``: the first
+    sighting of each): the chunk caches after the solve (residuals exact at ``x`` to frames'
+    rounding, the Jacobian evaluated at most ``final_step_rad`` (1e-4 arcsec) from it:
+    :meth:`ChunkCache.extrapolate`). ``row``: the session's row array it belongs to (checked by
+    identity: a subset or another session is not served)."""
+
+    x: np.ndarray
+    row: np.ndarray
+    starts: np.ndarray
+    r: list[np.ndarray]
+    J: list[np.ndarray]
+
+    @classmethod
+    def of(cls, problem: Problem, session: Session, x: np.ndarray) -> FinalModel | None:
+        """From the constant solve's chunk caches, when every chunk holds r and J at exactly
+        ``x``; else None."""
+        if not problem.chunks:
+            return None
+        starts, rs, Js = [], [], []
+        for cm, cc in problem.chunks:
+            if cc is None or cc.J is None or not cm.identity:
+                return None
+            if cc.v is None or not np.array_equal(cc.v, x[cm.positions]):
+                return None
+            starts.append(cm.start)
+            rs.append(cc.r)
+            Js.append(cc.J)
+        return cls(np.array(x, dtype=float), session.row, np.array(starts), rs, Js)
+
+    def serves(self, session: Session, x: np.ndarray) -> bool:
+        return self.row is session.row and np.array_equal(self.x, np.asarray(x, dtype=float))
+
+    def rows(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r (m, 2), J (m, 2, k)) of the sightings ``idx`` (any order)."""
+        idx = np.asarray(idx, dtype=int)
+        k = self.J[0].shape[2]
+        r = np.empty((idx.size, 2))
+        J = np.empty((idx.size, 2, k))
+        order = np.argsort(idx, kind="stable")
+        sidx = idx[order]
+        stops = np.append(self.starts[1:], np.iinfo(np.int64).max)
+        for a, b, rc, Jc in zip(self.starts, stops, self.r, self.J, strict=True):
+            lo, hi = np.searchsorted(sidx, [a, b])
+            if hi > lo:
+                sel = order[lo:hi]
+                r[sel] = rc[sidx[lo:hi] - a]
+                J[sel] = Jc[sidx[lo:hi] - a]
+        return r, J
+
+
 WARM_START_MIN: int = 100_000
 """Sessions of at least this many sightings start the solve from the same estimator's answer
 on every k-th sighting (:data:`WARM_START_ROWS` of them; :func:`solve`)."""
@@ -1525,6 +1578,7 @@ def solve(
     )
     if history_points > 0:
         est.history = _history(problem, x, history_points, P, weak_sigma_arcsec, progress)
+    est.final_model = FinalModel.of(problem, session, x)
     est.time_s = time.perf_counter() - t_start
     return est
 

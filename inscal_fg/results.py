@@ -49,6 +49,10 @@ class Estimate:
     info: dict[str, Any] = field(default_factory=dict)
     weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC
     tracks: dict[str, Any] | None = None
+    final_model: Any = field(default=None, repr=False, compare=False)
+    """The solve's own last model evaluation at ``x`` (:class:`inscal_fg.factors.FinalModel`),
+    handed to the model checks so that they need no pass of their own over the residuals
+    (:func:`inscal_fg.checks.fit_residuals` takes it and releases it); never serialised."""
 
     def sigma(self) -> np.ndarray | None:
         """1-sigma of each parameter (rad), NaN where undetermined; None without covariance."""

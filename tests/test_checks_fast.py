@@ -46,6 +46,9 @@ def _full_other_stats(session, est, e2):
 
 def test_chunked_fit_residuals_equal_one_call():
     session, est = _fit("cruise", 3, n=1200, drift_arcsec_per_sqrt_s={})
+    # the checks' own chunked pass (without it they take the solve's last evaluation:
+    # tests/test_model_cache.py holds that one against a fresh pass)
+    est.final_model = None
     fr = checks.fit_residuals(session, est)
     sub = session.subset(fr.idx)
     r, J = sub.residual_and_jacobian(np.asarray(est.x), est.model, fixed=fixed_of(est))
@@ -142,6 +145,7 @@ def test_close_ins_model_decision_is_the_same_as_with_the_full_refit():
 def test_rejected_rows_without_pass_ids_split_passes_on_the_kept_sightings():
     session, est = _fit("outliers", 3, drop_pass_id=True)
     assert est.rejected_rows and session.pass_id is None
+    est.final_model = None  # both sides from the checks' own pass: the split is what is tested
     fr = checks.fit_residuals(session, est)
     labels = checks.kept_pass_labels(session, est, fr)
     kept = np.flatnonzero(~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int)))

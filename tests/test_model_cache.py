@@ -244,3 +244,27 @@ def test_condensed_graph_solves_like_the_full_rows_and_qr_uses_the_full_rows():
     assert g.error(factors._values(p.layout.keys, v)) == pytest.approx(
         p.graph.error(factors._values(p.layout.keys, v)), rel=1e-13
     )
+
+
+def test_the_checks_take_the_solves_last_evaluation_and_get_a_fresh_passs_numbers():
+    """checks.fit_residuals on a factor-graph estimate uses the solve's own last evaluation
+    (factors.FinalModel) instead of a pass of its own: the whitened residuals and Jacobian must
+    be those of a fresh pass at the answer (residuals to frames' rounding; the Jacobian from at
+    most 1e-4 arcsec away, a relative ~1e-9), also for sightings out of session order and with
+    rejections; it is released once taken, and a subset session is not served."""
+    from inscal_fg import checks
+
+    s = small_session(7, n=3000, model=Model("euler"))
+    s.theo_az[[5, 2000]] += 300 * ARCSEC  # rejected by the robust stages
+    s.t_s[1000:1100] = s.t_s[1000:1100][::-1].copy()  # rows out of time order
+    est = factors.solve(s, Model("euler"), chunk_size=400)
+    assert est.final_model is not None and sorted(est.rejected_rows) == sorted(
+        int(s.row[i]) for i in (5, 2000)
+    )
+    assert not est.final_model.serves(s.subset(np.arange(100)), est.x)
+    fast = checks.fit_residuals(s, est)
+    assert est.final_model is None  # taken and released
+    fresh = checks.fit_residuals(s, est)  # now from a pass of its own
+    assert np.array_equal(fast.idx, fresh.idx) and fast.s0 == fresh.s0
+    assert np.max(np.abs(fast.z - fresh.z)) * fast.s0 * np.median(fast.sky_sigma) < 1e-14
+    np.testing.assert_allclose(fast.A, fresh.A, rtol=0, atol=1e-8 * np.abs(fresh.A).max())
