@@ -301,11 +301,11 @@ def fit_residuals(session: Session, est: Estimate, labels=None, names=None) -> F
     sig, _ = sky_sigma_of(session)
     sig = sig[idx]
     fm = getattr(est, "final_model", None)
-    if constant and fm is not None and fm.serves(session, x):
-        # the solve's own last evaluation at x (factors.FinalModel): no pass of frames; taken
-        # once, then released (200 MB at 10^6 sightings)
+    if constant and fm is not None and fm.J is not None and fm.serves(session, x, fixed_of(est)):
+        # the solve's own last evaluation at x (factors.FinalModel): no pass of frames; its
+        # Jacobian taken once, then released (150 MB at 10^6 sightings)
         r, J = fm.rows(idx)
-        est.final_model = None
+        fm.J = None
     elif constant:  # chunked (CHUNK_ROWS): the same numbers as one call, 5x faster at 1e6
         r = np.empty((idx.size, 2))
         J = np.empty((idx.size, 2, est.model.k))

@@ -1187,16 +1187,30 @@ class FinalModel:
     sighting of each): the chunk caches after the solve (residuals exact at ``x`` to frames'
     rounding, the Jacobian evaluated at most ``final_step_rad`` (1e-4 arcsec) from it:
     :meth:`ChunkCache.extrapolate`). ``row``: the session's row array it belongs to (checked by
-    identity: a subset or another session is not served)."""
+    identity: a subset or another session is not served). ``fixed``: the held values (rad) it
+    was evaluated with. ``r_start``: the residuals (N, 2) at the solve's start ``x_start``
+    (computed by the solve for ``rms_before``). The model checks take the Jacobian (and drop
+    it: :func:`inscal_fg.checks.fit_residuals`), the report the residuals
+    (:func:`inscal_fg.report.method_numbers`)."""
 
     x: np.ndarray
     row: np.ndarray
     starts: np.ndarray
     r: list[np.ndarray]
-    J: list[np.ndarray]
+    J: list[np.ndarray] | None
+    fixed: dict[str, float]
+    x_start: np.ndarray
+    r_start: np.ndarray
 
     @classmethod
-    def of(cls, problem: Problem, session: Session, x: np.ndarray) -> FinalModel | None:
+    def of(
+        cls,
+        problem: Problem,
+        session: Session,
+        x: np.ndarray,
+        x_start: np.ndarray,
+        r_start: np.ndarray,
+    ) -> FinalModel | None:
         """From the constant solve's chunk caches, when every chunk holds r and J at exactly
         ``x``; else None."""
         if not problem.chunks:
@@ -1210,13 +1224,29 @@ class FinalModel:
             starts.append(cm.start)
             rs.append(cc.r)
             Js.append(cc.J)
-        return cls(np.array(x, dtype=float), session.row, np.array(starts), rs, Js)
+        return cls(
+            np.array(x, dtype=float), session.row, np.array(starts), rs, Js,
+            dict(problem.fixed_rad or {}), np.array(x_start, dtype=float), r_start,
+        )  # fmt: skip
 
-    def serves(self, session: Session, x: np.ndarray) -> bool:
-        return self.row is session.row and np.array_equal(self.x, np.asarray(x, dtype=float))
+    def serves(
+        self, session: Session, x: np.ndarray, fixed: dict[str, float] | None = None
+    ) -> bool:
+        """For these sightings (the very session), parameters and held values."""
+        return (
+            self.row is session.row
+            and np.array_equal(self.x, np.asarray(x, dtype=float))
+            and self.fixed == dict(fixed or {})
+        )
+
+    def residuals(self) -> np.ndarray:
+        """The residuals (N, 2) at ``x``, in session order."""
+        return np.concatenate(self.r)
 
     def rows(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(r (m, 2), J (m, 2, k)) of the sightings ``idx`` (any order)."""
+        """(r (m, 2), J (m, 2, k)) of the sightings ``idx`` (any order; the Jacobian must
+        still be held)."""
+        assert self.J is not None
         idx = np.asarray(idx, dtype=int)
         k = self.J[0].shape[2]
         r = np.empty((idx.size, 2))
@@ -1422,7 +1452,7 @@ def solve(
         f = prior_gaussian.factor(model, layout)
         if f is not None:
             problem.graph.add(f)
-    x = _x0_vector(model, x0)
+    x = x_initial = _x0_vector(model, x0)
     warm = session.n >= WARM_START_MIN and not per_sighting
     # the solve linearizes at x, unless it starts from the warm start
     r0 = sighting_residuals(problem, x, keep_jacobian=not warm)
@@ -1578,7 +1608,7 @@ def solve(
     )
     if history_points > 0:
         est.history = _history(problem, x, history_points, P, weak_sigma_arcsec, progress)
-    est.final_model = FinalModel.of(problem, session, x)
+    est.final_model = FinalModel.of(problem, session, x, x_initial, r0)
     est.time_s = time.perf_counter() - t_start
     return est
 

@@ -354,8 +354,16 @@ def method_numbers(comp: Comparison, run: MethodRun) -> dict[str, Any]:
         return out  # a diverged filter's numbers stay in the JSON, marked by its status
     mask = kept_mask(comp.session, comp.reference)
     fixed = fixed_of(est)
-    r_after = sky_residuals(comp.session, est.model, per_sighting_x(est, comp.session.t_s), fixed)
-    r_before = sky_residuals(comp.session, est.model, None)
+    x_after = per_sighting_x(est, comp.session.t_s)
+    fm = getattr(est, "final_model", None)  # the solve's own residuals (factors.FinalModel)
+    if fm is not None and np.ndim(x_after) == 1 and fm.serves(comp.session, x_after, fixed):
+        r_after = fm.residuals()
+    else:
+        r_after = sky_residuals(comp.session, est.model, x_after, fixed)
+    if fm is not None and not fm.fixed and fm.row is comp.session.row and not np.any(fm.x_start):
+        r_before = fm.r_start  # at zero, nothing held: what sky_residuals(..., None) gives
+    else:
+        r_before = sky_residuals(comp.session, est.model, None)
     out["params"] = est.params_arcsec()  # value, sigma, status (the three-way rule)
     for j, name in enumerate(est.model.params):
         det = True if est.determined is None else bool(est.determined[j])

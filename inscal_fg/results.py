@@ -51,8 +51,14 @@ class Estimate:
     tracks: dict[str, Any] | None = None
     final_model: Any = field(default=None, repr=False, compare=False)
     """The solve's own last model evaluation at ``x`` (:class:`inscal_fg.factors.FinalModel`),
-    handed to the model checks so that they need no pass of their own over the residuals
-    (:func:`inscal_fg.checks.fit_residuals` takes it and releases it); never serialised."""
+    handed to the model checks and the report so that they need no pass of their own over the
+    residuals (:func:`inscal_fg.checks.fit_residuals` takes its Jacobian and releases it);
+    never serialised: a pickled or copied estimate leaves it behind (:meth:`__getstate__`)."""
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["final_model"] = None  # 150-200 MB at 10^6 sightings: not sent to other processes
+        return state
 
     def sigma(self) -> np.ndarray | None:
         """1-sigma of each parameter (rad), NaN where undetermined; None without covariance."""

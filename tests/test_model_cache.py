@@ -251,7 +251,7 @@ def test_the_checks_take_the_solves_last_evaluation_and_get_a_fresh_passs_number
     (factors.FinalModel) instead of a pass of its own: the whitened residuals and Jacobian must
     be those of a fresh pass at the answer (residuals to frames' rounding; the Jacobian from at
     most 1e-4 arcsec away, a relative ~1e-9), also for sightings out of session order and with
-    rejections; it is released once taken, and a subset session is not served."""
+    rejections; its Jacobian is released once taken, and a subset session is not served."""
     from inscal_fg import checks
 
     s = small_session(7, n=3000, model=Model("euler"))
@@ -263,8 +263,50 @@ def test_the_checks_take_the_solves_last_evaluation_and_get_a_fresh_passs_number
     )
     assert not est.final_model.serves(s.subset(np.arange(100)), est.x)
     fast = checks.fit_residuals(s, est)
-    assert est.final_model is None  # taken and released
+    assert est.final_model.J is None  # the Jacobian taken and released (the residuals kept)
     fresh = checks.fit_residuals(s, est)  # now from a pass of its own
     assert np.array_equal(fast.idx, fresh.idx) and fast.s0 == fresh.s0
     assert np.max(np.abs(fast.z - fresh.z)) * fast.s0 * np.median(fast.sky_sigma) < 1e-14
     np.testing.assert_allclose(fast.A, fresh.A, rtol=0, atol=1e-8 * np.abs(fresh.A).max())
+
+
+def test_compare_numbers_are_those_without_the_solves_shared_evaluation(tmp_path, monkeypatch):
+    """The whole command on the bundled example, with and without factors.FinalModel (the
+    checks' Jacobian and the report's residuals from the solve's own evaluation, instead of
+    passes of their own): the same estimates, the same checks' decisions, and the RMS figures
+    equal to their rounding."""
+    import importlib.resources
+    import json
+
+    from inscal_fg import compare
+
+    example = str(importlib.resources.files("inscal_fg") / "data" / "example_session.csv")
+
+    def run(name):
+        out = tmp_path / f"{name}.json"
+        assert compare.main(
+            [example, "--methods", "factor_graph", "--quiet", "--json", str(out)]
+        ) in (0, 3)
+        return json.loads(out.read_text())
+
+    shared = run("shared")
+    monkeypatch.setattr(factors.FinalModel, "of", classmethod(lambda cls, *a, **k: None))
+    own = run("own")
+    a, b = shared["estimators"]["factor_graph"], own["estimators"]["factor_graph"]
+    assert a["params"] == b["params"] and a["rejected_rows"] == b["rejected_rows"]
+    for key in ("rms_arcsec", "rms_all_arcsec", "rms_before_arcsec", "sky_rms_arcsec", "s0"):
+        assert a[key] == pytest.approx(b[key], rel=1e-12), key
+    sa, sb = shared["checks"]["items"], own["checks"]["items"]
+    assert {k: v["status"] for k, v in sa.items()} == {k: v["status"] for k, v in sb.items()}
+    assert shared["checks"]["all_passed"] == own["checks"]["all_passed"]
+
+
+def test_a_pickled_estimate_leaves_the_shared_evaluation_behind():
+    import pickle
+
+    s = small_session(8, n=400)
+    est = factors.solve(s, FULL_RANK, robust="none")
+    assert est.final_model is not None
+    back = pickle.loads(pickle.dumps(est))
+    assert back.final_model is None and np.array_equal(back.x, est.x)
+    assert est.final_model is not None  # the original keeps it
