@@ -100,6 +100,8 @@ def calibration_dict(
     sessions: list[dict[str, Any]] | None = None,
     extra: dict[str, Any] | None = None,
     time_origin_utc: str | None = None,
+    azimuth_zero: str = "north",
+    tpoint_model: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The ``--save-calibration`` object.
 
@@ -122,7 +124,13 @@ def calibration_dict(
     ``interval_state_arcsec`` and its covariance ``interval_covariance_arcsec2``, the calibrated
     span ``t_start_s t_end_s`` and ``time_origin_utc``, the UTC of ``t_s = 0`` or null), which
     ``apply`` interpolates at each row's time; ``params`` and ``covariance_arcsec2`` are then
-    the values at the last sighting.
+    the values at the last sighting. Added since (old files without them mean north and no
+    block): ``azimuth_zero`` (``north`` or ``south``: the origin the session's TPOINT file was
+    read with, ``--azimuth-zero``; ``north`` for a CSV session; it changes only the TPOINT
+    signs of ``--tpoint-model``, the terms themselves are in the project's convention) and
+    ``tpoint_model`` (:func:`inscal_fg.calibration.tpoint_model_block`, or null: what the
+    fit's TPOINT model file is written from, so that ``python -m inscal_fg.calibration CAL.json
+    --tpoint-model`` writes the file ``compare --save-tpoint-model`` wrote).
     """
     k = estimate.model.k
     det = np.ones(k, dtype=bool) if estimate.determined is None else np.asarray(estimate.determined)
@@ -170,6 +178,8 @@ def calibration_dict(
         "s0": estimate.s0,
         "notes": list(notes or []),
         "extra": dict(extra or {}),
+        "azimuth_zero": azimuth_zero,
+        "tpoint_model": tpoint_model,
         **(
             {"tracks": {**estimate.tracks, "time_origin_utc": time_origin_utc}}
             if estimate.tracks
@@ -319,6 +329,9 @@ def load_calibration(
         ) from None
     if not np.all(np.isfinite(x)):
         raise InputError(located(where, None, "params", "non-finite parameter value", "re-run"))
+    from .calibration import azimuth_origin
+
+    azimuth_origin(cal, where)  # north, south, or one line naming the key
     _check_values(where, model or _Names(tuple(order)), x, cov, fixed)
     return model, x, cov, fixed, cal
 

@@ -285,23 +285,94 @@ def format_previous(block: dict[str, Any]) -> str:
 # --------------------------------------------------------------------------------------------
 # TPOINT model file
 # --------------------------------------------------------------------------------------------
+AZIMUTH_ZEROS = ("north", "south")
+
+
+def azimuth_origin(cal: dict[str, Any], where: str = "calibration") -> str:
+    """The azimuth origin of the TPOINT files a calibration was fitted on: its
+    ``azimuth_zero`` key; a file without it (written before the key was added), the origin its
+    ``sessions`` entries record (joint files have it per session), else ``north`` (CSV sessions
+    and TPOINT files read north-based, TPOINT's own convention). One-line InputError for a
+    value that is neither, or sessions of different origins (one TPOINT model cannot hold
+    both)."""
+
+    def text(v: Any) -> str:
+        return v if isinstance(v, str) else repr(v)  # a hand-edited list stays hashable
+
+    if cal.get("azimuth_zero") is not None:
+        zeros = {text(cal["azimuth_zero"])}
+        key = "azimuth_zero"
+    else:
+        sessions = cal.get("sessions") if isinstance(cal.get("sessions"), list) else []
+        zeros = {text(e["azimuth_zero"]) for e in sessions
+                 if isinstance(e, dict) and e.get("azimuth_zero") is not None}  # fmt: skip
+        key = "sessions"
+    bad = [z for z in zeros if z not in AZIMUTH_ZEROS]
+    if bad:
+        raise InputError(
+            located(where, None, key, f"azimuth origin {bad[0]!r} is not north or south",
+                    "give a file written by compare --save-calibration")
+        )  # fmt: skip
+    if len(zeros) > 1:
+        raise InputError(
+            located(where, None, key, "sessions of both azimuth origins (north and south)",
+                    "one TPOINT model holds one origin: calibrate them separately")
+        )  # fmt: skip
+    return zeros.pop() if zeros else "north"
+
+
 def tpoint_model_text(
-    cal: dict[str, Any], caption: str | None = None, azimuth_zero: str = "north"
+    cal: dict[str, Any],
+    caption: str | None = None,
+    azimuth_zero: str | None = None,
+    where: str = "calibration",
 ) -> tuple[str, list[str]]:
     """A saved calibration's theodolite terms as a TPOINT model file (one writer for every
     model file: :func:`inscal_fg.tpoint.model_text`; TPOINT's names and signs from the term
-    table, :func:`inscal_fg.terms.tpoint_sign`, azimuth read north-based), and the names of
-    the terms left out (undetermined, or with no TPOINT equivalent: the INS terms). A saved
-    calibration does not record how its noise was obtained, so the sigmas are the calibration's
-    own (s0-scaled); ``compare --save-tpoint-model`` writes TPOINT's sigma convention. The
-    refraction fields are written as 0 (not estimated); fixed values are written as ``=``
-    terms. ``azimuth_zero``: the azimuth origin of the TPOINT files the calibration was fitted
-    on (``south``: TPOINT's coefficients of a south-based file; a term with no such multiple is
-    left out)."""
-    from .terms import is_term, lookup, tpoint_sign
-    from .tpoint import ModTerm, TpointModelFile, model_text
+    table, :func:`inscal_fg.terms.tpoint_sign`), and the names of the terms left out
+    (undetermined, or with no TPOINT equivalent: the INS terms).
 
+    Signs: for the azimuth origin of the TPOINT files the calibration was fitted on
+    (``azimuth_zero``; None: the file's own, :func:`azimuth_origin`, ``north`` when it records
+    none; ``south``: TPOINT's coefficients of a south-based file, a term with no such multiple
+    left out).
+
+    A single-session file that has the ``tpoint_model`` block (what the fit's own writer
+    needs: ``n_used``, ``sky_rms_arcsec``, ``noise_estimated``, ``caption``, ``template``)
+    goes through the same function as ``compare --save-tpoint-model``
+    (:func:`inscal_fg.tpoint.model_from_terms`): the same file, TPOINT's sigma convention, a
+    ``--model`` file's order, spelling, fixed and ``&`` terms. Without it (a joint view, an
+    older file) the sigmas are the calibration's own (s0-scaled; how the noise was obtained is
+    not recorded), the ``T`` line counts ``source.rows`` with the sky RMS
+    ``sqrt(2) rms_arcsec``, the refraction fields are 0 (not estimated) and fixed values are
+    written as ``=`` terms."""
+    from .terms import is_term, lookup, tpoint_sign
+    from .tpoint import ModTerm, TpointModelFile, model_from_record, model_from_terms, model_text
+
+    az0 = azimuth_zero if azimuth_zero is not None else azimuth_origin(cal, where)
     t = terms(cal)
+    block = cal.get("tpoint_model")
+    if block is not None:
+        try:
+            template = block.get("template")
+            mod, left_out = model_from_terms(
+                {n: (v["value"], v["sigma"], v["determined"]) for n, v in t.items()},
+                int(block["n_used"]),
+                noise_estimated=bool(block["noise_estimated"]),
+                sky_rms_arcsec=float(block["sky_rms_arcsec"]),
+                azimuth_zero=az0,
+                caption=caption or str(block.get("caption") or ""),
+                template=None if template is None else model_from_record(template),
+                fixed_arcsec={str(n): float(v) for n, v in (cal.get("fixed") or {}).items()},
+            )
+        except (AttributeError, KeyError, TypeError, ValueError) as err:
+            raise InputError(
+                located(where, None, "tpoint_model", f"malformed ({err})",
+                        "give a file written by compare --save-calibration")
+            ) from None  # fmt: skip
+        if not mod.fitted():
+            raise InputError("no determined theodolite term maps to TPOINT's; nothing to write")
+        return model_text(mod), left_out
     left_out: list[str] = []
     rows: list[ModTerm] = []
     for name in t:
@@ -311,7 +382,7 @@ def tpoint_model_text(
         if not t[name]["determined"] or t[name]["sigma"] is None:
             left_out.append(name)
             continue
-        sign = tpoint_sign(name, azimuth_zero)
+        sign = tpoint_sign(name, az0)
         if sign is None:
             left_out.append(name)
             continue
@@ -319,7 +390,7 @@ def tpoint_model_text(
     if not rows:
         raise InputError("no determined theodolite term maps to TPOINT's; nothing to write")
     for name, value in (cal.get("fixed") or {}).items():
-        sign = tpoint_sign(name, azimuth_zero) if is_term(name) else None
+        sign = tpoint_sign(name, az0) if is_term(name) else None
         if sign is not None and lookup(name).tpoint is not None:
             rows.append(ModTerm(lookup(name).tpoint, sign * float(value), fixed=True))
     rows_n = int((cal.get("source") or {}).get("rows") or 0)
@@ -330,11 +401,34 @@ def tpoint_model_text(
     return model_text(mod), left_out
 
 
-def write_tpoint_model(path: str | os.PathLike, cal: dict[str, Any]) -> list[str]:
+def tpoint_model_block(
+    estimate: Any, n_used: int, caption: str, template: Any = None
+) -> dict[str, Any]:
+    """A single-session calibration's ``tpoint_model`` block: what ``compare
+    --save-tpoint-model`` writes the fit's TPOINT model file from, besides the terms
+    (docs/calibrations.md): ``n_used`` (sightings the fit kept), ``sky_rms_arcsec``
+    (TPOINT's per-sighting RMS), ``noise_estimated`` (the noise from the residuals, not the
+    session's sigmas: TPOINT's sigma convention then rescales), ``caption`` and ``template``
+    (the ``--model`` file, :func:`inscal_fg.tpoint.model_record`, or null)."""
+    from .tpoint import model_record, noise_estimated
+
+    sky = estimate.sky_rms_arcsec
+    return {
+        "n_used": int(n_used),
+        "sky_rms_arcsec": float(sky) if sky is not None else 0.0,
+        "noise_estimated": noise_estimated(estimate),
+        "caption": caption[:80],
+        "template": None if template is None else model_record(template),
+    }
+
+
+def write_tpoint_model(
+    path: str | os.PathLike, cal: dict[str, Any], where: str = "calibration"
+) -> list[str]:
     """Write :func:`tpoint_model_text` atomically; returns the terms left out."""
     from .report import atomic_write_text
 
-    text, left_out = tpoint_model_text(cal)
+    text, left_out = tpoint_model_text(cal, where=where)
     atomic_write_text(path, text)
     return left_out
 
@@ -345,7 +439,8 @@ def _main(args: argparse.Namespace) -> int:
     print(
         f"{args.calibration}: schema {cal['version']}, inscal_fg "
         f"{cal.get('inscal_fg_version')}, INS model {cal['ins_model']}, created "
-        f"{cal.get('created_utc')}, span {span.get('utc_start')} .. {span.get('utc_end')}"
+        f"{cal.get('created_utc')}, span {span.get('utc_start')} .. {span.get('utc_end')}, "
+        f"azimuth zero {azimuth_origin(cal, args.calibration)}"
     )
     for name, t in terms(cal).items():
         sig = (
@@ -364,7 +459,7 @@ def _main(args: argparse.Namespace) -> int:
             for path, left_out in write_tpoint_models(args.tpoint_model, cal):
                 print(f"wrote {path}; left out: {' '.join(left_out) or 'none'}")
             return 0
-        left_out = write_tpoint_model(args.tpoint_model, cal)
+        left_out = write_tpoint_model(args.tpoint_model, cal, where=args.calibration)
         print(f"wrote {args.tpoint_model}; left out: {' '.join(left_out) or 'none'}")
     return 0
 

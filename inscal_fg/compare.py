@@ -913,6 +913,9 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 f"sighting (t_s = {float(np.max(session.t_s)):.1f} s), as they were when the "
                 "session ended"
             )
+        from .calibration import tpoint_model_block
+        from .report import kept_mask
+
         cal = calibration_dict(
             est,
             path,
@@ -922,6 +925,10 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             sessions=[session_record(path, numbers["session"])],
             extra={"prior_from": numbers.get("prior_from")} if args.prior_from else None,
             time_origin_utc=time_origin_utc(session),
+            azimuth_zero=args.azimuth_zero,
+            tpoint_model=tpoint_model_block(
+                est, int(kept_mask(session, est).sum()), tpoint_caption(path), tpoint_model
+            ),
         )
         save_calibration(args.save_calibration, cal)
     if args.tpoint_model:
@@ -933,7 +940,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             est,
             int(kept_mask(session, est).sum()),
             args.azimuth_zero,
-            caption=f"inscal_fg fit of {Path(path).name}",
+            caption=tpoint_caption(path),
             template=tpoint_model,
             fixed_arcsec=fixed,
         )
@@ -1032,6 +1039,12 @@ def over_time_numbers(over_time: dict[str, Any], numbers: dict[str, Any]) -> Non
             prior_inflate=over_time["inflate"] if over_time["same_as_prior"] else None,
             file=over_time["previous_file"],
         )
+
+
+def tpoint_caption(path: str) -> str:
+    """The caption line of a run's TPOINT model file (``--save-tpoint-model``, and the
+    calibration file's ``tpoint_model.caption``)."""
+    return f"inscal_fg fit of {Path(path).name}"
 
 
 def session_record(path: str, block: dict[str, Any]) -> dict[str, Any]:

@@ -170,6 +170,9 @@ def calibration_dict(
         "s0": est.s0,
         "notes": list(notes or []),
         "extra": dict(extra or {}),
+        "azimuth_zero": (
+            azimuth_zero if any(s.source_format == "tpoint" for s in sessions) else "north"
+        ),
         "joint": {
             "naming": NAMING,
             "n_sessions": len(sessions),
@@ -701,7 +704,7 @@ def write_tpoint_models(out: str, cal: dict[str, Any], where: str = "--tpoint-mo
     """Write the TPOINT model file of every instrument (and session) of a joint calibration
     (:func:`tpoint_groups`, :func:`tpoint_path`); returns ``[(path, left out)]``. A
     random-walk theodolite term is refused (a TPOINT model holds constants)."""
-    from .calibration import tpoint_model_text
+    from .calibration import azimuth_origin, tpoint_model_text
     from .report import atomic_write_text
     from .terms import is_term
 
@@ -714,8 +717,7 @@ def write_tpoint_models(out: str, cal: dict[str, Any], where: str = "--tpoint-mo
         )
     done = []
     paths = []
-    zeros = {str(e.get("azimuth_zero") or "north") for e in cal.get("sessions") or []}
-    az0 = zeros.pop() if len(zeros) == 1 else "north"  # TPOINT files: the files' own origin
+    az0 = azimuth_origin(cal, where)  # TPOINT files: the files' own origin
     for inst, sess in tpoint_groups(cal):
         v = view(cal, inst, sess if sess is not None else NO_SESSION, where=where)
         caption = "inscal_fg joint fit" + (f", instrument {inst}" if inst else "") + (

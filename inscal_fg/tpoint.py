@@ -729,18 +729,9 @@ def fit_model(
     fixed_arcsec: dict[str, float] | None = None,
 ) -> tuple[TpointModelFile, list[str]]:
     """A fit as a TPOINT model file in TPOINT's names, signs and sigma convention, and the
-    parameters left out (INS terms, terms without a TPOINT name, undetermined ones).
-
-    Sigmas: TPOINT's printed sigma is ``sqrt(diag((J^T J)^-1))`` times its sky RMS
-    ``sqrt(sum r^2 / N)``; ours, when the noise was estimated, is that times
-    ``s0 = sqrt(sum r^2 / (2N - k))``, so ours are multiplied by ``sqrt((2N - k) / N)``
-    (``N = n_used`` sightings, ``k`` parameters). With sigmas given in the session the
-    session's sigmas are kept (TPOINT has no such mode). The ``T`` line carries ``n_used`` and
-    the sky RMS. With a ``template`` (the ``--model`` file) the terms keep its order, spelling
-    (``TX10``) and ``&`` flags, its fixed terms are written as fixed (``=``); terms fitted
-    beyond it follow."""
-    from .terms import lookup, tpoint_sign
-
+    parameters left out (INS terms, terms without a TPOINT name, undetermined ones): the
+    estimate's terms through :func:`model_from_terms` (which a saved calibration's
+    ``--tpoint-model`` uses too, so the two routes write the same file)."""
     model = estimate.model
     params = estimate.params_arcsec()
     det = (
@@ -748,22 +739,70 @@ def fit_model(
         if estimate.determined is None
         else [bool(d) for d in np.asarray(estimate.determined)]
     )
-    k = model.k
-    estimated = (estimate.info or {}).get("noise", "estimated").startswith("estimated")
-    scale = math.sqrt((2 * n_used - k) / n_used) if estimated and n_used > 0 else 1.0
+    terms = {
+        name: (params[name]["value"], params[name]["sigma"], det[j])
+        for j, name in enumerate(model.params)
+    }
+    sky = estimate.sky_rms_arcsec
+    return model_from_terms(
+        terms,
+        n_used,
+        noise_estimated=noise_estimated(estimate),
+        sky_rms_arcsec=float(sky) if sky is not None else 0.0,
+        azimuth_zero=azimuth_zero,
+        caption=caption,
+        template=template,
+        fixed_arcsec=fixed_arcsec,
+    )
+
+
+def noise_estimated(estimate: Any) -> bool:
+    """Whether a fit's noise level was estimated from its residuals (``info["noise"]``
+    "estimated ..."), not taken from the session's sigmas: TPOINT's sigma convention then
+    rescales the sigmas (:func:`model_from_terms`)."""
+    return str((estimate.info or {}).get("noise", "estimated")).startswith("estimated")
+
+
+def model_from_terms(
+    terms: dict[str, tuple[float, float | None, bool]],
+    n_used: int,
+    *,
+    noise_estimated: bool,
+    sky_rms_arcsec: float,
+    azimuth_zero: str = "north",
+    caption: str = "",
+    template: TpointModelFile | None = None,
+    fixed_arcsec: dict[str, float] | None = None,
+) -> tuple[TpointModelFile, list[str]]:
+    """The TPOINT model file of a fit's terms ``{NAME: (value, sigma, determined)}`` (arcsec,
+    the project's signs, every parameter of the fit in its order, INS terms included), and
+    the parameters left out (INS terms, terms without a TPOINT name, undetermined ones).
+
+    Signs: :func:`inscal_fg.terms.tpoint_sign` for the sessions' ``azimuth_zero``. Sigmas:
+    TPOINT's printed sigma is ``sqrt(diag((J^T J)^-1))`` times its sky RMS
+    ``sqrt(sum r^2 / N)``; ours, when the noise was estimated (``noise_estimated``), is that
+    times ``s0 = sqrt(sum r^2 / (2N - k))``, so ours are multiplied by ``sqrt((2N - k) / N)``
+    (``N = n_used`` sightings, ``k`` parameters). With sigmas given in the session the
+    session's sigmas are kept (TPOINT has no such mode). The ``T`` line carries ``n_used`` and
+    the sky RMS. With a ``template`` (the ``--model`` file) the terms keep its order, spelling
+    (``TX10``) and ``&`` flags, its fixed terms are written as fixed (``=``); terms fitted
+    beyond it follow."""
+    from .terms import lookup, tpoint_sign
+
+    k = len(terms)
+    scale = math.sqrt((2 * n_used - k) / n_used) if noise_estimated and n_used > 0 else 1.0
     out: dict[str, ModTerm] = {}
     left_out: list[str] = []
-    for j, name in enumerate(model.params):
+    for name, (value, sig, det) in terms.items():
         if not _is_term_name(name):
             left_out.append(name)  # the INS terms: TPOINT has none
             continue
         term = lookup(name)
         sign = tpoint_sign(name, azimuth_zero)
-        sig = params[name]["sigma"]
-        if term.tpoint is None or sign is None or not det[j] or sig is None:
+        if term.tpoint is None or sign is None or not det or sig is None:
             left_out.append(name)
             continue
-        out[name] = ModTerm(term.tpoint, sign * params[name]["value"], sig * scale)
+        out[name] = ModTerm(term.tpoint, sign * value, sig * scale)
     fixed_terms: dict[str, ModTerm] = {}
     for name, value in (fixed_arcsec or {}).items():
         if not _is_term_name(name):
@@ -785,16 +824,64 @@ def fit_model(
                 ordered.append(ModTerm(t.tpoint, value, None, True, t.parallel))
     ordered.extend(out.values())
     ordered.extend(fixed_terms.values())
-    sky = estimate.sky_rms_arcsec
     mod = TpointModelFile(
         caption=(caption or (template.caption if template else "inscal_fg fit"))[:80],
         terms=ordered,
         method=template.method if template else "T",
         n_obs=int(n_used),
-        sky_rms_arcsec=float(sky) if sky is not None else 0.0,
+        sky_rms_arcsec=float(sky_rms_arcsec),
         refraction=template.refraction if template else (0.0, 0.0),
     )
     return mod, left_out
+
+
+def model_record(model: TpointModelFile) -> dict[str, Any]:
+    """A model file as a JSON object (a calibration's ``tpoint_model.template``: the
+    ``--model`` file the fit took its terms from); :func:`model_from_record` reads it back."""
+    return {
+        "caption": model.caption,
+        "method": model.method,
+        "n_obs": int(model.n_obs),
+        "sky_rms_arcsec": float(model.sky_rms_arcsec),
+        "refraction": [float(model.refraction[0]), float(model.refraction[1])],
+        "terms": [
+            {
+                "tpoint": t.tpoint,
+                "value_arcsec": float(t.value_arcsec),
+                "sigma_arcsec": None if t.sigma_arcsec is None else float(t.sigma_arcsec),
+                "fixed": bool(t.fixed),
+                "parallel": bool(t.parallel),
+            }
+            for t in model.terms
+        ],
+    }
+
+
+def model_from_record(rec: dict[str, Any]) -> TpointModelFile:
+    """:func:`model_record` read back (ValueError, KeyError or TypeError when malformed)."""
+    from .terms import from_tpoint
+
+    terms = []
+    for t in rec["terms"]:
+        sig = t.get("sigma_arcsec")
+        term = ModTerm(
+            str(t["tpoint"]),
+            float(t["value_arcsec"]),
+            None if sig is None else float(sig),
+            bool(t.get("fixed", False)),
+            bool(t.get("parallel", False)),
+        )
+        from_tpoint(term.tpoint)  # an unknown name is malformed
+        terms.append(term)
+    a, b = rec.get("refraction") or (0.0, 0.0)
+    return TpointModelFile(
+        caption=str(rec.get("caption", "")),
+        terms=terms,
+        method=str(rec.get("method", "T")),
+        n_obs=int(rec.get("n_obs", 0)),
+        sky_rms_arcsec=float(rec.get("sky_rms_arcsec", 0.0)),
+        refraction=(float(a), float(b)),
+    )
 
 
 def _is_term_name(name: str) -> bool:

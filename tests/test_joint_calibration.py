@@ -590,6 +590,45 @@ def test_tpoint_files_of_south_based_indat_runs_keep_their_azimuth_origin(tmp_pa
         assert two[name] == pytest.approx(value, abs=1e-3), name
 
 
+def test_joint_calibration_of_south_based_runs_records_the_origin(tmp_path, capsys):
+    """A joint run on two south-based INDAT files: the calibration file records the azimuth
+    origin (top-level `azimuth_zero`, and per session), and its --tpoint-model writes the run's
+    own model file byte for byte; a file without the top-level key (written before it) takes
+    the sessions' origin; sessions of both origins are refused in one line."""
+    import shutil
+    from pathlib import Path
+
+    src = Path(__file__).parent / "data" / "k_and_e.dat"
+    a, b = tmp_path / "a.dat", tmp_path / "b.dat"
+    shutil.copy(src, a)
+    shutil.copy(src, b)
+    cal = tmp_path / "cal.json"
+    assert main([str(a), str(b), "--azimuth-zero", "south", "--params",
+                 "tilt_bow,tilt_stbd,c,b,g,h", "--robust", "none", "--quiet", "--methods",
+                 "factor_graph", "--tpoint-model", str(tmp_path / "run.mod"),
+                 "--save-calibration", str(cal)]) == 0  # fmt: skip
+    obj = json.loads(cal.read_text())
+    assert obj["azimuth_zero"] == "south"
+    assert [e["azimuth_zero"] for e in obj["sessions"]] == ["south", "south"]
+    live = (tmp_path / "run.mod").read_text()
+    assert "IA      +1209." in live  # TPOINT's sign of the south-based file
+    assert calibration.main([str(cal), "--tpoint-model", str(tmp_path / "again.mod")]) == 0
+    assert (tmp_path / "again.mod").read_text() == live
+    old = {k: v for k, v in obj.items() if k != "azimuth_zero"}
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    assert calibration.main([str(tmp_path / "old.json"), "--tpoint-model",
+                             str(tmp_path / "old.mod")]) == 0  # fmt: skip
+    assert (tmp_path / "old.mod").read_text() == live
+    old["sessions"][1]["azimuth_zero"] = "north"
+    (tmp_path / "mixed.json").write_text(json.dumps(old))
+    capsys.readouterr()
+    assert calibration.main([str(tmp_path / "mixed.json"), "--tpoint-model",
+                             str(tmp_path / "mixed.mod")]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "both azimuth origins" in err[0]
+    assert not (tmp_path / "mixed.mod").exists()
+
+
 def _mutations(obj, rng, n):
     """n seeded mutations of a JSON object: a key deleted or a value made null, text, -1, [],
     or 1e300 (the fuzz cases that found seven crashes on hand-edited joint files)."""

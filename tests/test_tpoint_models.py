@@ -418,3 +418,71 @@ def test_model_option_on_a_ship_session_adds_the_ins_terms(tmp_path):
     obj = json.loads(js.read_text())
     assert obj["model"]["params"] == ["droll", "dpitch", "dheading", "g", "HASA2", "HSCA5CE8",
                                       "c", "tilt_bow", "tilt_stbd", "tx"]  # fmt: skip
+
+
+def _both_routes(tmp_path, args):
+    """One compare run writing --save-tpoint-model and --save-calibration, then the
+    calibration file's --tpoint-model: (live file text, file text from the calibration, cal)."""
+    import json
+
+    from inscal_fg import calibration
+
+    live, cal, again = tmp_path / "live.mod", tmp_path / "cal.json", tmp_path / "again.mod"
+    rc = compare_main(args + ["--methods", "factor_graph", "--save-tpoint-model", str(live),
+                              "--save-calibration", str(cal), "--quiet"])  # fmt: skip
+    assert rc == 0
+    assert calibration.main([str(cal), "--tpoint-model", str(again)]) == 0
+    return live.read_text(), again.read_text(), json.loads(cal.read_text())
+
+
+def test_mmt_calibration_file_writes_the_same_tpoint_model_as_the_run(tmp_path):
+    """The south-based MMT run: the calibration file records its azimuth origin and what the
+    fit's model file is written from, so `python -m inscal_fg.calibration CAL.json
+    --tpoint-model` writes byte for byte the file `compare --save-tpoint-model` wrote (before,
+    it wrote north-based signs, IA -1209, with the calibration's own sigmas)."""
+    live, again, cal = _both_routes(
+        tmp_path, [str(DATA / "k_and_e.dat"), "--azimuth-zero", "south", "--robust", "none"]
+    )
+    assert again == live
+    assert cal["azimuth_zero"] == "south"
+    got = {t.tpoint: t.value_arcsec for t in tpoint.read_model(tmp_path / "again.mod").terms}
+    assert abs(got["IA"] - 1209.2612) < 0.3 * 1.29 and abs(got["AN"] - 2.4950) < 0.3 * 0.12
+
+
+def test_calibration_tpoint_model_of_a_model_file_run_keeps_its_layout(tmp_path):
+    """With --model (order, TX10, & and = terms) the calibration file's --tpoint-model writes
+    the run's file too (the template is recorded in tpoint_model.template)."""
+    mfile = tmp_path / "ship.mod"
+    mfile.write_text(MOD_TEXT)
+    live, again, cal = _both_routes(tmp_path, ["--model", str(mfile)])
+    assert again == live
+    assert cal["azimuth_zero"] == "north" and cal["tpoint_model"]["template"] is not None
+    assert "& HASA2" in again and " =NPAE" in again and "TX10" in again
+
+
+def test_old_calibration_files_without_the_origin_mean_north(tmp_path, capsys):
+    """A calibration file written before `azimuth_zero` and `tpoint_model` existed still loads
+    and means north: north-based signs, the calibration's own sigmas (its former output). A
+    value that is neither north nor south is one line, exit 2."""
+    import json
+
+    from inscal_fg import calibration
+
+    _, _, cal = _both_routes(
+        tmp_path, [str(DATA / "k_and_e.dat"), "--azimuth-zero", "south", "--robust", "none"]
+    )
+    old = {k: v for k, v in cal.items() if k not in ("azimuth_zero", "tpoint_model")}
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    assert calibration.main([str(tmp_path / "old.json"), "--tpoint-model",
+                             str(tmp_path / "old.mod")]) == 0  # fmt: skip
+    got = {t.tpoint: t for t in tpoint.read_model(tmp_path / "old.mod").terms}  # IA = g north
+    assert got["IA"].value_arcsec == pytest.approx(cal["params"]["g"]["value"], abs=1e-4)
+    assert got["IA"].sigma_arcsec == pytest.approx(cal["params"]["g"]["sigma"], abs=1e-5)
+    assert calibration.azimuth_origin(old) == "north"
+    capsys.readouterr()
+    (tmp_path / "bad.json").write_text(json.dumps({**cal, "azimuth_zero": "west"}))
+    assert calibration.main([str(tmp_path / "bad.json"), "--tpoint-model",
+                             str(tmp_path / "bad.mod")]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "azimuth_zero" in err[0] and "'west'" in err[0]
+    assert not (tmp_path / "bad.mod").exists()
