@@ -511,6 +511,38 @@ def test_prior_from_beside_per_session_walks_equals_the_joint_solve(ship, tmp_pa
     assert len(err.strip().splitlines()) == 1
 
 
+def test_prior_from_a_random_walk_calibration_equals_the_joint_solve(ship, tmp_path):
+    """Run A solved with per-session INS walks (eps_n drifting on both nights) writes
+    `information_per_arcsec2` null: `--prior-from` then takes the inverse covariance of the
+    determined labels, and marginalizing A's per-session labels out of it gives the inverse of
+    the shared labels' marginal covariance (Schur complement), which is exactly their
+    information with the walks marginalized. So run B with that prior equals the joint solve of
+    all four nights with the walks on A's nights (sigmas 5 %, values a fifth of a sigma)."""
+    walk = ["--random-walk", "eps_n=0.2", "--knot-s", "10"]
+    cal = tmp_path / "a_rw.json"
+    assert main(ship["A"] + BASE + walk + ["--save-calibration", str(cal)]) == 0
+    c = json.loads(cal.read_text())
+    assert c["information_per_arcsec2"] is None and "random_walk" in c["params"]["eps_n#1"]
+    W, how = calibration.information(c)
+    assert how == "the inverse covariance"
+    prior, _ = joint_calibration.prior_from_labels(c, list(c["params_order"]), "level")
+    order = list(c["params_order"])
+    s = [order.index(n) for n in prior.names]
+    C = np.array(c["covariance_arcsec2"], dtype=float)
+    np.testing.assert_allclose(prior.information_arcsec2, np.linalg.inv(C[np.ix_(s, s)]), rtol=1e-6)
+    p_js, q_js = tmp_path / "p.json", tmp_path / "q.json"
+    assert main(ship["B"] + BASE + ["--prior-from", str(cal), "--json", str(p_js)]) == 0
+    assert main(ship["A"] + ship["B"] + BASE + ["--random-walk", "eps_n#1=0.2", "--random-walk",
+                "eps_n#2=0.2", "--knot-s", "10", "--json", str(q_js)]) == 0  # fmt: skip
+    p = json.loads(p_js.read_text())["parameters"]
+    q = json.loads(q_js.read_text())["parameters"]
+    for lab, e in p.items():
+        b, inst, sess = joint.split_label(lab)
+        ref = q[joint.make_label(b, inst, None if sess is None else sess + 2)]
+        assert e["sigma"] == pytest.approx(ref["sigma"], rel=0.05), lab
+        assert abs(e["value"] - ref["value"]) < 0.2 * ref["sigma"], lab
+
+
 def test_shared_ins_terms_need_no_session_and_one_unnamed_instrument_one_model_file(
     ship, tmp_path, capsys
 ):
