@@ -344,8 +344,9 @@ def fit_residuals(session: Session, est: Estimate, labels=None, names=None) -> F
 # --------------------------------------------------------------------------------------------
 # Noise level
 # --------------------------------------------------------------------------------------------
-def s0_interval(s0: float, dof: int, level: float = 0.99) -> tuple[float, float]:
-    """The two-sided ``level`` interval of s0 for a true factor of 1: s0^2 dof ~ chi2(dof)."""
+def s0_interval(s0: float, dof: float, level: float = 0.99) -> tuple[float, float]:
+    """The two-sided ``level`` interval of s0 for a true factor of 1: s0^2 dof ~ chi2(dof)
+    (``dof`` may be fractional: the redundancy of a fit with priors or random walks)."""
     a = 0.5 * (1.0 - level)
     return (
         math.sqrt(chi2_ppf(a, dof) / dof),
@@ -357,12 +358,15 @@ def check_noise(session: Session, est: Estimate) -> Check:
     """s0 against its chi-square interval; with session sigmas, too small sigmas fail."""
     info = est.info or {}
     s0 = est.s0
-    dof = int(info.get("dof") or max(2 * (session.n - len(est.rejected_rows)) - est.model.k, 1))
+    # the estimator's dof as it is: with priors or random walks it is the redundancy
+    # 2N - (unknowns - share of the absolute factors), fractional (staging.run_stages,
+    # docs/conventions.md); truncating it moved the interval (5991.999999999998 became 5991)
+    dof = float(info.get("dof") or max(2 * (session.n - len(est.rejected_rows)) - est.model.k, 1))
     if s0 is None or not math.isfinite(s0):
         return Check("noise_level", "not_applicable", message="the estimate has no s0")
     lo, hi = s0_interval(1.0, dof)
     _, given = sky_sigma_of(session)
-    stat = {"s0": s0, "dof": dof}
+    stat = {"s0": s0, "dof": int(dof) if dof.is_integer() else dof}
     thr = {"interval_99": [lo, hi], "material_factor": NOISE_MATERIAL}
     if not given:
         sky = info.get("sigma_sky_arcsec")

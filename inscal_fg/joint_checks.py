@@ -246,7 +246,7 @@ def noise_checks(est: Any, sessions: list[Session], views: list[SessionView]):
     """The joint noise level and each session's instruments' s0 relative to it."""
     nl = est.info.get("noise_level") or {}
     info = {
-        "dof": int(round(float(est.info.get("dof") or 1))),
+        "dof": float(est.info.get("dof") or 1),  # fractional with priors and walks
         "noise_level": nl,
         "sigma_sky_arcsec": nl.get("sigma_sky_arcsec"),
     }

@@ -172,3 +172,29 @@ def test_undetermined_without_any_combination_is_said_in_words():
     text = format_table(comp)
     assert "determines only:" not in text
     assert "no combination of them is determined either" in text
+
+
+def test_noise_check_uses_the_fractional_dof_of_a_fit_with_a_prior(small_session, tmp_path):
+    """With a prior the dof is the redundancy 2N - (unknowns - tr(F_abs Cov)), not a whole
+    number (592.98 here): the noise_level check uses it as it is (it
+    truncated it: 5991.999999999998 became 5991) and its interval is s0_interval's of it."""
+    from types import SimpleNamespace
+
+    from inscal_fg import checks
+    from inscal_fg.session import read_session
+
+    js = tmp_path / "p.json"
+    assert compare.main([str(small_session), "--prior", "c=0+-1", "--methods",
+                         "factor_graph", "--json", str(js), "--quiet"]) == 0  # fmt: skip
+    obj = json.loads(js.read_text())
+    dof = obj["estimators"]["factor_graph"]["details"]["dof"]
+    assert not float(dof).is_integer()
+    check = obj["checks"]["items"]["noise_level"]
+    assert check["statistic"]["dof"] == dof
+    assert check["threshold"]["interval_99"] == pytest.approx(list(checks.s0_interval(1.0, dof)))
+    # the same through check_noise alone: 7.5 degrees of freedom are not 7
+    est = SimpleNamespace(s0=1.0, info={"dof": 7.5}, rejected_rows=[])
+    got = checks.check_noise(read_session(small_session), est)
+    assert got.statistic["dof"] == 7.5
+    assert got.threshold["interval_99"] == pytest.approx(list(checks.s0_interval(1.0, 7.5)))
+    assert got.threshold["interval_99"] != pytest.approx(list(checks.s0_interval(1.0, 7)))
