@@ -257,3 +257,6 @@ def test_documentation_names_every_key_of_the_new_blocks(sessions):
     assert [k for k in sorted(keys | {"prior_from", "previous"}) if f"`{k}`" not in text] == []
     saved = json.loads(sessions["calA"].read_text())
     assert [k for k in sorted(saved) if f"`{k}`" not in text] == []
+    cal_doc = (Path(__file__).resolve().parents[1] / "docs" / "calibrations.md").read_text()
+    block = saved["tpoint_model"]  # the calibration file's block for its TPOINT model file
+    assert [k for k in sorted(block) if f"`{k}`" not in cal_doc] == []
