@@ -310,3 +310,49 @@ def test_a_pickled_estimate_leaves_the_shared_evaluation_behind():
     back = pickle.loads(pickle.dumps(est))
     assert back.final_model is None and np.array_equal(back.x, est.x)
     assert est.final_model is not None  # the original keeps it
+
+
+@pytest.mark.parametrize(
+    "robust, priors, model",
+    [
+        ("none", None, FULL_RANK),
+        ("huber", None, FULL_RANK),
+        ("huber", {"tilt_stbd": (-20.0, 3.0)}, Model("euler")),  # droll: a null direction
+    ],
+)
+def test_the_warm_start_changes_the_path_not_the_answer(monkeypatch, robust, priors, model):
+    """Sessions of WARM_START_MIN sightings or more start from the same estimator on every
+    k-th sighting (lowered here to reach it on a small session): the answer, its covariance,
+    rejections and statuses must be those of the solve from the given start (both converge to
+    the same minimum within the polish's tolerance, 1e-8 arcsec)."""
+    s = small_session(9, n=4000, model=model)
+    s.theo_az[[100, 2500]] += 300 * ARCSEC
+    kw = dict(robust=robust, priors=priors, chunk_size=500)
+    cold = factors.solve(s, model, **kw)
+    starts = []
+    orig = factors._warm_start
+    monkeypatch.setattr(factors, "WARM_START_MIN", 2000)
+    monkeypatch.setattr(factors, "WARM_START_ROWS", 600)
+    monkeypatch.setattr(factors, "_warm_start", lambda *a: starts.append(orig(*a)) or starts[-1])
+    warm = factors.solve(s, model, **kw)
+    assert len(starts) == 1 and starts[0] is not None  # it did start from the subsample
+    assert np.max(np.abs(starts[0] - cold.x)) > 0.05 * ARCSEC  # ... which was not the answer
+    assert np.max(np.abs(warm.x - cold.x)) < 1e-8 * ARCSEC
+    np.testing.assert_allclose(warm.cov, cold.cov, rtol=0, atol=1e-8 * np.abs(cold.cov).max())
+    assert warm.rejected_rows == cold.rejected_rows
+    assert warm.s0 == pytest.approx(cold.s0, rel=1e-9)
+    assert warm.identifiability["status"] == cold.identifiability["status"]
+    assert warm.info["rms_before_arcsec"] == cold.info["rms_before_arcsec"]  # at the given start
+
+
+def test_a_subsample_without_an_estimate_leaves_the_given_start(monkeypatch):
+    s = small_session(10, n=3000)
+    cold = factors.solve(s, FULL_RANK, robust="none")
+    monkeypatch.setattr(factors, "WARM_START_MIN", 2000)
+    monkeypatch.setattr(factors, "WARM_START_ROWS", 3)  # 3 sightings: 6 residuals, 8 unknowns
+    starts = []
+    orig = factors._warm_start
+    monkeypatch.setattr(factors, "_warm_start", lambda *a: starts.append(orig(*a)) or starts[-1])
+    warm = factors.solve(s, FULL_RANK, robust="none")
+    assert starts == [None]  # the subsample gave no estimate
+    assert np.max(np.abs(warm.x - cold.x)) < 1e-8 * ARCSEC
