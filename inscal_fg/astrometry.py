@@ -76,6 +76,28 @@ def _days_and_ns(utc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return days, ns - days * _NS_PER_DAY
 
 
+def _unique_days(days: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(days, return_inverse=True)`` of a 1-D array."""
+    unique, inverse, _ = _unique_counts(days)
+    return unique, inverse
+
+
+def _unique_counts(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.unique(values, return_inverse=True, return_counts=True)`` of a 1-D array without
+    NaN; for values in order (a session's times), found by one comparison of neighbours
+    instead of a sort: the same three arrays."""
+    flat = values.ravel()
+    if flat.size and np.all(flat[1:] >= flat[:-1]):
+        new = np.empty(flat.size, dtype=bool)
+        new[0] = True
+        np.not_equal(flat[1:], flat[:-1], out=new[1:])
+        starts = np.flatnonzero(new)
+        counts = np.diff(starts, append=flat.size)
+        return flat[starts], np.cumsum(new) - 1, counts
+    unique, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    return unique, inverse.ravel(), counts
+
+
 def _calendar(days: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Year, month, day of days since 1970-01-01 (proleptic Gregorian, as datetime64)."""
     d = days.astype("datetime64[D]")
@@ -89,7 +111,7 @@ def utc_to_jd(utc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     gives (JD of 0h of the day; the time of day over the day's length, 86401 s on a day that
     ends with a leap second), with the day length worked out once per distinct day."""
     days, ns = _days_and_ns(utc)
-    unique_days, inverse = np.unique(days, return_inverse=True)
+    unique_days, inverse = _unique_days(days)
     y, m, d = _calendar(unique_days)
     y2, m2, d2 = _calendar(unique_days + 1)
     with _warnings.catch_warnings():
@@ -200,7 +222,7 @@ def _tai_utc(utc: np.ndarray) -> np.ndarray:
     days, ns = _days_and_ns(utc)
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore", erfa.ErfaWarning)
-        unique_days, inverse = np.unique(days, return_inverse=True)
+        unique_days, inverse = _unique_days(days)
         out = np.asarray(erfa.dat(*_calendar(unique_days), 0.0), dtype=float)[inverse]
         early = np.flatnonzero(days < 730)  # before 1972-01-01
         if early.size:
@@ -220,6 +242,21 @@ def earth_orientation(
     ``"outside"`` (before or after the table: the end value is held, which is wrong by up to
     a second of UT1 far outside; the caller should warn).
     """
+    dut1, xp, yp, rank, outside = _earth_orientation_ranks(utc, table_path)
+    flags = _EOP_BY_RANK[rank]
+    flags[outside] = EOP_OUTSIDE
+    return dut1, xp, yp, flags
+
+
+_EOP_BY_RANK = np.array([EOP_FINAL, EOP_RAPID, EOP_PREDICTED], dtype="<U9")
+"""The table's statuses, best first: an instant's rank is the worse of its two rows'."""
+
+
+def _earth_orientation_ranks(
+    utc: np.ndarray, table_path: str | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`earth_orientation` with the flags as (index into :data:`_EOP_BY_RANK` per
+    instant, outside the table per instant): no text array of N flags."""
     tab = _eop_table(table_path)
     mjd = _utc_mjd(utc)
     i = np.searchsorted(tab.mjd, mjd, side="right")
@@ -235,11 +272,8 @@ def earth_orientation(
     dut1 = lerp(tab.ut1_tai_s) + _tai_utc(utc)
     xp, yp = lerp(tab.xp_arcsec), lerp(tab.yp_arcsec)
     # an instant takes the worse status of the two rows it is interpolated between
-    names = np.array([EOP_FINAL, EOP_RAPID, EOP_PREDICTED], dtype="<U9")
-    rank = (tab.status[:, None] == names[None, :]).argmax(axis=1)  # per table row, not per instant
-    flags = names[np.maximum(rank[i0], rank[i1])]
-    flags[outside] = EOP_OUTSIDE
-    return dut1, xp, yp, flags
+    rank = (tab.status[:, None] == _EOP_BY_RANK[None, :]).argmax(axis=1).astype(np.int8)
+    return dut1, xp, yp, np.maximum(rank[i0], rank[i1]), outside
 
 
 # --------------------------------------------------------------------------------------------
@@ -259,6 +293,16 @@ def _column(value, n: int) -> np.ndarray:
     if value is None:
         return np.full(n, np.nan)
     return np.broadcast_to(np.asarray(value, dtype=float), (n,)).astype(float)
+
+
+def _view(value, n: int) -> np.ndarray:
+    """``value`` as N floats, read only (broadcast, no copy where it is already floats)."""
+    return np.broadcast_to(np.asarray(value, dtype=float), (n,))
+
+
+def _zero_nan(value, n: int) -> np.ndarray:
+    """``np.nan_to_num(_column(value, n))`` (a new array), without the NaN column first."""
+    return np.zeros(n) if value is None else np.nan_to_num(_view(value, n))
 
 
 def _rows_text(mask: np.ndarray, limit: int = 5) -> str:
@@ -334,17 +378,20 @@ def observed_places(
         # the slowly varying part: interpolated between grid nodes
         f = ((tt1 - _DJ00) + tt2) / spacing_d
         k0 = np.floor(f)
-        nodes, i0, count = np.unique(k0, return_inverse=True, return_counts=True)
+        nodes, i0, count = _unique_counts(k0)
         dense = count[i0] >= 3  # two node evaluations shared by three rows or more
         terms = np.empty((b - a, 12))
-        if dense.any():
+        every = bool(dense.all())
+        if every or dense.any():
             used = nodes[count >= 3]
             grid = np.unique(np.concatenate([used, used + 1.0]))
             g = _grid_terms(grid, spacing_d)
-            j0 = np.searchsorted(grid, k0[dense])  # grid[j0] = k0, grid[j0 + 1] = k0 + 1
-            w = (f[dense] - k0[dense])[:, None]
-            terms[dense] = g[j0] + w * (g[j0 + 1] - g[j0])
-        if not dense.all():  # rows alone in their interval: their own instant (apco13 exactly)
+            dg = g[1:] - g[:-1]  # per interval: the rows' g[j0 + 1] - g[j0], once
+            rows = slice(None) if every else dense  # (all rows: no copies by a mask)
+            j0 = np.searchsorted(grid, k0[rows])  # grid[j0] = k0, grid[j0 + 1] = k0 + 1
+            w = (f[rows] - k0[rows])[:, None]
+            terms[rows] = g[j0] + w * dg[j0]
+        if not every:  # rows alone in their interval: their own instant (apco13 exactly)
             terms[~dense] = _grid_terms(f[~dense], spacing_d)
         ebpv = np.empty(b - a, dtype=erfa.dt_pv)
         ebpv["p"], ebpv["v"] = terms[:, 3:6], terms[:, 6:9]
@@ -428,31 +475,31 @@ def star_azel(
         ("lon_deg", lon_deg),
         ("height_m", height_m),
     ):
-        bad = ~np.isfinite(_column(value, n))
+        bad = ~np.isfinite(_view(value, n))
         if bad.any():
             raise ValueError(f"{label} is not a finite number for {_rows_text(bad)}")
-    ra, dec = np.radians(_column(ra_deg, n)), np.radians(_column(dec_deg, n))
+    ra, dec = np.radians(_view(ra_deg, n)), np.radians(_view(dec_deg, n))
     cos_dec = np.maximum(np.cos(dec), 1e-12)
-    pmra = np.nan_to_num(_column(pmra_masyr, n))
+    pmra = _zero_nan(pmra_masyr, n)
     pr = pmra * MAS / cos_dec  # mu_alpha* -> dRA/dt (rad/yr), as atco13 wants
-    pd = np.nan_to_num(_column(pmdec_masyr, n)) * MAS
-    px = np.nan_to_num(_column(parallax_mas, n)) / 1000.0  # arcsec
-    rv = np.nan_to_num(_column(rv_kms, n))
-    phi, elong = np.radians(_column(lat_deg, n)), np.radians(_column(lon_deg, n))
-    hm = _column(height_m, n)
+    pd = _zero_nan(pmdec_masyr, n) * MAS
+    px = _zero_nan(parallax_mas, n) / 1000.0  # arcsec
+    rv = _zero_nan(rv_kms, n)
+    phi, elong = np.radians(_view(lat_deg, n)), np.radians(_view(lon_deg, n))
+    hm = _view(height_m, n)
 
     # weather: fill what is missing with the standard atmosphere, say so once
     phpa, tc = _column(pressure_hpa, n), _column(temp_c, n)
     rh, wl = _column(rel_humidity, n), _column(wavelength_um, n)
     assumed = []
     for label, arr, fill in (
-        ("pressure", phpa, isa_pressure_hpa(hm)),
-        ("temperature", tc, isa_temperature_c(hm)),
-        ("relative humidity", rh, np.full(n, DEFAULT_REL_HUMIDITY)),
+        ("pressure", phpa, isa_pressure_hpa),
+        ("temperature", tc, isa_temperature_c),
+        ("relative humidity", rh, lambda hm: np.full(n, DEFAULT_REL_HUMIDITY)),
     ):
         miss = np.isnan(arr)
         if miss.any():
-            arr[miss] = fill[miss]
+            arr[miss] = fill(hm)[miss]
             assumed.append(f"{label} ({miss.sum()} of {n})")
     if assumed:
         warnings.append(
@@ -468,16 +515,19 @@ def star_azel(
         rh = np.where(rh > 1.0, rh / 100.0, rh)
 
     # Earth orientation: table, then per-row overrides
-    dut1_t, xp_t, yp_t, flags = earth_orientation(utc)
-    dut1, xp, yp = _column(dut1_s, n), _column(xp_arcsec, n), _column(yp_arcsec, n)
-    from_table = np.isnan(dut1) | np.isnan(xp) | np.isnan(yp)
-    dut1 = np.where(np.isnan(dut1), dut1_t, dut1)
-    xp = np.where(np.isnan(xp), xp_t, xp)
-    yp = np.where(np.isnan(yp), yp_t, yp)
+    dut1_t, xp_t, yp_t, rank, outside_t = _earth_orientation_ranks(utc)
+    if dut1_s is None and xp_arcsec is None and yp_arcsec is None:  # (the usual session)
+        dut1, xp, yp, from_table = dut1_t, xp_t, yp_t, np.ones(n, dtype=bool)
+    else:
+        dut1, xp, yp = _column(dut1_s, n), _column(xp_arcsec, n), _column(yp_arcsec, n)
+        from_table = np.isnan(dut1) | np.isnan(xp) | np.isnan(yp)
+        dut1 = np.where(np.isnan(dut1), dut1_t, dut1)
+        xp = np.where(np.isnan(xp), xp_t, xp)
+        yp = np.where(np.isnan(yp), yp_t, yp)
     tab = _eop_table()
     t_first = np.datetime64("1858-11-17", "D") + int(tab.mjd[0])
     t_last = np.datetime64("1858-11-17", "D") + int(tab.mjd[-1])
-    outside = from_table & (flags == EOP_OUTSIDE)
+    outside = from_table & outside_t
     if outside.any():
         warnings.append(
             f"{_rows_text(outside)} outside the IERS Earth-orientation table "
@@ -485,7 +535,7 @@ def star_azel(
             "polar motion may be wrong by up to a second of time; give dut1_s xp_arcsec "
             "yp_arcsec, or update astropy-iers-data"
         )
-    predicted = from_table & (flags == EOP_PREDICTED)
+    predicted = from_table & ~outside_t & (rank == 2)  # EOP_PREDICTED
     if predicted.any():
         warnings.append(
             f"{_rows_text(predicted)} in the predicted part of the IERS table (from the file "

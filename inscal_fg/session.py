@@ -1462,17 +1462,30 @@ _CHUNK_ROWS = 1 << 13
 the cache (measured 1.4x faster at 10^6 rows than one pass over all rows)."""
 
 
-def _median_miss_deg(theo_az, theo_el, roll, pitch, heading, ref_az, ref_el) -> float:
+def _median_miss_deg(
+    theo_az, theo_el, roll, pitch, heading, ref_az, ref_el, *, within_deg: float | None = None
+) -> float:
     """Median angle (deg) between the readings carried into the level frame with the reported
     attitude (no error model) and the reference directions (each row as it comes, in chunks
-    of :data:`_CHUNK_ROWS` rows)."""
-    miss = np.empty(len(theo_az))
-    for a in range(0, len(theo_az), _CHUNK_ROWS):
+    of :data:`_CHUNK_ROWS` rows).
+
+    ``within_deg``: only whether the median is at most that is wanted; the rows are evaluated
+    until more than half of all rows miss by at most ``within_deg`` (then the median does too:
+    the middle row, or both middle rows and their mean, lie within), and then ``-inf`` is
+    returned; otherwise the median of all rows, as without it."""
+    n = len(theo_az)
+    miss = np.empty(n)
+    need, within = n // 2 + 1, 0
+    for a in range(0, n, _CHUNK_ROWS):
         c = slice(a, a + _CHUNK_ROWS)
         az, el = reading_to_level(theo_az[c], theo_el[c], roll[c], pitch[c], heading[c])
         u_ref = azel_to_vector(ref_az[c], ref_el[c])
         cos_sep = np.einsum("...i,...i->...", azel_to_vector(az, el), u_ref)
         miss[c] = np.arccos(np.clip(cos_sep, -1.0, 1.0))
+        if within_deg is not None:
+            within += int(np.count_nonzero(miss[c] / _DEG <= within_deg))
+            if within >= need:
+                return -np.inf
     return float(np.median(miss) / _DEG)
 
 
@@ -1490,14 +1503,15 @@ def _direction_checks(
     angles = {"theo_az_deg": theo_az, "ins_heading_deg": heading, "ref_az_deg": ref_az}
     theo_el_ = theo_el
 
-    def miss(**as_radians) -> float:
+    def miss(within_deg: float | None = None, **as_radians) -> float:
         a = dict(angles)
         a.update(as_radians)
         return _median_miss_deg(
-            a["theo_az_deg"], theo_el_, roll, pitch, a["ins_heading_deg"], a["ref_az_deg"], ref_el
-        )
+            a["theo_az_deg"], theo_el_, roll, pitch, a["ins_heading_deg"], a["ref_az_deg"],
+            ref_el, within_deg=within_deg,
+        )  # fmt: skip
 
-    as_given = miss()
+    as_given = miss(within_deg=CONSISTENCY_LIMIT_DEG)  # (-inf: within, seen on half the rows)
     if as_given <= CONSISTENCY_LIMIT_DEG:
         return
     explained = False

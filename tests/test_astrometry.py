@@ -391,3 +391,44 @@ def test_star_azel_chunks_and_progress():
     a2, z2 = astrometry.observed_places(*args)
     assert _sky_mas(a1, z1, a2, z2).max() < 0.001
     assert seen[-1] == ("star places", 2000, 2000) and len(seen) == 7
+
+
+def test_unique_counts_is_numpys_unique_for_sorted_and_unsorted_values():
+    rng = np.random.default_rng(11)
+    for values in (
+        np.sort(rng.integers(0, 40, 5000)),  # a session's days: in order, the fast path
+        rng.integers(0, 40, 5000),  # out of order: numpy's sort
+        np.floor(np.sort(rng.uniform(0.0, 50.0, 3000))),  # grid nodes of ordered times
+        np.array([7]),
+    ):
+        want = np.unique(values, return_inverse=True, return_counts=True)
+        got = astrometry._unique_counts(values)
+        for w, g in zip(want, got, strict=True):
+            assert np.array_equal(w.ravel(), g) and w.dtype == g.dtype
+
+
+def test_observed_places_bits_do_not_depend_on_the_row_order():
+    """Rows in time order take the neighbour-comparison path of the grid bookkeeping, shuffled
+    rows numpy's sort: in one chunk both give the same bits (each row's place depends only on
+    its own arguments and on which rows share its grid interval)."""
+    case = _atco13_cases(3000, seed=9)
+    args = [case[k] for k in ATCO13_ARGS]
+    t = args[ATCO13_ARGS.index("utc1")] + args[ATCO13_ARGS.index("utc2")]
+    order = np.argsort(t, kind="stable")
+    a_sorted, z_sorted = astrometry.observed_places(*(x[order] for x in args))
+    a, z = astrometry.observed_places(*args)
+    assert a_sorted.tobytes() == a[order].tobytes() and z_sorted.tobytes() == z[order].tobytes()
+
+
+def test_earth_orientation_flags_from_the_ranks():
+    utc = np.array(
+        ["1960-01-01", "1990-06-01T12:00", "2024-03-01", "2027-05-01", "2040-01-01"],
+        dtype="datetime64[ns]",
+    )
+    dut1, xp, yp, flags = earth_orientation(utc)
+    d2, x2, y2, rank, outside = astrometry._earth_orientation_ranks(utc)
+    assert list(flags) == ["outside", "final", "final", "predicted", "outside"]
+    assert np.array_equal(outside, flags == "outside")
+    inside = ~outside
+    assert np.array_equal(flags[inside], astrometry._EOP_BY_RANK[rank[inside]])
+    assert dut1.tobytes() == d2.tobytes() and xp.tobytes() == x2.tobytes()

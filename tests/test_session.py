@@ -682,3 +682,22 @@ def test_arrow_reader_parses_floats_as_python_float_bit_for_bit():
     for bad in ("", "1_0", "abc", "0x10", "1,5"):
         text = f"x_deg,star\n1.0,S\n{bad},S\n"
         assert _arrow_table(memoryview(text.encode()), ",", ["x_deg", "star"], ["x_deg"]) is None
+
+
+def test_median_miss_decided_on_half_the_rows_agrees_with_the_full_median():
+    """The consistency check stops once more than half of the rows are within the limit; on
+    sessions whose misses straddle the limit that decision is the full median's, and where
+    the median is beyond the limit the full median itself is returned."""
+    from inscal_fg.session import _CHUNK_ROWS, _median_miss_deg
+
+    rng = np.random.default_rng(17)
+    for trial in range(12):
+        n = int(rng.integers(2, 3 * _CHUNK_ROWS))
+        ref_az, ref_el = rng.uniform(0, 2 * np.pi, n), rng.uniform(0.1, 1.4, n)
+        off = np.radians(rng.uniform(4.0, 6.0) * rng.uniform(0.5, 1.5, n))  # around 5 deg
+        args = (ref_az + off, ref_el, np.zeros(n), np.zeros(n), np.zeros(n), ref_az, ref_el)
+        full = _median_miss_deg(*args)
+        for limit in (full, np.nextafter(full, 0.0), 5.0):
+            quick = _median_miss_deg(*args, within_deg=limit)
+            assert (quick <= limit) == (full <= limit), (trial, n, limit)
+            assert quick == -np.inf or quick == full
