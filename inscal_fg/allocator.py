@@ -12,6 +12,7 @@ import, never when the package is used as a library)::
 
     mallopt(M_MMAP_THRESHOLD, 32 MiB)   # blocks up to 32 MiB come from the heap, reused
     mallopt(M_TRIM_THRESHOLD, 512 MiB)  # freed heap memory is kept for the next chunk
+    pyarrow.set_memory_pool(pyarrow.system_memory_pool())  # the CSV reader's buffers too
 
 32 MiB is the largest mmap threshold glibc documents for 64-bit systems
 (``DEFAULT_MMAP_THRESHOLD_MAX`` = 4 * 1024 * 1024 * sizeof(long), mallopt(3); older glibc
@@ -25,9 +26,18 @@ sightings (benchmarks/star_sessions.py, steps ``compare_fg`` and
 the system time (0.6-3 s) and the
 wall time vary more from run to run on the shared 2-core machine than between the settings.
 
+pyarrow (the session reader's CSV parser) allocates from its own pool (mimalloc in the PyPI
+wheels), which numpy cannot reuse once the table is converted; on glibc the command line
+gives pyarrow glibc's malloc (its "system" pool) instead, so that the memory of the parsed
+table is reused by the arrays that follow. Measured reading the 10^6-row session
+(``read_session`` in a fresh process, four alternating pairs): 3.0-4.1 s -> 2.4-3.6 s wall,
+system time 0.6-1.6 s -> 0.2-0.3 s, peak memory 0.91-1.05 -> 1.06-1.08 GB; the whole command
+0.5-0.9 s of system time instead of 1.5-1.9 s, its wall time within the noise.
+
 The environment variable ``INSCAL_FG_MALLOC=default`` leaves glibc's settings alone; so does
 any of glibc's own ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_`` or
-``GLIBC_TUNABLES`` (the user's choice wins). On other C libraries (musl, macOS, Windows) nothing
+``GLIBC_TUNABLES`` (the user's choice wins); ``ARROW_DEFAULT_MEMORY_POOL`` keeps pyarrow's
+pool as the user chose it. On other C libraries (musl, macOS, Windows) nothing
 is done.
 
 References: mallopt(3) (Linux man-pages, "M_MMAP_THRESHOLD", "M_TRIM_THRESHOLD"); the GNU C
@@ -59,7 +69,8 @@ def tune_for_command(environ: dict[str, str] | None = None) -> dict[str, object]
     """Set glibc's mmap and trim thresholds for this process (once; see the module's text).
 
     Returns what was done: ``{"tuned": True, "mmap_threshold_bytes": ...,
-    "trim_threshold_bytes": ...}``, or ``{"tuned": False, "why": ...}``. Never raises."""
+    "trim_threshold_bytes": ..., "arrow_pool": "system" or None}``, or ``{"tuned": False,
+    "why": ...}``. Never raises."""
     if _DONE:
         return dict(_DONE)
     env = os.environ if environ is None else environ
@@ -73,6 +84,9 @@ def tune_for_command(environ: dict[str, str] | None = None) -> dict[str, object]
     result: dict[str, object] = {"tuned": False, "why": why}
     if not why:
         result = _mallopt_glibc()
+        result["arrow_pool"] = None
+        if result["tuned"] and "ARROW_DEFAULT_MEMORY_POOL" not in env:
+            result["arrow_pool"] = _arrow_system_pool()
     if environ is None:
         _DONE.update(result)
     return result
@@ -100,3 +114,14 @@ def _mallopt_glibc() -> dict[str, object]:
         "trim_threshold_bytes": TRIM_THRESHOLD_BYTES if ok_trim else None,
         "why": "" if ok_mmap and ok_trim else "mallopt refused a value",
     }
+
+
+def _arrow_system_pool() -> str | None:
+    """pyarrow's default pool -> glibc malloc ("system"); None where that cannot be done."""
+    try:
+        import pyarrow
+
+        pyarrow.set_memory_pool(pyarrow.system_memory_pool())
+        return pyarrow.default_memory_pool().backend_name
+    except Exception:  # noqa: BLE001 - an optional setting: pyarrow missing or refusing
+        return None

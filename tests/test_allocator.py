@@ -78,6 +78,13 @@ def test_tuning_keeps_24_mib_blocks_on_the_heap_where_glibc_maps_them():
     assert tuned["result"]["mmap_threshold_bytes"] == 32 * 2**20
     assert tuned["result"]["trim_threshold_bytes"] == allocator.TRIM_THRESHOLD_BYTES
     assert tuned["mapped"] == 0  # from the heap
+    assert tuned["result"]["arrow_pool"] == "system"  # pyarrow's buffers from glibc too
+
+
+@needs_glibc
+def test_the_users_arrow_pool_is_kept():
+    out = _probe("tune", env_extra={"ARROW_DEFAULT_MEMORY_POOL": "mimalloc"})
+    assert out["result"]["tuned"] is True and out["result"]["arrow_pool"] is None
 
 
 @needs_glibc
