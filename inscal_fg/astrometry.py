@@ -482,6 +482,7 @@ def star_azel(
     cos_dec = np.maximum(np.cos(dec), 1e-12)
     pmra = _zero_nan(pmra_masyr, n)
     pr = pmra * MAS / cos_dec  # mu_alpha* -> dRA/dt (rad/yr), as atco13 wants
+    del pmra, cos_dec  # (N-row temporaries: on a 10^6-row session each is 8 MB)
     pd = _zero_nan(pmdec_masyr, n) * MAS
     px = _zero_nan(parallax_mas, n) / 1000.0  # arcsec
     rv = _zero_nan(rv_kms, n)
@@ -544,11 +545,13 @@ def star_azel(
         )
 
     utc1, utc2 = utc_to_jd(utc)
+    xp_rad, yp_rad = xp * ARCSEC, yp * ARCSEC
+    del xp, yp, xp_t, yp_t, dut1_t
     with _warnings.catch_warnings(record=True) as caught:
         _warnings.simplefilter("always", erfa.ErfaWarning)
         aob, zob = observed_places(
             ra, dec, pr, pd, px, rv, utc1, utc2, dut1, elong, phi, hm,
-            xp * ARCSEC, yp * ARCSEC, phpa, tc, rh, wl, progress=progress,
+            xp_rad, yp_rad, phpa, tc, rh, wl, progress=progress,
         )  # fmt: skip
     for message in dict.fromkeys(str(w.message) for w in caught):
         if "dubious year" in message:
