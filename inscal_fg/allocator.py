@@ -19,22 +19,20 @@ import, never when the package is used as a library)::
 refuses larger values); larger arrays (at 10^6 rows a column of floats is 8 MB, an (n, 3)
 array 24 MB) are still mapped and unmapped, as before. Setting either value also switches off
 glibc's adaptive thresholds. The cost is memory that stays with the process after a peak
-instead of going back to the kernel. Measured on `compare --methods factor_graph` at 10^6
-sightings (benchmarks/star_sessions.py, steps ``compare_fg`` and
-``compare_fg_default_malloc``; docs/compare.md, "Run time"): minor page faults ~110,000 ->
-~66,000, peak memory unchanged (1.05-1.18 GB either way; the 10-h drift session 0.65 GB);
-the system time (0.6-3 s) and the
-wall time vary more from run to run on the shared 2-core machine than between the settings.
+instead of going back to the kernel.
 
 pyarrow (the session reader's CSV parser) allocates from its own pool (mimalloc in the PyPI
 wheels), which numpy cannot reuse once the table is converted; on glibc the command line
 gives pyarrow glibc's malloc (its "system" pool) instead, so that the memory of the parsed
-table is reused by the arrays that follow. Measured reading the 10^6-row session
-(``read_session`` in a fresh process, four alternating pairs): 3.0-4.1 s -> 2.4-3.6 s wall,
-system time 0.6-1.6 s -> 0.2-0.3 s, peak memory 0.91-1.05 -> 1.06-1.08 GB; the whole command
-0.5-0.9 s of system time instead of 1.5-1.9 s, its wall time within the noise.
+table is reused by the arrays that follow.
 
-The environment variable ``INSCAL_FG_MALLOC=default`` leaves glibc's settings alone; so does
+Measured (docs/compare.md, "The memory allocator"; five alternating rounds at 10^6 sightings):
+``compare --methods factor_graph`` 8.84 s (median) with glibc's and pyarrow's defaults, 9.03 s
+with the thresholds alone (a quarter fewer page faults, no time saved), 8.27 s with both; peak
+memory 1.02-1.09 -> 1.11-1.19 GB. The pool is what saves the time: reading the session alone
+3.4-3.8 -> 2.5-2.8 s, system time 1.0-1.9 -> 0.3 s.
+
+The environment variable ``INSCAL_FG_MALLOC=default`` leaves both alone; so does
 any of glibc's own ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_`` or
 ``GLIBC_TUNABLES`` (the user's choice wins); ``ARROW_DEFAULT_MEMORY_POOL`` keeps pyarrow's
 pool as the user chose it. On other C libraries (musl, macOS, Windows) nothing
