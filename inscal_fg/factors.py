@@ -1482,6 +1482,7 @@ def solve(
 
     sigma0 = data.sky_sigma.copy()  # the session's (the stages rescale data.sky_sigma)
     x_start = x
+    warm_info: dict[str, Any] | None = None
     if warm:
         xw = _warm_start(
             session,
@@ -1491,6 +1492,13 @@ def solve(
                 refit=refit, trust_sigmas=trust_sigmas, prior_gaussian=prior_gaussian,
             ),
         )  # fmt: skip
+        stride = max(1, session.n // WARM_START_ROWS)
+        warm_info = {
+            "rows": len(range(0, session.n, stride)),
+            "stride": stride,
+            "used": xw is not None,
+            "start_offset_arcsec": None,
+        }
         if xw is not None:
             x_start = xw
             sighting_residuals(problem, x_start, keep_jacobian=True)  # the first linearization
@@ -1589,6 +1597,10 @@ def solve(
         "information_rad": FP.tolist(),  # F + P at the answer, final noise level (rad^-2)
         "warnings": list(st.warnings),
     }
+    if warm_info is not None:
+        if warm_info["used"]:  # how far the subsample's answer was from the full one
+            warm_info["start_offset_arcsec"] = float(np.max(np.abs(x_start - x))) / ARCSEC
+        info["warm_start"] = warm_info
     info.update(_derived_tilt(model, x, cov, determined))
     est = Estimate(
         method="factor_graph",

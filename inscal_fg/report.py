@@ -51,6 +51,7 @@ DETAIL_KEYS = (
     "n_knots",
     "noise_level",  # factor graph / drift: s0, its dof and chi-square test, whether applied
     "weak_sigma_arcsec",
+    "warm_start",  # factor graph, large sessions: the subsample the solve started from
     "sigma_source",  # EKF
     "noise_sigma_arcsec",
     "mean_nis",

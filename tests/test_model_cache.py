@@ -343,6 +343,14 @@ def test_the_warm_start_changes_the_path_not_the_answer(monkeypatch, robust, pri
     assert warm.s0 == pytest.approx(cold.s0, rel=1e-9)
     assert warm.identifiability["status"] == cold.identifiability["status"]
     assert warm.info["rms_before_arcsec"] == cold.info["rms_before_arcsec"]  # at the given start
+    # said in the JSON's details (docs/compare.md): the subsample and how far its answer was
+    assert "warm_start" not in cold.info
+    ws = warm.info["warm_start"]
+    assert ws["stride"] == 4000 // 600 and ws["rows"] == len(range(0, 4000, ws["stride"]))
+    assert ws["used"] is True
+    assert ws["start_offset_arcsec"] == pytest.approx(
+        float(np.max(np.abs(starts[0] - warm.x))) / ARCSEC
+    )
 
 
 def test_a_subsample_without_an_estimate_leaves_the_given_start(monkeypatch):
@@ -355,4 +363,6 @@ def test_a_subsample_without_an_estimate_leaves_the_given_start(monkeypatch):
     monkeypatch.setattr(factors, "_warm_start", lambda *a: starts.append(orig(*a)) or starts[-1])
     warm = factors.solve(s, FULL_RANK, robust="none")
     assert starts == [None]  # the subsample gave no estimate
+    assert warm.info["warm_start"]["used"] is False
+    assert warm.info["warm_start"]["start_offset_arcsec"] is None
     assert np.max(np.abs(warm.x - cold.x)) < 1e-8 * ARCSEC
