@@ -280,6 +280,22 @@ def measure(step: str, path: str, per_row_max: int) -> dict:
 # --------------------------------------------------------------------------------------------
 # Parent side
 # --------------------------------------------------------------------------------------------
+def first_touch_ms_per_mb(mb: int = 200) -> float:
+    """What fresh memory costs here: ms per MB for a new process to touch ``mb`` MB for the
+    first time (``np.ones``). On a virtual machine whose host backs guest memory lazily this
+    varies with the host's load (measured 2-15 ms/MB on the project's VM; 0.2-0.3 ms/MB right
+    after another process freed as much), which the load average does not show: a run's peak
+    memory is then run time."""
+    code = f"import numpy, time; t = time.perf_counter(); numpy.ones({mb} * 131072); "
+    code += "print(time.perf_counter() - t)"
+    try:
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           timeout=120, check=True)  # fmt: skip
+        return float(p.stdout.strip()) * 1000.0 / mb
+    except (subprocess.SubprocessError, ValueError, OSError):
+        return float("nan")
+
+
 def run_child(step: str, path: Path, per_row_max: int, timeout_s: float = 900.0) -> dict:
     """One measurement in a fresh interpreter; ``total_s`` is its wall time seen from here
     (interpreter start and imports included)."""
@@ -457,6 +473,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t_start = time.perf_counter()
     load0 = os.getloadavg()
+    touch0 = first_touch_ms_per_mb()
     steps = [t for t in STEPS if not t.startswith("compare_drift_10h")]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -526,6 +543,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarize(frame)
     tg = targets(frame)
     load1 = os.getloadavg()
+    touch1 = first_touch_ms_per_mb()
     ratios = []
     for sess in dict.fromkeys(frame["session"]):
         places = _value(frame, sess, "star_places", "wall_s")
@@ -585,7 +603,11 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Machine load average (1, 5, 15 min) at start {' '.join(f'{x:.2f}' for x in load0)}, "
         f"at end {' '.join(f'{x:.2f}' for x in load1)} (2 cores shared with other work: times "
-        "are upper bounds).",
+        "are upper bounds). First touch of fresh memory (200 MB in a new process) at start "
+        f"{touch0:.2g} ms/MB, at end {touch1:.2g} ms/MB (0.2-0.3 where the kernel hands out "
+        "pages just freed by another process, 2-15 on this VM where the host must back them "
+        "afresh, depending on the host's load, which the load average does not show; at 10^6 "
+        "sightings a run touches ~1 GB).",
     ]
     paths = runner.write_results(
         "star_sessions", frame, summary, title="Star sessions: reading, star places, factor graph",
