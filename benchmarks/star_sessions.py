@@ -168,6 +168,11 @@ def measure(step: str, path: str, per_row_max: int) -> dict:
     from inscal_fg.session import read_session
 
     out: dict = {"step": step}
+    from inscal_fg.allocator import tune_for_command
+
+    # every step runs with the allocator settings of the command line, as the tool reads and
+    # solves (a *_default_malloc twin sets INSCAL_FG_MALLOC=default: glibc's and pyarrow's own)
+    out["malloc"] = "tuned" if tune_for_command()["tuned"] else "default"
     if step == "read":
         inner = astrometry.star_azel
         spent = []
@@ -252,10 +257,7 @@ def measure(step: str, path: str, per_row_max: int) -> dict:
         import resource
 
         from inscal_fg import compare
-        from inscal_fg.allocator import tune_for_command
 
-        # as `python -m inscal_fg.compare` does first (INSCAL_FG_MALLOC=default: not at all)
-        out["malloc"] = "tuned" if tune_for_command()["tuned"] else "default"
         json_out = tempfile.mktemp(suffix=".json", dir=os.path.dirname(path))
         argv = [path, "--methods", "factor_graph", "--quiet", "--json", json_out]
         if step.startswith("compare_drift_10h"):
@@ -584,7 +586,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.drift_hours:g} h at 10 Hz with catalogue stars, droll dpitch dheading random "
         f"walks of {DRIFT_Q:g} arcsec/sqrt(s), `--knot-s {KNOT_S:g}`.",
         "",
-        "Steps, each in a fresh interpreter: `read` = read_session (parse, validate, star "
+        "Steps, each in a fresh interpreter with the command line's allocator settings "
+        "(inscal_fg.allocator): `read` = read_session (parse, validate, star "
         "places); `read_without_places` = that run less the time in its star places; "
         "`star_places` = astrometry.star_azel on every row; `atco13_vectorized` = ERFA "
         "atco13 once on the arrays; `atco13_per_row` = atco13 called once per row from Python "
