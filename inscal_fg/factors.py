@@ -848,6 +848,15 @@ def _optimize(
     qr: bool,
 ) -> tuple[np.ndarray, int, list[float], gtsam.GaussianFactorGraph]:
     """:func:`optimize`'s body (with ``problem.evaluation.eager`` set)."""
+
+    def with_qr() -> tuple[np.ndarray, int, list[float], gtsam.GaussianFactorGraph]:
+        """The same solve again with QR (Cholesky of the normal equations lost it)."""
+        return optimize(
+            problem, v0, max_iterations=max_iterations, relative_tol=relative_tol,
+            polish_step_rad=polish_step_rad, tol_rad=tol_rad, final_step_rad=final_step_rad,
+            progress=progress, stage=stage, qr=True,
+        )  # fmt: skip
+
     keys = problem.layout.keys
     graph = gtsam.NonlinearFactorGraph(full_row_graph(problem) if qr else problem.graph)
     for f in problem.gauge:
@@ -876,11 +885,7 @@ def _optimize(
             opt.iterate()
         except RuntimeError as err:  # GTSAM: "Indeterminant linear system" and the like
             if not qr:  # Cholesky of the normal equations lost it: again with QR
-                return optimize(
-                    problem, v0, max_iterations=max_iterations, relative_tol=relative_tol,
-                    polish_step_rad=polish_step_rad, tol_rad=tol_rad,
-                    final_step_rad=final_step_rad, progress=progress, stage=stage, qr=True,
-                )  # fmt: skip
+                return with_qr()
             raise EstimationError(_indeterminant(stage, err)) from None
         e = opt.error()
         if not math.isfinite(e):
@@ -926,11 +931,7 @@ def _optimize(
                 delta = lin.optimize() if not qr else _optimize_qr(lin, keys)
             except RuntimeError as err:
                 if not qr:
-                    return optimize(
-                        problem, v0, max_iterations=max_iterations, relative_tol=relative_tol,
-                        polish_step_rad=polish_step_rad, tol_rad=tol_rad,
-                        final_step_rad=final_step_rad, progress=progress, stage=stage, qr=True,
-                    )  # fmt: skip
+                    return with_qr()
                 raise EstimationError(_indeterminant(stage, err)) from None
             gn = max((abs(float(delta.at(key)[0])) for key in keys), default=0.0)
         if not math.isfinite(gn):

@@ -36,6 +36,19 @@ def _same_linearization(a: gtsam.GaussianFactorGraph, b: gtsam.GaussianFactorGra
     assert np.array_equal(Aa, Ab) and np.array_equal(ba, bb)
 
 
+def _record(monkeypatch, name: str) -> list:
+    """Replace ``factors.<name>`` by a wrapper that records what each call returns."""
+    out: list = []
+    orig = getattr(factors, name)
+
+    def spy(*a, **k):
+        out.append(orig(*a, **k))
+        return out[-1]
+
+    monkeypatch.setattr(factors, name, spy)
+    return out
+
+
 def test_cache_follows_changed_values_and_equals_uncached_factors():
     _, _, cached, plain = _problems()
     assert len(cached.chunks) == 3 and all(cc is None for _, cc in plain.chunks)
@@ -143,20 +156,8 @@ def test_the_extrapolated_last_step_gives_the_residuals_of_a_fresh_evaluation(mo
     1e-16 rad; the neglected second-order term is ~1e-19 rad). Asserted to 1e-14 rad (2e-9
     arcsec), against residuals of arcseconds."""
     s = small_session(6, n=3000)
-    seen = []
-    orig = factors.build_graph
-
-    def spy(*a, **k):
-        p = orig(*a, **k)
-        seen.append(p)
-        return p
-
-    moved = []
-    orig_ex = factors.extrapolate_chunks
-    monkeypatch.setattr(factors, "build_graph", spy)
-    monkeypatch.setattr(
-        factors, "extrapolate_chunks", lambda p, v: moved.append(orig_ex(p, v)) or moved[-1]
-    )
+    seen = _record(monkeypatch, "build_graph")
+    moved = _record(monkeypatch, "extrapolate_chunks")
     est = factors.solve(s, FULL_RANK, robust="none", chunk_size=500)
     assert moved and all(moved)  # the last step was extrapolated (else this tests nothing)
     problem = seen[0]
@@ -170,15 +171,7 @@ def test_least_squares_solve_evaluates_the_model_once_per_linearization(monkeypa
     """The constant least-squares solve: every chunk is evaluated with its Jacobian once per
     point the solver linearizes at, and without it at most once more (the polish's last cost)."""
     s = small_session(6, n=2000)
-    seen = []
-    orig = factors.build_graph
-
-    def spy(*a, **k):
-        p = orig(*a, **k)
-        seen.append(p)
-        return p
-
-    monkeypatch.setattr(factors, "build_graph", spy)
+    seen = _record(monkeypatch, "build_graph")
     est = factors.solve(s, FULL_RANK, robust="none", chunk_size=500)
     ev = seen[0].evaluation
     n_chunks = len(seen[0].chunks)
@@ -329,11 +322,9 @@ def test_the_warm_start_changes_the_path_not_the_answer(monkeypatch, robust, pri
     s.theo_az[[100, 2500]] += 300 * ARCSEC
     kw = dict(robust=robust, priors=priors, chunk_size=500)
     cold = factors.solve(s, model, **kw)
-    starts = []
-    orig = factors._warm_start
     monkeypatch.setattr(factors, "WARM_START_MIN", 2000)
     monkeypatch.setattr(factors, "WARM_START_ROWS", 600)
-    monkeypatch.setattr(factors, "_warm_start", lambda *a: starts.append(orig(*a)) or starts[-1])
+    starts = _record(monkeypatch, "_warm_start")
     warm = factors.solve(s, model, **kw)
     assert len(starts) == 1 and starts[0] is not None  # it did start from the subsample
     assert np.max(np.abs(starts[0] - cold.x)) > 0.05 * ARCSEC  # ... which was not the answer
@@ -358,9 +349,7 @@ def test_a_subsample_without_an_estimate_leaves_the_given_start(monkeypatch):
     cold = factors.solve(s, FULL_RANK, robust="none")
     monkeypatch.setattr(factors, "WARM_START_MIN", 2000)
     monkeypatch.setattr(factors, "WARM_START_ROWS", 3)  # 3 sightings: 6 residuals, 8 unknowns
-    starts = []
-    orig = factors._warm_start
-    monkeypatch.setattr(factors, "_warm_start", lambda *a: starts.append(orig(*a)) or starts[-1])
+    starts = _record(monkeypatch, "_warm_start")
     warm = factors.solve(s, FULL_RANK, robust="none")
     assert starts == [None]  # the subsample gave no estimate
     assert warm.info["warm_start"]["used"] is False
