@@ -482,6 +482,20 @@ def test_a_hand_edited_joint_file_is_refused_in_one_line(ship, tmp_path, capsys,
     assert main(ship["B"] + BASE + ["--prior-from", str(bad)]) == 2
 
 
+def _same_as_joint_nights_3_4(p_js, q_js) -> dict:
+    """Run B's parameters (JSON ``p_js``, its nights 1 and 2) against the four-night joint
+    solve's (``q_js``, the same nights as 3 and 4): sigmas to 5 %, values to a fifth of a
+    sigma. Returns run B's parameters."""
+    p = json.loads(p_js.read_text())["parameters"]
+    q = json.loads(q_js.read_text())["parameters"]
+    for lab, e in p.items():
+        b, inst, sess = joint.split_label(lab)
+        ref = q[joint.make_label(b, inst, None if sess is None else sess + 2)]
+        assert e["sigma"] == pytest.approx(ref["sigma"], rel=0.05), lab
+        assert abs(e["value"] - ref["value"]) < 0.2 * ref["sigma"], lab
+    return p
+
+
 def test_prior_from_beside_per_session_walks_equals_the_joint_solve(ship, tmp_path, capsys):
     """A drifting INS on the new nights (per-session random walks) and the previous
     calibration on the instruments: the same as the joint solve of all four nights with the
@@ -493,13 +507,7 @@ def test_prior_from_beside_per_session_walks_equals_the_joint_solve(ship, tmp_pa
                                            str(p_js)]) == 0  # fmt: skip
     assert main(ship["A"] + ship["B"] + BASE + ["--random-walk", "eps_n#3=0.2", "--random-walk",
                 "eps_n#4=0.2", "--knot-s", "10", "--json", str(q_js)]) == 0  # fmt: skip
-    p = json.loads(p_js.read_text())["parameters"]
-    q = json.loads(q_js.read_text())["parameters"]
-    for lab, e in p.items():
-        b, inst, s = joint.split_label(lab)
-        ref = q[joint.make_label(b, inst, None if s is None else s + 2)]
-        assert e["sigma"] == pytest.approx(ref["sigma"], rel=0.05), lab
-        assert abs(e["value"] - ref["value"]) < 0.2 * ref["sigma"], lab
+    p = _same_as_joint_nights_3_4(p_js, q_js)
     assert "random_walk" in p["eps_n#1"]
     # one night with both theodolites, calibrated; the next night's eps_n would be a walk
     cal1 = tmp_path / "one_night.json"
@@ -534,13 +542,7 @@ def test_prior_from_a_random_walk_calibration_equals_the_joint_solve(ship, tmp_p
     assert main(ship["B"] + BASE + ["--prior-from", str(cal), "--json", str(p_js)]) == 0
     assert main(ship["A"] + ship["B"] + BASE + ["--random-walk", "eps_n#1=0.2", "--random-walk",
                 "eps_n#2=0.2", "--knot-s", "10", "--json", str(q_js)]) == 0  # fmt: skip
-    p = json.loads(p_js.read_text())["parameters"]
-    q = json.loads(q_js.read_text())["parameters"]
-    for lab, e in p.items():
-        b, inst, sess = joint.split_label(lab)
-        ref = q[joint.make_label(b, inst, None if sess is None else sess + 2)]
-        assert e["sigma"] == pytest.approx(ref["sigma"], rel=0.05), lab
-        assert abs(e["value"] - ref["value"]) < 0.2 * ref["sigma"], lab
+    _same_as_joint_nights_3_4(p_js, q_js)
 
 
 def test_shared_ins_terms_need_no_session_and_one_unnamed_instrument_one_model_file(
