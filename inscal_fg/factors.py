@@ -468,8 +468,9 @@ class ChunkCache:
         ):
             return False
         dp = cmap.params(v) - cmap.params(self.v)
-        if dp.ndim == 1:
-            r = self.r + self.J @ dp
+        if dp.ndim == 1:  # one gemv over the (2n, k) rows (a 3-D matmul is ~6x slower)
+            k = self.J.shape[2]
+            r = self.r + (self.J.reshape(-1, k) @ dp).reshape(self.r.shape)
         else:
             r = self.r + np.einsum("nik,nk->ni", self.J, dp)
         self.v, self.r = np.array(v, dtype=float), r
@@ -548,7 +549,8 @@ def chunk_error(
         e = r * wt
         Jw = J * wt[:, :, None]
     else:
-        e = (r / sig) * f[:, None]
+        e = r / sig
+        e *= f[:, None]
     if want_j:
         if cmap.identity:  # constant layout: the keys are the parameters (H = J, exactly)
             Hk = Jw.reshape(2 * (b - a), len(cmap.keys))
@@ -576,8 +578,11 @@ def condensed_rows(A: np.ndarray, e: np.ndarray) -> np.ndarray:
     equations, their right-hand side and the linear cost are those of the 2n rows, from q + 1.
     (GTSAM's Cholesky solvers form the same normal equations from the full rows; the QR
     fallback of :func:`optimize` uses the full rows.) From the eigen-decomposition of the Gram
-    matrix scaled to unit diagonal (rank-deficient chunks, e.g. droll and tilt_stbd, are fine:
-    negative rounding eigenvalues are clipped to 0)."""
+    matrix scaled to unit diagonal: its Cholesky factor (backward stable: ``R^T R`` is the
+    scaled Gram matrix to rounding, whatever its condition), or, when Cholesky meets a pivot
+    that is not positive (rank-deficient chunks, e.g. droll and tilt_stbd, where rounding
+    makes a zero eigenvalue negative), from its eigen-decomposition with negative rounding
+    eigenvalues clipped to 0."""
     q = A.shape[1]
     G = np.empty((q + 1, q + 1))
     G[:q, :q] = A.T @ A
@@ -585,8 +590,12 @@ def condensed_rows(A: np.ndarray, e: np.ndarray) -> np.ndarray:
     G[q, q] = float(e @ e)
     d = np.sqrt(np.diag(G))
     d = np.where(d > 0, d, 1.0)
-    lam, V = np.linalg.eigh(G / np.outer(d, d))
-    return (np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T) * d[None, :]
+    Gs = G / np.outer(d, d)
+    try:
+        return np.linalg.cholesky(Gs).T * d[None, :]
+    except np.linalg.LinAlgError:
+        lam, V = np.linalg.eigh(Gs)
+        return (np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T) * d[None, :]
 
 
 def make_chunk_factor(
@@ -1457,14 +1466,14 @@ def solve(
     warm = session.n >= WARM_START_MIN and not per_sighting
     # the solve linearizes at x, unless it starts from the warm start
     r0 = sighting_residuals(problem, x, keep_jacobian=not warm)
-    bad = ~np.all(np.isfinite(r0), axis=1)
-    if bad.any():
+    bad = None if math.isfinite(float(np.sum(r0))) else ~np.all(np.isfinite(r0), axis=1)
+    if bad is not None:  # (a NaN or infinity anywhere makes the sum non-finite)
         rows = ", ".join(str(int(r)) for r in data.row[bad][:10])
         raise EstimationError(
             f"non-finite residual at session rows {rows}: a reading at the zenith or NaN input; "
             "remove those sightings"
         )
-    rms_before = float(np.sqrt(np.mean(r0**2))) / ARCSEC
+    rms_before = math.sqrt(float(np.dot(r0.ravel(), r0.ravel())) / r0.size) / ARCSEC
     P = _prior_information(model, priors_rad)
     if prior_gaussian is not None:
         P = P + prior_gaussian.information_rad(model)
@@ -1562,8 +1571,10 @@ def solve(
     )
     determined = np.array([nm not in ident["undetermined"] for nm in model.params])
 
-    sky_rms = math.sqrt(float(np.sum(r[kept] ** 2)) / n_kept) / ARCSEC
-    rms = math.sqrt(float(np.mean(r[kept] ** 2))) / ARCSEC
+    rk = r if n_kept == data.n else r[kept]
+    ss = float(np.dot(rk.ravel(), rk.ravel()))  # sum of squares of the kept residuals
+    sky_rms = math.sqrt(ss / n_kept) / ARCSEC
+    rms = math.sqrt(ss / rk.size) / ARCSEC
     rej_idx = np.flatnonzero(rejected)
     s0 = st.s0
     info: dict[str, Any] = {

@@ -67,7 +67,11 @@ NOISE_SETTLED: float = 1e-4
 def robust_scale(e: np.ndarray, active: np.ndarray) -> float:
     """Robust per-component sigma of whitened residuals e (N, 2): the median 2-D norm divided
     by its Gaussian value sqrt(2 ln 2) (the norm of a 2-D Gaussian is Rayleigh distributed)."""
-    s = np.hypot(e[:, 0], e[:, 1])[active > 0]
+    return _median_scale(np.hypot(e[:, 0], e[:, 1])[active > 0])
+
+
+def _median_scale(s: np.ndarray) -> float:
+    """:func:`robust_scale` of the 2-D norms ``s`` of the active sightings."""
     med = float(np.median(s)) if s.size else 1.0
     return max(med / RAYLEIGH_MEDIAN, 1e-12)
 
@@ -222,8 +226,17 @@ def run_stages(
         )
         return v
 
+    last: list = [None, None, None]  # the last whitened(): its v, sky_sigma object, result
+
     def whitened(v: np.ndarray) -> np.ndarray:
-        return sighting_residuals(problem, v) / data.sky_sigma
+        """The whitened residuals at v (the last result again when asked at the same v and
+        whitening: the noise-level statistics read them several times; not to be modified)."""
+        if last[1] is data.sky_sigma and np.array_equal(last[0], v):
+            return last[2]
+        e = sighting_residuals(problem, v)
+        np.divide(e, data.sky_sigma, out=e)  # sighting_residuals returns a copy
+        last[:] = [np.array(v, dtype=float), data.sky_sigma, e]
+        return e
 
     v = res.v
     rejected = np.zeros(data.n, dtype=bool)
@@ -256,9 +269,8 @@ def run_stages(
             rstate.k = float(robust_k) if robust_k is not None else DEFAULT_ROBUST_K[robust]
             v = run(robust, v, loose=refit)
         # 2. rejection beyond REJECT_K robust sigmas (the scale of the final robust answer)
-        e = whitened(v)
-        sc = robust_scale(e, data.active)
-        s = np.hypot(e[:, 0], e[:, 1])
+        s = np.hypot(*whitened(v).T)
+        sc = _median_scale(s[data.active > 0])
         res.weights = kernel_weight_loss(rstate.kind, s / sc, rstate.k)[0]
         rejected = s > REJECT_K * sc
         res.robust = {  # the robust noise scale in the units of the original whitening
@@ -296,15 +308,15 @@ def run_stages(
 
     def variance_factor(v_now: np.ndarray, dof_v: float) -> float:
         e_now = whitened(v_now)
-        return math.sqrt(float(np.sum(eff_w[:, None] * e_now**2)) / dof_v)
+        return math.sqrt(float(np.einsum("ij,ij->i", e_now, e_now) @ eff_w) / dof_v)
 
     eff_w = res.weights * data.active if (robust != "none" and not refit) else data.active
     dof = dof_now(v)
     s0_rel = variance_factor(v, dof)
     if robust == "none":  # how many sightings a robust kernel would have rejected
-        e = whitened(v)
-        sc = robust_scale(e, data.active)
-        res.residual_outliers = int(np.sum(np.hypot(e[:, 0], e[:, 1]) > REJECT_K * sc))
+        s = np.hypot(*whitened(v).T)
+        sc = _median_scale(s[data.active > 0])
+        res.residual_outliers = int(np.count_nonzero(s > REJECT_K * sc))
     s0 = s0_rel * sigma_factor
     test = noise_test(s0, dof)
     apply = estimated or (test["above"] and not trust_sigmas)

@@ -206,6 +206,31 @@ def test_condensed_chunk_factor_has_the_full_rows_normal_equations(kind):
     assert bc @ bc == pytest.approx(bf @ bf, rel=1e-12)
 
 
+@pytest.mark.parametrize("deficient", [False, True])
+def test_condensed_rows_reproduce_the_gram_matrix_with_and_without_full_rank(
+    deficient, monkeypatch
+):
+    """``condensed_rows``: ``R^T R = [A | e]^T [A | e]`` to rounding, from Cholesky when the
+    Gram matrix is positive definite and from the clipped eigen-decomposition when a column is
+    a multiple of another (droll and tilt_stbd in one chunk): the test records which path ran,
+    so each case proves its own path."""
+    rng = np.random.default_rng(41)
+    A = rng.normal(size=(400, 6)) * np.array([1.0, 1e3, 1e-3, 1.0, 5.0, 1.0])
+    if deficient:
+        A[:, 4] = -2.5 * A[:, 0]
+    e = rng.normal(size=400)
+    M = np.column_stack([A, e])
+    eigh_calls = []
+    orig = np.linalg.eigh
+    monkeypatch.setattr(np.linalg, "eigh", lambda G: eigh_calls.append(1) or orig(G))
+    R = factors.condensed_rows(A, e)
+    assert R.shape == (7, 7)
+    assert bool(eigh_calls) == deficient  # positive definite: Cholesky; else the fallback
+    G = M.T @ M
+    d = np.sqrt(np.diag(G))
+    np.testing.assert_allclose((R.T @ R) / np.outer(d, d), G / np.outer(d, d), atol=1e-13)
+
+
 def test_condensed_graph_solves_like_the_full_rows_and_qr_uses_the_full_rows():
     s = small_session(13, n=900, model=Model("euler"))
     kw = dict(robust="huber", chunk_size=200)
