@@ -240,14 +240,35 @@ def measure(step: str, path: str, per_row_max: int) -> dict:
 
         if step == "fg_solve":
             factors.solve(s.subset(np.arange(min(s.n, 2000))), model, robust="none")  # warm-up
-            times, passes = [], [one_pass()]
-            for _ in range(FG_REPEATS):  # interleaved with passes: both see the same load
+            # the solve's own frames evaluations, timed where the factors call them: what the
+            # solve spends in the model (with and without the Jacobian) and what it spends
+            # around it (a perf_counter pair per chunk call: ~1 ms in a 1e6 solve)
+            in_frames = {True: 0.0, False: 0.0}
+            evaluate = factors.SightingData.residual_and_jacobian
+
+            def timed(self, x, model, fixed_rad, jacobian, rows=slice(None)):
                 t0 = time.perf_counter()
-                est = factors.solve(s, model, robust="none")  # the constant solve
-                times.append(time.perf_counter() - t0)
-                passes.append(one_pass())
-            out.update(wall_s=min(times), rows=s.n, rows_timed=s.n)
+                try:
+                    return evaluate(self, x, model, fixed_rad, jacobian, rows)
+                finally:
+                    in_frames[bool(jacobian)] += time.perf_counter() - t0
+
+            times, passes, split = [], [one_pass()], []
+            factors.SightingData.residual_and_jacobian = timed
+            try:
+                for _ in range(FG_REPEATS):  # interleaved with passes: both see the same load
+                    in_frames.update({True: 0.0, False: 0.0})
+                    t0 = time.perf_counter()
+                    est = factors.solve(s, model, robust="none")  # the constant solve
+                    times.append(time.perf_counter() - t0)
+                    split.append((in_frames[True], in_frames[False]))
+                    passes.append(one_pass())
+            finally:
+                factors.SightingData.residual_and_jacobian = evaluate
+            best = int(np.argmin(times))
+            out.update(wall_s=times[best], rows=s.n, rows_timed=s.n)
             out["pass_same_process_s"] = min(passes)
+            out["frames_jacobian_s"], out["frames_residual_s"] = split[best]
             out["chunk_size"] = int(est.info.get("chunk_size", 0))
         else:
             times = [one_pass() for _ in range(FG_REPEATS)]
@@ -377,6 +398,15 @@ def summarize(rows: pd.DataFrame) -> pd.DataFrame:
                 f"{r.wall_s / p_same:.2f}x the best pass run between the solves in the same "
                 f"process ({p_same:.3g} s)"
             )
+            fj, fr = (
+                getattr(r, "frames_jacobian_s", np.nan),
+                getattr(r, "frames_residual_s", np.nan),
+            )
+            if pd.notna(fj) and pd.notna(fr):
+                note += (
+                    f"; inside it frames {fj / p_same:.2f} passes with the Jacobian and "
+                    f"{fr / p_same:.2f} without, the rest {(r.wall_s - fj - fr) / p_same:.2f}"
+                )
         if getattr(r, "failure", "") and isinstance(r.failure, str):
             note = r.failure
         notes.append(note)
@@ -539,6 +569,8 @@ def main(argv: list[str] | None = None) -> int:
         "minflt",
         "runs",
         "total_s_all",
+        "frames_jacobian_s",
+        "frames_residual_s",
     ):
         if c not in frame:
             frame[c] = np.nan

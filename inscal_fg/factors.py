@@ -1276,7 +1276,7 @@ class FinalModel:
 WARM_START_MIN: int = 100_000
 """Sessions of at least this many sightings start the solve from the same estimator's answer
 on every k-th sighting (:data:`WARM_START_ROWS` of them; :func:`solve`)."""
-WARM_START_ROWS: int = 20_000
+WARM_START_ROWS: int = 10_000
 
 
 def _warm_start(session: Session, solve_kw: dict[str, Any]) -> np.ndarray | None:
