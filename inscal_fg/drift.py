@@ -1294,7 +1294,7 @@ def solve_drift(
         )
     dm = drift_model(model, random_walk, DEFAULT_KNOT_S if knot_s is None else knot_s, schuler)
     if not incremental:
-        return _batch(
+        est = _batch(
             session,
             dm,
             priors=priors,
@@ -1307,6 +1307,7 @@ def solve_drift(
             trust_sigmas=trust_sigmas,
             weak_sigma_arcsec=weak_sigma_arcsec,
         )
+        return _record_fixed(est, fixed)
     session = _sorted_session(session)
     noise_note = None
     if sigma_arcsec is None and (session.sigma_az is None or session.sigma_el is None):
@@ -1327,6 +1328,14 @@ def solve_drift(
     est.weak_sigma_arcsec = float(weak_sigma_arcsec)
     if noise_note:
         est.info["noise"] = noise_note
+    return _record_fixed(est, fixed)
+
+
+def _record_fixed(est: Estimate, fixed: Mapping[str, float] | None) -> Estimate:
+    """``info["fixed_arcsec"]``: the held values the solve used (what the report's residuals
+    and the model checks evaluate the model with: :func:`inscal_fg.report.fixed_of`)."""
+    if fixed:
+        est.info["fixed_arcsec"] = {str(k): float(v) for k, v in fixed.items()}
     return est
 
 

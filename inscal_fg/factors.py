@@ -1605,6 +1605,7 @@ def solve(
             for i in rej_idx
         ],
         "priors": {k: {"value": v, "sigma": s} for k, (v, s) in (priors or {}).items()},
+        **({"fixed_arcsec": {k: float(v) for k, v in fixed.items()}} if fixed else {}),
         "chunk_size": 1 if per_sighting else chunk_size,
         "information_rad": FP.tolist(),  # F + P at the answer, final noise level (rad^-2)
         "warnings": list(st.warnings),

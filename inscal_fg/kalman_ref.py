@@ -1093,6 +1093,7 @@ def ekf(
         "random_walk": {k: float(v) for k, v in (random_walk or {}).items()},
         "priors": {k: list(v) for k, v in (priors or {}).items()},
         "prior_sigma_arcsec": float(prior_sigma_arcsec),
+        **({"fixed_arcsec": dict(fixed_arcsec)} if fixed_arcsec else {}),  # the held values
     }
     return Estimate(
         method="ekf",

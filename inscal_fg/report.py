@@ -291,9 +291,17 @@ def rms_arcsec(r: np.ndarray, mask: np.ndarray | None = None) -> float | None:
 
 
 def fixed_of(estimate: Estimate) -> dict[str, float] | None:
-    """Held-fixed parameter values (rad) an estimator recorded in ``info['fixed_rad']``."""
-    fixed = estimate.info.get("fixed_rad") if estimate.info else None
-    return dict(fixed) if fixed else None
+    """Held-fixed parameter values (rad) of an estimate: ``info['fixed_arcsec']``, which
+    factors.solve, drift.solve_drift and kalman_ref.ekf record when given held values (or an
+    ``info['fixed_rad']`` a caller set), None when nothing was held. The report's residuals and
+    the model checks evaluate the model with them: without them a fit that held a term at a
+    non-zero value would be reported with that term at zero."""
+    info = estimate.info or {}
+    if info.get("fixed_rad"):
+        return {str(k): float(v) for k, v in info["fixed_rad"].items()}
+    if info.get("fixed_arcsec"):
+        return {str(k): float(v) * ARCSEC for k, v in info["fixed_arcsec"].items()}
+    return None
 
 
 # --------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from inscal_fg import drift, factors, kalman_ref, simulate
+from inscal_fg import drift, factors, kalman_ref, report, simulate
 from inscal_fg.errors import EstimationError, InputError
 from inscal_fg.frames import ARCSEC, Model
 from inscal_fg.report import per_sighting_x
@@ -281,6 +281,9 @@ def test_smoothed_track_beats_forward_ekf_and_paper(drifting):
     late = session.subset(session.t_s > session.t_s[0] + 600.0)
     smooth = drift.solve_drift(session, ins, RW, 60.0, fixed=THEODOLITE)
     ekf = kalman_ref.ekf(session, ins, random_walk=RW, sigma_arcsec=3.0, fixed_arcsec=THEODOLITE)
+    # both record the held values, which the report and the checks evaluate the model with
+    held = {k: v * ARCSEC for k, v in THEODOLITE.items()}
+    assert report.fixed_of(smooth) == report.fixed_of(ekf) == held
     e_s = _track_rms_arcsec(smooth, late, truth, RW)
     e_k = _track_rms_arcsec(ekf, late, truth, RW)
     for name in RW:

@@ -420,6 +420,41 @@ def test_model_option_on_a_ship_session_adds_the_ins_terms(tmp_path):
                                       "c", "tilt_bow", "tilt_stbd", "tx"]  # fmt: skip
 
 
+def test_a_term_held_at_a_non_zero_value_is_in_the_reported_residuals(tmp_path):
+    """--model with a fixed (=) term held at a non-zero value: the fit holds it, and the JSON's
+    RMS figures and the model checks must evaluate the model with it too (they once read the
+    held values from an info key no estimator wrote and reported the fit with the term at
+    zero: 26 arcsec here instead of the fit's 4.4)."""
+    import json
+    from importlib import resources
+
+    from inscal_fg import factors, report
+    from inscal_fg.session import read_session
+
+    mfile, js = tmp_path / "held.mod", tmp_path / "r.json"
+    mfile.write_text(MOD_TEXT.replace("=NPAE       +3.5000", "=NPAE      +60.0000"))
+    rc = compare_main(
+        ["--model", str(mfile), "--json", str(js), "--methods", "factor_graph,ekf", "--quiet"]
+    )  # the bundled example session
+    assert rc == 0
+    obj = json.loads(js.read_text())
+    session = read_session(str(resources.files("inscal_fg") / "data" / "example_session.csv"))
+    names, fixed = tpoint.model_params(tpoint.read_model(mfile))
+    assert fixed == {"b": 60.0}
+    est = factors.solve(session, Model("euler", ("droll", "dpitch", "dheading", *names)),
+                        fixed=fixed)  # fmt: skip
+    assert est.info["fixed_arcsec"] == {"b": 60.0}
+    assert report.fixed_of(est) == {"b": 60.0 * ARCSEC}
+    fg = obj["estimators"]["factor_graph"]
+    assert fg["rms_arcsec"] == pytest.approx(est.rms_arcsec, rel=1e-9)
+    at_zero = report.sky_residuals(session, est.model, est.x, None)
+    assert float(np.sqrt(np.mean(at_zero**2))) / ARCSEC > 3 * est.rms_arcsec  # it matters
+    ekf = obj["estimators"]["ekf"]  # the EKF holds the same value and is reported with it
+    assert ekf["rms_arcsec"] == pytest.approx(fg["rms_arcsec"], rel=0.01)
+    outl = obj["checks"]["items"]["outliers"]
+    assert outl["status"] == "passed"  # with the term at zero the residuals look like outliers
+
+
 def _both_routes(tmp_path, args):
     """One compare run writing --save-tpoint-model and --save-calibration, then the
     calibration file's --tpoint-model: (live file text, file text from the calibration, cal)."""
