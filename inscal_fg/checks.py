@@ -1016,16 +1016,13 @@ def _gauge_pins(session: Session, kept: np.ndarray, model: Model, x0: np.ndarray
     exactly unobservable direction) on the sightings ``kept`` (session order) from ``x0``: the
     same strided sample of about 10,000 sightings, the same null test on the geometry and the
     same choice of parameter (the largest loading)."""
-    import dataclasses
 
-    from .factors import NOMINAL_SIGMA_ARCSEC, SightingData, parameter_information
-    from .identifiability import analyze, geometry_sigma
+    from .factors import NOMINAL_SIGMA_ARCSEC, SightingData, information_and_geometry
+    from .identifiability import analyze
 
     sample = kept[:: max(1, kept.size // 10000)]
     data = SightingData.from_session(session.subset(sample), NOMINAL_SIGMA_ARCSEC * ARCSEC)
-    F0 = parameter_information(data, model, x0, None)
-    geo = dataclasses.replace(data, sky_sigma=geometry_sigma(data.sky_sigma, data.active))
-    G0 = parameter_information(geo, model, x0, None)
+    F0, G0 = information_and_geometry(data, model, x0, None)
     ident = analyze(F0, model.params, geometry=G0)
     pinned: list[int] = []
     for wd in ident["weak_directions"]:

@@ -1071,6 +1071,28 @@ def _geometry_information(
     return parameter_information(geo, model, x, fixed_rad)
 
 
+def information_and_geometry(
+    data: SightingData,
+    model: Model,
+    x: np.ndarray,
+    fixed_rad: dict[str, float] | None = None,
+    chunk_size: int = 20000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(parameter_information, _geometry_information)`` of the same sightings at the same x
+    from one evaluation of the Jacobian (the same numbers, bitwise: the same operations on the
+    same chunks), for the null test before a solve."""
+    geo = geometry_sigma(data.sky_sigma, data.active)
+    sw = np.sqrt(data.active)[:, None, None]
+    F = np.zeros((model.k, model.k))
+    G = np.zeros((model.k, model.k))
+    for a in range(0, data.n, chunk_size):
+        b = min(a + chunk_size, data.n)
+        _, J = data.residual_and_jacobian(x, model, fixed_rad, True, slice(a, b))
+        F += information_from_jacobian(J / data.sky_sigma[a:b, :, None] * sw[a:b])
+        G += information_from_jacobian(J / geo[a:b, :, None] * sw[a:b])
+    return F, G
+
+
 def _dominance_error(
     err: EstimationError,
     data: SightingData,
@@ -1484,8 +1506,7 @@ def solve(
     # (the null test on the geometry: sigmas clipped to a robust range, so that one sighting
     # with a tiny sigma cannot push a weak direction below the null threshold)
     sub = data.take(slice(None, None, max(1, data.n // 10000)))
-    F0 = parameter_information(sub, model, x, fixed_rad)
-    G0 = _geometry_information(sub, model, x, fixed_rad)
+    F0, G0 = information_and_geometry(sub, model, x, fixed_rad)
     ident0 = analyze(F0 + P, model.params, geometry=G0 + P)
     problem.gauge = _gauge_factors(problem, ident0, x, float(np.max(np.diag(F0 + P))))
     n_null = sum(1 for wd in ident0["weak_directions"] if wd["null"])

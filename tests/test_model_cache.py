@@ -5,6 +5,7 @@ factors, bitwise)."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import gtsam
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 from test_factors import FULL_RANK, TRUTH, small_session
 
-from inscal_fg import factors, frames
+from inscal_fg import factors, frames, identifiability
 from inscal_fg.frames import ARCSEC, Model
 
 
@@ -380,3 +381,24 @@ def test_a_subsample_without_an_estimate_leaves_the_given_start(monkeypatch):
     assert warm.info["warm_start"]["used"] is False
     assert warm.info["warm_start"]["start_offset_arcsec"] is None
     assert np.max(np.abs(warm.x - cold.x)) < 1e-8 * ARCSEC
+
+
+def test_the_null_test_informations_from_one_jacobian_are_the_two_separate_ones():
+    """``information_and_geometry`` (one Jacobian evaluation, two weightings) gives bitwise the
+    information and the clipped-sigma geometry information of the two separate functions, on
+    sightings whose sigmas spread beyond the clipping range and with a rejected sighting."""
+    s = small_session(14, n=700)
+    data = factors.SightingData.from_session(s, 5 * ARCSEC)
+    rng = np.random.default_rng(14)
+    data.sky_sigma = data.sky_sigma * rng.uniform(0.05, 20.0, size=data.sky_sigma.shape)
+    data.active = np.ones(data.n)
+    data.active[[3, 400]] = 0.0
+    x = frames.params_vector(FULL_RANK, TRUTH)
+    F, G = factors.information_and_geometry(data, FULL_RANK, x, None, chunk_size=300)
+    F_ref = factors.parameter_information(data, FULL_RANK, x, None, chunk_size=300)
+    geo = dataclasses.replace(
+        data, sky_sigma=identifiability.geometry_sigma(data.sky_sigma, data.active)
+    )
+    G_ref = factors.parameter_information(geo, FULL_RANK, x, None, chunk_size=300)
+    assert np.array_equal(F, F_ref) and np.array_equal(G, G_ref)
+    assert not np.allclose(F / np.abs(F).max(), G / np.abs(G).max())  # the clipping mattered
