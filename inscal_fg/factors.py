@@ -1487,14 +1487,9 @@ def solve(
     x = x_initial = _x0_vector(model, x0)
     warm = session.n >= WARM_START_MIN and not per_sighting
     # the solve linearizes at x, unless it starts from the warm start
-    r0 = sighting_residuals(problem, x, keep_jacobian=not warm)
-    bad = None if math.isfinite(float(np.sum(r0))) else ~np.all(np.isfinite(r0), axis=1)
-    if bad is not None:  # (a NaN or infinity anywhere makes the sum non-finite)
-        rows = ", ".join(str(int(r)) for r in data.row[bad][:10])
-        raise EstimationError(
-            f"non-finite residual at session rows {rows}: a reading at the zenith or NaN input; "
-            "remove those sightings"
-        )
+    with np.errstate(divide="ignore", invalid="ignore"):  # said below, row by row
+        r0 = sighting_residuals(problem, x, keep_jacobian=not warm)
+    frames.check_finite_residuals(r0, data.row)
     rms_before = math.sqrt(float(np.dot(r0.ravel(), r0.ravel())) / r0.size) / ARCSEC
     P = _prior_information(model, priors_rad)
     if prior_gaussian is not None:

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import terms as _terms
+from .errors import EstimationError
 
 ARCSEC = np.pi / (180.0 * 3600.0)
 """One arcsecond in radians."""
@@ -529,6 +530,23 @@ def residual_and_jacobian(
     J = -J
     J[:, 0, :] *= np.cos(np.asarray(obs_el, dtype=float))[:, None]
     return r, J
+
+
+def check_finite_residuals(r: np.ndarray, row: np.ndarray, who: str = "") -> None:
+    """EstimationError naming the session rows (the first ten) whose residuals ``r`` (N, 2)
+    are not finite: a reading at the zenith or the horizon, where a tan E, sec E or cot E term
+    of the model is infinite, or a NaN the input let through. One sum decides the usual case
+    (a NaN or an infinity anywhere makes it non-finite)."""
+    if np.isfinite(np.sum(r)):
+        return
+    bad = np.flatnonzero(~np.all(np.isfinite(r), axis=1))
+    rows = ", ".join(str(int(x)) for x in np.asarray(row)[bad[:10]])
+    more = f" and {bad.size - 10} more" if bad.size > 10 else ""
+    raise EstimationError(
+        f"{who}non-finite residual at session rows {rows}{more}: a reading at the zenith or the "
+        "horizon, where a tan E, sec E or cot E term of the model is infinite, or NaN input; "
+        "remove those sightings (or the term)"
+    )
 
 
 def correct_reading(

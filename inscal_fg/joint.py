@@ -368,9 +368,13 @@ def solve_joint(
     if gauss is not None:
         problem.graph.add(gauss[0])
     x = np.zeros(len(layout.keys))
-    r0 = factors.sighting_residuals(problem, x)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r0 = factors.sighting_residuals(problem, x)
     if not np.all(np.isfinite(r0)):
-        raise EstimationError("non-finite residual: a reading at the zenith or NaN input")
+        raise EstimationError(
+            "non-finite residual: a reading at the zenith or the horizon, where a tan E, sec E or "
+            "cot E term of the model is infinite, or NaN input; remove those sightings"
+        )
     rms_before = float(np.sqrt(np.mean(r0**2))) / ARCSEC
 
     # 1. exact null directions (at the start) get gauge priors, as factors.solve does

@@ -980,6 +980,9 @@ def ekf(
         )
     dt = np.clip(dt, 0.0, None)
     cos_el = np.cos(s.theo_el)
+    with np.errstate(divide="ignore", invalid="ignore"):  # the same refusal as the factor graph's
+        r_start, _ = s.residual_and_jacobian(x0, model, fixed=fixed, jacobian=False)
+    frames.check_finite_residuals(r_start, s.row, "the EKF: ")
 
     def measure(idx: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return s.residual_and_jacobian(x, model, fixed=fixed, rows=idx)

@@ -145,6 +145,28 @@ def test_tpoint_at_elevation_zero_with_a_random_walk_is_not_a_bug(folder, capsys
     assert "not finite" in msg and "elevation" in msg
 
 
+@pytest.mark.parametrize("methods", ["factor_graph", "ekf", "kalman_paper,ekf"])
+def test_one_sighting_at_the_horizon_with_a_cot_e_term_is_named_by_every_method(
+    folder, capsys, methods
+):
+    """Fuzz case 4356 of seed 37: a TPOINT run with one sighting at elevation 0 and the default
+    terms (tx: cot E, infinite there). The factor graph refused it with a message that said
+    only "the zenith"; the EKF ran on an infinite row, printed numpy's warnings and reported a
+    6444-arcsec RMS as "ok". Both now name the row and the horizon, exit 3, no warning."""
+    obs = [
+        f"{a:.4f} {e:.4f} {a + 0.01:.4f} {e:.4f}"
+        for a, e in zip(
+            range(5, 360, 30), [20, 35, 50, 65, 80, 30, 45, 60, 75, 25, 40, 55], strict=True
+        )
+    ]
+    lines = ["caption", ": ALTAZ", SITE] + obs[:6] + ["136.5575 0 136.5675 0"] + obs[6:]
+    path = folder / "horizon.dat"
+    path.write_text("\n".join(lines) + "\n")
+    rc = compare.main([str(path), "--quiet", "--methods", methods])
+    msg = _error(capsys, 3, rc)
+    assert "rows 10:" in msg and "horizon" in msg and "cot E" in msg, msg  # line 10 of the file
+
+
 # ---- 2. random-walk knots are bounded before anything is allocated --------------------------
 @pytest.mark.parametrize("knot", ["1e-9", "5e-324", "0", "-1", "inf", "nan"])
 def test_absurd_knot_spacings_are_refused(folder, capsys, knot):
