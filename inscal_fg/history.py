@@ -205,7 +205,6 @@ def control_chart(hist: dict[str, Any], path: str) -> None:
     )
     fig.tight_layout()
     _save(fig, Path(path))
-    plt.close(fig)
 
 
 def build_parser(prog: str = "python -m inscal_fg.history") -> argparse.ArgumentParser:

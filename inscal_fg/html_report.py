@@ -168,7 +168,6 @@ def figure_sky_map(comp: Comparison, path: Path) -> None:
     ax.set_title("Sky map of the sightings (elevation rings in deg)", fontsize=10)
     fig.tight_layout()
     _save(fig, path)
-    plt.close(fig)
 
 
 def _data_uri(path: Path) -> str:

@@ -121,5 +121,4 @@ def write_figure(target: str | os.PathLike, df: pd.DataFrame, checks: dict | Non
     fig.suptitle("Sky residuals after the joint calibration, per session and instrument")
     fig.tight_layout()
     _save(fig, target)
-    plt.close(fig)
     return target

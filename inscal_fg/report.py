@@ -991,17 +991,24 @@ def _pyplot():
 
 
 def _save(fig, path: Path) -> None:
-    suffix = path.suffix.lower() or ".png"
-    if suffix not in IMAGE_SUFFIXES:  # matplotlib's own error would be a ValueError
-        raise InputError(
-            located(str(path), None, None, f"a figure cannot be a {suffix} file",
-                    f"give one of {', '.join(IMAGE_SUFFIXES)}")
-        )  # fmt: skip
+    """Write ``fig`` to ``path`` (atomically) and close it, also when the path is refused or
+    the write fails: pyplot keeps every figure it made until it is closed, so a caller that
+    catches the error (a library user, a test harness running many commands in one process)
+    would otherwise keep the figure and, after 20 of them, get matplotlib's warning."""
+    try:
+        suffix = path.suffix.lower() or ".png"
+        if suffix not in IMAGE_SUFFIXES:  # matplotlib's own error would be a ValueError
+            raise InputError(
+                located(str(path), None, None, f"a figure cannot be a {suffix} file",
+                        f"give one of {', '.join(IMAGE_SUFFIXES)}")
+            )  # fmt: skip
 
-    def write(tmp: str) -> None:
-        fig.savefig(tmp, dpi=110, format=suffix.lstrip("."))
+        def write(tmp: str) -> None:
+            fig.savefig(tmp, dpi=110, format=suffix.lstrip("."))
 
-    atomic_write(path, write)
+        atomic_write(path, write)
+    finally:
+        _pyplot().close(fig)
 
 
 def figure_residuals(comp: Comparison, path: Path) -> None:
@@ -1064,7 +1071,6 @@ def figure_residuals(comp: Comparison, path: Path) -> None:
     fig.suptitle(f"Sky residuals before / after calibration ({method}): {name}")
     fig.tight_layout()
     _save(fig, path)
-    plt.close(fig)
 
 
 def figure_convergence(comp: Comparison, path: Path) -> bool:
@@ -1131,7 +1137,6 @@ def figure_convergence(comp: Comparison, path: Path) -> bool:
     fig.suptitle("Convergence (arcsec); shaded: factor graph 1-sigma")
     fig.tight_layout()
     _save(fig, path)
-    plt.close(fig)
     return True
 
 
@@ -1179,7 +1184,6 @@ def figure_series(comp: Comparison, path: Path) -> bool:
     fig.suptitle("Time-varying parameters")
     fig.tight_layout()
     _save(fig, path)
-    plt.close(fig)
     return True
 
 

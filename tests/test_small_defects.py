@@ -198,3 +198,24 @@ def test_noise_check_uses_the_fractional_dof_of_a_fit_with_a_prior(small_session
     assert got.statistic["dof"] == 7.5
     assert got.threshold["interval_99"] == pytest.approx(list(checks.s0_interval(1.0, 7.5)))
     assert got.threshold["interval_99"] != pytest.approx(list(checks.s0_interval(1.0, 7)))
+
+
+@pytest.mark.parametrize("name", ["missing/fig.png", "fig.xyz", "fig.png"])
+def test_a_figure_is_closed_whether_or_not_it_could_be_written(tmp_path, name):
+    """Fuzz cases 8166 and 8208 of seed 37: many commands in one process, some with a figure
+    path that cannot be written, ended in matplotlib's "More than 20 figures have been opened":
+    a refused write skipped the figure's close. ``report._save`` closes it in every case."""
+    from inscal_fg import report
+    from inscal_fg.errors import InputError
+
+    plt = report._pyplot()
+    fig = plt.figure()
+    target = tmp_path / name
+    if name == "fig.png":
+        report._save(fig, target)
+        assert target.is_file()
+    else:
+        with pytest.raises((InputError, OSError)):
+            report._save(fig, target)
+        assert not target.exists()
+    assert not plt.fignum_exists(fig.number)
