@@ -193,6 +193,32 @@ def save_calibration(path: str | os.PathLike, calibration: dict[str, Any]) -> No
     write_json(path, calibration)
 
 
+def _check_times(cal: dict[str, Any]) -> None:
+    """``created_utc`` and ``span.utc_start`` / ``span.utc_end``: null or an ISO 8601 UTC string
+    (``history`` orders and labels calibrations by them); ``span.t_start_s`` / ``t_end_s``: null
+    or a finite number. ValueError naming the key otherwise (a NaN, a number where a time
+    string belongs, ``"yesterday"``)."""
+    span = cal.get("span") or {}
+    for key, v in (("created_utc", cal.get("created_utc")), ("span.utc_start",
+                   span.get("utc_start")), ("span.utc_end", span.get("utc_end"))):  # fmt: skip
+        if v is None:
+            continue
+        ok = isinstance(v, str)
+        if ok:
+            try:
+                np.datetime64(v[:-1] if v.endswith("Z") else v)
+            except ValueError:
+                ok = False
+        if not ok:
+            raise ValueError(f"{key} {v!r} is not a UTC time (ISO 8601, e.g. 2026-03-20T19:30:00Z)")
+    for key in ("t_start_s", "t_end_s"):
+        v = span.get(key)
+        if v is not None and (
+            isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+        ):
+            raise ValueError(f"span.{key} {v!r} is not a finite number of seconds")
+
+
 def load_calibration(
     path: str | os.PathLike, joint_ok: bool = False
 ) -> tuple[Model | None, np.ndarray, np.ndarray | None, dict[str, float], dict[str, Any]]:
@@ -299,6 +325,7 @@ def load_calibration(
         for key, kind in (("span", dict), ("sessions", list), ("source", dict)):
             if cal.get(key) is not None and not isinstance(cal[key], kind):
                 raise ValueError(f"{key!r} must be {'an object' if kind is dict else 'a list'}")
+        _check_times(cal)
         fixed_raw = cal.get("fixed") or {}
         if not isinstance(fixed_raw, dict):
             raise ValueError("'fixed' must be an object {NAME: arcsec}")

@@ -72,3 +72,33 @@ def test_history_bad_input(five, tmp_path, capsys):
     assert history.main([*paths[:2], "--threshold", "-1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(e.startswith("error: ") for e in err)
+
+
+@pytest.mark.parametrize(
+    "key, value",
+    [("utc_start", float("nan")), ("utc_start", 3.5), ("utc_end", "yesterday"),
+     ("t_start_s", float("inf")), ("created_utc", 20260320)],
+)  # fmt: skip
+def test_a_calibration_time_that_is_not_a_time_is_bad_input(five, tmp_path, capsys, key, value):
+    """Fuzz case 9058 of the joint run with seed 41: a calibration whose span.utc_start was
+    NaN (JSON allows it) crashed history's chart (exit 1, "'float' object is not
+    subscriptable"). The times are checked when the file is read: one line naming the key,
+    exit 2, for history and apply alike."""
+    from inscal_fg import apply
+    from inscal_fg.errors import InputError
+
+    _, paths = five
+    cal = json.loads(open(paths[1]).read())
+    if key == "created_utc":
+        cal[key] = value
+    else:
+        cal["span"][key] = value
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(cal))  # NaN and Infinity as Python's json writes them
+    plot = tmp_path / "chart.png"
+    assert history.main([paths[0], str(bad), "--plot", str(plot), "--quiet"]) == 2
+    with pytest.raises(InputError) as info:
+        apply.load_calibration(bad)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and key in err[0], err
+    assert key in str(info.value) and not plot.exists()
