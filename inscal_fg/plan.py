@@ -364,6 +364,11 @@ def _build(args: argparse.Namespace) -> tuple[str, dict[str, Any], Model | None,
 
         if ins is None:
             ins = sim.PRESETS.get(scenario, {}).get("ins_model", "euler")
+        if ins not in frames.DEFAULT_PARAMS:  # --set ins_model=... reaches here unchecked
+            raise InputError(
+                f"--set ins_model={ins}: not an INS model; use one of "
+                f"{', '.join(frames.DEFAULT_PARAMS)}"
+            )
         try:
             model = Model(ins, tuple(params) if params else frames.DEFAULT_PARAMS[ins])
         except ValueError as err:

@@ -225,6 +225,9 @@ def test_the_knot_bound_can_be_raised_but_not_past_the_stack_limit(monkeypatch):
         (["--set", "sky=fixed", "--set", "ref_el_deg=95"], "ref_el_deg = 95 is outside"),
         (["--headings", "a,b"], "--headings:"),
         (["--n", "100000000"], "INSCAL_FG_MAX_ROWS"),
+        # fuzz cases 1325 and 13413 of the classic run with seed 43 (exit 1, KeyError)
+        (["--n", "200", "--set", "ins_model=+-"], "--set ins_model=+-: not an INS model"),
+        (["--n", "200", "--set", "ins_model=1"], "use one of euler, level"),
     ],
 )
 def test_plan_refuses_nonsense_in_one_line(capsys, argv, says):
