@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import hashlib
 import io
 import json
@@ -409,7 +410,9 @@ def joint_calibration_text(rng: np.random.Generator, tmp: Path) -> str:
     hostile = [None, float("inf"), float("nan"), -1.0, 1e12, "x", [1, 2], {}, True, 0, "T9", ""]
     for _ in range(int(rng.integers(1, 4)) if rng.random() < 0.5 else 0):
         kind = int(rng.integers(0, 5))
-        v = hostile[int(rng.integers(len(hostile)))]
+        # a copy: the same [1, 2] inserted twice, once inside itself, made the object circular
+        # and crashed json.dumps (the harness, seed 53 of the joint kinds)
+        v = copy.deepcopy(hostile[int(rng.integers(len(hostile)))])
         if kind == 0:  # any leaf or branch replaced
             path = _json_path(rng, cal)
             if path:
