@@ -358,3 +358,24 @@ def test_joint_report_all_or_none(joint_report, tmp_path, capsys):
     assert "r.html" in err and "Traceback" not in err
     assert not js.exists()
     assert sorted(f.name for f in tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("methods", ["kalman_paper,ekf", "ekf"])
+def test_report_without_the_factor_graph(tmp_path, capsys, methods):
+    """Fuzz cases 7683 and 19178 of the classic run with seed 59: --report with --methods that
+    leave out the factor graph crashed the template (exit 1): the JSON's identifiability block of
+    such a run has no determined combinations nor undetermined list. The report is written and
+    shows each method's RMS from the JSON."""
+    out, js = tmp_path / "r.html", tmp_path / "r.json"
+    rc = compare.main(["--methods", methods, "--report", str(out), "--json", str(js), "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    obj = json.loads(js.read_text())
+    assert "determined_combinations" not in obj["identifiability"]  # the case this covers
+    p = _Collect()
+    p.feed(out.read_text(encoding="utf-8"))
+    cells = dict(p.cells)
+    for m in methods.split(","):  # each method's RMS shown, equal to the JSON's as printed
+        key = f"estimators.{m}.rms_arcsec"
+        assert key in cells and shows(cells[key], obj["estimators"][m]["rms_arcsec"]), m
+    for cell_path, text in p.cells:
+        assert shows(text, json_at(obj, cell_path)), (cell_path, text)
