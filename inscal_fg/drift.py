@@ -77,7 +77,7 @@ from .factors import (
 from .frames import ARCSEC, Model, bridge_variance
 from .identifiability import WEAK_SIGMA_ARCSEC, analyze
 from .priors import check_priors
-from .results import Estimate
+from .results import Estimate, held_values
 from .session import Session
 
 SCHULER_PERIOD_S = 84.4 * 60.0
@@ -1332,10 +1332,8 @@ def solve_drift(
 
 
 def _record_fixed(est: Estimate, fixed: Mapping[str, float] | None) -> Estimate:
-    """``info["fixed_arcsec"]``: the held values the solve used (what the report's residuals
-    and the model checks evaluate the model with: :func:`inscal_fg.report.fixed_of`)."""
-    if fixed:
-        est.info["fixed_arcsec"] = {str(k): float(v) for k, v in fixed.items()}
+    """The held values the solve used, in ``est.info`` (:func:`inscal_fg.results.held_values`)."""
+    est.info.update(held_values(fixed))
     return est
 
 

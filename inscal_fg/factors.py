@@ -63,7 +63,7 @@ from .identifiability import (
     information_from_jacobian,
 )
 from .priors import check_priors, parse_prior  # noqa: F401  (parse_prior: public here too)
-from .results import Estimate
+from .results import Estimate, held_values
 from .session import Session
 
 ROBUST_KERNELS: tuple[str, ...] = ("huber", "cauchy", "tukey", "none")
@@ -1621,7 +1621,7 @@ def solve(
             for i in rej_idx
         ],
         "priors": {k: {"value": v, "sigma": s} for k, (v, s) in (priors or {}).items()},
-        **({"fixed_arcsec": {k: float(v) for k, v in fixed.items()}} if fixed else {}),
+        **held_values(fixed),
         "chunk_size": 1 if per_sighting else chunk_size,
         "information_rad": FP.tolist(),  # F + P at the answer, final noise level (rad^-2)
         "warnings": list(st.warnings),

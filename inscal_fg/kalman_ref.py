@@ -50,7 +50,7 @@ import numpy as np
 from . import frames
 from .errors import EstimationError, InputError
 from .frames import ARCSEC, INS_PARAMS, THEODOLITE_PARAMS, Model
-from .results import Estimate
+from .results import Estimate, held_values
 from .session import Session
 
 DEG = np.pi / 180.0
@@ -1096,7 +1096,7 @@ def ekf(
         "random_walk": {k: float(v) for k, v in (random_walk or {}).items()},
         "priors": {k: list(v) for k, v in (priors or {}).items()},
         "prior_sigma_arcsec": float(prior_sigma_arcsec),
-        **({"fixed_arcsec": dict(fixed_arcsec)} if fixed_arcsec else {}),  # the held values
+        **held_values(fixed_arcsec),
     }
     return Estimate(
         method="ekf",

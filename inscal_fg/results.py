@@ -16,6 +16,16 @@ from .frames import ARCSEC, Model
 from .identifiability import WEAK_SIGMA_ARCSEC, status_of
 
 
+def held_values(fixed_arcsec: Any) -> dict[str, dict[str, float]]:
+    """The ``info`` entry of an estimate made with held values: ``{"fixed_arcsec": {NAME:
+    arcsec}}``, or ``{}`` without any. ``report.fixed_of`` reads it, so the report's residuals
+    and the model checks hold the same values (factors.solve, drift.solve_drift and
+    kalman_ref.ekf record it)."""
+    if not fixed_arcsec:
+        return {}
+    return {"fixed_arcsec": {str(k): float(v) for k, v in fixed_arcsec.items()}}
+
+
 @dataclass
 class Estimate:
     """One estimator's answer on one session.
