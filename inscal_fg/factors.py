@@ -1022,6 +1022,11 @@ def sighting_residuals(
     return out
 
 
+def _whitened(J: np.ndarray, sigma: np.ndarray, sqrt_w: np.ndarray) -> np.ndarray:
+    """Jacobian rows (n, 2, k) divided by their sigmas (n, 2) and times sqrt(weight) (n,)."""
+    return J / sigma[:, :, None] * sqrt_w[:, None, None]
+
+
 def parameter_information(
     data: SightingData,
     model: Model,
@@ -1039,7 +1044,7 @@ def parameter_information(
     for a in range(0, data.n, chunk_size):
         b = min(a + chunk_size, data.n)
         _, J = data.residual_and_jacobian(x, model, fixed_rad, True, slice(a, b))
-        Jw = J / data.sky_sigma[a:b, :, None] * np.sqrt(w[a:b])[:, None, None]
+        Jw = _whitened(J, data.sky_sigma[a:b], np.sqrt(w[a:b]))
         if cumulative:
             blocks.append(total + np.cumsum(np.einsum("nri,nrj->nij", Jw, Jw), axis=0))
             total = blocks[-1][-1].copy()
@@ -1082,14 +1087,14 @@ def information_and_geometry(
     from one evaluation of the Jacobian (the same numbers, bitwise: the same operations on the
     same chunks), for the null test before a solve."""
     geo = geometry_sigma(data.sky_sigma, data.active)
-    sw = np.sqrt(data.active)[:, None, None]
+    sw = np.sqrt(data.active)
     F = np.zeros((model.k, model.k))
     G = np.zeros((model.k, model.k))
     for a in range(0, data.n, chunk_size):
         b = min(a + chunk_size, data.n)
         _, J = data.residual_and_jacobian(x, model, fixed_rad, True, slice(a, b))
-        F += information_from_jacobian(J / data.sky_sigma[a:b, :, None] * sw[a:b])
-        G += information_from_jacobian(J / geo[a:b, :, None] * sw[a:b])
+        F += information_from_jacobian(_whitened(J, data.sky_sigma[a:b], sw[a:b]))
+        G += information_from_jacobian(_whitened(J, geo[a:b], sw[a:b]))
     return F, G
 
 
