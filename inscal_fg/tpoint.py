@@ -266,20 +266,73 @@ def read_indat(path: str | Path, azimuth_zero: str = "north") -> Session:
 
 def _read_lines(name: str) -> list[str]:
     """The lines of the TPOINT file ``name`` (an INDAT or a model file), after the input-file
-    checks; a file that cannot be read is an :class:`~inscal_fg.errors.InputError`."""
+    checks; a file that cannot be read, or is not ASCII/UTF-8 text (:func:`_text`), is an
+    :class:`~inscal_fg.errors.InputError`."""
     check_input_file(name, "TPOINT file")
     try:
-        return Path(name).read_text(errors="replace").splitlines()
+        raw = Path(name).read_bytes()
     except OSError as e:
         raise InputError(
             located(name, None, None, f"cannot read: {e.strerror}", "check the path")
         ) from e
+    return _text(raw, name).splitlines()
+
+
+_NOT_TEXT_FIX = "save it as ASCII or UTF-8 text (TPOINT's own files are ASCII)"
+
+
+def _text(raw: bytes, name: str) -> str:
+    """``raw`` decoded as UTF-8 (a UTF-8 byte-order mark dropped). A UTF-16 or UTF-32 file
+    (byte-order mark, or NUL bytes between ASCII ones), any NUL byte or an invalid UTF-8 byte
+    sequence is a one-line InputError naming the file and line, the bytes shown escaped."""
+    boms = (
+        (b"\xff\xfe\x00\x00", "UTF-32"),
+        (b"\x00\x00\xfe\xff", "UTF-32"),
+        (b"\xff\xfe", "UTF-16"),
+        (b"\xfe\xff", "UTF-16"),
+    )
+    for bom, enc in boms:
+        if raw.startswith(bom):
+            mark = bom.hex(" ").upper()
+            what = f"the file is {enc} text (byte-order mark {mark}), not ASCII/UTF-8"
+            raise InputError(located(name, 1, None, what, _NOT_TEXT_FIX))
+    nul = raw.find(b"\x00")
+    if nul >= 0:
+        line = raw.count(b"\n", 0, nul) + 1
+        head = raw[:64]
+        if head.count(b"\x00") * 2 >= len(head) - 1:  # every other byte: UTF-16 without a BOM
+            what = "the file looks like UTF-16 text without a byte-order mark, not ASCII/UTF-8"
+        else:
+            what = f"a NUL byte (byte {nul + 1}): the file is not ASCII/UTF-8 text"
+        raise InputError(located(name, line, None, what, _NOT_TEXT_FIX))
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = raw.count(b"\n", 0, err.start) + 1
+        bad = "".join(f"\\x{b:02x}" for b in raw[err.start : min(err.end, err.start + 4)])
+        what = f"invalid UTF-8 {bad} (byte {err.start + 1}): the file is not ASCII/UTF-8 text"
+        raise InputError(located(name, line, None, what, _NOT_TEXT_FIX)) from None
+
+
+def _printable(text: str) -> str:
+    """``text`` with every unprintable character (NUL, other control characters, line
+    breaks) shown as its escape (``\\x00``, ``\\x1b``, ``\\n``): an error message stays one
+    line and prints nothing raw on a terminal."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in text)
 
 
 def _read(path: str | Path, azimuth_zero: str) -> tuple[Session, IndatHeader]:
     if azimuth_zero not in AZIMUTH_ZEROS:
         raise ValueError(f"azimuth_zero must be 'north' or 'south', not {azimuth_zero!r}")
-    name = str(path)
+    try:
+        return _read_indat(str(path), azimuth_zero)
+    except InputError as err:  # a quoted line or the path may hold control characters
+        raise InputError(_printable(str(err))) from None
+
+
+def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
     lines = _read_lines(name)
     header: IndatHeader | None = None
     caption = None
@@ -556,6 +609,67 @@ class TpointModelFile:
         return [t for t in self.terms if t.fixed]
 
 
+MODEL_OBS_MAX = 10**9
+"""Largest observation count of a model file's ``T`` line (TPOINT's own I5 column holds 99,999;
+the writer widens it, and a count beyond this is no pointing run)."""
+SKY_RMS_MAX_ARCSEC = 648000.0
+"""Largest sky RMS of a model file (arcsec): 180 deg, no sky residual is larger."""
+_COUNT = re.compile(r"^[0-9]+$")  # TPOINT writes the count as an integer (I5)
+_T_COLUMNS = ((0, 1), (1, 6), (6, 15), (15, 24), (24, 33))
+"""TPOINT's columns of the second line: method A1, count I5, sky RMS F9.4, refraction A F9.3,
+refraction B F9.4 (a count of 10,000 or more runs into the letter: ``T10000``)."""
+_MODEL_FIX = (
+    "the second line is 'T nobs skyrms refA refB': the number of observations (a whole number), "
+    "the sky RMS and TPOINT's two refraction terms in arcsec"
+)
+
+
+def _second_line(text: str) -> list[str] | None:
+    """The five fields of the second line (letter and four numbers), split at blanks, else
+    in TPOINT's columns (:data:`_T_COLUMNS`, for its ``T10000`` or ``T   531000.0000``), else
+    None."""
+    toks = text.split()
+    if len(toks) >= 5 and toks[0] in ("T", "S") and all(_is_number(t) for t in toks[1:5]):
+        return toks[:5]
+    cols = [text[a:b].strip() for a, b in _T_COLUMNS]
+    if (
+        (len(text) <= _T_COLUMNS[-1][1] or not text[_T_COLUMNS[-1][1] :].strip())
+        and cols[0] in ("T", "S")
+        and all(_is_number(c) for c in cols[1:])
+    ):
+        return cols
+    return None
+
+
+def _bounded(tok: str, lo: float, hi: float, where: tuple[str, int], what: str, fix: str) -> float:
+    """The number ``tok`` (already :func:`_is_number`) when finite and in [lo, hi], else a
+    one-line InputError naming the field."""
+    v = float(tok)
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise InputError(located(*where, None, f"{what} {tok} is outside [{lo:g}, {hi:g}]", fix))
+    return v
+
+
+def _term_value(tname: str, tok: str, where: tuple[str, int], fixed: bool) -> float:
+    """A term's value (arcsec): within the range of a calibration parameter
+    (:data:`inscal_fg.limits.PARAM_ARCSEC`, as ``--prior`` and ``--fixed`` values)."""
+    from .limits import PARAM_ARCSEC
+
+    v = float(tok)
+    if not (math.isfinite(v) and abs(v) <= PARAM_ARCSEC):
+        held = "held " if fixed else ""
+        raise InputError(
+            located(
+                *where,
+                None,
+                f"{held}term {tname} = {tok} arcsec is beyond +-{PARAM_ARCSEC:g} arcsec (10 deg), "
+                "the range of a pointing term",
+                "give the term's value in arcsec (is it in another unit?)",
+            )
+        )
+    return v
+
+
 def read_model(path: str | Path) -> TpointModelFile:
     """Read a TPOINT model file (the layout of TPOINT's OUTMOD, as RTS2's ``TPointModel::load``
     also reads it)::
@@ -569,8 +683,22 @@ def read_model(path: str | Path) -> TpointModelFile:
 
     Blank lines and lines starting with ``!`` or ``#`` are skipped. Every term name is checked
     against the term table (:func:`inscal_fg.terms.from_tpoint`): an unknown or equatorial term
-    is an :class:`~inscal_fg.errors.InputError` naming the file and line."""
-    name = str(path)
+    is an :class:`~inscal_fg.errors.InputError` naming the file and line. The numbers are
+    checked too: the count a whole number 0-:data:`MODEL_OBS_MAX`, the sky RMS 0-180 deg, the
+    refraction terms and every term's value (fitted or held) within +-10 deg
+    (:data:`inscal_fg.limits.PARAM_ARCSEC`), sigmas finite and >= 0. The file must be ASCII or
+    UTF-8 text (a UTF-16 file, a NUL byte, invalid UTF-8: one line, the bytes shown escaped).
+    TPOINT's own forms where its fixed columns are full are read too: ``T10000`` (10,000 or
+    more observations) and an 8-letter name run into its value (``HSCA5CE8+1234.5678``)."""
+    try:
+        return _read_model(str(path))
+    except InputError as err:  # a quoted line or the path may hold control characters
+        raise InputError(_printable(str(err))) from None
+
+
+def _read_model(name: str) -> TpointModelFile:
+    from .limits import PARAM_ARCSEC
+
     lines = _read_lines(name)
     body = [(i, _clean(t)) for i, t in enumerate(lines, start=1)]
     body = [(i, t) for i, t in body if t and not t.startswith(("!", "#"))]
@@ -586,25 +714,40 @@ def read_model(path: str | Path) -> TpointModelFile:
         )
     caption = body[0][1]
     i2, second = body[1]
-    toks = second.split()
-    if not toks or toks[0] not in ("T", "S") or not all(_is_number(t) for t in toks[1:5]):
+    fields = _second_line(second)
+    if fields is None:
         raise InputError(
             located(
                 name,
                 i2,
                 None,
                 f"second line '{second[:60]}' is not 'T|S nobs skyrms refA refB'",
-                "is this a TPOINT model file? its second line starts with T (or S)",
+                "is this a TPOINT model file? its second line starts with T (or S) and four "
+                "numbers",
             )
         )
-    nums = [float(t) for t in toks[1:5]]
+    where2 = (name, i2)
+    if not _COUNT.match(fields[1]) or int(fields[1]) > MODEL_OBS_MAX:
+        raise InputError(
+            located(
+                *where2,
+                None,
+                f"observation count '{fields[1]}' is not a whole number 0-{MODEL_OBS_MAX}",
+                _MODEL_FIX,
+            )
+        )
     model = TpointModelFile(
         caption=caption,
         terms=[],
-        method=toks[0],
-        n_obs=int(nums[0]) if nums else 0,
-        sky_rms_arcsec=nums[1] if len(nums) > 1 else 0.0,
-        refraction=(nums[2] if len(nums) > 2 else 0.0, nums[3] if len(nums) > 3 else 0.0),
+        method=fields[0],
+        n_obs=int(fields[1]),
+        sky_rms_arcsec=_bounded(
+            fields[2], 0.0, SKY_RMS_MAX_ARCSEC, where2, "sky RMS (arcsec)", _MODEL_FIX
+        ),
+        refraction=(
+            _bounded(fields[3], -PARAM_ARCSEC, PARAM_ARCSEC, where2, "refraction A", _MODEL_FIX),
+            _bounded(fields[4], -PARAM_ARCSEC, PARAM_ARCSEC, where2, "refraction B", _MODEL_FIX),
+        ),
     )
     seen: dict[str, int] = {}
     ended = False
@@ -621,11 +764,20 @@ def read_model(path: str | Path) -> TpointModelFile:
         if rest.startswith("&"):  # "=&NAME" as well as "&=NAME"
             parallel, rest = True, rest[1:].lstrip()
         parts = rest.split()
+        if parts and re.match(r"^[A-Za-z0-9]+[+-]", parts[0]):  # TPOINT's "HSCA5CE8+1234.5678"
+            cut = re.search(r"[+-]", parts[0]).start()  # type: ignore[union-attr]
+            parts[0:1] = [parts[0][:cut], parts[0][cut:]]
         need = 2 if fixed else 3
         if len(parts) < need or not all(_is_number(p) for p in parts[1:need]):
             form = "=NAME value" if fixed else "NAME value sigma"
             raise InputError(
-                located(name, i, None, f"term line '{text[:60]}' is not '{form}'", "fix the line")
+                located(
+                    name,
+                    i,
+                    None,
+                    f"term line '{text[:60]}' is not '{form}'",
+                    "fix the line (a blank between the fields)",
+                )
             )
         tname = parts[0].upper()
         try:
@@ -645,10 +797,20 @@ def read_model(path: str | Path) -> TpointModelFile:
                 )
             )
         seen[pname] = i
-        value = float(parts[1])
-        sigma = None if fixed else float(parts[2])
-        if not math.isfinite(value) or (sigma is not None and not math.isfinite(sigma)):
-            raise InputError(located(name, i, None, "value not finite", "fix the line"))
+        value = _term_value(tname, parts[1], (name, i), fixed)
+        sigma = None
+        if not fixed:
+            sigma = float(parts[2])
+            if not (math.isfinite(sigma) and sigma >= 0.0):
+                raise InputError(
+                    located(
+                        name,
+                        i,
+                        None,
+                        f"sigma {parts[2]} of {tname} is not a finite number >= 0",
+                        "give the term's sigma in arcsec",
+                    )
+                )
         model.terms.append(ModTerm(tname, value, sigma, fixed, parallel))
     if not ended:
         raise InputError(
@@ -659,22 +821,93 @@ def read_model(path: str | Path) -> TpointModelFile:
     return model
 
 
-def model_text(model: TpointModelFile) -> str:
+def _joined(*fields: str) -> str:
+    """``fields`` run together as TPOINT's fixed columns do, with one blank put in wherever
+    two of them would otherwise touch (a number too wide for its column)."""
+    out = ""
+    for f in fields:
+        if out and not out.endswith(" ") and not f.startswith(" "):
+            out += " "
+        out += f
+    return out
+
+
+def _writable(
+    model: TpointModelFile, where: str, fix: str = "not written: check the fit (a unit or sign?)"
+) -> str:
+    """The caption to write (one printable line that does not read as a comment), after
+    checking that every number of ``model`` is one :func:`read_model` accepts: a one-line
+    InputError ``WHERE: what; FIX`` naming the field otherwise (nothing is written)."""
+    from .limits import PARAM_ARCSEC
+    from .terms import from_tpoint
+
+    def refuse(what: str) -> None:
+        raise InputError(located(where, None, None, what, fix))
+
+    if model.method not in ("T", "S"):
+        refuse(f"method {model.method!r} is not T or S")
+    n = model.n_obs
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= MODEL_OBS_MAX:
+        shown = repr(n) if len(repr(n)) <= 20 else repr(n)[:16] + "..."
+        refuse(f"observation count {shown} is not a whole number 0-{MODEL_OBS_MAX}")
+    rms = float(model.sky_rms_arcsec)
+    if not (math.isfinite(rms) and 0.0 <= rms <= SKY_RMS_MAX_ARCSEC):
+        refuse(f"sky RMS {rms:g} arcsec is outside [0, {SKY_RMS_MAX_ARCSEC:g}]")
+    for label, r in zip("AB", model.refraction, strict=True):
+        if not (math.isfinite(float(r)) and abs(float(r)) <= PARAM_ARCSEC):
+            refuse(f"refraction {label} {float(r):g} is beyond +-{PARAM_ARCSEC:g}")
+    seen: set[str] = set()
+    for t in model.terms:
+        try:
+            pname = from_tpoint(t.tpoint)
+        except ValueError as err:
+            refuse(str(err))
+        if pname in seen:
+            refuse(f"{t.tpoint} is given twice")
+        seen.add(pname)
+        v = float(t.value_arcsec)
+        if not (math.isfinite(v) and abs(v) <= PARAM_ARCSEC):
+            refuse(
+                f"term {t.tpoint} = {v:g} arcsec is beyond +-{PARAM_ARCSEC:g} arcsec (10 deg), "
+                "the range of a pointing term"
+            )
+        s = 0.0 if t.sigma_arcsec is None else float(t.sigma_arcsec)
+        if not t.fixed and not (math.isfinite(s) and s >= 0.0):
+            refuse(f"sigma {s:g} of {t.tpoint} is not a finite number >= 0")
+    cap = "".join(c if c.isprintable() else " " for c in model.caption).strip()[:80]
+    return cap if cap and not cap.startswith(("!", "#")) else f"inscal_fg model {cap}"[:80].strip()
+
+
+def model_text(model: TpointModelFile, where: str = "TPOINT model file") -> str:
     """The text of a TPOINT model file in TPOINT's column layout (see :func:`read_model`):
-    values to 0.0001 arcsec, sigmas to 0.00001 arcsec."""
+    values to 0.0001 arcsec, sigmas to 0.00001 arcsec.
+
+    The columns are TPOINT's (method A1, count I5, sky RMS F9.4, refraction F9.3 and F9.4;
+    flags A2, name A8, value F10.4, sigma F12.5), byte for byte wherever a number fits its
+    column with a blank before it. Where TPOINT's column would be full and run into the field
+    before it (10,000 or more observations, ``T10000``; a sky RMS of 1000 arcsec or more; an
+    8-letter name with a value of 1000 arcsec or more; a sigma of 1e5 arcsec or more), one
+    blank is put in and the number written whole: readers that split at blanks (this one,
+    RTS2's) read every line, and the fields are never run together. A number :func:`read_model`
+    would refuse (a value beyond +-10 deg, a count above :data:`MODEL_OBS_MAX`, a sky RMS above
+    180 deg, a non-finite or negative sigma, an unknown or repeated term) is a one-line
+    InputError naming ``where``, and nothing is written."""
     lines = [
-        model.caption[:80],
-        f"{model.method}{model.n_obs:5d}{model.sky_rms_arcsec:9.4f}"
-        f"{model.refraction[0]:9.3f}{model.refraction[1]:9.4f}",
+        _writable(model, where),
+        _joined(
+            model.method,
+            f"{int(model.n_obs):5d}",
+            f"{float(model.sky_rms_arcsec):9.4f}",
+            f"{float(model.refraction[0]):9.3f}",
+            f"{float(model.refraction[1]):9.4f}",
+        ),
     ]
     for t in model.terms:
         flag = ("&" if t.parallel else " ") + ("=" if t.fixed else " ")
-        if t.parallel and not t.fixed:
-            flag = "& "
-        line = (flag + t.tpoint).ljust(10) + f"{t.value_arcsec:+10.4f}"
+        fields = [(flag + t.tpoint).ljust(10), f"{float(t.value_arcsec):+10.4f}"]
         if not t.fixed:
-            line += f"{t.sigma_arcsec if t.sigma_arcsec is not None else 0.0:12.5f}"
-        lines.append(line)
+            fields.append(f"{float(t.sigma_arcsec or 0.0):12.5f}")
+        lines.append(_joined(*fields))
     lines.append("END")
     return "\n".join(lines) + "\n"
 
@@ -683,7 +916,7 @@ def write_model(path: str | Path, model: TpointModelFile) -> None:
     """Write :func:`model_text` to ``path`` atomically (complete or not at all)."""
     from .report import atomic_write_text
 
-    atomic_write_text(path, model_text(model))
+    atomic_write_text(path, model_text(model, where=str(path)))
 
 
 def model_params(
@@ -858,30 +1091,40 @@ def model_record(model: TpointModelFile) -> dict[str, Any]:
 
 
 def model_from_record(rec: dict[str, Any]) -> TpointModelFile:
-    """:func:`model_record` read back (ValueError, KeyError or TypeError when malformed)."""
+    """:func:`model_record` read back (ValueError, KeyError or TypeError when malformed: also
+    for a number :func:`read_model` would refuse, such as a value beyond +-10 deg or a count
+    that is not a whole number)."""
     from .terms import from_tpoint
 
     terms = []
-    for t in rec["terms"]:
-        sig = t.get("sigma_arcsec")
-        term = ModTerm(
-            str(t["tpoint"]),
-            float(t["value_arcsec"]),
-            None if sig is None else float(sig),
-            bool(t.get("fixed", False)),
-            bool(t.get("parallel", False)),
+    try:
+        for t in rec["terms"]:
+            sig = t.get("sigma_arcsec")
+            term = ModTerm(
+                str(t["tpoint"]),
+                float(t["value_arcsec"]),
+                None if sig is None else float(sig),
+                bool(t.get("fixed", False)),
+                bool(t.get("parallel", False)),
+            )
+            from_tpoint(term.tpoint)  # an unknown name is malformed
+            terms.append(term)
+        a, b = rec.get("refraction") or (0.0, 0.0)
+        n_obs = rec.get("n_obs", 0)
+        if isinstance(n_obs, bool) or not isinstance(n_obs, int):
+            raise ValueError(f"n_obs {n_obs!r} is not a whole number")
+        model = TpointModelFile(
+            caption=str(rec.get("caption", "")),
+            terms=terms,
+            method=str(rec.get("method", "T")),
+            n_obs=n_obs,
+            sky_rms_arcsec=float(rec.get("sky_rms_arcsec", 0.0)),
+            refraction=(float(a), float(b)),
         )
-        from_tpoint(term.tpoint)  # an unknown name is malformed
-        terms.append(term)
-    a, b = rec.get("refraction") or (0.0, 0.0)
-    return TpointModelFile(
-        caption=str(rec.get("caption", "")),
-        terms=terms,
-        method=str(rec.get("method", "T")),
-        n_obs=int(rec.get("n_obs", 0)),
-        sky_rms_arcsec=float(rec.get("sky_rms_arcsec", 0.0)),
-        refraction=(float(a), float(b)),
-    )
+    except OverflowError as err:  # float() of an integer beyond 1e308
+        raise ValueError(str(err)) from None
+    _writable(model, "template", "a model file's record holds what read_model accepts")
+    return model
 
 
 def _is_term_name(name: str) -> bool:
