@@ -1130,6 +1130,15 @@ def _dominance_error(
     )
 
 
+def gauge_order(loadings: dict[str, float]) -> list[str]:
+    """The parameters of a null direction in the order a gauge prior is tried on them: the
+    largest loading first, loadings equal to 1e-6 in the order given (the model's or the
+    labels'). Loadings that differ only by round-off (a roll offset and a starboard tilt load a
+    null direction equally, to 1e-13) must not decide the gauge: which one is held moves the
+    determined terms by milli-arcseconds (``g``), and a rounding change would flip it."""
+    return sorted(loadings, key=lambda nm: -round(abs(loadings[nm]), 6))
+
+
 def _gauge_factors(
     problem: Problem, ident: dict[str, Any], v: np.ndarray, info_scale: float
 ) -> list[gtsam.NonlinearFactor]:
@@ -1142,9 +1151,7 @@ def _gauge_factors(
     for wd in ident["weak_directions"]:
         if not wd["null"]:
             continue
-        load = wd["loadings"]
-        order = sorted(load, key=lambda nm: -abs(load[nm]))
-        for nm in order:
+        for nm in gauge_order(wd["loadings"]):
             j = problem.model.index(nm)
             if j not in pinned:
                 pinned.add(j)

@@ -388,11 +388,10 @@ def solve_joint(
     for wd in ident0["weak_directions"]:
         if not wd["null"]:
             continue
-        load = wd["loadings"]
         # the largest loading pinned; loadings equal to 1e-6 (a null direction shared by
         # several copies, e.g. droll#1, droll#2, tilt_stbd) go by label order, not by
         # the rounding of the information (which the condensed chunk factors change)
-        for nm in sorted(load, key=lambda a: -round(abs(load[a]), 6)):
+        for nm in factors.gauge_order(wd["loadings"]):
             q = key_names.index(nm)
             if q not in pinned:
                 pinned.add(q)
