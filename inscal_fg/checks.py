@@ -110,6 +110,16 @@ NOISE_MATERIAL: float = 1.1
 """With session sigmas, s0 must exceed its chi-square interval and this factor to fail."""
 INS_MODEL_DELTA: float = 10.0
 """Chi-square improvement (units of s0^2) the other INS model needs to be recommended."""
+INS_MODEL_TIE: float = 4.0
+"""The other INS model explains the data as well as this one when its chi-square is higher by
+at most this much (and not lower by more than :data:`INS_MODEL_DELTA`): an AIC difference
+below 4 leaves it substantial support (Burnham and Anderson 2002, Model Selection and
+Multimodel Inference, sec. 2.6)."""
+INS_MODEL_SPLIT_Z: float = 3.0
+"""When the two INS models fit equally well (:data:`INS_MODEL_TIE`), a term both estimate
+whose two answers differ by more than this many of their combined sigmas sqrt(s1^2 + s2^2) (or
+that only this model determines, through an ill-conditioned direction) depends on a choice the
+data cannot make: the ``ins_model`` check fails."""
 DRIFT_TIE: float = 10.0
 """Likelihood-ratio statistics within this of the best are a tie (the data cannot say which
 parameter drifts): an INS parameter is preferred and the others are listed."""
@@ -1176,6 +1186,7 @@ def fit_other_model(
                 params=tuple(other.params),
             )
         out["method"] = "gauss-newton"
+        out["information"] = gn["M"].sum(0)  # whitened by the sky sigmas (s0 = 1)
     else:
         sub = session.subset(kept)
         try:
@@ -1250,6 +1261,119 @@ def kept_pass_labels(session: Session, est: Estimate, fr: FitResiduals) -> np.nd
     return np.asarray(lab_sub)[np.searchsorted(kept, fr.idx)]
 
 
+def ins_choice_text(chosen: str, this: str, other: str, delta: float, where: str = "") -> str:
+    """``--ins-model auto``'s choice in words: ``delta`` is chi-square of ``this`` (the model
+    fitted first) minus that of ``other``; a drop of more than :data:`INS_MODEL_DELTA` switches.
+    Said right for either sign ("raises by 34.1", not "lowers by -34.1")."""
+    if delta > 0:
+        change = f"lowers chi-square by {_one_decimal(delta)}{where}"
+    elif delta < 0:
+        change = f"raises chi-square by {_one_decimal(-delta)}{where}"
+    else:
+        change = f"leaves chi-square unchanged{where}"
+    rule = (
+        f"a drop of more than {INS_MODEL_DELTA:g} switches"
+        if chosen != this
+        else f"only a drop of more than {INS_MODEL_DELTA:g} would switch"
+    )
+    return f"{chosen} (the {other} model {change}; {rule})"
+
+
+def to_ins_model(names: list[str], ins_model: str) -> list[str]:
+    """Parameter names with the other INS model's names replaced by their equivalents in
+    ``ins_model`` (droll/dpitch/dheading <-> eps_n/eps_e/eps_d, the mapping of
+    :func:`other_ins_model`); other names as given."""
+    other = set(INS_PARAMS[_OTHER_INS[ins_model]])
+    return [_INS_EQUIVALENT[n] if n in other else n for n in names]
+
+
+def model_dependence(est: Estimate, res: dict[str, Any]) -> list[dict[str, Any]]:
+    """The terms (not INS: those the two models share by name) that this fit determines and
+    whose answer depends on the INS model: the other model's fit (:func:`fit_other_model`'s
+    ``res``) leaves it undetermined, or its value differs by more than
+    :data:`INS_MODEL_SPLIT_Z` combined sigmas. Each: ``{"name", "value", "sigma",
+    "value_other", "sigma_other" (None: undetermined there), "z" (None likewise)}``, arcsec,
+    largest difference first. A term undetermined under the other model counts only when this
+    fit determines it through an ill-conditioned or weak direction of its information."""
+    e2, other = res["estimate"], res["model"]
+    s0 = est.s0 or 1.0
+    if est.cov is None or est.determined is None:
+        return []
+    sig = est.sigma() / ARCSEC
+    if e2.cov is not None and e2.determined is not None:
+        sig2 = {n: (float(e2.sigma()[j]) / ARCSEC if e2.determined[j] else None)
+                for j, n in enumerate(other.params)}  # fmt: skip
+    elif res.get("information") is not None:
+        from .identifiability import analyze
+
+        try:
+            sig2 = analyze(np.asarray(res["information"]) / s0**2, other.params)["sigma_arcsec"]
+        except Exception:  # an information the analysis cannot read: no verdict on it
+            return []
+    else:
+        return []
+    # terms this fit separates only through an ill-conditioned (or weak) direction: where the
+    # other model cannot separate them at all, this fit's answer rests on its INS model alone
+    # (a term the other model never separates, as euler's droll and tilt_stbd, but that this
+    # one determines well, from turns and roll, is not model-dependent in that sense)
+    ill = set()
+    for wd in (est.identifiability or {}).get("weak_directions", []):
+        if not wd.get("null"):
+            ill |= {n for n, a in wd.get("loadings", {}).items() if abs(a) >= 0.1}
+    out = []
+    for j, name in enumerate(est.model.params):
+        if name in INS_ALL or name not in other.params or not est.determined[j]:
+            continue
+        if not math.isfinite(float(sig[j])):
+            continue
+        j2 = other.index(name)
+        v1, v2 = float(est.x[j]) / ARCSEC, float(e2.x[j2]) / ARCSEC
+        s2 = sig2.get(name)
+        if s2 is None or not math.isfinite(s2):
+            if name not in ill:
+                continue
+            out.append({"name": name, "value": v1, "sigma": float(sig[j]), "value_other": None,
+                        "sigma_other": None, "z": None})  # fmt: skip
+            continue
+        z = abs(v1 - v2) / max(math.hypot(float(sig[j]), s2), 1e-12)
+        if z > INS_MODEL_SPLIT_Z:
+            out.append({"name": name, "value": v1, "sigma": float(sig[j]), "value_other": v2,
+                        "sigma_other": s2, "z": z})  # fmt: skip
+    out.sort(key=lambda d: -(math.inf if d["z"] is None else d["z"]))
+    return out
+
+
+def dependence_text(dep: list[dict[str, Any]], this: str, other: str) -> tuple[str, str]:
+    """The message and the advice of a model-dependent answer (:func:`model_dependence`)."""
+
+    def one(d: dict[str, Any]) -> str:
+        there = (
+            f"undetermined under {other}"
+            if d["value_other"] is None
+            else f"{d['value_other']:.1f} +- {d['sigma_other']:.1f} under {other}"
+        )
+        return f"{d['name']} {d['value']:.1f} +- {d['sigma']:.1f} under {this}, {there}"
+
+    names = [d["name"] for d in dep]
+    first = dep[0]
+    if first["value_other"] is None:
+        size = f"SIGMA well below its {first['sigma']:.1f} arcsec sigma here"
+    else:
+        size = f"SIGMA well below {abs(first['value'] - first['value_other']):.1f} arcsec"
+    msg = (
+        f"{this} and {other} fit equally well, and the answer depends on the choice: "
+        + "; ".join(one(d) for d in dep[:3])
+        + ("; ..." if len(dep) > 3 else "")
+    )
+    adv = (
+        f"do not take {', '.join(names)} from this fit as determined: a prior separates the "
+        f"two models, --prior {first['name']}=VALUE+-SIGMA ({size}) from a previous "
+        "calibration or a survey (or --prior-from CAL.json); or sight stars on other headings "
+        "and with more roll and pitch, which tell the INS models apart"
+    )
+    return msg, adv
+
+
 def _one_decimal(v: float) -> str:
     """``f"{v:.1f}"`` without a sign on zero: the two models' chi-square difference on a
     session where they coincide is rounding noise of either sign (shown as 0.0, not -0.0)."""
@@ -1321,6 +1445,23 @@ def check_ins_model(
             f"by {_one_decimal(res['delta'])} (s0^2 units) with as many parameters{rms_txt}"
             + (f"; {_one_decimal(delta)}{with_drift}" if with_drift else ""),
             f"rerun with --ins-model {other} (or --ins-model auto)",
+        )
+    dep = model_dependence(est, res) if -INS_MODEL_TIE <= delta <= INS_MODEL_DELTA else []
+    thr["split_z_max"] = INS_MODEL_SPLIT_Z
+    thr["tie_delta_chi2"] = INS_MODEL_TIE
+    if dep:
+        stat["model_dependent"] = dep
+        msg, adv = dependence_text(dep, this, other)
+        return Check(
+            "ins_model",
+            "failed",
+            stat,
+            thr,
+            msg
+            + f" (chi-square difference {_one_decimal(res['delta'])}"
+            + (f"; {_one_decimal(delta)}{with_drift}" if with_drift else "")
+            + ")",
+            adv,
         )
     return Check(
         "ins_model",
@@ -1396,6 +1537,32 @@ def filter_health(est: Estimate) -> dict[str, Any] | None:
     return out
 
 
+def inconsistent_advice(runs: dict[str, Any], names: list[str]) -> str:
+    """The advice for filters whose innovations are outside their band (not diverged): a filter
+    with sigmas (the EKF) is told its sigmas are not to be trusted; one without (the paper's
+    pipeline reports values only) that its fixed noise setting or its model does not describe
+    the session, so that its values are a reference only."""
+    from .report import METHOD_LABELS
+
+    with_sigma = [n for n in names if getattr(runs[n].estimate, "cov", None) is not None]
+    without = [n for n in names if n not in with_sigma]
+    parts = []
+    if with_sigma:
+        who = " and ".join(METHOD_LABELS.get(n, n) for n in with_sigma)
+        parts.append(
+            f"the {who}'s sigmas are not to be trusted: check the noise level and the model "
+            "(the other checks)"
+        )
+    if without:
+        who = " and ".join(METHOD_LABELS.get(n, n) for n in without)
+        parts.append(
+            f"the {who} reports no sigmas; its innovations are larger than its fixed "
+            "measurement sigma allows (outliers it cannot reject, drift or a wrong model: see "
+            "the other checks), so its values are a reference only, not an estimate to use"
+        )
+    return "; ".join(parts)
+
+
 def check_filters(runs: dict[str, Any]) -> Check:
     """NIS and movement of every filter that ran (``runs``: the compare MethodRuns)."""
     from .report import METHOD_LABELS
@@ -1403,6 +1570,7 @@ def check_filters(runs: dict[str, Any]) -> Check:
     stat: dict[str, Any] = {}
     bad: list[str] = []
     diverged: list[str] = []
+    inconsistent: list[str] = []
     for name, run in runs.items():
         est = getattr(run, "estimate", None)
         if name == "factor_graph" or est is None:
@@ -1422,6 +1590,7 @@ def check_filters(runs: dict[str, Any]) -> Check:
                 + (f", its estimate moved {mv:.1f} sigma after the half mark" if mv else "")
             )
         elif h["inconsistent"]:
+            inconsistent.append(name)
             bad.append(
                 f"{label}: mean NIS {h['mean_nis_last_half']:.3g} over the second half outside "
                 f"its band {h['band'][0]:.3g}-{h['band'][1]:.3g} (its covariance does not "
@@ -1446,16 +1615,17 @@ def check_filters(runs: dict[str, Any]) -> Check:
         return Check(
             "filter_health", "not_applicable", {}, thr, "no filter with innovation statistics ran"
         )
-    details = {"diverged": diverged, "notes": notes}
+    failed_methods = [n for n in stat if n in diverged or n in inconsistent]
+    details = {"diverged": diverged, "notes": notes, "failed_methods": failed_methods}
     if bad:
-        advice = (
-            "do not use the diverged filter's numbers; the factor graph (with its robust "
-            "kernel) is the estimate to use. A filter diverges on outliers it cannot reject, "
-            "a wrong noise level or a wrong model: see the other checks"
-            if diverged
-            else "the filter's sigmas are not to be trusted: check the noise level and the "
-            "model (the other checks)"
-        )
+        if diverged:
+            advice = (
+                "do not use the diverged filter's numbers; the factor graph (with its robust "
+                "kernel) is the estimate to use. A filter diverges on outliers it cannot reject, "
+                "a wrong noise level or a wrong model: see the other checks"
+            )
+        else:
+            advice = inconsistent_advice(runs, inconsistent)
         return Check("filter_health", "failed", stat, thr, "; ".join(bad), advice, details)
     return Check(
         "filter_health",
@@ -1626,7 +1796,8 @@ def run_checks(comp: Any) -> list[Check]:
         drifting = bool(wh.details.get("drifting"))
         ins = check_ins_model(comp.session, est, comp.priors, drifting, fr=fr)
         out.append(ins)
-        if ins.failed and wh.failed:  # a wrong INS model looks like drift and structure
+        wrong_model = ins.failed and "model_dependent" not in ins.statistic
+        if wrong_model and wh.failed:  # a wrong INS model looks like drift and structure
             wh.advice = (
                 f"the INS model check fails too: rerun with --ins-model "
                 f"{ins.statistic['other_model']} first, then look at this check again; "
@@ -1653,18 +1824,77 @@ def run_checks(comp: Any) -> list[Check]:
     return out
 
 
-def checks_json(checks: list[Check]) -> dict[str, Any]:
-    """The JSON's ``checks`` object: ``all_passed``, ``failed`` (names), ``summary`` (the
-    table's first line) and ``items`` (each check by name)."""
+def judged_methods(check: Check) -> list[str]:
+    """The estimates a check tests: the filters with innovation statistics for
+    ``filter_health``, the factor graph's for the others (none when not applicable)."""
+    if check.name == "filter_health":
+        return list(check.statistic)
+    return [] if check.status == "not_applicable" else ["factor_graph"]
+
+
+def failed_methods(check: Check) -> list[str]:
+    """The estimates a failed check finds wanting (empty when it did not fail)."""
+    if not check.failed:
+        return []
+    if check.name == "filter_health":
+        return list(check.details.get("failed_methods", check.statistic))
+    return judged_methods(check)
+
+
+def scope_of(methods: list[str], delivered: str | None) -> str | None:
+    """``delivered``, ``references`` or ``delivered and references``: whose estimates
+    ``methods`` (a check's tested ones) are, against the ``delivered`` estimate's method."""
+    if not methods:
+        return None
+    mine = delivered in methods
+    other = any(m != delivered for m in methods)
+    return "delivered and references" if mine and other else ("delivered" if mine else "references")
+
+
+def checks_json(checks: list[Check], delivered: str | None = "factor_graph") -> dict[str, Any]:
+    """The JSON's ``checks`` object: ``all_passed``, ``failed`` (names, every estimate's),
+    ``summary`` (the table's first line) and ``items`` (each check by name, with ``judges``:
+    the estimates it tests, and ``scope``); ``delivered`` (the method of the estimate the run
+    delivers: the factor graph's, else the first method with an answer), ``failed_delivered``
+    (the checks that fail on it: they decide ``--strict``'s exit 4) and ``failed_references``
+    (those that fail on a reference, the paper KF or the EKF beside it: reported, counted only
+    with ``--strict-references``)."""
     failed = [c.name for c in checks if c.failed]
+    items = {}
+    for c in checks:
+        judges = judged_methods(c)
+        items[c.name] = {**c.as_dict(), "judges": judges, "scope": scope_of(judges, delivered)}
     return {
         "all_passed": not failed,
         "failed": failed,
-        "summary": summary_line(checks),
-        "items": {c.name: c.as_dict() for c in checks},
+        "summary": summary_line(checks, delivered),
+        "items": items,
+        "delivered": delivered,
+        "failed_delivered": [c.name for c in checks if delivered in failed_methods(c)],
+        "failed_references": [
+            c.name for c in checks if any(m != delivered for m in failed_methods(c))
+        ],
     }
 
 
-def summary_line(checks: list[Check]) -> str:
+def summary_line(checks: list[Check], delivered: str | None = "factor_graph") -> str:
+    """``checks: all passed``, ``checks: FAILED NAMES`` (the delivered estimate's), and when a
+    reference fails: ``; references: FAILED filter_health (paper KF)``."""
+    from .report import METHOD_LABELS
+
     failed = [c.name for c in checks if c.failed]
-    return "checks: all passed" if not failed else "checks: FAILED " + ", ".join(failed)
+    if not failed:
+        return "checks: all passed"
+    mine = [c.name for c in checks if delivered in failed_methods(c)]
+    refs = []
+    for c in checks:
+        others = [m for m in failed_methods(c) if m != delivered]
+        if others:
+            refs.append(f"{c.name} ({', '.join(METHOD_LABELS.get(m, m) for m in others)})")
+    label = METHOD_LABELS.get(delivered or "", delivered or "none")
+    head = (
+        "checks: FAILED " + ", ".join(mine)
+        if mine
+        else f"checks: all passed on the delivered estimate ({label})"
+    )
+    return head + ("; references: FAILED " + ", ".join(refs) if refs else "")

@@ -239,7 +239,13 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
     o.add_argument(
         "--strict",
         action="store_true",
-        help="exit with code 4 when a model check fails (for pipelines)",
+        help="exit with code 4 when a model check of the delivered estimate (the factor "
+        "graph's) fails (for pipelines); the references' health is reported, not counted",
+    )
+    o.add_argument(
+        "--strict-references",
+        action="store_true",
+        help="as --strict, and the reference filters' checks (paper KF, EKF) count too",
     )
     o.add_argument(
         "--quiet",
@@ -738,6 +744,11 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     ins_auto = args.ins_model == "auto"
     if ins_auto:
         args.ins_model = "euler"
+        if args.params:  # either model's INS names: auto starts from euler's (and maps back)
+            from .checks import to_ins_model
+
+            names = [n.strip() for n in args.params.replace(" ", ",").split(",") if n.strip()]
+            args.params = ",".join(to_ins_model(names, "euler"))
     if args.knot_s is not None and not (args.random_walk or rw_auto):
         raise InputError(
             located(
@@ -965,11 +976,30 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             from .calibration import format_previous
 
             sys.stdout.write("\n" + format_previous(numbers["previous"]))
-    failed = numbers["checks"]["failed"]
-    if failed:
-        print(f"warning: model checks failed: {', '.join(failed)}", file=sys.stderr)
-        if args.strict:
-            return STRICT_EXIT
+    return strict_exit(numbers["checks"], args)
+
+
+def strict_exit(checks: dict[str, Any], args: argparse.Namespace) -> int:
+    """The exit status the checks give (the JSON's ``checks``): warnings on stderr, and
+    :data:`STRICT_EXIT` with ``--strict`` when a check of the delivered estimate failed, with
+    ``--strict-references`` also when a reference's (the paper KF's, the EKF's) failed."""
+    mine = checks.get("failed_delivered", checks["failed"])
+    refs = [n for n in checks.get("failed_references", []) if n not in mine]
+    strict_refs = bool(getattr(args, "strict_references", False))
+    if mine:
+        print(f"warning: model checks failed: {', '.join(mine)}", file=sys.stderr)
+    if refs:
+        print(
+            f"warning: reference checks failed: {', '.join(refs)} (a reference beside the "
+            "delivered estimate; "
+            + ("--strict-references counts it)" if strict_refs else "it decides no exit status "
+               "unless --strict-references is given)"),
+            file=sys.stderr,
+        )  # fmt: skip
+    if (args.strict or strict_refs) and mine:
+        return STRICT_EXIT
+    if strict_refs and refs:
+        return STRICT_EXIT
     return 0
 
 
@@ -1064,6 +1094,7 @@ def run_model_checks(comp: Comparison) -> list[Any]:
     diverged gets the status ``diverged`` (never ``ok``)."""
     from .checks import run_checks
 
+    comp.delivered = comp.primary_method  # before a diverged filter loses its "ok"
     checks = run_checks(comp)
     for c in checks:
         if c.name == "filter_health":
@@ -1131,14 +1162,36 @@ def choose_auto(
             "text": (
                 "no INS parameters: euler kept"
                 if res is None
-                else f"{chosen.ins_model} (the {res['model'].ins_model} model lowers chi-square "
-                f"by {res['delta']:.1f}; more than {checks.INS_MODEL_DELTA:g} switches)"
+                else checks.ins_choice_text(
+                    chosen.ins_model, model.ins_model, res["model"].ins_model, res["delta"]
+                )
             ),
         }
         if chosen is not model:
             model = chosen
             est = run_factor_graph(session, model, base)
     knot_s = opts["knot_s"]
+    if rw_auto and not ins_auto:  # the INS model first, on the constant fit (drift fits a
+        # wrong model's structure as walks of nonsense intensity on knots seconds apart)
+        given = dict(opts["random_walk"])
+        fr = checks.fit_residuals(session, est)
+        wh = checks.check_whiteness(fr, model, given)
+        ins = checks.check_ins_model(
+            session, est, opts["priors"], bool(wh.details.get("drifting")), fr=fr
+        )
+        if ins.failed and "model_dependent" not in ins.statistic:
+            other = ins.statistic["other_model"]
+            auto["random_walk"] = {
+                "found": {},
+                "knot_s": knot_s,
+                "tests": None,
+                "critical": None,
+                "skipped": "ins_model",
+                "text": f"no drift search: the INS model check fails on the constant fit "
+                f"({ins.message}); rerun with --ins-model {other} (or --ins-model auto) "
+                "--random-walk auto",
+            }
+            return model, knot_s
     if rw_auto:
         given = dict(opts["random_walk"])
         sug = checks.suggest_random_walk(checks.fit_residuals(session, est), model, given)

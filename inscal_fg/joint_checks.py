@@ -455,6 +455,40 @@ def _drift_delta(est: Any, e2: Any, sessions, kept_sessions, m: int) -> dict[str
     }
 
 
+def joint_model_dependence(est: Any, e2: Any) -> list[dict[str, Any]]:
+    """:func:`inscal_fg.checks.model_dependence` on a joint answer ``est`` and the other INS
+    model's joint fit ``e2`` (labels; each entry also names its ``session``, None when
+    shared). ``e2`` is solved with the sigmas trusted: its sigmas are put at ``est``'s s0."""
+    from .frames import ARCSEC
+    from .joint import split_label
+
+    id1, id2 = est.identifiability or {}, e2.identifiability or {}
+    sig1, sig2 = est.sigma_arcsec(), e2.sigma_arcsec() * (est.s0 or 1.0)
+    ill = set()
+    for wd in id1.get("weak_directions", []):
+        if not wd.get("null"):
+            ill |= {n for n, a in wd.get("loadings", {}).items() if abs(a) >= 0.1}
+    out = []
+    for q, label in enumerate(est.names):
+        base, _, sess = split_label(label)
+        if base in ck.INS_ALL or label not in e2.names:
+            continue
+        if id1.get("status", {}).get(label) == "undetermined" or not np.isfinite(sig1[q]):
+            continue
+        q2 = e2.names.index(label)
+        v1, v2 = float(est.x[q]) / ARCSEC, float(e2.x[q2]) / ARCSEC
+        rec = {"name": label, "session": sess, "value": v1, "sigma": float(sig1[q])}
+        if id2.get("status", {}).get(label) == "undetermined" or not np.isfinite(sig2[q2]):
+            if label in ill:
+                out.append({**rec, "value_other": None, "sigma_other": None, "z": None})
+            continue
+        z = abs(v1 - v2) / max(math.hypot(float(sig1[q]), float(sig2[q2])), 1e-12)
+        if z > ck.INS_MODEL_SPLIT_Z:
+            out.append({**rec, "value_other": v2, "sigma_other": float(sig2[q2]), "z": z})
+    out.sort(key=lambda d: -(math.inf if d["z"] is None else d["z"]))
+    return out
+
+
 def ins_model_checks(est, sessions, options, drifting: dict[int, bool]):
     """Per session: does the other INS model fit its sightings significantly better (with each
     model's drift when the session's whiteness check found drift)? Returns (groups, deltas)."""
@@ -473,6 +507,14 @@ def ins_model_checks(est, sessions, options, drifting: dict[int, bool]):
     other = res["other_model"]
     e2, _, kept_sessions = res["other"]
     groups = []
+    memo: list[list[dict[str, Any]]] = []
+
+    def dependent() -> list[dict[str, Any]]:  # once, and only when the models tie
+        if not memo:
+            tie = -ck.INS_MODEL_TIE <= res["delta_chi2"] <= ck.INS_MODEL_DELTA
+            memo.append(joint_model_dependence(est, e2) if tie else [])
+        return memo[0]
+
     for p in res["sessions"]:
         m = p["session"] - 1
         delta = p["delta_chi2"]
@@ -505,6 +547,19 @@ def ins_model_checks(est, sessions, options, drifting: dict[int, bool]):
                 + f" (all sessions: {res['delta_chi2']:.1f})",
                 f"rerun with --ins-model {other} (or --ins-model auto; one INS: the model is "
                 "chosen for all sessions)",
+            )
+        elif mine := [d for d in dependent() if d["session"] in (None, m + 1)]:
+            stat["model_dependent"] = mine
+            thr.update(split_z_max=ck.INS_MODEL_SPLIT_Z, tie_delta_chi2=ck.INS_MODEL_TIE)
+            msg, adv = ck.dependence_text(mine, this, other)
+            c = ck.Check(
+                "ins_model",
+                "failed",
+                stat,
+                thr,
+                msg + f" (chi-square difference {p['delta_chi2']:.1f}; all sessions: "
+                f"{res['delta_chi2']:.1f})",
+                adv,
             )
         else:
             c = ck.Check(
@@ -650,7 +705,7 @@ def run_joint_checks(
     drifting = {m: bool(c.details.get("drifting")) for c, m, _ in wh}
     ins, _ = ins_model_checks(est, sessions, options, drifting)
     for (cw, _m, _), (ci, _, _) in zip(wh, ins, strict=True):
-        if cw.failed and ci.failed:
+        if cw.failed and ci.failed and "model_dependent" not in ci.statistic:
             cw.advice = (
                 f"the INS model check fails too: rerun with --ins-model "
                 f"{ci.statistic['other_model']} first, then look at this check again; "
@@ -676,6 +731,9 @@ def run_joint_checks(
     put("outliers", outlier_checks(est, views, robust))
     put("passes", pass_checks(est, views, drifting))
     items = {k: items[k] for k in ck.CHECK_ORDER}
+    for v in items.values():  # the joint factor graph's answer is the only estimate
+        judges = [] if v["status"] == "not_applicable" else ["factor_graph"]
+        v.update(judges=judges, scope=ck.scope_of(judges, "factor_graph"))
     failed = [k for k, v in items.items() if v["status"] == "failed"]
     return {
         "all_passed": not failed,
@@ -683,6 +741,9 @@ def run_joint_checks(
         "failed_at": failed_at,
         "summary": summary_line(failed_at, n_s),
         "items": items,
+        "delivered": "factor_graph",
+        "failed_delivered": list(failed),
+        "failed_references": [],  # no reference filter runs in a joint run
     }
 
 
@@ -724,9 +785,10 @@ def choose_ins_model(est, sessions, options) -> dict[str, Any]:
         "sessions": [
             {"session": p["session"], "delta_chi2": p["delta_chi2"]} for p in res["sessions"]
         ],
-        "text": f"{chosen} (the {res['other_model']} model lowers chi-square by "
-        f"{res['delta_chi2']:.1f} over all sessions ({per}); more than "
-        f"{ck.INS_MODEL_DELTA:g} switches; one INS: one model for all sessions)",
+        "text": ck.ins_choice_text(
+            chosen, this, res["other_model"], res["delta_chi2"], f" over all sessions ({per})"
+        )[:-1]
+        + "; one INS: one model for all sessions)",
     }
 
 
@@ -820,6 +882,24 @@ def choose_auto(
                 options[key] = [ck._INS_EQUIVALENT.get(p, p) for p in options[key]]
             base.update(per_session=options["per_session"], shared=options["shared"])
             est = solve(sessions, model, base)
+    if rw_auto and not ins_auto:  # the INS model first, on the constant fit (as in one session)
+        wh = whiteness_checks(est, session_views(est, sessions))
+        drifting = {m: bool(c.details.get("drifting")) for c, m, _ in wh}
+        ins, _ = ins_model_checks(est, sessions, options, drifting)
+        wrong = [(c, m) for c, m, _ in ins if c.failed and "model_dependent" not in c.statistic]
+        if wrong:
+            c, m = wrong[0]
+            auto["random_walk"] = {
+                "found": {},
+                "knot_s": options["knot_s"],
+                "sessions": [],
+                "shared_drifting": [],
+                "skipped": "ins_model",
+                "text": f"no drift search: the INS model check fails on the constant fit "
+                f"(session {m + 1}: {c.message}); rerun with --ins-model "
+                f"{c.statistic['other_model']} (or --ins-model auto) --random-walk auto",
+            }
+            return model
     if rw_auto:
         given = dict(options["random_walk"])
         given_labels = {

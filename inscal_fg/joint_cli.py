@@ -326,6 +326,17 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     ins_auto = args.ins_model == "auto"
     if ins_auto:
         args.ins_model = "euler"
+        from .checks import to_ins_model
+
+        for attr in ("params", "per_session", "shared"):  # either model's INS names
+            items = _names(getattr(args, attr, None), "--" + attr.replace("_", "-"))
+            if items:
+                bases = [joint.split_label(i) for i in items]
+                mapped = to_ins_model([b for b, _, _ in bases], "euler")
+                setattr(args, attr, ",".join(
+                    joint.make_label(m, inst, sess)
+                    for m, (_, inst, sess) in zip(mapped, bases, strict=True)
+                ))  # fmt: skip
     rw_auto = "auto" in [v.strip() for v in args.random_walk or []]
     args.random_walk = [v for v in args.random_walk or [] if v.strip() != "auto"]
     if args.session is None:
@@ -481,10 +492,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             from .calibration import format_previous
 
             sys.stdout.write("\n" + format_previous(obj["previous"]))
-    if checks["failed"]:
+    if checks["failed_delivered"]:  # the joint answer's checks (no reference runs here)
         print(f"warning: model checks failed: {checks['summary'][len('checks: FAILED '):]}",
               file=sys.stderr)  # fmt: skip
-        if args.strict:
+        if args.strict or getattr(args, "strict_references", False):
             from .compare import STRICT_EXIT
 
             return STRICT_EXIT

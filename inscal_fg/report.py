@@ -107,6 +107,9 @@ class Comparison:
     """The model checks (:func:`inscal_fg.checks.run_checks`), None when not run."""
     auto: dict[str, Any] = field(default_factory=dict)
     """What ``--ins-model auto`` / ``--random-walk auto`` chose (the JSON's ``model.auto``)."""
+    delivered: str | None = None
+    """The method of the estimate the run delivers (:attr:`primary_method` before the checks
+    marked a filter diverged): its checks decide ``--strict``."""
 
     def ok_runs(self) -> dict[str, MethodRun]:
         return {k: r for k, r in self.runs.items() if r.status == "ok" and r.estimate is not None}
@@ -116,6 +119,13 @@ class Comparison:
         """The factor graph's estimate (its rejections and weights define the kept sightings)."""
         run = self.runs.get("factor_graph")
         return run.estimate if run is not None and run.status == "ok" else None
+
+    @property
+    def primary_method(self) -> str | None:
+        """The method of :attr:`primary` (None when no method produced an estimate)."""
+        if self.reference is not None:
+            return "factor_graph"
+        return next(iter(self.ok_runs()), None)
 
     @property
     def primary(self) -> Estimate | None:
@@ -572,7 +582,7 @@ def build_json(comp: Comparison) -> dict[str, Any]:
     if comp.checks is not None:
         from .checks import checks_json
 
-        obj["checks"] = checks_json(comp.checks)
+        obj["checks"] = checks_json(comp.checks, comp.delivered or comp.primary_method)
     terms = tpoint_terms(comp)
     if terms is not None:
         obj["tpoint_terms"] = {"azimuth_zero": comp.azimuth_zero, "terms": terms}
@@ -881,9 +891,18 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
     if checks is not None and checks["failed"]:
         lines.append("")
         lines.append("model checks that failed (details in the JSON's checks):")
+        refs = checks.get("failed_references", [])
+        mine = checks.get("failed_delivered", checks["failed"])
         for nm in checks["failed"]:
             item = checks["items"][nm]
-            lines += _wrap(f"{nm}: {item['message']}", "  ! ", "    ")
+            tag = ""  # a reference's health is reported beside the delivered estimate's checks
+            if nm in refs:
+                tag = (
+                    " (the delivered estimate and a reference)"
+                    if nm in mine
+                    else " (a reference, not the delivered estimate: decides no exit status)"
+                )
+            lines += _wrap(f"{nm}{tag}: {item['message']}", "  ! ", "    ")
             if item.get("advice"):
                 lines += _wrap(f"advice: {item['advice']}", "    ", "      ")
 
