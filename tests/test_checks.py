@@ -227,7 +227,11 @@ def test_ekf_driven_to_divergence_is_marked_diverged(tmp_path):
     sc = preset("outliers", ins_model="level", n=1500)
     path = _session(tmp_path, "div", sc, seed=1)
     code, obj = _run(path, tmp_path, "--ins-model", "level")
-    assert code == 4
+    # a reference's divergence is reported beside the factor graph's checks and does not
+    # decide --strict (issue 25; --strict-references makes it count: tests/test_strict.py)
+    assert code == 0
+    assert obj["checks"]["failed_references"] == ["filter_health"]
+    assert obj["checks"]["failed_delivered"] == []
     assert obj["estimators"]["ekf"]["status"] == "diverged"
     assert obj["estimators"]["ekf"]["params"]  # its numbers stay in the JSON
     item = obj["checks"]["items"]["filter_health"]
