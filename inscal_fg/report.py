@@ -900,7 +900,8 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
                 tag = (
                     " (the delivered estimate and a reference)"
                     if nm in mine
-                    else " (a reference, not the delivered estimate: decides no exit status)"
+                    else " (a reference beside the delivered estimate: counts for the exit "
+                    "status only with --strict-references)"
                 )
             lines += _wrap(f"{nm}{tag}: {item['message']}", "  ! ", "    ")
             if item.get("advice"):

@@ -65,9 +65,12 @@ def test_reference_health_does_not_decide_strict(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "reference checks failed: filter_health" in err
     assert "warning: model checks failed" not in err
-    code, obj = _run(tmp_path, path, "--ins-model", "level", "--strict-references")
+    out = tmp_path / "refs.json"
+    code = compare.main([path, "--ins-model", "level", "--strict-references", "--json", str(out)])
     assert code == compare.STRICT_EXIT
-    assert obj["checks"]["failed_references"] == ["filter_health"]
+    assert json.loads(out.read_text())["checks"]["failed_references"] == ["filter_health"]
+    table = capsys.readouterr().out  # the table tags the reference's failure
+    assert "! filter_health (a reference beside the delivered estimate" in table
 
 
 def _filter_run(name, cov, mean, dof):
