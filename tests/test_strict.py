@@ -252,3 +252,25 @@ def test_auto_choice_reads_right_for_either_sign():
         "10 switches)"  # fmt: skip
     small = checks.ins_choice_text("euler", "euler", "level", 3.2)
     assert "lowers chi-square by 3.2; only a drop of more than 10 would switch" in small
+
+
+def test_joint_ins_model_auto_accepts_either_models_names(tmp_path):
+    """A joint run: --params and --per-session in level's names (exit 2 before: auto starts
+    from euler)."""
+    from inscal_fg import simulate as sim
+
+    paths = []
+    for m, (table, truth) in enumerate(sim.simulate_ship("two-nights", 7, n=400)):
+        paths.append(str(tmp_path / f"n{m + 1}.csv"))
+        sim.write_session(table, truth, paths[-1])
+    out = tmp_path / "j.json"
+    names = ["--params", "eps_n,eps_e,eps_d,tilt_bow,tilt_stbd,c,b,g,h"]
+    names += ["--per-session", "eps_n,eps_e,eps_d"]
+    code = compare.main(paths + ["--ins-model", "auto", *names, "--json", str(out), "--quiet"])
+    obj = json.loads(out.read_text())
+    assert code == 0
+    assert obj["model"]["ins_model"] == "level"
+    assert obj["model"]["params"][:3] == ["eps_n", "eps_e", "eps_d"]
+    assert "eps_n#2" in obj["parameters"]
+    assert "raises" not in obj["model"]["auto"]["ins_model"]["text"]
+    assert "lowers chi-square by" in obj["model"]["auto"]["ins_model"]["text"]
