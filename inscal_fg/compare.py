@@ -1171,6 +1171,7 @@ def choose_auto(
             model = chosen
             est = run_factor_graph(session, model, base)
     knot_s = opts["knot_s"]
+    fr = None
     if rw_auto and not ins_auto:  # the INS model first, on the constant fit (drift fits a
         # wrong model's structure as walks of nonsense intensity on knots seconds apart)
         given = dict(opts["random_walk"])
@@ -1194,7 +1195,9 @@ def choose_auto(
             return model, knot_s
     if rw_auto:
         given = dict(opts["random_walk"])
-        sug = checks.suggest_random_walk(checks.fit_residuals(session, est), model, given)
+        if fr is None:
+            fr = checks.fit_residuals(session, est)
+        sug = checks.suggest_random_walk(fr, model, given)  # the whiteness check's search again
         found = {} if sug is None else dict(sug["random_walk"])
         opts["random_walk"] = {**found, **given}
         if knot_s is None and sug is not None and found:
