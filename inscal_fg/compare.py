@@ -11,7 +11,8 @@ Model checks (:mod:`inscal_fg.checks`) run by default: their verdict is the tabl
 and the JSON's ``checks``.
 
 Exit codes: 0 success, 2 bad input (one line, no traceback), 3 the estimate could not be formed,
-4 a model check failed and ``--strict`` was given.
+4 a model check of the delivered estimate (the factor graph's) failed and ``--strict`` was given
+(a reference filter's check too with ``--strict-references``).
 """
 
 from __future__ import annotations
@@ -69,7 +70,8 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         description="Calibrate the INS and the theodolite from one session with the factor "
         "graph and the Kalman references, and print them side by side.",
         epilog="Exit codes: 0 success, 2 bad input, 3 the estimate could not be formed, "
-        "4 a model check failed (with --strict). See docs/compare.md.",
+        "4 a model check of the delivered estimate failed (with --strict; a reference "
+        "filter's too with --strict-references). See docs/compare.md.",
     )
     p.add_argument(
         "session",
