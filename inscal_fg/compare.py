@@ -152,7 +152,7 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
     )
     g.add_argument(
         "--methods",
-        default=",".join(METHOD_ORDER),
+        default=None,  # None: every method (a joint run tells a given list from the default)
         metavar="LIST",
         help=f"estimators to run (default: {','.join(METHOD_ORDER)})",
     )
@@ -716,7 +716,8 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
 
         sys.stdout.write(term_list_text())
         return 0
-    requested = [m.strip() for m in args.methods.split(",") if m.strip()]
+    text = ",".join(METHOD_ORDER) if args.methods is None else args.methods
+    requested = [m.strip() for m in text.split(",") if m.strip()]
     unknown = [m for m in requested if m not in METHOD_ORDER]
     methods = [m for m in METHOD_ORDER if m in requested]  # the table's order is fixed
     if unknown or not methods:

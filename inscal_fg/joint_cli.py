@@ -49,6 +49,62 @@ def wants_joint(args: argparse.Namespace) -> bool:
     )
 
 
+JOINT_RUNS = "joint runs (several sessions or instruments)"
+"""How a refusal names the kind of run (docs/compare.md, the option table)."""
+
+
+def check_options(args: argparse.Namespace, n_sessions: int) -> None:
+    """Refuse, in one line naming the option, what a joint run cannot honour (an option is
+    never silently ignored: tests/test_options.py walks them all): ``--methods`` naming a
+    Kalman reference (a joint run solves the factor graph only), ``--per-session`` and
+    ``--shared`` with one session file (they say which terms each session has of its own)."""
+    if args.methods is not None:
+        refs = [m.strip() for m in args.methods.split(",") if m.strip() not in ("", "factor_graph")]
+        if refs:
+            raise InputError(
+                located(None, None, "--methods", f"{','.join(refs)} is not available for "
+                        f"{JOINT_RUNS} yet: they solve the factor graph only",
+                        "give --methods factor_graph or drop the option")
+            )  # fmt: skip
+    if n_sessions == 1:
+        for opt, value in (("--per-session", args.per_session), ("--shared", args.shared)):
+            if value:
+                raise InputError(
+                    located(None, None, opt, "needs several session files (it says which "
+                            "terms each session has of its own)", "drop it for one session")
+                )  # fmt: skip
+
+
+def model_from_file(args: argparse.Namespace, sessions: list) -> Model:
+    """``--model FILE.mod`` of a joint run: the file's fitted terms become the theodolite terms
+    of every instrument (``c@T1``, ``c@T2``, ...), after the INS model's three parameters when a
+    session has INS attitude, as :func:`inscal_fg.compare.build_model` does for one session.
+    A ``=`` term held at zero is left out of the fit (as there); one held at another value is
+    refused in one line: the joint solve holds no values yet."""
+    from .tpoint import model_params, read_model
+
+    if args.params:
+        raise InputError(located(None, None, "--model", "given with --params", "give one of them"))
+    mod = read_model(args.model)
+    names, fixed = model_params(mod, args.azimuth_zero, args.model)
+    if fixed:
+        held = " ".join(f"{t.tpoint}={t.value_arcsec:+g}" for t in mod.terms if t.name in fixed)
+        raise InputError(
+            located(args.model, None, None, f"--model: terms held at a value ({held}) are not "
+                    f"available for {JOINT_RUNS} yet", "fit them (drop the '='), hold them at "
+                    "zero, or run each instrument alone")
+        )  # fmt: skip
+    if not names:
+        raise InputError(located(args.model, None, None, "every term is fixed", "fit one"))
+    moving = any(np.any(a != 0) for s in sessions for a in (s.roll, s.pitch, s.heading))
+    if moving:  # a ship: the INS biases are unknowns too
+        names = INS_PARAMS[args.ins_model] + tuple(names)
+    try:
+        return Model(args.ins_model, tuple(names))
+    except ValueError as err:
+        raise InputError(located(args.model, None, None, str(err), "fix the file")) from None
+
+
 def _names(text: str | None, option: str) -> list[str]:
     if not text:
         return []
@@ -331,6 +387,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     if args.session is None:
         raise InputError("several sessions: give every SESSION file")
     paths = [args.session] + list(args.more_sessions or [])
+    check_options(args, len(paths))
     if len(set(map(os.path.abspath, paths))) != len(paths):
         raise InputError("the same session file is given twice; give each once")
     truth_files, given_truth = joint_truth_files(args, paths, truth_path_for)
@@ -366,7 +423,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             print(f"warning: {err} -- ignored", file=sys.stderr)
             truths.append(None)
     tpoint = all(s.source_format == "tpoint" for s in sessions)
-    model, qualified = parse_params(args, tpoint)
+    if args.model:  # the file's terms for every instrument
+        model, qualified = model_from_file(args, sessions), []
+    else:
+        model, qualified = parse_params(args, tpoint)
     per_session = _names(args.per_session, "--per-session")
     shared = _names(args.shared, "--shared")
     for nm in per_session + shared:
