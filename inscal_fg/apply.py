@@ -692,8 +692,9 @@ def _apply_joint(
         sub = df.iloc[rows].copy()
         sub.attrs = dict(df.attrs)
         sub.attrs["file_lines"] = np.asarray(lines)[rows]
+        held = {str(k): float(h) * ARCSEC for k, h in (vw.get("fixed") or {}).items()}
         a, e, c = _correct(
-            model, x, cov, {}, vw, cal_path, track_path, sub, {k: w[rows] for k, w in v.items()},
+            model, x, cov, held, vw, cal_path, track_path, sub, {k: w[rows] for k, w in v.items()},
             np.asarray(lines)[rows], extrapolate, warnings,
         )  # fmt: skip
         az[rows], el[rows] = a, e

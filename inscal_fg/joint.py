@@ -37,8 +37,9 @@ import numpy as np
 
 from . import factors, staging
 from .errors import EstimationError, InputError
-from .frames import ARCSEC, INS_PARAMS, Model
+from .frames import ARCSEC, INS_PARAMS, Model, is_param
 from .identifiability import WEAK_SIGMA_ARCSEC, analyze
+from .results import held_values
 from .session import Session
 
 INSTRUMENT_COLUMN = "instrument"
@@ -300,6 +301,7 @@ def solve_joint(
     random_walk: dict[str, float] | None = None,
     knot_s: float = 60.0,
     prior_gaussian: factors.GaussianPrior | None = None,
+    fixed: dict[str, float] | None = None,
 ) -> JointEstimate:
     """Solve all ``sessions`` in one factor graph (method ``"factor_graph"``).
 
@@ -318,11 +320,23 @@ def solve_joint(
     a session): make it per session.
 
     ``prior_gaussian``: a joint Gaussian prior on labels (``names`` are labels: a previous
-    calibration, :func:`inscal_fg.calibration.prior_from_labels`), beside ``priors``."""
+    calibration, :func:`inscal_fg.calibration.prior_from_labels`), beside ``priors``.
+
+    ``fixed``: ``{NAME: arcsec}`` values held for parameters not estimated (a ``--model``
+    file's ``=`` terms), the same for every instrument and session, as in
+    :func:`inscal_fg.factors.solve`; recorded in ``info["fixed_arcsec"]``."""
     if not sessions:
         raise InputError("no session given")
     if robust not in factors.ROBUST_KERNELS:
         raise InputError(f"robust kernel {robust!r} unknown; use one of {factors.ROBUST_KERNELS}")
+    for name, val in (fixed or {}).items():  # as factors.solve checks them
+        if not is_param(name, model.ins_model) or name in model.params or not math.isfinite(val):
+            why = "is estimated" if name in model.params else "is not a parameter of this model"
+            raise InputError(
+                f"fixed value {name}={val}: {why if math.isfinite(val) else 'not finite'}; "
+                f"fix only parameters of the {model.ins_model!r} model that are not estimated"
+            )
+    fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
     plan = plan_params(
         sessions, model, per_session=per_session, shared=shared, qualified_params=qualified_params
     )
@@ -348,6 +362,7 @@ def solve_joint(
         chunk_size=chunk_size or factors.auto_chunk_size(n),
         robust=factors.RobustState(),
         extra_factors=walks["factors"],
+        fixed_rad=fixed_rad,
     )
     key_names = walks["names"]
     priors_rad: dict[int, tuple[float, float]] = {}
@@ -434,7 +449,9 @@ def solve_joint(
     x, cov = T @ v, T @ C @ T.T
     if walks["links"]:
         # identifiability over the labels as constants at the answer (as drift.solve_drift)
-        const = factors.build_graph(data, model, plan.layout(), chunk_size=problem_chunk(n))
+        const = factors.build_graph(
+            data, model, plan.layout(), chunk_size=problem_chunk(n), fixed_rad=fixed_rad
+        )
         for q, (value, sigma) in priors_rad.items():
             const.graph.add(
                 gtsam.PriorFactorVector(
@@ -515,6 +532,7 @@ def solve_joint(
             "warnings": list(st.warnings),
             "iterations": st.iterations,
             "random_walk_arcsec_per_sqrt_s": dict(walks["q"]),
+            **held_values(fixed),
             "priors": {
                 plan.names[q]: {"value": v / ARCSEC, "sigma": s / ARCSEC}
                 for q, (v, s) in priors_rad.items()

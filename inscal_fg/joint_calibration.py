@@ -165,7 +165,7 @@ def calibration_dict(
         "params": params,
         "covariance_arcsec2": cov.tolist(),
         "information_per_arcsec2": info,
-        "fixed": {},
+        "fixed": {str(k): float(v) for k, v in (est.info.get("fixed_arcsec") or {}).items()},
         "rms_arcsec": est.rms_arcsec,
         "s0": est.s0,
         "notes": list(notes or []),

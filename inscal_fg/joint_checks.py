@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from . import checks as ck
-from .frames import INS_PARAMS
+from .frames import ARCSEC, INS_PARAMS
 from .session import Session
 
 GROUPED = ("noise_level", "whiteness", "ins_model", "outliers", "passes")
@@ -120,6 +120,7 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
     x = est.x if x is None else x
     insts = instruments_of(list(sessions))
     constant = not est.series
+    held = {k: v * ARCSEC for k, v in (est.info.get("fixed_arcsec") or {}).items()} or None
     out = []
     for m, s in enumerate(sessions):
         a, b = plan.offsets[m], plan.offsets[m + 1]
@@ -141,7 +142,7 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
             if J is not None:
                 q0 = [int(cp[a + idx[0]]) for cp in plan.copy]
                 xb = np.array([x[q] if q >= 0 else 0.0 for q in q0])
-                _, Jg = sub.residual_and_jacobian(xb, plan.model)
+                _, Jg = sub.residual_and_jacobian(xb, plan.model, held)
                 for j, q in enumerate(q0):
                     if q >= 0:
                         J[idx, :, pos[q]] += Jg[:, :, j]
@@ -393,6 +394,7 @@ def other_model_fit(est: Any, sessions: list[Session], options: dict[str, Any]):
             qualified_params=options.get("qualified_params", []),
             robust="none",
             trust_sigmas=True,
+            fixed=options.get("fixed") or None,
         )
     except (EstimationError, InputError, RuntimeError):
         return None

@@ -75,32 +75,25 @@ def check_options(args: argparse.Namespace, n_sessions: int) -> None:
                 )  # fmt: skip
 
 
-def model_from_file(args: argparse.Namespace, sessions: list) -> Model:
+def model_from_file(args: argparse.Namespace, sessions: list) -> tuple[Model, dict[str, float]]:
     """``--model FILE.mod`` of a joint run: the file's fitted terms become the theodolite terms
     of every instrument (``c@T1``, ``c@T2``, ...), after the INS model's three parameters when a
-    session has INS attitude, as :func:`inscal_fg.compare.build_model` does for one session.
-    A ``=`` term held at zero is left out of the fit (as there); one held at another value is
-    refused in one line: the joint solve holds no values yet."""
+    session has INS attitude, and its ``=`` terms are held at their values for every instrument
+    (``{NAME: arcsec}``, one held at zero is simply not fitted), as
+    :func:`inscal_fg.compare.build_model` does for one session. Returns (model, held values)."""
     from .tpoint import model_params, read_model
 
     if args.params:
         raise InputError(located(None, None, "--model", "given with --params", "give one of them"))
     mod = read_model(args.model)
     names, fixed = model_params(mod, args.azimuth_zero, args.model)
-    if fixed:
-        held = " ".join(f"{t.tpoint}={t.value_arcsec:+g}" for t in mod.terms if t.name in fixed)
-        raise InputError(
-            located(args.model, None, None, f"--model: terms held at a value ({held}) are not "
-                    f"available for {JOINT_RUNS} yet", "fit them (drop the '='), hold them at "
-                    "zero, or run each instrument alone")
-        )  # fmt: skip
     if not names:
         raise InputError(located(args.model, None, None, "every term is fixed", "fit one"))
     moving = any(np.any(a != 0) for s in sessions for a in (s.roll, s.pitch, s.heading))
     if moving:  # a ship: the INS biases are unknowns too
         names = INS_PARAMS[args.ins_model] + tuple(names)
     try:
-        return Model(args.ins_model, tuple(names))
+        return Model(args.ins_model, tuple(names)), fixed
     except ValueError as err:
         raise InputError(located(args.model, None, None, str(err), "fix the file")) from None
 
@@ -423,8 +416,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             print(f"warning: {err} -- ignored", file=sys.stderr)
             truths.append(None)
     tpoint = all(s.source_format == "tpoint" for s in sessions)
-    if args.model:  # the file's terms for every instrument
-        model, qualified = model_from_file(args, sessions), []
+    held: dict[str, float] = {}
+    if args.model:  # the file's terms for every instrument, its '=' terms held
+        (model, held), qualified = model_from_file(args, sessions), []
     else:
         model, qualified = parse_params(args, tpoint)
     per_session = _names(args.per_session, "--per-session")
@@ -467,6 +461,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         "random_walk": random_walk,
         "knot_s": float(args.knot_s) if args.knot_s is not None else None,
         "prior_gaussian": None,
+        "fixed": held,
     }
     from . import joint_calibration
     from .joint_checks import choose_auto, run_joint_checks
@@ -566,6 +561,7 @@ def solve(sessions: list, model: Model, options: dict[str, Any]) -> joint.JointE
         random_walk=options["random_walk"],
         knot_s=options["knot_s"] if options["knot_s"] is not None else 60.0,
         prior_gaussian=options.get("prior_gaussian"),
+        fixed=options.get("fixed") or None,
     )
 
 

@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from inscal_fg import compare, joint
+from inscal_fg import apply, compare, joint
 from inscal_fg import simulate as sim
 from inscal_fg.frames import INS_PARAMS
 
@@ -588,8 +588,7 @@ def test_option_is_honoured_or_refused(lab, opt, kind):
 
 def test_model_file_fits_its_terms_for_each_instrument(lab):
     """--model on a two-instrument session: the file's terms for T1 and for T2 (the INS terms
-    once), the terms a --model run on each instrument's rows alone fits; a held term with a
-    value is refused in one line naming --model (the joint solve holds no values yet)."""
+    once), the terms a --model run on each instrument's rows alone fits, with close values."""
     both = lab.run("instruments", ["--model", str(lab.mod)])
     assert both.rc == 0, both.err
     labels = list(params(both.obj))
@@ -606,13 +605,51 @@ def test_model_file_fits_its_terms_for_each_instrument(lab):
             v, s = value(alone.obj, name), sigma(alone.obj, name)
             if s is not None and np.isfinite(s):
                 assert abs(value(both.obj, f"{name}@{inst}") - v) < 3.0 * s, name
-    held = lab.d / "held.mod"
-    held.write_text(MODEL_TEXT.replace("=NPAE      +0.0000", "=NPAE      +5.0000"))
-    one = lab.run("one", ["--model", str(held)])
-    assert one.rc == 0 and "b" not in params(one.obj)  # held at 5 in one session
-    r = lab.run("instruments", ["--model", str(held)])
-    assert r.rc == 2 and r.err.count("error:") == 1, r.err
-    assert "--model" in r.err and "NPAE=+5" in r.err and "joint runs" in r.err
+
+
+def test_model_file_holds_its_fixed_terms_in_a_joint_run(lab):
+    """--model with a term held at a value (=NPAE +5): a joint run holds it for every
+    instrument, as one session does: an instrument column naming one instrument gives the
+    numbers of the same rows without the column (to 1e-6 arcsec), which the held value moves;
+    on two instruments the calibration's ``fixed`` and each instrument's TPOINT file carry it."""
+    no_aw = MODEL_TEXT.replace("  AW        +0.0000     0.00000\n", "")  # droll, no tilt_stbd
+    held, zero = lab.d / "held.mod", lab.d / "zero.mod"
+    held.write_text(no_aw.replace("=NPAE      +0.0000", "=NPAE      +5.0000"))
+    zero.write_text(no_aw)
+    table = pd.read_csv(lab.files["instruments"][0])
+    t1 = table[table["instrument"] == "T1"]
+    col, plain = lab.d / "t1-column.csv", lab.d / "t1-plain.csv"
+    t1.to_csv(col, index=False)
+    t1.drop(columns="instrument").to_csv(plain, index=False)
+    fg = ["--methods", "factor_graph"]
+    cal0 = lab.path("one", "held0.cal.json")
+    one = lab.run("one", ["--model", str(held), *fg, "--save-calibration", cal0], [str(plain)])
+    cal1 = lab.path("one", "held.cal.json")
+    column = lab.run("instruments", ["--model", str(held), "--save-calibration", cal1], [str(col)])
+    unheld = lab.run("one", ["--model", str(zero), *fg], [str(plain)])
+    for r in (one, column, unheld):
+        assert r.rc == 0, r.err
+    assert "joint" in column.obj and "b" not in bases(column.obj)
+    moved = 0.0
+    for name, rec in params(one.obj).items():
+        got = params(column.obj)[name if name in params(column.obj) else f"{name}@T1"]
+        assert got["value"] == pytest.approx(rec["value"], abs=1e-6), name
+        assert got["sigma"] == pytest.approx(rec["sigma"], rel=1e-6), name
+        moved = max(moved, abs(rec["value"] - params(unheld.obj)[name]["value"]))
+    assert moved > 0.5  # holding NPAE at 5 rather than 0 changes the fit
+    assert json.loads(Path(cal1).read_text())["fixed"] == {"b": 5.0}
+    want, _ = apply.apply_calibration(cal0, str(plain))  # apply holds it too
+    got, _ = apply.apply_calibration(cal1, str(col))
+    for c in ("level_az_deg", "level_el_deg"):
+        np.testing.assert_allclose(got[c], want[c], rtol=0, atol=1e-9)
+    cal, out = lab.path("instruments", "held2.cal.json"), lab.path("instruments", "held.mod")
+    both = lab.run("instruments", ["--model", str(held), "--save-calibration", cal,
+                                   "--save-tpoint-model", out])  # fmt: skip
+    assert both.rc == 0, both.err
+    assert json.loads(Path(cal).read_text())["fixed"] == {"b": 5.0}
+    for inst in ("T1", "T2"):
+        text = Path(out).with_name(f"instruments-held-{inst}.mod").read_text()
+        assert "=NPAE       +5.0000" in text, text
 
 
 def test_joint_runs_take_methods_factor_graph(lab):
