@@ -431,6 +431,14 @@ def _check_strict(lab: Lab, kind: str, r: Run) -> None:
     assert r.rc == compare.STRICT_EXIT
 
 
+def _check_strict_references(lab: Lab, kind: str, r: Run) -> None:
+    b = lab.base(kind)
+    assert r.rc == compare.STRICT_EXIT  # it includes --strict (the delivered checks fail here)
+    if b.obj["checks"].get("failed_references"):  # and the references' failures are counted
+        assert "reference checks failed" in r.err
+    # (a reference failing alone, with the delivered checks passing: tests/test_strict.py)
+
+
 def _check_quiet(lab: Lab, kind: str, r: Run) -> None:
     _ok(r)
     assert r.out == "" and lab.base(kind).out.strip()
@@ -525,6 +533,7 @@ PROBES: dict[str, Probe] = {
         group="outputs",
     ),
     "--strict": Probe(fixed("--strict"), _check_strict),
+    "--strict-references": Probe(fixed("--strict-references"), _check_strict_references),
     "--quiet": Probe(fixed("--quiet"), _check_quiet),
 }
 """Every option of ``compare``, keyed by its first spelling: its example arguments (which may
