@@ -30,7 +30,14 @@ The three-way rule (docs/conventions.md section 7), the same for every estimator
 For undetermined parameters the combinations orthogonal to the null directions (the estimable
 functions ``c^T x`` with ``c`` orthogonal to every null ``n``) are given in reduced row echelon
 form, coefficients near simple ratios rounded for display, value and sigma from the covariance
-(any generalized inverse gives the same ``c^T F^- c`` for an estimable ``c``).
+(any generalized inverse gives the same ``c^T F^- c`` for an estimable ``c``). Only the
+well-conditioned part is called determined (:func:`_well_determined`, :func:`_rref`): the
+subspace is first split by the covariance -- the combinations whose 1-sigma exceeds
+``weak_sigma_arcsec`` are the weak directions' share and are only counted in the note -- and
+the echelon form's pivots are chosen by relaxed column pivoting (``PIVOT_RELAX``: a pivot's
+residual is at least a tenth of the largest left, ties in model order), never a round-off
+residue; a row with a coefficient above ``COEFFICIENT_MAX`` or a sigma above the threshold is
+not reported as determined.
 """
 
 from __future__ import annotations
@@ -193,26 +200,77 @@ def _expression(coef: dict[str, float]) -> str:
     return text
 
 
-def _rref(M: np.ndarray, tol: float = 1e-10) -> np.ndarray:
-    """Reduced row echelon form of M (r, m); pivots chosen left to right (model order first)."""
-    A = np.array(M, dtype=float)
-    r, m = A.shape
-    row = 0
-    for col in range(m):
-        if row >= r:
+PIVOT_RELAX: float = 0.1
+"""Pivoting of the determined combinations' echelon form: the pivot is the first parameter in
+model order whose residual (its column, beyond the pivots already chosen) is at least this
+fraction of the largest residual left."""
+COEFFICIENT_MAX: float = 1e3
+"""A combination with a coefficient larger than this (after the pivot's 1) is not reported as
+determined: it would be a difference of huge multiples, fixed by round-off."""
+RANK_TOL: float = 1e-8
+"""Singular values below this fraction of the largest are a rank deficiency (the same
+tolerance as the complement of the null directions)."""
+
+
+def _pivots(M: np.ndarray, relax: float = PIVOT_RELAX) -> list[int]:
+    """Pivot columns of M (r, m), rows orthonormal: Gram-Schmidt on the columns, at each step
+    the first column in model order whose residual is at least ``relax`` times the largest
+    residual left (column pivoting, relaxed so that ties -- residuals equal to round-off --
+    go in model order and the choice does not depend on the last bits)."""
+    r, m = M.shape
+    Q = np.zeros((r, 0))
+    piv: list[int] = []
+    for _ in range(r):
+        R = M - Q @ (Q.T @ M)
+        res = np.linalg.norm(R, axis=0)
+        res[piv] = 0.0
+        top = float(res.max()) if m else 0.0
+        if top < RANK_TOL:
             break
-        sub = np.abs(A[row:, col])
-        if sub.max() < tol * max(1.0, np.abs(A).max()):
-            continue
-        p = row + int(np.argmax(sub))
-        A[[row, p]] = A[[p, row]]
-        A[row] /= A[row, col]
-        for i in range(r):
-            if i != row:
-                A[i] -= A[i, col] * A[row]
-        row += 1
-    A[np.abs(A) < tol] = 0.0
-    return A[:row]
+        j = int(np.flatnonzero(res >= relax * top)[0])
+        piv.append(j)
+        Q = np.column_stack([Q, R[:, j] / res[j]])
+    return piv
+
+
+def _rref(M: np.ndarray, tol: float = 1e-10) -> np.ndarray:
+    """Reduced row echelon form of M (r, m), rows orthonormal (a basis of a subspace): the
+    pivots from :func:`_pivots` (model order first among the well-conditioned choices), each
+    row scaled to 1 on its pivot, rows in pivot order; entries below ``tol`` set to 0. The
+    pivot block is well conditioned (every pivot's residual is at least ``PIVOT_RELAX`` times
+    the largest left), so the coefficients stay of order 1 where the subspace allows it: no
+    pivot is a round-off residue divided into the others."""
+    A = np.array(M, dtype=float)
+    piv = _pivots(A)
+    if not piv:
+        return np.zeros((0, A.shape[1]))
+    order = sorted(piv)
+    B = A[:, order]
+    if len(order) == A.shape[0]:
+        rows = np.linalg.solve(B, A)
+    else:  # M rank deficient: one row per pivot
+        rows = np.linalg.lstsq(B, A, rcond=None)[0]
+    rows[:, order] = np.eye(len(order))
+    rows[np.abs(rows) < tol] = 0.0
+    return rows
+
+
+def _well_determined(
+    comp: np.ndarray, C: np.ndarray, weak_rad: float
+) -> tuple[np.ndarray, list[float]]:
+    """Split the subspace of combinations with orthonormal rows ``comp`` (r, m) by their
+    variance under ``C`` (m, m): ``(strong, weak_sigmas)``, ``strong`` orthonormal rows spanning
+    the combinations whose 1-sigma is at most ``weak_rad`` (the eigenvectors of
+    ``comp C comp^T`` with eigenvalues up to ``weak_rad^2``), ``weak_sigmas`` (arcsec) the
+    1-sigma of the rest. Without a finite ``C`` nothing is split."""
+    S = comp @ C @ comp.T
+    S = 0.5 * (S + S.T)
+    if not np.all(np.isfinite(S)) or comp.shape[0] == 0:
+        return comp, []
+    w, U = np.linalg.eigh(S)
+    good = w <= weak_rad**2
+    weak = [float(math.sqrt(max(v, 0.0))) / ARCSEC for v in w[~good]]
+    return U[:, good].T @ comp, weak
 
 
 def _advice(group: set[str], ins_model: str | None) -> str:
@@ -386,13 +444,28 @@ def analyze(
         if comp.shape[0] == 0:
             notes.append(f"{_names_list(gnames)}: not determined at all by this session; {advice}")
             continue
+        # only the well-conditioned part is reported as determined: the combinations whose
+        # 1-sigma (from C, the parameters' own covariance) exceeds the weak threshold are the
+        # weak directions' share of this subspace, and none is divided into the others
+        strong, weak_sig = _well_determined(comp, C[np.ix_(idx, idx)], weak_rad)
         texts = []
-        for row in _rref(comp):
+        ill = 0  # rows not well conditioned (a coefficient above COEFFICIENT_MAX)
+        for row in _rref(strong):
             coef = {gnames[t]: float(row[t]) for t in range(len(idx)) if abs(row[t]) > 1e-10}
             c_full = np.zeros(k)
             c_full[idx] = row
             sig = float(np.sqrt(max(c_full @ C @ c_full, 0.0))) / ARCSEC
             val = float(c_full @ x) / ARCSEC if x is not None else None
+            if not np.max(np.abs(row)) <= COEFFICIENT_MAX:
+                ill += 1
+                continue
+            if not (
+                math.isfinite(sig)
+                and sig <= weak_sigma_arcsec
+                and (val is None or math.isfinite(val))
+            ):
+                weak_sig.append(sig)
+                continue
             expr = _expression(coef)
             combos.append(
                 {"expression": expr, "coefficients": coef, "value_arcsec": val, "sigma_arcsec": sig}
@@ -402,10 +475,29 @@ def analyze(
                 if val is not None
                 else f"{expr} (+- {sig:.2g} arcsec)"
             )
-        if len(texts) > 1:
+        weak_text = ""
+        if weak_sig:
+            m = len(weak_sig)
+            top = max(weak_sig)
+            top_text = f"{top:.3g} arcsec" if math.isfinite(top) else "unbounded"
+            weak_text = (
+                f"{m} combination{'s' if m != 1 else ''} of them only weakly (1-sigma up to "
+                f"{top_text}, above the {weak_sigma_arcsec:g}-arcsec threshold: the weakly "
+                "determined directions)"
+            )
+        if ill:
+            weak_text += (", " if weak_text else "") + (
+                f"{ill} combination{'s' if ill != 1 else ''} of them only with coefficients above "
+                f"{COEFFICIENT_MAX:g} (not well conditioned, not reported)"
+            )
+        if not texts:
+            what = f"no combination of them is well determined, {weak_text}"
+        elif len(texts) > 1:
             what = "only these combinations are determined: " + "; ".join(texts)
         else:
             what = f"only {texts[0]} is determined"
+        if texts and weak_text:
+            what += f", and {weak_text}"
         notes.append(f"{_names_list(gnames)} cannot be separated by this session; {what}; {advice}")
 
     s = np.sqrt(np.clip(np.diag(C), 0.0, None))

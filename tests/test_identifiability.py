@@ -228,3 +228,139 @@ def test_geometry_equal_to_the_information_changes_nothing():
     for wa, wb in zip(a["weak_directions"], b["weak_directions"], strict=True):
         assert wa["null"] == wb["null"]
         assert wa["eigenvalue_normalized"] == pytest.approx(wb["eigenvalue_normalized"], abs=1e-12)
+
+
+# --- determined combinations of a degenerate session (constant heading) ---------------------
+
+DEGENERATE_SEED = 20261222  # the golden case's (scripts/make_golden.py)
+
+
+def _degenerate(ins_model="euler", perturb=0.0):
+    """The golden ``degenerate`` session (400 sightings, heading constant), optionally with
+    ``perturb`` deg * cos(row) added to every theo_az_deg (a last-bit change of the input)."""
+    from inscal_fg import factors
+    from inscal_fg.frames import Model
+    from inscal_fg.session import session_from_frame
+    from inscal_fg.simulate import preset, simulate
+
+    table, _ = simulate(preset("degenerate", n=400), DEGENERATE_SEED)
+    if perturb:
+        table = table.copy()
+        table["theo_az_deg"] = table["theo_az_deg"] + perturb * np.cos(np.arange(len(table)))
+    return factors.solve(session_from_frame(table), Model(ins_model))
+
+
+@pytest.mark.parametrize("ins_model", ["euler", "level"])
+def test_degenerate_combinations_are_well_conditioned(ins_model):
+    """Heading constant: every parameter loads a null direction. The determined combinations
+    used to be an echelon form pivoted on round-off residues (coefficients up to 1e9, values up
+    to 1e12 arcsec, sigmas 6e11 arcsec). Now: coefficients of order 1, finite values, sigmas
+    below the weak threshold, and the weak remainder said in the note."""
+    est = _degenerate(ins_model)
+    ident = est.identifiability
+    combos = ident["determined_combinations"]
+    assert len(combos) == 4  # 5 determined dimensions, one of them weak (a ~600-arcsec extent)
+    for c in combos:
+        assert max(abs(v) for v in c["coefficients"].values()) <= 1e3, c
+        assert math.isfinite(c["value_arcsec"]) and abs(c["value_arcsec"]) < 1e3, c
+        assert 0 < c["sigma_arcsec"] <= ident["weak_sigma_arcsec"], c
+        # value and sigma: the estimate and the parameters' own covariance
+        v = np.array([c["coefficients"].get(n, 0.0) for n in est.model.params])
+        assert c["sigma_arcsec"] == pytest.approx(math.sqrt(v @ est.cov @ v) / ARCSEC, rel=1e-9)
+        assert c["value_arcsec"] == pytest.approx(v @ est.x / ARCSEC, rel=1e-9, abs=1e-9)
+    note = " ".join(ident["notes"])
+    assert "1 combination of them only weakly" in note
+    # the truth of the level run (the simulator's model): c + 1.5 b + 9.5 h is determined
+    if ins_model == "level":
+        (cb,) = [c for c in combos if c["expression"] == "c + 1.5 b + 9.5 h"]
+        truth = 8.0 + cb["coefficients"]["b"] * -5.0 + cb["coefficients"]["h"] * -12.0
+        assert abs(cb["value_arcsec"] - truth) < 3 * cb["sigma_arcsec"]
+
+
+@pytest.mark.parametrize("ins_model", ["euler", "level"])
+def test_degenerate_combinations_survive_a_last_bit_change_of_the_input(ins_model):
+    """1e-13 deg * cos(row) on theo_az_deg: the same combinations (expressions exactly;
+    coefficients, values and sigmas to 1e-6 relative; measured: 5e-13, 1.1e-10 arcsec,
+    9e-11 relative)."""
+    a = _degenerate(ins_model)
+    b = _degenerate(ins_model, perturb=1e-13)
+    ca = a.identifiability["determined_combinations"]
+    cb = b.identifiability["determined_combinations"]
+    assert [c["expression"] for c in ca] == [c["expression"] for c in cb]
+    for x, y in zip(ca, cb, strict=True):
+        assert x["coefficients"].keys() == y["coefficients"].keys()
+        for n, v in x["coefficients"].items():
+            assert y["coefficients"][n] == pytest.approx(v, rel=1e-6, abs=1e-9), n
+        assert y["value_arcsec"] == pytest.approx(x["value_arcsec"], rel=1e-6, abs=1e-6)
+        assert y["sigma_arcsec"] == pytest.approx(x["sigma_arcsec"], rel=1e-6)
+
+
+def test_bundled_example_combination_unchanged():
+    """The well-posed cases keep their combination: the example's droll - tilt_stbd."""
+    import importlib.resources
+
+    from inscal_fg import factors
+    from inscal_fg.frames import Model
+    from inscal_fg.session import read_session
+
+    res = importlib.resources.files("inscal_fg") / "data" / "example_session.csv"
+    with importlib.resources.as_file(res) as path:
+        est = factors.solve(read_session(path), Model("euler"))
+    (c,) = est.identifiability["determined_combinations"]
+    assert c["expression"] == "droll - tilt_stbd"
+    # (the figures of tests/golden/example.json, before this change)
+    want = {"droll": 1.0, "tilt_stbd": -1.000000003379254}
+    assert c["coefficients"] == pytest.approx(want, rel=1e-12)
+    assert c["value_arcsec"] == pytest.approx(54.9725584452406, abs=1e-6)
+    assert c["sigma_arcsec"] == pytest.approx(0.06779751817360612, abs=1e-6)
+
+
+def test_rref_does_not_pivot_on_a_round_off_residue():
+    """span{a + c, 1e-8 b + d}: left to right, b's entry after eliminating a is 1e-8, and
+    dividing by it made d's coefficient 1e8. The pivot is now d (b's residual is below a tenth
+    of the largest), coefficients of order 1; whichever basis of the subspace is given."""
+    from inscal_fg.identifiability import _rref
+
+    M = np.array([[1.0, 0.0, 1.0, 0.0], [0.0, 1e-8, 0.0, 1.0]])
+    M /= np.linalg.norm(M, axis=1, keepdims=True)
+    want = np.array([[1.0, 0.0, 1.0, 0.0], [0.0, 1e-8, 0.0, 1.0]])
+    for t in (0.0, 0.3, 2.0):
+        rot = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+        np.testing.assert_allclose(_rref(rot @ M), want, rtol=1e-9, atol=1e-12)
+
+
+def test_rref_ties_go_in_model_order():
+    """a - b and c - d: equal residuals (to round-off) on a and b: the pivot is a."""
+    from inscal_fg.identifiability import _rref
+
+    M = np.array([[1.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -1.0]]) / math.sqrt(2.0)
+    rot = np.array([[0.6, -0.8], [0.8, 0.6]])
+    np.testing.assert_allclose(
+        _rref(rot @ M), [[1.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -1.0]], atol=1e-12
+    )
+
+
+def test_a_weak_combination_of_undetermined_parameters_is_not_called_determined():
+    """a and b always together (null a - b), and a + b nearly collinear with c: a + b is
+    determined in theory but its sigma is hundreds of arcsec. It is counted as weak in the
+    note (the weak direction gives its extent), not listed as a determined combination."""
+    rng = np.random.default_rng(7)
+    A = _design(rng, n=200, k=3)
+    A[:, 1] = A[:, 0]
+    A[:, 2] = 2.0 * A[:, 0] + 3e-4 * rng.normal(size=200) / ARCSEC
+    F = A.T @ A
+    P = np.zeros((3, 3))
+    P[1, 1] = 1e12 / ARCSEC**2  # the gauge: b held
+    res = analyze(F, ("a", "b", "c"), x=np.zeros(3), cov=np.linalg.inv(F + P))
+    assert res["undetermined"] == ["a", "b"]
+    assert res["determined_combinations"] == []
+    (note,) = [n for n in res["notes"] if "cannot be separated" in n]
+    assert "no combination of them is well determined, 1 combination of them only weakly" in note
+    (weak,) = [w for w in res["weak_directions"] if w["weak"]]
+    assert weak["sigma_arcsec"] > 60
+    # with a threshold above that sigma it is determined again, its sigma the covariance's
+    loose = analyze(
+        F, ("a", "b", "c"), x=np.zeros(3), cov=np.linalg.inv(F + P), weak_sigma_arcsec=1e6
+    )
+    (c,) = loose["determined_combinations"]
+    assert c["expression"] == "a + b" and 60 < c["sigma_arcsec"] < 1e6
