@@ -37,11 +37,9 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import hashlib
-import json
 import math
 import os
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -102,8 +100,10 @@ def calibration_dict(
     time_origin_utc: str | None = None,
     azimuth_zero: str = "north",
     tpoint_model: dict[str, Any] | None = None,
+    sha256: str | None = None,
 ) -> dict[str, Any]:
-    """The ``--save-calibration`` object.
+    """The ``--save-calibration`` object. ``sha256``: of the bytes the session was read from
+    (:attr:`inscal_fg.session.Session.sha256`); None: the file's as it is now.
 
     Keys: ``format`` ("inscal_fg.calibration"), ``version`` (2), ``created_utc`` (ISO 8601),
     ``inscal_fg_version``, ``method`` (the estimator), ``source`` (``file``, ``sha256``,
@@ -144,7 +144,7 @@ def calibration_dict(
     information = None if info_rad is None else (np.asarray(info_rad) * ARCSEC**2).tolist()
     source = {
         "file": None if session_file is None else str(Path(session_file).resolve()),
-        "sha256": None if session_file is None else _sha256(session_file),
+        "sha256": sha256 if sha256 is not None or session_file is None else _sha256(session_file),
         "rows": int(rows),
     }
     sessions = list(sessions) if sessions else [dict(source)]
@@ -189,34 +189,22 @@ def calibration_dict(
 
 
 def save_calibration(path: str | os.PathLike, calibration: dict[str, Any]) -> None:
-    """Write a calibration object atomically."""
+    """Write a calibration object atomically, after the reader's checks on it as it will be
+    read (:func:`inscal_fg.calibration.check`): a file this version writes is one it reads.
+    A solve whose answer the reader would refuse (a sigma beyond 180 deg, ...) is an
+    EstimationError (exit 3) and nothing is written."""
+    import json
+
+    from .calibration import check
+    from .report import _jsonable
+
+    try:
+        check(json.loads(json.dumps(_jsonable(calibration), allow_nan=False)), str(path))
+    except InputError as err:
+        raise EstimationError(
+            f"the calibration is not saved, it would not be readable: {err}"
+        ) from None
     write_json(path, calibration)
-
-
-def _check_times(cal: dict[str, Any]) -> None:
-    """``created_utc`` and ``span.utc_start`` / ``span.utc_end``: null or an ISO 8601 UTC string
-    (``history`` orders and labels calibrations by them); ``span.t_start_s`` / ``t_end_s``: null
-    or a finite number. ValueError naming the key otherwise (a NaN, a number where a time
-    string belongs, ``"yesterday"``)."""
-    span = cal.get("span") or {}
-    for key, v in (("created_utc", cal.get("created_utc")), ("span.utc_start",
-                   span.get("utc_start")), ("span.utc_end", span.get("utc_end"))):  # fmt: skip
-        if v is None:
-            continue
-        ok = isinstance(v, str)
-        if ok:
-            try:
-                np.datetime64(v[:-1] if v.endswith("Z") else v)
-            except ValueError:
-                ok = False
-        if not ok:
-            raise ValueError(f"{key} {v!r} is not a UTC time (ISO 8601, e.g. 2026-03-20T19:30:00Z)")
-    for key in ("t_start_s", "t_end_s"):
-        v = span.get(key)
-        if v is not None and (
-            isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
-        ):
-            raise ValueError(f"span.{key} {v!r} is not a finite number of seconds")
 
 
 def load_calibration(
@@ -224,6 +212,8 @@ def load_calibration(
 ) -> tuple[Model | None, np.ndarray, np.ndarray | None, dict[str, float], dict[str, Any]]:
     """Read ``CAL.json``: ``(model, x_rad (k,), cov_rad2 (k, k) or None, fixed_rad, raw dict)``.
 
+    The file is read by :func:`inscal_fg.calibration.load`, the one strict reader of every
+    command (types, ranges, finite numbers, known names; one line naming the key otherwise).
     A joint calibration (several sessions or instruments, :mod:`inscal_fg.joint_calibration`)
     is refused unless ``joint_ok``; then ``model`` is None and ``x`` and ``cov`` are over its
     labels (``params_order``): take a view of one instrument and session to use it
@@ -233,169 +223,28 @@ def load_calibration(
     factor graph's covariance is the gauge-fixed one (nearly zero along the unobservable
     direction, the determined combination's uncertainty carried by the other parameters), so
     the propagated sigma is that of the determined combinations."""
+    from .calibration import load
+    from .joint_calibration import is_joint
+
     where = str(path)
-    from .limits import check_input_file
-
-    check_input_file(where, "calibration")
-    try:
-        with open(path, encoding="utf-8") as f:
-            cal = json.load(f)
-    except OSError as err:
-        raise InputError(
-            located(where, None, None, f"cannot read ({err.strerror})", "check the path")
-        ) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(
-            located(
-                where,
-                getattr(err, "lineno", None),
-                None,
-                "not valid JSON",
-                "give a file written by --save-calibration",
-            )
-        ) from None
-    if not isinstance(cal, dict) or cal.get("format") != CALIBRATION_FORMAT:
-        raise InputError(
-            located(
-                where,
-                None,
-                "format",
-                "not an inscal_fg calibration file",
-                "give a file written by compare --save-calibration",
-            )
-        )
-    if cal.get("version") not in READABLE_VERSIONS:
-        raise InputError(
-            located(
-                where,
-                None,
-                "version",
-                f"calibration schema version {cal.get('version')!r}; inscal_fg "
-                f"{__version__} reads versions {', '.join(map(str, READABLE_VERSIONS))}",
-                "use the inscal_fg version that wrote it, or re-run compare --save-calibration",
-            )
-        )
-    from .joint_calibration import is_joint, validate
-
+    cal = load(path)
     joint = is_joint(cal)
-    if joint:
-        validate(where, cal)
-        if not joint_ok:
-            raise InputError(
-                located(where, None, "joint", "a joint calibration (several sessions or "
-                        "instruments) where one of one session is needed",
-                        "take a view: inscal_fg.joint_calibration.view")
-            )  # fmt: skip
-    try:
-        order = [str(n) for n in cal["params_order"]]
-        declared = cal.get("model")
-        if declared is not None and (
-            not isinstance(declared, dict)
-            or declared.get("ins_model") != cal["ins_model"]
-            or [str(n) for n in declared.get("params", [])] != order
-        ):
-            raise InputError(
-                located(
-                    where,
-                    None,
-                    "model",
-                    f"the model block {declared!r} disagrees with ins_model/params_order "
-                    f"({cal['ins_model']!r}, {order})",
-                    "the file was edited by hand: re-run compare --save-calibration",
-                )
-            )
-        try:
-            model = None if joint else Model(str(cal["ins_model"]), tuple(order))
-        except ValueError as err:
-            raise InputError(
-                located(
-                    where,
-                    None,
-                    "model",
-                    f"model {cal['ins_model']!r} with parameters {order} is not one this "
-                    f"version knows ({err})",
-                    "use the inscal_fg version that wrote it",
-                )
-            ) from None
-        x = np.array([float(cal["params"][n]["value"]) for n in order]) * ARCSEC
-        for n in order:  # a sigma is a number >= 0 or null (undetermined)
-            sig = cal["params"][n].get("sigma")
-            if sig is not None and not (math.isfinite(float(sig)) and float(sig) >= 0):
-                raise ValueError(f"params[{n!r}].sigma {sig!r} is not a number >= 0")
-        for key, kind in (("span", dict), ("sessions", list), ("source", dict)):
-            if cal.get(key) is not None and not isinstance(cal[key], kind):
-                raise ValueError(f"{key!r} must be {'an object' if kind is dict else 'a list'}")
-        _check_times(cal)
-        fixed_raw = cal.get("fixed") or {}
-        if not isinstance(fixed_raw, dict):
-            raise ValueError("'fixed' must be an object {NAME: arcsec}")
-        fixed = {str(n): float(v) * ARCSEC for n, v in fixed_raw.items()}
-        cov = None
-        if cal.get("covariance_arcsec2") is not None:
-            raw = [
-                [math.nan if v is None else float(v) for v in r] for r in cal["covariance_arcsec2"]
-            ]
-            cov = np.array(raw, dtype=float)
-            k = len(order)
-            if cov.shape != (k, k):
-                raise ValueError(f"covariance is {cov.shape}, expected ({k}, {k})")
-            given = np.array([[v is not None for v in r] for r in cal["covariance_arcsec2"]])
-            if np.any(given & ~np.isfinite(cov)):
-                raise ValueError("a covariance entry is not finite (null marks an unknown one)")
-            cov = cov * ARCSEC**2
-            cov[~np.isfinite(cov)] = 0.0
-    except (KeyError, TypeError, ValueError) as err:
+    if joint and not joint_ok:
         raise InputError(
-            located(
-                where,
-                None,
-                None,
-                f"malformed calibration ({err})",
-                "give a file written by compare --save-calibration",
-            )
-        ) from None
-    if not np.all(np.isfinite(x)):
-        raise InputError(located(where, None, "params", "non-finite parameter value", "re-run"))
-    from .calibration import azimuth_origin
-
-    azimuth_origin(cal, where)  # north, south, or one line naming the key
-    _check_values(where, model or _Names(tuple(order)), x, cov, fixed)
+            located(where, None, "joint", "a joint calibration (several sessions or "
+                    "instruments) where one of one session is needed",
+                    "take a view: inscal_fg.joint_calibration.view")
+        )  # fmt: skip
+    order = list(cal["params_order"])
+    model = None if joint else Model(cal["ins_model"], tuple(order))
+    x = np.array([cal["params"][n]["value"] for n in order], dtype=float) * ARCSEC
+    fixed = {n: v * ARCSEC for n, v in (cal.get("fixed") or {}).items()}
+    cov = None
+    if cal.get("covariance_arcsec2") is not None:
+        raw = [[math.nan if v is None else v for v in r] for r in cal["covariance_arcsec2"]]
+        cov = np.array(raw, dtype=float) * ARCSEC**2
+        cov[~np.isfinite(cov)] = 0.0
     return model, x, cov, fixed, cal
-
-
-@dataclass(frozen=True)
-class _Names:
-    """The parameter names :func:`_check_values` reports (the labels of a joint file)."""
-
-    params: tuple[str, ...]
-
-
-def _check_values(
-    where: str, model: Model, x: np.ndarray, cov: np.ndarray | None, fixed: dict[str, float]
-) -> None:
-    """Values within the parameter range (docs/conventions.md), a symmetric covariance with
-    no negative variance: one-line InputError otherwise. (A null entry, set to 0, may leave the
-    matrix indefinite: that is the documented gauge case, not checked.)"""
-    from .limits import PARAM_ARCSEC
-
-    fix = "give a file written by compare --save-calibration"
-    for name, v in list(zip(model.params, x / ARCSEC, strict=True)) + [
-        (n, v / ARCSEC) for n, v in fixed.items()
-    ]:
-        if not (math.isfinite(v) and abs(v) <= PARAM_ARCSEC):
-            raise InputError(
-                located(where, None, name, f"{v:g} arcsec is beyond +-{PARAM_ARCSEC:g}", fix)
-            )
-    if cov is None:
-        return
-    scale = float(np.max(np.abs(np.diag(cov)))) if cov.size else 0.0
-    if not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-9 * scale):
-        raise InputError(located(where, None, "covariance_arcsec2", "not symmetric", fix))
-    if np.any(np.diag(cov) < 0):
-        j = int(np.flatnonzero(np.diag(cov) < 0)[0])
-        raise InputError(
-            located(where, None, "covariance_arcsec2", f"variance of {model.params[j]} < 0", fix)
-        )
 
 
 # --------------------------------------------------------------------------------------------

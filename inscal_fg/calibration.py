@@ -1,9 +1,10 @@
 """Calibrations over time: a previous calibration as the prior of a new solve, the new one held
 against the previous one, and the TPOINT model file of a calibration.
 
-The calibration file itself (``compare --save-calibration``) is written and read by
-:mod:`inscal_fg.apply` (:func:`~inscal_fg.apply.calibration_dict`,
-:func:`~inscal_fg.apply.load_calibration`); this module works on what those give.
+The calibration file itself (``compare --save-calibration``) is written by
+:func:`inscal_fg.apply.calibration_dict` and read by :func:`load`, the one strict reader of
+every command (``apply``'s :func:`~inscal_fg.apply.load_calibration` builds its arrays from
+what it gives); this module works on what those give.
 
 Conventions: values arcsec, covariances arcsec^2, information matrices arcsec^-2.
 
@@ -25,6 +26,7 @@ unchanged term for Gaussian errors, detection 97.7 % of a 5-sigma change).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -35,6 +37,8 @@ import numpy as np
 from .errors import InputError, located
 from .factors import GaussianPrior
 from .frames import INS_PARAMS, Model
+from .limits import PARAM_ARCSEC
+from .terms import is_term, lookup
 
 CHANGE_THRESHOLD = 3.0
 """|new - previous| / sigma of the difference above which a term is reported as changed."""
@@ -44,10 +48,8 @@ CHANGE_THRESHOLD = 3.0
 # Reading what a calibration file holds
 # --------------------------------------------------------------------------------------------
 def read(path: str | os.PathLike) -> dict[str, Any]:
-    """The raw calibration object, validated by :func:`inscal_fg.apply.load_calibration`."""
-    from .apply import load_calibration
-
-    return load_calibration(path, joint_ok=True)[4]
+    """The calibration object of a file (single-session or joint), read by :func:`load`."""
+    return load(path)
 
 
 def terms(cal: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -94,6 +96,512 @@ def information(cal: dict[str, Any]) -> tuple[np.ndarray | None, str]:
     if idx.size < det.size:
         how += " of the determined terms (the undetermined ones carry no prior)"
     return 0.5 * (W + W.T), how
+
+
+# --------------------------------------------------------------------------------------------
+# The one strict reader of calibration files (docs/calibrations.md, "Reading a calibration")
+# --------------------------------------------------------------------------------------------
+MAX_JSON_DEPTH = 16
+"""Deepest nesting of arrays and objects a calibration file may have (the deepest the writers
+make is 6: ``session_tracks[i].interval_covariance_arcsec2[j][a][b]``)."""
+MAX_INT_DIGITS = 18
+"""Longest integer literal read (a count of sightings or knots has far fewer digits)."""
+MAX_SIGMA_ARCSEC = 180.0 * 3600.0
+"""Largest sigma a calibration may hold: 180 deg. A variance (and any covariance entry) is
+at most its square, ``(3600 * 180)^2 = 4.2e11`` arcsec^2; a larger one says nothing a
+direction can use (and 1e300 made ``apply`` print sigmas of 4.4e150 arcsec)."""
+MAX_VARIANCE_ARCSEC2 = MAX_SIGMA_ARCSEC**2
+MAX_INFORMATION_PER_ARCSEC2 = 1e24
+"""Largest entry of an information matrix: a sigma of 1e-12 arcsec."""
+_FIX = "give a file written by compare --save-calibration"
+_STATUSES = ("determined", "weak", "undetermined")
+
+
+class _Literal:
+    """A number literal the reader refuses (NaN, Infinity, 1e400, a 5,000-digit integer),
+    kept in place so that the refusal can name its key."""
+
+    __slots__ = ("text",)
+
+    def __init__(self, text: str) -> None:
+        self.text = text
+
+
+class _Object(dict):
+    """A JSON object; ``dup`` names a key given twice (JSON leaves that open)."""
+
+    dup: str | None = None
+
+
+def _object(pairs: list[tuple[str, Any]]) -> _Object:
+    out = _Object(pairs)
+    if len(out) != len(pairs):
+        seen: set[str] = set()
+        out.dup = next(k for k, _ in pairs if k in seen or seen.add(k))  # type: ignore[func-returns-value]
+    return out
+
+
+def _int_literal(text: str) -> int | _Literal:
+    return _Literal(text) if len(text.lstrip("-")) > MAX_INT_DIGITS else int(text)
+
+
+def _float_literal(text: str) -> float | _Literal:
+    v = float(text)
+    return v if math.isfinite(v) else _Literal(text)
+
+
+def _key(path: str, k: Any) -> str:
+    return f"{path}[{k}]" if isinstance(k, int) else (f"{path}.{k}" if path else str(k))
+
+
+def _clean_json(where: str, text: str) -> Any:
+    """``text`` parsed, with every number finite and every integer short, no key twice and no
+    nesting deeper than :data:`MAX_JSON_DEPTH`; one-line InputError naming the key."""
+    try:
+        obj = json.loads(
+            text, parse_constant=_Literal, parse_int=_int_literal, parse_float=_float_literal,
+            object_pairs_hook=_object,
+        )  # fmt: skip
+    except RecursionError:
+        raise InputError(
+            located(where, None, None, f"nested deeper than {MAX_JSON_DEPTH} levels", _FIX)
+        ) from None
+    except json.JSONDecodeError as err:
+        what = f"not valid JSON ({err.msg})"
+        raise InputError(located(where, err.lineno, None, what, _FIX)) from None
+    stack: list[tuple[Any, str, int]] = [(obj, "", 0)]
+    while stack:
+        v, path, depth = stack.pop()
+        if isinstance(v, _Literal):
+            what = (
+                f"the integer literal of {len(v.text)} digits is longer than {MAX_INT_DIGITS}"
+                if v.text.lstrip("-").isdigit()
+                else f"{v.text[:20]} is not finite (a number of a calibration is finite)"
+            )
+            raise InputError(located(where, None, path or None, what, _FIX))
+        if isinstance(v, (dict, list)):
+            if depth >= MAX_JSON_DEPTH:
+                raise InputError(
+                    located(where, None, path or None,
+                            f"nested deeper than {MAX_JSON_DEPTH} levels", _FIX)
+                )  # fmt: skip
+            if isinstance(v, _Object) and v.dup is not None:
+                raise InputError(
+                    located(where, None, _key(path, v.dup), "the key is given twice",
+                            "give it once")
+                )  # fmt: skip
+            items = v.items() if isinstance(v, dict) else enumerate(v)
+            for k, w in items:
+                if isinstance(w, (dict, list, _Literal)):
+                    stack.append((w, _key(path, k), depth + 1))
+    return obj
+
+
+class _Checker:
+    """Type and range checks without coercion (a bool is not a number, ``"12"`` is not 12),
+    each refusal one line ``FILE:KEY.PATH: what; what to do``."""
+
+    def __init__(self, where: str) -> None:
+        self.where = where
+
+    def bad(self, path: str, what: str, fix: str = _FIX) -> None:
+        raise InputError(located(self.where, None, path, what, fix))
+
+    @staticmethod
+    def _show(v: Any) -> str:
+        if isinstance(v, (dict, list)):
+            return "an object" if isinstance(v, dict) else "a list"
+        return json.dumps(v)[:40]
+
+    def obj(self, d: Any, key: str, path: str, *, null: bool = True) -> dict | None:
+        v = d.get(key) if isinstance(d, dict) else None
+        if v is None and null:
+            return None
+        if not isinstance(v, dict):
+            self.bad(_key(path, key), f"{self._show(v)} is not an object {{...}}")
+        return v
+
+    def lst(self, d: Any, key: str, path: str, *, null: bool = True) -> list | None:
+        v = d.get(key)
+        if v is None and null:
+            return None
+        if not isinstance(v, list):
+            self.bad(_key(path, key), f"{self._show(v)} is not a list [...]")
+        return v
+
+    def num(self, v: Any, path: str, *, null: bool = True, lo: float | None = None,
+            hi: float | None = None, above: float | None = None) -> float | None:  # fmt: skip
+        if v is None and null:
+            return None
+        if type(v) not in (int, float):
+            self.bad(path, f"{self._show(v)} is not a number")
+        if (lo is not None and v < lo) or (above is not None and not v > above):
+            self.bad(path, f"{v!r} is not {'>=' if lo is not None else '>'} "
+                     f"{lo if lo is not None else above:g}")  # fmt: skip
+        if hi is not None and abs(v) > hi:
+            self.bad(path, f"{v:g} is beyond +-{hi:g}")
+        return float(v)
+
+    def whole(self, v: Any, path: str, *, null: bool = True, lo: int = 0) -> int | None:
+        if v is None and null:
+            return None
+        if type(v) is not int:
+            self.bad(path, f"{self._show(v)} is not a whole number")
+        if v < lo:
+            self.bad(path, f"{v} is not >= {lo}")
+        return v
+
+    def text(self, v: Any, path: str, *, null: bool = True,
+             choices: tuple[str, ...] | None = None) -> str | None:  # fmt: skip
+        if v is None and null:
+            return None
+        if not isinstance(v, str):
+            self.bad(path, f"{self._show(v)} is not a text")
+        if choices is not None and v not in choices:
+            self.bad(path, f"{v!r} is not one of {', '.join(choices)}")
+        return v
+
+    def flag(self, v: Any, path: str, *, null: bool = True) -> bool | None:
+        if v is None and null:
+            return None
+        if type(v) is not bool:
+            self.bad(path, f"{self._show(v)} is not true or false")
+        return v
+
+    def texts(self, v: Any, path: str, *, null: bool = True) -> list[str] | None:
+        if v is None and null:
+            return None
+        if not isinstance(v, list):
+            self.bad(path, f"{self._show(v)} is not a list of texts")
+        for i, s in enumerate(v):
+            self.text(s, _key(path, i), null=False)
+        return v
+
+    def time(self, v: Any, path: str) -> None:
+        """Null or an ISO 8601 UTC string (``history`` orders and labels calibrations by it)."""
+        if v is None:
+            return
+        ok = isinstance(v, str)
+        if ok:
+            try:
+                np.datetime64(v[:-1] if v.endswith("Z") else v)
+            except ValueError:
+                ok = False
+        if not ok:
+            self.bad(path, f"{self._show(v)} is not a UTC time (ISO 8601, e.g. "
+                     "2026-03-20T19:30:00Z)")  # fmt: skip
+
+    def array(self, v: Any, path: str, shape: tuple[int, ...], *, nulls: bool = False,
+              bound: float | None = None, unit: str = "") -> np.ndarray:  # fmt: skip
+        """A nested list of that shape of numbers (null where ``nulls``: NaN in the array),
+        each within +-``bound``."""
+
+        def walk(a: Any, p: str, dims: tuple[int, ...]) -> None:
+            if not isinstance(a, list):
+                self.bad(p, f"{self._show(a)} is not a list (a malformed matrix)")
+            if len(a) != dims[0]:
+                self.bad(p, f"a malformed matrix: {len(a)} entries, expected {dims[0]}")
+            if len(dims) > 1:
+                for i, r in enumerate(a):
+                    walk(r, _key(p, i), dims[1:])
+                return
+            if all(type(x) is float or type(x) is int for x in a):
+                return
+            for i, x in enumerate(a):
+                if not (x is None and nulls):
+                    self.num(x, _key(p, i), null=False)
+
+        walk(v, path, shape)
+        m = np.array(v, dtype=float) if not nulls else np.array(
+            [math.nan if x is None else x for x in np.ravel(np.array(v, dtype=object))],
+            dtype=float,
+        ).reshape(shape)  # fmt: skip
+        if bound is not None and m.size and np.nanmax(np.abs(m)) > bound:
+            idx = np.unravel_index(int(np.nanargmax(np.abs(m))), shape)
+            p = path + "".join(f"[{i}]" for i in idx)
+            self.bad(p, f"{m[idx]:g}{unit} is beyond +-{bound:g}{unit}")
+        return m
+
+
+def load(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a calibration file (single-session or joint, schema 1 or 2) strictly: the one
+    reader of every command that reads a calibration (``apply``, ``compare --previous`` and
+    ``--prior-from``, ``history``, ``python -m inscal_fg.calibration``). The JSON with finite
+    numbers only, short integers, no key twice, bounded nesting; every key of the schema of
+    its type (no coercion), range and known names (:func:`check`). One-line InputError
+    ``FILE:KEY.PATH: what; what to do`` otherwise."""
+    from .limits import check_input_file
+
+    where = str(path)
+    check_input_file(where, "calibration")
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError as err:
+        raise InputError(
+            located(where, None, None, f"cannot read ({err.strerror})", "check the path")
+        ) from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw[: err.start].count(b"\n") + 1
+        what = "not UTF-8 text (not valid JSON)"
+        raise InputError(located(where, line, None, what, _FIX)) from None
+    cal = _clean_json(where, text)
+    check(cal, where)
+    return cal
+
+
+def check(cal: Any, where: str) -> None:
+    """The schema of a calibration object (docs/calibrations.md): every key of its type,
+    range and known names; one-line InputError naming the file and key otherwise."""
+    from . import __version__
+    from .apply import CALIBRATION_FORMAT, READABLE_VERSIONS
+
+    c = _Checker(where)
+    if not isinstance(cal, dict) or cal.get("format") != CALIBRATION_FORMAT:
+        c.bad("format", "not an inscal_fg calibration file",
+              "give a file written by compare --save-calibration")  # fmt: skip
+    v = cal.get("version")
+    if type(v) is not int:
+        c.bad("version", f"{c._show(v)} is not a schema version (a whole number: "
+              f"{', '.join(map(str, READABLE_VERSIONS))})")  # fmt: skip
+    if v not in READABLE_VERSIONS:
+        c.bad("version", f"calibration schema version {v!r}; inscal_fg {__version__} reads "
+              f"versions {', '.join(map(str, READABLE_VERSIONS))}", "use the inscal_fg "
+              "version that wrote it, or re-run compare --save-calibration")  # fmt: skip
+    for key in ("created_utc",):
+        c.time(cal.get(key), key)
+    for key in ("inscal_fg_version", "method"):
+        c.text(cal.get(key), key)
+    ins_model = c.text(cal.get("ins_model"), "ins_model", null=False)
+    if ins_model not in INS_PARAMS:
+        c.bad("ins_model", f"model {ins_model!r} is not one this version knows (euler, level)",
+              "use the inscal_fg version that wrote it")  # fmt: skip
+    order = c.texts(cal.get("params_order"), "params_order", null=False)
+    if not order:
+        c.bad("params_order", "no parameter")
+    if len(set(order)) != len(order):
+        twice = next(n for i, n in enumerate(order) if n in order[:i])
+        c.bad("params_order", f"{twice} is listed twice")
+    joint = isinstance(cal.get("joint"), dict)
+    if not joint:
+        try:
+            Model(ins_model, tuple(order))
+        except ValueError as err:
+            c.bad("params_order", f"model {ins_model!r} with parameters {order} is not one this "
+                  f"version knows ({err})", "use the inscal_fg version that wrote it")  # fmt: skip
+    declared = c.obj(cal, "model", "")
+    if declared is not None and (
+        declared.get("ins_model") != ins_model or declared.get("params") != order
+    ):
+        c.bad("model", f"the model block {json.dumps(declared)[:80]} disagrees with "
+              f"ins_model/params_order ({ins_model!r}, {order})",
+              "the file was edited by hand: re-run compare --save-calibration")  # fmt: skip
+    # the terms
+    params = c.obj(cal, "params", "", null=False)
+    for n in params:
+        if n not in order:
+            c.bad(f"params.{n}", "not in params_order")
+    for n in order:
+        p = f"params.{n}"
+        e = c.obj(params, n, "params", null=False)
+        c.num(e.get("value"), f"{p}.value", null=False)
+        if abs(e["value"]) > PARAM_ARCSEC:
+            c.bad(f"{p}.value", f"{e['value']:g} arcsec is beyond +-{PARAM_ARCSEC:g}")
+        det = c.flag(e.get("determined"), f"{p}.determined")
+        sig = c.num(e.get("sigma"), f"{p}.sigma", lo=0.0, hi=MAX_SIGMA_ARCSEC)
+        if sig == 0 and det is not False:
+            c.bad(f"{p}.sigma", "0 for a determined term (no fit determines a term exactly)",
+                  "give its sigma, or move the term to fixed if it was held")  # fmt: skip
+        c.text(e.get("status"), f"{p}.status", choices=_STATUSES)
+        for key in ("name", "instrument", "random_walk"):
+            c.text(e.get(key), f"{p}.{key}")
+        c.whole(e.get("session"), f"{p}.session", lo=1)
+    k = len(order)
+    cov = cal.get("covariance_arcsec2")
+    if cov is not None:
+        C = c.array(cov, "covariance_arcsec2", (k, k), nulls=True, bound=MAX_VARIANCE_ARCSEC2,
+                    unit=" arcsec^2")  # fmt: skip
+        _symmetric(c, C, "covariance_arcsec2")
+        d = np.diag(C)
+        if np.any(d < 0):
+            j = int(np.flatnonzero(d < 0)[0])
+            c.bad(f"covariance_arcsec2[{j}][{j}]", f"variance of {order[j]} < 0")
+    info = cal.get("information_per_arcsec2")
+    if info is not None:
+        W = c.array(info, "information_per_arcsec2", (k, k), nulls=True,
+                    bound=MAX_INFORMATION_PER_ARCSEC2, unit=" arcsec^-2")  # fmt: skip
+        _symmetric(c, W, "information_per_arcsec2")
+    fixed = cal.get("fixed")
+    if fixed is not None:
+        if not isinstance(fixed, dict):
+            c.bad("fixed", f"{c._show(fixed)} is not an object {{NAME: arcsec}}")
+        ins_names = INS_PARAMS["euler"] + INS_PARAMS["level"]
+        for n, val in fixed.items():
+            if n not in ins_names and not is_term(n):
+                try:
+                    lookup(n)
+                    why = f"unknown term {n!r}"
+                except ValueError as err:
+                    why = str(err)
+                c.bad(f"fixed.{n}", why, "name a term of docs/terms.md or an INS parameter")
+            if n in order:
+                c.bad(f"fixed.{n}", "both fixed and estimated (in params_order)")
+            c.num(val, f"fixed.{n}", null=False, hi=PARAM_ARCSEC)
+    c.num(cal.get("rms_arcsec"), "rms_arcsec", lo=0.0)
+    c.num(cal.get("s0"), "s0", above=0.0)
+    c.texts(cal.get("notes"), "notes")
+    c.obj(cal, "extra", "")
+    units = c.obj(cal, "units", "")
+    if units is not None:
+        for key, want in (("params", "arcsec"), ("covariance", "arcsec^2")):
+            c.text(units.get(key), f"units.{key}", choices=(want,))
+    c.text(cal.get("azimuth_zero"), "azimuth_zero", choices=("north", "south"))
+    src = c.obj(cal, "source", "")
+    if src is not None:
+        _file_entry(c, src, "source")
+    span = c.obj(cal, "span", "")
+    if span is not None:
+        for key in ("t_start_s", "t_end_s"):
+            c.num(span.get(key), f"span.{key}")
+        for key in ("utc_start", "utc_end"):
+            c.time(span.get(key), f"span.{key}")
+    for i, e in enumerate(c.lst(cal, "sessions", "") or []):
+        p = f"sessions[{i}]"
+        if not isinstance(e, dict):
+            c.bad(p, f"{c._show(e)} is not an object {{...}}")
+        _file_entry(c, e, p)
+        c.whole(e.get("session"), f"{p}.session", lo=1)
+        for key in ("t_start_s", "t_end_s"):
+            c.num(e.get(key), f"{p}.{key}")
+        for key in ("utc_start", "utc_end", "time_origin_utc"):
+            c.time(e.get(key), f"{p}.{key}")
+        c.text(e.get("format"), f"{p}.format", choices=("csv", "tpoint"))
+        c.text(e.get("azimuth_zero"), f"{p}.azimuth_zero", choices=("north", "south"))
+        c.text(e.get("ins_model"), f"{p}.ins_model", choices=tuple(INS_PARAMS))
+        c.texts(e.get("instruments"), f"{p}.instruments")
+        c.texts(e.get("labels"), f"{p}.labels")
+        c.whole(e.get("n_used"), f"{p}.n_used")
+        c.num(e.get("sky_rms_arcsec"), f"{p}.sky_rms_arcsec", lo=0.0)
+        for inst, st in (c.obj(e, "by_instrument", p) or {}).items():
+            q = f"{p}.by_instrument.{inst}"
+            if not isinstance(st, dict):
+                c.bad(q, f"{c._show(st)} is not an object {{...}}")
+            c.whole(st.get("n_used"), f"{q}.n_used")
+            c.num(st.get("sky_rms_arcsec"), f"{q}.sky_rms_arcsec", lo=0.0)
+    tpm = c.obj(cal, "tpoint_model", "")
+    if tpm is not None:
+        _tpoint_block(c, tpm)
+    tracks = c.obj(cal, "tracks", "")
+    if tracks is not None:
+        _tracks(c, tracks, "tracks", order, plain=True)
+    if joint:
+        jb = cal["joint"]
+        c.text(jb.get("naming"), "joint.naming")
+        c.whole(jb.get("n_sessions"), "joint.n_sessions", lo=1)
+        for key in ("instruments", "base_params", "per_session", "shared_labels"):
+            c.texts(jb.get(key), f"joint.{key}")
+        for lab, rec in (c.obj(jb, "labels", "joint", null=False)).items():
+            q = f"joint.labels.{lab}"
+            if not isinstance(rec, dict):
+                c.bad(q, f"{c._show(rec)} is not an object {{...}}")
+            c.text(rec.get("name"), f"{q}.name")
+            c.text(rec.get("instrument"), f"{q}.instrument")
+            c.whole(rec.get("session"), f"{q}.session", lo=1)
+        for i, tr in enumerate(c.lst(cal, "session_tracks", "") or []):
+            p = f"session_tracks[{i}]"
+            if not isinstance(tr, dict):
+                c.bad(p, f"{c._show(tr)} is not an object {{...}}")
+            c.whole(tr.get("session"), f"{p}.session", null=False, lo=1)
+            _tracks(c, tr, p, order, plain=False)
+        from .joint_calibration import validate
+
+        validate(where, cal)
+    azimuth_origin(cal, where)  # north, south, or one line naming the key
+
+
+def _symmetric(c: _Checker, M: np.ndarray, path: str) -> None:
+    A = np.where(np.isfinite(M), M, 0.0)
+    scale = float(np.max(np.abs(np.diag(A)))) if A.size else 0.0
+    if not np.allclose(A, A.T, rtol=1e-6, atol=1e-9 * scale):
+        i, j = np.unravel_index(int(np.argmax(np.abs(A - A.T))), A.shape)
+        c.bad(f"{path}[{i}][{j}]", f"not symmetric ({A[i, j]:g} against {A[j, i]:g} at [{j}][{i}])")
+
+
+def _file_entry(c: _Checker, e: dict, p: str) -> None:
+    c.text(e.get("file"), f"{p}.file")
+    sha = c.text(e.get("sha256"), f"{p}.sha256")
+    if sha is not None and not (len(sha) == 64 and all(ch in "0123456789abcdef" for ch in sha)):
+        c.bad(f"{p}.sha256", f"{sha[:70]!r} is not a SHA-256 (64 hex digits)")
+    c.whole(e.get("rows"), f"{p}.rows")
+
+
+def _tpoint_block(c: _Checker, b: dict) -> None:
+    from .terms import from_tpoint
+
+    c.whole(b.get("n_used"), "tpoint_model.n_used", null=False)
+    c.num(b.get("sky_rms_arcsec"), "tpoint_model.sky_rms_arcsec", null=False, lo=0.0)
+    c.flag(b.get("noise_estimated"), "tpoint_model.noise_estimated", null=False)
+    c.text(b.get("caption"), "tpoint_model.caption")
+    t = c.obj(b, "template", "tpoint_model")
+    if t is None:
+        return
+    p = "tpoint_model.template"
+    c.text(t.get("caption"), f"{p}.caption")
+    c.text(t.get("method"), f"{p}.method")
+    c.whole(t.get("n_obs"), f"{p}.n_obs")
+    c.num(t.get("sky_rms_arcsec"), f"{p}.sky_rms_arcsec", lo=0.0)
+    if t.get("refraction") is not None:
+        c.array(t["refraction"], f"{p}.refraction", (2,), bound=MAX_SIGMA_ARCSEC)
+    for i, term in enumerate(c.lst(t, "terms", p, null=False)):
+        q = f"{p}.terms[{i}]"
+        if not isinstance(term, dict):
+            c.bad(q, f"{c._show(term)} is not an object {{...}}")
+        name = c.text(term.get("tpoint"), f"{q}.tpoint", null=False)
+        try:
+            from_tpoint(name)
+        except (ValueError, InputError) as err:
+            c.bad(f"{q}.tpoint", str(err), "name a TPOINT term of docs/terms.md")
+        c.num(term.get("value_arcsec"), f"{q}.value_arcsec", null=False, hi=PARAM_ARCSEC)
+        c.num(term.get("sigma_arcsec"), f"{q}.sigma_arcsec", lo=0.0, hi=MAX_SIGMA_ARCSEC)
+        c.flag(term.get("fixed"), f"{q}.fixed")
+        c.flag(term.get("parallel"), f"{q}.parallel")
+
+
+def _tracks(c: _Checker, tr: dict, p: str, order: list[str], *, plain: bool) -> None:
+    """A random-walk ``tracks`` block (or a joint file's ``session_tracks`` entry): the knot
+    grid, the walks of terms the file estimates, each state and covariance of its shape."""
+    c.num(tr.get("knot_t0_s"), f"{p}.knot_t0_s", null=False)
+    c.num(tr.get("knot_s"), f"{p}.knot_s", null=False, above=0.0)
+    n_knots = c.whole(tr.get("n_knots"), f"{p}.n_knots", null=False, lo=2)
+    labels = c.texts(tr.get("block_labels"), f"{p}.block_labels", null=False)
+    q = c.obj(tr, "random_walk_arcsec_per_sqrt_s", p, null=False)
+    for n, val in q.items():
+        c.num(val, f"{p}.random_walk_arcsec_per_sqrt_s.{n}", null=False, lo=0.0,
+              hi=MAX_SIGMA_ARCSEC)  # fmt: skip
+        if n not in order or f"{n}[j]" not in labels or f"{n}[j+1]" not in labels:
+            c.bad(f"{p}.random_walk_arcsec_per_sqrt_s.{n}", f"{n} has no knots in block_labels")
+    sch = c.texts(tr.get("schuler"), f"{p}.schuler") or []
+    for n in sch:
+        if f"{n}.sin" not in labels or f"{n}.cos" not in labels:
+            c.bad(f"{p}.schuler", f"{n} has no .sin/.cos in block_labels")
+    if plain:  # apply evaluates every parameter from the block
+        for n in order:
+            if n not in q and n not in labels:
+                c.bad(f"{p}.block_labels", f"{n} is not among them")
+    c.num(tr.get("schuler_period_s"), f"{p}.schuler_period_s", above=0.0)
+    m = len(labels)
+    c.array(tr.get("interval_state_arcsec"), f"{p}.interval_state_arcsec", (n_knots - 1, m),
+            bound=PARAM_ARCSEC)  # fmt: skip
+    if tr.get("interval_covariance_arcsec2") is not None:
+        c.array(tr["interval_covariance_arcsec2"], f"{p}.interval_covariance_arcsec2",
+                (n_knots - 1, m, m), bound=MAX_VARIANCE_ARCSEC2, unit=" arcsec^2")  # fmt: skip
+    t0 = c.num(tr.get("t_start_s"), f"{p}.t_start_s", null=plain is False)
+    t1 = c.num(tr.get("t_end_s"), f"{p}.t_end_s", null=plain is False)
+    if t0 is not None and t1 is not None and t1 < t0:
+        c.bad(f"{p}.t_end_s", f"{t1:g} is before t_start_s {t0:g}")
+    c.time(tr.get("time_origin_utc"), f"{p}.time_origin_utc")
 
 
 # --------------------------------------------------------------------------------------------
@@ -258,23 +766,38 @@ def compare_terms(
 
 
 def format_previous(block: dict[str, Any]) -> str:
-    """The ``--previous`` table as text (appended to the compare table)."""
-    w = max([10] + [len(n) + 1 for n in block["terms"]])  # labels such as tilt_stbd@T1
+    """The ``--previous`` table as text (appended to the compare table). Each column is as
+    wide as its widest cell, and columns are always separated by at least one space (a z of
+    1e6 or a difference of 1e5 arcsec no longer runs into the next column)."""
+
+    def f(v: Any, p: int = 2) -> str:
+        return "-" if v is None else f"{v:.{p}f}"
+
+    heads = ("new", "previous", "new-prev", "sigma", "z")
+    mins = (10, 10, 10, 8, 7)  # the widths the table always had
+    rows = []
+    for name, r in block["terms"].items():
+        verdict = r["verdict"] + (f" ({r['reason']})" if r.get("reason") else "")
+        cells = (f(r["new"]), f(r["previous"]), f(r["difference"]),
+                 f(r["sigma_difference"]), f(r["z"], 1))  # fmt: skip
+        rows.append((name, cells, verdict))
+    w = max([10] + [len(n) + 1 for n, _, _ in rows])  # labels such as tilt_stbd@T1
+    widths = [
+        max(m, len(h) + 1, *(len(c[i]) + 1 for _, c, _ in rows))
+        for i, (h, m) in enumerate(zip(heads, mins, strict=True))
+    ]
     lines = [
         f"against the previous calibration {block['file'] or ''} "
         f"(changed: |difference| > {block['threshold_sigma']:g} sigma):",
-        f"  {'parameter':<{w}}{'new':>10}{'previous':>10}{'new-prev':>10}{'sigma':>8}"
-        f"{'z':>7}  verdict",
+        f"  {'parameter':<{w}}"
+        + "".join(h.rjust(k) for h, k in zip(heads, widths, strict=True))
+        + "  verdict",
     ]
-    for name, r in block["terms"].items():
-
-        def f(v, w, p=2):
-            return ("-" if v is None else f"{v:.{p}f}").rjust(w)
-
-        verdict = r["verdict"] + (f" ({r['reason']})" if r.get("reason") else "")
+    for name, cells, verdict in rows:
         lines.append(
-            f"  {name:<{w}}{f(r['new'], 10)}{f(r['previous'], 10)}{f(r['difference'], 10)}"
-            f"{f(r['sigma_difference'], 8)}{f(r['z'], 7, 1)}  {verdict}"
+            f"  {name:<{w}}"
+            + "".join(c.rjust(k) for c, k in zip(cells, widths, strict=True))
+            + f"  {verdict}"
         )
     lines.append(
         "  changed: " + (", ".join(block["changed"]) if block["changed"] else "none") + "\n"

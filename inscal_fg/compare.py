@@ -324,9 +324,15 @@ def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
 
 
 def read_input(
-    path: str, fmt: str, azimuth_zero: str, sort: bool, progress: Callable | None = None
+    path: str,
+    fmt: str,
+    azimuth_zero: str,
+    sort: bool,
+    progress: Callable | None = None,
+    digest: bool = False,
 ) -> Session:
-    """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one)."""
+    """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one).
+    ``digest``: the session carries the SHA-256 of the bytes read (``--save-calibration``)."""
     if not os.path.exists(path):
         raise InputError(located(path, None, None, "no such file", "check the path"))
     if os.path.isdir(path):
@@ -354,7 +360,7 @@ def read_input(
         )
     from .session import read_session
 
-    return read_session(path, sort=sort, progress=progress)
+    return read_session(path, sort=sort, progress=progress, digest=digest)
 
 
 def _same_path(a: str, b: str) -> bool:
@@ -807,7 +813,8 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         check_outputs(outputs, inputs)
         protect(*inputs)
         with Progress(enabled=not args.quiet).step("reading the session") as note:
-            session = read_input(path, args.format, args.azimuth_zero, args.sort, note)
+            session = read_input(path, args.format, args.azimuth_zero, args.sort, note,
+                                 digest=bool(args.save_calibration))  # fmt: skip
         truth = None
         if has_truth and args.truth:
             truth = load_truth(truth_file)
@@ -922,13 +929,14 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             session.n,
             fixed,
             notes + over_time["notes"],
-            sessions=[session_record(path, numbers["session"])],
+            sessions=[session_record(path, numbers["session"], session.sha256)],
             extra={"prior_from": numbers.get("prior_from")} if args.prior_from else None,
             time_origin_utc=time_origin_utc(session),
             azimuth_zero=args.azimuth_zero,
             tpoint_model=tpoint_model_block(
                 est, int(kept_mask(session, est).sum()), tpoint_caption(path), tpoint_model
             ),
+            sha256=session.sha256,
         )
         save_calibration(args.save_calibration, cal)
     if args.tpoint_model:
@@ -1047,13 +1055,15 @@ def tpoint_caption(path: str) -> str:
     return f"inscal_fg fit of {Path(path).name}"
 
 
-def session_record(path: str, block: dict[str, Any]) -> dict[str, Any]:
-    """One ``sessions`` entry of a calibration file: the file, its SHA-256, rows and span."""
+def session_record(path: str, block: dict[str, Any], sha256: str | None = None) -> dict[str, Any]:
+    """One ``sessions`` entry of a calibration file: the file, its SHA-256 (``sha256``: of the
+    bytes read, :attr:`inscal_fg.session.Session.sha256`; None: of the file as it is now),
+    rows and span."""
     from .apply import _sha256
 
     return {
         "file": str(Path(path).resolve()),
-        "sha256": _sha256(path),
+        "sha256": sha256 if sha256 is not None else _sha256(path),
         "rows": block["rows"],
         **{k: block[k] for k in ("t_start_s", "t_end_s", "utc_start", "utc_end")},
     }

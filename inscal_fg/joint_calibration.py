@@ -128,7 +128,7 @@ def calibration_dict(
             {
                 "session": m + 1,
                 "file": str(Path(paths[m]).resolve()),
-                "sha256": _sha256(paths[m]),
+                "sha256": s.sha256 or _sha256(paths[m]),  # of the bytes read
                 "rows": int(s.n),
                 **{k: blk[k] for k in ("t_start_s", "t_end_s", "utc_start", "utc_end")},
                 "time_origin_utc": time_origin_utc(s),

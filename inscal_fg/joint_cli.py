@@ -348,7 +348,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         inputs,
     )
     protect(*inputs)
-    sessions = [read_input(p, args.format, args.azimuth_zero, args.sort) for p in paths]
+    digest = bool(args.save_calibration)  # the SHA-256 of the bytes read, for the calibration
+    sessions = [read_input(p, args.format, args.azimuth_zero, args.sort, digest=digest)
+                for p in paths]  # fmt: skip
     for s in sessions:
         for w in s.warnings:
             print(f"warning: {w}", file=sys.stderr)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import difflib
+import hashlib
 import importlib
 import io
 import mmap
@@ -40,6 +41,8 @@ class Session:
       per-sighting noise of the azimuth and elevation readings (rad; azimuth as an angle, its
       sky sigma is ``sigma_az cos(el)``) or None; ``pass_id``: star pass label or None;
       ``star``: star names or None; ``extra``: the carried-through columns.
+    ``sha256``: the SHA-256 (hex) of the bytes the sightings were read from (None where they
+    were not read from a file by :func:`read_session`); a calibration records it.
     """
 
     path: str | None
@@ -60,6 +63,7 @@ class Session:
     extra: pd.DataFrame | None = None
     warnings: list[str] = field(default_factory=list)
     source_format: str = "csv"
+    sha256: str | None = None
 
     @property
     def n(self) -> int:
@@ -105,6 +109,7 @@ class Session:
             extra=None if self.extra is None else self.extra.iloc[np.arange(self.n)[mask]],
             warnings=list(self.warnings),
             source_format=self.source_format,
+            sha256=self.sha256,
         )
 
 
@@ -278,7 +283,11 @@ def _parse_csv_text(text: str, path: str | None) -> tuple[list[str], list[list[s
 
 
 def read_session(
-    path: str | os.PathLike, *, sort: bool = False, progress: Callable | None = None
+    path: str | os.PathLike,
+    *,
+    sort: bool = False,
+    progress: Callable | None = None,
+    digest: bool = False,
 ) -> Session:
     """Read and validate a session CSV file (columns: ``docs/conventions.md``).
 
@@ -293,6 +302,9 @@ def read_session(
 
     ``progress``: optional ``progress(stage, done, total)`` callback (``compare``'s display):
     called as the file is parsed, checked and its star places computed.
+
+    ``digest``: set ``Session.sha256`` to the SHA-256 of the bytes the sightings are read from
+    (what a calibration records; about 1 s per 100 MB, so only when asked).
 
     Raises :class:`InputError` with one line ``FILE:ROW:COLUMN: what is wrong; what to do``.
     """
@@ -309,6 +321,7 @@ def read_session(
         _fail(path_str, None, None, f"cannot read the file ({err.strerror})", "check the path")
     from .limits import check_rows
 
+    sha = hashlib.sha256(raw).hexdigest() if digest else None  # of the bytes read
     scan = _scan(raw)
     check_rows(scan.newlines, path_str)  # before the rows are split into cells
     text = None
@@ -319,13 +332,19 @@ def read_session(
     if fast is not None:
         note("checking", 0, 0)
         try:
-            return session_from_frame(fast, path=path_str, sort=sort, progress=progress)
+            return _hashed(session_from_frame(fast, path=path_str, sort=sort, progress=progress),
+                           sha)  # fmt: skip
         except InputError:
             pass  # the careful reader below says exactly which cell, as the user typed it
         del fast
     note("parsing (careful reader)", 0, 0)
     text = _decoded(raw, path_str) if text is None else text
-    return _read_careful(text, path_str, sort, progress)
+    return _hashed(_read_careful(text, path_str, sort, progress), sha)
+
+
+def _hashed(session: Session, sha256: str | None) -> Session:
+    session.sha256 = sha256
+    return session
 
 
 def _mapped(path: str) -> mmap.mmap | bytes:

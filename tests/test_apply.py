@@ -478,3 +478,45 @@ def test_random_walk_sigma_between_knots_adds_the_brownian_bridge(drift_calibrat
             assert cov[0, p, p] / ARCSEC**2 == pytest.approx(
                 interp + q**2 * dk * w * (1 - w), rel=1e-9
             )
+
+
+def test_a_covariance_of_1e300_is_refused_not_propagated(tmp_path, capsys):
+    """Issue 25: a covariance of 1e300 arcsec^2 made apply print sigmas of 4.4e150 arcsec
+    with exit 0; a fixed unknown or malformed term gave exit 1. Both: one line, exit 2, the
+    key named, nothing written."""
+    from inscal_fg.apply import main
+
+    df, _, _, x, model = _track(seed=3, n=5)
+    track = tmp_path / "track.csv"
+    df.to_csv(track, index=False)
+    out = tmp_path / "out.csv"
+    for key, edit in (
+        ("covariance_arcsec2[2][2]", lambda c: c["covariance_arcsec2"][2].__setitem__(2, 1e300)),
+        ("fixed.HXXX", lambda c: c.update(fixed={"HXXX": 1.0})),
+        ("fixed.tilt", lambda c: c.update(fixed={"tilt": 1.0})),
+    ):
+        cal = _calibration(model, x)
+        edit(cal)
+        path = tmp_path / "cal.json"
+        path.write_text(json.dumps(cal))
+        capsys.readouterr()
+        assert main([str(path), str(track), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"error: {path}:{key}:"), err
+        assert not out.exists()
+
+
+def test_the_writer_refuses_what_the_reader_would_refuse(tmp_path):
+    """--save-calibration runs the reader's checks first: a file this version writes is one
+    it reads; an answer it would refuse (a sigma beyond 180 deg) is exit 3, nothing written."""
+    from inscal_fg.errors import EstimationError
+
+    _, _, _, x, model = _track(seed=3, n=5)
+    cal = _calibration(model, x)
+    path = tmp_path / "cal.json"
+    save_calibration(path, cal)
+    assert load_calibration(path)[4] == json.loads(path.read_text())
+    cal["params"]["g"]["sigma"] = 1e7
+    with pytest.raises(EstimationError, match="params.g.sigma: 1e"):
+        save_calibration(tmp_path / "huge.json", cal)
+    assert not (tmp_path / "huge.json").exists()

@@ -260,3 +260,235 @@ def test_documentation_names_every_key_of_the_new_blocks(sessions):
     cal_doc = (Path(__file__).resolve().parents[1] / "docs" / "calibrations.md").read_text()
     block = saved["tpoint_model"]  # the calibration file's block for its TPOINT model file
     assert [k for k in sorted(block) if f"`{k}`" not in cal_doc] == []
+
+
+# --------------------------------------------------------------------------------------------
+# The one strict reader (issue 25): types, ranges, finite numbers, known names
+# --------------------------------------------------------------------------------------------
+def _small_calibration() -> dict:
+    """A valid single-session calibration object, built without a solve."""
+    from inscal_fg.frames import ARCSEC, Model
+    from inscal_fg.results import Estimate
+
+    model = Model("level", ("eps_n", "eps_e", "eps_d", "tilt_bow", "c", "g"))
+    cov = np.diag([4.0, 4.0, 9.0, 1.0, 2.0, 3.0]) * ARCSEC**2
+    cov[4, 5] = cov[5, 4] = 0.5 * ARCSEC**2
+    est = Estimate(
+        method="factor_graph", model=model, x=np.arange(6.0) * ARCSEC, cov=cov,
+        rms_arcsec=1.0, s0=1.1, info={"information_rad": np.linalg.inv(cov)},
+    )  # fmt: skip
+    cal = apply.calibration_dict(est, None, 10)
+    json.dumps(cal, allow_nan=False)  # plain JSON
+    return cal
+
+
+MARK = "@@LITERAL@@"
+
+
+def _write(tmp_path: Path, cal: dict, literal: str | None = None, name: str = "bad.json") -> Path:
+    """The calibration as JSON; ``literal`` replaces the string MARK as raw JSON text (a NaN,
+    1e400, a 5,000-digit integer)."""
+    text = json.dumps(cal, indent=1)
+    if literal is not None:
+        assert text.count(f'"{MARK}"') == 1
+        text = text.replace(f'"{MARK}"', literal)
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def _set(path: str, value):
+    """An edit of the calibration object setting the key at ``path`` (``a.b[2].c``)."""
+    import re
+
+    parts = [int(p) if p.isdigit() else p for p in re.findall(r"[^.\[\]]+", path)]
+
+    def edit(cal: dict) -> None:
+        obj = cal
+        for p in parts[:-1]:
+            obj = obj[p]
+        obj[parts[-1]] = value
+
+    return edit
+
+
+HOSTILE = [
+    # (edit of the object, raw literal for MARK or None, key named, words of the message)
+    (_set("fixed", {"HXXX": 1.0}), None, "fixed.HXXX", "HXXX"),
+    (_set("fixed", {"nonsense": 1.0}), None, "fixed.nonsense", "unknown term"),
+    (_set("fixed", {"g": 1.0}), None, "fixed.g", "both fixed and estimated"),
+    (_set("fixed", {"h": "2"}), None, "fixed.h", "is not a number"),
+    (_set("extra", MARK), "[" * 100_000, None, "nested deeper than"),
+    (_set("extra", MARK), "[" * 40 + "]" * 40, "extra", "nested deeper than 16"),
+    (_set("s0", MARK), "1" * 5000, "s0", "integer literal of 5000 digits"),
+    (_set("source.rows", MARK), "9" * 5000, "source.rows", "integer literal"),
+    (_set("covariance_arcsec2", MARK), "1e400", "covariance_arcsec2", "not finite"),
+    (_set("params.g.value", MARK), "NaN", "params.g.value", "not finite"),
+    (_set("params.c.sigma", MARK), "-Infinity", "params.c.sigma", "not finite"),
+    (_set("params.g.value", "12"), None, "params.g.value", '"12" is not a number'),
+    (_set("params.g.value", True), None, "params.g.value", "true is not a number"),
+    (_set("params.g.determined", "yes"), None, "params.g.determined", "not true or false"),
+    (_set("params.g.sigma", -1.0), None, "params.g.sigma", "not >= 0"),
+    (_set("params.g.sigma", 1e7), None, "params.g.sigma", "beyond"),
+    (_set("params.g.sigma", 0.0), None, "params.g.sigma", "0 for a determined term"),
+    (_set("version", True), None, "version", "true is not a schema version"),
+    (_set("version", 2.0), None, "version", "2.0 is not a schema version"),
+    (_set("version", "2"), None, "version", "is not a schema version"),
+    (_set("s0", "x"), None, "s0", '"x" is not a number'),
+    (_set("s0", -1), None, "s0", "-1 is not > 0"),
+    (_set("s0", 0), None, "s0", "0 is not > 0"),
+    (_set("rms_arcsec", False), None, "rms_arcsec", "not a number"),
+    (_set("covariance_arcsec2[4][4]", 1e300), None, "covariance_arcsec2[4][4]", "beyond"),
+    (_set("covariance_arcsec2[4][5]", 0.9), None, "covariance_arcsec2", "not symmetric"),
+    (_set("covariance_arcsec2[2]", [1.0, 2.0]), None, "covariance_arcsec2[2]", "malformed"),
+    (_set("covariance_arcsec2[1][1]", "4"), None, "covariance_arcsec2[1][1]", "not a number"),
+    (_set("information_per_arcsec2[0][0]", 1e300), None, "information_per_arcsec2", "beyond"),
+    (
+        _set("params_order", ["eps_n", "eps_e", "eps_d", "tilt_bow", "c", "HXXX"]),
+        None,
+        "params_order",
+        "HXXX",
+    ),  # fmt: skip
+    (_set("params.extra_term", {"value": 1.0}), None, "params.extra_term", "not in params_order"),
+    (_set("units.params", "deg"), None, "units.params", "not one of arcsec"),
+    (_set("source.sha256", "abc"), None, "source.sha256", "not a SHA-256"),
+    (_set("sessions", {"a": 1}), None, "sessions", "not a list"),
+    (_set("span.utc_start", 20260320), None, "span.utc_start", "not a UTC time"),
+    (_set("notes", [1, 2]), None, "notes[0]", "not a text"),
+    (_set("tpoint_model", {"n_used": 1.5}), None, "tpoint_model.n_used", "not a whole number"),
+    (_set("ins_model", "quaternion"), None, "ins_model", "not one this version knows"),
+]
+
+
+@pytest.mark.parametrize("edit, literal, key, says", HOSTILE)
+def test_the_strict_reader_refuses_each_hostile_file_in_one_line(
+    tmp_path, edit, literal, key, says
+):
+    """Issue 25: deep nesting, a 5,000-digit integer and 1e400 gave exit 1 in every reader;
+    a fixed unknown term gave exit 1 in apply and was accepted elsewhere; wrong types were
+    coerced (``"12"``, true, a version of true or 2.0, an s0 of "x" or -1) and a covariance of
+    1e300 accepted. Now: one line naming the file and the key, an InputError (exit 2)."""
+    cal = _small_calibration()
+    edit(cal)
+    path = _write(tmp_path, cal, literal)
+    with pytest.raises(InputError) as info:
+        calibration.load(path)
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith(str(path)), msg
+    assert says in msg, msg
+    if key is not None:
+        assert msg.startswith(f"{path}:{key}"), msg
+    with pytest.raises(InputError):  # apply's reader is the same one
+        apply.load_calibration(path)
+
+
+def test_the_strict_reader_reads_what_the_writer_writes(tmp_path):
+    cal = _small_calibration()
+    cal["fixed"] = {"b": 2.5, "HASA2": -1.0, "droll": 3.0}  # a term, a harmonic, an INS term
+    path = _write(tmp_path, cal, name="ok.json")
+    assert calibration.load(path) == json.loads(path.read_text())
+    model, x, cov, fixed, _ = apply.load_calibration(path)
+    assert model.params == tuple(cal["params_order"]) and set(fixed) == {"b", "HASA2", "droll"}
+    # an undetermined term may have a sigma of 0 or null: it is not used as a value
+    cal["params"]["g"].update(determined=False, sigma=None)
+    calibration.load(_write(tmp_path, cal, name="und.json"))
+
+
+def test_every_reader_of_a_calibration_refuses_hostile_files_with_exit_2(
+    sessions, tmp_path, capsys
+):
+    """apply, compare --previous, compare --prior-from and history: the same strict reader,
+    the same one line and exit 2 (before: exit 1 for deep nesting, a 5,000-digit integer and
+    1e400 in all four; an unknown fixed term exit 1 in apply and accepted by the others)."""
+    from inscal_fg import history
+
+    track = tmp_path / "track.csv"
+    pd.read_csv(sessions["A"]).head(5).to_csv(track, index=False)
+    good = str(sessions["calA"])
+    base = json.loads(sessions["calA"].read_text())
+    cases = {
+        "fixed.HXXX": (_set("fixed", {"HXXX": 1.0}), None),
+        "nested": (_set("extra", MARK), "[" * 100_000),
+        "s0": (_set("s0", MARK), "7" * 5000),
+        "covariance_arcsec2": (_set("covariance_arcsec2", MARK), "1e400"),
+        "covariance_arcsec2[0][0]": (_set("covariance_arcsec2[0][0]", 1e300), None),
+    }
+    for key, (edit, literal) in cases.items():
+        cal = json.loads(json.dumps(base))
+        edit(cal)
+        bad = str(_write(tmp_path, cal, literal))
+        for command in (
+            lambda b: apply.main([b, str(track), "--out", str(tmp_path / "o.csv")]),
+            lambda b: run(sessions["A"], "--previous", b),
+            lambda b: run(sessions["A"], "--prior-from", b),
+            lambda b: history.main([good, b, "--quiet"]),
+            lambda b: calibration.main([b]),
+        ):
+            capsys.readouterr()
+            rc = command(bad)
+            err = capsys.readouterr().err.strip().splitlines()
+            assert rc == 2 and len(err) == 1, (key, rc, err)
+            assert err[0].startswith(f"error: {bad}:") and (key == "nested" or key in err[0])
+        assert not (tmp_path / "o.csv").exists()
+
+
+def test_previous_table_keeps_its_columns_apart_for_any_value():
+    """Issue 25: a large z ran into the sigma column (``0.1313509.3``). Every column is as
+    wide as its widest cell and separated by a space; each row splits into its numbers."""
+    new = {
+        "g": {"value": 1800.0, "sigma": 0.09, "determined": True},
+        "c": {"value": 1.0, "sigma": 0.5, "determined": True},
+        "tilt_stbd@T1": {"value": -123456.78, "sigma": 0.1, "determined": True},
+    }
+    prev = {
+        "ins_model": "level",
+        "params_order": ["g", "c", "tilt_stbd@T1"],
+        "params": {"g": {"value": 0.0, "sigma": 0.1}, "c": {"value": 1.2, "sigma": 0.4},
+                   "tilt_stbd@T1": {"value": 12345.6, "sigma": 0.05}},
+    }  # fmt: skip
+    block = calibration.compare_terms(new, "level", prev, file="prev.json")
+    z = block["terms"]["g"]["z"]
+    assert z > 1e4
+    text = calibration.format_previous(block)
+    rows = {line.split()[0]: line.split() for line in text.splitlines()[2:-1]}
+    for name, r in block["terms"].items():
+        fields = rows[name]
+        got = [float(v) for v in fields[1:6]]
+        want = [r["new"], r["previous"], r["difference"], r["sigma_difference"], r["z"]]
+        np.testing.assert_allclose(got, want, rtol=1e-3, atol=0.05)
+        assert fields[6] == r["verdict"]
+    # the ordinary table is as it was: the header's columns at their usual places
+    one = {**prev, "params_order": ["c"], "params": {"c": prev["params"]["c"]}}
+    small = calibration.compare_terms({"c": new["c"]}, "level", one)
+    assert calibration.format_previous(small).splitlines()[1] == (
+        "  parameter        new  previous  new-prev   sigma      z  verdict"
+    )
+
+
+def test_the_saved_hash_is_of_the_bytes_read_not_of_the_file_at_save_time(tmp_path, monkeypatch):
+    """Issue 25: the SHA-256 was computed at save time; a session appended to during the run
+    was recorded with the old row count and the new hash. Now it is the hash of the bytes the
+    sightings were read from (the session carries it)."""
+    import hashlib
+
+    from inscal_fg import session as session_module
+
+    path = _session(tmp_path, "grow", 21, 0)
+    before = path.read_bytes()
+    rows_before = len(pd.read_csv(path))
+    real = session_module.read_session
+
+    def read_then_append(*a, **k):
+        s = real(*a, **k)
+        with open(path, "ab") as f:  # the logger goes on writing while the solve runs
+            f.write(before.splitlines(keepends=True)[-1])
+        return s
+
+    monkeypatch.setattr(session_module, "read_session", read_then_append)
+    out = tmp_path / "grow.json"
+    assert run(path, "--save-calibration", str(out)) == 0
+    cal = json.loads(out.read_text())
+    assert path.read_bytes() != before  # the file did change during the run
+    want = hashlib.sha256(before).hexdigest()
+    assert cal["source"]["sha256"] == want and cal["sessions"][0]["sha256"] == want
+    assert cal["source"]["rows"] == rows_before == cal["sessions"][0]["rows"]

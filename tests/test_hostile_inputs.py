@@ -268,11 +268,11 @@ def _neg(cal):
 @pytest.mark.parametrize(
     "edit, says",
     [
-        (lambda c: c.update(fixed=[1, 2]), "'fixed' must be an object"),
+        (lambda c: c.update(fixed=[1, 2]), "fixed: a list is not an object"),
         (lambda c: c["covariance_arcsec2"][0].__setitem__(0, float("inf")), "not finite"),
         (lambda c: c["covariance_arcsec2"][1].__setitem__(1, float("nan")), "not finite"),
         (_neg, "variance of droll < 0"),
-        (lambda c: c["params"]["h"].update(value=1e12), "h: 1e+12 arcsec is beyond"),
+        (lambda c: c["params"]["h"].update(value=1e12), "params.h.value: 1e+12 arcsec is beyond"),
     ],
 )
 def test_apply_refuses_a_calibration_with_nonsense_values(tmp_path, capsys, edit, says):

@@ -734,3 +734,33 @@ def test_every_key_of_a_joint_calibration_and_its_json_blocks_is_documented(ship
     keys |= set(next(iter(obj["previous"]["terms"].values())))
     missing = sorted(k for k in keys if f"`{k}`" not in text)
     assert missing == []
+
+
+def test_joint_calibration_records_the_hash_of_the_bytes_read(ship, tmp_path, monkeypatch):
+    """Issue 25: each session's SHA-256 was computed at save time; one appended to during
+    the run was recorded with the old row count and the new hash. Now: the bytes read."""
+    import hashlib
+    import io
+    import shutil
+
+    from inscal_fg import session as session_module
+
+    paths = [shutil.copy(p, tmp_path / os.path.basename(p)) for p in ship["A"]]
+    before = {p: open(p, "rb").read() for p in paths}
+    real = session_module.read_session
+
+    def read_then_append(path, *a, **k):
+        s = real(path, *a, **k)
+        with open(path, "ab") as f:
+            f.write(before[str(path)].splitlines(keepends=True)[-1])
+        return s
+
+    monkeypatch.setattr(session_module, "read_session", read_then_append)
+    cal_path = tmp_path / "grown.json"
+    assert main([str(p) for p in paths] + BASE + ["--save-calibration", str(cal_path)]) == 0
+    cal = json.loads(cal_path.read_text())
+    for p, e in zip(paths, cal["sessions"], strict=True):
+        assert open(p, "rb").read() != before[p]
+        assert e["sha256"] == hashlib.sha256(before[p]).hexdigest()
+        assert e["rows"] == len(pd.read_csv(io.StringIO(before[p].decode())))
+    assert calibration.load(cal_path)["sessions"] == cal["sessions"]
