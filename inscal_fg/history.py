@@ -2,8 +2,9 @@
 time, each term's value with its sigma, as a table and a control chart, with changes flagged.
 
 The calibrations (files written by ``compare --save-calibration``, any readable schema) are put
-in time order (the start of their sessions, ``span.utc_start``; else ``created_utc``; else the
-order given). For each term and each calibration after the first:
+in time order (the start of their sessions, ``span.utc_start``; else the date given with
+``--date CAL.json=WHEN``; else ``created_utc``, when the file was saved; else the order given).
+For each term and each calibration after the first:
 
 * the step from the calibration before, ``d = x_k - x_(k-1)``, ``sigma_d = sqrt(s_k^2 +
   s_(k-1)^2)``, ``z = d / sigma_d`` — flagged ``changed`` when ``|z|`` exceeds the threshold
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -29,25 +31,119 @@ import numpy as np
 
 from . import calibration
 from .calibration import CHANGE_THRESHOLD
-from .errors import InputError
+from .errors import InputError, located
 from .frames import INS_PARAMS
 from .joint_calibration import base_name
 
+DATE_KEY = "_history_date"
+"""Where :func:`load_all` keeps a ``--date`` given for a calibration (not a file key)."""
+
+
+def _when_and_source(cal: dict[str, Any]) -> tuple[str | None, str | None]:
+    """The calibration's time and where it came from: ``span.utc_start`` (its sessions'
+    start), else a ``--date`` given for it, else ``created_utc`` (when it was saved), else
+    none."""
+    span = cal.get("span") or {}
+    if span.get("utc_start"):
+        return span["utc_start"], "span.utc_start"
+    if cal.get(DATE_KEY):
+        return cal[DATE_KEY], "--date"
+    if cal.get("created_utc"):
+        return cal["created_utc"], "created_utc"
+    return None, None
+
 
 def _when(cal: dict[str, Any]) -> str | None:
-    span = cal.get("span") or {}
-    return span.get("utc_start") or cal.get("created_utc")
+    return _when_and_source(cal)[0]
 
 
-def load_all(paths: list[str]) -> list[tuple[str, dict[str, Any]]]:
+def _instant(text: str) -> np.datetime64:
+    return np.datetime64(text[:-1] if text.endswith("Z") else text, "ns")
+
+
+def parse_dates(items: list[str], paths: list[str]) -> dict[str, str]:
+    """``--date CAL.json=WHEN`` items -> ``{path as given: WHEN}``: CAL.json one of the
+    calibrations given (the same file by another path counts), WHEN an ISO 8601 UTC time or
+    date (``2026-03-20``, ``2026-03-20T19:30Z``). One-line InputError otherwise."""
+    out: dict[str, str] = {}
+    for item in items:
+        name, sep, when = item.rpartition("=")
+        if not sep or not name or not when:
+            raise InputError(
+                f"--date {item!r}: expected CAL.json=WHEN, e.g. --date cal3.json=2026-03-20"
+            )
+        match = [p for p in paths if p == name or _same(p, name)]
+        if not match:
+            raise InputError(
+                f"--date {item!r}: {name} is not one of the calibrations given; name one of them"
+            )
+        try:
+            _instant(when.strip())
+        except ValueError:
+            raise InputError(
+                f"--date {item!r}: {when!r} is not a UTC time (ISO 8601, e.g. 2026-03-20 or "
+                "2026-03-20T19:30:00Z)"
+            ) from None
+        for p in match:
+            if p in out:
+                raise InputError(f"--date: {name} given twice; give it once")
+            out[p] = when.strip()
+    return out
+
+
+def _same(a: str, b: str) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def load_all(
+    paths: list[str], dates: dict[str, str] | None = None
+) -> list[tuple[str, dict[str, Any]]]:
     """``[(path, calibration)]`` in time order (stable: files without a time keep their
-    place after the dated ones)."""
+    place after the dated ones). ``dates`` (:func:`parse_dates`): the time of a calibration
+    whose sessions had no UTC (its ``span.utc_start`` is null); refused for one that has it."""
     cals = [(p, calibration.read(p)) for p in paths]
     if len(cals) < 2:
         raise InputError("history needs at least two calibration files")
+    for p, c in cals:
+        if p in (dates or {}):
+            own = (c.get("span") or {}).get("utc_start")
+            if own:
+                raise InputError(
+                    located(p, None, "span.utc_start", f"--date given, but the calibration's "
+                            f"sessions have their own UTC ({own})", "drop --date for it")
+                )  # fmt: skip
+            c[DATE_KEY] = dates[p]
     dated = [c for c in cals if _when(c[1])]
     undated = [c for c in cals if not _when(c[1])]
-    return sorted(dated, key=lambda c: str(_when(c[1]))) + undated
+    return sorted(dated, key=lambda c: _instant(str(_when(c[1])))) + undated
+
+
+def tick_labels(whens: list[str | None]) -> list[str]:
+    """The chart's tick label of each calibration: its date; with the time of day (to the
+    minute, else the second) when two dated calibrations share a date; ``[k]`` for one
+    without a time (and after a label two calibrations still share)."""
+
+    def cut(n: int) -> list[str | None]:
+        return [None if w is None else w[:n].replace("T", " ") for w in whens]
+
+    labels = cut(10)
+    for n in (16, 19):
+        dated = [x for x in labels if x is not None]
+        if len(set(dated)) == len(dated):
+            break
+        labels = cut(n)
+    out = []
+    for k, x in enumerate(labels):
+        if x is None:
+            out.append(f"[{k + 1}]")
+        elif labels.count(x) > 1:
+            out.append(f"{x} [{k + 1}]")
+        else:
+            out.append(x)
+    return out
 
 
 def build(
@@ -65,7 +161,13 @@ def build(
         names += [n for n in c["params_order"] if n not in names]
     out: dict[str, Any] = {
         "calibrations": [
-            {"file": p, "when": _when(c), "ins_model": c["ins_model"]} for p, c in cals
+            {
+                "file": p,
+                "when": _when(c),
+                "when_from": _when_and_source(c)[1],
+                "ins_model": c["ins_model"],
+            }
+            for p, c in cals  # fmt: skip
         ],
         "threshold_sigma": threshold,
         "terms": {},
@@ -126,8 +228,17 @@ def format_history(hist: dict[str, Any]) -> str:
     ``*`` after a value that changed from the calibration before), then the flagged changes."""
     cals = hist["calibrations"]
     lines = ["calibrations (in time order):"]
+    saved = []
     for k, c in enumerate(cals, 1):
-        lines.append(f"  [{k}] {c['when'] or '-'}  {c['file']}")
+        src = {"--date": " (--date)", "created_utc": " (saved)"}.get(c.get("when_from"), "")
+        lines.append(f"  [{k}] {c['when'] or '-'}{src}  {c['file']}")
+        if c.get("when_from") in ("created_utc", None):
+            saved.append(c["file"])
+    if saved:
+        lines.append(
+            "  (saved: the sessions had no UTC, so the time is when the file was written; "
+            "give --date CAL.json=WHEN for the date of the sessions)"
+        )
     header = f"{'term':<10}" + "".join(f"{'[' + str(k) + ']':>17}" for k in range(1, len(cals) + 1))
     lines += ["", header, "-" * len(header)]
     for name, t in hist["terms"].items():
@@ -168,7 +279,7 @@ def control_chart(hist: dict[str, Any], path: str) -> None:
     ncol = 3
     nrow = math.ceil(len(names) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(13, 2.7 * nrow), squeeze=False, sharex=True)
-    labels = [(c["when"] or f"[{k + 1}]")[:10] for k, c in enumerate(hist["calibrations"])]
+    labels = tick_labels([c["when"] for c in hist["calibrations"]])
     x = np.arange(len(labels))
     for ax, name in zip(axes.flat, names, strict=False):
         t = hist["terms"][name]
@@ -223,6 +334,14 @@ def build_parser(prog: str = "python -m inscal_fg.history") -> argparse.Argument
         metavar="Z",
         help=f"|z| above which a step is a change (default {CHANGE_THRESHOLD:g})",
     )
+    p.add_argument(
+        "--date",
+        action="append",
+        default=[],
+        metavar="CAL.json=WHEN",
+        help="the date (ISO 8601 UTC, e.g. 2026-03-20 or 2026-03-20T19:30Z) of a calibration "
+        "whose sessions had no UTC (else its save time orders it); repeat per file",
+    )
     p.add_argument("--quiet", action="store_true", help="no table")
     return p
 
@@ -233,7 +352,8 @@ def _main(args: argparse.Namespace) -> int:
     from .outputs import protect
 
     protect(*args.calibrations)
-    hist = build(load_all(args.calibrations), args.threshold)
+    dates = parse_dates(args.date, args.calibrations)
+    hist = build(load_all(args.calibrations, dates), args.threshold)
     if args.json:
         from .report import write_json
 

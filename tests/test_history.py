@@ -102,3 +102,85 @@ def test_a_calibration_time_that_is_not_a_time_is_bad_input(five, tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and key in err[0], err
     assert key in str(info.value) and not plot.exists()
+
+
+def test_a_sigma_of_0_is_refused_in_one_line_not_a_zero_division(five, tmp_path, capsys):
+    """Issue 25: a determined term with a sigma of 0 made history divide by zero (exit 1).
+    No fit determines a term exactly, so the reader refuses it, naming the key (exit 2); an
+    undetermined term's sigma (unused) may be 0 or null."""
+    _, paths = five
+    cal = json.loads(open(paths[1]).read())
+    cal["params"]["c"]["sigma"] = 0.0
+    bad = tmp_path / "zero.json"
+    bad.write_text(json.dumps(cal))
+    capsys.readouterr()
+    assert history.main([paths[0], str(bad), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{bad}:params.c.sigma: 0 for a determined term" in err[0], err
+    cal["params"]["c"]["determined"] = False
+    bad.write_text(json.dumps(cal))
+    assert history.main([paths[0], str(bad), "--quiet"]) == 0
+
+
+def test_tick_labels_show_the_time_of_day_when_calibrations_share_a_date():
+    """Issue 25: calibrations of one day all got the same tick label."""
+    assert history.tick_labels(["2026-03-20T19:30:00Z", "2027-03-20T19:30:00Z"]) == [
+        "2026-03-20",
+        "2027-03-20",
+    ]
+    assert history.tick_labels(
+        ["2026-03-20T01:10:00.000Z", "2026-03-20T19:30:00Z", "2026-03-21T02:00:00Z", None]
+    ) == ["2026-03-20 01:10", "2026-03-20 19:30", "2026-03-21 02:00", "[4]"]
+    assert history.tick_labels(["2026-03-20T19:30:05Z", "2026-03-20T19:30:40Z"]) == [
+        "2026-03-20 19:30:05",
+        "2026-03-20 19:30:40",
+    ]
+    # the same instant twice: told apart by the calibration's number
+    assert history.tick_labels(["2026-03-20T19:30:05Z"] * 2) == [
+        "2026-03-20 19:30:05 [1]",
+        "2026-03-20 19:30:05 [2]",
+    ]
+
+
+def test_date_gives_a_calibration_without_utc_its_place(five, tmp_path, capsys):
+    """Issue 25: calibrations of sessions without UTC were ordered by the time the file was
+    written, with no way to give their date. ``--date CAL.json=WHEN`` gives it; refused for a
+    calibration that has its own UTC, for a file not given, and for a WHEN that is no time."""
+    _, paths = five
+
+    def undated(k: int, saved: str) -> str:
+        cal = json.loads(open(paths[k]).read())
+        cal["span"].update(utc_start=None, utc_end=None)
+        cal["created_utc"] = saved
+        p = tmp_path / f"undated{k}.json"
+        p.write_text(json.dumps(cal))
+        return str(p)
+
+    # saved in the wrong order: the later night's file was written first
+    early = undated(0, "2030-01-02T00:00:00Z")
+    late = undated(4, "2030-01-01T00:00:00Z")
+    out = tmp_path / "h.json"
+    capsys.readouterr()
+    assert history.main([early, late, "--json", str(out)]) == 0
+    h = json.loads(out.read_text())
+    assert [c["file"] for c in h["calibrations"]] == [late, early]  # by save time
+    assert {c["when_from"] for c in h["calibrations"]} == {"created_utc"}
+    assert "give --date" in capsys.readouterr().out
+    dates = ["--date", f"{early}=2021-03-20", "--date", f"{late}=2025-03-20T19:30Z"]
+    assert history.main([early, late, "--json", str(out), "--quiet", *dates]) == 0
+    h = json.loads(out.read_text())
+    assert [c["file"] for c in h["calibrations"]] == [early, late]
+    assert [c["when"] for c in h["calibrations"]] == ["2021-03-20", "2025-03-20T19:30Z"]
+    assert [c["when_from"] for c in h["calibrations"]] == ["--date", "--date"]
+    assert h["terms"]["tilt_bow"]["changed_at"] == [1]
+    capsys.readouterr()
+    for bad in (
+        [paths[0], early, "--date", f"{paths[0]}=2020-01-01"],  # has its own UTC
+        [early, late, "--date", f"{tmp_path / 'other.json'}=2020-01-01"],
+        [early, late, "--date", f"{early}=yesterday"],
+        [early, late, "--date", "2020-01-01"],
+        [early, late, "--date", f"{early}=2020-01-01", "--date", f"{early}=2020-01-02"],
+    ):
+        assert history.main([*bad, "--quiet"]) == 2, bad
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: "), err
