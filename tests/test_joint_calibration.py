@@ -745,7 +745,7 @@ def test_joint_calibration_records_the_hash_of_the_bytes_read(ship, tmp_path, mo
 
     from inscal_fg import session as session_module
 
-    paths = [shutil.copy(p, tmp_path / os.path.basename(p)) for p in ship["A"]]
+    paths = [str(shutil.copy(p, tmp_path / os.path.basename(p))) for p in ship["A"]]
     before = {p: open(p, "rb").read() for p in paths}
     real = session_module.read_session
 
