@@ -492,3 +492,18 @@ def test_the_saved_hash_is_of_the_bytes_read_not_of_the_file_at_save_time(tmp_pa
     want = hashlib.sha256(before).hexdigest()
     assert cal["source"]["sha256"] == want and cal["sessions"][0]["sha256"] == want
     assert cal["source"]["rows"] == rows_before == cal["sessions"][0]["rows"]
+
+
+def test_the_documented_bounds_of_the_strict_reader_are_its_own():
+    """docs/calibrations.md states the reader's bounds; they are the constants it uses."""
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "calibrations.md").read_text()
+    doc = " ".join(doc.split())
+    assert calibration.MAX_JSON_DEPTH == 16 and "at most 16 levels deep" in doc
+    assert calibration.MAX_INT_DIGITS == 18 and "at most 18 digits" in doc
+    assert calibration.MAX_SIGMA_ARCSEC == 648_000 and "at most 648,000 arcsec (180 deg)" in doc
+    assert calibration.MAX_VARIANCE_ARCSEC2 == (3600 * 180) ** 2
+    assert "`(3600 * 180)^2 = 4.2e11` arcsec^2" in doc
+    assert calibration.MAX_INFORMATION_PER_ARCSEC2 == 1e24 and "above 1e24 arcsec^-2" in doc
+    from inscal_fg.limits import PARAM_ARCSEC
+
+    assert PARAM_ARCSEC == 36_000 and "within +-36,000 arcsec" in doc
