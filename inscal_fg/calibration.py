@@ -111,8 +111,12 @@ MAX_SIGMA_ARCSEC = 180.0 * 3600.0
 at most its square, ``(3600 * 180)^2 = 4.2e11`` arcsec^2; a larger one says nothing a
 direction can use (and 1e300 made ``apply`` print sigmas of 4.4e150 arcsec)."""
 MAX_VARIANCE_ARCSEC2 = MAX_SIGMA_ARCSEC**2
-MAX_INFORMATION_PER_ARCSEC2 = 1e24
-"""Largest entry of an information matrix: a sigma of 1e-12 arcsec."""
+MIN_SIGMA_ARCSEC = 1e-30
+"""Smallest sigma of a determined term: 0 (or 1e-200, whose square is 0) claims an exact value
+(``history`` divided by it); the fit of a noiseless simulated session stays far above."""
+MAX_INFORMATION_PER_ARCSEC2 = MIN_SIGMA_ARCSEC**-2
+"""Largest entry of an information matrix, 1e60 arcsec^-2: that of the smallest sigma (1e300
+would overflow the marginalization's products)."""
 _FIX = "give a file written by compare --save-calibration"
 _STATUSES = ("determined", "weak", "undetermined")
 
@@ -411,9 +415,11 @@ def check(cal: Any, where: str) -> None:
             c.bad(f"{p}.value", f"{e['value']:g} arcsec is beyond +-{PARAM_ARCSEC:g}")
         det = c.flag(e.get("determined"), f"{p}.determined")
         sig = c.num(e.get("sigma"), f"{p}.sigma", lo=0.0, hi=MAX_SIGMA_ARCSEC)
-        if sig == 0 and det is not False:
-            c.bad(f"{p}.sigma", "0 for a determined term (no fit determines a term exactly)",
-                  "give its sigma, or move the term to fixed if it was held")  # fmt: skip
+        if sig is not None and sig < MIN_SIGMA_ARCSEC and det is not False:
+            what = "0" if sig == 0 else f"{sig:g} arcsec, below {MIN_SIGMA_ARCSEC:g},"
+            c.bad(f"{p}.sigma", f"{what} for a determined term (no fit determines a term "
+                  "exactly)", "give its sigma, or move the term to fixed if it was "
+                  "held")  # fmt: skip
         c.text(e.get("status"), f"{p}.status", choices=_STATUSES)
         for key in ("name", "instrument", "random_walk"):
             c.text(e.get(key), f"{p}.{key}")

@@ -331,6 +331,7 @@ HOSTILE = [
     (_set("params.g.sigma", -1.0), None, "params.g.sigma", "not >= 0"),
     (_set("params.g.sigma", 1e7), None, "params.g.sigma", "beyond"),
     (_set("params.g.sigma", 0.0), None, "params.g.sigma", "0 for a determined term"),
+    (_set("params.g.sigma", 1e-200), None, "params.g.sigma", "below 1e-30, for a determined"),
     (_set("version", True), None, "version", "true is not a schema version"),
     (_set("version", 2.0), None, "version", "2.0 is not a schema version"),
     (_set("version", "2"), None, "version", "is not a schema version"),
@@ -503,7 +504,9 @@ def test_the_documented_bounds_of_the_strict_reader_are_its_own():
     assert calibration.MAX_SIGMA_ARCSEC == 648_000 and "at most 648,000 arcsec (180 deg)" in doc
     assert calibration.MAX_VARIANCE_ARCSEC2 == (3600 * 180) ** 2
     assert "`(3600 * 180)^2 = 4.2e11` arcsec^2" in doc
-    assert calibration.MAX_INFORMATION_PER_ARCSEC2 == 1e24 and "above 1e24 arcsec^-2" in doc
+    assert calibration.MAX_INFORMATION_PER_ARCSEC2 == pytest.approx(1e60, rel=1e-12)
+    assert "above 1e60 arcsec^-2" in doc
+    assert calibration.MIN_SIGMA_ARCSEC == 1e-30 and "below 1e-30 arcsec" in doc
     from inscal_fg.limits import PARAM_ARCSEC
 
     assert PARAM_ARCSEC == 36_000 and "within +-36,000 arcsec" in doc
