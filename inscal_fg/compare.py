@@ -20,7 +20,6 @@ import argparse
 import contextlib
 import importlib.resources
 import inspect
-import json
 import os
 import sys
 import threading
@@ -44,8 +43,8 @@ from .report import (
     load_truth,
     truth_path_for,
     write_figures,
-    write_json,
     write_residuals_csv,
+    write_result,
 )
 from .results import Estimate
 from .session import Session
@@ -894,7 +893,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     numbers = build_json(comp)
     over_time_numbers(over_time, numbers)
     if args.json and args.json != "-":
-        write_json(args.json, numbers)
+        write_result(args.json, numbers)
     if args.residuals:
         write_residuals_csv(args.residuals, comp)
     if args.plot:
@@ -958,7 +957,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         with progress.step("writing the report"):
             write_report(args.report, comp, numbers)
     if args.json == "-":  # the JSON on stdout instead of the table, for pipes
-        sys.stdout.write(json.dumps(numbers, indent=2, allow_nan=False) + "\n")
+        write_result("-", numbers)
     elif not args.quiet:
         sys.stdout.write(format_table(comp, numbers))
         if "previous" in numbers:

@@ -9,9 +9,9 @@ session's own terms) or written as JSON (one object per session under ``sessions
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
+import time
 from typing import Any
 
 import numpy as np
@@ -137,8 +137,10 @@ def build_json(
     truth_files: list[str | None],
     per_session: list[str],
     shared: list[str],
+    reads: list | None = None,
 ) -> dict[str, Any]:
-    """The joint ``--json`` object (docs/joint.md, key by key)."""
+    """The joint ``--json`` object (docs/joint.md, key by key); ``reads``, the sessions as
+    read, add each session's span, format and warnings to its ``sessions`` entry."""
     ident = est.identifiability
     sig = est.sigma_arcsec()
     truth = truth_table(truths, est.plan)
@@ -179,6 +181,13 @@ def build_json(
             }
         )
     shared_labels = [lab for lab, p in zip(est.names, est.plan.parts, strict=True) if p[2] is None]
+    if reads is not None:  # the sessions' span, format and reader warnings, as one session's
+        from .report import session_span
+
+        for entry, s in zip(sessions, reads, strict=True):
+            entry.update(
+                {"format": s.source_format, **session_span(s), "warnings": list(s.warnings)}
+            )
     return {
         "inscal_fg_version": __version__,
         "command": list(command),
@@ -209,7 +218,68 @@ def build_json(
         },
         "parameters": params,
         "sessions": sessions,
+        "estimators": {"factor_graph": estimator_entry(est, params)},
         "identifiability": ident,
+    }
+
+
+def estimator_entry(est: joint.JointEstimate, params: dict[str, Any]) -> dict[str, Any]:
+    """``estimators.factor_graph`` of a joint run: the single run's entry (docs/compare.md)
+    over the labels. ``params`` carries each label's ``value``, ``sigma`` and ``status`` of the
+    joint ``parameters`` (null when undetermined) and ``determined``; ``derived`` the tilt
+    magnitude and azimuth of each instrument's pair (``I@T1``, ``A_c_deg@T1``); the noise
+    figures are the ``joint`` block's. No ``rejected_rows``: row numbers are per session
+    (``sessions[].rejected_rows``)."""
+    from .identifiability import WEAK_SIGMA_ARCSEC
+    from .report import tilt_derived
+
+    ident = est.identifiability
+    weak = float(ident.get("weak_sigma_arcsec", WEAK_SIGMA_ARCSEC))
+    out_params = {
+        lab: {
+            "value": rec["value"],
+            "sigma": rec["sigma"],
+            "status": rec["status"],
+            "determined": rec["status"] != "undetermined",
+        }
+        for lab, rec in params.items()
+    }
+    derived: dict[str, Any] = {}
+    for q, (base, inst, sess) in enumerate(est.plan.parts):
+        if base != "tilt_bow":
+            continue
+        other = joint.make_label("tilt_stbd", inst, sess)
+        if other not in params:
+            continue
+        j = est.names.index(other)
+        det = out_params[est.names[q]]["determined"] and out_params[other]["determined"]
+        C = np.asarray(est.cov)[np.ix_([q, j], [q, j])]
+        pair = tilt_derived(float(est.x[q]), float(est.x[j]), C, det, weak)
+        suffix = est.names[q][len("tilt_bow") :]
+        for key, rec in pair.items():
+            if not det:  # as the labels: no value for what the data do not determine
+                rec = {**rec, "value": None, "sigma": None}
+            derived[key + suffix] = rec
+    r = est.residuals_rad
+    info = est.info
+    return {
+        "status": "ok",
+        "error": None,
+        "method": "factor_graph_joint",
+        "params": out_params,
+        "derived": derived,
+        "rms_arcsec": est.rms_arcsec,
+        "rms_all_arcsec": (
+            float(np.sqrt(np.mean(r**2))) / ARCSEC if r is not None and np.size(r) else None
+        ),
+        "rms_before_arcsec": info.get("rms_before_arcsec"),
+        "sky_rms_arcsec": est.sky_rms_arcsec,
+        "s0": est.s0,
+        "iterations": info.get("iterations"),
+        "time_s": info.get("time_s"),
+        "series": dict(est.series),
+        "details": {k: info[k] for k in ("dof", "n_used", "noise_level", "warnings") if k in info}
+        | {"weak_sigma_arcsec": weak},
     }
 
 
@@ -314,7 +384,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     """The joint run of ``compare`` (see the module docstring); returns the exit code."""
     from .compare import check_outputs, read_input, truth_path_for
     from .outputs import protect
-    from .report import write_json
+    from .report import write_result
     from .simulate import read_truth
 
     for attr, opt in UNSUPPORTED:
@@ -450,6 +520,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         truth_files=truth_files,
         per_session=per_session,
         shared=shared,
+        reads=sessions,
     )
     obj["model"]["random_walk"] = dict(random_walk)
     obj["model"]["knot_s"] = options["knot_s"] if random_walk else None
@@ -458,7 +529,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):
         print(f"warning: {w}", file=sys.stderr)
     if args.json and args.json != "-":
-        write_json(args.json, obj)
+        write_result(args.json, obj)
     if args.residuals or args.plot or args.report:
         from .joint_outputs import residual_table, write_figure, write_residuals_csv
 
@@ -472,9 +543,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
 
             write_joint_report(args.report, obj, table)
     if args.json == "-":
-        from .report import _jsonable
-
-        sys.stdout.write(json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n")
+        write_result("-", obj)
     elif not args.quiet:
         sys.stdout.write(format_table(obj))
         if "previous" in obj:
@@ -492,8 +561,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def solve(sessions: list, model: Model, options: dict[str, Any]) -> joint.JointEstimate:
-    """:func:`inscal_fg.joint.solve_joint` with the run's options."""
-    return joint.solve_joint(
+    """:func:`inscal_fg.joint.solve_joint` with the run's options (its wall-clock seconds in
+    ``info["time_s"]``)."""
+    t0 = time.perf_counter()
+    est = joint.solve_joint(
         sessions,
         model,
         priors=options["priors"],
@@ -507,6 +578,8 @@ def solve(sessions: list, model: Model, options: dict[str, Any]) -> joint.JointE
         knot_s=options["knot_s"] if options["knot_s"] is not None else 60.0,
         prior_gaussian=options.get("prior_gaussian"),
     )
+    est.info["time_s"] = time.perf_counter() - t0
+    return est
 
 
 def joint_truth_files(

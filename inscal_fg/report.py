@@ -152,6 +152,76 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n")
 
 
+RESULT_SCHEMA = "result.schema.json"
+"""The JSON Schema of ``compare``'s result object, package data (``inscal_fg/data``)."""
+CHECK_SCHEMA_ENV = "INSCAL_FG_CHECK_SCHEMA"
+"""Set to ``1``, every result JSON is validated against the schema before it is written (a
+violation is a defect: exit 1, nothing written); set to a file path instead, each violation is
+also appended to that file as one line. The tests set it (tests/conftest.py)."""
+
+
+class SchemaViolation(RuntimeError):
+    """A result JSON that does not follow :data:`RESULT_SCHEMA` (a defect: exit 1)."""
+
+
+def result_schema() -> dict[str, Any]:
+    """The result JSON's schema (JSON Schema draft 2020-12)."""
+    import importlib.resources
+
+    return json.loads((importlib.resources.files("inscal_fg") / "data" / RESULT_SCHEMA).read_text())
+
+
+def validate_result(obj: Any) -> None:
+    """Raise :class:`SchemaViolation` naming the first place (``$.a.b``) where ``obj`` does
+    not follow the result schema. Needs ``jsonschema`` (the test extra)."""
+    import jsonschema
+
+    schema = result_schema()
+    validator = jsonschema.Draft202012Validator(schema)
+    errors = sorted(validator.iter_errors(obj), key=lambda e: list(map(str, e.absolute_path)))
+    if errors:
+        e = errors[0]
+        where = "$" + "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in e.absolute_path)
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        raise SchemaViolation(
+            f"the result JSON does not follow inscal_fg/data/{RESULT_SCHEMA} at {where}: "
+            f"{e.message}{more}"
+        )
+
+
+def check_result(obj: Any) -> None:
+    """:func:`validate_result` when the environment asks for it (:data:`CHECK_SCHEMA_ENV`)."""
+    flag = os.environ.get(CHECK_SCHEMA_ENV, "")
+    if flag in ("", "0"):
+        return
+    try:
+        validate_result(obj)
+    except SchemaViolation as err:
+        if flag != "1":
+            with open(flag, "a", encoding="utf-8") as log:
+                log.write(str(err).replace("\n", " ") + "\n")
+        raise
+
+
+def result_text(obj: Any) -> str:
+    """The text of ``compare``'s result JSON (``--json``), checked by :func:`check_result`."""
+    plain = _jsonable(obj)
+    check_result(plain)
+    return json.dumps(plain, indent=2, allow_nan=False) + "\n"
+
+
+def write_result(target: str | os.PathLike, obj: Any) -> None:
+    """Write ``compare``'s result JSON (one run, single or joint) to ``target`` atomically,
+    or to stdout when ``target`` is ``-``: the one writer of that object."""
+    text = result_text(obj)
+    if str(target) == "-":
+        import sys
+
+        sys.stdout.write(text)
+    else:
+        atomic_write_text(target, text)
+
+
 def _jsonable(obj: Any) -> Any:
     """Plain JSON types: numpy scalars/arrays converted, non-finite floats -> None."""
     if isinstance(obj, dict):
@@ -314,20 +384,27 @@ def _tilt_derived(est: Estimate) -> dict[str, dict[str, float | None]] | None:
     if "tilt_bow" not in p or "tilt_stbd" not in p:
         return None
     i, j = est.model.index("tilt_bow"), est.model.index("tilt_stbd")
-    tb, ts = float(est.x[i]), float(est.x[j])
+    det = est.determined is None or bool(est.determined[i] and est.determined[j])
+    C = None if est.cov is None else np.asarray(est.cov)[np.ix_([i, j], [i, j])]
+    return tilt_derived(float(est.x[i]), float(est.x[j]), C, det, est.weak_sigma_arcsec)
+
+
+def tilt_derived(
+    tb: float, ts: float, C: np.ndarray | None, det: bool, weak_sigma_arcsec: float
+) -> dict[str, dict[str, float | None]]:
+    """``{"I": {value, sigma, determined, status}, "A_c_deg": {...}}`` of one tilt pair
+    (``tb``, ``ts`` rad, ``C`` their 2x2 covariance rad^2 or None, ``det`` whether both are
+    determined): the magnitude and its deck azimuth, sigmas by first-order propagation."""
     mag, az = tilt_polar(tb, ts)
     s_mag = s_az = None
-    if est.cov is not None and (
-        est.determined is None or (est.determined[i] and est.determined[j])
-    ):
-        C = np.asarray(est.cov)[np.ix_([i, j], [i, j])]
+    if C is not None and det:
+        C = np.asarray(C, dtype=float)
         if mag > 0 and np.all(np.isfinite(C)):
             g_mag = np.array([tb, ts]) / mag  # dI/d(tb, ts)
             g_az = np.array([-ts, tb]) / mag**2  # dA_c/d(tb, ts)
             s_mag = float(np.sqrt(max(g_mag @ C @ g_mag, 0.0)) / ARCSEC)
             s_az = float(np.degrees(np.sqrt(max(g_az @ C @ g_az, 0.0))))
-    det = est.determined is None or bool(est.determined[i] and est.determined[j])
-    status = status_of(det, s_mag, est.weak_sigma_arcsec)  # A_c follows the tilt's magnitude
+    status = status_of(det, s_mag, weak_sigma_arcsec)  # A_c follows the tilt's magnitude
     return {
         "I": {"value": mag / ARCSEC, "sigma": s_mag, "determined": det, "status": status},
         "A_c_deg": {
@@ -524,25 +601,95 @@ def _determined(est: Estimate) -> list[bool]:
 # --------------------------------------------------------------------------------------------
 # JSON
 # --------------------------------------------------------------------------------------------
-def _session_block(comp: Comparison) -> dict[str, Any]:
-    s = comp.session
+def session_span(s: Session) -> dict[str, Any]:
+    """The time span of a session as the JSON writes it: ``t_start_s``, ``t_end_s``,
+    ``span_s`` (the ``t_s`` range) and ``utc_start``, ``utc_end`` (ISO 8601 or None)."""
     block: dict[str, Any] = {
-        "file": comp.session_file,
-        "bundled_example": comp.bundled,
-        "format": s.source_format,
-        "rows": s.n,
         "t_start_s": float(s.t_s[0]) if s.n else None,
         "t_end_s": float(s.t_s[-1]) if s.n else None,
         "span_s": float(s.t_s[-1] - s.t_s[0]) if s.n else None,
         "utc_start": None,
         "utc_end": None,
-        "warnings": list(s.warnings),
     }
     if s.utc is not None and s.n:
         utc = np.asarray(s.utc, dtype="datetime64[ns]")
         block["utc_start"] = str(utc.min().astype("datetime64[ms]")) + "Z"
         block["utc_end"] = str(utc.max().astype("datetime64[ms]")) + "Z"
     return block
+
+
+def _session_block(comp: Comparison) -> dict[str, Any]:
+    s = comp.session
+    return {
+        "file": comp.session_file,
+        "bundled_example": comp.bundled,
+        "format": s.source_format,
+        "rows": s.n,
+        **session_span(s),
+        "warnings": list(s.warnings),
+    }
+
+
+def label_records(comp: Comparison, fg: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
+    """The JSON's ``parameters`` of a single run: the factor graph's answer (``fg``, its
+    ``estimators.factor_graph`` entry) in the joint JSON's record shape, keyed by label (a
+    single session's labels are the names): ``value``, ``sigma`` (null when undetermined, as in a
+    joint run), ``status``, ``name``, ``instrument`` and ``session`` (null: one instrument, no
+    session suffix), ``truth``/``error`` with a truth file, ``random_walk`` for a random walk.
+    ``{}`` when the factor graph gave no answer."""
+    if comp.reference is None or fg is None or fg.get("status") != "ok":
+        return {}
+    ref = truth_reference(comp) if comp.truth is not None else {}
+    out: dict[str, dict[str, Any]] = {}
+    for name, p in fg["params"].items():
+        und = p["status"] == "undetermined"
+        rec: dict[str, Any] = {
+            "value": None if und else p["value"],
+            "sigma": None if und else p["sigma"],
+            "status": p["status"],
+            "name": name,
+            "instrument": None,
+            "session": None,
+        }
+        if name in (fg.get("series") or {}):
+            rec["random_walk"] = {
+                "value_is": "the value at the last sighting",
+                "series": fg["series"][name],
+            }
+        if name in ref:
+            rec["truth"] = ref[name]
+            if rec["value"] is not None:
+                rec["error"] = rec["value"] - ref[name]
+        out[name] = rec
+    return out
+
+
+def session_entries(comp: Comparison, obj: dict[str, Any]) -> list[dict[str, Any]]:
+    """The JSON's ``sessions`` of a single run: one entry with the joint JSON's per-session
+    fields (the factor graph's sightings used and rejected, its sky RMS; no instruments) and
+    the time span of ``session``."""
+    s = comp.session
+    fg = obj["estimators"].get("factor_graph") if comp.reference is not None else None
+    n_used = (fg or {}).get("details", {}).get("n_used")
+    if n_used is None:
+        n_used = int(kept_mask(s, comp.reference).sum())
+    return [
+        {
+            "session": 1,
+            "path": s.path,
+            "n_sightings": int(s.n),
+            "n_used": int(n_used),
+            "rejected_rows": list(fg["rejected_rows"]) if fg else [],
+            "sky_rms_arcsec": fg["sky_rms_arcsec"] if fg else None,
+            "instruments": [],
+            "file": comp.session_file,
+            "truth_file": comp.truth_file if comp.truth is not None else None,
+            "format": s.source_format,
+            **session_span(s),
+            "warnings": list(s.warnings),
+            "parameters": dict(obj["parameters"]),
+        }
+    ]
 
 
 def build_json(comp: Comparison) -> dict[str, Any]:
@@ -561,6 +708,7 @@ def build_json(comp: Comparison) -> dict[str, Any]:
             "random_walk": dict(comp.random_walk),
             "knot_s": comp.knot_s,
             "auto": dict(comp.auto),
+            "labels": list(comp.model.params),
         },
         "estimators": {name: method_numbers(comp, run) for name, run in comp.runs.items()},
         "identifiability": {
@@ -569,6 +717,8 @@ def build_json(comp: Comparison) -> dict[str, Any]:
             **{k: v for k, v in ident.items() if k not in ("weak_directions", "notes")},
         },
     }
+    obj["parameters"] = label_records(comp, obj["estimators"].get("factor_graph"))
+    obj["sessions"] = session_entries(comp, obj)
     if comp.checks is not None:
         from .checks import checks_json
 
