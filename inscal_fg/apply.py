@@ -49,7 +49,7 @@ import numpy as np
 import pandas as pd
 
 from . import __version__
-from .errors import EstimationError, InputError, located
+from .errors import EstimationError, InputError, located, plain
 from .frames import ARCSEC, Model, bridge_variance, correct_reading, wrap_pi
 from .report import atomic_write, write_json
 from .results import Estimate
@@ -80,6 +80,10 @@ _STEP_RAD = 1.0 * ARCSEC  # central-difference step; the correction is nearly li
 # The calibration file
 # --------------------------------------------------------------------------------------------
 def _sha256(path: str | os.PathLike) -> str | None:
+    from .stdio import data, is_stdin
+
+    if is_stdin(path):
+        return hashlib.sha256(data()).hexdigest()
     try:
         h = hashlib.sha256()
         with open(path, "rb") as f:
@@ -350,7 +354,7 @@ def load_calibration(
                 where,
                 None,
                 None,
-                f"malformed calibration ({err})",
+                f"malformed calibration ({plain(err)})",
                 "give a file written by compare --save-calibration",
             )
         ) from None
@@ -416,8 +420,10 @@ def read_track(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, np.ndar
     from .limits import check_input_file
 
     check_input_file(where, "track log")
+    from .stdio import data, is_stdin
+
     try:
-        raw = Path(where).read_bytes()
+        raw = data() if is_stdin(where) else Path(where).read_bytes()
     except FileNotFoundError:
         _fail(where, None, None, "no such file", "check the path")
     except IsADirectoryError:
@@ -810,10 +816,10 @@ def _output(df: pd.DataFrame, az: np.ndarray, el: np.ndarray, C: np.ndarray | No
 
 
 def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
-    pa, pb = Path(a), Path(b)
-    if pa.exists() and pb.exists():
-        return os.path.samefile(pa, pb)
-    return pa.resolve() == pb.resolve()
+    """By identity (device and inode: a hard or symbolic link), :func:`outputs.same_file`."""
+    from .outputs import same_file
+
+    return same_file(a, b)
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.apply") -> int:
@@ -827,8 +833,14 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.apply")
     parser.add_argument(
         "calibration", metavar="CAL.json", help="written by compare --save-calibration"
     )
-    parser.add_argument("track", metavar="TRACK.csv", help="log with " + " ".join(TRACK_COLUMNS))
-    parser.add_argument("--out", required=True, metavar="CORRECTED.csv", help="output CSV")
+    parser.add_argument(
+        "track",
+        metavar="TRACK.csv",
+        help="log with " + " ".join(TRACK_COLUMNS) + " ('-': standard input)",
+    )
+    parser.add_argument(
+        "--out", required=True, metavar="CORRECTED.csv", help="output CSV ('-': standard output)"
+    )
     parser.add_argument(
         "--extrapolate",
         action="store_true",
@@ -855,8 +867,12 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.apply")
 
 
 def _main(args: argparse.Namespace) -> int:
-    from .outputs import protect
+    from .outputs import check_paths, protect, stdout_taken
+    from .stdio import resolve
 
+    check_paths({"--out": args.out})
+    quiet = args.quiet or stdout_taken({"--out": args.out})  # '-': the CSV alone on stdout
+    args.track = resolve(args.track, "track log")  # '-': standard input, named <stdin>
     protect(args.calibration, args.track)
     for inp in (args.calibration, args.track):
         if _same_file(args.out, inp):
@@ -879,7 +895,7 @@ def _main(args: argparse.Namespace) -> int:
     atomic_write(args.out, lambda tmp: out.to_csv(tmp, index=False, float_format="%.15g"))
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
-    if not args.quiet:
+    if not quiet:
         print(f"wrote {args.out} ({len(out)} rows)")
     return 0
 

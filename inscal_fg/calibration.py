@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError, located
+from .errors import InputError, located, plain
 from .factors import GaussianPrior
 from .frames import INS_PARAMS, Model
 
@@ -367,7 +367,7 @@ def tpoint_model_text(
             )
         except (AttributeError, KeyError, TypeError, ValueError) as err:
             raise InputError(
-                located(where, None, "tpoint_model", f"malformed ({err})",
+                located(where, None, "tpoint_model", f"malformed ({plain(err)})",
                         "give a file written by compare --save-calibration")
             ) from None  # fmt: skip
         if not mod.fitted():
@@ -434,6 +434,15 @@ def write_tpoint_model(
 
 
 def _main(args: argparse.Namespace) -> int:
+    from .outputs import check_paths, human_text_off, stdout_taken
+
+    outs = {"--tpoint-model": args.tpoint_model}
+    check_paths(outs)
+    with human_text_off(stdout_taken(outs)):  # '-': the model file alone on stdout
+        return _show(args)
+
+
+def _show(args: argparse.Namespace) -> int:
     cal = read(args.calibration)
     span = cal.get("span") or {}
     print(
@@ -456,6 +465,13 @@ def _main(args: argparse.Namespace) -> int:
         from .joint_calibration import is_joint, write_tpoint_models
 
         if is_joint(cal):  # one file per instrument (and session): docs/calibrations.md
+            from .outputs import to_stdout
+
+            if to_stdout(args.tpoint_model):
+                raise InputError(
+                    f"--tpoint-model {args.tpoint_model}: a joint calibration writes one model "
+                    "file per instrument (and session); give a file name"
+                )
             for path, left_out in write_tpoint_models(args.tpoint_model, cal):
                 print(f"wrote {path}; left out: {' '.join(left_out) or 'none'}")
             return 0
@@ -474,7 +490,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.calibra
         description="Print a saved calibration's terms; optionally write its TPOINT model file.",
     )
     p.add_argument("calibration", metavar="CAL.json")
-    p.add_argument("--tpoint-model", metavar="OUT.mod", help="write TPOINT's model file")
+    p.add_argument(
+        "--tpoint-model",
+        metavar="OUT.mod",
+        help="write TPOINT's model file ('-': standard output, without the listing)",
+    )
     return run(p, _main, list(sys.argv[1:] if argv is None else argv))
 
 

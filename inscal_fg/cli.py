@@ -8,6 +8,11 @@
     inscal-fg drift SESSION --random-walk ... # = python -m inscal_fg.drift
     inscal-fg apply CAL.json TRACK.csv --out CORRECTED.csv   # = python -m inscal_fg.apply
     inscal-fg history CAL1.json CAL2.json ... # = python -m inscal_fg.history
+    inscal-fg calibration CAL.json ...        # = python -m inscal_fg.calibration
+
+``python -m inscal_fg COMMAND ...`` is the same. Each command's ``--help`` and error lines name
+it the way it was called: ``inscal-fg compare``, ``python -m inscal_fg compare`` or
+``python -m inscal_fg.compare`` (every command's ``main(argv, prog)`` takes the name).
 
 Each subcommand hands the rest of the command line to that module's ``main(argv)`` and exits
 with its code (0 success, 2 bad input, 3 the estimate could not be formed, 4 ``--strict`` check
@@ -29,24 +34,27 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "drift": ("inscal_fg.drift", "smooth drifting biases (batch, or incremental as at sea)"),
     "apply": ("inscal_fg.apply", "correct a theodolite log with a saved calibration"),
     "history": ("inscal_fg.history", "calibrations over time: table, control chart, changes"),
+    "calibration": ("inscal_fg.calibration", "print a saved calibration; its TPOINT model file"),
 }
+SCRIPT = "inscal-fg"
+"""The console script's name (``python -m inscal_fg`` passes its own)."""
 
 
-def usage() -> str:
+def usage(prog: str = SCRIPT) -> str:
     width = max(len(c) for c in COMMANDS)
     lines = [
-        "usage: inscal-fg COMMAND [options]",
+        f"usage: {prog} COMMAND [options]",
         "",
         "Calibrate a ship's INS and deck theodolite from star sightings.",
         "",
         "commands:",
     ]
     lines += [f"  {c.ljust(width)}  {text}" for c, (_, text) in COMMANDS.items()]
-    lines += ["", "inscal-fg COMMAND --help shows a command's options."]
+    lines += ["", f"{prog} COMMAND --help shows a command's options."]
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = SCRIPT) -> int:
     """Dispatch ``inscal-fg COMMAND ...`` to ``inscal_fg.COMMAND.main``; returns its exit code.
     The dispatch itself runs under the top-level guard (:mod:`inscal_fg.guard`), as does
     every command. Called without ``argv`` (the console script, ``python -m inscal_fg``), it
@@ -57,31 +65,33 @@ def main(argv: list[str] | None = None) -> int:
         from .allocator import tune_for_command
 
         tune_for_command()
-    return run(None, _dispatch, list(sys.argv[1:] if argv is None else argv))
+    return run(
+        None, lambda args: _dispatch(args, prog), list(sys.argv[1:] if argv is None else argv)
+    )
 
 
-def _dispatch(args: list[str]) -> int:
+def _dispatch(args: list[str], prog: str = SCRIPT) -> int:
     if not args or args[0] in ("-h", "--help", "help"):
-        sys.stdout.write(usage())
+        sys.stdout.write(usage(prog))
         return 0 if args else 2
     if args[0] in ("-V", "--version"):
-        print(f"inscal-fg {__version__}")
+        print(f"{prog} {__version__}")
         return 0
     command, rest = args[0], args[1:]
     if command not in COMMANDS:
         sys.stderr.write(
-            f"error: inscal-fg: unknown command {command!r}; choose from {', '.join(COMMANDS)} "
-            "(inscal-fg --help)\n"
+            f"error: {prog}: unknown command {command!r}; choose from {', '.join(COMMANDS)} "
+            f"({prog} --help)\n"
         )
         return 2
     module_name = COMMANDS[command][0]
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:
-        sys.stderr.write(f"inscal-fg: {command} is not available in this installation ({err})\n")
+        sys.stderr.write(f"{prog}: {command} is not available in this installation ({err})\n")
         return 2
     fn = module.main
-    kwargs = {"prog": f"inscal-fg {command}"} if "prog" in inspect.signature(fn).parameters else {}
+    kwargs = {"prog": f"{prog} {command}"} if "prog" in inspect.signature(fn).parameters else {}
     try:
         code = fn(rest, **kwargs)
     except SystemExit as exc:  # argparse exits 2 on bad options, 0 on --help

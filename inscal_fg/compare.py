@@ -20,7 +20,6 @@ import argparse
 import contextlib
 import importlib.resources
 import inspect
-import json
 import os
 import sys
 import threading
@@ -33,6 +32,7 @@ import numpy as np
 
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
+from .guard import hold_warning, release_warnings
 from .outputs import protect
 from .report import (
     IMAGE_SUFFIXES,
@@ -49,6 +49,7 @@ from .report import (
 )
 from .results import Estimate
 from .session import Session
+from .stdio import STDIN_NAME
 
 ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
@@ -312,7 +313,9 @@ def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
     if arg is not None and not arg.strip():
         raise InputError("SESSION is an empty path; give a session file (or none for the example)")
     if arg is not None:
-        yield arg, False
+        from .stdio import resolve
+
+        yield str(resolve(arg)), False  # '-': standard input, read once, named <stdin>
         return
     res = importlib.resources.files("inscal_fg") / "data" / "example_session.csv"
     if not res.is_file():
@@ -326,8 +329,13 @@ def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
 def read_input(
     path: str, fmt: str, azimuth_zero: str, sort: bool, progress: Callable | None = None
 ) -> Session:
-    """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one)."""
-    if not os.path.exists(path):
+    """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one);
+    ``<stdin>``: standard input's bytes, as read by :func:`inscal_fg.stdio.take`."""
+    from .stdio import is_stdin
+
+    if is_stdin(path):
+        pass
+    elif not os.path.exists(path):
         raise InputError(located(path, None, None, "no such file", "check the path"))
     if os.path.isdir(path):
         raise InputError(located(path, None, None, "is a folder", "give a session file"))
@@ -358,18 +366,27 @@ def read_input(
 
 
 def _same_path(a: str, b: str) -> bool:
-    pa, pb = Path(a), Path(b)
-    if pa.exists() and pb.exists():
-        return os.path.samefile(pa, pb)
-    return pa.resolve() == pb.resolve()
+    """The same file by identity (device and inode: ``a.csv`` and a hard or symbolic link to
+    it, ``./a.csv``), or the same resolved path when one does not exist yet."""
+    from .outputs import same_file
+
+    return same_file(a, b)
+
+
+FIGURE_OPTIONS = ("--plot",)
+"""Outputs that are images: ``-`` (standard output) is refused for them."""
 
 
 def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
-    """Refuse an output that is an input (or inside no writable place) or is given twice."""
-    given = {opt: p for opt, p in outputs.items() if p}
+    """Refuse an output that is an input (or inside no writable place) or is given twice, an
+    empty output path, and more than one output going to standard output (``-``)."""
+    from .outputs import check_paths, to_stdout
+
+    check_paths(outputs, no_stdout=FIGURE_OPTIONS)
+    given = {opt: p for opt, p in outputs.items() if p and not to_stdout(p)}
     for opt, p in given.items():
         for inp in inputs:
-            if _same_path(p, inp):
+            if inp != STDIN_NAME and _same_path(p, inp):
                 raise InputError(
                     located(
                         p,
@@ -792,11 +809,13 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     with session_path(args.session) as (path, bundled):
         truth_file = args.truth or str(truth_path_for(path))
         has_truth = os.path.isfile(truth_file) and not args.no_truth
+        if path == STDIN_NAME and not args.truth:  # no file beside standard input
+            has_truth = False
         if args.truth and not has_truth:
             raise InputError(located(args.truth, None, None, "no such file", "check --truth"))
         inputs = [path] + ([truth_file] if has_truth else [])
         outputs = {
-            "--json": None if args.json == "-" else args.json,
+            "--json": args.json,
             "--residuals": args.residuals,
             "--plot": args.plot,
             "--save-calibration": args.save_calibration,
@@ -805,6 +824,10 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         }
         inputs += [f for f in (args.prior_from, args.previous, args.model) if f]
         check_outputs(outputs, inputs)
+        from .outputs import to_stdout
+
+        if any(to_stdout(o) for o in outputs.values()):  # that output is stdout: no table
+            args.quiet = True
         protect(*inputs)
         with Progress(enabled=not args.quiet).step("reading the session") as note:
             session = read_input(path, args.format, args.azimuth_zero, args.sort, note)
@@ -815,14 +838,12 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             try:
                 truth = load_truth(truth_file)
             except InputError as err:
-                print(
-                    f"warning: {err} -- not a truth file of this tool, ignored (--no-truth "
-                    "silences this)",
-                    file=sys.stderr,
+                hold_warning(
+                    f"{err} -- not a truth file of this tool, ignored (--no-truth silences this)"
                 )
                 has_truth = False
-    for w in session.warnings:
-        print(f"warning: {w}", file=sys.stderr)
+    for w in session.warnings:  # printed once every input is accepted (guard.hold_warning)
+        hold_warning(w)
     if session.n == 0:
         raise InputError(located(path, None, None, "no sightings", "give a session with data"))
 
@@ -844,6 +865,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 )
             )
     over_time = calibrations_over_time(args, model, methods)
+    release_warnings()  # the inputs are accepted: the reading's warnings, before the work
     opts = {
         "prior_gaussian": over_time["prior_gaussian"],
         "priors": priors,
@@ -893,7 +915,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         comp.checks = run_model_checks(comp)
     numbers = build_json(comp)
     over_time_numbers(over_time, numbers)
-    if args.json and args.json != "-":
+    if args.json:  # '-': standard output, copied there when the run commits
         write_json(args.json, numbers)
     if args.residuals:
         write_residuals_csv(args.residuals, comp)
@@ -957,9 +979,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
 
         with progress.step("writing the report"):
             write_report(args.report, comp, numbers)
-    if args.json == "-":  # the JSON on stdout instead of the table, for pipes
-        sys.stdout.write(json.dumps(numbers, indent=2, allow_nan=False) + "\n")
-    elif not args.quiet:
+    if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(comp, numbers))
         if "previous" in numbers:
             from .calibration import format_previous
@@ -1050,9 +1070,10 @@ def tpoint_caption(path: str) -> str:
 def session_record(path: str, block: dict[str, Any]) -> dict[str, Any]:
     """One ``sessions`` entry of a calibration file: the file, its SHA-256, rows and span."""
     from .apply import _sha256
+    from .stdio import is_stdin
 
     return {
-        "file": str(Path(path).resolve()),
+        "file": path if is_stdin(path) else str(Path(path).resolve()),
         "sha256": _sha256(path),
         "rows": block["rows"],
         **{k: block[k] for k in ("t_start_s", "t_end_s", "utc_start", "utc_end")},

@@ -1375,7 +1375,7 @@ def build_parser(prog: str = "python -m inscal_fg.drift"):
         description="Smooth drifting INS/theodolite biases over a session (random-walk knots), "
         "or follow them incrementally as during a cruise.",
     )
-    p.add_argument("session", metavar="SESSION", help="session CSV file")
+    p.add_argument("session", metavar="SESSION", help="session CSV file ('-': standard input)")
     p.add_argument("--ins-model", choices=("euler", "level"), default="euler")
     p.add_argument("--params", metavar="LIST", help="parameters to estimate, comma separated")
     p.add_argument(
@@ -1410,8 +1410,12 @@ def build_parser(prog: str = "python -m inscal_fg.drift"):
         default=600.0,
         help="incremental: feed and report the current estimate every S seconds of data",
     )
-    p.add_argument("--json", metavar="OUT.json", help="write the estimate as JSON")
-    p.add_argument("--series", metavar="OUT.csv", help="write the knot tracks as CSV")
+    p.add_argument(
+        "--json", metavar="OUT.json", help="write the estimate as JSON ('-': standard output)"
+    )
+    p.add_argument(
+        "--series", metavar="OUT.csv", help="write the knot tracks as CSV ('-': standard output)"
+    )
     return p
 
 
@@ -1437,12 +1441,23 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.dri
 
 
 def _main(args) -> int:
+    from .outputs import check_paths, human_text_off, stdout_taken
+
+    outs = {"--json": args.json, "--series": args.series}
+    check_paths(outs)
+    with human_text_off(stdout_taken(outs)):  # that output is stdout: no report text
+        return _run(args)
+
+
+def _run(args) -> int:
     from .frames import DEFAULT_PARAMS
     from .outputs import protect
     from .priors import parse_prior
     from .report import write_json
     from .session import read_session
+    from .stdio import resolve
 
+    args.session = resolve(args.session)  # '-': standard input, named <stdin>
     protect(args.session)
     session = _sorted_session(read_session(args.session))
     names = (

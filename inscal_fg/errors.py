@@ -7,6 +7,7 @@ formed: exit code 3). The CLIs catch them and print ``str(err)`` alone, without 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable
 
 
@@ -26,6 +27,35 @@ def located(file: str | None, row: int | None, column: str | None, what: str, fi
     """Format ``FILE:ROW:COLUMN: what; fix`` leaving out the parts that are unknown."""
     where = ":".join(str(p) for p in (file, row, column) if p is not None)
     return f"{where}: {what}; {fix}" if where else f"{what}; {fix}"
+
+
+_PYTHON_WORDING = (
+    (re.compile(r"could not convert string to float: (.*)$"), r"\1 is not a number"),
+    (re.compile(r"invalid literal for int\(\) with base \d+: (.*)$"), r"\1 is not a whole number"),
+    (
+        re.compile(
+            r"(?:float|int)\(\) argument must be a string or a (?:real )?number, not '(\w+)'"
+        ),
+        r"a \1 where a number belongs",
+    ),  # fmt: skip
+    (re.compile(r"'(\w+)' object is not (?:iterable|subscriptable)"), r"a \1 where a list belongs"),
+    (
+        re.compile(r"(?:cannot|can't) convert float (?:NaN|infinity) to integer"),
+        "not a finite number",
+    ),  # fmt: skip
+)
+
+
+def plain(err: BaseException) -> str:
+    """The message of a Python exception met while reading a file, in the tool's words:
+    ``could not convert string to float: 'abc'`` -> ``'abc' is not a number``, a
+    ``KeyError('x')`` -> ``no 'x'``; any other message as it is, on one line."""
+    if isinstance(err, KeyError) and err.args:
+        return f"no {err.args[0]!r}"
+    text = " ".join(str(err).split())
+    for pattern, repl in _PYTHON_WORDING:
+        text = pattern.sub(repl, text)
+    return text
 
 
 def name_values(

@@ -11,6 +11,8 @@ stderr and a documented exit code (docs/compare.md, "Exit codes"):
 3     the estimate could not be formed (:class:`~inscal_fg.errors.EstimationError`), or the run
       ran out of memory
 4     ``--strict``: a model check failed (the outputs are written)
+(kept)  standard output closed by its reader (``| head -1``): the run ends quietly with the
+      status it had (0 when the closed pipe interrupted the table), no traceback
 1     anything else: a bug; one line saying so, the traceback only with ``--debug`` or the
       environment variable ``INSCAL_FG_DEBUG=1``
 130   interrupted (Ctrl-C); 143 terminated (SIGTERM): one line, no output written
@@ -136,6 +138,23 @@ def _print_warnings(caught: list[warnings.WarningMessage]) -> None:
         print(f"warning: numerical: {key}{times}", file=sys.stderr)
 
 
+_HELD: list[str] = []
+"""Warnings of the reading (:func:`hold_warning`), printed once the run goes on."""
+
+
+def hold_warning(text: str) -> None:
+    """Keep a read-time warning (``warning: TEXT``) until the inputs are all accepted
+    (:func:`release_warnings`): a run that then ends in an error prints only the error's line.
+    Unreleased warnings are printed at the end of a run that succeeds (exit 0 or 4)."""
+    _HELD.append(text)
+
+
+def release_warnings() -> None:
+    """Print the held warnings (the inputs are accepted: the run goes on)."""
+    while _HELD:
+        print(f"warning: {_HELD.pop(0)}", file=sys.stderr)
+
+
 _DEPTH = threading.local()
 _SIGNALLED: set[str] = set()
 """Signals received during the current run (an exception after one is the interruption's)."""
@@ -156,6 +175,10 @@ def run(
     _DEPTH.n = depth + 1
     if depth == 0:
         _SIGNALLED.clear()
+        _HELD.clear()
+        from . import stdio
+
+        stdio.reset()  # standard input is read afresh by each run (inscal_fg.stdio)
     try:
         with (
             _sigterm_raises() if depth == 0 else contextlib.nullcontext(),
@@ -165,10 +188,19 @@ def run(
             warnings.simplefilter("always")
             code = _guarded(parser, body, argv, debug, tx)
             if code in COMMIT_CODES or debug:  # after an error, its one line says what matters
+                release_warnings()
                 _print_warnings(caught)
+            _HELD.clear()
             return code
     finally:
         _DEPTH.n = depth
+
+
+def _silence_stdout() -> None:
+    """Standard output's reader has gone (a closed pipe): point file descriptor 1 at the null
+    device, so neither a later write nor the interpreter's final flush complains."""
+    with contextlib.suppress(OSError, ValueError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def _guarded(parser, body, argv, debug, tx) -> int:
@@ -182,8 +214,15 @@ def _guarded(parser, body, argv, debug, tx) -> int:
                 return exc.code if isinstance(exc.code, int) else 0
         code = body(args)
         code = EXIT_OK if code is None else int(code)
+        try:
+            sys.stdout.flush()  # a closed pipe is found here, not at the interpreter's exit
+        except BrokenPipeError:
+            _silence_stdout()
         if code in COMMIT_CODES:
-            tx.commit()
+            try:
+                tx.commit()
+            except outputs.StdoutClosed:  # `--json - | head -1`: the reader had enough
+                _silence_stdout()
         return code
     except (InputError, EstimationError) as err:
         if debug:
@@ -191,10 +230,11 @@ def _guarded(parser, body, argv, debug, tx) -> int:
         print(f"error: {one_line(err)}", file=sys.stderr)
         return err.exit_code
     except BrokenPipeError:  # the table piped into `head`: the staged outputs are complete
-        with contextlib.suppress(OSError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        _silence_stdout()
         try:
             tx.commit()
+        except outputs.StdoutClosed:
+            pass
         except InputError as err:
             print(f"error: {one_line(err)}", file=sys.stderr)
             return err.exit_code

@@ -215,7 +215,9 @@ def build_parser(prog: str = "python -m inscal_fg.history") -> argparse.Argument
     )
     p.add_argument("calibrations", nargs="+", metavar="CAL.json")
     p.add_argument("--plot", metavar="OUT.png", help="write the control chart")
-    p.add_argument("--json", metavar="OUT.json", help="write the history as JSON")
+    p.add_argument(
+        "--json", metavar="OUT.json", help="write the history as JSON ('-': standard output)"
+    )
     p.add_argument(
         "--threshold",
         type=float,
@@ -230,8 +232,11 @@ def build_parser(prog: str = "python -m inscal_fg.history") -> argparse.Argument
 def _main(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.threshold) and args.threshold > 0):
         raise InputError("--threshold must be a positive number, e.g. 3")
-    from .outputs import protect
+    from .outputs import check_paths, protect, stdout_taken
 
+    outs = {"--json": args.json, "--plot": args.plot}
+    check_paths(outs, no_stdout=("--plot",))
+    args.quiet = args.quiet or stdout_taken(outs)  # '-': the JSON alone on stdout
     protect(*args.calibrations)
     hist = build(load_all(args.calibrations), args.threshold)
     if args.json:

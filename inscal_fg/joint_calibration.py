@@ -23,13 +23,12 @@ Conventions: values arcsec, covariances arcsec^2, information matrices arcsec^-2
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .errors import InputError, located
+from .errors import InputError, located, plain
 from .frames import ARCSEC, INS_PARAMS, Model
 
 NAMING = "NAME@INSTRUMENT#SESSION"
@@ -344,7 +343,7 @@ def validate(where: str, cal: dict[str, Any]) -> None:
                     raise ValueError(f"session_tracks: {lab} has no knots")
     except (KeyError, TypeError, ValueError, AttributeError, IndexError, InputError) as err:
         raise InputError(
-            located(where, None, "joint", f"malformed joint calibration ({err})", fix)
+            located(where, None, "joint", f"malformed joint calibration ({plain(err)})", fix)
         ) from None
 
 
@@ -740,10 +739,11 @@ def write_tpoint_models(out: str, cal: dict[str, Any], where: str = "--tpoint-mo
 
 
 def same_file(a: str, b: str) -> bool:
-    pa, pb = Path(a), Path(b)
-    if pa.exists() and pb.exists():
-        return os.path.samefile(pa, pb)
-    return pa.resolve() == pb.resolve()
+    """The same file by identity (device and inode: a hard or symbolic link), or the same
+    resolved path when one does not exist (:func:`inscal_fg.outputs.same_file`)."""
+    from .outputs import same_file as same
+
+    return same(a, b)
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,7 +9,6 @@ session's own terms) or written as JSON (one object per session under ``sessions
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from typing import Any
@@ -313,9 +312,10 @@ def format_table(obj: dict[str, Any]) -> str:
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """The joint run of ``compare`` (see the module docstring); returns the exit code."""
     from .compare import check_outputs, read_input, truth_path_for
-    from .outputs import protect
-    from .report import write_json
-    from .simulate import read_truth
+    from .guard import hold_warning, release_warnings
+    from .outputs import protect, same_file, to_stdout
+    from .report import load_truth, write_json
+    from .stdio import STDIN_NAME, resolve
 
     for attr, opt in UNSUPPORTED:
         if getattr(args, attr, None):
@@ -330,28 +330,34 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     args.random_walk = [v for v in args.random_walk or [] if v.strip() != "auto"]
     if args.session is None:
         raise InputError("several sessions: give every SESSION file")
-    paths = [args.session] + list(args.more_sessions or [])
-    if len(set(map(os.path.abspath, paths))) != len(paths):
-        raise InputError("the same session file is given twice; give each once")
+    given = [args.session] + list(args.more_sessions or [])
+    for i, a in enumerate(given):  # by identity: a hard or symbolic link is the same night
+        for b in given[i + 1 :]:
+            if a == b or (STDIN_NAME not in (a, b) and same_file(a, b)):
+                raise InputError(
+                    f"{b}: the same session file as {a} (given twice, or a link to it); give "
+                    "each session once"
+                )
+    paths = [str(resolve(p)) for p in given]  # '-': standard input, named <stdin>
     truth_files, given_truth = joint_truth_files(args, paths, truth_path_for)
     inputs = paths + [t for t in truth_files if t]
     inputs += [f for f in (args.prior_from, args.previous, getattr(args, "model", None)) if f]
-    check_outputs(
-        {
-            "--json": None if args.json in (None, "-") else args.json,
-            "--save-calibration": args.save_calibration,
-            "--save-tpoint-model": args.tpoint_model,
-            "--residuals": args.residuals,
-            "--plot": args.plot,
-            "--report": args.report,
-        },
-        inputs,
-    )
+    outs = {
+        "--json": args.json,
+        "--save-calibration": args.save_calibration,
+        "--save-tpoint-model": args.tpoint_model,
+        "--residuals": args.residuals,
+        "--plot": args.plot,
+        "--report": args.report,
+    }
+    check_outputs(outs, inputs)
+    if any(to_stdout(o) for o in outs.values()):  # that output is stdout: no table
+        args.quiet = True
     protect(*inputs)
     sessions = [read_input(p, args.format, args.azimuth_zero, args.sort) for p in paths]
     for s in sessions:
-        for w in s.warnings:
-            print(f"warning: {w}", file=sys.stderr)
+        for w in s.warnings:  # printed once every input is accepted (guard.hold_warning)
+            hold_warning(w)
         if s.n == 0:
             raise InputError(
                 located(s.path, None, None, "no sightings", "give a session with data")
@@ -359,11 +365,12 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     truths: list[dict | None] = []
     for t in truth_files:
         try:
-            truths.append(read_truth(t) if t else None)
+            truths.append(load_truth(t) if t else None)  # the reader of one session's truth
         except (InputError, OSError, ValueError) as err:
             if given_truth:  # named by --truth: a bad file is an error, as in one session
                 raise
-            print(f"warning: {err} -- ignored", file=sys.stderr)
+            hold_warning(f"{err} -- not a truth file of this tool, ignored (--no-truth "
+                         "silences this)")  # fmt: skip
             truths.append(None)
     tpoint = all(s.source_format == "tpoint" for s in sessions)
     model, qualified = parse_params(args, tpoint)
@@ -425,6 +432,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         ),
         random_walk,
     )
+    release_warnings()  # the inputs are accepted: the reading's warnings, before the solve
     options["prior_gaussian"] = over["prior"]
     solved = options.pop("solved", None)  # --random-walk auto's last solve, when it is this one
     if (
@@ -457,7 +465,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     obj["checks"] = checks
     for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):
         print(f"warning: {w}", file=sys.stderr)
-    if args.json and args.json != "-":
+    if args.json:  # '-': standard output, copied there when the run commits
         write_json(args.json, obj)
     if args.residuals or args.plot or args.report:
         from .joint_outputs import residual_table, write_figure, write_residuals_csv
@@ -471,11 +479,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
             from .html_report import write_joint_report
 
             write_joint_report(args.report, obj, table)
-    if args.json == "-":
-        from .report import _jsonable
-
-        sys.stdout.write(json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n")
-    elif not args.quiet:
+    if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(obj))
         if "previous" in obj:
             from .calibration import format_previous
@@ -528,6 +532,9 @@ def joint_truth_files(
         return list(given), True
     out: list[str | None] = []
     for p in paths:
+        if p == "<stdin>":  # no file beside standard input
+            out.append(None)
+            continue
         t = str(truth_path_for(p))
         out.append(t if os.path.isfile(t) and not args.no_truth else None)
     return out, False

@@ -178,7 +178,11 @@ def check_input_file(path: str | os.PathLike, what: str = "input") -> None:
     to the reader's own message)."""
     import stat
 
+    from .stdio import is_stdin
+
     where = os.fspath(path)
+    if is_stdin(where):  # read already, within the same bound (inscal_fg.stdio)
+        return
     try:
         st = os.stat(where)
     except OSError:

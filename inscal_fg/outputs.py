@@ -16,6 +16,12 @@ Rules every write follows:
   symbolic link is followed, so the link stays and its target is replaced;
 - a folder, a missing parent folder, a full disk or a permission problem is a one-line
   :class:`~inscal_fg.errors.InputError` naming the user's path (never the temporary file);
+- ``-`` is standard output (:data:`STDOUT`), and so is any path that names the file or pipe
+  that standard output already is (``/dev/stdout``, ``/proc/self/fd/1``): the output is staged
+  like any other and copied into file descriptor 1 when the run commits (so an error still
+  writes nothing); only one output of a run may go there (:func:`check_paths`); a reader that
+  goes away (``| head -1``) ends the copy quietly (:class:`StdoutClosed`);
+- an empty output path is refused (:func:`check_paths`, and :meth:`Transaction.stage`);
 - a ``kill -9`` cannot be caught: its temporary files stay behind, and the next run that
   writes the same output removes those of processes that no longer exist. (A kill in the
   microseconds between the final renames can leave one new output beside an old one; each
@@ -40,6 +46,16 @@ from .errors import InputError
 
 TEMP_TAG = ".inscal-"
 """Temporary files are ``.NAME.inscal-PID-RANDOM.tmp`` beside the output ``NAME``."""
+
+
+STDOUT = "-"
+"""The output path that means standard output (and the session path that means standard input,
+:mod:`inscal_fg.stdio`)."""
+
+
+class StdoutClosed(Exception):
+    """Standard output was closed by its reader (a broken pipe) while an output was copied into
+    it: not an error of the run (:mod:`inscal_fg.guard` ends it quietly, exit status kept)."""
 
 
 class OutputError(InputError, OSError):
@@ -89,10 +105,67 @@ def clean_stale(folder: str | os.PathLike, name: str) -> list[str]:
 
 
 def _same_file(a: str, b: str) -> bool:
+    """The same file by identity (device and inode: a hard or symbolic link, ``./a``), else the
+    same resolved path (a file that does not exist yet)."""
     try:
         return os.path.samefile(a, b)
-    except OSError:
+    except (OSError, ValueError):
         return os.path.realpath(a) == os.path.realpath(b)
+
+
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """:func:`_same_file` for callers outside this module (``-`` is never a file)."""
+    a, b = os.fspath(a), os.fspath(b)
+    if STDOUT in (a, b):
+        return a == b
+    return _same_file(a, b)
+
+
+def to_stdout(path: str | os.PathLike | None) -> bool:
+    """True when writing ``path`` writes standard output: ``-``, or a path whose file is the one
+    file descriptor 1 already is (``/dev/stdout`` when stdout is a pipe, a terminal or a file)."""
+    if path is None:
+        return False
+    p = os.fspath(path)
+    if p == STDOUT:
+        return True
+    if not p:
+        return False
+    try:
+        a, b = os.stat(p), os.fstat(1)
+    except (OSError, ValueError):
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+def check_paths(
+    options: dict[str, str | os.PathLike | None],
+    *,
+    no_stdout: tuple[str, ...] = (),
+) -> None:
+    """Refuse, before any work, an output option given an empty path, a ``-`` (standard output)
+    for an option in ``no_stdout`` (figures: binary), and more than one output going to
+    standard output; one-line :class:`OutputError` s naming the options."""
+    going = []
+    for opt, p in options.items():
+        if p is None:
+            continue
+        text = os.fspath(p)
+        if not text.strip():
+            raise OutputError(f"{opt}: the output path is empty; give a file name (or - for "
+                              "standard output)")  # fmt: skip
+        if to_stdout(text):
+            if opt in no_stdout:
+                raise OutputError(
+                    f"{opt} {text}: a figure is not written to standard output; give a file "
+                    "name such as OUT.png"
+                )
+            going.append(opt)
+    if len(going) > 1:
+        raise OutputError(
+            f"{' and '.join(going)} both go to standard output; only one output can, give the "
+            "other a file name"
+        )
 
 
 @dataclass
@@ -116,23 +189,24 @@ class Transaction:
 
     def stage(self, path: str | os.PathLike, write: Callable[[str], None]) -> None:
         user = os.fspath(path)
-        if not user:
+        if not user.strip():
             raise OutputError("an output path is empty; give a file name")
+        stdout = to_stdout(user)
         for inp in self.inputs:
-            if os.path.exists(inp) and _same_file(user, inp):
+            if user != STDOUT and os.path.exists(inp) and _same_file(user, inp):
                 raise OutputError(
                     f"{user}: this output would overwrite the input {inp}; choose another path"
                 )
-        target = os.path.realpath(user)
-        device = False
-        if os.path.lexists(user):
-            try:
-                st = os.stat(target)
-            except OSError as err:
-                raise _fail(user, err, "check the path") from None
-            if stat.S_ISDIR(st.st_mode):
-                raise OutputError(f"{user}: is a folder; give a file name for this output")
-            device = not stat.S_ISREG(st.st_mode)
+        if stdout:
+            for s in self.staged:
+                if s.target == STDOUT and s.user != user:
+                    raise OutputError(
+                        f"{s.user} and {user} both go to standard output; only one output can, "
+                        "give the other a file name"
+                    )
+            target, device = STDOUT, True
+        else:
+            target, device = self._target(user)
         folder = os.path.dirname(target) or "."
         if not os.path.isdir(folder):
             raise OutputError(
@@ -161,24 +235,49 @@ class Transaction:
         except OSError as err:
             raise _fail(user, err, "free space or choose another path") from None
 
+    @staticmethod
+    def _target(user: str) -> tuple[str, bool]:
+        """Where ``user`` is written and whether into an existing non-regular file. A device or a
+        pipe is written into at the path given (``/dev/stdout`` resolves to a ``pipe:[N]`` name
+        that does not exist), a regular file is replaced at its resolved path."""
+        if not os.path.lexists(user):
+            return os.path.realpath(user), False
+        try:
+            st = os.stat(user)  # the kernel follows every link, /proc/self/fd/N ones too
+        except OSError as err:
+            raise _fail(user, err, "check the path") from None
+        if stat.S_ISDIR(st.st_mode):
+            raise OutputError(f"{user}: is a folder; give a file name for this output")
+        if not stat.S_ISREG(st.st_mode):
+            return user, True
+        return os.path.realpath(user), False
+
     def commit(self) -> None:
         """Move every staged file into place (devices and pipes: copy into them)."""
         umask = os.umask(0)
         os.umask(umask)
+        closed = False
         try:  # devices and pipes first: a failure there leaves every file output untouched
             for s in sorted(self.staged, key=lambda s: not s.device):
                 try:
-                    if s.device:
+                    if s.target == STDOUT:
+                        _copy_to_stdout(s.tmp)
+                        os.unlink(s.tmp)
+                    elif s.device:
                         with open(s.tmp, "rb") as src, open(s.target, "wb") as dst:
                             shutil.copyfileobj(src, dst)
                         os.unlink(s.tmp)
                     else:
                         os.chmod(s.tmp, 0o666 & ~umask)  # mkstemp makes 0600
                         os.replace(s.tmp, s.target)
+                except BrokenPipeError:
+                    closed = True  # the reader went away: the other outputs are still written
                 except OSError as err:
                     raise _fail(s.user, err, "free space or choose another path") from None
         finally:
             self.rollback()
+        if closed:
+            raise StdoutClosed()
 
     def rollback(self) -> None:
         """Remove every temporary file not yet moved into place."""
@@ -190,6 +289,40 @@ class Transaction:
     def _remove(s: _Staged) -> None:
         with contextlib.suppress(OSError):
             os.unlink(s.tmp)
+
+
+def stdout_taken(options: dict[str, str | os.PathLike | None]) -> bool:
+    """True when one of the run's output options goes to standard output (:func:`to_stdout`):
+    the command then prints no table or report text (it would be mixed into that output)."""
+    return any(to_stdout(p) for p in options.values())
+
+
+@contextlib.contextmanager
+def human_text_off(off: bool) -> Iterator[None]:
+    """With ``off``: what the block prints on standard output (the human text) is dropped, so
+    that an output going to standard output stays clean; stderr is untouched."""
+    if not off:
+        yield
+        return
+    import sys
+
+    with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+        yield
+    sys.stdout.flush()
+
+
+def _copy_to_stdout(tmp: str) -> None:
+    """Copy the staged file ``tmp`` into standard output (after any text already printed)."""
+    import sys
+
+    sys.stdout.flush()
+    out = getattr(sys.stdout, "buffer", None)
+    with open(tmp, "rb") as src:
+        if out is None:  # a text-only stream (a test's capture)
+            sys.stdout.write(src.read().decode("utf-8"))
+        else:
+            shutil.copyfileobj(src, out)
+    sys.stdout.flush()
 
 
 _CURRENT: contextvars.ContextVar[Transaction | None] = contextvars.ContextVar(

@@ -248,7 +248,9 @@ def _field_value(name: str, value: Any, where: str) -> Any:
             return float(value)
         return str(value)
     except (TypeError, ValueError):
-        raise InputError(f"{where}: {name} = {value!r} is not a valid {kind}") from None
+        from .simulate import kind_text
+
+        raise InputError(f"{where}: {name} = {value!r}: give {kind_text(kind)}") from None
 
 
 def _read_plan_file(path: str) -> dict[str, Any]:
@@ -415,10 +417,10 @@ def format_plan(res: PlanResult) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.plan") -> int:
     """``python -m inscal_fg.plan``: print the predicted sigmas of a planned session."""
     p = argparse.ArgumentParser(
-        prog="python -m inscal_fg.plan",
+        prog=prog,
         description=(
             "Predict the achievable sigma (Cramer-Rao bound) of every calibration parameter for a "
             "planned session, and the combinations it cannot separate, without any readings."
@@ -459,13 +461,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sigmas with 1..I instruments and 1..M nights side by side (docs/joint.md); takes "
         "--n (per instrument and night), --sigma-arcsec, --params, --prior, --json",
     )
-    p.add_argument("--json", help="also write the plan as JSON to this file")
+    p.add_argument(
+        "--json", help="also write the plan as JSON to this file ('-': standard output, no table)"
+    )
     from .guard import run
 
     return run(p, _main, argv)
 
 
 def _main(args: argparse.Namespace) -> int:
+    from .outputs import check_paths, human_text_off, stdout_taken
+
+    check_paths({"--json": args.json})
+    with human_text_off(stdout_taken({"--json": args.json})):  # '-': the JSON alone on stdout
+        return _plan(args)
+
+
+def _plan(args: argparse.Namespace) -> int:
     from .report import write_json
 
     protect(args.file)

@@ -331,7 +331,12 @@ def read_session(
 def _mapped(path: str) -> mmap.mmap | bytes:
     """The file's bytes, memory-mapped (read only, nothing copied: the pages come from the
     operating system's cache as they are read; a copy of 200 MB costs ~0.3 s on a loaded
-    machine), or read as bytes where it cannot be mapped (an empty file)."""
+    machine), or read as bytes where it cannot be mapped (an empty file); standard input's
+    bytes for ``<stdin>`` (:mod:`inscal_fg.stdio`)."""
+    from .stdio import data, is_stdin
+
+    if is_stdin(path):
+        return data()
     with open(path, "rb") as fh:
         try:
             return mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)

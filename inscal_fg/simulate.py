@@ -914,13 +914,33 @@ def read_truth(path: str) -> dict:
             located(path, err.lineno, None, f"not valid JSON ({err.msg})", "give a truth file")
         ) from None
     if not isinstance(truth, dict) or truth.get("format") != TRUTH_FORMAT:
-        raise InputError(f"{path}: not a simulator truth file; give the NAME.truth.json beside it")
+        raise InputError(
+            f'{path}: not a truth file written by inscal_fg.simulate (no "format": '
+            f'"{TRUTH_FORMAT}"); give a truth file the simulator wrote'
+        )
     return truth
 
 
 # --------------------------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------------------------
+def kind_text(kind: str) -> str:
+    """What a setting of the declared type ``kind`` takes, in words (not Python's type names)."""
+    if kind.startswith("tuple[float"):
+        return "numbers separated by commas, e.g. 0,90,180"
+    if kind.startswith("tuple"):
+        return "names separated by commas"
+    if kind.startswith("dict"):
+        return "a table of NAME = number"
+    if kind == "bool":
+        return "true or false"
+    if kind.startswith("int"):
+        return "a whole number"
+    if kind.startswith("float"):
+        return "a number" + (" or none" if "None" in kind else "")
+    return "a text"
+
+
 def _parse_value(name: str, text: str) -> Any:
     """Parse ``--set name=text`` by the field's declared type."""
     kinds = {f.name: str(f.type) for f in dataclasses.fields(Scenario)}
@@ -950,7 +970,7 @@ def _parse_value(name: str, text: str) -> Any:
             return float(text)
         return text
     except ValueError:
-        raise InputError(f"--set {name}={text}: not a valid {kind}; fix the value") from None
+        raise InputError(f"--set {name}={text}: give {kind_text(kind)}") from None
 
 
 def build_scenario(args: argparse.Namespace) -> Scenario:
@@ -980,9 +1000,9 @@ def build_scenario(args: argparse.Namespace) -> Scenario:
     return preset(args.scenario, **overrides)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.simulate") -> int:
     p = argparse.ArgumentParser(
-        prog="python -m inscal_fg.simulate",
+        prog=prog,
         description="Simulate a star-sighting calibration session and its truth (S.truth.json).",
     )
     p.add_argument(
@@ -990,7 +1010,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         default="cruise",
         help=f"preset: {', '.join(PRESETS)}; several instruments/nights: {', '.join(SHIP_PRESETS)}",
     )
-    p.add_argument("--out", help="session CSV to write (truth goes to OUT.truth.json)")
+    p.add_argument(
+        "--out",
+        help="session CSV to write (truth goes to OUT.truth.json); '-': the session to standard "
+        "output, no truth file",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n", type=int, help="number of sightings (before dropouts)")
     p.add_argument("--rate-hz", dest="rate_hz", type=float)
@@ -1014,12 +1038,27 @@ def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         for name, s in {**PRESETS, **SHIP_PRESETS}.items():
             print(f"{name:14s} {s.get('description', '')}")
         return 0
-    if not args.out:
+    if args.out is None:
         p.error("--out is required")
+    from .outputs import check_paths, to_stdout
+
+    check_paths({"--out": args.out})
     if args.scenario in SHIP_PRESETS:
+        if to_stdout(args.out):
+            raise InputError(
+                f"--out {args.out}: the {args.scenario!r} preset writes one session file per "
+                "night; give a file name"
+            )
         return _main_ship(args)
     sc = build_scenario(args)
     table, truth = simulate(sc, args.seed)
+    if to_stdout(args.out):  # '-': the session CSV alone on stdout, no truth file
+        from .outputs import atomic_write_text
+
+        atomic_write_text(args.out, session_csv_text(table))
+        for note in truth["warnings"]:
+            print(f"warning: {note}", file=sys.stderr)
+        return 0
     tpath = write_session(table, truth, args.out, force=args.force)
     print(
         f"wrote {args.out} ({len(table)} sightings, scenario {sc.name}, seed {args.seed}) "

@@ -268,6 +268,10 @@ def _read_lines(name: str) -> list[str]:
     """The lines of the TPOINT file ``name`` (an INDAT or a model file), after the input-file
     checks; a file that cannot be read is an :class:`~inscal_fg.errors.InputError`."""
     check_input_file(name, "TPOINT file")
+    from .stdio import data, is_stdin
+
+    if is_stdin(name):
+        return data().decode(errors="replace").splitlines()
     try:
         return Path(name).read_text(errors="replace").splitlines()
     except OSError as e:
@@ -416,13 +420,19 @@ def _read(path: str | Path, azimuth_zero: str) -> tuple[Session, IndatHeader]:
 def looks_like_indat(path: str | Path) -> bool:
     """True if the file reads like a TPOINT INDAT file: a caption line, then option lines
     starting with ':', then a line starting with three numbers (the latitude). Never raises."""
-    if not Path(path).is_file():  # a device or a pipe is not read here (no end)
+    from .stdio import data, is_stdin
+
+    if is_stdin(path):
+        lines = data()[: 1 << 20].decode(errors="replace").splitlines()
+        head = [_clean(line) for line in lines[:200]]
+    elif not Path(path).is_file():  # a device or a pipe is not read here (no end)
         return False
-    try:
-        with open(path, errors="replace") as f:
-            head = [_clean(line) for _, line in zip(range(200), f, strict=False)]
-    except OSError:
-        return False
+    else:
+        try:
+            with open(path, errors="replace") as f:
+                head = [_clean(line) for _, line in zip(range(200), f, strict=False)]
+        except OSError:
+            return False
     body = [t for t in head if not _is_comment(t)]
     if len(body) < 3 or body[0].startswith(":") or not body[1].startswith(":"):
         return False

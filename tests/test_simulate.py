@@ -307,7 +307,7 @@ def test_cli_overrides(tmp_path):
     [
         (["--scenario", "nope"], "unknown scenario"),
         (["--set", "bogus=1"], "unknown setting"),
-        (["--set", "n=abc"], "not a valid"),
+        (["--set", "n=abc"], "n=abc: give a whole number"),
         (["--param", "droll"], "NAME=NUMBER"),
         (["--param", "eps_n=3"], "unknown params name"),
         (["--set", "outlier_fraction=1.5"], "outlier_fraction"),
