@@ -973,7 +973,8 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             )
         write_model(args.tpoint_model, mod)
         if left_out:
-            print(f"warning: {args.tpoint_model}: left out {' '.join(left_out)}", file=sys.stderr)
+            where = "--save-tpoint-model" if args.tpoint_model == "-" else args.tpoint_model
+            print(f"warning: {where}: left out {' '.join(left_out)}", file=sys.stderr)
     if args.report:
         from .html_report import write_report
 

@@ -189,9 +189,13 @@ def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     try:
         with open(path, encoding="utf-8") as f:
             truth = json.load(f)
-    except (OSError, UnicodeDecodeError) as err:
+    except OSError as err:
         raise InputError(
-            located(str(path), None, None, f"cannot read: {err}", "check the file")
+            located(str(path), None, None, f"cannot read ({err.strerror})", "check the file")
+        ) from None
+    except UnicodeDecodeError:
+        raise InputError(
+            located(str(path), None, None, "not UTF-8 text", "give the truth file as UTF-8 JSON")
         ) from None
     except json.JSONDecodeError as err:
         raise InputError(

@@ -905,9 +905,13 @@ def read_truth(path: str) -> dict:
     try:
         with open(path, encoding="utf-8") as f:
             truth = json.load(f)
-    except (OSError, UnicodeDecodeError) as err:
+    except OSError as err:
         raise InputError(
-            located(path, None, None, f"cannot read: {err}", "check the file")
+            located(path, None, None, f"cannot read ({err.strerror})", "check the file")
+        ) from None
+    except UnicodeDecodeError:
+        raise InputError(
+            located(path, None, None, "not UTF-8 text", "give the truth file as UTF-8 JSON")
         ) from None
     except json.JSONDecodeError as err:
         raise InputError(

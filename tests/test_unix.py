@@ -350,3 +350,23 @@ def test_joint_reads_a_hand_made_truth_file_as_one_session_does(tmp_path, capsys
     assert "truth" not in capsys.readouterr().err
     params = json.loads(out.read_text())["parameters"]
     assert any("truth" in p for p in params.values())
+
+
+def test_tpoint_file_from_stdin():
+    """``--format auto`` tells a TPOINT INDAT file on standard input from a CSV, as for a file."""
+    data = (ROOT / "tests" / "data" / "k_and_e.dat").read_bytes()
+    r = run("-", "--methods", "factor_graph", "--json", "-", stdin=data)
+    assert r.returncode == 0, r.stderr
+    obj = json.loads(r.stdout)
+    assert obj["session"]["format"] == "tpoint" and obj["session"]["file"] == "<stdin>"
+
+
+def test_unreadable_truth_file_in_our_words(session, tmp_path, capsys):
+    """A truth file that is not UTF-8: was "cannot read: 'utf-8' codec can't decode byte ..."."""
+    from inscal_fg.compare import main
+
+    t = tmp_path / "t.truth.json"
+    t.write_bytes(b"\xff\xfe{}")
+    assert main([str(session), "--truth", str(t), "--quiet"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "not UTF-8 text" in line and "codec" not in line, line
