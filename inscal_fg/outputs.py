@@ -144,8 +144,9 @@ def check_paths(
     no_stdout: tuple[str, ...] = (),
 ) -> None:
     """Refuse, before any work, an output option given an empty path, a ``-`` (standard output)
-    for an option in ``no_stdout`` (figures: binary), and more than one output going to
-    standard output; one-line :class:`OutputError` s naming the options."""
+    for an option in ``no_stdout`` (figures: binary; a device path such as ``/dev/stdout`` is
+    written into, as asked), and more than one output going to standard output; one-line
+    :class:`OutputError` s naming the options."""
     going = []
     for opt, p in options.items():
         if p is None:
@@ -155,7 +156,7 @@ def check_paths(
             raise OutputError(f"{opt}: the output path is empty; give a file name (or - for "
                               "standard output)")  # fmt: skip
         if to_stdout(text):
-            if opt in no_stdout:
+            if opt in no_stdout and text == STDOUT:
                 raise OutputError(
                     f"{opt} {text}: a figure is not written to standard output; give a file "
                     "name such as OUT.png"

@@ -370,3 +370,18 @@ def test_unreadable_truth_file_in_our_words(session, tmp_path, capsys):
     assert main([str(session), "--truth", str(t), "--quiet"]) == 2
     line = one_error_line(capsys.readouterr().err)
     assert "not UTF-8 text" in line and "codec" not in line, line
+
+
+def test_check_paths_rules():
+    from inscal_fg.outputs import OutputError, check_paths
+
+    check_paths(
+        {"--json": None, "--residuals": "r.csv", "--plot": "/dev/stdout"}, no_stdout=("--plot",)
+    )  # a device path for a figure: written into, as asked
+    for bad, words in (
+        ({"--json": ""}, "empty"),
+        ({"--plot": "-"}, "figure"),
+        ({"--json": "-", "--residuals": "-"}, "standard output"),
+    ):
+        with pytest.raises(OutputError, match=words):
+            check_paths(bad, no_stdout=("--plot",))
