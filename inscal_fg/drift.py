@@ -1445,7 +1445,8 @@ def _main(args) -> int:
 
     outs = {"--json": args.json, "--series": args.series}
     check_paths(outs)
-    with human_text_off(stdout_taken(outs)):  # that output is stdout: no report text
+    args.text_off = stdout_taken(outs)
+    with human_text_off(args.text_off):  # that output is stdout: no report text
         return _run(args)
 
 
@@ -1561,7 +1562,12 @@ def _run(args) -> int:
         f"{est.time_s:.2f} s"
     )
     for w in est.info["warnings"]:
-        print(f"! {w}")
+        if getattr(args, "text_off", False):  # the report text is off: the warnings on stderr
+            import sys
+
+            print(f"warning: {w}", file=sys.stderr)
+        else:
+            print(f"! {w}")
     if args.series:
         cols: dict[str, Any] = {}
         names_series = list(est.series)

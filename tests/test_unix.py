@@ -385,3 +385,17 @@ def test_check_paths_rules():
     ):
         with pytest.raises(OutputError, match=words):
             check_paths(bad, no_stdout=("--plot",))
+
+
+def test_drift_series_to_stdout_keeps_its_warnings_on_stderr(session, capsys):
+    """``drift --series -``: the CSV alone on stdout; the report text is off, and the drift
+    warnings it carried ('! ...') go to stderr instead of being lost."""
+    from inscal_fg.drift import main
+
+    argv = [str(session), "--params", "droll,dpitch,dheading,c,b", "--random-walk",
+            "dheading=5", "--knot-s", "100"]  # fmt: skip
+    assert main([*argv, "--series", "-"]) == 0
+    out, err = capsys.readouterr()
+    assert out.splitlines()[0] == "t_s,dheading_arcsec,dheading_sigma_arcsec"
+    assert "sightings over" not in out and "!" not in out
+    assert "warning: dheading: the knots are coarse" in err
