@@ -11,12 +11,14 @@ stderr and a documented exit code (docs/compare.md, "Exit codes"):
 3     the estimate could not be formed (:class:`~inscal_fg.errors.EstimationError`), or the run
       ran out of memory
 4     ``--strict``: a model check failed (the outputs are written)
-(kept)  standard output closed by its reader (``| head -1``): the run ends quietly with the
-      status it had (0 when the closed pipe interrupted the table), no traceback
 1     anything else: a bug; one line saying so, the traceback only with ``--debug`` or the
       environment variable ``INSCAL_FG_DEBUG=1``
 130   interrupted (Ctrl-C); 143 terminated (SIGTERM): one line, no output written
 ====  ==========================================================================================
+
+Standard output closed by its reader (``| head -1``) ends the run quietly: no traceback, no
+message, the status it had (0 when the closed pipe interrupted the table; the file outputs are
+still written).
 
 All outputs of a run are written as one unit (:mod:`inscal_fg.outputs`): committed only when
 the run ends with 0 or 4, else removed. Warnings that numpy, ERFA or GTSAM send through
