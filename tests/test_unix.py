@@ -173,7 +173,7 @@ def test_figure_to_stdout_refused(session, tmp_path, capsys, module, option):
     first = str(session) if module == "compare" else str(cal)
     main = importlib.import_module(f"inscal_fg.{module}").main
     assert main([first, option, "-"]) == 2
-    assert "figure" in one_error_line(capsys.readouterr().err)
+    assert "a figure is not written to standard output" in one_error_line(capsys.readouterr().err)
 
 
 # --------------------------------------------------------------------------------------------
