@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 import signal
 import sys
 import threading
@@ -67,6 +68,11 @@ def debug_wanted(argv: Sequence[str]) -> bool:
     return "--debug" in argv or os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
 
 
+_ARGPARSE_TYPE = re.compile(r"invalid (float|int) value: ('.*')")
+"""argparse's wording of an option's bad number (``type=float``), put in the tool's words."""
+_KIND = {"float": "a number", "int": "a whole number"}
+
+
 def prepare(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add ``--debug`` and make the parser's errors one-line :class:`UsageError` s."""
     if "--debug" not in parser._option_string_actions:
@@ -77,7 +83,8 @@ def prepare(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         )
 
     def error(message: str) -> None:
-        raise UsageError(f"{parser.prog}: {one_line(message)}; see {parser.prog} --help")
+        text = _ARGPARSE_TYPE.sub(lambda m: f"{m[2]} is not {_KIND[m[1]]}", one_line(message))
+        raise UsageError(f"{parser.prog}: {text}; see {parser.prog} --help")
 
     parser.error = error  # type: ignore[method-assign]
     return parser

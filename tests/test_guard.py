@@ -30,7 +30,7 @@ def _lines(text: str) -> list[str]:
 def test_argparse_errors_are_one_line_with_a_pointer_to_help(capsys):
     assert guard.run(_parser(), lambda a: 0, ["--n", "x"]) == 2
     err = _lines(capsys.readouterr().err)
-    assert err == ["error: tool: argument --n: invalid int value: 'x'; see tool --help"]
+    assert err == ["error: tool: argument --n: 'x' is not a whole number; see tool --help"]
     assert guard.run(_parser(), lambda a: 0, ["--bogus"]) == 2
     assert "unrecognized arguments: --bogus" in capsys.readouterr().err
 

@@ -399,3 +399,19 @@ def test_drift_series_to_stdout_keeps_its_warnings_on_stderr(session, capsys):
     assert out.splitlines()[0] == "t_s,dheading_arcsec,dheading_sigma_arcsec"
     assert "sightings over" not in out and "!" not in out
     assert "warning: dheading: the knots are coarse" in err
+
+
+@pytest.mark.parametrize(
+    "module, argv, words",
+    [
+        ("compare", ["--knot-s", "abc"], "argument --knot-s: 'abc' is not a number"),
+        ("simulate", ["--out", "x.csv", "--seed", "1.5"], "argument --seed: '1.5' is not a whole"),
+        ("plan", ["--duration-s", "x"], "argument --duration-s: 'x' is not a number"),
+    ],
+)
+def test_bad_number_options_in_our_words(capsys, module, argv, words):
+    """argparse's "invalid float value: 'abc'" said as the tool says it."""
+    main = importlib.import_module(f"inscal_fg.{module}").main
+    assert main(argv) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert words in line and "invalid" not in line, line
