@@ -33,6 +33,7 @@ import numpy as np
 
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
+from .guard import hold_warning, release_warnings
 from .outputs import protect
 from .report import (
     IMAGE_SUFFIXES,
@@ -49,6 +50,7 @@ from .report import (
 )
 from .results import Estimate
 from .session import Session
+from .stdio import STDIN_NAME
 
 ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
@@ -319,7 +321,9 @@ def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
     if arg is not None and not arg.strip():
         raise InputError("SESSION is an empty path; give a session file (or none for the example)")
     if arg is not None:
-        yield arg, False
+        from .stdio import resolve
+
+        yield str(resolve(arg)), False  # '-': standard input, read once, named <stdin>
         return
     res = importlib.resources.files("inscal_fg") / "data" / "example_session.csv"
     if not res.is_file():
@@ -338,9 +342,14 @@ def read_input(
     progress: Callable | None = None,
     digest: bool = False,
 ) -> Session:
-    """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one).
+    """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one);
+    ``<stdin>``: standard input's bytes, as read by :func:`inscal_fg.stdio.take`.
     ``digest``: the session carries the SHA-256 of the bytes read (``--save-calibration``)."""
-    if not os.path.exists(path):
+    from .stdio import is_stdin
+
+    if is_stdin(path):
+        pass
+    elif not os.path.exists(path):
         raise InputError(located(path, None, None, "no such file", "check the path"))
     if os.path.isdir(path):
         raise InputError(located(path, None, None, "is a folder", "give a session file"))
@@ -371,18 +380,27 @@ def read_input(
 
 
 def _same_path(a: str, b: str) -> bool:
-    pa, pb = Path(a), Path(b)
-    if pa.exists() and pb.exists():
-        return os.path.samefile(pa, pb)
-    return pa.resolve() == pb.resolve()
+    """The same file by identity (device and inode: ``a.csv`` and a hard or symbolic link to
+    it, ``./a.csv``), or the same resolved path when one does not exist yet."""
+    from .outputs import same_file
+
+    return same_file(a, b)
+
+
+FIGURE_OPTIONS = ("--plot",)
+"""Outputs that are images: ``-`` (standard output) is refused for them."""
 
 
 def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
-    """Refuse an output that is an input (or inside no writable place) or is given twice."""
-    given = {opt: p for opt, p in outputs.items() if p}
+    """Refuse an output that is an input (or inside no writable place) or is given twice, an
+    empty output path, and more than one output going to standard output (``-``)."""
+    from .outputs import check_paths, to_stdout
+
+    check_paths(outputs, no_stdout=FIGURE_OPTIONS)
+    given = {opt: p for opt, p in outputs.items() if p and not to_stdout(p)}
     for opt, p in given.items():
         for inp in inputs:
-            if _same_path(p, inp):
+            if inp != STDIN_NAME and _same_path(p, inp):
                 raise InputError(
                     located(
                         p,
@@ -811,11 +829,13 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     with session_path(args.session) as (path, bundled):
         truth_file = args.truth or str(truth_path_for(path))
         has_truth = os.path.isfile(truth_file) and not args.no_truth
+        if path == STDIN_NAME and not args.truth:  # no file beside standard input
+            has_truth = False
         if args.truth and not has_truth:
             raise InputError(located(args.truth, None, None, "no such file", "check --truth"))
         inputs = [path] + ([truth_file] if has_truth else [])
         outputs = {
-            "--json": None if args.json == "-" else args.json,
+            "--json": args.json,
             "--residuals": args.residuals,
             "--plot": args.plot,
             "--save-calibration": args.save_calibration,
@@ -824,6 +844,10 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         }
         inputs += [f for f in (args.prior_from, args.previous, args.model) if f]
         check_outputs(outputs, inputs)
+        from .outputs import to_stdout
+
+        if any(to_stdout(o) for o in outputs.values()):  # that output is stdout: no table
+            args.quiet = True
         protect(*inputs)
         with Progress(enabled=not args.quiet).step("reading the session") as note:
             session = read_input(path, args.format, args.azimuth_zero, args.sort, note,
@@ -835,14 +859,12 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             try:
                 truth = load_truth(truth_file)
             except InputError as err:
-                print(
-                    f"warning: {err} -- not a truth file of this tool, ignored (--no-truth "
-                    "silences this)",
-                    file=sys.stderr,
+                hold_warning(
+                    f"{err} -- not a truth file of this tool, ignored (--no-truth silences this)"
                 )
                 has_truth = False
-    for w in session.warnings:
-        print(f"warning: {w}", file=sys.stderr)
+    for w in session.warnings:  # printed once every input is accepted (guard.hold_warning)
+        hold_warning(w)
     if session.n == 0:
         raise InputError(located(path, None, None, "no sightings", "give a session with data"))
 
@@ -864,6 +886,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 )
             )
     over_time = calibrations_over_time(args, model, methods)
+    release_warnings()  # the inputs are accepted: the reading's warnings, before the work
     opts = {
         "prior_gaussian": over_time["prior_gaussian"],
         "priors": priors,
@@ -913,7 +936,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         comp.checks = run_model_checks(comp)
     numbers = build_json(comp)
     over_time_numbers(over_time, numbers)
-    if args.json and args.json != "-":
+    if args.json:  # '-': standard output, copied there when the run commits
         write_result(args.json, numbers)
     if args.residuals:
         write_residuals_csv(args.residuals, comp)
@@ -972,15 +995,14 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             )
         write_model(args.tpoint_model, mod)
         if left_out:
-            print(f"warning: {args.tpoint_model}: left out {' '.join(left_out)}", file=sys.stderr)
+            where = "--save-tpoint-model" if args.tpoint_model == "-" else args.tpoint_model
+            print(f"warning: {where}: left out {' '.join(left_out)}", file=sys.stderr)
     if args.report:
         from .html_report import write_report
 
         with progress.step("writing the report"):
             write_report(args.report, comp, numbers)
-    if args.json == "-":  # the JSON on stdout instead of the table, for pipes
-        write_result("-", numbers)
-    elif not args.quiet:
+    if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(comp, numbers))
         if "previous" in numbers:
             from .calibration import format_previous
@@ -1092,9 +1114,10 @@ def session_record(path: str, block: dict[str, Any], sha256: str | None = None) 
     bytes read, :attr:`inscal_fg.session.Session.sha256`; None: of the file as it is now),
     rows and span."""
     from .apply import _sha256
+    from .stdio import is_stdin
 
     return {
-        "file": str(Path(path).resolve()),
+        "file": path if is_stdin(path) else str(Path(path).resolve()),
         "sha256": sha256 if sha256 is not None else _sha256(path),
         "rows": block["rows"],
         **{k: block[k] for k in ("t_start_s", "t_end_s", "utc_start", "utc_end")},

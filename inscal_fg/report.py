@@ -222,14 +222,9 @@ def result_text(obj: Any) -> str:
 
 def write_result(target: str | os.PathLike, obj: Any) -> None:
     """Write ``compare``'s result JSON (one run, single or joint) to ``target`` atomically,
-    or to stdout when ``target`` is ``-``: the one writer of that object."""
-    text = result_text(obj)
-    if str(target) == "-":
-        import sys
-
-        sys.stdout.write(text)
-    else:
-        atomic_write_text(target, text)
+    or to stdout when ``target`` is ``-`` (staged like any output, copied there when the run
+    commits, :mod:`inscal_fg.outputs`): the one writer of that object."""
+    atomic_write_text(target, result_text(obj))  # '-': stdout, when the run commits
 
 
 def _jsonable(obj: Any) -> Any:
@@ -269,9 +264,13 @@ def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     try:
         with open(path, encoding="utf-8") as f:
             truth = json.load(f)
-    except (OSError, UnicodeDecodeError) as err:
+    except OSError as err:
         raise InputError(
-            located(str(path), None, None, f"cannot read: {err}", "check the file")
+            located(str(path), None, None, f"cannot read ({err.strerror})", "check the file")
+        ) from None
+    except UnicodeDecodeError:
+        raise InputError(
+            located(str(path), None, None, "not UTF-8 text", "give the truth file as UTF-8 JSON")
         ) from None
     except json.JSONDecodeError as err:
         raise InputError(
