@@ -113,9 +113,11 @@ def test_one_tiny_sigma_among_200_is_solved_not_called_undetermined(folder, caps
 
 
 def test_a_sigma_that_swamps_double_precision_is_named_with_its_row(folder, capsys):
-    """Where the weight ratio (1e-3 against 300 arcsec on both components: ~1e11) leaves even
-    QR singular, the message says which sighting's sigma dominates, not "not determined"."""
-    path = _dominated_session(folder, "swamp.csv", "sigma_az_arcsec,sigma_el_arcsec", 300.0)
+    """Where the weight ratio (1e-3 against 1000 arcsec on both components: ~1e12) leaves even
+    QR singular, the message says which sighting's sigma dominates, not "not determined".
+    (At 300 arcsec, ~1e11, QR was singular only with tilt_stbd as the gauge; with droll held,
+    factors.gauge_order, it solves, every term weak with sigmas of 1e3-2e4 arcsec.)"""
+    path = _dominated_session(folder, "swamp.csv", "sigma_az_arcsec,sigma_el_arcsec", 1000.0)
     msg = _error(capsys, 3, compare.main([path, "--quiet", "--methods", "factor_graph"]))
     assert "swamp.csv:7:sigma_az_arcsec: 0.001 dominates the fit" in msg
     assert "not determined" not in msg

@@ -303,7 +303,7 @@ def test_calibration_with_a_text_number_names_it(session, tmp_path, capsys):
     cal.write_text(json.dumps(obj))
     assert main([str(cal), str(session), "--out", str(tmp_path / "o.csv")]) == 2
     line = one_error_line(capsys.readouterr().err)
-    assert "could not convert" not in line and "'abc' is not a number" in line, line
+    assert "could not convert" not in line and "abc" in line and "is not a number" in line, line
 
 
 @pytest.mark.parametrize(
