@@ -364,6 +364,14 @@ def check_noise(session: Session, est: Estimate) -> Check:
     dof = float(info.get("dof") or max(2 * (session.n - len(est.rejected_rows)) - est.model.k, 1))
     if s0 is None or not math.isfinite(s0):
         return Check("noise_level", "not_applicable", message="the estimate has no s0")
+    if not s0 > 0:  # staging.exact_fit stops the estimators on this; a caller's s0 may be 0
+        return Check(
+            "noise_level",
+            "not_applicable",
+            {"s0": s0},
+            message="the fit is exact: the residuals are all zero, so no noise level can be "
+            "estimated from them (s0 = 0)",
+        )
     lo, hi = s0_interval(1.0, dof)
     _, given = sky_sigma_of(session)
     stat = {"s0": s0, "dof": int(dof) if dof.is_integer() else dof}
@@ -1101,7 +1109,8 @@ def other_fit_gauss_newton(
             return None
         if float(np.max(np.abs(dx), initial=0.0)) <= OTHER_FIT_LAST_STEP_RAD:
             v = v + M @ dx
-            zz = zz + 2.0 * float(g @ dx) + float(dx @ H @ dx)
+            # a sum of squares: the linear update of an exact fit can round below 0 (-2e-14)
+            zz = max(zz + 2.0 * float(g @ dx) + float(dx @ H @ dx), 0.0)
             return {"x": x + dx, "M": M, "v": v, "zz": zz, "steps": step + 1}
         x = x + dx
         zz_prev = zz

@@ -172,6 +172,7 @@ def _fr(view: SessionView, sel: np.ndarray, s0: float, labels, names, jacobian: 
     Jacobian over the session's labels (not with ``jacobian=False``: the lag-1 and outlier
     tests read z only; none for a fit with random walks)."""
     model = LabelModel("joint", tuple(view.labels))
+    s0 = s0 if s0 > 0 else 1.0  # an exact fit (s0 = 0): as checks.fit_residuals
     z = view.r[sel] / (view.sig[sel] * s0)
     A = None
     if view.J is not None and jacobian:
@@ -323,7 +324,7 @@ def cross_instrument_correlation(v: SessionView, s0: float, code: np.ndarray):
     if len(v.groups) < 2:
         return None
     kept = v.kept
-    z = v.r / (v.sig * s0)
+    z = v.r / (v.sig * (s0 if s0 > 0 else 1.0))
     w = np.zeros_like(z)
     lab = np.unique(code[kept], return_inverse=True)[1]
     cnt = np.bincount(lab)

@@ -62,6 +62,10 @@ NOISE_TEST_ALPHA: float = 0.01
 """One-sided level of the chi-square test "s0 > 1" on session sigmas (1 % false alarms)."""
 MAX_NOISE_ITERATIONS: int = 10
 NOISE_SETTLED: float = 1e-4
+EXACT_FIT_ARCSEC: float = 1e-6
+"""A fit whose kept sky residuals have an RMS below this is exact: 1000 times below the
+smallest sigma a session may state (0.001 arcsec, docs/conventions.md section 8) and far above
+the rounding of the readings (about 1e-10 arcsec for degrees written with 17 digits)."""
 
 
 def robust_scale(e: np.ndarray, active: np.ndarray) -> float:
@@ -313,6 +317,7 @@ def run_stages(
     eff_w = res.weights * data.active if (robust != "none" and not refit) else data.active
     dof = dof_now(v)
     s0_rel = variance_factor(v, dof)
+    exact_fit(whitened(v) * data.sky_sigma, kept, dof, noise_source)
     if robust == "none":  # how many sightings a robust kernel would have rejected
         s = np.hypot(*whitened(v).T)
         sc = _median_scale(s[data.active > 0])
@@ -374,6 +379,30 @@ def run_stages(
         "sigma_sky_arcsec": float(np.median(data.sky_sigma)) / ARCSEC,
     }
     return res
+
+
+def exact_fit(r: np.ndarray, kept: np.ndarray, dof: float, noise_source: str) -> None:
+    """Stop with :class:`EstimationError` when the sky residuals ``r`` (N, 2, rad) of the
+    ``kept`` sightings are all zero (RMS below :data:`EXACT_FIT_ARCSEC`): the fit is exact, so
+    there is no noise level to estimate, and session sigmas cannot be tested against residuals
+    that are not there (``dof s0^2`` would be 0 against chi2(dof)). This is decided on the
+    residuals themselves, not on ``s0``: the robust stages fold their scale into the whitening,
+    so ``s0`` relative to it can be 1 when every residual is 1e-11 arcsec."""
+    n = int(np.count_nonzero(kept))
+    rms = math.sqrt(float(np.sum(r[kept] ** 2)) / max(2 * n, 1)) / ARCSEC
+    if rms >= EXACT_FIT_ARCSEC:  # NaN passes: the optimizer's own checks name that
+        return
+    dof_txt = f"{dof:.0f}" if abs(dof - round(dof)) < 1e-9 else f"{dof:.1f}"
+    given = {
+        "session": ", so the session's sigma columns cannot be tested either",
+        "given": ", so the given sigma cannot be tested either",
+    }.get(noise_source, "")
+    raise EstimationError(
+        f"the fit is exact: the residuals are all zero (sky RMS {rms:.2g} arcsec over {n} "
+        f"sightings, {dof_txt} degrees of freedom) and no noise level can be estimated from "
+        f"them{given}; the sightings repeat one another (or are too few for the unknowns): "
+        "give distinct sightings (other stars, times or ship attitudes)"
+    )
 
 
 def joint_covariance(

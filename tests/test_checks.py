@@ -296,3 +296,86 @@ def test_random_walk_auto_shortens_knots_to_the_bridge_error_budget():
     assert knot_s_within_budget(est(0.4), {"dpitch": 0.1}, 60.0) == 20.0
     # and the budget holds at the spacing chosen
     assert 0.1 * np.sqrt(20.0 / 6.0) <= 0.5 * 0.4
+
+
+# --------------------------------------------------------------------------------------------
+# An exact fit (issue 25): every sighting the same reading, at distinct times
+# --------------------------------------------------------------------------------------------
+_ROUND = {  # a hand-made sighting of round numbers: the residuals of its fit are exactly 0
+    "pass_id": 1, "theo_az_deg": 30.0, "theo_el_deg": 40.0, "ins_roll_deg": 1.0,
+    "ins_pitch_deg": 2.0, "ins_heading_deg": 100.0, "ref_az_deg": 130.1, "ref_el_deg": 40.05,
+}  # fmt: skip
+
+
+def _repeated(tmp_path, name, kind="round", n=40, sigma=False, instruments=()):
+    """``n`` copies of one sighting at distinct times (``t_s`` 0, 0.1, ...): the fit of any
+    model is exact. ``kind`` "round": :data:`_ROUND` (every residual exactly 0); "sim": row
+    100 of a simulated session with its reference written (residuals about 1e-11 arcsec; the
+    other INS model's residual sum came out -2e-14)."""
+    table, _ = simulate(preset("paper", n=300, write_ref=True), 1)
+    out = table.iloc[:n][["t_s"]].copy()
+    for c, val in _ROUND.items():
+        out[c] = val if kind == "round" else table[c].iloc[100]
+    if sigma:
+        out["sigma_az_arcsec"] = out["sigma_el_arcsec"] = 3.0
+    if instruments:
+        out["instrument"] = [instruments[i * len(instruments) // n] for i in range(n)]
+    path = tmp_path / f"{name}.csv"
+    out.to_csv(path, index=False)
+    return path
+
+
+@pytest.mark.parametrize("sigma", [False, True])
+@pytest.mark.parametrize(
+    "kind,how",
+    [("round", "single"), ("sim", "single"), ("round", "instruments"), ("round", "two_sessions")],
+)
+def test_an_exact_fit_stops_with_exit_3_and_one_line(tmp_path, capsys, sigma, kind, how):
+    """With sigma columns the noise check divided by s0 = 0 (exit 1); on the simulated row the
+    INS-model check took the square root of -2e-14 (exit 1, with or without sigma columns):
+    the robust scale had hidden the s0 of 1e-11 from the old guard. Now: exit 3, one line."""
+    inst = ("A", "B") if how == "instruments" else ()
+    paths = [_repeated(tmp_path, "a", kind, sigma=sigma, instruments=inst)]
+    if how == "two_sessions":
+        paths.append(_repeated(tmp_path, "b", kind, sigma=sigma))
+    assert compare.main([*map(str, paths), "--quiet"]) == 3
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    assert "the fit is exact: the residuals are all zero" in err[0]
+    assert "no noise level can be estimated" in err[0]
+    assert ("sigma columns cannot be tested" in err[0]) == sigma
+    assert "Traceback" not in err[0] and "internal error" not in err[0]
+
+
+@pytest.mark.parametrize("sigma", [False, True])
+@pytest.mark.parametrize("how", ["single", "instruments"])
+def test_the_checks_themselves_survive_an_exact_fit(tmp_path, monkeypatch, sigma, how):
+    """The checks' own guards, with the estimators' stop switched off: s0 = 0 reaches the noise
+    check (it divided by it) and the INS-model check (its residual sum rounded below 0)."""
+    from inscal_fg import staging
+
+    monkeypatch.setattr(staging, "EXACT_FIT_ARCSEC", 0.0)
+    inst = ("A", "B") if how == "instruments" else ()
+    path = _repeated(tmp_path, "a", "sim" if how == "single" else "round", sigma=sigma,
+                     instruments=inst)  # fmt: skip
+    out = tmp_path / "o.json"
+    code = compare.main([str(path), "--quiet", "--json", str(out)])
+    if not sigma and how == "instruments":  # the estimated noise's own guard (s0_rel = 0)
+        assert code == 3
+        return
+    assert code == 0
+    items = json.loads(out.read_text())["checks"]["items"]
+    if how == "single":
+        ins = items["ins_model"]["statistic"]
+        assert ins["chi2_other"] >= 0.0 and ins["chi2"] >= 0.0
+
+
+def test_noise_check_of_an_exact_fit_is_not_applicable(tmp_path):
+    from types import SimpleNamespace
+
+    from inscal_fg.session import read_session
+
+    s = read_session(str(_repeated(tmp_path, "a", sigma=True)))
+    est = SimpleNamespace(s0=0.0, info={"dof": 78.0}, rejected_rows=[])
+    c = checks.check_noise(s, est)
+    assert c.status == "not_applicable" and "the fit is exact" in c.message
