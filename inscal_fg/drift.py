@@ -697,6 +697,21 @@ def _n_unknowns(dm: DriftModel, knots: KnotLayout) -> int:
     return len(dm.const_names) + 2 * len(dm.schuler) + len(dm.rw_names) * knots.n_knots
 
 
+def _check_unknowns(dm: DriftModel, knots: KnotLayout, n_sightings: int) -> None:
+    """:func:`inscal_fg.limits.check_walk_unknowns` for the batch smoother: the same count as
+    :func:`_n_unknowns` (which the staged estimator tests after its robust stages), decided
+    before the graph is built."""
+    from .limits import check_walk_unknowns
+
+    check_walk_unknowns(
+        n_sightings,
+        len(dm.const_names) + 2 * len(dm.schuler),
+        [knots.n_knots] * len(dm.rw_names),
+        dm.knot_s,
+        knots.knot_s * (knots.n_knots - 1),
+    )
+
+
 def _precheck(
     data: SightingData,
     dm: DriftModel,
@@ -793,7 +808,8 @@ def _batch(
 
         span = float(np.max(data.t_s) - np.min(data.t_s))
         check_knots(span, dm.knot_s, len(dm.random_walk))
-    knots = KnotLayout.covering(data.t_s, dm.knot_s)
+    knots = KnotLayout.covering(data.t_s, dm.knot_s)  # three numbers: nothing allocated yet
+    _check_unknowns(dm, knots, session.n)
     layout = drift_layout(dm, knots, data.t_s)
     rstate = RobustState()
     graph = gtsam.NonlinearFactorGraph()

@@ -588,11 +588,30 @@ def _random_walks(
                     f"random walk runs within a session; make it per session (--per-session {base})"
                 )
             rw[label] = q * ARCSEC
+    # the knots of every walk counted, and bounded, before any key or factor is made
+    labs_of = [[int(q) for q in np.unique(cp) if int(q) in rw] for cp in plan.copy]
+    grid: dict[int, tuple[float, int]] = {}  # label: (first time, knots) of its session's grid
+    for q in (q for labs in labs_of for q in labs):
+        m = plan.parts[q][2] or 1  # a walk runs within its session: the session's grid
+        t_sess = t_s[plan.offsets[m - 1] : plan.offsets[m]]
+        t0 = float(t_sess.min())
+        grid[q] = (t0, max(2, int(math.ceil((float(t_sess.max()) - t0) / knot_s)) + 1))
+    if grid:
+        from .limits import check_knots, check_walk_unknowns
+
+        spans = [(n - 1) * knot_s for _, n in grid.values()]
+        check_knots(
+            sum(spans) / len(spans), knot_s, len(grid),
+            over=f"the sessions ({len(grid)} walk(s), {sum(spans):.6g} s in all)",
+        )  # fmt: skip
+        check_walk_unknowns(
+            t_s.size, plan.k - len(grid), [n for _, n in grid.values()], knot_s, max(spans)
+        )
     names = list(plan.names)
     out: dict[str, Any] = {"factors": [], "links": [], "knots": {}, "names": names}
     rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for j, cp in enumerate(plan.copy):
-        labs = [int(q) for q in np.unique(cp) if int(q) in rw]
+        labs = labs_of[j]
         if not labs:
             continue
         idx = np.zeros((cp.size, 2), dtype=int)
@@ -603,10 +622,7 @@ def _random_walks(
         for q in labs:
             s = np.flatnonzero(cp == q)
             t = t_s[s]
-            m = plan.parts[q][2] or 1  # a walk runs within its session: the session's grid
-            t_sess = t_s[plan.offsets[m - 1] : plan.offsets[m]]
-            t0 = float(t_sess.min())
-            n_knot = max(2, int(math.ceil((float(t_sess.max()) - t0) / knot_s)) + 1)
+            t0, n_knot = grid[q]
             tk = t0 + knot_s * np.arange(n_knot)
             pos = [q]
             for r in range(1, n_knot):

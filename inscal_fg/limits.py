@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import os
 
-from .errors import InputError
+from .errors import EstimationError, InputError
 
 SIGMA_ARCSEC = (1e-3, 3.6e4)
 """1-sigma noise of a sighting (per sky component), arcsec: 0.001 arcsec to 10 degrees."""
@@ -126,10 +126,11 @@ def check_random_walk(name: str, q: float, where: str = "--random-walk") -> floa
     )
 
 
-def check_knots(span_s: float, knot_s: float, n_walks: int) -> int:
+def check_knots(span_s: float, knot_s: float, n_walks: int, over: str | None = None) -> int:
     """Number of knot intervals of a random walk over ``span_s`` with spacing ``knot_s``;
     InputError before anything is allocated when the knot variables of ``n_walks`` walks would
-    exceed :func:`max_knots`."""
+    exceed :func:`max_knots`. ``over``: the words for the span (default "the session's S s";
+    the joint solve passes each walk's mean span and says so)."""
     check_range(knot_s, *KNOT_S, "--knot-s", "a positive knot spacing in seconds, e.g. --knot-s 60")
     intervals = float(span_s) / float(knot_s)
     if not math.isfinite(intervals):
@@ -138,13 +139,50 @@ def check_knots(span_s: float, knot_s: float, n_walks: int) -> int:
     bound = max_knots()
     if total > bound:
         need = float(span_s) * max(1, n_walks) / max(1, bound - max(1, n_walks))
+        where = over or f"the session's {span_s:.6g} s"
         raise InputError(
-            f"--knot-s {knot_s:g}: {total:.3g} random-walk knots over the session's "
-            f"{span_s:.6g} s exceed the bound of {bound} knot variables; give --knot-s "
+            f"--knot-s {knot_s:g}: {total:.3g} random-walk knots over {where} exceed the bound "
+            f"of {bound} knot variables; give --knot-s "
             f"{_round_up(need)} or more (or raise the bound with {MAX_KNOTS_ENV}, at most "
             f"{GTSAM_CHAIN_LIMIT})"
         )
     return max(1, math.ceil(intervals - 1e-9))
+
+
+def check_walk_unknowns(
+    n_sightings: int,
+    n_constants: int,
+    knots_per_walk: list[int],
+    knot_s: float,
+    span_s: float,
+) -> None:
+    """EstimationError (exit 3) when the ``2 n_sightings`` residuals do not exceed the
+    unknowns of a random-walk solve: ``n_constants`` constant keys plus every knot of every
+    walk (``knots_per_walk``; walks over ``span_s`` seconds each, the longest). The staged
+    estimator refuses such a solve (``2 N_kept <= u``, :func:`inscal_fg.staging.run_stages`);
+    this is the same rule, decided from the counts alone before any graph, Values or matrix is
+    built (it used to be decided after the robust stages: 555 s and 8.5 GB for 198 sightings
+    and 19,709 unknowns)."""
+    n_walks = len(knots_per_walk)
+    unknowns = int(n_constants) + int(sum(knots_per_walk))
+    residuals = 2 * int(n_sightings)
+    if not n_walks or residuals > unknowns:
+        return
+    avail = (residuals - n_constants) / n_walks  # knots per walk must stay below this
+    if avail > 2.0:
+        intervals = max(1, math.ceil(avail) - 2)  # knots = intervals + 1 < avail
+        fix = (
+            f"give --knot-s {_round_up(span_s / intervals)} or more (at most "
+            f"{intervals + 1} knots per walk), make fewer parameters random walks, or add "
+            "sightings"
+        )
+    else:
+        fix = "make fewer parameters random walks (each needs 2 knots at least) or add sightings"
+    raise EstimationError(
+        f"{n_sightings:,} sightings give {residuals:,} residuals for {unknowns:,} unknowns "
+        f"({sum(knots_per_walk):,} knots of {n_walks} random walk(s) every {knot_s:g} s and "
+        f"{n_constants} constant(s)): the random-walk solve cannot be formed; {fix}"
+    )
 
 
 def _round_up(x: float) -> str:

@@ -619,3 +619,101 @@ def test_bridge_variance_matches_a_simulated_random_walk():
         # sampling sigma of a variance from 20000 draws: sqrt(2 / 20000) = 1 %
         assert dev[:, i].var() == pytest.approx(bridge_variance(q, T, w[i]), rel=0.05)
     assert bridge_variance(q, T, np.array([0.0, 1.0])).tolist() == [0.0, 0.0]
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 25: more unknowns than residuals is decided before anything is built
+# --------------------------------------------------------------------------------------------
+def _never_built(monkeypatch):
+    """Make every builder of a random-walk problem raise if it is called at all (the joint
+    solve's _random_walks takes random_walk_factors from drift, after its own bound)."""
+
+    def boom(*_a, **_k):
+        raise AssertionError("the random-walk problem was built")
+
+    for name in ("drift_layout", "_sighting_factors", "_knot_factors", "random_walk_factors"):
+        monkeypatch.setattr(drift, name, boom)
+
+
+@pytest.fixture(scope="module")
+def sightings_200(tmp_path_factory):
+    """About 200 sightings over 20 s (the size of the issue's run: 198 sightings)."""
+    d = tmp_path_factory.mktemp("hopeless")
+    table, truth = simulate.simulate(simulate.preset("paper", n=200), seed=2)
+    path = d / "s.csv"
+    simulate.write_session(table, truth, str(path), force=True)
+    two = d / "two.csv"  # the same sightings, read by two instruments in turn: the joint solve
+    table["instrument"] = np.where(np.arange(len(table)) % 2 == 0, "A", "B")
+    table.to_csv(two, index=False)
+    return path, two
+
+
+HOPELESS = ["--random-walk", "dheading=0.05", "--prior", "tilt_stbd=0+-5", "--knot-s", "1e-3"]
+
+
+@pytest.mark.parametrize("which", ["single", "instruments"])
+def test_more_unknowns_than_residuals_stop_before_the_graph(
+    sightings_200, monkeypatch, capsys, which
+):
+    """198 sightings for 19,709 unknowns ran 555 s at 8.5 GB before the staged estimator said
+    so; the counts are known before anything is built: exit 3, one line with the counts and a
+    knot spacing that fits, and no builder called (single session: drift._batch; an instrument
+    column: the joint solve's _random_walks)."""
+    from inscal_fg import compare
+
+    path = sightings_200[0] if which == "single" else sightings_200[1]
+    _never_built(monkeypatch)
+    argv = [str(path), "--quiet", "--methods", "factor_graph", *HOPELESS]
+    assert compare.main(argv) == 3
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    msg = err[0]
+    assert "sightings give" in msg and "residuals for" in msg and "unknowns" in msg
+    assert "random-walk solve cannot be formed" in msg and "--knot-s" in msg
+
+
+def test_the_advised_knot_spacing_passes_the_bound():
+    from inscal_fg.limits import check_walk_unknowns
+
+    with pytest.raises(EstimationError) as ei:
+        check_walk_unknowns(198, 8, [19_701], 1e-3, 19.7)
+    msg = str(ei.value)
+    assert "198 sightings give 396 residuals for 19,709 unknowns" in msg
+    knot = float(msg.split("give --knot-s ")[1].split()[0])
+    n_knots = max(1, int(np.ceil(19.7 / knot - 1e-9))) + 1
+    check_walk_unknowns(198, 8, [n_knots], knot, 19.7)  # no error
+    assert 8 + n_knots < 396
+    # nothing to advise about knots when even two knots per walk are too many
+    with pytest.raises(EstimationError, match="make fewer parameters random walks"):
+        check_walk_unknowns(5, 8, [2], 60.0, 10.0)
+
+
+def test_the_joint_walks_are_bounded_by_the_knot_limit_too(
+    sightings_200, tmp_path, monkeypatch, capsys
+):
+    """The joint solve had no knot bound at all: two sessions' 40,000 knots were made."""
+    import shutil
+
+    from inscal_fg import compare
+
+    other = tmp_path / "night2.csv"
+    shutil.copy(sightings_200[0], other)
+    _never_built(monkeypatch)
+    argv = [str(sightings_200[0]), str(other), "--quiet", "--per-session", "dheading", *HOPELESS]
+    assert compare.main(argv) == 2
+    assert "exceed the bound of 20000 knot variables" in capsys.readouterr().err
+
+
+def test_random_walk_auto_candidate_fit_stops_before_the_graph(tmp_path, monkeypatch, capsys):
+    """--random-walk auto finds two walks on a drifting session; at --knot-s 0.2 its candidate
+    fit would have 8,300 knots for 2,000 residuals: stopped by the counts, nothing built."""
+    from inscal_fg import compare
+
+    table, truth = simulate.simulate(simulate.preset("drift", n=1000), seed=2)
+    path = tmp_path / "d.csv"
+    simulate.write_session(table, truth, str(path), force=True)
+    _never_built(monkeypatch)
+    argv = [str(path), "--quiet", "--methods", "factor_graph", "--random-walk", "auto"]
+    assert compare.main(argv + ["--knot-s", "0.2"]) == 3
+    msg = capsys.readouterr().err
+    assert "1,000 sightings give 2,000 residuals for" in msg and "random walk(s)" in msg
