@@ -810,6 +810,7 @@ def _batch(
         check_knots(span, dm.knot_s, len(dm.random_walk))
     knots = KnotLayout.covering(data.t_s, dm.knot_s)  # three numbers: nothing allocated yet
     _check_unknowns(dm, knots, session.n)
+    _precheck(data, dm, fixed_rad, priors_rad)  # the constants' null test: no knot needed
     layout = drift_layout(dm, knots, data.t_s)
     rstate = RobustState()
     graph = gtsam.NonlinearFactorGraph()
@@ -820,7 +821,6 @@ def _batch(
     for f in _prior_factors(layout, priors_rad):
         graph.add(f)
     problem = Problem(data, dm.model, layout, graph, rstate, fixed_rad, priors_rad)
-    _precheck(data, dm, fixed_rad, priors_rad)
     st = staging.run_stages(
         problem,
         np.zeros(len(layout.keys)),

@@ -775,12 +775,24 @@ def _indeterminant(stage: str, err: Exception) -> str:
 
 
 def _optimize_qr(lin: gtsam.GaussianFactorGraph, keys: list[int]) -> gtsam.VectorValues:
-    """The Gauss-Newton step of ``lin`` by sequential QR elimination (``lin.optimize()`` uses
-    Cholesky of the normal equations, whose condition number is the square of QR's)."""
-    ordering = gtsam.Ordering()
-    for key in keys:
-        ordering.push_back(key)
-    return lin.eliminateSequential(ordering, gtsam.EliminateQR).optimize()
+    """The Gauss-Newton step of ``lin`` (over ``keys``) by sequential QR elimination
+    (``lin.optimize()`` uses Cholesky of the normal equations, whose condition number is the
+    square of QR's), in COLAMD's fill-reducing order. Not in the layout's order: that puts the
+    constants first, and eliminating them first joins every knot of a random walk into one
+    dense block (20,000 knots: more than 100 s and gigabytes in one C++ call, which holds the
+    GIL, so Ctrl-C went unheard; 1.2 s in COLAMD's order, the same step to 1e-14 rad)."""
+    return lin.eliminateSequential(qr_ordering(lin, keys), gtsam.EliminateQR).optimize()
+
+
+def qr_ordering(lin: gtsam.GaussianFactorGraph, keys: list[int]) -> gtsam.Ordering:
+    """:func:`_optimize_qr`'s elimination order: COLAMD's, or ``keys`` as given when some key
+    is in no factor of ``lin`` (COLAMD would leave it out)."""
+    ordering = gtsam.Ordering.ColamdGaussianFactorGraph(lin)
+    if ordering.size() != len(keys):
+        ordering = gtsam.Ordering()
+        for key in keys:
+            ordering.push_back(key)
+    return ordering
 
 
 def _gauss_newton_step(

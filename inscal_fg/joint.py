@@ -602,7 +602,7 @@ def _random_walks(
         spans = [(n - 1) * knot_s for _, n in grid.values()]
         check_knots(
             sum(spans) / len(spans), knot_s, len(grid),
-            over=f"the sessions ({len(grid)} walk(s), {sum(spans):.6g} s in all)",
+            over=f"the sessions ({len(grid)} walk(s), {sum(spans):.6g} s in all)", joint=True,
         )  # fmt: skip
         check_walk_unknowns(
             t_s.size, plan.k - len(grid), [n for _, n in grid.values()], knot_s, max(spans)

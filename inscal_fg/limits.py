@@ -45,6 +45,11 @@ DEFAULT_MAX_KNOTS = 20_000
 MAX_ROWS_ENV = "INSCAL_FG_MAX_ROWS"
 DEFAULT_MAX_ROWS = 5_000_000
 """Sightings of one session (file rows, simulated or planned sightings)."""
+MAX_JOINT_KNOTS_ENV = "INSCAL_FG_MAX_JOINT_KNOTS"
+DEFAULT_MAX_JOINT_KNOTS = 3_000
+"""Random-walk knot variables of one joint solve (several sessions or instruments): its null test,
+identifiability and covariance are dense over every key (memory keys^2, time keys^3: 1,716
+keys took 33 s and 540 MB; 20,000 would take hours and tens of GB)."""
 GTSAM_CHAIN_LIMIT = 60_000
 """Knot variables beyond which GTSAM's recursive elimination of the chain overflows the
 default 8 MB stack (measured: 70,000 pass, 90,000 crash); INSCAL_FG_MAX_KNOTS cannot exceed it."""
@@ -65,6 +70,10 @@ def _env_bound(name: str, default: int) -> int:
 
 def max_knots() -> int:
     return min(_env_bound(MAX_KNOTS_ENV, DEFAULT_MAX_KNOTS), GTSAM_CHAIN_LIMIT)
+
+
+def max_joint_knots() -> int:
+    return min(_env_bound(MAX_JOINT_KNOTS_ENV, DEFAULT_MAX_JOINT_KNOTS), GTSAM_CHAIN_LIMIT)
 
 
 def max_rows() -> int:
@@ -126,25 +135,27 @@ def check_random_walk(name: str, q: float, where: str = "--random-walk") -> floa
     )
 
 
-def check_knots(span_s: float, knot_s: float, n_walks: int, over: str | None = None) -> int:
+def check_knots(
+    span_s: float, knot_s: float, n_walks: int, over: str | None = None, joint: bool = False
+) -> int:
     """Number of knot intervals of a random walk over ``span_s`` with spacing ``knot_s``;
     InputError before anything is allocated when the knot variables of ``n_walks`` walks would
-    exceed :func:`max_knots`. ``over``: the words for the span (default "the session's S s";
-    the joint solve passes each walk's mean span and says so)."""
+    exceed :func:`max_knots` (``joint``: :func:`max_joint_knots`). ``over``: the words for the
+    span (default "the session's S s"; the joint solve passes each walk's mean span)."""
     check_range(knot_s, *KNOT_S, "--knot-s", "a positive knot spacing in seconds, e.g. --knot-s 60")
     intervals = float(span_s) / float(knot_s)
     if not math.isfinite(intervals):
         intervals = math.inf
     total = (intervals + 1.0) * max(1, n_walks)
-    bound = max_knots()
+    bound = max_joint_knots() if joint else max_knots()
     if total > bound:
         need = float(span_s) * max(1, n_walks) / max(1, bound - max(1, n_walks))
         where = over or f"the session's {span_s:.6g} s"
+        what = "knot variables" + (" of a joint solve (dense over every knot)" if joint else "")
         raise InputError(
             f"--knot-s {knot_s:g}: {total:.3g} random-walk knots over {where} exceed the bound "
-            f"of {bound} knot variables; give --knot-s "
-            f"{_round_up(need)} or more (or raise the bound with {MAX_KNOTS_ENV}, at most "
-            f"{GTSAM_CHAIN_LIMIT})"
+            f"of {bound} {what}; give --knot-s {_round_up(need)} or more (or raise the bound "
+            f"with {MAX_JOINT_KNOTS_ENV if joint else MAX_KNOTS_ENV}, at most {GTSAM_CHAIN_LIMIT})"
         )
     return max(1, math.ceil(intervals - 1e-9))
 

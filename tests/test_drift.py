@@ -18,7 +18,7 @@ from inscal_fg import drift, factors, kalman_ref, report, simulate
 from inscal_fg.errors import EstimationError, InputError
 from inscal_fg.frames import ARCSEC, Model
 from inscal_fg.report import per_sighting_x
-from inscal_fg.session import session_from_frame
+from inscal_fg.session import read_session, session_from_frame
 
 RW = {"droll": 0.1, "dpitch": 0.1, "dheading": 0.1}
 MODEL = Model("euler", ("droll", "dpitch", "dheading", "tilt_bow", "c", "b", "g", "h"))
@@ -664,6 +664,8 @@ def test_more_unknowns_than_residuals_stop_before_the_graph(
     path = sightings_200[0] if which == "single" else sightings_200[1]
     _never_built(monkeypatch)
     argv = [str(path), "--quiet", "--methods", "factor_graph", *HOPELESS]
+    if which == "instruments":  # 1,991 knots: within the joint solve's knot bound (3,000)
+        argv[argv.index("1e-3")] = "0.01"
     assert compare.main(argv) == 3
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(err) == 1 and err[0].startswith("error: "), err
@@ -691,7 +693,9 @@ def test_the_advised_knot_spacing_passes_the_bound():
 def test_the_joint_walks_are_bounded_by_the_knot_limit_too(
     sightings_200, tmp_path, monkeypatch, capsys
 ):
-    """The joint solve had no knot bound at all: two sessions' 40,000 knots were made."""
+    """The joint solve had no knot bound at all: two sessions' 40,000 knots were made (and its
+    dense null test, identifiability and covariance over every key take keys^2 memory and keys^3
+    time: its own bound, 3,000 knots, below the single session's 20,000)."""
     import shutil
 
     from inscal_fg import compare
@@ -701,7 +705,16 @@ def test_the_joint_walks_are_bounded_by_the_knot_limit_too(
     _never_built(monkeypatch)
     argv = [str(sightings_200[0]), str(other), "--quiet", "--per-session", "dheading", *HOPELESS]
     assert compare.main(argv) == 2
-    assert "exceed the bound of 20000 knot variables" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "exceed the bound of 3000 knot variables of a joint solve" in err
+    assert "INSCAL_FG_MAX_JOINT_KNOTS" in err
+    # 3,982 knots: within the single-session bound, beyond the joint one
+    argv[argv.index("1e-3")] = "0.01"
+    assert compare.main(argv) == 2
+    assert "3.98e+03 random-walk knots" in capsys.readouterr().err
+    monkeypatch.setenv("INSCAL_FG_MAX_JOINT_KNOTS", "5000")  # raised: the counts stop it (exit 3)
+    assert compare.main(argv) == 3
+    assert "residuals for" in capsys.readouterr().err
 
 
 def test_random_walk_auto_candidate_fit_stops_before_the_graph(tmp_path, monkeypatch, capsys):
@@ -717,3 +730,40 @@ def test_random_walk_auto_candidate_fit_stops_before_the_graph(tmp_path, monkeyp
     assert compare.main(argv + ["--knot-s", "0.2"]) == 3
     msg = capsys.readouterr().err
     assert "1,000 sightings give 2,000 residuals for" in msg and "random walk(s)" in msg
+
+
+def test_the_qr_fallback_eliminates_a_knot_chain_without_fill(sightings_200):
+    """The QR fallback of factors.optimize eliminated in the layout's order, constants first:
+    that joins every knot into one dense conditional (20,000 knots: more than 100 s in one C++
+    call that holds the GIL, Ctrl-C unheard, gigabytes). In COLAMD's order every conditional
+    stays small; the step is the same."""
+    session = read_session(str(sightings_200[0]))
+    dm = drift.drift_model(Model("euler"), {"dheading": 0.05}, 0.1, ())
+    data, _ = drift._sighting_data(session, None)
+    knots = drift.KnotLayout.covering(data.t_s, dm.knot_s)
+    layout = drift.drift_layout(dm, knots, data.t_s)
+    graph = gtsam.NonlinearFactorGraph()
+    rstate = factors.RobustState()
+    for f in drift._sighting_factors(data, dm, layout, knots, rstate, None, 1000):
+        graph.add(f)
+    for f in drift._knot_factors(dm, knots, 0, knots.n_knots - 1):
+        graph.add(f)
+    arcsec = gtsam.noiseModel.Isotropic.Sigma(1, ARCSEC)
+    for k in layout.keys:  # a 1-arcsec prior on every key: a determined system (as LM damps)
+        graph.add(gtsam.PriorFactorVector(k, np.zeros(1), arcsec))
+    lin = graph.linearize(factors._values(layout.keys, np.zeros(len(layout.keys))))
+    assert len(layout.keys) == 208
+
+    def widest(ordering) -> int:
+        bn = lin.eliminateSequential(ordering, gtsam.EliminateQR)
+        return max(len(bn.at(i).keys()) for i in range(bn.size()))
+
+    layout_order = gtsam.Ordering()
+    for k in layout.keys:
+        layout_order.push_back(k)
+    assert widest(layout_order) > 150  # the old order: one conditional over (nearly) every key
+    assert widest(factors.qr_ordering(lin, layout.keys)) <= 20  # the constants and a few knots
+    d_qr = factors._optimize_qr(lin, layout.keys)
+    d_chol = lin.optimize()
+    for k in layout.keys:
+        assert d_qr.at(k)[0] == pytest.approx(d_chol.at(k)[0], abs=1e-12)
