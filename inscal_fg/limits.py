@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import os
 
-from .errors import InputError
+from .errors import EstimationError, InputError
 
 SIGMA_ARCSEC = (1e-3, 3.6e4)
 """1-sigma noise of a sighting (per sky component), arcsec: 0.001 arcsec to 10 degrees."""
@@ -45,6 +45,11 @@ DEFAULT_MAX_KNOTS = 20_000
 MAX_ROWS_ENV = "INSCAL_FG_MAX_ROWS"
 DEFAULT_MAX_ROWS = 5_000_000
 """Sightings of one session (file rows, simulated or planned sightings)."""
+MAX_JOINT_KNOTS_ENV = "INSCAL_FG_MAX_JOINT_KNOTS"
+DEFAULT_MAX_JOINT_KNOTS = 3_000
+"""Random-walk knot variables of one joint solve (several sessions or instruments): its null test,
+identifiability and covariance are dense over every key (memory keys^2, time keys^3: 1,716
+keys took 33 s and 540 MB; 20,000 would take hours and tens of GB)."""
 GTSAM_CHAIN_LIMIT = 60_000
 """Knot variables beyond which GTSAM's recursive elimination of the chain overflows the
 default 8 MB stack (measured: 70,000 pass, 90,000 crash); INSCAL_FG_MAX_KNOTS cannot exceed it."""
@@ -65,6 +70,10 @@ def _env_bound(name: str, default: int) -> int:
 
 def max_knots() -> int:
     return min(_env_bound(MAX_KNOTS_ENV, DEFAULT_MAX_KNOTS), GTSAM_CHAIN_LIMIT)
+
+
+def max_joint_knots() -> int:
+    return min(_env_bound(MAX_JOINT_KNOTS_ENV, DEFAULT_MAX_JOINT_KNOTS), GTSAM_CHAIN_LIMIT)
 
 
 def max_rows() -> int:
@@ -126,25 +135,65 @@ def check_random_walk(name: str, q: float, where: str = "--random-walk") -> floa
     )
 
 
-def check_knots(span_s: float, knot_s: float, n_walks: int) -> int:
+def check_knots(
+    span_s: float, knot_s: float, n_walks: int, over: str | None = None, joint: bool = False
+) -> int:
     """Number of knot intervals of a random walk over ``span_s`` with spacing ``knot_s``;
     InputError before anything is allocated when the knot variables of ``n_walks`` walks would
-    exceed :func:`max_knots`."""
+    exceed :func:`max_knots` (``joint``: :func:`max_joint_knots`). ``over``: the words for the
+    span (default "the session's S s"; the joint solve passes each walk's mean span)."""
     check_range(knot_s, *KNOT_S, "--knot-s", "a positive knot spacing in seconds, e.g. --knot-s 60")
     intervals = float(span_s) / float(knot_s)
     if not math.isfinite(intervals):
         intervals = math.inf
     total = (intervals + 1.0) * max(1, n_walks)
-    bound = max_knots()
+    bound = max_joint_knots() if joint else max_knots()
     if total > bound:
         need = float(span_s) * max(1, n_walks) / max(1, bound - max(1, n_walks))
+        where = over or f"the session's {span_s:.6g} s"
+        what = "knot variables" + (" of a joint solve (dense over every knot)" if joint else "")
         raise InputError(
-            f"--knot-s {knot_s:g}: {total:.3g} random-walk knots over the session's "
-            f"{span_s:.6g} s exceed the bound of {bound} knot variables; give --knot-s "
-            f"{_round_up(need)} or more (or raise the bound with {MAX_KNOTS_ENV}, at most "
-            f"{GTSAM_CHAIN_LIMIT})"
+            f"--knot-s {knot_s:g}: {total:.3g} random-walk knots over {where} exceed the bound "
+            f"of {bound} {what}; give --knot-s {_round_up(need)} or more (or raise the bound "
+            f"with {MAX_JOINT_KNOTS_ENV if joint else MAX_KNOTS_ENV}, at most {GTSAM_CHAIN_LIMIT})"
         )
     return max(1, math.ceil(intervals - 1e-9))
+
+
+def check_walk_unknowns(
+    n_sightings: int,
+    n_constants: int,
+    knots_per_walk: list[int],
+    knot_s: float,
+    span_s: float,
+) -> None:
+    """EstimationError (exit 3) when the ``2 n_sightings`` residuals do not exceed the
+    unknowns of a random-walk solve: ``n_constants`` constant keys plus every knot of every
+    walk (``knots_per_walk``; walks over ``span_s`` seconds each, the longest). The staged
+    estimator refuses such a solve (``2 N_kept <= u``, :func:`inscal_fg.staging.run_stages`);
+    this is the same rule, decided from the counts alone before any graph, Values or matrix is
+    built (it used to be decided after the robust stages: 555 s and 8.5 GB for 198 sightings
+    and 19,709 unknowns)."""
+    n_walks = len(knots_per_walk)
+    unknowns = int(n_constants) + int(sum(knots_per_walk))
+    residuals = 2 * int(n_sightings)
+    if not n_walks or residuals > unknowns:
+        return
+    avail = (residuals - n_constants) / n_walks  # knots per walk must stay below this
+    if avail > 2.0:
+        intervals = max(1, math.ceil(avail) - 2)  # knots = intervals + 1 < avail
+        fix = (
+            f"give --knot-s {_round_up(span_s / intervals)} or more (at most "
+            f"{intervals + 1} knots per walk), make fewer parameters random walks, or add "
+            "sightings"
+        )
+    else:
+        fix = "make fewer parameters random walks (each needs 2 knots at least) or add sightings"
+    raise EstimationError(
+        f"{n_sightings:,} sightings give {residuals:,} residuals for {unknowns:,} unknowns "
+        f"({sum(knots_per_walk):,} knots of {n_walks} random walk(s) every {knot_s:g} s and "
+        f"{n_constants} constant(s)): the random-walk solve cannot be formed; {fix}"
+    )
 
 
 def _round_up(x: float) -> str:

@@ -18,7 +18,7 @@ from inscal_fg import drift, factors, kalman_ref, report, simulate
 from inscal_fg.errors import EstimationError, InputError
 from inscal_fg.frames import ARCSEC, Model
 from inscal_fg.report import per_sighting_x
-from inscal_fg.session import session_from_frame
+from inscal_fg.session import read_session, session_from_frame
 
 RW = {"droll": 0.1, "dpitch": 0.1, "dheading": 0.1}
 MODEL = Model("euler", ("droll", "dpitch", "dheading", "tilt_bow", "c", "b", "g", "h"))
@@ -619,3 +619,151 @@ def test_bridge_variance_matches_a_simulated_random_walk():
         # sampling sigma of a variance from 20000 draws: sqrt(2 / 20000) = 1 %
         assert dev[:, i].var() == pytest.approx(bridge_variance(q, T, w[i]), rel=0.05)
     assert bridge_variance(q, T, np.array([0.0, 1.0])).tolist() == [0.0, 0.0]
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 25: more unknowns than residuals is decided before anything is built
+# --------------------------------------------------------------------------------------------
+def _never_built(monkeypatch):
+    """Make every builder of a random-walk problem raise if it is called at all (the joint
+    solve's _random_walks takes random_walk_factors from drift, after its own bound)."""
+
+    def boom(*_a, **_k):
+        raise AssertionError("the random-walk problem was built")
+
+    for name in ("drift_layout", "_sighting_factors", "_knot_factors", "random_walk_factors"):
+        monkeypatch.setattr(drift, name, boom)
+
+
+@pytest.fixture(scope="module")
+def sightings_200(tmp_path_factory):
+    """About 200 sightings over 20 s (the size of the issue's run: 198 sightings)."""
+    d = tmp_path_factory.mktemp("hopeless")
+    table, truth = simulate.simulate(simulate.preset("paper", n=200), seed=2)
+    path = d / "s.csv"
+    simulate.write_session(table, truth, str(path), force=True)
+    two = d / "two.csv"  # the same sightings, read by two instruments in turn: the joint solve
+    table["instrument"] = np.where(np.arange(len(table)) % 2 == 0, "A", "B")
+    table.to_csv(two, index=False)
+    return path, two
+
+
+HOPELESS = ["--random-walk", "dheading=0.05", "--prior", "tilt_stbd=0+-5", "--knot-s", "1e-3"]
+
+
+@pytest.mark.parametrize("which", ["single", "instruments"])
+def test_more_unknowns_than_residuals_stop_before_the_graph(
+    sightings_200, monkeypatch, capsys, which
+):
+    """198 sightings for 19,709 unknowns ran 555 s at 8.5 GB before the staged estimator said
+    so; the counts are known before anything is built: exit 3, one line with the counts and a
+    knot spacing that fits, and no builder called (single session: drift._batch; an instrument
+    column: the joint solve's _random_walks)."""
+    from inscal_fg import compare
+
+    path = sightings_200[0] if which == "single" else sightings_200[1]
+    _never_built(monkeypatch)
+    argv = [str(path), "--quiet", "--methods", "factor_graph", *HOPELESS]
+    if which == "instruments":  # 1,991 knots: within the joint solve's knot bound (3,000)
+        argv[argv.index("1e-3")] = "0.01"
+    assert compare.main(argv) == 3
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    msg = err[0]
+    assert "sightings give" in msg and "residuals for" in msg and "unknowns" in msg
+    assert "random-walk solve cannot be formed" in msg and "--knot-s" in msg
+
+
+def test_the_advised_knot_spacing_passes_the_bound():
+    from inscal_fg.limits import check_walk_unknowns
+
+    with pytest.raises(EstimationError) as ei:
+        check_walk_unknowns(198, 8, [19_701], 1e-3, 19.7)
+    msg = str(ei.value)
+    assert "198 sightings give 396 residuals for 19,709 unknowns" in msg
+    knot = float(msg.split("give --knot-s ")[1].split()[0])
+    n_knots = max(1, int(np.ceil(19.7 / knot - 1e-9))) + 1
+    check_walk_unknowns(198, 8, [n_knots], knot, 19.7)  # no error
+    assert 8 + n_knots < 396
+    # nothing to advise about knots when even two knots per walk are too many
+    with pytest.raises(EstimationError, match="make fewer parameters random walks"):
+        check_walk_unknowns(5, 8, [2], 60.0, 10.0)
+
+
+def test_the_joint_walks_are_bounded_by_the_knot_limit_too(
+    sightings_200, tmp_path, monkeypatch, capsys
+):
+    """The joint solve had no knot bound at all: two sessions' 40,000 knots were made (and its
+    dense null test, identifiability and covariance over every key take keys^2 memory and keys^3
+    time: its own bound, 3,000 knots, below the single session's 20,000)."""
+    import shutil
+
+    from inscal_fg import compare
+
+    other = tmp_path / "night2.csv"
+    shutil.copy(sightings_200[0], other)
+    _never_built(monkeypatch)
+    argv = [str(sightings_200[0]), str(other), "--quiet", "--per-session", "dheading", *HOPELESS]
+    assert compare.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "exceed the bound of 3000 knot variables of a joint solve" in err
+    assert "INSCAL_FG_MAX_JOINT_KNOTS" in err
+    # 3,982 knots: within the single-session bound, beyond the joint one
+    argv[argv.index("1e-3")] = "0.01"
+    assert compare.main(argv) == 2
+    assert "3.98e+03 random-walk knots" in capsys.readouterr().err
+    monkeypatch.setenv("INSCAL_FG_MAX_JOINT_KNOTS", "5000")  # raised: the counts stop it (exit 3)
+    assert compare.main(argv) == 3
+    assert "residuals for" in capsys.readouterr().err
+
+
+def test_random_walk_auto_candidate_fit_stops_before_the_graph(tmp_path, monkeypatch, capsys):
+    """--random-walk auto finds two walks on a drifting session; at --knot-s 0.2 its candidate
+    fit would have 8,300 knots for 2,000 residuals: stopped by the counts, nothing built."""
+    from inscal_fg import compare
+
+    table, truth = simulate.simulate(simulate.preset("drift", n=1000), seed=2)
+    path = tmp_path / "d.csv"
+    simulate.write_session(table, truth, str(path), force=True)
+    _never_built(monkeypatch)
+    argv = [str(path), "--quiet", "--methods", "factor_graph", "--random-walk", "auto"]
+    assert compare.main(argv + ["--knot-s", "0.2"]) == 3
+    msg = capsys.readouterr().err
+    assert "1,000 sightings give 2,000 residuals for" in msg and "random walk(s)" in msg
+
+
+def test_the_qr_fallback_eliminates_a_knot_chain_without_fill(sightings_200):
+    """The QR fallback of factors.optimize eliminated in the layout's order, constants first:
+    that joins every knot into one dense conditional (20,000 knots: more than 100 s in one C++
+    call that holds the GIL, Ctrl-C unheard, gigabytes). In COLAMD's order every conditional
+    stays small; the step is the same."""
+    session = read_session(str(sightings_200[0]))
+    dm = drift.drift_model(Model("euler"), {"dheading": 0.05}, 0.1, ())
+    data, _ = drift._sighting_data(session, None)
+    knots = drift.KnotLayout.covering(data.t_s, dm.knot_s)
+    layout = drift.drift_layout(dm, knots, data.t_s)
+    graph = gtsam.NonlinearFactorGraph()
+    rstate = factors.RobustState()
+    for f in drift._sighting_factors(data, dm, layout, knots, rstate, None, 1000):
+        graph.add(f)
+    for f in drift._knot_factors(dm, knots, 0, knots.n_knots - 1):
+        graph.add(f)
+    arcsec = gtsam.noiseModel.Isotropic.Sigma(1, ARCSEC)
+    for k in layout.keys:  # a 1-arcsec prior on every key: a determined system (as LM damps)
+        graph.add(gtsam.PriorFactorVector(k, np.zeros(1), arcsec))
+    lin = graph.linearize(factors._values(layout.keys, np.zeros(len(layout.keys))))
+    assert len(layout.keys) == 208
+
+    def widest(ordering) -> int:
+        bn = lin.eliminateSequential(ordering, gtsam.EliminateQR)
+        return max(len(bn.at(i).keys()) for i in range(bn.size()))
+
+    layout_order = gtsam.Ordering()
+    for k in layout.keys:
+        layout_order.push_back(k)
+    assert widest(layout_order) > 150  # the old order: one conditional over (nearly) every key
+    assert widest(factors.qr_ordering(lin, layout.keys)) <= 20  # the constants and a few knots
+    d_qr = factors._optimize_qr(lin, layout.keys)
+    d_chol = lin.optimize()
+    for k in layout.keys:
+        assert d_qr.at(k)[0] == pytest.approx(d_chol.at(k)[0], abs=1e-12)
