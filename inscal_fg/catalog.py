@@ -32,6 +32,8 @@ import importlib.resources
 import re
 from dataclasses import dataclass
 
+from .errors import quoted, shortened
+
 CATALOG_FILE = "navstars_hip2.csv"
 
 _BINARY_TEXT = {
@@ -125,20 +127,24 @@ def resolve_star(name_or_hip: str | int) -> CatalogStar:
     text = str(name_or_hip).strip()
     m = re.fullmatch(r"(?:hip)?\s*0*(\d+)", text, flags=re.IGNORECASE)
     if m:
-        hip = int(m.group(1))
+        digits = m.group(1)  # (int() of more than 4,300 digits raises: no HIP number is long)
+        hip = int(digits) if len(digits) <= 12 else None
         if hip in by_hip:
             return by_hip[hip]
+        number = digits if hip is not None else shortened(digits)
         raise UnknownStarError(
-            f"HIP {hip} is not in the bundled catalogue (the 57 navigational stars and "
+            f"HIP {number} is not in the bundled catalogue (the 57 navigational stars and "
             "Polaris); give ra_deg/dec_deg (and pmra_masyr pmdec_masyr parallax_mas) for it"
         )
     star = by_name.get(_key(text))
     if star is not None:
         return star
-    close = difflib.get_close_matches(_key(text), list(by_name), n=3, cutoff=0.6)
+    close = []
+    if len(text) <= 100:  # (a name of 100,000 characters resembles none)
+        close = difflib.get_close_matches(_key(text), list(by_name), n=3, cutoff=0.6)
     names = sorted({by_name[c].name for c in close})
     hint = f"did you mean {', '.join(names)}? " if names else ""
     raise UnknownStarError(
-        f"star {text!r} is not in the bundled catalogue (the 57 navigational stars and Polaris); "
-        f"{hint}give a catalogue name, a HIP number, or ra_deg/dec_deg columns"
+        f"star {quoted(text)} is not in the bundled catalogue (the 57 navigational stars and "
+        f"Polaris); {hint}give a catalogue name, a HIP number, or ra_deg/dec_deg columns"
     )

@@ -58,6 +58,41 @@ def plain(err: BaseException) -> str:
     return text
 
 
+MAX_SHOWN = 60
+"""Most characters of a piece of the user's text (a cell, a column name) shown in a message."""
+
+
+def printable(text: object) -> str:
+    """``text`` with every character that is not printable (control characters, line breaks,
+    NUL, format characters such as U+202E, unassigned code points) shown as its escape
+    (``\\x07``, ``\\n``, ``\\u202e``): a message stays one line and prints nothing raw on a
+    terminal."""
+    text = str(text)
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in text)
+
+
+def shortened(text: object, limit: int = MAX_SHOWN) -> str:
+    """:func:`printable` of ``text``, at most ``limit`` characters of it shown: a longer text is
+    cut with ``...`` and its length said, ``'abc...' (100000 characters)`` for a quoted one."""
+    text = str(text)
+    if len(text) <= limit:
+        return printable(text)
+    return f"{printable(text[: max(limit - 3, 1)])}... ({len(text)} characters)"
+
+
+def quoted(text: object, limit: int = MAX_SHOWN) -> str:
+    """The user's ``text`` in quotes for a one-line message: ``repr`` of it (non-printable
+    characters escaped), at most ``limit`` characters of it shown, then ``...`` and its length
+    (``'EEEE...' (100000 characters)``)."""
+    text = str(text)
+    if len(text) <= limit:
+        return repr(text)
+    head = repr(text[: max(limit - 3, 1)])
+    return f"{head[:-1]}...{head[-1]} ({len(text)} characters)"
+
+
 def name_values(
     items: Iterable[str],
     option: str,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import stat
 import sys
 import time
 from typing import Any
@@ -25,14 +26,20 @@ UNSUPPORTED: tuple[tuple[str, str], ...] = ()
 (none since ``--report``, the last one, renders the joint report)."""
 
 
+_HEADER_PEEK = 1 << 24
+"""Most characters of a session's first line looked at for an ``instrument`` column."""
+
+
 def _has_instrument_column(path: str | None) -> bool:
     """Whether a CSV session's header names an ``instrument`` column (a peek at line 1; any
     problem reading it is left to the reader, which reports it properly)."""
     if path is None:
         return False
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return False  # a pipe or a device may have no end (the reader refuses it)
         with open(path, encoding="utf-8-sig", errors="replace") as f:
-            head = f.readline()
+            head = f.readline(_HEADER_PEEK)
     except OSError:
         return False
     return joint.INSTRUMENT_COLUMN in [c.strip().strip('"') for c in head.split(",")]

@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from . import limits
-from .errors import InputError, located
+from .errors import InputError, located, printable, quoted, shortened
 from .frames import Model, azel_to_vector, reading_to_level, residual_and_jacobian, wrap_2pi
 
 
@@ -159,29 +159,34 @@ session is reported as inconsistent (units, signs or columns wrong)."""
 
 _DEG = np.pi / 180.0
 _ARCSEC = _DEG / 3600.0
-_LINE_BREAKS = "\r\n\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"
 _YEAR = r"^([+-]?[0-9]+)"
 _TIME_HINT = "e.g. 2024-05-01T21:30:05.25Z (a time without zone is taken as UTC)"
 
 
 def _one_line(text: str) -> str:
-    """Replace every line break (and NUL) so a message stays one line."""
-    for ch in _LINE_BREAKS + "\x00":
-        text = text.replace(ch, " ")
-    return text
+    """``text`` with every character that is not printable (line breaks, NUL, other control
+    and format characters) shown as its escape (``\\x07``): a message stays one line and
+    prints nothing raw on a terminal (:func:`errors.printable`)."""
+    return printable(text)
 
 
 def _fail(path: str | None, row: int | None, column: str | None, what: str, fix: str) -> NoReturn:
-    """Raise the one-line :class:`InputError` ``FILE:ROW:COLUMN: what; fix``."""
-    raise InputError(_one_line(located(path, row, column, what, fix)))
+    """Raise the one-line :class:`InputError` ``FILE:ROW:COLUMN: what; fix`` (a column name as
+    the file has it is shown escaped and shortened: :func:`_name`)."""
+    raise InputError(_one_line(located(path, row, _name(column), what, fix)))
+
+
+def _name(column: object) -> str | None:
+    """A column name of the user's file for a message: non-printable characters escaped, at
+    most :data:`errors.MAX_SHOWN` characters and its length beyond (a 1 MB header cell gives
+    no 1 MB line)."""
+    return None if column is None else shortened(column)
 
 
 def _show(cell: object, limit: int = 40) -> str:
-    """A cell as the user typed it, quoted, shortened, one line."""
-    text = str(cell)
-    if len(text) > limit:
-        text = text[: limit - 3] + "..."
-    return repr(text)
+    """A cell as the user typed it, quoted, shortened (with its length said), non-printable
+    characters escaped: one line (:func:`errors.quoted`)."""
+    return quoted(cell, limit)
 
 
 def _rows_text(rows: np.ndarray, limit: int = 10) -> str:
@@ -223,11 +228,18 @@ def _parse_csv_text(text: str, path: str | None) -> tuple[list[str], list[list[s
         except StopIteration:
             break
         except csv.Error as err:
+            if "field limit" in str(err):  # (Python's words: "field larger than field limit")
+                _fail(
+                    path, previous_end + 1, None,
+                    f"a field longer than {csv.field_size_limit()} characters (a quote not "
+                    "closed, or not a session file?)",
+                    "close the quote; a session cell is a number, a time or a short name",
+                )  # fmt: skip
             _fail(
                 path,
                 reader.line_num,
                 None,
-                f"the CSV cannot be parsed ({err})",
+                f"the CSV cannot be parsed ({printable(err)})",
                 "check the quotes on this line; save the file as plain comma-separated text",
             )
         start = previous_end + 1
@@ -241,7 +253,8 @@ def _parse_csv_text(text: str, path: str | None) -> tuple[list[str], list[list[s
         records.append([f.strip() for f in record])
         record_lines.append(start)
     if header is None:
-        _fail(path, 1, None, "the file is empty", "a session file needs a header line and rows")
+        what = "the file is empty" if not text else "the file has only blank or comment lines"
+        _fail(path, 1, None, what, "a session file needs a header line and rows")
     for j, name in enumerate(header):
         if not name:
             _fail(
@@ -264,12 +277,19 @@ def _parse_csv_text(text: str, path: str | None) -> tuple[list[str], list[list[s
         seen[name] = j
     for rec, line in zip(records, record_lines, strict=True):
         if len(rec) != len(header):
+            spread = [f for f in rec if "\n" in f or "\r" in f]
+            quote = (
+                f" (a quoted field runs over {spread[0].count(chr(10)) + 1} lines: a quote not "
+                "closed?)"
+                if spread
+                else ""
+            )
             _fail(
                 path,
                 line,
                 None,
-                f"the row has {len(rec)} fields, the header has {len(header)}",
-                "give every row one value per column",
+                f"the row has {len(rec)} fields, the header has {len(header)}{quote}",
+                "give every row one value per column" + ("; close the quote" if spread else ""),
             )
     if not records:
         _fail(
@@ -411,13 +431,162 @@ def _no_progress(stage: str, done: int, total: int) -> None:
     return None
 
 
+_SAVE_AS_CSV = "save the session as a UTF-8 (or ASCII) CSV text file"
+_BOMS = (  # UTF-32 first: its little-endian mark begins with UTF-16's
+    (b"\xff\xfe\x00\x00", "UTF-32"),
+    (b"\x00\x00\xfe\xff", "UTF-32"),
+    (b"\xff\xfe", "UTF-16"),
+    (b"\xfe\xff", "UTF-16"),
+)
+_SIGNATURES = (  # (first bytes, what the file is, what to do)
+    (b"\x1f\x8b", "a gzip-compressed file", "decompress it (gunzip) and give the CSV inside"),
+    (b"PK\x03\x04", "a ZIP archive (an .xlsx or .ods spreadsheet, or a .zip)",
+     "export the sheet as CSV UTF-8 from the spreadsheet, or unzip the CSV"),
+    (b"PK\x05\x06", "an empty ZIP archive", "export the sheet as CSV UTF-8"),
+    (b"\xd0\xcf\x11\xe0\xa1\xb1\x1a\xe1", "an Office document (an old .xls spreadsheet?)",
+     "export the sheet as CSV UTF-8 from the spreadsheet"),
+    (b"\xfd7zXZ\x00", "an xz-compressed file", "decompress it (unxz) and give the CSV inside"),
+    (b"\x28\xb5\x2f\xfd", "a zstd-compressed file", "decompress it (unzstd) and give the CSV"),
+    (b"7z\xbc\xaf\x27\x1c", "a 7-Zip archive", "extract the CSV and give it"),
+    (b"%PDF-", "a PDF document", "give the session CSV itself"),
+    (b"SQLite format 3\x00", "an SQLite database", "export the table as CSV"),
+    (b"\x89HDF\r\n\x1a\n", "an HDF5 file", "write the table as CSV"),
+)  # fmt: skip
+
+
 def _decoded(raw: mmap.mmap | bytes, path: str) -> str:
+    """The file's text: UTF-8 (a byte-order mark dropped). A file that is not text (compressed,
+    an archive, a spreadsheet, ...), UTF-16 or UTF-32 (with or without a byte-order mark), a
+    NUL byte, or bytes that are not UTF-8 (Latin-1, say): a one-line :class:`InputError`
+    naming the line (and column) and what the file looks like, the bytes shown escaped."""
     raw = raw if isinstance(raw, bytes) else raw[:]
+    _refuse_non_text(raw, path)
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as err:
-        line = raw[: err.start].count(b"\n") + 1
-        _fail(path, line, None, "the file is not UTF-8 text", "save it as UTF-8 CSV")
+        _not_utf8(raw, err, path)
+
+
+def _line_of(raw: bytes, pos: int) -> int:
+    """The editor line (1-based) of byte ``pos``: line ends LF, CR LF or a lone CR."""
+    crs = raw.count(b"\r", 0, pos)
+    return raw.count(b"\n", 0, pos) + crs - (raw.count(b"\r\n", 0, pos) if crs else 0) + 1
+
+
+def _refuse_non_text(raw: bytes, path: str) -> None:
+    """Raise for the byte strings no CSV text begins or holds (see :func:`_decoded`)."""
+    for mark, enc in _BOMS:
+        if raw.startswith(mark):
+            _fail(
+                path, 1, None,
+                f"the file is {enc} text (byte-order mark {mark.hex(' ').upper()}), not UTF-8",
+                f"{_SAVE_AS_CSV} (in a spreadsheet: CSV UTF-8; iconv -f {enc} -t UTF-8)",
+            )  # fmt: skip
+    for magic, what, fix in _SIGNATURES:
+        if raw.startswith(magic):
+            _fail(path, 1, None, f"the file is {what}, not a CSV text", fix)
+    nul = raw.find(b"\x00")
+    if nul < 0:
+        return
+    head = raw[: min(len(raw), 4096) // 4 * 4] or raw
+    if head.count(b"\x00") == len(head):
+        _fail(
+            path, None, None,
+            f"the file holds only NUL bytes ({len(raw)} bytes of 0x00), not CSV text (a disk, "
+            "copy or logger failure?)",
+            "give the session file as the logger wrote it",
+        )  # fmt: skip
+    enc = _wide_encoding(head)
+    if enc is not None:
+        _fail(
+            path, 1, None,
+            f"the file looks like {enc} text without a byte-order mark (NUL bytes between the "
+            "letters), not UTF-8",
+            f"{_SAVE_AS_CSV} (in a spreadsheet: CSV UTF-8; iconv -f {enc} -t UTF-8)",
+        )  # fmt: skip
+    line, column, cell, where = _cell_at(raw, nul)
+    _fail(
+        path, line, column,
+        f"a NUL byte (0x00, byte {nul + 1} of the file) {where} '{shortened(cell)}': this is "
+        "not CSV text (a file cut or damaged in copying?)",
+        f"remove the NUL bytes; {_SAVE_AS_CSV}",
+    )  # fmt: skip
+
+
+def _wide_encoding(head: bytes) -> str | None:
+    """``"UTF-16LE"``, ``"UTF-16BE"``, ``"UTF-32LE"`` or ``"UTF-32BE"`` where the NUL bytes of
+    ``head`` (a multiple of 4 bytes) fall where that encoding of mostly ASCII text puts them
+    (the high bytes of each character), else None."""
+    if len(head) < 4:
+        return None
+    share = [head[k::4].count(0) / len(head[k::4]) for k in range(4)]
+    hi, lo = 0.7, 0.3
+    if min(share[1:]) > hi and share[0] < lo:
+        return "UTF-32LE"
+    if min(share[:3]) > hi and share[3] < lo:
+        return "UTF-32BE"
+    if min(share[1], share[3]) > hi and max(share[0], share[2]) < lo:
+        return "UTF-16LE"
+    if min(share[0], share[2]) > hi and max(share[1], share[3]) < lo:
+        return "UTF-16BE"
+    return None
+
+
+def _cell_at(raw: bytes, pos: int) -> tuple[int, str | None, str, str]:
+    """Where byte ``pos`` of a file that cannot be decoded lies, for a message: (its editor
+    line, the header's name of its column or None, the cell's text with bytes that are not
+    UTF-8 escaped (``V\\xe9ga``), ``"in"`` or ``"in the header's field K"``)."""
+    line_start = max(raw.rfind(b"\n", 0, pos), raw.rfind(b"\r", 0, pos)) + 1
+    line_end = raw.find(b"\n", pos)
+    line_end = len(raw) if line_end < 0 else line_end
+    cr = raw.find(b"\r", pos, line_end)
+    line_end = cr if cr >= 0 else line_end
+    line_text = raw[line_start:line_end].decode("utf-8", errors="backslashreplace")
+    before = raw[line_start:pos].decode("utf-8", errors="backslashreplace")
+    header_at = _first_record_line(raw)
+    header_bytes = raw[header_at[0] : header_at[1]].removeprefix(b"\xef\xbb\xbf")
+    header_text = header_bytes.decode("utf-8", errors="backslashreplace")
+    delimiter = "," if "," in header_text else "\t" if "\t" in header_text else ";"
+    delimiter = delimiter if delimiter in header_text else ","
+    fields = next(csv.reader([line_text], delimiter=delimiter), [""])
+    k = max(len(next(csv.reader([before], delimiter=delimiter), [""])) - 1, 0)
+    cell = fields[k].strip() if k < len(fields) else line_text
+    if line_start == header_at[0]:
+        return _line_of(raw, pos), None, cell, f"in the header's field {k + 1}"
+    names = next(csv.reader([header_text], delimiter=delimiter), [])
+    return _line_of(raw, pos), names[k].strip() if k < len(names) else None, cell, "in"
+
+
+def _not_utf8(raw: bytes, err: UnicodeDecodeError, path: str) -> NoReturn:
+    """The one-line error for bytes that are not UTF-8: the line, the column (the header's name
+    of the field holding them), the cell with the bytes escaped (``'V\\xe9ga'``)."""
+    pos = err.start
+    bad = "".join(f"\\x{b:02x}" for b in raw[pos : min(err.end, pos + 4)])
+    line, column, cell, where = _cell_at(raw, pos)
+    follower = raw[pos + 1] if pos + 1 < len(raw) else 0
+    latin = not 0x80 <= follower <= 0xBF  # a lone byte above 0x7f: one Latin-1 letter
+    _fail(
+        path, line, column,
+        f"byte {bad} (byte {pos + 1} of the file) {where} '{shortened(cell)}' is not UTF-8"
+        + (": the file looks like Latin-1 or Windows-1252 text" if latin else ""),
+        _SAVE_AS_CSV + (" (in a spreadsheet: CSV UTF-8; iconv -f LATIN1 -t UTF-8)"
+                        if latin else ""),
+    )  # fmt: skip
+
+
+def _first_record_line(raw: bytes) -> tuple[int, int]:
+    """(start, end) of the first line that is not blank or a ``#`` comment (the header)."""
+    start = 0
+    while start < len(raw):
+        end = raw.find(b"\n", start)
+        end = len(raw) if end < 0 else end
+        cr = raw.find(b"\r", start, end)  # (searched up to the LF only: no rescan of the file)
+        end = cr if cr >= 0 else end
+        text = raw[start:end].strip()
+        if text and not text.startswith(b"#") and text != b"\xef\xbb\xbf":
+            return start, end
+        start = end + 1
+    return 0, 0
 
 
 def _read_careful(text: str, path: str, sort: bool, progress: Callable | None = None) -> Session:
@@ -613,8 +782,9 @@ def _arrow_table(
         return None
     if list(frame.columns) != header:
         return None
-    for h in header:  # text columns with pandas' string dtype, as pandas' parser gives them
-        if h not in numeric and not isinstance(frame[h].dtype, pd.StringDtype):
+    dtypes = frame.dtypes.tolist()  # (once: a frame of 10,000 columns is slow to index)
+    for h, dtype in zip(header, dtypes, strict=True):  # text columns: pandas' string dtype
+        if h not in numeric and not isinstance(dtype, pd.StringDtype):
             frame[h] = frame[h].astype(pd.StringDtype(na_value=np.nan))
     return _strip_texts(frame, header, numeric)
 
@@ -1112,13 +1282,15 @@ def session_from_frame(
         other = "sigma_el_arcsec" if c == "sigma_az_arcsec" else "sigma_az_arcsec"
         if c in columns and other not in columns:
             _fail(path, 1, other, f"{c} is given but {other} is missing", "give both or neither")
-    for c in frame.columns:
-        if c not in KNOWN_COLUMNS:
-            near = _near_names(c, KNOWN_COLUMNS)
-            if near:
-                warnings_out.append(
-                    _one_line(f"{where}:1:{c}: not a session column{near}; carried through unused")
+    unknown = [c for c in frame.columns if c not in KNOWN_COLUMNS]
+    for c in unknown[:_NEAR_NAMES_TRIED]:  # (a file of 10,000 columns: not each looked up)
+        near = _near_names(c, KNOWN_COLUMNS)
+        if near:
+            warnings_out.append(
+                _one_line(
+                    f"{where}:1:{_name(c)}: not a session column{near}; carried through unused"
                 )
+            )
 
     # ---- exact duplicate rows ----------------------------------------------------------
     keys = frame.set_axis(range(frame.shape[1]), axis=1)  # exact duplicates: the same cells
@@ -1132,9 +1304,16 @@ def session_from_frame(
         _, first_of_group = np.unique(group, return_index=True)
         first = first_of_group[group]  # np.unique sorts the group ids 0, 1, ...
         dup = np.flatnonzero(first != np.arange(n_all))
+        originals = rows[first[dup]]
+        said = (  # (all of them copies of one row: that row, once)
+            f"row {int(originals[0])}"
+            if np.all(originals == originals[0])
+            else f"rows {_rows_text(originals)}"
+        )
         warnings_out.append(
-            f"{where}: rows {_rows_text(rows[dup])} repeat rows {_rows_text(rows[first[dup]])} "
-            "exactly; dropped (a logging glitch?)"
+            f"{where}: {'rows' if dup.size > 1 else 'row'} {_rows_text(rows[dup])} "
+            f"{'repeat' if dup.size > 1 else 'repeats'} {said} exactly; dropped (a logging "
+            "glitch?)"
         )
         frame = frame.iloc[np.flatnonzero(keep)].reset_index(drop=True)
         rows = rows[keep]
@@ -1344,11 +1523,24 @@ def _carried(series: pd.Series) -> np.ndarray:
     values = series.to_numpy()
     if values.dtype != object:
         return values
-    numbers = np.array([_as_float(c) for c in values], dtype=float)
-    blank = np.array([str(c).strip() == "" for c in values])
-    if not blank.all() and np.all(np.isfinite(numbers) | blank):
-        return np.where(blank, np.nan, numbers)
-    return values
+    cells = values.tolist()
+    if all(isinstance(c, str) and c.strip() and "_" not in c and c.isascii() for c in cells):
+        try:  # numpy parses the whole column like float() would (as in _Cells.numbers)
+            numbers = np.array(cells, dtype=float)
+        except (TypeError, ValueError, OverflowError):
+            numbers = None
+        if numbers is not None and np.all(np.isfinite(numbers)):
+            return numbers
+    numbers = np.empty(len(cells))
+    blank = np.zeros(len(cells), dtype=bool)
+    for i, c in enumerate(cells):  # the first cell that is text decides (a text column)
+        if str(c).strip() == "":
+            blank[i], numbers[i] = True, np.nan
+            continue
+        numbers[i] = _as_float(c)
+        if not np.isfinite(numbers[i]):
+            return values
+    return values if blank.all() else np.where(blank, np.nan, numbers)
 
 
 def _misspelt(missing: str, columns) -> str:
@@ -1357,7 +1549,7 @@ def _misspelt(missing: str, columns) -> str:
     own = [str(c) for c in columns if str(c) not in KNOWN_COLUMNS]
     lower = {c.lower(): c for c in own}
     close = difflib.get_close_matches(missing.lower(), list(lower), n=1, cutoff=0.75)
-    return f" (the file has {lower[close[0]]}: rename it to {missing}?)" if close else ""
+    return f" (the file has {_name(lower[close[0]])}: rename it to {missing}?)" if close else ""
 
 
 def _near_names(name: str, candidates) -> str:
@@ -1424,7 +1616,9 @@ def _star_reference(
             places[k] = s.ra_deg, s.dec_deg, s.pmra_masyr, s.pmdec_masyr, s.parallax_mas
             if s.binary_warning:
                 row = int(cells.rows[first[k]])
-                warnings_out.append(_one_line(f"{where}:{row}:star: {name}: {s.binary_warning}"))
+                warnings_out.append(
+                    _one_line(f"{where}:{row}:star: {shortened(name)}: {s.binary_warning}")
+                )
         ra, dec, pmra, pmdec, plx = (column[inverse] for column in places.T)
     if "height_m" in v:
         height = v["height_m"]
@@ -1480,6 +1674,9 @@ def _circular_span_deg(angles_rad: np.ndarray) -> float:
     gaps = np.diff(np.concatenate([a, [a[0] + 2 * np.pi]]))
     return float(360.0 - np.max(gaps) / _DEG)
 
+
+_NEAR_NAMES_TRIED = 100
+"""Unknown columns looked up for a near session column name (the first ones of the header)."""
 
 _CHUNK_ROWS = 1 << 13
 """Rows evaluated at a time by the direction checks: their (rows, 3, 3) temporaries stay in

@@ -414,7 +414,8 @@ def test_not_utf8_and_missing_file(tmp_path):
     path.write_bytes(_csv_with().replace("0,12.5", "0,12\xb0").encode("latin-1"))
     with pytest.raises(InputError) as e:
         read_session(path)
-    assert "UTF-8" in assert_located(e, str(path), 2, None)
+    msg = assert_located(e, str(path), 2, "theo_az_deg")  # the cell's column named too
+    assert "'12\\xb0' is not UTF-8" in msg and "Latin-1" in msg
     with pytest.raises(InputError) as e:
         read_session(tmp_path / "nope.csv")
     assert str(e.value).startswith(str(tmp_path / "nope.csv") + ": no such file;")

@@ -252,6 +252,9 @@ def test_other_files_give_what_the_careful_reader_gives(tmp_path, case):
     fast, careful = both_ways(tmp_path, OTHERS[case]())
     if careful is None:  # not UTF-8: only read_session can say so
         assert fast[0] == "error" and "not UTF-8" in fast[1]
+    elif case == "NUL":  # a NUL byte is not text: refused before either reader
+        assert fast[0] == "error" and ":3:star: a NUL byte (0x00, byte " in fast[1]
+        assert "in 'Den\\x00eb': this is not CSV text" in fast[1]
     else:
         assert fast == careful
 
