@@ -777,6 +777,7 @@ def _arrow_table(
                 check_utf8=True,
             ),
         )
+        table = _arrow_stripped(table, header, numeric)
         frame = table.to_pandas(types_mapper=_arrow_text_dtype, split_blocks=True)
     except (pa.ArrowException, ValueError, TypeError, OverflowError, MemoryError):
         return None
@@ -786,7 +787,23 @@ def _arrow_table(
     for h, dtype in zip(header, dtypes, strict=True):  # text columns: pandas' string dtype
         if h not in numeric and not isinstance(dtype, pd.StringDtype):
             frame[h] = frame[h].astype(pd.StringDtype(na_value=np.nan))
-    return _strip_texts(frame, header, numeric)
+    return frame
+
+
+def _arrow_stripped(table, header: list[str], numeric: list[str]):
+    """pyarrow's table with its text columns stripped as :func:`_strip_texts` strips them
+    (``utf8_trim_whitespace``, only where :func:`_may_need_strip`), on pyarrow's arrays before
+    pandas sees them: no pandas column looked up per column (10,000 columns: ~1 s less)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    columns = table.columns
+    changed = False
+    for i, h in enumerate(header):
+        if h not in numeric and _may_need_strip(columns[i]):
+            columns[i] = pc.utf8_trim_whitespace(columns[i])
+            changed = True
+    return pa.table(columns, names=header) if changed else table
 
 
 def _arrow_text_dtype(arrow_type):
@@ -930,7 +947,7 @@ _SPACE_LAST_BYTE = np.zeros(256, dtype=bool)
 _SPACE_LAST_BYTE[[ch.encode()[-1] for ch in _SPACES]] = True
 
 
-def _may_need_strip(series: pd.Series) -> bool:
+def _may_need_strip(series) -> bool:
     """False when no cell of a text column begins or ends with a byte that begins or ends the
     UTF-8 of a character ``str.strip`` trims: then stripping changes nothing, and the column
     is not copied to find that out (the first and last byte of each cell, read from pyarrow's
@@ -948,14 +965,18 @@ def _may_need_strip(series: pd.Series) -> bool:
     return False
 
 
-def _cell_spans(series: pd.Series) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+def _cell_spans(series) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
     """A text column of pandas' string dtype on pyarrow as its bytes, without copying: for each
     of pyarrow's chunks, (the chunk's UTF-8 bytes, where each cell starts, where it ends); a
-    missing cell may hold any bytes. None when the column is not on pyarrow strings."""
-    chunks = _chunks(series)
+    missing cell may hold any bytes. None when the column is not on pyarrow strings.
+    ``series`` may be pyarrow's chunked array itself (:func:`_arrow_stripped`)."""
+    try:
+        import pyarrow as pa
+    except ImportError:  # pragma: no cover - pyarrow is a dependency
+        return None
+    chunks = series if isinstance(series, pa.ChunkedArray) else _chunks(series)
     if chunks is None:
         return None
-    import pyarrow as pa
 
     out = []
     for chunk in chunks.chunks:

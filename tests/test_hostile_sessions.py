@@ -291,7 +291,7 @@ HOSTILE_CELLS = [  # (column, value, exit codes allowed, words of the message wh
 @pytest.mark.parametrize("column, value, codes, says", HOSTILE_CELLS)
 def test_a_hostile_cell(tmp_path, capsys, example, column, value, codes, says):
     path = _write(tmp_path, _text(_edit(example, 5, column, value)))
-    for more in ALL_METHODS if codes != {2} else ALL_METHODS[:1]:
+    for more in ALL_METHODS[:2] if codes != {2} else ALL_METHODS[:1]:  # (all four: SHAPES)
         rc, said = _run(capsys, tmp_path, path, *more)
         assert rc in codes, (more, said)
         if rc == 2:
