@@ -1325,16 +1325,9 @@ def session_from_frame(
         _, first_of_group = np.unique(group, return_index=True)
         first = first_of_group[group]  # np.unique sorts the group ids 0, 1, ...
         dup = np.flatnonzero(first != np.arange(n_all))
-        originals = rows[first[dup]]
-        said = (  # (all of them copies of one row: that row, once)
-            f"row {int(originals[0])}"
-            if np.all(originals == originals[0])
-            else f"rows {_rows_text(originals)}"
-        )
         warnings_out.append(
-            f"{where}: {'rows' if dup.size > 1 else 'row'} {_rows_text(rows[dup])} "
-            f"{'repeat' if dup.size > 1 else 'repeats'} {said} exactly; dropped (a logging "
-            "glitch?)"
+            f"{where}: rows {_rows_text(rows[dup])} repeat rows {_rows_text(rows[first[dup]])} "
+            "exactly; dropped (a logging glitch?)"
         )
         frame = frame.iloc[np.flatnonzero(keep)].reset_index(drop=True)
         rows = rows[keep]
