@@ -266,7 +266,7 @@ def read_track(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, np.ndar
     from .session import MAX_ROLL_PITCH_DEG, _Cells, _fail, _parse_csv_text
 
     where = os.fspath(path)
-    from .limits import check_input_file
+    from .stdio import check_input_file
 
     check_input_file(where, "track log")
     from .stdio import data, is_stdin

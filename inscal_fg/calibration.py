@@ -334,7 +334,7 @@ def load(path: str | os.PathLike) -> dict[str, Any]:
     numbers only, short integers, no key twice, bounded nesting; every key of the schema of
     its type (no coercion), range and known names (:func:`check`). One-line InputError
     ``FILE:KEY.PATH: what; what to do`` otherwise."""
-    from .limits import check_input_file
+    from .stdio import check_input_file
 
     where = str(path)
     check_input_file(where, "calibration")

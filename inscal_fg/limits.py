@@ -170,33 +170,3 @@ def check_rows(n: int, where: str) -> None:
 MAX_INPUT_BYTES_ENV = "INSCAL_FG_MAX_INPUT_BYTES"
 DEFAULT_MAX_INPUT_BYTES = 4 * 1024**3
 """Largest input file read (bytes): 4 GiB."""
-
-
-def check_input_file(path: str | os.PathLike, what: str = "input") -> None:
-    """An input must be a regular file of bounded size: a device (``/dev/zero``, ``/dev/full``)
-    or a pipe would be read without end. One-line InputError otherwise (a missing file is left
-    to the reader's own message)."""
-    import stat
-
-    from .stdio import is_stdin
-
-    where = os.fspath(path)
-    if is_stdin(where):  # read already, within the same bound (inscal_fg.stdio)
-        return
-    try:
-        st = os.stat(where)
-    except OSError:
-        return
-    if stat.S_ISDIR(st.st_mode):
-        raise InputError(f"{where}: is a folder; give the {what} file")
-    if not stat.S_ISREG(st.st_mode):
-        raise InputError(
-            f"{where}: not a regular file (a device or a pipe); save the {what} to a file and "
-            "give its path"
-        )
-    bound = _env_bound(MAX_INPUT_BYTES_ENV, DEFAULT_MAX_INPUT_BYTES)
-    if st.st_size > bound:
-        raise InputError(
-            f"{where}: {st.st_size} bytes exceed the bound of {bound} for an {what}; split it, "
-            f"or raise the bound with {MAX_INPUT_BYTES_ENV}=N"
-        )

@@ -254,7 +254,7 @@ def _field_value(name: str, value: Any, where: str) -> Any:
 
 
 def _read_plan_file(path: str) -> dict[str, Any]:
-    from .limits import check_input_file
+    from .stdio import check_input_file
 
     check_input_file(path, "plan file")
     try:

@@ -258,7 +258,7 @@ def truth_path_for(session_file: str | os.PathLike) -> Path:
 
 def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     """Read a simulator truth file: ``{"ins_model", "params": {NAME: arcsec}, ...}``."""
-    from .limits import check_input_file
+    from .stdio import check_input_file
 
     check_input_file(path, "truth file")
     try:

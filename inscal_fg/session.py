@@ -23,7 +23,7 @@ from typing import NoReturn
 import numpy as np
 import pandas as pd
 
-from . import limits
+from . import limits, stdio
 from .errors import InputError, located
 from .frames import Model, azel_to_vector, reading_to_level, residual_and_jacobian, wrap_2pi
 
@@ -310,7 +310,7 @@ def read_session(
     """
     note = progress if progress is not None else _no_progress
     path_str = os.fspath(path)
-    limits.check_input_file(path_str, "session")
+    stdio.check_input_file(path_str, "session")
     try:
         raw = _mapped(path_str)
     except FileNotFoundError:

@@ -2,7 +2,7 @@
 
 ``compare -``, ``drift -`` and ``apply CAL.json -`` read the session (or the theodolite log)
 from standard input. It is read fully, once, before anything is parsed (bounded as a file is:
-``INSCAL_FG_MAX_INPUT_BYTES``, :func:`inscal_fg.limits.check_input_file`), and then parsed by
+``INSCAL_FG_MAX_INPUT_BYTES``, :func:`check_input_file`), and then parsed by
 the very reader a file goes through, under the name ``<stdin>`` (:data:`STDIN_NAME`), which
 errors and warnings give as their file name (``<stdin>:12:theo_az_deg: ...``). Only one input of
 a run can be standard input. Outputs named ``-`` go to standard output (:mod:`inscal_fg.outputs`).
@@ -11,9 +11,11 @@ a run can be standard input. Outputs named ``-`` go to standard output (:mod:`in
 from __future__ import annotations
 
 import os
+import stat
 import sys
 
 from .errors import InputError
+from .limits import DEFAULT_MAX_INPUT_BYTES, MAX_INPUT_BYTES_ENV, _env_bound
 
 STDIN = "-"
 """The path that means standard input."""
@@ -29,8 +31,6 @@ def take(what: str = "session") -> str:
     the readers then find its bytes under (:func:`is_stdin`, :func:`data`)."""
     if STDIN_NAME in _DATA:
         return STDIN_NAME
-    from .limits import DEFAULT_MAX_INPUT_BYTES, MAX_INPUT_BYTES_ENV, _env_bound
-
     bound = _env_bound(MAX_INPUT_BYTES_ENV, DEFAULT_MAX_INPUT_BYTES)
     stream = getattr(sys.stdin, "buffer", None)
     if sys.stdin is None or stream is None or sys.stdin.closed:
@@ -78,3 +78,29 @@ def data() -> bytes:
 def reset() -> None:
     """Forget standard input (a new run in the same process: tests)."""
     _DATA.clear()
+
+
+def check_input_file(path: str | os.PathLike, what: str = "input") -> None:
+    """An input must be a regular file of bounded size: a device (``/dev/zero``, ``/dev/full``)
+    or a pipe would be read without end. One-line InputError otherwise (a missing file is left
+    to the reader's own message)."""
+    where = os.fspath(path)
+    if is_stdin(where):  # read already, within the same bound (inscal_fg.stdio)
+        return
+    try:
+        st = os.stat(where)
+    except OSError:
+        return
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{where}: is a folder; give the {what} file")
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(
+            f"{where}: not a regular file (a device or a pipe); save the {what} to a file and "
+            "give its path"
+        )
+    bound = _env_bound(MAX_INPUT_BYTES_ENV, DEFAULT_MAX_INPUT_BYTES)
+    if st.st_size > bound:
+        raise InputError(
+            f"{where}: {st.st_size} bytes exceed the bound of {bound} for an {what}; split it, "
+            f"or raise the bound with {MAX_INPUT_BYTES_ENV}=N"
+        )

@@ -37,8 +37,9 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError, located
-from .limits import UTC_YEARS, check_input_file
+from .limits import UTC_YEARS
 from .session import Session
+from .stdio import check_input_file
 
 AZIMUTH_ZEROS = ("north", "south")
 _NUMBER = re.compile(r"^[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?$")  # ASCII digits only
