@@ -49,7 +49,7 @@ import pandas as pd
 from . import __version__
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, Model, bridge_variance, correct_reading, wrap_pi
-from .report import atomic_write, write_json
+from .outputs import atomic_write, write_json
 from .results import Estimate
 
 CALIBRATION_FORMAT = "inscal_fg.calibration"
@@ -200,7 +200,7 @@ def save_calibration(path: str | os.PathLike, calibration: dict[str, Any]) -> No
     import json
 
     from .calibration import check
-    from .report import _jsonable
+    from .outputs import _jsonable
 
     try:
         check(json.loads(json.dumps(_jsonable(calibration), allow_nan=False)), str(path))

@@ -955,7 +955,7 @@ def write_tpoint_model(
     path: str | os.PathLike, cal: dict[str, Any], where: str = "calibration"
 ) -> list[str]:
     """Write :func:`tpoint_model_text` atomically; returns the terms left out."""
-    from .report import atomic_write_text
+    from .outputs import atomic_write_text
 
     text, left_out = tpoint_model_text(cal, where=where)
     atomic_write_text(path, text)

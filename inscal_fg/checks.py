@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from .frames import ARCSEC, INS_PARAMS, Model
-from .results import Estimate
+from .results import METHOD_LABELS, Estimate, fixed_of, per_sighting_x, sky_residuals
 from .session import Session
 
 
@@ -301,8 +301,6 @@ def model_chunks(
 def fit_residuals(session: Session, est: Estimate, labels=None, names=None) -> FitResiduals:
     """:class:`FitResiduals` of the factor graph's estimate (or any constant estimate) on its
     kept sightings."""
-    from .report import fixed_of, per_sighting_x
-
     idx = kept_in_time_order(session, est)
     if labels is None:
         labels, names = pass_labels(session)
@@ -323,8 +321,6 @@ def fit_residuals(session: Session, est: Estimate, labels=None, names=None) -> F
             r[sl] = rc
             J[sl] = Jc
     else:  # a time-varying fit: residuals at each sighting's own parameters, no Jacobian
-        from .report import sky_residuals
-
         r = sky_residuals(session, est.model, np.asarray(x), fixed_of(est))[idx]
         J = None
     dof = max(2 * idx.size - est.model.k, 1)
@@ -1141,7 +1137,6 @@ def fit_other_model(
     not evaluated again)."""
     from . import factors
     from .errors import EstimationError
-    from .report import fixed_of
 
     other = other_ins_model(est.model)
     if other is None:
@@ -1542,8 +1537,6 @@ def inconsistent_advice(runs: dict[str, Any], names: list[str]) -> str:
     with sigmas (the EKF) is told its sigmas are not to be trusted; one without (the paper's
     pipeline reports values only) that its fixed noise setting or its model does not describe
     the session, so that its values are a reference only."""
-    from .report import METHOD_LABELS
-
     with_sigma = [n for n in names if getattr(runs[n].estimate, "cov", None) is not None]
     without = [n for n in names if n not in with_sigma]
     parts = []
@@ -1565,8 +1558,6 @@ def inconsistent_advice(runs: dict[str, Any], names: list[str]) -> str:
 
 def check_filters(runs: dict[str, Any]) -> Check:
     """NIS and movement of every filter that ran (``runs``: the compare MethodRuns)."""
-    from .report import METHOD_LABELS
-
     stat: dict[str, Any] = {}
     bad: list[str] = []
     diverged: list[str] = []
@@ -1880,8 +1871,6 @@ def checks_json(checks: list[Check], delivered: str | None = "factor_graph") -> 
 def summary_line(checks: list[Check], delivered: str | None = "factor_graph") -> str:
     """``checks: all passed``, ``checks: FAILED NAMES`` (the delivered estimate's), and when a
     reference fails: ``; references: FAILED filter_health (paper KF)``."""
-    from .report import METHOD_LABELS
-
     failed = [c.name for c in checks if c.failed]
     if not failed:
         return "checks: all passed"

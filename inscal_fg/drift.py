@@ -76,6 +76,7 @@ from .factors import (
 )
 from .frames import ARCSEC, Model, bridge_variance
 from .identifiability import WEAK_SIGMA_ARCSEC, analyze
+from .outputs import atomic_write_text, write_json
 from .priors import check_priors
 from .results import Estimate, held_values
 from .session import Session
@@ -1454,7 +1455,6 @@ def _run(args) -> int:
     from .frames import DEFAULT_PARAMS
     from .outputs import protect
     from .priors import parse_prior
-    from .report import write_json
     from .session import read_session
     from .stdio import resolve
 
@@ -1577,8 +1577,6 @@ def _run(args) -> int:
                 cols[f"{n}_arcsec"] = [p["value"] for p in est.series[n]]
                 cols[f"{n}_sigma_arcsec"] = [p["sigma"] for p in est.series[n]]
         import pandas as pd
-
-        from .report import atomic_write_text
 
         atomic_write_text(args.series, pd.DataFrame(cols).to_csv(index=False))
     if args.json:

@@ -360,7 +360,7 @@ def _main(args: argparse.Namespace) -> int:
     dates = parse_dates(args.date, args.calibrations)
     hist = build(load_all(args.calibrations, dates), args.threshold)
     if args.json:
-        from .report import write_json
+        from .outputs import write_json
 
         write_json(args.json, hist)
     if args.plot:

@@ -704,7 +704,7 @@ def write_tpoint_models(out: str, cal: dict[str, Any], where: str = "--tpoint-mo
     (:func:`tpoint_groups`, :func:`tpoint_path`); returns ``[(path, left out)]``. A
     random-walk theodolite term is refused (a TPOINT model holds constants)."""
     from .calibration import azimuth_origin, tpoint_model_text
-    from .report import atomic_write_text
+    from .outputs import atomic_write_text
     from .terms import is_term
 
     walks = [lab for lab, p in cal["params"].items()

@@ -33,6 +33,8 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import errno
+import json
+import math
 import os
 import re
 import shutil
@@ -41,6 +43,9 @@ import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from .errors import InputError
 
@@ -376,3 +381,28 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 def leftovers(folder: str | os.PathLike) -> list[Path]:
     """Temporary files of this package in ``folder`` (for tests and the fuzz benchmark)."""
     return sorted(p for p in Path(folder).rglob(f".*{TEMP_TAG}*.tmp"))
+
+
+def _jsonable(obj: Any) -> Any:
+    """Plain JSON types: numpy scalars/arrays converted, non-finite floats -> None."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return [_jsonable(v) for v in obj.tolist()]
+    if isinstance(obj, np.bool_ | bool):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, np.datetime64):
+        return str(obj)
+    return obj
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write a JSON object atomically (NaN/inf become null; 2-space indent)."""
+    atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n")

@@ -478,7 +478,7 @@ def _main(args: argparse.Namespace) -> int:
 
 
 def _plan(args: argparse.Namespace) -> int:
-    from .report import write_json
+    from .outputs import write_json
 
     protect(args.file)
     if args.ship:
@@ -498,7 +498,7 @@ def _main_ship(args: argparse.Namespace) -> int:
     """``--ship PRESET``: :func:`inscal_fg.joint.plan_ship` and its comparison table."""
     from .joint import format_ship_plan, plan_ship
     from .joint_cli import parse_priors
-    from .report import write_json
+    from .outputs import write_json
 
     taken = {"ship", "n", "sigma_arcsec", "params", "prior", "json", "seed", "ins_model"}
     taken |= {"weak_sigma_arcsec"}

@@ -19,7 +19,6 @@ import json
 import math
 import os
 import textwrap
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,15 +30,18 @@ from . import __version__
 from .errors import InputError, located
 from .frames import ARCSEC, Model, tilt_polar
 from .identifiability import status_of
-from .results import Estimate
+from .outputs import _jsonable, atomic_write, atomic_write_text
+from .results import (
+    METHOD_LABELS,
+    Estimate,
+    fixed_of,
+    kept_mask,
+    per_sighting_x,
+    sky_residuals,
+)
 from .session import Session
 
 METHOD_ORDER: tuple[str, ...] = ("factor_graph", "kalman_paper", "ekf")
-METHOD_LABELS: dict[str, str] = {
-    "factor_graph": "factor graph",
-    "kalman_paper": "paper KF",
-    "ekf": "EKF",
-}
 IMAGE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
 DETAIL_KEYS = (
     "noise",  # factor graph
@@ -140,28 +142,6 @@ class Comparison:
 # --------------------------------------------------------------------------------------------
 # Atomic output
 # --------------------------------------------------------------------------------------------
-def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> None:
-    """Call ``write(tmp_path)`` for a temporary file beside ``path``, then move it into place
-    with ``os.replace`` (atomic on one file system): a reader never sees a half-written file.
-    Inside a run, every output is moved into place only when the run succeeds
-    (:mod:`inscal_fg.outputs`)."""
-    from .outputs import atomic_write as write_output
-
-    write_output(path, write)
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically."""
-    from .outputs import atomic_write_text as write_text
-
-    write_text(path, text)
-
-
-def write_json(path: str | os.PathLike, obj: Any) -> None:
-    """Write a JSON object atomically (NaN/inf become null; 2-space indent)."""
-    atomic_write_text(path, json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n")
-
-
 RESULT_SCHEMA = "result.schema.json"
 """The JSON Schema of ``compare``'s result object, package data (``inscal_fg/data``)."""
 CHECK_SCHEMA_ENV = "INSCAL_FG_CHECK_SCHEMA"
@@ -225,26 +205,6 @@ def write_result(target: str | os.PathLike, obj: Any) -> None:
     or to stdout when ``target`` is ``-`` (staged like any output, copied there when the run
     commits, :mod:`inscal_fg.outputs`): the one writer of that object."""
     atomic_write_text(target, result_text(obj))  # '-': stdout, when the run commits
-
-
-def _jsonable(obj: Any) -> Any:
-    """Plain JSON types: numpy scalars/arrays converted, non-finite floats -> None."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return [_jsonable(v) for v in obj.tolist()]
-    if isinstance(obj, np.bool_ | bool):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, np.datetime64):
-        return str(obj)
-    return obj
 
 
 # --------------------------------------------------------------------------------------------
@@ -320,46 +280,6 @@ def truth_value(
 # --------------------------------------------------------------------------------------------
 # Residuals
 # --------------------------------------------------------------------------------------------
-def per_sighting_x(estimate: Estimate, t_s: np.ndarray) -> np.ndarray:
-    """The parameter vector (rad) of the estimate at each sighting: ``x`` (k,) for constant
-    parameters, (N, k) when some parameters have a time series (linearly interpolated between
-    the series entries, held constant beyond them). A filter that recorded what it held at each
-    sighting (``info["x_per_sighting_rad"]``, (N, k)) gives exactly that."""
-    exact = (estimate.info or {}).get("x_per_sighting_rad")
-    if exact is not None and np.shape(exact) == (len(t_s), estimate.model.k):
-        return np.asarray(exact, dtype=float)
-    names = [n for n in estimate.model.params if estimate.series and n in estimate.series]
-    if not names:
-        return np.asarray(estimate.x, dtype=float)
-    x = np.tile(np.asarray(estimate.x, dtype=float), (len(t_s), 1))
-    for name in names:
-        pts = estimate.series[name]
-        if not pts:
-            continue
-        ts = np.array([p["t_s"] for p in pts], dtype=float)
-        vs = np.array([p["value"] for p in pts], dtype=float) * ARCSEC
-        x[:, estimate.model.index(name)] = np.interp(t_s, ts, vs)
-    return x
-
-
-def sky_residuals(
-    session: Session, model: Model, x: np.ndarray | None, fixed: dict[str, float] | None = None
-) -> np.ndarray:
-    """Sky residuals (N, 2) rad of the session under ``model`` at ``x`` (None: all zero, i.e.
-    the raw readings against the reference carried through the reported attitude)."""
-    if x is None:
-        x = np.zeros(model.k)
-    r, _ = session.residual_and_jacobian(x, model, fixed=fixed, jacobian=False)
-    return r
-
-
-def kept_mask(session: Session, reference: Estimate | None) -> np.ndarray:
-    """True for the sightings the factor graph did not reject (all when it did not run)."""
-    if reference is None or not reference.rejected_rows:
-        return np.ones(session.n, dtype=bool)
-    return ~np.isin(session.row, np.asarray(reference.rejected_rows))
-
-
 def rms_arcsec(r: np.ndarray, mask: np.ndarray | None = None) -> float | None:
     """Root mean square (arcsec) over both components of the selected sky residuals."""
     if mask is not None:
@@ -367,20 +287,6 @@ def rms_arcsec(r: np.ndarray, mask: np.ndarray | None = None) -> float | None:
     if r.size == 0:
         return None
     return float(np.sqrt(np.mean(r * r)) / ARCSEC)
-
-
-def fixed_of(estimate: Estimate) -> dict[str, float] | None:
-    """Held-fixed parameter values (rad) of an estimate: ``info['fixed_arcsec']``, which
-    factors.solve, drift.solve_drift and kalman_ref.ekf record when given held values (or an
-    ``info['fixed_rad']`` a caller set), None when nothing was held. The report's residuals and
-    the model checks evaluate the model with them: without them a fit that held a term at a
-    non-zero value would be reported with that term at zero."""
-    info = estimate.info or {}
-    if info.get("fixed_rad"):
-        return {str(k): float(v) for k, v in info["fixed_rad"].items()}
-    if info.get("fixed_arcsec"):
-        return {str(k): float(v) * ARCSEC for k, v in info["fixed_arcsec"].items()}
-    return None
 
 
 # --------------------------------------------------------------------------------------------

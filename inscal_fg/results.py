@@ -8,12 +8,21 @@ None, "status": determined | weak | undetermined}}``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .frames import ARCSEC, Model
 from .identifiability import WEAK_SIGMA_ARCSEC, status_of
+
+if TYPE_CHECKING:
+    from .session import Session
+
+METHOD_LABELS: dict[str, str] = {
+    "factor_graph": "factor graph",
+    "kalman_paper": "paper KF",
+    "ekf": "EKF",
+}
 
 
 def held_values(fixed_arcsec: Any) -> dict[str, dict[str, float]]:
@@ -100,3 +109,57 @@ class Estimate:
             s = None if sig is None or not np.isfinite(sig[j]) else float(sig[j] / ARCSEC)
             out[name] = {"value": float(self.x[j] / ARCSEC), "sigma": s, "status": status[j]}
         return out
+
+
+def per_sighting_x(estimate: Estimate, t_s: np.ndarray) -> np.ndarray:
+    """The parameter vector (rad) of the estimate at each sighting: ``x`` (k,) for constant
+    parameters, (N, k) when some parameters have a time series (linearly interpolated between
+    the series entries, held constant beyond them). A filter that recorded what it held at each
+    sighting (``info["x_per_sighting_rad"]``, (N, k)) gives exactly that."""
+    exact = (estimate.info or {}).get("x_per_sighting_rad")
+    if exact is not None and np.shape(exact) == (len(t_s), estimate.model.k):
+        return np.asarray(exact, dtype=float)
+    names = [n for n in estimate.model.params if estimate.series and n in estimate.series]
+    if not names:
+        return np.asarray(estimate.x, dtype=float)
+    x = np.tile(np.asarray(estimate.x, dtype=float), (len(t_s), 1))
+    for name in names:
+        pts = estimate.series[name]
+        if not pts:
+            continue
+        ts = np.array([p["t_s"] for p in pts], dtype=float)
+        vs = np.array([p["value"] for p in pts], dtype=float) * ARCSEC
+        x[:, estimate.model.index(name)] = np.interp(t_s, ts, vs)
+    return x
+
+
+def sky_residuals(
+    session: Session, model: Model, x: np.ndarray | None, fixed: dict[str, float] | None = None
+) -> np.ndarray:
+    """Sky residuals (N, 2) rad of the session under ``model`` at ``x`` (None: all zero, i.e.
+    the raw readings against the reference carried through the reported attitude)."""
+    if x is None:
+        x = np.zeros(model.k)
+    r, _ = session.residual_and_jacobian(x, model, fixed=fixed, jacobian=False)
+    return r
+
+
+def kept_mask(session: Session, reference: Estimate | None) -> np.ndarray:
+    """True for the sightings the factor graph did not reject (all when it did not run)."""
+    if reference is None or not reference.rejected_rows:
+        return np.ones(session.n, dtype=bool)
+    return ~np.isin(session.row, np.asarray(reference.rejected_rows))
+
+
+def fixed_of(estimate: Estimate) -> dict[str, float] | None:
+    """Held-fixed parameter values (rad) of an estimate: ``info['fixed_arcsec']``, which
+    factors.solve, drift.solve_drift and kalman_ref.ekf record when given held values (or an
+    ``info['fixed_rad']`` a caller set), None when nothing was held. The report's residuals and
+    the model checks evaluate the model with them: without them a fit that held a term at a
+    non-zero value would be reported with that term at zero."""
+    info = estimate.info or {}
+    if info.get("fixed_rad"):
+        return {str(k): float(v) for k, v in info["fixed_rad"].items()}
+    if info.get("fixed_arcsec"):
+        return {str(k): float(v) * ARCSEC for k, v in info["fixed_arcsec"].items()}
+    return None

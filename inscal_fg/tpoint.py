@@ -925,7 +925,7 @@ def model_text(model: TpointModelFile, where: str = "TPOINT model file") -> str:
 
 def write_model(path: str | Path, model: TpointModelFile) -> None:
     """Write :func:`model_text` to ``path`` atomically (complete or not at all)."""
-    from .report import atomic_write_text
+    from .outputs import atomic_write_text
 
     atomic_write_text(path, model_text(model, where=str(path)))
 
