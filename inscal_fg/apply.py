@@ -35,9 +35,6 @@ Exit codes: 0 done, 2 bad input (one line naming file, row and column), 3 the co
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
-import hashlib
-import math
 import os
 import sys
 from pathlib import Path
@@ -46,17 +43,19 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import __version__
+from .calibration import (  # noqa: F401 (re-exported: callers import them from here)
+    CALIBRATION_FORMAT,
+    CALIBRATION_VERSION,
+    READABLE_VERSIONS,
+    _sha256,
+    calibration_dict,
+    load_calibration,
+    save_calibration,
+)
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, Model, bridge_variance, correct_reading, wrap_pi
-from .outputs import atomic_write, write_json
-from .results import Estimate
+from .outputs import atomic_write
 
-CALIBRATION_FORMAT = "inscal_fg.calibration"
-CALIBRATION_VERSION = 2
-READABLE_VERSIONS = (1, 2)
-"""Schema versions :func:`load_calibration` reads: 1 (no ``model``/``sessions``/``span`` blocks;
-unambiguous, its ``ins_model`` and ``params_order`` say the model) and 2 (this version)."""
 TRACK_COLUMNS: tuple[str, ...] = (
     "theo_az_deg",
     "theo_el_deg",
@@ -77,178 +76,6 @@ _STEP_RAD = 1.0 * ARCSEC  # central-difference step; the correction is nearly li
 # --------------------------------------------------------------------------------------------
 # The calibration file
 # --------------------------------------------------------------------------------------------
-def _sha256(path: str | os.PathLike) -> str | None:
-    from .stdio import data, is_stdin
-
-    if is_stdin(path):
-        return hashlib.sha256(data()).hexdigest()
-    try:
-        h = hashlib.sha256()
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        return h.hexdigest()
-    except OSError:
-        return None
-
-
-def calibration_dict(
-    estimate: Estimate,
-    session_file: str | None,
-    rows: int,
-    fixed_arcsec: dict[str, float] | None = None,
-    notes: list[str] | None = None,
-    *,
-    sessions: list[dict[str, Any]] | None = None,
-    extra: dict[str, Any] | None = None,
-    time_origin_utc: str | None = None,
-    azimuth_zero: str = "north",
-    tpoint_model: dict[str, Any] | None = None,
-    sha256: str | None = None,
-) -> dict[str, Any]:
-    """The ``--save-calibration`` object. ``sha256``: of the bytes the session was read from
-    (:attr:`inscal_fg.session.Session.sha256`); None: the file's as it is now.
-
-    Keys: ``format`` ("inscal_fg.calibration"), ``version`` (2), ``created_utc`` (ISO 8601),
-    ``inscal_fg_version``, ``method`` (the estimator), ``source`` (``file``, ``sha256``,
-    ``rows``), ``ins_model``, ``params_order`` (list of names: the order of the covariance),
-    ``units`` (``{"params": "arcsec", "covariance": "arcsec^2"}``), ``params``
-    (``{NAME: {"value", "sigma", "determined"}}`` arcsec; sigma null where undetermined),
-    ``covariance_arcsec2`` (k x k list of lists, null entries where not finite, or null),
-    ``fixed`` (``{NAME: arcsec}`` held-fixed values), ``rms_arcsec``, ``s0``, ``notes``
-    (identifiability warnings in plain words). Version 2 adds ``model`` (``ins_model``,
-    ``params``: what ``apply`` checks), ``sessions`` (one entry per session: ``file``,
-    ``sha256``, ``rows``, ``t_start_s``, ``t_end_s``, ``utc_start``, ``utc_end``; default: the
-    ``source``), ``span`` (first and last time over the sessions), ``information_per_arcsec2``
-    (the information matrix of the solve, k x k, or null; exact also along undetermined
-    directions, where the covariance is gauge-fixed) and ``extra`` (e.g. ``prior_from``).
-    A random-walk solve adds ``tracks`` (:func:`inscal_fg.drift.track_blocks`: the knot grid
-    ``knot_t0_s knot_s n_knots``, ``random_walk_arcsec_per_sqrt_s``, ``schuler`` and
-    ``schuler_period_s``, ``block_labels``, per knot interval the state
-    ``interval_state_arcsec`` and its covariance ``interval_covariance_arcsec2``, the calibrated
-    span ``t_start_s t_end_s`` and ``time_origin_utc``, the UTC of ``t_s = 0`` or null), which
-    ``apply`` interpolates at each row's time; ``params`` and ``covariance_arcsec2`` are then
-    the values at the last sighting. Added since (old files without them mean north and no
-    block): ``azimuth_zero`` (``north`` or ``south``: the origin the session's TPOINT file was
-    read with, ``--azimuth-zero``; ``north`` for a CSV session; it changes only the TPOINT
-    signs of ``--tpoint-model``, the terms themselves are in the project's convention) and
-    ``tpoint_model`` (:func:`inscal_fg.calibration.tpoint_model_block`, or null: what the
-    fit's TPOINT model file is written from, so that ``python -m inscal_fg.calibration CAL.json
-    --tpoint-model`` writes the file ``compare --save-tpoint-model`` wrote).
-    """
-    k = estimate.model.k
-    det = np.ones(k, dtype=bool) if estimate.determined is None else np.asarray(estimate.determined)
-    cov = None
-    if estimate.cov is not None:
-        cov = np.asarray(estimate.cov, dtype=float) / ARCSEC**2
-    params = estimate.params_arcsec()
-    for j, name in enumerate(estimate.model.params):
-        params[name]["determined"] = bool(det[j])
-    info_rad = (estimate.info or {}).get("information_rad")
-    information = None if info_rad is None else (np.asarray(info_rad) * ARCSEC**2).tolist()
-    source = {
-        "file": None if session_file is None else str(Path(session_file).resolve()),
-        "sha256": sha256 if sha256 is not None or session_file is None else _sha256(session_file),
-        "rows": int(rows),
-    }
-    sessions = list(sessions) if sessions else [dict(source)]
-    t0 = [s.get("t_start_s") for s in sessions if s.get("t_start_s") is not None]
-    t1 = [s.get("t_end_s") for s in sessions if s.get("t_end_s") is not None]
-    u0 = [s.get("utc_start") for s in sessions if s.get("utc_start")]
-    u1 = [s.get("utc_end") for s in sessions if s.get("utc_end")]
-    return {
-        "format": CALIBRATION_FORMAT,
-        "version": CALIBRATION_VERSION,
-        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "inscal_fg_version": __version__,
-        "method": estimate.method,
-        "source": source,
-        "model": {"ins_model": estimate.model.ins_model, "params": list(estimate.model.params)},
-        "sessions": sessions,
-        "span": {
-            "t_start_s": min(t0) if t0 else None,
-            "t_end_s": max(t1) if t1 else None,
-            "utc_start": min(u0) if u0 else None,
-            "utc_end": max(u1) if u1 else None,
-        },
-        "ins_model": estimate.model.ins_model,
-        "params_order": list(estimate.model.params),
-        "units": {"params": "arcsec", "covariance": "arcsec^2"},
-        "params": params,
-        "covariance_arcsec2": None if cov is None else cov.tolist(),
-        "information_per_arcsec2": information,
-        "fixed": dict(fixed_arcsec or {}),
-        "rms_arcsec": estimate.rms_arcsec,
-        "s0": estimate.s0,
-        "notes": list(notes or []),
-        "extra": dict(extra or {}),
-        "azimuth_zero": azimuth_zero,
-        "tpoint_model": tpoint_model,
-        **(
-            {"tracks": {**estimate.tracks, "time_origin_utc": time_origin_utc}}
-            if estimate.tracks
-            else {}
-        ),
-    }
-
-
-def save_calibration(path: str | os.PathLike, calibration: dict[str, Any]) -> None:
-    """Write a calibration object atomically, after the reader's checks on it as it will be
-    read (:func:`inscal_fg.calibration.check`): a file this version writes is one it reads.
-    A solve whose answer the reader would refuse (a sigma beyond 180 deg, ...) is an
-    EstimationError (exit 3) and nothing is written."""
-    import json
-
-    from .calibration import check
-    from .outputs import _jsonable
-
-    try:
-        check(json.loads(json.dumps(_jsonable(calibration), allow_nan=False)), str(path))
-    except InputError as err:
-        raise EstimationError(
-            f"the calibration is not saved, it would not be readable: {err}"
-        ) from None
-    write_json(path, calibration)
-
-
-def load_calibration(
-    path: str | os.PathLike, joint_ok: bool = False
-) -> tuple[Model | None, np.ndarray, np.ndarray | None, dict[str, float], dict[str, Any]]:
-    """Read ``CAL.json``: ``(model, x_rad (k,), cov_rad2 (k, k) or None, fixed_rad, raw dict)``.
-
-    The file is read by :func:`inscal_fg.calibration.load`, the one strict reader of every
-    command (types, ranges, finite numbers, known names; one line naming the key otherwise).
-    A joint calibration (several sessions or instruments, :mod:`inscal_fg.joint_calibration`)
-    is refused unless ``joint_ok``; then ``model`` is None and ``x`` and ``cov`` are over its
-    labels (``params_order``): take a view of one instrument and session to use it
-    (:func:`inscal_fg.joint_calibration.view`).
-
-    Non-finite (null) covariance entries are set to zero. For undetermined parameters the
-    factor graph's covariance is the gauge-fixed one (nearly zero along the unobservable
-    direction, the determined combination's uncertainty carried by the other parameters), so
-    the propagated sigma is that of the determined combinations."""
-    from .calibration import load
-    from .joint_calibration import is_joint
-
-    where = str(path)
-    cal = load(path)
-    joint = is_joint(cal)
-    if joint and not joint_ok:
-        raise InputError(
-            located(where, None, "joint", "a joint calibration (several sessions or "
-                    "instruments) where one of one session is needed",
-                    "take a view: inscal_fg.joint_calibration.view")
-        )  # fmt: skip
-    order = list(cal["params_order"])
-    model = None if joint else Model(cal["ins_model"], tuple(order))
-    x = np.array([cal["params"][n]["value"] for n in order], dtype=float) * ARCSEC
-    fixed = {n: v * ARCSEC for n, v in (cal.get("fixed") or {}).items()}
-    cov = None
-    if cal.get("covariance_arcsec2") is not None:
-        raw = [[math.nan if v is None else v for v in r] for r in cal["covariance_arcsec2"]]
-        cov = np.array(raw, dtype=float) * ARCSEC**2
-        cov[~np.isfinite(cov)] = 0.0
-    return model, x, cov, fixed, cal
 
 
 # --------------------------------------------------------------------------------------------

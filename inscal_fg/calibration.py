@@ -26,22 +26,224 @@ unchanged term for Gaussian errors, detection 97.7 % of a 5-sigma change).
 from __future__ import annotations
 
 import argparse
+import datetime as _dt
+import hashlib
 import json
 import math
 import os
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .errors import InputError, located, plain
+from . import __version__
+from .errors import EstimationError, InputError, located, plain
 from .factors import GaussianPrior
-from .frames import INS_PARAMS, Model
+from .frames import ARCSEC, INS_PARAMS, Model
+from .guard import run
+from .joint import split_label
 from .limits import PARAM_ARCSEC
-from .terms import is_term, lookup
+from .outputs import (
+    _jsonable,
+    atomic_write_text,
+    check_paths,
+    human_text_off,
+    protect,
+    stdout_taken,
+    to_stdout,
+    write_json,
+)
+from .results import Estimate
+from .stdio import check_input_file, data, is_stdin
+from .terms import from_tpoint, is_term, lookup, tpoint_sign
+from .tpoint import (
+    ModTerm,
+    TpointModelFile,
+    model_from_record,
+    model_from_terms,
+    model_record,
+    model_text,
+    noise_estimated,
+)
 
 CHANGE_THRESHOLD = 3.0
 """|new - previous| / sigma of the difference above which a term is reported as changed."""
+
+
+CALIBRATION_FORMAT = "inscal_fg.calibration"
+
+
+CALIBRATION_VERSION = 2
+
+
+READABLE_VERSIONS = (1, 2)
+"""Schema versions :func:`load_calibration` reads: 1 (no ``model``/``sessions``/``span`` blocks;
+unambiguous, its ``ins_model`` and ``params_order`` say the model) and 2 (this version)."""
+
+
+def _sha256(path: str | os.PathLike) -> str | None:
+    if is_stdin(path):
+        return hashlib.sha256(data()).hexdigest()
+    try:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        return h.hexdigest()
+    except OSError:
+        return None
+
+
+def calibration_dict(
+    estimate: Estimate,
+    session_file: str | None,
+    rows: int,
+    fixed_arcsec: dict[str, float] | None = None,
+    notes: list[str] | None = None,
+    *,
+    sessions: list[dict[str, Any]] | None = None,
+    extra: dict[str, Any] | None = None,
+    time_origin_utc: str | None = None,
+    azimuth_zero: str = "north",
+    tpoint_model: dict[str, Any] | None = None,
+    sha256: str | None = None,
+) -> dict[str, Any]:
+    """The ``--save-calibration`` object. ``sha256``: of the bytes the session was read from
+    (:attr:`inscal_fg.session.Session.sha256`); None: the file's as it is now.
+
+    Keys: ``format`` ("inscal_fg.calibration"), ``version`` (2), ``created_utc`` (ISO 8601),
+    ``inscal_fg_version``, ``method`` (the estimator), ``source`` (``file``, ``sha256``,
+    ``rows``), ``ins_model``, ``params_order`` (list of names: the order of the covariance),
+    ``units`` (``{"params": "arcsec", "covariance": "arcsec^2"}``), ``params``
+    (``{NAME: {"value", "sigma", "determined"}}`` arcsec; sigma null where undetermined),
+    ``covariance_arcsec2`` (k x k list of lists, null entries where not finite, or null),
+    ``fixed`` (``{NAME: arcsec}`` held-fixed values), ``rms_arcsec``, ``s0``, ``notes``
+    (identifiability warnings in plain words). Version 2 adds ``model`` (``ins_model``,
+    ``params``: what ``apply`` checks), ``sessions`` (one entry per session: ``file``,
+    ``sha256``, ``rows``, ``t_start_s``, ``t_end_s``, ``utc_start``, ``utc_end``; default: the
+    ``source``), ``span`` (first and last time over the sessions), ``information_per_arcsec2``
+    (the information matrix of the solve, k x k, or null; exact also along undetermined
+    directions, where the covariance is gauge-fixed) and ``extra`` (e.g. ``prior_from``).
+    A random-walk solve adds ``tracks`` (:func:`inscal_fg.drift.track_blocks`: the knot grid
+    ``knot_t0_s knot_s n_knots``, ``random_walk_arcsec_per_sqrt_s``, ``schuler`` and
+    ``schuler_period_s``, ``block_labels``, per knot interval the state
+    ``interval_state_arcsec`` and its covariance ``interval_covariance_arcsec2``, the calibrated
+    span ``t_start_s t_end_s`` and ``time_origin_utc``, the UTC of ``t_s = 0`` or null), which
+    ``apply`` interpolates at each row's time; ``params`` and ``covariance_arcsec2`` are then
+    the values at the last sighting. Added since (old files without them mean north and no
+    block): ``azimuth_zero`` (``north`` or ``south``: the origin the session's TPOINT file was
+    read with, ``--azimuth-zero``; ``north`` for a CSV session; it changes only the TPOINT
+    signs of ``--tpoint-model``, the terms themselves are in the project's convention) and
+    ``tpoint_model`` (:func:`inscal_fg.calibration.tpoint_model_block`, or null: what the
+    fit's TPOINT model file is written from, so that ``python -m inscal_fg.calibration CAL.json
+    --tpoint-model`` writes the file ``compare --save-tpoint-model`` wrote).
+    """
+    k = estimate.model.k
+    det = np.ones(k, dtype=bool) if estimate.determined is None else np.asarray(estimate.determined)
+    cov = None
+    if estimate.cov is not None:
+        cov = np.asarray(estimate.cov, dtype=float) / ARCSEC**2
+    params = estimate.params_arcsec()
+    for j, name in enumerate(estimate.model.params):
+        params[name]["determined"] = bool(det[j])
+    info_rad = (estimate.info or {}).get("information_rad")
+    information = None if info_rad is None else (np.asarray(info_rad) * ARCSEC**2).tolist()
+    source = {
+        "file": None if session_file is None else str(Path(session_file).resolve()),
+        "sha256": sha256 if sha256 is not None or session_file is None else _sha256(session_file),
+        "rows": int(rows),
+    }
+    sessions = list(sessions) if sessions else [dict(source)]
+    t0 = [s.get("t_start_s") for s in sessions if s.get("t_start_s") is not None]
+    t1 = [s.get("t_end_s") for s in sessions if s.get("t_end_s") is not None]
+    u0 = [s.get("utc_start") for s in sessions if s.get("utc_start")]
+    u1 = [s.get("utc_end") for s in sessions if s.get("utc_end")]
+    return {
+        "format": CALIBRATION_FORMAT,
+        "version": CALIBRATION_VERSION,
+        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "inscal_fg_version": __version__,
+        "method": estimate.method,
+        "source": source,
+        "model": {"ins_model": estimate.model.ins_model, "params": list(estimate.model.params)},
+        "sessions": sessions,
+        "span": {
+            "t_start_s": min(t0) if t0 else None,
+            "t_end_s": max(t1) if t1 else None,
+            "utc_start": min(u0) if u0 else None,
+            "utc_end": max(u1) if u1 else None,
+        },
+        "ins_model": estimate.model.ins_model,
+        "params_order": list(estimate.model.params),
+        "units": {"params": "arcsec", "covariance": "arcsec^2"},
+        "params": params,
+        "covariance_arcsec2": None if cov is None else cov.tolist(),
+        "information_per_arcsec2": information,
+        "fixed": dict(fixed_arcsec or {}),
+        "rms_arcsec": estimate.rms_arcsec,
+        "s0": estimate.s0,
+        "notes": list(notes or []),
+        "extra": dict(extra or {}),
+        "azimuth_zero": azimuth_zero,
+        "tpoint_model": tpoint_model,
+        **(
+            {"tracks": {**estimate.tracks, "time_origin_utc": time_origin_utc}}
+            if estimate.tracks
+            else {}
+        ),
+    }
+
+
+def save_calibration(path: str | os.PathLike, calibration: dict[str, Any]) -> None:
+    """Write a calibration object atomically, after the reader's checks on it as it will be
+    read (:func:`inscal_fg.calibration.check`): a file this version writes is one it reads.
+    A solve whose answer the reader would refuse (a sigma beyond 180 deg, ...) is an
+    EstimationError (exit 3) and nothing is written."""
+    try:
+        check(json.loads(json.dumps(_jsonable(calibration), allow_nan=False)), str(path))
+    except InputError as err:
+        raise EstimationError(
+            f"the calibration is not saved, it would not be readable: {err}"
+        ) from None
+    write_json(path, calibration)
+
+
+def load_calibration(
+    path: str | os.PathLike, joint_ok: bool = False
+) -> tuple[Model | None, np.ndarray, np.ndarray | None, dict[str, float], dict[str, Any]]:
+    """Read ``CAL.json``: ``(model, x_rad (k,), cov_rad2 (k, k) or None, fixed_rad, raw dict)``.
+
+    The file is read by :func:`inscal_fg.calibration.load`, the one strict reader of every
+    command (types, ranges, finite numbers, known names; one line naming the key otherwise).
+    A joint calibration (several sessions or instruments, :mod:`inscal_fg.joint_calibration`)
+    is refused unless ``joint_ok``; then ``model`` is None and ``x`` and ``cov`` are over its
+    labels (``params_order``): take a view of one instrument and session to use it
+    (:func:`inscal_fg.joint_calibration.view`).
+
+    Non-finite (null) covariance entries are set to zero. For undetermined parameters the
+    factor graph's covariance is the gauge-fixed one (nearly zero along the unobservable
+    direction, the determined combination's uncertainty carried by the other parameters), so
+    the propagated sigma is that of the determined combinations."""
+    where = str(path)
+    cal = load(path)
+    joint = is_joint(cal)
+    if joint and not joint_ok:
+        raise InputError(
+            located(where, None, "joint", "a joint calibration (several sessions or "
+                    "instruments) where one of one session is needed",
+                    "take a view: inscal_fg.joint_calibration.view")
+        )  # fmt: skip
+    order = list(cal["params_order"])
+    model = None if joint else Model(cal["ins_model"], tuple(order))
+    x = np.array([cal["params"][n]["value"] for n in order], dtype=float) * ARCSEC
+    fixed = {n: v * ARCSEC for n, v in (cal.get("fixed") or {}).items()}
+    cov = None
+    if cal.get("covariance_arcsec2") is not None:
+        raw = [[math.nan if v is None else v for v in r] for r in cal["covariance_arcsec2"]]
+        cov = np.array(raw, dtype=float) * ARCSEC**2
+        cov[~np.isfinite(cov)] = 0.0
+    return model, x, cov, fixed, cal
 
 
 # --------------------------------------------------------------------------------------------
@@ -334,8 +536,6 @@ def load(path: str | os.PathLike) -> dict[str, Any]:
     numbers only, short integers, no key twice, bounded nesting; every key of the schema of
     its type (no coercion), range and known names (:func:`check`). One-line InputError
     ``FILE:KEY.PATH: what; what to do`` otherwise."""
-    from .stdio import check_input_file
-
     where = str(path)
     check_input_file(where, "calibration")
     try:
@@ -359,9 +559,6 @@ def load(path: str | os.PathLike) -> dict[str, Any]:
 def check(cal: Any, where: str) -> None:
     """The schema of a calibration object (docs/calibrations.md): every key of its type,
     range and known names; one-line InputError naming the file and key otherwise."""
-    from . import __version__
-    from .apply import CALIBRATION_FORMAT, READABLE_VERSIONS
-
     c = _Checker(where)
     if not isinstance(cal, dict) or cal.get("format") != CALIBRATION_FORMAT:
         c.bad("format", "not an inscal_fg calibration file",
@@ -521,7 +718,6 @@ def check(cal: Any, where: str) -> None:
                 c.bad(p, f"{c._show(tr)} is not an object {{...}}")
             c.whole(tr.get("session"), f"{p}.session", null=False, lo=1)
             _tracks(c, tr, p, order, plain=False)
-        from .joint_calibration import validate
 
         validate(where, cal)
     azimuth_origin(cal, where)  # north, south, or one line naming the key
@@ -544,8 +740,6 @@ def _file_entry(c: _Checker, e: dict, p: str) -> None:
 
 
 def _tpoint_block(c: _Checker, b: dict) -> None:
-    from .terms import from_tpoint
-
     c.whole(b.get("n_used"), "tpoint_model.n_used", null=False)
     c.num(b.get("sky_rms_arcsec"), "tpoint_model.sky_rms_arcsec", null=False, lo=0.0)
     c.flag(b.get("noise_estimated"), "tpoint_model.noise_estimated", null=False)
@@ -706,8 +900,6 @@ def prior_from(
 # --------------------------------------------------------------------------------------------
 def _base(name: str) -> str:
     """A label's term name (``eps_n#2`` -> ``eps_n``; docs/joint.md); a plain name itself."""
-    from .joint_calibration import base_name
-
     return base_name(name)
 
 
@@ -875,9 +1067,6 @@ def tpoint_model_text(
     not recorded), the ``T`` line counts ``source.rows`` with the sky RMS
     ``sqrt(2) rms_arcsec``, the refraction fields are 0 (not estimated) and fixed values are
     written as ``=`` terms."""
-    from .terms import is_term, lookup, tpoint_sign
-    from .tpoint import ModTerm, TpointModelFile, model_from_record, model_from_terms, model_text
-
     az0 = azimuth_zero if azimuth_zero is not None else azimuth_origin(cal, where)
     t = terms(cal)
     block = cal.get("tpoint_model")
@@ -939,8 +1128,6 @@ def tpoint_model_block(
     (TPOINT's per-sighting RMS), ``noise_estimated`` (the noise from the residuals, not the
     session's sigmas: TPOINT's sigma convention then rescales), ``caption`` and ``template``
     (the ``--model`` file, :func:`inscal_fg.tpoint.model_record`, or null)."""
-    from .tpoint import model_record, noise_estimated
-
     sky = estimate.sky_rms_arcsec
     return {
         "n_used": int(n_used),
@@ -955,16 +1142,12 @@ def write_tpoint_model(
     path: str | os.PathLike, cal: dict[str, Any], where: str = "calibration"
 ) -> list[str]:
     """Write :func:`tpoint_model_text` atomically; returns the terms left out."""
-    from .outputs import atomic_write_text
-
     text, left_out = tpoint_model_text(cal, where=where)
     atomic_write_text(path, text)
     return left_out
 
 
 def _main(args: argparse.Namespace) -> int:
-    from .outputs import check_paths, human_text_off, stdout_taken
-
     outs = {"--tpoint-model": args.tpoint_model}
     check_paths(outs)
     with human_text_off(stdout_taken(outs)):  # '-': the model file alone on stdout
@@ -988,14 +1171,9 @@ def _show(args: argparse.Namespace) -> int:
         )
         print(f"  {name:<10}{t['value']:10.2f} {sig}")
     if args.tpoint_model:
-        from .outputs import protect
-
         protect(args.calibration)
-        from .joint_calibration import is_joint, write_tpoint_models
 
         if is_joint(cal):  # one file per instrument (and session): docs/calibrations.md
-            from .outputs import to_stdout
-
             if to_stdout(args.tpoint_model):
                 raise InputError(
                     f"--tpoint-model {args.tpoint_model}: a joint calibration writes one model "
@@ -1012,8 +1190,6 @@ def _show(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.calibration") -> int:
     """``python -m inscal_fg.calibration CAL.json [--tpoint-model OUT.mod]``: print a saved
     calibration's terms; optionally write its TPOINT model file."""
-    from .guard import run
-
     p = argparse.ArgumentParser(
         prog=prog,
         description="Print a saved calibration's terms; optionally write its TPOINT model file.",
@@ -1032,3 +1208,389 @@ if __name__ == "__main__":
 
     tune_for_command()  # the command line's allocator settings (docs/compare.md)
     sys.exit(main())
+
+
+NAMING = "NAME@INSTRUMENT#SESSION"
+
+
+NO_SESSION = 0
+"""``--prior-session none``: the calibration's per-session terms carry no prior."""
+
+
+def is_joint(cal: dict[str, Any]) -> bool:
+    """True for a calibration written by a joint run (it has a ``joint`` block)."""
+    return isinstance(cal.get("joint"), dict)
+
+
+def split(label: str) -> tuple[str, str | None, int | None]:
+    return split_label(label)
+
+
+def base_name(label: str) -> str:
+    """The term's name of a label (``c@T1#2`` -> ``c``); a plain name is its own."""
+    try:
+        return split(label)[0]
+    except InputError:
+        return label
+
+
+def validate(where: str, cal: dict[str, Any]) -> None:
+    """A joint file's own checks (beyond the schema's): the labels parse, the ``joint`` block
+    names each of them, the ``model`` block and the matrices agree with ``params_order``.
+    One-line InputError naming the file and key."""
+    fix = "give a file written by compare --save-calibration"
+    try:
+        order = [str(n) for n in cal["params_order"]]
+        jb = cal["joint"]
+        labels = jb["labels"]
+        insts = jb.get("instruments") or []
+        if not (isinstance(insts, list) and all(isinstance(i, str) for i in insts)):
+            raise ValueError("joint.instruments is not a list of names")
+        if not isinstance(jb.get("n_sessions", 1), int) or int(jb.get("n_sessions", 1)) < 1:
+            raise ValueError("joint.n_sessions is not a positive whole number")
+        if not all(isinstance(cal["params"][n], dict) for n in order):
+            raise ValueError("a params entry is not an object")
+        if set(labels) != set(order) or len(set(order)) != len(order):
+            raise ValueError("joint.labels and params_order name different labels")
+        declared = cal.get("model") or {}
+        if [str(n) for n in declared.get("params", [])] != order:
+            raise ValueError("the model block disagrees with params_order")
+        Model(str(cal["ins_model"]), tuple(jb["base_params"]))
+        for lab in order:
+            b, i, s = split(lab)
+            rec = labels[lab]
+            if (rec.get("name"), rec.get("instrument"), rec.get("session")) != (b, i, s):
+                raise ValueError(f"joint.labels[{lab!r}] does not match the label")
+            if b not in jb["base_params"]:
+                raise ValueError(f"{lab}: {b} is not in joint.base_params")
+            float(cal["params"][lab]["value"])
+        k = len(order)
+        for key in ("covariance_arcsec2", "information_per_arcsec2"):
+            m = cal.get(key)
+            if m is not None and np.array(
+                [[math.nan if x is None else float(x) for x in r] for r in m]
+            ).shape != (k, k):
+                raise ValueError(f"{key} is not {k} x {k}")
+        for e in cal.get("sessions") or []:
+            int(e["session"])
+            for key in ("n_used", "sky_rms_arcsec"):
+                if e.get(key) is not None:
+                    float(e[key])
+            for st in (e.get("by_instrument") or {}).values():
+                if st.get("n_used") is not None:
+                    int(st["n_used"])
+                if st.get("sky_rms_arcsec") is not None:
+                    float(st["sky_rms_arcsec"])
+        for tr in cal.get("session_tracks") or []:
+            int(tr["session"])
+            n_int = int(tr["n_knots"]) - 1
+            n_lab = len(tr["block_labels"])
+            if not (float(tr["knot_s"]) > 0 and n_int >= 1):
+                raise ValueError("session_tracks: the knot grid is empty")
+            if np.asarray(tr["interval_state_arcsec"], dtype=float).shape != (n_int, n_lab):
+                raise ValueError(f"session_tracks: the states are not {n_int} x {n_lab}")
+            cb = tr.get("interval_covariance_arcsec2")
+            if cb is not None and np.asarray(cb, dtype=float).shape != (n_int, n_lab, n_lab):
+                raise ValueError("session_tracks: the interval covariances do not match")
+            for lab in tr["random_walk_arcsec_per_sqrt_s"]:
+                if f"{lab}[j]" not in tr["block_labels"] or lab not in order:
+                    raise ValueError(f"session_tracks: {lab} has no knots")
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, InputError) as err:
+        raise InputError(
+            located(where, None, "joint", f"malformed joint calibration ({plain(err)})", fix)
+        ) from None
+
+
+def _joint_matrix(cal: dict[str, Any], key: str) -> np.ndarray | None:
+    raw = cal.get(key)
+    if raw is None:
+        return None
+    return np.array([[math.nan if v is None else float(v) for v in r] for r in raw], dtype=float)
+
+
+def instruments(cal: dict[str, Any]) -> list[str]:
+    return list(cal["joint"].get("instruments") or [])
+
+
+def _parts(cal: dict[str, Any]) -> dict[str, tuple[str, str | None, int | None]]:
+    return {lab: split(lab) for lab in cal["params_order"]}
+
+
+def choose(
+    cal: dict[str, Any],
+    instrument: str | None,
+    session: int | None,
+    *,
+    where: str,
+    need: list[str] | None = None,
+    inst_opt: str = "--prior-instrument",
+    sess_opt: str = "--prior-session",
+    allow_none: bool = True,
+) -> tuple[str | None, int | None]:
+    """The instrument and session a view takes: as given, or the only one the file has;
+    InputError (one line naming the option) when the file leaves the choice open for a term
+    in ``need`` (base names; None: every term) or names one it does not have."""
+    parts = _parts(cal)
+    insts = instruments(cal)
+    want = set(need) if need is not None else None
+
+    def needed(b: str) -> bool:
+        return want is None or b in want
+
+    if instrument is not None and instrument not in insts:
+        raise InputError(
+            located(where, None, "joint.instruments",
+                    f"no instrument {instrument!r} in the calibration "
+                    f"({' '.join(insts) or 'no instrument column'})",
+                    f"give {inst_opt} one of them")
+        )  # fmt: skip
+    if instrument is None:
+        qualified = [lab for lab, (b, i, _) in parts.items() if i is not None and needed(b)]
+        if len(insts) == 1:
+            instrument = insts[0]
+        elif qualified:
+            raise InputError(
+                located(where, None, "joint.instruments",
+                        f"the calibration has instruments {' '.join(insts)}: which one's terms "
+                        "is ambiguous", f"give {inst_opt} NAME")
+            )  # fmt: skip
+    n_sessions = int(cal["joint"].get("n_sessions") or 1)
+    if session == NO_SESSION and not allow_none:
+        raise InputError(located(None, None, sess_opt, "0 is not a session number", "give N >= 1"))
+    if session is not None and session != NO_SESSION and not 1 <= session <= n_sessions:
+        raise InputError(
+            located(where, None, "sessions",
+                    f"no session {session} in the calibration (it has {n_sessions})",
+                    f"give {sess_opt} 1..{n_sessions}")
+        )  # fmt: skip
+    if session is None:
+        per = sorted(
+            {
+                s
+                for b, i, s in parts.values()
+                if s is not None and needed(b) and (i is None or i == instrument)
+            }
+        )
+        if len(per) == 1:
+            session = per[0]
+        elif per:
+            terms = sorted({b for b, i, s in parts.values() if s is not None and needed(b)})
+            alt = f", or {sess_opt} none (they carry no prior)" if allow_none else ""
+            raise InputError(
+                located(where, None, "sessions",
+                        f"the calibration's {' '.join(terms)} are per session "
+                        f"({' '.join(map(str, per))}): which session's is ambiguous",
+                        f"give {sess_opt} N{alt}")
+            )  # fmt: skip
+    return instrument, session
+
+
+def view(
+    cal: dict[str, Any],
+    instrument: str | None = None,
+    session: int | None = None,
+    *,
+    where: str = "calibration",
+    need: list[str] | None = None,
+    inst_opt: str = "--prior-instrument",
+    sess_opt: str = "--prior-session",
+    allow_none: bool = True,
+) -> dict[str, Any]:
+    """A joint calibration as the single-session calibration of one instrument and one
+    session (:func:`choose`): the labels ``NAME``, ``NAME@I``, ``NAME#S``, ``NAME@I#S`` of that
+    instrument I and session S, renamed ``NAME``; their covariance (the sub-matrix: the
+    marginal) and information (the other labels marginalized out); ``tracks`` of that
+    session's random walks; ``source.rows`` and ``rms_arcsec`` of that instrument's sightings
+    (for the TPOINT model's ``T`` line). ``view["view_of"]`` records the choice."""
+    instrument, session = choose(
+        cal, instrument, session, where=where, need=need, inst_opt=inst_opt, sess_opt=sess_opt,
+        allow_none=allow_none,
+    )  # fmt: skip
+    order = list(cal["params_order"])
+    take: list[int] = []
+    names: list[str] = []
+    for q, lab in enumerate(order):
+        b, i, s = split(lab)
+        if (i is None or i == instrument) and (s is None or s == session):
+            take.append(q)
+            names.append(b)
+    if not take:
+        raise InputError(
+            located(where, None, "params_order", "no term of that instrument and session",
+                    f"check {inst_opt} and {sess_opt}")
+        )  # fmt: skip
+    out = {k: v for k, v in cal.items() if k not in ("joint", "session_tracks")}
+    out["params_order"] = names
+    out["model"] = {"ins_model": cal["ins_model"], "params": names}
+    out["params"] = {b: dict(cal["params"][order[q]]) for b, q in zip(names, take, strict=True)}
+    C = _joint_matrix(cal, "covariance_arcsec2")
+    out["covariance_arcsec2"] = None if C is None else C[np.ix_(take, take)].tolist()
+    W = _joint_matrix(cal, "information_per_arcsec2")
+    if W is not None and np.all(np.isfinite(W)):
+        o = [q for q in range(len(order)) if q not in take]
+        Wm = W[np.ix_(take, take)]
+        if o:
+            Wm = Wm - W[np.ix_(take, o)] @ np.linalg.pinv(W[np.ix_(o, o)]) @ W[np.ix_(o, take)]
+        out["information_per_arcsec2"] = (0.5 * (Wm + Wm.T)).tolist()
+    else:
+        out["information_per_arcsec2"] = None
+    out["view_of"] = {
+        "labels": [order[q] for q in take],
+        "instrument": instrument,
+        "session": None if session in (None, NO_SESSION) else session,
+    }
+    # the instrument's sightings (TPOINT's T line) and the session's tracks
+    rows, sq = 0, 0.0
+    for e in cal.get("sessions") or []:
+        if session not in (None, NO_SESSION) and int(e["session"]) != session:
+            continue
+        st = (e.get("by_instrument") or {}).get(instrument) if instrument else None
+        n_used = st.get("n_used") if st else e.get("n_used")
+        rms = st.get("sky_rms_arcsec") if st else e.get("sky_rms_arcsec")
+        if n_used and rms is not None:
+            rows += int(n_used)
+            sq += float(rms) ** 2 * int(n_used)
+    src = cal.get("source")
+    out["source"] = {**(src if isinstance(src, dict) else {}), "rows": rows}
+    out["rms_arcsec"] = math.sqrt(sq / rows) / math.sqrt(2.0) if rows else cal.get("rms_arcsec")
+    tracks = [t for t in cal.get("session_tracks") or [] if int(t["session"]) == session]
+    walk_names = [b for b, q in zip(names, take, strict=True) if "random_walk" in
+                  cal["params"][order[q]]]  # fmt: skip
+    if walk_names and not tracks:
+        raise InputError(
+            located(
+                where,
+                None,
+                "session_tracks",
+                f"the random-walk tracks of session {session} are missing",
+                "re-run --save-calibration",
+            )
+        )
+    if tracks:
+        out["tracks"] = _track_view(tracks[0], dict(zip([order[q] for q in take], names,
+                                                        strict=True)))  # fmt: skip
+        e = [s for s in cal.get("sessions") or [] if int(s["session"]) == session]
+        if e:
+            out["span"] = {k: e[0].get(k) for k in ("t_start_s", "t_end_s", "utc_start",
+                                                    "utc_end")}  # fmt: skip
+    return out
+
+
+def _track_view(tr: dict[str, Any], rename: dict[str, str]) -> dict[str, Any]:
+    """A session's tracks block over the chosen labels only, renamed to plain names."""
+    keep, labels = [], []
+    for p, lab in enumerate(tr["block_labels"]):
+        stem, bracket = (lab.split("[", 1) + [""])[:2]
+        if stem in rename:
+            keep.append(p)
+            labels.append(rename[stem] + (f"[{bracket}" if bracket else ""))
+    Z = np.asarray(tr["interval_state_arcsec"], dtype=float)[:, keep]
+    Cb = tr.get("interval_covariance_arcsec2")
+    out = {k: v for k, v in tr.items() if k != "session"}
+    out["block_labels"] = labels
+    out["interval_state_arcsec"] = Z.tolist()
+    if Cb is not None:
+        Cb = np.asarray(Cb, dtype=float)[:, keep][:, :, keep]
+        out["interval_covariance_arcsec2"] = Cb.tolist()
+    out["random_walk_arcsec_per_sqrt_s"] = {
+        rename[k]: v for k, v in tr["random_walk_arcsec_per_sqrt_s"].items() if k in rename
+    }
+    return out
+
+
+def relabel(
+    cal: dict[str, Any],
+    target: list[str],
+    ins_model: str,
+    *,
+    instrument: str | None = None,
+    where: str = "--prior-from",
+) -> tuple[dict[str, str], list[str]]:
+    """Which label of the previous calibration ``cal`` (joint or not) is which label of this
+    joint run (``target``): ``({previous label: new label}, notes)``. A label carries over
+    under its own name when this run estimates it (``c@T1``; an unqualified ``c`` of a run
+    without the column); ``instrument`` qualifies the previous file's unqualified theodolite
+    terms (a single-session calibration of one theodolite: ``c`` -> ``c@T1``). A per-session
+    label of the previous calibration (``#N``) carries nothing: session N of another run is
+    another night (its INS biases changed with the power cycle). INS terms carry over only
+    within the same INS model."""
+    same_ins = cal["ins_model"] == ins_model
+    ins_names = set(INS_PARAMS["euler"] + INS_PARAMS["level"])
+    mapping: dict[str, str] = {}
+    dropped: list[str] = []
+    for lab in cal["params_order"]:
+        b, i, s = split(lab)
+        new = lab
+        if instrument is not None and i is None and s is None and b not in ins_names:
+            new = f"{b}@{instrument}"
+        if s is not None or new not in target or (b in ins_names and not same_ins):
+            dropped.append(lab)
+            continue
+        mapping[lab] = new
+    notes = []
+    if dropped:
+        why = " (per-session terms of another run carry nothing)" if any(
+            "#" in d for d in dropped) else ""  # fmt: skip
+        notes.append(f"{where}: nothing carried from {' '.join(dropped)}{why}")
+    return mapping, notes
+
+
+def tpoint_groups(cal: dict[str, Any]) -> list[tuple[str | None, int | None]]:
+    """The (instrument, session) of each TPOINT model file a joint calibration gives: one per
+    instrument, and one per session for an instrument with per-session terms."""
+    parts = _parts(cal)
+    insts = instruments(cal) or [None]
+    out = []
+    for inst in insts:
+        sess = sorted(
+            {s for b, i, s in parts.values() if i == inst and s is not None and is_term(b)}
+        )
+        out += [(inst, s) for s in sess] if sess else [(inst, None)]
+    return out
+
+
+def tpoint_path(out: str, instrument: str | None, session: int | None) -> str:
+    """``OUT`` = ``DIR/STEM.SUFFIX`` -> ``DIR/STEM-INSTRUMENT-sN.SUFFIX`` (the parts that
+    apply; ``.mod`` when OUT has no suffix); the plain ``OUT`` with neither."""
+    p = Path(out)
+    suffix = p.suffix or ".mod"
+    stem = p.stem if p.suffix else p.name
+    tail = (f"-{instrument}" if instrument else "") + (f"-s{session}" if session else "")
+    if not tail:
+        return out
+    return str(p.with_name(stem + tail + suffix))
+
+
+def write_tpoint_models(out: str, cal: dict[str, Any], where: str = "--tpoint-model"):
+    """Write the TPOINT model file of every instrument (and session) of a joint calibration
+    (:func:`tpoint_groups`, :func:`tpoint_path`); returns ``[(path, left out)]``. A
+    random-walk theodolite term is refused (a TPOINT model holds constants)."""
+    walks = [lab for lab, p in cal["params"].items()
+             if "random_walk" in p and is_term(base_name(lab))]  # fmt: skip
+    if walks:
+        raise InputError(
+            f"{where}: {' '.join(walks)} drift (random walks); a TPOINT model holds constant "
+            "terms only: drop --random-walk on theodolite terms or drop the option"
+        )
+    done = []
+    paths = []
+    az0 = azimuth_origin(cal, where)  # TPOINT files: the files' own origin
+    for inst, sess in tpoint_groups(cal):
+        v = view(cal, inst, sess if sess is not None else NO_SESSION, where=where)
+        caption = "inscal_fg joint fit" + (f", instrument {inst}" if inst else "") + (
+            f", session {sess}" if sess else "")  # fmt: skip
+        try:
+            text, left_out = tpoint_model_text(v, caption=caption, azimuth_zero=az0)
+        except InputError as err:
+            raise InputError(f"{where}: {tpoint_path(out, inst, sess)}: {err}") from None
+        path = tpoint_path(out, inst, sess)
+        if path in paths:
+            raise InputError(f"{where}: two model files would be {path}; rename an instrument")
+        paths.append(path)
+        done.append((path, text, left_out))
+    for path, text, _ in done:
+        atomic_write_text(path, text)
+    ins = [lab for lab in cal["params_order"] if not is_term(base_name(lab))]
+    # the INS terms (no TPOINT equivalent) are in no file: named once, with the first
+    return [(p, (ins if n == 0 else []) + [t for t in lo if t not in ins])
+            for n, (p, _, lo) in enumerate(done)]  # fmt: skip

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from .command import FIGURE_OPTIONS, STRICT_EXIT, _same_path, check_outputs, read_input  # noqa: F401
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
 from .guard import hold_warning, release_warnings
@@ -49,14 +50,16 @@ from .report import (
     write_result,
 )
 from .results import Estimate
-from .session import Session
+from .session import (
+    Session,
+    time_origin_utc,  # noqa: F401
+)
 from .stdio import STDIN_NAME
 
 ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
 """Growing-prefix solutions the factor graph computes for the convergence figure (--plot)."""
 PROGRESS_AFTER_S = 2.0
-STRICT_EXIT = 4
 """Exit code of a run with ``--strict`` whose model checks failed."""
 DEFAULT_KNOT_S = 60.0
 """Knot spacing (s) of random walks when --knot-s is not given (the drift module's default)."""
@@ -334,121 +337,6 @@ def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
         yield str(p), True
 
 
-def read_input(
-    path: str,
-    fmt: str,
-    azimuth_zero: str,
-    sort: bool,
-    progress: Callable | None = None,
-    digest: bool = False,
-) -> Session:
-    """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one);
-    ``<stdin>``: standard input's bytes, as read by :func:`inscal_fg.stdio.take`.
-    ``digest``: the session carries the SHA-256 of the bytes read (``--save-calibration``)."""
-    from .stdio import is_stdin
-
-    if is_stdin(path):
-        pass
-    elif not os.path.exists(path):
-        raise InputError(located(path, None, None, "no such file", "check the path"))
-    if os.path.isdir(path):
-        raise InputError(located(path, None, None, "is a folder", "give a session file"))
-    if fmt == "auto":
-        try:
-            from .tpoint import looks_like_indat
-        except ImportError:
-            fmt = "csv"
-        else:
-            fmt = "tpoint" if looks_like_indat(path) else "csv"
-    if fmt == "tpoint":
-        from .tpoint import read_indat
-
-        return read_indat(path, azimuth_zero=azimuth_zero)
-    if azimuth_zero != "north":
-        raise InputError(
-            located(
-                path,
-                None,
-                None,
-                "--azimuth-zero south applies to TPOINT files only",
-                "session CSV azimuths are from North; drop the option or add --format tpoint",
-            )
-        )
-    from .session import read_session
-
-    return read_session(path, sort=sort, progress=progress, digest=digest)
-
-
-def _same_path(a: str, b: str) -> bool:
-    """The same file by identity (device and inode: ``a.csv`` and a hard or symbolic link to
-    it, ``./a.csv``), or the same resolved path when one does not exist yet."""
-    from .outputs import same_file
-
-    return same_file(a, b)
-
-
-FIGURE_OPTIONS = ("--plot",)
-"""Outputs that are images: ``-`` (standard output) is refused for them."""
-
-
-def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
-    """Refuse an output that is an input (or inside no writable place) or is given twice, an
-    empty output path, and more than one output going to standard output (``-``)."""
-    from .outputs import check_paths, to_stdout
-
-    check_paths(outputs, no_stdout=FIGURE_OPTIONS)
-    given = {opt: p for opt, p in outputs.items() if p and not to_stdout(p)}
-    for opt, p in given.items():
-        for inp in inputs:
-            if inp != STDIN_NAME and _same_path(p, inp):
-                raise InputError(
-                    located(
-                        p,
-                        None,
-                        None,
-                        f"{opt} would overwrite the input {inp}",
-                        "choose another output path",
-                    )
-                )
-        if opt != "--plot" and os.path.isdir(p):
-            raise InputError(located(p, None, None, f"{opt} is a folder", "give a file name"))
-        parent = Path(p).parent
-        if opt != "--plot" and not parent.is_dir():
-            raise InputError(
-                located(
-                    p,
-                    None,
-                    None,
-                    f"folder {parent} does not exist",
-                    "create it or choose another path",
-                )
-            )
-    plot = given.get("--plot")
-    if plot and Path(plot).suffix.lower() not in IMAGE_SUFFIXES and Path(plot).is_file():
-        raise InputError(
-            located(
-                plot,
-                None,
-                None,
-                "--plot is an existing file without an image suffix",
-                f"give OUT.png (or {', '.join(IMAGE_SUFFIXES)}) or a folder",
-            )
-        )
-    items = list(given.items())
-    for i, (o1, p1) in enumerate(items):
-        for o2, p2 in items[i + 1 :]:
-            if _same_path(p1, p2):
-                raise InputError(
-                    located(
-                        p1,
-                        None,
-                        None,
-                        f"{o1} and {o2} are the same file",
-                        "give each output its own path",
-                    )
-                )
-
-
 # --------------------------------------------------------------------------------------------
 # Running the estimators
 # --------------------------------------------------------------------------------------------
@@ -645,16 +533,6 @@ def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     if opts["random_walk"]:
         keep_per_sighting_track(est, session, opts["knot_s"] or DEFAULT_KNOT_S)
     return est
-
-
-def time_origin_utc(session: Session) -> str | None:
-    """The UTC of ``t_s = 0`` of a session with a ``utc`` column (ISO 8601, ns), else None: how
-    ``apply`` puts a log's ``utc`` on the session's ``t_s`` scale."""
-    if session.utc is None or not session.n:
-        return None
-    utc = np.asarray(session.utc, dtype="datetime64[ns]")
-    origin = utc[0] - np.timedelta64(int(round(float(session.t_s[0]) * 1e9)), "ns")
-    return str(origin) + "Z"
 
 
 def keep_per_sighting_track(est: Estimate, session: Session, knot_s: float) -> None:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -538,6 +539,29 @@ def solve_joint(
             },
         },
     )
+
+
+def solve(sessions: list, model: Model, options: dict[str, Any]) -> JointEstimate:
+    """:func:`solve_joint` with the run's options (its wall-clock seconds in
+    ``info["time_s"]``)."""
+    t0 = time.perf_counter()
+    est = solve_joint(
+        sessions,
+        model,
+        priors=options["priors"],
+        per_session=options["per_session"],
+        shared=options["shared"],
+        qualified_params=options["qualified_params"],
+        robust=options["robust"],
+        trust_sigmas=options["trust_sigmas"],
+        weak_sigma_arcsec=options["weak_sigma_arcsec"],
+        random_walk=options["random_walk"],
+        knot_s=options["knot_s"] if options["knot_s"] is not None else 60.0,
+        prior_gaussian=options.get("prior_gaussian"),
+        fixed=options.get("fixed") or None,
+    )
+    est.info["time_s"] = time.perf_counter() - t0
+    return est
 
 
 def _label_prior(

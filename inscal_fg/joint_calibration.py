@@ -22,37 +22,43 @@ Conventions: values arcsec, covariances arcsec^2, information matrices arcsec^-2
 
 from __future__ import annotations
 
+import datetime as _dt
 import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .errors import InputError, located, plain
-from .frames import ARCSEC, INS_PARAMS, Model
-
-NAMING = "NAME@INSTRUMENT#SESSION"
-NO_SESSION = 0
-"""``--prior-session none``: the calibration's per-session terms carry no prior."""
-
-
-def is_joint(cal: dict[str, Any]) -> bool:
-    """True for a calibration written by a joint run (it has a ``joint`` block)."""
-    return isinstance(cal.get("joint"), dict)
-
-
-def split(label: str) -> tuple[str, str | None, int | None]:
-    from .joint import split_label
-
-    return split_label(label)
-
-
-def base_name(label: str) -> str:
-    """The term's name of a label (``c@T1#2`` -> ``c``); a plain name is its own."""
-    try:
-        return split(label)[0]
-    except InputError:
-        return label
+from . import __version__, calibration
+from .calibration import (  # noqa: F401 (re-exported: callers import them from here)
+    CALIBRATION_FORMAT,
+    CALIBRATION_VERSION,
+    NAMING,
+    NO_SESSION,
+    _joint_matrix,
+    _parts,
+    _sha256,
+    _track_view,
+    base_name,
+    choose,
+    compare_terms,
+    instruments,
+    is_joint,
+    prior_information,
+    relabel,
+    save_calibration,
+    split,
+    tpoint_groups,
+    tpoint_path,
+    validate,
+    view,
+    write_tpoint_models,
+)
+from .errors import InputError, located
+from .factors import GaussianPrior
+from .frames import ARCSEC, Model
+from .outputs import same_file as same
+from .session import time_origin_utc
 
 
 # --------------------------------------------------------------------------------------------
@@ -72,12 +78,6 @@ def calibration_dict(
     :class:`inscal_fg.joint.JointEstimate`). The keys of a single-session file
     (:func:`inscal_fg.apply.calibration_dict`) with ``params_order`` = the labels, plus
     ``joint`` and, with random walks, ``session_tracks`` (docs/calibrations.md, key by key)."""
-    import datetime as _dt
-
-    from . import __version__
-    from .apply import CALIBRATION_FORMAT, CALIBRATION_VERSION, _sha256
-    from .compare import time_origin_utc
-
     plan = est.plan
     ident = est.identifiability
     sig = est.sigma_arcsec()
@@ -280,308 +280,11 @@ def session_tracks(est: Any, entries: list[dict[str, Any]]) -> list[dict[str, An
 # --------------------------------------------------------------------------------------------
 # Reading: validation and views
 # --------------------------------------------------------------------------------------------
-def validate(where: str, cal: dict[str, Any]) -> None:
-    """A joint file's own checks (beyond the schema's): the labels parse, the ``joint`` block
-    names each of them, the ``model`` block and the matrices agree with ``params_order``.
-    One-line InputError naming the file and key."""
-    fix = "give a file written by compare --save-calibration"
-    try:
-        order = [str(n) for n in cal["params_order"]]
-        jb = cal["joint"]
-        labels = jb["labels"]
-        insts = jb.get("instruments") or []
-        if not (isinstance(insts, list) and all(isinstance(i, str) for i in insts)):
-            raise ValueError("joint.instruments is not a list of names")
-        if not isinstance(jb.get("n_sessions", 1), int) or int(jb.get("n_sessions", 1)) < 1:
-            raise ValueError("joint.n_sessions is not a positive whole number")
-        if not all(isinstance(cal["params"][n], dict) for n in order):
-            raise ValueError("a params entry is not an object")
-        if set(labels) != set(order) or len(set(order)) != len(order):
-            raise ValueError("joint.labels and params_order name different labels")
-        declared = cal.get("model") or {}
-        if [str(n) for n in declared.get("params", [])] != order:
-            raise ValueError("the model block disagrees with params_order")
-        Model(str(cal["ins_model"]), tuple(jb["base_params"]))
-        for lab in order:
-            b, i, s = split(lab)
-            rec = labels[lab]
-            if (rec.get("name"), rec.get("instrument"), rec.get("session")) != (b, i, s):
-                raise ValueError(f"joint.labels[{lab!r}] does not match the label")
-            if b not in jb["base_params"]:
-                raise ValueError(f"{lab}: {b} is not in joint.base_params")
-            float(cal["params"][lab]["value"])
-        k = len(order)
-        for key in ("covariance_arcsec2", "information_per_arcsec2"):
-            m = cal.get(key)
-            if m is not None and np.array(
-                [[math.nan if x is None else float(x) for x in r] for r in m]
-            ).shape != (k, k):
-                raise ValueError(f"{key} is not {k} x {k}")
-        for e in cal.get("sessions") or []:
-            int(e["session"])
-            for key in ("n_used", "sky_rms_arcsec"):
-                if e.get(key) is not None:
-                    float(e[key])
-            for st in (e.get("by_instrument") or {}).values():
-                if st.get("n_used") is not None:
-                    int(st["n_used"])
-                if st.get("sky_rms_arcsec") is not None:
-                    float(st["sky_rms_arcsec"])
-        for tr in cal.get("session_tracks") or []:
-            int(tr["session"])
-            n_int = int(tr["n_knots"]) - 1
-            n_lab = len(tr["block_labels"])
-            if not (float(tr["knot_s"]) > 0 and n_int >= 1):
-                raise ValueError("session_tracks: the knot grid is empty")
-            if np.asarray(tr["interval_state_arcsec"], dtype=float).shape != (n_int, n_lab):
-                raise ValueError(f"session_tracks: the states are not {n_int} x {n_lab}")
-            cb = tr.get("interval_covariance_arcsec2")
-            if cb is not None and np.asarray(cb, dtype=float).shape != (n_int, n_lab, n_lab):
-                raise ValueError("session_tracks: the interval covariances do not match")
-            for lab in tr["random_walk_arcsec_per_sqrt_s"]:
-                if f"{lab}[j]" not in tr["block_labels"] or lab not in order:
-                    raise ValueError(f"session_tracks: {lab} has no knots")
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError, InputError) as err:
-        raise InputError(
-            located(where, None, "joint", f"malformed joint calibration ({plain(err)})", fix)
-        ) from None
-
-
-def _matrix(cal: dict[str, Any], key: str) -> np.ndarray | None:
-    raw = cal.get(key)
-    if raw is None:
-        return None
-    return np.array([[math.nan if v is None else float(v) for v in r] for r in raw], dtype=float)
-
-
-def instruments(cal: dict[str, Any]) -> list[str]:
-    return list(cal["joint"].get("instruments") or [])
-
-
-def _parts(cal: dict[str, Any]) -> dict[str, tuple[str, str | None, int | None]]:
-    return {lab: split(lab) for lab in cal["params_order"]}
-
-
-def choose(
-    cal: dict[str, Any],
-    instrument: str | None,
-    session: int | None,
-    *,
-    where: str,
-    need: list[str] | None = None,
-    inst_opt: str = "--prior-instrument",
-    sess_opt: str = "--prior-session",
-    allow_none: bool = True,
-) -> tuple[str | None, int | None]:
-    """The instrument and session a view takes: as given, or the only one the file has;
-    InputError (one line naming the option) when the file leaves the choice open for a term
-    in ``need`` (base names; None: every term) or names one it does not have."""
-    parts = _parts(cal)
-    insts = instruments(cal)
-    want = set(need) if need is not None else None
-
-    def needed(b: str) -> bool:
-        return want is None or b in want
-
-    if instrument is not None and instrument not in insts:
-        raise InputError(
-            located(where, None, "joint.instruments",
-                    f"no instrument {instrument!r} in the calibration "
-                    f"({' '.join(insts) or 'no instrument column'})",
-                    f"give {inst_opt} one of them")
-        )  # fmt: skip
-    if instrument is None:
-        qualified = [lab for lab, (b, i, _) in parts.items() if i is not None and needed(b)]
-        if len(insts) == 1:
-            instrument = insts[0]
-        elif qualified:
-            raise InputError(
-                located(where, None, "joint.instruments",
-                        f"the calibration has instruments {' '.join(insts)}: which one's terms "
-                        "is ambiguous", f"give {inst_opt} NAME")
-            )  # fmt: skip
-    n_sessions = int(cal["joint"].get("n_sessions") or 1)
-    if session == NO_SESSION and not allow_none:
-        raise InputError(located(None, None, sess_opt, "0 is not a session number", "give N >= 1"))
-    if session is not None and session != NO_SESSION and not 1 <= session <= n_sessions:
-        raise InputError(
-            located(where, None, "sessions",
-                    f"no session {session} in the calibration (it has {n_sessions})",
-                    f"give {sess_opt} 1..{n_sessions}")
-        )  # fmt: skip
-    if session is None:
-        per = sorted(
-            {
-                s
-                for b, i, s in parts.values()
-                if s is not None and needed(b) and (i is None or i == instrument)
-            }
-        )
-        if len(per) == 1:
-            session = per[0]
-        elif per:
-            terms = sorted({b for b, i, s in parts.values() if s is not None and needed(b)})
-            alt = f", or {sess_opt} none (they carry no prior)" if allow_none else ""
-            raise InputError(
-                located(where, None, "sessions",
-                        f"the calibration's {' '.join(terms)} are per session "
-                        f"({' '.join(map(str, per))}): which session's is ambiguous",
-                        f"give {sess_opt} N{alt}")
-            )  # fmt: skip
-    return instrument, session
-
-
-def view(
-    cal: dict[str, Any],
-    instrument: str | None = None,
-    session: int | None = None,
-    *,
-    where: str = "calibration",
-    need: list[str] | None = None,
-    inst_opt: str = "--prior-instrument",
-    sess_opt: str = "--prior-session",
-    allow_none: bool = True,
-) -> dict[str, Any]:
-    """A joint calibration as the single-session calibration of one instrument and one
-    session (:func:`choose`): the labels ``NAME``, ``NAME@I``, ``NAME#S``, ``NAME@I#S`` of that
-    instrument I and session S, renamed ``NAME``; their covariance (the sub-matrix: the
-    marginal) and information (the other labels marginalized out); ``tracks`` of that
-    session's random walks; ``source.rows`` and ``rms_arcsec`` of that instrument's sightings
-    (for the TPOINT model's ``T`` line). ``view["view_of"]`` records the choice."""
-    instrument, session = choose(
-        cal, instrument, session, where=where, need=need, inst_opt=inst_opt, sess_opt=sess_opt,
-        allow_none=allow_none,
-    )  # fmt: skip
-    order = list(cal["params_order"])
-    take: list[int] = []
-    names: list[str] = []
-    for q, lab in enumerate(order):
-        b, i, s = split(lab)
-        if (i is None or i == instrument) and (s is None or s == session):
-            take.append(q)
-            names.append(b)
-    if not take:
-        raise InputError(
-            located(where, None, "params_order", "no term of that instrument and session",
-                    f"check {inst_opt} and {sess_opt}")
-        )  # fmt: skip
-    out = {k: v for k, v in cal.items() if k not in ("joint", "session_tracks")}
-    out["params_order"] = names
-    out["model"] = {"ins_model": cal["ins_model"], "params": names}
-    out["params"] = {b: dict(cal["params"][order[q]]) for b, q in zip(names, take, strict=True)}
-    C = _matrix(cal, "covariance_arcsec2")
-    out["covariance_arcsec2"] = None if C is None else C[np.ix_(take, take)].tolist()
-    W = _matrix(cal, "information_per_arcsec2")
-    if W is not None and np.all(np.isfinite(W)):
-        o = [q for q in range(len(order)) if q not in take]
-        Wm = W[np.ix_(take, take)]
-        if o:
-            Wm = Wm - W[np.ix_(take, o)] @ np.linalg.pinv(W[np.ix_(o, o)]) @ W[np.ix_(o, take)]
-        out["information_per_arcsec2"] = (0.5 * (Wm + Wm.T)).tolist()
-    else:
-        out["information_per_arcsec2"] = None
-    out["view_of"] = {
-        "labels": [order[q] for q in take],
-        "instrument": instrument,
-        "session": None if session in (None, NO_SESSION) else session,
-    }
-    # the instrument's sightings (TPOINT's T line) and the session's tracks
-    rows, sq = 0, 0.0
-    for e in cal.get("sessions") or []:
-        if session not in (None, NO_SESSION) and int(e["session"]) != session:
-            continue
-        st = (e.get("by_instrument") or {}).get(instrument) if instrument else None
-        n_used = st.get("n_used") if st else e.get("n_used")
-        rms = st.get("sky_rms_arcsec") if st else e.get("sky_rms_arcsec")
-        if n_used and rms is not None:
-            rows += int(n_used)
-            sq += float(rms) ** 2 * int(n_used)
-    src = cal.get("source")
-    out["source"] = {**(src if isinstance(src, dict) else {}), "rows": rows}
-    out["rms_arcsec"] = math.sqrt(sq / rows) / math.sqrt(2.0) if rows else cal.get("rms_arcsec")
-    tracks = [t for t in cal.get("session_tracks") or [] if int(t["session"]) == session]
-    walk_names = [b for b, q in zip(names, take, strict=True) if "random_walk" in
-                  cal["params"][order[q]]]  # fmt: skip
-    if walk_names and not tracks:
-        raise InputError(
-            located(
-                where,
-                None,
-                "session_tracks",
-                f"the random-walk tracks of session {session} are missing",
-                "re-run --save-calibration",
-            )
-        )
-    if tracks:
-        out["tracks"] = _track_view(tracks[0], dict(zip([order[q] for q in take], names,
-                                                        strict=True)))  # fmt: skip
-        e = [s for s in cal.get("sessions") or [] if int(s["session"]) == session]
-        if e:
-            out["span"] = {k: e[0].get(k) for k in ("t_start_s", "t_end_s", "utc_start",
-                                                    "utc_end")}  # fmt: skip
-    return out
-
-
-def _track_view(tr: dict[str, Any], rename: dict[str, str]) -> dict[str, Any]:
-    """A session's tracks block over the chosen labels only, renamed to plain names."""
-    keep, labels = [], []
-    for p, lab in enumerate(tr["block_labels"]):
-        stem, bracket = (lab.split("[", 1) + [""])[:2]
-        if stem in rename:
-            keep.append(p)
-            labels.append(rename[stem] + (f"[{bracket}" if bracket else ""))
-    Z = np.asarray(tr["interval_state_arcsec"], dtype=float)[:, keep]
-    Cb = tr.get("interval_covariance_arcsec2")
-    out = {k: v for k, v in tr.items() if k != "session"}
-    out["block_labels"] = labels
-    out["interval_state_arcsec"] = Z.tolist()
-    if Cb is not None:
-        Cb = np.asarray(Cb, dtype=float)[:, keep][:, :, keep]
-        out["interval_covariance_arcsec2"] = Cb.tolist()
-    out["random_walk_arcsec_per_sqrt_s"] = {
-        rename[k]: v for k, v in tr["random_walk_arcsec_per_sqrt_s"].items() if k in rename
-    }
-    return out
 
 
 # --------------------------------------------------------------------------------------------
 # A previous calibration in a joint run: by label
 # --------------------------------------------------------------------------------------------
-def relabel(
-    cal: dict[str, Any],
-    target: list[str],
-    ins_model: str,
-    *,
-    instrument: str | None = None,
-    where: str = "--prior-from",
-) -> tuple[dict[str, str], list[str]]:
-    """Which label of the previous calibration ``cal`` (joint or not) is which label of this
-    joint run (``target``): ``({previous label: new label}, notes)``. A label carries over
-    under its own name when this run estimates it (``c@T1``; an unqualified ``c`` of a run
-    without the column); ``instrument`` qualifies the previous file's unqualified theodolite
-    terms (a single-session calibration of one theodolite: ``c`` -> ``c@T1``). A per-session
-    label of the previous calibration (``#N``) carries nothing: session N of another run is
-    another night (its INS biases changed with the power cycle). INS terms carry over only
-    within the same INS model."""
-    same_ins = cal["ins_model"] == ins_model
-    ins_names = set(INS_PARAMS["euler"] + INS_PARAMS["level"])
-    mapping: dict[str, str] = {}
-    dropped: list[str] = []
-    for lab in cal["params_order"]:
-        b, i, s = split(lab)
-        new = lab
-        if instrument is not None and i is None and s is None and b not in ins_names:
-            new = f"{b}@{instrument}"
-        if s is not None or new not in target or (b in ins_names and not same_ins):
-            dropped.append(lab)
-            continue
-        mapping[lab] = new
-    notes = []
-    if dropped:
-        why = " (per-session terms of another run carry nothing)" if any(
-            "#" in d for d in dropped) else ""  # fmt: skip
-        notes.append(f"{where}: nothing carried from {' '.join(dropped)}{why}")
-    return mapping, notes
 
 
 def prior_from_labels(
@@ -596,9 +299,6 @@ def prior_from_labels(
     """The joint Gaussian prior a previous calibration gives on this joint run's labels
     (:func:`relabel`): its values and information, the labels not carried marginalized out,
     sigmas times ``inflate`` (as :func:`inscal_fg.calibration.prior_from`)."""
-    from .calibration import prior_information
-    from .factors import GaussianPrior
-
     W, how = prior_information(cal, inflate, where)
     mapping, notes = relabel(cal, target, ins_model, instrument=instrument, where=where)
     if not mapping:
@@ -635,8 +335,6 @@ def previous_block(
 ) -> dict[str, Any]:
     """``--previous`` in a joint run: :func:`inscal_fg.calibration.compare_terms` by label
     (:func:`relabel`); per-session labels of either run are not compared (another night)."""
-    from .calibration import compare_terms
-
     target = list(obj["model"]["labels"])
     mapping, _ = relabel(cal, target, obj["model"]["ins_model"], instrument=instrument)
     prev = dict(cal)
@@ -671,78 +369,11 @@ def previous_block(
 # --------------------------------------------------------------------------------------------
 # TPOINT model files: one per instrument (and per session where its terms are per session)
 # --------------------------------------------------------------------------------------------
-def tpoint_groups(cal: dict[str, Any]) -> list[tuple[str | None, int | None]]:
-    """The (instrument, session) of each TPOINT model file a joint calibration gives: one per
-    instrument, and one per session for an instrument with per-session terms."""
-    from .terms import is_term
-
-    parts = _parts(cal)
-    insts = instruments(cal) or [None]
-    out = []
-    for inst in insts:
-        sess = sorted(
-            {s for b, i, s in parts.values() if i == inst and s is not None and is_term(b)}
-        )
-        out += [(inst, s) for s in sess] if sess else [(inst, None)]
-    return out
-
-
-def tpoint_path(out: str, instrument: str | None, session: int | None) -> str:
-    """``OUT`` = ``DIR/STEM.SUFFIX`` -> ``DIR/STEM-INSTRUMENT-sN.SUFFIX`` (the parts that
-    apply; ``.mod`` when OUT has no suffix); the plain ``OUT`` with neither."""
-    p = Path(out)
-    suffix = p.suffix or ".mod"
-    stem = p.stem if p.suffix else p.name
-    tail = (f"-{instrument}" if instrument else "") + (f"-s{session}" if session else "")
-    if not tail:
-        return out
-    return str(p.with_name(stem + tail + suffix))
-
-
-def write_tpoint_models(out: str, cal: dict[str, Any], where: str = "--tpoint-model"):
-    """Write the TPOINT model file of every instrument (and session) of a joint calibration
-    (:func:`tpoint_groups`, :func:`tpoint_path`); returns ``[(path, left out)]``. A
-    random-walk theodolite term is refused (a TPOINT model holds constants)."""
-    from .calibration import azimuth_origin, tpoint_model_text
-    from .outputs import atomic_write_text
-    from .terms import is_term
-
-    walks = [lab for lab, p in cal["params"].items()
-             if "random_walk" in p and is_term(base_name(lab))]  # fmt: skip
-    if walks:
-        raise InputError(
-            f"{where}: {' '.join(walks)} drift (random walks); a TPOINT model holds constant "
-            "terms only: drop --random-walk on theodolite terms or drop the option"
-        )
-    done = []
-    paths = []
-    az0 = azimuth_origin(cal, where)  # TPOINT files: the files' own origin
-    for inst, sess in tpoint_groups(cal):
-        v = view(cal, inst, sess if sess is not None else NO_SESSION, where=where)
-        caption = "inscal_fg joint fit" + (f", instrument {inst}" if inst else "") + (
-            f", session {sess}" if sess else "")  # fmt: skip
-        try:
-            text, left_out = tpoint_model_text(v, caption=caption, azimuth_zero=az0)
-        except InputError as err:
-            raise InputError(f"{where}: {tpoint_path(out, inst, sess)}: {err}") from None
-        path = tpoint_path(out, inst, sess)
-        if path in paths:
-            raise InputError(f"{where}: two model files would be {path}; rename an instrument")
-        paths.append(path)
-        done.append((path, text, left_out))
-    for path, text, _ in done:
-        atomic_write_text(path, text)
-    ins = [lab for lab in cal["params_order"] if not is_term(base_name(lab))]
-    # the INS terms (no TPOINT equivalent) are in no file: named once, with the first
-    return [(p, (ins if n == 0 else []) + [t for t in lo if t not in ins])
-            for n, (p, _, lo) in enumerate(done)]  # fmt: skip
 
 
 def same_file(a: str, b: str) -> bool:
     """The same file by identity (device and inode: a hard or symbolic link), or the same
     resolved path when one does not exist (:func:`inscal_fg.outputs.same_file`)."""
-    from .outputs import same_file as same
-
     return same(a, b)
 
 
@@ -797,8 +428,6 @@ def over_time(
     ``random_walk``: the run's walks (given or chosen by auto); a previous calibration cannot
     be the prior of a label that is a random walk here (its key is the walk's first knot, the
     previous value a constant): refused naming the label; the other labels take it."""
-    from . import calibration
-
     out: dict[str, Any] = {"prior": None, "prior_block": None, "previous": None, "notes": []}
     calibration.check_previous_options(args)
     if getattr(args, "prior_session", None) is not None:
@@ -895,8 +524,6 @@ def finish(
         azimuth_zero=getattr(args, "azimuth_zero", "north"),
     )
     if args.save_calibration:
-        from .apply import save_calibration
-
         save_calibration(args.save_calibration, cal)
     if args.tpoint_model:
         for path, left_out in write_tpoint_models(args.tpoint_model, cal):

@@ -864,7 +864,7 @@ def choose_auto(
     (``random_walk``, ``knot_s``, ``per_session``/``shared`` when the model changes) and
     ``auto`` (the JSON's ``model.auto``); returns the model."""
     from .errors import InputError, located
-    from .joint_cli import solve
+    from .joint import solve
 
     base = {**options, "random_walk": {}, "knot_s": None}
     est = solve(sessions, model, base)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from typing import Any
 
 import numpy as np
@@ -19,6 +18,7 @@ import numpy as np
 from . import __version__, joint
 from .errors import InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
+from .joint import solve  # noqa: F401
 
 UNSUPPORTED: tuple[tuple[str, str], ...] = ()
 """Options of ``compare`` not available with several sessions or instruments in this version
@@ -431,10 +431,10 @@ def format_table(obj: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """The joint run of ``compare`` (see the module docstring); returns the exit code."""
-    from .compare import check_outputs, read_input, truth_path_for
+    from .command import check_outputs, read_input
     from .guard import hold_warning, release_warnings
     from .outputs import protect, same_file, to_stdout
-    from .report import load_truth, write_result
+    from .report import load_truth, truth_path_for, write_result
     from .stdio import STDIN_NAME, resolve
 
     for attr, opt in UNSUPPORTED:
@@ -629,33 +629,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         print(f"warning: model checks failed: {checks['summary'][len('checks: FAILED '):]}",
               file=sys.stderr)  # fmt: skip
         if args.strict or getattr(args, "strict_references", False):
-            from .compare import STRICT_EXIT
+            from .command import STRICT_EXIT
 
             return STRICT_EXIT
     return 0
-
-
-def solve(sessions: list, model: Model, options: dict[str, Any]) -> joint.JointEstimate:
-    """:func:`inscal_fg.joint.solve_joint` with the run's options (its wall-clock seconds in
-    ``info["time_s"]``)."""
-    t0 = time.perf_counter()
-    est = joint.solve_joint(
-        sessions,
-        model,
-        priors=options["priors"],
-        per_session=options["per_session"],
-        shared=options["shared"],
-        qualified_params=options["qualified_params"],
-        robust=options["robust"],
-        trust_sigmas=options["trust_sigmas"],
-        weak_sigma_arcsec=options["weak_sigma_arcsec"],
-        random_walk=options["random_walk"],
-        knot_s=options["knot_s"] if options["knot_s"] is not None else 60.0,
-        prior_gaussian=options.get("prior_gaussian"),
-        fixed=options.get("fixed") or None,
-    )
-    est.info["time_s"] = time.perf_counter() - t0
-    return est
 
 
 def joint_truth_files(

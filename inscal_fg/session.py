@@ -1654,3 +1654,13 @@ def write_session_csv(
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def time_origin_utc(session: Session) -> str | None:
+    """The UTC of ``t_s = 0`` of a session with a ``utc`` column (ISO 8601, ns), else None: how
+    ``apply`` puts a log's ``utc`` on the session's ``t_s`` scale."""
+    if session.utc is None or not session.n:
+        return None
+    utc = np.asarray(session.utc, dtype="datetime64[ns]")
+    origin = utc[0] - np.timedelta64(int(round(float(session.t_s[0]) * 1e9)), "ns")
+    return str(origin) + "Z"
