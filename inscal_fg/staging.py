@@ -43,7 +43,8 @@ import gtsam
 import numpy as np
 
 from .errors import EstimationError
-from .factors import (
+from .frames import ARCSEC, Model
+from .graph import (
     DEFAULT_ROBUST_K,
     RAYLEIGH_MEDIAN,
     REJECT_K,
@@ -52,7 +53,6 @@ from .factors import (
     optimize,
     sighting_residuals,
 )
-from .frames import ARCSEC, Model
 from .identifiability import analyze
 
 SCALE_TOLERANCE: float = 0.02

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from test_factors import FULL_RANK, TRUTH, small_session
 
-from inscal_fg import factors, frames, identifiability
+from inscal_fg import factors, frames, graph, identifiability
 from inscal_fg.frames import ARCSEC, Model
 
 
@@ -37,16 +37,17 @@ def _same_linearization(a: gtsam.GaussianFactorGraph, b: gtsam.GaussianFactorGra
     assert np.array_equal(Aa, Ab) and np.array_equal(ba, bb)
 
 
-def _record(monkeypatch, name: str) -> list:
-    """Replace ``factors.<name>`` by a wrapper that records what each call returns."""
+def _record(monkeypatch, name: str, module=factors) -> list:
+    """Replace ``module.<name>`` by a wrapper that records what each call returns (the module
+    whose code makes the call: ``graph`` for the optimizer's own helpers)."""
     out: list = []
-    orig = getattr(factors, name)
+    orig = getattr(module, name)
 
     def spy(*a, **k):
         out.append(orig(*a, **k))
         return out[-1]
 
-    monkeypatch.setattr(factors, name, spy)
+    monkeypatch.setattr(module, name, spy)
     return out
 
 
@@ -158,7 +159,7 @@ def test_the_extrapolated_last_step_gives_the_residuals_of_a_fresh_evaluation(mo
     arcsec), against residuals of arcseconds."""
     s = small_session(6, n=3000)
     seen = _record(monkeypatch, "build_graph")
-    moved = _record(monkeypatch, "extrapolate_chunks")
+    moved = _record(monkeypatch, "extrapolate_chunks", graph)
     est = factors.solve(s, FULL_RANK, robust="none", chunk_size=500)
     assert moved and all(moved)  # the last step was extrapolated (else this tests nothing)
     problem = seen[0]
