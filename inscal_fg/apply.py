@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from . import stdio
 from .calibration import (  # noqa: F401 (re-exported: callers import them from here)
     CALIBRATION_FORMAT,
     CALIBRATION_VERSION,
@@ -54,7 +55,11 @@ from .calibration import (  # noqa: F401 (re-exported: callers import them from 
 )
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, Model, bridge_variance, correct_reading, wrap_pi
-from .outputs import atomic_write
+from .guard import run
+from .joint_calibration import instruments, view
+from .outputs import atomic_write, check_paths, protect, same_file, stdout_taken
+from .session import MAX_ROLL_PITCH_DEG, _Cells, _fail, _parse_csv_text, _parse_utc
+from .stdio import check_input_file, resolve
 
 TRACK_COLUMNS: tuple[str, ...] = (
     "theo_az_deg",
@@ -90,16 +95,13 @@ def read_track(path: str | os.PathLike) -> tuple[pd.DataFrame, dict[str, np.ndar
     [-90, 90] deg, roll and pitch within +-60 deg. The file is split exactly as a session file
     is (:mod:`inscal_fg.session`'s CSV reader: UTF-8, ``,`` or ``;`` or tab, blank and ``#``
     lines skipped), and errors name ``FILE:ROW:COLUMN`` with the rows an editor shows."""
-    from .session import MAX_ROLL_PITCH_DEG, _Cells, _fail, _parse_csv_text
 
     where = os.fspath(path)
-    from .stdio import check_input_file
 
     check_input_file(where, "track log")
-    from .stdio import data, is_stdin
 
     try:
-        raw = data() if is_stdin(where) else Path(where).read_bytes()
+        raw = stdio.data() if stdio.is_stdin(where) else Path(where).read_bytes()
     except FileNotFoundError:
         _fail(where, None, None, "no such file", "check the path")
     except IsADirectoryError:
@@ -189,7 +191,6 @@ def correct_with_sigma(
 def track_times(df: pd.DataFrame, time_origin_utc: str | None) -> np.ndarray | None:
     """Each row's time on the calibration session's ``t_s`` scale: the ``t_s`` column, else
     ``utc`` minus the calibration's ``time_origin_utc``; None when the log has neither."""
-    from .session import _Cells, _fail, _parse_utc
 
     where = df.attrs.get("path")
     cells = _Cells(df, where, df.attrs.get("file_lines", np.arange(len(df)) + 2))
@@ -321,7 +322,6 @@ def _apply_joint(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """:func:`apply_calibration` on a joint calibration: each instrument's rows corrected with
     the view (:func:`inscal_fg.joint_calibration.view`) of its terms and the chosen session."""
-    from .joint_calibration import instruments, view
 
     insts = instruments(cal)
     n = len(df)
@@ -494,7 +494,6 @@ def _output(df: pd.DataFrame, az: np.ndarray, el: np.ndarray, C: np.ndarray | No
 
 def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
     """By identity (device and inode: a hard or symbolic link), :func:`outputs.same_file`."""
-    from .outputs import same_file
 
     return same_file(a, b)
 
@@ -538,14 +537,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.apply")
         "column: the log's instrument",
     )
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
-    from .guard import run
 
     return run(parser, _main, argv)
 
 
 def _main(args: argparse.Namespace) -> int:
-    from .outputs import check_paths, protect, stdout_taken
-    from .stdio import resolve
 
     check_paths({"--out": args.out})
     quiet = args.quiet or stdout_taken({"--out": args.out})  # '-': the CSV alone on stdout

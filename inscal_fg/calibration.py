@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
+from . import __version__, stdio
 from .errors import EstimationError, InputError, located, plain
 from .factors import GaussianPrior
 from .frames import ARCSEC, INS_PARAMS, Model
@@ -55,7 +55,7 @@ from .outputs import (
     write_json,
 )
 from .results import Estimate
-from .stdio import check_input_file, data, is_stdin
+from .stdio import check_input_file
 from .terms import from_tpoint, is_term, lookup, tpoint_sign
 from .tpoint import (
     ModTerm,
@@ -83,8 +83,8 @@ unambiguous, its ``ins_model`` and ``params_order`` say the model) and 2 (this v
 
 
 def _sha256(path: str | os.PathLike) -> str | None:
-    if is_stdin(path):
-        return hashlib.sha256(data()).hexdigest()
+    if stdio.is_stdin(path):
+        return hashlib.sha256(stdio.data()).hexdigest()
     try:
         h = hashlib.sha256()
         with open(path, "rb") as f:

@@ -48,7 +48,12 @@ from typing import Any
 
 import numpy as np
 
+from . import drift, factors
+from .errors import EstimationError
+from .factors import NOMINAL_SIGMA_ARCSEC, SightingData, information_and_geometry
 from .frames import ARCSEC, INS_PARAMS, Model
+from .identifiability import analyze
+from .kalman_ref import split_passes
 from .results import METHOD_LABELS, Estimate, fixed_of, per_sighting_x, sky_residuals
 from .session import Session
 
@@ -212,7 +217,6 @@ def sky_sigma_of(session: Session) -> tuple[np.ndarray, bool]:
 def pass_labels(session: Session) -> tuple[np.ndarray, list[str]]:
     """Pass label of each sighting (0..P-1) and each pass's name: its pass_id when the session
     has one, else ``#N (rows A-B)``."""
-    from .kalman_ref import split_passes
 
     labels = split_passes(session)
     if not labels.size:
@@ -842,7 +846,6 @@ def knot_s_within_budget(
     docs/drift.md, the same test as the solve's warning), else the longest round spacing that
     is. Between knots the smoother's line leaves the bridge out, so the sightings see it as
     correlated noise the sigmas do not count: coarse knots make the sigmas optimistic."""
-    from . import drift
 
     q_rad = {n: q * ARCSEC for n, q in random_walk_arcsec.items()}
     limits = drift.knot_budget_s(q_rad, est.series)
@@ -1023,9 +1026,6 @@ def _gauge_pins(session: Session, kept: np.ndarray, model: Model, x0: np.ndarray
     same strided sample of about 10,000 sightings, the same null test on the geometry and the
     same choice of parameter (the largest loading)."""
 
-    from .factors import NOMINAL_SIGMA_ARCSEC, SightingData, information_and_geometry
-    from .identifiability import analyze
-
     sample = kept[:: max(1, kept.size // 10000)]
     data = SightingData.from_session(session.subset(sample), NOMINAL_SIGMA_ARCSEC * ARCSEC)
     F0, G0 = information_and_geometry(data, model, x0, None)
@@ -1135,8 +1135,6 @@ def fit_other_model(
     (``full``, priors, or when Gauss-Newton does not converge): :func:`inscal_fg.factors.solve`
     with ``robust="none"``. ``fr``: this fit's :func:`fit_residuals` (its chi-square is then
     not evaluated again)."""
-    from . import factors
-    from .errors import EstimationError
 
     other = other_ins_model(est.model)
     if other is None:
@@ -1299,8 +1297,6 @@ def model_dependence(est: Estimate, res: dict[str, Any]) -> list[dict[str, Any]]
         sig2 = {n: (float(e2.sigma()[j]) / ARCSEC if e2.determined[j] else None)
                 for j, n in enumerate(other.params)}  # fmt: skip
     elif res.get("information") is not None:
-        from .identifiability import analyze
-
         try:
             sig2 = analyze(np.asarray(res["information"]) / s0**2, other.params)["sigma_arcsec"]
         except Exception:  # an information the analysis cannot read: no verdict on it

@@ -26,6 +26,8 @@ import inspect
 import sys
 
 from . import __version__
+from .allocator import tune_for_command
+from .guard import run
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "compare": ("inscal_fg.compare", "factor graph and Kalman references side by side"),
@@ -59,11 +61,8 @@ def main(argv: list[str] | None = None, prog: str = SCRIPT) -> int:
     The dispatch itself runs under the top-level guard (:mod:`inscal_fg.guard`), as does
     every command. Called without ``argv`` (the console script, ``python -m inscal_fg``), it
     is this process's command line and first sets the allocator (:mod:`inscal_fg.allocator`)."""
-    from .guard import run
 
     if argv is None:
-        from .allocator import tune_for_command
-
         tune_for_command()
     return run(
         None, lambda args: _dispatch(args, prog), list(sys.argv[1:] if argv is None else argv)

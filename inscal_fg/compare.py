@@ -31,11 +31,13 @@ from typing import Any
 
 import numpy as np
 
+from . import guard
 from .command import FIGURE_OPTIONS, STRICT_EXIT, _same_path, check_outputs, read_input  # noqa: F401
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
 from .guard import hold_warning, release_warnings
-from .outputs import protect
+from .outputs import protect, to_stdout
+from .priors import parse_prior
 from .report import (
     IMAGE_SUFFIXES,
     METHOD_ORDER,
@@ -43,6 +45,7 @@ from .report import (
     MethodRun,
     build_json,
     format_table,
+    kept_mask,
     load_truth,
     truth_path_for,
     write_figures,
@@ -54,7 +57,9 @@ from .session import (
     Session,
     time_origin_utc,  # noqa: F401
 )
-from .stdio import STDIN_NAME
+from .stdio import STDIN_NAME, is_stdin, resolve
+from .terms import term_list_text
+from .tpoint import fit_model, model_params, read_model, write_model
 
 ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
@@ -265,7 +270,6 @@ def parse_priors(items: list[str]) -> dict[str, tuple[float, float]]:
     """``--prior`` values -> ``{NAME: (value_arcsec, sigma_arcsec)}`` via priors.parse_prior."""
     if not items:
         return {}
-    from .priors import parse_prior
 
     out: dict[str, tuple[float, float]] = {}
     for item in items:
@@ -284,8 +288,6 @@ def build_model(
     terms), else ``--params``, else the usual set of the INS model, else (TPOINT, a static
     mount) the eight theodolite terms."""
     if tpoint_model is not None:
-        from .tpoint import model_params
-
         if args.params:
             raise InputError(
                 located(None, None, "--model", "given with --params", "give one of them")
@@ -324,8 +326,6 @@ def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
     if arg is not None and not arg.strip():
         raise InputError("SESSION is an empty path; give a session file (or none for the example)")
     if arg is not None:
-        from .stdio import resolve
-
         yield str(resolve(arg)), False  # '-': standard input, read once, named <stdin>
         return
     res = importlib.resources.files("inscal_fg") / "data" / "example_session.csv"
@@ -613,16 +613,13 @@ def run_methods(
 def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.compare") -> int:
     """Run the comparison; returns the exit code (0, 2 bad input, 3 estimation failed, 4 a
     model check failed with ``--strict``)."""
-    from .guard import run
 
     words = list(sys.argv[1:] if argv is None else argv)
-    return run(build_parser(prog), lambda args: _main(args, words), words)
+    return guard.run(build_parser(prog), lambda args: _main(args, words), words)
 
 
 def _main(args: argparse.Namespace, argv: list[str]) -> int:
     if args.list_terms:
-        from .terms import term_list_text
-
         sys.stdout.write(term_list_text())
         return 0
     text = ",".join(METHOD_ORDER) if args.methods is None else args.methods
@@ -722,7 +719,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         }
         inputs += [f for f in (args.prior_from, args.previous, args.model) if f]
         check_outputs(outputs, inputs)
-        from .outputs import to_stdout
 
         if any(to_stdout(o) for o in outputs.values()):  # that output is stdout: no table
             args.quiet = True
@@ -748,8 +744,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
 
     tpoint_model = None
     if args.model:
-        from .tpoint import read_model
-
         tpoint_model = read_model(args.model)
     model, fixed = build_model(args, session, tpoint_model)
     for name in list(priors) + list(random_walk):
@@ -822,7 +816,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         with progress.step("drawing figures"):
             write_figures(args.plot, comp)
     if args.save_calibration:
-        from .apply import calibration_dict, save_calibration
+        from .calibration import calibration_dict, save_calibration
 
         est = runs["factor_graph"].estimate
         assert est is not None
@@ -835,7 +829,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 "session ended"
             )
         from .calibration import tpoint_model_block
-        from .report import kept_mask
 
         cal = calibration_dict(
             est,
@@ -854,9 +847,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         )
         save_calibration(args.save_calibration, cal)
     if args.tpoint_model:
-        from .report import kept_mask
-        from .tpoint import fit_model, write_model
-
         est = runs["factor_graph"].estimate
         mod, left_out = fit_model(
             est,
@@ -876,7 +866,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             where = "--save-tpoint-model" if args.tpoint_model == "-" else args.tpoint_model
             print(f"warning: {where}: left out {' '.join(left_out)}", file=sys.stderr)
     if args.report:
-        from .html_report import write_report
+        from .html_report import write_report  # the report stack loads for --report only
 
         with progress.step("writing the report"):
             write_report(args.report, comp, numbers)
@@ -991,8 +981,7 @@ def session_record(path: str, block: dict[str, Any], sha256: str | None = None) 
     """One ``sessions`` entry of a calibration file: the file, its SHA-256 (``sha256``: of the
     bytes read, :attr:`inscal_fg.session.Session.sha256`; None: of the file as it is now),
     rows and span."""
-    from .apply import _sha256
-    from .stdio import is_stdin
+    from .calibration import _sha256
 
     return {
         "file": path if is_stdin(path) else str(Path(path).resolve()),

@@ -62,6 +62,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
+from . import staging
 from .errors import EstimationError, InputError, name_values
 from .factors import (
     DEFAULT_ROBUST_K,
@@ -74,12 +75,22 @@ from .factors import (
     parameter_information,
     sighting_residuals,
 )
-from .frames import ARCSEC, Model, bridge_variance
+from .frames import ALL_PARAMS, ARCSEC, DEFAULT_PARAMS, Model, bridge_variance, is_param
+from .guard import run
 from .identifiability import WEAK_SIGMA_ARCSEC, analyze
-from .outputs import atomic_write_text, write_json
-from .priors import check_priors
+from .limits import KNOT_S, PARAM_ARCSEC, check_knots, check_random_walk, check_range
+from .outputs import (
+    atomic_write_text,
+    check_paths,
+    human_text_off,
+    protect,
+    stdout_taken,
+    write_json,
+)
+from .priors import check_priors, parse_prior
 from .results import Estimate, held_values
 from .session import Session
+from .stdio import resolve
 
 SCHULER_PERIOD_S = 84.4 * 60.0
 """Schuler period 2 pi sqrt(R_earth / g) = 84.4 min (R = 6371 km, g = 9.81 m/s^2)."""
@@ -238,7 +249,6 @@ def drift_model(
     ``schuler=True`` gives every estimated INS level error (``droll dpitch`` for the euler
     model, ``eps_n eps_e`` for the level model) a Schuler sin/cos pair; a list names them.
     """
-    from .limits import KNOT_S, check_random_walk, check_range
 
     rw = {name: check_random_walk(name, q) * ARCSEC for name, q in random_walk_arcsec.items()}
     check_range(knot_s, *KNOT_S, "--knot-s", "a positive knot spacing in seconds, e.g. --knot-s 60")
@@ -781,7 +791,6 @@ def _batch(
 ) -> Estimate:
     """The batch smoother: the drift graph solved by the staged estimator of
     :mod:`inscal_fg.staging` (the same stages as the constant-bias solve)."""
-    from . import staging
 
     t_start = time.perf_counter()
     session = _sorted_session(session)
@@ -790,8 +799,6 @@ def _batch(
     data, noise = _sighting_data(session, sigma_arcsec)
     source = {"given": "given", "session sigmas": "session"}.get(noise, "estimated")
     if data.t_s.size:  # the knots are bounded before any is allocated
-        from .limits import check_knots
-
         span = float(np.max(data.t_s) - np.min(data.t_s))
         check_knots(span, dm.knot_s, len(dm.random_walk))
     knots = KnotLayout.covering(data.t_s, dm.knot_s)
@@ -1436,13 +1443,11 @@ def _format_values(model: Model, x: np.ndarray, sig: np.ndarray | None, names) -
 
 def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.drift") -> int:
     """Run the drift command; returns the exit code (0, 2 bad input, 3 estimation failed)."""
-    from .guard import run
 
     return run(build_parser(prog), _main, argv)
 
 
 def _main(args) -> int:
-    from .outputs import check_paths, human_text_off, stdout_taken
 
     outs = {"--json": args.json, "--series": args.series}
     check_paths(outs)
@@ -1452,11 +1457,7 @@ def _main(args) -> int:
 
 
 def _run(args) -> int:
-    from .frames import DEFAULT_PARAMS
-    from .outputs import protect
-    from .priors import parse_prior
     from .session import read_session
-    from .stdio import resolve
 
     args.session = resolve(args.session)  # '-': standard input, named <stdin>
     protect(args.session)
@@ -1476,8 +1477,6 @@ def _run(args) -> int:
         name, value, sigma = parse_prior(text)
         priors[name] = (value, sigma)
     fixed = name_values(args.fixed, "--fixed", example="tilt_stbd=-15")
-    from .frames import ALL_PARAMS, is_param
-    from .limits import PARAM_ARCSEC, check_range
 
     for name, v in fixed.items():
         if not is_param(name):

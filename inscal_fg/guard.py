@@ -41,7 +41,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from . import outputs
+from . import __version__, outputs, stdio
 from .errors import EstimationError, InputError
 
 DEBUG_ENV = "INSCAL_FG_DEBUG"
@@ -91,8 +91,6 @@ def prepare(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def _bug_line(err: BaseException, debug: bool) -> str:
-    from . import __version__
-
     first = one_line(err)[:300]
     what = f"{type(err).__name__}: {first}" if first else type(err).__name__
     more = (
@@ -185,7 +183,6 @@ def run(
     if depth == 0:
         _SIGNALLED.clear()
         _HELD.clear()
-        from . import stdio
 
         stdio.reset()  # standard input is read afresh by each run (inscal_fg.stdio)
     try:

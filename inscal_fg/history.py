@@ -33,7 +33,10 @@ from . import calibration
 from .calibration import CHANGE_THRESHOLD
 from .errors import InputError, located
 from .frames import INS_PARAMS
+from .guard import run
 from .joint_calibration import base_name
+from .outputs import check_paths, protect, stdout_taken, write_json
+from .report import _pyplot, _save
 
 DATE_KEY = "_history_date"
 """Where :func:`load_all` keeps a ``--date`` given for a calibration (not a file key)."""
@@ -272,7 +275,6 @@ def control_chart(hist: dict[str, Any], path: str) -> None:
     """The control chart (PNG, or the format of the suffix): one panel per term, each
     calibration's value with 1-sigma bars, the baseline (control line) and its 3-sigma limits,
     changed and out-of-limit points in red."""
-    from .report import _pyplot, _save
 
     plt = _pyplot()
     names = list(hist["terms"])
@@ -351,7 +353,6 @@ def build_parser(prog: str = "python -m inscal_fg.history") -> argparse.Argument
 def _main(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.threshold) and args.threshold > 0):
         raise InputError("--threshold must be a positive number, e.g. 3")
-    from .outputs import check_paths, protect, stdout_taken
 
     outs = {"--json": args.json, "--plot": args.plot}
     check_paths(outs, no_stdout=("--plot",))
@@ -360,8 +361,6 @@ def _main(args: argparse.Namespace) -> int:
     dates = parse_dates(args.date, args.calibrations)
     hist = build(load_all(args.calibrations, dates), args.threshold)
     if args.json:
-        from .outputs import write_json
-
         write_json(args.json, hist)
     if args.plot:
         control_chart(hist, args.plot)
@@ -372,7 +371,6 @@ def _main(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.history") -> int:
     """Run the history command; returns the exit code."""
-    from .guard import run
 
     words = list(sys.argv[1:] if argv is None else argv)
     return run(build_parser(prog), _main, words)

@@ -29,13 +29,18 @@ import numpy as np
 
 from . import __version__
 from .frames import ARCSEC
+from .joint_outputs import write_figure
 from .report import (
     METHOD_LABELS,
     Comparison,
+    _pyplot,
+    _save,
     atomic_write_text,
+    combination_text,
     figure_convergence,
     figure_residuals,
     figure_series,
+    kept_mask,
     residual_table,
 )
 
@@ -143,7 +148,6 @@ def figure_sky_map(comp: Comparison, path: Path) -> None:
     """The sightings on the sky: reference azimuth (North up, East right) and elevation
     (zenith at the centre, the horizon at the rim), one colour per pass, rejected sightings as
     red crosses."""
-    from .report import _pyplot, _save, kept_mask
 
     plt = _pyplot()
     s = comp.session
@@ -347,7 +351,6 @@ def joint_figures(table: Any, checks: dict[str, Any] | None) -> list[dict[str, s
 
 
 def _joint_figures(table: Any, checks: dict[str, Any] | None) -> list[dict[str, str]]:
-    from .joint_outputs import write_figure
 
     out = []
     keys = list(dict.fromkeys(zip(table["session"], table["instrument"], strict=True)))
@@ -415,7 +418,6 @@ def render_joint(obj: dict[str, Any], table: Any) -> str:
 
 
 def _combination_text(c: dict[str, Any]) -> str:
-    from .report import combination_text
 
     return combination_text(c)
 

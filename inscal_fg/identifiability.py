@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import EstimationError
 from .frames import ARCSEC
 
 NULL_RCOND: float = 1e-9
@@ -360,8 +361,6 @@ def analyze(
     k = len(names)
     F = 0.5 * (np.asarray(information, dtype=float) + np.asarray(information, dtype=float).T)
     if not np.all(np.isfinite(F)):
-        from .errors import EstimationError
-
         bad = [n for j, n in enumerate(names) if not np.all(np.isfinite(F[j]))]
         raise EstimationError(
             f"the information of {', '.join(bad)} is not finite (a sighting at elevation 0 or "

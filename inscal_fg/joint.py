@@ -37,11 +37,13 @@ import gtsam
 import numpy as np
 
 from . import factors, staging
+from . import simulate as sim
+from .drift import random_walk_factors
 from .errors import EstimationError, InputError
 from .frames import ARCSEC, INS_PARAMS, Model, is_param
 from .identifiability import WEAK_SIGMA_ARCSEC, analyze
 from .results import held_values
-from .session import Session
+from .session import Session, session_from_frame
 
 INSTRUMENT_COLUMN = "instrument"
 INSTRUMENT_NAME = re.compile(r"[A-Za-z0-9_.\-]{1,40}")
@@ -613,7 +615,6 @@ def _random_walks(
     between-factors, ``links`` (key positions a, b and sigma of each), ``knots``
     ({label position: (key positions, knot times)}), ``names`` of every key and ``T`` (labels
     x keys: a constant label's unit row, a walk's mean weights over its sightings)."""
-    from .drift import random_walk_factors
 
     if not (math.isfinite(knot_s) and knot_s > 0):
         raise InputError(f"--knot-s {knot_s:g}: give a positive number of seconds")
@@ -758,9 +759,6 @@ def plan_ship(
     ``sigma_arcsec``). Priors ``{NAME: (value, sigma)}`` arcsec by label or unqualified name
     (every copy). Default parameters: the INS model's and the six mounting and reading terms
     ``tilt_bow tilt_stbd c b g h``."""
-    from . import simulate as sim
-    from .session import session_from_frame
-
     noise = float(overrides.pop("sigma_arcsec", sim.PRESETS["cruise"].get("sigma_arcsec", 1.0)))
     if not (math.isfinite(noise) and noise > 0):
         raise InputError("sigma_arcsec of the planned sessions must be > 0; give the noise")

@@ -36,7 +36,10 @@ from typing import Any
 import numpy as np
 
 from . import checks as ck
+from . import joint
+from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, INS_PARAMS
+from .joint import instrument_labels, solve, split_label
 from .session import Session
 
 GROUPED = ("noise_level", "whiteness", "ins_model", "outliers", "passes")
@@ -82,7 +85,6 @@ class SessionView:
 def instruments_of(sessions: list[Session]) -> list[np.ndarray]:
     """The instrument name of every sighting of each session (None: no column anywhere;
     ``default`` for a session without the column beside one with it: as :mod:`joint`)."""
-    from .joint import instrument_labels
 
     labelled = [instrument_labels(s) for s in sessions]
     any_inst = any(lab is not None for lab in labelled)
@@ -355,7 +357,6 @@ def cross_instrument_correlation(v: SessionView, s0: float, code: np.ndarray):
 def _shared_walk_advice(c: ck.Check, plan: Any) -> None:
     """A label shared by the sessions cannot be a walk (a walk runs within a session): say how
     to make it one."""
-    from .joint import split_label
 
     drifting = c.details.get("drifting", [])
     shared = [d for d in drifting if plan.n_sessions > 1 and split_label(d)[2] is None]
@@ -369,8 +370,6 @@ def _shared_walk_advice(c: ck.Check, plan: Any) -> None:
 def other_model_fit(est: Any, sessions: list[Session], options: dict[str, Any]):
     """The other INS model (euler <-> level) solved jointly on the kept sightings (no robust
     kernel): ``(joint estimate, other Model, kept sessions)`` or None."""
-    from . import joint
-    from .errors import EstimationError, InputError
 
     other = ck.other_ins_model(est.plan.model)
     if other is None:
@@ -461,8 +460,6 @@ def joint_model_dependence(est: Any, e2: Any) -> list[dict[str, Any]]:
     """:func:`inscal_fg.checks.model_dependence` on a joint answer ``est`` and the other INS
     model's joint fit ``e2`` (labels; each entry also names its ``session``, None when
     shared). ``e2`` is solved with the sigmas trusted: its sigmas are put at ``est``'s s0."""
-    from .frames import ARCSEC
-    from .joint import split_label
 
     id1, id2 = est.identifiability or {}, e2.identifiability or {}
     sig1, sig2 = est.sigma_arcsec(), e2.sigma_arcsec() * (est.s0 or 1.0)
@@ -799,7 +796,6 @@ def suggest_random_walks(est, sessions, given: dict[str, float]) -> dict[str, An
     on each session's labels. Returns ``{"found": {LABEL: Q}, "knot_s", "sessions": [{session,
     found, tests, critical, knot_s}], "shared_drifting": [labels]}``: a label shared by the
     sessions that drifts cannot be a walk (it is listed, not fitted)."""
-    from .joint import split_label
 
     plan = est.plan
     found: dict[str, float] = {}
@@ -839,7 +835,6 @@ def knot_budget(series: dict[str, Any], random_walk: dict[str, float], knot_s: f
 
 def auto_ins_params(priors: dict[str, Any], random_walk: dict[str, float], ins_model: str):
     """Names of priors or walks on INS parameters (they name one model: auto is refused)."""
-    from .joint import split_label
 
     return [
         n for n in list(priors) + list(random_walk) if split_label(n)[0] in INS_PARAMS[ins_model]
@@ -863,8 +858,6 @@ def choose_auto(
     session's random-walk search (:func:`suggest_random_walks`). Updates ``options``
     (``random_walk``, ``knot_s``, ``per_session``/``shared`` when the model changes) and
     ``auto`` (the JSON's ``model.auto``); returns the model."""
-    from .errors import InputError, located
-    from .joint import solve
 
     base = {**options, "random_walk": {}, "knot_s": None}
     est = solve(sessions, model, base)

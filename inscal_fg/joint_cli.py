@@ -15,10 +15,31 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__, joint
+from . import __version__, joint, joint_calibration
+from .calibration import format_previous
+from .checks import to_ins_model
+from .command import STRICT_EXIT, check_outputs, read_input
 from .errors import InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
+from .guard import hold_warning, release_warnings
+from .html_report import write_joint_report
+from .identifiability import WEAK_SIGMA_ARCSEC
 from .joint import solve  # noqa: F401
+from .joint_checks import choose_auto, run_joint_checks
+from .joint_outputs import residual_table, write_figure, write_residuals_csv
+from .outputs import protect, same_file, to_stdout
+from .priors import parse_prior
+from .report import (
+    _wrap,
+    combination_text,
+    load_truth,
+    session_span,
+    tilt_derived,
+    truth_path_for,
+    write_result,
+)
+from .stdio import STDIN_NAME, resolve
+from .tpoint import model_params, read_model
 
 UNSUPPORTED: tuple[tuple[str, str], ...] = ()
 """Options of ``compare`` not available with several sessions or instruments in this version
@@ -81,7 +102,6 @@ def model_from_file(args: argparse.Namespace, sessions: list) -> tuple[Model, di
     session has INS attitude, and its ``=`` terms are held at their values for every instrument
     (``{NAME: arcsec}``, one held at zero is simply not fitted), as
     :func:`inscal_fg.compare.build_model` does for one session. Returns (model, held values)."""
-    from .tpoint import model_params, read_model
 
     if args.params:
         raise InputError(located(None, None, "--model", "given with --params", "give one of them"))
@@ -136,7 +156,6 @@ def parse_params(args: argparse.Namespace, tpoint: bool) -> tuple[Model, list[st
 
 def parse_priors(items: list[str]) -> dict[str, tuple[float, float]]:
     """``--prior LABEL=VALUE+-SIGMA``: priors.parse_prior's checks on the base name."""
-    from .priors import parse_prior
 
     out: dict[str, tuple[float, float]] = {}
     for item in items:
@@ -231,8 +250,6 @@ def build_json(
         )
     shared_labels = [lab for lab, p in zip(est.names, est.plan.parts, strict=True) if p[2] is None]
     if reads is not None:  # the sessions' span, format and reader warnings, as one session's
-        from .report import session_span
-
         for entry, s in zip(sessions, reads, strict=True):
             entry.update(
                 {"format": s.source_format, **session_span(s), "warnings": list(s.warnings)}
@@ -279,8 +296,6 @@ def estimator_entry(est: joint.JointEstimate, params: dict[str, Any]) -> dict[st
     magnitude and azimuth of each instrument's pair (``I@T1``, ``A_c_deg@T1``); the noise
     figures are the ``joint`` block's. No ``rejected_rows``: row numbers are per session
     (``sessions[].rejected_rows``)."""
-    from .identifiability import WEAK_SIGMA_ARCSEC
-    from .report import tilt_derived
 
     ident = est.identifiability
     weak = float(ident.get("weak_sigma_arcsec", WEAK_SIGMA_ARCSEC))
@@ -396,7 +411,6 @@ def format_table(obj: dict[str, Any]) -> str:
             "",
             "Undetermined (only combinations are determined): " + " ".join(ident["undetermined"]),
         ]
-        from .report import combination_text
 
         for c in combos:
             lines.append("  " + combination_text(c))
@@ -409,8 +423,6 @@ def format_table(obj: dict[str, Any]) -> str:
         if key in auto:
             lines.append(f"{key.replace('_', '-')} auto: {auto[key]['text']}")
     if checks is not None and checks["failed"]:
-        from .report import _wrap
-
         lines += ["", "model checks that failed (details in the JSON's checks):"]
         for nm in checks["failed"]:
             for g in checks["items"][nm]["groups"] or [checks["items"][nm]]:
@@ -431,11 +443,6 @@ def format_table(obj: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace, argv: list[str]) -> int:
     """The joint run of ``compare`` (see the module docstring); returns the exit code."""
-    from .command import check_outputs, read_input
-    from .guard import hold_warning, release_warnings
-    from .outputs import protect, same_file, to_stdout
-    from .report import load_truth, truth_path_for, write_result
-    from .stdio import STDIN_NAME, resolve
 
     for attr, opt in UNSUPPORTED:
         if getattr(args, attr, None):
@@ -446,7 +453,6 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     ins_auto = args.ins_model == "auto"
     if ins_auto:
         args.ins_model = "euler"
-        from .checks import to_ins_model
 
         for attr in ("params", "per_session", "shared"):  # either model's INS names
             items = _names(getattr(args, attr, None), "--" + attr.replace("_", "-"))
@@ -554,8 +560,6 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         "prior_gaussian": None,
         "fixed": held,
     }
-    from . import joint_calibration
-    from .joint_checks import choose_auto, run_joint_checks
 
     auto: dict[str, Any] = {}
     if ins_auto or rw_auto:  # chosen on the sessions alone (before any --prior-from)
@@ -608,29 +612,21 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     if args.json:  # '-': standard output, copied there when the run commits
         write_result(args.json, obj)
     if args.residuals or args.plot or args.report:
-        from .joint_outputs import residual_table, write_figure, write_residuals_csv
-
         table = residual_table(est, sessions, paths)
         if args.residuals:
             write_residuals_csv(args.residuals, table)
         if args.plot:
             write_figure(args.plot, table, checks)
         if args.report:
-            from .html_report import write_joint_report
-
             write_joint_report(args.report, obj, table)
     if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(obj))
         if "previous" in obj:
-            from .calibration import format_previous
-
             sys.stdout.write("\n" + format_previous(obj["previous"]))
     if checks["failed_delivered"]:  # the joint answer's checks (no reference runs here)
         print(f"warning: model checks failed: {checks['summary'][len('checks: FAILED '):]}",
               file=sys.stderr)  # fmt: skip
         if args.strict or getattr(args, "strict_references", False):
-            from .command import STRICT_EXIT
-
             return STRICT_EXIT
     return 0
 

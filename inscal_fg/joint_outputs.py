@@ -13,7 +13,7 @@ import pandas as pd
 
 from .frames import ARCSEC
 from .outputs import atomic_write
-from .report import sighting_columns
+from .report import IMAGE_SUFFIXES, _pyplot, _save, sighting_columns
 from .session import Session
 
 RESIDUAL_COLUMNS = (
@@ -72,7 +72,6 @@ def write_figure(target: str | os.PathLike, df: pd.DataFrame, checks: dict | Non
     the joint calibration (azimuth x cos E and elevation) against time and against the deck
     elevation, rejected sightings as red crosses (clipped to the panel and marked), the failed
     checks of that session or instrument in the row's title."""
-    from .report import IMAGE_SUFFIXES, _pyplot, _save
 
     target = Path(target)
     if target.suffix.lower() not in IMAGE_SUFFIXES:

@@ -50,6 +50,8 @@ import numpy as np
 from . import frames
 from .errors import EstimationError, InputError
 from .frames import ARCSEC, INS_PARAMS, THEODOLITE_PARAMS, Model
+from .identifiability import analyze
+from .priors import check_priors
 from .results import Estimate, held_values
 from .session import Session
 
@@ -890,7 +892,6 @@ def _parse_priors(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(x0 rad, sigma0 rad, from_user bool) in model order; the priors are checked as every
     estimator checks them (:func:`inscal_fg.priors.check_priors`)."""
-    from .priors import check_priors
 
     x0 = np.zeros(model.k)
     s0 = np.full(model.k, broad_arcsec * ARCSEC)
@@ -1040,7 +1041,6 @@ def ekf(
     # direction of it is undetermined, whatever the noise level. (The filter's own P is no
     # guide there: an EKF re-linearized along an unobservable direction gains spurious
     # information -- the known EKF inconsistency.) A large sigma makes a parameter weak.
-    from .identifiability import analyze
 
     F = np.zeros((model.k, model.k))
     for start in range(0, s.n, 50_000):  # in chunks: bounded memory for long sessions

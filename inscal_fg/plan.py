@@ -38,11 +38,20 @@ from typing import Any
 import numpy as np
 
 from . import frames
+from . import simulate as sim
 from .errors import InputError
+from .factors import SightingData, _prior_information, parameter_information
 from .frames import ARCSEC, Model
+from .guard import run
 from .identifiability import analyze
-from .outputs import protect
-from .session import Session
+from .joint import format_ship_plan, plan_ship
+from .joint_cli import parse_priors
+from .limits import check_range, check_sigma_arcsec
+from .outputs import check_paths, human_text_off, protect, stdout_taken, write_json
+from .priors import check_priors, parse_prior
+from .session import Session, session_from_frame
+from .simulate import Scenario, kind_text
+from .stdio import check_input_file
 
 
 @dataclass
@@ -88,7 +97,6 @@ def crlb(
     ``sigma_arcsec`` per sky component (1 arcsec if None); ``priors`` {NAME: (value, sigma)}
     arcsec. Returns ``({NAME: sigma_arcsec or None}, information (k, k) rad^-2, analyze dict)``.
     """
-    from .factors import SightingData, _prior_information, parameter_information
 
     x = np.zeros(model.k) if x is None else np.asarray(x, dtype=float)
     sig = (sigma_arcsec if sigma_arcsec is not None else 1.0) * ARCSEC
@@ -129,9 +137,6 @@ def plan(
     of the scenario are the linearization point; the planned noise is its ``sigma_arcsec``.
     ``seed`` only picks the catalogue stars of a star scenario.
     """
-    from . import simulate as sim
-    from .session import session_from_frame
-
     if isinstance(scenario, str):
         base = sim.preset(scenario)
         for axis in ("roll", "pitch"):
@@ -160,7 +165,6 @@ def plan(
         sc = sim.preset(scenario, **overrides)
     else:
         sc = dataclasses.replace(scenario, **overrides).validated()
-    from .limits import check_range, check_sigma_arcsec
 
     if duration_s is not None:
         check_range(
@@ -178,7 +182,6 @@ def plan(
     check_sigma_arcsec(noise, "--sigma-arcsec")
     if model is None:
         model = Model(sc.ins_model, frames.DEFAULT_PARAMS[sc.ins_model])
-    from .priors import check_priors
 
     check_priors(model, priors)  # a prior on a parameter that is not planned: one line
     if model.ins_model != sc.ins_model:
@@ -215,7 +218,6 @@ def plan(
 # --------------------------------------------------------------------------------------------
 def _field_value(name: str, value: Any, where: str) -> Any:
     """A Scenario setting from text (command line) or a parsed file value, by its type."""
-    from .simulate import Scenario
 
     kinds = {f.name: str(f.type) for f in dataclasses.fields(Scenario)}
     if name not in kinds or name == "name":
@@ -248,13 +250,10 @@ def _field_value(name: str, value: Any, where: str) -> Any:
             return float(value)
         return str(value)
     except (TypeError, ValueError):
-        from .simulate import kind_text
-
         raise InputError(f"{where}: {name} = {value!r}: give {kind_text(kind)}") from None
 
 
 def _read_plan_file(path: str) -> dict[str, Any]:
-    from .stdio import check_input_file
 
     check_input_file(path, "plan file")
     try:
@@ -271,7 +270,6 @@ def _read_plan_file(path: str) -> dict[str, Any]:
 
 
 def _priors_from(items: Any, where: str) -> dict[str, tuple[float, float]]:
-    from .priors import parse_prior
 
     out: dict[str, tuple[float, float]] = {}
     if isinstance(items, dict):
@@ -362,8 +360,6 @@ def _build(args: argparse.Namespace) -> tuple[str, dict[str, Any], Model | None,
     model = None
     ins = settings.get("ins_model")
     if params is not None or ins is not None:
-        from . import simulate as sim
-
         if ins is None:
             ins = sim.PRESETS.get(scenario, {}).get("ins_model", "euler")
         if ins not in frames.DEFAULT_PARAMS:  # --set ins_model=... reaches here unchecked
@@ -464,13 +460,11 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.pla
     p.add_argument(
         "--json", help="also write the plan as JSON to this file ('-': standard output, no table)"
     )
-    from .guard import run
 
     return run(p, _main, argv)
 
 
 def _main(args: argparse.Namespace) -> int:
-    from .outputs import check_paths, human_text_off, stdout_taken
 
     check_paths({"--json": args.json})
     with human_text_off(stdout_taken({"--json": args.json})):  # '-': the JSON alone on stdout
@@ -478,7 +472,6 @@ def _main(args: argparse.Namespace) -> int:
 
 
 def _plan(args: argparse.Namespace) -> int:
-    from .outputs import write_json
 
     protect(args.file)
     if args.ship:
@@ -496,9 +489,6 @@ def _plan(args: argparse.Namespace) -> int:
 
 def _main_ship(args: argparse.Namespace) -> int:
     """``--ship PRESET``: :func:`inscal_fg.joint.plan_ship` and its comparison table."""
-    from .joint import format_ship_plan, plan_ship
-    from .joint_cli import parse_priors
-    from .outputs import write_json
 
     taken = {"ship", "n", "sigma_arcsec", "params", "prior", "json", "seed", "ins_model"}
     taken |= {"weak_sigma_arcsec"}

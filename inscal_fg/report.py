@@ -40,6 +40,8 @@ from .results import (
     sky_residuals,
 )
 from .session import Session
+from .stdio import check_input_file
+from .terms import is_term, lookup, tpoint_sign
 
 METHOD_ORDER: tuple[str, ...] = ("factor_graph", "kalman_paper", "ekf")
 IMAGE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
@@ -218,7 +220,6 @@ def truth_path_for(session_file: str | os.PathLike) -> Path:
 
 def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     """Read a simulator truth file: ``{"ins_model", "params": {NAME: arcsec}, ...}``."""
-    from .stdio import check_input_file
 
     check_input_file(path, "truth file")
     try:
@@ -489,7 +490,6 @@ def tpoint_terms(comp: Comparison) -> dict[str, dict[str, float | None]] | None:
     out: dict[str, dict[str, float | None]] = {}
     determined = dict(zip(est.model.params, _determined(est), strict=True))
     basic = [(term, name, sn, ss) for term, name, sn, ss in TPOINT_TERMS if name in params]
-    from .terms import is_term, lookup, tpoint_sign
 
     further = [  # TPOINT's other terms of the term table (NRX ..., harmonic terms), in model order
         (lookup(n).tpoint, n, tpoint_sign(n, "north"), tpoint_sign(n, "south"))

@@ -26,6 +26,7 @@ import pandas as pd
 from . import limits, stdio
 from .errors import InputError, located
 from .frames import Model, azel_to_vector, reading_to_level, residual_and_jacobian, wrap_2pi
+from .limits import check_rows
 
 
 @dataclass
@@ -319,7 +320,6 @@ def read_session(
         _fail(path_str, None, None, "this is a directory", "give the session CSV file")
     except OSError as err:
         _fail(path_str, None, None, f"cannot read the file ({err.strerror})", "check the path")
-    from .limits import check_rows
 
     sha = hashlib.sha256(raw).hexdigest() if digest else None  # of the bytes read
     scan = _scan(raw)
@@ -352,10 +352,9 @@ def _mapped(path: str) -> mmap.mmap | bytes:
     operating system's cache as they are read; a copy of 200 MB costs ~0.3 s on a loaded
     machine), or read as bytes where it cannot be mapped (an empty file); standard input's
     bytes for ``<stdin>`` (:mod:`inscal_fg.stdio`)."""
-    from .stdio import data, is_stdin
 
-    if is_stdin(path):
-        return data()
+    if stdio.is_stdin(path):
+        return stdio.data()
     with open(path, "rb") as fh:
         try:
             return mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)

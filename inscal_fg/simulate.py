@@ -46,9 +46,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import frames
-from .errors import InputError, name_values
+from . import astrometry, catalog, frames
+from .errors import InputError, located, name_values
 from .frames import ARCSEC
+from .guard import run
+from .limits import UTC_YEARS, check_rows
+from .outputs import atomic_write_text, check_paths, to_stdout
 
 SCHULER_PERIOD_S = 84.4 * 60.0
 """Schuler period of an INS level loop (84.4 min), sqrt(R_earth / g)."""
@@ -236,7 +239,6 @@ _RANGES: dict[str, tuple[float, float, str]] = {
 
 def _check_ranges(sc: Scenario, bad) -> None:
     """Every number of a scenario finite and within :data:`_RANGES`; the time readable."""
-    from .limits import UTC_YEARS, check_rows
 
     check_rows(sc.n, f"scenario {sc.name!r}: n")
     for name, (lo, hi, what) in _RANGES.items():
@@ -520,7 +522,6 @@ def _star_azel(stars: list, utc: np.ndarray, lat, lon, height, weather) -> tuple
     """Reference az/el (rad) through the astrometry module, exactly as the session reader calls
     it: catalogue values of each star, the UTC parsed back from the file's text
     (datetime64[ns]), the position and weather columns, no Earth-orientation override."""
-    from . import astrometry
 
     utc = np.asarray(utc).astype("datetime64[ns]")
 
@@ -550,8 +551,6 @@ def _approx_elevation(candidates: list, utc, lat_deg, lon_deg, height_m: float) 
     exact :func:`inscal_fg.astrometry.star_azel`."""
     import erfa
 
-    from . import astrometry
-
     d1, d2 = astrometry.utc_to_jd(np.asarray(utc).astype("datetime64[ns]"))
     zero = np.zeros_like(d1)
     with warnings.catch_warnings():
@@ -574,7 +573,6 @@ def _approx_elevation(candidates: list, utc, lat_deg, lon_deg, height_m: float) 
 def _choose_stars(sc: Scenario, rng: np.random.Generator, pass_utc, pass_lat, pass_lon) -> list:
     """One catalogue star per pass, visible (min_el..max_el) at the pass start: the user's
     list in turn, or a random visible star other than the previous one."""
-    from . import catalog
 
     if sc.stars:
         try:
@@ -875,7 +873,6 @@ def truth_json_text(truth: dict) -> str:
 
 
 def _atomic_write(path: str, text: str) -> None:
-    from .outputs import atomic_write_text
 
     atomic_write_text(path, text)
 
@@ -900,7 +897,6 @@ def write_session(table: pd.DataFrame, truth: dict, out: str, force: bool = Fals
 
 def read_truth(path: str) -> dict:
     """Load a truth JSON written by the simulator (a file that is not one: InputError)."""
-    from .errors import located
 
     try:
         with open(path, encoding="utf-8") as f:
@@ -1032,7 +1028,6 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.sim
     p.add_argument("--write-ref", action="store_true", help="also write ref_az_deg ref_el_deg")
     p.add_argument("--force", action="store_true", help="overwrite existing files")
     p.add_argument("--list", action="store_true", help="list the presets and exit")
-    from .guard import run
 
     return run(p, lambda args: _main(p, args), argv)
 
@@ -1044,7 +1039,6 @@ def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
         return 0
     if args.out is None:
         p.error("--out is required")
-    from .outputs import check_paths, to_stdout
 
     check_paths({"--out": args.out})
     if args.scenario in SHIP_PRESETS:
@@ -1057,8 +1051,6 @@ def _main(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     sc = build_scenario(args)
     table, truth = simulate(sc, args.seed)
     if to_stdout(args.out):  # '-': the session CSV alone on stdout, no truth file
-        from .outputs import atomic_write_text
-
         atomic_write_text(args.out, session_csv_text(table))
         for note in truth["warnings"]:
             print(f"warning: {note}", file=sys.stderr)

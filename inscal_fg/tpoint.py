@@ -36,10 +36,13 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from . import stdio
 from .errors import InputError, located
-from .limits import UTC_YEARS
+from .limits import PARAM_ARCSEC, UTC_YEARS
+from .outputs import atomic_write_text
 from .session import Session
 from .stdio import check_input_file
+from .terms import from_tpoint, is_term, lookup, tpoint_sign
 
 AZIMUTH_ZEROS = ("north", "south")
 _NUMBER = re.compile(r"^[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?$")  # ASCII digits only
@@ -270,10 +273,9 @@ def _read_lines(name: str) -> list[str]:
     checks; a file that cannot be read, or is not ASCII/UTF-8 text (:func:`_text`), is an
     :class:`~inscal_fg.errors.InputError`."""
     check_input_file(name, "TPOINT file")
-    from .stdio import data, is_stdin
 
-    if is_stdin(name):
-        return data().decode(errors="replace").splitlines()
+    if stdio.is_stdin(name):
+        return stdio.data().decode(errors="replace").splitlines()
     try:
         raw = Path(name).read_bytes()
     except OSError as e:
@@ -474,10 +476,9 @@ def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
 def looks_like_indat(path: str | Path) -> bool:
     """True if the file reads like a TPOINT INDAT file: a caption line, then option lines
     starting with ':', then a line starting with three numbers (the latitude). Never raises."""
-    from .stdio import data, is_stdin
 
-    if is_stdin(path):
-        lines = data()[: 1 << 20].decode(errors="replace").splitlines()
+    if stdio.is_stdin(path):
+        lines = stdio.data()[: 1 << 20].decode(errors="replace").splitlines()
         head = [_clean(line) for line in lines[:200]]
     elif not Path(path).is_file():  # a device or a pipe is not read here (no end)
         return False
@@ -595,7 +596,6 @@ class ModTerm:
     @property
     def name(self) -> str:
         """The project's parameter name (``IA`` -> ``g``, ``TX10`` -> ``tx``, ``HASA2``)."""
-        from .terms import from_tpoint
 
         return from_tpoint(self.tpoint)
 
@@ -664,7 +664,6 @@ def _bounded(tok: str, lo: float, hi: float, where: tuple[str, int], what: str, 
 def _term_value(tname: str, tok: str, where: tuple[str, int], fixed: bool) -> float:
     """A term's value (arcsec): within the range of a calibration parameter
     (:data:`inscal_fg.limits.PARAM_ARCSEC`, as ``--prior`` and ``--fixed`` values)."""
-    from .limits import PARAM_ARCSEC
 
     v = float(tok)
     if not (math.isfinite(v) and abs(v) <= PARAM_ARCSEC):
@@ -708,7 +707,6 @@ def read_model(path: str | Path) -> TpointModelFile:
 
 
 def _read_model(name: str) -> TpointModelFile:
-    from .limits import PARAM_ARCSEC
 
     lines = _read_lines(name)
     body = [(i, _clean(t)) for i, t in enumerate(lines, start=1)]
@@ -849,8 +847,6 @@ def _writable(
     """The caption to write (one printable line that does not read as a comment), after
     checking that every number of ``model`` is one :func:`read_model` accepts: a one-line
     InputError ``WHERE: what; FIX`` naming the field otherwise (nothing is written)."""
-    from .limits import PARAM_ARCSEC
-    from .terms import from_tpoint
 
     def refuse(what: str) -> None:
         raise InputError(located(where, None, None, what, fix))
@@ -925,7 +921,6 @@ def model_text(model: TpointModelFile, where: str = "TPOINT model file") -> str:
 
 def write_model(path: str | Path, model: TpointModelFile) -> None:
     """Write :func:`model_text` to ``path`` atomically (complete or not at all)."""
-    from .outputs import atomic_write_text
 
     atomic_write_text(path, model_text(model, where=str(path)))
 
@@ -938,7 +933,6 @@ def model_params(
     whose azimuth was read with ``azimuth_zero``. A fixed term held at zero is simply left out
     of the fit (it is zero in the model anyway). Raises InputError for a term with no
     equivalent in that convention (NRX, NRY, CRX, CRY of a south-based file)."""
-    from .terms import tpoint_sign
 
     params: list[str] = []
     fixed: dict[str, float] = {}
@@ -1031,7 +1025,6 @@ def model_from_terms(
     the sky RMS. With a ``template`` (the ``--model`` file) the terms keep its order, spelling
     (``TX10``) and ``&`` flags, its fixed terms are written as fixed (``=``); terms fitted
     beyond it follow."""
-    from .terms import lookup, tpoint_sign
 
     k = len(terms)
     scale = math.sqrt((2 * n_used - k) / n_used) if noise_estimated and n_used > 0 else 1.0
@@ -1105,7 +1098,6 @@ def model_from_record(rec: dict[str, Any]) -> TpointModelFile:
     """:func:`model_record` read back (ValueError, KeyError or TypeError when malformed: also
     for a number :func:`read_model` would refuse, such as a value beyond +-10 deg or a count
     that is not a whole number)."""
-    from .terms import from_tpoint
 
     terms = []
     try:
@@ -1139,6 +1131,5 @@ def model_from_record(rec: dict[str, Any]) -> TpointModelFile:
 
 
 def _is_term_name(name: str) -> bool:
-    from .terms import is_term
 
     return is_term(name)
