@@ -48,8 +48,13 @@ from typing import Any
 
 import numpy as np
 
+from . import drift, factors
+from .errors import EstimationError
+from .factors import NOMINAL_SIGMA_ARCSEC, SightingData, information_and_geometry
 from .frames import ARCSEC, INS_PARAMS, Model
-from .results import Estimate
+from .identifiability import analyze
+from .kalman_ref import split_passes
+from .results import METHOD_LABELS, Estimate, fixed_of, per_sighting_x, sky_residuals
 from .session import Session
 
 
@@ -212,7 +217,6 @@ def sky_sigma_of(session: Session) -> tuple[np.ndarray, bool]:
 def pass_labels(session: Session) -> tuple[np.ndarray, list[str]]:
     """Pass label of each sighting (0..P-1) and each pass's name: its pass_id when the session
     has one, else ``#N (rows A-B)``."""
-    from .kalman_ref import split_passes
 
     labels = split_passes(session)
     if not labels.size:
@@ -301,8 +305,6 @@ def model_chunks(
 def fit_residuals(session: Session, est: Estimate, labels=None, names=None) -> FitResiduals:
     """:class:`FitResiduals` of the factor graph's estimate (or any constant estimate) on its
     kept sightings."""
-    from .report import fixed_of, per_sighting_x
-
     idx = kept_in_time_order(session, est)
     if labels is None:
         labels, names = pass_labels(session)
@@ -323,8 +325,6 @@ def fit_residuals(session: Session, est: Estimate, labels=None, names=None) -> F
             r[sl] = rc
             J[sl] = Jc
     else:  # a time-varying fit: residuals at each sighting's own parameters, no Jacobian
-        from .report import sky_residuals
-
         r = sky_residuals(session, est.model, np.asarray(x), fixed_of(est))[idx]
         J = None
     dof = max(2 * idx.size - est.model.k, 1)
@@ -854,7 +854,6 @@ def knot_s_within_budget(
     docs/drift.md, the same test as the solve's warning), else the longest round spacing that
     is. Between knots the smoother's line leaves the bridge out, so the sightings see it as
     correlated noise the sigmas do not count: coarse knots make the sigmas optimistic."""
-    from . import drift
 
     q_rad = {n: q * ARCSEC for n, q in random_walk_arcsec.items()}
     limits = drift.knot_budget_s(q_rad, est.series)
@@ -1035,9 +1034,6 @@ def _gauge_pins(session: Session, kept: np.ndarray, model: Model, x0: np.ndarray
     same strided sample of about 10,000 sightings, the same null test on the geometry and the
     same choice of parameter (the largest loading)."""
 
-    from .factors import NOMINAL_SIGMA_ARCSEC, SightingData, information_and_geometry
-    from .identifiability import analyze
-
     sample = kept[:: max(1, kept.size // 10000)]
     data = SightingData.from_session(session.subset(sample), NOMINAL_SIGMA_ARCSEC * ARCSEC)
     F0, G0 = information_and_geometry(data, model, x0, None)
@@ -1148,9 +1144,6 @@ def fit_other_model(
     (``full``, priors, or when Gauss-Newton does not converge): :func:`inscal_fg.factors.solve`
     with ``robust="none"``. ``fr``: this fit's :func:`fit_residuals` (its chi-square is then
     not evaluated again)."""
-    from . import factors
-    from .errors import EstimationError
-    from .report import fixed_of
 
     other = other_ins_model(est.model)
     if other is None:
@@ -1313,8 +1306,6 @@ def model_dependence(est: Estimate, res: dict[str, Any]) -> list[dict[str, Any]]
         sig2 = {n: (float(e2.sigma()[j]) / ARCSEC if e2.determined[j] else None)
                 for j, n in enumerate(other.params)}  # fmt: skip
     elif res.get("information") is not None:
-        from .identifiability import analyze
-
         try:
             sig2 = analyze(np.asarray(res["information"]) / s0**2, other.params)["sigma_arcsec"]
         except Exception:  # an information the analysis cannot read: no verdict on it
@@ -1551,8 +1542,6 @@ def inconsistent_advice(runs: dict[str, Any], names: list[str]) -> str:
     with sigmas (the EKF) is told its sigmas are not to be trusted; one without (the paper's
     pipeline reports values only) that its fixed noise setting or its model does not describe
     the session, so that its values are a reference only."""
-    from .report import METHOD_LABELS
-
     with_sigma = [n for n in names if getattr(runs[n].estimate, "cov", None) is not None]
     without = [n for n in names if n not in with_sigma]
     parts = []
@@ -1574,8 +1563,6 @@ def inconsistent_advice(runs: dict[str, Any], names: list[str]) -> str:
 
 def check_filters(runs: dict[str, Any]) -> Check:
     """NIS and movement of every filter that ran (``runs``: the compare MethodRuns)."""
-    from .report import METHOD_LABELS
-
     stat: dict[str, Any] = {}
     bad: list[str] = []
     diverged: list[str] = []
@@ -1889,8 +1876,6 @@ def checks_json(checks: list[Check], delivered: str | None = "factor_graph") -> 
 def summary_line(checks: list[Check], delivered: str | None = "factor_graph") -> str:
     """``checks: all passed``, ``checks: FAILED NAMES`` (the delivered estimate's), and when a
     reference fails: ``; references: FAILED filter_health (paper KF)``."""
-    from .report import METHOD_LABELS
-
     failed = [c.name for c in checks if c.failed]
     if not failed:
         return "checks: all passed"

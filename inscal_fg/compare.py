@@ -31,10 +31,13 @@ from typing import Any
 
 import numpy as np
 
+from . import guard
+from .command import FIGURE_OPTIONS, STRICT_EXIT, _same_path, check_outputs, read_input  # noqa: F401
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
 from .guard import hold_warning, release_warnings
-from .outputs import protect
+from .outputs import protect, to_stdout
+from .priors import parse_prior
 from .report import (
     IMAGE_SUFFIXES,
     METHOD_ORDER,
@@ -42,6 +45,7 @@ from .report import (
     MethodRun,
     build_json,
     format_table,
+    kept_mask,
     load_truth,
     truth_path_for,
     write_figures,
@@ -49,14 +53,18 @@ from .report import (
     write_result,
 )
 from .results import Estimate
-from .session import Session
-from .stdio import STDIN_NAME
+from .session import (
+    Session,
+    time_origin_utc,  # noqa: F401
+)
+from .stdio import STDIN_NAME, is_stdin, resolve
+from .terms import term_list_text
+from .tpoint import fit_model, model_params, read_model, write_model
 
 ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
 """Growing-prefix solutions the factor graph computes for the convergence figure (--plot)."""
 PROGRESS_AFTER_S = 2.0
-STRICT_EXIT = 4
 """Exit code of a run with ``--strict`` whose model checks failed."""
 DEFAULT_KNOT_S = 60.0
 """Knot spacing (s) of random walks when --knot-s is not given (the drift module's default)."""
@@ -262,7 +270,6 @@ def parse_priors(items: list[str]) -> dict[str, tuple[float, float]]:
     """``--prior`` values -> ``{NAME: (value_arcsec, sigma_arcsec)}`` via priors.parse_prior."""
     if not items:
         return {}
-    from .priors import parse_prior
 
     out: dict[str, tuple[float, float]] = {}
     for item in items:
@@ -281,8 +288,6 @@ def build_model(
     terms), else ``--params``, else the usual set of the INS model, else (TPOINT, a static
     mount) the eight theodolite terms."""
     if tpoint_model is not None:
-        from .tpoint import model_params
-
         if args.params:
             raise InputError(
                 located(None, None, "--model", "given with --params", "give one of them")
@@ -321,8 +326,6 @@ def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
     if arg is not None and not arg.strip():
         raise InputError("SESSION is an empty path; give a session file (or none for the example)")
     if arg is not None:
-        from .stdio import resolve
-
         yield str(resolve(arg)), False  # '-': standard input, read once, named <stdin>
         return
     res = importlib.resources.files("inscal_fg") / "data" / "example_session.csv"
@@ -332,121 +335,6 @@ def session_path(arg: str | None) -> Iterator[tuple[str, bool]]:
         )
     with importlib.resources.as_file(res) as p:
         yield str(p), True
-
-
-def read_input(
-    path: str,
-    fmt: str,
-    azimuth_zero: str,
-    sort: bool,
-    progress: Callable | None = None,
-    digest: bool = False,
-) -> Session:
-    """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one);
-    ``<stdin>``: standard input's bytes, as read by :func:`inscal_fg.stdio.take`.
-    ``digest``: the session carries the SHA-256 of the bytes read (``--save-calibration``)."""
-    from .stdio import is_stdin
-
-    if is_stdin(path):
-        pass
-    elif not os.path.exists(path):
-        raise InputError(located(path, None, None, "no such file", "check the path"))
-    if os.path.isdir(path):
-        raise InputError(located(path, None, None, "is a folder", "give a session file"))
-    if fmt == "auto":
-        try:
-            from .tpoint import looks_like_indat
-        except ImportError:
-            fmt = "csv"
-        else:
-            fmt = "tpoint" if looks_like_indat(path) else "csv"
-    if fmt == "tpoint":
-        from .tpoint import read_indat
-
-        return read_indat(path, azimuth_zero=azimuth_zero)
-    if azimuth_zero != "north":
-        raise InputError(
-            located(
-                path,
-                None,
-                None,
-                "--azimuth-zero south applies to TPOINT files only",
-                "session CSV azimuths are from North; drop the option or add --format tpoint",
-            )
-        )
-    from .session import read_session
-
-    return read_session(path, sort=sort, progress=progress, digest=digest)
-
-
-def _same_path(a: str, b: str) -> bool:
-    """The same file by identity (device and inode: ``a.csv`` and a hard or symbolic link to
-    it, ``./a.csv``), or the same resolved path when one does not exist yet."""
-    from .outputs import same_file
-
-    return same_file(a, b)
-
-
-FIGURE_OPTIONS = ("--plot",)
-"""Outputs that are images: ``-`` (standard output) is refused for them."""
-
-
-def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
-    """Refuse an output that is an input (or inside no writable place) or is given twice, an
-    empty output path, and more than one output going to standard output (``-``)."""
-    from .outputs import check_paths, to_stdout
-
-    check_paths(outputs, no_stdout=FIGURE_OPTIONS)
-    given = {opt: p for opt, p in outputs.items() if p and not to_stdout(p)}
-    for opt, p in given.items():
-        for inp in inputs:
-            if inp != STDIN_NAME and _same_path(p, inp):
-                raise InputError(
-                    located(
-                        p,
-                        None,
-                        None,
-                        f"{opt} would overwrite the input {inp}",
-                        "choose another output path",
-                    )
-                )
-        if opt != "--plot" and os.path.isdir(p):
-            raise InputError(located(p, None, None, f"{opt} is a folder", "give a file name"))
-        parent = Path(p).parent
-        if opt != "--plot" and not parent.is_dir():
-            raise InputError(
-                located(
-                    p,
-                    None,
-                    None,
-                    f"folder {parent} does not exist",
-                    "create it or choose another path",
-                )
-            )
-    plot = given.get("--plot")
-    if plot and Path(plot).suffix.lower() not in IMAGE_SUFFIXES and Path(plot).is_file():
-        raise InputError(
-            located(
-                plot,
-                None,
-                None,
-                "--plot is an existing file without an image suffix",
-                f"give OUT.png (or {', '.join(IMAGE_SUFFIXES)}) or a folder",
-            )
-        )
-    items = list(given.items())
-    for i, (o1, p1) in enumerate(items):
-        for o2, p2 in items[i + 1 :]:
-            if _same_path(p1, p2):
-                raise InputError(
-                    located(
-                        p1,
-                        None,
-                        None,
-                        f"{o1} and {o2} are the same file",
-                        "give each output its own path",
-                    )
-                )
 
 
 # --------------------------------------------------------------------------------------------
@@ -647,16 +535,6 @@ def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     return est
 
 
-def time_origin_utc(session: Session) -> str | None:
-    """The UTC of ``t_s = 0`` of a session with a ``utc`` column (ISO 8601, ns), else None: how
-    ``apply`` puts a log's ``utc`` on the session's ``t_s`` scale."""
-    if session.utc is None or not session.n:
-        return None
-    utc = np.asarray(session.utc, dtype="datetime64[ns]")
-    origin = utc[0] - np.timedelta64(int(round(float(session.t_s[0]) * 1e9)), "ns")
-    return str(origin) + "Z"
-
-
 def keep_per_sighting_track(est: Estimate, session: Session, knot_s: float) -> None:
     """A filter's per-sighting track: keep it exactly for the residuals
     (``est.info["x_per_sighting_rad"]``, (N, k), what the filter held at each sighting) and thin
@@ -735,16 +613,13 @@ def run_methods(
 def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.compare") -> int:
     """Run the comparison; returns the exit code (0, 2 bad input, 3 estimation failed, 4 a
     model check failed with ``--strict``)."""
-    from .guard import run
 
     words = list(sys.argv[1:] if argv is None else argv)
-    return run(build_parser(prog), lambda args: _main(args, words), words)
+    return guard.run(build_parser(prog), lambda args: _main(args, words), words)
 
 
 def _main(args: argparse.Namespace, argv: list[str]) -> int:
     if args.list_terms:
-        from .terms import term_list_text
-
         sys.stdout.write(term_list_text())
         return 0
     text = ",".join(METHOD_ORDER) if args.methods is None else args.methods
@@ -844,7 +719,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         }
         inputs += [f for f in (args.prior_from, args.previous, args.model) if f]
         check_outputs(outputs, inputs)
-        from .outputs import to_stdout
 
         if any(to_stdout(o) for o in outputs.values()):  # that output is stdout: no table
             args.quiet = True
@@ -870,8 +744,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
 
     tpoint_model = None
     if args.model:
-        from .tpoint import read_model
-
         tpoint_model = read_model(args.model)
     model, fixed = build_model(args, session, tpoint_model)
     for name in list(priors) + list(random_walk):
@@ -944,7 +816,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         with progress.step("drawing figures"):
             write_figures(args.plot, comp)
     if args.save_calibration:
-        from .apply import calibration_dict, save_calibration
+        from .calibration import calibration_dict, save_calibration
 
         est = runs["factor_graph"].estimate
         assert est is not None
@@ -957,7 +829,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 "session ended"
             )
         from .calibration import tpoint_model_block
-        from .report import kept_mask
 
         cal = calibration_dict(
             est,
@@ -976,9 +847,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         )
         save_calibration(args.save_calibration, cal)
     if args.tpoint_model:
-        from .report import kept_mask
-        from .tpoint import fit_model, write_model
-
         est = runs["factor_graph"].estimate
         mod, left_out = fit_model(
             est,
@@ -998,7 +866,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
             where = "--save-tpoint-model" if args.tpoint_model == "-" else args.tpoint_model
             print(f"warning: {where}: left out {' '.join(left_out)}", file=sys.stderr)
     if args.report:
-        from .html_report import write_report
+        from .html_report import write_report  # the report stack loads for --report only
 
         with progress.step("writing the report"):
             write_report(args.report, comp, numbers)
@@ -1113,8 +981,7 @@ def session_record(path: str, block: dict[str, Any], sha256: str | None = None) 
     """One ``sessions`` entry of a calibration file: the file, its SHA-256 (``sha256``: of the
     bytes read, :attr:`inscal_fg.session.Session.sha256`; None: of the file as it is now),
     rows and span."""
-    from .apply import _sha256
-    from .stdio import is_stdin
+    from .calibration import _sha256
 
     return {
         "file": path if is_stdin(path) else str(Path(path).resolve()),

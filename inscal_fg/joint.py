@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,11 +37,13 @@ import gtsam
 import numpy as np
 
 from . import factors, staging
+from . import simulate as sim
+from .drift import random_walk_factors
 from .errors import EstimationError, InputError
 from .frames import ARCSEC, INS_PARAMS, Model, is_param
 from .identifiability import WEAK_SIGMA_ARCSEC, analyze
 from .results import held_values
-from .session import Session
+from .session import Session, session_from_frame
 
 INSTRUMENT_COLUMN = "instrument"
 INSTRUMENT_NAME = re.compile(r"[A-Za-z0-9_.\-]{1,40}")
@@ -540,6 +543,29 @@ def solve_joint(
     )
 
 
+def solve(sessions: list, model: Model, options: dict[str, Any]) -> JointEstimate:
+    """:func:`solve_joint` with the run's options (its wall-clock seconds in
+    ``info["time_s"]``)."""
+    t0 = time.perf_counter()
+    est = solve_joint(
+        sessions,
+        model,
+        priors=options["priors"],
+        per_session=options["per_session"],
+        shared=options["shared"],
+        qualified_params=options["qualified_params"],
+        robust=options["robust"],
+        trust_sigmas=options["trust_sigmas"],
+        weak_sigma_arcsec=options["weak_sigma_arcsec"],
+        random_walk=options["random_walk"],
+        knot_s=options["knot_s"] if options["knot_s"] is not None else 60.0,
+        prior_gaussian=options.get("prior_gaussian"),
+        fixed=options.get("fixed") or None,
+    )
+    est.info["time_s"] = time.perf_counter() - t0
+    return est
+
+
 def _label_prior(
     prior: factors.GaussianPrior | None, plan: Plan, layout: factors.ParamLayout
 ) -> tuple[gtsam.NonlinearFactor, list[int], np.ndarray] | None:
@@ -589,7 +615,6 @@ def _random_walks(
     between-factors, ``links`` (key positions a, b and sigma of each), ``knots``
     ({label position: (key positions, knot times)}), ``names`` of every key and ``T`` (labels
     x keys: a constant label's unit row, a walk's mean weights over its sightings)."""
-    from .drift import random_walk_factors
 
     if not (math.isfinite(knot_s) and knot_s > 0):
         raise InputError(f"--knot-s {knot_s:g}: give a positive number of seconds")
@@ -750,9 +775,6 @@ def plan_ship(
     ``sigma_arcsec``). Priors ``{NAME: (value, sigma)}`` arcsec by label or unqualified name
     (every copy). Default parameters: the INS model's and the six mounting and reading terms
     ``tilt_bow tilt_stbd c b g h``."""
-    from . import simulate as sim
-    from .session import session_from_frame
-
     noise = float(overrides.pop("sigma_arcsec", sim.PRESETS["cruise"].get("sigma_arcsec", 1.0)))
     if not (math.isfinite(noise) and noise > 0):
         raise InputError("sigma_arcsec of the planned sessions must be > 0; give the noise")

@@ -23,9 +23,10 @@ from typing import NoReturn
 import numpy as np
 import pandas as pd
 
-from . import limits
+from . import limits, stdio
 from .errors import InputError, located, printable, quoted, shortened
 from .frames import Model, azel_to_vector, reading_to_level, residual_and_jacobian, wrap_2pi
+from .limits import check_rows
 
 
 @dataclass
@@ -330,7 +331,7 @@ def read_session(
     """
     note = progress if progress is not None else _no_progress
     path_str = os.fspath(path)
-    limits.check_input_file(path_str, "session")
+    stdio.check_input_file(path_str, "session")
     try:
         raw = _mapped(path_str)
     except FileNotFoundError:
@@ -339,7 +340,6 @@ def read_session(
         _fail(path_str, None, None, "this is a directory", "give the session CSV file")
     except OSError as err:
         _fail(path_str, None, None, f"cannot read the file ({err.strerror})", "check the path")
-    from .limits import check_rows
 
     sha = hashlib.sha256(raw).hexdigest() if digest else None  # of the bytes read
     scan = _scan(raw)
@@ -372,10 +372,9 @@ def _mapped(path: str) -> mmap.mmap | bytes:
     operating system's cache as they are read; a copy of 200 MB costs ~0.3 s on a loaded
     machine), or read as bytes where it cannot be mapped (an empty file); standard input's
     bytes for ``<stdin>`` (:mod:`inscal_fg.stdio`)."""
-    from .stdio import data, is_stdin
 
-    if is_stdin(path):
-        return data()
+    if stdio.is_stdin(path):
+        return stdio.data()
     with open(path, "rb") as fh:
         try:
             return mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
@@ -1865,3 +1864,13 @@ def write_session_csv(
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def time_origin_utc(session: Session) -> str | None:
+    """The UTC of ``t_s = 0`` of a session with a ``utc`` column (ISO 8601, ns), else None: how
+    ``apply`` puts a log's ``utc`` on the session's ``t_s`` scale."""
+    if session.utc is None or not session.n:
+        return None
+    utc = np.asarray(session.utc, dtype="datetime64[ns]")
+    origin = utc[0] - np.timedelta64(int(round(float(session.t_s[0]) * 1e9)), "ns")
+    return str(origin) + "Z"
