@@ -27,6 +27,7 @@ the signs of the azimuth-odd terms (IA, CA, NPAE, AN in TPOINT's names).
 
 from __future__ import annotations
 
+import hashlib
 import math
 import re
 from dataclasses import dataclass, field
@@ -268,20 +269,24 @@ def read_indat(path: str | Path, azimuth_zero: str = "north") -> Session:
     return _read(path, azimuth_zero)[0]
 
 
-def _read_lines(name: str) -> list[str]:
+def _read_lines(name: str, digest: list[str] | None = None) -> list[str]:
     """The lines of the TPOINT file ``name`` (an INDAT or a model file), after the input-file
-    checks; a file that cannot be read, or is not ASCII/UTF-8 text (:func:`_text`), is an
-    :class:`~inscal_fg.errors.InputError`."""
+    checks; a file that cannot be read, or is not ASCII/UTF-8 text (:func:`_text`; standard
+    input too), is an :class:`~inscal_fg.errors.InputError`. ``digest``: the SHA-256 (hex) of
+    the bytes read is appended to it (a calibration file records the bytes the sightings came
+    from, not the file as it is when the calibration is saved)."""
     check_input_file(name, "TPOINT file")
-
     if stdio.is_stdin(name):
-        return stdio.data().decode(errors="replace").splitlines()
-    try:
-        raw = Path(name).read_bytes()
-    except OSError as e:
-        raise InputError(
-            located(name, None, None, f"cannot read: {e.strerror}", "check the path")
-        ) from e
+        raw = stdio.data()
+    else:
+        try:
+            raw = Path(name).read_bytes()
+        except OSError as e:
+            raise InputError(
+                located(name, None, None, f"cannot read: {e.strerror}", "check the path")
+            ) from e
+    if digest is not None:
+        digest.append(hashlib.sha256(raw).hexdigest())
     return _text(raw, name).splitlines()
 
 
@@ -340,7 +345,8 @@ def _read(path: str | Path, azimuth_zero: str) -> tuple[Session, IndatHeader]:
 
 
 def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
-    lines = _read_lines(name)
+    sha256: list[str] = []
+    lines = _read_lines(name, sha256)
     header: IndatHeader | None = None
     caption = None
     options: list[str] = []
@@ -469,6 +475,7 @@ def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
         extra=extra,
         warnings=warnings,
         source_format="tpoint",
+        sha256=sha256[0],
     )
     return session, header
 

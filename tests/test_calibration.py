@@ -510,3 +510,32 @@ def test_the_documented_bounds_of_the_strict_reader_are_its_own():
     from inscal_fg.limits import PARAM_ARCSEC
 
     assert PARAM_ARCSEC == 36_000 and "within +-36,000 arcsec" in doc
+
+
+def test_the_saved_hash_of_a_tpoint_session_is_of_the_bytes_read(tmp_path, monkeypatch):
+    """Issue 25, the TPOINT half: an INDAT session was still hashed when the calibration was
+    saved; it is now hashed as it is read (tpoint._read_lines), like a session CSV."""
+    import hashlib
+    import shutil
+
+    from inscal_fg import tpoint
+
+    path = tmp_path / "k_and_e.dat"
+    shutil.copy(Path(__file__).resolve().parent / "data" / "k_and_e.dat", path)
+    before = path.read_bytes()
+    real = tpoint._read_indat
+
+    def read_then_append(*a, **k):
+        out = real(*a, **k)
+        with open(path, "ab") as f:  # the file changes while the run goes on
+            f.write(b"! appended during the run\n")
+        return out
+
+    monkeypatch.setattr(tpoint, "_read_indat", read_then_append)
+    out = tmp_path / "k.json"
+    argv = [str(path), "--methods", "factor_graph", "--quiet", "--save-calibration", str(out)]
+    assert compare.main(argv) == 0
+    cal = json.loads(out.read_text())
+    assert path.read_bytes() != before
+    want = hashlib.sha256(before).hexdigest()
+    assert cal["source"]["sha256"] == want and cal["sessions"][0]["sha256"] == want
