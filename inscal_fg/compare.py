@@ -36,6 +36,7 @@ from .command import FIGURE_OPTIONS, STRICT_EXIT, _same_path, check_outputs, rea
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
 from .guard import hold_warning, release_warnings
+from .limits import check_weak_sigma
 from .outputs import protect, to_stdout
 from .priors import parse_prior
 from .report import (
@@ -666,16 +667,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                 None, None, "--knot-s", "must be a positive number of seconds", "e.g. --knot-s 60"
             )
         )
-    if not (np.isfinite(args.weak_sigma_arcsec) and args.weak_sigma_arcsec > 0):
-        raise InputError(
-            located(
-                None,
-                None,
-                "--weak-sigma-arcsec",
-                "must be a positive number of arcsec",
-                "e.g. --weak-sigma-arcsec 60",
-            )  # fmt: skip
-        )
+    args.weak_sigma_arcsec = check_weak_sigma(args.weak_sigma_arcsec)
     if args.truth and args.no_truth:
         raise InputError(
             located(None, None, "--no-truth", "given with --truth", "give one of the two")

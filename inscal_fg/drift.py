@@ -78,7 +78,14 @@ from .factors import (
 from .frames import ALL_PARAMS, ARCSEC, DEFAULT_PARAMS, Model, bridge_variance, is_param
 from .guard import run
 from .identifiability import WEAK_SIGMA_ARCSEC, analyze
-from .limits import KNOT_S, PARAM_ARCSEC, check_knots, check_random_walk, check_range
+from .limits import (
+    KNOT_S,
+    PARAM_ARCSEC,
+    check_knots,
+    check_random_walk,
+    check_range,
+    check_weak_sigma,
+)
 from .outputs import (
     atomic_write_text,
     check_paths,
@@ -1499,8 +1506,7 @@ def _run(args) -> int:
             raise InputError(f"--fixed {name}: unknown parameter; known: {' '.join(ALL_PARAMS)}")
         check_range(v, -PARAM_ARCSEC, PARAM_ARCSEC, f"--fixed {name}", "a value in arcsec")
     kw = dict(priors=priors or None, fixed=fixed or None, robust=args.robust)
-    if not (np.isfinite(args.weak_sigma_arcsec) and args.weak_sigma_arcsec > 0):
-        raise InputError("--weak-sigma-arcsec must be a positive number of arcsec")
+    args.weak_sigma_arcsec = check_weak_sigma(args.weak_sigma_arcsec)
     dm = drift_model(model, rw, args.knot_s, args.schuler)
     walks = ", ".join(f"{n} {q:g}" for n, q in rw.items()) or "none"
     print(

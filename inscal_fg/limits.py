@@ -26,6 +26,9 @@ PARAM_ARCSEC = 3.6e4
 """Largest |value| of a calibration parameter (arcsec): 10 degrees."""
 PRIOR_SIGMA_ARCSEC = (1e-3, 3.6e5)
 """1-sigma of a prior (arcsec): 0.001 arcsec (a hard constraint) to 100 degrees (none)."""
+WEAK_SIGMA_ARCSEC_MAX = 3.6e5
+"""Largest ``--weak-sigma-arcsec`` (the sigma above which a determined term is called weak):
+100 degrees, the largest prior sigma; beyond it nothing is weak and its square overflows."""
 RANDOM_WALK_Q = (1e-6, 100.0)
 """Random-walk intensity q (arcsec / sqrt(s))."""
 KNOT_S = (1e-3, 1e8)
@@ -219,3 +222,12 @@ def check_rows(n: int, where: str) -> None:
 MAX_INPUT_BYTES_ENV = "INSCAL_FG_MAX_INPUT_BYTES"
 DEFAULT_MAX_INPUT_BYTES = 4 * 1024**3
 """Largest input file read (bytes): 4 GiB."""
+
+
+def check_weak_sigma(value: object, where: str = "--weak-sigma-arcsec") -> float:
+    """``value`` as the weak-sigma threshold (arcsec): a number in (0, WEAK_SIGMA_ARCSEC_MAX],
+    else a one-line InputError naming ``where`` (1e308 overflowed where it is squared)."""
+    if isinstance(value, bool):
+        raise InputError(f"{where}: {value!r} is not a number; give a number of arcsec, e.g. 60")
+    return check_range(value, 0.0, WEAK_SIGMA_ARCSEC_MAX, where,
+                       "a positive number of arcsec, e.g. 60", low_open=True)  # fmt: skip

@@ -46,7 +46,7 @@ from .guard import run
 from .identifiability import analyze
 from .joint import format_ship_plan, plan_ship
 from .joint_cli import parse_priors
-from .limits import check_range, check_sigma_arcsec
+from .limits import check_range, check_sigma_arcsec, check_weak_sigma
 from .outputs import check_paths, human_text_off, protect, stdout_taken, write_json
 from .priors import check_priors, parse_prior
 from .session import Session, session_from_frame
@@ -303,8 +303,9 @@ def _build(args: argparse.Namespace) -> tuple[str, dict[str, Any], Model | None,
         scenario = str(doc.pop("scenario", scenario))
         params = doc.pop("params", None)
         priors.update(_priors_from(doc.pop("priors", {}), args.file))
-        undet = float(doc.pop("undetermined_sigma_arcsec", undet))  # the old name
-        undet = float(doc.pop("weak_sigma_arcsec", undet))
+        for key in ("undetermined_sigma_arcsec", "weak_sigma_arcsec"):  # the old name first
+            if key in doc:
+                undet = check_weak_sigma(doc.pop(key), f"{args.file}: {key}")
         for name, val in doc.items():
             settings[name] = _field_value(name, val, args.file)
     if args.scenario:
@@ -355,8 +356,8 @@ def _build(args: argparse.Namespace) -> tuple[str, dict[str, Any], Model | None,
         undet = args.undetermined_sigma_arcsec
     if args.weak_sigma_arcsec is not None:
         undet = args.weak_sigma_arcsec
-    if not (np.isfinite(undet) and undet > 0):
-        raise InputError(f"--weak-sigma-arcsec {undet:g}: give a positive number of arcsec")
+    if args.undetermined_sigma_arcsec is not None or args.weak_sigma_arcsec is not None:
+        undet = check_weak_sigma(undet)
     model = None
     ins = settings.get("ins_model")
     if params is not None or ins is not None:

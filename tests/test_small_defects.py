@@ -219,3 +219,33 @@ def test_a_figure_is_closed_whether_or_not_it_could_be_written(tmp_path, name):
             report._save(fig, target)
         assert not target.exists()
     assert not plt.fignum_exists(fig.number)
+
+
+@pytest.mark.parametrize("value", ["1e308", "1e200", "-1", "0", "nan", "inf"])
+def test_weak_sigma_beyond_its_range_is_bad_input_in_every_command(value, tmp_path, capsys):
+    """Fuzz case 3923 of seed 71: `plan --n 200 --weak-sigma-arcsec 1e308` (and compare's)
+    overflowed where the threshold is squared: exit 1. Now one line, exit 2, in (0, 3.6e5]."""
+    from inscal_fg import drift
+
+    session = tmp_path / "s.csv"
+    table, truth = simulate.simulate(simulate.preset("paper", n=60), 1)
+    simulate.write_session(table, truth, str(session))
+    runs = [
+        (plan.main, ["--n", "200", "--weak-sigma-arcsec", value]),
+        (compare.main, [str(session), "--quiet", "--weak-sigma-arcsec", value]),
+        (drift.main, [str(session), "--random-walk", "dheading=0.05",
+                      "--prior", "tilt_stbd=0+-5", "--weak-sigma-arcsec", value]),
+    ]  # fmt: skip
+    for main, argv in runs:
+        assert main(argv) == 2, (main, argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: --weak-sigma-arcsec"), err
+
+
+def test_weak_sigma_of_a_plan_file_is_checked(tmp_path, capsys):
+    plan_file = tmp_path / "p.json"
+    for bad in ('"abc"', "true", "1e308"):
+        plan_file.write_text('{"scenario": "paper", "weak_sigma_arcsec": ' + bad + "}")
+        assert plan.main(["--file", str(plan_file)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "weak_sigma_arcsec" in err[0], err
