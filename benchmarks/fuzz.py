@@ -279,11 +279,17 @@ def parser_of(command: str) -> argparse.ArgumentParser:
         seen.append(parser)
         return 0
 
+    module = importlib.import_module(f"inscal_fg.{command}")
+    own = getattr(module, "run", None) is real  # `from .guard import run` at its top
     guard.run = catch
+    if own:
+        module.run = catch
     try:
-        importlib.import_module(f"inscal_fg.{command}").main([])
+        module.main([])
     finally:
         guard.run = real
+        if own:
+            module.run = real
     return seen[0]
 
 
