@@ -41,6 +41,7 @@ import numpy as np
 import pandas as pd
 
 from . import runner
+from .star_sessions import _peak_mb  # this process's VmHWM (MB)
 
 ROOT = Path(__file__).resolve().parent.parent
 N_SIGHTINGS = 1_000_000
@@ -80,15 +81,6 @@ def make_sessions(n: int, seed: int, folder: Path) -> dict[str, Path]:
 # --------------------------------------------------------------------------------------------
 # Child side
 # --------------------------------------------------------------------------------------------
-def _peak_mb() -> float:
-    """This process's peak resident memory, VmHWM (MB)."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmHWM:"):
-                return float(line.split()[1]) / 1024.0
-    return float("nan")
-
-
 def measure(step: str, path: str | None) -> dict:
     """One measurement in this (fresh) process."""
     out: dict = {"step": step}
