@@ -492,12 +492,6 @@ def _output(df: pd.DataFrame, az: np.ndarray, el: np.ndarray, C: np.ndarray | No
     return out
 
 
-def _same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
-    """By identity (device and inode: a hard or symbolic link), :func:`outputs.same_file`."""
-
-    return same_file(a, b)
-
-
 def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.apply") -> int:
     """``python -m inscal_fg.apply CAL.json TRACK.csv --out CORRECTED.csv``; returns the exit
     code."""
@@ -548,7 +542,7 @@ def _main(args: argparse.Namespace) -> int:
     args.track = resolve(args.track, "track log")  # '-': standard input, named <stdin>
     protect(args.calibration, args.track)
     for inp in (args.calibration, args.track):
-        if _same_file(args.out, inp):
+        if same_file(args.out, inp):
             raise InputError(
                 located(
                     args.out,

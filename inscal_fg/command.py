@@ -58,12 +58,6 @@ def read_input(
     return session_module.read_session(path, sort=sort, progress=progress, digest=digest)
 
 
-def _same_path(a: str, b: str) -> bool:
-    """The same file by identity (device and inode: ``a.csv`` and a hard or symbolic link to
-    it, ``./a.csv``), or the same resolved path when one does not exist yet."""
-    return same_file(a, b)
-
-
 FIGURE_OPTIONS = ("--plot",)
 """Outputs that are images: ``-`` (standard output) is refused for them."""
 
@@ -75,7 +69,7 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
     given = {opt: p for opt, p in outputs.items() if p and not to_stdout(p)}
     for opt, p in given.items():
         for inp in inputs:
-            if inp != STDIN_NAME and _same_path(p, inp):
+            if inp != STDIN_NAME and same_file(p, inp):
                 raise InputError(
                     located(
                         p,
@@ -112,7 +106,7 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
     items = list(given.items())
     for i, (o1, p1) in enumerate(items):
         for o2, p2 in items[i + 1 :]:
-            if _same_path(p1, p2):
+            if same_file(p1, p2):
                 raise InputError(
                     located(
                         p1,

@@ -32,12 +32,12 @@ from typing import Any
 import numpy as np
 
 from . import guard
-from .command import FIGURE_OPTIONS, STRICT_EXIT, _same_path, check_outputs, read_input  # noqa: F401
+from .command import FIGURE_OPTIONS, STRICT_EXIT, check_outputs, read_input  # noqa: F401
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
 from .guard import hold_warning, release_warnings
 from .limits import check_weak_sigma
-from .outputs import protect, to_stdout
+from .outputs import protect, same_file, to_stdout
 from .priors import parse_prior
 from .report import (
     IMAGE_SUFFIXES,
@@ -939,7 +939,7 @@ def calibrations_over_time(
 
         out["previous"] = single_view(calibration.read(args.previous), args, model, args.previous)
         out["previous_file"] = str(args.previous)
-        out["same_as_prior"] = bool(args.prior_from) and _same_path(args.previous, args.prior_from)
+        out["same_as_prior"] = bool(args.prior_from) and same_file(args.previous, args.prior_from)
         out["threshold"] = args.change_threshold or calibration.CHANGE_THRESHOLD
         out["inflate"] = 1.0 if args.prior_inflate is None else float(args.prior_inflate)
     return out

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,7 @@ from .errors import InputError, located
 from .frames import INS_PARAMS
 from .guard import run
 from .joint_calibration import base_name
-from .outputs import check_paths, protect, stdout_taken, write_json
+from .outputs import check_paths, protect, same_file, stdout_taken, write_json
 from .report import _pyplot, _save
 
 DATE_KEY = "_history_date"
@@ -75,7 +74,7 @@ def parse_dates(items: list[str], paths: list[str]) -> dict[str, str]:
             raise InputError(
                 f"--date {item!r}: expected CAL.json=WHEN, e.g. --date cal3.json=2026-03-20"
             )
-        match = [p for p in paths if p == name or _same(p, name)]
+        match = [p for p in paths if p == name or same_file(p, name)]
         if not match:
             raise InputError(
                 f"--date {item!r}: {name} is not one of the calibrations given; name one of them"
@@ -92,13 +91,6 @@ def parse_dates(items: list[str], paths: list[str]) -> dict[str, str]:
                 raise InputError(f"--date: {name} given twice; give it once")
             out[p] = when.strip()
     return out
-
-
-def _same(a: str, b: str) -> bool:
-    try:
-        return os.path.samefile(a, b)
-    except OSError:
-        return False
 
 
 def load_all(

@@ -57,7 +57,7 @@ from .calibration import (  # noqa: F401 (re-exported: callers import them from 
 from .errors import InputError, located
 from .factors import GaussianPrior
 from .frames import ARCSEC, Model
-from .outputs import same_file as same
+from .outputs import same_file  # (by identity; importable from here too)
 from .session import time_origin_utc
 
 
@@ -369,12 +369,6 @@ def previous_block(
 # --------------------------------------------------------------------------------------------
 # TPOINT model files: one per instrument (and per session where its terms are per session)
 # --------------------------------------------------------------------------------------------
-
-
-def same_file(a: str, b: str) -> bool:
-    """The same file by identity (device and inode: a hard or symbolic link), or the same
-    resolved path when one does not exist (:func:`inscal_fg.outputs.same_file`)."""
-    return same(a, b)
 
 
 # --------------------------------------------------------------------------------------------

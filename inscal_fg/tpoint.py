@@ -38,7 +38,7 @@ import numpy as np
 import pandas as pd
 
 from . import stdio
-from .errors import InputError, located
+from .errors import InputError, located, printable
 from .limits import PARAM_ARCSEC, UTC_YEARS
 from .outputs import atomic_write_text
 from .session import Session
@@ -326,22 +326,13 @@ def _text(raw: bytes, name: str) -> str:
         raise InputError(located(name, line, None, what, _NOT_TEXT_FIX)) from None
 
 
-def _printable(text: str) -> str:
-    """``text`` with every unprintable character (NUL, other control characters, line
-    breaks) shown as its escape (``\\x00``, ``\\x1b``, ``\\n``): an error message stays one
-    line and prints nothing raw on a terminal."""
-    if text.isprintable():
-        return text
-    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode() for c in text)
-
-
 def _read(path: str | Path, azimuth_zero: str) -> tuple[Session, IndatHeader]:
     if azimuth_zero not in AZIMUTH_ZEROS:
         raise ValueError(f"azimuth_zero must be 'north' or 'south', not {azimuth_zero!r}")
     try:
         return _read_indat(str(path), azimuth_zero)
     except InputError as err:  # a quoted line or the path may hold control characters
-        raise InputError(_printable(str(err))) from None
+        raise InputError(printable(str(err))) from None
 
 
 def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
@@ -710,7 +701,7 @@ def read_model(path: str | Path) -> TpointModelFile:
     try:
         return _read_model(str(path))
     except InputError as err:  # a quoted line or the path may hold control characters
-        raise InputError(_printable(str(err))) from None
+        raise InputError(printable(str(err))) from None
 
 
 def _read_model(name: str) -> TpointModelFile:
