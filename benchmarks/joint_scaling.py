@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -117,20 +116,7 @@ def run_child(step: str, path: Path | None, timeout_s: float = 1800.0) -> dict:
     cmd = [sys.executable, "-m", "benchmarks.joint_scaling", "--measure", step]
     if path is not None:
         cmd += ["--data", str(path)]
-    t0 = time.perf_counter()
-    try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env,
-                           cwd=ROOT)  # fmt: skip
-    except subprocess.TimeoutExpired:
-        return {"step": step, "failure": f"timeout after {timeout_s:g} s"}
-    total = time.perf_counter() - t0
-    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
-    if p.returncode != 0 or not lines:
-        tail = (p.stderr.strip().splitlines() or ["no output"])[-1]
-        return {"step": step, "failure": f"exit {p.returncode}: {tail}"}
-    row = json.loads(lines[-1])
-    row["total_s"] = total
-    return row
+    return runner.measure_in_child(cmd, step, env, ROOT, timeout_s)
 
 
 # --------------------------------------------------------------------------------------------

@@ -19,9 +19,11 @@ Writers put every study's output under ``benchmarks/results/``: ``NAME.csv`` (al
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import shlex
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -224,6 +226,31 @@ def print_targets(targets: Sequence[Target], file: Any = None) -> None:
     out = file or sys.stdout
     for t in targets:
         print(t.line(), file=out)
+
+
+# --------------------------------------------------------------------------------------------
+# A measurement in a fresh interpreter
+# --------------------------------------------------------------------------------------------
+def measure_in_child(
+    cmd: list[str], step: str, env: dict[str, str], cwd: Path, timeout_s: float
+) -> dict:
+    """Run ``cmd`` (a study's ``--measure`` mode) and return the last JSON object it prints,
+    with ``total_s``: its wall time seen from here (interpreter start and imports included);
+    ``{"step", "failure"}`` on a time-out, a non-zero exit or no JSON line."""
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env,
+                           cwd=cwd)  # fmt: skip
+    except subprocess.TimeoutExpired:
+        return {"step": step, "failure": f"timeout after {timeout_s:g} s"}
+    total = time.perf_counter() - t0
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
+    if p.returncode != 0 or not lines:
+        tail = (p.stderr.strip().splitlines() or ["no output"])[-1]
+        return {"step": step, "failure": f"exit {p.returncode}: {tail}"}
+    row = json.loads(lines[-1])
+    row["total_s"] = total
+    return row
 
 
 # --------------------------------------------------------------------------------------------

@@ -329,20 +329,7 @@ def run_child(step: str, path: Path, per_row_max: int, timeout_s: float = 900.0)
         env["INSCAL_FG_MALLOC"] = "default"
     cmd = [sys.executable, "-m", "benchmarks.star_sessions", "--measure", step,
            "--data", str(path), "--per-row-max", str(per_row_max)]  # fmt: skip
-    t0 = time.perf_counter()
-    try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env,
-                           cwd=ROOT)  # fmt: skip
-    except subprocess.TimeoutExpired:
-        return {"step": step, "failure": f"timeout after {timeout_s:g} s"}
-    total = time.perf_counter() - t0
-    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
-    if p.returncode != 0 or not lines:
-        tail = (p.stderr.strip().splitlines() or ["no output"])[-1]
-        return {"step": step, "failure": f"exit {p.returncode}: {tail}"}
-    row = json.loads(lines[-1])
-    row["total_s"] = total
-    return row
+    return runner.measure_in_child(cmd, step, env, ROOT, timeout_s)
 
 
 def _median_run(runs: list[dict]) -> dict:
