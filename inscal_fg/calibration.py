@@ -268,12 +268,10 @@ def terms(cal: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 def _matrix(cal: dict[str, Any], key: str) -> np.ndarray | None:
-    raw = cal.get(key)
-    if raw is None:
-        return None
-    m = np.array([[math.nan if v is None else float(v) for v in r] for r in raw], dtype=float)
+    """:func:`_joint_matrix`, kept only when it is (k, k) over ``params_order``."""
+    m = _joint_matrix(cal, key)
     k = len(cal["params_order"])
-    return m if m.shape == (k, k) else None
+    return m if m is None or m.shape == (k, k) else None
 
 
 def information(cal: dict[str, Any]) -> tuple[np.ndarray | None, str]:
@@ -898,11 +896,6 @@ def prior_from(
 # --------------------------------------------------------------------------------------------
 # New against previous
 # --------------------------------------------------------------------------------------------
-def _base(name: str) -> str:
-    """A label's term name (``eps_n#2`` -> ``eps_n``; docs/joint.md); a plain name itself."""
-    return base_name(name)
-
-
 def compare_terms(
     new: dict[str, dict[str, Any]],
     new_ins_model: str,
@@ -931,7 +924,7 @@ def compare_terms(
             "verdict": "not compared",
             "reason": None,
         }
-        ins_term = _base(name) in INS_PARAMS["euler"] + INS_PARAMS["level"]
+        ins_term = base_name(name) in INS_PARAMS["euler"] + INS_PARAMS["level"]
         if a is None or b is None:
             row["reason"] = "not in the new calibration" if a is None else "not in the previous"
         elif ins_term and not same_ins:
@@ -1302,6 +1295,7 @@ def validate(where: str, cal: dict[str, Any]) -> None:
 
 
 def _joint_matrix(cal: dict[str, Any], key: str) -> np.ndarray | None:
+    """The matrix under ``key`` as floats (null entries NaN), or None when the file has none."""
     raw = cal.get(key)
     if raw is None:
         return None
