@@ -508,23 +508,130 @@ def paper_pipeline(
         raise ValueError(f"implementation must be one of {sorted(_FILTERS)}")
     if session.n < 2:
         raise EstimationError("the paper's pipeline needs at least two sightings")
+    level, heading = _channel_settings(level, heading, p0_unit)
+    theo = _known_theodolite(theodolite_arcsec)
+    names = INS_PARAMS[ins_model]
+    model = Model(ins_model, names)
+    labels = split_passes(session, gap_s=gap_s, jump_deg=jump_deg)
+    s = session
+    lv = _level_stage(
+        s, ins_model, theo, labels, level, implementation, burn_in, cond_max, history_points,
+        level_arcsec,
+    )  # fmt: skip
+    x, determined = lv.x, lv.determined
+    # heading: step 1 again with the level corrected, then the azimuth channel
+    head_hist = np.full(lv.counts.size, np.nan)
+    dA = dA_f = nis_heading = None
+    if estimate_heading:
+        corr = dict(theo)
+        if determined[0] or level_arcsec is not None:
+            corr.update({names[0]: x[0] / ARCSEC, names[1]: x[1] / ARCSEC})
+        dA, dA_f, nis_heading, head_hist = _heading_stage(
+            s, ins_model, corr, labels, heading, implementation, lv.counts, burn_in
+        )
+        x[2] = head_hist[-1]
+    else:
+        determined[2] = False
+    history_x = np.column_stack([lv.level_hist, head_hist])
+
+    passes = _pass_report(s, labels, burn_in, lv.A, ins_model, lv.dE, lv.dE_f, dA, dA_f)
+    rms, sky_rms = _fit_rms(s, model, x, theo)
+    d_sa, d_ps = lv.sapd[-1]
+    info: dict[str, Any] = {
+        "passes": passes,
+        "dSa_arcsec": float(d_sa / ARCSEC),
+        "dPs_arcsec": float(d_ps / ARCSEC),
+        "level_tilt_arcsec": float(np.hypot(d_sa, d_ps) / ARCSEC),  # sqrt(dSa^2 + dPs^2)
+        "level_tilt_azimuth_deg": float(frames.wrap_2pi(np.arctan2(d_ps, d_sa)) / DEG),  # A_c
+        "level_condition": float(lv.cond[-1]),
+        "relation_matrix": lv.M.tolist(),
+        "settings": {
+            "level": vars(level),
+            "heading": vars(heading),
+            "implementation": implementation,
+            "burn_in": burn_in,
+            "theodolite_arcsec": theo,
+            "level_arcsec_given": None if level_arcsec is None else dict(level_arcsec),
+            "P0": "I in " + level.p0_unit + "^2 (state [angle, rate] in deg, deg/s)",
+        },
+        "warnings": lv.warnings,
+    }
+    info.update(_innovation_info(lv.nis_level, nis_heading, s.n))
+    return Estimate(
+        method="kalman_paper_rts" if implementation == "rts" else "kalman_paper",
+        model=model,
+        x=x,
+        cov=None,
+        determined=determined,
+        iterations=0,
+        time_s=time.perf_counter() - t_start,
+        rms_arcsec=rms,
+        sky_rms_arcsec=sky_rms,
+        history={"n": lv.counts, "x": history_x, "sigma": None},
+        info=info,
+    )
+
+
+def _channel_settings(
+    level: ChannelSettings | None, heading: ChannelSettings | None, p0_unit: str | None
+) -> tuple[ChannelSettings, ChannelSettings]:
+    """The two channels' settings: the paper's unless given, ``p0_unit`` overriding both."""
     level = level or ChannelSettings(PAPER_LEVEL_SW_DEG, PAPER_LEVEL_SR_DEG)
     heading = heading or ChannelSettings(PAPER_HEADING_SW_DEG, PAPER_HEADING_SR_DEG)
     if p0_unit is not None:
         level = ChannelSettings(level.sw_deg, level.sr_deg, p0_unit)
         heading = ChannelSettings(heading.sw_deg, heading.sr_deg, p0_unit)
+    return level, heading
+
+
+def _known_theodolite(theodolite_arcsec: Mapping[str, float] | None) -> dict[str, float]:
+    """The known theodolite terms (arcsec), names checked."""
     theo = {k: float(v) for k, v in (theodolite_arcsec or {}).items()}
     for name in theo:
         if name not in THEODOLITE_PARAMS:
             raise InputError(
                 f"unknown theodolite term {name!r}; known: {' '.join(THEODOLITE_PARAMS)}"
             )
-    names = INS_PARAMS[ins_model]
-    model = Model(ins_model, names)
-    labels = split_passes(session, gap_s=gap_s, jump_deg=jump_deg)
-    P = int(labels.max()) + 1
-    s = session
+    return theo
 
+
+@dataclass
+class _LevelStage:
+    """What the level stage of :func:`paper_pipeline` leaves: the elevation deviations (raw
+    ``dE``, filtered ``dE_f``, their ``nis_level``), the deck (or geographic) azimuths ``A``,
+    the relation matrix ``M``, the history's sighting ``counts``, ``(dSa, dPs)`` per count
+    (``sapd``) with the normal matrix's condition ``cond``, the level parameters' history
+    ``level_hist``, the answer so far ``x`` (heading 0) and ``determined``, and warnings."""
+
+    dE: np.ndarray
+    dE_f: np.ndarray
+    nis_level: np.ndarray
+    A: np.ndarray
+    M: np.ndarray
+    counts: np.ndarray
+    sapd: np.ndarray
+    cond: np.ndarray
+    level_hist: np.ndarray
+    x: np.ndarray
+    determined: np.ndarray
+    warnings: list[str]
+
+
+def _level_stage(
+    s: Session,
+    ins_model: str,
+    theo: dict[str, float],
+    labels: np.ndarray,
+    level: ChannelSettings,
+    implementation: str,
+    burn_in: int,
+    cond_max: float,
+    history_points: int,
+    level_arcsec: Mapping[str, float] | None,
+) -> _LevelStage:
+    """Steps 1-3 of the paper on the elevation channel: the INS level offsets."""
+    names = INS_PARAMS[ins_model]
+    P = int(labels.max()) + 1
     # step 1: measured direction in the level frame; deviation = measured - reference
     az1, el1 = measured_level_direction(s, ins_model, theo)
     dE = el1 - s.ref_el  # paper 2.3: dE = E1 - E0
@@ -568,31 +675,51 @@ def paper_pipeline(
             f"euler model); these {P} pass(es) do not span them (condition {cond[-1]:.3g}): "
             f"{names[0]}, {names[1]} left at 0"
         )
+    return _LevelStage(
+        dE, dE_f, nis_level, A, M, counts, sapd, cond, level_hist, x, determined, warnings
+    )
 
-    # heading: step 1 again with the level corrected, then the azimuth channel
+
+def _heading_stage(
+    s: Session,
+    ins_model: str,
+    corr: dict[str, float],
+    labels: np.ndarray,
+    heading: ChannelSettings,
+    implementation: str,
+    counts: np.ndarray,
+    burn_in: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The paper's second calibration: step 1 with the level corrected (``corr``: the known
+    terms, arcsec), the azimuth channel's filter, the heading offset's history. Returns the raw
+    and filtered azimuth deviations, their NIS and the heading's history (rad)."""
     j_head = heading_relation(ins_model, float(np.mean(s.ref_el)))
-    head_hist = np.full(counts.size, np.nan)
-    dA = dA_f = nis_heading = None
-    if estimate_heading:
-        corr = dict(theo)
-        if determined[0] or level_arcsec is not None:
-            corr.update({names[0]: x[0] / ARCSEC, names[1]: x[1] / ARCSEC})
-        az2, _ = measured_level_direction(s, ins_model, corr)
-        dA = frames.wrap_pi(az2 - s.ref_az)  # azimuth deviation (an angle, not times cos E)
-        nis_heading = np.empty(s.n)
-        dA_f = _filter_passes(dA, s.t_s, labels, heading, implementation, nis_heading)
-        hm, hs = _partial_pass_means(dA_f[:, None], labels, counts, burn_in)
-        seen = hs > 0
-        head_hist = np.nansum(np.where(seen, hm[..., 0], 0.0), 0) / np.maximum(seen.sum(0), 1)
-        head_hist = np.where(seen.sum(0) > 0, head_hist / j_head, np.nan)
-        x[2] = head_hist[-1]
-    else:
-        determined[2] = False
-    history_x = np.column_stack([level_hist, head_hist])
+    az2, _ = measured_level_direction(s, ins_model, corr)
+    dA = frames.wrap_pi(az2 - s.ref_az)  # azimuth deviation (an angle, not times cos E)
+    nis_heading = np.empty(s.n)
+    dA_f = _filter_passes(dA, s.t_s, labels, heading, implementation, nis_heading)
+    hm, hs = _partial_pass_means(dA_f[:, None], labels, counts, burn_in)
+    seen = hs > 0
+    head_hist = np.nansum(np.where(seen, hm[..., 0], 0.0), 0) / np.maximum(seen.sum(0), 1)
+    head_hist = np.where(seen.sum(0) > 0, head_hist / j_head, np.nan)
+    return dA, dA_f, nis_heading, head_hist
 
-    # per-pass report
+
+def _pass_report(
+    s: Session,
+    labels: np.ndarray,
+    burn_in: int,
+    A: np.ndarray,
+    ins_model: str,
+    dE: np.ndarray,
+    dE_f: np.ndarray,
+    dA: np.ndarray | None,
+    dA_f: np.ndarray | None,
+) -> list[dict[str, Any]]:
+    """One record per pass: its sightings, times, mean azimuth and elevation, mean raw and
+    filtered deviations (arcsec)."""
     passes: list[dict[str, Any]] = []
-    for p in range(P):
+    for p in range(int(labels.max()) + 1):
         idx = np.flatnonzero(labels == p)
         use = idx[burn_in:]
         if use.size == 0:
@@ -615,52 +742,25 @@ def paper_pipeline(
             rec["mean_filtered_dA_arcsec"] = float(np.mean(dA_f[use]) / ARCSEC)
             rec["mean_raw_dA_arcsec"] = float(np.mean(dA[use]) / ARCSEC)
         passes.append(rec)
+    return passes
 
-    rms, sky_rms = _fit_rms(s, model, x, theo)
-    d_sa, d_ps = sapd[-1]
-    info: dict[str, Any] = {
-        "passes": passes,
-        "dSa_arcsec": float(d_sa / ARCSEC),
-        "dPs_arcsec": float(d_ps / ARCSEC),
-        "level_tilt_arcsec": float(np.hypot(d_sa, d_ps) / ARCSEC),  # sqrt(dSa^2 + dPs^2)
-        "level_tilt_azimuth_deg": float(frames.wrap_2pi(np.arctan2(d_ps, d_sa)) / DEG),  # A_c
-        "level_condition": float(cond[-1]),
-        "relation_matrix": M.tolist(),
-        "settings": {
-            "level": vars(level),
-            "heading": vars(heading),
-            "implementation": implementation,
-            "burn_in": burn_in,
-            "theodolite_arcsec": theo,
-            "level_arcsec_given": None if level_arcsec is None else dict(level_arcsec),
-            "P0": "I in " + level.p0_unit + "^2 (state [angle, rate] in deg, deg/s)",
-        },
-        "warnings": warnings,
-    }
-    # innovation statistics of the filter (both channels, second half of the sightings)
-    half = slice(s.n // 2, None)
+
+def _innovation_info(
+    nis_level: np.ndarray, nis_heading: np.ndarray | None, n: int
+) -> dict[str, Any]:
+    """The filter's innovation statistics (both channels; the second half of the sightings)."""
+    half = slice(n // 2, None)
     nis_all = [nis_level[half]] + ([] if nis_heading is None else [nis_heading[half]])
     nis_sum = np.sum(nis_all, axis=0)
-    info["nis_last_half"] = {
-        "mean": float(np.mean(nis_sum)),
-        "n": int(nis_sum.size),
-        "dof": len(nis_all),
-        "fixed_noise": True,  # the paper's Sr, not the session's noise level
+    return {
+        "nis_last_half": {
+            "mean": float(np.mean(nis_sum)),
+            "n": int(nis_sum.size),
+            "dof": len(nis_all),
+            "fixed_noise": True,  # the paper's Sr, not the session's noise level
+        },
+        "mean_nis": float(np.mean(nis_level + (0.0 if nis_heading is None else nis_heading))),
     }
-    info["mean_nis"] = float(np.mean(nis_level + (0.0 if nis_heading is None else nis_heading)))
-    return Estimate(
-        method="kalman_paper_rts" if implementation == "rts" else "kalman_paper",
-        model=model,
-        x=x,
-        cov=None,
-        determined=determined,
-        iterations=0,
-        time_s=time.perf_counter() - t_start,
-        rms_arcsec=rms,
-        sky_rms_arcsec=sky_rms,
-        history={"n": counts, "x": history_x, "sigma": None},
-        info=info,
-    )
 
 
 def _fit_rms(
@@ -980,7 +1080,6 @@ def ekf(
             "needs the sightings in time order: sort the session by time"
         )
     dt = np.clip(dt, 0.0, None)
-    cos_el = np.cos(s.theo_el)
     with np.errstate(divide="ignore", invalid="ignore"):  # the same refusal as the factor graph's
         r_start, _ = s.residual_and_jacobian(x0, model, fixed=fixed, jacobian=False)
     frames.check_finite_residuals(r_start, s.row, "the EKF: ")
@@ -1006,76 +1105,15 @@ def ekf(
             relinearize=relinearize_arcsec * ARCSEC, iterated=iterated, tol=1e-4 * ARCSEC,
         )  # fmt: skip
 
-    if sigma_arcsec is not None:
-        R_diag = np.full((s.n, 2), (sigma_arcsec * ARCSEC) ** 2)
-        sigma_source = "argument"
-        out = run(R_diag)
-    elif s.sigma_az is not None and s.sigma_el is not None:
-        R_diag = np.stack([(s.sigma_az * cos_el) ** 2, s.sigma_el**2], -1)
-        sigma_source = "session"
-        out = run(R_diag)
-    else:
-        pilot = run(np.full((s.n, 2), ARCSEC**2))
-        dof = max(2 * s.n - model.k, 1)
-        s0_arcsec = float(np.sqrt(np.sum(pilot["post_residuals"] ** 2) / dof) / ARCSEC)
-        if not (s0_arcsec > 0):
-            raise EstimationError("the EKF's residuals are all zero: give sigma_arcsec")
-        R_diag = np.full((s.n, 2), (s0_arcsec * ARCSEC) ** 2)
-        sigma_source = f"estimated from a pilot run: s0 = {s0_arcsec:.4g} arcsec"
-        if priors or np.any(q_rate > 0):
-            out = run(R_diag)  # the noise level changes the answer: run again
-        else:
-            # Constant parameters from the broad default prior: a noise level scaled by s0
-            # leaves the estimate as it is and scales the covariance by s0^2 (up to the prior's
-            # weight, (sigma / prior sigma)^2 / N of the data's).
-            c = s0_arcsec**2
-            out = dict(pilot, P=pilot["P"] * c, var_hist=pilot["var_hist"] * c)
-            out["nis"] = pilot["nis"] / c
-            sigma_source += " (covariance of the pilot run scaled by s0^2)"
+    out, R_diag, sigma_source = _ekf_noise(run, s, model.k, sigma_arcsec, bool(priors), q_rate)
 
     x = out["x"]
     P = 0.5 * (out["P"] + out["P"].T)
-    # Which parameters did the data fix? The three-way rule of every estimator
-    # (docs/conventions.md section 7): the information of all sightings at the final estimate
-    # plus the user's priors (not the broad start-up prior); a parameter loading a null
-    # direction of it is undetermined, whatever the noise level. (The filter's own P is no
-    # guide there: an EKF re-linearized along an unobservable direction gains spurious
-    # information -- the known EKF inconsistency.) A large sigma makes a parameter weak.
-
-    F = np.zeros((model.k, model.k))
-    for start in range(0, s.n, 50_000):  # in chunks: bounded memory for long sessions
-        idx = np.arange(start, min(start + 50_000, s.n))
-        _, J_c = measure(idx, x)
-        F += np.einsum("nai,na,naj->ij", J_c, 1.0 / R_diag[idx], J_c)
-    P_user = np.diag(np.where(user, 1.0 / sig0**2, 0.0))
-    ident = analyze(F + P_user, model.params, weak_sigma_arcsec=weak_sigma_arcsec)
-    determined = np.array([nm not in ident["undetermined"] for nm in model.params])
-    # the directions where the data know less than the broad start-up prior (kept for reports)
-    ev, V = np.linalg.eigh(sig0[:, None] * F * sig0[None, :])
-    weak = ev < 1.0
-    weak_directions = [
-        {
-            "information_over_prior": float(ev[j]),
-            "loadings": {name: float(V[i, j]) for i, name in enumerate(model.params)},
-        }
-        for j in np.flatnonzero(weak)
-    ]
+    ident, determined, weak_directions = _ekf_identifiability(
+        measure, s.n, x, model, R_diag, sig0, user, weak_sigma_arcsec
+    )
     sigma_hist = np.sqrt(np.clip(out["var_hist"], 0.0, None))
-    series: dict[str, list[dict[str, float]]] = {}
-    if np.any(q_rate > 0):
-        keep = np.arange(s.n)
-        if knot_s is not None and knot_s > 0:
-            knot = np.floor((s.t_s - s.t_s[0]) / knot_s).astype(np.int64)
-            keep = np.flatnonzero(np.append(knot[1:] != knot[:-1], True))
-        for j in np.flatnonzero(q_rate > 0):
-            series[model.params[j]] = [
-                {
-                    "t_s": float(s.t_s[i]),
-                    "value": float(out["x_hist"][i, j] / ARCSEC),
-                    "sigma": float(sigma_hist[i, j] / ARCSEC),
-                }
-                for i in keep
-            ]
+    series = _ekf_series(s, model, q_rate, out["x_hist"], sigma_hist, knot_s)
     rms, sky_rms = _fit_rms(s, model, x, fixed_arcsec)
     nis = out["nis"]
     info = {
@@ -1113,3 +1151,110 @@ def ekf(
         series=series,
         info=info,
     )
+
+
+def _ekf_noise(
+    run: Any,
+    s: Session,
+    k: int,
+    sigma_arcsec: float | None,
+    has_priors: bool,
+    q_rate: np.ndarray,
+) -> tuple[dict[str, Any], np.ndarray, str]:
+    """The EKF's run at its noise level: ``sigma_arcsec``, else the session's sigma columns,
+    else estimated from a pilot run (:func:`ekf`'s docstring). Returns the run's output, the
+    per-sighting variances ``R_diag`` (N, 2, rad^2) and where the noise came from."""
+    cos_el = np.cos(s.theo_el)
+    if sigma_arcsec is not None:
+        R_diag = np.full((s.n, 2), (sigma_arcsec * ARCSEC) ** 2)
+        sigma_source = "argument"
+        out = run(R_diag)
+    elif s.sigma_az is not None and s.sigma_el is not None:
+        R_diag = np.stack([(s.sigma_az * cos_el) ** 2, s.sigma_el**2], -1)
+        sigma_source = "session"
+        out = run(R_diag)
+    else:
+        pilot = run(np.full((s.n, 2), ARCSEC**2))
+        dof = max(2 * s.n - k, 1)
+        s0_arcsec = float(np.sqrt(np.sum(pilot["post_residuals"] ** 2) / dof) / ARCSEC)
+        if not (s0_arcsec > 0):
+            raise EstimationError("the EKF's residuals are all zero: give sigma_arcsec")
+        R_diag = np.full((s.n, 2), (s0_arcsec * ARCSEC) ** 2)
+        sigma_source = f"estimated from a pilot run: s0 = {s0_arcsec:.4g} arcsec"
+        if has_priors or np.any(q_rate > 0):
+            out = run(R_diag)  # the noise level changes the answer: run again
+        else:
+            # Constant parameters from the broad default prior: a noise level scaled by s0
+            # leaves the estimate as it is and scales the covariance by s0^2 (up to the prior's
+            # weight, (sigma / prior sigma)^2 / N of the data's).
+            c = s0_arcsec**2
+            out = dict(pilot, P=pilot["P"] * c, var_hist=pilot["var_hist"] * c)
+            out["nis"] = pilot["nis"] / c
+            sigma_source += " (covariance of the pilot run scaled by s0^2)"
+    return out, R_diag, sigma_source
+
+
+def _ekf_identifiability(
+    measure: Any,
+    n: int,
+    x: np.ndarray,
+    model: Model,
+    R_diag: np.ndarray,
+    sig0: np.ndarray,
+    user: np.ndarray,
+    weak_sigma_arcsec: float,
+) -> tuple[dict[str, Any], np.ndarray, list[dict[str, Any]]]:
+    """Which parameters did the data fix? The three-way rule of every estimator
+    (docs/conventions.md section 7): the information of all sightings at the final estimate
+    plus the user's priors (not the broad start-up prior); a parameter loading a null
+    direction of it is undetermined, whatever the noise level. (The filter's own P is no
+    guide there: an EKF re-linearized along an unobservable direction gains spurious
+    information -- the known EKF inconsistency.) A large sigma makes a parameter weak.
+    Returns the analysis, the determined mask and the directions where the data know less
+    than the broad start-up prior (kept for reports)."""
+    F = np.zeros((model.k, model.k))
+    for start in range(0, n, 50_000):  # in chunks: bounded memory for long sessions
+        idx = np.arange(start, min(start + 50_000, n))
+        _, J_c = measure(idx, x)
+        F += np.einsum("nai,na,naj->ij", J_c, 1.0 / R_diag[idx], J_c)
+    P_user = np.diag(np.where(user, 1.0 / sig0**2, 0.0))
+    ident = analyze(F + P_user, model.params, weak_sigma_arcsec=weak_sigma_arcsec)
+    determined = np.array([nm not in ident["undetermined"] for nm in model.params])
+    # the directions where the data know less than the broad start-up prior (kept for reports)
+    ev, V = np.linalg.eigh(sig0[:, None] * F * sig0[None, :])
+    weak = ev < 1.0
+    weak_directions = [
+        {
+            "information_over_prior": float(ev[j]),
+            "loadings": {name: float(V[i, j]) for i, name in enumerate(model.params)},
+        }
+        for j in np.flatnonzero(weak)
+    ]
+    return ident, determined, weak_directions
+
+
+def _ekf_series(
+    s: Session,
+    model: Model,
+    q_rate: np.ndarray,
+    x_hist: np.ndarray,
+    sigma_hist: np.ndarray,
+    knot_s: float | None,
+) -> dict[str, list[dict[str, float]]]:
+    """The random-walk parameters' tracks (arcsec), thinned to one sighting per ``knot_s``."""
+    series: dict[str, list[dict[str, float]]] = {}
+    if np.any(q_rate > 0):
+        keep = np.arange(s.n)
+        if knot_s is not None and knot_s > 0:
+            knot = np.floor((s.t_s - s.t_s[0]) / knot_s).astype(np.int64)
+            keep = np.flatnonzero(np.append(knot[1:] != knot[:-1], True))
+        for j in np.flatnonzero(q_rate > 0):
+            series[model.params[j]] = [
+                {
+                    "t_s": float(s.t_s[i]),
+                    "value": float(x_hist[i, j] / ARCSEC),
+                    "sigma": float(sigma_hist[i, j] / ARCSEC),
+                }
+                for i in keep
+            ]
+    return series
