@@ -379,6 +379,56 @@ def analyze(
         noise and noise.get("robust") == "none" and int(noise.get("residual_outliers") or 0) > 0
     )
 
+    weak, undetermined, undet_dirs, geometry_weak = _classify_directions(
+        directions, names, weak_rad, weak_rcond, outliers
+    )
+    # covariance for combinations and correlations
+    C = np.asarray(cov, dtype=float) if cov is not None else np.linalg.pinv(F, rcond=1e-14)
+    combos: list[dict[str, Any]] = []
+    notes: list[str] = []
+    for group in _undetermined_groups(undet_dirs, names, undetermined):
+        _group_combinations(
+            group, names, undet_dirs, C, x, weak_rad, weak_sigma_arcsec, ins_model, combos, notes
+        )
+    s = np.sqrt(np.clip(np.diag(C), 0.0, None))
+    sigma_arcsec: dict[str, float | None] = {}
+    status: dict[str, str] = {}
+    for j, nm in enumerate(names):
+        sig_j = None if nm in undetermined else float(s[j] / ARCSEC)
+        sigma_arcsec[nm] = sig_j
+        status[nm] = status_of(nm not in undetermined, sig_j, weak_sigma_arcsec)
+    weak_names = [nm for nm in names if status[nm] == "weak"]
+    notes += _weak_notes(
+        weak, weak_names, sigma_arcsec, geometry_weak, outliers, noise, weak_sigma_arcsec,
+        ins_model,
+    )  # fmt: skip
+    corr = _correlations(C, s, names, undetermined, notes)
+    return {
+        "params": names,
+        "condition_number": cond,
+        "eigenvalues_normalized": [float(v / lam_max) for v in lam],
+        "weak_directions": weak,
+        "undetermined": [nm for nm in names if nm in undetermined],
+        "weak": weak_names,
+        "status": status,
+        "sigma_arcsec": sigma_arcsec,
+        "weak_sigma_arcsec": float(weak_sigma_arcsec),
+        "determined_combinations": combos,
+        "correlation": corr,
+        "notes": notes,
+    }
+
+
+def _classify_directions(
+    directions: list,
+    names: list[str],
+    weak_rad: float,
+    weak_rcond: float,
+    outliers: bool,
+) -> tuple[list[dict[str, Any]], set[str], list[np.ndarray], set[str]]:
+    """The null and weak directions of :func:`analyze` as report records; the undetermined
+    names, the null directions' loadings and the parameters loading an ill-conditioned one."""
+    k = len(names)
     weak: list[dict[str, Any]] = []
     undetermined: set[str] = set()
     undet_dirs: list[np.ndarray] = []
@@ -415,11 +465,14 @@ def analyze(
             for j in range(k):
                 if abs(loads[j]) > LOADING_TOL:
                     undetermined.add(names[j])
+    return weak, undetermined, undet_dirs, geometry_weak
 
-    # covariance for combinations and correlations
-    C = np.asarray(cov, dtype=float) if cov is not None else np.linalg.pinv(F, rcond=1e-14)
 
-    # groups of undetermined parameters tied by shared directions
+def _undetermined_groups(
+    undet_dirs: list[np.ndarray], names: list[str], undetermined: set[str]
+) -> list[set[str]]:
+    """The groups of undetermined parameters tied by shared null directions."""
+    k = len(names)
     groups: list[set[str]] = []
     for loads in undet_dirs:
         members = {names[j] for j in range(k) if abs(loads[j]) > LOADING_TOL} & undetermined
@@ -429,84 +482,101 @@ def analyze(
             members |= g
         if members:
             groups.append(members)
+    return groups
 
-    combos: list[dict[str, Any]] = []
-    notes: list[str] = []
-    for group in groups:
-        idx = [j for j in range(k) if names[j] in group]
-        gnames = [names[j] for j in idx]
-        N = np.array([dv[idx] for dv in undet_dirs if np.any(np.abs(dv[idx]) > LOADING_TOL)])
-        _, sv, Vt = np.linalg.svd(N, full_matrices=True)
-        rank = int(np.sum(sv > 1e-8 * max(sv.max(), 1e-300)))
-        comp = Vt[rank:]
-        advice = _advice(group, ins_model)
-        if comp.shape[0] == 0:
-            notes.append(f"{_names_list(gnames)}: not determined at all by this session; {advice}")
+
+def _group_combinations(
+    group: set[str],
+    names: list[str],
+    undet_dirs: list[np.ndarray],
+    C: np.ndarray,
+    x: np.ndarray | None,
+    weak_rad: float,
+    weak_sigma_arcsec: float,
+    ins_model: str | None,
+    combos: list[dict[str, Any]],
+    notes: list[str],
+) -> None:
+    """The determined combinations of one group of undetermined parameters (appended to
+    ``combos``) and the group's note (appended to ``notes``)."""
+    k = len(names)
+    idx = [j for j in range(k) if names[j] in group]
+    gnames = [names[j] for j in idx]
+    N = np.array([dv[idx] for dv in undet_dirs if np.any(np.abs(dv[idx]) > LOADING_TOL)])
+    _, sv, Vt = np.linalg.svd(N, full_matrices=True)
+    rank = int(np.sum(sv > 1e-8 * max(sv.max(), 1e-300)))
+    comp = Vt[rank:]
+    advice = _advice(group, ins_model)
+    if comp.shape[0] == 0:
+        notes.append(f"{_names_list(gnames)}: not determined at all by this session; {advice}")
+        return
+    # only the well-conditioned part is reported as determined: the combinations whose
+    # 1-sigma (from C, the parameters' own covariance) exceeds the weak threshold are the
+    # weak directions' share of this subspace, and none is divided into the others
+    strong, weak_sig = _well_determined(comp, C[np.ix_(idx, idx)], weak_rad)
+    texts = []
+    ill = 0  # rows not well conditioned (a coefficient above COEFFICIENT_MAX)
+    for row in _rref(strong):
+        coef = {gnames[t]: float(row[t]) for t in range(len(idx)) if abs(row[t]) > 1e-10}
+        c_full = np.zeros(k)
+        c_full[idx] = row
+        sig = float(np.sqrt(max(c_full @ C @ c_full, 0.0))) / ARCSEC
+        val = float(c_full @ x) / ARCSEC if x is not None else None
+        if not np.max(np.abs(row)) <= COEFFICIENT_MAX:
+            ill += 1
             continue
-        # only the well-conditioned part is reported as determined: the combinations whose
-        # 1-sigma (from C, the parameters' own covariance) exceeds the weak threshold are the
-        # weak directions' share of this subspace, and none is divided into the others
-        strong, weak_sig = _well_determined(comp, C[np.ix_(idx, idx)], weak_rad)
-        texts = []
-        ill = 0  # rows not well conditioned (a coefficient above COEFFICIENT_MAX)
-        for row in _rref(strong):
-            coef = {gnames[t]: float(row[t]) for t in range(len(idx)) if abs(row[t]) > 1e-10}
-            c_full = np.zeros(k)
-            c_full[idx] = row
-            sig = float(np.sqrt(max(c_full @ C @ c_full, 0.0))) / ARCSEC
-            val = float(c_full @ x) / ARCSEC if x is not None else None
-            if not np.max(np.abs(row)) <= COEFFICIENT_MAX:
-                ill += 1
-                continue
-            if not (
-                math.isfinite(sig)
-                and sig <= weak_sigma_arcsec
-                and (val is None or math.isfinite(val))
-            ):
-                weak_sig.append(sig)
-                continue
-            expr = _expression(coef)
-            combos.append(
-                {"expression": expr, "coefficients": coef, "value_arcsec": val, "sigma_arcsec": sig}
-            )
-            texts.append(
-                f"{expr} = {val:.1f} +- {sig:.1f} arcsec"
-                if val is not None
-                else f"{expr} (+- {sig:.2g} arcsec)"
-            )
-        weak_text = ""
-        if weak_sig:
-            m = len(weak_sig)
-            top = max(weak_sig)
-            top_text = f"{top:.3g} arcsec" if math.isfinite(top) else "unbounded"
-            weak_text = (
-                f"{m} combination{'s' if m != 1 else ''} of them only weakly (1-sigma up to "
-                f"{top_text}, above the {weak_sigma_arcsec:g}-arcsec threshold: the weakly "
-                "determined directions)"
-            )
-        if ill:
-            weak_text += (", " if weak_text else "") + (
-                f"{ill} combination{'s' if ill != 1 else ''} of them only with coefficients above "
-                f"{COEFFICIENT_MAX:g} (not well conditioned, not reported)"
-            )
-        if not texts:
-            what = f"no combination of them is well determined, {weak_text}"
-        elif len(texts) > 1:
-            what = "only these combinations are determined: " + "; ".join(texts)
-        else:
-            what = f"only {texts[0]} is determined"
-        if texts and weak_text:
-            what += f", and {weak_text}"
-        notes.append(f"{_names_list(gnames)} cannot be separated by this session; {what}; {advice}")
+        if not (
+            math.isfinite(sig) and sig <= weak_sigma_arcsec and (val is None or math.isfinite(val))
+        ):
+            weak_sig.append(sig)
+            continue
+        expr = _expression(coef)
+        combos.append(
+            {"expression": expr, "coefficients": coef, "value_arcsec": val, "sigma_arcsec": sig}
+        )
+        texts.append(
+            f"{expr} = {val:.1f} +- {sig:.1f} arcsec"
+            if val is not None
+            else f"{expr} (+- {sig:.2g} arcsec)"
+        )
+    weak_text = ""
+    if weak_sig:
+        m = len(weak_sig)
+        top = max(weak_sig)
+        top_text = f"{top:.3g} arcsec" if math.isfinite(top) else "unbounded"
+        weak_text = (
+            f"{m} combination{'s' if m != 1 else ''} of them only weakly (1-sigma up to "
+            f"{top_text}, above the {weak_sigma_arcsec:g}-arcsec threshold: the weakly "
+            "determined directions)"
+        )
+    if ill:
+        weak_text += (", " if weak_text else "") + (
+            f"{ill} combination{'s' if ill != 1 else ''} of them only with coefficients above "
+            f"{COEFFICIENT_MAX:g} (not well conditioned, not reported)"
+        )
+    if not texts:
+        what = f"no combination of them is well determined, {weak_text}"
+    elif len(texts) > 1:
+        what = "only these combinations are determined: " + "; ".join(texts)
+    else:
+        what = f"only {texts[0]} is determined"
+    if texts and weak_text:
+        what += f", and {weak_text}"
+    notes.append(f"{_names_list(gnames)} cannot be separated by this session; {what}; {advice}")
 
-    s = np.sqrt(np.clip(np.diag(C), 0.0, None))
-    sigma_arcsec: dict[str, float | None] = {}
-    status: dict[str, str] = {}
-    for j, nm in enumerate(names):
-        sig_j = None if nm in undetermined else float(s[j] / ARCSEC)
-        sigma_arcsec[nm] = sig_j
-        status[nm] = status_of(nm not in undetermined, sig_j, weak_sigma_arcsec)
-    weak_names = [nm for nm in names if status[nm] == "weak"]
+
+def _weak_notes(
+    weak: list[dict[str, Any]],
+    weak_names: list[str],
+    sigma_arcsec: dict[str, float | None],
+    geometry_weak: set[str],
+    outliers: bool,
+    noise: dict[str, Any] | None,
+    weak_sigma_arcsec: float,
+    ins_model: str | None,
+) -> list[str]:
+    """The notes on the weakly determined directions and the weak parameters."""
+    notes: list[str] = []
     for wd in weak:
         if wd["null"]:
             continue
@@ -532,7 +602,14 @@ def analyze(
             f"weak (sigma above {weak_sigma_arcsec:g} arcsec; value and sigma shown): {parts} "
             f"arcsec; {why}"
         )
+    return notes
 
+
+def _correlations(
+    C: np.ndarray, s: np.ndarray, names: list[str], undetermined: set[str], notes: list[str]
+) -> list[list[float | None]]:
+    """The correlation matrix (None where undetermined); strong correlations are noted."""
+    k = len(names)
     corr: list[list[float | None]] = []
     for a in range(k):
         row_c: list[float | None] = []
@@ -548,18 +625,4 @@ def analyze(
                 notes.append(
                     f"{names[a]} and {names[b]} are strongly correlated (rho = {rho:+.3f})"
                 )
-
-    return {
-        "params": names,
-        "condition_number": cond,
-        "eigenvalues_normalized": [float(v / lam_max) for v in lam],
-        "weak_directions": weak,
-        "undetermined": [nm for nm in names if nm in undetermined],
-        "weak": weak_names,
-        "status": status,
-        "sigma_arcsec": sigma_arcsec,
-        "weak_sigma_arcsec": float(weak_sigma_arcsec),
-        "determined_combinations": combos,
-        "correlation": corr,
-        "notes": notes,
-    }
+    return corr
