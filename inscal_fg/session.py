@@ -1234,8 +1234,75 @@ def session_from_frame(
     warnings_out: list[str] = []
     where = path if path is not None else "session"
     columns = set(frame.columns)
+    has_ref, has_radec, star_mode = _check_header(frame, path, where, warnings_out)
+    frame, rows = _drop_repeated_rows(frame, rows, where, warnings_out)
+    cells = _Cells(frame, path, rows)
+    n = len(frame)
+    v = _numbers(cells, columns)
+    frame, rows, v, utc, t_s, cells = _times(
+        frame, rows, v, cells, columns, path, where, sort, n, warnings_out
+    )
 
-    # ---- header: required columns, time, reference -------------------------------------
+    # ---- reference direction ----------------------------------------------------------
+    resolve_names = star_mode and not has_radec  # else the star column is only a label
+    star_names = cells.coded("star", allow_empty=not resolve_names) if "star" in columns else None
+    if star_mode:
+        ref_az, ref_el = _star_reference(cells, v, utc, star_names, where, warnings_out, progress)
+    else:
+        ref_az, ref_el = v["ref_az_deg"] * _DEG, v["ref_el_deg"] * _DEG
+
+    theo_az = v["theo_az_deg"] * _DEG
+    theo_el = v["theo_el_deg"] * _DEG
+    roll, pitch, heading = (
+        v[c] * _DEG for c in ("ins_roll_deg", "ins_pitch_deg", "ins_heading_deg")
+    )
+    _direction_checks(
+        where, rows, v, theo_az, theo_el, roll, pitch, heading, ref_az, ref_el, star_mode,
+        warnings_out,
+    )  # fmt: skip
+
+    # ---- the Session ------------------------------------------------------------------
+    fields = set(REQUIRED_COLUMNS + TIME_COLUMNS + REF_COLUMNS + SIGMA_COLUMNS) | {
+        "star",
+        "pass_id",
+    }
+    extra_cols = [c for c in frame.columns if c not in fields]
+    extra = None
+    if extra_cols:
+        carried = {c: v[c] if c in v else _carried(frame[c]) for c in extra_cols}
+        extra = pd.DataFrame(carried, index=pd.Index(rows, name="row"), copy=False)
+    has_sigma = "sigma_az_arcsec" in v
+    return Session(
+        path=path,
+        row=rows.astype(int),
+        t_s=np.asarray(t_s, dtype=float),
+        theo_az=wrap_2pi(theo_az),
+        theo_el=theo_el,
+        roll=roll,
+        pitch=pitch,
+        heading=wrap_2pi(heading),
+        ref_az=wrap_2pi(ref_az),
+        ref_el=np.asarray(ref_el, dtype=float),
+        utc=utc,
+        sigma_az=v["sigma_az_arcsec"] * _ARCSEC if has_sigma else None,
+        sigma_el=v["sigma_el_arcsec"] * _ARCSEC if has_sigma else None,
+        pass_id=_as_str(*cells.coded("pass_id", allow_empty=True))
+        if "pass_id" in columns
+        else None,
+        star=None if star_names is None else _as_str(*star_names),
+        extra=extra,
+        warnings=warnings_out,
+        source_format="csv",
+    )
+
+
+def _check_header(
+    frame: pd.DataFrame, path: str | None, where: str, warnings_out: list[str]
+) -> tuple[bool, bool, bool]:
+    """The header's checks (required columns, a time, one reference: given directions, ra/dec
+    or star names with a position, sigma columns in pairs) and the near-miss warnings of
+    unknown columns. Returns (has_ref, has_radec, star_mode)."""
+    columns = set(frame.columns)
     missing = [c for c in REQUIRED_COLUMNS if c not in columns]
     if missing:
         also = f" (also missing: {' '.join(missing[1:])})" if len(missing) > 1 else ""
@@ -1312,7 +1379,14 @@ def session_from_frame(
                 )
             )
 
-    # ---- exact duplicate rows ----------------------------------------------------------
+    return has_ref, has_radec, star_mode
+
+
+def _drop_repeated_rows(
+    frame: pd.DataFrame, rows: np.ndarray, where: str, warnings_out: list[str]
+) -> tuple[pd.DataFrame, np.ndarray]:
+    """The table without the rows that repeat an earlier row exactly (said in a warning)."""
+    n_all = len(frame)
     keys = frame.set_axis(range(frame.shape[1]), axis=1)  # exact duplicates: the same cells
     try:
         keep = ~_duplicated_rows(frame)
@@ -1330,10 +1404,11 @@ def session_from_frame(
         )
         frame = frame.iloc[np.flatnonzero(keep)].reset_index(drop=True)
         rows = rows[keep]
-    cells = _Cells(frame, path, rows)
-    n = len(frame)
+    return frame, rows
 
-    # ---- numbers and their ranges ------------------------------------------------------
+
+def _numbers(cells: _Cells, columns: set[str]) -> dict[str, np.ndarray]:
+    """The numeric columns, each checked against its range (file, row, column on failure)."""
     v: dict[str, np.ndarray] = {}
     numeric = [c for c in KNOWN_COLUMNS if c in columns and c not in ("utc", "star", "pass_id")]
     for c in numeric:
@@ -1387,7 +1462,24 @@ def session_from_frame(
         if c in v:
             cells.in_range(c, v[c], lo, hi, f"give the {what}")
 
-    # ---- times ------------------------------------------------------------------------
+    return v
+
+
+def _times(
+    frame: pd.DataFrame,
+    rows: np.ndarray,
+    v: dict[str, np.ndarray],
+    cells: _Cells,
+    columns: set[str],
+    path: str | None,
+    where: str,
+    sort: bool,
+    n: int,
+    warnings_out: list[str],
+) -> tuple[pd.DataFrame, np.ndarray, dict[str, np.ndarray], np.ndarray | None, np.ndarray, _Cells]:
+    """The times: utc parsed and bounded, the rows sorted by time if asked, times increasing
+    (per instrument), and the seconds ``t_s``. Returns the (maybe reordered) table, rows,
+    numbers, utc, t_s and cells."""
     utc = _parse_utc(cells) if "utc" in columns else None
     if utc is not None:
         years = utc.astype("datetime64[Y]").astype(np.int64) + 1970  # (a time given as such)
@@ -1447,67 +1539,7 @@ def session_from_frame(
     else:
         t_s = (utc - utc[0]).astype("timedelta64[ns]").astype(np.int64) / 1e9
 
-    # ---- reference direction ----------------------------------------------------------
-    resolve_names = star_mode and not has_radec  # else the star column is only a label
-    star_names = cells.coded("star", allow_empty=not resolve_names) if "star" in columns else None
-    if star_mode:
-        ref_az, ref_el = _star_reference(cells, v, utc, star_names, where, warnings_out, progress)
-    else:
-        ref_az, ref_el = v["ref_az_deg"] * _DEG, v["ref_el_deg"] * _DEG
-
-    theo_az = v["theo_az_deg"] * _DEG
-    theo_el = v["theo_el_deg"] * _DEG
-    roll, pitch, heading = (
-        v[c] * _DEG for c in ("ins_roll_deg", "ins_pitch_deg", "ins_heading_deg")
-    )
-    _direction_checks(
-        where,
-        rows,
-        v,
-        theo_az,
-        theo_el,
-        roll,
-        pitch,
-        heading,
-        ref_az,
-        ref_el,
-        star_mode,
-        warnings_out,
-    )
-
-    # ---- the Session ------------------------------------------------------------------
-    fields = set(REQUIRED_COLUMNS + TIME_COLUMNS + REF_COLUMNS + SIGMA_COLUMNS) | {
-        "star",
-        "pass_id",
-    }
-    extra_cols = [c for c in frame.columns if c not in fields]
-    extra = None
-    if extra_cols:
-        carried = {c: v[c] if c in v else _carried(frame[c]) for c in extra_cols}
-        extra = pd.DataFrame(carried, index=pd.Index(rows, name="row"), copy=False)
-    has_sigma = "sigma_az_arcsec" in v
-    return Session(
-        path=path,
-        row=rows.astype(int),
-        t_s=np.asarray(t_s, dtype=float),
-        theo_az=wrap_2pi(theo_az),
-        theo_el=theo_el,
-        roll=roll,
-        pitch=pitch,
-        heading=wrap_2pi(heading),
-        ref_az=wrap_2pi(ref_az),
-        ref_el=np.asarray(ref_el, dtype=float),
-        utc=utc,
-        sigma_az=v["sigma_az_arcsec"] * _ARCSEC if has_sigma else None,
-        sigma_el=v["sigma_el_arcsec"] * _ARCSEC if has_sigma else None,
-        pass_id=_as_str(*cells.coded("pass_id", allow_empty=True))
-        if "pass_id" in columns
-        else None,
-        star=None if star_names is None else _as_str(*star_names),
-        extra=extra,
-        warnings=warnings_out,
-        source_format="csv",
-    )
+    return frame, rows, v, utc, t_s, cells
 
 
 def _as_str(codes: np.ndarray, uniques: np.ndarray) -> np.ndarray:
