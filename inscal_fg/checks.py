@@ -41,6 +41,9 @@ the fit itself found; N kept sightings, 2N residuals, k parameters):
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+import hashlib
 import math
 from dataclasses import dataclass, field
 from statistics import NormalDist
@@ -750,7 +753,6 @@ _DRIFT_MEMO: dict[bytes, dict[str, Any]] = {}
 
 def _stats_key(st: SegmentStats, candidates: list[int]) -> bytes:
     """A digest of everything :func:`drift_search` reads (bitwise: equal keys, equal inputs)."""
-    import hashlib
 
     h = hashlib.sha256()
     for a in (st.M, st.v, st.t, st.prior, np.array([st.zz, st.n_res], dtype=float)):
@@ -770,7 +772,6 @@ def drift_search(st: SegmentStats, candidates: list[int]) -> dict[str, Any]:
         if len(_DRIFT_MEMO) >= 4:
             _DRIFT_MEMO.pop(next(iter(_DRIFT_MEMO)))
         _DRIFT_MEMO[key] = _drift_search(st, candidates)
-    import copy
 
     return copy.deepcopy(_DRIFT_MEMO[key])
 
@@ -1226,7 +1227,6 @@ def drift_likelihoods(
     :func:`fit_residuals`) with ``labels`` (the kept subset's pass labels of its rows) gives
     this fit's statistics without another pass (the same as the whiteness check's when the
     segments are the same); ``other_stats`` the other fit's (:func:`fit_other_model`)."""
-    import dataclasses
 
     kept = np.flatnonzero(~np.isin(session.row, np.asarray(est.rejected_rows, dtype=int)))
     sub = None

@@ -52,8 +52,10 @@ Units: radians inside; the user-facing intensity is arcsec / sqrt(s), results in
 
 from __future__ import annotations
 
+import argparse
 import math
 import re
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -84,6 +86,7 @@ from .limits import (
     check_knots,
     check_random_walk,
     check_range,
+    check_walk_unknowns,
     check_weak_sigma,
 )
 from .outputs import (
@@ -719,7 +722,6 @@ def _check_unknowns(dm: DriftModel, knots: KnotLayout, n_sightings: int) -> None
     """:func:`inscal_fg.limits.check_walk_unknowns` for the batch smoother: the same count as
     :func:`_n_unknowns` (which the staged estimator tests after its robust stages), decided
     before the graph is built."""
-    from .limits import check_walk_unknowns
 
     check_walk_unknowns(
         n_sightings,
@@ -1399,7 +1401,6 @@ def _pilot_sigma_arcsec(
 def build_parser(prog: str = "python -m inscal_fg.drift"):
     """The options of the drift command (the batch smoother, or the incremental mode replaying
     a session in time order as it would run during a cruise)."""
-    import argparse
 
     p = argparse.ArgumentParser(
         prog=prog,
@@ -1584,8 +1585,6 @@ def _run(args) -> int:
     )
     for w in est.info["warnings"]:
         if getattr(args, "text_off", False):  # the report text is off: the warnings on stderr
-            import sys
-
             print(f"warning: {w}", file=sys.stderr)
         else:
             print(f"! {w}")
@@ -1617,8 +1616,6 @@ def _run(args) -> int:
 
 
 if __name__ == "__main__":
-    import sys
-
     from .allocator import tune_for_command
 
     tune_for_command()  # the command line's allocator settings (docs/compare.md)

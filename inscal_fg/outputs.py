@@ -39,6 +39,7 @@ import os
 import re
 import shutil
 import stat
+import sys
 import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -310,7 +311,6 @@ def human_text_off(off: bool) -> Iterator[None]:
     if not off:
         yield
         return
-    import sys
 
     with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
         yield
@@ -319,7 +319,6 @@ def human_text_off(off: bool) -> Iterator[None]:
 
 def _copy_to_stdout(tmp: str) -> None:
     """Copy the staged file ``tmp`` into standard output (after any text already printed)."""
-    import sys
 
     sys.stdout.flush()
     out = getattr(sys.stdout, "buffer", None)

@@ -44,8 +44,10 @@ from __future__ import annotations
 
 import functools
 import re
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -727,7 +729,6 @@ DOCS_BEGIN, DOCS_END = "<!-- TERMS:BEGIN -->\n", "<!-- TERMS:END -->"
 
 def write_docs_table(path: str) -> None:
     """Replace the table between ``DOCS_BEGIN`` and ``DOCS_END`` in a Markdown file."""
-    from pathlib import Path
 
     text = Path(path).read_text()
     i, j = text.index(DOCS_BEGIN) + len(DOCS_BEGIN), text.index(DOCS_END)
@@ -736,7 +737,6 @@ def write_docs_table(path: str) -> None:
 
 def _main(argv: Sequence[str] | None = None) -> None:
     """``python -m inscal_fg.terms``: print the table; ``--docs FILE.md``: rewrite it there."""
-    import sys
 
     args = list(sys.argv[1:] if argv is None else argv)
     if args[:1] == ["--docs"] and len(args) == 2:
