@@ -700,8 +700,60 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
 
     # --- sky: the true local-level direction of the star
     cols: dict[str, Any] = {"t_s": t}
-    star_names = None
     warns: list[str] = []
+    ref_az, ref_el, star_names = _sky(sc, rng_sky, t, t_us, k, course, cols, warns)
+
+    # --- truth parameters, per sighting
+    model = frames.Model(sc.ins_model, _truth_names(sc))
+    const, series = _truth_tracks(sc, rng_drift, float(t[-1]))
+    truth_tmp = {"params_constant": const, "series": series}
+    x = truth_x(truth_tmp, model, t)  # (N, k) rad
+
+    # --- the INS-reported attitude (what goes into the session)
+    roll_rep, pitch_rep, heading_rep = _reported_attitude(
+        sc, roll_true, pitch_true, heading_true, x
+    )
+    # --- outliers: the theodolite sighted another star, 0.1-1 deg from the logged one
+    # (single sightings, or whole passes that tracked the wrong star)
+    outlier, sight_az, sight_el = _outliers(sc, rng_out, rng_out_pass, k, ref_az, ref_el)
+
+    # --- the reading: the exact model at the truth, from the REPORTED attitude
+    az_read, el_read = _readings(
+        sc, rng_noise, sight_az, sight_el, roll_rep, pitch_rep, heading_rep, x, model
+    )
+    # --- dropouts: random losses and sightings the theodolite cannot make
+    keep = rng_drop.random(sc.n) >= sc.dropout_fraction
+    n_random_drop = int((~keep).sum())
+    reachable = (el_read >= sc.min_deck_el_deg * _DEG) & (el_read <= sc.max_deck_el_deg * _DEG)
+    keep &= reachable
+    if not keep.any():
+        raise InputError(f"scenario {sc.name!r}: every sighting was dropped; lower the dropouts")
+
+    table = _table(
+        sc, cols, k, star_names, az_read, el_read, roll_rep, pitch_rep, heading_rep, ref_az,
+        ref_el, keep,
+    )  # fmt: skip
+    truth = _truth(
+        sc, seed, model, t, x, k, keep, outlier, course, star_names, const, series,
+        n_random_drop, reachable, warns,
+    )  # fmt: skip
+    return table, truth
+
+
+def _sky(
+    sc: Scenario,
+    rng_sky: np.random.Generator,
+    t: np.ndarray,
+    t_us: np.ndarray,
+    k: np.ndarray,
+    course: np.ndarray,
+    cols: dict[str, Any],
+    warns: list[str],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The true local-level direction of each sighting's star (rad) and the star names (None
+    for a fixed sky); the star columns go into ``cols``, warnings into ``warns``."""
+    n_pass = int(k[-1]) + 1
+    star_names = None
     if sc.heading_profile == "steps" and n_pass < len(sc.heading_deg):
         used = sorted({float(h) for h in np.rad2deg(np.unique(course)) % 360.0})
         warns.append(
@@ -726,13 +778,18 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
         cols.update(utc=utc, lat_deg=lat, lon_deg=lon, height_m=height)
         cols.update({kk: v for kk, v in weather.items() if v is not None})
 
-    # --- truth parameters, per sighting
-    model = frames.Model(sc.ins_model, _truth_names(sc))
-    const, series = _truth_tracks(sc, rng_drift, float(t[-1]))
-    truth_tmp = {"params_constant": const, "series": series}
-    x = truth_x(truth_tmp, model, t)  # (N, k) rad
+    return ref_az, ref_el, star_names
 
-    # --- the INS-reported attitude (what goes into the session)
+
+def _reported_attitude(
+    sc: Scenario,
+    roll_true: np.ndarray,
+    pitch_true: np.ndarray,
+    heading_true: np.ndarray,
+    x: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The INS's reported roll, pitch and heading (rad) from the true attitude and the true
+    INS errors ``x`` (N, k) of the scenario's INS model."""
     if sc.ins_model == "euler":
         roll_rep = roll_true + x[:, 0]  # roll_reported = roll_true + droll
         pitch_rep = pitch_true + x[:, 1]
@@ -742,8 +799,19 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
         R_rep = frames.so3_exp(x[:, :3]) @ R_true  # R_LB_reported = Exp(eps) R_LB_true
         roll_rep, pitch_rep, heading_rep = frames.attitude_from_matrix(R_rep)
 
-    # --- outliers: the theodolite sighted another star, 0.1-1 deg from the logged one
-    # (single sightings, or whole passes that tracked the wrong star)
+    return roll_rep, pitch_rep, heading_rep
+
+
+def _outliers(
+    sc: Scenario,
+    rng_out: np.random.Generator,
+    rng_out_pass: np.random.Generator,
+    k: np.ndarray,
+    ref_az: np.ndarray,
+    ref_el: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which sightings are of another star, and the directions actually sighted (rad)."""
+    n_pass = int(k[-1]) + 1
     outlier = rng_out.random(sc.n) < sc.outlier_fraction
     m = int(outlier.sum())
     d = rng_out.uniform(sc.outlier_min_deg, sc.outlier_max_deg, m) * _DEG
@@ -763,7 +831,21 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
         sight_el[outlier] = ref_el[outlier] + d * np.cos(beta)
         sight_az[outlier] = ref_az[outlier] + d * np.sin(beta) / np.cos(ref_el[outlier])
 
-    # --- the reading: the exact model at the truth, from the REPORTED attitude
+    return outlier, sight_az, sight_el
+
+
+def _readings(
+    sc: Scenario,
+    rng_noise: np.random.Generator,
+    sight_az: np.ndarray,
+    sight_el: np.ndarray,
+    roll_rep: np.ndarray,
+    pitch_rep: np.ndarray,
+    heading_rep: np.ndarray,
+    x: np.ndarray,
+    model: frames.Model,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The theodolite's readings (rad): the exact model at the truth, plus white noise."""
     az_read, el_read = np.empty(sc.n), np.empty(sc.n)
     for a in range(0, sc.n, _CHUNK):  # chunks keep the (N, 3, 3) temporaries in cache
         c = slice(a, a + _CHUNK)
@@ -776,14 +858,24 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
     az_read = frames.wrap_2pi(az_read + noise[:, 0] / np.cos(el_read))
     el_read = el_read + noise[:, 1]
 
-    # --- dropouts: random losses and sightings the theodolite cannot make
-    keep = rng_drop.random(sc.n) >= sc.dropout_fraction
-    n_random_drop = int((~keep).sum())
-    reachable = (el_read >= sc.min_deck_el_deg * _DEG) & (el_read <= sc.max_deck_el_deg * _DEG)
-    keep &= reachable
-    if not keep.any():
-        raise InputError(f"scenario {sc.name!r}: every sighting was dropped; lower the dropouts")
+    return az_read, el_read
 
+
+def _table(
+    sc: Scenario,
+    cols: dict[str, Any],
+    k: np.ndarray,
+    star_names: np.ndarray | None,
+    az_read: np.ndarray,
+    el_read: np.ndarray,
+    roll_rep: np.ndarray,
+    pitch_rep: np.ndarray,
+    heading_rep: np.ndarray,
+    ref_az: np.ndarray,
+    ref_el: np.ndarray,
+    keep: np.ndarray,
+) -> pd.DataFrame:
+    """The session table (file columns, degrees) of the kept sightings."""
     cols["pass_id"] = k + 1  # runs/passes numbered from 1
     if star_names is not None:
         cols["star"] = star_names
@@ -810,7 +902,27 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
     table = pd.DataFrame({c: cols[c] for c in order if c in cols}).iloc[np.flatnonzero(keep)]
     table = table.reset_index(drop=True)
 
-    # --- truth
+    return table
+
+
+def _truth(
+    sc: Scenario,
+    seed: int,
+    model: frames.Model,
+    t: np.ndarray,
+    x: np.ndarray,
+    k: np.ndarray,
+    keep: np.ndarray,
+    outlier: np.ndarray,
+    course: np.ndarray,
+    star_names: np.ndarray | None,
+    const: dict[str, float],
+    series: dict[str, Any],
+    n_random_drop: int,
+    reachable: np.ndarray,
+    warns: list[str],
+) -> dict[str, Any]:
+    """The truth file's object: parameters (arcsec), tracks, outlier rows, passes, settings."""
     kept_t = t[keep]
     x_kept = x[keep]
     mean = {name: float(np.mean(x_kept[:, i]) / ARCSEC) for i, name in enumerate(model.params)}
@@ -851,7 +963,7 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
         "warnings": list(dict.fromkeys(warns)),
         "settings": dataclasses.asdict(sc),
     }
-    return table, truth
+    return truth
 
 
 # --------------------------------------------------------------------------------------------
