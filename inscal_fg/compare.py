@@ -861,7 +861,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         from .html_report import write_report  # the report stack loads for --report only
 
         with progress.step("writing the report"):
-            write_report(args.report, comp, numbers)
+            write_report(args.report, numbers, comp)
     if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(comp, numbers))
         if "previous" in numbers:

@@ -1,14 +1,17 @@
 """``compare ... --report OUT.html``: the calibration as a document to hand in.
 
-One self-contained HTML file rendered with Jinja2 from ``templates/report.html.j2``: the
+One self-contained HTML file rendered with Jinja2 from ``templates/report.html.j2``, the one
+template of every run (a single session is its one-group case; a joint run's parts render when
+the JSON has a ``joint`` block: :func:`render`): the
 figures are PNGs embedded as ``data:`` URIs, the style sheet is inline, there is no script and
 no reference to anything outside the file, so it reads offline and prints to PDF from any
 browser (A4 portrait, no figure or table row split across pages).
 
-It renders what the compare JSON object (:func:`inscal_fg.report.build_json`, plus the
-``previous`` / ``prior_from`` blocks and whatever other keys later versions add, e.g.
-``checks``) holds, and the :class:`~inscal_fg.report.Comparison` for the per-pass table and the
-figures. Every number shown in the estimate, per-method and comparison tables carries a
+It renders what the compare JSON object (:func:`inscal_fg.report.build_json` or
+:func:`inscal_fg.joint_cli.build_json`, plus the ``previous`` / ``prior_from`` blocks and
+whatever other keys later versions add, e.g. ``checks``) holds, and, for the figures, the
+:class:`~inscal_fg.report.Comparison` of a single session (and its per-pass table) or the joint
+residual table. Every number shown in the estimate, per-method and comparison tables carries a
 ``data-json`` attribute with its path in the JSON object (``estimators.factor_graph.params.
 dpitch.value``), so a reader (and ``tests/test_html_report.py``) can hold the page against the
 JSON. Nothing here estimates anything.
@@ -256,22 +259,25 @@ def environment():
     env.filters["status_class"] = status_class
     env.globals["param_status"] = param_status
     env.globals["method_label"] = lambda m: METHOD_LABELS.get(m, m)
+    env.globals["combination_text"] = combination_text
+    env.globals["entries"] = entries
+    env.globals["group_columns"] = GROUP_COLUMNS
     return env
 
 
-def render(comp: Comparison, numbers: dict[str, Any]) -> str:
-    """The report's HTML text."""
-    ests = numbers["estimators"]
-    ok = [m for m, e in ests.items() if e["status"] == "ok"]
-    fg = ests.get("factor_graph") if ests.get("factor_graph", {}).get("status") == "ok" else None
-    ident = numbers.get("identifiability", {})
-    corr = ident.get("correlation") or []
-    corr_names = ident.get("params") or (fg["params"].keys() if fg else [])
-    known = {
+GROUP_COLUMNS = ("n_used", "rms_arcsec", "sky_rms_arcsec", "s0")
+"""The numbers of a method's per-group answers (``estimators.METHOD.groups``) the report shows
+beside each group's status; the rest is in the JSON."""
+
+KNOWN_KEYS = frozenset(
+    {
         "inscal_fg_version",
         "command",
         "session",
+        "sessions",
+        "joint",
         "model",
+        "parameters",
         "estimators",
         "identifiability",
         "truth",
@@ -280,23 +286,88 @@ def render(comp: Comparison, numbers: dict[str, Any]) -> str:
         "prior_from",
         "checks",
     }
-    other = {k: v for k, v in numbers.items() if k not in known}
-    name = Path(comp.session_file).name if comp.session_file else "(in memory)"
+)
+"""The JSON keys the report lays out in its own sections; any other key is shown generically
+under "Further results"."""
+
+
+def entries(obj: Any) -> list[tuple[Any, Any]]:
+    """``(key, item)`` pairs of a mapping, or ``(index, item)`` of a list (the template's
+    walk over ``estimators.METHOD.groups``, whichever shape it has)."""
+    if isinstance(obj, dict):
+        return list(obj.items())
+    if isinstance(obj, list | tuple):
+        return list(enumerate(obj))
+    return []
+
+
+def row_labels(numbers: dict[str, Any]) -> list[str]:
+    """The estimate table's rows: the model's names (a single run) or labels (a joint run),
+    then any other name or label a method answers for, in first-seen order."""
+    model = numbers["model"]
+    rows = list(model.get("labels") or []) if "joint" in numbers else []
+    rows = rows or list(model["params"])
+    for e in numbers["estimators"].values():
+        if e.get("status") == "ok":
+            rows += [p for p in (e.get("params") or {}) if p not in rows]
+    return rows
+
+
+def render(numbers: dict[str, Any], comp: Comparison | None = None, table: Any = None) -> str:
+    """The report's HTML text, of any run, from its JSON object (``numbers``: the ``--json``
+    object with the ``checks``, ``previous`` and ``prior_from`` blocks and whatever keys later
+    versions add) and what the figures are drawn from: ``comp`` (the
+    :class:`~inscal_fg.report.Comparison` of a single session: the per-pass table and its
+    figures) or ``table`` (the joint residual table,
+    :func:`inscal_fg.joint_outputs.residual_table`: the sky RMS per session and instrument,
+    and the figures). One template, ``report.html.j2``, of which one session is the one-group
+    case: the joint parts render when the JSON has a ``joint`` block."""
+    ests = numbers["estimators"]
+    ok = [m for m, e in ests.items() if e.get("status") == "ok"]
+    fg = ests.get("factor_graph") if ests.get("factor_graph", {}).get("status") == "ok" else None
+    ident = numbers.get("identifiability", {})
+    corr = ident.get("correlation") or []
+    corr_names = ident.get("params") or (fg["params"].keys() if fg else [])
+    checks = numbers.get("checks")
+    if "joint" in numbers:
+        session_name = ", ".join(Path(s["file"]).name for s in numbers["sessions"])
+        title = f"Joint calibration report: {session_name}"
+    else:
+        session_name = Path(comp.session_file).name if comp and comp.session_file else None
+        session_name = session_name or "(in memory)"
+        title = f"Calibration report: {session_name}"
+    params = numbers.get("parameters") or {}
+    shared = [lab for lab, p in params.items() if p.get("session") is None]
+    per_session = []
+    for s in numbers.get("sessions") or []:
+        own = [
+            lab
+            for lab in s.get("parameters") or {}
+            if lab in params and params[lab].get("session") == s["session"]
+        ]
+        per_session.append({"session": s, "labels": own})
+    if comp is not None:
+        figs = figures(comp)
+    else:
+        figs = joint_figures(table, checks) if table is not None else []
     ctx = {
-        "title": f"Calibration report: {name}",
-        "session_name": name,
+        "title": title,
+        "session_name": session_name,
         "n": numbers,
         "methods": ok,
-        "failed": {m: e for m, e in ests.items() if e["status"] != "ok"},
+        "failed": {m: e for m, e in ests.items() if e.get("status") != "ok"},
         "fg": fg,
-        "params": list(numbers["model"]["params"]),
+        "params": row_labels(numbers),
         "derived": list((fg or {}).get("derived", {}).keys()),
         "correlation": corr,
         "corr_names": list(corr_names),
-        "passes": pass_table(comp),
-        "figures": figures(comp),
-        "checks": numbers.get("checks"),
-        "other": other,
+        "shared": shared,
+        "per_session": per_session,
+        "passes": pass_table(comp) if comp is not None else [],
+        "rms_rows": joint_rms_table(table) if table is not None else [],
+        "figures": figs,
+        "checks": checks,
+        "other": {k: v for k, v in numbers.items() if k not in KNOWN_KEYS},
         "command": shlex.join(["python", "-m"] + list(numbers.get("command", []))),
         "version": numbers.get("inscal_fg_version", __version__),
         "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
@@ -305,22 +376,17 @@ def render(comp: Comparison, numbers: dict[str, Any]) -> str:
     return environment().get_template("report.html.j2").render(**ctx)
 
 
-def write_report(path: str, comp: Comparison, numbers: dict[str, Any]) -> None:
-    """Render the report and write it atomically (UTF-8)."""
-    atomic_write_text(path, render(comp, numbers))
+def write_report(
+    path: str, numbers: dict[str, Any], comp: Comparison | None = None, table: Any = None
+) -> None:
+    """Render the report (:func:`render`) and write it atomically (UTF-8; an output of the
+    run's transaction, all or none with the others)."""
+    atomic_write_text(path, render(numbers, comp, table))
 
 
 # --------------------------------------------------------------------------------------------
-# The report of a joint run (several sessions or instruments; docs/joint.md)
+# The parts of a joint run's report (several sessions or instruments; docs/joint.md)
 # --------------------------------------------------------------------------------------------
-def _report_style() -> str:
-    """The single-session report's inline style sheet (its ``<style>`` block, read from
-    ``report.html.j2``), so that both reports look and print alike."""
-    source = environment().loader.get_source(environment(), "report.html.j2")[0]
-    a, b = source.index("<style>"), source.index("</style>")
-    return source[a + len("<style>") : b]
-
-
 def joint_rms_table(table: Any) -> list[dict[str, Any]]:
     """One row per session and instrument of the joint residual table
     (:func:`inscal_fg.joint_outputs.residual_table`): sightings, used, and the sky RMS over the
@@ -371,58 +437,3 @@ def _joint_figures(table: Any, checks: dict[str, Any] | None) -> list[dict[str, 
                 }
             )
     return out
-
-
-def render_joint(obj: dict[str, Any], table: Any) -> str:
-    """The joint report's HTML text, from the joint JSON object
-    (:func:`inscal_fg.joint_cli.build_json` plus ``checks`` and the calibration blocks) and
-    the joint residual table (for the per-instrument sky RMS and the figures). Every number
-    taken from the JSON carries its path in ``data-json`` (list items by index:
-    ``sessions.0.sky_rms_arcsec``)."""
-    jn = obj["joint"]
-    params = obj["parameters"]
-    shared = [lab for lab, p in params.items() if p["session"] is None]
-    per_session = []
-    for i, s in enumerate(obj["sessions"]):
-        own = [lab for lab in s["parameters"] if params[lab]["session"] == s["session"]]
-        per_session.append({"index": i, "session": s, "labels": own})
-    ident = obj.get("identifiability", {})
-    checks = obj.get("checks")
-    known = {"inscal_fg_version", "command", "joint", "model", "parameters", "sessions"}
-    known |= {"identifiability", "checks"}
-    other = {k: v for k, v in obj.items() if k not in known}
-    names = [Path(s["file"]).name for s in obj["sessions"]]
-    ctx = {
-        "title": "Joint calibration report: " + ", ".join(names),
-        "n": obj,
-        "jn": jn,
-        "params": params,
-        "shared": shared,
-        "per_session": per_session,
-        "has_truth": any("truth" in p for p in params.values()),
-        "ident": ident,
-        "correlation": ident.get("correlation") or [],
-        "corr_names": list(ident.get("params") or []),
-        "checks": checks,
-        "rms_rows": joint_rms_table(table),
-        "figures": joint_figures(table, checks),
-        "other": other,
-        "style": _report_style(),
-        "command": shlex.join(["python", "-m"] + list(obj.get("command", []))),
-        "version": obj.get("inscal_fg_version", __version__),
-        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
-    }
-    env = environment()
-    env.globals["combination_text"] = _combination_text
-    return env.get_template("joint_report.html.j2").render(**ctx)
-
-
-def _combination_text(c: dict[str, Any]) -> str:
-
-    return combination_text(c)
-
-
-def write_joint_report(path: str, obj: dict[str, Any], table: Any) -> None:
-    """Render the joint report and write it atomically (UTF-8; an output of the run's
-    transaction, all or none with the others)."""
-    atomic_write_text(path, render_joint(obj, table))

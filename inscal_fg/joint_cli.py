@@ -23,7 +23,7 @@ from .command import STRICT_EXIT, check_outputs, read_input
 from .errors import InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
 from .guard import hold_warning, release_warnings
-from .html_report import write_joint_report
+from .html_report import write_report
 from .identifiability import WEAK_SIGMA_ARCSEC
 from .joint import solve  # noqa: F401
 from .joint_checks import choose_auto, run_joint_checks
@@ -625,7 +625,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         if args.plot:
             write_figure(args.plot, table, checks)
         if args.report:
-            write_joint_report(args.report, obj, table)
+            write_report(args.report, obj, table=table)
     if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(obj))
         if "previous" in obj:

@@ -33,8 +33,10 @@ def example_report(tmp_path_factory):
 
 
 def json_at(obj, path: str):
+    """The JSON value at a ``data-json`` path (list items by index:
+    ``identifiability.correlation.0.1``)."""
     for part in path.split("."):
-        obj = obj[part]
+        obj = obj[int(part)] if isinstance(obj, list) else obj[part]
     return obj
 
 
