@@ -2,7 +2,8 @@
 against the previous one, and the TPOINT model file of a calibration.
 
 The calibration file itself (``compare --save-calibration``) is written by
-:func:`inscal_fg.apply.calibration_dict` and read by :func:`load`, the one strict reader of
+:func:`calibration_dict` (every run: one session is the one-group case of a joint run's file)
+and read by :func:`load`, the one strict reader of
 every command (``apply``'s :func:`~inscal_fg.apply.load_calibration` builds its arrays from
 what it gives); this module works on what those give.
 
@@ -55,6 +56,7 @@ from .outputs import (
     write_json,
 )
 from .results import Estimate
+from .session import time_origin_utc as _time_origin
 from .stdio import check_input_file
 from .terms import from_tpoint, is_term, lookup, tpoint_sign
 from .tpoint import (
@@ -96,49 +98,134 @@ def _sha256(path: str | os.PathLike) -> str | None:
 
 
 def calibration_dict(
-    estimate: Estimate,
-    session_file: str | None,
-    rows: int,
+    estimate: Any,
+    session_file: str | None = None,
+    rows: int = 0,
     fixed_arcsec: dict[str, float] | None = None,
     notes: list[str] | None = None,
     *,
-    sessions: list[dict[str, Any]] | None = None,
+    sessions: list[Any] | None = None,
     extra: dict[str, Any] | None = None,
     time_origin_utc: str | None = None,
     azimuth_zero: str = "north",
     tpoint_model: dict[str, Any] | None = None,
     sha256: str | None = None,
+    paths: list[str] | None = None,
+    model: Model | None = None,
 ) -> dict[str, Any]:
-    """The ``--save-calibration`` object. ``sha256``: of the bytes the session was read from
-    (:attr:`inscal_fg.session.Session.sha256`); None: the file's as it is now.
+    """The ``--save-calibration`` object of any run: one writer, one set of top-level keys, of
+    which a single session is the one-group case (docs/calibrations.md, key by key).
+
+    ``estimate``: the factor graph's :class:`~inscal_fg.results.Estimate` of one session, or a
+    joint solve's :class:`inscal_fg.joint.JointEstimate` (several sessions or instruments).
+    One session: ``session_file``, ``rows``, ``fixed_arcsec``, ``sessions`` (its one record:
+    ``file``, ``sha256``, ``rows``, span; default: the ``source``), ``time_origin_utc``,
+    ``tpoint_model`` (:func:`tpoint_model_block`) and ``sha256`` (of the bytes the session was
+    read from, :attr:`inscal_fg.session.Session.sha256`; None: the file's as it is now). A
+    joint solve: ``sessions`` (the :class:`~inscal_fg.session.Session` objects read),
+    ``paths`` (their files) and ``model`` (the run's model over base names).
 
     Keys: ``format`` ("inscal_fg.calibration"), ``version`` (2), ``created_utc`` (ISO 8601),
     ``inscal_fg_version``, ``method`` (the estimator), ``source`` (``file``, ``sha256``,
-    ``rows``), ``ins_model``, ``params_order`` (list of names: the order of the covariance),
-    ``units`` (``{"params": "arcsec", "covariance": "arcsec^2"}``), ``params``
-    (``{NAME: {"value", "sigma", "determined"}}`` arcsec; sigma null where undetermined),
-    ``covariance_arcsec2`` (k x k list of lists, null entries where not finite, or null),
-    ``fixed`` (``{NAME: arcsec}`` held-fixed values), ``rms_arcsec``, ``s0``, ``notes``
-    (identifiability warnings in plain words). Version 2 adds ``model`` (``ins_model``,
-    ``params``: what ``apply`` checks), ``sessions`` (one entry per session: ``file``,
-    ``sha256``, ``rows``, ``t_start_s``, ``t_end_s``, ``utc_start``, ``utc_end``; default: the
-    ``source``), ``span`` (first and last time over the sessions), ``information_per_arcsec2``
-    (the information matrix of the solve, k x k, or null; exact also along undetermined
-    directions, where the covariance is gauge-fixed) and ``extra`` (e.g. ``prior_from``).
-    A random-walk solve adds ``tracks`` (:func:`inscal_fg.drift.track_blocks`: the knot grid
-    ``knot_t0_s knot_s n_knots``, ``random_walk_arcsec_per_sqrt_s``, ``schuler`` and
-    ``schuler_period_s``, ``block_labels``, per knot interval the state
-    ``interval_state_arcsec`` and its covariance ``interval_covariance_arcsec2``, the calibrated
-    span ``t_start_s t_end_s`` and ``time_origin_utc``, the UTC of ``t_s = 0`` or null), which
-    ``apply`` interpolates at each row's time; ``params`` and ``covariance_arcsec2`` are then
-    the values at the last sighting. Added since (old files without them mean north and no
-    block): ``azimuth_zero`` (``north`` or ``south``: the origin the session's TPOINT file was
-    read with, ``--azimuth-zero``; ``north`` for a CSV session; it changes only the TPOINT
-    signs of ``--tpoint-model``, the terms themselves are in the project's convention) and
-    ``tpoint_model`` (:func:`inscal_fg.calibration.tpoint_model_block`, or null: what the
-    fit's TPOINT model file is written from, so that ``python -m inscal_fg.calibration CAL.json
-    --tpoint-model`` writes the file ``compare --save-tpoint-model`` wrote).
+    ``rows``), ``ins_model``, ``params_order`` (the names, or the labels of a joint run
+    ``NAME@INSTRUMENT#SESSION``: the order of the covariance), ``units``
+    (``{"params": "arcsec", "covariance": "arcsec^2"}``), ``params`` (``{NAME: {"value",
+    "sigma", "determined"}}`` arcsec; sigma null where undetermined; a joint run's records add
+    ``status``, ``name``, ``instrument``, ``session``), ``covariance_arcsec2`` (k x k list of
+    lists, null entries where not finite, or null), ``fixed`` (``{NAME: arcsec}`` held-fixed
+    values), ``rms_arcsec``, ``s0``, ``notes`` (identifiability warnings in plain words).
+    Version 2 adds ``model`` (``ins_model``, ``params``: what ``apply`` checks), ``sessions``
+    (one entry per session: ``file``, ``sha256``, ``rows``, ``t_start_s``, ``t_end_s``,
+    ``utc_start``, ``utc_end``; a joint run's add ``session``, ``time_origin_utc``, ``format``,
+    ``azimuth_zero``, ``ins_model``, ``instruments``, ``labels``, ``n_used``,
+    ``sky_rms_arcsec``, ``by_instrument``), ``span`` (first and last time over the sessions;
+    ``t_start_s``/``t_end_s`` null with several sessions, each having its own time scale),
+    ``information_per_arcsec2`` (the information matrix of the solve, k x k, or null; exact
+    also along undetermined directions, where the covariance is gauge-fixed) and ``extra``
+    (e.g. ``prior_from``). A random-walk solve of one session adds ``tracks``
+    (:func:`inscal_fg.drift.track_blocks`: the knot grid ``knot_t0_s knot_s n_knots``,
+    ``random_walk_arcsec_per_sqrt_s``, ``schuler`` and ``schuler_period_s``,
+    ``block_labels``, per knot interval the state ``interval_state_arcsec`` and its
+    covariance ``interval_covariance_arcsec2``, the calibrated span ``t_start_s t_end_s`` and
+    ``time_origin_utc``, the UTC of ``t_s = 0`` or null), which ``apply`` interpolates at
+    each row's time; ``params`` and ``covariance_arcsec2`` are then the values at the last
+    sighting; a joint one adds ``session_tracks`` (:func:`session_tracks`, the same block per
+    session over labels). Added since (old files without them mean north and no block):
+    ``azimuth_zero`` (``north`` or ``south``: the origin the session's TPOINT file was read
+    with, ``--azimuth-zero``; ``north`` for a CSV session; it changes only the TPOINT signs of
+    ``--tpoint-model``, the terms themselves are in the project's convention),
+    ``tpoint_model`` (:func:`tpoint_model_block`, or null: what the fit's TPOINT model file is
+    written from, so that ``python -m inscal_fg.calibration CAL.json --tpoint-model`` writes
+    the file ``compare --save-tpoint-model`` wrote; null in a joint file, whose model files are
+    written from the views of :func:`write_tpoint_models`) and ``joint`` (null for one session
+    without an instrument column; else which label is which term of which instrument and
+    session: ``naming``, ``n_sessions``, ``instruments``, ``base_params``, ``labels``,
+    ``per_session``, ``shared_labels``; a file with this block is read through a view,
+    :func:`view`).
     """
+    if hasattr(estimate, "plan"):  # a joint solve: several sessions or instruments
+        part = _joint_part(estimate, list(sessions or []), list(paths or []), model, azimuth_zero)
+        walks = {"session_tracks": part.pop("session_tracks")} if estimate.knots else {}
+    else:
+        part = _one_session_part(
+            estimate, session_file, rows, fixed_arcsec, sessions, sha256, azimuth_zero
+        )
+        walks = (
+            {"tracks": {**estimate.tracks, "time_origin_utc": time_origin_utc}}
+            if estimate.tracks
+            else {}
+        )
+        part["tpoint_model"] = tpoint_model
+    entries = part["sessions"]
+    t0 = [s.get("t_start_s") for s in entries if s.get("t_start_s") is not None]
+    t1 = [s.get("t_end_s") for s in entries if s.get("t_end_s") is not None]
+    u0 = [s.get("utc_start") for s in entries if s.get("utc_start")]
+    u1 = [s.get("utc_end") for s in entries if s.get("utc_end")]
+    one = len(entries) == 1  # several sessions: each has its own time scale (see sessions)
+    order = part["params_order"]
+    return {
+        "format": CALIBRATION_FORMAT,
+        "version": CALIBRATION_VERSION,
+        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "inscal_fg_version": __version__,
+        "method": part["method"],
+        "source": part["source"],
+        "model": {"ins_model": part["ins_model"], "params": list(order)},
+        "sessions": entries,
+        "span": {
+            "t_start_s": min(t0) if t0 and one else None,
+            "t_end_s": max(t1) if t1 and one else None,
+            "utc_start": min(u0) if u0 else None,
+            "utc_end": max(u1) if u1 else None,
+        },
+        "ins_model": part["ins_model"],
+        "params_order": list(order),
+        "units": {"params": "arcsec", "covariance": "arcsec^2"},
+        "params": part["params"],
+        "covariance_arcsec2": part["covariance_arcsec2"],
+        "information_per_arcsec2": part["information_per_arcsec2"],
+        "fixed": part["fixed"],
+        "rms_arcsec": part["rms_arcsec"],
+        "s0": part["s0"],
+        "notes": list(notes or []),
+        "extra": dict(extra or {}),
+        "azimuth_zero": part["azimuth_zero"],
+        "tpoint_model": part.get("tpoint_model"),
+        "joint": part.get("joint"),
+        **walks,
+    }
+
+
+def _one_session_part(
+    estimate: Estimate,
+    session_file: str | None,
+    rows: int,
+    fixed_arcsec: dict[str, float] | None,
+    sessions: list[dict[str, Any]] | None,
+    sha256: str | None,
+    azimuth_zero: str,
+) -> dict[str, Any]:
+    """The parts of :func:`calibration_dict` that a single session's estimate gives."""
     k = estimate.model.k
     det = np.ones(k, dtype=bool) if estimate.determined is None else np.asarray(estimate.determined)
     cov = None
@@ -148,51 +235,217 @@ def calibration_dict(
     for j, name in enumerate(estimate.model.params):
         params[name]["determined"] = bool(det[j])
     info_rad = (estimate.info or {}).get("information_rad")
-    information = None if info_rad is None else (np.asarray(info_rad) * ARCSEC**2).tolist()
     source = {
         "file": None if session_file is None else str(Path(session_file).resolve()),
         "sha256": sha256 if sha256 is not None or session_file is None else _sha256(session_file),
         "rows": int(rows),
     }
-    sessions = list(sessions) if sessions else [dict(source)]
-    t0 = [s.get("t_start_s") for s in sessions if s.get("t_start_s") is not None]
-    t1 = [s.get("t_end_s") for s in sessions if s.get("t_end_s") is not None]
-    u0 = [s.get("utc_start") for s in sessions if s.get("utc_start")]
-    u1 = [s.get("utc_end") for s in sessions if s.get("utc_end")]
     return {
-        "format": CALIBRATION_FORMAT,
-        "version": CALIBRATION_VERSION,
-        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "inscal_fg_version": __version__,
         "method": estimate.method,
         "source": source,
-        "model": {"ins_model": estimate.model.ins_model, "params": list(estimate.model.params)},
-        "sessions": sessions,
-        "span": {
-            "t_start_s": min(t0) if t0 else None,
-            "t_end_s": max(t1) if t1 else None,
-            "utc_start": min(u0) if u0 else None,
-            "utc_end": max(u1) if u1 else None,
-        },
+        "sessions": list(sessions) if sessions else [dict(source)],
         "ins_model": estimate.model.ins_model,
         "params_order": list(estimate.model.params),
-        "units": {"params": "arcsec", "covariance": "arcsec^2"},
         "params": params,
         "covariance_arcsec2": None if cov is None else cov.tolist(),
-        "information_per_arcsec2": information,
+        "information_per_arcsec2": (
+            None if info_rad is None else (np.asarray(info_rad) * ARCSEC**2).tolist()
+        ),
         "fixed": dict(fixed_arcsec or {}),
         "rms_arcsec": estimate.rms_arcsec,
         "s0": estimate.s0,
-        "notes": list(notes or []),
-        "extra": dict(extra or {}),
         "azimuth_zero": azimuth_zero,
-        "tpoint_model": tpoint_model,
-        **(
-            {"tracks": {**estimate.tracks, "time_origin_utc": time_origin_utc}}
-            if estimate.tracks
-            else {}
-        ),
+        "joint": None,
     }
+
+
+def _joint_part(
+    est: Any, sessions: list[Any], paths: list[str], model: Model | None, azimuth_zero: str
+) -> dict[str, Any]:
+    """The parts of :func:`calibration_dict` that a joint solve gives (``est``: a
+    :class:`inscal_fg.joint.JointEstimate`): the records over the labels, the covariance and
+    information over the labels, one ``sessions`` entry per session, the ``joint`` block and
+    the ``session_tracks``."""
+    plan = est.plan
+    model = model if model is not None else plan.model
+    ident = est.identifiability
+    sig = est.sigma_arcsec()
+    params: dict[str, Any] = {}
+    for q, (label, (base, inst, sess)) in enumerate(zip(plan.names, plan.parts, strict=True)):
+        status = ident["status"][label]
+        params[label] = {
+            "value": float(est.x[q] / ARCSEC),
+            "sigma": None if status == "undetermined" else float(sig[q]),
+            "determined": status != "undetermined",
+            "status": status,
+            "name": base,
+            "instrument": inst,
+            "session": sess,
+        }
+        if q in est.knots:
+            params[label]["random_walk"] = "mean over the sightings (track: session_tracks)"
+    cov = np.asarray(est.cov, dtype=float) / ARCSEC**2
+    info = None if est.knots else (np.asarray(est.information_rad) * ARCSEC**2).tolist()
+    r = np.asarray(est.residuals_rad) if est.residuals_rad is not None else None
+    kept = np.asarray(est.kept) if est.kept is not None else None
+    inst_rows = _instrument_rows(plan)
+    entries = []
+    for m, s in enumerate(sessions):
+        a, b = plan.offsets[m], plan.offsets[m + 1]
+        blk = _span(s)
+        by_inst: dict[str, Any] = {}
+        for inst in sorted({str(i) for i in inst_rows[a:b] if i is not None}):
+            sel = (inst_rows[a:b] == inst) & (kept[a:b] if kept is not None else True)
+            rr = r[a:b][sel] if r is not None else np.zeros((0, 2))
+            by_inst[inst] = {
+                "n_used": int(np.sum(sel)),
+                "sky_rms_arcsec": (
+                    float(math.sqrt(float(np.sum(rr**2)) / rr.shape[0]) / ARCSEC)
+                    if rr.shape[0]
+                    else None
+                ),
+            }
+        own = [
+            lab
+            for q, lab in enumerate(plan.names)
+            if plan.parts[q][2] == m + 1 or (plan.parts[q][2] is None and _seen(plan, q, a, b))
+        ]
+        block = est.sessions[m]
+        entries.append(
+            {
+                "session": m + 1,
+                "file": str(Path(paths[m]).resolve()),
+                "sha256": s.sha256 or _sha256(paths[m]),  # of the bytes read
+                "rows": int(s.n),
+                **{k: blk[k] for k in ("t_start_s", "t_end_s", "utc_start", "utc_end")},
+                "time_origin_utc": _time_origin(s),
+                "format": s.source_format,
+                "azimuth_zero": azimuth_zero if s.source_format == "tpoint" else "north",
+                "ins_model": model.ins_model,
+                "instruments": block["instruments"],
+                "labels": own,
+                "n_used": block["n_used"],
+                "sky_rms_arcsec": block["sky_rms_arcsec"],
+                "by_instrument": by_inst,
+            }
+        )
+    return {
+        "method": "factor_graph",
+        "source": {"file": None, "sha256": None, "rows": int(sum(s.n for s in sessions))},
+        "sessions": entries,
+        "ins_model": model.ins_model,
+        "params_order": list(plan.names),
+        "params": params,
+        "covariance_arcsec2": cov.tolist(),
+        "information_per_arcsec2": info,
+        "fixed": {str(k): float(v) for k, v in (est.info.get("fixed_arcsec") or {}).items()},
+        "rms_arcsec": est.rms_arcsec,
+        "s0": est.s0,
+        "azimuth_zero": (
+            azimuth_zero if any(s.source_format == "tpoint" for s in sessions) else "north"
+        ),
+        "tpoint_model": None,
+        "joint": {
+            "naming": NAMING,
+            "n_sessions": len(sessions),
+            "instruments": [i for i in plan.instruments if i is not None],
+            "base_params": list(model.params),
+            "labels": {
+                lab: {"name": b, "instrument": i, "session": s}
+                for lab, (b, i, s) in zip(plan.names, plan.parts, strict=True)
+            },
+            "per_session": sorted({p[0] for p in plan.parts if p[2] is not None}),
+            "shared_labels": [
+                lab for lab, p in zip(plan.names, plan.parts, strict=True) if p[2] is None
+            ],  # fmt: skip
+        },
+        "session_tracks": session_tracks(est, entries) if est.knots else [],
+    }
+
+
+def _span(s: Any) -> dict[str, Any]:
+    """A session's first and last time (``t_s``, and UTC when it has a ``utc`` column)."""
+    out: dict[str, Any] = {
+        "t_start_s": float(np.min(s.t_s)) if s.n else None,
+        "t_end_s": float(np.max(s.t_s)) if s.n else None,
+        "utc_start": None,
+        "utc_end": None,
+    }
+    if s.utc is not None and s.n:
+        utc = np.asarray(s.utc, dtype="datetime64[ns]")
+        out["utc_start"] = str(utc.min().astype("datetime64[ms]")) + "Z"
+        out["utc_end"] = str(utc.max().astype("datetime64[ms]")) + "Z"
+    return out
+
+
+def _instrument_rows(plan: Any) -> np.ndarray:
+    """Each sighting's instrument (None for an unnamed one), from the theodolite copies."""
+    n = plan.offsets[-1]
+    out = np.full(n, None, dtype=object)
+    for cp in plan.copy:
+        for q in np.unique(cp):
+            if q >= 0 and plan.parts[q][1] is not None:
+                out[cp == q] = plan.parts[q][1]
+    return out
+
+
+def _seen(plan: Any, q: int, a: int, b: int) -> bool:
+    j = plan.model.index(plan.parts[q][0])
+    return bool(np.any(plan.copy[j][a:b] == q))
+
+
+def session_tracks(est: Any, entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per session with random walks, the tracks block of a single-session file
+    (:func:`inscal_fg.drift.track_blocks`'s keys) over labels: ``block_labels`` are the
+    session's constant labels and ``LABEL[j]``, ``LABEL[j+1]`` of each walk; per knot interval
+    the state and its joint covariance (from the joint solve's covariance of every key)."""
+    plan = est.plan
+    v = np.asarray(est.key_values, dtype=float)
+    C = np.asarray(est.key_cov, dtype=float)
+    out = []
+    for e in entries:
+        m = e["session"]
+        walks = [q for q in est.knots if (plan.parts[q][2] or 1) == m]
+        if not walks:
+            continue
+        consts = [plan.names.index(lab) for lab in e["labels"]]
+        consts = [q for q in consts if q not in est.knots]
+        pos0, tk = est.knots[walks[0]]
+        n_knots = len(tk)
+        knot_s = float(tk[1] - tk[0])
+        labels = [plan.names[q] for q in consts]
+        for q in walks:
+            labels += [f"{plan.names[q]}[j]", f"{plan.names[q]}[j+1]"]
+            assert len(est.knots[q][1]) == n_knots  # one grid per session (joint._random_walks)
+        z_all, c_all = [], []
+        for j in range(n_knots - 1):
+            keys = list(consts)
+            for q in walks:
+                pos = est.knots[q][0]
+                keys += [int(pos[j]), int(pos[j + 1])]
+            z_all.append((v[keys] / ARCSEC).tolist())
+            c_all.append((C[np.ix_(keys, keys)] / ARCSEC**2).tolist())
+        q_walk = est.info.get("random_walk_arcsec_per_sqrt_s") or {}
+        out.append(
+            {
+                "session": m,
+                "knot_t0_s": float(tk[0]),
+                "knot_s": knot_s,
+                "n_knots": n_knots,
+                "random_walk_arcsec_per_sqrt_s": {
+                    plan.names[q]: q_walk[plan.names[q]] for q in walks
+                },  # fmt: skip
+                "schuler": [],
+                "schuler_period_s": 84.4 * 60.0,
+                "block_labels": labels,
+                "interval_state_arcsec": z_all,
+                "interval_covariance_arcsec2": c_all,
+                "t_start_s": e["t_start_s"],
+                "t_end_s": e["t_end_s"],
+                "time_origin_utc": e["time_origin_utc"],
+            }
+        )
+    return out
 
 
 def save_calibration(path: str | os.PathLike, calibration: dict[str, Any]) -> None:

@@ -1,8 +1,10 @@
 """Calibration files of joint runs (several sessions or instruments, docs/calibrations.md).
 
-A joint run's ``--save-calibration`` writes **one** file of schema version 2, extended by keys
-only: ``params_order`` are the run's labels (``NAME@INSTRUMENT#SESSION``, docs/joint.md), the
-covariance and information matrices are over the labels, and a ``joint`` block says which
+A joint run's ``--save-calibration`` writes **one** file of schema version 2 (written by the
+one writer of every run, :func:`inscal_fg.calibration.calibration_dict`, of which a single
+session is the one-group case), extended by keys only: ``params_order`` are the run's labels
+(``NAME@INSTRUMENT#SESSION``, docs/joint.md), the covariance and information matrices are
+over the labels, and a ``joint`` block says which
 label is which term of which instrument and session; ``sessions`` has one entry per session
 (file, SHA-256, time span, INS model, its labels, sightings used and sky RMS per instrument);
 ``session_tracks`` holds the random-walk tracks of each session with walks. One file, not one
@@ -22,14 +24,11 @@ Conventions: values arcsec, covariances arcsec^2, information matrices arcsec^-2
 
 from __future__ import annotations
 
-import datetime as _dt
-import math
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from . import __version__, calibration
+from . import calibration
 from .calibration import (  # noqa: F401 (re-exported: callers import them from here)
     CALIBRATION_FORMAT,
     CALIBRATION_VERSION,
@@ -40,6 +39,7 @@ from .calibration import (  # noqa: F401 (re-exported: callers import them from 
     _sha256,
     _track_view,
     base_name,
+    calibration_dict,
     choose,
     compare_terms,
     instruments,
@@ -47,6 +47,7 @@ from .calibration import (  # noqa: F401 (re-exported: callers import them from 
     prior_information,
     relabel,
     save_calibration,
+    session_tracks,
     split,
     tpoint_groups,
     tpoint_path,
@@ -56,226 +57,8 @@ from .calibration import (  # noqa: F401 (re-exported: callers import them from 
 )
 from .errors import InputError, located
 from .factors import GaussianPrior
-from .frames import ARCSEC, Model
+from .frames import Model
 from .outputs import same_file  # (by identity; importable from here too)
-from .session import time_origin_utc
-
-
-# --------------------------------------------------------------------------------------------
-# Writing
-# --------------------------------------------------------------------------------------------
-def calibration_dict(
-    est: Any,
-    sessions: list[Any],
-    paths: list[str],
-    model: Model,
-    *,
-    notes: list[str] | None = None,
-    extra: dict[str, Any] | None = None,
-    azimuth_zero: str = "north",
-) -> dict[str, Any]:
-    """The ``--save-calibration`` object of a joint run (``est``: a
-    :class:`inscal_fg.joint.JointEstimate`). The keys of a single-session file
-    (:func:`inscal_fg.apply.calibration_dict`) with ``params_order`` = the labels, plus
-    ``joint`` and, with random walks, ``session_tracks`` (docs/calibrations.md, key by key)."""
-    plan = est.plan
-    ident = est.identifiability
-    sig = est.sigma_arcsec()
-    params: dict[str, Any] = {}
-    for q, (label, (base, inst, sess)) in enumerate(zip(plan.names, plan.parts, strict=True)):
-        status = ident["status"][label]
-        params[label] = {
-            "value": float(est.x[q] / ARCSEC),
-            "sigma": None if status == "undetermined" else float(sig[q]),
-            "determined": status != "undetermined",
-            "status": status,
-            "name": base,
-            "instrument": inst,
-            "session": sess,
-        }
-        if q in est.knots:
-            params[label]["random_walk"] = "mean over the sightings (track: session_tracks)"
-    walks = bool(est.knots)
-    cov = np.asarray(est.cov, dtype=float) / ARCSEC**2
-    info = None if walks else (np.asarray(est.information_rad) * ARCSEC**2).tolist()
-    r = np.asarray(est.residuals_rad) if est.residuals_rad is not None else None
-    kept = np.asarray(est.kept) if est.kept is not None else None
-    inst_rows = _instrument_rows(plan)
-    entries = []
-    for m, s in enumerate(sessions):
-        a, b = plan.offsets[m], plan.offsets[m + 1]
-        blk = _span(s)
-        by_inst: dict[str, Any] = {}
-        for inst in sorted({str(i) for i in inst_rows[a:b] if i is not None}):
-            sel = (inst_rows[a:b] == inst) & (kept[a:b] if kept is not None else True)
-            rr = r[a:b][sel] if r is not None else np.zeros((0, 2))
-            by_inst[inst] = {
-                "n_used": int(np.sum(sel)),
-                "sky_rms_arcsec": (
-                    float(math.sqrt(float(np.sum(rr**2)) / rr.shape[0]) / ARCSEC)
-                    if rr.shape[0]
-                    else None
-                ),
-            }
-        own = [
-            lab
-            for q, lab in enumerate(plan.names)
-            if plan.parts[q][2] == m + 1 or (plan.parts[q][2] is None and _seen(plan, q, a, b))
-        ]
-        block = est.sessions[m]
-        entries.append(
-            {
-                "session": m + 1,
-                "file": str(Path(paths[m]).resolve()),
-                "sha256": s.sha256 or _sha256(paths[m]),  # of the bytes read
-                "rows": int(s.n),
-                **{k: blk[k] for k in ("t_start_s", "t_end_s", "utc_start", "utc_end")},
-                "time_origin_utc": time_origin_utc(s),
-                "format": s.source_format,
-                "azimuth_zero": azimuth_zero if s.source_format == "tpoint" else "north",
-                "ins_model": model.ins_model,
-                "instruments": block["instruments"],
-                "labels": own,
-                "n_used": block["n_used"],
-                "sky_rms_arcsec": block["sky_rms_arcsec"],
-                "by_instrument": by_inst,
-            }
-        )
-    u0 = [e["utc_start"] for e in entries if e["utc_start"]]
-    u1 = [e["utc_end"] for e in entries if e["utc_end"]]
-    out: dict[str, Any] = {
-        "format": CALIBRATION_FORMAT,
-        "version": CALIBRATION_VERSION,
-        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "inscal_fg_version": __version__,
-        "method": "factor_graph",
-        "source": {"file": None, "sha256": None, "rows": int(sum(s.n for s in sessions))},
-        "model": {"ins_model": model.ins_model, "params": list(plan.names)},
-        "sessions": entries,
-        "span": {
-            "t_start_s": None,  # each session has its own time scale: see sessions
-            "t_end_s": None,
-            "utc_start": min(u0) if u0 else None,
-            "utc_end": max(u1) if u1 else None,
-        },
-        "ins_model": model.ins_model,
-        "params_order": list(plan.names),
-        "units": {"params": "arcsec", "covariance": "arcsec^2"},
-        "params": params,
-        "covariance_arcsec2": cov.tolist(),
-        "information_per_arcsec2": info,
-        "fixed": {str(k): float(v) for k, v in (est.info.get("fixed_arcsec") or {}).items()},
-        "rms_arcsec": est.rms_arcsec,
-        "s0": est.s0,
-        "notes": list(notes or []),
-        "extra": dict(extra or {}),
-        "azimuth_zero": (
-            azimuth_zero if any(s.source_format == "tpoint" for s in sessions) else "north"
-        ),
-        "joint": {
-            "naming": NAMING,
-            "n_sessions": len(sessions),
-            "instruments": [i for i in plan.instruments if i is not None],
-            "base_params": list(model.params),
-            "labels": {
-                lab: {"name": b, "instrument": i, "session": s}
-                for lab, (b, i, s) in zip(plan.names, plan.parts, strict=True)
-            },
-            "per_session": sorted({p[0] for p in plan.parts if p[2] is not None}),
-            "shared_labels": [
-                lab for lab, p in zip(plan.names, plan.parts, strict=True) if p[2] is None
-            ],  # fmt: skip
-        },
-    }
-    if walks:
-        out["session_tracks"] = session_tracks(est, entries)
-    return out
-
-
-def _span(s: Any) -> dict[str, Any]:
-    """A session's first and last time (``t_s``, and UTC when it has a ``utc`` column)."""
-    out: dict[str, Any] = {
-        "t_start_s": float(np.min(s.t_s)) if s.n else None,
-        "t_end_s": float(np.max(s.t_s)) if s.n else None,
-        "utc_start": None,
-        "utc_end": None,
-    }
-    if s.utc is not None and s.n:
-        utc = np.asarray(s.utc, dtype="datetime64[ns]")
-        out["utc_start"] = str(utc.min().astype("datetime64[ms]")) + "Z"
-        out["utc_end"] = str(utc.max().astype("datetime64[ms]")) + "Z"
-    return out
-
-
-def _instrument_rows(plan: Any) -> np.ndarray:
-    """Each sighting's instrument (None for an unnamed one), from the theodolite copies."""
-    n = plan.offsets[-1]
-    out = np.full(n, None, dtype=object)
-    for cp in plan.copy:
-        for q in np.unique(cp):
-            if q >= 0 and plan.parts[q][1] is not None:
-                out[cp == q] = plan.parts[q][1]
-    return out
-
-
-def _seen(plan: Any, q: int, a: int, b: int) -> bool:
-    j = plan.model.index(plan.parts[q][0])
-    return bool(np.any(plan.copy[j][a:b] == q))
-
-
-def session_tracks(est: Any, entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per session with random walks, the tracks block of a single-session file
-    (:func:`inscal_fg.drift.track_blocks`'s keys) over labels: ``block_labels`` are the
-    session's constant labels and ``LABEL[j]``, ``LABEL[j+1]`` of each walk; per knot interval
-    the state and its joint covariance (from the joint solve's covariance of every key)."""
-    plan = est.plan
-    v = np.asarray(est.key_values, dtype=float)
-    C = np.asarray(est.key_cov, dtype=float)
-    out = []
-    for e in entries:
-        m = e["session"]
-        walks = [q for q in est.knots if (plan.parts[q][2] or 1) == m]
-        if not walks:
-            continue
-        consts = [plan.names.index(lab) for lab in e["labels"]]
-        consts = [q for q in consts if q not in est.knots]
-        pos0, tk = est.knots[walks[0]]
-        n_knots = len(tk)
-        knot_s = float(tk[1] - tk[0])
-        labels = [plan.names[q] for q in consts]
-        for q in walks:
-            labels += [f"{plan.names[q]}[j]", f"{plan.names[q]}[j+1]"]
-            assert len(est.knots[q][1]) == n_knots  # one grid per session (joint._random_walks)
-        z_all, c_all = [], []
-        for j in range(n_knots - 1):
-            keys = list(consts)
-            for q in walks:
-                pos = est.knots[q][0]
-                keys += [int(pos[j]), int(pos[j + 1])]
-            z_all.append((v[keys] / ARCSEC).tolist())
-            c_all.append((C[np.ix_(keys, keys)] / ARCSEC**2).tolist())
-        q_walk = est.info.get("random_walk_arcsec_per_sqrt_s") or {}
-        out.append(
-            {
-                "session": m,
-                "knot_t0_s": float(tk[0]),
-                "knot_s": knot_s,
-                "n_knots": n_knots,
-                "random_walk_arcsec_per_sqrt_s": {
-                    plan.names[q]: q_walk[plan.names[q]] for q in walks
-                },  # fmt: skip
-                "schuler": [],
-                "schuler_period_s": 84.4 * 60.0,
-                "block_labels": labels,
-                "interval_state_arcsec": z_all,
-                "interval_covariance_arcsec2": c_all,
-                "t_start_s": e["t_start_s"],
-                "t_end_s": e["t_end_s"],
-                "time_origin_utc": e["time_origin_utc"],
-            }
-        )
-    return out
-
 
 # --------------------------------------------------------------------------------------------
 # Reading: validation and views
@@ -510,10 +293,10 @@ def finish(
         )
     cal = calibration_dict(
         est,
-        sessions,
-        paths,
-        model,
         notes=notes,
+        sessions=sessions,
+        paths=paths,
+        model=model,
         extra={"prior_from": over["prior_block"]} if over["prior_block"] else None,
         azimuth_zero=getattr(args, "azimuth_zero", "north"),
     )

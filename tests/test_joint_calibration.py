@@ -415,7 +415,8 @@ def test_random_walk_sigma_between_knots_adds_the_bridge_from_the_joint_covarian
     sessions = [sim_session(t, f"n{m}.csv") for m, (t, _) in enumerate(ns)]
     model = Model("level", tuple(LEVEL9.split(",")))
     est = joint.solve_joint(sessions, model, random_walk={"eps_n": 0.2}, knot_s=5.0)
-    cal = joint_calibration.calibration_dict(est, sessions, ["n0.csv", "n1.csv"], model)
+    cal = calibration.calibration_dict(est, sessions=sessions, paths=["n0.csv", "n1.csv"],
+                                       model=model)  # fmt: skip
     q = est.names.index("eps_n#2")
     pos, tk = est.knots[q]
     v = joint_calibration.view(cal, "T2", 2)

@@ -15,7 +15,7 @@ from importlib import resources
 
 import pytest
 
-from inscal_fg import compare, html_report, simulate
+from inscal_fg import apply, calibration, compare, html_report, simulate
 
 LEVEL9 = "eps_n,eps_e,eps_d,tilt_bow,tilt_stbd,c,b,g,h"
 
@@ -89,15 +89,15 @@ def two_instruments(tmp_path_factory):
     [(table, truth)] = simulate.simulate_ship("two-instruments", 5, n=150)
     s = d / "ship.csv"
     simulate.write_session(table, truth, str(s))
-    out, js = d / "r.html", d / "r.json"
+    out, js, cal = d / "r.html", d / "r.json", d / "cal.json"
     argv = [str(s), "--ins-model", "level", "--params", LEVEL9, "--report", str(out), "--json",
-            str(js), "--quiet"]  # fmt: skip
+            str(js), "--save-calibration", str(cal), "--quiet"]  # fmt: skip
     assert compare.main(argv) == 0
-    return out.read_text(encoding="utf-8"), json.loads(js.read_text())
+    return out.read_text(encoding="utf-8"), json.loads(js.read_text()), cal
 
 
 def test_one_template_renders_a_two_instrument_session(two_instruments):
-    page, obj = two_instruments
+    page, obj, _ = two_instruments
     p = _held_against_the_json(page, obj)
     ids = {a.get("id") for _, a in p.tags}
     assert {"sessions-table", "instruments-table", "shared-table", "checks-table"} <= ids
@@ -141,7 +141,7 @@ def test_one_template_renders_two_nights(two_nights):
 def test_every_method_of_a_joint_run_renders_with_its_groups(two_instruments):
     """A reference method in a joint JSON (params keyed by label, per-group answers under
     ``groups``) shows in the one template without a further edit, each number with its path."""
-    _, obj = two_instruments
+    _, obj, _ = two_instruments
     obj = json.loads(json.dumps(obj))
     fg = obj["estimators"]["factor_graph"]
     labels = [lab for lab in fg["params"] if "@" in lab]
@@ -174,3 +174,24 @@ def test_every_method_of_a_joint_run_renders_with_its_groups(two_instruments):
         assert f"estimators.kalman_paper.groups.{i}.n_used" in paths
     assert "estimators.kalman_paper.rms_arcsec" in paths
     assert 'id="groups-kalman_paper"' in page and 'id="estimates-table"' in page
+
+
+def test_one_calibration_writer_a_single_session_is_the_one_group_case(two_instruments, tmp_path):
+    """A single session's calibration file and a joint run's have the same top-level keys (one
+    writer, calibration.calibration_dict): the single's ``joint`` is null (its names are its
+    labels), the joint's ``tpoint_model`` null; both load with the one reader, and apply reads
+    the single one as a single-session file."""
+    _, _, joint_cal = two_instruments
+    one = tmp_path / "one.json"
+    assert compare.main(["--methods", "factor_graph", "--save-calibration", str(one),
+                         "--quiet"]) == 0  # fmt: skip
+    a, b = calibration.load(one), calibration.load(joint_cal)
+    assert list(a) == list(b)  # the same keys, in the same order
+    assert a["joint"] is None and isinstance(b["joint"], dict)
+    assert b["tpoint_model"] is None and isinstance(a["tpoint_model"], dict)
+    assert not calibration.is_joint(a) and calibration.is_joint(b)
+    model, x, cov, _, _ = apply.load_calibration(one)
+    assert model is not None and list(model.params) == a["params_order"]
+    assert cov is not None and x.shape == (len(a["params_order"]),)
+    assert a["span"]["t_start_s"] is not None  # one session: its own time scale
+    assert b["span"]["t_start_s"] is not None  # one session with two instruments, likewise
