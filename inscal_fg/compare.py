@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from . import guard
+from . import guard, writers
 from .command import FIGURE_OPTIONS, STRICT_EXIT, check_outputs, read_input  # noqa: F401
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
@@ -46,21 +46,17 @@ from .report import (
     MethodRun,
     build_json,
     format_table,
-    kept_mask,
     load_truth,
     truth_path_for,
-    write_figures,
-    write_residuals_csv,
-    write_result,
 )
 from .results import Estimate
 from .session import (
     Session,
     time_origin_utc,  # noqa: F401
 )
-from .stdio import STDIN_NAME, is_stdin, resolve
+from .stdio import STDIN_NAME, resolve
 from .terms import term_list_text
-from .tpoint import fit_model, model_params, read_model, write_model
+from .tpoint import model_params, read_model
 
 ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
@@ -701,14 +697,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         if args.truth and not has_truth:
             raise InputError(located(args.truth, None, None, "no such file", "check --truth"))
         inputs = [path] + ([truth_file] if has_truth else [])
-        outputs = {
-            "--json": args.json,
-            "--residuals": args.residuals,
-            "--plot": args.plot,
-            "--save-calibration": args.save_calibration,
-            "--report": args.report,
-            "--save-tpoint-model": args.tpoint_model,
-        }
+        outputs = writers.requested(args)  # every registered output (inscal_fg.writers)
         inputs += [f for f in (args.prior_from, args.previous, args.model) if f]
         check_outputs(outputs, inputs)
 
@@ -800,68 +789,9 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         comp.checks = run_model_checks(comp)
     numbers = build_json(comp)
     over_time_numbers(over_time, numbers)
-    if args.json:  # '-': standard output, copied there when the run commits
-        write_result(args.json, numbers)
-    if args.residuals:
-        write_residuals_csv(args.residuals, comp)
-    if args.plot:
-        with progress.step("drawing figures"):
-            write_figures(args.plot, comp)
-    if args.save_calibration:
-        from .calibration import calibration_dict, save_calibration
-
-        est = runs["factor_graph"].estimate
-        assert est is not None
-        fixed = est.info.get("fixed_arcsec") if est.info else None
-        notes = list(numbers["identifiability"]["notes"])
-        if random_walk:
-            notes.append(
-                f"random-walk parameters {', '.join(random_walk)}: the values at the last "
-                f"sighting (t_s = {float(np.max(session.t_s)):.1f} s), as they were when the "
-                "session ended"
-            )
-        from .calibration import tpoint_model_block
-
-        cal = calibration_dict(
-            est,
-            path,
-            session.n,
-            fixed,
-            notes + over_time["notes"],
-            sessions=[session_record(path, numbers["session"], session.sha256)],
-            extra={"prior_from": numbers.get("prior_from")} if args.prior_from else None,
-            time_origin_utc=time_origin_utc(session),
-            azimuth_zero=args.azimuth_zero,
-            tpoint_model=tpoint_model_block(
-                est, int(kept_mask(session, est).sum()), tpoint_caption(path), tpoint_model
-            ),
-            sha256=session.sha256,
-        )
-        save_calibration(args.save_calibration, cal)
-    if args.tpoint_model:
-        est = runs["factor_graph"].estimate
-        mod, left_out = fit_model(
-            est,
-            int(kept_mask(session, est).sum()),
-            args.azimuth_zero,
-            caption=tpoint_caption(path),
-            template=tpoint_model,
-            fixed_arcsec=fixed,
-        )
-        if not mod.terms:
-            raise InputError(
-                "--save-tpoint-model: no determined theodolite term has a TPOINT name; nothing "
-                "to write"
-            )
-        write_model(args.tpoint_model, mod)
-        if left_out:
-            where = "--save-tpoint-model" if args.tpoint_model == "-" else args.tpoint_model
-            print(f"warning: {where}: left out {' '.join(left_out)}", file=sys.stderr)
-    if args.report:
-        from .html_report import write_report  # the report stack loads for --report only
-
-        with progress.step("writing the report"):
-            write_report(args.report, numbers, comp)
+    result = writers.RunResult(numbers, args, comp=comp, fixed=fixed, template=tpoint_model,
+                               notes=over_time["notes"], progress=progress.step)  # fmt: skip
+    writers.write_all(result)  # every output asked for, each by its one registered writer
     if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(comp, numbers))
         if "previous" in numbers:
@@ -961,26 +891,6 @@ def over_time_numbers(over_time: dict[str, Any], numbers: dict[str, Any]) -> Non
             prior_inflate=over_time["inflate"] if over_time["same_as_prior"] else None,
             file=over_time["previous_file"],
         )
-
-
-def tpoint_caption(path: str) -> str:
-    """The caption line of a run's TPOINT model file (``--save-tpoint-model``, and the
-    calibration file's ``tpoint_model.caption``)."""
-    return f"inscal_fg fit of {Path(path).name}"
-
-
-def session_record(path: str, block: dict[str, Any], sha256: str | None = None) -> dict[str, Any]:
-    """One ``sessions`` entry of a calibration file: the file, its SHA-256 (``sha256``: of the
-    bytes read, :attr:`inscal_fg.session.Session.sha256`; None: of the file as it is now),
-    rows and span."""
-    from .calibration import _sha256
-
-    return {
-        "file": path if is_stdin(path) else str(Path(path).resolve()),
-        "sha256": sha256 if sha256 is not None else _sha256(path),
-        "rows": block["rows"],
-        **{k: block[k] for k in ("t_start_s", "t_end_s", "utc_start", "utc_end")},
-    }
 
 
 def run_model_checks(comp: Comparison) -> list[Any]:

@@ -269,8 +269,8 @@ def finish(
     model: Model,
 ) -> list[str]:
     """After a joint solve: the ``prior_from`` and ``previous`` blocks added to the JSON
-    object ``obj``, the calibration file and the TPOINT model files written (staged: all or
-    none with the run's other outputs). Returns warnings to print."""
+    object ``obj``. Returns warnings to print. The calibration file and the TPOINT model files
+    are written by their registered writers (:mod:`inscal_fg.writers`), as every output."""
     warnings: list[str] = []
     if over["prior_block"] is not None:
         obj["prior_from"] = over["prior_block"]
@@ -283,27 +283,4 @@ def finish(
             instrument=getattr(args, "prior_instrument", None),
             prior_inflate=over["inflate"] if over["same_as_prior"] else None,
         )
-    if not (args.save_calibration or args.tpoint_model):
-        return warnings
-    notes = list(obj["identifiability"].get("notes", [])) + list(over["notes"])
-    if est.knots:
-        notes.append(
-            "random-walk labels: params hold the track's mean over the label's sightings; "
-            "session_tracks hold the tracks (apply interpolates them at each row's time)"
-        )
-    cal = calibration_dict(
-        est,
-        notes=notes,
-        sessions=sessions,
-        paths=paths,
-        model=model,
-        extra={"prior_from": over["prior_block"]} if over["prior_block"] else None,
-        azimuth_zero=getattr(args, "azimuth_zero", "north"),
-    )
-    if args.save_calibration:
-        save_calibration(args.save_calibration, cal)
-    if args.tpoint_model:
-        for path, left_out in write_tpoint_models(args.tpoint_model, cal):
-            if left_out:
-                warnings.append(f"{path}: left out {' '.join(left_out)}")
     return warnings

@@ -16,18 +16,16 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__, joint, joint_calibration
+from . import __version__, joint, joint_calibration, writers
 from .calibration import format_previous
 from .checks import to_ins_model
 from .command import STRICT_EXIT, check_outputs, read_input
 from .errors import InputError, located
 from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
 from .guard import hold_warning, release_warnings
-from .html_report import write_report
 from .identifiability import WEAK_SIGMA_ARCSEC
 from .joint import solve  # noqa: F401
 from .joint_checks import choose_auto, run_joint_checks
-from .joint_outputs import residual_table, write_figure, write_residuals_csv
 from .outputs import protect, same_file, to_stdout
 from .priors import parse_prior
 from .report import (
@@ -37,7 +35,6 @@ from .report import (
     session_span,
     tilt_derived,
     truth_path_for,
-    write_result,
 )
 from .stdio import STDIN_NAME, resolve
 from .tpoint import model_params, read_model
@@ -487,14 +484,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     truth_files, given_truth = joint_truth_files(args, paths, truth_path_for)
     inputs = paths + [t for t in truth_files if t]
     inputs += [f for f in (args.prior_from, args.previous, getattr(args, "model", None)) if f]
-    outs = {
-        "--json": args.json,
-        "--save-calibration": args.save_calibration,
-        "--save-tpoint-model": args.tpoint_model,
-        "--residuals": args.residuals,
-        "--plot": args.plot,
-        "--report": args.report,
-    }
+    outs = writers.requested(args)  # every registered output (inscal_fg.writers)
     check_outputs(outs, inputs)
     if any(to_stdout(o) for o in outs.values()):  # that output is stdout: no table
         args.quiet = True
@@ -616,16 +606,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
     obj["checks"] = checks
     for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):
         print(f"warning: {w}", file=sys.stderr)
-    if args.json:  # '-': standard output, copied there when the run commits
-        write_result(args.json, obj)
-    if args.residuals or args.plot or args.report:
-        table = residual_table(est, sessions, paths)
-        if args.residuals:
-            write_residuals_csv(args.residuals, table)
-        if args.plot:
-            write_figure(args.plot, table, checks)
-        if args.report:
-            write_report(args.report, obj, table=table)
+    result = writers.RunResult(obj, args, est=est, sessions=sessions, paths=paths, model=model,
+                               notes=over["notes"])  # fmt: skip
+    writers.write_all(result)  # every output asked for, each by its one registered writer
     if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(obj))
         if "previous" in obj:

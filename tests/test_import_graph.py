@@ -154,7 +154,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("results", "graph", "staging", "factors", "drift", "kalman_ref", "joint", "simulate"),
     ("calibration", "joint_calibration"),
     ("checks", "joint_checks"),
-    ("report", "html_report", "joint_outputs", "browser"),
+    ("report", "html_report", "joint_outputs", "writers", "browser"),
     ("command", "compare", "joint_cli", "apply", "plan", "history", "cli", "__main__"),
 )
 """The layers of docs/architecture.md, first to last: a module imports from its own layer or

@@ -195,3 +195,52 @@ def test_one_calibration_writer_a_single_session_is_the_one_group_case(two_instr
     assert cov is not None and x.shape == (len(a["params_order"]),)
     assert a["span"]["t_start_s"] is not None  # one session: its own time scale
     assert b["span"]["t_start_s"] is not None  # one session with two instruments, likewise
+
+
+# --------------------------------------------------------------------------------------------
+# The registry of writers
+# --------------------------------------------------------------------------------------------
+def _output_options() -> set[tuple[str, str]]:
+    """``compare``'s options that name an output file: the ``output`` group's options that
+    take a value (the flags beside them, ``--quiet`` and ``--strict``, write nothing)."""
+    [group] = [g for g in compare.build_parser()._action_groups if g.title == "output"]
+    return {(a.option_strings[0], a.dest) for a in group._group_actions if a.nargs != 0}
+
+
+def test_every_output_option_of_compare_is_one_registered_writer():
+    from inscal_fg import writers
+
+    reg = {(w.option, w.dest) for w in writers.WRITERS}
+    assert len(reg) == len(writers.WRITERS)  # one writer per option
+    assert len({w.name for w in writers.WRITERS}) == len(writers.WRITERS)
+    assert reg == _output_options()
+    assert [w.name for w in writers.WRITERS] == [
+        "json", "residuals", "plot", "calibration", "tpoint_model", "report",
+    ]  # fmt: skip
+    assert all(w.doc and callable(w.write) for w in writers.WRITERS)
+
+
+def test_an_output_is_one_registry_entry(monkeypatch, tmp_path, capsys):
+    """A writer added to the registry is checked and written by the one dispatch every kind of
+    run calls (the path checks take its option; write_all calls it with the result, its
+    warnings printed), and none other runs for an option not given."""
+    import argparse
+
+    from inscal_fg import writers
+
+    seen = []
+
+    def names(res, path):
+        seen.append((res.numbers["answer"], path))
+        (tmp_path / path).write_text("x")
+        return ["one warning"]
+
+    extra = writers.Writer("names", "--names", "names", names, "a test output")
+    monkeypatch.setattr(writers, "WRITERS", (*writers.WRITERS, extra))
+    args = argparse.Namespace(names="out.txt")
+    assert writers.requested(args) == {w.option: None for w in writers.WRITERS[:-1]} | {
+        "--names": "out.txt"
+    }
+    writers.write_all(writers.RunResult({"answer": 42}, args))
+    assert seen == [(42, "out.txt")]
+    assert capsys.readouterr().err == "warning: one warning\n"
