@@ -12,7 +12,6 @@ import numpy as np
 import pandas as pd
 
 from .frames import ARCSEC
-from .outputs import atomic_write
 from .report import IMAGE_SUFFIXES, _pyplot, _save, sighting_columns
 from .session import Session
 
@@ -59,11 +58,6 @@ def residual_table(est: Any, sessions: list[Session], paths: list[str]) -> pd.Da
             df["pass_id"] = s.pass_id
         parts.append(df)
     return pd.concat(parts, ignore_index=True)
-
-
-def write_residuals_csv(path: str | os.PathLike, df: pd.DataFrame) -> None:
-    """The table, atomically (12 significant digits)."""
-    atomic_write(path, lambda tmp: df.to_csv(tmp, index=False, float_format="%.12g"))
 
 
 def write_figure(target: str | os.PathLike, df: pd.DataFrame, checks: dict | None) -> Path:

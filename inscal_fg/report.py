@@ -1047,9 +1047,10 @@ def residual_table(comp: Comparison) -> pd.DataFrame:
     return df
 
 
-def write_residuals_csv(path: str | os.PathLike, comp: Comparison) -> None:
-    """Write :func:`residual_table` atomically (12 significant digits)."""
-    df = residual_table(comp)
+def write_residuals_csv(path: str | os.PathLike, df: pd.DataFrame) -> None:
+    """Write a residual table atomically (12 significant digits): ``--residuals`` of every run
+    (:func:`residual_table` of a single session, :func:`inscal_fg.joint_outputs.
+    residual_table` of a joint run)."""
     atomic_write(path, lambda tmp: df.to_csv(tmp, index=False, float_format="%.12g"))
 
 

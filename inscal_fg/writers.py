@@ -32,8 +32,7 @@ import numpy as np
 
 from .errors import InputError
 from .outputs import to_stdout
-from .report import kept_mask, write_figures, write_result
-from .report import write_residuals_csv as write_single_residuals
+from .report import kept_mask, residual_table, write_figures, write_residuals_csv, write_result
 from .session import time_origin_utc
 from .stdio import is_stdin
 from .tpoint import fit_model, write_model
@@ -73,11 +72,16 @@ class RunResult:
         return self.est is not None
 
     def residual_table(self) -> Any:
-        """The joint residual table (:func:`inscal_fg.joint_outputs.residual_table`), once."""
+        """The residual table, once: one row per sighting (a single session's,
+        :func:`inscal_fg.report.residual_table`; a joint run's with its session, file,
+        instrument and ``used`` columns, :func:`inscal_fg.joint_outputs.residual_table`)."""
         if "table" not in self._cache:
-            from .joint_outputs import residual_table  # pandas: for these outputs only
+            if self.joint:
+                from .joint_outputs import residual_table as joint_table  # pandas: outputs only
 
-            self._cache["table"] = residual_table(self.est, self.sessions, self.paths)
+                self._cache["table"] = joint_table(self.est, self.sessions, self.paths)
+            else:
+                self._cache["table"] = residual_table(self.comp)
         return self._cache["table"]
 
     def calibration(self) -> dict[str, Any]:
@@ -180,12 +184,7 @@ def write_json(res: RunResult, path: str) -> list[str]:
 def write_residuals(res: RunResult, path: str) -> list[str]:
     """``--residuals``: one row per sighting (docs/compare.md; a joint run's rows add
     ``session``, ``file``, ``instrument``, ``used``: docs/joint.md)."""
-    if res.joint:
-        from .joint_outputs import write_residuals_csv
-
-        write_residuals_csv(path, res.residual_table())
-    else:
-        write_single_residuals(path, res.comp)
+    write_residuals_csv(path, res.residual_table())
     return []
 
 
