@@ -265,7 +265,7 @@ def environment():
     return env
 
 
-GROUP_COLUMNS = ("n_used", "rms_arcsec", "sky_rms_arcsec", "s0")
+GROUP_COLUMNS = ("n_sightings", "rms_arcsec", "sky_rms_arcsec", "s0")
 """The numbers of a method's per-group answers (``estimators.METHOD.groups``) the report shows
 beside each group's status; the rest is in the JSON."""
 
@@ -310,6 +310,16 @@ def row_labels(numbers: dict[str, Any]) -> list[str]:
     for e in numbers["estimators"].values():
         if e.get("status") == "ok":
             rows += [p for p in (e.get("params") or {}) if p not in rows]
+    return rows
+
+
+def derived_rows(ests: dict[str, Any], fg: dict[str, Any] | None) -> list[str]:
+    """The estimate table's derived rows (the tilt magnitude and azimuth, per instrument in a
+    joint run): the factor graph's, then any other a method gives, in first-seen order."""
+    rows = list((fg or {}).get("derived", {}))
+    for e in ests.values():
+        if e.get("status") == "ok":
+            rows += [d for d in (e.get("derived") or {}) if d not in rows]
     return rows
 
 
@@ -358,7 +368,7 @@ def render(numbers: dict[str, Any], comp: Comparison | None = None, table: Any =
         "failed": {m: e for m, e in ests.items() if e.get("status") != "ok"},
         "fg": fg,
         "params": row_labels(numbers),
-        "derived": list((fg or {}).get("derived", {}).keys()),
+        "derived": derived_rows(ests, fg),
         "correlation": corr,
         "corr_names": list(corr_names),
         "shared": shared,

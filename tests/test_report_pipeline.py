@@ -158,9 +158,23 @@ def test_every_method_of_a_joint_run_renders_with_its_groups(two_instruments):
         "s0": 1.0625,
         "iterations": None,
         "time_s": 0.5,
+        "derived": {"I@T2": {"value": 12.5, "sigma": 1.0, "determined": True}},
         "groups": [
-            {"session": 1, "instrument": "T1", "status": "ok", "rms_arcsec": 3.0, "n_used": 150},
-            {"session": 1, "instrument": "T2", "status": "ok", "rms_arcsec": 3.25, "n_used": 149},
+            {
+                "session": 1,
+                "instrument": "T1",
+                "status": "ok",
+                "rms_arcsec": 3.0,
+                "n_sightings": 150,
+            },
+            {
+                "session": 1,
+                "instrument": "T2",
+                "status": "diverged",
+                "rms_arcsec": 3.25,
+                "n_sightings": 150,
+                "s0": 1.5,
+            },
         ],
     }
     page = html_report.render(obj)
@@ -171,8 +185,14 @@ def test_every_method_of_a_joint_run_renders_with_its_groups(two_instruments):
         assert f"estimators.factor_graph.params.{lab}.value" in paths
     for i in range(2):
         assert f"estimators.kalman_paper.groups.{i}.rms_arcsec" in paths
-        assert f"estimators.kalman_paper.groups.{i}.n_used" in paths
+        assert f"estimators.kalman_paper.groups.{i}.n_sightings" in paths
     assert "estimators.kalman_paper.rms_arcsec" in paths
+    assert "estimators.kalman_paper.groups.1.s0" in paths
+    assert "estimators.kalman_paper.derived.I@T2.value" in paths  # its own derived rows
+    assert '<span class="badge bad">diverged</span>' in page
+    # a method that failed is named with its error, whichever keys it has
+    obj["estimators"]["ekf"] = {"status": "failed"}
+    assert "failed" in html_report.render(obj)
     assert 'id="groups-kalman_paper"' in page and 'id="estimates-table"' in page
 
 
