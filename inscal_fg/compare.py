@@ -682,7 +682,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         args.random_walk = args.random_walk + (["auto"] if rw_auto else [])
         args.ins_model = "auto" if ins_auto else args.ins_model
         args.truth = truths
-        return run_joint(args, argv)
+        return run_joint(args, argv, run_references)
     if len(truths) > 1:
         raise InputError(
             located(None, None, "--truth", f"given {len(truths)} times for one session",
@@ -992,22 +992,42 @@ def run_model_checks(comp: Comparison) -> list[Any]:
     checks = run_checks(comp)
     for c in checks:
         if c.name == "filter_health":
-            for name in c.details.get("diverged", []):
-                run = comp.runs[name]
-                h = c.statistic[name]
-                run.status = "diverged"
-                run.error = (
-                    f"mean NIS {h['mean_nis_last_half']:.3g} over the second half (expected "
-                    f"{h['dof_per_innovation']})"
-                    + (
-                        f", estimate moved {h['max_move_sigma']:.1f} of its sigmas after the "
-                        "half mark"
-                        if h.get("max_move_sigma")
-                        else ""
-                    )
-                    + "; its numbers are in the JSON only"
-                )
+            mark_diverged(comp.runs, c)
     return checks
+
+
+def mark_diverged(runs: dict[str, MethodRun], check: Any) -> None:
+    """Give each filter the filter-health ``check`` found diverged the status ``diverged``
+    and the reason (its NIS, its movement)."""
+    for name in check.details.get("diverged", []):
+        run = runs[name]
+        h = check.statistic[name]
+        run.status = "diverged"
+        run.error = (
+            f"mean NIS {h['mean_nis_last_half']:.3g} over the second half (expected "
+            f"{h['dof_per_innovation']})"
+            + (
+                f", estimate moved {h['max_move_sigma']:.1f} of its sigmas after the half mark"
+                if h.get("max_move_sigma")
+                else ""
+            )
+            + "; its numbers are in the JSON only"
+        )
+
+
+def run_references(
+    session: Session, model: Model, methods: list[str], opts: dict[str, Any]
+) -> tuple[dict[str, MethodRun], Any]:
+    """The reference filters ``methods`` (kalman_paper, ekf) on one session, as a single run
+    runs them (:func:`run_methods`), and their filter-health check
+    (:func:`inscal_fg.checks.check_filters`), a diverged one marked as in a single run. A
+    joint run calls it on each (session, instrument) group (inscal_fg/joint_cli.py)."""
+    from .checks import check_filters
+
+    runs = run_methods(session, model, methods, {"history": False, **opts}, Progress(False))
+    check = check_filters(runs)
+    mark_diverged(runs, check)
+    return runs, check
 
 
 def choose_auto(

@@ -20,7 +20,11 @@ the part of the data it is about:
 * ``ins_model``: the other INS model fitted jointly to the same kept sightings; each session's
   chi-square difference is its evidence, their sum the joint one (equal parameter counts: the
   AIC difference). One INS, one model: the choice is made for all sessions.
-* ``filter_health``: not applicable (the Kalman references do not run in a joint run).
+* ``filter_health``: the Kalman references (the paper's filter, the EKF) run on each (session,
+  instrument) group (inscal_fg/joint_cli.py); the single run's check
+  (:func:`inscal_fg.checks.check_filters`) on each group's filters. It judges the references,
+  not the delivered joint answer: ``--strict-references`` counts it, ``--strict`` does not.
+  Not applicable when ``--methods`` leaves the references out.
 * ``outliers``: per session and instrument, at the Bonferroni bound over all kept sightings.
 * ``passes``: per session and instrument (a pass is one instrument's track of one star), at the
   Bonferroni bound over all their passes.
@@ -683,10 +687,65 @@ def pass_checks(est, views, drifting: dict[int, bool]):
     return out
 
 
+def filter_health_item(references: list | None, n_sessions: int) -> dict[str, Any]:
+    """The ``filter_health`` item of a joint run: each group's filter-health check
+    (``references``: ``(Check, session index, instrument)`` of every group whose filters ran,
+    :func:`inscal_fg.compare.run_references`) aggregated as the other checks are; not
+    applicable when the references did not run (None) or none has innovation statistics.
+    ``judges``: the filters it tested; ``failed_methods``: those it found wanting."""
+    if references is None:
+        check = ck.Check(
+            "filter_health",
+            "not_applicable",
+            {},
+            {},
+            "the filter-health check tests the innovations (NIS) of the Kalman references (the "
+            "paper's filter and the EKF), which did not run (--methods leaves them out); the "
+            "factor graph's fit is tested by the other checks",
+        )
+        return {**check.as_dict(), "diverged": [], "notes": [], "session": None,
+                "instrument": None, "groups": [], "judges": [], "failed_methods": []}  # fmt: skip
+    groups = [(c, m, i) for c, m, i in references if c is not None]
+    base, recs, _ = _aggregate("filter_health", groups, n_sessions)
+    if groups and all(c.status == "not_applicable" for c, _, _ in groups):
+        base = ck.Check("filter_health", "not_applicable", message=groups[0][0].message)
+    elif not groups:
+        base = ck.Check(
+            "filter_health", "not_applicable", message="no filter with innovation statistics ran"
+        )
+    judges = [n for n in ck.METHOD_LABELS if any(n in c.statistic for c, _, _ in groups)]
+    failed = [n for n in judges if any(n in ck.failed_methods(c) for c, _, _ in groups)]
+    return {
+        **base.as_dict(),
+        "diverged": sorted({n for c, _, _ in groups for n in c.details.get("diverged", [])}),
+        "notes": [
+            f"{_where(m, i, n_sessions)}: {t}"
+            for c, m, i in groups
+            for t in c.details.get("notes", [])
+        ],  # fmt: skip
+        "session": None,
+        "instrument": None,
+        "groups": recs,
+        "judges": judges,
+        "failed_methods": failed,
+        "failed_where": [
+            {"session": m + 1, "instrument": i, "methods": ck.failed_methods(c)}
+            for c, m, i in groups
+            if c.failed
+        ],
+    }
+
+
 def run_joint_checks(
-    est: Any, sessions: list[Session], options: dict[str, Any], robust: str
+    est: Any,
+    sessions: list[Session],
+    options: dict[str, Any],
+    robust: str,
+    references: list | None = None,
 ) -> dict[str, Any]:
-    """Every check on a joint answer: the JSON's ``checks`` (docs/joint.md)."""
+    """Every check on a joint answer: the JSON's ``checks`` (docs/joint.md). ``references``:
+    each group's filter-health check (:func:`filter_health_item`), None when the references
+    did not run."""
     n_s = len(sessions)
     views = session_views(est, sessions)
     items: dict[str, Any] = {}
@@ -712,44 +771,42 @@ def run_joint_checks(
             ) + (cw.advice or "")
     put("whiteness", wh)
     put("ins_model", ins)
-    items["filter_health"] = {
-        **ck.Check(
-            "filter_health",
-            "not_applicable",
-            {},
-            {},
-            "the filter-health check tests the innovations (NIS) of the Kalman references (the "
-            "paper's filter and the EKF), which a joint run does not run (one instrument and "
-            "one session by construction); the factor graph's fit is tested by the other checks",
-        ).as_dict(),
-        "diverged": [],
-        "notes": [],
-        "session": None,
-        "instrument": None,
-        "groups": [],
-    }
+    health = filter_health_item(references, n_s)
+    judged, theirs = health.pop("judges"), health["failed_methods"]
+    failed_refs_at = [{"check": "filter_health", **w} for w in health.pop("failed_where", [])]
+    items["filter_health"] = health
     put("outliers", outlier_checks(est, views, robust))
     put("passes", pass_checks(est, views, drifting))
     items = {k: items[k] for k in ck.CHECK_ORDER}
-    for v in items.values():  # the joint factor graph's answer is the only estimate
-        judges = [] if v["status"] == "not_applicable" else ["factor_graph"]
+    for name, v in items.items():  # the joint factor graph's answer; the references' health
+        if name == "filter_health":
+            judges = judged
+        else:
+            judges = [] if v["status"] == "not_applicable" else ["factor_graph"]
         v.update(judges=judges, scope=ck.scope_of(judges, "factor_graph"))
     failed = [k for k, v in items.items() if v["status"] == "failed"]
     return {
         "all_passed": not failed,
         "failed": failed,
         "failed_at": failed_at,
-        "summary": summary_line(failed_at, n_s),
+        "summary": summary_line(failed_at, n_s, failed_refs_at),
         "items": items,
         "delivered": "factor_graph",
-        "failed_delivered": list(failed),
-        "failed_references": [],  # no reference filter runs in a joint run
+        "failed_delivered": [k for k in failed if k != "filter_health"],
+        "failed_references": ["filter_health"] if theirs else [],
+        "failed_references_at": failed_refs_at,
     }
 
 
-def summary_line(failed_at: list[dict[str, Any]], n_sessions: int) -> str:
-    """``checks: all passed`` or ``checks: FAILED whiteness (session 2), outliers (T2)``."""
-    if not failed_at:
+def summary_line(
+    failed_at: list[dict[str, Any]],
+    n_sessions: int,
+    references: list[dict[str, Any]] | tuple = (),
+) -> str:
+    """``checks: all passed`` or ``checks: FAILED whiteness (session 2), outliers (T2)``;
+    when a reference fails: ``; references: FAILED filter_health (paper KF: T1)`` (after
+    ``checks: all passed on the delivered estimate (factor graph)`` when only they fail)."""
+    if not failed_at and not references:
         return "checks: all passed"
     parts = []
     for w in failed_at:
@@ -759,7 +816,17 @@ def summary_line(failed_at: list[dict[str, Any]], n_sessions: int) -> str:
             else f" ({_where((w['session'] or 1) - 1, w['instrument'], n_sessions)})"
         )
         parts.append(w["check"] + where)
-    return "checks: FAILED " + ", ".join(parts)
+    head = (
+        "checks: FAILED " + ", ".join(parts)
+        if parts
+        else "checks: all passed on the delivered estimate (factor graph)"
+    )
+    theirs = [
+        f"{w['check']} ({', '.join(ck.METHOD_LABELS.get(m, m) for m in w['methods'])}: "
+        f"{_where((w['session'] or 1) - 1, w['instrument'], n_sessions)})"
+        for w in references
+    ]
+    return head + ("; references: FAILED " + ", ".join(theirs) if theirs else "")
 
 
 # --------------------------------------------------------------------------------------------

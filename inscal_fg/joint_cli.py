@@ -12,6 +12,9 @@ import argparse
 import os
 import stat
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -26,19 +29,25 @@ from .guard import hold_warning, release_warnings
 from .html_report import write_joint_report
 from .identifiability import WEAK_SIGMA_ARCSEC
 from .joint import solve  # noqa: F401
-from .joint_checks import choose_auto, run_joint_checks
+from .joint_checks import choose_auto, instruments_of, run_joint_checks
 from .joint_outputs import residual_table, write_figure, write_residuals_csv
 from .outputs import protect, same_file, to_stdout
 from .priors import parse_prior
 from .report import (
+    METHOD_ORDER,
+    Comparison,
+    MethodRun,
     _wrap,
     combination_text,
     load_truth,
+    method_numbers,
+    pm_text,
     session_span,
     tilt_derived,
     truth_path_for,
     write_result,
 )
+from .results import METHOD_LABELS
 from .stdio import STDIN_NAME, resolve
 from .tpoint import model_params, read_model
 
@@ -81,19 +90,33 @@ JOINT_RUNS = "joint runs (several sessions or instruments)"
 """How a refusal names the kind of run (docs/compare.md, the option table)."""
 
 
+REFERENCES: tuple[str, ...] = ("kalman_paper", "ekf")
+"""The reference filters a joint run runs on each (session, instrument) group."""
+
+
+def joint_methods(args: argparse.Namespace) -> list[str]:
+    """The methods of a joint run, in the table's order: ``--methods`` as a single run reads
+    it (default: every method); the joint factor graph must be among them (it is the answer
+    a joint run delivers; the references run beside it, on each group)."""
+    text = ",".join(METHOD_ORDER) if args.methods is None else args.methods
+    requested = [m.strip() for m in text.split(",") if m.strip()]
+    methods = [m for m in METHOD_ORDER if m in requested]  # unknown names: refused by compare
+    if "factor_graph" not in methods:
+        raise InputError(
+            located(None, None, "--methods", f"{','.join(methods)} without factor_graph in a "
+                    "joint run: the joint factor graph is the answer it delivers (the "
+                    "references run beside it, per session and instrument)",
+                    "keep factor_graph in the list")
+        )  # fmt: skip
+    return methods
+
+
 def check_options(args: argparse.Namespace, n_sessions: int) -> None:
     """Refuse, in one line naming the option, what a joint run cannot honour (an option is
-    never silently ignored: tests/test_options.py walks them all): ``--methods`` naming a
-    Kalman reference (a joint run solves the factor graph only), ``--per-session`` and
-    ``--shared`` with one session file (they say which terms each session has of its own)."""
-    if args.methods is not None:
-        refs = [m.strip() for m in args.methods.split(",") if m.strip() not in ("", "factor_graph")]
-        if refs:
-            raise InputError(
-                located(None, None, "--methods", f"{','.join(refs)} is not available for "
-                        f"{JOINT_RUNS} yet: they solve the factor graph only",
-                        "give --methods factor_graph or drop the option")
-            )  # fmt: skip
+    never silently ignored: tests/test_options.py walks them all): ``--methods`` without the
+    factor graph (:func:`joint_methods`), ``--per-session`` and ``--shared`` with one
+    session file (they say which terms each session has of its own)."""
+    joint_methods(args)
     if n_sessions == 1:
         for opt, value in (("--per-session", args.per_session), ("--shared", args.shared)):
             if value:
@@ -354,6 +377,236 @@ def estimator_entry(est: joint.JointEstimate, params: dict[str, Any]) -> dict[st
     }
 
 
+# --------------------------------------------------------------------------------------------
+# The Kalman references on each (session, instrument) group (docs/joint.md)
+# --------------------------------------------------------------------------------------------
+@dataclass
+class ReferenceGroup:
+    """One (session, instrument) group of a joint run: the single-session problem the paper's
+    filter and the EKF solve. ``rows``: its sightings' positions in session ``session``
+    (1-based); ``model``: the joint model restricted to the group's terms (None: none);
+    ``keys``: each term's key in ``estimators.<method>.params`` (NAME + :attr:`qualifier`);
+    ``joint_labels``: the joint factor graph's label of the same term for these sightings."""
+
+    session: int
+    instrument: str | None
+    qualifier: str
+    rows: np.ndarray
+    sub: Any
+    model: Model | None
+    keys: dict[str, str]
+    joint_labels: dict[str, str]
+    opts: dict[str, Any] = field(default_factory=dict)
+    runs: dict[str, MethodRun] = field(default_factory=dict)
+    health: Any = None
+    entries: dict[str, dict[str, Any]] = field(default_factory=dict)
+    rejected: list[int] = field(default_factory=list)
+    """The rows of the group's session the joint factor graph rejected."""
+
+
+def group_qualifier(instrument: str | None, session: int, plan: joint.Plan) -> str:
+    """The key suffix of a group's terms: ``@INSTRUMENT`` when the run names instruments,
+    ``#SESSION`` when it has several sessions (``@T1``, ``#2``, ``@T1#2``)."""
+    named = any(i is not None for i in plan.instruments)
+    several = plan.n_sessions > 1
+    return joint.make_label("", instrument if named else None, session if several else None)
+
+
+def _by_group(values: dict[str, Any], plan: joint.Plan, labels: dict[str, str]) -> dict[str, Any]:
+    """Options keyed by joint label (``--prior``, ``--random-walk``) for one group: ``{NAME:
+    value}`` for each of the group's terms whose joint label the option's name stands for (an
+    exact label before a name that stands for several copies)."""
+    out: dict[str, Any] = {}
+    where = {lab: base for base, lab in labels.items()}
+    for name in sorted(values, key=lambda n: n in plan.names):  # the exact labels last: they win
+        try:
+            hits = plan.expand(name, "option")
+        except InputError:
+            continue
+        for q in hits:
+            if plan.names[q] in where:
+                out[where[plan.names[q]]] = values[name]
+    return out
+
+
+def reference_groups(
+    est: joint.JointEstimate, sessions: list, model: Model, options: dict[str, Any]
+) -> list[ReferenceGroup]:
+    """Every (session, instrument) group of the joint problem, in session then instrument
+    order, with its sightings (``Session.subset``), its terms (those the joint plan gives
+    its sightings) and the run's held values, priors and random walks on them."""
+    plan = est.plan
+    out: list[ReferenceGroup] = []
+    for m, (s, inst_rows) in enumerate(zip(sessions, instruments_of(sessions), strict=True)):
+        a = plan.offsets[m]
+        for inst in plan.instruments:
+            rows = np.flatnonzero(inst_rows == inst) if inst is not None else np.arange(s.n)
+            if inst is not None and rows.size == 0:
+                continue
+            if inst is None and any(i is not None for i in inst_rows):
+                continue
+            qual = group_qualifier(inst, m + 1, plan)
+            names: list[str] = []
+            labels: dict[str, str] = {}
+            for j, base in enumerate(plan.model.params):
+                cp = plan.copy[j][a + rows]
+                if rows.size and cp[0] >= 0:
+                    names.append(base)
+                    labels[base] = plan.names[int(cp[0])]
+            try:
+                gmodel = Model(model.ins_model, tuple(names)) if names else None
+            except ValueError:
+                gmodel = None
+            opts = {
+                "priors": _by_group(options["priors"], plan, labels),
+                "robust": options["robust"],
+                "sigma_arcsec": None,
+                "random_walk": _by_group(options["random_walk"], plan, labels),
+                "knot_s": options["knot_s"],
+                "trust_sigmas": options["trust_sigmas"],
+                "weak_sigma_arcsec": options["weak_sigma_arcsec"],
+                "fixed": dict(options.get("fixed") or {}),
+                "prior_gaussian": None,  # --prior-from is the factor graph's (as in one session)
+            }
+            out.append(
+                ReferenceGroup(
+                    session=m + 1,
+                    instrument=inst,
+                    qualifier=qual,
+                    rows=rows,
+                    sub=s.subset(rows),
+                    model=gmodel,
+                    keys={n: n + qual for n in names},
+                    joint_labels=labels,
+                    opts=opts,
+                )
+            )
+    return out
+
+
+RunReferences = Callable[[Any, Model, list[str], dict[str, Any]], tuple[dict[str, MethodRun], Any]]
+""":func:`inscal_fg.compare.run_references`: the single run's filter runner and health check."""
+
+
+def run_reference_groups(
+    groups: list[ReferenceGroup],
+    methods: list[str],
+    run_references: RunReferences,
+    est: joint.JointEstimate,
+) -> None:
+    """Run the reference ``methods`` on every group (:func:`inscal_fg.compare.run_references`,
+    the single run's runner: a filter's failure is its status, never the run's) and fill each
+    group's ``runs``, ``health`` (its filter-health check) and ``entries`` (the single run's
+    ``estimators.<method>`` entry of the group, :func:`inscal_fg.report.method_numbers`, its
+    RMS figures over the sightings the joint factor graph kept)."""
+    for g in groups:
+        if g.model is None:
+            g.runs = {
+                m: MethodRun(m, status="not_applicable", error="the group has no estimated term")
+                for m in methods
+            }
+        else:
+            g.runs, g.health = run_references(g.sub, g.model, methods, g.opts)
+        g.rejected = [int(r) for r in est.sessions[g.session - 1].get("rejected_rows") or []]
+        # what method_numbers reads of the factor graph's estimate: its rejected rows (the
+        # RMS figures are over the sightings it kept, as in a single run)
+        fg = MethodRun("factor_graph", estimate=SimpleNamespace(rejected_rows=g.rejected))  # type: ignore[arg-type]
+        comp = Comparison(
+            session=g.sub,
+            model=g.model or Model("euler", ()),
+            runs={"factor_graph": fg, **g.runs},
+            robust=g.opts["robust"],
+            priors=g.opts["priors"],
+            random_walk=g.opts["random_walk"],
+            knot_s=g.opts["knot_s"],
+        )
+        g.entries = {m: method_numbers(comp, run) for m, run in g.runs.items()}
+
+
+STATUS_ORDER = ("ok", "diverged", "failed", "not_applicable")
+
+
+def _where_text(g: ReferenceGroup, n_sessions: int) -> str:
+    parts = []
+    if n_sessions > 1 or g.instrument is None:
+        parts.append(f"session {g.session}")
+    if g.instrument is not None:
+        parts.append(str(g.instrument))
+    return " ".join(parts)
+
+
+def reference_entry(method: str, groups: list[ReferenceGroup], n_sessions: int) -> dict[str, Any]:
+    """``estimators.<method>`` of a joint run for a reference filter (docs/joint.md): the
+    single run's keys over every group, ``params``/``derived``/``series`` keyed by NAME plus
+    the group's qualifier (``droll@T1``, ``c@T1``, ``I@T1``), and ``groups`` (each group's
+    own entry, plain names). ``status``: the groups' one status, else ``ok`` when a group
+    has an estimate (``error`` names the groups that have none), else the first of
+    diverged, failed, not_applicable."""
+    recs = [(g, g.entries[method]) for g in groups if method in g.entries]
+    statuses = [e["status"] for _, e in recs]
+    if len(set(statuses)) == 1:
+        status = statuses[0]
+    elif "ok" in statuses:
+        status = "ok"
+    else:
+        status = next(s for s in STATUS_ORDER if s in statuses)
+    errors = [
+        f"{_where_text(g, n_sessions)}: {e['status'].replace('_', ' ')}: {e['error']}"
+        for g, e in recs
+        if e["status"] != "ok"
+    ]
+    params: dict[str, Any] = {}
+    derived: dict[str, Any] = {}
+    series: dict[str, Any] = {}
+    for g, e in recs:
+        params.update({g.keys[n]: rec for n, rec in e["params"].items()})
+        derived.update({n + g.qualifier: rec for n, rec in e["derived"].items()})
+        series.update({g.keys.get(n, n + g.qualifier): pts for n, pts in e["series"].items()})
+
+    def pooled(key: str, weight: Callable[[ReferenceGroup, dict[str, Any]], int]) -> float | None:
+        pts = [(weight(g, e), e[key]) for g, e in recs if e.get(key) is not None]
+        n = sum(w for w, _ in pts)
+        return float(np.sqrt(sum(w * v * v for w, v in pts) / n)) if n else None
+
+    def kept(g: ReferenceGroup, e: dict[str, Any]) -> int:
+        return int(np.count_nonzero(~np.isin(g.sub.row, np.asarray(g.rejected, dtype=int))))
+
+    methods = [e["method"] for _, e in recs if e.get("method")]
+    return {
+        "status": status,
+        "error": "; ".join(errors) if errors else None,
+        "method": methods[0] if methods else None,
+        "params": params,
+        "derived": derived,
+        "rms_arcsec": pooled("rms_arcsec", kept),
+        "rms_all_arcsec": pooled("rms_all_arcsec", lambda g, e: int(g.sub.n)),
+        "rms_before_arcsec": pooled("rms_before_arcsec", kept),
+        "sky_rms_arcsec": pooled("sky_rms_arcsec", kept),
+        "s0": None,
+        "iterations": None,
+        "time_s": float(sum(e.get("time_s") or 0.0 for _, e in recs)),
+        "series": series,
+        "details": {"n_groups": len(recs), "statuses": statuses},
+        "groups": [group_record(g, e) for g, e in recs],
+    }
+
+
+def group_record(g: ReferenceGroup, entry: dict[str, Any]) -> dict[str, Any]:
+    """One entry of ``estimators.<method>.groups``: the group (``session``, ``instrument``,
+    ``qualifier``, ``n_sightings``), the single run's estimator entry on its sightings (plain
+    names) and ``keys`` / ``joint_labels`` (each name's key in the method's ``params`` and the
+    joint factor graph's label it stands beside)."""
+    return {
+        "session": g.session,
+        "instrument": g.instrument,
+        "qualifier": g.qualifier,
+        "n_sightings": int(g.sub.n),
+        **entry,
+        "keys": dict(g.keys),
+        "joint_labels": dict(g.joint_labels),
+    }
+
+
 def _seen(plan: joint.Plan, label: str, m: int) -> bool:
     """Whether session m's sightings see the (shared) label."""
     q = plan.names.index(label)
@@ -411,6 +664,7 @@ def format_table(obj: dict[str, Any]) -> str:
         if own:
             lines += ["", f"Session {s['session']} only ({os.path.basename(s['file'])})", head]
             lines += [row(lab, params[lab]) for lab in own]
+    lines += reference_lines(obj)
     ident = obj["identifiability"]
     combos = ident.get("determined_combinations") or []
     if ident.get("undetermined"):
@@ -431,6 +685,7 @@ def format_table(obj: dict[str, Any]) -> str:
             lines.append(f"{key.replace('_', '-')} auto: {auto[key]['text']}")
     if checks is not None and checks["failed"]:
         lines += ["", "model checks that failed (details in the JSON's checks):"]
+        mine = checks.get("failed_delivered", checks["failed"])
         for nm in checks["failed"]:
             for g in checks["items"][nm]["groups"] or [checks["items"][nm]]:
                 if g["status"] != "failed":
@@ -441,15 +696,72 @@ def format_table(obj: dict[str, Any]) -> str:
                         g.get("instrument") or "",
                     ) if x
                 )  # fmt: skip
-                lines += _wrap(f"{nm}{' (' + where + ')' if where else ''}: {g['message']}",
+                tag = (" (a reference beside the delivered estimate: counts for the exit status "
+                       "only with --strict-references)") if nm not in mine else ""  # fmt: skip
+                lines += _wrap(f"{nm}{' (' + where + ')' if where else ''}{tag}: {g['message']}",
                                "  ! ", "    ")  # fmt: skip
                 if g.get("advice"):
                     lines += _wrap(f"advice: {g['advice']}", "    ", "      ")
     return "\n".join(lines) + "\n"
 
 
-def run(args: argparse.Namespace, argv: list[str]) -> int:
-    """The joint run of ``compare`` (see the module docstring); returns the exit code."""
+def _cell(rec: dict[str, Any] | None, sigma: bool, width: int) -> str:
+    if rec is None or rec.get("value") is None or rec.get("status") == "undetermined":
+        return "-".rjust(width)
+    return pm_text(rec["value"], rec.get("sigma") if sigma else None).rjust(width)
+
+
+def reference_lines(obj: dict[str, Any]) -> list[str]:
+    """The table's block of the Kalman references: per (session, instrument) group, each
+    term's joint factor-graph value beside the paper's filter's and the EKF's on the group's
+    sightings alone (as a single run's table shows them; ``-``: undetermined, or the method
+    gave no estimate: its status and reason are below the group's heading)."""
+    est = obj["estimators"]
+    refs = [m for m in REFERENCES if m in est]
+    if not refs:
+        return []
+    params = obj["parameters"]
+    lines = ["", "Kalman references on each session and instrument alone (arcsec; beside the "
+             "joint factor graph)"]  # fmt: skip
+    head = f"  {'parameter':<18s} {'factor graph':>20s}" + "".join(
+        f" {METHOD_LABELS.get(m, m):>20s}" for m in refs
+    )
+    n_groups = max(len(est[m].get("groups", [])) for m in refs)
+    for k in range(n_groups):
+        recs = {m: est[m]["groups"][k] for m in refs if k < len(est[m].get("groups", []))}
+        g = next(iter(recs.values()))
+        where = " ".join(
+            x for x in (
+                f"session {g['session']}" if obj["joint"]["n_sessions"] > 1 or not g["instrument"]
+                else "", g["instrument"] or "",
+            ) if x
+        )  # fmt: skip
+        state = ", ".join(
+            f"{METHOD_LABELS.get(m, m)} {r['status'].replace('_', ' ')}" for m, r in recs.items()
+        )
+        lines += ["", f"{where} ({g['n_sightings']} sightings): {state}", head]
+        for name, key in g["keys"].items():
+            fg = params.get(g["joint_labels"].get(name, ""))
+            row = f"  {key:<18s} {_cell(fg, True, 20)}"
+            for m in refs:
+                r = recs.get(m)
+                ok = r is not None and r["status"] == "ok"
+                p = r["params"].get(name) if ok else None
+                row += " " + _cell(p, m != "kalman_paper", 20)
+            lines.append(row.rstrip())
+        for m, r in recs.items():
+            if r["status"] != "ok" and r.get("error"):
+                lines += _wrap(f"{METHOD_LABELS.get(m, m)}: {r['status'].replace('_', ' ')}: "
+                               f"{r['error']}", "  ", "    ")  # fmt: skip
+    return lines
+
+
+def run(
+    args: argparse.Namespace, argv: list[str], run_references: RunReferences | None = None
+) -> int:
+    """The joint run of ``compare`` (see the module docstring); returns the exit code.
+    ``run_references`` (:func:`inscal_fg.compare.run_references`) runs the Kalman references
+    on each group; without it only the factor graph runs."""
 
     for attr, opt in UNSUPPORTED:
         if getattr(args, attr, None):
@@ -597,7 +909,15 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         est = solved[0]
     else:
         est = solve(sessions, model, options)
-    checks = run_joint_checks(est, sessions, options, args.robust)
+    refs = [m for m in joint_methods(args) if m in REFERENCES] if run_references else []
+    groups = reference_groups(est, sessions, model, options) if refs else []
+    if refs:
+        assert run_references is not None
+        run_reference_groups(groups, refs, run_references, est)
+    health = [(g.health, g.session - 1, g.instrument) for g in groups if g.health is not None]
+    checks = run_joint_checks(
+        est, sessions, options, args.robust, references=health if refs else None
+    )
     obj = build_json(
         est,
         command=["inscal_fg.compare"] + list(argv),
@@ -610,6 +930,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         shared=shared,
         reads=sessions,
     )
+    for m in refs:  # beside the joint answer, in the table's order (docs/joint.md)
+        obj["estimators"][m] = reference_entry(m, groups, len(paths))
     obj["model"]["random_walk"] = dict(random_walk)
     obj["model"]["knot_s"] = options["knot_s"] if random_walk else None
     obj["model"]["auto"] = auto
@@ -630,11 +952,33 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
         sys.stdout.write(format_table(obj))
         if "previous" in obj:
             sys.stdout.write("\n" + format_previous(obj["previous"]))
-    if checks["failed_delivered"]:  # the joint answer's checks (no reference runs here)
-        print(f"warning: model checks failed: {checks['summary'][len('checks: FAILED '):]}",
-              file=sys.stderr)  # fmt: skip
-        if args.strict or getattr(args, "strict_references", False):
-            return STRICT_EXIT
+    return strict_exit(checks, args)
+
+
+def strict_exit(checks: dict[str, Any], args: argparse.Namespace) -> int:
+    """The exit status of a joint run's checks, as a single run's
+    (:func:`inscal_fg.compare.strict_exit`): warnings on stderr (where each failed), and
+    :data:`STRICT_EXIT` with ``--strict`` when a check of the delivered estimate (the joint
+    factor graph's) failed, with ``--strict-references`` also when a reference's did."""
+    mine = checks["failed_delivered"]
+    refs = [n for n in checks.get("failed_references", []) if n not in mine]
+    strict_refs = bool(getattr(args, "strict_references", False))
+    head, _, theirs = checks["summary"].partition("; references: FAILED ")
+    if mine:
+        text = head[len("checks: FAILED ") :] if head.startswith("checks: FAILED ") else head
+        print(f"warning: model checks failed: {text}", file=sys.stderr)
+    if refs:
+        print(
+            f"warning: reference checks failed: {theirs or ', '.join(refs)} (a reference beside "
+            "the delivered estimate; "
+            + ("--strict-references counts it)" if strict_refs else "it decides no exit status "
+               "unless --strict-references is given)"),
+            file=sys.stderr,
+        )  # fmt: skip
+    if (args.strict or strict_refs) and mine:
+        return STRICT_EXIT
+    if strict_refs and refs:
+        return STRICT_EXIT
     return 0
 
 
