@@ -484,6 +484,24 @@ def reference_groups(
     return out
 
 
+def too_small(g: ReferenceGroup, method: str) -> str | None:
+    """Why a group cannot give ``method`` an estimate, or None: no estimated term, or fewer
+    measurements (two per sighting) than the filter's unknowns (the group's terms; the
+    paper's pipeline: its INS terms), which no filter can determine."""
+    if g.model is None:
+        return "the group has no estimated term"
+    ins = [p for p in g.model.params if p in INS_PARAMS[g.model.ins_model]]
+    k = len(ins) if method == "kalman_paper" else g.model.k
+    if method == "kalman_paper" and not ins:
+        return None  # run_methods says why (no INS offsets in --params)
+    if 2 * g.sub.n < k:
+        return (
+            f"{g.sub.n} sighting(s) ({2 * g.sub.n} measurements) cannot determine the group's "
+            f"{k} unknowns; the filter needs at least {(k + 1) // 2} sightings of this group"
+        )
+    return None
+
+
 RunReferences = Callable[[Any, Model, list[str], dict[str, Any]], tuple[dict[str, MethodRun], Any]]
 """:func:`inscal_fg.compare.run_references`: the single run's filter runner and health check."""
 
@@ -500,13 +518,14 @@ def run_reference_groups(
     ``estimators.<method>`` entry of the group, :func:`inscal_fg.report.method_numbers`, its
     RMS figures over the sightings the joint factor graph kept)."""
     for g in groups:
-        if g.model is None:
-            g.runs = {
-                m: MethodRun(m, status="not_applicable", error="the group has no estimated term")
-                for m in methods
-            }
-        else:
-            g.runs, g.health = run_references(g.sub, g.model, methods, g.opts)
+        skipped = {m: MethodRun(m, status="not_applicable", error=why)
+                   for m in methods if (why := too_small(g, m))}  # fmt: skip
+        todo = [m for m in methods if m not in skipped]
+        ran: dict[str, MethodRun] = {}
+        if todo:
+            assert g.model is not None
+            ran, g.health = run_references(g.sub, g.model, todo, g.opts)
+        g.runs = {m: ran[m] if m in ran else skipped[m] for m in methods}
         g.rejected = [int(r) for r in est.sessions[g.session - 1].get("rejected_rows") or []]
         # what method_numbers reads of the factor graph's estimate: its rejected rows (the
         # RMS figures are over the sightings it kept, as in a single run)

@@ -470,7 +470,7 @@ PROBES: dict[str, Probe] = {
     "--shared": Probe(fixed("--shared", "dheading"), _check_shared, ONE_SESSION),
     "--trust-sigmas": Probe(fixed("--trust-sigmas"), _check_trust_sigmas),
     "--weak-sigma-arcsec": Probe(fixed("--weak-sigma-arcsec", "0.001"), _check_weak_sigma),
-    "--methods": Probe(fixed("--methods", "factor_graph,ekf"), _check_methods, JOINT),
+    "--methods": Probe(fixed("--methods", "factor_graph,ekf"), _check_methods),
     "--format": Probe(fixed("--format", "tpoint"), _check_format),
     "--azimuth-zero": Probe(
         fixed("--azimuth-zero", "south"),
@@ -662,7 +662,7 @@ def test_model_file_holds_its_fixed_terms_in_a_joint_run(lab):
 
 
 def test_joint_runs_take_methods_factor_graph(lab):
-    """--methods factor_graph (the only method of a joint run) is accepted there."""
+    """--methods factor_graph (the joint factor graph without the references) is accepted there."""
     r = lab.run("instruments", ["--methods", "factor_graph"])
     assert r.rc == 0, r.err
     assert r.obj["parameters"] == lab.base("instruments").obj["parameters"]

@@ -109,7 +109,8 @@ def test_schema_validates_the_run(runs, kind):
 def test_the_kinds_share_the_session_and_estimator_fields(runs):
     """A single run's ``sessions`` entry has the joint entry's fields, and the joint run's
     ``estimators.factor_graph`` the single entry's, but ``rejected_rows`` (a joint run's row
-    numbers are per session: ``sessions[].rejected_rows``)."""
+    numbers are per session: ``sessions[].rejected_rows``); its Kalman references the single
+    entry's too, and their ``groups``."""
     one, ti, tn = (runs[k] for k in KINDS)
     keys = set(one["sessions"][0])
     assert keys == set(ti["sessions"][0]) == set(tn["sessions"][0]) == set(tn["sessions"][1])
@@ -117,7 +118,10 @@ def test_the_kinds_share_the_session_and_estimator_fields(runs):
     for obj in (ti, tn):
         fg = obj["estimators"]["factor_graph"]
         assert set(fg) == set(fg_one) - {"rejected_rows"}
-        assert list(obj["estimators"]) == ["factor_graph"]
+        assert list(obj["estimators"]) == ["factor_graph", "kalman_paper", "ekf"]
+        for m in ("kalman_paper", "ekf"):  # per (session, instrument) group: docs/joint.md
+            ref = set(obj["estimators"][m])
+            assert ref == (set(one["estimators"][m]) - {"rejected_rows"}) | {"groups"}
         for lab in fg["params"]:
             assert set(fg["params"][lab]) == set(next(iter(fg_one["params"].values())))
     rec_keys = {"value", "sigma", "status", "name", "instrument", "session", "truth", "error"}

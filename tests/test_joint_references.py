@@ -1,0 +1,207 @@
+"""The Kalman references in a joint run (issue 22; inscal_fg/joint_cli.py, docs/joint.md "The
+Kalman references"): the paper's filter and the EKF run on each (session, instrument) group and
+give exactly what a single-session run gives on that group's rows alone; their keys are in the
+JSON (and its schema); ``--methods factor_graph`` leaves them out; their health counts for the
+exit status with ``--strict-references`` only; a group too small for a filter says so.
+
+The sessions are small simulated ones (seeded)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from inscal_fg import compare
+from inscal_fg import simulate as sim
+from inscal_fg.joint_cli import format_table, reference_lines
+from inscal_fg.report import validate_result
+
+REFS = ("kalman_paper", "ekf")
+TOL_ARCSEC = 1e-9
+
+
+_RUNS = iter(range(10**6))
+
+
+def _run(*argv: str) -> tuple[int, dict]:
+    out = Path(argv[0]).with_suffix(f".run{next(_RUNS)}.json")
+    code = compare.main([*argv, "--json", str(out), "--quiet", "--no-truth"])
+    return code, json.loads(out.read_text()) if out.exists() else {}
+
+
+def _rows_of(csv: Path, instrument: str, out: Path, keep: int | None = None) -> Path:
+    """The rows of one instrument, byte for byte, without the ``instrument`` column (or, with
+    ``keep``, the whole file with only the first ``keep`` rows of that instrument)."""
+    head, *lines = csv.read_text().splitlines()
+    cols = head.split(",")
+    j = cols.index("instrument")
+    text = []
+    n = 0
+    for line in lines:
+        cells = line.split(",")
+        if keep is not None:
+            if cells[j] == instrument:
+                n += 1
+                if n > keep:
+                    continue
+            text.append(line)
+        elif cells[j] == instrument:
+            text.append(",".join(cells[:j] + cells[j + 1 :]))
+    first = head if keep is not None else ",".join(cols[:j] + cols[j + 1 :])
+    out.write_text("\n".join([first, *text]) + "\n")
+    return out
+
+
+@pytest.fixture(scope="module")
+def two(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("two")
+    rc = sim.main(["--scenario", "two-instruments", "--n", "120", "--seed", "7",
+                   "--out", str(folder / "two.csv")])  # fmt: skip
+    assert rc == 0
+    return folder / "two-1.csv"
+
+
+@pytest.fixture(scope="module")
+def joint_run(two) -> dict:
+    code, obj = _run(str(two))
+    assert code == 0
+    return obj
+
+
+def test_each_group_gives_what_a_single_run_on_its_rows_gives(two, joint_run):
+    """Per instrument: the group's kalman_paper and ekf params (value, sigma, status) equal a
+    single-session compare run's on the same rows written without the instrument column."""
+    est = joint_run["estimators"]
+    for inst in ("T1", "T2"):
+        alone = _rows_of(two, inst, two.with_name(f"alone-{inst}.csv"))
+        code, single = _run(str(alone))
+        assert code == 0 and "joint" not in single
+        for m in REFS:
+            (grp,) = [g for g in est[m]["groups"] if g["instrument"] == inst]
+            want = single["estimators"][m]
+            assert grp["status"] == want["status"] == "ok"
+            assert grp["n_sightings"] == single["session"]["rows"]
+            assert list(grp["params"]) == list(want["params"])
+            for name, w in want["params"].items():
+                for rec in (grp["params"][name], est[m]["params"][f"{name}@{inst}"]):
+                    assert rec["status"] == w["status"], (m, inst, name)
+                    assert abs(rec["value"] - w["value"]) <= TOL_ARCSEC, (m, inst, name)
+                    if w["sigma"] is None:
+                        assert rec["sigma"] is None
+                    else:
+                        assert abs(rec["sigma"] - w["sigma"]) <= TOL_ARCSEC, (m, inst, name)
+            # the health statistics are the single run's too
+            fh = joint_run["checks"]["items"]["filter_health"]
+            (g,) = [g for g in fh["groups"] if g["instrument"] == inst]
+            s_fh = single["checks"]["items"]["filter_health"]["statistic"][m]
+            assert g["statistic"][m]["mean_nis_last_half"] == pytest.approx(
+                s_fh["mean_nis_last_half"], rel=1e-12
+            )
+
+
+def test_the_json_has_the_single_runs_keys_and_the_groups(joint_run):
+    """estimators.kalman_paper/ekf: a single run's keys (its rejected_rows per group, as the
+    joint factor graph's are per session), keyed NAME@INSTRUMENT (the INS terms too, one copy
+    per group), a groups list; the object validates against the schema."""
+    validate_result(joint_run)
+    est = joint_run["estimators"]
+    assert list(est) == ["factor_graph", "kalman_paper", "ekf"]
+    single_keys = {
+        "status", "error", "method", "params", "derived", "rms_arcsec", "rms_all_arcsec",
+        "rms_before_arcsec", "sky_rms_arcsec", "s0", "iterations", "time_s", "series", "details",
+    }  # fmt: skip
+    for m in REFS:
+        e = est[m]
+        assert single_keys <= set(e)
+        assert e["status"] == "ok"
+        assert [(g["session"], g["instrument"], g["qualifier"]) for g in e["groups"]] == [
+            (1, "T1", "@T1"),
+            (1, "T2", "@T2"),
+        ]
+        for g in e["groups"]:
+            assert single_keys | {"rejected_rows"} <= set(g)
+            assert set(g["params"]) <= set(g["keys"])
+            assert all(g["keys"][n] == n + g["qualifier"] for n in g["params"])
+    ekf = est["ekf"]
+    assert {"droll@T1", "droll@T2", "tilt_bow@T1", "c@T2", "h@T1"} <= set(ekf["params"])
+    assert {"I@T1", "A_c_deg@T2"} <= set(ekf["derived"])
+    assert set(est["kalman_paper"]["params"]) == {
+        f"{n}@{i}" for n in ("droll", "dpitch", "dheading") for i in ("T1", "T2")
+    }
+    g1 = ekf["groups"][0]
+    assert g1["joint_labels"]["droll"] == "droll" and g1["joint_labels"]["c"] == "c@T1"
+    fh = joint_run["checks"]["items"]["filter_health"]
+    assert fh["judges"] == ["kalman_paper", "ekf"] and fh["scope"] == "references"
+    assert [(g["session"], g["instrument"]) for g in fh["groups"]] == [(1, "T1"), (1, "T2")]
+    table = format_table(joint_run)
+    assert "Kalman references on each session and instrument alone" in table
+    block = reference_lines(joint_run)
+    assert "\n".join(block) in table and max(len(line) for line in block) <= 100
+    assert any(line.startswith("  c@T2 ") for line in block)
+
+
+def test_methods_factor_graph_leaves_them_out(two):
+    code, obj = _run(str(two), "--methods", "factor_graph")
+    assert code == 0
+    assert list(obj["estimators"]) == ["factor_graph"]
+    fh = obj["checks"]["items"]["filter_health"]
+    assert fh["status"] == "not_applicable" and "--methods" in fh["message"]
+    assert fh["judges"] == [] and fh["groups"] == []
+    assert "Kalman references" not in format_table(obj)
+    code, obj = _run(str(two), "--methods", "factor_graph,ekf")
+    assert code == 0 and list(obj["estimators"]) == ["factor_graph", "ekf"]
+
+
+def test_methods_without_the_factor_graph_is_refused(two, capsys):
+    code = compare.main([str(two), "--methods", "ekf", "--quiet"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "--methods" in err and "factor_graph" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_reference_health_counts_only_with_strict_references(tmp_path, capsys):
+    """5 % misidentified stars (tests/test_strict.py's session) with an instrument column: the
+    joint factor graph passes every check, the references fail theirs. --strict exits 0,
+    --strict-references 4."""
+    table, truth = sim.simulate(
+        sim.preset("outliers", ins_model="level", n=1500, drift_arcsec_per_sqrt_s={}), 3
+    )
+    table.insert(1, "instrument", "T1")
+    path = tmp_path / "outl.csv"
+    sim.write_session(table, truth, str(path), force=True)
+    code, obj = _run(str(path), "--ins-model", "level", "--strict")
+    ch = obj["checks"]
+    assert ch["failed_delivered"] == [], ch["summary"]
+    assert ch["failed_references"] == ["filter_health"]
+    assert ch["failed"] == ["filter_health"]
+    assert ch["items"]["filter_health"]["scope"] == "references"
+    assert ch["failed_references_at"][0]["instrument"] == "T1"
+    assert ch["summary"].startswith("checks: all passed on the delivered estimate (factor graph)")
+    assert "references: FAILED filter_health (" in ch["summary"]
+    assert code == 0
+    err = capsys.readouterr().err
+    assert "reference checks failed: filter_health" in err
+    assert "warning: model checks failed" not in err
+    code, obj = _run(str(path), "--ins-model", "level", "--strict-references")
+    assert code == compare.STRICT_EXIT
+    assert "--strict-references counts it" in capsys.readouterr().err
+    validate_result(obj)
+
+
+def test_a_tiny_group_gets_a_clear_status(two):
+    """One T2 sighting: both filters are not applicable on that group, with the reason; the T1
+    group and the run go on."""
+    tiny = _rows_of(two, "T2", two.with_name("tiny.csv"), keep=1)
+    code, obj = _run(str(tiny))
+    assert code == 0
+    for m in REFS:
+        e = obj["estimators"][m]
+        by = {g["instrument"]: g for g in e["groups"]}
+        assert by["T1"]["status"] == "ok"
+        assert by["T2"]["status"] == "not_applicable"
+        assert "1 sighting(s)" in by["T2"]["error"] and "cannot determine" in by["T2"]["error"]
+        assert e["status"] == "ok" and e["error"].startswith("T2: not applicable: ")
+        assert not any(k.endswith("@T2") for k in e["params"])
