@@ -560,7 +560,8 @@ def reference_entry(method: str, groups: list[ReferenceGroup], n_sessions: int) 
     the group's qualifier (``droll@T1``, ``c@T1``, ``I@T1``), and ``groups`` (each group's
     own entry, plain names). ``status``: the groups' one status, else ``ok`` when a group
     has an estimate (``error`` names the groups that have none), else the first of
-    diverged, failed, not_applicable."""
+    diverged, failed, not_applicable. ``iterations``: summed over the groups; ``s0``: the
+    group's with one group (else null: each group has its own)."""
     recs = [(g, g.entries[method]) for g in groups if method in g.entries]
     statuses = [e["status"] for _, e in recs]
     if len(set(statuses)) == 1:
@@ -591,6 +592,7 @@ def reference_entry(method: str, groups: list[ReferenceGroup], n_sessions: int) 
         return int(np.count_nonzero(~np.isin(g.sub.row, np.asarray(g.rejected, dtype=int))))
 
     methods = [e["method"] for _, e in recs if e.get("method")]
+    its = [int(e["iterations"]) for _, e in recs if e.get("iterations") is not None]
     return {
         "status": status,
         "error": "; ".join(errors) if errors else None,
@@ -601,8 +603,8 @@ def reference_entry(method: str, groups: list[ReferenceGroup], n_sessions: int) 
         "rms_all_arcsec": pooled("rms_all_arcsec", lambda g, e: int(g.sub.n)),
         "rms_before_arcsec": pooled("rms_before_arcsec", kept),
         "sky_rms_arcsec": pooled("sky_rms_arcsec", kept),
-        "s0": None,
-        "iterations": None,
+        "s0": recs[0][1]["s0"] if len(recs) == 1 else None,  # one s0 per group
+        "iterations": sum(its) if its else None,
         "time_s": float(sum(e.get("time_s") or 0.0 for _, e in recs)),
         "series": series,
         "details": {"n_groups": len(recs), "statuses": statuses},

@@ -205,3 +205,32 @@ def test_a_tiny_group_gets_a_clear_status(two):
         assert "1 sighting(s)" in by["T2"]["error"] and "cannot determine" in by["T2"]["error"]
         assert e["status"] == "ok" and e["error"].startswith("T2: not applicable: ")
         assert not any(k.endswith("@T2") for k in e["params"])
+
+
+def test_two_nights_keys_and_a_prior_on_one_instruments_copy(tmp_path):
+    """Two nights of T1/T2: every group's term keyed NAME@INSTRUMENT#SESSION, beside the factor
+    graph's label (droll#2 per night, c@T1 shared by the nights); ``--prior c@T1=0+-0.001``
+    reaches the EKF of both T1 groups and neither T2 group."""
+    rc = sim.main(["--scenario", "two-nights", "--n", "80", "--seed", "5",
+                   "--out", str(tmp_path / "tn.csv")])  # fmt: skip
+    assert rc == 0
+    paths = [str(tmp_path / "tn-1.csv"), str(tmp_path / "tn-2.csv")]
+    code, obj = _run(*paths, "--prior", "c@T1=0+-0.001")
+    assert code == 0
+    validate_result(obj)
+    ekf = obj["estimators"]["ekf"]
+    where = [(g["session"], g["instrument"]) for g in ekf["groups"]]
+    assert where == [(1, "T1"), (1, "T2"), (2, "T1"), (2, "T2")]
+    for g in ekf["groups"]:
+        m, inst = g["session"], g["instrument"]
+        assert g["qualifier"] == f"@{inst}#{m}"
+        assert g["keys"]["c"] == f"c@{inst}#{m}" and g["keys"]["droll"] == f"droll@{inst}#{m}"
+        assert g["joint_labels"]["c"] == f"c@{inst}" and g["joint_labels"]["droll"] == f"droll#{m}"
+        c = ekf["params"][f"c@{inst}#{m}"]
+        assert c == g["params"]["c"]
+        if inst == "T1":
+            assert abs(c["value"]) < 0.01 and c["sigma"] < 0.002
+        else:
+            assert c["sigma"] > 0.1
+    assert [(g["session"], g["instrument"]) for g in obj["checks"]["items"]["filter_health"][
+        "groups"]] == where  # fmt: skip
