@@ -579,9 +579,9 @@ def reference_entry(method: str, groups: list[ReferenceGroup], n_sessions: int) 
     derived: dict[str, Any] = {}
     series: dict[str, Any] = {}
     for g, e in recs:
-        params.update({g.keys[n]: rec for n, rec in e["params"].items()})
+        params.update({n + g.qualifier: rec for n, rec in e["params"].items()})
         derived.update({n + g.qualifier: rec for n, rec in e["derived"].items()})
-        series.update({g.keys.get(n, n + g.qualifier): pts for n, pts in e["series"].items()})
+        series.update({n + g.qualifier: pts for n, pts in e["series"].items()})
 
     def pooled(key: str, weight: Callable[[ReferenceGroup, dict[str, Any]], int]) -> float | None:
         pts = [(weight(g, e), e[key]) for g, e in recs if e.get(key) is not None]
@@ -615,15 +615,16 @@ def reference_entry(method: str, groups: list[ReferenceGroup], n_sessions: int) 
 def group_record(g: ReferenceGroup, entry: dict[str, Any]) -> dict[str, Any]:
     """One entry of ``estimators.<method>.groups``: the group (``session``, ``instrument``,
     ``qualifier``, ``n_sightings``), the single run's estimator entry on its sightings (plain
-    names) and ``keys`` / ``joint_labels`` (each name's key in the method's ``params`` and the
-    joint factor graph's label it stands beside)."""
+    names) and ``keys`` / ``joint_labels`` (each name's key in the method's ``params``: the
+    group's terms and any further term the method reports, as the paper's pipeline its three
+    INS offsets; and the joint factor graph's label it stands beside, when it has one)."""
     return {
         "session": g.session,
         "instrument": g.instrument,
         "qualifier": g.qualifier,
         "n_sightings": int(g.sub.n),
         **entry,
-        "keys": dict(g.keys),
+        "keys": {**g.keys, **{n: n + g.qualifier for n in entry["params"]}},
         "joint_labels": dict(g.joint_labels),
     }
 
@@ -761,7 +762,8 @@ def reference_lines(obj: dict[str, Any]) -> list[str]:
             f"{METHOD_LABELS.get(m, m)} {r['status'].replace('_', ' ')}" for m, r in recs.items()
         )
         lines += ["", f"{where} ({g['n_sightings']} sightings): {state}", head]
-        for name, key in g["keys"].items():
+        keys = {n: k for r in recs.values() for n, k in r["keys"].items()}
+        for name, key in keys.items():
             fg = params.get(g["joint_labels"].get(name, ""))
             row = f"  {key:<18s} {_cell(fg, True, 20)}"
             for m in refs:

@@ -234,3 +234,26 @@ def test_two_nights_keys_and_a_prior_on_one_instruments_copy(tmp_path):
             assert c["sigma"] > 0.1
     assert [(g["session"], g["instrument"]) for g in obj["checks"]["items"]["filter_health"][
         "groups"]] == where  # fmt: skip
+
+
+def test_a_reference_reporting_terms_outside_params_keeps_them(two):
+    """``--params dpitch,dheading,c,h``: the paper's pipeline reports its INS offsets (droll
+    too, as in a single run); the joint run keys them by group (it failed with KeyError before)
+    and gives the single run's numbers."""
+    params = ["--params", "dpitch,dheading,c,h"]
+    code, obj = _run(str(two), *params)
+    assert code == 0
+    alone = _rows_of(two, "T1", two.with_name("alone-params-T1.csv"))
+    code, single = _run(str(alone), *params)
+    assert code == 0
+    for m in REFS:
+        (grp,) = [g for g in obj["estimators"][m]["groups"] if g["instrument"] == "T1"]
+        want = single["estimators"][m]["params"]
+        assert list(grp["params"]) == list(want)
+        for name, w in want.items():
+            got = obj["estimators"][m]["params"][f"{name}@T1"]
+            assert abs(got["value"] - w["value"]) <= TOL_ARCSEC, (m, name)
+            assert grp["keys"][name] == f"{name}@T1"
+    assert "droll" in obj["estimators"]["kalman_paper"]["groups"][0]["params"]
+    assert "droll" not in obj["estimators"]["kalman_paper"]["groups"][0]["joint_labels"]
+    assert "  droll@T1 " in "\n".join(reference_lines(obj))
