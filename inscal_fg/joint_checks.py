@@ -736,6 +736,24 @@ def filter_health_item(references: list | None, n_sessions: int) -> dict[str, An
     }
 
 
+def noise_advice(references: list | None, top: ck.Check, groups: list) -> None:
+    """As a single run (:func:`inscal_fg.checks.run_checks`): a group whose filters' NIS is
+    out of band (not diverged) while the noise-level check finds its sigma columns too small
+    (its own group's record, else the joint one) is told to fix them first."""
+    noise_at = {(m, i): c for c, m, i in groups}
+    for c, m, i in references or []:
+        if c is None or not c.failed or c.details.get("diverged"):
+            continue
+        n = noise_at.get((m, i))
+        bad = n if n is not None and n.failed else (top if top.failed else None)
+        if bad is None or "s0" not in (bad.statistic or {}):
+            continue
+        c.advice = (
+            f"the filters use the session's sigma columns, which the noise-level check finds "
+            f"{bad.statistic['s0']:.2f} times too small: fix them first; " + (c.advice or "")
+        )
+
+
 def run_joint_checks(
     est: Any,
     sessions: list[Session],
@@ -771,6 +789,7 @@ def run_joint_checks(
             ) + (cw.advice or "")
     put("whiteness", wh)
     put("ins_model", ins)
+    noise_advice(references, top, groups)
     health = filter_health_item(references, n_s)
     judged, theirs = health.pop("judges"), health["failed_methods"]
     failed_refs_at = [{"check": "filter_health", **w} for w in health.pop("failed_where", [])]

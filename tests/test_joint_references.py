@@ -257,3 +257,28 @@ def test_a_reference_reporting_terms_outside_params_keeps_them(two):
     assert "droll" in obj["estimators"]["kalman_paper"]["groups"][0]["params"]
     assert "droll" not in obj["estimators"]["kalman_paper"]["groups"][0]["joint_labels"]
     assert "  droll@T1 " in "\n".join(reference_lines(obj))
+
+
+def test_a_groups_understated_sigmas_are_named_in_its_filters_advice():
+    """As in one session: filters out of their band (not diverged) where the noise-level check
+    finds the sigma columns too small are told to fix those first, per group (the group's own
+    noise record, else the joint one); a diverged filter's advice stays its own."""
+    from inscal_fg import checks as ck
+    from inscal_fg import joint_checks
+
+    def health(diverged: bool) -> ck.Check:
+        details = {"diverged": ["ekf"] if diverged else [], "failed_methods": ["ekf"]}
+        return ck.Check("filter_health", "failed", {"ekf": {}}, {}, "out", "own advice", details)
+
+    top = ck.Check("noise_level", "passed", {"s0": 1.0})
+    noisy = ck.Check("noise_level", "failed", {"s0": 2.5})
+    quiet = ck.Check("noise_level", "passed", {"s0": 1.0})
+    refs = [(health(False), 0, "T1"), (health(False), 0, "T2"), (health(True), 0, "T1")]
+    joint_checks.noise_advice(refs, top, [(noisy, 0, "T1"), (quiet, 0, "T2")])
+    assert refs[0][0].advice.startswith("the filters use the session's sigma columns, which the ")
+    assert "2.50 times too small: fix them first; own advice" in refs[0][0].advice
+    assert refs[1][0].advice == "own advice" and refs[2][0].advice == "own advice"
+    top_bad = ck.Check("noise_level", "failed", {"s0": 3.0})
+    refs = [(health(False), 0, "T2")]
+    joint_checks.noise_advice(refs, top_bad, [(quiet, 0, "T2")])
+    assert "3.00 times too small" in refs[0][0].advice
