@@ -340,7 +340,17 @@ def _joint(doc: dict[str, Any]) -> dict[str, Any]:
                     for k in ("s0", "sky_rms_arcsec", "rms_arcsec", "rms_before_arcsec")
                 },
                 "n_used": j["n_used"],
-            }
+            },
+            **{  # the paper's filter and the EKF on each (session, instrument) group
+                name: {
+                    "status": est["status"],
+                    "params": _params(est.get("params") or {}),
+                    "derived": _params(est.get("derived") or {}),
+                    "figures": {k: _num(est.get(k)) for k in FIGURES},
+                }
+                for name, est in doc.get("estimators", {}).items()
+                if name != "factor_graph"
+            },
         },
         "sessions": sessions,
         "identifiability": _identifiability(doc.get("identifiability")),
