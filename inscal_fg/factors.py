@@ -93,6 +93,8 @@ from .identifiability import (
     geometry_sigma,
     information_from_jacobian,
 )
+from .labels import Plan, combined_data, plan_instruments
+from .limits import check_prior
 from .priors import check_priors, parse_prior  # noqa: F401  (parse_prior: public here too)
 from .results import Estimate, held_values
 from .session import Session
@@ -176,15 +178,19 @@ def parameter_information(
     weights: np.ndarray | None = None,
     chunk_size: int = 20000,
     cumulative: bool = False,
+    layout: ParamLayout | None = None,
 ) -> np.ndarray:
     """Fisher information ``sum_i w_i J_i^T Sigma_i^-1 J_i`` (k, k) rad^-2 of the constant
-    parameters x (k,) at the session's geometry (``cumulative``: (N, k, k) running sums)."""
+    parameters x (k,) at the session's geometry (``cumulative``: (N, k, k) running sums).
+    ``layout``: x are the values of its keys (labels: a joint problem's), the information is
+    over them (None: the model's parameters)."""
     w = data.active if weights is None else weights * data.active
+    k = model.k if layout is None else len(layout.keys)
     blocks = []
-    total = np.zeros((model.k, model.k))
+    total = np.zeros((k, k))
     for a in range(0, data.n, chunk_size):
         b = min(a + chunk_size, data.n)
-        _, J = data.residual_and_jacobian(x, model, fixed_rad, True, slice(a, b))
+        J = _chunk_jacobian(data, model, x, fixed_rad, a, b, layout)
         Jw = _whitened(J, data.sky_sigma[a:b], np.sqrt(w[a:b]))
         if cumulative:
             blocks.append(total + np.cumsum(np.einsum("nri,nrj->nij", Jw, Jw), axis=0))
@@ -192,6 +198,31 @@ def parameter_information(
         else:
             total += information_from_jacobian(Jw)
     return np.concatenate(blocks) if cumulative else total
+
+
+def _chunk_jacobian(
+    data: SightingData,
+    model: Model,
+    x: np.ndarray,
+    fixed_rad: dict[str, float] | None,
+    a: int,
+    b: int,
+    layout: ParamLayout | None,
+) -> np.ndarray:
+    """d r / d x (n, 2, q) of sightings a:b: x the model's parameters (``layout`` None) or the
+    values of ``layout``'s keys (the chunk's terms mapped onto them; the constant layout's
+    identity map gives the model Jacobian itself, bitwise)."""
+    if layout is None:
+        return data.residual_and_jacobian(x, model, fixed_rad, True, slice(a, b))[1]
+    cm = layout.chunk_map(a, b)
+    _, J = data.residual_and_jacobian(
+        cm.params(x[cm.positions]), model, fixed_rad, True, slice(a, b)
+    )
+    if cm.identity and len(cm.keys) == len(layout.keys):
+        return J
+    H = np.zeros((b - a, 2, len(layout.keys)))
+    H[:, :, cm.positions] = cm.key_jacobian(J)
+    return H
 
 
 def linearized_information(problem: Problem, lin: gtsam.GaussianFactorGraph) -> np.ndarray:
@@ -209,12 +240,16 @@ def linearized_information(problem: Problem, lin: gtsam.GaussianFactorGraph) -> 
 
 
 def _geometry_information(
-    data: SightingData, model: Model, x: np.ndarray, fixed_rad: dict[str, float] | None
+    data: SightingData,
+    model: Model,
+    x: np.ndarray,
+    fixed_rad: dict[str, float] | None,
+    layout: ParamLayout | None = None,
 ) -> np.ndarray:
     """The information the null test is made on: :func:`parameter_information` with the sky
     sigmas clipped to a robust range (:func:`inscal_fg.identifiability.geometry_sigma`)."""
     geo = dataclasses.replace(data, sky_sigma=geometry_sigma(data.sky_sigma, data.active))
-    return parameter_information(geo, model, x, fixed_rad)
+    return parameter_information(geo, model, x, fixed_rad, layout=layout)
 
 
 def information_and_geometry(
@@ -223,17 +258,20 @@ def information_and_geometry(
     x: np.ndarray,
     fixed_rad: dict[str, float] | None = None,
     chunk_size: int = 20000,
+    layout: ParamLayout | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(parameter_information, _geometry_information)`` of the same sightings at the same x
     from one evaluation of the Jacobian (the same numbers, bitwise: the same operations on the
-    same chunks), for the null test before a solve."""
+    same chunks), for the null test before a solve (``layout``: as
+    :func:`parameter_information`'s)."""
     geo = geometry_sigma(data.sky_sigma, data.active)
     sw = np.sqrt(data.active)
-    F = np.zeros((model.k, model.k))
-    G = np.zeros((model.k, model.k))
+    k = model.k if layout is None else len(layout.keys)
+    F = np.zeros((k, k))
+    G = np.zeros((k, k))
     for a in range(0, data.n, chunk_size):
         b = min(a + chunk_size, data.n)
-        _, J = data.residual_and_jacobian(x, model, fixed_rad, True, slice(a, b))
+        J = _chunk_jacobian(data, model, x, fixed_rad, a, b, layout)
         F += information_from_jacobian(_whitened(J, data.sky_sigma[a:b], sw[a:b]))
         G += information_from_jacobian(_whitened(J, geo[a:b], sw[a:b]))
     return F, G
@@ -243,7 +281,7 @@ def _dominance_error(
     err: EstimationError,
     data: SightingData,
     sigma0: np.ndarray,
-    path: str | None,
+    path: str | None | Callable[[int], str],
     ident_geometry: dict,
     ident_weighted: dict,
 ) -> EstimationError:
@@ -251,7 +289,9 @@ def _dominance_error(
     direction the gauge priors do not hold but the weighted information has more: one
     sighting's sigma so much smaller than the others' that the normal equations are singular
     in float64 (their condition number grows with the weight ratio). Names the row and the
-    column of the sighting with the largest weight relative to the median. Else ``err``."""
+    column of the sighting with the largest weight relative to the median. Else ``err``.
+    ``path``: the session's file, or ``place(i) -> "FILE:ROW"`` of sighting i (several
+    sessions)."""
     n_geo = sum(1 for wd in ident_geometry["weak_directions"] if wd["null"])
     n_w = sum(1 for wd in ident_weighted["weak_directions"] if wd["null"])
     act = data.active > 0
@@ -262,8 +302,9 @@ def _dominance_error(
     i, c = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
     sig = sigma0[i, c] / (math.cos(data.obs_el[i]) if c == 0 else 1.0)
     column = ("sigma_az_arcsec", "sigma_el_arcsec")[c]
+    where = path(int(i)) if callable(path) else f"{path or 'session'}:{int(data.row[i])}"
     return EstimationError(
-        f"{path or 'session'}:{int(data.row[i])}:{column}: {sig / ARCSEC:.3g} dominates the fit "
+        f"{where}:{column}: {sig / ARCSEC:.3g} dominates the fit "
         f"(its weight is "
         f"{ratio[i, c] ** 2:.3g} times the median sighting's): the other sightings' information "
         "is lost to rounding and the linear system cannot be solved in double precision; give "
@@ -281,25 +322,32 @@ def gauge_order(loadings: dict[str, float]) -> list[str]:
 
 
 def _gauge_factors(
-    problem: Problem, ident: dict[str, Any], v: np.ndarray, info_scale: float
+    problem: Problem,
+    ident: dict[str, Any],
+    v: np.ndarray,
+    info_scale: float,
+    labels: Sequence[str] | None = None,
 ) -> list[gtsam.NonlinearFactor]:
     """Strong priors holding each exactly unobservable direction at its current value: on the
     parameter with the largest loading of each null direction (a gauge choice; estimable
-    combinations do not depend on it)."""
+    combinations do not depend on it). ``labels``: the names ``ident`` speaks of when they are
+    a labelled problem's (label q is key q: :meth:`inscal_fg.labels.Plan.layout`); None: the
+    model's parameters, on their ``prior_keys``."""
     out = []
     pinned: set[int] = set()
     sigma = 1e-3 / math.sqrt(max(info_scale, 1e-300))
+    layout = problem.layout
     for wd in ident["weak_directions"]:
         if not wd["null"]:
             continue
         for nm in gauge_order(wd["loadings"]):
-            j = problem.model.index(nm)
+            j = problem.model.index(nm) if labels is None else list(labels).index(nm)
             if j not in pinned:
                 pinned.add(j)
-                for g in problem.layout.prior_keys[j]:
+                for g in layout.prior_keys[j] if labels is None else [j]:
                     out.append(
                         gtsam.PriorFactorVector(
-                            problem.layout.keys[g],
+                            layout.keys[g],
                             np.array([v[g]]),
                             gtsam.noiseModel.Isotropic.Sigma(1, sigma),
                         )
@@ -328,14 +376,24 @@ class GaussianPrior:
 
     def information_rad(self, model: Model) -> np.ndarray:
         """The prior's information (k, k) rad^-2 in ``model.params`` order."""
-        P = np.zeros((model.k, model.k))
-        idx = [model.index(n) for n in self.names]
+        return self.information_over(model.params)
+
+    def information_over(self, labels: Sequence[str]) -> np.ndarray:
+        """The prior's information (q, q) rad^-2 over ``labels`` (its names among them)."""
+        labels = list(labels)
+        P = np.zeros((len(labels), len(labels)))
+        idx = [labels.index(n) for n in self.names]
         P[np.ix_(idx, idx)] = np.asarray(self.information_arcsec2, dtype=float) / ARCSEC**2
         return P
 
     def factor(self, model: Model, layout: ParamLayout) -> gtsam.NonlinearFactor | None:
-        """One factor on the parameters' keys (constant layout): error ``R (x - mean)`` with
-        ``R^T R = W`` (eigen-decomposition, the positive part), unit noise."""
+        """One factor on the parameters' keys (constant layout): :meth:`factor_on`."""
+        return self.factor_on([layout.keys[model.index(n)] for n in self.names])
+
+    def factor_on(self, keys: Sequence[int]) -> gtsam.NonlinearFactor | None:
+        """One factor on the GTSAM ``keys`` of ``names`` (a label's key in a labelled problem):
+        error ``R (x - mean)`` with ``R^T R = W`` (eigen-decomposition, the positive part),
+        unit noise; None when the prior holds no information."""
         W = np.asarray(self.information_arcsec2, dtype=float) / ARCSEC**2
         lam, V = np.linalg.eigh(0.5 * (W + W.T))
         keep = lam > lam.max() * 1e-12 if lam.size and lam.max() > 0 else np.zeros(0, bool)
@@ -343,7 +401,7 @@ class GaussianPrior:
             return None
         R = np.sqrt(lam[keep])[:, None] * V[:, keep].T  # (r, m)
         mean = np.asarray(self.mean_arcsec, dtype=float) * ARCSEC
-        keys = [layout.keys[model.index(n)] for n in self.names]
+        keys = list(keys)
 
         def error(this, values, H):
             x = np.array([values.atVector(key)[0] for key in keys])
@@ -448,29 +506,6 @@ class FinalModel:
         return r, J
 
 
-WARM_START_MIN: int = 100_000
-"""Sessions of at least this many sightings start the solve from the same estimator's answer
-on every k-th sighting (:data:`WARM_START_ROWS` of them; :func:`solve`)."""
-WARM_START_ROWS: int = 10_000
-
-
-def _warm_start(session: Session, solve_kw: dict[str, Any]) -> np.ndarray | None:
-    """Start values for a large session: :func:`solve` (the same model, priors, kernel and
-    fixed values) on every k-th sighting, ~``WARM_START_ROWS`` of them spread over the whole
-    session. From there the full solve's first step is of the order of the subsample's
-    sigmas, and Gauss-Newton's next one (quadratic convergence) far below its tolerance: on a
-    10^6-sighting star session the least-squares solve linearizes twice instead of three
-    times and the robust stages need no second Huber pass (benchmarks/star_sessions.py). Only
-    the start changes: the full solve's stopping rules are the same. None when the subsample
-    gives no estimate (the full solve then starts from the given start values)."""
-    stride = max(1, session.n // WARM_START_ROWS)
-    try:
-        sub = solve(session.subset(np.arange(0, session.n, stride)), **solve_kw)
-    except (EstimationError, InputError):
-        return None
-    return sub.x if np.all(np.isfinite(sub.x)) else None
-
-
 def _gaussian_prior_share(
     prior: GaussianPrior | None, model: Model, layout: ParamLayout, joint: Callable
 ) -> float:
@@ -519,7 +554,561 @@ def _x0_vector(model: Model, x0: Any) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
-# The estimator
+# The one solver: a labelled problem (sessions x instruments x labelled parameters)
+# --------------------------------------------------------------------------------------------
+@dataclass
+class LabelledProblem:
+    """What :func:`solve_problem` solves: ``sessions`` (their sightings one after another),
+    the ``model``, the ``plan`` of labelled parameters (:class:`inscal_fg.labels.Plan`; one
+    session without instruments: :meth:`Plan.single`, labels = ``model.params``) and, for
+    random walks, ``walks`` (:func:`inscal_fg.joint._random_walks`: further knot keys in
+    ``layout``, between-factors, ``links``, ``knots``, key ``names`` and ``T``, the labels as
+    combinations of the keys). ``replan(sessions)``: the plan of the same rule on other
+    sessions (the warm start's subsample)."""
+
+    sessions: list[Session]
+    model: Model
+    plan: Plan
+    layout: ParamLayout
+    walks: dict[str, Any] | None = None
+    replan: Callable[[Sequence[Session]], Plan] | None = None
+
+    @classmethod
+    def single(cls, session: Session, model: Model) -> LabelledProblem:
+        """One session, one (unnamed) instrument: the labels are the model's parameters."""
+        plan = Plan.single(model, session.n)
+        return cls(
+            [session], model, plan, plan.layout(), None, lambda ss: Plan.single(model, ss[0].n)
+        )
+
+    @property
+    def n(self) -> int:
+        return int(sum(s.n for s in self.sessions))
+
+    def place(self, i: int) -> str:
+        """``FILE:ROW`` of combined sighting i (``session N`` for a session without a file)."""
+        m = int(np.searchsorted(self.plan.offsets, i, side="right")) - 1
+        s = self.sessions[m]
+        return f"{s.path or ('session' if len(self.sessions) == 1 else f'session {m + 1}')}:" + str(
+            int(s.row[i - self.plan.offsets[m]])
+        )
+
+
+@dataclass
+class SolveOptions:
+    """The options of :func:`solve_problem` (those of :func:`solve`; names are labels)."""
+
+    priors: dict[str, tuple[float, float]] | None = None
+    robust: str = "huber"
+    robust_k: float | None = None
+    sigma_arcsec: float | None = None
+    chunk_size: int | None = None
+    per_sighting: bool = False
+    fixed: dict[str, float] | None = None
+    x0: Any = None
+    max_iterations: int = 100
+    progress: Callable[[str, int, int], None] | None = None
+    refit: bool = True
+    weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC
+    trust_sigmas: bool = False
+    prior_gaussian: GaussianPrior | None = None
+    warm_start: bool = True
+
+    @property
+    def fixed_rad(self) -> dict[str, float] | None:
+        """The held values in radians (None without any)."""
+        return {k: v * ARCSEC for k, v in (self.fixed or {}).items()} or None
+
+
+@dataclass
+class Solution:
+    """What :func:`solve_problem` leaves: the key values ``v`` and their covariance ``C``
+    (rad, rad^2, ``layout.keys`` order), the labels' ``x`` and ``cov``, the information
+    ``FP`` (labels, rad^-2, final noise level, priors included), the identifiability report
+    ``ident``, the residuals ``r`` at the answer and ``r0`` at the start (N, 2, rad), the
+    stages' :class:`inscal_fg.staging.StageResult` ``st`` and the bookkeeping the result
+    classes of :func:`solve` and :func:`inscal_fg.joint.solve_joint` are made of."""
+
+    lp: LabelledProblem
+    problem: Problem
+    st: Any
+    v: np.ndarray
+    C: np.ndarray
+    x: np.ndarray
+    cov: np.ndarray
+    FP: np.ndarray
+    ident: dict[str, Any]
+    r: np.ndarray
+    r0: np.ndarray
+    x_initial: np.ndarray
+    P: np.ndarray
+    priors_rad: dict[int, tuple[float, float]]
+    noise_given: bool
+    sigma_nom: float
+    chunk_size: int
+    rms_before: float
+    rms: float
+    sky_rms: float
+    kept: np.ndarray
+    sessions: list[dict[str, Any]]
+    warm_info: dict[str, Any] | None = None
+
+
+def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
+    """The staged estimate of a labelled problem (every kind of run: one session, several
+    instruments, several nights, random walks): validation -> data and graph -> priors by
+    label -> start residuals (non-finite rows named) -> identifiability and gauge ->
+    warm start -> the stages (:func:`inscal_fg.staging.run_stages`; a singular system on a
+    well-posed geometry said as the weighting problem it is) -> covariance -> identifiability
+    at the answer -> per-session summaries. Raises InputError or EstimationError."""
+    _validate(lp, opts)
+    problem, gauss, priors_rad, noise_given, sigma_nom, chunk = _build(lp, opts)
+    data, plan = problem.data, lp.plan
+    x = _start_keys(lp, opts)
+    warm = opts.warm_start and lp.n >= WARM_START_MIN and not opts.per_sighting
+    r0, rms_before = _start_residuals(lp, problem, x, keep_jacobian=not warm)
+    P = _label_prior_information(plan.names, priors_rad, opts.prior_gaussian)
+    ident0, F0, n_null = _gauge(lp, problem, x, P, opts.fixed_rad)
+    sigma0 = data.sky_sigma.copy()  # the sessions' (the stages rescale data.sky_sigma)
+    x_start, warm_info = x, None
+    if warm:
+        x_start, warm_info = _warm(lp, opts, problem, x)
+    try:
+        st, v, C = _stages(lp, opts, problem, x_start, n_null, priors_rad, gauss, noise_given)
+    except EstimationError as err:
+        raise _dominance_error(
+            err,
+            data,
+            sigma0,
+            lp.sessions[0].path if len(lp.sessions) == 1 else lp.place,
+            ident0,
+            analyze(F0 + P, plan.names),
+        ) from None
+    T = lp.walks["T"] if lp.walks else None  # labels from keys (a walk's mean over its rows)
+    xl, cov = (v, C) if T is None else (T @ v, T @ C @ T.T)
+    kept = (data.active > 0) & ~st.rejected
+    r = sighting_residuals(problem, v)
+    if lp.walks and lp.walks["links"]:
+        FP = _constant_information(lp, opts, data, xl, priors_rad)
+    else:
+        FP = linearized_information(problem, st.lin) * st.info_scale  # F + P, final noise
+    ident = _answer_identifiability(lp, opts, data, st, xl, cov, FP, P, kept)
+    n_kept = int(kept.sum())
+    rk = r if n_kept == data.n else r[kept]
+    ss = float(np.dot(rk.ravel(), rk.ravel()))  # sum of squares of the kept residuals
+    if warm_info is not None and warm_info["used"]:  # how far the subsample's answer was
+        warm_info["start_offset_arcsec"] = float(np.max(np.abs(x_start - v))) / ARCSEC
+    return Solution(
+        lp=lp, problem=problem, st=st, v=v, C=C, x=xl, cov=cov, FP=FP, ident=ident, r=r, r0=r0,
+        x_initial=x, P=P, priors_rad=priors_rad, noise_given=noise_given, sigma_nom=sigma_nom,
+        chunk_size=chunk, rms_before=rms_before, rms=math.sqrt(ss / rk.size) / ARCSEC,
+        sky_rms=math.sqrt(ss / n_kept) / ARCSEC, kept=kept,
+        sessions=_session_summaries(lp, r, kept, st.rejected), warm_info=warm_info,
+    )  # fmt: skip
+
+
+def _validate(lp: LabelledProblem, opts: SolveOptions) -> None:
+    """The arguments' checks, before any sighting is looked at (InputError), and the counts
+    (EstimationError)."""
+    model = lp.model
+    if not lp.sessions:
+        raise InputError("no session given")
+    if opts.robust not in ROBUST_KERNELS:
+        raise InputError(
+            f"robust kernel {opts.robust!r} unknown; use one of {'|'.join(ROBUST_KERNELS)}"
+        )
+    label_priors(lp.plan, opts.priors)
+    if model.k == 0:
+        raise InputError("no parameters to estimate; give at least one (--params)")
+    n, k = lp.n, lp.plan.k
+    if n == 0:
+        several = len(lp.sessions) > 1
+        raise EstimationError(f"the session{'s have' if several else ' has'} no sightings")
+    if 2 * n < k:
+        raise EstimationError(
+            f"{n} sightings give {2 * n} residuals for {k} parameters; "
+            "sight more stars or estimate fewer parameters"
+        )
+    for name, value in (opts.fixed or {}).items():
+        allowed = frames.is_param(name, model.ins_model)
+        if not allowed or name in model.params or not math.isfinite(value):
+            why = "is estimated" if name in model.params else "is not a parameter of this model"
+            raise InputError(
+                f"fixed value {name}={value}: {why if math.isfinite(value) else 'not finite'}; "
+                f"fix only parameters of the {model.ins_model!r} model that are not estimated"
+            )
+    given = [s.sigma_az is not None and s.sigma_el is not None for s in lp.sessions]
+    if any(given) and not all(given):
+        raise InputError("some sessions give sigma columns and some do not; give them in all")
+
+
+def label_priors(
+    plan: Plan, priors: dict[str, tuple[float, float]] | None
+) -> dict[int, tuple[float, float]]:
+    """``{NAME: (value, sigma)}`` arcsec, NAME a label or a name standing for every copy
+    (:meth:`Plan.expand`), as ``{label position: (value, sigma)}`` in radians. InputError for a
+    prior on a parameter that is not estimated, a value or sigma out of range, or a label given
+    two priors."""
+    out: dict[int, tuple[float, float]] = {}
+    for name, (value, sigma) in (priors or {}).items():
+        try:
+            qs = plan.expand(name, "--prior")
+        except InputError:
+            raise InputError(
+                f"prior on {name!r}, which is not estimated (parameters: "
+                f"{' '.join(plan.names)}); add it to --params or drop the prior"
+            ) from None
+        if not (math.isfinite(value) and math.isfinite(sigma) and sigma > 0):
+            raise InputError(
+                f"prior on {name!r}: value and sigma must be finite numbers and sigma > 0 "
+                f"(got {value:g} +- {sigma:g} arcsec)"
+            )
+        check_prior(name, value, sigma, "prior")
+        for q in qs:
+            if q in out:
+                raise InputError(f"--prior {name!r}: {plan.names[q]} has a prior already")
+            out[q] = (float(value) * ARCSEC, float(sigma) * ARCSEC)
+    return out
+
+
+def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
+    """The sightings, their sigmas checked, and the graph: chunked sighting factors, the
+    walks' between-factors, a prior factor per label prior, the joint Gaussian prior.
+    Returns (problem, (gaussian factor's keys, W) or None, priors by label, noise given,
+    nominal sigma, chunk size)."""
+    plan, layout, model = lp.plan, lp.layout, lp.model
+    priors_rad = label_priors(plan, opts.priors)
+    noise_given = all(s.sigma_az is not None and s.sigma_el is not None for s in lp.sessions)
+    sigma_nom = (
+        opts.sigma_arcsec if opts.sigma_arcsec is not None else NOMINAL_SIGMA_ARCSEC
+    ) * ARCSEC
+    data = combined_data(lp.sessions, sigma_nom)
+    ok = np.isfinite(data.sky_sigma) & (data.sky_sigma > 0)
+    if not np.all(ok):
+        bad = int(np.argmax(~ok.all(1)))
+        raise InputError(
+            f"{lp.place(bad)}: sigma_az/sigma_el not positive (or a sighting at the zenith); "
+            "fix the sigma columns"
+        )
+    chunk = opts.chunk_size if opts.chunk_size is not None else auto_chunk_size(lp.n)
+    problem = build_graph(
+        data,
+        model,
+        layout,
+        chunk_size=chunk,
+        per_sighting=opts.per_sighting,
+        fixed_rad=opts.fixed_rad,
+        robust=RobustState(),
+        extra_factors=lp.walks["factors"] if lp.walks else (),
+    )
+    for q, (value, sigma) in priors_rad.items():
+        problem.graph.add(
+            gtsam.PriorFactorVector(
+                layout.keys[q], np.array([value]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+            )
+        )
+    problem.priors_rad = {plan.names[q]: vs for q, vs in priors_rad.items()}
+    gauss = None
+    pg = opts.prior_gaussian
+    if pg is not None:
+        unknown = [n for n in pg.names if n not in plan.names]
+        if unknown:
+            raise InputError(f"joint prior on {unknown}, which are not estimated")
+        keys = [layout.keys[plan.names.index(n)] for n in pg.names]
+        f = pg.factor_on(keys)
+        if f is not None:
+            problem.graph.add(f)
+        gauss = (keys, np.asarray(pg.information_arcsec2, dtype=float) / ARCSEC**2)
+    return problem, gauss, priors_rad, noise_given, sigma_nom, 1 if opts.per_sighting else chunk
+
+
+def _start_keys(lp: LabelledProblem, opts: SolveOptions) -> np.ndarray:
+    """The start: ``x0`` (labels: (K,) rad, or ``{LABEL: arcsec}``; zeros by default) as key
+    values, a walk's knots at its label's start value."""
+    plan = lp.plan
+    x0 = opts.x0
+    if x0 is None:
+        xl = np.zeros(plan.k)
+    elif isinstance(x0, dict):
+        xl = (
+            frames.params_vector(lp.model, x0)
+            if plan.names == list(lp.model.params)
+            else np.array([float(x0.get(nm, 0.0)) * ARCSEC for nm in plan.names])
+        )
+    else:
+        xl = np.asarray(x0, dtype=float)
+        if xl.shape != (plan.k,):
+            raise InputError(f"x0 must have {plan.k} entries (rad, label order), not {xl.shape}")
+    if len(lp.layout.keys) == plan.k:
+        return xl
+    v = np.zeros(len(lp.layout.keys))
+    v[: plan.k] = xl
+    for q, (pos, _) in (lp.walks or {}).get("knots", {}).items():
+        v[pos] = xl[q]
+    return v
+
+
+def _start_residuals(
+    lp: LabelledProblem, problem: Problem, x: np.ndarray, keep_jacobian: bool
+) -> tuple[np.ndarray, float]:
+    """The residuals at the start (the solve linearizes there unless it starts from the warm
+    start) and their RMS (arcsec); EstimationError naming the rows (FILE:ROW) of any that is
+    not finite."""
+    with np.errstate(divide="ignore", invalid="ignore"):  # said below, row by row
+        r0 = sighting_residuals(problem, x, keep_jacobian=keep_jacobian)
+    if not np.isfinite(np.sum(r0)):
+        offsets = lp.plan.offsets
+        for m, s in enumerate(lp.sessions):
+            seg = r0[offsets[m] : offsets[m + 1]]
+            if np.isfinite(np.sum(seg)):
+                continue
+            first = int(np.argmax(~np.all(np.isfinite(seg), axis=1)))
+            frames.check_finite_residuals(seg, s.row, f"{lp.place(offsets[m] + first)}: ")
+    return r0, math.sqrt(float(np.dot(r0.ravel(), r0.ravel())) / r0.size) / ARCSEC
+
+
+def _label_prior_information(
+    labels: Sequence[str], priors_rad: dict[int, tuple[float, float]], pg: GaussianPrior | None
+) -> np.ndarray:
+    """The priors' information (labels x labels, rad^-2)."""
+    P = np.zeros((len(labels), len(labels)))
+    for q, (_, sigma) in priors_rad.items():
+        P[q, q] += 1.0 / sigma**2
+    if pg is not None:
+        P = P + pg.information_over(labels)
+    return P
+
+
+NULL_TEST_ROWS: int = 10_000
+"""The null test before and after a solve reads every k-th sighting, about this many."""
+
+
+def _gauge(
+    lp: LabelledProblem, problem: Problem, x: np.ndarray, P: np.ndarray, fixed_rad: Any
+) -> tuple[dict[str, Any], np.ndarray, int]:
+    """Identifiability before trusting anything, over the labels as constants: exact null
+    directions get gauge priors (``problem.gauge``) at their start values. Exact null
+    directions do not depend on which sightings are used: a strided subsample of about
+    :data:`NULL_TEST_ROWS` sightings finds them at 1e6 sightings for 1 % of the cost; the
+    null test is made on the geometry (sigmas clipped to a robust range, so that one sighting
+    with a tiny sigma cannot push a weak direction below the null threshold). Returns the
+    report, the (weighted) information of the subsample and the number of null directions."""
+    data, plan = problem.data, lp.plan
+    stride = slice(None, None, max(1, data.n // NULL_TEST_ROWS))
+    sub_layout = _constant_layout(lp).take(stride)
+    F0, G0 = information_and_geometry(
+        data.take(stride), lp.model, x[: plan.k], fixed_rad, layout=sub_layout
+    )
+    ident0 = analyze(F0 + P, plan.names, geometry=G0 + P)
+    labels = None if plan.names == list(lp.model.params) else plan.names
+    problem.gauge = _gauge_factors(problem, ident0, x, float(np.max(np.diag(F0 + P))), labels)
+    return ident0, F0, sum(1 for wd in ident0["weak_directions"] if wd["null"])
+
+
+def _constant_layout(lp: LabelledProblem) -> ParamLayout:
+    """The labels as constants (the walks' knots left out)."""
+    return lp.layout if lp.walks is None else lp.plan.layout()
+
+
+def _warm(
+    lp: LabelledProblem, opts: SolveOptions, problem: Problem, x: np.ndarray
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The warm start (:func:`_warm_start`) and what it reports; the first linearization at
+    the start it gives."""
+    xw = _warm_start(lp, opts, x)
+    stride = max(1, lp.n // WARM_START_ROWS)
+    info = {
+        "rows": sum(len(range(0, s.n, stride)) for s in lp.sessions),
+        "stride": stride,
+        "used": xw is not None,
+        "start_offset_arcsec": None,
+    }
+    if xw is None:
+        return x, info
+    sighting_residuals(problem, xw, keep_jacobian=True)  # the first linearization
+    return xw, info
+
+
+def _stages(
+    lp: LabelledProblem,
+    opts: SolveOptions,
+    problem: Problem,
+    x_start: np.ndarray,
+    n_null: int,
+    priors_rad: dict[int, tuple[float, float]],
+    gauss: tuple[list[int], np.ndarray] | None,
+    noise_given: bool,
+) -> tuple[Any, np.ndarray, np.ndarray]:
+    """2.-5. the staged estimator (robust pass, rejection, refit, noise level and scale) and
+    6. the covariance of every key from the final linearization. Returns (stages, v, C)."""
+    keys = problem.layout.keys
+    links = lp.walks["links"] if lp.walks else []
+    absolute = bool(priors_rad) or bool(links) or opts.prior_gaussian is not None
+
+    def share(joint: Callable[[list[int]], np.ndarray]) -> float:
+        """``tr(F_abs Cov)``: the share of the unknowns the priors and walks determine."""
+        total = sum(float(joint([keys[q]])[0, 0]) / s**2 for q, (_, s) in priors_rad.items())
+        for a, b, sigma in links:
+            Cab = joint([keys[a], keys[b]])
+            total += float(Cab[0, 0] + Cab[1, 1] - 2.0 * Cab[0, 1]) / sigma**2
+        if gauss is not None:
+            total += float(np.sum(gauss[1] * joint(gauss[0])))
+        return total
+
+    st = staging.run_stages(
+        problem,
+        x_start,
+        robust=opts.robust,
+        robust_k=opts.robust_k,
+        refit=opts.refit,
+        noise_source="session" if noise_given else "estimated",
+        n_unknowns=len(keys) - n_null,
+        trust_sigmas=opts.trust_sigmas,
+        absolute_factors=absolute,
+        absolute_share=share if absolute else None,
+        max_iterations=opts.max_iterations,
+        progress=opts.progress,
+    )
+    C = staging.joint_covariance(st.lin, keys, st.v, st.cov_scale)(list(keys))
+    return st, st.v, C
+
+
+def _constant_information(
+    lp: LabelledProblem,
+    opts: SolveOptions,
+    data: SightingData,
+    x: np.ndarray,
+    priors_rad: dict[int, tuple[float, float]],
+) -> np.ndarray:
+    """The information (labels, rad^-2) of the labels as constants at the answer ``x`` (the
+    identifiability of a random-walk solve, as :func:`inscal_fg.drift.solve_drift`'s): the
+    sightings at their final weighting, the priors."""
+    const = build_graph(
+        data, lp.model, lp.plan.layout(), chunk_size=auto_chunk_size(data.n),
+        fixed_rad=opts.fixed_rad,
+    )  # fmt: skip
+    keys = const.layout.keys
+    for q, (value, sigma) in priors_rad.items():
+        const.graph.add(
+            gtsam.PriorFactorVector(
+                keys[q], np.array([value]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+            )
+        )
+    pg = opts.prior_gaussian
+    if pg is not None:
+        f = pg.factor_on([keys[lp.plan.names.index(n)] for n in pg.names])
+        if f is not None:
+            const.graph.add(f)
+    return linearized_information(const, const.graph.linearize(_values(keys, x)))
+
+
+def _answer_identifiability(
+    lp: LabelledProblem,
+    opts: SolveOptions,
+    data: SightingData,
+    st: Any,
+    x: np.ndarray,
+    cov: np.ndarray,
+    FP: np.ndarray,
+    P: np.ndarray,
+    kept: np.ndarray,
+) -> dict[str, Any]:
+    """7. identifiability of the answer: the information at the solution (final noise level);
+    the null test on the geometry at the solution, a strided subsample of the kept
+    sightings (:data:`NULL_TEST_ROWS`)."""
+    plan = lp.plan
+    stride = max(1, data.n // NULL_TEST_ROWS)
+    sub = data.take(slice(None, None, stride))
+    sub.active = sub.active * ~st.rejected[::stride]
+    layout = _constant_layout(lp).take(slice(None, None, stride))
+    G = _geometry_information(sub, lp.model, x, opts.fixed_rad, layout=layout)
+    G = G * (int(kept.sum()) / max(sub.active.sum(), 1.0))
+    return staging.identify(
+        FP,
+        lp.model,
+        x=x,
+        cov=cov,
+        weak_sigma_arcsec=opts.weak_sigma_arcsec,
+        geometry=G + P,
+        noise=st.noise_for_advice(opts.robust),
+        names=plan.names,
+    )
+
+
+def _session_summaries(
+    lp: LabelledProblem, r: np.ndarray, kept: np.ndarray, rejected: np.ndarray
+) -> list[dict[str, Any]]:
+    """Per session: its sightings, those used, the rejected rows, its sky RMS (arcsec) and
+    its instruments."""
+    out: list[dict[str, Any]] = []
+    for m, s in enumerate(lp.sessions):
+        a, b = lp.plan.offsets[m], lp.plan.offsets[m + 1]
+        k_m = kept[a:b]
+        rr = r[a:b][k_m]
+        out.append(
+            {
+                "session": m + 1,
+                "path": s.path,
+                "n_sightings": int(s.n),
+                "n_used": int(k_m.sum()),
+                "rejected_rows": [int(w) for w in s.row[rejected[a:b]]],
+                "sky_rms_arcsec": (
+                    math.sqrt(float(np.sum(rr**2)) / max(1, rr.shape[0])) / ARCSEC
+                    if rr.size
+                    else None
+                ),
+                "instruments": sorted({str(i) for i in plan_instruments(lp.plan, a, b)}),
+            }
+        )
+    return out
+
+
+WARM_START_MIN: int = 100_000
+"""Runs of at least this many sightings start the solve from the same estimator's answer
+on every k-th sighting (:data:`WARM_START_ROWS` of them; :func:`solve_problem`)."""
+WARM_START_ROWS: int = 10_000
+
+
+def _warm_start(lp: LabelledProblem, opts: SolveOptions, x: np.ndarray) -> np.ndarray | None:
+    """Start values (keys) for a large problem: :func:`solve_problem` (the same plan rule,
+    model, priors, kernel and fixed values; the labels as constants) on every k-th sighting
+    of each session, ~``WARM_START_ROWS`` of them spread over the whole run; a walk's knots
+    start at its label's value there. From there the full solve's first step is of the order
+    of the subsample's sigmas, and Gauss-Newton's next one (quadratic convergence) far below
+    its tolerance: on a 10^6-sighting star session the least-squares solve linearizes twice
+    instead of three times and the robust stages need no second Huber pass
+    (benchmarks/star_sessions.py). Only the start changes: the full solve's stopping rules are
+    the same. None when the subsample gives no estimate (the full solve then starts from the
+    given start values)."""
+    stride = max(1, lp.n // WARM_START_ROWS)
+    subs = [s.subset(np.arange(0, s.n, stride)) for s in lp.sessions]
+    plan = lp.plan
+    try:
+        sub_plan = (lp.replan or (lambda ss: Plan.single(lp.model, ss[0].n)))(subs)
+        sub_lp = LabelledProblem(subs, lp.model, sub_plan, sub_plan.layout(), None, lp.replan)
+        x0 = np.array(
+            [x[plan.names.index(nm)] if nm in plan.names else 0.0 for nm in sub_plan.names]
+        )
+        sub_opts = dataclasses.replace(
+            opts, x0=x0, chunk_size=None, progress=None, warm_start=False,
+            weak_sigma_arcsec=WEAK_SIGMA_ARCSEC,
+        )  # fmt: skip
+        sub = solve_problem(sub_lp, sub_opts)
+    except (EstimationError, InputError):
+        return None
+    if not np.all(np.isfinite(sub.x)):
+        return None
+    xw = np.array(x, dtype=float)
+    for q, nm in enumerate(plan.names):
+        if nm in sub_plan.names:
+            xw[q] = sub.x[sub_plan.names.index(nm)]
+    for q, (pos, _) in (lp.walks or {}).get("knots", {}).items():
+        xw[pos] = xw[q]
+    return xw
+
+
+# --------------------------------------------------------------------------------------------
+# The estimator of one session
 # --------------------------------------------------------------------------------------------
 def solve(
     session: Session,
@@ -543,7 +1132,8 @@ def solve(
     prior_gaussian: GaussianPrior | None = None,
 ) -> Estimate:
     """Calibrate: the joint batch estimate of ``model.params`` from a session (method
-    ``"factor_graph"``).
+    ``"factor_graph"``): :func:`solve_problem` on the one-session problem
+    (:meth:`LabelledProblem.single`).
 
     Parameters
     ----------
@@ -583,226 +1173,83 @@ def solve(
     t_start = time.perf_counter()
     if undetermined_sigma_arcsec is not None:
         weak_sigma_arcsec = undetermined_sigma_arcsec
-    if robust not in ROBUST_KERNELS:
-        raise InputError(f"robust kernel {robust!r} unknown; use one of {'|'.join(ROBUST_KERNELS)}")
-    _check_priors(model, priors)
-    if model.k == 0:
-        raise InputError("no parameters to estimate; give at least one (--params)")
-    if session.n == 0:
-        raise EstimationError("the session has no sightings")
-    if 2 * session.n < model.k:
-        raise EstimationError(
-            f"{session.n} sightings give {2 * session.n} residuals for {model.k} parameters; "
-            "sight more stars or estimate fewer parameters"
+    opts = SolveOptions(
+        priors=priors, robust=robust, robust_k=robust_k, sigma_arcsec=sigma_arcsec,
+        chunk_size=chunk_size, per_sighting=per_sighting, fixed=fixed,
+        x0=_x0_vector(model, x0), max_iterations=max_iterations, progress=progress,
+        refit=refit, weak_sigma_arcsec=weak_sigma_arcsec, trust_sigmas=trust_sigmas,
+        prior_gaussian=prior_gaussian,
+    )  # fmt: skip
+    sol = solve_problem(LabelledProblem.single(session, model), opts)
+    est = _estimate(sol, opts)
+    if history_points > 0:
+        est.history = _history(
+            sol.problem, sol.x, history_points, sol.P, weak_sigma_arcsec, progress
         )
-    for name, value in (fixed or {}).items():
-        allowed = frames.is_param(name, model.ins_model)
-        if not allowed or name in model.params or not math.isfinite(value):
-            why = "is estimated" if name in model.params else "is not a parameter of this model"
-            raise InputError(
-                f"fixed value {name}={value}: {why if math.isfinite(value) else 'not finite'}; "
-                f"fix only parameters of the {model.ins_model!r} model that are not estimated"
-            )
-    fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
-    priors_rad = {k: (v * ARCSEC, s * ARCSEC) for k, (v, s) in (priors or {}).items()}
-    noise_given = session.sigma_az is not None and session.sigma_el is not None
-    sigma_nom = (sigma_arcsec if sigma_arcsec is not None else NOMINAL_SIGMA_ARCSEC) * ARCSEC
-    data = SightingData.from_session(session, sigma_nom)
-    if not np.all(np.isfinite(data.sky_sigma)) or np.any(data.sky_sigma <= 0):
-        bad = int(np.argmax(~(np.isfinite(data.sky_sigma) & (data.sky_sigma > 0)).all(1)))
-        raise InputError(
-            f"{session.path or 'session'}:{int(data.row[bad])}: sigma_az/sigma_el not positive "
-            "(or a sighting at the zenith); fix the sigma columns"
-        )
-    layout = ParamLayout.constant(model)
-    rstate = RobustState()
-    if chunk_size is None:
-        chunk_size = auto_chunk_size(session.n)
-    problem = build_graph(
-        data,
-        model,
-        layout,
-        priors_rad=priors_rad,
-        chunk_size=chunk_size,
-        per_sighting=per_sighting,
-        fixed_rad=fixed_rad,
-        robust=rstate,
-    )
-    if prior_gaussian is not None:
-        unknown = [n for n in prior_gaussian.names if n not in model.params]
-        if unknown:
-            raise InputError(f"joint prior on {unknown}, which are not estimated")
-        f = prior_gaussian.factor(model, layout)
-        if f is not None:
-            problem.graph.add(f)
-    x = x_initial = _x0_vector(model, x0)
-    warm = session.n >= WARM_START_MIN and not per_sighting
-    # the solve linearizes at x, unless it starts from the warm start
-    with np.errstate(divide="ignore", invalid="ignore"):  # said below, row by row
-        r0 = sighting_residuals(problem, x, keep_jacobian=not warm)
-    frames.check_finite_residuals(r0, data.row)
-    rms_before = math.sqrt(float(np.dot(r0.ravel(), r0.ravel())) / r0.size) / ARCSEC
-    P = _prior_information(model, priors_rad)
-    if prior_gaussian is not None:
-        P = P + prior_gaussian.information_rad(model)
+    est.final_model = FinalModel.of(sol.problem, session, sol.x, sol.x_initial, sol.r0)
+    est.time_s = time.perf_counter() - t_start
+    return est
 
-    # 1. identifiability before trusting anything: exact null directions get gauge priors
-    # (exact null directions do not depend on which sightings are used: a strided subsample of
-    # about 10000 sightings finds them at 1e6 sightings for 1 % of the cost)
-    # (the null test on the geometry: sigmas clipped to a robust range, so that one sighting
-    # with a tiny sigma cannot push a weak direction below the null threshold)
-    sub = data.take(slice(None, None, max(1, data.n // 10000)))
-    F0, G0 = information_and_geometry(sub, model, x, fixed_rad)
-    ident0 = analyze(F0 + P, model.params, geometry=G0 + P)
-    problem.gauge = _gauge_factors(problem, ident0, x, float(np.max(np.diag(F0 + P))))
-    n_null = sum(1 for wd in ident0["weak_directions"] if wd["null"])
 
-    sigma0 = data.sky_sigma.copy()  # the session's (the stages rescale data.sky_sigma)
-    x_start = x
-    warm_info: dict[str, Any] | None = None
-    if warm:
-        xw = _warm_start(
-            session,
-            dict(
-                model=model, priors=priors, robust=robust, robust_k=robust_k,
-                sigma_arcsec=sigma_arcsec, fixed=fixed, x0=x, max_iterations=max_iterations,
-                refit=refit, trust_sigmas=trust_sigmas, prior_gaussian=prior_gaussian,
-            ),
-        )  # fmt: skip
-        stride = max(1, session.n // WARM_START_ROWS)
-        warm_info = {
-            "rows": len(range(0, session.n, stride)),
-            "stride": stride,
-            "used": xw is not None,
-            "start_offset_arcsec": None,
-        }
-        if xw is not None:
-            x_start = xw
-            sighting_residuals(problem, x_start, keep_jacobian=True)  # the first linearization
-    # 2.-5. the staged estimator: robust pass, rejection, refit, noise level and scale
-    # (and 6. the covariance): a failure of the linear algebra on a geometry without further
-    # null directions is a weighting problem, said as such (_dominance_error)
-    try:
-        st = staging.run_stages(
-            problem,
-            x_start,
-            robust=robust,
-            robust_k=robust_k,
-            refit=refit,
-            noise_source="session" if noise_given else "estimated",
-            n_unknowns=model.k - n_null,
-            trust_sigmas=trust_sigmas,
-            absolute_factors=bool(priors_rad) or prior_gaussian is not None,
-            absolute_share=(
-                (
-                    lambda joint: (
-                        staging.prior_share(layout, priors_rad, joint)
-                        + _gaussian_prior_share(prior_gaussian, model, layout, joint)
-                    )
-                )
-                if priors_rad or prior_gaussian is not None
-                else None
-            ),
-            max_iterations=max_iterations,
-            progress=progress,
-        )
-        x = st.v
-        cov = staging.joint_covariance(st.lin, layout.keys, x, st.cov_scale)(list(layout.keys))
-    except EstimationError as err:
-        raise _dominance_error(
-            err, data, sigma0, session.path, ident0, analyze(F0 + P, model.params)
-        ) from None
-    rejected = st.rejected
-    weights = st.weights
-    kept = (data.active > 0) & ~rejected
-    n_kept = int(kept.sum())
-    r = sighting_residuals(problem, x)
-
-    # 6. covariance: joint marginal of the parameter keys (from the final linearization, above)
-    FP = linearized_information(problem, st.lin) * st.info_scale  # F + P, final noise level
-
-    # 7. identifiability of the answer (information at the solution, final noise level; the
-    # null test on the geometry at the solution, a strided subsample of the kept sightings)
-    stride = max(1, data.n // 10000)
-    sub = data.take(slice(None, None, stride))
-    sub.active = sub.active * ~rejected[::stride]
-    G = _geometry_information(sub, model, x, fixed_rad) * (n_kept / max(sub.active.sum(), 1.0))
-    ident = staging.identify(
-        FP,
-        model,
-        x=x,
-        cov=cov,
-        weak_sigma_arcsec=weak_sigma_arcsec,
-        geometry=G + P,
-        noise=st.noise_for_advice(robust),
-    )
+def _estimate(sol: Solution, opts: SolveOptions) -> Estimate:
+    """The :class:`inscal_fg.results.Estimate` of a one-session solution."""
+    st, data, model = sol.st, sol.problem.data, sol.lp.model
+    ident, x, cov, r = sol.ident, sol.x, sol.cov, sol.r
     determined = np.array([nm not in ident["undetermined"] for nm in model.params])
-
-    rk = r if n_kept == data.n else r[kept]
-    ss = float(np.dot(rk.ravel(), rk.ravel()))  # sum of squares of the kept residuals
-    sky_rms = math.sqrt(ss / n_kept) / ARCSEC
-    rms = math.sqrt(ss / rk.size) / ARCSEC
-    rej_idx = np.flatnonzero(rejected)
-    s0 = st.s0
+    rej_idx = np.flatnonzero(st.rejected)
+    noise_given = sol.noise_given
     info: dict[str, Any] = {
-        "rms_before_arcsec": rms_before,
+        "rms_before_arcsec": sol.rms_before,
         "errors": st.errors,
         "stages": st.stages,
         "n_sightings": data.n,
-        "n_used": n_kept,
+        "n_used": int(sol.kept.sum()),
         "dof": st.dof,
         "noise": "session sigmas" if noise_given else "estimated from the residuals",
-        "sigma_sky_arcsec": None if noise_given else s0 * sigma_nom / ARCSEC,
+        "sigma_sky_arcsec": None if noise_given else st.s0 * sol.sigma_nom / ARCSEC,
         "noise_level": st.noise_level,
-        "weak_sigma_arcsec": float(weak_sigma_arcsec),
+        "weak_sigma_arcsec": float(opts.weak_sigma_arcsec),
         "robust": {
-            "kernel": robust,
+            "kernel": opts.robust,
             "k": st.robust["k"],
             "scale": st.robust["scale"],
             "reject_k": st.robust["reject_k"],
-            "refit": bool(refit and robust != "none"),
+            "refit": bool(opts.refit and opts.robust != "none"),
         },
         "rejected": [
             {
                 "row": int(data.row[i]),
                 "daz_arcsec": float(r[i, 0] / ARCSEC),
                 "del_arcsec": float(r[i, 1] / ARCSEC),
-                "weight": float(weights[i]),
+                "weight": float(st.weights[i]),
             }
             for i in rej_idx
         ],
-        "priors": {k: {"value": v, "sigma": s} for k, (v, s) in (priors or {}).items()},
-        **held_values(fixed),
-        "chunk_size": 1 if per_sighting else chunk_size,
-        "information_rad": FP.tolist(),  # F + P at the answer, final noise level (rad^-2)
+        "priors": {k: {"value": v, "sigma": s} for k, (v, s) in (opts.priors or {}).items()},
+        **held_values(opts.fixed),
+        "chunk_size": sol.chunk_size,
+        "information_rad": sol.FP.tolist(),  # F + P at the answer, final noise level (rad^-2)
         "warnings": list(st.warnings),
     }
-    if warm_info is not None:
-        if warm_info["used"]:  # how far the subsample's answer was from the full one
-            warm_info["start_offset_arcsec"] = float(np.max(np.abs(x_start - x))) / ARCSEC
-        info["warm_start"] = warm_info
+    if sol.warm_info is not None:
+        info["warm_start"] = sol.warm_info
     info.update(_derived_tilt(model, x, cov, determined))
-    est = Estimate(
+    return Estimate(
         method="factor_graph",
         model=model,
         x=x,
         cov=cov,
         determined=determined,
         iterations=st.iterations,
-        rms_arcsec=rms,
-        s0=s0,
-        sky_rms_arcsec=sky_rms,
+        rms_arcsec=sol.rms,
+        s0=st.s0,
+        sky_rms_arcsec=sol.sky_rms,
         rejected_rows=[int(rw) for rw in data.row[rej_idx]],
-        weights=weights,
+        weights=st.weights,
         identifiability=ident,
         info=info,
-        weak_sigma_arcsec=float(weak_sigma_arcsec),
+        weak_sigma_arcsec=float(opts.weak_sigma_arcsec),
     )
-    if history_points > 0:
-        est.history = _history(problem, x, history_points, P, weak_sigma_arcsec, progress)
-    est.final_model = FinalModel.of(problem, session, x, x_initial, r0)
-    est.time_s = time.perf_counter() - t_start
-    return est
 
 
 def _history(

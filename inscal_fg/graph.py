@@ -200,6 +200,21 @@ class ParamLayout:
     def is_constant(self) -> bool:
         return all(isinstance(ix, int | np.integer) for ix in self.index)
 
+    def take(self, index: np.ndarray | slice) -> ParamLayout:
+        """The layout of the sightings selected by ``index`` (as :meth:`SightingData.take`):
+        the same keys, the per-sighting index and weight arrays sliced."""
+        return ParamLayout(
+            model=self.model,
+            keys=list(self.keys),
+            labels=list(self.labels),
+            index=[ix if isinstance(ix, int | np.integer) else ix[index] for ix in self.index],
+            weight=[
+                w if isinstance(ix, int | np.integer) else np.asarray(w)[index]
+                for ix, w in zip(self.index, self.weight, strict=True)
+            ],
+            prior_keys=[list(p) for p in self.prior_keys],
+        )
+
     def chunk_map(self, start: int, stop: int) -> ChunkMap:
         """The keys sightings ``start:stop`` touch and their local parameter terms."""
         used: list[int] = []

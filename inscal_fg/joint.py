@@ -27,7 +27,6 @@ instrument parameters shared between sessions (a mounting does not); ``per_sessi
 from __future__ import annotations
 
 import math
-import re
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -36,210 +35,33 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from . import factors, staging
+from . import factors
 from . import simulate as sim
 from .drift import random_walk_factors
-from .errors import EstimationError, InputError
-from .frames import ARCSEC, INS_PARAMS, Model, is_param
+from .errors import InputError
+from .frames import ARCSEC, INS_PARAMS, Model
 from .identifiability import WEAK_SIGMA_ARCSEC, analyze
+from .labels import (  # noqa: F401 (re-exported: callers import them from here)
+    _LABEL,
+    INSTRUMENT_COLUMN,
+    INSTRUMENT_NAME,
+    Plan,
+    combined_data,
+    has_instruments,
+    instrument_labels,
+    make_label,
+    plan_instruments,
+    plan_params,
+    split_label,
+)
 from .results import held_values
 from .session import Session, session_from_frame
 
-INSTRUMENT_COLUMN = "instrument"
-INSTRUMENT_NAME = re.compile(r"[A-Za-z0-9_.\-]{1,40}")
-_LABEL = re.compile(r"^([^@#]+)(?:@([A-Za-z0-9_.\-]+))?(?:#(\d+))?$")
-
 
 def joint_key(q: int) -> int:
-    """GTSAM key of labelled parameter number q: ``j{q}``."""
-    return gtsam.symbol("j", q)
-
-
-def instrument_labels(session: Session) -> np.ndarray | None:
-    """The ``instrument`` column of a session as text (N,), or None when the session has none.
-    InputError (file, row, column) for an empty or unusable name."""
-    extra = session.extra
-    if extra is None or INSTRUMENT_COLUMN not in extra.columns:
-        return None
-    out = []
-    for row, cell in zip(session.row, extra[INSTRUMENT_COLUMN].to_numpy(), strict=True):
-        if isinstance(cell, float) and math.isfinite(cell) and cell == int(cell):
-            cell = int(cell)  # a numeric column ("1", "2") was read as numbers
-        text = "" if cell is None or (isinstance(cell, float) and math.isnan(cell)) else str(cell)
-        text = text.strip()
-        if not INSTRUMENT_NAME.fullmatch(text):
-            raise InputError(
-                f"{session.path or 'session'}:{int(row)}:{INSTRUMENT_COLUMN}: "
-                f"{'empty' if not text else repr(text)} is not an instrument name; use 1-40 "
-                "letters, digits, '_', '.' or '-' (e.g. T1)"
-            )
-        out.append(text)
-    return np.array(out, dtype=object)
-
-
-def has_instruments(session: Session) -> bool:
-    """True when the session has an ``instrument`` column (then names are qualified)."""
-    return session.extra is not None and INSTRUMENT_COLUMN in session.extra.columns
-
-
-def split_label(label: str) -> tuple[str, str | None, int | None]:
-    """``"c@T1#2"`` -> ``("c", "T1", 2)``; unqualified parts are None."""
-    m = _LABEL.match(label)
-    if not m:
-        raise InputError(f"{label!r} is not a parameter name (NAME, NAME@INSTRUMENT, NAME#N)")
-    return m.group(1), m.group(2), int(m.group(3)) if m.group(3) else None
-
-
-def make_label(name: str, instrument: str | None, session: int | None) -> str:
-    return name + (f"@{instrument}" if instrument else "") + (f"#{session}" if session else "")
-
-
-@dataclass
-class Plan:
-    """Which labelled parameters a joint problem has and which copy each sighting sees.
-
-    ``labels[q]`` = ``(base name, instrument or None, session number or None)``;
-    ``copy[j]`` (N,) int: the label position of base parameter j for each sighting (-1 where the
-    sighting's instrument does not estimate that term)."""
-
-    model: Model
-    names: list[str]
-    parts: list[tuple[str, str | None, int | None]]
-    copy: list[np.ndarray]
-    instruments: list[str | None]
-    n_sessions: int
-    offsets: list[int] = field(default_factory=list)
-    """Index of each session's first sighting in the combined data (and the total last)."""
-
-    @property
-    def k(self) -> int:
-        return len(self.names)
-
-    def layout(self) -> factors.ParamLayout:
-        keys = [joint_key(q) for q in range(self.k)]
-        index: list[Any] = []
-        weight: list[Any] = []
-        prior_keys: list[list[int]] = []
-        for cp in self.copy:
-            u = np.unique(cp)
-            if u.size == 1 and u[0] >= 0:
-                index.append(int(u[0]))
-                weight.append(1.0)
-            else:
-                index.append(np.where(cp >= 0, cp, 0).astype(int)[:, None])
-                weight.append((cp >= 0).astype(float)[:, None])
-            prior_keys.append(sorted(int(q) for q in u if q >= 0))
-        return factors.ParamLayout(
-            model=self.model,
-            keys=keys,
-            labels=list(self.names),
-            index=index,
-            weight=weight,
-            prior_keys=prior_keys,
-        )
-
-    def expand(self, name: str, what: str) -> list[int]:
-        """Label positions an option's name means: an exact label, or an unqualified (or
-        partly qualified) name standing for every copy that matches."""
-        if name in self.names:
-            return [self.names.index(name)]
-        base, inst, sess = split_label(name)
-        hits = [
-            q
-            for q, (b, i, s) in enumerate(self.parts)
-            if b == base and (inst is None or i == inst) and (sess is None or s == sess)
-        ]
-        if not hits:
-            raise InputError(
-                f"{what} {name!r}: no such estimated parameter; estimated: {' '.join(self.names)}"
-            )
-        return hits
-
-
-def plan_params(
-    sessions: Sequence[Session],
-    model: Model,
-    *,
-    per_session: Sequence[str] = (),
-    shared: Sequence[str] = (),
-    qualified_params: Sequence[str] = (),
-) -> Plan:
-    """The labelled parameters of ``model`` over ``sessions`` (see the module docstring).
-
-    ``qualified_params``: names of ``--params`` given with an instrument (``c@T2``): that term
-    for that instrument only (its base name must be in ``model.params``)."""
-    ins = set(INS_PARAMS[model.ins_model])
-    for nm in list(per_session) + list(shared):
-        if nm not in model.params:
-            raise InputError(
-                f"--per-session/--shared {nm!r}: not an estimated parameter "
-                f"({' '.join(model.params)})"
-            )
-    both = set(per_session) & set(shared)
-    if both:
-        raise InputError(f"--per-session and --shared both name {sorted(both)}; name each once")
-    labelled = [instrument_labels(s) for s in sessions]
-    any_inst = any(lab is not None for lab in labelled)
-    inst_rows = [
-        lab if lab is not None else np.full(s.n, "default" if any_inst else None, dtype=object)
-        for s, lab in zip(sessions, labelled, strict=True)
-    ]
-    instruments: list[str | None] = []
-    for rows in inst_rows:
-        for name in rows:
-            if name not in instruments:
-                instruments.append(name)
-    only: dict[str, set[str]] = {}
-    for text in qualified_params:
-        base, inst, sess = split_label(text)
-        if sess is not None or inst is None or base not in model.params or base in ins:
-            raise InputError(
-                f"--params {text!r}: qualify a theodolite term with an instrument only (NAME@INSTR)"
-            )
-        if inst not in instruments:
-            raise InputError(
-                f"--params {text!r}: no instrument {inst!r} in the sessions "
-                f"({' '.join(str(i) for i in instruments)})"
-            )
-        only.setdefault(base, set()).add(inst)
-    several = len(sessions) > 1
-    inst_all = np.concatenate(inst_rows) if inst_rows else np.array([], dtype=object)
-    sess_all = np.concatenate([np.full(s.n, m + 1) for m, s in enumerate(sessions)])
-    names: list[str] = []
-    parts: list[tuple[str, str | None, int | None]] = []
-    copy: list[np.ndarray] = []
-    for base in model.params:
-        is_ins = base in ins
-        per = several and ((is_ins and base not in shared) or (not is_ins and base in per_session))
-        cp = np.full(inst_all.size, -1, dtype=int)
-        for m in range(len(sessions)) if per else [None]:
-            for inst in [None] if is_ins else instruments:
-                if inst is not None and base in only and inst not in only[base]:
-                    continue
-                sel = np.ones(inst_all.size, dtype=bool)
-                if m is not None:
-                    sel &= sess_all == m + 1
-                if inst is not None:
-                    sel &= inst_all == inst
-                if not sel.any():
-                    continue
-                cp[sel] = len(names)
-                parts.append((base, inst, None if m is None else m + 1))
-                names.append(make_label(base, inst, None if m is None else m + 1))
-        copy.append(cp)
-    offsets = np.cumsum([0] + [s.n for s in sessions]).tolist()
-    return Plan(model, names, parts, copy, instruments, len(sessions), offsets)
-
-
-def combined_data(
-    sessions: Sequence[Session], sigma_rad: float | None = None
-) -> factors.SightingData:
-    """The sightings of all sessions, one after another, as one :class:`SightingData`
-    (times and rows stay those of each session)."""
-    parts = [factors.SightingData.from_session(s, sigma_rad) for s in sessions]
-    return factors.SightingData(
-        **{f: np.concatenate([getattr(p, f) for p in parts]) for f in parts[0].__dataclass_fields__}
-    )
+    """GTSAM key of labelled parameter number q: ``p{q}``, a single session's
+    (:func:`inscal_fg.graph.param_key`; :meth:`Plan.layout`)."""
+    return factors.param_key(q)
 
 
 @dataclass
@@ -327,219 +149,94 @@ def solve_joint(
 
     ``fixed``: ``{NAME: arcsec}`` values held for parameters not estimated (a ``--model``
     file's ``=`` terms), the same for every instrument and session, as in
-    :func:`inscal_fg.factors.solve`; recorded in ``info["fixed_arcsec"]``."""
+    :func:`inscal_fg.factors.solve`; recorded in ``info["fixed_arcsec"]``.
+
+    The solver is :func:`inscal_fg.factors.solve_problem`, the one of a single session:
+    rows with non-finite residuals named (FILE:ROW), the warm start of large runs, the
+    weighting diagnosis of a singular system and the null test on a strided subsample of the
+    clipped-sigma geometry are the same."""
     if not sessions:
         raise InputError("no session given")
-    if robust not in factors.ROBUST_KERNELS:
-        raise InputError(f"robust kernel {robust!r} unknown; use one of {factors.ROBUST_KERNELS}")
-    for name, val in (fixed or {}).items():  # as factors.solve checks them
-        if not is_param(name, model.ins_model) or name in model.params or not math.isfinite(val):
-            why = "is estimated" if name in model.params else "is not a parameter of this model"
-            raise InputError(
-                f"fixed value {name}={val}: {why if math.isfinite(val) else 'not finite'}; "
-                f"fix only parameters of the {model.ins_model!r} model that are not estimated"
-            )
-    fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
-    plan = plan_params(
-        sessions, model, per_session=per_session, shared=shared, qualified_params=qualified_params
-    )
-    n = sum(s.n for s in sessions)
-    if n == 0:
-        raise EstimationError("the sessions have no sightings")
-    if 2 * n < plan.k:
-        raise EstimationError(f"{n} sightings give {2 * n} residuals for {plan.k} parameters")
-    given = [s.sigma_az is not None and s.sigma_el is not None for s in sessions]
-    if any(given) and not all(given):
-        raise InputError("some sessions give sigma columns and some do not; give them in all")
-    noise_given = all(given)
-    sigma_nom = (
-        sigma_arcsec if sigma_arcsec is not None else factors.NOMINAL_SIGMA_ARCSEC
-    ) * ARCSEC
-    data = combined_data(sessions, sigma_nom)
+    plan_kw = dict(per_session=per_session, shared=shared, qualified_params=qualified_params)
+    lp = _labelled_problem(list(sessions), model, plan_kw, random_walk, knot_s)
+    opts = factors.SolveOptions(
+        priors=priors, robust=robust, sigma_arcsec=sigma_arcsec, chunk_size=chunk_size,
+        fixed=fixed, max_iterations=max_iterations, weak_sigma_arcsec=weak_sigma_arcsec,
+        trust_sigmas=trust_sigmas, prior_gaussian=prior_gaussian,
+    )  # fmt: skip
+    sol = factors.solve_problem(lp, opts)
+    return _joint_estimate(sol, opts)
+
+
+def _labelled_problem(
+    sessions: list[Session],
+    model: Model,
+    plan_kw: dict[str, Any],
+    random_walk: dict[str, float] | None,
+    knot_s: float,
+) -> factors.LabelledProblem:
+    """The labelled problem of ``sessions``: the plan, and random-walk labels as knot tracks."""
+    plan = plan_params(sessions, model, **plan_kw)
     layout = plan.layout()
-    walks = _random_walks(plan, layout, data.t_s, random_walk or {}, knot_s)
-    problem = factors.build_graph(
-        data,
-        model,
-        layout,
-        chunk_size=chunk_size or factors.auto_chunk_size(n),
-        robust=factors.RobustState(),
-        extra_factors=walks["factors"],
-        fixed_rad=fixed_rad,
-    )
-    key_names = walks["names"]
-    priors_rad: dict[int, tuple[float, float]] = {}
-    for name, (value, sigma) in (priors or {}).items():
-        if not (math.isfinite(value) and math.isfinite(sigma) and sigma > 0):
-            raise InputError(f"prior on {name!r}: value and sigma must be finite and sigma > 0")
-        for q in plan.expand(name, "--prior"):
-            if q in priors_rad:
-                raise InputError(f"--prior {name!r}: {plan.names[q]} has a prior already")
-            priors_rad[q] = (value * ARCSEC, sigma * ARCSEC)
-    for q, (value, sigma) in priors_rad.items():
-        problem.graph.add(
-            gtsam.PriorFactorVector(
-                layout.keys[q], np.array([value]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
-            )
-        )
-    gauss = _label_prior(prior_gaussian, plan, layout)
-    if gauss is not None:
-        problem.graph.add(gauss[0])
-    x = np.zeros(len(layout.keys))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r0 = factors.sighting_residuals(problem, x)
-    if not np.all(np.isfinite(r0)):
-        raise EstimationError(
-            "non-finite residual: a reading at the zenith or the horizon, where a tan E, sec E or "
-            "cot E term of the model is infinite, or NaN input; remove those sightings"
-        )
-    rms_before = float(np.sqrt(np.mean(r0**2))) / ARCSEC
+    walks = _random_walks(plan, layout, combined_t(sessions), random_walk or {}, knot_s)
+    return factors.LabelledProblem(
+        sessions, model, plan, layout, walks if walks["knots"] else None,
+        lambda ss: plan_params(ss, model, **plan_kw),
+    )  # fmt: skip
 
-    # 1. exact null directions (at the start) get gauge priors, as factors.solve does
-    F0 = factors.linearized_information(
-        problem, problem.graph.linearize(factors._values(layout.keys, x))
-    )
-    ident0 = analyze(F0, key_names)
-    scale = float(np.max(np.diag(F0)))
-    gauge_sigma = 1e-3 / math.sqrt(max(scale, 1e-300))
-    pinned: set[int] = set()
-    for wd in ident0["weak_directions"]:
-        if not wd["null"]:
-            continue
-        # the largest loading pinned; loadings equal to 1e-6 (a null direction shared by
-        # several copies, e.g. droll#1, droll#2, tilt_stbd) go by label order, not by
-        # the rounding of the information (which the condensed chunk factors change)
-        for nm in factors.gauge_order(wd["loadings"]):
-            q = key_names.index(nm)
-            if q not in pinned:
-                pinned.add(q)
-                problem.gauge.append(
-                    gtsam.PriorFactorVector(
-                        layout.keys[q],
-                        np.array([0.0]),
-                        gtsam.noiseModel.Isotropic.Sigma(1, gauge_sigma),
-                    )
-                )
-                break
 
-    def share(joint) -> float:
-        total = sum(float(joint([layout.keys[q]])[0, 0]) / s**2 for q, (_, s) in priors_rad.items())
-        for a, b, sigma in walks["links"]:
-            C = joint([layout.keys[a], layout.keys[b]])
-            total += float(C[0, 0] + C[1, 1] - 2.0 * C[0, 1]) / sigma**2
-        if gauss is not None:
-            total += float(np.sum(gauss[2] * joint(gauss[1])))
-        return total
+def combined_t(sessions: Sequence[Session]) -> np.ndarray:
+    """The sightings' times (s) of all sessions, one after another."""
+    return np.concatenate([np.asarray(s.t_s, dtype=float) for s in sessions])
 
-    # 2.-5. the staged estimator
-    st = staging.run_stages(
-        problem,
-        x,
-        robust=robust,
-        robust_k=None,
-        refit=True,
-        noise_source="session" if noise_given else "estimated",
-        n_unknowns=len(layout.keys) - len(pinned),
-        trust_sigmas=trust_sigmas,
-        absolute_factors=bool(priors_rad) or bool(walks["links"]) or gauss is not None,
-        absolute_share=share if priors_rad or walks["links"] or gauss is not None else None,
-        max_iterations=max_iterations,
-    )
-    v = st.v
-    C = staging.joint_covariance(st.lin, layout.keys, v, st.cov_scale)(list(layout.keys))
-    T = walks["T"]  # labels from key values: unit rows, a walk's mean over its sightings
-    x, cov = T @ v, T @ C @ T.T
-    if walks["links"]:
-        # identifiability over the labels as constants at the answer (as drift.solve_drift)
-        const = factors.build_graph(
-            data, model, plan.layout(), chunk_size=problem_chunk(n), fixed_rad=fixed_rad
-        )
-        for q, (value, sigma) in priors_rad.items():
-            const.graph.add(
-                gtsam.PriorFactorVector(
-                    joint_key(q), np.array([value]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
-                )
-            )
-        gauss_c = _label_prior(prior_gaussian, plan, const.layout)
-        if gauss_c is not None:
-            const.graph.add(gauss_c[0])
-        lin_c = const.graph.linearize(factors._values(const.layout.keys, x))
-        FP = factors.linearized_information(const, lin_c)
-    else:
-        FP = factors.linearized_information(problem, st.lin) * st.info_scale
+
+def _joint_estimate(sol: factors.Solution, opts: factors.SolveOptions) -> JointEstimate:
+    """The :class:`JointEstimate` of a solution."""
+    lp, st = sol.lp, sol.st
+    plan = lp.plan
+    walks = lp.walks or {"knots": {}, "q": {}}
     series = {}
     for q, (pos, tk) in walks["knots"].items():
-        sd = np.sqrt(np.clip(np.diag(C)[pos], 0.0, None)) / ARCSEC
+        sd = np.sqrt(np.clip(np.diag(sol.C)[pos], 0.0, None)) / ARCSEC
         series[plan.names[q]] = [
-            {"t_s": float(t), "value": float(v[p] / ARCSEC), "sigma": float(e)}
+            {"t_s": float(t), "value": float(sol.v[p] / ARCSEC), "sigma": float(e)}
             for t, p, e in zip(tk, pos, sd, strict=True)
         ]
-    ident = staging.identify(
-        FP,
-        model,
-        x=x,
-        cov=cov,
-        weak_sigma_arcsec=weak_sigma_arcsec,
-        noise=st.noise_for_advice(robust),
-        names=plan.names,
-    )
-    r = factors.sighting_residuals(problem, v)
-    kept = (data.active > 0) & ~st.rejected
-    per: list[dict[str, Any]] = []
-    a = 0
-    for m, s in enumerate(sessions):
-        b = a + s.n
-        k_m = kept[a:b]
-        rr = r[a:b][k_m]
-        per.append(
-            {
-                "session": m + 1,
-                "path": s.path,
-                "n_sightings": int(s.n),
-                "n_used": int(k_m.sum()),
-                "rejected_rows": [int(w) for w in s.row[st.rejected[a:b]]],
-                "sky_rms_arcsec": (
-                    math.sqrt(float(np.sum(rr**2)) / max(1, rr.shape[0])) / ARCSEC
-                    if rr.size
-                    else None
-                ),
-                "instruments": sorted({str(i) for i in plan_instruments(plan, a, b)}),
-            }
-        )
-        a = b
-    n_kept = int(kept.sum())
+    info: dict[str, Any] = {
+        "rms_before_arcsec": sol.rms_before,
+        "n_sightings": lp.n,
+        "n_used": int(sol.kept.sum()),
+        "dof": st.dof,
+        "noise_level": st.noise_level,
+        "warnings": list(st.warnings),
+        "iterations": st.iterations,
+        "random_walk_arcsec_per_sqrt_s": dict(walks["q"]),
+        **held_values(opts.fixed),
+        "priors": {
+            plan.names[q]: {"value": v / ARCSEC, "sigma": s / ARCSEC}
+            for q, (v, s) in sol.priors_rad.items()
+        },
+    }
+    if sol.warm_info is not None:
+        info["warm_start"] = sol.warm_info
     return JointEstimate(
         plan=plan,
-        x=x,
-        cov=cov,
-        identifiability=ident,
+        x=sol.x,
+        cov=sol.cov,
+        identifiability=sol.ident,
         s0=float(st.s0),
-        sky_rms_arcsec=math.sqrt(float(np.sum(r[kept] ** 2)) / n_kept) / ARCSEC,
-        rms_arcsec=math.sqrt(float(np.mean(r[kept] ** 2))) / ARCSEC,
-        information_rad=FP,
-        sessions=per,
+        sky_rms_arcsec=sol.sky_rms,
+        rms_arcsec=sol.rms,
+        information_rad=sol.FP,
+        sessions=sol.sessions,
         series=series,
-        key_values=np.asarray(v, dtype=float),
-        key_cov=np.asarray(C, dtype=float),
+        key_values=np.asarray(sol.v, dtype=float),
+        key_cov=np.asarray(sol.C, dtype=float),
         knots=dict(walks["knots"]),
-        residuals_rad=r,
+        residuals_rad=sol.r,
         weights=np.asarray(st.weights, dtype=float),
-        kept=kept,
-        info={
-            "rms_before_arcsec": rms_before,
-            "n_sightings": n,
-            "n_used": n_kept,
-            "dof": st.dof,
-            "noise_level": st.noise_level,
-            "warnings": list(st.warnings),
-            "iterations": st.iterations,
-            "random_walk_arcsec_per_sqrt_s": dict(walks["q"]),
-            **held_values(fixed),
-            "priors": {
-                plan.names[q]: {"value": v / ARCSEC, "sigma": s / ARCSEC}
-                for q, (v, s) in priors_rad.items()
-            },
-        },
+        kept=sol.kept,
+        info=info,
     )
 
 
@@ -564,38 +261,6 @@ def solve(sessions: list, model: Model, options: dict[str, Any]) -> JointEstimat
     )
     est.info["time_s"] = time.perf_counter() - t0
     return est
-
-
-def _label_prior(
-    prior: factors.GaussianPrior | None, plan: Plan, layout: factors.ParamLayout
-) -> tuple[gtsam.NonlinearFactor, list[int], np.ndarray] | None:
-    """A joint Gaussian prior on labels as one factor (error ``R (x - mean)``, ``R^T R = W``,
-    as :meth:`inscal_fg.factors.GaussianPrior.factor`), its keys and ``W`` (rad^-2); None
-    without a prior or with no information in it."""
-    if prior is None:
-        return None
-    unknown = [n for n in prior.names if n not in plan.names]
-    if unknown:
-        raise InputError(f"joint prior on {unknown}, which are not estimated labels")
-    W = np.asarray(prior.information_arcsec2, dtype=float) / ARCSEC**2
-    W = 0.5 * (W + W.T)
-    lam, V = np.linalg.eigh(W)
-    keep = lam > lam.max() * 1e-12 if lam.size and lam.max() > 0 else np.zeros(0, bool)
-    if not keep.any():
-        return None
-    R = np.sqrt(lam[keep])[:, None] * V[:, keep].T
-    mean = np.asarray(prior.mean_arcsec, dtype=float) * ARCSEC
-    keys = [layout.keys[plan.names.index(n)] for n in prior.names]
-
-    def error(this, values, H):
-        xv = np.array([values.atVector(key)[0] for key in keys])
-        if H is not None:
-            for i in range(len(keys)):
-                H[i] = np.ascontiguousarray(R[:, i : i + 1])
-        return R @ (xv - mean)
-
-    f = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(R.shape[0]), keys, error)
-    return f, keys, W
 
 
 def problem_chunk(n: int) -> int:
@@ -693,16 +358,6 @@ def _random_walks(
             T[q, q] = 1.0
     out["T"] = T
     out["q"] = {plan.names[q]: rw[q] / ARCSEC for q in rw}
-    return out
-
-
-def plan_instruments(plan: Plan, a: int, b: int) -> set[str]:
-    """The instruments of sightings a:b (from the theodolite terms' copies)."""
-    out: set[str] = set()
-    for cp in plan.copy:
-        for q in np.unique(cp[a:b]):
-            if q >= 0 and plan.parts[q][1] is not None:
-                out.add(plan.parts[q][1])
     return out
 
 
