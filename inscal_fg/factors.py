@@ -116,6 +116,7 @@ def build_graph(
     robust: RobustState | None = None,
     model_cache: bool = True,
     condense: bool = True,
+    bounds: Sequence[int] = (),
 ) -> Problem:
     """The factor graph of a session: chunked sighting factors (or one per sighting), a
     ``PriorFactorVector`` per user prior ``{NAME: (value_rad, sigma_rad)}`` on the parameter's
@@ -123,7 +124,8 @@ def build_graph(
     ``model_cache``: each chunk factor keeps its last model evaluation (:class:`ChunkCache`;
     the one-factor-per-sighting form has its :class:`BlockCache` instead). ``condense``: the
     chunk factors hand GTSAM q + 1 rows instead of 2n (:func:`condensed_rows`); the full rows
-    stay available (:func:`full_row_graph`) for the QR fallback."""
+    stay available (:func:`full_row_graph`) for the QR fallback. ``bounds``: sightings where
+    a chunk must start (a labelled problem's group boundaries: no chunk mixes groups)."""
     layout = layout or ParamLayout.constant(model)
     robust = robust or RobustState()
     graph = gtsam.NonlinearFactorGraph()
@@ -131,8 +133,13 @@ def build_graph(
     cache = BlockCache(data, model, layout, fixed_rad) if per_sighting else None
     evaluation = Evaluation()
     chunks: list[tuple[ChunkMap, ChunkCache | None]] = []
-    for a in range(0, data.n, step):
-        b = min(a + step, data.n)
+    edges = sorted({0, data.n, *(int(e) for e in bounds if 0 < e < data.n)})
+    spans = [
+        (a, min(a + step, hi))
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True)
+        for a in range(lo, hi, step)
+    ]
+    for a, b in spans:
         cc = cm = None
         if cache is None:
             cm = layout.chunk_map(a, b)
@@ -627,7 +634,9 @@ class Solution:
     ``FP`` (labels, rad^-2, final noise level, priors included), the identifiability report
     ``ident``, the residuals ``r`` at the answer and ``r0`` at the start (N, 2, rad), the
     stages' :class:`inscal_fg.staging.StageResult` ``st`` and the bookkeeping the result
-    classes of :func:`solve` and :func:`inscal_fg.joint.solve_joint` are made of."""
+    classes of :func:`solve` and :func:`inscal_fg.joint.solve_joint` are made of. Per-sighting
+    arrays (``r``, ``r0``, ``kept``, ``weights``, ``rejected``) are in the sessions' order;
+    ``problem`` (its data, chunks) may be in the solve's (:meth:`Plan.group_order`)."""
 
     lp: LabelledProblem
     problem: Problem
@@ -650,6 +659,8 @@ class Solution:
     rms: float
     sky_rms: float
     kept: np.ndarray
+    weights: np.ndarray
+    rejected: np.ndarray
     sessions: list[dict[str, Any]]
     warm_info: dict[str, Any] | None = None
 
@@ -662,13 +673,14 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
     well-posed geometry said as the weighting problem it is) -> covariance -> identifiability
     at the answer -> per-session summaries. Raises InputError or EstimationError."""
     _validate(lp, opts)
-    problem, gauss, priors_rad, noise_given, sigma_nom, chunk = _build(lp, opts)
+    problem, gauss, priors_rad, noise_given, sigma_nom, chunk, perm = _build(lp, opts)
     data, plan = problem.data, lp.plan
+    inv = None if perm is None else np.argsort(perm)  # the solve's order -> the sessions'
     x = _start_keys(lp, opts)
     warm = opts.warm_start and lp.n >= WARM_START_MIN and not opts.per_sighting
-    r0, rms_before = _start_residuals(lp, problem, x, keep_jacobian=not warm)
+    r0, rms_before = _start_residuals(lp, problem, x, not warm, inv)
     P = _label_prior_information(plan.names, priors_rad, opts.prior_gaussian)
-    ident0, F0, n_null = _gauge(lp, problem, x, P, opts.fixed_rad)
+    ident0, F0, n_null = _gauge(lp, problem, x, P, opts.fixed_rad, perm)
     sigma0 = data.sky_sigma.copy()  # the sessions' (the stages rescale data.sky_sigma)
     x_start, warm_info = x, None
     if warm:
@@ -680,7 +692,9 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
             err,
             data,
             sigma0,
-            lp.sessions[0].path if len(lp.sessions) == 1 else lp.place,
+            lp.sessions[0].path
+            if len(lp.sessions) == 1 and perm is None
+            else (lambda i: lp.place(i if perm is None else int(perm[i]))),
             ident0,
             analyze(F0 + P, plan.names),
         ) from None
@@ -689,10 +703,13 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
     kept = (data.active > 0) & ~st.rejected
     r = sighting_residuals(problem, v)
     if lp.walks and lp.walks["links"]:
-        FP = _constant_information(lp, opts, data, xl, priors_rad)
+        FP = _constant_information(lp, opts, data, xl, priors_rad, perm)
     else:
         FP = linearized_information(problem, st.lin) * st.info_scale  # F + P, final noise
-    ident = _answer_identifiability(lp, opts, data, st, xl, cov, FP, P, kept)
+    ident = _answer_identifiability(lp, opts, problem, st, xl, cov, FP, P, kept, perm)
+    weights, rejected = st.weights, st.rejected
+    if inv is not None:  # per-sighting results in the sessions' order
+        r, kept, weights, rejected = r[inv], kept[inv], weights[inv], rejected[inv]
     n_kept = int(kept.sum())
     rk = r if n_kept == data.n else r[kept]
     ss = float(np.dot(rk.ravel(), rk.ravel()))  # sum of squares of the kept residuals
@@ -702,8 +719,8 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
         lp=lp, problem=problem, st=st, v=v, C=C, x=xl, cov=cov, FP=FP, ident=ident, r=r, r0=r0,
         x_initial=x, P=P, priors_rad=priors_rad, noise_given=noise_given, sigma_nom=sigma_nom,
         chunk_size=chunk, rms_before=rms_before, rms=math.sqrt(ss / rk.size) / ARCSEC,
-        sky_rms=math.sqrt(ss / n_kept) / ARCSEC, kept=kept,
-        sessions=_session_summaries(lp, r, kept, st.rejected), warm_info=warm_info,
+        sky_rms=math.sqrt(ss / n_kept) / ARCSEC, kept=kept, weights=weights, rejected=rejected,
+        sessions=_session_summaries(lp, r, kept, rejected), warm_info=warm_info,
     )  # fmt: skip
 
 
@@ -775,7 +792,10 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
     """The sightings, their sigmas checked, and the graph: chunked sighting factors, the
     walks' between-factors, a prior factor per label prior, the joint Gaussian prior.
     Returns (problem, (gaussian factor's keys, W) or None, priors by label, noise given,
-    nominal sigma, chunk size)."""
+    nominal sigma, chunk size, the solve's order of the sightings or None: theirs). The
+    sightings of a group (session, instrument) are put together (:meth:`Plan.group_order`)
+    and no chunk mixes groups, so that every chunk's model is evaluated at one parameter
+    vector, as a single session's."""
     plan, layout, model = lp.plan, lp.layout, lp.model
     priors_rad = label_priors(plan, opts.priors)
     noise_given = all(s.sigma_az is not None and s.sigma_el is not None for s in lp.sessions)
@@ -790,6 +810,13 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
             f"{lp.place(bad)}: sigma_az/sigma_el not positive (or a sighting at the zenith); "
             "fix the sigma columns"
         )
+    perm, bounds = None, np.zeros(0, dtype=int)
+    if plan.group is not None:  # the groups' sightings together, no chunk mixing groups
+        perm = plan.group_order()
+        if perm is not None:
+            data, layout = data.take(perm), layout.take(perm)
+        g = plan.group if perm is None else plan.group[perm]
+        bounds = np.flatnonzero(g[1:] != g[:-1]) + 1
     chunk = opts.chunk_size if opts.chunk_size is not None else auto_chunk_size(lp.n)
     problem = build_graph(
         data,
@@ -800,6 +827,7 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
         fixed_rad=opts.fixed_rad,
         robust=RobustState(),
         extra_factors=lp.walks["factors"] if lp.walks else (),
+        bounds=bounds.tolist(),
     )
     for q, (value, sigma) in priors_rad.items():
         problem.graph.add(
@@ -819,7 +847,8 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
         if f is not None:
             problem.graph.add(f)
         gauss = (keys, np.asarray(pg.information_arcsec2, dtype=float) / ARCSEC**2)
-    return problem, gauss, priors_rad, noise_given, sigma_nom, 1 if opts.per_sighting else chunk
+    chunk = 1 if opts.per_sighting else chunk
+    return problem, gauss, priors_rad, noise_given, sigma_nom, chunk, perm
 
 
 def _start_keys(lp: LabelledProblem, opts: SolveOptions) -> np.ndarray:
@@ -849,13 +878,19 @@ def _start_keys(lp: LabelledProblem, opts: SolveOptions) -> np.ndarray:
 
 
 def _start_residuals(
-    lp: LabelledProblem, problem: Problem, x: np.ndarray, keep_jacobian: bool
+    lp: LabelledProblem,
+    problem: Problem,
+    x: np.ndarray,
+    keep_jacobian: bool,
+    inv: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     """The residuals at the start (the solve linearizes there unless it starts from the warm
-    start) and their RMS (arcsec); EstimationError naming the rows (FILE:ROW) of any that is
-    not finite."""
+    start; the sessions' order, ``inv`` from the solve's) and their RMS (arcsec);
+    EstimationError naming the rows (FILE:ROW) of any that is not finite."""
     with np.errstate(divide="ignore", invalid="ignore"):  # said below, row by row
         r0 = sighting_residuals(problem, x, keep_jacobian=keep_jacobian)
+    if inv is not None:
+        r0 = r0[inv]
     if not np.isfinite(np.sum(r0)):
         offsets = lp.plan.offsets
         for m, s in enumerate(lp.sessions):
@@ -884,7 +919,12 @@ NULL_TEST_ROWS: int = 10_000
 
 
 def _gauge(
-    lp: LabelledProblem, problem: Problem, x: np.ndarray, P: np.ndarray, fixed_rad: Any
+    lp: LabelledProblem,
+    problem: Problem,
+    x: np.ndarray,
+    P: np.ndarray,
+    fixed_rad: Any,
+    perm: np.ndarray | None = None,
 ) -> tuple[dict[str, Any], np.ndarray, int]:
     """Identifiability before trusting anything, over the labels as constants: exact null
     directions get gauge priors (``problem.gauge``) at their start values. Exact null
@@ -895,7 +935,7 @@ def _gauge(
     report, the (weighted) information of the subsample and the number of null directions."""
     data, plan = problem.data, lp.plan
     stride = slice(None, None, max(1, data.n // NULL_TEST_ROWS))
-    sub_layout = _constant_layout(lp).take(stride)
+    sub_layout = _constant_layout(lp, problem, perm).take(stride)
     F0, G0 = information_and_geometry(
         data.take(stride), lp.model, x[: plan.k], fixed_rad, layout=sub_layout
     )
@@ -905,9 +945,12 @@ def _gauge(
     return ident0, F0, sum(1 for wd in ident0["weak_directions"] if wd["null"])
 
 
-def _constant_layout(lp: LabelledProblem) -> ParamLayout:
-    """The labels as constants (the walks' knots left out)."""
-    return lp.layout if lp.walks is None else lp.plan.layout()
+def _constant_layout(lp: LabelledProblem, problem: Problem, perm: np.ndarray | None) -> ParamLayout:
+    """The labels as constants (the walks' knots left out), in the solve's order."""
+    if lp.walks is None:
+        return problem.layout
+    layout = lp.plan.layout()
+    return layout if perm is None else layout.take(perm)
 
 
 def _warm(
@@ -979,13 +1022,15 @@ def _constant_information(
     data: SightingData,
     x: np.ndarray,
     priors_rad: dict[int, tuple[float, float]],
+    perm: np.ndarray | None = None,
 ) -> np.ndarray:
     """The information (labels, rad^-2) of the labels as constants at the answer ``x`` (the
     identifiability of a random-walk solve, as :func:`inscal_fg.drift.solve_drift`'s): the
     sightings at their final weighting, the priors."""
+    layout = lp.plan.layout()
     const = build_graph(
-        data, lp.model, lp.plan.layout(), chunk_size=auto_chunk_size(data.n),
-        fixed_rad=opts.fixed_rad,
+        data, lp.model, layout if perm is None else layout.take(perm),
+        chunk_size=auto_chunk_size(data.n), fixed_rad=opts.fixed_rad,
     )  # fmt: skip
     keys = const.layout.keys
     for q, (value, sigma) in priors_rad.items():
@@ -1005,22 +1050,23 @@ def _constant_information(
 def _answer_identifiability(
     lp: LabelledProblem,
     opts: SolveOptions,
-    data: SightingData,
+    problem: Problem,
     st: Any,
     x: np.ndarray,
     cov: np.ndarray,
     FP: np.ndarray,
     P: np.ndarray,
     kept: np.ndarray,
+    perm: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """7. identifiability of the answer: the information at the solution (final noise level);
     the null test on the geometry at the solution, a strided subsample of the kept
     sightings (:data:`NULL_TEST_ROWS`)."""
-    plan = lp.plan
+    plan, data = lp.plan, problem.data
     stride = max(1, data.n // NULL_TEST_ROWS)
     sub = data.take(slice(None, None, stride))
     sub.active = sub.active * ~st.rejected[::stride]
-    layout = _constant_layout(lp).take(slice(None, None, stride))
+    layout = _constant_layout(lp, problem, perm).take(slice(None, None, stride))
     G = _geometry_information(sub, lp.model, x, opts.fixed_rad, layout=layout)
     G = G * (int(kept.sum()) / max(sub.active.sum(), 1.0))
     return staging.identify(
@@ -1196,7 +1242,7 @@ def _estimate(sol: Solution, opts: SolveOptions) -> Estimate:
     st, data, model = sol.st, sol.problem.data, sol.lp.model
     ident, x, cov, r = sol.ident, sol.x, sol.cov, sol.r
     determined = np.array([nm not in ident["undetermined"] for nm in model.params])
-    rej_idx = np.flatnonzero(st.rejected)
+    rej_idx = np.flatnonzero(sol.rejected)
     noise_given = sol.noise_given
     info: dict[str, Any] = {
         "rms_before_arcsec": sol.rms_before,
@@ -1221,7 +1267,7 @@ def _estimate(sol: Solution, opts: SolveOptions) -> Estimate:
                 "row": int(data.row[i]),
                 "daz_arcsec": float(r[i, 0] / ARCSEC),
                 "del_arcsec": float(r[i, 1] / ARCSEC),
-                "weight": float(st.weights[i]),
+                "weight": float(sol.weights[i]),
             }
             for i in rej_idx
         ],
@@ -1245,7 +1291,7 @@ def _estimate(sol: Solution, opts: SolveOptions) -> Estimate:
         s0=st.s0,
         sky_rms_arcsec=sol.sky_rms,
         rejected_rows=[int(rw) for rw in data.row[rej_idx]],
-        weights=st.weights,
+        weights=sol.weights,
         identifiability=ident,
         info=info,
         weak_sigma_arcsec=float(opts.weak_sigma_arcsec),

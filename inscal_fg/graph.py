@@ -232,6 +232,11 @@ class ParamLayout:
             else:
                 sub_ix = ix[start:stop]
                 sub_w = np.asarray(w)[start:stop]
+                if sub_ix.shape[1] == 1 and _uniform(sub_ix) and _uniform(sub_w):
+                    # every sighting of the chunk sees the same key with the same weight: a
+                    # constant term (the chunk's model at one parameter vector)
+                    terms.append([(pos[int(sub_ix[0, 0])], float(sub_w[0, 0]))])
+                    continue
                 lt = np.vectorize(pos.__getitem__, otypes=[int])(sub_ix)
                 terms.append([(lt[:, s], sub_w[:, s]) for s in range(sub_ix.shape[1])])
         return ChunkMap(
@@ -241,6 +246,11 @@ class ParamLayout:
             keys=[self.keys[g] for g in local],
             terms=terms,
         )
+
+
+def _uniform(a: np.ndarray) -> bool:
+    """All entries of a non-empty array equal."""
+    return a.size > 0 and bool(np.all(a == a.flat[0]))
 
 
 @dataclass
@@ -285,8 +295,8 @@ class ChunkMap:
             for slot, w in tj:
                 if isinstance(slot, int):
                     H[:, :, slot] += w * J[:, :, j]
-                else:
-                    np.add.at(H, (np.arange(n), slice(None), slot), (w[:, None] * J[:, :, j]))
+                else:  # one slot per sighting: (i, slot_i) never repeats, no np.add.at
+                    H[np.arange(n), :, slot] += w[:, None] * J[:, :, j]
         return H
 
 

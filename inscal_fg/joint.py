@@ -234,7 +234,7 @@ def _joint_estimate(sol: factors.Solution, opts: factors.SolveOptions) -> JointE
         key_cov=np.asarray(sol.C, dtype=float),
         knots=dict(walks["knots"]),
         residuals_rad=sol.r,
-        weights=np.asarray(st.weights, dtype=float),
+        weights=np.asarray(sol.weights, dtype=float),
         kept=sol.kept,
         info=info,
     )

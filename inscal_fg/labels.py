@@ -32,23 +32,39 @@ _LABEL = re.compile(r"^([^@#]+)(?:@([A-Za-z0-9_.\-]+))?(?:#(\d+))?$")
 def instrument_labels(session: Session) -> np.ndarray | None:
     """The ``instrument`` column of a session as text (N,), or None when the session has none.
     InputError (file, row, column) for an empty or unusable name."""
+    got = instrument_codes(session)
+    if got is None:
+        return None
+    codes, names = got
+    return np.array(names, dtype=object)[codes]
+
+
+def instrument_codes(session: Session) -> tuple[np.ndarray, list[str]] | None:
+    """The ``instrument`` column as codes (N,) into its names (in the order they first
+    appear; a name may stand twice when two cells spell it differently, e.g. ``1`` and
+    ``1.0``), or None without the column. Each distinct cell is read once (a 10^6-row
+    session has a few distinct names). InputError (file, row, column) at the first row whose
+    name is empty or unusable."""
     extra = session.extra
     if extra is None or INSTRUMENT_COLUMN not in extra.columns:
         return None
-    out = []
-    for row, cell in zip(session.row, extra[INSTRUMENT_COLUMN].to_numpy(), strict=True):
+    codes, uniques = extra[INSTRUMENT_COLUMN].factorize(use_na_sentinel=False)
+    codes = np.asarray(codes, dtype=np.intp)
+    names = []
+    for u, cell in enumerate(uniques):
         if isinstance(cell, float) and math.isfinite(cell) and cell == int(cell):
             cell = int(cell)  # a numeric column ("1", "2") was read as numbers
         text = "" if cell is None or (isinstance(cell, float) and math.isnan(cell)) else str(cell)
         text = text.strip()
         if not INSTRUMENT_NAME.fullmatch(text):
+            row = session.row[int(np.argmax(codes == u))]
             raise InputError(
                 f"{session.path or 'session'}:{int(row)}:{INSTRUMENT_COLUMN}: "
                 f"{'empty' if not text else repr(text)} is not an instrument name; use 1-40 "
                 "letters, digits, '_', '.' or '-' (e.g. T1)"
             )
-        out.append(text)
-    return np.array(out, dtype=object)
+        names.append(text)
+    return codes, names
 
 
 def has_instruments(session: Session) -> bool:
@@ -84,6 +100,19 @@ class Plan:
     n_sessions: int
     offsets: list[int] = field(default_factory=list)
     """Index of each session's first sighting in the combined data (and the total last)."""
+    group: np.ndarray | None = None
+    """(N,) int: each sighting's (session, instrument) group (None: one group). The sightings
+    of one group see the same labels."""
+
+    def group_order(self) -> np.ndarray | None:
+        """The sightings ordered by group, stably (the sessions stay one after another, each
+        session's groups one after another): None when they already are. A chunk factor
+        whose sightings see the same labels evaluates the model at one parameter vector,
+        not at one per sighting (:meth:`inscal_fg.graph.ParamLayout.chunk_map`)."""
+        g = self.group
+        if g is None or g.size < 2 or not np.any(g[1:] < g[:-1]):
+            return None
+        return np.argsort(g, kind="stable")
 
     @property
     def k(self) -> int:
@@ -168,17 +197,22 @@ def plan_params(
     both = set(per_session) & set(shared)
     if both:
         raise InputError(f"--per-session and --shared both name {sorted(both)}; name each once")
-    labelled = [instrument_labels(s) for s in sessions]
-    any_inst = any(lab is not None for lab in labelled)
-    inst_rows = [
-        lab if lab is not None else np.full(s.n, "default" if any_inst else None, dtype=object)
-        for s, lab in zip(sessions, labelled, strict=True)
-    ]
+    coded = [instrument_codes(s) for s in sessions]
+    any_inst = any(c is not None for c in coded)
     instruments: list[str | None] = []
-    for rows in inst_rows:
-        for name in rows:
+    inst_idx = []  # per session: each sighting's position in `instruments`
+    for s, got in zip(sessions, coded, strict=True):
+        codes, local = (
+            (np.zeros(s.n, dtype=np.intp), ["default" if any_inst else None] if s.n else [])
+            if got is None
+            else got
+        )
+        where = []
+        for name in local:
             if name not in instruments:
                 instruments.append(name)
+            where.append(instruments.index(name))
+        inst_idx.append(np.asarray(where, dtype=np.intp)[codes] if s.n else codes)
     only: dict[str, set[str]] = {}
     for text in qualified_params:
         base, inst, sess = split_label(text)
@@ -193,7 +227,7 @@ def plan_params(
             )
         only.setdefault(base, set()).add(inst)
     several = len(sessions) > 1
-    inst_all = np.concatenate(inst_rows) if inst_rows else np.array([], dtype=object)
+    inst_all = np.concatenate(inst_idx) if inst_idx else np.zeros(0, dtype=np.intp)
     sess_all = np.concatenate([np.full(s.n, m + 1) for m, s in enumerate(sessions)])
     names: list[str] = []
     parts: list[tuple[str, str | None, int | None]] = []
@@ -210,7 +244,7 @@ def plan_params(
                 if m is not None:
                     sel &= sess_all == m + 1
                 if inst is not None:
-                    sel &= inst_all == inst
+                    sel &= inst_all == instruments.index(inst)
                 if not sel.any():
                     continue
                 cp[sel] = len(names)
@@ -218,7 +252,8 @@ def plan_params(
                 names.append(make_label(base, inst, None if m is None else m + 1))
         copy.append(cp)
     offsets = np.cumsum([0] + [s.n for s in sessions]).tolist()
-    return Plan(model, names, parts, copy, instruments, len(sessions), offsets)
+    group = (sess_all - 1) * max(1, len(instruments)) + inst_all
+    return Plan(model, names, parts, copy, instruments, len(sessions), offsets, group)
 
 
 def combined_data(sessions: Sequence[Session], sigma_rad: float | None = None) -> SightingData:
