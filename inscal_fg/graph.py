@@ -221,6 +221,8 @@ class ParamLayout:
         for ix in self.index:
             if isinstance(ix, int | np.integer):
                 used.append(int(ix))
+            elif _uniform(ix[start:stop]):
+                used.append(int(ix[start, 0]))
             else:
                 used.extend(np.unique(ix[start:stop]).tolist())
         local = sorted(set(used))

@@ -296,7 +296,7 @@ def _random_walks(
                 )
             rw[label] = q * ARCSEC
     # the knots of every walk counted, and bounded, before any key or factor is made
-    labs_of = [[int(q) for q in np.unique(cp) if int(q) in rw] for cp in plan.copy]
+    labs_of = [[q for q in plan.labels_of(j) if q in rw] for j in range(len(plan.copy))]
     grid: dict[int, tuple[float, int]] = {}  # label: (first time, knots) of its session's grid
     for q in (q for labs in labs_of for q in labs):
         m = plan.parts[q][2] or 1  # a walk runs within its session: the session's grid

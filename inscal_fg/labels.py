@@ -132,6 +132,11 @@ class Plan:
             offsets=[0, n],
         )
 
+    def labels_of(self, j: int) -> list[int]:
+        """The label positions of term j (``model.params[j]``): its copies, in label order."""
+        base = self.model.params[j]
+        return [q for q, part in enumerate(self.parts) if part[0] == base]
+
     def layout(self) -> ParamLayout:
         """The :class:`ParamLayout` of the labels: key ``p{q}`` (:func:`param_key`, as a single
         session's) for label q; a term with one copy for every sighting is a constant index."""
@@ -139,15 +144,15 @@ class Plan:
         index: list[Any] = []
         weight: list[Any] = []
         prior_keys: list[list[int]] = []
-        for cp in self.copy:
-            u = cp[:1] if cp.size and cp.strides == (0,) else np.unique(cp)
-            if u.size == 1 and u[0] >= 0:
-                index.append(int(u[0]))
+        for j, cp in enumerate(self.copy):
+            labels = self.labels_of(j)
+            if len(labels) == 1 and (cp.strides == (0,) or cp.size == 0 or cp.min() >= 0):
+                index.append(labels[0])
                 weight.append(1.0)
             else:
                 index.append(np.where(cp >= 0, cp, 0).astype(int)[:, None])
                 weight.append((cp >= 0).astype(float)[:, None])
-            prior_keys.append(sorted(int(q) for q in u if q >= 0))
+            prior_keys.append(labels)
         return ParamLayout(
             model=self.model,
             keys=keys,
@@ -270,8 +275,13 @@ def combined_data(sessions: Sequence[Session], sigma_rad: float | None = None) -
 def plan_instruments(plan: Plan, a: int, b: int) -> set[str]:
     """The instruments of sightings a:b (from the theodolite terms' copies)."""
     out: set[str] = set()
-    for cp in plan.copy:
-        for q in cp[a : a + 1] if cp.strides == (0,) else np.unique(cp[a:b]):
-            if q >= 0 and plan.parts[q][1] is not None:
-                out.add(plan.parts[q][1])
+    for j, cp in enumerate(plan.copy):
+        labels = [q for q in plan.labels_of(j) if plan.parts[q][1] is not None]
+        if not labels or b <= a:
+            continue
+        if cp.strides == (0,):
+            seen = {int(cp[a])}
+        else:  # which labels the rows see: one counting pass, not a sort
+            seen = set(np.flatnonzero(np.bincount(cp[a:b] + 1, minlength=plan.k + 1)) - 1)
+        out.update(plan.parts[q][1] for q in labels if q in seen)
     return out
