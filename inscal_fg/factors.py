@@ -961,7 +961,7 @@ def _warm(
     xw = _warm_start(lp, opts, x)
     stride = max(1, lp.n // WARM_START_ROWS)
     info = {
-        "rows": sum(len(range(0, s.n, stride)) for s in lp.sessions),
+        "rows": sum(idx.size for idx in _warm_rows(lp, stride)),
         "stride": stride,
         "used": xw is not None,
         "start_offset_arcsec": None,
@@ -1115,10 +1115,33 @@ on every k-th sighting (:data:`WARM_START_ROWS` of them; :func:`solve_problem`).
 WARM_START_ROWS: int = 10_000
 
 
+def _warm_rows(lp: LabelledProblem, stride: int) -> list[np.ndarray]:
+    """Per session, the rows of the warm start's subsample: every ``stride``-th sighting of
+    each group (session, instrument), so that every label is in it (the rows of two
+    theodolites alternate in a file: every 20th row would be one theodolite's only)."""
+    out = []
+    for m, s in enumerate(lp.sessions):
+        g = (
+            None
+            if lp.plan.group is None
+            else lp.plan.group[lp.plan.offsets[m] : lp.plan.offsets[m + 1]]
+        )
+        if g is None or g.size == 0 or np.all(g == g[0]):
+            out.append(np.arange(0, s.n, stride))
+            continue
+        order = np.argsort(g, kind="stable")
+        gs = g[order]
+        starts = np.r_[0, np.flatnonzero(gs[1:] != gs[:-1]) + 1]
+        rank = np.arange(gs.size) - np.repeat(starts, np.diff(np.r_[starts, gs.size]))
+        out.append(np.sort(order[rank % stride == 0]))
+    return out
+
+
 def _warm_start(lp: LabelledProblem, opts: SolveOptions, x: np.ndarray) -> np.ndarray | None:
     """Start values (keys) for a large problem: :func:`solve_problem` (the same plan rule,
     model, priors, kernel and fixed values; the labels as constants) on every k-th sighting
-    of each session, ~``WARM_START_ROWS`` of them spread over the whole run; a walk's knots
+    of each group (:func:`_warm_rows`), ~``WARM_START_ROWS`` of them spread over the whole
+    run; a walk's knots
     start at its label's value there. From there the full solve's first step is of the order
     of the subsample's sigmas, and Gauss-Newton's next one (quadratic convergence) far below
     its tolerance: on a 10^6-sighting star session the least-squares solve linearizes twice
@@ -1127,7 +1150,7 @@ def _warm_start(lp: LabelledProblem, opts: SolveOptions, x: np.ndarray) -> np.nd
     the same. None when the subsample gives no estimate (the full solve then starts from the
     given start values)."""
     stride = max(1, lp.n // WARM_START_ROWS)
-    subs = [s.subset(np.arange(0, s.n, stride)) for s in lp.sessions]
+    subs = [s.subset(idx) for s, idx in zip(lp.sessions, _warm_rows(lp, stride), strict=True)]
     plan = lp.plan
     try:
         sub_plan = (lp.replan or (lambda ss: Plan.single(lp.model, ss[0].n)))(subs)

@@ -78,10 +78,19 @@ def test_a_large_joint_run_starts_from_the_subsample(monkeypatch):
     monkeypatch.setattr(factors, "_warm_start", spy)
     warm = joint.solve_joint(sessions, model)
     assert len(calls) == 1 and calls[0] is not None
-    assert np.max(np.abs(calls[0] - cold.x)) > 0.05 * ARCSEC  # the start was not the answer
+    offset = np.abs(calls[0] - cold.x) / ARCSEC
+    assert offset.max() > 0.05  # the start was not the answer ...
+    # ... but near it in every label: the subsample has every 6th sighting of each
+    # instrument (the two theodolites' rows alternate: every 6th row is T1's only)
+    assert offset.max() < 5 * cold.sigma_arcsec().max()
     ws = warm.info["warm_start"]
     assert ws["used"] is True and ws["stride"] == 6
-    assert ws["rows"] == sum(len(range(0, s.n, 6)) for s in sessions)
+    per_group = [
+        int(np.ceil(np.count_nonzero(s.extra["instrument"].to_numpy() == i) / 6))
+        for s in sessions
+        for i in ("T1", "T2")
+    ]
+    assert ws["rows"] == sum(per_group)
     assert np.max(np.abs(warm.x - cold.x)) < 1e-8 * ARCSEC
     assert warm.identifiability["status"] == cold.identifiability["status"]
     for w, c in zip(warm.sessions, cold.sessions, strict=True):
