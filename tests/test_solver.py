@@ -127,3 +127,23 @@ def test_the_weighting_diagnosis_names_the_dominating_sighting_in_a_joint_run(tm
     with pytest.raises(EstimationError) as two:
         joint.solve_joint([clean, s], model)
     assert "swamp.csv:7:sigma_az_arcsec: 0.001 dominates the fit" in str(two.value)
+
+
+def test_a_two_instrument_run_evaluates_each_chunk_at_one_parameter_vector():
+    """The rows of two theodolites alternate in the file; the solve puts each instrument's
+    sightings together, so no chunk factor mixes labels (each evaluates the model at one
+    parameter vector, as a single session's: 3x faster at 2 x 100,000 sightings), and hands
+    the per-sighting results back in the file's order."""
+    (night,) = sim.simulate_ship("two-instruments", 4, n=700)
+    s = session_from_frame(night[0], path="two.csv")
+    inst = s.extra["instrument"].to_numpy()
+    assert (inst[1:] != inst[:-1]).mean() > 0.5  # the rows alternate
+    model = Model("level", ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h"))
+    lp = joint._labelled_problem([s], model, {}, None, 60.0)
+    sol = factors.solve_problem(lp, factors.SolveOptions(robust="none"))
+    assert all(cm.constant for cm, _ in sol.problem.chunks)
+    est = joint.solve_joint([s], model, robust="none")
+    X = np.stack([est.x[cp] for cp in lp.plan.copy], axis=1)  # each row's own labels
+    r, _ = joint.combined_data([s]).residual_and_jacobian(X, model, None, False)
+    np.testing.assert_allclose(est.residuals_rad, r, rtol=0, atol=1e-12)
+    assert est.kept.all() and est.weights.shape == (s.n,)
