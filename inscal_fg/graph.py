@@ -200,12 +200,29 @@ class ParamLayout:
     def is_constant(self) -> bool:
         return all(isinstance(ix, int | np.integer) for ix in self.index)
 
+    def take(self, index: np.ndarray | slice) -> ParamLayout:
+        """The layout of the sightings selected by ``index`` (as :meth:`SightingData.take`):
+        the same keys, the per-sighting index and weight arrays sliced."""
+        return ParamLayout(
+            model=self.model,
+            keys=list(self.keys),
+            labels=list(self.labels),
+            index=[ix if isinstance(ix, int | np.integer) else ix[index] for ix in self.index],
+            weight=[
+                w if isinstance(ix, int | np.integer) else np.asarray(w)[index]
+                for ix, w in zip(self.index, self.weight, strict=True)
+            ],
+            prior_keys=[list(p) for p in self.prior_keys],
+        )
+
     def chunk_map(self, start: int, stop: int) -> ChunkMap:
         """The keys sightings ``start:stop`` touch and their local parameter terms."""
         used: list[int] = []
         for ix in self.index:
             if isinstance(ix, int | np.integer):
                 used.append(int(ix))
+            elif _uniform(ix[start:stop]):
+                used.append(int(ix[start, 0]))
             else:
                 used.extend(np.unique(ix[start:stop]).tolist())
         local = sorted(set(used))
@@ -217,6 +234,11 @@ class ParamLayout:
             else:
                 sub_ix = ix[start:stop]
                 sub_w = np.asarray(w)[start:stop]
+                if sub_ix.shape[1] == 1 and _uniform(sub_ix) and _uniform(sub_w):
+                    # every sighting of the chunk sees the same key with the same weight: a
+                    # constant term (the chunk's model at one parameter vector)
+                    terms.append([(pos[int(sub_ix[0, 0])], float(sub_w[0, 0]))])
+                    continue
                 lt = np.vectorize(pos.__getitem__, otypes=[int])(sub_ix)
                 terms.append([(lt[:, s], sub_w[:, s]) for s in range(sub_ix.shape[1])])
         return ChunkMap(
@@ -226,6 +248,11 @@ class ParamLayout:
             keys=[self.keys[g] for g in local],
             terms=terms,
         )
+
+
+def _uniform(a: np.ndarray) -> bool:
+    """All entries of a non-empty array equal."""
+    return a.size > 0 and bool(np.all(a == a.flat[0]))
 
 
 @dataclass
@@ -270,8 +297,8 @@ class ChunkMap:
             for slot, w in tj:
                 if isinstance(slot, int):
                     H[:, :, slot] += w * J[:, :, j]
-                else:
-                    np.add.at(H, (np.arange(n), slice(None), slot), (w[:, None] * J[:, :, j]))
+                else:  # one slot per sighting: (i, slot_i) never repeats, no np.add.at
+                    H[np.arange(n), :, slot] += w[:, None] * J[:, :, j]
         return H
 
 
