@@ -151,7 +151,17 @@ def test_the_cycle_finder_finds_a_cycle_through_a_function_level_relative_import
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("terms", "frames", "limits", "identifiability", "priors"),
     ("stdio", "session", "tpoint", "catalog", "astrometry"),
-    ("results", "graph", "labels", "staging", "factors", "drift", "kalman_ref", "joint", "simulate"),
+    (
+        "results",
+        "graph",
+        "labels",
+        "staging",
+        "factors",
+        "drift",
+        "kalman_ref",
+        "joint",
+        "simulate",
+    ),
     ("calibration", "joint_calibration"),
     ("checks", "joint_checks"),
     ("report", "html_report", "joint_outputs", "writers", "browser"),
