@@ -318,17 +318,18 @@ def build_json(
 
 def estimator_entry(est: joint.JointEstimate, params: dict[str, Any]) -> dict[str, Any]:
     """``estimators.factor_graph`` of a joint run: the single run's entry (docs/compare.md)
-    over the labels. ``params`` carries each label's ``value``, ``sigma`` and ``status`` of the
-    joint ``parameters`` (null when undetermined) and ``determined``; ``derived`` the tilt
-    magnitude and azimuth of each instrument's pair (``I@T1``, ``A_c_deg@T1``); the noise
-    figures are the ``joint`` block's. No ``rejected_rows``: row numbers are per session
-    (``sessions[].rejected_rows``)."""
+    over the labels. ``params`` carries each label's ``value``, ``sigma`` and ``status`` and
+    ``determined``, as a single run's entry does: an undetermined label's ``value`` is the
+    value the solver held it at (its sigma null), where the joint ``parameters`` block has
+    null; ``derived`` the tilt magnitude and azimuth of each instrument's pair (``I@T1``,
+    ``A_c_deg@T1``), likewise; the noise figures are the ``joint`` block's. No
+    ``rejected_rows``: row numbers are per session (``sessions[].rejected_rows``)."""
 
     ident = est.identifiability
     weak = float(ident.get("weak_sigma_arcsec", WEAK_SIGMA_ARCSEC))
     out_params = {
         lab: {
-            "value": rec["value"],
+            "value": float(est.x[est.names.index(lab)] / ARCSEC),
             "sigma": rec["sigma"],
             "status": rec["status"],
             "determined": rec["status"] != "undetermined",
@@ -348,9 +349,7 @@ def estimator_entry(est: joint.JointEstimate, params: dict[str, Any]) -> dict[st
         pair = tilt_derived(float(est.x[q]), float(est.x[j]), C, det, weak)
         suffix = est.names[q][len("tilt_bow") :]
         for key, rec in pair.items():
-            if not det:  # as the labels: no value for what the data do not determine
-                rec = {**rec, "value": None, "sigma": None}
-            derived[key + suffix] = rec
+            derived[key + suffix] = rec  # (undetermined: the held values', as a single run's)
     r = est.residuals_rad
     info = est.info
     return {

@@ -333,8 +333,9 @@ def _joint(doc: dict[str, Any]) -> dict[str, Any]:
         "schema": "joint",
         "model": {"ins_model": doc["model"]["ins_model"], "labels": doc["model"]["labels"]},
         "methods": {
-            "factor_graph": {
-                "params": _params(doc["parameters"]),
+            "factor_graph": {  # the key a single run's summary reads (undetermined: held values)
+                "params": _params(doc["estimators"]["factor_graph"]["params"]),
+                "derived": _params(doc["estimators"]["factor_graph"].get("derived") or {}),
                 "figures": {
                     k: _num(j.get(k))
                     for k in ("s0", "sky_rms_arcsec", "rms_arcsec", "rms_before_arcsec")
