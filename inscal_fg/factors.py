@@ -133,13 +133,7 @@ def build_graph(
     cache = BlockCache(data, model, layout, fixed_rad) if per_sighting else None
     evaluation = Evaluation()
     chunks: list[tuple[ChunkMap, ChunkCache | None]] = []
-    edges = sorted({0, data.n, *(int(e) for e in bounds if 0 < e < data.n)})
-    spans = [
-        (a, min(a + step, hi))
-        for lo, hi in zip(edges[:-1], edges[1:], strict=True)
-        for a in range(lo, hi, step)
-    ]
-    for a, b in spans:
+    for a, b in _spans(data.n, step, bounds):
         cc = cm = None
         if cache is None:
             cm = layout.chunk_map(a, b)
@@ -167,6 +161,23 @@ def build_graph(
     )  # fmt: skip
 
 
+def _spans(n: int, step: int, bounds: Sequence[int] = ()) -> list[tuple[int, int]]:
+    """Blocks ``(a, b)`` of at most ``step`` of n sightings, a new block at every bound."""
+    edges = sorted({0, n, *(int(e) for e in bounds if 0 < e < n)})
+    return [
+        (a, min(a + step, hi))
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True)
+        for a in range(lo, hi, step)
+    ]
+
+
+def _group_bounds(group: np.ndarray | None) -> list[int]:
+    """Where the group changes (the first sighting of each group but the first)."""
+    if group is None or group.size < 2:
+        return []
+    return (np.flatnonzero(group[1:] != group[:-1]) + 1).tolist()
+
+
 # --------------------------------------------------------------------------------------------
 # Solving
 # --------------------------------------------------------------------------------------------
@@ -186,17 +197,18 @@ def parameter_information(
     chunk_size: int = 20000,
     cumulative: bool = False,
     layout: ParamLayout | None = None,
+    bounds: Sequence[int] = (),
 ) -> np.ndarray:
     """Fisher information ``sum_i w_i J_i^T Sigma_i^-1 J_i`` (k, k) rad^-2 of the constant
     parameters x (k,) at the session's geometry (``cumulative``: (N, k, k) running sums).
     ``layout``: x are the values of its keys (labels: a joint problem's), the information is
-    over them (None: the model's parameters)."""
+    over them (None: the model's parameters); ``bounds``: sightings where a block must start
+    (a labelled problem's groups: each block's model at one parameter vector)."""
     w = data.active if weights is None else weights * data.active
     k = model.k if layout is None else len(layout.keys)
     blocks = []
     total = np.zeros((k, k))
-    for a in range(0, data.n, chunk_size):
-        b = min(a + chunk_size, data.n)
+    for a, b in _spans(data.n, chunk_size, bounds):
         J = _chunk_jacobian(data, model, x, fixed_rad, a, b, layout)
         Jw = _whitened(J, data.sky_sigma[a:b], np.sqrt(w[a:b]))
         if cumulative:
@@ -252,11 +264,12 @@ def _geometry_information(
     x: np.ndarray,
     fixed_rad: dict[str, float] | None,
     layout: ParamLayout | None = None,
+    bounds: Sequence[int] = (),
 ) -> np.ndarray:
     """The information the null test is made on: :func:`parameter_information` with the sky
     sigmas clipped to a robust range (:func:`inscal_fg.identifiability.geometry_sigma`)."""
     geo = dataclasses.replace(data, sky_sigma=geometry_sigma(data.sky_sigma, data.active))
-    return parameter_information(geo, model, x, fixed_rad, layout=layout)
+    return parameter_information(geo, model, x, fixed_rad, layout=layout, bounds=bounds)
 
 
 def information_and_geometry(
@@ -266,6 +279,7 @@ def information_and_geometry(
     fixed_rad: dict[str, float] | None = None,
     chunk_size: int = 20000,
     layout: ParamLayout | None = None,
+    bounds: Sequence[int] = (),
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(parameter_information, _geometry_information)`` of the same sightings at the same x
     from one evaluation of the Jacobian (the same numbers, bitwise: the same operations on the
@@ -276,8 +290,7 @@ def information_and_geometry(
     k = model.k if layout is None else len(layout.keys)
     F = np.zeros((k, k))
     G = np.zeros((k, k))
-    for a in range(0, data.n, chunk_size):
-        b = min(a + chunk_size, data.n)
+    for a, b in _spans(data.n, chunk_size, bounds):
         J = _chunk_jacobian(data, model, x, fixed_rad, a, b, layout)
         F += information_from_jacobian(_whitened(J, data.sky_sigma[a:b], sw[a:b]))
         G += information_from_jacobian(_whitened(J, geo[a:b], sw[a:b]))
@@ -810,13 +823,12 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
             f"{lp.place(bad)}: sigma_az/sigma_el not positive (or a sighting at the zenith); "
             "fix the sigma columns"
         )
-    perm, bounds = None, np.zeros(0, dtype=int)
+    perm, g = None, None
     if plan.group is not None:  # the groups' sightings together, no chunk mixing groups
         perm = plan.group_order()
         if perm is not None:
             data, layout = data.take(perm), layout.take(perm)
         g = plan.group if perm is None else plan.group[perm]
-        bounds = np.flatnonzero(g[1:] != g[:-1]) + 1
     chunk = opts.chunk_size if opts.chunk_size is not None else auto_chunk_size(lp.n)
     problem = build_graph(
         data,
@@ -827,8 +839,9 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
         fixed_rad=opts.fixed_rad,
         robust=RobustState(),
         extra_factors=lp.walks["factors"] if lp.walks else (),
-        bounds=bounds.tolist(),
+        bounds=_group_bounds(g),
     )
+    problem.group = g
     for q, (value, sigma) in priors_rad.items():
         problem.graph.add(
             gtsam.PriorFactorVector(
@@ -936,9 +949,11 @@ def _gauge(
     data, plan = problem.data, lp.plan
     stride = slice(None, None, max(1, data.n // NULL_TEST_ROWS))
     sub_layout = _constant_layout(lp, problem, perm).take(stride)
+    sub_group = None if problem.group is None else problem.group[stride]
     F0, G0 = information_and_geometry(
-        data.take(stride), lp.model, x[: plan.k], fixed_rad, layout=sub_layout
-    )
+        data.take(stride), lp.model, x[: plan.k], fixed_rad, layout=sub_layout,
+        bounds=_group_bounds(sub_group),
+    )  # fmt: skip
     ident0 = analyze(F0 + P, plan.names, geometry=G0 + P)
     labels = None if plan.names == list(lp.model.params) else plan.names
     problem.gauge = _gauge_factors(problem, ident0, x, float(np.max(np.diag(F0 + P))), labels)
@@ -1067,7 +1082,10 @@ def _answer_identifiability(
     sub = data.take(slice(None, None, stride))
     sub.active = sub.active * ~st.rejected[::stride]
     layout = _constant_layout(lp, problem, perm).take(slice(None, None, stride))
-    G = _geometry_information(sub, lp.model, x, opts.fixed_rad, layout=layout)
+    sub_group = None if problem.group is None else problem.group[::stride]
+    G = _geometry_information(
+        sub, lp.model, x, opts.fixed_rad, layout=layout, bounds=_group_bounds(sub_group)
+    )
     G = G * (int(kept.sum()) / max(sub.active.sum(), 1.0))
     return staging.identify(
         FP,

@@ -653,6 +653,9 @@ class Problem:
     condensed: bool = False
     """The chunk factors (the first ``len(chunks)`` factors of ``graph``) are condensed
     (:func:`condensed_rows`); :func:`full_row_graph` gives the full-row form."""
+    group: np.ndarray | None = field(default=None, repr=False)
+    """Each sighting's group (a labelled problem's session and instrument:
+    :attr:`inscal_fg.labels.Plan.group`) in the problem's order, or None (one group)."""
 
 
 def full_row_graph(problem: Problem) -> gtsam.NonlinearFactorGraph:
