@@ -1,13 +1,7 @@
 """A session whose ``instrument`` column names one instrument gives the numbers of the same
-file without the column (issue 22: one pipeline).
-
-NOT part of the suite yet: today the column switches to the joint solver, whose answer differs
-(tests/golden/README.md lists by how much). pytest does not collect this file (its name does
-not start with ``test_``); run it by name:
-
-    python -m pytest tests/golden/one_instrument_same.py
-
-The merged pipeline moves it into the suite (as ``tests/test_one_instrument_same.py``).
+file without the column (issue 22: one pipeline): every method's parameters (the factor graph
+and the Kalman references, which run on the one group), s0 and RMS figures, the rejected
+sightings, the identifiability and every check's decision, labels compared without ``@T1``.
 """
 
 from __future__ import annotations
@@ -17,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from test_golden import differences, mg  # noqa: E402
