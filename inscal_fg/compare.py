@@ -26,6 +26,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -616,9 +617,48 @@ def main(argv: list[str] | None = None, prog: str = "python -m inscal_fg.compare
 
 
 def _main(args: argparse.Namespace, argv: list[str]) -> int:
+    """parse -> problem -> solve -> check -> write (a joint run, after the parse: the same
+    steps in :func:`inscal_fg.joint_cli.run`, with the same solver)."""
     if args.list_terms:
         sys.stdout.write(term_list_text())
         return 0
+    opt = parse_options(args)
+    from .joint_cli import wants_joint
+
+    if wants_joint(args):  # several sessions or instruments: one joint graph (docs/joint.md)
+        from .joint_cli import run as run_joint
+
+        args.random_walk = args.random_walk + (["auto"] if opt.rw_auto else [])
+        args.ins_model = "auto" if opt.ins_auto else args.ins_model
+        args.truth = opt.truths
+        return run_joint(args, argv, run_references)
+    problem = read_problem(args, opt)
+    comp, progress = solve(problem, opt, args, argv)
+    with progress.step("model checks"):
+        comp.checks = run_model_checks(comp)
+    numbers = build_json(comp)
+    over_time_numbers(problem.over_time, numbers)
+    return write(numbers, comp, problem, args, progress)
+
+
+@dataclass
+class Options:
+    """What the command line asks, checked before any input is read: the methods (the table's
+    order), the ``auto`` requests of ``--random-walk`` and ``--ins-model`` and the truth files;
+    the random walks and priors of a single run (parsed after the joint branch)."""
+
+    methods: list[str]
+    rw_auto: bool
+    ins_auto: bool
+    truths: list[str]
+    random_walk: dict[str, float] = field(default_factory=dict)
+    priors: dict[str, tuple[float, float]] = field(default_factory=dict)
+
+
+def parse_options(args: argparse.Namespace) -> Options:
+    """The options' own checks (one line, exit 2, before any file is read); ``args`` is
+    normalized in place (``--random-walk auto`` and ``--ins-model auto`` taken out, the
+    ``--params`` of auto in euler's names, one ``--truth`` as a path)."""
     text = ",".join(METHOD_ORDER) if args.methods is None else args.methods
     requested = [m.strip() for m in text.split(",") if m.strip()]
     unknown = [m for m in requested if m not in METHOD_ORDER]
@@ -670,24 +710,40 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         )
     truths = list(args.truth or [])
     args.truth = truths[0] if len(truths) == 1 else None
-    from .joint_cli import wants_joint
+    return Options(methods, rw_auto, ins_auto, truths)
 
-    if wants_joint(args):  # several sessions or instruments: one joint graph (docs/joint.md)
-        from .joint_cli import run as run_joint
 
-        args.random_walk = args.random_walk + (["auto"] if rw_auto else [])
-        args.ins_model = "auto" if ins_auto else args.ins_model
-        args.truth = truths
-        return run_joint(args, argv, run_references)
-    if len(truths) > 1:
+@dataclass
+class Problem:
+    """A single run's inputs, read and accepted: the session (``path`` as given, ``bundled``
+    the example), its truth (or None), the TPOINT model file (or None), the model and its held
+    values, the calibrations over time (``--prior-from``, ``--previous``)."""
+
+    path: str
+    bundled: bool
+    session: Session
+    truth: dict[str, Any] | None
+    truth_file: str
+    has_truth: bool
+    tpoint_model: Any
+    model: Model
+    fixed: dict[str, float]
+    over_time: dict[str, Any]
+
+
+def read_problem(args: argparse.Namespace, opt: Options) -> Problem:
+    """Read the session (and its truth, the model file, the previous calibrations), check the
+    output paths against the inputs, build the model; the reading's warnings are released
+    once every input is accepted."""
+    if len(opt.truths) > 1:
         raise InputError(
-            located(None, None, "--truth", f"given {len(truths)} times for one session",
+            located(None, None, "--truth", f"given {len(opt.truths)} times for one session",
                     "give it once (one truth file per session)")
         )  # fmt: skip
     from .drift import parse_random_walk
 
-    random_walk = parse_random_walk(args.random_walk)
-    priors = parse_priors(args.prior)
+    opt.random_walk = parse_random_walk(args.random_walk)
+    opt.priors = parse_priors(args.prior)
 
     with session_path(args.session) as (path, bundled):
         truth_file = args.truth or str(truth_path_for(path))
@@ -727,70 +783,92 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     if args.model:
         tpoint_model = read_model(args.model)
     model, fixed = build_model(args, session, tpoint_model)
-    for name in list(priors) + list(random_walk):
+    for name in list(opt.priors) + list(opt.random_walk):
         if name not in model.params:
             raise InputError(
                 located(
                     None,
                     None,
-                    "--prior" if name in priors else "--random-walk",
+                    "--prior" if name in opt.priors else "--random-walk",
                     f"{name} is not an estimated parameter ({' '.join(model.params)})",
                     "add it to --params or drop the option",
                 )
             )
-    over_time = calibrations_over_time(args, model, methods)
+    over_time = calibrations_over_time(args, model, opt.methods)
     release_warnings()  # the inputs are accepted: the reading's warnings, before the work
+    return Problem(
+        path, bundled, session, truth, truth_file, has_truth, tpoint_model, model, fixed, over_time
+    )
+
+
+def solve(
+    problem: Problem, opt: Options, args: argparse.Namespace, argv: list[str]
+) -> tuple[Comparison, Progress]:
+    """Every method asked for on the problem (the model chosen first under ``auto``); the
+    runs as a :class:`~inscal_fg.report.Comparison`. EstimationError when none gives an
+    estimate."""
+    session, model = problem.session, problem.model
     opts = {
-        "prior_gaussian": over_time["prior_gaussian"],
-        "priors": priors,
+        "prior_gaussian": problem.over_time["prior_gaussian"],
+        "priors": opt.priors,
         "robust": args.robust,
         "sigma_arcsec": None,
-        "random_walk": random_walk,
+        "random_walk": opt.random_walk,
         "knot_s": args.knot_s,
         "trust_sigmas": bool(args.trust_sigmas),
         "weak_sigma_arcsec": float(args.weak_sigma_arcsec),
-        "fixed": fixed,
+        "fixed": problem.fixed,
         "history": bool(args.report)
         or (bool(args.plot) and Path(args.plot).suffix.lower() not in IMAGE_SUFFIXES),
     }
     progress = Progress(enabled=not args.quiet)
     auto: dict[str, Any] = {}
-    if ins_auto or rw_auto:
+    random_walk = opt.random_walk
+    if opt.ins_auto or opt.rw_auto:
         with progress.step("choosing the model (auto)"):
-            model, knot_s = choose_auto(session, model, opts, ins_auto, rw_auto, auto)
+            model, knot_s = choose_auto(session, model, opts, opt.ins_auto, opt.rw_auto, auto)
         opts["knot_s"] = knot_s
         random_walk = opts["random_walk"]
-    runs = run_methods(session, model, methods, opts, progress)
+    runs = run_methods(session, model, opt.methods, opts, progress)
     for name, run in runs.items():
         if run.estimate is not None and run.estimate.info.get("history_note"):
             print(f"warning: {name}: {run.estimate.info['history_note']}", file=sys.stderr)
     if not any(r.status == "ok" for r in runs.values()):
         why = "; ".join(f"{m}: {r.error}" for m, r in runs.items())
         raise EstimationError(f"no method produced an estimate ({why})")
-
     comp = Comparison(
         session=session,
         model=model,
         runs=runs,
-        session_file=str(path),
-        bundled=bundled,
+        session_file=str(problem.path),
+        bundled=problem.bundled,
         robust=args.robust,
-        priors=priors,
+        priors=opt.priors,
         random_walk=random_walk,
         knot_s=args.knot_s,
-        truth=truth,
-        truth_file=truth_file if has_truth else None,
+        truth=problem.truth,
+        truth_file=problem.truth_file if problem.has_truth else None,
         command=["inscal_fg.compare"] + argv,
         azimuth_zero=args.azimuth_zero,
         auto=auto,
     )
     comp.knot_s = opts["knot_s"]
-    with progress.step("model checks"):
-        comp.checks = run_model_checks(comp)
-    numbers = build_json(comp)
-    over_time_numbers(over_time, numbers)
-    result = writers.RunResult(numbers, args, comp=comp, fixed=fixed, template=tpoint_model,
-                               notes=over_time["notes"], progress=progress.step)  # fmt: skip
+    return comp, progress
+
+
+def write(
+    numbers: dict[str, Any],
+    comp: Comparison,
+    problem: Problem,
+    args: argparse.Namespace,
+    progress: Progress,
+) -> int:
+    """Every output asked for, each by its one registered writer (inscal_fg.writers), the
+    table unless quiet; the exit status the checks give."""
+    result = writers.RunResult(numbers, args, comp=comp, fixed=problem.fixed,
+                               template=problem.tpoint_model,
+                               notes=problem.over_time["notes"],
+                               progress=progress.step)  # fmt: skip
     writers.write_all(result)  # every output asked for, each by its one registered writer
     if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(comp, numbers))
