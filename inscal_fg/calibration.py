@@ -40,7 +40,7 @@ import numpy as np
 from . import __version__, stdio
 from .errors import EstimationError, InputError, located, plain
 from .factors import GaussianPrior
-from .frames import ARCSEC, INS_PARAMS, Model
+from .frames import ARCSEC, INS_PARAMS, LATENCY, Model
 from .guard import run
 from .joint import split_label
 from .limits import PARAM_ARCSEC
@@ -640,7 +640,7 @@ def check(cal: Any, where: str) -> None:
             c.bad("fixed", f"{c._show(fixed)} is not an object {{NAME: arcsec}}")
         ins_names = INS_PARAMS["euler"] + INS_PARAMS["level"]
         for n, val in fixed.items():
-            if n not in ins_names and not is_term(n):
+            if n not in ins_names and n != LATENCY and not is_term(n):
                 try:
                     lookup(n)
                     why = f"unknown term {n!r}"

@@ -26,6 +26,12 @@ INS models: ``euler`` (the INS reports ``angle_true + offset`` for roll, pitch a
 ``level`` (the reported level frame is rotated, ``R_LB_reported = Exp(eps) R_LB_true`` with
 ``eps = (eps_n, eps_e, eps_d)`` about North, East, Down).
 
+The INS time delay ``latency`` (either INS model): the INS values of a row stamped ``t_s`` are
+the attitude at ``t_s - latency``, so the attitude at the sighting is the reported one at
+``t_s + latency``, to first order ``att_rep(t_s) + latency * rate_rep(t_s)`` (``rates``, rad/s,
+of roll, pitch and heading; :meth:`inscal_fg.session.Session.attitude_rates`). Its internal value
+is ``ms * ARCSEC`` (so every "arcsec" conversion of the parameter paths reads milliseconds).
+
 All angles are radians inside this module; names without a unit suffix are radians.
 Parameter vectors are ordered as :attr:`Model.params`.
 """
@@ -58,13 +64,25 @@ DEFAULT_PARAMS: dict[str, tuple[str, ...]] = {
     "level": ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h"),
 }
 """The usual parameter set of each INS model (tube flexure tf, tx left out)."""
+LATENCY = "latency"
+"""The INS-to-theodolite time delay (ms; positive: the INS output is late), either INS model."""
+LATENCY_S_PER_UNIT = 1e-3 / ARCSEC
+"""Seconds per internal unit of ``latency``: its internal value is ``ms * ARCSEC``, so the
+"arcsec" conversions of priors, fixed values, reports and files read milliseconds."""
+PARAM_UNITS: dict[str, str] = {LATENCY: "ms"}
+"""The unit of a parameter shown where it is not arcsec."""
+
+
+def param_unit(name: str) -> str:
+    """The unit a parameter's value and sigma are shown in: ``ms`` for latency, else arcsec."""
+    return PARAM_UNITS.get(name, "arcsec")
 
 
 def is_param(name: str, ins_model: str | None = None) -> bool:
     """True if ``name`` is a parameter: an INS offset (of ``ins_model``, or of either model) or
     a theodolite term of :mod:`inscal_fg.terms` (declared, or a harmonic term)."""
     ins = INS_PARAMS[ins_model] if ins_model else INS_PARAMS["euler"] + INS_PARAMS["level"]
-    return name in ins or _terms.is_term(name)
+    return name in ins or name == LATENCY or _terms.is_term(name)
 
 
 _EX = np.array([1.0, 0.0, 0.0])
@@ -246,7 +264,7 @@ class Model:
             object.__setattr__(self, "params", DEFAULT_PARAMS[self.ins_model])
         object.__setattr__(self, "params", tuple(self.params))
         for name in self.params:
-            if name in INS_PARAMS[self.ins_model] or _terms.is_term(name):
+            if name in INS_PARAMS[self.ins_model] or name == LATENCY or _terms.is_term(name):
                 continue
             other = "level" if self.ins_model == "euler" else "euler"
             if name in INS_PARAMS[other]:
@@ -270,7 +288,8 @@ class Model:
     @property
     def reading_terms(self) -> tuple[str, ...]:
         """The estimated reading terms (theodolite terms other than the tilt), in model order."""
-        return tuple(n for n in self.params if n not in INS_PARAMS[self.ins_model] + TILT_PARAMS)
+        skip = INS_PARAMS[self.ins_model] + TILT_PARAMS + (LATENCY,)
+        return tuple(n for n in self.params if n not in skip)
 
 
 def _values(
@@ -285,7 +304,7 @@ def _values(
     if x.ndim == 2 and x.shape[0] != n:
         raise ValueError(f"per-sighting parameters have {x.shape[0]} rows, expected {n}")
     vals: dict[str, np.ndarray | float] = dict.fromkeys(
-        INS_PARAMS[model.ins_model] + TILT_PARAMS, 0.0
+        INS_PARAMS[model.ins_model] + TILT_PARAMS + (LATENCY,), 0.0
     )
     other = INS_PARAMS["level" if model.ins_model == "euler" else "euler"]
     for name, v in (fixed or {}).items():
@@ -300,12 +319,15 @@ def _values(
     return vals
 
 
+_NOT_READING = frozenset(INS_PARAMS["euler"] + INS_PARAMS["level"] + (LATENCY,))
+
+
 def _reading_terms(vals: dict[str, np.ndarray | float]) -> list[tuple[_terms.Term, object]]:
     """The reading terms among ``vals`` with their values: declared terms in table order (the
     order of the sums in the model), then harmonic terms in the order given."""
     out = [(_terms.TERMS[n], vals[n]) for n in _terms.READING_TERM_NAMES if n in vals]
     for name, v in vals.items():
-        if name not in _terms.TERMS and name not in INS_PARAMS["euler"] + INS_PARAMS["level"]:
+        if name not in _terms.TERMS and name not in _NOT_READING:
             out.append((_terms.lookup(name), v))
     return out
 
@@ -389,6 +411,7 @@ def predict_reading(
     model: Model,
     fixed: dict[str, float] | None = None,
     jacobian: bool = False,
+    rates: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Predict the theodolite reading of N sightings, exactly.
 
@@ -400,6 +423,9 @@ def predict_reading(
         gives each sighting its own values (time-varying biases).
     fixed : values (rad) of parameters not estimated; missing ones are zero.
     jacobian : also return d(reading)/dx, shape (N, 2, k), rows (azimuth, elevation).
+    rates : (N, 3) rates of the reported roll, pitch and heading (rad/s), for ``latency``: the
+        attitude at the sighting is ``reported + latency * rates`` (first order; None: zero
+        rates, so latency has no effect and a zero partial).
 
     Returns
     -------
@@ -412,6 +438,13 @@ def predict_reading(
     ce = np.cos(ref_el)
     u_L = (ce * np.cos(ref_az), ce * np.sin(ref_az), -np.sin(ref_el))
 
+    # the INS time delay: the reported attitude at t_s + latency (first order in the rates)
+    if rates is not None:
+        rates = np.asarray(rates, dtype=float)
+        dt = np.asarray(v[LATENCY]) * LATENCY_S_PER_UNIT  # seconds
+        roll = np.asarray(roll) + dt * rates[:, 0]
+        pitch = np.asarray(pitch) + dt * rates[:, 1]
+        heading = np.asarray(heading) + dt * rates[:, 2]
     # INS: the true deck attitude from the reported one, then u_B = R_LB_true^T u_L
     if model.ins_model == "euler":
         R = _ZYX(
@@ -431,11 +464,23 @@ def predict_reading(
                 "dpitch": R.rx_t((b[2], zero, -b[0])),
                 "dheading": R.rx_t(R.ry_t((-a[1], a[0], zero))),
             }
+            # d u_B / d (reported roll, pitch, heading): minus the offsets' partials
+            d_att = tuple(tuple(-c for c in d_ins[m]) for m in INS_PARAMS["euler"])
     else:
         eps = np.stack(np.broadcast_arrays(v["eps_n"], v["eps_e"], v["eps_d"]), -1)
         R_rep = _ZYX(np.asarray(roll), np.asarray(pitch), np.asarray(heading))
         w = _mat_vec(so3_exp(eps), u_L)
         u_B = R_rep.t(w)
+        if jacobian and LATENCY in model.params:
+            # u_B = Rx^T Ry^T Rz^T w: the same partials as the euler offsets', sign reversed
+            zero = np.zeros(n)
+            a = R_rep.rz_t(w)
+            b = R_rep.ry_t(a)
+            d_att = (
+                (zero, u_B[2], -u_B[1]),
+                R_rep.rx_t((-b[2], zero, b[0])),
+                R_rep.rx_t(R_rep.ry_t((a[1], -a[0], zero))),
+            )
         if jacobian:
             # u_B = R_rep^T Exp(eps) u_L ;  d u_B/d eps_j = -R_rep^T (w x J_l(eps)[:, j])
             Jl = so3_left_jacobian(eps)
@@ -444,6 +489,15 @@ def predict_reading(
                 col = (Jl[..., 0, j], Jl[..., 1, j], Jl[..., 2, j])
                 d = R_rep.t(_cross(w, col))
                 d_ins[name] = (-d[0], -d[1], -d[2])
+    if jacobian and LATENCY in model.params:
+        # d u_B / d latency = sum_i (d u_B / d att_i) rate_i * LATENCY_S_PER_UNIT
+        if rates is None:
+            d_ins[LATENCY] = (np.zeros(n), np.zeros(n), np.zeros(n))
+        else:
+            k_r = [rates[:, i] * LATENCY_S_PER_UNIT for i in range(3)]
+            d_ins[LATENCY] = tuple(
+                k_r[0] * d_att[0][c] + k_r[1] * d_att[1][c] + k_r[2] * d_att[2][c] for c in range(3)
+            )
 
     # theodolite tilt: u_T = Exp(-tau) u_B, tau = (tilt_stbd, -tilt_bow, 0)
     tau = tilt_rotvec(v["tilt_bow"], v["tilt_stbd"])
@@ -520,10 +574,14 @@ def residual_and_jacobian(
     model: Model,
     fixed: dict[str, float] | None = None,
     jacobian: bool = True,
+    rates: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Sky residual (N, 2) of the theodolite readings (rad) and, if asked, its Jacobian
-    d r / d x (N, 2, k). The azimuth row is scaled by cos(obs_el), a constant of the data."""
-    paz, pel, J = predict_reading(ref_az, ref_el, roll, pitch, heading, x, model, fixed, jacobian)
+    d r / d x (N, 2, k). The azimuth row is scaled by cos(obs_el), a constant of the data.
+    ``rates``: the attitude rates for ``latency`` (:func:`predict_reading`)."""
+    paz, pel, J = predict_reading(
+        ref_az, ref_el, roll, pitch, heading, x, model, fixed, jacobian, rates
+    )
     r = sky_residual(obs_az, obs_el, paz, pel)
     if J is None:
         return r, None
@@ -559,14 +617,22 @@ def correct_reading(
     model: Model,
     fixed: dict[str, float] | None = None,
     iterations: int = 8,
+    rates: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Invert the model: the local-level az/el (rad) of what the theodolite read, given the
     INS-reported attitude and calibrated parameters. The inverse of :func:`predict_reading`
-    (the elevation terms tf and tx are inverted by Newton iteration)."""
+    (the elevation terms tf and tx are inverted by Newton iteration). ``rates`` (N, 3) rad/s:
+    the attitude rates that carry ``latency`` (None: no delay correction)."""
     read_az = np.atleast_1d(np.asarray(read_az, dtype=float))
     read_el = np.atleast_1d(np.asarray(read_el, dtype=float))
     n = read_az.shape[0]
     v = _full_values(model, x, fixed, n)
+    if rates is not None:
+        rates = np.asarray(rates, dtype=float)
+        dt = v[LATENCY] * LATENCY_S_PER_UNIT
+        roll = np.asarray(roll) + dt * rates[:, 0]
+        pitch = np.asarray(pitch) + dt * rates[:, 1]
+        heading = np.asarray(heading) + dt * rates[:, 2]
     # (A_read, E_read) = (A_T, E_T) + reading terms  ->  solve for (A_T, E_T) by Newton's
     # method with the model's own 2x2 slope (the terms are small: a few steps suffice)
     reading = _reading_terms(v)

@@ -28,7 +28,7 @@ import pandas as pd
 
 from . import __version__
 from .errors import InputError, located
-from .frames import ARCSEC, Model, tilt_polar
+from .frames import ARCSEC, PARAM_UNITS, Model, tilt_polar
 from .identifiability import status_of
 from .outputs import _jsonable, atomic_write, atomic_write_text
 from .results import (
@@ -566,6 +566,8 @@ def label_records(comp: Comparison, fg: dict[str, Any] | None) -> dict[str, dict
             "instrument": None,
             "session": None,
         }
+        if "unit" in p:
+            rec["unit"] = p["unit"]
         if name in (fg.get("series") or {}):
             rec["random_walk"] = {
                 "value_is": "the value at the last sighting",
@@ -781,6 +783,8 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
         label = (
             "A_c (deg)" if p == "A_c_deg" else p + ("*" if p in obj["model"]["random_walk"] else "")
         )
+        if p in PARAM_UNITS:  # latency: milliseconds, not arcsec
+            label += " " + PARAM_UNITS[p]
         row = [label.ljust(w_name)]
         shown = False
         for m in methods:

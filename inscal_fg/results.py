@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .frames import ARCSEC, Model
+from .frames import ARCSEC, PARAM_UNITS, Model
 from .identifiability import WEAK_SIGMA_ARCSEC, status_of
 
 if TYPE_CHECKING:
@@ -108,6 +108,8 @@ class Estimate:
         for j, name in enumerate(self.model.params):
             s = None if sig is None or not np.isfinite(sig[j]) else float(sig[j] / ARCSEC)
             out[name] = {"value": float(self.x[j] / ARCSEC), "sigma": s, "status": status[j]}
+            if name in PARAM_UNITS:  # latency: its internal value is ms * ARCSEC
+                out[name]["unit"] = PARAM_UNITS[name]
         return out
 
 
