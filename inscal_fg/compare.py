@@ -34,7 +34,7 @@ import numpy as np
 from . import guard
 from .command import FIGURE_OPTIONS, STRICT_EXIT, check_outputs, read_input  # noqa: F401
 from .errors import EstimationError, InputError, located
-from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model
+from .frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, LATENCY, THEODOLITE_PARAMS, Model
 from .guard import hold_warning, release_warnings
 from .limits import check_weak_sigma
 from .outputs import protect, same_file, to_stdout
@@ -56,6 +56,7 @@ from .report import (
 from .results import Estimate
 from .session import (
     Session,
+    latency_warnings,
     time_origin_utc,  # noqa: F401
 )
 from .stdio import STDIN_NAME, is_stdin, resolve
@@ -511,6 +512,11 @@ def run_kalman_paper(session: Session, model: Model, opts: dict[str, Any]) -> Es
     ok, _ = _accepted_kwargs(fn, kwargs)
     est = fn(session, **ok)
     est.weak_sigma_arcsec = float(opts.get("weak_sigma_arcsec", 60.0))
+    if LATENCY in model.params or (opts.get("fixed") or {}).get(LATENCY):
+        est.info["latency"] = (
+            "ignored: the paper's pipeline has no time-delay term (it takes the logged attitude "
+            "as the attitude at the sighting)"
+        )
     return est
 
 
@@ -738,6 +744,9 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     if args.model:
         tpoint_model = read_model(args.model)
     model, fixed = build_model(args, session, tpoint_model)
+    if LATENCY in model.params or (fixed or {}).get(LATENCY):
+        for w in latency_warnings(session):
+            hold_warning(w)
     for name in list(priors) + list(random_walk):
         if name not in model.params:
             raise InputError(

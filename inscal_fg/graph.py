@@ -107,6 +107,7 @@ class SightingData:
     active: np.ndarray
     t_s: np.ndarray
     row: np.ndarray
+    rate: np.ndarray | None = None  # (N, 3) attitude rates (rad/s) for latency, or None
 
     @property
     def n(self) -> int:
@@ -124,12 +125,16 @@ class SightingData:
         return frames.residual_and_jacobian(
             self.obs_az[rows], self.obs_el[rows], self.ref_az[rows], self.ref_el[rows],
             self.roll[rows], self.pitch[rows], self.heading[rows], x, model, fixed_rad, jacobian,
+            None if self.rate is None else self.rate[rows],
         )  # fmt: skip
 
     def take(self, index: np.ndarray | slice) -> SightingData:
         """The sightings selected by an index array or slice (copies)."""
         return SightingData(
-            **{f: np.array(getattr(self, f)[index]) for f in self.__dataclass_fields__}
+            **{
+                f: None if getattr(self, f) is None else np.array(getattr(self, f)[index])
+                for f in self.__dataclass_fields__
+            }
         )
 
     @classmethod
@@ -156,6 +161,7 @@ class SightingData:
             active=np.ones(n),
             t_s=np.asarray(session.t_s, dtype=float),
             row=np.asarray(session.row),
+            rate=session.attitude_rates(),
         )
 
 

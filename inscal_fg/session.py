@@ -25,7 +25,14 @@ import pandas as pd
 
 from . import limits, stdio
 from .errors import InputError, located, printable, quoted, shortened
-from .frames import Model, azel_to_vector, reading_to_level, residual_and_jacobian, wrap_2pi
+from .frames import (
+    LATENCY,
+    Model,
+    azel_to_vector,
+    reading_to_level,
+    residual_and_jacobian,
+    wrap_2pi,
+)
 from .limits import check_rows
 
 
@@ -65,10 +72,67 @@ class Session:
     warnings: list[str] = field(default_factory=list)
     source_format: str = "csv"
     sha256: str | None = None
+    ins_rate: np.ndarray | None = None
+    """(N, 3) rates of the reported roll, pitch, heading (rad/s) from the optional columns
+    ``ins_*_rate_dps``, or None (then :meth:`attitude_rates` interpolates the INS series)."""
+    _rates: tuple[np.ndarray, dict] | None = field(
+        default=None, init=False, repr=False, compare=False
+    )
+    _rate_parent: tuple[Session, np.ndarray] | None = field(
+        default=None, init=False, repr=False, compare=False
+    )
 
     @property
     def n(self) -> int:
         return int(self.row.shape[0])
+
+    def attitude_rates(self) -> np.ndarray:
+        """(N, 3) rates of the reported roll, pitch and heading (rad/s), computed once and kept:
+        the rate columns where the session has them, else the derivative of the cubic spline of
+        each angle over ``t_s`` (:func:`interpolated_rates`); 0 where a sighting has no rate
+        (:meth:`rate_info`). A subset takes its parent's rates (its neighbours are the file's)."""
+        return self._rate_pair()[0]
+
+    def rate_info(self) -> dict:
+        """How :meth:`attitude_rates` were formed: ``source`` (``columns`` | ``interpolated``),
+        ``n_without`` (sightings with no rate: their latency partial is 0), ``gap_s``."""
+        return self._rate_pair()[1]
+
+    def _rate_pair(self) -> tuple[np.ndarray, dict]:
+        if self._rates is None:
+            if self._rate_parent is not None:
+                parent, mask = self._rate_parent
+                rates, info = parent._rate_pair()
+                without = parent._rates[1].get("_without")
+                sub = {k: v for k, v in info.items() if k != "_without"}
+                if without is not None:
+                    sub["n_without"] = int(np.count_nonzero(without[mask]))
+                    sub["_without"] = without[mask]
+                self._rates = (rates[mask], sub)
+                self._rate_parent = None
+            elif self.ins_rate is not None:
+                info = {"source": "columns", "n_without": 0, "gap_s": None}
+                self._rates = (np.asarray(self.ins_rate, dtype=float), info)
+            else:
+                seg = None if self.pass_id is None else np.asarray(self.pass_id).astype(str)
+                rates, ok, gap_s = interpolated_rates(
+                    self.t_s, self.roll, self.pitch, self.heading, seg
+                )
+                info = {
+                    "source": "interpolated",
+                    "n_without": int(np.count_nonzero(~ok)),
+                    "gap_s": gap_s,
+                    "_without": ~ok,
+                }
+                self._rates = (rates, info)
+        return self._rates
+
+    def latency_rates(self, model: Model, fixed: dict | None) -> np.ndarray | None:
+        """:meth:`attitude_rates` if the model estimates or holds a latency, else None (no
+        cost: a model without latency never needs the rates)."""
+        if LATENCY in model.params or (fixed and fixed.get(LATENCY)):
+            return self.attitude_rates()
+        return None
 
     def residual_and_jacobian(
         self,
@@ -80,9 +144,11 @@ class Session:
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """:func:`frames.residual_and_jacobian` of these sightings (or of ``rows`` of them):
         sky residual of the readings (N, 2) rad and its Jacobian (N, 2, k)."""
+        rates = self.latency_rates(model, fixed)
         return residual_and_jacobian(
             self.theo_az[rows], self.theo_el[rows], self.ref_az[rows], self.ref_el[rows],
             self.roll[rows], self.pitch[rows], self.heading[rows], x, model, fixed, jacobian,
+            None if rates is None else rates[rows],
         )  # fmt: skip
 
     def subset(self, mask: np.ndarray) -> Session:
@@ -91,7 +157,7 @@ class Session:
         def pick(a):
             return None if a is None else a[mask]
 
-        return Session(
+        out = Session(
             path=self.path,
             row=self.row[mask],
             t_s=self.t_s[mask],
@@ -111,7 +177,181 @@ class Session:
             warnings=list(self.warnings),
             source_format=self.source_format,
             sha256=self.sha256,
+            ins_rate=pick(self.ins_rate),
         )
+        out._rate_parent = (self, mask)  # the rates of the whole series, when asked
+        return out
+
+
+RATE_COLUMNS: tuple[str, ...] = (
+    "ins_roll_rate_dps",
+    "ins_pitch_rate_dps",
+    "ins_heading_rate_dps",
+)
+"""Optional rates of the reported attitude (deg/s), all three or none (for ``latency``)."""
+MAX_RATE_DPS = 100.0
+"""Largest |rate| accepted (deg/s): beyond it the cell is a unit mistake (rad/s? deg/min?)."""
+RATE_GAP_FACTOR = 5.0
+"""A neighbour more than this many median time steps away ends an interpolation segment."""
+RATE_MIN_SAMPLES = 4
+"""Fewest distinct times a segment needs for a rate (the cubic through four samples)."""
+
+
+def interpolated_rates(
+    t_s: np.ndarray,
+    roll: np.ndarray,
+    pitch: np.ndarray,
+    heading: np.ndarray,
+    segment: np.ndarray | None = None,
+    gap_s: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rates (N, 3) rad/s of roll, pitch and heading from the series itself, with a mask of
+    the sightings that have one and the gap used.
+
+    The series is cut into segments: by ``segment`` (the pass labels) and wherever consecutive
+    times are more than ``gap_s`` apart (default ``RATE_GAP_FACTOR`` times the median step).
+    In each segment every angle (heading unwrapped) is interpolated over its distinct times by
+    a C2 cubic spline whose end slopes are those of the cubic through the first (last) four
+    samples; the rate is the spline's derivative at each sighting's time (sightings at the same
+    time share it). A segment with fewer than ``RATE_MIN_SAMPLES`` distinct times gives no rate
+    (0, mask False): such a sighting says nothing about the delay. One banded solve for all
+    segments at once: O(N) time and memory."""
+    from scipy.linalg import solve_banded
+
+    t = np.asarray(t_s, dtype=float)
+    n = t.shape[0]
+    rates = np.zeros((n, 3))
+    ok = np.zeros(n, dtype=bool)
+    if n == 0:
+        return rates, ok, float("nan")
+    in_order = bool(np.all(t[1:] >= t[:-1]))
+    order = np.arange(n) if in_order else np.argsort(t, kind="stable")
+    ts = t if in_order else t[order]
+    dt = np.diff(ts)
+    if segment is not None:  # a new segment where the label changes (in time order)
+        lab = np.asarray(segment)
+        lab = lab if in_order else lab[order]
+        same_seg = lab[1:] == lab[:-1]
+    else:
+        same_seg = np.ones(n - 1, dtype=bool)
+    seg = np.concatenate([[0], np.cumsum(~same_seg)])
+    if gap_s is None:
+        pos = dt[same_seg & (dt > 0)]
+        gap_s = RATE_GAP_FACTOR * float(np.median(pos)) if pos.size else float("inf")
+    new_time = np.ones(n, dtype=bool)
+    new_time[1:] = ~same_seg | (dt > 0)
+    knot = np.cumsum(new_time) - 1  # the distinct (segment, time) of each sorted row
+    first = np.flatnonzero(new_time)
+    m = first.size
+    counts = np.diff(np.append(first, n))
+    y = np.stack([np.asarray(a, dtype=float) for a in (roll, pitch, heading)], -1)
+    if not in_order:
+        y = y[order]
+    y[:, 2] = np.unwrap(y[:, 2])
+    if m == n:
+        yk = y
+    else:  # equal times (several instruments): their mean
+        yk = np.add.reduceat(y, first, axis=0) / counts[:, None]
+    tk = ts[first]
+    sk = seg[first]
+    start = np.ones(m, dtype=bool)
+    start[1:] = (sk[1:] != sk[:-1]) | (np.diff(tk) > gap_s)
+    seg_id = np.cumsum(start) - 1
+    seg_start = np.flatnonzero(start)
+    seg_len = np.diff(np.append(seg_start, m))
+    pos_in = np.arange(m) - seg_start[seg_id]
+    length = seg_len[seg_id]
+    good = length >= RATE_MIN_SAMPLES
+    slope = np.zeros((m, 3))
+    if np.any(good):
+        slope = _spline_slopes(tk, yk, pos_in, length, good, solve_banded)
+    if in_order and m == n:
+        return slope, good, float(gap_s)
+    rates[order] = slope[knot]
+    ok[order] = good[knot]
+    return rates, ok, float(gap_s)
+
+
+RATE_WARN_FRACTION = 0.05
+"""Share of sightings without a rate above which a latency fit says so."""
+RATE_MAX_STEP_S = 1.0
+"""Median time step above which interpolated rates are said to be doubtful (a roll of 8 s
+period needs steps well below a second for a cubic spline to follow it)."""
+
+
+def latency_warnings(session: Session) -> list[str]:
+    """What a latency fit should know about the session's rates: many sightings without a rate
+    (they carry no information on the delay) or a series too sparse for the interpolant."""
+    info = session.rate_info()
+    out = []
+    where = session.path or "session"
+    if info["n_without"] > RATE_WARN_FRACTION * session.n:
+        out.append(
+            f"{where}: {info['n_without']} of {session.n} sightings have no attitude rate "
+            f"(fewer than {RATE_MIN_SAMPLES} samples between gaps of more than "
+            f"{info['gap_s']:.3g} s): they carry no information on latency; log the rate "
+            "columns ins_*_rate_dps or sight in longer passes"
+        )
+    if info["source"] == "interpolated" and session.n > 1:
+        step = float(np.median(np.diff(np.sort(session.t_s))))
+        if step > RATE_MAX_STEP_S:
+            out.append(
+                f"{where}: the INS attitude is sampled every {step:.3g} s (median): rates "
+                "interpolated from it follow the ship's roll poorly; latency may be biased; "
+                "log the rate columns ins_*_rate_dps"
+            )
+    return out
+
+
+def _end_slope(tk: np.ndarray, yk: np.ndarray, idx: np.ndarray, step: int) -> np.ndarray:
+    """Derivative at knots ``idx`` of the cubic through them and the next three (``step`` +1)
+    or the previous three (-1): Lagrange weights ``L_j'(t_0)``."""
+    nodes = [idx + step * j for j in range(4)]
+    t0 = tk[nodes[0]]
+    out = np.zeros((idx.size, 3))
+    for j in range(4):
+        tj = tk[nodes[j]]
+        if j == 0:
+            w = sum(1.0 / (t0 - tk[nodes[k]]) for k in range(1, 4))
+        else:
+            num = np.ones(idx.size)
+            den = np.ones(idx.size)
+            for k in range(4):
+                if k != j:
+                    den = den * (tj - tk[nodes[k]])
+                    if k != 0:
+                        num = num * (t0 - tk[nodes[k]])
+            w = num / den
+        out += w[:, None] * yk[nodes[j]]
+    return out
+
+
+def _spline_slopes(tk, yk, pos_in, length, good, solve_banded) -> np.ndarray:
+    """Slopes of the C2 cubic splines of all good segments (one tridiagonal system; the rows
+    of segment ends and of knots without a rate are identity rows with the given slope)."""
+    m = tk.shape[0]
+    ab = np.zeros((3, m))
+    rhs = np.zeros((m, 3))
+    if m >= 3:  # every row as an interior row first (slices: no copies of index arrays)
+        h = np.diff(tk)
+        d = np.diff(yk, axis=0) / h[:, None]
+        h0, h1 = h[:-1], h[1:]
+        ab[1, 1:-1] = 2.0 * (h0 + h1)
+        ab[0, 2:] = h0  # row i, column i + 1 (upper diagonal)
+        ab[2, :-2] = h1  # row i, column i - 1 (lower diagonal)
+        rhs[1:-1] = 3.0 * (h1[:, None] * d[:-1] + h0[:, None] * d[1:])
+    first = good & (pos_in == 0)
+    last = good & (pos_in == length - 1)
+    other = np.flatnonzero(~good | first | last)
+    ab[1, other] = 1.0
+    ab[0, other[other + 1 < m] + 1] = 0.0
+    ab[2, other[other >= 1] - 1] = 0.0
+    rhs[other] = 0.0
+    f = np.flatnonzero(first)
+    rhs[f] = _end_slope(tk, yk, f, 1)
+    e = np.flatnonzero(last)
+    rhs[e] = _end_slope(tk, yk, e, -1)
+    return solve_banded((1, 1), ab, rhs, check_finite=False)
 
 
 # ============================================================================================
@@ -149,6 +389,11 @@ KNOWN_COLUMNS: tuple[str, ...] = (
     + EOP_COLUMNS
     + SIGMA_COLUMNS
     + ("pass_id",)
+    + (
+        "ins_roll_rate_dps",
+        "ins_pitch_rate_dps",
+        "ins_heading_rate_dps",
+    )
 )
 """Every column name the reader interprets; any other column is carried through untouched."""
 
@@ -1262,7 +1507,7 @@ def session_from_frame(
     )  # fmt: skip
 
     # ---- the Session ------------------------------------------------------------------
-    fields = set(REQUIRED_COLUMNS + TIME_COLUMNS + REF_COLUMNS + SIGMA_COLUMNS) | {
+    fields = set(REQUIRED_COLUMNS + TIME_COLUMNS + REF_COLUMNS + SIGMA_COLUMNS + RATE_COLUMNS) | {
         "star",
         "pass_id",
     }
@@ -1293,6 +1538,9 @@ def session_from_frame(
         extra=extra,
         warnings=warnings_out,
         source_format="csv",
+        ins_rate=np.stack([v[c] * _DEG for c in RATE_COLUMNS], -1)
+        if RATE_COLUMNS[0] in v
+        else None,
     )
 
 
@@ -1365,6 +1613,16 @@ def _check_header(
                     "add lat_deg and lon_deg (and height_m) of each sighting, or give "
                     "ref_az_deg and ref_el_deg",
                 )
+    rate_given = [c for c in RATE_COLUMNS if c in columns]
+    if rate_given and len(rate_given) < len(RATE_COLUMNS):
+        lack = [c for c in RATE_COLUMNS if c not in columns]
+        _fail(
+            path,
+            1,
+            lack[0],
+            f"{' and '.join(rate_given)} given but {' and '.join(lack)} missing",
+            "give all three INS rate columns (deg/s) or none",
+        )
     for c in ("sigma_az_arcsec", "sigma_el_arcsec"):
         other = "sigma_el_arcsec" if c == "sigma_az_arcsec" else "sigma_az_arcsec"
         if c in columns and other not in columns:
@@ -1450,6 +1708,16 @@ def _numbers(cells: _Cells, columns: set[str]) -> dict[str, np.ndarray]:
             )
     if "t_s" in v:
         cells.in_range("t_s", v["t_s"], -limits.T_S, limits.T_S, "give the time in seconds")
+    for c in RATE_COLUMNS:
+        if c in v:
+            cells.in_range(
+                c,
+                v[c],
+                -MAX_RATE_DPS,
+                MAX_RATE_DPS,
+                "give the INS attitude rate in degrees per second (a ship turns slower than "
+                f"{MAX_RATE_DPS:g} deg/s)",
+            )
     ranges = {
         "pressure_hpa": (0.0, 1200.0, "pressure in hPa (0 turns refraction off)"),
         "temp_c": (-90.0, 60.0, "air temperature in degrees Celsius"),
@@ -1843,6 +2111,9 @@ def session_to_frame(session: Session) -> pd.DataFrame:
     if session.sigma_az is not None and session.sigma_el is not None:
         out["sigma_az_arcsec"] = session.sigma_az / _ARCSEC
         out["sigma_el_arcsec"] = session.sigma_el / _ARCSEC
+    if session.ins_rate is not None:
+        for i, c in enumerate(RATE_COLUMNS):
+            out[c] = session.ins_rate[:, i] / _DEG
     if session.star is not None:
         out["star"] = session.star
     if session.pass_id is not None:
