@@ -70,9 +70,11 @@ class PlanResult:
     summary: dict[str, Any]
 
     def to_json(self) -> dict[str, Any]:
+        units = {n: frames.PARAM_UNITS[n] for n in self.model.params if n in frames.PARAM_UNITS}
         return {
             "model": {"ins_model": self.model.ins_model, "params": list(self.model.params)},
             "sigma_arcsec": self.sigma_arcsec,
+            **({"units": units} if units else {}),  # latency: its sigma is in ms
             "status": dict(self.identifiability.get("status", {})),
             "weak_sigma_arcsec": self.identifiability.get("weak_sigma_arcsec"),
             "identifiability": self.identifiability,
@@ -393,6 +395,8 @@ def format_plan(res: PlanResult) -> str:
     for name, sig in res.sigma_arcsec.items():
         text = "undetermined" if sig is None else f"{sig:.3g}"
         flag = "  weak" if status.get(name) == "weak" else ""
+        if name in frames.PARAM_UNITS:  # latency: ms
+            text += f" {frames.PARAM_UNITS[name]}"
         lines.append(f"{name:<12}{text:>26}{flag}")
     if "weak" in status.values():
         thr = res.identifiability.get("weak_sigma_arcsec")

@@ -66,6 +66,10 @@ TRUTH_FORMAT = "inscal_fg.simulate truth v1"
 
 _DEG = np.pi / 180.0
 _CHUNK = 50_000
+MAX_LATENCY_MS = 1000.0
+"""Largest |latency| the simulator makes (ms)."""
+_RATE_STEP_S = 1e-4
+"""Step of the central difference that gives the written rate columns (error ~1e-9 deg/s)."""
 
 
 @dataclass(frozen=True)
@@ -140,6 +144,8 @@ class Scenario:
     """Sightings outside this theodolite (deck) elevation range cannot be made and are dropped."""
     write_sigma: bool = False
     """Write ``sigma_az_arcsec sigma_el_arcsec`` columns (the nominal noise) into the session."""
+    write_rates: bool = False
+    """Write the INS rate columns ``ins_*_rate_dps`` (the exact rates of the logged attitude)."""
 
     def validated(self) -> Scenario:
         """Check the settings; raise :class:`InputError` with what to fix."""
@@ -179,6 +185,13 @@ class Scenario:
                         f"use one of {' '.join(allowed)} or a term of the term table "
                         "(docs/terms.md)",
                     )
+        if abs(self.params_arcsec.get(frames.LATENCY, 0.0)) > MAX_LATENCY_MS:
+            raise bad(
+                f"latency {self.params_arcsec[frames.LATENCY]:g} ms",
+                f"give a delay within +-{MAX_LATENCY_MS:g} ms",
+            )
+        if frames.LATENCY in self.drift_arcsec_per_sqrt_s:
+            raise bad("a random walk of latency", "the delay is a constant (--param latency=MS)")
         fractions = (self.outlier_fraction, self.outlier_pass_fraction, self.dropout_fraction)
         if not all(0 <= f < 1 for f in fractions):
             raise bad(
@@ -411,6 +424,34 @@ PRESETS: dict[str, dict[str, Any]] = {
         drift_arcsec_per_sqrt_s={"droll": 0.1, "dpitch": 0.1, "dheading": 0.1},
         schuler_amp_arcsec=5.0,
         drift_knot_s=1.0,
+    ),
+    "latency": dict(
+        description=(
+            "A rolling ship at 10 Hz whose INS output is 5 ms late (--param latency=MS): roll "
+            "6 deg in 8 s (up to 4.7 deg/s), pitch 2 deg in 6 s, yaw 1 deg; 8 fixed directions, "
+            "four headings, passes of 20 s; the theodolite errors of cruise; 3 arcsec noise."
+        ),
+        n=2000,
+        rate_hz=10.0,
+        pass_duration_s=20.0,
+        slew_s=10.0,
+        sky="fixed",
+        ref_az_deg=(10.0, 100.0, 190.0, 280.0, 55.0, 145.0, 235.0, 325.0),
+        ref_el_deg=(25.0, 40.0, 55.0, 70.0, 30.0, 45.0, 60.0, 35.0),
+        heading_profile="steps",
+        heading_deg=(0.0, 90.0, 180.0, 270.0),
+        roll_amp_deg=(6.0,),
+        roll_period_s=(8.0,),
+        roll_phase_deg=(0.0,),
+        pitch_amp_deg=(2.0,),
+        pitch_period_s=(6.0,),
+        pitch_phase_deg=(30.0,),
+        yaw_amp_deg=1.0,
+        yaw_period_s=12.0,
+        speed_kn=0.0,
+        ins_model="euler",
+        params_arcsec={**_CRUISE_PARAMS, "latency": 5.0},
+        sigma_arcsec=3.0,
     ),
 }
 """Preset scenarios: overrides of the :class:`Scenario` defaults (see docs/simulator.md)."""
@@ -692,11 +733,18 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
     t = t_us / 1e6
     n_pass = int(k[-1]) + 1
     course = _heading_base(sc, t, k, n_pass)
-    heading_true = course + sc.yaw_amp_deg * _DEG * np.sin(
-        2 * np.pi * t / sc.yaw_period_s + rng_ship.uniform(0, 2 * np.pi)
-    )
-    roll_true = _sinusoids(t, sc.roll_amp_deg, sc.roll_period_s, sc.roll_phase_deg)
-    pitch_true = _sinusoids(t, sc.pitch_amp_deg, sc.pitch_period_s, sc.pitch_phase_deg)
+    yaw_phase = rng_ship.uniform(0, 2 * np.pi)
+
+    def true_attitude(tt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The true roll, pitch, heading (rad) at times ``tt`` (the passes of ``k``)."""
+        yaw = sc.yaw_amp_deg * _DEG * np.sin(2 * np.pi * tt / sc.yaw_period_s + yaw_phase)
+        return (
+            _sinusoids(tt, sc.roll_amp_deg, sc.roll_period_s, sc.roll_phase_deg),
+            _sinusoids(tt, sc.pitch_amp_deg, sc.pitch_period_s, sc.pitch_phase_deg),
+            _heading_base(sc, tt, k, n_pass) + yaw,
+        )
+
+    roll_true, pitch_true, heading_true = true_attitude(t)
 
     # --- sky: the true local-level direction of the star
     cols: dict[str, Any] = {"t_s": t}
@@ -713,6 +761,9 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
     roll_rep, pitch_rep, heading_rep = _reported_attitude(
         sc, roll_true, pitch_true, heading_true, x
     )
+    # the logged INS values: with a delay, the reported attitude of t_s - latency (the exact
+    # attitude functions at the shifted time); the readings below use the undelayed one
+    logged, rates = _logged_attitude(sc, t, x, (roll_rep, pitch_rep, heading_rep), true_attitude)
     # --- outliers: the theodolite sighted another star, 0.1-1 deg from the logged one
     # (single sightings, or whole passes that tracked the wrong star)
     outlier, sight_az, sight_el = _outliers(sc, rng_out, rng_out_pass, k, ref_az, ref_el)
@@ -729,9 +780,10 @@ def simulate(scenario: Scenario, seed: int) -> tuple[pd.DataFrame, dict]:
     if not keep.any():
         raise InputError(f"scenario {sc.name!r}: every sighting was dropped; lower the dropouts")
 
+    if rates is not None:
+        cols.update({c: np.rad2deg(rates[:, i]) for i, c in enumerate(_RATE_COLUMNS)})
     table = _table(
-        sc, cols, k, star_names, az_read, el_read, roll_rep, pitch_rep, heading_rep, ref_az,
-        ref_el, keep,
+        sc, cols, k, star_names, az_read, el_read, *logged, ref_az, ref_el, keep,
     )  # fmt: skip
     truth = _truth(
         sc, seed, model, t, x, k, keep, outlier, course, star_names, const, series,
@@ -800,6 +852,34 @@ def _reported_attitude(
         roll_rep, pitch_rep, heading_rep = frames.attitude_from_matrix(R_rep)
 
     return roll_rep, pitch_rep, heading_rep
+
+
+_RATE_COLUMNS = ("ins_roll_rate_dps", "ins_pitch_rate_dps", "ins_heading_rate_dps")
+
+
+def _logged_attitude(sc: Scenario, t: np.ndarray, x: np.ndarray, reported: tuple, true_attitude):
+    """The INS values logged with each sighting and, if ``write_rates``, their rates (rad/s):
+    the reported attitude at ``t - latency`` (``reported`` itself without a delay). The INS
+    errors ``x`` are taken at ``t`` (a random walk moves nothing in a few ms)."""
+    latency_s = sc.params_arcsec.get(frames.LATENCY, 0.0) * 1e-3
+
+    def at(tt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return _reported_attitude(sc, *true_attitude(tt), x)
+
+    logged = at(t - latency_s) if latency_s else reported
+    rates = None
+    if sc.write_rates:
+        h = _RATE_STEP_S
+        plus, minus = at(t - latency_s + h), at(t - latency_s - h)
+        rates = np.stack(
+            [
+                (plus[0] - minus[0]) / (2 * h),
+                (plus[1] - minus[1]) / (2 * h),
+                frames.wrap_pi(plus[2] - minus[2]) / (2 * h),
+            ],
+            -1,
+        )
+    return logged, rates
 
 
 def _outliers(
@@ -897,7 +977,7 @@ def _table(
         "t_s", "utc", "pass_id", "star", "theo_az_deg", "theo_el_deg", "ins_roll_deg",
         "ins_pitch_deg", "ins_heading_deg", "lat_deg", "lon_deg", "height_m", "pressure_hpa",
         "temp_c", "rel_humidity", "wavelength_um", "ref_az_deg", "ref_el_deg", "sigma_az_arcsec",
-        "sigma_el_arcsec",
+        "sigma_el_arcsec", *_RATE_COLUMNS,
     ]  # fmt: skip
     table = pd.DataFrame({c: cols[c] for c in order if c in cols}).iloc[np.flatnonzero(keep)]
     table = table.reset_index(drop=True)
