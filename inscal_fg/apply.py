@@ -54,11 +54,20 @@ from .calibration import (  # noqa: F401 (re-exported: callers import them from 
     save_calibration,
 )
 from .errors import EstimationError, InputError, located
-from .frames import ARCSEC, Model, bridge_variance, correct_reading, wrap_pi
+from .frames import ARCSEC, LATENCY, Model, bridge_variance, correct_reading, wrap_pi
 from .guard import run
 from .joint_calibration import instruments, view
 from .outputs import atomic_write, check_paths, protect, same_file, stdout_taken
-from .session import MAX_ROLL_PITCH_DEG, _Cells, _fail, _parse_csv_text, _parse_utc
+from .session import (
+    MAX_RATE_DPS,
+    MAX_ROLL_PITCH_DEG,
+    RATE_COLUMNS,
+    _Cells,
+    _fail,
+    _parse_csv_text,
+    _parse_utc,
+    interpolated_rates,
+)
 from .stdio import check_input_file, resolve
 
 TRACK_COLUMNS: tuple[str, ...] = (
@@ -162,14 +171,16 @@ def correct_with_sigma(
     x: np.ndarray,
     cov: np.ndarray | None,
     fixed: dict[str, float] | None = None,
+    rates: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Corrected local-level (az, el) (rad, :func:`frames.correct_reading`) and their 2x2
     covariance (N, 2, 2) rad^2 from the calibration covariance: ``C = J cov J^T`` with
     ``J = d(az, el)/dx`` by central differences (step 1 arcsec, wrapped azimuth), vectorized
     over the rows. ``x`` (k,) or per row (N, k), ``cov`` (k, k) or per row (N, k, k) (a
-    time-varying calibration, :func:`track_state`). None without a covariance."""
+    time-varying calibration, :func:`track_state`). None without a covariance. ``rates``
+    (N, 3) rad/s: the attitude rates that carry a calibrated ``latency``."""
     args = (read_az, read_el, roll, pitch, heading)
-    az, el = correct_reading(*args, x, model, fixed)
+    az, el = correct_reading(*args, x, model, fixed, rates=rates)
     if cov is None:
         return az, el, None
     n = np.atleast_1d(az).shape[0]
@@ -177,8 +188,8 @@ def correct_with_sigma(
     for j in range(model.k):
         dx = np.zeros(model.k)
         dx[j] = _STEP_RAD
-        az_p, el_p = correct_reading(*args, x + dx, model, fixed)
-        az_m, el_m = correct_reading(*args, x - dx, model, fixed)
+        az_p, el_p = correct_reading(*args, x + dx, model, fixed, rates=rates)
+        az_m, el_m = correct_reading(*args, x - dx, model, fixed, rates=rates)
         J[:, 0, j] = wrap_pi(az_p - az_m) / (2 * _STEP_RAD)
         J[:, 1, j] = (el_p - el_m) / (2 * _STEP_RAD)
     if np.ndim(cov) == 3:
@@ -186,6 +197,45 @@ def correct_with_sigma(
     else:
         C = np.einsum("nik,kl,njl->nij", J, cov, J)
     return az, el, C
+
+
+def track_rates(
+    df: pd.DataFrame, v: dict[str, np.ndarray], time_origin_utc: str | None, warnings: list[str]
+) -> np.ndarray:
+    """The attitude rates (N, 3) rad/s a calibrated ``latency`` needs: the log's rate columns
+    ``ins_*_rate_dps`` (all three or none), else the session reader's interpolant over the
+    log's times (:func:`inscal_fg.session.interpolated_rates`: a cubic spline per segment,
+    gaps of 5 median steps; rows without a rate get no delay correction, said in a warning)."""
+    where = df.attrs.get("path")
+    lines = df.attrs.get("file_lines", np.arange(len(df)) + 2)
+    given = [c for c in RATE_COLUMNS if c in df.columns]
+    if given:
+        if len(given) < len(RATE_COLUMNS):
+            lack = [c for c in RATE_COLUMNS if c not in df.columns]
+            _fail(where, 1, lack[0], f"{' and '.join(given)} given but {lack[0]} missing",
+                  "give all three INS rate columns (deg/s) or none")  # fmt: skip
+        cells = _Cells(df, where, np.asarray(lines))
+        out = []
+        for c in RATE_COLUMNS:
+            r = cells.numbers(c)
+            cells.in_range(c, r, -MAX_RATE_DPS, MAX_RATE_DPS, "give the rate in deg/s")
+            out.append(np.radians(r))
+        return np.stack(out, -1)
+    t = track_times(df, time_origin_utc)
+    if t is None:
+        _fail(where, 1, "t_s", "the calibration has latency (the INS time delay), so each row "
+              "needs its time or its attitude rates",
+              "add t_s or utc, or the columns ins_roll_rate_dps ins_pitch_rate_dps "
+              "ins_heading_rate_dps")  # fmt: skip
+    rates, ok, gap = interpolated_rates(
+        t, v["ins_roll_deg"], v["ins_pitch_deg"], v["ins_heading_deg"]
+    )
+    if not ok.all():
+        warnings.append(
+            f"{where}: {int((~ok).sum())} rows have no attitude rate (fewer than 4 samples "
+            f"between gaps of more than {gap:.3g} s): corrected without the delay"
+        )
+    return rates
 
 
 def track_times(df: pd.DataFrame, time_origin_utc: str | None) -> np.ndarray | None:
@@ -446,6 +496,9 @@ def _correct(
         )
     if cov is None:
         warnings.append(f"{cal_path}: no covariance; sigma columns left empty")
+    rates = None
+    if LATENCY in model.params or (fixed or {}).get(LATENCY):
+        rates = track_rates(df, v, tracks.get("time_origin_utc") if tracks else None, warnings)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # checked below
         az, el, C = correct_with_sigma(
             v["theo_az_deg"],
@@ -457,6 +510,7 @@ def _correct(
             x,
             cov,
             fixed,
+            rates,
         )
     if not (np.all(np.isfinite(az)) and np.all(np.isfinite(el))):
         bad = int(np.flatnonzero(~(np.isfinite(az) & np.isfinite(el)))[0])
