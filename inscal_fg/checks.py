@@ -54,7 +54,7 @@ import numpy as np
 from . import drift, factors
 from .errors import EstimationError
 from .factors import NOMINAL_SIGMA_ARCSEC, SightingData, information_and_geometry
-from .frames import ARCSEC, INS_PARAMS, Model
+from .frames import ARCSEC, INS_PARAMS, LATENCY, Model
 from .identifiability import analyze
 from .kalman_ref import split_passes
 from .results import METHOD_LABELS, Estimate, fixed_of, per_sighting_x, sky_residuals
@@ -997,6 +997,101 @@ def check_whiteness(
 
 
 # --------------------------------------------------------------------------------------------
+# INS time delay (issue 23): residuals that follow the attitude rates
+# --------------------------------------------------------------------------------------------
+LATENCY_STEP_MS = 1e-3
+"""Step (ms) of the central difference that gives the residuals' latency partial."""
+LATENCY_MIN_INFO_MS = 1000.0
+"""The test is not applicable when the session would give the delay a sigma above this (ms):
+the ship hardly moves, so no delay shows."""
+
+
+def check_latency(session: Session, fr: FitResiduals, model: Model) -> Check:
+    """The score test of a delay left out of the model: the regression of the normalized
+    residuals on the latency partial (d r / d latency, the attitude partials times the
+    rates), after projecting out the fitted parameters' columns. Under a right model the
+    statistic ``z = a_perp . z_res / |a_perp|`` is standard normal; it fails beyond the
+    two-sided ``ALPHA`` quantile. Not applicable when latency is in the model, for a static
+    mount (no INS), a time-varying fit, or a session without rates (a calm ship)."""
+
+    def na(why: str) -> Check:
+        return Check("latency", "not_applicable", message=why)
+
+    if LATENCY in model.params:
+        return na("latency is estimated")
+    if session.source_format == "tpoint":
+        return na("a static mount: no INS, no delay")
+    if fr.A is None:
+        return na("a time-varying fit: the delay test needs a constant fit")
+    if fr.idx.size < 2 or session.rate_info()["n_without"] == session.n:
+        return na("no attitude rates (passes too short)")
+    x = per_sighting_x(fr.est, session.t_s)
+    held = dict(fixed_of(fr.est) or {})
+    if held.get(LATENCY):
+        return na("latency is held at a value")
+    step = LATENCY_STEP_MS * ARCSEC
+    w = fr.sky_sigma * fr.s0
+    a = np.zeros((fr.idx.size, 2))
+    for sign in (1.0, -1.0):  # central difference: the residuals at +-step
+        held_l = {**held, LATENCY: sign * step}
+        for sl, r, _ in model_chunks(session, fr.idx, model, np.asarray(x), held_l, False):
+            a[sl] += sign * r / (2.0 * step)
+    a = (a / w).ravel()
+    A = fr.A.reshape(-1, model.k)
+    z = fr.z.ravel()
+    Aa = A.T @ a
+    b = np.linalg.pinv(A.T @ A, rcond=1e-12) @ Aa
+    info = float(a @ a - b @ Aa)  # |a_perp|^2, whitened, per (ms * ARCSEC)^2
+    sigma_ms = 1.0 / (math.sqrt(info) * ARCSEC) if info > 0 else math.inf
+    if not sigma_ms < LATENCY_MIN_INFO_MS:
+        return na(
+            f"the ship hardly moves: a delay would have a sigma of {sigma_ms:.3g} ms, "
+            "no delay shows in the residuals"
+        )
+    # r(L) ~ r + a L: the least-squares delay is -a_perp.z / |a_perp|^2
+    score = -float(a @ z - b @ (A.T @ z))
+    zstat = score / math.sqrt(info)
+    delay_ms = score / info / ARCSEC
+    z_crit = norm_isf(ALPHA / 2)
+    stat = {"z": zstat, "delay_ms": delay_ms, "sigma_ms": sigma_ms}
+    thr = {"z_max": z_crit}
+    if abs(zstat) > z_crit:
+        return Check(
+            "latency",
+            "failed",
+            stat,
+            thr,
+            f"the residuals follow the attitude rates ({zstat:.1f} sigma): an INS time delay of "
+            f"about {delay_ms:.3g} +- {sigma_ms:.2g} ms",
+            "add latency to --params (the INS-to-theodolite time delay, docs/conventions.md)",
+        )
+    return Check(
+        "latency",
+        "passed",
+        stat,
+        thr,
+        f"no INS time delay shows ({delay_ms:.3g} +- {sigma_ms:.2g} ms, {zstat:.1f} sigma)",
+    )
+
+
+def merge_latency(wh: Check, lat: Check) -> None:
+    """Carry the latency test into the whiteness check (the check list and its golden
+    decisions stay as they are): its verdict under ``details.latency``; when it fails, the
+    whiteness check fails with its message first and its advice before any other (a delay
+    looks like structure within passes and is no drift)."""
+    wh.details["latency"] = lat.as_dict()
+    if not lat.failed:
+        return
+    wh.statistic["latency_z"] = lat.statistic["z"]
+    wh.threshold["latency_z_max"] = lat.threshold["z_max"]
+    if wh.failed:
+        wh.message = f"{lat.message}; {wh.message}"
+        wh.advice = lat.advice + ("; then " + wh.advice if wh.advice else "")
+    else:
+        wh.status, wh.message, wh.advice = "failed", lat.message, lat.advice
+
+
+# --------------------------------------------------------------------------------------------
 # INS model
 # --------------------------------------------------------------------------------------------
 def other_ins_model(model: Model) -> Model | None:
@@ -1788,6 +1883,7 @@ def run_checks(comp: Any) -> list[Check]:
         fr = fit_residuals(comp.session, est)
         out.append(check_noise(comp.session, est))
         wh = check_whiteness(fr, est.model, comp.random_walk)
+        merge_latency(wh, check_latency(comp.session, fr, est.model))
         out.append(wh)
         drifting = bool(wh.details.get("drifting"))
         ins = check_ins_model(comp.session, est, comp.priors, drifting, fr=fr)

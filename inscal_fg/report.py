@@ -754,7 +754,8 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
         pri = ", ".join(
             f"{n} = {p['value']:g} +- {p['sigma']:g}" for n, p in obj["model"]["priors"].items()
         )
-        lines.append(f"priors (arcsec): {pri}")
+        ms = "".join(f"; {n} {u}" for n, u in PARAM_UNITS.items() if n in obj["model"]["priors"])
+        lines.append(f"priors (arcsec{ms}): {pri}")
     for what, choice in (obj["model"].get("auto") or {}).items():
         lines += _wrap(f"{what} auto: {choice.get('text', '')}", "", "  ")
     if obj["model"]["random_walk"]:
@@ -817,7 +818,9 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
                 row.append(_fmt(err, w_e))
         lines.append(" ".join(row).rstrip())
     lines.append(
-        "(arcsec; +- is 1 sigma"
+        "(arcsec"
+        + "".join(f", {n} in {u}" for n, u in PARAM_UNITS.items() if n in params)
+        + "; +- is 1 sigma"
         + ("; the paper's pipeline gives no sigma" if "kalman_paper" in methods else "")
         + ("; '-' no value" if truth else "")
         + ")"
