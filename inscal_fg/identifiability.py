@@ -286,6 +286,12 @@ def _advice(group: set[str], ins_model: str | None) -> str:
         tips.append("sight stars on other headings (a turn separates INS level errors from tilt)")
     if group & {"dpitch", "dheading", "eps_d"} and group & {"tilt_bow", "g"}:
         tips.append("more roll/pitch motion separates them")
+    if "latency" in group:
+        tips.append(
+            "the INS time delay shows only through the attitude rates: a ship that does not "
+            "move gives no information on it (sight while the ship rolls and pitches, or give "
+            "--prior latency=MS+-SIGMA from the INS data sheet)"
+        )
     if group & {"c", "b", "g", "h", "tf", "tx"} and not tips:
         tips.append("sight stars over a wider elevation range")
     if not (ins_model == "euler" and {"droll", "tilt_stbd"} == group):

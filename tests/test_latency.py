@@ -237,6 +237,8 @@ def test_a_calm_ship_gives_no_information_on_the_delay():
     est = factors.solve(s, model)
     assert est.params_arcsec()["latency"]["status"] == "undetermined"
     assert "latency" in est.identifiability["undetermined"]
+    notes = " ".join(str(n) for n in est.identifiability.get("notes", []))
+    assert "a ship that does not move gives no information on it" in notes
     barely = {**calm, "roll_amp_deg": (0.0005,), "roll_period_s": (8.0,), "roll_phase_deg": (0.0,)}
     s, _ = _latency_session(seed=2, n=800, **barely)
     est = factors.solve(s, model)
