@@ -1131,7 +1131,9 @@ def _gauge_pins(session: Session, kept: np.ndarray, model: Model, x0: np.ndarray
     same choice of parameter (the largest loading)."""
 
     sample = kept[:: max(1, kept.size // 10000)]
-    data = SightingData.from_session(session.subset(sample), NOMINAL_SIGMA_ARCSEC * ARCSEC)
+    data = SightingData.from_session(
+        session.subset(sample), NOMINAL_SIGMA_ARCSEC * ARCSEC, model=model
+    )
     F0, G0 = information_and_geometry(data, model, x0, None)
     ident = analyze(F0, model.params, geometry=G0)
     pinned: list[int] = []

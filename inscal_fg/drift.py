@@ -779,8 +779,10 @@ def _sorted_session(session: Session) -> Session:
     return session.subset(np.argsort(t, kind="stable"))
 
 
-def _sighting_data(session: Session, sigma_arcsec: float | None) -> tuple[SightingData, str]:
-    data = SightingData.from_session(session, ARCSEC)
+def _sighting_data(
+    session: Session, sigma_arcsec: float | None, model: Model, fixed: dict | None
+) -> tuple[SightingData, str]:
+    data = SightingData.from_session(session, ARCSEC, model=model, fixed=fixed)
     if sigma_arcsec is not None:
         if not sigma_arcsec > 0:
             raise InputError(f"--sigma-arcsec {sigma_arcsec:g}: must be a positive number")
@@ -820,7 +822,7 @@ def _batch(
     session = _sorted_session(session)
     priors_rad = _check_priors(dm, priors)
     fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
-    data, noise = _sighting_data(session, sigma_arcsec)
+    data, noise = _sighting_data(session, sigma_arcsec, dm.model, fixed)
     source = {"given": "given", "session sigmas": "session"}.get(noise, "estimated")
     if data.t_s.size:  # the knots are bounded before any is allocated
         span = float(np.max(data.t_s) - np.min(data.t_s))
@@ -1105,7 +1107,7 @@ class IncrementalDrift:
                 f"{session.path or 'session'}:{int(session.row[0])}:t_s: the incremental mode "
                 "takes sightings in time order; this one is older than the previous ones"
             )
-        data, noise = _sighting_data(session, self.sigma_arcsec)
+        data, noise = _sighting_data(session, self.sigma_arcsec, self.dm.model, self.fixed_rad)
         if noise.startswith("estimated"):
             raise InputError(
                 f"{session.path or 'session'}: the incremental mode needs the noise level: give "

@@ -802,7 +802,7 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
     sigma_nom = (
         opts.sigma_arcsec if opts.sigma_arcsec is not None else NOMINAL_SIGMA_ARCSEC
     ) * ARCSEC
-    data = combined_data(lp.sessions, sigma_nom)
+    data = combined_data(lp.sessions, sigma_nom, model=model, fixed=opts.fixed)
     ok = np.isfinite(data.sky_sigma) & (data.sky_sigma > 0)
     if not np.all(ok):
         bad = int(np.argmax(~ok.all(1)))

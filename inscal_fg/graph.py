@@ -138,9 +138,19 @@ class SightingData:
         )
 
     @classmethod
-    def from_session(cls, session: Session, sigma_rad: float | None = None) -> SightingData:
+    def from_session(
+        cls,
+        session: Session,
+        sigma_rad: float | None = None,
+        *,
+        model: Model | None = None,
+        fixed: dict[str, float] | None = None,
+    ) -> SightingData:
         """From a Session: its per-sighting sigmas if it has them, else ``sigma_rad`` on both
-        components (the nominal noise, ``NOMINAL_SIGMA_ARCSEC`` if None)."""
+        components (the nominal noise, ``NOMINAL_SIGMA_ARCSEC`` if None). With a ``model``
+        (and its held values ``fixed``), the attitude rates only when it estimates or holds a
+        ``latency`` (:meth:`Session.latency_rates`: 0.8 s at 10^6 sightings that a model
+        without it does not pay; ``rate`` None); without, always."""
         n = session.n
         if session.sigma_az is not None and session.sigma_el is not None:
             sig = np.stack(
@@ -161,7 +171,9 @@ class SightingData:
             active=np.ones(n),
             t_s=np.asarray(session.t_s, dtype=float),
             row=np.asarray(session.row),
-            rate=session.attitude_rates(),
+            rate=(
+                session.attitude_rates() if model is None else session.latency_rates(model, fixed)
+            ),
         )
 
 

@@ -372,7 +372,7 @@ def joint_information(
     ({label: rad}, zeros elsewhere) with per-component sky noise ``sigma_arcsec`` (or the
     sessions' sigma columns): the joint CRLB is its inverse. For ``plan``."""
     plan = plan_params(sessions, model, **plan_kw)
-    data = combined_data(sessions, sigma_arcsec * ARCSEC)
+    data = combined_data(sessions, sigma_arcsec * ARCSEC, model=model)
     layout = plan.layout()
     problem = factors.build_graph(data, model, layout, chunk_size=factors.auto_chunk_size(data.n))
     v = np.array([(x_rad or {}).get(nm, 0.0) for nm in plan.names])

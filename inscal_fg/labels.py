@@ -261,10 +261,17 @@ def plan_params(
     return Plan(model, names, parts, copy, instruments, len(sessions), offsets, group)
 
 
-def combined_data(sessions: Sequence[Session], sigma_rad: float | None = None) -> SightingData:
+def combined_data(
+    sessions: Sequence[Session],
+    sigma_rad: float | None = None,
+    *,
+    model: Model | None = None,
+    fixed: dict[str, float] | None = None,
+) -> SightingData:
     """The sightings of all sessions, one after another, as one :class:`SightingData`
-    (times and rows stay those of each session)."""
-    parts = [SightingData.from_session(s, sigma_rad) for s in sessions]
+    (times and rows stay those of each session; ``model``, ``fixed``: which need the
+    attitude rates, as :meth:`SightingData.from_session`)."""
+    parts = [SightingData.from_session(s, sigma_rad, model=model, fixed=fixed) for s in sessions]
     if len(parts) == 1:
         return parts[0]
     return SightingData(

@@ -102,7 +102,7 @@ def crlb(
 
     x = np.zeros(model.k) if x is None else np.asarray(x, dtype=float)
     sig = (sigma_arcsec if sigma_arcsec is not None else 1.0) * ARCSEC
-    data = SightingData.from_session(session, sig)
+    data = SightingData.from_session(session, sig, model=model, fixed=fixed)
     fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
     priors_rad = {k: (v * ARCSEC, s * ARCSEC) for k, (v, s) in (priors or {}).items()}
     F = parameter_information(data, model, x, fixed_rad) + _prior_information(model, priors_rad)
