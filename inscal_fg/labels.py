@@ -274,9 +274,12 @@ def combined_data(
     parts = [SightingData.from_session(s, sigma_rad, model=model, fixed=fixed) for s in sessions]
     if len(parts) == 1:
         return parts[0]
-    return SightingData(
-        **{f: np.concatenate([getattr(p, f) for p in parts]) for f in parts[0].__dataclass_fields__}
-    )
+
+    def joined(f: str) -> np.ndarray | None:  # (the rates are None where no model needs them)
+        arrays = [getattr(p, f) for p in parts]
+        return None if any(a is None for a in arrays) else np.concatenate(arrays)
+
+    return SightingData(**{f: joined(f) for f in parts[0].__dataclass_fields__})
 
 
 def plan_instruments(plan: Plan, a: int, b: int) -> set[str]:
