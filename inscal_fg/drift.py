@@ -780,7 +780,10 @@ def _sorted_session(session: Session) -> Session:
 
 
 def _sighting_data(
-    session: Session, sigma_arcsec: float | None, model: Model, fixed: dict | None
+    session: Session,
+    sigma_arcsec: float | None,
+    model: Model | None = None,
+    fixed: dict | None = None,
 ) -> tuple[SightingData, str]:
     data = SightingData.from_session(session, ARCSEC, model=model, fixed=fixed)
     if sigma_arcsec is not None:
