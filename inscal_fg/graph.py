@@ -107,6 +107,7 @@ class SightingData:
     active: np.ndarray
     t_s: np.ndarray
     row: np.ndarray
+    rate: np.ndarray | None = None  # (N, 3) attitude rates (rad/s) for latency, or None
 
     @property
     def n(self) -> int:
@@ -124,18 +125,32 @@ class SightingData:
         return frames.residual_and_jacobian(
             self.obs_az[rows], self.obs_el[rows], self.ref_az[rows], self.ref_el[rows],
             self.roll[rows], self.pitch[rows], self.heading[rows], x, model, fixed_rad, jacobian,
+            None if self.rate is None else self.rate[rows],
         )  # fmt: skip
 
     def take(self, index: np.ndarray | slice) -> SightingData:
         """The sightings selected by an index array or slice (copies)."""
         return SightingData(
-            **{f: np.array(getattr(self, f)[index]) for f in self.__dataclass_fields__}
+            **{
+                f: None if getattr(self, f) is None else np.array(getattr(self, f)[index])
+                for f in self.__dataclass_fields__
+            }
         )
 
     @classmethod
-    def from_session(cls, session: Session, sigma_rad: float | None = None) -> SightingData:
+    def from_session(
+        cls,
+        session: Session,
+        sigma_rad: float | None = None,
+        *,
+        model: Model | None = None,
+        fixed: dict[str, float] | None = None,
+    ) -> SightingData:
         """From a Session: its per-sighting sigmas if it has them, else ``sigma_rad`` on both
-        components (the nominal noise, ``NOMINAL_SIGMA_ARCSEC`` if None)."""
+        components (the nominal noise, ``NOMINAL_SIGMA_ARCSEC`` if None). With a ``model``
+        (and its held values ``fixed``), the attitude rates only when it estimates or holds a
+        ``latency`` (:meth:`Session.latency_rates`: 0.8 s at 10^6 sightings that a model
+        without it does not pay; ``rate`` None); without, always."""
         n = session.n
         if session.sigma_az is not None and session.sigma_el is not None:
             sig = np.stack(
@@ -156,6 +171,9 @@ class SightingData:
             active=np.ones(n),
             t_s=np.asarray(session.t_s, dtype=float),
             row=np.asarray(session.row),
+            rate=(
+                session.attitude_rates() if model is None else session.latency_rates(model, fixed)
+            ),
         )
 
 

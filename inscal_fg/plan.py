@@ -70,9 +70,11 @@ class PlanResult:
     summary: dict[str, Any]
 
     def to_json(self) -> dict[str, Any]:
+        units = {n: frames.PARAM_UNITS[n] for n in self.model.params if n in frames.PARAM_UNITS}
         return {
             "model": {"ins_model": self.model.ins_model, "params": list(self.model.params)},
             "sigma_arcsec": self.sigma_arcsec,
+            **({"units": units} if units else {}),  # latency: its sigma is in ms
             "status": dict(self.identifiability.get("status", {})),
             "weak_sigma_arcsec": self.identifiability.get("weak_sigma_arcsec"),
             "identifiability": self.identifiability,
@@ -100,7 +102,7 @@ def crlb(
 
     x = np.zeros(model.k) if x is None else np.asarray(x, dtype=float)
     sig = (sigma_arcsec if sigma_arcsec is not None else 1.0) * ARCSEC
-    data = SightingData.from_session(session, sig)
+    data = SightingData.from_session(session, sig, model=model, fixed=fixed)
     fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
     priors_rad = {k: (v * ARCSEC, s * ARCSEC) for k, (v, s) in (priors or {}).items()}
     F = parameter_information(data, model, x, fixed_rad) + _prior_information(model, priors_rad)
@@ -393,6 +395,8 @@ def format_plan(res: PlanResult) -> str:
     for name, sig in res.sigma_arcsec.items():
         text = "undetermined" if sig is None else f"{sig:.3g}"
         flag = "  weak" if status.get(name) == "weak" else ""
+        if name in frames.PARAM_UNITS:  # latency: ms
+            text += f" {frames.PARAM_UNITS[name]}"
         lines.append(f"{name:<12}{text:>26}{flag}")
     if "weak" in status.values():
         thr = res.identifiability.get("weak_sigma_arcsec")
