@@ -10,11 +10,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from inscal_fg.frames import Model
+from inscal_fg.results import Estimate
 from scipy.optimize import least_squares
 
 from inscal_fg import frames
-from inscal_fg.frames import Model
-from inscal_fg.results import Estimate
 
 
 def scipy_solve(

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from inscal_fg.calibration import CHANGE_THRESHOLD
+from inscal_fg.simulate import preset, simulate, write_session
 
 from benchmarks.runner import (
     RESULTS_DIR,
@@ -43,8 +45,6 @@ from benchmarks.runner import (
     write_results,
 )
 from inscal_fg import compare
-from inscal_fg.calibration import CHANGE_THRESHOLD
-from inscal_fg.simulate import preset, simulate, write_session
 
 TERMS = ("tilt_bow", "c")
 """The studied terms: a well-determined tilt, and the collimation, strongly correlated with b

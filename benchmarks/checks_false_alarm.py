@@ -35,12 +35,12 @@ import time
 
 import numpy as np
 import pandas as pd
-
-from inscal_fg import compare, simulate
 from inscal_fg.checks import CHECK_ORDER
 from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, Model
 from inscal_fg.report import METHOD_ORDER, Comparison
 from inscal_fg.session import session_from_frame
+
+from inscal_fg import compare, simulate
 
 from . import runner
 

@@ -31,7 +31,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-
 from inscal_fg.frames import ARCSEC, INS_PARAMS, THEODOLITE_PARAMS, Model
 from inscal_fg.results import Estimate
 from inscal_fg.session import Session

@@ -23,7 +23,6 @@ from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
-
 from inscal_fg.frames import ARCSEC
 
 from . import metrics, runner

@@ -35,10 +35,10 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
-from inscal_fg import drift, simulate
 from inscal_fg.frames import Model
 from inscal_fg.session import session_from_frame
+
+from inscal_fg import drift, simulate
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RW = {"droll": 0.1, "dpitch": 0.1, "dheading": 0.1}

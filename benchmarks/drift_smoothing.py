@@ -29,11 +29,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
-from inscal_fg import drift, factors, kalman_ref, simulate
 from inscal_fg.frames import ARCSEC, THEODOLITE_PARAMS, Model
 from inscal_fg.report import per_sighting_x
 from inscal_fg.session import session_from_frame
+
+from inscal_fg import drift, factors, kalman_ref, simulate
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RW = {"droll": 0.1, "dpitch": 0.1, "dheading": 0.1}

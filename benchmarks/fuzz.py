@@ -395,8 +395,9 @@ def joint_sessions(rng: np.random.Generator) -> list[pd.DataFrame]:
 def joint_calibration_text(rng: np.random.Generator, tmp: Path) -> str:
     """A joint calibration (a two-night, two-instrument run, made once per process), mutated."""
     if "two-nights" not in _JOINT_CAL:
-        from inscal_fg import compare
         from inscal_fg.simulate import simulate_ship
+
+        from inscal_fg import compare
 
         d = Path(tempfile.mkdtemp(prefix="jcal-", dir=tmp))
         names = []

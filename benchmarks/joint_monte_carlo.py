@@ -29,11 +29,11 @@ import time
 
 import numpy as np
 import pandas as pd
+from inscal_fg.frames import ARCSEC, Model
+from inscal_fg.session import session_from_frame
 
 from inscal_fg import joint
 from inscal_fg import simulate as sim
-from inscal_fg.frames import ARCSEC, Model
-from inscal_fg.session import session_from_frame
 
 from . import runner
 

@@ -10,7 +10,6 @@ the sky.
 from __future__ import annotations
 
 import numpy as np
-
 from inscal_fg.frames import Model
 
 

@@ -30,9 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from inscal_fg.frames import ARCSEC
 
 from inscal_fg import frames
-from inscal_fg.frames import ARCSEC
 
 DEG = np.pi / 180.0
 DG_ARCSEC = (30.0, 300.0, 1800.0, 3600.0)

@@ -37,11 +37,12 @@ import pandas as pd
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from inscal_fg.frames import Model  # noqa: E402
+from inscal_fg.session import session_from_frame  # noqa: E402
+
 from benchmarks.runner import markdown_table, write_results  # noqa: E402
 from inscal_fg import kalman_ref as kr  # noqa: E402
 from inscal_fg import simulate  # noqa: E402
-from inscal_fg.frames import Model  # noqa: E402
-from inscal_fg.session import session_from_frame  # noqa: E402
 
 PAPER_T3 = [
     (-48.833298, -98.972244),

@@ -31,10 +31,10 @@ import time
 
 import numpy as np
 import pandas as pd
-
-from inscal_fg import checks, drift, factors, simulate
 from inscal_fg.frames import ARCSEC, Model
 from inscal_fg.session import session_from_frame
+
+from inscal_fg import checks, drift, factors, simulate
 
 from . import runner
 

@@ -45,7 +45,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
 from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, THEODOLITE_PARAMS, Model
 
 from . import runner

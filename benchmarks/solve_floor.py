@@ -86,9 +86,10 @@ def _off(x, ref) -> float:
 
 
 def measure(path: str) -> list[dict]:
-    from inscal_fg import factors
     from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, Model
     from inscal_fg.session import read_session
+
+    from inscal_fg import factors
 
     session = read_session(path)
     model = Model("euler", DEFAULT_PARAMS["euler"])

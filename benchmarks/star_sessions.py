@@ -162,10 +162,10 @@ def _subsample(n: int, most: int) -> np.ndarray:
 def measure(step: str, path: str, per_row_max: int) -> dict:
     """Time one step on one session file in this process."""
     import erfa
-
-    from inscal_fg import astrometry, factors
     from inscal_fg.frames import DEFAULT_PARAMS, Model
     from inscal_fg.session import read_session
+
+    from inscal_fg import astrometry, factors
 
     out: dict = {"step": step}
     from inscal_fg.allocator import tune_for_command

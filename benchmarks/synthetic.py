@@ -9,10 +9,10 @@ the realistic sessions of the accuracy studies; this module only needs the physi
 from __future__ import annotations
 
 import numpy as np
-
-from inscal_fg import frames
 from inscal_fg.frames import ARCSEC, Model
 from inscal_fg.session import Session
+
+from inscal_fg import frames
 
 TRUTH_ARCSEC: dict[str, float] = {
     "droll": 50.0,

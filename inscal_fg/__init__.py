@@ -19,3 +19,7 @@ if _sys.argv[:1] == ["-m"]:  # ``python -m inscal_fg...``: Ctrl-C while the modu
         _os._exit(130)  # nothing is written while loading; no unwinding through C imports
 
     _signal.signal(_signal.SIGINT, _interrupted_while_loading)
+
+from . import _paths
+
+_paths.install()  # the flat module paths (inscal_fg.factors, ...) stay importable

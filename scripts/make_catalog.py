@@ -99,7 +99,7 @@ NAV_STARS: tuple[tuple[int, str, int, tuple[str, ...]], ...] = (
 
 BINARY_HIPS = frozenset({32349, 37279, 71683})
 """Sirius, Procyon, Rigil Kentaurus: binaries whose Hipparcos place does not follow the orbit
-(their warning text lives in inscal_fg/catalog.py)."""
+(their warning text lives in inscal_fg/inputs/catalog.py)."""
 
 
 def read_hip2(path: Path, wanted: set[int]) -> dict[int, dict[str, float]]:

@@ -12,8 +12,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-from inscal_fg import compare
 from inscal_fg.browser import Chromium
+
+from inscal_fg import compare
 
 ROOT = Path(__file__).resolve().parents[1]
 

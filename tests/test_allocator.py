@@ -8,6 +8,7 @@ test process keeps its own allocator settings.
 
 import ast
 import ctypes
+import importlib
 import json
 import os
 import subprocess
@@ -111,7 +112,7 @@ def test_every_command_module_tunes_in_its_main_block_only():
     """Each ``python -m inscal_fg.X`` command calls tune_for_command under ``__main__`` and
     nowhere at module level (an import must not change a library user's allocator)."""
     for module, _ in cli.COMMANDS.values():
-        path = ROOT / (module.replace(".", "/") + ".py")
+        path = Path(importlib.import_module(module).__file__)  # its layer folder
         tree = ast.parse(path.read_text())
         main_blocks = [
             node for node in tree.body

@@ -13,7 +13,6 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
-
 from inscal_fg.apply import (
     OUTPUT_COLUMNS,
     apply_calibration,

@@ -5,9 +5,9 @@ from __future__ import annotations
 import erfa
 import numpy as np
 import pytest
+from inscal_fg.astrometry import ARCSEC, MAS, earth_orientation, star_azel
 
 from inscal_fg import astrometry
-from inscal_fg.astrometry import ARCSEC, MAS, earth_orientation, star_azel
 
 # ERFA's own test of eraAtco13 (liberfa/erfa src/t_erfa_c.c, t_atco13, revision 2021-01-05)
 ATCO13_IN = dict(

@@ -15,11 +15,12 @@ import pytest
 # importable however pytest is started (``python -m pytest`` adds the cwd, bare ``pytest`` not)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, Model
+
 from benchmarks import metrics, runner
 from benchmarks.baselines import scipy_solve
 from benchmarks.synthetic import synthetic_session, synthetic_trial
 from inscal_fg import frames
-from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, Model
 
 LEVEL = Model("level", DEFAULT_PARAMS["level"])
 
@@ -209,8 +210,9 @@ def test_sightings_to_target_is_where_the_curve_stays_below():
 
 
 def test_filter_history_is_read_as_the_estimate_after_n_sightings():
-    from benchmarks.convergence import _history_at
     from inscal_fg.results import Estimate
+
+    from benchmarks.convergence import _history_at
 
     hist = {"n": np.array([1, 2, 5]), "x": np.array([[1.0], [2.0], [np.nan]]), "sigma": None}
     est = Estimate(method="f", model=Model("euler", ("droll",)), x=np.zeros(1), history=hist)
@@ -327,11 +329,12 @@ def test_a_real_study_gives_the_same_rows_on_one_or_two_workers():
 def test_random_walk_bound_equals_the_smoothers_marginals():
     """Our numpy posterior CRLB of drifting biases against GTSAM's Marginals of the drift
     smoother on the same knots (linearized at the estimate, so 1e-4, not 1e-12)."""
+    from inscal_fg.frames import THEODOLITE_PARAMS
+
     from benchmarks.common import simulate_session
     from benchmarks.monte_carlo import DRIFT_MODEL, DRIFT_RW
     from inscal_fg import drift
     from inscal_fg import simulate as sim
-    from inscal_fg.frames import THEODOLITE_PARAMS
 
     session, truth = simulate_session("drift", 4, n=1500)
     fixed = {"tilt_stbd": float(truth["params_constant"].get("tilt_stbd", 0.0))}

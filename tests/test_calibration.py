@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-
-from inscal_fg import apply, calibration, compare
 from inscal_fg.errors import InputError
 from inscal_fg.simulate import preset, simulate, write_session
+
+from inscal_fg import apply, calibration, compare
 
 N = 1500
 

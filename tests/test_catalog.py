@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from inscal_fg.catalog import UnknownStarError, _key, all_stars, resolve_star
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,10 +14,10 @@ import math
 
 import numpy as np
 import pytest
-
-from inscal_fg import checks, compare
 from inscal_fg.frames import ARCSEC
 from inscal_fg.simulate import preset, simulate, write_session
+
+from inscal_fg import checks, compare
 
 
 # --------------------------------------------------------------------------------------------
@@ -40,7 +40,6 @@ def test_quantiles_match_scipy():
 def test_paper_nis_matches_filterpy():
     from filterpy.common import Q_discrete_white_noise
     from filterpy.kalman import KalmanFilter
-
     from inscal_fg.kalman_ref import paper_filter_scalar, paper_nis, paper_transition
 
     rng = np.random.default_rng(3)

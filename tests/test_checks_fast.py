@@ -14,12 +14,12 @@ import dataclasses
 
 import numpy as np
 import pytest
-
-from inscal_fg import checks, factors
 from inscal_fg.frames import ARCSEC, Model
 from inscal_fg.report import fixed_of
 from inscal_fg.session import session_from_frame
 from inscal_fg.simulate import preset, simulate
+
+from inscal_fg import checks, factors
 
 PARAMS = ("droll", "dpitch", "dheading", "tilt_bow", "tilt_stbd", "c", "b", "g", "h")
 LEVEL = ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h")

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from inscal_fg.frames import ARCSEC
 
 from inscal_fg import checks
-from inscal_fg.frames import ARCSEC
 
 
 def _random_segment_stats(rng, P, k, per=20):

@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-
 from inscal_fg.frames import ARCSEC, DEFAULT_PARAMS, THEODOLITE_PARAMS, reading_to_level
 from inscal_fg.session import read_session
 
@@ -454,8 +453,9 @@ def test_random_walk_option(small, tmp_path):
 def test_drift_residuals_rebuilt_from_the_knots(small):
     """The residuals after a random-walk fit are rebuilt here from the reported knots (linear
     interpolation, report.per_sighting_x); they must give the smoother's own RMS."""
-    from inscal_fg import compare, report
     from inscal_fg.frames import Model
+
+    from inscal_fg import compare, report
 
     s = read_session(small)
     opts = {

@@ -13,12 +13,12 @@ import gtsam
 import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
-
-from inscal_fg import drift, factors, kalman_ref, report, simulate
 from inscal_fg.errors import EstimationError, InputError
 from inscal_fg.frames import ARCSEC, Model
 from inscal_fg.report import per_sighting_x
 from inscal_fg.session import read_session, session_from_frame
+
+from inscal_fg import drift, factors, kalman_ref, report, simulate
 
 RW = {"droll": 0.1, "dpitch": 0.1, "dheading": 0.1}
 MODEL = Model("euler", ("droll", "dpitch", "dheading", "tilt_bow", "c", "b", "g", "h"))

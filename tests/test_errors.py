@@ -1,7 +1,6 @@
 """The people-facing helpers of inscal_fg.errors: one-line messages naming what to fix."""
 
 import pytest
-
 from inscal_fg.errors import InputError, located, name_values
 
 

@@ -11,13 +11,13 @@ import gtsam
 import numpy as np
 import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative11
+from inscal_fg.errors import EstimationError, InputError
+from inscal_fg.frames import ARCSEC, Model
+from inscal_fg.session import Session, session_from_frame
 from scipy.optimize import least_squares
 
 from inscal_fg import factors, frames
 from inscal_fg import simulate as sim
-from inscal_fg.errors import EstimationError, InputError
-from inscal_fg.frames import ARCSEC, Model
-from inscal_fg.session import Session, session_from_frame
 
 TRUTH = {
     "droll": 35.0,

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from inscal_fg.frames import ARCSEC, Model
 
 from inscal_fg import frames
-from inscal_fg.frames import ARCSEC, Model
 
 DEG = np.pi / 180.0
 THEO_ONLY = ("tilt_bow", "tilt_stbd", "c", "b", "g", "h")

@@ -10,9 +10,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from inscal_fg.errors import EstimationError, InputError
 
 from inscal_fg import guard, outputs
-from inscal_fg.errors import EstimationError, InputError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -12,9 +12,9 @@ import json
 
 import matplotlib.image
 import pytest
+from inscal_fg.simulate import preset, simulate, write_session
 
 from inscal_fg import compare, history
-from inscal_fg.simulate import preset, simulate, write_session
 
 N = 1500
 CHANGE_ARCSEC = 1.5  # 7-9 sigma of the difference of two 1500-sighting nights
@@ -84,8 +84,9 @@ def test_a_calibration_time_that_is_not_a_time_is_bad_input(five, tmp_path, caps
     NaN (JSON allows it) crashed history's chart (exit 1, "'float' object is not
     subscriptable"). The times are checked when the file is read: one line naming the key,
     exit 2, for history and apply alike."""
-    from inscal_fg import apply
     from inscal_fg.errors import InputError
+
+    from inscal_fg import apply
 
     _, paths = five
     cal = json.loads(open(paths[1]).read())

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-
-from inscal_fg import apply, compare, plan
 from inscal_fg.frames import ARCSEC, Model
 from inscal_fg.results import Estimate
+
+from inscal_fg import apply, compare, plan
 
 ROOT = Path(__file__).resolve().parents[1]
 K_AND_E = ROOT / "tests" / "data" / "k_and_e.dat"

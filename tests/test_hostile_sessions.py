@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-
-from inscal_fg import compare
-from inscal_fg import session as session_mod
 from inscal_fg.catalog import resolve_star
 from inscal_fg.errors import InputError, quoted, shortened
 from inscal_fg.session import read_session
+
+from inscal_fg import compare
+from inscal_fg import session as session_mod
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "inscal_fg" / "data" / "example_session.csv"

@@ -17,9 +17,9 @@ import json
 import re
 
 import pytest
+from inscal_fg.browser import Chromium, find_chromium
 
 from inscal_fg import compare, html_report
-from inscal_fg.browser import Chromium, find_chromium
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

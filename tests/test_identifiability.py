@@ -8,7 +8,6 @@ import math
 
 import numpy as np
 import pytest
-
 from inscal_fg.frames import ARCSEC
 from inscal_fg.identifiability import analyze, geometry_sigma, information_from_jacobian
 
@@ -238,10 +237,11 @@ DEGENERATE_SEED = 20261222  # the golden case's (scripts/make_golden.py)
 def _degenerate(ins_model="euler", perturb=0.0):
     """The golden ``degenerate`` session (400 sightings, heading constant), optionally with
     ``perturb`` deg * cos(row) added to every theo_az_deg (a last-bit change of the input)."""
-    from inscal_fg import factors
     from inscal_fg.frames import Model
     from inscal_fg.session import session_from_frame
     from inscal_fg.simulate import preset, simulate
+
+    from inscal_fg import factors
 
     table, _ = simulate(preset("degenerate", n=400), DEGENERATE_SEED)
     if perturb:
@@ -299,9 +299,10 @@ def test_bundled_example_combination_unchanged():
     """The well-posed cases keep their combination: the example's droll - tilt_stbd."""
     import importlib.resources
 
-    from inscal_fg import factors
     from inscal_fg.frames import Model
     from inscal_fg.session import read_session
+
+    from inscal_fg import factors
 
     res = importlib.resources.files("inscal_fg") / "data" / "example_session.csv"
     with importlib.resources.as_file(res) as path:

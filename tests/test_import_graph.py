@@ -148,47 +148,80 @@ def test_the_cycle_finder_finds_a_cycle_through_a_function_level_relative_import
     assert found == [["pkg.a", "pkg.b"], ["pkg.sub.c", "pkg.sub.d"]]
 
 
-LAYERS: tuple[tuple[str, ...], ...] = (
-    ("terms", "frames", "limits", "identifiability", "priors"),
-    ("stdio", "session", "tpoint", "catalog", "astrometry"),
-    (
-        "results",
-        "graph",
-        "labels",
-        "staging",
-        "factors",
-        "drift",
-        "kalman_ref",
-        "joint",
-        "simulate",
-    ),
-    ("calibration", "joint_calibration"),
-    ("checks", "joint_checks"),
-    ("report", "html_report", "joint_outputs", "writers", "browser"),
-    ("command", "compare", "joint_cli", "apply", "plan", "history", "cli", "__main__"),
+LAYERS: tuple[str, ...] = (
+    "model",
+    "inputs",
+    "estimation",
+    "calfile",
+    "diagnostics",
+    "reporting",
+    "commands",
 )
-"""The layers of docs/architecture.md, first to last: a module imports from its own layer or
-earlier ones only."""
-PLUMBING = ("errors", "outputs", "guard", "allocator")
-"""Beside the layers: any module may import them; they import only each other and ``stdio``."""
+"""The layer folders of docs/architecture.md, first to last: a module imports from its own
+folder or earlier ones only."""
+PLUMBING = "plumbing"
+"""Beside the layers: any module may import it; it imports only itself and ``inputs.stdio``."""
+ROOT = ("__init__", "__main__", "_paths")
+"""The only files at the package's top: the package, ``python -m inscal_fg`` and the table of
+the flat module paths (inscal_fg/_paths.py)."""
+
+
+def layer_of(module: str) -> str | None:
+    """The folder of a dotted module name (``inscal_fg.estimation.factors`` -> ``estimation``;
+    None for the package and its top-level files)."""
+    parts = module.split(".")
+    return (
+        parts[1]
+        if len(parts) > 2 or (len(parts) == 2 and parts[1] in LAYERS + (PLUMBING,))
+        else None
+    )
+
+
+def test_every_module_lives_in_a_layer_folder():
+    top = sorted(p.stem for p in PACKAGE.glob("*.py") if p.stem not in ROOT)
+    assert not top, (
+        f"modules at the package's top: {top}; put each in its layer's folder (LAYERS here, "
+        "docs/architecture.md) and its flat name in inscal_fg/_paths.py"
+    )
+    folders = sorted(p.name for p in PACKAGE.iterdir() if (p / "__init__.py").is_file())
+    assert folders == sorted(LAYERS + (PLUMBING,))
+
+
+def test_the_flat_paths_name_every_module_of_the_folders():
+    """inscal_fg/_paths.py's table holds every module of the folders, each in its own folder
+    (the flat paths are the package's public paths: ``inscal_fg.factors``)."""
+    sys.path.insert(0, str(PACKAGE.parent))
+    try:
+        from inscal_fg import _paths
+    finally:
+        sys.path.pop(0)
+    want = {
+        p.stem: p.parent.name
+        for folder in LAYERS + (PLUMBING,)
+        for p in (PACKAGE / folder).glob("*.py")
+        if p.stem != "__init__"
+    }
+    assert _paths.FOLDER_OF == want
 
 
 def test_imports_go_one_way_through_the_layers():
     graph = import_graph()
-    layer = {f"{TOP}.{m}": i for i, names in enumerate(LAYERS) for m in names}
-    layer[TOP] = -1
-    plumbing = {f"{TOP}.{m}" for m in PLUMBING}
-    unplaced = sorted(set(graph) - set(layer) - plumbing)
-    assert not unplaced, (
-        f"modules in no layer: {unplaced}; add each to LAYERS here and to docs/architecture.md"
-    )
-    wrong = [
-        f"{a} -> {b} ({package_modules()[a].name}:{line})"
-        for a, targets in sorted(graph.items())
-        for b, line in sorted(targets.items())
-        if (a in plumbing and b not in plumbing and b != f"{TOP}.stdio" and b != TOP)
-        or (a not in plumbing and b not in plumbing and layer[b] > layer[a])
-    ]
+    rank = {name: i for i, name in enumerate(LAYERS)}
+    wrong = []
+    for a, targets in sorted(graph.items()):
+        la = layer_of(a)
+        for b, line in sorted(targets.items()):
+            lb = layer_of(b)
+            if lb is None:  # the package (__version__) and its top files
+                continue
+            if la == PLUMBING:
+                bad = lb != PLUMBING and b not in (f"{TOP}.inputs", f"{TOP}.inputs.stdio")
+            elif la is None or lb == PLUMBING:
+                bad = False
+            else:
+                bad = rank[lb] > rank[la]
+            if bad:
+                wrong.append(f"{a} -> {b} ({package_modules()[a].name}:{line})")
     assert not wrong, "imports against the layers (docs/architecture.md):\n" + "\n".join(wrong)
 
 
@@ -214,3 +247,24 @@ def test_the_command_line_entry_does_not_load_matplotlib_jinja2_or_gtsam():
     )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "", f"loaded on import inscal_fg.compare: {r.stdout.strip()}"
+
+
+def test_a_flat_path_is_the_folder_module_itself_and_runs_as_a_command(tmp_path):
+    """``inscal_fg.factors`` is ``inscal_fg.estimation.factors`` (one module object: patching
+    one patches the other), ``from inscal_fg import frames`` gives the folder's module, and
+    ``python -m inscal_fg.compare`` runs the command with its relative imports intact."""
+    code = (
+        "import inscal_fg.factors, inscal_fg.estimation.factors as f; "
+        "from inscal_fg import frames; import inscal_fg.model.frames as g; "
+        "print(inscal_fg.factors is f, frames is g, f.__name__)"
+    )
+    env = {**os.environ, "PYTHONPATH": str(PACKAGE.parent)}
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert r.stdout.split() == ["True", "True", "inscal_fg.estimation.factors"], r.stderr
+    r = subprocess.run(
+        [sys.executable, "-m", "inscal_fg.compare", "--help"],
+        capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    assert r.returncode == 0 and "usage: python -m inscal_fg.compare" in r.stdout, r.stderr

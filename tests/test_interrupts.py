@@ -18,8 +18,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks import fuzz  # noqa: E402
 from inscal_fg.outputs import leftovers  # noqa: E402
+
+from benchmarks import fuzz  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ROWS = 8_000

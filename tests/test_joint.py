@@ -8,13 +8,13 @@ import json
 
 import numpy as np
 import pytest
-
-from inscal_fg import factors, joint
-from inscal_fg import simulate as sim
 from inscal_fg.compare import main
 from inscal_fg.errors import InputError
 from inscal_fg.frames import ARCSEC, Model
 from inscal_fg.session import read_session, session_from_frame
+
+from inscal_fg import factors, joint
+from inscal_fg import simulate as sim
 
 LEVEL9 = ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h")
 

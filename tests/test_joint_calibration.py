@@ -15,13 +15,13 @@ import os
 import numpy as np
 import pandas as pd
 import pytest
-
-from inscal_fg import apply, calibration, factors, history, joint, joint_calibration
-from inscal_fg import simulate as sim
 from inscal_fg.compare import main
 from inscal_fg.frames import ARCSEC, Model, predict_reading, wrap_pi
 from inscal_fg.session import read_session
 from inscal_fg.tpoint import read_model
+
+from inscal_fg import apply, calibration, factors, history, joint, joint_calibration
+from inscal_fg import simulate as sim
 
 LEVEL9 = "eps_n,eps_e,eps_d,tilt_bow,tilt_stbd,c,b,g,h"
 BASE = ["--ins-model", "level", "--params", LEVEL9, "--quiet"]

@@ -1,7 +1,7 @@
-"""The model checks of a joint run (inscal_fg/joint_checks.py, docs/joint.md "Model checks in a
-joint run"): sessions built to fail one check in one night or one instrument get the named
-warning on that session / instrument (and exit 4 with --strict); clean ones pass; the residual
-CSV round-trips; the auto modes pick the true model; --truth per session."""
+"""The model checks of a joint run (inscal_fg/diagnostics/joint_checks.py, docs/joint.md "Model
+checks in a joint run"): sessions built to fail one check in one night or one instrument get the
+named warning on that session / instrument (and exit 4 with --strict); clean ones pass; the
+residual CSV round-trips; the auto modes pick the true model; --truth per session."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-
-from inscal_fg import joint, joint_checks
-from inscal_fg import simulate as sim
 from inscal_fg.compare import main
 from inscal_fg.frames import Model
 from inscal_fg.session import session_from_frame
+
+from inscal_fg import joint, joint_checks
+from inscal_fg import simulate as sim
 
 LEVEL9 = ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h")
 ARGS = ["--ins-model", "level", "--params", ",".join(LEVEL9)]

@@ -1,10 +1,9 @@
-"""The Kalman references in a joint run (issue 22; inscal_fg/joint_cli.py, docs/joint.md "The
-Kalman references"): the paper's filter and the EKF run on each (session, instrument) group and
-give exactly what a single-session run gives on that group's rows alone; their keys are in the
-JSON (and its schema); ``--methods factor_graph`` leaves them out; their health counts for the
-exit status with ``--strict-references`` only; a group too small for a filter says so.
-
-The sessions are small simulated ones (seeded)."""
+"""The Kalman references in a joint run (issue 22; inscal_fg/commands/joint_cli.py, docs/joint.md
+"The Kalman references"): the paper's filter and the EKF run on each (session, instrument) group
+and give exactly what a single-session run gives on that group's rows alone; their keys are in
+the JSON (and its schema); ``--methods factor_graph`` leaves them out; their health counts for
+the exit status with ``--strict-references`` only; a group too small for a filter says so. The
+sessions are small simulated ones (seeded)."""
 
 from __future__ import annotations
 
@@ -12,11 +11,11 @@ import json
 from pathlib import Path
 
 import pytest
+from inscal_fg.joint_cli import format_table, reference_lines
+from inscal_fg.report import validate_result
 
 from inscal_fg import compare
 from inscal_fg import simulate as sim
-from inscal_fg.joint_cli import format_table, reference_lines
-from inscal_fg.report import validate_result
 
 REFS = ("kalman_paper", "ekf")
 TOL_ARCSEC = 1e-9

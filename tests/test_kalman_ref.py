@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
+from inscal_fg.frames import ARCSEC, Model
+from inscal_fg.session import session_from_frame
 from scipy.special import j0
 
 from inscal_fg import frames, simulate
 from inscal_fg import kalman_ref as kr
-from inscal_fg.frames import ARCSEC, Model
-from inscal_fg.session import session_from_frame
 
 DEG = np.pi / 180.0
 

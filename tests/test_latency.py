@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from inscal_fg.frames import ARCSEC
 
 from inscal_fg import frames
-from inscal_fg.frames import ARCSEC
 
 
 def _numerical_jacobian(args, x, model, rates, step=1e-3 * ARCSEC):
@@ -84,9 +84,10 @@ def test_latency_is_a_parameter_of_both_models_and_not_a_default():
 # --------------------------------------------------------------------------------------------
 # Rates: the columns, the interpolant, gaps and sparse rows
 # --------------------------------------------------------------------------------------------
+from inscal_fg.errors import InputError  # noqa: E402
+
 from inscal_fg import session as session_mod  # noqa: E402
 from inscal_fg import simulate  # noqa: E402
-from inscal_fg.errors import InputError  # noqa: E402
 
 
 def _latency_session(seed=1, **overrides):

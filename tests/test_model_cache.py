@@ -11,10 +11,10 @@ import functools
 import gtsam
 import numpy as np
 import pytest
+from inscal_fg.frames import ARCSEC, Model
 from test_factors import FULL_RANK, TRUTH, small_session
 
 from inscal_fg import factors, frames, graph, identifiability
-from inscal_fg.frames import ARCSEC, Model
 
 
 def _problems(n=300, chunk=100, robust=None):

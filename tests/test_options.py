@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pytest
+from inscal_fg.frames import INS_PARAMS
 
 from inscal_fg import apply, compare, joint
 from inscal_fg import simulate as sim
-from inscal_fg.frames import INS_PARAMS
 
 KINDS = ("one", "instruments", "sessions")
 """One session; one session with an instrument column (T1, T2); two session files (two

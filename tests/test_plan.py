@@ -10,12 +10,12 @@ import sys
 
 import numpy as np
 import pytest
+from inscal_fg.frames import Model
+from inscal_fg.session import session_from_frame
 
 from inscal_fg import factors, frames
 from inscal_fg import plan as planmod
 from inscal_fg import simulate as sim
-from inscal_fg.frames import Model
-from inscal_fg.session import session_from_frame
 
 SKY = dict(
     sky="fixed",

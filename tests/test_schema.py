@@ -19,9 +19,9 @@ import jsonschema
 import numpy as np
 import pandas as pd
 import pytest
+from inscal_fg.report import SchemaViolation, result_schema, validate_result
 
 from inscal_fg import report
-from inscal_fg.report import SchemaViolation, result_schema, validate_result
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA_FILE = ROOT / "inscal_fg" / "data" / "result.schema.json"

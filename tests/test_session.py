@@ -14,8 +14,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-
-from inscal_fg import frames
 from inscal_fg.errors import InputError
 from inscal_fg.session import (
     REQUIRED_COLUMNS,
@@ -25,6 +23,8 @@ from inscal_fg.session import (
     session_to_frame,
     write_session_csv,
 )
+
+from inscal_fg import frames
 
 DEG = np.pi / 180.0
 

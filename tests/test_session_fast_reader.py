@@ -14,11 +14,11 @@ import random
 import numpy as np
 import pandas as pd
 import pytest
+from inscal_fg.errors import InputError
+from inscal_fg.session import _Cells, _parse_utc, _read_careful, _stripped, read_session
 
 from inscal_fg import frames, limits
 from inscal_fg import session as session_mod
-from inscal_fg.errors import InputError
-from inscal_fg.session import _Cells, _parse_utc, _read_careful, _stripped, read_session
 
 DEG = np.pi / 180.0
 TEXT = pd.StringDtype("pyarrow", na_value=np.nan)  # what the fast reader gives a text column

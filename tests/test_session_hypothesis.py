@@ -13,7 +13,6 @@ import numpy as np
 import pandas as pd
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from inscal_fg.errors import InputError
 from inscal_fg.session import REQUIRED_COLUMNS, read_session, session_from_frame
 

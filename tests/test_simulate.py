@@ -10,13 +10,13 @@ import time
 
 import numpy as np
 import pytest
+from inscal_fg.errors import InputError
+from inscal_fg.frames import ARCSEC
+from inscal_fg.session import read_session
 from scipy.spatial.transform import Rotation
 
 from inscal_fg import frames
 from inscal_fg import simulate as sim
-from inscal_fg.errors import InputError
-from inscal_fg.frames import ARCSEC
-from inscal_fg.session import read_session
 
 HAVE_ASTROMETRY = importlib.util.find_spec("inscal_fg.astrometry") is not None
 needs_stars = pytest.mark.skipif(not HAVE_ASTROMETRY, reason="inscal_fg.astrometry not there yet")

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from inscal_fg.report import pm_text, series_limits
 
 from inscal_fg import compare, plan, simulate
-from inscal_fg.report import pm_text, series_limits
 
 ROOT = Path(__file__).resolve().parents[1]
 K_AND_E = ROOT / "tests" / "data" / "k_and_e.dat"
@@ -113,10 +113,11 @@ def test_plan_roll_period_list_shorter_than_the_preset(capsys):
 
 def test_tpoint_header_names_no_ins_model_and_no_invented_span():
     """A TPOINT file has neither an INS nor (without sidereal times on every line) times."""
-    from inscal_fg import factors
     from inscal_fg.frames import Model
     from inscal_fg.report import Comparison, MethodRun, format_table
     from inscal_fg.tpoint import read_indat
+
+    from inscal_fg import factors
 
     s = read_indat(K_AND_E, azimuth_zero="south")
     model = Model("euler", ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx"))
@@ -180,8 +181,9 @@ def test_noise_check_uses_the_fractional_dof_of_a_fit_with_a_prior(small_session
     truncated it: 5991.999999999998 became 5991) and its interval is s0_interval's of it."""
     from types import SimpleNamespace
 
-    from inscal_fg import checks
     from inscal_fg.session import read_session
+
+    from inscal_fg import checks
 
     js = tmp_path / "p.json"
     assert compare.main([str(small_session), "--prior", "c=0+-1", "--methods",
@@ -205,8 +207,9 @@ def test_a_figure_is_closed_whether_or_not_it_could_be_written(tmp_path, name):
     """Fuzz cases 8166 and 8208 of seed 37: many commands in one process, some with a figure
     path that cannot be written, ended in matplotlib's "More than 20 figures have been opened":
     a refused write skipped the figure's close. ``report._save`` closes it in every case."""
-    from inscal_fg import report
     from inscal_fg.errors import InputError
+
+    from inscal_fg import report
 
     plt = report._pyplot()
     fig = plt.figure()

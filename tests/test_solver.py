@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from inscal_fg import factors, joint
-from inscal_fg import simulate as sim
 from inscal_fg.errors import EstimationError
 from inscal_fg.frames import ARCSEC, Model
 from inscal_fg.session import read_session, session_from_frame
+
+from inscal_fg import factors, joint
+from inscal_fg import simulate as sim
 
 EULER = Model("euler", ("droll", "dpitch", "dheading", "tilt_bow", "tilt_stbd", "c", "b", "g", "h"))
 

@@ -13,13 +13,13 @@ import json
 
 import numpy as np
 import pytest
-
-from inscal_fg import checks, compare, factors, joint, joint_checks
 from inscal_fg.frames import DEFAULT_PARAMS, Model
 from inscal_fg.report import MethodRun
 from inscal_fg.results import Estimate
 from inscal_fg.session import session_from_frame
 from inscal_fg.simulate import preset, simulate, write_session
+
+from inscal_fg import checks, compare, factors, joint, joint_checks
 
 NO_DRIFT = dict(drift_arcsec_per_sqrt_s={})
 

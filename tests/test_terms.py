@@ -1,4 +1,4 @@
-"""Tests of the term table (inscal_fg/terms.py) and of the reading model built from it.
+"""Tests of the term table (inscal_fg/model/terms.py) and of the reading model built from it.
 
 References: central differences (every basis derivative, the forward model's Jacobian with
 azimuth-dependent terms), TPOINT's own definitions as written in its term routines
@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from inscal_fg.frames import ARCSEC, Model
 
 from inscal_fg import frames, terms
-from inscal_fg.frames import ARCSEC, Model
 
 DEG = np.pi / 180.0
 
@@ -313,9 +313,10 @@ def test_ship_theodolite_with_circle_and_bearing_harmonics_recovers_truth():
     horizontal-circle error sin 2A' (HASA2) and a bearing wobble in elevation (HESA2, HECA2)
     beside the usual errors: fitted with those terms every determined parameter is within
     3 sigma of the truth, and leaving them out leaves a misfit the noise cannot explain."""
+    from inscal_fg.session import session_from_frame
+
     from inscal_fg import factors
     from inscal_fg import simulate as sim
-    from inscal_fg.session import session_from_frame
 
     harmonics = {"HASA2": 8.0, "HESA2": 6.0, "HECA2": -5.0}
     sc = sim.preset(

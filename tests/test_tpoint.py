@@ -6,12 +6,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.optimize import least_squares
-
-from inscal_fg import frames
 from inscal_fg.errors import InputError
 from inscal_fg.session import Session
 from inscal_fg.tpoint import looks_like_indat, read_indat, read_indat_header, write_indat
+from scipy.optimize import least_squares
+
+from inscal_fg import frames
 
 DATA = Path(__file__).parent / "data"
 K_AND_E = DATA / "k_and_e.dat"

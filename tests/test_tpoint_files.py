@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
-
-from inscal_fg import terms, tpoint
 from inscal_fg.compare import main as compare_main
 from inscal_fg.errors import InputError
+
+from inscal_fg import terms, tpoint
 
 DATA = Path(__file__).resolve().parent / "data"
 K_AND_E = DATA / "k_and_e.dat"

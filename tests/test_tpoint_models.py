@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from inscal_fg import factors, terms, tpoint
 from inscal_fg.compare import main as compare_main
 from inscal_fg.errors import InputError
 from inscal_fg.frames import ARCSEC, Model
+
+from inscal_fg import factors, terms, tpoint
 
 _ROOT = Path(__file__).resolve().parents[1]
 AUXTEL = (
@@ -428,8 +428,9 @@ def test_a_term_held_at_a_non_zero_value_is_in_the_reported_residuals(tmp_path):
     import json
     from importlib import resources
 
-    from inscal_fg import factors, report
     from inscal_fg.session import read_session
+
+    from inscal_fg import factors, report
 
     mfile, js = tmp_path / "held.mod", tmp_path / "r.json"
     mfile.write_text(MOD_TEXT.replace("=NPAE       +3.5000", "=NPAE      +60.0000"))

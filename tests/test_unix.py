@@ -7,7 +7,6 @@ from __future__ import annotations
 import importlib
 import json
 import os
-import pkgutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +14,7 @@ from pathlib import Path
 import pytest
 
 import inscal_fg
-from inscal_fg import cli
+from inscal_fg import _paths, cli
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -235,13 +234,13 @@ def test_every_command_module_is_a_subcommand():
     (``calibration`` was missing)."""
     skip = {"cli", "__main__", "terms"}  # the dispatcher itself; terms writes the docs' table
     commands = set()
-    for info in pkgutil.iter_modules(inscal_fg.__path__):
-        if info.name in skip:
+    for name, folder in _paths.FOLDER_OF.items():  # every module, by its flat name
+        if name in skip:
             continue
-        src = Path(inscal_fg.__path__[0], f"{info.name}.py")
+        src = Path(inscal_fg.__path__[0], folder, f"{name}.py")
         text = src.read_text() if src.is_file() else ""
         if "\ndef main(" in text and 'if __name__ == "__main__":' in text:
-            commands.add(info.name)
+            commands.add(name)
     assert "calibration" in commands
     assert commands == {m.split(".")[1] for m, _ in cli.COMMANDS.values()}
     assert set(cli.COMMANDS) == commands

@@ -1,0 +1,1 @@
+"""The calibration file: its format, the one strict reader, the writer."""

@@ -1,0 +1,118 @@
+"""What the commands that read a session share: reading the session input (a CSV or a TPOINT
+INDAT file, ``-`` for standard input), refusing output paths that would overwrite an input or
+each other, and the ``--strict`` exit code. Used by :mod:`inscal_fg.compare` and
+:mod:`inscal_fg.joint_cli` (docs/compare.md); below both in the import graph
+(docs/architecture.md).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+from ..inputs import session as session_module
+from ..inputs.session import Session
+from ..inputs.stdio import STDIN_NAME, is_stdin
+from ..inputs.tpoint import looks_like_indat, read_indat
+from ..plumbing.errors import InputError, located
+from ..plumbing.outputs import check_paths, same_file, to_stdout
+from ..reporting.report import IMAGE_SUFFIXES
+
+STRICT_EXIT = 4
+"""Exit code of ``--strict`` when a check of the delivered estimate failed."""
+
+
+def read_input(
+    path: str,
+    fmt: str,
+    azimuth_zero: str,
+    sort: bool,
+    progress: Callable | None = None,
+    digest: bool = False,
+) -> Session:
+    """Read a session CSV or a TPOINT INDAT file (``fmt`` auto: TPOINT when it looks like one);
+    ``<stdin>``: standard input's bytes, as read by :func:`inscal_fg.stdio.take`.
+    ``digest``: the session carries the SHA-256 of the bytes read (``--save-calibration``)."""
+    if is_stdin(path):
+        pass
+    elif not os.path.exists(path):
+        raise InputError(located(path, None, None, "no such file", "check the path"))
+    if os.path.isdir(path):
+        raise InputError(located(path, None, None, "is a folder", "give a session file"))
+    if fmt == "auto":
+        fmt = "tpoint" if looks_like_indat(path) else "csv"
+    if fmt == "tpoint":
+        return read_indat(path, azimuth_zero=azimuth_zero)
+    if azimuth_zero != "north":
+        raise InputError(
+            located(
+                path,
+                None,
+                None,
+                "--azimuth-zero south applies to TPOINT files only",
+                "session CSV azimuths are from North; drop the option or add --format tpoint",
+            )
+        )
+    # through the module: a test's monkeypatch of session.read_session is what runs
+    return session_module.read_session(path, sort=sort, progress=progress, digest=digest)
+
+
+FIGURE_OPTIONS = ("--plot",)
+"""Outputs that are images: ``-`` (standard output) is refused for them."""
+
+
+def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
+    """Refuse an output that is an input (or inside no writable place) or is given twice, an
+    empty output path, and more than one output going to standard output (``-``)."""
+    check_paths(outputs, no_stdout=FIGURE_OPTIONS)
+    given = {opt: p for opt, p in outputs.items() if p and not to_stdout(p)}
+    for opt, p in given.items():
+        for inp in inputs:
+            if inp != STDIN_NAME and same_file(p, inp):
+                raise InputError(
+                    located(
+                        p,
+                        None,
+                        None,
+                        f"{opt} would overwrite the input {inp}",
+                        "choose another output path",
+                    )
+                )
+        if opt != "--plot" and os.path.isdir(p):
+            raise InputError(located(p, None, None, f"{opt} is a folder", "give a file name"))
+        parent = Path(p).parent
+        if opt != "--plot" and not parent.is_dir():
+            raise InputError(
+                located(
+                    p,
+                    None,
+                    None,
+                    f"folder {parent} does not exist",
+                    "create it or choose another path",
+                )
+            )
+    plot = given.get("--plot")
+    if plot and Path(plot).suffix.lower() not in IMAGE_SUFFIXES and Path(plot).is_file():
+        raise InputError(
+            located(
+                plot,
+                None,
+                None,
+                "--plot is an existing file without an image suffix",
+                f"give OUT.png (or {', '.join(IMAGE_SUFFIXES)}) or a folder",
+            )
+        )
+    items = list(given.items())
+    for i, (o1, p1) in enumerate(items):
+        for o2, p2 in items[i + 1 :]:
+            if same_file(p1, p2):
+                raise InputError(
+                    located(
+                        p1,
+                        None,
+                        None,
+                        f"{o1} and {o2} are the same file",
+                        "give each output its own path",
+                    )
+                )

@@ -1,0 +1,1 @@
+"""The model checks of a fit: registered check functions and their joint form."""

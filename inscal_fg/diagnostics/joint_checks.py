@@ -1,0 +1,1022 @@
+"""Model checks of a joint run: several sessions (nights), several instruments (docs/joint.md,
+"Model checks in a joint run").
+
+The tests are those of :mod:`inscal_fg.checks` (its functions are called here), each asked of
+the part of the data it is about:
+
+* ``noise_level``: the joint s0 with its chi-square interval (one noise level for the joint
+  solve), and each session's instruments' own s0 against it: with sigma columns, an
+  instrument whose columns understate its noise; with the noise estimated, an instrument (or
+  night) noisier than the common noise level, so that the joint fit weights it too much.
+  Bonferroni over the groups.
+* ``whiteness``: per session (a drifting INS bias shows in its own night). The lag-1 test pairs
+  only consecutive sightings of one instrument within its pass: two instruments on the same star
+  at the same time share the star's place, the refraction and the INS attitude, so their
+  residuals are not independent evidence of whiteness and pairing them would test those common
+  errors, not the noise. The random-walk test across passes runs on the session's labels (its
+  INS terms, each instrument's terms) with the passes of the instruments that overlap in time
+  merged into one segment: a drifting INS term moves every instrument's rows of the segment, a
+  drifting mounting only its own.
+* ``ins_model``: the other INS model fitted jointly to the same kept sightings; each session's
+  chi-square difference is its evidence, their sum the joint one (equal parameter counts: the
+  AIC difference). One INS, one model: the choice is made for all sessions.
+* ``filter_health``: the Kalman references (the paper's filter, the EKF) run on each (session,
+  instrument) group (inscal_fg/commands/joint_cli.py); the single run's check
+  (:func:`inscal_fg.checks.check_filters`) on each group's filters. It judges the references,
+  not the delivered joint answer: ``--strict-references`` counts it, ``--strict`` does not.
+  Not applicable when ``--methods`` leaves the references out.
+* ``outliers``: per session and instrument, at the Bonferroni bound over all kept sightings.
+* ``passes``: per session and instrument (a pass is one instrument's track of one star), at the
+  Bonferroni bound over all their passes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from ..estimation import joint
+from ..estimation.joint import instrument_labels, solve, split_label
+from ..inputs.session import Session
+from ..model.frames import ARCSEC, INS_PARAMS
+from ..plumbing.errors import EstimationError, InputError, located
+from . import checks as ck
+
+GROUPED = ("noise_level", "whiteness", "ins_model", "outliers", "passes")
+
+
+@dataclass(frozen=True)
+class LabelModel:
+    """The part of :class:`inscal_fg.frames.Model` the checks read (``params``, ``k``,
+    ``ins_model``), over the joint labels (``eps_n#2``, ``c@T1``)."""
+
+    ins_model: str
+    params: tuple[str, ...]
+
+    @property
+    def k(self) -> int:
+        return len(self.params)
+
+
+@dataclass
+class SessionView:
+    """One session's part of a joint answer: its sightings' label columns ``cols`` (label
+    positions), the sky residuals ``r`` (n, 2) rad, their Jacobian over ``cols`` ``J`` (n, 2,
+    len(cols)) or None (random walks), ``kept`` (n,), the instrument of each sighting and the
+    groups ``{instrument: indices}``, the pass label of each sighting within its instrument and
+    the pass names, the merged time segment of each sighting."""
+
+    m: int
+    session: Session
+    cols: list[int]
+    r: np.ndarray
+    J: np.ndarray | None
+    kept: np.ndarray
+    weights: np.ndarray
+    inst: np.ndarray
+    groups: dict[Any, np.ndarray]
+    passes: np.ndarray
+    pass_names: dict[Any, list[str]]
+    segments: np.ndarray
+    sig: np.ndarray
+    labels: list[str] = field(default_factory=list)
+
+
+def instruments_of(sessions: list[Session]) -> list[np.ndarray]:
+    """The instrument name of every sighting of each session (None: no column anywhere;
+    ``default`` for a session without the column beside one with it: as :mod:`joint`)."""
+
+    labelled = [instrument_labels(s) for s in sessions]
+    any_inst = any(lab is not None for lab in labelled)
+    return [
+        lab if lab is not None else np.full(s.n, "default" if any_inst else None, dtype=object)
+        for s, lab in zip(sessions, labelled, strict=True)
+    ]
+
+
+def _merged_segments(t: np.ndarray, groups: dict[Any, np.ndarray], passes: np.ndarray):
+    """Each sighting's time segment: the passes of the instruments merged where their time
+    spans overlap (two instruments on one star at the same time are one segment)."""
+    spans = []
+    for g, idx in groups.items():
+        for p in np.unique(passes[idx]):
+            tt = t[idx[passes[idx] == p]]
+            spans.append((float(tt.min()), float(tt.max()), g, int(p)))
+    spans.sort(key=lambda s: (s[0], s[1]))
+    seg = np.zeros(t.size, dtype=int)
+    s_id, end = -1, -math.inf
+    for t0, t1, g, p in spans:
+        if t0 > end:
+            s_id += 1
+            end = t1
+        else:
+            end = max(end, t1)
+        idx = groups[g]
+        seg[idx[passes[idx] == p]] = s_id
+    return seg
+
+
+def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None) -> list:
+    """:class:`SessionView` of every session of a :class:`inscal_fg.joint.JointEstimate`."""
+    plan = est.plan
+    x = est.x if x is None else x
+    insts = instruments_of(list(sessions))
+    constant = not est.series
+    held = {k: v * ARCSEC for k, v in (est.info.get("fixed_arcsec") or {}).items()} or None
+    out = []
+    for m, s in enumerate(sessions):
+        a, b = plan.offsets[m], plan.offsets[m + 1]
+        cols = sorted({int(q) for cp in plan.copy for q in np.unique(cp[a:b]) if q >= 0})
+        pos = {q: i for i, q in enumerate(cols)}
+        inst = insts[m]
+        groups: dict[Any, np.ndarray] = {}
+        for name in dict.fromkeys(inst.tolist()):
+            idx = np.flatnonzero(inst == name)
+            groups[name] = idx[np.argsort(s.t_s[idx], kind="stable")]
+        J = np.zeros((s.n, 2, len(cols))) if constant else None
+        passes = np.zeros(s.n, dtype=int)
+        names: dict[Any, list[str]] = {}
+        for g, idx in groups.items():
+            sub = s.subset(idx)
+            lab, nm = ck.pass_labels(sub)
+            passes[idx] = lab
+            names[g] = nm
+            if J is not None:
+                q0 = [int(cp[a + idx[0]]) for cp in plan.copy]
+                xb = np.array([x[q] if q >= 0 else 0.0 for q in q0])
+                _, Jg = sub.residual_and_jacobian(xb, plan.model, held)
+                for j, q in enumerate(q0):
+                    if q >= 0:
+                        J[idx, :, pos[q]] += Jg[:, :, j]
+        sig, _ = ck.sky_sigma_of(s)
+        out.append(
+            SessionView(
+                m=m,
+                session=s,
+                cols=cols,
+                r=np.asarray(est.residuals_rad[a:b]),
+                J=J,
+                kept=np.asarray(est.kept[a:b], dtype=bool),
+                weights=np.asarray(est.weights[a:b], dtype=float),
+                inst=inst,
+                groups=groups,
+                passes=passes,
+                pass_names=names,
+                segments=_merged_segments(np.asarray(s.t_s), groups, passes),
+                sig=sig,
+                labels=[plan.names[q] for q in cols],
+            )
+        )
+    return out
+
+
+def _fr(view: SessionView, sel: np.ndarray, s0: float, labels, names, jacobian: bool = True):
+    """checks.FitResiduals of sightings ``sel`` of a session: z at the joint s0, the whitened
+    Jacobian over the session's labels (not with ``jacobian=False``: the lag-1 and outlier
+    tests read z only; none for a fit with random walks)."""
+    model = LabelModel("joint", tuple(view.labels))
+    s0 = s0 if s0 > 0 else 1.0  # an exact fit (s0 = 0): as checks.fit_residuals
+    z = view.r[sel] / (view.sig[sel] * s0)
+    A = None
+    if view.J is not None and jacobian:
+        A = view.J[sel] / (view.sig[sel] * s0)[..., None]
+    return ck.FitResiduals(
+        est=SimpleNamespace(model=model),
+        idx=sel,
+        z=z,
+        A=A,
+        sky_sigma=view.sig[sel],
+        s0=float(s0),
+        labels=np.asarray(labels)[sel],
+        pass_names=list(names or []),
+        t_s=np.asarray(view.session.t_s)[sel],
+        row=np.asarray(view.session.row)[sel],
+    )
+
+
+def _where(m: int, inst: Any, n_sessions: int) -> str:
+    parts = []
+    if n_sessions > 1 or inst is None:
+        parts.append(f"session {m + 1}")
+    if inst is not None:
+        parts.append(str(inst))
+    return " ".join(parts)
+
+
+def _group(check: ck.Check, m: int | None, inst: Any) -> dict[str, Any]:
+    return {"session": None if m is None else m + 1, "instrument": inst, **check.as_dict()}
+
+
+def _aggregate(name: str, groups: list, n_sessions: int, top: ck.Check | None = None):
+    """One check's record over its groups: failed where any group failed (the message names
+    them), not applicable where all are, else passed; ``groups`` keeps each group's record."""
+    recs = [_group(c, m, i) for c, m, i in groups]
+    failed = [(c, m, i) for c, m, i in groups if c.failed]
+    if top is not None:
+        base = top
+    elif failed:
+        c0 = failed[0][0]
+        base = ck.Check(
+            name,
+            "failed",
+            {"groups_tested": len(groups), "groups_failed": len(failed)},
+            c0.threshold,
+            "; ".join(f"{_where(m, i, n_sessions)}: {c.message}" for c, m, i in failed),
+            c0.advice,
+        )
+    elif groups and all(c.status == "not_applicable" for c, _, _ in groups):
+        base = ck.Check(name, "not_applicable", message=groups[0][0].message)
+    else:
+        ok = [c for c, _, _ in groups if c.status == "passed"]
+        base = ck.Check(
+            name,
+            "passed",
+            {"groups_tested": len(groups), "groups_failed": 0},
+            ok[0].threshold if ok else {},
+            f"passed in every session and instrument ({len(groups)} tested)",
+        )
+    failed_where = [
+        {"session": None if m is None else m + 1, "instrument": i} for c, m, i in failed
+    ]
+    if top is not None and top.failed and not failed_where:
+        failed_where = [{"session": None, "instrument": None}]
+    return base, recs, failed_where
+
+
+# --------------------------------------------------------------------------------------------
+# The checks
+# --------------------------------------------------------------------------------------------
+def noise_checks(est: Any, sessions: list[Session], views: list[SessionView]):
+    """The joint noise level and each session's instruments' s0 relative to it."""
+    nl = est.info.get("noise_level") or {}
+    info = {
+        "dof": float(est.info.get("dof") or 1),  # fractional with priors and walks
+        "noise_level": nl,
+        "sigma_sky_arcsec": nl.get("sigma_sky_arcsec"),
+    }
+    top = ck.check_noise(sessions[0], SimpleNamespace(s0=est.s0, info=info, rejected_rows=[]))
+    given = sessions[0].sigma_az is not None and sessions[0].sigma_el is not None
+    n_kept = max(int(est.info.get("n_used") or 1), 1)
+    dof_all = float(est.info.get("dof") or 2 * n_kept)
+    cells = [(v, g, idx[v.kept[idx]]) for v in views for g, idx in v.groups.items()]
+    G = max(len(cells), 1)
+    alpha = ck.ALPHA / G  # one-sided upper bound per group (the single check's upper 0.5 %)
+    groups = []
+    for v, g, sel in cells:
+        n = int(sel.size)
+        if n == 0:
+            groups.append((ck.Check("noise_level", "not_applicable", message="no kept sightings"),
+                           v.m, g))  # fmt: skip
+            continue
+        zz = float(np.sum((v.r[sel] / v.sig[sel]) ** 2))
+        dof = max(dof_all * n / n_kept, 1.0)
+        s0_g = math.sqrt(zz / dof)  # relative to the given sigmas (or the nominal 1 arcsec)
+        rel = s0_g / est.s0 if est.s0 else math.nan
+        hi = math.sqrt(ck.chi2_isf(alpha, dof) / dof)
+        lo = math.sqrt(ck.chi2_ppf(alpha, dof) / dof)
+        factor = s0_g if given else rel
+        stat = {"s0": s0_g, "relative_to_joint": rel, "dof": dof, "n_used": n}
+        thr = {"interval": [lo, hi], "alpha": alpha, "material_factor": ck.NOISE_MATERIAL}
+        where = "its sigma columns" if given else "the common noise level of the joint fit"
+        if factor > hi and factor > ck.NOISE_MATERIAL:
+            groups.append((ck.Check(
+                "noise_level", "failed", stat, thr,
+                f"s0 {factor:.2f} relative to {where}, above its range ({lo:.3f}-{hi:.3f})",
+                (f"multiply this instrument's sigma columns by {factor:.2f} in this session"
+                 if given else "give sigma columns per instrument (sigma_az_arcsec, "
+                 "sigma_el_arcsec), or solve this instrument or night on its own: the joint fit "
+                 "weights its sightings as if they were as good as the others'"),
+            ), v.m, g))  # fmt: skip
+        else:
+            groups.append((ck.Check(
+                "noise_level", "passed", stat, thr,
+                f"s0 {factor:.3f} relative to {where} (range {lo:.3f}-{hi:.3f})",
+            ), v.m, g))  # fmt: skip
+    return top, groups
+
+
+def whiteness_checks(est: Any, views: list[SessionView]) -> list[tuple[ck.Check, int, None]]:
+    """Per session: lag-1 within each instrument's passes, the random-walk test across the
+    session's merged segments on its labels."""
+    plan = est.plan
+    out = []
+    for v in views:
+        kept = np.flatnonzero(v.kept)
+        order = kept[np.argsort(v.session.t_s[kept], kind="stable")]
+        fr = _fr(v, order, est.s0, v.segments, None)
+        gid = {g: n for n, g in enumerate(v.groups)}
+        gi = np.array([gid[g] for g in v.inst], dtype=int)
+        code = gi * (int(v.passes.max(initial=0)) + 1) + v.passes  # a pass of one instrument
+        lag_order = kept[np.lexsort((v.session.t_s[kept], gi[kept]))]
+        lag = _fr(v, lag_order, est.s0, code, None, jacobian=False)
+        rw = {lab: 1.0 for lab in v.labels if lab in est.series}
+        c = ck.check_whiteness(fr, LabelModel(plan.model.ins_model, tuple(v.labels)), rw, lag)
+        _shared_walk_advice(c, plan)
+        c.details["cross_instrument"] = cross_instrument_correlation(v, est.s0, code)
+        out.append((c, v.m, None))
+    return out
+
+
+def cross_instrument_correlation(v: SessionView, s0: float, code: np.ndarray):
+    """The correlation of two instruments' residuals at the same instant (sightings of the same
+    time, each instrument's pass means removed, both components pooled) and its z-score
+    r sqrt(pairs), over every pair of instruments; None with one instrument or no common time.
+    Reported, not tested: a correlation rho is the common part of the noise (star place,
+    refraction, the attitude of that instant), and the joint sigmas of the terms the
+    instruments share are then optimistic by about sqrt(1 + rho)."""
+    if len(v.groups) < 2:
+        return None
+    kept = v.kept
+    z = v.r / (v.sig * (s0 if s0 > 0 else 1.0))
+    w = np.zeros_like(z)
+    lab = np.unique(code[kept], return_inverse=True)[1]
+    cnt = np.bincount(lab)
+    mean = np.stack([np.bincount(lab, z[kept][:, c]) / cnt for c in range(2)], -1)
+    w[kept] = z[kept] - mean[lab]
+    num = den_a = den_b = 0.0
+    pairs = 0
+    names = list(v.groups)
+    t = np.asarray(v.session.t_s)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            ia = v.groups[a][kept[v.groups[a]]]
+            ib = v.groups[b][kept[v.groups[b]]]
+            common, pa, pb = np.intersect1d(t[ia], t[ib], return_indices=True)
+            if not common.size:
+                continue
+            wa, wb = w[ia[pa]], w[ib[pb]]
+            num += float(np.sum(wa * wb))
+            den_a += float(np.sum(wa**2))
+            den_b += float(np.sum(wb**2))
+            pairs += 2 * int(common.size)
+    if pairs == 0 or den_a <= 0 or den_b <= 0:
+        return None
+    r = num / math.sqrt(den_a * den_b)
+    return {"pairs": pairs, "correlation": r, "z": r * math.sqrt(pairs), "tested": False}
+
+
+def _shared_walk_advice(c: ck.Check, plan: Any) -> None:
+    """A label shared by the sessions cannot be a walk (a walk runs within a session): say how
+    to make it one."""
+
+    drifting = c.details.get("drifting", [])
+    shared = [d for d in drifting if plan.n_sessions > 1 and split_label(d)[2] is None]
+    if shared and c.advice:
+        c.advice += (
+            "; " + ", ".join(shared) + " is shared by the sessions: make it per session first "
+            f"(--per-session {','.join(sorted({split_label(d)[0] for d in shared}))})"
+        )
+
+
+def other_model_fit(est: Any, sessions: list[Session], options: dict[str, Any]):
+    """The other INS model (euler <-> level) solved jointly on the kept sightings (no robust
+    kernel): ``(joint estimate, other Model, kept sessions)`` or None."""
+
+    other = ck.other_ins_model(est.plan.model)
+    if other is None:
+        return None
+    kept_sessions = []
+    for m, s in enumerate(sessions):
+        a, b = est.plan.offsets[m], est.plan.offsets[m + 1]
+        kept_sessions.append(s.subset(np.flatnonzero(est.kept[a:b])))
+    priors = {
+        n: p
+        for n, p in (options.get("priors") or {}).items()
+        if joint.split_label(n)[0] in other.params
+    }
+    try:
+        e2 = joint.solve_joint(
+            kept_sessions,
+            other,
+            priors=priors,
+            per_session=[ck._INS_EQUIVALENT.get(p, p) for p in options.get("per_session", [])],
+            shared=[ck._INS_EQUIVALENT.get(p, p) for p in options.get("shared", [])],
+            qualified_params=options.get("qualified_params", []),
+            robust="none",
+            trust_sigmas=True,
+            fixed=options.get("fixed") or None,
+        )
+    except (EstimationError, InputError, RuntimeError):
+        return None
+    return e2, other, kept_sessions
+
+
+def ins_model_deltas(est: Any, sessions: list[Session], options: dict[str, Any]):
+    """Each session's chi-square (s0^2 units of this fit) of this INS model and of the other
+    fitted jointly: ``{"other_model", "sessions": [{session, chi2, chi2_other, delta_chi2}],
+    "delta_chi2"}`` or None (no INS parameters, or the other fit failed)."""
+    res = other_model_fit(est, sessions, options)
+    if res is None:
+        return None
+    e2, other, kept_sessions = res
+    s0 = est.s0 or 1.0
+    per = []
+    for m, s in enumerate(sessions):
+        a, b = est.plan.offsets[m], est.plan.offsets[m + 1]
+        sel = np.flatnonzero(est.kept[a:b])
+        sig, _ = ck.sky_sigma_of(s)
+        c_this = float(np.sum((est.residuals_rad[a:b][sel] / (sig[sel] * s0)) ** 2))
+        a2, b2 = e2.plan.offsets[m], e2.plan.offsets[m + 1]
+        c_other = float(np.sum((e2.residuals_rad[a2:b2] / (sig[sel] * s0)) ** 2))
+        per.append(
+            {
+                "session": m + 1,
+                "chi2": c_this,
+                "chi2_other": c_other,
+                "delta_chi2": c_this - c_other,
+                "n": int(sel.size),
+            }
+        )
+    return {
+        "other_model": other.ins_model,
+        "other": (e2, other, kept_sessions),
+        "sessions": per,
+        "delta_chi2": float(sum(p["delta_chi2"] for p in per)),
+    }
+
+
+def _drift_delta(est: Any, e2: Any, sessions, kept_sessions, m: int) -> dict[str, Any] | None:
+    """Session m's 2 x restricted log-likelihood difference (other minus this) with each
+    model's own drift (as :func:`inscal_fg.checks.drift_likelihoods`)."""
+    out = {}
+    for key, e, ss in (("this", est, sessions), ("other", e2, kept_sessions)):
+        v = session_views(e, ss)[m]
+        kept = np.flatnonzero(v.kept)
+        order = kept[np.argsort(v.session.t_s[kept], kind="stable")]
+        st = ck.segment_stats(_fr(v, order, est.s0, v.segments, None))
+        if st is None:
+            return None
+        res = ck.drift_search(st, list(range(len(v.labels))))
+        l0, _ = ck.reml_constant(st)
+        out[key] = l0 + 0.5 * res["lr"] - len(res["drifting"])
+        out["walks_" + key] = [v.labels[j] for j in res["drifting"]]
+    return {
+        "delta_2loglik": 2.0 * (out["other"] - out["this"]),
+        "walks": out["walks_this"],
+        "walks_other": out["walks_other"],
+    }
+
+
+def joint_model_dependence(est: Any, e2: Any) -> list[dict[str, Any]]:
+    """:func:`inscal_fg.checks.model_dependence` on a joint answer ``est`` and the other INS
+    model's joint fit ``e2`` (labels; each entry also names its ``session``, None when
+    shared). ``e2`` is solved with the sigmas trusted: its sigmas are put at ``est``'s s0."""
+
+    id1, id2 = est.identifiability or {}, e2.identifiability or {}
+    sig1, sig2 = est.sigma_arcsec(), e2.sigma_arcsec() * (est.s0 or 1.0)
+    ill = set()
+    for wd in id1.get("weak_directions", []):
+        if not wd.get("null"):
+            ill |= {n for n, a in wd.get("loadings", {}).items() if abs(a) >= 0.1}
+    out = []
+    for q, label in enumerate(est.names):
+        base, _, sess = split_label(label)
+        if base in ck.INS_ALL or label not in e2.names:
+            continue
+        if id1.get("status", {}).get(label) == "undetermined" or not np.isfinite(sig1[q]):
+            continue
+        q2 = e2.names.index(label)
+        v1, v2 = float(est.x[q]) / ARCSEC, float(e2.x[q2]) / ARCSEC
+        rec = {"name": label, "session": sess, "value": v1, "sigma": float(sig1[q])}
+        if id2.get("status", {}).get(label) == "undetermined" or not np.isfinite(sig2[q2]):
+            if label in ill:
+                out.append({**rec, "value_other": None, "sigma_other": None, "z": None})
+            continue
+        z = abs(v1 - v2) / max(math.hypot(float(sig1[q]), float(sig2[q2])), 1e-12)
+        if z > ck.INS_MODEL_SPLIT_Z:
+            out.append({**rec, "value_other": v2, "sigma_other": float(sig2[q2]), "z": z})
+    out.sort(key=lambda d: -(math.inf if d["z"] is None else d["z"]))
+    return out
+
+
+def ins_model_checks(est, sessions, options, drifting: dict[int, bool]):
+    """Per session: does the other INS model fit its sightings significantly better (with each
+    model's drift when the session's whiteness check found drift)? Returns (groups, deltas)."""
+    this = est.plan.model.ins_model
+    if est.series:
+        c = ck.Check("ins_model", "not_applicable", message="not tested on a fit with random walks")
+        return [(c, m, None) for m in range(len(sessions))], None
+    res = ins_model_deltas(est, sessions, options)
+    if res is None:
+        c = ck.Check(
+            "ins_model",
+            "not_applicable",
+            message="no INS parameters estimated (or the other model could not be fitted)",
+        )
+        return [(c, m, None) for m in range(len(sessions))], None
+    other = res["other_model"]
+    e2, _, kept_sessions = res["other"]
+    groups = []
+    memo: list[list[dict[str, Any]]] = []
+
+    def dependent() -> list[dict[str, Any]]:  # once, and only when the models tie
+        if not memo:
+            tie = -ck.INS_MODEL_TIE <= res["delta_chi2"] <= ck.INS_MODEL_DELTA
+            memo.append(joint_model_dependence(est, e2) if tie else [])
+        return memo[0]
+
+    for p in res["sessions"]:
+        m = p["session"] - 1
+        delta = p["delta_chi2"]
+        stat = {
+            "model": this,
+            "other_model": other,
+            "chi2": p["chi2"],
+            "chi2_other": p["chi2_other"],
+            "delta_chi2": delta,
+            "joint_delta_chi2": res["delta_chi2"],
+        }
+        with_drift = ""
+        if drifting.get(m):
+            dd = _drift_delta(est, e2, sessions, kept_sessions, m)
+            if dd is not None:
+                stat["with_drift"] = dd
+                delta = dd["delta_2loglik"]
+                with_drift = " with each model's drift fitted (2 x log-likelihood ratio)"
+        thr = {"delta_chi2_max": ck.INS_MODEL_DELTA}
+        if delta > ck.INS_MODEL_DELTA:
+            c = ck.Check(
+                "ins_model",
+                "failed",
+                stat,
+                thr,
+                f"the {other} INS model fits this session significantly better than {this}: "
+                f"chi-square lower by {p['delta_chi2']:.1f} (s0^2 units) with as many "
+                f"parameters"
+                + (f"; {delta:.1f}{with_drift}" if with_drift else "")
+                + f" (all sessions: {res['delta_chi2']:.1f})",
+                f"rerun with --ins-model {other} (or --ins-model auto; one INS: the model is "
+                "chosen for all sessions)",
+            )
+        elif mine := [d for d in dependent() if d["session"] in (None, m + 1)]:
+            stat["model_dependent"] = mine
+            thr.update(split_z_max=ck.INS_MODEL_SPLIT_Z, tie_delta_chi2=ck.INS_MODEL_TIE)
+            msg, adv = ck.dependence_text(mine, this, other)
+            c = ck.Check(
+                "ins_model",
+                "failed",
+                stat,
+                thr,
+                msg + f" (chi-square difference {p['delta_chi2']:.1f}; all sessions: "
+                f"{res['delta_chi2']:.1f})",
+                adv,
+            )
+        else:
+            c = ck.Check(
+                "ins_model",
+                "passed",
+                stat,
+                thr,
+                f"{this} fits as well as or better than {other} (chi-square difference "
+                f"{p['delta_chi2']:.1f}"
+                + (f"; {delta:.1f}{with_drift}" if with_drift else "")
+                + ")",
+            )
+        groups.append((c, m, None))
+    return groups, res
+
+
+def outlier_checks(est, views, robust: str):
+    """Outliers per session and instrument, at the Bonferroni bound over all kept sightings."""
+    n_all = int(sum(int(v.kept.sum()) for v in views))
+    out = []
+    for v in views:
+        for g, idx in v.groups.items():
+            sel = idx[v.kept[idx]]
+            if sel.size == 0:
+                out.append((ck.Check("outliers", "not_applicable", message="no kept sightings"),
+                            v.m, g))  # fmt: skip
+                continue
+            fr = _fr(v, sel, est.s0, v.passes, v.pass_names[g], jacobian=False)
+            out.append((ck.check_outliers(fr, robust, family_n=n_all), v.m, g))
+    return out
+
+
+def pass_checks(est, views, drifting: dict[int, bool]):
+    """Passes per session and instrument (a pass: one instrument's track of one star), tested
+    all at once against the joint fit (:func:`inscal_fg.checks.pass_offset_tests` on every
+    kept sighting with the joint design, so a shared term fitted by the other nights cannot
+    absorb one pass's offset), Bonferroni over all passes; each group's record lists its own."""
+    K = est.plan.k
+    z_all, a_all, lab_all = [], [], []
+    meta: list[tuple[int, Any, str]] = []
+    cells = []
+    for v in views:
+        for g, idx in v.groups.items():
+            sel = idx[v.kept[idx]]
+            cells.append((v, g, sel))
+            if sel.size == 0:
+                continue
+            w = v.sig[sel] * est.s0
+            z_all.append(v.r[sel] / w)
+            if v.J is not None:
+                A = np.zeros((sel.size, 2, K))
+                A[:, :, v.cols] = v.J[sel] / w[..., None]
+                a_all.append(A)
+            local = v.passes[sel]
+            names = v.pass_names[g]
+            lut = {}
+            for p in np.unique(local):
+                lut[int(p)] = len(meta)
+                meta.append((v.m, g, names[p] if p < len(names) else str(p)))
+            lab_all.append(np.array([lut[int(p)] for p in local]))
+    if len(meta) < 3:
+        c = ck.Check("passes", "not_applicable", message="fewer than three passes")
+        return [(c, v.m, g) for v, g, _ in cells]
+    fr = ck.FitResiduals(
+        est=None,
+        idx=np.arange(sum(z.shape[0] for z in z_all)),
+        z=np.concatenate(z_all),
+        A=np.concatenate(a_all) if a_all and not est.series else None,
+        sky_sigma=np.zeros((0, 2)),
+        s0=float(est.s0),
+        labels=np.concatenate(lab_all),
+        pass_names=[m[2] for m in meta],
+        t_s=np.zeros(0),
+        row=np.zeros(0, dtype=int),
+    )
+    crit = ck.chi2_isf(ck.ALPHA / len(meta), 2)
+    T, flagged = ck.pass_offset_tests(fr, crit)
+    thr = {"statistic_max": crit, "family_alpha": ck.ALPHA, "passes_in_family": len(meta)}
+    out = []
+    for v, g, _sel in cells:
+        mine = [q for q, (m, gg, _) in enumerate(meta) if m == v.m and gg == g]
+        if not mine:
+            out.append((ck.Check("passes", "not_applicable", message="no kept sightings"),
+                        v.m, g))  # fmt: skip
+            continue
+        names = [meta[q][2] for q in flagged if q in mine]
+        stat = {
+            "max_statistic": float(max(T[q] for q in mine)),
+            "passes": len(mine),
+            "count": len(names),
+        }
+        details = {"pass_ids": names}
+        if names:
+            shown = ", ".join(names[:10]) + (", ..." if len(names) > 10 else "")
+            others = [m + 1 for m, d in sorted(drifting.items()) if d and m != v.m]
+            if drifting.get(v.m):
+                adv = "the drift found by the whiteness check explains pass offsets: fit it first"
+            elif others:  # a drift fitted as a constant biases the shared terms everywhere
+                adv = (
+                    f"the whiteness check finds drift in session(s) {others}: fitted as "
+                    "constants, it biases the terms the sessions share, which shows as pass "
+                    "offsets in this session too; fit the drift first (--random-walk auto)"
+                )
+            else:
+                adv = (
+                    "check those passes (a misidentified star, a wrong catalogue entry, a time "
+                    "offset of this instrument) and drop them if they are wrong"
+                )
+            c = ck.Check(
+                "passes",
+                "failed",
+                stat,
+                thr,
+                f"{len(names)} pass(es) with a mean residual inconsistent with the rest: {shown}",
+                adv,
+                details,
+            )
+        else:
+            c = ck.Check("passes", "passed", stat, thr, "pass means consistent", None, details)
+        out.append((c, v.m, g))
+    return out
+
+
+def filter_health_item(references: list | None, n_sessions: int) -> dict[str, Any]:
+    """The ``filter_health`` item of a joint run: each group's filter-health check
+    (``references``: ``(Check, session index, instrument)`` of every group whose filters ran,
+    :func:`inscal_fg.compare.run_references`) aggregated as the other checks are; not
+    applicable when the references did not run (None) or none has innovation statistics.
+    ``judges``: the filters it tested; ``failed_methods``: those it found wanting."""
+    if references is None:
+        check = ck.Check(
+            "filter_health",
+            "not_applicable",
+            {},
+            {},
+            "the filter-health check tests the innovations (NIS) of the Kalman references (the "
+            "paper's filter and the EKF), which did not run (--methods leaves them out); the "
+            "factor graph's fit is tested by the other checks",
+        )
+        return {**check.as_dict(), "diverged": [], "notes": [], "session": None,
+                "instrument": None, "groups": [], "judges": [], "failed_methods": []}  # fmt: skip
+    groups = [(c, m, i) for c, m, i in references if c is not None]
+    base, recs, _ = _aggregate("filter_health", groups, n_sessions)
+    if groups and all(c.status == "not_applicable" for c, _, _ in groups):
+        base = ck.Check("filter_health", "not_applicable", message=groups[0][0].message)
+    elif not groups:
+        base = ck.Check(
+            "filter_health", "not_applicable", message="no filter with innovation statistics ran"
+        )
+    judges = [n for n in ck.METHOD_LABELS if any(n in c.statistic for c, _, _ in groups)]
+    failed = [n for n in judges if any(n in ck.failed_methods(c) for c, _, _ in groups)]
+    return {
+        **base.as_dict(),
+        "diverged": sorted({n for c, _, _ in groups for n in c.details.get("diverged", [])}),
+        "notes": [
+            f"{_where(m, i, n_sessions)}: {t}"
+            for c, m, i in groups
+            for t in c.details.get("notes", [])
+        ],  # fmt: skip
+        "session": None,
+        "instrument": None,
+        "groups": recs,
+        "judges": judges,
+        "failed_methods": failed,
+        "failed_where": [
+            {"session": m + 1, "instrument": i, "methods": ck.failed_methods(c)}
+            for c, m, i in groups
+            if c.failed
+        ],
+    }
+
+
+def noise_advice(references: list | None, top: ck.Check, groups: list) -> None:
+    """As a single run (:func:`inscal_fg.checks.run_checks`): a group whose filters' NIS is
+    out of band (not diverged) while the noise-level check finds its sigma columns too small
+    (its own group's record, else the joint one) is told to fix them first."""
+    noise_at = {(m, i): c for c, m, i in groups}
+    for c, m, i in references or []:
+        if c is None or not c.failed or c.details.get("diverged"):
+            continue
+        n = noise_at.get((m, i))
+        bad = n if n is not None and n.failed else (top if top.failed else None)
+        if bad is None or "s0" not in (bad.statistic or {}):
+            continue
+        c.advice = (
+            f"the filters use the session's sigma columns, which the noise-level check finds "
+            f"{bad.statistic['s0']:.2f} times too small: fix them first; " + (c.advice or "")
+        )
+
+
+def run_joint_checks(
+    est: Any,
+    sessions: list[Session],
+    options: dict[str, Any],
+    robust: str,
+    references: list | None = None,
+) -> dict[str, Any]:
+    """Every check on a joint answer: the JSON's ``checks`` (docs/joint.md). ``references``:
+    each group's filter-health check (:func:`filter_health_item`), None when the references
+    did not run."""
+    n_s = len(sessions)
+    views = session_views(est, sessions)
+    items: dict[str, Any] = {}
+    failed_at: list[dict[str, Any]] = []
+
+    def put(name, groups, top=None):
+        base, recs, where = _aggregate(name, groups, n_s, top)
+        rec = {**base.as_dict(), "session": None, "instrument": None, "groups": recs}
+        items[name] = rec
+        failed_at.extend({"check": name, **w} for w in where)
+
+    top, groups = noise_checks(est, sessions, views)  # the joint s0 is the record unless a
+    use_top = top.failed or not any(c.failed for c, _, _ in groups)  # group alone fails
+    put("noise_level", groups, top if use_top else None)
+    wh = whiteness_checks(est, views)
+    drifting = {m: bool(c.details.get("drifting")) for c, m, _ in wh}
+    ins, _ = ins_model_checks(est, sessions, options, drifting)
+    for (cw, _m, _), (ci, _, _) in zip(wh, ins, strict=True):
+        if cw.failed and ci.failed and "model_dependent" not in ci.statistic:
+            cw.advice = (
+                f"the INS model check fails too: rerun with --ins-model "
+                f"{ci.statistic['other_model']} first, then look at this check again; "
+            ) + (cw.advice or "")
+    put("whiteness", wh)
+    put("ins_model", ins)
+    noise_advice(references, top, groups)
+    health = filter_health_item(references, n_s)
+    judged, theirs = health.pop("judges"), health["failed_methods"]
+    failed_refs_at = [{"check": "filter_health", **w} for w in health.pop("failed_where", [])]
+    items["filter_health"] = health
+    put("outliers", outlier_checks(est, views, robust))
+    put("passes", pass_checks(est, views, drifting))
+    items = {k: items[k] for k in ck.CHECK_ORDER}
+    for name, v in items.items():  # the joint factor graph's answer; the references' health
+        if name == "filter_health":
+            judges = judged
+        else:
+            judges = [] if v["status"] == "not_applicable" else ["factor_graph"]
+        v.update(judges=judges, scope=ck.scope_of(judges, "factor_graph"))
+    failed = [k for k, v in items.items() if v["status"] == "failed"]
+    return {
+        "all_passed": not failed,
+        "failed": failed,
+        "failed_at": failed_at,
+        "summary": summary_line(failed_at, n_s, failed_refs_at),
+        "items": items,
+        "delivered": "factor_graph",
+        "failed_delivered": [k for k in failed if k != "filter_health"],
+        "failed_references": ["filter_health"] if theirs else [],
+        "failed_references_at": failed_refs_at,
+    }
+
+
+def summary_line(
+    failed_at: list[dict[str, Any]],
+    n_sessions: int,
+    references: list[dict[str, Any]] | tuple = (),
+) -> str:
+    """``checks: all passed`` or ``checks: FAILED whiteness (session 2), outliers (T2)``;
+    when a reference fails: ``; references: FAILED filter_health (paper KF: T1)`` (after
+    ``checks: all passed on the delivered estimate (factor graph)`` when only they fail)."""
+    if not failed_at and not references:
+        return "checks: all passed"
+    parts = []
+    for w in failed_at:
+        where = (
+            ""
+            if w["session"] is None and w["instrument"] is None
+            else f" ({_where((w['session'] or 1) - 1, w['instrument'], n_sessions)})"
+        )
+        parts.append(w["check"] + where)
+    head = (
+        "checks: FAILED " + ", ".join(parts)
+        if parts
+        else "checks: all passed on the delivered estimate (factor graph)"
+    )
+    theirs = [
+        f"{w['check']} ({', '.join(ck.METHOD_LABELS.get(m, m) for m in w['methods'])}: "
+        f"{_where((w['session'] or 1) - 1, w['instrument'], n_sessions)})"
+        for w in references
+    ]
+    return head + ("; references: FAILED " + ", ".join(theirs) if theirs else "")
+
+
+# --------------------------------------------------------------------------------------------
+# --ins-model auto, --random-walk auto
+# --------------------------------------------------------------------------------------------
+def choose_ins_model(est, sessions, options) -> dict[str, Any]:
+    """``--ins-model auto`` in a joint run: the other model fitted jointly on the kept
+    sightings; switched to when the sessions' summed chi-square difference exceeds
+    ``INS_MODEL_DELTA`` (one INS, one model), each session's difference reported."""
+    res = ins_model_deltas(est, sessions, options)
+    this = est.plan.model.ins_model
+    if res is None:
+        return {"chosen": this, "candidates": [this], "delta_chi2": None,
+                "threshold": ck.INS_MODEL_DELTA, "sessions": [],
+                "text": f"no INS parameters: {this} kept"}  # fmt: skip
+    chosen = res["other_model"] if res["delta_chi2"] > ck.INS_MODEL_DELTA else this
+    per = ", ".join(f"session {p['session']} {p['delta_chi2']:.1f}" for p in res["sessions"])
+    return {
+        "chosen": chosen,
+        "candidates": [this, res["other_model"]],
+        "delta_chi2": res["delta_chi2"],
+        "threshold": ck.INS_MODEL_DELTA,
+        "sessions": [
+            {"session": p["session"], "delta_chi2": p["delta_chi2"]} for p in res["sessions"]
+        ],
+        "text": ck.ins_choice_text(
+            chosen, this, res["other_model"], res["delta_chi2"], f" over all sessions ({per})"
+        )[:-1]
+        + "; one INS: one model for all sessions)",
+    }
+
+
+def suggest_random_walks(est, sessions, given: dict[str, float]) -> dict[str, Any]:
+    """``--random-walk auto`` in a joint run: the whiteness check's maximum-likelihood search
+    on each session's labels. Returns ``{"found": {LABEL: Q}, "knot_s", "sessions": [{session,
+    found, tests, critical, knot_s}], "shared_drifting": [labels]}``: a label shared by the
+    sessions that drifts cannot be a walk (it is listed, not fitted)."""
+
+    plan = est.plan
+    found: dict[str, float] = {}
+    shared: list[str] = []
+    per = []
+    knots = []
+    for v in session_views(est, sessions):
+        kept = np.flatnonzero(v.kept)
+        order = kept[np.argsort(v.session.t_s[kept], kind="stable")]
+        fr = _fr(v, order, est.s0, v.segments, None)
+        model = LabelModel(plan.model.ins_model, tuple(v.labels))
+        sug = ck.suggest_random_walk(fr, model, {lab: 1.0 for lab in v.labels if lab in given})
+        rec: dict[str, Any] = {"session": v.m + 1, "found": {}, "tests": None, "critical": None}
+        if sug is not None:
+            rec.update(tests=sug["tests"], critical=sug["critical"], knot_s=sug["knot_s"])
+            for lab, q in sug["random_walk"].items():
+                if plan.n_sessions > 1 and split_label(lab)[2] is None:
+                    shared.append(lab)
+                    continue
+                rec["found"][lab] = q
+                found[lab] = q
+            if rec["found"]:
+                knots.append(sug["knot_s"])
+        per.append(rec)
+    return {
+        "found": found,
+        "knot_s": min(knots) if knots else None,
+        "sessions": per,
+        "shared_drifting": sorted(set(shared)),
+    }
+
+
+def knot_budget(series: dict[str, Any], random_walk: dict[str, float], knot_s: float) -> float:
+    """:func:`inscal_fg.checks.knot_s_within_budget` on a joint answer's tracks."""
+    return ck.knot_s_within_budget(SimpleNamespace(series=series), random_walk, knot_s)
+
+
+def auto_ins_params(priors: dict[str, Any], random_walk: dict[str, float], ins_model: str):
+    """Names of priors or walks on INS parameters (they name one model: auto is refused)."""
+
+    return [
+        n for n in list(priors) + list(random_walk) if split_label(n)[0] in INS_PARAMS[ins_model]
+    ]
+
+
+__all__ = ["run_joint_checks", "session_views", "choose_ins_model", "suggest_random_walks"]
+
+
+def choose_auto(
+    sessions: list[Session],
+    model: Any,
+    options: dict[str, Any],
+    ins_auto: bool,
+    rw_auto: bool,
+    auto: dict[str, Any],
+) -> Any:
+    """``--ins-model auto`` and ``--random-walk auto`` in a joint run (as
+    :func:`inscal_fg.compare.choose_auto` in one session): the joint constant fit, the other
+    INS model fitted jointly on its kept sightings (:func:`choose_ins_model`), then each
+    session's random-walk search (:func:`suggest_random_walks`). Updates ``options``
+    (``random_walk``, ``knot_s``, ``per_session``/``shared`` when the model changes) and
+    ``auto`` (the JSON's ``model.auto``); returns the model."""
+
+    base = {**options, "random_walk": {}, "knot_s": None}
+    est = solve(sessions, model, base)
+    if ins_auto:
+        named = auto_ins_params(options["priors"], options["random_walk"], model.ins_model)
+        if named:
+            raise InputError(
+                located(None, None, "--ins-model auto",
+                        f"priors or random walks on INS parameters ({', '.join(named)}) name "
+                        "one model", "give --ins-model euler or level")
+            )  # fmt: skip
+        rec = choose_ins_model(est, sessions, options)
+        auto["ins_model"] = rec
+        if rec["chosen"] != model.ins_model:
+            model = ck.other_ins_model(model)
+            for key in ("per_session", "shared"):
+                options[key] = [ck._INS_EQUIVALENT.get(p, p) for p in options[key]]
+            base.update(per_session=options["per_session"], shared=options["shared"])
+            est = solve(sessions, model, base)
+    if rw_auto and not ins_auto:  # the INS model first, on the constant fit (as in one session)
+        wh = whiteness_checks(est, session_views(est, sessions))
+        drifting = {m: bool(c.details.get("drifting")) for c, m, _ in wh}
+        ins, _ = ins_model_checks(est, sessions, options, drifting)
+        wrong = [(c, m) for c, m, _ in ins if c.failed and "model_dependent" not in c.statistic]
+        if wrong:
+            c, m = wrong[0]
+            auto["random_walk"] = {
+                "found": {},
+                "knot_s": options["knot_s"],
+                "sessions": [],
+                "shared_drifting": [],
+                "skipped": "ins_model",
+                "text": f"no drift search: the INS model check fails on the constant fit "
+                f"(session {m + 1}: {c.message}); rerun with --ins-model "
+                f"{c.statistic['other_model']} (or --ins-model auto) --random-walk auto",
+            }
+            return model
+    if rw_auto:
+        given = dict(options["random_walk"])
+        given_labels = {
+            est.plan.names[q]: 1.0 for n in given for q in est.plan.expand(n, "--random-walk")
+        }
+        sug = suggest_random_walks(est, sessions, given_labels)
+        found = sug["found"]
+        options["random_walk"] = {**found, **given}
+        knot_s = options["knot_s"]
+        if knot_s is None and found:
+            knot_s = sug["knot_s"]
+            # the bridge error budget (docs/drift.md), as in one session
+            first = solve(sessions, model, {**options, "knot_s": knot_s})
+            knot_s = knot_budget(first.series, options["random_walk"], knot_s)
+            if knot_s == sug["knot_s"]:  # the final solve, unless a prior comes in later
+                options["solved"] = (first, dict(options["random_walk"]), knot_s)
+        options["knot_s"] = knot_s
+        shared_txt = (
+            "; " + ", ".join(sug["shared_drifting"]) + " drift but are shared by the sessions "
+            "(not fitted as walks: make them per session with --per-session)"
+            if sug["shared_drifting"]
+            else ""
+        )
+        auto["random_walk"] = {
+            "found": found,
+            "knot_s": knot_s,
+            "sessions": sug["sessions"],
+            "shared_drifting": sug["shared_drifting"],
+            "text": (
+                "no parameter drifts (constant fit kept)"
+                if not found
+                else ", ".join(f"{n}={q:.3g}" for n, q in found.items())
+                + f" arcsec/sqrt(s), knots every {knot_s:g} s (maximum likelihood per session; "
+                "knots short enough for honest track sigmas)"
+            )
+            + shared_txt,
+        }
+    return model

@@ -1,0 +1,2 @@
+"""The outputs of a run: the table, JSON, residuals CSV, figures, the HTML report, the registry of
+output writers."""
