@@ -354,26 +354,49 @@ def _gauge_factors(
     a labelled problem's (label q is key q: :meth:`inscal_fg.labels.Plan.layout`); None: the
     model's parameters, on their ``prior_keys``."""
     out = []
-    pinned: set[int] = set()
     sigma = 1e-3 / math.sqrt(max(info_scale, 1e-300))
     layout = problem.layout
-    for wd in ident["weak_directions"]:
-        if not wd["null"]:
-            continue
-        for nm in gauge_order(wd["loadings"]):
-            j = problem.model.index(nm) if labels is None else list(labels).index(nm)
-            if j not in pinned:
-                pinned.add(j)
-                for g in layout.prior_keys[j] if labels is None else [j]:
-                    out.append(
-                        gtsam.PriorFactorVector(
-                            layout.keys[g],
-                            np.array([v[g]]),
-                            gtsam.noiseModel.Isotropic.Sigma(1, sigma),
-                        )
-                    )
-                break
+    names = list(problem.model.params) if labels is None else list(labels)
+    for j in _gauge_pins(ident, names):
+        for g in layout.prior_keys[j] if labels is None else [j]:
+            out.append(
+                gtsam.PriorFactorVector(
+                    layout.keys[g], np.array([v[g]]), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+                )
+            )
     return out
+
+
+def _gauge_pins(ident: dict[str, Any], names: list[str]) -> list[int]:
+    """The parameters (positions in ``names``) a gauge prior holds: for each exactly
+    unobservable direction the one with the largest loading not yet held (:func:`gauge_order`).
+    The held set must be complementary to what the data determine (the null directions
+    restricted to the held parameters nonsingular), else the free parameters cannot reach the
+    answer and the solve stalls: when several null directions share an eigenvalue (sightings
+    that repeat one another), their eigenvectors are any rotation of the null space and the
+    greedy choice can fail; then the held set is taken by column-pivoted QR of the null basis
+    (the best-conditioned choice)."""
+    null = [wd for wd in ident["weak_directions"] if wd["null"]]
+    pinned: list[int] = []
+    for wd in null:
+        for nm in gauge_order(wd["loadings"]):
+            j = names.index(nm)
+            if j not in pinned:
+                pinned.append(j)
+                break
+    if len(null) < 2:
+        return pinned
+    N = np.zeros((len(names), len(null)))
+    for c, wd in enumerate(null):
+        for nm, load in wd["loadings"].items():
+            N[names.index(nm), c] = load
+    sv = np.linalg.svd(N[pinned], compute_uv=False) if len(pinned) == len(null) else [0.0]
+    if min(sv) > 1e-6 * max(float(np.max(np.abs(N))), 1e-300):
+        return pinned
+    from scipy.linalg import qr  # (only here: a degenerate geometry)
+
+    _, _, piv = qr(N.T, pivoting=True, mode="economic")
+    return [int(j) for j in piv[: len(null)]]
 
 
 def _prior_information(model: Model, priors_rad: dict[str, tuple[float, float]]) -> np.ndarray:
