@@ -367,6 +367,13 @@ def _gauge_factors(
     return out
 
 
+GAUGE_CONDITION: float = 1e-2
+"""The held parameters' share of the null directions (their submatrix of the null basis) must
+have its smallest singular value above this fraction of its largest: a nearly dependent set
+(1e-4 on two calm nights under the euler model) leaves the free parameters a nearly singular
+system, and the solve stalls short of the answer."""
+
+
 def _gauge_pins(ident: dict[str, Any], names: list[str]) -> list[int]:
     """The parameters (positions in ``names``) a gauge prior holds: for each exactly
     unobservable direction the one with the largest loading not yet held (:func:`gauge_order`).
@@ -374,8 +381,9 @@ def _gauge_pins(ident: dict[str, Any], names: list[str]) -> list[int]:
     restricted to the held parameters nonsingular), else the free parameters cannot reach the
     answer and the solve stalls: when several null directions share an eigenvalue (sightings
     that repeat one another), their eigenvectors are any rotation of the null space and the
-    greedy choice can fail; then the held set is taken by column-pivoted QR of the null basis
-    (the best-conditioned choice)."""
+    greedy choice can fail (a dependent or nearly dependent set, :data:`GAUGE_CONDITION`);
+    then the held set is taken by column-pivoted QR of the null basis (the best-conditioned
+    choice)."""
     null = [wd for wd in ident["weak_directions"] if wd["null"]]
     pinned: list[int] = []
     for wd in null:
@@ -391,7 +399,7 @@ def _gauge_pins(ident: dict[str, Any], names: list[str]) -> list[int]:
         for nm, load in wd["loadings"].items():
             N[names.index(nm), c] = load
     sv = np.linalg.svd(N[pinned], compute_uv=False) if len(pinned) == len(null) else [0.0]
-    if min(sv) > 1e-6 * max(float(np.max(np.abs(N))), 1e-300):
+    if min(sv) > GAUGE_CONDITION * max(sv):
         return pinned
     from scipy.linalg import qr  # (only here: a degenerate geometry)
 
