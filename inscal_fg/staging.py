@@ -188,40 +188,69 @@ def run_stages(
     carries ``s0^2``), ``trusted`` (``--trust-sigmas`` kept the given sigmas) and
     ``sigma_sky_arcsec`` (the median per-component sky sigma the answer was whitened with).
     """
-    data = problem.data
-    rstate = problem.robust
-    estimated = noise_source == "estimated"
-    res = StageResult(
-        v=np.asarray(v0, dtype=float),
-        lin=None,  # type: ignore[arg-type]
-        weights=np.ones(data.n),
-        rejected=np.zeros(data.n, dtype=bool),
-        s0=1.0,
-        dof=1,
-        noise_level={},
-        cov_scale=1.0,
-        info_scale=1.0,
-        robust={},
+    stager = _Stager(problem, v0, noise_source, max_iterations, progress, ill_posed_hint)
+    stager.robust_stages(robust, robust_k, refit)
+    return stager.noise_stages(
+        robust, refit, noise_source, n_unknowns, trust_sigmas, absolute_factors, absolute_share
     )
-    sigma_factor = 1.0  # the noise-level factor already folded into data.sky_sigma
 
-    def run(stage: str, v_start: np.ndarray, loose: bool = False) -> np.ndarray:
+
+class _Stager:
+    """The state :func:`run_stages` carries from stage to stage: the problem, the result being
+    filled (:class:`StageResult`), the current key values ``v`` and the noise-level factor
+    already folded into ``data.sky_sigma``."""
+
+    def __init__(
+        self,
+        problem: Problem,
+        v0: np.ndarray,
+        noise_source: str,
+        max_iterations: int,
+        progress: Callable[[str, int, int], None] | None,
+        ill_posed_hint: str | None,
+    ) -> None:
+        self.problem = problem
+        self.data = problem.data
+        self.rstate = problem.robust
+        self.estimated = noise_source == "estimated"
+        self.max_iterations = max_iterations
+        self.progress = progress
+        self.ill_posed_hint = ill_posed_hint
+        self.res = StageResult(
+            v=np.asarray(v0, dtype=float),
+            lin=None,  # type: ignore[arg-type]
+            weights=np.ones(self.data.n),
+            rejected=np.zeros(self.data.n, dtype=bool),
+            s0=1.0,
+            dof=1,
+            noise_level={},
+            cov_scale=1.0,
+            info_scale=1.0,
+            robust={},
+        )
+        self.v = self.res.v
+        self.sigma_factor = 1.0  # the noise-level factor already folded into data.sky_sigma
+        self.rejected = np.zeros(self.data.n, dtype=bool)
+        self._last: list = [None, None, None]  # the last whitened(): v, sky_sigma object, result
+
+    def run(self, stage: str, v_start: np.ndarray, loose: bool = False) -> np.ndarray:
         """One LM solve; ``loose``: a robust stage followed by the least-squares refit only has
         to find the outliers, so it stops at 1 % of the robust noise level."""
+        data, res = self.data, self.res
         kw = {}
         if loose:
-            sig = 0.01 * rstate.scale * float(np.median(data.sky_sigma))
+            sig = 0.01 * self.rstate.scale * float(np.median(data.sky_sigma))
             tol = max(sig, 1e-3 * ARCSEC)
             kw = {"polish_step_rad": max(tol, 0.1 * ARCSEC), "tol_rad": tol}
         try:
             v, it, errs, lin = optimize(
-                problem, v_start, max_iterations=max_iterations, progress=progress, stage=stage,
-                **kw,
+                self.problem, v_start, max_iterations=self.max_iterations,
+                progress=self.progress, stage=stage, **kw,
             )  # fmt: skip
         except EstimationError as err:
-            if ill_posed_hint is None:
+            if self.ill_posed_hint is None:
                 raise
-            raise EstimationError(f"{err}; {ill_posed_hint}") from None
+            raise EstimationError(f"{err}; {self.ill_posed_hint}") from None
         res.lin = lin
         res.iterations += it
         res.errors.extend(errs)
@@ -230,155 +259,178 @@ def run_stages(
         )
         return v
 
-    last: list = [None, None, None]  # the last whitened(): its v, sky_sigma object, result
-
-    def whitened(v: np.ndarray) -> np.ndarray:
+    def whitened(self, v: np.ndarray) -> np.ndarray:
         """The whitened residuals at v (the last result again when asked at the same v and
         whitening: the noise-level statistics read them several times; not to be modified)."""
+        data, last = self.data, self._last
         if last[1] is data.sky_sigma and np.array_equal(last[0], v):
             return last[2]
-        e = sighting_residuals(problem, v)
+        e = sighting_residuals(self.problem, v)
         np.divide(e, data.sky_sigma, out=e)  # sighting_residuals returns a copy
         last[:] = [np.array(v, dtype=float), data.sky_sigma, e]
         return e
 
-    v = res.v
-    rejected = np.zeros(data.n, dtype=bool)
-    # 1. robust stages
-    if robust != "none":
+    def robust_stages(self, robust: str, robust_k: float | None, refit: bool) -> None:
+        """Stages 1-3 of the module docstring: the robust pass, the rejection, the refit (or
+        plain least squares without a kernel)."""
+        data, rstate, res = self.data, self.rstate, self.res
+        estimated = self.estimated
+        v = self.v
+        if robust == "none":
+            res.robust = {
+                "kernel": "none", "k": None, "scale": None, "reject_k": None, "refit": False
+            }  # fmt: skip
+            self.v = self.run("least squares", v)
+            return
         rstate.kind, rstate.k = "huber", DEFAULT_ROBUST_K["huber"]
         if robust == "huber" and robust_k is not None:
             rstate.k = float(robust_k)
         rstate.scale = 1.0
-        scale = robust_scale(whitened(v), data.active)
+        scale = robust_scale(self.whitened(v), data.active)
         for _pass in range(MAX_SCALE_PASSES):
             if estimated:  # the robust scale is the noise level: into the whitening sigmas
                 data.sky_sigma = data.sky_sigma * scale
-                sigma_factor *= scale
+                self.sigma_factor *= scale
             else:
                 rstate.scale = scale
-            v = run(f"huber (scale {sigma_factor * rstate.scale:.3g})", v, loose=refit)
-            new = robust_scale(whitened(v), data.active)
+            v = self.run(f"huber (scale {self.sigma_factor * rstate.scale:.3g})", v, loose=refit)
+            new = robust_scale(self.whitened(v), data.active)
             change = abs(new - 1.0) if estimated else abs(new - rstate.scale) / rstate.scale
             scale = new
             if change < SCALE_TOLERANCE:
                 break
         if estimated:
             data.sky_sigma = data.sky_sigma * scale
-            sigma_factor *= scale
+            self.sigma_factor *= scale
         else:
             rstate.scale = scale
         if robust in ("cauchy", "tukey"):
             rstate.kind = robust
             rstate.k = float(robust_k) if robust_k is not None else DEFAULT_ROBUST_K[robust]
-            v = run(robust, v, loose=refit)
+            v = self.run(robust, v, loose=refit)
         # 2. rejection beyond REJECT_K robust sigmas (the scale of the final robust answer)
-        s = np.hypot(*whitened(v).T)
+        s = np.hypot(*self.whitened(v).T)
         sc = _median_scale(s[data.active > 0])
         res.weights = kernel_weight_loss(rstate.kind, s / sc, rstate.k)[0]
-        rejected = s > REJECT_K * sc
+        self.rejected = s > REJECT_K * sc
         res.robust = {  # the robust noise scale in the units of the original whitening
             "kernel": robust,
             "k": rstate.k,
-            "scale": sc * sigma_factor,
+            "scale": sc * self.sigma_factor,
             "reject_k": REJECT_K,
             "refit": bool(refit),
         }
         rstate.scale = sc
         # 3. refit: least squares on the kept sightings
         if refit:
-            data.active = data.active * (~rejected)
+            data.active = data.active * (~self.rejected)
             rstate.kind = "none"
-            v = run("least-squares refit", v)
-    else:
-        res.robust = {"kernel": "none", "k": None, "scale": None, "reject_k": None, "refit": False}
-        v = run("least squares", v)
-    res.rejected = rejected
-    kept = (data.active > 0) & ~rejected
-    n_kept = int(kept.sum())
-    if 2 * n_kept <= n_unknowns:
-        raise EstimationError(
-            f"only {n_kept} sightings survive outlier rejection for {n_unknowns} unknowns"
-        )
+            v = self.run("least-squares refit", v)
+        self.v = v
 
-    # 4. the noise level: a-posteriori variance factor over the 2 N_kept sky residuals
-    keys = list(problem.layout.keys)
+    def noise_stages(
+        self,
+        robust: str,
+        refit: bool,
+        noise_source: str,
+        n_unknowns: int,
+        trust_sigmas: bool,
+        absolute_factors: bool,
+        absolute_share: Callable[[Callable[[list[int]], np.ndarray]], float] | None,
+    ) -> StageResult:
+        """Stages 4-5: the noise level (the variance factor and its test) and the noise scale
+        (re-solves at the new noise level when absolute factors are in the graph)."""
+        data, res, v = self.data, self.res, self.v
+        estimated = self.estimated
+        res.rejected = rejected = self.rejected
+        kept = (data.active > 0) & ~rejected
+        n_kept = int(kept.sum())
+        if 2 * n_kept <= n_unknowns:
+            raise EstimationError(
+                f"only {n_kept} sightings survive outlier rejection for {n_unknowns} unknowns"
+            )
+        # 4. the noise level: a-posteriori variance factor over the 2 N_kept sky residuals
+        keys = list(self.problem.layout.keys)
 
-    def dof_now(v_now: np.ndarray) -> float:
-        if absolute_share is None:
-            return max(2 * n_kept - int(n_unknowns), 1)
-        u = float(n_unknowns) - absolute_share(joint_covariance(res.lin, keys, v_now))
-        return max(2.0 * n_kept - u, 1.0)
+        def dof_now(v_now: np.ndarray) -> float:
+            if absolute_share is None:
+                return max(2 * n_kept - int(n_unknowns), 1)
+            u = float(n_unknowns) - absolute_share(joint_covariance(res.lin, keys, v_now))
+            return max(2.0 * n_kept - u, 1.0)
 
-    def variance_factor(v_now: np.ndarray, dof_v: float) -> float:
-        e_now = whitened(v_now)
-        return math.sqrt(float(np.einsum("ij,ij->i", e_now, e_now) @ eff_w) / dof_v)
+        def variance_factor(v_now: np.ndarray, dof_v: float) -> float:
+            e_now = self.whitened(v_now)
+            return math.sqrt(float(np.einsum("ij,ij->i", e_now, e_now) @ eff_w) / dof_v)
 
-    eff_w = res.weights * data.active if (robust != "none" and not refit) else data.active
-    dof = dof_now(v)
-    s0_rel = variance_factor(v, dof)
-    exact_fit(whitened(v) * data.sky_sigma, kept, dof, noise_source)
-    if robust == "none":  # how many sightings a robust kernel would have rejected
-        s = np.hypot(*whitened(v).T)
-        sc = _median_scale(s[data.active > 0])
-        res.residual_outliers = int(np.count_nonzero(s > REJECT_K * sc))
-    s0 = s0_rel * sigma_factor
-    test = noise_test(s0, dof)
-    apply = estimated or (test["above"] and not trust_sigmas)
-    # 5. the noise scale
-    if apply and not s0_rel > 1e-9:  # residuals at rounding level: nothing to scale by
-        raise EstimationError(
-            f"the residuals are all zero (s0 = {s0_rel:.3g}, {dof} degrees of freedom): the "
-            "noise cannot be estimated from them (repeated or too few distinct sightings); give "
-            "sigma_az_arcsec and sigma_el_arcsec columns or more sightings"
-        )
-    if apply:
-        data.sky_sigma = data.sky_sigma * s0_rel
-        if absolute_factors:
-            # the relative weight of data and absolute factors changes: re-solve until the
-            # variance factor at the new noise level is 1 (and the redundancy with it)
-            s_new = 1.0
-            for _ in range(MAX_NOISE_ITERATIONS):
-                v = run("least squares at the estimated noise level", v)
-                dof = dof_now(v)
-                s_new = variance_factor(v, dof)
-                data.sky_sigma = data.sky_sigma * s_new
-                s0 *= s_new
-                if abs(s_new - 1.0) < NOISE_SETTLED:
-                    break
-            # the last solve saw sigma / s_new: its covariance times s_new^2 is that of now
-            res.cov_scale = s_new**2
-            res.info_scale = 1.0 / s_new**2
-            test = noise_test(s0, dof)
-        else:  # the information of the solve scales exactly by 1 / s0_rel^2
-            res.cov_scale = s0_rel**2
-            res.info_scale = 1.0 / s0_rel**2
-    if not estimated and test["above"]:
-        lo, hi = test["interval_95"]
-        what = "session's sigma columns" if noise_source == "session" else "given sigma"
+        eff_w = res.weights * data.active if (robust != "none" and not refit) else data.active
+        dof = dof_now(v)
+        s0_rel = variance_factor(v, dof)
+        exact_fit(self.whitened(v) * data.sky_sigma, kept, dof, noise_source)
+        if robust == "none":  # how many sightings a robust kernel would have rejected
+            s = np.hypot(*self.whitened(v).T)
+            sc = _median_scale(s[data.active > 0])
+            res.residual_outliers = int(np.count_nonzero(s > REJECT_K * sc))
+        s0 = s0_rel * self.sigma_factor
+        test = noise_test(s0, dof)
+        apply = estimated or (test["above"] and not trust_sigmas)
+        # 5. the noise scale
+        if apply and not s0_rel > 1e-9:  # residuals at rounding level: nothing to scale by
+            raise EstimationError(
+                f"the residuals are all zero (s0 = {s0_rel:.3g}, {dof} degrees of freedom): the "
+                "noise cannot be estimated from them (repeated or too few distinct sightings); "
+                "give sigma_az_arcsec and sigma_el_arcsec columns or more sightings"
+            )
         if apply:
-            res.warnings.append(
-                f"the residuals are {s0:.3g} times the {what} (s0 = {s0:.3g}, 95 % interval "
-                f"{lo:.3g}-{hi:.3g}, {dof:.0f} degrees of freedom): the covariance is scaled by "
-                f"s0^2 = {s0 * s0:.3g}; --trust-sigmas keeps the given sigmas"
-            )
-        else:
-            res.warnings.append(
-                f"the residuals are {s0:.3g} times the {what} (s0 = {s0:.3g}, 95 % interval "
-                f"{lo:.3g}-{hi:.3g}): the sigmas were kept as given (--trust-sigmas), so the "
-                f"reported sigmas are about {s0:.3g} times too small"
-            )
-    res.v = v
-    res.s0 = s0
-    res.dof = dof
-    res.noise_level = {
-        **test,
-        "source": noise_source,
-        "applied": bool(apply),
-        "trusted": bool(trust_sigmas and not estimated),
-        "sigma_sky_arcsec": float(np.median(data.sky_sigma)) / ARCSEC,
-    }
-    return res
+            data.sky_sigma = data.sky_sigma * s0_rel
+            if absolute_factors:
+                # the relative weight of data and absolute factors changes: re-solve until the
+                # variance factor at the new noise level is 1 (and the redundancy with it)
+                s_new = 1.0
+                for _ in range(MAX_NOISE_ITERATIONS):
+                    v = self.run("least squares at the estimated noise level", v)
+                    dof = dof_now(v)
+                    s_new = variance_factor(v, dof)
+                    data.sky_sigma = data.sky_sigma * s_new
+                    s0 *= s_new
+                    if abs(s_new - 1.0) < NOISE_SETTLED:
+                        break
+                # the last solve saw sigma / s_new: its covariance times s_new^2 is that of now
+                res.cov_scale = s_new**2
+                res.info_scale = 1.0 / s_new**2
+                test = noise_test(s0, dof)
+            else:  # the information of the solve scales exactly by 1 / s0_rel^2
+                res.cov_scale = s0_rel**2
+                res.info_scale = 1.0 / s0_rel**2
+        if not estimated and test["above"]:
+            res.warnings.append(_noise_warning(s0, test, dof, noise_source, apply))
+        res.v = v
+        res.s0 = s0
+        res.dof = dof
+        res.noise_level = {
+            **test,
+            "source": noise_source,
+            "applied": bool(apply),
+            "trusted": bool(trust_sigmas and not estimated),
+            "sigma_sky_arcsec": float(np.median(data.sky_sigma)) / ARCSEC,
+        }
+        return res
+
+
+def _noise_warning(s0: float, test: dict[str, Any], dof: float, source: str, apply: bool) -> str:
+    """The plain-words warning of residuals significantly above the given sigmas."""
+    lo, hi = test["interval_95"]
+    what = "session's sigma columns" if source == "session" else "given sigma"
+    if apply:
+        return (
+            f"the residuals are {s0:.3g} times the {what} (s0 = {s0:.3g}, 95 % interval "
+            f"{lo:.3g}-{hi:.3g}, {dof:.0f} degrees of freedom): the covariance is scaled by "
+            f"s0^2 = {s0 * s0:.3g}; --trust-sigmas keeps the given sigmas"
+        )
+    return (
+        f"the residuals are {s0:.3g} times the {what} (s0 = {s0:.3g}, 95 % interval "
+        f"{lo:.3g}-{hi:.3g}): the sigmas were kept as given (--trust-sigmas), so the "
+        f"reported sigmas are about {s0:.3g} times too small"
+    )
 
 
 def exact_fit(r: np.ndarray, kept: np.ndarray, dof: float, noise_source: str) -> None:
