@@ -1529,42 +1529,58 @@ def _run(args) -> int:
             trust_sigmas=args.trust_sigmas, weak_sigma_arcsec=args.weak_sigma_arcsec, **kw,
         )  # fmt: skip
     else:
-        sigma, note = args.sigma_arcsec, None
-        if sigma is None and (session.sigma_az is None or session.sigma_el is None):
-            sigma, note = _pilot_sigma_arcsec(session, dm, chunk_size=1000, **kw)
-            print(f"noise level {note}")
-        if kw["robust"] not in ("none", "huber"):
-            raise InputError(f"--robust {kw['robust']}: the incremental mode uses huber or none")
-        inc = IncrementalDrift(dm, lag_s=args.lag_s, sigma_arcsec=sigma, **kw)
-        if not args.every_s > 0:
-            raise InputError("--every-s must be a positive number of seconds")
-        piece = np.floor((session.t_s - session.t_s[0]) / args.every_s).astype(np.int64)
-        for p in np.unique(piece):
-            try:
-                inc.add(session.subset(piece == p))
-                x_now, sig_now = inc.current()
-            except RuntimeError as err:  # GTSAM: an indeterminate system in the window
-                first = " ".join(str(err).split())[:160]
-                raise EstimationError(
-                    f"the incremental smoother cannot solve the window ending at t = "
-                    f"{float(np.max(session.t_s[piece == p])):.0f} s ({first}); add a --prior, "
-                    "feed more data per step (--every-s) or run the batch smoother"
-                ) from None
-            print(
-                f"  t = {inc.t_now_s - session.t_s[0]:8.0f} s  n = {inc.n_seen:7d}  "
-                + _format_values(model, x_now, sig_now, shown)
-            )
+        est = _incremental(session, model, dm, args, kw, shown)
+    _print_estimate(est, model, dm, args)
+    _write_outputs(est, args)
+    return 0
+
+
+def _incremental(
+    session: Session, model: Model, dm: DriftModel, args: Any, kw: dict[str, Any], shown: list
+) -> Estimate:
+    """``--incremental``: the fixed-lag smoother fed ``--every-s`` seconds at a time, each
+    step's values printed; the estimate at the end."""
+    sigma, note = args.sigma_arcsec, None
+    if sigma is None and (session.sigma_az is None or session.sigma_el is None):
+        sigma, note = _pilot_sigma_arcsec(session, dm, chunk_size=1000, **kw)
+        print(f"noise level {note}")
+    if kw["robust"] not in ("none", "huber"):
+        raise InputError(f"--robust {kw['robust']}: the incremental mode uses huber or none")
+    inc = IncrementalDrift(dm, lag_s=args.lag_s, sigma_arcsec=sigma, **kw)
+    if not args.every_s > 0:
+        raise InputError("--every-s must be a positive number of seconds")
+    piece = np.floor((session.t_s - session.t_s[0]) / args.every_s).astype(np.int64)
+    for p in np.unique(piece):
         try:
-            est = inc.finish()
-        except RuntimeError as err:  # GTSAM: an indeterminate system at the end
+            inc.add(session.subset(piece == p))
+            x_now, sig_now = inc.current()
+        except RuntimeError as err:  # GTSAM: an indeterminate system in the window
             first = " ".join(str(err).split())[:160]
             raise EstimationError(
-                f"the incremental smoother cannot finish ({first}); add a --prior or run the "
-                "batch smoother"
+                f"the incremental smoother cannot solve the window ending at t = "
+                f"{float(np.max(session.t_s[piece == p])):.0f} s ({first}); add a --prior, "
+                "feed more data per step (--every-s) or run the batch smoother"
             ) from None
-        est.weak_sigma_arcsec = float(args.weak_sigma_arcsec)
-        if note:
-            est.info["noise"] = note
+        print(
+            f"  t = {inc.t_now_s - session.t_s[0]:8.0f} s  n = {inc.n_seen:7d}  "
+            + _format_values(model, x_now, sig_now, shown)
+        )
+    try:
+        est = inc.finish()
+    except RuntimeError as err:  # GTSAM: an indeterminate system at the end
+        first = " ".join(str(err).split())[:160]
+        raise EstimationError(
+            f"the incremental smoother cannot finish ({first}); add a --prior or run the "
+            "batch smoother"
+        ) from None
+    est.weak_sigma_arcsec = float(args.weak_sigma_arcsec)
+    if note:
+        est.info["noise"] = note
+    return est
+
+
+def _print_estimate(est: Estimate, model: Model, dm: DriftModel, args: Any) -> None:
+    """Every parameter at the last sighting, the Schuler terms, the fit's figures, warnings."""
     print(f"\n{est.method}: every parameter at the last sighting (arcsec, +- 1 sigma):")
     pa = est.params_arcsec()
     for name in model.params:
@@ -1593,6 +1609,11 @@ def _run(args) -> int:
             print(f"warning: {w}", file=sys.stderr)
         else:
             print(f"! {w}")
+
+
+def _write_outputs(est: Estimate, args: Any) -> None:
+    """``--series`` (the tracks as CSV) and ``--json``."""
+    pa = est.params_arcsec()
     if args.series:
         cols: dict[str, Any] = {}
         names_series = list(est.series)
@@ -1617,7 +1638,6 @@ def _run(args) -> int:
                 "history": est.history,
             },
         )
-    return 0
 
 
 if __name__ == "__main__":
