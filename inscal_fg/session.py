@@ -1552,7 +1552,7 @@ def _duplicated_rows(frame: pd.DataFrame) -> np.ndarray:
     equal in every column, so a column without a repeated cell (a time column, usually) rules
     them out; the whole rows are compared only when each column tried has repeats."""
     names = [c for c in ("t_s", "utc", "theo_az_deg", "theo_el_deg") if c in frame.columns]
-    for c in names[:2] or [frame.columns[0]]:
+    for c in names or [frame.columns[0]]:  # (two instruments share the times, not the angles)
         column = frame[c]
         if column.dtype == np.float64:  # increasing numbers repeat none (NaN: not increasing)
             values = column.to_numpy()
@@ -1569,6 +1569,9 @@ def _carried(series: pd.Series) -> np.ndarray:
     if values.dtype != object:
         return values
     cells = values.tolist()
+    first = next((c for c in cells if str(c).strip() != ""), None)
+    if first is not None and not np.isfinite(_as_float(first)) and not _numpy_number(first):
+        return values  # a text column (an instrument's name): the loop below would say so there
     if all(isinstance(c, str) and c.strip() and "_" not in c and c.isascii() for c in cells):
         try:  # numpy parses the whole column like float() would (as in _Cells.numbers)
             numbers = np.array(cells, dtype=float)
@@ -1586,6 +1589,17 @@ def _carried(series: pd.Series) -> np.ndarray:
         if not np.isfinite(numbers[i]):
             return values
     return values if blank.all() else np.where(blank, np.nan, numbers)
+
+
+def _numpy_number(cell: object) -> bool:
+    """Whether numpy reads ``cell`` as a finite number (as :func:`_carried`'s whole-column
+    parse would)."""
+    if not (isinstance(cell, str) and cell.strip() and "_" not in cell and cell.isascii()):
+        return False
+    try:
+        return bool(np.isfinite(np.array([cell], dtype=float)[0]))
+    except (TypeError, ValueError, OverflowError):
+        return False
 
 
 def _misspelt(missing: str, columns) -> str:

@@ -421,6 +421,12 @@ def test_carried_columns_are_what_they_were(tmp_path):
         [1.5, "2", None],
         [float("nan"), "1", "2"],
         ["1e400", "1", "2"],
+        ["T1", "T2", "T1"],  # an instrument column: text from its first cell
+        ["", "T1", "2"],
+        [None, "T2", "T1"],
+        ["T1", "1", "2"],
+        ["nan", "1", "2"],
+        [" ", "inf", "T1"],
     ]
     for cells in columns:
         series = pd.Series(cells, dtype=object)
@@ -441,3 +447,27 @@ def test_read_errors_are_input_errors_for_every_not_csv_case(tmp_path, example):
             read_session(path)
         assert says in str(e.value), case
         assert str(e.value).isprintable(), case
+
+
+def test_repeated_times_of_two_instruments_are_not_compared_row_by_row(monkeypatch):
+    """Two instruments sighting at the same epochs repeat every time (``t_s``, ``utc``) but no
+    angle: the angle columns rule out repeated rows without comparing whole rows (the slow
+    ``DataFrame.duplicated``); a row that does repeat is still found."""
+    frame = pd.DataFrame(
+        {
+            "t_s": [0.0, 0.0, 1.0, 1.0],
+            "utc": ["a", "a", "b", "b"],
+            "theo_az_deg": [10.0, 11.0, 12.0, 13.0],
+            "instrument": ["T1", "T2", "T1", "T2"],
+        }
+    )
+
+    def whole_rows(*a, **k):
+        raise AssertionError("whole rows compared")
+
+    with monkeypatch.context() as m:
+        m.setattr(pd.DataFrame, "duplicated", whole_rows)
+        assert not session_mod._duplicated_rows(frame).any()
+    frame.loc[3, "theo_az_deg"] = 12.0
+    frame.loc[3, "instrument"] = "T1"
+    assert session_mod._duplicated_rows(frame).tolist() == [False, False, False, True]
