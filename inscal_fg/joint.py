@@ -127,6 +127,8 @@ def solve_joint(
     knot_s: float = 60.0,
     prior_gaussian: factors.GaussianPrior | None = None,
     fixed: dict[str, float] | None = None,
+    x0: dict[str, float] | None = None,
+    warm_start: bool = True,
 ) -> JointEstimate:
     """Solve all ``sessions`` in one factor graph (method ``"factor_graph"``).
 
@@ -143,6 +145,9 @@ def solve_joint(
     value and sigma are those of the track's mean over the label's sightings, its track is in
     ``series``. A label shared by several sessions cannot be a random walk (a walk runs within
     a session): make it per session.
+
+    ``x0``: the start, ``{LABEL: arcsec}`` (zeros by default); ``warm_start``: False skips the
+    warm start of large runs (a start already near the answer: the model checks' other fit).
 
     ``prior_gaussian``: a joint Gaussian prior on labels (``names`` are labels: a previous
     calibration, :func:`inscal_fg.calibration.prior_from_labels`), beside ``priors``.
@@ -162,7 +167,7 @@ def solve_joint(
     opts = factors.SolveOptions(
         priors=priors, robust=robust, sigma_arcsec=sigma_arcsec, chunk_size=chunk_size,
         fixed=fixed, max_iterations=max_iterations, weak_sigma_arcsec=weak_sigma_arcsec,
-        trust_sigmas=trust_sigmas, prior_gaussian=prior_gaussian,
+        trust_sigmas=trust_sigmas, prior_gaussian=prior_gaussian, x0=x0, warm_start=warm_start,
     )  # fmt: skip
     sol = factors.solve_problem(lp, opts)
     return _joint_estimate(sol, opts)

@@ -44,6 +44,7 @@ from . import joint
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, INS_PARAMS
 from .joint import instrument_labels, solve, split_label
+from .labels import make_label
 from .session import Session
 
 GROUPED = ("noise_level", "whiteness", "ins_model", "outliers", "passes")
@@ -130,7 +131,8 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
     out = []
     for m, s in enumerate(sessions):
         a, b = plan.offsets[m], plan.offsets[m + 1]
-        cols = sorted({int(q) for cp in plan.copy for q in np.unique(cp[a:b]) if q >= 0})
+        used = [cp[a:b][cp[a:b] >= 0] for cp in plan.copy]  # the labels this session's rows use
+        cols = sorted({int(q) for u in used for q in np.flatnonzero(np.bincount(u))})
         pos = {q: i for i, q in enumerate(cols)}
         inst = insts[m]
         groups: dict[Any, np.ndarray] = {}
@@ -399,10 +401,23 @@ def other_model_fit(est: Any, sessions: list[Session], options: dict[str, Any]):
             robust="none",
             trust_sigmas=True,
             fixed=options.get("fixed") or None,
+            x0=_other_start(est),
+            warm_start=False,
         )
     except (EstimationError, InputError, RuntimeError):
         return None
     return e2, other, kept_sessions
+
+
+def _other_start(est: Any) -> dict[str, float]:
+    """The other INS model's start at this fit's values (arcsec by label; as
+    :func:`inscal_fg.checks.fit_other_model` starts its fit): each label's value, an INS
+    label's under its other-model name (``droll@T1`` -> ``roll@T1``)."""
+    out = {}
+    for label, x in zip(est.names, est.x, strict=True):
+        name, inst, sess = joint.split_label(label)
+        out[make_label(ck._INS_EQUIVALENT.get(name, name), inst, sess)] = x / ARCSEC
+    return out
 
 
 def ins_model_deltas(est: Any, sessions: list[Session], options: dict[str, Any]):
@@ -619,11 +634,10 @@ def pass_checks(est, views, drifting: dict[int, bool]):
                 a_all.append(A)
             local = v.passes[sel]
             names = v.pass_names[g]
-            lut = {}
-            for p in np.unique(local):
-                lut[int(p)] = len(meta)
+            passes_here, local_of = np.unique(local, return_inverse=True)
+            lab_all.append(len(meta) + local_of.reshape(-1))  # each pass's place in meta
+            for p in passes_here:
                 meta.append((v.m, g, names[p] if p < len(names) else str(p)))
-            lab_all.append(np.array([lut[int(p)] for p in local]))
     if len(meta) < 3:
         c = ck.Check("passes", "not_applicable", message="fewer than three passes")
         return [(c, v.m, g) for v, g, _ in cells]

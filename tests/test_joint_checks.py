@@ -372,3 +372,41 @@ def test_a_truth_file_that_is_not_json_is_bad_input_in_a_joint_run(tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and str(bad) in err[0]
     assert not out.exists()
+
+
+def test_the_other_ins_model_starts_at_this_fits_values(monkeypatch):
+    """The model checks' other INS model (euler for a level fit) is solved from this fit's
+    values under the other model's names (``tilt_bow@T1`` stays, level <-> euler INS terms
+    swap), without the warm start, as a single run's other fit starts (checks.fit_other_model):
+    the same answer as from zeros, a fraction of the cost on large sessions."""
+    nights = sim.simulate_ship("two-nights", 7, n=600)
+    sess = _sessions(nights)
+    est = joint.solve_joint(sess, Model("level", LEVEL9), robust="none")
+    seen = {}
+    solve = joint.solve_joint
+
+    def spy(*a, **k):
+        seen.update(k)
+        return solve(*a, **k)
+
+    monkeypatch.setattr(joint, "solve_joint", spy)
+    e2, other, _ = joint_checks.other_model_fit(est, sess, {})
+    assert other.ins_model == "euler"
+    assert seen["warm_start"] is False
+    start = seen["x0"]
+    for label, x in zip(est.names, est.x, strict=True):
+        name, inst, night = joint.split_label(label)
+        name = joint_checks.ck._INS_EQUIVALENT.get(name, name)
+        assert start[joint_checks.make_label(name, inst, night)] == x / joint_checks.ARCSEC
+    assert set(start) >= set(e2.names)
+    cold = solve(
+        [s.subset(np.flatnonzero(est.kept[a:b])) for s, a, b in
+         zip(sess, est.plan.offsets[:-1], est.plan.offsets[1:], strict=True)],
+        other, robust="none", trust_sigmas=True,
+    )  # fmt: skip
+    assert cold.names == e2.names  # the same fit (a null direction stays at its start: the
+    # gauge; the residuals are the same)
+    np.testing.assert_allclose(e2.residuals_rad / joint_checks.ARCSEC,
+                               cold.residuals_rad / joint_checks.ARCSEC, rtol=0, atol=1e-3)  # fmt: skip
+    chi2 = [float(np.sum((e.residuals_rad / joint_checks.ARCSEC) ** 2)) for e in (e2, cold)]
+    assert chi2[0] == pytest.approx(chi2[1], rel=1e-7)
