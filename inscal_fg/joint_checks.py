@@ -103,21 +103,31 @@ def _merged_segments(t: np.ndarray, groups: dict[Any, np.ndarray], passes: np.nd
     """Each sighting's time segment: the passes of the instruments merged where their time
     spans overlap (two instruments on one star at the same time are one segment)."""
     spans = []
+    members = []  # per group: its rows, their passes, its passes (sorted)
     for g, idx in groups.items():
-        for p in np.unique(passes[idx]):
-            tt = t[idx[passes[idx] == p]]
-            spans.append((float(tt.min()), float(tt.max()), g, int(p)))
+        pg = passes[idx]
+        if pg.size == 0:
+            continue
+        order = np.argsort(pg, kind="stable")
+        u, start = np.unique(pg[order], return_index=True)
+        tt = t[idx[order]]
+        lo, hi = np.minimum.reduceat(tt, start), np.maximum.reduceat(tt, start)
+        spans += [(float(a), float(b), g, int(p)) for a, b, p in zip(lo, hi, u, strict=True)]
+        members.append((g, idx, pg, u))
     spans.sort(key=lambda s: (s[0], s[1]))
     seg = np.zeros(t.size, dtype=int)
     s_id, end = -1, -math.inf
+    seg_of = {}
     for t0, t1, g, p in spans:
         if t0 > end:
             s_id += 1
             end = t1
         else:
             end = max(end, t1)
-        idx = groups[g]
-        seg[idx[passes[idx] == p]] = s_id
+        seg_of[(g, p)] = s_id
+    for g, idx, pg, u in members:
+        ids = np.array([seg_of[(g, int(p))] for p in u], dtype=int)
+        seg[idx] = ids[np.searchsorted(u, pg)]
     return seg
 
 
@@ -151,9 +161,11 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
                 q0 = [int(cp[a + idx[0]]) for cp in plan.copy]
                 xb = np.array([x[q] if q >= 0 else 0.0 for q in q0])
                 _, Jg = sub.residual_and_jacobian(xb, plan.model, held)
+                Jsub = np.zeros((idx.size, 2, len(cols)))  # (one scatter into J, not one a label)
                 for j, q in enumerate(q0):
                     if q >= 0:
-                        J[idx, :, pos[q]] += Jg[:, :, j]
+                        Jsub[:, :, pos[q]] += Jg[:, :, j]
+                J[idx] += Jsub
         sig, _ = ck.sky_sigma_of(s)
         out.append(
             SessionView(
@@ -311,7 +323,9 @@ def whiteness_checks(est: Any, views: list[SessionView]) -> list[tuple[ck.Check,
         order = kept[np.argsort(v.session.t_s[kept], kind="stable")]
         fr = _fr(v, order, est.s0, v.segments, None)
         gid = {g: n for n, g in enumerate(v.groups)}
-        gi = np.array([gid[g] for g in v.inst], dtype=int)
+        gi = np.zeros(v.session.n, dtype=int)  # each sighting's group (the groups: every row)
+        for g, idx in v.groups.items():
+            gi[idx] = gid[g]
         code = gi * (int(v.passes.max(initial=0)) + 1) + v.passes  # a pass of one instrument
         lag_order = kept[np.lexsort((v.session.t_s[kept], gi[kept]))]
         lag = _fr(v, lag_order, est.s0, code, None, jacobian=False)
