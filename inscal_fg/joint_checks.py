@@ -634,6 +634,10 @@ def pass_checks(est, views, drifting: dict[int, bool]):
     z_all, a_all, lab_all = [], [], []
     meta: list[tuple[int, Any, str]] = []
     cells = []
+    n_all = sum(int(v.kept[idx].sum()) for v in views for idx in v.groups.values())
+    with_a = any(v.J is not None for v in views) and not est.series
+    A_all = np.zeros((n_all, 2, K)) if with_a else None  # filled in place (no concatenation)
+    at = 0
     for v in views:
         for g, idx in v.groups.items():
             sel = idx[v.kept[idx]]
@@ -642,10 +646,10 @@ def pass_checks(est, views, drifting: dict[int, bool]):
                 continue
             w = v.sig[sel] * est.s0
             z_all.append(v.r[sel] / w)
-            if v.J is not None:
-                A = np.zeros((sel.size, 2, K))
-                A[:, :, v.cols] = v.J[sel] / w[..., None]
-                a_all.append(A)
+            if v.J is not None and A_all is not None:
+                A_all[at : at + sel.size][:, :, v.cols] = v.J[sel] / w[..., None]
+                a_all.append(sel.size)
+            at += sel.size
             local = v.passes[sel]
             names = v.pass_names[g]
             passes_here, local_of = np.unique(local, return_inverse=True)
@@ -659,7 +663,7 @@ def pass_checks(est, views, drifting: dict[int, bool]):
         est=None,
         idx=np.arange(sum(z.shape[0] for z in z_all)),
         z=np.concatenate(z_all),
-        A=np.concatenate(a_all) if a_all and not est.series else None,
+        A=A_all if a_all else None,
         sky_sigma=np.zeros((0, 2)),
         s0=float(est.s0),
         labels=np.concatenate(lab_all),
