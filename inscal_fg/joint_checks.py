@@ -44,6 +44,7 @@ from . import joint
 from .errors import EstimationError, InputError, located
 from .frames import ARCSEC, INS_PARAMS
 from .joint import instrument_labels, solve, split_label
+from .labels import make_label
 from .session import Session
 
 GROUPED = ("noise_level", "whiteness", "ins_model", "outliers", "passes")
@@ -102,21 +103,31 @@ def _merged_segments(t: np.ndarray, groups: dict[Any, np.ndarray], passes: np.nd
     """Each sighting's time segment: the passes of the instruments merged where their time
     spans overlap (two instruments on one star at the same time are one segment)."""
     spans = []
+    members = []  # per group: its rows, their passes, its passes (sorted)
     for g, idx in groups.items():
-        for p in np.unique(passes[idx]):
-            tt = t[idx[passes[idx] == p]]
-            spans.append((float(tt.min()), float(tt.max()), g, int(p)))
+        pg = passes[idx]
+        if pg.size == 0:
+            continue
+        order = np.argsort(pg, kind="stable")
+        u, start = np.unique(pg[order], return_index=True)
+        tt = t[idx[order]]
+        lo, hi = np.minimum.reduceat(tt, start), np.maximum.reduceat(tt, start)
+        spans += [(float(a), float(b), g, int(p)) for a, b, p in zip(lo, hi, u, strict=True)]
+        members.append((g, idx, pg, u))
     spans.sort(key=lambda s: (s[0], s[1]))
     seg = np.zeros(t.size, dtype=int)
     s_id, end = -1, -math.inf
+    seg_of = {}
     for t0, t1, g, p in spans:
         if t0 > end:
             s_id += 1
             end = t1
         else:
             end = max(end, t1)
-        idx = groups[g]
-        seg[idx[passes[idx] == p]] = s_id
+        seg_of[(g, p)] = s_id
+    for g, idx, pg, u in members:
+        ids = np.array([seg_of[(g, int(p))] for p in u], dtype=int)
+        seg[idx] = ids[np.searchsorted(u, pg)]
     return seg
 
 
@@ -130,7 +141,8 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
     out = []
     for m, s in enumerate(sessions):
         a, b = plan.offsets[m], plan.offsets[m + 1]
-        cols = sorted({int(q) for cp in plan.copy for q in np.unique(cp[a:b]) if q >= 0})
+        used = [cp[a:b][cp[a:b] >= 0] for cp in plan.copy]  # the labels this session's rows use
+        cols = sorted({int(q) for u in used for q in np.flatnonzero(np.bincount(u))})
         pos = {q: i for i, q in enumerate(cols)}
         inst = insts[m]
         groups: dict[Any, np.ndarray] = {}
@@ -149,9 +161,11 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
                 q0 = [int(cp[a + idx[0]]) for cp in plan.copy]
                 xb = np.array([x[q] if q >= 0 else 0.0 for q in q0])
                 _, Jg = sub.residual_and_jacobian(xb, plan.model, held)
+                Jsub = np.zeros((idx.size, 2, len(cols)))  # (one scatter into J, not one a label)
                 for j, q in enumerate(q0):
                     if q >= 0:
-                        J[idx, :, pos[q]] += Jg[:, :, j]
+                        Jsub[:, :, pos[q]] += Jg[:, :, j]
+                J[idx] += Jsub
         sig, _ = ck.sky_sigma_of(s)
         out.append(
             SessionView(
@@ -309,7 +323,9 @@ def whiteness_checks(est: Any, views: list[SessionView]) -> list[tuple[ck.Check,
         order = kept[np.argsort(v.session.t_s[kept], kind="stable")]
         fr = _fr(v, order, est.s0, v.segments, None)
         gid = {g: n for n, g in enumerate(v.groups)}
-        gi = np.array([gid[g] for g in v.inst], dtype=int)
+        gi = np.zeros(v.session.n, dtype=int)  # each sighting's group (the groups: every row)
+        for g, idx in v.groups.items():
+            gi[idx] = gid[g]
         code = gi * (int(v.passes.max(initial=0)) + 1) + v.passes  # a pass of one instrument
         lag_order = kept[np.lexsort((v.session.t_s[kept], gi[kept]))]
         lag = _fr(v, lag_order, est.s0, code, None, jacobian=False)
@@ -399,10 +415,23 @@ def other_model_fit(est: Any, sessions: list[Session], options: dict[str, Any]):
             robust="none",
             trust_sigmas=True,
             fixed=options.get("fixed") or None,
+            x0=_other_start(est),
+            warm_start=False,
         )
     except (EstimationError, InputError, RuntimeError):
         return None
     return e2, other, kept_sessions
+
+
+def _other_start(est: Any) -> dict[str, float]:
+    """The other INS model's start at this fit's values (arcsec by label; as
+    :func:`inscal_fg.checks.fit_other_model` starts its fit): each label's value, an INS
+    label's under its other-model name (``droll@T1`` -> ``roll@T1``)."""
+    out = {}
+    for label, x in zip(est.names, est.x, strict=True):
+        name, inst, sess = joint.split_label(label)
+        out[make_label(ck._INS_EQUIVALENT.get(name, name), inst, sess)] = x / ARCSEC
+    return out
 
 
 def ins_model_deltas(est: Any, sessions: list[Session], options: dict[str, Any]):
@@ -605,6 +634,10 @@ def pass_checks(est, views, drifting: dict[int, bool]):
     z_all, a_all, lab_all = [], [], []
     meta: list[tuple[int, Any, str]] = []
     cells = []
+    n_all = sum(int(v.kept[idx].sum()) for v in views for idx in v.groups.values())
+    with_a = any(v.J is not None for v in views) and not est.series
+    A_all = np.zeros((n_all, 2, K)) if with_a else None  # filled in place (no concatenation)
+    at = 0
     for v in views:
         for g, idx in v.groups.items():
             sel = idx[v.kept[idx]]
@@ -613,17 +646,16 @@ def pass_checks(est, views, drifting: dict[int, bool]):
                 continue
             w = v.sig[sel] * est.s0
             z_all.append(v.r[sel] / w)
-            if v.J is not None:
-                A = np.zeros((sel.size, 2, K))
-                A[:, :, v.cols] = v.J[sel] / w[..., None]
-                a_all.append(A)
+            if v.J is not None and A_all is not None:
+                A_all[at : at + sel.size][:, :, v.cols] = v.J[sel] / w[..., None]
+                a_all.append(sel.size)
+            at += sel.size
             local = v.passes[sel]
             names = v.pass_names[g]
-            lut = {}
-            for p in np.unique(local):
-                lut[int(p)] = len(meta)
+            passes_here, local_of = np.unique(local, return_inverse=True)
+            lab_all.append(len(meta) + local_of.reshape(-1))  # each pass's place in meta
+            for p in passes_here:
                 meta.append((v.m, g, names[p] if p < len(names) else str(p)))
-            lab_all.append(np.array([lut[int(p)] for p in local]))
     if len(meta) < 3:
         c = ck.Check("passes", "not_applicable", message="fewer than three passes")
         return [(c, v.m, g) for v, g, _ in cells]
@@ -631,7 +663,7 @@ def pass_checks(est, views, drifting: dict[int, bool]):
         est=None,
         idx=np.arange(sum(z.shape[0] for z in z_all)),
         z=np.concatenate(z_all),
-        A=np.concatenate(a_all) if a_all and not est.series else None,
+        A=A_all if a_all else None,
         sky_sigma=np.zeros((0, 2)),
         s0=float(est.s0),
         labels=np.concatenate(lab_all),
