@@ -406,7 +406,9 @@ def test_the_other_ins_model_starts_at_this_fits_values(monkeypatch):
     )  # fmt: skip
     assert cold.names == e2.names  # the same fit (a null direction stays at its start: the
     # gauge; the residuals are the same)
-    np.testing.assert_allclose(e2.residuals_rad / joint_checks.ARCSEC,
-                               cold.residuals_rad / joint_checks.ARCSEC, rtol=0, atol=1e-3)  # fmt: skip
+    np.testing.assert_allclose(
+        e2.residuals_rad / joint_checks.ARCSEC, cold.residuals_rad / joint_checks.ARCSEC,
+        rtol=0, atol=1e-3,
+    )  # fmt: skip
     chi2 = [float(np.sum((e.residuals_rad / joint_checks.ARCSEC) ** 2)) for e in (e2, cold)]
     assert chi2[0] == pytest.approx(chi2[1], rel=1e-7)
