@@ -1129,25 +1129,14 @@ def _gauge_pins(session: Session, kept: np.ndarray, model: Model, x0: np.ndarray
     """The parameters :func:`inscal_fg.factors.solve` would hold with gauge priors (one per
     exactly unobservable direction) on the sightings ``kept`` (session order) from ``x0``: the
     same strided sample of about 10,000 sightings, the same null test on the geometry and the
-    same choice of parameter (the largest loading)."""
+    solver's own choice of parameters (:func:`inscal_fg.factors.gauge_pins`)."""
 
     sample = kept[:: max(1, kept.size // 10000)]
     data = SightingData.from_session(
         session.subset(sample), NOMINAL_SIGMA_ARCSEC * ARCSEC, model=model
     )
     F0, G0 = information_and_geometry(data, model, x0, None)
-    ident = analyze(F0, model.params, geometry=G0)
-    pinned: list[int] = []
-    for wd in ident["weak_directions"]:
-        if not wd["null"]:
-            continue
-        load = wd["loadings"]
-        for nm in sorted(load, key=lambda nm: -abs(load[nm])):
-            j = model.index(nm)
-            if j not in pinned:
-                pinned.append(j)
-                break
-    return pinned
+    return factors.gauge_pins(analyze(F0, model.params, geometry=G0), list(model.params))
 
 
 def other_fit_gauss_newton(

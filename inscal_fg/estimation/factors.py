@@ -358,7 +358,7 @@ def _gauge_factors(
     sigma = 1e-3 / math.sqrt(max(info_scale, 1e-300))
     layout = problem.layout
     names = list(problem.model.params) if labels is None else list(labels)
-    for j in _gauge_pins(ident, names):
+    for j in gauge_pins(ident, names):
         for g in layout.prior_keys[j] if labels is None else [j]:
             out.append(
                 gtsam.PriorFactorVector(
@@ -375,7 +375,7 @@ have its smallest singular value above this fraction of its largest: a nearly de
 system, and the solve stalls short of the answer."""
 
 
-def _gauge_pins(ident: dict[str, Any], names: list[str]) -> list[int]:
+def gauge_pins(ident: dict[str, Any], names: list[str]) -> list[int]:
     """The parameters (positions in ``names``) a gauge prior holds: for each exactly
     unobservable direction the one with the largest loading not yet held (:func:`gauge_order`).
     The held set must be complementary to what the data determine (the null directions
