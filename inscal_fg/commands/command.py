@@ -7,9 +7,12 @@ each other, and the ``--strict`` exit code. Used by :mod:`inscal_fg.compare` and
 
 from __future__ import annotations
 
+import argparse
 import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from ..inputs import session as session_module
 from ..inputs.session import Session
@@ -21,6 +24,37 @@ from ..reporting.report import IMAGE_SUFFIXES
 
 STRICT_EXIT = 4
 """Exit code of ``--strict`` when a check of the delivered estimate failed."""
+
+
+def strict_exit(
+    checks: dict[str, Any],
+    args: argparse.Namespace,
+    mine_text: str | None = None,
+    refs_text: str | None = None,
+) -> int:
+    """The exit status the checks give (the JSON's ``checks``): warnings on stderr, and
+    :data:`STRICT_EXIT` with ``--strict`` when a check of the delivered estimate failed, with
+    ``--strict-references`` also when a reference's (the paper KF's, the EKF's) failed.
+    ``mine_text``/``refs_text``: what the warnings name (default: the failed checks' names;
+    a joint run names where each failed)."""
+    mine = checks.get("failed_delivered", checks["failed"])
+    refs = [n for n in checks.get("failed_references", []) if n not in mine]
+    strict_refs = bool(getattr(args, "strict_references", False))
+    if mine:
+        print(f"warning: model checks failed: {mine_text or ', '.join(mine)}", file=sys.stderr)
+    if refs:
+        print(
+            f"warning: reference checks failed: {refs_text or ', '.join(refs)} (a reference "
+            "beside the delivered estimate; "
+            + ("--strict-references counts it)" if strict_refs else "it decides no exit status "
+               "unless --strict-references is given)"),
+            file=sys.stderr,
+        )  # fmt: skip
+    if (args.strict or strict_refs) and mine:
+        return STRICT_EXIT
+    if strict_refs and refs:
+        return STRICT_EXIT
+    return 0
 
 
 def read_input(

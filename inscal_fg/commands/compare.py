@@ -59,7 +59,7 @@ from ..reporting.report import (
     load_truth,
     truth_path_for,
 )
-from .command import FIGURE_OPTIONS, STRICT_EXIT, check_outputs, read_input  # noqa: F401
+from .command import FIGURE_OPTIONS, STRICT_EXIT, check_outputs, read_input, strict_exit  # noqa: F401
 
 ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
@@ -887,30 +887,6 @@ def write(
 
             sys.stdout.write("\n" + format_previous(numbers["previous"]))
     return strict_exit(numbers["checks"], args)
-
-
-def strict_exit(checks: dict[str, Any], args: argparse.Namespace) -> int:
-    """The exit status the checks give (the JSON's ``checks``): warnings on stderr, and
-    :data:`STRICT_EXIT` with ``--strict`` when a check of the delivered estimate failed, with
-    ``--strict-references`` also when a reference's (the paper KF's, the EKF's) failed."""
-    mine = checks.get("failed_delivered", checks["failed"])
-    refs = [n for n in checks.get("failed_references", []) if n not in mine]
-    strict_refs = bool(getattr(args, "strict_references", False))
-    if mine:
-        print(f"warning: model checks failed: {', '.join(mine)}", file=sys.stderr)
-    if refs:
-        print(
-            f"warning: reference checks failed: {', '.join(refs)} (a reference beside the "
-            "delivered estimate; "
-            + ("--strict-references counts it)" if strict_refs else "it decides no exit status "
-               "unless --strict-references is given)"),
-            file=sys.stderr,
-        )  # fmt: skip
-    if (args.strict or strict_refs) and mine:
-        return STRICT_EXIT
-    if strict_refs and refs:
-        return STRICT_EXIT
-    return 0
 
 
 def calibrations_over_time(

@@ -49,7 +49,8 @@ from ..reporting.report import (
     tilt_derived,
     truth_path_for,
 )
-from .command import STRICT_EXIT, check_outputs, read_input
+from . import command
+from .command import check_outputs, read_input
 
 UNSUPPORTED: tuple[tuple[str, str], ...] = ()
 """Options of ``compare`` not available with several sessions or instruments in this version
@@ -964,30 +965,11 @@ def run(
 
 
 def strict_exit(checks: dict[str, Any], args: argparse.Namespace) -> int:
-    """The exit status of a joint run's checks, as a single run's
-    (:func:`inscal_fg.compare.strict_exit`): warnings on stderr (where each failed), and
-    :data:`STRICT_EXIT` with ``--strict`` when a check of the delivered estimate (the joint
-    factor graph's) failed, with ``--strict-references`` also when a reference's did."""
-    mine = checks["failed_delivered"]
-    refs = [n for n in checks.get("failed_references", []) if n not in mine]
-    strict_refs = bool(getattr(args, "strict_references", False))
+    """The exit status of a joint run's checks (:func:`inscal_fg.command.strict_exit`), its
+    warnings naming where each check failed (the text of ``checks["summary"]``)."""
     head, _, theirs = checks["summary"].partition("; references: FAILED ")
-    if mine:
-        text = head[len("checks: FAILED ") :] if head.startswith("checks: FAILED ") else head
-        print(f"warning: model checks failed: {text}", file=sys.stderr)
-    if refs:
-        print(
-            f"warning: reference checks failed: {theirs or ', '.join(refs)} (a reference beside "
-            "the delivered estimate; "
-            + ("--strict-references counts it)" if strict_refs else "it decides no exit status "
-               "unless --strict-references is given)"),
-            file=sys.stderr,
-        )  # fmt: skip
-    if (args.strict or strict_refs) and mine:
-        return STRICT_EXIT
-    if strict_refs and refs:
-        return STRICT_EXIT
-    return 0
+    text = head[len("checks: FAILED ") :] if head.startswith("checks: FAILED ") else head
+    return command.strict_exit(checks, args, mine_text=text, refs_text=theirs or None)
 
 
 def joint_truth_files(
