@@ -23,6 +23,7 @@ FOLDER_OF: dict[str, str] = {
     "browser": "reporting",
     "calibration": "calfile",
     "catalog": "inputs",
+    "check_registry": "diagnostics",
     "checks": "diagnostics",
     "cli": "commands",
     "command": "commands",

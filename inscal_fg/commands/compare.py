@@ -958,9 +958,10 @@ def over_time_numbers(over_time: dict[str, Any], numbers: dict[str, Any]) -> Non
 
 
 def run_model_checks(comp: Comparison) -> list[Any]:
-    """The model checks of :mod:`inscal_fg.checks`; a filter the filter-health check finds
-    diverged gets the status ``diverged`` (never ``ok``)."""
-    from ..diagnostics.checks import run_checks
+    """The model checks (every entry of the registry, inscal_fg/diagnostics/check_registry.py,
+    on this one session); a filter the filter-health check finds diverged gets the status
+    ``diverged`` (never ``ok``)."""
+    from ..diagnostics.check_registry import run_checks
 
     comp.delivered = comp.primary_method  # before a diverged filter loses its "ok"
     checks = run_checks(comp)

@@ -1865,53 +1865,19 @@ def check_passes(
 
 
 # --------------------------------------------------------------------------------------------
-# All of them
+# The verdict over the checks (both kinds of run; the checks themselves are run from the registry,
+# inscal_fg/diagnostics/check_registry.py, in the order of its entries)
 # --------------------------------------------------------------------------------------------
-def run_checks(comp: Any) -> list[Check]:
-    """Every check on a compare run (a :class:`inscal_fg.report.Comparison`)."""
-    est = comp.reference
-    out: list[Check] = []
-    if est is not None:
-        fr = fit_residuals(comp.session, est)
-        out.append(check_noise(comp.session, est))
-        wh = check_whiteness(fr, est.model, comp.random_walk)
-        merge_latency(wh, check_latency(comp.session, fr, est.model))
-        out.append(wh)
-        drifting = bool(wh.details.get("drifting"))
-        ins = check_ins_model(comp.session, est, comp.priors, drifting, fr=fr)
-        out.append(ins)
-        wrong_model = ins.failed and "model_dependent" not in ins.statistic
-        if wrong_model and wh.failed:  # a wrong INS model looks like drift and structure
-            wh.advice = (
-                f"the INS model check fails too: rerun with --ins-model "
-                f"{ins.statistic['other_model']} first, then look at this check again; "
-            ) + (wh.advice or "")
-    else:
-        fr = None
-        wh = None
-        for nm in ("noise_level", "whiteness", "ins_model"):
-            out.append(Check(nm, "not_applicable", message="the factor graph did not run"))
-    fh = check_filters(comp.runs)
-    noise = out[0]
-    if fh.failed and noise.failed and not fh.details.get("diverged"):
-        fh.advice = (
-            f"the filters use the session's sigma columns, which the noise-level check finds "
-            f"{noise.statistic['s0']:.2f} times too small: fix them first; " + (fh.advice or "")
-        )
-    out.append(fh)
-    if fr is not None:
-        out.append(check_outliers(fr, comp.robust))
-        out.append(check_passes(fr, drifting=bool(wh and wh.details.get("drifting"))))
-    else:
-        for nm in ("outliers", "passes"):
-            out.append(Check(nm, "not_applicable", message="the factor graph did not run"))
-    return out
+REFERENCE_CHECKS: set[str] = {"filter_health"}
+"""The checks that judge the Kalman references (the filters in their ``statistic``), not the
+factor graph's fit; a registry entry with ``judges="references"`` adds its name."""
 
 
 def judged_methods(check: Check) -> list[str]:
-    """The estimates a check tests: the filters with innovation statistics for
-    ``filter_health``, the factor graph's for the others (none when not applicable)."""
-    if check.name == "filter_health":
+    """The estimates a check tests: the filters with innovation statistics for a check of
+    :data:`REFERENCE_CHECKS` (``filter_health``), the factor graph's for the others (none when
+    not applicable)."""
+    if check.name in REFERENCE_CHECKS:
         return list(check.statistic)
     return [] if check.status == "not_applicable" else ["factor_graph"]
 
@@ -1920,7 +1886,7 @@ def failed_methods(check: Check) -> list[str]:
     """The estimates a failed check finds wanting (empty when it did not fail)."""
     if not check.failed:
         return []
-    if check.name == "filter_health":
+    if check.name in REFERENCE_CHECKS:
         return list(check.details.get("failed_methods", check.statistic))
     return judged_methods(check)
 
@@ -1935,6 +1901,88 @@ def scope_of(methods: list[str], delivered: str | None) -> str | None:
     return "delivered and references" if mine and other else ("delivered" if mine else "references")
 
 
+def place_text(session: int | None, instrument: Any, n_sessions: int) -> str:
+    """Where a record is, in words: ``""`` for the whole run (a single run's every record),
+    ``session 2``, ``T1``, ``session 2 T1`` (the session named when there are several, or
+    when there is no instrument)."""
+    if session is None and instrument is None:
+        return ""
+    parts = []
+    if n_sessions > 1 or instrument is None:
+        parts.append(f"session {session or 1}")
+    if instrument is not None:
+        parts.append(str(instrument))
+    return " ".join(parts)
+
+
+def verdict(
+    records: list[tuple[str, str, list[dict[str, Any]]]],
+    delivered: str | None,
+    n_sessions: int = 1,
+) -> dict[str, Any]:
+    """What a run's checks say, written once for both kinds of run. ``records``: each check's
+    ``(name, status, places)`` in the items' order, ``places`` where it failed
+    (``{"session", "instrument", "methods"}``: a number and a name, None for the whole run,
+    and the estimates it found wanting there; a single run's failed check has one place, None
+    and None). Returns ``failed`` (names), ``failed_at`` (``{check, session, instrument}`` of
+    every failure on the ``delivered`` estimate), ``failed_references_at`` (``{check, session,
+    instrument, methods}``: failures on a reference beside it), ``failed_delivered`` and
+    ``failed_references`` (names: the first decide ``--strict``, the second
+    ``--strict-references``) and ``summary`` (the table's first line: ``checks: all passed``,
+    ``checks: FAILED whiteness (session 2), outliers``, and when a reference fails ``;
+    references: FAILED filter_health (paper KF: T1)``)."""
+    failed = [name for name, status, _ in records if status == "failed"]
+    mine: list[dict[str, Any]] = []
+    theirs: list[dict[str, Any]] = []
+    for name, _, places in records:
+        for p in places:
+            where = {"check": name, "session": p["session"], "instrument": p["instrument"]}
+            if delivered in p["methods"]:
+                mine.append(where)
+            others = [m for m in p["methods"] if m != delivered]
+            if others:
+                theirs.append({**where, "methods": others})
+    return {
+        "failed": failed,
+        "failed_at": mine,
+        "failed_references_at": theirs,
+        "failed_delivered": list(dict.fromkeys(w["check"] for w in mine)),
+        "failed_references": list(dict.fromkeys(w["check"] for w in theirs)),
+        "summary": _summary(bool(failed), mine, theirs, delivered, n_sessions),
+    }
+
+
+def _summary(any_failed: bool, mine: list, theirs: list, delivered: str | None, n: int) -> str:
+    """:func:`verdict`'s ``summary``."""
+    if not any_failed:
+        return "checks: all passed"
+    parts = []
+    for w in mine:
+        where = place_text(w["session"], w["instrument"], n)
+        parts.append(w["check"] + (f" ({where})" if where else ""))
+    refs = []
+    for w in theirs:
+        where = place_text(w["session"], w["instrument"], n)
+        labels = ", ".join(METHOD_LABELS.get(m, m) for m in w["methods"])
+        refs.append(f"{w['check']} ({labels}" + (f": {where})" if where else ")"))
+    label = METHOD_LABELS.get(delivered or "", delivered or "none")
+    head = (
+        "checks: FAILED " + ", ".join(parts)
+        if parts
+        else f"checks: all passed on the delivered estimate ({label})"
+    )
+    return head + ("; references: FAILED " + ", ".join(refs) if refs else "")
+
+
+def _single_records(checks: list[Check]) -> list[tuple[str, str, list[dict[str, Any]]]]:
+    """:func:`verdict`'s records of a single run: each check failed (or not) in one place, the
+    whole run."""
+    return [
+        (c.name, c.status, [{"session": None, "instrument": None, "methods": failed_methods(c)}])
+        for c in checks
+    ]
+
+
 def checks_json(checks: list[Check], delivered: str | None = "factor_graph") -> dict[str, Any]:
     """The JSON's ``checks`` object: ``all_passed``, ``failed`` (names, every estimate's),
     ``summary`` (the table's first line) and ``items`` (each check by name, with ``judges``:
@@ -1942,41 +1990,25 @@ def checks_json(checks: list[Check], delivered: str | None = "factor_graph") -> 
     delivers: the factor graph's, else the first method with an answer), ``failed_delivered``
     (the checks that fail on it: they decide ``--strict``'s exit 4) and ``failed_references``
     (those that fail on a reference, the paper KF or the EKF beside it: reported, counted only
-    with ``--strict-references``)."""
-    failed = [c.name for c in checks if c.failed]
+    with ``--strict-references``). The joint run's (inscal_fg/diagnostics/check_registry.py)
+    adds where each failed, from the same :func:`verdict`."""
+    v = verdict(_single_records(checks), delivered)
     items = {}
     for c in checks:
         judges = judged_methods(c)
         items[c.name] = {**c.as_dict(), "judges": judges, "scope": scope_of(judges, delivered)}
     return {
-        "all_passed": not failed,
-        "failed": failed,
-        "summary": summary_line(checks, delivered),
+        "all_passed": not v["failed"],
+        "failed": v["failed"],
+        "summary": v["summary"],
         "items": items,
         "delivered": delivered,
-        "failed_delivered": [c.name for c in checks if delivered in failed_methods(c)],
-        "failed_references": [
-            c.name for c in checks if any(m != delivered for m in failed_methods(c))
-        ],
+        "failed_delivered": v["failed_delivered"],
+        "failed_references": v["failed_references"],
     }
 
 
 def summary_line(checks: list[Check], delivered: str | None = "factor_graph") -> str:
     """``checks: all passed``, ``checks: FAILED NAMES`` (the delivered estimate's), and when a
-    reference fails: ``; references: FAILED filter_health (paper KF)``."""
-    failed = [c.name for c in checks if c.failed]
-    if not failed:
-        return "checks: all passed"
-    mine = [c.name for c in checks if delivered in failed_methods(c)]
-    refs = []
-    for c in checks:
-        others = [m for m in failed_methods(c) if m != delivered]
-        if others:
-            refs.append(f"{c.name} ({', '.join(METHOD_LABELS.get(m, m) for m in others)})")
-    label = METHOD_LABELS.get(delivered or "", delivered or "none")
-    head = (
-        "checks: FAILED " + ", ".join(mine)
-        if mine
-        else f"checks: all passed on the delivered estimate ({label})"
-    )
-    return head + ("; references: FAILED " + ", ".join(refs) if refs else "")
+    reference fails: ``; references: FAILED filter_health (paper KF)`` (:func:`verdict`)."""
+    return verdict(_single_records(checks), delivered)["summary"]

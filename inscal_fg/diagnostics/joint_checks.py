@@ -45,9 +45,8 @@ from ..estimation.labels import make_label
 from ..inputs.session import Session
 from ..model.frames import ARCSEC, INS_PARAMS
 from ..plumbing.errors import EstimationError, InputError, located
+from . import check_registry as registry
 from . import checks as ck
-
-GROUPED = ("noise_level", "whiteness", "ins_model", "outliers", "passes")
 
 
 @dataclass(frozen=True)
@@ -213,52 +212,8 @@ def _fr(view: SessionView, sel: np.ndarray, s0: float, labels, names, jacobian: 
 
 
 def _where(m: int, inst: Any, n_sessions: int) -> str:
-    parts = []
-    if n_sessions > 1 or inst is None:
-        parts.append(f"session {m + 1}")
-    if inst is not None:
-        parts.append(str(inst))
-    return " ".join(parts)
-
-
-def _group(check: ck.Check, m: int | None, inst: Any) -> dict[str, Any]:
-    return {"session": None if m is None else m + 1, "instrument": inst, **check.as_dict()}
-
-
-def _aggregate(name: str, groups: list, n_sessions: int, top: ck.Check | None = None):
-    """One check's record over its groups: failed where any group failed (the message names
-    them), not applicable where all are, else passed; ``groups`` keeps each group's record."""
-    recs = [_group(c, m, i) for c, m, i in groups]
-    failed = [(c, m, i) for c, m, i in groups if c.failed]
-    if top is not None:
-        base = top
-    elif failed:
-        c0 = failed[0][0]
-        base = ck.Check(
-            name,
-            "failed",
-            {"groups_tested": len(groups), "groups_failed": len(failed)},
-            c0.threshold,
-            "; ".join(f"{_where(m, i, n_sessions)}: {c.message}" for c, m, i in failed),
-            c0.advice,
-        )
-    elif groups and all(c.status == "not_applicable" for c, _, _ in groups):
-        base = ck.Check(name, "not_applicable", message=groups[0][0].message)
-    else:
-        ok = [c for c, _, _ in groups if c.status == "passed"]
-        base = ck.Check(
-            name,
-            "passed",
-            {"groups_tested": len(groups), "groups_failed": 0},
-            ok[0].threshold if ok else {},
-            f"passed in every session and instrument ({len(groups)} tested)",
-        )
-    failed_where = [
-        {"session": None if m is None else m + 1, "instrument": i} for c, m, i in failed
-    ]
-    if top is not None and top.failed and not failed_where:
-        failed_where = [{"session": None, "instrument": None}]
-    return base, recs, failed_where
+    """Group (session index ``m``, instrument) in words (:func:`inscal_fg.checks.place_text`)."""
+    return ck.place_text(m + 1, inst, n_sessions)
 
 
 # --------------------------------------------------------------------------------------------
@@ -719,71 +674,89 @@ def pass_checks(est, views, drifting: dict[int, bool]):
     return out
 
 
-def filter_health_item(references: list | None, n_sessions: int) -> dict[str, Any]:
-    """The ``filter_health`` item of a joint run: each group's filter-health check
-    (``references``: ``(Check, session index, instrument)`` of every group whose filters ran,
-    :func:`inscal_fg.compare.run_references`) aggregated as the other checks are; not
-    applicable when the references did not run (None) or none has innovation statistics.
-    ``judges``: the filters it tested; ``failed_methods``: those it found wanting."""
-    if references is None:
-        check = ck.Check(
-            "filter_health",
-            "not_applicable",
-            {},
-            {},
-            "the filter-health check tests the innovations (NIS) of the Kalman references (the "
-            "paper's filter and the EKF), which did not run (--methods leaves them out); the "
-            "factor graph's fit is tested by the other checks",
-        )
-        return {**check.as_dict(), "diverged": [], "notes": [], "session": None,
-                "instrument": None, "groups": [], "judges": [], "failed_methods": []}  # fmt: skip
-    groups = [(c, m, i) for c, m, i in references if c is not None]
-    base, recs, _ = _aggregate("filter_health", groups, n_sessions)
-    if groups and all(c.status == "not_applicable" for c, _, _ in groups):
-        base = ck.Check("filter_health", "not_applicable", message=groups[0][0].message)
-    elif not groups:
-        base = ck.Check(
-            "filter_health", "not_applicable", message="no filter with innovation statistics ran"
-        )
-    judges = [n for n in ck.METHOD_LABELS if any(n in c.statistic for c, _, _ in groups)]
-    failed = [n for n in judges if any(n in ck.failed_methods(c) for c, _, _ in groups)]
-    return {
-        **base.as_dict(),
-        "diverged": sorted({n for c, _, _ in groups for n in c.details.get("diverged", [])}),
-        "notes": [
-            f"{_where(m, i, n_sessions)}: {t}"
-            for c, m, i in groups
-            for t in c.details.get("notes", [])
-        ],  # fmt: skip
-        "session": None,
-        "instrument": None,
-        "groups": recs,
-        "judges": judges,
-        "failed_methods": failed,
-        "failed_where": [
-            {"session": m + 1, "instrument": i, "methods": ck.failed_methods(c)}
-            for c, m, i in groups
-            if c.failed
-        ],
-    }
-
-
 def noise_advice(references: list | None, top: ck.Check, groups: list) -> None:
-    """As a single run (:func:`inscal_fg.checks.run_checks`): a group whose filters' NIS is
-    out of band (not diverged) while the noise-level check finds its sigma columns too small
-    (its own group's record, else the joint one) is told to fix them first."""
-    noise_at = {(m, i): c for c, m, i in groups}
-    for c, m, i in references or []:
-        if c is None or not c.failed or c.details.get("diverged"):
-            continue
-        n = noise_at.get((m, i))
-        bad = n if n is not None and n.failed else (top if top.failed else None)
-        if bad is None or "s0" not in (bad.statistic or {}):
-            continue
-        c.advice = (
-            f"the filters use the session's sigma columns, which the noise-level check finds "
-            f"{bad.statistic['s0']:.2f} times too small: fix them first; " + (c.advice or "")
-        )
+    """As a single run (the advice rule of :data:`inscal_fg.check_registry.ADVICE_RULES`): a
+    group whose filters' NIS is out of band (not diverged) while the noise-level check finds
+    its sigma columns too small (its own group's record, else the joint one ``top``) is told to
+    fix them first."""
+    pair = ("filter_health", "noise_level")
+    rules = [r for r in registry.ADVICE_RULES if (r.target, r.source) == pair]
+    registry.apply_advice(
+        {"noise_level": (top, groups), "filter_health": (None, references)}, rules
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# A joint run of the registry's checks (inscal_fg/diagnostics/check_registry.py)
+# --------------------------------------------------------------------------------------------
+class JointRun:
+    """A joint run for :func:`inscal_fg.check_registry.run_entries`: the joint estimate, its
+    sessions, the solve's options, the robust kernel, each (session, instrument) group's
+    filter-health check of the references (None: they did not run) and the sessions' views.
+    A check's entry without a grouped form is run on each group (:meth:`each_group`); the
+    built-in checks' grouped forms are the methods named after them (each calls the grouped
+    function of this module)."""
+
+    def __init__(self, est, sessions, options, robust, references=None):
+        self.est = est
+        self.sessions = list(sessions)
+        self.options = options
+        self.robust = robust
+        self.references = references
+        self.views = session_views(est, self.sessions)
+
+    def groups_of(self, entry: registry.CheckEntry, results: dict) -> registry.Grouped:
+        if entry.grouped is not None:
+            return entry.grouped(self, results)
+        return None, self.each_group(entry, results)
+
+    def each_group(self, entry: registry.CheckEntry, results: dict) -> list:
+        """``entry.run`` on each (session, instrument) group: its kept sightings in time
+        order, z at the joint s0, the group's passes (the default of a joint run)."""
+        out = []
+        for v in self.views:
+            for g, idx in v.groups.items():
+                sel = idx[v.kept[idx]]
+                if sel.size == 0:
+                    c = ck.Check(entry.name, "not_applicable", message="no kept sightings")
+                    out.append((c, v.m, g))
+                    continue
+                fit = registry.Fit(
+                    self.est,
+                    _fr(v, sel, self.est.s0, v.passes, v.pass_names[g]),
+                    self.robust,
+                    self,
+                    where=(v.m, g),
+                    results=registry.results_at(results, v.m, g),
+                    make_session=lambda v=v, idx=idx: v.session.subset(idx),
+                )
+                out.append((entry.run(fit), v.m, g))
+        return out
+
+    def drifting(self, results: dict) -> dict[int, bool]:
+        """Each session's whiteness verdict: did it find drift?"""
+        return {m: bool(c.details.get("drifting")) for c, m, _ in results["whiteness"][1] or []}
+
+    def noise_level(self, results: dict) -> registry.Grouped:
+        top, groups = noise_checks(self.est, self.sessions, self.views)  # the joint s0 is
+        use_top = top.failed or not any(c.failed for c, _, _ in groups)  # the record unless a
+        return (top if use_top else None), groups  # group alone fails
+
+    def whiteness(self, results: dict) -> registry.Grouped:
+        return None, whiteness_checks(self.est, self.views)
+
+    def ins_model(self, results: dict) -> registry.Grouped:
+        groups, _ = ins_model_checks(self.est, self.sessions, self.options, self.drifting(results))
+        return None, groups
+
+    def filter_health(self, results: dict) -> registry.Grouped:
+        return None, self.references
+
+    def outliers(self, results: dict) -> registry.Grouped:
+        return None, outlier_checks(self.est, self.views, self.robust)
+
+    def passes(self, results: dict) -> registry.Grouped:
+        return None, pass_checks(self.est, self.views, self.drifting(results))
 
 
 def run_joint_checks(
@@ -793,91 +766,12 @@ def run_joint_checks(
     robust: str,
     references: list | None = None,
 ) -> dict[str, Any]:
-    """Every check on a joint answer: the JSON's ``checks`` (docs/joint.md). ``references``:
-    each group's filter-health check (:func:`filter_health_item`), None when the references
-    did not run."""
-    n_s = len(sessions)
-    views = session_views(est, sessions)
-    items: dict[str, Any] = {}
-    failed_at: list[dict[str, Any]] = []
-
-    def put(name, groups, top=None):
-        base, recs, where = _aggregate(name, groups, n_s, top)
-        rec = {**base.as_dict(), "session": None, "instrument": None, "groups": recs}
-        items[name] = rec
-        failed_at.extend({"check": name, **w} for w in where)
-
-    top, groups = noise_checks(est, sessions, views)  # the joint s0 is the record unless a
-    use_top = top.failed or not any(c.failed for c, _, _ in groups)  # group alone fails
-    put("noise_level", groups, top if use_top else None)
-    wh = whiteness_checks(est, views)
-    drifting = {m: bool(c.details.get("drifting")) for c, m, _ in wh}
-    ins, _ = ins_model_checks(est, sessions, options, drifting)
-    for (cw, _m, _), (ci, _, _) in zip(wh, ins, strict=True):
-        if cw.failed and ci.failed and "model_dependent" not in ci.statistic:
-            cw.advice = (
-                f"the INS model check fails too: rerun with --ins-model "
-                f"{ci.statistic['other_model']} first, then look at this check again; "
-            ) + (cw.advice or "")
-    put("whiteness", wh)
-    put("ins_model", ins)
-    noise_advice(references, top, groups)
-    health = filter_health_item(references, n_s)
-    judged, theirs = health.pop("judges"), health["failed_methods"]
-    failed_refs_at = [{"check": "filter_health", **w} for w in health.pop("failed_where", [])]
-    items["filter_health"] = health
-    put("outliers", outlier_checks(est, views, robust))
-    put("passes", pass_checks(est, views, drifting))
-    items = {k: items[k] for k in ck.CHECK_ORDER}
-    for name, v in items.items():  # the joint factor graph's answer; the references' health
-        if name == "filter_health":
-            judges = judged
-        else:
-            judges = [] if v["status"] == "not_applicable" else ["factor_graph"]
-        v.update(judges=judges, scope=ck.scope_of(judges, "factor_graph"))
-    failed = [k for k, v in items.items() if v["status"] == "failed"]
-    return {
-        "all_passed": not failed,
-        "failed": failed,
-        "failed_at": failed_at,
-        "summary": summary_line(failed_at, n_s, failed_refs_at),
-        "items": items,
-        "delivered": "factor_graph",
-        "failed_delivered": [k for k in failed if k != "filter_health"],
-        "failed_references": ["filter_health"] if theirs else [],
-        "failed_references_at": failed_refs_at,
-    }
-
-
-def summary_line(
-    failed_at: list[dict[str, Any]],
-    n_sessions: int,
-    references: list[dict[str, Any]] | tuple = (),
-) -> str:
-    """``checks: all passed`` or ``checks: FAILED whiteness (session 2), outliers (T2)``;
-    when a reference fails: ``; references: FAILED filter_health (paper KF: T1)`` (after
-    ``checks: all passed on the delivered estimate (factor graph)`` when only they fail)."""
-    if not failed_at and not references:
-        return "checks: all passed"
-    parts = []
-    for w in failed_at:
-        where = (
-            ""
-            if w["session"] is None and w["instrument"] is None
-            else f" ({_where((w['session'] or 1) - 1, w['instrument'], n_sessions)})"
-        )
-        parts.append(w["check"] + where)
-    head = (
-        "checks: FAILED " + ", ".join(parts)
-        if parts
-        else "checks: all passed on the delivered estimate (factor graph)"
-    )
-    theirs = [
-        f"{w['check']} ({', '.join(ck.METHOD_LABELS.get(m, m) for m in w['methods'])}: "
-        f"{_where((w['session'] or 1) - 1, w['instrument'], n_sessions)})"
-        for w in references
-    ]
-    return head + ("; references: FAILED " + ", ".join(theirs) if theirs else "")
+    """Every registered check on a joint answer: the JSON's ``checks`` (docs/joint.md).
+    ``references``: each group's filter-health check (``(Check, session index, instrument)``
+    of every group whose filters ran, :func:`inscal_fg.compare.run_references`), None when
+    the references did not run."""
+    run = JointRun(est, sessions, options, robust, references)
+    return registry.joint_json(registry.run_entries(run), len(run.sessions))
 
 
 # --------------------------------------------------------------------------------------------
@@ -960,7 +854,12 @@ def auto_ins_params(priors: dict[str, Any], random_walk: dict[str, float], ins_m
     ]
 
 
-__all__ = ["run_joint_checks", "session_views", "choose_ins_model", "suggest_random_walks"]
+__all__ = [
+    "run_joint_checks",
+    "session_views",
+    "choose_ins_model",
+    "suggest_random_walks",
+]
 
 
 def choose_auto(
