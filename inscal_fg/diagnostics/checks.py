@@ -4,7 +4,8 @@ A layer over the estimates (their residuals, the session's passes, s0 and the fi
 innovation statistics): nothing here changes an estimate. Each check returns a :class:`Check`
 with its name, ``status`` (``passed``, ``failed`` or ``not_applicable``), the statistic, the
 threshold or band it is held against, a one-line message and, when it fails, plain advice.
-The compare command runs them by default (docs/compare.md, "Model checks").
+The compare command runs them by default (docs/compare.md, "Model checks"), each as one entry of
+the registry (inscal_fg/diagnostics/check_registry.py), which also runs them in a joint run.
 
 The checks and their tests (z = sky residual / (sigma * s0), the residual in units of the noise
 the fit itself found; N kept sightings, 2N residuals, k parameters):

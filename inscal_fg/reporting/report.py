@@ -108,7 +108,7 @@ class Comparison:
     command: list[str] = field(default_factory=list)
     azimuth_zero: str = "north"
     checks: list[Any] | None = None
-    """The model checks (:func:`inscal_fg.checks.run_checks`), None when not run."""
+    """The model checks (:func:`inscal_fg.check_registry.run_checks`), None when not run."""
     auto: dict[str, Any] = field(default_factory=dict)
     """What ``--ins-model auto`` / ``--random-walk auto`` chose (the JSON's ``model.auto``)."""
     delivered: str | None = None
