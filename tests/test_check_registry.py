@@ -61,18 +61,21 @@ def test_the_built_in_entries_are_the_check_order_and_name_their_docs():
 
 
 @pytest.mark.parametrize("failing", [True, False])
-def test_a_registered_toy_check_is_in_a_single_run(tmp_path, toy, failing):
+def test_a_registered_toy_check_is_in_a_single_run(tmp_path, capsys, toy, failing):
     """Single session: the toy is in ``items`` in its order, judges the factor graph, and,
-    failing, is in ``failed``, ``failed_delivered``, the summary line and exit 4 under
-    --strict; passing, the run's verdict is what it was (all passed)."""
+    failing, is in ``failed``, ``failed_delivered``, the summary line (the table's first line,
+    with its message listed) and exit 4 under --strict; passing, the run's verdict is what it
+    was (all passed)."""
     table, truth = sim.simulate(sim.preset("cruise", n=600), 1)
     csv = str(tmp_path / "cruise.csv")
     sim.write_session(table, truth, csv)
     if failing:
         toy.update({7, 11})
     out = tmp_path / "one.json"
-    rc = main([csv, "--json", str(out), "--strict", "--quiet"])
+    rc = main([csv, "--json", str(out), "--strict"])
+    table_out = capsys.readouterr().out
     ch = json.loads(out.read_text())["checks"]
+    assert table_out.splitlines()[0] == ch["summary"]
     assert list(ch["items"]) == _order_with_toy()
     item = ch["items"]["toy"]
     assert item["judges"] == ["factor_graph"] and item["scope"] == "delivered"
@@ -83,6 +86,7 @@ def test_a_registered_toy_check_is_in_a_single_run(tmp_path, toy, failing):
         assert ch["failed"] == ["toy"] and ch["failed_delivered"] == ["toy"]
         assert ch["summary"] == "checks: FAILED toy"
         assert not ch["all_passed"]
+        assert "toy: toy rows [7, 11]" in table_out
     else:
         assert rc == 0
         assert item["status"] == "passed"

@@ -738,9 +738,9 @@ class JointRun:
         return {m: bool(c.details.get("drifting")) for c, m, _ in results["whiteness"][1] or []}
 
     def noise_level(self, results: dict) -> registry.Grouped:
-        top, groups = noise_checks(self.est, self.sessions, self.views)  # the joint s0 is
-        use_top = top.failed or not any(c.failed for c, _, _ in groups)  # the record unless a
-        return (top if use_top else None), groups  # group alone fails
+        top, groups = noise_checks(self.est, self.sessions, self.views)
+        use_top = top.failed or not any(c.failed for c, _, _ in groups)  # the joint s0 is the
+        return (top if use_top else None), groups  # record unless a group alone fails
 
     def whiteness(self, results: dict) -> registry.Grouped:
         return None, whiteness_checks(self.est, self.views)
@@ -854,12 +854,7 @@ def auto_ins_params(priors: dict[str, Any], random_walk: dict[str, float], ins_m
     ]
 
 
-__all__ = [
-    "run_joint_checks",
-    "session_views",
-    "choose_ins_model",
-    "suggest_random_walks",
-]
+__all__ = ["run_joint_checks", "session_views", "choose_ins_model", "suggest_random_walks"]
 
 
 def choose_auto(
