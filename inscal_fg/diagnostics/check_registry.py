@@ -164,7 +164,9 @@ def run_entries(run: Any, checks: list[CheckEntry] | None = None) -> dict[str, G
     """Every entry's results on ``run`` (in order: a check may read the earlier ones'), the
     advice rules applied. ``run`` has ``groups_of(entry, results) -> Grouped``."""
     results: dict[str, Grouped] = {}
-    for entry in entries() if checks is None else checks:
+    todo = entries() if checks is None else checks
+    ck.REFERENCE_CHECKS.update(e.name for e in todo if e.judges == "references")  # one rule
+    for entry in todo:
         results[entry.name] = run.groups_of(entry, results)
     apply_advice(results)
     return results
@@ -311,7 +313,7 @@ def combine_health(name: str, top: ck.Check | None, groups: list[Group] | None, 
 def item_judges(entry: CheckEntry, status: str, checks: list[ck.Check]) -> list[str]:
     """The estimates a joint item tests: the factor graph's (none when not applicable), or
     for a check of the references, every filter one of its groups tested."""
-    if entry.judges == "fit":
+    if entry.name not in ck.REFERENCE_CHECKS:  # as checks.judged_methods in a single run
         return [] if status == "not_applicable" else ["factor_graph"]
     tested = {m for c in checks for m in ck.judged_methods(c)}
     return [n for n in METHOD_LABELS if n in tested] + sorted(tested - set(METHOD_LABELS))
