@@ -49,6 +49,7 @@ FOLDER_OF: dict[str, str] = {
     "priors": "model",
     "report": "reporting",
     "results": "estimation",
+    "selection": "estimation",
     "session": "inputs",
     "simulate": "estimation",
     "staging": "estimation",

@@ -46,10 +46,13 @@ def strict_exit(
         print(
             f"warning: reference checks failed: {refs_text or ', '.join(refs)} (a reference "
             "beside the delivered estimate; "
-            + ("--strict-references counts it)" if strict_refs else "it decides no exit status "
-               "unless --strict-references is given)"),
+            + (
+                "--strict-references counts it)"
+                if strict_refs
+                else "it decides no exit status unless --strict-references is given)"
+            ),
             file=sys.stderr,
-        )  # fmt: skip
+        )
     if (args.strict or strict_refs) and mine:
         return STRICT_EXIT
     if strict_refs and refs:
@@ -150,3 +153,113 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
                         "give each output its own path",
                     )
                 )
+
+
+# --------------------------------------------------------------------------------------------
+# --select-terms and --cross-validate (docs/term_selection.md): the options' own checks and
+# the work, shared by a single and a joint run
+# --------------------------------------------------------------------------------------------
+def selection_options(args: argparse.Namespace, rw_auto: bool, ins_auto: bool) -> None:
+    """The options' checks before any file is read (one line, exit 2): the candidates parsed
+    into ``args.selection_candidates`` (None without ``--select-terms``), ``--cv-folds``
+    checked into ``args.cv_k``."""
+    from ..estimation import selection
+
+    select = getattr(args, "select_terms", None)
+    cv = bool(getattr(args, "cross_validate", False))
+    args.selection_candidates = None
+    args.cv_k = selection.DEFAULT_K
+    folds = getattr(args, "cv_folds", None)
+    if folds is not None:
+        if select is None and not cv:
+            raise InputError(
+                located(
+                    None,
+                    None,
+                    "--cv-folds",
+                    "given without --select-terms or --cross-validate",
+                    "add one of them or drop it",
+                )
+            )
+        if folds < 2:
+            raise InputError(
+                located(
+                    None,
+                    None,
+                    "--cv-folds",
+                    f"{folds}: needs at least 2 folds",
+                    "e.g. --cv-folds 5",
+                )
+            )
+        args.cv_k = int(folds)
+    if select is None and not cv:
+        return
+    opt = "--select-terms" if select is not None else "--cross-validate"
+    clash = [
+        ("--random-walk", bool(args.random_walk) or rw_auto),
+        ("--prior", bool(args.prior)),
+        ("--prior-from", bool(args.prior_from)),
+        ("--ins-model auto", ins_auto),
+    ]
+    for other, given in clash:
+        if given:
+            raise InputError(
+                located(
+                    None,
+                    None,
+                    opt,
+                    f"with {other}: the cross-validated least squares "
+                    "has no priors, random walks or model choice",
+                    f"drop {other}",
+                )
+            )
+    if select is not None:
+        try:
+            args.selection_candidates = selection.parse_candidates(select)
+        except ValueError as err:
+            raise InputError(
+                located(
+                    None,
+                    None,
+                    "--select-terms",
+                    str(err),
+                    "give term names or families, comma separated",
+                )
+            ) from None
+
+
+def refuse_instruments(args: argparse.Namespace, sessions: list[Session]) -> None:
+    """A run of two instruments (an ``instrument`` column) selects no term set in this
+    version: one line, exit 2."""
+    from ..estimation.labels import instrument_codes
+
+    if args.selection_candidates is None and not getattr(args, "cross_validate", False):
+        return
+    opt = "--select-terms" if args.selection_candidates is not None else "--cross-validate"
+    for s in sessions:
+        if instrument_codes(s) is not None:
+            raise InputError(
+                located(
+                    s.path,
+                    None,
+                    opt,
+                    "a session with an instrument column (several "
+                    "instruments): not supported in this version",
+                    "run each instrument's sightings on their own",
+                )
+            )
+
+
+def kept_by_fit(est: Any, sessions: list[Session]) -> list[Any]:
+    """The sightings a fit kept, per session (a single run's Estimate: its rejected rows; a
+    joint estimate: its ``kept``)."""
+    import numpy as np
+
+    if getattr(est, "kept", None) is not None and len(sessions) >= 1 and hasattr(est, "plan"):
+        bounds = np.cumsum([0] + [s.n for s in sessions])
+        return [
+            np.asarray(est.kept[a:b], dtype=bool)
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+        ]
+    rejected = np.asarray(getattr(est, "rejected_rows", []) or [], dtype=int)
+    return [~np.isin(s.row, rejected) for s in sessions]

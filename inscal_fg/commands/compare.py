@@ -59,7 +59,16 @@ from ..reporting.report import (
     load_truth,
     truth_path_for,
 )
-from .command import FIGURE_OPTIONS, STRICT_EXIT, check_outputs, read_input, strict_exit  # noqa: F401
+from .command import (  # noqa: F401
+    FIGURE_OPTIONS,
+    STRICT_EXIT,
+    check_outputs,
+    kept_by_fit,
+    read_input,
+    refuse_instruments,
+    selection_options,
+    strict_exit,
+)
 
 ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
@@ -107,6 +116,29 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         metavar="FILE.mod",
         help="take the terms to fit (and the values of its '=' fixed terms) from a TPOINT model "
         "file, in TPOINT's names (docs/terms.md); instead of --params",
+    )
+    g.add_argument(
+        "--select-terms",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="CANDIDATES",
+        help="choose the terms by evidence: a stepwise search over the candidates (term names "
+        "or families, comma separated; default basic,low_harmonics) that adds a term only when "
+        "it is significant and lowers the cross-validated sky RMS (docs/term_selection.md); "
+        "the chosen model is what the run fits and reports",
+    )
+    g.add_argument(
+        "--cross-validate",
+        action="store_true",
+        help="report the cross-validated sky RMS of the run's model (k folds over stars, the "
+        "folds of --select-terms) beside the in-sample one",
+    )
+    g.add_argument(
+        "--cv-folds",
+        type=int,
+        metavar="K",
+        help="folds of --select-terms and --cross-validate (default 5)",
     )
     g.add_argument(
         "--list-terms",
@@ -630,6 +662,11 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         sys.stdout.write(term_list_text())
         return 0
     opt = parse_options(args)
+    selection_options(args, opt.rw_auto, opt.ins_auto)
+    if args.cross_validate and "factor_graph" not in opt.methods:
+        raise InputError(
+            "--cross-validate evaluates the factor graph's model; keep factor_graph in --methods"
+        )
     from .joint_cli import wants_joint
 
     if wants_joint(args):  # several sessions or instruments: one joint graph (docs/joint.md)
@@ -640,12 +677,76 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         args.truth = opt.truths
         return run_joint(args, argv, run_references)
     problem = read_problem(args, opt)
+    refuse_instruments(args, [problem.session])
+    selected = select_model(problem, args) if args.selection_candidates is not None else None
     comp, progress = solve(problem, opt, args, argv)
     with progress.step("model checks"):
         comp.checks = run_model_checks(comp)
     numbers = build_json(comp)
     over_time_numbers(problem.over_time, numbers)
+    if selected is not None:
+        numbers["term_selection"] = selected
+    if args.cross_validate:
+        numbers["cross_validation"] = cross_validate(problem, comp, args)
     return write(numbers, comp, problem, args, progress)
+
+
+def select_model(problem: Problem, args: argparse.Namespace) -> dict[str, Any]:
+    """``--select-terms``: the search (inscal_fg/estimation/selection.py) on the sightings a
+    fit of the run's model keeps (``--robust`` as given), from that model; the chosen model
+    replaces it (a ``--model`` file's layout is then not the output's: the chosen terms are
+    written in TPOINT's order). Returns the ``term_selection`` object."""
+    from ..estimation import factors, selection
+
+    session, model = problem.session, problem.model
+
+    def kept_of(m: Model) -> list[np.ndarray]:
+        est = factors.solve(
+            session,
+            m,
+            robust=args.robust,
+            fixed=problem.fixed or None,
+            weak_sigma_arcsec=float(args.weak_sigma_arcsec),
+        )
+        return kept_by_fit(est, [session])
+
+    kept = kept_of(model)
+    passes = 0
+    for passes in range(1, selection.MAX_PASSES + 1):  # noqa: B007 (reported)
+        data = selection.run_data([session], kept, model.ins_model, problem.fixed, k=args.cv_k)
+        names, block = selection.search_run(
+            data,
+            model.params,
+            args.selection_candidates,
+            k=args.cv_k,
+            weak_sigma_arcsec=float(args.weak_sigma_arcsec),
+        )
+        again = kept_of(Model(model.ins_model, tuple(names)))  # the sightings searched on
+        if all(np.array_equal(a, b) for a, b in zip(again, kept, strict=True)):
+            break
+        kept = again
+    block["passes"] = passes
+    block["rejected_rows"] = [int(r) for r in session.row[~kept[0]]]
+    problem.model = Model(model.ins_model, tuple(names))
+    problem.tpoint_model = None
+    return block
+
+
+def cross_validate(problem: Problem, comp: Comparison, args: argparse.Namespace) -> dict:
+    """``--cross-validate``: the cross-validated sky RMS of the factor graph's model on the
+    sightings it kept (its rejected rows left out), from its estimate."""
+    from ..estimation import selection
+
+    est = comp.runs["factor_graph"].estimate
+    data = selection.run_data(
+        [problem.session],
+        kept_by_fit(est, [problem.session]),
+        est.model.ins_model,
+        problem.fixed,
+        k=args.cv_k,
+    )
+    x0 = dict(zip(est.model.params, (float(v) for v in est.x), strict=True))
+    return selection.cross_validation_block(data, est.model.params, x0, k=args.cv_k)
 
 
 @dataclass
@@ -882,6 +983,10 @@ def write(
     writers.write_all(result)  # every output asked for, each by its one registered writer
     if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(comp, numbers))
+        if "term_selection" in numbers or "cross_validation" in numbers:
+            from ..estimation.selection import format_lines
+
+            sys.stdout.write(format_lines(numbers))
         if "previous" in numbers:
             from ..calfile.calibration import format_previous
 

@@ -900,6 +900,21 @@ def run(
     if ins_auto or rw_auto:  # chosen on the sessions alone (before any --prior-from)
         model = choose_auto(sessions, model, options, ins_auto, rw_auto, auto)
         per_session, shared = options["per_session"], options["shared"]
+    command.refuse_instruments(args, sessions)
+    selected = None
+    if getattr(args, "selection_candidates", None) is not None:  # one term set for every night
+        if qualified:
+            raise InputError(
+                located(
+                    None,
+                    None,
+                    "--select-terms",
+                    "with instrument-qualified --params",
+                    "name the terms without @INSTRUMENT",
+                )
+            )
+        model, selected = select_model(sessions, model, options, args)
+        per_session, shared = options["per_session"], options["shared"]
     random_walk = options["random_walk"]
     over = joint_calibration.over_time(
         args,
@@ -952,6 +967,10 @@ def run(
     obj["model"]["knot_s"] = options["knot_s"] if random_walk else None
     obj["model"]["auto"] = auto
     obj["checks"] = checks
+    if selected is not None:
+        obj["term_selection"] = selected
+    if getattr(args, "cross_validate", False):
+        obj["cross_validation"] = cross_validate(sessions, est, options, args)
     for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):
         print(f"warning: {w}", file=sys.stderr)
     result = writers.RunResult(obj, args, est=est, sessions=sessions, paths=paths, model=model,
@@ -959,9 +978,92 @@ def run(
     writers.write_all(result)  # every output asked for, each by its one registered writer
     if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(obj))
+        if "term_selection" in obj or "cross_validation" in obj:
+            from ..estimation.selection import format_lines
+
+            sys.stdout.write(format_lines(obj))
         if "previous" in obj:
             sys.stdout.write("\n" + format_previous(obj["previous"]))
     return strict_exit(checks, args)
+
+
+def _per_session_names(model: Model, options: dict[str, Any]) -> list[str]:
+    """The names a joint plan estimates once per session (labels.plan_params' rule): the INS
+    terms unless shared, the others named by --per-session."""
+    ins = INS_PARAMS[model.ins_model]
+    return [
+        n
+        for n in model.params
+        if (n in ins and n not in options["shared"])
+        or (n not in ins and n in options["per_session"])
+    ]
+
+
+def select_model(
+    sessions: list, model: Model, options: dict[str, Any], args: argparse.Namespace
+) -> tuple[Model, dict[str, Any]]:
+    """``--select-terms`` on several nights of one instrument: one term set for every night
+    (the search of inscal_fg/estimation/selection.py on every session's kept sightings, the
+    per-session terms one column per night), repeated on the sightings the chosen model's
+    joint fit keeps until they are the ones searched on. Returns the chosen model (and
+    narrows ``options``' per-session/shared lists to it) and the ``term_selection`` object."""
+    from ..estimation import selection
+
+    def kept_of(m: Model) -> list[np.ndarray]:
+        opts = {
+            **options,
+            "per_session": [n for n in options["per_session"] if n in m.params],
+            "shared": [n for n in options["shared"] if n in m.params],
+        }
+        return command.kept_by_fit(solve(sessions, m, opts), sessions)
+
+    kept = kept_of(model)
+    weak = float(args.weak_sigma_arcsec)
+    passes = 0
+    for passes in range(1, selection.MAX_PASSES + 1):  # noqa: B007 (reported)
+        data = selection.run_data(
+            sessions,
+            kept,
+            model.ins_model,
+            options["fixed"],
+            _per_session_names(model, options),
+            k=args.cv_k,
+        )
+        names, block = selection.search_run(
+            data, model.params, args.selection_candidates, k=args.cv_k, weak_sigma_arcsec=weak
+        )
+        chosen = Model(model.ins_model, tuple(names))
+        again = kept_of(chosen)
+        if all(np.array_equal(a, b) for a, b in zip(again, kept, strict=True)):
+            break
+        kept = again
+    block["passes"] = passes
+    block["rejected_rows"] = [
+        int(r) for s, k in zip(sessions, kept, strict=True) for r in s.row[~k]
+    ]
+    options["per_session"] = [n for n in options["per_session"] if n in names]
+    options["shared"] = [n for n in options["shared"] if n in names]
+    return chosen, block
+
+
+def cross_validate(
+    sessions: list, est: joint.JointEstimate, options: dict[str, Any], args: argparse.Namespace
+) -> dict[str, Any]:
+    """``--cross-validate`` of a joint run: the CV sky RMS of its model on the sightings the
+    joint fit kept, from its estimate (the folds by star over every night)."""
+    from ..estimation import selection
+
+    model = est.plan.model
+    data = selection.run_data(
+        sessions,
+        command.kept_by_fit(est, sessions),
+        model.ins_model,
+        options["fixed"],
+        _per_session_names(model, options),
+        k=args.cv_k,
+    )
+    x0 = dict(zip(est.names, (float(v) for v in est.x), strict=True))
+    return selection.cross_validation_block(data, model.params, x0, k=args.cv_k)
 
 
 def strict_exit(checks: dict[str, Any], args: argparse.Namespace) -> int:

@@ -1,0 +1,781 @@
+"""Term selection by evidence and the cross-validated sky RMS (``compare --select-terms``,
+``compare --cross-validate``; docs/term_selection.md).
+
+**Folds.** The sightings are grouped by star: all sightings of one star (the session's ``star``
+column; across the sessions of a joint run a star is one group by its name) are in one fold;
+a sighting without a star name (an INDAT record: one record is one star) is its own group.
+The groups, in order of first appearance, are dealt to ``k`` folds (default
+:data:`DEFAULT_K` = 5) after a permutation by ``numpy.random.default_rng(seed)`` (default
+:data:`DEFAULT_SEED`): group ``perm[i]`` goes to fold ``i mod k``. The assignment depends on
+the sightings only, never on the model, so two models are compared on the same folds.
+
+**The cross-validated sky RMS.** For each fold the model is fitted (weighted least squares,
+Gauss-Newton on :func:`inscal_fg.frames.residual_and_jacobian`, the one measurement model) to
+the other folds' sightings, and the held-out sightings' sky residuals are taken at that fit;
+the CV RMS is ``sqrt(sum r^2 / N)`` over every held-out residual (both components, N
+sightings): TPOINT's sky-RMS convention, the same as the run's ``sky_rms_arcsec``.
+
+**The stepwise search** (:func:`select_terms`). It starts from the *forced* terms (the run's
+terms that are not candidates: the INS terms of a ship) and alternates
+
+* a forward step: every candidate not in the model is tried; the one with the largest F
+  statistic of the extra sum of squares, ``F = (RSS_S - RSS_S+t) / (RSS_S+t / (n - p))`` with
+  ``n`` = 2N residuals and ``p`` the terms of the larger model, is taken when its p-value
+  (F(1, n - p)) is below ``alpha / M`` (``M`` the number of candidates: a Bonferroni bound, so
+  that the chance of letting in one spurious term in a step is at most ``alpha``, default
+  :data:`DEFAULT_ALPHA` = 0.05), when it **lowers the cross-validated sky RMS**, and when the
+  identifiability rule (:func:`inscal_fg.identifiability.analyze`, the three-way rule) finds
+  every term of the larger model determined and no direction ill-conditioned by the geometry
+  that the smaller model did not have (a pair the geometry cannot separate is refused); if the
+  best is refused the next best is tried;
+* backward steps: a term of the model whose p-value of removal rises above ``alpha / M``, or
+  whose removal no longer raises the CV RMS, is dropped (the one with the lowest CV RMS
+  without it first), until none is.
+
+It stops when no candidate enters, or when a step would return to a term set already visited.
+Inside the search the candidates are evaluated on the model linearized at the current fit (one
+Gauss-Newton step, exact for the reading terms to second order in the new term's size); every
+accepted model is refitted to convergence and its CV RMS recomputed with converged fold fits.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..inputs.session import Session
+from ..model import identifiability
+from ..model.frames import ARCSEC, THEODOLITE_PARAMS, Model
+from ..model.terms import TPOINT_FIXED_TERMS, harmonic_name, harmonic_spec, lookup
+
+DEFAULT_K = 5
+"""Folds of the cross-validation (over stars)."""
+DEFAULT_SEED = 24
+"""Seed of the fold assignment (numpy.random.default_rng)."""
+DEFAULT_ALPHA = 0.05
+"""Family-wise level of one step: a term enters (and stays) while its F-test p-value is below
+DEFAULT_ALPHA / (number of candidates)."""
+MAX_PASSES = 3
+"""Searches of a run at most: the search is repeated on the sightings the chosen model's fit
+keeps until they are the ones it searched on (a robust fit of a poorer model may keep an
+outlier a better one rejects)."""
+MAX_GN = 20
+"""Gauss-Newton iterations of a converged fit (it stops earlier at a step below 1e-6 arcsec)."""
+
+
+def _harmonics(order: int, coord: str = "A", results: str = "SE") -> tuple[str, ...]:
+    """Harmonics of one coordinate up to ``order``: for each multiplier 1..order, each result
+    letter of ``results`` (S: azimuth shift on the sky, A: azimuth, E: elevation), sine then
+    cosine (TPOINT's names; A is TPOINT's south-based A')."""
+    out = []
+    for k in range(1, order + 1):
+        for result in results:
+            for func in ("S", "C"):
+                out.append(f"H{result}{func}{coord}" + ("" if k == 1 else str(k)))
+    return tuple(out)
+
+
+FAMILIES: dict[str, tuple[str, ...]] = {
+    "basic": THEODOLITE_PARAMS,
+    "tilt": ("tilt_bow", "tilt_stbd"),
+    "tpoint_fixed": tuple(t.name for t in TPOINT_FIXED_TERMS),
+    "low_harmonics": _harmonics(3),
+}
+"""Candidate families: ``basic`` the eight basic terms (tilt_bow tilt_stbd c b g h tf tx),
+``tpoint_fixed`` TPOINT's further fixed alt-az terms (NRX NRY ACES ACEC ECES ECEC CRX CRY),
+``low_harmonics`` the azimuth harmonics of orders 1-3 on the sky and in elevation (HSSA HSCA
+HESA HECA HSSA2 HSCA2 HESA2 HECA2 HSSA3 HSCA3 HESA3 HECA3). Generated families (N = 1..9):
+``harmonicsN`` the same up to order N, ``azimuth_harmonicsN`` the azimuth harmonics with
+TPOINT's HA result too (HASA HACA ...), ``elevation_harmonicsN`` the elevation harmonics
+(HSSE HSCE HESE HECE ... up to multiplier N)."""
+_GENERATED = {
+    "harmonics": lambda n: _harmonics(n),
+    "azimuth_harmonics": lambda n: _harmonics(n, "A", "SAE"),
+    "elevation_harmonics": lambda n: _harmonics(n, "E", "SE"),
+}
+DEFAULT_CANDIDATES = "basic,low_harmonics"
+
+
+def parse_candidates(text: str | None) -> list[str]:
+    """The candidate terms of ``--select-terms``: a comma list of term names (the term table,
+    TPOINT's harmonic grammar) and families (:data:`FAMILIES`); None or '' the default.
+    Raises ``ValueError`` naming the item that is neither."""
+    items = [i.strip() for i in (text or DEFAULT_CANDIDATES).replace(" ", ",").split(",")]
+    out: list[str] = []
+    for item in (i for i in items if i):
+        m = re.fullmatch(r"(harmonics|azimuth_harmonics|elevation_harmonics)([1-9])", item)
+        if item in FAMILIES or m:
+            names = FAMILIES[item] if item in FAMILIES else _GENERATED[m.group(1)](int(m.group(2)))
+        else:
+            try:
+                term = lookup(item)
+            except ValueError as err:
+                raise ValueError(
+                    f"{item!r} is neither a term nor a family ({', '.join(FAMILIES)}, "
+                    f"harmonicsN, azimuth_harmonicsN, elevation_harmonicsN): {err}"
+                ) from None
+            name = term.name
+            if term.harmonic:
+                name = harmonic_name(harmonic_spec(name))
+            names = (name,)
+        out += [n for n in names if n not in out]
+    if not out:
+        raise ValueError("no candidate terms")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The data of a search: the kept sightings of one or several sessions of one instrument
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Data:
+    """The sightings a search or a cross-validation uses: ``sessions`` (each restricted to its
+    kept sightings), the INS model, the held values (arcsec), the names estimated per session
+    (one column per session; the others are shared), the whitening sigma of each residual
+    (``sigma`` (2N,) rad: the session's sigma columns, else 1 arcsec: the scale is estimated)
+    and each sighting's star group."""
+
+    sessions: list[Session]
+    ins_model: str = "euler"
+    fixed: dict[str, float] = field(default_factory=dict)
+    per_session: tuple[str, ...] = ()
+    sigma: np.ndarray = field(default=None)  # type: ignore[assignment]
+    group: np.ndarray = field(default=None)  # type: ignore[assignment]
+    folds: np.ndarray | None = None
+    """Each sighting's fold, when assigned on a larger set (the run's every sighting) than
+    these; else :func:`assign_folds` of ``group`` with the search's ``k`` and seed."""
+
+    def __post_init__(self) -> None:
+        sig = []
+        for s in self.sessions:
+            if s.sigma_az is not None and s.sigma_el is not None:
+                sig.append(np.stack([np.asarray(s.sigma_az) * np.cos(s.theo_el), s.sigma_el], -1))
+            else:
+                sig.append(np.full((s.n, 2), ARCSEC))
+        self.sigma = np.concatenate(sig).reshape(-1) if sig else np.zeros(0)
+        if self.group is None:
+            self.group = star_groups(self.sessions)
+        self._fixed_rad = {k: v * ARCSEC for k, v in self.fixed.items()} or None
+
+    @property
+    def n(self) -> int:
+        return int(sum(s.n for s in self.sessions))
+
+    def labels(self, names: Sequence[str]) -> list[str]:
+        """The columns of a term set: a per-session name once per session (``NAME#m``)."""
+        out = []
+        several = len(self.sessions) > 1
+        for n in names:
+            if n in self.per_session and several:
+                out += [f"{n}#{m + 1}" for m in range(len(self.sessions))]
+            else:
+                out.append(n)
+        return out
+
+    def linearize(
+        self, names: Sequence[str], x: dict[str, float]
+    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """Whitened residuals (2N,) and Jacobian (2N, L) of the term set ``names`` at the
+        label values ``x`` (rad; a missing label is 0), and the labels."""
+        labels = self.labels(names)
+        col = {lab: j for j, lab in enumerate(labels)}
+        model = Model(self.ins_model, tuple(names))
+        rs, Js = [], []
+        for m, s in enumerate(self.sessions):
+            idx = []
+            for n in names:
+                lab = f"{n}#{m + 1}" if n in self.per_session and len(self.sessions) > 1 else n
+                idx.append(col[lab])
+            xm = np.array([x.get(labels[j], 0.0) for j in idx], dtype=float)
+            r, J = s.residual_and_jacobian(xm, model, self._fixed_rad)
+            Jm = np.zeros((s.n * 2, len(labels)))
+            Jm[:, idx] = J.reshape(s.n * 2, len(names))
+            rs.append(r.reshape(-1))
+            Js.append(Jm)
+        r = np.concatenate(rs) / self.sigma
+        J = np.concatenate(Js) / self.sigma[:, None]
+        return r, J, labels
+
+    def residuals(self, names: Sequence[str], x: dict[str, float]) -> np.ndarray:
+        """Unwhitened sky residuals (N, 2) rad of the term set at ``x``."""
+        model = Model(self.ins_model, tuple(names))
+        out = []
+        for m, s in enumerate(self.sessions):
+            xm = np.array(
+                [
+                    x.get(
+                        f"{n}#{m + 1}" if n in self.per_session and len(self.sessions) > 1 else n,
+                        0.0,
+                    )
+                    for n in names
+                ],
+                dtype=float,
+            )
+            r, _ = s.residual_and_jacobian(xm, model, self._fixed_rad, jacobian=False)
+            out.append(r)
+        return np.concatenate(out) if out else np.zeros((0, 2))
+
+
+def star_groups(sessions: Sequence[Session]) -> np.ndarray:
+    """Each sighting's star group (N,) int, in order of first appearance: one group per star
+    name across the sessions, one per sighting without a name."""
+    keys: dict[Any, int] = {}
+    out = []
+    for m, s in enumerate(sessions):
+        names = s.star if s.star is not None else [None] * s.n
+        for i, name in enumerate(names):
+            key = ("star", str(name)) if name is not None and str(name).strip() else (m, i)
+            out.append(keys.setdefault(key, len(keys)))
+    return np.asarray(out, dtype=int)
+
+
+def assign_folds(group: np.ndarray, k: int = DEFAULT_K, seed: int = DEFAULT_SEED) -> np.ndarray:
+    """Each sighting's fold (N,) in 0..k-1: the star groups permuted by the seeded generator
+    and dealt in turn (every sighting of a star in one fold). Fewer groups than ``k``: each
+    group its own fold (leave one star out)."""
+    group = np.asarray(group, dtype=int)
+    n_groups = int(group.max()) + 1 if group.size else 0
+    perm = np.random.default_rng(seed).permutation(n_groups)
+    fold_of_group = np.empty(n_groups, dtype=int)
+    fold_of_group[perm] = np.arange(n_groups) % max(1, min(k, n_groups))
+    return fold_of_group[group]
+
+
+# --------------------------------------------------------------------------------------------
+# Fits
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Fit:
+    """A converged weighted least-squares fit of a term set: label values (rad), the whitened
+    residual sum of squares, the sky RMS (arcsec, sqrt(sum r^2 / N)), the degrees of freedom."""
+
+    names: list[str]
+    x: dict[str, float]
+    rss: float
+    sky_rms_arcsec: float
+    dof: int
+    J: np.ndarray | None = None
+
+
+def _lstsq(J: np.ndarray, b: np.ndarray) -> np.ndarray:
+    if J.shape[1] == 0:
+        return np.zeros(0)
+    return np.linalg.lstsq(J, b, rcond=None)[0]
+
+
+def _rows(mask: np.ndarray | None) -> slice | np.ndarray:
+    """Residual rows (2 per sighting) of a sighting mask."""
+    return slice(None) if mask is None else np.repeat(np.asarray(mask, dtype=bool), 2)
+
+
+def fit(
+    data: Data,
+    names: Sequence[str],
+    x0: dict[str, float] | None = None,
+    mask: np.ndarray | None = None,
+    iterations: int = MAX_GN,
+) -> Fit:
+    """Weighted least squares of ``names`` on the sightings of ``mask`` (all by default):
+    Gauss-Newton from ``x0`` until the step is below 1e-6 arcsec."""
+    names = list(names)
+    x = dict(x0 or {})
+    rows = _rows(mask)
+    r, J, labels = data.linearize(names, x)
+    for _ in range(iterations):
+        step = _lstsq(J[rows], -r[rows])
+        for lab, d in zip(labels, step, strict=True):
+            x[lab] = x.get(lab, 0.0) + float(d)
+        r, J, labels = data.linearize(names, x)
+        if step.size == 0 or float(np.max(np.abs(step))) < 1e-6 * ARCSEC:
+            break
+    x = {lab: x.get(lab, 0.0) for lab in labels}
+    return _summary(data, names, x, r, J, mask)
+
+
+def _summary(
+    data: Data, names: list[str], x: dict[str, float], r: np.ndarray, J: np.ndarray, mask
+) -> Fit:
+    rows = _rows(mask)
+    rw = r[rows]
+    n_sight = int(np.sum(mask)) if mask is not None else data.n
+    sky = data.residuals(names, x)
+    if mask is not None:
+        sky = sky[np.asarray(mask, dtype=bool)]
+    sky_rms = math.sqrt(float(np.sum(sky**2)) / max(n_sight, 1)) / ARCSEC
+    return Fit(names, x, float(rw @ rw), sky_rms, 2 * n_sight - J.shape[1], J[rows])
+
+
+def cross_validated_rms(
+    data: Data,
+    names: Sequence[str],
+    folds: np.ndarray,
+    x0: dict[str, float] | None = None,
+    iterations: int = MAX_GN,
+) -> float:
+    """The cross-validated sky RMS (arcsec) of the term set: each fold predicted by the fit to
+    the others (module docstring)."""
+    names = list(names)
+    total = 0.0
+    for f in np.unique(folds):
+        train = folds != f
+        ft = fit(data, names, x0, train, iterations)
+        sky = data.residuals(names, ft.x)[~train]
+        total += float(np.sum(sky**2))
+    return math.sqrt(total / max(data.n, 1)) / ARCSEC
+
+
+# --------------------------------------------------------------------------------------------
+# The linearized evaluation of a candidate set (inside the search)
+# --------------------------------------------------------------------------------------------
+class _Linear:
+    """The model with every term of ``names`` linearized at ``x``: for a subset S (others
+    zero) ``r = b + J_S y``, ``b = r0 - J x``."""
+
+    def __init__(self, data: Data, names: list[str], x: dict[str, float], folds: np.ndarray):
+        self.data = data
+        r0, J, labels = data.linearize(names, x)
+        self.J = J
+        self.labels = labels
+        xv = np.array([x.get(lab, 0.0) for lab in labels])
+        self.b = r0 - J @ xv
+        self.names = names
+        self.rows_fold = np.repeat(folds, 2)
+        self.folds = np.unique(folds)
+        w = 1.0 / data.sigma  # whitened -> unwhitened residuals (rad)
+        self.unw = 1.0 / w
+        self.cols = {
+            n: [j for j, lab in enumerate(labels) if lab.split("#")[0] == n] for n in names
+        }
+
+    def _cols(self, subset: Sequence[str]) -> list[int]:
+        return [j for n in subset for j in self.cols[n]]
+
+    def rss(self, subset: Sequence[str]) -> tuple[float, np.ndarray]:
+        c = self._cols(subset)
+        y = _lstsq(self.J[:, c], -self.b)
+        res = self.b + self.J[:, c] @ y
+        return float(res @ res), self.J[:, c]
+
+    def cv(self, subset: Sequence[str]) -> float:
+        c = self._cols(subset)
+        Jc = self.J[:, c]
+        total = 0.0
+        for f in self.folds:
+            train = self.rows_fold != f
+            y = _lstsq(Jc[train], -self.b[train])
+            res = (self.b[~train] + Jc[~train] @ y) * self.unw[~train]
+            total += float(res @ res)
+        return math.sqrt(total / max(self.data.n, 1)) / ARCSEC
+
+
+def _p_value(rss_small: float, rss_big: float, n: int, p_big: int, dfn: int = 1) -> float:
+    """p-value of the F test of ``dfn`` extra columns (F(dfn, n - p_big))."""
+    from scipy import special
+
+    dfd = n - p_big
+    if dfd <= 0 or rss_big <= 0.0:
+        return 0.0 if rss_small > rss_big else 1.0
+    F = max(rss_small - rss_big, 0.0) / dfn / (rss_big / dfd)
+    return float(special.fdtrc(dfn, dfd, F))
+
+
+def _problems(J: np.ndarray, labels: list[str], rss: float, dof: int, weak: float) -> set[str]:
+    """The labels the identifiability rule does not call determined at this geometry and noise,
+    and those loading a direction the geometry leaves ill-conditioned."""
+    if J.shape[1] == 0:
+        return set()
+    F = J.T @ J
+    s02 = rss / max(dof, 1)
+    info = F / max(s02, 1e-300) / ARCSEC**2  # whitened in units of 1 arcsec: rad^-2
+    ident = identifiability.analyze(info, labels, weak_sigma_arcsec=weak)
+    bad = {n for n, st in ident["status"].items() if st != "determined"}
+    for d in ident["weak_directions"]:
+        if d["null"] or d["eigenvalue_normalized"] < identifiability.WEAK_RCOND:
+            bad |= {n for n, v in d["loadings"].items() if abs(v) >= 0.05}
+    return bad
+
+
+# --------------------------------------------------------------------------------------------
+# The search
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Selection:
+    """What :func:`select_terms` found: the chosen names (forced first, then the candidates in
+    the order they entered), its fit, its CV RMS, the steps (JSON records) and the settings."""
+
+    names: list[str]
+    fit: Fit
+    cv_rms_arcsec: float
+    steps: list[dict[str, Any]]
+    settings: dict[str, Any]
+
+
+def select_terms(
+    data: Data,
+    candidates: Sequence[str],
+    forced: Sequence[str] = (),
+    start: Sequence[str] = (),
+    *,
+    alpha: float = DEFAULT_ALPHA,
+    k: int = DEFAULT_K,
+    seed: int = DEFAULT_SEED,
+    weak_sigma_arcsec: float = identifiability.WEAK_SIGMA_ARCSEC,
+    max_steps: int = 60,
+) -> Selection:
+    """The stepwise search of the module docstring from ``forced`` + ``start`` (the candidates
+    the run's model already has); ``forced`` terms are always in the model and never tested.
+    Each round drops what no longer earns its place (backward), then adds the best candidate
+    that does (forward); it ends when nothing enters."""
+    forced = list(dict.fromkeys(forced))
+    cands = [c for c in dict.fromkeys(candidates) if c not in forced]
+    level = alpha / max(len(cands), 1)
+    folds = data.folds if data.folds is not None else assign_folds(data.group, k, seed)
+    n_res = 2 * data.n
+    current = forced + [c for c in dict.fromkeys(start) if c in cands]
+    cur = fit(data, current)
+    cur_cv = cross_validated_rms(data, current, folds, cur.x)
+    steps: list[dict[str, Any]] = [_record(0, "start", None, cur, cur_cv, None, None, "kept")]
+    visited = {frozenset(current)}
+
+    def accept(action: str, term: str, names: list[str], p: float | None, F: float | None):
+        nonlocal current, cur, cur_cv
+        new = fit(data, names, cur.x)
+        current, cur = names, new
+        cur_cv = cross_validated_rms(data, names, folds, new.x)
+        visited.add(frozenset(names))
+        steps.append(_record(len(steps), action, term, new, cur_cv, p, F, "kept"))
+
+    for _ in range(max_steps):
+        _backward(data, forced, level, folds, n_res, visited, lambda: (current, cur_cv), accept)
+        if not _forward(
+            data,
+            cands,
+            level,
+            folds,
+            n_res,
+            visited,
+            weak_sigma_arcsec,
+            current,
+            cur,
+            cur_cv,
+            steps,
+            accept,
+        ):
+            break
+    settings = {
+        "alpha": alpha,
+        "level": level,
+        "k_folds": int(len(np.unique(folds))),
+        "seed": seed,
+        "n_candidates": len(cands),
+        "n_sightings": data.n,
+        "n_stars": int(np.unique(data.group).size),
+    }
+    return Selection(current, cur, cur_cv, steps, settings)
+
+
+def _forward(
+    data, cands, level, folds, n_res, visited, weak, current, cur, cur_cv, steps, accept
+) -> bool:
+    """One forward step: the most significant candidate that passes every test enters
+    (``accept``); False when none does."""
+    rest = [c for c in cands if c not in current]
+    if not rest:
+        return False
+    lin = _Linear(data, current + rest, cur.x, folds)
+    rss_cur, J_cur = lin.rss(current)
+    p_cur = J_cur.shape[1]
+    tried = []
+    for t in rest:
+        rss_t, J_t = lin.rss(current + [t])
+        p = _p_value(rss_cur, rss_t, n_res, J_t.shape[1], max(J_t.shape[1] - p_cur, 1))
+        tried.append((p, rss_t, t, J_t))
+    tried.sort(key=lambda q: (q[0], q[1]))
+    bad_cur = _problems(J_cur, lin.labels[:p_cur], rss_cur, n_res - p_cur, weak)
+    for p, rss_t, t, J_t in tried:
+        if p >= level:
+            return False  # the rest are less significant
+        names = current + [t]
+        if frozenset(names) in visited:
+            continue
+        F = _f_stat(rss_cur, rss_t, n_res, J_t.shape[1])
+        labs = data.labels(names)
+        bad = _problems(J_t, labs, rss_t, n_res - J_t.shape[1], weak)
+        cv_t = lin.cv(names)
+        if not bad <= bad_cur:
+            why = "refused: the geometry cannot separate " + " ".join(sorted(bad - bad_cur))
+            steps.append(_linear_record(len(steps), t, cv_t, p, F, why))
+            continue
+        if not cv_t < cur_cv:
+            steps.append(
+                _linear_record(
+                    len(steps), t, cv_t, p, F, "refused: the cross-validated RMS does not drop"
+                )
+            )
+            continue
+        accept("add", t, names, p, F)
+        return True
+    return False
+
+
+def _backward(data, forced, level, folds, n_res, visited, state, accept) -> None:
+    """Drop, one at a time, each term whose removal is not significant (p >= level) or does
+    not raise the CV RMS (the one with the lowest CV RMS without it first)."""
+    while True:
+        current, cur_cv = state()
+        removable = [u for u in current if u not in forced]
+        if not removable:
+            return
+        fitted = fit(data, current)
+        lin = _Linear(data, current, fitted.x, folds)
+        rss_full, J_full = lin.rss(current)
+        drops = []
+        for u in removable:
+            without = [n for n in current if n != u]
+            if frozenset(without) in visited:
+                continue
+            rss_u, _ = lin.rss(without)
+            p = _p_value(rss_u, rss_full, n_res, J_full.shape[1], max(len(lin.cols[u]), 1))
+            cv_u = lin.cv(without)
+            if p >= level or cv_u <= cur_cv:
+                drops.append(
+                    (cv_u, p, u, without, _f_stat(rss_u, rss_full, n_res, J_full.shape[1]))
+                )
+        if not drops:
+            return
+        drops.sort(key=lambda q: q[0])
+        _, p, u, without, F = drops[0]
+        accept("drop", u, without, p, F)
+
+
+def _f_stat(rss_small: float, rss_big: float, n: int, p_big: int) -> float | None:
+    dfd = n - p_big
+    if dfd <= 0 or rss_big <= 0.0:
+        return None
+    return float(max(rss_small - rss_big, 0.0) / (rss_big / dfd))
+
+
+def _record(i, action, term, f: Fit, cv, p, F, outcome) -> dict[str, Any]:
+    return {
+        "step": i,
+        "action": action,
+        "term": term,
+        "params": list(f.names),
+        "sky_rms_arcsec": f.sky_rms_arcsec,
+        "cross_validated_rms_arcsec": cv,
+        "p_value": p,
+        "F": F,
+        "outcome": outcome,
+    }
+
+
+def _linear_record(i, term, cv, p, F, outcome) -> dict[str, Any]:
+    """A refused candidate's step (its numbers from the linearized evaluation)."""
+    return {
+        "step": i,
+        "action": "add",
+        "term": term,
+        "params": None,
+        "sky_rms_arcsec": None,
+        "cross_validated_rms_arcsec": cv,
+        "p_value": p,
+        "F": F,
+        "outcome": outcome,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# What the command line asks
+# --------------------------------------------------------------------------------------------
+def forced_terms(model_params: Sequence[str], candidates: Sequence[str]) -> list[str]:
+    """The forced terms of a search: the run's parameters that are not candidates (the INS
+    terms, latency, and any term of ``--params`` left out of the candidate list)."""
+    return [n for n in model_params if n not in candidates]
+
+
+def selection_block(
+    sel: Selection, candidates: Sequence[str], forced: Sequence[str], start: Sequence[str]
+) -> dict:
+    """The JSON's ``term_selection`` object."""
+    return {
+        "candidates": list(candidates),
+        "forced": list(forced),
+        "start": list(start),
+        "criterion": (
+            f"F test of the extra sum of squares at p < alpha/M = {sel.settings['level']:.3g} "
+            f"(alpha {sel.settings['alpha']:g}, M = {sel.settings['n_candidates']} candidates) "
+            f"and a lower {sel.settings['k_folds']}-fold cross-validated sky RMS (folds by star, "
+            f"seed {sel.settings['seed']}); no term the identifiability rule finds inseparable"
+        ),
+        **sel.settings,
+        "steps": sel.steps,
+        "chosen": list(sel.names),
+        "sky_rms_arcsec": sel.fit.sky_rms_arcsec,
+        "cross_validated_rms_arcsec": sel.cv_rms_arcsec,
+    }
+
+
+def cross_validation_block(
+    data: Data,
+    names: Sequence[str],
+    x0: dict[str, float] | None,
+    k: int = DEFAULT_K,
+    seed: int = DEFAULT_SEED,
+) -> dict:
+    """The JSON's ``cross_validation`` object: the CV sky RMS of the term set beside its
+    in-sample sky RMS (the same sightings, the same least squares)."""
+    folds = data.folds if data.folds is not None else assign_folds(data.group, k, seed)
+    full = fit(data, names, x0)
+    return {
+        "params": list(names),
+        "k_folds": int(len(np.unique(folds))),
+        "seed": seed,
+        "folds_by": "star",
+        "n_sightings": data.n,
+        "n_stars": int(np.unique(data.group).size),
+        "sky_rms_arcsec": full.sky_rms_arcsec,
+        "cross_validated_rms_arcsec": cross_validated_rms(data, names, folds, full.x),
+    }
+
+
+def run_data(
+    sessions: Sequence[Session],
+    kept: Sequence[np.ndarray],
+    ins_model: str,
+    fixed: dict[str, float] | None,
+    per_session: Sequence[str] = (),
+    k: int = DEFAULT_K,
+    seed: int = DEFAULT_SEED,
+) -> Data:
+    """A run's kept sightings as a search's :class:`Data`, the folds assigned on every sighting
+    of the run (so that a star has its fold whatever a fit rejected)."""
+    group = star_groups(sessions)
+    folds = assign_folds(group, k, seed)
+    keep = np.concatenate([np.asarray(m, dtype=bool) for m in kept])
+    subs = [s.subset(np.asarray(m, dtype=bool)) for s, m in zip(sessions, kept, strict=True)]
+    return Data(
+        subs, ins_model, dict(fixed or {}), tuple(per_session), group=group[keep], folds=folds[keep]
+    )
+
+
+def search_run(
+    data: Data,
+    params: Sequence[str],
+    candidates: Sequence[str],
+    *,
+    k: int = DEFAULT_K,
+    seed: int = DEFAULT_SEED,
+    weak_sigma_arcsec: float = identifiability.WEAK_SIGMA_ARCSEC,
+) -> tuple[list[str], dict[str, Any]]:
+    """``--select-terms`` on a run: the run's parameters that are candidates are the start, the
+    others forced; returns the chosen names and the ``term_selection`` object."""
+    forced = [n for n in params if n not in candidates]
+    start = [n for n in params if n in candidates]
+    sel = select_terms(
+        data, candidates, forced, start, k=k, seed=seed, weak_sigma_arcsec=weak_sigma_arcsec
+    )
+    return sel.names, selection_block(sel, candidates, forced, start)
+
+
+def fixed_mount_session(
+    rng: np.random.Generator,
+    n_stars: int,
+    true_arcsec: dict[str, float],
+    noise_arcsec: float = 1.0,
+    el_deg: tuple[float, float] = (15.0, 85.0),
+) -> Session:
+    """A simulated fixed-mount run (an INDAT-like session: no INS attitude, one sighting per
+    star): star directions uniform in azimuth and in sin(elevation) over ``el_deg``, the
+    readings of :func:`inscal_fg.frames.predict_reading` with the terms ``true_arcsec``, plus
+    Gaussian noise of ``noise_arcsec`` on the sky in each component."""
+    from ..model.frames import predict_reading
+
+    az = rng.uniform(0.0, 2 * np.pi, n_stars)
+    lo, hi = np.sin(np.radians(el_deg[0])), np.sin(np.radians(el_deg[1]))
+    el = np.arcsin(rng.uniform(lo, hi, n_stars))
+    zero = np.zeros(n_stars)
+    names = tuple(true_arcsec)
+    model = Model("euler", names)
+    x = np.array([true_arcsec[n] for n in names]) * ARCSEC
+    paz, pel, _ = predict_reading(az, el, zero, zero, zero, x, model, None, False)
+    noise = rng.normal(0.0, noise_arcsec * ARCSEC, (n_stars, 2))
+    theo_el = pel + noise[:, 1]
+    theo_az = np.mod(paz + noise[:, 0] / np.cos(el), 2 * np.pi)
+    return Session(
+        path=None,
+        row=np.arange(1, n_stars + 1),
+        t_s=np.arange(n_stars, dtype=float),
+        theo_az=theo_az,
+        theo_el=theo_el,
+        roll=zero,
+        pitch=zero.copy(),
+        heading=zero.copy(),
+        ref_az=az,
+        ref_el=el,
+        source_format="tpoint",
+    )
+
+
+def format_lines(obj: dict[str, Any]) -> str:
+    """The table's lines of ``term_selection`` and ``cross_validation`` (when present)."""
+    lines = []
+    ts = obj.get("term_selection")
+    if ts:
+        lines.append("")
+        lines.append(f"term selection ({ts['n_candidates']} candidates; {ts['criterion']}):")
+        lines.append(
+            f"  {'step':>4} {'':6} {'term':<10} {'sky RMS':>8} {'CV RMS':>8} {'p':>9}  outcome"
+        )
+        for s in ts["steps"]:
+            sky = "" if s["sky_rms_arcsec"] is None else f"{s['sky_rms_arcsec']:.3f}"
+            cv = (
+                ""
+                if s["cross_validated_rms_arcsec"] is None
+                else (f"{s['cross_validated_rms_arcsec']:.3f}")
+            )
+            p = "" if s["p_value"] is None else f"{s['p_value']:.2e}"
+            lines.append(
+                f"  {s['step']:>4} {s['action']:<6} {s['term'] or '-':<10} {sky:>8} "
+                f"{cv:>8} {p:>9}  {s['outcome']}"
+            )
+        lines.append(f"  chosen: {' '.join(ts['chosen']) or '(none)'}")
+        lines.append(
+            f"  sky RMS {ts['sky_rms_arcsec']:.3f} arcsec in sample, "
+            f"{ts['cross_validated_rms_arcsec']:.3f} cross-validated "
+            f"({ts['k_folds']} folds by star)"
+        )
+    cv = obj.get("cross_validation")
+    if cv:
+        lines.append("")
+        lines.append(
+            f"cross-validation ({cv['k_folds']} folds by star, seed {cv['seed']}, "
+            f"{cv['n_stars']} stars): sky RMS {cv['sky_rms_arcsec']:.3f} arcsec in sample, "
+            f"{cv['cross_validated_rms_arcsec']:.3f} cross-validated"
+        )
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
+__all__ = [
+    "DEFAULT_ALPHA",
+    "DEFAULT_CANDIDATES",
+    "DEFAULT_K",
+    "DEFAULT_SEED",
+    "FAMILIES",
+    "Data",
+    "Fit",
+    "Selection",
+    "assign_folds",
+    "cross_validated_rms",
+    "cross_validation_block",
+    "fit",
+    "format_lines",
+    "parse_candidates",
+    "select_terms",
+    "selection_block",
+    "star_groups",
+]
