@@ -1,0 +1,267 @@
+"""Term selection by evidence and the cross-validated sky RMS (issue 24,
+inscal_fg/estimation/selection.py, docs/term_selection.md): the folds by star, the least squares
+of the search against the one solver, the CV RMS against a direct computation through it, the
+stepwise search on constructed cases whose answer is known, and the command line."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pandas as pd
+import pytest
+from inscal_fg.compare import main as compare_main
+from inscal_fg.frames import ARCSEC, Model
+
+from inscal_fg import factors, selection, tpoint
+
+HERE = Path(__file__).parent
+INDAT = HERE / "data" / "k_and_e.dat"
+SCHEMA = json.loads((HERE.parent / "inscal_fg" / "data" / "result.schema.json").read_text())
+TRUE = {"g": -200.0, "h": 150.0, "c": 30.0, "tilt_bow": 40.0, "tilt_stbd": -25.0, "HESA2": 6.0}
+
+
+def _session(seed: int = 1, n: int = 120, true=None, noise: float = 1.0, el=(15.0, 85.0)):
+    rng = np.random.default_rng(seed)
+    return selection.fixed_mount_session(rng, n, dict(true or TRUE), noise, el)
+
+
+# --------------------------------------------------------------------------------------------
+# folds
+# --------------------------------------------------------------------------------------------
+def test_folds_keep_every_sighting_of_a_star_together_and_are_seeded():
+    s = _session(n=40)
+    names = np.array([f"star{i % 13}" for i in range(s.n)], dtype=object)  # 13 stars, repeated
+    s.star = names
+    group = selection.star_groups([s])
+    assert np.unique(group).size == 13
+    folds = selection.assign_folds(group, 5, seed=7)
+    for name in set(names):
+        assert np.unique(folds[names == name]).size == 1  # one star, one fold
+    per_fold = np.bincount(folds[np.unique(group, return_index=True)[1]], minlength=5)
+    assert sorted(per_fold) == [2, 2, 3, 3, 3]  # 13 stars dealt to 5 folds
+    assert np.array_equal(folds, selection.assign_folds(group, 5, seed=7))  # deterministic
+    assert not np.array_equal(folds, selection.assign_folds(group, 5, seed=8))  # seeded
+    # across two sessions a star name is one group; sightings without a name are their own
+    t = _session(seed=2, n=5)
+    t.star = np.array(["star1", "", None, "star99", "star1"], dtype=object)
+    g2 = selection.star_groups([s, t])
+    assert g2[s.n] == g2[s.n + 4] == g2[1]  # star1 of both sessions
+    assert len({g2[s.n + 1], g2[s.n + 2], g2[s.n + 3]}) == 3
+    assert g2[s.n + 1] not in g2[: s.n] and g2[s.n + 2] not in g2[: s.n]
+    # INDAT records have no names: one record, one star
+    k = tpoint.read_indat(INDAT)
+    assert np.array_equal(selection.star_groups([k]), np.arange(k.n))
+    # fewer stars than folds: leave one star out
+    assert sorted(selection.assign_folds(np.arange(3), 5)) == [0, 1, 2]
+
+
+# --------------------------------------------------------------------------------------------
+# the least squares of the search and the CV RMS against the one solver
+# --------------------------------------------------------------------------------------------
+def test_search_least_squares_is_the_solvers_answer():
+    """selection.fit (Gauss-Newton on frames.residual_and_jacobian) gives factors.solve's
+    values (robust none) to 1e-6 arcsec, on simulated data and on the MMT run."""
+    for s, names in (
+        (_session(), tuple(TRUE)),
+        (tpoint.read_indat(INDAT, azimuth_zero="south"),
+         ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx")),
+    ):  # fmt: skip
+        est = factors.solve(s, Model("euler", names), robust="none", weak_sigma_arcsec=1e5)
+        got = selection.fit(selection.Data([s]), names)
+        for j, n in enumerate(names):
+            assert got.x[n] / ARCSEC == pytest.approx(est.x[j] / ARCSEC, abs=1e-6), n
+        assert got.sky_rms_arcsec == pytest.approx(est.sky_rms_arcsec, rel=1e-6)
+        r, _ = s.residual_and_jacobian(est.x, est.model, None, jacobian=False)
+        assert got.sky_rms_arcsec == pytest.approx(
+            math.sqrt(float(np.sum(r**2)) / s.n) / ARCSEC, rel=1e-9
+        )
+
+
+def test_cross_validated_rms_is_the_direct_computation():
+    """Each fold fitted by the one solver on the other folds (factors.solve, robust none), its
+    sky residuals taken at that fit, sqrt(sum r^2 / N) over every held-out sighting."""
+    s = _session(seed=3, n=60)
+    names = tuple(TRUE)
+    group = selection.star_groups([s])
+    folds = selection.assign_folds(group, 5, seed=11)
+    total = 0.0
+    for f in range(5):
+        train = s.subset(folds != f)
+        test = s.subset(folds == f)
+        est = factors.solve(train, Model("euler", names), robust="none", weak_sigma_arcsec=1e5)
+        r, _ = test.residual_and_jacobian(est.x, est.model, None, jacobian=False)
+        total += float(np.sum(r**2))
+    direct = math.sqrt(total / s.n) / ARCSEC
+    got = selection.cross_validated_rms(selection.Data([s]), names, folds)
+    assert got == pytest.approx(direct, rel=1e-7)
+    assert got > selection.fit(selection.Data([s]), names).sky_rms_arcsec  # out of sample
+    # the block of --cross-validate says the same on the same folds
+    block = selection.cross_validation_block(selection.Data([s]), names, None, k=5, seed=11)
+    assert block["cross_validated_rms_arcsec"] == pytest.approx(direct, rel=1e-7)
+
+
+# --------------------------------------------------------------------------------------------
+# the stepwise search
+# --------------------------------------------------------------------------------------------
+def test_stepwise_search_finds_the_true_terms():
+    """From the eight basic terms, over the default candidates (basic, low harmonics): the
+    search drops the three the data do not need (b tf tx: zero in truth), adds the harmonic
+    the truth has (HESA2, 6 arcsec against 1 arcsec noise) and nothing else."""
+    s = _session()
+    start = ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx")
+    names, block = selection.search_run(
+        selection.Data([s]), start, selection.parse_candidates(None)
+    )
+    assert sorted(names) == sorted(TRUE)
+    acts = [(st["action"], st["term"]) for st in block["steps"] if st["outcome"] == "kept"]
+    assert ("add", "HESA2") in acts and {("drop", t) for t in ("b", "tf", "tx")} <= set(acts)
+    assert block["cross_validated_rms_arcsec"] < block["steps"][0]["cross_validated_rms_arcsec"]
+    for st in block["steps"][1:]:
+        if st["outcome"] == "kept" and st["action"] == "add":
+            assert st["p_value"] < block["level"] == pytest.approx(0.05 / 20)
+    # forced terms (not candidates) are never dropped
+    names2, _ = selection.search_run(selection.Data([s]), ("b",) + tuple(TRUE), ["HESA2", "tf"])
+    assert names2[0] == "b" and "HESA2" in names2
+
+
+def test_stepwise_search_refuses_a_pair_the_geometry_cannot_separate():
+    """Stars in a 6-degree band of elevation: h (constant) and tf (cos E) are nearly the same
+    function there (normalized eigenvalue below the identifiability rule's WEAK_RCOND). Both are
+    large in truth and the noise is small, so the second is highly significant, and still
+    refused: one of the pair is chosen, never both."""
+    s = _session(seed=4, n=80, true={"g": 50.0, "h": 100.0, "tf": 100.0}, noise=0.01,
+                 el=(42.0, 48.0))  # fmt: skip
+    data = selection.Data([s])
+    names, block = selection.search_run(data, (), ["g", "h", "tf"])
+    assert "g" in names and len({"h", "tf"} & set(names)) == 1
+    refused = [st for st in block["steps"] if st["outcome"].startswith("refused: the geometry")]
+    assert refused and refused[0]["term"] in ("h", "tf") and refused[0]["p_value"] < 1e-6
+
+
+def test_a_term_that_does_not_lower_the_cv_rms_is_refused():
+    """With alpha = M (level 1: every term significant) only the cross-validation decides; on
+    pure noise
+    beyond the true terms a term whose fold fits predict worse is refused, not added."""
+    s = _session(seed=5, n=40, true={"g": 10.0, "h": -10.0})
+    sel = selection.select_terms(
+        selection.Data([s]), selection.parse_candidates("low_harmonics"), ["g", "h"], alpha=12.0
+    )
+    outcomes = [st["outcome"] for st in sel.steps]
+    assert any("cross-validated RMS does not drop" in o for o in outcomes)
+    assert all(
+        b["cross_validated_rms_arcsec"] < a["cross_validated_rms_arcsec"]
+        for a, b in zip(sel.steps, sel.steps[1:], strict=False)
+        if b["outcome"] == "kept" and b["action"] == "add" and a["outcome"] == "kept"
+    )
+
+
+def test_candidates_parse_names_and_families():
+    assert selection.parse_candidates("basic")[:2] == ["tilt_bow", "tilt_stbd"]
+    low = selection.parse_candidates("low_harmonics")
+    assert len(low) == 12 and low[:4] == ["HSSA", "HSCA", "HESA", "HECA"] and "HECA3" in low
+    assert selection.parse_candidates("g,HASA2,g,tilt") == ["g", "HASA2", "tilt_bow", "tilt_stbd"]
+    assert len(selection.parse_candidates(None)) == 20
+    assert "HSCE8" in selection.parse_candidates("elevation_harmonics8")
+    for bad in ("IA", "HXSA", "nonsense", ","):
+        with pytest.raises(ValueError):
+            selection.parse_candidates(bad)
+
+
+# --------------------------------------------------------------------------------------------
+# the command line
+# --------------------------------------------------------------------------------------------
+def _one_error(capsys) -> str:
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1
+    return err[0]
+
+
+def test_select_terms_on_a_tpoint_run_writes_the_chosen_model(tmp_path, capsys):
+    js, mod = tmp_path / "r.json", tmp_path / "chosen.mod"
+    rc = compare_main([str(INDAT), "--azimuth-zero", "south", "--select-terms", "--json", str(js),
+                       "--save-tpoint-model", str(mod), "--methods", "factor_graph"])  # fmt: skip
+    assert rc in (0,)
+    out = capsys.readouterr().out
+    assert "term selection (20 candidates" in out and "cross-validated" in out
+    obj = json.loads(js.read_text())
+    jsonschema.validate(obj, SCHEMA)
+    ts = obj["term_selection"]
+    assert obj["model"]["params"] == ts["chosen"]  # the chosen model is the run's
+    assert ts["cross_validated_rms_arcsec"] > 0 and ts["k_folds"] == 5 and ts["n_stars"] == 80
+    written = [t.name for t in tpoint.read_model(mod).terms]
+    assert sorted(written) == sorted(ts["chosen"])
+    # --cross-validate of the written model gives the selection's CV RMS (the same folds)
+    js2 = tmp_path / "cv.json"
+    rc = compare_main([str(INDAT), "--azimuth-zero", "south", "--model", str(mod),
+                       "--cross-validate", "--json", str(js2), "--quiet"])  # fmt: skip
+    assert rc == 0
+    cv = json.loads(js2.read_text())["cross_validation"]
+    jsonschema.validate(json.loads(js2.read_text()), SCHEMA)
+    assert cv["cross_validated_rms_arcsec"] == pytest.approx(
+        ts["cross_validated_rms_arcsec"], rel=1e-3
+    )
+    assert cv["sky_rms_arcsec"] == pytest.approx(ts["sky_rms_arcsec"], rel=1e-3)
+
+
+def test_cross_validate_compares_two_models_on_the_same_folds(tmp_path, capsys):
+    objs = []
+    for params in ("tilt_bow,tilt_stbd,c,g,h", "tilt_bow,tilt_stbd,c,b,g,h,tf,tx"):
+        js = tmp_path / f"{len(params)}.json"
+        rc = compare_main([str(INDAT), "--params", params, "--cross-validate", "--cv-folds", "4",
+                           "--json", str(js), "--methods", "factor_graph"])  # fmt: skip
+        assert rc == 0
+        assert "cross-validation (4 folds by star" in capsys.readouterr().out
+        objs.append(json.loads(js.read_text())["cross_validation"])
+    small, big = objs
+    assert small["k_folds"] == big["k_folds"] == 4 and small["n_stars"] == big["n_stars"]
+    assert big["sky_rms_arcsec"] < small["sky_rms_arcsec"]  # in sample, more terms fit better
+    assert big["cross_validated_rms_arcsec"] > big["sky_rms_arcsec"]
+
+
+@pytest.mark.parametrize(
+    "extra, names",
+    [
+        (["--select-terms", "--random-walk", "h=0.1"], "--select-terms"),
+        (["--cross-validate", "--prior", "c=0+-5"], "--cross-validate"),
+        (["--select-terms", "IA"], "--select-terms"),
+        (["--cv-folds", "3"], "--cv-folds"),
+        (["--select-terms", "--cv-folds", "1"], "--cv-folds"),
+        (["--cross-validate", "--methods", "ekf"], "--cross-validate"),
+    ],
+)
+def test_selection_options_are_refused_in_one_line(tmp_path, capsys, extra, names):
+    js = tmp_path / "r.json"
+    assert compare_main([str(INDAT), *extra, "--json", str(js)]) == 2
+    assert names in _one_error(capsys) and not js.exists()
+
+
+def test_two_instruments_are_refused_and_several_nights_select_one_set(tmp_path, capsys):
+    """An instrument column: one line, exit 2. Two nights of one telescope: one term set for
+    both (the JSON's parameters are one label per term: every theodolite term shared)."""
+    s = tpoint.read_indat(INDAT)
+    rows = pd.DataFrame({
+        "t_s": np.arange(s.n, dtype=float), "theo_az_deg": np.degrees(s.theo_az),
+        "theo_el_deg": np.degrees(s.theo_el), "ins_roll_deg": 0.0, "ins_pitch_deg": 0.0,
+        "ins_heading_deg": 0.0, "ref_az_deg": np.degrees(s.ref_az),
+        "ref_el_deg": np.degrees(s.ref_el), "instrument": ["T1", "T2"] * (s.n // 2),
+    })  # fmt: skip
+    inst = tmp_path / "inst.csv"
+    rows.to_csv(inst, index=False)
+    for opt in ("--select-terms", "--cross-validate"):
+        assert compare_main([str(inst), opt, "--json", str(tmp_path / "x.json")]) == 2
+        assert opt in _one_error(capsys) and not (tmp_path / "x.json").exists()
+    other = tmp_path / "night2.dat"
+    other.write_bytes(INDAT.read_bytes())
+    js = tmp_path / "joint.json"
+    rc = compare_main([str(INDAT), str(other), "--azimuth-zero", "south", "--select-terms",
+                       "--cross-validate", "--json", str(js), "--quiet"])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    obj = json.loads(js.read_text())
+    jsonschema.validate(obj, SCHEMA)
+    ts = obj["term_selection"]
+    assert ts["n_sightings"] == 2 * s.n and sorted(obj["parameters"]) == sorted(ts["chosen"])
+    assert obj["cross_validation"]["params"] == ts["chosen"]
