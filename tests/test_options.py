@@ -439,6 +439,28 @@ def _check_strict_references(lab: Lab, kind: str, r: Run) -> None:
     # (a reference failing alone, with the delivered checks passing: tests/test_strict.py)
 
 
+def _check_select_terms(lab: Lab, kind: str, r: Run) -> None:
+    _ok(r)
+    chosen = r.obj["term_selection"]["chosen"]
+    assert chosen and "term selection (" in r.out
+    assert (sorted(params(r.obj)) if "joint" in r.obj else r.obj["model"]["params"]) == (
+        sorted(chosen) if "joint" in r.obj else chosen
+    )  # the chosen model is the run's (one label per term: the nights share it)
+
+
+def _check_cross_validate(lab: Lab, kind: str, r: Run) -> None:
+    _ok(r)
+    cv = r.obj["cross_validation"]
+    assert (
+        cv["cross_validated_rms_arcsec"] > cv["sky_rms_arcsec"] > 0 and "cross-validated" in r.out
+    )
+
+
+def _check_cv_folds(lab: Lab, kind: str, r: Run) -> None:
+    _ok(r)
+    assert r.obj["cross_validation"]["k_folds"] == 3
+
+
 def _check_quiet(lab: Lab, kind: str, r: Run) -> None:
     _ok(r)
     assert r.out == "" and lab.base(kind).out.strip()
@@ -453,6 +475,24 @@ PROBES: dict[str, Probe] = {
     "--params": Probe(fixed("--params", "dpitch,dheading,c,h"), _check_params),
     "--model": Probe(lambda lab, kind: ["--model", str(lab.mod)], _check_model),
     "--list-terms": Probe(fixed("--list-terms"), _check_list_terms),
+    "--select-terms": Probe(
+        fixed("--select-terms"),
+        _check_select_terms,
+        frozenset({"instruments"}),  # one term set per instrument is not there yet
+        sessions=lambda lab, kind: lab.indat.get(kind),  # fixed mounts: a night, two nights
+    ),
+    "--cross-validate": Probe(
+        fixed("--cross-validate"),
+        _check_cross_validate,
+        frozenset({"instruments"}),
+        sessions=lambda lab, kind: lab.indat.get(kind),
+    ),
+    "--cv-folds": Probe(
+        fixed("--cross-validate", "--cv-folds", "3"),
+        _check_cv_folds,
+        frozenset({"instruments"}),
+        sessions=lambda lab, kind: lab.indat.get(kind),
+    ),
     "--ins-model": Probe(fixed("--ins-model", "level"), _check_ins_model),
     "--prior": Probe(
         lambda lab, kind: [

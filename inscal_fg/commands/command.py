@@ -235,7 +235,10 @@ def refuse_instruments(args: argparse.Namespace, sessions: list[Session]) -> Non
 
     if args.selection_candidates is None and not getattr(args, "cross_validate", False):
         return
-    opt = "--select-terms" if args.selection_candidates is not None else "--cross-validate"
+    given = [("--select-terms", args.selection_candidates is not None),
+             ("--cross-validate", getattr(args, "cross_validate", False)),
+             ("--cv-folds", getattr(args, "cv_folds", None) is not None)]  # fmt: skip
+    opt = "/".join(o for o, g in given if g)
     for s in sessions:
         if instrument_codes(s) is not None:
             raise InputError(

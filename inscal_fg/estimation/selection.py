@@ -33,9 +33,10 @@ terms that are not candidates: the INS terms of a ship) and alternates
   without it first), until none is.
 
 It stops when no candidate enters, or when a step would return to a term set already visited.
-Inside the search the candidates are evaluated on the model linearized at the current fit (one
-Gauss-Newton step, exact for the reading terms to second order in the new term's size); every
-accepted model is refitted to convergence and its CV RMS recomputed with converged fold fits.
+The candidates of a forward step are ranked by their F test on the model linearized at the
+current fit (one Gauss-Newton step); every test that decides (the F tests, the CV RMS, the
+identifiability rule) is made on converged fits (the linearized model alone can be misled
+where two terms are nearly the same function: a ship's roll offset and the tilt).
 """
 
 from __future__ import annotations
@@ -433,131 +434,147 @@ def select_terms(
     that does (forward); it ends when nothing enters."""
     forced = list(dict.fromkeys(forced))
     cands = [c for c in dict.fromkeys(candidates) if c not in forced]
-    level = alpha / max(len(cands), 1)
     folds = data.folds if data.folds is not None else assign_folds(data.group, k, seed)
-    n_res = 2 * data.n
-    current = forced + [c for c in dict.fromkeys(start) if c in cands]
-    cur = fit(data, current)
-    cur_cv = cross_validated_rms(data, current, folds, cur.x)
-    steps: list[dict[str, Any]] = [_record(0, "start", None, cur, cur_cv, None, None, "kept")]
-    visited = {frozenset(current)}
-
-    def accept(action: str, term: str, names: list[str], p: float | None, F: float | None):
-        nonlocal current, cur, cur_cv
-        new = fit(data, names, cur.x)
-        current, cur = names, new
-        cur_cv = cross_validated_rms(data, names, folds, new.x)
-        visited.add(frozenset(names))
-        steps.append(_record(len(steps), action, term, new, cur_cv, p, F, "kept"))
-
+    search = _Search(data, forced, alpha / max(len(cands), 1), folds, weak_sigma_arcsec)
+    search.begin(forced + [c for c in dict.fromkeys(start) if c in cands])
     for _ in range(max_steps):
-        _backward(data, forced, level, folds, n_res, visited, lambda: (current, cur_cv), accept)
-        if not _forward(
-            data,
-            cands,
-            level,
-            folds,
-            n_res,
-            visited,
-            weak_sigma_arcsec,
-            current,
-            cur,
-            cur_cv,
-            steps,
-            accept,
-        ):
+        search.backward()
+        if not search.forward(cands):
             break
     settings = {
         "alpha": alpha,
-        "level": level,
+        "level": search.level,
         "k_folds": int(len(np.unique(folds))),
         "seed": seed,
         "n_candidates": len(cands),
         "n_sightings": data.n,
         "n_stars": int(np.unique(data.group).size),
     }
-    return Selection(current, cur, cur_cv, steps, settings)
+    cur = search.exact(search.current)
+    return Selection(list(search.current), cur[0], cur[1], search.steps, settings)
 
 
-def _forward(
-    data, cands, level, folds, n_res, visited, weak, current, cur, cur_cv, steps, accept
-) -> bool:
-    """One forward step: the most significant candidate that passes every test enters
-    (``accept``); False when none does."""
-    rest = [c for c in cands if c not in current]
-    if not rest:
-        return False
-    lin = _Linear(data, current + rest, cur.x, folds)
-    rss_cur, J_cur = lin.rss(current)
-    p_cur = J_cur.shape[1]
-    tried = []
-    for t in rest:
-        rss_t, J_t = lin.rss(current + [t])
-        p = _p_value(rss_cur, rss_t, n_res, J_t.shape[1], max(J_t.shape[1] - p_cur, 1))
-        tried.append((p, rss_t, t, J_t))
-    tried.sort(key=lambda q: (q[0], q[1]))
-    bad_cur = _problems(J_cur, lin.labels[:p_cur], rss_cur, n_res - p_cur, weak)
-    for p, rss_t, t, J_t in tried:
-        if p >= level:
-            return False  # the rest are less significant
-        names = current + [t]
-        if frozenset(names) in visited:
-            continue
-        F = _f_stat(rss_cur, rss_t, n_res, J_t.shape[1])
-        labs = data.labels(names)
-        bad = _problems(J_t, labs, rss_t, n_res - J_t.shape[1], weak)
-        cv_t = lin.cv(names)
-        if not bad <= bad_cur:
-            why = "refused: the geometry cannot separate " + " ".join(sorted(bad - bad_cur))
-            steps.append(_linear_record(len(steps), t, cv_t, p, F, why))
-            continue
-        if not cv_t < cur_cv:
-            steps.append(
-                _linear_record(
-                    len(steps), t, cv_t, p, F, "refused: the cross-validated RMS does not drop"
-                )
-            )
-            continue
-        accept("add", t, names, p, F)
-        return True
-    return False
+class _Search:
+    """The state of a stepwise search: the current term set, the exact fits and CV RMS of the
+    sets evaluated (cached by set), the sets visited and the steps."""
 
+    def __init__(self, data: Data, forced: list[str], level: float, folds, weak: float):
+        self.data, self.forced, self.level, self.folds, self.weak = data, forced, level, folds, weak
+        self.n_res = 2 * data.n
+        self.cache: dict[frozenset, tuple[Fit, float]] = {}
+        self.visited: set[frozenset] = set()
+        self.steps: list[dict[str, Any]] = []
+        self.current: list[str] = []
 
-def _backward(data, forced, level, folds, n_res, visited, state, accept) -> None:
-    """Drop, one at a time, each term whose removal is not significant (p >= level) or does
-    not raise the CV RMS (the one with the lowest CV RMS without it first)."""
-    while True:
-        current, cur_cv = state()
-        removable = [u for u in current if u not in forced]
-        if not removable:
-            return
-        fitted = fit(data, current)
-        lin = _Linear(data, current, fitted.x, folds)
-        rss_full, J_full = lin.rss(current)
-        drops = []
-        for u in removable:
-            without = [n for n in current if n != u]
-            if frozenset(without) in visited:
+    def exact(self, names: list[str], x0: dict[str, float] | None = None) -> tuple[Fit, float]:
+        """The converged fit and the CV RMS (converged fold fits) of a term set."""
+        key = frozenset(names)
+        if key not in self.cache:
+            f = fit(self.data, names, x0)
+            self.cache[key] = (f, cross_validated_rms(self.data, names, self.folds, f.x))
+        return self.cache[key]
+
+    def begin(self, names: list[str]) -> None:
+        self.current = list(names)
+        f, cv = self.exact(self.current)
+        self.visited.add(frozenset(names))
+        self.steps.append(_record(0, "start", None, f, cv, None, None, "kept"))
+
+    def _x0(self, names: list[str]) -> dict[str, float]:
+        x = self.exact(self.current)[0].x
+        keep = set(self.data.labels(names))
+        return {lab: v for lab, v in x.items() if lab in keep}
+
+    def _test(self, small: list[str], big: list[str]) -> tuple[float, float | None]:
+        """The F test of the terms of ``big`` not in ``small`` (exact fits): (p, F)."""
+        fs, fb = self.exact(small, self._x0(small))[0], self.exact(big, self._x0(big))[0]
+        p_big = fb.J.shape[1]
+        dfn = max(p_big - fs.J.shape[1], 1)
+        return (
+            _p_value(fs.rss, fb.rss, self.n_res, p_big, dfn),
+            _f_stat(fs.rss, fb.rss, self.n_res, p_big, dfn),
+        )
+
+    def _problems(self, names: list[str]) -> set[str]:
+        f = self.exact(names, self._x0(names))[0]
+        return _problems(f.J, self.data.labels(names), f.rss, f.dof, self.weak)
+
+    def _move(self, action: str, term: str, names: list[str], p, F) -> None:
+        self.current = list(names)
+        self.visited.add(frozenset(names))
+        f, cv = self.exact(names)
+        self.steps.append(_record(len(self.steps), action, term, f, cv, p, F, "kept"))
+
+    def forward(self, cands: list[str]) -> bool:
+        """One forward step: the candidates ranked by their F test on the model linearized at
+        the current fit; each in turn, while that test passes, is fitted exactly and taken
+        when its exact test passes, it lowers the CV RMS and the identifiability rule finds
+        nothing new inseparable (else the next is tried). False when none enters."""
+        rest = [c for c in cands if c not in self.current]
+        if not rest:
+            return False
+        cur_fit, cur_cv = self.exact(self.current)
+        lin = _Linear(self.data, self.current + rest, cur_fit.x, self.folds)
+        rss_cur, J_cur = lin.rss(self.current)
+        ranked = []
+        for t in rest:
+            rss_t, J_t = lin.rss(self.current + [t])
+            dfn = max(J_t.shape[1] - J_cur.shape[1], 1)
+            ranked.append((_p_value(rss_cur, rss_t, self.n_res, J_t.shape[1], dfn), rss_t, t))
+        ranked.sort(key=lambda q: (q[0], q[1]))
+        bad_cur = None
+        for p_lin, _, t in ranked:
+            if p_lin >= self.level:
+                return False  # the rest are less significant still
+            names = self.current + [t]
+            if frozenset(names) in self.visited:
                 continue
-            rss_u, _ = lin.rss(without)
-            p = _p_value(rss_u, rss_full, n_res, J_full.shape[1], max(len(lin.cols[u]), 1))
-            cv_u = lin.cv(without)
-            if p >= level or cv_u <= cur_cv:
-                drops.append(
-                    (cv_u, p, u, without, _f_stat(rss_u, rss_full, n_res, J_full.shape[1]))
-                )
-        if not drops:
-            return
-        drops.sort(key=lambda q: q[0])
-        _, p, u, without, F = drops[0]
-        accept("drop", u, without, p, F)
+            p, F = self._test(self.current, names)
+            cv_t = self.exact(names)[1]
+            why = None
+            if p >= self.level:
+                why = "refused: not significant when fitted exactly"
+            else:
+                if bad_cur is None:
+                    bad_cur = self._problems(self.current)
+                bad = self._problems(names)
+                if not bad <= bad_cur:
+                    why = "refused: the geometry cannot separate " + " ".join(sorted(bad - bad_cur))
+                elif not cv_t < cur_cv:
+                    why = "refused: the cross-validated RMS does not drop"
+            if why is not None:
+                self.steps.append(_refused(len(self.steps), t, self.exact(names), p, F, why))
+                continue
+            self._move("add", t, names, p, F)
+            return True
+        return False
+
+    def backward(self) -> None:
+        """Drop, one at a time, each term whose removal is not significant (p >= level) or
+        does not raise the CV RMS (the one with the lowest CV RMS without it first)."""
+        while True:
+            cur_cv = self.exact(self.current)[1]
+            drops = []
+            for u in (n for n in self.current if n not in self.forced):
+                without = [n for n in self.current if n != u]
+                if frozenset(without) in self.visited:
+                    continue
+                p, F = self._test(without, self.current)
+                cv_u = self.exact(without)[1]
+                if p >= self.level or cv_u <= cur_cv:
+                    drops.append((cv_u, p, u, without, F))
+            if not drops:
+                return
+            drops.sort(key=lambda q: q[0])
+            _, p, u, without, F = drops[0]
+            self._move("drop", u, without, p, F)
 
 
-def _f_stat(rss_small: float, rss_big: float, n: int, p_big: int) -> float | None:
+def _f_stat(rss_small: float, rss_big: float, n: int, p_big: int, dfn: int = 1) -> float | None:
     dfd = n - p_big
     if dfd <= 0 or rss_big <= 0.0:
         return None
-    return float(max(rss_small - rss_big, 0.0) / (rss_big / dfd))
+    return float(max(rss_small - rss_big, 0.0) / dfn / (rss_big / dfd))
 
 
 def _record(i, action, term, f: Fit, cv, p, F, outcome) -> dict[str, Any]:
@@ -574,19 +591,9 @@ def _record(i, action, term, f: Fit, cv, p, F, outcome) -> dict[str, Any]:
     }
 
 
-def _linear_record(i, term, cv, p, F, outcome) -> dict[str, Any]:
-    """A refused candidate's step (its numbers from the linearized evaluation)."""
-    return {
-        "step": i,
-        "action": "add",
-        "term": term,
-        "params": None,
-        "sky_rms_arcsec": None,
-        "cross_validated_rms_arcsec": cv,
-        "p_value": p,
-        "F": F,
-        "outcome": outcome,
-    }
+def _refused(i, term, exact: tuple[Fit, float], p, F, outcome) -> dict[str, Any]:
+    """A refused candidate's step: the numbers of the model with it (not kept)."""
+    return _record(i, "add", term, exact[0], exact[1], p, F, outcome)
 
 
 # --------------------------------------------------------------------------------------------
