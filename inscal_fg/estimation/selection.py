@@ -29,10 +29,15 @@ terms that are not candidates: the INS terms of a ship) and alternates
   that the smaller model did not have (a pair the geometry cannot separate is refused); if the
   best is refused the next best is tried;
 * backward steps: a term of the model whose p-value of removal rises above ``alpha / M``, or
-  whose removal no longer raises the CV RMS, is dropped (the one with the lowest CV RMS
-  without it first), until none is.
+  whose removal no longer raises the CV RMS, is dropped (the least significant first: the
+  largest p-value), until none is.
 
-It stops when no candidate enters, or when a step would return to a term set already visited.
+* when nothing enters, an exchange: a term of the model replaced by a candidate when the
+  model with the candidate instead has a lower RSS and CV RMS, the candidate is significant in
+  it (the same level) and nothing new is inseparable (two nearly alike terms, c and b, where
+  the backward steps kept the wrong one).
+
+It stops when no candidate enters and no exchange is made, or when a step would return to a term set already visited.
 The candidates of a forward step are ranked by their F test on the model linearized at the
 current fit (one Gauss-Newton step); every test that decides (the F tests, the CV RMS, the
 identifiability rule) is made on converged fits (the linearized model alone can be misled
@@ -439,7 +444,7 @@ def select_terms(
     search.begin(forced + [c for c in dict.fromkeys(start) if c in cands])
     for _ in range(max_steps):
         search.backward()
-        if not search.forward(cands):
+        if not search.forward(cands) and not search.exchange(cands):
             break
     settings = {
         "alpha": alpha,
@@ -499,11 +504,12 @@ class _Search:
         f = self.exact(names, self._x0(names))[0]
         return _problems(f.J, self.data.labels(names), f.rss, f.dof, self.weak)
 
-    def _move(self, action: str, term: str, names: list[str], p, F) -> None:
+    def _move(self, action: str, term: str, names: list[str], p, F, replaces=None) -> None:
         self.current = list(names)
         self.visited.add(frozenset(names))
         f, cv = self.exact(names)
-        self.steps.append(_record(len(self.steps), action, term, f, cv, p, F, "kept"))
+        outcome = "kept" if replaces is None else f"kept, in place of {replaces}"
+        self.steps.append(_record(len(self.steps), action, term, f, cv, p, F, outcome))
 
     def forward(self, cands: list[str]) -> bool:
         """One forward step: the candidates ranked by their F test on the model linearized at
@@ -549,9 +555,47 @@ class _Search:
             return True
         return False
 
+    def exchange(self, cands: list[str], tries: int = 5) -> bool:
+        """One exchange: a term of the model replaced by a candidate when the model with the
+        candidate instead fits better (lower RSS), the candidate is significant in it, its CV
+        RMS is lower and the identifiability rule finds nothing new inseparable (two nearly
+        alike terms, e.g. c and b, where the backward steps kept the wrong one). The pairs are
+        ranked on the linearized model; the best ``tries`` are fitted exactly."""
+        rest = [c for c in cands if c not in self.current]
+        mine = [u for u in self.current if u not in self.forced]
+        if not rest or not mine:
+            return False
+        cur_fit, cur_cv = self.exact(self.current)
+        lin = _Linear(self.data, self.current + rest, cur_fit.x, self.folds)
+        rss_cur, _ = lin.rss(self.current)
+        pairs = []
+        for u in mine:
+            for t in rest:
+                names = [n for n in self.current if n != u] + [t]
+                rss, _ = lin.rss(names)
+                if rss < rss_cur and frozenset(names) not in self.visited:
+                    pairs.append((rss, u, t, names))
+        pairs.sort(key=lambda q: q[0])
+        bad_cur = None
+        for _, u, t, names in pairs[:tries]:
+            f, cv = self.exact(names, self._x0(names))
+            if not (f.rss < cur_fit.rss and cv < cur_cv):
+                continue
+            p, F = self._test([n for n in names if n != t], names)
+            if p >= self.level:
+                continue
+            if bad_cur is None:
+                bad_cur = self._problems(self.current)
+            if not self._problems(names) <= bad_cur:
+                continue
+            self._move("swap", t, names, p, F, replaces=u)
+            return True
+        return False
+
     def backward(self) -> None:
         """Drop, one at a time, each term whose removal is not significant (p >= level) or
-        does not raise the CV RMS (the one with the lowest CV RMS without it first)."""
+        does not raise the CV RMS: the least significant first (the largest p-value; the
+        lowest CV RMS without it on a tie)."""
         while True:
             cur_cv = self.exact(self.current)[1]
             drops = []
@@ -565,7 +609,7 @@ class _Search:
                     drops.append((cv_u, p, u, without, F))
             if not drops:
                 return
-            drops.sort(key=lambda q: q[0])
+            drops.sort(key=lambda q: (-q[1], q[0]))
             _, p, u, without, F = drops[0]
             self._move("drop", u, without, p, F)
 
