@@ -37,7 +37,8 @@ terms that are not candidates: the INS terms of a ship) and alternates
   it (the same level) and nothing new is inseparable (two nearly alike terms, c and b, where
   the backward steps kept the wrong one).
 
-It stops when no candidate enters and no exchange is made, or when a step would return to a term set already visited.
+It stops when no candidate enters and no exchange is made, or when a step would return to a
+term set already visited.
 The candidates of a forward step are ranked by their F test on the model linearized at the
 current fit (one Gauss-Newton step); every test that decides (the F tests, the CV RMS, the
 identifiability rule) is made on converged fits (the linearized model alone can be misled
