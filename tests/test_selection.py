@@ -265,3 +265,20 @@ def test_two_instruments_are_refused_and_several_nights_select_one_set(tmp_path,
     ts = obj["term_selection"]
     assert ts["n_sightings"] == 2 * s.n and sorted(obj["parameters"]) == sorted(ts["chosen"])
     assert obj["cross_validation"]["params"] == ts["chosen"]
+
+
+def test_a_term_the_model_file_holds_is_no_candidate(tmp_path):
+    """--model with '=NPAE +5': b stays held at 5 (it is not a candidate, the search never
+    adds it), and the written model keeps it held."""
+    mfile, js, out = tmp_path / "held.mod", tmp_path / "r.json", tmp_path / "out.mod"
+    mfile.write_text(
+        "held\nT   80   3.0    0.000   0.0000\n  IA  +0.0  0.0\n  IE  +0.0  0.0\n"
+        " =NPAE      +5.0000\n  AN  +0.0  0.0\n  AW  +0.0  0.0\nEND\n"
+    )
+    rc = compare_main([str(INDAT), "--azimuth-zero", "south", "--model", str(mfile),
+                       "--select-terms", "--json", str(js), "--save-tpoint-model", str(out),
+                       "--methods", "factor_graph", "--quiet"])  # fmt: skip
+    assert rc == 0
+    ts = json.loads(js.read_text())["term_selection"]
+    assert "b" not in ts["candidates"] and "b" not in ts["chosen"]
+    assert " =NPAE       +5.0000" in out.read_text()

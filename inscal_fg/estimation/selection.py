@@ -725,7 +725,9 @@ def search_run(
     weak_sigma_arcsec: float = identifiability.WEAK_SIGMA_ARCSEC,
 ) -> tuple[list[str], dict[str, Any]]:
     """``--select-terms`` on a run: the run's parameters that are candidates are the start, the
-    others forced; returns the chosen names and the ``term_selection`` object."""
+    others forced; a term the run holds at a value (a ``--model`` file's ``=`` term) is no
+    candidate. Returns the chosen names and the ``term_selection`` object."""
+    candidates = [c for c in candidates if c not in data.fixed]  # a held term stays held
     forced = [n for n in params if n not in candidates]
     start = [n for n in params if n in candidates]
     sel = select_terms(
