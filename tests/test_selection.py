@@ -282,3 +282,24 @@ def test_a_term_the_model_file_holds_is_no_candidate(tmp_path):
     ts = json.loads(js.read_text())["term_selection"]
     assert "b" not in ts["candidates"] and "b" not in ts["chosen"]
     assert " =NPAE       +5.0000" in out.read_text()
+
+
+def test_an_exchange_puts_the_true_term_in_place_of_its_near_alias():
+    """c (sec E) and b (tan E) are nearly alike beside tf: on this run (81 stars, 2.5 arcsec
+    noise, b true, c not) the backward steps keep c and drop b, nothing enters, and the
+    exchange replaces c by b: the model with b fits better, b is significant in it, its CV RMS
+    is lower. The chosen set is the true one."""
+    true = {"g": 100.0, "h": -80.0, "b": 6.0, "tf": 5.0, "HECA": 20.0, "HSSA": 5.0}
+    s = selection.fixed_mount_session(np.random.default_rng(6), 81, true, 2.5)
+    start = ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx")
+    names, block = selection.search_run(
+        selection.Data([s]), start, selection.parse_candidates(None)
+    )
+    swaps = [st for st in block["steps"] if st["action"] == "swap"]
+    assert [(st["term"], st["outcome"]) for st in swaps] == [("b", "kept, in place of c")]
+    i = block["steps"].index(swaps[0])
+    before = next(st for st in block["steps"][i - 1 :: -1] if st["outcome"] == "kept")
+    assert swaps[0]["sky_rms_arcsec"] < before["sky_rms_arcsec"]
+    assert swaps[0]["cross_validated_rms_arcsec"] < before["cross_validated_rms_arcsec"]
+    assert swaps[0]["p_value"] < block["level"]
+    assert sorted(names) == sorted(true)
