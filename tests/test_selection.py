@@ -47,7 +47,7 @@ def test_folds_keep_every_sighting_of_a_star_together_and_are_seeded():
     assert not np.array_equal(folds, selection.assign_folds(group, 5, seed=8))  # seeded
     # across two sessions a star name is one group; sightings without a name are their own
     t = _session(seed=2, n=5)
-    t.star = np.array(["star1", "", None, "star99", "star1"], dtype=object)
+    t.star = np.array(["star1", "", float("nan"), "star99", "star1"], dtype=object)
     g2 = selection.star_groups([s, t])
     assert g2[s.n] == g2[s.n + 4] == g2[1]  # star1 of both sessions
     assert len({g2[s.n + 1], g2[s.n + 2], g2[s.n + 3]}) == 3

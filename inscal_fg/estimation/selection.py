@@ -236,7 +236,8 @@ def star_groups(sessions: Sequence[Session]) -> np.ndarray:
     for m, s in enumerate(sessions):
         names = s.star if s.star is not None else [None] * s.n
         for i, name in enumerate(names):
-            key = ("star", str(name)) if name is not None and str(name).strip() else (m, i)
+            named = name is not None and not (isinstance(name, float) and math.isnan(name))
+            key = ("star", str(name)) if named and str(name).strip() else (m, i)
             out.append(keys.setdefault(key, len(keys)))
     return np.asarray(out, dtype=int)
 
