@@ -39,11 +39,13 @@ from typing import Any
 
 import numpy as np
 
-from ..estimation import joint
+from ..estimation import factors, joint
+from ..estimation.factors import NOMINAL_SIGMA_ARCSEC
 from ..estimation.joint import instrument_labels, solve, split_label
-from ..estimation.labels import make_label
+from ..estimation.labels import Plan, combined_data, make_label
 from ..inputs.session import Session
-from ..model.frames import ARCSEC, INS_PARAMS
+from ..model.frames import ARCSEC, INS_PARAMS, Model
+from ..model.identifiability import analyze
 from ..plumbing.errors import EstimationError, InputError, located
 from . import checks as ck
 
@@ -153,19 +155,12 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
         passes = np.zeros(s.n, dtype=int)
         names: dict[Any, list[str]] = {}
         for g, idx in groups.items():
-            sub = s.subset(idx)
-            lab, nm = ck.pass_labels(sub)
+            lab, nm = ck.pass_labels(s.subset(idx))
             passes[idx] = lab
             names[g] = nm
             if J is not None:
-                q0 = [int(cp[a + idx[0]]) for cp in plan.copy]
-                xb = np.array([x[q] if q >= 0 else 0.0 for q in q0])
-                _, Jg = sub.residual_and_jacobian(xb, plan.model, held)
-                Jsub = np.zeros((idx.size, 2, len(cols)))  # (one scatter into J, not one a label)
-                for j, q in enumerate(q0):
-                    if q >= 0:
-                        Jsub[:, :, pos[q]] += Jg[:, :, j]
-                J[idx] += Jsub
+                _group_jacobian_into(J, s, idx, [int(cp[a + idx[0]]) for cp in plan.copy], x,
+                                     plan.model, held, pos)  # fmt: skip
         sig, _ = ck.sky_sigma_of(s)
         out.append(
             SessionView(
@@ -188,6 +183,30 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
     return out
 
 
+def _group_jacobian_into(
+    J: np.ndarray,
+    s: Session,
+    idx: np.ndarray,
+    q0: list[int],
+    x: np.ndarray,
+    model: Any,
+    held: dict[str, float] | None,
+    pos: dict[int, int],
+) -> None:
+    """The Jacobian of one group's sightings ``idx`` (session positions; the group sees label
+    ``q0[j]`` for term j, -1: none) put into the columns ``pos[q]`` of the session's ``J``
+    (rows of other groups untouched). Evaluated in :data:`inscal_fg.checks.CHUNK_ROWS`-row
+    chunks (:func:`inscal_fg.checks.model_chunks`: each row's numbers those of one call over
+    all rows) and written straight into ``J``: no whole-group Jacobian or copy of the
+    group's sightings (at 10^6 sightings the whole-group call and its temporaries cost twice
+    the time and some 500 MB)."""
+    xb = np.array([x[q] if q >= 0 else 0.0 for q in q0])
+    used = [j for j, q in enumerate(q0) if q >= 0]
+    dest = np.array([pos[q0[j]] for j in used], dtype=int)
+    for sl, _r, Jc in ck.model_chunks(s, idx, model, xb, held):
+        J[idx[sl, None, None], np.arange(2)[None, :, None], dest[None, None, :]] = Jc[:, :, used]
+
+
 def _fr(view: SessionView, sel: np.ndarray, s0: float, labels, names, jacobian: bool = True):
     """checks.FitResiduals of sightings ``sel`` of a session: z at the joint s0, the whitened
     Jacobian over the session's labels (not with ``jacobian=False``: the lag-1 and outlier
@@ -197,7 +216,8 @@ def _fr(view: SessionView, sel: np.ndarray, s0: float, labels, names, jacobian: 
     z = view.r[sel] / (view.sig[sel] * s0)
     A = None
     if view.J is not None and jacobian:
-        A = view.J[sel] / (view.sig[sel] * s0)[..., None]
+        A = view.J[sel]  # (a copy: whitened in place, no second one)
+        A /= (view.sig[sel] * s0)[..., None]
     return ck.FitResiduals(
         est=SimpleNamespace(model=model),
         idx=sel,
@@ -434,14 +454,210 @@ def _other_start(est: Any) -> dict[str, float]:
     return out
 
 
+@dataclass
+class OtherFit:
+    """The other INS model's joint least-squares answer by :func:`other_model_gauss_newton`:
+    what :func:`ins_model_deltas` and :func:`joint_model_dependence` read of the full solve's
+    :class:`inscal_fg.joint.JointEstimate` (``names``, ``x`` rad, ``cov`` rad^2 as that
+    solve's (gauge held, scaled by its own noise level where the noise is estimated),
+    ``identifiability``), and ``zz``: each session's sum of squared residuals whitened by the
+    sky sigmas (s0 = 1) at the answer."""
+
+    model: Model
+    names: list[str]
+    x: np.ndarray
+    cov: np.ndarray
+    identifiability: dict[str, Any]
+    zz: list[float]
+    steps: int
+
+    def sigma_arcsec(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.cov), 0.0, None)) / ARCSEC
+
+
+def _other_groups(est: Any, sessions: list[Session]):
+    """The kept sightings of each (session, group) of a joint answer: ``(m, idx, q0)`` with
+    ``idx`` the session positions (session order) and ``q0[j]`` the label term j of the group
+    sees (-1: none; one group sees one set of labels, :class:`inscal_fg.labels.Plan`)."""
+    plan = est.plan
+    out = []
+    for m, _s in enumerate(sessions):
+        a, b = plan.offsets[m], plan.offsets[m + 1]
+        kept = np.flatnonzero(est.kept[a:b])
+        if plan.group is None:
+            parts = [kept] if kept.size else []
+        else:
+            g = plan.group[a:b][kept]
+            parts = [kept[g == u] for u in dict.fromkeys(g.tolist())]
+        for idx in parts:
+            out.append((m, idx, [int(cp[a + idx[0]]) for cp in plan.copy]))
+    return out
+
+
+def _other_gauge_pins(est, sessions, other, names, parts, x0, fixed) -> tuple[list[int], int]:
+    """The labels the full solve of the other model (:func:`other_model_fit`) would hold with
+    gauge priors, and its number of exactly unobservable directions: its null test on the same
+    strided sample of about :data:`inscal_fg.factors.NULL_TEST_ROWS` of the kept sightings in
+    its order (the groups' sightings together), at the same start, with the solver's own
+    choice (:func:`inscal_fg.factors.gauge_pins`; as :func:`inscal_fg.checks._gauge_pins` for
+    one session)."""
+    plan = est.plan
+    kept = np.flatnonzero(est.kept)
+    if plan.group is not None:
+        gk = plan.group[kept]
+        if np.any(gk[1:] < gk[:-1]):
+            kept = kept[np.argsort(gk, kind="stable")]
+    sample = kept[:: max(1, kept.size // factors.NULL_TEST_ROWS)]
+    subs = []
+    for m, s in enumerate(sessions):
+        a, b = plan.offsets[m], plan.offsets[m + 1]
+        subs.append(s.subset(sample[(sample >= a) & (sample < b)] - a))
+    data = combined_data(subs, NOMINAL_SIGMA_ARCSEC * ARCSEC, model=other, fixed=fixed)
+    group = None if plan.group is None else plan.group[sample]
+    sub_plan = Plan(other, names, parts, [np.asarray(cp)[sample] for cp in plan.copy],
+                    plan.instruments, plan.n_sessions, group=group)  # fmt: skip
+    fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
+    F0, G0 = factors.information_and_geometry(
+        data, other, x0, fixed_rad, layout=sub_plan.layout(), bounds=factors._group_bounds(group)
+    )
+    ident0 = analyze(F0, names, geometry=G0)
+    n_null = sum(1 for wd in ident0["weak_directions"] if wd["null"])
+    return factors.gauge_pins(ident0, names), n_null
+
+
+def _other_pass(sessions, groups, other, x, held, sig, stride: int = 1):
+    """One pass of the other model over the groups' sightings (every ``stride``-th) at the
+    labels' values ``x``: each session's information ``H`` (K, K), gradient ``g`` (K,) and
+    sum of squares ``zz`` of the residuals whitened by the sky sigmas (chunked,
+    :func:`inscal_fg.checks.model_chunks`)."""
+    K = x.size
+    H = [np.zeros((K, K)) for _ in sessions]
+    g = [np.zeros(K) for _ in sessions]
+    zz = [0.0 for _ in sessions]
+    for m, idx, q0 in groups:
+        used = [j for j, q in enumerate(q0) if q >= 0]
+        qs = [q0[j] for j in used]
+        xb = np.array([x[q] if q >= 0 else 0.0 for q in q0])
+        Hg = np.zeros((len(used), len(used)))
+        gg = np.zeros(len(used))
+        rows = idx[::stride]
+        for sl, r, J in ck.model_chunks(sessions[m], rows, other, xb, held):
+            w = sig[m][rows[sl]]
+            z = r / w
+            A = (J[:, :, used] / w[..., None]).reshape(-1, len(used))
+            Hg += A.T @ A
+            gg += A.T @ z.reshape(-1)
+            zz[m] += float(np.sum(z**2))
+        H[m][np.ix_(qs, qs)] += Hg
+        g[m][qs] += gg
+    return H, g, zz
+
+
+def other_model_gauss_newton(
+    est: Any, sessions: list[Session], options: dict[str, Any]
+) -> OtherFit | None:
+    """The other INS model fitted jointly to the kept sightings by the single run's shortcut
+    (:func:`inscal_fg.checks.other_fit_gauss_newton`, over the labels): Gauss-Newton from this
+    fit's values (:func:`_other_start`), the labels the full solve would hold as its gauge
+    held (:func:`_other_gauge_pins`), a first step on a strided sample on large runs
+    (:data:`inscal_fg.checks.OTHER_FIT_SAMPLE`), then full passes until a step is below
+    :data:`inscal_fg.checks.OTHER_FIT_LAST_STEP_RAD` (1e-3 arcsec), the sums at the answer
+    updated linearly by that last step. The same least-squares answer as
+    :func:`other_model_fit`'s factor graph (both iterate to a step below 1e-3 arcsec, with the
+    same gauge), without building a second graph or copying the kept sightings. None where
+    the shortcut does not apply (a prior on the other model's terms, a label no kept sighting
+    sees: the kept sessions' plan differs) or does not converge (a step raising the cost, too
+    many steps): the caller then runs :func:`other_model_fit`."""
+    other = ck.other_ins_model(est.plan.model)
+    if other is None or est.kept is None or est.residuals_rad is None:
+        return None
+    if any(joint.split_label(n)[0] in other.params for n in options.get("priors") or {}):
+        return None
+    plan = est.plan
+    parts = [(ck._INS_EQUIVALENT.get(b, b), i, s) for b, i, s in plan.parts]
+    names = [make_label(*p) for p in parts]
+    groups = _other_groups(est, sessions)
+    seen = {q for _, _, q0 in groups for q in q0 if q >= 0}
+    if len(seen) != plan.k or len(set(names)) != plan.k:
+        return None
+    start = _other_start(est)
+    x = np.array([start[nm] * ARCSEC for nm in names])
+    fixed = options.get("fixed") or None
+    held = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
+    pins, n_null = _other_gauge_pins(est, sessions, other, names, parts, x.copy(), fixed)
+    free = np.array([q for q in range(plan.k) if q not in pins], dtype=int)
+    sig = [ck.sky_sigma_of(s)[0] for s in sessions]
+    n_kept = int(sum(idx.size for _, idx, _ in groups))
+    stride = n_kept // ck.OTHER_FIT_SAMPLE
+    if stride >= 4:  # the first step on a strided sample (as the single run's shortcut)
+        H, g, _ = _other_pass(sessions, groups, other, x, held, sig, stride)
+        try:
+            dx = np.linalg.solve(sum(H)[np.ix_(free, free)], -sum(g)[free])
+        except np.linalg.LinAlgError:
+            dx = np.zeros(free.size)
+        if np.all(np.isfinite(dx)):
+            x[free] += dx
+    zz_prev = math.inf
+    for step in range(ck.OTHER_FIT_MAX_STEPS):
+        H, g, zz = _other_pass(sessions, groups, other, x, held, sig)
+        total = sum(zz)
+        if not math.isfinite(total) or total > zz_prev * (1.0 + 1e-9):
+            return None
+        Ht, gt = sum(H), sum(g)
+        dx = np.zeros(plan.k)
+        try:
+            dx[free] = -np.linalg.solve(Ht[np.ix_(free, free)], gt[free])
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(dx)):
+            return None
+        if float(np.max(np.abs(dx), initial=0.0)) <= ck.OTHER_FIT_LAST_STEP_RAD:
+            # a sum of squares: the linear update of an exact fit can round below 0
+            zz = [max(z + 2.0 * float(gm @ dx) + float(dx @ Hm @ dx), 0.0)
+                  for z, gm, Hm in zip(zz, g, H, strict=True)]  # fmt: skip
+            return _other_fit(other, names, x + dx, Ht, free, zz, n_kept, n_null, sessions,
+                              step + 1)  # fmt: skip
+        x = x + dx
+        zz_prev = total
+    return None
+
+
+def _other_fit(other, names, x, H, free, zz, n_kept, n_null, sessions, steps) -> OtherFit:
+    """The :class:`OtherFit` at the answer: the covariance as the full solve's (the gauge
+    held: the free labels' block of the inverse information; times the fit's own variance
+    factor where the noise is estimated, no sigma columns, as the solver scales it with
+    ``trust_sigmas``), the identifiability of its information."""
+    K = x.size
+    cov = np.zeros((K, K))
+    try:
+        cov[np.ix_(free, free)] = np.linalg.inv(H[np.ix_(free, free)])
+    except np.linalg.LinAlgError:
+        cov[:] = np.nan
+    given = all(s.sigma_az is not None and s.sigma_el is not None for s in sessions)
+    if not given:
+        dof = max(2 * n_kept - (K - n_null), 1)
+        cov *= sum(zz) / dof
+    try:
+        ident = analyze(H, names)
+    except Exception:  # an information the analysis cannot read: no verdict from it
+        ident = {}
+    return OtherFit(other, names, x, cov, ident, zz, steps)
+
+
 def ins_model_deltas(est: Any, sessions: list[Session], options: dict[str, Any]):
     """Each session's chi-square (s0^2 units of this fit) of this INS model and of the other
     fitted jointly: ``{"other_model", "sessions": [{session, chi2, chi2_other, delta_chi2}],
-    "delta_chi2"}`` or None (no INS parameters, or the other fit failed)."""
-    res = other_model_fit(est, sessions, options)
-    if res is None:
-        return None
-    e2, other, kept_sessions = res
+    "delta_chi2"}`` or None (no INS parameters, or the other fit failed). The other fit is
+    :func:`other_model_gauss_newton`'s (``other``: ``(OtherFit, Model, None)``) where it
+    applies, else :func:`other_model_fit`'s (``(JointEstimate, Model, kept sessions)``)."""
+    gn = other_model_gauss_newton(est, sessions, options)
+    if gn is not None:
+        e2, other, kept_sessions = gn, gn.model, None
+    else:
+        res = other_model_fit(est, sessions, options)
+        if res is None:
+            return None
+        e2, other, kept_sessions = res
     s0 = est.s0 or 1.0
     per = []
     for m, s in enumerate(sessions):
@@ -449,8 +665,11 @@ def ins_model_deltas(est: Any, sessions: list[Session], options: dict[str, Any])
         sel = np.flatnonzero(est.kept[a:b])
         sig, _ = ck.sky_sigma_of(s)
         c_this = float(np.sum((est.residuals_rad[a:b][sel] / (sig[sel] * s0)) ** 2))
-        a2, b2 = e2.plan.offsets[m], e2.plan.offsets[m + 1]
-        c_other = float(np.sum((e2.residuals_rad[a2:b2] / (sig[sel] * s0)) ** 2))
+        if gn is not None:
+            c_other = gn.zz[m] / s0**2
+        else:
+            a2, b2 = e2.plan.offsets[m], e2.plan.offsets[m + 1]
+            c_other = float(np.sum((e2.residuals_rad[a2:b2] / (sig[sel] * s0)) ** 2))
         per.append(
             {
                 "session": m + 1,
@@ -541,6 +760,15 @@ def ins_model_checks(est, sessions, options, drifting: dict[int, bool]):
     e2, _, kept_sessions = res["other"]
     groups = []
     memo: list[list[dict[str, Any]]] = []
+    full: list[Any] = []
+
+    def drift_fit():  # the other fit as a JointEstimate with its kept sessions (drift only)
+        if kept_sessions is not None:
+            return e2, kept_sessions
+        if not full:
+            got = other_model_fit(est, sessions, options)
+            full.append((got[0], got[2]) if got is not None else None)
+        return full[0]
 
     def dependent() -> list[dict[str, Any]]:  # once, and only when the models tie
         if not memo:
@@ -560,8 +788,8 @@ def ins_model_checks(est, sessions, options, drifting: dict[int, bool]):
             "joint_delta_chi2": res["delta_chi2"],
         }
         with_drift = ""
-        if drifting.get(m):
-            dd = _drift_delta(est, e2, sessions, kept_sessions, m)
+        if drifting.get(m) and (fit := drift_fit()) is not None:
+            dd = _drift_delta(est, fit[0], sessions, fit[1], m)
             if dd is not None:
                 stat["with_drift"] = dd
                 delta = dd["delta_2loglik"]
@@ -647,7 +875,11 @@ def pass_checks(est, views, drifting: dict[int, bool]):
             w = v.sig[sel] * est.s0
             z_all.append(v.r[sel] / w)
             if v.J is not None and A_all is not None:
-                A_all[at : at + sel.size][:, :, v.cols] = v.J[sel] / w[..., None]
+                for c in range(0, sel.size, ck.CHUNK_ROWS):  # (no group-sized temporaries)
+                    rows = slice(at + c, at + min(c + ck.CHUNK_ROWS, sel.size))
+                    A_all[rows][:, :, v.cols] = (
+                        v.J[sel[c : c + ck.CHUNK_ROWS]] / w[c : c + ck.CHUNK_ROWS, :, None]
+                    )
                 a_all.append(sel.size)
             at += sel.size
             local = v.passes[sel]
