@@ -87,6 +87,9 @@ class SessionView:
     segments: np.ndarray
     sig: np.ndarray
     labels: list[str] = field(default_factory=list)
+    J_s0: float = 1.0
+    """``J`` is whitened: divided by ``sig * J_s0`` (the estimate's s0; 1 for an exact fit),
+    in place, once (:func:`_fr` and :func:`pass_checks` read it without a copy)."""
 
 
 def instruments_of(sessions: list[Session]) -> list[np.ndarray]:
@@ -140,6 +143,7 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
     insts = instruments_of(list(sessions))
     constant = not est.series
     held = {k: v * ARCSEC for k, v in (est.info.get("fixed_arcsec") or {}).items()} or None
+    s0 = est.s0 if est.s0 > 0 else 1.0  # (an exact fit: as checks.fit_residuals)
     out = []
     for m, s in enumerate(sessions):
         a, b = plan.offsets[m], plan.offsets[m + 1]
@@ -162,6 +166,9 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
                 _group_jacobian_into(J, s, idx, [int(cp[a + idx[0]]) for cp in plan.copy], x,
                                      plan.model, held, pos)  # fmt: skip
         sig, _ = ck.sky_sigma_of(s)
+        if J is not None:
+            for c in range(0, s.n, ck.CHUNK_ROWS):  # whitened in place (temporaries: a chunk)
+                J[c : c + ck.CHUNK_ROWS] /= (sig[c : c + ck.CHUNK_ROWS] * s0)[..., None]
         out.append(
             SessionView(
                 m=m,
@@ -178,6 +185,7 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
                 segments=_merged_segments(np.asarray(s.t_s), groups, passes),
                 sig=sig,
                 labels=[plan.names[q] for q in cols],
+                J_s0=s0,
             )
         )
     return out
@@ -203,8 +211,31 @@ def _group_jacobian_into(
     xb = np.array([x[q] if q >= 0 else 0.0 for q in q0])
     used = [j for j, q in enumerate(q0) if q >= 0]
     dest = np.array([pos[q0[j]] for j in used], dtype=int)
+    block = np.zeros((min(idx.size, ck.CHUNK_ROWS), 2, J.shape[2]))  # one chunk's rows of J
     for sl, _r, Jc in ck.model_chunks(s, idx, model, xb, held):
-        J[idx[sl, None, None], np.arange(2)[None, :, None], dest[None, None, :]] = Jc[:, :, used]
+        c = Jc.shape[0]
+        block[:c][:, :, dest] = Jc[:, :, used]  # (the other columns stay 0)
+        J[idx[sl]] = block[:c]
+
+
+def _is_all(sel: np.ndarray, n: int) -> bool:
+    """Whether the positions ``sel`` are 0..n-1 in order."""
+    sel = np.asarray(sel)
+    return sel.size == n and (n == 0 or (sel[0] == 0 and bool(np.all(np.diff(sel) == 1))))
+
+
+def _whitened_rows(view: SessionView, sel: np.ndarray, s0: float) -> np.ndarray:
+    """The Jacobian rows ``sel`` of a view whitened at ``s0`` (``J / (sig * s0)``): the view's
+    own array when ``sel`` is every row in order and ``s0`` the one it is whitened at (read
+    only: the checks do not write it), else a copy (rescaled when ``s0`` is another fit's:
+    the other INS model's view, :func:`_drift_delta`)."""
+    assert view.J is not None
+    if s0 == view.J_s0 and _is_all(sel, view.J.shape[0]):
+        return view.J
+    A = view.J[sel]
+    if s0 != view.J_s0:
+        A *= view.J_s0 / s0
+    return A
 
 
 def _fr(view: SessionView, sel: np.ndarray, s0: float, labels, names, jacobian: bool = True):
@@ -216,8 +247,7 @@ def _fr(view: SessionView, sel: np.ndarray, s0: float, labels, names, jacobian: 
     z = view.r[sel] / (view.sig[sel] * s0)
     A = None
     if view.J is not None and jacobian:
-        A = view.J[sel]  # (a copy: whitened in place, no second one)
-        A /= (view.sig[sel] * s0)[..., None]
+        A = _whitened_rows(view, sel, s0)
     return ck.FitResiduals(
         est=SimpleNamespace(model=model),
         idx=sel,
@@ -877,8 +907,8 @@ def pass_checks(est, views, drifting: dict[int, bool]):
             if v.J is not None and A_all is not None:
                 for c in range(0, sel.size, ck.CHUNK_ROWS):  # (no group-sized temporaries)
                     rows = slice(at + c, at + min(c + ck.CHUNK_ROWS, sel.size))
-                    A_all[rows][:, :, v.cols] = (
-                        v.J[sel[c : c + ck.CHUNK_ROWS]] / w[c : c + ck.CHUNK_ROWS, :, None]
+                    A_all[rows][:, :, v.cols] = _whitened_rows(
+                        v, sel[c : c + ck.CHUNK_ROWS], est.s0
                     )
                 a_all.append(sel.size)
             at += sel.size
