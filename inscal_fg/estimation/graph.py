@@ -129,13 +129,16 @@ class SightingData:
         )  # fmt: skip
 
     def take(self, index: np.ndarray | slice) -> SightingData:
-        """The sightings selected by an index array or slice (copies)."""
-        return SightingData(
-            **{
-                f: None if getattr(self, f) is None else np.array(getattr(self, f)[index])
-                for f in self.__dataclass_fields__
-            }
-        )
+        """The sightings selected by an index array or slice (copies: an index array's
+        selection is one already, a slice's view is copied)."""
+        fancy = not isinstance(index, slice)
+
+        def pick(a: np.ndarray | None) -> np.ndarray | None:
+            if a is None:
+                return None
+            return np.asarray(a)[index] if fancy else np.array(a[index])
+
+        return SightingData(**{f: pick(getattr(self, f)) for f in self.__dataclass_fields__})
 
     @classmethod
     def from_session(
