@@ -144,6 +144,8 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
     constant = not est.series
     held = {k: v * ARCSEC for k, v in (est.info.get("fixed_arcsec") or {}).items()} or None
     s0 = est.s0 if est.s0 > 0 else 1.0  # (an exact fit: as checks.fit_residuals)
+    fj = getattr(est, "final_jacobian", None)  # the solve's own Jacobian (at x: taken, dropped)
+    fj = fj if constant and fj is not None and fj.serves(x, held) else None
     out = []
     for m, s in enumerate(sessions):
         a, b = plan.offsets[m], plan.offsets[m + 1]
@@ -164,7 +166,7 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
             names[g] = nm
             if J is not None:
                 _group_jacobian_into(J, s, idx, [int(cp[a + idx[0]]) for cp in plan.copy], x,
-                                     plan.model, held, pos)  # fmt: skip
+                                     plan.model, held, pos, fj, a)  # fmt: skip
         sig, _ = ck.sky_sigma_of(s)
         if J is not None:
             for c in range(0, s.n, ck.CHUNK_ROWS):  # whitened in place (temporaries: a chunk)
@@ -188,6 +190,8 @@ def session_views(est: Any, sessions: list[Session], x: np.ndarray | None = None
                 J_s0=s0,
             )
         )
+    if fj is not None:
+        fj.J = None  # taken (as a single run's checks.fit_residuals drops its FinalModel's)
     return out
 
 
@@ -200,6 +204,8 @@ def _group_jacobian_into(
     model: Any,
     held: dict[str, float] | None,
     pos: dict[int, int],
+    fj: Any = None,
+    offset: int = 0,
 ) -> None:
     """The Jacobian of one group's sightings ``idx`` (session positions; the group sees label
     ``q0[j]`` for term j, -1: none) put into the columns ``pos[q]`` of the session's ``J``
@@ -207,12 +213,22 @@ def _group_jacobian_into(
     chunks (:func:`inscal_fg.checks.model_chunks`: each row's numbers those of one call over
     all rows) and written straight into ``J``: no whole-group Jacobian or copy of the
     group's sightings (at 10^6 sightings the whole-group call and its temporaries cost twice
-    the time and some 500 MB)."""
+    the time and some 500 MB). ``fj``: the solve's own Jacobian at ``x``
+    (:class:`inscal_fg.factors.FinalJacobian`, sightings ``offset + idx`` of the sessions'
+    order), read instead of evaluating the model again (as a single run's checks read its
+    :class:`inscal_fg.factors.FinalModel`)."""
     xb = np.array([x[q] if q >= 0 else 0.0 for q in q0])
     used = [j for j, q in enumerate(q0) if q >= 0]
     dest = np.array([pos[q0[j]] for j in used], dtype=int)
     block = np.zeros((min(idx.size, ck.CHUNK_ROWS), 2, J.shape[2]))  # one chunk's rows of J
-    for sl, _r, Jc in ck.model_chunks(s, idx, model, xb, held):
+    if fj is not None:
+        chunks = (
+            (slice(c, c + ck.CHUNK_ROWS), None, fj.rows(offset + idx[c : c + ck.CHUNK_ROWS]))
+            for c in range(0, idx.size, ck.CHUNK_ROWS)
+        )
+    else:
+        chunks = ck.model_chunks(s, idx, model, xb, held)
+    for sl, _r, Jc in chunks:
         c = Jc.shape[0]
         block[:c][:, :, dest] = Jc[:, :, used]  # (the other columns stay 0)
         J[idx[sl]] = block[:c]

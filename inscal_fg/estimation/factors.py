@@ -558,6 +558,67 @@ class FinalModel:
         return r, J
 
 
+@dataclass
+class FinalJacobian:
+    """frames' Jacobian (over the model's terms) of every sighting of a labelled problem at
+    its constant answer, from the solve's chunk caches, as :class:`FinalModel` keeps it for
+    one session (evaluated at most ``final_step_rad``, 1e-4 arcsec, from the answer:
+    :meth:`inscal_fg.graph.ChunkCache.extrapolate`): ``J`` per chunk (n_c, 2, k), ``starts``
+    the first sighting of each chunk in the solve's order, ``inv`` the solve's position of
+    each sighting in the sessions' order (None: the same order), ``v`` the key values and
+    ``fixed`` the held values (rad) it is at. Every chunk of a labelled solve sees one
+    parameter vector (no chunk mixes groups: :func:`_build`), the one its group's labels
+    give. The joint model checks take it (and drop it:
+    :func:`inscal_fg.joint_checks.session_views`)."""
+
+    v: np.ndarray
+    starts: np.ndarray
+    J: list[np.ndarray] | None
+    inv: np.ndarray | None
+    fixed: dict[str, float]
+
+    @classmethod
+    def of(cls, problem: Problem, v: np.ndarray, inv: np.ndarray | None) -> FinalJacobian | None:
+        """From the solve's chunk caches, when every chunk holds J at exactly ``v`` and sees
+        one parameter vector; else None."""
+        if not problem.chunks:
+            return None
+        starts, Js = [], []
+        for cm, cc in problem.chunks:
+            if cc is None or cc.J is None or cc.v is None or not cm.constant:
+                return None
+            if not np.array_equal(cc.v, v[cm.positions]):
+                return None
+            starts.append(cm.start)
+            Js.append(cc.J)
+        return cls(np.array(v, dtype=float), np.array(starts), Js, inv,
+                   dict(problem.fixed_rad or {}))  # fmt: skip
+
+    def serves(self, v: np.ndarray, fixed: dict[str, float] | None) -> bool:
+        """At these key values and held values, and the Jacobian still held."""
+        return (
+            self.J is not None
+            and np.array_equal(self.v, np.asarray(v, dtype=float))
+            and self.fixed == dict(fixed or {})
+        )
+
+    def rows(self, pos: np.ndarray) -> np.ndarray:
+        """J (m, 2, k) of the sightings at positions ``pos`` (the sessions' order, any order)."""
+        assert self.J is not None
+        pos = np.asarray(pos, dtype=int)
+        where = pos if self.inv is None else self.inv[pos]
+        out = np.empty((pos.size, 2, self.J[0].shape[2]))
+        order = np.argsort(where, kind="stable")
+        sw = where[order]
+        chunk = np.searchsorted(self.starts, sw, side="right") - 1
+        cut = np.concatenate([[0], np.flatnonzero(chunk[1:] != chunk[:-1]) + 1, [sw.size]])
+        for lo, hi in zip(cut[:-1], cut[1:], strict=True):  # the chunks these rows are in
+            if hi > lo:
+                c = int(chunk[lo])
+                out[order[lo:hi]] = self.J[c][sw[lo:hi] - self.starts[c]]
+        return out
+
+
 def _gaussian_prior_share(
     prior: GaussianPrior | None, model: Model, layout: ParamLayout, joint: Callable
 ) -> float:
@@ -708,6 +769,8 @@ class Solution:
     rejected: np.ndarray
     sessions: list[dict[str, Any]]
     warm_info: dict[str, Any] | None = None
+    inv: np.ndarray | None = None
+    """The solve's position of each sighting (the sessions' order); None: the same order."""
 
 
 def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
@@ -765,7 +828,7 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
         x_initial=x, P=P, priors_rad=priors_rad, noise_given=noise_given, sigma_nom=sigma_nom,
         chunk_size=chunk, rms_before=rms_before, rms=math.sqrt(ss / rk.size) / ARCSEC,
         sky_rms=math.sqrt(ss / n_kept) / ARCSEC, kept=kept, weights=weights, rejected=rejected,
-        sessions=_session_summaries(lp, r, kept, rejected), warm_info=warm_info,
+        sessions=_session_summaries(lp, r, kept, rejected), warm_info=warm_info, inv=inv,
     )  # fmt: skip
 
 

@@ -96,6 +96,10 @@ class JointEstimate:
     """The final robust weight of every sighting (N,)."""
     kept: np.ndarray | None = None
     """(N,) bool: the sightings the answer uses (not rejected, active)."""
+    final_jacobian: Any = field(default=None, repr=False, compare=False)
+    """The solve's own Jacobian at the answer (:class:`inscal_fg.factors.FinalJacobian`; a
+    constant fit), for the model checks, which take it once and drop it (150 MB at 10^6
+    sightings)."""
 
     @property
     def names(self) -> list[str]:
@@ -243,6 +247,7 @@ def _joint_estimate(sol: factors.Solution, opts: factors.SolveOptions) -> JointE
         weights=np.asarray(sol.weights, dtype=float),
         kept=sol.kept,
         info=info,
+        final_jacobian=None if lp.walks else factors.FinalJacobian.of(sol.problem, sol.v, sol.inv),
     )
 
 
