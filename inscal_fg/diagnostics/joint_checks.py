@@ -249,8 +249,8 @@ def _whitened_rows(view: SessionView, sel: np.ndarray, s0: float) -> np.ndarray:
     if s0 == view.J_s0 and _is_all(sel, view.J.shape[0]):
         return view.J
     A = view.J[sel]
-    if s0 != view.J_s0:
-        A *= view.J_s0 / s0
+    if s0 != view.J_s0:  # (numpy's division: s0 = 0 gives inf and nan, as J / (sig * 0) did)
+        A *= np.float64(view.J_s0) / np.float64(s0)
     return A
 
 
