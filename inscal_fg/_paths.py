@@ -47,6 +47,7 @@ FOLDER_OF: dict[str, str] = {
     "outputs": "plumbing",
     "plan": "commands",
     "priors": "model",
+    "process": "estimation",
     "report": "reporting",
     "results": "estimation",
     "session": "inputs",

@@ -138,6 +138,15 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
     )
     g.add_argument("--knot-s", type=float, metavar="S", help="knot spacing of random walks (s)")
     g.add_argument(
+        "--process",
+        action="append",
+        default=[],
+        metavar="NAME=KIND:K=V,...",
+        help="make NAME its constant plus a Gauss-Markov process (repeatable): gm1:tau_s=S,"
+        "sigma_arcsec=A or gm2:zeta=Z,period_s=S,sigma_arcsec=A (optional knot_s=S), e.g. "
+        "tilt_bow=gm2:zeta=0.1,period_s=8,sigma_arcsec=5 (dynamic deck flexure; docs/drift.md)",
+    )
+    g.add_argument(
         "--per-session",
         metavar="LIST",
         help="several sessions: terms estimated per session (default: the INS terms); "
@@ -415,6 +424,24 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
     ``drift.solve_drift`` (batch smoothing over knots)."""
     from ..estimation import factors
 
+    if opts.get("process"):  # constants plus processes: the labelled problem, the one solver
+        from ..estimation.joint import solve_process
+
+        est = solve_process(
+            session,
+            model,
+            opts["process"],
+            priors=opts["priors"] or None,
+            robust=opts["robust"],
+            sigma_arcsec=opts["sigma_arcsec"],
+            trust_sigmas=opts.get("trust_sigmas", False),
+            weak_sigma_arcsec=opts.get("weak_sigma_arcsec", 60.0),
+            fixed=opts.get("fixed") or None,
+            prior_gaussian=opts.get("prior_gaussian"),
+        )
+        if opts.get("fixed"):
+            est.info.setdefault("fixed_arcsec", dict(opts["fixed"]))
+        return est
     if opts["random_walk"]:
         try:
             from ..estimation.drift import solve_drift
@@ -510,6 +537,8 @@ def run_kalman_paper(session: Session, model: Model, opts: dict[str, Any]) -> Es
     ok, _ = _accepted_kwargs(fn, kwargs)
     est = fn(session, **ok)
     est.weak_sigma_arcsec = float(opts.get("weak_sigma_arcsec", 60.0))
+    if opts.get("process"):
+        est.info["process_note"] = PROCESS_IGNORED
     if LATENCY in model.params or (opts.get("fixed") or {}).get(LATENCY):
         est.info["latency"] = (
             "ignored: the paper's pipeline has no time-delay term (it takes the logged attitude "
@@ -537,7 +566,15 @@ def run_ekf(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     est = fn(session, model, **ok)
     if opts["random_walk"]:
         keep_per_sighting_track(est, session, opts["knot_s"] or DEFAULT_KNOT_S)
+    if opts.get("process"):
+        est.info["process_note"] = PROCESS_IGNORED
     return est
+
+
+PROCESS_IGNORED = (
+    "--process ignored: this filter fits the terms as constants (the factor graph models the "
+    "processes)"
+)
 
 
 def keep_per_sighting_track(est: Estimate, session: Session, knot_s: float) -> None:
@@ -660,6 +697,8 @@ class Options:
     truths: list[str]
     random_walk: dict[str, float] = field(default_factory=dict)
     priors: dict[str, tuple[float, float]] = field(default_factory=dict)
+    process: dict[str, Any] = field(default_factory=dict)
+    """``--process``: {NAME: :class:`inscal_fg.process.ProcessSpec`}."""
 
 
 def parse_options(args: argparse.Namespace) -> Options:
@@ -710,6 +749,24 @@ def parse_options(args: argparse.Namespace) -> Options:
                 None, None, "--knot-s", "must be a positive number of seconds", "e.g. --knot-s 60"
             )
         )
+    from ..estimation.process import parse_process
+
+    process = parse_process(args.process)
+    if process and (args.random_walk or rw_auto):
+        raise InputError(
+            located(None, None, "--process", "given with --random-walk",
+                    "give one of the two (a term is a random walk or a process)")
+        )  # fmt: skip
+    if process and ins_auto:
+        raise InputError(
+            located(None, None, "--process", "given with --ins-model auto",
+                    "choose the INS model (--ins-model euler or level)")
+        )  # fmt: skip
+    if process and args.prior_from:
+        raise InputError(
+            located(None, None, "--process", "with --prior-from is not supported yet",
+                    "drop one of them")
+        )  # fmt: skip
     args.weak_sigma_arcsec = check_weak_sigma(args.weak_sigma_arcsec)
     if args.truth and args.no_truth:
         raise InputError(
@@ -717,7 +774,7 @@ def parse_options(args: argparse.Namespace) -> Options:
         )
     truths = list(args.truth or [])
     args.truth = truths[0] if len(truths) == 1 else None
-    return Options(methods, rw_auto, ins_auto, truths)
+    return Options(methods, rw_auto, ins_auto, truths, process=process)
 
 
 @dataclass
@@ -793,13 +850,15 @@ def read_problem(args: argparse.Namespace, opt: Options) -> Problem:
     if LATENCY in model.params or (fixed or {}).get(LATENCY):
         for w in latency_warnings(session):
             hold_warning(w)
-    for name in list(opt.priors) + list(opt.random_walk):
+    for name in list(opt.priors) + list(opt.random_walk) + list(opt.process):
         if name not in model.params:
             raise InputError(
                 located(
                     None,
                     None,
-                    "--prior" if name in opt.priors else "--random-walk",
+                    "--prior"
+                    if name in opt.priors
+                    else ("--random-walk" if name in opt.random_walk else "--process"),
                     f"{name} is not an estimated parameter ({' '.join(model.params)})",
                     "add it to --params or drop the option",
                 )
@@ -824,6 +883,7 @@ def solve(
         "robust": args.robust,
         "sigma_arcsec": None,
         "random_walk": opt.random_walk,
+        "process": opt.process,
         "knot_s": args.knot_s,
         "trust_sigmas": bool(args.trust_sigmas),
         "weak_sigma_arcsec": float(args.weak_sigma_arcsec),
@@ -856,6 +916,7 @@ def solve(
         priors=opt.priors,
         random_walk=random_walk,
         knot_s=args.knot_s,
+        process=dict(opt.process),
         truth=problem.truth,
         truth_file=problem.truth_file if problem.has_truth else None,
         command=["inscal_fg.compare"] + argv,

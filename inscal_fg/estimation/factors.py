@@ -747,7 +747,7 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
     xl, cov = (v, C) if T is None else (T @ v, T @ C @ T.T)
     kept = (data.active > 0) & ~st.rejected
     r = sighting_residuals(problem, v)
-    if lp.walks and lp.walks["links"]:
+    if lp.walks and (lp.walks["links"] or lp.walks.get("dense")):
         FP = _constant_information(lp, opts, data, xl, priors_rad, perm)
     else:
         FP = linearized_information(problem, st.lin) * st.info_scale  # F + P, final noise
@@ -1033,7 +1033,8 @@ def _stages(
     6. the covariance of every key from the final linearization. Returns (stages, v, C)."""
     keys = problem.layout.keys
     links = lp.walks["links"] if lp.walks else []
-    absolute = bool(priors_rad) or bool(links) or opts.prior_gaussian is not None
+    dense = (lp.walks or {}).get("dense", [])  # the processes' whitened linear factors
+    absolute = bool(priors_rad) or bool(links) or bool(dense) or opts.prior_gaussian is not None
 
     def share(joint: Callable[[list[int]], np.ndarray]) -> float:
         """``tr(F_abs Cov)``: the share of the unknowns the priors and walks determine."""
@@ -1043,6 +1044,13 @@ def _stages(
             total += float(Cab[0, 0] + Cab[1, 1] - 2.0 * Cab[0, 1]) / sigma**2
         if gauss is not None:
             total += float(np.sum(gauss[1] * joint(gauss[0])))
+        if dense:  # tr(A C A^T) of every process factor, from one covariance of their keys
+            used = sorted({p for ps, _ in dense for p in ps})
+            at = {p: i for i, p in enumerate(used)}
+            Cd = joint([keys[p] for p in used])
+            for ps, A in dense:
+                ix = [at[p] for p in ps]
+                total += float(np.sum((A @ Cd[np.ix_(ix, ix)]) * A))
         return total
 
     st = staging.run_stages(

@@ -55,6 +55,8 @@ from .labels import (  # noqa: F401 (re-exported: callers import them from here)
     plan_params,
     split_label,
 )
+from .process import ProcessSpec, add_processes
+from .process import tracks as process_tracks
 from .results import held_values
 
 
@@ -130,6 +132,7 @@ def solve_joint(
     fixed: dict[str, float] | None = None,
     x0: dict[str, float] | None = None,
     warm_start: bool = True,
+    process: dict[str, ProcessSpec] | None = None,
 ) -> JointEstimate:
     """Solve all ``sessions`` in one factor graph (method ``"factor_graph"``).
 
@@ -164,7 +167,9 @@ def solve_joint(
     if not sessions:
         raise InputError("no session given")
     plan_kw = dict(per_session=per_session, shared=shared, qualified_params=qualified_params)
-    lp = _labelled_problem(list(sessions), model, plan_kw, random_walk, knot_s)
+    lp = _labelled_problem(list(sessions), model, plan_kw, random_walk, knot_s, process)
+    if chunk_size is None and lp.walks and lp.walks.get("process"):
+        chunk_size = process_chunk_size(lp)
     opts = factors.SolveOptions(
         priors=priors, robust=robust, sigma_arcsec=sigma_arcsec, chunk_size=chunk_size,
         fixed=fixed, max_iterations=max_iterations, weak_sigma_arcsec=weak_sigma_arcsec,
@@ -180,15 +185,37 @@ def _labelled_problem(
     plan_kw: dict[str, Any],
     random_walk: dict[str, float] | None,
     knot_s: float,
+    process: dict[str, ProcessSpec] | None = None,
 ) -> factors.LabelledProblem:
-    """The labelled problem of ``sessions``: the plan, and random-walk labels as knot tracks."""
+    """The labelled problem of ``sessions``: the plan, random-walk labels as knot tracks and
+    process labels as constants plus knot tracks (:func:`inscal_fg.process.add_processes`)."""
     plan = plan_params(sessions, model, **plan_kw)
     layout = plan.layout()
-    walks = _random_walks(plan, layout, combined_t(sessions), random_walk or {}, knot_s)
+    t_s = combined_t(sessions)
+    walks = _random_walks(plan, layout, t_s, random_walk or {}, knot_s)
+    if process:
+        add_processes(plan, layout, t_s, process, walks)
     return factors.LabelledProblem(
-        sessions, model, plan, layout, walks if walks["knots"] else None,
+        sessions, model, plan, layout, walks if walks["knots"] or walks.get("process") else None,
         lambda ss: plan_params(ss, model, **plan_kw),
     )  # fmt: skip
+
+
+PROCESS_CHUNK_INTERVALS: int = 4
+"""A chunk factor of a problem with processes spans about this many knot intervals."""
+
+
+def process_chunk_size(lp: factors.LabelledProblem) -> int:
+    """Sightings per chunk factor when terms are processes: a chunk's sightings span about
+    :data:`PROCESS_CHUNK_INTERVALS` knot intervals of the densest process, so that each chunk
+    touches a few knots (a narrow band: the elimination stays linear in the knots, as
+    :func:`inscal_fg.drift.solve_drift`'s chunks), at least 8 and at most the usual size."""
+    dk = min(rec["spec"].spacing() for rec in lp.walks["process"].values())
+    dts = [np.diff(np.asarray(s.t_s, dtype=float)) for s in lp.sessions if s.n > 1]
+    dt = np.concatenate(dts) if dts else np.zeros(0)
+    dt = dt[dt > 0]
+    step = float(np.median(dt)) if dt.size else dk
+    return int(min(factors.auto_chunk_size(lp.n), max(8, PROCESS_CHUNK_INTERVALS * dk / step)))
 
 
 def combined_t(sessions: Sequence[Session]) -> np.ndarray:
@@ -208,6 +235,7 @@ def _joint_estimate(sol: factors.Solution, opts: factors.SolveOptions) -> JointE
             {"t_s": float(t), "value": float(sol.v[p] / ARCSEC), "sigma": float(e)}
             for t, p, e in zip(tk, pos, sd, strict=True)
         ]
+    procs = process_tracks(walks, plan.names, sol.v, sol.C)  # (info["process"]: not walks)
     info: dict[str, Any] = {
         "rms_before_arcsec": sol.rms_before,
         "n_sightings": lp.n,
@@ -223,6 +251,8 @@ def _joint_estimate(sol: factors.Solution, opts: factors.SolveOptions) -> JointE
             for q, (v, s) in sol.priors_rad.items()
         },
     }
+    if procs:
+        info["process"] = procs
     if sol.warm_info is not None:
         info["warm_start"] = sol.warm_info
     return JointEstimate(
@@ -266,6 +296,36 @@ def solve(sessions: list, model: Model, options: dict[str, Any]) -> JointEstimat
         fixed=options.get("fixed") or None,
     )
     est.info["time_s"] = time.perf_counter() - t0
+    return est
+
+
+def solve_process(
+    session: Session,
+    model: Model,
+    process: dict[str, ProcessSpec],
+    **options: Any,
+) -> Any:
+    """One session with terms that are Gauss-Markov processes (``process``: {NAME:
+    :class:`inscal_fg.process.ProcessSpec`}), through the one solver: the labelled problem of
+    the session (:func:`_labelled_problem`) solved by :func:`inscal_fg.factors.solve_problem`,
+    as a single session's :class:`inscal_fg.results.Estimate`: ``x`` and ``cov`` the constants
+    (a process term's static value; its sigma accounts for the process), ``series`` each
+    process term's track (constant + process at its knots, value and sigma arcsec), what the
+    residuals and the series figure read; ``info["process"]`` the processes, their settings,
+    constants and tracks. ``options``: those of :class:`inscal_fg.factors.SolveOptions`."""
+    t0 = time.perf_counter()
+    lp = _labelled_problem([session], model, {}, None, 60.0, process)
+    if options.get("chunk_size") is None:
+        options["chunk_size"] = process_chunk_size(lp)
+    opts = factors.SolveOptions(**options)
+    sol = factors.solve_problem(lp, opts)
+    est = factors._estimate(sol, opts)
+    procs = process_tracks(lp.walks, lp.plan.names, sol.v, sol.C)
+    for label, rec in procs.items():
+        est.series[label] = [{k: p[k] for k in ("t_s", "value", "sigma")} for p in rec["series"]]
+    est.info["process"] = procs
+    est.info["n_keys"] = len(lp.layout.keys)
+    est.time_s = time.perf_counter() - t0
     return est
 
 

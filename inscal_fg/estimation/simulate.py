@@ -53,6 +53,8 @@ from ..model.limits import UTC_YEARS, check_rows
 from ..plumbing.errors import InputError, located, name_values
 from ..plumbing.guard import run
 from ..plumbing.outputs import atomic_write_text, check_paths, to_stdout
+from .process import parse_process
+from .process import sample as process_sample
 
 SCHULER_PERIOD_S = 84.4 * 60.0
 """Schuler period of an INS level loop (84.4 min), sqrt(R_earth / g)."""
@@ -132,6 +134,10 @@ class Scenario:
     """Amplitude of an 84.4-min oscillation of the INS level errors (the two axes in quadrature,
     random phase)."""
     drift_knot_s: float = 1.0
+    process: tuple[str, ...] = ()
+    """Gauss-Markov processes of terms (zero-mean, added to their constants), in compare's
+    ``--process`` syntax, e.g. ``tilt_bow=gm2:zeta=0.1,period_s=8,sigma_arcsec=5``; drawn on
+    the ``drift_knot_s`` grid exactly (:func:`inscal_fg.process.sample`)."""
     sigma_arcsec: float = 1.0
     outlier_fraction: float = 0.0
     """Fraction of single sightings made on another star than the logged one."""
@@ -193,6 +199,11 @@ class Scenario:
             )
         if frames.LATENCY in self.drift_arcsec_per_sqrt_s:
             raise bad("a random walk of latency", "the delay is a constant (--param latency=MS)")
+        for name in parse_process(self.process):
+            if name == frames.LATENCY or (
+                name not in allowed and not frames.is_param(name, self.ins_model)
+            ):
+                raise bad(f"a process of {name!r}", f"give a process of one of {' '.join(allowed)}")
         fractions = (self.outlier_fraction, self.outlier_pass_fraction, self.dropout_fraction)
         if not all(0 <= f < 1 for f in fractions):
             raise bad(
@@ -454,6 +465,42 @@ PRESETS: dict[str, dict[str, Any]] = {
         params_arcsec={**_CRUISE_PARAMS, "latency": 5.0},
         sigma_arcsec=3.0,
     ),
+    "flexure": dict(
+        description=(
+            "Dynamic deck flexure on a rolling ship: the theodolite's mounting tilts are their "
+            "constants plus second-order Gauss-Markov processes (zeta 0.3, period 8 s, 4 arcsec; "
+            "--process NAME=gm2:... to change), 1500 sightings at 10 Hz on 8 fixed directions, "
+            "four headings, roll 6 deg in 8 s; the theodolite errors of cruise with the INS "
+            "level aligned (droll = dpitch = 0: a roll offset is a starboard tilt, and a pitch "
+            "offset nearly a bow tilt, on this geometry); 2 arcsec noise."
+        ),
+        n=1500,
+        rate_hz=10.0,
+        pass_duration_s=20.0,
+        slew_s=10.0,
+        sky="fixed",
+        ref_az_deg=(10.0, 100.0, 190.0, 280.0, 55.0, 145.0, 235.0, 325.0),
+        ref_el_deg=(25.0, 40.0, 55.0, 70.0, 30.0, 45.0, 60.0, 35.0),
+        heading_profile="steps",
+        heading_deg=(0.0, 90.0, 180.0, 270.0),
+        roll_amp_deg=(6.0,),
+        roll_period_s=(8.0,),
+        roll_phase_deg=(0.0,),
+        pitch_amp_deg=(2.0,),
+        pitch_period_s=(6.0,),
+        pitch_phase_deg=(30.0,),
+        yaw_amp_deg=1.0,
+        yaw_period_s=12.0,
+        speed_kn=0.0,
+        ins_model="euler",
+        params_arcsec={**_CRUISE_PARAMS, "droll": 0.0, "dpitch": 0.0},
+        process=(
+            "tilt_bow=gm2:zeta=0.3,period_s=8,sigma_arcsec=4",
+            "tilt_stbd=gm2:zeta=0.3,period_s=8,sigma_arcsec=4",
+        ),
+        drift_knot_s=0.1,
+        sigma_arcsec=2.0,
+    ),
 }
 """Preset scenarios: overrides of the :class:`Scenario` defaults (see docs/simulator.md)."""
 
@@ -649,6 +696,15 @@ def _choose_stars(sc: Scenario, rng: np.random.Generator, pass_utc, pass_lat, pa
     return chosen
 
 
+def rng_process(rng: np.random.Generator, name: str) -> np.random.Generator:
+    """The stream of one term's process: seeded by the drift stream and the term's name (so a
+    process added to a scenario leaves the other tracks of the seed unchanged)."""
+    ss = rng.bit_generator.seed_seq
+    word = int.from_bytes(name.encode()[:16].ljust(16, b"\0"), "little")
+    seq = np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, word))
+    return np.random.default_rng(seq)
+
+
 def _knots(sc: Scenario, t_end: float) -> np.ndarray:
     n_knot = int(math.ceil(t_end / sc.drift_knot_s)) + 1
     return np.arange(n_knot) * sc.drift_knot_s
@@ -658,7 +714,11 @@ def _truth_names(sc: Scenario) -> tuple[str, ...]:
     """The INS model's and the basic theodolite parameters, then any further term of the term
     table the scenario gives a value or a drift (e.g. a harmonic HASA2)."""
     base = frames.INS_PARAMS[sc.ins_model] + frames.THEODOLITE_PARAMS
-    extra = [n for n in (*sc.params_arcsec, *sc.drift_arcsec_per_sqrt_s) if n not in base]
+    extra = [
+        n
+        for n in (*sc.params_arcsec, *sc.drift_arcsec_per_sqrt_s, *parse_process(sc.process))
+        if n not in base
+    ]
     return base + tuple(dict.fromkeys(extra))
 
 
@@ -671,8 +731,10 @@ def _truth_tracks(
     series: dict[str, dict[str, list[float]]] = {}
     level = frames.INS_PARAMS[sc.ins_model][:2]  # droll, dpitch | eps_n, eps_e
     schuler = sc.schuler_amp_arcsec != 0.0
+    processes = parse_process(sc.process)
     varying = [n for n in names if sc.drift_arcsec_per_sqrt_s.get(n, 0.0) != 0.0]
     varying += [n for n in level if schuler and n not in varying]
+    varying += [n for n in processes if n not in varying]
     if not varying:
         return const, series
     tk = _knots(sc, t_end)
@@ -690,6 +752,8 @@ def _truth_tracks(
             value += sc.schuler_amp_arcsec * np.sin(
                 2 * np.pi * tk / SCHULER_PERIOD_S + phase + shift
             )
+        if name in processes:  # its own stream: the other tracks stay those of the seed
+            value += process_sample(processes[name], tk, rng_process(rng, name))
         series[name] = {"t_s": tk.tolist(), "value": value.tolist()}
     return const, series
 
@@ -1007,7 +1071,11 @@ def _truth(
     kept_t = t[keep]
     x_kept = x[keep]
     mean = {name: float(np.mean(x_kept[:, i]) / ARCSEC) for i, name in enumerate(model.params)}
-    params = {name: (mean[name] if name in series else const[name]) for name in model.params}
+    processes = parse_process(sc.process)  # a process's term is its constant (the mounting)
+    params = {
+        name: (mean[name] if name in series and name not in processes else const[name])
+        for name in model.params
+    }
     rows = np.flatnonzero(outlier[keep]) + 2  # header = row 1
     kk = k[keep]
     starts = np.flatnonzero(np.diff(kk, prepend=-1))  # first kept sighting of each pass
@@ -1035,6 +1103,7 @@ def _truth(
         "sigma_arcsec": sc.sigma_arcsec,
         "n_sightings": int(keep.sum()),
         "series": series,
+        **({"process": {k: v.to_json() for k, v in processes.items()}} if processes else {}),
         "outlier_rows": rows.tolist(),
         "dropped": {
             "random": n_random_drop,
@@ -1137,11 +1206,13 @@ def kind_text(kind: str) -> str:
 def _parse_value(name: str, text: str) -> Any:
     """Parse ``--set name=text`` by the field's declared type."""
     kinds = {f.name: str(f.type) for f in dataclasses.fields(Scenario)}
-    if name not in kinds or name in ("params_arcsec", "drift_arcsec_per_sqrt_s", "name"):
+    own = ("params_arcsec", "drift_arcsec_per_sqrt_s", "process")  # their own options
+    if name not in kinds or name in (*own, "name"):
         raise InputError(
             f"--set {name}=...: unknown setting; use one of "
-            + " ".join(k for k in kinds if k not in ("params_arcsec", "drift_arcsec_per_sqrt_s"))
-            + " (parameters: --param NAME=ARCSEC, drift: --drift NAME=Q)"
+            + " ".join(k for k in kinds if k not in own)
+            + " (parameters: --param NAME=ARCSEC, drift: --drift NAME=Q, processes: --process "
+            "NAME=gm2:...)"
         )
     kind = kinds[name]
     try:
@@ -1190,6 +1261,10 @@ def build_scenario(args: argparse.Namespace) -> Scenario:
             args.drift or [], "--drift", example="eps_e=0.1", unit="arcsec per sqrt(second)"
         ),
     }
+    if args.process:  # replaces the preset's processes of the terms it names
+        given = parse_process(args.process)
+        kept = [t for t in base.process if next(iter(parse_process([t]))) not in given]
+        overrides["process"] = tuple(kept) + tuple(args.process)
     return preset(args.scenario, **overrides)
 
 
@@ -1217,6 +1292,13 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.sim
     p.add_argument("--outlier-fraction", dest="outlier_fraction", type=float)
     p.add_argument("--param", action="append", metavar="NAME=ARCSEC", help="a true parameter")
     p.add_argument("--drift", action="append", metavar="NAME=Q", help="random walk, arcsec/sqrt(s)")
+    p.add_argument(
+        "--process",
+        action="append",
+        metavar="NAME=KIND:K=V,...",
+        help="a Gauss-Markov process of a term, e.g. tilt_bow=gm2:zeta=0.1,period_s=8,"
+        "sigma_arcsec=5 (compare's syntax; docs/drift.md)",
+    )
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any Scenario setting")
     p.add_argument("--write-ref", action="store_true", help="also write ref_az_deg ref_el_deg")
     p.add_argument("--force", action="store_true", help="overwrite existing files")

@@ -484,7 +484,14 @@ def joint_covariance(
             "is not determined: estimate fewer parameters or add a --prior"
         ) from None
 
+    dense: dict[str, Any] = {}
+
     def joint(ks: list[int]) -> np.ndarray:
+        if len(ks) > DENSE_JOINT_KEYS:  # many keys (a process's knots): one dense inverse
+            if "C" not in dense:
+                dense["C"], dense["pos"] = _dense_covariance(lin, keys)
+            idx = [dense["pos"][k] for k in ks]
+            return dense["C"][np.ix_(idx, idx)] * cov_scale
         try:
             if len(ks) == 1:
                 C = np.atleast_2d(marg.marginalCovariance(ks[0]))
@@ -495,6 +502,36 @@ def joint_covariance(
         return 0.5 * (C + C.T) * cov_scale
 
     return joint
+
+
+DENSE_JOINT_KEYS: int = 500
+"""A joint covariance of more keys than this is a block of the dense inverse of the whole
+information (one Cholesky, ~0.1 s at 2,000 keys), not ``gtsam.Marginals``' joint marginal
+(2.8 s at 1,773 keys: a Gauss-Markov process's knots, inscal_fg/estimation/process.py)."""
+
+
+def _dense_covariance(
+    lin: gtsam.GaussianFactorGraph, keys: list[int]
+) -> tuple[np.ndarray, dict[int, int]]:
+    """The inverse of the dense information of every key (``keys`` order) and the keys'
+    positions; EstimationError when it is not positive definite."""
+    ordering = gtsam.Ordering()
+    for key in keys:
+        ordering.push_back(key)
+    from scipy.linalg.lapack import dpotrf, dpotri
+
+    H, _ = lin.hessian(ordering)
+    c, info = dpotrf(np.asarray(H, dtype=float), lower=1)
+    if info == 0:
+        c, info = dpotri(c, lower=1)
+    if info != 0:
+        raise EstimationError(
+            "the covariance could not be formed (the information is not positive definite); "
+            "a combination of the parameters is not determined: estimate fewer parameters or "
+            "add a --prior"
+        )
+    C = np.tril(c) + np.tril(c, -1).T
+    return C, {k: i for i, k in enumerate(keys)}
 
 
 MAX_SVD_KEYS: int = 2000

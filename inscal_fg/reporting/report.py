@@ -56,6 +56,8 @@ DETAIL_KEYS = (
     "noise_level",  # factor graph / drift: s0, its dof and chi-square test, whether applied
     "weak_sigma_arcsec",
     "warm_start",  # factor graph, large sessions: the subsample the solve started from
+    "process",  # factor graph with --process: each process term's settings, constant, track
+    "process_note",  # the filters with --process: they fit constants
     "sigma_source",  # EKF
     "noise_sigma_arcsec",
     "mean_nis",
@@ -103,6 +105,8 @@ class Comparison:
     priors: dict[str, tuple[float, float]] = field(default_factory=dict)
     random_walk: dict[str, float] = field(default_factory=dict)
     knot_s: float | None = None
+    process: dict[str, Any] = field(default_factory=dict)
+    """``--process``: {NAME: :class:`inscal_fg.process.ProcessSpec`}."""
     truth: dict[str, Any] | None = None
     truth_file: str | None = None
     command: list[str] = field(default_factory=list)
@@ -281,6 +285,19 @@ def truth_value(
 # --------------------------------------------------------------------------------------------
 # Residuals
 # --------------------------------------------------------------------------------------------
+def process_text(name: str, p: dict[str, Any]) -> str:
+    """One process's settings in words: ``tilt_bow gm2 (zeta 0.1, period 8 s, sigma 5
+    arcsec, knots every 0.5 s)``."""
+    if p["kind"] == "gm1":
+        what = f"tau {p['tau_s']:g} s"
+    else:
+        what = f"zeta {p['zeta']:g}, period {p['period_s']:.4g} s"
+    return (
+        f"{name} {p['kind']} ({what}, sigma {p['sigma_arcsec']:g} arcsec, knots every "
+        f"{p['knot_s']:.4g} s)"
+    )
+
+
 def rms_arcsec(r: np.ndarray, mask: np.ndarray | None = None) -> float | None:
     """Root mean square (arcsec) over both components of the selected sky residuals."""
     if mask is not None:
@@ -568,7 +585,10 @@ def label_records(comp: Comparison, fg: dict[str, Any] | None) -> dict[str, dict
         }
         if "unit" in p:
             rec["unit"] = p["unit"]
-        if name in (fg.get("series") or {}):
+        proc = (fg.get("details") or {}).get("process") or {}
+        if name in proc:  # a constant plus a process: its settings and its track
+            rec["process"] = proc[name]
+        elif name in (fg.get("series") or {}):
             rec["random_walk"] = {
                 "value_is": "the value at the last sighting",
                 "series": fg["series"][name],
@@ -624,6 +644,11 @@ def build_json(comp: Comparison) -> dict[str, Any]:
             "priors": {n: {"value": v, "sigma": s} for n, (v, s) in comp.priors.items()},
             "random_walk": dict(comp.random_walk),
             "knot_s": comp.knot_s,
+            **(
+                {"process": {n: p.to_json() for n, p in comp.process.items()}}
+                if comp.process
+                else {}
+            ),  # noqa: E501  # fmt: skip
             "auto": dict(comp.auto),
             "labels": list(comp.model.params),
         },
@@ -764,6 +789,8 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
         lines.append(
             f"random walks (arcsec/sqrt(s)): {rw}" + (f"; knots every {knots:g} s" if knots else "")
         )
+    for n, p in (obj["model"].get("process") or {}).items():
+        lines += _wrap(f"process: {process_text(n, p)}", "", "  ")
     lines.append("")
 
     w_name, w_val, w_t, w_e = 10, 17, 8, 8
@@ -781,9 +808,9 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
     weak_shown = False
     for p in params + ["I", "A_c_deg"]:
         derived = p in ("I", "A_c_deg")
-        label = (
-            "A_c (deg)" if p == "A_c_deg" else p + ("*" if p in obj["model"]["random_walk"] else "")
-        )
+        mark = "*" if p in obj["model"]["random_walk"] else ""
+        mark = "~" if p in (obj["model"].get("process") or {}) else mark
+        label = "A_c (deg)" if p == "A_c_deg" else p + mark
         if p in PARAM_UNITS:  # latency: milliseconds, not arcsec
             label += " " + PARAM_UNITS[p]
         row = [label.ljust(w_name)]
@@ -836,6 +863,27 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
             "  ",
         )
 
+    if obj["model"].get("process"):
+        lines += _wrap(
+            "~ constant plus a process: the constant (the static value; its sigma counts the "
+            "process); the track (constant + process at each knot, with sigmas) is in the JSON's "
+            "parameters and in series.png",
+            "",
+            "  ",
+        )
+        fg = ests.get("factor_graph") or {}
+        for p, rec in ((fg.get("details") or {}).get("process") or {}).items():
+            pts = rec["series"]
+            if pts:
+                sd = float(np.sqrt(np.mean([q["sigma"] ** 2 for q in pts])))
+                v = np.array([q["value"] for q in pts]) - rec["constant"]["value"]
+                rms = float(np.sqrt(np.mean(v**2)))
+                lines += _wrap(
+                    f"{p}: track of {len(pts)} knots, process RMS {rms:.2f} arcsec, RMS sigma "
+                    f"{sd:.2f} arcsec",
+                    "  ",
+                    "    ",
+                )
     if obj["model"]["random_walk"]:
         lines += _wrap(
             "* random walk: the value at the last sighting (and the truth there); the whole "
