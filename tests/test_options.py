@@ -290,6 +290,19 @@ def _check_knot_s(lab: Lab, kind: str, r: Run) -> None:
     assert t[1] - t[0] == pytest.approx(4.0)
 
 
+def _check_process(lab: Lab, kind: str, r: Run) -> None:
+    _ok(r)
+    assert r.obj["model"]["process"]["tilt_bow"]["kind"] == "gm1"
+    for label in labels_of(r.obj, "tilt_bow"):  # every copy: a constant plus its track
+        rec = params(r.obj)[label]["process"]
+        assert rec["process"]["tau_s"] == 30.0 and len(rec["series"]) >= 2
+        if params(r.obj)[label]["status"] != "undetermined":
+            assert rec["constant"]["value"] == pytest.approx(value(r.obj, label))
+    base = lab.base(kind).obj  # the constant's sigma counts the process: not below the plain fit's
+    q = labels_of(r.obj, "tilt_bow")[0]
+    assert sigma(r.obj, q) > sigma(base, q)
+
+
 def _check_per_session(lab: Lab, kind: str, r: Run) -> None:
     _ok(r)
     assert {"c@T1#1", "c@T1#2"} <= set(params(r.obj))
@@ -466,6 +479,7 @@ PROBES: dict[str, Probe] = {
     "--robust": Probe(fixed("--robust", "none"), _check_robust),
     "--random-walk": Probe(fixed(*RW), _check_random_walk),
     "--knot-s": Probe(fixed(*RW, "--knot-s", "4"), _check_knot_s),
+    "--process": Probe(fixed("--process", "tilt_bow=gm1:tau_s=30,sigma_arcsec=3"), _check_process),
     "--per-session": Probe(fixed("--per-session", "c"), _check_per_session, ONE_SESSION),
     "--shared": Probe(fixed("--shared", "dheading"), _check_shared, ONE_SESSION),
     "--trust-sigmas": Probe(fixed("--trust-sigmas"), _check_trust_sigmas),

@@ -259,6 +259,10 @@ def build_json(
                 "value_is": "mean over the sightings",
                 "series": est.series[label],
             }
+        if label in (est.info.get("process") or {}):  # a constant plus a process
+            rec["process"] = dict(est.info["process"][label])
+            if status == "undetermined":  # its constant is a gauge value, not an estimate
+                rec["process"]["constant"] = {"value": None, "sigma": None}
         if label in truth:
             rec["truth"] = truth[label]
             if rec["value"] is not None:
@@ -372,7 +376,9 @@ def estimator_entry(est: joint.JointEstimate, params: dict[str, Any]) -> dict[st
         "iterations": info.get("iterations"),
         "time_s": info.get("time_s"),
         "series": dict(est.series),
-        "details": {k: info[k] for k in ("dof", "n_used", "noise_level", "warnings") if k in info}
+        "details": {
+            k: info[k] for k in ("dof", "n_used", "noise_level", "warnings", "process") if k in info
+        }
         | {"weak_sigma_arcsec": weak},
     }
 
@@ -882,6 +888,20 @@ def run(
         random_walk[name.strip()] = value
     if args.knot_s is not None and not (random_walk or rw_auto):
         raise InputError(located(None, None, "--knot-s", "given without --random-walk", "drop it"))
+    from ..estimation.process import parse_process
+
+    process = parse_process(getattr(args, "process", None) or [])
+    for what, bad in (
+        ("--random-walk", random_walk or rw_auto),
+        ("--ins-model auto", ins_auto),
+        ("--prior-from", args.prior_from),
+    ):
+        if process and bad:
+            raise InputError(
+                located(None, None, "--process", f"given with {what}",
+                        "give one of the two (a term is a random walk or a process; choose the "
+                        "INS model; --prior-from with --process is not supported yet)")
+            )  # fmt: skip
     options = {
         "priors": priors,
         "per_session": per_session,
@@ -894,6 +914,7 @@ def run(
         "knot_s": float(args.knot_s) if args.knot_s is not None else None,
         "prior_gaussian": None,
         "fixed": held,
+        "process": process,
     }
 
     auto: dict[str, Any] = {}
@@ -950,6 +971,8 @@ def run(
         obj["estimators"][m] = reference_entry(m, groups, len(paths))
     obj["model"]["random_walk"] = dict(random_walk)
     obj["model"]["knot_s"] = options["knot_s"] if random_walk else None
+    if process:
+        obj["model"]["process"] = {n: p.to_json() for n, p in process.items()}
     obj["model"]["auto"] = auto
     obj["checks"] = checks
     for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):

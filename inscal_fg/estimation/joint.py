@@ -294,6 +294,7 @@ def solve(sessions: list, model: Model, options: dict[str, Any]) -> JointEstimat
         knot_s=options["knot_s"] if options["knot_s"] is not None else 60.0,
         prior_gaussian=options.get("prior_gaussian"),
         fixed=options.get("fixed") or None,
+        process=options.get("process") or None,
     )
     est.info["time_s"] = time.perf_counter() - t0
     return est

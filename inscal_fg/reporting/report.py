@@ -587,7 +587,9 @@ def label_records(comp: Comparison, fg: dict[str, Any] | None) -> dict[str, dict
             rec["unit"] = p["unit"]
         proc = (fg.get("details") or {}).get("process") or {}
         if name in proc:  # a constant plus a process: its settings and its track
-            rec["process"] = proc[name]
+            rec["process"] = dict(proc[name])
+            if und:  # its constant is a gauge value, not an estimate
+                rec["process"]["constant"] = {"value": None, "sigma": None}
         elif name in (fg.get("series") or {}):
             rec["random_walk"] = {
                 "value_is": "the value at the last sighting",
