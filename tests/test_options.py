@@ -294,7 +294,7 @@ def _check_process(lab: Lab, kind: str, r: Run) -> None:
     _ok(r)
     assert r.obj["model"]["process"]["tilt_bow"]["kind"] == "gm1"
     for label in labels_of(r.obj, "tilt_bow"):  # every copy: a constant plus its track
-        rec = params(r.obj)[label]["process"]
+        rec = r.obj["parameters"][label]["process"]  # one session and joint alike
         assert rec["process"]["tau_s"] == 30.0 and len(rec["series"]) >= 2
         if params(r.obj)[label]["status"] != "undetermined":
             assert rec["constant"]["value"] == pytest.approx(value(r.obj, label))
