@@ -292,3 +292,19 @@ def test_joint_process_per_instrument():
     assert est.info["process"]["tilt_bow@T1"]["constant"]["value"] == pytest.approx(
         est.x[q] / ARCSEC
     )
+
+
+def test_knot_states_are_bounded_before_anything_is_built(monkeypatch):
+    from inscal_fg.errors import EstimationError
+
+    sc = sim.preset("flexure", n=300)
+    table, _ = sim.simulate(sc, 1)
+    s = session_from_frame(table, path="f.csv")
+    model = Model("euler", ("dheading", "tilt_bow", "tilt_stbd", "c", "g", "h"))
+    monkeypatch.setenv("INSCAL_FG_MAX_JOINT_KNOTS", "50")
+    with pytest.raises(InputError, match=r"knot states .* exceed the bound of 50.*knot_s="):
+        joint.solve_process(s, model, pr.parse_process([GM2]))
+    monkeypatch.delenv("INSCAL_FG_MAX_JOINT_KNOTS")
+    dense = GM2 + ",knot_s=0.05"  # 2 states every 0.05 s: more unknowns than residuals
+    with pytest.raises(EstimationError, match="residuals for .* unknowns"):
+        joint.solve_process(s, model, pr.parse_process([dense]))

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..model.frames import ARCSEC
-from ..plumbing.errors import InputError
+from ..plumbing.errors import EstimationError, InputError
 
 KINDS = ("gm1", "gm2")
 KNOTS_PER_PERIOD: int = 16
@@ -290,6 +290,12 @@ def chain_factors(
     return facs, dense
 
 
+def _round(x: float) -> str:
+    """A knot spacing to suggest: ``x`` rounded up to two significant digits."""
+    e = math.floor(math.log10(x)) - 1
+    return f"{math.ceil(x / 10**e) * 10**e:.6g}"
+
+
 def sample(spec: ProcessSpec, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A draw of the stationary process's value x at increasing times ``t`` (exact: the steady
     state at the first time, the exact transition between times)."""
@@ -329,7 +335,7 @@ def add_processes(
     ``walks["T"]`` columns for the new keys (zero: the label is its constant)."""
     import gtsam
 
-    from ..model.limits import check_knots, check_walk_unknowns
+    from ..model.limits import MAX_JOINT_KNOTS_ENV, max_joint_knots
 
     walks.setdefault("dense", [])
     walks.setdefault("process", {})
@@ -366,16 +372,22 @@ def add_processes(
             n_states.append(n_knot * spec.states)
     if not grids:
         return
-    total_span = sum(float(tk[-1] - tk[0]) for g in grids.values() for _, tk, _ in g)
-    dk_min = min(spec.spacing() for spec in chosen.values())
-    check_knots(
-        total_span, dk_min, 1, joint=True,
-        over=f"the processes ({sum(n_states)} knot states in all)",
-    )  # fmt: skip
-    check_walk_unknowns(
-        t_s.size, plan.k + sum(len(v[0]) for v in walks["knots"].values()), n_states, dk_min,
-        total_span,
-    )  # fmt: skip
+    states = int(sum(n_states))
+    bound = max_joint_knots()
+    if states > bound:
+        raise InputError(
+            f"--process: {states} knot states over the sessions exceed the bound of {bound} "
+            f"(dense over every key); give a larger knot_s=S in --process (e.g. knot_s="
+            f"{_round(max(spec.spacing() for spec in chosen.values()) * states / bound)}), "
+            f"fewer processes or shorter sessions (or raise the bound with {MAX_JOINT_KNOTS_ENV})"
+        )
+    unknowns = plan.k + sum(len(v[0]) for v in walks["knots"].values()) + states
+    if 2 * t_s.size <= unknowns:
+        raise EstimationError(
+            f"{t_s.size:,} sightings give {2 * t_s.size:,} residuals for {unknowns:,} unknowns "
+            "(the processes' knot states among them); give a larger knot_s=S in --process, "
+            "fewer processes or more sightings"
+        )
     extra_cols: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     n = t_s.size
     for q, sessions in grids.items():
