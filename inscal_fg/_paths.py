@@ -49,6 +49,7 @@ FOLDER_OF: dict[str, str] = {
     "priors": "model",
     "process": "estimation",
     "report": "reporting",
+    "resonance": "diagnostics",
     "results": "estimation",
     "session": "inputs",
     "simulate": "estimation",

@@ -308,3 +308,53 @@ def test_knot_states_are_bounded_before_anything_is_built(monkeypatch):
     dense = GM2 + ",knot_s=0.05"  # 2 states every 0.05 s: more unknowns than residuals
     with pytest.raises(EstimationError, match="residuals for .* unknowns"):
         joint.solve_process(s, model, pr.parse_process([dense]))
+
+
+# --------------------------------------------------------------------------------------------
+# the resonance hint (inscal_fg/diagnostics/resonance.py)
+# --------------------------------------------------------------------------------------------
+def _passes_t(n_pass: int = 8) -> np.ndarray:
+    return np.concatenate([30.0 * k + np.arange(0.0, 20.0, 0.1) for k in range(n_pass)])
+
+
+def test_resonance_hint_false_alarms_on_white_residuals():
+    from inscal_fg.resonance import resonance_hint
+
+    t = _passes_t()
+    fired = 0
+    for seed in range(20):
+        r = np.random.default_rng(seed).normal(0.0, 2.0 * ARCSEC, (t.size, 2))
+        got = resonance_hint(t, r)
+        assert got["status"] in ("passed", "failed") and got["false_alarm"] <= 1.0
+        fired += got["status"] == "failed"
+    assert fired <= 1  # the level is 0.1 %: one in 20 white sessions is already a lot
+
+
+def test_resonance_hint_finds_an_oscillation_and_names_the_period():
+    from inscal_fg.resonance import resonance_hint
+
+    t = _passes_t()
+    rng = np.random.default_rng(3)
+    r = rng.normal(0.0, 2.0 * ARCSEC, (t.size, 2))
+    r[:, 1] += 1.5 * ARCSEC * np.sin(2.0 * np.pi * t / 8.0 + 0.4)
+    got = resonance_hint(t, r)
+    assert got["status"] == "failed" and got["period_s"] == pytest.approx(8.0, rel=0.03)
+    assert got["amplitude_arcsec"] == pytest.approx(1.5, rel=0.3)
+    assert "--process tilt_bow=gm2" in got["advice"]
+    assert f"period_s={got['period_s']:.3g}," in got["advice"] and 0 < got["false_alarm"] < 1e-6
+    assert resonance_hint(t[:30], r[:30])["status"] == "not_applicable"
+
+
+def test_resonance_hint_on_flexure_fits(small_flexure):
+    """The constant fit of a flexure session leaves the resonance; the process fit does not."""
+    from inscal_fg.resonance import resonance_hint
+    from inscal_fg.results import per_sighting_x, sky_residuals
+
+    from inscal_fg import factors
+
+    sc, truth, s, model, est = small_flexure
+    const = factors.solve(s, model)
+    r_const = sky_residuals(s, model, per_sighting_x(const, s.t_s))
+    r_proc = sky_residuals(s, model, per_sighting_x(est, s.t_s))
+    assert resonance_hint(s.t_s, r_const)["status"] == "failed"
+    assert resonance_hint(s.t_s, r_proc)["status"] == "passed"
