@@ -490,8 +490,9 @@ def joint_covariance(
         if len(ks) > DENSE_JOINT_KEYS:  # many keys (a process's knots): one dense inverse
             if "C" not in dense:
                 dense["C"], dense["pos"] = _dense_covariance(lin, keys)
-            idx = [dense["pos"][k] for k in ks]
-            return dense["C"][np.ix_(idx, idx)] * cov_scale
+            if dense["C"] is not None:  # (else: not positive definite in double, Marginals)
+                idx = [dense["pos"][k] for k in ks]
+                return dense["C"][np.ix_(idx, idx)] * cov_scale
         try:
             if len(ks) == 1:
                 C = np.atleast_2d(marg.marginalCovariance(ks[0]))
@@ -512,9 +513,9 @@ information (one Cholesky, ~0.1 s at 2,000 keys), not ``gtsam.Marginals``' joint
 
 def _dense_covariance(
     lin: gtsam.GaussianFactorGraph, keys: list[int]
-) -> tuple[np.ndarray, dict[int, int]]:
+) -> tuple[np.ndarray | None, dict[int, int]]:
     """The inverse of the dense information of every key (``keys`` order) and the keys'
-    positions; EstimationError when it is not positive definite."""
+    positions; None when its Cholesky fails (the caller then asks ``gtsam.Marginals``)."""
     ordering = gtsam.Ordering()
     for key in keys:
         ordering.push_back(key)
@@ -524,14 +525,10 @@ def _dense_covariance(
     c, info = dpotrf(np.asarray(H, dtype=float), lower=1)
     if info == 0:
         c, info = dpotri(c, lower=1)
+    pos = {k: i for i, k in enumerate(keys)}
     if info != 0:
-        raise EstimationError(
-            "the covariance could not be formed (the information is not positive definite); "
-            "a combination of the parameters is not determined: estimate fewer parameters or "
-            "add a --prior"
-        )
-    C = np.tril(c) + np.tril(c, -1).T
-    return C, {k: i for i, k in enumerate(keys)}
+        return None, pos
+    return np.tril(c) + np.tril(c, -1).T, pos
 
 
 MAX_SVD_KEYS: int = 2000
