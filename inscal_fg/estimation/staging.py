@@ -487,7 +487,7 @@ def joint_covariance(
     dense: dict[str, Any] = {}
 
     def joint(ks: list[int]) -> np.ndarray:
-        if len(ks) > DENSE_JOINT_KEYS:  # many keys (a process's knots): one dense inverse
+        if len(ks) > DENSE_JOINT_KEYS and len(keys) <= DENSE_MAX_KEYS:  # one dense inverse
             if "C" not in dense:
                 dense["C"], dense["pos"] = _dense_covariance(lin, keys)
             if dense["C"] is not None:  # (else: not positive definite in double, Marginals)
@@ -509,6 +509,9 @@ DENSE_JOINT_KEYS: int = 500
 """A joint covariance of more keys than this is a block of the dense inverse of the whole
 information (one Cholesky, ~0.1 s at 2,000 keys), not ``gtsam.Marginals``' joint marginal
 (2.8 s at 1,773 keys: a Gauss-Markov process's knots, inscal_fg/estimation/process.py)."""
+DENSE_MAX_KEYS: int = 6000
+"""...when the whole problem has at most this many keys (290 MB of doubles); a larger one
+(a long random-walk session) asks ``gtsam.Marginals`` as before."""
 
 
 def _dense_covariance(
