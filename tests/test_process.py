@@ -358,3 +358,17 @@ def test_resonance_hint_on_flexure_fits(small_flexure):
     r_proc = sky_residuals(s, model, per_sighting_x(est, s.t_s))
     assert resonance_hint(s.t_s, r_const)["status"] == "failed"
     assert resonance_hint(s.t_s, r_proc)["status"] == "passed"
+
+
+def test_simulator_process_option(tmp_path, capsys):
+    out = tmp_path / "s.csv"
+    rc = sim.main(["--scenario", "flexure", "--n", "200", "--out", str(out),
+                   "--process", "tilt_bow=gm1:tau_s=20,sigma_arcsec=2"])  # fmt: skip
+    assert rc == 0
+    truth = json.loads(out.with_suffix(".truth.json").read_text())
+    assert truth["process"]["tilt_bow"]["kind"] == "gm1"  # replaced the preset's gm2
+    assert truth["process"]["tilt_stbd"]["kind"] == "gm2"  # kept
+    rc = sim.main(["--scenario", "cruise", "--out", str(tmp_path / "x.csv"),
+                   "--process", "tilt_bow=gm2:auto"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "auto" in err and not (tmp_path / "x.csv").exists()
