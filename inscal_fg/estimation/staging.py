@@ -484,7 +484,15 @@ def joint_covariance(
             "is not determined: estimate fewer parameters or add a --prior"
         ) from None
 
+    dense: dict[str, Any] = {}
+
     def joint(ks: list[int]) -> np.ndarray:
+        if len(ks) > DENSE_JOINT_KEYS and len(keys) <= DENSE_MAX_KEYS:  # one dense inverse
+            if "C" not in dense:
+                dense["C"], dense["pos"] = _dense_covariance(lin, keys)
+            if dense["C"] is not None:  # (else: not positive definite in double, Marginals)
+                idx = [dense["pos"][k] for k in ks]
+                return dense["C"][np.ix_(idx, idx)] * cov_scale
         try:
             if len(ks) == 1:
                 C = np.atleast_2d(marg.marginalCovariance(ks[0]))
@@ -495,6 +503,35 @@ def joint_covariance(
         return 0.5 * (C + C.T) * cov_scale
 
     return joint
+
+
+DENSE_JOINT_KEYS: int = 500
+"""A joint covariance of more keys than this is a block of the dense inverse of the whole
+information (one Cholesky, ~0.1 s at 2,000 keys), not ``gtsam.Marginals``' joint marginal
+(2.8 s at 1,773 keys: a Gauss-Markov process's knots, inscal_fg/estimation/process.py)."""
+DENSE_MAX_KEYS: int = 6000
+"""...when the whole problem has at most this many keys (290 MB of doubles); a larger one
+(a long random-walk session) asks ``gtsam.Marginals`` as before."""
+
+
+def _dense_covariance(
+    lin: gtsam.GaussianFactorGraph, keys: list[int]
+) -> tuple[np.ndarray | None, dict[int, int]]:
+    """The inverse of the dense information of every key (``keys`` order) and the keys'
+    positions; None when its Cholesky fails (the caller then asks ``gtsam.Marginals``)."""
+    ordering = gtsam.Ordering()
+    for key in keys:
+        ordering.push_back(key)
+    from scipy.linalg.lapack import dpotrf, dpotri
+
+    H, _ = lin.hessian(ordering)
+    c, info = dpotrf(np.asarray(H, dtype=float), lower=1)
+    if info == 0:
+        c, info = dpotri(c, lower=1)
+    pos = {k: i for i, k in enumerate(keys)}
+    if info != 0:
+        return None, pos
+    return np.tril(c) + np.tril(c, -1).T, pos
 
 
 MAX_SVD_KEYS: int = 2000
