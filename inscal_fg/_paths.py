@@ -51,6 +51,7 @@ FOLDER_OF: dict[str, str] = {
     "results": "estimation",
     "session": "inputs",
     "simulate": "estimation",
+    "sky_checks": "diagnostics",
     "staging": "estimation",
     "stdio": "inputs",
     "terms": "model",

@@ -961,9 +961,10 @@ def run_model_checks(comp: Comparison) -> list[Any]:
     """The model checks of :mod:`inscal_fg.checks`; a filter the filter-health check finds
     diverged gets the status ``diverged`` (never ``ok``)."""
     from ..diagnostics.checks import run_checks
+    from ..diagnostics.sky_checks import adapt_single
 
     comp.delivered = comp.primary_method  # before a diverged filter loses its "ok"
-    checks = run_checks(comp)
+    checks = adapt_single(comp, run_checks(comp))  # a fixed mount: the sky, not the times
     for c in checks:
         if c.name == "filter_health":
             mark_diverged(comp.runs, c)

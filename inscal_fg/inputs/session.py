@@ -52,6 +52,9 @@ class Session:
       ``star``: star names or None; ``extra``: the carried-through columns.
     ``sha256``: the SHA-256 (hex) of the bytes the sightings were read from (None where they
     were not read from a file by :func:`read_session`); a calibration records it.
+    ``times``: ``seconds`` (``t_s`` is a time) or ``index`` (``t_s`` is the observation's index:
+    a TPOINT INDAT run without sidereal times); :attr:`mount`: ``ship`` or ``fixed`` (a session
+    without INS columns, a TPOINT INDAT run: docs/stars_and_tpoint.md, "Fixed mounts").
     """
 
     path: str | None
@@ -76,6 +79,7 @@ class Session:
     ins_rate: np.ndarray | None = None
     """(N, 3) rates of the reported roll, pitch, heading (rad/s) from the optional columns
     ``ins_*_rate_dps``, or None (then :meth:`attitude_rates` interpolates the INS series)."""
+    times: str = "seconds"
     _rates: tuple[np.ndarray, dict] | None = field(
         default=None, init=False, repr=False, compare=False
     )
@@ -86,6 +90,17 @@ class Session:
     @property
     def n(self) -> int:
         return int(self.row.shape[0])
+
+    @property
+    def mount(self) -> str:
+        """``fixed`` for a session without INS columns (a TPOINT INDAT run: a telescope or a
+        theodolite on the ground, attitude zero), else ``ship``."""
+        return "fixed" if self.source_format == "tpoint" else "ship"
+
+    @property
+    def index_times(self) -> bool:
+        """True when ``t_s`` holds observation indices, not times (no time-based checks)."""
+        return self.times == "index"
 
     def attitude_rates(self) -> np.ndarray:
         """(N, 3) rates of the reported roll, pitch and heading (rad/s), computed once and kept:
@@ -179,6 +194,7 @@ class Session:
             source_format=self.source_format,
             sha256=self.sha256,
             ins_rate=pick(self.ins_rate),
+            times=self.times,
         )
         out._rate_parent = (self, mask)  # the rates of the whole series, when asked
         return out

@@ -435,8 +435,10 @@ def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
     if all(v is not None for v in lsts):
         lst_s = np.unwrap(np.array(lsts) * (2 * np.pi / 24.0)) * (86400.0 / (2 * np.pi))
         t_s = (lst_s - lst_s[0]) / SIDEREAL_PER_SI
+        times = "seconds"
     else:
         t_s = np.arange(n, dtype=float)
+        times = "index"  # no time stamps: t_s is the observation's index
     site = {
         "lat_deg": header.lat_deg,
         "temp_c": header.temp_c,
@@ -467,6 +469,7 @@ def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
         warnings=warnings,
         source_format="tpoint",
         sha256=sha256[0],
+        times=times,
     )
     return session, header
 
