@@ -150,3 +150,33 @@ def check_outputs(outputs: dict[str, str | None], inputs: list[str]) -> None:
                         "give each output its own path",
                     )
                 )
+
+
+def masked_session(
+    session: Session, args: argparse.Namespace, random_walk: Any, rw_auto: bool
+) -> tuple[Session, dict[str, Any]]:
+    """The session after ``--mask``/``--unmask`` (:mod:`inscal_fg.inputs.masks`) and their
+    record; ``--random-walk`` refused on a session whose times are observation indices."""
+    from ..inputs.masks import apply_masks, parse_records
+
+    if session.index_times and (random_walk or rw_auto):
+        raise InputError(
+            located(session.path, None, "--random-walk",
+                    "the session's times are observation indices (a TPOINT file without "
+                    "sidereal times): a random walk over them means nothing",
+                    "drop --random-walk; the sky_structure check names terms to add instead")
+        )  # fmt: skip
+    mask = parse_records(getattr(args, "mask", None), "--mask")
+    unmask = parse_records(getattr(args, "unmask", None), "--unmask")
+    return apply_masks(session, mask, unmask)
+
+
+def mount_numbers(obj: dict[str, Any], sessions: list[Session], masks: list[dict]) -> None:
+    """The JSON's ``mount`` (``fixed`` when every session is a fixed mount, else ``ship``) and
+    ``masks`` (a single run's; a joint run's per session), and each ``sessions`` entry's."""
+    mounts = [s.mount for s in sessions]
+    obj["mount"] = "fixed" if all(m == "fixed" for m in mounts) else "ship"
+    if len(sessions) == 1:
+        obj["masks"] = masks[0]
+    for entry, s, rec in zip(obj.get("sessions", []), sessions, masks, strict=False):
+        entry.update(mount=s.mount, times=s.times, masks=rec)

@@ -59,7 +59,15 @@ from ..reporting.report import (
     load_truth,
     truth_path_for,
 )
-from .command import FIGURE_OPTIONS, STRICT_EXIT, check_outputs, read_input, strict_exit  # noqa: F401
+from .command import (  # noqa: F401
+    FIGURE_OPTIONS,
+    STRICT_EXIT,
+    check_outputs,
+    masked_session,
+    mount_numbers,
+    read_input,
+    strict_exit,
+)
 
 ROBUST_CHOICES = ("huber", "cauchy", "tukey", "none")
 HISTORY_POINTS = 20
@@ -184,6 +192,23 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         "session order (repeat the option)",
     )
     i.add_argument("--no-truth", action="store_true", help="ignore a truth file beside the session")
+    i.add_argument(
+        "--mask",
+        metavar="N,M,...",
+        help="leave these records out of the fit: INDAT record numbers (1-based, as TPOINT "
+        "counts; ';' lines count), a CSV's data rows (docs/stars_and_tpoint.md)",
+    )
+    i.add_argument(
+        "--unmask",
+        metavar="N,...",
+        help="bring back records the INDAT file masks (its ';' lines), by record number",
+    )
+    i.add_argument(
+        "--list-stars",
+        action="store_true",
+        help="print every star's residuals before and after the fit, in units of the fit's "
+        "sigma (flagged beyond 3)",
+    )
     c = p.add_argument_group("calibrations over time (docs/compare.md)")
     c.add_argument(
         "--prior-from",
@@ -576,7 +601,11 @@ def run_methods(
             runs[name] = MethodRun(
                 name,
                 status="not_applicable",
-                error="the paper's pipeline estimates INS offsets and none are in --params",
+                error=(
+                    "the paper's pipeline estimates attitude offsets; a fixed mount has none"
+                    if session.mount == "fixed"
+                    else "the paper's pipeline estimates INS offsets and none are in --params"
+                ),
             )
             continue
         t0 = time.perf_counter()
@@ -641,11 +670,27 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         return run_joint(args, argv, run_references)
     problem = read_problem(args, opt)
     comp, progress = solve(problem, opt, args, argv)
+    model_count_warning(problem, comp, args.model)
     with progress.step("model checks"):
         comp.checks = run_model_checks(comp)
     numbers = build_json(comp)
+    mount_numbers(numbers, [comp.session], [opt.masks])
     over_time_numbers(problem.over_time, numbers)
     return write(numbers, comp, problem, args, progress)
+
+
+def model_count_warning(problem: Problem, comp: Comparison, model_path: str | None) -> None:
+    """A ``--model`` file whose header counts another number of stars than the fit uses: one
+    warning naming both (issue 24: "16 when 17 records are read")."""
+    from ..inputs.masks import header_count_warning
+
+    mod, est = problem.tpoint_model, comp.reference
+    if mod is None or est is None:
+        return
+    n_used = int(problem.session.n - len(est.rejected_rows))
+    text = header_count_warning(str(model_path), mod.n_obs, problem.session.n, n_used)
+    if text:
+        print(f"warning: {text}", file=sys.stderr)
 
 
 @dataclass
@@ -660,6 +705,7 @@ class Options:
     truths: list[str]
     random_walk: dict[str, float] = field(default_factory=dict)
     priors: dict[str, tuple[float, float]] = field(default_factory=dict)
+    masks: dict[str, Any] = field(default_factory=dict)
 
 
 def parse_options(args: argparse.Namespace) -> Options:
@@ -781,6 +827,7 @@ def read_problem(args: argparse.Namespace, opt: Options) -> Problem:
                     f"{err} -- not a truth file of this tool, ignored (--no-truth silences this)"
                 )
                 has_truth = False
+    session, opt.masks = masked_session(session, args, opt.random_walk, opt.rw_auto)
     for w in session.warnings:  # printed once every input is accepted (guard.hold_warning)
         hold_warning(w)
     if session.n == 0:
@@ -882,6 +929,10 @@ def write(
     writers.write_all(result)  # every output asked for, each by its one registered writer
     if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(comp, numbers))
+        if args.list_stars:
+            from ..reporting.pointing import star_list_text, star_rows
+
+            sys.stdout.write("\n" + star_list_text(star_rows(comp)))
         if "previous" in numbers:
             from ..calfile.calibration import format_previous
 

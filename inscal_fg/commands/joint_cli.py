@@ -51,7 +51,7 @@ from ..reporting.report import (
     truth_path_for,
 )
 from . import command
-from .command import check_outputs, read_input
+from .command import check_outputs, masked_session, mount_numbers, read_input
 
 UNSUPPORTED: tuple[tuple[str, str], ...] = ()
 """Options of ``compare`` not available with several sessions or instruments in this version
@@ -831,6 +831,10 @@ def run(
     digest = bool(args.save_calibration)  # the SHA-256 of the bytes read, for the calibration
     sessions = [read_input(p, args.format, args.azimuth_zero, args.sort, digest=digest)
                 for p in paths]  # fmt: skip
+    masks = []
+    for m, s in enumerate(sessions):
+        sessions[m], rec = masked_session(s, args, args.random_walk, rw_auto)
+        masks.append(rec)
     for s in sessions:
         for w in s.warnings:  # printed once every input is accepted (guard.hold_warning)
             hold_warning(w)
@@ -954,6 +958,7 @@ def run(
     obj["model"]["knot_s"] = options["knot_s"] if random_walk else None
     obj["model"]["auto"] = auto
     obj["checks"] = checks
+    mount_numbers(obj, sessions, masks)
     for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):
         print(f"warning: {w}", file=sys.stderr)
     result = writers.RunResult(obj, args, est=est, sessions=sessions, paths=paths, model=model,
@@ -961,6 +966,11 @@ def run(
     writers.write_all(result)  # every output asked for, each by its one registered writer
     if not args.quiet:  # (quiet too when an output goes to standard output)
         sys.stdout.write(format_table(obj))
+        if getattr(args, "list_stars", False):
+            from ..reporting.pointing import joint_star_rows, star_list_text
+
+            rows = joint_star_rows(result.residual_table(), sessions, est.s0)
+            sys.stdout.write("\n" + star_list_text(rows))
         if "previous" in obj:
             sys.stdout.write("\n" + format_previous(obj["previous"]))
     return strict_exit(checks, args)

@@ -196,6 +196,12 @@ def check_sky(session: Session, fr: ck.FitResiduals, params: list[str] | tuple) 
     )
 
 
+FIXED_INS = ck.Check(
+    "ins_model", "not_applicable", message="a fixed mount: no attitude model to choose"
+)
+"""The attitude-model check of a fixed mount (its message names no INS)."""
+
+
 def not_in_time(name: str) -> ck.Check:
     """A time-based check of a session whose times are indices: not applicable."""
     return ck.Check(name, "not_applicable", message=NOT_IN_TIME)
@@ -210,6 +216,8 @@ def adapt_single(comp: Any, out: list[ck.Check]) -> list[ck.Check]:
         return out
     if session.index_times:
         out = [not_in_time(c.name) if c.name in IN_TIME else c for c in out]
+    out = [FIXED_INS if c.name == "ins_model" and c.status == "not_applicable" else c
+           for c in out]  # fmt: skip
     est = comp.reference
     if est is None:
         out.append(ck.Check(NAME, "not_applicable", message="the factor graph did not run"))
@@ -243,6 +251,10 @@ def adapt_joint(checks: dict[str, Any], est: Any, sessions: list[Session]) -> di
             rec.update({**not_in_time(name).as_dict(), "judges": [], "scope": None})
         elif not any(g.get("status") == "failed" for g in rec.get("groups", [])):
             rec.update(status="passed", message="passed where a test in time applies")
+    if len(fixed) == n_s and items.get("ins_model", {}).get("status") == "not_applicable":
+        items["ins_model"].update(message=FIXED_INS.message)
+        for g in items["ins_model"].get("groups", []):
+            g.update(message=FIXED_INS.message)
     at = [w for w in checks.get("failed_at", [])
           if not (w["check"] in IN_TIME and w.get("session") in index)]  # fmt: skip
     sky = []

@@ -80,6 +80,10 @@ class Session:
     """(N, 3) rates of the reported roll, pitch, heading (rad/s) from the optional columns
     ``ins_*_rate_dps``, or None (then :meth:`attitude_rates` interpolates the INS series)."""
     times: str = "seconds"
+    indat_records: tuple[Session, np.ndarray] | None = field(
+        default=None, repr=False, compare=False
+    )
+    """A TPOINT file with ';' lines: every record (the masked too) and which the file masks."""
     _rates: tuple[np.ndarray, dict] | None = field(
         default=None, init=False, repr=False, compare=False
     )

@@ -342,6 +342,7 @@ def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
     caption = None
     options: list[str] = []
     rows, obs, lsts, rests, masked = [], [], [], [], []
+    file_masked: list[bool] = []
     south_hint = False
     ended = False
     for i, raw in enumerate(lines, start=1):
@@ -390,6 +391,15 @@ def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
             continue
         if text.startswith(";"):
             masked.append(i)
+            try:  # a masked observation still counts as a record (--unmask brings it back)
+                m_angles, m_lst, m_rest = _parse_data(text[1:].strip(), where)
+            except InputError:
+                continue
+            rows.append(i)
+            obs.append(m_angles)
+            lsts.append(m_lst)
+            rests.append(m_rest)
+            file_masked.append(True)
             continue
         if text.startswith(":"):
             raise InputError(
@@ -405,6 +415,7 @@ def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
         obs.append(angles)
         lsts.append(lst)
         rests.append(rest)
+        file_masked.append(False)
     if header is None:
         raise InputError(
             located(
@@ -415,12 +426,46 @@ def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
                 "is this a TPOINT INDAT file? give --format to choose the reader",
             )
         )
-    if not obs:
+    if not obs or all(file_masked):
         raise InputError(
             located(
                 name, len(lines), None, "no observations", "add lines 'obs_az obs_el raw_az raw_el'"
             )
         )
+    full = _session_of(name, header, rows, obs, lsts, rests, masked, south_hint, azimuth_zero,
+                       sha256[0], None)  # fmt: skip
+    fm = np.array(file_masked, dtype=bool)
+    if not fm.any():
+        session = full
+    else:  # as before: the file's masked records left out; they stay at hand for --unmask
+        keep = ~fm
+        session = _session_of(
+            name, header, [r for r, k in zip(rows, keep, strict=True) if k],
+            [o for o, k in zip(obs, keep, strict=True) if k],
+            [v for v, k in zip(lsts, keep, strict=True) if k],
+            [v for v, k in zip(rests, keep, strict=True) if k],
+            masked, south_hint, azimuth_zero, sha256[0], np.flatnonzero(keep) + 1,
+        )  # fmt: skip
+        full.warnings = []
+        session.indat_records = (full, fm)
+    return session, header
+
+
+def _session_of(
+    name: str,
+    header: IndatHeader,
+    rows: list[int],
+    obs: list,
+    lsts: list,
+    rests: list,
+    masked: list[int],
+    south_hint: bool,
+    azimuth_zero: str,
+    sha256: str,
+    records: np.ndarray | None,
+) -> Session:
+    """The session of the observation lines ``rows`` (``records``: their 1-based record
+    numbers, default 1..n: every observation line, masked ones too, counts)."""
     a = np.array(obs, dtype=float)
     n = a.shape[0]
     warnings: list[str] = []
@@ -453,6 +498,7 @@ def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
         extra["lst_h"] = [np.nan if v is None else v for v in lsts]
     if any(rests):
         extra["indat_rest"] = rests
+    extra["indat_record"] = np.arange(1, n + 1) if records is None else np.asarray(records)
     zeros = np.zeros(n)
     session = Session(
         path=name,
@@ -468,10 +514,10 @@ def _read_indat(name: str, azimuth_zero: str) -> tuple[Session, IndatHeader]:
         extra=extra,
         warnings=warnings,
         source_format="tpoint",
-        sha256=sha256[0],
+        sha256=sha256,
         times=times,
     )
-    return session, header
+    return session
 
 
 def looks_like_indat(path: str | Path) -> bool:

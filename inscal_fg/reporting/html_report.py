@@ -228,6 +228,20 @@ def _figures(comp: Comparison) -> list[dict[str, str]]:
                     "src": _data_uri(folder / "series.png"),
                 }
             )
+        from .pointing import figure_pointing
+
+        figure_pointing(residual_table(comp), folder / "pointing.png", "Pointing residuals")
+        out.append(
+            {
+                "id": "fig-pointing",
+                "title": "Pointing residuals",
+                "caption": "The residuals after the fit as TPOINT shows them: on the sky (one "
+                "arrow per star, azimuth x cos(el) and elevation, North up, zenith at the "
+                "centre), against azimuth, against elevation, and the scatter of the two "
+                "components (arcsec); left-out sightings as red crosses.",
+                "src": _data_uri(folder / "pointing.png"),
+            }
+        )
         figure_sky_map(comp, folder / "sky.png")
         out.append(
             {
@@ -285,6 +299,8 @@ KNOWN_KEYS = frozenset(
         "previous",
         "prior_from",
         "checks",
+        "mount",
+        "masks",
     }
 )
 """The JSON keys the report lays out in its own sections; any other key is shown generically
@@ -346,6 +362,16 @@ def render(numbers: dict[str, Any], comp: Comparison | None = None, table: Any =
         session_name = Path(comp.session_file).name if comp and comp.session_file else None
         session_name = session_name or "(in memory)"
         title = f"Calibration report: {session_name}"
+    fixed = numbers.get("mount") == "fixed"
+    if fixed:  # a telescope or theodolite on the ground: its pointing model, no INS
+        title = title.replace("calibration report", "pointing model report").replace(
+            "Calibration report", "Pointing model report"
+        )
+    stars = []
+    if comp is not None and (fixed or "--list-stars" in numbers.get("command", [])):
+        from .pointing import star_rows
+
+        stars = star_rows(comp)
     params = numbers.get("parameters") or {}
     shared = [lab for lab, p in params.items() if p.get("session") is None]
     per_session = []
@@ -377,6 +403,8 @@ def render(numbers: dict[str, Any], comp: Comparison | None = None, table: Any =
         "rms_rows": joint_rms_table(table) if table is not None else [],
         "figures": figs,
         "checks": checks,
+        "fixed_mount": fixed,
+        "stars": stars,
         "other": {k: v for k, v in numbers.items() if k not in KNOWN_KEYS},
         "command": shlex.join(["python", "-m"] + list(numbers.get("command", []))),
         "version": numbers.get("inscal_fg_version", __version__),

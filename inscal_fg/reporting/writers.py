@@ -30,12 +30,20 @@ from typing import Any
 
 import numpy as np
 
+from ..inputs.masks import caption_note
 from ..inputs.session import time_origin_utc
 from ..inputs.stdio import is_stdin
 from ..inputs.tpoint import fit_model, write_model
 from ..plumbing.errors import InputError
 from ..plumbing.outputs import to_stdout
-from .report import kept_mask, residual_table, write_figures, write_residuals_csv, write_result
+from .report import (
+    IMAGE_SUFFIXES,
+    kept_mask,
+    residual_table,
+    write_figures,
+    write_residuals_csv,
+    write_result,
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -132,7 +140,7 @@ def _single_calibration(res: RunResult) -> dict[str, Any]:
             f"sighting (t_s = {float(np.max(session.t_s)):.1f} s), as they were when the "
             "session ended"
         )
-    return calibration_dict(
+    cal = calibration_dict(
         est,
         path,
         session.n,
@@ -143,10 +151,29 @@ def _single_calibration(res: RunResult) -> dict[str, Any]:
         time_origin_utc=time_origin_utc(session),
         azimuth_zero=args.azimuth_zero,
         tpoint_model=tpoint_model_block(
-            est, int(kept_mask(session, est).sum()), tpoint_caption(path), res.template
+            est,
+            int(kept_mask(session, est).sum()),
+            tpoint_caption(path) + caption_note(numbers.get("masks")),
+            res.template,
         ),
         sha256=session.sha256,
     )
+    return mounted(cal, numbers)
+
+
+def mounted(cal: dict[str, Any], numbers: dict[str, Any]) -> dict[str, Any]:
+    """The calibration file's ``mount`` and ``masks`` (a single run's; each session entry's
+    ``masks`` and ``mount`` in a joint run), from the run's JSON (issue 24)."""
+    cal["mount"] = numbers.get("mount", "ship")
+    if "masks" in numbers:
+        cal["masks"] = numbers["masks"]
+    for entry, rec in zip(cal.get("sessions") or [], numbers.get("sessions") or [], strict=False):
+        for key in ("mount", "masks"):
+            if key in rec:
+                entry[key] = rec[key]
+    if cal["mount"] == "fixed":  # no attitude: the notes say "mount", not the INS's words
+        cal["notes"] = [n.replace("INS", "mount") for n in cal.get("notes") or []]
+    return cal
 
 
 def _joint_calibration(res: RunResult) -> dict[str, Any]:
@@ -160,7 +187,7 @@ def _joint_calibration(res: RunResult) -> dict[str, Any]:
             "session_tracks hold the tracks (apply interpolates them at each row's time)"
         )
     prior_block = obj.get("prior_from")
-    return calibration_dict(
+    cal = calibration_dict(
         est,
         notes=notes,
         sessions=res.sessions,
@@ -169,6 +196,7 @@ def _joint_calibration(res: RunResult) -> dict[str, Any]:
         extra={"prior_from": prior_block} if prior_block else None,
         azimuth_zero=getattr(res.args, "azimuth_zero", "north"),
     )
+    return mounted(cal, obj)
 
 
 # --------------------------------------------------------------------------------------------
@@ -198,6 +226,11 @@ def write_plot(res: RunResult, path: str) -> list[str]:
             write_figure(path, res.residual_table(), res.numbers.get("checks"))
         else:
             write_figures(path, res.comp)
+        if Path(path).suffix.lower() not in IMAGE_SUFFIXES:  # a folder: TPOINT's figures too
+            from .pointing import figure_pointing
+
+            figure_pointing(res.residual_table(), Path(path) / "pointing.png",
+                            "Pointing residuals after the fit")  # fmt: skip
     return []
 
 
@@ -227,7 +260,7 @@ def write_tpoint(res: RunResult, path: str) -> list[str]:
         est,
         int(kept_mask(comp.session, est).sum()),
         res.args.azimuth_zero,
-        caption=tpoint_caption(comp.session_file),
+        caption=tpoint_caption(comp.session_file) + caption_note(res.numbers.get("masks")),
         template=res.template,
         fixed_arcsec=res.fixed,
     )
