@@ -86,7 +86,7 @@ def test_report_is_one_self_contained_file(example_report):
     tags = [t for t, _ in p.tags]
     assert "script" not in tags and "link" not in tags and "iframe" not in tags
     imgs = [a for t, a in p.tags if t == "img"]
-    assert len(imgs) == 3  # residuals, convergence, sky map (no random walk: no drift tracks)
+    assert len(imgs) == 4  # residuals, convergence, pointing, sky map (no drift tracks)
     assert all(a["src"].startswith("data:image/png;base64,") for a in imgs)
     for t, a in p.tags:  # nothing that would be fetched
         for key in ("src", "href"):
@@ -123,7 +123,7 @@ def test_report_in_headless_chromium(example_report, tmp_path):
             "Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth,"
             " i.naturalHeight])"
         )
-        assert len(images) == 3
+        assert len(images) == 4  # residuals, convergence, pointing (TPOINT's), sky map
         for alt, complete, w, h in images:
             assert complete and w > 300 and h > 300, alt
         cells = page.evaluate(
@@ -150,6 +150,35 @@ def test_report_in_headless_chromium(example_report, tmp_path):
         assert overflow == 0
         pdf = page.pdf()
         assert pdf.startswith(b"%PDF-") and len(pdf) > 100_000
+
+
+@pytest.mark.skipif(
+    find_chromium() is None,
+    reason="no Chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)",
+)
+def test_fixed_mount_report_carries_no_ins_word(tmp_path):
+    """A fixed mount (the MMT INDAT run): the page the browser shows names no INS, its title
+    says pointing model, and it lists every star and shows TPOINT's residual figure (issue 24)."""
+    from pathlib import Path
+
+    ke = Path(__file__).resolve().parent / "data" / "k_and_e.dat"
+    out, js = tmp_path / "ke.html", tmp_path / "ke.json"
+    argv = [str(ke), "--azimuth-zero", "south", "--report", str(out), "--json", str(js)]
+    assert compare.main(argv + ["--quiet"]) == 0
+    numbers = json.loads(js.read_text())
+    with Chromium() as browser:
+        page = browser.open(out.resolve().as_uri(), width=1200, height=900)
+        assert page.console_errors() == []
+        text = page.evaluate("document.body.innerText")
+        title = page.evaluate("document.title")
+        assert title == "Pointing model report: k_and_e.dat"
+        assert re.findall(r"\bINS\b|deck-theodolite|ins[ _]model", text, re.IGNORECASE) == []
+        assert "fixed" in page.evaluate("document.querySelector('[data-json=mount]').textContent")
+        rows = page.evaluate("document.querySelectorAll('#stars-table tbody tr').length")
+        assert rows == numbers["session"]["rows"] == 80
+        alts = page.evaluate("Array.from(document.images).map(i => i.alt)")
+        assert "Pointing residuals" in alts
+        assert page.evaluate("document.getElementById('passes')") is None  # no passes in time
 
 
 def test_report_renders_what_later_json_keys_hold(example_report):

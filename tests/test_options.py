@@ -444,6 +444,43 @@ def _check_quiet(lab: Lab, kind: str, r: Run) -> None:
     assert r.out == "" and lab.base(kind).out.strip()
 
 
+def _masks_of(obj: dict[str, Any]) -> list[dict[str, Any]]:
+    return [s["masks"] for s in obj["sessions"]]
+
+
+def _check_mask(lab: Lab, kind: str, r: Run) -> None:
+    _ok(r)
+    assert all(m["masked"] == [11] for m in _masks_of(r.obj))  # record 11: file row 12
+    assert 12 in rejected(lab.base(kind).obj) and 12 not in rejected(r.obj)  # the outlier
+
+
+def _masked_indat(lab: Lab, kind: str) -> list[str]:
+    """The INDAT run(s) with record 3 masked in the file (a ';' line)."""
+    out = []
+    for p in lab.indat[kind]:
+        q = lab.d / (Path(p).stem + "-masked.dat")  # beside the lab's files, never in data/
+        if not q.is_file():
+            lines = Path(p).read_text().splitlines(keepends=True)
+            first = next(i for i, ln in enumerate(lines) if ln[:1].isdigit())  # record 1
+            lines[first + 2] = "; " + lines[first + 2]
+            q.write_text("".join(lines))
+        out.append(str(q))
+    return out
+
+
+def _check_unmask(lab: Lab, kind: str, r: Run) -> None:
+    _ok(r)
+    assert all(m["unmasked"] == [3] and m["records_used"] == 80 for m in _masks_of(r.obj))
+    plain = lab.run(kind, [], _masked_indat(lab, kind))
+    assert all(m["file_masked"] == [3] and m["records_used"] == 79 for m in _masks_of(plain.obj))
+
+
+def _check_list_stars(lab: Lab, kind: str, r: Run) -> None:
+    _ok(r)
+    assert "stars (residuals in units of the fit's sigma" in r.out
+    assert "stars (" not in lab.base(kind).out
+
+
 JOINT = frozenset({"instruments", "sessions"})
 ONE_SESSION = frozenset({"one", "instruments"})
 RW = ("--random-walk", "dheading=0.05", "--prior", "tilt_stbd=0+-5")
@@ -479,6 +516,14 @@ PROBES: dict[str, Probe] = {
         sessions=lambda lab, kind: lab.indat.get(kind),
     ),
     "--sort": Probe(fixed("--sort"), _check_sort, sessions=lambda lab, kind: lab.shuffled[kind]),
+    "--mask": Probe(fixed("--mask", "11"), _check_mask),
+    "--unmask": Probe(
+        fixed("--unmask", "3"),
+        _check_unmask,
+        frozenset({"instruments"}),  # a CSV has no masked records: nothing to unmask
+        sessions=lambda lab, kind: _masked_indat(lab, kind) if kind in lab.indat else None,
+    ),
+    "--list-stars": Probe(fixed("--list-stars"), _check_list_stars),
     "--truth": Probe(
         lambda lab, kind: [w for t in lab.alt_truth[kind] for w in ("--truth", t)], _check_truth
     ),
