@@ -113,8 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         "# The fixed mount's sky check: false alarms and power",
         "",
         f"`python -m benchmarks.sky_check_false_alarms --trials {args.trials} --seed "
-        f"{args.seed} --power-arcsec {args.power_arcsec:g}`: {n} simulated fixed-mount sessions of 40-200 stars (1 arcsec noise), "
-        "the basic eight terms fitted.",
+        f"{args.seed} --power-arcsec {args.power_arcsec:g}`: {n} simulated fixed-mount "
+        "sessions of 40-200 stars (1 arcsec noise), the basic eight terms fitted.",
         "",
         "| case | trials | failed | rate | 95 % upper bound | target |",
         "|---|---|---|---|---|---|",

@@ -108,6 +108,7 @@ def test_joint_fixed_mount_run_gets_the_sky_check(tmp_path, capsys):
     assert items["sky_structure"]["status"] == "passed"
     assert [g["session"] for g in items["sky_structure"]["groups"]] == [1, 2]
     assert obj["checks"]["all_passed"] and "random-walk" not in out
+    assert "fixed mount" in out and "INS" not in out
 
 
 # --------------------------------------------------------------------------------------------
