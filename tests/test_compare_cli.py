@@ -326,7 +326,8 @@ def test_residuals_csv_against_independent_geometry(example):
 def test_figures_written(example):
     _, paths, _ = example
     files = sorted(p.name for p in paths["plots"].iterdir())
-    assert files == ["convergence.png", "residuals.png"]  # no random walk: no series.png
+    assert files == ["convergence.png", "pointing.png", "residuals.png"]  # no series.png:
+    # no random walk; pointing.png: TPOINT's residual figures (issue 24)
     for name in files:
         data = (paths["plots"] / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
