@@ -107,10 +107,12 @@ def apply_masks(session: Session, mask: list[int], unmask: list[int]) -> tuple[S
 def mask_record(session: Session, mask: list[int], unmask: list[int]) -> dict[str, Any]:
     """The JSON's ``masks``: ``masked`` (``--mask``), ``unmasked`` (``--unmask``),
     ``file_masked`` (the file's own ``;`` records still left out) and ``records_used``."""
-    full, fm = session.indat_records or (session, np.zeros(session.n, dtype=bool))
-    rec = record_numbers(full)
-    used = set(record_numbers(session).tolist())
-    file_masked = [int(r) for r, m in zip(rec, fm, strict=True) if m and int(r) not in used]
+    file_masked: list[int] = []
+    if session.indat_records is not None:  # (a CSV masks nothing itself: no pass over its rows)
+        full, fm = session.indat_records
+        used = set(record_numbers(session).tolist())
+        rec = record_numbers(full)
+        file_masked = [int(r) for r, m in zip(rec, fm, strict=True) if m and int(r) not in used]
     return {
         "masked": list(mask),
         "unmasked": list(unmask),
