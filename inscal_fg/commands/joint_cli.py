@@ -643,15 +643,14 @@ def format_table(obj: dict[str, Any]) -> str:
     jn = obj["joint"]
     checks = obj.get("checks")
     lines = [checks["summary"]] if checks is not None else []  # the verdict first
+    mount = (
+        "fixed mount" if obj.get("mount") == "fixed" else f"{obj['model']['ins_model']} INS model"
+    )
     lines += [
         f"Joint factor-graph solve: {jn['n_sessions']} session(s), "
         f"{len(jn['instruments']) or 1} instrument(s) "
-        f"{'(' + ' '.join(jn['instruments']) + ')' if jn['instruments'] else ''}, "(
-            "fixed mount"
-            if obj.get("mount") == "fixed"
-            else f"{obj['model']['ins_model']} INS model"
-        )
-        + ", names NAME@INSTRUMENT#SESSION",
+        f"{'(' + ' '.join(jn['instruments']) + ')' if jn['instruments'] else ''}, "
+        f"{mount}, names NAME@INSTRUMENT#SESSION",
         f"  sightings {jn['n_sightings']} ({jn['n_used']} used), s0 {jn['s0']:.3f}, sky RMS "
         f"{jn['sky_rms_arcsec']:.2f} arcsec (before {jn['rms_before_arcsec']:.1f})",
     ]
