@@ -10,6 +10,7 @@ with TPOINT's published models, and simulated fixed-mount sessions
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -108,7 +109,7 @@ def test_joint_fixed_mount_run_gets_the_sky_check(tmp_path, capsys):
     assert items["sky_structure"]["status"] == "passed"
     assert [g["session"] for g in items["sky_structure"]["groups"]] == [1, 2]
     assert obj["checks"]["all_passed"] and "random-walk" not in out
-    assert "fixed mount" in out and "INS" not in out
+    assert "fixed mount" in out and re.search(r"\bINS\b", out) is None
 
 
 # --------------------------------------------------------------------------------------------

@@ -139,7 +139,9 @@ def test_prior_value_beyond_ten_degrees_is_refused(folder, capsys):
 
 
 def test_tpoint_at_elevation_zero_with_a_random_walk_is_not_a_bug(folder, capsys):
-    lines = ["caption", ": ALTAZ", SITE] + [f"{a} 0.0 {a + 0.01} 0.0" for a in range(0, 360, 9)]
+    # sidereal times on the lines: a random walk needs times (on index times it is refused)
+    obs = [f"{a} 0.0 {a + 0.01} 0.0 1 {i} 0" for i, a in enumerate(range(0, 360, 9))]
+    lines = ["caption", ": ALTAZ", SITE] + obs
     path = folder / "el0.dat"
     path.write_text("\n".join(lines) + "\n")
     rc = compare.main([str(path), "--quiet", "--random-walk", "g=0.05"])
