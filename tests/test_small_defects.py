@@ -127,7 +127,7 @@ def test_tpoint_header_names_no_ins_model_and_no_invented_span():
         session_file=str(K_AND_E), azimuth_zero="south",
     )  # fmt: skip
     head = next(ln for ln in format_table(comp).splitlines() if "inscal_fg compare" in ln)
-    assert "INS model" not in head and "static mount" in head
+    assert "INS model" not in head and "fixed mount" in head  # issue 24: was "static mount"
     has_lst = "lst_h" in s.extra.columns and bool(np.isfinite(s.extra["lst_h"]).all())
     assert ("sidereal time" in head) == has_lst
     assert (" s;" in head) == has_lst
