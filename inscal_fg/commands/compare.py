@@ -64,6 +64,8 @@ from .command import (  # noqa: F401
     STRICT_EXIT,
     check_outputs,
     kept_by_fit,
+    masked_session,
+    mount_numbers,
     read_input,
     refuse_instruments,
     selection_options,
@@ -225,6 +227,23 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         "session order (repeat the option)",
     )
     i.add_argument("--no-truth", action="store_true", help="ignore a truth file beside the session")
+    i.add_argument(
+        "--mask",
+        metavar="N,M,...",
+        help="leave these records out of the fit: INDAT record numbers (1-based, as TPOINT "
+        "counts; ';' lines count), a CSV's data rows (docs/stars_and_tpoint.md)",
+    )
+    i.add_argument(
+        "--unmask",
+        metavar="N,...",
+        help="bring back records the INDAT file masks (its ';' lines), by record number",
+    )
+    i.add_argument(
+        "--list-stars",
+        action="store_true",
+        help="print every star's residuals before and after the fit, in units of the fit's "
+        "sigma (flagged beyond 3)",
+    )
     c = p.add_argument_group("calibrations over time (docs/compare.md)")
     c.add_argument(
         "--prior-from",
@@ -645,7 +664,11 @@ def run_methods(
             runs[name] = MethodRun(
                 name,
                 status="not_applicable",
-                error="the paper's pipeline estimates INS offsets and none are in --params",
+                error=(
+                    "the paper's pipeline estimates attitude offsets; a fixed mount has none"
+                    if session.mount == "fixed"
+                    else "the paper's pipeline estimates INS offsets and none are in --params"
+                ),
             )
             continue
         t0 = time.perf_counter()
@@ -717,9 +740,11 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     refuse_instruments(args, [problem.session])
     selected = select_model(problem, args) if args.selection_candidates is not None else None
     comp, progress = solve(problem, opt, args, argv)
+    model_count_warning(problem, comp, args.model)
     with progress.step("model checks"):
         comp.checks = run_model_checks(comp)
     numbers = build_json(comp)
+    mount_numbers(numbers, [comp.session], [opt.masks])
     over_time_numbers(problem.over_time, numbers)
     if selected is not None:
         numbers["term_selection"] = selected
@@ -786,6 +811,20 @@ def cross_validate(problem: Problem, comp: Comparison, args: argparse.Namespace)
     return selection.cross_validation_block(data, est.model.params, x0, k=args.cv_k)
 
 
+def model_count_warning(problem: Problem, comp: Comparison, model_path: str | None) -> None:
+    """A ``--model`` file whose header counts another number of stars than the fit uses: one
+    warning naming both (issue 24: "16 when 17 records are read")."""
+    from ..inputs.masks import header_count_warning
+
+    mod, est = problem.tpoint_model, comp.reference
+    if mod is None or est is None:
+        return
+    n_used = int(problem.session.n - len(est.rejected_rows))
+    text = header_count_warning(str(model_path), mod.n_obs, problem.session.n, n_used)
+    if text:
+        print(f"warning: {text}", file=sys.stderr)
+
+
 @dataclass
 class Options:
     """What the command line asks, checked before any input is read: the methods (the table's
@@ -800,6 +839,7 @@ class Options:
     priors: dict[str, tuple[float, float]] = field(default_factory=dict)
     process: dict[str, Any] = field(default_factory=dict)
     """``--process``: {NAME: :class:`inscal_fg.process.ProcessSpec`}."""
+    masks: dict[str, Any] = field(default_factory=dict)
 
 
 def parse_options(args: argparse.Namespace) -> Options:
@@ -939,6 +979,7 @@ def read_problem(args: argparse.Namespace, opt: Options) -> Problem:
                     f"{err} -- not a truth file of this tool, ignored (--no-truth silences this)"
                 )
                 has_truth = False
+    session, opt.masks = masked_session(session, args, opt.random_walk, opt.rw_auto)
     for w in session.warnings:  # printed once every input is accepted (guard.hold_warning)
         hold_warning(w)
     if session.n == 0:
@@ -1048,6 +1089,10 @@ def write(
             from ..estimation.selection import format_lines
 
             sys.stdout.write(format_lines(numbers))
+        if args.list_stars:
+            from ..reporting.pointing import star_list_text, star_rows
+
+            sys.stdout.write("\n" + star_list_text(star_rows(comp)))
         if "previous" in numbers:
             from ..calfile.calibration import format_previous
 
@@ -1128,9 +1173,10 @@ def run_model_checks(comp: Comparison) -> list[Any]:
     on this one session); a filter the filter-health check finds diverged gets the status
     ``diverged`` (never ``ok``)."""
     from ..diagnostics.check_registry import run_checks
+    from ..diagnostics.sky_checks import adapt_single
 
     comp.delivered = comp.primary_method  # before a diverged filter loses its "ok"
-    checks = run_checks(comp)
+    checks = adapt_single(comp, run_checks(comp))  # a fixed mount: the sky, not the times
     for c in checks:
         if c.name == "filter_health":
             mark_diverged(comp.runs, c)

@@ -24,6 +24,7 @@ from ..calfile import joint_calibration
 from ..calfile.calibration import format_previous
 from ..diagnostics.checks import to_ins_model
 from ..diagnostics.joint_checks import choose_auto, instruments_of, run_joint_checks
+from ..diagnostics.sky_checks import adapt_joint
 from ..estimation import joint
 from ..estimation.joint import solve  # noqa: F401
 from ..estimation.results import METHOD_LABELS
@@ -50,7 +51,7 @@ from ..reporting.report import (
     truth_path_for,
 )
 from . import command
-from .command import check_outputs, read_input
+from .command import check_outputs, masked_session, mount_numbers, read_input
 
 UNSUPPORTED: tuple[tuple[str, str], ...] = ()
 """Options of ``compare`` not available with several sessions or instruments in this version
@@ -648,11 +649,14 @@ def format_table(obj: dict[str, Any]) -> str:
     jn = obj["joint"]
     checks = obj.get("checks")
     lines = [checks["summary"]] if checks is not None else []  # the verdict first
+    mount = (
+        "fixed mount" if obj.get("mount") == "fixed" else f"{obj['model']['ins_model']} INS model"
+    )
     lines += [
         f"Joint factor-graph solve: {jn['n_sessions']} session(s), "
         f"{len(jn['instruments']) or 1} instrument(s) "
         f"{'(' + ' '.join(jn['instruments']) + ')' if jn['instruments'] else ''}, "
-        f"{obj['model']['ins_model']} INS model, names NAME@INSTRUMENT#SESSION",
+        f"{mount}, names NAME@INSTRUMENT#SESSION",
         f"  sightings {jn['n_sightings']} ({jn['n_used']} used), s0 {jn['s0']:.3f}, sky RMS "
         f"{jn['sky_rms_arcsec']:.2f} arcsec (before {jn['rms_before_arcsec']:.1f})",
     ]
@@ -836,6 +840,10 @@ def run(
     digest = bool(args.save_calibration)  # the SHA-256 of the bytes read, for the calibration
     sessions = [read_input(p, args.format, args.azimuth_zero, args.sort, digest=digest)
                 for p in paths]  # fmt: skip
+    masks = []
+    for m, s in enumerate(sessions):
+        sessions[m], rec = masked_session(s, args, args.random_walk, rw_auto)
+        masks.append(rec)
     for s in sessions:
         for w in s.warnings:  # printed once every input is accepted (guard.hold_warning)
             hold_warning(w)
@@ -970,6 +978,7 @@ def run(
     checks = run_joint_checks(
         est, sessions, options, args.robust, references=health if refs else None
     )
+    checks = adapt_joint(checks, est, sessions)  # fixed mounts: the sky, not the times
     obj = build_json(
         est,
         command=["inscal_fg.compare"] + list(argv),
@@ -994,6 +1003,7 @@ def run(
         obj["term_selection"] = selected
     if getattr(args, "cross_validate", False):
         obj["cross_validation"] = cross_validate(sessions, est, options, args)
+    mount_numbers(obj, sessions, masks)
     for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):
         print(f"warning: {w}", file=sys.stderr)
     result = writers.RunResult(obj, args, est=est, sessions=sessions, paths=paths, model=model,
@@ -1005,6 +1015,11 @@ def run(
             from ..estimation.selection import format_lines
 
             sys.stdout.write(format_lines(obj))
+        if getattr(args, "list_stars", False):
+            from ..reporting.pointing import joint_star_rows, star_list_text
+
+            rows = joint_star_rows(result.residual_table(), sessions, est.s0)
+            sys.stdout.write("\n" + star_list_text(rows))
         if "previous" in obj:
             sys.stdout.write("\n" + format_previous(obj["previous"]))
     return strict_exit(checks, args)
