@@ -1173,10 +1173,9 @@ def run_model_checks(comp: Comparison) -> list[Any]:
     on this one session); a filter the filter-health check finds diverged gets the status
     ``diverged`` (never ``ok``)."""
     from ..diagnostics.check_registry import run_checks
-    from ..diagnostics.sky_checks import adapt_single
 
     comp.delivered = comp.primary_method  # before a diverged filter loses its "ok"
-    checks = adapt_single(comp, run_checks(comp))  # a fixed mount: the sky, not the times
+    checks = run_checks(comp)  # a fixed mount: the sky, not the times (the registry)
     for c in checks:
         if c.name == "filter_health":
             mark_diverged(comp.runs, c)

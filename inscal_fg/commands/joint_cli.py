@@ -24,7 +24,6 @@ from ..calfile import joint_calibration
 from ..calfile.calibration import format_previous
 from ..diagnostics.checks import to_ins_model
 from ..diagnostics.joint_checks import choose_auto, instruments_of, run_joint_checks
-from ..diagnostics.sky_checks import adapt_joint
 from ..estimation import joint
 from ..estimation.joint import solve  # noqa: F401
 from ..estimation.results import METHOD_LABELS
@@ -978,7 +977,6 @@ def run(
     checks = run_joint_checks(
         est, sessions, options, args.robust, references=health if refs else None
     )
-    checks = adapt_joint(checks, est, sessions)  # fixed mounts: the sky, not the times
     obj = build_json(
         est,
         command=["inscal_fg.compare"] + list(argv),

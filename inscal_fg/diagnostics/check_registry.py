@@ -28,6 +28,7 @@ from typing import Any
 
 from ..estimation.results import METHOD_LABELS
 from . import checks as ck
+from . import sky_checks as sky
 
 Group = tuple[ck.Check, "int | None", Any]
 """One group's record: the check, its session index (0-based; None: the whole run) and its
@@ -79,6 +80,12 @@ class CheckEntry:
     combine: Callable[..., tuple[dict[str, Any], list[dict[str, Any]]]] | None = None
     judges: str = "fit"
     needs_fit: bool = True
+    applies: Callable[[Any], bool] | None = None
+    """Whether the check belongs to a run at all (None: every run); a run it does not apply to
+    has no item of it (e.g. ``sky_structure``: fixed mounts only)."""
+    in_time: bool = False
+    """A test in time: not applicable on a session whose times are observation indices (a
+    TPOINT file without sidereal times, :data:`inscal_fg.sky_checks.IN_TIME`)."""
 
 
 CHECKS: dict[str, CheckEntry] = {}
@@ -167,7 +174,15 @@ def run_entries(run: Any, checks: list[CheckEntry] | None = None) -> dict[str, G
     todo = entries() if checks is None else checks
     ck.REFERENCE_CHECKS.update(e.name for e in todo if e.judges == "references")  # one rule
     for entry in todo:
-        results[entry.name] = run.groups_of(entry, results)
+        if entry.applies is not None and not entry.applies(run):
+            continue
+        top, groups = run.groups_of(entry, results)
+        if entry.in_time and groups is not None:
+            groups = [
+                (sky.not_in_time(entry.name) if run.sessions[m or 0].index_times else c, m, i)
+                for c, m, i in groups
+            ]
+        results[entry.name] = (top, groups)
     apply_advice(results)
     return results
 
@@ -178,6 +193,7 @@ class SingleRun:
 
     def __init__(self, comp: Any):
         self.comp = comp
+        self.sessions = [comp.session]
         self.est = comp.reference
         self.fr = ck.fit_residuals(comp.session, self.est) if self.est is not None else None
 
@@ -366,7 +382,27 @@ def _whiteness(fit: Fit) -> ck.Check:  # the latency test is carried in the whit
 
 def _ins_model(fit: Fit) -> ck.Check:
     drifting = bool(fit.results["whiteness"].details.get("drifting"))
-    return ck.check_ins_model(fit.session, fit.est, fit.run.comp.priors, drifting, fr=fit.fr)
+    c = ck.check_ins_model(fit.session, fit.est, fit.run.comp.priors, drifting, fr=fit.fr)
+    return sky.fixed_ins(c, fit.session.mount)
+
+
+def _ins_model_grouped(run: Any, results: dict[str, Grouped]) -> Grouped:
+    top, groups = run.ins_model(results)
+    return top, [(sky.fixed_ins(c, run.sessions[m].mount), m, i) for c, m, i in groups or []]
+
+
+def _sky(fit: Fit) -> ck.Check:
+    m = fit.where[0]
+    if m is None:
+        return sky.check_sky(fit.session, fit.fr, fit.est.model.params)
+    if fit.est.series:
+        return ck.Check(sky.NAME, "not_applicable", message="a time-varying fit")
+    view = fit.run.views[m]  # fit.fr indexes the view's session (joint_checks._fr)
+    return sky.check_sky(view.session, fit.fr, list(view.labels))
+
+
+def _any_fixed(run: Any) -> bool:
+    return any(s.mount == "fixed" for s in run.sessions)
 
 
 def _filters(fit: Fit) -> ck.Check:
@@ -387,15 +423,18 @@ for _entry in (
     CheckEntry("noise_level", 10, f"s0 against its chi-square interval ({DOCS})", _noise,
                grouped=lambda run, res: run.noise_level(res)),
     CheckEntry("whiteness", 20, f"latency, lag-1 autocorrelation, drift across passes ({DOCS})",
-               _whiteness, grouped=lambda run, res: run.whiteness(res)),
+               _whiteness, grouped=lambda run, res: run.whiteness(res), in_time=True),
     CheckEntry("ins_model", 30, f"the other INS model on the same sightings ({DOCS})",
-               _ins_model, grouped=lambda run, res: run.ins_model(res)),
+               _ins_model, grouped=_ins_model_grouped),
     CheckEntry("filter_health", 40, f"the Kalman references' NIS and movement ({DOCS})",
                _filters, grouped=lambda run, res: run.filter_health(res),
                combine=combine_health, judges="references", needs_fit=False),
     CheckEntry("outliers", 50, f"kept sightings beyond the Bonferroni bound ({DOCS})",
                _outliers, grouped=lambda run, res: run.outliers(res)),
     CheckEntry("passes", 60, f"a mean offset of one pass ({DOCS})", _passes,
-               grouped=lambda run, res: run.passes(res)),
+               grouped=lambda run, res: run.passes(res), in_time=True),
+    CheckEntry("sky_structure", 70, "a fixed mount's residuals against low-harmonic TPOINT "
+               "terms (docs/compare.md#model-checks; docs/stars_and_tpoint.md#4-fixed-mounts)",
+               _sky, applies=_any_fixed),
 ):  # fmt: skip
     register(_entry)

@@ -207,78 +207,9 @@ def not_in_time(name: str) -> ck.Check:
     return ck.Check(name, "not_applicable", message=NOT_IN_TIME)
 
 
-def adapt_single(comp: Any, out: list[ck.Check]) -> list[ck.Check]:
-    """A single run's checks (:func:`inscal_fg.checks.run_checks`) for its mount: an
-    index-time session's time checks not applicable, a fixed mount's ``sky_structure`` check
-    appended; a ship's list is returned as it is."""
-    session = comp.session
-    if session.mount != "fixed":
-        return out
-    if session.index_times:
-        out = [not_in_time(c.name) if c.name in IN_TIME else c for c in out]
-    out = [FIXED_INS if c.name == "ins_model" and c.status == "not_applicable" else c
-           for c in out]  # fmt: skip
-    est = comp.reference
-    if est is None:
-        out.append(ck.Check(NAME, "not_applicable", message="the factor graph did not run"))
-    else:
-        out.append(check_sky(session, ck.fit_residuals(session, est), est.model.params))
-    return out
-
-
-def adapt_joint(checks: dict[str, Any], est: Any, sessions: list[Session]) -> dict[str, Any]:
-    """A joint run's checks (:func:`inscal_fg.joint_checks.run_joint_checks`) for its mounts:
-    an index-time session's records of the time checks not applicable (and its failures of
-    them dropped from ``failed_at``), the ``sky_structure`` check of every fixed-mount session
-    (one record, per-session ``groups``, as the other checks). Unchanged without a fixed
-    mount."""
-    from . import joint_checks as jc
-
-    fixed = [m for m, s in enumerate(sessions) if s.mount == "fixed"]
-    if not fixed:
-        return checks
-    n_s = len(sessions)
-    items = checks["items"]
-    index = {m + 1 for m in fixed if sessions[m].index_times}
-    for name in IN_TIME:
-        rec = items.get(name)
-        if rec is None or not index:
-            continue
-        for g in rec.get("groups", []):
-            if g.get("session") in index:
-                g.update(not_in_time(name).as_dict())
-        if all(g.get("status") == "not_applicable" for g in rec.get("groups", [])):
-            rec.update({**not_in_time(name).as_dict(), "judges": [], "scope": None})
-        elif not any(g.get("status") == "failed" for g in rec.get("groups", [])):
-            rec.update(status="passed", message="passed where a test in time applies")
-    if len(fixed) == n_s and items.get("ins_model", {}).get("status") == "not_applicable":
-        items["ins_model"].update(message=FIXED_INS.message)
-        for g in items["ins_model"].get("groups", []):
-            g.update(message=FIXED_INS.message)
-    at = [w for w in checks.get("failed_at", [])
-          if not (w["check"] in IN_TIME and w.get("session") in index)]  # fmt: skip
-    sky = []
-    if est.series:
-        sky = [(ck.Check(NAME, "not_applicable", message="a time-varying fit"), m, None)
-               for m in fixed]  # fmt: skip
-    else:
-        views = jc.session_views(est, sessions)
-        for v in views:
-            if v.m in fixed:
-                sel = np.flatnonzero(v.kept)
-                fr = jc._fr(v, sel, est.s0, np.zeros(v.session.n, dtype=int), None)
-                sky.append((check_sky(v.session, fr, list(v.labels)), v.m, None))
-    base, recs, where = jc._aggregate(NAME, sky, n_s)
-    judges = [] if base.status == "not_applicable" else ["factor_graph"]
-    items[NAME] = {**base.as_dict(), "session": None, "instrument": None, "groups": recs,
-                   "judges": judges, "scope": ck.scope_of(judges, "factor_graph")}  # fmt: skip
-    at += [{"check": NAME, **w} for w in where]
-    failed = [k for k, v in items.items() if v["status"] == "failed"]
-    checks.update(
-        all_passed=not failed,
-        failed=failed,
-        failed_at=at,
-        summary=jc.summary_line(at, n_s, checks.get("failed_references_at", [])),
-        failed_delivered=[k for k in failed if k != "filter_health"],
-    )
-    return checks
+def fixed_ins(check: ck.Check, mount: str) -> ck.Check:
+    """The attitude-model check of a fixed mount (``mount``) when it is not applicable: its
+    message names no INS (:data:`FIXED_INS`); any other check as it is."""
+    if mount == "fixed" and check.name == "ins_model" and check.status == "not_applicable":
+        return ck.Check("ins_model", "not_applicable", message=FIXED_INS.message)
+    return check
