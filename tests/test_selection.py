@@ -303,3 +303,53 @@ def test_an_exchange_puts_the_true_term_in_place_of_its_near_alias():
     assert swaps[0]["cross_validated_rms_arcsec"] < before["cross_validated_rms_arcsec"]
     assert swaps[0]["p_value"] < block["level"]
     assert sorted(names) == sorted(true)
+
+
+def test_the_alias_block_is_judged_together_and_keeps_the_true_one():
+    """The term-selection benchmark's simulated run 40 (seed 278259765: 114 stars, 1.04 arcsec
+    noise; c = 2.3 arcsec true, b not): one term at a time the search drops c and then adds b
+    (its near alias, sec E against tan E), the wrong one of the pair. The joint step on c b tf
+    tx fits every subset of the block with the rest of the model and takes the one with the
+    lowest CV RMS whose terms are significant: c in place of b, the true set."""
+    from benchmarks import term_selection as bench
+
+    rng = np.random.default_rng(278259765)
+    n, noise = int(rng.integers(40, 201)), float(rng.uniform(1.0, 3.0))
+    true = bench.draw_truth(rng)
+    data = selection.Data([selection.fixed_mount_session(rng, n, true, noise)])
+    assert "c" in true and "b" not in true
+    cands = selection.parse_candidates(None)
+    old, _ = selection.search_run(data, bench.START, cands, settle=False)
+    assert "b" in old and "c" not in old
+    names, block = selection.search_run(data, bench.START, cands)
+    assert sorted(names) == sorted(true)
+    swap = block["steps"][-1]
+    assert (swap["action"], swap["term"], swap["outcome"]) == ("swap", "c", "kept, in place of b")
+    before = next(st for st in block["steps"][-2::-1] if st["outcome"] == "kept")
+    assert swap["cross_validated_rms_arcsec"] < before["cross_validated_rms_arcsec"]
+    assert swap["p_value"] < block["level"]
+    assert block["alias_block"] == ["c", "b", "tf", "tx"]
+
+
+def test_harmonic_partner_and_a_pair_enters_as_one_candidate():
+    """HESA2 <-> HECA2 (sine/cosine of one result, coordinate and order); two-factor and
+    non-harmonic terms have none. On a run whose truth has both halves the pair enters in one
+    step, tested with 2 degrees of freedom at the search's level."""
+    assert selection.harmonic_partner("HESA2") == "HECA2"
+    assert selection.harmonic_partner("HSCA") == "HSSA"
+    assert selection.harmonic_partner("HSCA5CE8") is None
+    assert selection.harmonic_partner("c") is None
+    true = {"g": 100.0, "h": -80.0, "HESA2": 1.0, "HECA2": -1.0}
+    s = selection.fixed_mount_session(np.random.default_rng(1), 60, true, 2.0)
+    start = ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx")
+    names, block = selection.search_run(
+        selection.Data([s]), start, selection.parse_candidates(None)
+    )
+    assert sorted(names) == sorted(true)
+    adds = [st for st in block["steps"] if st["action"] == "add" and st["outcome"] == "kept"]
+    assert [st["term"] for st in adds] == ["HECA2 HESA2"]
+    assert adds[0]["p_value"] < block["level"]
+    single, _ = selection.search_run(
+        selection.Data([s]), start, selection.parse_candidates(None), pairs=False
+    )
+    assert sorted(single) == sorted(true)

@@ -71,6 +71,9 @@ MAX_PASSES = 3
 """Searches of a run at most: the search is repeated on the sightings the chosen model's fit
 keeps until they are the ones it searched on (a robust fit of a poorer model may keep an
 outlier a better one rejects)."""
+ALIAS_BLOCK = ("c", "b", "tf", "tx")
+"""The basic terms nearly alike on a fixed mount's sky (sec E and tan E; beside the index
+terms, cos E and cot E in elevation): :meth:`_Search.settle_aliases` judges them together."""
 MAX_GN = 20
 """Gauss-Newton iterations of a converged fit (it stops earlier at a step below 1e-6 arcsec)."""
 
@@ -106,6 +109,20 @@ _GENERATED = {
     "elevation_harmonics": lambda n: _harmonics(n, "E", "SE"),
 }
 DEFAULT_CANDIDATES = "basic,low_harmonics"
+
+
+_PAIRABLE = re.compile(r"H([SAEZ])([SC])([AE])(\d*)")
+
+
+def harmonic_partner(name: str) -> str | None:
+    """The other half of a one-factor harmonic's sine/cosine pair (``HESA2`` <-> ``HECA2``:
+    the same result, coordinate and order), None for any other term. The forward step tries
+    the pair as one candidate of two degrees of freedom (a harmonic of unknown phase, as
+    TPOINT's FAUTO adds them) beside each half alone."""
+    m = _PAIRABLE.fullmatch(name)
+    if not m:
+        return None
+    return f"H{m[1]}{'C' if m[2] == 'S' else 'S'}{m[3]}{m[4]}"
 
 
 def parse_candidates(text: str | None) -> list[str]:
@@ -434,6 +451,8 @@ def select_terms(
     seed: int = DEFAULT_SEED,
     weak_sigma_arcsec: float = identifiability.WEAK_SIGMA_ARCSEC,
     max_steps: int = 60,
+    settle: bool = True,
+    pairs: bool = True,
 ) -> Selection:
     """The stepwise search of the module docstring from ``forced`` + ``start`` (the candidates
     the run's model already has); ``forced`` terms are always in the model and never tested.
@@ -442,11 +461,15 @@ def select_terms(
     forced = list(dict.fromkeys(forced))
     cands = [c for c in dict.fromkeys(candidates) if c not in forced]
     folds = data.folds if data.folds is not None else assign_folds(data.group, k, seed)
-    search = _Search(data, forced, alpha / max(len(cands), 1), folds, weak_sigma_arcsec)
+    search = _Search(data, forced, alpha / max(len(cands), 1), folds, weak_sigma_arcsec, pairs)
     search.begin(forced + [c for c in dict.fromkeys(start) if c in cands])
     for _ in range(max_steps):
         search.backward()
-        if not search.forward(cands) and not search.exchange(cands):
+        if (
+            not search.forward(cands)
+            and not search.exchange(cands)
+            and not (settle and search.settle_aliases(cands))
+        ):
             break
     settings = {
         "alpha": alpha,
@@ -456,6 +479,8 @@ def select_terms(
         "n_candidates": len(cands),
         "n_sightings": data.n,
         "n_stars": int(np.unique(data.group).size),
+        "harmonic_pairs": bool(pairs),
+        "alias_block": [t for t in ALIAS_BLOCK if t in cands] if settle else [],
     }
     cur = search.exact(search.current)
     return Selection(list(search.current), cur[0], cur[1], search.steps, settings)
@@ -465,8 +490,11 @@ class _Search:
     """The state of a stepwise search: the current term set, the exact fits and CV RMS of the
     sets evaluated (cached by set), the sets visited and the steps."""
 
-    def __init__(self, data: Data, forced: list[str], level: float, folds, weak: float):
+    def __init__(
+        self, data: Data, forced: list[str], level: float, folds, weak: float, pairs: bool = True
+    ):
         self.data, self.forced, self.level, self.folds, self.weak = data, forced, level, folds, weak
+        self.pairs = pairs
         self.n_res = 2 * data.n
         self.cache: dict[frozenset, tuple[Fit, float]] = {}
         self.visited: set[frozenset] = set()
@@ -524,17 +552,22 @@ class _Search:
         cur_fit, cur_cv = self.exact(self.current)
         lin = _Linear(self.data, self.current + rest, cur_fit.x, self.folds)
         rss_cur, J_cur = lin.rss(self.current)
+        units: list[list[str]] = [[t] for t in rest]
+        if self.pairs:
+            units += [[t, u] for t in rest if (u := harmonic_partner(t)) in rest and t < u]
         ranked = []
-        for t in rest:
-            rss_t, J_t = lin.rss(self.current + [t])
+        for unit in units:
+            rss_t, J_t = lin.rss(self.current + unit)
             dfn = max(J_t.shape[1] - J_cur.shape[1], 1)
-            ranked.append((_p_value(rss_cur, rss_t, self.n_res, J_t.shape[1], dfn), rss_t, t))
+            p_t = _p_value(rss_cur, rss_t, self.n_res, J_t.shape[1], dfn)
+            ranked.append((p_t, rss_t, unit))
         ranked.sort(key=lambda q: (q[0], q[1]))
         bad_cur = None
-        for p_lin, _, t in ranked:
+        for p_lin, _, unit in ranked:
             if p_lin >= self.level:
                 return False  # the rest are less significant still
-            names = self.current + [t]
+            t = " ".join(unit)
+            names = self.current + unit
             if frozenset(names) in self.visited:
                 continue
             p, F = self._test(self.current, names)
@@ -593,6 +626,55 @@ class _Search:
             self._move("swap", t, names, p, F, replaces=u)
             return True
         return False
+
+    def settle_aliases(self, cands: list[str]) -> bool:
+        """The near aliases of a fixed mount's geometry (:data:`ALIAS_BLOCK`: c and b, sec E
+        and tan E; tf and tx beside the index terms), judged together: every subset of those
+        of them that are candidates, with the rest of the model, is fitted exactly, and the
+        model takes the subset with the lowest CV RMS among those whose every alias term is
+        significant in it (the F test of its removal at the level) and with nothing new
+        inseparable. One at a time (forward, backward, exchange) the search can keep the wrong
+        one of a pair, or one where the evidence is for both. False when the current subset is
+        the best."""
+        block = [t for t in ALIAS_BLOCK if t in cands and t not in self.forced]
+        if len(block) < 2:
+            return False
+        rest = [n for n in self.current if n not in block]
+        have = [n for n in self.current if n in block]
+        cur_cv = self.exact(self.current)[1]
+        best = None
+        bad_cur = None
+        for mask in range(1 << len(block)):
+            sub = [t for i, t in enumerate(block) if mask >> i & 1]
+            if set(sub) == set(have):
+                continue
+            names = rest + sub
+            if frozenset(names) in self.visited:
+                continue
+            cv = self.exact(names, self._x0(names))[1]
+            if not cv < cur_cv or (best is not None and cv >= best[0]):
+                continue
+            if any(self._test([n for n in names if n != t], names)[0] >= self.level for t in sub):
+                continue
+            if bad_cur is None:
+                bad_cur = self._problems(self.current)
+            if not self._problems(names) <= bad_cur:
+                continue
+            best = (cv, sub, names)
+        if best is None:
+            return False
+        _, sub, names = best
+        added = [t for t in sub if t not in have]
+        gone = [t for t in have if t not in sub]
+        if added:
+            p, F = self._test([n for n in names if n not in added], names)
+            self._move("swap", " ".join(added), names, p, F, replaces=" ".join(gone) or None)
+            if not gone:
+                self.steps[-1]["action"] = "add"
+        else:
+            p, F = self._test(names, self.current)
+            self._move("drop", " ".join(gone), names, p, F)
+        return True
 
     def backward(self) -> None:
         """Drop, one at a time, each term whose removal is not significant (p >= level) or
@@ -664,6 +746,16 @@ def selection_block(
             f"(alpha {sel.settings['alpha']:g}, M = {sel.settings['n_candidates']} candidates) "
             f"and a lower {sel.settings['k_folds']}-fold cross-validated sky RMS (folds by star, "
             f"seed {sel.settings['seed']}); no term the identifiability rule finds inseparable"
+            + (
+                "; sine/cosine harmonic pairs tried as one candidate"
+                if sel.settings.get("harmonic_pairs")
+                else ""
+            )
+            + (
+                f"; {' '.join(sel.settings['alias_block'])} judged together"
+                if sel.settings.get("alias_block")
+                else ""
+            )
         ),
         **sel.settings,
         "steps": sel.steps,
@@ -724,6 +816,9 @@ def search_run(
     k: int = DEFAULT_K,
     seed: int = DEFAULT_SEED,
     weak_sigma_arcsec: float = identifiability.WEAK_SIGMA_ARCSEC,
+    alpha: float = DEFAULT_ALPHA,
+    settle: bool = True,
+    pairs: bool = True,
 ) -> tuple[list[str], dict[str, Any]]:
     """``--select-terms`` on a run: the run's parameters that are candidates are the start, the
     others forced; a term the run holds at a value (a ``--model`` file's ``=`` term) is no
@@ -732,7 +827,16 @@ def search_run(
     forced = [n for n in params if n not in candidates]
     start = [n for n in params if n in candidates]
     sel = select_terms(
-        data, candidates, forced, start, k=k, seed=seed, weak_sigma_arcsec=weak_sigma_arcsec
+        data,
+        candidates,
+        forced,
+        start,
+        alpha=alpha,
+        k=k,
+        seed=seed,
+        weak_sigma_arcsec=weak_sigma_arcsec,
+        settle=settle,
+        pairs=pairs,
     )
     return sel.names, selection_block(sel, candidates, forced, start)
 
