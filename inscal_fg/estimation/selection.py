@@ -37,8 +37,15 @@ terms that are not candidates: the INS terms of a ship) and alternates
   it (the same level) and nothing new is inseparable (two nearly alike terms, c and b, where
   the backward steps kept the wrong one).
 
-It stops when no candidate enters and no exchange is made, or when a step would return to a
-term set already visited.
+* when nothing enters and no exchange is made, the alias block (:data:`ALIAS_BLOCK`, c b tf
+  tx: near aliases on a fixed mount's sky) judged together: every subset of it with the rest
+  of the model fitted exactly, the one with the lowest CV RMS taken among those whose every
+  alias term is significant and with nothing new inseparable.
+
+Beside each candidate alone, a one-factor harmonic's sine/cosine pair (:func:`harmonic_partner`)
+is tried as one candidate of two degrees of freedom (F(2, n - p)).
+It stops when no candidate enters, no exchange is made and the alias block is settled, or when
+a step would return to a term set already visited.
 The candidates of a forward step are ranked by their F test on the model linearized at the
 current fit (one Gauss-Newton step); every test that decides (the F tests, the CV RMS, the
 identifiability rule) is made on converged fits (the linearized model alone can be misled
