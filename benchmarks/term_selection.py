@@ -314,6 +314,8 @@ def main(argv: list[str] | None = None) -> int:
     print_targets(targets)
     rows = pd.concat([pd.DataFrame(aux).assign(part="auxtel"), simdf.assign(part="simulated")],
                      ignore_index=True)  # fmt: skip
+    if "seed" in rows:  # an integer column (the AuxTel rows have none): no 7-digit float
+        rows["seed"] = rows["seed"].astype("Int64")
     from .runner import markdown_table
 
     ratio = float(np.median(simdf["cv_rms_chosen"] / simdf["cv_rms_true"]))
