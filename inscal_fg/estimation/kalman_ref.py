@@ -829,16 +829,8 @@ def kalman_sequential(
     P = np.array(P0, dtype=float)
     eye = np.eye(k)
     R_diag = np.asarray(R_diag, dtype=float)
-    x_hist = np.empty((n, k))
-    var_hist = np.empty((n, k))
-    innov = np.empty((n, 2))
-    nis = np.empty(n)
-    post = np.empty((n, 2))
-    rw = None
-    if q_rate is not None and np.any(np.asarray(q_rate) > 0):
-        rw = np.flatnonzero(np.asarray(q_rate) > 0)
-        q_rw = np.asarray(q_rate, dtype=float)[rw]
-        dt = np.zeros(n) if dt_s is None else np.asarray(dt_s, dtype=float)
+    track = _FilterTrack.empty(n, k)
+    rw, q_rw, dt = _random_walk_terms(q_rate, dt_s, n)
     evaluations = 0
     i = 0
     size = 1 if relinearize <= 0 else 8
@@ -855,45 +847,19 @@ def kalman_sequential(
                 P[rw, rw] += q_rw * dt[ii]  # random walk: P <- P + Q, Q = q^2 dt
             Rm = R_diag[ii]
             Jj = J_blk[j]
-            dx = x - x_lin
-            y = r_blk[j] + Jj @ dx  # innovation at the current estimate
-            PJt = P @ Jj.T  # (k, 2); H = -J so P H^T = -P J^T
-            S = Jj @ PJt
-            S[0, 0] += Rm[0]
-            S[1, 1] += Rm[1]
-            det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-            Si = np.array([[S[1, 1], -S[0, 1]], [-S[1, 0], S[0, 0]]]) / det
-            K = -PJt @ Si  # K = P H^T S^-1
+            y = r_blk[j] + Jj @ (x - x_lin)  # innovation at the current estimate
+            K, Si = _kalman_gain(P, Jj, Rm)
             x_prior = x
             x = x_prior + K @ y
             if iterated and np.any(np.abs(x - x_lin) > thr):
-                # the update left the linearization's reach: iterate it (IEKF), each iterate
-                # linearized exactly at itself
-                xi = x
-                for _ in range(max_iterations - 1):
-                    r_i, J_i = measure(np.array([ii]), xi)
-                    evaluations += 1
-                    Jj = J_i[0]
-                    PJt = P @ Jj.T
-                    S = Jj @ PJt
-                    S[0, 0] += Rm[0]
-                    S[1, 1] += Rm[1]
-                    Si = np.linalg.inv(S)
-                    K = -PJt @ Si
-                    # IEKF: x+ = x- + K (r(xi) + J (x- - xi))   [H = -J]
-                    x_new = x_prior + K @ (r_i[0] + Jj @ (x_prior - xi))
-                    step = np.max(np.abs(x_new - xi))
-                    xi = x_new
-                    if step <= tol:
-                        break
-                x = xi
+                # the update left the linearization's reach: iterate it (IEKF)
+                x, Jj, K, Si, extra = _iterated_update(
+                    measure, ii, x_prior, (x, Jj, K, Si), P, Rm, max_iterations, tol
+                )
+                evaluations += extra
             A = eye + K @ Jj  # I - K H
             P = A @ P @ A.T + (K * Rm) @ K.T  # Joseph form
-            innov[ii] = y
-            nis[ii] = y @ Si @ y
-            post[ii] = y + Jj @ (x - x_prior)
-            x_hist[ii] = x
-            var_hist[ii] = np.diag(P)
+            track.record(ii, y, Si, x, x_prior, Jj, P)
             done = j + 1
             if relinearize > 0 and np.any(np.abs(x - x_lin) > thr):
                 break
@@ -901,16 +867,120 @@ def kalman_sequential(
         if relinearize > 0:
             # grow the block while the linearization holds, shrink it when it does not
             size = min(2 * size, 1024) if done == m else max(8, 2 * done)
-    return {
-        "x": x,
-        "P": P,
-        "x_hist": x_hist,
-        "var_hist": var_hist,
-        "innovations": innov,
-        "nis": nis,
-        "post_residuals": post,
-        "evaluations": evaluations,
-    }
+    return track.result(x, P, evaluations)
+
+
+@dataclass
+class _FilterTrack:
+    """What a filter held after each of its ``n`` sightings: the returns of
+    :func:`kalman_sequential` and :func:`kalman_information_blocks` besides the final state."""
+
+    x_hist: np.ndarray  # (n, k) estimate after the sighting
+    var_hist: np.ndarray  # (n, k) diagonal of its covariance
+    innov: np.ndarray  # (n, 2) innovation y at the estimate before the sighting
+    nis: np.ndarray  # (n,) y^T S^-1 y
+    post: np.ndarray  # (n, 2) the sighting's residual after its update
+
+    @classmethod
+    def empty(cls, n: int, k: int) -> _FilterTrack:
+        """Uninitialized arrays for n sightings of a k-parameter state (each row is written
+        once, when its sighting is processed)."""
+        return cls(
+            np.empty((n, k)), np.empty((n, k)), np.empty((n, 2)), np.empty(n), np.empty((n, 2))
+        )
+
+    def record(
+        self,
+        ii: int,
+        y: np.ndarray,
+        Si: np.ndarray,
+        x: np.ndarray,
+        x_prior: np.ndarray,
+        Jj: np.ndarray,
+        P: np.ndarray,
+    ) -> None:
+        """Row ii of one sequential update: innovation y with S^-1 = Si, estimate x prior ->
+        x (first-order post-fit residual along the Jacobian Jj) and covariance P after it."""
+        self.innov[ii] = y
+        self.nis[ii] = y @ Si @ y
+        self.post[ii] = y + Jj @ (x - x_prior)
+        self.x_hist[ii] = x
+        self.var_hist[ii] = np.diag(P)
+
+    def result(self, x: np.ndarray, P: np.ndarray, evaluations: int) -> dict[str, Any]:
+        """The filter's return dict (see :func:`kalman_sequential`)."""
+        return {
+            "x": x,
+            "P": P,
+            "x_hist": self.x_hist,
+            "var_hist": self.var_hist,
+            "innovations": self.innov,
+            "nis": self.nis,
+            "post_residuals": self.post,
+            "evaluations": evaluations,
+        }
+
+
+def _random_walk_terms(
+    q_rate: np.ndarray | None, dt_s: np.ndarray | None, n: int
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """(indices of the random-walk parameters, their q^2 rates, time steps) for the process
+    noise ``P[rw, rw] += q_rw dt``, or three Nones when no parameter walks (``F = I``, no Q:
+    the filter then skips the process step altogether)."""
+    if q_rate is None or not np.any(np.asarray(q_rate) > 0):
+        return None, None, None
+    rw = np.flatnonzero(np.asarray(q_rate) > 0)
+    q_rw = np.asarray(q_rate, dtype=float)[rw]
+    dt = np.zeros(n) if dt_s is None else np.asarray(dt_s, dtype=float)
+    return rw, q_rw, dt
+
+
+def _kalman_gain(P: np.ndarray, Jj: np.ndarray, Rm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K, S^-1) of one 2-D measurement with Jacobian ``Jj = -H`` and noise variances ``Rm``:
+    ``S = H P H^T + R``, ``K = P H^T S^-1``, S inverted in closed form (2 x 2)."""
+    PJt = P @ Jj.T  # (k, 2); H = -J so P H^T = -P J^T
+    S = Jj @ PJt
+    S[0, 0] += Rm[0]
+    S[1, 1] += Rm[1]
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    Si = np.array([[S[1, 1], -S[0, 1]], [-S[1, 0], S[0, 0]]]) / det
+    return -PJt @ Si, Si
+
+
+def _iterated_update(
+    measure,
+    ii: int,
+    x_prior: np.ndarray,
+    first: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    P: np.ndarray,
+    Rm: np.ndarray,
+    max_iterations: int,
+    tol: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """The iterated EKF update of sighting ``ii`` from its first update ``first = (x, J, K,
+    S^-1)``: Gauss-Newton on that one measurement, each iterate linearized exactly at itself,
+    until a step is below ``tol`` (at most ``max_iterations - 1`` more evaluations). Returns
+    (x, the Jacobian, gain and S^-1 of the last iterate -- the covariance update uses them --,
+    evaluations made); with no iteration allowed, ``first`` as given."""
+    evaluations = 0
+    xi, Jj, K, Si = first
+    for _ in range(max_iterations - 1):
+        r_i, J_i = measure(np.array([ii]), xi)
+        evaluations += 1
+        Jj = J_i[0]
+        PJt = P @ Jj.T
+        S = Jj @ PJt
+        S[0, 0] += Rm[0]
+        S[1, 1] += Rm[1]
+        Si = np.linalg.inv(S)
+        K = -PJt @ Si
+        # IEKF: x+ = x- + K (r(xi) + J (x- - xi))   [H = -J]
+        x_new = x_prior + K @ (r_i[0] + Jj @ (x_prior - xi))
+        step = np.max(np.abs(x_new - xi))
+        xi = x_new
+        if step <= tol:
+            break
+    return xi, Jj, K, Si, evaluations
 
 
 def kalman_information_blocks(
@@ -937,11 +1007,7 @@ def kalman_information_blocks(
     x = np.array(x0, dtype=float)
     P = np.array(P0, dtype=float)
     R_diag = np.asarray(R_diag, dtype=float)
-    x_hist = np.empty((n, k))
-    var_hist = np.empty((n, k))
-    innov = np.empty((n, 2))
-    nis = np.empty(n)
-    post = np.empty((n, 2))
+    track = _FilterTrack.empty(n, k)
     evaluations = 0
     i = 0
     size = 8
@@ -966,25 +1032,16 @@ def kalman_information_blocks(
         S[:, 0, 0] += R_diag[i : i + done, 0]
         S[:, 1, 1] += R_diag[i : i + done, 1]
         sl = slice(i, i + done)
-        innov[sl] = y
-        nis[sl] = np.einsum("ma,ma->m", y, np.linalg.solve(S, y[..., None])[..., 0])
-        post[sl] = r[:done] + np.einsum("mai,mi->ma", Jd, xs[:done] - x)
-        x_hist[sl] = xs[:done]
-        var_hist[sl] = np.diagonal(Ps[:done], axis1=1, axis2=2)
+        track.innov[sl] = y
+        track.nis[sl] = np.einsum("ma,ma->m", y, np.linalg.solve(S, y[..., None])[..., 0])
+        track.post[sl] = r[:done] + np.einsum("mai,mi->ma", Jd, xs[:done] - x)
+        track.x_hist[sl] = xs[:done]
+        track.var_hist[sl] = np.diagonal(Ps[:done], axis1=1, axis2=2)
         x = xs[done - 1].copy()
         P = Ps[done - 1].copy()
         i += done
         size = min(2 * size, block) if done == m else max(8, 2 * done)
-    return {
-        "x": x,
-        "P": P,
-        "x_hist": x_hist,
-        "var_hist": var_hist,
-        "innovations": innov,
-        "nis": nis,
-        "post_residuals": post,
-        "evaluations": evaluations,
-    }
+    return track.result(x, P, evaluations)
 
 
 def _parse_priors(
@@ -1062,24 +1119,8 @@ def ekf(
     x0, sig0, user = _parse_priors(model, priors, prior_sigma_arcsec)
     P0 = np.diag(sig0**2)
     fixed = {k: float(v) * ARCSEC for k, v in (fixed_arcsec or {}).items()}
-    q_rate = np.zeros(model.k)
-    for name, q in (random_walk or {}).items():
-        if name not in model.params:
-            raise InputError(
-                f"random walk on {name!r}, which is not estimated; "
-                f"estimated: {' '.join(model.params)}"
-            )
-        if q < 0:
-            raise InputError(f"random-walk intensity of {name!r} must be >= 0, got {q}")
-        q_rate[model.index(name)] = (q * ARCSEC) ** 2  # Q = q^2 dt
-    dt = np.concatenate([[0.0], np.diff(s.t_s)])
-    if np.any(q_rate > 0) and np.any(dt < 0):
-        i = int(np.argmax(dt < 0))
-        raise InputError(
-            f"{s.path or 'session'}:{int(s.row[i])}:t_s: time goes backwards; a random walk "
-            "needs the sightings in time order: sort the session by time"
-        )
-    dt = np.clip(dt, 0.0, None)
+    q_rate = _random_walk_rates(model, random_walk)
+    dt = _time_steps(s, q_rate)
     with np.errstate(divide="ignore", invalid="ignore"):  # the same refusal as the factor graph's
         r_start, _ = s.residual_and_jacobian(x0, model, fixed=fixed, jacobian=False)
     frames.check_finite_residuals(r_start, s.row, "the EKF: ")
@@ -1087,24 +1128,8 @@ def ekf(
     def measure(idx: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return s.residual_and_jacobian(x, model, fixed=fixed, rows=idx)
 
-    if engine == "auto":
-        fast = relinearize_arcsec > 0 and not iterated and not np.any(q_rate > 0)
-        engine = "information" if fast else "sequential"
-    if engine not in ("sequential", "information"):
-        raise ValueError(f"engine must be auto, sequential or information, not {engine!r}")
-    if engine == "information" and (iterated or np.any(q_rate > 0) or relinearize_arcsec <= 0):
-        raise ValueError("the information engine is for constant parameters, not iterated")
-
-    def run(R_diag: np.ndarray) -> dict[str, Any]:
-        if engine == "information":
-            return kalman_information_blocks(
-                measure, s.n, x0, P0, R_diag, relinearize=relinearize_arcsec * ARCSEC
-            )
-        return kalman_sequential(
-            measure, s.n, x0, P0, R_diag, q_rate, dt,
-            relinearize=relinearize_arcsec * ARCSEC, iterated=iterated, tol=1e-4 * ARCSEC,
-        )  # fmt: skip
-
+    engine = _ekf_engine(engine, relinearize_arcsec, iterated, q_rate)
+    run = _ekf_runner(engine, measure, s.n, x0, P0, q_rate, dt, relinearize_arcsec, iterated)
     out, R_diag, sigma_source = _ekf_noise(run, s, model.k, sigma_arcsec, bool(priors), q_rate)
 
     x = out["x"]
@@ -1115,17 +1140,10 @@ def ekf(
     sigma_hist = np.sqrt(np.clip(out["var_hist"], 0.0, None))
     series = _ekf_series(s, model, q_rate, out["x_hist"], sigma_hist, knot_s)
     rms, sky_rms = _fit_rms(s, model, x, fixed_arcsec)
-    nis = out["nis"]
     info = {
         "sigma_source": sigma_source,
         "noise_sigma_arcsec": float(np.sqrt(np.mean(R_diag)) / ARCSEC),
-        "mean_nis": float(np.mean(nis)),  # expect 2 for a consistent filter
-        "mean_nis_last_half": float(np.mean(nis[s.n // 2 :])),
-        "nis_last_half": {
-            "mean": float(np.mean(nis[s.n // 2 :])),
-            "n": int(s.n - s.n // 2),
-            "dof": 2,
-        },
+        **_nis_info(out["nis"]),
         "evaluations": int(out["evaluations"]),
         "engine": engine,
         "weak_directions": weak_directions,
@@ -1151,6 +1169,94 @@ def ekf(
         series=series,
         info=info,
     )
+
+
+def _random_walk_rates(model: Model, random_walk: Mapping[str, float] | None) -> np.ndarray:
+    """Per-parameter process-noise rate ``q^2`` (rad^2/s, model order; 0 = constant) from
+    ``{NAME: q arcsec/sqrt(s)}``: ``Q = q^2 dt``. Refuses a walk on a parameter that is not
+    estimated or a negative intensity (InputError)."""
+    q_rate = np.zeros(model.k)
+    for name, q in (random_walk or {}).items():
+        if name not in model.params:
+            raise InputError(
+                f"random walk on {name!r}, which is not estimated; "
+                f"estimated: {' '.join(model.params)}"
+            )
+        if q < 0:
+            raise InputError(f"random-walk intensity of {name!r} must be >= 0, got {q}")
+        q_rate[model.index(name)] = (q * ARCSEC) ** 2  # Q = q^2 dt
+    return q_rate
+
+
+def _time_steps(s: Session, q_rate: np.ndarray) -> np.ndarray:
+    """Time from the previous sighting (s, the first 0; backwards steps clipped to 0) for the
+    random walk's ``Q = q^2 dt``; with a random walk, time going backwards is refused with
+    the row to fix (InputError), as the walk needs the sightings in time order."""
+    dt = np.concatenate([[0.0], np.diff(s.t_s)])
+    if np.any(q_rate > 0) and np.any(dt < 0):
+        i = int(np.argmax(dt < 0))
+        raise InputError(
+            f"{s.path or 'session'}:{int(s.row[i])}:t_s: time goes backwards; a random walk "
+            "needs the sightings in time order: sort the session by time"
+        )
+    return np.clip(dt, 0.0, None)
+
+
+def _ekf_engine(engine: str, relinearize_arcsec: float, iterated: bool, q_rate: np.ndarray) -> str:
+    """The filter engine :func:`ekf` runs: ``engine`` checked, or for "auto" the information
+    engine where it applies (constant parameters, blocks, no iterated update) -- it is the
+    same filter, vectorized -- and the sequential one otherwise."""
+    if engine == "auto":
+        fast = relinearize_arcsec > 0 and not iterated and not np.any(q_rate > 0)
+        engine = "information" if fast else "sequential"
+    if engine not in ("sequential", "information"):
+        raise ValueError(f"engine must be auto, sequential or information, not {engine!r}")
+    if engine == "information" and (iterated or np.any(q_rate > 0) or relinearize_arcsec <= 0):
+        raise ValueError("the information engine is for constant parameters, not iterated")
+    return engine
+
+
+def _ekf_runner(
+    engine: str,
+    measure,
+    n: int,
+    x0: np.ndarray,
+    P0: np.ndarray,
+    q_rate: np.ndarray,
+    dt: np.ndarray,
+    relinearize_arcsec: float,
+    iterated: bool,
+):
+    """``run(R_diag) -> filter returns``: one pass of the chosen engine over the n sightings
+    from (x0, P0) at the noise variances R_diag (the noise estimation may run it twice)."""
+
+    def run(R_diag: np.ndarray) -> dict[str, Any]:
+        if engine == "information":
+            return kalman_information_blocks(
+                measure, n, x0, P0, R_diag, relinearize=relinearize_arcsec * ARCSEC
+            )
+        return kalman_sequential(
+            measure, n, x0, P0, R_diag, q_rate, dt,
+            relinearize=relinearize_arcsec * ARCSEC, iterated=iterated, tol=1e-4 * ARCSEC,
+        )  # fmt: skip
+
+    return run
+
+
+def _nis_info(nis: np.ndarray) -> dict[str, Any]:
+    """The EKF's consistency figures from its normalized innovations squared (2 degrees of
+    freedom each: a consistent filter has a mean of 2); the last half, after the broad start
+    has been forgotten, is the one the filter-health check reads."""
+    n = nis.size
+    return {
+        "mean_nis": float(np.mean(nis)),  # expect 2 for a consistent filter
+        "mean_nis_last_half": float(np.mean(nis[n // 2 :])),
+        "nis_last_half": {
+            "mean": float(np.mean(nis[n // 2 :])),
+            "n": int(n - n // 2),
+            "dof": 2,
+        },
+    }
 
 
 def _ekf_noise(
