@@ -832,10 +832,46 @@ def _optimize(
         )  # fmt: skip
 
     keys = problem.layout.keys
+    try:
+        graph, initial, opt, e0 = _lm_optimizer(problem, v0, max_iterations, stage, qr)
+        iterations, errors, polish_first = _lm_iterations(
+            graph, opt, keys, v0, e0, max_iterations, relative_tol, polish_step_rad, progress,
+            stage, qr,
+        )  # fmt: skip
+        values = opt.values() if iterations > 0 else initial
+        return _gauss_newton_polish(
+            problem, graph, values, iterations, errors, polish_first,
+            polish_step_rad=polish_step_rad, tol_rad=tol_rad, final_step_rad=final_step_rad,
+            stage=stage, qr=qr,
+        )  # fmt: skip
+    except _CholeskyLost:
+        return with_qr()
+
+
+class _CholeskyLost(Exception):
+    """GTSAM's Cholesky of the normal equations failed ("Indeterminant linear system" and the
+    like) in a solve without QR: :func:`_optimize` runs the same solve again with QR."""
+
+
+def _linear_solver_failed(stage: str, err: RuntimeError, qr: bool) -> Exception:
+    """The exception for a GTSAM linear-solve failure: :class:`_CholeskyLost` (try QR) unless
+    QR was already used, then the EstimationError that names the indeterminate system."""
+    if not qr:
+        return _CholeskyLost()
+    return EstimationError(_indeterminant(stage, err))
+
+
+def _lm_optimizer(
+    problem: Problem, v0: np.ndarray, max_iterations: int, stage: str, qr: bool
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, gtsam.LevenbergMarquardtOptimizer, float]:
+    """(graph with its gauge factors, start values, GTSAM's LM optimizer, cost at the start)
+    for the solve from
+    v0: no cost-based stopping rule of GTSAM's (:func:`_lm_iterations` decides), QR when
+    ``qr``. Refuses a non-finite cost at the start (EstimationError naming the likely cause)."""
     graph = gtsam.NonlinearFactorGraph(full_row_graph(problem) if qr else problem.graph)
     for f in problem.gauge:
         graph.add(f)
-    initial = _values(keys, v0)
+    initial = _values(problem.layout.keys, v0)
     params = gtsam.LevenbergMarquardtParams()
     if qr:  # QR of the whitened Jacobian: the square root of Cholesky's condition number
         params.setLinearSolverType("MULTIFRONTAL_QR")
@@ -849,25 +885,43 @@ def _optimize(
             f"{stage}: the cost is not finite at the start values: a sighting has a non-finite "
             "residual or sigma (a reading at the zenith or a NaN in the input); remove it"
         )
+    return graph, initial, opt, e0
+
+
+def _lm_iterations(
+    graph: gtsam.NonlinearFactorGraph,
+    opt: gtsam.LevenbergMarquardtOptimizer,
+    keys: Any,
+    v0: np.ndarray,
+    e0: float,
+    max_iterations: int,
+    relative_tol: float,
+    polish_step_rad: float,
+    progress: Callable[[str, int, int], None] | None,
+    stage: str,
+    qr: bool,
+) -> tuple[int, list[float], tuple[Any, Any, float] | None]:
+    """Levenberg-Marquardt iterations until a step moves no key by more than
+    ``polish_step_rad``, the cost decrease is below ``relative_tol`` (or none), or the
+    Gauss-Newton step from the current values is below ``polish_step_rad``. Returns
+    (iterations, cost before and after each, the polish's first (linearization, step, size)
+    when that look-ahead computed it). Raises EstimationError on a non-finite cost or no
+    convergence in ``max_iterations``, :class:`_CholeskyLost` when Cholesky fails."""
     errors = [e0]
-    polish_first = None  # the polish's first (linearization, step, size), when LM computed it
+    polish_first = None
     v_prev = np.asarray(v0, dtype=float)
     iterations = 0
-    converged = False
     for it in range(max_iterations):
         try:
             opt.iterate()
         except RuntimeError as err:  # GTSAM: "Indeterminant linear system" and the like
-            if not qr:  # Cholesky of the normal equations lost it: again with QR
-                return with_qr()
-            raise EstimationError(_indeterminant(stage, err)) from None
+            raise _linear_solver_failed(stage, err, qr) from None
         e = opt.error()
         if not math.isfinite(e):
             raise EstimationError(f"{stage}: the cost became non-finite in iteration {it + 1}")
         decrease = errors[-1] - e
         if decrease <= 0.0:  # LM could not lower the cost with any damping
-            converged = True
-            break
+            return iterations, errors, polish_first
         v = _read(opt.values(), keys)
         iterations += 1
         errors.append(e)
@@ -876,38 +930,47 @@ def _optimize(
         if progress is not None:
             progress(stage, iterations, max_iterations)
         if step <= polish_step_rad or decrease <= relative_tol * max(errors[-2], 1e-300):
-            converged = True
-            break
+            return iterations, errors, polish_first
         # the Gauss-Newton step from here (the Jacobian is already evaluated: eager): once it
         # is below polish_step_rad, LM is done. Without this look-ahead LM would take one more
         # step whose cost decrease is below the cost's rounding near the minimum, rejecting it
         # and raising its damping several times (each time a pass of frames) before it stops
         ahead = _gauss_newton_step(graph, opt.values(), keys, qr)
         if ahead is not None and ahead[2] <= polish_step_rad:
-            polish_first = ahead
-            converged = True
-            break
-    if not converged:
-        raise EstimationError(
-            f"{stage}: Levenberg-Marquardt did not converge in {max_iterations} iterations "
-            f"(cost {errors[0]:.6g} -> {errors[-1]:.6g}); check the session for gross errors "
-            "or raise max_iterations"
-        )
-    values = opt.values() if iterations > 0 else initial
+            return iterations, errors, ahead
+    raise EstimationError(
+        f"{stage}: Levenberg-Marquardt did not converge in {max_iterations} iterations "
+        f"(cost {errors[0]:.6g} -> {errors[-1]:.6g}); check the session for gross errors "
+        "or raise max_iterations"
+    )
+
+
+def _gauss_newton_polish(
+    problem: Problem,
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    iterations: int,
+    errors: list[float],
+    polish_first: tuple[Any, Any, float] | None,
+    *,
+    polish_step_rad: float,
+    tol_rad: float,
+    final_step_rad: float,
+    stage: str,
+    qr: bool,
+) -> tuple[np.ndarray, int, list[float], gtsam.GaussianFactorGraph]:
+    """Up to 5 Gauss-Newton steps after LM (:func:`optimize`'s docstring): stop when the step
+    is below ``tol_rad``, or after a step below ``final_step_rad`` (quadratic convergence);
+    a step above ``polish_step_rad`` ends the polish (an error if LM took no step at all).
+    ``errors`` is extended with the cost after each step. Returns :func:`optimize`'s tuple."""
+    keys = problem.layout.keys
     lin = None
     for _ in range(5):  # Gauss-Newton polish
         if polish_first is not None:
             lin, delta, gn = polish_first
             polish_first = None
         else:
-            lin = graph.linearize(values)
-            try:
-                delta = lin.optimize() if not qr else _optimize_qr(lin, keys)
-            except RuntimeError as err:
-                if not qr:
-                    return with_qr()
-                raise EstimationError(_indeterminant(stage, err)) from None
-            gn = max((abs(float(delta.at(key)[0])) for key in keys), default=0.0)
+            lin, delta, gn = _polish_step(graph, values, keys, stage, qr)
         if not math.isfinite(gn):
             raise EstimationError(f"{stage}: the linearized system is singular or not finite")
         if gn > polish_step_rad:
@@ -940,6 +1003,20 @@ def _optimize(
     if lin is None:
         lin = graph.linearize(values)
     return _read(values, keys), iterations, errors, lin
+
+
+def _polish_step(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: Any, stage: str, qr: bool
+) -> tuple[gtsam.GaussianFactorGraph, gtsam.VectorValues, float]:
+    """(linearization at values, its Gauss-Newton step, the step's largest key move in rad);
+    :class:`_CholeskyLost` or EstimationError when the linear solve fails."""
+    lin = graph.linearize(values)
+    try:
+        delta = lin.optimize() if not qr else _optimize_qr(lin, keys)
+    except RuntimeError as err:
+        raise _linear_solver_failed(stage, err, qr) from None
+    gn = max((abs(float(delta.at(key)[0])) for key in keys), default=0.0)
+    return lin, delta, gn
 
 
 def sighting_residuals(
