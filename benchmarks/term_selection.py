@@ -1,8 +1,10 @@
 """Term selection by evidence (issue 24): ``compare --select-terms`` against TPOINT's published
 models of real runs, and on simulated fixed-mount runs whose true terms are known.
 
-(a) **AuxTel.** The Rubin Auxiliary Telescope runs in ``../shared/validation/auxtel`` (GPL-3.0,
-read from there, never copied; skipped when the folder is absent) with each of TPOINT's
+(a) **AuxTel.** The Rubin Auxiliary Telescope runs (TPOINT INDAT files of
+lsst-ts/ts_analysis_notebooks, ``notebooks/auxtel/atptg/pointing_model/data/``, GPL-3.0: read
+from a ``shared/validation/auxtel/`` folder beside the checkout, never copied, docs/terms.md;
+skipped when the folder is absent) with each of TPOINT's
 published models of them (the term lists of the ``.mod`` files TPOINT wrote,
 lsst-ts/ts_analysis_notebooks, as quoted in tests/test_tpoint_models.py; the sightings TPOINT
 used: its 2022-04-06 FAUTO model left out one star, file row 18, the others used every record).
