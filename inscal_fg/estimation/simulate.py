@@ -326,6 +326,29 @@ _CRUISE: dict[str, Any] = dict(
     sigma_arcsec=3.0,
 )
 
+_ROLLING_SHIP: dict[str, Any] = dict(
+    rate_hz=10.0,
+    pass_duration_s=20.0,
+    slew_s=10.0,
+    sky="fixed",
+    ref_az_deg=(10.0, 100.0, 190.0, 280.0, 55.0, 145.0, 235.0, 325.0),
+    ref_el_deg=(25.0, 40.0, 55.0, 70.0, 30.0, 45.0, 60.0, 35.0),
+    heading_profile="steps",
+    heading_deg=(0.0, 90.0, 180.0, 270.0),
+    roll_amp_deg=(6.0,),
+    roll_period_s=(8.0,),
+    roll_phase_deg=(0.0,),
+    pitch_amp_deg=(2.0,),
+    pitch_period_s=(6.0,),
+    pitch_phase_deg=(30.0,),
+    yaw_amp_deg=1.0,
+    yaw_period_s=12.0,
+    speed_kn=0.0,
+    ins_model="euler",
+)
+"""The rolling ship of the ``latency`` and ``flexure`` presets: 10 Hz, 8 fixed directions, four
+headings, passes of 20 s, roll 6 deg in 8 s (up to 4.7 deg/s), pitch 2 deg in 6 s, yaw 1 deg."""
+
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": dict(
         description=(
@@ -444,24 +467,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "four headings, passes of 20 s; the theodolite errors of cruise; 3 arcsec noise."
         ),
         n=2000,
-        rate_hz=10.0,
-        pass_duration_s=20.0,
-        slew_s=10.0,
-        sky="fixed",
-        ref_az_deg=(10.0, 100.0, 190.0, 280.0, 55.0, 145.0, 235.0, 325.0),
-        ref_el_deg=(25.0, 40.0, 55.0, 70.0, 30.0, 45.0, 60.0, 35.0),
-        heading_profile="steps",
-        heading_deg=(0.0, 90.0, 180.0, 270.0),
-        roll_amp_deg=(6.0,),
-        roll_period_s=(8.0,),
-        roll_phase_deg=(0.0,),
-        pitch_amp_deg=(2.0,),
-        pitch_period_s=(6.0,),
-        pitch_phase_deg=(30.0,),
-        yaw_amp_deg=1.0,
-        yaw_period_s=12.0,
-        speed_kn=0.0,
-        ins_model="euler",
+        **_ROLLING_SHIP,
         params_arcsec={**_CRUISE_PARAMS, "latency": 5.0},
         sigma_arcsec=3.0,
     ),
@@ -475,24 +481,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "offset nearly a bow tilt, on this geometry); 2 arcsec noise."
         ),
         n=1500,
-        rate_hz=10.0,
-        pass_duration_s=20.0,
-        slew_s=10.0,
-        sky="fixed",
-        ref_az_deg=(10.0, 100.0, 190.0, 280.0, 55.0, 145.0, 235.0, 325.0),
-        ref_el_deg=(25.0, 40.0, 55.0, 70.0, 30.0, 45.0, 60.0, 35.0),
-        heading_profile="steps",
-        heading_deg=(0.0, 90.0, 180.0, 270.0),
-        roll_amp_deg=(6.0,),
-        roll_period_s=(8.0,),
-        roll_phase_deg=(0.0,),
-        pitch_amp_deg=(2.0,),
-        pitch_period_s=(6.0,),
-        pitch_phase_deg=(30.0,),
-        yaw_amp_deg=1.0,
-        yaw_period_s=12.0,
-        speed_kn=0.0,
-        ins_model="euler",
+        **_ROLLING_SHIP,
         params_arcsec={**_CRUISE_PARAMS, "droll": 0.0, "dpitch": 0.0},
         process=(
             "tilt_bow=gm2:zeta=0.3,period_s=8,sigma_arcsec=4",
