@@ -45,6 +45,7 @@ from .report import (
     figure_series,
     kept_mask,
     residual_table,
+    sky_grid,
 )
 
 STATUS_WORDS_GOOD = {"pass", "passed", "ok", "true", "determined", "unchanged", "consistent"}
@@ -167,11 +168,7 @@ def figure_sky_map(comp: Comparison, path: Path) -> None:
     if (~kept).any():
         ax.plot(s.ref_az[~kept], r[~kept], "x", ms=5, color="red", label="rejected")
         ax.legend(loc="lower left", fontsize=8)
-    ax.set_rlim(0, 90)
-    ax.set_rticks([0, 30, 60, 90])
-    ax.set_yticklabels(["90", "60", "30", "0"], fontsize=7)
-    ax.set_xticks(np.radians([0, 90, 180, 270]))
-    ax.set_xticklabels(["N", "E", "S", "W"])
+    sky_grid(ax)
     ax.set_title("Sky map of the sightings (elevation rings in deg)", fontsize=10)
     fig.tight_layout()
     _save(fig, path)

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from ..inputs.masks import record_numbers
-from .report import _pyplot, _save, residual_table
+from .report import _pyplot, _save, residual_table, sky_grid
 
 FLAG_SIGMA: float = 3.0
 """A star whose residual after the fit exceeds this many of the fit's sigmas is flagged."""
@@ -161,11 +161,7 @@ def figure_pointing(df: Any, path: Path, title: str) -> None:
     if (~used).any():
         ax.plot(th[~used], r[~used], "x", ms=5, color="red", label="left out")
         ax.legend(loc="lower left", fontsize=8)
-    ax.set_rlim(0, 90)
-    ax.set_rticks([0, 30, 60, 90])
-    ax.set_yticklabels(["90", "60", "30", "0"], fontsize=7)
-    ax.set_xticks(np.radians([0, 90, 180, 270]))
-    ax.set_xticklabels(["N", "E", "S", "W"])
+    sky_grid(ax)
     ax.set_title(f"residuals on the sky (largest arrow {size:.2f} arcsec)", fontsize=9)
     panels = [
         (2, az, "azimuth (deg)"),

@@ -1125,6 +1125,17 @@ def _pyplot():
     return plt
 
 
+def sky_grid(ax) -> None:
+    """A polar sky plot's grid (r = zenith distance, deg): elevation rings at 90, 60, 30 and 0
+    deg, the horizon at the rim, N/E/S/W on the rim (the report's sky map and the pointing
+    figure's vector map)."""
+    ax.set_rlim(0, 90)
+    ax.set_rticks([0, 30, 60, 90])
+    ax.set_yticklabels(["90", "60", "30", "0"], fontsize=7)
+    ax.set_xticks(np.radians([0, 90, 180, 270]))
+    ax.set_xticklabels(["N", "E", "S", "W"])
+
+
 def _save(fig, path: Path) -> None:
     """Write ``fig`` to ``path`` (atomically) and close it, also when the path is refused or
     the write fails: pyplot keeps every figure it made until it is closed, so a caller that
