@@ -1844,22 +1844,30 @@ def check_passes(
     names = [fr.pass_names[p] if p < len(fr.pass_names) else str(p) for p in bad]
     stat = {"max_statistic": float(max(T)), "passes": int(labels.size), "count": len(names)}
     thr = {"statistic_max": crit, "family_alpha": ALPHA}
+    adv = (
+        "the drift found by the whiteness check explains pass offsets: fit it first"
+        if drifting
+        else "check those passes (a misidentified star, a wrong catalogue entry, a time "
+        "offset) and drop them if they are wrong"
+    )
+    return passes_verdict(names, stat, thr, adv)
+
+
+def passes_verdict(
+    names: list[str], stat: dict[str, Any], thr: dict[str, Any], advice: str
+) -> Check:
+    """The ``passes`` check of a single run or of one joint group: failed, naming the first ten
+    of the passes ``names`` found inconsistent (with ``advice``), or passed when there is none."""
     details = {"pass_ids": names}
     if names:
         shown = ", ".join(names[:10]) + (", ..." if len(names) > 10 else "")
-        adv = (
-            "the drift found by the whiteness check explains pass offsets: fit it first"
-            if drifting
-            else "check those passes (a misidentified star, a wrong catalogue entry, a time "
-            "offset) and drop them if they are wrong"
-        )
         return Check(
             "passes",
             "failed",
             stat,
             thr,
             f"{len(names)} pass(es) with a mean residual inconsistent with the rest: {shown}",
-            adv,
+            advice,
             details,
         )
     return Check("passes", "passed", stat, thr, "pass means consistent", None, details)

@@ -920,34 +920,21 @@ def pass_checks(est, views, drifting: dict[int, bool]):
             "passes": len(mine),
             "count": len(names),
         }
-        details = {"pass_ids": names}
-        if names:
-            shown = ", ".join(names[:10]) + (", ..." if len(names) > 10 else "")
-            others = [m + 1 for m, d in sorted(drifting.items()) if d and m != v.m]
-            if drifting.get(v.m):
-                adv = "the drift found by the whiteness check explains pass offsets: fit it first"
-            elif others:  # a drift fitted as a constant biases the shared terms everywhere
-                adv = (
-                    f"the whiteness check finds drift in session(s) {others}: fitted as "
-                    "constants, it biases the terms the sessions share, which shows as pass "
-                    "offsets in this session too; fit the drift first (--random-walk auto)"
-                )
-            else:
-                adv = (
-                    "check those passes (a misidentified star, a wrong catalogue entry, a time "
-                    "offset of this instrument) and drop them if they are wrong"
-                )
-            c = ck.Check(
-                "passes",
-                "failed",
-                stat,
-                thr,
-                f"{len(names)} pass(es) with a mean residual inconsistent with the rest: {shown}",
-                adv,
-                details,
+        others = [m + 1 for m, d in sorted(drifting.items()) if d and m != v.m]
+        if drifting.get(v.m):
+            adv = "the drift found by the whiteness check explains pass offsets: fit it first"
+        elif others:  # a drift fitted as a constant biases the shared terms everywhere
+            adv = (
+                f"the whiteness check finds drift in session(s) {others}: fitted as "
+                "constants, it biases the terms the sessions share, which shows as pass "
+                "offsets in this session too; fit the drift first (--random-walk auto)"
             )
         else:
-            c = ck.Check("passes", "passed", stat, thr, "pass means consistent", None, details)
+            adv = (
+                "check those passes (a misidentified star, a wrong catalogue entry, a time "
+                "offset of this instrument) and drop them if they are wrong"
+            )
+        c = ck.passes_verdict(names, stat, thr, adv)
         out.append((c, v.m, g))
     return out
 
