@@ -210,10 +210,8 @@ class FitResiduals:
 def sky_sigma_of(session: Session) -> tuple[np.ndarray, bool]:
     """Per-sighting sky sigma (N, 2) rad: the session's columns (azimuth times cos E) or 1 arcsec
     (the factor graph's nominal unit), and whether the session gave them."""
-    if session.sigma_az is not None and session.sigma_el is not None:
-        sig = np.stack(
-            [np.asarray(session.sigma_az) * np.cos(session.theo_el), session.sigma_el], -1
-        )
+    sig = session.sky_sigma_rad()
+    if sig is not None:
         return sig.astype(float), True
     return np.full((session.n, 2), ARCSEC), False
 

@@ -155,11 +155,8 @@ class SightingData:
         ``latency`` (:meth:`Session.latency_rates`: 0.8 s at 10^6 sightings that a model
         without it does not pay; ``rate`` None); without, always."""
         n = session.n
-        if session.sigma_az is not None and session.sigma_el is not None:
-            sig = np.stack(
-                [np.asarray(session.sigma_az) * np.cos(session.theo_el), session.sigma_el], -1
-            )
-        else:
+        sig = session.sky_sigma_rad()
+        if sig is None:
             s = NOMINAL_SIGMA_ARCSEC * ARCSEC if sigma_rad is None else sigma_rad
             sig = np.full((n, 2), float(s))
         return cls(

@@ -1270,13 +1270,13 @@ def _ekf_noise(
     """The EKF's run at its noise level: ``sigma_arcsec``, else the session's sigma columns,
     else estimated from a pilot run (:func:`ekf`'s docstring). Returns the run's output, the
     per-sighting variances ``R_diag`` (N, 2, rad^2) and where the noise came from."""
-    cos_el = np.cos(s.theo_el)
+    sky = s.sky_sigma_rad()
     if sigma_arcsec is not None:
         R_diag = np.full((s.n, 2), (sigma_arcsec * ARCSEC) ** 2)
         sigma_source = "argument"
         out = run(R_diag)
-    elif s.sigma_az is not None and s.sigma_el is not None:
-        R_diag = np.stack([(s.sigma_az * cos_el) ** 2, s.sigma_el**2], -1)
+    elif sky is not None:
+        R_diag = sky**2
         sigma_source = "session"
         out = run(R_diag)
     else:

@@ -184,10 +184,8 @@ class Data:
     def __post_init__(self) -> None:
         sig = []
         for s in self.sessions:
-            if s.sigma_az is not None and s.sigma_el is not None:
-                sig.append(np.stack([np.asarray(s.sigma_az) * np.cos(s.theo_el), s.sigma_el], -1))
-            else:
-                sig.append(np.full((s.n, 2), ARCSEC))
+            own = s.sky_sigma_rad()
+            sig.append(np.full((s.n, 2), ARCSEC) if own is None else own)
         self.sigma = np.concatenate(sig).reshape(-1) if sig else np.zeros(0)
         if self.group is None:
             self.group = star_groups(self.sessions)

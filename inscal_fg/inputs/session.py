@@ -154,6 +154,13 @@ class Session:
             return self.attitude_rates()
         return None
 
+    def sky_sigma_rad(self) -> np.ndarray | None:
+        """The sigma columns on the sky, (N, 2) rad: azimuth times cos E (the theodolite's
+        elevation), elevation; None when the session has no sigma columns."""
+        if self.sigma_az is None or self.sigma_el is None:
+            return None
+        return np.stack([np.asarray(self.sigma_az) * np.cos(self.theo_el), self.sigma_el], -1)
+
     def residual_and_jacobian(
         self,
         x: np.ndarray,
