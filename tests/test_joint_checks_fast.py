@@ -94,3 +94,30 @@ def test_views_take_the_solves_jacobian(case):
         assert a.J is not None and b.J is not None
         assert float(np.max(np.abs(a.J - b.J))) <= 1e-9 * float(np.max(np.abs(b.J)))
         np.testing.assert_array_equal(a.r, b.r)
+
+
+@pytest.mark.parametrize("params", [LEVEL9, EULER9], ids=["level", "euler"])
+def test_model_dependence_of_one_session_is_the_single_runs(params):
+    """The joint check's terms that depend on the INS model, on one session, are the single
+    run's (checks.model_dependence: the other fit's sigmas at this fit's s0), through both
+    other fits (the Gauss-Newton shortcut and the full joint solve). The paper preset has no
+    sigma columns, so each other fit estimates its own noise level (s0 about 10 here): that
+    scaling was once applied on top of this fit's s0, which made the joint sigma_other about
+    ten times the single run's and its z about ten times smaller."""
+    from inscal_fg import checks, factors
+
+    table, _ = simulate(preset("paper"), 1)
+    s = session_from_frame(table, path="a.csv")
+    model = Model("level" if params is LEVEL9 else "euler", params)
+    e1 = factors.solve(s, model)
+    single = checks.model_dependence(e1, checks.fit_other_model(s, e1))
+    assert single and single[0]["z"] is not None  # the case carries a dependent term
+    ej = joint.solve_joint([s], model)
+    gn = joint_checks.other_model_gauss_newton(ej, [s], {})
+    full = joint_checks.other_model_fit(ej, [s], {})[0]
+    for e2 in (gn, full):
+        got = joint_checks.joint_model_dependence(ej, e2)
+        assert [d["name"] for d in got] == [d["name"] for d in single]
+        for a, b in zip(got, single, strict=True):
+            assert a["sigma_other"] == pytest.approx(b["sigma_other"], rel=1e-4)
+            assert a["z"] == pytest.approx(b["z"], rel=1e-4)

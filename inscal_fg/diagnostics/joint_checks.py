@@ -471,6 +471,7 @@ class OtherFit:
     identifiability: dict[str, Any]
     zz: list[float]
     steps: int
+    variance_factor: float = 1.0  # what ``cov`` was multiplied by (its own s0^2, or 1)
 
     def sigma_arcsec(self) -> np.ndarray:
         return np.sqrt(np.clip(np.diag(self.cov), 0.0, None)) / ARCSEC
@@ -635,14 +636,16 @@ def _other_fit(other, names, x, H, free, zz, n_kept, n_null, sessions, steps) ->
     except np.linalg.LinAlgError:
         cov[:] = np.nan
     given = all(s.sigma_az is not None and s.sigma_el is not None for s in sessions)
+    factor = 1.0
     if not given:
         dof = max(2 * n_kept - (K - n_null), 1)
-        cov *= sum(zz) / dof
+        factor = sum(zz) / dof
+        cov *= factor
     try:
         ident = analyze(H, names)
     except Exception:  # an information the analysis cannot read: no verdict from it
         ident = {}
-    return OtherFit(other, names, x, cov, ident, zz, steps)
+    return OtherFit(other, names, x, cov, ident, zz, steps, factor)
 
 
 def ins_model_deltas(est: Any, sessions: list[Session], options: dict[str, Any]):
@@ -713,10 +716,13 @@ def _drift_delta(est: Any, e2: Any, sessions, kept_sessions, m: int) -> dict[str
 def joint_model_dependence(est: Any, e2: Any) -> list[dict[str, Any]]:
     """:func:`inscal_fg.checks.model_dependence` on a joint answer ``est`` and the other INS
     model's joint fit ``e2`` (labels; each entry also names its ``session``, None when
-    shared). ``e2`` is solved with the sigmas trusted: its sigmas are put at ``est``'s s0."""
+    shared). ``e2``'s sigmas are put at ``est``'s s0, as the single run's check puts them
+    (:func:`inscal_fg.checks.model_dependence`: the other fit's information over ``est``'s
+    s0^2): its own noise scaling, where its solve applied one (no sigma columns: the noise
+    is estimated), is taken out first (:func:`_unit_sigma`)."""
 
     id1, id2 = est.identifiability or {}, e2.identifiability or {}
-    sig1, sig2 = est.sigma_arcsec(), e2.sigma_arcsec() * (est.s0 or 1.0)
+    sig1, sig2 = est.sigma_arcsec(), _unit_sigma(e2) * (est.s0 or 1.0)
     ill = set()
     for wd in id1.get("weak_directions", []):
         if not wd.get("null"):
@@ -740,6 +746,17 @@ def joint_model_dependence(est: Any, e2: Any) -> list[dict[str, Any]]:
             out.append({**rec, "value_other": v2, "sigma_other": float(sig2[q2]), "z": z})
     out.sort(key=lambda d: -(math.inf if d["z"] is None else d["z"]))
     return out
+
+
+def _unit_sigma(e2: Any) -> np.ndarray:
+    """The other fit's sigmas (arcsec) at a variance factor of 1: without the scaling by its own
+    noise level that its solve applied where the noise was estimated (an :class:`OtherFit`'s
+    ``variance_factor``; a joint solve's ``s0`` where its ``noise_level`` says ``applied``)."""
+    sig = e2.sigma_arcsec()
+    if isinstance(e2, OtherFit):
+        return sig / math.sqrt(e2.variance_factor) if e2.variance_factor > 0 else sig
+    applied = bool(((e2.info or {}).get("noise_level") or {}).get("applied"))
+    return sig / e2.s0 if applied and e2.s0 else sig
 
 
 def ins_model_checks(est, sessions, options, drifting: dict[int, bool]):
