@@ -273,3 +273,85 @@ def test_plot_folder_and_report_have_the_pointing_figure(tmp_path, capsys):
     page = (tmp_path / "r.html").read_text()
     assert 'id="fig-pointing"' in page and 'id="stars-table"' in page
     assert page.count('<tr class="') >= 80
+
+
+# --------------------------------------------------------------------------------------------
+# a CSV session without INS columns is a fixed mount
+# --------------------------------------------------------------------------------------------
+CSV_COLUMNS = ("t_s", "theo_az_deg", "theo_el_deg", "ref_az_deg", "ref_el_deg")
+
+
+def _fixed_csv(path: Path, s, rows: slice = slice(None), extra: dict | None = None) -> Path:
+    """The simulated fixed-mount session ``s`` as a CSV file with no INS column."""
+    cols = {
+        "t_s": s.t_s,
+        "theo_az_deg": np.degrees(s.theo_az),
+        "theo_el_deg": np.degrees(s.theo_el),
+        "ref_az_deg": np.degrees(s.ref_az),
+        "ref_el_deg": np.degrees(s.ref_el),
+        **(extra or {}),
+    }
+    idx = np.arange(s.n)[rows]
+    lines = [",".join(cols)] + [",".join(repr(float(cols[c][i])) for c in cols) for i in idx]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_csv_without_ins_columns_is_a_fixed_mount_fitted_as_the_session(tmp_path, capsys):
+    """The same sightings as the in-memory fixed-mount session give the same fit from a CSV
+    without INS columns (attitude read as zero), and every output says fixed mount: the mount
+    of the session and of the JSON, the table's header without INS words, the mount's terms
+    by default (THEODOLITE_PARAMS), and the checks that apply to a mount with real times."""
+    from inscal_fg.session import read_session
+
+    s, _ = fixed_mount_session(5, n=120)
+    csv = _fixed_csv(tmp_path / "fixed.csv", s)
+    got = read_session(csv)
+    assert (got.mount, got.no_ins, got.times) == ("fixed", True, "seconds")
+    assert got.subset(np.arange(5)).mount == "fixed"  # a subset keeps it
+    assert not np.any(got.roll) and not np.any(got.pitch) and not np.any(got.heading)
+    assert got.warnings == []  # an all-zero heading is no "radians by mistake"
+    model = Model("euler", THEODOLITE_PARAMS)
+    want = factors.solve(s, model)
+    js = tmp_path / "r.json"
+    rc, out, err = _run(capsys, [csv, "--methods", "factor_graph", "--json", js])
+    assert rc == 0, err
+    obj = json.loads(js.read_text())
+    assert obj["mount"] == "fixed" and obj["sessions"][0]["mount"] == "fixed"
+    assert obj["model"]["params"] == list(THEODOLITE_PARAMS)
+    fg = obj["estimators"]["factor_graph"]["params"]
+    for j, p in enumerate(THEODOLITE_PARAMS):
+        assert fg[p]["value"] == pytest.approx(want.x[j] / factors.ARCSEC, abs=1e-6)
+    assert "fixed mount" in out and not any(w in out for w in INS_WORDS)
+    assert obj["checks"]["items"]["ins_model"]["status"] == "not_applicable"
+    assert obj["checks"]["items"]["whiteness"]["status"] != "not_applicable"  # real times
+
+
+def test_joint_run_of_two_csv_fixed_mount_nights(tmp_path, capsys):
+    """Two CSV nights of one fixed mount: a joint run of a fixed mount, the mount's terms."""
+    s, _ = fixed_mount_session(5, n=120)
+    a = _fixed_csv(tmp_path / "n1.csv", s, slice(0, 60))
+    b = _fixed_csv(tmp_path / "n2.csv", s, slice(60, None))
+    js = tmp_path / "j.json"
+    rc, out, err = _run(capsys, [a, b, "--methods", "factor_graph", "--json", js])
+    assert rc == 0, err
+    obj = json.loads(js.read_text())
+    assert obj["mount"] == "fixed" and [e["mount"] for e in obj["sessions"]] == ["fixed"] * 2
+    assert obj["model"]["params"] == list(THEODOLITE_PARAMS) and "fixed mount" in out
+
+
+@pytest.mark.parametrize("kind", ["one INS column", "rates without INS"])
+def test_partial_ins_columns_are_refused_in_one_line(tmp_path, capsys, kind):
+    """All three INS columns or none: one or two of them, or rate columns without them, is
+    one line naming the file, row 1 and the column, exit 2."""
+    s, _ = fixed_mount_session(5, n=40)
+    if kind == "one INS column":
+        extra, col = {"ins_roll_deg": np.zeros(s.n)}, "ins_pitch_deg"
+    else:
+        rates = ("ins_roll_rate_dps", "ins_pitch_rate_dps", "ins_heading_rate_dps")
+        extra, col = {c: np.zeros(s.n) for c in rates}, rates[0]
+    csv = _fixed_csv(tmp_path / "p.csv", s, extra=extra)
+    rc, out, err = _run(capsys, [csv, "--json", tmp_path / "r.json"])
+    lines = err.strip().splitlines()
+    assert rc == 2 and out == "" and len(lines) == 1 and not (tmp_path / "r.json").exists()
+    assert lines[0].startswith(f"error: {csv}:1:{col}: ")

@@ -366,7 +366,7 @@ def build_model(
         names = tuple(n.strip() for n in args.params.replace(" ", ",").split(",") if n.strip())
         if not names:
             raise InputError(located(None, None, "--params", "empty list", "name parameters"))
-    elif session.source_format == "tpoint":
+    elif session.mount == "fixed":  # no INS: the theodolite's (the mount's) terms only
         names = THEODOLITE_PARAMS
     else:
         names = DEFAULT_PARAMS[args.ins_model]

@@ -860,7 +860,7 @@ def run(
             hold_warning(f"{err} -- not a truth file of this tool, ignored (--no-truth "
                          "silences this)")  # fmt: skip
             truths.append(None)
-    tpoint = all(s.source_format == "tpoint" for s in sessions)
+    tpoint = all(s.mount == "fixed" for s in sessions)  # the mount's terms by default
     held: dict[str, float] = {}
     if args.model:  # the file's terms for every instrument, its '=' terms held
         (model, held), qualified = model_from_file(args, sessions), []

@@ -1019,7 +1019,7 @@ def check_latency(session: Session, fr: FitResiduals, model: Model) -> Check:
 
     if LATENCY in model.params:
         return na("latency is estimated")
-    if session.source_format == "tpoint":
+    if session.mount == "fixed":
         return na("a static mount: no INS, no delay")
     if fr.A is None:
         return na("a time-varying fit: the delay test needs a constant fit")

@@ -80,6 +80,8 @@ class Session:
     """(N, 3) rates of the reported roll, pitch, heading (rad/s) from the optional columns
     ``ins_*_rate_dps``, or None (then :meth:`attitude_rates` interpolates the INS series)."""
     times: str = "seconds"
+    no_ins: bool = False
+    """True for a CSV session without the three INS columns: a fixed mount (attitude zero)."""
     indat_records: tuple[Session, np.ndarray] | None = field(
         default=None, repr=False, compare=False
     )
@@ -97,9 +99,10 @@ class Session:
 
     @property
     def mount(self) -> str:
-        """``fixed`` for a session without INS columns (a TPOINT INDAT run: a telescope or a
-        theodolite on the ground, attitude zero), else ``ship``."""
-        return "fixed" if self.source_format == "tpoint" else "ship"
+        """``fixed`` for a session without INS columns (a TPOINT INDAT run, a CSV file without
+        ``ins_roll_deg``, ``ins_pitch_deg`` and ``ins_heading_deg``: a telescope or a theodolite
+        on the ground, attitude zero), else ``ship``."""
+        return "fixed" if self.source_format == "tpoint" or self.no_ins else "ship"
 
     @property
     def index_times(self) -> bool:
@@ -206,6 +209,7 @@ class Session:
             sha256=self.sha256,
             ins_rate=pick(self.ins_rate),
             times=self.times,
+            no_ins=self.no_ins,
         )
         out._rate_parent = (self, mask)  # the rates of the whole series, when asked
         return out
@@ -392,7 +396,10 @@ REQUIRED_COLUMNS: tuple[str, ...] = (
     "ins_pitch_deg",
     "ins_heading_deg",
 )
-"""Columns every session file must have (besides a time and a reference)."""
+"""Columns every session file must have (besides a time and a reference); a file without all
+three INS columns is a fixed mount (:data:`INS_COLUMNS`), read with attitude zero."""
+INS_COLUMNS: tuple[str, ...] = ("ins_roll_deg", "ins_pitch_deg", "ins_heading_deg")
+"""The INS attitude columns: all three (a ship), or none (a fixed mount)."""
 TIME_COLUMNS: tuple[str, ...] = ("utc", "t_s")
 REF_COLUMNS: tuple[str, ...] = ("ref_az_deg", "ref_el_deg")
 STAR_COLUMNS: tuple[str, ...] = (
@@ -1506,6 +1513,18 @@ def session_from_frame(
         _fail(path, 2, None, "the file has a header but no sightings", "add one row per sighting")
     warnings_out: list[str] = []
     where = path if path is not None else "session"
+    no_ins = not set(frame.columns) & set(INS_COLUMNS)
+    if no_ins:  # a fixed mount: no INS, its attitude is zero (docs/conventions.md)
+        rates = [c for c in RATE_COLUMNS if c in frame.columns]
+        if rates:
+            _fail(
+                path,
+                1,
+                rates[0],
+                "INS rate column in a session without INS attitude columns",
+                "add ins_roll_deg, ins_pitch_deg and ins_heading_deg, or remove the rates",
+            )
+        frame = frame.assign(**dict.fromkeys(INS_COLUMNS, 0.0))
     columns = set(frame.columns)
     has_ref, has_radec, star_mode = _check_header(frame, path, where, warnings_out)
     frame, rows = _drop_repeated_rows(frame, rows, where, warnings_out)
@@ -1566,6 +1585,7 @@ def session_from_frame(
         extra=extra,
         warnings=warnings_out,
         source_format="csv",
+        no_ins=no_ins,
         ins_rate=np.stack([v[c] * _DEG for c in RATE_COLUMNS], -1)
         if RATE_COLUMNS[0] in v
         else None,
@@ -2072,7 +2092,9 @@ def _direction_checks(
     not fit the reference at all (wrong units, signs or columns)."""
     if len(rows) < 2:
         return
-    given = {"theo_az_deg": theo_az, "ins_heading_deg": heading}
+    given = {"theo_az_deg": theo_az}
+    if np.any(v["ins_heading_deg"] != 0.0):  # all zero (a fixed mount) is zero in any unit
+        given["ins_heading_deg"] = heading
     if not star_mode:
         given["ref_az_deg"] = ref_az
     suspects = [c for c in given if np.all(np.abs(v[c]) <= 2 * np.pi)]

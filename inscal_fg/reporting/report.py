@@ -767,10 +767,11 @@ def format_table(comp: Comparison, numbers: dict[str, Any] | None = None) -> str
         name += " (the bundled example)"
     span = f" over {s['span_s']:.0f} s" if s["span_s"] is not None else ""
     ins = f"INS model {obj['model']['ins_model']}; "
-    if s["format"] == "tpoint":  # a fixed mount: no attitude; times only from sidereal times
+    if comp.session.mount == "fixed":  # no attitude (a TPOINT run or a CSV without INS)
         ins = "fixed mount; " + (
             "times are observation indices; " if comp.session.index_times else ""
         )
+    if s["format"] == "tpoint":  # its times only from sidereal times
         real = _tpoint_has_times(comp.session)
         span = f" over {s['span_s']:.0f} s of sidereal time" if real and s["span_s"] else ""
     lines += _wrap(
