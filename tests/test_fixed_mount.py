@@ -112,6 +112,25 @@ def test_joint_fixed_mount_run_gets_the_sky_check(tmp_path, capsys):
     assert "fixed mount" in out and re.search(r"\bINS\b", out) is None
 
 
+def test_joint_fixed_mount_report_lists_every_sessions_stars(tmp_path, capsys):
+    """A joint fixed-mount run's report has the star listing, as a single run's: every record
+    of every session, numbered by session, the same rows as ``--list-stars`` prints."""
+    k2 = tmp_path / "k2.dat"
+    k2.write_bytes(KE.read_bytes())
+    page = tmp_path / "j.html"
+    rc, out, err = _run(capsys, [KE, k2, "--azimuth-zero", "south", "--report", page,
+                                 "--list-stars"])  # fmt: skip
+    assert rc == 0, err
+    html = page.read_text()
+    rows = re.findall(r'data-record="(\d+)" data-session="(\d+)"', html)
+    assert len(rows) == 160 and {s for _, s in rows} == {"1", "2"}
+    assert rows[0] == ("1", "1") and rows[-1] == ("80", "2")
+    flagged_page = html.count('<tr class="flagged"')
+    flagged_text = re.search(r"(\d+) stars, (\d+) flagged", out)
+    assert flagged_text and int(flagged_text.group(1)) == 160
+    assert flagged_page == int(flagged_text.group(2))
+
+
 # --------------------------------------------------------------------------------------------
 # the sky check
 # --------------------------------------------------------------------------------------------

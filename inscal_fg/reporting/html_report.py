@@ -336,7 +336,12 @@ def derived_rows(ests: dict[str, Any], fg: dict[str, Any] | None) -> list[str]:
     return rows
 
 
-def render(numbers: dict[str, Any], comp: Comparison | None = None, table: Any = None) -> str:
+def render(
+    numbers: dict[str, Any],
+    comp: Comparison | None = None,
+    table: Any = None,
+    stars: list[dict[str, Any]] | None = None,
+) -> str:
     """The report's HTML text, of any run, from its JSON object (``numbers``: the ``--json``
     object with the ``checks``, ``previous`` and ``prior_from`` blocks and whatever keys later
     versions add) and what the figures are drawn from: ``comp`` (the
@@ -344,7 +349,9 @@ def render(numbers: dict[str, Any], comp: Comparison | None = None, table: Any =
     figures) or ``table`` (the joint residual table,
     :func:`inscal_fg.joint_outputs.residual_table`: the sky RMS per session and instrument,
     and the figures). One template, ``report.html.j2``, of which one session is the one-group
-    case: the joint parts render when the JSON has a ``joint`` block."""
+    case: the joint parts render when the JSON has a ``joint`` block. ``stars``: the star
+    listing's rows of a joint run (:func:`inscal_fg.pointing.joint_star_rows`, each with its
+    ``session``); a single run's are made from ``comp``."""
     ests = numbers["estimators"]
     ok = [m for m, e in ests.items() if e.get("status") == "ok"]
     fg = ests.get("factor_graph") if ests.get("factor_graph", {}).get("status") == "ok" else None
@@ -364,8 +371,8 @@ def render(numbers: dict[str, Any], comp: Comparison | None = None, table: Any =
         title = title.replace("calibration report", "pointing model report").replace(
             "Calibration report", "Pointing model report"
         )
-    stars = []
-    if comp is not None and (fixed or "--list-stars" in numbers.get("command", [])):
+    stars = list(stars or [])
+    if not stars and comp is not None and (fixed or wants_stars(numbers)):
         from .pointing import star_rows
 
         stars = star_rows(comp)
@@ -411,12 +418,22 @@ def render(numbers: dict[str, Any], comp: Comparison | None = None, table: Any =
     return environment().get_template("report.html.j2").render(**ctx)
 
 
+def wants_stars(numbers: dict[str, Any]) -> bool:
+    """Whether the report lists the stars: a fixed mount's always, a ship's with
+    ``--list-stars``."""
+    return numbers.get("mount") == "fixed" or "--list-stars" in numbers.get("command", [])
+
+
 def write_report(
-    path: str, numbers: dict[str, Any], comp: Comparison | None = None, table: Any = None
+    path: str,
+    numbers: dict[str, Any],
+    comp: Comparison | None = None,
+    table: Any = None,
+    stars: list[dict[str, Any]] | None = None,
 ) -> None:
     """Render the report (:func:`render`) and write it atomically (UTF-8; an output of the
     run's transaction, all or none with the others)."""
-    atomic_write_text(path, render(numbers, comp, table))
+    atomic_write_text(path, render(numbers, comp, table, stars))
 
 
 # --------------------------------------------------------------------------------------------

@@ -277,11 +277,16 @@ def write_tpoint(res: RunResult, path: str) -> list[str]:
 
 def write_html_report(res: RunResult, path: str) -> list[str]:
     """``--report``: the HTML report (one template for every run: docs/calibrations.md)."""
-    from .html_report import write_report  # the report stack loads for --report only
+    from .html_report import wants_stars, write_report  # the report stack: --report only
 
     with res.step("writing the report"):
         if res.joint:
-            write_report(path, res.numbers, table=res.residual_table())
+            stars = None
+            if wants_stars(res.numbers):  # every session's stars, numbered by session
+                from .pointing import joint_star_rows
+
+                stars = joint_star_rows(res.residual_table(), res.sessions, res.est.s0)
+            write_report(path, res.numbers, table=res.residual_table(), stars=stars)
         else:
             write_report(path, res.numbers, res.comp)
     return []
