@@ -53,6 +53,7 @@ FOLDER_OF: dict[str, str] = {
     "process": "estimation",
     "report": "reporting",
     "resonance": "diagnostics",
+    "result_object": "reporting",
     "results": "estimation",
     "selection": "estimation",
     "session": "inputs",
@@ -61,6 +62,7 @@ FOLDER_OF: dict[str, str] = {
     "staging": "estimation",
     "stdio": "inputs",
     "terms": "model",
+    "table": "reporting",
     "tpoint": "inputs",
     "writers": "reporting",
 }

@@ -4,11 +4,12 @@ Every case of ``scripts/make_golden_outputs.py`` (the cases of ``scripts/make_go
 bundled example, the presets, a random walk, star sessions, the MMT INDAT run with a ``.mod``
 model, a two-instrument and a two-night joint run, one named instrument; plus a joint run of two
 fixed-mount nights, a joint random walk and a run of two methods with a prior) is run again here
-and its ``--json`` text and its table compared with ``tests/golden/outputs/CASE.json`` and
-``CASE.txt`` exactly: every key, in order, every value (floats by their ``repr``), every byte of
-the table; only the run times, the version and the absolute paths are masked. It pins what a
-restructuring of the outputs (issue 22: one result builder and one table writer) must keep
-(tests/golden/README.md says when the files may be regenerated).
+and its ``--json`` object and its table compared with ``tests/golden/outputs/CASE.json`` and
+``CASE.txt`` exactly: every key and every value (floats bit for bit; the order of an object's
+keys is not compared, see :func:`json_differences`), every byte of the table; only the run
+times, the version and the absolute paths are masked. It pins what a restructuring of the
+outputs (issue 22: one result builder and one table writer) must keep (tests/golden/README.md
+says when the files may be regenerated).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import importlib.util
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -47,6 +49,33 @@ def _diff(got: str, want: str, what: str) -> str:
     return "\n".join(lines[:60])
 
 
+def json_differences(got: Any, want: Any, where: str = "") -> list[str]:
+    """Every place where ``got`` differs from ``want``: a key missing or added, a value not
+    exactly equal (floats bit for bit, ``1`` is not ``1.0`` nor ``true``), a list of another
+    length or order. The order of an object's keys is not compared: JSON objects are unordered,
+    and the one result builder writes both kinds of run in one order (tests/golden/README.md)."""
+    if isinstance(want, dict):
+        if not isinstance(got, dict):
+            return [f"{where}: {got!r} is not an object"]
+        out = [f"{where}.{k}: missing" for k in want if k not in got]
+        out += [f"{where}.{k}: added" for k in got if k not in want]
+        for k in want:
+            if k in got:
+                out += json_differences(got[k], want[k], f"{where}.{k}")
+        return out
+    if isinstance(want, list):
+        if not isinstance(got, list) or len(got) != len(want):
+            return [f"{where}: {str(got)[:200]} != {str(want)[:200]}"]
+        out = []
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            out += json_differences(g, w, f"{where}[{i}]")
+        return out
+    same_nan = isinstance(want, float) and isinstance(got, float) and got != got and want != want
+    if type(got) is not type(want) or (got != want and not same_nan):
+        return [f"{where}: {got!r} != {want!r}"]
+    return []
+
+
 @pytest.fixture(scope="module")
 def sim_cache() -> dict:
     return {}
@@ -57,9 +86,8 @@ def test_golden_outputs(case, tmp_path_factory, sim_cache):
     pj, pt = mgo.paths_of(case.name)
     got_json, got_text = mgo.outputs(case, tmp_path_factory.mktemp(case.name), sim_cache)
     want_json, want_text = pj.read_text(), pt.read_text()
-    assert got_json == want_json, f"{case.name}: the JSON changed:\n" + _diff(
-        got_json, want_json, pj.name
-    )
+    diff = json_differences(json.loads(got_json), json.loads(want_json), case.name)
+    assert not diff, f"{case.name}: the JSON changed:\n" + "\n".join(diff[:40])
     assert got_text == want_text, f"{case.name}: the table changed:\n" + _diff(
         got_text, want_text, pt.name
     )
@@ -72,6 +100,21 @@ def test_every_case_has_its_two_files():
         pj, pt = mgo.paths_of(c.name)
         assert pt.read_text().strip(), c.name  # every case printed a table
         assert "estimators" in json.loads(pj.read_text()), c.name
+
+
+def test_json_differences_sees_every_change_but_key_order():
+    want = {"a": {"v": 1.0, "s": None, "ok": True}, "rows": [3, 5]}
+    assert json_differences({"rows": [3, 5], "a": {"ok": True, "s": None, "v": 1.0}}, want) == []
+    for bad in (
+        {"a": {"v": 1.0 + 2**-52, "s": None, "ok": True}, "rows": [3, 5]},
+        {"a": {"v": 1, "s": None, "ok": True}, "rows": [3, 5]},
+        {"a": {"v": 1.0, "s": None, "ok": 1}, "rows": [3, 5]},
+        {"a": {"v": 1.0, "s": 0.0, "ok": True}, "rows": [3, 5]},
+        {"a": {"v": 1.0, "s": None, "ok": True}, "rows": [5, 3]},
+        {"a": {"v": 1.0, "s": None}, "rows": [3, 5]},
+        {"a": {"v": 1.0, "s": None, "ok": True, "new": 0}, "rows": [3, 5]},
+    ):
+        assert json_differences(bad, want), bad
 
 
 def test_the_masks_keep_what_they_must():

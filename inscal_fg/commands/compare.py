@@ -49,16 +49,9 @@ from ..plumbing.errors import EstimationError, InputError, located
 from ..plumbing.guard import hold_warning, release_warnings
 from ..plumbing.outputs import protect, same_file, to_stdout
 from ..reporting import writers
-from ..reporting.report import (
-    IMAGE_SUFFIXES,
-    METHOD_ORDER,
-    Comparison,
-    MethodRun,
-    build_json,
-    format_table,
-    load_truth,
-    truth_path_for,
-)
+from ..reporting.report import IMAGE_SUFFIXES, load_truth, truth_path_for
+from ..reporting.result_object import METHOD_ORDER, Comparison, MethodRun, build_json
+from ..reporting.table import format_table
 from .command import (  # noqa: F401
     FIGURE_OPTIONS,
     STRICT_EXIT,
@@ -1084,7 +1077,7 @@ def write(
                                progress=progress.step)  # fmt: skip
     writers.write_all(result)  # every output asked for, each by its one registered writer
     if not args.quiet:  # (quiet too when an output goes to standard output)
-        sys.stdout.write(format_table(comp, numbers))
+        sys.stdout.write(format_table(numbers, comp.session))
         if "term_selection" in numbers or "cross_validation" in numbers:
             from ..estimation.selection import format_lines
 

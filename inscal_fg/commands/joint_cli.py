@@ -13,42 +13,32 @@ import os
 import stat
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
-from .. import __version__
 from ..calfile import joint_calibration
 from ..calfile.calibration import format_previous
 from ..diagnostics.checks import to_ins_model
 from ..diagnostics.joint_checks import choose_auto, instruments_of, run_joint_checks
 from ..estimation import joint
 from ..estimation.joint import solve  # noqa: F401
-from ..estimation.results import METHOD_LABELS
 from ..inputs.stdio import STDIN_NAME, resolve
 from ..inputs.tpoint import model_params, read_model
-from ..model.frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
-from ..model.identifiability import WEAK_SIGMA_ARCSEC
+from ..model.frames import DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
 from ..model.priors import parse_prior
 from ..plumbing.errors import InputError, located
 from ..plumbing.guard import hold_warning, release_warnings
 from ..plumbing.outputs import protect, same_file, to_stdout
 from ..reporting import writers
-from ..reporting.report import (
-    METHOD_ORDER,
-    Comparison,
-    MethodRun,
-    _wrap,
-    combination_text,
-    load_truth,
-    method_numbers,
-    pm_text,
-    session_span,
-    tilt_derived,
-    truth_path_for,
+from ..reporting.report import METHOD_ORDER, MethodRun, load_truth, truth_path_for
+from ..reporting.result_object import (  # noqa: F401 (truth_table: re-exported)
+    ReferenceGroup,
+    build_joint_json,
+    truth_table,
 )
+from ..reporting.result_object import build_joint_json as build_json  # noqa: F401
+from ..reporting.table import REFERENCES, format_table, reference_lines  # noqa: F401
 from . import command
 from .command import check_outputs, masked_session, mount_numbers, read_input
 
@@ -89,10 +79,6 @@ def wants_joint(args: argparse.Namespace) -> bool:
 
 JOINT_RUNS = "joint runs (several sessions or instruments)"
 """How a refusal names the kind of run (docs/compare.md, the option table)."""
-
-
-REFERENCES: tuple[str, ...] = ("kalman_paper", "ekf")
-"""The reference filters a joint run runs on each (session, instrument) group."""
 
 
 def joint_methods(args: argparse.Namespace) -> list[str]:
@@ -200,214 +186,9 @@ def parse_priors(items: list[str]) -> dict[str, tuple[float, float]]:
     return out
 
 
-def truth_table(truths: list[dict | None], plan: joint.Plan) -> dict[str, float]:
-    """True values of the labels from the sessions' truth files (``params`` by unqualified
-    INS name and ``NAME@INSTRUMENT``, or plain names for one unnamed instrument)."""
-    out: dict[str, float] = {}
-    for label, (base, inst, sess) in zip(plan.names, plan.parts, strict=True):
-        pool = [truths[sess - 1]] if sess else truths
-        vals = []
-        for t in pool:
-            if t is None:
-                vals = []
-                break
-            p = t.get("params", {})
-            key = joint.make_label(base, inst, None)
-            if key in p:
-                vals.append(float(p[key]))
-            elif inst is None and base in p:
-                vals.append(float(p[base]))
-            else:
-                vals = []
-                break
-        if vals and max(vals) - min(vals) < 1e-9:
-            out[label] = vals[0]
-    return out
-
-
-def build_json(
-    est: joint.JointEstimate,
-    *,
-    command: list[str],
-    model: Model,
-    robust: str,
-    paths: list[str],
-    truths: list[dict | None],
-    truth_files: list[str | None],
-    per_session: list[str],
-    shared: list[str],
-    reads: list | None = None,
-) -> dict[str, Any]:
-    """The joint ``--json`` object (docs/joint.md, key by key); ``reads``, the sessions as
-    read, add each session's span, format and warnings to its ``sessions`` entry."""
-    ident = est.identifiability
-    sig = est.sigma_arcsec()
-    truth = truth_table(truths, est.plan)
-    params: dict[str, Any] = {}
-    for q, (label, (base, inst, sess)) in enumerate(zip(est.names, est.plan.parts, strict=True)):
-        status = ident["status"][label]
-        rec = {
-            "value": float(est.x[q] / ARCSEC) if status != "undetermined" else None,
-            "sigma": float(sig[q]) if status != "undetermined" else None,
-            "status": status,
-            "name": base,
-            "instrument": inst,
-            "session": sess,
-        }
-        if label in est.series:
-            rec["random_walk"] = {
-                "value_is": "mean over the sightings",
-                "series": est.series[label],
-            }
-        if label in (est.info.get("process") or {}):  # a constant plus a process
-            rec["process"] = dict(est.info["process"][label])
-            if status == "undetermined":  # its constant is a gauge value, not an estimate
-                rec["process"]["constant"] = {"value": None, "sigma": None}
-        if label in truth:
-            rec["truth"] = truth[label]
-            if rec["value"] is not None:
-                rec["error"] = rec["value"] - truth[label]
-        params[label] = rec
-    sessions = []
-    for m, block in enumerate(est.sessions):
-        own = [
-            lab
-            for lab, (_, inst, sess) in zip(est.names, est.plan.parts, strict=True)
-            if sess == m + 1 or (sess is None and _seen(est.plan, lab, m))
-        ]
-        sessions.append(
-            {
-                **block,
-                "file": paths[m],
-                "truth_file": truth_files[m],
-                "parameters": {lab: params[lab] for lab in own},
-            }
-        )
-    shared_labels = [lab for lab, p in zip(est.names, est.plan.parts, strict=True) if p[2] is None]
-    if reads is not None:  # the sessions' span, format and reader warnings, as one session's
-        for entry, s in zip(sessions, reads, strict=True):
-            entry.update(
-                {"format": s.source_format, **session_span(s), "warnings": list(s.warnings)}
-            )
-    return {
-        "inscal_fg_version": __version__,
-        "command": list(command),
-        "joint": {
-            "n_sessions": len(paths),
-            "instruments": [i for i in est.plan.instruments if i is not None],
-            "naming": "NAME@INSTRUMENT#SESSION",
-            "per_session": sorted({p[0] for p in est.plan.parts if p[2] is not None}),
-            "shared_labels": shared_labels,
-            "n_sightings": est.info["n_sightings"],
-            "n_used": est.info["n_used"],
-            "dof": est.info["dof"],
-            "s0": est.s0,
-            "sky_rms_arcsec": est.sky_rms_arcsec,
-            "rms_arcsec": est.rms_arcsec,
-            "rms_before_arcsec": est.info["rms_before_arcsec"],
-            "noise_level": est.info["noise_level"],
-            "warnings": est.info["warnings"],
-        },
-        "model": {
-            "ins_model": model.ins_model,
-            "params": list(model.params),
-            "labels": list(est.names),
-            "robust": robust,
-            "priors": est.info["priors"],
-            "per_session_option": list(per_session),
-            "shared_option": list(shared),
-        },
-        "parameters": params,
-        "sessions": sessions,
-        "estimators": {"factor_graph": estimator_entry(est, params)},
-        "identifiability": ident,
-    }
-
-
-def estimator_entry(est: joint.JointEstimate, params: dict[str, Any]) -> dict[str, Any]:
-    """``estimators.factor_graph`` of a joint run: the single run's entry (docs/compare.md)
-    over the labels. ``params`` carries each label's ``value``, ``sigma`` and ``status`` and
-    ``determined``, as a single run's entry does: an undetermined label's ``value`` is the
-    value the solver held it at (its sigma null), where the joint ``parameters`` block has
-    null; ``derived`` the tilt magnitude and azimuth of each instrument's pair (``I@T1``,
-    ``A_c_deg@T1``), likewise; the noise figures are the ``joint`` block's. No
-    ``rejected_rows``: row numbers are per session (``sessions[].rejected_rows``)."""
-
-    ident = est.identifiability
-    weak = float(ident.get("weak_sigma_arcsec", WEAK_SIGMA_ARCSEC))
-    out_params = {
-        lab: {
-            "value": float(est.x[est.names.index(lab)] / ARCSEC),
-            "sigma": rec["sigma"],
-            "status": rec["status"],
-            "determined": rec["status"] != "undetermined",
-        }
-        for lab, rec in params.items()
-    }
-    derived: dict[str, Any] = {}
-    for q, (base, inst, sess) in enumerate(est.plan.parts):
-        if base != "tilt_bow":
-            continue
-        other = joint.make_label("tilt_stbd", inst, sess)
-        if other not in params:
-            continue
-        j = est.names.index(other)
-        det = out_params[est.names[q]]["determined"] and out_params[other]["determined"]
-        C = np.asarray(est.cov)[np.ix_([q, j], [q, j])]
-        pair = tilt_derived(float(est.x[q]), float(est.x[j]), C, det, weak)
-        suffix = est.names[q][len("tilt_bow") :]
-        for key, rec in pair.items():
-            derived[key + suffix] = rec  # (undetermined: the held values', as a single run's)
-    r = est.residuals_rad
-    info = est.info
-    return {
-        "status": "ok",
-        "error": None,
-        "method": "factor_graph_joint",
-        "params": out_params,
-        "derived": derived,
-        "rms_arcsec": est.rms_arcsec,
-        "rms_all_arcsec": (
-            float(np.sqrt(np.mean(r**2))) / ARCSEC if r is not None and np.size(r) else None
-        ),
-        "rms_before_arcsec": info.get("rms_before_arcsec"),
-        "sky_rms_arcsec": est.sky_rms_arcsec,
-        "s0": est.s0,
-        "iterations": info.get("iterations"),
-        "time_s": info.get("time_s"),
-        "series": dict(est.series),
-        "details": {
-            k: info[k] for k in ("dof", "n_used", "noise_level", "warnings", "process") if k in info
-        }
-        | {"weak_sigma_arcsec": weak},
-    }
-
-
 # --------------------------------------------------------------------------------------------
 # The Kalman references on each (session, instrument) group (docs/joint.md)
 # --------------------------------------------------------------------------------------------
-@dataclass
-class ReferenceGroup:
-    """One (session, instrument) group of a joint run: the single-session problem the paper's
-    filter and the EKF solve. ``rows``: its sightings' positions in session ``session``
-    (1-based); ``model``: the joint model restricted to the group's terms (None: none);
-    ``keys``: each term's key in ``estimators.<method>.params`` (NAME + :attr:`qualifier`);
-    ``joint_labels``: the joint factor graph's label of the same term for these sightings."""
-
-    session: int
-    instrument: str | None
-    qualifier: str
-    rows: np.ndarray
-    sub: Any
-    model: Model | None
-    keys: dict[str, str]
-    joint_labels: dict[str, str]
-    opts: dict[str, Any] = field(default_factory=dict)
-    runs: dict[str, MethodRun] = field(default_factory=dict)
-    health: Any = None
-    entries: dict[str, dict[str, Any]] = field(default_factory=dict)
-    rejected: list[int] = field(default_factory=list)
-    """The rows of the group's session the joint factor graph rejected."""
 
 
 def group_qualifier(instrument: str | None, session: int, plan: joint.Plan) -> str:
@@ -520,9 +301,9 @@ def run_reference_groups(
 ) -> None:
     """Run the reference ``methods`` on every group (:func:`inscal_fg.compare.run_references`,
     the single run's runner: a filter's failure is its status, never the run's) and fill each
-    group's ``runs``, ``health`` (its filter-health check) and ``entries`` (the single run's
-    ``estimators.<method>`` entry of the group, :func:`inscal_fg.report.method_numbers`, its
-    RMS figures over the sightings the joint factor graph kept)."""
+    group's ``runs``, ``health`` (its filter-health check) and ``rejected`` (the rows the joint
+    factor graph rejected; the result object's entries of the group are the reporting
+    layer's, :func:`inscal_fg.result_object.group_entries`)."""
     for g in groups:
         skipped = {m: MethodRun(m, status="not_applicable", error=why)
                    for m in methods if (why := too_small(g, m))}  # fmt: skip
@@ -533,259 +314,6 @@ def run_reference_groups(
             ran, g.health = run_references(g.sub, g.model, todo, g.opts)
         g.runs = {m: ran[m] if m in ran else skipped[m] for m in methods}
         g.rejected = [int(r) for r in est.sessions[g.session - 1].get("rejected_rows") or []]
-        # what method_numbers reads of the factor graph's estimate: its rejected rows (the
-        # RMS figures are over the sightings it kept, as in a single run)
-        fg = MethodRun("factor_graph", estimate=SimpleNamespace(rejected_rows=g.rejected))  # type: ignore[arg-type]
-        comp = Comparison(
-            session=g.sub,
-            model=g.model or Model("euler", ()),
-            runs={"factor_graph": fg, **g.runs},
-            robust=g.opts["robust"],
-            priors=g.opts["priors"],
-            random_walk=g.opts["random_walk"],
-            knot_s=g.opts["knot_s"],
-        )
-        g.entries = {m: method_numbers(comp, run) for m, run in g.runs.items()}
-
-
-STATUS_ORDER = ("ok", "diverged", "failed", "not_applicable")
-
-
-def _where_text(g: ReferenceGroup, n_sessions: int) -> str:
-    parts = []
-    if n_sessions > 1 or g.instrument is None:
-        parts.append(f"session {g.session}")
-    if g.instrument is not None:
-        parts.append(str(g.instrument))
-    return " ".join(parts)
-
-
-def reference_entry(method: str, groups: list[ReferenceGroup], n_sessions: int) -> dict[str, Any]:
-    """``estimators.<method>`` of a joint run for a reference filter (docs/joint.md): the
-    single run's keys over every group, ``params``/``derived``/``series`` keyed by NAME plus
-    the group's qualifier (``droll@T1``, ``c@T1``, ``I@T1``), and ``groups`` (each group's
-    own entry, plain names). ``status``: the groups' one status, else ``ok`` when a group
-    has an estimate (``error`` names the groups that have none), else the first of
-    diverged, failed, not_applicable. ``iterations``: summed over the groups; ``s0``: the
-    group's with one group (else null: each group has its own)."""
-    recs = [(g, g.entries[method]) for g in groups if method in g.entries]
-    statuses = [e["status"] for _, e in recs]
-    if len(set(statuses)) == 1:
-        status = statuses[0]
-    elif "ok" in statuses:
-        status = "ok"
-    else:
-        status = next(s for s in STATUS_ORDER if s in statuses)
-    errors = [
-        f"{_where_text(g, n_sessions)}: {e['status'].replace('_', ' ')}: {e['error']}"
-        for g, e in recs
-        if e["status"] != "ok"
-    ]
-    params: dict[str, Any] = {}
-    derived: dict[str, Any] = {}
-    series: dict[str, Any] = {}
-    for g, e in recs:
-        params.update({n + g.qualifier: rec for n, rec in e["params"].items()})
-        derived.update({n + g.qualifier: rec for n, rec in e["derived"].items()})
-        series.update({n + g.qualifier: pts for n, pts in e["series"].items()})
-
-    def pooled(key: str, weight: Callable[[ReferenceGroup, dict[str, Any]], int]) -> float | None:
-        pts = [(weight(g, e), e[key]) for g, e in recs if e.get(key) is not None]
-        n = sum(w for w, _ in pts)
-        return float(np.sqrt(sum(w * v * v for w, v in pts) / n)) if n else None
-
-    def kept(g: ReferenceGroup, e: dict[str, Any]) -> int:
-        return int(np.count_nonzero(~np.isin(g.sub.row, np.asarray(g.rejected, dtype=int))))
-
-    methods = [e["method"] for _, e in recs if e.get("method")]
-    its = [int(e["iterations"]) for _, e in recs if e.get("iterations") is not None]
-    return {
-        "status": status,
-        "error": "; ".join(errors) if errors else None,
-        "method": methods[0] if methods else None,
-        "params": params,
-        "derived": derived,
-        "rms_arcsec": pooled("rms_arcsec", kept),
-        "rms_all_arcsec": pooled("rms_all_arcsec", lambda g, e: int(g.sub.n)),
-        "rms_before_arcsec": pooled("rms_before_arcsec", kept),
-        "sky_rms_arcsec": pooled("sky_rms_arcsec", kept),
-        "s0": recs[0][1]["s0"] if len(recs) == 1 else None,  # one s0 per group
-        "iterations": sum(its) if its else None,
-        "time_s": float(sum(e.get("time_s") or 0.0 for _, e in recs)),
-        "series": series,
-        "details": {"n_groups": len(recs), "statuses": statuses},
-        "groups": [group_record(g, e) for g, e in recs],
-    }
-
-
-def group_record(g: ReferenceGroup, entry: dict[str, Any]) -> dict[str, Any]:
-    """One entry of ``estimators.<method>.groups``: the group (``session``, ``instrument``,
-    ``qualifier``, ``n_sightings``), the single run's estimator entry on its sightings (plain
-    names) and ``keys`` / ``joint_labels`` (each name's key in the method's ``params``: the
-    group's terms and any further term the method reports, as the paper's pipeline its three
-    INS offsets; and the joint factor graph's label it stands beside, when it has one)."""
-    return {
-        "session": g.session,
-        "instrument": g.instrument,
-        "qualifier": g.qualifier,
-        "n_sightings": int(g.sub.n),
-        **entry,
-        "keys": {**g.keys, **{n: n + g.qualifier for n in entry["params"]}},
-        "joint_labels": dict(g.joint_labels),
-    }
-
-
-def _seen(plan: joint.Plan, label: str, m: int) -> bool:
-    """Whether session m's sightings see the (shared) label."""
-    q = plan.names.index(label)
-    j = plan.model.index(plan.parts[q][0])
-    a, b = plan.offsets[m], plan.offsets[m + 1]
-    return bool(np.any(plan.copy[j][a:b] == q))
-
-
-def format_table(obj: dict[str, Any]) -> str:
-    """The people-facing joint report: shared terms once, then each session's own terms."""
-    jn = obj["joint"]
-    checks = obj.get("checks")
-    lines = [checks["summary"]] if checks is not None else []  # the verdict first
-    mount = (
-        "fixed mount" if obj.get("mount") == "fixed" else f"{obj['model']['ins_model']} INS model"
-    )
-    lines += [
-        f"Joint factor-graph solve: {jn['n_sessions']} session(s), "
-        f"{len(jn['instruments']) or 1} instrument(s) "
-        f"{'(' + ' '.join(jn['instruments']) + ')' if jn['instruments'] else ''}, "
-        f"{mount}, names NAME@INSTRUMENT#SESSION",
-        f"  sightings {jn['n_sightings']} ({jn['n_used']} used), s0 {jn['s0']:.3f}, sky RMS "
-        f"{jn['sky_rms_arcsec']:.2f} arcsec (before {jn['rms_before_arcsec']:.1f})",
-    ]
-    for s in obj["sessions"]:
-        rms = s["sky_rms_arcsec"]
-        lines.append(
-            f"  session {s['session']}: {s['file']}  {s['n_sightings']} sightings, "
-            f"{s['n_used']} used, sky RMS {'-' if rms is None else f'{rms:.2f}'} arcsec"
-            + (f", rejected rows {s['rejected_rows'][:10]}" if s["rejected_rows"] else "")
-        )
-    params = obj["parameters"]
-    has_truth = any("truth" in p for p in params.values())
-
-    def row(label: str, p: dict[str, Any]) -> str:
-        v = "-" if p["value"] is None else f"{p['value']:.2f} +- {p['sigma']:.2f}"
-        text = f"  {label:<18s} {v:>20s}  {p['status']:<12s}"
-        if has_truth:
-            t = p.get("truth")
-            text += "" if t is None else f" {t:10.2f}"
-            if t is not None and p["value"] is not None and p["sigma"]:
-                text += f" {(p['value'] - t) / p['sigma']:8.2f}"
-        if "random_walk" in p:
-            text += "  (random walk: its mean; track in the JSON)"
-        return text.rstrip()
-
-    head = f"  {'parameter':<18s} {'value +- sigma':>20s}  {'status':<12s}"
-    if has_truth:
-        head += f" {'truth':>10s} {'err/sigma':>8s}"
-    shared = [lab for lab, p in params.items() if p["session"] is None]
-    lines += [
-        "",
-        "Shared by all sessions (arcsec)" if jn["n_sessions"] > 1 else "Parameters (arcsec)",
-    ]
-    lines += [head] + [row(lab, params[lab]) for lab in shared]
-    for s in obj["sessions"]:
-        own = [lab for lab in s["parameters"] if params[lab]["session"] == s["session"]]
-        if own:
-            lines += ["", f"Session {s['session']} only ({os.path.basename(s['file'])})", head]
-            lines += [row(lab, params[lab]) for lab in own]
-    lines += reference_lines(obj)
-    ident = obj["identifiability"]
-    combos = ident.get("determined_combinations") or []
-    if ident.get("undetermined"):
-        lines += [
-            "",
-            "Undetermined (only combinations are determined): " + " ".join(ident["undetermined"]),
-        ]
-
-        for c in combos:
-            lines.append("  " + combination_text(c))
-    if ident.get("weak"):
-        lines.append("Weak: " + " ".join(ident["weak"]))
-    for note in ident.get("notes", []):
-        lines.append("note: " + note)
-    auto = obj["model"].get("auto") or {}
-    for key in ("ins_model", "random_walk"):
-        if key in auto:
-            lines.append(f"{key.replace('_', '-')} auto: {auto[key]['text']}")
-    if checks is not None and checks["failed"]:
-        lines += ["", "model checks that failed (details in the JSON's checks):"]
-        mine = checks.get("failed_delivered", checks["failed"])
-        for nm in checks["failed"]:
-            for g in checks["items"][nm]["groups"] or [checks["items"][nm]]:
-                if g["status"] != "failed":
-                    continue
-                where = " ".join(
-                    x for x in (
-                        f"session {g['session']}" if g.get("session") else "",
-                        g.get("instrument") or "",
-                    ) if x
-                )  # fmt: skip
-                tag = (" (a reference beside the delivered estimate: counts for the exit status "
-                       "only with --strict-references)") if nm not in mine else ""  # fmt: skip
-                lines += _wrap(f"{nm}{' (' + where + ')' if where else ''}{tag}: {g['message']}",
-                               "  ! ", "    ")  # fmt: skip
-                if g.get("advice"):
-                    lines += _wrap(f"advice: {g['advice']}", "    ", "      ")
-    return "\n".join(lines) + "\n"
-
-
-def _cell(rec: dict[str, Any] | None, sigma: bool, width: int) -> str:
-    if rec is None or rec.get("value") is None or rec.get("status") == "undetermined":
-        return "-".rjust(width)
-    return pm_text(rec["value"], rec.get("sigma") if sigma else None).rjust(width)
-
-
-def reference_lines(obj: dict[str, Any]) -> list[str]:
-    """The table's block of the Kalman references: per (session, instrument) group, each
-    term's joint factor-graph value beside the paper's filter's and the EKF's on the group's
-    sightings alone (as a single run's table shows them; ``-``: undetermined, or the method
-    gave no estimate: its status and reason are below the group's heading)."""
-    est = obj["estimators"]
-    refs = [m for m in REFERENCES if m in est]
-    if not refs:
-        return []
-    params = obj["parameters"]
-    lines = ["", "Kalman references on each session and instrument alone (arcsec; beside the "
-             "joint factor graph)"]  # fmt: skip
-    head = f"  {'parameter':<18s} {'factor graph':>20s}" + "".join(
-        f" {METHOD_LABELS.get(m, m):>20s}" for m in refs
-    )
-    n_groups = max(len(est[m].get("groups", [])) for m in refs)
-    for k in range(n_groups):
-        recs = {m: est[m]["groups"][k] for m in refs if k < len(est[m].get("groups", []))}
-        g = next(iter(recs.values()))
-        where = " ".join(
-            x for x in (
-                f"session {g['session']}" if obj["joint"]["n_sessions"] > 1 or not g["instrument"]
-                else "", g["instrument"] or "",
-            ) if x
-        )  # fmt: skip
-        state = ", ".join(
-            f"{METHOD_LABELS.get(m, m)} {r['status'].replace('_', ' ')}" for m, r in recs.items()
-        )
-        lines += ["", f"{where} ({g['n_sightings']} sightings): {state}", head]
-        keys = {n: k for r in recs.values() for n, k in r["keys"].items()}
-        for name, key in keys.items():
-            fg = params.get(g["joint_labels"].get(name, ""))
-            row = f"  {key:<18s} {_cell(fg, True, 20)}"
-            for m in refs:
-                r = recs.get(m)
-                ok = r is not None and r["status"] == "ok"
-                p = r["params"].get(name) if ok else None
-                row += " " + _cell(p, m != "kalman_paper", 20)
-            lines.append(row.rstrip())
-        for m, r in recs.items():
-            if r["status"] != "ok" and r.get("error"):
-                lines += _wrap(f"{METHOD_LABELS.get(m, m)}: {r['status'].replace('_', ' ')}: "
-                               f"{r['error']}", "  ", "    ")  # fmt: skip
-    return lines
 
 
 def run(
@@ -977,7 +505,7 @@ def run(
     checks = run_joint_checks(
         est, sessions, options, args.robust, references=health if refs else None
     )
-    obj = build_json(
+    obj = build_joint_json(
         est,
         command=["inscal_fg.compare"] + list(argv),
         model=model,
@@ -988,15 +516,14 @@ def run(
         per_session=per_session,
         shared=shared,
         reads=sessions,
+        groups=groups,
+        references=refs,
+        random_walk=random_walk,
+        knot_s=options["knot_s"],
+        process=process,
+        auto=auto,
+        checks=checks,
     )
-    for m in refs:  # beside the joint answer, in the table's order (docs/joint.md)
-        obj["estimators"][m] = reference_entry(m, groups, len(paths))
-    obj["model"]["random_walk"] = dict(random_walk)
-    obj["model"]["knot_s"] = options["knot_s"] if random_walk else None
-    if process:
-        obj["model"]["process"] = {n: p.to_json() for n, p in process.items()}
-    obj["model"]["auto"] = auto
-    obj["checks"] = checks
     if selected is not None:
         obj["term_selection"] = selected
     if getattr(args, "cross_validate", False):
