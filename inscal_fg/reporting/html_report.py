@@ -7,8 +7,8 @@ figures are PNGs embedded as ``data:`` URIs, the style sheet is inline, there is
 no reference to anything outside the file, so it reads offline and prints to PDF from any
 browser (A4 portrait, no figure or table row split across pages).
 
-It renders what the compare JSON object (:func:`inscal_fg.report.build_json` or
-:func:`inscal_fg.joint_cli.build_json`, plus the ``previous`` / ``prior_from`` blocks and
+It renders what the compare JSON object (:func:`inscal_fg.result_object.build_json` or
+:func:`inscal_fg.result_object.build_joint_json`, plus the ``previous`` / ``prior_from`` blocks and
 whatever other keys later versions add, e.g. ``checks``) holds, and, for the figures, the
 :class:`~inscal_fg.report.Comparison` of a single session (and its per-pass table) or the joint
 residual table. Every number shown in the estimate, per-method and comparison tables carries a
