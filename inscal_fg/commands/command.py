@@ -285,14 +285,3 @@ def masked_session(
     mask = parse_records(getattr(args, "mask", None), "--mask")
     unmask = parse_records(getattr(args, "unmask", None), "--unmask")
     return apply_masks(session, mask, unmask)
-
-
-def mount_numbers(obj: dict[str, Any], sessions: list[Session], masks: list[dict]) -> None:
-    """The JSON's ``mount`` (``fixed`` when every session is a fixed mount, else ``ship``) and
-    ``masks`` (a single run's; a joint run's per session), and each ``sessions`` entry's."""
-    mounts = [s.mount for s in sessions]
-    obj["mount"] = "fixed" if all(m == "fixed" for m in mounts) else "ship"
-    if len(sessions) == 1:
-        obj["masks"] = masks[0]
-    for entry, s, rec in zip(obj.get("sessions", []), sessions, masks, strict=False):
-        entry.update(mount=s.mount, times=s.times, masks=rec)

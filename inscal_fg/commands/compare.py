@@ -58,7 +58,6 @@ from .command import (  # noqa: F401
     check_outputs,
     kept_by_fit,
     masked_session,
-    mount_numbers,
     read_input,
     refuse_instruments,
     selection_options,
@@ -737,7 +736,6 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     with progress.step("model checks"):
         comp.checks = run_model_checks(comp)
     numbers = build_json(comp)
-    mount_numbers(numbers, [comp.session], [opt.masks])
     over_time_numbers(problem.over_time, numbers)
     if selected is not None:
         numbers["term_selection"] = selected
@@ -1057,6 +1055,7 @@ def solve(
         command=["inscal_fg.compare"] + argv,
         azimuth_zero=args.azimuth_zero,
         auto=auto,
+        masks=opt.masks,
     )
     comp.knot_s = opts["knot_s"]
     return comp, progress

@@ -40,7 +40,7 @@ from ..reporting.result_object import (  # noqa: F401 (truth_table: re-exported)
 from ..reporting.result_object import build_joint_json as build_json  # noqa: F401
 from ..reporting.table import REFERENCES, format_table, reference_lines  # noqa: F401
 from . import command
-from .command import check_outputs, masked_session, mount_numbers, read_input
+from .command import check_outputs, masked_session, read_input
 
 UNSUPPORTED: tuple[tuple[str, str], ...] = ()
 """Options of ``compare`` not available with several sessions or instruments in this version
@@ -523,12 +523,12 @@ def run(
         process=process,
         auto=auto,
         checks=checks,
+        masks=masks,
     )
     if selected is not None:
         obj["term_selection"] = selected
     if getattr(args, "cross_validate", False):
         obj["cross_validation"] = cross_validate(sessions, est, options, args)
-    mount_numbers(obj, sessions, masks)
     for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):
         print(f"warning: {w}", file=sys.stderr)
     result = writers.RunResult(obj, args, est=est, sessions=sessions, paths=paths, model=model,

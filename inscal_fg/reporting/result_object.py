@@ -113,6 +113,10 @@ class Comparison:
     delivered: str | None = None
     """The method of the estimate the run delivers (:attr:`primary_method` before the checks
     marked a filter diverged): its checks decide ``--strict``."""
+    masks: dict[str, Any] | None = None
+    """The record masks of the session (``--mask``, ``--unmask``, a TPOINT file's own ``;``
+    records: :func:`inscal_fg.command.masked_session`); with them the JSON writes ``mount``
+    and ``masks`` (:func:`mount_numbers`)."""
 
     def ok_runs(self) -> dict[str, MethodRun]:
         return {k: r for k, r in self.runs.items() if r.status == "ok" and r.estimate is not None}
@@ -552,13 +556,15 @@ def build_result(
     sessions: list[SessionPart],
     checks: dict[str, Any] | None,
     extra: dict[str, Any] | None = None,
+    mounts: tuple[list[Session], list[dict]] | None = None,
 ) -> dict[str, Any]:
     """The result object of every run (docs/compare.md, docs/joint.md), in one order:
     ``inscal_fg_version``, ``command``, the kind's own block (``kind``: ``("session", ...)``
     for one session, ``("joint", ...)`` for a joint run), ``model``, ``estimators``,
     ``identifiability``, ``parameters`` (one :func:`parameter_record` per label of ``rows``,
-    ``truth`` by label), ``sessions`` (one :func:`session_entry` each), ``checks`` (when run)
-    and ``extra`` (a single run's ``tpoint_terms`` and ``truth``)."""
+    ``truth`` by label), ``sessions`` (one :func:`session_entry` each), ``checks`` (when run),
+    ``extra`` (a single run's ``tpoint_terms`` and ``truth``) and, with ``mounts`` (the
+    sessions as read and their record masks), ``mount`` and ``masks`` (:func:`mount_numbers`)."""
     params = {r.label: parameter_record(r, truth.get(r.label)) for r in rows}
     obj: dict[str, Any] = {
         "inscal_fg_version": __version__,
@@ -573,7 +579,20 @@ def build_result(
     if checks is not None:
         obj["checks"] = checks
     obj.update(extra or {})
+    if mounts is not None:
+        mount_numbers(obj, *mounts)
     return obj
+
+
+def mount_numbers(obj: dict[str, Any], sessions: list[Session], masks: list[dict]) -> None:
+    """The JSON's ``mount`` (``fixed`` when every session is a fixed mount, else ``ship``) and
+    ``masks`` (a single run's; a joint run's per session), and each ``sessions`` entry's."""
+    mounts = [s.mount for s in sessions]
+    obj["mount"] = "fixed" if all(m == "fixed" for m in mounts) else "ship"
+    if len(sessions) == 1:
+        obj["masks"] = masks[0]
+    for entry, s, rec in zip(obj.get("sessions", []), sessions, masks, strict=False):
+        entry.update(mount=s.mount, times=s.times, masks=rec)
 
 
 # --------------------------------------------------------------------------------------------
@@ -695,6 +714,7 @@ def build_json(comp: Comparison) -> dict[str, Any]:
         sessions=single_sessions(comp, fg),
         checks=checks,
         extra=extra,
+        mounts=([comp.session], [comp.masks]) if comp.masks is not None else None,
     )
     return _jsonable(obj)
 
@@ -1014,12 +1034,14 @@ def build_joint_json(
     process: dict[str, Any] | None = None,
     auto: dict[str, Any] | None = None,
     checks: dict[str, Any] | None = None,
+    masks: list[dict] | None = None,
 ) -> dict[str, Any]:
     """The ``--json`` object of a joint run (docs/joint.md, key by key): :func:`build_result`
     with the joint solve's labels and sessions, its ``joint`` block, the factor graph's entry
     over the labels and, for each method of ``references``, the Kalman references of the
     ``groups`` beside it; ``reads``, the sessions as read, add each session's span, format and
-    warnings to its ``sessions`` entry. ``knot_s`` is written only with a random walk."""
+    warnings to its ``sessions`` entry, and with ``masks`` (each session's record masks) the
+    ``mount`` and ``masks`` keys. ``knot_s`` is written only with a random walk."""
     random_walk = dict(random_walk or {})
     rows = joint_rows(est)
     truth = truth_table(truths, est.plan)
@@ -1050,4 +1072,5 @@ def build_joint_json(
         truth=truth,
         sessions=joint_sessions(est, paths, truth_files, reads),
         checks=checks,
+        mounts=(reads, masks) if reads is not None and masks is not None else None,
     )
