@@ -25,6 +25,7 @@ import contextlib
 import importlib.util
 import io
 import json
+import math
 import re
 import shutil
 import sys
@@ -55,6 +56,20 @@ def _two_indat(folder: Path) -> None:
         shutil.copyfile(mg.INDAT, folder / name)
 
 
+def _indat_as_csv(folder: Path) -> None:
+    """k_and_e.dat's sightings as a CSV without INS columns (a fixed mount read from a CSV:
+    attitude zero, real times), t_s 10 s apart."""
+    from inscal_fg.tpoint import read_indat
+
+    s = read_indat(mg.INDAT, azimuth_zero="south")
+    rows = ["t_s,theo_az_deg,theo_el_deg,ref_az_deg,ref_el_deg"]
+    for i in range(s.n):
+        cells = (10.0 * i, *(math.degrees(float(a[i])) for a in (s.theo_az, s.theo_el)))
+        cells += tuple(math.degrees(float(a[i])) for a in (s.ref_az, s.ref_el))
+        rows.append(",".join(repr(float(c)) for c in cells))
+    (folder / "fixed.csv").write_text("\n".join(rows) + "\n")
+
+
 EXTRA: list[Any] = [
     mg.Case(
         "indat-two-nights",
@@ -70,6 +85,13 @@ EXTRA: list[Any] = [
         mg._sim("two-nights", 300),
         ["two-nights-1.csv", "two-nights-2.csv"],
         ["--random-walk", "dheading=0.1"],
+    ),
+    mg.Case(
+        "fixed-csv",
+        "k_and_e.dat's sightings as a CSV without INS columns (a fixed mount from a CSV)",
+        None,
+        ["fixed.csv"],
+        prepare=_indat_as_csv,
     ),
     mg.Case(
         "paper-fg-only",

@@ -2,14 +2,14 @@
 
 Every case of ``scripts/make_golden_outputs.py`` (the cases of ``scripts/make_golden.py``: the
 bundled example, the presets, a random walk, star sessions, the MMT INDAT run with a ``.mod``
-model, a two-instrument and a two-night joint run, one named instrument; plus a joint run of two
-fixed-mount nights, a joint random walk and a run of two methods with a prior) is run again here
-and its ``--json`` object and its table compared with ``tests/golden/outputs/CASE.json`` and
-``CASE.txt`` exactly: every key and every value (floats bit for bit; the order of an object's
-keys is not compared, see :func:`json_differences`), every byte of the table; only the run
-times, the version and the absolute paths are masked. It pins what a restructuring of the
-outputs (issue 22: one result builder and one table writer) must keep (tests/golden/README.md
-says when the files may be regenerated).
+model, a two-instrument and a two-night joint run, one named instrument; plus a fixed mount
+from a CSV, a joint run of two fixed-mount nights, a joint random walk and a run of two methods
+with a prior) is run again here and its ``--json`` object and its table compared with
+``tests/golden/outputs/CASE.json`` and ``CASE.txt`` exactly: every key and every value (floats
+bit for bit; the order of an object's keys is not compared, see :func:`json_differences`),
+every byte of the table; only the run times, the version and the absolute paths are masked.
+It pins what a restructuring of the outputs (issue 22: one result builder and one table
+writer) must keep (tests/golden/README.md says when the files may be regenerated).
 """
 
 from __future__ import annotations
