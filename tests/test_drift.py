@@ -379,18 +379,30 @@ def test_bad_declarations_are_input_errors(drifting):
         drift.IncrementalDrift(drift.drift_model(MODEL, RW, 60.0)).add(session)
 
 
-def test_unobservable_combination_is_refused(drifting):
-    """droll and tilt_stbd enter the euler model as one combination: no drift solve of both."""
+def test_unobservable_combination_is_gauged_as_in_every_run(drifting):
+    """droll and tilt_stbd enter the euler model as one combination. The drift solve used to
+    refuse it; it is now the one solver's case (factors.solve_problem), which holds a null
+    direction with a gauge prior and reports it as every run does: both undetermined (no
+    sigma), their determined combination listed, the other parameters determined."""
     session, _ = drifting
     model = Model("euler", ("droll", "dpitch", "dheading", "tilt_stbd"))
-    with pytest.raises(EstimationError, match="droll"):
-        drift.solve_drift(session, model, RW, 60.0)
-    # the degenerate scenario: constant heading, level INS model
+    est = drift.solve_drift(session, model, RW, 60.0)
+    assert est.status() == ["undetermined", "determined", "determined", "undetermined"]
+    pa = est.params_arcsec()
+    assert pa["droll"]["sigma"] is None and pa["dheading"]["sigma"] < 2.0
+    combos = [c["expression"] for c in est.identifiability["determined_combinations"]]
+    assert combos == ["droll - tilt_stbd"]
+    # the degenerate scenario: constant heading, level INS model: the constant solve's
+    # combinations, and its advice, with eps_n a random walk
     table, _ = simulate.simulate(simulate.preset("degenerate", n=600), seed=1)
     level = Model("level", ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "g", "h"))
-    with pytest.raises(EstimationError, match="other headings") as err:
-        drift.solve_drift(session_from_frame(table), level, {"eps_n": 0.1}, 60.0)
-    assert "eps_n - 0.707 tilt_bow - 0.707 tilt_stbd" in str(err.value)
+    est = drift.solve_drift(session_from_frame(table), level, {"eps_n": 0.1}, 60.0)
+    const = factors.solve(session_from_frame(table), level)
+    assert est.identifiability["undetermined"] == const.identifiability["undetermined"]
+    combos = [c["expression"] for c in est.identifiability["determined_combinations"]]
+    assert combos == [c["expression"] for c in const.identifiability["determined_combinations"]]
+    assert "eps_n - 0.707 tilt_bow - 0.707 tilt_stbd" in combos
+    assert any("other headings" in n for n in est.identifiability["notes"])
 
 
 def test_constant_solve_is_the_limit_of_a_stiff_random_walk(drifting):
@@ -625,14 +637,19 @@ def test_bridge_variance_matches_a_simulated_random_walk():
 # Issue 25: more unknowns than residuals is decided before anything is built
 # --------------------------------------------------------------------------------------------
 def _never_built(monkeypatch):
-    """Make every builder of a random-walk problem raise if it is called at all (the joint
-    solve's _random_walks takes random_walk_factors from drift, after its own bound)."""
+    """Make every builder of a random-walk problem raise if it is called at all: the one
+    solver's labelled problem (joint._labelled_problem, which a single session's drift solve
+    and the joint solve both build, and its random_walk_factors, after its own bound) and
+    the incremental mode's parts."""
+    from inscal_fg import joint
 
     def boom(*_a, **_k):
         raise AssertionError("the random-walk problem was built")
 
     for name in ("drift_layout", "_sighting_factors", "_knot_factors", "random_walk_factors"):
         monkeypatch.setattr(drift, name, boom)
+    monkeypatch.setattr(joint, "random_walk_factors", boom)
+    monkeypatch.setattr(drift, "_labelled_problem", boom)
 
 
 @pytest.fixture(scope="module")
@@ -657,8 +674,8 @@ def test_more_unknowns_than_residuals_stop_before_the_graph(
 ):
     """198 sightings for 19,709 unknowns ran 555 s at 8.5 GB before the staged estimator said
     so; the counts are known before anything is built: exit 3, one line with the counts and a
-    knot spacing that fits, and no builder called (single session: drift._batch; an instrument
-    column: the joint solve's _random_walks)."""
+    knot spacing that fits, and no builder called (a single session: drift's own count before
+    the labelled problem; an instrument column: the joint solve's _random_walks)."""
     from inscal_fg import compare
 
     path = sightings_200[0] if which == "single" else sightings_200[1]

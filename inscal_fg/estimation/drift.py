@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import re
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -67,7 +66,7 @@ import numpy as np
 from ..inputs.session import Session
 from ..inputs.stdio import resolve
 from ..model.frames import ALL_PARAMS, ARCSEC, DEFAULT_PARAMS, Model, bridge_variance, is_param
-from ..model.identifiability import WEAK_SIGMA_ARCSEC, analyze
+from ..model.identifiability import WEAK_SIGMA_ARCSEC
 from ..model.limits import (
     KNOT_S,
     PARAM_ARCSEC,
@@ -88,18 +87,21 @@ from ..plumbing.outputs import (
     stdout_taken,
     write_json,
 )
-from . import staging
 from .factors import (
     DEFAULT_ROBUST_K,
     ParamLayout,
     Problem,
     RobustState,
     SightingData,
+    Solution,
+    SolveOptions,
     make_chunk_factor,
     param_key,
-    parameter_information,
     sighting_residuals,
+    solve_problem,
 )
+from .graph import random_walk_factors  # noqa: F401 (its public path here too)
+from .joint import _labelled_problem
 from .results import Estimate, held_values
 
 SCHULER_PERIOD_S = 84.4 * 60.0
@@ -396,23 +398,6 @@ def _to_values(keys: Sequence[int], v: np.ndarray) -> gtsam.Values:
 # --------------------------------------------------------------------------------------------
 # Factors
 # --------------------------------------------------------------------------------------------
-def random_walk_factors(
-    keys: Sequence[int], t_s: np.ndarray, q: float
-) -> list[gtsam.BetweenFactorVector]:
-    """Between-factors of a scalar random walk: ``p_j+1 - p_j ~ N(0, q^2 (t_j+1 - t_j))``.
-
-    ``keys``: the knot keys in time order (1-D Vector values); ``t_s``: their times (s);
-    ``q``: the intensity (unit / sqrt(s)). The increments of a random walk over disjoint
-    intervals are independent, so these factors are its exact prior given the first knot."""
-    out = []
-    for a, b, dt in zip(keys[:-1], keys[1:], np.diff(np.asarray(t_s, dtype=float)), strict=True):
-        if not dt > 0.0:
-            raise ValueError("knot times must increase")
-        noise = gtsam.noiseModel.Isotropic.Sigma(1, float(q) * math.sqrt(dt))
-        out.append(gtsam.BetweenFactorVector(a, b, np.zeros(1), noise))
-    return out
-
-
 def _chunk_bounds(jint: np.ndarray, chunk_size: int, max_intervals: int = 4) -> list[tuple]:
     """Consecutive (time-ordered) sightings in blocks of at most ``chunk_size`` spanning at most
     ``max_intervals`` knot intervals, so each chunk factor touches few knots (a narrow band)."""
@@ -696,24 +681,6 @@ def _schuler_info(dm: DriftModel, values, joint) -> dict[str, Any]:
     return out
 
 
-def _between_share(
-    dm: DriftModel, knots: KnotLayout, joint: Callable[[list[int]], np.ndarray], block: int = 32
-) -> float:
-    """``tr(F_between Cov)``: the share of the unknowns the random walks' between-factors
-    determine, ``sum_j Var(p_j+1 - p_j) / (q^2 dt_j)`` over every walk and knot interval
-    (joint marginals of overlapping blocks of ``block + 1`` knots of one walk)."""
-    t = knots.times_s()
-    total = 0.0
-    for r, q in enumerate(dm.q_rad):
-        for a in range(0, knots.n_knots - 1, block):
-            b = min(a + block, knots.n_knots - 1)
-            C = joint([knot_key(r, j) for j in range(a, b + 1)])
-            d = np.diag(C)
-            var = d[1:] + d[:-1] - 2.0 * np.diag(C, 1)
-            total += float(np.sum(var / (q * q * np.diff(t[a : b + 1]))))
-    return total
-
-
 def _n_unknowns(dm: DriftModel, knots: KnotLayout) -> int:
     return len(dm.const_names) + 2 * len(dm.schuler) + len(dm.rw_names) * knots.n_knots
 
@@ -730,32 +697,6 @@ def _check_unknowns(dm: DriftModel, knots: KnotLayout, n_sightings: int) -> None
         dm.knot_s,
         knots.knot_s * (knots.n_knots - 1),
     )
-
-
-def _precheck(
-    data: SightingData,
-    dm: DriftModel,
-    fixed_rad: dict[str, float] | None,
-    priors_rad: Mapping[str, tuple[float, float]],
-) -> dict[str, Any]:
-    """Identifiability of the parameters taken as constants (a constant offset of a random walk
-    is seen exactly like a constant): an exactly unobservable combination stops the solve."""
-    model = dm.model
-    F = parameter_information(data, model, np.zeros(model.k), fixed_rad)
-    for name, (_, sigma) in priors_rad.items():
-        F[model.index(name), model.index(name)] += 1.0 / sigma**2
-    ident = analyze(F, model.params, undetermined_sigma_arcsec=math.inf, ins_model=model.ins_model)
-    null = [wd for wd in ident["weak_directions"] if wd["null"]]
-    if null:
-        # the analysis's own sentences on the inseparable groups, without its sigmas (which
-        # are for the nominal 1-arcsec noise here, before any solve)
-        groups = [n for n in ident["notes"] if "cannot be separated" in n or "not determined" in n]
-        notes = re.sub(r" ?\(\+- [^)]*arcsec\)", "", "; ".join(groups)) or str(null[0]["loadings"])
-        raise EstimationError(
-            f"the drift solve cannot start: {notes}. Constant offsets of drifting parameters "
-            "are no better determined than constants; estimate fewer parameters or add a --prior"
-        )
-    return ident
 
 
 # --------------------------------------------------------------------------------------------
@@ -811,110 +752,161 @@ def _batch(
     fixed,
     robust: str,
     sigma_arcsec: float | None,
-    chunk_size: int,
+    chunk_size: int | None,
     max_iterations: int,
     covariance: bool,
     robust_k: float | None = None,
     trust_sigmas: bool = False,
     weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
 ) -> Estimate:
-    """The batch smoother: the drift graph solved by the staged estimator of
-    :mod:`inscal_fg.staging` (the same stages as the constant-bias solve)."""
+    """The batch smoother: the one solver of every run (:func:`inscal_fg.factors.solve_problem`)
+    on the session's labelled problem, the walks as knot tracks whose labels stand for their
+    value at the last sighting (:func:`inscal_fg.joint._labelled_problem`, ``value_at="last"``),
+    the Schuler pairs as further constant keys; its answer in this module's form
+    (:func:`_smoother_estimate`). The warm start, the gauge ties of null directions, the rows
+    named on non-finite residuals and the weighting diagnosis are the one solver's."""
 
     t_start = time.perf_counter()
     session = _sorted_session(session)
-    priors_rad = _check_priors(dm, priors)
-    fixed_rad = {k: v * ARCSEC for k, v in (fixed or {}).items()} or None
-    data, noise = _sighting_data(session, sigma_arcsec, dm.model, fixed)
-    source = {"given": "given", "session sigmas": "session"}.get(noise, "estimated")
-    if data.t_s.size:  # the knots are bounded before any is allocated
-        span = float(np.max(data.t_s) - np.min(data.t_s))
-        check_knots(span, dm.knot_s, len(dm.random_walk))
-    knots = KnotLayout.covering(data.t_s, dm.knot_s)  # three numbers: nothing allocated yet
+    _check_priors(dm, priors)  # this module's words for a bad prior, before the solver's
+    noise = _noise_words(session, sigma_arcsec)
+    t = np.asarray(session.t_s, dtype=float)
+    if t.size:  # the knots are bounded before any is allocated (a single session's bound)
+        check_knots(float(np.max(t) - np.min(t)), dm.knot_s, len(dm.random_walk))
+    knots = KnotLayout.covering(t, dm.knot_s)  # three numbers: nothing allocated yet
     _check_unknowns(dm, knots, session.n)
-    _precheck(data, dm, fixed_rad, priors_rad)  # the constants' null test: no knot needed
-    layout = drift_layout(dm, knots, data.t_s)
-    rstate = RobustState()
-    graph = gtsam.NonlinearFactorGraph()
-    for f in _sighting_factors(data, dm, layout, knots, rstate, fixed_rad, chunk_size):
-        graph.add(f)
-    for f in _knot_factors(dm, knots, 0, knots.n_knots - 1):
-        graph.add(f)
-    for f in _prior_factors(layout, priors_rad):
-        graph.add(f)
-    problem = Problem(data, dm.model, layout, graph, rstate, fixed_rad, priors_rad)
-    st = staging.run_stages(
-        problem,
-        np.zeros(len(layout.keys)),
-        robust=robust,
-        robust_k=robust_k,
-        refit=True,
-        noise_source=source,
-        n_unknowns=_n_unknowns(dm, knots),
-        trust_sigmas=trust_sigmas,
-        absolute_factors=bool(dm.random_walk) or bool(priors_rad),
-        absolute_share=lambda joint: (
-            _between_share(dm, knots, joint) + staging.prior_share(layout, priors_rad, joint)
-        ),
-        max_iterations=max_iterations,
-        ill_posed_hint=(
-            "a random-walk intensity far below the noise makes the knots stiff: declare that "
-            "parameter constant, or use a larger --knot-s"
-        ),
+    lp = _labelled_problem(
+        [session], dm.model, {}, {n: q / ARCSEC for n, q in dm.random_walk.items()}, dm.knot_s,
+        value_at="last", schuler=dm.schuler, schuler_period_s=dm.schuler_period_s,
+        joint_bound=False,
+    )  # fmt: skip
+    opts = SolveOptions(
+        priors=dict(priors) if priors else None, robust=robust, robust_k=robust_k,
+        sigma_arcsec=sigma_arcsec, sigma_stated=sigma_arcsec is not None, chunk_size=chunk_size,
+        fixed=dict(fixed) if fixed else None, max_iterations=max_iterations,
+        weak_sigma_arcsec=weak_sigma_arcsec, trust_sigmas=trust_sigmas, key_covariance=False,
+    )  # fmt: skip
+    sol = solve_problem(lp, opts)
+    est = _smoother_estimate(sol, dm, knots, noise, covariance, opts)
+    est.time_s = time.perf_counter() - t_start
+    return est
+
+
+def _noise_words(session: Session, sigma_arcsec: float | None) -> str:
+    """Where the noise level comes from, in the words of ``info["noise"]``."""
+    if sigma_arcsec is not None:
+        if not sigma_arcsec > 0:
+            raise InputError(f"--sigma-arcsec {sigma_arcsec:g}: must be a positive number")
+        return "given"
+    if session.sigma_az is not None and session.sigma_el is not None:
+        return "session sigmas"
+    return "estimated from the residuals"
+
+
+def _key_view(sol: Solution, dm: DriftModel, knots: KnotLayout):
+    """The one solver's answer under this module's keys (``param_key(j)`` for a constant,
+    :func:`knot_key` for a knot, :func:`schuler_key` for a Schuler amplitude): their values and
+    ``joint(keys) -> covariance`` (rad^2, final noise level), for :func:`_series`,
+    :func:`track_blocks` and :func:`_schuler_info`."""
+    lp = sol.lp
+    walks = lp.walks or {}
+    pos: dict[int, int] = {}
+    for jp, name in enumerate(dm.model.params):
+        q = lp.plan.names.index(name)
+        if name in dm.random_walk:
+            at, _ = walks["knots"][q]
+            if len(at) != knots.n_knots:  # one rule for the knots (limits.check_knots's count)
+                raise EstimationError(f"{name}: {len(at)} knots, not {knots.n_knots}")
+            r = dm.rw_names.index(name)
+            pos.update({knot_key(r, j): int(p) for j, p in enumerate(at)})
+        else:
+            pos[param_key(jp)] = q
+        if name in dm.schuler:
+            s = dm.schuler.index(name)
+            ps, pc = walks["schuler"][q]
+            pos[schuler_key(s, False)], pos[schuler_key(s, True)] = ps, pc
+    keys = list(pos)
+    values = _to_values(keys, sol.v[[pos[k] for k in keys]])
+    solver_keys = lp.layout.keys
+
+    def joint(ks: list[int]) -> np.ndarray:
+        return sol.joint([solver_keys[pos[k]] for k in ks])
+
+    return values, joint
+
+
+def _smoother_estimate(
+    sol: Solution,
+    dm: DriftModel,
+    knots: KnotLayout,
+    noise: str,
+    covariance: bool,
+    opts: SolveOptions,
+) -> Estimate:
+    """The :class:`Estimate` of a batch smoothing (method ``factor_graph_smoother``): the
+    labels at the last sighting (``x``, ``cov``: the solver's, bridge variance included), the
+    knot ``series``, the ``tracks`` for ``apply``, and the ``info`` this module has always
+    written."""
+    st, data, session = sol.st, sol.problem.data, sol.lp.sessions[0]
+    values, joint = _key_view(sol, dm, knots)
+    joint = joint if covariance else None
+    series = _series(dm, knots, values, joint)
+    t_end = float(np.max(data.t_s))
+    rej = np.flatnonzero(sol.rejected)
+    info: dict[str, Any] = {
+        "x_at_t_s": t_end,
+        "knot_s": dm.knot_s,
+        "n_knots": knots.n_knots,
+        "t0_s": knots.t0_s,
+        "interpolation": "linear between knots",
+        "random_walk_arcsec_per_sqrt_s": {n: q / ARCSEC for n, q in dm.random_walk.items()},
+        "constant": list(dm.const_names),
+        "schuler": _schuler_info(dm, values, joint),
+        "schuler_period_s": dm.schuler_period_s if dm.schuler else None,
+        "noise": noise,
+        "sigma_sky_arcsec": float(np.median(data.sky_sigma) / ARCSEC),
+        "n_sightings": int(data.n),
+        "dof": st.dof,
+        "interpolation_rms_arcsec": {
+            n: q * math.sqrt(dm.knot_s / 6.0) / ARCSEC for n, q in dm.random_walk.items()
+        },
+        "warnings": list(st.warnings) + _interpolation_warnings(dm, series),
+        "noise_level": st.noise_level,
+        "weak_sigma_arcsec": float(opts.weak_sigma_arcsec),
+        "stages": st.stages,
+        "robust": opts.robust,
+        "rejected": [  # the same form as factors.solve's
+            {
+                "row": int(session.row[i]),
+                "daz_arcsec": float(sol.r[i, 0] / ARCSEC),
+                "del_arcsec": float(sol.r[i, 1] / ARCSEC),
+                "weight": float(sol.weights[i]),
+            }
+            for i in rej
+        ],
+    }
+    if sol.warm_info is not None:
+        info["warm_start"] = sol.warm_info
+    est = Estimate(
+        method="factor_graph_smoother",
+        model=dm.model,
+        x=sol.x,
+        cov=sol.cov if covariance else None,
+        determined=np.array([nm not in sol.ident["undetermined"] for nm in dm.model.params]),
+        iterations=st.iterations,
+        rms_arcsec=sol.rms,
+        s0=st.s0,  # relative to the whitening the data came with, as factors.solve's
+        sky_rms_arcsec=sol.sky_rms,
+        rejected_rows=[int(session.row[i]) for i in rej],
+        weights=sol.weights,
+        series=series,
+        identifiability=sol.ident,
+        info=info,
+        weak_sigma_arcsec=float(opts.weak_sigma_arcsec),
     )
-    v, weights, rejected = st.v, st.weights, st.rejected
-    values = _to_values(layout.keys, v)
-    joint = staging.joint_covariance(st.lin, layout.keys, v, st.cov_scale) if covariance else None
-    est = _estimate(
-        "factor_graph_smoother",
-        dm,
-        knots,
-        [(data, layout)],
-        values,
-        joint,
-        noise,
-        st.iterations,
-        fixed_rad,
-    )
-    est.weak_sigma_arcsec = float(weak_sigma_arcsec)
     est.tracks = track_blocks(dm, knots, values, joint)
     est.tracks["t_start_s"] = float(np.min(data.t_s))
-    est.tracks["t_end_s"] = float(np.max(data.t_s))
-    est.s0 = st.s0  # relative to the whitening the data came with, as factors.solve's
-    est.info["dof"] = st.dof
-    est.info["noise_level"] = st.noise_level
-    est.info["weak_sigma_arcsec"] = float(weak_sigma_arcsec)
-    est.info["warnings"] = list(st.warnings) + est.info["warnings"]
-    # identifiability at the answer with the final noise level (the random walks' constant
-    # offsets are seen as constants): extents and sigmas carry the final s0
-    F = parameter_information(data, dm.model, est.x, fixed_rad)
-    for name, (_, sigma) in priors_rad.items():
-        F[dm.model.index(name), dm.model.index(name)] += 1.0 / sigma**2
-    ident = staging.identify(
-        F,
-        dm.model,
-        x=est.x,
-        cov=est.cov,
-        weak_sigma_arcsec=weak_sigma_arcsec,
-        noise=st.noise_for_advice(robust),
-    )
-    stages = st.stages
-    est.weights = weights
-    est.rejected_rows = [int(r) for r in data.row[rejected]]
-    est.identifiability = ident
-    est.info["stages"] = stages
-    est.info["robust"] = robust
-    r_rej = sighting_residuals(problem, v)[rejected] if rejected.any() else np.zeros((0, 2))
-    est.info["rejected"] = [  # the same form as factors.solve's
-        {
-            "row": int(row),
-            "daz_arcsec": float(rr[0] / ARCSEC),
-            "del_arcsec": float(rr[1] / ARCSEC),
-            "weight": float(wt),
-        }
-        for row, rr, wt in zip(data.row[rejected], r_rej, weights[rejected], strict=True)
-    ]
-    est.time_s = time.perf_counter() - t_start
+    est.tracks["t_end_s"] = t_end
     return est
 
 

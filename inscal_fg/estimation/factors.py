@@ -726,6 +726,15 @@ class SolveOptions:
     trust_sigmas: bool = False
     prior_gaussian: GaussianPrior | None = None
     warm_start: bool = True
+    sigma_stated: bool = False
+    """``sigma_arcsec`` is the stated noise of every sighting (the drift command's
+    ``--sigma-arcsec``): it replaces the sessions' sigma columns and is tested and applied as
+    they are (noise source ``given``); by default it only sets the unit of ``s0``."""
+    key_covariance: bool = True
+    """Form the covariance of every key (``Solution.C``, dense); False: only the labels'
+    (``cov``, from the keys ``T`` reads) and ``Solution.joint`` for any block of keys (a
+    single session's random walks: up to 20,000 knots, whose dense covariance would take
+    gigabytes; their tracks are read block by block)."""
 
     @property
     def fixed_rad(self) -> dict[str, float] | None:
@@ -771,6 +780,9 @@ class Solution:
     warm_info: dict[str, Any] | None = None
     inv: np.ndarray | None = None
     """The solve's position of each sighting (the sessions' order); None: the same order."""
+    joint: Callable[[list[int]], np.ndarray] | None = None
+    """``joint(keys) -> covariance`` (rad^2, final noise level) of any keys of the layout
+    (:func:`inscal_fg.staging.joint_covariance`); ``C`` is None without ``key_covariance``."""
 
 
 def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
@@ -794,7 +806,7 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
     if warm:
         x_start, warm_info = _warm(lp, opts, problem, x)
     try:
-        st, v, C = _stages(lp, opts, problem, x_start, n_null, priors_rad, gauss, noise_given)
+        st, v, joint = _stages(lp, opts, problem, x_start, n_null, priors_rad, gauss, noise_given)
     except EstimationError as err:
         raise _dominance_error(
             err,
@@ -806,11 +818,12 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
             ident0,
             analyze(F0 + P, plan.names),
         ) from None
-    T = lp.walks["T"] if lp.walks else None  # labels from keys (a walk's mean over its rows)
-    xl, cov = (v, C) if T is None else (T @ v, T @ C @ T.T)
+    keys = problem.layout.keys
+    C = joint(list(keys)) if opts.key_covariance else None
+    xl, cov = _label_values(lp, v, C, joint, keys)
     kept = (data.active > 0) & ~st.rejected
     r = sighting_residuals(problem, v)
-    if lp.walks and (lp.walks["links"] or lp.walks.get("dense")):
+    if lp.walks and len(keys) > plan.k:  # knots, Schuler pairs: the labels as constants
         FP = _constant_information(lp, opts, data, xl, priors_rad, perm)
     else:
         FP = linearized_information(problem, st.lin) * st.info_scale  # F + P, final noise
@@ -829,7 +842,34 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
         chunk_size=chunk, rms_before=rms_before, rms=math.sqrt(ss / rk.size) / ARCSEC,
         sky_rms=math.sqrt(ss / n_kept) / ARCSEC, kept=kept, weights=weights, rejected=rejected,
         sessions=_session_summaries(lp, r, kept, rejected), warm_info=warm_info, inv=inv,
+        joint=joint,
     )  # fmt: skip
+
+
+def _label_values(
+    lp: LabelledProblem,
+    v: np.ndarray,
+    C: np.ndarray | None,
+    joint: Callable[[list[int]], np.ndarray],
+    keys: list[int],
+) -> tuple[np.ndarray, np.ndarray]:
+    """The labels' values and covariance from the keys': ``T v`` and ``T C T^T`` (``T``, the
+    labels as combinations of the keys: a walk's mean over its sightings or its value at its
+    last sighting, :func:`inscal_fg.joint._random_walks`), plus ``label_var`` (a walk's bridge
+    variance there); without ``C``, from the covariance of the keys ``T`` reads only."""
+    T = lp.walks["T"] if lp.walks else None
+    if T is None:
+        return v, C if C is not None else joint(list(keys))
+    if C is None:
+        cols = np.flatnonzero(np.any(T != 0.0, axis=0))
+        Tc = T[:, cols]
+        cov = Tc @ joint([keys[p] for p in cols]) @ Tc.T
+    else:
+        cov = T @ C @ T.T
+    extra = lp.walks.get("label_var")
+    if extra is not None:
+        cov = cov + np.diag(extra)
+    return T @ v, cov
 
 
 def _validate(lp: LabelledProblem, opts: SolveOptions) -> None:
@@ -911,6 +951,11 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
         opts.sigma_arcsec if opts.sigma_arcsec is not None else NOMINAL_SIGMA_ARCSEC
     ) * ARCSEC
     data = combined_data(lp.sessions, sigma_nom, model=model, fixed=opts.fixed)
+    if opts.sigma_stated and opts.sigma_arcsec is not None:  # the stated noise of every sighting
+        if not opts.sigma_arcsec > 0:
+            raise InputError(f"--sigma-arcsec {opts.sigma_arcsec:g}: must be a positive number")
+        data.sky_sigma = np.full((data.n, 2), sigma_nom)
+        noise_given = True
     ok = np.isfinite(data.sky_sigma) & (data.sky_sigma > 0)
     if not np.all(ok):
         bad = int(np.argmax(~ok.all(1)))
@@ -924,6 +969,8 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
         if perm is not None:
             data, layout = data.take(perm), layout.take(perm)
         g = plan.group if perm is None else plan.group[perm]
+    bounds = _group_bounds(g)
+    bounds += _walk_bounds(lp, perm, [*bounds, *lp.plan.offsets])
     chunk = opts.chunk_size if opts.chunk_size is not None else auto_chunk_size(lp.n)
     problem = build_graph(
         data,
@@ -934,7 +981,7 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
         fixed_rad=opts.fixed_rad,
         robust=RobustState(),
         extra_factors=lp.walks["factors"] if lp.walks else (),
-        bounds=_group_bounds(g),
+        bounds=bounds,
     )
     problem.group = g
     for q, (value, sigma) in priors_rad.items():
@@ -957,6 +1004,25 @@ def _build(lp: LabelledProblem, opts: SolveOptions) -> tuple:
         gauss = (keys, np.asarray(pg.information_arcsec2, dtype=float) / ARCSEC**2)
     chunk = 1 if opts.per_sighting else chunk
     return problem, gauss, priors_rad, noise_given, sigma_nom, chunk, perm
+
+
+def _walk_bounds(lp: LabelledProblem, perm: np.ndarray | None, starts: list[int]) -> list[int]:
+    """Where a chunk factor must start so that it spans at most 4 knot intervals of a walk
+    (``walks["cell"]``, in the solve's order): a chunk then touches a few knots and the
+    system stays a narrow band along the knot chains (the drift smoother's chunks did the
+    same). Only where the cells run in order (sightings in time order within each session
+    and group: ``starts``, where a cell may go back): otherwise nothing, as before (a bound at
+    nearly every sighting would make every chunk one sighting)."""
+    cell = (lp.walks or {}).get("cell")
+    if cell is None or cell.size < 2:
+        return []
+    cell = cell if perm is None else cell[perm]
+    step = np.diff(cell)
+    edges = np.flatnonzero(step != 0) + 1
+    back = np.setdiff1d(np.flatnonzero(step < 0) + 1, starts)  # a cell going back: unordered
+    if back.size:
+        return []
+    return edges.tolist()
 
 
 def _start_keys(lp: LabelledProblem, opts: SolveOptions) -> np.ndarray:
@@ -1093,7 +1159,7 @@ def _stages(
     noise_given: bool,
 ) -> tuple[Any, np.ndarray, np.ndarray]:
     """2.-5. the staged estimator (robust pass, rejection, refit, noise level and scale) and
-    6. the covariance of every key from the final linearization. Returns (stages, v, C)."""
+    6. the covariance from the final linearization. Returns (stages, v, ``joint(keys)``)."""
     keys = problem.layout.keys
     links = lp.walks["links"] if lp.walks else []
     dense = (lp.walks or {}).get("dense", [])  # the processes' whitened linear factors
@@ -1102,9 +1168,12 @@ def _stages(
     def share(joint: Callable[[list[int]], np.ndarray]) -> float:
         """``tr(F_abs Cov)``: the share of the unknowns the priors and walks determine."""
         total = sum(float(joint([keys[q]])[0, 0]) / s**2 for q, (_, s) in priors_rad.items())
-        for a, b, sigma in links:
-            Cab = joint([keys[a], keys[b]])
-            total += float(Cab[0, 0] + Cab[1, 1] - 2.0 * Cab[0, 1]) / sigma**2
+        for chain in _link_chains(links):  # one joint marginal per run of linked knots
+            pos = [chain[0][0]] + [b for _, b, _ in chain]
+            Cc = joint([keys[p] for p in pos])
+            d = np.diag(Cc)
+            var = d[1:] + d[:-1] - 2.0 * np.diag(Cc, 1)
+            total += float(np.sum(var / np.array([sg for _, _, sg in chain]) ** 2))
         if gauss is not None:
             total += float(np.sum(gauss[1] * joint(gauss[0])))
         if dense:  # tr(A C A^T) of every process factor, from one covariance of their keys
@@ -1122,7 +1191,9 @@ def _stages(
         robust=opts.robust,
         robust_k=opts.robust_k,
         refit=opts.refit,
-        noise_source="session" if noise_given else "estimated",
+        noise_source=(
+            ("given" if opts.sigma_stated else "session") if noise_given else "estimated"
+        ),
         n_unknowns=len(keys) - n_null,
         trust_sigmas=opts.trust_sigmas,
         absolute_factors=absolute,
@@ -1130,8 +1201,24 @@ def _stages(
         max_iterations=opts.max_iterations,
         progress=opts.progress,
     )
-    C = staging.joint_covariance(st.lin, keys, st.v, st.cov_scale)(list(keys))
-    return st, st.v, C
+    return st, st.v, staging.joint_covariance(st.lin, keys, st.v, st.cov_scale)
+
+
+LINK_BLOCK: int = 32
+"""The absolute share reads the walks' links in runs of up to this many (one joint marginal
+of 33 knots instead of 32 of two: each marginal query walks the Bayes tree to its root)."""
+
+
+def _link_chains(links: Sequence[tuple[int, int, float]]) -> list[list[tuple[int, int, float]]]:
+    """The links (a, b, sigma) in runs where each link starts at the previous one's end
+    (a walk's consecutive knots), at most :data:`LINK_BLOCK` links a run."""
+    out: list[list[tuple[int, int, float]]] = []
+    for link in links:
+        if out and out[-1][-1][1] == link[0] and len(out[-1]) < LINK_BLOCK:
+            out[-1].append(link)
+        else:
+            out.append([link])
+    return out
 
 
 def _constant_information(

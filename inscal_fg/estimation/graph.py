@@ -52,6 +52,23 @@ def param_key(j: int) -> int:
     return gtsam.symbol("p", j)
 
 
+def random_walk_factors(
+    keys: Sequence[int], t_s: np.ndarray, q: float
+) -> list[gtsam.BetweenFactorVector]:
+    """Between-factors of a scalar random walk: ``p_j+1 - p_j ~ N(0, q^2 (t_j+1 - t_j))``.
+
+    ``keys``: the knot keys in time order (1-D Vector values); ``t_s``: their times (s);
+    ``q``: the intensity (unit / sqrt(s)). The increments of a random walk over disjoint
+    intervals are independent, so these factors are its exact prior given the first knot."""
+    out = []
+    for a, b, dt in zip(keys[:-1], keys[1:], np.diff(np.asarray(t_s, dtype=float)), strict=True):
+        if not dt > 0.0:
+            raise ValueError("knot times must increase")
+        noise = gtsam.noiseModel.Isotropic.Sigma(1, float(q) * math.sqrt(dt))
+        out.append(gtsam.BetweenFactorVector(a, b, np.zeros(1), noise))
+    return out
+
+
 def kernel_weight_loss(kind: str, u: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
     """Weight ``w(u) = rho'(u)/u`` and loss ``rho(u)`` of a robust kernel at ``u >= 0``.
 

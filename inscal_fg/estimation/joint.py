@@ -36,12 +36,12 @@ import gtsam
 import numpy as np
 
 from ..inputs.session import Session, session_from_frame
-from ..model.frames import ARCSEC, INS_PARAMS, Model
+from ..model.frames import ARCSEC, INS_PARAMS, Model, bridge_variance
 from ..model.identifiability import WEAK_SIGMA_ARCSEC, analyze
 from ..plumbing.errors import InputError
 from . import factors
 from . import simulate as sim
-from .drift import random_walk_factors
+from .graph import random_walk_factors
 from .labels import (  # noqa: F401 (re-exported: callers import them from here)
     _LABEL,
     INSTRUMENT_COLUMN,
@@ -190,17 +190,30 @@ def _labelled_problem(
     random_walk: dict[str, float] | None,
     knot_s: float,
     process: dict[str, ProcessSpec] | None = None,
+    value_at: str = "mean",
+    schuler: Sequence[str] = (),
+    schuler_period_s: float = 84.4 * 60.0,
+    joint_bound: bool = True,
 ) -> factors.LabelledProblem:
     """The labelled problem of ``sessions``: the plan, random-walk labels as knot tracks and
-    process labels as constants plus knot tracks (:func:`inscal_fg.process.add_processes`)."""
+    process labels as constants plus knot tracks (:func:`inscal_fg.process.add_processes`).
+    ``value_at``: what a walk's label stands for (:func:`_random_walks`: ``"mean"``, a joint
+    run's, or ``"last"``, a single run's); ``schuler``: names whose labels get a sin/cos pair
+    of period ``schuler_period_s`` (:func:`_schuler_terms`; the drift command's ``--schuler``);
+    ``joint_bound``: False where the caller bounded the knots by a single session's rule
+    (:func:`inscal_fg.drift.solve_drift`, whose covariance is read block by block)."""
     plan = plan_params(sessions, model, **plan_kw)
     layout = plan.layout()
     t_s = combined_t(sessions)
-    walks = _random_walks(plan, layout, t_s, random_walk or {}, knot_s)
+    walks = _random_walks(plan, layout, t_s, random_walk or {}, knot_s, value_at, joint_bound)
+    if schuler:
+        omega = 2.0 * math.pi / schuler_period_s
+        _schuler_terms(plan, layout, t_s, schuler, omega, walks, value_at)
     if process:
         add_processes(plan, layout, t_s, process, walks)
+    used = walks["knots"] or walks.get("process") or walks.get("schuler")
     return factors.LabelledProblem(
-        sessions, model, plan, layout, walks if walks["knots"] or walks.get("process") else None,
+        sessions, model, plan, layout, walks if used else None,
         lambda ss: plan_params(ss, model, **plan_kw),
     )  # fmt: skip
 
@@ -345,13 +358,24 @@ def _random_walks(
     t_s: np.ndarray,
     random_walk: dict[str, float],
     knot_s: float,
+    value_at: str = "mean",
+    joint_bound: bool = True,
 ) -> dict[str, Any]:
     """Make the random-walk labels knot tracks in ``layout`` (in place): the label's own key
     is its first knot, the further knots are appended (keys ``w{n}``); each sighting of the
-    label sees the two knots around it with linear-interpolation weights. Returns the
-    between-factors, ``links`` (key positions a, b and sigma of each), ``knots``
-    ({label position: (key positions, knot times)}), ``names`` of every key and ``T`` (labels
-    x keys: a constant label's unit row, a walk's mean weights over its sightings)."""
+    label sees the two knots around it with linear-interpolation weights. Knots every
+    ``knot_s`` from the session's first sighting, as many as cover its last one (``ceil(span
+    / knot_s - 1e-9)`` intervals, at least one: :func:`inscal_fg.limits.check_knots`'s count).
+    Returns the between-factors, ``links`` (key positions a, b and sigma of each), ``knots``
+    ({label position: (key positions, knot times)}), ``names`` of every key, ``T`` (labels x
+    keys) and ``label_var`` (labels, rad^2): what a walk's label stands for. ``value_at="mean"``
+    (a joint run's convention): the track's mean over the label's sightings (T: the mean
+    interpolation weights), ``label_var`` 0; ``"last"`` (a single run's): the track at the
+    label's last sighting (T: the interpolation weights there) and ``label_var`` the walk's
+    Brownian-bridge variance there (:func:`inscal_fg.frames.bridge_variance`: the true walk is
+    not the straight line between the knots); ``value_t`` ({label position: that time}).
+    ``cell`` (sightings): the 4-knot-interval window of each walk sighting (-1 elsewhere), where
+    a chunk factor may break so that it touches few knots (:func:`inscal_fg.factors._build`)."""
 
     if not (math.isfinite(knot_s) and knot_s > 0):
         raise InputError(f"--knot-s {knot_s:g}: give a positive number of seconds")
@@ -374,21 +398,25 @@ def _random_walks(
         m = plan.parts[q][2] or 1  # a walk runs within its session: the session's grid
         t_sess = t_s[plan.offsets[m - 1] : plan.offsets[m]]
         t0 = float(t_sess.min())
-        grid[q] = (t0, max(2, int(math.ceil((float(t_sess.max()) - t0) / knot_s)) + 1))
+        n_int = max(1, math.ceil((float(t_sess.max()) - t0) / knot_s - 1e-9))
+        grid[q] = (t0, n_int + 1)
     if grid:
         from ..model.limits import check_knots, check_walk_unknowns
 
         spans = [(n - 1) * knot_s for _, n in grid.values()]
         check_knots(
             sum(spans) / len(spans), knot_s, len(grid),
-            over=f"the sessions ({len(grid)} walk(s), {sum(spans):.6g} s in all)", joint=True,
+            over=f"the sessions ({len(grid)} walk(s), {sum(spans):.6g} s in all)",
+            joint=joint_bound,
         )  # fmt: skip
         check_walk_unknowns(
             t_s.size, plan.k - len(grid), [n for _, n in grid.values()], knot_s, max(spans)
         )
     names = list(plan.names)
     out: dict[str, Any] = {"factors": [], "links": [], "knots": {}, "names": names}
+    out["value_t"], out["cell"] = {}, np.full(t_s.size, -1, dtype=np.int64)
     rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    label_var = np.zeros(plan.k)
     for j, cp in enumerate(plan.copy):
         labs = labs_of[j]
         if not labs:
@@ -416,8 +444,17 @@ def _random_walks(
             out["factors"] += random_walk_factors([layout.keys[p] for p in pos], tk, rw[q])
             for r in range(n_knot - 1):
                 out["links"].append((pos[r], pos[r + 1], rw[q] * math.sqrt(knot_s)))
-            mean = (np.bincount(a, 1.0 - f, n_knot) + np.bincount(a + 1, f, n_knot)) / s.size
-            rows[q] = (posa, mean)
+            out["cell"][s] = a // 4
+            if value_at == "last":
+                i = int(np.argmax(t))
+                row = np.zeros(n_knot)
+                row[a[i]] += 1.0 - f[i]
+                row[a[i] + 1] += f[i]
+                label_var[q] = float(bridge_variance(rw[q], knot_s, f[i : i + 1])[0])
+                out["value_t"][q] = float(t[i])
+            else:
+                row = (np.bincount(a, 1.0 - f, n_knot) + np.bincount(a + 1, f, n_knot)) / s.size
+            rows[q] = (posa, row)
             out["knots"][q] = (posa, tk)
         layout.index[j] = idx
         layout.weight[j] = w
@@ -429,8 +466,64 @@ def _random_walks(
         else:
             T[q, q] = 1.0
     out["T"] = T
+    out["label_var"] = label_var
     out["q"] = {plan.names[q]: rw[q] / ARCSEC for q in rw}
     return out
+
+
+def _schuler_terms(
+    plan: Plan,
+    layout: factors.ParamLayout,
+    t_s: np.ndarray,
+    names: Sequence[str],
+    omega: float,
+    walks: dict[str, Any],
+    value_at: str = "mean",
+) -> None:
+    """Give the labels of ``names`` a Schuler pair (in place): two constant keys (``.sin``,
+    ``.cos``) that each of the label's sightings at time t sees with weights ``sin(omega t)``,
+    ``cos(omega t)``, beside its constant or its knots; the label's row of ``walks["T"]`` gains
+    the pair as ``value_at`` says (:func:`_random_walks`): at the label's time (``value_t``,
+    its last sighting) or their mean weights over its sightings. ``walks["schuler"]``:
+    {label position: (sin, cos key positions)}."""
+    sch: dict[int, tuple[int, int]] = walks.setdefault("schuler", {})
+    extra = [[] for _ in range(plan.k)]  # (key position, weight) per label, for T
+    for name in names:
+        for q in plan.expand(name, "--schuler"):
+            ps, pc = len(layout.keys), len(layout.keys) + 1
+            for p, part in ((ps, "sin"), (pc, "cos")):
+                layout.keys.append(gtsam.symbol("w", p))
+                walks["names"].append(f"{plan.names[q]}.{part}")
+            sch[q] = (ps, pc)
+            j, n = plan.model.index(plan.parts[q][0]), t_s.size
+            ix, wt = layout.index[j], layout.weight[j]
+            if isinstance(ix, int | np.integer):
+                ix, wt = np.full((n, 1), int(ix)), np.ones((n, 1))
+            sel = np.asarray(plan.copy[j] == q, dtype=float)
+            ph = omega * t_s
+            pair = np.stack([np.full(n, ps), np.full(n, pc)], 1)
+            layout.index[j] = np.concatenate([ix, pair], 1)
+            layout.weight[j] = np.concatenate(
+                [wt, np.stack([np.sin(ph), np.cos(ph)], 1) * sel[:, None]], 1
+            )
+            if value_at == "last":  # the pair at the label's time: its walk's, or last sighting
+                tq = walks["value_t"].setdefault(q, float(np.max(t_s[sel > 0])))
+                extra[q] = [(ps, math.sin(omega * tq)), (pc, math.cos(omega * tq))]
+            else:
+                extra[q] = [
+                    (ps, float(np.mean(np.sin(ph[sel > 0])))),
+                    (pc, float(np.mean(np.cos(ph[sel > 0])))),
+                ]
+    layout.labels = walks["names"]
+    T = np.zeros((plan.k, len(layout.keys)))
+    T0 = walks.get("T")
+    if T0 is None:
+        T0 = np.eye(plan.k)
+    T[:, : T0.shape[1]] = T0
+    for q, terms in enumerate(extra):
+        for p, c in terms:
+            T[q, p] = c
+    walks["T"] = T
 
 
 def joint_information(
