@@ -1,6 +1,6 @@
 """The package's imports go one way (docs/architecture.md): no import cycle, counting the
 imports made inside functions too; and the command-line entry does not load the heavy optional
-libraries (matplotlib, jinja2) unless their output is asked for.
+libraries (matplotlib, jinja2, GTSAM, pandas) unless their output or work is asked for.
 
 The graph is read from the source with ``ast`` (nothing is imported): every ``import`` and
 ``from ... import`` of a module of the package, at module level or inside a function or class,
@@ -225,14 +225,15 @@ def test_imports_go_one_way_through_the_layers():
     assert not wrong, "imports against the layers (docs/architecture.md):\n" + "\n".join(wrong)
 
 
-HEAVY = ("matplotlib", "jinja2", "gtsam", "inscal_fg.html_report")
+HEAVY = ("matplotlib", "jinja2", "gtsam", "inscal_fg.html_report", "pandas", "pyarrow")
 
 
-def test_the_command_line_entry_does_not_load_matplotlib_jinja2_or_gtsam():
+def test_the_command_line_entry_does_not_load_matplotlib_jinja2_gtsam_or_pandas():
     """``import inscal_fg.compare`` (what every run of ``compare`` pays, ``--help`` and a bad
     option included) loads neither matplotlib nor jinja2 nor the HTML report: they load when
     ``--plot`` or ``--report`` asks for their output; nor GTSAM, which loads with the
-    estimator that runs."""
+    estimator that runs; nor pandas and pyarrow, which load with the session reader
+    (``inputs.session``'s ``pd``, imported at its first use)."""
     code = (
         "import sys; import inscal_fg.compare; "
         f"print(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
@@ -247,6 +248,28 @@ def test_the_command_line_entry_does_not_load_matplotlib_jinja2_or_gtsam():
     )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "", f"loaded on import inscal_fg.compare: {r.stdout.strip()}"
+
+
+def test_the_session_reader_loads_pandas_at_its_first_use(tmp_path):
+    """The reader's ``pd`` is a stand-in until the first read: then pandas itself (the
+    stand-in steps aside, so later lookups are plain module lookups) and the session reads."""
+    path = tmp_path / "s.csv"
+    path.write_text(
+        "t_s,theo_az_deg,theo_el_deg,ins_roll_deg,ins_pitch_deg,ins_heading_deg,ref_az_deg,"
+        "ref_el_deg\n0,10,40,0,0,0,10,40\n1,100,50,0,0,0,100,50\n"
+    )
+    code = (
+        "import sys; import inscal_fg.compare; from inscal_fg.inputs import session; "
+        "before = 'pandas' in sys.modules; s = session.read_session(sys.argv[1]); "
+        "import pandas; print(before, session.pd is pandas, s.n)"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(path)],
+        capture_output=True, text=True, timeout=120, cwd=PACKAGE.parent,
+        env={**os.environ, "PYTHONPATH": str(PACKAGE.parent)},
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", "True", "2"]
 
 
 def test_a_flat_path_is_the_folder_module_itself_and_runs_as_a_command(tmp_path):

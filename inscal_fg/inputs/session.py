@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import NoReturn
 
 import numpy as np
-import pandas as pd
 
 from ..model import limits
 from ..model.frames import (
@@ -35,6 +34,23 @@ from ..model.frames import (
 from ..model.limits import check_rows
 from ..plumbing.errors import InputError, located, printable, quoted, shortened
 from . import stdio
+
+
+class _LazyPandas:
+    """pandas, imported when the reader first needs it: ``import inscal_fg.compare`` (and with
+    it ``compare --help``, a bad option, a missing file) does not pay pandas' and pyarrow's
+    import (0.2-0.3 s); every read of a session does, at its first use of ``pd``. That first
+    attribute lookup imports pandas and puts the module itself in this module's ``pd``, so
+    later lookups cost nothing more than a plain ``import pandas as pd``."""
+
+    def __getattr__(self, name: str):
+        import pandas
+
+        globals()["pd"] = pandas
+        return getattr(pandas, name)
+
+
+pd = _LazyPandas()
 
 
 @dataclass
@@ -870,9 +886,12 @@ def _read_careful(text: str, path: str, sort: bool, progress: Callable | None = 
     return session_from_frame(frame, path=path, sort=sort, rows=rows, progress=progress)
 
 
-_ROUND_TRIP = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
-"""pandas 3 parses floats correctly rounded by default (and deprecates the option); pandas 2
-needs ``round_trip`` for the numbers Python's ``float`` gives."""
+def _round_trip() -> dict[str, str]:
+    """pandas 3 parses floats correctly rounded by default (and deprecates the option); pandas 2
+    needs ``round_trip`` for the numbers Python's ``float`` gives."""
+    return {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
+
+
 _PLAIN_FIRST_BYTE = np.ones(256, dtype=bool)
 _PLAIN_FIRST_BYTE[list(b"\n\r\t #")] = False
 _NUMERIC_COLUMNS = frozenset(KNOWN_COLUMNS) - {"utc", "star", "pass_id"}
@@ -982,7 +1001,7 @@ def _pandas_table(
             engine="c",
             skipinitialspace=True,
             na_filter=False,  # an empty cell stays text: the validation names it
-            **_ROUND_TRIP,
+            **_round_trip(),
             quoting=csv.QUOTE_NONE,
             dtype={h: str for h in header if h not in numeric},
             skip_blank_lines=False,

@@ -35,7 +35,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 
 from ..model.limits import PARAM_ARCSEC, UTC_YEARS
 from ..model.terms import from_tpoint, is_term, lookup, tpoint_sign
@@ -491,6 +490,8 @@ def _session_of(
         "height_m": header.height_m,
         "rel_humidity": header.rel_humidity,
     }
+    import pandas as pd  # (the session's extra columns; not loaded by import inscal_fg.compare)
+
     extra = pd.DataFrame({k: np.full(n, np.nan if v is None else v) for k, v in site.items()})
     if header.date is not None:
         extra["indat_date"] = "{:04d}-{:02d}-{:02d}".format(*header.date)

@@ -21,10 +21,12 @@ import os
 import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:  # pandas loads in residual_table, not with import inscal_fg.compare
+    import pandas as pd
 
 from .. import __version__
 from ..estimation.results import (
@@ -1080,6 +1082,8 @@ def residual_table(comp: Comparison) -> pd.DataFrame:
     before and after the factor graph's calibration (arcsec; after the first method that ran
     when the factor graph did not), its robust weight and whether it rejected the sighting
     (1/0). ``utc``, ``star`` and ``pass_id`` follow when the session has them."""
+    import pandas as pd
+
     s = comp.session
     est = comp.primary
     model = est.model if est is not None else comp.model
