@@ -15,7 +15,10 @@ factor_graph --ins-model level --quiet --json OUT``, in a fresh interpreter, alt
 ``--repeats`` times; the median run (wall time, seen from outside, interpreter start included)
 is kept with its peak memory (the child's ``VmHWM``). Beside them, ``import``: a fresh
 interpreter's ``import inscal_fg.compare`` (the command line's entry), timed inside it, the
-median of ``--repeats`` runs.
+median of ``--repeats`` runs. That interpreter imports nothing else first (:data:`IMPORT_CODE`,
+``python -c``): measured inside this module's ``--measure`` mode, the figure left out what this
+module and ``runner`` had imported already (numpy, pandas and pyarrow), which the entry pays
+when a user runs it.
 
 Targets (issue 22): the two-instrument run's time per sighting at most 1.3x the single run's
 (same machine, same minutes), its peak under 2 GB, and the import of the entry at most 0.4 s.
@@ -23,6 +26,8 @@ Targets (issue 22): the two-instrument run's time per sighting at most 1.3x the 
 Run:  python -m benchmarks.joint_scaling --data-dir D     (about 5 minutes on 2 cores, plus
       making the sessions once: about 2 minutes; D keeps them for the next run)
       python -m benchmarks.joint_scaling --n 100000       (a quick look)
+      python -m benchmarks.joint_scaling --steps import --repeats 7 --name joint_scaling_import
+                                                          (the import figure alone: seconds)
 Writes benchmarks/results/joint_scaling.{csv,md}.
 """
 
@@ -109,10 +114,30 @@ def measure(step: str, path: str | None) -> dict:
     return out
 
 
+IMPORT_CODE = (
+    "import time\n"
+    "t0 = time.perf_counter()\n"
+    "import inscal_fg.compare\n"
+    "dt = time.perf_counter() - t0\n"
+    "import json, sys\n"
+    "names = ('numpy', 'pandas', 'pyarrow', 'gtsam', 'matplotlib')\n"
+    "heavy = [m for m in names if m in sys.modules]\n"
+    "hwm = [ln for ln in open('/proc/self/status') if ln.startswith('VmHWM:')]\n"
+    "peak = float(hwm[0].split()[1]) / 1024.0 if hwm else float('nan')\n"
+    "print(json.dumps({'step': 'import', 'import_s': dt, 'wall_s': dt, 'peak_mb': peak,\n"
+    "                  'loaded': ' '.join(heavy)}))\n"
+)
+"""The ``import`` step's child: a bare interpreter timing ``import inscal_fg.compare`` before it
+imports anything else, and naming the heavy libraries that import loaded."""
+
+
 def run_child(step: str, path: Path | None, timeout_s: float = 1800.0) -> dict:
     """One measurement in a fresh interpreter; ``total_s``: its wall time seen from here."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    if step == "import":
+        return runner.measure_in_child([sys.executable, "-c", IMPORT_CODE], step, env, ROOT,
+                                       timeout_s)  # fmt: skip
     cmd = [sys.executable, "-m", "benchmarks.joint_scaling", "--measure", step]
     if path is not None:
         cmd += ["--data", str(path)]
@@ -138,6 +163,8 @@ def summarize(rows: pd.DataFrame) -> pd.DataFrame:
         row["us_per_sighting"] = row["total_s"] / row["rows"] * 1e6 if row["rows"] else np.nan
         row["import_s"] = float(med["import_s"])
         row["peak_mb"] = float(med["peak_mb"])
+        if isinstance(med.get("loaded"), str):  # the import step: what the entry loaded
+            row["loaded"] = med["loaded"] or "-"
         out.append(row)
     return pd.DataFrame(out)
 
@@ -181,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=22)
     ap.add_argument("--data-dir", help="keep the sessions here (made once)")
     ap.add_argument("--name", default="joint_scaling")
+    ap.add_argument("--steps", default="single,two_instruments,import",
+                    help="the steps to run, comma separated (default: all three)")  # fmt: skip
     ap.add_argument("--measure", help=argparse.SUPPRESS)
     ap.add_argument("--data", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -191,23 +220,26 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(args.data_dir) if args.data_dir else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
+        steps = [st.strip() for st in args.steps.split(",") if st.strip()]
+        kinds = [k for k in ("single", "two_instruments") if k in steps]
         t0 = time.perf_counter()
-        paths = make_sessions(args.n, args.seed, folder)
+        paths = make_sessions(args.n, args.seed, folder) if kinds else {}
         print(f"sessions ready in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         results = []
         for r in range(args.repeats):  # alternating: both kinds see the same load
-            for kind in ("single", "two_instruments"):
+            for kind in kinds:
                 row = run_child(kind, paths[kind])
                 row["repeat"] = r
                 results.append(row)
                 print(f"{kind} #{r}: {row.get('total_s', float('nan')):.2f} s "
                       f"{row.get('failure', '')}", file=sys.stderr)  # fmt: skip
-            results.append({**run_child("import", None), "repeat": r})
+            if "import" in steps:
+                results.append({**run_child("import", None), "repeat": r})
     rows = pd.DataFrame(results)
     if "failure" not in rows:
         rows["failure"] = np.nan
     summary = summarize(rows)
-    tg = targets(summary)
+    tg = [t for t in targets(summary) if np.isfinite(t.value)]  # the steps that ran
     print(runner.markdown_table(summary))
     runner.print_targets(tg)
     notes = [
@@ -215,7 +247,10 @@ def main(argv: list[str] | None = None) -> int:
         "factor_graph --ins-model level --quiet --json OUT` (import: `import "
         "inscal_fg.compare` alone); total_s is the median whole-command time seen from "
         "outside (all_s: every run), us_per_sighting = total_s / rows, import_s the entry's "
-        "import inside that run, peak_mb the child's VmHWM.",
+        "import inside that run (single, two_instruments: timed after this module's own "
+        "imports, numpy and pandas among them, so not the entry's whole import; the import "
+        "step's is, in a bare interpreter, and `loaded` names the heavy libraries it loaded), "
+        "peak_mb the child's VmHWM.",
         f"Sessions: {args.n} sightings each, seed {args.seed}, simulate_ship's cruise ship with "
         "catalogue stars (star places computed by the reader in both runs).",
         f"Machine load at the end: {os.getloadavg()[0]:.2f} (1-min average).",

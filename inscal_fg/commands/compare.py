@@ -472,7 +472,9 @@ def _not_supported(method: str, missing: list[str]) -> InputError:
 
 def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Estimate:
     """``factors.solve`` with the options of this run; with random walks,
-    ``drift.solve_drift`` (batch smoothing over knots)."""
+    ``drift.solve_drift`` (batch smoothing over knots: the one solver, ``factors.solve_problem``,
+    on the session's labelled problem, each walk reported at the last sighting); with
+    processes, ``joint.solve_process`` (the same solver)."""
     from ..estimation import factors
 
     if opts.get("process"):  # constants plus processes: the labelled problem, the one solver
@@ -508,6 +510,7 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
             sigma_arcsec=opts["sigma_arcsec"],
             trust_sigmas=opts.get("trust_sigmas", False),
             weak_sigma_arcsec=opts.get("weak_sigma_arcsec", 60.0),
+            progress=opts.get("progress"),
             **({"fixed": opts["fixed"]} if opts.get("fixed") else {}),
         )
     kwargs: dict[str, Any] = {

@@ -38,9 +38,12 @@ the graph is a narrow band along the knot chain plus the few constant keys.
 
 Estimators (:func:`solve_drift`):
 
-* batch (``incremental=False``): all knots jointly (Levenberg-Marquardt through
-  ``factors.optimize``), with the sigma of every knot from ``gtsam.Marginals`` (one joint
-  marginal per block of knots);
+* batch (``incremental=False``): the one solver of every run, ``factors.solve_problem``, on the
+  session's labelled problem (``joint._labelled_problem`` with ``value_at="last"``: the walks'
+  knots and the Schuler pairs are keys of the labelled layout, each walk's label its value at
+  the last sighting), all knots jointly (Levenberg-Marquardt through ``factors.optimize``),
+  with the sigma of every knot from ``gtsam.Marginals`` (one joint marginal per block of knots,
+  read through this module's keys: :func:`_key_view`);
 * incremental (``incremental=True``, :class:`IncrementalDrift`): sightings in time order, chunk
   by chunk, into ``gtsam.IncrementalFixedLagSmoother`` (docs/gtsam_notes.md: only new factors per
   update, the timestamps of the constant keys refreshed on every update so they never leave the
@@ -758,6 +761,7 @@ def _batch(
     robust_k: float | None = None,
     trust_sigmas: bool = False,
     weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
+    progress: Callable[[str, int, int], None] | None = None,
 ) -> Estimate:
     """The batch smoother: the one solver of every run (:func:`inscal_fg.factors.solve_problem`)
     on the session's labelled problem, the walks as knot tracks whose labels stand for their
@@ -785,6 +789,7 @@ def _batch(
         sigma_arcsec=sigma_arcsec, sigma_stated=sigma_arcsec is not None, chunk_size=chunk_size,
         fixed=dict(fixed) if fixed else None, max_iterations=max_iterations,
         weak_sigma_arcsec=weak_sigma_arcsec, trust_sigmas=trust_sigmas, key_covariance=False,
+        progress=progress,
     )  # fmt: skip
     sol = solve_problem(lp, opts)
     est = _smoother_estimate(sol, dm, knots, noise, covariance, opts)
@@ -1276,8 +1281,16 @@ def solve_drift(
     covariance: bool = True,
     trust_sigmas: bool = False,
     weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
+    progress: Callable[[str, int, int], None] | None = None,
 ) -> Estimate:
     """Estimate drifting (random-walk) and constant parameters of a session jointly.
+
+    The batch smoother is the one-session case of the one solver of every run
+    (:func:`inscal_fg.factors.solve_problem`, as a joint run's random walks): its warm start,
+    held values, priors, robust weights, gauge ties of null directions, naming of bad rows
+    and weighting diagnosis; each walk's label stands for its value at the last sighting (a
+    joint run's for the mean over its sightings; the same track). The incremental mode is
+    this module's own (ISAM2).
 
     Parameters
     ----------
@@ -1305,15 +1318,19 @@ def solve_drift(
     trust_sigmas : keep the session's (or the given) sigmas even when s0 is significantly above
         1 (batch; by default the data are then re-whitened with s0 and the solve repeated).
     weak_sigma_arcsec : the three-way rule's threshold (docs/conventions.md section 7).
+    progress : ``progress(stage, done, total)`` as the batch solve advances (as
+        :func:`inscal_fg.factors.solve`'s).
 
     Returns
     -------
     :class:`Estimate`, method ``factor_graph_smoother`` or ``factor_graph_incremental``:
-    ``x`` every parameter at the last sighting time (rad), ``cov`` its covariance,
-    ``series`` ``{NAME: [{"t_s", "value", "sigma"}, ...]}`` (arcsec, one entry per knot) for
-    random-walk and Schuler parameters, ``info["schuler"]`` the Schuler amplitudes,
-    ``identifiability`` (batch) the analysis of the parameters taken as constants, and for the
-    incremental mode ``history`` = ``{"n", "t_s", "x", "sigma"}`` after every chunk.
+    ``x`` every parameter at the last sighting time (rad), ``cov`` its covariance (a walk's
+    Brownian-bridge variance there included), ``series`` ``{NAME: [{"t_s", "value",
+    "sigma"}, ...]}`` (arcsec, one entry per knot) for random-walk and Schuler parameters,
+    ``info["schuler"]`` the Schuler amplitudes, ``identifiability`` (batch) the one solver's
+    analysis of the parameters taken as constants (at the last sighting; a null direction is
+    held by a gauge prior and its parameters reported undetermined), and for the incremental
+    mode ``history`` = ``{"n", "t_s", "x", "sigma"}`` after every chunk.
     """
     if robust not in ("none", "huber", "cauchy", "tukey"):
         raise InputError(f"--robust {robust}: use huber, cauchy, tukey or none")
@@ -1336,6 +1353,7 @@ def solve_drift(
             covariance=covariance,
             trust_sigmas=trust_sigmas,
             weak_sigma_arcsec=weak_sigma_arcsec,
+            progress=progress,
         )
         return _record_fixed(est, fixed)
     session = _sorted_session(session)

@@ -1200,8 +1200,17 @@ def _stages(
         absolute_share=share if absolute else None,
         max_iterations=opts.max_iterations,
         progress=opts.progress,
+        ill_posed_hint=WALK_HINT if links else None,
     )
     return st, st.v, staging.joint_covariance(st.lin, keys, st.v, st.cov_scale)
+
+
+WALK_HINT: str = (
+    "a random-walk intensity far below the noise makes the knots stiff: declare that "
+    "parameter constant, or use a larger --knot-s"
+)
+"""What the optimizer's failure of a problem with random walks adds (the drift smoother's
+advice, now the one solver's for every run with walks)."""
 
 
 LINK_BLOCK: int = 32
