@@ -424,7 +424,9 @@ def test_level_model_tukey_and_truth_option(small, tmp_path):
 def test_random_walk_option(small, tmp_path):
     """--random-walk: the factor graph smooths the parameter over knots (drift module) and the
     EKF gets process noise; both return the track in ``series``. Without a prior the
-    droll/tilt_stbd degeneracy stops the smoother with exit 3 and the advice to add one."""
+    droll/tilt_stbd degeneracy is the one solver's gauge tie, as in a constant run (it used to
+    stop the smoother with exit 3): both undetermined, their combination determined, the
+    walked dheading determined."""
     out = tmp_path / "rw.json"
     rw = ["--random-walk", "dheading=0.05", "--knot-s", "30"]
     figs = tmp_path / "figs"
@@ -447,8 +449,14 @@ def test_random_walk_option(small, tmp_path):
     fg_err = truth["track_rms_error"]["factor_graph"]["dheading"]["all"]
     assert fg_err < 3 * knots[-1]["sigma"] + 1.0  # the smoother follows the true track
     assert check_shape(obj, SHAPE) == [] and check_shape(truth, TRUTH_SHAPE) == []
-    r = run(str(small), "--methods", "factor_graph", *rw)
-    assert "prior" in assert_one_line_error(r, 3)
+    free = tmp_path / "free.json"
+    r = run(str(small), "--methods", "factor_graph", "--quiet", "--json", str(free), *rw)
+    assert r.returncode == 0, r.stderr
+    fg = json.loads(free.read_text())["estimators"]["factor_graph"]["params"]
+    assert fg["droll"]["status"] == fg["tilt_stbd"]["status"] == "undetermined"
+    assert fg["droll"]["sigma"] is None and fg["dheading"]["status"] == "determined"
+    combos = json.loads(free.read_text())["identifiability"]["determined_combinations"]
+    assert any(set(c["coefficients"]) >= {"droll", "tilt_stbd"} for c in combos), combos
 
 
 def test_drift_residuals_rebuilt_from_the_knots(small):

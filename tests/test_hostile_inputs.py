@@ -146,7 +146,8 @@ def test_tpoint_at_elevation_zero_with_a_random_walk_is_not_a_bug(folder, capsys
     path.write_text("\n".join(lines) + "\n")
     rc = compare.main([str(path), "--quiet", "--random-walk", "g=0.05"])
     msg = _error(capsys, 3, rc)
-    assert "not finite" in msg and "elevation" in msg
+    # the one solver's words, as for constants: the file's first bad row, the horizon
+    assert "el0.dat:4: non-finite residual" in msg and "horizon" in msg
 
 
 @pytest.mark.parametrize("methods", ["factor_graph", "ekf", "kalman_paper,ekf"])
