@@ -116,16 +116,16 @@ def measure(step: str, path: str | None) -> dict:
 
 IMPORT_CODE = (
     "import time\n"
-    "t0 = time.perf_counter()\n"
+    "t0, c0 = time.perf_counter(), time.process_time()\n"
     "import inscal_fg.compare\n"
-    "dt = time.perf_counter() - t0\n"
+    "dt, cpu = time.perf_counter() - t0, time.process_time() - c0\n"
     "import json, sys\n"
     "names = ('numpy', 'pandas', 'pyarrow', 'gtsam', 'matplotlib')\n"
     "heavy = [m for m in names if m in sys.modules]\n"
     "hwm = [ln for ln in open('/proc/self/status') if ln.startswith('VmHWM:')]\n"
     "peak = float(hwm[0].split()[1]) / 1024.0 if hwm else float('nan')\n"
-    "print(json.dumps({'step': 'import', 'import_s': dt, 'wall_s': dt, 'peak_mb': peak,\n"
-    "                  'loaded': ' '.join(heavy)}))\n"
+    "print(json.dumps({'step': 'import', 'import_s': dt, 'wall_s': dt, 'cpu_s': cpu,\n"
+    "                  'peak_mb': peak, 'loaded': ' '.join(heavy)}))\n"
 )
 """The ``import`` step's child: a bare interpreter timing ``import inscal_fg.compare`` before it
 imports anything else, and naming the heavy libraries that import loaded."""
@@ -163,7 +163,8 @@ def summarize(rows: pd.DataFrame) -> pd.DataFrame:
         row["us_per_sighting"] = row["total_s"] / row["rows"] * 1e6 if row["rows"] else np.nan
         row["import_s"] = float(med["import_s"])
         row["peak_mb"] = float(med["peak_mb"])
-        if isinstance(med.get("loaded"), str):  # the import step: what the entry loaded
+        if isinstance(med.get("loaded"), str):  # the import step: its CPU, what it loaded
+            row["cpu_s"] = float(med["cpu_s"])
             row["loaded"] = med["loaded"] or "-"
         out.append(row)
     return pd.DataFrame(out)
