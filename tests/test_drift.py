@@ -784,3 +784,39 @@ def test_the_qr_fallback_eliminates_a_knot_chain_without_fill(sightings_200):
     d_chol = lin.optimize()
     for k in layout.keys:
         assert d_qr.at(k)[0] == pytest.approx(d_chol.at(k)[0], abs=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 22: a single session's random walks are the one solver's one-session case
+# --------------------------------------------------------------------------------------------
+def test_single_and_joint_random_walks_are_one_track_with_two_conventions(drifting):
+    """The batch smoother and a joint solve of the same one session (joint.solve_joint: the
+    labelled problem's several-session form) estimate the same knots with the same sigmas; the
+    single run's value is that track at the last sighting (its sigma with the walk's bridge
+    variance there), the joint run's the track's mean over the sightings, both read off the
+    same knots here by interpolation; the constants agree."""
+    from inscal_fg import joint
+
+    session, _ = drifting
+    kw = dict(robust="huber", priors={"h": (-12.0, 5.0)})
+    single = drift.solve_drift(session, MODEL, RW, 60.0, **kw)
+    both = joint.solve_joint([session], MODEL, random_walk=RW, knot_s=60.0, **kw)
+    t = np.asarray(session.t_s, dtype=float)
+    for name in MODEL.params:
+        j = MODEL.index(name)
+        if name not in RW:
+            assert single.x[j] / ARCSEC == pytest.approx(both.value(name)[0], abs=1e-7)
+            assert np.sqrt(single.cov[j, j]) / ARCSEC == pytest.approx(
+                both.value(name)[1], abs=1e-7
+            )
+            continue
+        a, b = single.series[name], both.series[name]
+        assert [p["t_s"] for p in a] == [p["t_s"] for p in b]
+        for key in ("value", "sigma"):
+            assert np.allclose([p[key] for p in a], [p[key] for p in b], rtol=0, atol=1e-7)
+        tk = np.array([p["t_s"] for p in a])
+        v = np.array([p["value"] for p in a])
+        assert single.x[j] / ARCSEC == pytest.approx(np.interp(t.max(), tk, v), abs=1e-7)
+        assert both.value(name)[0] == pytest.approx(np.mean(np.interp(t, tk, v)), abs=1e-7)
+    assert single.info["x_at_t_s"] == pytest.approx(float(t.max()))
+    assert single.s0 == pytest.approx(both.s0, rel=1e-9)
