@@ -23,10 +23,12 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:  # pandas loads in residual_table, not with import inscal_fg.compare
+    import pandas as pd
 
 from ..estimation.results import (  # noqa: F401 (re-exported: callers import them from here)
     METHOD_LABELS,
@@ -241,6 +243,8 @@ def residual_table(comp: Comparison) -> pd.DataFrame:
     before and after the factor graph's calibration (arcsec; after the first method that ran
     when the factor graph did not), its robust weight and whether it rejected the sighting
     (1/0). ``utc``, ``star`` and ``pass_id`` follow when the session has them."""
+    import pandas as pd
+
     s = comp.session
     est = comp.primary
     model = est.model if est is not None else comp.model
