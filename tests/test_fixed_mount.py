@@ -258,6 +258,25 @@ def test_model_header_star_count_warning(tmp_path, capsys):
     assert rc == 0 and "header counts" not in err
 
 
+def test_model_header_star_count_warning_in_a_joint_run(tmp_path, capsys):
+    """Two nights with one night's .mod: no warning when its header counts one session's
+    records (or all), one line naming each session's count when it counts neither."""
+    k2 = tmp_path / "k2.dat"
+    k2.write_bytes(KE.read_bytes())
+    for count, warned in ((16, True), (80, False), (160, False)):
+        mfile = tmp_path / f"m{count}.mod"
+        mfile.write_text(
+            f"ke\nT   {count}   1.0    0.000   0.0000\n  IA  0.0 0.1\n  IE  0.0 0.1\nEND\n"
+        )
+        rc, out, err = _run(capsys, [KE, k2, "--azimuth-zero", "south", "--model", mfile,
+                                     "--robust", "none", "--methods", "factor_graph"])  # fmt: skip
+        warn = [ln for ln in err.splitlines() if "header counts" in ln]
+        assert rc == 0 and len(warn) == int(warned), err
+        if warned:
+            assert "16 stars, this fit uses 160 records (session 1 80, session 2 80)" in warn[0]
+            assert "144 more" in warn[0]
+
+
 # --------------------------------------------------------------------------------------------
 # the star listing and the figures
 # --------------------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from ..diagnostics.checks import to_ins_model
 from ..diagnostics.joint_checks import choose_auto, instruments_of, run_joint_checks
 from ..estimation import joint
 from ..estimation.joint import solve  # noqa: F401
+from ..inputs.masks import joint_header_count_warning
 from ..inputs.stdio import STDIN_NAME, resolve
 from ..inputs.tpoint import model_params, read_model
 from ..model.frames import DEFAULT_PARAMS, INS_PARAMS, THEODOLITE_PARAMS, Model, is_param
@@ -529,6 +530,7 @@ def run(
         obj["term_selection"] = selected
     if getattr(args, "cross_validate", False):
         obj["cross_validation"] = cross_validate(sessions, est, options, args)
+    model_count_warning(args, sessions, est)
     for w in joint_calibration.finish(args, over, est, obj, sessions, paths, model):
         print(f"warning: {w}", file=sys.stderr)
     result = writers.RunResult(obj, args, est=est, sessions=sessions, paths=paths, model=model,
@@ -627,6 +629,22 @@ def cross_validate(
     )
     x0 = dict(zip(est.names, (float(v) for v in est.x), strict=True))
     return selection.cross_validation_block(data, model.params, x0, k=args.cv_k)
+
+
+def model_count_warning(args: argparse.Namespace, sessions: list, est: Any) -> None:
+    """``--model FILE.mod`` whose header counts a number of stars that is neither one session's
+    records used by the fit nor all of them: one warning naming the counts, as a single run's
+    (:func:`inscal_fg.compare.model_count_warning`; issue 24)."""
+    if not args.model or est.kept is None:
+        return
+    n_header = read_model(args.model).n_obs
+    if n_header is None:
+        return
+    o = est.plan.offsets
+    used = [int(np.count_nonzero(est.kept[a:b])) for a, b in zip(o[:-1], o[1:], strict=True)]
+    text = joint_header_count_warning(str(args.model), n_header, [s.n for s in sessions], used)
+    if text:
+        print(f"warning: {text}", file=sys.stderr)
 
 
 def strict_exit(checks: dict[str, Any], args: argparse.Namespace) -> int:

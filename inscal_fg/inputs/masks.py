@@ -129,6 +129,21 @@ def caption_note(masks: dict[str, Any] | None) -> str:
     return f" (masked: {','.join(map(str, left))})" if left else ""
 
 
+def joint_header_count_warning(
+    path: str, n_header: int, n_read: list[int], n_used: list[int]
+) -> str | None:
+    """A joint run's form of :func:`header_count_warning`: a ``.mod`` file is one night's fit,
+    so it agrees when its header counts the records one of the sessions uses, or all of them;
+    else the warning names every session's count (``n_read``, ``n_used``: per session)."""
+    if n_header in n_used or n_header == sum(n_used):
+        return None
+    text = header_count_warning(path, n_header, sum(n_read), sum(n_used))
+    if text is None:  # (not reached: the sum differs)
+        return None
+    each = ", ".join(f"session {m + 1} {u}" for m, u in enumerate(n_used))
+    return text.replace(" records", f" records ({each})", 1)
+
+
 def header_count_warning(path: str, n_header: int, n_read: int, n_used: int) -> str | None:
     """The one-line warning when a ``--model`` file's header star count (its ``T`` line) is
     not the number of records this fit uses (``n_used``, of ``n_read`` read after the masks);
