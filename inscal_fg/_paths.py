@@ -28,6 +28,7 @@ FOLDER_OF: dict[str, str] = {
     "cli": "commands",
     "command": "commands",
     "compare": "commands",
+    "consider": "diagnostics",
     "drift": "estimation",
     "errors": "plumbing",
     "factors": "estimation",

@@ -1,0 +1,289 @@
+"""Sigmas that hold when a slow drift goes undetected (issue 26): the delivered (consider)
+sigma against the model-based one on slowly drifting sessions whose model checks pass.
+
+Sessions: a turning, rolling ship (the ``cruise`` preset's motion, four headings) with the
+level INS model, 2000 sightings in 50 passes of 20 s at 2 Hz over 100 minutes, 3 arcsec noise;
+``eps_n`` and ``eps_e`` follow a random walk of ``q`` arcsec/sqrt(s) (the simulator's drift),
+everything else constant. Each session is fitted with constants (factors.solve, Huber) and run
+through the model checks (noise level, whiteness, INS model) as ``compare`` does. The truth of
+a drifting parameter is its mean over the sightings (what a constant fit estimates).
+
+Scores per drift rate and parameter, over the sessions whose checks all pass: the RMS of
+error / sigma with the model-based sigma (``z_model``: what was printed before issue 26), with
+the consider sigma at the true intensities (``z_oracle``: the formula itself, q known), and with
+the delivered consider sigma (``z_LR``: walks whose likelihood ratio exceeds LR considered at
+their maximum-likelihood intensities, inscal_fg.consider; the delivered rule is
+``consider.CONSIDER_LR``; target <= 1.2); over all sessions the mean ratio delivered / model
+sigma (``infl_LR``: on the white sessions, q = 0, the false-alarm cost; target within 5 %).
+
+Run:   python -m benchmarks.slow_drift [--trials 20] [--rates 0 0.002 0.005 0.008 0.012]
+Writes benchmarks/results/slow_drift.{csv,md,json}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+from inscal_fg.frames import ARCSEC, Model
+from inscal_fg.session import session_from_frame
+
+from inscal_fg import checks, consider, factors, simulate
+
+from . import runner
+
+MODEL = Model("level", ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h"))
+TRUTH = {
+    "eps_n": 30.0,
+    "eps_e": -20.0,
+    "eps_d": 40.0,
+    "tilt_bow": 20.0,
+    "tilt_stbd": -15.0,
+    "c": 8.0,
+    "b": -5.0,
+    "g": 30.0,
+    "h": -12.0,
+}
+SESSION = dict(n=2000, rate_hz=2.0, pass_duration_s=20.0, slew_s=100.0, ins_model="level")
+RATES = (0.0, 0.002, 0.005, 0.008, 0.012)
+RULES = (
+    ("ml", 0.0), ("ml", 1.64), ("ml", 2.71),
+    ("up1", 0.0), ("up1", 1.64), ("up1", 2.71), ("up1", 4.0),
+)  # fmt: skip
+"""The consider rules compared: the walks' intensities (``ml``: maximum likelihood; ``up1``:
+the profile upper limit at a drop of 1, one-sided 84 %) and the likelihood-ratio threshold a
+candidate's walk must pass (0: any evidence; 1.64, 2.71, 4.0: one-sided 10, 5, 2.3 %)."""
+DELIVERED = ("ml", consider.CONSIDER_LR)
+Z_TARGET = 1.2
+INFLATION_TARGET = 0.05
+
+
+def _tag(rule: tuple[str, float]) -> str:
+    return f"{rule[0]}>{rule[1]:g}"
+
+
+def hac_covariance(fr) -> np.ndarray:
+    """The Newey-West (1987) long-run-variance sandwich of the constant fit, for comparison:
+    the scores A_i^T z_i summed per pass, in time order; Bartlett weights with the bandwidth of
+    Andrews (1991, AR(1) plug-in, eq. 6.4); C Omega C with C the fit's covariance."""
+    s = np.einsum("nai,na->ni", fr.A, fr.z)
+    order, inv = checks.label_index(fr.labels)
+    P = order.size
+    u = checks.sums_by_label(s, inv, P)
+    t_pass = np.bincount(inv, fr.t_s, P) / np.bincount(inv, minlength=P)
+    u = u[np.argsort(t_pass, kind="stable")]
+    rho = np.array(
+        [np.clip(np.corrcoef(u[1:, a], u[:-1, a])[0, 1], -0.97, 0.97) for a in range(u.shape[1])]
+    )
+    s2 = np.array([np.var(u[1:, a] - rho[a] * u[:-1, a]) for a in range(u.shape[1])])
+    num = np.sum(4 * rho**2 * s2**2 / ((1 - rho) ** 6 * (1 + rho) ** 2))
+    den = np.sum(s2**2 / (1 - rho) ** 4)
+    L = int(min(np.floor(1.1447 * (num / den * P) ** (1 / 3)), P - 1))
+    omega = u.T @ u
+    for lag in range(1, L + 1):
+        g = u[lag:].T @ u[:-lag]
+        omega += (1 - lag / (L + 1)) * (g + g.T)
+    C = np.asarray(fr.est.cov)
+    return C @ omega @ C
+
+
+def trial(q: float, seed: int) -> list[dict]:
+    drift = {"eps_n": q, "eps_e": q} if q > 0 else {}
+    sc = simulate.preset("cruise", params_arcsec=TRUTH, drift_arcsec_per_sqrt_s=drift, **SESSION)
+    table, truth = simulate.simulate(sc, seed)
+    session = session_from_frame(table)
+    est = factors.solve(session, MODEL)
+    fr = checks.fit_residuals(session, est)
+    noise = checks.check_noise(session, est)
+    wh = checks.check_whiteness(fr, MODEL, {})
+    ins = checks.check_ins_model(session, est, None, bool(wh.details.get("drifting")), fr=fr)
+    passed = not (noise.failed or wh.failed or ins.failed)
+    t0 = time.perf_counter()
+    cons = {r: consider.consider(fr, r[1], 1.0 if r[0] == "up1" else None) for r in RULES}
+    t_cons = (time.perf_counter() - t0) / len(RULES)
+    hac = hac_covariance(fr)
+    C = np.asarray(est.cov)
+    jw = {MODEL.params.index(n): q * ARCSEC for n, q in drift.items()}
+    oracle = C + consider.walk_covariance(fr.A, fr.t_s, C, jw)
+    x_true = simulate.truth_x(truth, MODEL, session.t_s).mean(axis=0)
+    lr_of = cons[RULES[0]]["lr"]
+    lr_max = max(lr_of.values(), default=0.0)
+    rows = []
+    for j, name in enumerate(MODEL.params):
+        sm = float(np.sqrt(C[j, j])) / ARCSEC
+        row = {
+            "q": q,
+            "seed": seed,
+            "param": name,
+            "checks_passed": passed,
+            "whiteness_failed": wh.failed,
+            "error_arcsec": (est.x[j] - x_true[j]) / ARCSEC,
+            "sigma_model": sm,
+            "sigma_oracle": float(np.sqrt(oracle[j, j])) / ARCSEC,
+            "sigma_hac": max(float(np.sqrt(hac[j, j])) / ARCSEC, sm),
+            "lr": lr_of.get(name, np.nan),
+            "lr_max": lr_max,
+            "consider_s": t_cons,
+        }
+        for r, c in cons.items():
+            row[f"sigma_{_tag(r)}"] = float(np.sqrt(c["cov"][j, j])) / ARCSEC
+            row[f"walks_{_tag(r)}"] = len(c["walks"])
+        rows.append(row)
+    return rows
+
+
+def _rms(v: np.ndarray) -> float:
+    v = v[np.isfinite(v)]
+    return float(np.sqrt(np.mean(v**2))) if v.size else np.nan
+
+
+def summarize(df: pd.DataFrame) -> pd.DataFrame:
+    out = []
+    for (q, name), g in df.groupby(["q", "param"], sort=False):
+        ok = g[g["checks_passed"]]
+        dl = f"sigma_{_tag(DELIVERED)}"
+        rec = {
+            "q": q,
+            "param": name,
+            "sessions": int(g["seed"].nunique()),
+            "checks_passed": int(ok["seed"].nunique()),
+            "z_model": _z(ok, "sigma_model"),
+            "z_oracle": _z(ok, "sigma_oracle"),
+            "z_hac": _z(ok, "sigma_hac"),
+            "z_delivered": _z(ok, dl),
+            "infl_hac": _infl(g, "sigma_hac"),
+            "infl_delivered": _infl(g, dl),
+            "fired": float(np.mean(g[f"walks_{_tag(DELIVERED)}"] > 0)),
+        }
+        out.append(rec)
+    return pd.DataFrame(out)
+
+
+def _z(g: pd.DataFrame, col: str) -> float:
+    return _rms((g["error_arcsec"] / g[col]).to_numpy(float))
+
+
+def _infl(g: pd.DataFrame, col: str) -> float:
+    return float(np.mean(g[col] / g["sigma_model"]) - 1.0)
+
+
+def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
+    """Each rule's worst error/sigma RMS over the drifting rates and parameters (sessions whose
+    checks pass) against its worst mean inflation on white sessions."""
+    cols = ["sigma_model", "sigma_oracle", "sigma_hac"] + [f"sigma_{_tag(r)}" for r in RULES]
+    out = []
+    white = df[df["q"] == 0]
+    for col in cols:
+        zs = [
+            (_z(g[g["checks_passed"]], col), q, p)
+            for (q, p), g in df[df["q"] > 0].groupby(["q", "param"], sort=False)
+            if g["checks_passed"].any()
+        ]
+        z, q, p = max(zs) if zs else (np.nan, np.nan, "")
+        infl = [(_infl(g, col), p) for p, g in white.groupby("param", sort=False)]
+        i, ip = max(infl) if infl else (np.nan, "")
+        out.append(
+            {"sigma": col.removeprefix("sigma_"), "worst_z_drifting": z, "at": f"{p} q={q:g}",
+             "worst_white_inflation": i, "at_white": ip,
+             "met": bool(z <= Z_TARGET and abs(i) <= INFLATION_TARGET)}
+        )  # fmt: skip
+    return pd.DataFrame(out)
+
+
+def targets(summary: pd.DataFrame) -> list[runner.Target]:
+    tag = _tag(DELIVERED)
+    out = []
+    drifting = summary[(summary["q"] > 0) & summary["z_delivered"].notna()]
+    if len(drifting):
+        worst = drifting.loc[drifting["z_delivered"].idxmax()]
+        out.append(
+            runner.Target(
+                f"error/sigma RMS (consider {tag}) on drifting sessions whose checks "
+                f"pass, worst ({worst['param']}, q={worst['q']:g})",
+                float(worst["z_delivered"]),
+                "<=",
+                Z_TARGET,
+            )
+        )
+    white = summary[summary["q"] == 0]
+    if len(white):
+        worst = white.loc[white["infl_delivered"].abs().idxmax()]
+        out.append(
+            runner.Target(
+                f"|consider / model sigma - 1| on white sessions, worst ({worst['param']})",
+                float(abs(worst["infl_delivered"])),
+                "<=",
+                INFLATION_TARGET,
+            )
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    runner.add_runner_arguments(parser, trials=20)
+    parser.add_argument("--rates", type=float, nargs="+", default=list(RATES))
+    args = parser.parse_args(argv)
+    t0 = time.perf_counter()
+    tasks = [
+        {"q": q, "seed": s} for q in args.rates for s in runner.trial_seeds(args.seed, args.trials)
+    ]
+    res = runner.run_trials(
+        trial, tasks, workers=args.workers, scheduler=args.scheduler,
+        progress=not args.no_progress, desc="slow drift",
+    )  # fmt: skip
+    rows = runner.rows_frame(res)
+    summary = summarize(rows)
+    tg = targets(summary)
+    trade = tradeoff(rows)
+    elapsed = time.perf_counter() - t0
+    pd.set_option("display.width", 250)
+    print(summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print()
+    print(trade.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    runner.print_targets(tg)
+    notes = [
+        "`z_model`, `z_oracle`, `z_hac`, `z_delivered`: RMS over the sessions whose model checks "
+        "all pass of error / sigma with the model-based sigma, the consider sigma at the true "
+        "walk intensities (the formula itself), the Newey-West sigma over passes (Andrews "
+        f"bandwidth; never below the model's) and the consider sigma of rule {_tag(DELIVERED)} "
+        "(walks whose likelihood ratio exceeds the threshold, at their maximum-likelihood "
+        "intensities) (1 when the sigma is right; target <= 1.2); `infl_*`: mean sigma / model "
+        "sigma - 1 over all sessions of the rate (target on white sessions, q = 0: within 5 %); "
+        "`fired`: share of sessions where a walk was considered.",
+        "",
+        "Every rule against both targets (worst parameter and rate; `ml>c`: maximum-likelihood "
+        "intensities of the walks whose likelihood ratio exceeds c; `up1>c`: the same walks at "
+        "their profile upper limits, a drop of 1):",
+        "",
+        runner.markdown_table(trade),
+    ]
+    paths = runner.write_results(
+        "slow_drift", rows, summary, title="Slow undetected drift: model vs consider sigma",
+        out_dir=args.out_dir, targets=tg, notes=notes, elapsed_s=elapsed,
+    )  # fmt: skip
+    json_path = paths["md"].with_suffix(".json")
+    json_path.write_text(
+        json.dumps(
+            {
+                "command": runner.command_line(),
+                "elapsed_s": elapsed,
+                "session": SESSION,
+                "summary": summary.to_dict(orient="records"),
+                "tradeoff": trade.to_dict(orient="records"),
+                "targets": [{**t.__dict__, "met": t.met} for t in tg],
+            },
+            indent=1,
+            default=float,
+        )
+        + "\n"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
