@@ -171,6 +171,36 @@ def _infl(g: pd.DataFrame, col: str) -> float:
     return float(np.mean(g[col] / g["sigma_model"]) - 1.0)
 
 
+EVIDENCE_BINS = (0.0, 0.71, 1.64, 4.0, np.inf)
+"""Bins of a session's largest walk likelihood ratio over the candidates (its evidence)."""
+
+
+def by_evidence(df: pd.DataFrame) -> pd.DataFrame:
+    """Sessions whose checks pass, by their evidence of drift (the largest candidate's
+    likelihood ratio): how many, and the worst parameter's error/sigma RMS with the model-based
+    sigma and with the consider sigma at the true intensities. Where sessions with no evidence
+    (LR below 0.71, as most white ones) still need the true-rate consider sigma, no rule that
+    reads the drift from the data can be right on them without inflating the white sessions."""
+    ok = df[df["checks_passed"]]
+    out = []
+    for q, gq in ok.groupby("q", sort=True):
+        for lo, hi in zip(EVIDENCE_BINS[:-1], EVIDENCE_BINS[1:], strict=True):
+            g = gq[(gq["lr_max"] >= lo) & (gq["lr_max"] < hi)]
+            if g.empty:
+                continue
+            zm = {p: _z(gp, "sigma_model") for p, gp in g.groupby("param", sort=False)}
+            zo = {p: _z(gp, "sigma_oracle") for p, gp in g.groupby("param", sort=False)}
+            worst = max(zm, key=zm.get)
+            out.append(
+                {"q": q, "max LR": f"[{lo:g}, {hi:g})", "sessions": int(g["seed"].nunique()),
+                 "share": g["seed"].nunique() / gq["seed"].nunique(), "param": worst,
+                 "z_model": zm[worst], "z_oracle": zo[worst],
+                 "need": float(np.sqrt(np.mean((g[g["param"] == worst]["sigma_oracle"]
+                                                / g[g["param"] == worst]["sigma_model"]) ** 2)))}
+            )  # fmt: skip
+    return pd.DataFrame(out)
+
+
 def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
     """Each rule's worst error/sigma RMS over the drifting rates and parameters (sessions whose
     checks pass) against its worst mean inflation on white sessions."""
@@ -240,11 +270,14 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarize(rows)
     tg = targets(summary)
     trade = tradeoff(rows)
+    evidence = by_evidence(rows)
     elapsed = time.perf_counter() - t0
     pd.set_option("display.width", 250)
     print(summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     print()
     print(trade.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print()
+    print(evidence.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     runner.print_targets(tg)
     notes = [
         "`z_model`, `z_oracle`, `z_hac`, `z_delivered`: RMS over the sessions whose model checks "
@@ -261,6 +294,13 @@ def main(argv: list[str] | None = None) -> int:
         "their profile upper limits, a drop of 1):",
         "",
         runner.markdown_table(trade),
+        "",
+        "The sessions whose checks pass by their evidence of drift (largest candidate likelihood "
+        "ratio): `z_model` and `z_oracle` of the worst parameter (model-based sigma; consider "
+        "sigma at the true intensities), `need`: RMS of the true-rate consider / model sigma "
+        "ratio there (the inflation a right sigma needs on those sessions):",
+        "",
+        runner.markdown_table(evidence),
     ]
     paths = runner.write_results(
         "slow_drift", rows, summary, title="Slow undetected drift: model vs consider sigma",
@@ -275,6 +315,7 @@ def main(argv: list[str] | None = None) -> int:
                 "session": SESSION,
                 "summary": summary.to_dict(orient="records"),
                 "tradeoff": trade.to_dict(orient="records"),
+                "by_evidence": evidence.to_dict(orient="records"),
                 "targets": [{**t.__dict__, "met": t.met} for t in tg],
             },
             indent=1,

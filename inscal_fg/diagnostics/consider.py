@@ -13,10 +13,11 @@ estimates). For ``delta_d`` a random walk of intensity ``q_d`` (rad/sqrt(s)) the
 ``dx`` is exact and cheap: with ``g_i = A_i^T A_id`` (k-vector, the two residual rows summed),
 centred ``g~_i = g_i - mean g`` and ``G(s) = sum_{t_i > s} g~_i`` (a step function between the
 sorted sighting times), ``Cov(dx) = C [q_d^2 integral G(s) G(s)^T ds] C`` because
-``Cov(W(t_i), W(t_j)) = min(t_i, t_j) = integral 1[s < t_i] 1[s < t_j] ds``. The delivered
-covariance is ``C + sum_d Cov(dx_d)``: the **consider covariance** of the constant estimator,
-the walks being the considered (not estimated) parameters (Schmidt 1966; Tapley, Schutz and
-Born, *Statistical Orbit Determination*, 2004, sec. 6.3; Bierman 1977, ch. VI).
+``Cov(W(t_i), W(t_j)) = min(t_i, t_j) = integral 1[s < t_i] 1[s < t_j] ds``. ``C + sum_d
+Cov(dx_d)`` is the **consider covariance** of the constant estimator, the walks being the
+considered (not estimated) parameters (Schmidt 1966; Tapley, Schutz and Born, *Statistical
+Orbit Determination*, 2004, sec. 6.3; Bierman 1977, ch. VI). O(n k^2) from the fit's own
+whitened Jacobian, no second solve.
 
 The intensities come from the data: for each candidate (the INS terms and the tilts, one of
 each pair the session cannot tell apart) the random-walk restricted likelihood of the fit's
@@ -26,8 +27,15 @@ candidate is considered when its likelihood ratio against a constant exceeds
 :data:`CONSIDER_LR`: the statistic of ``q > 0`` on the boundary is ``1/2 chi2_0 + 1/2 chi2_1``
 under the null (Self and Liang 1987), so ``CONSIDER_LR = 1.64`` is the one-sided 10 % test of
 each candidate. The walks that pass are refitted jointly (coordinate ascent, as the whiteness
-check) and enter with their maximum-likelihood intensities. Where none passes the model-based
-covariance is delivered unchanged (the false-alarm cost on white data: benchmarks/slow_drift.py).
+check) and enter with their maximum-likelihood intensities (or, ``upper``, their profile
+upper limits).
+
+**Not delivered by compare (issue 26 stays open).** At the true intensities this covariance is
+right (error/sigma RMS 0.6-1.26 over benchmarks/slow_drift.py's drifting sessions, within its
+sampling noise); with intensities read from the data no rule meets both of the issue's targets,
+because 12-24 % of the drifting sessions whose checks pass show no evidence of drift at all
+(likelihood ratio below 0.71, as 70 % of the white ones) and still need 1.4-2.9 times the
+model-based sigma. The measurements and the choice left: docs/sigmas_under_drift.md.
 """
 
 from __future__ import annotations
