@@ -16,7 +16,11 @@ their maximum-likelihood intensities, inscal_fg.consider; the delivered rule is
 ``consider.CONSIDER_LR``; target <= 1.2); over all sessions the mean ratio delivered / model
 sigma (``infl_LR``: on the white sessions, q = 0, the false-alarm cost; target within 5 %).
 
+Beside it, benchmarks.monte_carlo's ``cruise`` scenario (its drifting preset, whose sigmas the
+issue also names): sigma / spread and coverage of the three sigmas over all its sessions.
+
 Run:   python -m benchmarks.slow_drift [--trials 20] [--rates 0 0.002 0.005 0.008 0.012]
+       [--cruise-trials 150]
 Writes benchmarks/results/slow_drift.{csv,md,json}.
 """
 
@@ -134,6 +138,74 @@ def trial(q: float, seed: int) -> list[dict]:
             row[f"walks_{_tag(r)}"] = len(c["walks"])
         rows.append(row)
     return rows
+
+
+CRUISE_WALKS = ("droll", "dpitch", "dheading")
+"""The cruise preset's random walks (0.01 arcsec/sqrt(s) each): the oracle's intensities."""
+
+
+def cruise_trial(seed: int) -> list[dict]:
+    """benchmarks.monte_carlo's ``cruise`` scenario (28 minutes, 3000 sightings, the INS terms
+    walking at 0.01 arcsec/sqrt(s)), both fit cases, robust none as there: every session's
+    error against the mean truth with the model-based, the consider (the delivered rule) and the
+    true-rate consider sigma. The monte_carlo targets are over all sessions, checks or not."""
+    from .common import make_case, simulate_session
+    from .monte_carlo import INS3, JOINT
+
+    session, truth = simulate_session("cruise", seed)
+    rows = []
+    for label, model, known in (("ins", INS3, True), ("joint", JOINT, False)):
+        case = make_case(session, truth, model, known)
+        est = factors.solve(session, model, robust="none", fixed=case.fixed_arcsec or None)
+        fr = checks.fit_residuals(session, est)
+        C = np.asarray(est.cov)
+        delivered = consider.consider(fr, DELIVERED[1])
+        walks = {model.params.index(p): 0.01 * ARCSEC for p in CRUISE_WALKS if p in model.params}
+        oracle = C + consider.walk_covariance(fr.A, fr.t_s, C, walks)
+        x_mean = np.asarray(case.x_true).reshape(-1, model.k).mean(axis=0)
+        det = np.ones(model.k, bool) if est.determined is None else np.asarray(est.determined)
+        for j, name in enumerate(model.params):
+            rows.append(
+                {"case": label, "seed": seed, "param": name, "determined": bool(det[j]),
+                 "error_arcsec": (est.x[j] - x_mean[j]) / ARCSEC,
+                 "sigma_model": float(np.sqrt(C[j, j])) / ARCSEC,
+                 "sigma_delivered": float(np.sqrt(delivered["cov"][j, j])) / ARCSEC,
+                 "sigma_oracle": float(np.sqrt(oracle[j, j])) / ARCSEC,
+                 "walks": len(delivered["walks"])}
+            )  # fmt: skip
+    return rows
+
+
+def summarize_cruise(df: pd.DataFrame) -> pd.DataFrame:
+    """Per fit case and determined parameter: sigma / spread and the 95 % coverage of each
+    sigma (benchmarks.monte_carlo's targets: |sigma/spread - 1| <= 0.1, coverage 93-97 %)."""
+    out = []
+    for (case, name), g in df[df["determined"]].groupby(["case", "param"], sort=False):
+        spread = float(np.std(g["error_arcsec"], ddof=1))
+        rec = {"case": case, "param": name, "trials": len(g)}
+        for col in ("model", "delivered", "oracle"):
+            s = g[f"sigma_{col}"]
+            rec[f"{col}_sigma/spread"] = float(s.mean() / spread)
+            rec[f"{col}_cover95"] = float(np.mean(np.abs(g["error_arcsec"] / s) <= 1.96))
+        out.append(rec)
+    return pd.DataFrame(out)
+
+
+def cruise_targets(cs: pd.DataFrame) -> list[runner.Target]:
+    out = []
+    for col in ("model", "delivered"):
+        dev = (cs[f"{col}_sigma/spread"] - 1.0).abs()
+        w = cs.loc[dev.idxmax()]
+        out.append(
+            runner.Target(
+                f"cruise: |sigma/spread - 1| with the {col} sigma, worst ({w['case']}: "
+                f"{w['param']})",
+                float(dev.max()),
+                "<=",
+                0.1,
+            )
+        )
+    return out
 
 
 def _rms(v: np.ndarray) -> float:
@@ -257,6 +329,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     runner.add_runner_arguments(parser, trials=20)
     parser.add_argument("--rates", type=float, nargs="+", default=list(RATES))
+    parser.add_argument(
+        "--cruise-trials", type=int, default=150, help="cruise sessions (0: none; default 150)"
+    )
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     tasks = [
@@ -269,6 +344,15 @@ def main(argv: list[str] | None = None) -> int:
     rows = runner.rows_frame(res)
     summary = summarize(rows)
     tg = targets(summary)
+    cruise = pd.DataFrame()
+    if args.cruise_trials > 0:
+        cres = runner.run_trials(
+            cruise_trial, [{"seed": s} for s in runner.trial_seeds(args.seed, args.cruise_trials)],
+            workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress,
+            desc="cruise",
+        )  # fmt: skip
+        cruise = summarize_cruise(runner.rows_frame(cres))
+        tg += cruise_targets(cruise)
     trade = tradeoff(rows)
     evidence = by_evidence(rows)
     elapsed = time.perf_counter() - t0
@@ -302,6 +386,18 @@ def main(argv: list[str] | None = None) -> int:
         "",
         runner.markdown_table(evidence),
     ]
+    if len(cruise):
+        print()
+        print(cruise.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+        notes += [
+            "",
+            f"benchmarks.monte_carlo's `cruise` scenario ({args.cruise_trials} sessions, all of "
+            "them, checks or not; robust none; the parameters the fit determines): sigma / spread "
+            "and 95 % coverage with the model-based, the delivered consider and the true-rate "
+            "consider sigma:",
+            "",
+            runner.markdown_table(cruise),
+        ]
     paths = runner.write_results(
         "slow_drift", rows, summary, title="Slow undetected drift: model vs consider sigma",
         out_dir=args.out_dir, targets=tg, notes=notes, elapsed_s=elapsed,
@@ -316,6 +412,7 @@ def main(argv: list[str] | None = None) -> int:
                 "summary": summary.to_dict(orient="records"),
                 "tradeoff": trade.to_dict(orient="records"),
                 "by_evidence": evidence.to_dict(orient="records"),
+                "cruise": cruise.to_dict(orient="records"),
                 "targets": [{**t.__dict__, "met": t.met} for t in tg],
             },
             indent=1,
