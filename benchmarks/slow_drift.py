@@ -130,6 +130,7 @@ def trial(q: float, seed: int) -> list[dict]:
             "sigma_oracle": float(np.sqrt(oracle[j, j])) / ARCSEC,
             "sigma_hac": max(float(np.sqrt(hac[j, j])) / ARCSEC, sm),
             "lr": lr_of.get(name, np.nan),
+            "q_alone": cons[RULES[0]]["alone"].get(name, np.nan),
             "lr_max": lr_max,
             "consider_s": t_cons,
         }

@@ -91,16 +91,19 @@ def walk_rates(
     st: ck.SegmentStats, cand: list[int], lr_min: float = CONSIDER_LR, upper: float | None = None
 ) -> dict:
     """Each candidate's likelihood ratio alone against a constant fit and the joint
-    intensities of those above ``lr_min``: ``{"lr": {j: LR}, "walks": {j: q rad/sqrt(s)}}``
+    intensities of those above ``lr_min``: ``{"lr": {j: LR}, "alone": {j: q rad/sqrt(s) of the
+    walk alone}, "walks": {j: q rad/sqrt(s)}}``
     (the maximum-likelihood intensities, or with ``upper`` each walk's profile upper limit at
     a drop of ``upper``: :func:`upper_tau`)."""
     l0, _ = ck.reml_constant(st)
     lr: dict[int, float] = {}
     tau1: dict[int, float] = {}
+    alone: dict[int, float] = {}
     for j in cand:
         t_best, l_best = ck._best_tau(st, [j], np.array([ck.TAU_GRID_ARCSEC[0] * ARCSEC]), 0)
         lr[j] = max(2.0 * (l_best - l0), 0.0)
         tau1[j] = t_best
+        alone[j] = t_best * math.sqrt(ck.reml(st, [j], np.array([t_best]))[1])
     drift = [j for j in cand if lr[j] > lr_min]
     tau = np.array([tau1[j] for j in drift])
     if len(drift) > 1:
@@ -112,7 +115,11 @@ def walk_rates(
     sigma = math.sqrt(ck.reml(st, drift, tau)[1]) if drift else 1.0
     if upper is not None and drift:
         tau = np.array([upper_tau(st, drift, tau, a, upper) for a in range(len(drift))])
-    return {"lr": lr, "walks": {j: float(tau[a] * sigma) for a, j in enumerate(drift)}}
+    return {
+        "lr": lr,
+        "alone": alone,
+        "walks": {j: float(tau[a] * sigma) for a, j in enumerate(drift)},
+    }
 
 
 def walk_covariance(A: np.ndarray, t_s: np.ndarray, C: np.ndarray, walks: dict) -> np.ndarray:
@@ -137,8 +144,9 @@ def consider(
 ) -> dict[str, Any] | None:
     """The consider covariance of the constant fit behind ``fr`` (kept sightings in time order,
     whitened Jacobian): ``{"cov": (k, k) rad^2, "walks": {NAME: q arcsec/sqrt(s)},
-    "lr": {NAME: LR}, "threshold": lr_min}`` (``cov`` is the fit's own where no walk passes),
-    or None where it cannot be made (no Jacobian, fewer than 3 segments, no covariance).
+    "lr": {NAME: LR}, "alone": {NAME: q arcsec/sqrt(s) of its walk alone}, "threshold":
+    lr_min}`` (``cov`` is the fit's own where no walk passes), or None where it cannot be
+    made (no Jacobian, fewer than 3 segments, no covariance).
     ``upper``: the walks at their profile upper limits (:func:`walk_rates`)."""
     est = fr.est
     if fr.A is None or est.cov is None:
@@ -155,5 +163,6 @@ def consider(
         "cov": cov,
         "walks": {params[j]: q / ARCSEC for j, q in rates["walks"].items()},
         "lr": {params[j]: v for j, v in rates["lr"].items()},
+        "alone": {params[j]: q / ARCSEC for j, q in rates["alone"].items()},
         "threshold": lr_min,
     }
