@@ -274,6 +274,24 @@ def by_evidence(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
+def intensities(df: pd.DataFrame) -> pd.DataFrame:
+    """The walking parameters' intensity found alone (each candidate's own maximum-likelihood
+    walk, ``consider`` ``alone``) over the true one: quartiles over the sessions whose checks
+    pass and the median over those whose checks fail."""
+    out = []
+    for (q, name), g in df[(df["q"] > 0) & df["param"].isin(["eps_n", "eps_e"])].groupby(
+        ["q", "param"], sort=True
+    ):
+        ok = g[g["checks_passed"]]["q_alone"] / q
+        bad = g[~g["checks_passed"]]["q_alone"] / q
+        out.append(
+            {"q": q, "param": name, "passed": len(ok), "q25": ok.quantile(0.25),
+             "median": ok.median(), "q75": ok.quantile(0.75), "failed": len(bad),
+             "median_failed": bad.median() if len(bad) else np.nan}
+        )  # fmt: skip
+    return pd.DataFrame(out)
+
+
 def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
     """Each rule's worst error/sigma RMS over the drifting rates and parameters (sessions whose
     checks pass) against its worst mean inflation on white sessions."""
@@ -356,6 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         tg += cruise_targets(cruise)
     trade = tradeoff(rows)
     evidence = by_evidence(rows)
+    found = intensities(rows)
     elapsed = time.perf_counter() - t0
     pd.set_option("display.width", 250)
     print(summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
@@ -386,6 +405,12 @@ def main(argv: list[str] | None = None) -> int:
         "ratio there (the inflation a right sigma needs on those sessions):",
         "",
         runner.markdown_table(evidence),
+        "",
+        "The walking parameters' intensity found alone (maximum likelihood, each candidate's walk "
+        "alone) over the true one: quartiles on the sessions whose checks pass, median on those "
+        "whose checks fail:",
+        "",
+        runner.markdown_table(found),
     ]
     if len(cruise):
         print()
@@ -413,6 +438,7 @@ def main(argv: list[str] | None = None) -> int:
                 "summary": summary.to_dict(orient="records"),
                 "tradeoff": trade.to_dict(orient="records"),
                 "by_evidence": evidence.to_dict(orient="records"),
+                "intensities": found.to_dict(orient="records"),
                 "cruise": cruise.to_dict(orient="records"),
                 "targets": [{**t.__dict__, "met": t.met} for t in tg],
             },
