@@ -32,10 +32,11 @@ upper limits).
 
 **Not delivered by compare (issue 26 stays open).** At the true intensities this covariance is
 right (error/sigma RMS 0.6-1.26 over benchmarks/slow_drift.py's drifting sessions, within its
-sampling noise); with intensities read from the data no rule meets both of the issue's targets,
-because 12-24 % of the drifting sessions whose checks pass show no evidence of drift at all
-(likelihood ratio below 0.71, as 70 % of the white ones) and still need 1.4-2.9 times the
-model-based sigma. The measurements and the choice left: docs/sigmas_under_drift.md.
+sampling noise); with intensities read from the data none of the rules tried meets both of
+the issue's targets: one session's intensity is very uncertain (a plug-in sigma is ruled by the
+sessions whose estimate came out small), and 12-24 % of the drifting sessions whose checks pass
+show no evidence of drift at all (likelihood ratio below 0.71, as 70 % of the white ones).
+The measurements and the choice left: docs/sigmas_under_drift.md.
 """
 
 from __future__ import annotations
