@@ -95,6 +95,38 @@ def hac_covariance(fr) -> np.ndarray:
     return C @ omega @ C
 
 
+POSTERIOR_GRID_ARCSEC = np.geomspace(1e-4, 1.0, 41)
+"""Walk intensities per unit noise (arcsec/sqrt(s)) of the posterior rule's slab."""
+POSTERIOR_SPIKES = (0.5, 0.9)
+"""Prior probabilities of no walk (the spike at q = 0) of the posterior rules compared."""
+
+
+def posterior_consider(fr, spikes=POSTERIOR_SPIKES) -> dict[float, np.ndarray]:
+    """The consider variances at the posterior mean of q^2 instead of a plug-in intensity
+    (exact for the consider covariance, which is linear in q^2): per candidate alone, a prior
+    with probability ``spike`` of no walk and the rest log-uniform over
+    :data:`POSTERIOR_GRID_ARCSEC`, the restricted likelihood on that grid; the envelope (largest
+    variance of each parameter) over the candidates, as any one of them may be the walking one.
+    ``{spike: variances (k,) rad^2}``."""
+    st = checks.segment_stats(fr)
+    C = np.asarray(fr.est.cov)
+    out = {p: np.diag(C).copy() for p in spikes}
+    if st is None:
+        return out
+    l0, s2 = checks.reml_constant(st)
+    grid = POSTERIOR_GRID_ARCSEC * ARCSEC
+    for j in consider.candidates(fr, st):
+        ll = np.array([checks.reml(st, [j], np.array([t]))[0] for t in grid]) - l0
+        top = float(ll.max())
+        w = np.exp(ll - top) / grid.size
+        D = np.diag(consider.walk_covariance(fr.A, fr.t_s, C, {j: 1.0}))
+        for p in spikes:
+            spike = p * np.exp(-top)
+            eq2 = float(np.sum((1 - p) * w * (grid**2 * s2)) / (spike + (1 - p) * w.sum()))
+            out[p] = np.maximum(out[p], np.diag(C) + eq2 * D)
+    return out
+
+
 def trial(q: float, seed: int) -> list[dict]:
     drift = {"eps_n": q, "eps_e": q} if q > 0 else {}
     sc = simulate.preset("cruise", params_arcsec=TRUTH, drift_arcsec_per_sqrt_s=drift, **SESSION)
@@ -110,6 +142,7 @@ def trial(q: float, seed: int) -> list[dict]:
     cons = {r: consider.consider(fr, r[1], 1.0 if r[0] == "up1" else None) for r in RULES}
     t_cons = (time.perf_counter() - t0) / len(RULES)
     hac = hac_covariance(fr)
+    post = posterior_consider(fr)
     C = np.asarray(est.cov)
     jw = {MODEL.params.index(n): q * ARCSEC for n, q in drift.items()}
     oracle = C + consider.walk_covariance(fr.A, fr.t_s, C, jw)
@@ -134,6 +167,8 @@ def trial(q: float, seed: int) -> list[dict]:
             "lr_max": lr_max,
             "consider_s": t_cons,
         }
+        for p, v in post.items():
+            row[f"sigma_post{p:g}"] = float(np.sqrt(v[j])) / ARCSEC
         for r, c in cons.items():
             row[f"sigma_{_tag(r)}"] = float(np.sqrt(c["cov"][j, j])) / ARCSEC
             row[f"walks_{_tag(r)}"] = len(c["walks"])
@@ -296,6 +331,7 @@ def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
     """Each rule's worst error/sigma RMS over the drifting rates and parameters (sessions whose
     checks pass) against its worst mean inflation on white sessions."""
     cols = ["sigma_model", "sigma_oracle", "sigma_hac"] + [f"sigma_{_tag(r)}" for r in RULES]
+    cols += [f"sigma_post{p:g}" for p in POSTERIOR_SPIKES]
     out = []
     white = df[df["q"] == 0]
     for col in cols:
@@ -395,7 +431,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "Every rule against both targets (worst parameter and rate; `ml>c`: maximum-likelihood "
         "intensities of the walks whose likelihood ratio exceeds c; `up1>c`: the same walks at "
-        "their profile upper limits, a drop of 1):",
+        "their profile upper limits, a drop of 1; `postP`: the posterior mean of q^2 with prior "
+        "probability P of no walk, each candidate alone, the envelope over them):",
         "",
         runner.markdown_table(trade),
         "",
