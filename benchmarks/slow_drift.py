@@ -1,5 +1,6 @@
-"""Sigmas that hold when a slow drift goes undetected (issue 26): the delivered (consider)
-sigma against the model-based one on slowly drifting sessions whose model checks pass.
+"""Sigmas that hold when a slow drift goes undetected (issue 26): consider vs model-based sigma.
+
+The consider sigma is measured here, not delivered by compare (docs/sigmas_under_drift.md).
 
 Sessions: a turning, rolling ship (the ``cruise`` preset's motion, four headings) with the
 level INS model, 2000 sightings in 50 passes of 20 s at 2 Hz over 100 minutes, 3 arcsec noise;
@@ -10,11 +11,12 @@ a drifting parameter is its mean over the sightings (what a constant fit estimat
 
 Scores per drift rate and parameter, over the sessions whose checks all pass: the RMS of
 error / sigma with the model-based sigma (``z_model``: what was printed before issue 26), with
-the consider sigma at the true intensities (``z_oracle``: the formula itself, q known), and with
-the delivered consider sigma (``z_LR``: walks whose likelihood ratio exceeds LR considered at
-their maximum-likelihood intensities, inscal_fg.consider; the delivered rule is
-``consider.CONSIDER_LR``; target <= 1.2); over all sessions the mean ratio delivered / model
-sigma (``infl_LR``: on the white sessions, q = 0, the false-alarm cost; target within 5 %).
+the consider sigma at the true intensities (``z_oracle``: the formula itself, q known), with a
+Newey-West sandwich (``z_hac``) and with the consider sigma of walks whose likelihood ratio
+exceeds ``consider.CONSIDER_LR``, at their maximum-likelihood intensities (``z_consider``; the
+other rules in the trade-off table; target <= 1.2); over all sessions the mean ratio of each
+sigma to the model-based one (``infl_*``: on the white sessions, q = 0, the false-alarm cost;
+target within 5 %).
 
 Beside it, benchmarks.monte_carlo's ``cruise`` scenario (its drifting preset, whose sigmas the
 issue also names): sigma / spread and coverage of the three sigmas over all its sessions.
@@ -183,7 +185,7 @@ CRUISE_WALKS = ("droll", "dpitch", "dheading")
 def cruise_trial(seed: int) -> list[dict]:
     """benchmarks.monte_carlo's ``cruise`` scenario (28 minutes, 3000 sightings, the INS terms
     walking at 0.01 arcsec/sqrt(s)), both fit cases, robust none as there: every session's
-    error against the mean truth with the model-based, the consider (the delivered rule) and the
+    error against the mean truth with the model-based, the consider (ml>1.64) and the
     true-rate consider sigma. The monte_carlo targets are over all sessions, checks or not."""
     from .common import make_case, simulate_session
     from .monte_carlo import INS3, JOINT
@@ -195,7 +197,7 @@ def cruise_trial(seed: int) -> list[dict]:
         est = factors.solve(session, model, robust="none", fixed=case.fixed_arcsec or None)
         fr = checks.fit_residuals(session, est)
         C = np.asarray(est.cov)
-        delivered = consider.consider(fr, DELIVERED[1])
+        cons = consider.consider(fr, DELIVERED[1])
         walks = {model.params.index(p): 0.01 * ARCSEC for p in CRUISE_WALKS if p in model.params}
         oracle = C + consider.walk_covariance(fr.A, fr.t_s, C, walks)
         x_mean = np.asarray(case.x_true).reshape(-1, model.k).mean(axis=0)
@@ -205,9 +207,9 @@ def cruise_trial(seed: int) -> list[dict]:
                 {"case": label, "seed": seed, "param": name, "determined": bool(det[j]),
                  "error_arcsec": (est.x[j] - x_mean[j]) / ARCSEC,
                  "sigma_model": float(np.sqrt(C[j, j])) / ARCSEC,
-                 "sigma_delivered": float(np.sqrt(delivered["cov"][j, j])) / ARCSEC,
+                 "sigma_consider": float(np.sqrt(cons["cov"][j, j])) / ARCSEC,
                  "sigma_oracle": float(np.sqrt(oracle[j, j])) / ARCSEC,
-                 "walks": len(delivered["walks"])}
+                 "walks": len(cons["walks"])}
             )  # fmt: skip
     return rows
 
@@ -219,7 +221,7 @@ def summarize_cruise(df: pd.DataFrame) -> pd.DataFrame:
     for (case, name), g in df[df["determined"]].groupby(["case", "param"], sort=False):
         spread = float(np.std(g["error_arcsec"], ddof=1))
         rec = {"case": case, "param": name, "trials": len(g)}
-        for col in ("model", "delivered", "oracle"):
+        for col in ("model", "consider", "oracle"):
             s = g[f"sigma_{col}"]
             rec[f"{col}_sigma/spread"] = float(s.mean() / spread)
             rec[f"{col}_cover95"] = float(np.mean(np.abs(g["error_arcsec"] / s) <= 1.96))
@@ -229,7 +231,7 @@ def summarize_cruise(df: pd.DataFrame) -> pd.DataFrame:
 
 def cruise_targets(cs: pd.DataFrame) -> list[runner.Target]:
     out = []
-    for col in ("model", "delivered"):
+    for col in ("model", "consider"):
         dev = (cs[f"{col}_sigma/spread"] - 1.0).abs()
         w = cs.loc[dev.idxmax()]
         out.append(
@@ -262,9 +264,9 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
             "z_model": _z(ok, "sigma_model"),
             "z_oracle": _z(ok, "sigma_oracle"),
             "z_hac": _z(ok, "sigma_hac"),
-            "z_delivered": _z(ok, dl),
+            "z_consider": _z(ok, dl),
             "infl_hac": _infl(g, "sigma_hac"),
-            "infl_delivered": _infl(g, dl),
+            "infl_consider": _infl(g, dl),
             "fired": float(np.mean(g[f"walks_{_tag(DELIVERED)}"] > 0)),
         }
         out.append(rec)
@@ -354,25 +356,25 @@ def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
 def targets(summary: pd.DataFrame) -> list[runner.Target]:
     tag = _tag(DELIVERED)
     out = []
-    drifting = summary[(summary["q"] > 0) & summary["z_delivered"].notna()]
+    drifting = summary[(summary["q"] > 0) & summary["z_consider"].notna()]
     if len(drifting):
-        worst = drifting.loc[drifting["z_delivered"].idxmax()]
+        worst = drifting.loc[drifting["z_consider"].idxmax()]
         out.append(
             runner.Target(
                 f"error/sigma RMS (consider {tag}) on drifting sessions whose checks "
                 f"pass, worst ({worst['param']}, q={worst['q']:g})",
-                float(worst["z_delivered"]),
+                float(worst["z_consider"]),
                 "<=",
                 Z_TARGET,
             )
         )
     white = summary[summary["q"] == 0]
     if len(white):
-        worst = white.loc[white["infl_delivered"].abs().idxmax()]
+        worst = white.loc[white["infl_consider"].abs().idxmax()]
         out.append(
             runner.Target(
                 f"|consider / model sigma - 1| on white sessions, worst ({worst['param']})",
-                float(abs(worst["infl_delivered"])),
+                float(abs(worst["infl_consider"])),
                 "<=",
                 INFLATION_TARGET,
             )
@@ -420,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     print(evidence.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     runner.print_targets(tg)
     notes = [
-        "`z_model`, `z_oracle`, `z_hac`, `z_delivered`: RMS over the sessions whose model checks "
+        "`z_model`, `z_oracle`, `z_hac`, `z_consider`: RMS over the sessions whose model checks "
         "all pass of error / sigma with the model-based sigma, the consider sigma at the true "
         "walk intensities (the formula itself), the Newey-West sigma over passes (Andrews "
         f"bandwidth; never below the model's) and the consider sigma of rule {_tag(DELIVERED)} "
@@ -456,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
             "",
             f"benchmarks.monte_carlo's `cruise` scenario ({args.cruise_trials} sessions, all of "
             "them, checks or not; robust none; the parameters the fit determines): sigma / spread "
-            "and 95 % coverage with the model-based, the delivered consider and the true-rate "
+            "and 95 % coverage with the model-based, the consider (ml>1.64) and the true-rate "
             "consider sigma:",
             "",
             runner.markdown_table(cruise),
