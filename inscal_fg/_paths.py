@@ -52,6 +52,7 @@ FOLDER_OF: dict[str, str] = {
     "priors": "model",
     "process": "estimation",
     "report": "reporting",
+    "process_auto": "diagnostics",
     "resonance": "diagnostics",
     "results": "estimation",
     "selection": "estimation",

@@ -269,7 +269,7 @@ def test_compare_with_process_and_its_refusals(tmp_path, monkeypatch, capsys):
     assert "process_note" in obj["estimators"]["ekf"]["details"]
     for extra, words in (
         (["--process", GM2, "--random-walk", "dheading=0.05"], "--process"),
-        (["--process", "tilt_bow=gm2:auto"], "--process"),
+        (["--process", "tilt_bow=gm2:auto"], "give period_s=S"),  # 30 s: no periodogram
         (["--process", "droll=gm1:tau_s=5,sigma_arcsec=1"], "--process"),
         (["--process", GM2, "--ins-model", "auto"], "--process"),
     ):

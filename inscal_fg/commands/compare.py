@@ -892,7 +892,7 @@ def parse_options(args: argparse.Namespace) -> Options:
         )
     from ..estimation.process import parse_process
 
-    process = parse_process(args.process)
+    process = parse_process(args.process, allow_auto=True)
     if process and (args.random_walk or rw_auto):
         raise InputError(
             located(None, None, "--process", "given with --random-walk",
@@ -1041,6 +1041,9 @@ def solve(
             model, knot_s = choose_auto(session, model, opts, opt.ins_auto, opt.rw_auto, auto)
         opts["knot_s"] = knot_s
         random_walk = opts["random_walk"]
+    if any(spec.auto for spec in opt.process.values()):
+        with progress.step("fitting the processes' hyperparameters (auto)"):
+            opts["process"] = choose_process_auto(session, model, opts, auto)
     runs = run_methods(session, model, opt.methods, opts, progress)
     for name, run in runs.items():
         if run.estimate is not None and run.estimate.info.get("history_note"):
@@ -1058,7 +1061,7 @@ def solve(
         priors=opt.priors,
         random_walk=random_walk,
         knot_s=args.knot_s,
-        process=dict(opt.process),
+        process=dict(opts["process"]),
         truth=problem.truth,
         truth_file=problem.truth_file if problem.has_truth else None,
         command=["inscal_fg.compare"] + argv,
@@ -1214,6 +1217,21 @@ def run_references(
     check = check_filters(runs)
     mark_diverged(runs, check)
     return runs, check
+
+
+def choose_process_auto(
+    session: Session, model: Model, opts: dict[str, Any], auto: dict[str, Any]
+) -> dict[str, Any]:
+    """``--process NAME=gm2:auto``: the factor graph's constant fit, then the processes'
+    hyperparameters by restricted maximum likelihood on it
+    (:func:`inscal_fg.process_auto.auto_single`). Sets ``auto["process"]`` (the JSON's
+    ``model.auto.process``) and returns the processes with their fitted settings."""
+    from ..diagnostics.process_auto import auto_single
+
+    est = run_factor_graph(session, model, {**opts, "process": {}, "history": False})
+    fitted, rec = auto_single(session, est, opts["process"])
+    auto["process"] = rec
+    return fitted
 
 
 def choose_auto(

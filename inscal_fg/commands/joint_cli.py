@@ -714,6 +714,8 @@ def format_table(obj: dict[str, Any]) -> str:
     for key in ("ins_model", "random_walk"):
         if key in auto:
             lines.append(f"{key.replace('_', '-')} auto: {auto[key]['text']}")
+    if "process" in auto:  # --process NAME=gm2:auto: the fitted hyperparameters
+        lines += _wrap(f"process auto: {auto['process']['text']}", "", "  ")
     if checks is not None and checks["failed"]:
         lines += ["", "model checks that failed (details in the JSON's checks):"]
         mine = checks.get("failed_delivered", checks["failed"])
@@ -897,7 +899,7 @@ def run(
         raise InputError(located(None, None, "--knot-s", "given without --random-walk", "drop it"))
     from ..estimation.process import parse_process
 
-    process = parse_process(getattr(args, "process", None) or [])
+    process = parse_process(getattr(args, "process", None) or [], allow_auto=True)
     for what, bad in (
         ("--random-walk", random_walk or rw_auto),
         ("--ins-model auto", ins_auto),
@@ -928,6 +930,12 @@ def run(
     if ins_auto or rw_auto:  # chosen on the sessions alone (before any --prior-from)
         model = choose_auto(sessions, model, options, ins_auto, rw_auto, auto)
         per_session, shared = options["per_session"], options["shared"]
+    if any(spec.auto for spec in process.values()):  # --process NAME=gm2:auto
+        from ..diagnostics.process_auto import auto_joint
+
+        constant = solve(sessions, model, {**options, "process": {}})
+        process, auto["process"] = auto_joint(constant, sessions, process)
+        options["process"] = process
     command.refuse_instruments(args, sessions)
     selected = None
     if getattr(args, "selection_candidates", None) is not None:  # one term set for every night

@@ -657,6 +657,38 @@ def _band_layout(st: SegmentStats, drift: list[int]) -> tuple:
     return cache[key]
 
 
+def arrow_solve(
+    ab: np.ndarray, rhs: np.ndarray, A: np.ndarray, b_A: np.ndarray
+) -> tuple[float, float] | None:
+    """``(log |C|, b^T C^-1 b)`` of the arrow matrix C = [[A, B^T], [B, D]], b = [b_A, b_D],
+    whose block D is banded (LAPACK lower band storage ``ab``, ab[i, j] = D[j + i, j]) and
+    ``rhs = [B, b_D]`` (Fortran order): D by band Cholesky (dpbtrf, dpbtrs), then the Schur
+    complement S = A - B^T D^-1 B of the g constants (|C| = |D| |S|, b^T C^-1 b = b_D^T D^-1
+    b_D + r^T S^-1 r, r = b_A - B^T D^-1 b_D; Golub and Van Loan 2013, secs. 4.3 and 3.2).
+    None when C is not positive definite. :func:`reml` (random walks over passes) and
+    :mod:`inscal_fg.process_auto` (Gauss-Markov processes over knots) both use it."""
+    from scipy.linalg.lapack import dpbtrf, dpbtrs
+
+    g = A.shape[0]
+    cb, info = dpbtrf(ab, lower=1)
+    if info != 0:
+        return None
+    logdet = 2.0 * float(np.sum(np.log(cb[0])))
+    X, info = dpbtrs(cb, rhs, lower=1)
+    quad = float(rhs[:, g] @ X[:, g])
+    if g:
+        S = A - rhs[:, :g].T @ X[:, :g]
+        r = b_A - rhs[:, :g].T @ X[:, g]
+        try:
+            Ls = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            return None
+        logdet += 2.0 * float(np.sum(np.log(np.diag(Ls))))
+        y = np.linalg.solve(Ls, r)
+        quad += float(y @ y)
+    return logdet, quad
+
+
 def reml(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, float]:
     """Restricted log-likelihood (up to a constant) of the linearized fit with parameters
     ``drift`` random walks over the segments (increment variance sigma^2 tau^2 dt, tau in
@@ -675,13 +707,11 @@ def reml(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, fl
     itself in the next segment, -w). Block elimination (the Schur complement S = A - B^T D^-1 B
     of the g constant parameters): |C| = |D| |S|, b^T C^-1 b = b_D^T D^-1 b_D + r^T S^-1 r with
     r = b_A - B^T D^-1 b_D (Golub and Van Loan 2013, sec. 4.3 band Cholesky; sec. 3.2 block
-    elimination); D is factorized by LAPACK's band Cholesky (dpbtrf, solved by dpbtrs)."""
-    from scipy.linalg.lapack import dpbtrf, dpbtrs
-
+    elimination); D is factorized by LAPACK's band Cholesky (dpbtrf, solved by dpbtrs):
+    :func:`arrow_solve`."""
     P, k = st.v.shape
     d = len(drift)
     glob, ab0, rhs, A, b_A, ridge, dt = _band_layout(st, drift)
-    g = len(glob)
     w = 1.0 / (np.asarray(tau, dtype=float)[:d, None] ** 2 * dt[None, :])  # (d, P - 1)
     logw = float(np.sum(np.log(w)))
     ab = ab0.copy()
@@ -690,22 +720,10 @@ def reml(st: SegmentStats, drift: list[int], tau: np.ndarray) -> tuple[float, fl
     lap[1:] += w.T
     ab[0] += lap.ravel()
     ab[d, : (P - 1) * d] = -w.T.ravel()
-    cb, info = dpbtrf(ab, lower=1)
-    if info != 0:
+    got = arrow_solve(ab, rhs, A, b_A)
+    if got is None:
         return -math.inf, math.nan
-    logdet = 2.0 * float(np.sum(np.log(cb[0])))
-    X, info = dpbtrs(cb, rhs, lower=1)
-    quad = float(rhs[:, g] @ X[:, g])
-    if g:
-        S = A - rhs[:, :g].T @ X[:, :g]
-        r = b_A - rhs[:, :g].T @ X[:, g]
-        try:
-            Ls = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
-            return -math.inf, math.nan
-        logdet += 2.0 * float(np.sum(np.log(np.diag(Ls))))
-        y = np.linalg.solve(Ls, r)
-        quad += float(y @ y)
+    logdet, quad = got
     dof = st.n_res - k
     rss = max(st.zz - quad, 1e-300)
     return -0.5 * (dof * math.log(rss) + logdet - logw), rss / dof

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -44,6 +44,9 @@ _KEYS = {
     "gm1": {"tau_s", "sigma_arcsec", "knot_s"},
     "gm2": {"zeta", "period_s", "omega_n", "sigma_arcsec", "knot_s"},
 }
+HYPERPARAMETERS = {"gm1": ("tau_s", "sigma_arcsec"), "gm2": ("zeta", "period_s", "sigma_arcsec")}
+"""The hyperparameters ``auto`` can fit (by restricted maximum likelihood:
+:mod:`inscal_fg.diagnostics.process_auto`), per kind."""
 _EXAMPLE = {
     "gm1": "ins_roll=gm1:tau_s=600,sigma_arcsec=3",
     "gm2": "tilt_bow=gm2:zeta=0.1,period_s=8,sigma_arcsec=5",
@@ -54,7 +57,9 @@ _EXAMPLE = {
 class ProcessSpec:
     """One term's process: ``kind`` (gm1 | gm2), ``sigma_arcsec`` (steady state), ``tau_s``
     (gm1), ``zeta`` and ``omega_n`` (rad/s; gm2) and the knot spacing ``knot_s`` (None: the
-    default of the kind)."""
+    default of the kind). ``auto``: the hyperparameters to fit (``--process NAME=gm2:auto``;
+    their values here are NaN until :mod:`inscal_fg.diagnostics.process_auto` fits them),
+    ``fit``: that fit's record for the JSON (None: given)."""
 
     kind: str
     sigma_arcsec: float
@@ -62,6 +67,8 @@ class ProcessSpec:
     zeta: float | None = None
     omega_n: float | None = None
     knot_s: float | None = None
+    auto: tuple[str, ...] = ()
+    fit: dict[str, Any] | None = field(default=None, compare=False, hash=False)
 
     @property
     def states(self) -> int:
@@ -103,7 +110,9 @@ class ProcessSpec:
                 zeta=float(self.zeta), omega_n_rad_s=float(self.omega_n), period_s=self.period_s
             )
         out["knot_s"] = self.spacing()
-        out["fitted"] = False  # given by the option (maximum-likelihood fitting: not done)
+        out["fitted"] = self.fit is not None  # False: given by the option
+        if self.fit is not None:
+            out["fit"] = self.fit
         return out
 
 
@@ -158,10 +167,13 @@ def _number(name: str, key: str, text: str, item: str) -> float:
     return v
 
 
-def parse_process(items: Sequence[str]) -> dict[str, ProcessSpec]:
+def parse_process(items: Sequence[str], allow_auto: bool = False) -> dict[str, ProcessSpec]:
     """``--process NAME=KIND:KEY=VALUE,...`` (repeatable) as ``{NAME: ProcessSpec}``; NAME is a
     parameter name or a label (``tilt_bow@T1``). InputError (one line, the fix) for anything
-    else; ``auto`` hyperparameters are refused (maximum-likelihood fitting is not done)."""
+    else. ``auto`` (``gm2:auto``, ``gm2:auto,period_s=8``, ``gm1:tau_s=auto,sigma_arcsec=3``):
+    the hyperparameters not given (or given as ``auto``) are fitted by compare
+    (:mod:`inscal_fg.diagnostics.process_auto`); refused where ``allow_auto`` is False (the
+    simulator needs them given)."""
     out: dict[str, ProcessSpec] = {}
     for item in items:
         name, eq, rest = item.partition("=")
@@ -172,19 +184,31 @@ def parse_process(items: Sequence[str]) -> dict[str, ProcessSpec]:
                 f"--process {item!r}: not NAME=gm1:... or NAME=gm2:...; e.g. --process "
                 f"{_EXAMPLE['gm2']} or --process {_EXAMPLE['gm1']}"
             )
-        if (
-            "auto" in body.lower().replace(" ", "").split(",")
-            or body.strip().lower() == "auto"
-            or ("=auto" in body.lower())
-        ):
+        parts = [p for p in body.split(",") if p.strip()] if colon else []
+        auto_all = any(p.strip().lower() == "auto" for p in parts)
+        auto_keys = [p.partition("=")[0].strip() for p in parts
+                     if p.partition("=")[2].strip().lower() == "auto"]  # fmt: skip
+        if (auto_all or auto_keys) and not allow_auto:
             raise InputError(
-                f"--process {item!r}: 'auto' hyperparameters (maximum likelihood) are not "
-                f"supported yet; give them, e.g. --process {_EXAMPLE[kind]}"
+                f"--process {item!r}: 'auto' hyperparameters are fitted by compare only; give "
+                f"them here, e.g. --process {_EXAMPLE[kind]}"
             )
         vals: dict[str, float] = {}
-        for part in [p for p in body.split(",") if p.strip()] if colon else []:
+        for part in parts:
+            if part.strip().lower() == "auto":
+                continue
             key, eq2, text = part.partition("=")
             key = key.strip()
+            if key in auto_keys and key not in HYPERPARAMETERS[kind]:
+                raise InputError(
+                    f"--process {item!r}: {key}=auto: only {', '.join(HYPERPARAMETERS[kind])} "
+                    f"can be fitted; give {key} a number"
+                )
+            if key in auto_keys:
+                if key in vals or f"{key}:auto" in vals:
+                    raise InputError(f"--process {item!r}: {key} given twice")
+                vals[f"{key}:auto"] = math.nan
+                continue
             if not eq2 or key not in _KEYS[kind]:
                 raise InputError(
                     f"--process {item!r}: {key!r} is not a {kind} setting; give "
@@ -195,8 +219,35 @@ def parse_process(items: Sequence[str]) -> dict[str, ProcessSpec]:
             vals[key] = _number(name, key, text.strip(), item)
         if name in out:
             raise InputError(f"--process {name!r} given twice; give one process per term")
-        out[name] = _spec(kind, vals, item)
+        if auto_all or auto_keys:
+            out[name] = _auto_spec(kind, vals, item)
+        else:
+            out[name] = _spec(kind, vals, item)
     return out
+
+
+def _auto_spec(kind: str, vals: dict[str, float], item: str) -> ProcessSpec:
+    """A spec whose hyperparameters not given are to be fitted (NaN until then)."""
+    given = {k: v for k, v in vals.items() if not k.endswith(":auto")}
+    if "omega_n" in given and ("period_s" in given or "period_s:auto" in vals):
+        raise InputError(
+            f"--process {item!r}: give the natural frequency once, period_s=S or omega_n=RAD_S"
+        )
+    if "omega_n" in given:
+        given["period_s"] = 2.0 * math.pi / given.pop("omega_n")
+    free = tuple(k for k in HYPERPARAMETERS[kind] if k not in given)
+    if not free:
+        raise InputError(
+            f"--process {item!r}: auto with every hyperparameter given: drop auto (nothing to fit)"
+        )
+    sigma = given.get("sigma_arcsec", math.nan)
+    knot = given.get("knot_s")
+    if kind == "gm1":
+        return ProcessSpec("gm1", sigma, tau_s=given.get("tau_s", math.nan), knot_s=knot,
+                           auto=free)  # fmt: skip
+    period = given.get("period_s", math.nan)
+    return ProcessSpec("gm2", sigma, zeta=given.get("zeta", math.nan),
+                       omega_n=2.0 * math.pi / period, knot_s=knot, auto=free)  # fmt: skip
 
 
 def _spec(kind: str, vals: dict[str, float], item: str) -> ProcessSpec:
@@ -274,6 +325,54 @@ def chain_blocks(spec: ProcessSpec, t_knots: np.ndarray, sigma: float) -> list[n
         W = _whiten(Q)
         out.append(np.hstack([-W @ F, W]))
     return out
+
+
+def chain_precision_blocks(
+    spec: ProcessSpec, t_knots: np.ndarray, sigma: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """The information of :func:`chain_blocks`' factors (the process prior's precision on its
+    knots) as its block tridiagonal parts: ``diag`` (knots, states, states), ``lower``
+    (knots - 1, states, states: the block of knot r + 1's row and knot r's column), and its
+    log-determinant ``log |Lambda| = -log |P| - sum log |Qd_r|`` (the stacked whitened
+    blocks are square and block lower bidiagonal: their determinant is the product of the
+    W's). The transition of each distinct step is computed once (equal spacing: one)."""
+    t = np.asarray(t_knots, dtype=float)
+    s, K = spec.states, t.size
+    dts = np.diff(t)
+    if not np.all(dts > 0):
+        raise ValueError("knot times must increase")
+    steps, inv = np.unique(np.round(dts, 12), return_inverse=True)
+    FQF, Qi, QiF = (np.empty((steps.size, s, s)) for _ in range(3))
+    lq = np.empty(steps.size)
+    for u, dt in enumerate(steps):
+        F, Q = spec.transition(float(dt), sigma)
+        Qi[u] = np.linalg.inv(Q)
+        QiF[u] = Qi[u] @ F
+        FQF[u] = F.T @ QiF[u]
+        lq[u] = np.linalg.slogdet(Q)[1]
+    P = spec.steady(sigma)
+    diag = np.zeros((K, s, s))
+    diag[0] = np.linalg.inv(P)
+    diag[:-1] += FQF[inv]
+    diag[1:] += Qi[inv]
+    logdet = -float(np.linalg.slogdet(P)[1]) - float(np.sum(lq[inv]))
+    return diag, -QiF[inv], logdet
+
+
+def chain_precision(
+    spec: ProcessSpec, t_knots: np.ndarray, sigma: float
+) -> tuple[np.ndarray, float]:
+    """:func:`chain_precision_blocks` as one dense matrix ((knots x states) square, the
+    states of a knot together) and its log-determinant."""
+    diag, lower, logdet = chain_precision_blocks(spec, t_knots, sigma)
+    K, s = diag.shape[0], diag.shape[1]
+    L = np.zeros((K * s, K * s))
+    for r in range(K):
+        L[r * s : (r + 1) * s, r * s : (r + 1) * s] = diag[r]
+    for r in range(K - 1):
+        L[(r + 1) * s : (r + 2) * s, r * s : (r + 1) * s] = lower[r]
+        L[r * s : (r + 1) * s, (r + 1) * s : (r + 2) * s] = lower[r].T
+    return L, logdet
 
 
 def chain_factors(
