@@ -46,19 +46,20 @@ def toy(monkeypatch):
 
 
 def _order_with_toy() -> list[str]:
-    order = list(checks.CHECK_ORDER)
+    order = list(checks.CHECK_ORDER) + ["resonance"]  # a ship's run: the resonance check too
     order.insert(order.index("outliers"), "toy")
     return order
 
 
 def test_the_built_in_entries_are_the_check_order_and_name_their_docs():
     """The registry holds every check of the JSON's items: those of every run in CHECK_ORDER,
-    then those of some runs only (``applies``: the fixed mounts' sky_structure), each with a
+    then those of some runs only (``applies``: the ship runs' resonance, the fixed mounts'
+    sky_structure), each with a
     doc pointing at the section that documents it."""
     names = [e.name for e in check_registry.entries() if e.applies is None]
     assert names == list(checks.CHECK_ORDER)
     some = [e.name for e in check_registry.entries() if e.applies is not None]
-    assert some == ["sky_structure"]
+    assert some == ["resonance", "sky_structure"]
     for e in check_registry.entries():
         assert "docs/compare.md#model-checks" in e.doc and "\n" not in e.doc
 

@@ -144,7 +144,7 @@ def test_well_specified_session_passes_every_check(tmp_path):
     assert ch["failed"] == [] and ch["all_passed"] is True, ch["items"]
     assert ch["summary"] == "checks: all passed"
     assert code == 0
-    assert set(ch["items"]) == set(checks.CHECK_ORDER)
+    assert set(ch["items"]) == set(checks.CHECK_ORDER) | {"resonance"}  # a ship's run
     assert ch["items"]["noise_level"]["statistic"]["s0"] > 0
 
 

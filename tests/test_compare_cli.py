@@ -277,7 +277,7 @@ def test_json_matches_documented_shape(example):
     from inscal_fg.checks import CHECK_ORDER
 
     items = obj["checks"]["items"]
-    assert list(items) == list(CHECK_ORDER)
+    assert list(items) == list(CHECK_ORDER) + ["resonance"]  # a ship's run
     for name, item in items.items():
         assert item["status"] in ("passed", "failed", "not_applicable"), name
         assert check_shape(item, CHECK_DETAILS.get(name, {})) == [], name

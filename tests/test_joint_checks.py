@@ -52,7 +52,7 @@ def test_clean_two_nights_pass_every_check(seed):
     assert res["all_passed"], res["summary"]
     assert res["summary"] == "checks: all passed"
     items = res["items"]
-    assert list(items) == list(joint_checks.ck.CHECK_ORDER)
+    assert list(items) == list(joint_checks.ck.CHECK_ORDER) + ["resonance"]  # a ship's run
     assert items["filter_health"]["status"] == "not_applicable"
     assert "Kalman references" in items["filter_health"]["message"]
     # per session and instrument where the check is about them

@@ -29,6 +29,7 @@ from typing import Any
 from ..estimation.results import METHOD_LABELS
 from . import checks as ck
 from . import sky_checks as sky
+from .resonance import check_resonance
 
 Group = tuple[ck.Check, "int | None", Any]
 """One group's record: the check, its session index (0-based; None: the whole run) and its
@@ -114,7 +115,8 @@ def entries() -> list[CheckEntry]:
 class AdviceRule:
     """When ``applies(target, source)`` on a group, ``prefix(source)`` goes before the target
     check's advice. The source is the group's own record of ``source`` (same session and
-    instrument), else the record of the whole run (the joint noise level)."""
+    instrument), else its session's record (instrument None), else the record of the whole run
+    (the joint noise level)."""
 
     target: str
     source: str
@@ -128,6 +130,16 @@ ADVICE_RULES: list[AdviceRule] = [
         "whiteness",
         "ins_model",
         "a wrong INS model looks like drift and structure: fix the model first",
+        lambda t, s: t.failed and s.failed and "model_dependent" not in s.statistic,
+        lambda s: (
+            f"the INS model check fails too: rerun with --ins-model "
+            f"{s.statistic['other_model']} first, then look at this check again; "
+        ),
+    ),
+    AdviceRule(
+        "resonance",
+        "ins_model",
+        "a wrong INS model leaves residuals at the roll period: fix the model first",
         lambda t, s: t.failed and s.failed and "model_dependent" not in s.statistic,
         lambda s: (
             f"the INS model check fails too: rerun with --ins-model "
@@ -158,7 +170,9 @@ def apply_advice(results: dict[str, Grouped], rules: list[AdviceRule] | None = N
         top, sources = results[rule.source]
         at = {(m, i): c for c, m, i in sources or []}
         for c, m, i in results[rule.target][1] or []:
-            for s in (at.get((m, i)), top):
+            # the group's own record, else its session's (a joint INS model check is per
+            # session, the resonance check per session and instrument), else the run's
+            for s in (at.get((m, i)), at.get((m, None)) if i is not None else None, top):
                 if c is not None and s is not None and rule.applies(c, s):
                     c.advice = rule.prefix(s) + (c.advice or "")
                     break
@@ -401,6 +415,17 @@ def _sky(fit: Fit) -> ck.Check:
     return sky.check_sky(view.session, fit.fr, list(view.labels))
 
 
+def _resonance(fit: Fit) -> ck.Check:  # dynamic deck flexure (docs/drift.md)
+    wh = fit.results.get("whiteness")
+    latency = bool(wh is not None and (wh.details.get("latency") or {}).get("status") == "failed")
+    model = fit.est.plan.model if hasattr(fit.est, "plan") else fit.est.model  # joint: its plan's
+    return check_resonance(fit.fr, tuple(model.params), latency)
+
+
+def _any_ship(run: Any) -> bool:
+    return any(s.mount != "fixed" for s in run.sessions)
+
+
 def _any_fixed(run: Any) -> bool:
     return any(s.mount == "fixed" for s in run.sessions)
 
@@ -433,6 +458,10 @@ for _entry in (
                _outliers, grouped=lambda run, res: run.outliers(res)),
     CheckEntry("passes", 60, f"a mean offset of one pass ({DOCS})", _passes,
                grouped=lambda run, res: run.passes(res), in_time=True),
+    CheckEntry("resonance", 65, "a deck mode in the residuals: dynamic flexure (docs/compare"
+               ".md#model-checks; docs/drift.md#gauss-markov-processes-dynamic-deck-flexure-"
+               "issue-23)",
+               _resonance, applies=_any_ship, in_time=True),
     CheckEntry("sky_structure", 70, "a fixed mount's residuals against low-harmonic TPOINT "
                "terms (docs/compare.md#model-checks; docs/stars_and_tpoint.md#4-fixed-mounts)",
                _sky, applies=_any_fixed),

@@ -114,3 +114,58 @@ def resonance_hint(
             f"second-order processes, e.g. {ex} (docs/drift.md)"
         )
     return out
+
+
+NAME = "resonance"
+"""The registered check's name (the JSON's ``checks.items.resonance``)."""
+
+
+def check_resonance(
+    fr: Any, params: tuple[str, ...] | list[str], latency_failed: bool = False
+) -> Any:
+    """The registered form of :func:`resonance_hint` (inscal_fg/diagnostics/check_registry.py):
+    the test on a fit's kept sightings ``fr`` (:class:`inscal_fg.checks.FitResiduals`: time
+    order, pass labels; the residuals in rad, ``z * sky_sigma * s0``) as a
+    :class:`inscal_fg.checks.Check`. Its advice names the processes to declare, ``--process
+    tilt_bow=gm2:auto`` (the hyperparameters fitted; docs/drift.md) or with the periodogram's
+    period and amplitude as settings, for the mounting tilts the model fits (``params``);
+    after a failed latency test (``latency_failed``) it says to fit the delay first."""
+    from .checks import Check
+
+    r = np.asarray(fr.z) * np.asarray(fr.sky_sigma) * float(fr.s0)
+    h = resonance_hint(fr.t_s, r, fr.labels)
+    threshold = {"false_alarm_max": LEVEL, "band_s": list(BAND_S)}
+    if h["status"] == "not_applicable":
+        return Check(
+            NAME, "not_applicable", threshold=threshold,
+            message=f"fewer than 50 sightings or a span under {2 * BAND_S[1]:g} s: no "
+            "periodogram over the deck modes' band",
+        )  # fmt: skip
+    stat = {
+        "period_s": h["period_s"],
+        "amplitude_arcsec": h["amplitude_arcsec"],
+        "power": h["statistic"],
+        "false_alarm": h["false_alarm"],
+        "frequencies": h["frequencies"],
+    }
+    what = (
+        f"peak at {h['period_s']:.3g} s, {h['amplitude_arcsec']:.2g} arcsec, false-alarm "
+        f"probability {h['false_alarm']:.2g}"
+    )
+    if h["status"] == "passed":
+        return Check(NAME, "passed", stat, threshold, f"no resonance ({what})")
+    tilts = [p for p in ("tilt_bow", "tilt_stbd") if p in params] or ["tilt_bow", "tilt_stbd"]
+    sig = max(h["amplitude_arcsec"] / math.sqrt(2.0), 0.1)
+    auto = " ".join(f"--process {p}=gm2:auto" for p in tilts)
+    given = f"{tilts[0]}=gm2:zeta=0.1,period_s={h['period_s']:.3g},sigma_arcsec={sig:.2g}"
+    advice = (
+        f"the residuals oscillate at {h['period_s']:.3g} s, a resonance the model lacks: the "
+        f"deck flexes; declare the mounting tilts second-order processes, {auto} (the "
+        f"hyperparameters fitted), or give them, e.g. --process {given} (docs/drift.md)"
+    )
+    if latency_failed:
+        advice = (
+            "fit the INS time delay first (the latency test failed: --params ...,latency); "
+            + ("if the oscillation stays, " + advice)
+        )
+    return Check(NAME, "failed", stat, threshold, f"a resonance in the residuals ({what})", advice)
