@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from ..inputs.session import Session
-from ..model.frames import INS_PARAMS, Model
+from ..model.frames import INS_PARAMS, LATENCY, Model
 from ..plumbing.errors import InputError
 from .graph import ParamLayout, SightingData, param_key
 
@@ -192,7 +192,9 @@ def plan_params(
 
     ``qualified_params``: names of ``--params`` given with an instrument (``c@T2``): that term
     for that instrument only (its base name must be in ``model.params``)."""
-    ins = set(INS_PARAMS[model.ins_model])
+    # the INS time delay is the INS's (its time stamps against the theodolites'): like the INS
+    # terms, one per session (one INS) by default, shared with --shared, never per instrument
+    ins = set(INS_PARAMS[model.ins_model]) | {LATENCY}
     for nm in list(per_session) + list(shared):
         if nm not in model.params:
             raise InputError(
