@@ -38,6 +38,63 @@ def _passes(t: np.ndarray, passes: np.ndarray | None) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(dt > 5.0 * step)])
 
 
+SEGMENT_S: float = 300.0
+"""Sessions longer than twice this are cut into consecutive segments of 300-600 s whose
+periodograms add (Bartlett's average: chi2 with 4 K degrees of freedom over K segments): the
+cost stays proportional to the sightings, not to sightings x span."""
+MAX_SEGMENTS: int = 20
+"""At most this many segments (evenly spread over the session) are tested."""
+CHUNK_ELEMENTS: int = 2_000_000
+"""Frequencies x sightings evaluated at once (memory: a few of these arrays of floats)."""
+
+
+def _segments(t: np.ndarray, span: float) -> np.ndarray:
+    """Each sighting's segment: consecutive SEGMENT_S slices of the span, the last one taking
+    the remainder (a session under 2 SEGMENT_S is one segment)."""
+    n_full = max(1, int(span // SEGMENT_S))
+    return np.minimum(((t - t.min()) // SEGMENT_S).astype(int), n_full - 1)
+
+
+def _chosen(n_seg: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n_seg - 1, min(n_seg, MAX_SEGMENTS)).round().astype(int))
+
+
+def _powers(freqs: np.ndarray, t: np.ndarray, y: np.ndarray, groups: np.ndarray):
+    """One segment's periodogram: at each frequency the fitted sum of squares of a sine and
+    cosine (each pass's mean removed from them, as from ``y``) fitted to both components of
+    ``y``, and the squared coefficients' sum; -inf where the regressors are degenerate. Uses
+    sum((c - mean_p c)^2) = sum c^2 - sum_p n_p mean_p^2 and X^T y = C^T y (y has zero pass
+    means), in blocks of :data:`CHUNK_ELEMENTS`."""
+    from scipy import sparse
+
+    u, inv = np.unique(groups, return_inverse=True)
+    inv = inv.reshape(-1)
+    n_g = u.size
+    counts = np.bincount(inv, minlength=n_g).astype(float)
+    G = sparse.csc_matrix((np.ones(t.size), (np.arange(t.size), inv)), shape=(t.size, n_g))
+    power = np.empty(freqs.size)
+    b2 = np.empty(freqs.size)
+    step = max(1, CHUNK_ELEMENTS // max(t.size, 1))
+    for a in range(0, freqs.size, step):
+        w = 2.0 * math.pi * freqs[a : a + step, None] * t[None, :]
+        C, S = np.cos(w), np.sin(w)
+        sums = {"c": np.asarray((G.T @ C.T).T), "s": np.asarray((G.T @ S.T).T)}  # pass sums
+        cc = np.sum(C * C, 1) - np.sum(sums["c"] ** 2 / counts, 1)
+        ss = np.sum(S * S, 1) - np.sum(sums["s"] ** 2 / counts, 1)
+        cs = np.sum(C * S, 1) - np.sum(sums["c"] * sums["s"] / counts, 1)
+        bc, bs = C @ y, S @ y  # (freqs, 2 components)
+        det = cc * ss - cs * cs
+        good = det > 1e-12 * np.maximum(cc * ss, 1e-300)
+        det = np.where(good, det, 1.0)
+        pw = np.sum(ss[:, None] * bc**2 - 2 * cs[:, None] * bc * bs + cc[:, None] * bs**2, 1)
+        # the coefficients: [cc cs; cs ss]^-1 [bc; bs] per component
+        kc = (ss[:, None] * bc - cs[:, None] * bs) / det[:, None]
+        ks = (cc[:, None] * bs - cs[:, None] * bc) / det[:, None]
+        power[a : a + step] = np.where(good, pw / det, -np.inf)
+        b2[a : a + step] = np.sum(kc**2 + ks**2, 1)
+    return power, b2
+
+
 def resonance_hint(
     t_s: np.ndarray,
     residuals_rad: np.ndarray,
@@ -62,35 +119,37 @@ def resonance_hint(
     if t.size < 50 or span < 2.0 * band_s[1]:
         return out
     g = _passes(t, None if passes is None else np.asarray(passes)[ok])
-    n_g = int(g.max()) + 1
-    counts = np.bincount(g, minlength=n_g).astype(float)
-
-    def demean(a: np.ndarray) -> np.ndarray:  # each pass's mean removed (columns)
-        means = np.stack([np.bincount(g, a[:, c], n_g) for c in range(a.shape[1])], 1)
-        return a - (means / counts[:, None])[g]
-
-    y = demean(r)
+    seg = _segments(t, span)
+    keep = np.isin(seg, _chosen(int(seg.max()) + 1))
+    t, r, g, seg = t[keep], r[keep], g[keep], seg[keep]
+    groups = np.unique(seg * (int(g.max()) + 1) + g, return_inverse=True)[1].reshape(-1)
+    n_g = int(groups.max()) + 1
+    counts = np.bincount(groups, minlength=n_g).astype(float)
+    means = np.stack([np.bincount(groups, r[:, c], n_g) for c in range(2)], 1) / counts[:, None]
+    y = r - means[groups]  # each pass's mean removed (within its segment)
     scale = 1.4826 * float(np.median(np.abs(y))) or float(np.std(y)) or 1.0
     y = y / scale
     f_lo, f_hi = 1.0 / band_s[1], 1.0 / band_s[0]
-    n_ind = max(1, int(math.ceil((f_hi - f_lo) * span)))
+    seg_span = max(float(np.ptp(t[seg == k])) for k in np.unique(seg))
+    n_ind = max(1, int(math.ceil((f_hi - f_lo) * seg_span)))
     freqs = np.linspace(f_lo, f_hi, OVERSAMPLE * n_ind + 1)
-    best = (-1.0, 0.0, 0.0)
-    for f in freqs:
-        w = 2.0 * math.pi * f * t
-        X = demean(np.stack([np.cos(w), np.sin(w)], 1))
-        XtX = X.T @ X
-        try:
-            B = np.linalg.solve(XtX, X.T @ y)  # (2 regressors, 2 components)
-        except np.linalg.LinAlgError:
-            continue
-        power = float(np.sum(B * (XtX @ B)))  # the fitted sum of squares, both components
-        if power > best[0]:
-            best = (power, f, float(np.sqrt(np.sum(B**2))) * scale)
-    power, f, amp = best
-    if power < 0:
+    power = np.zeros(freqs.size)
+    b2 = np.zeros(freqs.size)
+    segs = np.unique(seg)
+    for k in segs:
+        rows = np.flatnonzero(seg == k)
+        p_k, b_k = _powers(freqs, t[rows], y[rows], groups[rows])
+        power += p_k
+        b2 += b_k
+    if not np.any(np.isfinite(power)):
         return out
-    p_one = math.exp(-power / 2.0) * (1.0 + power / 2.0)  # chi2_4 survival at `power`
+    i = int(np.nanargmax(np.where(np.isfinite(power), power, -np.inf)))
+    power, f = float(power[i]), float(freqs[i])
+    amp = math.sqrt(b2[i] / segs.size) * scale
+    dof_half = 2 * segs.size  # chi2 with 4 K degrees of freedom at one frequency
+    x = power / 2.0
+    p_one = math.exp(-x) * sum(x**j / math.factorial(j) for j in range(dof_half))
+    p_one = min(p_one, 1.0)
     fap = -math.expm1(n_ind * math.log1p(-p_one)) if p_one < 1.0 else 1.0  # (tiny: exact)
     period = 1.0 / f
     out.update(
@@ -100,6 +159,7 @@ def resonance_hint(
         statistic=power,
         false_alarm=fap,
         frequencies=n_ind,
+        segments=int(segs.size),
     )
     if out["status"] == "failed":
         sig = max(amp / ARCSEC / math.sqrt(2.0), 0.1)
