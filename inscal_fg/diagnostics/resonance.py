@@ -107,8 +107,9 @@ def resonance_hint(
     """The resonance test of one fit's sky residuals ``residuals_rad`` (N, 2: azimuth times
     cos E, elevation) at times ``t_s``: ``{"status": "failed" | "passed" | "not_applicable",
     "period_s", "amplitude_arcsec" (of the oscillation, both components together),
-    "statistic" (twice the peak power, chi2_4 at one frequency), "false_alarm" (over the
-    band's independent frequencies), "frequencies", "advice"}``. Not applicable with fewer
+    "statistic" (the peak power: chi2 with 4 K degrees of freedom at one frequency over K
+    segments, :data:`SEGMENT_S`), "false_alarm" (over the band's independent frequencies of
+    a segment), "frequencies", "segments", "advice"}``. Not applicable with fewer
     than 50 sightings or a span shorter than twice the band's longest period."""
     t = np.asarray(t_s, dtype=float)
     r = np.asarray(residuals_rad, dtype=float).reshape(-1, 2)
@@ -207,6 +208,7 @@ def check_resonance(
         "power": h["statistic"],
         "false_alarm": h["false_alarm"],
         "frequencies": h["frequencies"],
+        "segments": h["segments"],
     }
     what = (
         f"peak at {h['period_s']:.3g} s, {h['amplitude_arcsec']:.2g} arcsec, false-alarm "
