@@ -53,6 +53,7 @@ FOLDER_OF: dict[str, str] = {
     "priors": "model",
     "process": "estimation",
     "report": "reporting",
+    "process_auto": "diagnostics",
     "resonance": "diagnostics",
     "result_object": "reporting",
     "results": "estimation",

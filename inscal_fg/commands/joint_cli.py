@@ -426,7 +426,7 @@ def run(
         raise InputError(located(None, None, "--knot-s", "given without --random-walk", "drop it"))
     from ..estimation.process import parse_process
 
-    process = parse_process(getattr(args, "process", None) or [])
+    process = parse_process(getattr(args, "process", None) or [], allow_auto=True)
     for what, bad in (
         ("--random-walk", random_walk or rw_auto),
         ("--ins-model auto", ins_auto),
@@ -457,6 +457,12 @@ def run(
     if ins_auto or rw_auto:  # chosen on the sessions alone (before any --prior-from)
         model = choose_auto(sessions, model, options, ins_auto, rw_auto, auto)
         per_session, shared = options["per_session"], options["shared"]
+    if any(spec.auto for spec in process.values()):  # --process NAME=gm2:auto
+        from ..diagnostics.process_auto import auto_joint
+
+        constant = solve(sessions, model, {**options, "process": {}})
+        process, auto["process"] = auto_joint(constant, sessions, process)
+        options["process"] = process
     command.refuse_instruments(args, sessions)
     selected = None
     if getattr(args, "selection_candidates", None) is not None:  # one term set for every night

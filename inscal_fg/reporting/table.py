@@ -511,6 +511,8 @@ def joint_lines(obj: dict[str, Any]) -> list[str]:
     for key in ("ins_model", "random_walk"):
         if key in auto:
             lines.append(f"{key.replace('_', '-')} auto: {auto[key]['text']}")
+    if "process" in auto:  # --process NAME=gm2:auto: the fitted hyperparameters
+        lines += _wrap(f"process auto: {auto['process']['text']}", "", "  ")
     return lines
 
 
