@@ -108,8 +108,9 @@ def test_parameter_record_is_one_rule():
 
 
 def test_a_joint_latency_label_has_its_unit(tmp_path, monkeypatch):
-    """Added with the one builder: a joint run's ``latency@T1`` record says ``unit: ms``, as a
-    single run's ``latency`` record always did (the value was in ms already)."""
+    """Added with the one builder: a joint run's ``latency`` record says ``unit: ms``, as a
+    single run's always did (the value was in ms already). A two-instrument session has one
+    INS, so one ``latency`` label (issue 23: a delay per INS and session)."""
     monkeypatch.chdir(tmp_path)
     argv = ["--scenario", "two-instruments", "--n", "150", "--seed", "3", "--out", "ti.csv"]
     assert simulate.main(argv) == 0
@@ -121,7 +122,7 @@ def test_a_joint_latency_label_has_its_unit(tmp_path, monkeypatch):
     assert rc == 0
     params = json.loads(out.read_text())["parameters"]
     lat = {k: v for k, v in params.items() if v["name"] == "latency"}
-    assert set(lat) == {"latency@T1", "latency@T2"}
+    assert set(lat) == {"latency"}  # the INS's delay: one per session, not per instrument
     assert all(v["unit"] == "ms" for v in lat.values())
     assert all("unit" not in v for k, v in params.items() if k not in lat)
 
