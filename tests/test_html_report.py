@@ -181,6 +181,49 @@ def test_fixed_mount_report_carries_no_ins_word(tmp_path):
         assert page.evaluate("document.getElementById('passes')") is None  # no passes in time
 
 
+@pytest.mark.skipif(
+    find_chromium() is None,
+    reason="no Chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)",
+)
+def test_term_selection_steps_in_the_report(tmp_path):
+    """``--select-terms --cross-validate`` on the MMT INDAT run: the page the browser shows has
+    a Term selection section with one row per step of the JSON's ``term_selection.steps``
+    (action, term, outcome as the JSON says), the chosen terms, and every number shown there
+    equal to the JSON's; the cross-validation line too. The generic "Further results" no
+    longer repeats the two keys."""
+    from pathlib import Path
+
+    ke = Path(__file__).resolve().parent / "data" / "k_and_e.dat"
+    out, js = tmp_path / "ke.html", tmp_path / "ke.json"
+    argv = [str(ke), "--azimuth-zero", "south", "--select-terms", "--cross-validate",
+            "--methods", "factor_graph", "--report", str(out), "--json", str(js)]  # fmt: skip
+    assert compare.main(argv + ["--quiet"]) == 0
+    numbers = json.loads(js.read_text())
+    ts = numbers["term_selection"]
+    with Chromium() as browser:
+        page = browser.open(out.resolve().as_uri(), width=1200, height=900)
+        assert page.console_errors() == []
+        rows = page.evaluate(
+            "Array.from(document.querySelectorAll('#term-selection-steps tbody tr'))"
+            ".map(r => Array.from(r.cells).map(c => c.textContent.trim()))"
+        )
+        assert len(rows) == len(ts["steps"]) >= 2
+        for row, st in zip(rows, ts["steps"], strict=True):
+            assert row[0] == str(st["step"]) and row[1] == st["action"]
+            assert row[2] == (st["term"] or "-") and row[6] == st["outcome"]
+        chosen = page.evaluate("document.getElementById('ts-chosen').textContent")
+        assert chosen == " ".join(ts["chosen"])
+        cells = page.evaluate(
+            "Array.from(document.querySelectorAll('#term-selection [data-json]'))"
+            ".map(e => [e.dataset.json, e.textContent.trim()])"
+        )
+        assert len(cells) == 2 * len(ts["steps"]) + 4
+        for cell_path, text in cells:
+            assert shows(text, json_at(numbers, cell_path)), (cell_path, text)
+        more = page.evaluate("(document.getElementById('more') || {}).textContent || ''")
+        assert "term_selection" not in more and "cross_validation" not in more
+
+
 def test_report_renders_what_later_json_keys_hold(example_report):
     """The ``checks`` block and a per-parameter ``status`` (other helpers' keys) are rendered
     generically, with pass/fail badges."""

@@ -298,6 +298,8 @@ KNOWN_KEYS = frozenset(
         "checks",
         "mount",
         "masks",
+        "term_selection",
+        "cross_validation",
     }
 )
 """The JSON keys the report lays out in its own sections; any other key is shown generically
