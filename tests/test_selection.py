@@ -267,6 +267,32 @@ def test_two_instruments_are_refused_and_several_nights_select_one_set(tmp_path,
     assert obj["cross_validation"]["params"] == ts["chosen"]
 
 
+def test_a_joint_runs_rejected_rows_name_their_session(tmp_path, capsys):
+    """Two nights of one telescope, the second with one gross outlier (its 5th record's raw
+    elevation 0.05 deg off): ``term_selection.rejected_rows`` are each session's own file
+    rows, so ``rejected_sessions`` says whose: the outlier is its file row in session 2, and
+    the two lists are parallel."""
+    lines = INDAT.read_text().splitlines()
+    data_at = [i for i, ln in enumerate(lines) if ln[:1].isdigit() and len(ln.split()) == 4]
+    i = data_at[4]
+    f = lines[i].split()
+    f[3] = f"{float(f[3]) + 0.05:.10f}"
+    lines[i] = " ".join(f)
+    other = tmp_path / "night2.dat"
+    other.write_text("\n".join(lines) + "\n")
+    js = tmp_path / "joint.json"
+    rc = compare_main([str(INDAT), str(other), "--azimuth-zero", "south", "--select-terms",
+                       "--json", str(js), "--quiet"])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    obj = json.loads(js.read_text())
+    jsonschema.validate(obj, SCHEMA)
+    ts = obj["term_selection"]
+    assert len(ts["rejected_sessions"]) == len(ts["rejected_rows"]) >= 1
+    pairs = set(zip(ts["rejected_sessions"], ts["rejected_rows"], strict=True))
+    assert (2, i + 1) in pairs and (1, i + 1) not in pairs
+    assert pairs == {(s["session"], r) for s in obj["sessions"] for r in s["rejected_rows"]}
+
+
 def test_a_term_the_model_file_holds_is_no_candidate(tmp_path):
     """--model with '=NPAE +5': b stays held at 5 (it is not a candidate, the search never
     adds it), and the written model keeps it held."""

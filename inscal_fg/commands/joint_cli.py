@@ -1077,6 +1077,9 @@ def select_model(
     block["rejected_rows"] = [
         int(r) for s, k in zip(sessions, kept, strict=True) for r in s.row[~k]
     ]
+    block["rejected_sessions"] = [
+        m + 1 for m, k in enumerate(kept) for _ in range(int(np.sum(~np.asarray(k, dtype=bool))))
+    ]
     options["per_session"] = [n for n in options["per_session"] if n in names]
     options["shared"] = [n for n in options["shared"] if n in names]
     return chosen, block
