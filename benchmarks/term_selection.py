@@ -35,8 +35,9 @@ Targets: the fraction of runs keeping every true term whose sky effect exceeds 3
 and the fraction adding a term the truth does not have <= 10 %, on the same 100 seeded runs.
 
 ``python -m benchmarks.term_selection`` (``--runs 5`` for a quick look; ``--no-auxtel`` the
-simulated part alone; ``--alpha A``, ``--no-pairs``, ``--no-settle`` measure the search with
-another level or without its harmonic pairs or its joint step on c b tf tx).
+simulated part alone; ``--alpha A``, ``--no-pairs``, ``--no-settle``, ``--one-start``,
+``--no-one-se`` measure the search with another level or without its harmonic pairs, its joint
+step on c b tf tx, its second search from nothing or its one-standard-error rule).
 """
 
 from __future__ import annotations
@@ -264,10 +265,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--no-pairs", action="store_true", help="no sine/cosine harmonic pairs")
     p.add_argument("--no-settle", action="store_true", help="no joint step on c b tf tx")
+    p.add_argument("--one-start", action="store_true", help="no second search from nothing")
+    p.add_argument("--no-one-se", action="store_true", help="no one-standard-error rule")
     a = p.parse_args(argv)
     global ALPHA
     ALPHA = a.alpha
-    SEARCH.update({"pairs": not a.no_pairs, "settle": not a.no_settle})
+    SEARCH.update({"pairs": not a.no_pairs, "settle": not a.no_settle,
+                   "two_starts": not a.one_start, "one_se": not a.no_one_se})  # fmt: skip
     t0 = time.perf_counter()
     print("(a) AuxTel runs against TPOINT's published models (CV: 5 folds by star, seed 24)")
     aux = [] if a.no_auxtel else auxtel_rows()

@@ -120,9 +120,11 @@ def test_stepwise_search_finds_the_true_terms():
     acts = [(st["action"], st["term"]) for st in block["steps"] if st["outcome"] == "kept"]
     assert ("add", "HESA2") in acts and {("drop", t) for t in ("b", "tf", "tx")} <= set(acts)
     assert block["cross_validated_rms_arcsec"] < block["steps"][0]["cross_validated_rms_arcsec"]
+    # Bonferroni over the tests of a step: 20 candidates and 6 sine/cosine pairs of them
+    assert block["n_tests"] == 26
     for st in block["steps"][1:]:
         if st["outcome"] == "kept" and st["action"] == "add":
-            assert st["p_value"] < block["level"] == pytest.approx(0.05 / 20)
+            assert st["p_value"] < block["level"] == pytest.approx(0.05 / 26)
     # forced terms (not candidates) are never dropped
     names2, _ = selection.search_run(selection.Data([s]), ("b",) + tuple(TRUE), ["HESA2", "tf"])
     assert names2[0] == "b" and "HESA2" in names2
@@ -321,10 +323,11 @@ def test_an_exchange_puts_the_true_term_in_place_of_its_near_alias():
     names, block = selection.search_run(
         selection.Data([s]), start, selection.parse_candidates(None)
     )
-    swaps = [st for st in block["steps"] if st["action"] == "swap"]
+    steps = [st for st in block["steps"] if st["search"] == 1]  # the search from the start
+    swaps = [st for st in steps if st["action"] == "swap"]
     assert [(st["term"], st["outcome"]) for st in swaps] == [("b", "kept, in place of c")]
-    i = block["steps"].index(swaps[0])
-    before = next(st for st in block["steps"][i - 1 :: -1] if st["outcome"] == "kept")
+    i = steps.index(swaps[0])
+    before = next(st for st in steps[i - 1 :: -1] if st["outcome"] == "kept")
     assert swaps[0]["sky_rms_arcsec"] < before["sky_rms_arcsec"]
     assert swaps[0]["cross_validated_rms_arcsec"] < before["cross_validated_rms_arcsec"]
     assert swaps[0]["p_value"] < block["level"]
@@ -345,16 +348,86 @@ def test_the_alias_block_is_judged_together_and_keeps_the_true_one():
     data = selection.Data([selection.fixed_mount_session(rng, n, true, noise)])
     assert "c" in true and "b" not in true
     cands = selection.parse_candidates(None)
-    old, _ = selection.search_run(data, bench.START, cands, settle=False)
+    old, _ = selection.search_run(data, bench.START, cands, settle=False, two_starts=False)
     assert "b" in old and "c" not in old
     names, block = selection.search_run(data, bench.START, cands)
     assert sorted(names) == sorted(true)
-    swap = block["steps"][-1]
+    steps = [st for st in block["steps"] if st["search"] == 1]  # the search from the start
+    swap = steps[-1]
     assert (swap["action"], swap["term"], swap["outcome"]) == ("swap", "c", "kept, in place of b")
-    before = next(st for st in block["steps"][-2::-1] if st["outcome"] == "kept")
+    before = next(st for st in steps[-2::-1] if st["outcome"] == "kept")
     assert swap["cross_validated_rms_arcsec"] < before["cross_validated_rms_arcsec"]
     assert swap["p_value"] < block["level"]
     assert block["alias_block"] == ["c", "b", "tf", "tx"]
+
+
+def test_a_term_dropped_from_the_collinear_start_may_come_back():
+    """The term-selection benchmark's simulated run 69 (seed 1661651833: 149 stars, 1.02 arcsec
+    noise; c = -8.3 and b = -15.9 arcsec true, both of sky effect above 3 sigma). c, b and g
+    (1, sin E, cos E in azimuth on a 15-85 deg sky) load a direction of normalized eigenvalue
+    below WEAK_RCOND, as in the start (the eight basic terms, TPOINT's basic model). The
+    backward steps drop c (b stands in for it); when c is significant again it is no new
+    inseparable direction, the start had it: c re-enters and the chosen set keeps both."""
+    from benchmarks import term_selection as bench
+
+    rng = np.random.default_rng(1661651833)
+    n, noise = int(rng.integers(40, 201)), float(rng.uniform(1.0, 3.0))
+    true = bench.draw_truth(rng)
+    data = selection.Data([selection.fixed_mount_session(rng, n, true, noise)])
+    assert {"c", "b"} <= set(true)
+    names, block = selection.search_run(
+        data, bench.START, selection.parse_candidates(None), two_starts=False
+    )
+    steps = block["steps"]
+    assert ("drop", "c") in [(st["action"], st["term"]) for st in steps]
+    readd = [st for st in steps if (st["action"], st["term"]) == ("add", "c")]
+    assert readd and readd[-1]["outcome"] == "kept" and readd[-1]["p_value"] < block["level"]
+    assert {"c", "b"} <= set(names)
+    f = selection.fit(data, names)
+    _, directions = selection._problems(f.J, data.labels(names), f.rss, f.dof, 60.0)
+    assert {"c", "b", "g"} <= directions  # ill-conditioned, as in the start, and kept
+
+
+def test_cv_difference_is_the_paired_mean_and_its_standard_error():
+    """The change of the CV mean squared residual and its standard error, the pairs summed by
+    star (a star's sightings are held out together), against the formula written out."""
+    new = np.array([1.0, 2.0, 0.5, 4.0, 1.5])
+    old = np.array([2.0, 2.5, 0.5, 3.0, 3.0])
+    group = np.array([7, 7, 3, 9, 3])  # three stars, not numbered 0..2
+    delta, se = selection.cv_difference(new, old, group)
+    d_star = np.array([(1 - 2) + (2 - 2.5), (0.5 - 0.5) + (1.5 - 3.0), 4.0 - 3.0])
+    assert delta == pytest.approx(d_star.sum() / 5)
+    assert se == pytest.approx(math.sqrt(3) * np.std(d_star, ddof=1) / 5)
+    assert selection.cv_difference(new, old, np.zeros(5, dtype=int))[1] == math.inf
+
+
+def test_two_searches_and_the_one_standard_error_choice():
+    """The search runs from the run's model and from the forced terms alone; the model taken is
+    the simplest end within one standard error of the lowest CV mean squared residual,
+    recomputed here from the held-out errors of each end (the same folds)."""
+    true = {"g": 100.0, "h": -80.0, "b": 6.0, "tf": 5.0, "HECA": 20.0, "HSSA": 5.0}
+    data = selection.Data([selection.fixed_mount_session(np.random.default_rng(6), 81, true, 2.5)])
+    start = ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx")
+    names, block = selection.search_run(data, start, selection.parse_candidates(None))
+    ends = block["searches"]
+    assert [e["start"] for e in ends] == [list(start), []]
+    assert {st["search"] for st in block["steps"]} == {1, 2}
+    assert ends[block["chosen_search"] - 1]["chosen"] == names
+    folds = selection.assign_folds(data.group)
+    err = [selection.cross_validated_errors(data, e["chosen"], folds) for e in ends]
+    mse = [float(np.mean(e)) for e in err]
+    for e, m in zip(ends, mse, strict=True):
+        assert math.sqrt(m) / ARCSEC == pytest.approx(e["cross_validated_rms_arcsec"], rel=1e-6)
+    best = int(np.argmin(mse))
+    within = [
+        i
+        for i in range(len(ends))
+        if i == best
+        or selection.cv_difference(err[best], err[i], data.group)[0]
+        >= -selection.cv_difference(err[best], err[i], data.group)[1]
+    ]
+    pick = min(within, key=lambda i: (len(ends[i]["chosen"]), mse[i], i))
+    assert block["chosen_search"] == pick + 1
 
 
 def test_harmonic_partner_and_a_pair_enters_as_one_candidate():
@@ -373,7 +446,7 @@ def test_harmonic_partner_and_a_pair_enters_as_one_candidate():
     )
     assert sorted(names) == sorted(true)
     adds = [st for st in block["steps"] if st["action"] == "add" and st["outcome"] == "kept"]
-    assert [st["term"] for st in adds] == ["HECA2 HESA2"]
+    assert [st["term"] for st in adds if st["search"] == 1] == ["HECA2 HESA2"]
     assert adds[0]["p_value"] < block["level"]
     single, _ = selection.search_run(
         selection.Data([s]), start, selection.parse_candidates(None), pairs=False

@@ -132,6 +132,20 @@ def harmonic_partner(name: str) -> str | None:
     return f"H{m[1]}{'C' if m[2] == 'S' else 'S'}{m[3]}{m[4]}"
 
 
+def harmonic_pairs(cands: Sequence[str]) -> list[list[str]]:
+    """The sine/cosine pairs (:func:`harmonic_partner`) whose halves are both in ``cands``,
+    each once, the sine's name first in sort order."""
+    have = set(cands)
+    return [[t, u] for t in cands if (u := harmonic_partner(t)) in have and t < u]
+
+
+def n_step_tests(cands: Sequence[str], pairs: bool = True) -> int:
+    """M of the Bonferroni level alpha / M: the tests a forward step makes, one per candidate
+    and, with ``pairs``, one per sine/cosine pair of candidates (each a test the step may
+    take; the chance that the best of M null tests passes at alpha / M is at most alpha)."""
+    return len(cands) + (len(harmonic_pairs(cands)) if pairs else 0)
+
+
 def parse_candidates(text: str | None) -> list[str]:
     """The candidate terms of ``--select-terms``: a comma list of term names (the term table,
     TPOINT's harmonic grammar) and families (:data:`FAMILIES`); None or '' the default.
@@ -349,14 +363,42 @@ def cross_validated_rms(
 ) -> float:
     """The cross-validated sky RMS (arcsec) of the term set: each fold predicted by the fit to
     the others (module docstring)."""
+    err = cross_validated_errors(data, names, folds, x0, iterations)
+    return math.sqrt(float(np.sum(err)) / max(data.n, 1)) / ARCSEC
+
+
+def cross_validated_errors(
+    data: Data,
+    names: Sequence[str],
+    folds: np.ndarray,
+    x0: dict[str, float] | None = None,
+    iterations: int = MAX_GN,
+) -> np.ndarray:
+    """Each sighting's held-out squared sky residual (N,) rad^2 (both components), predicted by
+    the fit to the other folds: the terms of the CV RMS."""
     names = list(names)
-    total = 0.0
+    err = np.zeros(data.n)
     for f in np.unique(folds):
         train = folds != f
         ft = fit(data, names, x0, train, iterations)
         sky = data.residuals(names, ft.x)[~train]
-        total += float(np.sum(sky**2))
-    return math.sqrt(total / max(data.n, 1)) / ARCSEC
+        err[~train] = np.sum(sky**2, axis=1)
+    return err
+
+
+def cv_difference(
+    err_new: np.ndarray, err_old: np.ndarray, group: np.ndarray
+) -> tuple[float, float]:
+    """The change of the CV mean squared sky residual per sighting (new minus old) and its
+    standard error, from the paired held-out errors of two models on the same folds, the
+    pairs summed by star group (a star's sightings are held out together): ``(delta, se)``
+    rad^2. One group: se is infinite."""
+    d = np.asarray(err_new) - np.asarray(err_old)
+    _, inv = np.unique(group, return_inverse=True)
+    dg = np.bincount(inv, weights=d)
+    n = max(d.size, 1)
+    se = math.sqrt(dg.size) * float(np.std(dg, ddof=1)) / n if dg.size > 1 else math.inf
+    return float(np.sum(d)) / n, se
 
 
 # --------------------------------------------------------------------------------------------
@@ -414,20 +456,23 @@ def _p_value(rss_small: float, rss_big: float, n: int, p_big: int, dfn: int = 1)
     return float(special.fdtrc(dfn, dfd, F))
 
 
-def _problems(J: np.ndarray, labels: list[str], rss: float, dof: int, weak: float) -> set[str]:
+def _problems(
+    J: np.ndarray, labels: list[str], rss: float, dof: int, weak: float
+) -> tuple[set[str], set[str]]:
     """The labels the identifiability rule does not call determined at this geometry and noise,
     and those loading a direction the geometry leaves ill-conditioned."""
     if J.shape[1] == 0:
-        return set()
+        return set(), set()
     F = J.T @ J
     s02 = rss / max(dof, 1)
     info = F / max(s02, 1e-300) / ARCSEC**2  # whitened in units of 1 arcsec: rad^-2
     ident = identifiability.analyze(info, labels, weak_sigma_arcsec=weak)
-    bad = {n for n, st in ident["status"].items() if st != "determined"}
+    status = {n for n, st in ident["status"].items() if st != "determined"}
+    directions: set[str] = set()
     for d in ident["weak_directions"]:
         if d["null"] or d["eigenvalue_normalized"] < identifiability.WEAK_RCOND:
-            bad |= {n for n, v in d["loadings"].items() if abs(v) >= 0.05}
-    return bad
+            directions |= {n for n, v in d["loadings"].items() if abs(v) >= 0.05}
+    return status, directions
 
 
 # --------------------------------------------------------------------------------------------
@@ -458,6 +503,8 @@ def select_terms(
     max_steps: int = 60,
     settle: bool = True,
     pairs: bool = True,
+    two_starts: bool = True,
+    one_se: bool = True,
 ) -> Selection:
     """The stepwise search of the module docstring from ``forced`` + ``start`` (the candidates
     the run's model already has); ``forced`` terms are always in the model and never tested.
@@ -466,8 +513,51 @@ def select_terms(
     forced = list(dict.fromkeys(forced))
     cands = [c for c in dict.fromkeys(candidates) if c not in forced]
     folds = data.folds if data.folds is not None else assign_folds(data.group, k, seed)
-    search = _Search(data, forced, alpha / max(len(cands), 1), folds, weak_sigma_arcsec, pairs)
-    search.begin(forced + [c for c in dict.fromkeys(start) if c in cands])
+    n_tests = n_step_tests(cands, pairs)
+    level = alpha / max(n_tests, 1)
+    starts = [forced + [c for c in dict.fromkeys(start) if c in cands]]
+    if two_starts and set(starts[0]) != set(forced):
+        starts.append(list(forced))
+    searches: list[_Search] = []
+    for names in starts:
+        search = _Search(data, forced, level, folds, weak_sigma_arcsec, pairs)
+        search.one_se = one_se
+        if searches:  # the same fits, CV errors and identifiability answers: share them
+            search.cache, search.errors = searches[0].cache, searches[0].errors
+            search.problems = searches[0].problems
+        _run(search, names, cands, max_steps, settle, starts[0])
+        searches.append(search)
+    search, chosen, summary = _choose(searches)
+    settings = {
+        "alpha": alpha,
+        "level": search.level,
+        "k_folds": int(len(np.unique(folds))),
+        "seed": seed,
+        "n_candidates": len(cands),
+        "n_tests": n_tests,
+        "n_sightings": data.n,
+        "n_stars": int(np.unique(data.group).size),
+        "harmonic_pairs": bool(pairs),
+        "alias_block": [t for t in ALIAS_BLOCK if t in cands] if settle else [],
+        "one_se": bool(one_se),
+        "searches": summary,
+        "chosen_search": chosen + 1,
+    }
+    steps = []
+    for i, sr in enumerate(searches):
+        for st in sr.steps:
+            steps.append({**st, "step": len(steps), "search": i + 1})
+    cur = search.exact(search.current)
+    return Selection(list(search.current), cur[0], cur[1], steps, settings)
+
+
+def _run(
+    search: _Search, start: list[str], cands: list[str], max_steps: int, settle: bool, run_model
+):
+    """One stepwise search from ``start``: rounds of backward, forward, exchange and the alias
+    block until none changes the model (``run_model``: the run's own model, whose
+    ill-conditioned directions are not new)."""
+    search.begin(start, run_model)
     for _ in range(max_steps):
         search.backward()
         if (
@@ -476,19 +566,28 @@ def select_terms(
             and not (settle and search.settle_aliases(cands))
         ):
             break
-    settings = {
-        "alpha": alpha,
-        "level": search.level,
-        "k_folds": int(len(np.unique(folds))),
-        "seed": seed,
-        "n_candidates": len(cands),
-        "n_sightings": data.n,
-        "n_stars": int(np.unique(data.group).size),
-        "harmonic_pairs": bool(pairs),
-        "alias_block": [t for t in ALIAS_BLOCK if t in cands] if settle else [],
-    }
-    cur = search.exact(search.current)
-    return Selection(list(search.current), cur[0], cur[1], search.steps, settings)
+
+
+def _choose(searches: list[_Search]) -> tuple[_Search, int, list[dict[str, Any]]]:
+    """The search whose model is taken, its index, and each search's summary. Of the models
+    the searches end at, the one with the lowest CV RMS is the best; the one taken is the
+    simplest (fewest terms; of equal size the lower CV RMS, then the earlier search) whose CV
+    mean squared residual is within one standard error of the best's (the one-standard-error
+    rule, :meth:`_Search.better_by_se`; off: the best)."""
+    ends = [(sr.exact(sr.current)[1], len(sr.current), i) for i, sr in enumerate(searches)]
+    best = min(ends)[2]
+    ok = [e for e in ends if e[2] == best or not searches[0].better_by_se(
+        searches[best].current, searches[e[2]].current)]  # fmt: skip
+    chosen = min(ok, key=lambda e: (e[1], e[0], e[2]))[2]
+    summary = []
+    for sr in searches:
+        f, cv = sr.exact(sr.current)
+        summary.append({
+            "start": list(sr.steps[0]["params"]), "chosen": list(sr.current),
+            "sky_rms_arcsec": f.sky_rms_arcsec, "cross_validated_rms_arcsec": cv,
+            "n_steps": len(sr.steps),
+        })  # fmt: skip
+    return searches[chosen], chosen, summary
 
 
 class _Search:
@@ -502,23 +601,45 @@ class _Search:
         self.pairs = pairs
         self.n_res = 2 * data.n
         self.cache: dict[frozenset, tuple[Fit, float]] = {}
+        self.errors: dict[frozenset, np.ndarray] = {}
+        self.one_se = True
         self.visited: set[frozenset] = set()
         self.steps: list[dict[str, Any]] = []
         self.current: list[str] = []
+        self.start_problems: set[str] = set()
+        self.problems: dict[frozenset, tuple[set[str], set[str]]] = {}
 
     def exact(self, names: list[str], x0: dict[str, float] | None = None) -> tuple[Fit, float]:
         """The converged fit and the CV RMS (converged fold fits) of a term set."""
         key = frozenset(names)
         if key not in self.cache:
             f = fit(self.data, names, x0)
-            self.cache[key] = (f, cross_validated_rms(self.data, names, self.folds, f.x))
+            err = cross_validated_errors(self.data, names, self.folds, f.x)
+            self.errors[key] = err
+            self.cache[key] = (f, math.sqrt(float(np.sum(err)) / max(self.data.n, 1)) / ARCSEC)
         return self.cache[key]
 
-    def begin(self, names: list[str]) -> None:
+    def better_by_se(self, names: list[str], than: list[str] | None = None) -> bool:
+        """Whether the CV mean squared residual of ``names`` is below that of ``than`` (the
+        current model) by more than one standard error of the paired difference
+        (:func:`cv_difference`): the test of the one-standard-error rule (Breiman et al.
+        1984; Hastie, Tibshirani & Friedman 2009, sec. 7.10), which takes the simplest of
+        several models unless a larger one predicts better by more than that (the alias
+        block's subsets, the searches' ends). Off (``one_se`` False): any drop."""
+        than = self.current if than is None else than
+        self.exact(names)
+        self.exact(than)
+        delta, se = cv_difference(
+            self.errors[frozenset(names)], self.errors[frozenset(than)], self.data.group
+        )
+        return delta < (-se if self.one_se else 0.0)
+
+    def begin(self, names: list[str], run_model: list[str] | None = None) -> None:
         self.current = list(names)
         f, cv = self.exact(self.current)
         self.visited.add(frozenset(names))
         self.steps.append(_record(0, "start", None, f, cv, None, None, "kept"))
+        self.start_problems = self._problems(self.current if run_model is None else run_model)[1]
 
     def _x0(self, names: list[str]) -> dict[str, float]:
         x = self.exact(self.current)[0].x
@@ -535,9 +656,25 @@ class _Search:
             _f_stat(fs.rss, fb.rss, self.n_res, p_big, dfn),
         )
 
-    def _problems(self, names: list[str]) -> set[str]:
-        f = self.exact(names, self._x0(names))[0]
-        return _problems(f.J, self.data.labels(names), f.rss, f.dof, self.weak)
+    def _problems(self, names: list[str]) -> tuple[set[str], set[str]]:
+        key = frozenset(names)
+        if key not in self.problems:
+            f = self.exact(names, self._x0(names))[0]
+            self.problems[key] = _problems(f.J, self.data.labels(names), f.rss, f.dof, self.weak)
+        return self.problems[key]
+
+    def _new_inseparable(self, names: list[str]) -> set[str]:
+        """The terms of ``names`` the geometry cannot separate that the search may not move to
+        (empty: it may): a term the three-way rule does not call determined that is
+        determined in the current model, or a term loading an ill-conditioned direction
+        (normalized eigenvalue below WEAK_RCOND) that loads none in the current model nor in
+        the run's own model, the start (:attr:`start_problems`). A direction the run's model
+        already had is not new: the search may return to it (c b g on a fixed mount's 15-85
+        deg sky, TPOINT's basic CA NPAE IA: normalized eigenvalue about 6e-4), whatever the
+        path (dropping c from the collinear start must not bar it for good)."""
+        status, directions = self._problems(names)
+        cur_status, cur_dirs = self._problems(self.current)
+        return (status - cur_status) | (directions - cur_dirs - self.start_problems)
 
     def _move(self, action: str, term: str, names: list[str], p, F, replaces=None) -> None:
         self.current = list(names)
@@ -559,7 +696,7 @@ class _Search:
         rss_cur, J_cur = lin.rss(self.current)
         units: list[list[str]] = [[t] for t in rest]
         if self.pairs:
-            units += [[t, u] for t in rest if (u := harmonic_partner(t)) in rest and t < u]
+            units += harmonic_pairs(rest)
         ranked = []
         for unit in units:
             rss_t, J_t = lin.rss(self.current + unit)
@@ -567,7 +704,6 @@ class _Search:
             p_t = _p_value(rss_cur, rss_t, self.n_res, J_t.shape[1], dfn)
             ranked.append((p_t, rss_t, unit))
         ranked.sort(key=lambda q: (q[0], q[1]))
-        bad_cur = None
         for p_lin, _, unit in ranked:
             if p_lin >= self.level:
                 return False  # the rest are less significant still
@@ -580,14 +716,10 @@ class _Search:
             why = None
             if p >= self.level:
                 why = "refused: not significant when fitted exactly"
-            else:
-                if bad_cur is None:
-                    bad_cur = self._problems(self.current)
-                bad = self._problems(names)
-                if not bad <= bad_cur:
-                    why = "refused: the geometry cannot separate " + " ".join(sorted(bad - bad_cur))
-                elif not cv_t < cur_cv:
-                    why = "refused: the cross-validated RMS does not drop"
+            elif new_bad := self._new_inseparable(names):
+                why = "refused: the geometry cannot separate " + " ".join(sorted(new_bad))
+            elif not cv_t < cur_cv:
+                why = "refused: the cross-validated RMS does not drop"
             if why is not None:
                 self.steps.append(_refused(len(self.steps), t, self.exact(names), p, F, why))
                 continue
@@ -600,7 +732,12 @@ class _Search:
         candidate instead fits better (lower RSS), the candidate is significant in it, its CV
         RMS is lower and the identifiability rule finds nothing new inseparable (two nearly
         alike terms, e.g. c and b, where the backward steps kept the wrong one). The pairs are
-        ranked on the linearized model; the best ``tries`` are fitted exactly."""
+        ranked on the linearized model; the best ``tries`` are fitted exactly.
+
+        The candidate's test is at ``level / K``, K the terms of the model that may leave: an
+        exchange chooses the best of the M candidates for each of K terms, K M tests where a
+        forward step makes M (Bonferroni over what the step tried; at ``level`` a null
+        harmonic took a weak true tilt's place in the simulated runs)."""
         rest = [c for c in cands if c not in self.current]
         mine = [u for u in self.current if u not in self.forced]
         if not rest or not mine:
@@ -616,17 +753,14 @@ class _Search:
                 if rss < rss_cur and frozenset(names) not in self.visited:
                     pairs.append((rss, u, t, names))
         pairs.sort(key=lambda q: q[0])
-        bad_cur = None
         for _, u, t, names in pairs[:tries]:
             f, cv = self.exact(names, self._x0(names))
             if not (f.rss < cur_fit.rss and cv < cur_cv):
                 continue
             p, F = self._test([n for n in names if n != t], names)
-            if p >= self.level:
+            if p >= self.level / len(mine):
                 continue
-            if bad_cur is None:
-                bad_cur = self._problems(self.current)
-            if not self._problems(names) <= bad_cur:
+            if self._new_inseparable(names):
                 continue
             self._move("swap", t, names, p, F, replaces=u)
             return True
@@ -647,26 +781,24 @@ class _Search:
         rest = [n for n in self.current if n not in block]
         have = [n for n in self.current if n in block]
         cur_cv = self.exact(self.current)[1]
-        best = None
-        bad_cur = None
+        pool = []
         for mask in range(1 << len(block)):
             sub = [t for i, t in enumerate(block) if mask >> i & 1]
-            if set(sub) == set(have):
-                continue
             names = rest + sub
-            if frozenset(names) in self.visited:
+            if set(sub) == set(have) or frozenset(names) in self.visited:
                 continue
             cv = self.exact(names, self._x0(names))[1]
-            if not cv < cur_cv or (best is not None and cv >= best[0]):
+            if not cv < cur_cv:
                 continue
             if any(self._test([n for n in names if n != t], names)[0] >= self.level for t in sub):
                 continue
-            if bad_cur is None:
-                bad_cur = self._problems(self.current)
-            if not self._problems(names) <= bad_cur:
+            if self._new_inseparable(names):
                 continue
-            best = (cv, sub, names)
-        if best is None:
+            pool.append((cv, sub, names))
+        if not pool:
+            return False
+        best = self._one_se_choice(pool + [(cur_cv, have, list(self.current))])
+        if best[2] == self.current:
             return False
         _, sub, names = best
         added = [t for t in sub if t not in have]
@@ -680,6 +812,16 @@ class _Search:
             p, F = self._test(names, self.current)
             self._move("drop", " ".join(gone), names, p, F)
         return True
+
+    def _one_se_choice(self, pool: list[tuple[float, list[str], list[str]]]):
+        """Of ``(cv, subset, names)`` entries, the one-standard-error rule's: the fewest
+        subset terms (then the lowest CV RMS) among those whose CV mean squared residual is
+        within one standard error of the lowest's; off (``one_se`` False): the lowest."""
+        best = min(pool, key=lambda e: e[0])
+        if not self.one_se:
+            return best
+        ok = [e for e in pool if e is best or not self.better_by_se(best[2], e[2])]
+        return min(ok, key=lambda e: (len(e[1]), e[0]))
 
     def backward(self) -> None:
         """Drop, one at a time, each term whose removal is not significant (p >= level) or
@@ -824,6 +966,8 @@ def search_run(
     alpha: float = DEFAULT_ALPHA,
     settle: bool = True,
     pairs: bool = True,
+    two_starts: bool = True,
+    one_se: bool = True,
 ) -> tuple[list[str], dict[str, Any]]:
     """``--select-terms`` on a run: the run's parameters that are candidates are the start, the
     others forced; a term the run holds at a value (a ``--model`` file's ``=`` term) is no
@@ -842,6 +986,8 @@ def search_run(
         weak_sigma_arcsec=weak_sigma_arcsec,
         settle=settle,
         pairs=pairs,
+        two_starts=two_starts,
+        one_se=one_se,
     )
     return sel.names, selection_block(sel, candidates, forced, start)
 
