@@ -211,6 +211,7 @@ def test_term_selection_steps_in_the_report(tmp_path):
         for row, st in zip(rows, ts["steps"], strict=True):
             assert row[0] == str(st["step"]) and row[1] == st["action"]
             assert row[2] == (st["term"] or "-") and row[6] == st["outcome"]
+            assert row[7] == str(st["search"])
         chosen = page.evaluate("document.getElementById('ts-chosen').textContent")
         assert chosen == " ".join(ts["chosen"])
         cells = page.evaluate(

@@ -890,7 +890,14 @@ def selection_block(
         "start": list(start),
         "criterion": (
             f"F test of the extra sum of squares at p < alpha/M = {sel.settings['level']:.3g} "
-            f"(alpha {sel.settings['alpha']:g}, M = {sel.settings['n_candidates']} candidates) "
+            f"(alpha {sel.settings['alpha']:g}, M = {sel.settings['n_tests']} tests a step: "
+            f"{sel.settings['n_candidates']} candidates"
+            + (
+                f" and {sel.settings['n_tests'] - sel.settings['n_candidates']} sine/cosine pairs"
+                if sel.settings["n_tests"] > sel.settings["n_candidates"]
+                else ""
+            )
+            + ") "
             f"and a lower {sel.settings['k_folds']}-fold cross-validated sky RMS (folds by star, "
             f"seed {sel.settings['seed']}); no term the identifiability rule finds inseparable"
             + (
@@ -903,6 +910,12 @@ def selection_block(
                 if sel.settings.get("alias_block")
                 else ""
             )
+            + (
+                "; searched from the run's model and from the forced terms"
+                if len(sel.settings["searches"]) > 1
+                else ""
+            )
+            + ("; one-standard-error rule between sizes" if sel.settings["one_se"] else "")
         ),
         **sel.settings,
         "steps": sel.steps,
@@ -1041,7 +1054,17 @@ def format_lines(obj: dict[str, Any]) -> str:
         lines.append(
             f"  {'step':>4} {'':6} {'term':<10} {'sky RMS':>8} {'CV RMS':>8} {'p':>9}  outcome"
         )
+        searches = ts.get("searches") or []
+        shown = None
         for s in ts["steps"]:
+            if len(searches) > 1 and s.get("search") != shown:
+                shown = s.get("search")
+                start = searches[shown - 1]["start"]
+                lines.append(
+                    f"  search {shown}, from "
+                    + ("the forced terms" if shown > 1 else "the run's model")
+                    + f" ({' '.join(start) or 'none'}):"
+                )
             sky = "" if s["sky_rms_arcsec"] is None else f"{s['sky_rms_arcsec']:.3f}"
             cv = (
                 ""
@@ -1053,7 +1076,8 @@ def format_lines(obj: dict[str, Any]) -> str:
                 f"  {s['step']:>4} {s['action']:<6} {s['term'] or '-':<10} {sky:>8} "
                 f"{cv:>8} {p:>9}  {s['outcome']}"
             )
-        lines.append(f"  chosen: {' '.join(ts['chosen']) or '(none)'}")
+        which = f" (search {ts['chosen_search']})" if len(searches) > 1 else ""
+        lines.append(f"  chosen{which}: {' '.join(ts['chosen']) or '(none)'}")
         lines.append(
             f"  sky RMS {ts['sky_rms_arcsec']:.3f} arcsec in sample, "
             f"{ts['cross_validated_rms_arcsec']:.3f} cross-validated "
