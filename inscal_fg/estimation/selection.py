@@ -571,14 +571,14 @@ def _run(
 def _choose(searches: list[_Search]) -> tuple[_Search, int, list[dict[str, Any]]]:
     """The search whose model is taken, its index, and each search's summary. Of the models
     the searches end at, the one with the lowest CV RMS is the best; the one taken is the
-    simplest (fewest terms; of equal size the lower CV RMS, then the earlier search) whose CV
-    mean squared residual is within one standard error of the best's (the one-standard-error
-    rule, :meth:`_Search.better_by_se`; off: the best)."""
+    simplest (fewest terms; of equal size the lower CV RMS to 9 digits, then the earlier
+    search) whose CV mean squared residual is within one standard error of the best's (the
+    one-standard-error rule, :meth:`_Search.better_by_se`; off: the best)."""
     ends = [(sr.exact(sr.current)[1], len(sr.current), i) for i, sr in enumerate(searches)]
     best = min(ends)[2]
     ok = [e for e in ends if e[2] == best or not searches[0].better_by_se(
         searches[best].current, searches[e[2]].current)]  # fmt: skip
-    chosen = min(ok, key=lambda e: (e[1], e[0], e[2]))[2]
+    chosen = min(ok, key=lambda e: (e[1], _tie(e[0]), e[2]))[2]
     summary = []
     for sr in searches:
         f, cv = sr.exact(sr.current)
@@ -702,8 +702,9 @@ class _Search:
             rss_t, J_t = lin.rss(self.current + unit)
             dfn = max(J_t.shape[1] - J_cur.shape[1], 1)
             p_t = _p_value(rss_cur, rss_t, self.n_res, J_t.shape[1], dfn)
-            ranked.append((p_t, rss_t, unit))
-        ranked.sort(key=lambda q: (q[0], q[1]))
+            ranked.append((_tie(p_t), _tie(rss_t), len(ranked), unit))
+        ranked.sort(key=lambda q: q[:3])  # equal to 9 digits: the earlier candidate first
+        ranked = [(p_t, rss_t, unit) for p_t, rss_t, _, unit in ranked]
         for p_lin, _, unit in ranked:
             if p_lin >= self.level:
                 return False  # the rest are less significant still
@@ -843,6 +844,13 @@ class _Search:
             drops.sort(key=lambda q: (-q[1], q[0]))
             _, p, u, without, F = drops[0]
             self._move("drop", u, without, p, F)
+
+
+def _tie(v: float) -> float:
+    """``v`` to 9 significant digits: two candidates that are the same function (an exact
+    alias: ``HSCE`` and ``g``, cos E in azimuth on the sky) fit equally up to round-off, and
+    the tie goes to the earlier in the candidate list (the basic terms, TPOINT's names)."""
+    return float(f"{v:.9e}")
 
 
 def _f_stat(rss_small: float, rss_big: float, n: int, p_big: int, dfn: int = 1) -> float | None:
