@@ -211,6 +211,10 @@ def simulated_rows(runs: int, seed: int) -> list[dict]:
                                                 selection.assign_folds(data.group))  # fmt: skip
         rss_true = selection.fit(data, list(true)).rss
         rss_chosen = selection.fit(data, names).rss
+        alias_better = None  # a spurious near alias: does it fit better than the true partner?
+        alt = [ALIAS[t] if t in spurious else t for t in names]
+        if spurious and all(ALIAS.get(t) in true for t in spurious) and len(set(alt)) == len(alt):
+            alias_better = bool(rss_chosen < selection.fit(data, alt).rss)
         rows.append({
             "run": i, "seed": int(sd), "stars": n, "noise_arcsec": noise,
             "true_terms": " ".join(true), "chosen_terms": " ".join(names),
@@ -223,6 +227,7 @@ def simulated_rows(runs: int, seed: int) -> list[dict]:
             "kept_every_strong_param": not missed_param,
             "cv_rms_chosen": block["cross_validated_rms_arcsec"], "cv_rms_true": cv_true,
             "chosen_fits_as_well": bool(rss_chosen <= rss_true),
+            "alias_fits_better": alias_better,
             "n_chosen": len(names), "n_true": len(true),
             "time_s": dt,
             "effects": " ".join(f"{t}:{eff[t]:.1f}" for t in true),
@@ -308,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
         ALIAS.get(t) in r["missed_strong"].split() + r["weak_true_terms"].split()
         for t in r["spurious"].split()))  # fmt: skip
     n_spur = int(simdf["added_spurious"].sum()) if len(simdf) else 0
+    alias_better = sum(1 for r in sim if r["alias_fits_better"])
     power = power_table(sim)
     power_param = power_table(sim, "param_effects")
     summary = pd.DataFrame(summary_rows)
@@ -342,7 +348,9 @@ def main(argv: list[str] | None = None) -> int:
         f"sigma, {alias} chose a model whose residual sum of squares is at most the true "
         f"model's (the data cannot tell the chosen set from the true one). Of the {n_spur} runs "
         f"adding a spurious term, {aliased} added only the near alias of a true term left out "
-        "(c for b or the reverse, tf for tx or the reverse).",
+        f"(c for b or the reverse, tf for tx or the reverse); in {alias_better} of them the "
+        "chosen set fits the data better (lower residual sum of squares) than the same set with "
+        "the true partner in the alias's place (`alias_fits_better`).",
         "",
         f"Median search time per simulated run {simdf['time_s'].median():.2f} s; "
         f"median CV RMS chosen / true model {ratio:.4f}.",
