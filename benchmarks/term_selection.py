@@ -212,7 +212,7 @@ def simulated_rows(runs: int, seed: int) -> list[dict]:
         rss_true = selection.fit(data, list(true)).rss
         rss_chosen = selection.fit(data, names).rss
         alias_better = None  # a spurious near alias: does it fit better than the true partner?
-        alt = [ALIAS[t] if t in spurious else t for t in names]
+        alt = [ALIAS.get(t, t) if t in spurious else t for t in names]
         if spurious and all(ALIAS.get(t) in true for t in spurious) and len(set(alt)) == len(alt):
             alias_better = bool(rss_chosen < selection.fit(data, alt).rss)
         rows.append({
