@@ -452,3 +452,20 @@ def test_harmonic_partner_and_a_pair_enters_as_one_candidate():
         selection.Data([s]), start, selection.parse_candidates(None), pairs=False
     )
     assert sorted(single) == sorted(true)
+
+
+def test_a_candidate_that_is_another_term_under_another_name_is_left_out():
+    """HSCE (cos E in azimuth on the sky) is g, HSSE (sin E) is b, HECE (cos E in elevation)
+    is tf: on any sky the same functions. Among the candidates they are left out as
+    duplicates of the earlier name (no separate test, not in M), so the search cannot write
+    IA NPAE as HSCE HSSE; HESE (sin E in elevation) is no duplicate."""
+    s = _session(seed=3, n=60)
+    data = selection.Data([s])
+    cands = selection.parse_candidates("basic,elevation_harmonics1")
+    kept, dup = selection.distinct_candidates(data, [], cands)
+    assert dup == {"HSSE": "b", "HSCE": "g", "HECE": "tf"}
+    assert kept == [c for c in cands if c not in dup] and "HESE" in kept
+    names, block = selection.search_run(data, (), cands)
+    assert block["duplicates"] == dup and not set(dup) & set(names)
+    # HESE's partner HECE is a duplicate: no pair is left, M is the distinct candidates
+    assert block["n_candidates"] == len(kept) == 9 and block["n_tests"] == 9

@@ -512,6 +512,7 @@ def select_terms(
     that does (forward); it ends when nothing enters."""
     forced = list(dict.fromkeys(forced))
     cands = [c for c in dict.fromkeys(candidates) if c not in forced]
+    cands, duplicates = distinct_candidates(data, forced, cands)
     folds = data.folds if data.folds is not None else assign_folds(data.group, k, seed)
     n_tests = n_step_tests(cands, pairs)
     level = alpha / max(n_tests, 1)
@@ -540,6 +541,7 @@ def select_terms(
         "harmonic_pairs": bool(pairs),
         "alias_block": [t for t in ALIAS_BLOCK if t in cands] if settle else [],
         "one_se": bool(one_se),
+        "duplicates": duplicates,
         "searches": summary,
         "chosen_search": chosen + 1,
     }
@@ -549,6 +551,42 @@ def select_terms(
             steps.append({**st, "step": len(steps), "search": i + 1})
     cur = search.exact(search.current)
     return Selection(list(search.current), cur[0], cur[1], steps, settings)
+
+
+def distinct_candidates(
+    data: Data, forced: Sequence[str], cands: Sequence[str], tol: float = 1e-9
+) -> tuple[list[str], dict[str, str]]:
+    """The candidates without those that are the same function on these sightings as a forced
+    term or an earlier candidate (Jacobian columns at zero parallel to within ``tol``: HSCE is
+    g, cos E in azimuth on the sky; HSSE is b, sin E; HECE is tf, cos E in elevation), and the
+    map of each one left out to the term it duplicates. A duplicate is no further test (it
+    does not count in M) and cannot enter under another name: of two names of one term the
+    earlier (the basic terms, TPOINT's usual names) is kept."""
+    names = list(forced) + [c for c in cands if c not in forced]
+    if data.n == 0 or not cands:
+        return list(cands), {}
+    _, J, labels = data.linearize(names, {})
+    col = {n: [j for j, lab in enumerate(labels) if lab.split("#")[0] == n] for n in names}
+    kept: list[str] = list(forced)
+    out, dup = [], {}
+    for c in cands:
+        twin = None
+        if len(col[c]) == 1:
+            a = J[:, col[c][0]]
+            for e in kept:
+                if len(col[e]) != 1:
+                    continue
+                b = J[:, col[e][0]]
+                den = float(np.linalg.norm(a) * np.linalg.norm(b))
+                if den > 0 and abs(float(a @ b)) / den > 1.0 - tol:
+                    twin = e
+                    break
+        if twin is None:
+            kept.append(c)
+            out.append(c)
+        else:
+            dup[c] = twin
+    return out, dup
 
 
 def _run(
