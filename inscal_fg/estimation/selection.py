@@ -21,12 +21,14 @@ terms that are not candidates: the INS terms of a ship) and alternates
 * a forward step: every candidate not in the model is tried; the one with the largest F
   statistic of the extra sum of squares, ``F = (RSS_S - RSS_S+t) / (RSS_S+t / (n - p))`` with
   ``n`` = 2N residuals and ``p`` the terms of the larger model, is taken when its p-value
-  (F(1, n - p)) is below ``alpha / M`` (``M`` the number of candidates: a Bonferroni bound, so
-  that the chance of letting in one spurious term in a step is at most ``alpha``, default
+  (F(1, n - p)) is below ``alpha / M`` (``M`` the tests a step makes, :func:`n_step_tests`:
+  the candidates and their sine/cosine pairs; a Bonferroni bound, so that the chance of
+  letting in one spurious term in a step is at most ``alpha``, default
   :data:`DEFAULT_ALPHA` = 0.05), when it **lowers the cross-validated sky RMS**, and when the
   identifiability rule (:func:`inscal_fg.identifiability.analyze`, the three-way rule) finds
-  every term of the larger model determined and no direction ill-conditioned by the geometry
-  that the smaller model did not have (a pair the geometry cannot separate is refused); if the
+  no term newly undetermined or weak and no term loading a direction ill-conditioned by the
+  geometry that loads none in the smaller model nor in the run's own model
+  (:meth:`_Search._new_inseparable`: a pair the geometry cannot separate is refused); if the
   best is refused the next best is tried;
 * backward steps: a term of the model whose p-value of removal rises above ``alpha / M``, or
   whose removal no longer raises the CV RMS, is dropped (the least significant first: the
@@ -34,18 +36,21 @@ terms that are not candidates: the INS terms of a ship) and alternates
 
 * when nothing enters, an exchange: a term of the model replaced by a candidate when the
   model with the candidate instead has a lower RSS and CV RMS, the candidate is significant in
-  it (the same level) and nothing new is inseparable (two nearly alike terms, c and b, where
-  the backward steps kept the wrong one).
+  it (at level / K, K the terms that may leave) and nothing new is inseparable (two nearly
+  alike terms, c and b, where the backward steps kept the wrong one).
 
 * when nothing enters and no exchange is made, the alias block (:data:`ALIAS_BLOCK`, c b tf
   tx: near aliases on a fixed mount's sky) judged together: every subset of it with the rest
-  of the model fitted exactly, the one with the lowest CV RMS taken among those whose every
-  alias term is significant and with nothing new inseparable.
+  of the model fitted exactly; of those with a lower CV RMS, every alias term significant and
+  nothing new inseparable, the one-standard-error rule's choice is taken.
 
 Beside each candidate alone, a one-factor harmonic's sine/cosine pair (:func:`harmonic_partner`)
 is tried as one candidate of two degrees of freedom (F(2, n - p)).
 It stops when no candidate enters, no exchange is made and the alias block is settled, or when
-a step would return to a term set already visited.
+a step would return to a term set already visited. The search is made twice, from the run's
+model and from the forced terms alone, and the simplest end within one standard error of the
+lower CV error is taken (:func:`_choose`, :func:`cv_difference`). A candidate that is the same
+function as a forced term or an earlier candidate is left out (:func:`distinct_candidates`).
 The candidates of a forward step are ranked by their F test on the model linearized at the
 current fit (one Gauss-Newton step); every test that decides (the F tests, the CV RMS, the
 identifiability rule) is made on converged fits (the linearized model alone can be misled
