@@ -35,8 +35,9 @@ Targets: the fraction of runs keeping every true term whose sky effect exceeds 3
 and the fraction adding a term the truth does not have <= 10 %, on the same 100 seeded runs.
 
 ``python -m benchmarks.term_selection`` (``--runs 5`` for a quick look; ``--no-auxtel`` the
-simulated part alone; ``--alpha A``, ``--no-pairs``, ``--no-settle`` measure the search with
-another level or without its harmonic pairs or its joint step on c b tf tx).
+simulated part alone; ``--alpha A``, ``--no-pairs``, ``--no-settle``, ``--one-start``,
+``--no-one-se`` measure the search with another level or without its harmonic pairs, its joint
+step on c b tf tx, its second search from nothing or its one-standard-error rule).
 """
 
 from __future__ import annotations
@@ -210,6 +211,10 @@ def simulated_rows(runs: int, seed: int) -> list[dict]:
                                                 selection.assign_folds(data.group))  # fmt: skip
         rss_true = selection.fit(data, list(true)).rss
         rss_chosen = selection.fit(data, names).rss
+        alias_better = None  # a spurious near alias: does it fit better than the true partner?
+        alt = [ALIAS.get(t, t) if t in spurious else t for t in names]
+        if spurious and all(ALIAS.get(t) in true for t in spurious) and len(set(alt)) == len(alt):
+            alias_better = bool(rss_chosen < selection.fit(data, alt).rss)
         rows.append({
             "run": i, "seed": int(sd), "stars": n, "noise_arcsec": noise,
             "true_terms": " ".join(true), "chosen_terms": " ".join(names),
@@ -222,6 +227,7 @@ def simulated_rows(runs: int, seed: int) -> list[dict]:
             "kept_every_strong_param": not missed_param,
             "cv_rms_chosen": block["cross_validated_rms_arcsec"], "cv_rms_true": cv_true,
             "chosen_fits_as_well": bool(rss_chosen <= rss_true),
+            "alias_fits_better": alias_better,
             "n_chosen": len(names), "n_true": len(true),
             "time_s": dt,
             "effects": " ".join(f"{t}:{eff[t]:.1f}" for t in true),
@@ -264,10 +270,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--no-pairs", action="store_true", help="no sine/cosine harmonic pairs")
     p.add_argument("--no-settle", action="store_true", help="no joint step on c b tf tx")
+    p.add_argument("--one-start", action="store_true", help="no second search from nothing")
+    p.add_argument("--no-one-se", action="store_true", help="no one-standard-error rule")
     a = p.parse_args(argv)
     global ALPHA
     ALPHA = a.alpha
-    SEARCH.update({"pairs": not a.no_pairs, "settle": not a.no_settle})
+    SEARCH.update({"pairs": not a.no_pairs, "settle": not a.no_settle,
+                   "two_starts": not a.one_start, "one_se": not a.no_one_se})  # fmt: skip
     t0 = time.perf_counter()
     print("(a) AuxTel runs against TPOINT's published models (CV: 5 folds by star, seed 24)")
     aux = [] if a.no_auxtel else auxtel_rows()
@@ -304,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
         ALIAS.get(t) in r["missed_strong"].split() + r["weak_true_terms"].split()
         for t in r["spurious"].split()))  # fmt: skip
     n_spur = int(simdf["added_spurious"].sum()) if len(simdf) else 0
+    alias_better = sum(1 for r in sim if r["alias_fits_better"])
     power = power_table(sim)
     power_param = power_table(sim, "param_effects")
     summary = pd.DataFrame(summary_rows)
@@ -338,7 +348,9 @@ def main(argv: list[str] | None = None) -> int:
         f"sigma, {alias} chose a model whose residual sum of squares is at most the true "
         f"model's (the data cannot tell the chosen set from the true one). Of the {n_spur} runs "
         f"adding a spurious term, {aliased} added only the near alias of a true term left out "
-        "(c for b or the reverse, tf for tx or the reverse).",
+        f"(c for b or the reverse, tf for tx or the reverse); in {alias_better} of them the "
+        "chosen set fits the data better (lower residual sum of squares) than the same set with "
+        "the true partner in the alias's place (`alias_fits_better`).",
         "",
         f"Median search time per simulated run {simdf['time_s'].median():.2f} s; "
         f"median CV RMS chosen / true model {ratio:.4f}.",
