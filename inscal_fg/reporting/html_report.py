@@ -219,7 +219,8 @@ def _figures(comp: Comparison) -> list[dict[str, str]]:
                 {
                     "id": "fig-drift",
                     "title": "Drift tracks",
-                    "caption": "Random-walk parameters over time, every method; shaded: the "
+                    "caption": "Time-varying parameters over time (random walks, and a "
+                    "constant plus a process: its track), every method; shaded: the "
                     "factor graph's 1-sigma band; dashed: the true track of a simulated "
                     "session.",
                     "src": _data_uri(folder / "series.png"),
