@@ -236,6 +236,9 @@ def calibration_text(rng: np.random.Generator) -> str:
     x = rng.normal(0, 20, model.k) * ARCSEC
     est = Estimate(method="factor_graph", model=model, x=x, cov=cov, rms_arcsec=1.0, s0=1.0)
     cal = calibration_dict(est, None, 10)
+    # a fixed stamp: a case's inputs are a function of its seed alone (the writer stamps the
+    # wall clock, so two cases drawn a second apart differed: test_fuzz's mixed-vs-classic test)
+    cal["created_utc"] = "2026-01-01T00:00:00Z"
     for _ in range(int(rng.integers(0, 3))):
         kind = rng.integers(0, 6)
         hostile = [None, float("inf"), float("nan"), -1.0, 1e12, "x", [1, 2], {}, True]
