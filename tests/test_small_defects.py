@@ -252,3 +252,15 @@ def test_weak_sigma_of_a_plan_file_is_checked(tmp_path, capsys):
         assert plan.main(["--file", str(plan_file)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "weak_sigma_arcsec" in err[0], err
+
+
+def test_noise_warning_shows_an_s0_just_above_one():
+    """On a large session a significant s0 can be 1.005: the warning printed '1 times the given
+    sigma (s0 = 1, 95 % interval 1-1)' with three digits (the 10-h drift benchmark's session)."""
+    from inscal_fg.estimation.staging import _noise_warning
+
+    text = _noise_warning(1.005, {"interval_95": (0.9984, 1.0016)}, 718800, "given", True)
+    assert "1.005 times the given sigma" in text and "0.9984-1.002" in text, text
+    assert "s0^2 = 1.01" in text
+    kept = _noise_warning(1.005, {"interval_95": (0.9984, 1.0016)}, 718800, "session", False)
+    assert "about 1.005 times too small" in kept

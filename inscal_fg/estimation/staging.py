@@ -416,20 +416,27 @@ class _Stager:
         return res
 
 
+def _near_one(v: float) -> str:
+    """Three significant digits, four within 1 % of 1 (1.005 is not "1")."""
+    return f"{v:.4g}" if abs(v - 1.0) < 0.01 else f"{v:.3g}"
+
+
 def _noise_warning(s0: float, test: dict[str, Any], dof: float, source: str, apply: bool) -> str:
-    """The plain-words warning of residuals significantly above the given sigmas."""
-    lo, hi = test["interval_95"]
+    """The plain-words warning of residuals significantly above the given sigmas (on a large
+    session a significant s0 can be 1.005, which three digits print as 1: :func:`_near_one`)."""
+    lo, hi = (_near_one(v) for v in test["interval_95"])
     what = "session's sigma columns" if source == "session" else "given sigma"
+    k = _near_one(s0)
     if apply:
         return (
-            f"the residuals are {s0:.3g} times the {what} (s0 = {s0:.3g}, 95 % interval "
-            f"{lo:.3g}-{hi:.3g}, {dof:.0f} degrees of freedom): the covariance is scaled by "
-            f"s0^2 = {s0 * s0:.3g}; --trust-sigmas keeps the given sigmas"
+            f"the residuals are {k} times the {what} (s0 = {k}, 95 % interval "
+            f"{lo}-{hi}, {dof:.0f} degrees of freedom): the covariance is scaled by "
+            f"s0^2 = {_near_one(s0 * s0)}; --trust-sigmas keeps the given sigmas"
         )
     return (
-        f"the residuals are {s0:.3g} times the {what} (s0 = {s0:.3g}, 95 % interval "
-        f"{lo:.3g}-{hi:.3g}): the sigmas were kept as given (--trust-sigmas), so the "
-        f"reported sigmas are about {s0:.3g} times too small"
+        f"the residuals are {k} times the {what} (s0 = {k}, 95 % interval "
+        f"{lo}-{hi}): the sigmas were kept as given (--trust-sigmas), so the "
+        f"reported sigmas are about {k} times too small"
     )
 
 
