@@ -859,22 +859,17 @@ def _smoother_estimate(
     t_end = float(np.max(data.t_s))
     rej = np.flatnonzero(sol.rejected)
     info: dict[str, Any] = {
-        "x_at_t_s": t_end,
-        "knot_s": dm.knot_s,
-        "n_knots": knots.n_knots,
-        "t0_s": knots.t0_s,
-        "interpolation": "linear between knots",
-        "random_walk_arcsec_per_sqrt_s": {n: q / ARCSEC for n, q in dm.random_walk.items()},
-        "constant": list(dm.const_names),
-        "schuler": _schuler_info(dm, values, joint),
-        "schuler_period_s": dm.schuler_period_s if dm.schuler else None,
-        "noise": noise,
-        "sigma_sky_arcsec": float(np.median(data.sky_sigma) / ARCSEC),
-        "n_sightings": int(data.n),
-        "dof": st.dof,
-        "interpolation_rms_arcsec": {
-            n: q * math.sqrt(dm.knot_s / 6.0) / ARCSEC for n, q in dm.random_walk.items()
-        },
+        **_walk_info(
+            dm,
+            knots,
+            values,
+            joint,
+            t_end=t_end,
+            noise=noise,
+            sigma_sky_arcsec=float(np.median(data.sky_sigma) / ARCSEC),
+            n_sightings=int(data.n),
+            dof=st.dof,
+        ),
         "warnings": list(st.warnings) + _interpolation_warnings(dm, series),
         "noise_level": st.noise_level,
         "weak_sigma_arcsec": float(opts.weak_sigma_arcsec),
@@ -959,25 +954,61 @@ def _estimate(
         sky_rms_arcsec=float(np.sqrt(np.sum(r[kept] ** 2) / max(int(kept.sum()), 1)) / ARCSEC),
         series=series,
         info={
-            "x_at_t_s": t_end,
-            "knot_s": dm.knot_s,
-            "n_knots": knots.n_knots,
-            "t0_s": knots.t0_s,
-            "interpolation": "linear between knots",
-            "random_walk_arcsec_per_sqrt_s": {n: q / ARCSEC for n, q in dm.random_walk.items()},
-            "constant": list(dm.const_names),
-            "schuler": _schuler_info(dm, values, joint),
-            "schuler_period_s": dm.schuler_period_s if dm.schuler else None,
-            "noise": noise,
-            "sigma_sky_arcsec": sigma_sky,
-            "n_sightings": int(sum(d.n for d, _ in parts)),
-            "dof": dof,
-            "interpolation_rms_arcsec": {
-                n: q * math.sqrt(dm.knot_s / 6.0) / ARCSEC for n, q in dm.random_walk.items()
-            },
+            **_walk_info(
+                dm,
+                knots,
+                values,
+                joint,
+                t_end=t_end,
+                noise=noise,
+                sigma_sky_arcsec=sigma_sky,
+                n_sightings=int(sum(d.n for d, _ in parts)),
+                dof=dof,
+            ),
             "warnings": _interpolation_warnings(dm, series),
         },
     )
+
+
+def _walk_info(
+    dm: DriftModel,
+    knots: KnotLayout,
+    values: gtsam.Values,
+    joint,
+    *,
+    t_end: float,
+    noise: str,
+    sigma_sky_arcsec: float,
+    n_sightings: int,
+    dof: float,
+) -> dict[str, Any]:
+    """The ``info`` keys every random-walk solve writes (the batch smoother's and the
+    incremental mode's): the knots, the walks, the Schuler terms, the noise and the bridge RMS
+    between knots (:func:`bridge_rms_rad`)."""
+    return {
+        "x_at_t_s": t_end,
+        "knot_s": dm.knot_s,
+        "n_knots": knots.n_knots,
+        "t0_s": knots.t0_s,
+        "interpolation": "linear between knots",
+        "random_walk_arcsec_per_sqrt_s": {n: q / ARCSEC for n, q in dm.random_walk.items()},
+        "constant": list(dm.const_names),
+        "schuler": _schuler_info(dm, values, joint),
+        "schuler_period_s": dm.schuler_period_s if dm.schuler else None,
+        "noise": noise,
+        "sigma_sky_arcsec": sigma_sky_arcsec,
+        "n_sightings": n_sightings,
+        "dof": dof,
+        "interpolation_rms_arcsec": {
+            n: bridge_rms_rad(q, dm.knot_s) / ARCSEC for n, q in dm.random_walk.items()
+        },
+    }
+
+
+def bridge_rms_rad(q_rad_per_sqrt_s: float, knot_s: float) -> float:
+    """The RMS over a knot interval of a random walk's Brownian bridge from the straight line
+    between its knots, ``q sqrt(knot_s / 6)`` (rad; module docstring)."""
+    return q_rad_per_sqrt_s * math.sqrt(knot_s / 6.0)
 
 
 def knot_budget_s(
@@ -1012,7 +1043,7 @@ def _interpolation_warnings(dm: DriftModel, series: Mapping[str, list]) -> list[
         if name not in limits:
             continue
         sig = [p["sigma"] for p in series[name] if p["sigma"] is not None]
-        bridge = q * math.sqrt(dm.knot_s / 6.0) / ARCSEC
+        bridge = bridge_rms_rad(q, dm.knot_s) / ARCSEC
         median = float(np.median(sig))
         shorter = limits[name]
         if shorter < dm.knot_s:
