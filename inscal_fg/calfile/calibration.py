@@ -365,18 +365,9 @@ def _joint_part(
 
 
 def _span(s: Any) -> dict[str, Any]:
-    """A session's first and last time (``t_s``, and UTC when it has a ``utc`` column)."""
-    out: dict[str, Any] = {
-        "t_start_s": float(np.min(s.t_s)) if s.n else None,
-        "t_end_s": float(np.max(s.t_s)) if s.n else None,
-        "utc_start": None,
-        "utc_end": None,
-    }
-    if s.utc is not None and s.n:
-        utc = np.asarray(s.utc, dtype="datetime64[ns]")
-        out["utc_start"] = str(utc.min().astype("datetime64[ms]")) + "Z"
-        out["utc_end"] = str(utc.max().astype("datetime64[ms]")) + "Z"
-    return out
+    """A session's first and last time (``t_s``, and UTC when it has a ``utc`` column): its
+    :meth:`~inscal_fg.session.Session.time_span` without the ``span_s`` the JSON adds."""
+    return {k: v for k, v in s.time_span().items() if k != "span_s"}
 
 
 def _instrument_rows(plan: Any) -> np.ndarray:

@@ -18,7 +18,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -119,6 +119,23 @@ class Session:
         ``ins_roll_deg``, ``ins_pitch_deg`` and ``ins_heading_deg``: a telescope or a theodolite
         on the ground, attitude zero), else ``ship``."""
         return "fixed" if self.source_format == "tpoint" or self.no_ins else "ship"
+
+    def time_span(self) -> dict[str, Any]:
+        """The session's time span as the JSON and the calibration file write it:
+        ``t_start_s``, ``t_end_s``, ``span_s`` (the ``t_s`` range; None without sightings) and
+        ``utc_start``, ``utc_end`` (ISO 8601 with milliseconds and ``Z``, or None)."""
+        block: dict[str, Any] = {
+            "t_start_s": float(np.min(self.t_s)) if self.n else None,
+            "t_end_s": float(np.max(self.t_s)) if self.n else None,
+            "span_s": float(np.ptp(self.t_s)) if self.n else None,
+            "utc_start": None,
+            "utc_end": None,
+        }
+        if self.utc is not None and self.n:
+            utc = np.asarray(self.utc, dtype="datetime64[ns]")
+            block["utc_start"] = str(utc.min().astype("datetime64[ms]")) + "Z"
+            block["utc_end"] = str(utc.max().astype("datetime64[ms]")) + "Z"
+        return block
 
     @property
     def index_times(self) -> bool:

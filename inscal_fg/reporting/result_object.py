@@ -405,20 +405,8 @@ def _determined(est: Estimate) -> list[bool]:
 # JSON
 # --------------------------------------------------------------------------------------------
 def session_span(s: Session) -> dict[str, Any]:
-    """The time span of a session as the JSON writes it: ``t_start_s``, ``t_end_s``,
-    ``span_s`` (the ``t_s`` range) and ``utc_start``, ``utc_end`` (ISO 8601 or None)."""
-    block: dict[str, Any] = {
-        "t_start_s": float(s.t_s[0]) if s.n else None,
-        "t_end_s": float(s.t_s[-1]) if s.n else None,
-        "span_s": float(s.t_s[-1] - s.t_s[0]) if s.n else None,
-        "utc_start": None,
-        "utc_end": None,
-    }
-    if s.utc is not None and s.n:
-        utc = np.asarray(s.utc, dtype="datetime64[ns]")
-        block["utc_start"] = str(utc.min().astype("datetime64[ms]")) + "Z"
-        block["utc_end"] = str(utc.max().astype("datetime64[ms]")) + "Z"
-    return block
+    """The time span of a session as the JSON writes it (:meth:`Session.time_span`)."""
+    return s.time_span()
 
 
 # --------------------------------------------------------------------------------------------
