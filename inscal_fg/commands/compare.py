@@ -469,6 +469,13 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
     processes, ``joint.solve_process`` (the same solver)."""
     from ..estimation import factors
 
+    common: dict[str, Any] = {  # what every one of the three solves takes from the options
+        "priors": opts["priors"] or None,
+        "robust": opts["robust"],
+        "sigma_arcsec": opts["sigma_arcsec"],
+        "trust_sigmas": opts.get("trust_sigmas", False),
+        "weak_sigma_arcsec": opts.get("weak_sigma_arcsec", 60.0),
+    }
     if opts.get("process"):  # constants plus processes: the labelled problem, the one solver
         from ..estimation.joint import solve_process
 
@@ -476,11 +483,7 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
             session,
             model,
             opts["process"],
-            priors=opts["priors"] or None,
-            robust=opts["robust"],
-            sigma_arcsec=opts["sigma_arcsec"],
-            trust_sigmas=opts.get("trust_sigmas", False),
-            weak_sigma_arcsec=opts.get("weak_sigma_arcsec", 60.0),
+            **common,
             fixed=opts.get("fixed") or None,
             prior_gaussian=opts.get("prior_gaussian"),
         )
@@ -497,22 +500,11 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
             model,
             opts["random_walk"],
             opts["knot_s"],
-            priors=opts["priors"] or None,
-            robust=opts["robust"],
-            sigma_arcsec=opts["sigma_arcsec"],
-            trust_sigmas=opts.get("trust_sigmas", False),
-            weak_sigma_arcsec=opts.get("weak_sigma_arcsec", 60.0),
+            **common,
             progress=opts.get("progress"),
             **({"fixed": opts["fixed"]} if opts.get("fixed") else {}),
         )
-    kwargs: dict[str, Any] = {
-        "priors": opts["priors"] or None,
-        "robust": opts["robust"],
-        "sigma_arcsec": opts["sigma_arcsec"],
-        "progress": opts.get("progress"),
-        "trust_sigmas": opts.get("trust_sigmas", False),
-        "weak_sigma_arcsec": opts.get("weak_sigma_arcsec", 60.0),
-    }
+    kwargs: dict[str, Any] = {**common, "progress": opts.get("progress")}
     if opts.get("fixed"):
         kwargs["fixed"] = opts["fixed"]
     if opts.get("prior_gaussian") is not None:
