@@ -43,17 +43,8 @@ from inscal_fg import checks, consider, factors, simulate
 from . import runner
 
 MODEL = Model("level", ("eps_n", "eps_e", "eps_d", "tilt_bow", "tilt_stbd", "c", "b", "g", "h"))
-TRUTH = {
-    "eps_n": 30.0,
-    "eps_e": -20.0,
-    "eps_d": 40.0,
-    "tilt_bow": 20.0,
-    "tilt_stbd": -15.0,
-    "c": 8.0,
-    "b": -5.0,
-    "g": 30.0,
-    "h": -12.0,
-}
+TRUTH = dict(simulate.PRESETS["degenerate"]["params_arcsec"])
+"""The true terms (arcsec): the level-model values of the simulator's ``degenerate`` preset."""
 SESSION = dict(n=2000, rate_hz=2.0, pass_duration_s=20.0, slew_s=100.0, ins_model="level")
 RATES = (0.0, 0.002, 0.005, 0.008, 0.012)
 RULES = (
