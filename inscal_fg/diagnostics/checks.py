@@ -46,6 +46,7 @@ import copy
 import dataclasses
 import hashlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from statistics import NormalDist
 from typing import Any
@@ -1177,9 +1178,9 @@ def other_fit_gauss_newton(
     converge: the caller then runs the full solve."""
     k = model.k
     free = np.array([j for j in range(k) if j not in pinned], dtype=int)
-    x = np.asarray(x0, dtype=float).copy()
     stride = idx.size // OTHER_FIT_SAMPLE
-    if stride >= 4:  # the first step on a strided sample: only the later ones must be exact
+
+    def sample_pass(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         sample = np.arange(0, idx.size, stride)
         H = np.zeros((k, k))
         g = np.zeros(k)
@@ -1188,14 +1189,9 @@ def other_fit_gauss_newton(
             A = (J / w[..., None]).reshape(-1, k)
             H += A.T @ A
             g += A.T @ (r / w).reshape(-1)
-        try:
-            dx = np.linalg.solve(H[np.ix_(free, free)], -g[free])
-        except np.linalg.LinAlgError:
-            dx = np.zeros(free.size)
-        if np.all(np.isfinite(dx)):
-            x[free] += dx
-    zz_prev = math.inf
-    for step in range(OTHER_FIT_MAX_STEPS):
+        return H, g
+
+    def full_pass(x: np.ndarray):
         M = np.zeros((P, k, k))
         v = np.zeros((P, k))
         zz = 0.0
@@ -1207,11 +1203,48 @@ def other_fit_gauss_newton(
             M += Mc
             v += vc
             zz += float(np.sum(z**2))
+        return M.sum(0), v.sum(0), zz, (M, v)
+
+    out = gauss_newton_steps(x0, free, full_pass, sample_pass if stride >= 4 else None)
+    if out is None:
+        return None
+    x, dx, H, g, zz, (M, v), steps = out
+    v = v + M @ dx
+    # a sum of squares: the linear update of an exact fit can round below 0 (-2e-14)
+    zz = max(zz + 2.0 * float(g @ dx) + float(dx @ H @ dx), 0.0)
+    return {"x": x + dx, "M": M, "v": v, "zz": zz, "steps": steps}
+
+
+def gauss_newton_steps(
+    x0: np.ndarray,
+    free: np.ndarray,
+    full_pass: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, float, Any]],
+    sample_pass: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+):
+    """The Gauss-Newton loop of the other INS model's fits (a single run's,
+    :func:`other_fit_gauss_newton`, and a joint run's over its labels,
+    :func:`inscal_fg.joint_checks.other_model_gauss_newton`), the parameters outside ``free``
+    held: a first step on a sample when ``sample_pass(x) -> (H, g)`` is given (only the later
+    steps must be exact), then ``full_pass(x) -> (H, g, zz, sums)`` until a step is below
+    :data:`OTHER_FIT_LAST_STEP_RAD`. Returns ``(x, dx, H, g, zz, sums, steps)`` at that last
+    pass (the caller updates its sums linearly by ``dx``), or None when a step raises the cost,
+    the system is singular or not finite, or the steps do not converge (the caller then runs
+    the full solve)."""
+    x = np.asarray(x0, dtype=float).copy()
+    if sample_pass is not None:
+        H, g = sample_pass(x)
+        try:
+            dx = np.linalg.solve(H[np.ix_(free, free)], -g[free])
+        except np.linalg.LinAlgError:
+            dx = np.zeros(free.size)
+        if np.all(np.isfinite(dx)):
+            x[free] += dx
+    zz_prev = math.inf
+    for step in range(OTHER_FIT_MAX_STEPS):
+        H, g, zz, sums = full_pass(x)
         if not math.isfinite(zz) or zz > zz_prev * (1.0 + 1e-9):
             return None
-        H = M.sum(0)
-        g = v.sum(0)
-        dx = np.zeros(k)
+        dx = np.zeros(x.size)
         try:
             dx[free] = -np.linalg.solve(H[np.ix_(free, free)], g[free])
         except np.linalg.LinAlgError:
@@ -1219,10 +1252,7 @@ def other_fit_gauss_newton(
         if not np.all(np.isfinite(dx)):
             return None
         if float(np.max(np.abs(dx), initial=0.0)) <= OTHER_FIT_LAST_STEP_RAD:
-            v = v + M @ dx
-            # a sum of squares: the linear update of an exact fit can round below 0 (-2e-14)
-            zz = max(zz + 2.0 * float(g @ dx) + float(dx @ H @ dx), 0.0)
-            return {"x": x + dx, "M": M, "v": v, "zz": zz, "steps": step + 1}
+            return x, dx, H, g, zz, sums, step + 1
         x = x + dx
         zz_prev = zz
     return None

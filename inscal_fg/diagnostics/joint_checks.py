@@ -591,37 +591,24 @@ def other_model_gauss_newton(
     sig = [ck.sky_sigma_of(s)[0] for s in sessions]
     n_kept = int(sum(idx.size for _, idx, _ in groups))
     stride = n_kept // ck.OTHER_FIT_SAMPLE
-    if stride >= 4:  # the first step on a strided sample (as the single run's shortcut)
+
+    def sample_pass(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         H, g, _ = _other_pass(sessions, groups, other, x, held, sig, stride)
-        try:
-            dx = np.linalg.solve(sum(H)[np.ix_(free, free)], -sum(g)[free])
-        except np.linalg.LinAlgError:
-            dx = np.zeros(free.size)
-        if np.all(np.isfinite(dx)):
-            x[free] += dx
-    zz_prev = math.inf
-    for step in range(ck.OTHER_FIT_MAX_STEPS):
+        return sum(H), sum(g)
+
+    def full_pass(x: np.ndarray):
         H, g, zz = _other_pass(sessions, groups, other, x, held, sig)
-        total = sum(zz)
-        if not math.isfinite(total) or total > zz_prev * (1.0 + 1e-9):
-            return None
-        Ht, gt = sum(H), sum(g)
-        dx = np.zeros(plan.k)
-        try:
-            dx[free] = -np.linalg.solve(Ht[np.ix_(free, free)], gt[free])
-        except np.linalg.LinAlgError:
-            return None
-        if not np.all(np.isfinite(dx)):
-            return None
-        if float(np.max(np.abs(dx), initial=0.0)) <= ck.OTHER_FIT_LAST_STEP_RAD:
-            # a sum of squares: the linear update of an exact fit can round below 0
-            zz = [max(z + 2.0 * float(gm @ dx) + float(dx @ Hm @ dx), 0.0)
-                  for z, gm, Hm in zip(zz, g, H, strict=True)]  # fmt: skip
-            return _other_fit(other, names, x + dx, Ht, free, zz, n_kept, n_null, sessions,
-                              step + 1)  # fmt: skip
-        x = x + dx
-        zz_prev = total
-    return None
+        return sum(H), sum(g), sum(zz), (H, g, zz)
+
+    # the single run's loop (a first step on a strided sample on large runs)
+    out = ck.gauss_newton_steps(x, free, full_pass, sample_pass if stride >= 4 else None)
+    if out is None:
+        return None
+    x, dx, Ht, _, _, (H, g, zz), steps = out
+    # a sum of squares: the linear update of an exact fit can round below 0
+    zz = [max(z + 2.0 * float(gm @ dx) + float(dx @ Hm @ dx), 0.0)
+          for z, gm, Hm in zip(zz, g, H, strict=True)]  # fmt: skip
+    return _other_fit(other, names, x + dx, Ht, free, zz, n_kept, n_null, sessions, steps)
 
 
 def _other_fit(other, names, x, H, free, zz, n_kept, n_null, sessions, steps) -> OtherFit:
