@@ -20,6 +20,8 @@ The fitted terms are those the geometry determines: the default euler set withou
 
 Run:   python -m benchmarks.latency [--trials 100] [--n 1000] [--workers 2]
 Writes benchmarks/results/latency.{csv,json,md}.
+       python -m benchmarks.latency --sweep    (noise-free, 5-50 ms: the delay step's
+Writes benchmarks/results/latency_sweep.{csv,md}.   truncation, second order against first)
 """
 
 from __future__ import annotations
@@ -189,11 +191,78 @@ def targets(summary: pd.DataFrame, rates: dict) -> list[runner.Target]:
     return out
 
 
+SWEEP_MS = (5.0, 20.0, 35.0, 50.0)
+"""The delays of ``--sweep``."""
+
+
+def sweep_row(latency_ms: float, n: int, order: int, seed: int = 1) -> dict:
+    """One noise-free session of the preset with a delay of ``latency_ms``, fitted (no robust
+    kernel) with the delay carried to the sighting's time to second order (the model's) or,
+    ``order`` 1, with the first-order step alone (the rates without their derivatives): the
+    worst error of the other terms (arcsec) and the delay's (ms)."""
+    base = simulate.preset("latency").params_arcsec
+    sc = simulate.preset("latency", n=n, sigma_arcsec=1e-6,
+                         params_arcsec={**base, "latency": latency_ms})  # fmt: skip
+    table, truth = simulate.simulate(sc, seed)
+    s = session_from_frame(table)
+    if order == 1:  # the rates alone: frames.delayed_attitude's first-order step
+        s.latency_rates = lambda model, fixed: s.attitude_rates()
+    est = factors.solve(s, Model("euler", PARAMS), robust="none")
+    want = _truth(truth)
+    p = est.params_arcsec()
+    err = {k: p[k]["value"] - want[k] for k in PARAMS}
+    worst = max((k for k in PARAMS if k != "latency"), key=lambda k: abs(err[k]))
+    return {
+        "latency_ms": latency_ms,
+        "order": order,
+        "worst_term": worst,
+        "worst_error_arcsec": abs(err[worst]),
+        "latency_error_ms": err["latency"],
+    }
+
+
+def sweep(args) -> int:
+    """``--sweep``: the model's second-order delay step against the first-order one on
+    noise-free sessions (the truncation error alone)."""
+    t0 = time.perf_counter()
+    rows = [sweep_row(ms, args.n, order) for ms in SWEEP_MS for order in (2, 1)]
+    df = pd.DataFrame(rows)
+    wide = df.pivot(index="latency_ms", columns="order", values="worst_error_arcsec")
+    summary = pd.DataFrame({
+        "latency_ms": wide.index,
+        "worst_error_arcsec_second_order": wide[2].to_numpy(),
+        "worst_error_arcsec_first_order": wide[1].to_numpy(),
+        "ratio_first_over_second": (wide[1] / wide[2]).to_numpy(),
+    })  # fmt: skip
+    runner.write_results(
+        "latency_sweep",
+        df,
+        summary,
+        title="INS time delay: truncation error of the delay step, second order against first",
+        out_dir=args.out_dir,
+        notes=[
+            f"Noise-free sessions of the `latency` preset ({args.n} sightings, roll 6 deg in "
+            "8 s), exact attitude at t_s - latency; factor graph without a robust kernel; the "
+            "worst error over " + " ".join(PARAMS[:-1]) + " (arcsec; droll carries droll - "
+            "tilt_stbd). Second order: the model (frames.delayed_attitude with "
+            "Session.latency_rates); first order: the rates alone, as before."
+        ],
+        elapsed_s=time.perf_counter() - t0,
+    )
+    print(runner.markdown_table(summary, digits=3))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     runner.add_runner_arguments(p, trials=100)
     p.add_argument("--n", type=int, default=1000, help="sightings per session (default 1000)")
+    p.add_argument("--sweep", action="store_true",
+                   help="noise-free sessions at 5, 20, 35, 50 ms: the second-order delay step "
+                   "against the first-order one (writes latency_sweep.md/.csv)")  # fmt: skip
     args = p.parse_args(argv)
+    if args.sweep:
+        return sweep(args)
     t0 = time.perf_counter()
     seeds = runner.trial_seeds(args.seed, args.trials)
     res = runner.run_trials(

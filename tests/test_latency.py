@@ -20,8 +20,9 @@ def _numerical_jacobian(args, x, model, rates, step=1e-3 * ARCSEC):
     return J
 
 
+@pytest.mark.parametrize("columns", [3, 6])
 @pytest.mark.parametrize("ins_model", ["euler", "level"])
-def test_latency_jacobian_analytic_matches_numerical(ins_model):
+def test_latency_jacobian_analytic_matches_numerical(ins_model, columns):
     rng = np.random.default_rng(23)
     n = 60
     model = frames.Model(ins_model, frames.DEFAULT_PARAMS[ins_model] + ("latency",))
@@ -29,8 +30,10 @@ def test_latency_jacobian_analytic_matches_numerical(ins_model):
     roll, pitch = rng.normal(0, 0.1, n), rng.normal(0, 0.05, n)
     heading = rng.uniform(0, 2 * np.pi, n)
     rates = rng.normal(0, 0.08, (n, 3))  # rad/s: up to ~15 deg/s
+    if columns == 6:  # second derivatives too: up to ~0.2 rad/s^2 (a 6 deg, 3 s roll)
+        rates = np.concatenate([rates, rng.normal(0, 0.2, (n, 3))], axis=1)
     x = rng.normal(0, 30, model.k) * ARCSEC
-    x[model.index("latency")] = 5.0 * ARCSEC  # 5 ms
+    x[model.index("latency")] = 40.0 * ARCSEC  # 40 ms: the second-order part matters
     obs_az, obs_el, _ = frames.predict_reading(az, el, roll, pitch, heading, x, model, rates=rates)
     args = (obs_az + 1e-5, obs_el - 2e-5, az, el, roll, pitch, heading)
     _, J = frames.residual_and_jacobian(*args, x, model, rates=rates)
@@ -310,3 +313,51 @@ def test_apply_corrects_with_the_calibrated_delay(tmp_path, rate_columns):
     # 5 ms x up to 4.7 deg/s (85 arcsec peak) stays in the corrected directions
     assert rms[len(PARAMS_L)] < 3.5
     assert rms[len(PARAMS_L) - 1] > 10.0
+
+
+def test_second_order_delay_is_the_attitude_at_the_shifted_time():
+    """A 35 ms delay on the rolling preset (6 deg in 8 s): the logged attitude carried to the
+    sighting's time by ``frames.delayed_attitude`` with the session's rates and second
+    derivatives (:meth:`Session.latency_rates`) is the undelayed one to third order,
+    L^3 / 6 * 6 deg * w^3 = 3.6e-7 rad; the first-order step alone misses by L^2 / 2 *
+    6 deg * w^2 = 4e-5 rad (9 arcsec)."""
+    base = simulate.preset("latency").params_arcsec
+    s35, _ = _latency_session(n=600, params_arcsec={**base, "latency": 35.0})
+    s0, _ = _latency_session(n=600, params_arcsec={**base, "latency": 0.0})
+    motion = s35.latency_rates(frames.Model("euler", PARAMS_L), None)
+    assert motion.shape == (s35.n, 6)
+    L = 35e-3
+    second = frames.delayed_attitude(s35.roll, s35.pitch, s35.heading, L, motion)
+    first = frames.delayed_attitude(s35.roll, s35.pitch, s35.heading, L, motion[:, :3])
+    interior = np.ones(s35.n, dtype=bool)  # the spline's ends (per pass) are cruder
+    for a in np.flatnonzero(np.diff(s35.pass_id.astype(int), prepend=-1)):
+        interior[max(a - 3, 0) : a + 3] = False
+    interior[-3:] = False
+    for i, want in enumerate((s0.roll, s0.pitch)):
+        miss2 = np.abs(second[i] - want)[interior]
+        miss1 = np.abs(first[i] - want)[interior]
+        assert miss2.max() < 1e-6, i
+        assert miss1.max() > 1e-5, i
+    # a subset takes its parent's second derivatives (its neighbours are the file's)
+    sub = s35.subset(np.arange(s35.n) % 3 == 0)
+    assert np.array_equal(sub.attitude_accels(), s35.attitude_accels()[::3])
+
+
+def test_a_long_delay_is_fitted_to_the_noise():
+    """A 35 ms delay: with the first-order step the residuals kept an 8 arcsec roll-period
+    term (whiteness and resonance failed, dheading and g 4-5 sigma off); with the second-order
+    step every term is within 4 sigma and the checks pass."""
+    base = simulate.preset("latency").params_arcsec
+    s, truth = _latency_session(seed=3, n=2000, params_arcsec={**base, "latency": 35.0})
+    est = factors.solve(s, frames.Model("euler", PARAMS_L))
+    want = {**truth["params"], "droll": truth["params"]["droll"] - truth["params"]["tilt_stbd"]}
+    p = est.params_arcsec()
+    for name in PARAMS_L:
+        assert abs(p[name]["value"] - want[name]) < 4 * p[name]["sigma"], name
+    from inscal_fg.diagnostics import resonance
+
+    fr = checks.fit_residuals(s, est)
+    wh = checks.check_whiteness(fr, est.model, {})
+    assert wh.status == "passed", wh.message
+    res = resonance.check_resonance(fr, est.model.params)
+    assert res.status == "passed", res.message

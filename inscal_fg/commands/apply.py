@@ -202,7 +202,8 @@ def correct_with_sigma(
 def track_rates(
     df: pd.DataFrame, v: dict[str, np.ndarray], time_origin_utc: str | None, warnings: list[str]
 ) -> np.ndarray:
-    """The attitude rates (N, 3) rad/s a calibrated ``latency`` needs: the log's rate columns
+    """The attitude rates (N, 3) rad/s a calibrated ``latency`` needs, with their derivatives
+    after them (N, 6) where the log has times (second order): the log's rate columns
     ``ins_*_rate_dps`` (all three or none), else the session reader's interpolant over the
     log's times (:func:`inscal_fg.session.interpolated_rates`: a cubic spline per segment,
     gaps of 5 median steps; rows without a rate get no delay correction, said in a warning)."""
@@ -220,7 +221,9 @@ def track_rates(
             r = cells.numbers(c)
             cells.in_range(c, r, -MAX_RATE_DPS, MAX_RATE_DPS, "give the rate in deg/s")
             out.append(np.radians(r))
-        return np.stack(out, -1)
+        rates = np.stack(out, -1)
+        t = track_times(df, time_origin_utc)
+        return rates if t is None else _with_accels(t, rates, None)
     t = track_times(df, time_origin_utc)
     if t is None:
         _fail(where, 1, "t_s", "the calibration has latency (the INS time delay), so each row "
@@ -235,7 +238,17 @@ def track_rates(
             f"{where}: {int((~ok).sum())} rows have no attitude rate (fewer than 4 samples "
             f"between gaps of more than {gap:.3g} s): corrected without the delay"
         )
-    return rates
+    return _with_accels(t, rates, gap)
+
+
+def _with_accels(t: np.ndarray, rates: np.ndarray, gap: float | None) -> np.ndarray:
+    """(N, 6): the rates and their derivatives (rad/s^2, the spline of the rates as the
+    session reader's :meth:`inscal_fg.session.Session.attitude_accels`), which carry the delay
+    to second order; 0 where a segment is too short."""
+    acc, ok, _ = interpolated_rates(t, rates[:, 0], rates[:, 1], rates[:, 2], None, gap,
+                                    angles=False)  # fmt: skip
+    acc[~ok] = 0.0
+    return np.concatenate([rates, acc], axis=1)
 
 
 def track_times(df: pd.DataFrame, time_origin_utc: str | None) -> np.ndarray | None:

@@ -108,6 +108,9 @@ class Session:
     _rate_parent: tuple[Session, np.ndarray] | None = field(
         default=None, init=False, repr=False, compare=False
     )
+    _rate_parent_accel: tuple[Session, np.ndarray] | None = field(
+        default=None, init=False, repr=False, compare=False
+    )
 
     @property
     def n(self) -> int:
@@ -160,7 +163,7 @@ class Session:
                 parent, mask = self._rate_parent
                 rates, info = parent._rate_pair()
                 without = parent._rates[1].get("_without")
-                sub = {k: v for k, v in info.items() if k != "_without"}
+                sub = {k: v for k, v in info.items() if k not in ("_without", "_accel")}
                 if without is not None:
                     sub["n_without"] = int(np.count_nonzero(without[mask]))
                     sub["_without"] = without[mask]
@@ -183,11 +186,44 @@ class Session:
                 self._rates = (rates, info)
         return self._rates
 
+    def attitude_accels(self) -> np.ndarray:
+        """(N, 3) second derivatives of the reported roll, pitch and heading (rad/s^2), computed
+        once and kept: the derivative of the cubic spline of :meth:`attitude_rates` over
+        ``t_s`` (:func:`interpolated_rates` on the rates, the same segments and gaps); 0 where a
+        sighting has no rate or its segment is too short. They carry the delay to second order
+        (:func:`inscal_fg.frames.predict_reading`). A subset takes its parent's."""
+        rates, info = self._rate_pair()
+        if "_accel" not in info:
+            if self._rate_parent_accel is not None:
+                parent, mask = self._rate_parent_accel
+                info["_accel"] = parent.attitude_accels()[mask]
+            else:
+                seg = None if self.pass_id is None else np.asarray(self.pass_id).astype(str)
+                acc, ok, _ = interpolated_rates(
+                    self.t_s,
+                    rates[:, 0],
+                    rates[:, 1],
+                    rates[:, 2],
+                    seg,
+                    info.get("gap_s"),
+                    angles=False,
+                )
+                without = info.get("_without")
+                if without is not None:
+                    acc[without] = 0.0
+                acc[~ok] = 0.0
+                info["_accel"] = acc
+        return info["_accel"]
+
     def latency_rates(self, model: Model, fixed: dict | None) -> np.ndarray | None:
-        """:meth:`attitude_rates` if the model estimates or holds a latency, else None (no
-        cost: a model without latency never needs the rates)."""
+        """(N, 6): :meth:`attitude_rates` and :meth:`attitude_accels` side by side if the model
+        estimates or holds a latency, else None (no cost: a model without latency never needs
+        them). A session without times (``t_s`` indices) gets its rates alone (N, 3): first
+        order."""
         if LATENCY in model.params or (fixed and fixed.get(LATENCY)):
-            return self.attitude_rates()
+            if self.index_times:
+                return self.attitude_rates()
+            return np.concatenate([self.attitude_rates(), self.attitude_accels()], axis=1)
         return None
 
     def sky_sigma_rad(self) -> np.ndarray | None:
@@ -245,6 +281,7 @@ class Session:
             no_ins=self.no_ins,
         )
         out._rate_parent = (self, mask)  # the rates of the whole series, when asked
+        out._rate_parent_accel = (self, mask)
         return out
 
 
@@ -269,6 +306,7 @@ def interpolated_rates(
     heading: np.ndarray,
     segment: np.ndarray | None = None,
     gap_s: float | None = None,
+    angles: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Rates (N, 3) rad/s of roll, pitch and heading from the series itself, with a mask of
     the sightings that have one and the gap used.
@@ -312,7 +350,8 @@ def interpolated_rates(
     y = np.stack([np.asarray(a, dtype=float) for a in (roll, pitch, heading)], -1)
     if not in_order:
         y = y[order]
-    y[:, 2] = np.unwrap(y[:, 2])
+    if angles:  # the heading unwrapped; rates (angles=False: their derivatives) are not
+        y[:, 2] = np.unwrap(y[:, 2])
     if m == n:
         yk = y
     else:  # equal times (several instruments): their mean

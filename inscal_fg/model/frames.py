@@ -28,8 +28,9 @@ INS models: ``euler`` (the INS reports ``angle_true + offset`` for roll, pitch a
 
 The INS time delay ``latency`` (either INS model): the INS values of a row stamped ``t_s`` are
 the attitude at ``t_s - latency``, so the attitude at the sighting is the reported one at
-``t_s + latency``, to first order ``att_rep(t_s) + latency * rate_rep(t_s)`` (``rates``, rad/s,
-of roll, pitch and heading; :meth:`inscal_fg.session.Session.attitude_rates`). Its internal value
+``t_s + latency``, to second order ``att_rep(t_s) + latency * rate_rep(t_s) + latency^2 / 2 *
+accel_rep(t_s)`` (``rates``, rad/s and rad/s^2, of roll, pitch and heading;
+:meth:`inscal_fg.session.Session.latency_rates`; three columns: first order). Its internal value
 is ``ms * ARCSEC`` (so every "arcsec" conversion of the parameter paths reads milliseconds).
 
 All angles are radians inside this module; names without a unit suffix are radians.
@@ -425,7 +426,9 @@ def predict_reading(
     jacobian : also return d(reading)/dx, shape (N, 2, k), rows (azimuth, elevation).
     rates : (N, 3) rates of the reported roll, pitch and heading (rad/s), for ``latency``: the
         attitude at the sighting is ``reported + latency * rates`` (first order; None: zero
-        rates, so latency has no effect and a zero partial).
+        rates, so latency has no effect and a zero partial); (N, 6) with their second
+        derivatives (rad/s^2) after them: ``+ latency^2 / 2 * accels`` (second order,
+        :func:`delayed_attitude`).
 
     Returns
     -------
@@ -438,13 +441,11 @@ def predict_reading(
     ce = np.cos(ref_el)
     u_L = (ce * np.cos(ref_az), ce * np.sin(ref_az), -np.sin(ref_el))
 
-    # the INS time delay: the reported attitude at t_s + latency (first order in the rates)
+    # the INS time delay: the reported attitude at t_s + latency (to second order)
     if rates is not None:
         rates = np.asarray(rates, dtype=float)
         dt = np.asarray(v[LATENCY]) * LATENCY_S_PER_UNIT  # seconds
-        roll = np.asarray(roll) + dt * rates[:, 0]
-        pitch = np.asarray(pitch) + dt * rates[:, 1]
-        heading = np.asarray(heading) + dt * rates[:, 2]
+        roll, pitch, heading = delayed_attitude(roll, pitch, heading, dt, rates)
     # INS: the true deck attitude from the reported one, then u_B = R_LB_true^T u_L
     if model.ins_model == "euler":
         R = _ZYX(
@@ -494,7 +495,9 @@ def predict_reading(
         if rates is None:
             d_ins[LATENCY] = (np.zeros(n), np.zeros(n), np.zeros(n))
         else:
-            k_r = [rates[:, i] * LATENCY_S_PER_UNIT for i in range(3)]
+            # d att_i / d latency = (rate_i + latency * accel_i) * LATENCY_S_PER_UNIT
+            slope = latency_slope(rates, dt)
+            k_r = [slope[:, i] * LATENCY_S_PER_UNIT for i in range(3)]
             d_ins[LATENCY] = tuple(
                 k_r[0] * d_att[0][c] + k_r[1] * d_att[1][c] + k_r[2] * d_att[2][c] for c in range(3)
             )
@@ -560,6 +563,27 @@ def sky_residual(
     ``(wrap(obs_az - pred_az) cos(obs_el), obs_el - pred_el)``."""
     daz = wrap_pi(np.asarray(obs_az) - np.asarray(pred_az)) * np.cos(obs_el)
     return np.stack([daz, np.asarray(obs_el, dtype=float) - pred_el], -1)
+
+
+def delayed_attitude(roll, pitch, heading, dt, rates: np.ndarray):
+    """The reported attitude at ``t_s + dt`` (rad) from its value, rates and, where ``rates``
+    has six columns, second derivatives at ``t_s``: ``att + dt rate + dt^2 / 2 accel`` (a
+    Taylor step; three columns: first order). ``dt`` (s) scalar or per row."""
+    out = []
+    for i, a in enumerate((roll, pitch, heading)):
+        step = dt * rates[:, i]
+        if rates.shape[1] == 6:
+            step = step + 0.5 * dt * dt * rates[:, 3 + i]
+        out.append(np.asarray(a) + step)
+    return tuple(out)
+
+
+def latency_slope(rates: np.ndarray, dt) -> np.ndarray:
+    """(N, 3) d(delayed attitude)/d dt at ``dt`` (s): the rates, plus ``dt`` times the second
+    derivatives where ``rates`` has six columns (:func:`delayed_attitude`)."""
+    if rates.shape[1] == 6:
+        return rates[:, :3] + np.reshape(dt, (-1, 1)) * rates[:, 3:]
+    return rates[:, :3]
 
 
 def residual_and_jacobian(
@@ -630,9 +654,7 @@ def correct_reading(
     if rates is not None:
         rates = np.asarray(rates, dtype=float)
         dt = v[LATENCY] * LATENCY_S_PER_UNIT
-        roll = np.asarray(roll) + dt * rates[:, 0]
-        pitch = np.asarray(pitch) + dt * rates[:, 1]
-        heading = np.asarray(heading) + dt * rates[:, 2]
+        roll, pitch, heading = delayed_attitude(roll, pitch, heading, dt, rates)
     # (A_read, E_read) = (A_T, E_T) + reading terms  ->  solve for (A_T, E_T) by Newton's
     # method with the model's own 2x2 slope (the terms are small: a few steps suffice)
     reading = _reading_terms(v)
