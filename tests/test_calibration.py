@@ -539,3 +539,77 @@ def test_the_saved_hash_of_a_tpoint_session_is_of_the_bytes_read(tmp_path, monke
     assert path.read_bytes() != before
     want = hashlib.sha256(before).hexdigest()
     assert cal["source"]["sha256"] == want and cal["sessions"][0]["sha256"] == want
+
+
+@pytest.fixture(scope="module")
+def drifting(tmp_path_factory):
+    """A previous calibration from a session of the ``drift`` preset without its walks, and a
+    drifting session of the same ship the next night."""
+    d = tmp_path_factory.mktemp("calwalk")
+    sc = preset("drift", drift_arcsec_per_sqrt_s={}, utc_start="2026-03-20T19:30:00")
+    table, truth = simulate(sc, 1)
+    write_session(table, truth, str(d / "A.csv"))
+    base = ["--methods", "factor_graph", "--quiet"]
+    assert compare.main([str(d / "A.csv"), *base, "--save-calibration", str(d / "calA.json")]) == 0
+    table, truth = simulate(preset("drift", utc_start="2026-03-21T19:30:00"), 2)
+    write_session(table, truth, str(d / "D.csv"))
+    return d
+
+
+def _walk_run(d: Path, name: str, *opts: str) -> dict:
+    out = d / f"{name}.json"
+    base = ["--methods", "factor_graph", "--quiet", "--json", str(out)]
+    assert compare.main([str(d / "D.csv"), *base, *opts]) == 0
+    return json.loads(out.read_text())
+
+
+def test_prior_from_beside_a_random_walk_leaves_the_walk_free(drifting):
+    """--prior-from with --random-walk (refused before): the walking parameter takes no prior
+    (the previous value is a constant over another night; a joint run's rule), its information
+    marginalized out; the other parameters keep theirs. Made very tight (--prior-inflate 1e-3)
+    the prior pins the constants, and the walk's track is then the one with the constants
+    pinned by --prior at the same values instead (an independent path: per-parameter priors,
+    no joint prior): within 0.01 arcsec at every knot (its sigma: ~0.7)."""
+    cal = str(drifting / "calA.json")
+    walk = ("--random-walk", "dpitch=0.1")
+    tight = _walk_run(drifting, "tight", *walk, "--prior-from", cal, "--prior-inflate", "0.001")
+    block = tight["prior_from"]
+    assert "dpitch" not in block["params"]
+    assert any("no prior carried to dpitch, a random walk" in n for n in block["notes"])
+    mean = dict(zip(block["params"], block["mean_arcsec"], strict=True))
+    p = tight["parameters"]
+    for name in ("dheading", "tilt_bow", "c", "b", "g", "h"):
+        assert abs(p[name]["value"] - mean[name]) < 0.01, name
+    pinned = [a for n, v in mean.items() for a in ("--prior", f"{n}={v!r}+-0.001")]
+    ref = _walk_run(drifting, "pinned", *walk, *pinned)
+    got = [k["value"] for k in p["dpitch"]["random_walk"]["series"]]
+    want = [k["value"] for k in ref["parameters"]["dpitch"]["random_walk"]["series"]]
+    assert len(got) == len(want) > 10
+    assert np.max(np.abs(np.subtract(got, want))) < 0.01
+    assert p["dpitch"]["sigma"] > 0.3
+
+
+def test_prior_from_with_random_walk_auto_is_used_not_dropped(drifting):
+    """--random-walk auto with --prior-from: the walks found are solved with the prior on the
+    parameters that do not walk (before, the smoother dropped the whole prior while the JSON
+    said it was used): the same answer as the found walks given explicitly with the prior, and
+    not the answer without it."""
+    cal = str(drifting / "calA.json")
+    auto = _walk_run(drifting, "auto", "--random-walk", "auto", "--prior-from", cal)
+    rw = auto["model"]["random_walk"]
+    assert rw, "the drift preset's walks are found"
+    explicit = [a for k, q in rw.items() for a in ("--random-walk", f"{k}={q!r}")]
+    given = _walk_run(
+        drifting, "given", *explicit, "--knot-s", repr(auto["model"]["knot_s"]), "--prior-from", cal
+    )
+    alone = _walk_run(drifting, "alone", *explicit, "--knot-s", repr(auto["model"]["knot_s"]))
+    for name, q in auto["parameters"].items():
+        if q["value"] is None:
+            continue
+        assert abs(q["value"] - given["parameters"][name]["value"]) < 1e-6, name
+    moved = max(
+        abs(q["value"] - alone["parameters"][n]["value"]) / q["sigma"]
+        for n, q in auto["parameters"].items()
+        if q["value"] is not None
+    )
+    assert moved > 1.0  # the prior moves some term by more than its sigma

@@ -501,7 +501,9 @@ def test_prior_from_beside_per_session_walks_equals_the_joint_solve(ship, tmp_pa
     """A drifting INS on the new nights (per-session random walks) and the previous
     calibration on the instruments: the same as the joint solve of all four nights with the
     walks on the new nights only (sigmas 5 %, values a fifth of a sigma). A label that would
-    take the previous value and is a walk here is refused in one line."""
+    take the previous value and is a walk here takes no prior (a note names it), the others
+    keep theirs: the same as the joint solve of both nights with that label a constant on the
+    first and a walk on the second."""
     walk = ["--random-walk", "eps_n=0.2", "--knot-s", "10"]
     p_js, q_js = tmp_path / "p.json", tmp_path / "q.json"
     assert main(ship["B"] + BASE + walk + ["--prior-from", str(ship["cal"]), "--json",
@@ -513,11 +515,26 @@ def test_prior_from_beside_per_session_walks_equals_the_joint_solve(ship, tmp_pa
     # one night with both theodolites, calibrated; the next night's eps_n would be a walk
     cal1 = tmp_path / "one_night.json"
     assert main([ship["A"][0]] + BASE + ["--save-calibration", str(cal1)]) == 0
-    capsys.readouterr()
-    assert main([ship["B"][0]] + BASE + walk + ["--prior-from", str(cal1)]) == 2
-    err = capsys.readouterr().err
-    assert "eps_n would take the previous value as a prior and is a random walk" in err
-    assert len(err.strip().splitlines()) == 1
+    r_js, s_js = tmp_path / "r.json", tmp_path / "s.json"
+    assert main([ship["B"][0]] + BASE + walk + ["--prior-from", str(cal1), "--json",
+                                                str(r_js)]) == 0  # fmt: skip
+    r = json.loads(r_js.read_text())
+    assert "eps_n" not in r["prior_from"]["params"]
+    assert any("no prior carried to eps_n" in n for n in r["prior_from"]["notes"])
+    # the reference: both nights at once, the INS terms the one-night file carries (eps_e,
+    # eps_d) shared by the nights, eps_n a constant on the first and a walk on the second
+    both = [ship["A"][0], ship["B"][0]]
+    assert main(both + BASE + ["--shared", "eps_e,eps_d", "--random-walk", "eps_n#2=0.2",
+                               "--knot-s", "10", "--json", str(s_js)]) == 0  # fmt: skip
+    ref = json.loads(s_js.read_text())["parameters"]
+    for lab, e in r["parameters"].items():
+        if e["value"] is None:
+            continue
+        b, inst, _ = joint.split_label(lab)  # a one-night run's eps_n is night 2's here
+        key = joint.make_label(b, inst, 2)
+        want = ref[key if key in ref else joint.make_label(b, inst, None)]
+        assert e["sigma"] == pytest.approx(want["sigma"], rel=0.05), lab
+        assert abs(e["value"] - want["value"]) < 0.2 * want["sigma"], lab
 
 
 def test_prior_from_a_random_walk_calibration_equals_the_joint_solve(ship, tmp_path):

@@ -1096,6 +1096,28 @@ def prior_block(path: Any, cal: dict[str, Any], inflate: float, prior: Any, note
     }
 
 
+def walks_out_of_prior(
+    prior: GaussianPrior | None, walks: Any, where: Any
+) -> tuple[GaussianPrior | None, str | None]:
+    """A previous calibration beside this run's random walks: a label that walks here takes
+    no prior (the previous value is a constant, over another session; the walk's key here is
+    its first knot, tonight's start), the previous information on it marginalized out
+    (:meth:`GaussianPrior.without`), the other labels keep theirs. The prior left (None when
+    nothing is) and the note saying which labels took none (None when no walk had one). The
+    rule of single and joint runs alike."""
+    if prior is None:
+        return None, None
+    both = [n for n in prior.names if n in set(walks)]
+    if not both:
+        return prior, None
+    note = (
+        f"prior from {where}: no prior carried to {' '.join(both)}, a random walk in this run "
+        "(the previous value is a constant over another session, the walk starts anew); its "
+        "information marginalized out of the others'"
+    )
+    return prior.without(both), note
+
+
 def prior_from(
     cal: dict[str, Any], model: Model, inflate: float = 1.0, where: str = "--prior-from"
 ) -> tuple[GaussianPrior, list[str]]:

@@ -202,9 +202,10 @@ def over_time(
 ) -> dict[str, Any]:
     """``--prior-from`` / ``--previous`` of a joint run: the previous calibrations read and
     the prior on this run's labels built; ``{"prior", "prior_block", "previous", "notes"}``.
-    ``random_walk``: the run's walks (given or chosen by auto); a previous calibration cannot
-    be the prior of a label that is a random walk here (its key is the walk's first knot, the
-    previous value a constant): refused naming the label; the other labels take it."""
+    ``random_walk``: the run's walks (given or chosen by auto); a label that is a random walk
+    here takes no prior from a previous calibration (its key is the walk's first knot, the
+    previous value a constant): its information marginalized out, a note naming it
+    (:func:`inscal_fg.calibration.walks_out_of_prior`); the other labels take theirs."""
     out: dict[str, Any] = {"prior": None, "prior_block": None, "previous": None, "notes": []}
     calibration.check_previous_options(args)
     if getattr(args, "prior_session", None) is not None:
@@ -231,13 +232,13 @@ def over_time(
         )
         walks = {plan.names[q] for name in (random_walk or {}) for q in plan.expand(
             name, "--random-walk")}  # fmt: skip
-        both = [n for n in prior.names if n in walks]
-        if both:
+        prior, note = calibration.walks_out_of_prior(prior, walks, args.prior_from)
+        notes = notes + ([note] if note else [])
+        if prior is None:
             raise InputError(
                 located(args.prior_from, None, "params_order",
-                        f"{' '.join(both)} would take the previous value as a prior and is a "
-                        "random walk in this run", "drop --random-walk on it (a prior on the "
-                        "other labels is fine) or drop --prior-from")
+                        "every label it carries is a random walk in this run, so nothing is "
+                        "left of the prior", "drop --prior-from or a --random-walk")
             )  # fmt: skip
         out["prior"] = prior
         out["notes"] += notes

@@ -503,6 +503,7 @@ def run_factor_graph(session: Session, model: Model, opts: dict[str, Any]) -> Es
             **common,
             progress=opts.get("progress"),
             **({"fixed": opts["fixed"]} if opts.get("fixed") else {}),
+            prior_gaussian=opts.get("prior_gaussian"),
         )
     kwargs: dict[str, Any] = {**common, "progress": opts.get("progress")}
     if opts.get("fixed"):
@@ -998,6 +999,31 @@ def read_problem(args: argparse.Namespace, opt: Options) -> Problem:
     )
 
 
+def walks_left_in_prior(problem: Problem, random_walk: dict[str, float], where: Any) -> Any:
+    """``--prior-from`` beside random walks (given, or chosen by auto): a walking parameter
+    takes no prior, the rest keep theirs, as in a joint run
+    (:func:`inscal_fg.calibration.walks_out_of_prior`); the JSON's ``prior_from`` block says
+    what was used. Refused in one line when every parameter the prior carried walks."""
+    from ..calfile.calibration import walks_out_of_prior
+
+    left, note = walks_out_of_prior(problem.over_time["prior_gaussian"], list(random_walk), where)
+    if note is None:
+        return left
+    if left is None:
+        raise InputError(
+            located(where, None, "params_order",
+                    "every parameter it carries is a random walk in this run, so nothing is "
+                    "left of the prior", "drop --prior-from or a --random-walk")
+        )  # fmt: skip
+    problem.over_time["prior_gaussian"] = left
+    block = problem.over_time.get("prior_block")
+    if block is not None:
+        block["params"] = list(left.names)
+        block["mean_arcsec"] = [float(v) for v in left.mean_arcsec]
+        block["notes"].append(note)
+    return left
+
+
 def solve(
     problem: Problem, opt: Options, args: argparse.Namespace, argv: list[str]
 ) -> tuple[Comparison, Progress]:
@@ -1030,6 +1056,8 @@ def solve(
     if any(spec.auto for spec in opt.process.values()):
         with progress.step("fitting the processes' hyperparameters (auto)"):
             opts["process"] = choose_process_auto(session, model, opts, auto)
+    if opts["prior_gaussian"] is not None and random_walk:  # given or chosen by auto
+        opts["prior_gaussian"] = walks_left_in_prior(problem, random_walk, args.prior_from)
     runs = run_methods(session, model, opt.methods, opts, progress)
     for name, run in runs.items():
         if run.estimate is not None and run.estimate.info.get("history_note"):
@@ -1114,10 +1142,6 @@ def calibrations_over_time(
             "--save-tpoint-model writes the factor graph's terms; keep it in --methods"
         )
     if args.prior_from:
-        if args.random_walk:
-            raise InputError(
-                "--prior-from with --random-walk is not supported yet; drop one of them"
-            )
         from ..calfile.joint_calibration import single_view
 
         cal = single_view(calibration.read(args.prior_from), args, model, args.prior_from)

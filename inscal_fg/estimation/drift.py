@@ -762,6 +762,7 @@ def _batch(
     trust_sigmas: bool = False,
     weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
     progress: Callable[[str, int, int], None] | None = None,
+    prior_gaussian: Any = None,
 ) -> Estimate:
     """The batch smoother: the one solver of every run (:func:`inscal_fg.factors.solve_problem`)
     on the session's labelled problem, the walks as knot tracks whose labels stand for their
@@ -789,7 +790,7 @@ def _batch(
         sigma_arcsec=sigma_arcsec, sigma_stated=sigma_arcsec is not None, chunk_size=chunk_size,
         fixed=dict(fixed) if fixed else None, max_iterations=max_iterations,
         weak_sigma_arcsec=weak_sigma_arcsec, trust_sigmas=trust_sigmas, key_covariance=False,
-        progress=progress,
+        progress=progress, prior_gaussian=prior_gaussian,
     )  # fmt: skip
     sol = solve_problem(lp, opts)
     est = _smoother_estimate(sol, dm, knots, noise, covariance, opts)
@@ -1313,6 +1314,7 @@ def solve_drift(
     trust_sigmas: bool = False,
     weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC,
     progress: Callable[[str, int, int], None] | None = None,
+    prior_gaussian: Any = None,
 ) -> Estimate:
     """Estimate drifting (random-walk) and constant parameters of a session jointly.
 
@@ -1333,6 +1335,12 @@ def solve_drift(
     schuler : True adds a Schuler-period (84.4 min) sin/cos pair to every estimated INS level
         error (droll dpitch | eps_n eps_e); or a list of names.
     priors : ``{NAME: (value_arcsec, sigma_arcsec)}``; for a random walk on its first knot.
+    prior_gaussian : a joint Gaussian prior (:class:`inscal_fg.factors.GaussianPrior`, a previous
+        calibration's values and information: ``--prior-from``), as the priors: on a random
+        walk's first knot (its value at the session's start), on a constant itself; the batch
+        smoother only. ``compare`` takes the walking parameters out of it first
+        (:func:`inscal_fg.calibration.walks_out_of_prior`: a previous constant is no walk's
+        start).
     fixed : ``{NAME: arcsec}`` values of parameters not estimated.
     robust : ``huber`` (default: Huber with the noise scale re-estimated, sightings beyond
         ``REJECT_K`` robust sigmas rejected, then least squares on the rest), ``cauchy`` or
@@ -1370,6 +1378,11 @@ def solve_drift(
             f"--robust {robust}: the incremental mode uses huber or none (a redescending kernel "
             "needs the batch solve's Huber start)"
         )
+    if incremental and prior_gaussian is not None:
+        raise InputError(
+            "a previous calibration as the prior (--prior-from) works with the batch smoother; "
+            "drop --incremental or the prior"
+        )
     dm = drift_model(model, random_walk, DEFAULT_KNOT_S if knot_s is None else knot_s, schuler)
     if not incremental:
         est = _batch(
@@ -1385,6 +1398,7 @@ def solve_drift(
             trust_sigmas=trust_sigmas,
             weak_sigma_arcsec=weak_sigma_arcsec,
             progress=progress,
+            prior_gaussian=prior_gaussian,
         )
         return _record_fixed(est, fixed)
     session = _sorted_session(session)

@@ -438,6 +438,25 @@ class GaussianPrior:
         P[np.ix_(idx, idx)] = np.asarray(self.information_arcsec2, dtype=float) / ARCSEC**2
         return P
 
+    def without(self, drop: Sequence[str]) -> GaussianPrior | None:
+        """The prior on the other names, ``drop`` marginalized out of its information (the
+        Schur complement ``W_kk - W_kd W_dd^+ W_dk``: what the prior says of the others when
+        nothing is known of ``drop``); None when no name is left."""
+        keep = [i for i, n in enumerate(self.names) if n not in set(drop)]
+        if not keep:
+            return None
+        out = [i for i in range(len(self.names)) if i not in keep]
+        W = np.asarray(self.information_arcsec2, dtype=float)
+        Wk = W[np.ix_(keep, keep)]
+        if out:
+            cross = W[np.ix_(keep, out)]
+            Wk = Wk - cross @ np.linalg.pinv(W[np.ix_(out, out)]) @ cross.T
+        return GaussianPrior(
+            tuple(self.names[i] for i in keep),
+            np.asarray(self.mean_arcsec, dtype=float)[keep],
+            0.5 * (Wk + Wk.T),
+        )
+
     def factor(self, model: Model, layout: ParamLayout) -> gtsam.NonlinearFactor | None:
         """One factor on the parameters' keys (constant layout): :meth:`factor_on`."""
         return self.factor_on([layout.keys[model.index(n)] for n in self.names])
