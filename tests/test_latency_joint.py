@@ -37,7 +37,7 @@ def test_two_nights_fit_one_delay_each(tmp_path, capsys):
     for label, true in (("latency#1", 5.0), ("latency#2", 15.0)):
         p = obj["parameters"][label]
         assert p["session"] == int(label[-1]) and abs(p["value"] - true) < 4 * p["sigma"] + 0.05
-    assert "latency#2" in capsys.readouterr().out  # the table's session block
+    assert "latency#2 ms" in capsys.readouterr().out  # the table's session block, in ms
     out = tmp_path / "s.json"  # --shared latency: one delay for both nights
     rc = compare.main([a, b, "--params", PARAMS, "--methods", "factor_graph", "--quiet",
                        "--shared", "latency", "--json", str(out)])  # fmt: skip

@@ -467,6 +467,8 @@ def joint_lines(obj: dict[str, Any]) -> list[str]:
     has_truth = any("truth" in p for p in params.values())
 
     def row(label: str, p: dict[str, Any]) -> str:
+        if p.get("unit"):  # latency: milliseconds, not the section's arcsec (as a single table)
+            label += " " + p["unit"]
         v = "-" if p["value"] is None else f"{p['value']:.2f} +- {p['sigma']:.2f}"
         text = f"  {label:<18s} {v:>20s}  {p['status']:<12s}"
         if has_truth:
