@@ -1371,18 +1371,7 @@ def solve_drift(
     held by a gauge prior and its parameters reported undetermined), and for the incremental
     mode ``history`` = ``{"n", "t_s", "x", "sigma"}`` after every chunk.
     """
-    if robust not in ("none", "huber", "cauchy", "tukey"):
-        raise InputError(f"--robust {robust}: use huber, cauchy, tukey or none")
-    if incremental and robust not in ("none", "huber"):
-        raise InputError(
-            f"--robust {robust}: the incremental mode uses huber or none (a redescending kernel "
-            "needs the batch solve's Huber start)"
-        )
-    if incremental and prior_gaussian is not None:
-        raise InputError(
-            "a previous calibration as the prior (--prior-from) works with the batch smoother; "
-            "drop --incremental or the prior"
-        )
+    _check_mode(robust, incremental, prior_gaussian)
     dm = drift_model(model, random_walk, DEFAULT_KNOT_S if knot_s is None else knot_s, schuler)
     if not incremental:
         est = _batch(
@@ -1422,6 +1411,22 @@ def solve_drift(
     if noise_note:
         est.info["noise"] = noise_note
     return _record_fixed(est, fixed)
+
+
+def _check_mode(robust: str, incremental: bool, prior_gaussian: Any) -> None:
+    """The kernel and the mode :func:`solve_drift` can run, refused in one line otherwise."""
+    if robust not in ("none", "huber", "cauchy", "tukey"):
+        raise InputError(f"--robust {robust}: use huber, cauchy, tukey or none")
+    if incremental and robust not in ("none", "huber"):
+        raise InputError(
+            f"--robust {robust}: the incremental mode uses huber or none (a redescending kernel "
+            "needs the batch solve's Huber start)"
+        )
+    if incremental and prior_gaussian is not None:
+        raise InputError(
+            "a previous calibration as the prior (--prior-from) works with the batch smoother; "
+            "drop --incremental or the prior"
+        )
 
 
 def _record_fixed(est: Estimate, fixed: Mapping[str, float] | None) -> Estimate:
