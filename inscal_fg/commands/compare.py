@@ -21,6 +21,7 @@ import argparse
 import contextlib
 import importlib.resources
 import inspect
+import math
 import os
 import sys
 import threading
@@ -40,7 +41,15 @@ from ..inputs.session import (
 )
 from ..inputs.stdio import STDIN_NAME, resolve
 from ..inputs.tpoint import model_params, read_model
-from ..model.frames import ARCSEC, DEFAULT_PARAMS, INS_PARAMS, LATENCY, THEODOLITE_PARAMS, Model
+from ..model.frames import (
+    ARCSEC,
+    DEFAULT_PARAMS,
+    INS_PARAMS,
+    LATENCY,
+    THEODOLITE_PARAMS,
+    TILT_PARAMS,
+    Model,
+)
 from ..model.limits import check_weak_sigma
 from ..model.priors import parse_prior
 from ..model.terms import term_list_text
@@ -163,6 +172,14 @@ def build_parser(prog: str = "python -m inscal_fg.compare") -> argparse.Argument
         "the drifting parameters and their Q from the data (maximum likelihood)",
     )
     g.add_argument("--knot-s", type=float, metavar="S", help="knot spacing of random walks (s)")
+    g.add_argument(
+        "--consider",
+        metavar="auto|off|NAME=Q,...",
+        help="sigmas under undetected slow drift (the consider covariance of the constant fit; "
+        "docs/sigmas_under_drift.md): auto (default: walks of INS terms and tilts whose "
+        "likelihood ratio passes a Bonferroni test), off (the model-based sigma), or stated "
+        "intensities NAME=Q arcsec/sqrt(s) of INS terms and tilts, e.g. eps_n=0.008,eps_e=0.008",
+    )
     g.add_argument(
         "--process",
         action="append",
@@ -729,7 +746,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
     comp, progress = solve(problem, opt, args, argv)
     model_count_warning(problem, comp, args.model)
     with progress.step("model checks"):
-        comp.checks = run_model_checks(comp)
+        comp.checks = run_model_checks(comp, opt.consider)
     numbers = build_json(comp)
     over_time_numbers(problem.over_time, numbers)
     if selected is not None:
@@ -826,6 +843,58 @@ class Options:
     process: dict[str, Any] = field(default_factory=dict)
     """``--process``: {NAME: :class:`inscal_fg.process.ProcessSpec`}."""
     masks: dict[str, Any] = field(default_factory=dict)
+    consider: Any = "auto"
+    """``--consider``: ``"auto"``, ``"off"`` or stated intensities ``{NAME: Q arcsec/sqrt(s)}``
+    (:func:`parse_consider`)."""
+
+
+def parse_consider(text: str | None) -> str | dict[str, float]:
+    """``--consider``'s value: ``auto`` (None: the default), ``off``, or
+    ``NAME=Q[,NAME=Q...]`` (stated intensities, arcsec/sqrt(s), of candidates: INS terms and
+    tilts) -> ``"auto"``, ``"off"`` or ``{NAME: Q}`` (:func:`inscal_fg.consider.deliver`).
+    InputError naming the option on anything else (one line, exit 2)."""
+    try:
+        return _consider_spec(text)
+    except ValueError as err:
+        raise InputError(
+            located(None, None, "--consider", str(err),
+                    "give auto, off or NAME=Q[,NAME=Q...] (e.g. eps_n=0.008)")
+        ) from None  # fmt: skip
+
+
+CONSIDER_CANDIDATES: tuple[str, ...] = INS_PARAMS["euler"] + INS_PARAMS["level"] + TILT_PARAMS
+"""The parameters whose walks the consider covariance counts (inscal_fg.consider.CANDIDATES,
+read here without loading the checks)."""
+
+
+def _consider_spec(text: str | None) -> str | dict[str, float]:
+    if text is None or text.strip() == "auto":
+        return "auto"
+    if text.strip() == "off":
+        return "off"
+    out: dict[str, float] = {}
+    for item in text.split(","):
+        name, eq, value = item.strip().partition("=")
+        name = name.strip()
+        if not eq or not name:
+            raise ValueError(f"{item.strip()!r} is not NAME=Q (or auto, off)")
+        if name not in CONSIDER_CANDIDATES:
+            raise ValueError(
+                f"{name} is not an INS term or tilt ({' '.join(CONSIDER_CANDIDATES)}): only "
+                "their walks are considered"
+            )
+        try:
+            q = float(value)
+        except ValueError:
+            raise ValueError(
+                f"{name}={value.strip()}: Q is not a number (arcsec/sqrt(s))"
+            ) from None
+        if not (math.isfinite(q) and q >= 0.0):
+            raise ValueError(f"{name}={value.strip()}: Q must be finite and >= 0")
+        if name in out:
+            raise ValueError(f"{name} given twice")
+        out[name] = q
+    return out
 
 
 def parse_options(args: argparse.Namespace) -> Options:
@@ -901,7 +970,13 @@ def parse_options(args: argparse.Namespace) -> Options:
         )
     truths = list(args.truth or [])
     args.truth = truths[0] if len(truths) == 1 else None
-    return Options(methods, rw_auto, ins_auto, truths, process=process)
+    consider = parse_consider(args.consider)
+    if isinstance(consider, dict) and (process or args.random_walk or rw_auto):
+        raise InputError(
+            located(None, None, "--consider", "stated walks with --random-walk or --process",
+                    "the fit models its drift there; drop one of them")
+        )  # fmt: skip
+    return Options(methods, rw_auto, ins_auto, truths, process=process, consider=consider)
 
 
 @dataclass
@@ -991,11 +1066,30 @@ def read_problem(args: argparse.Namespace, opt: Options) -> Problem:
                     "add it to --params or drop the option",
                 )
             )
+    check_consider(opt.consider, model, session)
     over_time = calibrations_over_time(args, model, opt.methods)
     release_warnings()  # the inputs are accepted: the reading's warnings, before the work
     return Problem(
         path, bundled, session, truth, truth_file, has_truth, tpoint_model, model, fixed, over_time
     )
+
+
+def check_consider(spec: Any, model: Model, session: Session) -> None:
+    """Stated walks (``--consider NAME=Q``) name estimated parameters of a ship session with
+    times (one line, exit 2, before the work)."""
+    if not isinstance(spec, dict):
+        return
+    for name in spec:
+        if name not in model.params:
+            raise InputError(
+                located(None, None, "--consider", f"{name} is not an estimated parameter "
+                        f"({' '.join(model.params)})", "add it to --params or drop it")
+            )  # fmt: skip
+    if session.mount == "fixed" or session.index_times:
+        raise InputError(
+            located(None, None, "--consider", "stated walks on a fixed mount or a session "
+                    "whose times are observation indices", "drop --consider (no drift in time)")
+        )  # fmt: skip
 
 
 def solve(
@@ -1158,18 +1252,49 @@ def over_time_numbers(over_time: dict[str, Any], numbers: dict[str, Any]) -> Non
         )
 
 
-def run_model_checks(comp: Comparison) -> list[Any]:
+def run_model_checks(comp: Comparison, consider: Any = "auto") -> list[Any]:
     """The model checks (every entry of the registry, inscal_fg/diagnostics/check_registry.py,
     on this one session); a filter the filter-health check finds diverged gets the status
-    ``diverged`` (never ``ok``)."""
-    from ..diagnostics.check_registry import run_checks
+    ``diverged`` (never ``ok``). Then the consider covariance (``consider``: ``--consider``'s
+    value; :func:`deliver_consider`) on the checks' own residuals: the checks judge the fit
+    with its model-based covariance, every output after them reads the delivered one."""
+    from ..diagnostics.check_registry import SingleRun, run_checks
 
     comp.delivered = comp.primary_method  # before a diverged filter loses its "ok"
-    checks = run_checks(comp)  # a fixed mount: the sky, not the times (the registry)
+    run = SingleRun(comp)
+    checks = run_checks(comp, run)  # a fixed mount: the sky, not the times (the registry)
     for c in checks:
         if c.name == "filter_health":
             mark_diverged(comp.runs, c)
+    deliver_consider(comp, run.fr, consider)
     return checks
+
+
+def deliver_consider(comp: Comparison, fr: Any, spec: Any) -> None:
+    """``--consider`` (docs/sigmas_under_drift.md): on a constant factor-graph fit of a ship
+    session with times, the consider covariance of :func:`inscal_fg.consider.deliver` replaces
+    the estimate's covariance where its rule fires (:func:`inscal_fg.consider.apply`; the
+    model-based one stays beside it); elsewhere a record of why it was not applied. Sets
+    ``comp.consider``."""
+    from ..diagnostics import consider as cons
+
+    est, session = comp.reference, comp.session
+    rule = "stated" if isinstance(spec, dict) else spec
+    why = None
+    if est is None:
+        why = "the factor graph did not run"
+    elif session.mount == "fixed":
+        why = "a fixed mount: no INS or deck drift in time"
+    elif session.index_times:
+        why = "the times are observation indices: no drift in time"
+    elif comp.random_walk or comp.process or est.series:
+        why = "the fit models its drift (random walks or processes)"
+    if why is not None and spec != "off":
+        comp.consider = cons.not_applied(rule, why)
+        return
+    rec = cons.deliver(fr, spec)
+    cons.apply(est, rec)
+    comp.consider = rec
 
 
 def mark_diverged(runs: dict[str, MethodRun], check: Any) -> None:

@@ -330,6 +330,13 @@ def run(
                 f"{opt}: not supported with several sessions or an instrument column in this "
                 "version; run without it (docs/joint.md)"
             )
+    consider_text = getattr(args, "consider", None)
+    if consider_text is not None and consider_text.strip() != "off":
+        raise InputError(
+            "--consider: not supported with several sessions or an instrument column in this "
+            "version (a joint run delivers the model-based sigma); run without it or with "
+            "--consider off (docs/sigmas_under_drift.md)"
+        )
     ins_auto = args.ins_model == "auto"
     if ins_auto:
         args.ins_model = "euler"
@@ -531,6 +538,7 @@ def run(
         auto=auto,
         checks=checks,
         masks=masks,
+        consider=joint_consider(consider_text),
     )
     if selected is not None:
         obj["term_selection"] = selected
@@ -568,6 +576,20 @@ def _per_session_names(model: Model, options: dict[str, Any]) -> list[str]:
         if (n in ins and n not in options["shared"])
         or (n not in ins and n in options["per_session"])
     ]
+
+
+def joint_consider(text: str | None) -> dict[str, Any]:
+    """A joint run's ``model.consider``: not applied (the consider covariance is a single
+    session's constant fit's in this version; docs/sigmas_under_drift.md)."""
+    from ..diagnostics.consider import not_applied
+
+    if text is not None and text.strip() == "off":
+        return not_applied("off", "--consider off: the model-based sigma")
+    return not_applied(
+        "auto",
+        "a joint run (several sessions or instruments): not applied in this version; the "
+        "model-based sigma is delivered",
+    )
 
 
 def select_model(

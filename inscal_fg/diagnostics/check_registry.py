@@ -227,11 +227,13 @@ class SingleRun:
         return None, [(c, None, None)]
 
 
-def run_checks(comp: Any) -> list[ck.Check]:
+def run_checks(comp: Any, run: SingleRun | None = None) -> list[ck.Check]:
     """Every registered check on a single compare run (a :class:`inscal_fg.report.Comparison`),
     in order: the one-group case of :func:`run_entries` (its JSON:
-    :func:`inscal_fg.checks.checks_json`)."""
-    return [groups[0][0] for _, groups in run_entries(SingleRun(comp)).values() if groups]
+    :func:`inscal_fg.checks.checks_json`). ``run``: the run's :class:`SingleRun` when the caller
+    reads its residuals after the checks (compare's consider covariance)."""
+    run = SingleRun(comp) if run is None else run
+    return [groups[0][0] for _, groups in run_entries(run).values() if groups]
 
 
 def results_at(results: dict[str, Grouped], m: int | None, g: Any) -> dict[str, ck.Check]:

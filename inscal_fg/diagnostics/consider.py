@@ -19,24 +19,28 @@ considered (not estimated) parameters (Schmidt 1966; Tapley, Schutz and Born, *S
 Orbit Determination*, 2004, sec. 6.3; Bierman 1977, ch. VI). O(n k^2) from the fit's own
 whitened Jacobian, no second solve.
 
-The intensities come from the data: for each candidate (the INS terms and the tilts, one of
-each pair the session cannot tell apart) the random-walk restricted likelihood of the fit's
-residuals over the passes, the same machinery as the whiteness check and ``--random-walk
-auto`` (:func:`inscal_fg.checks.reml`, maximised by :func:`inscal_fg.checks._best_tau`). A
-candidate is considered when its likelihood ratio against a constant exceeds
-:data:`CONSIDER_LR`: the statistic of ``q > 0`` on the boundary is ``1/2 chi2_0 + 1/2 chi2_1``
-under the null (Self and Liang 1987), so ``CONSIDER_LR = 1.64`` is the one-sided 10 % test of
-each candidate. The walks that pass are refitted jointly (coordinate ascent, as the whiteness
-check) and enter with their maximum-likelihood intensities (or, ``upper``, their profile
-upper limits).
+The intensities are either **stated** (``compare --consider NAME=Q``: the INS's drift
+specification, the textbook consider analysis) or read from the data (``auto``, the default):
+for each candidate (the INS terms and the tilts, one of each pair the session cannot tell
+apart) the random-walk restricted likelihood of the fit's residuals over the passes, the same
+machinery as the whiteness check and ``--random-walk auto`` (:func:`inscal_fg.checks.reml`,
+maximised by :func:`inscal_fg.checks._best_tau`). The rule (:func:`auto_threshold`, one
+function so that a better one can replace it): a candidate is considered when its likelihood
+ratio against a constant exceeds the Bonferroni point over the session's ``m`` candidates of
+the boundary mixture ``1/2 chi2_0 + 1/2 chi2_1`` (Self and Liang 1987) at a family level of
+:data:`AUTO_ALPHA`: ``P(chi2_1 > c) = 2 alpha / m`` (4.22 for the five candidates of a
+level-model session). The walks that pass are refitted jointly (coordinate ascent, as the
+whiteness check) and enter with their maximum-likelihood intensities.
 
-**Not delivered by compare (issue 26 stays open).** At the true intensities this covariance is
-right (error/sigma RMS 0.6-1.26 over benchmarks/slow_drift.py's drifting sessions, within its
-sampling noise); with intensities read from the data none of the rules tried meets both of
-the issue's targets: one session's intensity is very uncertain (a plug-in sigma is ruled by the
-sessions whose estimate came out small), and 12-24 % of the drifting sessions whose checks pass
-show no evidence of drift at all (likelihood ratio below 0.71, as 70 % of the white ones).
-The measurements and the choice left: docs/sigmas_under_drift.md.
+**Delivered by compare** (:func:`deliver`, called after the model checks on a single ship
+session with times): the estimate's covariance becomes the consider covariance where a walk is
+considered (it is C plus a positive semi-definite term, so no sigma or combination shrinks);
+the model-based one is kept beside it (``Estimate.cov_model``). Measured on
+benchmarks/slow_drift.py (docs/sigmas_under_drift.md): the rule costs little on white sessions,
+and it does not reach the issue's slow-drift target (error/sigma <= 1.2 on drifting sessions
+whose checks pass), which no plug-in intensity from one session was found to reach: one
+session's intensity is very uncertain, and many drifting sessions whose checks pass show no
+evidence of drift at all (likelihood ratio below 0.71, as 70 % of the white ones).
 """
 
 from __future__ import annotations
@@ -50,8 +54,11 @@ from ..model.frames import ARCSEC, INS_PARAMS, TILT_PARAMS
 from . import checks as ck
 
 CONSIDER_LR: float = 1.64
-"""Likelihood ratio (random walk against constant) above which a candidate's walk is
-considered: the one-sided 10 % point of the boundary mixture 1/2 chi2_0 + 1/2 chi2_1."""
+"""The earlier (measured, not delivered) rule's fixed threshold: the one-sided 10 % point of
+the boundary mixture 1/2 chi2_0 + 1/2 chi2_1 for each candidate (7 % mean inflation on white
+sessions, docs/sigmas_under_drift.md); the benchmarks compare it with :func:`auto_threshold`."""
+AUTO_ALPHA: float = 0.10
+"""The family level of the ``auto`` rule over a session's candidates (:func:`auto_threshold`)."""
 CANDIDATES: tuple[str, ...] = INS_PARAMS["euler"] + INS_PARAMS["level"] + TILT_PARAMS
 """The parameters that may drift over a session (the INS errors and the mounting tilts)."""
 
@@ -123,10 +130,11 @@ def walk_rates(
     }
 
 
-def walk_covariance(A: np.ndarray, t_s: np.ndarray, C: np.ndarray, walks: dict) -> np.ndarray:
-    """``sum_d Cov(dx_d)`` (k, k) rad^2 of the module docstring: the estimate's covariance from
-    random walks ``walks`` {column j: q rad/sqrt(s)} of the parameters, for whitened Jacobian
-    rows A (n, 2, k) at times ``t_s`` (n,) in time order and the fit's covariance C (k, k)."""
+def walk_information(A: np.ndarray, t_s: np.ndarray, walks: dict) -> np.ndarray:
+    """``S = sum_d q_d^2 integral G_d(s) G_d(s)^T ds`` (k, k) rad^-2 of the module docstring, so
+    that the walks' covariance of the estimate is ``C S C``: random walks ``walks`` {column j:
+    q rad/sqrt(s)} of the parameters, whitened Jacobian rows A (n, 2, k) at times ``t_s`` (n,)
+    in time order."""
     k = A.shape[2]
     S = np.zeros((k, k))
     if not walks or A.shape[0] < 2:
@@ -137,17 +145,35 @@ def walk_covariance(A: np.ndarray, t_s: np.ndarray, C: np.ndarray, walks: dict) 
         g -= g.mean(axis=0)
         G = np.cumsum(g, axis=0)[:-1] * np.sqrt(np.maximum(dt, 0.0))[:, None]
         S += q**2 * (G.T @ G)
-    return C @ S @ C
+    return S
+
+
+def walk_covariance(A: np.ndarray, t_s: np.ndarray, C: np.ndarray, walks: dict) -> np.ndarray:
+    """``sum_d Cov(dx_d) = C S C`` (k, k) rad^2 of the module docstring
+    (:func:`walk_information`'s ``S``): the estimate's covariance from random walks ``walks``
+    {column j: q rad/sqrt(s)} of the parameters, for whitened Jacobian rows A (n, 2, k) at times
+    ``t_s`` (n,) in time order and the fit's covariance C (k, k)."""
+    return C @ walk_information(A, t_s, walks) @ C
+
+
+def auto_threshold(m: int, alpha: float = AUTO_ALPHA) -> float:
+    """The ``auto`` rule's likelihood-ratio threshold for a session of ``m`` candidates: the
+    Bonferroni point of the boundary mixture 1/2 chi2_0 + 1/2 chi2_1 at family level ``alpha``,
+    ``P(chi2_1 > c) = 2 alpha / m`` (m = 5: 4.22; m = 3: 3.36). The one place the data-driven
+    rule is decided (a better rule replaces this function)."""
+    return float(ck.chi2_isf(min(2.0 * alpha / max(m, 1), 1.0), 1))
 
 
 def consider(
-    fr: ck.FitResiduals, lr_min: float = CONSIDER_LR, upper: float | None = None
+    fr: ck.FitResiduals, lr_min: float | None = None, upper: float | None = None
 ) -> dict[str, Any] | None:
     """The consider covariance of the constant fit behind ``fr`` (kept sightings in time order,
     whitened Jacobian): ``{"cov": (k, k) rad^2, "walks": {NAME: q arcsec/sqrt(s)},
     "lr": {NAME: LR}, "alone": {NAME: q arcsec/sqrt(s) of its walk alone}, "threshold":
-    lr_min}`` (``cov`` is the fit's own where no walk passes), or None where it cannot be
-    made (no Jacobian, fewer than 3 segments, no covariance).
+    lr_min, "S": walk_information (k, k) rad^-2}`` (``cov`` is the fit's own where no walk
+    passes), or None where it cannot be made (no Jacobian, fewer than 3 segments, no
+    covariance). ``lr_min`` None: the ``auto`` rule's threshold (:func:`auto_threshold` over
+    the session's candidates).
     ``upper``: the walks at their profile upper limits (:func:`walk_rates`)."""
     est = fr.est
     if fr.A is None or est.cov is None:
@@ -156,14 +182,159 @@ def consider(
     if st is None:
         return None
     cand = candidates(fr, st)
+    if lr_min is None:
+        lr_min = auto_threshold(len(cand))
     rates = walk_rates(st, cand, lr_min, upper)
     C = np.asarray(est.cov, dtype=float)
-    cov = C + walk_covariance(fr.A, fr.t_s, C, rates["walks"])
+    S = walk_information(fr.A, fr.t_s, rates["walks"])
     params = est.model.params
     return {
-        "cov": cov,
+        "cov": C + C @ S @ C,
+        "S": S,
         "walks": {params[j]: q / ARCSEC for j, q in rates["walks"].items()},
         "lr": {params[j]: v for j, v in rates["lr"].items()},
         "alone": {params[j]: q / ARCSEC for j, q in rates["alone"].items()},
         "threshold": lr_min,
     }
+
+
+def stated(fr: ck.FitResiduals, walks_arcsec: dict[str, float]) -> dict[str, Any] | None:
+    """The consider covariance of the constant fit behind ``fr`` at **stated** intensities
+    ``walks_arcsec`` {NAME: q arcsec/sqrt(s)} (``--consider NAME=Q``: the INS's drift
+    specification, whatever the session shows), with the candidates' likelihood ratios beside
+    it (as :func:`consider`'s record; ``threshold`` None). None without a Jacobian or
+    covariance; the likelihood ratios are empty with fewer than 3 segments."""
+    est = fr.est
+    if fr.A is None or est.cov is None:
+        return None
+    params = est.model.params
+    st = ck.segment_stats(fr)
+    rates = {"lr": {}, "alone": {}}
+    if st is not None:
+        rates = walk_rates(st, candidates(fr, st), math.inf)
+    walks = {params.index(n): q * ARCSEC for n, q in walks_arcsec.items()}
+    C = np.asarray(est.cov, dtype=float)
+    S = walk_information(fr.A, fr.t_s, walks)
+    return {
+        "cov": C + C @ S @ C,
+        "S": S,
+        "walks": dict(walks_arcsec),
+        "lr": {params[j]: v for j, v in rates["lr"].items()},
+        "alone": {params[j]: q / ARCSEC for j, q in rates["alone"].items()},
+        "threshold": None,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Delivered by compare: the rule, the estimate's covariance replaced, the record
+# --------------------------------------------------------------------------------------------
+CHANGE_SHOWN: float = 0.01
+"""A sigma the consider covariance moved by more than this share is listed as changed."""
+
+
+def not_applied(rule: str, reason: str) -> dict[str, Any]:
+    """The ``model.consider`` record of a run the consider covariance was not applied to."""
+    return {
+        "rule": rule,
+        "applied": False,
+        "reason": reason,
+        "delivered": False,
+        "threshold": None,
+        "alpha": AUTO_ALPHA if rule == "auto" else None,
+        "candidates": [],
+        "lr": {},
+        "walks": {},
+        "changed": {},
+    }
+
+
+def deliver(fr: ck.FitResiduals, spec: str | dict[str, float]) -> dict[str, Any]:
+    """The consider analysis ``compare`` delivers on a single constant fit (``fr``: its kept
+    sightings, the checks' own): ``spec`` ``"auto"`` (the data-driven rule), ``"off"`` or
+    stated intensities {NAME: Q arcsec/sqrt(s)}. Returns the ``model.consider`` record (rule,
+    threshold, candidates' likelihood ratios, walks considered, whether delivered) with
+    ``cov`` and ``S`` (the consider covariance and its walk information; None where the
+    model-based covariance stays). The caller replaces the estimate's covariance
+    (:func:`apply`)."""
+    rule = "stated" if isinstance(spec, dict) else spec
+    if spec == "off":
+        return not_applied("off", "--consider off: the model-based sigma")
+    res = stated(fr, spec) if isinstance(spec, dict) else consider(fr)
+    if res is None:
+        return not_applied(rule, "no Jacobian, covariance or fewer than 3 segments of passes")
+    fire = bool(res["walks"]) and any(q > 0 for q in res["walks"].values())
+    est = fr.est
+    det = np.ones(est.model.k, bool) if est.determined is None else np.asarray(est.determined)
+    sig = np.sqrt(np.clip(np.diag(res["cov"]), 0.0, None)) / ARCSEC
+    return {
+        "rule": rule,
+        "applied": True,
+        "reason": None,
+        "delivered": fire,
+        "threshold": res["threshold"],
+        "alpha": AUTO_ALPHA if rule == "auto" else None,
+        "candidates": sorted(res["lr"], key=fr.est.model.params.index),
+        "lr": dict(res["lr"]),
+        "walks": dict(res["walks"]),
+        "changed": {},
+        "cov": res["cov"] if fire else None,
+        "S": res["S"] if fire else None,
+        "sigma_robust": {
+            n: float(sig[j]) if det[j] else None for j, n in enumerate(est.model.params)
+        },
+    }
+
+
+def delivered_information(F: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """The information (k, k) rad^-2 whose inverse is the consider covariance on the
+    determined subspace: ``(F^+ + F^+ S F^+)^+`` (``F``: the fit's information, priors
+    included; ``S``: :func:`walk_information`). Its null directions are ``F``'s (S vanishes on
+    them: a direction the sightings do not see has no walk either); the identifiability's
+    extents and a later ``--prior-from`` read it."""
+    Fp = np.linalg.pinv(np.asarray(F, dtype=float), rcond=1e-14, hermitian=True)
+    D = Fp + Fp @ S @ Fp
+    D = 0.5 * (D + D.T)
+    W = np.linalg.pinv(D, rcond=1e-14, hermitian=True)
+    return 0.5 * (W + W.T)
+
+
+def apply(est: Any, rec: dict[str, Any]) -> None:
+    """Replace ``est``'s covariance by the consider covariance of ``rec`` (:func:`deliver`)
+    where it was delivered: ``est.cov_model`` keeps the model-based one, ``est.cov`` (and with
+    it every sigma, status and correlation of the outputs) is the consider one, the information
+    the calibration file saves is :func:`delivered_information`, the identifiability is made
+    again on it (the null test on the same geometry) and ``rec["changed"]`` lists the
+    parameters whose sigma moved by more than :data:`CHANGE_SHOWN` ({NAME: consider / model})."""
+    if rec.get("cov") is None:
+        return
+    from ..estimation.staging import identify
+
+    C0 = np.asarray(est.cov, dtype=float)
+    C1 = np.asarray(rec["cov"], dtype=float)
+    s0 = np.sqrt(np.clip(np.diag(C0), 0.0, None))
+    s1 = np.sqrt(np.clip(np.diag(C1), 0.0, None))
+    det = np.ones(est.model.k, bool) if est.determined is None else np.asarray(est.determined)
+    rec["changed"] = {
+        n: float(s1[j] / s0[j])
+        for j, n in enumerate(est.model.params)
+        if det[j] and s0[j] > 0 and s1[j] > (1.0 + CHANGE_SHOWN) * s0[j]
+    }
+    est.cov_model = C0
+    est.cov = C1
+    info = est.info
+    inputs = info.get("identifiability_inputs") or {}
+    if info.get("information_rad") is not None:
+        F = np.asarray(info["information_rad"], dtype=float)
+        W = delivered_information(F, np.asarray(rec["S"], dtype=float))
+        info["information_model_rad"] = info["information_rad"]
+        info["information_rad"] = W.tolist()
+        geometry = inputs.get("geometry_rad")
+        est.identifiability = identify(
+            W,
+            est.model,
+            x=np.asarray(est.x),
+            cov=C1,
+            weak_sigma_arcsec=est.weak_sigma_arcsec,
+            noise=inputs.get("noise"),
+            geometry=None if geometry is None else np.asarray(geometry, dtype=float),
+        )

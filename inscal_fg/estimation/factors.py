@@ -783,6 +783,10 @@ class Solution:
     joint: Callable[[list[int]], np.ndarray] | None = None
     """``joint(keys) -> covariance`` (rad^2, final noise level) of any keys of the layout
     (:func:`inscal_fg.staging.joint_covariance`); ``C`` is None without ``key_covariance``."""
+    ident_inputs: dict[str, Any] | None = None
+    """What the identifiability at the answer was made on besides the information: the
+    geometry of the null test (``geometry_rad``) and the noise advice (``noise``), so that it
+    can be made again on another covariance (:func:`inscal_fg.consider.apply`)."""
 
 
 def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
@@ -827,7 +831,7 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
         FP = _constant_information(lp, opts, data, xl, priors_rad, perm)
     else:
         FP = linearized_information(problem, st.lin) * st.info_scale  # F + P, final noise
-    ident = _answer_identifiability(lp, opts, problem, st, xl, cov, FP, P, kept, perm)
+    ident, ident_inputs = _answer_identifiability(lp, opts, problem, st, xl, cov, FP, P, kept, perm)
     weights, rejected = st.weights, st.rejected
     if inv is not None:  # per-sighting results in the sessions' order
         r, kept, weights, rejected = r[inv], kept[inv], weights[inv], rejected[inv]
@@ -842,7 +846,7 @@ def solve_problem(lp: LabelledProblem, opts: SolveOptions) -> Solution:
         chunk_size=chunk, rms_before=rms_before, rms=math.sqrt(ss / rk.size) / ARCSEC,
         sky_rms=math.sqrt(ss / n_kept) / ARCSEC, kept=kept, weights=weights, rejected=rejected,
         sessions=_session_summaries(lp, r, kept, rejected), warm_info=warm_info, inv=inv,
-        joint=joint,
+        joint=joint, ident_inputs=ident_inputs,
     )  # fmt: skip
 
 
@@ -1286,16 +1290,18 @@ def _answer_identifiability(
         sub, lp.model, x, opts.fixed_rad, layout=layout, bounds=_group_bounds(sub_group)
     )
     G = G * (int(kept.sum()) / max(sub.active.sum(), 1.0))
-    return staging.identify(
+    noise = st.noise_for_advice(opts.robust)
+    ident = staging.identify(
         FP,
         lp.model,
         x=x,
         cov=cov,
         weak_sigma_arcsec=opts.weak_sigma_arcsec,
         geometry=G + P,
-        noise=st.noise_for_advice(opts.robust),
+        noise=noise,
         names=plan.names,
     )
+    return ident, {"geometry_rad": (G + P).tolist(), "noise": noise}
 
 
 def _session_summaries(
@@ -1515,6 +1521,7 @@ def _estimate(sol: Solution, opts: SolveOptions) -> Estimate:
         **held_values(opts.fixed),
         "chunk_size": sol.chunk_size,
         "information_rad": sol.FP.tolist(),  # F + P at the answer, final noise level (rad^-2)
+        "identifiability_inputs": sol.ident_inputs,  # to make it again (consider.apply)
         "warnings": list(st.warnings),
     }
     if sol.warm_info is not None:

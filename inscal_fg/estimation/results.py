@@ -68,6 +68,11 @@ class Estimate:
     info: dict[str, Any] = field(default_factory=dict)
     weak_sigma_arcsec: float = WEAK_SIGMA_ARCSEC
     tracks: dict[str, Any] | None = None
+    cov_model: np.ndarray | None = None
+    """The model-based covariance (rad^2) where ``cov`` is not it: ``compare`` delivers the
+    consider covariance of a constant fit under undetected slow walks where its rule fires
+    (:func:`inscal_fg.consider.apply`, docs/sigmas_under_drift.md); None: ``cov`` is the
+    model-based one."""
     final_model: Any = field(default=None, repr=False, compare=False)
     """The solve's own last model evaluation at ``x`` (:class:`inscal_fg.factors.FinalModel`),
     handed to the model checks and the report so that they need no pass of their own over the
@@ -84,6 +89,16 @@ class Estimate:
         if self.cov is None:
             return None
         s = np.sqrt(np.clip(np.diag(self.cov), 0.0, None))
+        if self.determined is not None:
+            s = np.where(self.determined, s, np.nan)
+        return s
+
+    def sigma_model(self) -> np.ndarray | None:
+        """:meth:`sigma` of the model-based covariance (``cov_model`` where the delivered
+        ``cov`` is the consider covariance)."""
+        if self.cov_model is None:
+            return self.sigma()
+        s = np.sqrt(np.clip(np.diag(self.cov_model), 0.0, None))
         if self.determined is not None:
             s = np.where(self.determined, s, np.nan)
         return s

@@ -113,6 +113,9 @@ class Comparison:
     delivered: str | None = None
     """The method of the estimate the run delivers (:attr:`primary_method` before the checks
     marked a filter diverged): its checks decide ``--strict``."""
+    consider: dict[str, Any] | None = None
+    """The consider covariance's record (:func:`inscal_fg.consider.deliver`, the JSON's
+    ``model.consider``); None: not made (the factor graph did not run)."""
     masks: dict[str, Any] | None = None
     """The record masks of the session (``--mask``, ``--unmask``, a TPOINT file's own ``;``
     records: :func:`inscal_fg.command.masked_session`); with them the JSON writes ``mount``
@@ -430,6 +433,10 @@ class LabelRow:
     walk: list[dict[str, Any]] | None = None
     value_is: str = ""
     process: dict[str, Any] | None = None
+    sigma_model: float | None = None
+    """The model-based sigma (``sigma`` where the consider covariance was not delivered)."""
+    sigma_robust: float | None = None
+    """The consider sigma (docs/sigmas_under_drift.md); None where it was not computed."""
 
 
 def parameter_record(row: LabelRow, truth: float | None) -> dict[str, Any]:
@@ -443,6 +450,8 @@ def parameter_record(row: LabelRow, truth: float | None) -> dict[str, Any]:
     rec: dict[str, Any] = {
         "value": None if und else row.value,
         "sigma": None if und else row.sigma,
+        "sigma_model": None if und else row.sigma_model,
+        "sigma_robust": None if und else row.sigma_robust,
         "status": row.status,
         "name": row.name,
         "instrument": row.instrument,
@@ -501,11 +510,13 @@ def model_block(
     process: dict[str, Any],
     auto: dict[str, Any],
     extra: dict[str, Any] | None = None,
+    consider: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The JSON's ``model``, the same for every run: the INS model, the base ``params``, the
     ``robust`` kernel, ``priors`` (``{LABEL: {value, sigma}}``), ``random_walk``, ``knot_s``,
     ``process`` (with ``--process``), what ``auto`` chose, the ``labels``; ``extra``: a joint
-    run's ``per_session_option`` and ``shared_option``."""
+    run's ``per_session_option`` and ``shared_option``; ``consider``: the consider covariance's
+    record (docs/sigmas_under_drift.md)."""
     return {
         "ins_model": model.ins_model,
         "params": list(model.params),
@@ -517,6 +528,7 @@ def model_block(
         "auto": dict(auto),
         "labels": list(labels),
         **(extra or {}),
+        **({"consider": consider} if consider is not None else {}),
     }
 
 
@@ -608,6 +620,14 @@ def single_rows(comp: Comparison, fg: dict[str, Any] | None) -> list[LabelRow]:
         return []
     proc = (fg.get("details") or {}).get("process") or {}
     series = fg.get("series") or {}
+    est = comp.reference
+    sm = est.sigma_model()
+    robust = (comp.consider or {}).get("sigma_robust") or {}
+
+    def model_sigma(name: str, sigma: float | None) -> float | None:
+        s = None if sm is None else float(sm[est.model.index(name)])
+        return sigma if est.cov_model is None or s is None or not np.isfinite(s) else s / ARCSEC
+
     return [
         LabelRow(
             name,
@@ -618,6 +638,8 @@ def single_rows(comp: Comparison, fg: dict[str, Any] | None) -> list[LabelRow]:
             walk=series[name] if name in series and name not in proc else None,
             value_is="the value at the last sighting",
             process=proc.get(name),
+            sigma_model=model_sigma(name, p["sigma"]),
+            sigma_robust=robust.get(name),
         )
         for name, p in fg["params"].items()
     ]
@@ -664,6 +686,18 @@ def single_truth(comp: Comparison) -> dict[str, Any]:
     }
 
 
+CONSIDER_INTERNAL = ("cov", "S", "sigma_robust")
+"""The consider record's keys that stay out of the JSON (matrices in radians; the sigmas are
+written per parameter)."""
+
+
+def consider_json(rec: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The JSON's ``model.consider`` of a consider record (:func:`inscal_fg.consider.deliver`)."""
+    if rec is None:
+        return None
+    return {k: v for k, v in rec.items() if k not in CONSIDER_INTERNAL}
+
+
 def build_json(comp: Comparison) -> dict[str, Any]:
     """The ``--json`` object of a single session (docs/compare.md): :func:`build_result` with
     the session's one group; plain JSON types (its table reads them)."""
@@ -694,6 +728,7 @@ def build_json(comp: Comparison) -> dict[str, Any]:
             knot_s=comp.knot_s,
             process=comp.process,
             auto=comp.auto,
+            consider=consider_json(comp.consider),
         ),
         estimators=estimators,
         identifiability=ref.identifiability if ref is not None else None,
@@ -755,6 +790,7 @@ def joint_rows(est: Any) -> list[LabelRow]:
             walk=est.series[label] if label in est.series else None,
             value_is="mean over the sightings",
             process=proc.get(label),
+            sigma_model=float(sig[q]),
         )
         for q, (label, (base, inst, sess)) in enumerate(zip(est.names, est.plan.parts, strict=True))
     ]
@@ -1023,6 +1059,7 @@ def build_joint_json(
     auto: dict[str, Any] | None = None,
     checks: dict[str, Any] | None = None,
     masks: list[dict] | None = None,
+    consider: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The ``--json`` object of a joint run (docs/joint.md, key by key): :func:`build_result`
     with the joint solve's labels and sessions, its ``joint`` block, the factor graph's entry
@@ -1053,6 +1090,7 @@ def build_joint_json(
             process=process or {},
             auto=auto or {},
             extra={"per_session_option": list(per_session), "shared_option": list(shared)},
+            consider=consider,
         ),
         estimators=estimators,
         identifiability=est.identifiability,

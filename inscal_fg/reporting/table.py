@@ -284,6 +284,8 @@ def single_lines(obj: dict[str, Any], session: Session | None = None) -> list[st
             "  ",
         )
 
+    lines += consider_lines(obj)
+
     if obj["model"].get("process"):
         lines += _wrap(
             "~ constant plus a process: the constant (the static value; its sigma counts the "
@@ -420,6 +422,29 @@ def single_lines(obj: dict[str, Any], session: Session | None = None) -> list[st
             )
 
     return lines
+
+
+def consider_lines(obj: dict[str, Any]) -> list[str]:
+    """The line saying where the delivered sigma is the consider covariance's (undetected slow
+    walks, docs/sigmas_under_drift.md): the walks, their likelihood ratios (``auto``) and each
+    sigma it widened by more than 1 %; nothing where the model-based sigma was kept."""
+    rec = obj["model"].get("consider") or {}
+    if not rec.get("delivered"):
+        return []
+    walks = rec["walks"]
+    lr = rec.get("lr") or {}
+    stated = rec["rule"] == "stated"
+    parts = [
+        f"{n} {q:.3g}" + ("" if stated or n not in lr else f" (LR {lr[n]:.1f})")
+        for n, q in walks.items()
+    ]
+    what = ("stated walk" if stated else "walk") + ("s " if len(walks) > 1 else " ")
+    changed = ", ".join(f"{n} x{r:.2f}" for n, r in rec["changed"].items()) or "none by > 1 %"
+    return _wrap(
+        f"sigma: consider covariance taken ({what}{', '.join(parts)} arcsec/sqrt(s)): {changed}",
+        "",
+        "  ",
+    )
 
 
 def run_time_lines(obj: dict[str, Any]) -> list[str]:
