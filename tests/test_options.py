@@ -303,6 +303,22 @@ def _check_process(lab: Lab, kind: str, r: Run) -> None:
     assert sigma(r.obj, q) > sigma(base, q)
 
 
+def _check_consider(lab: Lab, kind: str, r: Run) -> None:
+    _ok(r)  # a stated walk of dheading: every sigma counts it, the model-based one is kept
+    rec = r.obj["model"]["consider"]
+    assert rec["rule"] == "stated" and rec["delivered"] and rec["walks"] == {"dheading": 1.0}
+    base = lab.base(kind).obj
+    for name, p in r.obj["parameters"].items():
+        if p["sigma"] is not None:
+            assert p["sigma_model"] == base["parameters"][name]["sigma_model"]
+            assert p["sigma"] == p["sigma_robust"] >= p["sigma_model"]
+    assert rec["changed"]  # {NAME: consider / model-based sigma}, those above 1 %
+    for name, ratio in rec["changed"].items():
+        p = r.obj["parameters"][name]
+        assert ratio > 1.01 and p["sigma"] == pytest.approx(ratio * p["sigma_model"], rel=1e-12)
+    assert "sigma: consider covariance taken (stated walk dheading 1 " in r.out
+
+
 def _check_per_session(lab: Lab, kind: str, r: Run) -> None:
     _ok(r)
     assert {"c@T1#1", "c@T1#2"} <= set(params(r.obj))
@@ -557,6 +573,7 @@ PROBES: dict[str, Probe] = {
     "--random-walk": Probe(fixed(*RW), _check_random_walk),
     "--knot-s": Probe(fixed(*RW, "--knot-s", "4"), _check_knot_s),
     "--process": Probe(fixed("--process", "tilt_bow=gm1:tau_s=30,sigma_arcsec=3"), _check_process),
+    "--consider": Probe(fixed("--consider", "dheading=1"), _check_consider, JOINT),
     "--per-session": Probe(fixed("--per-session", "c"), _check_per_session, ONE_SESSION),
     "--shared": Probe(fixed("--shared", "dheading"), _check_shared, ONE_SESSION),
     "--trust-sigmas": Probe(fixed("--trust-sigmas"), _check_trust_sigmas),

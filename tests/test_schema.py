@@ -125,6 +125,7 @@ def test_the_kinds_share_the_session_and_estimator_fields(runs):
         for lab in fg["params"]:
             assert set(fg["params"][lab]) == set(next(iter(fg_one["params"].values())))
     rec_keys = {"value", "sigma", "status", "name", "instrument", "session", "truth", "error"}
+    rec_keys |= {"sigma_model", "sigma_robust"}  # the model-based and the consider sigma
     for obj in runs["one"], ti, tn:
         for rec in obj["parameters"].values():
             assert {"value", "sigma", "status", "name", "instrument", "session"} <= set(rec)
