@@ -4,8 +4,10 @@ behind one calling convention, and the truth they are scored against.
 Every method is called as ``METHODS[name](session, case) -> Estimate`` where ``case`` holds the
 scenario's model and truth. The methods (see benchmarks/README.md):
 
-``fg``              factor graph (inscal_fg.factors.solve), Gaussian (no robust kernel)
-``fg_huber``        factor graph, Huber kernel per sighting
+``fg``              factor graph (inscal_fg.factors.solve), Gaussian (no robust kernel), with
+                    the covariance compare delivers (inscal_fg.consider.deliver, rule auto:
+                    the consider covariance where a walk's likelihood ratio passes)
+``fg_huber``        factor graph, Huber kernel per sighting (the same delivered covariance)
 ``kalman_paper``    the paper's pipeline (2-state filter per pass, section 2.3 relation)
 ``kalman_paper_rts`` the same with filterpy's RTS smoother (the paper's filter at its best)
 ``ekf``             error-state EKF over the same parameters and exact model (given the true
@@ -122,9 +124,15 @@ def inlier_mask(session: Session, case: Case) -> np.ndarray:
 # The methods under test
 # --------------------------------------------------------------------------------------------
 def _fg(session: Session, case: Case, robust: str) -> Estimate:
-    from inscal_fg import factors
+    """The factor graph as compare delivers it: the constant fit, then the consider covariance
+    of its ``auto`` rule on the fit's residuals (inscal_fg.consider.deliver and apply, the
+    functions compare calls after the model checks; the model-based one in ``cov_model``)."""
+    from inscal_fg import checks, consider, factors
 
-    return factors.solve(session, case.model, robust=robust, fixed=case.fixed_arcsec or None)
+    est = factors.solve(session, case.model, robust=robust, fixed=case.fixed_arcsec or None)
+    if session.mount != "fixed" and not session.index_times and not est.series:
+        consider.apply(est, consider.deliver(checks.fit_residuals(session, est), "auto"))
+    return est
 
 
 def _paper(session: Session, case: Case, implementation: str) -> Estimate:

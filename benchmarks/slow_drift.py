@@ -1,6 +1,8 @@
 """Sigmas that hold when a slow drift goes undetected (issue 26): consider vs model-based sigma.
 
-The consider sigma is measured here, not delivered by compare (docs/sigmas_under_drift.md).
+The ``consider`` column is what compare delivers (:func:`inscal_fg.consider.deliver`, the
+``auto`` rule, the function compare calls; docs/sigmas_under_drift.md); the other rules are
+measured beside it.
 
 Sessions: a turning, rolling ship (the ``cruise`` preset's motion, four headings) with the
 level INS model, 2000 sightings in 50 passes of 20 s at 2 Hz over 100 minutes, 3 arcsec noise;
@@ -12,9 +14,10 @@ a drifting parameter is its mean over the sightings (what a constant fit estimat
 Scores per drift rate and parameter, over the sessions whose checks all pass: the RMS of
 error / sigma with the model-based sigma (``z_model``: what was printed before issue 26), with
 the consider sigma at the true intensities (``z_oracle``: the formula itself, q known), with a
-Newey-West sandwich (``z_hac``) and with the consider sigma of walks whose likelihood ratio
-exceeds ``consider.CONSIDER_LR``, at their maximum-likelihood intensities (``z_consider``; the
-other rules in the trade-off table; target <= 1.2); over all sessions the mean ratio of each
+Newey-West sandwich (``z_hac``) and with the delivered sigma (``z_consider``: compare's
+``auto`` rule, walks whose likelihood ratio exceeds the Bonferroni point over the candidates,
+at their maximum-likelihood intensities; the other rules in the trade-off table; target <=
+1.2); over all sessions the mean ratio of each
 sigma to the model-based one (``infl_*``: on the white sessions, q = 0, the false-alarm cost;
 target within 5 %).
 
@@ -54,7 +57,8 @@ RULES = (
 """The consider rules compared: the walks' intensities (``ml``: maximum likelihood; ``up1``:
 the profile upper limit at a drop of 1, one-sided 84 %) and the likelihood-ratio threshold a
 candidate's walk must pass (0: any evidence; 1.64, 2.71, 4.0: one-sided 10, 5, 2.3 %)."""
-DELIVERED = ("ml", consider.CONSIDER_LR)
+DELIVERED = "delivered"
+"""The column of compare's delivered sigma (:func:`inscal_fg.consider.deliver`, rule auto)."""
 Z_TARGET = 1.2
 INFLATION_TARGET = 0.05
 
@@ -132,8 +136,10 @@ def trial(q: float, seed: int) -> list[dict]:
     ins = checks.check_ins_model(session, est, None, bool(wh.details.get("drifting")), fr=fr)
     passed = not (noise.failed or wh.failed or ins.failed)
     t0 = time.perf_counter()
+    dl = consider.deliver(fr, "auto")  # what compare delivers, by the function it calls
+    t_cons = time.perf_counter() - t0
     cons = {r: consider.consider(fr, r[1], 1.0 if r[0] == "up1" else None) for r in RULES}
-    t_cons = (time.perf_counter() - t0) / len(RULES)
+    C_dl = np.asarray(est.cov) if dl.get("cov") is None else np.asarray(dl["cov"])
     hac = hac_covariance(fr)
     post = posterior_consider(fr)
     C = np.asarray(est.cov)
@@ -159,6 +165,9 @@ def trial(q: float, seed: int) -> list[dict]:
             "q_alone": cons[RULES[0]]["alone"].get(name, np.nan),
             "lr_max": lr_max,
             "consider_s": t_cons,
+            "sigma_delivered": float(np.sqrt(C_dl[j, j])) / ARCSEC,
+            "walks_delivered": len(dl["walks"]) if dl["delivered"] else 0,
+            "threshold_delivered": dl["threshold"],
         }
         for p, v in post.items():
             row[f"sigma_post{p:g}"] = float(np.sqrt(v[j])) / ARCSEC
@@ -188,7 +197,8 @@ def cruise_trial(seed: int) -> list[dict]:
         est = factors.solve(session, model, robust="none", fixed=case.fixed_arcsec or None)
         fr = checks.fit_residuals(session, est)
         C = np.asarray(est.cov)
-        cons = consider.consider(fr, DELIVERED[1])
+        cons = consider.deliver(fr, "auto")  # what compare delivers
+        C_dl = C if cons.get("cov") is None else np.asarray(cons["cov"])
         walks = {model.params.index(p): 0.01 * ARCSEC for p in CRUISE_WALKS if p in model.params}
         oracle = C + consider.walk_covariance(fr.A, fr.t_s, C, walks)
         x_mean = np.asarray(case.x_true).reshape(-1, model.k).mean(axis=0)
@@ -198,9 +208,9 @@ def cruise_trial(seed: int) -> list[dict]:
                 {"case": label, "seed": seed, "param": name, "determined": bool(det[j]),
                  "error_arcsec": (est.x[j] - x_mean[j]) / ARCSEC,
                  "sigma_model": float(np.sqrt(C[j, j])) / ARCSEC,
-                 "sigma_consider": float(np.sqrt(cons["cov"][j, j])) / ARCSEC,
+                 "sigma_consider": float(np.sqrt(C_dl[j, j])) / ARCSEC,
                  "sigma_oracle": float(np.sqrt(oracle[j, j])) / ARCSEC,
-                 "walks": len(cons["walks"])}
+                 "walks": len(cons["walks"]) if cons["delivered"] else 0}
             )  # fmt: skip
     return rows
 
@@ -246,7 +256,7 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
     out = []
     for (q, name), g in df.groupby(["q", "param"], sort=False):
         ok = g[g["checks_passed"]]
-        dl = f"sigma_{_tag(DELIVERED)}"
+        dl = f"sigma_{DELIVERED}"
         rec = {
             "q": q,
             "param": name,
@@ -258,7 +268,7 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
             "z_consider": _z(ok, dl),
             "infl_hac": _infl(g, "sigma_hac"),
             "infl_consider": _infl(g, dl),
-            "fired": float(np.mean(g[f"walks_{_tag(DELIVERED)}"] > 0)),
+            "fired": float(np.mean(g[f"walks_{DELIVERED}"] > 0)),
         }
         out.append(rec)
     return pd.DataFrame(out)
@@ -323,7 +333,8 @@ def intensities(df: pd.DataFrame) -> pd.DataFrame:
 def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
     """Each rule's worst error/sigma RMS over the drifting rates and parameters (sessions whose
     checks pass) against its worst mean inflation on white sessions."""
-    cols = ["sigma_model", "sigma_oracle", "sigma_hac"] + [f"sigma_{_tag(r)}" for r in RULES]
+    cols = ["sigma_model", "sigma_oracle", "sigma_hac", f"sigma_{DELIVERED}"]
+    cols += [f"sigma_{_tag(r)}" for r in RULES]
     cols += [f"sigma_post{p:g}" for p in POSTERIOR_SPIKES]
     out = []
     white = df[df["q"] == 0]
@@ -345,7 +356,7 @@ def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def targets(summary: pd.DataFrame) -> list[runner.Target]:
-    tag = _tag(DELIVERED)
+    tag = "delivered: auto"
     out = []
     drifting = summary[(summary["q"] > 0) & summary["z_consider"].notna()]
     if len(drifting):
@@ -416,9 +427,10 @@ def main(argv: list[str] | None = None) -> int:
         "`z_model`, `z_oracle`, `z_hac`, `z_consider`: RMS over the sessions whose model checks "
         "all pass of error / sigma with the model-based sigma, the consider sigma at the true "
         "walk intensities (the formula itself), the Newey-West sigma over passes (Andrews "
-        f"bandwidth; never below the model's) and the consider sigma of rule {_tag(DELIVERED)} "
-        "(walks whose likelihood ratio exceeds the threshold, at their maximum-likelihood "
-        "intensities) (1 when the sigma is right; target <= 1.2); `infl_*`: mean sigma / model "
+        "bandwidth; never below the model's) and the sigma compare delivers (consider.deliver, "
+        "rule auto: walks whose likelihood ratio exceeds the Bonferroni point over the session's "
+        "candidates at family level 0.1, at their maximum-likelihood intensities) (1 when the "
+        "sigma is right; target <= 1.2); `infl_*`: mean sigma / model "
         "sigma - 1 over all sessions of the rate (target on white sessions, q = 0: within 5 %); "
         "`fired`: share of sessions where a walk was considered.",
         "",
@@ -449,8 +461,8 @@ def main(argv: list[str] | None = None) -> int:
             "",
             f"benchmarks.monte_carlo's `cruise` scenario ({args.cruise_trials} sessions, all of "
             "them, checks or not; robust none; the parameters the fit determines): sigma / spread "
-            "and 95 % coverage with the model-based, the consider (ml>1.64) and the true-rate "
-            "consider sigma:",
+            "and 95 % coverage with the model-based, the delivered (consider.deliver, rule auto) "
+            "and the true-rate consider sigma:",
             "",
             runner.markdown_table(cruise),
         ]

@@ -43,6 +43,19 @@ def test_prefix_sums_equal_the_dense_product():
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * np.max(np.abs(want)))
 
 
+def test_prefix_sums_carried_across_chunks(monkeypatch):
+    # the rows are taken in chunks (consider.WALK_CHUNK): the prefix sums carry across them
+    rng = np.random.default_rng(7)
+    A, t = _linear_problem(rng, 250, 4)
+    C = np.linalg.inv(np.einsum("nai,naj->ij", A, A))
+    walks = {0: 0.01 * ARCSEC, 2: 0.03 * ARCSEC}
+    want = _dense(A, t, C, walks)
+    for chunk in (1, 7, 64, 249, 250, 10**6):
+        monkeypatch.setattr(consider, "WALK_CHUNK", chunk)
+        got = consider.walk_covariance(A, t, C, walks)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * np.max(np.abs(want)))
+
+
 def test_the_consider_covariance_is_the_spread_of_the_constant_fit():
     # z = A (x + delta(t)) + e, delta a random walk of column 0: the constant fit's error
     # against the walk's mean over the sightings has the covariance C + walk_covariance

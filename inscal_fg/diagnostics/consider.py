@@ -57,6 +57,8 @@ CONSIDER_LR: float = 1.64
 """The earlier (measured, not delivered) rule's fixed threshold: the one-sided 10 % point of
 the boundary mixture 1/2 chi2_0 + 1/2 chi2_1 for each candidate (7 % mean inflation on white
 sessions, docs/sigmas_under_drift.md); the benchmarks compare it with :func:`auto_threshold`."""
+WALK_CHUNK: int = 20000
+"""Rows per chunk of :func:`walk_information` (bounds its temporary arrays)."""
 AUTO_ALPHA: float = 0.10
 """The family level of the ``auto`` rule over a session's candidates (:func:`auto_threshold`)."""
 CANDIDATES: tuple[str, ...] = INS_PARAMS["euler"] + INS_PARAMS["level"] + TILT_PARAMS
@@ -134,17 +136,30 @@ def walk_information(A: np.ndarray, t_s: np.ndarray, walks: dict) -> np.ndarray:
     """``S = sum_d q_d^2 integral G_d(s) G_d(s)^T ds`` (k, k) rad^-2 of the module docstring, so
     that the walks' covariance of the estimate is ``C S C``: random walks ``walks`` {column j:
     q rad/sqrt(s)} of the parameters, whitened Jacobian rows A (n, 2, k) at times ``t_s`` (n,)
-    in time order."""
+    in time order. One pass over A for every walk, in chunks of rows (the prefix sums carried
+    from chunk to chunk): O(n k w) work, 0.05-0.1 s a walk at 10^5 sightings."""
     k = A.shape[2]
     S = np.zeros((k, k))
     if not walks or A.shape[0] < 2:
         return S
-    dt = np.diff(np.asarray(t_s, dtype=float))
-    for j, q in walks.items():
-        g = np.einsum("nai,na->ni", A, A[:, :, j])
-        g -= g.mean(axis=0)
-        G = np.cumsum(g, axis=0)[:-1] * np.sqrt(np.maximum(dt, 0.0))[:, None]
-        S += q**2 * (G.T @ G)
+    cols = np.array(list(walks), dtype=int)
+    q = np.array([walks[j] for j in cols], dtype=float)
+    n = A.shape[0]
+    mean = np.zeros((k, cols.size))
+    for a in range(0, n, WALK_CHUNK):  # the mean of g_i = A_i^T A_id over the sightings
+        Ab = A[a : a + WALK_CHUNK]
+        mean += Ab.reshape(-1, k).T @ Ab[:, :, cols].reshape(-1, cols.size)
+    mean /= n
+    w = np.sqrt(np.maximum(np.diff(np.asarray(t_s, dtype=float)), 0.0))  # (n - 1,)
+    carry = np.zeros((k, cols.size))
+    for a in range(0, n - 1, WALK_CHUNK):  # G_i = sum_{m <= i} (g_m - mean), i < n - 1
+        b = min(a + WALK_CHUNK, n - 1)
+        Ab, Ad = A[a:b], A[a:b][:, :, cols]
+        g = Ab[:, 0, :, None] * Ad[:, 0, None, :] + Ab[:, 1, :, None] * Ad[:, 1, None, :] - mean
+        G = np.cumsum(g, axis=0) + carry
+        carry = G[-1].copy()
+        X = (G * (w[a:b, None, None] * q[None, None, :])).transpose(0, 2, 1).reshape(-1, k)
+        S += X.T @ X
     return S
 
 
@@ -287,14 +302,17 @@ def deliver(fr: ck.FitResiduals, spec: str | dict[str, float]) -> dict[str, Any]
 
 def delivered_information(F: np.ndarray, S: np.ndarray) -> np.ndarray:
     """The information (k, k) rad^-2 whose inverse is the consider covariance on the
-    determined subspace: ``(F^+ + F^+ S F^+)^+`` (``F``: the fit's information, priors
-    included; ``S``: :func:`walk_information`). Its null directions are ``F``'s (S vanishes on
-    them: a direction the sightings do not see has no walk either); the identifiability's
-    extents and a later ``--prior-from`` read it."""
-    Fp = np.linalg.pinv(np.asarray(F, dtype=float), rcond=1e-14, hermitian=True)
-    D = Fp + Fp @ S @ Fp
-    D = 0.5 * (D + D.T)
-    W = np.linalg.pinv(D, rcond=1e-14, hermitian=True)
+    determined subspace: ``(F^+ + F^+ S F^+)^+``, by Woodbury as ``F - L (I + L^T F^+ L)^-1
+    L^T`` with ``S = L L^T`` (``F``: the fit's information, priors included; ``S``:
+    :func:`walk_information`). It is F less a positive semi-definite term; its null directions
+    are F's (S vanishes on them: a direction the sightings do not see has no walk either). The
+    identifiability's extents and a later ``--prior-from`` read it."""
+    F = 0.5 * (np.asarray(F, dtype=float) + np.asarray(F, dtype=float).T)
+    lam, V = np.linalg.eigh(0.5 * (S + S.T))
+    L = V * np.sqrt(np.clip(lam, 0.0, None))
+    Fp = np.linalg.pinv(F, rcond=1e-14, hermitian=True)
+    M = np.eye(L.shape[1]) + L.T @ Fp @ L
+    W = F - L @ np.linalg.solve(M, L.T)
     return 0.5 * (W + W.T)
 
 
