@@ -243,6 +243,11 @@ def stated(fr: ck.FitResiduals, walks_arcsec: dict[str, float]) -> dict[str, Any
 # --------------------------------------------------------------------------------------------
 # Delivered by compare: the rule, the estimate's covariance replaced, the record
 # --------------------------------------------------------------------------------------------
+REFERENCES_NOTE = (
+    "not applied to the Kalman references (kalman_paper, ekf): they report their own filter "
+    "covariance, beside the delivered estimate"
+)
+"""The record's ``references``: what the consider covariance does not touch."""
 CHANGE_SHOWN: float = 0.01
 """A sigma the consider covariance moved by more than this share is listed as changed."""
 
@@ -260,6 +265,7 @@ def not_applied(rule: str, reason: str) -> dict[str, Any]:
         "lr": {},
         "walks": {},
         "changed": {},
+        "references": REFERENCES_NOTE,
     }
 
 
@@ -292,6 +298,7 @@ def deliver(fr: ck.FitResiduals, spec: str | dict[str, float]) -> dict[str, Any]
         "lr": dict(res["lr"]),
         "walks": dict(res["walks"]),
         "changed": {},
+        "references": REFERENCES_NOTE,
         "cov": res["cov"] if fire else None,
         "S": res["S"] if fire else None,
         "sigma_robust": {
