@@ -178,3 +178,42 @@ def test_a_bad_value_is_refused_in_one_line(sessions, tmp_path, value, words):
     lines = [ln for ln in err.getvalue().splitlines() if ln.startswith("error:")]
     assert rc == 2 and len(lines) == 1 and "--consider" in lines[0] and words in lines[0]
     assert not jp.exists() and out.getvalue() == ""
+
+
+def _with_instrument(path: Path) -> Path:
+    import pandas as pd
+
+    t = pd.read_csv(path)
+    t["instrument"] = "T1"
+    out = path.with_name(path.stem + "-T1.csv")
+    t.to_csv(out, index=False)
+    return out
+
+
+def test_a_joint_run_of_one_instrument_delivers_the_single_runs_consider_sigma(sessions):
+    """One instrument named in a column is the joint path's one-group case: its consider
+    covariance (each session's walks, summed into the labels) is the single run's."""
+    single, _ = _run(sessions["drift"])
+    joint_obj, out = _run(_with_instrument(sessions["drift"]))
+    assert "joint" in joint_obj and joint_obj["model"]["consider"]["delivered"]
+    rec_s, rec_j = single["model"]["consider"], joint_obj["model"]["consider"]
+    assert rec_j["sessions"] == [1]
+    by_name = {p["name"]: p for p in joint_obj["parameters"].values()}
+    for key in ("sigma", "sigma_model", "sigma_robust"):
+        got = np.array([by_name[n][key] for n in PARAMS], dtype=float)
+        np.testing.assert_allclose(got, _sigmas(single, key), rtol=1e-6)
+    names = {lab: joint_obj["parameters"][lab]["name"] for lab in rec_j["walks"]}
+    assert sorted(names.values()) == sorted(rec_s["walks"])
+    assert "sigma: consider covariance taken" in out
+
+
+def test_a_joint_run_with_consider_off_and_stated(sessions):
+    path = _with_instrument(sessions["white"])
+    off, _ = _run(path, "--consider", "off")
+    assert not off["model"]["consider"]["delivered"]
+    assert all(p["sigma"] == p["sigma_model"] for p in off["parameters"].values())
+    stated, _ = _run(path, "--consider", "eps_n=0.01,tilt_bow=0.005")
+    single, _ = _run(sessions["white"], "--consider", "eps_n=0.01,tilt_bow=0.005")
+    by_name = {p["name"]: p for p in stated["parameters"].values()}
+    got = np.array([by_name[n]["sigma"] for n in PARAMS], dtype=float)
+    np.testing.assert_allclose(got, _sigmas(single), rtol=1e-6)

@@ -306,7 +306,10 @@ def _check_process(lab: Lab, kind: str, r: Run) -> None:
 def _check_consider(lab: Lab, kind: str, r: Run) -> None:
     _ok(r)  # a stated walk of dheading: every sigma counts it, the model-based one is kept
     rec = r.obj["model"]["consider"]
-    assert rec["rule"] == "stated" and rec["delivered"] and rec["walks"] == {"dheading": 1.0}
+    assert rec["rule"] == "stated" and rec["delivered"] and set(rec["walks"].values()) == {1.0}
+    assert {r["name"] for lab, r in r.obj["parameters"].items() if lab in rec["walks"]} == {
+        "dheading"
+    }  # every copy of the term (one per session in a joint run), each walking on its own
     base = lab.base(kind).obj
     for name, p in r.obj["parameters"].items():
         if p["sigma"] is not None:
@@ -316,7 +319,7 @@ def _check_consider(lab: Lab, kind: str, r: Run) -> None:
     for name, ratio in rec["changed"].items():
         p = r.obj["parameters"][name]
         assert ratio > 1.01 and p["sigma"] == pytest.approx(ratio * p["sigma_model"], rel=1e-12)
-    assert "sigma: consider covariance taken (stated walk dheading 1 " in r.out
+    assert "sigma: consider covariance taken (stated walk" in r.out and "dheading" in r.out
 
 
 def _check_per_session(lab: Lab, kind: str, r: Run) -> None:
@@ -573,7 +576,7 @@ PROBES: dict[str, Probe] = {
     "--random-walk": Probe(fixed(*RW), _check_random_walk),
     "--knot-s": Probe(fixed(*RW, "--knot-s", "4"), _check_knot_s),
     "--process": Probe(fixed("--process", "tilt_bow=gm1:tau_s=30,sigma_arcsec=3"), _check_process),
-    "--consider": Probe(fixed("--consider", "dheading=1"), _check_consider, JOINT),
+    "--consider": Probe(fixed("--consider", "dheading=1"), _check_consider),
     "--per-session": Probe(fixed("--per-session", "c"), _check_per_session, ONE_SESSION),
     "--shared": Probe(fixed("--shared", "dheading"), _check_shared, ONE_SESSION),
     "--trust-sigmas": Probe(fixed("--trust-sigmas"), _check_trust_sigmas),

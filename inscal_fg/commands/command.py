@@ -8,6 +8,7 @@ each other, and the ``--strict`` exit code. Used by :mod:`inscal_fg.compare` and
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from collections.abc import Callable
@@ -18,6 +19,7 @@ from ..inputs import session as session_module
 from ..inputs.session import Session
 from ..inputs.stdio import STDIN_NAME, is_stdin
 from ..inputs.tpoint import looks_like_indat, read_indat
+from ..model.frames import INS_PARAMS, TILT_PARAMS
 from ..plumbing.errors import InputError, located
 from ..plumbing.outputs import check_paths, same_file, to_stdout
 from ..reporting.report import IMAGE_SUFFIXES
@@ -285,3 +287,52 @@ def masked_session(
     mask = parse_records(getattr(args, "mask", None), "--mask")
     unmask = parse_records(getattr(args, "unmask", None), "--unmask")
     return apply_masks(session, mask, unmask)
+
+
+def parse_consider(text: str | None) -> str | dict[str, float]:
+    """``--consider``'s value: ``auto`` (None: the default), ``off``, or
+    ``NAME=Q[,NAME=Q...]`` (stated intensities, arcsec/sqrt(s), of candidates: INS terms and
+    tilts) -> ``"auto"``, ``"off"`` or ``{NAME: Q}`` (:func:`inscal_fg.consider.deliver`).
+    InputError naming the option on anything else (one line, exit 2)."""
+    try:
+        return _consider_spec(text)
+    except ValueError as err:
+        raise InputError(
+            located(None, None, "--consider", str(err),
+                    "give auto, off or NAME=Q[,NAME=Q...] (e.g. eps_n=0.008)")
+        ) from None  # fmt: skip
+
+
+CONSIDER_CANDIDATES: tuple[str, ...] = INS_PARAMS["euler"] + INS_PARAMS["level"] + TILT_PARAMS
+"""The parameters whose walks the consider covariance counts (inscal_fg.consider.CANDIDATES,
+read here without loading the checks)."""
+
+
+def _consider_spec(text: str | None) -> str | dict[str, float]:
+    if text is None or text.strip() == "auto":
+        return "auto"
+    if text.strip() == "off":
+        return "off"
+    out: dict[str, float] = {}
+    for item in text.split(","):
+        name, eq, value = item.strip().partition("=")
+        name = name.strip()
+        if not eq or not name:
+            raise ValueError(f"{item.strip()!r} is not NAME=Q (or auto, off)")
+        if name not in CONSIDER_CANDIDATES:
+            raise ValueError(
+                f"{name} is not an INS term or tilt ({' '.join(CONSIDER_CANDIDATES)}): only "
+                "their walks are considered"
+            )
+        try:
+            q = float(value)
+        except ValueError:
+            raise ValueError(
+                f"{name}={value.strip()}: Q is not a number (arcsec/sqrt(s))"
+            ) from None
+        if not (math.isfinite(q) and q >= 0.0):
+            raise ValueError(f"{name}={value.strip()}: Q must be finite and >= 0")
+        if name in out:
+            raise ValueError(f"{name} given twice")
+        out[name] = q
+    return out

@@ -21,7 +21,6 @@ import argparse
 import contextlib
 import importlib.resources
 import inspect
-import math
 import os
 import sys
 import threading
@@ -47,7 +46,6 @@ from ..model.frames import (
     INS_PARAMS,
     LATENCY,
     THEODOLITE_PARAMS,
-    TILT_PARAMS,
     Model,
 )
 from ..model.limits import check_weak_sigma
@@ -67,6 +65,7 @@ from .command import (  # noqa: F401
     check_outputs,
     kept_by_fit,
     masked_session,
+    parse_consider,
     read_input,
     refuse_instruments,
     selection_options,
@@ -846,55 +845,6 @@ class Options:
     consider: Any = "auto"
     """``--consider``: ``"auto"``, ``"off"`` or stated intensities ``{NAME: Q arcsec/sqrt(s)}``
     (:func:`parse_consider`)."""
-
-
-def parse_consider(text: str | None) -> str | dict[str, float]:
-    """``--consider``'s value: ``auto`` (None: the default), ``off``, or
-    ``NAME=Q[,NAME=Q...]`` (stated intensities, arcsec/sqrt(s), of candidates: INS terms and
-    tilts) -> ``"auto"``, ``"off"`` or ``{NAME: Q}`` (:func:`inscal_fg.consider.deliver`).
-    InputError naming the option on anything else (one line, exit 2)."""
-    try:
-        return _consider_spec(text)
-    except ValueError as err:
-        raise InputError(
-            located(None, None, "--consider", str(err),
-                    "give auto, off or NAME=Q[,NAME=Q...] (e.g. eps_n=0.008)")
-        ) from None  # fmt: skip
-
-
-CONSIDER_CANDIDATES: tuple[str, ...] = INS_PARAMS["euler"] + INS_PARAMS["level"] + TILT_PARAMS
-"""The parameters whose walks the consider covariance counts (inscal_fg.consider.CANDIDATES,
-read here without loading the checks)."""
-
-
-def _consider_spec(text: str | None) -> str | dict[str, float]:
-    if text is None or text.strip() == "auto":
-        return "auto"
-    if text.strip() == "off":
-        return "off"
-    out: dict[str, float] = {}
-    for item in text.split(","):
-        name, eq, value = item.strip().partition("=")
-        name = name.strip()
-        if not eq or not name:
-            raise ValueError(f"{item.strip()!r} is not NAME=Q (or auto, off)")
-        if name not in CONSIDER_CANDIDATES:
-            raise ValueError(
-                f"{name} is not an INS term or tilt ({' '.join(CONSIDER_CANDIDATES)}): only "
-                "their walks are considered"
-            )
-        try:
-            q = float(value)
-        except ValueError:
-            raise ValueError(
-                f"{name}={value.strip()}: Q is not a number (arcsec/sqrt(s))"
-            ) from None
-        if not (math.isfinite(q) and q >= 0.0):
-            raise ValueError(f"{name}={value.strip()}: Q must be finite and >= 0")
-        if name in out:
-            raise ValueError(f"{name} given twice")
-        out[name] = q
-    return out
 
 
 def parse_options(args: argparse.Namespace) -> Options:

@@ -36,12 +36,13 @@ from ..reporting.report import METHOD_ORDER, MethodRun, load_truth, truth_path_f
 from ..reporting.result_object import (  # noqa: F401 (truth_table: re-exported)
     ReferenceGroup,
     build_joint_json,
+    consider_json,
     truth_table,
 )
 from ..reporting.result_object import build_joint_json as build_json  # noqa: F401
 from ..reporting.table import REFERENCES, format_table, reference_lines  # noqa: F401
 from . import command
-from .command import check_outputs, masked_session, read_input
+from .command import check_outputs, masked_session, parse_consider, read_input
 
 UNSUPPORTED: tuple[tuple[str, str], ...] = ()
 """Options of ``compare`` not available with several sessions or instruments in this version
@@ -330,13 +331,12 @@ def run(
                 f"{opt}: not supported with several sessions or an instrument column in this "
                 "version; run without it (docs/joint.md)"
             )
-    consider_text = getattr(args, "consider", None)
-    if consider_text is not None and consider_text.strip() != "off":
+    consider = parse_consider(getattr(args, "consider", None))
+    if isinstance(consider, dict) and (args.random_walk or args.process):
         raise InputError(
-            "--consider: not supported with several sessions or an instrument column in this "
-            "version (a joint run delivers the model-based sigma); run without it or with "
-            "--consider off (docs/sigmas_under_drift.md)"
-        )
+            located(None, None, "--consider", "stated walks with --random-walk or --process",
+                    "the fit models its drift there; drop one of them")
+        )  # fmt: skip
     ins_auto = args.ins_model == "auto"
     if ins_auto:
         args.ins_model = "euler"
@@ -516,9 +516,11 @@ def run(
         assert run_references is not None
         run_reference_groups(groups, refs, run_references, est)
     health = [(g.health, g.session - 1, g.instrument) for g in groups if g.health is not None]
+    check_joint_consider(consider, model, sessions)
     checks = run_joint_checks(
-        est, sessions, options, args.robust, references=health if refs else None
-    )
+        est, sessions, options, args.robust, references=health if refs else None,
+        consider=consider,
+    )  # fmt: skip
     obj = build_joint_json(
         est,
         command=["inscal_fg.compare"] + list(argv),
@@ -538,7 +540,7 @@ def run(
         auto=auto,
         checks=checks,
         masks=masks,
-        consider=joint_consider(consider_text),
+        consider=consider_json(est.consider),
     )
     if selected is not None:
         obj["term_selection"] = selected
@@ -578,18 +580,22 @@ def _per_session_names(model: Model, options: dict[str, Any]) -> list[str]:
     ]
 
 
-def joint_consider(text: str | None) -> dict[str, Any]:
-    """A joint run's ``model.consider``: not applied (the consider covariance is a single
-    session's constant fit's in this version; docs/sigmas_under_drift.md)."""
-    from ..diagnostics.consider import not_applied
-
-    if text is not None and text.strip() == "off":
-        return not_applied("off", "--consider off: the model-based sigma")
-    return not_applied(
-        "auto",
-        "a joint run (several sessions or instruments): not applied in this version; the "
-        "model-based sigma is delivered",
-    )
+def check_joint_consider(spec: Any, model: Model, sessions: list) -> None:
+    """Stated walks (``--consider NAME=Q``) name terms of the joint model (every copy of the
+    term walks, each session on its own) and a ship session with times (one line, exit 2)."""
+    if not isinstance(spec, dict):
+        return
+    for name in spec:
+        if name not in model.params:
+            raise InputError(
+                located(None, None, "--consider", f"{name} is not an estimated term "
+                        f"({' '.join(model.params)})", "add it to --params or drop it")
+            )  # fmt: skip
+    if all(s.mount == "fixed" or s.index_times for s in sessions):
+        raise InputError(
+            located(None, None, "--consider", "stated walks on fixed mounts or sessions whose "
+                    "times are observation indices", "drop --consider (no drift in time)")
+        )  # fmt: skip
 
 
 def select_model(

@@ -329,37 +329,54 @@ def apply(est: Any, rec: dict[str, Any]) -> None:
     it every sigma, status and correlation of the outputs) is the consider one, the information
     the calibration file saves is :func:`delivered_information`, the identifiability is made
     again on it (the null test on the same geometry) and ``rec["changed"]`` lists the
-    parameters whose sigma moved by more than :data:`CHANGE_SHOWN` ({NAME: consider / model})."""
+    parameters whose sigma moved by more than :data:`CHANGE_SHOWN` ({NAME: consider / model}).
+    ``est``: a single run's :class:`inscal_fg.results.Estimate` or a joint run's
+    :class:`inscal_fg.joint.JointEstimate` (its labels)."""
     if rec.get("cov") is None:
         return
     from ..estimation.staging import identify
 
+    joint = hasattr(est, "plan")
+    names = list(est.names if joint else est.model.params)
     C0 = np.asarray(est.cov, dtype=float)
     C1 = np.asarray(rec["cov"], dtype=float)
     s0 = np.sqrt(np.clip(np.diag(C0), 0.0, None))
     s1 = np.sqrt(np.clip(np.diag(C1), 0.0, None))
-    det = np.ones(est.model.k, bool) if est.determined is None else np.asarray(est.determined)
+    if joint:
+        status = est.identifiability["status"]
+        det = np.array([status[n] != "undetermined" for n in names])
+    else:
+        det = np.ones(len(names), bool) if est.determined is None else np.asarray(est.determined)
     rec["changed"] = {
         n: float(s1[j] / s0[j])
-        for j, n in enumerate(est.model.params)
+        for j, n in enumerate(names)
         if det[j] and s0[j] > 0 and s1[j] > (1.0 + CHANGE_SHOWN) * s0[j]
     }
     est.cov_model = C0
     est.cov = C1
-    info = est.info
-    inputs = info.get("identifiability_inputs") or {}
-    if info.get("information_rad") is not None:
-        F = np.asarray(info["information_rad"], dtype=float)
-        W = delivered_information(F, np.asarray(rec["S"], dtype=float))
-        info["information_model_rad"] = info["information_rad"]
-        info["information_rad"] = W.tolist()
-        geometry = inputs.get("geometry_rad")
-        est.identifiability = identify(
-            W,
-            est.model,
-            x=np.asarray(est.x),
-            cov=C1,
-            weak_sigma_arcsec=est.weak_sigma_arcsec,
-            noise=inputs.get("noise"),
-            geometry=None if geometry is None else np.asarray(geometry, dtype=float),
-        )
+    if joint:
+        F, inputs = est.information_rad, est.ident_inputs or {}
+        weak = float(est.identifiability.get("weak_sigma_arcsec", 60.0))
+    else:
+        F, inputs = est.info.get("information_rad"), est.info.get("identifiability_inputs") or {}
+        weak = est.weak_sigma_arcsec
+    if F is None:
+        return
+    W = delivered_information(np.asarray(F, dtype=float), np.asarray(rec["S"], dtype=float))
+    if joint:
+        est.info["information_model_rad"] = np.asarray(F).tolist()
+        est.information_rad = W
+    else:
+        est.info["information_model_rad"] = F
+        est.info["information_rad"] = W.tolist()
+    geometry = inputs.get("geometry_rad")
+    est.identifiability = identify(
+        W,
+        est.plan.model if joint else est.model,
+        x=np.asarray(est.x),
+        cov=C1,
+        weak_sigma_arcsec=weak,
+        noise=inputs.get("noise"),
+        geometry=None if geometry is None else np.asarray(geometry, dtype=float),
+        names=names if joint else None,
+    )

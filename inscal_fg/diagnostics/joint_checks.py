@@ -49,6 +49,7 @@ from ..model.identifiability import analyze
 from ..plumbing.errors import EstimationError, InputError, located
 from . import check_registry as registry
 from . import checks as ck
+from . import consider as cons
 
 
 @dataclass(frozen=True)
@@ -1034,13 +1035,116 @@ def run_joint_checks(
     options: dict[str, Any],
     robust: str,
     references: list | None = None,
+    consider: Any = None,
 ) -> dict[str, Any]:
     """Every registered check on a joint answer: the JSON's ``checks`` (docs/joint.md).
     ``references``: each group's filter-health check (``(Check, session index, instrument)``
     of every group whose filters ran, :func:`inscal_fg.compare.run_references`), None when
-    the references did not run."""
+    the references did not run. ``consider`` (``--consider``'s value: ``"auto"``, ``"off"`` or
+    stated intensities; None: not asked): after the checks, on their views,
+    :func:`deliver_consider` (``est.consider``, and ``est.cov`` where it fires)."""
     run = JointRun(est, sessions, options, robust, references)
-    return registry.joint_json(registry.run_entries(run), len(run.sessions))
+    out = registry.joint_json(registry.run_entries(run), len(run.sessions))
+    if consider is not None:
+        deliver_consider(est, run.views, consider)
+    return out
+
+
+def _session_walks(v: SessionView, est: Any, spec: Any) -> tuple[dict, dict, Any]:
+    """One session's part of the joint consider covariance: its kept sightings in time order
+    (as the whiteness check reads them), each candidate label's walk likelihood ratio, the
+    walks considered ({view column: q rad/sqrt(s)}: the ``auto`` rule over this session's
+    candidates, or the stated intensities of every copy of a stated term) and ``fr``."""
+    plan = est.plan
+    kept = np.flatnonzero(v.kept)
+    order = kept[np.argsort(v.session.t_s[kept], kind="stable")]
+    fr = _fr(v, order, est.s0, v.segments, None)
+    st = ck.segment_stats(fr)
+    base = [plan.parts[q][0] for q in v.cols]
+    idx = [j for j, b in enumerate(base) if b in cons.CANDIDATES]
+    stated = {}
+    if isinstance(spec, dict):
+        stated = {j: spec[base[j]] * ARCSEC for j in range(len(base)) if base[j] in spec}
+    if st is None:  # fewer than 3 segments: no likelihood ratios (stated walks still count)
+        return {}, stated, fr
+    groups = ck._equivalent_groups(st, idx)
+    cand: list[int] = []
+    for j in idx:
+        if not any(i in cand for i in groups[j]):
+            cand.append(j)
+    if isinstance(spec, dict):
+        rates = cons.walk_rates(st, cand, math.inf)
+        walks = stated
+    else:
+        rates = cons.walk_rates(st, cand, cons.auto_threshold(len(cand)))
+        walks = dict(rates["walks"])
+    return rates["lr"], walks, fr
+
+
+def deliver_consider(est: Any, views: list[SessionView], spec: Any) -> None:
+    """The consider covariance of a joint constant fit (docs/sigmas_under_drift.md): each
+    session's walks independent (:func:`_session_walks`: its own candidates, likelihood ratios
+    and rule), their information summed over the sessions' rows into the labels'
+    (``S = sum_m S_m``), ``C + C S C`` delivered where a walk is considered
+    (:func:`inscal_fg.consider.apply`). Fixed mounts, sessions whose times are observation
+    indices and random-walk fits have no walks. Sets ``est.consider`` (``model.consider``,
+    walks and likelihood ratios keyed by label, ``sessions``: the sessions it was applied to)."""
+    rule = "stated" if isinstance(spec, dict) else spec
+    if spec == "off":
+        est.consider = cons.not_applied("off", "--consider off: the model-based sigma")
+        return
+    if est.series or any(v.J is None for v in views):
+        est.consider = cons.not_applied(
+            rule, "the fit models its drift (random walks or processes)"
+        )
+        return
+    K = len(est.names)
+    S = np.zeros((K, K))
+    lr: dict[str, float] = {}
+    walks: dict[str, float] = {}
+    thresholds: list[float] = []
+    applied: list[int] = []
+    for v in views:
+        if v.session.mount == "fixed" or v.session.index_times:
+            continue
+        lr_v, walks_v, fr = _session_walks(v, est, spec)
+        applied.append(v.m + 1)
+        lr.update({v.labels[j]: float(x) for j, x in lr_v.items()})
+        walks.update({v.labels[j]: float(q) / ARCSEC for j, q in walks_v.items()})
+        if rule == "auto":
+            thresholds.append(cons.auto_threshold(len(lr_v)))
+        if walks_v and fr.A is not None:
+            S[np.ix_(v.cols, v.cols)] += cons.walk_information(fr.A, fr.t_s, walks_v)
+    if not applied:
+        est.consider = cons.not_applied(rule, "no ship session with times: no drift in time")
+        return
+    C = np.asarray(est.cov, dtype=float)
+    cov = C + C @ S @ C
+    fire = bool(walks) and bool(np.any(S))
+    status = est.identifiability["status"]
+    sig = np.sqrt(np.clip(np.diag(cov), 0.0, None)) / ARCSEC
+    rec = {
+        "rule": rule,
+        "applied": True,
+        "reason": None,
+        "delivered": fire,
+        "threshold": max(thresholds) if thresholds else None,
+        "alpha": cons.AUTO_ALPHA if rule == "auto" else None,
+        "candidates": [n for n in est.names if n in lr],
+        "lr": {n: lr[n] for n in est.names if n in lr},
+        "walks": {n: walks[n] for n in est.names if n in walks},
+        "changed": {},
+        "references": cons.REFERENCES_NOTE,
+        "sessions": applied,
+        "cov": cov if fire else None,
+        "S": S if fire else None,
+        "sigma_robust": {
+            n: None if status[n] == "undetermined" else float(sig[q])
+            for q, n in enumerate(est.names)
+        },
+    }
+    cons.apply(est, rec)
+    est.consider = rec
 
 
 # --------------------------------------------------------------------------------------------

@@ -98,6 +98,14 @@ class JointEstimate:
     """The final robust weight of every sighting (N,)."""
     kept: np.ndarray | None = None
     """(N,) bool: the sightings the answer uses (not rejected, active)."""
+    cov_model: np.ndarray | None = None
+    """The model-based covariance where ``cov`` is the consider covariance compare delivers
+    (:func:`inscal_fg.joint_checks.deliver_consider`); None: ``cov`` is the model-based one."""
+    ident_inputs: dict[str, Any] | None = None
+    """What the identifiability was made on besides the information (the null test's
+    geometry, the noise advice), to make it again on another covariance."""
+    consider: dict[str, Any] | None = None
+    """The consider covariance's record (the JSON's ``model.consider``), once the checks ran."""
     final_jacobian: Any = field(default=None, repr=False, compare=False)
     """The solve's own Jacobian at the answer (:class:`inscal_fg.factors.FinalJacobian`; a
     constant fit), for the model checks, which take it once and drop it (150 MB at 10^6
@@ -290,6 +298,7 @@ def _joint_estimate(sol: factors.Solution, opts: factors.SolveOptions) -> JointE
         weights=np.asarray(sol.weights, dtype=float),
         kept=sol.kept,
         info=info,
+        ident_inputs=sol.ident_inputs,
         final_jacobian=None if lp.walks else factors.FinalJacobian.of(sol.problem, sol.v, sol.inv),
     )
 

@@ -777,6 +777,9 @@ def joint_rows(est: Any) -> list[LabelRow]:
     value is its mean over the sightings."""
     status = est.identifiability["status"]
     sig = est.sigma_arcsec()
+    cm = getattr(est, "cov_model", None)
+    sig_model = sig if cm is None else np.sqrt(np.clip(np.diag(cm), 0.0, None)) / ARCSEC
+    robust = (getattr(est, "consider", None) or {}).get("sigma_robust") or {}
     proc = est.info.get("process") or {}
     return [
         LabelRow(
@@ -790,7 +793,8 @@ def joint_rows(est: Any) -> list[LabelRow]:
             walk=est.series[label] if label in est.series else None,
             value_is="mean over the sightings",
             process=proc.get(label),
-            sigma_model=float(sig[q]),
+            sigma_model=float(sig_model[q]),
+            sigma_robust=robust.get(label),
         )
         for q, (label, (base, inst, sess)) in enumerate(zip(est.names, est.plan.parts, strict=True))
     ]

@@ -517,6 +517,8 @@ def joint_lines(obj: dict[str, Any]) -> list[str]:
         if own:
             lines += ["", f"Session {s['session']} only ({os.path.basename(s['file'])})", head]
             lines += [row(lab, params[lab]) for lab in own]
+    if consider_lines(obj):
+        lines += [""] + consider_lines(obj)
     lines += reference_lines(obj)
     ident = obj["identifiability"]
     combos = ident.get("determined_combinations") or []
