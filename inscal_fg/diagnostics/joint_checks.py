@@ -1111,7 +1111,7 @@ def deliver_consider(est: Any, views: list[SessionView], spec: Any) -> None:
         applied.append(v.m + 1)
         lr.update({v.labels[j]: float(x) for j, x in lr_v.items()})
         walks.update({v.labels[j]: float(q) / ARCSEC for j, q in walks_v.items()})
-        if rule == "auto":
+        if rule == "auto" and lr_v:  # (fewer than 3 segments of passes: no test, no walk)
             thresholds.append(cons.auto_threshold(len(lr_v)))
         if walks_v and fr.A is not None:
             S[np.ix_(v.cols, v.cols)] += cons.walk_information(fr.A, fr.t_s, walks_v)
