@@ -137,29 +137,31 @@ def walk_information(A: np.ndarray, t_s: np.ndarray, walks: dict) -> np.ndarray:
     that the walks' covariance of the estimate is ``C S C``: random walks ``walks`` {column j:
     q rad/sqrt(s)} of the parameters, whitened Jacobian rows A (n, 2, k) at times ``t_s`` (n,)
     in time order. One pass over A for every walk, in chunks of rows (the prefix sums carried
-    from chunk to chunk): O(n k w) work, 0.05-0.1 s a walk at 10^5 sightings."""
+    from chunk to chunk): O(n k) work a walk, 0.015-0.02 s of CPU a walk at 10^5 sightings."""
     k = A.shape[2]
     S = np.zeros((k, k))
     if not walks or A.shape[0] < 2:
         return S
-    cols = np.array(list(walks), dtype=int)
-    q = np.array([walks[j] for j in cols], dtype=float)
     n = A.shape[0]
-    mean = np.zeros((k, cols.size))
-    for a in range(0, n, WALK_CHUNK):  # the mean of g_i = A_i^T A_id over the sightings
-        Ab = A[a : a + WALK_CHUNK]
-        mean += Ab.reshape(-1, k).T @ Ab[:, :, cols].reshape(-1, cols.size)
-    mean /= n
     w = np.sqrt(np.maximum(np.diff(np.asarray(t_s, dtype=float)), 0.0))  # (n - 1,)
-    carry = np.zeros((k, cols.size))
-    for a in range(0, n - 1, WALK_CHUNK):  # G_i = sum_{m <= i} (g_m - mean), i < n - 1
-        b = min(a + WALK_CHUNK, n - 1)
-        Ab, Ad = A[a:b], A[a:b][:, :, cols]
-        g = Ab[:, 0, :, None] * Ad[:, 0, None, :] + Ab[:, 1, :, None] * Ad[:, 1, None, :] - mean
-        G = np.cumsum(g, axis=0) + carry
-        carry = G[-1].copy()
-        X = (G * (w[a:b, None, None] * q[None, None, :])).transpose(0, 2, 1).reshape(-1, k)
-        S += X.T @ X
+    for j, q in walks.items():
+        mean = np.zeros(k)
+        for a in range(0, n, WALK_CHUNK):  # the mean of g_i = A_i^T A_ij over the sightings
+            Ab = A[a : a + WALK_CHUNK]
+            mean += Ab[:, 0, j] @ Ab[:, 0, :] + Ab[:, 1, j] @ Ab[:, 1, :]
+        mean /= n
+        carry = np.zeros(k)
+        for a in range(0, n - 1, WALK_CHUNK):  # G_i = sum_{m <= i} (g_m - mean), i < n - 1
+            b = min(a + WALK_CHUNK, n - 1)
+            Ab = A[a:b]
+            g = Ab[:, 0, :] * Ab[:, 0, j, None]
+            g += Ab[:, 1, :] * Ab[:, 1, j, None]
+            g -= mean
+            G = np.cumsum(g, axis=0, out=g)
+            G += carry
+            carry = G[-1].copy()
+            G *= (q * w[a:b])[:, None]
+            S += G.T @ G
     return S
 
 
