@@ -1276,10 +1276,11 @@ def _answer_identifiability(
     P: np.ndarray,
     kept: np.ndarray,
     perm: np.ndarray | None = None,
-) -> dict[str, Any]:
+) -> tuple[dict[str, Any], dict[str, Any]]:
     """7. identifiability of the answer: the information at the solution (final noise level);
     the null test on the geometry at the solution, a strided subsample of the kept
-    sightings (:data:`NULL_TEST_ROWS`)."""
+    sightings (:data:`NULL_TEST_ROWS`). Returns the report and what it was made on besides the
+    information (``geometry_rad``, ``noise``: :attr:`Solution.ident_inputs`)."""
     plan, data = lp.plan, problem.data
     stride = max(1, data.n // NULL_TEST_ROWS)
     sub = data.take(slice(None, None, stride))
