@@ -313,7 +313,21 @@ def test_compare_numbers_are_those_without_the_solves_shared_evaluation(tmp_path
     monkeypatch.setattr(factors.FinalModel, "of", classmethod(lambda cls, *a, **k: None))
     own = run("own")
     a, b = shared["estimators"]["factor_graph"], own["estimators"]["factor_graph"]
-    assert a["params"] == b["params"] and a["rejected_rows"] == b["rejected_rows"]
+    assert a["rejected_rows"] == b["rejected_rows"]
+    assert {n: (p["value"], p["status"]) for n, p in a["params"].items()} == {
+        n: (p["value"], p["status"]) for n, p in b["params"].items()
+    }
+    pa, pb = shared["parameters"], own["parameters"]
+    assert {n: p["sigma_model"] for n, p in pa.items()} == {
+        n: p["sigma_model"] for n, p in pb.items()
+    }
+    # the delivered sigma is the consider covariance here (the example's tilt_bow walk), whose
+    # walk term reads the checks' Jacobian: the solve's own or a pass of its own, equal to
+    # round-off (the test above: 1e-8 of its largest entry), so to 1e-12 here
+    assert shared["model"]["consider"]["delivered"] and own["model"]["consider"]["delivered"]
+    for n, p in pa.items():
+        if p["sigma"] is not None:
+            assert p["sigma"] == pytest.approx(pb[n]["sigma"], rel=1e-12), n
     for key in ("rms_arcsec", "rms_all_arcsec", "rms_before_arcsec", "sky_rms_arcsec", "s0"):
         assert a[key] == pytest.approx(b[key], rel=1e-12), key
     sa, sb = shared["checks"]["items"], own["checks"]["items"]

@@ -79,6 +79,8 @@ def test_parameter_record_is_one_rule():
     assert und == {
         "value": None,
         "sigma": None,
+        "sigma_model": None,
+        "sigma_robust": None,
         "status": "undetermined",
         "name": "c",
         "instrument": "T1",
@@ -96,6 +98,8 @@ def test_parameter_record_is_one_rule():
     assert list(lat) == [
         "value",
         "sigma",
+        "sigma_model",
+        "sigma_robust",
         "status",
         "name",
         "instrument",
