@@ -54,6 +54,20 @@ RULES = (
 """The consider rules compared: the walks' intensities (``ml``: maximum likelihood; ``up1``:
 the profile upper limit at a drop of 1, one-sided 84 %) and the likelihood-ratio threshold a
 candidate's walk must pass (0: any evidence; 1.64, 2.71, 4.0: one-sided 10, 5, 2.3 %)."""
+ENV_RULES = (0.0, 1.64, 2.71, 4.0)
+"""Likelihood-ratio thresholds of the ``env>c`` rules: the ``ml>c`` walks with their
+attribution left open (consider.consider_envelope: a walk found on one level rotation counted
+as a walk of whichever of them moves each parameter most)."""
+BOUND_BUDGETS = (0.05, 0.1, 0.2, 0.4)
+"""White-session inflation budgets of :func:`evidence_bound`."""
+BOUND_SHARES = (0.6, 0.8, 0.9, 0.95, 0.975)
+"""The bins of :func:`evidence_bound`: cut at these quantiles of the white sessions' statistic
+(so that every bin holds white sessions: a fixed cut such as LR > 4, which 5-8 % of white
+sessions pass, may hold none of 60 by chance and make inflating it look free)."""
+Q_NP = 0.008
+"""The stated intensity (arcsec/sqrt(s)) of the Neyman-Pearson statistic ``lr_np``: ``eps_n``
+and ``eps_e`` walking together at Q_NP against no walk (the most powerful test of that
+alternative: the benchmark's own drift, which a real rule does not know)."""
 DELIVERED = ("ml", consider.CONSIDER_LR)
 Z_TARGET = 1.2
 INFLATION_TARGET = 0.05
@@ -120,6 +134,29 @@ def posterior_consider(fr, spikes=POSTERIOR_SPIKES) -> dict[float, np.ndarray]:
     return out
 
 
+def posterior_envelope(fr, unit, spikes=POSTERIOR_SPIKES) -> dict[float, np.ndarray]:
+    """:func:`posterior_consider` with each candidate's walk counted as a walk of whichever
+    member of its level group moves each parameter most (consider.envelope_variances):
+    ``{spike: variances (k,) rad^2}``."""
+    st = checks.segment_stats(fr)
+    C = np.asarray(fr.est.cov)
+    out = {p: np.diag(C).copy() for p in spikes}
+    if st is None:
+        return out
+    params = fr.est.model.params
+    l0, s2 = checks.reml_constant(st)
+    grid = POSTERIOR_GRID_ARCSEC * ARCSEC
+    for j in consider.candidates(fr, st):
+        ll = np.array([checks.reml(st, [j], np.array([t]))[0] for t in grid]) - l0
+        top = float(ll.max())
+        w = np.exp(ll - top) / grid.size
+        for p in spikes:
+            spike = p * np.exp(-top)
+            eq2 = float(np.sum((1 - p) * w * (grid**2 * s2)) / (spike + (1 - p) * w.sum()))
+            out[p] = np.maximum(out[p], consider.envelope_variances(params, C, {j: eq2**0.5}, unit))
+    return out
+
+
 def trial(q: float, seed: int) -> list[dict]:
     drift = {"eps_n": q, "eps_e": q} if q > 0 else {}
     sc = simulate.preset("cruise", params_arcsec=TRUTH, drift_arcsec_per_sqrt_s=drift, **SESSION)
@@ -137,11 +174,20 @@ def trial(q: float, seed: int) -> list[dict]:
     hac = hac_covariance(fr)
     post = posterior_consider(fr)
     C = np.asarray(est.cov)
+    cols = [j for j, p in enumerate(MODEL.params) if p in consider.CANDIDATES]
+    unit = consider.unit_walk_variances(fr.A, fr.t_s, C, cols)
+    env = {c: consider.consider_envelope(fr, c, unit) for c in ENV_RULES}
+    post_env = posterior_envelope(fr, unit)
     jw = {MODEL.params.index(n): q * ARCSEC for n, q in drift.items()}
     oracle = C + consider.walk_covariance(fr.A, fr.t_s, C, jw)
     x_true = simulate.truth_x(truth, MODEL, session.t_s).mean(axis=0)
     lr_of = cons[RULES[0]]["lr"]
     lr_max = max(lr_of.values(), default=0.0)
+    st = checks.segment_stats(fr)
+    l0, s2 = checks.reml_constant(st)
+    tau_np = Q_NP * ARCSEC / np.sqrt(s2)
+    pair = [MODEL.params.index("eps_n"), MODEL.params.index("eps_e")]
+    lr_np = 2.0 * (checks.reml(st, pair, np.array([tau_np, tau_np]))[0] - l0)
     rows = []
     for j, name in enumerate(MODEL.params):
         sm = float(np.sqrt(C[j, j])) / ARCSEC
@@ -158,10 +204,15 @@ def trial(q: float, seed: int) -> list[dict]:
             "lr": lr_of.get(name, np.nan),
             "q_alone": cons[RULES[0]]["alone"].get(name, np.nan),
             "lr_max": lr_max,
+            "lr_np": lr_np,
             "consider_s": t_cons,
         }
         for p, v in post.items():
             row[f"sigma_post{p:g}"] = float(np.sqrt(v[j])) / ARCSEC
+        for c, e in env.items():
+            row[f"sigma_env>{c:g}"] = float(np.sqrt(e["var"][j])) / ARCSEC
+        for p, v in post_env.items():
+            row[f"sigma_postenv{p:g}"] = float(np.sqrt(v[j])) / ARCSEC
         for r, c in cons.items():
             row[f"sigma_{_tag(r)}"] = float(np.sqrt(c["cov"][j, j])) / ARCSEC
             row[f"walks_{_tag(r)}"] = len(c["walks"])
@@ -325,6 +376,8 @@ def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
     checks pass) against its worst mean inflation on white sessions."""
     cols = ["sigma_model", "sigma_oracle", "sigma_hac"] + [f"sigma_{_tag(r)}" for r in RULES]
     cols += [f"sigma_post{p:g}" for p in POSTERIOR_SPIKES]
+    cols += [f"sigma_env>{c:g}" for c in ENV_RULES]
+    cols += [f"sigma_postenv{p:g}" for p in POSTERIOR_SPIKES]
     out = []
     white = df[df["q"] == 0]
     for col in cols:
@@ -342,6 +395,74 @@ def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
              "met": bool(z <= Z_TARGET and abs(i) <= INFLATION_TARGET)}
         )  # fmt: skip
     return pd.DataFrame(out)
+
+
+def evidence_bound(df: pd.DataFrame, budgets=BOUND_BUDGETS, stat: str = "lr_max") -> pd.DataFrame:
+    """The best any rule that inflates a session's sigma by a factor depending on its evidence
+    alone could do: per parameter, factors ``r_b >= 1`` per bin b of the evidence ``stat``
+    (``lr_max``: the largest candidate likelihood ratio; ``lr_np``: the Neyman-Pearson
+    statistic of the true drift, :data:`Q_NP`; bins cut at :data:`BOUND_SHARES` quantiles of
+    the white sessions' statistic), chosen with hindsight (knowing every session's
+    error) to minimise the worst error/sigma RMS over the drifting rates (sessions whose checks
+    pass) subject to the white sessions' mean inflation ``sum_b share_b (r_b - 1) <= budget``
+    (SLSQP on log r_b, minimising t subject to z_q^2 <= t for every rate). An optimistic
+    bound for a rule reading only the evidence (a real rule must pick its factors without the
+    errors, and its intensity varies within a bin): where its worst z at a 5 % budget is above
+    1.2, no such rule meets both targets. The worst parameter per budget."""
+    from scipy.optimize import minimize
+
+    sess = df.drop_duplicates(["q", "seed"])
+    white = sess[sess["q"] == 0]
+    if white.empty or not (df["q"] > 0).any():
+        return pd.DataFrame()
+    cuts = np.quantile(white[stat].to_numpy(float), BOUND_SHARES)
+    bins = np.r_[-np.inf, cuts, np.inf]
+    nb = bins.size - 1
+    bin_of = {
+        (r.q, r.seed): int(np.searchsorted(cuts, getattr(r, stat), side="right"))
+        for r in sess.itertuples()
+    }
+    share = np.bincount([bin_of[(r.q, r.seed)] for r in white.itertuples()], minlength=nb)
+    share = share / len(white)
+    out = []
+    for budget in budgets:
+        worst = None
+        for name, g in df[(df["q"] > 0) & df["checks_passed"]].groupby("param", sort=False):
+            per_q = []
+            for _, gq in g.groupby("q"):
+                u = (gq["error_arcsec"] / gq["sigma_model"]).to_numpy() ** 2
+                b = np.array([bin_of[(r.q, r.seed)] for r in gq.itertuples()])
+                per_q.append((u, b))
+
+            def z2(x, u, b):
+                return float(np.mean(u / np.exp(2 * x[b])))
+
+            cons = [{"type": "ineq", "fun": lambda x, c=budget: c - share @ (np.exp(x[:nb]) - 1)}]
+            cons += [{"type": "ineq", "fun": (lambda x, u=u, b=b: x[nb] - z2(x, u, b))}
+                     for u, b in per_q]  # fmt: skip
+            best = None
+            for start in (np.zeros(nb), np.linspace(0, 2, nb), np.r_[np.zeros(3), np.ones(nb - 3)]):
+                x0 = np.r_[start, max(z2(start, u, b) for u, b in per_q)]
+                res = minimize(
+                    lambda x: x[nb], x0, method="SLSQP", constraints=cons,
+                    bounds=[(0, 6)] * nb + [(0, 100)], options={"maxiter": 500},
+                )  # fmt: skip
+                feasible = np.sum(share * (np.exp(res.x[:nb]) - 1)) <= budget + 1e-6
+                if feasible and (best is None or res.x[nb] < best.x[nb]):
+                    best = res
+            if best is None:
+                continue
+            z = float(np.sqrt(max(z2(best.x, u, b) for u, b in per_q)))
+            if worst is None or z > worst["min_worst_z"]:
+                worst = {"statistic": stat, "white_budget": budget, "param": name,
+                         "min_worst_z": z,
+                         **{f"r{i}": float(np.exp(best.x[i])) for i in range(nb)}}  # fmt: skip
+        if worst is not None:
+            out.append(worst)
+    res = pd.DataFrame(out)
+    res.attrs["white_share"] = [float(v) for v in share]
+    res.attrs["cuts"] = [float(v) for v in cuts]
+    return res
 
 
 def targets(summary: pd.DataFrame) -> list[runner.Target]:
@@ -404,6 +525,8 @@ def main(argv: list[str] | None = None) -> int:
     trade = tradeoff(rows)
     evidence = by_evidence(rows)
     found = intensities(rows)
+    bound = evidence_bound(rows)
+    bound_np = evidence_bound(rows, stat="lr_np")
     elapsed = time.perf_counter() - t0
     pd.set_option("display.width", 250)
     print(summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
@@ -411,6 +534,9 @@ def main(argv: list[str] | None = None) -> int:
     print(trade.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     print()
     print(evidence.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print()
+    print(bound.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(bound_np.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     runner.print_targets(tg)
     notes = [
         "`z_model`, `z_oracle`, `z_hac`, `z_consider`: RMS over the sessions whose model checks "
@@ -425,7 +551,10 @@ def main(argv: list[str] | None = None) -> int:
         "Every rule against both targets (worst parameter and rate; `ml>c`: maximum-likelihood "
         "intensities of the walks whose likelihood ratio exceeds c; `up1>c`: the same walks at "
         "their profile upper limits, a drop of 1; `postP`: the posterior mean of q^2 with prior "
-        "probability P of no walk, each candidate alone, the envelope over them):",
+        "probability P of no walk, each candidate alone, the envelope over them; `env>c`: the "
+        "`ml>c` walks with their attribution left open, each counted as a walk of whichever "
+        "level rotation (INS level terms, tilts) moves each parameter most; `postenvP`: "
+        "`postP` with the same attribution):",
         "",
         runner.markdown_table(trade),
         "",
@@ -441,6 +570,21 @@ def main(argv: list[str] | None = None) -> int:
         "whose checks fail:",
         "",
         runner.markdown_table(found),
+        "",
+        "The best a rule that inflates each session's sigma by a factor of its evidence alone "
+        "could do: factors r0..r5 per bin of the statistic (`lr_max`: the largest candidate "
+        "likelihood ratio; `lr_np`: the Neyman-Pearson statistic of the benchmark's own drift, "
+        f"eps_n and eps_e at {Q_NP} arcsec/sqrt(s), which a real rule does not know), bins cut "
+        f"at the {', '.join(f'{v:g}' for v in BOUND_SHARES)} quantiles of the white sessions' "
+        "statistic (lr_max: "
+        + ", ".join(f"{v:.2f}" for v in bound.attrs.get("cuts", []))
+        + "), chosen with hindsight per parameter to minimise the worst error/sigma RMS over "
+        "the drifting rates subject to the white sessions' mean inflation within the budget "
+        "(the worst parameter):",
+        "",
+        runner.markdown_table(pd.concat([bound, bound_np], ignore_index=True))
+        if len(bound)
+        else "(no white or no drifting sessions)",
     ]
     if len(cruise):
         print()
@@ -469,6 +613,7 @@ def main(argv: list[str] | None = None) -> int:
                 "tradeoff": trade.to_dict(orient="records"),
                 "by_evidence": evidence.to_dict(orient="records"),
                 "intensities": found.to_dict(orient="records"),
+                "evidence_bound": pd.concat([bound, bound_np]).to_dict(orient="records"),
                 "cruise": cruise.to_dict(orient="records"),
                 "targets": [{**t.__dict__, "met": t.met} for t in tg],
             },

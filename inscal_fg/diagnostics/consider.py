@@ -167,3 +167,78 @@ def consider(
         "alone": {params[j]: q / ARCSEC for j, q in rates["alone"].items()},
         "threshold": lr_min,
     }
+
+
+LEVEL_ROTATIONS: tuple[str, ...] = ("droll", "dpitch", "eps_n", "eps_e", "tilt_bow", "tilt_stbd")
+"""The candidates that rotate the sight line about a horizontal axis: the INS level terms
+(earth-level for ``level``, ship-level for ``euler``) and the mounting tilts (ship-level).
+Within one pass the ship holds its heading, so a walk of any of them is, pass by pass, a walk
+of a combination of the others: the session's likelihood cannot say which one walks, and
+splits the evidence among them (benchmarks/slow_drift.py: the ``eps_n``, ``eps_e`` walk is
+found on a tilt in about half of its sessions). Their consider effects differ by up to 10x
+(a walk of ``eps_n`` moves ``tilt_bow`` far more than a walk of ``tilt_bow`` does)."""
+
+
+def level_group(params: tuple[str, ...] | list[str], j: int) -> list[int]:
+    """The columns a walk found on column ``j`` may belong to: the model's
+    :data:`LEVEL_ROTATIONS` when ``params[j]`` is one of them, else ``[j]``."""
+    if params[j] not in LEVEL_ROTATIONS:
+        return [j]
+    return [i for i, p in enumerate(params) if p in LEVEL_ROTATIONS]
+
+
+def unit_walk_variances(
+    A: np.ndarray, t_s: np.ndarray, C: np.ndarray, cols: list[int]
+) -> dict[int, np.ndarray]:
+    """``{j: diag(walk_covariance(.., {j: 1}))}`` (k,) rad^2 per (rad/sqrt(s))^2: the
+    variances a unit-intensity walk of column ``j`` adds to each parameter (the consider
+    covariance is linear in q^2, so any intensity is a scaling)."""
+    return {j: np.diag(walk_covariance(A, t_s, C, {j: 1.0})).copy() for j in cols}
+
+
+def envelope_variances(
+    params: tuple[str, ...] | list[str],
+    C: np.ndarray,
+    walks: dict[int, float],
+    unit: dict[int, np.ndarray],
+) -> np.ndarray:
+    """The consider variances (k,) rad^2 with each walk's attribution left open: a walk found
+    on column ``j`` at intensity ``q_j`` (rad/sqrt(s)) adds ``q_j^2 max_{i in group(j)}
+    unit[i]`` (elementwise over the parameters; :func:`level_group`), i.e. it is counted as a
+    walk of whichever member of its group moves each parameter most (a worst case over the
+    attributions the data cannot tell apart, as the envelope over candidates of a consider
+    analysis with an ambiguous error source: Tapley, Schutz and Born 2004, sec. 6.3). Walks
+    are independent, so their contributions add. ``unit``: :func:`unit_walk_variances` of
+    every column of the groups."""
+    v = np.diag(np.asarray(C, dtype=float)).copy()
+    for j, q in walks.items():
+        v += q**2 * np.max([unit[i] for i in level_group(params, j)], axis=0)
+    return v
+
+
+def consider_envelope(
+    fr: ck.FitResiduals, lr_min: float = CONSIDER_LR, unit: dict[int, np.ndarray] | None = None
+) -> dict[str, Any] | None:
+    """:func:`consider` with the walks' attribution left open (:func:`envelope_variances`):
+    ``{"var": (k,) rad^2, "walks": {NAME: q arcsec/sqrt(s)}, "lr": {NAME: LR}, "unit": the unit
+    variances used}``, or None where :func:`consider` cannot be made. Variances only (an
+    elementwise maximum is not a covariance matrix). Measured in benchmarks/slow_drift.py,
+    not delivered (docs/sigmas_under_drift.md)."""
+    est = fr.est
+    if fr.A is None or est.cov is None:
+        return None
+    st = ck.segment_stats(fr)
+    if st is None:
+        return None
+    params = est.model.params
+    rates = walk_rates(st, candidates(fr, st), lr_min)
+    C = np.asarray(est.cov, dtype=float)
+    if unit is None:
+        cols = sorted({i for j in rates["walks"] for i in level_group(params, j)})
+        unit = unit_walk_variances(fr.A, fr.t_s, C, cols)
+    return {
+        "var": envelope_variances(params, C, rates["walks"], unit),
+        "walks": {params[j]: q / ARCSEC for j, q in rates["walks"].items()},
+        "lr": {params[j]: v for j, v in rates["lr"].items()},
+        "unit": unit,
+    }
