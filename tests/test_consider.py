@@ -100,3 +100,28 @@ def test_without_a_walk_above_the_threshold_the_model_covariance_is_kept():
     assert res["walks"] == {}
     np.testing.assert_array_equal(res["cov"], est.cov)
     assert all(v >= 0.0 for v in res["lr"].values())
+
+
+def test_the_envelope_counts_each_walk_as_its_most_harmful_level_rotation():
+    rng = np.random.default_rng(8)
+    params = ("eps_n", "eps_e", "eps_d", "tilt_bow", "c")
+    A, t = _linear_problem(rng, 200, len(params))
+    C = np.linalg.inv(np.einsum("nai,naj->ij", A, A))
+    assert consider.level_group(params, 3) == [0, 1, 3]
+    assert consider.level_group(params, 2) == [2]  # eps_d is no level rotation
+    unit = consider.unit_walk_variances(A, t, C, [0, 1, 2, 3])
+    q = 0.01 * ARCSEC
+    got = consider.envelope_variances(params, C, {3: q, 2: q}, unit)
+    want = np.diag(C) + q**2 * (np.maximum(np.maximum(unit[0], unit[1]), unit[3]) + unit[2])
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    # a group of one is the consider covariance itself
+    own = np.diag(C + consider.walk_covariance(A, t, C, {2: q}))
+    np.testing.assert_allclose(consider.envelope_variances(params, C, {2: q}, unit), own)
+
+
+def test_the_envelope_is_never_below_the_consider_sigma_on_a_session():
+    est, fr = _session_fit({"eps_n": 0.05}, seed=3)
+    env = consider.consider_envelope(fr)
+    res = consider.consider(fr)
+    assert env["walks"] == res["walks"]
+    assert np.all(env["var"] >= np.diag(res["cov"]) * (1 - 1e-9))
