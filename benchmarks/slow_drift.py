@@ -397,71 +397,94 @@ def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def evidence_bound(df: pd.DataFrame, budgets=BOUND_BUDGETS, stat: str = "lr_max") -> pd.DataFrame:
+BOUND_SHARES_2D = (0.6, 0.9)
+"""The cuts of each statistic of a two-statistic :func:`evidence_bound` (3 x 3 bins)."""
+
+
+def evidence_bound(
+    df: pd.DataFrame, budgets=BOUND_BUDGETS, stat: str = "lr_max", stat2: str | None = None
+) -> pd.DataFrame:
     """The best any rule that inflates a session's sigma by a factor depending on its evidence
     alone could do: per parameter, factors ``r_b >= 1`` per bin b of the evidence ``stat``
     (``lr_max``: the largest candidate likelihood ratio; ``lr_np``: the Neyman-Pearson
     statistic of the true drift, :data:`Q_NP`; bins cut at :data:`BOUND_SHARES` quantiles of
-    the white sessions' statistic), chosen with hindsight (knowing every session's
-    error) to minimise the worst error/sigma RMS over the drifting rates (sessions whose checks
-    pass) subject to the white sessions' mean inflation ``sum_b share_b (r_b - 1) <= budget``
-    (SLSQP on log r_b, minimising t subject to z_q^2 <= t for every rate). An optimistic
-    bound for a rule reading only the evidence (a real rule must pick its factors without the
-    errors, and its intensity varies within a bin): where its worst z at a 5 % budget is above
-    1.2, no such rule meets both targets. The worst parameter per budget."""
+    the white sessions' statistic; with ``stat2``, a second statistic of the row, 3 x 3 bins
+    cut at :data:`BOUND_SHARES_2D` of each; ``env_ratio``: the parameter's ``env>0`` sigma over
+    its model-based one, what the session's walks would do to it), chosen with hindsight
+    (knowing every session's error) to minimise the worst error/sigma RMS over the drifting
+    rates (sessions whose checks pass) subject to the white sessions' mean inflation
+    ``sum_b share_b (r_b - 1) <= budget`` (SLSQP on log r_b, minimising t subject to z_q^2 <= t
+    for every rate). Optimistic for a rule that reads only these statistics (it must pick its
+    factors without the errors); a rule that reads more of the session (an intensity, its
+    effect on each parameter) may vary within a bin and can do better. The worst parameter per
+    budget."""
     from scipy.optimize import minimize
 
-    sess = df.drop_duplicates(["q", "seed"])
-    white = sess[sess["q"] == 0]
-    if white.empty or not (df["q"] > 0).any():
+    df = df.copy()
+    if stat2 == "env_ratio":
+        df["env_ratio"] = df["sigma_env>0"] / df["sigma_model"]
+    if df.empty or not (df["q"] == 0).any() or not (df["q"] > 0).any():
         return pd.DataFrame()
-    cuts = np.quantile(white[stat].to_numpy(float), BOUND_SHARES)
-    bins = np.r_[-np.inf, cuts, np.inf]
-    nb = bins.size - 1
-    bin_of = {
-        (r.q, r.seed): int(np.searchsorted(cuts, getattr(r, stat), side="right"))
-        for r in sess.itertuples()
-    }
-    share = np.bincount([bin_of[(r.q, r.seed)] for r in white.itertuples()], minlength=nb)
-    share = share / len(white)
     out = []
+    shares_of = {}
     for budget in budgets:
         worst = None
-        for name, g in df[(df["q"] > 0) & df["checks_passed"]].groupby("param", sort=False):
+        for name, g in df.groupby("param", sort=False):
+            white = g[g["q"] == 0]
+            cols = [stat] if stat2 is None else [stat, stat2]
+            qs = BOUND_SHARES if stat2 is None else BOUND_SHARES_2D
+            cuts = [np.quantile(white[c].to_numpy(float), qs) for c in cols]
+            nc = len(qs) + 1
+            nb = nc ** len(cols)
+
+            def bins_of(rows, cols=cols, cuts=cuts, nc=nc):
+                idx = np.zeros(len(rows), dtype=int)
+                for c, cut in zip(cols, cuts, strict=True):
+                    idx = idx * nc + np.searchsorted(cut, rows[c].to_numpy(float), side="right")
+                return idx
+
+            share = np.bincount(bins_of(white), minlength=nb) / len(white)
+            shares_of[name] = share
             per_q = []
-            for _, gq in g.groupby("q"):
+            for _, gq in g[(g["q"] > 0) & g["checks_passed"]].groupby("q"):
                 u = (gq["error_arcsec"] / gq["sigma_model"]).to_numpy() ** 2
-                b = np.array([bin_of[(r.q, r.seed)] for r in gq.itertuples()])
-                per_q.append((u, b))
+                per_q.append((u, bins_of(gq)))
+            if not per_q:
+                continue
 
             def z2(x, u, b):
                 return float(np.mean(u / np.exp(2 * x[b])))
 
-            cons = [{"type": "ineq", "fun": lambda x, c=budget: c - share @ (np.exp(x[:nb]) - 1)}]
-            cons += [{"type": "ineq", "fun": (lambda x, u=u, b=b: x[nb] - z2(x, u, b))}
+            def white_left(x, c=budget, w=share, n=nb):
+                return c - w @ (np.exp(x[:n]) - 1)
+
+            cons = [{"type": "ineq", "fun": white_left}]
+            cons += [{"type": "ineq", "fun": (lambda x, u=u, b=b, n=nb: x[n] - z2(x, u, b))}
                      for u, b in per_q]  # fmt: skip
             best = None
             for start in (np.zeros(nb), np.linspace(0, 2, nb), np.r_[np.zeros(3), np.ones(nb - 3)]):
                 x0 = np.r_[start, max(z2(start, u, b) for u, b in per_q)]
                 res = minimize(
-                    lambda x: x[nb], x0, method="SLSQP", constraints=cons,
+                    lambda x, n=nb: x[n], x0, method="SLSQP", constraints=cons,
                     bounds=[(0, 6)] * nb + [(0, 100)], options={"maxiter": 500},
                 )  # fmt: skip
-                feasible = np.sum(share * (np.exp(res.x[:nb]) - 1)) <= budget + 1e-6
+                feasible = share @ (np.exp(res.x[:nb]) - 1) <= budget + 1e-6
                 if feasible and (best is None or res.x[nb] < best.x[nb]):
                     best = res
             if best is None:
                 continue
             z = float(np.sqrt(max(z2(best.x, u, b) for u, b in per_q)))
             if worst is None or z > worst["min_worst_z"]:
-                worst = {"statistic": stat, "white_budget": budget, "param": name,
-                         "min_worst_z": z,
-                         **{f"r{i}": float(np.exp(best.x[i])) for i in range(nb)}}  # fmt: skip
+                worst = {"statistic": stat if stat2 is None else f"{stat} x {stat2}",
+                         "white_budget": budget, "param": name, "min_worst_z": z}  # fmt: skip
+                if stat2 is None:
+                    worst |= {f"r{i}": float(np.exp(best.x[i])) for i in range(nb)}
         if worst is not None:
             out.append(worst)
     res = pd.DataFrame(out)
-    res.attrs["white_share"] = [float(v) for v in share]
-    res.attrs["cuts"] = [float(v) for v in cuts]
+    if stat2 is None and len(res):
+        white = df[(df["q"] == 0) & (df["param"] == df["param"].iloc[0])]
+        res.attrs["cuts"] = [float(v) for v in np.quantile(white[stat], BOUND_SHARES)]
     return res
 
 
@@ -527,6 +550,7 @@ def main(argv: list[str] | None = None) -> int:
     found = intensities(rows)
     bound = evidence_bound(rows)
     bound_np = evidence_bound(rows, stat="lr_np")
+    bound_2d = evidence_bound(rows, stat2="env_ratio")
     elapsed = time.perf_counter() - t0
     pd.set_option("display.width", 250)
     print(summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
@@ -537,6 +561,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(bound.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     print(bound_np.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(bound_2d.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     runner.print_targets(tg)
     notes = [
         "`z_model`, `z_oracle`, `z_hac`, `z_consider`: RMS over the sessions whose model checks "
@@ -580,9 +605,10 @@ def main(argv: list[str] | None = None) -> int:
         + ", ".join(f"{v:.2f}" for v in bound.attrs.get("cuts", []))
         + "), chosen with hindsight per parameter to minimise the worst error/sigma RMS over "
         "the drifting rates subject to the white sessions' mean inflation within the budget "
-        "(the worst parameter):",
+        "(the worst parameter; `lr_max x env_ratio`: 3 x 3 bins of the largest likelihood ratio "
+        "and of the parameter's `env>0` sigma over its model-based one):",
         "",
-        runner.markdown_table(pd.concat([bound, bound_np], ignore_index=True))
+        runner.markdown_table(pd.concat([bound, bound_np, bound_2d], ignore_index=True))
         if len(bound)
         else "(no white or no drifting sessions)",
     ]
@@ -613,7 +639,7 @@ def main(argv: list[str] | None = None) -> int:
                 "tradeoff": trade.to_dict(orient="records"),
                 "by_evidence": evidence.to_dict(orient="records"),
                 "intensities": found.to_dict(orient="records"),
-                "evidence_bound": pd.concat([bound, bound_np]).to_dict(orient="records"),
+                "evidence_bound": pd.concat([bound, bound_np, bound_2d]).to_dict(orient="records"),
                 "cruise": cruise.to_dict(orient="records"),
                 "targets": [{**t.__dict__, "met": t.met} for t in tg],
             },
