@@ -16,7 +16,10 @@ Newey-West sandwich (``z_hac``) and with the consider sigma of walks whose likel
 exceeds ``consider.CONSIDER_LR``, at their maximum-likelihood intensities (``z_consider``; the
 other rules in the trade-off table; target <= 1.2); over all sessions the mean ratio of each
 sigma to the model-based one (``infl_*``: on the white sessions, q = 0, the false-alarm cost;
-target within 5 %).
+target within 5 %). The second round (docs/sigmas_under_drift.md): ``env>c`` and
+``postenvP``, the same walks with their attribution among the level rotations left open
+(consider.consider_envelope), and :func:`evidence_bound`, the best a rule inflating by the
+session's evidence could do with hindsight at a white-inflation budget.
 
 Beside it, benchmarks.monte_carlo's ``cruise`` scenario (its drifting preset, whose sigmas the
 issue also names): sigma / spread and coverage of the three sigmas over all its sessions.
