@@ -520,6 +520,19 @@ def targets(summary: pd.DataFrame) -> list[runner.Target]:
     return out
 
 
+def pooled_bound(paths: list[str]) -> int:
+    """:func:`evidence_bound` over the rows of several results CSVs (their sessions pooled,
+    each keyed by its rate and seed): the bound with more white sessions than one run has."""
+    rows = pd.concat([pd.read_csv(p) for p in paths], ignore_index=True)
+    rows = rows.drop_duplicates(["q", "seed", "param"])
+    n = rows.drop_duplicates(["q", "seed"]).groupby("q").size()
+    print("sessions per rate:", ", ".join(f"{q:g}: {v}" for q, v in n.items()))
+    for kw in ({"stat": "lr_max"}, {"stat": "lr_np"}, {"stat2": "env_ratio"}):
+        b = evidence_bound(rows, **kw)
+        print(b.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     runner.add_runner_arguments(parser, trials=20)
@@ -527,7 +540,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--cruise-trials", type=int, default=150, help="cruise sessions (0: none; default 150)"
     )
+    parser.add_argument(
+        "--bound-from", nargs="+", metavar="CSV",
+        help="no trials: print evidence_bound over the rows of these results CSVs pooled "
+        "(runs of other seed bases, e.g. one of white sessions only: --rates 0)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    if args.bound_from:
+        return pooled_bound(args.bound_from)
     t0 = time.perf_counter()
     tasks = [
         {"q": q, "seed": s} for q in args.rates for s in runner.trial_seeds(args.seed, args.trials)
