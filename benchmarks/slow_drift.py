@@ -19,7 +19,10 @@ Newey-West sandwich (``z_hac``) and with the delivered sigma (``z_consider``: co
 at their maximum-likelihood intensities; the other rules in the trade-off table; target <=
 1.2); over all sessions the mean ratio of each
 sigma to the model-based one (``infl_*``: on the white sessions, q = 0, the false-alarm cost;
-target within 5 %).
+target within 5 %). The second round (docs/sigmas_under_drift.md): ``env>c`` and
+``postenvP``, the same walks with their attribution among the level rotations left open
+(consider.consider_envelope), and :func:`evidence_bound`, the best a rule inflating by the
+session's evidence could do with hindsight at a white-inflation budget.
 
 Beside it, benchmarks.monte_carlo's ``cruise`` scenario (its drifting preset, whose sigmas the
 issue also names): sigma / spread and coverage of the three sigmas over all its sessions.
@@ -59,6 +62,20 @@ the profile upper limit at a drop of 1, one-sided 84 %) and the likelihood-ratio
 candidate's walk must pass (0: any evidence; 1.64, 2.71, 4.0: one-sided 10, 5, 2.3 %)."""
 DELIVERED = "delivered"
 """The column of compare's delivered sigma (:func:`inscal_fg.consider.deliver`, rule auto)."""
+ENV_RULES = (0.0, 1.64, 2.71, 4.0)
+"""Likelihood-ratio thresholds of the ``env>c`` rules: the ``ml>c`` walks with their
+attribution left open (consider.consider_envelope: a walk found on one level rotation counted
+as a walk of whichever of them moves each parameter most)."""
+BOUND_BUDGETS = (0.05, 0.1, 0.2, 0.4)
+"""White-session inflation budgets of :func:`evidence_bound`."""
+BOUND_SHARES = (0.6, 0.8, 0.9, 0.95, 0.975)
+"""The bins of :func:`evidence_bound`: cut at these quantiles of the white sessions' statistic
+(so that every bin holds white sessions: a fixed cut such as LR > 4, which 5-8 % of white
+sessions pass, may hold none of 60 by chance and make inflating it look free)."""
+Q_NP = 0.008
+"""The stated intensity (arcsec/sqrt(s)) of the Neyman-Pearson statistic ``lr_np``: ``eps_n``
+and ``eps_e`` walking together at Q_NP against no walk (the most powerful test of that
+alternative: the benchmark's own drift, which a real rule does not know)."""
 Z_TARGET = 1.2
 INFLATION_TARGET = 0.05
 
@@ -124,6 +141,29 @@ def posterior_consider(fr, spikes=POSTERIOR_SPIKES) -> dict[float, np.ndarray]:
     return out
 
 
+def posterior_envelope(fr, unit, spikes=POSTERIOR_SPIKES) -> dict[float, np.ndarray]:
+    """:func:`posterior_consider` with each candidate's walk counted as a walk of whichever
+    member of its level group moves each parameter most (consider.envelope_variances):
+    ``{spike: variances (k,) rad^2}``."""
+    st = checks.segment_stats(fr)
+    C = np.asarray(fr.est.cov)
+    out = {p: np.diag(C).copy() for p in spikes}
+    if st is None:
+        return out
+    params = fr.est.model.params
+    l0, s2 = checks.reml_constant(st)
+    grid = POSTERIOR_GRID_ARCSEC * ARCSEC
+    for j in consider.candidates(fr, st):
+        ll = np.array([checks.reml(st, [j], np.array([t]))[0] for t in grid]) - l0
+        top = float(ll.max())
+        w = np.exp(ll - top) / grid.size
+        for p in spikes:
+            spike = p * np.exp(-top)
+            eq2 = float(np.sum((1 - p) * w * (grid**2 * s2)) / (spike + (1 - p) * w.sum()))
+            out[p] = np.maximum(out[p], consider.envelope_variances(params, C, {j: eq2**0.5}, unit))
+    return out
+
+
 def trial(q: float, seed: int) -> list[dict]:
     drift = {"eps_n": q, "eps_e": q} if q > 0 else {}
     sc = simulate.preset("cruise", params_arcsec=TRUTH, drift_arcsec_per_sqrt_s=drift, **SESSION)
@@ -143,11 +183,20 @@ def trial(q: float, seed: int) -> list[dict]:
     hac = hac_covariance(fr)
     post = posterior_consider(fr)
     C = np.asarray(est.cov)
+    cols = [j for j, p in enumerate(MODEL.params) if p in consider.CANDIDATES]
+    unit = consider.unit_walk_variances(fr.A, fr.t_s, C, cols)
+    env = {c: consider.consider_envelope(fr, c, unit) for c in ENV_RULES}
+    post_env = posterior_envelope(fr, unit)
     jw = {MODEL.params.index(n): q * ARCSEC for n, q in drift.items()}
     oracle = C + consider.walk_covariance(fr.A, fr.t_s, C, jw)
     x_true = simulate.truth_x(truth, MODEL, session.t_s).mean(axis=0)
     lr_of = cons[RULES[0]]["lr"]
     lr_max = max(lr_of.values(), default=0.0)
+    st = checks.segment_stats(fr)
+    l0, s2 = checks.reml_constant(st)
+    tau_np = Q_NP * ARCSEC / np.sqrt(s2)
+    pair = [MODEL.params.index("eps_n"), MODEL.params.index("eps_e")]
+    lr_np = 2.0 * (checks.reml(st, pair, np.array([tau_np, tau_np]))[0] - l0)
     rows = []
     for j, name in enumerate(MODEL.params):
         sm = float(np.sqrt(C[j, j])) / ARCSEC
@@ -164,6 +213,7 @@ def trial(q: float, seed: int) -> list[dict]:
             "lr": lr_of.get(name, np.nan),
             "q_alone": cons[RULES[0]]["alone"].get(name, np.nan),
             "lr_max": lr_max,
+            "lr_np": lr_np,
             "consider_s": t_cons,
             "sigma_delivered": float(np.sqrt(C_dl[j, j])) / ARCSEC,
             "walks_delivered": len(dl["walks"]) if dl["delivered"] else 0,
@@ -171,6 +221,10 @@ def trial(q: float, seed: int) -> list[dict]:
         }
         for p, v in post.items():
             row[f"sigma_post{p:g}"] = float(np.sqrt(v[j])) / ARCSEC
+        for c, e in env.items():
+            row[f"sigma_env>{c:g}"] = float(np.sqrt(e["var"][j])) / ARCSEC
+        for p, v in post_env.items():
+            row[f"sigma_postenv{p:g}"] = float(np.sqrt(v[j])) / ARCSEC
         for r, c in cons.items():
             row[f"sigma_{_tag(r)}"] = float(np.sqrt(c["cov"][j, j])) / ARCSEC
             row[f"walks_{_tag(r)}"] = len(c["walks"])
@@ -336,6 +390,8 @@ def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
     cols = ["sigma_model", "sigma_oracle", "sigma_hac", f"sigma_{DELIVERED}"]
     cols += [f"sigma_{_tag(r)}" for r in RULES]
     cols += [f"sigma_post{p:g}" for p in POSTERIOR_SPIKES]
+    cols += [f"sigma_env>{c:g}" for c in ENV_RULES]
+    cols += [f"sigma_postenv{p:g}" for p in POSTERIOR_SPIKES]
     out = []
     white = df[df["q"] == 0]
     for col in cols:
@@ -353,6 +409,97 @@ def tradeoff(df: pd.DataFrame) -> pd.DataFrame:
              "met": bool(z <= Z_TARGET and abs(i) <= INFLATION_TARGET)}
         )  # fmt: skip
     return pd.DataFrame(out)
+
+
+BOUND_SHARES_2D = (0.6, 0.9)
+"""The cuts of each statistic of a two-statistic :func:`evidence_bound` (3 x 3 bins)."""
+
+
+def evidence_bound(
+    df: pd.DataFrame, budgets=BOUND_BUDGETS, stat: str = "lr_max", stat2: str | None = None
+) -> pd.DataFrame:
+    """The best any rule that inflates a session's sigma by a factor depending on its evidence
+    alone could do: per parameter, factors ``r_b >= 1`` per bin b of the evidence ``stat``
+    (``lr_max``: the largest candidate likelihood ratio; ``lr_np``: the Neyman-Pearson
+    statistic of the true drift, :data:`Q_NP`; bins cut at :data:`BOUND_SHARES` quantiles of
+    the white sessions' statistic; with ``stat2``, a second statistic of the row, 3 x 3 bins
+    cut at :data:`BOUND_SHARES_2D` of each; ``env_ratio``: the parameter's ``env>0`` sigma over
+    its model-based one, what the session's walks would do to it), chosen with hindsight
+    (knowing every session's error) to minimise the worst error/sigma RMS over the drifting
+    rates (sessions whose checks pass) subject to the white sessions' mean inflation
+    ``sum_b share_b (r_b - 1) <= budget`` (SLSQP on log r_b, minimising t subject to z_q^2 <= t
+    for every rate). Optimistic for a rule that reads only these statistics (it must pick its
+    factors without the errors); a rule that reads more of the session (an intensity, its
+    effect on each parameter) may vary within a bin and can do better. The worst parameter per
+    budget."""
+    from scipy.optimize import minimize
+
+    df = df.copy()
+    if stat2 == "env_ratio":
+        df["env_ratio"] = df["sigma_env>0"] / df["sigma_model"]
+    if df.empty or not (df["q"] == 0).any() or not (df["q"] > 0).any():
+        return pd.DataFrame()
+    out = []
+    shares_of = {}
+    for budget in budgets:
+        worst = None
+        for name, g in df.groupby("param", sort=False):
+            white = g[g["q"] == 0]
+            cols = [stat] if stat2 is None else [stat, stat2]
+            qs = BOUND_SHARES if stat2 is None else BOUND_SHARES_2D
+            cuts = [np.quantile(white[c].to_numpy(float), qs) for c in cols]
+            nc = len(qs) + 1
+            nb = nc ** len(cols)
+
+            def bins_of(rows, cols=cols, cuts=cuts, nc=nc):
+                idx = np.zeros(len(rows), dtype=int)
+                for c, cut in zip(cols, cuts, strict=True):
+                    idx = idx * nc + np.searchsorted(cut, rows[c].to_numpy(float), side="right")
+                return idx
+
+            share = np.bincount(bins_of(white), minlength=nb) / len(white)
+            shares_of[name] = share
+            per_q = []
+            for _, gq in g[(g["q"] > 0) & g["checks_passed"]].groupby("q"):
+                u = (gq["error_arcsec"] / gq["sigma_model"]).to_numpy() ** 2
+                per_q.append((u, bins_of(gq)))
+            if not per_q:
+                continue
+
+            def z2(x, u, b):
+                return float(np.mean(u / np.exp(2 * x[b])))
+
+            def white_left(x, c=budget, w=share, n=nb):
+                return c - w @ (np.exp(x[:n]) - 1)
+
+            cons = [{"type": "ineq", "fun": white_left}]
+            cons += [{"type": "ineq", "fun": (lambda x, u=u, b=b, n=nb: x[n] - z2(x, u, b))}
+                     for u, b in per_q]  # fmt: skip
+            best = None
+            for start in (np.zeros(nb), np.linspace(0, 2, nb), np.r_[np.zeros(3), np.ones(nb - 3)]):
+                x0 = np.r_[start, max(z2(start, u, b) for u, b in per_q)]
+                res = minimize(
+                    lambda x, n=nb: x[n], x0, method="SLSQP", constraints=cons,
+                    bounds=[(0, 6)] * nb + [(0, 100)], options={"maxiter": 500},
+                )  # fmt: skip
+                feasible = share @ (np.exp(res.x[:nb]) - 1) <= budget + 1e-6
+                if feasible and (best is None or res.x[nb] < best.x[nb]):
+                    best = res
+            if best is None:
+                continue
+            z = float(np.sqrt(max(z2(best.x, u, b) for u, b in per_q)))
+            if worst is None or z > worst["min_worst_z"]:
+                worst = {"statistic": stat if stat2 is None else f"{stat} x {stat2}",
+                         "white_budget": budget, "param": name, "min_worst_z": z}  # fmt: skip
+                if stat2 is None:
+                    worst |= {f"r{i}": float(np.exp(best.x[i])) for i in range(nb)}
+        if worst is not None:
+            out.append(worst)
+    res = pd.DataFrame(out)
+    if stat2 is None and len(res):
+        white = df[(df["q"] == 0) & (df["param"] == df["param"].iloc[0])]
+        res.attrs["cuts"] = [float(v) for v in np.quantile(white[stat], BOUND_SHARES)]
+    return res
 
 
 def targets(summary: pd.DataFrame) -> list[runner.Target]:
@@ -384,6 +531,19 @@ def targets(summary: pd.DataFrame) -> list[runner.Target]:
     return out
 
 
+def pooled_bound(paths: list[str]) -> int:
+    """:func:`evidence_bound` over the rows of several results CSVs (their sessions pooled,
+    each keyed by its rate and seed): the bound with more white sessions than one run has."""
+    rows = pd.concat([pd.read_csv(p) for p in paths], ignore_index=True)
+    rows = rows.drop_duplicates(["q", "seed", "param"])
+    n = rows.drop_duplicates(["q", "seed"]).groupby("q").size()
+    print("sessions per rate:", ", ".join(f"{q:g}: {v}" for q, v in n.items()))
+    for kw in ({"stat": "lr_max"}, {"stat": "lr_np"}, {"stat2": "env_ratio"}):
+        b = evidence_bound(rows, **kw)
+        print(b.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     runner.add_runner_arguments(parser, trials=20)
@@ -391,7 +551,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--cruise-trials", type=int, default=150, help="cruise sessions (0: none; default 150)"
     )
+    parser.add_argument(
+        "--bound-from", nargs="+", metavar="CSV",
+        help="no trials: print evidence_bound over the rows of these results CSVs pooled "
+        "(runs of other seed bases, e.g. one of white sessions only: --rates 0)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    if args.bound_from:
+        return pooled_bound(args.bound_from)
     t0 = time.perf_counter()
     tasks = [
         {"q": q, "seed": s} for q in args.rates for s in runner.trial_seeds(args.seed, args.trials)
@@ -415,6 +582,9 @@ def main(argv: list[str] | None = None) -> int:
     trade = tradeoff(rows)
     evidence = by_evidence(rows)
     found = intensities(rows)
+    bound = evidence_bound(rows)
+    bound_np = evidence_bound(rows, stat="lr_np")
+    bound_2d = evidence_bound(rows, stat2="env_ratio")
     elapsed = time.perf_counter() - t0
     pd.set_option("display.width", 250)
     print(summary.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
@@ -422,6 +592,10 @@ def main(argv: list[str] | None = None) -> int:
     print(trade.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     print()
     print(evidence.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print()
+    print(bound.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(bound_np.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(bound_2d.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     runner.print_targets(tg)
     notes = [
         "`z_model`, `z_oracle`, `z_hac`, `z_consider`: RMS over the sessions whose model checks "
@@ -437,7 +611,10 @@ def main(argv: list[str] | None = None) -> int:
         "Every rule against both targets (worst parameter and rate; `ml>c`: maximum-likelihood "
         "intensities of the walks whose likelihood ratio exceeds c; `up1>c`: the same walks at "
         "their profile upper limits, a drop of 1; `postP`: the posterior mean of q^2 with prior "
-        "probability P of no walk, each candidate alone, the envelope over them):",
+        "probability P of no walk, each candidate alone, the envelope over them; `env>c`: the "
+        "`ml>c` walks with their attribution left open, each counted as a walk of whichever "
+        "level rotation (INS level terms, tilts) moves each parameter most; `postenvP`: "
+        "`postP` with the same attribution):",
         "",
         runner.markdown_table(trade),
         "",
@@ -453,6 +630,22 @@ def main(argv: list[str] | None = None) -> int:
         "whose checks fail:",
         "",
         runner.markdown_table(found),
+        "",
+        "The best a rule that inflates each session's sigma by a factor of its evidence alone "
+        "could do: factors r0..r5 per bin of the statistic (`lr_max`: the largest candidate "
+        "likelihood ratio; `lr_np`: the Neyman-Pearson statistic of the benchmark's own drift, "
+        f"eps_n and eps_e at {Q_NP} arcsec/sqrt(s), which a real rule does not know), bins cut "
+        f"at the {', '.join(f'{v:g}' for v in BOUND_SHARES)} quantiles of the white sessions' "
+        "statistic (lr_max: "
+        + ", ".join(f"{v:.2f}" for v in bound.attrs.get("cuts", []))
+        + "), chosen with hindsight per parameter to minimise the worst error/sigma RMS over "
+        "the drifting rates subject to the white sessions' mean inflation within the budget "
+        "(the worst parameter; `lr_max x env_ratio`: 3 x 3 bins of the largest likelihood ratio "
+        "and of the parameter's `env>0` sigma over its model-based one):",
+        "",
+        runner.markdown_table(pd.concat([bound, bound_np, bound_2d], ignore_index=True))
+        if len(bound)
+        else "(no white or no drifting sessions)",
     ]
     if len(cruise):
         print()
@@ -481,6 +674,7 @@ def main(argv: list[str] | None = None) -> int:
                 "tradeoff": trade.to_dict(orient="records"),
                 "by_evidence": evidence.to_dict(orient="records"),
                 "intensities": found.to_dict(orient="records"),
+                "evidence_bound": pd.concat([bound, bound_np, bound_2d]).to_dict(orient="records"),
                 "cruise": cruise.to_dict(orient="records"),
                 "targets": [{**t.__dict__, "met": t.met} for t in tg],
             },
