@@ -272,11 +272,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-settle", action="store_true", help="no joint step on c b tf tx")
     p.add_argument("--one-start", action="store_true", help="no second search from nothing")
     p.add_argument("--no-one-se", action="store_true", help="no one-standard-error rule")
+    p.add_argument(
+        "--branches",
+        type=int,
+        default=None,
+        help="searches that deviate from a path at one step (default the CLI's)",
+    )
     a = p.parse_args(argv)
     global ALPHA
     ALPHA = a.alpha
     SEARCH.update({"pairs": not a.no_pairs, "settle": not a.no_settle,
                    "two_starts": not a.one_start, "one_se": not a.no_one_se})  # fmt: skip
+    if a.branches is not None:
+        SEARCH["branches"] = a.branches
     t0 = time.perf_counter()
     print("(a) AuxTel runs against TPOINT's published models (CV: 5 folds by star, seed 24)")
     aux = [] if a.no_auxtel else auxtel_rows()

@@ -348,8 +348,13 @@ def test_the_alias_block_is_judged_together_and_keeps_the_true_one():
     data = selection.Data([selection.fixed_mount_session(rng, n, true, noise)])
     assert "c" in true and "b" not in true
     cands = selection.parse_candidates(None)
-    old, _ = selection.search_run(data, bench.START, cands, settle=False, two_starts=False)
+    old, _ = selection.search_run(
+        data, bench.START, cands, settle=False, two_starts=False, branches=0
+    )
     assert "b" in old and "c" not in old
+    # a search from the runner-up of a forward step finds it too, without the joint step
+    alt, _ = selection.search_run(data, bench.START, cands, settle=False, two_starts=False)
+    assert sorted(alt) == sorted(true)
     names, block = selection.search_run(data, bench.START, cands)
     assert sorted(names) == sorted(true)
     steps = [st for st in block["steps"] if st["search"] == 1]  # the search from the start
@@ -402,17 +407,23 @@ def test_cv_difference_is_the_paired_mean_and_its_standard_error():
 
 
 def test_two_searches_and_the_one_standard_error_choice():
-    """The search runs from the run's model and from the forced terms alone; the model taken is
-    the simplest end within one standard error of the lowest CV mean squared residual,
-    recomputed here from the held-out errors of each end (the same folds)."""
+    """The search runs from the run's model and from the forced terms alone, then from the
+    runner-up of each of their forward steps; the model taken is the simplest end within one
+    standard error of the lowest CV mean squared residual, recomputed here from the held-out
+    errors of each end (the same folds)."""
     true = {"g": 100.0, "h": -80.0, "b": 6.0, "tf": 5.0, "HECA": 20.0, "HSSA": 5.0}
     data = selection.Data([selection.fixed_mount_session(np.random.default_rng(6), 81, true, 2.5)])
     start = ("tilt_bow", "tilt_stbd", "c", "b", "g", "h", "tf", "tx")
     names, block = selection.search_run(data, start, selection.parse_candidates(None))
     ends = block["searches"]
-    assert [e["start"] for e in ends] == [list(start), []]
-    assert {st["search"] for st in block["steps"]} == {1, 2}
+    assert [e["start"] for e in ends[:2]] == [list(start), []]
+    assert len(ends) > 2 and all("branch_of" in e for e in ends[2:])
+    assert not any("branch_of" in e for e in ends[:2])
+    assert len(ends) - 2 <= block["branches"] == selection.DEFAULT_BRANCHES
+    assert {st["search"] for st in block["steps"]} == set(range(1, len(ends) + 1))
     assert ends[block["chosen_search"] - 1]["chosen"] == names
+    _, block0 = selection.search_run(data, start, selection.parse_candidates(None), branches=0)
+    assert len(block0["searches"]) == 2  # branches=0: the two searches alone
     folds = selection.assign_folds(data.group)
     err = [selection.cross_validated_errors(data, e["chosen"], folds) for e in ends]
     mse = [float(np.mean(e)) for e in err]
@@ -428,6 +439,51 @@ def test_two_searches_and_the_one_standard_error_choice():
     ]
     pick = min(within, key=lambda i: (len(ends[i]["chosen"]), mse[i], i))
     assert block["chosen_search"] == pick + 1
+
+
+def test_a_search_from_the_runner_up_of_a_forward_step():
+    """Each further search starts where another search's forward step took one unit: the
+    model before that step with the step's runner-up instead, which passes the step's own
+    tests (exact F test at the level, a lower CV RMS than the model before it); the steps are
+    the other search's, so the runner-up is the next admissible unit of that step's ranking.
+    On the benchmark's simulated run 40 (c true, b not; the case of the alias block's test),
+    the greedy path without the joint step ends at b; a search from a runner-up ends at the
+    true set and is the one taken."""
+    from benchmarks import term_selection as bench
+
+    rng = np.random.default_rng(278259765)
+    n, noise = int(rng.integers(40, 201)), float(rng.uniform(1.0, 3.0))
+    true = bench.draw_truth(rng)
+    data = selection.Data([selection.fixed_mount_session(rng, n, true, noise)])
+    cands = selection.parse_candidates(None)
+    greedy, _ = selection.search_run(
+        data, bench.START, cands, settle=False, two_starts=False, branches=0
+    )
+    assert "b" in greedy and sorted(greedy) != sorted(true)
+    names, block = selection.search_run(data, bench.START, cands, settle=False, two_starts=False)
+    assert sorted(names) == sorted(true)
+    ends, steps = block["searches"], block["steps"]
+    assert "branch_of" in ends[block["chosen_search"] - 1]
+    folds = selection.assign_folds(data.group)
+    for i, e in enumerate(ends[1:], start=2):
+        b = e["branch_of"]
+        step = steps[b["step"]]
+        assert step["search"] == b["search"] < i
+        assert (step["action"], step["term"], step["outcome"]) == ("add", b["in_place_of"], "kept")
+        before = next(
+            st for st in steps[b["step"] - 1 :: -1]
+            if st["search"] == b["search"] and st["outcome"].startswith("kept")
+        )["params"]  # fmt: skip
+        assert e["start"] == before + b["term"].split() != step["params"]
+        assert [st for st in steps if st["search"] == i][0]["params"] == e["start"]
+        small, big = selection.fit(data, before), selection.fit(data, e["start"])
+        dfn = big.J.shape[1] - small.J.shape[1]
+        F = (small.rss - big.rss) / dfn / (big.rss / big.dof)
+        from scipy import stats
+
+        assert stats.f.sf(F, dfn, big.dof) < block["level"]
+        cv = [selection.cross_validated_rms(data, m, folds) for m in (before, e["start"])]
+        assert cv[1] < cv[0]
 
 
 def test_harmonic_partner_and_a_pair_enters_as_one_candidate():

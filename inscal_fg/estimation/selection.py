@@ -114,13 +114,39 @@ FAMILIES: dict[str, tuple[str, ...]] = {
 HESA HECA HSSA2 HSCA2 HESA2 HECA2 HSSA3 HSCA3 HESA3 HECA3). Generated families (N = 1..9):
 ``harmonicsN`` the same up to order N, ``azimuth_harmonicsN`` the azimuth harmonics with
 TPOINT's HA result too (HASA HACA ...), ``elevation_harmonicsN`` the elevation harmonics
-(HSSE HSCE HESE HECE ... up to multiplier N)."""
+(HSSE HSCE HESE HECE ... up to multiplier N), ``mixed_harmonicsN`` TPOINT's two-factor
+harmonics of azimuth and elevation on the sky and in elevation (HSSASE HESACE ... HECAnCEn,
+4 N^2 of each result, :func:`_mixed_harmonics`)."""
+
+
+def _mixed_harmonics(order: int, results: str = "SE") -> tuple[str, ...]:
+    """Two-factor harmonics of azimuth and elevation up to ``order`` in each: for each result
+    letter of ``results``, ``H{result}{S|C}A{n}{S|C}E{m}``, n, m = 1..order (TPOINT's names,
+    e.g. HESACE, HSCA2CE3), ordered by n + m, then n."""
+    out = []
+    for total in range(2, 2 * order + 1):
+        for n in range(max(1, total - order), min(order, total - 1) + 1):
+            m = total - n
+            for result in results:
+                for fa in ("S", "C"):
+                    for fe in ("S", "C"):
+                        a = "" if n == 1 else str(n)
+                        e = "" if m == 1 else str(m)
+                        out.append(f"H{result}{fa}A{a}{fe}E{e}")
+    return tuple(out)
+
+
 _GENERATED = {
+    "mixed_harmonics": lambda n: _mixed_harmonics(n),
     "harmonics": lambda n: _harmonics(n),
     "azimuth_harmonics": lambda n: _harmonics(n, "A", "SAE"),
     "elevation_harmonics": lambda n: _harmonics(n, "E", "SE"),
 }
 DEFAULT_CANDIDATES = "basic,low_harmonics"
+DEFAULT_BRANCHES = 20
+"""Searches at most that deviate from the two searches' paths at one forward step (the
+runner-up of that step in place of the unit taken; :func:`select_terms`): a bound on the cost,
+not reached on the benchmark's runs (17 on the AuxTel 2022-04-06 run with the wide set)."""
 
 
 _PAIRABLE = re.compile(r"H([SAEZ])([SC])([AE])(\d*)")
@@ -158,7 +184,9 @@ def parse_candidates(text: str | None) -> list[str]:
     items = [i.strip() for i in (text or DEFAULT_CANDIDATES).replace(" ", ",").split(",")]
     out: list[str] = []
     for item in (i for i in items if i):
-        m = re.fullmatch(r"(harmonics|azimuth_harmonics|elevation_harmonics)([1-9])", item)
+        m = re.fullmatch(
+            r"(harmonics|azimuth_harmonics|elevation_harmonics|mixed_harmonics)([1-9])", item
+        )
         if item in FAMILIES or m:
             names = FAMILIES[item] if item in FAMILIES else _GENERATED[m.group(1)](int(m.group(2)))
         else:
@@ -166,8 +194,8 @@ def parse_candidates(text: str | None) -> list[str]:
                 term = lookup(item)
             except ValueError as err:
                 raise ValueError(
-                    f"{item!r} is neither a term nor a family ({', '.join(FAMILIES)}, "
-                    f"harmonicsN, azimuth_harmonicsN, elevation_harmonicsN): {err}"
+                    f"{item!r} is neither a term nor a family ({', '.join(FAMILIES)}, harmonicsN, "
+                    f"azimuth_harmonicsN, elevation_harmonicsN, mixed_harmonicsN): {err}"
                 ) from None
             name = term.name
             if term.harmonic:
@@ -510,6 +538,7 @@ def select_terms(
     pairs: bool = True,
     two_starts: bool = True,
     one_se: bool = True,
+    branches: int = DEFAULT_BRANCHES,
 ) -> Selection:
     """The stepwise search of the module docstring from ``forced`` + ``start`` (the candidates
     the run's model already has); ``forced`` terms are always in the model and never tested.
@@ -525,15 +554,42 @@ def select_terms(
     if two_starts and set(starts[0]) != set(forced):
         starts.append(list(forced))
     searches: list[_Search] = []
-    for names in starts:
+
+    def one(names: list[str], branching: bool) -> _Search:
         search = _Search(data, forced, level, folds, weak_sigma_arcsec, pairs)
         search.one_se = one_se
+        search.branching = branching
         if searches:  # the same fits, CV errors and identifiability answers: share them
             search.cache, search.errors = searches[0].cache, searches[0].errors
             search.problems = searches[0].problems
         _run(search, names, cands, max_steps, settle, starts[0])
         searches.append(search)
+        return search
+
+    for names in starts:
+        one(names, branches > 0)
+    # the searches that deviate from a path at one forward step (the runner-up entering in
+    # place of the unit taken), each then stepwise as before: a discrepancy of one
+    seen = {frozenset(sr.steps[0]["params"]) for sr in searches}
+    alts = []
+    for i, sr in enumerate(list(searches)):
+        for alt in sr.alternatives:
+            if frozenset(alt["names"]) not in seen:
+                seen.add(frozenset(alt["names"]))
+                alts.append((i, alt))
+    offsets = np.cumsum([0] + [len(sr.steps) for sr in searches]).tolist()
+    branch_of: dict[int, dict[str, Any]] = {}
+    for i, alt in alts[:branches]:
+        branch_of[len(searches)] = {
+            "search": i + 1,
+            "step": int(offsets[i] + alt["step"]),
+            "term": alt["term"],
+            "in_place_of": alt["in_place_of"],
+        }
+        one(alt["names"], False)
     search, chosen, summary = _choose(searches)
+    for i, b in branch_of.items():
+        summary[i]["branch_of"] = b
     settings = {
         "alpha": alpha,
         "level": search.level,
@@ -549,6 +605,7 @@ def select_terms(
         "duplicates": duplicates,
         "searches": summary,
         "chosen_search": chosen + 1,
+        "branches": int(branches),
     }
     steps = []
     for i, sr in enumerate(searches):
@@ -651,6 +708,8 @@ class _Search:
         self.current: list[str] = []
         self.start_problems: set[str] = set()
         self.problems: dict[frozenset, tuple[set[str], set[str]]] = {}
+        self.branching = False
+        self.alternatives: list[dict[str, Any]] = []
 
     def exact(self, names: list[str], x0: dict[str, float] | None = None) -> tuple[Fit, float]:
         """The converged fit and the CV RMS (converged fold fits) of a term set."""
@@ -706,7 +765,7 @@ class _Search:
             self.problems[key] = _problems(f.J, self.data.labels(names), f.rss, f.dof, self.weak)
         return self.problems[key]
 
-    def _new_inseparable(self, names: list[str]) -> set[str]:
+    def _new_inseparable(self, names: list[str], than: list[str] | None = None) -> set[str]:
         """The terms of ``names`` the geometry cannot separate that the search may not move to
         (empty: it may): a term the three-way rule does not call determined that is
         determined in the current model, or a term loading an ill-conditioned direction
@@ -716,7 +775,7 @@ class _Search:
         deg sky, TPOINT's basic CA NPAE IA: normalized eigenvalue about 6e-4), whatever the
         path (dropping c from the collinear start must not bar it for good)."""
         status, directions = self._problems(names)
-        cur_status, cur_dirs = self._problems(self.current)
+        cur_status, cur_dirs = self._problems(self.current if than is None else than)
         return (status - cur_status) | (directions - cur_dirs - self.start_problems)
 
     def _move(self, action: str, term: str, names: list[str], p, F, replaces=None) -> None:
@@ -748,7 +807,7 @@ class _Search:
             ranked.append((_tie(p_t), _tie(rss_t), len(ranked), unit))
         ranked.sort(key=lambda q: q[:3])  # equal to 9 digits: the earlier candidate first
         ranked = [(p_t, rss_t, unit) for p_t, rss_t, _, unit in ranked]
-        for p_lin, _, unit in ranked:
+        for rank, (p_lin, _, unit) in enumerate(ranked):
             if p_lin >= self.level:
                 return False  # the rest are less significant still
             t = " ".join(unit)
@@ -767,9 +826,33 @@ class _Search:
             if why is not None:
                 self.steps.append(_refused(len(self.steps), t, self.exact(names), p, F, why))
                 continue
+            before = list(self.current)
             self._move("add", t, names, p, F)
+            if self.branching:
+                self._alternative(ranked[rank + 1 :], cur_cv, before, t)
             return True
         return False
+
+    def _alternative(self, ranked, cur_cv: float, before: list[str], taken: str) -> None:
+        """The runner-up of the forward step just made: the next unit of its ranking that
+        passes the same three tests (exact F test at the level, a lower CV RMS than the model
+        before the step, nothing new inseparable), kept in :attr:`alternatives` with the model
+        it makes instead (none recorded as a step of this search). :func:`select_terms` runs a
+        search from it (``branches``): the path that deviates from this one at this step."""
+        for p_lin, _, unit in ranked:
+            if p_lin >= self.level:
+                return
+            names = before + unit
+            if frozenset(names) in self.visited:
+                continue
+            p, _F = self._test(before, names)
+            if p >= self.level or self._new_inseparable(names, before):
+                continue
+            if not self.exact(names)[1] < cur_cv:
+                continue
+            self.alternatives.append({"names": names, "step": len(self.steps) - 1,
+                                      "term": " ".join(unit), "in_place_of": taken})  # fmt: skip
+            return
 
     def exchange(self, cands: list[str], tries: int = 5) -> bool:
         """One exchange: a term of the model replaced by a candidate when the model with the
@@ -966,6 +1049,12 @@ def selection_block(
                 if len(sel.settings["searches"]) > 1
                 else ""
             )
+            + (
+                f", and from {n_branch} runner-up{'s' if n_branch > 1 else ''} of their "
+                "forward steps"
+                if (n_branch := sum(1 for e in sel.settings["searches"] if "branch_of" in e))
+                else ""
+            )
             + ("; one-standard-error rule between sizes" if sel.settings["one_se"] else "")
         ),
         **sel.settings,
@@ -1032,6 +1121,7 @@ def search_run(
     pairs: bool = True,
     two_starts: bool = True,
     one_se: bool = True,
+    branches: int = DEFAULT_BRANCHES,
 ) -> tuple[list[str], dict[str, Any]]:
     """``--select-terms`` on a run: the run's parameters that are candidates are the start, the
     others forced; a term the run holds at a value (a ``--model`` file's ``=`` term) is no
@@ -1052,6 +1142,7 @@ def search_run(
         pairs=pairs,
         two_starts=two_starts,
         one_se=one_se,
+        branches=branches,
     )
     return sel.names, selection_block(sel, candidates, forced, start)
 
@@ -1111,11 +1202,18 @@ def format_lines(obj: dict[str, Any]) -> str:
             if len(searches) > 1 and s.get("search") != shown:
                 shown = s.get("search")
                 start = searches[shown - 1]["start"]
-                lines.append(
-                    f"  search {shown}, from "
-                    + ("the forced terms" if shown > 1 else "the run's model")
-                    + f" ({' '.join(start) or 'none'}):"
-                )
+                b = searches[shown - 1].get("branch_of")
+                if b:
+                    lines.append(
+                        f"  search {shown}, search {b['search']} with {b['term']} in place of "
+                        f"{b['in_place_of']} at step {b['step']} ({' '.join(start)}):"
+                    )
+                else:
+                    lines.append(
+                        f"  search {shown}, from "
+                        + ("the forced terms" if shown > 1 else "the run's model")
+                        + f" ({' '.join(start) or 'none'}):"
+                    )
             sky = "" if s["sky_rms_arcsec"] is None else f"{s['sky_rms_arcsec']:.3f}"
             cv = (
                 ""
