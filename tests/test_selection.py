@@ -15,6 +15,7 @@ import pandas as pd
 import pytest
 from inscal_fg.compare import main as compare_main
 from inscal_fg.frames import ARCSEC, Model
+from inscal_fg.terms import lookup
 
 from inscal_fg import factors, selection, tpoint
 
@@ -168,6 +169,16 @@ def test_candidates_parse_names_and_families():
     assert selection.parse_candidates("g,HASA2,g,tilt") == ["g", "HASA2", "tilt_bow", "tilt_stbd"]
     assert len(selection.parse_candidates(None)) == 20
     assert "HSCE8" in selection.parse_candidates("elevation_harmonics8")
+    # TPOINT's two-factor harmonics: 2 results x 4 sine/cosine products x N^2 orders, each a
+    # name of the term table (the 2020-03-14 FAUTO model's HESACE HSCA5CE8 HSSA6CE6 at N = 8)
+    mixed = selection.parse_candidates("mixed_harmonics2")
+    assert len(mixed) == len(set(mixed)) == 2 * 4 * 2**2
+    assert mixed[:8] == ["HSSASE", "HSSACE", "HSCASE", "HSCACE", "HESASE", "HESACE", "HECASE",
+                         "HECACE"]  # fmt: skip
+    assert {"HSCA2CE2", "HESASE2", "HECA2CE"} <= set(mixed)
+    assert {"HESACE", "HSCA5CE8", "HSSA6CE6"} <= set(selection.parse_candidates("mixed_harmonics8"))
+    for m in mixed:
+        assert lookup(m).name == m and lookup(m).harmonic
     for bad in ("IA", "HXSA", "nonsense", ","):
         with pytest.raises(ValueError):
             selection.parse_candidates(bad)
