@@ -37,7 +37,8 @@ and the fraction adding a term the truth does not have <= 10 %, on the same 100 
 ``python -m benchmarks.term_selection`` (``--runs 5`` for a quick look; ``--no-auxtel`` the
 simulated part alone; ``--alpha A``, ``--no-pairs``, ``--no-settle``, ``--one-start``,
 ``--no-one-se`` measure the search with another level or without its harmonic pairs, its joint
-step on c b tf tx, its second search from nothing or its one-standard-error rule).
+step on c b tf tx, its second search from nothing or its one-standard-error rule; ``--branches
+N`` with at most N searches from the runner-up of a forward step, 0 none).
 """
 
 from __future__ import annotations

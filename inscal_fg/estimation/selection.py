@@ -49,7 +49,11 @@ is tried as one candidate of two degrees of freedom (F(2, n - p)).
 It stops when no candidate enters, no exchange is made and the alias block is settled, or when
 a step would return to a term set already visited. The search is made twice, from the run's
 model and from the forced terms alone, and the simplest end within one standard error of the
-lower CV error is taken (:func:`_choose`, :func:`cv_difference`). A candidate that is the same
+lower CV error is taken (:func:`_choose`, :func:`cv_difference`). Then, from the runner-up
+of each of their forward steps (the next unit of the step's ranking that passes the step's
+tests, :meth:`_Search._alternative`), a further search is made from the model that runner-up
+makes instead (up to ``branches``, :data:`DEFAULT_BRANCHES`): the paths that deviate from the
+greedy ones at one step; the choice is then among every search's end. A candidate that is the same
 function as a forced term or an earlier candidate is left out (:func:`distinct_candidates`).
 The candidates of a forward step are ranked by their F test on the model linearized at the
 current fit (one Gauss-Newton step); every test that decides (the F tests, the CV RMS, the
