@@ -455,8 +455,9 @@ def test_two_searches_and_the_one_standard_error_choice():
 def test_a_search_from_the_runner_up_of_a_forward_step():
     """Each further search starts where another search's forward step took one unit: the
     model before that step with the step's runner-up instead, which passes the step's own
-    tests (exact F test at the level, a lower CV RMS than the model before it); the steps are
-    the other search's, so the runner-up is the next admissible unit of that step's ranking.
+    tests (exact F test at the level, a lower CV RMS than the model before it) and shares no
+    term with the unit taken (HESA3 HECA3 is no other choice than HESA3); the steps are the
+    other search's, so the runner-up is the next admissible unit of that step's ranking.
     On the benchmark's simulated run 40 (c true, b not; the case of the alias block's test),
     the greedy path without the joint step ends at b; a search from a runner-up ends at the
     true set and is the one taken."""
@@ -486,6 +487,7 @@ def test_a_search_from_the_runner_up_of_a_forward_step():
             if st["search"] == b["search"] and st["outcome"].startswith("kept")
         )["params"]  # fmt: skip
         assert e["start"] == before + b["term"].split() != step["params"]
+        assert not set(b["term"].split()) & set(b["in_place_of"].split())  # another choice
         assert [st for st in steps if st["search"] == i][0]["params"] == e["start"]
         small, big = selection.fit(data, before), selection.fit(data, e["start"])
         dfn = big.J.shape[1] - small.J.shape[1]

@@ -847,8 +847,8 @@ class _Search:
             if p_lin >= self.level:
                 return
             names = before + unit
-            if frozenset(names) in self.visited:
-                continue
+            if frozenset(names) in self.visited or set(unit) & set(taken.split()):
+                continue  # a unit sharing a term with the one taken is no other choice
             p, _F = self._test(before, names)
             if p >= self.level or self._new_inseparable(names, before):
                 continue
