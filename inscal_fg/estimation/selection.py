@@ -150,7 +150,7 @@ DEFAULT_CANDIDATES = "basic,low_harmonics"
 DEFAULT_BRANCHES = 20
 """Searches at most that deviate from the two searches' paths at one forward step (the
 runner-up of that step in place of the unit taken; :func:`select_terms`): a bound on the cost,
-not reached on the benchmark's runs (17 on the AuxTel 2022-04-06 run with the wide set)."""
+not reached on the benchmark's runs (15 on the AuxTel 2022-04-06 run with the wide set)."""
 
 
 _PAIRABLE = re.compile(r"H([SAEZ])([SC])([AE])(\d*)")
