@@ -1054,7 +1054,7 @@ def selection_block(
                 else ""
             )
             + (
-                f", and from {n_branch} runner-up{'s' if n_branch > 1 else ''} of their "
+                f", and from {n_branch} runner{'s' if n_branch > 1 else ''}-up of their "
                 "forward steps"
                 if (n_branch := sum(1 for e in sel.settings["searches"] if "branch_of" in e))
                 else ""
