@@ -151,3 +151,49 @@ def test_module_runs_as_a_command():
     assert r.returncode == 0, r.stderr
     assert "Planned session" in r.stdout
     assert np.isfinite(float(r.stdout.split("dpitch")[1].split()[0]))
+
+
+def test_consider_sigmas_are_compare_s_on_the_planned_session(tmp_path, capsys):
+    """plan --consider NAME=Q: the sigmas of the constant fit with stated walks counted, the
+    consider covariance on the planned geometry (no data). Independent path: compare
+    --consider with the same stated walks on that session simulated with the planned noise
+    (its fit, its checks' Jacobian, its s0): the same sigmas within 5 % and the same
+    inflation over the model-based sigma within 2 % (s0 and the linearization point at the
+    estimate are what differ; measured: 0.1-0.9 %), every one at least the plan's model-based
+    sigma, and some above it by more than 5 %."""
+    from inscal_fg import compare, simulate
+
+    walks = "eps_n=0.008,eps_e=0.008"
+    out = tmp_path / "plan.json"
+    assert planmod.main(["--scenario", "cruise", "--ins-model", "level", "--n", "1500",
+                         "--consider", walks, "--json", str(out)]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    assert "with the walks" in text and "eps_n 0.008, eps_e 0.008 arcsec/sqrt(s)" in text
+    doc = json.loads(out.read_text())
+    assert doc["consider"] == {"walks": {"eps_n": 0.008, "eps_e": 0.008}, "unit": "arcsec/sqrt(s)"}
+    plain, cons = doc["sigma_arcsec"], doc["sigma_consider_arcsec"]
+    for name, s in plain.items():
+        assert cons[name] >= s * (1 - 1e-9), name
+    assert max(cons[n] / plain[n] for n in plain) > 1.05  # the walks count
+    sc = simulate.preset("cruise", ins_model="level", n=1500, drift_arcsec_per_sqrt_s={})
+    table, truth = simulate.simulate(sc, 0)  # the plan's geometry (its seed), with noise
+    session = tmp_path / "s.csv"
+    simulate.write_session(table, truth, str(session))
+    got = tmp_path / "c.json"
+    assert compare.main([str(session), "--ins-model", "level", "--methods", "factor_graph",
+                         "--quiet", "--robust", "none", "--consider", walks,
+                         "--json", str(got)]) == 0  # fmt: skip
+    params = json.loads(got.read_text())["parameters"]
+    for name, s in cons.items():
+        p = params[name]
+        assert p["sigma"] == pytest.approx(s, rel=0.05), name
+        assert p["sigma"] / p["sigma_model"] == pytest.approx(s / plain[name], rel=0.02), name
+
+
+def test_consider_in_a_plan_takes_stated_walks_only(capsys):
+    assert planmod.main(FAST + ["--consider", "auto"]) == 2
+    assert "a plan has no data to find walks in" in capsys.readouterr().err
+    assert planmod.main(FAST + ["--consider", "c=0.01"]) == 2  # not an INS term or tilt
+    assert planmod.main(FAST + ["--consider", "eps_n=0.01"]) == 2  # not planned (euler)
+    err = capsys.readouterr().err
+    assert "eps_n" in err and len(err.strip().splitlines()) == 2

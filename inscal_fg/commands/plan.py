@@ -68,9 +68,20 @@ class PlanResult:
     information: np.ndarray
     identifiability: dict[str, Any]
     summary: dict[str, Any]
+    sigma_consider_arcsec: dict[str, float | None] | None = None
+    """With stated walks (``--consider NAME=Q``): each sigma with the walks counted (the
+    consider covariance of the constant fit, :func:`consider_sigmas`); None without."""
+    consider: dict[str, float] | None = None
+    """The stated walks {NAME: Q arcsec/sqrt(s)}, or None."""
 
     def to_json(self) -> dict[str, Any]:
         units = {n: frames.PARAM_UNITS[n] for n in self.model.params if n in frames.PARAM_UNITS}
+        extra: dict[str, Any] = {}
+        if self.consider is not None:  # added keys, only with --consider
+            extra = {
+                "sigma_consider_arcsec": self.sigma_consider_arcsec,
+                "consider": {"walks": dict(self.consider), "unit": "arcsec/sqrt(s)"},
+            }
         return {
             "model": {"ins_model": self.model.ins_model, "params": list(self.model.params)},
             "sigma_arcsec": self.sigma_arcsec,
@@ -79,7 +90,35 @@ class PlanResult:
             "weak_sigma_arcsec": self.identifiability.get("weak_sigma_arcsec"),
             "identifiability": self.identifiability,
             "session": self.summary,
+            **extra,
         }
+
+
+def consider_sigmas(
+    session: Session,
+    model: Model,
+    x: np.ndarray,
+    F: np.ndarray,
+    noise_arcsec: float,
+    walks: dict[str, float],
+    undetermined: Sequence[str] = (),
+) -> dict[str, float | None]:
+    """The predicted sigmas of the constant fit of ``session`` when the parameters ``walks``
+    {NAME: Q arcsec/sqrt(s)} follow random walks of those stated intensities that the fit does
+    not model: the consider covariance ``C + C S C`` (``C`` the inverse of the information
+    ``F``, priors included; :func:`inscal_fg.consider.walk_covariance` on the planned
+    sightings' whitened Jacobian in time order), the same as ``compare --consider NAME=Q``
+    gives on the session; None where undetermined."""
+    from ..diagnostics.consider import walk_covariance
+
+    order = np.argsort(np.asarray(session.t_s, dtype=float), kind="stable")
+    _, J = session.residual_and_jacobian(x, model)
+    A = np.asarray(J)[order] / (noise_arcsec * ARCSEC)
+    C = np.linalg.pinv(F, rcond=1e-14)
+    rates = {model.index(n): q * ARCSEC for n, q in walks.items()}
+    cov = C + walk_covariance(A, np.asarray(session.t_s, dtype=float)[order], C, rates)
+    s = np.sqrt(np.clip(np.diag(cov), 0.0, None)) / ARCSEC
+    return {nm: (None if nm in undetermined else float(s[j])) for j, nm in enumerate(model.params)}
 
 
 def crlb(
@@ -127,6 +166,7 @@ def plan(
     undetermined_sigma_arcsec: float = 60.0,
     seed: int = 0,
     duration_s: float | None = None,
+    consider: dict[str, float] | None = None,
     **overrides: Any,
 ) -> PlanResult:
     """Predict the achievable sigmas of a planned session.
@@ -137,7 +177,8 @@ def plan(
     ``slew_s``) fits into that time. ``model``: what will be
     estimated (default: the scenario's INS model with its default parameters). The truth values
     of the scenario are the linearization point; the planned noise is its ``sigma_arcsec``.
-    ``seed`` only picks the catalogue stars of a star scenario.
+    ``seed`` only picks the catalogue stars of a star scenario. ``consider`` {NAME: Q
+    arcsec/sqrt(s)}: also the sigmas with those stated walks counted (:func:`consider_sigmas`).
     """
     if isinstance(scenario, str):
         base = sim.preset(scenario)
@@ -186,6 +227,12 @@ def plan(
         model = Model(sc.ins_model, frames.DEFAULT_PARAMS[sc.ins_model])
 
     check_priors(model, priors)  # a prior on a parameter that is not planned: one line
+    for name in consider or {}:
+        if name not in model.params:
+            raise InputError(
+                f"--consider {name}: not a planned parameter ({' '.join(model.params)}); "
+                "add it to --params or drop it"
+            )
     if model.ins_model != sc.ins_model:
         sc = dataclasses.replace(sc, ins_model=model.ins_model, params_arcsec={}).validated()
     geo = dataclasses.replace(
@@ -212,7 +259,13 @@ def plan(
         ],
         "priors": {k: {"value": v, "sigma": s} for k, (v, s) in (priors or {}).items()},
     }
-    return PlanResult(model, sig, F, ident, summary)
+    res = PlanResult(model, sig, F, ident, summary)
+    if consider:
+        res.consider = dict(consider)
+        res.sigma_consider_arcsec = consider_sigmas(
+            session, model, x, F, noise, consider, ident["undetermined"]
+        )
+    return res
 
 
 # --------------------------------------------------------------------------------------------
@@ -389,15 +442,26 @@ def format_plan(res: PlanResult) -> str:
         f"Model: {res.model.ins_model} INS, {res.model.k} parameters"
         + (f"; priors on {', '.join(s['priors'])}" if s["priors"] else ""),
         "",
-        f"{'parameter':<12}{'predicted sigma (arcsec)':>26}",
+        f"{'parameter':<12}{'predicted sigma (arcsec)':>26}"
+        + (f"{'with the walks':>16}" if res.consider else ""),
     ]
     status = res.identifiability.get("status", {})
     for name, sig in res.sigma_arcsec.items():
         text = "undetermined" if sig is None else f"{sig:.3g}"
         flag = "  weak" if status.get(name) == "weak" else ""
-        if name in frames.PARAM_UNITS:  # latency: ms
-            text += f" {frames.PARAM_UNITS[name]}"
-        lines.append(f"{name:<12}{text:>26}{flag}")
+        unit = f" {frames.PARAM_UNITS[name]}" if name in frames.PARAM_UNITS else ""  # ms
+        text += unit
+        if res.consider:
+            c = (res.sigma_consider_arcsec or {}).get(name)
+            text += f"{('-' if c is None else f'{c:.3g}') + unit:>16}"
+        lines.append(f"{name:<12}{text:>26}{flag}" if not res.consider else
+                     f"{name:<12}{text:>42}{flag}")  # fmt: skip
+    if res.consider:
+        walks = ", ".join(f"{n} {q:g}" for n, q in res.consider.items())
+        lines.append(
+            f"(with the walks: the sigma of the constant fit when {walks} arcsec/sqrt(s) "
+            "drift over the session unmodelled: its consider covariance)"
+        )
     if "weak" in status.values():
         thr = res.identifiability.get("weak_sigma_arcsec")
         lines.append(f"(weak: determined, but the sigma exceeds {thr:g} arcsec)")
@@ -456,6 +520,13 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m inscal_fg.pla
     )
     p.add_argument("--seed", type=int, default=0, help="picks the catalogue stars")
     p.add_argument(
+        "--consider",
+        metavar="NAME=Q,...",
+        help="also the sigmas when these INS terms or tilts drift as random walks of the stated "
+        "intensities (arcsec/sqrt(s), the INS's specification) that the fit does not model "
+        "(compare --consider's consider covariance; docs/sigmas_under_drift.md)",
+    )
+    p.add_argument(
         "--ship",
         metavar="PRESET",
         help="several instruments and nights (two-instruments, two-nights): the predicted "
@@ -482,9 +553,19 @@ def _plan(args: argparse.Namespace) -> int:
     if args.ship:
         return _main_ship(args)
     scenario, settings, model, priors, undet = _build(args)
+    consider = None
+    if args.consider is not None:
+        from .command import parse_consider
+
+        consider = parse_consider(args.consider)
+        if not isinstance(consider, dict):
+            raise InputError(
+                f"--consider {args.consider}: a plan has no data to find walks in; give the "
+                "stated intensities NAME=Q[,NAME=Q...] (arcsec/sqrt(s))"
+            )
     res = plan(
         scenario, model=model, priors=priors, undetermined_sigma_arcsec=undet,
-        seed=args.seed, duration_s=args.duration_s, **settings,
+        seed=args.seed, duration_s=args.duration_s, consider=consider, **settings,
     )  # fmt: skip
     if args.json:
         write_json(args.json, res.to_json())
