@@ -62,6 +62,7 @@ from ..inputs.session import (
     _fail,
     _parse_csv_text,
     _parse_utc,
+    interpolated_accels,
     interpolated_rates,
 )
 from ..inputs.stdio import check_input_file, resolve
@@ -242,13 +243,10 @@ def track_rates(
 
 
 def _with_accels(t: np.ndarray, rates: np.ndarray, gap: float | None) -> np.ndarray:
-    """(N, 6): the rates and their derivatives (rad/s^2, the spline of the rates as the
-    session reader's :meth:`inscal_fg.session.Session.attitude_accels`), which carry the delay
-    to second order; 0 where a segment is too short."""
-    acc, ok, _ = interpolated_rates(t, rates[:, 0], rates[:, 1], rates[:, 2], None, gap,
-                                    angles=False)  # fmt: skip
-    acc[~ok] = 0.0
-    return np.concatenate([rates, acc], axis=1)
+    """(N, 6): the rates and their derivatives (rad/s^2,
+    :func:`inscal_fg.session.interpolated_accels`, as the session reader's), which carry the
+    delay to second order."""
+    return np.concatenate([rates, interpolated_accels(t, rates, None, gap)], axis=1)
 
 
 def track_times(df: pd.DataFrame, time_origin_utc: str | None) -> np.ndarray | None:

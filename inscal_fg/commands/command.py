@@ -303,6 +303,25 @@ def parse_consider(text: str | None) -> str | dict[str, float]:
         ) from None  # fmt: skip
 
 
+def check_consider(spec: Any, model: Any, sessions: list[Session]) -> None:
+    """Stated walks (``--consider NAME=Q``) name estimated parameters (in a joint run every
+    copy of the term walks, each session on its own) and at least one ship session with times
+    (one line, exit 2, before the work); the single run is the one-session case."""
+    if not isinstance(spec, dict):
+        return
+    for name in spec:
+        if name not in model.params:
+            raise InputError(
+                located(None, None, "--consider", f"{name} is not an estimated parameter "
+                        f"({' '.join(model.params)})", "add it to --params or drop it")
+            )  # fmt: skip
+    if all(s.mount == "fixed" or s.index_times for s in sessions):
+        raise InputError(
+            located(None, None, "--consider", "stated walks on fixed mounts or sessions whose "
+                    "times are observation indices", "drop --consider (no drift in time)")
+        )  # fmt: skip
+
+
 CONSIDER_CANDIDATES: tuple[str, ...] = INS_PARAMS["euler"] + INS_PARAMS["level"] + TILT_PARAMS
 """The parameters whose walks the consider covariance counts (inscal_fg.consider.CANDIDATES,
 read here without loading the checks)."""

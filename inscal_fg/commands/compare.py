@@ -62,6 +62,7 @@ from ..reporting.table import format_table
 from .command import (  # noqa: F401
     FIGURE_OPTIONS,
     STRICT_EXIT,
+    check_consider,
     check_outputs,
     kept_by_fit,
     masked_session,
@@ -1017,7 +1018,7 @@ def read_problem(args: argparse.Namespace, opt: Options) -> Problem:
                     "add it to --params or drop the option",
                 )
             )
-    check_consider(opt.consider, model, session)
+    check_consider(opt.consider, model, [session])
     over_time = calibrations_over_time(args, model, opt.methods)
     release_warnings()  # the inputs are accepted: the reading's warnings, before the work
     return Problem(
@@ -1048,24 +1049,6 @@ def walks_left_in_prior(problem: Problem, random_walk: dict[str, float], where: 
         block["mean_arcsec"] = [float(v) for v in left.mean_arcsec]
         block["notes"].append(note)
     return left
-
-
-def check_consider(spec: Any, model: Model, session: Session) -> None:
-    """Stated walks (``--consider NAME=Q``) name estimated parameters of a ship session with
-    times (one line, exit 2, before the work)."""
-    if not isinstance(spec, dict):
-        return
-    for name in spec:
-        if name not in model.params:
-            raise InputError(
-                located(None, None, "--consider", f"{name} is not an estimated parameter "
-                        f"({' '.join(model.params)})", "add it to --params or drop it")
-            )  # fmt: skip
-    if session.mount == "fixed" or session.index_times:
-        raise InputError(
-            located(None, None, "--consider", "stated walks on a fixed mount or a session "
-                    "whose times are observation indices", "drop --consider (no drift in time)")
-        )  # fmt: skip
 
 
 def solve(

@@ -42,7 +42,7 @@ from ..reporting.result_object import (  # noqa: F401 (truth_table: re-exported)
 from ..reporting.result_object import build_joint_json as build_json  # noqa: F401
 from ..reporting.table import REFERENCES, format_table, reference_lines  # noqa: F401
 from . import command
-from .command import check_outputs, masked_session, parse_consider, read_input
+from .command import check_consider, check_outputs, masked_session, parse_consider, read_input
 
 UNSUPPORTED: tuple[tuple[str, str], ...] = ()
 """Options of ``compare`` not available with several sessions or instruments in this version
@@ -516,7 +516,7 @@ def run(
         assert run_references is not None
         run_reference_groups(groups, refs, run_references, est)
     health = [(g.health, g.session - 1, g.instrument) for g in groups if g.health is not None]
-    check_joint_consider(consider, model, sessions)
+    check_consider(consider, model, sessions)
     checks = run_joint_checks(
         est, sessions, options, args.robust, references=health if refs else None,
         consider=consider,
@@ -578,24 +578,6 @@ def _per_session_names(model: Model, options: dict[str, Any]) -> list[str]:
         if (n in ins and n not in options["shared"])
         or (n not in ins and n in options["per_session"])
     ]
-
-
-def check_joint_consider(spec: Any, model: Model, sessions: list) -> None:
-    """Stated walks (``--consider NAME=Q``) name terms of the joint model (every copy of the
-    term walks, each session on its own) and a ship session with times (one line, exit 2)."""
-    if not isinstance(spec, dict):
-        return
-    for name in spec:
-        if name not in model.params:
-            raise InputError(
-                located(None, None, "--consider", f"{name} is not an estimated term "
-                        f"({' '.join(model.params)})", "add it to --params or drop it")
-            )  # fmt: skip
-    if all(s.mount == "fixed" or s.index_times for s in sessions):
-        raise InputError(
-            located(None, None, "--consider", "stated walks on fixed mounts or sessions whose "
-                    "times are observation indices", "drop --consider (no drift in time)")
-        )  # fmt: skip
 
 
 def select_model(
