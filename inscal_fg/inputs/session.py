@@ -199,19 +199,10 @@ class Session:
                 info["_accel"] = parent.attitude_accels()[mask]
             else:
                 seg = None if self.pass_id is None else np.asarray(self.pass_id).astype(str)
-                acc, ok, _ = interpolated_rates(
-                    self.t_s,
-                    rates[:, 0],
-                    rates[:, 1],
-                    rates[:, 2],
-                    seg,
-                    info.get("gap_s"),
-                    angles=False,
-                )
+                acc = interpolated_accels(self.t_s, rates, seg, info.get("gap_s"))
                 without = info.get("_without")
                 if without is not None:
                     acc[without] = 0.0
-                acc[~ok] = 0.0
                 info["_accel"] = acc
         return info["_accel"]
 
@@ -374,6 +365,23 @@ def interpolated_rates(
     rates[order] = slope[knot]
     ok[order] = good[knot]
     return rates, ok, float(gap_s)
+
+
+def interpolated_accels(
+    t_s: np.ndarray,
+    rates_rad_s: np.ndarray,
+    segment: np.ndarray | None = None,
+    gap_s: float | None = None,
+) -> np.ndarray:
+    """Second derivatives (N, 3) rad/s^2 of roll, pitch and heading: the derivative of the
+    cubic spline of the rates ``rates_rad_s`` (N, 3) over ``t_s`` (:func:`interpolated_rates`
+    on the rates, the same segments and gaps); 0 where a segment is too short. What carries
+    the INS delay to second order (:func:`inscal_fg.frames.delayed_attitude`), for the session
+    reader and ``apply`` alike."""
+    r = np.asarray(rates_rad_s, dtype=float)
+    acc, ok, _ = interpolated_rates(t_s, r[:, 0], r[:, 1], r[:, 2], segment, gap_s, angles=False)
+    acc[~ok] = 0.0
+    return acc
 
 
 RATE_WARN_FRACTION = 0.05

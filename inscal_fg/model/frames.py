@@ -444,8 +444,8 @@ def predict_reading(
     # the INS time delay: the reported attitude at t_s + latency (to second order)
     if rates is not None:
         rates = np.asarray(rates, dtype=float)
-        dt = np.asarray(v[LATENCY]) * LATENCY_S_PER_UNIT  # seconds
-        roll, pitch, heading = delayed_attitude(roll, pitch, heading, dt, rates)
+        dt_s = np.asarray(v[LATENCY]) * LATENCY_S_PER_UNIT
+        roll, pitch, heading = delayed_attitude(roll, pitch, heading, dt_s, rates)
     # INS: the true deck attitude from the reported one, then u_B = R_LB_true^T u_L
     if model.ins_model == "euler":
         R = _ZYX(
@@ -496,7 +496,7 @@ def predict_reading(
             d_ins[LATENCY] = (np.zeros(n), np.zeros(n), np.zeros(n))
         else:
             # d att_i / d latency = (rate_i + latency * accel_i) * LATENCY_S_PER_UNIT
-            slope = latency_slope(rates, dt)
+            slope = latency_slope(rates, dt_s)
             k_r = [slope[:, i] * LATENCY_S_PER_UNIT for i in range(3)]
             d_ins[LATENCY] = tuple(
                 k_r[0] * d_att[0][c] + k_r[1] * d_att[1][c] + k_r[2] * d_att[2][c] for c in range(3)
@@ -565,24 +565,25 @@ def sky_residual(
     return np.stack([daz, np.asarray(obs_el, dtype=float) - pred_el], -1)
 
 
-def delayed_attitude(roll, pitch, heading, dt, rates: np.ndarray):
-    """The reported attitude at ``t_s + dt`` (rad) from its value, rates and, where ``rates``
-    has six columns, second derivatives at ``t_s``: ``att + dt rate + dt^2 / 2 accel`` (a
-    Taylor step; three columns: first order). ``dt`` (s) scalar or per row."""
+def delayed_attitude(roll, pitch, heading, dt_s, rates: np.ndarray):
+    """The reported attitude at ``t_s + dt_s`` (rad) from its value, rates (rad/s) and, where
+    ``rates`` has six columns, second derivatives (rad/s^2) at ``t_s``: ``att + dt_s rate +
+    dt_s^2 / 2 accel`` (a Taylor step; three columns: first order). ``dt_s`` scalar or per
+    row."""
     out = []
     for i, a in enumerate((roll, pitch, heading)):
-        step = dt * rates[:, i]
+        step = dt_s * rates[:, i]
         if rates.shape[1] == 6:
-            step = step + 0.5 * dt * dt * rates[:, 3 + i]
+            step = step + 0.5 * dt_s * dt_s * rates[:, 3 + i]
         out.append(np.asarray(a) + step)
     return tuple(out)
 
 
-def latency_slope(rates: np.ndarray, dt) -> np.ndarray:
-    """(N, 3) d(delayed attitude)/d dt at ``dt`` (s): the rates, plus ``dt`` times the second
-    derivatives where ``rates`` has six columns (:func:`delayed_attitude`)."""
+def latency_slope(rates: np.ndarray, dt_s) -> np.ndarray:
+    """(N, 3) rad/s: d(delayed attitude)/d dt_s at ``dt_s``: the rates, plus ``dt_s`` times the
+    second derivatives where ``rates`` has six columns (:func:`delayed_attitude`)."""
     if rates.shape[1] == 6:
-        return rates[:, :3] + np.reshape(dt, (-1, 1)) * rates[:, 3:]
+        return rates[:, :3] + np.reshape(dt_s, (-1, 1)) * rates[:, 3:]
     return rates[:, :3]
 
 
@@ -653,8 +654,8 @@ def correct_reading(
     v = _full_values(model, x, fixed, n)
     if rates is not None:
         rates = np.asarray(rates, dtype=float)
-        dt = v[LATENCY] * LATENCY_S_PER_UNIT
-        roll, pitch, heading = delayed_attitude(roll, pitch, heading, dt, rates)
+        dt_s = v[LATENCY] * LATENCY_S_PER_UNIT
+        roll, pitch, heading = delayed_attitude(roll, pitch, heading, dt_s, rates)
     # (A_read, E_read) = (A_T, E_T) + reading terms  ->  solve for (A_T, E_T) by Newton's
     # method with the model's own 2x2 slope (the terms are small: a few steps suffice)
     reading = _reading_terms(v)
