@@ -181,6 +181,14 @@ def auto_threshold(m: int, alpha: float = AUTO_ALPHA) -> float:
     return float(ck.chi2_isf(min(2.0 * alpha / max(m, 1), 1.0), 1))
 
 
+def _segments(fr: ck.FitResiduals) -> Any:
+    """The segment statistics a consider analysis of ``fr`` reads, or None where none can be
+    made (no Jacobian, no covariance, fewer than 3 segments)."""
+    if fr.A is None or fr.est.cov is None:
+        return None
+    return ck.segment_stats(fr)
+
+
 def consider(
     fr: ck.FitResiduals, lr_min: float | None = None, upper: float | None = None
 ) -> dict[str, Any] | None:
@@ -193,9 +201,7 @@ def consider(
     the session's candidates).
     ``upper``: the walks at their profile upper limits (:func:`walk_rates`)."""
     est = fr.est
-    if fr.A is None or est.cov is None:
-        return None
-    st = ck.segment_stats(fr)
+    st = _segments(fr)
     if st is None:
         return None
     cand = candidates(fr, st)
@@ -440,9 +446,7 @@ def consider_envelope(
     elementwise maximum is not a covariance matrix). Measured in benchmarks/slow_drift.py,
     not delivered (docs/sigmas_under_drift.md)."""
     est = fr.est
-    if fr.A is None or est.cov is None:
-        return None
-    st = ck.segment_stats(fr)
+    st = _segments(fr)
     if st is None:
         return None
     params = est.model.params
