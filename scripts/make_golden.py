@@ -391,21 +391,30 @@ def dump(record: dict[str, Any]) -> str:
     return json.dumps(record, indent=1, allow_nan=False) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    import tempfile
-
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def chosen_cases(argv: list[str] | None, cases: list[Case], doc: str, width: int) -> Any:
+    """The command line of a golden script: the cases named (default: all), or None after
+    ``--list`` printed them (name padded to ``width``, what it runs)."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     p.add_argument("cases", nargs="*", help="case names (default: all)")
     p.add_argument("--list", action="store_true", help="list the cases and exit")
     args = p.parse_args(argv)
     if args.list:
-        for c in CASES:
-            print(f"{c.name:18s} {c.what}")
-        return 0
-    unknown = [n for n in args.cases if n not in CASE_BY_NAME]
+        for c in cases:
+            print(f"{c.name:{width}s} {c.what}")
+        return None
+    by_name = {c.name: c for c in cases}
+    unknown = [n for n in args.cases if n not in by_name]
     if unknown:
         p.error(f"unknown case(s) {unknown}; --list shows them")
-    chosen = [CASE_BY_NAME[n] for n in args.cases] if args.cases else CASES
+    return [by_name[n] for n in args.cases] if args.cases else cases
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tempfile
+
+    chosen = chosen_cases(argv, CASES, __doc__, 18)
+    if chosen is None:
+        return 0
     GOLDEN_DIR.mkdir(parents=True, exist_ok=True)
     cache: dict[tuple[str, ...], Path] = {}
     with tempfile.TemporaryDirectory(prefix="golden-") as tmp:

@@ -20,7 +20,6 @@ why in the commit message (tests/golden/README.md).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import importlib.util
 import io
@@ -36,18 +35,20 @@ ROOT = Path(__file__).resolve().parents[1]
 OUTPUT_DIR = ROOT / "tests" / "golden" / "outputs"
 
 
-def _load_make_golden():
-    name = "inscal_fg_make_golden"
+def load_script(stem: str) -> Any:
+    """The module of ``scripts/STEM.py`` (the scripts are no package), loaded once."""
+    name = f"inscal_fg_{stem}"
     if name in sys.modules:
         return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / "make_golden.py")
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{stem}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
 
 
-mg = _load_make_golden()
+mg = load_script("make_golden")
+gd = load_script("golden_diff")  # the key-by-key differences of two outputs
 
 
 def _two_indat(folder: Path) -> None:
@@ -175,18 +176,9 @@ def paths_of(name: str) -> tuple[Path, Path]:
 def main(argv: list[str] | None = None) -> int:
     import tempfile
 
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("cases", nargs="*", help="case names (default: all)")
-    p.add_argument("--list", action="store_true", help="list the cases and exit")
-    args = p.parse_args(argv)
-    if args.list:
-        for c in CASES:
-            print(f"{c.name:24s} {c.what}")
+    chosen = mg.chosen_cases(argv, CASES, __doc__, 24)
+    if chosen is None:
         return 0
-    unknown = [n for n in args.cases if n not in CASE_BY_NAME]
-    if unknown:
-        p.error(f"unknown case(s) {unknown}; --list shows them")
-    chosen = [CASE_BY_NAME[n] for n in args.cases] if args.cases else CASES
     OUTPUT_DIR.mkdir(parents=True, exist_ok=True)
     cache: dict = {}
     with tempfile.TemporaryDirectory(prefix="golden-out-") as tmp:

@@ -52,28 +52,14 @@ def _diff(got: str, want: str, what: str) -> str:
 def json_differences(got: Any, want: Any, where: str = "") -> list[str]:
     """Every place where ``got`` differs from ``want``: a key missing or added, a value not
     exactly equal (floats bit for bit, ``1`` is not ``1.0`` nor ``true``), a list of another
-    length or order. The order of an object's keys is not compared: JSON objects are unordered,
-    and the one result builder writes both kinds of run in one order (tests/golden/README.md)."""
-    if isinstance(want, dict):
-        if not isinstance(got, dict):
-            return [f"{where}: {got!r} is not an object"]
-        out = [f"{where}.{k}: missing" for k in want if k not in got]
-        out += [f"{where}.{k}: added" for k in got if k not in want]
-        for k in want:
-            if k in got:
-                out += json_differences(got[k], want[k], f"{where}.{k}")
-        return out
-    if isinstance(want, list):
-        if not isinstance(got, list) or len(got) != len(want):
-            return [f"{where}: {str(got)[:200]} != {str(want)[:200]}"]
-        out = []
-        for i, (g, w) in enumerate(zip(got, want, strict=True)):
-            out += json_differences(g, w, f"{where}[{i}]")
-        return out
-    same_nan = isinstance(want, float) and isinstance(got, float) and got != got and want != want
-    if type(got) is not type(want) or (got != want and not same_nan):
-        return [f"{where}: {got!r} != {want!r}"]
-    return []
+    length or order (scripts/golden_diff.py's comparison, which checks a regeneration too).
+    The order of an object's keys is not compared: JSON objects are unordered, and the one
+    result builder writes both kinds of run in one order (tests/golden/README.md)."""
+    out = []
+    for kind, place, old, new in mgo.gd.differences(got, want, where):
+        changed = f"{str(new)[:200]} != {str(old)[:200]}"
+        out.append(f"{place}: {changed if kind == 'changed' else kind}")
+    return out
 
 
 @pytest.fixture(scope="module")
