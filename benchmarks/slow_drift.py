@@ -127,18 +127,28 @@ def posterior_consider(fr, spikes=POSTERIOR_SPIKES) -> dict[float, np.ndarray]:
     out = {p: np.diag(C).copy() for p in spikes}
     if st is None:
         return out
+    for j, eq2 in _posterior_q2(fr, st, spikes):
+        D = np.diag(consider.walk_covariance(fr.A, fr.t_s, C, {j: 1.0}))
+        for p in spikes:
+            out[p] = np.maximum(out[p], np.diag(C) + eq2[p] * D)
+    return out
+
+
+def _posterior_q2(fr, st, spikes):
+    """Per candidate ``j`` of ``fr``: the posterior mean of q^2 (rad^2/s) under each prior of
+    :func:`posterior_consider` (``{spike: E q^2}``), from the restricted likelihood on
+    :data:`POSTERIOR_GRID_ARCSEC`; yields ``(j, {spike: E q^2})``."""
     l0, s2 = checks.reml_constant(st)
     grid = POSTERIOR_GRID_ARCSEC * ARCSEC
     for j in consider.candidates(fr, st):
         ll = np.array([checks.reml(st, [j], np.array([t]))[0] for t in grid]) - l0
         top = float(ll.max())
         w = np.exp(ll - top) / grid.size
-        D = np.diag(consider.walk_covariance(fr.A, fr.t_s, C, {j: 1.0}))
+        eq2 = {}
         for p in spikes:
             spike = p * np.exp(-top)
-            eq2 = float(np.sum((1 - p) * w * (grid**2 * s2)) / (spike + (1 - p) * w.sum()))
-            out[p] = np.maximum(out[p], np.diag(C) + eq2 * D)
-    return out
+            eq2[p] = float(np.sum((1 - p) * w * (grid**2 * s2)) / (spike + (1 - p) * w.sum()))
+        yield j, eq2
 
 
 def posterior_envelope(fr, unit, spikes=POSTERIOR_SPIKES) -> dict[float, np.ndarray]:
@@ -151,16 +161,10 @@ def posterior_envelope(fr, unit, spikes=POSTERIOR_SPIKES) -> dict[float, np.ndar
     if st is None:
         return out
     params = fr.est.model.params
-    l0, s2 = checks.reml_constant(st)
-    grid = POSTERIOR_GRID_ARCSEC * ARCSEC
-    for j in consider.candidates(fr, st):
-        ll = np.array([checks.reml(st, [j], np.array([t]))[0] for t in grid]) - l0
-        top = float(ll.max())
-        w = np.exp(ll - top) / grid.size
+    for j, eq2 in _posterior_q2(fr, st, spikes):
         for p in spikes:
-            spike = p * np.exp(-top)
-            eq2 = float(np.sum((1 - p) * w * (grid**2 * s2)) / (spike + (1 - p) * w.sum()))
-            out[p] = np.maximum(out[p], consider.envelope_variances(params, C, {j: eq2**0.5}, unit))
+            q = {j: eq2[p] ** 0.5}
+            out[p] = np.maximum(out[p], consider.envelope_variances(params, C, q, unit))
     return out
 
 
